@@ -1,0 +1,136 @@
+"""Speed of the collision model and the simulator (issue: foundation).
+
+Prints, on one core:
+  * footprint checks per second (obstacle + wall, batched over 100,000 positions),
+  * exact swept-motion checks per second (batched over 10,000 one-step moves),
+  * joint env steps per second with full observations for the pure core (``TwoRobotSim``, one
+    world), for the PettingZoo adapter, and for a batch of N worlds stepped together.
+
+Usage: ``.venv/bin/python benchmarks/env_step.py [--seconds 2] [--batch 64] [--check]``
+``--check`` exits non-zero if the core is below the 20,000 joint steps/s target.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import argparse
+import platform
+import sys
+import time
+
+import numpy as np
+
+from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
+from narrowpass.geometry import CollisionModel
+from narrowpass.maps import narrow_passage
+from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+from narrowpass.sim import SimConfig, TwoRobotSim
+
+TARGET_JOINT_STEPS = 20_000
+
+
+def rate(fn, seconds: float, per_call: int = 1) -> float:
+    """Calls of ``fn`` per second times ``per_call``: best of three timed blocks after a warm-up."""
+    fn()
+    n = 1
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        dt = time.perf_counter() - t0
+        if dt > seconds / 10:
+            break
+        n *= 2
+    reps = max(1, int(n * (seconds / 3) / dt))
+    best = 0.0
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            fn()
+        best = max(best, reps * per_call / (time.perf_counter() - t0))
+    return best
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=2.0, help="time per measurement (default 2)")
+    ap.add_argument("--batch", type=int, default=64, help="worlds in the batched measurement (default 64)")
+    ap.add_argument("--check", action="store_true", help="fail if the core is below the target")
+    args = ap.parse_args()
+    try:
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    except (AttributeError, OSError):
+        pass
+
+    grid = narrow_passage()
+    cfg = SimConfig()
+    model = CollisionModel(grid, cfg.robot_size)
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([0, 0], [10, 7], size=(100_000, 2))
+    p0 = rng.uniform([0.3, 0.3], [9.7, 6.7], size=(10_000, 2))
+    p1 = p0 + rng.uniform(-0.1, 0.1, size=p0.shape)
+
+    rows = []
+    rows.append(("footprint checks (obstacle + wall), batch 100k", rate(lambda: model.footprint_collides(xy), args.seconds, len(xy)), "checks/s"))
+    rows.append(("exact swept-motion checks, batch 10k", rate(lambda: model.sweep_collides(p0, p1), args.seconds, len(p0)), "checks/s"))
+
+    scenario = narrow_passage_scenario("swap")
+    problems = [sample_problem(model, scenario, np.random.default_rng(s)) for s in range(16)]
+    actions = rng.uniform(-1, 1, size=(4096, 1, 2, 2))
+
+    def core_runner(sim: TwoRobotSim, acts: np.ndarray):
+        k = [0]
+        images = np.empty((sim.num_envs, 2, 4, cfg.view_pixels, cfg.view_pixels), dtype=np.uint8)
+        goal_vec = np.empty((sim.num_envs, 2, 3), dtype=np.float32)
+
+        def step():
+            i = k[0] = (k[0] + 1) % len(acts)
+            sim.step(acts[i])
+            sim.observe(images, goal_vec)
+            done = sim.done
+            if done.any():
+                for e in np.flatnonzero(done):
+                    s, g = problems[(i + e) % len(problems)]
+                    sim.reset(s, g, env_index=int(e))
+        return step
+
+    sim1 = TwoRobotSim(grid, cfg, num_envs=1)
+    sim1.reset(*problems[0])
+    core = rate(core_runner(sim1, actions), args.seconds)
+    rows.append(("joint env steps + full observations, core (1 world)", core, "steps/s"))
+
+    simn = TwoRobotSim(grid, cfg, num_envs=args.batch)
+    simn.reset(np.stack([problems[i % 16][0] for i in range(args.batch)]), np.stack([problems[i % 16][1] for i in range(args.batch)]))
+    acts_n = rng.uniform(-1, 1, size=(64, args.batch, 2, 2))
+    rows.append((f"joint env steps + full observations, batch of {args.batch} worlds", rate(core_runner(simn, acts_n), args.seconds, args.batch), "steps/s"))
+
+    env = NarrowPassParallelEnv()
+    env.reset(seed=0)
+    acts_pz = [{"robot_0": a[0, 0], "robot_1": a[0, 1]} for a in actions[:512]]
+    k = [0]
+
+    def pz_step():
+        k[0] = (k[0] + 1) % len(acts_pz)
+        if not env.agents:
+            env.reset()
+        env.step({a: acts_pz[k[0]][a] for a in env.agents})
+    rows.append(("joint env steps, PettingZoo ParallelEnv (dict API)", rate(pz_step, args.seconds), "steps/s"))
+
+    print(f"narrowpass env_step benchmark - {platform.processor() or platform.machine()}, Python {platform.python_version()}, one core")
+    print(f"{'measurement':<58} {'rate':>14}")
+    for name, value, unit in rows:
+        print(f"{name:<58} {value:>14,.0f} {unit}")
+    obs_bytes = 2 * 4 * cfg.view_pixels ** 2
+    print(f"(one joint observation = {obs_bytes:,} bytes; core writes {core * obs_bytes / 1e9:.2f} GB/s of observations)")
+    if args.check and core < TARGET_JOINT_STEPS:
+        print(f"FAIL: core {core:,.0f} steps/s < target {TARGET_JOINT_STEPS:,}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

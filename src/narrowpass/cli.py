@@ -1,0 +1,206 @@
+"""The ``narrowpass`` command line. Run ``narrowpass --help`` or ``narrowpass COMMAND --help``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from narrowpass.errors import NarrowpassError
+
+MAP_HELP = ("map: 'narrow_passage' (built-in reference map), a ROS map_server .yaml, a MovingAI .map "
+            "(needs --cell-size), an image (.png/.pgm; needs --resolution) or a .npy grid (needs --resolution)")
+
+
+def _add_map_args(p: argparse.ArgumentParser, positional: bool = False) -> None:
+    if positional:
+        p.add_argument("map", help=MAP_HELP)
+    else:
+        p.add_argument("--map", default="narrow_passage", help=MAP_HELP + " (default: narrow_passage)")
+    p.add_argument("--cell-size", type=float, default=None, help="metres per cell for MovingAI .map files")
+    p.add_argument("--resolution", type=float, default=None, help="metres per pixel for image and .npy maps")
+
+
+def _map_kwargs(args: argparse.Namespace) -> dict:
+    kw = {}
+    if args.cell_size is not None:
+        kw["cell_size"] = args.cell_size
+    if args.resolution is not None:
+        kw["resolution"] = args.resolution
+    return kw
+
+
+def _cmd_map(args: argparse.Namespace) -> int:
+    from narrowpass.envs.render import plot_scene, save_figure
+    from narrowpass.envs.world import resolve_map
+
+    grid, _ = resolve_map(args.map, **_map_kwargs(args))
+    w, h = grid.size_m
+    print(f"map          {grid.name}")
+    print(f"cells        {grid.height} rows x {grid.width} cols at {grid.resolution:g} m/cell")
+    print(f"size         {w:g} m x {h:g} m, origin {grid.origin}")
+    print(f"occupied     {grid.occupied.mean():.1%}")
+    print(f"fingerprint  {grid.fingerprint()}")
+    if args.plot:
+        save_figure(plot_scene(grid, title=grid.name), args.plot)
+        print(f"wrote        {args.plot}")
+    return 0
+
+
+def _episode(args: argparse.Namespace, out: Path) -> int:
+    from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
+    from narrowpass.envs.render import plot_scene, save_figure, save_gif
+    from narrowpass.rollout import GreedyPolicy, RandomPolicy, run_episode
+    from narrowpass.sim import SimConfig
+
+    config = SimConfig(max_steps=args.steps, collision=args.collision)
+    env = NarrowPassParallelEnv(map=args.map, scenario=args.scenario, config=config, render_mode="rgb_array",
+                                map_kwargs=_map_kwargs(args))
+    policy = RandomPolicy(config.vmax, seed=args.seed) if args.policy == "random" else GreedyPolicy(config.vmax, config.dt)
+    t0 = time.perf_counter()
+    ep = run_episode(env, policy, seed=args.seed, record_frames=True)
+    elapsed = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
+    grid = env.world.grid
+    save_figure(plot_scene(grid, title=f"{grid.name}: {args.scenario}"), out / "map.png")
+    fig = plot_scene(grid, ep.positions[-1], ep.goals, config.robot_size, trajectories=[ep.positions[:, 0], ep.positions[:, 1]],
+                     goal_tolerance=config.goal_tolerance,
+                     title=f"{args.policy} policy, {args.scenario}, seed {args.seed}: {ep.steps} steps")
+    save_figure(fig, out / "episode.png")
+    save_gif(ep.frames[:: max(1, args.gif_every)], out / "episode.gif", fps=10 / max(1, args.gif_every))
+    print(f"episode      {args.policy} policy on {grid.name} / {args.scenario}, seed {args.seed}")
+    print(f"steps        {ep.steps} ({elapsed:.2f} s including frames)")
+    print(f"reached      robot 0: {bool(ep.reached[0])}, robot 1: {bool(ep.reached[1])}")
+    print(f"path length  {ep.path_lengths[0]:.2f} m, {ep.path_lengths[1]:.2f} m")
+    print(f"collisions   {ep.collision_count} blocked moves")
+    print(f"wrote        {out / 'map.png'}, {out / 'episode.png'}, {out / 'episode.gif'}")
+    return 0
+
+
+def _cmd_episode(args: argparse.Namespace) -> int:
+    return _episode(args, Path(args.out))
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
+    from narrowpass.envs.render import plot_scene, save_figure, save_gif
+    from narrowpass.planning import PlanningProblem, make_planner, time_parameterize
+    from narrowpass.rollout import execute_joint_path
+    from narrowpass.sim import SimConfig
+
+    config = SimConfig(absorbing_goal=False)
+    env = NarrowPassParallelEnv(map=args.map, scenario=args.scenario, config=config, render_mode="rgb_array",
+                                map_kwargs=_map_kwargs(args))
+    env.reset(seed=args.seed)
+    grid = env.world.grid
+    starts, goals = env.sim.positions[0].copy(), env.sim.goals[0].copy()
+    if args.starts is not None:
+        starts = np.asarray(args.starts, dtype=float).reshape(2, 2)
+    if args.goals is not None:
+        goals = np.asarray(args.goals, dtype=float).reshape(2, 2)
+    problem = PlanningProblem(grid, starts, goals, robot_size=config.robot_size)
+    planner = make_planner(args.planner)
+    result = planner.solve(problem, time_budget=args.time, seed=args.seed)
+    print(f"problem      {grid.name} / {args.scenario}, seed {args.seed}")
+    print(f"             robot 0 {np.round(starts[0], 3).tolist()} -> {np.round(goals[0], 3).tolist()}, "
+          f"robot 1 {np.round(starts[1], 3).tolist()} -> {np.round(goals[1], 3).tolist()}")
+    print(f"planner      {result.planner} (budget {args.time:g} s)")
+    print(f"status       {result.status.value}{': ' + result.message if result.message else ''}")
+    if result.path is None:
+        return 3
+    steps = time_parameterize(result.path, config.step_length)
+    print(f"cost         {result.cost:.3f} m (sum of both robots' path lengths)")
+    print(f"first found  {result.time_to_first_solution:.3f} s; planning time {result.planning_time:.3f} s; "
+          f"iterations {result.iterations}")
+    print(f"waypoints    {len(result.path)}; executable steps of {config.dt:g} s: {len(steps) - 1} "
+          f"(makespan {(len(steps) - 1) * config.dt:.1f} s)")
+    if args.plot or args.gif:
+        record = execute_joint_path(env, steps, goals, record_frames=bool(args.gif))
+        bad = record.collision_count
+        print(f"executed     {record.steps} env steps, {bad} blocked moves, reached {record.reached.tolist()}")
+        if args.plot:
+            title = f"{result.planner}: {result.status.value}, cost {result.cost:.2f} m, {result.planning_time:.2f} s"
+            fig = plot_scene(grid, record.positions[-1], goals, config.robot_size,
+                             trajectories=[steps[:, :2], steps[:, 2:]], goal_tolerance=config.goal_tolerance, title=title)
+            save_figure(fig, args.plot)
+            print(f"wrote        {args.plot}")
+        if args.gif:
+            save_gif(record.frames[:: max(1, args.gif_every)], args.gif, fps=10 / max(1, args.gif_every))
+            print(f"wrote        {args.gif}")
+    return 0 if result.solved else 3
+
+
+def _add_episode_args(p: argparse.ArgumentParser, default_out: str) -> None:
+    _add_map_args(p)
+    p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"],
+                   help="start/goal scenario (swap and follow need the narrow_passage map; default swap)")
+    p.add_argument("--policy", default="random", choices=["random", "greedy"],
+                   help="random: uniform velocities; greedy: straight at the goal (default random)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the start/goal draw and the random policy (default 0)")
+    p.add_argument("--steps", type=int, default=400, help="episode limit in steps of 0.1 s (default 400)")
+    p.add_argument("--collision", default="block", choices=["block", "terminate"],
+                   help="a colliding move is blocked, or ends the episode (default block)")
+    p.add_argument("--gif-every", type=int, default=2, help="keep every k-th frame in the GIF (default 2)")
+    p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="narrowpass",
+        description="Two square robots pass a narrow corridor that fits only one of them: simulator, maps and tools.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    from narrowpass.planning import PLANNERS
+
+    p = sub.add_parser("plan", help="plan both robots' paths with a planner, print status/cost/times, draw them",
+                       description="Sample a start/goal problem (or give --starts/--goals), plan it with a dual-robot "
+                                   "planner, print status, cost and times, and optionally draw the paths on the map "
+                                   "(--plot) and animate their execution in the simulator (--gif).")
+    _add_map_args(p)
+    p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"],
+                   help="start/goal scenario (swap and follow need the narrow_passage map; default swap)")
+    p.add_argument("--planner", default="rrtstar", choices=sorted(PLANNERS),
+                   help="rrt, rrtconnect, rrtstar (ours), astar (joint grid), prioritized (space-time A*), "
+                        "ompl-* (OMPL's, with our validity checker; needs the ompl extra). Default rrtstar")
+    p.add_argument("--time", type=float, default=5.0, help="time budget in seconds (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the problem draw and the planner (default 0)")
+    p.add_argument("--starts", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the starts")
+    p.add_argument("--goals", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the goals")
+    p.add_argument("--plot", default=None, help="write a PNG of the paths on the map here")
+    p.add_argument("--gif", default=None, help="write a GIF of the plan executed in the simulator here")
+    p.add_argument("--gif-every", type=int, default=2, help="keep every k-th frame in the GIF (default 2)")
+    p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser("episode", help="run one episode of a simple policy on any map and save PNG + GIF",
+                       description="Run one episode of a simple controller (random or greedy) on a map and scenario and "
+                                   "save map.png, episode.png and episode.gif.")
+    _add_episode_args(p, "results/episode")
+    p.set_defaults(func=_cmd_episode)
+
+    p = sub.add_parser("map", help="load a map, print its size, occupancy and fingerprint, optionally plot it",
+                       description="Load a map (built-in or file), print what it is, and optionally plot it.")
+    _add_map_args(p, positional=True)
+    p.add_argument("--plot", default=None, help="write a PNG of the map here")
+    p.set_defaults(func=_cmd_map)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args))
+    except (NarrowpassError, FileNotFoundError) as exc:
+        print(f"narrowpass {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""Small file-system helpers shared by map, dataset and checkpoint writers."""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+
+from narrowpass.errors import ConfigError
+
+__all__ = ["atomic_write_bytes"]
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Flush a directory entry to disk (best effort; a no-op where directories cannot be opened)."""
+    flags = getattr(os, "O_DIRECTORY", None)
+    if flags is None:  # Windows: directories cannot be opened / fsynced
+        return
+    try:
+        fd = os.open(folder, os.O_RDONLY | flags)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes | bytearray | memoryview) -> None:
+    """Write ``data`` to ``path`` so that readers see either the old file or the complete new one.
+
+    The bytes go to a temporary file in the same folder (``.<name>.<random>.tmp``), which is
+    flushed and fsynced and then moved over ``path`` with :func:`os.replace` (atomic on POSIX and
+    Windows when both are on the same file system). If anything fails the temporary file is
+    removed, the exception propagates and an existing ``path`` is left untouched. The new file gets
+    the usual permissions (``0o666`` minus the umask). The parent folder must exist.
+
+    Raises
+    ------
+    ConfigError
+        If ``data`` is not bytes-like.
+    OSError
+        If the folder does not exist or cannot be written.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ConfigError("data", f"must be bytes, bytearray or memoryview, got {type(data).__name__}")
+    path = Path(path)
+    folder = path.parent
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+    while True:
+        tmp = folder / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            fd = os.open(tmp, flags, 0o666)
+            break
+        except FileExistsError:  # pragma: no cover - 48 random bits collided
+            continue
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    _fsync_dir(folder)

@@ -1,0 +1,99 @@
+"""A single-robot position lattice shared by the search planners (joint A*, prioritized A*).
+
+Nodes sit at ``(x0 + j*h, y0 + i*h)`` where the robot fits (``h`` = ``step``, anchored at the map
+origin so that lattices of round steps line up with round map coordinates). Edges join each node
+to its 8 neighbours where the straight single-robot motion is valid (exact sweep). The robots'
+real starts and goals are joined to the valid lattice nodes within ``1.5 h``
+(:meth:`SearchLattice.attach`). The lattice knows nothing of the other robot: planners add that.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from narrowpass.errors import ConfigError
+from narrowpass.geometry import CollisionModel
+
+# 8-neighbour moves (di, dj); index k is the edge direction.
+MOVES = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], dtype=np.int64)
+
+
+class SearchLattice:
+    """Free lattice nodes, their 8-neighbour valid edges, and attachments of off-lattice points."""
+
+    def __init__(self, model: CollisionModel, step: float):
+        if not (step > 0 and math.isfinite(step)):
+            raise ConfigError("resolution", f"lattice step must be a positive number of metres, got {step!r}")
+        self.model = model
+        self.step = float(step)
+        xmin, xmax, ymin, ymax = model.grid.extent
+        self.x0 = xmin + step * math.ceil((xmin + model.robot_size / 2 - xmin) / step - 1e-9)
+        self.y0 = ymin + step * math.ceil((ymin + model.robot_size / 2 - ymin) / step - 1e-9)
+        nx = int(math.floor((xmax - model.robot_size / 2 - self.x0) / step + 1e-9)) + 1
+        ny = int(math.floor((ymax - model.robot_size / 2 - self.y0) / step + 1e-9)) + 1
+        if nx < 1 or ny < 1:
+            raise ConfigError("resolution", f"lattice step {step} m leaves no node inside the map")
+        self.shape = (ny, nx)
+        ii, jj = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+        self.positions = np.stack([self.x0 + jj * step, self.y0 + ii * step], axis=-1).reshape(-1, 2)
+        self.free = ~model.footprint_collides(self.positions)
+        n = ny * nx
+        # Valid 8-neighbour edges, checked exactly in one batch.
+        src, dst = [], []
+        flat_i, flat_j = ii.ravel(), jj.ravel()
+        for di, dj in MOVES:
+            ti, tj = flat_i + di, flat_j + dj
+            ok = (ti >= 0) & (ti < ny) & (tj >= 0) & (tj < nx)
+            a = np.flatnonzero(ok)
+            b = ti[ok] * nx + tj[ok]
+            keep = self.free[a] & self.free[b]
+            src.append(a[keep])
+            dst.append(b[keep])
+        src_a, dst_a = np.concatenate(src), np.concatenate(dst)
+        valid = ~model.sweep_collides(self.positions[src_a], self.positions[dst_a])
+        self.edge_src, self.edge_dst = src_a[valid], dst_a[valid]
+        self.edge_len = np.linalg.norm(self.positions[self.edge_dst] - self.positions[self.edge_src], axis=1)
+        order = np.argsort(self.edge_src, kind="stable")
+        self.edge_src, self.edge_dst, self.edge_len = self.edge_src[order], self.edge_dst[order], self.edge_len[order]
+        self.offsets = np.searchsorted(self.edge_src, np.arange(n + 1))
+        self.graph = csr_matrix((self.edge_len, (self.edge_src, self.edge_dst)), shape=(n, n))
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.positions.shape[0])
+
+    def neighbours(self, node: int) -> tuple[np.ndarray, np.ndarray]:
+        """Neighbour node ids and edge lengths of ``node``."""
+        a, b = self.offsets[node], self.offsets[node + 1]
+        return self.edge_dst[a:b], self.edge_len[a:b]
+
+    def attach(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Free lattice nodes within ``1.5 step`` of ``p`` reachable in a straight line: (ids, lengths)."""
+        p = np.asarray(p, dtype=np.float64)
+        ny, nx = self.shape
+        ci = int(round((p[1] - self.y0) / self.step))
+        cj = int(round((p[0] - self.x0) / self.step))
+        ids = []
+        for i in range(ci - 1, ci + 2):
+            for j in range(cj - 1, cj + 2):
+                if 0 <= i < ny and 0 <= j < nx and self.free[i * nx + j]:
+                    ids.append(i * nx + j)
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(ids) == 0:
+            return ids, np.zeros(0)
+        pts = self.positions[ids]
+        d = np.linalg.norm(pts - p, axis=1)
+        ok = (d <= 1.5 * self.step + 1e-9) & ~self.model.sweep_collides(np.broadcast_to(p, pts.shape), pts)
+        return ids[ok], d[ok]
+
+    def distances_to(self, p: np.ndarray) -> np.ndarray:
+        """Shortest lattice distance from every node to the point ``p`` (via its attachments); inf if none."""
+        ids, d = self.attach(p)
+        if len(ids) == 0:
+            return np.full(self.num_nodes, np.inf)
+        # Edges are symmetric (a valid sweep is valid both ways), so distances from p are distances to p.
+        return np.min(dijkstra(self.graph, indices=ids).reshape(len(ids), -1) + d[:, None], axis=0)

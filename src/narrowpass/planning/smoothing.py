@@ -1,0 +1,92 @@
+"""Shortcut smoothing that keeps validity, and time parameterization into executable steps."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from narrowpass.errors import ConfigError
+from narrowpass.planning.space import JointStateSpace, ValidityChecker
+
+
+def _point_at(path: np.ndarray, cum: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points at arc lengths ``s`` along ``path`` and the index of the segment each lies on."""
+    seg = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(path) - 2)
+    length = cum[seg + 1] - cum[seg]
+    frac = np.where(length > 0, (s - cum[seg]) / np.where(length > 0, length, 1.0), 0.0)
+    return path[seg] + frac[:, None] * (path[seg + 1] - path[seg]), seg
+
+
+def shortcut(path: np.ndarray, checker: ValidityChecker, rng: np.random.Generator, rounds: int = 60,
+             batch: int = 32, deadline: float | None = None) -> np.ndarray:
+    """Shorten a valid joint path ``(T, 4)`` by straight shortcuts between points on it.
+
+    Each round draws ``batch`` pairs of points along the path (vertices or interior points, by
+    arc length in the joint space), checks all the straight joint motions between them in one
+    batched call, and applies the valid one that saves the most cost (sum of the two robots' path
+    lengths). Every applied shortcut is itself a valid motion, so validity is kept. Stops after
+    ``rounds`` rounds, or at ``deadline`` (a ``time.perf_counter()`` value).
+    """
+    import time
+
+    path = np.asarray(path, dtype=np.float64)
+    for _ in range(rounds):
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        if len(path) < 3:
+            break
+        seglen = JointStateSpace.distance(path[:-1], path[1:])
+        cum = np.concatenate([[0.0], np.cumsum(seglen)])
+        total = cum[-1]
+        if total <= 0:
+            break
+        s = np.sort(rng.uniform(0, total, size=(batch, 2)), axis=1)
+        # Half of the candidates snap to vertices, which removes them outright.
+        snap = rng.random(batch) < 0.5
+        vidx = np.sort(rng.integers(0, len(path), size=(batch, 2)), axis=1)
+        s[snap] = cum[vidx[snap]]
+        a, ia = _point_at(path, cum, s[:, 0])
+        b, ib = _point_at(path, cum, s[:, 1])
+        keep = ib > ia
+        if not keep.any():
+            continue
+        a, b, ia, ib = a[keep], b[keep], ia[keep], ib[keep]
+        edge = JointStateSpace.edge_cost
+        seg_cost = np.concatenate([[0.0], np.cumsum(edge(path[:-1], path[1:]))])
+        old = edge(a, path[ia + 1]) + (seg_cost[ib] - seg_cost[ia + 1]) + edge(path[ib], b)
+        gain = old - edge(a, b)
+        order = np.argsort(-gain)
+        order = order[gain[order] > 1e-9]
+        if len(order) == 0:
+            continue
+        valid = checker.motion_valid(a[order], b[order])
+        if not valid.any():
+            continue
+        k = order[np.argmax(valid)]
+        path = np.concatenate([path[: ia[k] + 1], a[k][None], b[k][None], path[ib[k] + 1:]])
+        # Drop zero-length segments created by snapping to vertices.
+        step = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        path = np.concatenate([path[:1], path[1:][step > 1e-12]])
+    return path
+
+
+def time_parameterize(path: np.ndarray, step_length: float) -> np.ndarray:
+    """Subdivide a joint path so that every step moves each robot at most ``step_length`` per axis.
+
+    ``step_length`` is ``vmax * dt``. Both robots stay synchronized: each segment is split into
+    ``ceil(max |delta| / step_length)`` equal steps, so the robot with less to do moves slower. The
+    result starts and ends at the path's ends, lies on the path, and is therefore valid wherever
+    the path is. Returns ``(K, 4)``.
+    """
+    if not (step_length > 0 and math.isfinite(step_length)):
+        raise ConfigError("step_length", f"must be a positive number of metres, got {step_length!r}")
+    path = np.asarray(path, dtype=np.float64)
+    if len(path) < 2:
+        return path.copy()
+    out = [path[:1]]
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(1, math.ceil(np.abs(b - a).max() / step_length - 1e-9))
+        t = np.arange(1, n + 1)[:, None] / n
+        out.append(a + t * (b - a))
+    return np.concatenate(out)

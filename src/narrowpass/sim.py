@@ -1,0 +1,377 @@
+"""Pure-NumPy/Numba two-robot simulator (DESIGN §4); no Gymnasium or PettingZoo imports.
+
+:class:`TwoRobotSim` steps ``num_envs`` independent copies of the two-robot world at once
+(batch-first arrays, ``(N, 2, ...)`` with axis 1 the robot). The PettingZoo and Gymnasium
+adapters in :mod:`narrowpass.envs` are thin layers over it with ``num_envs == 1``.
+
+Dynamics
+    Holonomic, no rotation: ``p' = p + v * dt`` with velocity ``v = (vx, vy)`` in
+    ``[-vmax, vmax]`` per axis. Out-of-range actions are clipped (``action_bounds="clip"``, the
+    default) or rejected (``"error"``); NaN or infinite actions always raise
+    :class:`~narrowpass.errors.InvalidActionError`.
+Collisions (exact, :mod:`narrowpass.geometry`)
+    A robot whose straight move would enter an obstacle or leave the map is blocked (stays where
+    it was) and reports ``"obstacle"`` or ``"wall"``. Then, if the two robots' synchronized motions
+    would bring them into contact, every robot that tried to move is blocked and both report
+    ``"robot"``. With ``collision="terminate"`` a collision also ends the episode for both.
+Goals
+    A robot has reached its goal when its centre is within ``goal_tolerance`` of it. With
+    ``absorbing_goal=True`` (default) it is then parked: it stays where it is (still an obstacle
+    for the other robot), its actions are ignored, and it is terminated. With
+    ``absorbing_goal=False`` robots stay controlled and both terminate when both are within
+    tolerance at the same step.
+Reward (hand-written baseline, per robot; DESIGN §4)
+    ``progress * (d_before - d_after) - time_penalty - collision_penalty * [collided]
+    + goal_bonus * [reached this step]``; a parked robot gets 0.
+Episode limit
+    ``max_steps`` steps, then every robot still running is *truncated* (not terminated).
+Observation per robot (seed Fig. 3)
+    ``image``: ``uint8 (4, P, P)`` with values 0 or 255 over a ``view_size x view_size`` window
+    centred on the robot (``P = view_pixels``; pixel ``(r, c)`` samples the world at
+    ``(cx - V/2 + (c + 0.5) V/P, cy - V/2 + (r + 0.5) V/P)``, so row 0 is the *bottom*, like the
+    grid). Channels: 0 obstacles (outside the map is obstacle), 1 the other robot's footprint,
+    2 the robot's own goal drawn as a footprint-sized square (when in view), 3 the other robot's
+    goal likewise. 255 marks "present", so Stable-Baselines3 sees a standard image.
+    ``goal``: ``float32 (3,)``: unit vector from the robot to its goal (zero at the goal) and the
+    Euclidean distance to it in metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Literal, NamedTuple
+
+import numba
+import numpy as np
+
+from narrowpass.errors import ConfigError, InvalidActionError, InvalidStateError
+from narrowpass.geometry import EPS, H2H_EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
+from narrowpass.maps.grid import OccupancyGrid
+
+COLLISION_NONE, COLLISION_OBSTACLE, COLLISION_WALL, COLLISION_ROBOT = 0, 1, 2, 3
+COLLISION_NAMES = (None, "obstacle", "wall", "robot")
+"""``COLLISION_NAMES[code]`` is the name reported in ``info["collision"]``."""
+
+NUM_CHANNELS = 4
+
+
+def _require(field_name: str, ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(field_name, message)
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Weights of the hand-written reward (see the module docstring)."""
+
+    progress: float = 1.0
+    time_penalty: float = 0.01
+    collision_penalty: float = 0.5
+    goal_bonus: float = 10.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            _require(f"reward.{f.name}", isinstance(v, (int, float)) and math.isfinite(v), f"must be a finite number, got {v!r}")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Parameters of the two-robot world; defaults are DESIGN §2."""
+
+    robot_size: float = 0.40
+    dt: float = 0.1
+    vmax: float = 1.0
+    goal_tolerance: float = 0.10
+    max_steps: int = 400
+    collision: Literal["block", "terminate"] = "block"
+    absorbing_goal: bool = True
+    margin: float = 0.0
+    action_bounds: Literal["clip", "error"] = "clip"
+    view_size: float = 6.0
+    view_pixels: int = 100
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("robot_size", "dt", "vmax", "goal_tolerance", "view_size"):
+            v = getattr(self, name)
+            _require(name, isinstance(v, (int, float)) and math.isfinite(v) and v > 0, f"must be a positive number, got {v!r}")
+        _require("margin", isinstance(self.margin, (int, float)) and math.isfinite(self.margin) and self.margin >= 0,
+                 f"must be a non-negative number, got {self.margin!r}")
+        for name in ("max_steps", "view_pixels"):
+            v = getattr(self, name)
+            _require(name, isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"must be a positive integer, got {v!r}")
+        _require("collision", self.collision in ("block", "terminate"), f"must be 'block' or 'terminate', got {self.collision!r}")
+        _require("action_bounds", self.action_bounds in ("clip", "error"), f"must be 'clip' or 'error', got {self.action_bounds!r}")
+        _require("absorbing_goal", isinstance(self.absorbing_goal, bool), f"must be True or False, got {self.absorbing_goal!r}")
+        _require("reward", isinstance(self.reward, RewardConfig), f"must be a RewardConfig, got {type(self.reward).__name__}")
+
+    @property
+    def step_length(self) -> float:
+        """Largest displacement per axis in one step (``vmax * dt``)."""
+        return self.vmax * self.dt
+
+
+class StepOutcome(NamedTuple):
+    """What one :meth:`TwoRobotSim.step` produced (arrays over ``(N, 2)`` = env, robot)."""
+
+    rewards: np.ndarray  # float64 (N, 2)
+    collisions: np.ndarray  # int8 (N, 2): COLLISION_* codes
+    reached: np.ndarray  # bool (N, 2): centre within tolerance after the step
+    terminated: np.ndarray  # bool (N, 2): ended this step (goal, or collision in terminate mode)
+    truncated: np.ndarray  # bool (N, 2): ended this step by the step limit
+
+
+@numba.njit(cache=True)
+def _step_kernel(occ, origin, res, half_cells, reach, pos, goals, active, vel, dt, goal_tol,
+                 absorbing, terminate_on_collision, w_progress, w_time, w_collision, w_goal,
+                 rewards, codes, reached, terminated):
+    n = pos.shape[0]
+    rows, cols = occ.shape
+    new = np.empty((2, 2))
+    moved = np.zeros(2, dtype=np.bool_)
+    for k in range(n):
+        for i in range(2):
+            codes[k, i] = 0
+            new[i, 0] = pos[k, i, 0]
+            new[i, 1] = pos[k, i, 1]
+            moved[i] = False
+            if not active[k, i]:
+                continue
+            nx = pos[k, i, 0] + vel[k, i, 0] * dt
+            ny = pos[k, i, 1] + vel[k, i, 1] * dt
+            if nx == pos[k, i, 0] and ny == pos[k, i, 1]:
+                continue
+            ux = (nx - origin[0]) / res
+            uy = (ny - origin[1]) / res
+            if _outside(ux, uy, half_cells, rows, cols, EPS):
+                codes[k, i] = 2
+                continue
+            ux0 = (pos[k, i, 0] - origin[0]) / res
+            uy0 = (pos[k, i, 1] - origin[1]) / res
+            if _sweep_hits(occ, ux0, uy0, ux - ux0, uy - uy0, half_cells, EPS):
+                codes[k, i] = 1
+                continue
+            new[i, 0] = nx
+            new[i, 1] = ny
+            moved[i] = True
+        if moved[0] or moved[1]:
+            px = pos[k, 0, 0] - pos[k, 1, 0]
+            py = pos[k, 0, 1] - pos[k, 1, 1]
+            dx = (new[0, 0] - pos[k, 0, 0]) - (new[1, 0] - pos[k, 1, 0])
+            dy = (new[0, 1] - pos[k, 0, 1]) - (new[1, 1] - pos[k, 1, 1])
+            if _segment_enters_box(px, py, dx, dy, -reach, reach, -reach, reach):
+                for i in range(2):
+                    if moved[i]:
+                        new[i, 0] = pos[k, i, 0]
+                        new[i, 1] = pos[k, i, 1]
+                        codes[k, i] = 3
+                if codes[k, 0] == 0:
+                    codes[k, 0] = 3
+                if codes[k, 1] == 0:
+                    codes[k, 1] = 3
+        any_collision = codes[k, 0] != 0 or codes[k, 1] != 0
+        for i in range(2):
+            d_before = math.hypot(goals[k, i, 0] - pos[k, i, 0], goals[k, i, 1] - pos[k, i, 1])
+            d_after = math.hypot(goals[k, i, 0] - new[i, 0], goals[k, i, 1] - new[i, 1])
+            pos[k, i, 0] = new[i, 0]
+            pos[k, i, 1] = new[i, 1]
+            reached[k, i] = d_after <= goal_tol
+            terminated[k, i] = False
+            if not active[k, i]:
+                rewards[k, i] = 0.0
+                continue
+            r = w_progress * (d_before - d_after) - w_time
+            if codes[k, i] != 0:
+                r -= w_collision
+            if reached[k, i] and (absorbing or reached[k, 1 - i]):
+                r += w_goal
+            rewards[k, i] = r
+        for i in range(2):
+            if not active[k, i]:
+                continue
+            if terminate_on_collision and any_collision:
+                terminated[k, i] = True
+            elif absorbing:
+                terminated[k, i] = reached[k, i]
+            else:
+                terminated[k, i] = reached[k, 0] and reached[k, 1]
+
+
+@numba.njit(cache=True, inline="always")
+def _fill_square(img, ch, v0x, v0y, pix, cx, cy, half):
+    """Set the pixels of channel ``ch`` whose centres lie in the closed square around ``(cx, cy)``."""
+    p = img.shape[1]
+    c_lo = max(int(math.ceil((cx - half - v0x) / pix - 0.5)), 0)
+    c_hi = min(int(math.floor((cx + half - v0x) / pix - 0.5)), p - 1)
+    r_lo = max(int(math.ceil((cy - half - v0y) / pix - 0.5)), 0)
+    r_hi = min(int(math.floor((cy + half - v0y) / pix - 0.5)), p - 1)
+    for r in range(r_lo, r_hi + 1):
+        for c in range(c_lo, c_hi + 1):
+            img[ch, r, c] = 255
+
+
+@numba.njit(cache=True)
+def _render_kernel(padded, pad, origin, res, pos, goals, view_size, half, images, goal_vec):
+    n = pos.shape[0]
+    p = images.shape[3]
+    pix = view_size / p
+    hp, wp = padded.shape
+    rows_idx = np.empty(p, dtype=np.int64)
+    cols_idx = np.empty(p, dtype=np.int64)
+    for k in range(n):
+        for i in range(2):
+            img = images[k, i]
+            cx = pos[k, i, 0]
+            cy = pos[k, i, 1]
+            v0x = cx - 0.5 * view_size
+            v0y = cy - 0.5 * view_size
+            for t in range(p):
+                col = int(math.floor((v0x + (t + 0.5) * pix - origin[0]) / res)) + pad
+                row = int(math.floor((v0y + (t + 0.5) * pix - origin[1]) / res)) + pad
+                cols_idx[t] = min(max(col, 0), wp - 1)
+                rows_idx[t] = min(max(row, 0), hp - 1)
+            for r in range(p):
+                src = padded[rows_idx[r]]
+                for c in range(p):
+                    img[0, r, c] = src[cols_idx[c]]
+            img[1:] = 0
+            o = 1 - i
+            _fill_square(img, 1, v0x, v0y, pix, pos[k, o, 0], pos[k, o, 1], half)
+            _fill_square(img, 2, v0x, v0y, pix, goals[k, i, 0], goals[k, i, 1], half)
+            _fill_square(img, 3, v0x, v0y, pix, goals[k, o, 0], goals[k, o, 1], half)
+            gx = goals[k, i, 0] - cx
+            gy = goals[k, i, 1] - cy
+            d = math.hypot(gx, gy)
+            if d > 0.0:
+                goal_vec[k, i, 0] = gx / d
+                goal_vec[k, i, 1] = gy / d
+            else:
+                goal_vec[k, i, 0] = 0.0
+                goal_vec[k, i, 1] = 0.0
+            goal_vec[k, i, 2] = d
+
+
+class TwoRobotSim:
+    """``num_envs`` copies of the two-robot world, stepped together (see the module docstring).
+
+    Parameters
+    ----------
+    grid:
+        The map.
+    config:
+        World parameters.
+    num_envs:
+        Number of independent worlds stepped at once (batch axis 0 of every array).
+
+    Call :meth:`reset` with starts and goals (e.g. from :func:`narrowpass.scenarios.sample_problem`),
+    then :meth:`step` and :meth:`observe`.
+    """
+
+    def __init__(self, grid: OccupancyGrid, config: SimConfig | None = None, num_envs: int = 1):
+        self.config = config or SimConfig()
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ConfigError("num_envs", f"must be a positive integer, got {num_envs!r}")
+        self.grid = grid
+        self.num_envs = num_envs
+        self.collision_model = CollisionModel(grid, self.config.robot_size, self.config.margin)
+        cfg = self.config
+        self._pad = int(math.ceil(0.5 * cfg.view_size / grid.resolution)) + 2
+        self._padded = np.pad(grid.occupied.astype(np.uint8) * 255, self._pad, constant_values=255)
+        self._origin = np.asarray(grid.origin, dtype=np.float64)
+        self.positions = np.zeros((num_envs, 2, 2))
+        self.goals = np.zeros((num_envs, 2, 2))
+        self.active = np.zeros((num_envs, 2), dtype=bool)
+        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self._buffers = (
+            np.zeros((num_envs, 2)), np.zeros((num_envs, 2), dtype=np.int8),
+            np.zeros((num_envs, 2), dtype=bool), np.zeros((num_envs, 2), dtype=bool),
+        )
+
+    # --- episode control --------------------------------------------------------------------
+    def check_problem(self, starts: np.ndarray, goals: np.ndarray) -> None:
+        """Raise :class:`InvalidStateError` unless the starts and goals (each ``(2, 2)``) are valid."""
+        cm = self.collision_model
+        def fmt(p: np.ndarray) -> str:
+            return f"({p[0]:.6g}, {p[1]:.6g})"
+
+        for what, q in (("start", starts), ("goal", goals)):
+            q = np.asarray(q, dtype=np.float64)
+            if q.shape != (2, 2) or not np.all(np.isfinite(q)):
+                raise InvalidStateError(f"{what}s must be a finite (2, 2) array of robot positions, got {q.tolist()!r}")
+            for i in range(2):
+                if cm.wall_collision(q[i])[0]:
+                    raise InvalidStateError(f"robot {i}'s {what} {fmt(q[i])} puts its footprint outside the map")
+                if cm.obs_collision(q[i])[0]:
+                    raise InvalidStateError(f"robot {i}'s {what} {fmt(q[i])} is in collision with an obstacle")
+            if cm.h2h_collision(q[0], q[1])[0]:
+                raise InvalidStateError(f"the two robots' {what}s {fmt(q[0])} and {fmt(q[1])} overlap")
+
+    def reset(self, starts: np.ndarray, goals: np.ndarray, env_index: int | slice | None = None) -> None:
+        """Place the robots; ``starts``/``goals`` are ``(N, 2, 2)`` (or ``(2, 2)`` for one env).
+
+        ``env_index`` resets only the selected worlds (for auto-reset in vectorized training).
+        """
+        idx = slice(None) if env_index is None else env_index
+        starts = np.asarray(starts, dtype=np.float64).reshape((-1, 2, 2))
+        goals = np.asarray(goals, dtype=np.float64).reshape((-1, 2, 2))
+        for s, g in zip(starts, goals, strict=True):
+            self.check_problem(s, g)
+        self.positions[idx] = starts
+        self.goals[idx] = goals
+        self.steps[idx] = 0
+        dist = np.linalg.norm(self.goals[idx] - self.positions[idx], axis=-1)
+        # A robot that starts at its goal is parked from the outset (absorbing mode only).
+        self.active[idx] = True if not self.config.absorbing_goal else dist > self.config.goal_tolerance
+
+    def step(self, actions: np.ndarray) -> StepOutcome:
+        """Advance every world one step; ``actions`` are velocities ``(N, 2, 2)`` (or ``(2, 2)``)."""
+        cfg = self.config
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape == (2, 2) and self.num_envs == 1:
+            a = a[None]
+        if a.shape != (self.num_envs, 2, 2):
+            raise InvalidActionError(f"actions must have shape ({self.num_envs}, 2, 2) = (env, robot, (vx, vy)), got {a.shape}")
+        if not np.isfinite(a).all():
+            bad = np.argwhere(~np.isfinite(a))[0]
+            raise InvalidActionError(f"action of robot {bad[1]} in env {bad[0]} is not finite: {a[bad[0], bad[1]].tolist()}")
+        if cfg.action_bounds == "error" and np.abs(a).max() > cfg.vmax:
+            bad = np.argwhere(np.abs(a) > cfg.vmax)[0]
+            raise InvalidActionError(
+                f"action of robot {bad[1]} in env {bad[0]} exceeds vmax={cfg.vmax}: {a[bad[0], bad[1]].tolist()}"
+            )
+        a = np.clip(a, -cfg.vmax, cfg.vmax)
+        rewards, codes, reached, terminated = self._buffers
+        rw = cfg.reward
+        _step_kernel(
+            self.grid.occupied, self._origin, self.grid.resolution, self.collision_model._half_cells,
+            cfg.robot_size + cfg.margin - H2H_EPS, self.positions, self.goals, self.active, a, cfg.dt, cfg.goal_tolerance,
+            cfg.absorbing_goal, cfg.collision == "terminate", rw.progress, rw.time_penalty, rw.collision_penalty,
+            rw.goal_bonus, rewards, codes, reached, terminated,
+        )
+        self.steps += 1
+        truncated = self.active & ~terminated & (self.steps >= cfg.max_steps)[:, None]
+        self.active &= ~(terminated | truncated)
+        return StepOutcome(rewards.copy(), codes.copy(), reached.copy(), terminated.copy(), truncated)
+
+    def observe(self, images: np.ndarray | None = None, goal_vec: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Observations ``(images uint8 (N, 2, 4, P, P), goal float32 (N, 2, 3))`` of every robot.
+
+        Pass preallocated arrays to render in place; by default new arrays are returned.
+        """
+        p = self.config.view_pixels
+        if images is None:
+            images = np.empty((self.num_envs, 2, NUM_CHANNELS, p, p), dtype=np.uint8)
+        if goal_vec is None:
+            goal_vec = np.empty((self.num_envs, 2, 3), dtype=np.float32)
+        _render_kernel(
+            self._padded, self._pad, self._origin, self.grid.resolution, self.positions, self.goals,
+            float(self.config.view_size), 0.5 * self.config.robot_size, images, goal_vec,
+        )
+        return images, goal_vec
+
+    @property
+    def done(self) -> np.ndarray:
+        """``(N,)``: worlds in which no robot is still running."""
+        return ~self.active.any(axis=1)

@@ -1,0 +1,45 @@
+"""The ``narrowpass`` command line."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from narrowpass.cli import main
+
+
+def test_entry_point_help_lists_commands():
+    exe = Path(sys.executable).parent / "narrowpass"
+    cmd = [str(exe)] if exe.exists() else [shutil.which("narrowpass") or "narrowpass"]
+    out = subprocess.run([*cmd, "--help"], capture_output=True, text=True, check=True).stdout
+    for word in ("demo", "episode", "map"):
+        assert word in out
+
+
+@pytest.mark.parametrize("command", ["demo", "episode", "map"])
+def test_subcommand_help(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert "usage" in capsys.readouterr().out
+
+
+def test_demo_writes_png_and_gif(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--steps", "25", "--seed", "1"]) == 0
+    for name in ("map.png", "episode.png", "episode.gif"):
+        assert (tmp_path / name).stat().st_size > 1000
+    gif = Image.open(tmp_path / "episode.gif")
+    assert gif.n_frames == 13  # 26 frames, every second one
+    assert "steps        25" in capsys.readouterr().out
+
+
+def test_map_command_and_errors(tmp_path, capsys):
+    assert main(["map", "narrow_passage", "--plot", str(tmp_path / "m.png")]) == 0
+    assert "117 rows x 167 cols" in capsys.readouterr().out
+    assert main(["map", str(tmp_path / "missing.yaml")]) == 1
+    assert "missing.yaml" in capsys.readouterr().err

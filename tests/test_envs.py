@@ -1,0 +1,189 @@
+"""PettingZoo and Gymnasium adapters: official API checkers, determinism, spaces, rendering."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
+from pettingzoo.utils import parallel_to_aec
+
+import narrowpass  # noqa: F401  (registers the Gymnasium id)
+from narrowpass.envs.gymnasium import ENV_ID, NarrowPassEnv
+from narrowpass.envs.pettingzoo import AGENTS, NarrowPassParallelEnv
+from narrowpass.errors import ConfigError
+from narrowpass.sim import SimConfig
+
+SHARED_MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
+
+
+def test_parallel_api_test():
+    parallel_api_test(NarrowPassParallelEnv(config=SimConfig(max_steps=120)), num_cycles=200)
+
+
+def test_aec_api_test_checks_observations_in_spaces():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Dict observations draw "should be Box" advice
+        api_test(parallel_to_aec(NarrowPassParallelEnv(config=SimConfig(max_steps=80))), num_cycles=100)
+
+
+def test_parallel_seed_test():
+    parallel_seed_test(lambda: NarrowPassParallelEnv(config=SimConfig(max_steps=50)))
+
+
+def test_gymnasium_check_env():
+    check_env(gym.make(ENV_ID, config=SimConfig(max_steps=50), render_mode="rgb_array").unwrapped, skip_render_check=False)
+
+
+def test_gymnasium_make_by_id():
+    env = gym.make(ENV_ID, scenario="follow", render_mode="rgb_array")
+    obs, info = env.reset(seed=1)
+    assert obs["image"].shape == (8, 100, 100) and obs["goal"].shape == (6,)
+    assert env.render().shape[2] == 3
+    env.close()
+
+
+def run_parallel_episode(seed: int, action_seed: int, scenario: str = "swap", **cfg):
+    env = NarrowPassParallelEnv(scenario=scenario, config=SimConfig(**cfg))
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(action_seed)
+    trace = [obs]
+    while env.agents:
+        acts = {a: rng.uniform(-1, 1, 2) for a in env.agents}
+        obs, rew, term, trunc, info = env.step(acts)
+        trace.append((obs, rew, term, trunc, {a: (i["collision"], i["position"]) for a, i in info.items()}))
+    return trace
+
+
+def assert_same(a, b):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert_same(a[k], b[k])
+    elif isinstance(a, (tuple, list)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            assert_same(x, y)
+    elif isinstance(a, np.ndarray):
+        np.testing.assert_array_equal(a, b)
+    else:
+        assert a == b
+
+
+@pytest.mark.parametrize("scenario", ["swap", "follow"])
+def test_whole_episode_determinism_pettingzoo(scenario):
+    t1 = run_parallel_episode(5, 9, scenario, max_steps=150)
+    t2 = run_parallel_episode(5, 9, scenario, max_steps=150)
+    assert len(t1) == 151
+    assert_same(t1, t2)
+    t3 = run_parallel_episode(6, 9, scenario, max_steps=150)
+    assert not np.array_equal(t1[0]["robot_0"]["goal"], t3[0]["robot_0"]["goal"])
+
+
+def test_whole_episode_determinism_gymnasium():
+    def run(seed):
+        env = NarrowPassEnv(config=SimConfig(max_steps=100))
+        obs, _ = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        out = [obs]
+        done = False
+        while not done:
+            obs, r, term, trunc, info = env.step(env.action_space.sample())
+            out.append((obs, r, term, trunc, info["positions"]))
+            done = term or trunc
+        return out
+
+    assert_same(run(3), run(3))
+
+
+def test_reset_without_seed_continues_the_seeded_stream():
+    env = NarrowPassParallelEnv()
+    env.reset(seed=0)
+    first = env.state()
+    env.reset()
+    second = env.state()
+    env.reset(seed=0)
+    assert np.array_equal(env.state(), first)
+    env.reset()
+    assert np.array_equal(env.state(), second)
+
+
+def test_spaces_are_cached_and_observations_lie_in_them():
+    env = NarrowPassParallelEnv(config=SimConfig(max_steps=60))
+    assert env.observation_space("robot_0") is env.observation_space("robot_0")
+    assert env.action_space("robot_1") is env.action_space("robot_1")
+    obs, _ = env.reset(seed=2)
+    while env.agents:
+        for a in obs:
+            assert env.observation_space(a).contains(obs[a]), a
+        obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
+    space = env.observation_space("robot_0")["image"]
+    assert space.dtype == np.uint8 and space.low.min() == 0 and space.high.max() == 255  # an SB3 image
+
+
+def test_agent_leaves_when_it_reaches_its_goal():
+    env = NarrowPassParallelEnv()
+    env.reset(options={"starts": [[1.0, 1.0], [1.0, 5.0]], "goals": [[1.15, 1.0], [9.0, 1.0]]})
+    obs, rew, term, trunc, info = env.step({"robot_0": np.array([1.0, 0.0]), "robot_1": np.zeros(2)})
+    assert term == {"robot_0": True, "robot_1": False}
+    assert info["robot_0"]["at_goal"]
+    assert env.agents == ["robot_1"]
+    obs, rew, term, trunc, info = env.step({"robot_1": np.zeros(2)})
+    assert set(obs) == {"robot_1"}
+
+
+def test_collision_is_reported_in_info():
+    env = NarrowPassParallelEnv()
+    env.reset(options={"starts": [[2.29, 1.0], [1.0, 5.0]], "goals": [[9.0, 6.0], [9.0, 1.0]]})
+    _, _, _, _, info = env.step({"robot_0": np.array([1.0, 0.0]), "robot_1": np.zeros(2)})
+    assert info["robot_0"]["collision"] == "obstacle" and info["robot_1"]["collision"] is None
+
+
+def test_step_after_episode_end_and_unknown_agent_raise():
+    env = NarrowPassParallelEnv(config=SimConfig(max_steps=1))
+    env.reset(seed=0)
+    with pytest.raises(KeyError, match="robot_7"):
+        env.step({"robot_7": np.zeros(2)})
+    env.step({a: np.zeros(2) for a in env.agents})
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({})
+
+
+def test_render_modes():
+    env = NarrowPassParallelEnv(render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    quiet = NarrowPassParallelEnv()
+    quiet.reset(seed=0)
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        assert quiet.render() is None
+    with pytest.raises(ValueError, match="render_mode"):
+        NarrowPassParallelEnv(render_mode="human")
+
+
+def test_scenario_validation():
+    with pytest.raises(ConfigError, match="scenario"):
+        NarrowPassParallelEnv(scenario="circle")
+    grid = NarrowPassParallelEnv().world.grid
+    with pytest.raises(ConfigError, match="narrow_passage map only"):
+        NarrowPassParallelEnv(map=grid, scenario="swap")
+    with pytest.raises(ConfigError, match="both 'starts' and 'goals'"):
+        NarrowPassParallelEnv().reset(options={"starts": [[1, 1], [1, 5]]})
+
+
+@pytest.mark.skipif(not SHARED_MAPS.exists(), reason="shared/maps not beside the repository")
+@pytest.mark.parametrize("name", ["maze-32-32-2.map", "room-32-32-4.map"])
+def test_random_scenario_on_real_movingai_maps(name):
+    env = NarrowPassParallelEnv(map=str(SHARED_MAPS / "movingai" / name), scenario="random",
+                                map_kwargs={"cell_size": 0.25}, config=SimConfig(max_steps=30))
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        while env.agents:
+            obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
+        assert env.sim.collision_model.state_valid(env.sim.positions[0].reshape(1, 4))[0]
