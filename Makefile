@@ -13,13 +13,15 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/narrowpass demo --out results/demo
+	$(VENV)/bin/narrowpass plan --map narrow_passage --scenario swap --planner rrtstar --time 5 --seed 0 \
+		--plot results/plan/path.png --gif results/plan/path.gif
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest
 
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/env_step.py
+	$(VENV)/bin/python benchmarks/planners.py
 
 clean:
 	rm -rf $(VENV) results .pytest_cache .hypothesis

@@ -17,11 +17,11 @@ def test_entry_point_help_lists_commands():
     exe = Path(sys.executable).parent / "narrowpass"
     cmd = [str(exe)] if exe.exists() else [shutil.which("narrowpass") or "narrowpass"]
     out = subprocess.run([*cmd, "--help"], capture_output=True, text=True, check=True).stdout
-    for word in ("demo", "episode", "map"):
+    for word in ("plan", "episode", "map"):
         assert word in out
 
 
-@pytest.mark.parametrize("command", ["demo", "episode", "map"])
+@pytest.mark.parametrize("command", ["plan", "episode", "map"])
 def test_subcommand_help(command, capsys):
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])
@@ -29,8 +29,22 @@ def test_subcommand_help(command, capsys):
     assert "usage" in capsys.readouterr().out
 
 
-def test_demo_writes_png_and_gif(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--steps", "25", "--seed", "1"]) == 0
+def test_plan_prints_status_and_draws(tmp_path, capsys):
+    code = main(["plan", "--planner", "rrtconnect", "--time", "5", "--seed", "2",
+                 "--plot", str(tmp_path / "p.png"), "--gif", str(tmp_path / "p.gif")])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "status       exact" in out and "cost" in out and "0 blocked moves, reached [True, True]" in out
+    assert (tmp_path / "p.png").stat().st_size > 1000 and Image.open(tmp_path / "p.gif").n_frames > 10
+
+
+def test_plan_reports_invalid_start(capsys):
+    assert main(["plan", "--planner", "rrt", "--starts", "3", "1", "1", "5", "--time", "1"]) == 3
+    assert "invalid start" in capsys.readouterr().out
+
+
+def test_episode_writes_png_and_gif(tmp_path, capsys):
+    assert main(["episode", "--out", str(tmp_path), "--steps", "25", "--seed", "1"]) == 0
     for name in ("map.png", "episode.png", "episode.gif"):
         assert (tmp_path / name).stat().st_size > 1000
     gif = Image.open(tmp_path / "episode.gif")

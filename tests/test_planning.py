@@ -76,12 +76,13 @@ def test_success_rate_within_budget(name, seeds, budget, min_rate):
 
 def test_rrtstar_cost_never_increases_and_improves():
     problem = swap_problem(7)
-    result = RRTStar().solve(problem, 2.0, seed=3)
+    result = RRTStar(max_iterations=40_000).solve(problem, 120.0, seed=3)  # iteration-bound: machine-independent
+    assert result.iterations == 40_000
     check_solution(problem, result)
     times, costs = zip(*result.cost_history)
     assert list(times) == sorted(times)
     assert all(c1 <= c0 + 1e-9 for c0, c1 in zip(costs, costs[1:]))
-    assert result.cost_at(0.5) >= result.cost_at(2.0) == pytest.approx(result.cost)
+    assert result.cost_at(result.cost_history[0][0]) >= result.cost_at(1e9) == pytest.approx(result.cost)
     assert len(costs) >= 2  # it kept improving after the first solution
 
 
@@ -90,6 +91,10 @@ def test_same_seed_same_path():
     a = RRTConnect().solve(problem, 5.0, seed=11)
     b = RRTConnect().solve(problem, 5.0, seed=11)
     np.testing.assert_array_equal(a.path, b.path)
+    c = RRTStar(max_iterations=5000).solve(problem, 60.0, seed=2)
+    d = RRTStar(max_iterations=5000).solve(problem, 60.0, seed=2)
+    np.testing.assert_array_equal(c.path, d.path)
+    assert [x[1] for x in c.cost_history] == [x[1] for x in d.cost_history]
 
 
 @pytest.mark.parametrize("name", OUR_PLANNERS)
@@ -100,7 +105,7 @@ def test_invalid_start_and_goal_reported_immediately(name):
     t0 = time.perf_counter()
     r = planner.solve(bad_start, 5.0, 0)
     assert r.status is PlannerStatus.INVALID_START and "start" in r.message
-    bad_goal = PlanningProblem(GRID, ok.starts, np.array([ok.goals[0], ok.starts[0] + [0.1, 0.0]]))
+    bad_goal = PlanningProblem(GRID, ok.starts, np.array([ok.goals[0], [5.0, 1.0]]))
     r = planner.solve(bad_goal, 5.0, 0)
     assert r.status is PlannerStatus.INVALID_GOAL
     assert time.perf_counter() - t0 < 2.0

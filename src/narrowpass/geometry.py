@@ -113,30 +113,35 @@ def _sweep_collides_kernel(occ: np.ndarray, u0: np.ndarray, u1: np.ndarray, half
 
 
 @numba.njit(cache=True)
+def _joint_edge_valid(occ: np.ndarray, ox: float, oy: float, res: float, half: float, reach: float,
+                      a: np.ndarray, b: np.ndarray, eps: float) -> bool:
+    """Validity of the straight joint motion ``a -> b`` (``(4,)`` each, metres): walls, obstacles, robots."""
+    rows, cols = occ.shape
+    dxa = b[0] - a[0]
+    dya = b[1] - a[1]
+    dxb = b[2] - a[2]
+    dyb = b[3] - a[3]
+    if _segment_enters_box(a[0] - a[2], a[1] - a[3], dxa - dxb, dya - dyb, -reach, reach, -reach, reach):
+        return False
+    for r in range(2):
+        ux0 = (a[2 * r] - ox) / res
+        uy0 = (a[2 * r + 1] - oy) / res
+        ux1 = (b[2 * r] - ox) / res
+        uy1 = (b[2 * r + 1] - oy) / res
+        if (_outside(ux0, uy0, half, rows, cols, eps) or _outside(ux1, uy1, half, rows, cols, eps)
+                or _sweep_hits(occ, ux0, uy0, ux1 - ux0, uy1 - uy0, half, eps)):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
 def _joint_motion_valid_kernel(occ: np.ndarray, ox: float, oy: float, res: float, half: float, reach: float,
                                q0: np.ndarray, q1: np.ndarray, eps: float) -> np.ndarray:
-    """``(N,)`` validity of straight joint motions ``q0 -> q1`` (metres): walls, obstacles, robots."""
+    """``(N,)`` validity of straight joint motions ``q0 -> q1`` (``(N, 4)``, metres)."""
     n = q0.shape[0]
-    rows, cols = occ.shape
-    out = np.ones(n, dtype=np.bool_)
+    out = np.empty(n, dtype=np.bool_)
     for k in range(n):
-        dxa = q1[k, 0] - q0[k, 0]
-        dya = q1[k, 1] - q0[k, 1]
-        dxb = q1[k, 2] - q0[k, 2]
-        dyb = q1[k, 3] - q0[k, 3]
-        if _segment_enters_box(q0[k, 0] - q0[k, 2], q0[k, 1] - q0[k, 3], dxa - dxb, dya - dyb,
-                               -reach, reach, -reach, reach):
-            out[k] = False
-            continue
-        for r in range(2):
-            ux0 = (q0[k, 2 * r] - ox) / res
-            uy0 = (q0[k, 2 * r + 1] - oy) / res
-            ux1 = (q1[k, 2 * r] - ox) / res
-            uy1 = (q1[k, 2 * r + 1] - oy) / res
-            if (_outside(ux0, uy0, half, rows, cols, eps) or _outside(ux1, uy1, half, rows, cols, eps)
-                    or _sweep_hits(occ, ux0, uy0, ux1 - ux0, uy1 - uy0, half, eps)):
-                out[k] = False
-                break
+        out[k] = _joint_edge_valid(occ, ox, oy, res, half, reach, q0[k], q1[k], eps)
     return out
 
 
@@ -275,6 +280,8 @@ class CollisionModel:
     def h2h_sweep_collides(self, a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
         """``(N,)``: whether robots moving ``a0 -> a1`` and ``b0 -> b1`` at once ever overlap (exact)."""
         a0, a1, b0, b1 = (_as_points(v, n) for v, n in ((a0, "a0"), (a1, "a1"), (b0, "b0"), (b1, "b1")))
+        if not (a0.shape == a1.shape == b0.shape == b1.shape):
+            raise ValueError(f"a0, a1, b0, b1 must have the same shape, got {a0.shape}, {a1.shape}, {b0.shape}, {b1.shape}")
         return _relative_sweep_collides_kernel(a0, a1, b0, b1, self.robot_size + self.margin - H2H_EPS)
 
     def joint_motion_valid(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
@@ -287,8 +294,14 @@ class CollisionModel:
         q1 = _as_joint(q1, "q1")
         if q0.shape != q1.shape:
             raise ValueError(f"q0 and q1 must have the same shape, got {q0.shape} and {q1.shape}")
-        return _joint_motion_valid_kernel(self.grid.occupied, self._origin[0], self._origin[1], self._res,
-                                          self._half_cells, self.robot_size + self.margin - H2H_EPS, q0, q1, EPS)
+        return _joint_motion_valid_kernel(*self.kernel_args, q0, q1, EPS)
+
+    @property
+    def kernel_args(self) -> tuple:
+        """``(occ, ox, oy, res, half_cells, reach)``: the arguments compiled planners pass to
+        :func:`_joint_edge_valid` (``reach`` is the robot-robot contact distance)."""
+        return (self.grid.occupied, float(self._origin[0]), float(self._origin[1]), self._res, self._half_cells,
+                self.robot_size + self.margin - H2H_EPS)
 
     def path_valid(self, path: np.ndarray) -> bool:
         """Whether every segment of a joint path ``(T, 4)`` is valid (a single state is checked as such)."""

@@ -16,8 +16,6 @@ scenario sampling uses the first to draw only solvable problems.
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 from scipy import ndimage
 
@@ -76,10 +74,18 @@ class PositionLattice:
         return 0
 
 
-@lru_cache(maxsize=32)
+_CACHE: dict[tuple[str, float, float, bool], PositionLattice] = {}
+
+
 def position_lattice(model: CollisionModel, outer: bool) -> PositionLattice:
-    """The (cached) lattice of ``model``."""
-    return PositionLattice(model, outer=outer)
+    """The lattice of ``model``, cached per map content, robot size and margin (built once per map)."""
+    key = (model.grid.fingerprint(), model.robot_size, model.margin, outer)
+    lat = _CACHE.get(key)
+    if lat is None:
+        if len(_CACHE) >= 32:
+            _CACHE.pop(next(iter(_CACHE)))
+        lat = _CACHE[key] = PositionLattice(model, outer=outer)
+    return lat
 
 
 def surely_reachable(model: CollisionModel, a: np.ndarray, b: np.ndarray) -> bool:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -65,32 +66,48 @@ class Episode:
         return sum(c is not None for step in self.collisions for c in step)
 
 
-def run_episode(env: NarrowPassParallelEnv, policies: dict[str, RobotPolicy] | RobotPolicy, seed: int | None = None,
-                record_frames: bool = False) -> Episode:
-    """Run one episode; ``policies`` is one shared policy or one per agent."""
-    if not isinstance(policies, dict):
-        policies = {a: policies for a in AGENTS}
-    obs, _ = env.reset(seed=seed)
+def _record(env: NarrowPassParallelEnv, joint_action: Callable[[dict, int], np.ndarray | None],
+            record_frames: bool) -> Episode:
+    """Step ``env`` (already reset) with ``joint_action(observations, k) -> (2, 2)`` until it ends
+    or the callable returns ``None``; record everything."""
     sim = env.sim
+    obs = env.last_observations
     starts, goals = sim.positions[0].copy(), sim.goals[0].copy()
     positions, actions, rewards, collisions = [starts.copy()], [], [], []
     frames = [env.world.frame()] if record_frames else []
+    k = 0
     while env.agents:
-        act = {a: policies[a](obs[a]) for a in env.agents}
-        joint = np.zeros((2, 2))
-        for i, a in enumerate(AGENTS):
-            if a in act:
-                joint[i] = act[a]
-        obs, rew, _, _, infos = env.step(act)
+        joint = joint_action(obs, k)
+        if joint is None:
+            break
+        obs, rew, _, _, infos = env.step({a: joint[i] for i, a in enumerate(AGENTS) if a in env.agents})
         positions.append(sim.positions[0].copy())
         actions.append(joint)
         rewards.append([rew.get(a, 0.0) for a in AGENTS])
         collisions.append([infos[a]["collision"] if a in infos else None for a in AGENTS])
         if record_frames:
             frames.append(env.world.frame())
+        k += 1
     reached = np.linalg.norm(sim.positions[0] - goals, axis=1) <= sim.config.goal_tolerance
     return Episode(starts, goals, np.asarray(positions), np.asarray(actions).reshape(-1, 2, 2),
                    np.asarray(rewards).reshape(-1, 2), collisions, reached, frames)
+
+
+def run_episode(env: NarrowPassParallelEnv, policies: dict[str, RobotPolicy] | RobotPolicy, seed: int | None = None,
+                record_frames: bool = False) -> Episode:
+    """Run one episode; ``policies`` is one shared policy or one per agent (each on its own observation)."""
+    if not isinstance(policies, dict):
+        policies = {a: policies for a in AGENTS}
+    env.reset(seed=seed)
+
+    def joint_action(obs: dict, k: int) -> np.ndarray:
+        joint = np.zeros((2, 2))
+        for i, a in enumerate(AGENTS):
+            if a in obs and a in env.agents:
+                joint[i] = policies[a](obs[a])
+        return joint
+
+    return _record(env, joint_action, record_frames)
 
 
 def execute_joint_path(env: NarrowPassParallelEnv, steps: np.ndarray, goals: np.ndarray,
@@ -104,21 +121,10 @@ def execute_joint_path(env: NarrowPassParallelEnv, steps: np.ndarray, goals: np.
     steps = np.asarray(steps, dtype=np.float64)
     dt = env.sim.config.dt
     env.reset(options={"starts": steps[0].reshape(2, 2), "goals": np.asarray(goals).reshape(2, 2)})
-    sim = env.sim
-    positions, actions, rewards, collisions = [sim.positions[0].copy()], [], [], []
-    frames = [env.world.frame()] if record_frames else []
-    for k in range(1, len(steps)):
-        if not env.agents:
-            break
-        joint = ((steps[k] - sim.positions[0].reshape(4)) / dt).reshape(2, 2)
-        _, rew, _, _, infos = env.step({a: joint[i] for i, a in enumerate(AGENTS) if a in env.agents})
-        positions.append(sim.positions[0].copy())
-        actions.append(joint)
-        rewards.append([rew.get(a, 0.0) for a in AGENTS])
-        collisions.append([infos[a]["collision"] if a in infos else None for a in AGENTS])
-        if record_frames:
-            frames.append(env.world.frame())
-    goals = sim.goals[0]
-    reached = np.linalg.norm(sim.positions[0] - goals, axis=1) <= sim.config.goal_tolerance
-    return Episode(steps[0].reshape(2, 2), goals.copy(), np.asarray(positions), np.asarray(actions).reshape(-1, 2, 2),
-                   np.asarray(rewards).reshape(-1, 2), collisions, reached, frames)
+
+    def joint_action(obs: dict, k: int) -> np.ndarray | None:
+        if k + 1 >= len(steps):
+            return None
+        return ((steps[k + 1] - env.sim.positions[0].reshape(4)) / dt).reshape(2, 2)
+
+    return _record(env, joint_action, record_frames)

@@ -9,7 +9,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from narrowpass.envs.world import World
+from narrowpass.envs.world import World, check_render_mode
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.scenarios import Scenario
@@ -47,10 +47,8 @@ class NarrowPassEnv(gymnasium.Env):
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
                  render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.world = World(map, scenario, config, map_kwargs)
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode, self.metadata)
         cfg = self.world.config
         p = cfg.view_pixels
         lo = np.tile(np.array([-1.0, -1.0, 0.0], dtype=np.float32), 2)

@@ -9,7 +9,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
 
-from narrowpass.envs.world import World
+from narrowpass.envs.world import World, check_render_mode
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.scenarios import Scenario
@@ -80,10 +80,8 @@ class NarrowPassParallelEnv(ParallelEnv):
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
                  render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.world = World(map, scenario, config, map_kwargs)
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode, self.metadata)
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
         cfg = self.world.config
@@ -92,6 +90,7 @@ class NarrowPassParallelEnv(ParallelEnv):
         act_space = spaces.Box(-cfg.vmax, cfg.vmax, (2,), dtype=np.float32)
         self.action_spaces = {a: act_space for a in AGENTS}
         self._rng = np.random.default_rng()
+        self.last_observations: dict[str, dict[str, np.ndarray]] = {}
 
     def observation_space(self, agent: str) -> spaces.Dict:
         return self.observation_spaces[agent]
@@ -116,7 +115,8 @@ class NarrowPassParallelEnv(ParallelEnv):
         self.agents = [a for i, a in enumerate(AGENTS) if active[i]]
         infos = {a: {"position": self.world.sim.positions[0, i].copy(), "goal": self.world.sim.goals[0, i].copy()}
                  for i, a in enumerate(AGENTS) if a in self.agents}
-        return self._observations(self.agents), infos
+        self.last_observations = self._observations(self.agents)
+        return self.last_observations, infos
 
     def step(self, actions: dict[str, np.ndarray]):
         if not self.agents:
@@ -138,6 +138,7 @@ class NarrowPassParallelEnv(ParallelEnv):
         truncations = {a: bool(outcome.truncated[0, idx[a]]) for a in live}
         infos = {a: self.world.step_info(outcome, idx[a]) for a in live}
         self.agents = [a for a in live if not (terminations[a] or truncations[a])]
+        self.last_observations = obs
         return obs, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:

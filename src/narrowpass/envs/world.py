@@ -42,6 +42,13 @@ def resolve_scenario(scenario: str | Scenario, sim: TwoRobotSim, spec: NarrowPas
     raise ConfigError("scenario", f"unknown scenario {scenario!r}; choose 'swap', 'follow', 'random' or pass a Scenario")
 
 
+def check_render_mode(render_mode: str | None, metadata: dict[str, Any]) -> str | None:
+    """``render_mode`` if the env supports it (``None`` always is), else a ValueError."""
+    if render_mode is not None and render_mode not in metadata["render_modes"]:
+        raise ValueError(f"render_mode must be None or one of {metadata['render_modes']}, got {render_mode!r}")
+    return render_mode
+
+
 class World:
     """One two-robot world with seeded resets, recorded trails and RGB frames."""
 

@@ -25,9 +25,14 @@ from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem,
 
 
 class RobotGraph:
-    """One robot's lattice with its start (id ``n``) and goal (id ``n + 1``) attached."""
+    """One robot's lattice with its start (id ``n``) and goal (id ``n + 1``) attached.
 
-    def __init__(self, lattice: SearchLattice, start: np.ndarray, goal: np.ndarray):
+    With ``direct=True`` the start is also joined straight to the goal when that motion is valid
+    (useful for joint A*, where any joint segment is one move; prioritized planning, which gives
+    every move one time step, keeps moves lattice-sized).
+    """
+
+    def __init__(self, lattice: SearchLattice, start: np.ndarray, goal: np.ndarray, direct: bool = True):
         self.lattice = lattice
         n = lattice.num_nodes
         self.start_id, self.goal_id = n, n + 1
@@ -37,11 +42,11 @@ class RobotGraph:
         self._goal_edge = dict(zip(self.goal_att.tolist(), self.goal_len.tolist()))
         dist = lattice.distances_to(goal)
         h_start = np.min(self.start_len + dist[self.start_att]) if len(self.start_att) else np.inf
-        direct = float(np.linalg.norm(goal - start))
-        if not lattice.model.sweep_collides(start, goal)[0]:
-            h_start = min(h_start, direct)
+        self._direct = None
+        if direct and not lattice.model.sweep_collides(start, goal)[0]:
+            self._direct = float(np.linalg.norm(goal - start))
+            h_start = min(h_start, self._direct)
         self.heuristic = np.concatenate([dist, [h_start, 0.0]])
-        self._direct = direct if not lattice.model.sweep_collides(start, goal)[0] else None
 
     def moves(self, node: int) -> tuple[np.ndarray, np.ndarray]:
         """Nodes reachable in one move (including staying, first) and the move lengths."""

@@ -131,7 +131,7 @@ class PrioritizedPlanner(Planner):
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
         lattice = SearchLattice(checker.model, self.resolution)
-        graphs = [RobotGraph(lattice, problem.starts[i], problem.goals[i]) for i in range(2)]
+        graphs = [RobotGraph(lattice, problem.starts[i], problem.goals[i], direct=False) for i in range(2)]
         orders = [(0, 1), (1, 0)] if self.order == "both" else [tuple(int(c) for c in self.order)]
         best_path, best_cost = None, np.inf
         notes = []

@@ -4,10 +4,10 @@ RRT (LaValle 1998): grow one tree from the start towards uniform samples (goal-b
 extension at most ``step`` long in the joint metric, until the goal can be joined.
 
 RRT-Connect (Kuffner & LaValle 2000): grow trees from both ends; each iteration EXTENDs one tree
-towards a sample and then CONNECTs the other tree to the new node (repeated extension until
-blocked or joined), swapping the trees' roles every iteration. Here CONNECT is batched: all the
-step-long pieces from the nearest node towards the target are checked in one vectorized call,
-and the valid prefix is added at once.
+towards a sample and then CONNECTs the other tree to the new node (repeated extension from its
+nearest node until blocked or joined), swapping the trees' roles every iteration. Its inner
+loop (nearest-neighbour scans, steering, exact motion checks) is compiled with Numba and runs in
+chunks of pre-drawn samples between time checks, so the same seed gives the same trees.
 
 Both return the first path found (after shortcut smoothing when ``simplify``); they do not
 optimize it further (use :class:`~narrowpass.planning.rrt_star.RRTStar` for that).
@@ -18,9 +18,11 @@ from __future__ import annotations
 import math
 import time
 
+import numba
 import numpy as np
 
 from narrowpass.errors import ConfigError
+from narrowpass.geometry import EPS, _joint_edge_valid
 from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
 from narrowpass.planning.tree import Tree
 
@@ -49,23 +51,6 @@ def extend(tree: Tree, q_target: np.ndarray, step: float, checker: ValidityCheck
         return TRAPPED, -1
     i = tree.add(q_new, near)
     return (REACHED if np.array_equal(q_new, q_target) else ADVANCED), i
-
-
-def connect(tree: Tree, q_target: np.ndarray, step: float, checker: ValidityChecker) -> tuple[int, int]:
-    """Repeated extension towards ``q_target``, checked in one batch: ``(status, last index)``."""
-    near = tree.nearest(q_target)
-    q_near = tree.nodes[near]
-    d = float(np.linalg.norm(q_target - q_near))
-    k = max(1, math.ceil(d / step))
-    t = np.arange(0, k + 1)[:, None] / k
-    pts = q_near + t * (q_target - q_near)
-    pts[-1] = q_target
-    ok = checker.motion_valid(pts[:-1], pts[1:])
-    n_ok = k if ok.all() else int(np.argmin(ok))
-    if n_ok == 0:
-        return TRAPPED, -1
-    last = tree.add_chain(pts[1:n_ok + 1], near)
-    return (REACHED if n_ok == k else ADVANCED), last
 
 
 class RRT(Planner):
@@ -107,44 +92,137 @@ class RRT(Planner):
         result.iterations = it
 
 
+@numba.njit(cache=True, inline="always")
+def _nearest(nodes: np.ndarray, n: int, q: np.ndarray) -> int:
+    best = 0
+    dmin = np.inf
+    for i in range(n):
+        d = 0.0
+        for c in range(4):
+            e = nodes[i, c] - q[c]
+            d += e * e
+        if d < dmin:
+            dmin = d
+            best = i
+    return best
+
+
+@numba.njit(cache=True, inline="always")
+def _steer_into(out: np.ndarray, frm: np.ndarray, to: np.ndarray, step: float) -> float:
+    """Write into ``out`` the point at most ``step`` from ``frm`` towards ``to``; return ``|to - frm|``."""
+    d = 0.0
+    for c in range(4):
+        d += (to[c] - frm[c]) ** 2
+    d = math.sqrt(d)
+    if d <= step:
+        for c in range(4):
+            out[c] = to[c]
+    else:
+        for c in range(4):
+            out[c] = frm[c] + (step / d) * (to[c] - frm[c])
+    return d
+
+
+@numba.njit(cache=True)
+def _rrtconnect_chunk(occ, ox, oy, res, half, reach, samples, step, nodes, parent, counts, state):
+    """RRT-Connect iterations over ``samples``. Trees ``t = 0`` (start) and ``1`` (goal) live in
+    ``nodes[t]`` / ``parent[t]`` with sizes ``counts[t]``; ``state = [active tree, found, i0, i1,
+    iterations]`` where ``i0``/``i1`` are the joining nodes of the start and goal trees once found.
+    Returns early when found or when a tree is full."""
+    cap = nodes.shape[1]
+    qn = np.empty(4)
+    nxt = np.empty(4)
+    for s in range(samples.shape[0]):
+        state[4] += 1
+        a = state[0]
+        b = 1 - a
+        state[0] = b  # swap roles for the next iteration
+        if counts[0] + 2 >= cap or counts[1] + 2 >= cap:
+            return
+        q = samples[s]
+        near = _nearest(nodes[a], counts[a], q)
+        if _steer_into(qn, nodes[a, near], q, step) == 0.0:
+            continue
+        if not _joint_edge_valid(occ, ox, oy, res, half, reach, nodes[a, near], qn, EPS):
+            continue
+        new = counts[a]
+        nodes[a, new] = qn
+        parent[a, new] = near
+        counts[a] += 1
+        # CONNECT tree b towards qn, one step at a time from its nearest node.
+        cur = _nearest(nodes[b], counts[b], qn)
+        while counts[b] + 1 < cap:
+            reached = _steer_into(nxt, nodes[b, cur], qn, step) <= step
+            if not _joint_edge_valid(occ, ox, oy, res, half, reach, nodes[b, cur], nxt, EPS):
+                break
+            j = counts[b]
+            nodes[b, j] = nxt
+            parent[b, j] = cur
+            counts[b] += 1
+            cur = j
+            if reached:
+                state[1] = 1
+                state[2 + a] = new
+                state[2 + b] = j
+                return
+
+
 class RRTConnect(Planner):
     """Bidirectional RRT-Connect in the joint space (see the module docstring).
 
-    Parameters: ``step`` (joint-space extension length, m), ``simplify``.
+    Parameters: ``step`` (joint-space extension length, m), ``max_nodes`` (capacity of each
+    tree), ``simplify``.
     """
 
     name = "rrtconnect"
 
-    def __init__(self, step: float = 0.5, simplify: bool = True):
+    def __init__(self, step: float = 0.5, max_nodes: int = 500_000, simplify: bool = True):
         super().__init__(simplify)
         self.step = _check_step(step)
+        if not (isinstance(max_nodes, int) and max_nodes >= 16):
+            raise ConfigError("max_nodes", f"must be an integer >= 16, got {max_nodes!r}")
+        self.max_nodes = max_nodes
+
+    def prepare(self, checker: ValidityChecker) -> None:
+        super().prepare(checker)
+        _rrtconnect_chunk(*checker.model.kernel_args, np.zeros((0, 4)), 1.0, np.zeros((2, 4, 4)),
+                          np.zeros((2, 4), dtype=np.int64), np.ones(2, dtype=np.int64), np.zeros(5, dtype=np.int64))
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
-        start_tree, goal_tree = Tree(problem.q_start), Tree(problem.q_goal)
-        # A straight joint motion may already do.
-        if checker.motion_valid(problem.q_start, problem.q_goal)[0]:
+        if checker.motion_valid(problem.q_start, problem.q_goal)[0]:  # a straight joint motion may do
             result.path = np.stack([problem.q_start, problem.q_goal])
             result.time_to_first_solution = time.perf_counter() - t0
-            result.iterations = 0
             return
-        ta, tb = start_tree, goal_tree
-        it = 0
-        while time.perf_counter() < deadline:
-            it += 1
-            q_rand = space.sample_uniform(rng, 1)[0]
-            status, i = extend(ta, q_rand, self.step, checker)
-            if status != TRAPPED:
-                q_new = ta.nodes[i]
-                status_b, j = connect(tb, q_new, self.step, checker)
-                if status_b == REACHED:
-                    pa, pb = ta.path_to(i), tb.path_to(j)
-                    if ta is start_tree:
-                        path = np.concatenate([pa, pb[::-1][1:]])
-                    else:
-                        path = np.concatenate([pb, pa[::-1][1:]])
-                    result.path = path
-                    result.time_to_first_solution = time.perf_counter() - t0
+        cap = 4096
+        nodes = np.empty((2, cap, 4))
+        parent = np.full((2, cap), -1, dtype=np.int64)
+        nodes[0, 0], nodes[1, 0] = problem.q_start, problem.q_goal
+        counts = np.ones(2, dtype=np.int64)
+        state = np.zeros(5, dtype=np.int64)
+        args = checker.model.kernel_args
+        chunk = 128
+        while not state[1] and time.perf_counter() < deadline:
+            if 2 * counts.max() > cap:
+                if cap >= self.max_nodes:
+                    result.message = f"tree capacity ({self.max_nodes} nodes) reached"
                     break
-            ta, tb = tb, ta
-        result.iterations = it
+                new_cap = min(self.max_nodes, 2 * cap)
+                nodes = np.concatenate([nodes, np.empty((2, new_cap - cap, 4))], axis=1)
+                parent = np.concatenate([parent, np.full((2, new_cap - cap), -1, dtype=np.int64)], axis=1)
+                cap = new_cap
+            samples = space.sample_uniform(rng, chunk)
+            _rrtconnect_chunk(*args, samples, self.step, nodes, parent, counts, state)
+            chunk = min(2 * chunk, 4096)  # fixed schedule: the result depends on the seed only
+        result.iterations = int(state[4])
+        result.stats["nodes"] = int(counts.sum())
+        if state[1]:
+            halves = []
+            for t in range(2):
+                idx, i = [], int(state[2 + t])
+                while i >= 0:
+                    idx.append(i)
+                    i = int(parent[t, i])
+                halves.append(nodes[t, idx[::-1]])
+            result.path = np.concatenate([halves[0], halves[1][::-1][1:]])
+            result.time_to_first_solution = time.perf_counter() - t0

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -19,18 +21,21 @@ def _point_at(path: np.ndarray, cum: np.ndarray, s: np.ndarray) -> tuple[np.ndar
 
 
 def shortcut(path: np.ndarray, checker: ValidityChecker, rng: np.random.Generator, rounds: int = 60,
-             batch: int = 32, deadline: float | None = None) -> np.ndarray:
-    """Shorten a valid joint path ``(T, 4)`` by straight shortcuts between points on it.
+             batch: int = 32, deadline: float | None = None,
+             cost: Callable[[np.ndarray], float] | None = None) -> np.ndarray:
+    """Improve a valid joint path ``(T, 4)`` by straight shortcuts between points on it.
 
     Each round draws ``batch`` pairs of points along the path (vertices or interior points, by
     arc length in the joint space), checks all the straight joint motions between them in one
-    batched call, and applies the valid one that saves the most cost (sum of the two robots' path
-    lengths). Every applied shortcut is itself a valid motion, so validity is kept. Stops after
-    ``rounds`` rounds, or at ``deadline`` (a ``time.perf_counter()`` value).
+    batched call, and applies the valid one that saves the most cost. The cost is the sum of the
+    two robots' path lengths, or ``cost(path)`` when given (e.g. an expert's cost with clearance
+    penalties; then a shortcut must lower it to be taken). Every applied shortcut is itself a
+    valid motion, so validity is kept. Stops after ``rounds`` rounds, or at ``deadline`` (a
+    ``time.perf_counter()`` value).
     """
-    import time
-
     path = np.asarray(path, dtype=np.float64)
+    edge = JointStateSpace.edge_cost
+    current = cost(path) if cost is not None else None
     for _ in range(rounds):
         if deadline is not None and time.perf_counter() > deadline:
             break
@@ -52,22 +57,32 @@ def shortcut(path: np.ndarray, checker: ValidityChecker, rng: np.random.Generato
         if not keep.any():
             continue
         a, b, ia, ib = a[keep], b[keep], ia[keep], ib[keep]
-        edge = JointStateSpace.edge_cost
-        seg_cost = np.concatenate([[0.0], np.cumsum(edge(path[:-1], path[1:]))])
-        old = edge(a, path[ia + 1]) + (seg_cost[ib] - seg_cost[ia + 1]) + edge(path[ib], b)
-        gain = old - edge(a, b)
-        order = np.argsort(-gain)
-        order = order[gain[order] > 1e-9]
-        if len(order) == 0:
-            continue
-        valid = checker.motion_valid(a[order], b[order])
-        if not valid.any():
-            continue
-        k = order[np.argmax(valid)]
-        path = np.concatenate([path[: ia[k] + 1], a[k][None], b[k][None], path[ib[k] + 1:]])
-        # Drop zero-length segments created by snapping to vertices.
-        step = np.linalg.norm(np.diff(path, axis=0), axis=1)
-        path = np.concatenate([path[:1], path[1:][step > 1e-12]])
+
+        def spliced(k: int) -> np.ndarray:
+            new = np.concatenate([path[: ia[k] + 1], a[k][None], b[k][None], path[ib[k] + 1:]])
+            step = np.linalg.norm(np.diff(new, axis=0), axis=1)  # drop zero-length segments from snapping
+            return np.concatenate([new[:1], new[1:][step > 1e-12]])
+
+        if cost is None:
+            seg_cost = np.concatenate([[0.0], np.cumsum(edge(path[:-1], path[1:]))])
+            old = edge(a, path[ia + 1]) + (seg_cost[ib] - seg_cost[ia + 1]) + edge(path[ib], b)
+            gain = old - edge(a, b)
+            order = np.argsort(-gain)
+            order = order[gain[order] > 1e-9]
+            if len(order) == 0:
+                continue
+            valid = checker.motion_valid(a[order], b[order])
+            if valid.any():
+                path = spliced(int(order[np.argmax(valid)]))
+        else:
+            valid = np.flatnonzero(checker.motion_valid(a, b))
+            if len(valid) == 0:
+                continue
+            candidates = [spliced(int(k)) for k in valid]
+            costs = np.array([cost(c) for c in candidates])
+            k = int(np.argmin(costs))
+            if costs[k] < current - 1e-9:
+                path, current = candidates[k], float(costs[k])
     return path
 
 
@@ -88,5 +103,7 @@ def time_parameterize(path: np.ndarray, step_length: float) -> np.ndarray:
     for a, b in zip(path[:-1], path[1:]):
         n = max(1, math.ceil(np.abs(b - a).max() / step_length - 1e-9))
         t = np.arange(1, n + 1)[:, None] / n
-        out.append(a + t * (b - a))
+        pts = a + t * (b - a)
+        pts[-1] = b  # exactly, so waypoints (and the goal) are hit without rounding error
+        out.append(pts)
     return np.concatenate(out)

@@ -176,10 +176,11 @@ class Planner(ABC):
         (for time-independent planners; an anytime planner's result depends on how far it got)."""
         if not (isinstance(time_budget, (int, float)) and time_budget > 0 and math.isfinite(time_budget)):
             raise ConfigError("time_budget", f"must be a positive number of seconds, got {time_budget!r}")
-        t0 = time.perf_counter()
         model = CollisionModel(problem.grid, problem.robot_size, problem.margin)
         checker = ValidityChecker(model)
         space = JointStateSpace(problem.grid, problem.robot_size)
+        self.prepare(checker)  # compile kernels outside the time budget
+        t0 = time.perf_counter()
         result = PlanResult(PlannerStatus.FAILED, self.name, seed=seed)
         for what, q, status in (("start", problem.q_start, PlannerStatus.INVALID_START),
                                 ("goal", problem.q_goal, PlannerStatus.INVALID_GOAL)):
@@ -196,6 +197,8 @@ class Planner(ABC):
         rng = np.random.default_rng(seed)
         deadline = t0 + time_budget
         self._solve(problem, space, checker, rng, deadline, t0, result)
+        if result.path is None and not result.message:
+            result.message = f"no solution found in {time_budget:g} s ({result.iterations} iterations)"
         if result.path is not None:
             path = np.asarray(result.path, dtype=np.float64)
             if self.simplify and len(path) > 2:
@@ -217,6 +220,13 @@ class Planner(ABC):
                         result.cost_history.append((t, result.cost))
         result.planning_time = time.perf_counter() - t0
         return result
+
+    def prepare(self, checker: ValidityChecker) -> None:
+        """Compile (or load from Numba's cache) whatever the planner runs, before the clock starts."""
+        q = np.zeros((1, 4))
+        checker.model.joint_motion_valid(q, q)
+        checker.model.sweep_collides(q[:, :2], q[:, :2])
+        checker.model.h2h_sweep_collides(q[:, :2], q[:, :2], q[:, 2:], q[:, 2:])
 
     @abstractmethod
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,

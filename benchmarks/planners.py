@@ -1,0 +1,174 @@
+"""Planner benchmark on seeded ``swap`` instances of the reference map (issue: planners).
+
+Every planner - ours and OMPL's, all with our exact validity checker - solves the same instances
+with the same time budget. Printed per planner: success rate, median and 90th-percentile time to
+first solution, median cost (sum of both robots' path lengths) at 1 s and at the end of the
+budget, and the number of returned paths that fail an independent dense re-check (footprints and
+robot overlap every 1/20 cell along every segment).
+
+Costs of the feasibility planners (RRT, RRT-Connect, prioritized) are after our shortcut
+smoothing, which is applied identically to OMPL's RRT-Connect; the optimizing planners (RRT*,
+OMPL's RRT*/BIT*) report their own costs, unsmoothed. A failed query counts as infinite cost, so
+a median is infinite when fewer than half succeed.
+
+Usage::
+
+    .venv/bin/python benchmarks/planners.py [--instances 50] [--budget 5] [--planners a,b,...]
+        [--out results/planners.json] [--resume]
+    .venv/bin/python benchmarks/planners.py --astar-scaling [--instances 3]
+
+Raw results are written to ``--out`` after every query (atomically), so an interrupted run
+continues with ``--resume``. ``--astar-scaling`` instead reports how joint A*'s time, expansions,
+stored states and peak memory grow with the lattice resolution (each run in a fresh process).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from narrowpass.fileio import atomic_write_bytes
+from narrowpass.geometry import CollisionModel
+from narrowpass.maps import narrow_passage
+from narrowpass.planning import PlanningProblem, make_planner
+from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+
+DEFAULT_PLANNERS = ["rrtconnect", "rrt", "rrtstar", "prioritized", "astar",
+                    "ompl-rrtconnect", "ompl-rrtstar", "ompl-bitstar"]
+
+
+def instances(n: int, scenario: str = "swap") -> list[PlanningProblem]:
+    grid = narrow_passage()
+    model = CollisionModel(grid, 0.4)
+    sc = narrow_passage_scenario(scenario)
+    return [PlanningProblem(grid, *sample_problem(model, sc, np.random.default_rng(10_000 + i))) for i in range(n)]
+
+
+def densely_valid(model: CollisionModel, path: np.ndarray, spacing: float) -> bool:
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(2, int(np.ceil(np.abs(b - a).max() / spacing)) + 1)
+        q = a + np.linspace(0, 1, n)[:, None] * (b - a)
+        if (model.footprint_collides(q[:, :2]).any() or model.footprint_collides(q[:, 2:]).any()
+                or model.h2h_collision(q[:, :2], q[:, 2:]).any()):
+            return False
+    return True
+
+
+def run_one(name: str, problem: PlanningProblem, budget: float, seed: int) -> dict:
+    planner = make_planner(name)
+    r = planner.solve(problem, budget, seed)
+    model = CollisionModel(problem.grid, problem.robot_size)
+    invalid = r.path is not None and not (model.path_valid(r.path) and densely_valid(model, r.path, problem.grid.resolution / 20))
+    return {
+        "planner": name, "instance": seed, "status": r.status.value, "solved": r.solved,
+        "first": r.time_to_first_solution if r.solved else None,
+        "cost_1s": r.cost_at(1.0) if r.solved else None, "cost_end": r.cost if r.solved else None,
+        "time": r.planning_time, "iterations": r.iterations, "invalid": bool(invalid), "message": r.message,
+    }
+
+
+def _finite(v):
+    return math.inf if v is None else v
+
+
+def summarize(rows: list[dict], planners: list[str], budget: float) -> str:
+    lines = [
+        f"| planner | success | first solution median [s] | p90 [s] | median cost at 1 s [m] | median cost at {budget:g} s [m] | invalid paths |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name in planners:
+        rs = [r for r in rows if r["planner"] == name]
+        if not rs:
+            continue
+        first = np.array([_finite(r["first"]) for r in rs])
+        c1 = np.array([_finite(r["cost_1s"]) for r in rs])
+        c5 = np.array([_finite(r["cost_end"]) for r in rs])
+
+        def fmt(x, d=2):
+            return "inf" if not np.isfinite(x) else f"{x:.{d}f}"
+
+        lines.append(
+            f"| {name} | {sum(r['solved'] for r in rs)}/{len(rs)} | {fmt(np.median(first), 3)} | "
+            f"{fmt(np.percentile(first, 90), 3)} | {fmt(np.median(c1))} | {fmt(np.median(c5))} | "
+            f"{sum(r['invalid'] for r in rs)} |"
+        )
+    return "\n".join(lines)
+
+
+def astar_scaling(n_instances: int, budget: float) -> None:
+    resolutions = [0.5, 0.35, 0.25, 0.2, 0.15, 0.1]
+    print(f"joint A* scaling on {n_instances} swap instances, budget {budget:g} s per query, one process per run")
+    print("| lattice step [m] | lattice nodes | joint states | solved | median time [s] | median expansions | "
+          "median stored states | peak RSS [MB] | median cost [m] |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for h in resolutions:
+        outs = []
+        for i in range(n_instances):
+            code = (
+                "import json, resource, sys; sys.path.insert(0, 'benchmarks'); from planners import instances; "
+                "from narrowpass.planning.astar import JointAStar; "
+                f"p = instances({i + 1})[{i}]; r = JointAStar({h}).solve(p, {budget}, 0); "
+                "print(json.dumps(dict(solved=r.solved, time=r.planning_time, cost=r.cost if r.solved else None, "
+                "rss=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **r.stats)))"
+            )
+            out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+            outs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        nodes = outs[0]["lattice_nodes"]
+        costs = [o["cost"] for o in outs if o["cost"] is not None]
+        print(f"| {h:g} | {nodes:,} | {(nodes + 2) ** 2:,} | {sum(o['solved'] for o in outs)}/{len(outs)} | "
+              f"{np.median([o['time'] for o in outs]):.2f} | {np.median([o['expanded'] for o in outs]):,.0f} | "
+              f"{np.median([o['generated'] for o in outs]):,.0f} | {max(o['rss'] for o in outs):,.0f} | "
+              f"{np.median(costs) if costs else float('inf'):.2f} |", flush=True)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--instances", type=int, default=50)
+    ap.add_argument("--budget", type=float, default=5.0)
+    ap.add_argument("--planners", default=",".join(DEFAULT_PLANNERS))
+    ap.add_argument("--out", default="results/planners.json")
+    ap.add_argument("--resume", action="store_true", help="keep the results already in --out and run the rest")
+    ap.add_argument("--astar-scaling", action="store_true", help="report joint A*'s growth with resolution instead")
+    args = ap.parse_args()
+    if args.astar_scaling:
+        astar_scaling(args.instances if args.instances != 50 else 3, 60.0 if args.budget == 5.0 else args.budget)
+        return 0
+    from tqdm import tqdm
+
+    planners = [p for p in args.planners.split(",") if p]
+    out = Path(args.out)
+    rows: list[dict] = []
+    if args.resume and out.exists():
+        rows = json.loads(out.read_text())["rows"]
+    done = {(r["planner"], r["instance"]) for r in rows}
+    probs = instances(args.instances)
+    # Compile / load every kernel before timing anything.
+    for name in planners:
+        make_planner(name).solve(probs[0], 0.2, 0)
+    todo = [(name, i) for name in planners for i in range(len(probs)) if (name, i) not in done]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"machine": platform.processor() or platform.machine(), "python": platform.python_version(),
+            "budget": args.budget, "instances": args.instances, "date": time.strftime("%Y-%m-%d")}
+    for name, i in tqdm(todo, desc="planning queries", unit="query"):
+        rows.append(run_one(name, probs[i], args.budget, i))
+        atomic_write_bytes(out, json.dumps({"meta": meta, "rows": rows}, indent=1).encode())
+    print(f"{args.instances} seeded swap instances of the reference map, budget {args.budget:g} s, "
+          f"{meta['machine']}, Python {meta['python']}, one query at a time")
+    print(summarize(rows, planners, args.budget))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,242 @@
+"""The demonstration dataset: a versioned, validated HDF5 file.
+
+Format ``narrowpass-demos``, version 1. Root attributes:
+
+=====================  ===================================================================
+``format``, ``version``  ``"narrowpass-demos"``, ``1``
+``map_name``            the map's name; ``map_fingerprint``: SHA-256 of cells, resolution, origin
+``sim_config``          JSON of the :class:`~narrowpass.sim.SimConfig` the demos were recorded with
+``expert``              JSON of the :class:`~narrowpass.demos.expert.ExpertConfig` (planner, mode,
+                        beta, candidates, cost weights)
+``scenario``, ``seed``  how the problems were drawn
+``skipped``             JSON list of ``[problem_index, reason]`` for problems without a demo
+=====================  ===================================================================
+
+Groups and datasets (``E`` episodes, ``S`` states in all, ``S - E`` steps in all):
+
+* ``map/occupied`` ``uint8 (H, W)``, attributes ``resolution``, ``origin``: the map itself;
+* ``episodes/state_offsets`` ``int64 (E + 1,)``: episode e has states ``[o[e], o[e+1])`` and
+  steps ``[o[e] - e, o[e+1] - e - 1)``;
+* ``episodes/positions`` ``float64 (S, 2, 2)``, ``episodes/actions`` ``float64 (S - E, 2, 2)``;
+* ``episodes/starts``, ``episodes/goals`` ``float64 (E, 2, 2)``; ``episodes/cost`` ``(E,)`` the
+  expert's ``c*``; ``episodes/problem_index``, ``episodes/seed`` ``int64 (E,)``;
+  ``episodes/planning_time`` ``(E,)``; ``episodes/candidate_costs`` ``float64 (E, K)`` (``c*`` of
+  every candidate, ``inf`` for a failed one, NaN padding);
+  ``episodes/chosen`` ``int64 (E,)``;
+* optionally ``episodes/observations`` ``uint8 (S, 2, 4, P, P)`` (gzip). Otherwise observations
+  are re-rendered from positions when asked for (:meth:`DemoDataset.observations`).
+
+:func:`load_dataset` checks the format, version, every shape and the offsets, and raises
+:class:`DatasetError` naming the file for anything truncated, corrupted or inconsistent. Writes
+go to memory first and then to disk atomically. Nothing is ever unpickled.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from narrowpass.errors import NarrowpassError
+from narrowpass.fileio import atomic_write_bytes
+from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.sim import RewardConfig, SimConfig
+
+FORMAT = "narrowpass-demos"
+VERSION = 1
+
+
+class DatasetError(NarrowpassError, ValueError):
+    """A dataset file is missing, truncated, corrupted or inconsistent; the message names it."""
+
+    def __init__(self, path: str | Path, message: str):
+        self.path = Path(path)
+        super().__init__(f"{self.path}: {message}")
+
+
+def sim_config_to_dict(cfg: SimConfig) -> dict:
+    return asdict(cfg)
+
+
+def sim_config_from_dict(d: dict) -> SimConfig:
+    d = dict(d)
+    d["reward"] = RewardConfig(**d.get("reward", {}))
+    return SimConfig(**d)
+
+
+@dataclass
+class Episode:
+    """One demonstration (both robots)."""
+
+    problem_index: int
+    seed: int
+    starts: np.ndarray  # (2, 2)
+    goals: np.ndarray  # (2, 2)
+    positions: np.ndarray  # (T + 1, 2, 2)
+    actions: np.ndarray  # (T, 2, 2)
+    cost: float
+    candidate_costs: np.ndarray  # (K,)
+    chosen: int
+    planning_time: float
+    observations: np.ndarray | None = None  # (T + 1, 2, 4, P, P) uint8
+
+
+@dataclass
+class DemoDataset:
+    """Demonstrations of one map, simulator configuration and expert."""
+
+    grid: OccupancyGrid
+    sim_config: SimConfig
+    expert: dict
+    scenario: str
+    seed: int
+    episodes: list[Episode] = field(default_factory=list)
+    skipped: list[tuple[int, str]] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def observations(self, e: int) -> np.ndarray:
+        """Observations ``uint8 (T + 1, 2, 4, P, P)`` of episode ``e`` (stored, or re-rendered)."""
+        ep = self.episodes[e]
+        if ep.observations is not None:
+            return ep.observations
+        from narrowpass.sim import TwoRobotSim
+
+        t = len(ep.positions)
+        sim = TwoRobotSim(self.grid, self.sim_config, num_envs=t)
+        sim.positions[:] = ep.positions
+        sim.goals[:] = ep.goals
+        images, _ = sim.observe()
+        return images
+
+    def save(self, path: str | Path, store_observations: bool = False) -> Path:
+        """Write the dataset to ``path`` atomically (HDF5)."""
+        import h5py
+
+        path = Path(path)
+        buf = io.BytesIO()
+        eps = self.episodes
+        with h5py.File(buf, "w") as f:
+            f.attrs.update({
+                "format": FORMAT, "version": VERSION, "map_name": self.grid.name,
+                "map_fingerprint": self.grid.fingerprint(), "sim_config": json.dumps(sim_config_to_dict(self.sim_config)),
+                "expert": json.dumps(self.expert), "scenario": self.scenario, "seed": int(self.seed),
+                "skipped": json.dumps([[int(i), str(r)] for i, r in self.skipped]),
+            })
+            g = f.create_group("map")
+            g.create_dataset("occupied", data=self.grid.occupied.astype(np.uint8), compression="gzip")
+            g.attrs["resolution"] = self.grid.resolution
+            g.attrs["origin"] = np.asarray(self.grid.origin, dtype=np.float64)
+            e = f.create_group("episodes")
+            lengths = [len(ep.positions) for ep in eps]
+            e.create_dataset("state_offsets", data=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64))
+            cat = (lambda key, shape: np.concatenate([getattr(ep, key) for ep in eps]) if eps else np.zeros(shape))
+            e.create_dataset("positions", data=cat("positions", (0, 2, 2)))
+            e.create_dataset("actions", data=cat("actions", (0, 2, 2)))
+            for key in ("starts", "goals"):
+                e.create_dataset(key, data=np.asarray([getattr(ep, key) for ep in eps], dtype=np.float64).reshape(-1, 2, 2))
+            for key, dtype in (("cost", np.float64), ("planning_time", np.float64), ("problem_index", np.int64),
+                               ("seed", np.int64), ("chosen", np.int64)):
+                e.create_dataset(key, data=np.asarray([getattr(ep, key) for ep in eps], dtype=dtype))
+            k = max((len(ep.candidate_costs) for ep in eps), default=0)
+            cc = np.full((len(eps), k), np.nan)  # NaN pads ragged rows; inf marks a failed candidate
+            for i, ep in enumerate(eps):
+                cc[i, : len(ep.candidate_costs)] = ep.candidate_costs
+            e.create_dataset("candidate_costs", data=cc)
+            if store_observations and eps:
+                obs = np.concatenate([self.observations(i) for i in range(len(eps))])
+                e.create_dataset("observations", data=obs, compression="gzip", chunks=(1, *obs.shape[1:]))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, buf.getvalue())
+        return path
+
+
+def _need(path: Path, group, key: str, shape_tail: tuple[int, ...] | None = None, rows: int | None = None,
+          dtype_kind: str | None = None) -> np.ndarray:
+    if key not in group:
+        raise DatasetError(path, f"missing dataset '{group.name.strip('/')}/{key}'")
+    try:
+        arr = group[key][()]
+    except Exception as exc:  # h5py raises OSError/KeyError subclasses for damaged data
+        raise DatasetError(path, f"cannot read '{group.name.strip('/')}/{key}': {exc}") from exc
+    where = f"'{group.name.strip('/')}/{key}'"
+    if shape_tail is not None and tuple(arr.shape[1:]) != shape_tail:
+        raise DatasetError(path, f"{where} has shape {arr.shape}, expected (N, {', '.join(map(str, shape_tail))})")
+    if rows is not None and arr.shape[0] != rows:
+        raise DatasetError(path, f"{where} has {arr.shape[0]} rows, expected {rows}")
+    if dtype_kind is not None and arr.dtype.kind not in dtype_kind:
+        raise DatasetError(path, f"{where} has dtype {arr.dtype}, expected kind {dtype_kind!r}")
+    return arr
+
+
+def load_dataset(path: str | Path, load_observations: bool = True) -> DemoDataset:
+    """Read and validate a dataset written by :meth:`DemoDataset.save`."""
+    import h5py
+
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(path, "file does not exist")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise DatasetError(path, f"not a readable HDF5 file (truncated or corrupted?): {exc}") from exc
+    with f:
+        fmt, version = f.attrs.get("format"), f.attrs.get("version")
+        if fmt != FORMAT:
+            raise DatasetError(path, f"not a narrowpass demonstration dataset (format {fmt!r})")
+        if version != VERSION:
+            raise DatasetError(path, f"dataset version {version!r} is not supported (this narrowpass reads version {VERSION})")
+        try:
+            sim_config = sim_config_from_dict(json.loads(f.attrs["sim_config"]))
+            expert = json.loads(f.attrs["expert"])
+            skipped = [(int(i), str(r)) for i, r in json.loads(f.attrs["skipped"])]
+            scenario, seed = str(f.attrs["scenario"]), int(f.attrs["seed"])
+            fingerprint, map_name = str(f.attrs["map_fingerprint"]), str(f.attrs["map_name"])
+        except (KeyError, ValueError, TypeError) as exc:
+            raise DatasetError(path, f"bad or missing root attribute: {exc}") from exc
+        if "map" not in f or "episodes" not in f:
+            raise DatasetError(path, "missing group 'map' or 'episodes'")
+        occ = _need(path, f["map"], "occupied", dtype_kind="ub")
+        try:
+            grid = OccupancyGrid(occ, float(f["map"].attrs["resolution"]), tuple(f["map"].attrs["origin"]), name=map_name)
+        except (KeyError, ValueError) as exc:
+            raise DatasetError(path, f"bad map: {exc}") from exc
+        if grid.fingerprint() != fingerprint:
+            raise DatasetError(path, "the stored map does not match its fingerprint (corrupted?)")
+        e = f["episodes"]
+        offsets = _need(path, e, "state_offsets", (), dtype_kind="i")
+        n = len(offsets) - 1
+        if n < 0 or offsets[0] != 0 or np.any(np.diff(offsets) < 1):
+            raise DatasetError(path, "'episodes/state_offsets' must start at 0 and increase")
+        total = int(offsets[-1])
+        positions = _need(path, e, "positions", (2, 2), rows=total, dtype_kind="f")
+        actions = _need(path, e, "actions", (2, 2), rows=total - n, dtype_kind="f")
+        starts = _need(path, e, "starts", (2, 2), rows=n, dtype_kind="f")
+        goals = _need(path, e, "goals", (2, 2), rows=n, dtype_kind="f")
+        cols = {key: _need(path, e, key, (), rows=n, dtype_kind=kind) for key, kind in
+                (("cost", "f"), ("planning_time", "f"), ("problem_index", "i"), ("seed", "i"), ("chosen", "i"))}
+        cand = _need(path, e, "candidate_costs", rows=n, dtype_kind="f")
+        obs = None
+        if load_observations and "observations" in e:
+            p = sim_config.view_pixels
+            obs = _need(path, e, "observations", (2, 4, p, p), rows=total, dtype_kind="u")
+        for arr, name in ((positions, "positions"), (actions, "actions"), (starts, "starts"), (goals, "goals")):
+            if not np.isfinite(arr).all():
+                raise DatasetError(path, f"'episodes/{name}' contains NaN or infinite values")
+    episodes = []
+    for i in range(n):
+        a, b = int(offsets[i]), int(offsets[i + 1])
+        if not np.array_equal(positions[a], starts[i]):
+            raise DatasetError(path, f"episode {i} does not start at its stored start")
+        episodes.append(Episode(
+            problem_index=int(cols["problem_index"][i]), seed=int(cols["seed"][i]), starts=starts[i], goals=goals[i],
+            positions=positions[a:b], actions=actions[a - i: b - i - 1], cost=float(cols["cost"][i]),
+            candidate_costs=cand[i][~np.isnan(cand[i])],
+            chosen=int(cols["chosen"][i]), planning_time=float(cols["planning_time"][i]),
+            observations=None if obs is None else obs[a:b],
+        ))
+    return DemoDataset(grid, sim_config, expert, scenario, seed, episodes, skipped)

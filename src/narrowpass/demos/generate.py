@@ -1,0 +1,178 @@
+"""Parallel, resumable generation of demonstration datasets.
+
+Problem ``i`` of a run is drawn, planned and converted by a job that depends only on the run's
+:class:`GenerationSpec` and ``i`` (its generator is seeded with ``(seed, i)``), so the dataset is
+the same whatever the number of workers, the backend, or how often the run was interrupted.
+
+Jobs cover chunks of ``chunk_size`` problems. Each finished chunk is written atomically to
+``<out>.parts/chunk_NNNNNN.h5`` next to a ``manifest.json`` holding the spec; a restarted run with
+the same spec loads the finished chunks and runs only the others (a different spec is refused,
+naming the field that differs). When every chunk is done they are merged, in problem order, into
+``out`` (atomically) and the parts folder is removed.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from narrowpass.demos.convert import DemonstrationError, demo_sim_config, path_to_steps
+from narrowpass.demos.dataset import DatasetError, DemoDataset, Episode, load_dataset, sim_config_from_dict, sim_config_to_dict
+from narrowpass.demos.expert import ExpertChoice, ExpertConfig, expert_path
+from narrowpass.errors import ConfigError
+from narrowpass.fileio import atomic_write_bytes
+from narrowpass.parallel import make_backend
+from narrowpass.planning import PlanningProblem, time_parameterize
+from narrowpass.sim import SimConfig
+
+
+@dataclass(frozen=True)
+class GenerationSpec:
+    """Everything that determines a dataset (recorded in the manifest and the file)."""
+
+    map: str = "narrow_passage"
+    map_kwargs: dict = field(default_factory=dict)
+    scenario: str = "swap"
+    n: int = 200
+    seed: int = 0
+    chunk_size: int = 10
+    expert: dict = field(default_factory=lambda: ExpertConfig().to_dict())
+    sim_config: dict = field(default_factory=lambda: sim_config_to_dict(SimConfig()))
+    store_observations: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("n", "chunk_size"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ConfigError(name, f"must be a positive integer, got {v!r}")
+        ExpertConfig.from_dict(self.expert)  # validates
+        sim_config_from_dict(self.sim_config)
+
+    @property
+    def num_chunks(self) -> int:
+        return -(-self.n // self.chunk_size)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+
+def _world(spec: GenerationSpec):
+    from narrowpass.envs.world import World
+
+    return World(spec.map, spec.scenario, sim_config_from_dict(spec.sim_config), spec.map_kwargs)
+
+
+def demonstrate(spec: GenerationSpec, i: int, world=None) -> Episode | tuple[int, str]:
+    """Problem ``i`` of ``spec`` as an :class:`Episode`, or ``(i, reason)`` if it has none."""
+    from narrowpass.scenarios import sample_problem
+
+    world = world or _world(spec)
+    cfg = world.config
+    expert = ExpertConfig.from_dict(spec.expert)
+    rng = np.random.default_rng([spec.seed, i])
+    starts, goals = sample_problem(world.sim.collision_model, world.scenario, rng, cfg.goal_tolerance)
+    problem = PlanningProblem(world.grid, starts, goals, robot_size=cfg.robot_size, margin=cfg.margin)
+    choice = expert_path(problem, expert, cfg.step_length, rng)
+    if not isinstance(choice, ExpertChoice):
+        return i, choice
+    try:
+        positions, actions = path_to_steps(time_parameterize(choice.path, cfg.step_length), goals, world.grid, cfg)
+    except DemonstrationError as exc:
+        return i, f"rejected: {exc}"
+    cost = expert.cost.trajectory_cost(world.sim.collision_model, positions.reshape(-1, 4))
+    return Episode(problem_index=i, seed=spec.seed, starts=starts, goals=goals, positions=positions, actions=actions,
+                   cost=cost, candidate_costs=choice.candidate_costs, chosen=choice.chosen,
+                   planning_time=choice.planning_time)
+
+
+def _empty_dataset(spec: GenerationSpec, world) -> DemoDataset:
+    return DemoDataset(world.grid, demo_sim_config(world.config), spec.expert, spec.scenario, spec.seed)
+
+
+def generate_chunk(job: tuple[str, int]) -> tuple[int, DemoDataset]:
+    """Job body: chunk ``c`` of the spec (given as JSON so that any backend can ship it)."""
+    spec_json, c = job
+    d = json.loads(spec_json)
+    spec = GenerationSpec(**d)
+    world = _world(spec)
+    ds = _empty_dataset(spec, world)
+    for i in range(c * spec.chunk_size, min(spec.n, (c + 1) * spec.chunk_size)):
+        out = demonstrate(spec, i, world)
+        if isinstance(out, Episode):
+            ds.episodes.append(out)
+        else:
+            ds.skipped.append(out)
+    return c, ds
+
+
+def _parts_dir(out: Path) -> Path:
+    return out.with_name(out.name + ".parts")
+
+
+def _chunk_path(parts: Path, c: int) -> Path:
+    return parts / f"chunk_{c:06d}.h5"
+
+
+def _check_manifest(parts: Path, spec: GenerationSpec) -> None:
+    manifest = parts / "manifest.json"
+    if not manifest.exists():
+        raise DatasetError(manifest, "the parts folder of an earlier run has no manifest; remove the folder to start over")
+    old = json.loads(manifest.read_text())
+    new = json.loads(spec.to_json())
+    for key in sorted(set(old) | set(new)):
+        if old.get(key) != new.get(key):
+            raise ConfigError(key, f"an interrupted run in {parts} used {old.get(key)!r}, now {new.get(key)!r}; "
+                                   "rerun with the same arguments to resume, or remove the folder to start over")
+
+
+def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", workers: int = 1,
+             address: str | None = None, overwrite: bool = False, progress: bool = True) -> DemoDataset:
+    """Generate (or resume generating) the dataset of ``spec`` into ``out``; returns it."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise ConfigError("out", f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+    parts = _parts_dir(out)
+    done: dict[int, DemoDataset] = {}
+    if parts.exists():
+        _check_manifest(parts, spec)
+        for c in range(spec.num_chunks):
+            p = _chunk_path(parts, c)
+            if p.exists():
+                try:
+                    done[c] = load_dataset(p)
+                except DatasetError:
+                    p.unlink()  # unreadable: redo it
+    else:
+        parts.mkdir(parents=True)
+        atomic_write_bytes(parts / "manifest.json", spec.to_json().encode())
+    todo = [c for c in range(spec.num_chunks) if c not in done]
+    bar = tqdm(total=spec.n, desc="demonstrations", unit="problem", disable=not progress,
+               initial=sum(len(d.episodes) + len(d.skipped) for d in done.values()))
+    if done and progress:
+        bar.write(f"resuming: {len(done)} of {spec.num_chunks} chunks already done in {parts}")
+    t0 = time.perf_counter()
+    runner = make_backend(backend, workers, address)
+    try:
+        for c, ds in runner.imap_unordered(generate_chunk, [(spec.to_json(), c) for c in todo]):
+            ds.save(_chunk_path(parts, c))
+            done[c] = ds
+            bar.update(len(ds.episodes) + len(ds.skipped))
+    finally:
+        runner.close()
+        bar.close()
+    world = _world(spec)
+    merged = _empty_dataset(spec, world)
+    for c in range(spec.num_chunks):
+        merged.episodes.extend(done[c].episodes)
+        merged.skipped.extend(done[c].skipped)
+    merged.save(out, store_observations=spec.store_observations)
+    shutil.rmtree(parts)
+    merged.generation_seconds = time.perf_counter() - t0  # type: ignore[attr-defined]
+    return merged

@@ -1,0 +1,89 @@
+"""Run independent jobs on local processes or a Ray cluster, behind one interface.
+
+``backend.imap_unordered(fn, args)`` yields ``fn(arg)`` for every ``arg`` as the jobs finish.
+``fn`` must be a module-level function and ``arg`` picklable (plain data).
+
+* :class:`LocalBackend` (default): ``workers`` processes (``spawn`` start method, which is safe
+  with threads and Numba); ``workers=1`` runs the jobs in this process, one after the other.
+* :class:`RayBackend`: Ray tasks (Ray core only; install the ``ray`` extra). With no
+  ``address`` it starts a local Ray with ``num_cpus`` CPUs; with ``address="auto"`` or
+  ``"ray://host:port"`` the same code runs on a cluster.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from typing import Any
+
+from narrowpass.errors import ConfigError
+
+
+class LocalBackend:
+    """Local worker processes."""
+
+    def __init__(self, workers: int = 1):
+        if not (isinstance(workers, int) and workers >= 1):
+            raise ConfigError("workers", f"must be a positive integer, got {workers!r}")
+        self.workers = workers
+
+    def imap_unordered(self, fn: Callable[[Any], Any], args: Iterable[Any]) -> Iterator[Any]:
+        args = list(args)
+        if self.workers == 1:
+            for a in args:
+                yield fn(a)
+            return
+        with ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn")) as pool:
+            pending = {pool.submit(fn, a) for a in args[: 2 * self.workers]}
+            queue = args[2 * self.workers:]
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    if queue:
+                        pending.add(pool.submit(fn, queue.pop(0)))
+                    yield f.result()
+
+    def close(self) -> None:
+        pass
+
+
+class RayBackend:
+    """Ray tasks; see the module docstring."""
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None):
+        try:
+            import ray
+        except ImportError as exc:  # pragma: no cover - depends on the environment
+            raise ImportError("the Ray backend needs Ray core: pip install 'narrowpass[ray]'") from exc
+        self._ray = ray
+        self._started = False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+            if address is None:
+                kwargs["num_cpus"] = num_cpus
+            ray.init(address=address, **kwargs)
+            self._started = True
+
+    def imap_unordered(self, fn: Callable[[Any], Any], args: Iterable[Any]) -> Iterator[Any]:
+        ray = self._ray
+        remote = ray.remote(fn)
+        pending = [remote.remote(a) for a in args]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                yield ray.get(ref)
+
+    def close(self) -> None:
+        if self._started:
+            self._ray.shutdown()
+            self._started = False
+
+
+def make_backend(name: str = "local", workers: int = 1, address: str | None = None) -> LocalBackend | RayBackend:
+    """``"local"`` (processes) or ``"ray"``."""
+    if name == "local":
+        return LocalBackend(workers)
+    if name == "ray":
+        return RayBackend(address=address, num_cpus=workers if address is None else None)
+    raise ConfigError("backend", f"must be 'local' or 'ray', got {name!r}")
