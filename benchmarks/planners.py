@@ -108,8 +108,9 @@ def summarize(rows: list[dict], planners: list[str], budget: float) -> str:
 
 
 def astar_scaling(n_instances: int, budget: float) -> None:
-    resolutions = [0.5, 0.35, 0.25, 0.2, 0.15, 0.1]
-    print(f"joint A* scaling on {n_instances} swap instances, budget {budget:g} s per query, one process per run")
+    resolutions = [0.5, 0.35, 0.25, 0.2, 0.15, 0.1, 0.075, 0.05]
+    print(f"joint A* scaling on {n_instances} swap instances, budget {budget:g} s per query, one process per run "
+          "(peak RSS includes about 195 MB of imports)")
     print("| lattice step [m] | lattice nodes | joint states | solved | median time [s] | median expansions | "
           "median stored states | peak RSS [MB] | median cost [m] |")
     print("|---|---|---|---|---|---|---|---|---|")

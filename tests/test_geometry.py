@@ -19,14 +19,11 @@ as touching. Two kinds of inputs are used:
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
 import shapely
-from hypothesis import HealthCheck, assume, event, given, note, settings, target
+from hypothesis import HealthCheck, assume, event, given, settings, target
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from shapely.geometry import LineString, Point, box
@@ -209,6 +206,28 @@ def positions(draw, grid: OccupancyGrid, size: float, max_n: int = 8, slack: flo
     s = size if slack is None else slack
     pts = draw(st.lists(st.tuples(coords(xmin - s, xmax + s), coords(ymin - s, ymax + s)),
                         min_size=1, max_size=max_n))
+    return np.array(pts, dtype=float)
+
+
+@st.composite
+def motion_sizes(draw, grid: OccupancyGrid):
+    """Robot sizes for motion tests: mostly a fraction of the map, so that motions inside it exist."""
+    return draw(st.one_of(st.floats(0.05, max(0.06, min(3.0, 0.7 * max(grid.shape)))).map(lambda c: c * grid.resolution),
+                          robot_sizes(grid)))
+
+
+@st.composite
+def inner_positions(draw, grid: OccupancyGrid, size: float, max_n: int = 8, n: int | None = None):
+    """Centres whose footprints are inside the map (or, in a quarter of the draws, stick out by at
+    most half a cell)."""
+    xmin, ymin, xmax, ymax = map_rect(grid).bounds
+    # (-1e-6 cells: hypothesis likes interval ends, and an edge exactly on the map edge is an
+    # ambiguous draw with random floats; exact contact is covered by the dyadic tests)
+    e = draw(st.sampled_from([-1e-6, -1e-6, -1e-6, 0.5])) * grid.resolution
+    xs = sorted((xmin + size / 2 - e, xmax - size / 2 + e))
+    ys = sorted((ymin + size / 2 - e, ymax - size / 2 + e))
+    k = n if n is not None else draw(st.integers(1, max_n))
+    pts = draw(st.lists(st.tuples(coords(*xs), coords(*ys)), min_size=k, max_size=k))
     return np.array(pts, dtype=float)
 
 
@@ -499,12 +518,11 @@ def test_h2h_collision_exact_touching_dyadic(size_k, margin_k, a, off, swap, nud
 @st.composite
 def sweep_scenes(draw):
     grid = draw(random_grids(max_side=12), label="grid")
-    size = draw(robot_sizes(grid), label="size")
-    p0 = draw(positions(grid, size, max_n=6, slack=size / 2 + grid.resolution), label="p0")
+    size = draw(motion_sizes(grid), label="size")
+    p0 = draw(inner_positions(grid, size, max_n=6), label="p0")
     kind = draw(st.sampled_from(["free", "stationary", "short"]), label="kind")
     if kind == "free":
-        p1 = draw(positions(grid, size, max_n=len(p0), slack=size / 2 + grid.resolution), label="p1")
-        p1 = np.resize(p1, p0.shape)
+        p1 = draw(inner_positions(grid, size, n=len(p0)), label="p1")
     elif kind == "stationary":
         p1 = p0.copy()
     else:
@@ -527,6 +545,8 @@ def test_sweep_collides_matches_convex_hull_oracle_and_dense_sampling(scene):
     amb = amb | edges_near_map_edge(grid, p0, size) | edges_near_map_edge(grid, p1, size)
     expect = obs | wall
     assume(not amb.all())
+    ok = ~amb
+    event(f"rows: obstacle-only hit={bool((ok & obs & ~wall).any())}, free={bool((ok & ~expect).any())}")
     bad = np.nonzero(~amb & (got != expect))[0]
     assert bad.size == 0, describe(
         grid, size, p0=p0[bad].tolist(), p1=p1[bad].tolist(), model=got[bad].tolist(),
@@ -644,14 +664,13 @@ def test_h2h_sweep_matches_relative_motion_oracle_and_sampling(size, margin, row
 @given(data=st.data())
 def test_joint_motion_valid_decomposes_and_matches_oracles(data):
     grid = data.draw(random_grids(max_side=10), label="grid")
-    size = data.draw(robot_sizes(grid), label="size")
+    size = data.draw(motion_sizes(grid), label="size")
     margin = data.draw(st.one_of(st.just(0.0), st.floats(0.0, 2.0)).map(lambda m: m * grid.resolution), label="margin")
-    slack = size / 2 + grid.resolution
-    a0 = data.draw(positions(grid, size, max_n=5, slack=slack), label="a0")
+    a0 = data.draw(inner_positions(grid, size, max_n=5), label="a0")
     n = len(a0)
-    a1 = np.resize(data.draw(positions(grid, size, max_n=n, slack=slack), label="a1"), a0.shape)
-    b0 = np.resize(data.draw(positions(grid, size, max_n=n, slack=slack), label="b0"), a0.shape)
-    b1 = np.resize(data.draw(positions(grid, size, max_n=n, slack=slack), label="b1"), a0.shape)
+    a1 = data.draw(inner_positions(grid, size, n=n), label="a1")
+    b0 = data.draw(inner_positions(grid, size, n=n), label="b0")
+    b1 = data.draw(inner_positions(grid, size, n=n), label="b1")
     model = CollisionModel(grid, size, margin)
     q0, q1 = np.hstack([a0, b0]), np.hstack([a1, b1])
     got = model.joint_motion_valid(q0, q1)
@@ -674,8 +693,42 @@ def test_joint_motion_valid_decomposes_and_matches_oracles(data):
         if amb:
             continue
         expect = ok_parts[0] and ok_parts[1] and not rel
+        event("joint motion: " + ("valid" if expect else "robot-robot only" if all(ok_parts) else "obstacle/wall"))
         assert got[k] == expect, describe(grid, size, margin=margin, q0=q0[k].tolist(), q1=q1[k].tolist(),
                                           model=got[k], oracle_robot_ok=ok_parts, oracle_h2h=rel)
+
+
+@settings(max_examples=200, **COMMON)
+@given(data=st.data())
+def test_state_valid_matches_oracles_random(data):
+    grid = data.draw(random_grids(max_side=10), label="grid")
+    size = data.draw(motion_sizes(grid), label="size")
+    margin = data.draw(st.one_of(st.just(0.0), st.floats(0.0, 2.0)).map(lambda m: m * grid.resolution), label="margin")
+    a = data.draw(inner_positions(grid, size, max_n=8), label="a")
+    b = data.draw(inner_positions(grid, size, n=len(a)), label="b")
+    near = data.draw(st.lists(st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5)), min_size=len(a), max_size=len(a)),
+                     label="b_near_a")
+    b = np.where(np.arange(len(a))[:, None] % 2 == 0, b, a + np.array(near) * (size + margin))  # half the pairs close
+    model = CollisionModel(grid, size, margin)
+    sv = model.state_valid(np.hstack([a, b]))
+    assert sv.shape == (len(a),) and sv.dtype == np.bool_
+    static = ~(model.footprint_collides(a) | model.footprint_collides(b) | model.h2h_collision(a, b))
+    union = occupied_union(grid)
+    res = grid.resolution
+    amb = np.zeros(len(a), dtype=bool)
+    hit = np.zeros(len(a), dtype=bool)
+    for p in (a, b):
+        area = overlap_cells2(squares(p, size), union, res)
+        hit |= (area > AREA_TOL) | oracle_wall(grid, p, size)
+        amb |= edges_near_grid_lines(grid, p, size) | edges_near_map_edge(grid, p, size)
+        amb |= (area > AREA_TOL) & (area <= AREA_AMBIG)
+    h2h, amb_h = _h2h_oracle(a, b, size, margin)
+    expect = ~(hit | h2h)
+    amb |= amb_h
+    assume(not amb.all())
+    bad = np.nonzero(~amb & ((sv != expect) | (sv != static)))[0]
+    assert bad.size == 0, describe(grid, size, margin=margin, a=a[bad].tolist(), b=b[bad].tolist(),
+                                   state_valid=sv[bad].tolist(), static=static[bad].tolist(), oracle=expect[bad].tolist())
 
 
 def _oracle_state_valid(grid, union, q, size, margin):
@@ -706,6 +759,13 @@ def test_path_valid_matches_segment_oracles_dyadic(data):
     path = np.array(data.draw(st.lists(st.tuples(cx, cy, cx, cy), min_size=T, max_size=T), label="path"), dtype=float)
     model = CollisionModel(grid, size, margin)
     union = occupied_union(grid)
+    # state_valid (compiled) == the static numpy checks == the shapely oracle, for every state
+    a, b = path[:, :2], path[:, 2:]
+    sv = model.state_valid(path)
+    np.testing.assert_array_equal(
+        sv, ~(model.footprint_collides(a) | model.footprint_collides(b) | model.h2h_collision(a, b)))
+    assert sv.tolist() == [_oracle_state_valid(grid, union, q, size, margin) for q in path], describe(
+        grid, size, margin=margin, path=path.tolist(), model=sv.tolist())
     got = model.path_valid(path)
     assert isinstance(got, bool)
     if T == 1:
@@ -786,11 +846,11 @@ def _clearance_property(data):
     target(float(err[k]), label="clearance overestimate (cells)")
     if err[k] > CLEARANCE_WORST["err_cells"]:
         CLEARANCE_WORST.update(err_cells=float(err[k]), case=describe(
-            grid, 0.0, point=pts[k].tolist(), clearance=float(got[k]), true=float(true[k])))
+            grid, 0.4 * res, point=pts[k].tolist(), clearance=float(got[k]), true=float(true[k])))
     low = np.nonzero(got < true - 1e-9)[0]
-    assert low.size == 0, describe(grid, 0.0, points=pts[low].tolist(), clearance=got[low].tolist(), true=true[low].tolist())
+    assert low.size == 0, describe(grid, 0.4 * res, points=pts[low].tolist(), clearance=got[low].tolist(), true=true[low].tolist())
     high = np.nonzero(got > true + 0.25 * res)[0]
-    assert high.size == 0, describe(grid, 0.0, points=pts[high].tolist(), clearance=got[high].tolist(),
+    assert high.size == 0, describe(grid, 0.4 * res, points=pts[high].tolist(), clearance=got[high].tolist(),
                                     true=true[high].tolist())
 
 
@@ -905,24 +965,14 @@ def test_mismatched_batches_raise(small_model):
         m.joint_motion_valid(np.zeros((3, 4)), np.zeros((2, 4)))
 
 
-_H2H_SWEEP_MISMATCH = textwrap.dedent("""
-    import numpy as np, sys
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.maps.grid import OccupancyGrid
-    m = CollisionModel(OccupancyGrid(np.zeros((3, 3), bool), 0.5), 0.5)
-    try:
-        out = m.h2h_sweep_collides(np.zeros((5, 2)), np.zeros((5, 2)), np.full((1, 2), 10.0), np.full((1, 2), 10.0))
-    except ValueError:
-        sys.exit(0)
-    print("no ValueError; returned", out.tolist())
-    sys.exit(1)
-""")
-
-
-def test_h2h_sweep_mismatched_batches_raise():
-    # Run in a subprocess: the out-of-bounds read could crash the interpreter.
-    proc = subprocess.run([sys.executable, "-c", _H2H_SWEEP_MISMATCH], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+def test_h2h_sweep_mismatched_batches_raise(small_model):
+    # (Found while writing these tests: without this check the compiled kernel read b0/b1 out of
+    # bounds and returned garbage.)
+    m = small_model
+    with pytest.raises(ValueError):
+        m.h2h_sweep_collides(np.zeros((5, 2)), np.zeros((5, 2)), np.full((1, 2), 10.0), np.full((1, 2), 10.0))
+    with pytest.raises(ValueError):
+        m.h2h_sweep_collides(np.zeros((2, 2)), np.zeros((3, 2)), np.zeros((2, 2)), np.zeros((2, 2)))
 
 
 @pytest.mark.parametrize("size,margin", [(0.0, 0.0), (-0.1, 0.0), (float("nan"), 0.0), (float("inf"), 0.0),

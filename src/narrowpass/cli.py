@@ -147,6 +147,36 @@ def _add_episode_args(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
 
 
+def _cmd_demos(args: argparse.Namespace) -> int:
+    from narrowpass.demos import ExpertConfig, ExpertCost, GenerationSpec, generate
+    from narrowpass.demos.dataset import sim_config_to_dict
+    from narrowpass.sim import SimConfig
+
+    expert = ExpertConfig(mode=args.mode, beta=args.beta, candidates=args.candidates, planner=args.planner,
+                          time_budget=args.time, cost=ExpertCost(w_clearance=args.w_clearance, w_proximity=args.w_proximity))
+    spec = GenerationSpec(map=args.map, map_kwargs=_map_kwargs(args), scenario=args.scenario, n=args.n, seed=args.seed,
+                          chunk_size=args.chunk, expert=expert.to_dict(), sim_config=sim_config_to_dict(SimConfig()),
+                          store_observations=args.store_observations)
+    t0 = time.perf_counter()
+    ds = generate(spec, args.out, backend=args.backend, workers=args.workers, address=args.address,
+                  overwrite=args.overwrite)
+    elapsed = time.perf_counter() - t0
+    size = Path(args.out).stat().st_size
+    steps = sum(len(e.actions) for e in ds.episodes)
+    print(f"dataset      {args.out}: {len(ds)} demonstrations, {steps} steps, {len(ds.skipped)} problems skipped")
+    for i, reason in ds.skipped[:5]:
+        print(f"  skipped    problem {i}: {reason}")
+    print(f"time         {elapsed:.1f} s: {60 * len(ds) / elapsed:.1f} demonstrations/min with {args.workers} "
+          f"worker(s) ({args.backend}), {len(ds.skipped)} skipped")
+    print(f"size         {size / 1024:.1f} KiB ({size / max(len(ds), 1) / 1024:.1f} KiB per demonstration)")
+    if args.minari:
+        from narrowpass.demos.minari_export import export_minari
+
+        dataset_id = export_minari(ds, args.minari)
+        print(f"minari       wrote dataset {dataset_id!r}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="narrowpass",
@@ -174,6 +204,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gif", default=None, help="write a GIF of the plan executed in the simulator here")
     p.add_argument("--gif-every", type=int, default=2, help="keep every k-th frame in the GIF (default 2)")
     p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser("demos", help="generate expert demonstrations (parallel, resumable) into an HDF5 dataset",
+                       description="Sample --n problems, plan each with a known-cost expert (Boltzmann or best of "
+                                   "--candidates planner solutions), execute the chosen path in the simulator and store "
+                                   "positions and actions. Runs on local processes or Ray; an interrupted run continues "
+                                   "where it stopped when restarted with the same arguments.")
+    _add_map_args(p)
+    p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"], help="start/goal scenario (default swap)")
+    p.add_argument("--n", type=int, default=200, help="number of problems (default 200)")
+    p.add_argument("--out", default="results/demos.h5", help="dataset file (default results/demos.h5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the whole dataset (default 0)")
+    p.add_argument("--workers", type=int, default=1, help="parallel workers (default 1)")
+    p.add_argument("--backend", default="local", choices=["local", "ray"], help="local processes or Ray tasks (default local)")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--chunk", type=int, default=10, help="problems per job and per checkpoint (default 10)")
+    p.add_argument("--mode", default="boltzmann", choices=["boltzmann", "best"],
+                   help="sample the demo with probability exp(-beta c*) among the candidates, or take the best")
+    p.add_argument("--beta", type=float, default=2.0, help="inverse temperature per metre of cost (default 2)")
+    p.add_argument("--candidates", type=int, default=8, help="planner solutions per problem (default 8)")
+    p.add_argument("--planner", default="rrtconnect", help="planner that proposes candidates (default rrtconnect)")
+    p.add_argument("--time", type=float, default=2.0, help="planning budget per candidate in seconds (default 2)")
+    p.add_argument("--w-clearance", type=float, default=20.0, help="weight of the clearance penalty in c* (default 20)")
+    p.add_argument("--w-proximity", type=float, default=20.0, help="weight of the robot-proximity penalty in c* (default 20)")
+    p.add_argument("--store-observations", action="store_true", help="store rendered observations (large) in the file")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.add_argument("--minari", default=None, metavar="DATASET_ID",
+                   help="also export to Minari under this id, e.g. narrowpass/swap-v0 (needs the minari extra)")
+    p.set_defaults(func=_cmd_demos)
 
     p = sub.add_parser("episode", help="run one episode of a simple policy on any map and save PNG + GIF",
                        description="Run one episode of a simple controller (random or greedy) on a map and scenario and "

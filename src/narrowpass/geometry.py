@@ -306,6 +306,8 @@ class CollisionModel:
     def path_valid(self, path: np.ndarray) -> bool:
         """Whether every segment of a joint path ``(T, 4)`` is valid (a single state is checked as such)."""
         path = _as_joint(path, "path")
+        if path.shape[0] == 0:
+            raise ValueError("path must hold at least one joint configuration, got an empty (0, 4) array")
         if path.shape[0] == 1:
             return bool(self.state_valid(path)[0])
         return bool(np.all(self.joint_motion_valid(path[:-1], path[1:])))

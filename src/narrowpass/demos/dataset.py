@@ -186,6 +186,8 @@ def load_dataset(path: str | Path, load_observations: bool = True) -> DemoDatase
         raise DatasetError(path, f"not a readable HDF5 file (truncated or corrupted?): {exc}") from exc
     with f:
         fmt, version = f.attrs.get("format"), f.attrs.get("version")
+        fmt = fmt.item() if isinstance(fmt, np.generic) else fmt
+        version = version.item() if isinstance(version, np.generic) else version
         if fmt != FORMAT:
             raise DatasetError(path, f"not a narrowpass demonstration dataset (format {fmt!r})")
         if version != VERSION:

@@ -123,6 +123,16 @@ def _steer_into(out: np.ndarray, frm: np.ndarray, to: np.ndarray, step: float) -
     return d
 
 
+@numba.njit(cache=True, inline="always")
+def _add_node(nodes: np.ndarray, parent: np.ndarray, counts: np.ndarray, t: int, q: np.ndarray, p: int) -> int:
+    """Append ``q`` with parent ``p`` to tree ``t``; return its index."""
+    i = counts[t]
+    nodes[t, i] = q
+    parent[t, i] = p
+    counts[t] += 1
+    return i
+
+
 @numba.njit(cache=True)
 def _rrtconnect_chunk(occ, ox, oy, res, half, reach, samples, step, nodes, parent, counts, state):
     """RRT-Connect iterations over ``samples``. Trees ``t = 0`` (start) and ``1`` (goal) live in
@@ -145,25 +155,18 @@ def _rrtconnect_chunk(occ, ox, oy, res, half, reach, samples, step, nodes, paren
             continue
         if not _joint_edge_valid(occ, ox, oy, res, half, reach, nodes[a, near], qn, EPS):
             continue
-        new = counts[a]
-        nodes[a, new] = qn
-        parent[a, new] = near
-        counts[a] += 1
+        new = _add_node(nodes, parent, counts, a, qn, near)
         # CONNECT tree b towards qn, one step at a time from its nearest node.
         cur = _nearest(nodes[b], counts[b], qn)
         while counts[b] + 1 < cap:
             reached = _steer_into(nxt, nodes[b, cur], qn, step) <= step
             if not _joint_edge_valid(occ, ox, oy, res, half, reach, nodes[b, cur], nxt, EPS):
                 break
-            j = counts[b]
-            nodes[b, j] = nxt
-            parent[b, j] = cur
-            counts[b] += 1
-            cur = j
+            cur = _add_node(nodes, parent, counts, b, nxt, cur)
             if reached:
                 state[1] = 1
                 state[2 + a] = new
-                state[2 + b] = j
+                state[2 + b] = cur
                 return
 
 

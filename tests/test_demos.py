@@ -1,0 +1,280 @@
+"""Demonstrations: known-cost expert, conversion and replay, dataset format, resumable generation."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from narrowpass.demos import (
+    DatasetError,
+    DemonstrationError,
+    ExpertConfig,
+    ExpertCost,
+    GenerationSpec,
+    boltzmann_probabilities,
+    generate,
+    load_dataset,
+    path_to_steps,
+    replay,
+)
+from narrowpass.demos.dataset import sim_config_to_dict
+from narrowpass.errors import ConfigError
+from narrowpass.geometry import CollisionModel
+from narrowpass.maps import narrow_passage
+from narrowpass.sim import SimConfig
+
+FAST_EXPERT = ExpertConfig(candidates=2, time_budget=1.0, smoothing_rounds=5).to_dict()
+GRID = narrow_passage()
+MODEL = CollisionModel(GRID, 0.4)
+
+
+def small_spec(n: int = 4, chunk: int = 2, **kw) -> GenerationSpec:
+    return GenerationSpec(n=n, chunk_size=chunk, seed=7, expert=FAST_EXPERT, **kw)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "ref.h5"
+    generate(small_spec(), out, progress=False)
+    return out
+
+
+def assert_same_dataset(a, b):
+    assert len(a) == len(b) and a.skipped == b.skipped
+    for x, y in zip(a.episodes, b.episodes):
+        assert x.problem_index == y.problem_index
+        np.testing.assert_array_equal(x.positions, y.positions)
+        np.testing.assert_array_equal(x.actions, y.actions)
+        np.testing.assert_array_equal(x.candidate_costs, y.candidate_costs)
+        assert x.cost == y.cost and x.chosen == y.chosen
+
+
+def test_replay_reproduces_positions_exactly(reference):
+    ds = load_dataset(reference)
+    assert len(ds) == 4
+    for ep in ds.episodes:
+        np.testing.assert_array_equal(replay(ds.grid, ds.sim_config, ep.starts, ep.goals, ep.actions), ep.positions)
+        assert np.abs(ep.actions).max() <= ds.sim_config.vmax
+        assert np.linalg.norm(ep.positions[-1] - ep.goals, axis=1).max() <= ds.sim_config.goal_tolerance
+        assert MODEL.path_valid(ep.positions.reshape(-1, 4))
+        assert ep.cost == pytest.approx(ExpertCost().trajectory_cost(MODEL, ep.positions.reshape(-1, 4)))
+
+
+def test_dataset_round_trip_and_metadata(reference, tmp_path):
+    ds = load_dataset(reference)
+    assert ds.grid == GRID and ds.grid.fingerprint() == GRID.fingerprint()
+    assert ds.expert == FAST_EXPERT and ds.scenario == "swap" and ds.seed == 7
+    assert not ds.sim_config.absorbing_goal
+    again = tmp_path / "again.h5"
+    ds.save(again)
+    assert_same_dataset(ds, load_dataset(again))
+
+
+def test_stored_observations_equal_re_rendered(reference, tmp_path):
+    ds = load_dataset(reference)
+    ds.episodes = ds.episodes[:1]
+    p = tmp_path / "obs.h5"
+    ds.save(p, store_observations=True)
+    stored = load_dataset(p)
+    assert stored.episodes[0].observations is not None
+    np.testing.assert_array_equal(stored.observations(0), ds.observations(0))
+    assert stored.observations(0).shape == (len(ds.episodes[0].positions), 2, 4, 100, 100)
+    assert p.stat().st_size > reference.stat().st_size / 4  # observations take room; positions do not
+
+
+def _rewrite(src: Path, dst: Path, edit) -> Path:
+    import h5py
+
+    dst.write_bytes(src.read_bytes())
+    with h5py.File(dst, "r+") as f:
+        edit(f)
+    return dst
+
+
+@pytest.mark.parametrize(
+    ("edit", "words"),
+    [
+        (lambda f: f.attrs.__setitem__("format", "other"), "not a narrowpass demonstration dataset"),
+        (lambda f: f.attrs.__setitem__("version", 99), "version 99"),
+        (lambda f: f.attrs.__delitem__("sim_config"), "root attribute"),
+        (lambda f: f["episodes"].__delitem__("actions"), "missing dataset 'episodes/actions'"),
+        (lambda f: (f["episodes"].__delitem__("goals"), f["episodes"].create_dataset("goals", data=np.zeros((1, 2, 2)))),
+         "'episodes/goals' has 1 rows"),
+        (lambda f: f["episodes/positions"].__setitem__((0, 0, 0), np.nan), "NaN"),
+        (lambda f: f["map/occupied"].__setitem__((0, 0), 1), "fingerprint"),
+        (lambda f: f["episodes/state_offsets"].__setitem__(1, 0), "increase"),
+    ],
+)
+def test_inconsistent_files_are_named_errors(reference, tmp_path, edit, words):
+    bad = _rewrite(reference, tmp_path / "bad.h5", edit)
+    with pytest.raises(DatasetError, match=words) as info:
+        load_dataset(bad)
+    assert "bad.h5" in str(info.value)
+
+
+def test_truncated_and_garbage_files(reference, tmp_path):
+    data = reference.read_bytes()
+    for name, content in (("cut.h5", data[: len(data) // 2]), ("junk.h5", b"\x00garbage" * 100), ("empty.h5", b"")):
+        p = tmp_path / name
+        p.write_bytes(content)
+        with pytest.raises(DatasetError, match=name):
+            load_dataset(p)
+    with pytest.raises(DatasetError, match="does not exist"):
+        load_dataset(tmp_path / "nope.h5")
+
+
+def test_colliding_or_short_paths_are_rejected_with_the_reason():
+    cfg = SimConfig()
+    through_wall = np.array([[1.0, 1.0, 1.0, 5.0], [9.0, 1.0, 1.0, 5.0]])
+    from narrowpass.planning import time_parameterize
+
+    with pytest.raises(DemonstrationError, match="blocked by a collision \\(obstacle for robot 0"):
+        path_to_steps(time_parameterize(through_wall, cfg.step_length), np.array([[9.0, 1.0], [1.0, 5.0]]), GRID, cfg)
+    short = np.array([[1.0, 1.0, 1.0, 5.0], [1.5, 1.0, 1.0, 5.0]])
+    with pytest.raises(DemonstrationError, match="from the goals"):
+        path_to_steps(time_parameterize(short, cfg.step_length), np.array([[2.0, 1.0], [1.0, 5.0]]), GRID, cfg)
+
+
+def test_expert_cost_terms():
+    cost = ExpertCost(w_clearance=10.0, clearance_margin=0.2, w_proximity=4.0, proximity_radius=1.0)
+    traj = np.array([[1.0, 1.0, 1.0, 5.0], [1.1, 1.0, 1.0, 5.0]])  # far from everything: length only
+    assert cost.trajectory_cost(MODEL, traj) == pytest.approx(0.1)
+    near = np.array([[2.2, 1.0, 1.0, 5.0], [2.25, 1.0, 1.0, 5.0]])  # edge 0.07 m from the wall (x = 2.52)
+    clear = MODEL.clearance(np.array([[2.25, 1.0]]))[0] - 0.2
+    assert clear == pytest.approx(0.07, abs=0.031)  # clearance is within a fraction of a cell
+    assert cost.trajectory_cost(MODEL, near) == pytest.approx(0.05 + 10.0 * (0.2 - clear) ** 2)
+    close = np.array([[1.0, 1.0, 1.6, 1.0], [1.0, 1.0, 1.6, 1.0]])  # robots 0.6 apart
+    per_robot = cost.per_robot_step_costs(MODEL, close)
+    np.testing.assert_allclose(per_robot, [[0.5 * 4.0 * 0.4**2, 0.5 * 4.0 * 0.4**2]])
+
+
+def test_boltzmann_probabilities_and_sampling():
+    p = boltzmann_probabilities(np.array([1.0, 2.0, np.inf, 3.0]), beta=1.0)
+    expected = np.exp([-1.0, -2.0, -3.0]) / np.exp([-1.0, -2.0, -3.0]).sum()
+    np.testing.assert_allclose(p[[0, 1, 3]], expected)
+    assert p[2] == 0.0
+    draws = np.random.default_rng(0).choice(4, size=40_000, p=p)
+    freq = np.bincount(draws, minlength=4) / len(draws)
+    np.testing.assert_allclose(freq, p, atol=0.01)
+    np.testing.assert_allclose(boltzmann_probabilities(np.array([1000.0, 1001.0]), 50.0), [1.0, np.exp(-50.0)], rtol=1e-9,
+                               atol=1e-20)
+
+
+def test_best_mode_takes_the_cheapest_candidate(tmp_path):
+    spec = small_spec(n=1, chunk=1)
+    spec = replace(spec, expert={**FAST_EXPERT, "mode": "best", "candidates": 3})
+    ds = generate(spec, tmp_path / "best.h5", progress=False)
+    ep = ds.episodes[0]
+    assert ep.chosen == int(np.argmin(ep.candidate_costs)) and len(ep.candidate_costs) == 3
+
+
+def test_existing_output_and_changed_arguments_are_refused(reference, tmp_path):
+    with pytest.raises(ConfigError, match="exists"):
+        generate(small_spec(), reference, progress=False)
+    out = tmp_path / "d.h5"
+    parts = out.with_name(out.name + ".parts")
+    parts.mkdir()
+    (parts / "manifest.json").write_text(small_spec(n=5).to_json())
+    with pytest.raises(ConfigError, match="^n:"):
+        generate(small_spec(), out, progress=False)
+
+
+def test_spec_validation():
+    with pytest.raises(ConfigError, match="chunk_size"):
+        GenerationSpec(chunk_size=0)
+    with pytest.raises(ConfigError, match="planner"):
+        GenerationSpec(expert={**FAST_EXPERT, "planner": "teleport"})
+    with pytest.raises(ConfigError, match="beta"):
+        ExpertConfig(beta=-1.0)
+
+
+_RUN = textwrap.dedent("""
+    import sys
+    from narrowpass.demos import GenerationSpec, generate
+    spec = GenerationSpec(**__import__("json").loads(sys.argv[1]))
+    generate(spec, sys.argv[2], workers=int(sys.argv[3]), progress=False)
+""")
+
+
+def test_resume_after_a_worker_is_killed(reference, tmp_path):
+    spec = small_spec(n=4, chunk=1)
+    out = tmp_path / "resumed.h5"
+    parts = out.with_name(out.name + ".parts")
+    proc = subprocess.Popen([sys.executable, "-c", _RUN, json.dumps(json.loads(spec.to_json())), str(out), "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(parts.glob("chunk_*.h5")):
+        time.sleep(0.1)
+    assert list(parts.glob("chunk_*.h5")), "no chunk was written"
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    workers = [int(c) for c in children]
+    assert workers, "no worker processes found"
+    for w in workers:  # kill the workers mid-run: the pool breaks and the run fails
+        try:
+            os.kill(w, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.wait(timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("the run finished before its workers could be killed")
+    assert not out.exists()
+    kept = len(list(parts.glob("chunk_*.h5")))
+    assert 1 <= kept < 4
+    resumed = generate(spec, out, progress=False)  # continues where it stopped
+    assert not parts.exists()
+    ref = load_dataset(reference)
+    assert_same_dataset(resumed, ref)  # chunking and interruption do not change the data
+    assert_same_dataset(load_dataset(out), ref)
+
+
+def test_ray_backend_gives_the_same_dataset(reference, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray.h5"
+    ds = generate(small_spec(), out, backend="ray", workers=2, progress=False)
+    assert_same_dataset(ds, load_dataset(reference))
+
+
+def test_cli_demos(tmp_path, capsys):
+    from narrowpass.cli import main
+
+    out = tmp_path / "cli.h5"
+    assert main(["demos", "--n", "2", "--chunk", "1", "--candidates", "2", "--time", "1", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "2 demonstrations" in text and "KiB per demonstration" in text
+    assert len(load_dataset(out)) == 2
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning:minari")
+def test_minari_export(reference, tmp_path, monkeypatch):
+    minari = pytest.importorskip("minari")
+    from narrowpass.demos.minari_export import export_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    ds = load_dataset(reference)
+    ds.episodes = ds.episodes[:2]
+    export_minari(ds, "narrowpass/test-v0")
+    md = minari.load_dataset("narrowpass/test-v0")
+    assert md.total_episodes == 4
+    eps = list(md.iterate_episodes())
+    for k, mep in enumerate(eps):
+        ep, i = ds.episodes[k // 2], k % 2
+        np.testing.assert_allclose(mep.actions, ep.actions[:, i], rtol=1e-6)
+        np.testing.assert_allclose(mep.observations[:, :2], ep.positions[:, i], rtol=1e-6)
+        assert mep.terminations[-1] and not mep.truncations.any()
+    assert -(eps[0].rewards.sum() + eps[1].rewards.sum()) == pytest.approx(ds.episodes[0].cost, rel=1e-6)
+    small = tmp_path / "img"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(small))
+    ds.episodes = ds.episodes[:1]
+    export_minari(ds, "narrowpass/img-v0", images=True)
+    mimg = next(minari.load_dataset("narrowpass/img-v0").iterate_episodes())
+    np.testing.assert_array_equal(mimg.observations["image"], ds.observations(0)[:, 0])
