@@ -207,7 +207,7 @@ _RUN = textwrap.dedent("""
 
 
 def test_resume_after_a_worker_is_killed(reference, tmp_path):
-    spec = small_spec(n=4, chunk=1)
+    spec = small_spec(n=8, chunk=1)
     out = tmp_path / "resumed.h5"
     parts = out.with_name(out.name + ".parts")
     proc = subprocess.Popen([sys.executable, "-c", _RUN, json.dumps(json.loads(spec.to_json())), str(out), "2"],
@@ -229,12 +229,16 @@ def test_resume_after_a_worker_is_killed(reference, tmp_path):
         pytest.skip("the run finished before its workers could be killed")
     assert not out.exists()
     kept = len(list(parts.glob("chunk_*.h5")))
-    assert 1 <= kept < 4
+    assert 1 <= kept < 8
     resumed = generate(spec, out, progress=False)  # continues where it stopped
     assert not parts.exists()
-    ref = load_dataset(reference)
+    assert [e.problem_index for e in resumed.episodes] == list(range(8))
+    ref = load_dataset(reference)  # problems 0-3 of the same seed, in chunks of 2, never interrupted
+    resumed.episodes = resumed.episodes[:4]
     assert_same_dataset(resumed, ref)  # chunking and interruption do not change the data
-    assert_same_dataset(load_dataset(out), ref)
+    on_disk = load_dataset(out)
+    on_disk.episodes = on_disk.episodes[:4]
+    assert_same_dataset(on_disk, ref)
 
 
 def test_ray_backend_gives_the_same_dataset(reference, tmp_path):
