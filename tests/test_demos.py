@@ -64,7 +64,7 @@ def test_replay_reproduces_positions_exactly(reference):
     assert len(ds) == 4
     for ep in ds.episodes:
         np.testing.assert_array_equal(replay(ds.grid, ds.sim_config, ep.starts, ep.goals, ep.actions), ep.positions)
-        assert np.abs(ep.actions).max() <= ds.sim_config.vmax
+        assert np.abs(ep.actions).max() <= 0.95 * ds.sim_config.vmax + 1e-9  # strictly inside the limit
         assert np.linalg.norm(ep.positions[-1] - ep.goals, axis=1).max() <= ds.sim_config.goal_tolerance
         assert MODEL.path_valid(ep.positions.reshape(-1, 4))
         assert ep.cost == pytest.approx(ExpertCost().trajectory_cost(MODEL, ep.positions.reshape(-1, 4)))

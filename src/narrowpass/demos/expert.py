@@ -18,6 +18,10 @@ improves each for ``c*`` with cost-aware shortcutting, and returns either the ch
 (``mode="best"``) or one drawn with probability ``exp(-beta c*) / sum exp(-beta c*)``
 (``mode="boltzmann"``, so that demonstrations follow the MaxEnt model exactly among the
 candidates).
+
+Demonstrations are executed at ``speed_fraction`` (0.95) of the velocity limit so that every
+recorded action lies strictly inside ``(-vmax, vmax)``, where tanh-squashed Gaussian policies
+and proposals have a positive, exact density.
 """
 
 from __future__ import annotations
@@ -89,6 +93,7 @@ class ExpertConfig:
     planner: str = "rrtconnect"
     time_budget: float = 2.0  # seconds per candidate
     smoothing_rounds: int = 40
+    speed_fraction: float = 0.95  # demos move at most this fraction of vmax per axis
     cost: ExpertCost = field(default_factory=ExpertCost)
 
     def __post_init__(self) -> None:
@@ -96,6 +101,8 @@ class ExpertConfig:
             raise ConfigError("mode", f"must be 'boltzmann' or 'best', got {self.mode!r}")
         _check("beta", self.beta)
         _check("time_budget", self.time_budget, positive=True)
+        if not (isinstance(self.speed_fraction, (int, float)) and 0 < self.speed_fraction <= 1):
+            raise ConfigError("speed_fraction", f"must be in (0, 1], got {self.speed_fraction!r}")
         for name in ("candidates", "smoothing_rounds"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
@@ -135,9 +142,12 @@ def boltzmann_probabilities(costs: np.ndarray, beta: float) -> np.ndarray:
     return p / p.sum()
 
 
-def expert_path(problem: PlanningProblem, config: ExpertConfig, step_length: float,
-                rng: np.random.Generator) -> ExpertChoice | str:
-    """Plan ``config.candidates`` solutions and choose one; returns the reason instead when none is found."""
+def candidate_paths(problem: PlanningProblem, config: ExpertConfig, step_length: float,
+                    rng: np.random.Generator) -> tuple[list[np.ndarray | None], np.ndarray, float, list[str]]:
+    """``config.candidates`` planner solutions improved for ``c*``: ``(paths, costs, seconds, reasons)``.
+
+    A failed candidate has path ``None`` and cost ``inf``; ``reasons`` says why candidates failed.
+    """
     model = CollisionModel(problem.grid, problem.robot_size, problem.margin)
     checker = ValidityChecker(model)
     planner = make_planner(config.planner, simplify=False)
@@ -159,7 +169,13 @@ def expert_path(problem: PlanningProblem, config: ExpertConfig, step_length: flo
         path = shortcut(result.path, checker, rng, rounds=config.smoothing_rounds, cost=c_star)
         paths.append(path)
         costs.append(c_star(path))
-    costs_a = np.asarray(costs, dtype=np.float64)
+    return paths, np.asarray(costs, dtype=np.float64), total_time, reasons
+
+
+def expert_path(problem: PlanningProblem, config: ExpertConfig, step_length: float,
+                rng: np.random.Generator) -> ExpertChoice | str:
+    """Plan ``config.candidates`` solutions and choose one; returns the reason instead when none is found."""
+    paths, costs_a, total_time, reasons = candidate_paths(problem, config, step_length, rng)
     if not np.isfinite(costs_a).any():
         return "; ".join(dict.fromkeys(reasons)) or "no candidate found"
     if config.mode == "best":

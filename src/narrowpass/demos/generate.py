@@ -77,11 +77,12 @@ def demonstrate(spec: GenerationSpec, i: int, world=None) -> Episode | tuple[int
     rng = np.random.default_rng([spec.seed, i])
     starts, goals = sample_problem(world.sim.collision_model, world.scenario, rng, cfg.goal_tolerance)
     problem = PlanningProblem(world.grid, starts, goals, robot_size=cfg.robot_size, margin=cfg.margin)
-    choice = expert_path(problem, expert, cfg.step_length, rng)
+    step = expert.speed_fraction * cfg.step_length
+    choice = expert_path(problem, expert, step, rng)
     if not isinstance(choice, ExpertChoice):
         return i, choice
     try:
-        positions, actions = path_to_steps(time_parameterize(choice.path, cfg.step_length), goals, world.grid, cfg)
+        positions, actions = path_to_steps(time_parameterize(choice.path, step), goals, world.grid, cfg)
     except DemonstrationError as exc:
         return i, f"rejected: {exc}"
     cost = expert.cost.trajectory_cost(world.sim.collision_model, positions.reshape(-1, 4))

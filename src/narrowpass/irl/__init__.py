@@ -1,0 +1,1 @@
+"""Maximum-Entropy inverse reinforcement learning: features, reward models, estimators and exact references."""
