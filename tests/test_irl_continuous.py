@@ -74,7 +74,7 @@ def test_proposal_density_is_exact(mixture_and_samples):
         last = len(path) - 1
         for t in range(s.u.shape[1]):
             for _ in range(4):  # the shared waypoint index advances while both robots are near the next one
-                if n < last and np.abs(s.positions[j, t] - path[n + 1]).max() <= CFG.step_length:
+                if n < last and np.abs(s.positions[j, t] - path[n + 1]).max() <= 0.5 * CFG.step_length:
                     n += 1
             target = path[min(n + 1, last)]
             for i in range(2):

@@ -13,7 +13,7 @@ for the same problem; component ``k`` steers each running robot towards the next
 mu_k = atanh(clip((w_k(n_t + 1) - p(t)) / (vmax dt), -0.995, 0.995))``
 
 The waypoint index ``n_t`` is *shared by both robots* and advances only when both are within
-``advance_radius`` (per axis) of the next waypoint, so the robots keep the path's coordination
+``advance_radius`` (per axis, default half a step) of the next waypoint, so the robots keep the path's coordination
 (who waits where) even when noise or a blocked move makes one fall behind; a time-indexed target
 loses it and deadlocks in the corridor. ``n_t`` is a deterministic function of the past states,
 so the density stays exact, and it is recomputed for every component along every trajectory.
@@ -64,7 +64,8 @@ class PathTrackerMixture:
         self.paths = [np.asarray(p, dtype=np.float64).reshape(-1, 2, 2) for p in paths]
         self.config = config
         self.sigma = float(sigma)
-        self.advance_radius = float(advance_radius if advance_radius is not None else config.step_length)
+        # Half a step: a trajectory that follows a path exactly aims at the very next waypoint.
+        self.advance_radius = float(advance_radius if advance_radius is not None else 0.5 * config.step_length)
         self.log_alpha = np.full(len(paths), -math.log(len(paths)))
 
     @property
