@@ -351,3 +351,47 @@ def test_two_robots_limits():
         TabularMDP.two_robots(model, 0.1, [(0.1, 0.1), (0.9, 0.3)], [(0.9, 0.1), (0.1, 0.3)], max_states=10)
     with pytest.raises(ValueError, match="overlap"):
         TabularMDP.two_robots(model, 0.1, [(0.1, 0.1), (0.1, 0.2)], [(0.9, 0.1), (0.1, 0.3)])
+
+
+# --- the sample-based estimator against the exact solution ------------------------------------
+def test_importance_sampled_estimator_converges_to_the_exact_gradient():
+    """``irl_loss`` (maxent.py) on a tabular problem: its gradient approaches the exact one as the
+    number of samples grows, while the seed's unweighted softmax stays biased (DESIGN §7)."""
+    torch = pytest.importorskip("torch")
+    from narrowpass.irl.maxent import irl_loss
+
+    mdp, features = irl_problem()
+    features = features[:, :2]  # the identifiable part
+    T = 12
+    theta = np.array([-3.0, -1.0])
+    log_policy, V = soft_value_iteration(mdp, features @ theta, T)
+    demos = sample_trajectories(mdp, log_policy, T, 40, np.random.default_rng(0))
+    _, exact_grad = exact_log_likelihood_and_gradient(theta, mdp, features, demos, T)
+    # The proposal: the soft-optimal policy of a different reward (a reasonable but wrong sampler).
+    q_policy, _ = soft_value_iteration(mdp, features @ (theta + np.array([0.6, -0.4])), T)
+
+    net = torch.nn.Sequential(torch.nn.Linear(2, 1, bias=False), torch.nn.Flatten(-2))
+    net[0].weight.data[:] = torch.as_tensor(theta, dtype=torch.float32)
+    demo_f = torch.as_tensor(features[demos][:, :, None, :], dtype=torch.float32)  # (N, T+1, 1, F)
+
+    def estimator_grad(n_samples: int, estimator: str) -> np.ndarray:
+        samples = sample_trajectories(mdp, q_policy, T, n_samples, np.random.default_rng(n_samples))
+        actions_logq = np.zeros(n_samples)
+        for t in range(T):  # the density of each sampled trajectory under the uniform policy
+            s = samples[:, t]
+            actions_logq += q_policy[t][s, np.argmax(mdp.next_state[s] == samples[:, t + 1, None], axis=1)]
+        samp_f = torch.as_tensor(features[samples][:, :, None, :], dtype=torch.float32)
+        samp_f = samp_f[None].expand(len(demos), *samp_f.shape)
+        log_q = torch.as_tensor(actions_logq, dtype=torch.float32)[None].expand(len(demos), n_samples)
+        demo_log_q = torch.as_tensor(
+            [sum(q_policy[t][d[t], np.argmax(mdp.next_state[d[t]] == d[t + 1])] for t in range(T)) for d in demos],
+            dtype=torch.float32)
+        net.zero_grad()
+        loss, _ = irl_loss(net, demo_f, samp_f, log_q, demo_log_q, estimator)
+        loss.backward()
+        return -net[0].weight.grad.numpy().ravel().astype(np.float64)  # gradient of the log-likelihood
+
+    errors = [np.linalg.norm(estimator_grad(n, "importance") - exact_grad) for n in (30, 300, 30000)]
+    assert errors[2] < errors[0] and errors[2] < 0.5 * np.linalg.norm(exact_grad), errors
+    biased = np.linalg.norm(estimator_grad(30000, "unweighted") - exact_grad)
+    assert biased > 5 * errors[2], (biased, errors)
