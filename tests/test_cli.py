@@ -17,11 +17,11 @@ def test_entry_point_help_lists_commands():
     exe = Path(sys.executable).parent / "narrowpass"
     cmd = [str(exe)] if exe.exists() else [shutil.which("narrowpass") or "narrowpass"]
     out = subprocess.run([*cmd, "--help"], capture_output=True, text=True, check=True).stdout
-    for word in ("plan", "demos", "episode", "map"):
+    for word in ("plan", "demos", "irl", "episode", "map"):
         assert word in out
 
 
-@pytest.mark.parametrize("command", ["plan", "demos", "episode", "map"])
+@pytest.mark.parametrize("command", ["plan", "demos", "irl", "episode", "map"])
 def test_subcommand_help(command, capsys):
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])
@@ -57,3 +57,17 @@ def test_map_command_and_errors(tmp_path, capsys):
     assert "117 rows x 167 cols" in capsys.readouterr().out
     assert main(["map", str(tmp_path / "missing.yaml")]) == 1
     assert "missing.yaml" in capsys.readouterr().err
+
+
+def test_irl_trains_checkpoints_and_plots(tmp_path, capsys):
+    pytest.importorskip("torch")
+    demos = tmp_path / "d.h5"
+    assert main(["demos", "--n", "3", "--chunk", "3", "--candidates", "2", "--time", "1", "--out", str(demos)]) == 0
+    out = tmp_path / "r.pt"
+    args = ["irl", "--demos", str(demos), "--out", str(out), "--samples", "4", "--paths", "1", "--iterations", "3",
+            "--holdout", "0.34", "--plot", str(tmp_path / "h.png")]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "held-out     Spearman" in text and "effective sample size" in text
+    assert out.stat().st_size > 0 and (tmp_path / "h.png").stat().st_size > 1000
+    assert main([*args[:-2]]) == 0  # resumes from the finished checkpoint

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from narrowpass.errors import NarrowpassError
+from narrowpass.errors import ConfigError, NarrowpassError
 
 MAP_HELP = ("map: 'narrow_passage' (built-in reference map), a ROS map_server .yaml, a MovingAI .map "
             "(needs --cell-size), an image (.png/.pgm; needs --resolution) or a .npy grid (needs --resolution)")
@@ -177,6 +177,51 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_irl(args: argparse.Namespace) -> int:
+    from narrowpass.demos import load_dataset
+    from narrowpass.demos.expert import ExpertConfig
+    from narrowpass.envs.render import save_figure
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.irl.maxent import IRLConfig, build_problems, train
+    from narrowpass.irl.metrics import spearman_vs_true_cost
+
+    ds = load_dataset(args.demos, load_observations=False)
+    config = IRLConfig(horizon=args.horizon, samples_per_problem=args.samples, paths_per_problem=args.paths,
+                       iterations=args.iterations, estimator=args.estimator, seed=args.seed)
+    n = len(ds)
+    if not 0 <= args.holdout < 1:
+        raise ConfigError("holdout", f"must be in [0, 1), got {args.holdout!r}")
+    n_test = min(n - 1, max(1, int(round(args.holdout * n)))) if args.holdout > 0 and n > 1 else 0
+    order = np.random.default_rng(args.seed).permutation(n)
+    test_ids, train_ids = sorted(order[:n_test].tolist()), sorted(order[n_test:].tolist())
+    t0 = time.perf_counter()
+    problems = build_problems(ds, config, train_ids)
+    held_out = build_problems(ds, config, test_ids) if test_ids else None
+    t_build = time.perf_counter() - t0
+    result = train(problems, config, args.out, meta={"demos": str(args.demos), "train": train_ids, "test": test_ids})
+    last = result.history[-1]
+    secs = np.median([h["seconds"] for h in result.history])
+    print(f"reward       {args.out} ({config.estimator} estimator, {len(train_ids)} training problems x "
+          f"{config.samples_per_problem} samples, {config.iterations} updates)")
+    print(f"time         samples and features {t_build:.1f} s; {secs:.3f} s per update")
+    print(f"final        loss {last['loss']:.3f}, effective sample size mean {last['ess_mean']:.2f}, min {last['ess_min']:.2f}")
+    model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
+    cost = ExpertConfig.from_dict(ds.expert).cost
+    for name, ps in (("training", problems), ("held-out", held_out)):
+        if ps is not None:
+            sp = spearman_vs_true_cost(result.net, ps, model, cost)
+            print(f"{name:<12} Spearman(R, -c*) pooled {sp['pooled']:.3f}, per problem {sp['per_problem']:.3f}")
+    if args.plot:
+        from narrowpass.irl.plots import plot_reward
+
+        ep = ds.episodes[train_ids[0]]
+        fig = plot_reward(result.net, ds.grid, ds.sim_config, ep.goals[0], ep.starts[1], cost,
+                          title=f"learned reward g(f) of robot 0 ({config.estimator})", safety_radius=config.safety_radius)
+        save_figure(fig, args.plot)
+        print(f"wrote        {args.plot}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="narrowpass",
@@ -232,6 +277,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--minari", default=None, metavar="DATASET_ID",
                    help="also export to Minari under this id, e.g. narrowpass/swap-v0 (needs the minari extra)")
     p.set_defaults(func=_cmd_demos)
+
+    p = sub.add_parser("irl", help="learn a reward from demonstrations with MaxEnt deep IRL (experimental)",
+                       description="Fit the per-robot reward network g(f) by maximum-entropy IRL, with the partition "
+                                   "function estimated per problem by importance sampling from noisy path-tracking "
+                                   "proposals (or the seed's unweighted softmax). Checkpoints to --out and resumes from "
+                                   "it; prints the Spearman correlation of the learned return with the expert's known "
+                                   "cost on training and held-out problems. Experimental: not yet validated.")
+    p.add_argument("--demos", required=True, help="dataset written by 'narrowpass demos'")
+    p.add_argument("--out", default="results/reward.pt", help="reward checkpoint (default results/reward.pt)")
+    p.add_argument("--samples", type=int, default=64, help="proposal samples per problem (default 64)")
+    p.add_argument("--paths", type=int, default=8, help="planner paths per problem for the proposal (default 8)")
+    p.add_argument("--iterations", type=int, default=300, help="gradient updates (default 300)")
+    p.add_argument("--horizon", type=int, default=300, help="fixed horizon in steps (default 300)")
+    p.add_argument("--estimator", default="importance", choices=["importance", "unweighted"],
+                   help="importance-sampled partition function, or the seed's unweighted softmax")
+    p.add_argument("--holdout", type=float, default=0.2, help="fraction of problems held out for validation (default 0.2)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split, the samples and the network (default 0)")
+    p.add_argument("--plot", default=None, help="write a heat map of the learned reward next to the true cost")
+    p.set_defaults(func=_cmd_irl)
 
     p = sub.add_parser("episode", help="run one episode of a simple policy on any map and save PNG + GIF",
                        description="Run one episode of a simple controller (random or greedy) on a map and scenario and "

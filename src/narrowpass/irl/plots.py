@@ -1,0 +1,63 @@
+"""Pictures of a learned reward: a heat map over the map next to the expert's true cost."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from narrowpass.demos.expert import ExpertCost
+from narrowpass.geometry import CollisionModel
+from narrowpass.irl.features import robot_features
+from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.sim import SimConfig
+
+
+def reward_maps(net, grid: OccupancyGrid, config: SimConfig, goal: np.ndarray, other: np.ndarray,
+                cost: ExpertCost, safety_radius: float = 0.6, stride: int = 1) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """Robot 0's learned step reward ``g(f)`` (standing still) and its true state cost at every cell centre.
+
+    The other robot stands at ``other``; positions where robot 0 does not fit are NaN. Returns
+    ``(learned (H, W), true_cost (H, W), extent)``.
+    """
+    import torch
+
+    model = CollisionModel(grid, config.robot_size, config.margin)
+    rows = np.arange(0, grid.height, stride)
+    cols = np.arange(0, grid.width, stride)
+    rc = np.stack(np.meshgrid(rows, cols, indexing="ij"), axis=-1).reshape(-1, 2)
+    xy = grid.cell_to_world(rc)
+    q = np.concatenate([xy, np.broadcast_to(other, xy.shape)], axis=1)
+    ok = model.state_valid(q)
+    pos = np.stack([q[:, :2], q[:, 2:]], axis=1)[:, None].repeat(2, axis=1)  # (N, 2 states, 2, 2): standing still
+    goals = np.broadcast_to(np.stack([goal, other]), (len(q), 2, 2))
+    f = robot_features(model, pos, goals, config.step_length, config.goal_tolerance, safety_radius)[:, 1, 0]
+    with torch.no_grad():
+        g = net(torch.as_tensor(f)).numpy().astype(np.float64)
+    c = cost.per_robot_state_costs(model, q)[:, 0]
+    shape = (len(rows), len(cols))
+    g[~ok], c[~ok] = np.nan, np.nan
+    return g.reshape(shape), c.reshape(shape), grid.extent
+
+
+def plot_reward(net, grid: OccupancyGrid, config: SimConfig, goal: np.ndarray, other: np.ndarray, cost: ExpertCost,
+                title: str = "learned reward", safety_radius: float = 0.6):
+    """A figure: learned per-robot reward (left) and minus the true state cost (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    g, c, extent = reward_maps(net, grid, config, goal, other, cost, safety_radius)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), dpi=100)
+    for ax, img, name in ((axes[0], g, title), (axes[1], -c, "minus the true state cost -c*")):
+        im = ax.imshow(img, origin="lower", extent=extent, cmap="viridis", interpolation="nearest")
+        ax.contour(grid.occupied.astype(float), levels=[0.5], colors="k", linewidths=0.8, extent=extent, origin="lower")
+        ax.plot(*goal, marker="*", color="red", markersize=14, label="robot 0's goal")
+        ax.plot(*other, marker="s", color="orange", markersize=9, label="robot 1 (fixed)")
+        ax.set_title(name)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_aspect("equal")
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    axes[0].legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    return fig
