@@ -27,7 +27,6 @@ from narrowpass.demos import (
     path_to_steps,
     replay,
 )
-from narrowpass.demos.dataset import sim_config_to_dict
 from narrowpass.errors import ConfigError
 from narrowpass.geometry import CollisionModel
 from narrowpass.maps import narrow_passage

@@ -14,7 +14,7 @@ from pettingzoo.utils import parallel_to_aec
 
 import narrowpass  # noqa: F401  (registers the Gymnasium id)
 from narrowpass.envs.gymnasium import ENV_ID, NarrowPassEnv
-from narrowpass.envs.pettingzoo import AGENTS, NarrowPassParallelEnv
+from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
 from narrowpass.errors import ConfigError
 from narrowpass.sim import SimConfig
 
