@@ -183,7 +183,7 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     from narrowpass.envs.render import save_figure
     from narrowpass.geometry import CollisionModel
     from narrowpass.irl.maxent import IRLConfig, build_problems, train
-    from narrowpass.irl.metrics import spearman_vs_true_cost
+    from narrowpass.irl.metrics import spearman, true_returns
 
     ds = load_dataset(args.demos, load_observations=False)
     config = IRLConfig(horizon=args.horizon, samples_per_problem=args.samples, paths_per_problem=args.paths,
@@ -207,9 +207,15 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     print(f"final        loss {last['loss']:.3f}, effective sample size mean {last['ess_mean']:.2f}, min {last['ess_min']:.2f}")
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
     cost = ExpertConfig.from_dict(ds.expert).cost
+    import torch
+
+    from narrowpass.irl.maxent import trajectory_reward
+
     for name, ps in (("training", problems), ("held-out", held_out)):
         if ps is not None:
-            sp = spearman_vs_true_cost(result.net, ps, model, cost)
+            with torch.no_grad():
+                r = trajectory_reward(result.net, torch.as_tensor(ps.sample_feats)).numpy()
+            sp = spearman(r, true_returns(ps.sample_positions, model, cost))
             print(f"{name:<12} Spearman(R, -c*) pooled {sp['pooled']:.3f}, per problem {sp['per_problem']:.3f}")
     if args.plot:
         from narrowpass.irl.plots import plot_reward
@@ -219,6 +225,38 @@ def _cmd_irl(args: argparse.Namespace) -> int:
                           title=f"learned reward g(f) of robot 0 ({config.estimator})", safety_radius=config.safety_radius)
         save_figure(fig, args.plot)
         print(f"wrote        {args.plot}")
+    return 0
+
+
+def _cmd_irl_eval(args: argparse.Namespace) -> int:
+    import torch
+
+    from narrowpass.demos import load_dataset
+    from narrowpass.demos.expert import ExpertConfig
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.irl.evaluate import format_rows, validation_rows
+    from narrowpass.irl.features import NUM_FEATURES
+    from narrowpass.irl.maxent import build_problems, load_checkpoint, load_reward, reward_network
+
+    ds = load_dataset(args.demos, load_observations=False)
+    first = load_checkpoint(args.rewards[0])
+    config = first["config"]
+    test_ids = first["meta"].get("test") or []
+    if not test_ids:
+        raise ConfigError("rewards", f"{args.rewards[0]} was trained without held-out problems (--holdout 0)")
+    problems = build_problems(ds, config, test_ids)
+    rewards: dict[str, object] = {}
+    for path in args.rewards:
+        net, cfg = load_reward(path)
+        rewards[f"{Path(path).name} ({cfg.estimator})"] = net
+    torch.manual_seed(args.seed)
+    rewards["random network"] = reward_network(NUM_FEATURES, config.hidden).eval()
+    rewards["true reward -c*"] = None
+    model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
+    rows = validation_rows(problems, rewards, model, ds.sim_config, ExpertConfig.from_dict(ds.expert).cost,
+                           config.safety_radius, seed=args.seed)
+    print(f"{len(test_ids)} held-out problems x {config.samples_per_problem} proposal samples of {args.demos}")
+    print(format_rows(rows))
     return 0
 
 
@@ -296,6 +334,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the samples and the network (default 0)")
     p.add_argument("--plot", default=None, help="write a heat map of the learned reward next to the true cost")
     p.set_defaults(func=_cmd_irl)
+
+    p = sub.add_parser("irl-eval", help="validation table of learned rewards against the expert's known cost",
+                       description="On the held-out problems of the first checkpoint: Spearman correlation of returns "
+                                   "with -c*, EPIC distance to the true reward, held-out demonstration log-likelihood, "
+                                   "effective sample size, and a permutation test that demonstrations score higher "
+                                   "than samples; for each checkpoint, a random network and the true reward.")
+    p.add_argument("--demos", required=True, help="the dataset the rewards were trained on")
+    p.add_argument("--rewards", nargs="+", required=True, help="reward checkpoints written by 'narrowpass irl'")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random network and the tests (default 0)")
+    p.set_defaults(func=_cmd_irl_eval)
 
     p = sub.add_parser("episode", help="run one episode of a simple policy on any map and save PNG + GIF",
                        description="Run one episode of a simple controller (random or greedy) on a map and scenario and "

@@ -1,4 +1,19 @@
-"""Validation of a learned reward against the expert's known cost (DESIGN §7)."""
+"""Validation of a learned reward against the expert's known cost (DESIGN §7).
+
+Every metric takes per-trajectory or per-transition rewards, so the learned reward, a random
+network and the true reward ``-c*`` are compared on exactly the same data:
+
+* :func:`spearman` - rank correlation of returns with ``-c*`` (pooled, and mean per problem);
+* :func:`epic_distance` - EPIC pseudometric (Gleave et al. 2021) between two transition rewards:
+  both are canonicalized, ``C(R)(s, s') = R(s, s') + E[R(s', S')] - E[R(s, S')] - E[R(S, S')]``
+  (undiscounted, ``S, S'`` independent draws from the coverage distribution), then
+  ``D = sqrt((1 - rho) / 2)`` with ``rho`` the Pearson correlation over coverage transitions.
+  Coverage: the transitions of the held-out proposal samples (all feasible); the expectations
+  use next states drawn from those transitions' successors, so canonicalization evaluates
+  rewards on pairs ``(s, S')`` that need not be feasible, as in EPIC's definition;
+* :func:`permutation_test` - one-sided p-value that held-out demonstrations score higher than the
+  samples of their own problems (labels permuted within each problem).
+"""
 
 from __future__ import annotations
 
@@ -9,20 +24,61 @@ from narrowpass.demos.expert import ExpertCost
 from narrowpass.geometry import CollisionModel
 
 
-def spearman_vs_true_cost(net, problems, model: CollisionModel, cost: ExpertCost) -> dict[str, float]:
-    """Spearman correlation of ``R_theta`` with ``-c*`` over the proposal samples of ``problems``.
+def true_returns(positions: np.ndarray, model: CollisionModel, cost: ExpertCost) -> np.ndarray:
+    """``-c*`` of trajectories ``positions (..., T + 1, 2, 2)``."""
+    flat = positions.reshape(-1, *positions.shape[-3:])
+    out = np.array([-cost.trajectory_cost(model, p.reshape(-1, 4)) for p in flat])
+    return out.reshape(positions.shape[:-3])
 
-    ``pooled``: over all samples of all problems; ``per_problem``: the mean of the per-problem
-    correlations (which ignores how the reward ranks different problems against each other).
+
+def spearman(returns: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Rank correlation of ``returns (P, J)`` with ``truth (P, J)``: pooled and mean per problem."""
+    per = [spearmanr(returns[p], truth[p]).statistic for p in range(len(returns))]
+    return {"pooled": float(spearmanr(returns.ravel(), truth.ravel()).statistic), "per_problem": float(np.nanmean(per))}
+
+
+def epic_distance(reward_a, reward_b, states: np.ndarray, next_states: np.ndarray, rng: np.random.Generator,
+                  n_canonical: int = 64) -> float:
+    """EPIC distance between transition rewards ``reward_x(s (N, ...), s' (N, ...)) -> (N,)``.
+
+    ``states``/``next_states`` (N, ...) are the coverage transitions; the expectations of the
+    canonicalization use ``n_canonical`` next states drawn from ``next_states``.
     """
-    import torch
+    n = len(states)
+    idx = rng.integers(0, n, size=n_canonical)
+    s_prime = next_states[idx]
+    s_any = states[rng.integers(0, n, size=n_canonical)]
 
-    from narrowpass.irl.maxent import trajectory_reward
+    def canonical(reward) -> np.ndarray:
+        def mean_over(src: np.ndarray) -> np.ndarray:
+            # E_{S'}[R(src, S')] for every src
+            rep_s = np.repeat(src, n_canonical, axis=0)
+            rep_t = np.tile(s_prime, (len(src),) + (1,) * (s_prime.ndim - 1))
+            return reward(rep_s, rep_t).reshape(len(src), n_canonical).mean(axis=1)
 
-    with torch.no_grad():
-        r = trajectory_reward(net, torch.as_tensor(problems.sample_feats)).numpy()
-    p, j = r.shape
-    c = np.array([[cost.trajectory_cost(model, problems.sample_positions[a, b].reshape(-1, 4)) for b in range(j)]
-                  for a in range(p)])
-    per = [spearmanr(r[a], -c[a]).statistic for a in range(p)]
-    return {"pooled": float(spearmanr(r.ravel(), -c.ravel()).statistic), "per_problem": float(np.nanmean(per))}
+        r = reward(states, next_states)
+        rep_s = np.repeat(s_any, n_canonical, axis=0)
+        rep_t = np.tile(s_prime, (n_canonical,) + (1,) * (s_prime.ndim - 1))
+        const = reward(rep_s, rep_t).mean()
+        return r + mean_over(next_states) - mean_over(states) - const
+
+    ca, cb = canonical(reward_a), canonical(reward_b)
+    rho = float(np.corrcoef(ca, cb)[0, 1])
+    return float(np.sqrt(max(0.0, (1.0 - rho) / 2.0)))
+
+
+def permutation_test(demo_returns: np.ndarray, sample_returns: np.ndarray, rng: np.random.Generator,
+                     n_permutations: int = 2000) -> tuple[float, float]:
+    """``(statistic, p-value)``: mean over problems of ``R(demo) - mean_j R(sample_j)``, and the
+    one-sided p-value of a statistic at least as large when the demo's label is given to a random
+    trajectory of its own problem."""
+    all_r = np.concatenate([demo_returns[:, None], sample_returns], axis=1)  # (P, J + 1), demo first
+    stat = float(np.mean(all_r[:, 0] - all_r[:, 1:].mean(axis=1)))
+    j1 = all_r.shape[1]
+    count = 0
+    for _ in range(n_permutations):
+        pick = rng.integers(0, j1, size=len(all_r))
+        chosen = all_r[np.arange(len(all_r)), pick]
+        rest = (all_r.sum(axis=1) - chosen) / (j1 - 1)
+        count += np.mean(chosen - rest) >= stat - 1e-12
+    return stat, (count + 1) / (n_permutations + 1)

@@ -1,0 +1,95 @@
+"""The validation table of DESIGN §7: learned rewards, a random network and the true reward,
+evaluated on the same held-out problems (their demonstrations and proposal samples)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from narrowpass.demos.expert import ExpertCost
+from narrowpass.geometry import CollisionModel
+from narrowpass.irl.features import robot_features
+from narrowpass.irl.metrics import epic_distance, permutation_test, spearman, true_returns
+from narrowpass.sim import SimConfig
+
+
+def _pack(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    """Transition endpoints as ``(N, 4, 2)``: both positions, then both goals."""
+    return np.concatenate([positions, np.broadcast_to(goals, positions.shape)], axis=1)
+
+
+def net_transition_reward(net, model: CollisionModel, config: SimConfig, safety_radius: float):
+    """``(s, s') -> sum_i g(f_i(s'))`` for packed states (features of the step ``s -> s'``)."""
+    import torch
+
+    def reward(s: np.ndarray, s_next: np.ndarray) -> np.ndarray:
+        pos = np.stack([s[:, :2], s_next[:, :2]], axis=1)  # (N, 2 states, 2, 2)
+        f = robot_features(model, pos, s[:, 2:], config.step_length, config.goal_tolerance, safety_radius)[:, 1]
+        with torch.no_grad():
+            return net(torch.as_tensor(f)).numpy().sum(axis=1).astype(np.float64)
+
+    return reward
+
+
+def true_transition_reward(model: CollisionModel, cost: ExpertCost):
+    """``(s, s') -> -c*`` of the step (both robots' lengths and the penalties at ``s'``)."""
+
+    def reward(s: np.ndarray, s_next: np.ndarray) -> np.ndarray:
+        traj = np.stack([s[:, :2].reshape(-1, 4), s_next[:, :2].reshape(-1, 4)], axis=1)
+        d = np.diff(traj, axis=1)[:, 0]
+        length = np.hypot(d[:, 0], d[:, 1]) + np.hypot(d[:, 2], d[:, 3])
+        return -(length + cost.per_robot_state_costs(model, traj[:, 1]).sum(axis=1))
+
+    return reward
+
+
+def validation_rows(problems, rewards: dict[str, object], model: CollisionModel, config: SimConfig,
+                    cost: ExpertCost, safety_radius: float, seed: int = 0, estimator: str = "importance") -> list[dict]:
+    """One row per reward: Spearman with ``-c*``, EPIC distance to the true reward, held-out
+    demonstration log-likelihood (``-loss`` of the importance estimator), its ESS, and the
+    permutation test. ``rewards`` maps a name to a reward network, or to ``None`` for the true reward."""
+    import torch
+
+    from narrowpass.irl.maxent import irl_loss, trajectory_reward
+
+    truth = true_returns(problems.sample_positions, model, cost)
+    truth_demo = true_returns(problems.demo_positions, model, cost)
+    # Coverage transitions for EPIC: every step of every held-out sample.
+    p, j, t1 = problems.sample_positions.shape[:3]
+    pos = problems.sample_positions.reshape(p * j, t1, 2, 2)
+    goals = np.repeat(problems.goals, j, axis=0)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, t1 - 1, size=min(4000, p * j * (t1 - 1)))
+    rows_idx = rng.integers(0, p * j, size=len(pick))
+    s = _pack(pos[rows_idx, pick], goals[rows_idx])
+    s_next = _pack(pos[rows_idx, pick + 1], goals[rows_idx])
+    true_tr = true_transition_reward(model, cost)
+    out = []
+    for name, net in rewards.items():
+        if net is None:
+            r_samp, r_demo = truth, truth_demo
+            epic = epic_distance(true_tr, true_tr, s, s_next, np.random.default_rng(seed))
+            ll, ess = float("nan"), float("nan")
+        else:
+            with torch.no_grad():
+                r_samp = trajectory_reward(net, torch.as_tensor(problems.sample_feats)).numpy().astype(np.float64)
+                r_demo = trajectory_reward(net, torch.as_tensor(problems.demo_feats)).numpy().astype(np.float64)
+                loss, ess_t = irl_loss(net, torch.as_tensor(problems.demo_feats), torch.as_tensor(problems.sample_feats),
+                                       torch.as_tensor(problems.log_q, dtype=torch.float32),
+                                       torch.as_tensor(problems.demo_log_q, dtype=torch.float32), estimator)
+            ll, ess = -float(loss), float(ess_t.mean())
+            epic = epic_distance(net_transition_reward(net, model, config, safety_radius), true_tr, s, s_next,
+                                 np.random.default_rng(seed))
+        sp = spearman(r_samp, truth)
+        stat, pval = permutation_test(r_demo, r_samp, np.random.default_rng(seed))
+        out.append({"reward": name, "spearman_pooled": sp["pooled"], "spearman_per_problem": sp["per_problem"],
+                    "epic": epic, "heldout_loglik": ll, "ess": ess, "demo_margin": stat, "permutation_p": pval})
+    return out
+
+
+def format_rows(rows: list[dict]) -> str:
+    lines = ["| reward | Spearman(R, -c*) pooled | per problem | EPIC to true | held-out demo log-lik. | ESS | "
+             "R(demo) - mean R(samples) | permutation p |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['reward']} | {r['spearman_pooled']:.3f} | {r['spearman_per_problem']:.3f} | {r['epic']:.3f} | "
+                     f"{r['heldout_loglik']:.1f} | {r['ess']:.2f} | {r['demo_margin']:.2f} | {r['permutation_p']:.4f} |")
+    return "\n".join(lines)
