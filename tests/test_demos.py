@@ -223,12 +223,12 @@ def test_resume_after_a_worker_is_killed(reference, tmp_path):
             os.kill(w, signal.SIGKILL)
         except ProcessLookupError:
             pass
-    proc.wait(timeout=120)
+    _, err = proc.communicate(timeout=120)  # the broken pool must end the run, not hang it
     if proc.returncode == 0:
         pytest.skip("the run finished before its workers could be killed")
-    assert not out.exists()
+    assert not out.exists(), err.decode()[-2000:]
     kept = len(list(parts.glob("chunk_*.h5")))
-    assert 1 <= kept < 8
+    assert 1 <= kept < 8, (kept, err.decode()[-2000:])
     resumed = generate(spec, out, progress=False)  # continues where it stopped
     assert not parts.exists()
     assert [e.problem_index for e in resumed.episodes] == list(range(8))

@@ -95,11 +95,15 @@ def _empty_dataset(spec: GenerationSpec, world) -> DemoDataset:
     return DemoDataset(world.grid, demo_sim_config(world.config), spec.expert, spec.scenario, spec.seed)
 
 
-def generate_chunk(job: tuple[str, int]) -> tuple[int, DemoDataset]:
-    """Job body: chunk ``c`` of the spec (given as JSON so that any backend can ship it)."""
-    spec_json, c = job
-    d = json.loads(spec_json)
-    spec = GenerationSpec(**d)
+def generate_chunk(job: tuple[str, int, str | None]) -> tuple[int, DemoDataset | None]:
+    """Job body: chunk ``c`` of the spec (given as JSON so that any backend can ship it).
+
+    With a ``write_to`` path the job writes the chunk there itself (atomically) and returns only
+    ``(c, None)``: local worker processes then send back a few bytes, which a pipe transfers
+    atomically, so a worker killed mid-run can never leave a half-sent result that blocks the pool.
+    """
+    spec_json, c, write_to = job
+    spec = GenerationSpec(**json.loads(spec_json))
     world = _world(spec)
     ds = _empty_dataset(spec, world)
     for i in range(c * spec.chunk_size, min(spec.n, (c + 1) * spec.chunk_size)):
@@ -108,6 +112,9 @@ def generate_chunk(job: tuple[str, int]) -> tuple[int, DemoDataset]:
             ds.episodes.append(out)
         else:
             ds.skipped.append(out)
+    if write_to is not None:
+        ds.save(write_to)
+        return c, None
     return c, ds
 
 
@@ -160,9 +167,14 @@ def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", work
         bar.write(f"resuming: {len(done)} of {spec.num_chunks} chunks already done in {parts}")
     t0 = time.perf_counter()
     runner = make_backend(backend, workers, address)
+    local = backend == "local"  # local jobs write their own chunk files; Ray jobs may run elsewhere
+    jobs = [(spec.to_json(), c, str(_chunk_path(parts, c)) if local else None) for c in todo]
     try:
-        for c, ds in runner.imap_unordered(generate_chunk, [(spec.to_json(), c) for c in todo]):
-            ds.save(_chunk_path(parts, c))
+        for c, ds in runner.imap_unordered(generate_chunk, jobs):
+            if ds is None:
+                ds = load_dataset(_chunk_path(parts, c))
+            else:
+                ds.save(_chunk_path(parts, c))
             done[c] = ds
             bar.update(len(ds.episodes) + len(ds.skipped))
     finally:
