@@ -202,3 +202,19 @@ def test_unknown_planner_and_bad_budget():
         RRTConnect().solve(swap_problem(0), time_budget=0)
     with pytest.raises(ConfigError, match="starts"):
         PlanningProblem(GRID, np.zeros(3), np.zeros((2, 2)))
+
+
+def test_no_kernel_is_compiled_twice_so_none_compiles_inside_a_timed_query():
+    """Numba compiles one version per argument type; read-only arrays (frozen problems,
+    broadcast views) are a different type. Every planner must reuse the version its
+    ``prepare()`` compiled before the clock started, or a cold cache eats the time budget."""
+    from narrowpass.geometry import _joint_motion_valid_kernel, _relative_sweep_collides_kernel, _sweep_collides_kernel
+    from narrowpass.planning.rrt import _rrtconnect_chunk
+    from narrowpass.planning.rrt_star import _rrtstar_chunk
+
+    problem = swap_problem(1)
+    for name in OUR_PLANNERS:
+        make_planner(name).solve(problem, 1.0, 0)
+    for kernel in (_joint_motion_valid_kernel, _sweep_collides_kernel, _relative_sweep_collides_kernel,
+                   _rrtconnect_chunk, _rrtstar_chunk):
+        assert len(kernel.signatures) == 1, (kernel.__name__, kernel.signatures)

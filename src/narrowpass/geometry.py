@@ -160,13 +160,23 @@ def _relative_sweep_collides_kernel(a0: np.ndarray, a1: np.ndarray, b0: np.ndarr
     return out
 
 
+def _kernel_ready(a: np.ndarray) -> np.ndarray:
+    """A C-contiguous, *writable* float64 array (copied only if needed).
+
+    Numba compiles a separate version of a kernel for read-only arrays (e.g. ``np.broadcast_to``
+    views or frozen problem arrays); always passing writable ones keeps a single compiled version,
+    so no compilation happens in the middle of a timed planning query.
+    """
+    return np.require(a, dtype=np.float64, requirements=["C", "W"])
+
+
 def _as_points(xy: np.ndarray, name: str = "xy") -> np.ndarray:
     xy = np.asarray(xy, dtype=np.float64)
     if xy.ndim == 1 and xy.shape[0] == 2:
         xy = xy[None, :]
     if xy.ndim != 2 or xy.shape[1] != 2:
         raise ValueError(f"{name} must have shape (N, 2), got {xy.shape}")
-    return np.ascontiguousarray(xy)
+    return _kernel_ready(xy)
 
 
 def _as_joint(q: np.ndarray, name: str = "q") -> np.ndarray:
@@ -175,7 +185,7 @@ def _as_joint(q: np.ndarray, name: str = "q") -> np.ndarray:
         q = q[None, :]
     if q.ndim != 2 or q.shape[1] != 4:
         raise ValueError(f"{name} must have shape (N, 4) = (x1, y1, x2, y2), got {q.shape}")
-    return np.ascontiguousarray(q)
+    return _kernel_ready(q)
 
 
 class CollisionModel:

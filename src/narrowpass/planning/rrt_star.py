@@ -271,8 +271,8 @@ class RRTStar(Planner):
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
-        start = np.ascontiguousarray(problem.q_start)
-        goal = np.ascontiguousarray(problem.q_goal)
+        start = problem.q_start.copy()  # writable: the kernel compiled in prepare() takes writable arrays
+        goal = problem.q_goal.copy()
         cap = self.max_nodes
         nodes = np.empty((min(cap, 4096), 4))
         parent = np.full(len(nodes), -1, dtype=np.int64)
