@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 from narrowpass.errors import ConfigError, InvalidStateError
 from narrowpass.geometry import CollisionModel
 from narrowpass.maps import OccupancyGrid, narrow_passage
-from narrowpass.scenarios import narrow_passage_scenario, random_scenario, reachable, sample_problem
+from narrowpass.reachability import surely_reachable as reachable
+from narrowpass.scenarios import narrow_passage_scenario, random_scenario, sample_problem
 
 MODEL = CollisionModel(narrow_passage(), 0.4)
 

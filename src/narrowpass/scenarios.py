@@ -72,11 +72,6 @@ def random_scenario(model: CollisionModel) -> Scenario:
     return Scenario("random", (box, box), (box, box), check_reachable=True)
 
 
-def reachable(model: CollisionModel, a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether one robot alone can surely go from ``a`` to ``b`` (see :func:`narrowpass.reachability.surely_reachable`)."""
-    return surely_reachable(model, a, b)
-
-
 def _sample_free(model: CollisionModel, region: Box, rng: np.random.Generator, others: list[np.ndarray],
                  max_tries: int, accept=None) -> np.ndarray | None:
     """A uniform draw in ``region``: collision-free, not overlapping ``others``, and ``accept(p)``."""
@@ -112,7 +107,7 @@ def sample_problem(model: CollisionModel, scenario: Scenario, rng: np.random.Gen
                 def accept(p, start=start):
                     if np.linalg.norm(p - start) <= goal_tolerance:
                         return False
-                    return not scenario.check_reachable or reachable(model, start, p)
+                    return not scenario.check_reachable or surely_reachable(model, start, p)
 
             p = _sample_free(model, regions[i], rng, points, max_tries, accept)
             if p is None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -165,7 +164,6 @@ def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", work
                initial=sum(len(d.episodes) + len(d.skipped) for d in done.values()))
     if done and progress:
         bar.write(f"resuming: {len(done)} of {spec.num_chunks} chunks already done in {parts}")
-    t0 = time.perf_counter()
     runner = make_backend(backend, workers, address)
     local = backend == "local"  # local jobs write their own chunk files; Ray jobs may run elsewhere
     jobs = [(spec.to_json(), c, str(_chunk_path(parts, c)) if local else None) for c in todo]
@@ -187,5 +185,4 @@ def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", work
         merged.skipped.extend(done[c].skipped)
     merged.save(out, store_observations=spec.store_observations)
     shutil.rmtree(parts)
-    merged.generation_seconds = time.perf_counter() - t0  # type: ignore[attr-defined]
     return merged

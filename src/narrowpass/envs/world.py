@@ -13,7 +13,7 @@ from narrowpass.errors import ConfigError
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.scenarios import Scenario, narrow_passage_scenario, random_scenario, sample_problem
-from narrowpass.sim import SimConfig, TwoRobotSim
+from narrowpass.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
 
 
 def resolve_map(map_: str | Path | OccupancyGrid | NarrowPassageSpec, **load_kwargs: Any) -> tuple[OccupancyGrid, NarrowPassageSpec | None]:
@@ -95,8 +95,6 @@ class World:
                           trails=[np.asarray(t) for t in self.trails])
 
     def step_info(self, outcome, i: int) -> dict[str, Any]:
-        from narrowpass.sim import COLLISION_NAMES
-
         pos = self.sim.positions[0, i]
         return {
             "collision": COLLISION_NAMES[int(outcome.collisions[0, i])],
