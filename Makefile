@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench clean
+.PHONY: run test bench bench-learning clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -12,9 +12,13 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# The main job: the shipped policy (each robot on its own observation) and RRT* side by side on
+# the reference swap scenario.
 run: $(STAMP)
+	$(VENV)/bin/narrowpass plan --map narrow_passage --scenario swap --planner policy --time 60 --seed 0 \
+		--plot results/plan/policy.png --gif results/plan/policy.gif
 	$(VENV)/bin/narrowpass plan --map narrow_passage --scenario swap --planner rrtstar --time 5 --seed 0 \
-		--plot results/plan/path.png --gif results/plan/path.gif
+		--plot results/plan/rrtstar.png --gif results/plan/rrtstar.gif
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest
@@ -22,6 +26,10 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/env_step.py
 	$(VENV)/bin/python benchmarks/planners.py
+
+bench-learning: $(STAMP)
+	$(VENV)/bin/python benchmarks/irl_quality.py
+	$(VENV)/bin/python benchmarks/learning_vs_planning.py --policy shipped=src/narrowpass/data/policy.pt
 
 clean:
 	rm -rf $(VENV) results .pytest_cache .hypothesis

@@ -17,11 +17,11 @@ def test_entry_point_help_lists_commands():
     exe = Path(sys.executable).parent / "narrowpass"
     cmd = [str(exe)] if exe.exists() else [shutil.which("narrowpass") or "narrowpass"]
     out = subprocess.run([*cmd, "--help"], capture_output=True, text=True, check=True).stdout
-    for word in ("plan", "demos", "irl", "irl-eval", "episode", "map"):
+    for word in ("plan", "demos", "irl", "irl-eval", "train", "evaluate", "episode", "map"):
         assert word in out
 
 
-@pytest.mark.parametrize("command", ["plan", "demos", "irl", "irl-eval", "episode", "map"])
+@pytest.mark.parametrize("command", ["plan", "demos", "irl", "irl-eval", "train", "evaluate", "episode", "map"])
 def test_subcommand_help(command, capsys):
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])
@@ -71,3 +71,25 @@ def test_irl_trains_checkpoints_and_plots(tmp_path, capsys):
     assert "held-out     Spearman" in text and "effective sample size" in text
     assert out.stat().st_size > 0 and (tmp_path / "h.png").stat().st_size > 1000
     assert main([*args[:-2]]) == 0  # resumes from the finished checkpoint
+
+
+def test_plan_with_the_shipped_policy(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    from narrowpass.planning.policy_planner import DEFAULT_POLICY
+    from narrowpass.rl.policy import load_policy
+
+    _, meta = load_policy(DEFAULT_POLICY)
+    assert meta["command"].startswith("narrowpass train") and "seed" in meta["config"]
+    code = main(["plan", "--planner", "policy", "--time", "60", "--seed", "0", "--gif", str(tmp_path / "p.gif"),
+                 "--gif-every", "8"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "planner      policy" in out and "status" in out
+    assert Image.open(tmp_path / "p.gif").n_frames > 2
+
+
+def test_evaluate_prints_the_table(capsys):
+    code = main(["evaluate", "--methods", "rrtconnect", "--instances", "2", "--time", "2"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "| rrtconnect | 2 | 100 % | 0 |" in out

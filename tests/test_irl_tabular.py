@@ -395,3 +395,63 @@ def test_importance_sampled_estimator_converges_to_the_exact_gradient():
     assert errors[2] < errors[0] and errors[2] < 0.5 * np.linalg.norm(exact_grad), errors
     biased = np.linalg.norm(estimator_grad(30000, "unweighted") - exact_grad)
     assert biased > 5 * errors[2], (biased, errors)
+
+
+def test_two_robots_learned_reward_approaches_the_exact_mce_solution():
+    """Two robots on the joint lattice (they must coordinate to swap): the reward fitted by the
+    sample-based importance estimator of ``maxent.irl_loss`` approaches the exact MCE IRL solution
+    as the number of samples grows; the unweighted seed variant converges to something else."""
+    torch = pytest.importorskip("torch")
+    from narrowpass.irl.maxent import irl_loss
+
+    model = two_robot_model()
+    starts, goals = [(0.1, 0.1), (0.9, 0.3)], [(0.9, 0.1), (0.1, 0.3)]
+    mdp = TabularMDP.two_robots(model, 0.1, starts, goals)
+    q = mdp.positions
+    g = q[mdp.goal]
+    d_goal = np.linalg.norm(q[:, :2] - g[:2], axis=1) + np.linalg.norm(q[:, 2:] - g[2:], axis=1)
+    d_rr = np.linalg.norm(q[:, :2] - q[:, 2:], axis=1)
+    features = np.stack([d_goal, np.maximum(0.0, 0.35 - d_rr) ** 2 / 0.35**2], axis=1)
+    T = 18
+    theta_true = np.array([-4.0, -2.0])
+    log_policy, _ = soft_value_iteration(mdp, features @ theta_true, T)
+    demos = sample_trajectories(mdp, log_policy, T, 300, np.random.default_rng(1))
+    theta_exact, _ = mce_irl(mdp, features, demos, T, tol=1e-9)
+    # A reasonable but wrong sampler: the soft-optimal policy of another reward.
+    q_policy, _ = soft_value_iteration(mdp, features @ np.array([-2.5, 0.0]), T)
+
+    def log_density(traj: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(traj))
+        for t in range(T):
+            s = traj[:, t]
+            a = np.argmax(mdp.next_state[s] == traj[:, t + 1, None], axis=1)
+            out += q_policy[t][s, a]
+        return out
+
+    demo_f = torch.as_tensor(features[demos][:, :, None, :], dtype=torch.float32)
+    demo_log_q = torch.as_tensor(log_density(demos), dtype=torch.float32)
+
+    def fit(n_samples: int, estimator: str, seed: int = 0) -> np.ndarray:
+        samples = sample_trajectories(mdp, q_policy, T, n_samples, np.random.default_rng([seed, n_samples]))
+        samp_f = torch.as_tensor(features[samples][:, :, None, :], dtype=torch.float32)
+        samp_f = samp_f[None].expand(len(demos), *samp_f.shape)
+        log_q = torch.as_tensor(log_density(samples), dtype=torch.float32)[None].expand(len(demos), n_samples)
+        net = torch.nn.Sequential(torch.nn.Linear(2, 1, bias=False), torch.nn.Flatten(-2))
+        net[0].weight.data.zero_()
+        opt = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=200, tolerance_grad=1e-7,
+                                line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            loss, _ = irl_loss(net, demo_f, samp_f, log_q, demo_log_q, estimator)
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+        return net[0].weight.detach().numpy().ravel().astype(np.float64)
+
+    small = np.mean([np.linalg.norm(fit(20, "importance", seed) - theta_exact) for seed in range(6)])
+    large = np.linalg.norm(fit(3000, "importance") - theta_exact)
+    assert large < 0.6 * small and large < 0.1 * np.linalg.norm(theta_exact), (small, large, theta_exact)
+    biased = np.linalg.norm(fit(3000, "unweighted") - theta_exact)
+    assert biased > 5 * large, (biased, large)

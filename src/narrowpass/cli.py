@@ -102,7 +102,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.goals is not None:
         goals = np.asarray(args.goals, dtype=float).reshape(2, 2)
     problem = PlanningProblem(grid, starts, goals, robot_size=config.robot_size)
-    planner = make_planner(args.planner)
+    planner = make_planner(args.planner, **({"checkpoint": args.policy} if args.planner == "policy" else {}))
     result = planner.solve(problem, time_budget=args.time, seed=args.seed)
     print(f"problem      {grid.name} / {args.scenario}, seed {args.seed}")
     print(f"             robot 0 {np.round(starts[0], 3).tolist()} -> {np.round(goals[0], 3).tolist()}, "
@@ -260,6 +260,65 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    import shlex
+
+    command = "narrowpass " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    if args.algo == "bc":
+        from narrowpass.demos import load_dataset
+        from narrowpass.envs.pettingzoo import robot_observation_space
+        from narrowpass.rl.bc import BCConfig, behaviour_cloning
+        from narrowpass.rl.policy import make_policy, save_policy
+        from narrowpass.sim import SimConfig
+
+        if not args.demos:
+            raise ConfigError("demos", "--algo bc needs --demos")
+        ds = load_dataset(args.demos, load_observations=False)
+        import torch
+
+        torch.manual_seed(args.seed)
+        policy = make_policy(robot_observation_space(ds.sim_config, 20.0))
+        from dataclasses import asdict
+
+        bc_config = BCConfig(epochs=args.bc_epochs, seed=args.seed)
+        history = behaviour_cloning(policy, ds, bc_config)
+        out = Path(args.out) / "policy.pt"
+        save_policy(out, policy, {"command": command, "algo": "bc", "config": {**asdict(bc_config), "demos": args.demos},
+                                  "history": history})
+    else:
+        from narrowpass.rl.ppo import PPOConfig, train_ppo
+
+        config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", demos=args.demos or "",
+                           bc_epochs=args.bc_epochs, total_timesteps=args.timesteps, scenario=args.scenario,
+                           num_worlds=args.worlds, seed=args.seed, goal_bonus=args.goal_bonus)
+        out = train_ppo(config, args.out, command=command)
+    print(f"policy       {out}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, summarize
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.maps import narrow_passage
+    from narrowpass.planning import PlanningProblem
+    from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+
+    grid = narrow_passage()
+    model = CollisionModel(grid, 0.4)
+    sc = narrow_passage_scenario(args.scenario)
+    problems = [PlanningProblem(grid, *sample_problem(model, sc, np.random.default_rng(args.first_seed + i)))
+                for i in range(args.instances)]
+    expert = expert_reference(problems)
+    summaries = []
+    for name in args.methods.split(","):
+        params = {"checkpoint": args.policy} if name == "policy" and args.policy else {}
+        summaries.append(summarize(evaluate_method(name, problems, expert, args.time, **params)))
+    print(f"{args.instances} {args.scenario} queries (seeds {args.first_seed}..{args.first_seed + args.instances - 1}), "
+          f"budget {args.time:g} s")
+    print(format_summary(summaries))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="narrowpass",
@@ -278,7 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start/goal scenario (swap and follow need the narrow_passage map; default swap)")
     p.add_argument("--planner", default="rrtstar", choices=sorted(PLANNERS),
                    help="rrt, rrtconnect, rrtstar (ours), astar (joint grid), prioritized (space-time A*), "
-                        "ompl-* (OMPL's, with our validity checker; needs the ompl extra). Default rrtstar")
+                        "ompl-* (OMPL's, with our validity checker; needs the ompl extra), policy (the trained "
+                        "policy, each robot on its own observation; needs the irl extra). Default rrtstar")
+    p.add_argument("--policy", default=None, help="policy checkpoint for --planner policy (default: the shipped one)")
     p.add_argument("--time", type=float, default=5.0, help="time budget in seconds (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the problem draw and the planner (default 0)")
     p.add_argument("--starts", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the starts")
@@ -334,6 +395,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the samples and the network (default 0)")
     p.add_argument("--plot", default=None, help="write a heat map of the learned reward next to the true cost")
     p.set_defaults(func=_cmd_irl)
+
+    p = sub.add_parser("train", help="train the shared per-robot policy: behaviour cloning or PPO (needs the irl extra)",
+                       description="--algo bc fits the policy to demonstrations; --algo ppo trains it with PPO on the "
+                                   "hand-written, the true (expert cost) or a learned IRL reward, optionally warm started "
+                                   "by behaviour cloning (--demos). Checkpoints in --out; rerun the same command to resume.")
+    p.add_argument("--algo", default="ppo", choices=["ppo", "bc"])
+    p.add_argument("--reward", default="learned", choices=["hand", "true", "learned"], help="PPO reward (default learned)")
+    p.add_argument("--reward-checkpoint", default=None, help="IRL reward for --reward learned (from 'narrowpass irl')")
+    p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start")
+    p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs (default 6)")
+    p.add_argument("--timesteps", type=int, default=150_000, help="PPO agent steps (default 150000)")
+    p.add_argument("--worlds", type=int, default=8, help="two-robot worlds stepped together (default 8)")
+    p.add_argument("--goal-bonus", type=float, default=0.0,
+                   help="reward on arrival added to a swapped-in reward (the true cost has no goal term; default 0)")
+    p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("evaluate", help="planners and policies on the same seeded queries: success, length, time",
+                       description="Answer --instances seeded queries of the reference map with each method and print "
+                                   "success rate, collisions, path length relative to the expert, makespan and planning time.")
+    p.add_argument("--methods", default="rrtconnect,rrtstar,policy", help="comma-separated planner names (policy included)")
+    p.add_argument("--policy", default=None, help="policy checkpoint (default: the shipped one)")
+    p.add_argument("--scenario", default="swap", choices=["swap", "follow"])
+    p.add_argument("--instances", type=int, default=20)
+    p.add_argument("--first-seed", type=int, default=10_000, help="seed of the first query (default 10000, held out)")
+    p.add_argument("--time", type=float, default=5.0, help="planners' time budget per query (default 5)")
+    p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("irl-eval", help="validation table of learned rewards against the expert's known cost",
                        description="On the held-out problems of the first checkpoint: Spearman correlation of returns "

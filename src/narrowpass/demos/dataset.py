@@ -104,14 +104,18 @@ class DemoDataset:
         ep = self.episodes[e]
         if ep.observations is not None:
             return ep.observations
+        return self.robot_observations(e)[0]
+
+    def robot_observations(self, e: int) -> tuple[np.ndarray, np.ndarray]:
+        """Both parts of each robot's observation along episode ``e``, re-rendered from its
+        positions: ``(images uint8 (T + 1, 2, 4, P, P), goal float32 (T + 1, 2, 3))``."""
         from narrowpass.sim import TwoRobotSim
 
-        t = len(ep.positions)
-        sim = TwoRobotSim(self.grid, self.sim_config, num_envs=t)
+        ep = self.episodes[e]
+        sim = TwoRobotSim(self.grid, self.sim_config, num_envs=len(ep.positions))
         sim.positions[:] = ep.positions
         sim.goals[:] = ep.goals
-        images, _ = sim.observe()
-        return images
+        return sim.observe()
 
     def save(self, path: str | Path, store_observations: bool = False) -> Path:
         """Write the dataset to ``path`` atomically (HDF5)."""

@@ -34,7 +34,7 @@ import io
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Literal
 
@@ -104,6 +104,14 @@ class ProblemSet:
     sample_positions: np.ndarray  # (P, J, T + 1, 2, 2)
     demo_positions: np.ndarray  # (P, T + 1, 2, 2)
     goals: np.ndarray  # (P, 2, 2)
+
+    def __len__(self) -> int:
+        return len(self.goals)
+
+    def subset(self, index) -> ProblemSet:
+        """The problems ``index`` (a sequence of problem positions), in that order."""
+        index = np.asarray(index, dtype=np.int64)
+        return ProblemSet(*(getattr(self, f.name)[index] for f in fields(self)))
 
 
 def build_problems(dataset, config: IRLConfig, episodes: list[int] | None = None, progress: bool = True) -> ProblemSet:

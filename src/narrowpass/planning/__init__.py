@@ -23,16 +23,18 @@ from narrowpass.planning.space import (
     ValidityChecker,
 )
 
-PLANNERS: dict[str, tuple[type[Planner], dict[str, Any]]] = {
+# A class, or "module:Class" for planners whose dependencies are optional (imported on first use).
+PLANNERS: dict[str, tuple[type[Planner] | str, dict[str, Any]]] = {
     "rrt": (RRT, {}),
     "rrtconnect": (RRTConnect, {}),
     "rrtstar": (RRTStar, {}),
     "astar": (JointAStar, {}),
     "prioritized": (PrioritizedPlanner, {}),
+    "policy": ("narrowpass.planning.policy_planner:PolicyPlanner", {}),  # the learned policy (torch, SB3)
 }
 OMPL_ALGORITHMS = ("RRTConnect", "RRTstar", "InformedRRTstar", "BITstar", "PRMstar", "RRT")
 for _alg in OMPL_ALGORITHMS:
-    PLANNERS[f"ompl-{_alg.lower()}"] = (None, {"algorithm": _alg})  # resolved lazily: ompl is optional
+    PLANNERS[f"ompl-{_alg.lower()}"] = ("narrowpass.planning.ompl_adapter:OMPLPlanner", {"algorithm": _alg})
 
 
 def make_planner(name: str, **params: Any) -> Planner:
@@ -40,10 +42,11 @@ def make_planner(name: str, **params: Any) -> Planner:
     if name not in PLANNERS:
         raise ConfigError("planner", f"unknown planner {name!r}; choose one of {sorted(PLANNERS)}")
     cls, defaults = PLANNERS[name]
-    if cls is None:
-        from narrowpass.planning.ompl_adapter import OMPLPlanner
+    if isinstance(cls, str):
+        import importlib
 
-        cls = OMPLPlanner
+        module, _, attr = cls.partition(":")
+        cls = getattr(importlib.import_module(module), attr)
     return cls(**{**defaults, **params})
 
 

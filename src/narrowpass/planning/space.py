@@ -25,7 +25,7 @@ import numpy as np
 from narrowpass.errors import ConfigError
 from narrowpass.geometry import CollisionModel
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.reachability import surely_unreachable
+from narrowpass.reachability import position_lattice, surely_unreachable
 
 
 class PlannerStatus(str, Enum):
@@ -224,6 +224,8 @@ class Planner(ABC):
     def prepare(self, checker: ValidityChecker) -> None:
         """Compile (or load from Numba's cache) whatever the planner runs, before the clock starts."""
         q = np.zeros((1, 4))
+        # The reachability proof's lattice is map preprocessing (built once per map and cached), not planning.
+        position_lattice(checker.model, outer=True)
         checker.model.joint_motion_valid(q, q)
         checker.model.sweep_collides(q[:, :2], q[:, :2])
         checker.model.h2h_sweep_collides(q[:, :2], q[:, :2], q[:, 2:], q[:, 2:])

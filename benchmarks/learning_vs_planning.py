@@ -1,0 +1,120 @@
+"""Does learning beat planning? Planners and trained policies on the same held-out queries
+(issue: PPO / learning vs planning).
+
+For each scenario (``swap``, ``follow``) of the reference map, ``--instances`` seeded queries
+(seeds 10,000 + i, disjoint from the demonstrations' problems) are answered by RRT-Connect,
+RRT*, prioritized A*, joint A* and every ``--policy NAME=CHECKPOINT``; the table gives success
+rate, collisions (blocked moves of a policy), median path length relative to the expert's,
+makespan and planning time per query; for RRT* also the median time to reach 1.2 x the expert's
+length. Writes ``<out>/learning_vs_planning.{md,json}`` and ``<out>/success_vs_time.png``, and
+``<out>/learning_curves.png`` from the policies' ``curve.json`` files when present.
+
+Usage::
+
+    .venv/bin/python benchmarks/learning_vs_planning.py --policy learned=src/narrowpass/data/policy.pt \\
+        [--instances 20] [--budget 5] [--scenarios swap,follow] [--out results/rl]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+PLANNERS = ["rrtconnect", "rrtstar", "prioritized", "astar"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policy", action="append", default=[], help="NAME=CHECKPOINT (repeatable)")
+    ap.add_argument("--instances", type=int, default=20)
+    ap.add_argument("--budget", type=float, default=5.0)
+    ap.add_argument("--scenarios", default="swap,follow")
+    ap.add_argument("--planners", default=",".join(PLANNERS))
+    ap.add_argument("--out", default="results/rl")
+    args = ap.parse_args()
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    torch.set_num_threads(1)
+    from narrowpass.envs.render import save_figure
+    from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, summarize, time_to_reach
+    from narrowpass.fileio import atomic_write_bytes
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.maps import narrow_passage
+    from narrowpass.planning import PlanningProblem
+    from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    grid = narrow_passage()
+    model = CollisionModel(grid, 0.4)
+    policies = dict(p.split("=", 1) for p in args.policy)
+    report, md = {}, []
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for scenario in args.scenarios.split(","):
+        sc = narrow_passage_scenario(scenario)
+        problems = [PlanningProblem(grid, *sample_problem(model, sc, np.random.default_rng(10_000 + i)))
+                    for i in range(args.instances)]
+        expert = expert_reference(problems)
+        summaries, raw = [], {}
+        for name in args.planners.split(","):
+            rows = evaluate_method(name, problems, expert, args.budget)
+            s = summarize(rows)
+            if name == "rrtstar":
+                s["rrtstar_time_to_1.2x_expert"] = time_to_reach(rows, expert, 1.2)
+            summaries.append(s)
+            raw[name] = [asdict(r) for r in rows]
+        for label, ck in policies.items():
+            rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck)
+            for r in rows:
+                r.method = f"policy: {label}"
+            summaries.append(summarize(rows))
+            raw[f"policy: {label}"] = [asdict(r) for r in rows]
+        report[scenario] = {"summaries": summaries, "expert_lengths": expert.tolist(), "raw": raw}
+        md.append(f"### {scenario}: {args.instances} held-out queries, planners' budget {args.budget:g} s\n")
+        md.append(format_summary(summaries))
+        rs = next((s for s in summaries if s["method"] == "rrtstar"), None)
+        if rs is not None:
+            md.append(f"\nRRT* median time to reach 1.2 x the expert's length: {rs['rrtstar_time_to_1.2x_expert']:.3f} s\n")
+        for s in summaries:
+            ax.scatter(max(s["seconds"], 1e-4), 100 * s["success_rate"], label=f"{scenario}: {s['method']}",
+                       marker="o" if scenario == "swap" else "s")
+    ax.set_xscale("log")
+    ax.set_xlabel("median planning time per query (s)")
+    ax.set_ylabel("success (%)")
+    ax.legend(fontsize=6)
+    save_figure(fig, out / "success_vs_time.png")
+    curves = {label: Path(ck).with_name("curve.json") for label, ck in policies.items()}
+    curves = {k: v for k, v in curves.items() if v.exists()}
+    if curves:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for label, path in curves.items():
+            c = json.loads(path.read_text())
+            if c:
+                steps = np.array([e["steps"] for e in c])
+                succ = np.convolve([float(e["success"]) for e in c], np.ones(50) / 50, mode="same")
+                ax.plot(steps, 100 * succ, label=label)
+        ax.set_xlabel("agent steps")
+        ax.set_ylabel("success of training episodes (%, running mean of 50)")
+        ax.legend()
+        save_figure(fig, out / "learning_curves.png")
+    text = "\n".join(md) + "\n"
+    print(text)
+    atomic_write_bytes(out / "learning_vs_planning.md", text.encode())
+    atomic_write_bytes(out / "learning_vs_planning.json", json.dumps(report, indent=1, default=float).encode())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,104 @@
+"""One evaluation protocol for planners and policies (DESIGN §9).
+
+Every method answers the same seeded queries (``PlanningProblem`` instances) through the one
+``Planner.solve`` interface - a trained policy through
+:class:`~narrowpass.planning.policy_planner.PolicyPlanner` - and is scored the same way:
+
+- ``success``: an exact, valid path to both goals;
+- ``collisions``: blocked moves during a policy rollout (planners' paths are collision-free by
+  construction and re-validation, so 0);
+- ``length``: sum of both robots' path lengths (m), and ``length / expert`` relative to the
+  expert's path for the same query (best of the expert's candidates, :func:`expert_reference`);
+- ``makespan``: seconds until both robots are at their goals, executing the path at the velocity
+  limit (``time_parameterize`` at ``vmax dt`` per step);
+- ``seconds``: wall-clock planning time of the query (for a policy, the whole rollout).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from narrowpass.planning import PlanningProblem, make_planner, time_parameterize
+from narrowpass.planning.space import JointStateSpace
+from narrowpass.sim import SimConfig
+
+
+@dataclass
+class QueryResult:
+    method: str
+    instance: int
+    success: bool
+    collisions: int
+    length: float
+    relative_length: float
+    makespan: float
+    seconds: float
+    time_to_first_solution: float
+    cost_history: list
+
+
+def expert_reference(problems: list[PlanningProblem], seed: int = 0) -> np.ndarray:
+    """Path length (m) of the expert's best candidate for each problem (``inf`` if none)."""
+    from narrowpass.demos.expert import ExpertConfig, candidate_paths
+
+    expert = ExpertConfig()
+    step = expert.speed_fraction * SimConfig().step_length
+    out = []
+    for i, p in enumerate(problems):
+        paths, costs, _, _ = candidate_paths(p, expert, step, np.random.default_rng([seed, i]))
+        if not np.isfinite(costs).any():
+            out.append(math.inf)
+            continue
+        out.append(JointStateSpace.path_cost(paths[int(np.argmin(costs))]))
+    return np.asarray(out)
+
+
+def evaluate_method(name: str, problems: list[PlanningProblem], expert_lengths: np.ndarray, time_budget: float,
+                    seed: int = 0, progress: bool = True, **params) -> list[QueryResult]:
+    """Run planner ``name`` (a :data:`~narrowpass.planning.PLANNERS` key, ``"policy"`` included) on every problem."""
+    from tqdm import tqdm
+
+    planner = make_planner(name, **params)
+    step = SimConfig().step_length
+    rows = []
+    for i, problem in enumerate(tqdm(problems, desc=name, unit="query", disable=not progress)):
+        r = planner.solve(problem, time_budget, seed=seed + i)
+        length = r.cost if r.solved else math.inf
+        makespan = (len(time_parameterize(r.path, step)) - 1) * SimConfig().dt if r.solved else math.inf
+        rows.append(QueryResult(name, i, r.solved, int(r.stats.get("blocked_moves", 0)), length,
+                                length / expert_lengths[i], makespan, r.planning_time, r.time_to_first_solution,
+                                list(r.cost_history)))
+    return rows
+
+
+def summarize(rows: list[QueryResult]) -> dict:
+    """Success rate, collisions and medians over the solved queries (length ratios, makespan, time)."""
+    ok = [r for r in rows if r.success]
+    med = lambda xs: float(np.median(xs)) if xs else math.inf  # noqa: E731
+    return {"method": rows[0].method, "queries": len(rows), "success_rate": len(ok) / len(rows),
+            "collisions": int(sum(r.collisions for r in rows)), "relative_length": med([r.relative_length for r in ok]),
+            "length": med([r.length for r in ok]), "makespan": med([r.makespan for r in ok]),
+            "seconds": float(np.median([r.seconds for r in rows])),
+            "time_to_first": med([r.time_to_first_solution for r in ok])}
+
+
+def time_to_reach(rows: list[QueryResult], expert_lengths: np.ndarray, factor: float) -> float:
+    """Median seconds an anytime planner needed to reach ``factor`` x the expert's length (``inf`` when never)."""
+    out = []
+    for r in rows:
+        target = factor * expert_lengths[r.instance]
+        t = next((s for s, c in r.cost_history if c <= target), math.inf)
+        out.append(t)
+    return float(np.median(out))
+
+
+def format_summary(summaries: list[dict]) -> str:
+    lines = ["| method | queries | success | collisions | length / expert (median) | makespan s | planning s (median) |",
+             "|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        lines.append(f"| {s['method']} | {s['queries']} | {100 * s['success_rate']:.0f} % | {s['collisions']} | "
+                     f"{s['relative_length']:.3f} | {s['makespan']:.1f} | {s['seconds']:.4f} |")
+    return "\n".join(lines)

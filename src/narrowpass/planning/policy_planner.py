@@ -1,0 +1,72 @@
+"""The learned policy as a planner: each robot runs the shared policy on its own observation in
+the simulator (decentralized execution), and the executed joint trajectory is the plan.
+
+Planning time is the whole rollout's inference and simulation. The trajectory is valid by
+construction (the simulator blocks colliding moves) and is re-validated like every other
+planner's path; when both robots end within the goal tolerance, the last tiny move onto the
+exact goals is appended if it is a valid motion, so a solved query has status ``exact``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from narrowpass.planning.space import JointStateSpace, Planner, PlanResult, PlanningProblem, ValidityChecker
+from narrowpass.sim import SimConfig, TwoRobotSim
+
+DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
+
+
+class PolicyPlanner(Planner):
+    """Roll out a policy checkpoint (default: the one shipped with the package) for ``max_steps``."""
+
+    name = "policy"
+
+    def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = True,
+                 config: SimConfig | None = None, simplify: bool = False):
+        super().__init__(simplify=simplify)
+        from narrowpass.rl.policy import PolicyController, load_policy
+
+        self.checkpoint = Path(checkpoint) if checkpoint is not None else DEFAULT_POLICY
+        policy, self.meta = load_policy(self.checkpoint)
+        self.controller = PolicyController(policy, deterministic=deterministic)
+        self.max_steps = int(max_steps)
+        self.config = config or SimConfig()
+
+    def prepare(self, checker: ValidityChecker) -> None:
+        super().prepare(checker)
+        p = self.config.view_pixels
+        self.controller(np.zeros((1, 2, 4, p, p), np.uint8), np.zeros((1, 2, 3), np.float32), 1.0)
+
+    def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
+               rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
+        cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin, absorbing_goal=True,
+                      max_steps=self.max_steps)
+        sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
+        sim.reset(problem.starts[None], problem.goals[None])
+        images = np.empty((1, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
+        goal = np.empty((1, 2, 3), np.float32)
+        trail = [sim.positions[0].reshape(4).copy()]
+        collisions = 0
+        while not sim.done[0] and time.perf_counter() < deadline:
+            sim.observe(images, goal)
+            out = sim.step(self.controller(images, goal, cfg.vmax))
+            collisions += int((out.collisions[0] != 0).sum())
+            trail.append(sim.positions[0].reshape(4).copy())
+            result.iterations += 1
+        path = np.asarray(trail)
+        at_goal = np.linalg.norm(sim.positions[0] - problem.goals, axis=-1) <= cfg.goal_tolerance
+        result.stats["blocked_moves"] = float(collisions)
+        result.stats["steps"] = float(len(path) - 1)
+        if at_goal.all() and checker.motion_valid(path[-1:], problem.q_goal[None])[0]:
+            path = np.concatenate([path, problem.q_goal[None]])
+            result.time_to_first_solution = time.perf_counter() - t0
+        else:
+            result.message = (f"robots {np.flatnonzero(~at_goal).tolist()} did not reach their goals in "
+                              f"{len(path) - 1} steps")
+        keep = np.concatenate([[True], np.abs(np.diff(path, axis=0)).max(axis=1) > 0])
+        result.path = path[keep]

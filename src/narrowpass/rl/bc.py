@@ -1,0 +1,101 @@
+"""Behaviour cloning of the shared per-robot policy on demonstrations (a baseline, and the warm
+start of PPO).
+
+Every (observation, action) pair of every robot while it is still on its way (steps before it
+first reaches its goal; waiting steps included, they are how the expert lets the other robot
+pass) is a sample. The policy maximizes the exact log density of the demonstrated action under
+its tanh-squashed Gaussian, ``log pi(a / vmax | o)`` (demonstrations are recorded at 0.95 vmax,
+strictly inside the squashing range), with minibatch Adam; the best epoch on a held-out split
+of whole demonstrations is kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from narrowpass.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    epochs: int = 15
+    batch_size: int = 256
+    lr: float = 1e-3
+    validation: float = 0.1  # fraction of demonstrations held out
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ConfigError(f"bc.{name}", f"must be a positive integer, got {v!r}")
+        if not (self.lr > 0):
+            raise ConfigError("bc.lr", f"must be positive, got {self.lr!r}")
+        if not (0 <= self.validation < 1):
+            raise ConfigError("bc.validation", f"must be in [0, 1), got {self.validation!r}")
+
+
+def demonstration_pairs(dataset, episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """``(observations {"image": (N, 4, P, P) uint8, "goal": (N, 3)}, actions (N, 2) in units of vmax)``."""
+    cfg = dataset.sim_config
+    images, goals, actions = [], [], []
+    for e in episodes if episodes is not None else range(len(dataset)):
+        ep = dataset.episodes[e]
+        img, g = dataset.robot_observations(e)
+        d = np.linalg.norm(ep.positions - ep.goals, axis=-1)  # (T + 1, 2)
+        for i in range(2):
+            arrived = np.flatnonzero(d[:, i] <= cfg.goal_tolerance)
+            n = min(len(ep.actions), int(arrived[0]) if arrived.size else len(ep.actions))
+            images.append(img[:n, i])
+            goals.append(g[:n, i])
+            actions.append(ep.actions[:n, i] / cfg.vmax)
+    return ({"image": np.concatenate(images), "goal": np.concatenate(goals).astype(np.float32)},
+            np.concatenate(actions).astype(np.float32))
+
+
+def _batch_log_prob(policy, obs: dict[str, np.ndarray], actions: np.ndarray, idx: np.ndarray) -> torch.Tensor:
+    o = {"image": torch.as_tensor(obs["image"][idx]).float(), "goal": torch.as_tensor(obs["goal"][idx])}  # SB3 scales by 1/255
+    return policy.log_prob(o, torch.as_tensor(actions[idx]))
+
+
+def behaviour_cloning(policy, dataset, config: BCConfig = BCConfig(), progress: bool = True) -> list[dict]:
+    """Fit ``policy`` (a :class:`~narrowpass.rl.policy.SquashedGaussianPolicy`) in place; returns per-epoch logs."""
+    rng = np.random.default_rng(config.seed)
+    torch.manual_seed(config.seed)
+    order = rng.permutation(len(dataset))
+    n_val = int(round(config.validation * len(dataset)))
+    val_obs, val_act = demonstration_pairs(dataset, sorted(order[:n_val].tolist())) if n_val else (None, None)
+    obs, act = demonstration_pairs(dataset, sorted(order[n_val:].tolist()))
+    opt = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    best, best_state, history = -np.inf, None, []
+    bar = tqdm(range(config.epochs), desc="behaviour cloning", unit="epoch", disable=not progress)
+    for epoch in bar:
+        policy.train()
+        perm = rng.permutation(len(act))
+        losses = []
+        for start in range(0, len(perm), config.batch_size):
+            idx = perm[start:start + config.batch_size]
+            loss = -_batch_log_prob(policy, obs, act, idx).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+        rec = {"epoch": epoch + 1, "train_nll": float(np.mean(losses))}
+        if val_act is not None:
+            policy.eval()
+            with torch.no_grad():
+                total = sum(float(_batch_log_prob(policy, val_obs, val_act, np.arange(s, min(s + 1024, len(val_act)))).sum())
+                            for s in range(0, len(val_act), 1024))
+            rec["val_log_lik"] = total / len(val_act)
+            if rec["val_log_lik"] > best:
+                best = rec["val_log_lik"]
+                best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        history.append(rec)
+        bar.set_postfix({k: f"{v:.3f}" for k, v in rec.items() if k != "epoch"})
+    if best_state is not None:
+        policy.load_state_dict(best_state)
+    return history

@@ -1,0 +1,136 @@
+"""The shared per-robot policy: a small CNN over the four image channels plus the goal vector
+(seed Figs. 5-6), separate policy and value heads, and tanh-squashed Gaussian actions so every
+recorded action keeps an exact density (``log N(u) - sum log(1 - tanh(u)^2)``).
+
+Built on Stable-Baselines3's ``MultiInputActorCriticPolicy`` with SB3's
+``SquashedDiagGaussianDistribution`` in place of the clipped Gaussian (PPO would otherwise clip
+actions before the step, and the recorded action's density would not be the policy's).
+
+:func:`save_policy` / :func:`load_policy` store only tensors and a JSON header
+(``torch.load(weights_only=True)``), never a pickle; :class:`PolicyController` runs one policy
+for both robots of a :class:`~narrowpass.sim.TwoRobotSim`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+from gymnasium import spaces
+from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
+from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+from narrowpass.errors import NarrowpassError
+from narrowpass.fileio import atomic_write_bytes
+from narrowpass.sim import SimConfig
+
+
+class PolicyCheckpointError(NarrowpassError, ValueError):
+    """A policy checkpoint is missing, truncated or does not fit; the message names the file."""
+
+
+class RobotCNN(BaseFeaturesExtractor):
+    """Image ``(4, P, P)`` uint8 -> 3 strided convolutions -> ``features_dim - 3``; goal vector appended.
+
+    The goal distance is squashed with ``tanh(d / 5 m)`` so all inputs are O(1); images arrive
+    scaled to [0, 1] by SB3's preprocessing.
+    """
+
+    def __init__(self, observation_space: spaces.Dict, features_dim: int = 131):
+        super().__init__(observation_space, features_dim)
+        c = observation_space["image"].shape[0]
+        self.cnn = nn.Sequential(
+            nn.Conv2d(c, 16, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(16, 32, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(32, 32, 3, stride=2), nn.ReLU(), nn.Flatten())
+        with torch.no_grad():
+            n = self.cnn(torch.zeros(1, *observation_space["image"].shape)).shape[1]
+        self.linear = nn.Sequential(nn.Linear(n, features_dim - 3), nn.ReLU())
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        g = obs["goal"]
+        goal = torch.cat([g[:, :2], torch.tanh(g[:, 2:3] / 5.0)], dim=1)
+        return torch.cat([self.linear(self.cnn(obs["image"])), goal], dim=1)
+
+
+class SquashedGaussianPolicy(MultiInputActorCriticPolicy):
+    """SB3 actor-critic with :class:`RobotCNN` features and a tanh-squashed Gaussian (module docstring)."""
+
+    def __init__(self, observation_space, action_space, lr_schedule, **kwargs):
+        kwargs.setdefault("features_extractor_class", RobotCNN)
+        kwargs.setdefault("net_arch", dict(pi=[64], vf=[64]))
+        kwargs.setdefault("log_std_init", -0.5)
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+    def _build(self, lr_schedule) -> None:
+        self.action_dist = SquashedDiagGaussianDistribution(get_action_dim(self.action_space))
+        super()._build(lr_schedule)
+
+    def log_prob(self, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> torch.Tensor:
+        """Exact log density of squashed ``actions`` in ``(-1, 1)^2`` (batch-first)."""
+        dist = self.get_distribution(obs)
+        return dist.log_prob(actions)
+
+
+def make_policy(observation_space: spaces.Dict, lr: float = 3e-4) -> SquashedGaussianPolicy:
+    return SquashedGaussianPolicy(observation_space, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32), lambda _: lr)
+
+
+def save_policy(path: str | Path, policy: SquashedGaussianPolicy, meta: dict) -> None:
+    """Write the policy's weights and ``meta`` (a JSON-able dict: command, seed, steps...) atomically."""
+    buf = io.BytesIO()
+    torch.save({"format": "narrowpass-policy", "version": 1, "model": policy.state_dict(),
+                "view_pixels": int(policy.observation_space["image"].shape[-1]), "meta": json.dumps(meta)}, buf)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def load_policy(path: str | Path, observation_space: spaces.Dict | None = None) -> tuple[SquashedGaussianPolicy, dict]:
+    """``(policy in eval mode, meta)``; ``weights_only=True``, and every failure names the file."""
+    path = Path(path)
+    if not path.exists():
+        raise PolicyCheckpointError(f"{path}: file does not exist")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise PolicyCheckpointError(f"{path}: not a readable policy checkpoint (truncated or corrupted?): {exc}") from exc
+    if not isinstance(ck, dict) or ck.get("format") != "narrowpass-policy" or ck.get("version") != 1:
+        raise PolicyCheckpointError(f"{path}: not a narrowpass policy checkpoint (format/version)")
+    if observation_space is None:
+        from narrowpass.envs.pettingzoo import robot_observation_space
+
+        observation_space = robot_observation_space(SimConfig(view_pixels=int(ck["view_pixels"])), 20.0)
+    policy = make_policy(observation_space)
+    try:
+        policy.load_state_dict(ck["model"])
+    except RuntimeError as exc:
+        raise PolicyCheckpointError(f"{path}: the weights do not fit the policy network: {exc}") from exc
+    return policy.eval(), json.loads(ck["meta"])
+
+
+class PolicyController:
+    """One shared policy driving both robots of every world of a simulator, each on its own view.
+
+    ``deterministic=True`` acts with ``tanh(mean)``; actions are returned as velocities ``(W, 2, 2)``.
+    """
+
+    def __init__(self, policy: SquashedGaussianPolicy, deterministic: bool = True):
+        self.policy = policy
+        self.deterministic = deterministic
+
+    def __call__(self, images: np.ndarray, goal: np.ndarray, vmax: float) -> np.ndarray:
+        w = images.shape[0]
+        obs = {"image": torch.as_tensor(images.reshape(2 * w, *images.shape[2:])).float(),  # SB3 scales by 1/255
+               "goal": torch.as_tensor(goal.reshape(2 * w, 3))}
+        with torch.no_grad():
+            feats = self.policy.extract_features(obs, self.policy.pi_features_extractor)
+            latent = self.policy.mlp_extractor.forward_actor(feats)
+            dist = self.policy._get_action_dist_from_latent(latent)
+            a = dist.get_actions(deterministic=self.deterministic)
+        return vmax * a.numpy().astype(np.float64).reshape(w, 2, 2)

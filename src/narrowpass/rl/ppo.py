@@ -1,0 +1,173 @@
+"""PPO (Stable-Baselines3) for the shared per-robot CNN policy (DESIGN §8).
+
+One :class:`~narrowpass.rl.policy.SquashedGaussianPolicy` acts for every robot slot of a
+:class:`~narrowpass.rl.vec_env.RobotSlotVecEnv`; the reward is the simulator's hand-written one
+(``reward="hand"``), the expert's true cost (``"true"``), or a learned IRL reward network
+(``"learned"``, via :class:`~narrowpass.rl.reward.RewardSwapVecEnv`), plus by default the
+potential-based geodesic progress term of :class:`~narrowpass.rl.reward.GeodesicShaping` (it
+does not change which policies are optimal; Euclidean progress points robots into walls on this
+map). The policy can be warm
+started by behaviour cloning on demonstrations (:mod:`narrowpass.rl.bc`).
+
+Checkpoints (``<out>/state.pt``: policy and optimizer tensors, step count, config; read with
+``weights_only=True``) are written atomically every ``checkpoint_every`` steps and at the end;
+calling :func:`train_ppo` again with the same config resumes from it (a larger
+``total_timesteps`` trains further). ``<out>/policy.pt`` is the
+policy alone in the format :func:`~narrowpass.rl.policy.load_policy` reads; ``<out>/curve.json``
+holds the learning curve (per finished episode: steps, success, return); TensorBoard logs go to
+``<out>/tb``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from narrowpass.errors import ConfigError
+from narrowpass.fileio import atomic_write_bytes
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    reward: Literal["hand", "true", "learned"] = "hand"
+    reward_checkpoint: str = ""  # the IRL reward for reward="learned"
+    demos: str = ""  # demonstrations for the behaviour-cloning warm start ("" = none)
+    bc_epochs: int = 15
+    total_timesteps: int = 200_000
+    scenario: str = "swap"
+    num_worlds: int = 8
+    n_steps: int = 128
+    batch_size: int = 256
+    n_epochs: int = 4
+    lr: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    log_std_init: float = -0.5  # initial log std of the squashed Gaussian (also after a warm start)
+    goal_bonus: float = 0.0  # added to a swapped-in reward on arrival
+    geodesic_shaping: float = 1.0  # weight of the potential-based geodesic progress term (0 = off)
+    collision_penalty: float = 0.05  # per blocked move, in the hand reward (the simulator's default 0.5 taught standing still)
+    seed: int = 0
+    checkpoint_every: int = 10_000
+
+    def __post_init__(self) -> None:
+        if self.reward not in ("hand", "true", "learned"):
+            raise ConfigError("reward", f"must be 'hand', 'true' or 'learned', got {self.reward!r}")
+        if self.reward == "learned" and not self.reward_checkpoint:
+            raise ConfigError("reward_checkpoint", "reward='learned' needs the IRL reward checkpoint")
+        for name in ("bc_epochs", "total_timesteps", "num_worlds", "n_steps", "batch_size", "n_epochs", "checkpoint_every"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name == "bc_epochs" else 1)):
+                raise ConfigError(name, f"must be a positive integer, got {v!r}")
+        for name in ("lr", "clip_range"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(name, f"must be positive, got {getattr(self, name)!r}")
+        if not (0 < self.gamma <= 1 and 0 < self.gae_lambda <= 1):
+            raise ConfigError("gamma", "gamma and gae_lambda must be in (0, 1]")
+
+
+def make_env(config: PPOConfig):
+    """The training VecEnv: robot slots, with the configured reward swapped in."""
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+
+    from narrowpass.rl.reward import GeodesicShaping
+
+    from narrowpass.sim import RewardConfig, SimConfig
+
+    sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty))
+    venv = RobotSlotVecEnv(scenario=config.scenario, config=sim_config, num_worlds=config.num_worlds, seed=config.seed)
+    shaped = (lambda v: GeodesicShaping(v, config.geodesic_shaping)) if config.geodesic_shaping else (lambda v: v)
+    if config.reward == "hand":
+        return shaped(venv)
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.rl.reward import LearnedReward, RewardSwapVecEnv, TrueCostReward
+
+    sim = venv.sim
+    model = CollisionModel(sim.grid, sim.config.robot_size, sim.config.margin)
+    if config.reward == "true":
+        from narrowpass.demos.expert import ExpertCost
+
+        fn = TrueCostReward(ExpertCost(), model)
+    else:
+        from narrowpass.irl.maxent import load_reward
+
+        net, irl_cfg = load_reward(config.reward_checkpoint)
+        fn = LearnedReward(net, model, sim.config, irl_cfg.safety_radius)
+    return shaped(RewardSwapVecEnv(venv, fn, goal_bonus=config.goal_bonus))
+
+
+def _save_state(path: Path, model, config: PPOConfig, curve: list) -> None:
+    buf = io.BytesIO()
+    torch.save({"format": "narrowpass-ppo-state", "version": 1, "policy": model.policy.state_dict(),
+                "optimizer": model.policy.optimizer.state_dict(), "num_timesteps": int(model.num_timesteps),
+                "config": json.dumps(asdict(config)), "curve": json.dumps(curve)}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command: str = "") -> Path:
+    """Train (or resume) and return the path of ``<out>/policy.pt``."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from narrowpass.rl.policy import SquashedGaussianPolicy, save_policy
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "state.pt"
+    env = make_env(config)
+    model = PPO(SquashedGaussianPolicy, env, learning_rate=config.lr, n_steps=config.n_steps, batch_size=config.batch_size,
+                n_epochs=config.n_epochs, gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
+                ent_coef=config.ent_coef, seed=config.seed, verbose=0, tensorboard_log=str(out / "tb"), device="cpu")
+    curve: list[dict] = []
+    if state_path.exists():
+        st = torch.load(state_path, map_location="cpu", weights_only=True)
+        saved = {k: v for k, v in json.loads(st["config"]).items() if k != "total_timesteps"}
+        if saved != {k: v for k, v in asdict(config).items() if k != "total_timesteps"}:
+            raise ConfigError("out", f"{state_path} was written with other settings; use another --out or the same "
+                                     f"settings (only --timesteps may change, to train longer)")
+        model.policy.load_state_dict(st["policy"])
+        model.policy.optimizer.load_state_dict(st["optimizer"])
+        model.num_timesteps = int(st["num_timesteps"])
+        curve = json.loads(st["curve"])
+    elif config.demos:
+        from narrowpass.demos import load_dataset
+        from narrowpass.rl.bc import BCConfig, behaviour_cloning
+
+        behaviour_cloning(model.policy, load_dataset(config.demos, load_observations=False),
+                          BCConfig(epochs=config.bc_epochs, seed=config.seed), progress=progress)
+        with torch.no_grad():
+            model.policy.log_std.fill_(config.log_std_init)
+    meta = {"command": command, "config": asdict(config)}
+
+    class Progress(BaseCallback):
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                ep = info.get("episode")
+                if ep is not None and info["robot"] == 0:
+                    curve.append({"steps": int(self.num_timesteps), "success": ep["success"], "reached": ep["reached"],
+                                  "length": ep["l"]})
+            if self.num_timesteps % config.checkpoint_every < self.training_env.num_envs:
+                _save_state(state_path, self.model, config, curve)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            recent = curve[-50:]
+            if recent:
+                self.logger.record("narrowpass/success_rate", float(np.mean([c["success"] for c in recent])))
+                self.logger.record("narrowpass/robots_reached", float(np.mean([c["reached"] for c in recent])))
+
+    remaining = config.total_timesteps - model.num_timesteps
+    if remaining > 0:
+        model.learn(remaining, callback=Progress(), reset_num_timesteps=False, progress_bar=progress, tb_log_name="ppo")
+    _save_state(state_path, model, config, curve)
+    atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
+    meta["num_timesteps"] = int(model.num_timesteps)
+    save_policy(out / "policy.pt", model.policy, meta)
+    return out / "policy.pt"

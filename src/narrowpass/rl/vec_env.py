@@ -1,0 +1,157 @@
+"""A Stable-Baselines3 ``VecEnv`` with one slot per robot over :class:`~narrowpass.sim.TwoRobotSim`.
+
+``num_worlds`` two-robot worlds are stepped together; slot ``2 w + i`` is robot ``i`` of world
+``w``, so one shared policy acts for every robot on its own observation (parameter sharing,
+decentralized execution). SuperSuit's vectorization is not used: it cannot be seeded through SB3
+and never sets ``TimeLimit.truncated`` (``shared/PITFALLS.md``).
+
+Spaces (per slot)
+    observation ``Dict(image=Box(0, 255, (4, P, P), uint8), goal=Box((3,), float32))`` - the
+    robot's own view and goal vector (:func:`narrowpass.envs.pettingzoo.robot_observation_space`);
+    action ``Box(-1, 1, (2,), float32)``, a velocity in units of ``vmax`` (a tanh-squashed policy
+    covers it exactly; values outside are clipped by the simulator).
+Episodes
+    A world's episode ends for both of its slots at once: when both robots are at their goals
+    (``absorbing_goal``: a robot that arrives first is parked, gets reward 0 and its actions have
+    no effect - the fixed-horizon absorbing model of DESIGN §7), on a collision in
+    ``collision="terminate"`` mode, or after ``max_steps`` (then ``TimeLimit.truncated`` is set).
+    The world is then reset to a new problem and ``info["terminal_observation"]`` holds the last
+    observation.
+Reward (per slot)
+    The simulator's hand-written reward (:class:`~narrowpass.sim.RewardConfig`); wrappers in
+    :mod:`narrowpass.rl.reward` swap in a learned or the true reward.
+Info (per slot)
+    ``robot``, ``positions`` and ``previous_positions`` ``(2, 2)`` of the world (before any
+    reset), ``goals`` ``(2, 2)``, ``collision`` code, ``at_goal``, ``env_reward``, and at the end
+    ``episode`` (``r``, ``l``, ``success``, ``reached`` = robots at their goals).
+Resets
+    Problems are drawn from ``scenario`` with a generator seeded by ``seed(s)`` (world ``w`` uses
+    ``default_rng([s, w, episode])``), or taken in order from a fixed ``problems`` list.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any, Sequence
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from narrowpass.envs.pettingzoo import robot_observation_space
+from narrowpass.envs.world import resolve_map, resolve_scenario
+from narrowpass.errors import ConfigError
+from narrowpass.scenarios import Scenario, sample_problem
+from narrowpass.sim import SimConfig, TwoRobotSim
+
+
+class RobotSlotVecEnv(VecEnv):
+    """``2 * num_worlds`` robot slots over ``num_worlds`` two-robot worlds (see the module docstring)."""
+
+    def __init__(self, map="narrow_passage", scenario: str | Scenario = "swap", config: SimConfig | None = None,
+                 num_worlds: int = 4, seed: int = 0, problems: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+                 map_kwargs: dict[str, Any] | None = None):
+        if not isinstance(num_worlds, int) or num_worlds < 1:
+            raise ConfigError("num_worlds", f"must be a positive integer, got {num_worlds!r}")
+        config = replace(config or SimConfig(), absorbing_goal=True)
+        grid, spec = resolve_map(map, **(map_kwargs or {}))
+        self.sim = TwoRobotSim(grid, config, num_envs=num_worlds)
+        self.scenario = resolve_scenario(scenario, self.sim, spec) if problems is None else None
+        self.problems = [(np.asarray(s, float), np.asarray(g, float)) for s, g in problems] if problems else None
+        self.num_worlds = num_worlds
+        obs_space = robot_observation_space(config, float(np.hypot(*grid.size_m)))
+        self.render_mode = None
+        super().__init__(2 * num_worlds, obs_space, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32))
+        self._seed = int(seed)
+        self._episode = np.zeros(num_worlds, dtype=np.int64)
+        self._next_problem = 0
+        self._actions = np.zeros((num_worlds, 2, 2))
+        self._ep_return = np.zeros(2 * num_worlds)
+        self._ep_len = np.zeros(num_worlds, dtype=np.int64)
+        self._images = np.empty((num_worlds, 2, *obs_space["image"].shape), dtype=np.uint8)
+        self._goal = np.empty((num_worlds, 2, 3), dtype=np.float32)
+
+    # --- problems -----------------------------------------------------------------------------
+    def _draw_problem(self, w: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.problems is not None:
+            p = self.problems[self._next_problem % len(self.problems)]
+            self._next_problem += 1
+            return p
+        rng = np.random.default_rng([self._seed, w, int(self._episode[w])])
+        return sample_problem(self.sim.collision_model, self.scenario, rng)
+
+    def _reset_world(self, w: int) -> None:
+        starts, goals = self._draw_problem(w)
+        self.sim.reset(starts, goals, env_index=w)
+        self._episode[w] += 1
+        self._ep_return[2 * w: 2 * w + 2] = 0.0
+        self._ep_len[w] = 0
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        self.sim.observe(self._images, self._goal)
+        n = self.num_envs
+        return {"image": self._images.reshape(n, *self._images.shape[2:]).copy(), "goal": self._goal.reshape(n, 3).copy()}
+
+    # --- VecEnv API ---------------------------------------------------------------------------
+    def seed(self, seed: int | None = None) -> Sequence[None | int]:
+        self._seed = 0 if seed is None else int(seed)
+        self._episode[:] = 0
+        self._next_problem = 0
+        return [self._seed] * self.num_envs
+
+    def reset(self) -> dict[str, np.ndarray]:
+        for w in range(self.num_worlds):
+            self._reset_world(w)
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self._observe()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        a = np.asarray(actions, dtype=np.float64).reshape(self.num_worlds, 2, 2)
+        self._actions = a * self.sim.config.vmax
+
+    def step_wait(self):
+        sim = self.sim
+        prev = sim.positions.copy()
+        out = sim.step(self._actions)
+        rewards = out.rewards.reshape(-1).astype(np.float32)
+        self._ep_return += rewards
+        self._ep_len += 1
+        done_world = sim.done
+        positions = sim.positions.copy()
+        goals = sim.goals.copy()
+        at_goal = np.linalg.norm(positions - goals, axis=-1) <= sim.config.goal_tolerance
+        infos: list[dict[str, Any]] = []
+        for k in range(self.num_envs):
+            w, i = divmod(k, 2)
+            infos.append({"robot": i, "positions": positions[w], "previous_positions": prev[w], "goals": goals[w],
+                          "collision": int(out.collisions[w, i]), "at_goal": bool(at_goal[w, i]),
+                          "env_reward": float(rewards[k])})
+        dones = np.repeat(done_world, 2)
+        if done_world.any():
+            last = self._observe()
+            for w in np.flatnonzero(done_world):
+                success = bool(at_goal[w].all())
+                truncated = bool(out.truncated[w].any())
+                for i in range(2):
+                    k = 2 * w + i
+                    infos[k]["terminal_observation"] = {key: v[k] for key, v in last.items()}
+                    infos[k]["TimeLimit.truncated"] = truncated
+                    infos[k]["episode"] = {"r": float(self._ep_return[k]), "l": int(self._ep_len[w]), "success": success,
+                                           "reached": int(at_goal[w].sum())}
+                self._reset_world(int(w))
+        return self._observe(), rewards, dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        return [getattr(self, method_name)(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
