@@ -14,8 +14,9 @@ $(STAMP): pyproject.toml
 
 # The main job: the shipped policy (each robot on its own observation) and RRT* side by side on
 # the reference swap scenario.
+# A leading '-': an unsolved query exits with status 3, and RRT* should still run.
 run: $(STAMP)
-	$(VENV)/bin/narrowpass plan --map narrow_passage --scenario swap --planner policy --time 60 --seed 0 \
+	-$(VENV)/bin/narrowpass plan --map narrow_passage --scenario swap --planner policy --time 60 --seed 0 \
 		--plot results/plan/policy.png --gif results/plan/policy.gif
 	$(VENV)/bin/narrowpass plan --map narrow_passage --scenario swap --planner rrtstar --time 5 --seed 0 \
 		--plot results/plan/rrtstar.png --gif results/plan/rrtstar.gif

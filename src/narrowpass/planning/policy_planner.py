@@ -22,11 +22,16 @@ DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
 
 
 class PolicyPlanner(Planner):
-    """Roll out a policy checkpoint (default: the one shipped with the package) for ``max_steps``."""
+    """Roll out a policy checkpoint (default: the one shipped with the package) for ``max_steps``.
+
+    By default actions are sampled from the policy (seeded by the query's seed): the sampled
+    policy is the one PPO trained, and its noise breaks the symmetric stand-offs in which the
+    deterministic ``tanh(mean)`` policy can leave two robots pushing against each other.
+    """
 
     name = "policy"
 
-    def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = True,
+    def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = False,
                  config: SimConfig | None = None, simplify: bool = False):
         super().__init__(simplify=simplify)
         from narrowpass.rl.policy import PolicyController, load_policy
@@ -46,6 +51,10 @@ class PolicyPlanner(Planner):
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
         cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin, absorbing_goal=True,
                       max_steps=self.max_steps)
+        if not self.controller.deterministic:
+            import torch
+
+            torch.manual_seed(int(rng.integers(2**31)))  # the same seed, the same sampled actions
         sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
         sim.reset(problem.starts[None], problem.goals[None])
         images = np.empty((1, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
