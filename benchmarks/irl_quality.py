@@ -10,7 +10,7 @@ and the permutation test, for both learned rewards, a random network and the tru
 Usage::
 
     .venv/bin/python benchmarks/irl_quality.py [--demos results/irl/demos100.h5] [--samples 64]
-        [--paths 8] [--iterations 150] [--holdout 0.25] [--seed 0] [--out results/irl]
+        [--paths 8] [--iterations 150] [--holdout 0.25] [--seed 0] [--out results/irl] [--timing-only]
 
 The demonstrations are generated with ``narrowpass demos --n 100 --workers 2`` when the file does
 not exist. Writes ``<out>/quality.md`` (the table), ``<out>/quality.json`` (figures and
@@ -41,6 +41,7 @@ def main() -> None:
     ap.add_argument("--holdout", type=float, default=0.25)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="results/irl")
+    ap.add_argument("--timing-only", action="store_true", help="stop after measuring the time per update")
     args = ap.parse_args()
 
     import torch
@@ -84,6 +85,8 @@ def main() -> None:
     t_update = float(np.median(times))
     print(f"{len(problems)} problems x {args.samples} samples: samples and features {t_build:.1f} s, "
           f"{t_update:.2f} s per update (median of 5)")
+    if args.timing_only:
+        return
 
     n = len(problems)
     order = np.random.default_rng(args.seed).permutation(n)

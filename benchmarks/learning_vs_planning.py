@@ -31,6 +31,27 @@ import numpy as np
 PLANNERS = ["rrtconnect", "rrtstar", "prioritized", "astar"]
 
 
+def plot_learning_curves(curves: dict[str, Path], path: Path, window: int = 50) -> None:
+    """Success of training episodes (trailing mean of ``window`` episodes) against agent steps."""
+    if not curves:
+        return
+    import matplotlib.pyplot as plt
+
+    from narrowpass.envs.render import save_figure
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, file in curves.items():
+        c = json.loads(file.read_text())
+        if len(c) >= window:
+            steps = np.array([e["steps"] for e in c])[window - 1:]
+            succ = np.convolve([float(e["success"]) for e in c], np.ones(window) / window, mode="valid")
+            ax.plot(steps, 100 * succ, label=label)
+    ax.set_xlabel("agent steps")
+    ax.set_ylabel(f"success of training episodes (%, mean of last {window})")
+    ax.legend()
+    save_figure(fig, path)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", action="append", default=[], help="NAME=CHECKPOINT (repeatable)")
@@ -97,19 +118,7 @@ def main() -> None:
     ax.legend(fontsize=6)
     save_figure(fig, out / "success_vs_time.png")
     curves = {label: Path(ck).with_name("curve.json") for label, ck in policies.items()}
-    curves = {k: v for k, v in curves.items() if v.exists()}
-    if curves:
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for label, path in curves.items():
-            c = json.loads(path.read_text())
-            if c:
-                steps = np.array([e["steps"] for e in c])
-                succ = np.convolve([float(e["success"]) for e in c], np.ones(50) / 50, mode="same")
-                ax.plot(steps, 100 * succ, label=label)
-        ax.set_xlabel("agent steps")
-        ax.set_ylabel("success of training episodes (%, running mean of 50)")
-        ax.legend()
-        save_figure(fig, out / "learning_curves.png")
+    plot_learning_curves({k: v for k, v in curves.items() if v.exists()}, out / "learning_curves.png")
     text = "\n".join(md) + "\n"
     print(text)
     atomic_write_bytes(out / "learning_vs_planning.md", text.encode())
