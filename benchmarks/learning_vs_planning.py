@@ -70,24 +70,17 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from narrowpass.envs.render import save_figure
-    from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, summarize, time_to_reach
+    from narrowpass.evaluate import (evaluate_method, expert_reference, format_summary, held_out_problems, summarize,
+                                     time_to_reach)
     from narrowpass.fileio import atomic_write_bytes
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.maps import narrow_passage
-    from narrowpass.planning import PlanningProblem
-    from narrowpass.scenarios import narrow_passage_scenario, sample_problem
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    grid = narrow_passage()
-    model = CollisionModel(grid, 0.4)
     policies = dict(p.split("=", 1) for p in args.policy)
     report, md = {}, []
     fig, ax = plt.subplots(figsize=(6, 4))
     for scenario in args.scenarios.split(","):
-        sc = narrow_passage_scenario(scenario)
-        problems = [PlanningProblem(grid, *sample_problem(model, sc, np.random.default_rng(10_000 + i)))
-                    for i in range(args.instances)]
+        problems = held_out_problems(scenario, args.instances)
         expert = expert_reference(problems)
         summaries, raw = [], {}
         for name in args.planners.split(","):

@@ -39,21 +39,17 @@ from pathlib import Path
 
 import numpy as np
 
+from narrowpass.evaluate import held_out_problems
 from narrowpass.fileio import atomic_write_bytes
 from narrowpass.geometry import CollisionModel
-from narrowpass.maps import narrow_passage
 from narrowpass.planning import PlanningProblem, make_planner
-from narrowpass.scenarios import narrow_passage_scenario, sample_problem
 
 DEFAULT_PLANNERS = ["rrtconnect", "rrt", "rrtstar", "prioritized", "astar",
                     "ompl-rrtconnect", "ompl-rrtstar", "ompl-bitstar"]
 
 
 def instances(n: int, scenario: str = "swap") -> list[PlanningProblem]:
-    grid = narrow_passage()
-    model = CollisionModel(grid, 0.4)
-    sc = narrow_passage_scenario(scenario)
-    return [PlanningProblem(grid, *sample_problem(model, sc, np.random.default_rng(10_000 + i))) for i in range(n)]
+    return held_out_problems(scenario, n)
 
 
 def densely_valid(model: CollisionModel, path: np.ndarray, spacing: float) -> bool:

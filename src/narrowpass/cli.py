@@ -297,17 +297,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, summarize
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.maps import narrow_passage
-    from narrowpass.planning import PlanningProblem
-    from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+    from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, held_out_problems, summarize
 
-    grid = narrow_passage()
-    model = CollisionModel(grid, 0.4)
-    sc = narrow_passage_scenario(args.scenario)
-    problems = [PlanningProblem(grid, *sample_problem(model, sc, np.random.default_rng(args.first_seed + i)))
-                for i in range(args.instances)]
+    problems = held_out_problems(args.scenario, args.instances, args.first_seed)
     expert = expert_reference(problems)
     summaries = []
     for name in args.methods.split(","):

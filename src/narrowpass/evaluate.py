@@ -40,6 +40,19 @@ class QueryResult:
     cost_history: list
 
 
+def held_out_problems(scenario: str, n: int, first_seed: int = 10_000) -> list[PlanningProblem]:
+    """``n`` seeded queries of the reference map (query ``i`` drawn with seed ``first_seed + i``;
+    the default seeds are disjoint from those of generated demonstrations)."""
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.maps import narrow_passage
+    from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+
+    grid = narrow_passage()
+    model = CollisionModel(grid, 0.4)
+    sc = narrow_passage_scenario(scenario)
+    return [PlanningProblem(grid, *sample_problem(model, sc, np.random.default_rng(first_seed + i))) for i in range(n)]
+
+
 def expert_reference(problems: list[PlanningProblem], seed: int = 0) -> np.ndarray:
     """Path length (m) of the expert's best candidate for each problem (``inf`` if none)."""
     from narrowpass.demos.expert import ExpertConfig, candidate_paths

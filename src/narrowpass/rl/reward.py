@@ -78,6 +78,7 @@ class RewardSwapVecEnv(VecEnvWrapper):
         super().__init__(venv)
         self.reward_fn = reward_fn
         self.goal_bonus = float(goal_bonus)
+        self.goal_tolerance = venv.get_attr("sim")[0].config.goal_tolerance
 
     def reset(self):
         return self.venv.reset()
@@ -87,7 +88,7 @@ class RewardSwapVecEnv(VecEnvWrapper):
         prev, pos, goals = world_steps(infos)
         r = self.reward_fn(prev, pos, goals).reshape(-1)
         if self.goal_bonus:
-            tol = self.venv.get_attr("sim")[0].config.goal_tolerance
+            tol = self.goal_tolerance
             arrived = (np.linalg.norm(pos - goals, axis=-1) <= tol) & (np.linalg.norm(prev - goals, axis=-1) > tol)
             r = r + self.goal_bonus * arrived.reshape(-1)
         for k, info in enumerate(infos):
