@@ -242,3 +242,19 @@ def test_geodesic_distance_and_shaping_telescopes():
         total += [infos[0]["shaping"], infos[1]["shaping"]]
     end = infos[0]["positions"]
     np.testing.assert_allclose(total, geo(start, goals) - geo(end, goals), atol=1e-6)
+
+
+def test_ppo_starts_from_a_policy_checkpoint(tmp_path):
+    from narrowpass.errors import ConfigError
+    from narrowpass.rl.ppo import PPOConfig, train_ppo
+
+    torch.manual_seed(3)
+    start = make_policy(robot_observation_space(SimConfig(), 20.0))
+    save_policy(tmp_path / "start.pt", start, {"command": "test"})
+    cfg = PPOConfig(reward="hand", total_timesteps=128, num_worlds=1, n_steps=64, batch_size=64, n_epochs=1,
+                    lr=1e-12, init_policy=str(tmp_path / "start.pt"))
+    out, _ = load_policy(train_ppo(cfg, tmp_path / "run", progress=False))
+    for (name, a), b in zip(start.state_dict().items(), out.state_dict().values()):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-6, err_msg=name)
+    with pytest.raises(ConfigError, match="not both"):
+        PPOConfig(init_policy="a.pt", demos="d.h5")

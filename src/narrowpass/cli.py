@@ -290,7 +290,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", demos=args.demos or "",
                            bc_epochs=args.bc_epochs, total_timesteps=args.timesteps, scenario=args.scenario,
-                           num_worlds=args.worlds, seed=args.seed, goal_bonus=args.goal_bonus)
+                           num_worlds=args.worlds, seed=args.seed, goal_bonus=args.goal_bonus,
+                           init_policy=args.init_policy or "")
         out = train_ppo(config, args.out, command=command)
     print(f"policy       {out}")
     return 0
@@ -396,6 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reward", default="learned", choices=["hand", "true", "learned"], help="PPO reward (default learned)")
     p.add_argument("--reward-checkpoint", default=None, help="IRL reward for --reward learned (from 'narrowpass irl')")
     p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start")
+    p.add_argument("--init-policy", default=None, help="start PPO from this policy checkpoint (instead of --demos)")
     p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs (default 6)")
     p.add_argument("--timesteps", type=int, default=150_000, help="PPO agent steps (default 150000)")
     p.add_argument("--worlds", type=int, default=8, help="two-robot worlds stepped together (default 8)")

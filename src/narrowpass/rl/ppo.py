@@ -6,7 +6,8 @@ One :class:`~narrowpass.rl.policy.SquashedGaussianPolicy` acts for every robot s
 (``"learned"``, via :class:`~narrowpass.rl.reward.RewardSwapVecEnv`), plus by default the
 potential-based geodesic progress term of :class:`~narrowpass.rl.reward.GeodesicShaping` (it
 does not change which policies are optimal; Euclidean progress points robots into walls on this
-map). The policy can be warm
+map). The policy can start from another policy checkpoint (``init_policy``, e.g. to see what a
+learned reward does to a working policy) or be warm
 started by behaviour cloning on demonstrations (:mod:`narrowpass.rl.bc`).
 
 Checkpoints (``<out>/state.pt``: policy and optimizer tensors, step count, config; read with
@@ -38,6 +39,7 @@ class PPOConfig:
     reward: Literal["hand", "true", "learned"] = "hand"
     reward_checkpoint: str = ""  # the IRL reward for reward="learned"
     demos: str = ""  # demonstrations for the behaviour-cloning warm start ("" = none)
+    init_policy: str = ""  # start from this policy checkpoint instead ("" = none; not with demos)
     bc_epochs: int = 15
     total_timesteps: int = 200_000
     scenario: str = "swap"
@@ -60,6 +62,8 @@ class PPOConfig:
     def __post_init__(self) -> None:
         if self.reward not in ("hand", "true", "learned"):
             raise ConfigError("reward", f"must be 'hand', 'true' or 'learned', got {self.reward!r}")
+        if self.init_policy and self.demos:
+            raise ConfigError("init_policy", "start from a policy checkpoint or from behaviour cloning, not both")
         if self.reward == "learned" and not self.reward_checkpoint:
             raise ConfigError("reward_checkpoint", "reward='learned' needs the IRL reward checkpoint")
         for name in ("bc_epochs", "total_timesteps", "num_worlds", "n_steps", "batch_size", "n_epochs", "checkpoint_every"):
@@ -136,6 +140,11 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
         model.policy.optimizer.load_state_dict(st["optimizer"])
         model.num_timesteps = int(st["num_timesteps"])
         curve = json.loads(st["curve"])
+    elif config.init_policy:
+        from narrowpass.rl.policy import load_policy
+
+        init, _ = load_policy(config.init_policy)
+        model.policy.load_state_dict(init.state_dict())
     elif config.demos:
         from narrowpass.demos import load_dataset
         from narrowpass.rl.bc import BCConfig, behaviour_cloning
