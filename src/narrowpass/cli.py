@@ -265,26 +265,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     command = "narrowpass " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     if args.algo == "bc":
-        from narrowpass.demos import load_dataset
-        from narrowpass.envs.pettingzoo import robot_observation_space
-        from narrowpass.rl.bc import BCConfig, behaviour_cloning
-        from narrowpass.rl.policy import make_policy, save_policy
-        from narrowpass.sim import SimConfig
+        from narrowpass.rl.bc import BCConfig, train_bc
 
         if not args.demos:
             raise ConfigError("demos", "--algo bc needs --demos")
-        ds = load_dataset(args.demos, load_observations=False)
-        import torch
-
-        torch.manual_seed(args.seed)
-        policy = make_policy(robot_observation_space(ds.sim_config, 20.0))
-        from dataclasses import asdict
-
-        bc_config = BCConfig(epochs=args.bc_epochs, seed=args.seed)
-        history = behaviour_cloning(policy, ds, bc_config)
-        out = Path(args.out) / "policy.pt"
-        save_policy(out, policy, {"command": command, "algo": "bc", "config": {**asdict(bc_config), "demos": args.demos},
-                                  "history": history})
+        out = train_bc(args.demos, BCConfig(epochs=args.bc_epochs, seed=args.seed), args.out, command=command)
     else:
         from narrowpass.rl.ppo import PPOConfig, train_ppo
 

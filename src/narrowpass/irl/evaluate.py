@@ -7,7 +7,6 @@ import numpy as np
 
 from narrowpass.demos.expert import ExpertCost
 from narrowpass.geometry import CollisionModel
-from narrowpass.irl.features import robot_features
 from narrowpass.irl.metrics import epic_distance, permutation_test, spearman, true_returns
 from narrowpass.sim import SimConfig
 
@@ -19,13 +18,10 @@ def _pack(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
 
 def net_transition_reward(net, model: CollisionModel, config: SimConfig, safety_radius: float):
     """``(s, s') -> sum_i g(f_i(s'))`` for packed states (features of the step ``s -> s'``)."""
-    import torch
+    from narrowpass.irl.maxent import step_rewards
 
     def reward(s: np.ndarray, s_next: np.ndarray) -> np.ndarray:
-        pos = np.stack([s[:, :2], s_next[:, :2]], axis=1)  # (N, 2 states, 2, 2)
-        f = robot_features(model, pos, s[:, 2:], config.step_length, config.goal_tolerance, safety_radius)[:, 1]
-        with torch.no_grad():
-            return net(torch.as_tensor(f)).numpy().sum(axis=1).astype(np.float64)
+        return step_rewards(net, model, config, safety_radius, s[:, :2], s_next[:, :2], s[:, 2:]).sum(axis=1)
 
     return reward
 

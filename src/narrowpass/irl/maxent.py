@@ -93,6 +93,19 @@ def trajectory_reward(net, feats):
     return net(feats[..., 1:, :, :]).sum(dim=(-1, -2))
 
 
+def step_rewards(net, model, config, safety_radius: float, previous: np.ndarray, positions: np.ndarray,
+                 goals: np.ndarray) -> np.ndarray:
+    """``g_theta(f_i)`` of each robot for the steps ``previous -> positions`` (each ``(N, 2, 2)``, goals too): ``(N, 2)``."""
+    import torch
+
+    from narrowpass.irl.features import robot_features
+
+    f = robot_features(model, np.stack([previous, positions], axis=1), goals, config.step_length, config.goal_tolerance,
+                       safety_radius)[:, 1]
+    with torch.no_grad():
+        return net(torch.as_tensor(f)).numpy().astype(np.float64)
+
+
 @dataclass
 class ProblemSet:
     """Features of the demonstrations and of the proposal samples, problem by problem."""

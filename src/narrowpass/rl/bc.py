@@ -11,7 +11,8 @@ of whole demonstrations is kept.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -99,3 +100,19 @@ def behaviour_cloning(policy, dataset, config: BCConfig = BCConfig(), progress: 
     if best_state is not None:
         policy.load_state_dict(best_state)
     return history
+
+
+def train_bc(demos: str | Path, config: BCConfig, out: str | Path, progress: bool = True, command: str = "") -> Path:
+    """Behaviour cloning of a fresh policy on the dataset ``demos``; writes and returns ``<out>/policy.pt``."""
+    from narrowpass.demos import load_dataset
+    from narrowpass.envs.pettingzoo import robot_observation_space
+    from narrowpass.rl.policy import make_policy, save_policy
+
+    ds = load_dataset(demos, load_observations=False)
+    torch.manual_seed(config.seed)
+    policy = make_policy(robot_observation_space(ds.sim_config, 20.0))
+    history = behaviour_cloning(policy, ds, config, progress=progress)
+    path = Path(out) / "policy.pt"
+    save_policy(path, policy, {"command": command, "algo": "bc", "config": {**asdict(config), "demos": str(demos)},
+                               "history": history})
+    return path

@@ -129,8 +129,5 @@ class PolicyController:
         obs = {"image": torch.as_tensor(images.reshape(2 * w, *images.shape[2:])).float(),  # SB3 scales by 1/255
                "goal": torch.as_tensor(goal.reshape(2 * w, 3))}
         with torch.no_grad():
-            feats = self.policy.extract_features(obs, self.policy.pi_features_extractor)
-            latent = self.policy.mlp_extractor.forward_actor(feats)
-            dist = self.policy._get_action_dist_from_latent(latent)
-            a = dist.get_actions(deterministic=self.deterministic)
+            a = self.policy.get_distribution(obs).get_actions(deterministic=self.deterministic)
         return vmax * a.numpy().astype(np.float64).reshape(w, 2, 2)

@@ -21,7 +21,6 @@ from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from narrowpass.demos.expert import ExpertCost
 from narrowpass.geometry import CollisionModel
-from narrowpass.irl.features import robot_features
 from narrowpass.sim import SimConfig
 
 
@@ -39,17 +38,11 @@ class LearnedReward:
     def __init__(self, net, model: CollisionModel, config: SimConfig, safety_radius: float):
         self.net, self.model, self.config, self.safety_radius = net, model, config, safety_radius
 
-    def _g(self, traj: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        import torch
-
-        f = robot_features(self.model, traj, goals, self.config.step_length, self.config.goal_tolerance,
-                           self.safety_radius)[:, 1]
-        with torch.no_grad():
-            return self.net(torch.as_tensor(f)).numpy().astype(np.float64)
-
     def __call__(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        parked = self._g(np.stack([goals, goals], axis=1), goals)
-        return self._g(np.stack([previous, positions], axis=1), goals) - parked
+        from narrowpass.irl.maxent import step_rewards
+
+        args = (self.net, self.model, self.config, self.safety_radius)
+        return step_rewards(*args, previous, positions, goals) - step_rewards(*args, goals, goals, goals)
 
 
 class TrueCostReward:
