@@ -1,20 +1,29 @@
 """IRL quality and speed benchmark on the reference map (issue: MaxEnt deep IRL).
 
 Builds the proposal samples of 100 demonstrations once, measures the time of one IRL update
-(loss, backward pass and Adam step) over all 100 problems x 64 samples, then trains the
-importance-weighted estimator and the seed's unweighted variant on the same training problems
-and prints the validation table of DESIGN §7 on the held-out problems: Spearman(R, -c*),
-EPIC distance to the true reward, held-out demonstration log-likelihood, effective sample size,
-and the permutation test, for both learned rewards, a random network and the true reward.
+(loss, backward pass and Adam step) over all 100 problems x 64 samples, then trains on the same
+training problems
+
+- the importance-weighted estimator over noisy path-tracker samples (``proposal="trackers"``),
+- the seed's unweighted variant over the same samples,
+- the estimator relative to the planner's base measure (``proposal="planner"``: fresh draws of
+  the expert's candidate paths, ``log q = 0``; relative-entropy IRL),
+
+and prints the validation table of DESIGN §7 on the held-out problems (Spearman(R, -c*), EPIC
+distance to the true reward, held-out demonstration log-likelihood, effective sample size, the
+permutation test) for the learned rewards, a random network and the true reward, twice: on the
+held-out problems' tracker samples and on their planner samples.
 
 Usage::
 
     .venv/bin/python benchmarks/irl_quality.py [--demos results/irl/demos100.h5] [--samples 64]
-        [--paths 8] [--iterations 150] [--holdout 0.25] [--seed 0] [--out results/irl] [--timing-only]
+        [--planner-samples 32] [--planner-iterations 600] [--paths 8] [--iterations 150]
+        [--holdout 0.25] [--validation 0.2] [--estimators importance,unweighted,planner base measure]
+        [--workers 2] [--seed 0] [--out results/irl] [--timing-only]
 
 The demonstrations are generated with ``narrowpass demos --n 100 --workers 2`` when the file does
-not exist. Writes ``<out>/quality.md`` (the table), ``<out>/quality.json`` (figures and
-settings), the two reward checkpoints and their heat maps.
+not exist. Writes ``<out>/quality.md`` (the tables), ``<out>/quality.json`` (figures and
+settings), the reward checkpoints and their heat maps (finished checkpoints are reused).
 """
 
 from __future__ import annotations
@@ -36,26 +45,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--demos", default="results/irl/demos100.h5")
     ap.add_argument("--samples", type=int, default=64)
+    ap.add_argument("--planner-samples", type=int, default=32)
+    ap.add_argument("--planner-iterations", type=int, default=600,
+                    help="updates of the planner-base-measure estimator (10x cheaper each; early stopping picks one)")
     ap.add_argument("--paths", type=int, default=8)
     ap.add_argument("--iterations", type=int, default=150)
-    ap.add_argument("--holdout", type=float, default=0.25)
+    ap.add_argument("--holdout", type=float, default=0.25, help="fraction of problems for the validation table")
+    ap.add_argument("--validation", type=float, default=0.2,
+                    help="fraction of the other problems used for early stopping (the rest trains)")
+    ap.add_argument("--estimators", default="importance,unweighted,planner base measure",
+                    help="comma-separated subset of the estimators to train and compare")
+    ap.add_argument("--workers", type=int, default=2, help="processes drawing the samples")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="results/irl")
     ap.add_argument("--timing-only", action="store_true", help="stop after measuring the time per update")
     args = ap.parse_args()
 
-    import torch
-
     from narrowpass.cli import main as cli
     from narrowpass.demos import load_dataset
-    from narrowpass.demos.expert import ExpertConfig
-    from narrowpass.envs.render import save_figure
-    from narrowpass.fileio import atomic_write_bytes
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.irl.evaluate import format_rows, validation_rows
-    from narrowpass.irl.features import NUM_FEATURES
-    from narrowpass.irl.maxent import IRLConfig, build_problems, irl_loss, reward_network, train
-    from narrowpass.irl.plots import plot_reward
+    from narrowpass.irl.maxent import IRLConfig, build_problems
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -64,11 +72,25 @@ def main() -> None:
     ds = load_dataset(args.demos, load_observations=False)
     base = IRLConfig(samples_per_problem=args.samples, paths_per_problem=args.paths, iterations=args.iterations,
                      seed=args.seed)
+    chosen = args.estimators.split(",")
+    use_trackers = args.timing_only or bool({"importance", "unweighted"} & set(chosen))
     t0 = time.perf_counter()
-    problems = build_problems(ds, base)
+    problems = build_problems(ds, base, workers=args.workers) if use_trackers else None
     t_build = time.perf_counter() - t0
+    if use_trackers:
+        t_update = _time_per_update(problems, base, args)
+    if args.timing_only:
+        return
+    _compare(args, ds, base, problems, chosen, t_build, t_update if use_trackers else float("nan"))
 
-    # Time per update over every problem.
+
+def _time_per_update(problems, base, args) -> float:
+    """Median time of one update (loss, backward pass, Adam step) over every problem."""
+    import torch
+
+    from narrowpass.irl.features import NUM_FEATURES
+    from narrowpass.irl.maxent import irl_loss, reward_network
+
     torch.manual_seed(args.seed)
     net = reward_network(NUM_FEATURES, base.hidden)
     opt = torch.optim.Adam(net.parameters(), lr=base.lr)
@@ -83,53 +105,93 @@ def main() -> None:
         opt.step()
         times.append(time.perf_counter() - t)
     t_update = float(np.median(times))
-    print(f"{len(problems)} problems x {args.samples} samples: samples and features {t_build:.1f} s, "
-          f"{t_update:.2f} s per update (median of 5)")
-    if args.timing_only:
-        return
+    print(f"{len(problems)} problems x {args.samples} samples: {t_update:.2f} s per update (median of 5)")
+    return t_update
 
-    n = len(problems)
+
+def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
+    """Train the chosen estimators and write the validation tables."""
+    import torch
+
+    from narrowpass.envs.render import save_figure
+    from narrowpass.fileio import atomic_write_bytes
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.irl.evaluate import format_rows, validation_rows
+    from narrowpass.irl.features import NUM_FEATURES
+    from narrowpass.irl.maxent import IRLConfig, build_problems, reward_network, train
+    from narrowpass.irl.plots import plot_reward
+    from narrowpass.demos.expert import ExpertConfig
+
+    out = Path(args.out)
+    n = len(ds)
     order = np.random.default_rng(args.seed).permutation(n)
     n_test = max(1, int(round(args.holdout * n)))
-    test, train_ids = np.sort(order[:n_test]), np.sort(order[n_test:])
+    n_val = int(round(args.validation * (n - n_test)))
+    test, val_ids, train_ids = np.sort(order[:n_test]), np.sort(order[n_test:n_test + n_val]), np.sort(order[n_test + n_val:])
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
     cost = ExpertConfig.from_dict(ds.expert).cost
+    t0 = time.perf_counter()
+    planner_base = IRLConfig(**{**base.__dict__, "proposal": "planner", "samples_per_problem": args.planner_samples,
+                                "iterations": args.planner_iterations})
+    planner_problems = build_problems(ds, planner_base, workers=args.workers)
+    t_build_planner = time.perf_counter() - t0
     rewards: dict[str, object] = {}
     summary: dict[str, dict] = {}
-    for estimator in ("importance", "unweighted"):
-        config = IRLConfig(**{**base.__dict__, "estimator": estimator})
-        ck = out / f"reward_{estimator}.pt"
+    variants = {"importance": (IRLConfig(**{**base.__dict__, "estimator": "importance"}), problems, "reward_importance"),
+                "unweighted": (IRLConfig(**{**base.__dict__, "estimator": "unweighted"}), problems, "reward_unweighted"),
+                "planner base measure": (planner_base, planner_problems, "reward_planner")}
+    for estimator, (config, source, stem) in variants.items():
+        if estimator not in chosen:
+            continue
+        ck = out / f"{stem}.pt"
         t = time.perf_counter()
-        result = train(problems.subset(train_ids), config, ck, resume=True,
-                       meta={"demos": str(args.demos), "train": train_ids.tolist(), "test": test.tolist()})
+        result = train(source.subset(train_ids), config, ck, resume=True,
+                       validation=source.subset(val_ids) if len(val_ids) else None,
+                       meta={"demos": str(args.demos), "train": train_ids.tolist(), "validation": val_ids.tolist(),
+                             "test": test.tolist()})
         ess = [h["ess_mean"] for h in result.history]
-        summary[estimator] = {"train_seconds": time.perf_counter() - t, "ess_mean_first": ess[0],
+        best = min(result.history, key=lambda h: h.get("val_loss", -h["iteration"]))
+        summary[estimator] = {"train_seconds": time.perf_counter() - t, "best_iteration": best["iteration"],
+                              "ess_mean_first": ess[0],
                               "ess_mean_last": ess[-1], "ess_mean_max": max(ess), "loss_last": result.history[-1]["loss"]}
         rewards[estimator] = result.net
         ep = ds.episodes[int(train_ids[0])]
         fig = plot_reward(result.net, ds.grid, ds.sim_config, ep.goals[0], ep.starts[1], cost,
                           title=f"learned reward of robot 0 ({estimator})", safety_radius=config.safety_radius)
-        save_figure(fig, out / f"reward_{estimator}.png")
+        save_figure(fig, out / f"{stem}.png")
     torch.manual_seed(args.seed)
     rewards["random network"] = reward_network(NUM_FEATURES, base.hidden).eval()
     rewards["true reward -c*"] = None
-    rows = validation_rows(problems.subset(test), rewards, model, ds.sim_config, cost, base.safety_radius, seed=args.seed)
-    table = format_rows(rows)
+    beta = ExpertConfig.from_dict(ds.expert).beta
+    rows = (validation_rows(problems.subset(test), rewards, model, ds.sim_config, cost, base.safety_radius, seed=args.seed,
+                            beta=beta) if problems is not None else [])
+    planner_rows = validation_rows(planner_problems.subset(test), rewards, model, ds.sim_config, cost, base.safety_radius,
+                                   seed=args.seed, beta=beta)
+    table = ((f"On the held-out problems' tracker samples ({args.samples} per problem):\n\n" + format_rows(rows) + "\n\n"
+              if rows else "")
+             + f"On the held-out problems' planner samples ({args.planner_samples} per problem; log-likelihood and "
+               "ESS relative to the planner's base measure; for the true reward at the expert's beta):\n\n" + format_rows(planner_rows))
     # Spread of log q within a problem: why trajectory-level weights are degenerate.
-    logq_std = float(problems.log_q.std(axis=1).mean())
-    header = (f"{len(train_ids)} training / {len(test)} held-out problems of {args.demos}, {args.samples} samples and "
-              f"{args.paths} planner paths per problem, {args.iterations} updates; {t_update:.2f} s per update for "
-              f"{n} problems x {args.samples} samples ({platform.processor() or platform.machine()}, torch "
-              f"{torch.__version__}); mean within-problem std of log q: {logq_std:.1f} nats")
+    logq_std = float(problems.log_q.std(axis=1).mean()) if problems is not None else float("nan")
+    machine = f"{platform.processor() or platform.machine()}, torch {torch.__version__}"
+    header = (f"{len(train_ids)} training / {len(val_ids)} early-stopping / {len(test)} held-out problems of {args.demos}; "
+              f"planner base measure: {args.planner_samples} planner samples per problem, {args.planner_iterations} "
+              f"updates at most, samples drawn in {t_build_planner:.0f} s")
+    if problems is not None:
+        header += (f"; trackers: {args.samples} samples around {args.paths} planner paths per problem, {args.iterations} "
+                   f"updates at most, {t_update:.2f} s per update for {n} problems x {args.samples} samples ({machine}), "
+                   f"mean within-problem std of log q {logq_std:.1f} nats, samples drawn in {t_build:.0f} s")
     print(header)
     print(table)
     for est, s in summary.items():
-        print(f"{est}: ESS mean first {s['ess_mean_first']:.2f}, last {s['ess_mean_last']:.2f}, max {s['ess_mean_max']:.2f}; "
+        print(f"{est}: best update {s['best_iteration']}; ESS mean first {s['ess_mean_first']:.2f}, last "
+              f"{s['ess_mean_last']:.2f}, max {s['ess_mean_max']:.2f}; "
               f"{s['train_seconds']:.0f} s")
     atomic_write_bytes(out / "quality.md", (header + "\n\n" + table + "\n").encode())
     atomic_write_bytes(out / "quality.json", json.dumps(
         {"settings": vars(args), "build_seconds": t_build, "seconds_per_update": t_update, "logq_std": logq_std,
-         "rows": rows, "training": summary}, indent=2, default=float).encode())
+         "build_planner_seconds": t_build_planner, "rows": rows, "planner_rows": planner_rows, "training": summary},
+        indent=2, default=float).encode())
 
 
 if __name__ == "__main__":

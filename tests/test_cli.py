@@ -17,11 +17,11 @@ def test_entry_point_help_lists_commands():
     exe = Path(sys.executable).parent / "narrowpass"
     cmd = [str(exe)] if exe.exists() else [shutil.which("narrowpass") or "narrowpass"]
     out = subprocess.run([*cmd, "--help"], capture_output=True, text=True, check=True).stdout
-    for word in ("plan", "demos", "irl", "irl-eval", "train", "evaluate", "episode", "map"):
+    for word in ("plan", "demos", "irl", "irl-eval", "train", "rl-irl", "evaluate", "episode", "map"):
         assert word in out
 
 
-@pytest.mark.parametrize("command", ["plan", "demos", "irl", "irl-eval", "train", "evaluate", "episode", "map"])
+@pytest.mark.parametrize("command", ["plan", "demos", "irl", "irl-eval", "train", "rl-irl", "evaluate", "episode", "map"])
 def test_subcommand_help(command, capsys):
     with pytest.raises(SystemExit) as exc:
         main([command, "--help"])

@@ -131,7 +131,8 @@ def test_checkpoint_round_trip_resume_and_corruption(tmp_path):
         demo_feats=rng.normal(size=(p, t + 1, 2, NUM_FEATURES)).astype(np.float32),
         sample_feats=rng.normal(size=(p, j, t + 1, 2, NUM_FEATURES)).astype(np.float32),
         log_q=rng.normal(size=(p, j)), demo_log_q=rng.normal(size=p), sample_positions=np.zeros((p, j, t + 1, 2, 2)),
-        demo_positions=np.zeros((p, t + 1, 2, 2)), goals=np.zeros((p, 2, 2)))
+        demo_positions=np.zeros((p, t + 1, 2, 2)), goals=np.zeros((p, 2, 2)),
+        rollout_feats=np.zeros((p, 0, t + 1, 2, NUM_FEATURES), np.float32), rollout_log_q=np.zeros((p, 0)))
     cfg = IRLConfig(iterations=10, checkpoint_every=5, hidden=8)
     out = tmp_path / "reward.pt"
     full = train(problems, cfg, out, progress=False)
@@ -160,3 +161,94 @@ def test_checkpoint_round_trip_resume_and_corruption(tmp_path):
         load_reward(tmp_path / "missing.pt")
     with pytest.raises(CheckpointError, match="other settings"):
         train(problems, IRLConfig(iterations=10, checkpoint_every=5, hidden=8, lr=0.1), out, progress=False)
+
+
+def test_component_sampling_draws_from_one_component(mixture_and_samples):
+    mix, _, goals = mixture_and_samples
+    rng = np.random.default_rng(0)
+    s = mix.sample(GRID, mix.paths[0][0], goals, 4, 300, rng, component=2)
+    assert (s.component == 2).all()
+    np.testing.assert_allclose(s.log_q, mix.log_density(s.positions, s.u, s.active))  # still the mixture's density
+    with pytest.raises(Exception, match="component"):
+        mix.sample(GRID, mix.paths[0][0], goals, 1, 10, rng, component=3)
+
+
+def test_loss_with_several_demonstrations_per_problem():
+    torch.manual_seed(0)
+    net = reward_network(NUM_FEATURES, 8)
+    demos = torch.randn(3, 4, 11, 2, NUM_FEATURES)
+    samp = torch.randn(3, 5, 11, 2, NUM_FEATURES)
+    log_q, demo_log_q = torch.randn(3, 5), torch.randn(3, 4)
+    loss, ess = irl_loss(net, demos, samp, log_q, demo_log_q)
+    r_d, r_s = trajectory_reward(net, demos), trajectory_reward(net, samp)
+    logw = torch.cat([r_s - log_q, r_d - demo_log_q], dim=1)
+    expected = (torch.logsumexp(logw, 1) - math.log(9) - r_d.mean(1)).mean()
+    assert float(loss.detach()) == pytest.approx(float(expected.detach()), rel=1e-6)
+    # One demonstration given as (P, T + 1, 2, F) is the M = 1 case.
+    one, _ = irl_loss(net, demos[:, 0], samp, log_q, demo_log_q[:, 0])
+    same, _ = irl_loss(net, demos[:, :1], samp, log_q, demo_log_q[:, :1])
+    assert float(one.detach()) == pytest.approx(float(same.detach()), rel=1e-6)
+
+
+def test_planner_base_measure_recovers_a_boltzmann_choice():
+    """Demonstrations chosen ∝ p_plan(tau) exp(-beta c(tau)) among draws of a 'planner' p_plan, and
+    samples drawn from p_plan with log q = 0 (relative to that base measure): the fitted reward
+    is -beta c up to a constant (relative-entropy IRL's estimator, Boularias et al. 2011)."""
+    rng = np.random.default_rng(0)
+    beta, p, j, k = 2.0, 400, 40, 6
+    c_paths = np.linspace(0.0, 2.5, k)  # six 'paths' of known cost
+    p_plan = np.array([0.3, 0.25, 0.2, 0.1, 0.1, 0.05])  # the planner does not draw them uniformly
+    demo_prob = p_plan * np.exp(-beta * c_paths)
+    demo_prob /= demo_prob.sum()
+
+    def feats(idx):  # one step, robot 0 carries the cost in feature 0
+        f = np.zeros(idx.shape + (2, 2, NUM_FEATURES), np.float32)
+        f[..., 1, 0, 0] = c_paths[idx]
+        return torch.as_tensor(f)
+
+    demos = feats(rng.choice(k, size=p, p=demo_prob))
+    samples = feats(rng.choice(k, size=(p, j), p=p_plan))
+    torch.manual_seed(0)
+    net = reward_network(NUM_FEATURES, 16)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    zeros = torch.zeros(p, j), torch.zeros(p)
+    for _ in range(400):
+        opt.zero_grad()
+        loss, _ = irl_loss(net, demos, samples, zeros[0], zeros[1])
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        r = trajectory_reward(net, feats(np.arange(k))).numpy()
+    slope = np.polyfit(c_paths, r, 1)[0]
+    assert np.corrcoef(r, -c_paths)[0, 1] > 0.98 and slope == pytest.approx(-beta, rel=0.25), (r, slope)
+
+
+def test_training_with_validation_keeps_the_best_state(tmp_path):
+    from narrowpass.irl.maxent import ProblemSet
+
+    rng = np.random.default_rng(1)
+
+    def problems(p):
+        j, t = 6, 5
+        return ProblemSet(
+            demo_feats=rng.normal(size=(p, t + 1, 2, NUM_FEATURES)).astype(np.float32),
+            sample_feats=rng.normal(size=(p, j, t + 1, 2, NUM_FEATURES)).astype(np.float32),
+            log_q=np.zeros((p, j)), demo_log_q=np.zeros(p), sample_positions=np.zeros((p, j, t + 1, 2, 2)),
+            demo_positions=np.zeros((p, t + 1, 2, 2)), goals=np.zeros((p, 2, 2)),
+            rollout_feats=np.zeros((p, 0, t + 1, 2, NUM_FEATURES), np.float32), rollout_log_q=np.zeros((p, 0)))
+
+    train_set, val_set = problems(4), problems(4)  # pure noise: fitting the training set overfits
+    cfg = IRLConfig(iterations=60, checkpoint_every=20, hidden=16, lr=3e-2)
+    out = tmp_path / "r.pt"
+    result = train(train_set, cfg, out, progress=False, validation=val_set)
+    val = [h["val_loss"] for h in result.history]
+    best = int(np.argmin(val)) + 1
+    assert best < 60 and val[-1] > min(val)  # it did overfit, so early stopping matters here
+    ck = load_checkpoint(out)
+    assert ck["best"]["iteration"] == best
+    net, _ = load_reward(out)
+    with torch.no_grad():
+        vt = (torch.as_tensor(val_set.demo_feats), torch.as_tensor(val_set.sample_feats),
+              torch.zeros(4, 6), torch.zeros(4))
+        assert float(irl_loss(net, *vt)[0]) == pytest.approx(min(val), rel=1e-5)
+        assert float(irl_loss(result.net, *vt)[0]) == pytest.approx(min(val), rel=1e-5)

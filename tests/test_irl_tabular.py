@@ -428,15 +428,16 @@ def test_two_robots_learned_reward_approaches_the_exact_mce_solution():
             out += q_policy[t][s, a]
         return out
 
-    demo_f = torch.as_tensor(features[demos][:, :, None, :], dtype=torch.float32)
-    demo_log_q = torch.as_tensor(log_density(demos), dtype=torch.float32)
+    # float64 throughout: L-BFGS's line search must not depend on float32 rounding (thread count)
+    demo_f = torch.as_tensor(features[demos][:, :, None, :], dtype=torch.float64)
+    demo_log_q = torch.as_tensor(log_density(demos), dtype=torch.float64)
 
     def fit(n_samples: int, estimator: str, seed: int = 0) -> np.ndarray:
         samples = sample_trajectories(mdp, q_policy, T, n_samples, np.random.default_rng([seed, n_samples]))
-        samp_f = torch.as_tensor(features[samples][:, :, None, :], dtype=torch.float32)
+        samp_f = torch.as_tensor(features[samples][:, :, None, :], dtype=torch.float64)
         samp_f = samp_f[None].expand(len(demos), *samp_f.shape)
-        log_q = torch.as_tensor(log_density(samples), dtype=torch.float32)[None].expand(len(demos), n_samples)
-        net = torch.nn.Sequential(torch.nn.Linear(2, 1, bias=False), torch.nn.Flatten(-2))
+        log_q = torch.as_tensor(log_density(samples), dtype=torch.float64)[None].expand(len(demos), n_samples)
+        net = torch.nn.Sequential(torch.nn.Linear(2, 1, bias=False), torch.nn.Flatten(-2)).double()
         net[0].weight.data.zero_()
         opt = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=200, tolerance_grad=1e-7,
                                 line_search_fn="strong_wolfe")

@@ -3,6 +3,7 @@ its checkpoints, behaviour cloning, PPO resume, and the policy as a planner."""
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
@@ -258,3 +259,186 @@ def test_ppo_starts_from_a_policy_checkpoint(tmp_path):
         np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-6, err_msg=name)
     with pytest.raises(ConfigError, match="not both"):
         PPOConfig(init_policy="a.pt", demos="d.h5")
+
+
+def test_airl_relabels_the_rollout_with_its_discriminator(tiny_demos):
+    """The rollout PPO trains on carries f(s, s') - log pi(a|o) - g(goal) per running robot (0 when
+    parked) plus the geodesic shaping, recomputed here from positions recorded independently."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from narrowpass.rl.airl import state_features
+    from narrowpass.rl.ppo import PPOConfig, _airl_callback, make_env
+    from narrowpass.rl.policy import SquashedGaussianPolicy
+
+    _, path = tiny_demos
+    cfg = PPOConfig(reward="airl", demos=str(path), bc_epochs=0, num_worlds=2, n_steps=32, batch_size=64, n_epochs=1,
+                    lr=1e-12, total_timesteps=32 * 4)
+    env = make_env(cfg)
+    airl = _airl_callback(cfg, env)
+    seen = []
+
+    class Record(BaseCallback):
+        def _on_step(self):
+            infos = self.locals["infos"]
+            seen.append([(i["previous_positions"], i["positions"], i["goals"], i["robot"], i["shaping"]) for i in infos])
+            return True
+
+    model = PPO(SquashedGaussianPolicy, env, n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=1,
+                learning_rate=cfg.lr, seed=0, device="cpu")
+    model.learn(cfg.n_steps * env.num_envs, callback=[Record(), airl])
+    assert len(airl.history) == 1 and 0.0 <= airl.history[0]["disc_accuracy"] <= 1.0
+    buf = model.rollout_buffer
+    assert buf.generator_ready  # PPO's update flattened obs/actions env-major: row k * n_steps + t
+    obs_at = {key: v.reshape(env.num_envs, cfg.n_steps, *v.shape[1:]) for key, v in buf.observations.items()}
+    act_at = buf.actions.reshape(env.num_envs, cfg.n_steps, -1)
+    sim = env.get_attr("sim")[0]
+    ccm = airl.collision_model
+    expected = np.zeros((cfg.n_steps, env.num_envs))
+    for t, slots in enumerate(seen):
+        for k, (prev, pos, goals, robot, shaping) in enumerate(slots):
+            f = robot_features(ccm, np.stack([prev, pos])[None], goals[None], sim.config.step_length,
+                               sim.config.goal_tolerance, airl.safety_radius)[0]
+            fg = robot_features(ccm, np.stack([goals, goals])[None], goals[None], sim.config.step_length,
+                                sim.config.goal_tolerance, airl.safety_radius)[0, 1, robot]
+            s, st = torch.as_tensor(f[0, robot])[None], torch.as_tensor(f[1, robot])[None]
+            obs = {key: torch.as_tensor(v[k, t][None]).float() for key, v in obs_at.items()}
+            with torch.no_grad():
+                disc = airl.disc
+                fval = disc.g(st) + disc.gamma * disc.h(state_features(st)) - disc.h(s)
+                logp = model.policy.log_prob(obs, torch.as_tensor(act_at[k, t][None]))
+                r = float(fval - logp - disc.g(torch.as_tensor(fg)[None]))
+            parked = np.linalg.norm(prev[robot] - goals[robot]) <= sim.config.goal_tolerance
+            expected[t, k] = (0.0 if parked else r) + shaping
+    np.testing.assert_allclose(buf.rewards, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_airl_training_checkpoints_resumes_and_writes_a_reward(tiny_demos, tmp_path):
+    from narrowpass.errors import ConfigError
+    from narrowpass.irl.maxent import load_checkpoint, load_reward
+    from narrowpass.rl.ppo import PPOConfig, train_ppo
+
+    _, path = tiny_demos
+    cfg = PPOConfig(reward="airl", demos=str(path), bc_epochs=1, total_timesteps=128, num_worlds=1, n_steps=64,
+                    batch_size=64, n_epochs=1, checkpoint_every=64)
+    train_ppo(cfg, tmp_path / "run", progress=False, command="test")
+    net, _ = load_reward(tmp_path / "run" / "reward.pt")
+    ck = load_checkpoint(tmp_path / "run" / "reward.pt")
+    assert ck["meta"]["algo"] == "airl" and len(ck["history"]) == 1  # one rollout of 2 slots x 64 steps
+    train_ppo(replace(cfg, total_timesteps=256), tmp_path / "run", progress=False)
+    st = torch.load(tmp_path / "run" / "state.pt", weights_only=True)
+    assert st["num_timesteps"] == 256 and len(json.loads(st["airl"]["history"])) == 2
+    with pytest.raises(ConfigError, match="needs demonstrations"):
+        PPOConfig(reward="airl")
+
+
+def test_policy_proposal_density_is_exact_and_seeded():
+    """log q of a policy rollout equals the sum of SB3's squashed-Gaussian log densities of the
+    recorded actions on re-rendered observations (per axis, in velocity units: - log vmax)."""
+    from narrowpass.irl.proposals import PolicyProposal
+    from narrowpass.maps import narrow_passage
+    from narrowpass.sim import TwoRobotSim
+
+    torch.manual_seed(1)
+    cfg = SimConfig()
+    policy = make_policy(robot_observation_space(cfg, 20.0))
+    grid = narrow_passage()
+    starts = np.array([[[1.5, 3.5], [9.4, 3.5]], [[1.5, 6.0], [9.4, 1.0]]])
+    goals = np.array([[[9.4, 3.5], [1.5, 3.5]], [[9.4, 6.0], [1.5, 3.6]]])
+    goals[1, 0] = starts[1, 0] + [0.1, 0.0]  # robot 0 of problem 1 parks within a few steps
+    prop = PolicyProposal(policy, cfg)
+    s = prop.sample(grid, starts, goals, 3, 25, np.random.default_rng(5))
+    assert s.positions.shape == (6, 26, 2, 2) and s.active.shape == (6, 25, 2)
+    assert s.active[3:, -1, 0].sum() < 3  # some parked robots: no action, no density
+    s2 = prop.sample(grid, starts, goals, 3, 25, np.random.default_rng(5))
+    np.testing.assert_array_equal(s.positions, s2.positions)
+    sim = TwoRobotSim(grid, cfg, num_envs=6)
+    sim.reset(np.repeat(starts, 3, axis=0), np.repeat(goals, 3, axis=0))
+    expected = np.zeros(6)
+    for t in range(25):
+        sim.positions[:] = s.positions[:, t]
+        images, goal = sim.observe()
+        for w in range(6):
+            for i in range(2):
+                if s.active[w, t, i]:
+                    obs = {"image": torch.as_tensor(images[w, i][None]).float(), "goal": torch.as_tensor(goal[w, i][None])}
+                    a = torch.as_tensor(np.tanh(s.u[w, t, i])[None], dtype=torch.float32)
+                    with torch.no_grad():
+                        expected[w] += float(policy.log_prob(obs, a)) - 2 * math.log(cfg.vmax)
+    np.testing.assert_allclose(s.log_q, expected, rtol=1e-4, atol=2e-2)
+
+
+def test_rl_irl_loop_grows_the_sample_sets_and_resumes(tiny_demos, tmp_path):
+    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, train
+    from narrowpass.rl.loop import LoopConfig, rl_irl_loop
+    from narrowpass.rl.ppo import PPOConfig
+
+    ds, path = tiny_demos
+    irl_cfg = IRLConfig(samples_per_problem=4, paths_per_problem=1, iterations=3, hidden=8)
+    train(build_problems(ds, irl_cfg, [0, 1], progress=False), irl_cfg, tmp_path / "r.pt", progress=False,
+          meta={"train": [0, 1], "test": [2]})
+    torch.manual_seed(0)
+    save_policy(tmp_path / "p.pt", make_policy(robot_observation_space(ds.sim_config, 20.0)), {"command": "test"})
+    cfg = LoopConfig(demos=str(path), init_reward=str(tmp_path / "r.pt"), init_policy=str(tmp_path / "p.pt"), rounds=2,
+                     policy_samples=2, irl_updates=2, ppo_timesteps=64)
+    ppo = PPOConfig(num_worlds=1, n_steps=32, batch_size=32, n_epochs=1)
+    out = rl_irl_loop(cfg, tmp_path / "loop", ppo, progress=False)
+    log = json.loads((tmp_path / "loop" / "loop.json").read_text())
+    assert [r["round"] for r in log["rounds"]] == [1, 2]
+    assert [r["policy_samples_per_problem"] for r in log["rounds"]] == [2, 4]  # earlier rounds' samples stay
+    assert load_checkpoint(tmp_path / "loop" / "round_2" / "reward.pt")["iteration"] == 3 + 2 * 2
+    assert load_policy(out)[1]["config"]["reward_checkpoint"].endswith("round_2/reward.pt")
+    mtime = out.stat().st_mtime_ns
+    assert rl_irl_loop(cfg, tmp_path / "loop", ppo, progress=False) == out  # finished: nothing is redone
+    assert out.stat().st_mtime_ns == mtime and len(json.loads((tmp_path / "loop" / "loop.json").read_text())["rounds"]) == 2
+
+
+def test_irl_problem_sets_are_the_same_on_two_workers_and_planner_samples_are_expert_draws(tiny_demos):
+    from narrowpass.irl.maxent import IRLConfig, build_problems
+
+    ds, _ = tiny_demos
+    cfg = IRLConfig(samples_per_problem=3, paths_per_problem=1)
+    one = build_problems(ds, cfg, [0, 2], progress=False)
+    two = build_problems(ds, cfg, [0, 2], progress=False, workers=2)
+    for name in ("sample_positions", "log_q", "demo_log_q", "sample_feats"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(two, name), err_msg=name)
+    planner = build_problems(ds, IRLConfig(samples_per_problem=3, proposal="planner"), [1], progress=False)
+    assert planner.sample_positions.shape == (1, 3, 301, 2, 2) and (planner.log_q == 0).all()
+    ep = ds.episodes[1]
+    model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
+    for traj in planner.sample_positions[0]:
+        np.testing.assert_allclose(traj[0], ep.starts)
+        assert np.linalg.norm(traj[-1] - ep.goals, axis=-1).max() <= ds.sim_config.goal_tolerance
+        assert model.path_valid(traj.reshape(-1, 4))
+        # executed like the demonstrations: at most 0.95 vmax per axis and step
+        assert np.abs(np.diff(traj, axis=0)).max() <= 0.95 * ds.sim_config.step_length + 1e-9
+
+
+def test_the_features_represent_the_expert_cost_exactly(tiny_demos):
+    """A network computing -beta c* from the per-robot features (length = speed x step, the clearance
+    hinge, the proximity potential) scores exactly like the true reward in the validation table:
+    the MaxEnt model with these features is well specified."""
+    from narrowpass.demos.expert import ExpertConfig
+    from narrowpass.irl.evaluate import validation_rows
+    from narrowpass.irl.maxent import IRLConfig, build_problems
+
+    ds, _ = tiny_demos
+    cfg = ds.sim_config
+    cost = ExpertConfig.from_dict(ds.expert).cost
+    beta = 2.0
+
+    class TrueReward(torch.nn.Module):
+        def forward(self, f):
+            length = f[..., 5] * cfg.step_length
+            clear = cost.w_clearance * torch.clamp(cost.clearance_margin - f[..., 2], min=0.0) ** 2
+            prox = 0.5 * cost.w_proximity * cost.proximity_radius**2 * f[..., 4]
+            return -beta * (length + clear + prox)
+
+    problems = build_problems(ds, IRLConfig(samples_per_problem=4, proposal="planner"), [0, 1], progress=False)
+    model = CollisionModel(ds.grid, cfg.robot_size, cfg.margin)
+    rows = validation_rows(problems, {"net": TrueReward().double(), "true": None}, model, cfg, cost, 0.6, beta=beta)
+    net, true = rows
+    assert net["spearman_pooled"] == pytest.approx(1.0) and net["epic"] < 1e-3
+    assert net["heldout_loglik"] == pytest.approx(true["heldout_loglik"], abs=1e-3)
+    assert net["ess"] == pytest.approx(true["ess"], rel=1e-3)
+    assert net["demo_margin"] == pytest.approx(beta * true["demo_margin"], rel=1e-4)

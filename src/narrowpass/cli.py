@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -187,24 +188,35 @@ def _cmd_irl(args: argparse.Namespace) -> int:
 
     ds = load_dataset(args.demos, load_observations=False)
     config = IRLConfig(horizon=args.horizon, samples_per_problem=args.samples, paths_per_problem=args.paths,
-                       iterations=args.iterations, estimator=args.estimator, seed=args.seed)
+                       iterations=args.iterations, estimator=args.estimator, proposal=args.proposal, seed=args.seed)
     n = len(ds)
     if not 0 <= args.holdout < 1:
         raise ConfigError("holdout", f"must be in [0, 1), got {args.holdout!r}")
     n_test = min(n - 1, max(1, int(round(args.holdout * n)))) if args.holdout > 0 and n > 1 else 0
     order = np.random.default_rng(args.seed).permutation(n)
     test_ids, train_ids = sorted(order[:n_test].tolist()), sorted(order[n_test:].tolist())
+    if not 0 <= args.validation < 1:
+        raise ConfigError("validation", f"must be in [0, 1), got {args.validation!r}")
+    n_val = int(round(args.validation * len(train_ids)))
+    val_ids = sorted(order[n_test:n_test + n_val].tolist())
+    train_ids = sorted(order[n_test + n_val:].tolist())
     t0 = time.perf_counter()
-    problems = build_problems(ds, config, train_ids)
-    held_out = build_problems(ds, config, test_ids) if test_ids else None
+    problems = build_problems(ds, config, train_ids, workers=args.workers)
+    held_out = build_problems(ds, config, test_ids, workers=args.workers) if test_ids else None
+    validation = build_problems(ds, config, val_ids, workers=args.workers) if val_ids else None
     t_build = time.perf_counter() - t0
-    result = train(problems, config, args.out, meta={"demos": str(args.demos), "train": train_ids, "test": test_ids})
+    result = train(problems, config, args.out, validation=validation,
+                   meta={"demos": str(args.demos), "train": train_ids, "validation": val_ids, "test": test_ids})
     last = result.history[-1]
     secs = np.median([h["seconds"] for h in result.history])
     print(f"reward       {args.out} ({config.estimator} estimator, {len(train_ids)} training problems x "
           f"{config.samples_per_problem} samples, {config.iterations} updates)")
     print(f"time         samples and features {t_build:.1f} s; {secs:.3f} s per update")
     print(f"final        loss {last['loss']:.3f}, effective sample size mean {last['ess_mean']:.2f}, min {last['ess_min']:.2f}")
+    if validation is not None:
+        best = min(result.history, key=lambda h: h["val_loss"])
+        print(f"early stop   best validation loss {best['val_loss']:.3f} at update {best['iteration']} "
+              f"({len(val_ids)} validation problems); that state is the reward")
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
     cost = ExpertConfig.from_dict(ds.expert).cost
     import torch
@@ -244,17 +256,19 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     test_ids = first["meta"].get("test") or []
     if not test_ids:
         raise ConfigError("rewards", f"{args.rewards[0]} was trained without held-out problems (--holdout 0)")
-    problems = build_problems(ds, config, test_ids)
+    problems = build_problems(ds, config, test_ids, workers=args.workers)
     rewards: dict[str, object] = {}
     for path in args.rewards:
         net, cfg = load_reward(path)
-        rewards[f"{Path(path).name} ({cfg.estimator})"] = net
+        algo = load_checkpoint(path)["meta"].get("algo", cfg.estimator)
+        rewards[f"{Path(path).name} ({algo})"] = net
     torch.manual_seed(args.seed)
     rewards["random network"] = reward_network(NUM_FEATURES, config.hidden).eval()
     rewards["true reward -c*"] = None
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
-    rows = validation_rows(problems, rewards, model, ds.sim_config, ExpertConfig.from_dict(ds.expert).cost,
-                           config.safety_radius, seed=args.seed)
+    expert = ExpertConfig.from_dict(ds.expert)
+    rows = validation_rows(problems, rewards, model, ds.sim_config, expert.cost, config.safety_radius, seed=args.seed,
+                           beta=expert.beta)
     print(f"{len(test_ids)} held-out problems x {config.samples_per_problem} proposal samples of {args.demos}")
     print(format_rows(rows))
     return 0
@@ -278,6 +292,27 @@ def _cmd_train(args: argparse.Namespace) -> int:
                            num_worlds=args.worlds, seed=args.seed, goal_bonus=args.goal_bonus,
                            init_policy=args.init_policy or "")
         out = train_ppo(config, args.out, command=command)
+    print(f"policy       {out}")
+    return 0
+
+
+def _cmd_rl_irl(args: argparse.Namespace) -> int:
+    import shlex
+
+    from narrowpass.rl.loop import LoopConfig, rl_irl_loop
+    from narrowpass.rl.ppo import PPOConfig
+
+    command = "narrowpass " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    config = LoopConfig(demos=args.demos, init_reward=args.reward_checkpoint, init_policy=args.init_policy,
+                        rounds=args.rounds, policy_samples=args.policy_samples, irl_updates=args.irl_updates,
+                        ppo_timesteps=args.ppo_timesteps, seed=args.seed)
+    out = rl_irl_loop(config, args.out, PPOConfig(scenario=args.scenario, num_worlds=args.worlds,
+                                                  goal_bonus=args.goal_bonus), command=command)
+    log = json.loads((Path(args.out) / "loop.json").read_text())
+    for rec in log["rounds"]:
+        print(f"round {rec['round']}: reward ESS {rec['ess_mean']:.2f}, held-out Spearman(R, -c*) "
+              f"{rec['heldout_spearman']['pooled']:.3f}, policy samples at goal {rec['policy_samples_reached']:.0%}, "
+              f"PPO training success {rec['ppo_success']:.0%} ({rec['ppo_episodes']} episodes)")
     print(f"policy       {out}")
     return 0
 
@@ -369,19 +404,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, default=300, help="fixed horizon in steps (default 300)")
     p.add_argument("--estimator", default="importance", choices=["importance", "unweighted"],
                    help="importance-sampled partition function, or the seed's unweighted softmax")
-    p.add_argument("--holdout", type=float, default=0.2, help="fraction of problems held out for validation (default 0.2)")
+    p.add_argument("--proposal", default="trackers", choices=["trackers", "planner"],
+                   help="samples: noisy path trackers with exact densities, or fresh draws of the expert's planner "
+                        "(MaxEnt relative to the planner's distribution; see narrowpass.irl.maxent)")
+    p.add_argument("--workers", type=int, default=1, help="processes drawing the samples (default 1)")
+    p.add_argument("--holdout", type=float, default=0.2, help="fraction of problems held out for testing (default 0.2)")
+    p.add_argument("--validation", type=float, default=0.0,
+                   help="fraction of the other problems kept for early stopping on their loss (default 0: none)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the samples and the network (default 0)")
     p.add_argument("--plot", default=None, help="write a heat map of the learned reward next to the true cost")
     p.set_defaults(func=_cmd_irl)
 
     p = sub.add_parser("train", help="train the shared per-robot policy: behaviour cloning or PPO (needs the irl extra)",
                        description="--algo bc fits the policy to demonstrations; --algo ppo trains it with PPO on the "
-                                   "hand-written, the true (expert cost) or a learned IRL reward, optionally warm started "
-                                   "by behaviour cloning (--demos). Checkpoints in --out; rerun the same command to resume.")
+                                   "hand-written, the true (expert cost), a learned IRL reward or AIRL's (learned "
+                                   "adversarially from --demos), optionally warm started by behaviour cloning (--demos, "
+                                   "--bc-epochs > 0). Checkpoints in --out; rerun the same command to resume.")
     p.add_argument("--algo", default="ppo", choices=["ppo", "bc"])
-    p.add_argument("--reward", default="learned", choices=["hand", "true", "learned"], help="PPO reward (default learned)")
+    p.add_argument("--reward", default="learned", choices=["hand", "true", "learned", "airl"],
+                   help="PPO reward (default learned); airl learns its reward adversarially from --demos")
     p.add_argument("--reward-checkpoint", default=None, help="IRL reward for --reward learned (from 'narrowpass irl')")
-    p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start")
+    p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start (--bc-epochs 0: "
+                                                 "none) and for AIRL's discriminator")
     p.add_argument("--init-policy", default=None, help="start PPO from this policy checkpoint (instead of --demos)")
     p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs (default 6)")
     p.add_argument("--timesteps", type=int, default=150_000, help="PPO agent steps (default 150000)")
@@ -392,6 +436,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("rl-irl", help="the RL-IRL loop: alternate MaxEnt reward updates and PPO on the learned reward",
+                       description="Each round rolls the current policy out on the reward's training problems, adds the "
+                                   "rollouts (with their exact densities) to the IRL sample sets, updates the reward and "
+                                   "trains PPO on it from the previous policy. Writes <out>/round_<r>/ and <out>/loop.json; "
+                                   "rerun the same command to resume.")
+    p.add_argument("--demos", required=True, help="the dataset the reward was trained on")
+    p.add_argument("--reward-checkpoint", required=True, help="starting reward, from 'narrowpass irl' (with --holdout > 0)")
+    p.add_argument("--init-policy", required=True, help="starting policy checkpoint (e.g. src/narrowpass/data/policy.pt)")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--policy-samples", type=int, default=16, help="policy rollouts per problem and round (default 16)")
+    p.add_argument("--irl-updates", type=int, default=30, help="reward updates per round (default 30)")
+    p.add_argument("--ppo-timesteps", type=int, default=50_000, help="PPO agent steps per round (default 50000)")
+    p.add_argument("--worlds", type=int, default=8, help="two-robot worlds stepped together in PPO (default 8)")
+    p.add_argument("--goal-bonus", type=float, default=0.0, help="reward on arrival added to the learned reward")
+    p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="results/rl/loop", help="output folder (default results/rl/loop)")
+    p.set_defaults(func=_cmd_rl_irl)
 
     p = sub.add_parser("evaluate", help="planners and policies on the same seeded queries: success, length, time",
                        description="Answer --instances seeded queries of the reference map with each method and print "
@@ -411,6 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "than samples; for each checkpoint, a random network and the true reward.")
     p.add_argument("--demos", required=True, help="the dataset the rewards were trained on")
     p.add_argument("--rewards", nargs="+", required=True, help="reward checkpoints written by 'narrowpass irl'")
+    p.add_argument("--workers", type=int, default=1, help="processes drawing the samples (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random network and the tests (default 0)")
     p.set_defaults(func=_cmd_irl_eval)
 

@@ -4,6 +4,7 @@ evaluated on the same held-out problems (their demonstrations and proposal sampl
 from __future__ import annotations
 
 import numpy as np
+from scipy.special import logsumexp
 
 from narrowpass.demos.expert import ExpertCost
 from narrowpass.geometry import CollisionModel
@@ -39,10 +40,13 @@ def true_transition_reward(model: CollisionModel, cost: ExpertCost):
 
 
 def validation_rows(problems, rewards: dict[str, object], model: CollisionModel, config: SimConfig,
-                    cost: ExpertCost, safety_radius: float, seed: int = 0, estimator: str = "importance") -> list[dict]:
+                    cost: ExpertCost, safety_radius: float, seed: int = 0, estimator: str = "importance",
+                    beta: float | None = None) -> list[dict]:
     """One row per reward: Spearman with ``-c*``, EPIC distance to the true reward, held-out
     demonstration log-likelihood (``-loss`` of the importance estimator), its ESS, and the
-    permutation test. ``rewards`` maps a name to a reward network, or to ``None`` for the true reward."""
+    permutation test. ``rewards`` maps a name to a reward network, or to ``None`` for the true reward,
+    whose log-likelihood and ESS are those of ``R = -beta c*`` (the expert's inverse temperature;
+    not reported without ``beta``)."""
     import torch
 
     from narrowpass.irl.maxent import irl_loss, trajectory_reward
@@ -65,13 +69,21 @@ def validation_rows(problems, rewards: dict[str, object], model: CollisionModel,
             r_samp, r_demo = truth, truth_demo
             epic = epic_distance(true_tr, true_tr, s, s_next, np.random.default_rng(seed))
             ll, ess = float("nan"), float("nan")
+            if beta is not None:
+                logw = np.concatenate([beta * truth - problems.log_q, (beta * truth_demo - problems.demo_log_q)[:, None]],
+                                      axis=1)
+                log_z = logsumexp(logw, axis=1) - np.log(logw.shape[1])
+                ll = float(np.mean(beta * truth_demo - log_z))
+                w = np.exp(logw - logsumexp(logw, axis=1, keepdims=True))
+                ess = float(np.mean(1.0 / (w**2).sum(axis=1)))
         else:
             with torch.no_grad():
                 r_samp = trajectory_reward(net, torch.as_tensor(problems.sample_feats)).numpy().astype(np.float64)
                 r_demo = trajectory_reward(net, torch.as_tensor(problems.demo_feats)).numpy().astype(np.float64)
-                loss, ess_t = irl_loss(net, torch.as_tensor(problems.demo_feats), torch.as_tensor(problems.sample_feats),
+                pos_feats, pos_log_q = problems.positives()
+                loss, ess_t = irl_loss(net, torch.as_tensor(pos_feats), torch.as_tensor(problems.sample_feats),
                                        torch.as_tensor(problems.log_q, dtype=torch.float32),
-                                       torch.as_tensor(problems.demo_log_q, dtype=torch.float32), estimator)
+                                       torch.as_tensor(pos_log_q, dtype=torch.float32), estimator)
             ll, ess = -float(loss), float(ess_t.mean())
             epic = epic_distance(net_transition_reward(net, model, config, safety_radius), true_tr, s, s_next,
                                  np.random.default_rng(seed))

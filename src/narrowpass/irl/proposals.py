@@ -23,6 +23,10 @@ and the mixture ``q = sum_k alpha_k q_k`` of a whole sequence is a log-sum-exp o
 per-step sums. Samples are goal-reaching by construction (the target stays at the goal) and
 cover the passing orders and waiting places of the K paths. Samples keep ``u`` (not ``a``), which
 avoids ``atanh`` of saturated actions when another component's density is evaluated.
+
+:class:`PolicyProposal` (DESIGN §7, third proposal): rollouts of the shared PPO policy with the
+same exact squashed-Gaussian density; its samples enter the estimator as their own stratum
+(:func:`narrowpass.irl.maxent.with_samples`), so no cross densities are needed.
 """
 
 from __future__ import annotations
@@ -50,6 +54,13 @@ class TrajectorySamples:
     active: np.ndarray  # (J, T, 2) bool: robot running at that step (its action counts)
     component: np.ndarray  # (J,) component drawn from
     log_q: np.ndarray  # (J,) log density of the action sequence under the mixture
+
+
+def squashed_gaussian_log_density(u: np.ndarray, mu: np.ndarray, sigma, vmax: float) -> np.ndarray:
+    """Per-axis ``log N(u; mu, sigma^2) - log(vmax (1 - tanh(u)^2))``: the density of ``a = vmax tanh(u)``."""
+    jac = np.log(vmax) + np.log1p(-np.tanh(u) ** 2 + 1e-300)
+    z = (u - mu) / sigma
+    return -0.5 * z**2 - np.log(sigma) - 0.5 * _LOG_2PI - jac
 
 
 class PathTrackerMixture:
@@ -100,13 +111,9 @@ class PathTrackerMixture:
 
     def component_log_density(self, positions: np.ndarray, u: np.ndarray, active: np.ndarray) -> np.ndarray:
         """``(J, K)``: log density of each sample's running actions under each component."""
-        cfg = self.config
-        jac = np.log(cfg.vmax) + np.log1p(-np.tanh(u) ** 2 + 1e-300)  # (J, T, 2, 2)
         out = np.empty((u.shape[0], self.num_components))
         for k in range(self.num_components):
-            mu = self._means(k, positions)
-            z = (u - mu) / self.sigma
-            lp = -0.5 * z**2 - math.log(self.sigma) - 0.5 * _LOG_2PI - jac
+            lp = squashed_gaussian_log_density(u, self._means(k, positions), self.sigma, self.config.vmax)
             out[:, k] = (lp.sum(axis=-1) * active).sum(axis=(1, 2))
         return out
 
@@ -115,14 +122,22 @@ class PathTrackerMixture:
         return logsumexp(self.component_log_density(positions, u, active) + self.log_alpha, axis=1)
 
     def sample(self, grid: OccupancyGrid, starts: np.ndarray, goals: np.ndarray, n: int, horizon: int,
-               rng: np.random.Generator) -> TrajectorySamples:
-        """Draw ``n`` trajectories of ``horizon`` steps in the simulator (absorbing goals, blocked moves)."""
+               rng: np.random.Generator, component: int | None = None) -> TrajectorySamples:
+        """Draw ``n`` trajectories of ``horizon`` steps in the simulator (absorbing goals, blocked moves).
+
+        ``component`` draws from that component only (``log_q`` is still the mixture's density).
+        """
         from dataclasses import replace
 
         cfg = replace(self.config, absorbing_goal=True, collision="block", max_steps=horizon + 1)
         sim = TwoRobotSim(grid, cfg, num_envs=n)
         sim.reset(np.broadcast_to(starts, (n, 2, 2)), np.broadcast_to(goals, (n, 2, 2)))
-        comp = rng.choice(self.num_components, size=n, p=np.exp(self.log_alpha))
+        if component is None:
+            comp = rng.choice(self.num_components, size=n, p=np.exp(self.log_alpha))
+        elif 0 <= component < self.num_components:
+            comp = np.full(n, component)
+        else:
+            raise ConfigError("component", f"must be in [0, {self.num_components}), got {component!r}")
         positions = np.empty((n, horizon + 1, 2, 2))
         u_all = np.zeros((n, horizon, 2, 2))
         active = np.zeros((n, horizon, 2), dtype=bool)
@@ -144,3 +159,58 @@ class PathTrackerMixture:
         u_all *= active[..., None]  # parked robots have no action
         log_q = self.log_density(positions, u_all, active)
         return TrajectorySamples(positions, u_all, active, comp, log_q)
+
+
+class PolicyProposal:
+    """The shared per-robot policy (:class:`~narrowpass.rl.policy.SquashedGaussianPolicy`) as a
+    proposal (DESIGN §7, third proposal): each running robot draws ``u ~ N(mu(o), sigma(o)^2)`` on
+    its own observation ``o`` and acts ``a = vmax tanh(u)``, so the joint density of a sequence is
+    the product of both robots' :func:`squashed_gaussian_log_density` over their running steps.
+    The Gaussian noise comes from ``rng``, so samples are reproducible by seed.
+
+    A rollout of a half-trained policy need not reach the goals; with the fixed horizon and the
+    absorbing goal it is still a valid (low-reward) sample of the same space.
+    """
+
+    def __init__(self, policy, config: SimConfig):
+        self.policy = policy
+        self.config = config
+
+    def sample(self, grid: OccupancyGrid, starts: np.ndarray, goals: np.ndarray, n: int, horizon: int,
+               rng: np.random.Generator) -> TrajectorySamples:
+        """``n`` rollouts for each of the problems ``starts``/``goals`` ``(P, 2, 2)``, stacked problem-major (``P * n``)."""
+        import torch
+        from dataclasses import replace
+
+        cfg = replace(self.config, absorbing_goal=True, collision="block", max_steps=horizon + 1)
+        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2, 2)
+        goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2, 2)
+        m = len(starts) * n
+        sim = TwoRobotSim(grid, cfg, num_envs=m)
+        sim.reset(np.repeat(starts, n, axis=0), np.repeat(goals, n, axis=0))
+        positions = np.empty((m, horizon + 1, 2, 2))
+        positions[:, 0] = sim.positions
+        u_all = np.zeros((m, horizon, 2, 2))
+        active = np.zeros((m, horizon, 2), dtype=bool)
+        log_q = np.zeros(m)
+        images = np.empty((m, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
+        goal_vec = np.empty((m, 2, 3), np.float32)
+        for t in range(horizon):
+            active[:, t] = sim.active
+            if sim.active.any():
+                sim.observe(images, goal_vec)
+                run = np.flatnonzero(sim.active.reshape(-1))  # running robot slots 2 w + i
+                obs = {"image": torch.as_tensor(images.reshape(2 * m, *images.shape[2:])[run]).float(),
+                       "goal": torch.as_tensor(goal_vec.reshape(2 * m, 3)[run])}
+                with torch.no_grad():
+                    gauss = self.policy.get_distribution(obs).distribution
+                    mu, sigma = gauss.mean.numpy().astype(np.float64), gauss.stddev.numpy().astype(np.float64)
+                u = mu + sigma * rng.normal(size=mu.shape)
+                u_flat = np.zeros((2 * m, 2))
+                u_flat[run] = u
+                lp = squashed_gaussian_log_density(u, mu, sigma, cfg.vmax).sum(axis=-1)
+                np.add.at(log_q, run // 2, lp)
+                u_all[:, t] = u_flat.reshape(m, 2, 2)
+                sim.step(cfg.vmax * np.tanh(u_all[:, t]))
+            positions[:, t + 1] = sim.positions
+        return TrajectorySamples(positions, u_all, active, np.full(m, -1), log_q)

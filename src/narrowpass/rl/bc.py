@@ -40,10 +40,11 @@ class BCConfig:
             raise ConfigError("bc.validation", f"must be in [0, 1), got {self.validation!r}")
 
 
-def demonstration_pairs(dataset, episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """``(observations {"image": (N, 4, P, P) uint8, "goal": (N, 3)}, actions (N, 2) in units of vmax)``."""
+def demonstration_steps(dataset, episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """``(observations {"image": (N, 4, P, P) uint8, "goal": (N, 3)}, actions (N, 2) in units of vmax,
+    index (N, 3) = (episode, step, robot))`` of every robot step before its first arrival."""
     cfg = dataset.sim_config
-    images, goals, actions = [], [], []
+    images, goals, actions, index = [], [], [], []
     for e in episodes if episodes is not None else range(len(dataset)):
         ep = dataset.episodes[e]
         img, g = dataset.robot_observations(e)
@@ -54,8 +55,15 @@ def demonstration_pairs(dataset, episodes: list[int] | None = None) -> tuple[dic
             images.append(img[:n, i])
             goals.append(g[:n, i])
             actions.append(ep.actions[:n, i] / cfg.vmax)
+            index.append(np.stack([np.full(n, e), np.arange(n), np.full(n, i)], axis=1))
     return ({"image": np.concatenate(images), "goal": np.concatenate(goals).astype(np.float32)},
-            np.concatenate(actions).astype(np.float32))
+            np.concatenate(actions).astype(np.float32), np.concatenate(index).astype(np.int64))
+
+
+def demonstration_pairs(dataset, episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """``(observations, actions)`` of :func:`demonstration_steps`."""
+    obs, actions, _ = demonstration_steps(dataset, episodes)
+    return obs, actions
 
 
 def _batch_log_prob(policy, obs: dict[str, np.ndarray], actions: np.ndarray, idx: np.ndarray) -> torch.Tensor:

@@ -2,8 +2,10 @@
 
 One :class:`~narrowpass.rl.policy.SquashedGaussianPolicy` acts for every robot slot of a
 :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv`; the reward is the simulator's hand-written one
-(``reward="hand"``), the expert's true cost (``"true"``), or a learned IRL reward network
-(``"learned"``, via :class:`~narrowpass.rl.reward.RewardSwapVecEnv`), plus by default the
+(``reward="hand"``), the expert's true cost (``"true"``), a learned IRL reward network
+(``"learned"``, via :class:`~narrowpass.rl.reward.RewardSwapVecEnv`), or AIRL's adversarially
+learned reward (``"airl"``: :mod:`narrowpass.rl.airl`, its discriminator trained on ``demos``
+after every rollout and written to ``<out>/reward.pt``), plus by default the
 potential-based geodesic progress term of :class:`~narrowpass.rl.reward.GeodesicShaping` (it
 does not change which policies are optimal; Euclidean progress points robots into walls on this
 map). The policy can start from another policy checkpoint (``init_policy``, e.g. to see what a
@@ -36,11 +38,14 @@ from narrowpass.fileio import atomic_write_bytes
 
 @dataclass(frozen=True)
 class PPOConfig:
-    reward: Literal["hand", "true", "learned"] = "hand"
+    reward: Literal["hand", "true", "learned", "airl"] = "hand"
     reward_checkpoint: str = ""  # the IRL reward for reward="learned"
-    demos: str = ""  # demonstrations for the behaviour-cloning warm start ("" = none)
-    init_policy: str = ""  # start from this policy checkpoint instead ("" = none; not with demos)
-    bc_epochs: int = 15
+    demos: str = ""  # demonstrations: the behaviour-cloning warm start, and AIRL's expert data ("" = none)
+    init_policy: str = ""  # start from this policy checkpoint instead ("" = none; not with a BC warm start)
+    bc_epochs: int = 15  # 0 = no behaviour-cloning warm start even with demos
+    airl_updates: int = 16  # discriminator minibatch steps per rollout (reward="airl")
+    airl_lr: float = 1e-3
+    airl_hidden: int = 32
     total_timesteps: int = 200_000
     scenario: str = "swap"
     num_worlds: int = 8
@@ -60,17 +65,21 @@ class PPOConfig:
     checkpoint_every: int = 10_000
 
     def __post_init__(self) -> None:
-        if self.reward not in ("hand", "true", "learned"):
-            raise ConfigError("reward", f"must be 'hand', 'true' or 'learned', got {self.reward!r}")
-        if self.init_policy and self.demos:
-            raise ConfigError("init_policy", "start from a policy checkpoint or from behaviour cloning, not both")
+        if self.reward not in ("hand", "true", "learned", "airl"):
+            raise ConfigError("reward", f"must be 'hand', 'true', 'learned' or 'airl', got {self.reward!r}")
+        if self.init_policy and self.demos and self.bc_epochs:
+            raise ConfigError("init_policy", "start from a policy checkpoint or from behaviour cloning (bc_epochs > 0), "
+                                             "not both")
+        if self.reward == "airl" and not self.demos:
+            raise ConfigError("demos", "reward='airl' needs demonstrations for its discriminator")
         if self.reward == "learned" and not self.reward_checkpoint:
             raise ConfigError("reward_checkpoint", "reward='learned' needs the IRL reward checkpoint")
-        for name in ("bc_epochs", "total_timesteps", "num_worlds", "n_steps", "batch_size", "n_epochs", "checkpoint_every"):
+        for name in ("bc_epochs", "total_timesteps", "num_worlds", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
+                     "airl_updates", "airl_hidden"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name == "bc_epochs" else 1)):
                 raise ConfigError(name, f"must be a positive integer, got {v!r}")
-        for name in ("lr", "clip_range"):
+        for name in ("lr", "clip_range", "airl_lr"):
             if not getattr(self, name) > 0:
                 raise ConfigError(name, f"must be positive, got {getattr(self, name)!r}")
         if not (0 < self.gamma <= 1 and 0 < self.gae_lambda <= 1):
@@ -88,7 +97,7 @@ def make_env(config: PPOConfig):
     sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty))
     venv = RobotSlotVecEnv(scenario=config.scenario, config=sim_config, num_worlds=config.num_worlds, seed=config.seed)
     shaped = (lambda v: GeodesicShaping(v, config.geodesic_shaping)) if config.geodesic_shaping else (lambda v: v)
-    if config.reward == "hand":
+    if config.reward in ("hand", "airl"):  # AIRL's callback replaces the hand reward after each rollout
         return shaped(venv)
     from narrowpass.geometry import CollisionModel
     from narrowpass.rl.reward import LearnedReward, RewardSwapVecEnv, TrueCostReward
@@ -107,12 +116,41 @@ def make_env(config: PPOConfig):
     return shaped(RewardSwapVecEnv(venv, fn, goal_bonus=config.goal_bonus))
 
 
-def _save_state(path: Path, model, config: PPOConfig, curve: list) -> None:
+def _save_state(path: Path, model, config: PPOConfig, curve: list, airl=None) -> None:
     buf = io.BytesIO()
-    torch.save({"format": "narrowpass-ppo-state", "version": 1, "policy": model.policy.state_dict(),
-                "optimizer": model.policy.optimizer.state_dict(), "num_timesteps": int(model.num_timesteps),
-                "config": json.dumps(asdict(config)), "curve": json.dumps(curve)}, buf)
+    state = {"format": "narrowpass-ppo-state", "version": 1, "policy": model.policy.state_dict(),
+             "optimizer": model.policy.optimizer.state_dict(), "num_timesteps": int(model.num_timesteps),
+             "config": json.dumps(asdict(config)), "curve": json.dumps(curve)}
+    if airl is not None:
+        state["airl"] = {"discriminator": airl.disc.state_dict(), "optimizer": airl.opt.state_dict(),
+                         "history": json.dumps(airl.history)}
+    torch.save(state, buf)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def _airl_callback(config: PPOConfig, env):
+    """The AIRL discriminator and its callback (:mod:`narrowpass.rl.airl`), on ``config.demos``."""
+    from narrowpass.demos import load_dataset
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.irl.maxent import IRLConfig
+    from narrowpass.rl.airl import AIRLCallback, AIRLDiscriminator, demonstration_robot_steps
+
+    safety_radius = IRLConfig().safety_radius
+    demos = demonstration_robot_steps(load_dataset(config.demos, load_observations=False), safety_radius)
+    sim = env.get_attr("sim")[0]
+    torch.manual_seed(config.seed)
+    disc = AIRLDiscriminator(config.airl_hidden, config.gamma)
+    opt = torch.optim.Adam(disc.parameters(), lr=config.airl_lr)
+    return AIRLCallback(disc, opt, demos, CollisionModel(sim.grid, sim.config.robot_size, sim.config.margin),
+                        sim.config.step_length, sim.config.goal_tolerance, safety_radius, updates=config.airl_updates,
+                        seed=config.seed)
+
+
+def _save_airl_reward(path: Path, airl, config: PPOConfig, command: str) -> None:
+    from narrowpass.irl.maxent import IRLConfig, save_checkpoint
+
+    save_checkpoint(path, airl.disc.g, airl.opt, len(airl.history), IRLConfig(hidden=config.airl_hidden), airl.history,
+                    {"command": command, "algo": "airl", "config": asdict(config)})
 
 
 def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command: str = "") -> Path:
@@ -130,6 +168,7 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
                 n_epochs=config.n_epochs, gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
                 ent_coef=config.ent_coef, seed=config.seed, verbose=0, tensorboard_log=str(out / "tb"), device="cpu")
     curve: list[dict] = []
+    airl = _airl_callback(config, env) if config.reward == "airl" else None
     if state_path.exists():
         st = torch.load(state_path, map_location="cpu", weights_only=True)
         saved = {k: v for k, v in json.loads(st["config"]).items() if k != "total_timesteps"}
@@ -140,12 +179,16 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
         model.policy.optimizer.load_state_dict(st["optimizer"])
         model.num_timesteps = int(st["num_timesteps"])
         curve = json.loads(st["curve"])
+        if airl is not None:
+            airl.disc.load_state_dict(st["airl"]["discriminator"])
+            airl.opt.load_state_dict(st["airl"]["optimizer"])
+            airl.history = json.loads(st["airl"]["history"])
     elif config.init_policy:
         from narrowpass.rl.policy import load_policy
 
         init, _ = load_policy(config.init_policy)
         model.policy.load_state_dict(init.state_dict())
-    elif config.demos:
+    elif config.demos and config.bc_epochs:
         from narrowpass.demos import load_dataset
         from narrowpass.rl.bc import BCConfig, behaviour_cloning
 
@@ -163,7 +206,7 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
                     curve.append({"steps": int(self.num_timesteps), "success": ep["success"], "reached": ep["reached"],
                                   "length": ep["l"]})
             if self.num_timesteps % config.checkpoint_every < self.training_env.num_envs:
-                _save_state(state_path, self.model, config, curve)
+                _save_state(state_path, self.model, config, curve, airl)
             return True
 
         def _on_rollout_end(self) -> None:
@@ -174,8 +217,11 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
 
     remaining = config.total_timesteps - model.num_timesteps
     if remaining > 0:
-        model.learn(remaining, callback=Progress(), reset_num_timesteps=False, progress_bar=progress, tb_log_name="ppo")
-    _save_state(state_path, model, config, curve)
+        callbacks = [Progress()] if airl is None else [Progress(), airl]
+        model.learn(remaining, callback=callbacks, reset_num_timesteps=False, progress_bar=progress, tb_log_name="ppo")
+    _save_state(state_path, model, config, curve, airl)
+    if airl is not None:
+        _save_airl_reward(out / "reward.pt", airl, config, command)
     atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
     meta["num_timesteps"] = int(model.num_timesteps)
     save_policy(out / "policy.pt", model.policy, meta)

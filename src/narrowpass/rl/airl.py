@@ -1,0 +1,186 @@
+"""AIRL (Fu, Luo & Levine 2018), the adversarial IRL baseline of DESIGN §7: a state-only reward
+plus a shaping potential, learned jointly with the PPO policy.
+
+Per robot step ``(s, a, s')`` (``f_i`` the per-robot features of :mod:`narrowpass.irl.features`,
+so ``g`` is the same network and input as the MaxEnt reward):
+
+``f(s, s') = g_theta(f_i(s, s')) + gamma h_phi(f_i(s')) - h_phi(f_i(s))``   (AIRL eq. 4)
+
+``D(s, a, s') = exp(f) / (exp(f) + pi(a | o))``, i.e. ``logit D = f - log pi(a | o)``
+
+``h_phi`` sees only state features (the step's progress and speed set to 0). After every PPO
+rollout the discriminator takes ``updates`` Adam steps of logistic regression,
+``L_D = -E_demo log D - E_pi log(1 - D)`` on equal minibatches of demonstration steps (each
+robot's steps before it first arrives) and of the rollout's running robots' steps, with
+``log pi`` of the *current* policy for both. Then the rollout's rewards are relabelled with
+
+``r = log D - log(1 - D) - g_theta(f_i(goal, goal)) = f - log pi(a | o) - g_theta(f_i(goal, goal))``
+
+for running robots and 0 for parked ones (the offset has the role it has in
+:class:`~narrowpass.rl.reward.LearnedReward`: an episode ends when both robots are in, so a
+positive per-step reward must not make arriving a loss), keeping the potential-based geodesic
+shaping and SB3's time-limit bootstrap already in the buffer, and the returns and advantages
+are recomputed before PPO trains on them. ``log pi`` is in units of the normalized action
+``a / vmax`` for demonstrations and rollouts alike.
+
+``g_theta`` is written as a reward checkpoint (:func:`narrowpass.irl.maxent.save_checkpoint`), so
+``narrowpass irl-eval``, the validation table and ``narrowpass train --reward learned`` read it
+like a MaxEnt reward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from stable_baselines3.common.callbacks import BaseCallback
+
+from narrowpass.geometry import CollisionModel
+from narrowpass.irl.features import NUM_FEATURES, robot_features
+from narrowpass.irl.maxent import reward_network
+from narrowpass.rl.reward import world_steps
+
+_STEP_FEATURES = (1, 5)  # goal_progress and speed: the step's, not the state's
+
+
+def state_features(step_features: torch.Tensor) -> torch.Tensor:
+    """Features of the step's end state alone (progress and speed zeroed), the input of ``h_phi``."""
+    out = step_features.clone()
+    out[..., list(_STEP_FEATURES)] = 0.0
+    return out
+
+
+class AIRLDiscriminator(nn.Module):
+    """``g_theta`` (reward) and ``h_phi`` (shaping potential) over per-robot features."""
+
+    def __init__(self, hidden: int = 32, gamma: float = 0.99):
+        super().__init__()
+        self.g = reward_network(NUM_FEATURES, hidden)
+        self.h = reward_network(NUM_FEATURES, hidden)
+        self.gamma = float(gamma)
+
+    def f(self, prev_state: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+        """``f(s, s')`` from the state features of ``s`` and the step features of ``s -> s'``, ``(N, F)`` each."""
+        return self.g(step) + self.gamma * self.h(state_features(step)) - self.h(prev_state)
+
+
+@dataclass
+class RobotSteps:
+    """Per-robot steps for the discriminator: features and the policy's inputs."""
+
+    prev_state: np.ndarray  # (N, F) state features of s
+    step: np.ndarray  # (N, F) step features of s -> s'
+    obs: dict[str, np.ndarray]  # the robot's observation at s
+    actions: np.ndarray  # (N, 2) in units of vmax
+
+
+def step_features(model: CollisionModel, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
+                  step_length: float, goal_tolerance: float, safety_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(state features of s, step features of s -> s')``, each ``(N, 2, F)``, for worlds ``(N, 2, 2)``."""
+    f = robot_features(model, np.stack([previous, positions], axis=1), goals, step_length, goal_tolerance, safety_radius)
+    return f[:, 0], f[:, 1]
+
+
+def demonstration_robot_steps(dataset, safety_radius: float) -> RobotSteps:
+    """Every robot step of ``dataset`` before that robot's first arrival (as behaviour cloning uses)."""
+    from narrowpass.rl.bc import demonstration_steps
+
+    cfg = dataset.sim_config
+    model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
+    obs, actions, index = demonstration_steps(dataset)
+    prev = np.stack([dataset.episodes[e].positions[t] for e, t, _ in index])
+    pos = np.stack([dataset.episodes[e].positions[t + 1] for e, t, _ in index])
+    goals = np.stack([dataset.episodes[e].goals for e, _, _ in index])
+    s, st = step_features(model, prev, pos, goals, cfg.step_length, cfg.goal_tolerance, safety_radius)
+    rows = np.arange(len(index))
+    return RobotSteps(s[rows, index[:, 2]], st[rows, index[:, 2]], obs, actions)
+
+
+def _log_pi(policy, obs: dict[str, np.ndarray], actions: np.ndarray, batch: int = 1024) -> torch.Tensor:
+    out = []
+    with torch.no_grad():
+        for k in range(0, len(actions), batch):
+            o = {"image": torch.as_tensor(obs["image"][k:k + batch]).float(), "goal": torch.as_tensor(obs["goal"][k:k + batch])}
+            out.append(policy.log_prob(o, torch.as_tensor(actions[k:k + batch])))
+    return torch.cat(out) if out else torch.zeros(0)
+
+
+class AIRLCallback(BaseCallback):
+    """Records each rollout's robot steps, trains the discriminator and relabels the rollout (module docstring)."""
+
+    def __init__(self, discriminator: AIRLDiscriminator, optimizer: torch.optim.Optimizer, demos: RobotSteps,
+                 model: CollisionModel, step_length: float, goal_tolerance: float, safety_radius: float,
+                 updates: int = 4, batch_size: int = 256, seed: int = 0):
+        super().__init__()
+        self.disc, self.opt, self.demos = discriminator, optimizer, demos
+        self.collision_model, self.step_length, self.goal_tolerance = model, step_length, goal_tolerance
+        self.safety_radius = safety_radius
+        self.updates, self.batch_size = updates, batch_size
+        self.rng = np.random.default_rng(seed)
+        self.history: list[dict] = []
+        self._steps: list[tuple[np.ndarray, ...]] = []
+
+    def _on_rollout_start(self) -> None:
+        self._steps = []
+
+    def _on_step(self) -> bool:
+        prev, pos, goals = world_steps(self.locals["infos"])
+        s, st = step_features(self.collision_model, prev, pos, goals, self.step_length, self.goal_tolerance,
+                              self.safety_radius)
+        parked = np.linalg.norm(prev - goals, axis=-1) <= self.goal_tolerance  # (W, 2)
+        _, at_goal = step_features(self.collision_model, goals, goals, goals, self.step_length, self.goal_tolerance,
+                                   self.safety_radius)
+        shaping = np.array([info.get("shaping", 0.0) for info in self.locals["infos"]])
+        # rewards before SB3 adds its time-limit bootstrap: the hand reward plus the shaping
+        self._steps.append((s.reshape(-1, NUM_FEATURES), st.reshape(-1, NUM_FEATURES), parked.reshape(-1),
+                            np.array(self.locals["rewards"], dtype=np.float64) - shaping,
+                            at_goal.reshape(-1, NUM_FEATURES)))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buf = self.model.rollout_buffer
+        s = np.stack([x[0] for x in self._steps])  # (n_steps, n_envs, F)
+        st = np.stack([x[1] for x in self._steps])
+        parked = np.stack([x[2] for x in self._steps])
+        base = np.stack([x[3] for x in self._steps])  # the reward part AIRL replaces
+        n_steps, n_envs = parked.shape
+        flat_obs = {k: v.reshape(n_steps * n_envs, *v.shape[2:]) for k, v in buf.observations.items()}
+        flat_act = buf.actions.reshape(n_steps * n_envs, -1)
+        running = np.flatnonzero(~parked.reshape(-1))
+        policy = self.model.policy
+        s_t = torch.as_tensor(s.reshape(-1, NUM_FEATURES))
+        st_t = torch.as_tensor(st.reshape(-1, NUM_FEATURES))
+
+        # Discriminator: logistic regression, demonstrations = 1, policy steps = 0.
+        losses, acc = [], []
+        for _ in range(self.updates):
+            pi_idx = self.rng.choice(running, size=min(self.batch_size, len(running)), replace=False)
+            de_idx = self.rng.integers(0, len(self.demos.actions), size=len(pi_idx))
+            de_obs = {k: v[de_idx] for k, v in self.demos.obs.items()}
+            pi_obs = {k: v[pi_idx] for k, v in flat_obs.items()}
+            logit_de = self.disc.f(torch.as_tensor(self.demos.prev_state[de_idx]), torch.as_tensor(self.demos.step[de_idx])) \
+                - _log_pi(policy, de_obs, self.demos.actions[de_idx])
+            logit_pi = self.disc.f(s_t[pi_idx], st_t[pi_idx]) - _log_pi(policy, pi_obs, flat_act[pi_idx])
+            loss = F.softplus(-logit_de).mean() + F.softplus(logit_pi).mean()
+            self.opt.zero_grad()
+            loss.backward()
+            self.opt.step()
+            losses.append(float(loss.detach()))
+            acc.append(0.5 * float((logit_de > 0).float().mean() + (logit_pi < 0).float().mean()))
+
+        # Relabel the rollout with the updated discriminator and recompute returns and advantages.
+        at_goal = torch.as_tensor(np.stack([x[4] for x in self._steps]).reshape(-1, NUM_FEATURES))
+        with torch.no_grad():
+            r = (self.disc.f(s_t, st_t) - _log_pi(policy, flat_obs, flat_act) - self.disc.g(at_goal)).numpy()
+        r = np.where(parked.reshape(-1), 0.0, r).reshape(n_steps, n_envs)
+        buf.rewards[:] = (buf.rewards - base + r).astype(buf.rewards.dtype)
+        buf.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
+        rec = {"steps": int(self.num_timesteps), "disc_loss": float(np.mean(losses)), "disc_accuracy": float(np.mean(acc)),
+               "airl_reward": float(r[~parked].mean()) if (~parked).any() else 0.0}
+        self.history.append(rec)
+        for k, v in rec.items():
+            if k != "steps":
+                self.logger.record(f"airl/{k}", v)
