@@ -188,7 +188,8 @@ def _cmd_irl(args: argparse.Namespace) -> int:
 
     ds = load_dataset(args.demos, load_observations=False)
     config = IRLConfig(horizon=args.horizon, samples_per_problem=args.samples, paths_per_problem=args.paths,
-                       iterations=args.iterations, estimator=args.estimator, proposal=args.proposal, seed=args.seed)
+                       iterations=args.iterations, estimator=args.estimator, proposal=args.proposal,
+                       demo_rollouts=args.demo_rollouts, seed=args.seed)
     n = len(ds)
     if not 0 <= args.holdout < 1:
         raise ConfigError("holdout", f"must be in [0, 1), got {args.holdout!r}")
@@ -260,7 +261,7 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     rewards: dict[str, object] = {}
     for path in args.rewards:
         net, cfg = load_reward(path)
-        algo = load_checkpoint(path)["meta"].get("algo", cfg.estimator)
+        algo = load_checkpoint(path)["meta"].get("algo", cfg.estimator if cfg.proposal == "trackers" else "planner base measure")
         rewards[f"{Path(path).name} ({algo})"] = net
     torch.manual_seed(args.seed)
     rewards["random network"] = reward_network(NUM_FEATURES, config.hidden).eval()
@@ -390,12 +391,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also export to Minari under this id, e.g. narrowpass/swap-v0 (needs the minari extra)")
     p.set_defaults(func=_cmd_demos)
 
-    p = sub.add_parser("irl", help="learn a reward from demonstrations with MaxEnt deep IRL (experimental)",
+    p = sub.add_parser("irl", help="learn a reward from demonstrations with MaxEnt deep IRL",
                        description="Fit the per-robot reward network g(f) by maximum-entropy IRL, with the partition "
                                    "function estimated per problem by importance sampling from noisy path-tracking "
-                                   "proposals (or the seed's unweighted softmax). Checkpoints to --out and resumes from "
-                                   "it; prints the Spearman correlation of the learned return with the expert's known "
-                                   "cost on training and held-out problems. Experimental: not yet validated.")
+                                   "proposals or from draws of the expert's planner (or the seed's unweighted softmax). "
+                                   "Checkpoints to --out and resumes from it; prints the Spearman correlation of the learned return with the expert's known "
+                                   "cost on training and held-out problems. Measured against the known cost by "
+                                   "benchmarks/irl_quality.py: below the Spearman 0.9 target (see the README).")
     p.add_argument("--demos", required=True, help="dataset written by 'narrowpass demos'")
     p.add_argument("--out", default="results/reward.pt", help="reward checkpoint (default results/reward.pt)")
     p.add_argument("--samples", type=int, default=64, help="proposal samples per problem (default 64)")
@@ -407,6 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--proposal", default="trackers", choices=["trackers", "planner"],
                    help="samples: noisy path trackers with exact densities, or fresh draws of the expert's planner "
                         "(MaxEnt relative to the planner's distribution; see narrowpass.irl.maxent)")
+    p.add_argument("--demo-rollouts", type=int, default=0,
+                   help="noisy tracker executions of each demonstrated path that stand in for it (default 0: none)")
     p.add_argument("--workers", type=int, default=1, help="processes drawing the samples (default 1)")
     p.add_argument("--holdout", type=float, default=0.2, help="fraction of problems held out for testing (default 0.2)")
     p.add_argument("--validation", type=float, default=0.0,
