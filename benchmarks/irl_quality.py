@@ -118,7 +118,7 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     from narrowpass.geometry import CollisionModel
     from narrowpass.irl.evaluate import format_rows, validation_rows
     from narrowpass.irl.features import NUM_FEATURES
-    from narrowpass.irl.maxent import IRLConfig, build_problems, reward_network, train
+    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, reward_network, train
     from narrowpass.irl.plots import plot_reward
     from narrowpass.demos.expert import ExpertConfig
 
@@ -150,7 +150,7 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
                        meta={"demos": str(args.demos), "train": train_ids.tolist(), "validation": val_ids.tolist(),
                              "test": test.tolist()})
         ess = [h["ess_mean"] for h in result.history]
-        best = min(result.history, key=lambda h: h.get("val_loss", -h["iteration"]))
+        best = load_checkpoint(ck).get("best", {"iteration": len(result.history)})
         summary[estimator] = {"train_seconds": time.perf_counter() - t, "best_iteration": best["iteration"],
                               "ess_mean_first": ess[0],
                               "ess_mean_last": ess[-1], "ess_mean_max": max(ess), "loss_last": result.history[-1]["loss"]}
@@ -184,7 +184,7 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     print(header)
     print(table)
     for est, s in summary.items():
-        print(f"{est}: best update {s['best_iteration']}; ESS mean first {s['ess_mean_first']:.2f}, last "
+        print(f"{est}: best after {s['best_iteration']} updates; ESS mean first {s['ess_mean_first']:.2f}, last "
               f"{s['ess_mean_last']:.2f}, max {s['ess_mean_max']:.2f}; "
               f"{s['train_seconds']:.0f} s")
     atomic_write_bytes(out / "quality.md", (header + "\n\n" + table + "\n").encode())

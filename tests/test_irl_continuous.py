@@ -242,8 +242,8 @@ def test_training_with_validation_keeps_the_best_state(tmp_path):
     out = tmp_path / "r.pt"
     result = train(train_set, cfg, out, progress=False, validation=val_set)
     val = [h["val_loss"] for h in result.history]
-    best = int(np.argmin(val)) + 1
-    assert best < 60 and val[-1] > min(val)  # it did overfit, so early stopping matters here
+    best = int(np.argmin(val))  # record k holds the loss of the state after k updates
+    assert best < 59 and val[-1] > min(val)  # it did overfit, so early stopping matters here
     ck = load_checkpoint(out)
     assert ck["best"]["iteration"] == best
     net, _ = load_reward(out)

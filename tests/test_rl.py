@@ -442,3 +442,34 @@ def test_the_features_represent_the_expert_cost_exactly(tiny_demos):
     assert net["heldout_loglik"] == pytest.approx(true["heldout_loglik"], abs=1e-3)
     assert net["ess"] == pytest.approx(true["ess"], rel=1e-3)
     assert net["demo_margin"] == pytest.approx(beta * true["demo_margin"], rel=1e-4)
+
+
+def test_rl_irl_loop_needs_a_tracker_reward_and_starts_from_its_best_state(tiny_demos, tmp_path):
+    import io
+
+    from narrowpass.errors import ConfigError
+    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, load_reward, train
+    from narrowpass.rl.loop import LoopConfig, _start_from, rl_irl_loop
+
+    ds, path = tiny_demos
+    cfg = IRLConfig(samples_per_problem=3, paths_per_problem=1, iterations=6, hidden=8, lr=0.05)
+    ps = build_problems(ds, cfg, [0, 1, 2], progress=False)
+    train(ps.subset([0, 1]), cfg, tmp_path / "r.pt", progress=False, validation=ps.subset([2]),
+          meta={"train": [0, 1], "test": [2]})
+    _start_from(tmp_path / "r.pt", tmp_path / "start.pt")
+    best, _ = load_reward(tmp_path / "r.pt")  # the best validation state
+    start = torch.load(tmp_path / "start.pt", weights_only=True)
+    assert "best" not in start
+    for k, v in best.state_dict().items():
+        np.testing.assert_array_equal(start["model"][k].numpy(), v.numpy())
+    assert load_checkpoint(tmp_path / "start.pt")["iteration"] == 6
+    # A reward relative to the planner's base measure cannot take policy rollouts.
+    ck = torch.load(tmp_path / "r.pt", weights_only=True)
+    ck["config"] = json.dumps({**json.loads(ck["config"]), "proposal": "planner"})
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    (tmp_path / "planner.pt").write_bytes(buf.getvalue())
+    save_policy(tmp_path / "p.pt", make_policy(robot_observation_space(ds.sim_config, 20.0)), {"command": "test"})
+    with pytest.raises(ConfigError, match="proposal"):
+        rl_irl_loop(LoopConfig(demos=str(path), init_reward=str(tmp_path / "planner.pt"), init_policy=str(tmp_path / "p.pt")),
+                    tmp_path / "loop", progress=False)

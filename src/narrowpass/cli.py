@@ -183,7 +183,7 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     from narrowpass.demos.expert import ExpertConfig
     from narrowpass.envs.render import save_figure
     from narrowpass.geometry import CollisionModel
-    from narrowpass.irl.maxent import IRLConfig, build_problems, train
+    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, train
     from narrowpass.irl.metrics import spearman, true_returns
 
     ds = load_dataset(args.demos, load_observations=False)
@@ -199,6 +199,9 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     if not 0 <= args.validation < 1:
         raise ConfigError("validation", f"must be in [0, 1), got {args.validation!r}")
     n_val = int(round(args.validation * len(train_ids)))
+    if args.validation > 0 and not 1 <= n_val < len(train_ids):
+        raise ConfigError("validation", f"{args.validation} of {len(train_ids)} training problems leaves no validation "
+                                        f"or no training problem")
     val_ids = sorted(order[n_test:n_test + n_val].tolist())
     train_ids = sorted(order[n_test + n_val:].tolist())
     t0 = time.perf_counter()
@@ -215,8 +218,8 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     print(f"time         samples and features {t_build:.1f} s; {secs:.3f} s per update")
     print(f"final        loss {last['loss']:.3f}, effective sample size mean {last['ess_mean']:.2f}, min {last['ess_min']:.2f}")
     if validation is not None:
-        best = min(result.history, key=lambda h: h["val_loss"])
-        print(f"early stop   best validation loss {best['val_loss']:.3f} at update {best['iteration']} "
+        best = load_checkpoint(args.out)["best"]
+        print(f"early stop   best validation loss {best['val_loss']:.3f} after {best['iteration']} updates "
               f"({len(val_ids)} validation problems); that state is the reward")
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
     cost = ExpertConfig.from_dict(ds.expert).cost
@@ -308,7 +311,7 @@ def _cmd_rl_irl(args: argparse.Namespace) -> int:
                         rounds=args.rounds, policy_samples=args.policy_samples, irl_updates=args.irl_updates,
                         ppo_timesteps=args.ppo_timesteps, seed=args.seed)
     out = rl_irl_loop(config, args.out, PPOConfig(scenario=args.scenario, num_worlds=args.worlds,
-                                                  goal_bonus=args.goal_bonus), command=command)
+                                                  goal_bonus=args.goal_bonus), command=command, workers=args.workers)
     log = json.loads((Path(args.out) / "loop.json").read_text())
     for rec in log["rounds"]:
         print(f"round {rec['round']}: reward ESS {rec['ess_mean']:.2f}, held-out Spearman(R, -c*) "
@@ -457,6 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal-bonus", type=float, default=0.0, help="reward on arrival added to the learned reward")
     p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1, help="processes drawing the IRL samples (default 1)")
     p.add_argument("--out", default="results/rl/loop", help="output folder (default results/rl/loop)")
     p.set_defaults(func=_cmd_rl_irl)
 

@@ -237,11 +237,21 @@ def _problem_samples(job) -> tuple[int, tuple]:
     demo_active[len(ep.actions):] = False
     demo_lq = float(mixture.log_density(demo[None], demo_u[None], demo_active[None])[0])
     rollouts = no_rollouts
+    log_q = s.log_q
     if config.demo_rollouts:
         r = mixture.sample(grid, ep.starts, ep.goals, config.demo_rollouts, config.horizon, rng,
                            component=mixture.num_components - 1)
-        rollouts = (r.positions, r.log_q)
-    return e, (demo, s.positions, s.log_q, demo_lq, *rollouts)
+        # J mixture draws and M draws of the demonstration's component form one sample of the
+        # mixture q = (J q_mix + M q_demo) / (J + M); every sample gets that density.
+        j, m = config.samples_per_problem, config.demo_rollouts
+
+        def pooled(x) -> np.ndarray:
+            comp = mixture.component_log_density(x.positions, x.u, x.active)
+            return np.logaddexp(np.log(j / (j + m)) + x.log_q, np.log(m / (j + m)) + comp[:, -1])
+
+        log_q = pooled(s)
+        rollouts = (r.positions, pooled(r))
+    return e, (demo, s.positions, log_q, demo_lq, *rollouts)
 
 
 def planner_samples(problem, grid, cfg, expert_dict: dict, config: IRLConfig, rng: np.random.Generator,
@@ -411,6 +421,9 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
         if {**asdict(ck["config"]), "iterations": 0} != {**asdict(config), "iterations": 0}:
             raise CheckpointError(f"{out}: it was trained with other settings; remove it or pass the same settings "
                                   f"(only iterations may change, to train further)")
+        for key in ("train", "validation"):
+            if meta and key in meta and key in ck["meta"] and list(meta[key]) != list(ck["meta"][key]):
+                raise CheckpointError(f"{out}: it was trained on other {key} problems; remove it or use the same split")
         net.load_state_dict(ck["model"])
         optimizer.load_state_dict(ck["optimizer"])
         start, history = int(ck["iteration"]), ck["history"]
@@ -429,16 +442,16 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
         t0 = time.perf_counter()
         optimizer.zero_grad()
         loss, ess = irl_loss(net, demo, samp, log_q, demo_log_q, config.estimator)
-        loss.backward()
-        optimizer.step()
-        rec = {"iteration": it + 1, "loss": float(loss.detach()), "ess_mean": float(ess.mean()), "ess_min": float(ess.min()),
-               "seconds": time.perf_counter() - t0}
-        if val is not None:
+        rec = {"iteration": it + 1, "loss": float(loss.detach()), "ess_mean": float(ess.mean()), "ess_min": float(ess.min())}
+        if val is not None:  # the same parameters as "loss": before this update's step
             with torch.no_grad():
                 rec["val_loss"] = float(irl_loss(net, *val, config.estimator)[0])
             if best is None or rec["val_loss"] < best["val_loss"]:
-                best = {"model": {k: v.detach().clone() for k, v in net.state_dict().items()}, "iteration": it + 1,
+                best = {"model": {k: v.detach().clone() for k, v in net.state_dict().items()}, "iteration": it,
                         "val_loss": rec["val_loss"]}
+        loss.backward()
+        optimizer.step()
+        rec["seconds"] = time.perf_counter() - t0
         history.append(rec)
         bar.set_postfix(loss=f"{rec['loss']:.3f}", ess=f"{rec['ess_mean']:.1f}")
         if out is not None and ((it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations):

@@ -58,7 +58,8 @@ class TrajectorySamples:
 
 def squashed_gaussian_log_density(u: np.ndarray, mu: np.ndarray, sigma, vmax: float) -> np.ndarray:
     """Per-axis ``log N(u; mu, sigma^2) - log(vmax (1 - tanh(u)^2))``: the density of ``a = vmax tanh(u)``."""
-    jac = np.log(vmax) + np.log1p(-np.tanh(u) ** 2 + 1e-300)
+    a = np.abs(u)
+    jac = np.log(vmax) + 2.0 * (np.log(2.0) - a - np.logaddexp(0.0, -2.0 * a))  # log(vmax (1 - tanh(u)^2)), stable
     z = (u - mu) / sigma
     return -0.5 * z**2 - np.log(sigma) - 0.5 * _LOG_2PI - jac
 

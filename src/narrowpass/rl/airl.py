@@ -39,17 +39,17 @@ import torch.nn.functional as F
 from stable_baselines3.common.callbacks import BaseCallback
 
 from narrowpass.geometry import CollisionModel
-from narrowpass.irl.features import NUM_FEATURES, robot_features
+from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES, robot_features
 from narrowpass.irl.maxent import reward_network
 from narrowpass.rl.reward import world_steps
 
-_STEP_FEATURES = (1, 5)  # goal_progress and speed: the step's, not the state's
+_STEP_FEATURES = [FEATURE_NAMES.index("goal_progress"), FEATURE_NAMES.index("speed")]  # the step's, not the state's
 
 
 def state_features(step_features: torch.Tensor) -> torch.Tensor:
     """Features of the step's end state alone (progress and speed zeroed), the input of ``h_phi``."""
     out = step_features.clone()
-    out[..., list(_STEP_FEATURES)] = 0.0
+    out[..., _STEP_FEATURES] = 0.0
     return out
 
 
@@ -113,7 +113,7 @@ class AIRLCallback(BaseCallback):
 
     def __init__(self, discriminator: AIRLDiscriminator, optimizer: torch.optim.Optimizer, demos: RobotSteps,
                  model: CollisionModel, step_length: float, goal_tolerance: float, safety_radius: float,
-                 updates: int = 4, batch_size: int = 256, seed: int = 0):
+                 updates: int = 16, batch_size: int = 256, seed: int = 0):
         super().__init__()
         self.disc, self.opt, self.demos = discriminator, optimizer, demos
         self.collision_model, self.step_length, self.goal_tolerance = model, step_length, goal_tolerance
@@ -147,8 +147,9 @@ class AIRLCallback(BaseCallback):
         parked = np.stack([x[2] for x in self._steps])
         base = np.stack([x[3] for x in self._steps])  # the reward part AIRL replaces
         n_steps, n_envs = parked.shape
-        flat_obs = {k: v.reshape(n_steps * n_envs, *v.shape[2:]) for k, v in buf.observations.items()}
-        flat_act = buf.actions.reshape(n_steps * n_envs, -1)
+        # log pi of the rollout's actions under the current policy: PPO has not updated it since it
+        # sampled them, so SB3's recorded log-probabilities are exact.
+        flat_logp = torch.as_tensor(buf.log_probs.reshape(-1))
         running = np.flatnonzero(~parked.reshape(-1))
         policy = self.model.policy
         s_t = torch.as_tensor(s.reshape(-1, NUM_FEATURES))
@@ -156,14 +157,13 @@ class AIRLCallback(BaseCallback):
 
         # Discriminator: logistic regression, demonstrations = 1, policy steps = 0.
         losses, acc = [], []
-        for _ in range(self.updates):
+        for _ in range(self.updates if len(running) else 0):
             pi_idx = self.rng.choice(running, size=min(self.batch_size, len(running)), replace=False)
             de_idx = self.rng.integers(0, len(self.demos.actions), size=len(pi_idx))
             de_obs = {k: v[de_idx] for k, v in self.demos.obs.items()}
-            pi_obs = {k: v[pi_idx] for k, v in flat_obs.items()}
             logit_de = self.disc.f(torch.as_tensor(self.demos.prev_state[de_idx]), torch.as_tensor(self.demos.step[de_idx])) \
                 - _log_pi(policy, de_obs, self.demos.actions[de_idx])
-            logit_pi = self.disc.f(s_t[pi_idx], st_t[pi_idx]) - _log_pi(policy, pi_obs, flat_act[pi_idx])
+            logit_pi = self.disc.f(s_t[pi_idx], st_t[pi_idx]) - flat_logp[pi_idx]
             loss = F.softplus(-logit_de).mean() + F.softplus(logit_pi).mean()
             self.opt.zero_grad()
             loss.backward()
@@ -174,11 +174,12 @@ class AIRLCallback(BaseCallback):
         # Relabel the rollout with the updated discriminator and recompute returns and advantages.
         at_goal = torch.as_tensor(np.stack([x[4] for x in self._steps]).reshape(-1, NUM_FEATURES))
         with torch.no_grad():
-            r = (self.disc.f(s_t, st_t) - _log_pi(policy, flat_obs, flat_act) - self.disc.g(at_goal)).numpy()
+            r = (self.disc.f(s_t, st_t) - flat_logp - self.disc.g(at_goal)).numpy()
         r = np.where(parked.reshape(-1), 0.0, r).reshape(n_steps, n_envs)
         buf.rewards[:] = (buf.rewards - base + r).astype(buf.rewards.dtype)
         buf.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
-        rec = {"steps": int(self.num_timesteps), "disc_loss": float(np.mean(losses)), "disc_accuracy": float(np.mean(acc)),
+        rec = {"steps": int(self.num_timesteps), "disc_loss": float(np.mean(losses)) if losses else float("nan"),
+               "disc_accuracy": float(np.mean(acc)) if acc else float("nan"),
                "airl_reward": float(r[~parked].mean()) if (~parked).any() else 0.0}
         self.history.append(rec)
         for k, v in rec.items():

@@ -11,7 +11,9 @@ split are reused) and a policy checkpoint. Round ``r = 1 .. rounds``:
    estimate of ``Z`` unbiased (:func:`narrowpass.irl.maxent.with_samples`), and is the
    "sample buffer" of Guided Cost Learning.
 2. **Reward.** ``irl_updates`` more updates of the MaxEnt loss from the previous round's reward
-   (:func:`narrowpass.irl.maxent.train` resumed with a larger ``iterations``).
+   (:func:`narrowpass.irl.maxent.train` resumed with a larger ``iterations``; round 1 starts from
+   the initial checkpoint's best validation state when it has one). The initial reward must use
+   the tracker proposals (``proposal="trackers"``): policy rollouts carry densities over actions.
 3. **Policy.** ``ppo_timesteps`` PPO steps on the new reward (``reward="learned"``), starting
    from the previous round's policy.
 
@@ -19,14 +21,14 @@ Every round writes ``<out>/round_<r>/`` (``samples.npz``, ``reward.pt``, ``ppo/`
 ``<out>/loop.json``: the effective sample size and loss of the reward updates, the Spearman
 correlation of the reward with ``-c*`` on the held-out problems' tracker samples, and the policy's
 training success rate. A finished round is never redone, so rerunning the same command resumes
-after the last finished one (and PPO and IRL resume inside an unfinished round).
+after the last finished one (and PPO and IRL resume inside an unfinished round); a larger
+``rounds`` runs more.
 """
 
 from __future__ import annotations
 
 import io
 import json
-import shutil
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -71,7 +73,21 @@ def _load_samples(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise ConfigError("out", f"{path}: unreadable policy samples (truncated?); delete the round folder: {exc}") from exc
 
 
-def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config=None, progress: bool = True, command: str = "") -> Path:
+def _start_from(src: Path, dst: Path) -> None:
+    """Copy reward checkpoint ``src`` to ``dst`` to train further, from its best validation state when it
+    has one (the reward ``load_reward`` and ``irl-eval`` report), else from its last state."""
+    import torch
+
+    ck = torch.load(src, map_location="cpu", weights_only=True)
+    if "best" in ck:
+        ck["model"] = ck.pop("best")["model"]
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    atomic_write_bytes(dst, buf.getvalue())
+
+
+def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config=None, progress: bool = True, command: str = "",
+                workers: int = 1) -> Path:
     """Run (or resume) the loop; returns the last round's policy checkpoint."""
     import torch
 
@@ -89,19 +105,25 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config=None, progress: 
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "loop.json"
     log = json.loads(log_path.read_text()) if log_path.exists() else {"config": asdict(config), "rounds": []}
-    if log["config"] != asdict(config):
-        raise ConfigError("out", f"{log_path} was written with other settings; use another --out or the same settings")
+    if {**log["config"], "rounds": 0} != {**asdict(config), "rounds": 0}:
+        raise ConfigError("out", f"{log_path} was written with other settings; use another --out or the same settings "
+                                 f"(only rounds may change, to run more)")
+    log["config"] = asdict(config)
     if len(log["rounds"]) >= config.rounds:
         return out / f"round_{config.rounds}" / "ppo" / "policy.pt"
     ds = load_dataset(config.demos, load_observations=False)
     init = load_checkpoint(config.init_reward)
     irl_cfg = init["config"]
+    if irl_cfg.proposal != "trackers":
+        # Policy rollouts carry a density over actions; planner samples one relative to the planner.
+        raise ConfigError("init_reward", f"{config.init_reward} was trained with proposal={irl_cfg.proposal!r}; the loop "
+                                         f"adds policy rollouts, whose densities need proposal='trackers'")
     train_ids, test_ids = init["meta"].get("train"), init["meta"].get("test")
     if not train_ids or not test_ids:
         raise ConfigError("init_reward", f"{config.init_reward} records no training/held-out split (train it with "
                                          f"narrowpass irl --holdout > 0)")
-    problems = build_problems(ds, irl_cfg, train_ids, progress=progress)
-    held_out = build_problems(ds, irl_cfg, test_ids, progress=progress)
+    problems = build_problems(ds, irl_cfg, train_ids, progress=progress, workers=workers)
+    held_out = build_problems(ds, irl_cfg, test_ids, progress=progress, workers=workers)
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
     cost = ExpertConfig.from_dict(ds.expert).cost
     truth = true_returns(held_out.sample_positions, model, cost)
@@ -131,8 +153,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config=None, progress: 
         # 2. reward updates from the previous round's reward, on the grown sample sets
         new_reward = rdir / "reward.pt"
         if not new_reward.exists():
-            shutil.copyfile(reward_path, new_reward.with_suffix(".tmp"))
-            new_reward.with_suffix(".tmp").replace(new_reward)
+            _start_from(reward_path, new_reward)
         result = train(problems, replace(irl_cfg, iterations=iterations), new_reward, progress=progress,
                        meta={**init["meta"], "loop_round": r, "command": command})
         hist = [h for h in result.history if h["iteration"] > iterations - config.irl_updates]

@@ -78,7 +78,8 @@ class PPOConfig:
                      "airl_updates", "airl_hidden"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name == "bc_epochs" else 1)):
-                raise ConfigError(name, f"must be a positive integer, got {v!r}")
+                raise ConfigError(name, f"must be a {'non-negative' if name == 'bc_epochs' else 'positive'} integer, "
+                                        f"got {v!r}")
         for name in ("lr", "clip_range", "airl_lr"):
             if not getattr(self, name) > 0:
                 raise ConfigError(name, f"must be positive, got {getattr(self, name)!r}")
@@ -123,7 +124,7 @@ def _save_state(path: Path, model, config: PPOConfig, curve: list, airl=None) ->
              "config": json.dumps(asdict(config)), "curve": json.dumps(curve)}
     if airl is not None:
         state["airl"] = {"discriminator": airl.disc.state_dict(), "optimizer": airl.opt.state_dict(),
-                         "history": json.dumps(airl.history)}
+                         "history": json.dumps(airl.history), "rng": json.dumps(airl.rng.bit_generator.state)}
     torch.save(state, buf)
     atomic_write_bytes(path, buf.getvalue())
 
@@ -183,6 +184,7 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
             airl.disc.load_state_dict(st["airl"]["discriminator"])
             airl.opt.load_state_dict(st["airl"]["optimizer"])
             airl.history = json.loads(st["airl"]["history"])
+            airl.rng.bit_generator.state = json.loads(st["airl"]["rng"])
     elif config.init_policy:
         from narrowpass.rl.policy import load_policy
 
