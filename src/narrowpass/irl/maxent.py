@@ -454,6 +454,12 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
         rec["seconds"] = time.perf_counter() - t0
         history.append(rec)
         bar.set_postfix(loss=f"{rec['loss']:.3f}", ess=f"{rec['ess_mean']:.1f}")
+        if val is not None and it + 1 == config.iterations:  # the final state too
+            with torch.no_grad():
+                final = float(irl_loss(net, *val, config.estimator)[0])
+            if final < best["val_loss"]:
+                best = {"model": {k: v.detach().clone() for k, v in net.state_dict().items()}, "iteration": it + 1,
+                        "val_loss": final}
         if out is not None and ((it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations):
             save_checkpoint(out, net, optimizer, it + 1, config, history, meta or {}, best)
     if best is not None:
