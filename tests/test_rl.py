@@ -154,7 +154,7 @@ def tiny_demos(tmp_path_factory):
 
 
 def test_behaviour_cloning_raises_the_demonstrations_likelihood(tiny_demos):
-    from narrowpass.rl.bc import BCConfig, _batch_log_prob, behaviour_cloning, demonstration_pairs
+    from narrowpass.rl.bc import BCConfig, batch_log_prob, behaviour_cloning, demonstration_pairs
 
     ds, _ = tiny_demos
     obs, act = demonstration_pairs(ds)
@@ -163,9 +163,9 @@ def test_behaviour_cloning_raises_the_demonstrations_likelihood(tiny_demos):
     torch.manual_seed(0)
     policy = make_policy(robot_observation_space(ds.sim_config, 20.0))
     idx = np.arange(len(act))
-    before = float(_batch_log_prob(policy, obs, act, idx).mean().detach())
+    before = float(batch_log_prob(policy, obs, act, idx).mean().detach())
     behaviour_cloning(policy, ds, BCConfig(epochs=3, validation=0.0, batch_size=128), progress=False)
-    after = float(_batch_log_prob(policy, obs, act, idx).mean().detach())
+    after = float(batch_log_prob(policy, obs, act, idx).mean().detach())
     assert after > before + 0.5, (before, after)
 
 

@@ -61,6 +61,13 @@ def robot_features(model: CollisionModel, positions: np.ndarray, goals: np.ndarr
     return feats.astype(np.float32)
 
 
+def step_features(model: CollisionModel, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
+                  step_length: float, goal_tolerance: float, safety_radius: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """``(features of the state s, features of the step s -> s')``, each ``(N, 2, F)``, for worlds ``(N, 2, 2)``."""
+    f = robot_features(model, np.stack([previous, positions], axis=1), goals, step_length, goal_tolerance, safety_radius)
+    return f[:, 0], f[:, 1]
+
+
 def pad_absorbing(positions: np.ndarray, horizon: int) -> np.ndarray:
     """Pad (or refuse to cut) a trajectory ``(T_e + 1, 2, 2)`` to ``horizon + 1`` states by repeating its last state.
 

@@ -127,10 +127,9 @@ def step_rewards(net, model, config, safety_radius: float, previous: np.ndarray,
     """``g_theta(f_i)`` of each robot for the steps ``previous -> positions`` (each ``(N, 2, 2)``, goals too): ``(N, 2)``."""
     import torch
 
-    from narrowpass.irl.features import robot_features
+    from narrowpass.irl.features import step_features
 
-    f = robot_features(model, np.stack([previous, positions], axis=1), goals, config.step_length, config.goal_tolerance,
-                       safety_radius)[:, 1]
+    _, f = step_features(model, previous, positions, goals, config.step_length, config.goal_tolerance, safety_radius)
     with torch.no_grad():
         return net(torch.as_tensor(f)).numpy().astype(np.float64)
 

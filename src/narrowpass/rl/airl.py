@@ -39,8 +39,9 @@ import torch.nn.functional as F
 from stable_baselines3.common.callbacks import BaseCallback
 
 from narrowpass.geometry import CollisionModel
-from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES, robot_features
+from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES, step_features
 from narrowpass.irl.maxent import reward_network
+from narrowpass.rl.bc import batch_log_prob, demonstration_steps
 from narrowpass.rl.reward import world_steps
 
 _STEP_FEATURES = [FEATURE_NAMES.index("goal_progress"), FEATURE_NAMES.index("speed")]  # the step's, not the state's
@@ -77,17 +78,8 @@ class RobotSteps:
     actions: np.ndarray  # (N, 2) in units of vmax
 
 
-def step_features(model: CollisionModel, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
-                  step_length: float, goal_tolerance: float, safety_radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(state features of s, step features of s -> s')``, each ``(N, 2, F)``, for worlds ``(N, 2, 2)``."""
-    f = robot_features(model, np.stack([previous, positions], axis=1), goals, step_length, goal_tolerance, safety_radius)
-    return f[:, 0], f[:, 1]
-
-
 def demonstration_robot_steps(dataset, safety_radius: float) -> RobotSteps:
     """Every robot step of ``dataset`` before that robot's first arrival (as behaviour cloning uses)."""
-    from narrowpass.rl.bc import demonstration_steps
-
     cfg = dataset.sim_config
     model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
     obs, actions, index = demonstration_steps(dataset)
@@ -97,15 +89,6 @@ def demonstration_robot_steps(dataset, safety_radius: float) -> RobotSteps:
     s, st = step_features(model, prev, pos, goals, cfg.step_length, cfg.goal_tolerance, safety_radius)
     rows = np.arange(len(index))
     return RobotSteps(s[rows, index[:, 2]], st[rows, index[:, 2]], obs, actions)
-
-
-def _log_pi(policy, obs: dict[str, np.ndarray], actions: np.ndarray, batch: int = 1024) -> torch.Tensor:
-    out = []
-    with torch.no_grad():
-        for k in range(0, len(actions), batch):
-            o = {"image": torch.as_tensor(obs["image"][k:k + batch]).float(), "goal": torch.as_tensor(obs["goal"][k:k + batch])}
-            out.append(policy.log_prob(o, torch.as_tensor(actions[k:k + batch])))
-    return torch.cat(out) if out else torch.zeros(0)
 
 
 class AIRLCallback(BaseCallback):
@@ -160,9 +143,10 @@ class AIRLCallback(BaseCallback):
         for _ in range(self.updates if len(running) else 0):
             pi_idx = self.rng.choice(running, size=min(self.batch_size, len(running)), replace=False)
             de_idx = self.rng.integers(0, len(self.demos.actions), size=len(pi_idx))
-            de_obs = {k: v[de_idx] for k, v in self.demos.obs.items()}
-            logit_de = self.disc.f(torch.as_tensor(self.demos.prev_state[de_idx]), torch.as_tensor(self.demos.step[de_idx])) \
-                - _log_pi(policy, de_obs, self.demos.actions[de_idx])
+            with torch.no_grad():
+                logp_de = batch_log_prob(policy, self.demos.obs, self.demos.actions, de_idx)
+            logit_de = self.disc.f(torch.as_tensor(self.demos.prev_state[de_idx]),
+                                   torch.as_tensor(self.demos.step[de_idx])) - logp_de
             logit_pi = self.disc.f(s_t[pi_idx], st_t[pi_idx]) - flat_logp[pi_idx]
             loss = F.softplus(-logit_de).mean() + F.softplus(logit_pi).mean()
             self.opt.zero_grad()

@@ -66,7 +66,8 @@ def demonstration_pairs(dataset, episodes: list[int] | None = None) -> tuple[dic
     return obs, actions
 
 
-def _batch_log_prob(policy, obs: dict[str, np.ndarray], actions: np.ndarray, idx: np.ndarray) -> torch.Tensor:
+def batch_log_prob(policy, obs: dict[str, np.ndarray], actions: np.ndarray, idx: np.ndarray) -> torch.Tensor:
+    """``log pi(actions[idx] | obs[idx])`` of the squashed policy for rows ``idx`` of numpy observations."""
     o = {"image": torch.as_tensor(obs["image"][idx]).float(), "goal": torch.as_tensor(obs["goal"][idx])}  # SB3 scales by 1/255
     return policy.log_prob(o, torch.as_tensor(actions[idx]))
 
@@ -88,7 +89,7 @@ def behaviour_cloning(policy, dataset, config: BCConfig = BCConfig(), progress: 
         losses = []
         for start in range(0, len(perm), config.batch_size):
             idx = perm[start:start + config.batch_size]
-            loss = -_batch_log_prob(policy, obs, act, idx).mean()
+            loss = -batch_log_prob(policy, obs, act, idx).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -97,7 +98,7 @@ def behaviour_cloning(policy, dataset, config: BCConfig = BCConfig(), progress: 
         if val_act is not None:
             policy.eval()
             with torch.no_grad():
-                total = sum(float(_batch_log_prob(policy, val_obs, val_act, np.arange(s, min(s + 1024, len(val_act)))).sum())
+                total = sum(float(batch_log_prob(policy, val_obs, val_act, np.arange(s, min(s + 1024, len(val_act)))).sum())
                             for s in range(0, len(val_act), 1024))
             rec["val_log_lik"] = total / len(val_act)
             if rec["val_log_lik"] > best:
