@@ -8,6 +8,9 @@ training problems
 - the seed's unweighted variant over the same samples,
 - the estimator relative to the planner's base measure (``proposal="planner"``: fresh draws of
   the expert's candidate paths, ``log q = 0``; relative-entropy IRL),
+- the expert's own model on the same planner samples, a Boltzmann choice among its K candidates
+  (``estimator="choice"``), with the MLP reward and with the additive reward
+  (``architecture="additive"``), and the additive reward under the other estimators,
 
 and prints the validation table of DESIGN §7 on the held-out problems (Spearman(R, -c*), EPIC
 distance to the true reward, held-out demonstration log-likelihood, effective sample size, the
@@ -17,13 +20,16 @@ held-out problems' tracker samples and on their planner samples.
 Usage::
 
     .venv/bin/python benchmarks/irl_quality.py [--demos results/irl/demos100.h5] [--samples 64]
-        [--planner-samples 32] [--planner-iterations 600] [--paths 8] [--iterations 150]
-        [--holdout 0.25] [--validation 0.2] [--estimators importance,unweighted,planner base measure]
-        [--workers 2] [--seed 0] [--out results/irl] [--timing-only]
+        [--planner-samples 32] [--planner-iterations 600] [--additive-iterations 3000] [--paths 8]
+        [--iterations 150] [--holdout 0.25] [--validation 0.2]
+        [--estimators importance,unweighted,planner base measure,choice,choice additive,
+                      planner base measure additive,importance additive,unweighted additive]
+        [--workers 2] [--seed 0] [--sample-cache results/cache] [--out results/irl] [--timing-only]
 
 The demonstrations are generated with ``narrowpass demos --n 100 --workers 2`` when the file does
 not exist. Writes ``<out>/quality.md`` (the tables), ``<out>/quality.json`` (figures and
-settings), the reward checkpoints and their heat maps (finished checkpoints are reused).
+settings), the reward checkpoints and their heat maps (finished checkpoints are reused, so use
+a new ``--out`` after changing the model). Each problem's samples are kept in ``--sample-cache``.
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ import platform
 import time
 from pathlib import Path
 
+from dataclasses import replace
+
 import numpy as np
 
 
@@ -48,15 +56,20 @@ def main() -> None:
     ap.add_argument("--planner-samples", type=int, default=32)
     ap.add_argument("--planner-iterations", type=int, default=600,
                     help="updates of the planner-base-measure estimator (10x cheaper each; early stopping picks one)")
+    ap.add_argument("--additive-iterations", type=int, default=3000,
+                    help="updates of the additive reward (100x cheaper each: its return is linear in its knot values)")
     ap.add_argument("--paths", type=int, default=8)
     ap.add_argument("--iterations", type=int, default=150)
     ap.add_argument("--holdout", type=float, default=0.25, help="fraction of problems for the validation table")
     ap.add_argument("--validation", type=float, default=0.2,
                     help="fraction of the other problems used for early stopping (the rest trains)")
-    ap.add_argument("--estimators", default="importance,unweighted,planner base measure",
+    ap.add_argument("--estimators", default="importance,unweighted,planner base measure,choice,choice additive,"
+                                            "planner base measure additive,importance additive,unweighted additive",
                     help="comma-separated subset of the estimators to train and compare")
     ap.add_argument("--workers", type=int, default=2, help="processes drawing the samples")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sample-cache", default="results/cache",
+                    help="folder that keeps each problem's samples for reuse (default results/cache)")
     ap.add_argument("--out", default="results/irl")
     ap.add_argument("--timing-only", action="store_true", help="stop after measuring the time per update")
     args = ap.parse_args()
@@ -73,9 +86,10 @@ def main() -> None:
     base = IRLConfig(samples_per_problem=args.samples, paths_per_problem=args.paths, iterations=args.iterations,
                      seed=args.seed)
     chosen = args.estimators.split(",")
-    use_trackers = args.timing_only or bool({"importance", "unweighted"} & set(chosen))
+    use_trackers = args.timing_only or bool({"importance", "unweighted", "importance additive",
+                                             "unweighted additive"} & set(chosen))
     t0 = time.perf_counter()
-    problems = build_problems(ds, base, workers=args.workers) if use_trackers else None
+    problems = build_problems(ds, base, workers=args.workers, cache=args.sample_cache) if use_trackers else None
     t_build = time.perf_counter() - t0
     if use_trackers:
         t_update = _time_per_update(problems, base, args)
@@ -89,13 +103,12 @@ def _time_per_update(problems, base, args) -> float:
     import torch
 
     from narrowpass.irl.features import NUM_FEATURES
-    from narrowpass.irl.maxent import irl_loss, reward_network
+    from narrowpass.irl.maxent import irl_loss, loss_inputs, reward_network
 
     torch.manual_seed(args.seed)
     net = reward_network(NUM_FEATURES, base.hidden)
     opt = torch.optim.Adam(net.parameters(), lr=base.lr)
-    tensors = [torch.as_tensor(problems.demo_feats), torch.as_tensor(problems.sample_feats),
-               torch.as_tensor(problems.log_q, dtype=torch.float32), torch.as_tensor(problems.demo_log_q, dtype=torch.float32)]
+    tensors = loss_inputs(problems)  # as train() does
     times = []
     for _ in range(5):
         t = time.perf_counter()
@@ -116,10 +129,10 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     from narrowpass.envs.render import save_figure
     from narrowpass.fileio import atomic_write_bytes
     from narrowpass.geometry import CollisionModel
-    from narrowpass.irl.evaluate import format_rows, validation_rows
+    from narrowpass.irl.evaluate import format_rows, true_reward_network, validation_rows
     from narrowpass.irl.features import NUM_FEATURES
-    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, reward_network, train
-    from narrowpass.irl.plots import plot_reward
+    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, random_choice_sets, reward_network, train
+    from narrowpass.irl.plots import plot_additive_terms, plot_reward
     from narrowpass.demos.expert import ExpertConfig
 
     out = Path(args.out)
@@ -133,13 +146,29 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     t0 = time.perf_counter()
     planner_base = IRLConfig(**{**base.__dict__, "proposal": "planner", "samples_per_problem": args.planner_samples,
                                 "iterations": args.planner_iterations})
-    planner_problems = build_problems(ds, planner_base, workers=args.workers)
+    planner_problems = build_problems(ds, planner_base, workers=args.workers, cache=args.sample_cache)
+    # the expert's own model: a Boltzmann choice among its K candidates (same planner samples)
+    choice = replace(planner_base, estimator="choice", choice_candidates=int(ExpertConfig.from_dict(ds.expert).candidates))
     t_build_planner = time.perf_counter() - t0
     rewards: dict[str, object] = {}
     summary: dict[str, dict] = {}
+
+    def additive(config: IRLConfig) -> IRLConfig:  # settings chosen on the early-stopping problems' loss (README)
+        return replace(config, architecture="additive", hidden=16, lr=1e-2, weight_decay=1e-3,
+                       iterations=args.additive_iterations)
+
     variants = {"importance": (IRLConfig(**{**base.__dict__, "estimator": "importance"}), problems, "reward_importance"),
                 "unweighted": (IRLConfig(**{**base.__dict__, "estimator": "unweighted"}), problems, "reward_unweighted"),
-                "planner base measure": (planner_base, planner_problems, "reward_planner")}
+                "planner base measure": (planner_base, planner_problems, "reward_planner"),
+                "choice": (choice, planner_problems, "reward_choice"),
+                "choice additive": (additive(choice), planner_problems, "reward_choice_additive"),
+                # the same additive reward under the K -> infinity likelihood, on the same planner samples
+                # (with log q = 0 the seed's unweighted softmax is this estimator up to a constant)
+                "planner base measure additive": (additive(planner_base), planner_problems, "reward_planner_additive"),
+                "importance additive": (additive(IRLConfig(**{**base.__dict__, "estimator": "importance"})), problems,
+                                        "reward_importance_additive"),
+                "unweighted additive": (additive(IRLConfig(**{**base.__dict__, "estimator": "unweighted"})), problems,
+                                        "reward_unweighted_additive")}
     for estimator, (config, source, stem) in variants.items():
         if estimator not in chosen:
             continue
@@ -159,18 +188,26 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
         fig = plot_reward(result.net, ds.grid, ds.sim_config, ep.goals[0], ep.starts[1], cost,
                           title=f"learned reward of robot 0 ({estimator})", safety_radius=config.safety_radius)
         save_figure(fig, out / f"{stem}.png")
+        if config.architecture == "additive":
+            fig = plot_additive_terms(result.net, cost, ds.sim_config, ExpertConfig.from_dict(ds.expert).beta,
+                                      safety_radius=config.safety_radius)
+            save_figure(fig, out / f"{stem}_terms.png")
     torch.manual_seed(args.seed)
     rewards["random network"] = reward_network(NUM_FEATURES, base.hidden).eval()
     rewards["true reward -c*"] = None
     beta = ExpertConfig.from_dict(ds.expert).beta
+    # the same reward up to potential shaping: what no estimator can tell apart (see true_reward_network)
+    rewards["true reward + shaping"] = true_reward_network(cost, ds.sim_config, beta, shaping=beta * ds.sim_config.step_length)
     rows = (validation_rows(problems.subset(test), rewards, model, ds.sim_config, cost, base.safety_radius, seed=args.seed,
                             beta=beta) if problems is not None else [])
     planner_rows = validation_rows(planner_problems.subset(test), rewards, model, ds.sim_config, cost, base.safety_radius,
-                                   seed=args.seed, beta=beta)
+                                   seed=args.seed, beta=beta, estimator="choice", choice_sets=random_choice_sets(choice))
     table = ((f"On the held-out problems' tracker samples ({args.samples} per problem):\n\n" + format_rows(rows) + "\n\n"
               if rows else "")
-             + f"On the held-out problems' planner samples ({args.planner_samples} per problem; log-likelihood and "
-               "ESS relative to the planner's base measure; for the true reward at the expert's beta):\n\n" + format_rows(planner_rows))
+             + f"On the held-out problems' planner samples ({args.planner_samples} per problem; log-likelihood of the "
+               f"held-out demonstrations under the expert's model, a Boltzmann choice among {choice.choice_candidates} "
+               "planner candidates, relative to the planner's base measure (0 = a flat reward; for the true reward at "
+               "the expert's beta); ESS of the softmax over the samples):\n\n" + format_rows(planner_rows))
     # Spread of log q within a problem: why trajectory-level weights are degenerate.
     logq_std = float(problems.log_q.std(axis=1).mean()) if problems is not None else float("nan")
     machine = f"{platform.processor() or platform.machine()}, torch {torch.__version__}"

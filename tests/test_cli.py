@@ -73,6 +73,31 @@ def test_irl_trains_checkpoints_and_plots(tmp_path, capsys):
     assert main([*args[:-2]]) == 0  # resumes from the finished checkpoint
 
 
+def test_irl_choice_estimator_additive_network_sample_cache_and_irl_eval(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from narrowpass.irl.maxent import load_checkpoint, load_reward
+    from narrowpass.irl.networks import AdditiveReward
+
+    demos = tmp_path / "d.h5"
+    assert main(["demos", "--n", "3", "--chunk", "3", "--candidates", "3", "--time", "1", "--out", str(demos)]) == 0
+    out, cache = tmp_path / "r.pt", tmp_path / "cache"
+    args = ["irl", "--demos", str(demos), "--out", str(out), "--samples", "4", "--proposal", "planner", "--estimator",
+            "choice", "--architecture", "additive", "--hidden", "4", "--iterations", "2", "--holdout", "0.34",
+            "--sample-cache", str(cache)]
+    assert main(args) == 0
+    assert "choice estimator" in capsys.readouterr().out
+    config = load_checkpoint(out)["config"]
+    assert config.choice_candidates == 3  # the dataset's expert setting
+    assert isinstance(load_reward(out)[0], AdditiveReward)
+    assert len(list(cache.rglob("episode_*.npz"))) == 3  # every problem's samples kept
+    assert main(["irl-eval", "--demos", str(demos), "--rewards", str(out), "--sample-cache", str(cache)]) == 0
+    text = capsys.readouterr().out
+    assert "choice among 3, additive" in text and "true reward -c*" in text
+    trackers = ["irl", "--demos", str(demos), "--out", str(tmp_path / "t.pt"), "--estimator", "choice"]
+    assert main(trackers) == 1  # --proposal trackers is the default: the choice estimator needs planner samples
+    assert "proposal='planner'" in capsys.readouterr().err
+
+
 def test_plan_with_the_shipped_policy(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
     from narrowpass.planning.policy_planner import DEFAULT_POLICY

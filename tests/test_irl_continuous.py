@@ -122,6 +122,82 @@ def test_importance_loss_is_bounded_below_by_the_demo_term():
     assert float(loss0.detach()) == pytest.approx(float((torch.logsumexp(logw, 1) - math.log(6)).mean()), rel=1e-6)
 
 
+def test_packed_trajectories_give_the_dense_reward_and_gradient():
+    from narrowpass.irl.maxent import PackedTrajectories
+
+    rng = np.random.default_rng(0)
+    t1 = 12
+    feats = rng.normal(size=(3, 4, t1, 2, NUM_FEATURES)).astype(np.float32)
+    tails = rng.integers(0, t1, size=(3, 4))  # constant from step t1 - 1 - tail on (tail t1 - 1: all constant)
+    tails[0, 0], tails[0, 1] = 0, t1 - 1
+    for (i, j), k in np.ndenumerate(tails):
+        feats[i, j, t1 - 1 - k:] = feats[i, j, -1]
+    feats[1, 2, 5] = feats[1, 2, -1]  # a step equal to the final one inside the moving part
+    packed = PackedTrajectories(feats)
+    assert len(packed.rows) < 3 * 4 * (t1 - 1)
+    torch.manual_seed(0)
+    net = reward_network(NUM_FEATURES, 8)
+    dense = trajectory_reward(net, torch.as_tensor(feats))
+    fast = trajectory_reward(net, packed)
+    assert fast.shape == (3, 4)
+    torch.testing.assert_close(fast, dense, rtol=1e-5, atol=1e-4)
+    g_dense = torch.autograd.grad(dense.sum(), list(net.parameters()))
+    g_fast = torch.autograd.grad(trajectory_reward(net, packed).sum(), list(net.parameters()))
+    for a, b in zip(g_fast, g_dense):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    demo = PackedTrajectories(feats[:, 0])
+    log_q, demo_log_q = torch.zeros(3, 4), torch.zeros(3)
+    loss_p, _ = irl_loss(net, demo, packed, log_q, demo_log_q)
+    loss_d, _ = irl_loss(net, torch.as_tensor(feats[:, 0]), torch.as_tensor(feats), log_q, demo_log_q)
+    assert float(loss_p.detach()) == pytest.approx(float(loss_d.detach()), rel=1e-5)
+
+
+def test_absorbed_steps_earn_nothing_and_stuck_robots_keep_earning():
+    from narrowpass.irl.features import FEATURE_NAMES
+    from narrowpass.irl.maxent import PackedTrajectories, live_steps
+
+    at = FEATURE_NAMES.index("at_goal")
+    t1 = 8
+    f = np.zeros((2, t1, 2, NUM_FEATURES), np.float32)
+    f[..., 2] = 0.4
+    f[0, 3:, 0, at] = 1.0  # trajectory 0: robot 0 arrives at t = 3, robot 1 at t = 5
+    f[0, 5:, 1, at] = 1.0
+    f[1, 3:, 0, at] = 1.0  # trajectory 1: robot 1 never arrives (stuck from t = 5)
+    live = live_steps(f)
+    assert live[0].tolist() == [True] * 5 + [False] * 2  # steps 1..5 count; 6 and 7 are absorbed
+    assert live[1].all()
+
+    class Const(torch.nn.Module):
+        def forward(self, x):
+            return torch.ones(x.shape[:-1])
+
+    r = trajectory_reward(Const(), torch.as_tensor(f))
+    assert r.tolist() == [10.0, 14.0]  # 5 live steps x 2 robots; 7 x 2
+    assert trajectory_reward(Const(), PackedTrajectories(f)).tolist() == [10.0, 14.0]
+
+
+def test_true_returns_are_the_expert_cost_of_the_executed_demonstration(tmp_path):
+    from narrowpass.demos.expert import ExpertCost
+    from narrowpass.irl.metrics import true_returns
+
+    grid = narrow_passage()
+    model = CollisionModel(grid, 0.4)
+    cost = ExpertCost()
+    starts = np.array([[2.0, 2.0], [2.0, 4.0]])
+    steps = np.linspace(0.0, 1.0, 6)[:, None, None] * np.array([[1.0, 0.0], [0.0, -0.8]])
+    traj = starts + steps  # robot 0 arrives last, at step 5
+    goals = traj[-1]
+    expected = -cost.trajectory_cost(model, traj.reshape(-1, 4))
+    padded = pad_absorbing(traj, 20)
+    got = true_returns(padded[None, None], goals[None], model, cost, 0.1)
+    assert got.shape == (1, 1) and got[0, 0] == pytest.approx(expected)
+    # a robot that stops short of its goal keeps paying its state cost for the whole horizon
+    short = padded.copy()
+    short[3:, 0] = short[3, 0]
+    full = -cost.trajectory_cost(model, short.reshape(-1, 4))
+    assert true_returns(short[None], goals[None], model, cost, 0.1)[0] == pytest.approx(full)
+
+
 def test_checkpoint_round_trip_resume_and_corruption(tmp_path):
     from narrowpass.irl.maxent import ProblemSet
 
@@ -221,6 +297,92 @@ def test_planner_base_measure_recovers_a_boltzmann_choice():
         r = trajectory_reward(net, feats(np.arange(k))).numpy()
     slope = np.polyfit(c_paths, r, 1)[0]
     assert np.corrcoef(r, -c_paths)[0, 1] > 0.98 and slope == pytest.approx(-beta, rel=0.25), (r, slope)
+
+
+def test_choice_estimator_recovers_a_finite_candidate_boltzmann_expert():
+    """The expert of the demonstrations issue draws K candidates from its planner and picks one
+    with probability softmax(-beta c): the choice estimator (random choice sets of K - 1 planner
+    samples) recovers -beta c, while the K -> infinity tilt model underestimates beta."""
+    from narrowpass.irl.maxent import IRLConfig, random_choice_sets
+
+    rng = np.random.default_rng(0)
+    beta, p, j, k, n_paths = 2.0, 2000, 24, 3, 6
+    c_paths = np.linspace(0.0, 2.5, n_paths)
+    p_plan = np.array([0.3, 0.25, 0.2, 0.1, 0.1, 0.05])
+    cand = rng.choice(n_paths, size=(p, k), p=p_plan)
+    logits = -beta * c_paths[cand]
+    prob = np.exp(logits - logits.max(1, keepdims=True))
+    prob /= prob.sum(1, keepdims=True)
+    chosen = cand[np.arange(p), [rng.choice(k, p=row) for row in prob]]
+
+    def feats(idx):
+        f = np.zeros(idx.shape + (2, 2, NUM_FEATURES), np.float32)
+        f[..., 1, 0, 0] = c_paths[idx]
+        return torch.as_tensor(f)
+
+    demos, samples = feats(chosen), feats(rng.choice(n_paths, size=(p, j), p=p_plan))
+    zeros = torch.zeros(p, j), torch.zeros(p)
+    sets = random_choice_sets(IRLConfig(estimator="choice", proposal="planner", samples_per_problem=j,
+                                        choice_candidates=k, choice_sets=64))
+    assert sets.shape == (64, k - 1) and all(len(set(row)) == k - 1 for row in sets) and sets.max() < j
+    slopes = {}
+    for estimator in ("choice", "importance"):
+        torch.manual_seed(0)
+        net = reward_network(NUM_FEATURES, 16)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+        for _ in range(400):
+            opt.zero_grad()
+            loss, _ = irl_loss(net, demos, samples, *zeros, estimator=estimator, choice_sets=sets)
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            r = trajectory_reward(net, feats(np.arange(n_paths))).numpy()
+        assert np.corrcoef(r, -c_paths)[0, 1] > 0.98, (estimator, r)
+        slopes[estimator] = np.polyfit(c_paths, r, 1)[0]
+    assert slopes["choice"] == pytest.approx(-beta, rel=0.2), slopes
+    assert abs(slopes["importance"]) < 0.85 * beta, slopes  # the tilt model is too warm for K = 3
+    # a flat reward has log-likelihood 0 relative to the base measure under the choice model
+    flat = reward_network(NUM_FEATURES, 4)
+    for prm in flat.parameters():
+        prm.data.zero_()
+    flat_loss, _ = irl_loss(flat, demos, samples, *zeros, estimator="choice", choice_sets=sets)
+    assert float(flat_loss.detach()) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_additive_reward_is_a_sum_of_one_feature_terms():
+    from narrowpass.irl.networks import AdditiveReward
+
+    torch.manual_seed(0)
+    net = reward_network(NUM_FEATURES, 8, "additive")
+    assert isinstance(net, AdditiveReward)
+    f = 0.1 + 0.4 * torch.rand(5, 3, NUM_FEATURES)  # inside every feature's range
+    torch.testing.assert_close(net(f), net.terms(f).sum(-1) + net.b3)
+    g = f.clone()
+    g[..., 2] += 0.4  # change one feature: only its term moves
+    moved = (net.terms(g) - net.terms(f)).abs() > 1e-7
+    assert moved[..., 2].all() and not moved[..., [k for k in range(NUM_FEATURES) if k != 2]].any()
+
+
+def test_additive_terms_plot():
+    from narrowpass.demos.expert import ExpertCost
+    from narrowpass.irl.plots import plot_additive_terms
+    from narrowpass.sim import SimConfig
+
+    fig = plot_additive_terms(reward_network(NUM_FEATURES, 4, "additive"), ExpertCost(), SimConfig(), beta=2.0)
+    lines = [ax for ax in fig.axes if ax.lines]
+    assert len(lines) == NUM_FEATURES and all(len(ax.lines) == 2 for ax in lines)
+
+
+def test_choice_estimator_settings_are_checked():
+    from narrowpass.errors import ConfigError
+    from narrowpass.irl.maxent import IRLConfig
+
+    with pytest.raises(ConfigError, match="proposal='planner'"):
+        IRLConfig(estimator="choice")
+    with pytest.raises(ConfigError, match="choice_candidates"):
+        IRLConfig(estimator="choice", proposal="planner", samples_per_problem=4, choice_candidates=6)
+    with pytest.raises(ConfigError, match="architecture"):
+        IRLConfig(architecture="transformer")
 
 
 def test_training_with_validation_keeps_the_best_state(tmp_path):

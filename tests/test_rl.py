@@ -98,14 +98,23 @@ def test_reward_swaps_match_the_irl_and_expert_definitions():
     goals = infos[0]["goals"][None]
     traj = np.stack([infos[0]["previous_positions"], infos[0]["positions"]])[None]
     f = robot_features(model, traj, goals, cfg.step_length, cfg.goal_tolerance, 0.6)
-    f_goal = robot_features(model, np.stack([goals[0], goals[0]])[None], goals, cfg.step_length, cfg.goal_tolerance, 0.6)
     with torch.no_grad():
-        expected = net(torch.as_tensor(f[0, 1])).numpy() - net(torch.as_tensor(f_goal[0, 1])).numpy()
+        expected = net(torch.as_tensor(f[0, 1])).numpy()
     np.testing.assert_allclose(r[:2], expected, rtol=1e-5, atol=1e-6)
-    # Both parked at their goals: exactly zero, so an early end equals the fixed-horizon return.
-    fn = LearnedReward(net, model, cfg, 0.6)
-    np.testing.assert_allclose(fn(goals, goals, goals), 0.0, atol=1e-7)
     assert "env_reward" in infos[0]
+    # An episode's return (it ends when both robots have arrived) is the IRL return of the
+    # trajectory padded to a longer horizon: the absorbing goal earns nothing.
+    from narrowpass.irl.features import pad_absorbing
+    from narrowpass.irl.maxent import trajectory_reward
+
+    fn = LearnedReward(net, model, cfg, 0.6)
+    g = goals[0]
+    path = np.stack([g + [[0.3, 0.0], [0.0, 0.25]], g + [[0.15, 0.0], [0.0, 0.12]], g + [[0.0, 0.0], [0.0, 0.05]]])
+    episode_return = sum(fn(path[t][None], path[t + 1][None], goals).sum() for t in range(len(path) - 1))
+    padded = robot_features(model, pad_absorbing(path, 7)[None], goals, cfg.step_length, cfg.goal_tolerance, 0.6)
+    with torch.no_grad():
+        irl_return = float(trajectory_reward(net, torch.as_tensor(padded))[0])
+    assert episode_return == pytest.approx(irl_return, rel=1e-5, abs=1e-5)
 
     cost = ExpertCost()
     true = TrueCostReward(cost, model)
@@ -414,34 +423,66 @@ def test_irl_problem_sets_are_the_same_on_two_workers_and_planner_samples_are_ex
         assert np.abs(np.diff(traj, axis=0)).max() <= 0.95 * ds.sim_config.step_length + 1e-9
 
 
+def test_irl_sample_cache_reuses_problems_resumes_and_refuses_foreign_files(tiny_demos, tmp_path):
+    from dataclasses import fields, replace
+
+    from narrowpass.irl.maxent import IRLConfig, SampleCacheError, build_problems, sample_cache_folder
+
+    ds, _ = tiny_demos
+    cfg = IRLConfig(samples_per_problem=3, paths_per_problem=1)
+    fresh = build_problems(ds, cfg, [0, 2], progress=False)
+    first = build_problems(ds, cfg, [2], progress=False, cache=tmp_path)  # an interrupted build: one problem drawn
+    folder = sample_cache_folder(tmp_path, ds, cfg)
+    assert sorted(p.name for p in folder.iterdir()) == ["episode_000002.npz"]
+    cached = build_problems(ds, cfg, [0, 2], progress=False, cache=tmp_path)  # draws only problem 0
+    assert sorted(p.name for p in folder.iterdir()) == ["episode_000000.npz", "episode_000002.npz"]
+    mtimes = {p.name: p.stat().st_mtime_ns for p in folder.iterdir()}
+    again = build_problems(ds, cfg, [0, 2], progress=False, cache=tmp_path)
+    assert {p.name: p.stat().st_mtime_ns for p in folder.iterdir()} == mtimes  # nothing drawn again
+    for ps in (cached, again):
+        for f in fields(ps):
+            np.testing.assert_array_equal(getattr(ps, f.name), getattr(fresh, f.name), err_msg=f.name)
+    np.testing.assert_array_equal(first.sample_positions[0], fresh.sample_positions[1])
+    # other sampling settings use another folder; training-only settings share it
+    assert sample_cache_folder(tmp_path, ds, replace(cfg, seed=1)) != folder
+    assert sample_cache_folder(tmp_path, ds, replace(cfg, lr=1e-2, iterations=7)) == folder
+    # a file of another problem, or a truncated one, is refused with its name
+    (folder / "episode_000002.npz").write_bytes((folder / "episode_000000.npz").read_bytes())
+    with pytest.raises(SampleCacheError, match="episode_000002.npz.*another demonstration"):
+        build_problems(ds, cfg, [2], progress=False, cache=tmp_path)
+    (folder / "episode_000000.npz").write_bytes((folder / "episode_000000.npz").read_bytes()[:100])
+    with pytest.raises(SampleCacheError, match="episode_000000.npz.*truncated"):
+        build_problems(ds, cfg, [0], progress=False, cache=tmp_path)
+
+
 def test_the_features_represent_the_expert_cost_exactly(tiny_demos):
     """A network computing -beta c* from the per-robot features (length = speed x step, the clearance
     hinge, the proximity potential) scores exactly like the true reward in the validation table:
-    the MaxEnt model with these features is well specified."""
+    the MaxEnt model with these features is well specified. With potential shaping added (the
+    goal-progress feature) the likelihoods, per-problem rankings and EPIC distance stay the same."""
     from narrowpass.demos.expert import ExpertConfig
-    from narrowpass.irl.evaluate import validation_rows
-    from narrowpass.irl.maxent import IRLConfig, build_problems
+    from narrowpass.irl.evaluate import true_reward_network, validation_rows
+    from narrowpass.irl.maxent import IRLConfig, build_problems, random_choice_sets
 
     ds, _ = tiny_demos
     cfg = ds.sim_config
     cost = ExpertConfig.from_dict(ds.expert).cost
     beta = 2.0
-
-    class TrueReward(torch.nn.Module):
-        def forward(self, f):
-            length = f[..., 5] * cfg.step_length
-            clear = cost.w_clearance * torch.clamp(cost.clearance_margin - f[..., 2], min=0.0) ** 2
-            prox = 0.5 * cost.w_proximity * cost.proximity_radius**2 * f[..., 4]
-            return -beta * (length + clear + prox)
-
-    problems = build_problems(ds, IRLConfig(samples_per_problem=4, proposal="planner"), [0, 1], progress=False)
+    config = IRLConfig(samples_per_problem=4, proposal="planner", estimator="choice", choice_candidates=3)
+    problems = build_problems(ds, config, [0, 1], progress=False)
     model = CollisionModel(ds.grid, cfg.robot_size, cfg.margin)
-    rows = validation_rows(problems, {"net": TrueReward().double(), "true": None}, model, cfg, cost, 0.6, beta=beta)
-    net, true = rows
-    assert net["spearman_pooled"] == pytest.approx(1.0) and net["epic"] < 1e-3
-    assert net["heldout_loglik"] == pytest.approx(true["heldout_loglik"], abs=1e-3)
-    assert net["ess"] == pytest.approx(true["ess"], rel=1e-3)
-    assert net["demo_margin"] == pytest.approx(beta * true["demo_margin"], rel=1e-4)
+    for estimator, sets in (("importance", None), ("choice", random_choice_sets(config))):
+        rows = validation_rows(problems, {"net": true_reward_network(cost, cfg, beta).double(), "true": None,
+                                          "shaped": true_reward_network(cost, cfg, beta, shaping=beta * cfg.step_length).double()},
+                               model, cfg, cost, 0.6, beta=beta, estimator=estimator, choice_sets=sets)
+        net, true, shaped = rows
+        assert net["spearman_pooled"] == pytest.approx(1.0) and net["epic"] < 1e-3
+        assert net["heldout_loglik"] == pytest.approx(true["heldout_loglik"], abs=1e-3)
+        assert net["ess"] == pytest.approx(true["ess"], rel=1e-3)
+        assert net["demo_margin"] == pytest.approx(beta * true["demo_margin"], rel=1e-4)
+        # goal tolerance: the final distance to the goal differs a little between trajectories
+        assert shaped["spearman_per_problem"] > 0.99 and shaped["epic"] < 0.02
+        assert shaped["heldout_loglik"] == pytest.approx(true["heldout_loglik"], abs=0.1)
 
 
 def test_rl_irl_loop_needs_a_tracker_reward_and_starts_from_its_best_state(tiny_demos, tmp_path):

@@ -187,8 +187,11 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     from narrowpass.irl.metrics import spearman, true_returns
 
     ds = load_dataset(args.demos, load_observations=False)
+    candidates = args.choice_candidates or int(ExpertConfig.from_dict(ds.expert).candidates)
     config = IRLConfig(horizon=args.horizon, samples_per_problem=args.samples, paths_per_problem=args.paths,
                        iterations=args.iterations, estimator=args.estimator, proposal=args.proposal,
+                       architecture=args.architecture, hidden=args.hidden, choice_candidates=candidates,
+                       lr=args.lr, weight_decay=args.weight_decay,
                        demo_rollouts=args.demo_rollouts, seed=args.seed)
     n = len(ds)
     if not 0 <= args.holdout < 1:
@@ -205,9 +208,10 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     val_ids = sorted(order[n_test:n_test + n_val].tolist())
     train_ids = sorted(order[n_test + n_val:].tolist())
     t0 = time.perf_counter()
-    problems = build_problems(ds, config, train_ids, workers=args.workers)
-    held_out = build_problems(ds, config, test_ids, workers=args.workers) if test_ids else None
-    validation = build_problems(ds, config, val_ids, workers=args.workers) if val_ids else None
+    def samples(ids: list[int]):
+        return build_problems(ds, config, ids, workers=args.workers, cache=args.sample_cache) if ids else None
+
+    problems, held_out, validation = samples(train_ids), samples(test_ids), samples(val_ids)
     t_build = time.perf_counter() - t0
     result = train(problems, config, args.out, validation=validation,
                    meta={"demos": str(args.demos), "train": train_ids, "validation": val_ids, "test": test_ids})
@@ -231,7 +235,7 @@ def _cmd_irl(args: argparse.Namespace) -> int:
         if ps is not None:
             with torch.no_grad():
                 r = trajectory_reward(result.net, torch.as_tensor(ps.sample_feats)).numpy()
-            sp = spearman(r, true_returns(ps.sample_positions, model, cost))
+            sp = spearman(r, true_returns(ps.sample_positions, ps.goals, model, cost, ds.sim_config.goal_tolerance))
             print(f"{name:<12} Spearman(R, -c*) pooled {sp['pooled']:.3f}, per problem {sp['per_problem']:.3f}")
     if args.plot:
         from narrowpass.irl.plots import plot_reward
@@ -241,6 +245,13 @@ def _cmd_irl(args: argparse.Namespace) -> int:
                           title=f"learned reward g(f) of robot 0 ({config.estimator})", safety_radius=config.safety_radius)
         save_figure(fig, args.plot)
         print(f"wrote        {args.plot}")
+        if config.architecture == "additive":
+            from narrowpass.irl.plots import plot_additive_terms
+
+            terms = Path(args.plot).with_name(Path(args.plot).stem + "_terms" + Path(args.plot).suffix)
+            save_figure(plot_additive_terms(result.net, cost, ds.sim_config, ExpertConfig.from_dict(ds.expert).beta,
+                                            safety_radius=config.safety_radius), terms)
+            print(f"wrote        {terms}")
     return 0
 
 
@@ -252,7 +263,8 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     from narrowpass.geometry import CollisionModel
     from narrowpass.irl.evaluate import format_rows, validation_rows
     from narrowpass.irl.features import NUM_FEATURES
-    from narrowpass.irl.maxent import build_problems, load_checkpoint, load_reward, reward_network
+    from narrowpass.irl.maxent import (build_problems, estimator_label, load_checkpoint, load_reward, random_choice_sets,
+                                       reward_network)
 
     ds = load_dataset(args.demos, load_observations=False)
     first = load_checkpoint(args.rewards[0])
@@ -260,20 +272,20 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     test_ids = first["meta"].get("test") or []
     if not test_ids:
         raise ConfigError("rewards", f"{args.rewards[0]} was trained without held-out problems (--holdout 0)")
-    problems = build_problems(ds, config, test_ids, workers=args.workers)
+    problems = build_problems(ds, config, test_ids, workers=args.workers, cache=args.sample_cache)
     rewards: dict[str, object] = {}
     for path in args.rewards:
         net, cfg = load_reward(path)
-        algo = load_checkpoint(path)["meta"].get("algo", cfg.estimator if cfg.proposal == "trackers" else "planner base measure")
-        rewards[f"{Path(path).name} ({algo})"] = net
+        rewards[f"{Path(path).name} ({load_checkpoint(path)['meta'].get('algo', estimator_label(cfg))})"] = net
     torch.manual_seed(args.seed)
-    rewards["random network"] = reward_network(NUM_FEATURES, config.hidden).eval()
+    rewards["random network"] = reward_network(NUM_FEATURES, config.hidden, config.architecture).eval()
     rewards["true reward -c*"] = None
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
     expert = ExpertConfig.from_dict(ds.expert)
     rows = validation_rows(problems, rewards, model, ds.sim_config, expert.cost, config.safety_radius, seed=args.seed,
-                           beta=expert.beta)
-    print(f"{len(test_ids)} held-out problems x {config.samples_per_problem} proposal samples of {args.demos}")
+                           beta=expert.beta, estimator=config.estimator, choice_sets=random_choice_sets(config))
+    print(f"{len(test_ids)} held-out problems x {config.samples_per_problem} proposal samples of {args.demos}; "
+          f"log-likelihood under the first checkpoint's model ({estimator_label(config)})")
     print(format_rows(rows))
     return 0
 
@@ -407,8 +419,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paths", type=int, default=8, help="planner paths per problem for the proposal (default 8)")
     p.add_argument("--iterations", type=int, default=300, help="gradient updates (default 300)")
     p.add_argument("--horizon", type=int, default=300, help="fixed horizon in steps (default 300)")
-    p.add_argument("--estimator", default="importance", choices=["importance", "unweighted"],
-                   help="importance-sampled partition function, or the seed's unweighted softmax")
+    p.add_argument("--estimator", default="importance", choices=["importance", "unweighted", "choice"],
+                   help="importance-sampled partition function, the seed's unweighted softmax, or the expert's "
+                        "Boltzmann choice among K planner candidates (needs --proposal planner)")
+    p.add_argument("--choice-candidates", type=int, default=None, metavar="K",
+                   help="candidates per choice for --estimator choice (default: the dataset's expert setting)")
+    p.add_argument("--architecture", default="mlp", choices=["mlp", "additive"],
+                   help="reward network: one MLP over all features, or one small MLP per feature, summed")
+    p.add_argument("--hidden", type=int, default=32, help="hidden units of the reward network (default 32)")
+    p.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate (default 3e-3)")
+    p.add_argument("--weight-decay", type=float, default=1e-4, help="Adam weight decay (default 1e-4)")
     p.add_argument("--proposal", default="trackers", choices=["trackers", "planner"],
                    help="samples: noisy path trackers with exact densities, or fresh draws of the expert's planner "
                         "(MaxEnt relative to the planner's distribution; see narrowpass.irl.maxent)")
@@ -418,6 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--holdout", type=float, default=0.2, help="fraction of problems held out for testing (default 0.2)")
     p.add_argument("--validation", type=float, default=0.0,
                    help="fraction of the other problems kept for early stopping on their loss (default 0: none)")
+    p.add_argument("--sample-cache", default=None, metavar="DIR",
+                   help="keep each problem's samples in DIR and reuse them (resumes an interrupted draw)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the samples and the network (default 0)")
     p.add_argument("--plot", default=None, help="write a heat map of the learned reward next to the true cost")
     p.set_defaults(func=_cmd_irl)
@@ -482,6 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "than samples; for each checkpoint, a random network and the true reward.")
     p.add_argument("--demos", required=True, help="the dataset the rewards were trained on")
     p.add_argument("--rewards", nargs="+", required=True, help="reward checkpoints written by 'narrowpass irl'")
+    p.add_argument("--sample-cache", default=None, metavar="DIR",
+                   help="keep each problem's samples in DIR and reuse them (resumes an interrupted draw)")
     p.add_argument("--workers", type=int, default=1, help="processes drawing the samples (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random network and the tests (default 0)")
     p.set_defaults(func=_cmd_irl_eval)

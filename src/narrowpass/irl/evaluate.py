@@ -4,7 +4,6 @@ evaluated on the same held-out problems (their demonstrations and proposal sampl
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import logsumexp
 
 from narrowpass.demos.expert import ExpertCost
 from narrowpass.geometry import CollisionModel
@@ -27,6 +26,34 @@ def net_transition_reward(net, model: CollisionModel, config: SimConfig, safety_
     return reward
 
 
+def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shaping: float = 0.0):
+    """``-beta c*`` written as a reward network over the per-robot features (length = speed x
+    step, the clearance hinge, half the proximity penalty), plus ``shaping`` times the
+    ``goal_progress`` feature.
+
+    ``goal_progress`` is ``(d(s) - d(s')) / step``: a potential-based shaping term (Ng et al.
+    1999), so with ``shaping != 0`` every demonstration has the same likelihood, every problem the
+    same ranking of its trajectories and the EPIC distance stays 0, while returns of *different*
+    problems move by ``shaping`` x (start-to-goal distance) / step. No IRL estimator can tell the
+    two apart, which is why Spearman correlations are reported per problem as well as pooled.
+    """
+    import torch
+
+    from narrowpass.irl.features import FEATURE_NAMES
+
+    i_progress, i_clear, i_prox, i_speed = (FEATURE_NAMES.index(n) for n in
+                                            ("goal_progress", "clearance", "proximity_potential", "speed"))
+
+    class TrueReward(torch.nn.Module):
+        def forward(self, f):
+            length = f[..., i_speed] * config.step_length
+            clear = cost.w_clearance * torch.clamp(cost.clearance_margin - f[..., i_clear], min=0.0) ** 2
+            prox = 0.5 * cost.w_proximity * cost.proximity_radius**2 * f[..., i_prox]
+            return -beta * (length + clear + prox) + shaping * f[..., i_progress]
+
+    return TrueReward().eval()
+
+
 def true_transition_reward(model: CollisionModel, cost: ExpertCost):
     """``(s, s') -> -c*`` of the step (both robots' lengths and the penalties at ``s'``)."""
 
@@ -41,18 +68,18 @@ def true_transition_reward(model: CollisionModel, cost: ExpertCost):
 
 def validation_rows(problems, rewards: dict[str, object], model: CollisionModel, config: SimConfig,
                     cost: ExpertCost, safety_radius: float, seed: int = 0, estimator: str = "importance",
-                    beta: float | None = None) -> list[dict]:
+                    beta: float | None = None, choice_sets=None) -> list[dict]:
     """One row per reward: Spearman with ``-c*``, EPIC distance to the true reward, held-out
-    demonstration log-likelihood (``-loss`` of the importance estimator), its ESS, and the
-    permutation test. ``rewards`` maps a name to a reward network, or to ``None`` for the true reward,
-    whose log-likelihood and ESS are those of ``R = -beta c*`` (the expert's inverse temperature;
-    not reported without ``beta``)."""
+    demonstration log-likelihood (``-loss`` of ``estimator``; ``choice_sets`` for the choice
+    estimator), its ESS, and the permutation test. ``rewards`` maps a name to a reward network, or
+    to ``None`` for the true reward, whose log-likelihood and ESS are those of ``R = -beta c*`` (the
+    expert's inverse temperature; not reported without ``beta``)."""
     import torch
 
-    from narrowpass.irl.maxent import irl_loss, trajectory_reward
+    from narrowpass.irl.maxent import irl_loss, loss_inputs, returns_loss, trajectory_reward
 
-    truth = true_returns(problems.sample_positions, model, cost)
-    truth_demo = true_returns(problems.demo_positions, model, cost)
+    truth = true_returns(problems.sample_positions, problems.goals, model, cost, config.goal_tolerance)
+    truth_demo = true_returns(problems.demo_positions, problems.goals, model, cost, config.goal_tolerance)
     # Coverage transitions for EPIC: every step of every held-out sample.
     p, j, t1 = problems.sample_positions.shape[:3]
     pos = problems.sample_positions.reshape(p * j, t1, 2, 2)
@@ -64,26 +91,24 @@ def validation_rows(problems, rewards: dict[str, object], model: CollisionModel,
     s_next = _pack(pos[rows_idx, pick + 1], goals[rows_idx])
     true_tr = true_transition_reward(model, cost)
     out = []
+    inputs = None  # the loss's packed features, built once for all networks
     for name, net in rewards.items():
         if net is None:
             r_samp, r_demo = truth, truth_demo
             epic = epic_distance(true_tr, true_tr, s, s_next, np.random.default_rng(seed))
             ll, ess = float("nan"), float("nan")
-            if beta is not None:
-                logw = np.concatenate([beta * truth - problems.log_q, (beta * truth_demo - problems.demo_log_q)[:, None]],
-                                      axis=1)
-                log_z = logsumexp(logw, axis=1) - np.log(logw.shape[1])
-                ll = float(np.mean(beta * truth_demo - log_z))
-                w = np.exp(logw - logsumexp(logw, axis=1, keepdims=True))
-                ess = float(np.mean(1.0 / (w**2).sum(axis=1)))
+            if beta is not None:  # R = -beta c* under the same likelihood as the networks
+                loss, ess_t = returns_loss(torch.as_tensor(beta * truth_demo), torch.as_tensor(beta * truth),
+                                           torch.as_tensor(problems.log_q), torch.as_tensor(problems.demo_log_q),
+                                           estimator, choice_sets)
+                ll, ess = -float(loss), float(ess_t.mean())
         else:
             with torch.no_grad():
-                r_samp = trajectory_reward(net, torch.as_tensor(problems.sample_feats)).numpy().astype(np.float64)
+                if inputs is None:
+                    inputs = loss_inputs(problems)
+                r_samp = trajectory_reward(net, inputs[1]).numpy().astype(np.float64)
                 r_demo = trajectory_reward(net, torch.as_tensor(problems.demo_feats)).numpy().astype(np.float64)
-                pos_feats, pos_log_q = problems.positives()
-                loss, ess_t = irl_loss(net, torch.as_tensor(pos_feats), torch.as_tensor(problems.sample_feats),
-                                       torch.as_tensor(problems.log_q, dtype=torch.float32),
-                                       torch.as_tensor(pos_log_q, dtype=torch.float32), estimator)
+                loss, ess_t = irl_loss(net, *inputs, estimator, choice_sets)
             ll, ess = -float(loss), float(ess_t.mean())
             epic = epic_distance(net_transition_reward(net, model, config, safety_radius), true_tr, s, s_next,
                                  np.random.default_rng(seed))

@@ -29,6 +29,9 @@ from narrowpass.geometry import CollisionModel
 FEATURE_NAMES = ("goal_distance", "goal_progress", "clearance", "robot_distance", "proximity_potential", "speed",
                  "at_goal")
 NUM_FEATURES = len(FEATURE_NAMES)
+# The range of each feature (speed and progress reach sqrt(2) on diagonal moves at the per-axis
+# velocity limit; goal distances beyond 20 m are clamped by the additive reward's knots).
+FEATURE_RANGES = ((0.0, 4.0), (-1.5, 1.5), (0.0, 1.0), (0.0, 1.0), (0.0, 1.0), (0.0, 1.5), (0.0, 1.0))
 
 
 def robot_features(model: CollisionModel, positions: np.ndarray, goals: np.ndarray, step_length: float,

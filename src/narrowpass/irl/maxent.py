@@ -5,9 +5,11 @@ Model. For one problem (starts, goals) the demonstrations' action sequences have
 
 ``R_theta(zeta) = sum_{t=1..T} sum_i g_theta(f_i(s_t))``
 
-(``g_theta`` a small MLP over the per-robot features of :mod:`narrowpass.irl.features`; a fixed
-horizon ``T`` with the absorbing goal: trajectories are padded with their last state, and a
-robot at its goal has no more actions).
+(``g_theta`` a small MLP, or an additive model, over the per-robot features of
+:mod:`narrowpass.irl.features`; a fixed horizon ``T`` with the absorbing goal: trajectories are
+padded with their last state, a robot at its goal has no more actions, and once both robots are
+at their goals the episode is over and the remaining steps earn nothing, :func:`live_steps`; so
+``R = -beta c*`` is the true reward, ``c*`` summed over the executed steps as the expert does).
 
 Estimator (Guided Cost Learning form). ``Z`` is estimated per problem by self-normalized
 importance sampling from a proposal ``q`` with an exact density
@@ -29,6 +31,21 @@ distribution* ``p_plan``. With samples that are fresh draws of the same planner 
 smoothing, speed and execution, :func:`planner_samples`) the density relative to that base
 measure is ``q = 1`` (``log q = 0``), and the same loss is relative-entropy IRL's estimator
 (Boularias, Kober & Peters 2011), with ``R = -beta c*`` the truth.
+
+Finite choice sets (``estimator="choice"``, with ``proposal="planner"``). The expert does not
+tilt ``p_plan`` over an unlimited pool: it draws ``K`` candidates (``ExpertConfig.candidates``)
+and picks one with probability ``exp(R) / sum_{k<=K} exp(R_k)``, ``R = -beta c*``. Marginally
+over the ``K - 1`` candidates it did not pick (i.i.d. draws of ``p_plan``, unseen), the density of
+the demonstration relative to ``p_plan`` is exactly
+
+``P(demo) / p_plan(demo) = K E_{S ~ p_plan^(K-1)} [ exp(R(demo)) / (exp(R(demo)) + sum_{tau in S} exp(R(tau))) ]``
+
+(the conditional-logit / McFadden choice model with sampled alternatives). The expectation is
+estimated with ``choice_sets`` random subsets ``S`` of the problem's fresh planner samples
+(:func:`random_choice_sets`), and the loss is the negative mean log of the estimate. It is the
+tilt model above as ``K -> infinity``; for the expert's ``K = 8`` the tilt model is misspecified
+(the true reward's held-out tilt log-likelihood is *below* a flat reward's, see the README),
+while this one is the expert's own model. A flat reward scores 0 under every estimator.
 
 The seed's Alg. 1 is kept as ``estimator="unweighted"``: ``log sum exp R`` over the sample set
 *with the demonstration added* and no ``1/q`` correction. It learns roughly ``r - log q`` of the
@@ -73,10 +90,11 @@ class IRLConfig:
     paths_per_problem: int = 8  # planner paths the proposal tracks
     sigma: float = 0.3  # proposal noise (pre-squash)
     hidden: int = 32
+    architecture: Literal["mlp", "additive"] = "mlp"  # of g_theta, see reward_network
     lr: float = 3e-3
     weight_decay: float = 1e-4
     iterations: int = 300
-    estimator: Literal["importance", "unweighted"] = "importance"
+    estimator: Literal["importance", "unweighted", "choice"] = "importance"
     # Where the samples come from: noisy path trackers with an exact density ("trackers"), or fresh
     # draws of the expert's own candidate planner paths ("planner"; log q = 0 relative to that base
     # measure, see the module docstring).
@@ -84,6 +102,10 @@ class IRLConfig:
     seed: int = 0
     safety_radius: float = 0.6
     checkpoint_every: int = 50
+    # estimator="choice": the expert's number of candidates K, and how many random choice sets of
+    # K - 1 planner samples estimate the expectation over the unseen other candidates.
+    choice_candidates: int = 8
+    choice_sets: int = 64
     # Noisy executions of each demonstrated path (the proposal's tracker noise) that stand in for
     # the recorded, noise-free demonstration in the loss; 0 = use the recorded demonstration.
     demo_rollouts: int = 0
@@ -101,25 +123,125 @@ class IRLConfig:
                 raise ConfigError(name, f"must be a positive number, got {v!r}")
         if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
             raise ConfigError("weight_decay", f"must be a non-negative number, got {self.weight_decay!r}")
+        if self.architecture not in ("mlp", "additive"):
+            raise ConfigError("architecture", f"must be 'mlp' or 'additive', got {self.architecture!r}")
         if self.proposal not in ("trackers", "planner"):
             raise ConfigError("proposal", f"must be 'trackers' or 'planner', got {self.proposal!r}")
         if self.proposal == "planner" and self.demo_rollouts:
             raise ConfigError("demo_rollouts", "noisy demonstration rollouts need proposal='trackers'")
-        if self.estimator not in ("importance", "unweighted"):
-            raise ConfigError("estimator", f"must be 'importance' or 'unweighted', got {self.estimator!r}")
+        if self.estimator not in ("importance", "unweighted", "choice"):
+            raise ConfigError("estimator", f"must be 'importance', 'unweighted' or 'choice', got {self.estimator!r}")
+        for name in ("choice_candidates", "choice_sets"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ConfigError(name, f"must be a positive integer, got {v!r}")
+        if self.estimator == "choice":
+            if self.proposal != "planner":
+                raise ConfigError("estimator", "the choice estimator needs proposal='planner' (its samples stand for "
+                                               "the expert's other candidates)")
+            if not 2 <= self.choice_candidates <= self.samples_per_problem + 1:
+                raise ConfigError("choice_candidates", f"must be in [2, samples_per_problem + 1 = "
+                                                       f"{self.samples_per_problem + 1}], got {self.choice_candidates}")
 
 
-def reward_network(num_features: int, hidden: int):
-    """``g_theta``: features ``(..., F)`` -> per-robot step reward ``(...,)``."""
+def reward_network(num_features: int, hidden: int, architecture: str = "mlp"):
+    """``g_theta``: features ``(..., F)`` -> per-robot step reward ``(...,)``.
+
+    ``"mlp"``: one MLP over all features. ``"additive"``: a neural additive model (Agarwal et al.
+    2021), ``g(f) = sum_k h_k(f_k)`` with one small MLP per feature. The expert costs of DESIGN §7
+    are sums of per-feature terms, so the additive model keeps their form while it cannot explain
+    choices by interactions of features that merely correlate with them; each ``h_k`` can be
+    plotted against the true term.
+    """
     import torch.nn as nn
 
+    if architecture == "additive":
+        from narrowpass.irl.networks import AdditiveReward
+
+        return AdditiveReward(num_features, hidden)
+    if architecture != "mlp":
+        raise ConfigError("architecture", f"must be 'mlp' or 'additive', got {architecture!r}")
     return nn.Sequential(nn.Linear(num_features, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
                          nn.Linear(hidden, 1), nn.Flatten(-2))
 
 
+def live_steps(feats):
+    """``(..., T)``: whether step ``t = 1..T`` of trajectories with features ``(..., T + 1, 2, F)``
+    counts, i.e. the robots were not both at their goals before it. Once both are, the episode
+    is over: the absorbing goal state earns nothing for the rest of the horizon, so that ``R``
+    sums the steps the expert's cost ``c*`` sums (a robot parked while the other still moves
+    keeps its state term, as in ``c*``). Works on arrays and tensors. Features other than those
+    of :mod:`narrowpass.irl.features` (the tabular tests' ones) have no at-goal flag, and every
+    step counts."""
+    from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES
+
+    if feats.shape[-1] != NUM_FEATURES:
+        shape = (*feats.shape[:-3], feats.shape[-3] - 1)
+        if isinstance(feats, np.ndarray):
+            return np.ones(shape, dtype=bool)
+        import torch
+
+        return torch.ones(shape, dtype=torch.bool)
+    both_at_goal = (feats[..., :-1, :, FEATURE_NAMES.index("at_goal")] > 0.5).all(-1)
+    return ~both_at_goal
+
+
 def trajectory_reward(net, feats):
-    """``R_theta`` of trajectories with features ``(..., T + 1, 2, F)``: sum over robots and ``t >= 1``."""
-    return net(feats[..., 1:, :, :]).sum(dim=(-1, -2))
+    """``R_theta`` of trajectories with features ``(..., T + 1, 2, F)`` (a tensor, or the same
+    trajectories as :class:`PackedTrajectories`): the sum over robots and the live steps ``t >= 1``
+    (:func:`live_steps`)."""
+    if isinstance(feats, PackedTrajectories):
+        return feats.reward(net)
+    return (net(feats[..., 1:, :, :]).sum(dim=-1) * live_steps(feats)).sum(dim=-1)
+
+
+class PackedTrajectories:
+    """Trajectory features without their absorbed steps and with constant tails collapsed, for a
+    faster exact ``R_theta``.
+
+    Steps after both robots have arrived earn nothing (:func:`live_steps`) and are dropped; a
+    robot that stopped short of its goal repeats the same features, so ``sum_t g(f_t)`` over such
+    a tail is ``g(f_T)`` times its length. On the reference map half the horizon is absorbed,
+    so a reward update is about twice as fast; :func:`trajectory_reward` gives the dense sum up
+    to float rounding.
+    """
+
+    def __init__(self, feats):
+        import torch
+
+        f = np.asarray(feats, dtype=np.float32)
+        self.shape = f.shape[:-3]
+        f = f.reshape(-1, *f.shape[-3:])
+        live = live_steps(f)  # (N, T)
+        f = f[:, 1:]  # (N, T, 2, F): the summed steps
+        n, t = f.shape[:2]
+        differs = (f != f[:, -1:]).any(axis=(2, 3))  # (N, T): step differs from the final one
+        # steps 0 .. last_differing, then the final step for the whole constant tail
+        keep_len = np.minimum(np.where(differs.any(axis=1), t - np.argmax(differs[:, ::-1], axis=1), 0), t - 1)
+        steps = np.arange(t)
+        weight = live.astype(np.float32)
+        weight[:, -1] = (live & (steps[None, :] >= keep_len[:, None])).sum(axis=1)  # the tail's live steps
+        kept = ((steps[None, :] < keep_len[:, None]) | (steps[None, :] == t - 1)) & (weight > 0)
+        self.rows = torch.as_tensor(f[kept])  # (rows, 2, F)
+        self.weight = torch.as_tensor(weight[kept])
+        self.segment = torch.as_tensor(np.nonzero(kept)[0])
+        self.num_trajectories = n
+        self._hat_sums: dict = {}
+
+    def reward(self, net):
+        import torch
+
+        from narrowpass.irl.networks import AdditiveReward
+
+        if isinstance(net, AdditiveReward):  # linear in its knot values: precompute the weights once
+            key = (net.knots, tuple(net.lo.tolist()), tuple(net.hi.tolist()))
+            if key not in self._hat_sums:
+                steps = torch.zeros(self.num_trajectories).index_add_(0, self.segment, self.weight) * self.rows.shape[1]
+                self._hat_sums[key] = (net.hat_sums(self.rows, self.weight, self.segment, self.num_trajectories), steps)
+            return net.return_from_hat_sums(*self._hat_sums[key]).reshape(self.shape)
+        per_row = net(self.rows).sum(dim=-1) * self.weight
+        out = torch.zeros(self.num_trajectories, dtype=per_row.dtype).index_add_(0, self.segment, per_row)
+        return out.reshape(self.shape)
 
 
 def step_rewards(net, model, config, safety_radius: float, previous: np.ndarray, positions: np.ndarray,
@@ -165,32 +287,90 @@ class ProblemSet:
         return ProblemSet(*(getattr(self, f.name)[index] for f in fields(self)))
 
 
+class SampleCacheError(NarrowpassError, ValueError):
+    """A cached problem's samples are unreadable or do not belong to the dataset; the message names the file."""
+
+
+# The settings that determine a problem's sample positions (the features are recomputed on load).
+_SAMPLE_SETTINGS = ("horizon", "samples_per_problem", "paths_per_problem", "sigma", "proposal", "seed", "demo_rollouts")
+_SAMPLE_ARRAYS = ("demo", "samples", "log_q", "demo_log_q", "rollouts", "rollout_log_q")
+
+
+def sample_cache_folder(cache: str | Path, dataset, config: IRLConfig) -> Path:
+    """The folder of ``cache`` that holds the samples of ``dataset``'s problems under ``config``:
+    named by a hash of the map, the simulator, the expert and the sampling settings, so that other
+    settings never read these samples."""
+    import hashlib
+
+    from narrowpass.demos.dataset import sim_config_to_dict
+
+    key = {"map": dataset.grid.fingerprint(), "sim": sim_config_to_dict(dataset.sim_config), "expert": dataset.expert,
+           "samples": {k: getattr(config, k) for k in _SAMPLE_SETTINGS}}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return Path(cache) / f"{config.proposal}-{digest}"
+
+
+def _save_problem_samples(path: Path, result: tuple) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in zip(_SAMPLE_ARRAYS, result)})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_problem_samples(path: Path, demo: np.ndarray) -> tuple:
+    """One cached problem's samples; refuses a file whose demonstration is not ``demo``."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            result = tuple(f[k] for k in _SAMPLE_ARRAYS)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise SampleCacheError(f"{path}: not a readable sample cache file (truncated?): {exc}; remove it") from exc
+    if result[0].shape != demo.shape or not np.array_equal(result[0], demo):
+        raise SampleCacheError(f"{path}: these samples belong to another demonstration; remove the file")
+    return result
+
+
 def build_problems(dataset, config: IRLConfig, episodes: list[int] | None = None, progress: bool = True,
-                   backend: str = "local", workers: int = 1) -> ProblemSet:
+                   backend: str = "local", workers: int = 1, cache: str | Path | None = None) -> ProblemSet:
     """Proposal paths, samples and features for the demonstrations ``episodes`` of ``dataset``.
 
     Problems are independent jobs on the parallel backend of :mod:`narrowpass.parallel` (local
     processes or Ray); each is seeded by ``[config.seed, problem_index]``, so the result does not
     depend on the backend or the number of workers.
+
+    With ``cache`` (a folder), each problem's samples are written there (atomically) as soon as
+    they are drawn and read back instead of drawn again, so an interrupted build resumes and
+    later runs with the same sampling settings (any subset of the problems) start at once; see
+    :func:`sample_cache_folder`.
     """
     from tqdm import tqdm
 
     from narrowpass.geometry import CollisionModel
-    from narrowpass.irl.features import robot_features
+    from narrowpass.irl.features import pad_absorbing, robot_features
     from narrowpass.parallel import make_backend
 
     cfg = dataset.sim_config
     model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
     episodes = list(range(len(dataset))) if episodes is None else list(episodes)
-    jobs = [(dataset.grid, cfg, dataset.expert, dataset.episodes[e], config, e) for e in episodes]
-    pool = make_backend(backend, workers)
+    folder = sample_cache_folder(cache, dataset, config) if cache is not None else None
     done: dict[int, tuple] = {}
-    try:
-        for e, res in tqdm(pool.imap_unordered(_problem_samples, jobs), total=len(jobs), desc="IRL samples",
-                           unit="problem", disable=not progress):
-            done[e] = res
-    finally:
-        pool.close()
+    if folder is not None:
+        for e in episodes:
+            path = folder / f"episode_{e:06d}.npz"
+            if path.exists():
+                done[e] = _load_problem_samples(path, pad_absorbing(dataset.episodes[e].positions, config.horizon))
+    jobs = [(dataset.grid, cfg, dataset.expert, dataset.episodes[e], config, e) for e in episodes if e not in done]
+    if jobs:
+        pool = make_backend(backend, workers)
+        try:
+            for e, res in tqdm(pool.imap_unordered(_problem_samples, jobs), total=len(episodes), initial=len(done),
+                               desc="IRL samples", unit="problem", disable=not progress):
+                done[e] = res
+                if folder is not None:
+                    _save_problem_samples(folder / f"episode_{e:06d}.npz", res)
+        finally:
+            pool.close()
     demo_pos_a, samp_pos_a, log_q, demo_lq, roll_pos, roll_lq = (np.stack([np.asarray(done[e][k]) for e in episodes])
                                                                  for k in range(6))
     goals_a = np.stack([dataset.episodes[e].goals for e in episodes])
@@ -310,7 +490,7 @@ def with_samples(problems: ProblemSet, features: np.ndarray, log_q: np.ndarray, 
                    sample_positions=np.concatenate([problems.sample_positions, positions], axis=1))
 
 
-def irl_loss(net, demo_feats, sample_feats, log_q, demo_log_q, estimator: str = "importance"):
+def irl_loss(net, demo_feats, sample_feats, log_q, demo_log_q, estimator: str = "importance", choice_sets=None):
     """``(loss, per-problem ESS)`` of the estimator (tensors; see the module docstring).
 
     ``demo_feats`` is ``(P, T + 1, 2, F)`` (one demonstration per problem) or ``(P, M, T + 1, 2, F)``
@@ -318,13 +498,29 @@ def irl_loss(net, demo_feats, sample_feats, log_q, demo_log_q, estimator: str = 
     ``(P, M)``. The demonstrations join their problem's sample set (with their density under the
     proposal, which has a component around the demonstration), as in Guided Cost Learning; without
     them the estimate of ``log Z`` can fall below ``R(demo)`` and the loss is unbounded below.
+    ``choice_sets`` (:func:`random_choice_sets`) is needed by ``estimator="choice"``.
     """
+    return returns_loss(trajectory_reward(net, demo_feats), trajectory_reward(net, sample_feats), log_q, demo_log_q,
+                        estimator, choice_sets)
+
+
+def returns_loss(r_demo, r_samp, log_q, demo_log_q, estimator: str = "importance", choice_sets=None):
+    """:func:`irl_loss` from the returns ``R(demo) (P,) or (P, M)`` and ``R(samples) (P, J)``."""
     import torch
 
-    if demo_feats.dim() == sample_feats.dim() - 1:
-        demo_feats, demo_log_q = demo_feats[:, None], demo_log_q[:, None]
-    r_demo = trajectory_reward(net, demo_feats)  # (P, M)
-    r_samp = trajectory_reward(net, sample_feats)  # (P, J)
+    if r_demo.dim() == 1:
+        r_demo, demo_log_q = r_demo[:, None], demo_log_q[:, None]
+    if estimator == "choice":
+        if choice_sets is None or r_demo.shape[1] != 1:
+            raise ValueError("the choice estimator needs choice_sets and one demonstration per problem")
+        sets = torch.as_tensor(choice_sets)
+        others = r_samp[:, sets]  # (P, B, K - 1): the other candidates of B random choice sets
+        demo = r_demo[:, :1, None].expand(-1, sets.shape[0], 1)
+        log_choice = r_demo - torch.logsumexp(torch.cat([others, demo], dim=2), dim=2)  # (P, B)
+        # log P(demo) relative to the base measure: log K + log E_S[softmax of the demo in S + demo]
+        log_lik = math.log(sets.shape[1] + 1) + torch.logsumexp(log_choice, dim=1) - math.log(sets.shape[0])
+        w = torch.softmax(torch.cat([r_samp, r_demo], dim=1).detach(), dim=1)
+        return -log_lik.mean(), 1.0 / (w**2).sum(dim=1)
     if estimator == "importance":
         logw = torch.cat([r_samp - log_q, r_demo - demo_log_q], dim=1)
         log_z = torch.logsumexp(logw, dim=1) - math.log(logw.shape[1])
@@ -334,6 +530,38 @@ def irl_loss(net, demo_feats, sample_feats, log_q, demo_log_q, estimator: str = 
     w = torch.softmax(logw.detach(), dim=1)
     ess = 1.0 / (w**2).sum(dim=1)
     return (log_z - r_demo.mean(dim=1)).mean(), ess
+
+
+def estimator_label(config: IRLConfig) -> str:
+    """A short name of the estimator and its samples, for tables: ``importance``, ``unweighted``,
+    ``planner base measure`` or ``choice among K``; ``, additive`` for the additive network."""
+    if config.proposal == "trackers":
+        label = config.estimator
+    else:
+        label = {"choice": f"choice among {config.choice_candidates}", "importance": "planner base measure",
+                 "unweighted": "unweighted, planner samples"}[config.estimator]
+    return label + (", additive" if config.architecture == "additive" else "")
+
+
+def random_choice_sets(config: IRLConfig) -> np.ndarray | None:
+    """``(choice_sets, K - 1)`` sample indices: the other candidates of the random choice sets of
+    ``estimator="choice"`` (each row distinct samples; the same rows for every problem, seeded);
+    ``None`` for the other estimators."""
+    if config.estimator != "choice":
+        return None
+    rng = np.random.default_rng([config.seed, 7])
+    k, j = config.choice_candidates, config.samples_per_problem
+    return np.stack([rng.choice(j, size=k - 1, replace=False) for _ in range(config.choice_sets)]).astype(np.int64)
+
+
+def loss_inputs(problems: ProblemSet) -> tuple:
+    """The arguments of :func:`irl_loss` after the network: ``(demonstrations, samples, log q,
+    demonstrations' log q)``, the features packed (:class:`PackedTrajectories`)."""
+    import torch
+
+    pos_feats, pos_log_q = problems.positives()
+    return (PackedTrajectories(pos_feats), PackedTrajectories(problems.sample_feats),
+            torch.as_tensor(problems.log_q, dtype=torch.float32), torch.as_tensor(pos_log_q, dtype=torch.float32))
 
 
 @dataclass
@@ -387,7 +615,7 @@ def load_reward(path: str | Path):
     from narrowpass.irl.features import NUM_FEATURES
 
     ck = load_checkpoint(path)
-    net = reward_network(NUM_FEATURES, ck["config"].hidden)
+    net = reward_network(NUM_FEATURES, ck["config"].hidden, ck["config"].architecture)
     try:
         net.load_state_dict(ck["best"]["model"] if "best" in ck else ck["model"])
     except RuntimeError as exc:
@@ -409,7 +637,7 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
     from narrowpass.irl.features import NUM_FEATURES
 
     torch.manual_seed(config.seed)
-    net = reward_network(NUM_FEATURES, config.hidden)
+    net = reward_network(NUM_FEATURES, config.hidden, config.architecture)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     history: list[dict] = []
     start = 0
@@ -428,23 +656,19 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
         start, history = int(ck["iteration"]), ck["history"]
         best = ck.get("best") if validation is not None else None  # a best state means something only with validation
 
-    def tensors(ps: ProblemSet):
-        pos_feats, pos_log_q = ps.positives()
-        return (torch.as_tensor(pos_feats), torch.as_tensor(ps.sample_feats), torch.as_tensor(ps.log_q, dtype=torch.float32),
-                torch.as_tensor(pos_log_q, dtype=torch.float32))
-
-    demo, samp, log_q, demo_log_q = tensors(problems)
-    val = tensors(validation) if validation is not None else None
+    demo, samp, log_q, demo_log_q = loss_inputs(problems)
+    val = loss_inputs(validation) if validation is not None else None
+    sets = random_choice_sets(config)
     bar = tqdm(range(start, config.iterations), desc="IRL", unit="update", disable=not progress, initial=start,
                total=config.iterations)
     for it in bar:
         t0 = time.perf_counter()
         optimizer.zero_grad()
-        loss, ess = irl_loss(net, demo, samp, log_q, demo_log_q, config.estimator)
+        loss, ess = irl_loss(net, demo, samp, log_q, demo_log_q, config.estimator, sets)
         rec = {"iteration": it + 1, "loss": float(loss.detach()), "ess_mean": float(ess.mean()), "ess_min": float(ess.min())}
         if val is not None:  # the same parameters as "loss": before this update's step
             with torch.no_grad():
-                rec["val_loss"] = float(irl_loss(net, *val, config.estimator)[0])
+                rec["val_loss"] = float(irl_loss(net, *val, config.estimator, sets)[0])
             if best is None or rec["val_loss"] < best["val_loss"]:
                 best = {"model": {k: v.detach().clone() for k, v in net.state_dict().items()}, "iteration": it,
                         "val_loss": rec["val_loss"]}
@@ -455,7 +679,7 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
         bar.set_postfix(loss=f"{rec['loss']:.3f}", ess=f"{rec['ess_mean']:.1f}")
         if val is not None and it + 1 == config.iterations:  # the final state too
             with torch.no_grad():
-                final = float(irl_loss(net, *val, config.estimator)[0])
+                final = float(irl_loss(net, *val, config.estimator, sets)[0])
             if final < best["val_loss"]:
                 best = {"model": {k: v.detach().clone() for k, v in net.state_dict().items()}, "iteration": it + 1,
                         "val_loss": final}

@@ -24,10 +24,16 @@ from narrowpass.demos.expert import ExpertCost
 from narrowpass.geometry import CollisionModel
 
 
-def true_returns(positions: np.ndarray, model: CollisionModel, cost: ExpertCost) -> np.ndarray:
-    """``-c*`` of trajectories ``positions (..., T + 1, 2, 2)``."""
-    flat = positions.reshape(-1, *positions.shape[-3:])
-    out = np.array([-cost.trajectory_cost(model, p.reshape(-1, 4)) for p in flat])
+def true_returns(positions: np.ndarray, goals: np.ndarray, model: CollisionModel, cost: ExpertCost,
+                 goal_tolerance: float) -> np.ndarray:
+    """``-c*`` of trajectories ``positions (P, ..., T + 1, 2, 2)`` of problems with ``goals (P, 2, 2)``,
+    each up to the step where both robots are at their goals (the absorbing goal, where the fixed
+    horizon's padding costs nothing): the expert's own cost of its executed trajectory."""
+    goals = np.asarray(goals, dtype=np.float64).reshape(len(positions), *([1] * (positions.ndim - 4)), 1, 2, 2)
+    both = (np.linalg.norm(positions - goals, axis=-1) <= goal_tolerance).all(axis=-1)  # (P, ..., T + 1)
+    end = np.where(both.any(axis=-1), both.argmax(axis=-1), positions.shape[-3] - 1)
+    flat, flat_end = positions.reshape(-1, *positions.shape[-3:]), end.reshape(-1)
+    out = np.array([-cost.trajectory_cost(model, p[: e + 1].reshape(-1, 4)) for p, e in zip(flat, flat_end)])
     return out.reshape(positions.shape[:-3])
 
 

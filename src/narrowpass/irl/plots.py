@@ -61,3 +61,45 @@ def plot_reward(net, grid: OccupancyGrid, config: SimConfig, goal: np.ndarray, o
     axes[0].legend(loc="upper right", fontsize=7)
     fig.tight_layout()
     return fig
+
+
+def plot_additive_terms(net, cost: ExpertCost, config: SimConfig, beta: float, title: str = "",
+                        safety_radius: float = 0.6):
+    """The learned terms ``h_k(f_k)`` of an additive reward (:class:`~narrowpass.irl.networks.AdditiveReward`)
+    next to the true reward's terms ``-beta c*`` (per robot and step; 0 where ``c*`` has none).
+
+    Each term is drawn relative to its value at a reference point (where the true term is 0), as
+    the model identifies a constant offset only in total.
+    """
+    import matplotlib.pyplot as plt
+    import torch
+
+    from narrowpass.irl.features import FEATURE_NAMES, FEATURE_RANGES
+
+    true_terms = {
+        "speed": lambda x: -beta * config.step_length * x,
+        "clearance": lambda x: -beta * cost.w_clearance * np.maximum(0.0, cost.clearance_margin - x) ** 2,
+        # the proximity penalty is shared: half of w (r_p - d)^2 per robot, with f = (r_s - d)^2 / r_s^2
+        "proximity_potential": lambda x: -beta * 0.5 * cost.w_proximity
+        * np.maximum(0.0, cost.proximity_radius - safety_radius * (1 - np.sqrt(x))) ** 2,
+    }
+    reference = {"speed": 0.0, "clearance": 1.0, "proximity_potential": 0.0}
+    fig, axes = plt.subplots(2, 4, figsize=(13, 5.5))
+    for k, (name, (lo, hi)) in enumerate(zip(FEATURE_NAMES, FEATURE_RANGES)):
+        ax = axes.flat[k]
+        x = np.linspace(lo, hi, 200)
+        ref = reference.get(name, 0.5 * (lo + hi))
+        feats = np.zeros((len(x) + 1, len(FEATURE_NAMES)), dtype=np.float32)
+        feats[:-1, k], feats[-1, k] = x, ref
+        with torch.no_grad():
+            h = net.terms(torch.as_tensor(feats))[:, k].numpy()
+        ax.plot(x, h[:-1] - h[-1], label="learned h_k")
+        truth = true_terms.get(name, lambda x: np.zeros_like(x))
+        ax.plot(x, truth(x) - truth(np.array(ref)), "--", label="true -beta c*")
+        ax.set_title(name, fontsize=9)
+        ax.tick_params(labelsize=7)
+    axes.flat[0].legend(fontsize=7)
+    axes.flat[-1].axis("off")
+    fig.suptitle(title or "additive reward: learned terms vs the true cost's terms (per robot and step)")
+    fig.tight_layout()
+    return fig

@@ -126,7 +126,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config=None, progress: 
     held_out = build_problems(ds, irl_cfg, test_ids, progress=progress, workers=workers)
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
     cost = ExpertConfig.from_dict(ds.expert).cost
-    truth = true_returns(held_out.sample_positions, model, cost)
+    truth = true_returns(held_out.sample_positions, held_out.goals, model, cost, ds.sim_config.goal_tolerance)
     starts = problems.demo_positions[:, 0]
     ppo_base = ppo_config or PPOConfig()
     reward_path, policy_path = Path(config.init_reward), Path(config.init_policy)

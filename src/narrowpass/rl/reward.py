@@ -6,8 +6,9 @@ A reward function maps the worlds' step ``(previous_positions, positions, goals)
 ``(W, 2, 2)``, to per-robot rewards ``(W, 2)``:
 
 - :class:`LearnedReward`: ``r_i = g_theta(f_i(s_t, s_{t+1}))`` of the IRL reward network, the same
-  per-robot term that :func:`narrowpass.irl.maxent.trajectory_reward` sums (a parked robot keeps
-  receiving its parked-state term, as in the fixed-horizon model);
+  per-robot term that :func:`narrowpass.irl.maxent.trajectory_reward` sums (a robot parked while
+  the other still moves keeps receiving its parked-state term; the episode ends when both have
+  arrived, where the IRL model's absorbing goal earns nothing);
 - :class:`TrueCostReward`: ``r_i = -(step length + state penalties)`` of :class:`ExpertCost`.
 
 Optional ``goal_bonus`` adds a reward on the step a robot arrives (a shaping aid for the
@@ -27,12 +28,9 @@ from narrowpass.sim import SimConfig
 class LearnedReward:
     """Per-robot rewards of an IRL reward network ``g_theta`` (see :func:`narrowpass.irl.maxent.load_reward`).
 
-    The IRL model sums ``g`` over a fixed horizon in which robots parked at their goals keep
-    collecting ``g`` of the goal state. An RL episode instead ends when both robots have arrived,
-    so each robot's reward is offset by its term in the both-parked goal state,
-    ``r_i = g(f_i(s_t, s_{t+1})) - g(f_i(goal, goal))``: the early-terminated return then equals
-    the fixed-horizon return minus a per-problem constant, and the offset removes the incentive to
-    avoid arriving that an uncompensated positive ``g`` would create.
+    The IRL model sums ``g`` over the steps before both robots have arrived (the absorbing goal
+    earns nothing, :func:`narrowpass.irl.maxent.live_steps`), and an RL episode ends when both
+    have arrived, so an episode's return is exactly the IRL return ``R_theta`` of its trajectory.
     """
 
     def __init__(self, net, model: CollisionModel, config: SimConfig, safety_radius: float):
@@ -41,8 +39,7 @@ class LearnedReward:
     def __call__(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
         from narrowpass.irl.maxent import step_rewards
 
-        args = (self.net, self.model, self.config, self.safety_radius)
-        return step_rewards(*args, previous, positions, goals) - step_rewards(*args, goals, goals, goals)
+        return step_rewards(self.net, self.model, self.config, self.safety_radius, previous, positions, goals)
 
 
 class TrueCostReward:
