@@ -99,27 +99,32 @@ def main() -> None:
 
 
 def _time_per_update(problems, base, args) -> float:
-    """Median time of one update (loss, backward pass, Adam step) over every problem."""
+    """Median time of one update (loss, backward pass, Adam step) over every problem, for the MLP
+    reward (returned) and the additive one (printed; its returns are precomputed-linear)."""
     import torch
 
     from narrowpass.irl.features import NUM_FEATURES
     from narrowpass.irl.maxent import irl_loss, loss_inputs, reward_network
 
-    torch.manual_seed(args.seed)
-    net = reward_network(NUM_FEATURES, base.hidden)
-    opt = torch.optim.Adam(net.parameters(), lr=base.lr)
     tensors = loss_inputs(problems)  # as train() does
-    times = []
-    for _ in range(5):
-        t = time.perf_counter()
-        opt.zero_grad()
-        loss, _ = irl_loss(net, *tensors)
-        loss.backward()
-        opt.step()
-        times.append(time.perf_counter() - t)
-    t_update = float(np.median(times))
-    print(f"{len(problems)} problems x {args.samples} samples: {t_update:.2f} s per update (median of 5)")
-    return t_update
+    out = {}
+    for architecture, hidden, repeats in (("mlp", base.hidden, 5), ("additive", 16, 20)):
+        torch.manual_seed(args.seed)
+        net = reward_network(NUM_FEATURES, hidden, architecture)
+        opt = torch.optim.Adam(net.parameters(), lr=base.lr)
+        irl_loss(net, *tensors)  # the additive reward's one-off precomputation, not timed
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            opt.zero_grad()
+            loss, _ = irl_loss(net, *tensors)
+            loss.backward()
+            opt.step()
+            times.append(time.perf_counter() - t)
+        out[architecture] = float(np.median(times))
+        print(f"{len(problems)} problems x {args.samples} samples, {architecture} reward: {out[architecture]:.4f} s per "
+              f"update (median of {repeats})")
+    return out["mlp"]
 
 
 def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
