@@ -202,7 +202,8 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     rewards["true reward -c*"] = None
     beta = ExpertConfig.from_dict(ds.expert).beta
     # the same reward up to potential shaping: what no estimator can tell apart (see true_reward_network)
-    rewards["true reward + shaping"] = true_reward_network(cost, ds.sim_config, beta, shaping=beta * ds.sim_config.step_length)
+    rewards["true reward + shaping"] = true_reward_network(cost, ds.sim_config, beta, shaping=beta * ds.sim_config.step_length,
+                                                           safety_radius=base.safety_radius)
     rows = (validation_rows(problems.subset(test), rewards, model, ds.sim_config, cost, base.safety_radius, seed=args.seed,
                             beta=beta) if problems is not None else [])
     planner_rows = validation_rows(planner_problems.subset(test), rewards, model, ds.sim_config, cost, base.safety_radius,

@@ -446,6 +446,7 @@ def test_irl_sample_cache_reuses_problems_resumes_and_refuses_foreign_files(tiny
     # other sampling settings use another folder; training-only settings share it
     assert sample_cache_folder(tmp_path, ds, replace(cfg, seed=1)) != folder
     assert sample_cache_folder(tmp_path, ds, replace(cfg, lr=1e-2, iterations=7)) == folder
+    assert sample_cache_folder(tmp_path, replace(ds, seed=ds.seed + 1), cfg) != folder  # other problems
     # a file of another problem, or a truncated one, is refused with its name
     (folder / "episode_000002.npz").write_bytes((folder / "episode_000000.npz").read_bytes())
     with pytest.raises(SampleCacheError, match="episode_000002.npz.*another demonstration"):
@@ -483,6 +484,8 @@ def test_the_features_represent_the_expert_cost_exactly(tiny_demos):
         # goal tolerance: the final distance to the goal differs a little between trajectories
         assert shaped["spearman_per_problem"] > 0.99 and shaped["epic"] < 0.02
         assert shaped["heldout_loglik"] == pytest.approx(true["heldout_loglik"], abs=0.1)
+    with pytest.raises(ValueError, match="safety radius"):
+        true_reward_network(cost, cfg, beta, safety_radius=0.5)
 
 
 def test_rl_irl_loop_needs_a_tracker_reward_and_starts_from_its_best_state(tiny_demos, tmp_path):

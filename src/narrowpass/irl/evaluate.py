@@ -26,18 +26,29 @@ def net_transition_reward(net, model: CollisionModel, config: SimConfig, safety_
     return reward
 
 
-def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shaping: float = 0.0):
+def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shaping: float = 0.0,
+                        safety_radius: float = 0.6):
     """``-beta c*`` written as a reward network over the per-robot features (length = speed x
     step, the clearance hinge, half the proximity penalty), plus ``shaping`` times the
     ``goal_progress`` feature.
 
     ``goal_progress`` is ``(d(s) - d(s')) / step``: a potential-based shaping term (Ng et al.
-    1999), so with ``shaping != 0`` every demonstration has the same likelihood, every problem the
-    same ranking of its trajectories and the EPIC distance stays 0, while returns of *different*
-    problems move by ``shaping`` x (start-to-goal distance) / step. No IRL estimator can tell the
-    two apart, which is why Spearman correlations are reported per problem as well as pooled.
+    1999). With ``shaping != 0`` the return of a trajectory moves by ``shaping`` x (start-to-goal
+    distance minus its final distance to the goal) / step: almost a constant per problem, as
+    trajectories that arrive end within the goal tolerance. So every demonstration keeps almost
+    the same likelihood, every problem almost the same ranking of its trajectories, and the EPIC
+    distance stays 0 (EPIC is invariant to shaping), while returns of *different* problems move
+    apart. No IRL estimator can tell the two apart, which is why Spearman correlations are
+    reported per problem as well as pooled.
+
+    The proximity feature is normalized by the features' ``safety_radius``; it carries the
+    expert's proximity penalty only when that equals ``cost.proximity_radius``.
     """
     import torch
+
+    if abs(safety_radius - cost.proximity_radius) > 1e-12:
+        raise ValueError(f"the features' safety radius {safety_radius} differs from the expert's proximity radius "
+                         f"{cost.proximity_radius}: the proximity feature cannot carry the expert's penalty")
 
     from narrowpass.irl.features import FEATURE_NAMES
 

@@ -298,13 +298,15 @@ _SAMPLE_ARRAYS = ("demo", "samples", "log_q", "demo_log_q", "rollouts", "rollout
 
 def sample_cache_folder(cache: str | Path, dataset, config: IRLConfig) -> Path:
     """The folder of ``cache`` that holds the samples of ``dataset``'s problems under ``config``:
-    named by a hash of the map, the simulator, the expert and the sampling settings, so that other
-    settings never read these samples."""
+    named by a hash of the map, the simulator, the expert, how the problems were drawn (scenario
+    and seed: datasets that share them share their problems, e.g. 100 and 400 demonstrations of
+    the same seed) and the sampling settings, so that other settings never read these samples."""
     import hashlib
 
     from narrowpass.demos.dataset import sim_config_to_dict
 
     key = {"map": dataset.grid.fingerprint(), "sim": sim_config_to_dict(dataset.sim_config), "expert": dataset.expert,
+           "problems": {"scenario": dataset.scenario, "seed": int(dataset.seed)},
            "samples": {k: getattr(config, k) for k in _SAMPLE_SETTINGS}}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return Path(cache) / f"{config.proposal}-{digest}"
