@@ -149,8 +149,8 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
     cost = ExpertConfig.from_dict(ds.expert).cost
     t0 = time.perf_counter()
-    planner_base = IRLConfig(**{**base.__dict__, "proposal": "planner", "samples_per_problem": args.planner_samples,
-                                "iterations": args.planner_iterations})
+    planner_base = replace(base, proposal="planner", samples_per_problem=args.planner_samples,
+                           iterations=args.planner_iterations)
     planner_problems = build_problems(ds, planner_base, workers=args.workers, cache=args.sample_cache)
     # the expert's own model: a Boltzmann choice among its K candidates (same planner samples)
     choice = replace(planner_base, estimator="choice", choice_candidates=int(ExpertConfig.from_dict(ds.expert).candidates))
@@ -162,18 +162,17 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
         return replace(config, architecture="additive", hidden=16, lr=1e-2, weight_decay=1e-3,
                        iterations=args.additive_iterations)
 
-    variants = {"importance": (IRLConfig(**{**base.__dict__, "estimator": "importance"}), problems, "reward_importance"),
-                "unweighted": (IRLConfig(**{**base.__dict__, "estimator": "unweighted"}), problems, "reward_unweighted"),
+    importance, unweighted = replace(base, estimator="importance"), replace(base, estimator="unweighted")
+    variants = {"importance": (importance, problems, "reward_importance"),
+                "unweighted": (unweighted, problems, "reward_unweighted"),
                 "planner base measure": (planner_base, planner_problems, "reward_planner"),
                 "choice": (choice, planner_problems, "reward_choice"),
                 "choice additive": (additive(choice), planner_problems, "reward_choice_additive"),
                 # the same additive reward under the K -> infinity likelihood, on the same planner samples
                 # (with log q = 0 the seed's unweighted softmax is this estimator up to a constant)
                 "planner base measure additive": (additive(planner_base), planner_problems, "reward_planner_additive"),
-                "importance additive": (additive(IRLConfig(**{**base.__dict__, "estimator": "importance"})), problems,
-                                        "reward_importance_additive"),
-                "unweighted additive": (additive(IRLConfig(**{**base.__dict__, "estimator": "unweighted"})), problems,
-                                        "reward_unweighted_additive")}
+                "importance additive": (additive(importance), problems, "reward_importance_additive"),
+                "unweighted additive": (additive(unweighted), problems, "reward_unweighted_additive")}
     for estimator, (config, source, stem) in variants.items():
         if estimator not in chosen:
             continue
