@@ -11,6 +11,9 @@ training problems
 - the expert's own model on the same planner samples, a Boltzmann choice among its K candidates
   (``estimator="choice"``), with the MLP reward and with the additive reward
   (``architecture="additive"``), and the additive reward under the other estimators,
+- the additive rewards with the shaping direction pinned (``pin_shaping``; "pinned"),
+- the planner draws resampled towards short paths (``proposal_tilt``, "tilted"), a biased
+  proposal with an exact density: the importance-weighted estimator against the unweighted one,
 
 and prints the validation table of DESIGN §7 on the held-out problems (Spearman(R, -c*), EPIC
 distance to the true reward, held-out demonstration log-likelihood, effective sample size, the
@@ -23,7 +26,9 @@ Usage::
         [--planner-samples 32] [--planner-iterations 600] [--additive-iterations 3000] [--paths 8]
         [--iterations 150] [--holdout 0.25] [--validation 0.2]
         [--estimators importance,unweighted,planner base measure,choice,choice additive,
-                      planner base measure additive,importance additive,unweighted additive]
+                      planner base measure additive,importance additive,unweighted additive,
+                      choice additive pinned,planner base measure additive pinned,tilted importance,tilted unweighted]
+        [--tilt 0.5]
         [--workers 2] [--seed 0] [--sample-cache results/cache] [--out results/irl] [--timing-only]
 
 The demonstrations are generated with ``narrowpass demos --n 100 --workers 2`` when the file does
@@ -64,8 +69,12 @@ def main() -> None:
     ap.add_argument("--validation", type=float, default=0.2,
                     help="fraction of the other problems used for early stopping (the rest trains)")
     ap.add_argument("--estimators", default="importance,unweighted,planner base measure,choice,choice additive,"
-                                            "planner base measure additive,importance additive,unweighted additive",
+                                            "planner base measure additive,importance additive,unweighted additive,"
+                                            "choice additive pinned,planner base measure additive pinned,tilted importance,"
+                                            "tilted unweighted",
                     help="comma-separated subset of the estimators to train and compare")
+    ap.add_argument("--tilt", type=float, default=0.5,
+                    help="the tilted rows: planner draws resampled with probability ∝ exp(-tilt * path length in m)")
     ap.add_argument("--workers", type=int, default=2, help="processes drawing the samples")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sample-cache", default="results/cache",
@@ -172,7 +181,20 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
                 # (with log q = 0 the seed's unweighted softmax is this estimator up to a constant)
                 "planner base measure additive": (additive(planner_base), planner_problems, "reward_planner_additive"),
                 "importance additive": (additive(importance), problems, "reward_importance_additive"),
-                "unweighted additive": (additive(unweighted), problems, "reward_unweighted_additive")}
+                "unweighted additive": (additive(unweighted), problems, "reward_unweighted_additive"),
+                # the shaping direction the goal-reaching planner samples cannot identify, pinned
+                "choice additive pinned": (replace(additive(choice), pin_shaping=True), planner_problems,
+                                           "reward_choice_additive_pinned"),
+                "planner base measure additive pinned": (replace(additive(planner_base), pin_shaping=True),
+                                                         planner_problems, "reward_planner_additive_pinned")}
+    # the same planner draws resampled towards short paths (a biased proposal with an exact density):
+    # where the importance weights matter, against the seed's unweighted softmax on the same samples
+    tilted = replace(additive(planner_base), pin_shaping=True, proposal_tilt=args.tilt)
+    if {"tilted importance", "tilted unweighted"} & set(chosen):
+        tilted_problems = build_problems(ds, tilted, workers=args.workers, cache=args.sample_cache)
+        variants["tilted importance"] = (tilted, tilted_problems, "reward_planner_additive_pinned_tilted")
+        variants["tilted unweighted"] = (replace(tilted, estimator="unweighted"), tilted_problems,
+                                         "reward_unweighted_additive_pinned_tilted")
     for estimator, (config, source, stem) in variants.items():
         if estimator not in chosen:
             continue

@@ -82,17 +82,19 @@ def test_irl_choice_estimator_additive_network_sample_cache_and_irl_eval(tmp_pat
     assert main(["demos", "--n", "3", "--chunk", "3", "--candidates", "3", "--time", "1", "--out", str(demos)]) == 0
     out, cache = tmp_path / "r.pt", tmp_path / "cache"
     args = ["irl", "--demos", str(demos), "--out", str(out), "--samples", "4", "--proposal", "planner", "--estimator",
-            "choice", "--architecture", "additive", "--hidden", "4", "--iterations", "2", "--holdout", "0.34",
-            "--sample-cache", str(cache)]
+            "choice", "--architecture", "additive", "--pin-shaping", "--hidden", "4", "--iterations", "2",
+            "--holdout", "0.34", "--sample-cache", str(cache)]
     assert main(args) == 0
     assert "choice estimator" in capsys.readouterr().out
     config = load_checkpoint(out)["config"]
     assert config.choice_candidates == 3  # the dataset's expert setting
-    assert isinstance(load_reward(out)[0], AdditiveReward)
+    assert config.pin_shaping
+    net = load_reward(out)[0]
+    assert isinstance(net, AdditiveReward) and net.detrended
     assert len(list(cache.rglob("episode_*.npz"))) == 3  # every problem's samples kept
     assert main(["irl-eval", "--demos", str(demos), "--rewards", str(out), "--sample-cache", str(cache)]) == 0
     text = capsys.readouterr().out
-    assert "choice among 3, additive" in text and "true reward -c*" in text
+    assert "choice among 3, additive, pinned" in text and "true reward -c*" in text
     trackers = ["irl", "--demos", str(demos), "--out", str(tmp_path / "t.pt"), "--estimator", "choice"]
     assert main(trackers) == 1  # --proposal trackers is the default: the choice estimator needs planner samples
     assert "proposal='planner'" in capsys.readouterr().err
@@ -119,3 +121,22 @@ def test_evaluate_prints_the_table(capsys):
     out = capsys.readouterr().out
     assert code == 0, out
     assert "| rrtconnect | 2 | 100 % | 0 |" in out
+
+
+def test_train_calibrates_the_goal_bonus_on_the_demonstrations(tmp_path, capsys):
+    torch = pytest.importorskip("torch")
+    import json
+
+    demos = tmp_path / "d.h5"
+    assert main(["demos", "--n", "2", "--chunk", "2", "--candidates", "2", "--time", "1", "--out", str(demos)]) == 0
+    out = tmp_path / "ppo"
+    assert main(["train", "--reward", "true", "--demos", str(demos), "--bc-epochs", "0", "--goal-bonus", "auto",
+                 "--timesteps", "64", "--worlds", "1", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "calibrated on" in printed
+    config = json.loads(torch.load(out / "state.pt", weights_only=True)["config"])
+    assert config["goal_bonus"] > 0 and f"{config['goal_bonus']:g}" in printed
+    with pytest.raises(SystemExit):  # argparse refuses a negative bonus
+        main(["train", "--reward", "true", "--goal-bonus", "-1", "--out", str(out)])
+    assert main(["train", "--reward", "true", "--goal-bonus", "auto", "--out", str(tmp_path / "x")]) == 1
+    assert "pass --demos" in capsys.readouterr().err

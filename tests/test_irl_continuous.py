@@ -299,6 +299,60 @@ def test_planner_base_measure_recovers_a_boltzmann_choice():
     assert np.corrcoef(r, -c_paths)[0, 1] > 0.98 and slope == pytest.approx(-beta, rel=0.25), (r, slope)
 
 
+def test_tilted_planner_samples_have_exact_densities_and_need_the_weights():
+    from narrowpass.errors import ConfigError
+    from narrowpass.irl.maxent import estimator_label, returns_loss, tilt_planner_samples
+
+    # four 'paths' of both robots' length 1, 2, 3, 4 m (robot 0 moves in two steps, robot 1 stays)
+    lengths = np.array([1.0, 2.0, 3.0, 4.0])
+    pos = np.zeros((4, 3, 2, 2))
+    pos[:, 1, 0, 0] = lengths / 2
+    pos[:, 2, 0, 0] = lengths
+    demo = pos[1].copy()
+    demo[2, 0, 0] = 2.5  # a demonstration of length 2.5 m
+    tilt = 0.7
+    p_expected = np.exp(-tilt * lengths) / np.exp(-tilt * lengths).sum()
+    rng = np.random.default_rng(0)
+    counts = np.zeros(4)
+    for _ in range(3000):
+        drawn, log_q, demo_lq = tilt_planner_samples(pos, demo, tilt, rng)
+        picked = np.rint(drawn[:, 2, 0, 0]).astype(int) - 1
+        np.testing.assert_allclose(log_q, np.log(4 * p_expected[picked]))
+        counts += np.bincount(picked, minlength=4)
+    np.testing.assert_allclose(counts / counts.sum(), p_expected, atol=0.01)
+    assert demo_lq == pytest.approx(-tilt * 2.5 - np.log(np.mean(np.exp(-tilt * lengths))))
+
+    # A Boltzmann choice relative to a planner, samples tilted towards low cost c with a known q:
+    # the importance-weighted loss is minimal near the true beta, the unweighted one near beta - tilt.
+    rng = np.random.default_rng(1)
+    beta, problems, j = 2.0, 300, 64
+    c = np.linspace(0.0, 3.0, 7)
+    p_plan = np.full(7, 1 / 7)
+    demo_prob = p_plan * np.exp(-beta * c)
+    demo_idx = rng.choice(7, size=problems, p=demo_prob / demo_prob.sum())
+    pool = rng.choice(7, size=(problems, j), p=p_plan)
+    logits = -tilt * c[pool]
+    log_mean = np.log(np.mean(np.exp(logits), axis=1, keepdims=True))
+    q = np.exp(logits - log_mean) / j
+    samp = np.stack([rng.choice(pool[i], size=j, p=q[i]) for i in range(problems)])
+    samp_lq = -tilt * c[samp] - log_mean
+    demo_lq = -tilt * c[demo_idx] - log_mean[:, 0]
+    thetas = np.linspace(0.5, 3.5, 61)
+    best = {}
+    for estimator in ("importance", "unweighted"):
+        losses = [float(returns_loss(torch.as_tensor(-t * c[demo_idx]), torch.as_tensor(-t * c[samp]),
+                                     torch.as_tensor(samp_lq), torch.as_tensor(demo_lq), estimator)[0])
+                  for t in thetas]
+        best[estimator] = thetas[int(np.argmin(losses))]
+    assert best["importance"] == pytest.approx(beta, abs=0.3), best
+    assert best["unweighted"] < beta - 0.5 * tilt, best  # it learns about R + tilt c
+    with pytest.raises(ConfigError, match="proposal_tilt"):
+        IRLConfig(proposal_tilt=0.5)  # tracker proposals
+    with pytest.raises(ConfigError, match="proposal_tilt"):
+        IRLConfig(proposal="planner", estimator="choice", proposal_tilt=0.5)
+    assert "tilted 0.5/m" in estimator_label(IRLConfig(proposal="planner", proposal_tilt=0.5))
+
+
 def test_choice_estimator_recovers_a_finite_candidate_boltzmann_expert():
     """The expert of the demonstrations issue draws K candidates from its planner and picks one
     with probability softmax(-beta c): the choice estimator (random choice sets of K - 1 planner
@@ -361,6 +415,52 @@ def test_additive_reward_is_a_sum_of_one_feature_terms():
     g[..., 2] += 0.4  # change one feature: only its term moves
     moved = (net.terms(g) - net.terms(f)).abs() > 1e-7
     assert moved[..., 2].all() and not moved[..., [k for k in range(NUM_FEATURES) if k != 2]].any()
+
+
+def test_pinned_shaping_removes_only_the_unidentified_progress_slope():
+    from narrowpass.errors import ConfigError
+    from narrowpass.irl.features import FEATURE_NAMES, FEATURE_RANGES
+    from narrowpass.irl.maxent import estimator_label
+
+    k = FEATURE_NAMES.index("goal_progress")
+    torch.manual_seed(0)
+    free = reward_network(NUM_FEATURES, 8, "additive")
+    pinned = reward_network(NUM_FEATURES, 8, "additive", pin_shaping=True)
+    pinned.load_state_dict(free.state_dict())  # the same parameters
+    v_free, v_pin = free.knot_values().detach().double(), pinned.knot_values().detach().double()
+    others = [i for i in range(NUM_FEATURES) if i != k]
+    torch.testing.assert_close(v_pin[others], v_free[others])
+    x = torch.linspace(*FEATURE_RANGES[k], v_pin.shape[1], dtype=torch.float64)
+    xc = x - x.mean()
+    assert abs(float((v_pin[k] * xc).sum())) < 1e-4 * float(v_free[k].abs().sum())  # no linear trend left
+    d = v_free[k] - v_pin[k]  # what was removed is a line
+    slope = float((d * xc).sum() / (xc * xc).sum())
+    assert abs(slope) > 1e-3
+    torch.testing.assert_close(d, d.mean() + slope * xc)
+
+    # why only that direction: a linear progress term adds w (d_0 - d_T) / (vmax dt) to every
+    # trajectory, the same for all trajectories of a problem that end at the goal up to d_T, which
+    # the absorbing goal leaves anywhere within the goal tolerance
+    start, goal = np.array([[1.0, 1.0], [1.0, 2.0]]), np.array([[3.0, 1.5], [2.5, 2.5]])
+    returns = []
+    for bend in (0.0, 0.6, -0.4):
+        mid = (start + goal) / 2 + np.array([0.0, bend])
+        legs = [np.linspace(start, mid, 15, endpoint=False), np.linspace(mid, goal, 15 + int(10 * abs(bend)))]
+        f = robot_features(MODEL, pad_absorbing(np.concatenate(legs), 60), goal, CFG.step_length, CFG.goal_tolerance)
+        f = torch.as_tensor(f)
+        line = torch.zeros(NUM_FEATURES)
+        line[k] = 1.0
+        returns.append(float(trajectory_reward(lambda g: g @ line, f)[0]))
+    expected = float(np.linalg.norm(start - goal, axis=1).sum()) / CFG.step_length
+    slack = 2 * CFG.goal_tolerance / CFG.step_length
+    assert all(expected - slack - 1e-4 <= r <= expected + 1e-4 for r in returns), (returns, expected)
+    assert max(returns) - min(returns) > 1e-3  # a real spread, within the slack: "almost" unidentified
+
+    assert "pinned" in estimator_label(IRLConfig(architecture="additive", pin_shaping=True))
+    with pytest.raises(ConfigError, match="pin_shaping"):
+        IRLConfig(pin_shaping=True)  # the MLP has no separate progress term to pin
+    with pytest.raises(ConfigError, match="pin_shaping"):
+        reward_network(NUM_FEATURES, 8, "mlp", pin_shaping=True)
 
 
 def test_additive_terms_plot():

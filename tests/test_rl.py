@@ -270,6 +270,71 @@ def test_ppo_starts_from_a_policy_checkpoint(tmp_path):
         PPOConfig(init_policy="a.pt", demos="d.h5")
 
 
+def test_arrival_bonus_makes_every_demonstrated_robot_beat_standing_still(tiny_demos, tmp_path):
+    from types import SimpleNamespace
+
+    from narrowpass.errors import ConfigError
+    from narrowpass.rl.ppo import PPOConfig, calibrated_goal_bonus
+    from narrowpass.rl.reward import arrival_bonus
+
+    def length_cost(prev, pos, goals):  # -(step length), the length part of c*
+        return -np.linalg.norm(pos - prev, axis=-1)
+
+    # robot 0 needs 10 steps of 0.1 m, robot 1 20; robot 1 waits parked at first, then moves
+    pos = np.zeros((21, 2, 2))
+    pos[:, 0, 0] = np.minimum(np.arange(21), 10) * 0.1
+    pos[:, 1, 1] = np.arange(21) * 0.1
+    ep = SimpleNamespace(positions=pos, goals=np.array([[1.0, 0.0], [0.0, 2.0]]))
+    gamma = 0.9
+    robot1 = sum(gamma**t * 0.1 for t in range(20)) / gamma**19  # arrives on the step with index 19
+    assert arrival_bonus(length_cost, [ep], 0.05, gamma, margin=1.0) == pytest.approx(robot1)
+    assert arrival_bonus(length_cost, [ep], 0.05, gamma, margin=2.0) == pytest.approx(2 * robot1)
+    assert arrival_bonus(length_cost, [ep], 0.05, 1.0, margin=1.0) == pytest.approx(2.0)  # undiscounted: its length
+    with pytest.raises(ValueError, match="robot 1 never reaches"):
+        arrival_bonus(length_cost, [SimpleNamespace(positions=pos[:15], goals=ep.goals)], 0.05, gamma)
+    with pytest.raises(ValueError, match="gamma"):
+        arrival_bonus(length_cost, [ep], 0.05, 0.0)
+
+    # on real demonstrations and the true cost: with the bonus, each robot's discounted return from
+    # its start to its arrival is positive, against about 0 for standing still
+    ds, path = tiny_demos
+    config = PPOConfig(reward="true")
+    bonus = calibrated_goal_bonus(config, path, margin=1.0)
+    cost = TrueCostReward(ExpertCost(), CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin))
+    worst = np.inf
+    for e in ds.episodes:
+        r = cost(e.positions[:-1], e.positions[1:], np.broadcast_to(e.goals, (len(e.positions) - 1, 2, 2)).copy())
+        for i in range(2):
+            t = int(np.argmax(np.linalg.norm(e.positions[1:, i] - e.goals[i], axis=-1) <= ds.sim_config.goal_tolerance))
+            worst = min(worst, float((config.gamma ** np.arange(t + 1) * r[: t + 1, i]).sum() + config.gamma**t * bonus))
+    assert bonus > 0 and worst == pytest.approx(0.0, abs=1e-9)  # margin 1: the hardest robot just breaks even
+    with pytest.raises(ConfigError, match="goal_bonus"):
+        PPOConfig(goal_bonus=float("nan"))
+
+
+def test_critic_warmup_trains_only_the_value_function(tmp_path):
+    from narrowpass.errors import ConfigError
+    from narrowpass.rl.ppo import PPOConfig, train_ppo
+
+    torch.manual_seed(4)
+    start = make_policy(robot_observation_space(SimConfig(), 20.0))
+    save_policy(tmp_path / "start.pt", start, {"command": "test"})
+    cfg = PPOConfig(reward="true", goal_bonus=5.0, total_timesteps=256, num_worlds=1, n_steps=128, batch_size=64,
+                    n_epochs=2, init_policy=str(tmp_path / "start.pt"), critic_warmup=10_000)
+    out, _ = load_policy(train_ppo(cfg, tmp_path / "run", progress=False))
+    before, after = start.state_dict(), out.state_dict()
+    critic = [k for k in before if k.startswith(("value_net.", "mlp_extractor.value_net."))]
+    assert critic and all(not torch.equal(before[k], after[k]) for k in critic)
+    for k in before:
+        if k not in critic:
+            assert torch.equal(before[k], after[k]), k  # actor, log std and shared CNN untouched
+    # frozen for the first rollout (2 slots x 128 steps), learning again on the second
+    out, _ = load_policy(train_ppo(replace(cfg, critic_warmup=300, total_timesteps=512), tmp_path / "run2", progress=False))
+    assert not torch.equal(before["action_net.weight"], out.state_dict()["action_net.weight"])
+    with pytest.raises(ConfigError, match="critic_warmup"):
+        PPOConfig(critic_warmup=-1)
+
+
 def test_airl_relabels_the_rollout_with_its_discriminator(tiny_demos):
     """The rollout PPO trains on carries f(s, s') - log pi(a|o) - g(goal) per running robot (0 when
     parked) plus the geodesic shaping, recomputed here from positions recorded independently."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -190,8 +191,8 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     candidates = args.choice_candidates or int(ExpertConfig.from_dict(ds.expert).candidates)
     config = IRLConfig(horizon=args.horizon, samples_per_problem=args.samples, paths_per_problem=args.paths,
                        iterations=args.iterations, estimator=args.estimator, proposal=args.proposal,
-                       architecture=args.architecture, hidden=args.hidden, choice_candidates=candidates,
-                       lr=args.lr, weight_decay=args.weight_decay,
+                       architecture=args.architecture, pin_shaping=args.pin_shaping, hidden=args.hidden,
+                       choice_candidates=candidates, lr=args.lr, weight_decay=args.weight_decay,
                        demo_rollouts=args.demo_rollouts, seed=args.seed)
     n = len(ds)
     if not 0 <= args.holdout < 1:
@@ -256,6 +257,8 @@ def _cmd_irl(args: argparse.Namespace) -> int:
 
 
 def _cmd_irl_eval(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     import torch
 
     from narrowpass.demos import load_dataset
@@ -272,7 +275,9 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     test_ids = first["meta"].get("test") or []
     if not test_ids:
         raise ConfigError("rewards", f"{args.rewards[0]} was trained without held-out problems (--holdout 0)")
-    problems = build_problems(ds, config, test_ids, workers=args.workers, cache=args.sample_cache)
+    # held-out samples as drawn: a reward fitted to tilted (resampled) draws is judged on the draws
+    problems = build_problems(ds, replace(config, proposal_tilt=0.0), test_ids, workers=args.workers,
+                              cache=args.sample_cache)
     rewards: dict[str, object] = {}
     for path in args.rewards:
         net, cfg = load_reward(path)
@@ -305,11 +310,44 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", demos=args.demos or "",
                            bc_epochs=args.bc_epochs, total_timesteps=args.timesteps, scenario=args.scenario,
-                           num_worlds=args.worlds, seed=args.seed, goal_bonus=args.goal_bonus,
+                           num_worlds=args.worlds, seed=args.seed,
+                           goal_bonus=0.0 if args.goal_bonus == "auto" else float(args.goal_bonus),
+                           critic_warmup=args.critic_warmup, normalize_reward=args.normalize_reward,
                            init_policy=args.init_policy or "")
+        if args.goal_bonus == "auto":
+            from dataclasses import replace
+
+            from narrowpass.rl.ppo import calibrated_goal_bonus
+
+            demos = args.demos or (_reward_demos(args.reward_checkpoint) if args.reward == "learned" else "")
+            if not demos:
+                raise ConfigError("goal_bonus", "--goal-bonus auto calibrates on demonstrations: pass --demos")
+            config = replace(config, goal_bonus=round(calibrated_goal_bonus(config, demos), 3))
+            print(f"goal bonus   {config.goal_bonus:g} per arriving robot (calibrated on {demos})")
         out = train_ppo(config, args.out, command=command)
     print(f"policy       {out}")
     return 0
+
+
+def _reward_demos(checkpoint: str | None) -> str:
+    """The demonstrations file an IRL reward checkpoint was trained on ("" when unknown)."""
+    from narrowpass.irl.maxent import load_checkpoint
+
+    if not checkpoint:
+        raise ConfigError("reward_checkpoint", "--reward learned needs --reward-checkpoint")
+    return str(load_checkpoint(checkpoint)["meta"].get("demos", ""))
+
+
+def _bonus(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number or 'auto', got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a non-negative number or 'auto', got {text!r}")
+    return value
 
 
 def _cmd_rl_irl(args: argparse.Namespace) -> int:
@@ -426,6 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="candidates per choice for --estimator choice (default: the dataset's expert setting)")
     p.add_argument("--architecture", default="mlp", choices=["mlp", "additive"],
                    help="reward network: one MLP over all features, or one small MLP per feature, summed")
+    p.add_argument("--pin-shaping", action="store_true",
+                   help="additive reward: remove the linear trend of its goal-progress term, the shaping direction "
+                        "that goal-reaching samples cannot identify (shifts whole problems against each other)")
     p.add_argument("--hidden", type=int, default=32, help="hidden units of the reward network (default 32)")
     p.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate (default 3e-3)")
     p.add_argument("--weight-decay", type=float, default=1e-4, help="Adam weight decay (default 1e-4)")
@@ -459,8 +500,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs (default 6)")
     p.add_argument("--timesteps", type=int, default=150_000, help="PPO agent steps (default 150000)")
     p.add_argument("--worlds", type=int, default=8, help="two-robot worlds stepped together (default 8)")
-    p.add_argument("--goal-bonus", type=float, default=0.0,
-                   help="reward on arrival added to a swapped-in reward (the true cost has no goal term; default 0)")
+    p.add_argument("--goal-bonus", type=_bonus, default=0.0,
+                   help="reward on arrival added to a swapped-in reward (the true cost has no goal term; default 0); "
+                        "'auto': 1.5 x the smallest bonus under which every demonstrated robot beats standing still "
+                        "(on --demos, or the learned reward's own demonstrations)")
+    p.add_argument("--normalize-reward", action="store_true",
+                   help="divide a swapped-in reward by the running std of the discounted return (SB3 VecNormalize)")
+    p.add_argument("--critic-warmup", type=int, default=0, metavar="STEPS",
+                   help="first agent steps in which only the value function learns (for --init-policy trained on "
+                        "another reward; default 0)")
     p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")

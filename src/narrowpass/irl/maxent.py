@@ -51,6 +51,14 @@ The seed's Alg. 1 is kept as ``estimator="unweighted"``: ``log sum exp R`` over 
 *with the demonstration added* and no ``1/q`` correction. It learns roughly ``r - log q`` of the
 sampler, which is biased whenever the samples are not uniform.
 
+Biased planner samples (``proposal_tilt = alpha > 0``, with ``proposal="planner"``). Fresh planner
+draws are uniform relative to the base measure, so there the two estimators coincide. An
+adaptive sampler concentrates on promising paths instead; :func:`tilt_planner_samples` stands for
+one: it resamples each problem's ``J`` draws with replacement with probabilities
+``p_j ∝ exp(-alpha L_j)`` (``L`` the executed path length of both robots, m), whose density
+relative to the drawn pool is exactly ``q_j = J p_j``. The importance-weighted estimator then
+still estimates the pool's ``Z``; the unweighted one learns about ``R + alpha L``.
+
 Samples may come from several proposals, each with its own exact density (the trackers here, the
 policy of :class:`~narrowpass.irl.proposals.PolicyProposal` through :func:`with_samples`); the
 estimate is then stratified (see :func:`with_samples`).
@@ -91,6 +99,9 @@ class IRLConfig:
     sigma: float = 0.3  # proposal noise (pre-squash)
     hidden: int = 32
     architecture: Literal["mlp", "additive"] = "mlp"  # of g_theta, see reward_network
+    # Additive reward only: remove the linear trend of its goal_progress term, the shaping direction
+    # that goal-reaching samples cannot identify (see networks.AdditiveReward).
+    pin_shaping: bool = False
     lr: float = 3e-3
     weight_decay: float = 1e-4
     iterations: int = 300
@@ -109,6 +120,9 @@ class IRLConfig:
     # Noisy executions of each demonstrated path (the proposal's tracker noise) that stand in for
     # the recorded, noise-free demonstration in the loss; 0 = use the recorded demonstration.
     demo_rollouts: int = 0
+    # proposal="planner": resample the planner draws towards short paths, p ∝ exp(-tilt * length in m)
+    # (a biased proposal with an exact density; see the module docstring). 0 = the draws as they are.
+    proposal_tilt: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples_per_problem", "paths_per_problem", "hidden", "iterations", "checkpoint_every"):
@@ -125,8 +139,20 @@ class IRLConfig:
             raise ConfigError("weight_decay", f"must be a non-negative number, got {self.weight_decay!r}")
         if self.architecture not in ("mlp", "additive"):
             raise ConfigError("architecture", f"must be 'mlp' or 'additive', got {self.architecture!r}")
+        if not isinstance(self.pin_shaping, bool):
+            raise ConfigError("pin_shaping", f"must be True or False, got {self.pin_shaping!r}")
+        if self.pin_shaping and self.architecture != "additive":
+            raise ConfigError("pin_shaping", "pinning the shaping direction needs architecture='additive'")
         if self.proposal not in ("trackers", "planner"):
             raise ConfigError("proposal", f"must be 'trackers' or 'planner', got {self.proposal!r}")
+        if not (isinstance(self.proposal_tilt, (int, float)) and math.isfinite(self.proposal_tilt)
+                and self.proposal_tilt >= 0):
+            raise ConfigError("proposal_tilt", f"must be a non-negative number, got {self.proposal_tilt!r}")
+        if self.proposal_tilt and self.proposal != "planner":
+            raise ConfigError("proposal_tilt", "tilting resamples planner draws: it needs proposal='planner'")
+        if self.proposal_tilt and self.estimator == "choice":
+            raise ConfigError("proposal_tilt", "the choice estimator needs untilted planner draws (its choice sets "
+                                               "stand for the expert's other candidates)")
         if self.proposal == "planner" and self.demo_rollouts:
             raise ConfigError("demo_rollouts", "noisy demonstration rollouts need proposal='trackers'")
         if self.estimator not in ("importance", "unweighted", "choice"):
@@ -144,21 +170,26 @@ class IRLConfig:
                                                        f"{self.samples_per_problem + 1}], got {self.choice_candidates}")
 
 
-def reward_network(num_features: int, hidden: int, architecture: str = "mlp"):
+def reward_network(num_features: int, hidden: int, architecture: str = "mlp", pin_shaping: bool = False):
     """``g_theta``: features ``(..., F)`` -> per-robot step reward ``(...,)``.
 
     ``"mlp"``: one MLP over all features. ``"additive"``: a neural additive model (Agarwal et al.
     2021), ``g(f) = sum_k h_k(f_k)`` with one small MLP per feature. The expert costs of DESIGN §7
     are sums of per-feature terms, so the additive model keeps their form while it cannot explain
     choices by interactions of features that merely correlate with them; each ``h_k`` can be
-    plotted against the true term.
+    plotted against the true term. ``pin_shaping`` (additive only) removes the linear trend of its
+    ``goal_progress`` term.
     """
     import torch.nn as nn
 
     if architecture == "additive":
+        from narrowpass.irl.features import FEATURE_NAMES
         from narrowpass.irl.networks import AdditiveReward
 
-        return AdditiveReward(num_features, hidden)
+        return AdditiveReward(num_features, hidden,
+                              detrended=(FEATURE_NAMES.index("goal_progress"),) if pin_shaping else ())
+    if pin_shaping:
+        raise ConfigError("pin_shaping", "pinning the shaping direction needs architecture='additive'")
     if architecture != "mlp":
         raise ConfigError("architecture", f"must be 'mlp' or 'additive', got {architecture!r}")
     return nn.Sequential(nn.Linear(num_features, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
@@ -373,6 +404,11 @@ def build_problems(dataset, config: IRLConfig, episodes: list[int] | None = None
                     _save_problem_samples(folder / f"episode_{e:06d}.npz", res)
         finally:
             pool.close()
+    if config.proposal_tilt:  # after the cache: the pool of draws does not depend on the tilt
+        for e in episodes:
+            rng = np.random.default_rng([config.seed, dataset.episodes[e].problem_index, 11])
+            positions, lq, demo_lq = tilt_planner_samples(done[e][1], done[e][0], config.proposal_tilt, rng)
+            done[e] = (done[e][0], positions, lq, demo_lq, *done[e][4:])
     demo_pos_a, samp_pos_a, log_q, demo_lq, roll_pos, roll_lq = (np.stack([np.asarray(done[e][k]) for e in episodes])
                                                                  for k in range(6))
     goals_a = np.stack([dataset.episodes[e].goals for e in episodes])
@@ -382,6 +418,24 @@ def build_problems(dataset, config: IRLConfig, episodes: list[int] | None = None
         return problem_features(model, cfg, pos, goals_a, config.safety_radius)
 
     return ProblemSet(demo_f, batch(samp_pos_a), log_q, demo_lq, samp_pos_a, demo_pos_a, goals_a, batch(roll_pos), roll_lq)
+
+
+def tilt_planner_samples(positions: np.ndarray, demo: np.ndarray, tilt: float,
+                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """Resample one problem's planner draws ``positions (J, T + 1, 2, 2)`` with replacement, with
+    probabilities ``p_j ∝ exp(-tilt L_j)`` (``L_j`` the path length of both robots, m). Returns
+    the resampled positions, their ``log q`` with ``q = exp(-tilt L) / mean_pool exp(-tilt L)`` the
+    density relative to the drawn pool (``= J p_j``), and the same ``log q`` of the demonstration
+    ``demo (T + 1, 2, 2)``, which joins the sample set of the importance estimator."""
+    def length(pos: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(np.diff(pos, axis=-3), axis=-1).sum(axis=(-1, -2))
+
+    positions = np.asarray(positions, dtype=np.float64)
+    logits = -tilt * length(positions)
+    log_mean = logits.max() + np.log(np.mean(np.exp(logits - logits.max())))
+    log_q = logits - log_mean
+    idx = rng.choice(len(positions), size=len(positions), replace=True, p=np.exp(log_q) / len(positions))
+    return positions[idx], log_q[idx], float(-tilt * length(np.asarray(demo, dtype=np.float64)) - log_mean)
 
 
 def _problem_samples(job) -> tuple[int, tuple]:
@@ -536,13 +590,16 @@ def returns_loss(r_demo, r_samp, log_q, demo_log_q, estimator: str = "importance
 
 def estimator_label(config: IRLConfig) -> str:
     """A short name of the estimator and its samples, for tables: ``importance``, ``unweighted``,
-    ``planner base measure`` or ``choice among K``; ``, additive`` for the additive network."""
+    ``planner base measure`` or ``choice among K``; ``, additive`` for the additive network and
+    ``, pinned`` when its shaping direction is pinned."""
     if config.proposal == "trackers":
         label = config.estimator
     else:
         label = {"choice": f"choice among {config.choice_candidates}", "importance": "planner base measure",
                  "unweighted": "unweighted, planner samples"}[config.estimator]
-    return label + (", additive" if config.architecture == "additive" else "")
+        if config.proposal_tilt:
+            label += f", tilted {config.proposal_tilt:g}/m"
+    return label + (", additive" if config.architecture == "additive" else "") + (", pinned" if config.pin_shaping else "")
 
 
 def random_choice_sets(config: IRLConfig) -> np.ndarray | None:
@@ -617,7 +674,7 @@ def load_reward(path: str | Path):
     from narrowpass.irl.features import NUM_FEATURES
 
     ck = load_checkpoint(path)
-    net = reward_network(NUM_FEATURES, ck["config"].hidden, ck["config"].architecture)
+    net = reward_network(NUM_FEATURES, ck["config"].hidden, ck["config"].architecture, ck["config"].pin_shaping)
     try:
         net.load_state_dict(ck["best"]["model"] if "best" in ck else ck["model"])
     except RuntimeError as exc:
@@ -639,7 +696,7 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
     from narrowpass.irl.features import NUM_FEATURES
 
     torch.manual_seed(config.seed)
-    net = reward_network(NUM_FEATURES, config.hidden, config.architecture)
+    net = reward_network(NUM_FEATURES, config.hidden, config.architecture, config.pin_shaping)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     history: list[dict] = []
     start = 0

@@ -18,9 +18,17 @@ class AdditiveReward(nn.Module):
     not depend on the parameters: :meth:`hat_sums` computes them once per sample set, after which
     an update costs ``F x knots`` MLP evaluations instead of one network pass per step of every
     trajectory (exact, not an approximation of the interpolated model).
+
+    ``detrended`` lists features whose term has its linear trend removed: ``h_k`` minus its
+    least-squares line over the knots (the constant stays; :meth:`knot_values`). For
+    ``goal_progress`` this pins the one direction that goal-reaching sample sets cannot identify:
+    ``sum_t w * progress_t = w (d_0 - d_T) / (vmax dt)`` is a potential-based shaping term (Ng et
+    al. 1999), a per-problem constant on trajectories that all end at the goal, so any slope ``w``
+    fits them equally well but shifts whole problems against each other. The true costs of
+    DESIGN §7 do not depend on progress, so the pinned representative is theirs.
     """
 
-    def __init__(self, num_features: int, hidden: int, knots: int = 64):
+    def __init__(self, num_features: int, hidden: int, knots: int = 64, detrended: tuple[int, ...] = ()):
         super().__init__()
         if len(FEATURE_RANGES) != num_features:
             raise ValueError(f"the additive reward needs the {len(FEATURE_RANGES)} features of narrowpass.irl.features")
@@ -32,6 +40,14 @@ class AdditiveReward(nn.Module):
         self.knots = knots
         grid = lo[:, None] + (hi - lo)[:, None] * torch.linspace(0.0, 1.0, knots)[None, :]  # (F, B)
         self.register_buffer("unit_grid", (grid - lo[:, None]) / (hi - lo)[:, None])  # MLP inputs in [0, 1]
+        if any(not 0 <= k < f for k in detrended):
+            raise ValueError(f"detrended features must be indices in [0, {f}), got {detrended}")
+        self.detrended = tuple(sorted(set(int(k) for k in detrended)))
+        centred = grid - grid.mean(dim=1, keepdim=True)
+        # (F, B): the centred knot positions of the detrended features, zero rows for the others
+        trend = torch.zeros_like(grid)
+        trend[list(self.detrended)] = centred[list(self.detrended)]
+        self.register_buffer("trend_basis", trend, persistent=False)
         bound = h**-0.5  # PyTorch's default Linear initialization, per feature
         self.w1 = nn.Parameter(torch.empty(f, h).uniform_(-1.0, 1.0))
         self.b1 = nn.Parameter(torch.empty(f, h).uniform_(-1.0, 1.0))
@@ -41,10 +57,15 @@ class AdditiveReward(nn.Module):
         self.b3 = nn.Parameter(torch.zeros(()))
 
     def knot_values(self) -> torch.Tensor:
-        """``h_k`` at the knots: ``(F, knots)``."""
+        """``h_k`` at the knots: ``(F, knots)`` (detrended rows with zero least-squares slope)."""
         x = nn.functional.silu(self.unit_grid[..., None] * self.w1[:, None, :] + self.b1[:, None, :])  # (F, B, H)
         x = nn.functional.silu(torch.einsum("fbh,fhk->fbk", x, self.w2) + self.b2[:, None, :])
-        return (x * self.w3[:, None, :]).sum(-1)
+        v = (x * self.w3[:, None, :]).sum(-1)
+        if not self.detrended:
+            return v
+        t = self.trend_basis
+        slope = (v * t).sum(-1, keepdim=True) / (t * t).sum(-1, keepdim=True).clamp(min=1e-12)
+        return v - slope * t
 
     def _position(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Left knot index ``(..., F)`` and the fraction towards the next knot."""

@@ -12,10 +12,20 @@ map). The policy can start from another policy checkpoint (``init_policy``, e.g.
 learned reward does to a working policy) or be warm
 started by behaviour cloning on demonstrations (:mod:`narrowpass.rl.bc`).
 
+A swapped-in reward (``"true"``, ``"learned"``) has no arrival term: the expert arrives because
+its planner proposes only arriving paths. ``goal_bonus`` puts that constraint back
+(:func:`calibrated_goal_bonus` sizes it on the demonstrations so that every demonstrated robot's
+discounted return beats standing still). Fine-tuning a policy trained on another reward then
+needs two more things, both measured in the README: ``critic_warmup`` (only the value function
+learns at first, so the mismatched critic's gradient does not undo the policy through the
+shared CNN) and ``normalize_reward`` (returns of the order of the bonus would otherwise keep
+the value loss in the hundreds).
+
 Checkpoints (``<out>/state.pt``: policy and optimizer tensors, step count, config; read with
 ``weights_only=True``) are written atomically every ``checkpoint_every`` steps and at the end;
 calling :func:`train_ppo` again with the same config resumes from it (a larger
-``total_timesteps`` trains further). ``<out>/policy.pt`` is the
+``total_timesteps`` trains further; the reward normalization's running statistics are kept).
+``<out>/policy.pt`` is the
 policy alone in the format :func:`~narrowpass.rl.policy.load_policy` reads; ``<out>/curve.json``
 holds the learning curve (per finished episode: steps, success, return); TensorBoard logs go to
 ``<out>/tb``.
@@ -25,6 +35,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -59,6 +70,14 @@ class PPOConfig:
     ent_coef: float = 0.0
     log_std_init: float = -0.5  # initial log std of the squashed Gaussian (also after a warm start)
     goal_bonus: float = 0.0  # added to a swapped-in reward on arrival
+    # Agent steps at the start during which only the value function learns (the actor and the shared
+    # CNN are frozen): a policy started from a checkpoint trained on another reward meets a critic
+    # whose value loss is in the hundreds, and its gradient through the shared CNN undoes the policy.
+    critic_warmup: int = 0
+    # Divide a swapped-in reward by a running estimate of the discounted return's standard deviation
+    # (SB3's VecNormalize, rewards only): a large goal bonus otherwise makes the value loss dominate
+    # the shared CNN's gradient. Rescaling leaves the optimal policies unchanged.
+    normalize_reward: bool = False
     geodesic_shaping: float = 1.0  # weight of the potential-based geodesic progress term (0 = off)
     collision_penalty: float = 0.05  # per blocked move, in the hand reward (the simulator's default 0.5 taught standing still)
     seed: int = 0
@@ -75,14 +94,20 @@ class PPOConfig:
         if self.reward == "learned" and not self.reward_checkpoint:
             raise ConfigError("reward_checkpoint", "reward='learned' needs the IRL reward checkpoint")
         for name in ("bc_epochs", "total_timesteps", "num_worlds", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
-                     "airl_updates", "airl_hidden"):
+                     "airl_updates", "airl_hidden", "critic_warmup"):
             v = getattr(self, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if name == "bc_epochs" else 1)):
-                raise ConfigError(name, f"must be a {'non-negative' if name == 'bc_epochs' else 'positive'} integer, "
-                                        f"got {v!r}")
+            zero_ok = name in ("bc_epochs", "critic_warmup")
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (0 if zero_ok else 1)):
+                raise ConfigError(name, f"must be a {'non-negative' if zero_ok else 'positive'} integer, got {v!r}")
         for name in ("lr", "clip_range", "airl_lr"):
             if not getattr(self, name) > 0:
                 raise ConfigError(name, f"must be positive, got {getattr(self, name)!r}")
+        if not (isinstance(self.goal_bonus, (int, float)) and math.isfinite(self.goal_bonus) and self.goal_bonus >= 0):
+            raise ConfigError("goal_bonus", f"must be a non-negative number, got {self.goal_bonus!r}")
+        if not isinstance(self.normalize_reward, bool):
+            raise ConfigError("normalize_reward", f"must be True or False, got {self.normalize_reward!r}")
+        if self.normalize_reward and self.reward not in ("true", "learned"):
+            raise ConfigError("normalize_reward", "only a swapped-in reward ('true' or 'learned') is normalized")
         if not (0 < self.gamma <= 1 and 0 < self.gae_lambda <= 1):
             raise ConfigError("gamma", "gamma and gae_lambda must be in (0, 1]")
 
@@ -100,21 +125,56 @@ def make_env(config: PPOConfig):
     shaped = (lambda v: GeodesicShaping(v, config.geodesic_shaping)) if config.geodesic_shaping else (lambda v: v)
     if config.reward in ("hand", "airl"):  # AIRL's callback replaces the hand reward after each rollout
         return shaped(venv)
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.rl.reward import LearnedReward, RewardSwapVecEnv, TrueCostReward
+    from narrowpass.rl.reward import RewardSwapVecEnv
 
-    sim = venv.sim
-    model = CollisionModel(sim.grid, sim.config.robot_size, sim.config.margin)
+    env = shaped(RewardSwapVecEnv(venv, swapped_reward(config, venv.sim.grid, venv.sim.config),
+                                  goal_bonus=config.goal_bonus))
+    if config.normalize_reward:
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=config.gamma)
+    return env
+
+
+def swapped_reward(config: PPOConfig, grid, sim_config):
+    """The per-robot reward function that replaces the simulator's for ``reward="true"`` or ``"learned"``."""
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.rl.reward import LearnedReward, TrueCostReward
+
+    model = CollisionModel(grid, sim_config.robot_size, sim_config.margin)
     if config.reward == "true":
         from narrowpass.demos.expert import ExpertCost
 
-        fn = TrueCostReward(ExpertCost(), model)
-    else:
-        from narrowpass.irl.maxent import load_reward
+        return TrueCostReward(ExpertCost(), model)
+    if config.reward != "learned":
+        raise ConfigError("reward", f"only 'true' and 'learned' swap in a reward, got {config.reward!r}")
+    from narrowpass.irl.maxent import load_reward
 
-        net, irl_cfg = load_reward(config.reward_checkpoint)
-        fn = LearnedReward(net, model, sim.config, irl_cfg.safety_radius)
-    return shaped(RewardSwapVecEnv(venv, fn, goal_bonus=config.goal_bonus))
+    net, irl_cfg = load_reward(config.reward_checkpoint)
+    return LearnedReward(net, model, sim_config, irl_cfg.safety_radius)
+
+
+def calibrated_goal_bonus(config: PPOConfig, demos: str | Path, margin: float = 1.5) -> float:
+    """:func:`~narrowpass.rl.reward.arrival_bonus` of the swapped-in reward on the demonstrations
+    ``demos``, at the PPO discount: the goal bonus under which every demonstrated robot's return
+    beats standing still, times ``margin``."""
+    from narrowpass.demos import load_dataset
+    from narrowpass.rl.reward import arrival_bonus
+
+    ds = load_dataset(demos, load_observations=False)
+    fn = swapped_reward(config, ds.grid, ds.sim_config)
+    try:
+        return arrival_bonus(fn, ds.episodes, ds.sim_config.goal_tolerance, config.gamma, margin)
+    except ValueError as exc:
+        raise ConfigError("goal_bonus", f"cannot calibrate on {demos}: {exc}") from exc
+
+
+def set_critic_only(policy, critic_only: bool) -> None:
+    """Let only the value function (``mlp_extractor.value_net``, ``value_net``) learn, or everything
+    again; Adam skips parameters without gradients, so the frozen ones do not move at all."""
+    for name, prm in policy.named_parameters():
+        if not name.startswith(("mlp_extractor.value_net.", "value_net.")):
+            prm.requires_grad_(not critic_only)
 
 
 def _save_state(path: Path, model, config: PPOConfig, curve: list, airl=None) -> None:
@@ -122,6 +182,10 @@ def _save_state(path: Path, model, config: PPOConfig, curve: list, airl=None) ->
     state = {"format": "narrowpass-ppo-state", "version": 1, "policy": model.policy.state_dict(),
              "optimizer": model.policy.optimizer.state_dict(), "num_timesteps": int(model.num_timesteps),
              "config": json.dumps(asdict(config)), "curve": json.dumps(curve)}
+    norm = model.get_vec_normalize_env()
+    if norm is not None:  # the running return statistics (the per-world returns restart with the episodes)
+        rms = norm.ret_rms
+        state["reward_rms"] = json.dumps({"mean": float(rms.mean), "var": float(rms.var), "count": float(rms.count)})
     if airl is not None:
         state["airl"] = {"discriminator": airl.disc.state_dict(), "optimizer": airl.opt.state_dict(),
                          "history": json.dumps(airl.history), "rng": json.dumps(airl.rng.bit_generator.state)}
@@ -180,6 +244,10 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
         model.policy.optimizer.load_state_dict(st["optimizer"])
         model.num_timesteps = int(st["num_timesteps"])
         curve = json.loads(st["curve"])
+        norm = model.get_vec_normalize_env()
+        if norm is not None and "reward_rms" in st:
+            rms = json.loads(st["reward_rms"])
+            norm.ret_rms.mean, norm.ret_rms.var, norm.ret_rms.count = rms["mean"], rms["var"], rms["count"]
         if airl is not None:
             airl.disc.load_state_dict(st["airl"]["discriminator"])
             airl.opt.load_state_dict(st["airl"]["optimizer"])
@@ -211,7 +279,8 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
                 _save_state(state_path, self.model, config, curve, airl)
             return True
 
-        def _on_rollout_end(self) -> None:
+        def _on_rollout_end(self) -> None:  # before PPO's update on this rollout
+            set_critic_only(self.model.policy, self.num_timesteps < config.critic_warmup)
             recent = curve[-50:]
             if recent:
                 self.logger.record("narrowpass/success_rate", float(np.mean([c["success"] for c in recent])))

@@ -11,8 +11,13 @@ A reward function maps the worlds' step ``(previous_positions, positions, goals)
   arrived, where the IRL model's absorbing goal earns nothing);
 - :class:`TrueCostReward`: ``r_i = -(step length + state penalties)`` of :class:`ExpertCost`.
 
-Optional ``goal_bonus`` adds a reward on the step a robot arrives (a shaping aid for the
-learned reward, off by default).
+Optional ``goal_bonus`` adds a reward on the step a robot arrives (off by default);
+:func:`arrival_bonus` calibrates it on the demonstrations. Neither the expert's cost ``c*`` nor
+a reward learned from goal-reaching samples has an arrival term: the expert arrives because its
+planner only proposes arriving paths, a constraint, not a preference. Under such a reward a
+robot that stands still (cost 0) beats one that moves (cost = its length), so PPO needs the
+constraint back as a reward: a bonus on arrival, large enough that the demonstrations beat
+standing still (a Lagrange multiplier of the arrival constraint).
 """
 
 from __future__ import annotations
@@ -59,6 +64,39 @@ def world_steps(infos: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(previous_positions, positions, goals)``, each ``(W, 2, 2)``, of the worlds behind the slot ``infos``."""
     worlds = range(len(infos) // 2)
     return tuple(np.stack([infos[2 * w][key] for w in worlds]) for key in ("previous_positions", "positions", "goals"))
+
+
+def arrival_bonus(reward_fn, episodes, goal_tolerance: float, gamma: float, margin: float = 1.5) -> float:
+    """The goal bonus under which every demonstrated robot's discounted return beats standing still.
+
+    For each robot ``i`` of each demonstration (``episodes``: objects with ``positions (T + 1, 2, 2)``
+    and ``goals (2, 2)``), arriving at step ``T_i`` (0-based index of the step that enters the goal
+    tolerance) with bonus ``B`` returns ``G_i + gamma^T_i B``, ``G_i = sum_{t <= T_i} gamma^t r_t``
+    under ``reward_fn``; standing still returns about 0 (no step length; the rooms' start
+    positions are away from the walls). Returns ``margin * max_i max(0, -G_i) / gamma^T_i``.
+    Raises ``ValueError`` for a demonstration whose robot never arrives, or bad settings.
+    """
+    if not (0 < gamma <= 1) or not margin >= 1:
+        raise ValueError(f"arrival_bonus needs 0 < gamma <= 1 and margin >= 1, got gamma={gamma!r}, margin={margin!r}")
+    needed = []
+    for n, ep in enumerate(episodes):
+        pos = np.asarray(ep.positions, dtype=np.float64)
+        goals = np.asarray(ep.goals, dtype=np.float64)
+        steps = len(pos) - 1
+        if steps < 1:
+            raise ValueError(f"demonstration {n} has no step")
+        r = np.asarray(reward_fn(pos[:-1], pos[1:], np.broadcast_to(goals, (steps, 2, 2)).copy()), dtype=np.float64)
+        inside = np.linalg.norm(pos[1:] - goals, axis=-1) <= goal_tolerance  # (T, 2)
+        discount = gamma ** np.arange(steps)
+        for i in range(2):
+            if not inside[:, i].any():
+                raise ValueError(f"demonstration {n}: robot {i} never reaches its goal")
+            t = int(np.argmax(inside[:, i]))
+            g = float((discount[: t + 1] * r[: t + 1, i]).sum())
+            needed.append(max(0.0, -g) / discount[t])
+    if not needed:
+        raise ValueError("arrival_bonus needs at least one demonstration")
+    return float(margin * max(needed))
 
 
 class RewardSwapVecEnv(VecEnvWrapper):
