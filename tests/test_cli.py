@@ -130,12 +130,23 @@ def test_train_calibrates_the_goal_bonus_on_the_demonstrations(tmp_path, capsys)
     demos = tmp_path / "d.h5"
     assert main(["demos", "--n", "2", "--chunk", "2", "--candidates", "2", "--time", "1", "--out", str(demos)]) == 0
     out = tmp_path / "ppo"
-    assert main(["train", "--reward", "true", "--demos", str(demos), "--bc-epochs", "0", "--goal-bonus", "auto",
-                 "--timesteps", "64", "--worlds", "1", "--out", str(out)]) == 0
+    start = tmp_path / "start.pt"
+    from narrowpass.envs.pettingzoo import robot_observation_space
+    from narrowpass.rl.policy import make_policy, save_policy
+    from narrowpass.sim import SimConfig
+
+    save_policy(start, make_policy(robot_observation_space(SimConfig(), 20.0)), {"command": "test"})
+    # with a starting policy, --demos serves only the calibration (no behaviour cloning)
+    assert main(["train", "--reward", "true", "--demos", str(demos), "--init-policy", str(start), "--goal-bonus", "auto",
+                 "--normalize-reward", "--critic-warmup", "32", "--timesteps", "64", "--worlds", "1",
+                 "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "calibrated on" in printed
-    config = json.loads(torch.load(out / "state.pt", weights_only=True)["config"])
+    state = torch.load(out / "state.pt", weights_only=True)
+    config = json.loads(state["config"])
     assert config["goal_bonus"] > 0 and f"{config['goal_bonus']:g}" in printed
+    assert config["normalize_reward"] and config["critic_warmup"] == 32 and "reward_rms" in state
+    assert config["demos"] == "" and config["init_policy"] == str(start)
     with pytest.raises(SystemExit):  # argparse refuses a negative bonus
         main(["train", "--reward", "true", "--goal-bonus", "-1", "--out", str(out)])
     assert main(["train", "--reward", "true", "--goal-bonus", "auto", "--out", str(tmp_path / "x")]) == 1

@@ -280,23 +280,34 @@ def test_arrival_bonus_makes_every_demonstrated_robot_beat_standing_still(tiny_d
     def length_cost(prev, pos, goals):  # -(step length), the length part of c*
         return -np.linalg.norm(pos - prev, axis=-1)
 
-    # robot 0 needs 10 steps of 0.1 m, robot 1 20; robot 1 waits parked at first, then moves
+    # robot 0 moves for 10 steps of 0.1 m, then parks at its goal; robot 1 moves for all 20
     pos = np.zeros((21, 2, 2))
     pos[:, 0, 0] = np.minimum(np.arange(21), 10) * 0.1
     pos[:, 1, 1] = np.arange(21) * 0.1
     ep = SimpleNamespace(positions=pos, goals=np.array([[1.0, 0.0], [0.0, 2.0]]))
     gamma = 0.9
-    robot1 = sum(gamma**t * 0.1 for t in range(20)) / gamma**19  # arrives on the step with index 19
+    robot1 = sum(gamma**t * 0.1 for t in range(20)) / gamma**19  # enters its goal on the step with index 19
     assert arrival_bonus(length_cost, [ep], 0.05, gamma, margin=1.0) == pytest.approx(robot1)
     assert arrival_bonus(length_cost, [ep], 0.05, gamma, margin=2.0) == pytest.approx(2 * robot1)
-    assert arrival_bonus(length_cost, [ep], 0.05, 1.0, margin=1.0) == pytest.approx(2.0)  # undiscounted: its length
+    assert arrival_bonus(length_cost, [ep], 0.05, 1.0, margin=1.0, horizon=400) == pytest.approx(2.0)  # its length
+
+    def with_step_cost(prev, pos, goals):  # standing still now costs 0.05 per step, moving 0.05 more
+        return length_cost(prev, pos, goals) - 0.05
+
+    # independent check: returns summed step by step (standing still over a long horizon)
+    still = sum(gamma**t * -0.05 for t in range(2000))
+    moving = sum(gamma**t * (-0.1 - 0.05) for t in range(20))
+    expected = (still - moving) / gamma**19
+    assert arrival_bonus(with_step_cost, [ep], 0.05, gamma, margin=1.0) == pytest.approx(expected)
     with pytest.raises(ValueError, match="robot 1 never reaches"):
         arrival_bonus(length_cost, [SimpleNamespace(positions=pos[:15], goals=ep.goals)], 0.05, gamma)
     with pytest.raises(ValueError, match="gamma"):
         arrival_bonus(length_cost, [ep], 0.05, 0.0)
+    with pytest.raises(ValueError, match="horizon"):
+        arrival_bonus(length_cost, [ep], 0.05, 1.0)
 
-    # on real demonstrations and the true cost: with the bonus, each robot's discounted return from
-    # its start to its arrival is positive, against about 0 for standing still
+    # real demonstrations, the true cost: with the bonus (margin 1) the hardest robot's return,
+    # summed step by step over its demonstration, just equals standing still's
     ds, path = tiny_demos
     config = PPOConfig(reward="true")
     bonus = calibrated_goal_bonus(config, path, margin=1.0)
@@ -304,12 +315,48 @@ def test_arrival_bonus_makes_every_demonstrated_robot_beat_standing_still(tiny_d
     worst = np.inf
     for e in ds.episodes:
         r = cost(e.positions[:-1], e.positions[1:], np.broadcast_to(e.goals, (len(e.positions) - 1, 2, 2)).copy())
+        r_still = cost(e.positions[:1], e.positions[:1], e.goals[None])[0]
         for i in range(2):
             t = int(np.argmax(np.linalg.norm(e.positions[1:, i] - e.goals[i], axis=-1) <= ds.sim_config.goal_tolerance))
-            worst = min(worst, float((config.gamma ** np.arange(t + 1) * r[: t + 1, i]).sum() + config.gamma**t * bonus))
-    assert bonus > 0 and worst == pytest.approx(0.0, abs=1e-9)  # margin 1: the hardest robot just breaks even
+            moving = sum(config.gamma**k * r[k, i] for k in range(len(r))) + config.gamma**t * bonus
+            worst = min(worst, moving - sum(config.gamma**k * r_still[i] for k in range(3000)))
+    assert bonus > 0 and worst == pytest.approx(0.0, abs=1e-6)
     with pytest.raises(ConfigError, match="goal_bonus"):
         PPOConfig(goal_bonus=float("nan"))
+    with pytest.raises(ConfigError, match="goal_bonus"):
+        PPOConfig(reward="hand", goal_bonus=5.0)  # the hand reward has its own
+
+
+def test_reward_normalization_keeps_its_statistics_across_a_resume_and_old_runs_resume(tmp_path):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from narrowpass.errors import ConfigError
+    from narrowpass.rl.ppo import PPOConfig, make_env, train_ppo
+
+    cfg = PPOConfig(reward="true", goal_bonus=5.0, normalize_reward=True, total_timesteps=256, num_worlds=1,
+                    n_steps=128, batch_size=64, n_epochs=1)
+    env = make_env(cfg)
+    assert isinstance(env, VecNormalize) and env.clip_reward == np.inf and not env.norm_obs
+    env.close()
+    train_ppo(cfg, tmp_path / "run", progress=False)
+    state = torch.load(tmp_path / "run" / "state.pt", weights_only=True)
+    first = json.loads(state["reward_rms"])["count"]
+    assert first > 250  # one statistic per slot and step
+    train_ppo(replace(cfg, total_timesteps=512), tmp_path / "run", progress=False)  # resume
+    second = json.loads(torch.load(tmp_path / "run" / "state.pt", weights_only=True)["reward_rms"])["count"]
+    assert second == pytest.approx(first + 256)  # continued from the saved statistics, not from scratch
+    with pytest.raises(ConfigError, match="normalize_reward"):
+        PPOConfig(reward="hand", normalize_reward=True)
+
+    # a run saved before critic_warmup and normalize_reward existed resumes with their defaults
+    old = replace(cfg, normalize_reward=False)
+    train_ppo(old, tmp_path / "old", progress=False)
+    st = torch.load(tmp_path / "old" / "state.pt", weights_only=True)
+    saved = json.loads(st["config"])
+    del saved["critic_warmup"], saved["normalize_reward"]
+    st["config"] = json.dumps(saved)
+    torch.save(st, tmp_path / "old" / "state.pt")
+    train_ppo(replace(old, total_timesteps=512), tmp_path / "old", progress=False)
 
 
 def test_critic_warmup_trains_only_the_value_function(tmp_path):
@@ -486,6 +533,19 @@ def test_irl_problem_sets_are_the_same_on_two_workers_and_planner_samples_are_ex
         assert model.path_valid(traj.reshape(-1, 4))
         # executed like the demonstrations: at most 0.95 vmax per axis and step
         assert np.abs(np.diff(traj, axis=0)).max() <= 0.95 * ds.sim_config.step_length + 1e-9
+    # tilted: the same draws resampled (seeded), with log q = log(J p_j) relative to them
+    tilt = IRLConfig(samples_per_problem=3, proposal="planner", proposal_tilt=0.8)
+    tilted = build_problems(ds, tilt, [1], progress=False)
+    assert (tilted.sample_positions == build_problems(ds, tilt, [1], progress=False).sample_positions).all()
+    pool = planner.sample_positions[0]
+    lengths = np.linalg.norm(np.diff(pool, axis=1), axis=-1).sum(axis=(1, 2))
+    log_mean = np.log(np.mean(np.exp(-0.8 * lengths)))
+    for traj, lq in zip(tilted.sample_positions[0], tilted.log_q[0]):
+        k = next(k for k in range(3) if np.array_equal(traj, pool[k]))  # every sample is a draw of the pool
+        assert lq == pytest.approx(-0.8 * lengths[k] - log_mean)
+    demo_length = np.linalg.norm(np.diff(planner.demo_positions[0], axis=0), axis=-1).sum()
+    assert tilted.demo_log_q[0] == pytest.approx(-0.8 * demo_length - log_mean)
+    np.testing.assert_array_equal(tilted.demo_feats, planner.demo_feats)
 
 
 def test_irl_sample_cache_reuses_problems_resumes_and_refuses_foreign_files(tiny_demos, tmp_path):

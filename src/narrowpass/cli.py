@@ -308,7 +308,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     else:
         from narrowpass.rl.ppo import PPOConfig, train_ppo
 
-        config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", demos=args.demos or "",
+        # with a starting policy (no behaviour cloning) the demonstrations serve only AIRL or the calibration
+        demos_for_config = "" if args.init_policy and args.reward != "airl" else (args.demos or "")
+        config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", demos=demos_for_config,
                            bc_epochs=args.bc_epochs, total_timesteps=args.timesteps, scenario=args.scenario,
                            num_worlds=args.worlds, seed=args.seed,
                            goal_bonus=0.0 if args.goal_bonus == "auto" else float(args.goal_bonus),
@@ -360,8 +362,10 @@ def _cmd_rl_irl(args: argparse.Namespace) -> int:
     config = LoopConfig(demos=args.demos, init_reward=args.reward_checkpoint, init_policy=args.init_policy,
                         rounds=args.rounds, policy_samples=args.policy_samples, irl_updates=args.irl_updates,
                         ppo_timesteps=args.ppo_timesteps, seed=args.seed)
-    out = rl_irl_loop(config, args.out, PPOConfig(scenario=args.scenario, num_worlds=args.worlds,
-                                                  goal_bonus=args.goal_bonus), command=command, workers=args.workers)
+    # each round swaps in its own reward checkpoint; the starting one stands in until then
+    ppo = PPOConfig(reward="learned", reward_checkpoint=args.reward_checkpoint, scenario=args.scenario,
+                    num_worlds=args.worlds, goal_bonus=args.goal_bonus)
+    out = rl_irl_loop(config, args.out, ppo, command=command, workers=args.workers)
     log = json.loads((Path(args.out) / "loop.json").read_text())
     for rec in log["rounds"]:
         print(f"round {rec['round']}: reward ESS {rec['ess_mean']:.2f}, held-out Spearman(R, -c*) "
@@ -495,7 +499,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PPO reward (default learned); airl learns its reward adversarially from --demos")
     p.add_argument("--reward-checkpoint", default=None, help="IRL reward for --reward learned (from 'narrowpass irl')")
     p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start (--bc-epochs 0: "
-                                                 "none) and for AIRL's discriminator")
+                                                 "none), for AIRL's discriminator and for --goal-bonus auto (with "
+                                                 "--init-policy: only for the last two)")
     p.add_argument("--init-policy", default=None, help="start PPO from this policy checkpoint (instead of --demos)")
     p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs (default 6)")
     p.add_argument("--timesteps", type=int, default=150_000, help="PPO agent steps (default 150000)")

@@ -145,7 +145,8 @@ class IRLConfig:
             raise ConfigError("pin_shaping", "pinning the shaping direction needs architecture='additive'")
         if self.proposal not in ("trackers", "planner"):
             raise ConfigError("proposal", f"must be 'trackers' or 'planner', got {self.proposal!r}")
-        if not (isinstance(self.proposal_tilt, (int, float)) and math.isfinite(self.proposal_tilt)
+        if not (isinstance(self.proposal_tilt, (int, float)) and not isinstance(self.proposal_tilt, bool)
+                and math.isfinite(self.proposal_tilt)
                 and self.proposal_tilt >= 0):
             raise ConfigError("proposal_tilt", f"must be a non-negative number, got {self.proposal_tilt!r}")
         if self.proposal_tilt and self.proposal != "planner":

@@ -36,7 +36,7 @@ from __future__ import annotations
 import io
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal
 
@@ -76,7 +76,8 @@ class PPOConfig:
     critic_warmup: int = 0
     # Divide a swapped-in reward by a running estimate of the discounted return's standard deviation
     # (SB3's VecNormalize, rewards only): a large goal bonus otherwise makes the value loss dominate
-    # the shared CNN's gradient. Rescaling leaves the optimal policies unchanged.
+    # the shared CNN's gradient. A positive rescaling leaves the optimal policies unchanged; the
+    # running estimate drifts slowly, so the scale is almost constant over an update.
     normalize_reward: bool = False
     geodesic_shaping: float = 1.0  # weight of the potential-based geodesic progress term (0 = off)
     collision_penalty: float = 0.05  # per blocked move, in the hand reward (the simulator's default 0.5 taught standing still)
@@ -102,8 +103,12 @@ class PPOConfig:
         for name in ("lr", "clip_range", "airl_lr"):
             if not getattr(self, name) > 0:
                 raise ConfigError(name, f"must be positive, got {getattr(self, name)!r}")
-        if not (isinstance(self.goal_bonus, (int, float)) and math.isfinite(self.goal_bonus) and self.goal_bonus >= 0):
+        if not (isinstance(self.goal_bonus, (int, float)) and not isinstance(self.goal_bonus, bool)
+                and math.isfinite(self.goal_bonus) and self.goal_bonus >= 0):
             raise ConfigError("goal_bonus", f"must be a non-negative number, got {self.goal_bonus!r}")
+        if self.goal_bonus and self.reward not in ("true", "learned"):
+            raise ConfigError("goal_bonus", "the goal bonus is added to a swapped-in reward ('true' or 'learned'); "
+                                            "the hand reward has its own")
         if not isinstance(self.normalize_reward, bool):
             raise ConfigError("normalize_reward", f"must be True or False, got {self.normalize_reward!r}")
         if self.normalize_reward and self.reward not in ("true", "learned"):
@@ -132,7 +137,8 @@ def make_env(config: PPOConfig):
     if config.normalize_reward:
         from stable_baselines3.common.vec_env import VecNormalize
 
-        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=config.gamma)
+        # no clipping: a rare arrival's bonus is the signal, not an outlier
+        env = VecNormalize(env, norm_obs=False, norm_reward=True, clip_reward=np.inf, gamma=config.gamma)
     return env
 
 
@@ -164,7 +170,8 @@ def calibrated_goal_bonus(config: PPOConfig, demos: str | Path, margin: float = 
     ds = load_dataset(demos, load_observations=False)
     fn = swapped_reward(config, ds.grid, ds.sim_config)
     try:
-        return arrival_bonus(fn, ds.episodes, ds.sim_config.goal_tolerance, config.gamma, margin)
+        return arrival_bonus(fn, ds.episodes, ds.sim_config.goal_tolerance, config.gamma, margin,
+                             horizon=ds.sim_config.max_steps)
     except ValueError as exc:
         raise ConfigError("goal_bonus", f"cannot calibrate on {demos}: {exc}") from exc
 
@@ -236,7 +243,9 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
     airl = _airl_callback(config, env) if config.reward == "airl" else None
     if state_path.exists():
         st = torch.load(state_path, map_location="cpu", weights_only=True)
-        saved = {k: v for k, v in json.loads(st["config"]).items() if k != "total_timesteps"}
+        # settings added since a run was saved take their defaults (older runs meant them)
+        defaults = {f.name: f.default for f in fields(PPOConfig)}
+        saved = {k: v for k, v in {**defaults, **json.loads(st["config"])}.items() if k != "total_timesteps"}
         if saved != {k: v for k, v in asdict(config).items() if k != "total_timesteps"}:
             raise ConfigError("out", f"{state_path} was written with other settings; use another --out or the same "
                                      f"settings (only --timesteps may change, to train longer)")

@@ -66,18 +66,28 @@ def world_steps(infos: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return tuple(np.stack([infos[2 * w][key] for w in worlds]) for key in ("previous_positions", "positions", "goals"))
 
 
-def arrival_bonus(reward_fn, episodes, goal_tolerance: float, gamma: float, margin: float = 1.5) -> float:
+def arrival_bonus(reward_fn, episodes, goal_tolerance: float, gamma: float, margin: float = 1.5,
+                  horizon: int | None = None) -> float:
     """The goal bonus under which every demonstrated robot's discounted return beats standing still.
 
-    For each robot ``i`` of each demonstration (``episodes``: objects with ``positions (T + 1, 2, 2)``
-    and ``goals (2, 2)``), arriving at step ``T_i`` (0-based index of the step that enters the goal
-    tolerance) with bonus ``B`` returns ``G_i + gamma^T_i B``, ``G_i = sum_{t <= T_i} gamma^t r_t``
-    under ``reward_fn``; standing still returns about 0 (no step length; the rooms' start
-    positions are away from the walls). Returns ``margin * max_i max(0, -G_i) / gamma^T_i``.
-    Raises ``ValueError`` for a demonstration whose robot never arrives, or bad settings.
+    For robot ``i`` of a demonstration (``episodes``: objects with ``positions (T + 1, 2, 2)``, the
+    executed trajectory up to both robots' arrival, and ``goals (2, 2)``) that enters its goal
+    tolerance on the step with 0-based index ``T_i``, the return with bonus ``B`` is
+    ``G_i + gamma^T_i B``, ``G_i = sum_{t < T} gamma^t r_t`` under ``reward_fn`` (including the
+    steps it spends parked while the other robot still moves, as :class:`RewardSwapVecEnv` pays
+    them). Standing still, both robots at their starts, earns ``r_still`` every step; SB3
+    bootstraps the time limit, so its return is ``r_still / (1 - gamma)`` (``r_still * horizon``
+    for ``gamma = 1``, which needs ``horizon``). Returns
+    ``margin * max_i max(0, G_still_i - G_i) / gamma^T_i``. The potential-based geodesic shaping
+    that PPO adds is left out: it pays a robot that moves to its goal and nothing one that stands,
+    so the bonus errs on the large side. Raises ``ValueError`` for a demonstration whose robot
+    never arrives, or bad settings.
     """
     if not (0 < gamma <= 1) or not margin >= 1:
         raise ValueError(f"arrival_bonus needs 0 < gamma <= 1 and margin >= 1, got gamma={gamma!r}, margin={margin!r}")
+    if gamma == 1 and not (horizon and horizon >= 1):
+        raise ValueError("arrival_bonus with gamma = 1 needs the episode horizon")
+    still_steps = horizon if gamma == 1 else 1.0 / (1.0 - gamma)
     needed = []
     for n, ep in enumerate(episodes):
         pos = np.asarray(ep.positions, dtype=np.float64)
@@ -86,14 +96,15 @@ def arrival_bonus(reward_fn, episodes, goal_tolerance: float, gamma: float, marg
         if steps < 1:
             raise ValueError(f"demonstration {n} has no step")
         r = np.asarray(reward_fn(pos[:-1], pos[1:], np.broadcast_to(goals, (steps, 2, 2)).copy()), dtype=np.float64)
+        r_still = np.asarray(reward_fn(pos[:1], pos[:1], goals[None]), dtype=np.float64)[0]  # (2,)
         inside = np.linalg.norm(pos[1:] - goals, axis=-1) <= goal_tolerance  # (T, 2)
         discount = gamma ** np.arange(steps)
         for i in range(2):
             if not inside[:, i].any():
                 raise ValueError(f"demonstration {n}: robot {i} never reaches its goal")
             t = int(np.argmax(inside[:, i]))
-            g = float((discount[: t + 1] * r[: t + 1, i]).sum())
-            needed.append(max(0.0, -g) / discount[t])
+            g = float((discount * r[:, i]).sum())
+            needed.append(max(0.0, still_steps * float(r_still[i]) - g) / discount[t])
     if not needed:
         raise ValueError("arrival_bonus needs at least one demonstration")
     return float(margin * max(needed))
