@@ -12,7 +12,7 @@ length. Writes ``<out>/learning_vs_planning.{md,json}`` and ``<out>/success_vs_t
 Usage::
 
     .venv/bin/python benchmarks/learning_vs_planning.py --policy learned=src/narrowpass/data/policy.pt \\
-        [--instances 20] [--budget 5] [--scenarios swap,follow] [--out results/rl]
+        [--instances 20] [--budget 5] [--scenarios swap,follow] [--escape-steps K] [--out results/rl]
 """
 
 from __future__ import annotations
@@ -32,7 +32,8 @@ PLANNERS = ["rrtconnect", "rrtstar", "prioritized", "astar"]
 
 
 def plot_learning_curves(curves: dict[str, Path], path: Path, window: int = 50) -> None:
-    """Success of training episodes (trailing mean of ``window`` episodes) against agent steps."""
+    """Success of training episodes on fresh problems (trailing mean of ``window`` episodes; episodes
+    started from demonstration states are left out) against agent steps."""
     if not curves:
         return
     import matplotlib.pyplot as plt
@@ -41,7 +42,7 @@ def plot_learning_curves(curves: dict[str, Path], path: Path, window: int = 50) 
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, file in curves.items():
-        c = json.loads(file.read_text())
+        c = [e for e in json.loads(file.read_text()) if not e.get("demo_start")]  # episodes of fresh problems
         if len(c) >= window:
             steps = np.array([e["steps"] for e in c])[window - 1:]
             succ = np.convolve([float(e["success"]) for e in c], np.ones(window) / window, mode="valid")
@@ -59,6 +60,8 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=5.0)
     ap.add_argument("--scenarios", default="swap,follow")
     ap.add_argument("--planners", default=",".join(PLANNERS))
+    ap.add_argument("--escape-steps", type=int, default=0,
+                    help="also evaluate every policy with the randomized escape of K steps after a blocked move")
     ap.add_argument("--out", default="results/rl")
     args = ap.parse_args()
 
@@ -90,8 +93,11 @@ def main() -> None:
                 s["rrtstar_time_to_1.2x_expert"] = time_to_reach(rows, expert, 1.2)
             summaries.append(s)
             raw[name] = [asdict(r) for r in rows]
-        for label, ck in policies.items():
-            rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck)
+        variants = [(label, ck, 0) for label, ck in policies.items()]
+        if args.escape_steps:
+            variants += [(f"{label} + escape {args.escape_steps}", ck, args.escape_steps) for label, ck in policies.items()]
+        for label, ck, escape in variants:
+            rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck, escape_steps=escape)
             for r in rows:
                 r.method = f"policy: {label}"
             summaries.append(summarize(rows))

@@ -31,6 +31,15 @@ def test_aec_api_test_checks_observations_in_spaces():
         api_test(parallel_to_aec(NarrowPassParallelEnv(config=SimConfig(max_steps=80))), num_cycles=100)
 
 
+def test_parallel_api_test_with_proprioception():
+    env = NarrowPassParallelEnv(config=SimConfig(max_steps=60), proprioception=True)
+    parallel_api_test(env, num_cycles=100)
+    obs, _ = env.reset(seed=0)
+    assert set(obs["robot_0"]) == {"image", "goal", "motion"} and np.all(obs["robot_0"]["motion"] == 0)
+    obs, *_ = env.step({"robot_0": np.array([0.5, 0.0]), "robot_1": np.array([0.0, -1.0])})
+    np.testing.assert_allclose(obs["robot_0"]["motion"][:2], [0.5, 0.0], atol=1e-6)
+
+
 def test_parallel_seed_test():
     parallel_seed_test(lambda: NarrowPassParallelEnv(config=SimConfig(max_steps=50)))
 

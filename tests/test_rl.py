@@ -85,6 +85,93 @@ def test_vec_env_episode_ends_when_both_arrive():
     assert d.all() and infos[0]["episode"]["success"] and not infos[0]["TimeLimit.truncated"]
 
 
+def test_demonstration_states_stop_where_both_robots_have_arrived():
+    from types import SimpleNamespace
+
+    from narrowpass.rl.vec_env import demonstration_states
+
+    # robot 0 arrives after 3 steps, robot 1 after 5; the episode is recorded for 7 steps
+    pos = np.zeros((8, 2, 2))
+    pos[:, 0, 0] = np.minimum(np.arange(8), 3) * 0.1
+    pos[:, 1, 1] = np.minimum(np.arange(8), 5) * 0.1
+    goals = np.array([[0.3, 0.0], [0.0, 0.5]])
+    states = demonstration_states([SimpleNamespace(positions=pos, goals=goals)], goal_tolerance=0.05)
+    assert len(states) == 5  # steps 0..4: step 5 has both robots at their goals
+    for t, (q, g) in enumerate(states):
+        np.testing.assert_array_equal(q, pos[t])
+        np.testing.assert_array_equal(g, goals)
+
+
+def test_vec_env_resets_to_given_states_seeded():
+    from narrowpass.errors import ConfigError
+    cfg = SimConfig(max_steps=3)
+    plain = RobotSlotVecEnv(num_worlds=4, config=cfg, seed=7)
+    # two valid states in the passage: robot 0 in the chamber, robot 1 in the left corridor
+    states = [(np.array([[5.0, 3.5], [3.0, 3.5]]), np.array([[9.0, 3.0], [1.0, 3.0]])),
+              (np.array([[4.5, 3.0], [6.5, 3.5]]), np.array([[9.0, 5.0], [1.0, 2.0]]))]
+    always = RobotSlotVecEnv(num_worlds=4, config=cfg, seed=7, reset_states=states, reset_state_prob=1.0)
+    always.reset()
+    for w in range(4):
+        assert any(np.array_equal(always.sim.positions[w], q) and np.array_equal(always.sim.goals[w], g)
+                   for q, g in states)
+    # probability 0 leaves the seeded problem sequence exactly as without reset states
+    never = RobotSlotVecEnv(num_worlds=4, config=cfg, seed=7, reset_states=states, reset_state_prob=0.0)
+    np.testing.assert_array_equal(never.reset()["goal"], plain.reset()["goal"])
+    # a mixture: the flag tells which episodes started from a given state; the same seed, the same draws
+    flags = []
+    for run in range(2):
+        env = RobotSlotVecEnv(num_worlds=4, config=cfg, seed=7, reset_states=states, reset_state_prob=0.5)
+        env.reset()
+        run_flags = []
+        for _ in range(30):
+            _, _, done, infos = env.step(np.zeros((8, 2), np.float32))
+            for w in np.flatnonzero(done[::2]):
+                ep = infos[2 * w]["episode"]
+                start = infos[2 * w]["positions"]  # zero actions: the robots stayed at their start
+                assert ep["demo_start"] == any(np.array_equal(start, q) for q, _ in states)
+                run_flags.append(ep["demo_start"])
+        flags.append(run_flags)
+    assert flags[0] == flags[1] and len(flags[0]) == 40 and 8 <= sum(flags[0]) <= 32
+    with pytest.raises(ConfigError, match="reset_state_prob"):
+        RobotSlotVecEnv(num_worlds=1, reset_states=states, reset_state_prob=1.5)
+    with pytest.raises(ConfigError, match="reset_states"):
+        RobotSlotVecEnv(num_worlds=1, reset_state_prob=0.5)
+    with pytest.raises(ConfigError, match="exclude"):
+        RobotSlotVecEnv(num_worlds=1, problems=states, reset_states=states, reset_state_prob=0.5)
+
+
+def test_widened_policy_acts_exactly_like_its_source_until_it_learns():
+    from narrowpass.rl.policy import load_widened
+
+    torch.manual_seed(0)
+    old = make_policy(robot_observation_space(SimConfig(), 20.0)).eval()
+    new = make_policy(robot_observation_space(SimConfig(), 20.0, proprioception=True)).eval()
+    load_widened(new, old.state_dict())
+    rng = np.random.default_rng(0)
+    img = (rng.random((3, 2, 4, 100, 100)) < 0.2).astype(np.uint8) * 255
+    goal = rng.normal(size=(3, 2, 3)).astype(np.float32)
+    motion = rng.uniform(-1, 1, (3, 2, 3)).astype(np.float32)
+    np.testing.assert_array_equal(PolicyController(old)(img, goal, 1.0), PolicyController(new)(img, goal, 1.0, motion))
+    with pytest.raises(ValueError, match="motion"):
+        PolicyController(new)(img, goal, 1.0)
+    with pytest.raises(PolicyCheckpointError, match="does not fit"):
+        load_widened(old, new.state_dict())  # narrowing would drop inputs
+
+
+def test_proprioceptive_policy_checkpoint_round_trip_and_vec_env(tmp_path):
+    torch.manual_seed(1)
+    policy = make_policy(robot_observation_space(SimConfig(), 20.0, proprioception=True))
+    save_policy(tmp_path / "p.pt", policy, {"command": "test"})
+    loaded, _ = load_policy(tmp_path / "p.pt")
+    assert "motion" in loaded.observation_space.spaces
+    env = RobotSlotVecEnv(num_worlds=2, seed=0, proprioception=True)
+    obs = env.reset()
+    assert env.observation_space.contains({k: v[0] for k, v in obs.items()}) and np.all(obs["motion"] == 0)
+    obs, _, _, infos = env.step(np.full((4, 2), 0.5, np.float32))
+    moved = np.stack([info["positions"][info["robot"]] - info["previous_positions"][info["robot"]] for info in infos])
+    np.testing.assert_allclose(obs["motion"][:, :2], moved / env.sim.config.step_length, atol=1e-6)
+
+
 def test_reward_swaps_match_the_irl_and_expert_definitions():
     cfg = SimConfig(max_steps=50)
     env = RobotSlotVecEnv(num_worlds=2, config=cfg, seed=1)
@@ -162,6 +249,18 @@ def tiny_demos(tmp_path_factory):
     return generate(spec, out, progress=False), out
 
 
+def test_demonstration_motion_is_the_previous_step_of_the_demonstration(tiny_demos):
+    from narrowpass.rl.bc import demonstration_steps
+
+    ds, _ = tiny_demos
+    obs, _, index = demonstration_steps(ds)
+    step = ds.sim_config.step_length
+    for (e, t, i), m in zip(index, obs["motion"]):
+        pos = ds.episodes[e].positions[:, i]
+        expected = (pos[t] - pos[t - 1]) / step if t > 0 else np.zeros(2)
+        np.testing.assert_allclose(m, [*expected, 0.0], atol=1e-6)
+
+
 def test_behaviour_cloning_raises_the_demonstrations_likelihood(tiny_demos):
     from narrowpass.rl.bc import BCConfig, batch_log_prob, behaviour_cloning, demonstration_pairs
 
@@ -220,6 +319,32 @@ def test_policy_planner_returns_valid_executed_paths(tmp_path):
     assert r_near.solved and np.allclose(r_near.path[-1], near.q_goal) and r_near.stats["steps"] == 0
     r2 = planner.solve(problem, 10.0, seed=0)
     np.testing.assert_array_equal(r.path, r2.path)  # deterministic rollout
+    # the randomized escape: a policy that pushes into the wall forever is replaced after each blocked
+    # move by k steps of one random velocity; seeded, valid, and it gets the robots moving again
+    from narrowpass.errors import ConfigError
+
+    wall = tmp_path / "wall.pt"
+    pusher = make_policy(robot_observation_space(SimConfig(), 20.0))
+    with torch.no_grad():
+        pusher.action_net.weight.zero_()
+        pusher.action_net.bias.copy_(torch.tensor([-5.0, 0.0]))  # tanh(-5) ~ -1: full speed to -x
+        pusher.log_std.fill_(-20.0)
+    save_policy(wall, pusher, {"command": "pushes left"})
+    box = PlanningProblem(grid, np.array([[0.3, 1.0], [1.0, 5.0]]), np.array([[1.5, 1.0], [1.5, 5.0]]))
+    stuck = make_planner("policy", checkpoint=wall, max_steps=20).solve(box, 10.0, seed=0)
+    assert stuck.stats["blocked_moves"] >= 19  # robot 0 at the map's edge: every move refused
+    escaping = make_planner("policy", checkpoint=wall, max_steps=20, escape_steps=3)
+    r_e = escaping.solve(box, 10.0, seed=0)
+    assert 0 < r_e.stats["escape_steps"] and r_e.stats["blocked_moves"] < stuck.stats["blocked_moves"]
+    assert ValidityChecker(model).path_valid(r_e.path)
+    np.testing.assert_array_equal(r_e.path, escaping.solve(box, 10.0, seed=0).path)
+    with pytest.raises(ConfigError, match="escape_steps"):
+        make_planner("policy", checkpoint=wall, escape_steps=-1)
+
+    # a policy that observes its motion gets it from the planner's simulator
+    save_policy(tmp_path / "m.pt", make_policy(robot_observation_space(SimConfig(), 20.0, proprioception=True)), {})
+    r_m = make_planner("policy", checkpoint=tmp_path / "m.pt", max_steps=30).solve(problem, 10.0, seed=0)
+    assert r_m.stats["steps"] == 30 and ValidityChecker(model).path_valid(r_m.path)
 
 
 def test_geodesic_distance_and_shaping_telescopes():
@@ -268,6 +393,22 @@ def test_ppo_starts_from_a_policy_checkpoint(tmp_path):
         np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-6, err_msg=name)
     with pytest.raises(ConfigError, match="not both"):
         PPOConfig(init_policy="a.pt", demos="d.h5")
+    # a policy without proprioception warm starts one with it: the same weights, zero for the new inputs
+    prop = replace(cfg, proprioception=True)
+    widened, _ = load_policy(train_ppo(prop, tmp_path / "prop", progress=False))
+    assert "motion" in widened.observation_space.spaces
+    for name, a in start.state_dict().items():
+        b = widened.state_dict()[name]
+        np.testing.assert_allclose(a.numpy(), b.numpy()[..., :a.shape[-1]] if a.ndim == 2 else b.numpy(), atol=1e-6,
+                                   err_msg=name)
+        if a.shape != b.shape:
+            np.testing.assert_allclose(b.numpy()[:, a.shape[-1]:], 0.0, atol=1e-6)
+    with pytest.raises(ConfigError, match="proprioception"):  # and not the other way round
+        train_ppo(replace(cfg, init_policy=str(tmp_path / "prop" / "policy.pt")), tmp_path / "back", progress=False)
+    with pytest.raises(ConfigError, match="demo_resets"):
+        PPOConfig(demo_resets=0.5)
+    with pytest.raises(ConfigError, match="demo_resets"):
+        PPOConfig(demo_resets=2.0, demos="d.h5")
 
 
 def test_arrival_bonus_makes_every_demonstrated_robot_beat_standing_still(tiny_demos, tmp_path):

@@ -104,7 +104,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.goals is not None:
         goals = np.asarray(args.goals, dtype=float).reshape(2, 2)
     problem = PlanningProblem(grid, starts, goals, robot_size=config.robot_size)
-    planner = make_planner(args.planner, **({"checkpoint": args.policy} if args.planner == "policy" else {}))
+    planner = make_planner(args.planner, **({"checkpoint": args.policy, "escape_steps": args.escape_steps}
+                                            if args.planner == "policy" else {}))
     result = planner.solve(problem, time_budget=args.time, seed=args.seed)
     print(f"problem      {grid.name} / {args.scenario}, seed {args.seed}")
     print(f"             robot 0 {np.round(starts[0], 3).tolist()} -> {np.round(goals[0], 3).tolist()}, "
@@ -308,10 +309,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     else:
         from narrowpass.rl.ppo import PPOConfig, train_ppo
 
-        # with a starting policy (no behaviour cloning) the demonstrations serve only AIRL or the calibration
-        demos_for_config = "" if args.init_policy and args.reward != "airl" else (args.demos or "")
+        # with a starting policy (no behaviour cloning) the demonstrations serve only AIRL, the demo resets
+        # or the calibration
+        keep_demos = not args.init_policy or args.reward == "airl" or args.demo_resets > 0
+        demos_for_config = (args.demos or "") if keep_demos else ""
+        bc_epochs = 0 if args.init_policy and args.demo_resets > 0 else args.bc_epochs
         config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", demos=demos_for_config,
-                           bc_epochs=args.bc_epochs, total_timesteps=args.timesteps, scenario=args.scenario,
+                           bc_epochs=bc_epochs, demo_resets=args.demo_resets, proprioception=args.proprioception,
+                           total_timesteps=args.timesteps, scenario=args.scenario,
                            num_worlds=args.worlds, seed=args.seed,
                            goal_bonus=0.0 if args.goal_bonus == "auto" else float(args.goal_bonus),
                            critic_warmup=args.critic_warmup, normalize_reward=args.normalize_reward,
@@ -382,7 +387,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     expert = expert_reference(problems)
     summaries = []
     for name in args.methods.split(","):
-        params = {"checkpoint": args.policy} if name == "policy" and args.policy else {}
+        params = {}
+        if name == "policy":
+            params = {"escape_steps": args.escape_steps, **({"checkpoint": args.policy} if args.policy else {})}
         summaries.append(summarize(evaluate_method(name, problems, expert, args.time, **params)))
     print(f"{args.instances} {args.scenario} queries (seeds {args.first_seed}..{args.first_seed + args.instances - 1}), "
           f"budget {args.time:g} s")
@@ -411,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "ompl-* (OMPL's, with our validity checker; needs the ompl extra), policy (the trained "
                         "policy, each robot on its own observation; needs the irl extra). Default rrtstar")
     p.add_argument("--policy", default=None, help="policy checkpoint for --planner policy (default: the shipped one)")
+    p.add_argument("--escape-steps", type=int, default=0, metavar="K",
+                   help="--planner policy: after a blocked move, the robot moves K steps with one random velocity "
+                        "(randomized escape; default 0 = off)")
     p.add_argument("--time", type=float, default=5.0, help="time budget in seconds (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the problem draw and the planner (default 0)")
     p.add_argument("--starts", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the starts")
@@ -514,6 +524,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--critic-warmup", type=int, default=0, metavar="STEPS",
                    help="first agent steps in which only the value function learns (for --init-policy trained on "
                         "another reward; default 0)")
+    p.add_argument("--demo-resets", type=float, default=0.0, metavar="P",
+                   help="probability that an episode starts from a state along one of --demos instead of a fresh "
+                        "problem (a curriculum through the passage; default 0)")
+    p.add_argument("--proprioception", action="store_true",
+                   help="each robot also observes its last executed move and whether it was blocked (an --init-policy "
+                        "without it is widened with zero weights)")
     p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
@@ -544,6 +560,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "success rate, collisions, path length relative to the expert, makespan and planning time.")
     p.add_argument("--methods", default="rrtconnect,rrtstar,policy", help="comma-separated planner names (policy included)")
     p.add_argument("--policy", default=None, help="policy checkpoint (default: the shipped one)")
+    p.add_argument("--escape-steps", type=int, default=0, metavar="K",
+                   help="policy: after a blocked move, K steps with one random velocity (randomized escape; default 0)")
     p.add_argument("--scenario", default="swap", choices=["swap", "follow"])
     p.add_argument("--instances", type=int, default=20)
     p.add_argument("--first-seed", type=int, default=10_000, help="seed of the first query (default 10000, held out)")

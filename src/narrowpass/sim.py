@@ -34,6 +34,11 @@ Observation per robot (seed Fig. 3)
     goal likewise. 255 marks "present", so Stable-Baselines3 sees a standard image.
     ``goal``: ``float32 (3,)``: unit vector from the robot to its goal (zero at the goal) and the
     Euclidean distance to it in metres.
+Proprioception (optional, :attr:`TwoRobotSim.motion`)
+    ``float32 (3,)`` per robot: the displacement its last step executed, in units of
+    ``vmax * dt`` per axis, and 1.0 if that step's move was blocked (0.0 otherwise); zeros after a
+    reset. A robot pressed against a wall sees the same image step after step, so without it a
+    memoryless policy cannot tell that its move is being refused.
 """
 
 from __future__ import annotations
@@ -284,6 +289,7 @@ class TwoRobotSim:
         self.goals = np.zeros((num_envs, 2, 2))
         self.active = np.zeros((num_envs, 2), dtype=bool)
         self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.motion = np.zeros((num_envs, 2, 3), dtype=np.float32)
         self._buffers = (
             np.zeros((num_envs, 2)), np.zeros((num_envs, 2), dtype=np.int8),
             np.zeros((num_envs, 2), dtype=bool), np.zeros((num_envs, 2), dtype=bool),
@@ -321,6 +327,7 @@ class TwoRobotSim:
         self.positions[idx] = starts
         self.goals[idx] = goals
         self.steps[idx] = 0
+        self.motion[idx] = 0.0
         dist = np.linalg.norm(self.goals[idx] - self.positions[idx], axis=-1)
         # A robot that starts at its goal is parked from the outset (absorbing mode only).
         self.active[idx] = True if not self.config.absorbing_goal else dist > self.config.goal_tolerance
@@ -344,6 +351,7 @@ class TwoRobotSim:
         a = np.clip(a, -cfg.vmax, cfg.vmax)
         rewards, codes, reached, terminated = self._buffers
         rw = cfg.reward
+        before = self.positions.copy()
         _step_kernel(
             self.grid.occupied, self._origin, self.grid.resolution, self.collision_model._half_cells,
             cfg.robot_size + cfg.margin - H2H_EPS, self.positions, self.goals, self.active, a, cfg.dt, cfg.goal_tolerance,
@@ -351,6 +359,8 @@ class TwoRobotSim:
             rw.goal_bonus, rewards, codes, reached, terminated,
         )
         self.steps += 1
+        self.motion[..., :2] = (self.positions - before) / cfg.step_length
+        self.motion[..., 2] = codes != COLLISION_NONE
         truncated = self.active & ~terminated & (self.steps >= cfg.max_steps)[:, None]
         self.active &= ~(terminated | truncated)
         return StepOutcome(rewards.copy(), codes.copy(), reached.copy(), terminated.copy(), truncated)

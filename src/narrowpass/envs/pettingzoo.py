@@ -18,17 +18,22 @@ from narrowpass.sim import NUM_CHANNELS, SimConfig
 AGENTS = ("robot_0", "robot_1")
 
 
-def robot_observation_space(config: SimConfig, max_distance: float) -> spaces.Dict:
-    """One robot's observation space: ``image`` uint8 (4, P, P) in {0, 255}; ``goal`` float32 (3,).
+def robot_observation_space(config: SimConfig, max_distance: float, proprioception: bool = False) -> spaces.Dict:
+    """One robot's observation space: ``image`` uint8 (4, P, P) in {0, 255}; ``goal`` float32 (3,);
+    with ``proprioception``, ``motion`` float32 (3,) (:attr:`~narrowpass.sim.TwoRobotSim.motion`).
 
     ``max_distance`` bounds the goal distance (the map's diagonal).
     """
     p = config.view_pixels
-    return spaces.Dict({
+    space = {
         "image": spaces.Box(0, 255, (NUM_CHANNELS, p, p), dtype=np.uint8),
         "goal": spaces.Box(np.array([-1.0, -1.0, 0.0], dtype=np.float32), np.array([1.0, 1.0, max_distance], dtype=np.float32),
                            dtype=np.float32),
-    })
+    }
+    if proprioception:
+        space["motion"] = spaces.Box(np.array([-1.0, -1.0, 0.0], dtype=np.float32), np.ones(3, dtype=np.float32),
+                                     dtype=np.float32)
+    return spaces.Dict(space)
 
 
 class NarrowPassParallelEnv(ParallelEnv):
@@ -46,7 +51,8 @@ class NarrowPassParallelEnv(ParallelEnv):
         ``Dict(image=Box(0, 255, (4, P, P), uint8), goal=Box((3,), float32))`` - see
         :mod:`narrowpass.sim`: channels obstacles / other robot / own goal / other goal over a
         6 m x 6 m view centred on the robot (row 0 at the bottom), values 0 or 255 (a standard
-        image for Stable-Baselines3); ``goal`` = unit vector to the goal and distance in metres.
+        image for Stable-Baselines3); ``goal`` = unit vector to the goal and distance in metres;
+        with ``proprioception=True`` also ``motion=Box((3,), float32)``.
     Reward (per agent)
         ``progress * (distance reduced) - time_penalty - collision_penalty * [collided]
         + goal_bonus * [reached]`` (:class:`~narrowpass.sim.RewardConfig`).
@@ -73,19 +79,24 @@ class NarrowPassParallelEnv(ParallelEnv):
         :class:`~narrowpass.sim.SimConfig` (robot size, dt, limits, collision mode, view...).
     render_mode:
         ``None`` or ``"rgb_array"`` (``render()`` returns an ``(H, W, 3) uint8`` frame).
+    proprioception:
+        add ``motion`` (float32 (3,): the last step's executed displacement in units of
+        ``vmax * dt`` and whether its move was blocked) to each observation.
     """
 
     metadata = {"render_modes": ["rgb_array"], "name": "narrowpass_v0", "render_fps": 10, "is_parallelizable": True}
 
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
-                 render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None):
+                 render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None,
+                 proprioception: bool = False):
         self.world = World(map, scenario, config, map_kwargs)
+        self.proprioception = bool(proprioception)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
         cfg = self.world.config
-        obs_space = robot_observation_space(cfg, self.world.max_distance)
+        obs_space = robot_observation_space(cfg, self.world.max_distance, self.proprioception)
         self.observation_spaces = {a: obs_space for a in AGENTS}
         act_space = spaces.Box(-cfg.vmax, cfg.vmax, (2,), dtype=np.float32)
         self.action_spaces = {a: act_space for a in AGENTS}
@@ -104,8 +115,14 @@ class NarrowPassParallelEnv(ParallelEnv):
         return self.world.sim
 
     def _observations(self, agents: list[str]) -> dict[str, dict[str, np.ndarray]]:
-        images, goal = self.world.sim.observe()
-        return {a: {"image": images[0, i], "goal": goal[0, i]} for i, a in enumerate(AGENTS) if a in agents}
+        sim = self.world.sim
+        images, goal = sim.observe()
+        obs = {a: {"image": images[0, i], "goal": goal[0, i]} for i, a in enumerate(AGENTS) if a in agents}
+        if self.proprioception:
+            for i, a in enumerate(AGENTS):
+                if a in obs:
+                    obs[a]["motion"] = sim.motion[0, i].copy()
+        return obs
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:

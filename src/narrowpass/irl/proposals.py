@@ -183,6 +183,8 @@ class PolicyProposal:
         import torch
         from dataclasses import replace
 
+        from narrowpass.rl.policy import observation_tensors, uses_proprioception
+
         cfg = replace(self.config, absorbing_goal=True, collision="block", max_steps=horizon + 1)
         starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2, 2)
         goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2, 2)
@@ -196,13 +198,14 @@ class PolicyProposal:
         log_q = np.zeros(m)
         images = np.empty((m, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
         goal_vec = np.empty((m, 2, 3), np.float32)
+        proprioception = uses_proprioception(self.policy)
         for t in range(horizon):
             active[:, t] = sim.active
             if sim.active.any():
                 sim.observe(images, goal_vec)
                 run = np.flatnonzero(sim.active.reshape(-1))  # running robot slots 2 w + i
-                obs = {"image": torch.as_tensor(images.reshape(2 * m, *images.shape[2:])[run]).float(),
-                       "goal": torch.as_tensor(goal_vec.reshape(2 * m, 3)[run])}
+                obs = observation_tensors(images.reshape(2 * m, *images.shape[2:])[run], goal_vec.reshape(2 * m, 3)[run],
+                                          sim.motion.reshape(2 * m, 3)[run] if proprioception else None)
                 with torch.no_grad():
                     gauss = self.policy.get_distribution(obs).distribution
                     mu, sigma = gauss.mean.numpy().astype(np.float64), gauss.stddev.numpy().astype(np.float64)

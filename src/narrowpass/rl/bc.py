@@ -41,22 +41,28 @@ class BCConfig:
 
 
 def demonstration_steps(dataset, episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """``(observations {"image": (N, 4, P, P) uint8, "goal": (N, 3)}, actions (N, 2) in units of vmax,
-    index (N, 3) = (episode, step, robot))`` of every robot step before its first arrival."""
+    """``(observations {"image": (N, 4, P, P) uint8, "goal": (N, 3), "motion": (N, 3)}, actions (N, 2)
+    in units of vmax, index (N, 3) = (episode, step, robot))`` of every robot step before its first
+    arrival (``motion``: the previous step's displacement in units of ``vmax dt``, never blocked -
+    demonstrations are collision-free - as :attr:`~narrowpass.sim.TwoRobotSim.motion` has it)."""
     cfg = dataset.sim_config
-    images, goals, actions, index = [], [], [], []
+    images, goals, motions, actions, index = [], [], [], [], []
     for e in episodes if episodes is not None else range(len(dataset)):
         ep = dataset.episodes[e]
         img, g = dataset.robot_observations(e)
         d = np.linalg.norm(ep.positions - ep.goals, axis=-1)  # (T + 1, 2)
+        motion = np.zeros((len(ep.positions), 2, 3))
+        motion[1:, :, :2] = np.diff(ep.positions, axis=0) / cfg.step_length
         for i in range(2):
             arrived = np.flatnonzero(d[:, i] <= cfg.goal_tolerance)
             n = min(len(ep.actions), int(arrived[0]) if arrived.size else len(ep.actions))
             images.append(img[:n, i])
             goals.append(g[:n, i])
+            motions.append(motion[:n, i])
             actions.append(ep.actions[:n, i] / cfg.vmax)
             index.append(np.stack([np.full(n, e), np.arange(n), np.full(n, i)], axis=1))
-    return ({"image": np.concatenate(images), "goal": np.concatenate(goals).astype(np.float32)},
+    return ({"image": np.concatenate(images), "goal": np.concatenate(goals).astype(np.float32),
+             "motion": np.concatenate(motions).astype(np.float32)},
             np.concatenate(actions).astype(np.float32), np.concatenate(index).astype(np.int64))
 
 
@@ -68,7 +74,9 @@ def demonstration_pairs(dataset, episodes: list[int] | None = None) -> tuple[dic
 
 def batch_log_prob(policy, obs: dict[str, np.ndarray], actions: np.ndarray, idx: np.ndarray) -> torch.Tensor:
     """``log pi(actions[idx] | obs[idx])`` of the squashed policy for rows ``idx`` of numpy observations."""
-    o = {"image": torch.as_tensor(obs["image"][idx]).float(), "goal": torch.as_tensor(obs["goal"][idx])}  # SB3 scales by 1/255
+    from narrowpass.rl.policy import observation_tensors, uses_proprioception
+
+    o = observation_tensors(obs["image"][idx], obs["goal"][idx], obs["motion"][idx] if uses_proprioception(policy) else None)
     return policy.log_prob(o, torch.as_tensor(actions[idx]))
 
 

@@ -98,7 +98,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config=None, progress: 
                                        with_samples)
     from narrowpass.irl.metrics import spearman, true_returns
     from narrowpass.irl.proposals import PolicyProposal
-    from narrowpass.rl.policy import load_policy
+    from narrowpass.rl.policy import load_policy, uses_proprioception
     from narrowpass.rl.ppo import PPOConfig, train_ppo
 
     out = Path(out)
@@ -129,6 +129,9 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config=None, progress: 
     truth = true_returns(held_out.sample_positions, held_out.goals, model, cost, ds.sim_config.goal_tolerance)
     starts = problems.demo_positions[:, 0]
     ppo_base = ppo_config or PPOConfig()
+    # the policy keeps the observation it started with (a proprioceptive one keeps its motion input)
+    start_policy, _ = load_policy(config.init_policy)
+    ppo_base = replace(ppo_base, proprioception=ppo_base.proprioception or uses_proprioception(start_policy))
     reward_path, policy_path = Path(config.init_reward), Path(config.init_policy)
     iterations = int(init["iteration"])
     for r in range(1, config.rounds + 1):
@@ -159,7 +162,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config=None, progress: 
         hist = [h for h in result.history if h["iteration"] > iterations - config.irl_updates]
         # 3. PPO on the new reward from the previous round's policy
         ppo_cfg = replace(ppo_base, reward="learned", reward_checkpoint=str(new_reward), init_policy=str(policy_path),
-                          demos="", total_timesteps=config.ppo_timesteps, seed=config.seed + r)
+                          demos="", demo_resets=0.0, total_timesteps=config.ppo_timesteps, seed=config.seed + r)
         policy_path = train_ppo(ppo_cfg, rdir / "ppo", progress=progress, command=command)
         reward_path = new_reward
         with torch.no_grad():

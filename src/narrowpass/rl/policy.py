@@ -36,14 +36,16 @@ class PolicyCheckpointError(NarrowpassError, ValueError):
 
 
 class RobotCNN(BaseFeaturesExtractor):
-    """Image ``(4, P, P)`` uint8 -> 3 strided convolutions -> ``features_dim - 3``; goal vector appended.
+    """Image ``(4, P, P)`` uint8 -> 3 strided convolutions -> ``cnn_dim``; goal vector appended, then
+    the proprioceptive ``motion`` (3,) when the observation space has it.
 
     The goal distance is squashed with ``tanh(d / 5 m)`` so all inputs are O(1); images arrive
     scaled to [0, 1] by SB3's preprocessing.
     """
 
-    def __init__(self, observation_space: spaces.Dict, features_dim: int = 131):
-        super().__init__(observation_space, features_dim)
+    def __init__(self, observation_space: spaces.Dict, cnn_dim: int = 128):
+        self.proprioception = "motion" in observation_space.spaces
+        super().__init__(observation_space, cnn_dim + 3 + (3 if self.proprioception else 0))
         c = observation_space["image"].shape[0]
         self.cnn = nn.Sequential(
             nn.Conv2d(c, 16, 8, stride=4), nn.ReLU(),
@@ -51,12 +53,14 @@ class RobotCNN(BaseFeaturesExtractor):
             nn.Conv2d(32, 32, 3, stride=2), nn.ReLU(), nn.Flatten())
         with torch.no_grad():
             n = self.cnn(torch.zeros(1, *observation_space["image"].shape)).shape[1]
-        self.linear = nn.Sequential(nn.Linear(n, features_dim - 3), nn.ReLU())
+        self.linear = nn.Sequential(nn.Linear(n, cnn_dim), nn.ReLU())
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         g = obs["goal"]
-        goal = torch.cat([g[:, :2], torch.tanh(g[:, 2:3] / 5.0)], dim=1)
-        return torch.cat([self.linear(self.cnn(obs["image"])), goal], dim=1)
+        parts = [self.linear(self.cnn(obs["image"])), g[:, :2], torch.tanh(g[:, 2:3] / 5.0)]
+        if self.proprioception:
+            parts.append(obs["motion"])
+        return torch.cat(parts, dim=1)
 
 
 class SquashedGaussianPolicy(MultiInputActorCriticPolicy):
@@ -82,11 +86,47 @@ def make_policy(observation_space: spaces.Dict, lr: float = 3e-4) -> SquashedGau
     return SquashedGaussianPolicy(observation_space, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32), lambda _: lr)
 
 
+def uses_proprioception(policy: SquashedGaussianPolicy) -> bool:
+    """Whether the policy observes ``motion`` as well as the image and the goal vector."""
+    return "motion" in policy.observation_space.spaces
+
+
+def observation_tensors(images: np.ndarray, goal: np.ndarray, motion: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """Batch-first robot observations as the policy's input (``motion`` only if given)."""
+    obs = {"image": torch.as_tensor(images).float(), "goal": torch.as_tensor(goal)}  # SB3 scales images by 1/255
+    if motion is not None:
+        obs["motion"] = torch.as_tensor(motion)
+    return obs
+
+
+def load_widened(policy: SquashedGaussianPolicy, state: dict[str, torch.Tensor]) -> None:
+    """Load ``state`` into ``policy``, where the policy's features may be wider than the state's
+    (a policy without proprioception warm starting one with it): the layers reading the features
+    keep their weights for the old inputs, and the new inputs start with weight 0, so the widened
+    policy computes exactly the same actions and values until it learns to use them."""
+    own = policy.state_dict()
+    if set(own) != set(state):
+        raise PolicyCheckpointError(f"the checkpoint's layers {sorted(set(state) ^ set(own))} do not fit the policy")
+    merged = {}
+    for key, target in own.items():
+        src = state[key]
+        if src.shape == target.shape:
+            merged[key] = src
+        elif src.ndim == 2 and target.ndim == 2 and src.shape[0] == target.shape[0] and src.shape[1] < target.shape[1]:
+            w = torch.zeros_like(target)
+            w[:, :src.shape[1]] = src
+            merged[key] = w
+        else:
+            raise PolicyCheckpointError(f"layer {key}: shape {tuple(src.shape)} does not fit {tuple(target.shape)}")
+    policy.load_state_dict(merged)
+
+
 def save_policy(path: str | Path, policy: SquashedGaussianPolicy, meta: dict) -> None:
     """Write the policy's weights and ``meta`` (a JSON-able dict: command, seed, steps...) atomically."""
     buf = io.BytesIO()
     torch.save({"format": "narrowpass-policy", "version": 1, "model": policy.state_dict(),
-                "view_pixels": int(policy.observation_space["image"].shape[-1]), "meta": json.dumps(meta)}, buf)
+                "view_pixels": int(policy.observation_space["image"].shape[-1]),
+                "proprioception": uses_proprioception(policy), "meta": json.dumps(meta)}, buf)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(Path(path), buf.getvalue())
 
@@ -105,7 +145,8 @@ def load_policy(path: str | Path, observation_space: spaces.Dict | None = None) 
     if observation_space is None:
         from narrowpass.envs.pettingzoo import robot_observation_space
 
-        observation_space = robot_observation_space(SimConfig(view_pixels=int(ck["view_pixels"])), 20.0)
+        observation_space = robot_observation_space(SimConfig(view_pixels=int(ck["view_pixels"])), 20.0,
+                                                    bool(ck.get("proprioception", False)))
     policy = make_policy(observation_space)
     try:
         policy.load_state_dict(ck["model"])
@@ -118,16 +159,20 @@ class PolicyController:
     """One shared policy driving both robots of every world of a simulator, each on its own view.
 
     ``deterministic=True`` acts with ``tanh(mean)``; actions are returned as velocities ``(W, 2, 2)``.
+    A policy with proprioception needs ``motion`` (``(W, 2, 3)``, :attr:`~narrowpass.sim.TwoRobotSim.motion`).
     """
 
     def __init__(self, policy: SquashedGaussianPolicy, deterministic: bool = True):
         self.policy = policy
         self.deterministic = deterministic
+        self.proprioception = uses_proprioception(policy)
 
-    def __call__(self, images: np.ndarray, goal: np.ndarray, vmax: float) -> np.ndarray:
+    def __call__(self, images: np.ndarray, goal: np.ndarray, vmax: float, motion: np.ndarray | None = None) -> np.ndarray:
         w = images.shape[0]
-        obs = {"image": torch.as_tensor(images.reshape(2 * w, *images.shape[2:])).float(),  # SB3 scales by 1/255
-               "goal": torch.as_tensor(goal.reshape(2 * w, 3))}
+        if self.proprioception and motion is None:
+            raise ValueError("this policy observes its motion (proprioception): pass motion=sim.motion")
+        obs = observation_tensors(images.reshape(2 * w, *images.shape[2:]), goal.reshape(2 * w, 3),
+                                  motion.reshape(2 * w, 3) if self.proprioception else None)
         with torch.no_grad():
             a = self.policy.get_distribution(obs).get_actions(deterministic=self.deterministic)
         return vmax * a.numpy().astype(np.float64).reshape(w, 2, 2)

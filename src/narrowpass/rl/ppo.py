@@ -51,7 +51,7 @@ from narrowpass.fileio import atomic_write_bytes
 class PPOConfig:
     reward: Literal["hand", "true", "learned", "airl"] = "hand"
     reward_checkpoint: str = ""  # the IRL reward for reward="learned"
-    demos: str = ""  # demonstrations: the behaviour-cloning warm start, and AIRL's expert data ("" = none)
+    demos: str = ""  # demonstrations: the behaviour-cloning warm start, AIRL's expert data, demo resets ("" = none)
     init_policy: str = ""  # start from this policy checkpoint instead ("" = none; not with a BC warm start)
     bc_epochs: int = 15  # 0 = no behaviour-cloning warm start even with demos
     airl_updates: int = 16  # discriminator minibatch steps per rollout (reward="airl")
@@ -79,6 +79,12 @@ class PPOConfig:
     # the shared CNN's gradient. A positive rescaling leaves the optimal policies unchanged; the
     # running estimate drifts slowly, so the scale is almost constant over an update.
     normalize_reward: bool = False
+    # Probability that a world's episode starts from a state along one of the ``demos`` instead of a
+    # fresh problem (a curriculum: the passage is practised from the outset; 0 = off)
+    demo_resets: float = 0.0
+    # Each robot also observes its last executed displacement and whether its move was blocked
+    # (``TwoRobotSim.motion``); a starting policy without it is widened with zero weights for it
+    proprioception: bool = False
     geodesic_shaping: float = 1.0  # weight of the potential-based geodesic progress term (0 = off)
     collision_penalty: float = 0.05  # per blocked move, in the hand reward (the simulator's default 0.5 taught standing still)
     seed: int = 0
@@ -92,6 +98,11 @@ class PPOConfig:
                                              "not both")
         if self.reward == "airl" and not self.demos:
             raise ConfigError("demos", "reward='airl' needs demonstrations for its discriminator")
+        if not (isinstance(self.demo_resets, (int, float)) and not isinstance(self.demo_resets, bool)
+                and 0.0 <= self.demo_resets <= 1.0):
+            raise ConfigError("demo_resets", f"must be a probability in [0, 1], got {self.demo_resets!r}")
+        if self.demo_resets and not self.demos:
+            raise ConfigError("demo_resets", "resets to demonstration states need demonstrations (demos)")
         if self.reward == "learned" and not self.reward_checkpoint:
             raise ConfigError("reward_checkpoint", "reward='learned' needs the IRL reward checkpoint")
         for name in ("bc_epochs", "total_timesteps", "num_worlds", "n_steps", "batch_size", "n_epochs", "checkpoint_every",
@@ -109,6 +120,8 @@ class PPOConfig:
         if self.goal_bonus and self.reward not in ("true", "learned"):
             raise ConfigError("goal_bonus", "the goal bonus is added to a swapped-in reward ('true' or 'learned'); "
                                             "the hand reward has its own")
+        if not isinstance(self.proprioception, bool):
+            raise ConfigError("proprioception", f"must be True or False, got {self.proprioception!r}")
         if not isinstance(self.normalize_reward, bool):
             raise ConfigError("normalize_reward", f"must be True or False, got {self.normalize_reward!r}")
         if self.normalize_reward and self.reward not in ("true", "learned"):
@@ -126,7 +139,16 @@ def make_env(config: PPOConfig):
     from narrowpass.sim import RewardConfig, SimConfig
 
     sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty))
-    venv = RobotSlotVecEnv(scenario=config.scenario, config=sim_config, num_worlds=config.num_worlds, seed=config.seed)
+    reset_states = None
+    if config.demo_resets:
+        from narrowpass.demos import load_dataset
+        from narrowpass.rl.vec_env import demonstration_states
+
+        ds = load_dataset(config.demos, load_observations=False)
+        reset_states = demonstration_states(ds.episodes, sim_config.goal_tolerance)
+    venv = RobotSlotVecEnv(scenario=config.scenario, config=sim_config, num_worlds=config.num_worlds, seed=config.seed,
+                           reset_states=reset_states, reset_state_prob=config.demo_resets,
+                           proprioception=config.proprioception)
     shaped = (lambda v: GeodesicShaping(v, config.geodesic_shaping)) if config.geodesic_shaping else (lambda v: v)
     if config.reward in ("hand", "airl"):  # AIRL's callback replaces the hand reward after each rollout
         return shaped(venv)
@@ -263,10 +285,12 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
             airl.history = json.loads(st["airl"]["history"])
             airl.rng.bit_generator.state = json.loads(st["airl"]["rng"])
     elif config.init_policy:
-        from narrowpass.rl.policy import load_policy
+        from narrowpass.rl.policy import load_policy, load_widened, uses_proprioception
 
         init, _ = load_policy(config.init_policy)
-        model.policy.load_state_dict(init.state_dict())
+        if uses_proprioception(init) and not config.proprioception:
+            raise ConfigError("proprioception", f"{config.init_policy} observes its motion; train with proprioception")
+        load_widened(model.policy, init.state_dict())
     elif config.demos and config.bc_epochs:
         from narrowpass.demos import load_dataset
         from narrowpass.rl.bc import BCConfig, behaviour_cloning
@@ -283,14 +307,14 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
                 ep = info.get("episode")
                 if ep is not None and info["robot"] == 0:
                     curve.append({"steps": int(self.num_timesteps), "success": ep["success"], "reached": ep["reached"],
-                                  "length": ep["l"]})
+                                  "length": ep["l"], "demo_start": ep["demo_start"]})
             if self.num_timesteps % config.checkpoint_every < self.training_env.num_envs:
                 _save_state(state_path, self.model, config, curve, airl)
             return True
 
         def _on_rollout_end(self) -> None:  # before PPO's update on this rollout
             set_critic_only(self.model.policy, self.num_timesteps < config.critic_warmup)
-            recent = curve[-50:]
+            recent = [c for c in curve if not c.get("demo_start")][-50:]  # episodes of fresh problems
             if recent:
                 self.logger.record("narrowpass/success_rate", float(np.mean([c["success"] for c in recent])))
                 self.logger.record("narrowpass/robots_reached", float(np.mean([c["reached"] for c in recent])))

@@ -7,7 +7,8 @@ and never sets ``TimeLimit.truncated`` (``shared/PITFALLS.md``).
 
 Spaces (per slot)
     observation ``Dict(image=Box(0, 255, (4, P, P), uint8), goal=Box((3,), float32))`` - the
-    robot's own view and goal vector (:func:`narrowpass.envs.pettingzoo.robot_observation_space`);
+    robot's own view and goal vector (:func:`narrowpass.envs.pettingzoo.robot_observation_space`),
+    with ``proprioception=True`` also ``motion`` (:attr:`narrowpass.sim.TwoRobotSim.motion`);
     action ``Box(-1, 1, (2,), float32)``, a velocity in units of ``vmax`` (a tanh-squashed policy
     covers it exactly; values outside are clipped by the simulator).
 Episodes
@@ -26,7 +27,12 @@ Info (per slot)
     ``episode`` (``r``, ``l``, ``success``, ``reached`` = robots at their goals).
 Resets
     Problems are drawn from ``scenario`` with a generator seeded by ``seed(s)`` (world ``w`` uses
-    ``default_rng([s, w, episode])``), or taken in order from a fixed ``problems`` list.
+    ``default_rng([s, w, episode])``), or taken in order from a fixed ``problems`` list. With
+    ``reset_states`` and ``reset_state_prob = p > 0``, an episode instead starts, with probability
+    ``p`` (drawn from the same generator), from one of the given joint states with its goals: states
+    along expert demonstrations (:func:`demonstration_states`), so the hard middle of the task is
+    practised from the start of training (resetting to demonstration states: Nair et al. 2018,
+    Salimans & Chen 2018). Such episodes are flagged ``episode["demo_start"]``.
 """
 
 from __future__ import annotations
@@ -50,16 +56,29 @@ class RobotSlotVecEnv(VecEnv):
 
     def __init__(self, map="narrow_passage", scenario: str | Scenario = "swap", config: SimConfig | None = None,
                  num_worlds: int = 4, seed: int = 0, problems: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
-                 map_kwargs: dict[str, Any] | None = None):
+                 map_kwargs: dict[str, Any] | None = None,
+                 reset_states: Sequence[tuple[np.ndarray, np.ndarray]] | None = None, reset_state_prob: float = 0.0,
+                 proprioception: bool = False):
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ConfigError("num_worlds", f"must be a positive integer, got {num_worlds!r}")
+        if not (isinstance(reset_state_prob, (int, float)) and not isinstance(reset_state_prob, bool)
+                and 0.0 <= reset_state_prob <= 1.0):
+            raise ConfigError("reset_state_prob", f"must be a probability in [0, 1], got {reset_state_prob!r}")
+        if reset_state_prob > 0 and not reset_states:
+            raise ConfigError("reset_states", "reset_state_prob > 0 needs a non-empty list of (positions, goals) states")
+        if reset_state_prob > 0 and problems:
+            raise ConfigError("reset_state_prob", "a fixed problems list and resets to given states exclude each other")
         config = replace(config or SimConfig(), absorbing_goal=True)
         grid, spec = resolve_map(map, **(map_kwargs or {}))
         self.sim = TwoRobotSim(grid, config, num_envs=num_worlds)
         self.scenario = resolve_scenario(scenario, self.sim, spec) if problems is None else None
         self.problems = [(np.asarray(s, float), np.asarray(g, float)) for s, g in problems] if problems else None
         self.num_worlds = num_worlds
-        obs_space = robot_observation_space(config, float(np.hypot(*grid.size_m)))
+        self.reset_states = [(np.asarray(q, float), np.asarray(g, float)) for q, g in reset_states or []]
+        self.reset_state_prob = float(reset_state_prob)
+        self._demo_start = np.zeros(num_worlds, dtype=bool)
+        self.proprioception = bool(proprioception)
+        obs_space = robot_observation_space(config, float(np.hypot(*grid.size_m)), self.proprioception)
         self.render_mode = None
         super().__init__(2 * num_worlds, obs_space, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32))
         self._seed = int(seed)
@@ -72,16 +91,19 @@ class RobotSlotVecEnv(VecEnv):
         self._goal = np.empty((num_worlds, 2, 3), dtype=np.float32)
 
     # --- problems -----------------------------------------------------------------------------
-    def _draw_problem(self, w: int) -> tuple[np.ndarray, np.ndarray]:
+    def _draw_problem(self, w: int) -> tuple[np.ndarray, np.ndarray, bool]:
+        """``(starts, goals, from_reset_states)`` of world ``w``'s next episode."""
         if self.problems is not None:
             p = self.problems[self._next_problem % len(self.problems)]
             self._next_problem += 1
-            return p
+            return (*p, False)
         rng = np.random.default_rng([self._seed, w, int(self._episode[w])])
-        return sample_problem(self.sim.collision_model, self.scenario, rng)
+        if self.reset_state_prob > 0 and rng.random() < self.reset_state_prob:
+            return (*self.reset_states[int(rng.integers(len(self.reset_states)))], True)
+        return (*sample_problem(self.sim.collision_model, self.scenario, rng), False)
 
     def _reset_world(self, w: int) -> None:
-        starts, goals = self._draw_problem(w)
+        starts, goals, self._demo_start[w] = self._draw_problem(w)
         self.sim.reset(starts, goals, env_index=w)
         self._episode[w] += 1
         self._ep_return[2 * w: 2 * w + 2] = 0.0
@@ -90,7 +112,10 @@ class RobotSlotVecEnv(VecEnv):
     def _observe(self) -> dict[str, np.ndarray]:
         self.sim.observe(self._images, self._goal)
         n = self.num_envs
-        return {"image": self._images.reshape(n, *self._images.shape[2:]).copy(), "goal": self._goal.reshape(n, 3).copy()}
+        obs = {"image": self._images.reshape(n, *self._images.shape[2:]).copy(), "goal": self._goal.reshape(n, 3).copy()}
+        if self.proprioception:
+            obs["motion"] = self.sim.motion.reshape(n, 3).copy()
+        return obs
 
     # --- VecEnv API ---------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[None | int]:
@@ -137,7 +162,8 @@ class RobotSlotVecEnv(VecEnv):
                     infos[k]["terminal_observation"] = {key: v[k] for key, v in last.items()}
                     infos[k]["TimeLimit.truncated"] = truncated
                     infos[k]["episode"] = {"r": float(self._ep_return[k]), "l": int(self._ep_len[w]), "success": success,
-                                           "reached": int(at_goal[w].sum())}
+                                           "reached": int(at_goal[w].sum()),
+                                           "demo_start": bool(self._demo_start[w])}
                 self._reset_world(int(w))
         return self._observe(), rewards, dones, infos
 
@@ -155,3 +181,15 @@ class RobotSlotVecEnv(VecEnv):
 
     def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
+
+
+def demonstration_states(episodes, goal_tolerance: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Every joint state ``(positions (2, 2), goals (2, 2))`` along ``episodes`` (recorded
+    :class:`~narrowpass.rollout.Episode` s) before both robots are within ``goal_tolerance`` of
+    their goals: the reset states of a demonstration curriculum (a state in which both have arrived
+    would end the episode at once)."""
+    states = []
+    for ep in episodes:
+        running = (np.linalg.norm(ep.positions - ep.goals[None], axis=-1) > goal_tolerance).any(axis=1)
+        states.extend((ep.positions[t].copy(), ep.goals.copy()) for t in np.flatnonzero(running))
+    return states
