@@ -5,8 +5,8 @@ the same seed as :func:`narrowpass.evaluate.evaluate_method`) and, for every que
 solve, says where each robot that missed its goal ended - start room, left corridor, chamber,
 right corridor, goal room - and which moves the simulator refused it (obstacle / wall / robot).
 A robot in the chamber whose footprint ends within 0.1 m of a corridor's mouth, with its centre
-outside the band of heights at which the footprint fits the corridor, is counted as *pressed
-against the lip*.
+outside the band of heights at which the footprint fits the corridor but no more than 0.2 m from
+it, is counted as *pressed against the lip*.
 
 Usage::
 
@@ -46,7 +46,8 @@ def region(p: np.ndarray, spec, band: tuple[float, float], mouth: float = 0.1) -
         return "left corridor"
     if x <= spec.chamber_x1:
         near_mouth = x - spec.chamber_x0 < mouth or spec.chamber_x1 - x < mouth
-        outside = not band[0] - 1e-9 <= y <= band[1] + 1e-9
+        off = max(band[0] - y, y - band[1])  # > 0 outside the band
+        outside = 1e-9 < off <= 0.2
         return "chamber, pressed against the lip" if near_mouth and outside else "chamber"
     if x <= spec.wall_x1:
         return "right corridor"

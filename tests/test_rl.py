@@ -138,6 +138,9 @@ def test_vec_env_resets_to_given_states_seeded():
         RobotSlotVecEnv(num_worlds=1, reset_state_prob=0.5)
     with pytest.raises(ConfigError, match="exclude"):
         RobotSlotVecEnv(num_worlds=1, problems=states, reset_states=states, reset_state_prob=0.5)
+    inside_wall = [(np.array([[3.0, 2.0], [1.0, 1.0]]), np.array([[9.0, 3.0], [1.0, 3.0]]))]
+    with pytest.raises(ConfigError, match="state 2 is not valid"):
+        RobotSlotVecEnv(num_worlds=1, reset_states=states + inside_wall, reset_state_prob=0.5)
 
 
 def test_widened_policy_acts_exactly_like_its_source_until_it_learns():
@@ -156,6 +159,9 @@ def test_widened_policy_acts_exactly_like_its_source_until_it_learns():
         PolicyController(new)(img, goal, 1.0)
     with pytest.raises(PolicyCheckpointError, match="does not fit"):
         load_widened(old, new.state_dict())  # narrowing would drop inputs
+    small = make_policy(robot_observation_space(SimConfig(view_pixels=64), 20.0)).state_dict()
+    with pytest.raises(PolicyCheckpointError, match="does not fit"):
+        load_widened(new, small)  # another view size is not a missing motion input
 
 
 def test_proprioceptive_policy_checkpoint_round_trip_and_vec_env(tmp_path):
@@ -254,11 +260,19 @@ def test_demonstration_motion_is_the_previous_step_of_the_demonstration(tiny_dem
 
     ds, _ = tiny_demos
     obs, _, index = demonstration_steps(ds)
-    step = ds.sim_config.step_length
-    for (e, t, i), m in zip(index, obs["motion"]):
-        pos = ds.episodes[e].positions[:, i]
-        expected = (pos[t] - pos[t - 1]) / step if t > 0 else np.zeros(2)
-        np.testing.assert_allclose(m, [*expected, 0.0], atol=1e-6)
+    # independent: replay the demonstration's actions in the simulator and read its motion
+    from narrowpass.sim import TwoRobotSim
+
+    ep = ds.episodes[0]
+    sim = TwoRobotSim(ds.grid, ds.sim_config)
+    sim.reset(ep.starts[None], ep.goals[None])
+    replayed = [sim.motion[0].copy()]
+    for a in ep.actions:
+        sim.step(a[None])
+        replayed.append(sim.motion[0].copy())
+    rows = index[:, 0] == 0
+    for (_, t, i), m in zip(index[rows], obs["motion"][rows]):
+        np.testing.assert_allclose(m, replayed[t][i], atol=1e-5)
 
 
 def test_behaviour_cloning_raises_the_demonstrations_likelihood(tiny_demos):
@@ -407,6 +421,8 @@ def test_ppo_starts_from_a_policy_checkpoint(tmp_path):
         train_ppo(replace(cfg, init_policy=str(tmp_path / "prop" / "policy.pt")), tmp_path / "back", progress=False)
     with pytest.raises(ConfigError, match="demo_resets"):
         PPOConfig(demo_resets=0.5)
+    with pytest.raises(ConfigError, match="motion input"):
+        PPOConfig(proprioception=True, demos="d.h5", bc_epochs=3)
     with pytest.raises(ConfigError, match="demo_resets"):
         PPOConfig(demo_resets=2.0, demos="d.h5")
 

@@ -74,6 +74,9 @@ def test_motion_equals_the_displacement_over_vmax_dt(moves):
         out = sim.step(np.array(m).reshape(1, 2, 2))
         np.testing.assert_allclose(sim.motion[..., :2], (sim.positions - before) / sim.config.step_length, atol=1e-6)
         np.testing.assert_array_equal(sim.motion[..., 2], out.collisions != COLLISION_NONE)
+        # a move that was not refused is the commanded velocity (vmax = 1: clipped to [-1, 1])
+        free = out.collisions[0] == COLLISION_NONE
+        np.testing.assert_allclose(sim.motion[0, free, :2], np.clip(np.array(m).reshape(2, 2), -1, 1)[free], atol=1e-6)
 
 
 def test_move_off_the_map_is_a_wall_collision():

@@ -104,6 +104,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.goals is not None:
         goals = np.asarray(args.goals, dtype=float).reshape(2, 2)
     problem = PlanningProblem(grid, starts, goals, robot_size=config.robot_size)
+    if args.planner != "policy" and (args.escape_steps or args.policy):
+        raise ConfigError("planner", "--policy and --escape-steps are options of --planner policy")
     planner = make_planner(args.planner, **({"checkpoint": args.policy, "escape_steps": args.escape_steps}
                                             if args.planner == "policy" else {}))
     result = planner.solve(problem, time_budget=args.time, seed=args.seed)
@@ -305,6 +307,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         if not args.demos:
             raise ConfigError("demos", "--algo bc needs --demos")
+        if args.proprioception or args.demo_resets:
+            raise ConfigError("algo", "--proprioception and --demo-resets are PPO options (behaviour cloning with the "
+                                      "motion input would learn to repeat the last move)")
         out = train_bc(args.demos, BCConfig(epochs=args.bc_epochs, seed=args.seed), args.out, command=command)
     else:
         from narrowpass.rl.ppo import PPOConfig, train_ppo

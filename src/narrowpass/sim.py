@@ -36,8 +36,9 @@ Observation per robot (seed Fig. 3)
     Euclidean distance to it in metres.
 Proprioception (optional, :attr:`TwoRobotSim.motion`)
     ``float32 (3,)`` per robot: the displacement its last step executed, in units of
-    ``vmax * dt`` per axis, and 1.0 if that step's move was blocked (0.0 otherwise); zeros after a
-    reset. A robot pressed against a wall sees the same image step after step, so without it a
+    ``vmax * dt`` per axis, and 1.0 if the simulator reported a collision for it in that step
+    (its move was refused, or the other robot ran into it while it stood or was parked), else
+    0.0; zeros after a reset. A robot pressed against a wall sees the same image step after step, so without it a
     memoryless policy cannot tell that its move is being refused.
 """
 

@@ -8,7 +8,7 @@ exact goals is appended if it is a valid motion, so a solved query has status ``
 
 ``escape_steps = k > 0`` adds a randomized escape from the states where the policy gets stuck,
 as the randomized path planner of Barraquand & Latombe (1991) escapes the local minima of its
-potential field: when a robot's move is blocked, it moves for the next ``k`` steps with one
+potential field: when a robot's move is blocked (``TwoRobotSim.motion``'s flag), it moves for the next ``k`` steps with one
 random velocity (uniform in ``[-vmax, vmax]^2``, drawn from the query's generator), then the
 policy acts again. A memoryless policy pressed against a wall sees the same observation step
 after step and repeats the refused move; this is where most held-out queries fail (README).
@@ -88,7 +88,7 @@ class PolicyPlanner(Planner):
                 escaping = escape_left > 0
                 action[0, escaping] = escape_velocity[escaping]
                 escape_left[escaping] -= 1
-                result.stats["escape_steps"] += float(escaping.sum())
+                result.stats["escape_steps"] += float((escaping & sim.active[0]).sum())  # parked: no effect
             out = sim.step(action)
             collisions += int((out.collisions[0] != 0).sum())
             by_kind[[0, 1], out.collisions[0]] += 1

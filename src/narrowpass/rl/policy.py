@@ -107,12 +107,15 @@ def load_widened(policy: SquashedGaussianPolicy, state: dict[str, torch.Tensor])
     own = policy.state_dict()
     if set(own) != set(state):
         raise PolicyCheckpointError(f"the checkpoint's layers {sorted(set(state) ^ set(own))} do not fit the policy")
+    # only the first layers of the policy and value heads read the features, and only by the 3 motion inputs
+    readers = ("mlp_extractor.policy_net.0.weight", "mlp_extractor.value_net.0.weight")
     merged = {}
     for key, target in own.items():
         src = state[key]
         if src.shape == target.shape:
             merged[key] = src
-        elif src.ndim == 2 and target.ndim == 2 and src.shape[0] == target.shape[0] and src.shape[1] < target.shape[1]:
+        elif (key in readers and uses_proprioception(policy) and src.ndim == 2 and src.shape[0] == target.shape[0]
+              and src.shape[1] + 3 == target.shape[1]):
             w = torch.zeros_like(target)
             w[:, :src.shape[1]] = src
             merged[key] = w

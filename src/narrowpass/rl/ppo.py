@@ -95,7 +95,12 @@ class PPOConfig:
             raise ConfigError("reward", f"must be 'hand', 'true', 'learned' or 'airl', got {self.reward!r}")
         if self.init_policy and self.demos and self.bc_epochs:
             raise ConfigError("init_policy", "start from a policy checkpoint or from behaviour cloning (bc_epochs > 0), "
-                                             "not both")
+                                             "not both (demos with init_policy need bc_epochs=0)")
+        if self.proprioception and self.demos and self.bc_epochs and not self.init_policy:
+            # the demonstration's last move is almost its next action: cloning would learn to repeat it
+            # (causal confusion, de Haan et al. 2019)
+            raise ConfigError("proprioception", "no behaviour-cloning warm start with the motion input: start from "
+                                                "init_policy, or set bc_epochs=0")
         if self.reward == "airl" and not self.demos:
             raise ConfigError("demos", "reward='airl' needs demonstrations for its discriminator")
         if not (isinstance(self.demo_resets, (int, float)) and not isinstance(self.demo_resets, bool)
@@ -145,6 +150,15 @@ def make_env(config: PPOConfig):
         from narrowpass.rl.vec_env import demonstration_states
 
         ds = load_dataset(config.demos, load_observations=False)
+        from narrowpass.envs.world import resolve_map
+
+        grid, _ = resolve_map("narrow_passage")
+        if ds.grid.fingerprint() != grid.fingerprint():
+            raise ConfigError("demo_resets", f"{config.demos} was recorded on another map than the training world's")
+        for name in ("robot_size", "margin", "goal_tolerance"):
+            if getattr(ds.sim_config, name) != getattr(sim_config, name):
+                raise ConfigError("demo_resets", f"{config.demos} was recorded with {name}={getattr(ds.sim_config, name)}, "
+                                                 f"the training world has {getattr(sim_config, name)}")
         reset_states = demonstration_states(ds.episodes, sim_config.goal_tolerance)
     venv = RobotSlotVecEnv(scenario=config.scenario, config=sim_config, num_worlds=config.num_worlds, seed=config.seed,
                            reset_states=reset_states, reset_state_prob=config.demo_resets,

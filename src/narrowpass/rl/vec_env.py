@@ -46,7 +46,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.envs.world import resolve_map, resolve_scenario
-from narrowpass.errors import ConfigError
+from narrowpass.errors import ConfigError, InvalidStateError
 from narrowpass.scenarios import Scenario, sample_problem
 from narrowpass.sim import SimConfig, TwoRobotSim
 
@@ -64,9 +64,9 @@ class RobotSlotVecEnv(VecEnv):
         if not (isinstance(reset_state_prob, (int, float)) and not isinstance(reset_state_prob, bool)
                 and 0.0 <= reset_state_prob <= 1.0):
             raise ConfigError("reset_state_prob", f"must be a probability in [0, 1], got {reset_state_prob!r}")
-        if reset_state_prob > 0 and not reset_states:
+        if reset_state_prob > 0 and (reset_states is None or len(reset_states) == 0):
             raise ConfigError("reset_states", "reset_state_prob > 0 needs a non-empty list of (positions, goals) states")
-        if reset_state_prob > 0 and problems:
+        if reset_state_prob > 0 and problems is not None:
             raise ConfigError("reset_state_prob", "a fixed problems list and resets to given states exclude each other")
         config = replace(config or SimConfig(), absorbing_goal=True)
         grid, spec = resolve_map(map, **(map_kwargs or {}))
@@ -74,7 +74,10 @@ class RobotSlotVecEnv(VecEnv):
         self.scenario = resolve_scenario(scenario, self.sim, spec) if problems is None else None
         self.problems = [(np.asarray(s, float), np.asarray(g, float)) for s, g in problems] if problems else None
         self.num_worlds = num_worlds
-        self.reset_states = [(np.asarray(q, float), np.asarray(g, float)) for q, g in reset_states or []]
+        self.reset_states = [(np.asarray(q, float), np.asarray(g, float)) for q, g in
+                             (reset_states if reset_states is not None else [])]
+        if reset_state_prob > 0:  # every state once, up front: a bad one would otherwise stop training when drawn
+            self._check_reset_states()
         self.reset_state_prob = float(reset_state_prob)
         self._demo_start = np.zeros(num_worlds, dtype=bool)
         self.proprioception = bool(proprioception)
@@ -89,6 +92,23 @@ class RobotSlotVecEnv(VecEnv):
         self._ep_len = np.zeros(num_worlds, dtype=np.int64)
         self._images = np.empty((num_worlds, 2, *obs_space["image"].shape), dtype=np.uint8)
         self._goal = np.empty((num_worlds, 2, 3), dtype=np.float32)
+
+    def _check_reset_states(self) -> None:
+        cm = self.sim.collision_model
+        try:
+            both = np.stack([np.stack([q, g]) for q, g in self.reset_states])  # (K, 2 = state/goals, 2, 2)
+        except ValueError as exc:
+            raise ConfigError("reset_states", f"every state must be two (2, 2) arrays of positions and goals: {exc}") from exc
+        if both.shape[1:] != (2, 2, 2) or not np.isfinite(both).all():
+            raise ConfigError("reset_states", f"every state must be finite (2, 2) positions and goals, got {both.shape[1:]}")
+        pts = both.reshape(-1, 2)
+        bad = (cm.obs_collision(pts) | cm.wall_collision(pts)).reshape(-1, 4).any(axis=1)
+        bad |= cm.h2h_collision(both[:, :, 0].reshape(-1, 2), both[:, :, 1].reshape(-1, 2)).reshape(-1, 2).any(axis=1)
+        for k in np.flatnonzero(bad)[:1]:
+            try:
+                self.sim.check_problem(*self.reset_states[k])
+            except InvalidStateError as exc:
+                raise ConfigError("reset_states", f"state {k} is not valid in this world: {exc}") from exc
 
     # --- problems -----------------------------------------------------------------------------
     def _draw_problem(self, w: int) -> tuple[np.ndarray, np.ndarray, bool]:
