@@ -53,6 +53,35 @@ def plot_learning_curves(curves: dict[str, Path], path: Path, window: int = 50) 
     save_figure(fig, path)
 
 
+def plot_success_vs_time(report: dict, path: Path) -> None:
+    """Success against median planning time, one colour per method and one marker per scenario
+    (``report``: the benchmark's JSON, ``{scenario: {"summaries": [...]}}``)."""
+    import matplotlib.pyplot as plt
+
+    from narrowpass.envs.render import save_figure
+
+    methods = list(dict.fromkeys(s["method"] for r in report.values() for s in r["summaries"]))
+    colours = plt.get_cmap("tab20")
+    fig, ax = plt.subplots(figsize=(10, 5))
+    for scenario, r in report.items():
+        for s in r["summaries"]:
+            k = methods.index(s["method"])
+            ax.scatter(max(s["seconds"], 1e-4), 100 * s["success_rate"], color=colours(k % 20),
+                       marker="o" if scenario == "swap" else "s", s=40, edgecolors="black", linewidths=0.4)
+    for k, m in enumerate(methods):
+        ax.scatter([], [], color=colours(k % 20), marker="o", label=m, edgecolors="black", linewidths=0.4)
+    for scenario, marker in (("swap", "o"), ("follow", "s")):
+        if scenario in report:
+            ax.scatter([], [], color="white", edgecolors="black", marker=marker, label=f"marker: {scenario}")
+    ax.set_xscale("log")
+    ax.set_xlabel("median planning time per query (s)")
+    ax.set_ylabel("success (%)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", action="append", default=[], help="NAME=CHECKPOINT (repeatable)")
@@ -68,11 +97,9 @@ def main() -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import torch
 
     torch.set_num_threads(1)
-    from narrowpass.envs.render import save_figure
     from narrowpass.evaluate import (evaluate_method, expert_reference, format_summary, held_out_problems, summarize,
                                      time_to_reach)
     from narrowpass.fileio import atomic_write_bytes
@@ -81,7 +108,6 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     policies = dict(p.split("=", 1) for p in args.policy)
     report, md = {}, []
-    fig, ax = plt.subplots(figsize=(6, 4))
     for scenario in args.scenarios.split(","):
         problems = held_out_problems(scenario, args.instances)
         expert = expert_reference(problems)
@@ -108,14 +134,7 @@ def main() -> None:
         rs = next((s for s in summaries if s["method"] == "rrtstar"), None)
         if rs is not None:
             md.append(f"\nRRT* median time to reach 1.2 x the expert's length: {rs['rrtstar_time_to_1.2x_expert']:.3f} s\n")
-        for s in summaries:
-            ax.scatter(max(s["seconds"], 1e-4), 100 * s["success_rate"], label=f"{scenario}: {s['method']}",
-                       marker="o" if scenario == "swap" else "s")
-    ax.set_xscale("log")
-    ax.set_xlabel("median planning time per query (s)")
-    ax.set_ylabel("success (%)")
-    ax.legend(fontsize=6)
-    save_figure(fig, out / "success_vs_time.png")
+    plot_success_vs_time(report, out / "success_vs_time.png")
     curves = {label: Path(ck).with_name("curve.json") for label, ck in policies.items()}
     plot_learning_curves({k: v for k, v in curves.items() if v.exists()}, out / "learning_curves.png")
     text = "\n".join(md) + "\n"
