@@ -290,7 +290,7 @@ class TwoRobotSim:
         self.goals = np.zeros((num_envs, 2, 2))
         self.active = np.zeros((num_envs, 2), dtype=bool)
         self.steps = np.zeros(num_envs, dtype=np.int64)
-        self.motion = np.zeros((num_envs, 2, 3), dtype=np.float32)
+        self._before = np.zeros((num_envs, 2, 2))  # positions before the last step (see motion)
         self._buffers = (
             np.zeros((num_envs, 2)), np.zeros((num_envs, 2), dtype=np.int8),
             np.zeros((num_envs, 2), dtype=bool), np.zeros((num_envs, 2), dtype=bool),
@@ -328,7 +328,8 @@ class TwoRobotSim:
         self.positions[idx] = starts
         self.goals[idx] = goals
         self.steps[idx] = 0
-        self.motion[idx] = 0.0
+        self._before[idx] = self.positions[idx]  # no motion yet
+        self._buffers[1][idx] = COLLISION_NONE
         dist = np.linalg.norm(self.goals[idx] - self.positions[idx], axis=-1)
         # A robot that starts at its goal is parked from the outset (absorbing mode only).
         self.active[idx] = True if not self.config.absorbing_goal else dist > self.config.goal_tolerance
@@ -352,7 +353,7 @@ class TwoRobotSim:
         a = np.clip(a, -cfg.vmax, cfg.vmax)
         rewards, codes, reached, terminated = self._buffers
         rw = cfg.reward
-        before = self.positions.copy()
+        np.copyto(self._before, self.positions)
         _step_kernel(
             self.grid.occupied, self._origin, self.grid.resolution, self.collision_model._half_cells,
             cfg.robot_size + cfg.margin - H2H_EPS, self.positions, self.goals, self.active, a, cfg.dt, cfg.goal_tolerance,
@@ -360,8 +361,6 @@ class TwoRobotSim:
             rw.goal_bonus, rewards, codes, reached, terminated,
         )
         self.steps += 1
-        self.motion[..., :2] = (self.positions - before) / cfg.step_length
-        self.motion[..., 2] = codes != COLLISION_NONE
         truncated = self.active & ~terminated & (self.steps >= cfg.max_steps)[:, None]
         self.active &= ~(terminated | truncated)
         return StepOutcome(rewards.copy(), codes.copy(), reached.copy(), terminated.copy(), truncated)
@@ -381,6 +380,15 @@ class TwoRobotSim:
             float(self.config.view_size), 0.5 * self.config.robot_size, images, goal_vec,
         )
         return images, goal_vec
+
+    @property
+    def motion(self) -> np.ndarray:
+        """``float32 (N, 2, 3)``: each robot's proprioception after the last step (module docstring);
+        computed on demand, so steps that nobody observes it for cost only one copy."""
+        m = np.empty((self.num_envs, 2, 3), dtype=np.float32)
+        m[..., :2] = (self.positions - self._before) / self.config.step_length
+        m[..., 2] = self._buffers[1] != COLLISION_NONE
+        return m
 
     @property
     def done(self) -> np.ndarray:

@@ -80,9 +80,10 @@ class PolicyPlanner(Planner):
         by_kind = np.zeros((2, len(COLLISION_NAMES)), dtype=np.int64)  # refused moves per robot and kind
         while not sim.done[0] and time.perf_counter() < deadline:
             sim.observe(images, goal)
-            action = self.controller(images, goal, cfg.vmax, sim.motion)
+            motion = sim.motion
+            action = self.controller(images, goal, cfg.vmax, motion)
             if self.escape_steps:
-                start = (sim.motion[0, :, 2] > 0) & (escape_left == 0)  # blocked last step, not escaping yet
+                start = (motion[0, :, 2] > 0) & (escape_left == 0)  # blocked last step, not escaping yet
                 escape_left[start] = self.escape_steps
                 escape_velocity[start] = rng.uniform(-cfg.vmax, cfg.vmax, size=(int(start.sum()), 2))
                 escaping = escape_left > 0
