@@ -119,9 +119,10 @@ class NarrowPassParallelEnv(ParallelEnv):
         images, goal = sim.observe()
         obs = {a: {"image": images[0, i], "goal": goal[0, i]} for i, a in enumerate(AGENTS) if a in agents}
         if self.proprioception:
+            motion = sim.motion  # computed afresh on each access
             for i, a in enumerate(AGENTS):
                 if a in obs:
-                    obs[a]["motion"] = sim.motion[0, i].copy()
+                    obs[a]["motion"] = motion[0, i]
         return obs
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):

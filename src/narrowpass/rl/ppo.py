@@ -147,12 +147,11 @@ def make_env(config: PPOConfig):
     reset_states = None
     if config.demo_resets:
         from narrowpass.demos import load_dataset
+        from narrowpass.envs.world import resolve_map
         from narrowpass.rl.vec_env import demonstration_states
 
         ds = load_dataset(config.demos, load_observations=False)
-        from narrowpass.envs.world import resolve_map
-
-        grid, _ = resolve_map("narrow_passage")
+        grid, _ = resolve_map("narrow_passage")  # the map RobotSlotVecEnv trains on
         if ds.grid.fingerprint() != grid.fingerprint():
             raise ConfigError("demo_resets", f"{config.demos} was recorded on another map than the training world's")
         for name in ("robot_size", "margin", "goal_tolerance"):

@@ -101,11 +101,10 @@ class RobotSlotVecEnv(VecEnv):
             raise ConfigError("reset_states", f"every state must be two (2, 2) arrays of positions and goals: {exc}") from exc
         if both.shape[1:] != (2, 2, 2) or not np.isfinite(both).all():
             raise ConfigError("reset_states", f"every state must be finite (2, 2) positions and goals, got {both.shape[1:]}")
-        pts = both.reshape(-1, 2)
-        bad = (cm.obs_collision(pts) | cm.wall_collision(pts)).reshape(-1, 4).any(axis=1)
-        bad |= cm.h2h_collision(both[:, :, 0].reshape(-1, 2), both[:, :, 1].reshape(-1, 2)).reshape(-1, 2).any(axis=1)
-        for k in np.flatnonzero(bad)[:1]:
-            try:
+        bad = ~cm.state_valid(both.reshape(-1, 4)).reshape(-1, 2).all(axis=1)  # the state or its goals collide
+        if bad.any():
+            k = int(np.argmax(bad))
+            try:  # the simulator's own check names what collides
                 self.sim.check_problem(*self.reset_states[k])
             except InvalidStateError as exc:
                 raise ConfigError("reset_states", f"state {k} is not valid in this world: {exc}") from exc
@@ -134,7 +133,7 @@ class RobotSlotVecEnv(VecEnv):
         n = self.num_envs
         obs = {"image": self._images.reshape(n, *self._images.shape[2:]).copy(), "goal": self._goal.reshape(n, 3).copy()}
         if self.proprioception:
-            obs["motion"] = self.sim.motion.reshape(n, 3).copy()
+            obs["motion"] = self.sim.motion.reshape(n, 3)  # computed afresh on each access
         return obs
 
     # --- VecEnv API ---------------------------------------------------------------------------
