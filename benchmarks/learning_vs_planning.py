@@ -12,7 +12,13 @@ length. Writes ``<out>/learning_vs_planning.{md,json}`` and ``<out>/success_vs_t
 Usage::
 
     .venv/bin/python benchmarks/learning_vs_planning.py --policy learned=src/narrowpass/data/policy.pt \\
-        [--instances 20] [--budget 5] [--scenarios swap,follow] [--escape-steps K] [--out results/rl]
+        [--instances 20] [--budget 5] [--scenarios swap,follow] [--escape-steps K] \\
+        [--shield-samples M --stall-steps W] [--out results/rl]
+
+``--escape-steps K`` adds each policy with the randomized escape after a blocked move;
+``--shield-samples M`` (with ``--escape-steps K --stall-steps W``) adds each policy behind the
+safety filter, with the escape started by a stall (see
+:mod:`narrowpass.planning.policy_planner`).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
 import json
+import math
 from dataclasses import asdict
 from pathlib import Path
 
@@ -91,6 +98,10 @@ def main() -> None:
     ap.add_argument("--planners", default=",".join(PLANNERS))
     ap.add_argument("--escape-steps", type=int, default=0,
                     help="also evaluate every policy with the randomized escape of K steps after a blocked move")
+    ap.add_argument("--shield-samples", type=int, default=0,
+                    help="also evaluate every policy behind the safety filter with M samples (and the escape of "
+                         "--escape-steps on a stall of --stall-steps, when given)")
+    ap.add_argument("--stall-steps", type=int, default=0, help="stall window of the shielded variant")
     ap.add_argument("--out", default="results/rl")
     args = ap.parse_args()
 
@@ -111,22 +122,35 @@ def main() -> None:
     for scenario in args.scenarios.split(","):
         problems = held_out_problems(scenario, args.instances)
         expert = expert_reference(problems)
-        summaries, raw = [], {}
+        summaries, raw, rrtstar_rows = [], {}, None
         for name in args.planners.split(","):
             rows = evaluate_method(name, problems, expert, args.budget)
             s = summarize(rows)
             if name == "rrtstar":
                 s["rrtstar_time_to_1.2x_expert"] = time_to_reach(rows, expert, 1.2)
+                rrtstar_rows = rows
             summaries.append(s)
             raw[name] = [asdict(r) for r in rows]
-        variants = [(label, ck, 0) for label, ck in policies.items()]
+        variants = [(label, ck, {}) for label, ck in policies.items()]
         if args.escape_steps:
-            variants += [(f"{label} + escape {args.escape_steps}", ck, args.escape_steps) for label, ck in policies.items()]
-        for label, ck, escape in variants:
-            rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck, escape_steps=escape)
+            variants += [(f"{label} + escape {args.escape_steps}", ck, {"escape_steps": args.escape_steps})
+                         for label, ck in policies.items()]
+        if args.shield_samples:
+            hybrid = {"shield_samples": args.shield_samples}
+            name = f"shield {args.shield_samples}"
+            if args.stall_steps:
+                hybrid.update(escape_steps=args.escape_steps, stall_steps=args.stall_steps)
+                name += f" + escape {args.escape_steps} on stall {args.stall_steps}"
+            variants += [(f"{label} + {name}", ck, hybrid) for label, ck in policies.items()]
+        for label, ck, params in variants:
+            rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck, **params)
             for r in rows:
                 r.method = f"policy: {label}"
             summaries.append(summarize(rows))
+            if rrtstar_rows is not None and math.isfinite(summaries[-1]["relative_length"]):
+                # the issue's time target: RRT*'s time to a cost comparable to the policy's own
+                summaries[-1]["rrtstar_time_to_match"] = time_to_reach(rrtstar_rows, expert,
+                                                                       summaries[-1]["relative_length"])
             raw[f"policy: {label}"] = [asdict(r) for r in rows]
         report[scenario] = {"summaries": summaries, "expert_lengths": expert.tolist(), "raw": raw}
         md.append(f"### {scenario}: {args.instances} held-out queries, planners' budget {args.budget:g} s\n")
@@ -134,6 +158,14 @@ def main() -> None:
         rs = next((s for s in summaries if s["method"] == "rrtstar"), None)
         if rs is not None:
             md.append(f"\nRRT* median time to reach 1.2 x the expert's length: {rs['rrtstar_time_to_1.2x_expert']:.3f} s\n")
+            md.append("| policy | median length / expert | RRT* median time to that ratio (s) | policy median query, solved (s) | policy / RRT* |")
+            md.append("|---|---|---|---|---|")
+            for s in summaries:
+                if "rrtstar_time_to_match" in s:
+                    t = s["rrtstar_time_to_match"]
+                    md.append(f"| {s['method']} | {s['relative_length']:.3f} | {t:.4f} | {s['time_to_first']:.4f} | "
+                              f"{s['time_to_first'] / t:.1f} x |")
+            md.append("")
     plot_success_vs_time(report, out / "success_vs_time.png")
     curves = {label: Path(ck).with_name("curve.json") for label, ck in policies.items()}
     plot_learning_curves({k: v for k, v in curves.items() if v.exists()}, out / "learning_curves.png")

@@ -11,7 +11,8 @@ it, is counted as *pressed against the lip*.
 Usage::
 
     .venv/bin/python benchmarks/policy_failures.py [--policy src/narrowpass/data/policy.pt] \\
-        [--scenario swap] [--instances 100] [--escape-steps K] [--deterministic] [--out FILE.json]
+        [--scenario swap] [--instances 100] [--first-seed 10000] [--seed 0] [--escape-steps K] [--stall-steps W] \\
+        [--shield-samples M] [--deterministic] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -59,7 +60,11 @@ def main() -> None:
     ap.add_argument("--policy", default=None, help="policy checkpoint (default: the shipped one)")
     ap.add_argument("--scenario", default="swap", choices=["swap", "follow"])
     ap.add_argument("--instances", type=int, default=100)
+    ap.add_argument("--first-seed", type=int, default=10_000, help="seed of the first query (default 10000, held out)")
+    ap.add_argument("--seed", type=int, default=0, help="query i is solved with seed SEED + i (default 0, as evaluate)")
     ap.add_argument("--escape-steps", type=int, default=0)
+    ap.add_argument("--stall-steps", type=int, default=0, help="also escape after a stall of W steps")
+    ap.add_argument("--shield-samples", type=int, default=0, help="safety filter with M samples per robot")
     ap.add_argument("--deterministic", action="store_true", help="act with tanh(mean) instead of sampling")
     ap.add_argument("--out", default=None, help="also write the per-query findings as JSON")
     args = ap.parse_args()
@@ -76,16 +81,20 @@ def main() -> None:
     from narrowpass.sim import SimConfig
 
     spec = NarrowPassageSpec()
-    problems = held_out_problems(args.scenario, args.instances)
+    problems = held_out_problems(args.scenario, args.instances, args.first_seed)
     model = CollisionModel(problems[0].grid, problems[0].robot_size, problems[0].margin)
     band = corridor_band(model, spec)
-    params = {"escape_steps": args.escape_steps, "deterministic": args.deterministic}
+    params = {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps,
+              "shield_samples": args.shield_samples, "deterministic": args.deterministic}
     planner = make_planner("policy", **params, **({"checkpoint": args.policy} if args.policy else {}))
     tol = SimConfig().goal_tolerance
     findings, places, kinds = [], Counter(), Counter()
+    refused_moves, solved_seconds = 0, []
     for i, problem in enumerate(tqdm(problems, desc="policy", unit="query")):
-        r = planner.solve(problem, 60.0, seed=i)  # evaluate_method's seed for query i
+        r = planner.solve(problem, 60.0, seed=args.seed + i)  # evaluate_method's seed for query i
+        refused_moves += int(r.stats["blocked_moves"])
         if r.solved:
+            solved_seconds.append(r.planning_time)
             continue
         end = r.path[-1].reshape(2, 2)
         for k in np.flatnonzero(np.linalg.norm(end - problem.goals, axis=-1) > tol):
@@ -97,8 +106,12 @@ def main() -> None:
                              "refused": refused})
     solved = args.instances - len({f["query"] for f in findings})
     mode = "tanh(mean)" if args.deterministic else "sampled"
-    print(f"{args.scenario}: {solved} / {args.instances} solved ({mode} actions, escape {args.escape_steps}); "
+    print(f"{args.scenario}: {solved} / {args.instances} solved ({mode} actions, escape {args.escape_steps}, "
+          f"stall {args.stall_steps}, shield {args.shield_samples}); "
           f"the footprint fits the corridor for centre heights {band[0]:.3f}..{band[1]:.3f} m")
+    if solved_seconds:
+        print(f"refused moves in all: {refused_moves}; median planning time of the solved queries "
+              f"{np.median(solved_seconds):.3f} s")
     print(f"robots that missed their goal: {len(findings)}")
     for place, n in places.most_common():
         print(f"  {n:3d}  ended in the {place}")

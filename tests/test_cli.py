@@ -114,6 +114,13 @@ def test_plan_with_the_shipped_policy(tmp_path, capsys):
     assert code in (0, 3), out
     assert "planner      policy" in out and ("status       exact" in out) == (code == 0)
     assert Image.open(tmp_path / "p.gif").n_frames > 2
+    # behind the safety filter, with the stall escape: no move is refused
+    code = main(["plan", "--planner", "policy", "--time", "60", "--seed", "0", "--shield-samples", "8",
+                 "--escape-steps", "3", "--stall-steps", "20"])
+    out = capsys.readouterr().out
+    assert code in (0, 3) and "refused      0 moves (shield interventions" in out, out
+    assert main(["plan", "--planner", "rrtconnect", "--shield-samples", "8"]) == 1
+    assert "options of --planner policy" in capsys.readouterr().err
 
 
 def test_evaluate_prints_the_table(capsys):

@@ -9,6 +9,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("stable_baselines3")
@@ -359,6 +361,141 @@ def test_policy_planner_returns_valid_executed_paths(tmp_path):
     save_policy(tmp_path / "m.pt", make_policy(robot_observation_space(SimConfig(), 20.0, proprioception=True)), {})
     r_m = make_planner("policy", checkpoint=tmp_path / "m.pt", max_steps=30).solve(problem, 10.0, seed=0)
     assert r_m.stats["steps"] == 30 and ValidityChecker(model).path_valid(r_m.path)
+
+
+@pytest.mark.parametrize("proprioception", [False, True])
+def test_policy_controller_acts_exactly_as_sb3s_distribution(proprioception):
+    from narrowpass.rl.policy import observation_tensors
+
+    torch.manual_seed(2)
+    policy = make_policy(robot_observation_space(SimConfig(), 20.0, proprioception=proprioception))
+    rng = np.random.default_rng(1)
+    images = (rng.random((3, 2, 4, 100, 100)) > 0.8).astype(np.uint8) * 255
+    goal = rng.uniform(-1, 1, (3, 2, 3)).astype(np.float32)
+    motion = rng.uniform(-1, 1, (3, 2, 3)).astype(np.float32)
+    obs = observation_tensors(images.reshape(6, 4, 100, 100), goal.reshape(6, 3),
+                              motion.reshape(6, 3) if proprioception else None)
+    for deterministic in (True, False):
+        torch.manual_seed(7)
+        with torch.no_grad():
+            ref = policy.get_distribution(obs).get_actions(deterministic=deterministic).numpy().reshape(3, 2, 2)
+        torch.manual_seed(7)
+        got = PolicyController(policy, deterministic=deterministic)(images, goal, 0.5, motion)
+        np.testing.assert_array_equal(got, 0.5 * ref.astype(np.float64))  # the same numbers, bit for bit
+
+
+def test_policy_candidates_carry_the_exact_squashed_density():
+    torch.manual_seed(1)
+    policy = make_policy(robot_observation_space(SimConfig(), 20.0))
+    images = torch.randint(0, 2, (3, 2, 4, 100, 100)).numpy().astype(np.uint8) * 255
+    goal = np.random.default_rng(0).uniform(-1, 1, (3, 2, 3)).astype(np.float32)
+    velocity, log_density = PolicyController(policy, deterministic=False).candidates(images, goal, 0.5, None, 7)
+    assert velocity.shape == (7, 3, 2, 2) and log_density.shape == (7, 3, 2) and np.abs(velocity).max() < 0.5
+    obs = {"image": torch.as_tensor(images.reshape(6, 4, 100, 100)).float(), "goal": torch.as_tensor(goal.reshape(6, 3))}
+    for k in range(7):  # the log density of the squashed action, as the policy itself computes it
+        a = torch.as_tensor(velocity[k].reshape(6, 2) / 0.5, dtype=torch.float32)
+        np.testing.assert_allclose(log_density[k].reshape(6), policy.log_prob(obs, a).detach().numpy(), atol=2e-3)
+    # deterministic: candidate 0 is the controller's own tanh(mean) action
+    ctrl = PolicyController(policy, deterministic=True)
+    velocity, _ = ctrl.candidates(images, goal, 0.5, None, 4)
+    np.testing.assert_allclose(velocity[0], ctrl(images, goal, 0.5), atol=1e-6)
+    assert not np.allclose(velocity[1], velocity[0])
+
+
+def brute_force_shield(model, positions, running, escaping, escape_velocity, samples, log_density, dt):
+    """Every pair of options checked on its own, the best by the documented priorities."""
+    m = len(samples)
+    options = [[], []]
+    for i in range(2):
+        if not running[i]:
+            options[i] = [(m, np.zeros(2), 0.0)]
+            continue
+        if escaping[i]:
+            options[i].append((-1, escape_velocity[i], 1e12))
+        options[i].append((0, samples[0, i], 1e6 + log_density[0, i]))
+        options[i] += [(k, samples[k, i], log_density[k, i]) for k in range(1, m)]
+        options[i].append((m, np.zeros(2), -1e6))
+    best, best_score = None, -np.inf
+    q0 = positions.reshape(1, 4)
+    for ka, va, sa in options[0]:
+        for kb, vb, sb in options[1]:
+            q1 = q0 + dt * np.concatenate([va, vb])[None]
+            if model.joint_motion_valid(q0, q1)[0] and sa + sb > best_score:
+                best, best_score = (ka, kb), sa + sb
+    return best
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), near=st.booleans(), parked=st.integers(0, 2), escape=st.integers(0, 3))
+def test_shield_picks_the_best_jointly_valid_pair(seed, near, parked, escape):
+    from narrowpass.maps import narrow_passage
+    from narrowpass.planning import ValidityChecker
+    from narrowpass.planning.policy_planner import shielded_choice
+
+    grid = narrow_passage()
+    model = CollisionModel(grid, 0.4)
+    rng = np.random.default_rng(seed)
+    while True:  # a valid joint state; near: the robots close together, by the corridor
+        if near:
+            p0 = rng.uniform([4.0, 3.0], [6.0, 4.0])
+            q = np.concatenate([p0, p0 + rng.uniform(-0.6, 0.6, 2)])
+        else:
+            q = rng.uniform([0.2, 0.2, 0.2, 0.2], [9.8, 6.8, 9.8, 6.8])
+        if model.state_valid(q[None])[0]:
+            break
+    running = np.array([parked != 1, parked != 2])
+    escaping = np.array([bool(escape & 1), bool(escape & 2)])
+    m = 6
+    samples = rng.uniform(-1, 1, (m, 2, 2))
+    log_density = rng.normal(size=(m, 2))
+    escape_velocity = rng.uniform(-1, 1, (2, 2))
+    choice, velocity = shielded_choice(ValidityChecker(model), q.reshape(2, 2), running, escaping & running,
+                                       escape_velocity, samples, log_density, 0.1)
+    assert tuple(choice) == brute_force_shield(model, q.reshape(2, 2), running, escaping & running, escape_velocity,
+                                               samples, log_density, 0.1)
+    assert model.joint_motion_valid(q[None], q[None] + 0.1 * velocity.reshape(1, 4))[0]
+    assert np.all(velocity[~running] == 0)
+
+
+def test_shielded_policy_planner_never_collides_and_escapes_stalls(tmp_path):
+    from narrowpass.errors import ConfigError
+    from narrowpass.maps import narrow_passage
+    from narrowpass.planning import PlanningProblem, ValidityChecker, make_planner
+
+    grid = narrow_passage()
+    model = CollisionModel(grid, 0.4)
+    wall = tmp_path / "wall.pt"
+    pusher = make_policy(robot_observation_space(SimConfig(), 20.0))
+    with torch.no_grad():
+        pusher.action_net.weight.zero_()
+        pusher.action_net.bias.copy_(torch.tensor([-5.0, 0.0]))  # full speed to -x, nearly no noise
+        pusher.log_std.fill_(-6.0)
+    save_policy(wall, pusher, {"command": "pushes left"})
+    # robot 0 at the map's left edge, robot 1 right behind it: every unshielded move of both is refused
+    box = PlanningProblem(grid, np.array([[0.3, 1.0], [0.75, 1.0]]), np.array([[1.5, 1.0], [1.5, 5.0]]))
+    bare = make_planner("policy", checkpoint=wall, max_steps=40).solve(box, 10.0, seed=0)
+    assert bare.stats["blocked_moves"] >= 70
+    shielded = make_planner("policy", checkpoint=wall, max_steps=40, shield_samples=8)
+    r = shielded.solve(box, 10.0, seed=0)
+    assert r.stats["blocked_moves"] == 0 and r.stats["shield_interventions"] > 0
+    assert ValidityChecker(model).path_valid(r.path)
+    # pressed against the edge, the robots stall; the stall escape moves them on, still without collision
+    hybrid = make_planner("policy", checkpoint=wall, max_steps=40, shield_samples=8, escape_steps=3, stall_steps=5)
+    r_h = hybrid.solve(box, 10.0, seed=0)
+    assert r_h.stats["blocked_moves"] == 0 and r_h.stats["stalls"] > 0 and r_h.stats["escape_steps"] > 0
+    assert ValidityChecker(model).path_valid(r_h.path)
+    moved = np.abs(np.diff(r_h.path, axis=0)).sum()
+    assert moved > np.abs(np.diff(r.path, axis=0)).sum()
+    np.testing.assert_array_equal(r_h.path, hybrid.solve(box, 10.0, seed=0).path)  # seeded
+    # without the shield, the stall trigger works on its own as well
+    r_s = make_planner("policy", checkpoint=wall, max_steps=40, escape_steps=3, stall_steps=5).solve(box, 10.0, seed=0)
+    assert r_s.stats["stalls"] > 0
+    with pytest.raises(ConfigError, match="stall_steps"):
+        make_planner("policy", checkpoint=wall, stall_steps=5)
+    with pytest.raises(ConfigError, match="shield_samples"):
+        make_planner("policy", checkpoint=wall, shield_samples=-1)
+    with pytest.raises(ConfigError, match="stall_distance"):
+        make_planner("policy", checkpoint=wall, escape_steps=3, stall_steps=5, stall_distance=float("nan"))
 
 
 def test_geodesic_distance_and_shaping_telescopes():

@@ -104,10 +104,11 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.goals is not None:
         goals = np.asarray(args.goals, dtype=float).reshape(2, 2)
     problem = PlanningProblem(grid, starts, goals, robot_size=config.robot_size)
-    if args.planner != "policy" and (args.escape_steps or args.policy):
-        raise ConfigError("planner", "--policy and --escape-steps are options of --planner policy")
-    planner = make_planner(args.planner, **({"checkpoint": args.policy, "escape_steps": args.escape_steps}
-                                            if args.planner == "policy" else {}))
+    params = _policy_params(args)
+    if args.planner != "policy" and (args.policy or any(params.values())):
+        raise ConfigError("planner", "--policy, --escape-steps, --stall-steps and --shield-samples are options of "
+                                     "--planner policy")
+    planner = make_planner(args.planner, **({"checkpoint": args.policy, **params} if args.planner == "policy" else {}))
     result = planner.solve(problem, time_budget=args.time, seed=args.seed)
     print(f"problem      {grid.name} / {args.scenario}, seed {args.seed}")
     print(f"             robot 0 {np.round(starts[0], 3).tolist()} -> {np.round(goals[0], 3).tolist()}, "
@@ -122,6 +123,10 @@ def _cmd_plan(args: argparse.Namespace) -> int:
           f"iterations {result.iterations}")
     print(f"waypoints    {len(result.path)}; executable steps of {config.dt:g} s: {len(steps) - 1} "
           f"(makespan {(len(steps) - 1) * config.dt:.1f} s)")
+    if "blocked_moves" in result.stats:  # a policy rollout: the moves the simulator refused, and the hybrid's aids
+        aids = [f"{k.replace('_', ' ')} {result.stats[k]:.0f}" for k in ("shield_interventions", "stalls", "escape_steps")
+                if k in result.stats]
+        print(f"refused      {result.stats['blocked_moves']:.0f} moves" + (f" ({', '.join(aids)})" if aids else ""))
     if args.plot or args.gif:
         record = execute_joint_path(env, steps, goals, record_frames=bool(args.gif))
         bad = record.collision_count
@@ -385,6 +390,23 @@ def _cmd_rl_irl(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
+    """The policy planner's options (:class:`~narrowpass.planning.policy_planner.PolicyPlanner`)."""
+    p.add_argument("--escape-steps", type=int, default=0, metavar="K",
+                   help=prefix + "after a blocked move (or a stall, with --stall-steps), the robot moves K steps "
+                                 "with one random velocity (randomized escape; default 0 = off)")
+    p.add_argument("--stall-steps", type=int, default=0, metavar="W",
+                   help=prefix + "also escape when a robot moved less than 0.3 m in the last W steps (needs "
+                                 "--escape-steps; default 0 = off)")
+    p.add_argument("--shield-samples", type=int, default=0, metavar="M",
+                   help=prefix + "safety filter: draw M actions per robot and execute the most likely jointly "
+                                 "valid pair, so no move is ever refused (default 0 = off)")
+
+
+def _policy_params(args: argparse.Namespace) -> dict[str, int]:
+    return {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps, "shield_samples": args.shield_samples}
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, held_out_problems, summarize
 
@@ -394,7 +416,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     for name in args.methods.split(","):
         params = {}
         if name == "policy":
-            params = {"escape_steps": args.escape_steps, **({"checkpoint": args.policy} if args.policy else {})}
+            params = {**_policy_params(args), **({"checkpoint": args.policy} if args.policy else {})}
         summaries.append(summarize(evaluate_method(name, problems, expert, args.time, **params)))
     print(f"{args.instances} {args.scenario} queries (seeds {args.first_seed}..{args.first_seed + args.instances - 1}), "
           f"budget {args.time:g} s")
@@ -423,9 +445,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "ompl-* (OMPL's, with our validity checker; needs the ompl extra), policy (the trained "
                         "policy, each robot on its own observation; needs the irl extra). Default rrtstar")
     p.add_argument("--policy", default=None, help="policy checkpoint for --planner policy (default: the shipped one)")
-    p.add_argument("--escape-steps", type=int, default=0, metavar="K",
-                   help="--planner policy: after a blocked move, the robot moves K steps with one random velocity "
-                        "(randomized escape; default 0 = off)")
+    _add_policy_planner_args(p, "--planner policy: ")
     p.add_argument("--time", type=float, default=5.0, help="time budget in seconds (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the problem draw and the planner (default 0)")
     p.add_argument("--starts", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the starts")
@@ -565,8 +585,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "success rate, collisions, path length relative to the expert, makespan and planning time.")
     p.add_argument("--methods", default="rrtconnect,rrtstar,policy", help="comma-separated planner names (policy included)")
     p.add_argument("--policy", default=None, help="policy checkpoint (default: the shipped one)")
-    p.add_argument("--escape-steps", type=int, default=0, metavar="K",
-                   help="policy: after a blocked move, K steps with one random velocity (randomized escape; default 0)")
+    _add_policy_planner_args(p, "policy: ")
     p.add_argument("--scenario", default="swap", choices=["swap", "follow"])
     p.add_argument("--instances", type=int, default=20)
     p.add_argument("--first-seed", type=int, default=10_000, help="seed of the first query (default 10000, held out)")

@@ -12,6 +12,19 @@ potential field: when a robot's move is blocked (``TwoRobotSim.motion``'s flag),
 random velocity (uniform in ``[-vmax, vmax]^2``, drawn from the query's generator), then the
 policy acts again. A memoryless policy pressed against a wall sees the same observation step
 after step and repeats the refused move; this is where most held-out queries fail (README).
+``stall_steps = w > 0`` also starts an escape when a running robot's net displacement over the
+last ``w`` steps is below ``stall_distance`` (a policy that dithers in free space, in a local
+minimum of what it learned, is never blocked; this is the random-walk trigger of Barraquand &
+Latombe's planner).
+
+``shield_samples = m > 0`` puts a safety filter (a *shield*, Alshiekh et al. 2018) between the
+policy and the simulator: each step draws ``m`` actions per robot from the policy (the first is
+the action the unshielded planner would take), and the robots execute the jointly valid pair
+(:meth:`~narrowpass.planning.space.ValidityChecker.motion_valid`, the simulator's own collision
+model) of highest priority: an escape velocity while escaping, then the policy's own action, then
+the other samples by their log density, then standing still, which is always valid. No move is
+ever refused, so a shielded rollout has no collision by construction. The check is centralized
+(it sees both robots' moves), so the shielded planner is a hybrid, reported under its own name.
 """
 
 from __future__ import annotations
@@ -40,11 +53,21 @@ class PolicyPlanner(Planner):
     name = "policy"
 
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = False,
-                 config: SimConfig | None = None, simplify: bool = False, escape_steps: int = 0):
+                 config: SimConfig | None = None, simplify: bool = False, escape_steps: int = 0,
+                 shield_samples: int = 0, stall_steps: int = 0, stall_distance: float = 0.3):
         super().__init__(simplify=simplify)
-        if not (isinstance(escape_steps, int) and not isinstance(escape_steps, bool) and escape_steps >= 0):
-            raise ConfigError("escape_steps", f"must be a non-negative integer, got {escape_steps!r}")
+        for field_name, value in (("escape_steps", escape_steps), ("shield_samples", shield_samples),
+                                  ("stall_steps", stall_steps)):
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+                raise ConfigError(field_name, f"must be a non-negative integer, got {value!r}")
+        if stall_steps and not escape_steps:
+            raise ConfigError("stall_steps", "a stall starts an escape: set escape_steps > 0 as well")
+        if not (isinstance(stall_distance, (int, float)) and np.isfinite(stall_distance) and stall_distance > 0):
+            raise ConfigError("stall_distance", f"must be a positive number of metres, got {stall_distance!r}")
         self.escape_steps = escape_steps
+        self.shield_samples = shield_samples
+        self.stall_steps = stall_steps
+        self.stall_distance = float(stall_distance)
         from narrowpass.rl.policy import PolicyController, load_policy
 
         self.checkpoint = Path(checkpoint) if checkpoint is not None else DEFAULT_POLICY
@@ -56,11 +79,26 @@ class PolicyPlanner(Planner):
     def prepare(self, checker: ValidityChecker) -> None:
         super().prepare(checker)
         p = self.config.view_pixels
-        self.controller(np.zeros((1, 2, 4, p, p), np.uint8), np.zeros((1, 2, 3), np.float32), 1.0,
-                        np.zeros((1, 2, 3), np.float32))
+        images, vectors = np.zeros((1, 2, 4, p, p), np.uint8), np.zeros((1, 2, 3), np.float32)
+        self.controller(images, vectors, 1.0, vectors)
+        if self.shield_samples:
+            self.controller.candidates(images, vectors, 1.0, vectors, self.shield_samples)
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
+        import torch
+
+        # One intra-op thread: a batch of two observations gains nothing from more, and on a busy
+        # machine the extra threads made each rollout ~6 x slower (measured on 2 cores).
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            self._rollout(problem, checker, rng, deadline, t0, result)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _rollout(self, problem: PlanningProblem, checker: ValidityChecker, rng: np.random.Generator,
+                 deadline: float, t0: float, result: PlanResult) -> None:
         cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin, absorbing_goal=True,
                       max_steps=self.max_steps)
         if not self.controller.deterministic:
@@ -71,6 +109,10 @@ class PolicyPlanner(Planner):
         escape_velocity = np.zeros((2, 2))
         if self.escape_steps:
             result.stats["escape_steps"] = 0.0
+        if self.stall_steps:
+            result.stats["stalls"] = 0.0
+        if self.shield_samples:
+            result.stats["shield_interventions"] = 0.0
         sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
         sim.reset(problem.starts[None], problem.goals[None])
         images = np.empty((1, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
@@ -81,15 +123,33 @@ class PolicyPlanner(Planner):
         while not sim.done[0] and time.perf_counter() < deadline:
             sim.observe(images, goal)
             motion = sim.motion
-            action = self.controller(images, goal, cfg.vmax, motion)
+            running = sim.active[0]
+            if self.shield_samples:
+                samples, log_density = self.controller.candidates(images, goal, cfg.vmax, motion, self.shield_samples)
+                action = samples[0].copy()
+            else:
+                action = self.controller(images, goal, cfg.vmax, motion)
+            escaping = np.zeros(2, dtype=bool)
             if self.escape_steps:
                 start = (motion[0, :, 2] > 0) & (escape_left == 0)  # blocked last step, not escaping yet
+                if self.stall_steps and len(trail) > self.stall_steps:
+                    moved = np.linalg.norm(sim.positions[0] - trail[-1 - self.stall_steps].reshape(2, 2), axis=-1)
+                    stalled = running & (moved < self.stall_distance) & (escape_left == 0) & ~start
+                    result.stats["stalls"] += float(stalled.sum())
+                    start |= stalled
                 escape_left[start] = self.escape_steps
                 escape_velocity[start] = rng.uniform(-cfg.vmax, cfg.vmax, size=(int(start.sum()), 2))
                 escaping = escape_left > 0
                 action[0, escaping] = escape_velocity[escaping]
+            if self.shield_samples:
+                choice, action[0] = shielded_choice(checker, sim.positions[0], running, escaping, escape_velocity,
+                                                    samples[:, 0], log_density[:, 0], cfg.dt)
+                result.stats["shield_interventions"] += float((running & (choice != 0) & ~escaping).sum())
+                escaping &= choice == -1  # an escape velocity that is not valid ends the escape
+                escape_left[~escaping] = 0
+            if self.escape_steps:
                 escape_left[escaping] -= 1
-                result.stats["escape_steps"] += float((escaping & sim.active[0]).sum())  # parked: no effect
+                result.stats["escape_steps"] += float((escaping & running).sum())  # parked: no effect
             out = sim.step(action)
             collisions += int((out.collisions[0] != 0).sum())
             by_kind[[0, 1], out.collisions[0]] += 1
@@ -110,3 +170,39 @@ class PolicyPlanner(Planner):
                               f"{len(path) - 1} steps")
         keep = np.concatenate([[True], np.abs(np.diff(path, axis=0)).max(axis=1) > 0])
         result.path = path[keep]
+
+
+def shielded_choice(checker: ValidityChecker, positions: np.ndarray, running: np.ndarray, escaping: np.ndarray,
+                    escape_velocity: np.ndarray, samples: np.ndarray, log_density: np.ndarray,
+                    dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The shield's choice for both robots (module docstring): ``(choice (2,) int, velocity (2, 2))``,
+    with per robot ``choice`` ``-1`` for its escape velocity, ``k`` in ``[0, m)`` for the policy's
+    sample ``k`` (0: the policy's own action), ``m`` for standing still.
+
+    ``positions (2, 2)``; ``running (2,)`` and ``escaping (2,)`` bool; ``escape_velocity (2, 2)``;
+    ``samples (m, 2, 2)`` velocities with ``log_density (m, 2)``. A parked robot stands still. Among
+    the jointly valid pairs the one with the highest sum of per-robot priorities wins: escape 1e12,
+    the policy's action 1e6, a sample its log density, standing still -1e6, so a robot's rank
+    dominates its log densities. Standing still together is always valid from a valid state.
+    """
+    m = samples.shape[0]
+    options = np.concatenate([escape_velocity[None], samples, np.zeros((1, 2, 2))])  # option k + 1 is choice k
+    priority = np.concatenate([np.full((1, 2), -np.inf), log_density.astype(np.float64), np.full((1, 2), -1e6)])
+    priority[1] += 1e6
+    priority[0, escaping] = 1e12
+    priority[:, ~running] = -np.inf
+    priority[m + 1, ~running] = 0.0  # a parked robot's only option
+    q0 = positions.reshape(1, 4)
+    top = priority.argmax(axis=0)  # each robot's first option
+    velocity = options[top, [0, 1]]
+    if checker.motion_valid(q0, q0 + dt * velocity.reshape(1, 4))[0]:
+        return top - 1, velocity
+    k = m + 2
+    a, b = np.divmod(np.arange(k * k), k)
+    keep = np.isfinite(priority[a, 0]) & np.isfinite(priority[b, 1])
+    a, b = a[keep], b[keep]
+    q1 = q0 + dt * np.concatenate([options[a, 0], options[b, 1]], axis=1)
+    score = np.where(checker.motion_valid(q0, q1), priority[a, 0] + priority[b, 1], -np.inf)
+    best = int(np.argmax(score))
+    top = np.array([a[best], b[best]])
+    return top - 1, options[top, [0, 1]]

@@ -170,12 +170,45 @@ class PolicyController:
         self.deterministic = deterministic
         self.proprioception = uses_proprioception(policy)
 
-    def __call__(self, images: np.ndarray, goal: np.ndarray, vmax: float, motion: np.ndarray | None = None) -> np.ndarray:
+    def _gaussian(self, images: np.ndarray, goal: np.ndarray, motion: np.ndarray | None) -> torch.distributions.Normal:
+        """The pre-squash Gaussian of both robots of every world, as a batch of ``2 W``.
+
+        The operations of SB3's ``get_distribution`` (images scaled by 1/255, features, actor
+        head, ``std = exp(log_std)``) without its per-call preprocessing and argument checks, which
+        cost as much as the CNN on a batch of two; the numbers are the same (tested).
+        """
         w = images.shape[0]
         if self.proprioception and motion is None:
             raise ValueError("this policy observes its motion (proprioception): pass motion=sim.motion")
         obs = observation_tensors(images.reshape(2 * w, *images.shape[2:]), goal.reshape(2 * w, 3),
                                   motion.reshape(2 * w, 3) if self.proprioception else None)
+        obs["image"] = obs["image"] / 255.0
+        p = self.policy
+        mean = p.action_net(p.mlp_extractor.forward_actor(p.pi_features_extractor(obs)))
+        return torch.distributions.Normal(mean, torch.ones_like(mean) * p.log_std.exp(), validate_args=False)
+
+    def __call__(self, images: np.ndarray, goal: np.ndarray, vmax: float, motion: np.ndarray | None = None) -> np.ndarray:
+        w = images.shape[0]
         with torch.no_grad():
-            a = self.policy.get_distribution(obs).get_actions(deterministic=self.deterministic)
+            gaussian = self._gaussian(images, goal, motion)
+            a = torch.tanh(gaussian.mean if self.deterministic else gaussian.rsample())
         return vmax * a.numpy().astype(np.float64).reshape(w, 2, 2)
+
+    def candidates(self, images: np.ndarray, goal: np.ndarray, vmax: float, motion: np.ndarray | None,
+                   n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` actions per robot from one forward pass: velocities ``(n, W, 2, 2)`` and the exact log
+        density of each squashed action ``(n, W, 2)`` (``log N(u) - sum log(1 - tanh(u)^2)``).
+
+        Candidate 0 stands for the action :meth:`__call__` would take: ``tanh(mean)`` when
+        deterministic, else a sample like the others.
+        """
+        w = images.shape[0]
+        with torch.no_grad():
+            gaussian = self._gaussian(images, goal, motion)
+            u = gaussian.sample((n,))
+            if self.deterministic:
+                u[0] = gaussian.mean
+            # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+            log_density = (gaussian.log_prob(u) - 2.0 * (np.log(2.0) - u - torch.nn.functional.softplus(-2.0 * u))).sum(-1)
+        velocity = vmax * torch.tanh(u).numpy().astype(np.float64).reshape(n, w, 2, 2)
+        return velocity, log_density.numpy().astype(np.float64).reshape(n, w, 2)

@@ -1,0 +1,93 @@
+"""Where a policy query's time goes (issue: PPO / learning vs planning).
+
+One step of the policy planner (:mod:`narrowpass.planning.policy_planner`) renders both robots'
+views, runs the CNN once on the batch of two, and steps the simulator; behind the safety filter
+it also draws ``M`` actions per robot and checks the candidate pairs. This prints the cost of each
+part in microseconds per step (one torch thread, best of three timed blocks, as
+``benchmarks/env_step.py``), on a state of the reference swap problem, and the floor it sets
+for a rollout of a given length (``--steps``, default 150, about a solved swap query's): a query
+can be no faster than its forward passes.
+
+Usage: ``.venv/bin/python benchmarks/policy_step.py [--policy CHECKPOINT] [--samples 24] [--seconds 2]``
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from env_step import rate  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default=None, help="policy checkpoint (default: the shipped one)")
+    ap.add_argument("--samples", type=int, default=24, help="the safety filter's samples per robot (default 24)")
+    ap.add_argument("--steps", type=int, default=150, help="rollout length for the floor (default 150)")
+    ap.add_argument("--seconds", type=float, default=2.0, help="time per measurement (default 2)")
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(1)
+    from narrowpass.evaluate import held_out_problems
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.planning import ValidityChecker
+    from narrowpass.planning.policy_planner import DEFAULT_POLICY, shielded_choice
+    from narrowpass.rl.policy import PolicyController, load_policy
+    from narrowpass.sim import SimConfig, TwoRobotSim
+
+    problem = held_out_problems("swap", 1)[0]
+    cfg = SimConfig(robot_size=problem.robot_size)
+    policy, _ = load_policy(args.policy or DEFAULT_POLICY)
+    controller = PolicyController(policy, deterministic=False)
+    checker = ValidityChecker(CollisionModel(problem.grid, problem.robot_size))
+    sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
+    sim.reset(problem.starts[None], problem.goals[None])
+    images = np.empty((1, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
+    goal = np.empty((1, 2, 3), np.float32)
+    sim.observe(images, goal)
+    motion = sim.motion
+    samples, log_density = controller.candidates(images, goal, cfg.vmax, motion, args.samples)
+    running = np.ones(2, dtype=bool)
+    escape = np.zeros((2, 2))
+    # every sample refused: the filter's worst case, all pairs checked (a robot pushed into the wall)
+    blocked = np.repeat([[[-cfg.vmax, 0.0], [cfg.vmax, 0.0]]], args.samples, axis=0)
+    wall = np.array([[problem.grid.extent[0] + 0.5 * cfg.robot_size + 1e-3, 1.0], [5.0, 3.5]])
+
+    def step_sim() -> None:
+        sim.step(np.zeros((1, 2, 2)))  # a standing step: nothing is reached, the episode goes on
+
+    parts = {
+        "render both views (TwoRobotSim.observe)": lambda: sim.observe(images, goal),
+        "policy action, both robots (PolicyController)": lambda: controller(images, goal, cfg.vmax, motion),
+        f"policy, {args.samples} candidates per robot": lambda: controller.candidates(images, goal, cfg.vmax, motion,
+                                                                                      args.samples),
+        "filter: the policy's own pair valid (1 check)": lambda: shielded_choice(
+            checker, sim.positions[0], running, running & False, escape, samples[:, 0], log_density[:, 0], cfg.dt),
+        f"filter: every pair checked ({(args.samples + 1) ** 2} pairs)": lambda: shielded_choice(
+            checker, wall, running, running & False, escape, blocked, log_density[:, 0], cfg.dt),
+        "simulator step (TwoRobotSim.step)": step_sim,
+    }
+    micros = {}
+    print(f"{'part of one step':52s} {'us / step':>10s}")
+    for name, fn in parts.items():
+        micros[name] = 1e6 / rate(fn, args.seconds)
+        print(f"{name:52s} {micros[name]:10.1f}")
+    names = list(parts)
+    plain = micros[names[0]] + micros[names[1]] + micros[names[5]]
+    print(f"\nplain policy step (render + action + step): {plain:.0f} us; {args.steps} steps: {plain * args.steps / 1e3:.1f} ms")
+    print(f"forward passes alone, {args.steps} steps: {micros[names[1]] * args.steps / 1e3:.1f} ms (a query's floor)")
+
+
+if __name__ == "__main__":
+    main()
