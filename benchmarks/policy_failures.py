@@ -12,7 +12,7 @@ Usage::
 
     .venv/bin/python benchmarks/policy_failures.py [--policy src/narrowpass/data/policy.pt] \\
         [--scenario swap] [--instances 100] [--first-seed 10000] [--seed 0] [--escape-steps K] [--stall-steps W] \\
-        [--shield-samples M] [--deterministic] [--out FILE.json]
+        [--shield-samples M] [--shield joint|prioritized] [--deterministic] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -65,6 +65,7 @@ def main() -> None:
     ap.add_argument("--escape-steps", type=int, default=0)
     ap.add_argument("--stall-steps", type=int, default=0, help="also escape after a stall of W steps")
     ap.add_argument("--shield-samples", type=int, default=0, help="safety filter with M samples per robot")
+    ap.add_argument("--shield", default="joint", choices=["joint", "prioritized"], help="the filter's kind")
     ap.add_argument("--deterministic", action="store_true", help="act with tanh(mean) instead of sampling")
     ap.add_argument("--out", default=None, help="also write the per-query findings as JSON")
     args = ap.parse_args()
@@ -85,7 +86,7 @@ def main() -> None:
     model = CollisionModel(problems[0].grid, problems[0].robot_size, problems[0].margin)
     band = corridor_band(model, spec)
     params = {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps,
-              "shield_samples": args.shield_samples, "deterministic": args.deterministic}
+              "shield_samples": args.shield_samples, "shield": args.shield, "deterministic": args.deterministic}
     planner = make_planner("policy", **params, **({"checkpoint": args.policy} if args.policy else {}))
     tol = SimConfig().goal_tolerance
     findings, places, kinds = [], Counter(), Counter()
@@ -107,7 +108,7 @@ def main() -> None:
     solved = args.instances - len({f["query"] for f in findings})
     mode = "tanh(mean)" if args.deterministic else "sampled"
     print(f"{args.scenario}: {solved} / {args.instances} solved ({mode} actions, escape {args.escape_steps}, "
-          f"stall {args.stall_steps}, shield {args.shield_samples}); "
+          f"stall {args.stall_steps}, shield {args.shield_samples} {args.shield}); "
           f"the footprint fits the corridor for centre heights {band[0]:.3f}..{band[1]:.3f} m")
     if solved_seconds:
         print(f"refused moves in all: {refused_moves}; median planning time of the solved queries "

@@ -64,8 +64,15 @@ def main() -> None:
     blocked = np.repeat([[[-cfg.vmax, 0.0], [cfg.vmax, 0.0]]], args.samples, axis=0)
     wall = np.array([[problem.grid.extent[0] + 0.5 * cfg.robot_size + 1e-3, 1.0], [5.0, 3.5]])
 
+    calls = [0]
+    jiggle = np.array([[[0.5, 0.5], [-0.5, 0.5]]])
+
     def step_sim() -> None:
-        sim.step(np.zeros((1, 2, 2)))  # a standing step: nothing is reached, the episode goes on
+        # a moving step (swept checks included), back and forth near the starts; reset before the step limit
+        calls[0] += 1
+        if calls[0] % 300 == 0:
+            sim.reset(problem.starts[None], problem.goals[None])
+        sim.step(jiggle if calls[0] % 2 else -jiggle)
 
     parts = {
         "render both views (TwoRobotSim.observe)": lambda: sim.observe(images, goal),

@@ -121,6 +121,10 @@ def test_plan_with_the_shipped_policy(tmp_path, capsys):
     assert code in (0, 3) and "refused      0 moves (shield interventions" in out, out
     assert main(["plan", "--planner", "rrtconnect", "--shield-samples", "8"]) == 1
     assert "options of --planner policy" in capsys.readouterr().err
+    # evaluate names the hybrid
+    assert main(["evaluate", "--methods", "policy", "--instances", "1", "--shield-samples", "4", "--escape-steps", "3",
+                 "--stall-steps", "20", "--shield", "prioritized"]) == 0
+    assert "| policy + shield 4 prioritized + escape 3 on stall 20 | 1 |" in capsys.readouterr().out
 
 
 def test_evaluate_prints_the_table(capsys):

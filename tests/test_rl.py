@@ -400,6 +400,8 @@ def test_policy_candidates_carry_the_exact_squashed_density():
     velocity, _ = ctrl.candidates(images, goal, 0.5, None, 4)
     np.testing.assert_allclose(velocity[0], ctrl(images, goal, 0.5), atol=1e-6)
     assert not np.allclose(velocity[1], velocity[0])
+    with pytest.raises(ValueError, match="n must"):
+        ctrl.candidates(images, goal, 0.5, None, 0)
 
 
 def brute_force_shield(model, positions, running, escaping, escape_velocity, samples, log_density, dt):
@@ -423,6 +425,30 @@ def brute_force_shield(model, positions, running, escaping, escape_velocity, sam
             if model.joint_motion_valid(q0, q1)[0] and sa + sb > best_score:
                 best, best_score = (ka, kb), sa + sb
     return best
+
+
+def brute_force_prioritized(model, positions, running, escaping, escape_velocity, samples, log_density, dt):
+    """Robot 0's best option valid with robot 1 standing, then robot 1's best given robot 0's, one by one."""
+    m = len(samples)
+    chosen, moves = [], []
+    q0 = positions.reshape(1, 4)
+    for i in range(2):
+        if not running[i]:
+            options = [(m, np.zeros(2), 0.0)]
+        else:
+            options = ([(-1, escape_velocity[i], 1e12)] if escaping[i] else []) + [(0, samples[0, i], 1e6 + log_density[0, i])]
+            options += [(k, samples[k, i], log_density[k, i]) for k in range(1, m)] + [(m, np.zeros(2), -1e6)]
+        best, best_score = None, -np.inf
+        for k, v, score in options:
+            step = np.zeros(4)
+            if i == 1:
+                step[:2] = moves[0]
+            step[2 * i:2 * i + 2] = v
+            if model.joint_motion_valid(q0, q0 + dt * step[None])[0] and score > best_score:
+                best, best_score = (k, v), score
+        chosen.append(best[0])
+        moves.append(best[1])
+    return tuple(chosen)
 
 
 @settings(max_examples=60, deadline=None)
@@ -453,6 +479,13 @@ def test_shield_picks_the_best_jointly_valid_pair(seed, near, parked, escape):
                                        escape_velocity, samples, log_density, 0.1)
     assert tuple(choice) == brute_force_shield(model, q.reshape(2, 2), running, escaping & running, escape_velocity,
                                                samples, log_density, 0.1)
+    assert model.joint_motion_valid(q[None], q[None] + 0.1 * velocity.reshape(1, 4))[0]
+    assert np.all(velocity[~running] == 0)
+    # the prioritized (decentralized) filter: robot 0 first, robot 1 given robot 0's move
+    choice, velocity = shielded_choice(ValidityChecker(model), q.reshape(2, 2), running, escaping & running,
+                                       escape_velocity, samples, log_density, 0.1, "prioritized")
+    assert tuple(choice) == brute_force_prioritized(model, q.reshape(2, 2), running, escaping & running,
+                                                    escape_velocity, samples, log_density, 0.1)
     assert model.joint_motion_valid(q[None], q[None] + 0.1 * velocity.reshape(1, 4))[0]
     assert np.all(velocity[~running] == 0)
 
@@ -487,6 +520,17 @@ def test_shielded_policy_planner_never_collides_and_escapes_stalls(tmp_path):
     moved = np.abs(np.diff(r_h.path, axis=0)).sum()
     assert moved > np.abs(np.diff(r.path, axis=0)).sum()
     np.testing.assert_array_equal(r_h.path, hybrid.solve(box, 10.0, seed=0).path)  # seeded
+    # the prioritized filter: also no refused move, seeded; the planner's label names the hybrid
+    prioritized = make_planner("policy", checkpoint=wall, max_steps=40, shield_samples=8, escape_steps=3,
+                               stall_steps=5, shield="prioritized")
+    r_p = prioritized.solve(box, 10.0, seed=0)
+    assert r_p.stats["blocked_moves"] == 0 and ValidityChecker(model).path_valid(r_p.path)
+    np.testing.assert_array_equal(r_p.path, prioritized.solve(box, 10.0, seed=0).path)
+    assert prioritized.label == "policy + shield 8 prioritized + escape 3 on stall 5"
+    assert hybrid.label == "policy + shield 8 + escape 3 on stall 5"
+    # a deterministic policy behind the filter still samples its other candidates: seeded too
+    det = make_planner("policy", checkpoint=wall, max_steps=40, shield_samples=8, deterministic=True)
+    np.testing.assert_array_equal(det.solve(box, 10.0, seed=3).path, det.solve(box, 10.0, seed=3).path)
     # without the shield, the stall trigger works on its own as well
     r_s = make_planner("policy", checkpoint=wall, max_steps=40, escape_steps=3, stall_steps=5).solve(box, 10.0, seed=0)
     assert r_s.stats["stalls"] > 0
@@ -496,6 +540,12 @@ def test_shielded_policy_planner_never_collides_and_escapes_stalls(tmp_path):
         make_planner("policy", checkpoint=wall, shield_samples=-1)
     with pytest.raises(ConfigError, match="stall_distance"):
         make_planner("policy", checkpoint=wall, escape_steps=3, stall_steps=5, stall_distance=float("nan"))
+    with pytest.raises(ConfigError, match="stall_distance"):
+        make_planner("policy", checkpoint=wall, escape_steps=3, stall_steps=5, stall_distance=True)
+    with pytest.raises(ConfigError, match="only a stall"):  # under the filter nothing is refused
+        make_planner("policy", checkpoint=wall, shield_samples=8, escape_steps=3)
+    with pytest.raises(ConfigError, match="shield"):
+        make_planner("policy", checkpoint=wall, shield_samples=8, shield="central")
 
 
 def test_geodesic_distance_and_shaping_telescopes():

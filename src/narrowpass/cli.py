@@ -106,8 +106,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     problem = PlanningProblem(grid, starts, goals, robot_size=config.robot_size)
     params = _policy_params(args)
     if args.planner != "policy" and (args.policy or any(params.values())):
-        raise ConfigError("planner", "--policy, --escape-steps, --stall-steps and --shield-samples are options of "
-                                     "--planner policy")
+        raise ConfigError("planner", "--policy, --escape-steps, --stall-steps, --shield-samples and --shield are "
+                                     "options of --planner policy")
     planner = make_planner(args.planner, **({"checkpoint": args.policy, **params} if args.planner == "policy" else {}))
     result = planner.solve(problem, time_budget=args.time, seed=args.seed)
     print(f"problem      {grid.name} / {args.scenario}, seed {args.seed}")
@@ -399,12 +399,19 @@ def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
                    help=prefix + "also escape when a robot moved less than 0.3 m in the last W steps (needs "
                                  "--escape-steps; default 0 = off)")
     p.add_argument("--shield-samples", type=int, default=0, metavar="M",
-                   help=prefix + "safety filter: draw M actions per robot and execute the most likely jointly "
-                                 "valid pair, so no move is ever refused (default 0 = off)")
+                   help=prefix + "safety filter: draw M actions per robot and execute only valid moves (the "
+                                 "policy's own action first, then the samples by likelihood, then standing "
+                                 "still), so no move is ever refused (default 0 = off)")
+    p.add_argument("--shield", default="joint", choices=["joint", "prioritized"],
+                   help=prefix + "who the filter checks: the best jointly valid pair (centralized), or robot 0 "
+                                 "first and robot 1 given robot 0's move (decentralized, one message; default joint)")
 
 
-def _policy_params(args: argparse.Namespace) -> dict[str, int]:
-    return {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps, "shield_samples": args.shield_samples}
+def _policy_params(args: argparse.Namespace) -> dict[str, int | str]:
+    params = {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps, "shield_samples": args.shield_samples}
+    if args.shield != "joint":
+        params["shield"] = args.shield
+    return params
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:

@@ -15,16 +15,29 @@ after step and repeats the refused move; this is where most held-out queries fai
 ``stall_steps = w > 0`` also starts an escape when a running robot's net displacement over the
 last ``w`` steps is below ``stall_distance`` (a policy that dithers in free space, in a local
 minimum of what it learned, is never blocked; this is the random-walk trigger of Barraquand &
-Latombe's planner).
+Latombe's planner). The window still spans the stall when an escape ends, so escapes follow one
+another, a random walk, until the robot has moved ``stall_distance`` in ``w`` steps; the
+``stalls`` statistic counts the escapes a stall started.
 
 ``shield_samples = m > 0`` puts a safety filter (a *shield*, Alshiekh et al. 2018) between the
-policy and the simulator: each step draws ``m`` actions per robot from the policy (the first is
-the action the unshielded planner would take), and the robots execute the jointly valid pair
-(:meth:`~narrowpass.planning.space.ValidityChecker.motion_valid`, the simulator's own collision
-model) of highest priority: an escape velocity while escaping, then the policy's own action, then
-the other samples by their log density, then standing still, which is always valid. No move is
-ever refused, so a shielded rollout has no collision by construction. The check is centralized
-(it sees both robots' moves), so the shielded planner is a hybrid, reported under its own name.
+policy and the simulator: each step draws ``m`` actions per robot from the policy (candidate 0
+plays the part of the policy's own action: ``tanh(mean)`` when deterministic, else a sample like
+the others), and the robots execute valid moves, checked with
+:meth:`~narrowpass.planning.space.ValidityChecker.motion_valid` (the simulator's own collision
+model), in this order of priority: an escape velocity while escaping, then the policy's own
+action, then the other samples by their log density, then standing still. No move is ever
+refused, so a shielded rollout has no collision by construction. ``shield`` says who checks:
+
+* ``"joint"``: the jointly valid pair of highest summed priority (centralized: the check sees
+  both robots' candidates; one check, and when that pair is invalid one batched check of up to
+  ``(m + 2)^2`` pairs);
+* ``"prioritized"``: robot 0 takes its best move that is valid with robot 1 standing, then
+  robot 1 its best move that is valid with robot 0's chosen one (decentralized with one message
+  per step, robot 0's move, as in prioritized planning; robot 1 standing still is always valid
+  then, so the pair is).
+
+Under the filter no move is refused, so its escape needs the stall trigger. A shielded planner
+is a hybrid: its :attr:`~PolicyPlanner.label` names the filter and the escape.
 """
 
 from __future__ import annotations
@@ -40,6 +53,7 @@ from narrowpass.planning.space import JointStateSpace, Planner, PlanResult, Plan
 from narrowpass.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
 
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
+SHIELDS = ("joint", "prioritized")
 
 
 class PolicyPlanner(Planner):
@@ -54,7 +68,8 @@ class PolicyPlanner(Planner):
 
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = False,
                  config: SimConfig | None = None, simplify: bool = False, escape_steps: int = 0,
-                 shield_samples: int = 0, stall_steps: int = 0, stall_distance: float = 0.3):
+                 shield_samples: int = 0, stall_steps: int = 0, stall_distance: float = 0.3,
+                 shield: str = "joint"):
         super().__init__(simplify=simplify)
         for field_name, value in (("escape_steps", escape_steps), ("shield_samples", shield_samples),
                                   ("stall_steps", stall_steps)):
@@ -62,12 +77,19 @@ class PolicyPlanner(Planner):
                 raise ConfigError(field_name, f"must be a non-negative integer, got {value!r}")
         if stall_steps and not escape_steps:
             raise ConfigError("stall_steps", "a stall starts an escape: set escape_steps > 0 as well")
-        if not (isinstance(stall_distance, (int, float)) and np.isfinite(stall_distance) and stall_distance > 0):
+        if shield_samples and escape_steps and not stall_steps:
+            raise ConfigError("escape_steps", "under the safety filter no move is refused, so only a stall can start "
+                                              "an escape: set stall_steps > 0 as well")
+        if not (isinstance(stall_distance, (int, float)) and not isinstance(stall_distance, bool)
+                and np.isfinite(stall_distance) and stall_distance > 0):
             raise ConfigError("stall_distance", f"must be a positive number of metres, got {stall_distance!r}")
+        if shield not in SHIELDS:
+            raise ConfigError("shield", f"must be one of {SHIELDS}, got {shield!r}")
         self.escape_steps = escape_steps
         self.shield_samples = shield_samples
         self.stall_steps = stall_steps
         self.stall_distance = float(stall_distance)
+        self.shield = shield
         from narrowpass.rl.policy import PolicyController, load_policy
 
         self.checkpoint = Path(checkpoint) if checkpoint is not None else DEFAULT_POLICY
@@ -75,6 +97,18 @@ class PolicyPlanner(Planner):
         self.controller = PolicyController(policy, deterministic=deterministic)
         self.max_steps = int(max_steps)
         self.config = config or SimConfig()
+
+    @property
+    def label(self) -> str:
+        """The method's name in evaluation tables: ``policy``, or the hybrid it is."""
+        parts = ["policy"]
+        if self.shield_samples:
+            parts.append(f"shield {self.shield_samples}" + (" prioritized" if self.shield == "prioritized" else ""))
+        if self.escape_steps:
+            trigger = "" if not self.stall_steps else (f" on stall {self.stall_steps}" if self.shield_samples
+                                                        else f" on refusal or stall {self.stall_steps}")
+            parts.append(f"escape {self.escape_steps}{trigger}")
+        return " + ".join(parts)
 
     def prepare(self, checker: ValidityChecker) -> None:
         super().prepare(checker)
@@ -101,7 +135,7 @@ class PolicyPlanner(Planner):
                  deadline: float, t0: float, result: PlanResult) -> None:
         cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin, absorbing_goal=True,
                       max_steps=self.max_steps)
-        if not self.controller.deterministic:
+        if not self.controller.deterministic or self.shield_samples:
             import torch
 
             torch.manual_seed(int(rng.integers(2**31)))  # the same seed, the same sampled actions
@@ -143,7 +177,7 @@ class PolicyPlanner(Planner):
                 action[0, escaping] = escape_velocity[escaping]
             if self.shield_samples:
                 choice, action[0] = shielded_choice(checker, sim.positions[0], running, escaping, escape_velocity,
-                                                    samples[:, 0], log_density[:, 0], cfg.dt)
+                                                    samples[:, 0], log_density[:, 0], cfg.dt, self.shield)
                 result.stats["shield_interventions"] += float((running & (choice != 0) & ~escaping).sum())
                 escaping &= choice == -1  # an escape velocity that is not valid ends the escape
                 escape_left[~escaping] = 0
@@ -174,16 +208,18 @@ class PolicyPlanner(Planner):
 
 def shielded_choice(checker: ValidityChecker, positions: np.ndarray, running: np.ndarray, escaping: np.ndarray,
                     escape_velocity: np.ndarray, samples: np.ndarray, log_density: np.ndarray,
-                    dt: float) -> tuple[np.ndarray, np.ndarray]:
+                    dt: float, shield: str = "joint") -> tuple[np.ndarray, np.ndarray]:
     """The shield's choice for both robots (module docstring): ``(choice (2,) int, velocity (2, 2))``,
     with per robot ``choice`` ``-1`` for its escape velocity, ``k`` in ``[0, m)`` for the policy's
     sample ``k`` (0: the policy's own action), ``m`` for standing still.
 
     ``positions (2, 2)``; ``running (2,)`` and ``escaping (2,)`` bool; ``escape_velocity (2, 2)``;
-    ``samples (m, 2, 2)`` velocities with ``log_density (m, 2)``. A parked robot stands still. Among
-    the jointly valid pairs the one with the highest sum of per-robot priorities wins: escape 1e12,
-    the policy's action 1e6, a sample its log density, standing still -1e6, so a robot's rank
-    dominates its log densities. Standing still together is always valid from a valid state.
+    ``samples (m, 2, 2)`` velocities with ``log_density (m, 2)``. A parked robot stands still. The
+    per-robot priorities are: escape 1e12, the policy's action 1e6 plus its log density, a sample
+    its log density, standing still -1e6, so a robot's rank dominates its log densities. With
+    ``shield="joint"`` the jointly valid pair with the highest sum wins (standing still together
+    is always valid from a valid state); with ``"prioritized"`` robot 0's best move valid with
+    robot 1 standing, then robot 1's best move valid with robot 0's.
     """
     m = samples.shape[0]
     options = np.concatenate([escape_velocity[None], samples, np.zeros((1, 2, 2))])  # option k + 1 is choice k
@@ -193,6 +229,18 @@ def shielded_choice(checker: ValidityChecker, positions: np.ndarray, running: np
     priority[:, ~running] = -np.inf
     priority[m + 1, ~running] = 0.0  # a parked robot's only option
     q0 = positions.reshape(1, 4)
+    if shield == "prioritized":
+        top = np.zeros(2, dtype=np.int64)
+        for i in range(2):
+            q1 = np.repeat(q0, m + 2, axis=0)
+            if i == 1:
+                q1[:, :2] += dt * options[top[0], 0]  # robot 0's chosen move, the one message
+            q1[:, 2 * i:2 * i + 2] += dt * options[:, i]
+            score = np.where(np.isfinite(priority[:, i]) & checker.motion_valid(q0, q1), priority[:, i], -np.inf)
+            top[i] = int(np.argmax(score))
+            if not np.isfinite(score[top[i]]):
+                raise RuntimeError(f"no valid move for robot {i} from {positions.tolist()} (an invalid state?)")
+        return top - 1, options[top, [0, 1]]
     top = priority.argmax(axis=0)  # each robot's first option
     velocity = options[top, [0, 1]]
     if checker.motion_valid(q0, q0 + dt * velocity.reshape(1, 4))[0]:
@@ -204,5 +252,7 @@ def shielded_choice(checker: ValidityChecker, positions: np.ndarray, running: np
     q1 = q0 + dt * np.concatenate([options[a, 0], options[b, 1]], axis=1)
     score = np.where(checker.motion_valid(q0, q1), priority[a, 0] + priority[b, 1], -np.inf)
     best = int(np.argmax(score))
+    if not np.isfinite(score[best]):
+        raise RuntimeError(f"no valid pair of moves from {positions.tolist()} (an invalid state?)")
     top = np.array([a[best], b[best]])
     return top - 1, options[top, [0, 1]]

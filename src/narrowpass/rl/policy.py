@@ -175,7 +175,8 @@ class PolicyController:
 
         The operations of SB3's ``get_distribution`` (images scaled by 1/255, features, actor
         head, ``std = exp(log_std)``) without its per-call preprocessing and argument checks, which
-        cost as much as the CNN on a batch of two; the numbers are the same (tested).
+        add about 12 % to a call on a batch of two (README, "Policy queries"); the numbers are the
+        same, bit for bit (tested).
         """
         w = images.shape[0]
         if self.proprioception and motion is None:
@@ -194,14 +195,16 @@ class PolicyController:
             a = torch.tanh(gaussian.mean if self.deterministic else gaussian.rsample())
         return vmax * a.numpy().astype(np.float64).reshape(w, 2, 2)
 
-    def candidates(self, images: np.ndarray, goal: np.ndarray, vmax: float, motion: np.ndarray | None,
-                   n: int) -> tuple[np.ndarray, np.ndarray]:
+    def candidates(self, images: np.ndarray, goal: np.ndarray, vmax: float, motion: np.ndarray | None = None,
+                   n: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """``n`` actions per robot from one forward pass: velocities ``(n, W, 2, 2)`` and the exact log
         density of each squashed action ``(n, W, 2)`` (``log N(u) - sum log(1 - tanh(u)^2)``).
 
         Candidate 0 stands for the action :meth:`__call__` would take: ``tanh(mean)`` when
         deterministic, else a sample like the others.
         """
+        if not (isinstance(n, int) and n >= 1):
+            raise ValueError(f"n must be a positive number of candidates, got {n!r}")
         w = images.shape[0]
         with torch.no_grad():
             gaussian = self._gaussian(images, goal, motion)
