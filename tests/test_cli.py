@@ -119,6 +119,7 @@ def test_plan_with_the_shipped_policy(tmp_path, capsys):
                  "--escape-steps", "3", "--stall-steps", "20"])
     out = capsys.readouterr().out
     assert code in (0, 3) and "refused      0 moves (shield interventions" in out, out
+    assert "planner      policy + shield 8 + escape 3 on stall 20" in out
     assert main(["plan", "--planner", "rrtconnect", "--shield-samples", "8"]) == 1
     assert "options of --planner policy" in capsys.readouterr().err
     # evaluate names the hybrid

@@ -90,6 +90,7 @@ class PolicyPlanner(Planner):
         self.stall_steps = stall_steps
         self.stall_distance = float(stall_distance)
         self.shield = shield
+        self.name = self.label  # results and pictures name the hybrid
         from narrowpass.rl.policy import PolicyController, load_policy
 
         self.checkpoint = Path(checkpoint) if checkpoint is not None else DEFAULT_POLICY
