@@ -13,7 +13,7 @@ Usage::
 
     .venv/bin/python benchmarks/learning_vs_planning.py --policy learned=src/narrowpass/data/policy.pt \\
         [--instances 20] [--budget 5] [--scenarios swap,follow] [--escape-steps K] \\
-        [--shield-samples M --stall-steps W [--shield joint,prioritized]] [--out results/rl]
+        [--shield-samples M --stall-steps W [--shield joint,prioritized,independent]] [--out results/rl]
 
 ``--escape-steps K`` adds each policy with the randomized escape after a blocked move;
 ``--shield-samples M`` (with ``--escape-steps K --stall-steps W``) adds each policy behind the
@@ -103,14 +103,15 @@ def main() -> None:
                          "--escape-steps on a stall of --stall-steps, when given)")
     ap.add_argument("--stall-steps", type=int, default=0, help="stall window of the shielded variant")
     ap.add_argument("--shield", default="joint",
-                    help="the filter's kind(s) for the shielded variants: joint, prioritized or joint,prioritized")
+                    help="the filter's kinds for the shielded variants, comma-separated: joint, prioritized, "
+                         "independent (default joint)")
     ap.add_argument("--out", default="results/rl")
     args = ap.parse_args()
     shields = args.shield.split(",")
     if args.stall_steps and not args.escape_steps:
         ap.error("--stall-steps starts the escape of --escape-steps: give both")
-    if not set(shields) <= {"joint", "prioritized"}:
-        ap.error(f"--shield: joint and/or prioritized, got {args.shield!r}")
+    if not set(shields) <= {"joint", "prioritized", "independent"}:
+        ap.error(f"--shield: a comma-separated list of joint, prioritized, independent; got {args.shield!r}")
 
     import matplotlib
 
@@ -144,7 +145,7 @@ def main() -> None:
                          for label, ck in policies.items()]
         for shield in shields if args.shield_samples else []:
             hybrid = {"shield_samples": args.shield_samples, "shield": shield}
-            name = f"shield {args.shield_samples}" + (" prioritized" if shield == "prioritized" else "")
+            name = f"shield {args.shield_samples}" + (f" {shield}" if shield != "joint" else "")
             if args.stall_steps:
                 hybrid.update(escape_steps=args.escape_steps, stall_steps=args.stall_steps)
                 name += f" + escape {args.escape_steps} on stall {args.stall_steps}"

@@ -12,7 +12,7 @@ Usage::
 
     .venv/bin/python benchmarks/policy_failures.py [--policy src/narrowpass/data/policy.pt] \\
         [--scenario swap] [--instances 100] [--first-seed 10000] [--seed 0] [--escape-steps K] [--stall-steps W] \\
-        [--shield-samples M] [--shield joint|prioritized] [--deterministic] [--out FILE.json]
+        [--shield-samples M] [--shield joint|prioritized|independent] [--deterministic] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -65,7 +65,8 @@ def main() -> None:
     ap.add_argument("--escape-steps", type=int, default=0)
     ap.add_argument("--stall-steps", type=int, default=0, help="also escape after a stall of W steps")
     ap.add_argument("--shield-samples", type=int, default=0, help="safety filter with M samples per robot")
-    ap.add_argument("--shield", default="joint", choices=["joint", "prioritized"], help="the filter's kind")
+    ap.add_argument("--shield", default="joint", choices=["joint", "prioritized", "independent"],
+                    help="the filter's kind")
     ap.add_argument("--deterministic", action="store_true", help="act with tanh(mean) instead of sampling")
     ap.add_argument("--out", default=None, help="also write the per-query findings as JSON")
     args = ap.parse_args()

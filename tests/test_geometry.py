@@ -183,8 +183,10 @@ def random_grids(draw, max_side: int = 15):
     w = draw(st.integers(1, max_side))
     occ = draw(occupancies(h, w))
     res = draw(st.one_of(st.sampled_from([0.06, 0.05, 0.1, 1 / 3, 1.0]), st.floats(0.01, 2.0)))
-    x0 = draw(st.floats(-10, 10))
-    y0 = draw(st.floats(-10, 10))
+    # no subnormal origins: GEOS, the reference, gets intersections wrong with them (a box from
+    # y = 1.1e-308 meets an overlapping square in area 0), while our model is right
+    x0 = draw(st.floats(-10, 10, allow_subnormal=False))
+    y0 = draw(st.floats(-10, 10, allow_subnormal=False))
     return OccupancyGrid(occ, res, (x0, y0))
 
 
@@ -196,7 +198,7 @@ def robot_sizes(draw, grid: OccupancyGrid):
 
 
 def coords(lo: float, hi: float):
-    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False, allow_subnormal=False)
 
 
 @st.composite

@@ -451,6 +451,58 @@ def brute_force_prioritized(model, positions, running, escaping, escape_velocity
     return tuple(chosen)
 
 
+def brute_force_independent(model, positions, running, escaping, escape_velocity, samples, log_density, dt, vmax):
+    """Each robot's best option free of the map and clear of the other on a fine grid of times,
+    against the worst the other can do (each axis's gap closed by t * vmax * dt), else standing."""
+    m = len(samples)
+    reach = model.kernel_args[-1] + 1e-9
+    t = np.linspace(0.0, 1.0, 4001)
+    chosen = []
+    for i in range(2):
+        if not running[i]:
+            chosen.append(m)
+            continue
+        options = ([(-1, escape_velocity[i], 1e12)] if escaping[i] else []) + [(0, samples[0, i], 1e6 + log_density[0, i])]
+        options += [(k, samples[k, i], log_density[k, i]) for k in range(1, m)] + [(m, np.zeros(2), -1e6)]
+        other_step = vmax * dt if running[1 - i] else 0.0
+        best, best_score = m, -np.inf
+        for k, v, score in options:
+            a0 = positions[i]
+            if model.sweep_collides(a0[None], (a0 + dt * v)[None])[0]:
+                continue
+            rel = (a0 - positions[1 - i])[None] + t[:, None] * (dt * v)[None]
+            gap = np.abs(rel).max(axis=1) - t * other_step
+            # a grid can only overestimate the minimum, by at most its Lipschitz constant times the spacing
+            if gap.min() - (np.abs(dt * v).max() + other_step) / 4000 >= reach and score > best_score:
+                best, best_score = k, score
+        chosen.append(best)
+    return tuple(chosen)
+
+
+@settings(max_examples=200, deadline=None)
+@given(offset=st.tuples(*[st.floats(-1.0, 1.0)] * 2), move=st.tuples(*[st.floats(-0.2, 0.2)] * 2),
+       other_step=st.floats(0.0, 0.2), seed=st.integers(0, 2**31 - 1))
+def test_worst_case_separation_is_the_minimum_over_the_motion_and_no_move_beats_it(offset, move, other_step, seed):
+    from narrowpass.geometry import worst_case_separation
+
+    d, v = np.array([offset]), np.array([move])
+    w = worst_case_separation(d, v, other_step)[0]
+    t = np.linspace(0.0, 1.0, 20001)
+    g = np.maximum(np.abs(d + t[:, None] * v).max(axis=1) - t * other_step, 0.0)
+    assert w <= g.min() + 1e-12 and w >= g.min() - (np.abs(v).max() + other_step) / 20000 - 1e-12
+    # no move of the other robot within the bound brings the centres closer than that (exact sweep)
+    rng = np.random.default_rng(seed)
+    others = np.concatenate([rng.uniform(-other_step, other_step, (64, 2)),
+                             other_step * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])])
+    model_reach = max(w - 1e-9, 0.0)
+    if model_reach > 0:
+        from narrowpass.geometry import _relative_sweep_collides_kernel
+
+        a0 = np.broadcast_to(d, others.shape).copy()
+        hits = _relative_sweep_collides_kernel(a0, a0 + v, np.zeros_like(others), others, model_reach)
+        assert not hits.any()
+
+
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), near=st.booleans(), parked=st.integers(0, 2), escape=st.integers(0, 3))
 def test_shield_picks_the_best_jointly_valid_pair(seed, near, parked, escape):
@@ -486,6 +538,13 @@ def test_shield_picks_the_best_jointly_valid_pair(seed, near, parked, escape):
                                        escape_velocity, samples, log_density, 0.1, "prioritized")
     assert tuple(choice) == brute_force_prioritized(model, q.reshape(2, 2), running, escaping & running,
                                                     escape_velocity, samples, log_density, 0.1)
+    assert model.joint_motion_valid(q[None], q[None] + 0.1 * velocity.reshape(1, 4))[0]
+    assert np.all(velocity[~running] == 0)
+    # the independent filter (no message): each robot's choice is safe against any move of the other
+    choice, velocity = shielded_choice(ValidityChecker(model), q.reshape(2, 2), running, escaping & running,
+                                       escape_velocity, samples, log_density, 0.1, "independent", 1.0)
+    assert tuple(choice) == brute_force_independent(model, q.reshape(2, 2), running, escaping & running,
+                                                    escape_velocity, samples, log_density, 0.1, 1.0)
     assert model.joint_motion_valid(q[None], q[None] + 0.1 * velocity.reshape(1, 4))[0]
     assert np.all(velocity[~running] == 0)
 
@@ -528,6 +587,11 @@ def test_shielded_policy_planner_never_collides_and_escapes_stalls(tmp_path):
     np.testing.assert_array_equal(r_p.path, prioritized.solve(box, 10.0, seed=0).path)
     assert prioritized.label == "policy + shield 8 prioritized + escape 3 on stall 5"
     assert hybrid.label == "policy + shield 8 + escape 3 on stall 5"
+    independent = make_planner("policy", checkpoint=wall, max_steps=40, shield_samples=8, escape_steps=3,
+                               stall_steps=5, shield="independent")
+    r_i = independent.solve(box, 10.0, seed=0)
+    assert r_i.stats["blocked_moves"] == 0 and ValidityChecker(model).path_valid(r_i.path)
+    assert independent.label == "policy + shield 8 independent + escape 3 on stall 5"
     # a deterministic policy behind the filter still samples its other candidates: seeded too
     det = make_planner("policy", checkpoint=wall, max_steps=40, shield_samples=8, deterministic=True)
     np.testing.assert_array_equal(det.solve(box, 10.0, seed=3).path, det.solve(box, 10.0, seed=3).path)

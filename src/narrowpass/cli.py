@@ -402,9 +402,10 @@ def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
                    help=prefix + "safety filter: draw M actions per robot and execute only valid moves (the "
                                  "policy's own action first, then the samples by likelihood, then standing "
                                  "still), so no move is ever refused (default 0 = off)")
-    p.add_argument("--shield", default="joint", choices=["joint", "prioritized"],
-                   help=prefix + "who the filter checks: the best jointly valid pair (centralized), or robot 0 "
-                                 "first and robot 1 given robot 0's move (decentralized, one message; default joint)")
+    p.add_argument("--shield", default="joint", choices=["joint", "prioritized", "independent"],
+                   help=prefix + "who the filter checks: the best jointly valid pair (centralized), robot 0 first "
+                                 "and robot 1 given robot 0's move (one message), or each robot alone against any "
+                                 "move of the other (no message; default joint)")
 
 
 def _policy_params(args: argparse.Namespace) -> dict[str, int | str]:

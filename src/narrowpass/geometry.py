@@ -49,6 +49,35 @@ def h2h_collision(xy_a: np.ndarray, xy_b: np.ndarray, size: float, margin: float
     return np.maximum(d[..., 0], d[..., 1]) < size + margin - H2H_EPS
 
 
+def worst_case_separation(offset: np.ndarray, move: np.ndarray, other_step: float) -> np.ndarray:
+    """``(N,)``: the smallest Chebyshev distance between two robot centres while the first moves
+    straight by ``move (N, 2)`` and the second, at the same time, straight by any displacement in
+    ``[-other_step, other_step]^2`` (``offset (N, 2)``: first centre minus second, at the start).
+
+    At time ``t in [0, 1]`` the second robot can close each axis's gap by at most ``t * other_step``,
+    independently, so the distance it can force is ``g(t) = max_k max(0, |offset_k + t move_k| -
+    t other_step)``. ``g`` is convex and piecewise linear, so its minimum over ``[0, 1]`` lies at an
+    end, at a kink of one axis's term (``offset_k + t move_k = 0``) or where the two terms cross
+    (``|offset_0 + t move_0| = |offset_1 + t move_1|``); all of these are tried. A first robot whose
+    value is at least the contact distance cannot touch the second, whatever the second does.
+    """
+    d = np.asarray(offset, dtype=np.float64).reshape(-1, 2)
+    v = np.asarray(move, dtype=np.float64).reshape(-1, 2)
+    if d.shape != v.shape:
+        raise ValueError(f"offset and move must have the same shape, got {d.shape} and {v.shape}")
+    if not (np.isfinite(other_step) and other_step >= 0):
+        raise ValueError(f"other_step must be a non-negative number of metres, got {other_step!r}")
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # non-finite times are dropped
+        times = [np.zeros(len(d)), np.ones(len(d)), -d[:, 0] / v[:, 0], -d[:, 1] / v[:, 1],
+                 (d[:, 1] - d[:, 0]) / (v[:, 0] - v[:, 1]), (-d[:, 1] - d[:, 0]) / (v[:, 0] + v[:, 1])]
+    best = np.full(len(d), np.inf)
+    for t in times:
+        t = np.where(np.isfinite(t), np.clip(t, 0.0, 1.0), 0.0)
+        gap = np.abs(d + t[:, None] * v).max(axis=1) - t * other_step
+        best = np.minimum(best, np.maximum(gap, 0.0))
+    return best
+
+
 @numba.njit(cache=True, inline="always")
 def _segment_enters_box(px: float, py: float, dx: float, dy: float,
                         xlo: float, xhi: float, ylo: float, yhi: float) -> bool:

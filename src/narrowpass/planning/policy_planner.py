@@ -34,7 +34,12 @@ refused, so a shielded rollout has no collision by construction. ``shield`` says
 * ``"prioritized"``: robot 0 takes its best move that is valid with robot 1 standing, then
   robot 1 its best move that is valid with robot 0's chosen one (decentralized with one message
   per step, robot 0's move, as in prioritized planning; robot 1 standing still is always valid
-  then, so the pair is).
+  then, so the pair is);
+* ``"independent"``: each robot alone takes its best move that is free of the map and keeps clear
+  of the other robot *whatever* the other does in the same step (any move within ``vmax * dt`` per
+  axis, or none if it is parked; :func:`~narrowpass.geometry.worst_case_separation`), and stands
+  still when it has none. No message is needed, and the pair is valid: a moving robot's move is
+  safe against any move of the other, and two standing robots do not collide.
 
 Under the filter no move is refused, so its escape needs the stall trigger. A shielded planner
 is a hybrid: its :attr:`~PolicyPlanner.label` names the filter and the escape.
@@ -49,11 +54,12 @@ from pathlib import Path
 import numpy as np
 
 from narrowpass.errors import ConfigError
+from narrowpass.geometry import worst_case_separation
 from narrowpass.planning.space import JointStateSpace, Planner, PlanResult, PlanningProblem, ValidityChecker
 from narrowpass.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
 
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
-SHIELDS = ("joint", "prioritized")
+SHIELDS = ("joint", "prioritized", "independent")
 
 
 class PolicyPlanner(Planner):
@@ -104,7 +110,7 @@ class PolicyPlanner(Planner):
         """The method's name in evaluation tables: ``policy``, or the hybrid it is."""
         parts = ["policy"]
         if self.shield_samples:
-            parts.append(f"shield {self.shield_samples}" + (" prioritized" if self.shield == "prioritized" else ""))
+            parts.append(f"shield {self.shield_samples}" + (f" {self.shield}" if self.shield != "joint" else ""))
         if self.escape_steps:
             trigger = "" if not self.stall_steps else (f" on stall {self.stall_steps}" if self.shield_samples
                                                         else f" on refusal or stall {self.stall_steps}")
@@ -178,7 +184,7 @@ class PolicyPlanner(Planner):
                 action[0, escaping] = escape_velocity[escaping]
             if self.shield_samples:
                 choice, action[0] = shielded_choice(checker, sim.positions[0], running, escaping, escape_velocity,
-                                                    samples[:, 0], log_density[:, 0], cfg.dt, self.shield)
+                                                    samples[:, 0], log_density[:, 0], cfg.dt, self.shield, cfg.vmax)
                 result.stats["shield_interventions"] += float((running & (choice != 0) & ~escaping).sum())
                 escaping &= choice == -1  # an escape velocity that is not valid ends the escape
                 escape_left[~escaping] = 0
@@ -209,7 +215,7 @@ class PolicyPlanner(Planner):
 
 def shielded_choice(checker: ValidityChecker, positions: np.ndarray, running: np.ndarray, escaping: np.ndarray,
                     escape_velocity: np.ndarray, samples: np.ndarray, log_density: np.ndarray,
-                    dt: float, shield: str = "joint") -> tuple[np.ndarray, np.ndarray]:
+                    dt: float, shield: str = "joint", vmax: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """The shield's choice for both robots (module docstring): ``(choice (2,) int, velocity (2, 2))``,
     with per robot ``choice`` ``-1`` for its escape velocity, ``k`` in ``[0, m)`` for the policy's
     sample ``k`` (0: the policy's own action), ``m`` for standing still.
@@ -220,7 +226,9 @@ def shielded_choice(checker: ValidityChecker, positions: np.ndarray, running: np
     its log density, standing still -1e6, so a robot's rank dominates its log densities. With
     ``shield="joint"`` the jointly valid pair with the highest sum wins (standing still together
     is always valid from a valid state); with ``"prioritized"`` robot 0's best move valid with
-    robot 1 standing, then robot 1's best move valid with robot 0's.
+    robot 1 standing, then robot 1's best move valid with robot 0's; with ``"independent"`` each
+    robot's best move that is free of the map and safe against any move of the other (up to
+    ``vmax * dt`` per axis), else standing still.
     """
     m = samples.shape[0]
     options = np.concatenate([escape_velocity[None], samples, np.zeros((1, 2, 2))])  # option k + 1 is choice k
@@ -230,6 +238,22 @@ def shielded_choice(checker: ValidityChecker, positions: np.ndarray, running: np
     priority[:, ~running] = -np.inf
     priority[m + 1, ~running] = 0.0  # a parked robot's only option
     q0 = positions.reshape(1, 4)
+    if shield == "independent":
+        model = checker.model
+        contact = model.kernel_args[-1] + 1e-9  # the simulator's contact distance, and a hair
+        top = np.full(2, m + 1, dtype=np.int64)  # standing still when nothing is safe
+        for i in range(2):
+            if not running[i]:
+                continue
+            start = np.repeat(positions[i][None], m + 2, axis=0)
+            move = dt * options[:, i]
+            other_step = vmax * dt if running[1 - i] else 0.0
+            safe = ~model.sweep_collides(start, start + move)
+            safe &= worst_case_separation(start - positions[1 - i], move, other_step) >= contact
+            score = np.where(safe & np.isfinite(priority[:, i]), priority[:, i], -np.inf)
+            if np.isfinite(score.max()):
+                top[i] = int(np.argmax(score))
+        return top - 1, options[top, [0, 1]]
     if shield == "prioritized":
         top = np.zeros(2, dtype=np.int64)
         for i in range(2):
