@@ -453,7 +453,8 @@ def brute_force_prioritized(model, positions, running, escaping, escape_velocity
 
 def brute_force_independent(model, positions, running, escaping, escape_velocity, samples, log_density, dt, vmax):
     """Each robot's best option free of the map and clear of the other on a fine grid of times,
-    against the worst the other can do (each axis's gap closed by t * vmax * dt), else standing."""
+    against the worst the other can do (each axis's gap closed by t * vmax * dt), else standing;
+    ``None`` when an option lies within the grid's error of the contact distance (undecided)."""
     m = len(samples)
     reach = model.kernel_args[-1] + 1e-9
     t = np.linspace(0.0, 1.0, 4001)
@@ -471,9 +472,12 @@ def brute_force_independent(model, positions, running, escaping, escape_velocity
             if model.sweep_collides(a0[None], (a0 + dt * v)[None])[0]:
                 continue
             rel = (a0 - positions[1 - i])[None] + t[:, None] * (dt * v)[None]
-            gap = np.abs(rel).max(axis=1) - t * other_step
+            gap = (np.abs(rel).max(axis=1) - t * other_step).min()
             # a grid can only overestimate the minimum, by at most its Lipschitz constant times the spacing
-            if gap.min() - (np.abs(dt * v).max() + other_step) / 4000 >= reach and score > best_score:
+            allowance = (np.abs(dt * v).max() + other_step) / 4000
+            if gap >= reach and gap - allowance < reach:
+                return None
+            if gap >= reach and score > best_score:
                 best, best_score = k, score
         chosen.append(best)
     return tuple(chosen)
@@ -543,10 +547,22 @@ def test_shield_picks_the_best_jointly_valid_pair(seed, near, parked, escape):
     # the independent filter (no message): each robot's choice is safe against any move of the other
     choice, velocity = shielded_choice(ValidityChecker(model), q.reshape(2, 2), running, escaping & running,
                                        escape_velocity, samples, log_density, 0.1, "independent", 1.0)
-    assert tuple(choice) == brute_force_independent(model, q.reshape(2, 2), running, escaping & running,
-                                                    escape_velocity, samples, log_density, 0.1, 1.0)
+    expected = brute_force_independent(model, q.reshape(2, 2), running, escaping & running,
+                                       escape_velocity, samples, log_density, 0.1, 1.0)
+    assert expected is None or tuple(choice) == expected
     assert model.joint_motion_valid(q[None], q[None] + 0.1 * velocity.reshape(1, 4))[0]
     assert np.all(velocity[~running] == 0)
+    # each moving robot's choice is valid against the other's corner moves too (and standing)
+    corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1], [0, 0]], dtype=float)
+    for i in range(2):
+        if running[i] and np.any(velocity[i]) and running[1 - i]:
+            q1 = np.repeat(q[None], len(corners), axis=0)
+            q1[:, 2 * i:2 * i + 2] += 0.1 * velocity[i]
+            q1[:, 2 * (1 - i):2 * (1 - i) + 2] += 0.1 * corners
+            free = ~model.sweep_collides(np.repeat(q[None, 2 * (1 - i):2 * (1 - i) + 2], len(corners), 0),
+                                         q1[:, 2 * (1 - i):2 * (1 - i) + 2])
+            # only the robot-robot part matters here: where the other's corner move is itself free of the map
+            assert model.joint_motion_valid(q[None].repeat(len(corners), 0)[free], q1[free]).all()
 
 
 def test_shielded_policy_planner_never_collides_and_escapes_stalls(tmp_path):

@@ -56,10 +56,14 @@ def worst_case_separation(offset: np.ndarray, move: np.ndarray, other_step: floa
 
     At time ``t in [0, 1]`` the second robot can close each axis's gap by at most ``t * other_step``,
     independently, so the distance it can force is ``g(t) = max_k max(0, |offset_k + t move_k| -
-    t other_step)``. ``g`` is convex and piecewise linear, so its minimum over ``[0, 1]`` lies at an
-    end, at a kink of one axis's term (``offset_k + t move_k = 0``) or where the two terms cross
-    (``|offset_0 + t move_0| = |offset_1 + t move_1|``); all of these are tried. A first robot whose
-    value is at least the contact distance cannot touch the second, whatever the second does.
+    t other_step)``. Without the clamp at 0 the function is convex and piecewise linear, so its minimum
+    over ``[0, 1]`` lies at an end, at a kink of one axis's term (``offset_k + t move_k = 0``) or where
+    the two terms cross (``|offset_0 + t move_0| = |offset_1 + t move_1|``); all of these are tried.
+    Where the clamp bends ``g`` the minimum is 0, and the set where ``g`` is 0 then holds one of those
+    times as well. A first robot whose value is at least the contact distance cannot touch the
+    second, whatever the second does. With both robots running, a step must therefore end with a
+    gap of at least the contact distance plus ``other_step``: robots closer than that can only
+    move apart.
     """
     d = np.asarray(offset, dtype=np.float64).reshape(-1, 2)
     v = np.asarray(move, dtype=np.float64).reshape(-1, 2)

@@ -70,8 +70,6 @@ class PolicyPlanner(Planner):
     deterministic ``tanh(mean)`` policy can leave two robots pushing against each other.
     """
 
-    name = "policy"
-
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = False,
                  config: SimConfig | None = None, simplify: bool = False, escape_steps: int = 0,
                  shield_samples: int = 0, stall_steps: int = 0, stall_distance: float = 0.3,
@@ -91,12 +89,13 @@ class PolicyPlanner(Planner):
             raise ConfigError("stall_distance", f"must be a positive number of metres, got {stall_distance!r}")
         if shield not in SHIELDS:
             raise ConfigError("shield", f"must be one of {SHIELDS}, got {shield!r}")
+        if shield != "joint" and not shield_samples:
+            raise ConfigError("shield", f"the {shield!r} filter needs shield_samples > 0")
         self.escape_steps = escape_steps
         self.shield_samples = shield_samples
         self.stall_steps = stall_steps
         self.stall_distance = float(stall_distance)
         self.shield = shield
-        self.name = self.label  # results and pictures name the hybrid
         from narrowpass.rl.policy import PolicyController, load_policy
 
         self.checkpoint = Path(checkpoint) if checkpoint is not None else DEFAULT_POLICY
@@ -104,6 +103,10 @@ class PolicyPlanner(Planner):
         self.controller = PolicyController(policy, deterministic=deterministic)
         self.max_steps = int(max_steps)
         self.config = config or SimConfig()
+
+    @property
+    def name(self) -> str:  # results, tables and pictures name the hybrid
+        return self.label
 
     @property
     def label(self) -> str:
@@ -215,7 +218,7 @@ class PolicyPlanner(Planner):
 
 def shielded_choice(checker: ValidityChecker, positions: np.ndarray, running: np.ndarray, escaping: np.ndarray,
                     escape_velocity: np.ndarray, samples: np.ndarray, log_density: np.ndarray,
-                    dt: float, shield: str = "joint", vmax: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                    dt: float, shield: str = "joint", vmax: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The shield's choice for both robots (module docstring): ``(choice (2,) int, velocity (2, 2))``,
     with per robot ``choice`` ``-1`` for its escape velocity, ``k`` in ``[0, m)`` for the policy's
     sample ``k`` (0: the policy's own action), ``m`` for standing still.
@@ -230,6 +233,10 @@ def shielded_choice(checker: ValidityChecker, positions: np.ndarray, running: np
     robot's best move that is free of the map and safe against any move of the other (up to
     ``vmax * dt`` per axis), else standing still.
     """
+    if shield not in SHIELDS:
+        raise ValueError(f"shield must be one of {SHIELDS}, got {shield!r}")
+    if shield == "independent" and vmax is None:
+        raise ValueError("the independent filter needs vmax, the bound on the other robot's speed per axis")
     m = samples.shape[0]
     options = np.concatenate([escape_velocity[None], samples, np.zeros((1, 2, 2))])  # option k + 1 is choice k
     priority = np.concatenate([np.full((1, 2), -np.inf), log_density.astype(np.float64), np.full((1, 2), -1e6)])
