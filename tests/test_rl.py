@@ -626,6 +626,8 @@ def test_shielded_policy_planner_never_collides_and_escapes_stalls(tmp_path):
         make_planner("policy", checkpoint=wall, shield_samples=8, escape_steps=3)
     with pytest.raises(ConfigError, match="shield"):
         make_planner("policy", checkpoint=wall, shield_samples=8, shield="central")
+    with pytest.raises(ConfigError, match="needs shield_samples"):
+        make_planner("policy", checkpoint=wall, shield="prioritized")
 
 
 def test_geodesic_distance_and_shaping_telescopes():
