@@ -601,13 +601,13 @@ def test_shielded_policy_planner_never_collides_and_escapes_stalls(tmp_path):
     r_p = prioritized.solve(box, 10.0, seed=0)
     assert r_p.stats["blocked_moves"] == 0 and ValidityChecker(model).path_valid(r_p.path)
     np.testing.assert_array_equal(r_p.path, prioritized.solve(box, 10.0, seed=0).path)
-    assert prioritized.label == "policy + shield 8 prioritized + escape 3 on stall 5"
-    assert hybrid.label == "policy + shield 8 + escape 3 on stall 5"
+    assert prioritized.name == "policy + shield 8 prioritized + escape 3 on stall 5"
+    assert hybrid.name == "policy + shield 8 + escape 3 on stall 5"
     independent = make_planner("policy", checkpoint=wall, max_steps=40, shield_samples=8, escape_steps=3,
                                stall_steps=5, shield="independent")
     r_i = independent.solve(box, 10.0, seed=0)
     assert r_i.stats["blocked_moves"] == 0 and ValidityChecker(model).path_valid(r_i.path)
-    assert independent.label == "policy + shield 8 independent + escape 3 on stall 5"
+    assert independent.name == "policy + shield 8 independent + escape 3 on stall 5"
     # a deterministic policy behind the filter still samples its other candidates: seeded too
     det = make_planner("policy", checkpoint=wall, max_steps=40, shield_samples=8, deterministic=True)
     np.testing.assert_array_equal(det.solve(box, 10.0, seed=3).path, det.solve(box, 10.0, seed=3).path)

@@ -75,14 +75,13 @@ def evaluate_method(name: str, problems: list[PlanningProblem], expert_lengths: 
     from tqdm import tqdm
 
     planner = make_planner(name, **params)
-    label = getattr(planner, "label", name)  # a policy planner names the hybrid it is
     step = SimConfig().step_length
     rows = []
     for i, problem in enumerate(tqdm(problems, desc=name, unit="query", disable=not progress)):
         r = planner.solve(problem, time_budget, seed=seed + i)
         length = r.cost if r.solved else math.inf
         makespan = (len(time_parameterize(r.path, step)) - 1) * SimConfig().dt if r.solved else math.inf
-        rows.append(QueryResult(label, i, r.solved, int(r.stats.get("blocked_moves", 0)), length,
+        rows.append(QueryResult(planner.name, i, r.solved, int(r.stats.get("blocked_moves", 0)), length,
                                 length / expert_lengths[i], makespan, r.planning_time, r.time_to_first_solution,
                                 list(r.cost_history)))
     return rows

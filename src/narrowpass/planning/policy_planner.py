@@ -42,7 +42,7 @@ refused, so a shielded rollout has no collision by construction. ``shield`` says
   safe against any move of the other, and two standing robots do not collide.
 
 Under the filter no move is refused, so its escape needs the stall trigger. A shielded planner
-is a hybrid: its :attr:`~PolicyPlanner.label` names the filter and the escape.
+is a hybrid: its :attr:`~PolicyPlanner.name` names the filter and the escape.
 """
 
 from __future__ import annotations
@@ -105,12 +105,8 @@ class PolicyPlanner(Planner):
         self.config = config or SimConfig()
 
     @property
-    def name(self) -> str:  # results, tables and pictures name the hybrid
-        return self.label
-
-    @property
-    def label(self) -> str:
-        """The method's name in evaluation tables: ``policy``, or the hybrid it is."""
+    def name(self) -> str:
+        """``policy``, or the hybrid it is (results, evaluation tables and pictures show it)."""
         parts = ["policy"]
         if self.shield_samples:
             parts.append(f"shield {self.shield_samples}" + (f" {self.shield}" if self.shield != "joint" else ""))
