@@ -139,21 +139,16 @@ def main() -> None:
                 rrtstar_rows = rows
             summaries.append(s)
             raw[name] = [asdict(r) for r in rows]
-        variants = [(label, ck, {}) for label, ck in policies.items()]
-        if args.escape_steps:
-            variants += [(f"{label} + escape {args.escape_steps}", ck, {"escape_steps": args.escape_steps})
-                         for label, ck in policies.items()]
+        settings = [{}] + ([{"escape_steps": args.escape_steps}] if args.escape_steps else [])
         for shield in shields if args.shield_samples else []:
             hybrid = {"shield_samples": args.shield_samples, "shield": shield}
-            name = f"shield {args.shield_samples}" + (f" {shield}" if shield != "joint" else "")
             if args.stall_steps:
                 hybrid.update(escape_steps=args.escape_steps, stall_steps=args.stall_steps)
-                name += f" + escape {args.escape_steps} on stall {args.stall_steps}"
-            variants += [(f"{label} + {name}", ck, hybrid) for label, ck in policies.items()]
-        for label, ck, params in variants:
+            settings.append(hybrid)
+        for label, ck, params in [(label, ck, params) for params in settings for label, ck in policies.items()]:
             rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck, **params)
-            for r in rows:
-                r.method = f"policy: {label}"
+            for r in rows:  # the planner's name says which hybrid: "policy + shield 24 + ..."
+                r.method = f"policy: {label}{r.method.removeprefix('policy')}"
             summaries.append(summarize(rows))
             if rrtstar_rows is not None and math.isfinite(summaries[-1]["relative_length"]):
                 # the issue's time target: RRT*'s time to a cost comparable to the policy's own
