@@ -8,7 +8,17 @@ part in microseconds per step (one torch thread, best of three timed blocks, as
 for a rollout of a given length (``--steps``, default 150, about a solved swap query's): a query
 can be no faster than its forward passes.
 
-Usage: ``.venv/bin/python benchmarks/policy_step.py [--policy CHECKPOINT] [--samples 24] [--seconds 2]``
+It also prints:
+- the *compute floor*: the network's floating-point operations per step (counted exactly by
+  ``torch.utils.flop_counter``) over the core's measured peak, the rate of a large single-precision
+  matrix product (``--peak-size``) on one thread. No single-precision implementation of this
+  network runs a rollout faster on this core;
+- the floor *without the network*: this implementation's render, simulator step and the filter's
+  cheapest check;
+- the policy's cost per world when ``--batch`` worlds share one forward pass: the throughput of
+  queries answered together, rather than one query's latency.
+
+Usage: ``.venv/bin/python benchmarks/policy_step.py [--policy CHECKPOINT] [--samples 24] [--batch 32] [--seconds 2]``
 """
 
 from __future__ import annotations
@@ -34,6 +44,10 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=24, help="the safety filter's samples per robot (default 24)")
     ap.add_argument("--steps", type=int, default=150, help="rollout length for the floor (default 150)")
     ap.add_argument("--seconds", type=float, default=2.0, help="time per measurement (default 2)")
+    ap.add_argument("--batch", type=int, default=32,
+                    help="worlds in one forward pass for the batched cost per world (default 32)")
+    ap.add_argument("--peak-size", type=int, default=1024,
+                    help="size of the square matrix product that measures the core's peak (default 1024)")
     args = ap.parse_args()
 
     import torch
@@ -94,6 +108,27 @@ def main() -> None:
     plain = micros[names[0]] + micros[names[1]] + micros[names[5]]
     print(f"\nplain policy step (render + action + step): {plain:.0f} us; {args.steps} steps: {plain * args.steps / 1e3:.1f} ms")
     print(f"forward passes alone, {args.steps} steps: {micros[names[1]] * args.steps / 1e3:.1f} ms (a query's floor)")
+
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        controller(images, goal, cfg.vmax, motion)
+    flops = counter.get_total_flops()
+    a = torch.rand(args.peak_size, args.peak_size)
+    peak = 2 * args.peak_size ** 3 * rate(lambda: torch.mm(a, a), args.seconds)
+    achieved = flops * 1e6 / micros[names[1]]
+    print(f"\nnetwork, one step (both robots): {flops / 1e6:.2f} MFLOP, run at {achieved / 1e9:.1f} GFLOP/s; "
+          f"the core's peak ({args.peak_size}^2 single-precision matrix product, one thread): {peak / 1e9:.1f} GFLOP/s")
+    batch_images = np.repeat(images, args.batch, axis=0)
+    batch_goal = np.repeat(goal, args.batch, axis=0)
+    batch_motion = np.repeat(motion, args.batch, axis=0)
+    batched = 1e6 / rate(lambda: controller(batch_images, batch_goal, cfg.vmax, batch_motion), args.seconds, args.batch)
+    print(f"policy action per world, {args.batch} worlds in one forward pass: {batched:.0f} us; "
+          f"{args.steps} steps: {batched * args.steps / 1e3:.1f} ms per query")
+    print(f"compute floor, {args.steps} steps at the peak: {flops * args.steps / peak * 1e3:.1f} ms")
+    bare = micros[names[0]] + micros[names[3]] + micros[names[5]]
+    print(f"floor without the network (render + filter's one check + step), {args.steps} steps: "
+          f"{bare * args.steps / 1e3:.1f} ms")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import pytest
 from PIL import Image
 
 from narrowpass.cli import main
+from narrowpass.errors import ConfigError
 
 
 def test_entry_point_help_lists_commands():
@@ -133,6 +135,38 @@ def test_evaluate_prints_the_table(capsys):
     out = capsys.readouterr().out
     assert code == 0, out
     assert "| rrtconnect | 2 | 100 % | 0 |" in out
+
+
+def test_evaluate_checks_every_option_before_the_first_query(tmp_path, capsys, monkeypatch):
+    import narrowpass.evaluate
+
+    def no_queries(*args, **kwargs):
+        raise AssertionError("queries ran before the options were checked")
+
+    monkeypatch.setattr(narrowpass.evaluate, "held_out_problems", no_queries)
+    for argv, message in [
+        (["--methods", "rrtconnect,policy", "--policy", str(tmp_path / "missing.pt")], "missing.pt: file does not exist"),
+        (["--methods", "rrtconnect,policy", "--stall-steps", "-1"], "--stall-steps: must be a non-negative integer"),
+        (["--methods", "rrtconnect,policy", "--stall-steps", "5"], "--stall-steps: a stall starts an escape: set "
+                                                                   "--escape-steps > 0 as well"),
+        (["--methods", "rrtconnect,bogus"], "unknown planner 'bogus'"),
+        (["--methods", "rrtconnect", "--shield-samples", "4"], "add policy to --methods"),
+    ]:
+        assert main(["evaluate", *argv]) == 1, argv
+        assert message in capsys.readouterr().err, argv
+    monkeypatch.undo()
+    assert main(["evaluate", "--methods", "rrtconnect", "--instances", "0"]) == 1
+    assert "--instances: must be a positive number of queries, got 0" in capsys.readouterr().err
+
+
+def test_summary_table_marks_medians_over_no_solved_query():
+    from narrowpass.evaluate import QueryResult, format_summary, summarize
+
+    failed = QueryResult("policy", 0, False, 7, math.inf, math.inf, math.inf, 0.5, math.inf, [])
+    table = format_summary([summarize([failed])])
+    assert "| policy | 1 | 0 % | 7 | – | – | 0.5000 |" in table and "inf" not in table
+    with pytest.raises(ConfigError, match="rows"):
+        summarize([])
 
 
 def test_train_calibrates_the_goal_bonus_on_the_demonstrations(tmp_path, capsys):

@@ -1068,3 +1068,36 @@ def test_rl_irl_loop_needs_a_tracker_reward_and_starts_from_its_best_state(tiny_
     with pytest.raises(ConfigError, match="proposal"):
         rl_irl_loop(LoopConfig(demos=str(path), init_reward=str(tmp_path / "planner.pt"), init_policy=str(tmp_path / "p.pt")),
                     tmp_path / "loop", progress=False)
+
+
+class _NotPlainData:
+    pass
+
+
+def test_load_torch_file_refuses_bad_files_in_one_line(tmp_path):
+    """Every kind of bad file raises the caller's error naming the file, in one line, without torch's
+    advice to load it with ``weights_only=False``; a good file loads."""
+    from narrowpass.fileio import load_torch_file
+
+    good = tmp_path / "good.pt"
+    torch.save({"w": torch.arange(3.0), "meta": "{}"}, good)
+    assert torch.equal(load_torch_file(good, "thing", PolicyCheckpointError)["w"], torch.arange(3.0))
+    data = good.read_bytes()
+    objects = tmp_path / "objects.pt"
+    torch.save({"x": _NotPlainData()}, objects)
+    damaged = bytearray(data)
+    start = data.index(b"data.pkl") + 40  # inside the pickle member, the central directory intact
+    damaged[start:start + 8] = b"\xff" * 8
+    cases = {"text.pt": b"# a README, not a checkpoint\n", "empty.pt": b"", "cut.pt": data[: len(data) // 2],
+             "damaged.pt": bytes(damaged)}
+    for name, content in cases.items():
+        (tmp_path / name).write_bytes(content)
+    for name, pattern in [("text.pt", "not a torch archive"), ("empty.pt", "not a torch archive"),
+                          ("cut.pt", "not a torch archive"), ("objects.pt", "never unpickled"),
+                          ("damaged.pt", "corrupted"), ("missing.pt", "does not exist")]:
+        with pytest.raises(PolicyCheckpointError, match=pattern) as info:
+            load_torch_file(tmp_path / name, "thing", PolicyCheckpointError)
+        message = str(info.value)
+        assert message.startswith(str(tmp_path / name)) and "\n" not in message and "weights_only" not in message
+    with pytest.raises(PolicyCheckpointError, match="does not exist"):
+        load_torch_file(tmp_path, "thing", PolicyCheckpointError)  # a folder is no file

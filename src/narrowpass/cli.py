@@ -418,14 +418,19 @@ def _policy_params(args: argparse.Namespace) -> dict[str, int | str]:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, held_out_problems, summarize
 
+    from narrowpass.planning import make_planner
+
+    names = args.methods.split(",")
+    params = _policy_params(args)
+    if "policy" not in names and (args.policy or any(params.values())):
+        raise ConfigError("methods", "--policy, --escape-steps, --stall-steps, --shield-samples and --shield are "
+                                     "options of the policy method; add policy to --methods")
+    # every method is made (and every option checked) before the first query runs
+    planners = [make_planner(name, **({"checkpoint": args.policy, **params} if name == "policy" else {}))
+                for name in names]
     problems = held_out_problems(args.scenario, args.instances, args.first_seed)
     expert = expert_reference(problems)
-    summaries = []
-    for name in args.methods.split(","):
-        params = {}
-        if name == "policy":
-            params = {**_policy_params(args), **({"checkpoint": args.policy} if args.policy else {})}
-        summaries.append(summarize(evaluate_method(name, problems, expert, args.time, **params)))
+    summaries = [summarize(evaluate_method(planner, problems, expert, args.time)) for planner in planners]
     print(f"{args.instances} {args.scenario} queries (seeds {args.first_seed}..{args.first_seed + args.instances - 1}), "
           f"budget {args.time:g} s")
     print(format_summary(summaries))
@@ -635,9 +640,31 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args))
+    except ConfigError as exc:
+        print(f"narrowpass {args.command}: error: {_in_option_terms(exc, parser, args.command)}", file=sys.stderr)
+        return 1
     except (NarrowpassError, FileNotFoundError) as exc:
         print(f"narrowpass {args.command}: error: {exc}", file=sys.stderr)
         return 1
+
+
+def _in_option_terms(exc: ConfigError, parser: argparse.ArgumentParser, command: str) -> str:
+    """``exc``'s message with the fields that are options of ``command`` written as the user typed them
+    (``stall_steps: ... set escape_steps > 0`` -> ``--stall-steps: ... set --escape-steps > 0``)."""
+    import re
+
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+    options = {o for action in sub._actions for o in action.option_strings}
+
+    def option(word: str) -> str | None:
+        flag = "--" + word.replace("_", "-")
+        return flag if flag in options else None
+
+    message = str(exc)
+    head = f"{exc.field}: "
+    if message.startswith(head) and option(exc.field):
+        message = f"{option(exc.field)}: {message[len(head):]}"
+    return re.sub(r"\b[a-z][a-z0-9]*(?:_[a-z0-9]+)+\b", lambda m: option(m.group()) or m.group(), message)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from narrowpass.planning import PlanningProblem, make_planner, time_parameterize
+from narrowpass.errors import ConfigError
+from narrowpass.planning import Planner, PlanningProblem, make_planner, time_parameterize
 from narrowpass.planning.space import JointStateSpace
 from narrowpass.sim import SimConfig
 
@@ -43,6 +44,8 @@ class QueryResult:
 def held_out_problems(scenario: str, n: int, first_seed: int = 10_000) -> list[PlanningProblem]:
     """``n`` seeded queries of the reference map (query ``i`` drawn with seed ``first_seed + i``;
     the default seeds are disjoint from those of generated demonstrations)."""
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise ConfigError("instances", f"must be a positive number of queries, got {n!r}")
     from narrowpass.geometry import CollisionModel
     from narrowpass.maps import narrow_passage
     from narrowpass.scenarios import narrow_passage_scenario, sample_problem
@@ -69,15 +72,19 @@ def expert_reference(problems: list[PlanningProblem], seed: int = 0) -> np.ndarr
     return np.asarray(out)
 
 
-def evaluate_method(name: str, problems: list[PlanningProblem], expert_lengths: np.ndarray, time_budget: float,
-                    seed: int = 0, progress: bool = True, **params) -> list[QueryResult]:
-    """Run planner ``name`` (a :data:`~narrowpass.planning.PLANNERS` key, ``"policy"`` included) on every problem."""
+def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], expert_lengths: np.ndarray,
+                    time_budget: float, seed: int = 0, progress: bool = True, **params) -> list[QueryResult]:
+    """Run ``planner`` on every problem: a :class:`~narrowpass.planning.Planner`, or a
+    :data:`~narrowpass.planning.PLANNERS` key (``"policy"`` included) made with ``params``."""
     from tqdm import tqdm
 
-    planner = make_planner(name, **params)
+    if isinstance(planner, str):
+        planner = make_planner(planner, **params)
+    elif params:
+        raise ConfigError("params", "parameters are for a planner given by name; this one is already made")
     step = SimConfig().step_length
     rows = []
-    for i, problem in enumerate(tqdm(problems, desc=name, unit="query", disable=not progress)):
+    for i, problem in enumerate(tqdm(problems, desc=planner.name, unit="query", disable=not progress)):
         r = planner.solve(problem, time_budget, seed=seed + i)
         length = r.cost if r.solved else math.inf
         makespan = (len(time_parameterize(r.path, step)) - 1) * SimConfig().dt if r.solved else math.inf
@@ -89,6 +96,8 @@ def evaluate_method(name: str, problems: list[PlanningProblem], expert_lengths: 
 
 def summarize(rows: list[QueryResult]) -> dict:
     """Success rate, collisions and medians over the solved queries (length ratios, makespan, time)."""
+    if not rows:
+        raise ConfigError("rows", "no query results to summarize")
     ok = [r for r in rows if r.success]
     med = lambda xs: float(np.median(xs)) if xs else math.inf  # noqa: E731
     return {"method": rows[0].method, "queries": len(rows), "success_rate": len(ok) / len(rows),
@@ -109,9 +118,14 @@ def time_to_reach(rows: list[QueryResult], expert_lengths: np.ndarray, factor: f
 
 
 def format_summary(summaries: list[dict]) -> str:
-    lines = ["| method | queries | success | collisions | length / expert (median) | makespan s | planning s (median) |",
-             "|---|---|---|---|---|---|---|"]
+    """A Markdown table of :func:`summarize` results; "collisions" are a policy's refused moves (the
+    simulator refuses a move into a wall or the other robot), and a median over no solved query is ``–``."""
+    def median(value: float, digits: int) -> str:
+        return f"{value:.{digits}f}" if math.isfinite(value) else "–"
+
+    lines = ["| method | queries | success | collisions (refused moves) | length / expert (median) | makespan s | "
+             "planning s (median) |", "|---|---|---|---|---|---|---|"]
     for s in summaries:
         lines.append(f"| {s['method']} | {s['queries']} | {100 * s['success_rate']:.0f} % | {s['collisions']} | "
-                     f"{s['relative_length']:.3f} | {s['makespan']:.1f} | {s['seconds']:.4f} |")
+                     f"{median(s['relative_length'], 3)} | {median(s['makespan'], 1)} | {s['seconds']:.4f} |")
     return "\n".join(lines)

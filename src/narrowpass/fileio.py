@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import os
+import pickle
 import secrets
+import zipfile
 from pathlib import Path
+from typing import Any
 
 from narrowpass.errors import ConfigError
 
-__all__ = ["atomic_write_bytes"]
+__all__ = ["atomic_write_bytes", "load_torch_file"]
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -69,3 +72,29 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes | bytearray | m
             pass
         raise
     _fsync_dir(folder)
+
+
+def load_torch_file(path: str | os.PathLike[str], what: str, error: type[Exception]) -> Any:
+    """The contents of a ``torch.save`` file, read with ``weights_only=True`` (tensors and plain data
+    only, nothing is unpickled); every failure raises ``error`` with one line naming the file and
+    ``what`` it should hold (for example ``"policy checkpoint"``).
+
+    A file that is not a zip archive (torch's format since 1.6) is refused before torch reads it:
+    torch's own messages for a truncated file or a text file are long, and for the latter advise
+    loading it with ``weights_only=False``.
+    """
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: file does not exist")
+    if not zipfile.is_zipfile(path):
+        raise error(f"{path}: not a readable {what}: not a torch archive (truncated, or another kind of file)")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise error(f"{path}: not a {what}: it holds objects other than tensors and plain data, "
+                    f"which are never unpickled") from exc
+    except Exception as exc:  # a damaged archive member, an unreadable file
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise error(f"{path}: not a readable {what} (corrupted?): {first}") from exc

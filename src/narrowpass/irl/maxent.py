@@ -82,7 +82,7 @@ from typing import Literal
 import numpy as np
 
 from narrowpass.errors import ConfigError, NarrowpassError
-from narrowpass.fileio import atomic_write_bytes
+from narrowpass.fileio import atomic_write_bytes, load_torch_file
 
 
 class CheckpointError(NarrowpassError, ValueError):
@@ -652,15 +652,8 @@ def save_checkpoint(path: Path, net, optimizer, iteration: int, config: IRLConfi
 
 def load_checkpoint(path: str | Path) -> dict:
     """Read a reward checkpoint (never unpickles arbitrary objects: ``weights_only=True``)."""
-    import torch
-
     path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"{path}: file does not exist")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated zip, wrong format, unsafe content
-        raise CheckpointError(f"{path}: not a readable reward checkpoint (truncated or corrupted?): {exc}") from exc
+    ck = load_torch_file(path, "reward checkpoint", CheckpointError)
     if not isinstance(ck, dict) or ck.get("format") != "narrowpass-reward" or ck.get("version") != 1:
         raise CheckpointError(f"{path}: not a narrowpass reward checkpoint (format/version)")
     ck["config"] = IRLConfig(**json.loads(ck["config"]))

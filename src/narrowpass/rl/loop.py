@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from narrowpass.errors import ConfigError
-from narrowpass.fileio import atomic_write_bytes
+from narrowpass.fileio import atomic_write_bytes, load_torch_file
 
 
 @dataclass(frozen=True)
@@ -78,7 +78,9 @@ def _start_from(src: Path, dst: Path) -> None:
     has one (the reward ``load_reward`` and ``irl-eval`` report), else from its last state."""
     import torch
 
-    ck = torch.load(src, map_location="cpu", weights_only=True)
+    from narrowpass.irl.maxent import CheckpointError
+
+    ck = load_torch_file(src, "reward checkpoint", CheckpointError)
     if "best" in ck:
         ck["model"] = ck.pop("best")["model"]
     buf = io.BytesIO()

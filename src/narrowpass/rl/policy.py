@@ -27,7 +27,7 @@ from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
 from narrowpass.errors import NarrowpassError
-from narrowpass.fileio import atomic_write_bytes
+from narrowpass.fileio import atomic_write_bytes, load_torch_file
 from narrowpass.sim import SimConfig
 
 
@@ -137,12 +137,7 @@ def save_policy(path: str | Path, policy: SquashedGaussianPolicy, meta: dict) ->
 def load_policy(path: str | Path, observation_space: spaces.Dict | None = None) -> tuple[SquashedGaussianPolicy, dict]:
     """``(policy in eval mode, meta)``; ``weights_only=True``, and every failure names the file."""
     path = Path(path)
-    if not path.exists():
-        raise PolicyCheckpointError(f"{path}: file does not exist")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise PolicyCheckpointError(f"{path}: not a readable policy checkpoint (truncated or corrupted?): {exc}") from exc
+    ck = load_torch_file(path, "policy checkpoint", PolicyCheckpointError)
     if not isinstance(ck, dict) or ck.get("format") != "narrowpass-policy" or ck.get("version") != 1:
         raise PolicyCheckpointError(f"{path}: not a narrowpass policy checkpoint (format/version)")
     if observation_space is None:

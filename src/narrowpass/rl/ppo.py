@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from narrowpass.errors import ConfigError
-from narrowpass.fileio import atomic_write_bytes
+from narrowpass.fileio import atomic_write_bytes, load_torch_file
 
 
 @dataclass(frozen=True)
@@ -265,7 +265,7 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from narrowpass.rl.policy import SquashedGaussianPolicy, save_policy
+    from narrowpass.rl.policy import PolicyCheckpointError, SquashedGaussianPolicy, save_policy
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -277,7 +277,7 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
     curve: list[dict] = []
     airl = _airl_callback(config, env) if config.reward == "airl" else None
     if state_path.exists():
-        st = torch.load(state_path, map_location="cpu", weights_only=True)
+        st = load_torch_file(state_path, "PPO training state", PolicyCheckpointError)
         # settings added since a run was saved take their defaults (older runs meant them)
         defaults = {f.name: f.default for f in fields(PPOConfig)}
         saved = {k: v for k, v in {**defaults, **json.loads(st["config"])}.items() if k != "total_timesteps"}
