@@ -197,3 +197,10 @@ def test_train_calibrates_the_goal_bonus_on_the_demonstrations(tmp_path, capsys)
         main(["train", "--reward", "true", "--goal-bonus", "-1", "--out", str(out)])
     assert main(["train", "--reward", "true", "--goal-bonus", "auto", "--out", str(tmp_path / "x")]) == 1
     assert "pass --demos" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", [["plan", "--planner", "rrtconnect"], ["episode", "--out", "unused"]])
+def test_gif_every_must_be_positive(command, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([*command, "--gif-every", "0"])
+    assert info.value.code == 2 and "--gif-every: must be a positive integer, got '0'" in capsys.readouterr().err

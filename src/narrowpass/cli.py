@@ -72,7 +72,7 @@ def _episode(args: argparse.Namespace, out: Path) -> int:
                      goal_tolerance=config.goal_tolerance,
                      title=f"{args.policy} policy, {args.scenario}, seed {args.seed}: {ep.steps} steps")
     save_figure(fig, out / "episode.png")
-    save_gif(ep.frames[:: max(1, args.gif_every)], out / "episode.gif", fps=10 / max(1, args.gif_every))
+    save_gif(ep.frames[:: args.gif_every], out / "episode.gif", fps=10 / args.gif_every)
     print(f"episode      {args.policy} policy on {grid.name} / {args.scenario}, seed {args.seed}")
     print(f"steps        {ep.steps} ({elapsed:.2f} s including frames)")
     print(f"reached      robot 0: {bool(ep.reached[0])}, robot 1: {bool(ep.reached[1])}")
@@ -138,7 +138,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
             save_figure(fig, args.plot)
             print(f"wrote        {args.plot}")
         if args.gif:
-            save_gif(record.frames[:: max(1, args.gif_every)], args.gif, fps=10 / max(1, args.gif_every))
+            save_gif(record.frames[:: args.gif_every], args.gif, fps=10 / args.gif_every)
             print(f"wrote        {args.gif}")
     return 0 if result.solved else 3
 
@@ -153,7 +153,7 @@ def _add_episode_args(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--steps", type=int, default=400, help="episode limit in steps of 0.1 s (default 400)")
     p.add_argument("--collision", default="block", choices=["block", "terminate"],
                    help="a colliding move is blocked, or ends the episode (default block)")
-    p.add_argument("--gif-every", type=int, default=2, help="keep every k-th frame in the GIF (default 2)")
+    p.add_argument("--gif-every", type=_positive_int, default=2, help="keep every k-th frame in the GIF (default 2)")
     p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
 
 
@@ -355,6 +355,16 @@ def _reward_demos(checkpoint: str | None) -> str:
     return str(load_checkpoint(checkpoint)["meta"].get("demos", ""))
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
 def _bonus(text: str) -> float | str:
     if text == "auto":
         return text
@@ -465,7 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goals", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the goals")
     p.add_argument("--plot", default=None, help="write a PNG of the paths on the map here")
     p.add_argument("--gif", default=None, help="write a GIF of the plan executed in the simulator here")
-    p.add_argument("--gif-every", type=int, default=2, help="keep every k-th frame in the GIF (default 2)")
+    p.add_argument("--gif-every", type=_positive_int, default=2, help="keep every k-th frame in the GIF (default 2)")
     p.set_defaults(func=_cmd_plan)
 
     p = sub.add_parser("demos", help="generate expert demonstrations (parallel, resumable) into an HDF5 dataset",
