@@ -9,10 +9,13 @@ for a rollout of a given length (``--steps``, default 150, about a solved swap q
 can be no faster than its forward passes.
 
 It also prints:
-- the *compute floor*: the network's floating-point operations per step (counted exactly by
-  ``torch.utils.flop_counter``) over the core's measured peak, the rate of a large single-precision
-  matrix product (``--peak-size``) on one thread. No single-precision implementation of this
-  network runs a rollout faster on this core;
+- the *compute floors*: the network's floating-point operations per step (counted exactly by
+  ``torch.utils.flop_counter``; convolutions and matrix products only, so a lower bound) over the
+  core's measured peak, the rate of a large matrix product (``--peak-size``) on one thread, in
+  float32 and in bfloat16 (which runs on the matrix units, AMX, of cores that have them). A rollout
+  of this network in that precision takes no less on this core, unless the arithmetic itself is
+  cut (a Winograd or FFT convolution, sparsity);
+- the policy's action under bfloat16 autocast, to compare with its float32 cost;
 - the floor *without the network*: this implementation's render, simulator step and the filter's
   cheapest check;
 - the policy's cost per world when ``--batch`` worlds share one forward pass: the throughput of
@@ -114,18 +117,26 @@ def main() -> None:
     with FlopCounterMode(display=False) as counter:
         controller(images, goal, cfg.vmax, motion)
     flops = counter.get_total_flops()
-    a = torch.rand(args.peak_size, args.peak_size)
-    peak = 2 * args.peak_size ** 3 * rate(lambda: torch.mm(a, a), args.seconds)
     achieved = flops * 1e6 / micros[names[1]]
-    print(f"\nnetwork, one step (both robots): {flops / 1e6:.2f} MFLOP, run at {achieved / 1e9:.1f} GFLOP/s; "
-          f"the core's peak ({args.peak_size}^2 single-precision matrix product, one thread): {peak / 1e9:.1f} GFLOP/s")
+    print(f"\nnetwork, one step (both robots): {flops / 1e6:.2f} MFLOP, run at {achieved / 1e9:.1f} GFLOP/s")
+    peaks = {}
+    for dtype in (torch.float32, torch.bfloat16):  # bfloat16: the matrix units (AMX) where the core has them
+        a = torch.rand(args.peak_size, args.peak_size).to(dtype)
+        peaks[dtype] = 2 * args.peak_size ** 3 * rate(lambda: torch.mm(a, a), args.seconds)
+        print(f"the core's peak in {str(dtype).removeprefix('torch.')} ({args.peak_size}^2 matrix product, one thread): "
+              f"{peaks[dtype] / 1e9:.1f} GFLOP/s")
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        autocast = 1e6 / rate(lambda: controller(images, goal, cfg.vmax, motion), args.seconds)
+    print(f"policy action under bfloat16 autocast: {autocast:.0f} us (float32: {micros[names[1]]:.0f} us)")
     batch_images = np.repeat(images, args.batch, axis=0)
     batch_goal = np.repeat(goal, args.batch, axis=0)
     batch_motion = np.repeat(motion, args.batch, axis=0)
     batched = 1e6 / rate(lambda: controller(batch_images, batch_goal, cfg.vmax, batch_motion), args.seconds, args.batch)
     print(f"policy action per world, {args.batch} worlds in one forward pass: {batched:.0f} us; "
           f"{args.steps} steps: {batched * args.steps / 1e3:.1f} ms per query")
-    print(f"compute floor, {args.steps} steps at the peak: {flops * args.steps / peak * 1e3:.1f} ms")
+    for dtype, peak in peaks.items():
+        print(f"compute floor, {args.steps} steps at the {str(dtype).removeprefix('torch.')} peak: "
+              f"{flops * args.steps / peak * 1e3:.1f} ms")
     bare = micros[names[0]] + micros[names[3]] + micros[names[5]]
     print(f"floor without the network (render + filter's one check + step), {args.steps} steps: "
           f"{bare * args.steps / 1e3:.1f} ms")

@@ -151,6 +151,8 @@ def test_evaluate_checks_every_option_before_the_first_query(tmp_path, capsys, m
                                                                    "--escape-steps > 0 as well"),
         (["--methods", "rrtconnect,bogus"], "unknown planner 'bogus'"),
         (["--methods", "rrtconnect", "--shield-samples", "4"], "add policy to --methods"),
+        (["--methods", "rrtconnect", "--time", "-1"], "--time: must be a positive number of seconds"),
+        (["--methods", "rrtconnect", "--time", "nan"], "--time: must be a positive number of seconds"),
     ]:
         assert main(["evaluate", *argv]) == 1, argv
         assert message in capsys.readouterr().err, argv
@@ -204,3 +206,18 @@ def test_gif_every_must_be_positive(command, capsys):
     with pytest.raises(SystemExit) as info:
         main([*command, "--gif-every", "0"])
     assert info.value.code == 2 and "--gif-every: must be a positive integer, got '0'" in capsys.readouterr().err
+
+
+def test_errors_name_options_as_typed_but_leave_values_and_paths_alone():
+    from narrowpass.cli import _in_option_terms, build_parser
+
+    parser = build_parser()
+    cases = [("evaluate", ConfigError("stall_steps", "a stall starts an escape: set escape_steps > 0 as well")),
+             ("evaluate", ConfigError("planner", "unknown planner 'first_seed'")),
+             ("train", ConfigError("demos", "runs/demo_resets/d.h5 was recorded with demo_resets.")),
+             ("train", ConfigError("data", "see stall_steps (not an option of train)"))]
+    assert [_in_option_terms(exc, parser, command) for command, exc in cases] == [
+        "--stall-steps: a stall starts an escape: set --escape-steps > 0 as well",
+        "planner: unknown planner 'first_seed'",
+        "--demos: runs/demo_resets/d.h5 was recorded with --demo-resets.",
+        "data: see stall_steps (not an option of train)"]

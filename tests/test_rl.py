@@ -1101,3 +1101,17 @@ def test_load_torch_file_refuses_bad_files_in_one_line(tmp_path):
         assert message.startswith(str(tmp_path / name)) and "\n" not in message and "weights_only" not in message
     with pytest.raises(PolicyCheckpointError, match="does not exist"):
         load_torch_file(tmp_path, "thing", PolicyCheckpointError)  # a folder is no file
+    # every single-byte flip either still loads or raises the one-line error (a damaged end-of-archive
+    # record makes zipfile raise, a damaged pickle opcode raises UnpicklingError without a class in it)
+    flipped = tmp_path / "flipped.pt"
+    reasons = set()
+    for i in range(len(data)):
+        one = bytearray(data)
+        one[i] ^= 0xFF
+        flipped.write_bytes(bytes(one))
+        try:
+            load_torch_file(flipped, "thing", PolicyCheckpointError)
+        except PolicyCheckpointError as exc:
+            assert "\n" not in str(exc) and "weights_only" not in str(exc), (i, str(exc))
+            reasons.add(str(exc).split(": ")[1])
+    assert reasons == {"not a readable thing (corrupted?)", "not a readable thing"}, reasons

@@ -430,6 +430,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     from narrowpass.planning import make_planner
 
+    if not (math.isfinite(args.time) and args.time > 0):
+        raise ConfigError("time", f"must be a positive number of seconds, got {args.time!r}")
     names = args.methods.split(",")
     params = _policy_params(args)
     if "policy" not in names and (args.policy or any(params.values())):
@@ -674,7 +676,9 @@ def _in_option_terms(exc: ConfigError, parser: argparse.ArgumentParser, command:
     head = f"{exc.field}: "
     if message.startswith(head) and option(exc.field):
         message = f"{option(exc.field)}: {message[len(head):]}"
-    return re.sub(r"\b[a-z][a-z0-9]*(?:_[a-z0-9]+)+\b", lambda m: option(m.group()) or m.group(), message)
+    # a bare snake_case word only: not a quoted value, nor part of a path or a file name
+    bare = r"(?<![\w'\"/.-])[a-z][a-z0-9]*(?:_[a-z0-9]+)+(?![\w'\"/-]|\.\w)"
+    return re.sub(bare, lambda m: option(m.group()) or m.group(), message)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -79,22 +79,35 @@ def load_torch_file(path: str | os.PathLike[str], what: str, error: type[Excepti
     only, nothing is unpickled); every failure raises ``error`` with one line naming the file and
     ``what`` it should hold (for example ``"policy checkpoint"``).
 
-    A file that is not a zip archive (torch's format since 1.6) is refused before torch reads it:
-    torch's own messages for a truncated file or a text file are long, and for the latter advise
-    loading it with ``weights_only=False``.
+    A file that is not a zip archive is refused before torch reads it: torch's own messages for a
+    truncated file or a text file are long, and for the latter advise loading it with
+    ``weights_only=False``. Every file narrowpass writes is one (torch's format since 1.6); files
+    saved with ``_use_new_zipfile_serialization=False`` are refused too.
     """
     import torch
 
     path = Path(path)
     if not path.is_file():
         raise error(f"{path}: file does not exist")
-    if not zipfile.is_zipfile(path):
+    try:
+        archive = zipfile.is_zipfile(path)
+    except zipfile.BadZipFile:  # a damaged end-of-archive record can raise instead of answering False
+        archive = False
+    if not archive:
         raise error(f"{path}: not a readable {what}: not a torch archive (truncated, or another kind of file)")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        raise error(f"{path}: not a {what}: it holds objects other than tensors and plain data, "
-                    f"which are never unpickled") from exc
+        if "Unsupported global" in str(exc):  # the weights-only unpickler refused a class or function
+            raise error(f"{path}: not a {what}: it holds objects other than tensors and plain data, "
+                        f"which are never unpickled") from exc
+        # torch's message opens with advice to load with weights_only=False; keep only its reason
+        text = str(exc)
+        reason = text.partition("WeightsUnpickler error:")[2].strip().partition("\n")[0] or "damaged pickle data"
+        raise error(f"{path}: not a readable {what} (corrupted?): {reason[:200]}") from exc
     except Exception as exc:  # a damaged archive member, an unreadable file
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
-        raise error(f"{path}: not a readable {what} (corrupted?): {first}") from exc
+        raise error(f"{path}: not a readable {what} (corrupted?): {_first_line(exc)}") from exc
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
