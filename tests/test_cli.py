@@ -149,7 +149,7 @@ def test_evaluate_checks_every_option_before_the_first_query(tmp_path, capsys, m
         (["--methods", "rrtconnect,policy", "--stall-steps", "-1"], "--stall-steps: must be a non-negative integer"),
         (["--methods", "rrtconnect,policy", "--stall-steps", "5"], "--stall-steps: a stall starts an escape: set "
                                                                    "--escape-steps > 0 as well"),
-        (["--methods", "rrtconnect,bogus"], "unknown planner 'bogus'"),
+        (["--methods", "rrtconnect,bogus"], "--methods: unknown method(s) ['bogus']"),
         (["--methods", "rrtconnect", "--shield-samples", "4"], "add policy to --methods"),
         (["--methods", "rrtconnect", "--time", "-1"], "--time: must be a positive number of seconds"),
         (["--methods", "rrtconnect", "--time", "nan"], "--time: must be a positive number of seconds"),

@@ -427,12 +427,14 @@ def _policy_params(args: argparse.Namespace) -> dict[str, int | str]:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, held_out_problems, summarize
-
-    from narrowpass.planning import make_planner
+    from narrowpass.planning import PLANNERS, make_planner
 
     if not (math.isfinite(args.time) and args.time > 0):
         raise ConfigError("time", f"must be a positive number of seconds, got {args.time!r}")
     names = args.methods.split(",")
+    unknown = [name for name in names if name not in PLANNERS]
+    if unknown:
+        raise ConfigError("methods", f"unknown method(s) {unknown}; choose among {sorted(PLANNERS)}")
     params = _policy_params(args)
     if "policy" not in names and (args.policy or any(params.values())):
         raise ConfigError("methods", "--policy, --escape-steps, --stall-steps, --shield-samples and --shield are "
