@@ -106,8 +106,5 @@ def load_torch_file(path: str | os.PathLike[str], what: str, error: type[Excepti
         reason = text.partition("WeightsUnpickler error:")[2].strip().partition("\n")[0] or "damaged pickle data"
         raise error(f"{path}: not a readable {what} (corrupted?): {reason[:200]}") from exc
     except Exception as exc:  # a damaged archive member, an unreadable file
-        raise error(f"{path}: not a readable {what} (corrupted?): {_first_line(exc)}") from exc
-
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise error(f"{path}: not a readable {what} (corrupted?): {first}") from exc
