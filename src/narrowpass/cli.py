@@ -89,7 +89,7 @@ def _cmd_episode(args: argparse.Namespace) -> int:
 def _cmd_plan(args: argparse.Namespace) -> int:
     from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
     from narrowpass.envs.render import plot_scene, save_figure, save_gif
-    from narrowpass.planning import PlanningProblem, make_planner, time_parameterize
+    from narrowpass.planning import PlanningProblem, time_parameterize
     from narrowpass.rollout import execute_joint_path
     from narrowpass.sim import SimConfig
 
@@ -104,11 +104,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.goals is not None:
         goals = np.asarray(args.goals, dtype=float).reshape(2, 2)
     problem = PlanningProblem(grid, starts, goals, robot_size=config.robot_size)
-    params = _policy_params(args)
-    if args.planner != "policy" and (args.policy or any(params.values())):
-        raise ConfigError("planner", "--policy, --escape-steps, --stall-steps, --shield-samples and --shield are "
-                                     "options of --planner policy")
-    planner = make_planner(args.planner, **({"checkpoint": args.policy, **params} if args.planner == "policy" else {}))
+    [planner] = _make_planners(args, [args.planner], "planner", "--planner policy")
     result = planner.solve(problem, time_budget=args.time, seed=args.seed)
     print(f"problem      {grid.name} / {args.scenario}, seed {args.seed}")
     print(f"             robot 0 {np.round(starts[0], 3).tolist()} -> {np.round(goals[0], 3).tolist()}, "
@@ -418,16 +414,23 @@ def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
                                  "move of the other (no message; default joint)")
 
 
-def _policy_params(args: argparse.Namespace) -> dict[str, int | str]:
+def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner: str) -> list:
+    """The planners ``names``; the policy options (``_add_policy_planner_args``) go to the policy
+    planner and are refused, as ``field``'s error, when ``names`` has none (``owner`` says what takes them)."""
+    from narrowpass.planning import make_planner
+
     params = {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps, "shield_samples": args.shield_samples}
     if args.shield != "joint":
         params["shield"] = args.shield
-    return params
+    if "policy" not in names and (args.policy or any(params.values())):
+        raise ConfigError(field, f"--policy, --escape-steps, --stall-steps, --shield-samples and --shield are "
+                                 f"options of {owner}")
+    return [make_planner(name, **({"checkpoint": args.policy, **params} if name == "policy" else {})) for name in names]
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, held_out_problems, summarize
-    from narrowpass.planning import PLANNERS, make_planner
+    from narrowpass.planning import PLANNERS
 
     if not (math.isfinite(args.time) and args.time > 0):
         raise ConfigError("time", f"must be a positive number of seconds, got {args.time!r}")
@@ -435,13 +438,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     unknown = [name for name in names if name not in PLANNERS]
     if unknown:
         raise ConfigError("methods", f"unknown method(s) {unknown}; choose among {sorted(PLANNERS)}")
-    params = _policy_params(args)
-    if "policy" not in names and (args.policy or any(params.values())):
-        raise ConfigError("methods", "--policy, --escape-steps, --stall-steps, --shield-samples and --shield are "
-                                     "options of the policy method; add policy to --methods")
     # every method is made (and every option checked) before the first query runs
-    planners = [make_planner(name, **({"checkpoint": args.policy, **params} if name == "policy" else {}))
-                for name in names]
+    planners = _make_planners(args, names, "methods", "the policy method; add policy to --methods")
     problems = held_out_problems(args.scenario, args.instances, args.first_seed)
     expert = expert_reference(problems)
     summaries = [summarize(evaluate_method(planner, problems, expert, args.time)) for planner in planners]
