@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench bench-learning clean
+.PHONY: run test lint bench bench-learning clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,14 @@ run: $(STAMP)
 	$(VENV)/bin/narrowpass plan --map narrow_passage --scenario swap --planner rrtstar --time 5 --seed 0 \
 		--plot results/plan/rrtstar.png --gif results/plan/rrtstar.gif
 
+# Every test, the slow ones included (`pytest -m "not slow"` skips those locally); -q only here,
+# not in pyproject's addopts, so the summary line is printed.
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest
+	$(VENV)/bin/python -m pytest -q
+
+# The linter's rule set is in pyproject.toml ([tool.ruff]); CI runs it before the tests.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
 
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/env_step.py

@@ -75,8 +75,10 @@ def main() -> int:
     p1 = p0 + rng.uniform(-0.1, 0.1, size=p0.shape)
 
     rows = []
-    rows.append(("footprint checks (obstacle + wall), batch 100k", rate(lambda: model.footprint_collides(xy), args.seconds, len(xy)), "checks/s"))
-    rows.append(("exact swept-motion checks, batch 10k", rate(lambda: model.sweep_collides(p0, p1), args.seconds, len(p0)), "checks/s"))
+    rows.append(("footprint checks (obstacle + wall), batch 100k",
+                 rate(lambda: model.footprint_collides(xy), args.seconds, len(xy)), "checks/s"))
+    rows.append(("exact swept-motion checks, batch 10k",
+                 rate(lambda: model.sweep_collides(p0, p1), args.seconds, len(p0)), "checks/s"))
 
     scenario = narrow_passage_scenario("swap")
     problems = [sample_problem(model, scenario, np.random.default_rng(s)) for s in range(16)]
@@ -104,9 +106,11 @@ def main() -> int:
     rows.append(("joint env steps + full observations, core (1 world)", core, "steps/s"))
 
     simn = TwoRobotSim(grid, cfg, num_envs=args.batch)
-    simn.reset(np.stack([problems[i % 16][0] for i in range(args.batch)]), np.stack([problems[i % 16][1] for i in range(args.batch)]))
+    simn.reset(np.stack([problems[i % 16][0] for i in range(args.batch)]),
+               np.stack([problems[i % 16][1] for i in range(args.batch)]))
     acts_n = rng.uniform(-1, 1, size=(64, args.batch, 2, 2))
-    rows.append((f"joint env steps + full observations, batch of {args.batch} worlds", rate(core_runner(simn, acts_n), args.seconds, args.batch), "steps/s"))
+    rows.append((f"joint env steps + full observations, batch of {args.batch} worlds",
+                 rate(core_runner(simn, acts_n), args.seconds, args.batch), "steps/s"))
 
     env = NarrowPassParallelEnv()
     env.reset(seed=0)
@@ -120,7 +124,8 @@ def main() -> int:
         env.step({a: acts_pz[k[0]][a] for a in env.agents})
     rows.append(("joint env steps, PettingZoo ParallelEnv (dict API)", rate(pz_step, args.seconds), "steps/s"))
 
-    print(f"narrowpass env_step benchmark - {platform.processor() or platform.machine()}, Python {platform.python_version()}, one core")
+    print(f"narrowpass env_step benchmark - {platform.processor() or platform.machine()}, "
+          f"Python {platform.python_version()}, one core")
     print(f"{'measurement':<58} {'rate':>14}")
     for name, value, unit in rows:
         print(f"{name:<58} {value:>14,.0f} {unit}")

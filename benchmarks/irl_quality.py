@@ -47,9 +47,8 @@ import argparse
 import json
 import platform
 import time
-from pathlib import Path
-
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -85,7 +84,8 @@ def main() -> None:
 
     from narrowpass.cli import main as cli
     from narrowpass.demos import load_dataset
-    from narrowpass.irl.maxent import IRLConfig, build_problems
+    from narrowpass.irl.config import IRLConfig
+    from narrowpass.irl.samples import build_problems
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -113,7 +113,8 @@ def _time_per_update(problems, base, args) -> float:
     import torch
 
     from narrowpass.irl.features import NUM_FEATURES
-    from narrowpass.irl.maxent import irl_loss, loss_inputs, reward_network
+    from narrowpass.irl.loss import irl_loss, loss_inputs
+    from narrowpass.irl.networks import reward_network
 
     tensors = loss_inputs(problems)  # as train() does
     out = {}
@@ -140,14 +141,19 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     """Train the chosen estimators and write the validation tables."""
     import torch
 
+    from narrowpass.demos.expert import ExpertConfig
     from narrowpass.envs.render import save_figure
     from narrowpass.fileio import atomic_write_bytes
     from narrowpass.geometry import CollisionModel
+    from narrowpass.irl.checkpoint import load_checkpoint
+    from narrowpass.irl.config import IRLConfig
     from narrowpass.irl.evaluate import format_rows, true_reward_network, validation_rows
     from narrowpass.irl.features import NUM_FEATURES
-    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, random_choice_sets, reward_network, train
+    from narrowpass.irl.loss import random_choice_sets
+    from narrowpass.irl.maxent import train
+    from narrowpass.irl.networks import reward_network
     from narrowpass.irl.plots import plot_additive_terms, plot_reward
-    from narrowpass.demos.expert import ExpertConfig
+    from narrowpass.irl.samples import build_problems
 
     out = Path(args.out)
     n = len(ds)
@@ -167,7 +173,7 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     rewards: dict[str, object] = {}
     summary: dict[str, dict] = {}
 
-    def additive(config: IRLConfig) -> IRLConfig:  # settings chosen on the early-stopping problems' loss (README)
+    def additive(config: IRLConfig) -> IRLConfig:  # settings chosen on the early-stopping problems' loss (docs/irl.md)
         return replace(config, architecture="additive", hidden=16, lr=1e-2, weight_decay=1e-3,
                        iterations=args.additive_iterations)
 

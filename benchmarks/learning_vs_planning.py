@@ -18,7 +18,7 @@ Usage::
 ``--escape-steps K`` adds each policy with the randomized escape after a blocked move;
 ``--shield-samples M`` (with ``--escape-steps K --stall-steps W``) adds each policy behind the
 safety filter, with the escape started by a stall (see
-:mod:`narrowpass.planning.policy_planner`).
+:mod:`narrowpass.rl.policy_planner`).
 """
 
 from __future__ import annotations
@@ -119,8 +119,7 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from narrowpass.evaluate import (evaluate_method, expert_reference, format_summary, held_out_problems, summarize,
-                                     time_to_reach)
+    from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, held_out_problems, summarize, time_to_reach
     from narrowpass.fileio import atomic_write_bytes
 
     out = Path(args.out)
@@ -161,7 +160,8 @@ def main() -> None:
         rs = next((s for s in summaries if s["method"] == "rrtstar"), None)
         if rs is not None:
             md.append(f"\nRRT* median time to reach 1.2 x the expert's length: {rs['rrtstar_time_to_1.2x_expert']:.3f} s\n")
-            md.append("| policy | median length / expert | RRT* median time to that ratio (s) | policy median query, solved (s) | policy / RRT* |")
+            md.append("| policy | median length / expert | RRT* median time to that ratio (s) | "
+                      "policy median query, solved (s) | policy / RRT* |")
             md.append("|---|---|---|---|---|")
             for s in summaries:
                 if "rrtstar_time_to_match" in s:

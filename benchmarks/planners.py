@@ -16,10 +16,14 @@ Usage::
     .venv/bin/python benchmarks/planners.py [--instances 50] [--budget 5] [--planners a,b,...]
         [--out results/planners.json] [--resume]
     .venv/bin/python benchmarks/planners.py --astar-scaling [--instances 3]
+    .venv/bin/python benchmarks/planners.py --refusals [--planners a,b,...]
 
 Raw results are written to ``--out`` after every query (atomically), so an interrupted run
 continues with ``--resume``. ``--astar-scaling`` instead reports how joint A*'s time, expansions,
 stored states and peak memory grow with the lattice resolution (each run in a fresh process).
+Before the benchmark (or alone, with ``--refusals``) every planner's refusal of an invalid start,
+an invalid goal and a closed corridor is timed and must take under 0.5 s (an assertion: the
+tests check only that no search starts, not the wall-clock time).
 """
 
 from __future__ import annotations
@@ -81,7 +85,8 @@ def _finite(v):
 
 def summarize(rows: list[dict], planners: list[str], budget: float) -> str:
     lines = [
-        f"| planner | success | first solution median [s] | p90 [s] | median cost at 1 s [m] | median cost at {budget:g} s [m] | invalid paths |",
+        f"| planner | success | first solution median [s] | p90 [s] | median cost at 1 s [m] "
+        f"| median cost at {budget:g} s [m] | invalid paths |",
         "|---|---|---|---|---|---|---|",
     ]
     for name in planners:
@@ -101,6 +106,43 @@ def summarize(rows: list[dict], planners: list[str], budget: float) -> str:
             f"{sum(r['invalid'] for r in rs)} |"
         )
     return "\n".join(lines)
+
+
+def refusal_times(planners: list[str], limit: float = 0.5, budget: float = 5.0) -> None:
+    """Wall-clock time of the queries every planner must refuse before searching (an invalid start,
+    an invalid goal, a corridor closed by a wall), printed; each must take under ``limit`` seconds
+    of a ``budget`` second budget. The tests check the same refusals deterministically (no search)."""
+    from narrowpass.maps import OccupancyGrid, narrow_passage
+
+    ok = instances(1)[0]
+    grid = ok.grid
+    occ = narrow_passage().occupied.copy()
+    occ[:, 45] = True  # close the left corridor
+    closed = OccupancyGrid(occ, grid.resolution, grid.origin, name="closed")
+    queries = {
+        "invalid start": PlanningProblem(grid, np.array([[3.0, 1.0], ok.starts[1]]), ok.goals),
+        "invalid goal": PlanningProblem(grid, ok.starts, np.array([ok.goals[0], [5.0, 1.0]])),
+        "closed corridor": PlanningProblem(closed, ok.starts, ok.goals),
+    }
+    # map preprocessing (the reachability lattice, built once per map and cached) is not planning
+    make_planner("rrt").solve(queries["closed corridor"], budget, 0)
+    print(f"refusals (budget {budget:g} s; each whole solve() call must take < {limit:g} s)")
+    print("| planner | " + " | ".join(f"{q} [s]" for q in queries) + " |")
+    print("|---|" + "---|" * len(queries))
+    slow = []
+    for name in planners:
+        planner = make_planner(name)
+        planner.solve(ok, 0.2, 0)  # compile / load every kernel first
+        times = []
+        for what, problem in queries.items():
+            t0 = time.perf_counter()
+            r = planner.solve(problem, budget, 0)
+            times.append(time.perf_counter() - t0)
+            assert not r.solved and r.iterations == 0, (name, what, r.status, r.message)
+            if times[-1] >= limit:
+                slow.append(f"{name} on the {what}: {times[-1]:.3f} s")
+        print(f"| {name} | " + " | ".join(f"{t:.4f}" for t in times) + " |", flush=True)
+    assert not slow, "refusals slower than the limit: " + "; ".join(slow)
 
 
 def astar_scaling(n_instances: int, budget: float) -> None:
@@ -138,6 +180,8 @@ def main() -> int:
     ap.add_argument("--out", default="results/planners.json")
     ap.add_argument("--resume", action="store_true", help="keep the results already in --out and run the rest")
     ap.add_argument("--astar-scaling", action="store_true", help="report joint A*'s growth with resolution instead")
+    ap.add_argument("--refusals", action="store_true",
+                    help="only time the refusals of invalid and unreachable queries (also run before the benchmark)")
     args = ap.parse_args()
     if args.astar_scaling:
         astar_scaling(args.instances if args.instances != 50 else 3, 60.0 if args.budget == 5.0 else args.budget)
@@ -145,6 +189,9 @@ def main() -> int:
     from tqdm import tqdm
 
     planners = [p for p in args.planners.split(",") if p]
+    refusal_times(planners, budget=args.budget)
+    if args.refusals:
+        return 0
     out = Path(args.out)
     rows: list[dict] = []
     if args.resume and out.exists():

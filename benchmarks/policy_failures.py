@@ -79,7 +79,7 @@ def main() -> None:
     from narrowpass.evaluate import held_out_problems
     from narrowpass.geometry import CollisionModel
     from narrowpass.maps.builtin import NarrowPassageSpec
-    from narrowpass.planning import make_planner
+    from narrowpass.rl.policy_planner import PolicyPlanner
     from narrowpass.sim import SimConfig
 
     spec = NarrowPassageSpec()
@@ -88,7 +88,7 @@ def main() -> None:
     band = corridor_band(model, spec)
     params = {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps,
               "shield_samples": args.shield_samples, "shield": args.shield, "deterministic": args.deterministic}
-    planner = make_planner("policy", **params, **({"checkpoint": args.policy} if args.policy else {}))
+    planner = PolicyPlanner(**params, **({"checkpoint": args.policy} if args.policy else {}))
     tol = SimConfig().goal_tolerance
     findings, places, kinds = [], Counter(), Counter()
     refused_moves, solved_seconds = 0, []

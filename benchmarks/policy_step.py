@@ -1,6 +1,6 @@
 """Where a policy query's time goes (issue: PPO / learning vs planning).
 
-One step of the policy planner (:mod:`narrowpass.planning.policy_planner`) renders both robots'
+One step of the policy planner (:mod:`narrowpass.rl.policy_planner`) renders both robots'
 views, runs the CNN once on the batch of two, and steps the simulator; behind the safety filter
 it also draws ``M`` actions per robot and checks the candidate pairs. This prints the cost of each
 part in microseconds per step (one torch thread, best of three timed blocks, as
@@ -59,8 +59,8 @@ def main() -> None:
     from narrowpass.evaluate import held_out_problems
     from narrowpass.geometry import CollisionModel
     from narrowpass.planning import ValidityChecker
-    from narrowpass.planning.policy_planner import DEFAULT_POLICY, shielded_choice
     from narrowpass.rl.policy import PolicyController, load_policy
+    from narrowpass.rl.policy_planner import DEFAULT_POLICY, shielded_choice
     from narrowpass.sim import SimConfig, TwoRobotSim
 
     problem = held_out_problems("swap", 1)[0]
@@ -122,7 +122,7 @@ def main() -> None:
     peaks = {}
     for dtype in (torch.float32, torch.bfloat16):  # bfloat16: the matrix units (AMX) where the core has them
         a = torch.rand(args.peak_size, args.peak_size).to(dtype)
-        peaks[dtype] = 2 * args.peak_size ** 3 * rate(lambda: torch.mm(a, a), args.seconds)
+        peaks[dtype] = 2 * args.peak_size ** 3 * rate(lambda a=a: torch.mm(a, a), args.seconds)
         print(f"the core's peak in {str(dtype).removeprefix('torch.')} ({args.peak_size}^2 matrix product, one thread): "
               f"{peaks[dtype] / 1e9:.1f} GFLOP/s")
     with torch.autocast("cpu", dtype=torch.bfloat16):

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 
 from narrowpass.errors import ConfigError
-from narrowpass.maps import NarrowPassageSpec, OccupancyGrid, narrow_passage
+from narrowpass.maps import NarrowPassageSpec, OccupancyGrid, load_movingai_map, narrow_passage
 
 
 def free_run(column: np.ndarray, row: int) -> int:
@@ -58,15 +60,53 @@ def test_invalid_dimensions_are_explained(kwargs, field, words):
     assert info.value.field == field
 
 
-def test_two_lane_corridor_allowed_when_asked():
-    g = narrow_passage(corridor_width=0.9, single_lane=False)
-    assert isinstance(g, OccupancyGrid)
+def free_rows(g: OccupancyGrid, col: int) -> list[int]:
+    return np.flatnonzero(~g.occupied[:, col]).tolist()
 
 
-def test_spec_shape_and_fingerprint_are_stable():
+@pytest.mark.parametrize(("kwargs", "corridor_rows"), [
+    # cell centres (r + 0.5) * 0.06 within 0.30 m of y = 3.5: rows 53..62, 10 cells = 0.60 m
+    ({}, range(53, 63)),
+    # a two-lane corridor of 0.90 m: rows 51..65, 15 cells
+    (dict(corridor_width=0.9, single_lane=False), range(51, 66)),
+])
+def test_passage_profile_in_cells(kwargs, corridor_rows):
+    g = narrow_passage(**kwargs)
+    # 10 m x 7 m at 6 cm cells: ceil(166.67) x ceil(116.67) cells
+    assert g.shape == (117, 167) and g.width == 167 and g.height == 117
+    # the wall band: the cells with centres in 2.5 <= x <= 7.5, columns 42..124 (83 cells)
+    assert np.flatnonzero(g.occupied.any(axis=0)).tolist() == list(range(42, 125))
+    # the corridors, at a few x positions along each
+    for col in (42, 45, 60, 67, 98, 110, 124):
+        assert free_rows(g, col) == list(corridor_rows), col
+    # the chamber: centres in 4.1 <= x <= 5.9 (columns 68..97) and |y - 3.5| <= 0.9 (rows 43..72): 30 x 30 cells
+    for col in range(68, 98):
+        assert free_rows(g, col) == list(range(43, 73)), col
+    assert free_rows(g, 41) == list(range(117)) and free_rows(g, 125) == list(range(117))
+
+
+# Datasets and checkpoints store the map's fingerprint and refuse a map that does not match it, so
+# these values may change only with a deliberate format change (and a note that old files break).
+REFERENCE_FINGERPRINT = "f50566e9725e4bb66ee1927365a7719c2b227a37293fa40ef450114d7275f0a1"
+MOVINGAI_FINGERPRINT = "1c77fe6a97e7497a03926c65209680459ebba3123449913612870a289df2da28"
+
+
+def test_spec_shape_and_fingerprint_are_stable(tmp_path):
     assert NarrowPassageSpec().shape() == (117, 167)
-    assert narrow_passage().fingerprint() == narrow_passage().fingerprint()
-    assert narrow_passage().fingerprint() != narrow_passage(corridor_width=0.54).fingerprint()
+    g = narrow_passage()
+    assert g.fingerprint() == REFERENCE_FINGERPRINT
+    assert narrow_passage(corridor_width=0.54).fingerprint() != REFERENCE_FINGERPRINT
+    # the recipe: SHA-256 of the shape (int64), the packed cells and (resolution, x0, y0) as float64
+    recipe = hashlib.sha256(np.asarray(g.shape, np.int64).tobytes() + np.packbits(g.occupied).tobytes()
+                            + np.asarray([g.resolution, *g.origin], np.float64).tobytes())
+    assert recipe.hexdigest() == REFERENCE_FINGERPRINT
+    # a small map read from a file
+    path = tmp_path / "m.map"
+    path.write_bytes(b"type octile\nheight 3\nwidth 4\nmap\n@...\nGSOT\nW..@\n")
+    small = load_movingai_map(path, 0.5, origin=(1.0, -2.0))
+    assert small.fingerprint() == MOVINGAI_FINGERPRINT
+    assert OccupancyGrid(small.occupied, 0.5, (1.0, -2.0)).fingerprint() == MOVINGAI_FINGERPRINT  # the name is not hashed
+    assert OccupancyGrid(small.occupied, 0.5, (1.0, -2.5)).fingerprint() != MOVINGAI_FINGERPRINT
 
 
 def test_grid_validation():

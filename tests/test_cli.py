@@ -61,6 +61,7 @@ def test_map_command_and_errors(tmp_path, capsys):
     assert "missing.yaml" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_irl_trains_checkpoints_and_plots(tmp_path, capsys):
     pytest.importorskip("torch")
     demos = tmp_path / "d.h5"
@@ -75,9 +76,10 @@ def test_irl_trains_checkpoints_and_plots(tmp_path, capsys):
     assert main([*args[:-2]]) == 0  # resumes from the finished checkpoint
 
 
+@pytest.mark.slow
 def test_irl_choice_estimator_additive_network_sample_cache_and_irl_eval(tmp_path, capsys):
     pytest.importorskip("torch")
-    from narrowpass.irl.maxent import load_checkpoint, load_reward
+    from narrowpass.irl.checkpoint import load_checkpoint, load_reward
     from narrowpass.irl.networks import AdditiveReward
 
     demos = tmp_path / "d.h5"
@@ -102,25 +104,32 @@ def test_irl_choice_estimator_additive_network_sample_cache_and_irl_eval(tmp_pat
     assert "proposal='planner'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_plan_with_the_shipped_policy(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
-    from narrowpass.planning.policy_planner import DEFAULT_POLICY
     from narrowpass.rl.policy import load_policy
+    from narrowpass.rl.policy_planner import DEFAULT_POLICY
 
     _, meta = load_policy(DEFAULT_POLICY)
     assert meta["command"].startswith("narrowpass train") and "seed" in meta["config"]
     code = main(["plan", "--planner", "policy", "--time", "60", "--seed", "0", "--gif", str(tmp_path / "p.gif"),
                  "--gif-every", "8"])
     out = capsys.readouterr().out
-    # Exit status 0 when both robots arrive, 3 when not (the shipped policy misses this query).
-    assert code in (0, 3), out
-    assert "planner      policy" in out and ("status       exact" in out) == (code == 0)
-    assert Image.open(tmp_path / "p.gif").n_frames > 2
-    # behind the safety filter, with the stall escape: no move is refused
+    # The shipped policy solves the reference query of seed 0 (exit status 0; 3 would be unsolved),
+    # deterministically: its action noise is seeded by the query's seed. 42 of its moves would have
+    # hit a wall and are refused by the executor; the simulated run then blocks none.
+    assert code == 0, out
+    assert "planner      policy" in out and "status       exact" in out, out
+    assert "cost         25.852 m" in out and "iterations 163" in out, out
+    assert "refused      42 moves\n" in out, out
+    assert "executed     161 env steps, 0 blocked moves, reached [True, True]" in out, out
+    assert Image.open(tmp_path / "p.gif").n_frames == 21  # 161 steps, every 8th frame
+    # behind the safety filter, with the stall escape: solved too, and no move is refused
     code = main(["plan", "--planner", "policy", "--time", "60", "--seed", "0", "--shield-samples", "8",
                  "--escape-steps", "3", "--stall-steps", "20"])
     out = capsys.readouterr().out
-    assert code in (0, 3) and "refused      0 moves (shield interventions" in out, out
+    assert code == 0 and "status       exact" in out and "cost         27.706 m" in out, out
+    assert "refused      0 moves (shield interventions 21, stalls 13, escape steps 22)" in out, out
     assert "planner      policy + shield 8 + escape 3 on stall 20" in out
     assert main(["plan", "--planner", "rrtconnect", "--shield-samples", "8"]) == 1
     assert "options of --planner policy" in capsys.readouterr().err
@@ -130,6 +139,7 @@ def test_plan_with_the_shipped_policy(tmp_path, capsys):
     assert "| policy + shield 4 prioritized + escape 3 on stall 20 | 1 |" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_evaluate_prints_the_table(capsys):
     code = main(["evaluate", "--methods", "rrtconnect", "--instances", "2", "--time", "2"])
     out = capsys.readouterr().out
@@ -221,3 +231,239 @@ def test_errors_name_options_as_typed_but_leave_values_and_paths_alone():
         "planner: unknown planner 'first_seed'",
         "--demos: runs/demo_resets/d.h5 was recorded with --demo-resets.",
         "data: see stall_steps (not an option of train)"]
+
+
+# --- every bad input: one line on stderr, before the work ------------------------------------------------------
+def _one_error_line(err: str, *words: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for word in words:
+        assert word in lines[0], (word, lines[0])
+    return lines[0]
+
+
+SEED_OPTIONS = [["plan", "--seed"], ["episode", "--seed"], ["demos", "--seed"], ["irl", "--demos", "d.h5", "--seed"],
+                ["irl-eval", "--demos", "d.h5", "--rewards", "r.pt", "--seed"], ["train", "--seed"],
+                ["rl-irl", "--demos", "d", "--reward-checkpoint", "r", "--init-policy", "p", "--seed"],
+                ["evaluate", "--first-seed"]]
+
+
+@pytest.mark.parametrize("argv", SEED_OPTIONS, ids=lambda argv: argv[0])
+def test_every_seed_option_refuses_a_negative_seed_in_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([*argv, "-1"])
+    assert info.value.code == 2
+    _one_error_line(capsys.readouterr().err, f"argument {argv[-1]}: must be a non-negative integer, got '-1'",
+                    f"see 'narrowpass {argv[0]} --help'")
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Every command's work raises: what is refused must be refused before it."""
+    import narrowpass.cli as cli
+
+    def work(args):
+        raise AssertionError("the work started before the output paths were checked")
+
+    for name in ("_cmd_plan", "_cmd_map", "_cmd_episode", "_cmd_demos", "_cmd_irl", "_cmd_irl_eval", "_cmd_train",
+                 "_cmd_rl_irl"):
+        monkeypatch.setattr(cli, name, work)
+
+
+def test_output_paths_are_checked_before_any_work(tmp_path, capsys, no_work):
+    a_file = tmp_path / "map.pgm"
+    a_file.write_bytes(b"P5")
+    cases = [
+        (["plan", "--gif", str(tmp_path)], f"--gif: {tmp_path} is a folder; give a file name"),
+        (["plan", "--gif", str(a_file / "x.gif")], f"--gif: {a_file / 'x.gif'}: {a_file} is a file, not a folder"),
+        (["plan", "--plot", str(tmp_path / "out.xyz")], "--plot: ", "extension '.xyz' is not supported; use one of .png"),
+        (["plan", "--gif", str(tmp_path / "out.png")], "extension '.png' is not supported; use one of .gif"),
+        (["map", "narrow_passage", "--plot", str(tmp_path / "noext")], "--plot: ", "has no extension"),
+        (["episode", "--out", str(a_file)], f"--out: {a_file} is a file, not a folder"),
+        (["demos", "--out", str(tmp_path)], "--out: ", "is a folder; give a file name"),
+        (["irl", "--demos", "d.h5", "--plot", str(tmp_path / "r.txt")], "--plot: ", "'.txt' is not supported"),
+        (["irl", "--demos", "d.h5", "--sample-cache", str(a_file)], "--sample-cache: ", "is a file, not a folder"),
+        (["irl-eval", "--demos", "d", "--rewards", "r", "--sample-cache", str(a_file)], "--sample-cache: "),
+        (["train", "--out", str(a_file / "policy")], "--out: ", f"{a_file} is a file, not a folder"),
+        (["rl-irl", "--demos", "d", "--reward-checkpoint", "r", "--init-policy", "p", "--out", str(a_file)], "--out: "),
+    ]
+    for argv, *words in cases:
+        assert main(argv) == 1, argv
+        _one_error_line(capsys.readouterr().err, f"narrowpass {argv[0]}: error: ", *words)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map.pgm"]  # nothing was written
+
+
+def test_plan_names_time_as_typed_and_a_start_outside_the_map(capsys):
+    assert main(["plan", "--planner", "rrtconnect", "--time", "-1"]) == 1
+    _one_error_line(capsys.readouterr().err, "narrowpass plan: error: --time: must be a positive number of seconds")
+    assert main(["demos", "--time", "0", "--out", "unused.h5"]) == 1
+    _one_error_line(capsys.readouterr().err, "narrowpass demos: error: --time: must be a positive number")
+    assert main(["plan", "--planner", "rrtconnect", "--time", "1", "--starts", "-5", "-5", "1", "1"]) == 3
+    out = capsys.readouterr().out
+    assert "invalid start: robot 0's start (-5, -5) puts its footprint outside the map" in out and "collision" not in out
+
+
+def test_starts_and_goals_are_accepted_without_a_scenario_on_any_map(tmp_path, capsys):
+    import numpy as np
+
+    free = tmp_path / "room.npy"
+    np.save(free, np.zeros((40, 40), dtype=bool))  # 4 m x 4 m, no obstacle
+    assert main(["plan", "--map", str(free), "--resolution", "0.1", "--planner", "rrtconnect", "--time", "2",
+                 "--starts", "0.5", "0.5", "3.5", "0.5", "--goals", "0.5", "3.5", "3.5", "3.5"]) == 0
+    out = capsys.readouterr().out
+    assert "problem      room / random" in out and "robot 0 [0.5, 0.5] -> [0.5, 3.5]" in out
+    assert "status       exact" in out
+    # no --starts/--goals on another map: a random draw too, instead of refusing the default swap
+    assert main(["plan", "--map", str(free), "--resolution", "0.1", "--planner", "rrtconnect", "--time", "2"]) == 0
+    assert "problem      room / random" in capsys.readouterr().out
+    assert main(["plan", "--map", str(free), "--resolution", "0.1", "--scenario", "swap"]) == 1
+    _one_error_line(capsys.readouterr().err, "--scenario: 'swap' is defined for the narrow_passage map only")
+
+
+def test_ctrl_c_in_demos_says_what_is_saved_and_how_to_resume(tmp_path, capsys, monkeypatch):
+    import importlib
+
+    generate = importlib.import_module("narrowpass.demos.generate")  # the module, not the function it exports
+
+    def demonstrate(spec, i, world=None):  # problems 0-1 are skipped at once; Ctrl-C during problem 2
+        if i >= 2:
+            raise KeyboardInterrupt
+        return i, "skipped by the test"
+
+    monkeypatch.setattr(generate, "demonstrate", demonstrate)
+    out = tmp_path / "d.h5"
+    argv = ["demos", "--n", "4", "--chunk", "2", "--out", str(out)]
+    assert main(argv) == 130
+    err = capsys.readouterr().err  # the progress bar, then one line
+    line = err.strip().splitlines()[-1]
+    assert "Traceback" not in err and line == (
+        f"narrowpass demos: interrupted: 2 of 4 problems are saved (1 of 2 chunks, in {out}.parts); "
+        f"run the same command again to resume: narrowpass demos --n 4 --chunk 2 --out {out}")
+    monkeypatch.setattr(generate, "demonstrate", lambda spec, i, world=None: (i, "skipped by the test"))
+    assert main(argv) == 0  # the hint is right: the same command resumes and finishes
+    assert "resuming: 1 of 2 chunks already done" in capsys.readouterr().out
+    assert not Path(f"{out}.parts").exists() and out.exists()
+
+
+def test_ctrl_c_in_any_command_is_one_line_and_exit_130(capsys, monkeypatch):
+    import narrowpass.evaluate
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(narrowpass.evaluate, "held_out_problems", interrupted)
+    assert main(["evaluate", "--methods", "rrtconnect"]) == 130
+    assert capsys.readouterr().err == "narrowpass evaluate: interrupted\n"
+
+
+def test_a_missing_optional_dependency_names_its_extra(capsys, monkeypatch):
+    for module, argv, extra in [("stable_baselines3", ["plan", "--planner", "policy"], "rl"),
+                                ("torch", ["evaluate", "--methods", "rrtconnect,policy"], "rl"),
+                                ("ompl", ["plan", "--planner", "ompl-rrtconnect"], "ompl"),
+                                ("torch", ["irl", "--demos", "d.h5"], "irl"),
+                                ("stable_baselines3", ["train", "--reward", "hand"], "rl"),
+                                ("ray", ["demos", "--backend", "ray"], "ray")]:
+        with monkeypatch.context() as m:
+            m.setitem(sys.modules, module, None)  # import fails as if not installed
+            assert main(argv) == 1, argv
+        _one_error_line(capsys.readouterr().err, f"needs {module}, which is not installed: pip install "
+                                                 f"'narrowpass[{extra}]'")
+    # an import that no up-front check foresaw is reported the same way
+    import narrowpass.cli as cli
+
+    def deep_import(args):
+        raise ModuleNotFoundError("No module named 'tensorboard'", name="tensorboard")
+
+    monkeypatch.setattr(cli, "_cmd_map", deep_import)
+    assert main(["map", "narrow_passage"]) == 1
+    _one_error_line(capsys.readouterr().err, "this command needs tensorboard", "pip install 'narrowpass[rl]'")
+
+
+@pytest.mark.parametrize(("command", "words"), [
+    ("plan", "policy, each robot on its own observation; needs the rl extra"), ("evaluate", "policy needs the rl extra"),
+    ("demos", "needs the ray extra"), ("train", "Needs the rl extra: pip install 'narrowpass[rl]'"),
+    ("rl-irl", "Needs the rl extra"), ("irl", "Needs the irl extra: pip install 'narrowpass[irl]'"),
+    ("irl-eval", "Needs the irl extra")])
+def test_help_names_the_right_extra(command, words, capsys):
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert words in text and ("irl extra" not in text) == (command not in ("irl", "irl-eval"))
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for words in ("MaxEnt deep IRL (needs the irl extra)", "expert's known cost (needs the irl extra)",
+                  "behaviour cloning or PPO (needs the rl extra)", "PPO on the learned reward (needs the rl extra)"):
+        assert words in text, words
+
+
+def test_bad_values_found_by_trying_every_command(tmp_path, capsys):
+    folder, empty = tmp_path / "adir", tmp_path / "empty.map"
+    folder.mkdir()
+    empty.write_text("")
+    cases = [(["map", str(folder)], "is a folder, not a map file"),
+             (["map", str(empty), "--cell-size", "1"], "empty.map: file is empty"),
+             (["plan", "--cell-size", "1"], "--cell-size: not used by the built-in map narrow_passage"),
+             (["episode", "--steps", "0", "--out", str(tmp_path / "e")], "--steps: must be a positive integer, got 0"),
+             (["demos", "--chunk", "0", "--out", str(tmp_path / "x.h5")], "--chunk: must be a positive integer"),
+             (["demos", "--w-clearance", "-1", "--out", str(tmp_path / "x.h5")], "--w-clearance: must be a non-negative"),
+             (["demos", "--map", str(folder), "--out", str(tmp_path / "x.h5")], "is a folder, not a map file"),
+             (["irl", "--demos", str(folder)], "is a folder, not a dataset file")]
+    for argv, words in cases:
+        assert main(argv) == 1, argv
+        _one_error_line(capsys.readouterr().err, words)
+    assert not (tmp_path / "x.h5.parts").exists()  # a refused run leaves no parts folder to trip the next one
+    for argv in (["demos", "--workers", "0"], ["irl", "--demos", "d", "--choice-candidates", "0"]):
+        with pytest.raises(SystemExit):
+            main(argv)
+        _one_error_line(capsys.readouterr().err, "must be a positive integer, got '0'")
+    from narrowpass.fileio import load_torch_file
+
+    with pytest.raises(ConfigError, match="adir: is a folder, not a reward checkpoint file"):
+        load_torch_file(folder, "reward checkpoint", lambda message: ConfigError("rewards", message))
+
+
+def test_a_pgm_without_its_yaml_warns_in_one_line(tmp_path, capsys):
+    import numpy as np
+
+    pixels = np.full((20, 30), 254, dtype=np.uint8)
+    pixels[:, :10] = 205  # map_saver's unknown grey
+    pixels[:, 25:] = 0
+    Image.fromarray(pixels).save(tmp_path / "scan.pgm")
+    (tmp_path / "scan.yaml").write_text("image: scan.pgm\nresolution: 0.1\norigin: [0, 0, 0]\n")
+    assert main(["map", str(tmp_path / "scan.pgm"), "--resolution", "0.1"]) == 0
+    captured = capsys.readouterr()
+    _one_error_line(captured.err, "narrowpass map: warning: ", "scan.pgm: 200 pixels have the grey of a ROS map's "
+                    "unknown cells", "made 200 of them free", f"load {tmp_path / 'scan.yaml'} instead")
+    assert "occupied     16.7%" in captured.out  # as a plain image: only the black fifth
+    assert main(["map", str(tmp_path / "scan.yaml")]) == 0  # the YAML reads unknown as occupied
+    assert "occupied     50.0%" in capsys.readouterr().out
+
+
+def test_gif_frames_draw_goals_as_outlines_and_robots_filled(tmp_path):
+    import numpy as np
+
+    from narrowpass.envs.render import FREE_RGB, ROBOT_COLORS, frame_scale, render_rgb, save_gif
+    from narrowpass.maps import load_map
+
+    grid = load_map("narrow_passage")
+    robots, goals = np.array([[1.0, 1.0], [1.0, 5.0]]), np.array([[9.0, 1.0], [9.0, 5.0]])
+    frame = render_rgb(grid, robots, goals, 0.4)
+    save_gif([frame, frame], tmp_path / "f.gif")
+    gif = Image.open(tmp_path / "f.gif")
+    s = frame_scale(grid)  # pixels per cell
+
+    def at(picture, xy, dx=0.0):
+        col = int((xy[0] + dx - grid.origin[0]) / grid.resolution * s)
+        row = int(picture.shape[0] - (xy[1] - grid.origin[1]) / grid.resolution * s)
+        return tuple(int(v) for v in picture[row, col])
+
+    for picture in (frame, np.asarray(gif.convert("RGB"))):  # as rendered, and as the GIF stores it
+        def pixel(xy, dx=0.0, picture=picture):
+            return at(picture, xy, dx)
+
+        for i in range(2):
+            assert pixel(goals[i]) == FREE_RGB  # the goal's inside is background
+            assert pixel(goals[i], dx=0.2 - 0.5 * grid.resolution / s) == ROBOT_COLORS[i]  # its outline is the robot's
+            assert pixel(robots[i]) == ROBOT_COLORS[i]  # the robot is filled
+            assert pixel(robots[i], dx=0.1) == ROBOT_COLORS[i]

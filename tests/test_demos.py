@@ -92,11 +92,16 @@ def test_stored_observations_equal_re_rendered(reference, tmp_path):
 
 
 def _rewrite(src: Path, dst: Path, edit) -> Path:
+    """``src`` edited by ``edit`` into ``dst``, with the attributes' checksum restamped (a consistently
+    written but wrong file, not a corrupted one)."""
     import h5py
+
+    from narrowpass.demos.dataset import _attrs_digest
 
     dst.write_bytes(src.read_bytes())
     with h5py.File(dst, "r+") as f:
         edit(f)
+        f.attrs["attrs_sha256"] = _attrs_digest(f, f["map"])
     return dst
 
 
@@ -107,7 +112,8 @@ def _rewrite(src: Path, dst: Path, edit) -> Path:
         (lambda f: f.attrs.__setitem__("version", 99), "version 99"),
         (lambda f: f.attrs.__delitem__("sim_config"), "root attribute"),
         (lambda f: f["episodes"].__delitem__("actions"), "missing dataset 'episodes/actions'"),
-        (lambda f: (f["episodes"].__delitem__("goals"), f["episodes"].create_dataset("goals", data=np.zeros((1, 2, 2)))),
+        (lambda f: (f["episodes"].__delitem__("goals"), f["episodes"].create_dataset("goals", data=np.zeros((1, 2, 2)),
+                                                                                  fletcher32=True)),
          "'episodes/goals' has 1 rows"),
         (lambda f: f["episodes/positions"].__setitem__((0, 0, 0), np.nan), "NaN"),
         (lambda f: f["map/occupied"].__setitem__((0, 0), 1), "fingerprint"),
@@ -205,6 +211,7 @@ _RUN = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_resume_after_a_worker_is_killed(reference, tmp_path):
     spec = small_spec(n=8, chunk=1)
     out = tmp_path / "resumed.h5"
@@ -240,6 +247,7 @@ def test_resume_after_a_worker_is_killed(reference, tmp_path):
     assert_same_dataset(on_disk, ref)
 
 
+@pytest.mark.slow
 def test_ray_backend_gives_the_same_dataset(reference, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "ray.h5"
@@ -281,3 +289,111 @@ def test_minari_export(reference, tmp_path, monkeypatch):
     export_minari(ds, "narrowpass/img-v0", images=True)
     mimg = next(minari.load_dataset("narrowpass/img-v0").iterate_episodes())
     np.testing.assert_array_equal(mimg.observations["image"], ds.observations(0)[:, 0])
+
+
+def _flipped(src: Path, dst: Path, offset: int, count: int = 1) -> Path:
+    data = bytearray(src.read_bytes())
+    for k in range(offset, offset + count):
+        data[k] ^= 0xFF
+    dst.write_bytes(bytes(data))
+    return dst
+
+
+def test_one_flipped_byte_in_the_positions_is_refused_with_the_file_name(reference, tmp_path):
+    import h5py
+
+    with h5py.File(reference) as f:
+        positions = f["episodes/positions"]
+        assert positions.fletcher32  # every dataset carries HDF5's checksum
+        assert all(d.fletcher32 for d in (f["map/occupied"], *f["episodes"].values()))
+        chunk = positions.id.get_chunk_info(0)
+    bad = _flipped(reference, tmp_path / "flipped.h5", chunk.byte_offset + chunk.size // 2)
+    with pytest.raises(DatasetError, match=r"flipped\.h5: 'episodes/positions' is corrupted \(checksum mismatch\)"):
+        load_dataset(bad)
+
+
+def test_fifty_flipped_bytes_anywhere_are_a_dataset_error_or_harmless(reference, tmp_path):
+    size = reference.stat().st_size
+    ref = load_dataset(reference)
+    refused = 0
+    for offset in range(0, size - 50, max(1, size // 40)):
+        bad = _flipped(reference, tmp_path / f"flip{offset}.h5", offset, 50)
+        try:
+            got = load_dataset(bad)
+        except DatasetError as exc:  # never OSError, KeyError, RuntimeError...
+            assert f"flip{offset}.h5" in str(exc)
+            refused += 1
+        else:  # the bytes were unused space: the data read is exactly the data written
+            assert_same_dataset(got, ref)
+            assert got.expert == ref.expert and got.sim_config == ref.sim_config
+    assert refused >= 20
+
+
+def test_corrupted_attributes_and_folders_are_refused(reference, tmp_path):
+    import h5py
+
+    bad = tmp_path / "attrs.h5"
+    bad.write_bytes(reference.read_bytes())
+    with h5py.File(bad, "r+") as f:  # a changed expert, the checksum left as written
+        f.attrs["expert"] = f.attrs["expert"].replace('"beta": 2.0', '"beta": 7.0')
+    with pytest.raises(DatasetError, match="attrs.h5: its attributes do not match their checksum"):
+        load_dataset(bad)
+    with pytest.raises(DatasetError, match="is a folder"):
+        load_dataset(tmp_path)
+
+
+def test_version_1_files_without_checksums_load_with_a_warning(reference, tmp_path):
+    from narrowpass.demos.dataset import DatasetWarning
+
+    old = _rewrite(reference, tmp_path / "v1.h5", lambda f: f.attrs.__setitem__("version", 1))
+    with pytest.warns(DatasetWarning, match=r"v1\.h5: dataset version 1 has no checksums.*\.save\("):
+        ds = load_dataset(old)
+    assert_same_dataset(ds, load_dataset(reference))
+
+
+def test_a_bad_map_or_backend_is_refused_before_the_parts_folder_is_written(tmp_path):
+    from narrowpass.errors import MapFormatError
+
+    out = tmp_path / "d.h5"
+    with pytest.raises(MapFormatError, match="is a folder, not a map file"):
+        generate(replace(small_spec(), map=str(tmp_path)), out, progress=False)
+    with pytest.raises(ConfigError, match="workers"):
+        generate(small_spec(), out, workers=0, progress=False)
+    assert list(tmp_path.iterdir()) == []  # a corrected rerun is not refused as "an interrupted run used ..."
+
+
+_SLEEPERS = textwrap.dedent("""
+    import sys, time
+    from narrowpass.parallel import LocalBackend
+    try:
+        for _ in LocalBackend(2).imap_unordered(time.sleep, [60] * 4):
+            pass
+    except KeyboardInterrupt:
+        print("stopped", flush=True)
+        sys.exit(130)
+""")
+
+
+def test_ctrl_c_stops_local_workers_at_once_and_quietly():
+    """A terminal's Ctrl-C signals the whole process group: the workers ignore it, the parent stops them."""
+    proc = subprocess.Popen([sys.executable, "-c", _SLEEPERS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
+                                                        text=True).stdout.split()) < 2:
+        time.sleep(0.1)
+    time.sleep(3)  # the workers' initializer (import narrowpass, ignore SIGINT) has run
+    os.killpg(proc.pid, signal.SIGINT)
+    t0 = time.time()
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and out == "stopped\n", err
+    assert time.time() - t0 < 10  # not after the 60 s jobs
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+
+
+def test_an_error_in_a_worker_process_reaches_the_parent_as_itself(tmp_path):
+    from narrowpass.parallel import LocalBackend
+
+    with pytest.raises(DatasetError, match="nope.h5: file does not exist") as info:
+        list(LocalBackend(2).imap_unordered(load_dataset, [tmp_path / "nope.h5"]))
+    assert info.value.path == tmp_path / "nope.h5"

@@ -162,6 +162,39 @@ def test_step_after_episode_end_and_unknown_agent_raise():
         env.step({})
 
 
+def test_frame_shows_walls_robots_and_goals_where_they_are():
+    wall, free = (64, 64, 64), (255, 255, 255)
+    colours = ((31, 119, 180), (255, 127, 14))  # robot 0 blue, robot 1 orange
+    env = NarrowPassParallelEnv(render_mode="rgb_array")
+    starts, goals = np.array([[1.0, 1.0], [9.0, 6.0]]), np.array([[9.0, 1.0], [1.0, 6.0]])
+    env.reset(seed=0, options={"starts": starts, "goals": goals})
+    frame = env.render()
+    # 3 pixels per 6 cm cell (about 500 px wide): 50 px per metre, row 0 at the top (y = 7.02 m)
+    assert frame.dtype == np.uint8 and frame.shape == (117 * 3, 167 * 3, 3)
+
+    def square(xy, grow=0):  # the pixels of a 0.40 m (20 px) square centred at xy
+        col, row = int(xy[0] * 50), frame.shape[0] - int(xy[1] * 50)
+        return slice(row - 10 - grow, row + 10 + grow), slice(col - 10 - grow, col + 10 + grow)
+
+    drawn = np.zeros(frame.shape[:2], dtype=bool)
+    for i, colour in enumerate(colours):
+        assert (frame[square(starts[i])] == colour).all()  # the robot: filled with its colour
+        goal = frame[square(goals[i])]
+        outline = np.ones((20, 20), dtype=bool)
+        outline[1:-1, 1:-1] = False
+        assert (goal[outline] == colour).all() and (goal[~outline] == free).all()  # the goal: outlined
+        for xy in (starts[i], goals[i]):
+            drawn[square(xy, grow=1)] = True
+    # everywhere else the map: the wall band dark (cells 42..124 outside the passage), the rest free
+    cells = np.where(env.world.grid.occupied[::-1, :, None], np.uint8(wall), np.uint8(free))
+    expected = np.repeat(np.repeat(cells, 3, axis=0), 3, axis=1)
+    np.testing.assert_array_equal(frame[~drawn], expected[~drawn])
+    assert (frame[[0, -1], 42 * 3: 125 * 3] == wall).all()
+    assert (frame[:, : 42 * 3][~drawn[:, : 42 * 3]] == free).all()
+    for colour in colours:
+        assert (frame == colour).all(axis=-1).sum() == 400 + 76  # the robot's square and the goal's outline only
+
+
 def test_render_modes():
     env = NarrowPassParallelEnv(render_mode="rgb_array")
     env.reset(seed=0)

@@ -850,12 +850,14 @@ def _clearance_property(data):
         CLEARANCE_WORST.update(err_cells=float(err[k]), case=describe(
             grid, 0.4 * res, point=pts[k].tolist(), clearance=float(got[k]), true=float(true[k])))
     low = np.nonzero(got < true - 1e-9)[0]
-    assert low.size == 0, describe(grid, 0.4 * res, points=pts[low].tolist(), clearance=got[low].tolist(), true=true[low].tolist())
+    assert low.size == 0, describe(grid, 0.4 * res, points=pts[low].tolist(), clearance=got[low].tolist(),
+                                   true=true[low].tolist())
     high = np.nonzero(got > true + 0.25 * res)[0]
     assert high.size == 0, describe(grid, 0.4 * res, points=pts[high].tolist(), clearance=got[high].tolist(),
                                     true=true[high].tolist())
 
 
+@pytest.mark.slow
 def test_clearance_matches_shapely_within_quarter_cell(record_property):
     CLEARANCE_WORST.update(err_cells=0.0, case=None)
     _clearance_property()

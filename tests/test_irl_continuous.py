@@ -10,17 +10,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from narrowpass.geometry import CollisionModel  # noqa: E402
+from narrowpass.irl.checkpoint import CheckpointError, load_checkpoint, load_reward  # noqa: E402
+from narrowpass.irl.config import IRLConfig  # noqa: E402
 from narrowpass.irl.features import NUM_FEATURES, pad_absorbing, robot_features  # noqa: E402
-from narrowpass.irl.maxent import (  # noqa: E402
-    CheckpointError,
-    IRLConfig,
-    irl_loss,
-    load_checkpoint,
-    load_reward,
-    reward_network,
-    train,
-    trajectory_reward,
-)
+from narrowpass.irl.loss import irl_loss, trajectory_reward  # noqa: E402
+from narrowpass.irl.maxent import train  # noqa: E402
+from narrowpass.irl.networks import reward_network  # noqa: E402
 from narrowpass.irl.proposals import PathTrackerMixture  # noqa: E402
 from narrowpass.maps import narrow_passage  # noqa: E402
 from narrowpass.planning import PlanningProblem, make_planner, time_parameterize  # noqa: E402
@@ -123,7 +118,7 @@ def test_importance_loss_is_bounded_below_by_the_demo_term():
 
 
 def test_packed_trajectories_give_the_dense_reward_and_gradient():
-    from narrowpass.irl.maxent import PackedTrajectories
+    from narrowpass.irl.loss import PackedTrajectories
 
     rng = np.random.default_rng(0)
     t1 = 12
@@ -154,7 +149,7 @@ def test_packed_trajectories_give_the_dense_reward_and_gradient():
 
 def test_absorbed_steps_earn_nothing_and_stuck_robots_keep_earning():
     from narrowpass.irl.features import FEATURE_NAMES
-    from narrowpass.irl.maxent import PackedTrajectories, live_steps
+    from narrowpass.irl.loss import PackedTrajectories, live_steps
 
     at = FEATURE_NAMES.index("at_goal")
     t1 = 8
@@ -177,7 +172,7 @@ def test_absorbed_steps_earn_nothing_and_stuck_robots_keep_earning():
 
 
 def test_true_returns_are_the_expert_cost_of_the_executed_demonstration(tmp_path):
-    from narrowpass.demos.expert import ExpertCost
+    from narrowpass.cost import ExpertCost
     from narrowpass.irl.metrics import true_returns
 
     grid = narrow_passage()
@@ -199,7 +194,7 @@ def test_true_returns_are_the_expert_cost_of_the_executed_demonstration(tmp_path
 
 
 def test_checkpoint_round_trip_resume_and_corruption(tmp_path):
-    from narrowpass.irl.maxent import ProblemSet
+    from narrowpass.irl.samples import ProblemSet
 
     rng = np.random.default_rng(0)
     p, j, t = 2, 4, 6
@@ -266,6 +261,7 @@ def test_loss_with_several_demonstrations_per_problem():
     assert float(one.detach()) == pytest.approx(float(same.detach()), rel=1e-6)
 
 
+@pytest.mark.slow
 def test_planner_base_measure_recovers_a_boltzmann_choice():
     """Demonstrations chosen ∝ p_plan(tau) exp(-beta c(tau)) among draws of a 'planner' p_plan, and
     samples drawn from p_plan with log q = 0 (relative to that base measure): the fitted reward
@@ -301,7 +297,9 @@ def test_planner_base_measure_recovers_a_boltzmann_choice():
 
 def test_tilted_planner_samples_have_exact_densities_and_need_the_weights():
     from narrowpass.errors import ConfigError
-    from narrowpass.irl.maxent import estimator_label, returns_loss, tilt_planner_samples
+    from narrowpass.irl.config import estimator_label
+    from narrowpass.irl.loss import returns_loss
+    from narrowpass.irl.samples import tilt_planner_samples
 
     # four 'paths' of both robots' length 1, 2, 3, 4 m (robot 0 moves in two steps, robot 1 stays)
     lengths = np.array([1.0, 2.0, 3.0, 4.0])
@@ -353,11 +351,13 @@ def test_tilted_planner_samples_have_exact_densities_and_need_the_weights():
     assert "tilted 0.5/m" in estimator_label(IRLConfig(proposal="planner", proposal_tilt=0.5))
 
 
+@pytest.mark.slow
 def test_choice_estimator_recovers_a_finite_candidate_boltzmann_expert():
     """The expert of the demonstrations issue draws K candidates from its planner and picks one
     with probability softmax(-beta c): the choice estimator (random choice sets of K - 1 planner
     samples) recovers -beta c, while the K -> infinity tilt model underestimates beta."""
-    from narrowpass.irl.maxent import IRLConfig, random_choice_sets
+    from narrowpass.irl.config import IRLConfig
+    from narrowpass.irl.loss import random_choice_sets
 
     rng = np.random.default_rng(0)
     beta, p, j, k, n_paths = 2.0, 2000, 24, 3, 6
@@ -419,8 +419,8 @@ def test_additive_reward_is_a_sum_of_one_feature_terms():
 
 def test_pinned_shaping_removes_only_the_unidentified_progress_slope():
     from narrowpass.errors import ConfigError
+    from narrowpass.irl.config import estimator_label
     from narrowpass.irl.features import FEATURE_NAMES, FEATURE_RANGES
-    from narrowpass.irl.maxent import estimator_label
 
     k = FEATURE_NAMES.index("goal_progress")
     torch.manual_seed(0)
@@ -450,7 +450,7 @@ def test_pinned_shaping_removes_only_the_unidentified_progress_slope():
         f = torch.as_tensor(f)
         line = torch.zeros(NUM_FEATURES)
         line[k] = 1.0
-        returns.append(float(trajectory_reward(lambda g: g @ line, f)[0]))
+        returns.append(float(trajectory_reward(lambda g, line=line: g @ line, f)[0]))
     expected = float(np.linalg.norm(start - goal, axis=1).sum()) / CFG.step_length
     slack = 2 * CFG.goal_tolerance / CFG.step_length
     assert all(expected - slack - 1e-4 <= r <= expected + 1e-4 for r in returns), (returns, expected)
@@ -464,7 +464,7 @@ def test_pinned_shaping_removes_only_the_unidentified_progress_slope():
 
 
 def test_additive_terms_plot():
-    from narrowpass.demos.expert import ExpertCost
+    from narrowpass.cost import ExpertCost
     from narrowpass.irl.plots import plot_additive_terms
     from narrowpass.sim import SimConfig
 
@@ -475,7 +475,7 @@ def test_additive_terms_plot():
 
 def test_choice_estimator_settings_are_checked():
     from narrowpass.errors import ConfigError
-    from narrowpass.irl.maxent import IRLConfig
+    from narrowpass.irl.config import IRLConfig
 
     with pytest.raises(ConfigError, match="proposal='planner'"):
         IRLConfig(estimator="choice")
@@ -486,7 +486,7 @@ def test_choice_estimator_settings_are_checked():
 
 
 def test_training_with_validation_keeps_the_best_state(tmp_path):
-    from narrowpass.irl.maxent import ProblemSet
+    from narrowpass.irl.samples import ProblemSet
 
     rng = np.random.default_rng(1)
 

@@ -30,7 +30,8 @@ def test_epic_is_zero_for_scaled_and_shaped_rewards_and_large_otherwise():
     rng = np.random.default_rng(1)
     assert epic_distance(base_reward, base_reward, s, t, rng) == pytest.approx(0.0, abs=1e-6)
     assert epic_distance(base_reward, shaped, s, t, np.random.default_rng(1)) == pytest.approx(0.0, abs=1e-6)
-    assert epic_distance(base_reward, lambda a, b: -base_reward(a, b), s, t, np.random.default_rng(1)) == pytest.approx(1.0, abs=1e-6)
+    negated = epic_distance(base_reward, lambda a, b: -base_reward(a, b), s, t, np.random.default_rng(1))
+    assert negated == pytest.approx(1.0, abs=1e-6)
     unrelated = epic_distance(base_reward, lambda a, b: np.cos(3 * b[:, 1]), s, t, np.random.default_rng(1))
     assert 0.5 < unrelated < 0.9
 
@@ -38,8 +39,22 @@ def test_epic_is_zero_for_scaled_and_shaped_rewards_and_large_otherwise():
 def test_spearman_pooled_and_per_problem():
     truth = np.array([[1.0, 2.0, 3.0], [10.0, 20.0, 30.0]])
     out = spearman(np.array([[3.0, 2.0, 1.0], [4.0, 5.0, 6.0]]), truth)
-    assert out["per_problem"] == pytest.approx(0.0)
-    assert -1 <= out["pooled"] <= 1
+    assert out["per_problem"] == pytest.approx(0.0)  # rho = -1 on the first problem, +1 on the second
+    # Pooled: ranks (3, 2, 1, 4, 5, 6) against (1, 2, 3, 4, 5, 6), d = (2, 0, -2, 0, 0, 0), sum d^2 = 8,
+    # n = 6: rho = 1 - 6 * 8 / (6 * (36 - 1)) = 27/35.
+    assert out["pooled"] == pytest.approx(1 - 6 * 8 / (6 * 35)) and out["pooled"] == pytest.approx(27 / 35)
+
+
+@pytest.mark.filterwarnings("ignore:An input array is constant")
+def test_spearman_with_ties_uses_average_ranks():
+    # Ties take the mean of their ranks and rho is Pearson's r of the ranks (scipy's definition; the
+    # 1 - 6 sum d^2 / (n (n^2 - 1)) shortcut would give 0.95 here): ranks (1, 2.5, 2.5, 4) against
+    # (1, 2, 3, 4), centred (-1.5, 0, 0, 1.5) and (-1.5, -0.5, 0.5, 1.5): r = 4.5 / sqrt(4.5 * 5) = 3 / sqrt(10).
+    out = spearman(np.array([[1.0, 2.0, 2.0, 3.0]]), np.array([[10.0, 20.0, 30.0, 40.0]]))
+    assert out["pooled"] == pytest.approx(3 / np.sqrt(10)) and out["per_problem"] == pytest.approx(3 / np.sqrt(10))
+    # a problem whose returns are all equal has no rank correlation: left out of the per-problem mean
+    out = spearman(np.array([[1.0, 1.0, 1.0], [1.0, 2.0, 3.0]]), np.array([[1.0, 2.0, 3.0], [3.0, 2.0, 1.0]]))
+    assert out["per_problem"] == pytest.approx(-1.0)
 
 
 def test_permutation_test():
@@ -52,6 +67,7 @@ def test_permutation_test():
     assert 0.2 < np.mean(ps) < 0.8  # p-values of exchangeable data are spread out
 
 
+@pytest.mark.slow
 def test_cli_irl_eval(tmp_path, capsys):
     pytest.importorskip("torch")
     from narrowpass.cli import main

@@ -20,8 +20,8 @@ from narrowpass.irl.tabular import (
     empirical_feature_counts,
     exact_log_likelihood_and_gradient,
     expected_visitation,
-    feature_expectations,
     feasible,
+    feature_expectations,
     mce_irl,
     sample_trajectories,
     soft_value_iteration,
@@ -355,10 +355,10 @@ def test_two_robots_limits():
 
 # --- the sample-based estimator against the exact solution ------------------------------------
 def test_importance_sampled_estimator_converges_to_the_exact_gradient():
-    """``irl_loss`` (maxent.py) on a tabular problem: its gradient approaches the exact one as the
+    """``irl_loss`` (irl/loss.py) on a tabular problem: its gradient approaches the exact one as the
     number of samples grows, while the seed's unweighted softmax stays biased (DESIGN §7)."""
     torch = pytest.importorskip("torch")
-    from narrowpass.irl.maxent import irl_loss
+    from narrowpass.irl.loss import irl_loss
 
     mdp, features = irl_problem()
     features = features[:, :2]  # the identifiable part
@@ -397,12 +397,13 @@ def test_importance_sampled_estimator_converges_to_the_exact_gradient():
     assert biased > 5 * errors[2], (biased, errors)
 
 
+@pytest.mark.slow
 def test_two_robots_learned_reward_approaches_the_exact_mce_solution():
     """Two robots on the joint lattice (they must coordinate to swap): the reward fitted by the
-    sample-based importance estimator of ``maxent.irl_loss`` approaches the exact MCE IRL solution
+    sample-based importance estimator of ``loss.irl_loss`` approaches the exact MCE IRL solution
     as the number of samples grows; the unweighted seed variant converges to something else."""
     torch = pytest.importorskip("torch")
-    from narrowpass.irl.maxent import irl_loss
+    from narrowpass.irl.loss import irl_loss
 
     model = two_robot_model()
     starts, goals = [(0.1, 0.1), (0.9, 0.3)], [(0.9, 0.1), (0.1, 0.3)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,8 @@ needs_turtlebot = pytest.mark.skipif(
     not TURTLEBOT_YAML.is_file(), reason=f"shared map {TURTLEBOT_YAML} not present (shared/ is not checked out next to the repo)"
 )
 needs_movingai = pytest.mark.skipif(
-    not MOVINGAI_DIR.is_dir(), reason=f"shared maps folder {MOVINGAI_DIR} not present (shared/ is not checked out next to the repo)"
+    not MOVINGAI_DIR.is_dir(), reason=f"shared maps folder {MOVINGAI_DIR} not present "
+    "(shared/ is not checked out next to the repo)"
 )
 
 # A 3 x 2 (width x height) test image; row 0 is the TOP row of the picture.
@@ -277,7 +279,8 @@ def test_ros_custom_thresholds(tmp_path: Path) -> None:
         [False, True, False],
         [True, False, False],
     ]
-    assert load_ros_map(write_ros(tmp_path, occupied_thresh=0.1, free_thresh=0.01), unknown_as_occupied=False).occupied.tolist() == [
+    low_thresholds = write_ros(tmp_path, occupied_thresh=0.1, free_thresh=0.01)
+    assert load_ros_map(low_thresholds, unknown_as_occupied=False).occupied.tolist() == [
         [False, True, True],
         [True, True, False],
     ]
@@ -472,7 +475,7 @@ def test_movingai_without_final_newline(tmp_path: Path) -> None:
 HEADER = "type octile\nheight 2\nwidth 3\nmap\n"
 BAD_MOVINGAI_CASES = [
     ("no_type", "kind octile\nheight 2\nwidth 3\nmap\n...\n...\n", "line 1"),
-    ("empty", "", "line 1"),
+    ("empty", "", "file is empty"),
     ("height_text", "type octile\nheight two\nwidth 3\nmap\n...\n...\n", "line 2"),
     ("height_float", "type octile\nheight 2.0\nwidth 3\nmap\n...\n...\n", "line 2"),
     ("height_zero", "type octile\nheight 0\nwidth 3\nmap\n", "line 2"),
@@ -634,6 +637,7 @@ def test_load_map_builtin() -> None:
         load_map("narrow_passage", cell_size=0.1)
 
 
+@pytest.mark.filterwarnings("ignore::narrowpass.errors.MapWarning")  # the ROS .pgm read as an image, on purpose
 def test_load_map_dispatch_by_extension(tmp_path: Path) -> None:
     yaml_path = write_ros(tmp_path)
     assert load_map(yaml_path) == load_ros_map(yaml_path)
@@ -732,3 +736,46 @@ def test_atomic_write_rejects_non_bytes_and_missing_folder(tmp_path: Path) -> No
     with pytest.raises(FileNotFoundError):
         atomic_write_bytes(tmp_path / "no" / "f.bin", b"x")
     assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("kind", ["hexagonal", "tile", ""])
+def test_movingai_types_other_than_octile_are_refused(tmp_path, kind):
+    path = write_movingai(tmp_path, HEADER.replace("octile", kind) + "...\n...\n", name="hex")
+    with pytest.raises(MapFormatError, match=r"hex\.map: line 1: map type '\w*' is not supported \(only 'octile'"):
+        load_movingai_map(path, 1.0)
+    with pytest.raises(MapFormatError, match=r"hex\.map"):
+        load_map(path, cell_size=1.0)
+
+
+def test_a_folder_or_an_empty_file_given_as_a_map(tmp_path):
+    for name in ("m.map", "m.yaml", "m.png", "m.npy"):
+        (tmp_path / name).write_bytes(b"")
+        with pytest.raises(MapFormatError, match=f"{name}: file is empty"):
+            load_map(tmp_path / name, **({"cell_size": 1.0} if name.endswith(".map") else
+                                         {} if name.endswith(".yaml") else {"resolution": 0.1}))
+    folder = tmp_path / "maps.png"
+    folder.mkdir()
+    for spec in (tmp_path, folder):
+        with pytest.raises(MapFormatError, match="is a folder, not a map file"):
+            load_map(spec, resolution=0.1)
+
+
+def test_a_ros_pgm_without_its_yaml_warns_that_unknown_cells_became_free(tmp_path):
+    from narrowpass.errors import MapWarning
+
+    pixels = np.full((4, 6), 254, dtype=np.uint8)
+    pixels[0, :3] = 205  # map_saver's unknown grey: free for a plain threshold of 128
+    pixels[1, 0] = 100  # unknown for ROS too, but occupied for the plain threshold
+    Image.fromarray(pixels).save(tmp_path / "lab.pgm")
+    with pytest.warns(MapWarning, match=r"lab\.pgm: 4 pixels have the grey of a ROS map's unknown cells and the plain "
+                                        r"image threshold made 3 of them free; load it through its ROS \.yaml instead"):
+        grid = load_map(tmp_path / "lab.pgm", resolution=0.1)
+    assert grid.occupied.sum() == 1
+    save_ros_map(grid, tmp_path / "clean.yaml")  # black and white only: no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert load_map(tmp_path / "clean.pgm", resolution=0.1) == load_map(tmp_path / "clean.yaml")
+    Image.fromarray(pixels).save(tmp_path / "lab.png")  # other image types are plain pictures
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_map(tmp_path / "lab.png", resolution=0.1)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -74,16 +73,19 @@ def test_other_algorithms_return_valid_paths(planner_cls, algorithm):
         assert r.cost_history and r.time_to_first_solution == r.cost_history[0][0]
 
 
-def test_invalid_start_is_rejected_immediately(planner_cls):
+def test_invalid_start_is_rejected_immediately(planner_cls, monkeypatch):
     good = swap_problem(0)
     starts = good.starts.copy()
     starts[0] = (3.0, 1.0)  # inside the wall
     planner = planner_cls("RRTConnect")
-    planner.solve(good, 1.0)  # warm up (Numba cache loading)
-    t = time.perf_counter()
+
+    def search(*args, **kwargs):  # OMPL's search: what spends the budget (timed in benchmarks/planners.py --refusals)
+        pytest.fail("OMPL was started on a query that should be refused up front")
+
+    monkeypatch.setattr(planner, "_solve", search)
     r = planner.solve(PlanningProblem(GRID, starts, good.goals), time_budget=5.0)
-    assert time.perf_counter() - t < 0.5
     assert r.status is PlannerStatus.INVALID_START and r.path is None and "start" in r.message
+    assert r.iterations == 0 and r.cost_history == []
 
 
 def test_bad_configuration_raises_config_error(planner_cls):

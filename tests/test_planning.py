@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from scipy.sparse import csr_matrix
@@ -97,31 +95,43 @@ def test_same_seed_same_path():
     assert [x[1] for x in c.cost_history] == [x[1] for x in d.cost_history]
 
 
+def never_searching(planner, monkeypatch):
+    """``planner`` with its search (``_solve``, what spends the budget) replaced by a failure: a
+    query refused up front must never reach it. Wall-clock times: ``benchmarks/planners.py --refusals``."""
+    def search(*args, **kwargs):
+        pytest.fail(f"{planner.name} started searching a query that should be refused up front")
+
+    monkeypatch.setattr(planner, "_solve", search)
+    return planner
+
+
 @pytest.mark.parametrize("name", OUR_PLANNERS)
-def test_invalid_start_and_goal_reported_immediately(name):
-    planner = make_planner(name)
+def test_invalid_start_and_goal_reported_immediately(name, monkeypatch):
+    planner = never_searching(make_planner(name), monkeypatch)
     ok = swap_problem(0)
     bad_start = PlanningProblem(GRID, np.array([[3.0, 1.0], ok.starts[1]]), ok.goals)
-    t0 = time.perf_counter()
     r = planner.solve(bad_start, 5.0, 0)
     assert r.status is PlannerStatus.INVALID_START and "start" in r.message
+    assert r.iterations == 0 and r.path is None and r.cost_history == []
     bad_goal = PlanningProblem(GRID, ok.starts, np.array([ok.goals[0], [5.0, 1.0]]))
     r = planner.solve(bad_goal, 5.0, 0)
-    assert r.status is PlannerStatus.INVALID_GOAL
-    assert time.perf_counter() - t0 < 2.0
+    assert r.status is PlannerStatus.INVALID_GOAL and "goal" in r.message
+    assert r.iterations == 0 and r.path is None and r.cost_history == []
 
 
 @pytest.mark.parametrize("name", OUR_PLANNERS)
-def test_closed_corridor_is_unreachable_without_spending_the_budget(name):
+def test_closed_corridor_is_unreachable_without_spending_the_budget(name, monkeypatch):
     closed = narrow_passage(corridor_width=0.6)
     occ = closed.occupied.copy()
     occ[:, 45] = True  # close the left corridor
     grid = OccupancyGrid(occ, closed.resolution, closed.origin, name="closed")
     ok = swap_problem(0)
-    t0 = time.perf_counter()
-    r = make_planner(name).solve(PlanningProblem(grid, ok.starts, ok.goals), 5.0, 0)
+    r = never_searching(make_planner(name), monkeypatch).solve(PlanningProblem(grid, ok.starts, ok.goals), 5.0, 0)
     assert r.status is PlannerStatus.FAILED and "cannot reach its goal" in r.message
-    assert time.perf_counter() - t0 < 2.0
+    assert r.iterations == 0 and r.path is None
+    # and the same query with the corridor open is searched (the stand-in search is reached)
+    with pytest.raises(pytest.fail.Exception, match="started searching"):
+        never_searching(make_planner(name), monkeypatch).solve(PlanningProblem(closed, ok.starts, ok.goals), 5.0, 0)
 
 
 def tiny_problem() -> PlanningProblem:

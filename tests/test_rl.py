@@ -15,15 +15,18 @@ from hypothesis import strategies as st
 torch = pytest.importorskip("torch")
 pytest.importorskip("stable_baselines3")
 
-from narrowpass.demos.expert import ExpertCost  # noqa: E402
+from narrowpass.cost import ExpertCost  # noqa: E402
 from narrowpass.envs.pettingzoo import robot_observation_space  # noqa: E402
 from narrowpass.geometry import CollisionModel  # noqa: E402
 from narrowpass.irl.features import NUM_FEATURES, robot_features  # noqa: E402
-from narrowpass.irl.maxent import reward_network  # noqa: E402
+from narrowpass.irl.networks import reward_network  # noqa: E402
+from narrowpass.rl import register_planners  # noqa: E402
 from narrowpass.rl.policy import PolicyCheckpointError, PolicyController, load_policy, make_policy, save_policy  # noqa: E402
 from narrowpass.rl.reward import LearnedReward, RewardSwapVecEnv, TrueCostReward  # noqa: E402
 from narrowpass.rl.vec_env import RobotSlotVecEnv  # noqa: E402
 from narrowpass.sim import SimConfig  # noqa: E402
+
+register_planners()  # make_planner("policy")
 
 
 def rollout(env, steps: int, seed: int = 3):
@@ -54,7 +57,7 @@ def test_vec_env_spaces_seeding_and_time_limit():
     trace_c, _ = rollout(env_c, 1)
     assert not np.array_equal(trace_a[0], trace_c[0])
     # Random actions never reach the goals in 6 steps: every world is truncated at step 6 and 12.
-    for t, (r, d, infos) in enumerate(steps, start=1):
+    for t, (_r, d, infos) in enumerate(steps, start=1):
         assert d.tolist() == [t % 6 == 0] * 6
         for k, info in enumerate(infos):
             assert info["robot"] == k % 2
@@ -121,7 +124,7 @@ def test_vec_env_resets_to_given_states_seeded():
     np.testing.assert_array_equal(never.reset()["goal"], plain.reset()["goal"])
     # a mixture: the flag tells which episodes started from a given state; the same seed, the same draws
     flags = []
-    for run in range(2):
+    for _run in range(2):
         env = RobotSlotVecEnv(num_worlds=4, config=cfg, seed=7, reset_states=states, reset_state_prob=0.5)
         env.reset()
         run_flags = []
@@ -200,7 +203,7 @@ def test_reward_swaps_match_the_irl_and_expert_definitions():
     # An episode's return (it ends when both robots have arrived) is the IRL return of the
     # trajectory padded to a longer horizon: the absorbing goal earns nothing.
     from narrowpass.irl.features import pad_absorbing
-    from narrowpass.irl.maxent import trajectory_reward
+    from narrowpass.irl.loss import trajectory_reward
 
     fn = LearnedReward(net, model, cfg, 0.6)
     g = goals[0]
@@ -306,9 +309,56 @@ def test_ppo_trains_checkpoints_and_resumes(tmp_path):
     assert meta["command"] == "test" and meta["num_timesteps"] == 128
     # Training further from the checkpoint (only the step count may change).
     train_ppo(replace(cfg, total_timesteps=256), tmp_path / "run", progress=False)
-    assert torch.load(tmp_path / "run" / "state.pt", weights_only=True)["num_timesteps"] == 256
+    resumed = torch.load(tmp_path / "run" / "state.pt", weights_only=True)
+    assert resumed["num_timesteps"] == 256
     with pytest.raises(ConfigError, match="other settings"):
         train_ppo(replace(cfg, lr=1e-3), tmp_path / "run", progress=False)
+    # The resume is exact: the same parameters, optimizer moments and learning curve as 256 steps at
+    # once (the interruption falls mid-episode, and the two minibatches per epoch are shuffled).
+    train_ppo(replace(cfg, total_timesteps=256), tmp_path / "once", progress=False)
+    once = torch.load(tmp_path / "once" / "state.pt", weights_only=True)
+    assert once["policy"].keys() == resumed["policy"].keys()
+    for name, value in once["policy"].items():
+        assert torch.equal(value, resumed["policy"][name]), name
+    for k, moments in once["optimizer"]["state"].items():
+        for name, value in moments.items():
+            assert torch.equal(value, resumed["optimizer"]["state"][k][name]), (k, name)
+    assert once["curve"] == resumed["curve"]
+    assert torch.equal(once["resume"]["torch_rng"], resumed["resume"]["torch_rng"])
+    for name, value in once["resume"]["env"].items():
+        assert (torch.equal(value, resumed["resume"]["env"][name]) if isinstance(value, torch.Tensor)
+                else value == resumed["resume"]["env"][name]), name
+
+
+def test_robot_slot_env_state_restores_the_worlds_mid_episode_and_across_resets():
+    """A second environment given the first's :meth:`state` steps exactly like it, through the end
+    of the episode (max_steps) and the next problem, drawn by the restored episode counters."""
+    cfg = SimConfig(max_steps=30)
+    a = RobotSlotVecEnv(config=cfg, num_worlds=2, seed=5, proprioception=True)
+    a.reset()
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(60, a.num_envs, 2)).astype(np.float32)
+    for act in actions[:20]:
+        a.step(act)
+    b = RobotSlotVecEnv(config=cfg, num_worlds=2, seed=0, proprioception=True)  # the state carries the seed
+    b.reset()
+    obs_b = b.set_state(a.state())
+    obs_a = a._observe()
+    for key in obs_a:
+        np.testing.assert_array_equal(obs_a[key], obs_b[key])
+    ends = 0
+    for act in actions[20:]:
+        oa, ra, da, ia = a.step(act)
+        ob, rb, db, ib = b.step(act)
+        for key in oa:
+            np.testing.assert_array_equal(oa[key], ob[key])
+        np.testing.assert_array_equal(ra, rb)
+        np.testing.assert_array_equal(da, db)
+        assert [i.get("episode") for i in ia] == [i.get("episode") for i in ib]
+        ends += int(da.any())
+    assert ends >= 1  # an episode ended and the next problems agree
+    with pytest.raises(ValueError, match="shape"):
+        RobotSlotVecEnv(config=cfg, num_worlds=1).set_state(a.state())
 
 
 def test_policy_planner_returns_valid_executed_paths(tmp_path):
@@ -512,7 +562,7 @@ def test_worst_case_separation_is_the_minimum_over_the_motion_and_no_move_beats_
 def test_shield_picks_the_best_jointly_valid_pair(seed, near, parked, escape):
     from narrowpass.maps import narrow_passage
     from narrowpass.planning import ValidityChecker
-    from narrowpass.planning.policy_planner import shielded_choice
+    from narrowpass.rl.policy_planner import shielded_choice
 
     grid = narrow_passage()
     model = CollisionModel(grid, 0.4)
@@ -815,8 +865,8 @@ def test_airl_relabels_the_rollout_with_its_discriminator(tiny_demos):
     from stable_baselines3.common.callbacks import BaseCallback
 
     from narrowpass.rl.airl import state_features
-    from narrowpass.rl.ppo import PPOConfig, _airl_callback, make_env
     from narrowpass.rl.policy import SquashedGaussianPolicy
+    from narrowpass.rl.ppo import PPOConfig, _airl_callback, make_env
 
     _, path = tiny_demos
     cfg = PPOConfig(reward="airl", demos=str(path), bc_epochs=0, num_worlds=2, n_steps=32, batch_size=64, n_epochs=1,
@@ -862,7 +912,7 @@ def test_airl_relabels_the_rollout_with_its_discriminator(tiny_demos):
 
 def test_airl_training_checkpoints_resumes_and_writes_a_reward(tiny_demos, tmp_path):
     from narrowpass.errors import ConfigError
-    from narrowpass.irl.maxent import load_checkpoint, load_reward
+    from narrowpass.irl.checkpoint import load_checkpoint, load_reward
     from narrowpass.rl.ppo import PPOConfig, train_ppo
 
     _, path = tiny_demos
@@ -882,8 +932,8 @@ def test_airl_training_checkpoints_resumes_and_writes_a_reward(tiny_demos, tmp_p
 def test_policy_proposal_density_is_exact_and_seeded():
     """log q of a policy rollout equals the sum of SB3's squashed-Gaussian log densities of the
     recorded actions on re-rendered observations (per axis, in velocity units: - log vmax)."""
-    from narrowpass.irl.proposals import PolicyProposal
     from narrowpass.maps import narrow_passage
+    from narrowpass.rl.policy_proposal import PolicyProposal
     from narrowpass.sim import TwoRobotSim
 
     torch.manual_seed(1)
@@ -916,7 +966,10 @@ def test_policy_proposal_density_is_exact_and_seeded():
 
 
 def test_rl_irl_loop_grows_the_sample_sets_and_resumes(tiny_demos, tmp_path):
-    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, train
+    from narrowpass.irl.checkpoint import load_checkpoint
+    from narrowpass.irl.config import IRLConfig
+    from narrowpass.irl.maxent import train
+    from narrowpass.irl.samples import build_problems
     from narrowpass.rl.loop import LoopConfig, rl_irl_loop
     from narrowpass.rl.ppo import PPOConfig
 
@@ -940,8 +993,10 @@ def test_rl_irl_loop_grows_the_sample_sets_and_resumes(tiny_demos, tmp_path):
     assert out.stat().st_mtime_ns == mtime and len(json.loads((tmp_path / "loop" / "loop.json").read_text())["rounds"]) == 2
 
 
+@pytest.mark.slow
 def test_irl_problem_sets_are_the_same_on_two_workers_and_planner_samples_are_expert_draws(tiny_demos):
-    from narrowpass.irl.maxent import IRLConfig, build_problems
+    from narrowpass.irl.config import IRLConfig
+    from narrowpass.irl.samples import build_problems
 
     ds, _ = tiny_demos
     cfg = IRLConfig(samples_per_problem=3, paths_per_problem=1)
@@ -977,7 +1032,8 @@ def test_irl_problem_sets_are_the_same_on_two_workers_and_planner_samples_are_ex
 def test_irl_sample_cache_reuses_problems_resumes_and_refuses_foreign_files(tiny_demos, tmp_path):
     from dataclasses import fields, replace
 
-    from narrowpass.irl.maxent import IRLConfig, SampleCacheError, build_problems, sample_cache_folder
+    from narrowpass.irl.config import IRLConfig
+    from narrowpass.irl.samples import SampleCacheError, build_problems, sample_cache_folder
 
     ds, _ = tiny_demos
     cfg = IRLConfig(samples_per_problem=3, paths_per_problem=1)
@@ -1007,14 +1063,17 @@ def test_irl_sample_cache_reuses_problems_resumes_and_refuses_foreign_files(tiny
         build_problems(ds, cfg, [0], progress=False, cache=tmp_path)
 
 
+@pytest.mark.slow
 def test_the_features_represent_the_expert_cost_exactly(tiny_demos):
     """A network computing -beta c* from the per-robot features (length = speed x step, the clearance
     hinge, the proximity potential) scores exactly like the true reward in the validation table:
     the MaxEnt model with these features is well specified. With potential shaping added (the
     goal-progress feature) the likelihoods, per-problem rankings and EPIC distance stay the same."""
     from narrowpass.demos.expert import ExpertConfig
+    from narrowpass.irl.config import IRLConfig
     from narrowpass.irl.evaluate import true_reward_network, validation_rows
-    from narrowpass.irl.maxent import IRLConfig, build_problems, random_choice_sets
+    from narrowpass.irl.loss import random_choice_sets
+    from narrowpass.irl.samples import build_problems
 
     ds, _ = tiny_demos
     cfg = ds.sim_config
@@ -1024,8 +1083,8 @@ def test_the_features_represent_the_expert_cost_exactly(tiny_demos):
     problems = build_problems(ds, config, [0, 1], progress=False)
     model = CollisionModel(ds.grid, cfg.robot_size, cfg.margin)
     for estimator, sets in (("importance", None), ("choice", random_choice_sets(config))):
-        rows = validation_rows(problems, {"net": true_reward_network(cost, cfg, beta).double(), "true": None,
-                                          "shaped": true_reward_network(cost, cfg, beta, shaping=beta * cfg.step_length).double()},
+        shaped = true_reward_network(cost, cfg, beta, shaping=beta * cfg.step_length).double()
+        rows = validation_rows(problems, {"net": true_reward_network(cost, cfg, beta).double(), "true": None, "shaped": shaped},
                                model, cfg, cost, 0.6, beta=beta, estimator=estimator, choice_sets=sets)
         net, true, shaped = rows
         assert net["spearman_pooled"] == pytest.approx(1.0) and net["epic"] < 1e-3
@@ -1043,7 +1102,10 @@ def test_rl_irl_loop_needs_a_tracker_reward_and_starts_from_its_best_state(tiny_
     import io
 
     from narrowpass.errors import ConfigError
-    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, load_reward, train
+    from narrowpass.irl.checkpoint import load_checkpoint, load_reward
+    from narrowpass.irl.config import IRLConfig
+    from narrowpass.irl.maxent import train
+    from narrowpass.irl.samples import build_problems
     from narrowpass.rl.loop import LoopConfig, _start_from, rl_irl_loop
 
     ds, path = tiny_demos
@@ -1099,8 +1161,8 @@ def test_load_torch_file_refuses_bad_files_in_one_line(tmp_path):
             load_torch_file(tmp_path / name, "thing", PolicyCheckpointError)
         message = str(info.value)
         assert message.startswith(str(tmp_path / name)) and "\n" not in message and "weights_only" not in message
-    with pytest.raises(PolicyCheckpointError, match="does not exist"):
-        load_torch_file(tmp_path, "thing", PolicyCheckpointError)  # a folder is no file
+    with pytest.raises(PolicyCheckpointError, match="is a folder, not a thing file"):
+        load_torch_file(tmp_path, "thing", PolicyCheckpointError)
     # every single-byte flip either still loads or raises the one-line error (a damaged end-of-archive
     # record makes zipfile raise, a damaged pickle opcode raises UnpicklingError without a class in it)
     flipped = tmp_path / "flipped.pt"

@@ -8,13 +8,23 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
-from narrowpass.errors import ConfigError, NarrowpassError
+from narrowpass.errors import ConfigError, Interrupted, MissingDependencyError, NarrowpassError, require
 
-MAP_HELP = ("map: 'narrow_passage' (built-in reference map), a ROS map_server .yaml, a MovingAI .map "
-            "(needs --cell-size), an image (.png/.pgm; needs --resolution) or a .npy grid (needs --resolution)")
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from narrowpass.irl.samples import ProblemSet
+
+FOLDER = "folder"
+"""An output option that names a folder (``set_defaults(outputs={dest: FOLDER})``; a suffix tuple
+names a file with one of those endings, ``None`` any file): checked by :func:`main` before the work."""
+MAP_HELP = ("map: 'narrow_passage' (built-in reference map), a ROS map_server .yaml, a MovingAI .map of type "
+            "octile (needs --cell-size), an image (.png/.pgm; needs --resolution; grey >= 128 is free: give a ROS "
+            "map's .yaml, not its .pgm, which warns) or a .npy grid (needs --resolution)")
 
 
 def _add_map_args(p: argparse.ArgumentParser, positional: bool = False) -> None:
@@ -37,7 +47,7 @@ def _map_kwargs(args: argparse.Namespace) -> dict:
 
 def _cmd_map(args: argparse.Namespace) -> int:
     from narrowpass.envs.render import plot_scene, save_figure
-    from narrowpass.envs.world import resolve_map
+    from narrowpass.problems import resolve_map
 
     grid, _ = resolve_map(args.map, **_map_kwargs(args))
     w, h = grid.size_m
@@ -87,18 +97,18 @@ def _cmd_episode(args: argparse.Namespace) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
     from narrowpass.envs.render import plot_scene, save_figure, save_gif
     from narrowpass.planning import PlanningProblem, time_parameterize
-    from narrowpass.rollout import execute_joint_path
+    from narrowpass.problems import draw_problem
     from narrowpass.sim import SimConfig
 
     config = SimConfig(absorbing_goal=False)
-    env = NarrowPassParallelEnv(map=args.map, scenario=args.scenario, config=config, render_mode="rgb_array",
-                                map_kwargs=_map_kwargs(args))
-    env.reset(seed=args.seed)
-    grid = env.world.grid
-    starts, goals = env.sim.positions[0].copy(), env.sim.goals[0].copy()
+    if args.scenario is None:  # --starts/--goals, or a map other than the built-in one: a random draw
+        given = args.starts is not None or args.goals is not None
+        args.scenario = "swap" if args.map.removeprefix("builtin:") == "narrow_passage" and not given else "random"
+    drawn = draw_problem(args.map, args.scenario, args.seed, robot_size=config.robot_size, margin=config.margin,
+                         goal_tolerance=config.goal_tolerance, map_kwargs=_map_kwargs(args))
+    grid, starts, goals = drawn.grid, drawn.starts, drawn.goals
     if args.starts is not None:
         starts = np.asarray(args.starts, dtype=float).reshape(2, 2)
     if args.goals is not None:
@@ -124,6 +134,10 @@ def _cmd_plan(args: argparse.Namespace) -> int:
                 if k in result.stats]
         print(f"refused      {result.stats['blocked_moves']:.0f} moves" + (f" ({', '.join(aids)})" if aids else ""))
     if args.plot or args.gif:
+        from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
+        from narrowpass.rollout import execute_joint_path
+
+        env = NarrowPassParallelEnv(map=grid, scenario=drawn.scenario, config=config, render_mode="rgb_array")
         record = execute_joint_path(env, steps, goals, record_frames=bool(args.gif))
         bad = record.collision_count
         print(f"executed     {record.steps} env steps, {bad} blocked moves, reached {record.reached.tolist()}")
@@ -145,7 +159,8 @@ def _add_episode_args(p: argparse.ArgumentParser, default_out: str) -> None:
                    help="start/goal scenario (swap and follow need the narrow_passage map; default swap)")
     p.add_argument("--policy", default="random", choices=["random", "greedy"],
                    help="random: uniform velocities; greedy: straight at the goal (default random)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the start/goal draw and the random policy (default 0)")
+    p.add_argument("--seed", type=_non_negative_int, default=0,
+                   help="seed of the start/goal draw and the random policy (default 0)")
     p.add_argument("--steps", type=int, default=400, help="episode limit in steps of 0.1 s (default 400)")
     p.add_argument("--collision", default="block", choices=["block", "terminate"],
                    help="a colliding move is blocked, or ends the episode (default block)")
@@ -188,8 +203,11 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     from narrowpass.demos.expert import ExpertConfig
     from narrowpass.envs.render import save_figure
     from narrowpass.geometry import CollisionModel
-    from narrowpass.irl.maxent import IRLConfig, build_problems, load_checkpoint, train
+    from narrowpass.irl.checkpoint import load_checkpoint
+    from narrowpass.irl.config import IRLConfig
+    from narrowpass.irl.maxent import resumable_checkpoint, train
     from narrowpass.irl.metrics import spearman, true_returns
+    from narrowpass.irl.samples import build_problems
 
     ds = load_dataset(args.demos, load_observations=False)
     candidates = args.choice_candidates or int(ExpertConfig.from_dict(ds.expert).candidates)
@@ -212,14 +230,15 @@ def _cmd_irl(args: argparse.Namespace) -> int:
                                         f"or no training problem")
     val_ids = sorted(order[n_test:n_test + n_val].tolist())
     train_ids = sorted(order[n_test + n_val:].tolist())
+    meta = {"demos": str(args.demos), "train": train_ids, "validation": val_ids, "test": test_ids}
+    resumable_checkpoint(args.out, config, meta)  # an --out that cannot be resumed is refused before the samples
     t0 = time.perf_counter()
-    def samples(ids: list[int]):
+    def samples(ids: list[int]) -> ProblemSet | None:
         return build_problems(ds, config, ids, workers=args.workers, cache=args.sample_cache) if ids else None
 
     problems, held_out, validation = samples(train_ids), samples(test_ids), samples(val_ids)
     t_build = time.perf_counter() - t0
-    result = train(problems, config, args.out, validation=validation,
-                   meta={"demos": str(args.demos), "train": train_ids, "validation": val_ids, "test": test_ids})
+    result = train(problems, config, args.out, validation=validation, meta=meta)
     last = result.history[-1]
     secs = np.median([h["seconds"] for h in result.history])
     print(f"reward       {args.out} ({config.estimator} estimator, {len(train_ids)} training problems x "
@@ -234,7 +253,7 @@ def _cmd_irl(args: argparse.Namespace) -> int:
     cost = ExpertConfig.from_dict(ds.expert).cost
     import torch
 
-    from narrowpass.irl.maxent import trajectory_reward
+    from narrowpass.irl.loss import trajectory_reward
 
     for name, ps in (("training", problems), ("held-out", held_out)):
         if ps is not None:
@@ -268,10 +287,13 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     from narrowpass.demos import load_dataset
     from narrowpass.demos.expert import ExpertConfig
     from narrowpass.geometry import CollisionModel
+    from narrowpass.irl.checkpoint import load_checkpoint, load_reward
+    from narrowpass.irl.config import estimator_label
     from narrowpass.irl.evaluate import format_rows, validation_rows
     from narrowpass.irl.features import NUM_FEATURES
-    from narrowpass.irl.maxent import (build_problems, estimator_label, load_checkpoint, load_reward, random_choice_sets,
-                                       reward_network)
+    from narrowpass.irl.loss import random_choice_sets
+    from narrowpass.irl.networks import reward_network
+    from narrowpass.irl.samples import build_problems
 
     ds = load_dataset(args.demos, load_observations=False)
     first = load_checkpoint(args.rewards[0])
@@ -300,9 +322,7 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    import shlex
-
-    command = "narrowpass " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = args.command_line  # recorded in the checkpoint
     if args.algo == "bc":
         from narrowpass.rl.bc import BCConfig, train_bc
 
@@ -344,21 +364,29 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _reward_demos(checkpoint: str | None) -> str:
     """The demonstrations file an IRL reward checkpoint was trained on ("" when unknown)."""
-    from narrowpass.irl.maxent import load_checkpoint
+    from narrowpass.irl.checkpoint import load_checkpoint
 
     if not checkpoint:
         raise ConfigError("reward_checkpoint", "--reward learned needs --reward-checkpoint")
     return str(load_checkpoint(checkpoint)["meta"].get("demos", ""))
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
-    return value
+def _int_at_least(low: int, words: str) -> Callable[[str], int]:
+    """An argparse ``type``: an integer ``>= low``, refused as "must be a <words> integer, got '-1'"."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = low - 1
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be a {words} integer, got {text!r}")
+        return value
+
+    return parse
+
+
+_positive_int = _int_at_least(1, "positive")
+_non_negative_int = _int_at_least(0, "non-negative")  # seeds, and counts where 0 means none
 
 
 def _bonus(text: str) -> float | str:
@@ -374,12 +402,10 @@ def _bonus(text: str) -> float | str:
 
 
 def _cmd_rl_irl(args: argparse.Namespace) -> int:
-    import shlex
-
     from narrowpass.rl.loop import LoopConfig, rl_irl_loop
     from narrowpass.rl.ppo import PPOConfig
 
-    command = "narrowpass " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = args.command_line  # recorded in the loop's log
     config = LoopConfig(demos=args.demos, init_reward=args.reward_checkpoint, init_policy=args.init_policy,
                         rounds=args.rounds, policy_samples=args.policy_samples, irl_updates=args.irl_updates,
                         ppo_timesteps=args.ppo_timesteps, seed=args.seed)
@@ -397,7 +423,7 @@ def _cmd_rl_irl(args: argparse.Namespace) -> int:
 
 
 def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
-    """The policy planner's options (:class:`~narrowpass.planning.policy_planner.PolicyPlanner`)."""
+    """The policy planner's options (:class:`~narrowpass.rl.policy_planner.PolicyPlanner`)."""
     p.add_argument("--escape-steps", type=int, default=0, metavar="K",
                    help=prefix + "after a blocked move (or a stall, with --stall-steps), the robot moves K steps "
                                  "with one random velocity (randomized escape; default 0 = off)")
@@ -425,6 +451,12 @@ def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner
     if "policy" not in names and (args.policy or any(params.values())):
         raise ConfigError(field, f"--policy, --escape-steps, --stall-steps, --shield-samples and --shield are "
                                  f"options of {owner}")
+    if "policy" in names:
+        import torch
+
+        # One intra-op thread: a rollout's batch of two observations gains nothing from more, and on a
+        # busy machine the extra threads made each rollout ~6 x slower (measured on 2 cores).
+        torch.set_num_threads(1)
     return [make_planner(name, **({"checkpoint": args.policy, **params} if name == "policy" else {})) for name in names]
 
 
@@ -449,36 +481,49 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with each refusal on one line that points to ``--help`` instead of printing the usage."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="narrowpass",
         description="Two square robots pass a narrow corridor that fits only one of them: simulator, maps and tools.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
+    from narrowpass.envs.render import FIGURE_SUFFIXES, GIF_SUFFIXES
     from narrowpass.planning import PLANNERS
+    from narrowpass.rl import register_planners
+
+    register_planners()  # the trained policy is a planner too: --planner policy, --methods policy
 
     p = sub.add_parser("plan", help="plan both robots' paths with a planner, print status/cost/times, draw them",
                        description="Sample a start/goal problem (or give --starts/--goals), plan it with a dual-robot "
                                    "planner, print status, cost and times, and optionally draw the paths on the map "
                                    "(--plot) and animate their execution in the simulator (--gif).")
     _add_map_args(p)
-    p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"],
-                   help="start/goal scenario (swap and follow need the narrow_passage map; default swap)")
+    p.add_argument("--scenario", default=None, choices=["swap", "follow", "random"],
+                   help="start/goal scenario (swap and follow need the narrow_passage map); default swap on "
+                        "narrow_passage, random on other maps and with --starts/--goals, which replace the drawn "
+                        "starts/goals")
     p.add_argument("--planner", default="rrtstar", choices=sorted(PLANNERS),
                    help="rrt, rrtconnect, rrtstar (ours), astar (joint grid), prioritized (space-time A*), "
                         "ompl-* (OMPL's, with our validity checker; needs the ompl extra), policy (the trained "
-                        "policy, each robot on its own observation; needs the irl extra). Default rrtstar")
+                        "policy, each robot on its own observation; needs the rl extra). Default rrtstar")
     p.add_argument("--policy", default=None, help="policy checkpoint for --planner policy (default: the shipped one)")
     _add_policy_planner_args(p, "--planner policy: ")
     p.add_argument("--time", type=float, default=5.0, help="time budget in seconds (default 5)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the problem draw and the planner (default 0)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the problem draw and the planner (default 0)")
     p.add_argument("--starts", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the starts")
     p.add_argument("--goals", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the goals")
     p.add_argument("--plot", default=None, help="write a PNG of the paths on the map here")
     p.add_argument("--gif", default=None, help="write a GIF of the plan executed in the simulator here")
     p.add_argument("--gif-every", type=_positive_int, default=2, help="keep every k-th frame in the GIF (default 2)")
-    p.set_defaults(func=_cmd_plan)
+    p.set_defaults(func=_cmd_plan, outputs={"plot": FIGURE_SUFFIXES, "gif": GIF_SUFFIXES})
 
     p = sub.add_parser("demos", help="generate expert demonstrations (parallel, resumable) into an HDF5 dataset",
                        description="Sample --n problems, plan each with a known-cost expert (Boltzmann or best of "
@@ -489,9 +534,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"], help="start/goal scenario (default swap)")
     p.add_argument("--n", type=int, default=200, help="number of problems (default 200)")
     p.add_argument("--out", default="results/demos.h5", help="dataset file (default results/demos.h5)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the whole dataset (default 0)")
-    p.add_argument("--workers", type=int, default=1, help="parallel workers (default 1)")
-    p.add_argument("--backend", default="local", choices=["local", "ray"], help="local processes or Ray tasks (default local)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the whole dataset (default 0)")
+    p.add_argument("--workers", type=_positive_int, default=1, help="parallel workers (default 1)")
+    p.add_argument("--backend", default="local", choices=["local", "ray"],
+                   help="local processes or Ray tasks (needs the ray extra; default local)")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--chunk", type=int, default=10, help="problems per job and per checkpoint (default 10)")
     p.add_argument("--mode", default="boltzmann", choices=["boltzmann", "best"],
@@ -506,15 +552,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--minari", default=None, metavar="DATASET_ID",
                    help="also export to Minari under this id, e.g. narrowpass/swap-v0 (needs the minari extra)")
-    p.set_defaults(func=_cmd_demos)
+    p.set_defaults(func=_cmd_demos, outputs={"out": None})
 
-    p = sub.add_parser("irl", help="learn a reward from demonstrations with MaxEnt deep IRL",
+    p = sub.add_parser("irl", help="learn a reward from demonstrations with MaxEnt deep IRL (needs the irl extra)",
                        description="Fit the per-robot reward network g(f) by maximum-entropy IRL, with the partition "
                                    "function estimated per problem by importance sampling from noisy path-tracking "
                                    "proposals or from draws of the expert's planner (or the seed's unweighted softmax). "
-                                   "Checkpoints to --out and resumes from it; prints the Spearman correlation of the learned return with the expert's known "
-                                   "cost on training and held-out problems. Measured against the known cost by "
-                                   "benchmarks/irl_quality.py: below the Spearman 0.9 target (see the README).")
+                                   "Checkpoints to --out and resumes from it; prints the Spearman correlation of the "
+                                   "learned return with the expert's known cost on training and held-out problems. "
+                                   "Measured against the known cost by "
+                                   "benchmarks/irl_quality.py (figures in docs/benchmarks.md). "
+                                   "Needs the irl extra: pip install 'narrowpass[irl]'.")
     p.add_argument("--demos", required=True, help="dataset written by 'narrowpass demos'")
     p.add_argument("--out", default="results/reward.pt", help="reward checkpoint (default results/reward.pt)")
     p.add_argument("--samples", type=int, default=64, help="proposal samples per problem (default 64)")
@@ -524,7 +572,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", default="importance", choices=["importance", "unweighted", "choice"],
                    help="importance-sampled partition function, the seed's unweighted softmax, or the expert's "
                         "Boltzmann choice among K planner candidates (needs --proposal planner)")
-    p.add_argument("--choice-candidates", type=int, default=None, metavar="K",
+    p.add_argument("--choice-candidates", type=_positive_int, default=None, metavar="K",
                    help="candidates per choice for --estimator choice (default: the dataset's expert setting)")
     p.add_argument("--architecture", default="mlp", choices=["mlp", "additive"],
                    help="reward network: one MLP over all features, or one small MLP per feature, summed")
@@ -539,21 +587,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "(MaxEnt relative to the planner's distribution; see narrowpass.irl.maxent)")
     p.add_argument("--demo-rollouts", type=int, default=0,
                    help="noisy tracker executions of each demonstrated path that stand in for it (default 0: none)")
-    p.add_argument("--workers", type=int, default=1, help="processes drawing the samples (default 1)")
+    p.add_argument("--workers", type=_positive_int, default=1, help="processes drawing the samples (default 1)")
     p.add_argument("--holdout", type=float, default=0.2, help="fraction of problems held out for testing (default 0.2)")
     p.add_argument("--validation", type=float, default=0.0,
                    help="fraction of the other problems kept for early stopping on their loss (default 0: none)")
     p.add_argument("--sample-cache", default=None, metavar="DIR",
                    help="keep each problem's samples in DIR and reuse them (resumes an interrupted draw)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the split, the samples and the network (default 0)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the split, the samples and the network (default 0)")
     p.add_argument("--plot", default=None, help="write a heat map of the learned reward next to the true cost")
-    p.set_defaults(func=_cmd_irl)
+    p.set_defaults(func=_cmd_irl, outputs={"out": None, "plot": FIGURE_SUFFIXES, "sample_cache": FOLDER})
 
-    p = sub.add_parser("train", help="train the shared per-robot policy: behaviour cloning or PPO (needs the irl extra)",
+    p = sub.add_parser("train", help="train the shared per-robot policy: behaviour cloning or PPO (needs the rl extra)",
                        description="--algo bc fits the policy to demonstrations; --algo ppo trains it with PPO on the "
                                    "hand-written, the true (expert cost), a learned IRL reward or AIRL's (learned "
                                    "adversarially from --demos), optionally warm started by behaviour cloning (--demos, "
-                                   "--bc-epochs > 0). Checkpoints in --out; rerun the same command to resume.")
+                                   "--bc-epochs > 0). Checkpoints in --out; rerun the same command to resume. "
+                                   "Needs the rl extra: pip install 'narrowpass[rl]'.")
     p.add_argument("--algo", default="ppo", choices=["ppo", "bc"])
     p.add_argument("--reward", default="learned", choices=["hand", "true", "learned", "airl"],
                    help="PPO reward (default learned); airl learns its reward adversarially from --demos")
@@ -581,15 +630,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="each robot also observes its last executed move and whether it was blocked (an --init-policy "
                         "without it is widened with zero weights)")
     p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"])
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_non_negative_int, default=0)
     p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
-    p.set_defaults(func=_cmd_train)
+    p.set_defaults(func=_cmd_train, outputs={"out": FOLDER})
 
-    p = sub.add_parser("rl-irl", help="the RL-IRL loop: alternate MaxEnt reward updates and PPO on the learned reward",
+    p = sub.add_parser("rl-irl", help="the RL-IRL loop: alternate MaxEnt reward updates and PPO on the learned reward "
+                                      "(needs the rl extra)",
                        description="Each round rolls the current policy out on the reward's training problems, adds the "
                                    "rollouts (with their exact densities) to the IRL sample sets, updates the reward and "
                                    "trains PPO on it from the previous policy. Writes <out>/round_<r>/ and <out>/loop.json; "
-                                   "rerun the same command to resume.")
+                                   "rerun the same command to resume. Needs the rl extra: pip install 'narrowpass[rl]'.")
     p.add_argument("--demos", required=True, help="the dataset the reward was trained on")
     p.add_argument("--reward-checkpoint", required=True, help="starting reward, from 'narrowpass irl' (with --holdout > 0)")
     p.add_argument("--init-policy", required=True, help="starting policy checkpoint (e.g. src/narrowpass/data/policy.pt)")
@@ -600,64 +650,148 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--worlds", type=int, default=8, help="two-robot worlds stepped together in PPO (default 8)")
     p.add_argument("--goal-bonus", type=float, default=0.0, help="reward on arrival added to the learned reward")
     p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"])
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1, help="processes drawing the IRL samples (default 1)")
+    p.add_argument("--seed", type=_non_negative_int, default=0)
+    p.add_argument("--workers", type=_positive_int, default=1, help="processes drawing the IRL samples (default 1)")
     p.add_argument("--out", default="results/rl/loop", help="output folder (default results/rl/loop)")
-    p.set_defaults(func=_cmd_rl_irl)
+    p.set_defaults(func=_cmd_rl_irl, outputs={"out": FOLDER})
 
     p = sub.add_parser("evaluate", help="planners and policies on the same seeded queries: success, length, time",
                        description="Answer --instances seeded queries of the reference map with each method and print "
                                    "success rate, collisions, path length relative to the expert, makespan and planning time.")
-    p.add_argument("--methods", default="rrtconnect,rrtstar,policy", help="comma-separated planner names (policy included)")
+    p.add_argument("--methods", default="rrtconnect,rrtstar,policy",
+                   help="comma-separated planner names: those of 'narrowpass plan --planner' (policy needs the rl "
+                        "extra, ompl-* the ompl extra)")
     p.add_argument("--policy", default=None, help="policy checkpoint (default: the shipped one)")
     _add_policy_planner_args(p, "policy: ")
     p.add_argument("--scenario", default="swap", choices=["swap", "follow"])
     p.add_argument("--instances", type=int, default=20)
-    p.add_argument("--first-seed", type=int, default=10_000, help="seed of the first query (default 10000, held out)")
+    p.add_argument("--first-seed", type=_non_negative_int, default=10_000,
+                   help="seed of the first query (default 10000, held out)")
     p.add_argument("--time", type=float, default=5.0, help="planners' time budget per query (default 5)")
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser("irl-eval", help="validation table of learned rewards against the expert's known cost",
+    p = sub.add_parser("irl-eval", help="validation table of learned rewards against the expert's known cost "
+                                        "(needs the irl extra)",
                        description="On the held-out problems of the first checkpoint: Spearman correlation of returns "
                                    "with -c*, EPIC distance to the true reward, held-out demonstration log-likelihood, "
                                    "effective sample size, and a permutation test that demonstrations score higher "
-                                   "than samples; for each checkpoint, a random network and the true reward.")
+                                   "than samples; for each checkpoint, a random network and the true reward. "
+                                   "Needs the irl extra: pip install 'narrowpass[irl]'.")
     p.add_argument("--demos", required=True, help="the dataset the rewards were trained on")
     p.add_argument("--rewards", nargs="+", required=True, help="reward checkpoints written by 'narrowpass irl'")
     p.add_argument("--sample-cache", default=None, metavar="DIR",
                    help="keep each problem's samples in DIR and reuse them (resumes an interrupted draw)")
-    p.add_argument("--workers", type=int, default=1, help="processes drawing the samples (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random network and the tests (default 0)")
-    p.set_defaults(func=_cmd_irl_eval)
+    p.add_argument("--workers", type=_positive_int, default=1, help="processes drawing the samples (default 1)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the random network and the tests (default 0)")
+    p.set_defaults(func=_cmd_irl_eval, outputs={"sample_cache": FOLDER})
 
     p = sub.add_parser("episode", help="run one episode of a simple policy on any map and save PNG + GIF",
                        description="Run one episode of a simple controller (random or greedy) on a map and scenario and "
                                    "save map.png, episode.png and episode.gif.")
     _add_episode_args(p, "results/episode")
-    p.set_defaults(func=_cmd_episode)
+    p.set_defaults(func=_cmd_episode, outputs={"out": FOLDER})
 
     p = sub.add_parser("map", help="load a map, print its size, occupancy and fingerprint, optionally plot it",
                        description="Load a map (built-in or file), print what it is, and optionally plot it.")
     _add_map_args(p, positional=True)
     p.add_argument("--plot", default=None, help="write a PNG of the map here")
-    p.set_defaults(func=_cmd_map)
+    p.set_defaults(func=_cmd_map, outputs={"plot": FIGURE_SUFFIXES})
     return parser
 
 
+RESUMABLE = {"demos": "run the same command again to resume",
+             "irl": "run the same command again to resume from the last checkpoint in --out",
+             "train": "run the same command again to resume from the last checkpoint in --out",
+             "rl-irl": "run the same command again to resume from the last finished round in --out"}
+"""What to tell a user who pressed Ctrl-C in these commands (followed by the command line)."""
+
+OPTIONAL_MODULES = {"torch": "rl", "stable_baselines3": "rl", "tensorboard": "rl", "ompl": "ompl", "ray": "ray",
+                    "minari": "minari"}
+"""The extra that installs each optional dependency (torch alone: ``irl`` for ``irl`` and ``irl-eval``)."""
+
+
+def _extras_needed(args: argparse.Namespace) -> list[tuple[str, str, tuple[str, ...]]]:
+    """``(what, extra, modules)`` for each optional dependency this command line needs."""
+    command, needs = args.command, []
+    if command in ("irl", "irl-eval"):
+        needs.append((f"narrowpass {command}", "irl", ("torch",)))
+    if command in ("train", "rl-irl"):
+        ppo = command == "rl-irl" or args.algo == "ppo"  # SB3's PPO logs to TensorBoard
+        needs.append((f"narrowpass {command}", "rl", ("torch", "stable_baselines3") + ("tensorboard",) * ppo))
+    planners = {"plan": [getattr(args, "planner", "")], "demos": [getattr(args, "planner", "")],
+                "evaluate": getattr(args, "methods", "").split(",")}.get(command, [])
+    if "policy" in planners:
+        needs.append(("the policy planner (policy)", "rl", ("torch", "stable_baselines3")))
+    if any(name.startswith("ompl-") for name in planners):
+        needs.append(("OMPL's planners (ompl-*)", "ompl", ("ompl",)))
+    if getattr(args, "backend", None) == "ray":
+        needs.append(("--backend ray", "ray", ("ray",)))
+    if getattr(args, "minari", None):
+        needs.append(("--minari", "minari", ("minari",)))
+    return needs
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command in ``argv`` (default: the process's arguments); every bad input ends in one
+    line on stderr and exit status 1 (2 for what argparse refuses), Ctrl-C in exit status 130."""
+    import shlex
+    import warnings
+
     parser = build_parser()
-    args = parser.parse_args(argv)
+    words = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(words)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    try:
-        return int(args.func(args))
-    except ConfigError as exc:
-        print(f"narrowpass {args.command}: error: {_in_option_terms(exc, parser, args.command)}", file=sys.stderr)
-        return 1
-    except (NarrowpassError, FileNotFoundError) as exc:
-        print(f"narrowpass {args.command}: error: {exc}", file=sys.stderr)
-        return 1
+    args.command_line = "narrowpass " + shlex.join(words)
+    name = f"narrowpass {args.command}"
+
+    def one_line(message: Warning | str, *_args: Any, **_kwargs: Any) -> None:
+        print(f"{name}: warning: {message}", file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = one_line
+        try:
+            for what, extra, modules in _extras_needed(args):
+                require(what, extra, *modules)
+            _check_outputs(args)
+            return int(args.func(args))
+        except ConfigError as exc:
+            print(f"{name}: error: {_in_option_terms(exc, parser, args.command)}", file=sys.stderr)
+            return 1
+        except (NarrowpassError, FileNotFoundError) as exc:
+            print(f"{name}: error: {exc}", file=sys.stderr)
+            return 1
+        except ModuleNotFoundError as exc:  # an optional dependency that no up-front check asked for
+            module = (exc.name or "").partition(".")[0]
+            if module not in OPTIONAL_MODULES:
+                raise
+            extra = "irl" if module == "torch" and args.command in ("irl", "irl-eval") else OPTIONAL_MODULES[module]
+            print(f"{name}: error: {MissingDependencyError('this command', module, extra)}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt as exc:
+            kept = f": {exc}" if isinstance(exc, Interrupted) and str(exc) else ""
+            hint = f"; {RESUMABLE[args.command]}: {args.command_line}" if args.command in RESUMABLE else ""
+            print(f"{name}: interrupted{kept}{hint}", file=sys.stderr)
+            return 130
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Refuse, before any work, an output option (``outputs`` of the command's defaults) that
+    cannot be written: see :func:`~narrowpass.fileio.check_output_path`."""
+    from narrowpass.fileio import check_output_path
+
+    for dest, kind in getattr(args, "outputs", {}).items():
+        value = getattr(args, dest)
+        if value:
+            check_output_path(dest, value, suffixes=None if kind == FOLDER else kind, folder=kind == FOLDER)
+
+
+FIELD_OPTIONS = {"time_budget": "time", "max_steps": "steps", "chunk_size": "chunk", "samples_per_problem": "samples",
+                 "paths_per_problem": "paths", "total_timesteps": "timesteps", "num_worlds": "worlds",
+                 "bc.epochs": "bc_epochs"}
+"""Library fields whose option has another name (``time_budget=`` is ``--time``); a nested field
+(``cost.w_clearance``) is also tried by its last part."""
 
 
 def _in_option_terms(exc: ConfigError, parser: argparse.ArgumentParser, command: str) -> str:
@@ -669,8 +803,11 @@ def _in_option_terms(exc: ConfigError, parser: argparse.ArgumentParser, command:
     options = {o for action in sub._actions for o in action.option_strings}
 
     def option(word: str) -> str | None:
-        flag = "--" + word.replace("_", "-")
-        return flag if flag in options else None
+        for name in (word, word.rpartition(".")[2]):
+            flag = "--" + FIELD_OPTIONS.get(name, name).replace("_", "-")
+            if flag in options:
+                return flag
+        return None
 
     message = str(exc)
     head = f"{exc.field}: "

@@ -2,7 +2,8 @@
 
 Every method answers the same seeded queries (``PlanningProblem`` instances) through the one
 ``Planner.solve`` interface - a trained policy through
-:class:`~narrowpass.planning.policy_planner.PolicyPlanner` - and is scored the same way:
+:class:`~narrowpass.rl.policy_planner.PolicyPlanner`, which importing this module registers as
+``"policy"`` - and is scored the same way:
 
 - ``success``: an exact, valid path to both goals;
 - ``collisions``: blocked moves during a policy rollout (planners' paths are collision-free by
@@ -18,13 +19,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from narrowpass.errors import ConfigError
 from narrowpass.planning import Planner, PlanningProblem, make_planner, time_parameterize
 from narrowpass.planning.space import JointStateSpace
+from narrowpass.rl import register_planners
 from narrowpass.sim import SimConfig
+
+register_planners()  # the trained policy is one of the methods
 
 
 @dataclass
@@ -73,7 +78,7 @@ def expert_reference(problems: list[PlanningProblem], seed: int = 0) -> np.ndarr
 
 
 def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], expert_lengths: np.ndarray,
-                    time_budget: float, seed: int = 0, progress: bool = True, **params) -> list[QueryResult]:
+                    time_budget: float, seed: int = 0, progress: bool = True, **params: Any) -> list[QueryResult]:
     """Run ``planner`` on every problem: a :class:`~narrowpass.planning.Planner`, or a
     :data:`~narrowpass.planning.PLANNERS` key (``"policy"`` included) made with ``params``."""
     from tqdm import tqdm

@@ -11,7 +11,37 @@ from typing import Any
 
 from narrowpass.errors import ConfigError
 
-__all__ = ["atomic_write_bytes", "load_torch_file"]
+__all__ = ["atomic_write_bytes", "check_output_path", "load_torch_file"]
+
+
+def check_output_path(field: str, path: str | os.PathLike[str], suffixes: tuple[str, ...] | None = None,
+                      folder: bool = False) -> Path:
+    """``path`` as a :class:`Path` if something can be written there, else :class:`ConfigError`
+    naming ``field``: meant to be called before any work whose result goes to ``path``.
+
+    A file (``folder=False``) must not be an existing folder and, when ``suffixes`` (lower case,
+    with the dot) are given, must end in one of them; a folder (``folder=True``) must not be an
+    existing file. Either way the nearest existing folder above it (or the folder itself) must be a
+    writable folder; missing folders in between are created by the writers.
+    """
+    p = Path(path)
+    if folder and p.exists() and not p.is_dir():
+        raise ConfigError(field, f"{p} is a file, not a folder")
+    if not folder:
+        if p.is_dir():
+            raise ConfigError(field, f"{p} is a folder; give a file name")
+        if suffixes is not None and p.suffix.lower() not in suffixes:
+            ending = f"extension {p.suffix!r} is not supported" if p.suffix else "has no extension"
+            raise ConfigError(field, f"{p}: {ending}; use one of {', '.join(suffixes)}")
+    start = p if folder else p.parent
+    for above in (start, *start.parents):
+        if above.exists():
+            if not above.is_dir():
+                raise ConfigError(field, f"{p}: {above} is a file, not a folder")
+            if not os.access(above, os.W_OK | os.X_OK):
+                raise ConfigError(field, f"{p}: folder {above} is not writable")
+            break
+    return p
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -87,6 +117,8 @@ def load_torch_file(path: str | os.PathLike[str], what: str, error: type[Excepti
     import torch
 
     path = Path(path)
+    if path.is_dir():
+        raise error(f"{path}: is a folder, not a {what} file")
     if not path.is_file():
         raise error(f"{path}: file does not exist")
     try:

@@ -235,7 +235,7 @@ class CollisionModel:
         ``max(|x1 - x2|, |y1 - y2|) < robot_size + margin``. Obstacle checks use the bare footprint.
     """
 
-    def __init__(self, grid: OccupancyGrid, robot_size: float, margin: float = 0.0):
+    def __init__(self, grid: OccupancyGrid, robot_size: float, margin: float = 0.0) -> None:
         if not np.isfinite(robot_size) or robot_size <= 0:
             raise ConfigError("robot_size", f"must be a positive number of metres, got {robot_size!r}")
         if not np.isfinite(margin) or margin < 0:
@@ -253,7 +253,7 @@ class CollisionModel:
         self._sat = sat
 
     # --- footprint at a position ------------------------------------------------------------
-    def _footprint_cells(self, xy: np.ndarray):
+    def _footprint_cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Inclusive cell ranges ``(i0, i1, j0, j1)`` overlapped (with positive area) by each footprint."""
         u = (xy - self._origin) / self._res
         h = self._half_cells
@@ -294,6 +294,24 @@ class CollisionModel:
     def h2h_collision(self, xy_a: np.ndarray, xy_b: np.ndarray) -> np.ndarray:
         """``(N,)``: whether the two robots overlap (with this model's size and margin)."""
         return h2h_collision(_as_points(xy_a, "xy_a"), _as_points(xy_b, "xy_b"), self.robot_size, self.margin)
+
+    def why_invalid(self, positions: np.ndarray, what: str = "position") -> str | None:
+        """Why both robots' ``positions`` ``(2, 2)`` (their ``what``: start, goal...) are not a valid
+        joint state, in words (``"robot 0's start (-5, -5) puts its footprint outside the map"``),
+        or ``None`` when they are valid."""
+        q = np.asarray(positions, dtype=np.float64).reshape(2, 2)
+
+        def fmt(p: np.ndarray) -> str:
+            return f"({p[0]:.6g}, {p[1]:.6g})"
+
+        for i in range(2):
+            if self.wall_collision(q[i])[0]:
+                return f"robot {i}'s {what} {fmt(q[i])} puts its footprint outside the map"
+            if self.obs_collision(q[i])[0]:
+                return f"robot {i}'s {what} {fmt(q[i])} is in collision with an obstacle"
+        if self.h2h_collision(q[0], q[1])[0]:
+            return f"the two robots' {what}s {fmt(q[0])} and {fmt(q[1])} overlap"
+        return None
 
     def state_valid(self, q: np.ndarray) -> np.ndarray:
         """``(N,)``: joint configurations ``(x1, y1, x2, y2)`` free of obstacle, wall and robot collisions.

@@ -17,13 +17,21 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any
 
-from narrowpass.errors import ConfigError
+from narrowpass.errors import ConfigError, require
+
+
+def _ignore_sigint() -> None:
+    """Worker initializer: Ctrl-C in a terminal signals the whole process group, and only the parent
+    should react (it stops the workers), so that the user sees one message instead of a traceback each."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class LocalBackend:
     """Local worker processes."""
 
-    def __init__(self, workers: int = 1):
+    def __init__(self, workers: int = 1) -> None:
         if not (isinstance(workers, int) and workers >= 1):
             raise ConfigError("workers", f"must be a positive integer, got {workers!r}")
         self.workers = workers
@@ -34,15 +42,21 @@ class LocalBackend:
             for a in args:
                 yield fn(a)
             return
-        with ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_ignore_sigint) as pool:
             pending = {pool.submit(fn, a) for a in args[: 2 * self.workers]}
             queue = args[2 * self.workers:]
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for f in done:
-                    if queue:
-                        pending.add(pool.submit(fn, queue.pop(0)))
-                    yield f.result()
+            try:
+                while pending:
+                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        if queue:
+                            pending.add(pool.submit(fn, queue.pop(0)))
+                        yield f.result()
+            except BaseException:  # Ctrl-C, or the caller stopped listening, or a job failed: stop the workers now
+                for process in list((getattr(pool, "_processes", None) or {}).values()):
+                    process.terminate()
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
 
     def close(self) -> None:
         pass
@@ -51,11 +65,10 @@ class LocalBackend:
 class RayBackend:
     """Ray tasks; see the module docstring."""
 
-    def __init__(self, address: str | None = None, num_cpus: int | None = None):
-        try:
-            import ray
-        except ImportError as exc:  # pragma: no cover - depends on the environment
-            raise ImportError("the Ray backend needs Ray core: pip install 'narrowpass[ray]'") from exc
+    def __init__(self, address: str | None = None, num_cpus: int | None = None) -> None:
+        require("the Ray backend", "ray", "ray")  # MissingDependencyError naming the extra
+        import ray
+
         self._ray = ray
         self._started = False
         if not ray.is_initialized():

@@ -36,7 +36,7 @@ class PositionLattice:
         Lattice spacing in metres; default a quarter of the smaller of one cell and a quarter robot.
     """
 
-    def __init__(self, model: CollisionModel, outer: bool = False, step: float | None = None):
+    def __init__(self, model: CollisionModel, outer: bool = False, step: float | None = None) -> None:
         grid = model.grid
         self.model = model
         self.outer = outer

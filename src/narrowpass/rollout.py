@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -20,7 +20,7 @@ class RobotPolicy(Protocol):
 class RandomPolicy:
     """Uniform random velocities in ``[-vmax, vmax]`` per axis, from a seeded generator."""
 
-    def __init__(self, vmax: float, seed: int | None = None):
+    def __init__(self, vmax: float, seed: int | None = None) -> None:
         self.vmax = vmax
         self.rng = np.random.default_rng(seed)
 
@@ -31,7 +31,7 @@ class RandomPolicy:
 class GreedyPolicy:
     """Straight at the goal at full speed (per-axis clipped); ignores obstacles and the other robot."""
 
-    def __init__(self, vmax: float, dt: float):
+    def __init__(self, vmax: float, dt: float) -> None:
         self.vmax = vmax
         self.dt = dt
 

@@ -10,12 +10,17 @@ goal is not reachable from the start for a robot alone.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from narrowpass.errors import ConfigError, InvalidStateError
 from narrowpass.geometry import CollisionModel
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.reachability import surely_reachable
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
 
 SCENARIOS = ("swap", "follow", "random")
 
@@ -73,7 +78,7 @@ def random_scenario(model: CollisionModel) -> Scenario:
 
 
 def _sample_free(model: CollisionModel, region: Box, rng: np.random.Generator, others: list[np.ndarray],
-                 max_tries: int, accept=None) -> np.ndarray | None:
+                 max_tries: int, accept: Callable[[np.ndarray], bool] | None = None) -> np.ndarray | None:
     """A uniform draw in ``region``: collision-free, not overlapping ``others``, and ``accept(p)``."""
     for _ in range(max_tries):
         p = region.sample(rng)
@@ -104,7 +109,7 @@ def sample_problem(model: CollisionModel, scenario: Scenario, rng: np.random.Gen
             if points is goals:
                 start = starts[i]
 
-                def accept(p, start=start):
+                def accept(p: np.ndarray, start: np.ndarray = start) -> bool:
                     if np.linalg.norm(p - start) <= goal_tolerance:
                         return False
                     return not scenario.check_reachable or surely_reachable(model, start, p)

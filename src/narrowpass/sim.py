@@ -51,7 +51,7 @@ from typing import Literal, NamedTuple
 import numba
 import numpy as np
 
-from narrowpass.errors import ConfigError, InvalidActionError, InvalidStateError
+from narrowpass.errors import ConfigError, InvalidActionError, InvalidStateError, check_choice, check_number
 from narrowpass.geometry import EPS, H2H_EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
 from narrowpass.maps.grid import OccupancyGrid
 
@@ -60,11 +60,6 @@ COLLISION_NAMES = (None, "obstacle", "wall", "robot")
 """``COLLISION_NAMES[code]`` is the name reported in ``info["collision"]``."""
 
 NUM_CHANNELS = 4
-
-
-def _require(field_name: str, ok: bool, message: str) -> None:
-    if not ok:
-        raise ConfigError(field_name, message)
 
 
 @dataclass(frozen=True)
@@ -78,8 +73,7 @@ class RewardConfig:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            v = getattr(self, f.name)
-            _require(f"reward.{f.name}", isinstance(v, (int, float)) and math.isfinite(v), f"must be a finite number, got {v!r}")
+            check_number(f"reward.{f.name}", getattr(self, f.name))
 
 
 @dataclass(frozen=True)
@@ -101,17 +95,16 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         for name in ("robot_size", "dt", "vmax", "goal_tolerance", "view_size"):
-            v = getattr(self, name)
-            _require(name, isinstance(v, (int, float)) and math.isfinite(v) and v > 0, f"must be a positive number, got {v!r}")
-        _require("margin", isinstance(self.margin, (int, float)) and math.isfinite(self.margin) and self.margin >= 0,
-                 f"must be a non-negative number, got {self.margin!r}")
+            check_number(name, getattr(self, name), positive=True)
+        check_number("margin", self.margin, nonnegative=True)
         for name in ("max_steps", "view_pixels"):
-            v = getattr(self, name)
-            _require(name, isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"must be a positive integer, got {v!r}")
-        _require("collision", self.collision in ("block", "terminate"), f"must be 'block' or 'terminate', got {self.collision!r}")
-        _require("action_bounds", self.action_bounds in ("clip", "error"), f"must be 'clip' or 'error', got {self.action_bounds!r}")
-        _require("absorbing_goal", isinstance(self.absorbing_goal, bool), f"must be True or False, got {self.absorbing_goal!r}")
-        _require("reward", isinstance(self.reward, RewardConfig), f"must be a RewardConfig, got {type(self.reward).__name__}")
+            check_number(name, getattr(self, name), positive=True, integer=True)
+        check_choice("collision", self.collision, ("block", "terminate"))
+        check_choice("action_bounds", self.action_bounds, ("clip", "error"))
+        if not isinstance(self.absorbing_goal, bool):
+            raise ConfigError("absorbing_goal", f"must be True or False, got {self.absorbing_goal!r}")
+        if not isinstance(self.reward, RewardConfig):
+            raise ConfigError("reward", f"must be a RewardConfig, got {type(self.reward).__name__}")
 
     @property
     def step_length(self) -> float:
@@ -130,9 +123,10 @@ class StepOutcome(NamedTuple):
 
 
 @numba.njit(cache=True)
-def _step_kernel(occ, origin, res, half_cells, reach, pos, goals, active, vel, dt, goal_tol,
-                 absorbing, terminate_on_collision, w_progress, w_time, w_collision, w_goal,
-                 rewards, codes, reached, terminated):
+def _step_kernel(occ: np.ndarray, origin: np.ndarray, res: float, half_cells: float, reach: float, pos: np.ndarray,
+                 goals: np.ndarray, active: np.ndarray, vel: np.ndarray, dt: float, goal_tol: float,
+                 absorbing: bool, terminate_on_collision: bool, w_progress: float, w_time: float, w_collision: float,
+                 w_goal: float, rewards: np.ndarray, codes: np.ndarray, reached: np.ndarray, terminated: np.ndarray) -> None:
     n = pos.shape[0]
     rows, cols = occ.shape
     new = np.empty((2, 2))
@@ -206,7 +200,7 @@ def _step_kernel(occ, origin, res, half_cells, reach, pos, goals, active, vel, d
 
 
 @numba.njit(cache=True, inline="always")
-def _fill_square(img, ch, v0x, v0y, pix, cx, cy, half):
+def _fill_square(img: np.ndarray, ch: int, v0x: float, v0y: float, pix: float, cx: float, cy: float, half: float) -> None:
     """Set the pixels of channel ``ch`` whose centres lie in the closed square around ``(cx, cy)``."""
     p = img.shape[1]
     c_lo = max(int(math.ceil((cx - half - v0x) / pix - 0.5)), 0)
@@ -219,7 +213,8 @@ def _fill_square(img, ch, v0x, v0y, pix, cx, cy, half):
 
 
 @numba.njit(cache=True)
-def _render_kernel(padded, pad, origin, res, pos, goals, view_size, half, images, goal_vec):
+def _render_kernel(padded: np.ndarray, pad: int, origin: np.ndarray, res: float, pos: np.ndarray, goals: np.ndarray,
+                   view_size: float, half: float, images: np.ndarray, goal_vec: np.ndarray) -> None:
     n = pos.shape[0]
     p = images.shape[3]
     pix = view_size / p
@@ -275,7 +270,7 @@ class TwoRobotSim:
     then :meth:`step` and :meth:`observe`.
     """
 
-    def __init__(self, grid: OccupancyGrid, config: SimConfig | None = None, num_envs: int = 1):
+    def __init__(self, grid: OccupancyGrid, config: SimConfig | None = None, num_envs: int = 1) -> None:
         self.config = config or SimConfig()
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ConfigError("num_envs", f"must be a positive integer, got {num_envs!r}")
@@ -300,20 +295,13 @@ class TwoRobotSim:
     def check_problem(self, starts: np.ndarray, goals: np.ndarray) -> None:
         """Raise :class:`InvalidStateError` unless the starts and goals (each ``(2, 2)``) are valid."""
         cm = self.collision_model
-        def fmt(p: np.ndarray) -> str:
-            return f"({p[0]:.6g}, {p[1]:.6g})"
-
         for what, q in (("start", starts), ("goal", goals)):
             q = np.asarray(q, dtype=np.float64)
             if q.shape != (2, 2) or not np.all(np.isfinite(q)):
                 raise InvalidStateError(f"{what}s must be a finite (2, 2) array of robot positions, got {q.tolist()!r}")
-            for i in range(2):
-                if cm.wall_collision(q[i])[0]:
-                    raise InvalidStateError(f"robot {i}'s {what} {fmt(q[i])} puts its footprint outside the map")
-                if cm.obs_collision(q[i])[0]:
-                    raise InvalidStateError(f"robot {i}'s {what} {fmt(q[i])} is in collision with an obstacle")
-            if cm.h2h_collision(q[0], q[1])[0]:
-                raise InvalidStateError(f"the two robots' {what}s {fmt(q[0])} and {fmt(q[1])} overlap")
+            reason = cm.why_invalid(q, what)
+            if reason:
+                raise InvalidStateError(reason)
 
     def reset(self, starts: np.ndarray, goals: np.ndarray, env_index: int | slice | None = None) -> None:
         """Place the robots; ``starts``/``goals`` are ``(N, 2, 2)`` (or ``(2, 2)`` for one env).
@@ -394,3 +382,23 @@ class TwoRobotSim:
     def done(self) -> np.ndarray:
         """``(N,)``: worlds in which no robot is still running."""
         return ~self.active.any(axis=1)
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Copies of every array that the next :meth:`step` and :meth:`observe` depend on (the map
+        and the config aside): restored by :meth:`set_state`, e.g. to resume training exactly."""
+        rewards, codes, reached, terminated = self._buffers
+        arrays = {"positions": self.positions, "goals": self.goals, "active": self.active, "steps": self.steps,
+                  "before": self._before, "rewards": rewards, "codes": codes, "reached": reached,
+                  "terminated": terminated}
+        return {k: v.copy() for k, v in arrays.items()}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Restore a :meth:`state` of a simulator with the same ``num_envs`` (copied in place)."""
+        rewards, codes, reached, terminated = self._buffers
+        for name, target in (("positions", self.positions), ("goals", self.goals), ("active", self.active),
+                             ("steps", self.steps), ("before", self._before), ("rewards", rewards), ("codes", codes),
+                             ("reached", reached), ("terminated", terminated)):
+            value = np.asarray(state[name])
+            if value.shape != target.shape:
+                raise ValueError(f"simulator state {name!r} has shape {value.shape}, this simulator {target.shape}")
+            np.copyto(target, value, casting="same_kind")

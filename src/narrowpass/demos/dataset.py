@@ -1,15 +1,16 @@
 """The demonstration dataset: a versioned, validated HDF5 file.
 
-Format ``narrowpass-demos``, version 1. Root attributes:
+Format ``narrowpass-demos``, version 2. Root attributes:
 
 =====================  ===================================================================
-``format``, ``version``  ``"narrowpass-demos"``, ``1``
+``format``, ``version``  ``"narrowpass-demos"``, ``2``
 ``map_name``            the map's name; ``map_fingerprint``: SHA-256 of cells, resolution, origin
 ``sim_config``          JSON of the :class:`~narrowpass.sim.SimConfig` the demos were recorded with
 ``expert``              JSON of the :class:`~narrowpass.demos.expert.ExpertConfig` (planner, mode,
                         beta, candidates, cost weights)
 ``scenario``, ``seed``  how the problems were drawn
 ``skipped``             JSON list of ``[problem_index, reason]`` for problems without a demo
+``attrs_sha256``        SHA-256 of the other root attributes and the map's (canonical JSON)
 =====================  ===================================================================
 
 Groups and datasets (``E`` episodes, ``S`` states in all, ``S - E`` steps in all):
@@ -26,17 +27,25 @@ Groups and datasets (``E`` episodes, ``S`` states in all, ``S - E`` steps in all
 * optionally ``episodes/observations`` ``uint8 (S, 2, 4, P, P)`` (gzip). Otherwise observations
   are re-rendered from positions when asked for (:meth:`DemoDataset.observations`).
 
-:func:`load_dataset` checks the format, version, every shape and the offsets, and raises
-:class:`DatasetError` naming the file for anything truncated, corrupted or inconsistent. Writes
-go to memory first and then to disk atomically. Nothing is ever unpickled.
+Every dataset is chunked with HDF5's Fletcher-32 checksum filter and the attributes carry their
+own SHA-256, so a flipped byte anywhere in the data is refused rather than read.
+:func:`load_dataset` checks the format, version, checksums, every shape and the offsets, and
+raises :class:`DatasetError` naming the file for anything truncated, corrupted or inconsistent.
+Version 1 files (no checksums) are still read, with a :class:`DatasetWarning` that corruption
+cannot be detected in them and how to rewrite them. Writes go to memory first and then to disk
+atomically. Nothing is ever unpickled.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
+import warnings
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -45,16 +54,35 @@ from narrowpass.fileio import atomic_write_bytes
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.sim import RewardConfig, SimConfig
 
+if TYPE_CHECKING:
+    import h5py
+
 FORMAT = "narrowpass-demos"
-VERSION = 1
+VERSION = 2
+_UNCHECKED_VERSION = 1  # the same layout without checksums: read with a DatasetWarning
 
 
 class DatasetError(NarrowpassError, ValueError):
     """A dataset file is missing, truncated, corrupted or inconsistent; the message names it."""
 
-    def __init__(self, path: str | Path, message: str):
+    def __init__(self, path: str | Path, message: str) -> None:
         self.path = Path(path)
         super().__init__(f"{self.path}: {message}")
+
+
+class DatasetWarning(UserWarning):
+    """A dataset was read, but something about it deserves attention (e.g. it has no checksums)."""
+
+
+def _attrs_digest(root: h5py.Group, map_group: h5py.Group) -> str:
+    """SHA-256 of the root attributes (but ``attrs_sha256``) and the map's, as canonical JSON."""
+    def plain(v: Any) -> Any:
+        v = v.tolist() if isinstance(v, (np.ndarray, np.generic)) else v
+        return v.decode() if isinstance(v, bytes) else v
+
+    attrs = {k: plain(v) for k, v in root.attrs.items() if k != "attrs_sha256"}
+    attrs.update({f"map/{k}": plain(v) for k, v in map_group.attrs.items()})
+    return hashlib.sha256(json.dumps(attrs, sort_keys=True).encode()).hexdigest()
 
 
 def sim_config_to_dict(cfg: SimConfig) -> dict:
@@ -124,7 +152,7 @@ class DemoDataset:
         path = Path(path)
         buf = io.BytesIO()
         eps = self.episodes
-        with h5py.File(buf, "w") as f:
+        with h5py.File(buf, "w", libver="v110") as f:  # metadata with checksums too
             f.attrs.update({
                 "format": FORMAT, "version": VERSION, "map_name": self.grid.name,
                 "map_fingerprint": self.grid.fingerprint(), "sim_config": json.dumps(sim_config_to_dict(self.sim_config)),
@@ -132,42 +160,50 @@ class DemoDataset:
                 "skipped": json.dumps([[int(i), str(r)] for i, r in self.skipped]),
             })
             g = f.create_group("map")
-            g.create_dataset("occupied", data=self.grid.occupied.astype(np.uint8), compression="gzip")
+            g.create_dataset("occupied", data=self.grid.occupied.astype(np.uint8), compression="gzip", fletcher32=True)
             g.attrs["resolution"] = self.grid.resolution
             g.attrs["origin"] = np.asarray(self.grid.origin, dtype=np.float64)
+            f.attrs["attrs_sha256"] = _attrs_digest(f, g)
             e = f.create_group("episodes")
             lengths = [len(ep.positions) for ep in eps]
-            e.create_dataset("state_offsets", data=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64))
-            cat = (lambda key, shape: np.concatenate([getattr(ep, key) for ep in eps]) if eps else np.zeros(shape))
-            e.create_dataset("positions", data=cat("positions", (0, 2, 2)))
-            e.create_dataset("actions", data=cat("actions", (0, 2, 2)))
+            e.create_dataset("state_offsets", data=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+                             fletcher32=True)
+            for key in ("positions", "actions"):  # every episode's, one after the other
+                rows = np.concatenate([getattr(ep, key) for ep in eps]) if eps else np.zeros((0, 2, 2))
+                e.create_dataset(key, data=rows, fletcher32=True)
             for key in ("starts", "goals"):
-                e.create_dataset(key, data=np.asarray([getattr(ep, key) for ep in eps], dtype=np.float64).reshape(-1, 2, 2))
+                e.create_dataset(key, data=np.asarray([getattr(ep, key) for ep in eps], dtype=np.float64).reshape(-1, 2, 2),
+                                 fletcher32=True)
             for key, dtype in (("cost", np.float64), ("planning_time", np.float64), ("problem_index", np.int64),
                                ("seed", np.int64), ("chosen", np.int64)):
-                e.create_dataset(key, data=np.asarray([getattr(ep, key) for ep in eps], dtype=dtype))
+                e.create_dataset(key, data=np.asarray([getattr(ep, key) for ep in eps], dtype=dtype), fletcher32=True)
             k = max((len(ep.candidate_costs) for ep in eps), default=0)
             cc = np.full((len(eps), k), np.nan)  # NaN pads ragged rows; inf marks a failed candidate
             for i, ep in enumerate(eps):
                 cc[i, : len(ep.candidate_costs)] = ep.candidate_costs
-            e.create_dataset("candidate_costs", data=cc)
+            e.create_dataset("candidate_costs", data=cc, fletcher32=True)
             if store_observations and eps:
                 obs = np.concatenate([self.observations(i) for i in range(len(eps))])
-                e.create_dataset("observations", data=obs, compression="gzip", chunks=(1, *obs.shape[1:]))
+                e.create_dataset("observations", data=obs, compression="gzip", chunks=(1, *obs.shape[1:]),
+                                 fletcher32=True)
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(path, buf.getvalue())
         return path
 
 
-def _need(path: Path, group, key: str, shape_tail: tuple[int, ...] | None = None, rows: int | None = None,
-          dtype_kind: str | None = None) -> np.ndarray:
-    if key not in group:
-        raise DatasetError(path, f"missing dataset '{group.name.strip('/')}/{key}'")
-    try:
-        arr = group[key][()]
-    except Exception as exc:  # h5py raises OSError/KeyError subclasses for damaged data
-        raise DatasetError(path, f"cannot read '{group.name.strip('/')}/{key}': {exc}") from exc
+def _need(path: Path, group: h5py.Group, key: str, shape_tail: tuple[int, ...] | None = None, rows: int | None = None,
+          dtype_kind: str | None = None, checksummed: bool = True) -> np.ndarray:
     where = f"'{group.name.strip('/')}/{key}'"
+    if key not in group:
+        raise DatasetError(path, f"missing dataset {where}")
+    dset = group[key]
+    if checksummed and not dset.fletcher32:
+        raise DatasetError(path, f"{where} has no checksum (not written by narrowpass?)")
+    try:
+        arr = dset[()]
+    except Exception as exc:  # h5py raises OSError/KeyError subclasses for damaged data
+        reason = "checksum mismatch" if "filter returned failure" in str(exc) else str(exc).partition("\n")[0]
+        raise DatasetError(path, f"{where} is corrupted ({reason}); regenerate the file") from exc
     if shape_tail is not None and tuple(arr.shape[1:]) != shape_tail:
         raise DatasetError(path, f"{where} has shape {arr.shape}, expected (N, {', '.join(map(str, shape_tail))})")
     if rows is not None and arr.shape[0] != rows:
@@ -184,55 +220,78 @@ def load_dataset(path: str | Path, load_observations: bool = True) -> DemoDatase
     path = Path(path)
     if not path.exists():
         raise DatasetError(path, "file does not exist")
+    if not path.is_file():
+        raise DatasetError(path, "is a folder, not a dataset file")
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
         raise DatasetError(path, f"not a readable HDF5 file (truncated or corrupted?): {exc}") from exc
-    with f:
-        fmt, version = f.attrs.get("format"), f.attrs.get("version")
-        fmt = fmt.item() if isinstance(fmt, np.generic) else fmt
-        version = version.item() if isinstance(version, np.generic) else version
-        if fmt != FORMAT:
-            raise DatasetError(path, f"not a narrowpass demonstration dataset (format {fmt!r})")
-        if version != VERSION:
-            raise DatasetError(path, f"dataset version {version!r} is not supported (this narrowpass reads version {VERSION})")
-        try:
-            sim_config = sim_config_from_dict(json.loads(f.attrs["sim_config"]))
-            expert = json.loads(f.attrs["expert"])
-            skipped = [(int(i), str(r)) for i, r in json.loads(f.attrs["skipped"])]
-            scenario, seed = str(f.attrs["scenario"]), int(f.attrs["seed"])
-            fingerprint, map_name = str(f.attrs["map_fingerprint"]), str(f.attrs["map_name"])
-        except (KeyError, ValueError, TypeError) as exc:
-            raise DatasetError(path, f"bad or missing root attribute: {exc}") from exc
-        if "map" not in f or "episodes" not in f:
-            raise DatasetError(path, "missing group 'map' or 'episodes'")
-        occ = _need(path, f["map"], "occupied", dtype_kind="ub")
-        try:
-            grid = OccupancyGrid(occ, float(f["map"].attrs["resolution"]), tuple(f["map"].attrs["origin"]), name=map_name)
-        except (KeyError, ValueError) as exc:
-            raise DatasetError(path, f"bad map: {exc}") from exc
-        if grid.fingerprint() != fingerprint:
-            raise DatasetError(path, "the stored map does not match its fingerprint (corrupted?)")
-        e = f["episodes"]
-        offsets = _need(path, e, "state_offsets", (), dtype_kind="i")
-        n = len(offsets) - 1
-        if n < 0 or offsets[0] != 0 or np.any(np.diff(offsets) < 1):
-            raise DatasetError(path, "'episodes/state_offsets' must start at 0 and increase")
-        total = int(offsets[-1])
-        positions = _need(path, e, "positions", (2, 2), rows=total, dtype_kind="f")
-        actions = _need(path, e, "actions", (2, 2), rows=total - n, dtype_kind="f")
-        starts = _need(path, e, "starts", (2, 2), rows=n, dtype_kind="f")
-        goals = _need(path, e, "goals", (2, 2), rows=n, dtype_kind="f")
-        cols = {key: _need(path, e, key, (), rows=n, dtype_kind=kind) for key, kind in
-                (("cost", "f"), ("planning_time", "f"), ("problem_index", "i"), ("seed", "i"), ("chosen", "i"))}
-        cand = _need(path, e, "candidate_costs", rows=n, dtype_kind="f")
-        obs = None
-        if load_observations and "observations" in e:
-            p = sim_config.view_pixels
-            obs = _need(path, e, "observations", (2, 4, p, p), rows=total, dtype_kind="u")
-        for arr, name in ((positions, "positions"), (actions, "actions"), (starts, "starts"), (goals, "goals")):
-            if not np.isfinite(arr).all():
-                raise DatasetError(path, f"'episodes/{name}' contains NaN or infinite values")
+    try:
+        with f:
+            return _read(path, f, load_observations)
+    except DatasetError:
+        raise
+    except (OSError, KeyError, RuntimeError, ValueError, TypeError) as exc:
+        # damaged metadata (object headers, links, attributes) surfaces as any of these, anywhere
+        first = (str(exc).strip().strip("'\"").splitlines() or [type(exc).__name__])[0][:200]
+        raise DatasetError(path, f"not a readable dataset (truncated or corrupted?): {first}") from exc
+
+
+def _read(path: Path, f: h5py.File, load_observations: bool) -> DemoDataset:
+    """The dataset in the open file ``f`` (see :func:`load_dataset`)."""
+    fmt, version = f.attrs.get("format"), f.attrs.get("version")
+    fmt = fmt.item() if isinstance(fmt, np.generic) else fmt
+    version = version.item() if isinstance(version, np.generic) else version
+    if fmt != FORMAT:
+        raise DatasetError(path, f"not a narrowpass demonstration dataset (format {fmt!r})")
+    if version not in (VERSION, _UNCHECKED_VERSION):
+        raise DatasetError(path, f"dataset version {version!r} is not supported (this narrowpass reads versions "
+                                 f"{_UNCHECKED_VERSION} and {VERSION})")
+    checksummed = version != _UNCHECKED_VERSION
+    if not checksummed:
+        warnings.warn(f"{path}: dataset version {version} has no checksums, so corruption in it cannot be detected; "
+                      f"rewrite it with them: python -c \"from narrowpass.demos import load_dataset; "
+                      f"load_dataset('{path}').save('{path}')\"", DatasetWarning, stacklevel=3)
+    if "map" not in f or "episodes" not in f:
+        raise DatasetError(path, "missing group 'map' or 'episodes'")
+    if checksummed and f.attrs.get("attrs_sha256") != _attrs_digest(f, f["map"]):
+        raise DatasetError(path, "its attributes do not match their checksum (corrupted); regenerate the file")
+    try:
+        sim_config = sim_config_from_dict(json.loads(f.attrs["sim_config"]))
+        expert = json.loads(f.attrs["expert"])
+        skipped = [(int(i), str(r)) for i, r in json.loads(f.attrs["skipped"])]
+        scenario, seed = str(f.attrs["scenario"]), int(f.attrs["seed"])
+        fingerprint, map_name = str(f.attrs["map_fingerprint"]), str(f.attrs["map_name"])
+    except (KeyError, ValueError, TypeError) as exc:
+        raise DatasetError(path, f"bad or missing root attribute: {exc}") from exc
+    need = partial(_need, path, checksummed=checksummed)
+    occ = need(f["map"], "occupied", dtype_kind="ub")
+    try:
+        grid = OccupancyGrid(occ, float(f["map"].attrs["resolution"]), tuple(f["map"].attrs["origin"]), name=map_name)
+    except (KeyError, ValueError) as exc:
+        raise DatasetError(path, f"bad map: {exc}") from exc
+    if grid.fingerprint() != fingerprint:
+        raise DatasetError(path, "the stored map does not match its fingerprint (corrupted?)")
+    e = f["episodes"]
+    offsets = need(e, "state_offsets", (), dtype_kind="i")
+    n = len(offsets) - 1
+    if n < 0 or offsets[0] != 0 or np.any(np.diff(offsets) < 1):
+        raise DatasetError(path, "'episodes/state_offsets' must start at 0 and increase")
+    total = int(offsets[-1])
+    positions = need(e, "positions", (2, 2), rows=total, dtype_kind="f")
+    actions = need(e, "actions", (2, 2), rows=total - n, dtype_kind="f")
+    starts = need(e, "starts", (2, 2), rows=n, dtype_kind="f")
+    goals = need(e, "goals", (2, 2), rows=n, dtype_kind="f")
+    cols = {key: need(e, key, (), rows=n, dtype_kind=kind) for key, kind in
+            (("cost", "f"), ("planning_time", "f"), ("problem_index", "i"), ("seed", "i"), ("chosen", "i"))}
+    cand = need(e, "candidate_costs", rows=n, dtype_kind="f")
+    obs = None
+    if load_observations and "observations" in e:
+        p = sim_config.view_pixels
+        obs = need(e, "observations", (2, 4, p, p), rows=total, dtype_kind="u")
+    for arr, name in ((positions, "positions"), (actions, "actions"), (starts, "starts"), (goals, "goals")):
+        if not np.isfinite(arr).all():
+            raise DatasetError(path, f"'episodes/{name}' contains NaN or infinite values")
     episodes = []
     for i in range(n):
         a, b = int(offsets[i]), int(offsets[i + 1])

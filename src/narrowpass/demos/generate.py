@@ -17,17 +17,21 @@ import json
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from narrowpass.demos.convert import DemonstrationError, demo_sim_config, path_to_steps
 from narrowpass.demos.dataset import DatasetError, DemoDataset, Episode, load_dataset, sim_config_from_dict, sim_config_to_dict
 from narrowpass.demos.expert import ExpertChoice, ExpertConfig, expert_path
-from narrowpass.errors import ConfigError
+from narrowpass.errors import ConfigError, Interrupted
 from narrowpass.fileio import atomic_write_bytes
 from narrowpass.parallel import make_backend
 from narrowpass.planning import PlanningProblem, time_parameterize
 from narrowpass.sim import SimConfig
+
+if TYPE_CHECKING:
+    from narrowpass.envs.world import World
 
 
 @dataclass(frozen=True)
@@ -60,13 +64,13 @@ class GenerationSpec:
         return json.dumps(asdict(self), sort_keys=True)
 
 
-def _world(spec: GenerationSpec):
+def _world(spec: GenerationSpec) -> World:
     from narrowpass.envs.world import World
 
     return World(spec.map, spec.scenario, sim_config_from_dict(spec.sim_config), spec.map_kwargs)
 
 
-def demonstrate(spec: GenerationSpec, i: int, world=None) -> Episode | tuple[int, str]:
+def demonstrate(spec: GenerationSpec, i: int, world: World | None = None) -> Episode | tuple[int, str]:
     """Problem ``i`` of ``spec`` as an :class:`Episode`, or ``(i, reason)`` if it has none."""
     from narrowpass.scenarios import sample_problem
 
@@ -90,7 +94,7 @@ def demonstrate(spec: GenerationSpec, i: int, world=None) -> Episode | tuple[int
                    planning_time=choice.planning_time)
 
 
-def _empty_dataset(spec: GenerationSpec, world) -> DemoDataset:
+def _empty_dataset(spec: GenerationSpec, world: World) -> DemoDataset:
     return DemoDataset(world.grid, demo_sim_config(world.config), spec.expert, spec.scenario, spec.seed)
 
 
@@ -137,14 +141,9 @@ def _check_manifest(parts: Path, spec: GenerationSpec) -> None:
                                    "rerun with the same arguments to resume, or remove the folder to start over")
 
 
-def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", workers: int = 1,
-             address: str | None = None, overwrite: bool = False, progress: bool = True) -> DemoDataset:
-    """Generate (or resume generating) the dataset of ``spec`` into ``out``; returns it."""
-    from tqdm import tqdm
-
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise ConfigError("out", f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+def _finished_chunks(spec: GenerationSpec, out: Path) -> tuple[Path, dict[int, DemoDataset]]:
+    """The parts folder of ``out`` (made, with its manifest, if new) and the chunks an interrupted
+    run of the same spec finished there (an unreadable one is removed, to be redone)."""
     parts = _parts_dir(out)
     done: dict[int, DemoDataset] = {}
     if parts.exists():
@@ -159,12 +158,29 @@ def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", work
     else:
         parts.mkdir(parents=True)
         atomic_write_bytes(parts / "manifest.json", spec.to_json().encode())
+    return parts, done
+
+
+def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", workers: int = 1,
+             address: str | None = None, overwrite: bool = False, progress: bool = True) -> DemoDataset:
+    """Generate (or resume generating) the dataset of ``spec`` into ``out``; returns it."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise ConfigError("out", f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+    world = _world(spec)  # a bad map or scenario, and a bad backend, are refused before anything is written
+    runner = make_backend(backend, workers, address)
+    try:
+        parts, done = _finished_chunks(spec, out)
+    except BaseException:
+        runner.close()
+        raise
     todo = [c for c in range(spec.num_chunks) if c not in done]
     bar = tqdm(total=spec.n, desc="demonstrations", unit="problem", disable=not progress,
                initial=sum(len(d.episodes) + len(d.skipped) for d in done.values()))
     if done and progress:
         bar.write(f"resuming: {len(done)} of {spec.num_chunks} chunks already done in {parts}")
-    runner = make_backend(backend, workers, address)
     local = backend == "local"  # local jobs write their own chunk files; Ray jobs may run elsewhere
     jobs = [(spec.to_json(), c, str(_chunk_path(parts, c)) if local else None) for c in todo]
     try:
@@ -175,10 +191,14 @@ def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", work
                 ds.save(_chunk_path(parts, c))
             done[c] = ds
             bar.update(len(ds.episodes) + len(ds.skipped))
+    except KeyboardInterrupt as exc:  # the workers are gone; every chunk file on disk is complete (atomic writes)
+        chunks = [c for c in range(spec.num_chunks) if _chunk_path(parts, c).exists()]
+        problems = sum(min(spec.n, (c + 1) * spec.chunk_size) - c * spec.chunk_size for c in chunks)
+        raise Interrupted(f"{problems} of {spec.n} problems are saved ({len(chunks)} of {spec.num_chunks} chunks, "
+                          f"in {parts})") from exc
     finally:
         runner.close()
         bar.close()
-    world = _world(spec)
     merged = _empty_dataset(spec, world)
     for c in range(spec.num_chunks):
         merged.episodes.extend(done[c].episodes)

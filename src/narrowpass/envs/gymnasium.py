@@ -1,4 +1,6 @@
-"""Gymnasium env ``narrowpass/NarrowPass-v0``: one policy controls both robots (joint action)."""
+"""Gymnasium env ``narrowpass/NarrowPass-v0``: one policy controls both robots (joint action).
+
+``import narrowpass`` registers it (:mod:`narrowpass.envs.registration`) without importing this module."""
 
 from __future__ import annotations
 
@@ -9,13 +11,14 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from narrowpass.envs.registration import ENV_ID
 from narrowpass.envs.world import World, check_render_mode
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.scenarios import Scenario
-from narrowpass.sim import NUM_CHANNELS, SimConfig
+from narrowpass.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
 
-ENV_ID = "narrowpass/NarrowPass-v0"
+__all__ = ["ENV_ID", "NarrowPassEnv"]
 
 
 class NarrowPassEnv(gymnasium.Env):
@@ -46,7 +49,7 @@ class NarrowPassEnv(gymnasium.Env):
 
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
-                 render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None):
+                 render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None) -> None:
         self.world = World(map, scenario, config, map_kwargs)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         cfg = self.world.config
@@ -61,21 +64,22 @@ class NarrowPassEnv(gymnasium.Env):
         self._done = np.zeros(2, dtype=bool)
 
     @property
-    def sim(self):
+    def sim(self) -> TwoRobotSim:
         return self.world.sim
 
     def _obs(self) -> dict[str, np.ndarray]:
         images, goal = self.world.sim.observe()
         return {"image": images[0].reshape(2 * NUM_CHANNELS, *images.shape[-2:]), "goal": goal[0].reshape(6)}
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         self.world.reset(self.np_random, options)
         self._terminated = ~self.world.sim.active[0].copy()
         s = self.world.sim
         return self._obs(), {"positions": s.positions[0].copy(), "goals": s.goals[0].copy()}
 
-    def step(self, action: np.ndarray):
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (4,):
             from narrowpass.errors import InvalidActionError
@@ -100,9 +104,3 @@ class NarrowPassEnv(gymnasium.Env):
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
         return self.world.frame()
-
-
-def register_envs() -> None:
-    """Register ``narrowpass/NarrowPass-v0`` (idempotent; done on ``import narrowpass``)."""
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="narrowpass.envs.gymnasium:NarrowPassEnv", max_episode_steps=None)

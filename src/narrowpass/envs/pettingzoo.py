@@ -13,7 +13,7 @@ from narrowpass.envs.world import World, check_render_mode
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.scenarios import Scenario
-from narrowpass.sim import NUM_CHANNELS, SimConfig
+from narrowpass.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
 
 AGENTS = ("robot_0", "robot_1")
 
@@ -89,7 +89,7 @@ class NarrowPassParallelEnv(ParallelEnv):
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
                  render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None,
-                 proprioception: bool = False):
+                 proprioception: bool = False) -> None:
         self.world = World(map, scenario, config, map_kwargs)
         self.proprioception = bool(proprioception)
         self.render_mode = check_render_mode(render_mode, self.metadata)
@@ -110,7 +110,7 @@ class NarrowPassParallelEnv(ParallelEnv):
         return self.action_spaces[agent]
 
     @property
-    def sim(self):
+    def sim(self) -> TwoRobotSim:
         """The underlying :class:`~narrowpass.sim.TwoRobotSim` (one world)."""
         return self.world.sim
 
@@ -125,7 +125,8 @@ class NarrowPassParallelEnv(ParallelEnv):
                     obs[a]["motion"] = motion[0, i]
         return obs
 
-    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self.world.reset(self._rng, options)
@@ -136,7 +137,8 @@ class NarrowPassParallelEnv(ParallelEnv):
         self.last_observations = self._observations(self.agents)
         return self.last_observations, infos
 
-    def step(self, actions: dict[str, np.ndarray]):
+    def step(self, actions: dict[str, np.ndarray]) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, float],
+                                                            dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]]:
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         unknown = set(actions) - set(AGENTS)

@@ -5,16 +5,24 @@ from __future__ import annotations
 import io
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from narrowpass.fileio import atomic_write_bytes
 from narrowpass.maps.grid import OccupancyGrid
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
 ROBOT_COLORS = ((31, 119, 180), (255, 127, 14))
 """RGB colour of robot 0 and robot 1 (matplotlib's first two)."""
 FREE_RGB = (255, 255, 255)
 OCCUPIED_RGB = (64, 64, 64)
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff", ".webp")
+"""File name endings :func:`save_figure` writes (matplotlib's formats that need no extra library)."""
+GIF_SUFFIXES = (".gif",)
 
 
 def frame_scale(grid: OccupancyGrid, target_width: int = 500) -> int:
@@ -77,7 +85,7 @@ def render_rgb(grid: OccupancyGrid, positions: np.ndarray, goals: np.ndarray, ro
 
 def plot_scene(grid: OccupancyGrid, positions: np.ndarray | None = None, goals: np.ndarray | None = None,
                robot_size: float = 0.4, trajectories: Sequence[np.ndarray] | None = None,
-               goal_tolerance: float | None = None, title: str | None = None, ax=None):
+               goal_tolerance: float | None = None, title: str | None = None, ax: Axes | None = None) -> Figure:
     """A matplotlib figure of the map (metres on the axes) with robots, goals and trajectories.
 
     Returns the figure. ``trajectories`` is one ``(T, 2)`` array of centres per robot.
@@ -125,7 +133,7 @@ def plot_scene(grid: OccupancyGrid, positions: np.ndarray | None = None, goals: 
     return fig
 
 
-def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
+def save_figure(fig: Figure, path: str | Path, dpi: int = 120) -> Path:
     """Save a matplotlib figure atomically (format from the file suffix) and close it."""
     import matplotlib.pyplot as plt
 

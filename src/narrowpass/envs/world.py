@@ -1,5 +1,6 @@
-"""What the PettingZoo and Gymnasium adapters share: map and scenario resolution, seeded problem
-sampling, trails and frames, all over one :class:`~narrowpass.sim.TwoRobotSim` (``num_envs=1``)."""
+"""What the PettingZoo and Gymnasium adapters share: seeded problem sampling (maps and scenarios
+resolved by :mod:`narrowpass.problems`), trails and frames, all over one
+:class:`~narrowpass.sim.TwoRobotSim` (``num_envs=1``)."""
 
 from __future__ import annotations
 
@@ -12,34 +13,9 @@ from narrowpass.envs.render import render_rgb
 from narrowpass.errors import ConfigError
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.scenarios import Scenario, narrow_passage_scenario, random_scenario, sample_problem
-from narrowpass.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
-
-
-def resolve_map(map_: str | Path | OccupancyGrid | NarrowPassageSpec, **load_kwargs: Any) -> tuple[OccupancyGrid, NarrowPassageSpec | None]:
-    """The grid for ``map_`` and, for the built-in map, its spec (needed by ``swap``/``follow``)."""
-    if isinstance(map_, OccupancyGrid):
-        return map_, None
-    if isinstance(map_, NarrowPassageSpec):
-        return map_.build(), map_
-    if isinstance(map_, str) and map_.removeprefix("builtin:") == "narrow_passage":
-        spec = NarrowPassageSpec(**load_kwargs)
-        return spec.build(), spec
-    from narrowpass.maps.io import load_map
-
-    return load_map(map_, **load_kwargs), None
-
-
-def resolve_scenario(scenario: str | Scenario, sim: TwoRobotSim, spec: NarrowPassageSpec | None) -> Scenario:
-    if isinstance(scenario, Scenario):
-        return scenario
-    if scenario == "random":
-        return random_scenario(sim.collision_model)
-    if scenario in ("swap", "follow"):
-        if spec is None:
-            raise ConfigError("scenario", f"{scenario!r} is defined for the narrow_passage map only; use 'random' or a Scenario")
-        return narrow_passage_scenario(scenario, spec, robot_size=sim.config.robot_size)
-    raise ConfigError("scenario", f"unknown scenario {scenario!r}; choose 'swap', 'follow', 'random' or pass a Scenario")
+from narrowpass.problems import resolve_map, resolve_scenario
+from narrowpass.scenarios import Scenario, sample_problem
+from narrowpass.sim import COLLISION_NAMES, SimConfig, StepOutcome, TwoRobotSim
 
 
 def check_render_mode(render_mode: str | None, metadata: dict[str, Any]) -> str | None:
@@ -54,10 +30,10 @@ class World:
 
     def __init__(self, map_: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
-                 map_kwargs: dict[str, Any] | None = None):
+                 map_kwargs: dict[str, Any] | None = None) -> None:
         grid, spec = resolve_map(map_, **(map_kwargs or {}))
         self.sim = TwoRobotSim(grid, config or SimConfig(), num_envs=1)
-        self.scenario = resolve_scenario(scenario, self.sim, spec)
+        self.scenario = resolve_scenario(scenario, self.sim.collision_model, spec)
         self.trails: list[list[np.ndarray]] = [[], []]
 
     @property
@@ -94,7 +70,7 @@ class World:
         return render_rgb(self.grid, self.sim.positions[0], self.sim.goals[0], self.config.robot_size,
                           trails=[np.asarray(t) for t in self.trails])
 
-    def step_info(self, outcome, i: int) -> dict[str, Any]:
+    def step_info(self, outcome: StepOutcome, i: int) -> dict[str, Any]:
         pos = self.sim.positions[0, i]
         return {
             "collision": COLLISION_NAMES[int(outcome.collisions[0, i])],

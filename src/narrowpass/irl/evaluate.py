@@ -3,12 +3,21 @@ evaluated on the same held-out problems (their demonstrations and proposal sampl
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from narrowpass.demos.expert import ExpertCost
+from narrowpass.cost import ExpertCost
 from narrowpass.geometry import CollisionModel
 from narrowpass.irl.metrics import epic_distance, permutation_test, spearman, true_returns
 from narrowpass.sim import SimConfig
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    import torch
+
+    from narrowpass.irl.samples import ProblemSet
 
 
 def _pack(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -16,9 +25,10 @@ def _pack(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
     return np.concatenate([positions, np.broadcast_to(goals, positions.shape)], axis=1)
 
 
-def net_transition_reward(net, model: CollisionModel, config: SimConfig, safety_radius: float):
+def net_transition_reward(net: torch.nn.Module, model: CollisionModel, config: SimConfig,
+                          safety_radius: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """``(s, s') -> sum_i g(f_i(s'))`` for packed states (features of the step ``s -> s'``)."""
-    from narrowpass.irl.maxent import step_rewards
+    from narrowpass.irl.loss import step_rewards
 
     def reward(s: np.ndarray, s_next: np.ndarray) -> np.ndarray:
         return step_rewards(net, model, config, safety_radius, s[:, :2], s_next[:, :2], s[:, 2:]).sum(axis=1)
@@ -27,7 +37,7 @@ def net_transition_reward(net, model: CollisionModel, config: SimConfig, safety_
 
 
 def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shaping: float = 0.0,
-                        safety_radius: float = 0.6):
+                        safety_radius: float = 0.6) -> torch.nn.Module:
     """``-beta c*`` written as a reward network over the per-robot features (length = speed x
     step, the clearance hinge, half the proximity penalty), plus ``shaping`` times the
     ``goal_progress`` feature.
@@ -56,7 +66,7 @@ def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shapin
                                             ("goal_progress", "clearance", "proximity_potential", "speed"))
 
     class TrueReward(torch.nn.Module):
-        def forward(self, f):
+        def forward(self, f: torch.Tensor) -> torch.Tensor:
             length = f[..., i_speed] * config.step_length
             clear = cost.w_clearance * torch.clamp(cost.clearance_margin - f[..., i_clear], min=0.0) ** 2
             prox = 0.5 * cost.w_proximity * cost.proximity_radius**2 * f[..., i_prox]
@@ -65,7 +75,7 @@ def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shapin
     return TrueReward().eval()
 
 
-def true_transition_reward(model: CollisionModel, cost: ExpertCost):
+def true_transition_reward(model: CollisionModel, cost: ExpertCost) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """``(s, s') -> -c*`` of the step (both robots' lengths and the penalties at ``s'``)."""
 
     def reward(s: np.ndarray, s_next: np.ndarray) -> np.ndarray:
@@ -77,9 +87,9 @@ def true_transition_reward(model: CollisionModel, cost: ExpertCost):
     return reward
 
 
-def validation_rows(problems, rewards: dict[str, object], model: CollisionModel, config: SimConfig,
+def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: CollisionModel, config: SimConfig,
                     cost: ExpertCost, safety_radius: float, seed: int = 0, estimator: str = "importance",
-                    beta: float | None = None, choice_sets=None) -> list[dict]:
+                    beta: float | None = None, choice_sets: np.ndarray | None = None) -> list[dict]:
     """One row per reward: Spearman with ``-c*``, EPIC distance to the true reward, held-out
     demonstration log-likelihood (``-loss`` of ``estimator``; ``choice_sets`` for the choice
     estimator), its ESS, and the permutation test. ``rewards`` maps a name to a reward network, or
@@ -87,7 +97,7 @@ def validation_rows(problems, rewards: dict[str, object], model: CollisionModel,
     expert's inverse temperature; not reported without ``beta``)."""
     import torch
 
-    from narrowpass.irl.maxent import irl_loss, loss_inputs, returns_loss, trajectory_reward
+    from narrowpass.irl.loss import irl_loss, loss_inputs, returns_loss, trajectory_reward
 
     truth = true_returns(problems.sample_positions, problems.goals, model, cost, config.goal_tolerance)
     truth_demo = true_returns(problems.demo_positions, problems.goals, model, cost, config.goal_tolerance)

@@ -17,11 +17,16 @@ network and the true reward ``-c*`` are compared on exactly the same data:
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.stats import spearmanr
 
-from narrowpass.demos.expert import ExpertCost
+from narrowpass.cost import ExpertCost
 from narrowpass.geometry import CollisionModel
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
 
 
 def true_returns(positions: np.ndarray, goals: np.ndarray, model: CollisionModel, cost: ExpertCost,
@@ -43,8 +48,9 @@ def spearman(returns: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     return {"pooled": float(spearmanr(returns.ravel(), truth.ravel()).statistic), "per_problem": float(np.nanmean(per))}
 
 
-def epic_distance(reward_a, reward_b, states: np.ndarray, next_states: np.ndarray, rng: np.random.Generator,
-                  n_canonical: int = 64) -> float:
+def epic_distance(reward_a: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                  reward_b: Callable[[np.ndarray, np.ndarray], np.ndarray], states: np.ndarray, next_states: np.ndarray,
+                  rng: np.random.Generator, n_canonical: int = 64) -> float:
     """EPIC distance between transition rewards ``reward_x(s (N, ...), s' (N, ...)) -> (N,)``.
 
     ``states``/``next_states`` (N, ...) are the coverage transitions; the expectations of the
@@ -55,7 +61,7 @@ def epic_distance(reward_a, reward_b, states: np.ndarray, next_states: np.ndarra
     s_prime = next_states[idx]
     s_any = states[rng.integers(0, n, size=n_canonical)]
 
-    def canonical(reward) -> np.ndarray:
+    def canonical(reward: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
         def mean_over(src: np.ndarray) -> np.ndarray:
             # E_{S'}[R(src, S')] for every src
             rep_s = np.repeat(src, n_canonical, axis=0)

@@ -1,11 +1,13 @@
-"""Reward networks that are more than a plain MLP (built by :func:`narrowpass.irl.maxent.reward_network`)."""
+"""The reward network ``g_theta`` of MaxEnt deep IRL (:func:`reward_network`): a plain MLP, or the
+neural additive model :class:`AdditiveReward`."""
 
 from __future__ import annotations
 
 import torch
 import torch.nn as nn
 
-from narrowpass.irl.features import FEATURE_RANGES
+from narrowpass.errors import ConfigError
+from narrowpass.irl.features import FEATURE_NAMES, FEATURE_RANGES
 
 
 class AdditiveReward(nn.Module):
@@ -28,7 +30,7 @@ class AdditiveReward(nn.Module):
     DESIGN §7 do not depend on progress, so the pinned representative is theirs.
     """
 
-    def __init__(self, num_features: int, hidden: int, knots: int = 64, detrended: tuple[int, ...] = ()):
+    def __init__(self, num_features: int, hidden: int, knots: int = 64, detrended: tuple[int, ...] = ()) -> None:
         super().__init__()
         if len(FEATURE_RANGES) != num_features:
             raise ValueError(f"the additive reward needs the {len(FEATURE_RANGES)} features of narrowpass.irl.features")
@@ -103,3 +105,23 @@ class AdditiveReward(nn.Module):
         """Returns ``(n,)`` from :meth:`hat_sums` and the number of robot-steps per trajectory ``steps (n,)``."""
         return (hat * self.knot_values()).sum(dim=(-1, -2)) + steps * self.b3
 
+
+def reward_network(num_features: int, hidden: int, architecture: str = "mlp", pin_shaping: bool = False) -> nn.Module:
+    """``g_theta``: features ``(..., F)`` -> per-robot step reward ``(...,)``.
+
+    ``"mlp"``: one MLP over all features. ``"additive"``: a neural additive model (Agarwal et al.
+    2021), ``g(f) = sum_k h_k(f_k)`` with one small MLP per feature. The expert costs of DESIGN §7
+    are sums of per-feature terms, so the additive model keeps their form while it cannot explain
+    choices by interactions of features that merely correlate with them; each ``h_k`` can be
+    plotted against the true term. ``pin_shaping`` (additive only) removes the linear trend of its
+    ``goal_progress`` term.
+    """
+    if architecture == "additive":
+        return AdditiveReward(num_features, hidden,
+                              detrended=(FEATURE_NAMES.index("goal_progress"),) if pin_shaping else ())
+    if pin_shaping:
+        raise ConfigError("pin_shaping", "pinning the shaping direction needs architecture='additive'")
+    if architecture != "mlp":
+        raise ConfigError("architecture", f"must be 'mlp' or 'additive', got {architecture!r}")
+    return nn.Sequential(nn.Linear(num_features, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
+                         nn.Linear(hidden, 1), nn.Flatten(-2))

@@ -2,16 +2,24 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from narrowpass.demos.expert import ExpertCost
+from narrowpass.cost import ExpertCost
 from narrowpass.geometry import CollisionModel
 from narrowpass.irl.features import robot_features
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.sim import SimConfig
 
+if TYPE_CHECKING:
+    import torch
+    from matplotlib.figure import Figure
 
-def reward_maps(net, grid: OccupancyGrid, config: SimConfig, goal: np.ndarray, other: np.ndarray,
+    from narrowpass.irl.networks import AdditiveReward
+
+
+def reward_maps(net: torch.nn.Module, grid: OccupancyGrid, config: SimConfig, goal: np.ndarray, other: np.ndarray,
                 cost: ExpertCost, safety_radius: float = 0.6, stride: int = 1) -> tuple[np.ndarray, np.ndarray, tuple]:
     """Robot 0's learned step reward ``g(f)`` (standing still) and its true state cost at every cell centre.
 
@@ -38,8 +46,8 @@ def reward_maps(net, grid: OccupancyGrid, config: SimConfig, goal: np.ndarray, o
     return g.reshape(shape), c.reshape(shape), grid.extent
 
 
-def plot_reward(net, grid: OccupancyGrid, config: SimConfig, goal: np.ndarray, other: np.ndarray, cost: ExpertCost,
-                title: str = "learned reward", safety_radius: float = 0.6):
+def plot_reward(net: torch.nn.Module, grid: OccupancyGrid, config: SimConfig, goal: np.ndarray, other: np.ndarray,
+                cost: ExpertCost, title: str = "learned reward", safety_radius: float = 0.6) -> Figure:
     """A figure: learned per-robot reward (left) and minus the true state cost (right)."""
     import matplotlib
 
@@ -63,8 +71,8 @@ def plot_reward(net, grid: OccupancyGrid, config: SimConfig, goal: np.ndarray, o
     return fig
 
 
-def plot_additive_terms(net, cost: ExpertCost, config: SimConfig, beta: float, title: str = "",
-                        safety_radius: float = 0.6):
+def plot_additive_terms(net: AdditiveReward, cost: ExpertCost, config: SimConfig, beta: float, title: str = "",
+                        safety_radius: float = 0.6) -> Figure:
     """The learned terms ``h_k(f_k)`` of an additive reward (:class:`~narrowpass.irl.networks.AdditiveReward`)
     next to the true reward's terms ``-beta c*`` (per robot and step; 0 where ``c*`` has none).
 

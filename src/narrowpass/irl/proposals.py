@@ -24,9 +24,11 @@ per-step sums. Samples are goal-reaching by construction (the target stays at th
 cover the passing orders and waiting places of the K paths. Samples keep ``u`` (not ``a``), which
 avoids ``atanh`` of saturated actions when another component's density is evaluated.
 
-:class:`PolicyProposal` (DESIGN §7, third proposal): rollouts of the shared PPO policy with the
-same exact squashed-Gaussian density; its samples enter the estimator as their own stratum
-(:func:`narrowpass.irl.maxent.with_samples`), so no cross densities are needed.
+The third proposal of DESIGN §7, rollouts of the shared PPO policy with the same exact
+squashed-Gaussian density, lives with the policy in the RL layer (``PolicyProposal``, which uses
+:func:`squashed_gaussian_log_density` and :class:`TrajectorySamples` from here); its samples
+enter the estimator as their own stratum (:func:`narrowpass.irl.samples.with_samples`), so no
+cross densities are needed.
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ class TrajectorySamples:
     log_q: np.ndarray  # (J,) log density of the action sequence under the mixture
 
 
-def squashed_gaussian_log_density(u: np.ndarray, mu: np.ndarray, sigma, vmax: float) -> np.ndarray:
+def squashed_gaussian_log_density(u: np.ndarray, mu: np.ndarray, sigma: float | np.ndarray, vmax: float) -> np.ndarray:
     """Per-axis ``log N(u; mu, sigma^2) - log(vmax (1 - tanh(u)^2))``: the density of ``a = vmax tanh(u)``."""
     a = np.abs(u)
     jac = np.log(vmax) + 2.0 * (np.log(2.0) - a - np.logaddexp(0.0, -2.0 * a))  # log(vmax (1 - tanh(u)^2)), stable
@@ -68,7 +70,7 @@ class PathTrackerMixture:
     """Noisy path-tracking controllers around ``paths`` (each ``(K_k + 1, 4)`` steps), equal weights."""
 
     def __init__(self, paths: list[np.ndarray], config: SimConfig, sigma: float = 0.3,
-                 advance_radius: float | None = None):
+                 advance_radius: float | None = None) -> None:
         if not paths:
             raise ConfigError("paths", "a path-tracker mixture needs at least one path")
         if not (sigma > 0 and math.isfinite(sigma)):
@@ -160,61 +162,3 @@ class PathTrackerMixture:
         u_all *= active[..., None]  # parked robots have no action
         log_q = self.log_density(positions, u_all, active)
         return TrajectorySamples(positions, u_all, active, comp, log_q)
-
-
-class PolicyProposal:
-    """The shared per-robot policy (:class:`~narrowpass.rl.policy.SquashedGaussianPolicy`) as a
-    proposal (DESIGN §7, third proposal): each running robot draws ``u ~ N(mu(o), sigma(o)^2)`` on
-    its own observation ``o`` and acts ``a = vmax tanh(u)``, so the joint density of a sequence is
-    the product of both robots' :func:`squashed_gaussian_log_density` over their running steps.
-    The Gaussian noise comes from ``rng``, so samples are reproducible by seed.
-
-    A rollout of a half-trained policy need not reach the goals; with the fixed horizon and the
-    absorbing goal it is still a valid (low-reward) sample of the same space.
-    """
-
-    def __init__(self, policy, config: SimConfig):
-        self.policy = policy
-        self.config = config
-
-    def sample(self, grid: OccupancyGrid, starts: np.ndarray, goals: np.ndarray, n: int, horizon: int,
-               rng: np.random.Generator) -> TrajectorySamples:
-        """``n`` rollouts for each of the problems ``starts``/``goals`` ``(P, 2, 2)``, stacked problem-major (``P * n``)."""
-        import torch
-        from dataclasses import replace
-
-        from narrowpass.rl.policy import observation_tensors, uses_proprioception
-
-        cfg = replace(self.config, absorbing_goal=True, collision="block", max_steps=horizon + 1)
-        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2, 2)
-        goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2, 2)
-        m = len(starts) * n
-        sim = TwoRobotSim(grid, cfg, num_envs=m)
-        sim.reset(np.repeat(starts, n, axis=0), np.repeat(goals, n, axis=0))
-        positions = np.empty((m, horizon + 1, 2, 2))
-        positions[:, 0] = sim.positions
-        u_all = np.zeros((m, horizon, 2, 2))
-        active = np.zeros((m, horizon, 2), dtype=bool)
-        log_q = np.zeros(m)
-        images = np.empty((m, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
-        goal_vec = np.empty((m, 2, 3), np.float32)
-        proprioception = uses_proprioception(self.policy)
-        for t in range(horizon):
-            active[:, t] = sim.active
-            if sim.active.any():
-                sim.observe(images, goal_vec)
-                run = np.flatnonzero(sim.active.reshape(-1))  # running robot slots 2 w + i
-                obs = observation_tensors(images.reshape(2 * m, *images.shape[2:])[run], goal_vec.reshape(2 * m, 3)[run],
-                                          sim.motion.reshape(2 * m, 3)[run] if proprioception else None)
-                with torch.no_grad():
-                    gauss = self.policy.get_distribution(obs).distribution
-                    mu, sigma = gauss.mean.numpy().astype(np.float64), gauss.stddev.numpy().astype(np.float64)
-                u = mu + sigma * rng.normal(size=mu.shape)
-                u_flat = np.zeros((2 * m, 2))
-                u_flat[run] = u
-                lp = squashed_gaussian_log_density(u, mu, sigma, cfg.vmax).sum(axis=-1)
-                np.add.at(log_q, run // 2, lp)
-                u_all[:, t] = u_flat.reshape(m, 2, 2)
-                sim.step(cfg.vmax * np.tanh(u_all[:, t]))
-            positions[:, t + 1] = sim.positions
-        return TrajectorySamples(positions, u_all, active, np.full(m, -1), log_q)

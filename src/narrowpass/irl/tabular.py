@@ -192,7 +192,8 @@ class TabularMDP:
 
     # --- constructors from a map ----------------------------------------------------------
     @classmethod
-    def single_robot(cls, model: CollisionModel, step: float, start_xy, goal_xy, anchor=None) -> TabularMDP:
+    def single_robot(cls, model: CollisionModel, step: float, start_xy: np.ndarray, goal_xy: np.ndarray,
+                     anchor: np.ndarray | None = None) -> TabularMDP:
         """One robot on the lattice ``(ax + j*step, ay + i*step)`` of positions where it fits.
 
         ``anchor = (ax, ay)`` is a point the lattice passes through (default: ``start_xy``, so
@@ -210,8 +211,8 @@ class TabularMDP:
         return cls(ns, goal=goal, start=start, positions=pos, moves=MOVES * float(step), step=float(step))
 
     @classmethod
-    def two_robots(cls, model: CollisionModel, step: float, starts, goals, anchor=None,
-                   max_states: int = 2_000_000) -> TabularMDP:
+    def two_robots(cls, model: CollisionModel, step: float, starts: np.ndarray, goals: np.ndarray,
+                   anchor: np.ndarray | None = None, max_states: int = 2_000_000) -> TabularMDP:
         """Two robots on one shared lattice: joint states are ordered pairs of nodes that do not overlap.
 
         The single-robot lattice is that of :meth:`single_robot` (anchored at ``anchor``, default
@@ -275,7 +276,7 @@ class TabularMDP:
         return cls(ns, goal=goal, start=start, positions=positions, moves=moves, step=float(step))
 
 
-def _robot_lattice(model: CollisionModel, step: float, anchor) -> tuple[np.ndarray, np.ndarray]:
+def _robot_lattice(model: CollisionModel, step: float, anchor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Free lattice nodes ``(n, 2)`` (row-major, rows = y) and their raw 9-action table (no goal)."""
     step = float(step)
     if not np.isfinite(step) or step <= 0:
@@ -287,22 +288,22 @@ def _robot_lattice(model: CollisionModel, step: float, anchor) -> tuple[np.ndarr
     i = np.arange(np.ceil((ymin + half - ay) / step - 1e-9), np.floor((ymax - half - ay) / step + 1e-9) + 1)
     if i.size == 0 or j.size == 0:
         raise ValueError(f"no lattice node fits a {model.robot_size:g} m robot in the map at step {step:g} m")
-    I, J = np.meshgrid(i.astype(np.int64), j.astype(np.int64), indexing="ij")
-    xy = np.stack([ax + J.ravel() * step, ay + I.ravel() * step], axis=1)
+    lat_rows, lat_cols = np.meshgrid(i.astype(np.int64), j.astype(np.int64), indexing="ij")
+    xy = np.stack([ax + lat_cols.ravel() * step, ay + lat_rows.ravel() * step], axis=1)
     free = ~model.footprint_collides(xy)
     if not free.any():
         raise ValueError(f"no lattice node at step {step:g} m is free for a {model.robot_size:g} m robot")
-    node = np.full(I.shape, -1, dtype=np.int64)
+    node = np.full(lat_rows.shape, -1, dtype=np.int64)
     node.ravel()[np.flatnonzero(free)] = np.arange(int(free.sum()))
     pos = xy[free]
-    ri, ci = np.divmod(np.flatnonzero(free), I.shape[1])  # lattice row / column of each node
+    ri, ci = np.divmod(np.flatnonzero(free), lat_rows.shape[1])  # lattice row / column of each node
     n = pos.shape[0]
     ns = np.full((n, MOVES.shape[0]), -1, dtype=np.int64)
     ns[:, STAY] = np.arange(n)
     for a in range(1, MOVES.shape[0]):
         dx, dy = MOVES[a]
         r2, c2 = ri + dy, ci + dx
-        inside = (r2 >= 0) & (r2 < I.shape[0]) & (c2 >= 0) & (c2 < I.shape[1])
+        inside = (r2 >= 0) & (r2 < lat_rows.shape[0]) & (c2 >= 0) & (c2 < lat_rows.shape[1])
         tgt = np.full(n, -1, dtype=np.int64)
         tgt[inside] = node[r2[inside], c2[inside]]
         cand = np.flatnonzero(tgt >= 0)
@@ -311,7 +312,7 @@ def _robot_lattice(model: CollisionModel, step: float, anchor) -> tuple[np.ndarr
     return pos, ns
 
 
-def _snap(pos: np.ndarray, xy, name: str) -> int:
+def _snap(pos: np.ndarray, xy: np.ndarray, name: str) -> int:
     xy = np.asarray(xy, dtype=np.float64).reshape(2)
     if not np.all(np.isfinite(xy)):
         raise ValueError(f"{name} must be finite, got {xy}")
@@ -436,7 +437,7 @@ def feasible(mdp: TabularMDP, states: np.ndarray) -> np.ndarray:
     return ok if states.ndim == 2 else bool(ok[0])
 
 
-def trajectory_log_prob(mdp: TabularMDP, reward: np.ndarray, T: int, states: np.ndarray):
+def trajectory_log_prob(mdp: TabularMDP, reward: np.ndarray, T: int, states: np.ndarray) -> float | np.ndarray:
     """Exact ``log P(zeta) = sum_{t=1..T} r(s_t) - log Z`` (``-inf`` if infeasible).
 
     ``states`` is ``(T+1,)`` (returns a float) or ``(N, T+1)`` (returns ``(N,)``).
@@ -474,7 +475,7 @@ def sample_trajectories(mdp: TabularMDP, log_policy: np.ndarray, T: int, n: int,
 # ---------------------------------------------------------------------------------------------
 # Maximum-likelihood (MCE) IRL with a linear reward
 # ---------------------------------------------------------------------------------------------
-def _check_demos(mdp: TabularMDP, features: np.ndarray, demo_states: np.ndarray, T: int):
+def _check_demos(mdp: TabularMDP, features: np.ndarray, demo_states: np.ndarray, T: int) -> tuple[np.ndarray, np.ndarray]:
     features = np.asarray(features, dtype=np.float64)
     if features.ndim != 2 or features.shape[0] != mdp.n_states:
         raise ValueError(f"features must have shape ({mdp.n_states}, F), got {features.shape}")
@@ -534,7 +535,7 @@ def mce_irl(mdp: TabularMDP, features: np.ndarray, demo_states: np.ndarray, T: i
         raise ValueError(f"method must be 'lbfgs' or 'gd', got {method!r}")
     cache = {}
 
-    def neg(th):
+    def neg(th: np.ndarray) -> tuple[float, np.ndarray]:
         key = th.tobytes()
         if key not in cache:
             cache.clear()

@@ -26,6 +26,7 @@ import io
 import math
 import os
 import re
+import warnings
 from collections.abc import Mapping, Sequence
 from numbers import Real
 from pathlib import Path
@@ -35,7 +36,7 @@ import numpy as np
 import yaml
 from PIL import Image, UnidentifiedImageError
 
-from narrowpass.errors import ConfigError, MapFormatError
+from narrowpass.errors import ConfigError, MapFormatError, MapWarning
 from narrowpass.fileio import atomic_write_bytes
 from narrowpass.maps.grid import OccupancyGrid
 
@@ -104,8 +105,12 @@ def _existing_file(path: PathLike) -> Path:
     p = Path(path)
     if not p.exists():
         raise MapFormatError(p, "file does not exist")
+    if p.is_dir():
+        raise MapFormatError(p, "is a folder, not a map file")
     if not p.is_file():
         raise MapFormatError(p, "is not a regular file")
+    if p.stat().st_size == 0:
+        raise MapFormatError(p, "file is empty")
     return p
 
 
@@ -374,9 +379,9 @@ def _movingai_size(path: Path, lineno: int, line: str, key: str) -> int:
 def load_movingai_map(path: PathLike, cell_size: float, origin: Sequence[float] = (0.0, 0.0)) -> OccupancyGrid:
     """Load a MovingAI ``.map`` grid as an :class:`OccupancyGrid` with ``cell_size`` m cells.
 
-    The file is ``type <anything>``, ``height H``, ``width W``, ``map``, then exactly ``H`` rows of
-    exactly ``W`` characters: ``.``, ``G``, ``S`` are passable, ``@``, ``O``, ``T``, ``W`` are
-    blocked. ``\\r\\n`` line ends and trailing blank lines are accepted. File row 0 is the top of
+    The file is ``type octile`` (square cells; other types are refused), ``height H``, ``width W``,
+    ``map``, then exactly ``H`` rows of exactly ``W`` characters: ``.``, ``G``, ``S`` are passable,
+    ``@``, ``O``, ``T``, ``W`` are blocked. ``\\r\\n`` line ends and trailing blank lines are accepted. File row 0 is the top of
     the map and is flipped to the bottom-up convention. ``name`` is the file's stem.
 
     Raises
@@ -384,8 +389,8 @@ def load_movingai_map(path: PathLike, cell_size: float, origin: Sequence[float] 
     ConfigError
         ``cell_size`` not a positive finite number, or a bad ``origin``.
     MapFormatError
-        Bad header, sizes, row count or row length, or an unknown terrain character; the
-        message gives the line number (1-based).
+        Bad header (a type other than ``octile``), sizes, row count or row length, or an unknown
+        terrain character; the message gives the line number (1-based).
     """
     cell_size = _positive_finite("cell_size", cell_size)
     origin_xy = _origin_pair(origin)
@@ -404,6 +409,9 @@ def load_movingai_map(path: PathLike, cell_size: float, origin: Sequence[float] 
     first = header_line(0).split()
     if not first or first[0] != "type":
         raise MapFormatError(path, f"line 1: expected 'type <name>', got {lines[0]!r}")
+    if first[1:] != ["octile"]:
+        raise MapFormatError(path, f"line 1: map type {' '.join(first[1:])!r} is not supported (only 'octile', square "
+                                   f"cells)")
     height = _movingai_size(path, 2, header_line(1), "height")
     width = _movingai_size(path, 3, header_line(2), "width")
     if header_line(3).strip() != "map":
@@ -449,6 +457,11 @@ def load_image_map(
     to the bottom-up convention; ``origin`` is the lower-left corner of the lower-left pixel and
     ``name`` the file's stem.
 
+    A ``.pgm`` is most likely a ROS map whose ``.yaml`` was left out: if the threshold makes free
+    some pixels that ROS's default thresholds call unknown (the grey 205 of ``map_saver``), a
+    :class:`~narrowpass.errors.MapWarning` says how many and to load the ``.yaml`` instead (which
+    reads unknown as occupied).
+
     Raises
     ------
     ConfigError
@@ -463,6 +476,15 @@ def load_image_map(
     path = _existing_file(path)
     gray = _read_gray(path)
     occupied = gray >= float(threshold) if negate else gray < float(threshold)
+    if path.suffix.lower() == ".pgm":
+        p = gray / 255.0 if negate else (255.0 - gray) / 255.0  # ROS's occupancy probability
+        unknown = (p >= _ROS_DEFAULT_FREE_THRESH) & (p <= _ROS_DEFAULT_OCCUPIED_THRESH)
+        if (unknown & ~occupied).any():
+            sidecar = next((y for y in (path.with_suffix(s) for s in _YAML_SUFFIXES) if y.is_file()), None)
+            instead = f"load {sidecar} instead" if sidecar else "load it through its ROS .yaml instead"
+            warnings.warn(f"{path}: {int(unknown.sum())} pixels have the grey of a ROS map's unknown cells and the "
+                          f"plain image threshold made {int((unknown & ~occupied).sum())} of them free; {instead} "
+                          f"(unknown cells are then occupied)", MapWarning, stacklevel=2)
     return OccupancyGrid(np.flipud(occupied), resolution, origin_xy, name=path.stem)
 
 
@@ -590,6 +612,8 @@ def load_map(
     if not path.exists():
         hint = "" if suffix else f" (built-in maps: {', '.join(_BUILTIN_NAMES)})"
         raise MapFormatError(path, f"file does not exist{hint}")
+    if path.is_dir():
+        raise MapFormatError(path, "is a folder, not a map file")
     if suffix in _YAML_SUFFIXES:
         _reject(path, "ROS", resolution=resolution, cell_size=cell_size)
         if _origin_pair(origin) != (0.0, 0.0):

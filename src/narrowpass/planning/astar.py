@@ -32,7 +32,7 @@ class RobotGraph:
     every move one time step, keeps moves lattice-sized).
     """
 
-    def __init__(self, lattice: SearchLattice, start: np.ndarray, goal: np.ndarray, direct: bool = True):
+    def __init__(self, lattice: SearchLattice, start: np.ndarray, goal: np.ndarray, direct: bool = True) -> None:
         self.lattice = lattice
         n = lattice.num_nodes
         self.start_id, self.goal_id = n, n + 1
@@ -73,7 +73,7 @@ class JointAStar(Planner):
 
     name = "astar"
 
-    def __init__(self, resolution: float = 0.25, simplify: bool = False):
+    def __init__(self, resolution: float = 0.25, simplify: bool = False) -> None:
         super().__init__(simplify)
         self.resolution = resolution
 

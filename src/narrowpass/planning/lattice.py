@@ -25,7 +25,7 @@ MOVES = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), 
 class SearchLattice:
     """Free lattice nodes, their 8-neighbour valid edges, and attachments of off-lattice points."""
 
-    def __init__(self, model: CollisionModel, step: float):
+    def __init__(self, model: CollisionModel, step: float) -> None:
         if not (step > 0 and math.isfinite(step)):
             raise ConfigError("resolution", f"lattice step must be a positive number of metres, got {step!r}")
         self.model = model

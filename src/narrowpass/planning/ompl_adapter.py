@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from narrowpass.errors import ConfigError
+from narrowpass.errors import ConfigError, require
 from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
 
 OPTIMIZING = ("RRTstar", "InformedRRTstar", "BITstar", "PRMstar")
@@ -61,10 +61,11 @@ _FIRST_SLICE, _MAX_SLICE_BEFORE, _MAX_SLICE_AFTER = 0.01, 0.05, 0.25
 
 
 def _import_ompl() -> tuple[Any, Any, Any]:
-    try:
-        from ompl import base as ob, geometric as og, util as ou
-    except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError("OMPLPlanner needs the OMPL Python bindings: pip install 'narrowpass[ompl]'") from e
+    require("OMPL's planners (ompl-*)", "ompl", "ompl")  # MissingDependencyError naming the extra
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
     return ob, og, ou
 
 
@@ -95,7 +96,7 @@ class OMPLPlanner(Planner):
     """
 
     def __init__(self, algorithm: str = "RRTConnect", exact_motion: bool = True, simplify: bool | None = None,
-                 range: float | None = None, **params: Any):
+                 range: float | None = None, **params: Any) -> None:
         super().__init__(algorithm not in OPTIMIZING if simplify is None else simplify)
         if algorithm not in SUPPORTED:
             raise ConfigError("algorithm", f"unknown OMPL algorithm {algorithm!r}; supported: {', '.join(SUPPORTED)}")
@@ -205,7 +206,7 @@ def _exact_validator_class(ob: Any) -> type:
     cls = _VALIDATOR_CLASSES.get(id(ob))
     if cls is None:
         class ExactMotionValidator(ob.MotionValidator):
-            def __init__(self, si: Any, checker: ValidityChecker):
+            def __init__(self, si: Any, checker: ValidityChecker) -> None:
                 super().__init__(si)
                 self.checker = checker
 

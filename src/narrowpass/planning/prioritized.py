@@ -120,7 +120,7 @@ class PrioritizedPlanner(Planner):
 
     name = "prioritized"
 
-    def __init__(self, resolution: float = 0.1, order: str = "both", wait_cost: float = 0.01, simplify: bool = True):
+    def __init__(self, resolution: float = 0.1, order: str = "both", wait_cost: float = 0.01, simplify: bool = True) -> None:
         super().__init__(simplify)
         if order not in ("01", "10", "both"):
             raise ConfigError("order", f"must be '01', '10' or 'both', got {order!r}")

@@ -62,7 +62,7 @@ class RRT(Planner):
 
     name = "rrt"
 
-    def __init__(self, step: float = 0.5, goal_bias: float = 0.05, simplify: bool = True):
+    def __init__(self, step: float = 0.5, goal_bias: float = 0.05, simplify: bool = True) -> None:
         super().__init__(simplify)
         self.step = _check_step(step)
         if not 0 <= goal_bias <= 1:
@@ -134,7 +134,8 @@ def _add_node(nodes: np.ndarray, parent: np.ndarray, counts: np.ndarray, t: int,
 
 
 @numba.njit(cache=True)
-def _rrtconnect_chunk(occ, ox, oy, res, half, reach, samples, step, nodes, parent, counts, state):
+def _rrtconnect_chunk(occ: np.ndarray, ox: float, oy: float, res: float, half: float, reach: float, samples: np.ndarray,
+                      step: float, nodes: np.ndarray, parent: np.ndarray, counts: np.ndarray, state: np.ndarray) -> None:
     """RRT-Connect iterations over ``samples``. Trees ``t = 0`` (start) and ``1`` (goal) live in
     ``nodes[t]`` / ``parent[t]`` with sizes ``counts[t]``; ``state = [active tree, found, i0, i1,
     iterations]`` where ``i0``/``i1`` are the joining nodes of the start and goal trees once found.
@@ -179,7 +180,7 @@ class RRTConnect(Planner):
 
     name = "rrtconnect"
 
-    def __init__(self, step: float = 0.5, max_nodes: int = 500_000, simplify: bool = True):
+    def __init__(self, step: float = 0.5, max_nodes: int = 500_000, simplify: bool = True) -> None:
         super().__init__(simplify)
         self.step = _check_step(step)
         if not (isinstance(max_nodes, int) and max_nodes >= 16):

@@ -64,8 +64,10 @@ def _sq(a: np.ndarray, b: np.ndarray) -> float:
 
 
 @numba.njit(cache=True)
-def _rrtstar_chunk(occ, ox, oy, res, half, reach, samples, start, goal, step, k_coef,
-                   nodes, parent, cost, first_child, next_sib, state, best_arr, hist_it, hist_cost):
+def _rrtstar_chunk(occ: np.ndarray, ox: float, oy: float, res: float, half: float, reach: float, samples: np.ndarray,
+                   start: np.ndarray, goal: np.ndarray, step: float, k_coef: float, nodes: np.ndarray, parent: np.ndarray,
+                   cost: np.ndarray, first_child: np.ndarray, next_sib: np.ndarray, state: np.ndarray, best_arr: np.ndarray,
+                   hist_it: np.ndarray, hist_cost: np.ndarray) -> None:
     """Run ``len(samples)`` RRT* iterations. ``state = [n, goal_idx, n_hist]``, ``best_arr = [best]``."""
     n = state[0]
     goal_idx = state[1]
@@ -233,7 +235,7 @@ class RRTStar(Planner):
     name = "rrtstar"
 
     def __init__(self, step: float = 0.5, goal_bias: float = 0.05, informed: bool = True, k_factor: float = 1.0,
-                 max_nodes: int = 1_000_000, max_iterations: int | None = None, simplify: bool = False):
+                 max_nodes: int = 1_000_000, max_iterations: int | None = None, simplify: bool = False) -> None:
         super().__init__(simplify)
         self.step = _check_step(step)
         if not 0 <= goal_bias <= 1:

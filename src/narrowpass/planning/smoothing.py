@@ -20,6 +20,13 @@ def _point_at(path: np.ndarray, cum: np.ndarray, s: np.ndarray) -> tuple[np.ndar
     return path[seg] + frac[:, None] * (path[seg + 1] - path[seg]), seg
 
 
+def _spliced(path: np.ndarray, a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray, k: int) -> np.ndarray:
+    """``path`` with the shortcut ``a[k] -> b[k]`` in place of its part between segments ``ia[k]`` and ``ib[k]``."""
+    new = np.concatenate([path[: ia[k] + 1], a[k][None], b[k][None], path[ib[k] + 1:]])
+    step = np.linalg.norm(np.diff(new, axis=0), axis=1)  # drop zero-length segments from snapping
+    return np.concatenate([new[:1], new[1:][step > 1e-12]])
+
+
 def shortcut(path: np.ndarray, checker: ValidityChecker, rng: np.random.Generator, rounds: int = 60,
              batch: int = 32, deadline: float | None = None,
              cost: Callable[[np.ndarray], float] | None = None) -> np.ndarray:
@@ -57,12 +64,6 @@ def shortcut(path: np.ndarray, checker: ValidityChecker, rng: np.random.Generato
         if not keep.any():
             continue
         a, b, ia, ib = a[keep], b[keep], ia[keep], ib[keep]
-
-        def spliced(k: int) -> np.ndarray:
-            new = np.concatenate([path[: ia[k] + 1], a[k][None], b[k][None], path[ib[k] + 1:]])
-            step = np.linalg.norm(np.diff(new, axis=0), axis=1)  # drop zero-length segments from snapping
-            return np.concatenate([new[:1], new[1:][step > 1e-12]])
-
         if cost is None:
             seg_cost = np.concatenate([[0.0], np.cumsum(edge(path[:-1], path[1:]))])
             old = edge(a, path[ia + 1]) + (seg_cost[ib] - seg_cost[ia + 1]) + edge(path[ib], b)
@@ -73,12 +74,12 @@ def shortcut(path: np.ndarray, checker: ValidityChecker, rng: np.random.Generato
                 continue
             valid = checker.motion_valid(a[order], b[order])
             if valid.any():
-                path = spliced(int(order[np.argmax(valid)]))
+                path = _spliced(path, a, b, ia, ib, int(order[np.argmax(valid)]))
         else:
             valid = np.flatnonzero(checker.motion_valid(a, b))
             if len(valid) == 0:
                 continue
-            candidates = [spliced(int(k)) for k in valid]
+            candidates = [_spliced(path, a, b, ia, ib, int(k)) for k in valid]
             costs = np.array([cost(c) for c in candidates])
             k = int(np.argmin(costs))
             if costs[k] < current - 1e-9:

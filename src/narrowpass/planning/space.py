@@ -28,7 +28,8 @@ from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.reachability import position_lattice, surely_unreachable
 
 
-class PlannerStatus(str, Enum):
+# Not StrEnum (UP042): that would change str() and format() of a member ("exact" instead of "PlannerStatus.EXACT").
+class PlannerStatus(str, Enum):  # noqa: UP042
     """Outcome of a planning query."""
 
     EXACT = "exact"  # a valid path from the starts to exactly the goals
@@ -52,7 +53,8 @@ class PlanningProblem:
         for name in ("starts", "goals"):
             v = np.asarray(getattr(self, name), dtype=np.float64)
             if v.shape != (2, 2) or not np.isfinite(v).all():
-                raise ConfigError(name, f"must be a finite (2, 2) array (robot, (x, y)), got {np.asarray(getattr(self, name)).tolist()!r}")
+                given = np.asarray(getattr(self, name)).tolist()
+                raise ConfigError(name, f"must be a finite (2, 2) array (robot, (x, y)), got {given!r}")
             v = v.copy()
             v.flags.writeable = False
             object.__setattr__(self, name, v)
@@ -100,7 +102,7 @@ class JointStateSpace:
 
     dimension = 4
 
-    def __init__(self, grid: OccupancyGrid, robot_size: float):
+    def __init__(self, grid: OccupancyGrid, robot_size: float) -> None:
         xmin, xmax, ymin, ymax = grid.extent
         h = robot_size / 2
         lo = np.array([xmin + h, ymin + h])
@@ -139,7 +141,7 @@ class JointStateSpace:
 class ValidityChecker:
     """State and motion validity for joint configurations, batched; counts the checks it makes."""
 
-    def __init__(self, model: CollisionModel):
+    def __init__(self, model: CollisionModel) -> None:
         self.model = model
         self.state_checks = 0
         self.motion_checks = 0
@@ -168,7 +170,7 @@ class Planner(ABC):
 
     name = "planner"
 
-    def __init__(self, simplify: bool = True):
+    def __init__(self, simplify: bool = True) -> None:
         self.simplify = simplify
 
     def solve(self, problem: PlanningProblem, time_budget: float = 5.0, seed: int | None = 0) -> PlanResult:
@@ -186,7 +188,8 @@ class Planner(ABC):
                                 ("goal", problem.q_goal, PlannerStatus.INVALID_GOAL)):
             if not checker.state_valid(q)[0]:
                 result.status = status
-                result.message = f"the {what} configuration {np.round(q, 4).tolist()} is in collision"
+                result.message = (model.why_invalid(np.reshape(q, (2, 2)), what)
+                                  or f"the {what} configuration {np.round(q, 4).tolist()} is in collision")
                 result.planning_time = time.perf_counter() - t0
                 return result
         for i in range(2):

@@ -8,7 +8,7 @@ import numpy as np
 class Tree:
     """Nodes ``(n, 4)`` and their parents; the root is node 0."""
 
-    def __init__(self, root: np.ndarray, capacity: int = 4096):
+    def __init__(self, root: np.ndarray, capacity: int = 4096) -> None:
         self.nodes = np.empty((capacity, 4))
         self.parent = np.full(capacity, -1, dtype=np.int64)
         self.nodes[0] = root

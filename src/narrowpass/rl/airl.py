@@ -23,7 +23,7 @@ shaping and SB3's time-limit bootstrap already in the buffer, and the returns an
 are recomputed before PPO trains on them. ``log pi`` is in units of the normalized action
 ``a / vmax`` for demonstrations and rollouts alike.
 
-``g_theta`` is written as a reward checkpoint (:func:`narrowpass.irl.maxent.save_checkpoint`), so
+``g_theta`` is written as a reward checkpoint (:func:`narrowpass.irl.checkpoint.save_checkpoint`), so
 ``narrowpass irl-eval``, the validation table and ``narrowpass train --reward learned`` read it
 like a MaxEnt reward.
 """
@@ -31,6 +31,7 @@ like a MaxEnt reward.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -40,9 +41,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from narrowpass.geometry import CollisionModel
 from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES, step_features
-from narrowpass.irl.maxent import reward_network
+from narrowpass.irl.networks import reward_network
 from narrowpass.rl.bc import batch_log_prob, demonstration_steps
 from narrowpass.rl.reward import world_steps
+
+if TYPE_CHECKING:
+    from narrowpass.demos.dataset import DemoDataset
 
 _STEP_FEATURES = [FEATURE_NAMES.index("goal_progress"), FEATURE_NAMES.index("speed")]  # the step's, not the state's
 
@@ -57,7 +61,7 @@ def state_features(step_features: torch.Tensor) -> torch.Tensor:
 class AIRLDiscriminator(nn.Module):
     """``g_theta`` (reward) and ``h_phi`` (shaping potential) over per-robot features."""
 
-    def __init__(self, hidden: int = 32, gamma: float = 0.99):
+    def __init__(self, hidden: int = 32, gamma: float = 0.99) -> None:
         super().__init__()
         self.g = reward_network(NUM_FEATURES, hidden)
         self.h = reward_network(NUM_FEATURES, hidden)
@@ -78,7 +82,7 @@ class RobotSteps:
     actions: np.ndarray  # (N, 2) in units of vmax
 
 
-def demonstration_robot_steps(dataset, safety_radius: float) -> RobotSteps:
+def demonstration_robot_steps(dataset: DemoDataset, safety_radius: float) -> RobotSteps:
     """Every robot step of ``dataset`` before that robot's first arrival (as behaviour cloning uses)."""
     cfg = dataset.sim_config
     model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
@@ -96,7 +100,7 @@ class AIRLCallback(BaseCallback):
 
     def __init__(self, discriminator: AIRLDiscriminator, optimizer: torch.optim.Optimizer, demos: RobotSteps,
                  model: CollisionModel, step_length: float, goal_tolerance: float, safety_radius: float,
-                 updates: int = 16, batch_size: int = 256, seed: int = 0):
+                 updates: int = 16, batch_size: int = 256, seed: int = 0) -> None:
         super().__init__()
         self.disc, self.opt, self.demos = discriminator, optimizer, demos
         self.collision_model, self.step_length, self.goal_tolerance = model, step_length, goal_tolerance

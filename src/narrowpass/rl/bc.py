@@ -13,12 +13,17 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from narrowpass.errors import ConfigError
+
+if TYPE_CHECKING:
+    from narrowpass.demos.dataset import DemoDataset
+    from narrowpass.rl.policy import SquashedGaussianPolicy
 
 
 @dataclass(frozen=True)
@@ -40,7 +45,8 @@ class BCConfig:
             raise ConfigError("bc.validation", f"must be in [0, 1), got {self.validation!r}")
 
 
-def demonstration_steps(dataset, episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+def demonstration_steps(dataset: DemoDataset,
+                        episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """``(observations {"image": (N, 4, P, P) uint8, "goal": (N, 3), "motion": (N, 3)}, actions (N, 2)
     in units of vmax, index (N, 3) = (episode, step, robot))`` of every robot step before its first
     arrival (``motion``: the previous step's displacement in units of ``vmax dt``, never blocked -
@@ -66,13 +72,14 @@ def demonstration_steps(dataset, episodes: list[int] | None = None) -> tuple[dic
             np.concatenate(actions).astype(np.float32), np.concatenate(index).astype(np.int64))
 
 
-def demonstration_pairs(dataset, episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def demonstration_pairs(dataset: DemoDataset, episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """``(observations, actions)`` of :func:`demonstration_steps`."""
     obs, actions, _ = demonstration_steps(dataset, episodes)
     return obs, actions
 
 
-def batch_log_prob(policy, obs: dict[str, np.ndarray], actions: np.ndarray, idx: np.ndarray) -> torch.Tensor:
+def batch_log_prob(policy: SquashedGaussianPolicy, obs: dict[str, np.ndarray], actions: np.ndarray,
+                   idx: np.ndarray) -> torch.Tensor:
     """``log pi(actions[idx] | obs[idx])`` of the squashed policy for rows ``idx`` of numpy observations."""
     from narrowpass.rl.policy import observation_tensors, uses_proprioception
 
@@ -80,10 +87,13 @@ def batch_log_prob(policy, obs: dict[str, np.ndarray], actions: np.ndarray, idx:
     return policy.log_prob(o, torch.as_tensor(actions[idx]))
 
 
-def behaviour_cloning(policy, dataset, config: BCConfig = BCConfig(), progress: bool = True) -> list[dict]:
-    """Fit ``policy`` (a :class:`~narrowpass.rl.policy.SquashedGaussianPolicy`) in place; returns per-epoch logs."""
+def behaviour_cloning(policy: SquashedGaussianPolicy, dataset: DemoDataset, config: BCConfig = BCConfig(),
+                      progress: bool = True) -> list[dict]:
+    """Fit ``policy`` (a :class:`~narrowpass.rl.policy.SquashedGaussianPolicy`) in place; returns per-epoch logs.
+
+    The validation split and the minibatches come from ``np.random.default_rng(config.seed)``; the
+    fit draws no torch random numbers, so the caller's random state is left as it was."""
     rng = np.random.default_rng(config.seed)
-    torch.manual_seed(config.seed)
     order = rng.permutation(len(dataset))
     n_val = int(round(config.validation * len(dataset)))
     val_obs, val_act = demonstration_pairs(dataset, sorted(order[:n_val].tolist())) if n_val else (None, None)
@@ -126,8 +136,9 @@ def train_bc(demos: str | Path, config: BCConfig, out: str | Path, progress: boo
     from narrowpass.rl.policy import make_policy, save_policy
 
     ds = load_dataset(demos, load_observations=False)
-    torch.manual_seed(config.seed)
-    policy = make_policy(robot_observation_space(ds.sim_config, 20.0))
+    with torch.random.fork_rng(devices=[]):  # seeded initial weights; the caller's random state stays
+        torch.manual_seed(config.seed)
+        policy = make_policy(robot_observation_space(ds.sim_config, 20.0))
     history = behaviour_cloning(policy, ds, config, progress=progress)
     path = Path(out) / "policy.pt"
     save_policy(path, policy, {"command": command, "algo": "bc", "config": {**asdict(config), "demos": str(demos)},

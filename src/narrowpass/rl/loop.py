@@ -5,10 +5,10 @@ Start: a MaxEnt reward checkpoint (``narrowpass irl``; its settings and its trai
 split are reused) and a policy checkpoint. Round ``r = 1 .. rounds``:
 
 1. **Samples.** Roll the current policy out ``policy_samples`` times on every training problem
-   (:class:`~narrowpass.irl.proposals.PolicyProposal`, seeded by ``[seed, r]``), each rollout
+   (:class:`~narrowpass.rl.policy_proposal.PolicyProposal`, seeded by ``[seed, r]``), each rollout
    with its exact density under that policy, and add them to the problems' sample sets. Samples
    of earlier rounds stay: every stratum keeps its own proposal's density, which keeps the
-   estimate of ``Z`` unbiased (:func:`narrowpass.irl.maxent.with_samples`), and is the
+   estimate of ``Z`` unbiased (:func:`narrowpass.irl.samples.with_samples`), and is the
    "sample buffer" of Guided Cost Learning.
 2. **Reward.** ``irl_updates`` more updates of the MaxEnt loss from the previous round's reward
    (:func:`narrowpass.irl.maxent.train` resumed with a larger ``iterations``; round 1 starts from
@@ -31,11 +31,15 @@ import io
 import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from narrowpass.errors import ConfigError
 from narrowpass.fileio import atomic_write_bytes, load_torch_file
+
+if TYPE_CHECKING:
+    from narrowpass.rl.ppo import PPOConfig
 
 
 @dataclass(frozen=True)
@@ -78,7 +82,7 @@ def _start_from(src: Path, dst: Path) -> None:
     has one (the reward ``load_reward`` and ``irl-eval`` report), else from its last state."""
     import torch
 
-    from narrowpass.irl.maxent import CheckpointError
+    from narrowpass.irl.checkpoint import CheckpointError
 
     ck = load_torch_file(src, "reward checkpoint", CheckpointError)
     if "best" in ck:
@@ -88,19 +92,21 @@ def _start_from(src: Path, dst: Path) -> None:
     atomic_write_bytes(dst, buf.getvalue())
 
 
-def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config=None, progress: bool = True, command: str = "",
-                workers: int = 1) -> Path:
+def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config: PPOConfig | None = None, progress: bool = True,
+                command: str = "", workers: int = 1) -> Path:
     """Run (or resume) the loop; returns the last round's policy checkpoint."""
     import torch
 
     from narrowpass.demos import load_dataset
     from narrowpass.demos.expert import ExpertConfig
     from narrowpass.geometry import CollisionModel
-    from narrowpass.irl.maxent import (build_problems, load_checkpoint, problem_features, train, trajectory_reward,
-                                       with_samples)
+    from narrowpass.irl.checkpoint import load_checkpoint
+    from narrowpass.irl.loss import trajectory_reward
+    from narrowpass.irl.maxent import train
     from narrowpass.irl.metrics import spearman, true_returns
-    from narrowpass.irl.proposals import PolicyProposal
+    from narrowpass.irl.samples import build_problems, problem_features, with_samples
     from narrowpass.rl.policy import load_policy, uses_proprioception
+    from narrowpass.rl.policy_proposal import PolicyProposal
     from narrowpass.rl.ppo import PPOConfig, train_ppo
 
     out = Path(out)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -30,6 +31,9 @@ from narrowpass.errors import NarrowpassError
 from narrowpass.fileio import atomic_write_bytes, load_torch_file
 from narrowpass.sim import SimConfig
 
+if TYPE_CHECKING:
+    from stable_baselines3.common.type_aliases import Schedule
+
 
 class PolicyCheckpointError(NarrowpassError, ValueError):
     """A policy checkpoint is missing, truncated or does not fit; the message names the file."""
@@ -43,7 +47,7 @@ class RobotCNN(BaseFeaturesExtractor):
     scaled to [0, 1] by SB3's preprocessing.
     """
 
-    def __init__(self, observation_space: spaces.Dict, cnn_dim: int = 128):
+    def __init__(self, observation_space: spaces.Dict, cnn_dim: int = 128) -> None:
         self.proprioception = "motion" in observation_space.spaces
         super().__init__(observation_space, cnn_dim + 3 + (3 if self.proprioception else 0))
         c = observation_space["image"].shape[0]
@@ -66,13 +70,14 @@ class RobotCNN(BaseFeaturesExtractor):
 class SquashedGaussianPolicy(MultiInputActorCriticPolicy):
     """SB3 actor-critic with :class:`RobotCNN` features and a tanh-squashed Gaussian (module docstring)."""
 
-    def __init__(self, observation_space, action_space, lr_schedule, **kwargs):
+    def __init__(self, observation_space: spaces.Dict, action_space: spaces.Space, lr_schedule: Schedule,
+                 **kwargs: Any) -> None:
         kwargs.setdefault("features_extractor_class", RobotCNN)
         kwargs.setdefault("net_arch", dict(pi=[64], vf=[64]))
         kwargs.setdefault("log_std_init", -0.5)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
 
-    def _build(self, lr_schedule) -> None:
+    def _build(self, lr_schedule: Schedule) -> None:
         self.action_dist = SquashedDiagGaussianDistribution(get_action_dim(self.action_space))
         super()._build(lr_schedule)
 
@@ -158,9 +163,11 @@ class PolicyController:
 
     ``deterministic=True`` acts with ``tanh(mean)``; actions are returned as velocities ``(W, 2, 2)``.
     A policy with proprioception needs ``motion`` (``(W, 2, 3)``, :attr:`~narrowpass.sim.TwoRobotSim.motion`).
+    Sampled actions draw their noise from ``generator`` (a :class:`torch.Generator`, so that a seeded
+    rollout leaves torch's global random state alone), or from the global generator when it is ``None``.
     """
 
-    def __init__(self, policy: SquashedGaussianPolicy, deterministic: bool = True):
+    def __init__(self, policy: SquashedGaussianPolicy, deterministic: bool = True) -> None:
         self.policy = policy
         self.deterministic = deterministic
         self.proprioception = uses_proprioception(policy)
@@ -170,7 +177,7 @@ class PolicyController:
 
         The operations of SB3's ``get_distribution`` (images scaled by 1/255, features, actor
         head, ``std = exp(log_std)``) without its per-call preprocessing and argument checks, which
-        add about 12 % to a call on a batch of two (README, "Policy queries"); the numbers are the
+        add about 12 % to a call on a batch of two (docs/benchmarks.md, "Policy queries"); the numbers are the
         same, bit for bit (tested).
         """
         w = images.shape[0]
@@ -183,15 +190,20 @@ class PolicyController:
         mean = p.action_net(p.mlp_extractor.forward_actor(p.pi_features_extractor(obs)))
         return torch.distributions.Normal(mean, torch.ones_like(mean) * p.log_std.exp(), validate_args=False)
 
-    def __call__(self, images: np.ndarray, goal: np.ndarray, vmax: float, motion: np.ndarray | None = None) -> np.ndarray:
+    def __call__(self, images: np.ndarray, goal: np.ndarray, vmax: float, motion: np.ndarray | None = None,
+                 generator: torch.Generator | None = None) -> np.ndarray:
         w = images.shape[0]
         with torch.no_grad():
             gaussian = self._gaussian(images, goal, motion)
-            a = torch.tanh(gaussian.mean if self.deterministic else gaussian.rsample())
+            if self.deterministic:
+                u = gaussian.mean
+            else:  # Normal.rsample's arithmetic, with the noise from ``generator``
+                u = gaussian.loc + torch.empty_like(gaussian.loc).normal_(generator=generator) * gaussian.scale
+            a = torch.tanh(u)
         return vmax * a.numpy().astype(np.float64).reshape(w, 2, 2)
 
     def candidates(self, images: np.ndarray, goal: np.ndarray, vmax: float, motion: np.ndarray | None = None,
-                   n: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                   n: int = 1, generator: torch.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``n`` actions per robot from one forward pass: velocities ``(n, W, 2, 2)`` and the exact log
         density of each squashed action ``(n, W, 2)`` (``log N(u) - sum log(1 - tanh(u)^2)``).
 
@@ -203,7 +215,8 @@ class PolicyController:
         w = images.shape[0]
         with torch.no_grad():
             gaussian = self._gaussian(images, goal, motion)
-            u = gaussian.sample((n,))
+            shape = (n, *gaussian.loc.shape)  # Normal.sample((n,)), with the noise from ``generator``
+            u = torch.normal(gaussian.loc.expand(shape), gaussian.scale.expand(shape), generator=generator)
             if self.deterministic:
                 u[0] = gaussian.mean
             # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|

@@ -16,15 +16,18 @@ A swapped-in reward (``"true"``, ``"learned"``) has no arrival term: the expert 
 its planner proposes only arriving paths. ``goal_bonus`` puts that constraint back
 (:func:`calibrated_goal_bonus` sizes it on the demonstrations so that every demonstrated robot's
 discounted return beats standing still). Fine-tuning a policy trained on another reward then
-needs two more things, both measured in the README: ``critic_warmup`` (only the value function
+needs two more things, both measured in docs/results-log.md: ``critic_warmup`` (only the value function
 learns at first, so the mismatched critic's gradient does not undo the policy through the
 shared CNN) and ``normalize_reward`` (returns of the order of the bonus would otherwise keep
 the value loss in the hundreds).
 
 Checkpoints (``<out>/state.pt``: policy and optimizer tensors, step count, config; read with
-``weights_only=True``) are written atomically every ``checkpoint_every`` steps and at the end;
+``weights_only=True``) are written atomically after the first update past every
+``checkpoint_every`` steps and at the end;
 calling :func:`train_ppo` again with the same config resumes from it (a larger
-``total_timesteps`` trains further; the reward normalization's running statistics are kept).
+``total_timesteps`` trains further). The resume is exact: the state also holds the worlds
+mid-episode, the reward normalization's statistics and the random generators, so training N
+steps, stopping and resuming to 2 N gives the same parameters as training 2 N steps at once.
 ``<out>/policy.pt`` is the
 policy alone in the format :func:`~narrowpass.rl.policy.load_policy` reads; ``<out>/curve.json``
 holds the learning curve (per finished episode: steps, success, return); TensorBoard logs go to
@@ -38,13 +41,24 @@ import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
 
 from narrowpass.errors import ConfigError
 from narrowpass.fileio import atomic_write_bytes, load_torch_file
+
+if TYPE_CHECKING:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecEnv
+
+    from narrowpass.maps.grid import OccupancyGrid
+    from narrowpass.rl.airl import AIRLCallback
+    from narrowpass.rl.policy import SquashedGaussianPolicy
+    from narrowpass.rl.reward import LearnedReward, TrueCostReward
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+    from narrowpass.sim import SimConfig
 
 
 @dataclass(frozen=True)
@@ -135,19 +149,17 @@ class PPOConfig:
             raise ConfigError("gamma", "gamma and gae_lambda must be in (0, 1]")
 
 
-def make_env(config: PPOConfig):
+def make_env(config: PPOConfig) -> VecEnv:
     """The training VecEnv: robot slots, with the configured reward swapped in."""
-    from narrowpass.rl.vec_env import RobotSlotVecEnv
-
     from narrowpass.rl.reward import GeodesicShaping
-
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
     from narrowpass.sim import RewardConfig, SimConfig
 
     sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty))
     reset_states = None
     if config.demo_resets:
         from narrowpass.demos import load_dataset
-        from narrowpass.envs.world import resolve_map
+        from narrowpass.problems import resolve_map
         from narrowpass.rl.vec_env import demonstration_states
 
         ds = load_dataset(config.demos, load_observations=False)
@@ -177,19 +189,19 @@ def make_env(config: PPOConfig):
     return env
 
 
-def swapped_reward(config: PPOConfig, grid, sim_config):
+def swapped_reward(config: PPOConfig, grid: OccupancyGrid, sim_config: SimConfig) -> LearnedReward | TrueCostReward:
     """The per-robot reward function that replaces the simulator's for ``reward="true"`` or ``"learned"``."""
     from narrowpass.geometry import CollisionModel
     from narrowpass.rl.reward import LearnedReward, TrueCostReward
 
     model = CollisionModel(grid, sim_config.robot_size, sim_config.margin)
     if config.reward == "true":
-        from narrowpass.demos.expert import ExpertCost
+        from narrowpass.cost import ExpertCost
 
         return TrueCostReward(ExpertCost(), model)
     if config.reward != "learned":
         raise ConfigError("reward", f"only 'true' and 'learned' swap in a reward, got {config.reward!r}")
-    from narrowpass.irl.maxent import load_reward
+    from narrowpass.irl.checkpoint import load_reward
 
     net, irl_cfg = load_reward(config.reward_checkpoint)
     return LearnedReward(net, model, sim_config, irl_cfg.safety_radius)
@@ -211,7 +223,7 @@ def calibrated_goal_bonus(config: PPOConfig, demos: str | Path, margin: float = 
         raise ConfigError("goal_bonus", f"cannot calibrate on {demos}: {exc}") from exc
 
 
-def set_critic_only(policy, critic_only: bool) -> None:
+def set_critic_only(policy: SquashedGaussianPolicy, critic_only: bool) -> None:
     """Let only the value function (``mlp_extractor.value_net``, ``value_net``) learn, or everything
     again; Adam skips parameters without gradients, so the frozen ones do not move at all."""
     for name, prm in policy.named_parameters():
@@ -219,27 +231,67 @@ def set_critic_only(policy, critic_only: bool) -> None:
             prm.requires_grad_(not critic_only)
 
 
-def _save_state(path: Path, model, config: PPOConfig, curve: list, airl=None) -> None:
+def _save_state(path: Path, model: PPO, config: PPOConfig, curve: list, airl: AIRLCallback | None = None) -> None:
     buf = io.BytesIO()
     state = {"format": "narrowpass-ppo-state", "version": 1, "policy": model.policy.state_dict(),
              "optimizer": model.policy.optimizer.state_dict(), "num_timesteps": int(model.num_timesteps),
              "config": json.dumps(asdict(config)), "curve": json.dumps(curve)}
     norm = model.get_vec_normalize_env()
-    if norm is not None:  # the running return statistics (the per-world returns restart with the episodes)
+    if norm is not None:  # the running return statistics and the per-slot discounted returns
         rms = norm.ret_rms
         state["reward_rms"] = json.dumps({"mean": float(rms.mean), "var": float(rms.var), "count": float(rms.count)})
+        state["reward_returns"] = torch.from_numpy(np.array(norm.returns, dtype=np.float64))
     if airl is not None:
         state["airl"] = {"discriminator": airl.disc.state_dict(), "optimizer": airl.opt.state_dict(),
                          "history": json.dumps(airl.history), "rng": json.dumps(airl.rng.bit_generator.state)}
+    if model._last_obs is not None:  # the worlds have started (not so for an old state resumed with nothing to do)
+        state["resume"] = _resume_state(model)
     torch.save(state, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _airl_callback(config: PPOConfig, env):
+def _base_env(env: VecEnv) -> RobotSlotVecEnv:
+    """The :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv` under the reward wrappers."""
+    while hasattr(env, "venv"):
+        env = env.venv
+    return env
+
+
+def _resume_state(model: PPO) -> dict:
+    """What an exact resume needs besides the tensors: the worlds mid-episode, SB3's last
+    observation flags, and the random number generators (torch samples the actions, numpy's global
+    generator shuffles PPO's minibatches). Only tensors, numbers and strings (``weights_only``)."""
+    import random
+
+    env = {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
+           for k, v in _base_env(model.get_env()).state().items()}
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"env": env, "last_episode_starts": torch.from_numpy(np.array(model._last_episode_starts, dtype=bool)),
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                          "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+            "python_rng": json.dumps(random.getstate())}
+
+
+def _restore_resume_state(model: PPO, st: dict) -> None:
+    """Undo :func:`_resume_state` on a freshly built model (its environment not reset yet)."""
+    import random
+
+    env = {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in st["env"].items()}
+    model._last_obs = _base_env(model.get_env()).set_state(env)  # set: SB3's learn() does not reset the env
+    model._last_episode_starts = st["last_episode_starts"].numpy().copy()
+    torch.set_rng_state(st["torch_rng"])
+    r = st["numpy_rng"]
+    np.random.set_state((r["kind"], r["keys"].numpy().astype(np.uint32), r["pos"], r["has_gauss"], r["cached_gaussian"]))
+    version, internal, gauss = json.loads(st["python_rng"])
+    random.setstate((version, tuple(internal), gauss))
+
+
+def _airl_callback(config: PPOConfig, env: VecEnv) -> AIRLCallback:
     """The AIRL discriminator and its callback (:mod:`narrowpass.rl.airl`), on ``config.demos``."""
     from narrowpass.demos import load_dataset
     from narrowpass.geometry import CollisionModel
-    from narrowpass.irl.maxent import IRLConfig
+    from narrowpass.irl.config import IRLConfig
     from narrowpass.rl.airl import AIRLCallback, AIRLDiscriminator, demonstration_robot_steps
 
     safety_radius = IRLConfig().safety_radius
@@ -253,15 +305,19 @@ def _airl_callback(config: PPOConfig, env):
                         seed=config.seed)
 
 
-def _save_airl_reward(path: Path, airl, config: PPOConfig, command: str) -> None:
-    from narrowpass.irl.maxent import IRLConfig, save_checkpoint
+def _save_airl_reward(path: Path, airl: AIRLCallback, config: PPOConfig, command: str) -> None:
+    from narrowpass.irl.checkpoint import save_checkpoint
+    from narrowpass.irl.config import IRLConfig
 
     save_checkpoint(path, airl.disc.g, airl.opt, len(airl.history), IRLConfig(hidden=config.airl_hidden), airl.history,
                     {"command": command, "algo": "airl", "config": asdict(config)})
 
 
 def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command: str = "") -> Path:
-    """Train (or resume) and return the path of ``<out>/policy.pt``."""
+    """Train (or resume) and return the path of ``<out>/policy.pt``.
+
+    A training entry point: like Stable-Baselines3's ``PPO(seed=...)``, it seeds the global random
+    generators (Python's, NumPy's and torch's) with ``config.seed``, and PPO draws from them."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -292,11 +348,15 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
         if norm is not None and "reward_rms" in st:
             rms = json.loads(st["reward_rms"])
             norm.ret_rms.mean, norm.ret_rms.var, norm.ret_rms.count = rms["mean"], rms["var"], rms["count"]
+            if "reward_returns" in st:
+                norm.returns = st["reward_returns"].numpy().copy()
         if airl is not None:
             airl.disc.load_state_dict(st["airl"]["discriminator"])
             airl.opt.load_state_dict(st["airl"]["optimizer"])
             airl.history = json.loads(st["airl"]["history"])
             airl.rng.bit_generator.state = json.loads(st["airl"]["rng"])
+        if "resume" in st:  # older states resume from fresh episodes and generators
+            _restore_resume_state(model, st["resume"])
     elif config.init_policy:
         from narrowpass.rl.policy import load_policy, load_widened, uses_proprioception
 
@@ -310,9 +370,12 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
 
         behaviour_cloning(model.policy, load_dataset(config.demos, load_observations=False),
                           BCConfig(epochs=config.bc_epochs, seed=config.seed), progress=progress)
+        torch.manual_seed(config.seed)  # PPO's sampling after a warm start starts from the seed (as it always has)
         with torch.no_grad():
             model.policy.log_std.fill_(config.log_std_init)
     meta = {"command": command, "config": asdict(config)}
+
+    saved_at = [int(model.num_timesteps)]
 
     class Progress(BaseCallback):
         def _on_step(self) -> bool:
@@ -321,9 +384,14 @@ def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command
                 if ep is not None and info["robot"] == 0:
                     curve.append({"steps": int(self.num_timesteps), "success": ep["success"], "reached": ep["reached"],
                                   "length": ep["l"], "demo_start": ep["demo_start"]})
-            if self.num_timesteps % config.checkpoint_every < self.training_env.num_envs:
-                _save_state(state_path, self.model, config, curve, airl)
             return True
+
+        def _on_rollout_start(self) -> None:  # after the update on the previous rollout
+            # Checkpoints fall between updates: a state written mid-rollout would count steps whose
+            # data no update has seen, and could not resume exactly.
+            if self.num_timesteps // config.checkpoint_every > saved_at[0] // config.checkpoint_every:
+                _save_state(state_path, self.model, config, curve, airl)
+                saved_at[0] = self.num_timesteps
 
         def _on_rollout_end(self) -> None:  # before PPO's update on this rollout
             set_critic_only(self.model.policy, self.num_timesteps < config.critic_warmup)

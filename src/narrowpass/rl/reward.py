@@ -6,7 +6,7 @@ A reward function maps the worlds' step ``(previous_positions, positions, goals)
 ``(W, 2, 2)``, to per-robot rewards ``(W, 2)``:
 
 - :class:`LearnedReward`: ``r_i = g_theta(f_i(s_t, s_{t+1}))`` of the IRL reward network, the same
-  per-robot term that :func:`narrowpass.irl.maxent.trajectory_reward` sums (a robot parked while
+  per-robot term that :func:`narrowpass.irl.loss.trajectory_reward` sums (a robot parked while
   the other still moves keeps receiving its parked-state term; the episode ends when both have
   arrived, where the IRL model's absorbing goal earns nothing);
 - :class:`TrueCostReward`: ``r_i = -(step length + state penalties)`` of :class:`ExpertCost`.
@@ -22,27 +22,38 @@ standing still (a Lagrange multiplier of the arrival constraint).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
-from narrowpass.demos.expert import ExpertCost
+from narrowpass.cost import ExpertCost
 from narrowpass.geometry import CollisionModel
 from narrowpass.sim import SimConfig
 
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterable
+
+    import torch
+    from stable_baselines3.common.vec_env import VecEnv
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+    from narrowpass.demos.dataset import Episode
+
 
 class LearnedReward:
-    """Per-robot rewards of an IRL reward network ``g_theta`` (see :func:`narrowpass.irl.maxent.load_reward`).
+    """Per-robot rewards of an IRL reward network ``g_theta`` (see :func:`narrowpass.irl.checkpoint.load_reward`).
 
     The IRL model sums ``g`` over the steps before both robots have arrived (the absorbing goal
-    earns nothing, :func:`narrowpass.irl.maxent.live_steps`), and an RL episode ends when both
+    earns nothing, :func:`narrowpass.irl.loss.live_steps`), and an RL episode ends when both
     have arrived, so an episode's return is exactly the IRL return ``R_theta`` of its trajectory.
     """
 
-    def __init__(self, net, model: CollisionModel, config: SimConfig, safety_radius: float):
+    def __init__(self, net: torch.nn.Module, model: CollisionModel, config: SimConfig, safety_radius: float) -> None:
         self.net, self.model, self.config, self.safety_radius = net, model, config, safety_radius
 
     def __call__(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        from narrowpass.irl.maxent import step_rewards
+        from narrowpass.irl.loss import step_rewards
 
         return step_rewards(self.net, self.model, self.config, self.safety_radius, previous, positions, goals)
 
@@ -50,7 +61,7 @@ class LearnedReward:
 class TrueCostReward:
     """``-c*`` per robot and step (the expert's known cost), for the 'PPO on the true cost' baseline."""
 
-    def __init__(self, cost: ExpertCost, model: CollisionModel):
+    def __init__(self, cost: ExpertCost, model: CollisionModel) -> None:
         self.cost, self.model = cost, model
 
     def __call__(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -66,8 +77,8 @@ def world_steps(infos: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return tuple(np.stack([infos[2 * w][key] for w in worlds]) for key in ("previous_positions", "positions", "goals"))
 
 
-def arrival_bonus(reward_fn, episodes, goal_tolerance: float, gamma: float, margin: float = 1.5,
-                  horizon: int | None = None) -> float:
+def arrival_bonus(reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], episodes: Iterable[Episode],
+                  goal_tolerance: float, gamma: float, margin: float = 1.5, horizon: int | None = None) -> float:
     """The goal bonus under which every demonstrated robot's discounted return beats standing still.
 
     For robot ``i`` of a demonstration (``episodes``: objects with ``positions (T + 1, 2, 2)``, the
@@ -113,16 +124,17 @@ def arrival_bonus(reward_fn, episodes, goal_tolerance: float, gamma: float, marg
 class RewardSwapVecEnv(VecEnvWrapper):
     """Replace the slots' rewards by ``reward_fn`` of their world's step (module docstring)."""
 
-    def __init__(self, venv, reward_fn, goal_bonus: float = 0.0):
+    def __init__(self, venv: VecEnv, reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+                 goal_bonus: float = 0.0) -> None:
         super().__init__(venv)
         self.reward_fn = reward_fn
         self.goal_bonus = float(goal_bonus)
         self.goal_tolerance = venv.get_attr("sim")[0].config.goal_tolerance
 
-    def reset(self):
+    def reset(self) -> VecEnvObs:
         return self.venv.reset()
 
-    def step_wait(self):
+    def step_wait(self) -> VecEnvStepReturn:
         obs, env_rewards, dones, infos = self.venv.step_wait()
         prev, pos, goals = world_steps(infos)
         r = self.reward_fn(prev, pos, goals).reshape(-1)
@@ -143,7 +155,7 @@ class GeodesicDistance:
     through :meth:`SearchLattice.attach` when that node is not free; ``inf`` when disconnected.
     """
 
-    def __init__(self, model: CollisionModel, step: float = 0.1):
+    def __init__(self, model: CollisionModel, step: float = 0.1) -> None:
         from narrowpass.planning.lattice import SearchLattice
 
         self.lattice = SearchLattice(model, step)
@@ -183,16 +195,16 @@ class GeodesicShaping(VecEnvWrapper):
     policies of the wrapped reward unchanged while telling a robot in a room that the way to a goal
     behind a wall goes through the corridor. Reported as ``info["shaping"]``."""
 
-    def __init__(self, venv, weight: float = 1.0, step: float = 0.1):
+    def __init__(self, venv: VecEnv, weight: float = 1.0, step: float = 0.1) -> None:
         super().__init__(venv)
         sim = venv.get_attr("sim")[0]
         self.distance = GeodesicDistance(CollisionModel(sim.grid, sim.config.robot_size, sim.config.margin), step)
         self.weight = float(weight)
 
-    def reset(self):
+    def reset(self) -> VecEnvObs:
         return self.venv.reset()
 
-    def step_wait(self):
+    def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         prev, pos, goals = (a.reshape(-1, 2) for a in world_steps(infos))
         shaping = self.weight * (self.distance(prev, goals) - self.distance(pos, goals))

@@ -37,28 +37,39 @@ Resets
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from narrowpass.envs.pettingzoo import robot_observation_space
-from narrowpass.envs.world import resolve_map, resolve_scenario
 from narrowpass.errors import ConfigError, InvalidStateError
+from narrowpass.problems import resolve_map, resolve_scenario
 from narrowpass.scenarios import Scenario, sample_problem
 from narrowpass.sim import SimConfig, TwoRobotSim
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
+
+    from narrowpass.demos.dataset import Episode as DemoEpisode
+    from narrowpass.problems import MapSource
+    from narrowpass.rollout import Episode as RolloutEpisode
 
 
 class RobotSlotVecEnv(VecEnv):
     """``2 * num_worlds`` robot slots over ``num_worlds`` two-robot worlds (see the module docstring)."""
 
-    def __init__(self, map="narrow_passage", scenario: str | Scenario = "swap", config: SimConfig | None = None,
+    def __init__(self, map: MapSource = "narrow_passage", scenario: str | Scenario = "swap", config: SimConfig | None = None,
                  num_worlds: int = 4, seed: int = 0, problems: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
                  map_kwargs: dict[str, Any] | None = None,
                  reset_states: Sequence[tuple[np.ndarray, np.ndarray]] | None = None, reset_state_prob: float = 0.0,
-                 proprioception: bool = False):
+                 proprioception: bool = False) -> None:
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ConfigError("num_worlds", f"must be a positive integer, got {num_worlds!r}")
         if not (isinstance(reset_state_prob, (int, float)) and not isinstance(reset_state_prob, bool)
@@ -71,7 +82,7 @@ class RobotSlotVecEnv(VecEnv):
         config = replace(config or SimConfig(), absorbing_goal=True)
         grid, spec = resolve_map(map, **(map_kwargs or {}))
         self.sim = TwoRobotSim(grid, config, num_envs=num_worlds)
-        self.scenario = resolve_scenario(scenario, self.sim, spec) if problems is None else None
+        self.scenario = resolve_scenario(scenario, self.sim.collision_model, spec) if problems is None else None
         self.problems = [(np.asarray(s, float), np.asarray(g, float)) for s, g in problems] if problems else None
         self.num_worlds = num_worlds
         self.reset_states = [(np.asarray(q, float), np.asarray(g, float)) for q, g in
@@ -153,7 +164,7 @@ class RobotSlotVecEnv(VecEnv):
         a = np.asarray(actions, dtype=np.float64).reshape(self.num_worlds, 2, 2)
         self._actions = a * self.sim.config.vmax
 
-    def step_wait(self):
+    def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]:
         sim = self.sim
         prev = sim.positions.copy()
         out = sim.step(self._actions)
@@ -189,20 +200,43 @@ class RobotSlotVecEnv(VecEnv):
     def close(self) -> None:
         pass
 
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+    # --- exact resume ---------------------------------------------------------------------------
+    def state(self) -> dict[str, np.ndarray | int]:
+        """Everything the next steps depend on: the worlds (:meth:`TwoRobotSim.state`), the episode
+        counters that seed the next problems, and the running episode statistics."""
+        return {**{f"sim.{k}": v for k, v in self.sim.state().items()}, "episode": self._episode.copy(),
+                "ep_return": self._ep_return.copy(), "ep_len": self._ep_len.copy(), "demo_start": self._demo_start.copy(),
+                "next_problem": int(self._next_problem), "seed": int(self._seed)}
+
+    def set_state(self, state: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Restore a :meth:`state` (same map, scenario and ``num_worlds``); returns the observation the
+        last step (or reset) returned, so that training goes on as if never interrupted."""
+        self.sim.set_state({k[len("sim."):]: v for k, v in state.items() if k.startswith("sim.")})
+        for name, target in (("episode", self._episode), ("ep_return", self._ep_return), ("ep_len", self._ep_len),
+                             ("demo_start", self._demo_start)):
+            value = np.asarray(state[name])
+            if value.shape != target.shape:
+                raise ValueError(f"environment state {name!r} has shape {value.shape}, this environment {target.shape}")
+            np.copyto(target, value, casting="same_kind")
+        self._next_problem, self._seed = int(state["next_problem"]), int(state["seed"])
+        return self._observe()
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         return [getattr(self, attr_name) for _ in self._get_indices(indices)]
 
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         setattr(self, attr_name, value)
 
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
         return [getattr(self, method_name)(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
 
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
 
 
-def demonstration_states(episodes, goal_tolerance: float) -> list[tuple[np.ndarray, np.ndarray]]:
+def demonstration_states(episodes: Iterable[DemoEpisode | RolloutEpisode],
+                         goal_tolerance: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """Every joint state ``(positions (2, 2), goals (2, 2))`` along ``episodes`` (recorded
     :class:`~narrowpass.rollout.Episode` s) before both robots are within ``goal_tolerance`` of
     their goals: the reset states of a demonstration curriculum (a state in which both have arrived

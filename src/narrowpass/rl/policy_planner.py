@@ -11,7 +11,7 @@ as the randomized path planner of Barraquand & Latombe (1991) escapes the local 
 potential field: when a robot's move is blocked (``TwoRobotSim.motion``'s flag), it moves for the next ``k`` steps with one
 random velocity (uniform in ``[-vmax, vmax]^2``, drawn from the query's generator), then the
 policy acts again. A memoryless policy pressed against a wall sees the same observation step
-after step and repeats the refused move; this is where most held-out queries fail (README).
+after step and repeats the refused move; this is where most held-out queries fail (docs/learning.md).
 ``stall_steps = w > 0`` also starts an escape when a running robot's net displacement over the
 last ``w`` steps is below ``stall_distance`` (a policy that dithers in free space, in a local
 minimum of what it learned, is never blocked; this is the random-walk trigger of Barraquand &
@@ -43,6 +43,13 @@ refused, so a shielded rollout has no collision by construction. ``shield`` says
 
 Under the filter no move is refused, so its escape needs the stall trigger. A shielded planner
 is a hybrid: its :attr:`~PolicyPlanner.name` names the filter and the escape.
+
+The planner lives with the policy (the planning layer imports nothing from RL) and is made by
+:func:`narrowpass.planning.make_planner` under ``"policy"`` once :func:`narrowpass.rl.register_planners`
+has run (the command line and :mod:`narrowpass.evaluate` do). A rollout changes no global state:
+its action noise comes from its own :class:`torch.Generator`, seeded by the query's seed, and it
+leaves torch's thread count to the caller (one intra-op thread suits a batch of two observations
+best; the benchmarks and the command line set it).
 """
 
 from __future__ import annotations
@@ -52,10 +59,12 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from narrowpass.errors import ConfigError
+from narrowpass.errors import ConfigError, check_choice, check_number
 from narrowpass.geometry import worst_case_separation
-from narrowpass.planning.space import JointStateSpace, Planner, PlanResult, PlanningProblem, ValidityChecker
+from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.rl.policy import PolicyController, load_policy
 from narrowpass.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
 
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
@@ -73,22 +82,18 @@ class PolicyPlanner(Planner):
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = False,
                  config: SimConfig | None = None, simplify: bool = False, escape_steps: int = 0,
                  shield_samples: int = 0, stall_steps: int = 0, stall_distance: float = 0.3,
-                 shield: str = "joint"):
+                 shield: str = "joint") -> None:
         super().__init__(simplify=simplify)
         for field_name, value in (("escape_steps", escape_steps), ("shield_samples", shield_samples),
                                   ("stall_steps", stall_steps)):
-            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
-                raise ConfigError(field_name, f"must be a non-negative integer, got {value!r}")
+            check_number(field_name, value, nonnegative=True, integer=True)
         if stall_steps and not escape_steps:
             raise ConfigError("stall_steps", "a stall starts an escape: set escape_steps > 0 as well")
         if shield_samples and escape_steps and not stall_steps:
             raise ConfigError("escape_steps", "under the safety filter no move is refused, so only a stall can start "
                                               "an escape: set stall_steps > 0 as well")
-        if not (isinstance(stall_distance, (int, float)) and not isinstance(stall_distance, bool)
-                and np.isfinite(stall_distance) and stall_distance > 0):
-            raise ConfigError("stall_distance", f"must be a positive number of metres, got {stall_distance!r}")
-        if shield not in SHIELDS:
-            raise ConfigError("shield", f"must be one of {SHIELDS}, got {shield!r}")
+        check_number("stall_distance", stall_distance, positive=True, unit="metres")
+        check_choice("shield", shield, SHIELDS)
         if shield != "joint" and not shield_samples:
             raise ConfigError("shield", f"the {shield!r} filter needs shield_samples > 0")
         self.escape_steps = escape_steps
@@ -96,8 +101,6 @@ class PolicyPlanner(Planner):
         self.stall_steps = stall_steps
         self.stall_distance = float(stall_distance)
         self.shield = shield
-        from narrowpass.rl.policy import PolicyController, load_policy
-
         self.checkpoint = Path(checkpoint) if checkpoint is not None else DEFAULT_POLICY
         policy, self.meta = load_policy(self.checkpoint)
         self.controller = PolicyController(policy, deterministic=deterministic)
@@ -120,31 +123,19 @@ class PolicyPlanner(Planner):
         super().prepare(checker)
         p = self.config.view_pixels
         images, vectors = np.zeros((1, 2, 4, p, p), np.uint8), np.zeros((1, 2, 3), np.float32)
-        self.controller(images, vectors, 1.0, vectors)
+        warm_up = torch.Generator()  # throwaway noise: the warm-up leaves the global random state alone
+        self.controller(images, vectors, 1.0, vectors, generator=warm_up)
         if self.shield_samples:
-            self.controller.candidates(images, vectors, 1.0, vectors, self.shield_samples)
+            self.controller.candidates(images, vectors, 1.0, vectors, self.shield_samples, generator=warm_up)
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
-        import torch
-
-        # One intra-op thread: a batch of two observations gains nothing from more, and on a busy
-        # machine the extra threads made each rollout ~6 x slower (measured on 2 cores).
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            self._rollout(problem, checker, rng, deadline, t0, result)
-        finally:
-            torch.set_num_threads(threads)
-
-    def _rollout(self, problem: PlanningProblem, checker: ValidityChecker, rng: np.random.Generator,
-                 deadline: float, t0: float, result: PlanResult) -> None:
         cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin, absorbing_goal=True,
                       max_steps=self.max_steps)
+        generator = None  # a deterministic, unshielded policy draws no noise
         if not self.controller.deterministic or self.shield_samples:
-            import torch
-
-            torch.manual_seed(int(rng.integers(2**31)))  # the same seed, the same sampled actions
+            # the same seed, the same sampled actions
+            generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
         escape_left = np.zeros(2, dtype=np.int64)  # steps of the current escape left, per robot
         escape_velocity = np.zeros((2, 2))
         if self.escape_steps:
@@ -165,10 +156,11 @@ class PolicyPlanner(Planner):
             motion = sim.motion
             running = sim.active[0]
             if self.shield_samples:
-                samples, log_density = self.controller.candidates(images, goal, cfg.vmax, motion, self.shield_samples)
+                samples, log_density = self.controller.candidates(images, goal, cfg.vmax, motion, self.shield_samples,
+                                                                  generator=generator)
                 action = samples[0].copy()
             else:
-                action = self.controller(images, goal, cfg.vmax, motion)
+                action = self.controller(images, goal, cfg.vmax, motion, generator=generator)
             escaping = np.zeros(2, dtype=bool)
             if self.escape_steps:
                 start = (motion[0, :, 2] > 0) & (escape_left == 0)  # blocked last step, not escaping yet

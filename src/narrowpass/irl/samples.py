@@ -1,0 +1,281 @@
+"""The sample sets of MaxEnt IRL, problem by problem (:class:`ProblemSet`): each demonstration with
+the proposal's samples for its problem, their exact log densities and their features.
+
+:func:`build_problems` draws them, one job per problem on the parallel backend of
+:mod:`narrowpass.parallel` (seeded per problem, so the result depends on neither the backend nor
+the number of workers), from noisy path trackers (:class:`~narrowpass.irl.proposals.PathTrackerMixture`)
+or as fresh draws of the expert's planner (:func:`planner_samples`), optionally tilted
+(:func:`tilt_planner_samples`), and caches each problem's samples on disk
+(:func:`sample_cache_folder`). :func:`with_samples` adds the samples of another proposal as their
+own stratum. What the densities mean is in :mod:`narrowpass.irl.maxent`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from tqdm import tqdm
+
+from narrowpass.demos.convert import DemonstrationError, path_to_steps
+from narrowpass.demos.dataset import sim_config_to_dict
+from narrowpass.demos.expert import ExpertConfig, candidate_paths
+from narrowpass.errors import ConfigError, NarrowpassError
+from narrowpass.fileio import atomic_write_bytes
+from narrowpass.geometry import CollisionModel
+from narrowpass.irl.config import IRLConfig
+from narrowpass.irl.features import NUM_FEATURES, pad_absorbing, robot_features
+from narrowpass.irl.proposals import PathTrackerMixture
+from narrowpass.parallel import make_backend
+from narrowpass.planning import PlanningProblem, time_parameterize
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from narrowpass.demos.dataset import DemoDataset, Episode
+    from narrowpass.irl.proposals import TrajectorySamples
+    from narrowpass.maps.grid import OccupancyGrid
+    from narrowpass.sim import SimConfig
+
+
+@dataclass
+class ProblemSet:
+    """Features of the demonstrations and of the proposal samples, problem by problem."""
+
+    demo_feats: np.ndarray  # (P, T + 1, 2, F) float32
+    sample_feats: np.ndarray  # (P, J, T + 1, 2, F) float32
+    log_q: np.ndarray  # (P, J) float64
+    demo_log_q: np.ndarray  # (P,) log density of each demonstration's actions under its problem's proposal
+    sample_positions: np.ndarray  # (P, J, T + 1, 2, 2)
+    demo_positions: np.ndarray  # (P, T + 1, 2, 2)
+    goals: np.ndarray  # (P, 2, 2)
+    # Noisy executions of the demonstrated paths (``IRLConfig.demo_rollouts``; M = 0 when off).
+    rollout_feats: np.ndarray  # (P, M, T + 1, 2, F) float32
+    rollout_log_q: np.ndarray  # (P, M)
+
+    def positives(self) -> tuple[np.ndarray, np.ndarray]:
+        """The loss's demonstrations and their log densities under the proposal: the noisy
+        executions when there are any, ``(P, M, T + 1, 2, F), (P, M)``, else the recorded ones."""
+        if self.rollout_feats.shape[1]:
+            return self.rollout_feats, self.rollout_log_q
+        return self.demo_feats, self.demo_log_q
+
+    def __len__(self) -> int:
+        return len(self.goals)
+
+    def subset(self, index: Sequence[int] | np.ndarray) -> ProblemSet:
+        """The problems ``index`` (a sequence of problem positions), in that order."""
+        index = np.asarray(index, dtype=np.int64)
+        return ProblemSet(*(getattr(self, f.name)[index] for f in fields(self)))
+
+
+class SampleCacheError(NarrowpassError, ValueError):
+    """A cached problem's samples are unreadable or do not belong to the dataset; the message names the file."""
+
+
+# The settings that determine a problem's sample positions (the features are recomputed on load).
+_SAMPLE_SETTINGS = ("horizon", "samples_per_problem", "paths_per_problem", "sigma", "proposal", "seed", "demo_rollouts")
+_SAMPLE_ARRAYS = ("demo", "samples", "log_q", "demo_log_q", "rollouts", "rollout_log_q")
+
+
+def sample_cache_folder(cache: str | Path, dataset: DemoDataset, config: IRLConfig) -> Path:
+    """The folder of ``cache`` that holds the samples of ``dataset``'s problems under ``config``:
+    named by a hash of the map, the simulator, the expert, how the problems were drawn (scenario
+    and seed: datasets that share them share their problems, e.g. 100 and 400 demonstrations of
+    the same seed) and the sampling settings, so that other settings never read these samples."""
+    key = {"map": dataset.grid.fingerprint(), "sim": sim_config_to_dict(dataset.sim_config), "expert": dataset.expert,
+           "problems": {"scenario": dataset.scenario, "seed": int(dataset.seed)},
+           "samples": {k: getattr(config, k) for k in _SAMPLE_SETTINGS}}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return Path(cache) / f"{config.proposal}-{digest}"
+
+
+def _save_problem_samples(path: Path, result: tuple) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in zip(_SAMPLE_ARRAYS, result)})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_problem_samples(path: Path, demo: np.ndarray) -> tuple:
+    """One cached problem's samples; refuses a file whose demonstration is not ``demo``."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            result = tuple(f[k] for k in _SAMPLE_ARRAYS)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise SampleCacheError(f"{path}: not a readable sample cache file (truncated?): {exc}; remove it") from exc
+    if result[0].shape != demo.shape or not np.array_equal(result[0], demo):
+        raise SampleCacheError(f"{path}: these samples belong to another demonstration; remove the file")
+    return result
+
+
+def build_problems(dataset: DemoDataset, config: IRLConfig, episodes: list[int] | None = None, progress: bool = True,
+                   backend: str = "local", workers: int = 1, cache: str | Path | None = None) -> ProblemSet:
+    """Proposal paths, samples and features for the demonstrations ``episodes`` of ``dataset``.
+
+    Problems are independent jobs on the parallel backend of :mod:`narrowpass.parallel` (local
+    processes or Ray); each is seeded by ``[config.seed, problem_index]``, so the result does not
+    depend on the backend or the number of workers.
+
+    With ``cache`` (a folder), each problem's samples are written there (atomically) as soon as
+    they are drawn and read back instead of drawn again, so an interrupted build resumes and
+    later runs with the same sampling settings (any subset of the problems) start at once; see
+    :func:`sample_cache_folder`.
+    """
+    cfg = dataset.sim_config
+    model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
+    episodes = list(range(len(dataset))) if episodes is None else list(episodes)
+    folder = sample_cache_folder(cache, dataset, config) if cache is not None else None
+    done: dict[int, tuple] = {}
+    if folder is not None:
+        for e in episodes:
+            path = folder / f"episode_{e:06d}.npz"
+            if path.exists():
+                done[e] = _load_problem_samples(path, pad_absorbing(dataset.episodes[e].positions, config.horizon))
+    jobs = [(dataset.grid, cfg, dataset.expert, dataset.episodes[e], config, e) for e in episodes if e not in done]
+    if jobs:
+        pool = make_backend(backend, workers)
+        try:
+            for e, res in tqdm(pool.imap_unordered(_problem_samples, jobs), total=len(episodes), initial=len(done),
+                               desc="IRL samples", unit="problem", disable=not progress):
+                done[e] = res
+                if folder is not None:
+                    _save_problem_samples(folder / f"episode_{e:06d}.npz", res)
+        finally:
+            pool.close()
+    if config.proposal_tilt:  # after the cache: the pool of draws does not depend on the tilt
+        for e in episodes:
+            rng = np.random.default_rng([config.seed, dataset.episodes[e].problem_index, 11])
+            positions, lq, demo_lq = tilt_planner_samples(done[e][1], done[e][0], config.proposal_tilt, rng)
+            done[e] = (done[e][0], positions, lq, demo_lq, *done[e][4:])
+    demo_pos_a, samp_pos_a, log_q, demo_lq, roll_pos, roll_lq = (np.stack([np.asarray(done[e][k]) for e in episodes])
+                                                                 for k in range(6))
+    goals_a = np.stack([dataset.episodes[e].goals for e in episodes])
+    demo_f = robot_features(model, demo_pos_a, goals_a, cfg.step_length, cfg.goal_tolerance, config.safety_radius)
+
+    def batch(pos: np.ndarray) -> np.ndarray:
+        return problem_features(model, cfg, pos, goals_a, config.safety_radius)
+
+    return ProblemSet(demo_f, batch(samp_pos_a), log_q, demo_lq, samp_pos_a, demo_pos_a, goals_a, batch(roll_pos), roll_lq)
+
+
+def tilt_planner_samples(positions: np.ndarray, demo: np.ndarray, tilt: float,
+                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """Resample one problem's planner draws ``positions (J, T + 1, 2, 2)`` with replacement, with
+    probabilities ``p_j ∝ exp(-tilt L_j)`` (``L_j`` the path length of both robots, m). Returns
+    the resampled positions, their ``log q`` with ``q = exp(-tilt L) / mean_pool exp(-tilt L)`` the
+    density relative to the drawn pool (``= J p_j``), and the same ``log q`` of the demonstration
+    ``demo (T + 1, 2, 2)``, which joins the sample set of the importance estimator."""
+    def length(pos: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(np.diff(pos, axis=-3), axis=-1).sum(axis=(-1, -2))
+
+    positions = np.asarray(positions, dtype=np.float64)
+    logits = -tilt * length(positions)
+    log_mean = logits.max() + np.log(np.mean(np.exp(logits - logits.max())))
+    log_q = logits - log_mean
+    idx = rng.choice(len(positions), size=len(positions), replace=True, p=np.exp(log_q) / len(positions))
+    return positions[idx], log_q[idx], float(-tilt * length(np.asarray(demo, dtype=np.float64)) - log_mean)
+
+
+def _problem_samples(job: tuple[OccupancyGrid, SimConfig, dict, Episode, IRLConfig, int]) -> tuple[int, tuple]:
+    """One problem's ``(demo positions, sample positions, log q, demo log q, rollout positions, rollout log q)``."""
+    grid, cfg, expert_dict, ep, config, e = job
+    rng = np.random.default_rng([config.seed, ep.problem_index])
+    problem = PlanningProblem(grid, ep.starts, ep.goals, robot_size=cfg.robot_size, margin=cfg.margin)
+    demo = pad_absorbing(ep.positions, config.horizon)
+    no_rollouts = (np.zeros((0, config.horizon + 1, 2, 2)), np.zeros(0))
+    if config.proposal == "planner":
+        samples = planner_samples(problem, grid, cfg, expert_dict, config, rng, e)
+        return e, (demo, samples, np.zeros(config.samples_per_problem), 0.0, *no_rollouts)
+    # Planner paths improved for the expert's cost keep clear of corners, which a noisy tracker
+    # with blocked-move dynamics would otherwise get stuck on.
+    expert = replace(ExpertConfig.from_dict(expert_dict), candidates=config.paths_per_problem)
+    step = 0.9 * cfg.step_length  # leave the tracker room to catch up
+    found, _, _, _ = candidate_paths(problem, expert, step, rng)
+    paths = [time_parameterize(p, step) for p in found if p is not None]
+    if not paths:
+        raise ConfigError("dataset", f"episode {e}: the planner found no proposal path for its problem")
+    # The demonstration's own path is one more component (it "stands for the demos"), so that the
+    # demonstration itself can join the sample set with an exact density.
+    mixture = PathTrackerMixture([*paths, demo.reshape(-1, 4)], cfg, sigma=config.sigma)
+    s = mixture.sample(grid, ep.starts, ep.goals, config.samples_per_problem, config.horizon, rng)
+    d_goal = np.linalg.norm(demo[:-1] - ep.goals, axis=-1)
+    demo_active = np.cumsum(d_goal <= cfg.goal_tolerance, axis=0) == 0  # parked after the first arrival
+    demo_u = np.zeros((config.horizon, 2, 2))
+    demo_u[: len(ep.actions)] = np.arctanh(np.clip(ep.actions / cfg.vmax, -1 + 1e-12, 1 - 1e-12))
+    demo_active[len(ep.actions):] = False
+    demo_lq = float(mixture.log_density(demo[None], demo_u[None], demo_active[None])[0])
+    rollouts = no_rollouts
+    log_q = s.log_q
+    if config.demo_rollouts:
+        r = mixture.sample(grid, ep.starts, ep.goals, config.demo_rollouts, config.horizon, rng,
+                           component=mixture.num_components - 1)
+        # J mixture draws and M draws of the demonstration's component form one sample of the
+        # mixture q = (J q_mix + M q_demo) / (J + M); every sample gets that density.
+        j, m = config.samples_per_problem, config.demo_rollouts
+
+        def pooled(x: TrajectorySamples) -> np.ndarray:
+            comp = mixture.component_log_density(x.positions, x.u, x.active)
+            return np.logaddexp(np.log(j / (j + m)) + x.log_q, np.log(m / (j + m)) + comp[:, -1])
+
+        log_q = pooled(s)
+        rollouts = (r.positions, pooled(r))
+    return e, (demo, s.positions, log_q, demo_lq, *rollouts)
+
+
+def planner_samples(problem: PlanningProblem, grid: OccupancyGrid, cfg: SimConfig, expert_dict: dict, config: IRLConfig,
+                    rng: np.random.Generator, episode: int) -> np.ndarray:
+    """``(J, T + 1, 2, 2)``: fresh draws of the expert's candidate paths for ``problem`` (the same
+    planner, cost-aware smoothing, speed and execution as the demonstrations), padded to the horizon.
+    Draws that do not fit the horizon or that the simulator rejects are replaced by new ones."""
+    expert = ExpertConfig.from_dict(expert_dict)
+    step = expert.speed_fraction * cfg.step_length
+    out: list[np.ndarray] = []
+    for _ in range(3):
+        need = config.samples_per_problem - len(out)
+        found, _, _, _ = candidate_paths(problem, replace(expert, candidates=need), step, rng)
+        for path in found:
+            if path is None:
+                continue
+            try:
+                positions, _ = path_to_steps(time_parameterize(path, step), problem.goals, grid, cfg)
+            except DemonstrationError:
+                continue
+            if len(positions) <= config.horizon + 1:
+                out.append(pad_absorbing(positions, config.horizon))
+        if len(out) == config.samples_per_problem:
+            return np.stack(out)
+    raise ConfigError("dataset", f"episode {episode}: {len(out)} of {config.samples_per_problem} planner samples fit "
+                                 f"the horizon of {config.horizon} steps")
+
+
+def problem_features(model: CollisionModel, sim_config: SimConfig, positions: np.ndarray, goals: np.ndarray,
+                     safety_radius: float) -> np.ndarray:
+    """Features ``(P, J, T + 1, 2, F)`` of ``J`` trajectories per problem: ``positions (P, J, T + 1, 2, 2)``,
+    goals ``(P, 2, 2)``."""
+    p, m = positions.shape[:2]
+    if m == 0:
+        return np.zeros((p, 0, positions.shape[2], 2, NUM_FEATURES), dtype=np.float32)
+    f = robot_features(model, positions.reshape(p * m, *positions.shape[2:]), np.repeat(goals, m, axis=0),
+                       sim_config.step_length, sim_config.goal_tolerance, safety_radius)
+    return f.reshape(p, m, *f.shape[1:])
+
+
+def with_samples(problems: ProblemSet, features: np.ndarray, log_q: np.ndarray, positions: np.ndarray) -> ProblemSet:
+    """``problems`` with ``J'`` more samples per problem from another proposal (features ``(P, J', T + 1, 2, F)``,
+    ``log_q (P, J')`` under *that* proposal, positions ``(P, J', T + 1, 2, 2)``).
+
+    Each sample keeps the density of the proposal it came from: the loss's
+    ``log mean_j exp(R(tau_j) - log q_{k(j)}(tau_j))`` is then the stratified importance-sampling
+    estimate ``sum_k (J_k / J) Z_k`` of ``Z``, unbiased because each stratum's estimate is, so no
+    proposal's density is needed at another proposal's samples.
+    """
+    return replace(problems, sample_feats=np.concatenate([problems.sample_feats, features], axis=1),
+                   log_q=np.concatenate([problems.log_q, log_q], axis=1),
+                   sample_positions=np.concatenate([problems.sample_positions, positions], axis=1))

@@ -1,0 +1,104 @@
+"""Library calls leave global state alone: the policy planner draws its noise from its own
+generator and runs on the caller's thread count; IRL training seeds its initial weights without
+touching the caller's random state. Results stay deterministic for a given seed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("stable_baselines3")
+
+from narrowpass.evaluate import held_out_problems  # noqa: E402
+from narrowpass.irl.config import IRLConfig  # noqa: E402
+from narrowpass.irl.features import NUM_FEATURES  # noqa: E402
+from narrowpass.irl.loss import trajectory_reward  # noqa: E402
+from narrowpass.irl.maxent import train  # noqa: E402
+from narrowpass.irl.samples import ProblemSet  # noqa: E402
+from narrowpass.rl.policy import PolicyController  # noqa: E402
+from narrowpass.rl.policy_planner import PolicyPlanner  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def query():
+    return held_out_problems("swap", 1)[0]
+
+
+@pytest.fixture
+def caller_threads():
+    """The caller runs torch on 2 intra-op threads (restored afterwards)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield 2
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("params", [{}, {"shield_samples": 4, "escape_steps": 3, "stall_steps": 5}],
+                         ids=["sampled", "shielded"])
+def test_policy_planner_leaves_threads_and_the_global_generator_alone(query, caller_threads, params, monkeypatch):
+    seen_threads = set()
+    for method in ("__call__", "candidates"):
+        original = getattr(PolicyController, method)
+
+        def recording(self, *args, _original=original, **kwargs):
+            seen_threads.add(torch.get_num_threads())
+            return _original(self, *args, **kwargs)
+
+        monkeypatch.setattr(PolicyController, method, recording)
+    planner = PolicyPlanner(max_steps=15, **params)
+    torch.manual_seed(1234)
+    state = torch.random.get_rng_state()
+    result = planner.solve(query, 30.0, seed=5)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    assert seen_threads == {caller_threads} and torch.get_num_threads() == caller_threads
+    assert result.path is not None and result.iterations == 15
+
+
+def test_policy_planner_results_depend_on_the_query_seed_only(query):
+    planner = PolicyPlanner(max_steps=15)
+    torch.manual_seed(0)
+    first = planner.solve(query, 30.0, seed=5).path
+    torch.manual_seed(1)  # the global generator plays no part
+    again = planner.solve(query, 30.0, seed=5).path
+    other = planner.solve(query, 30.0, seed=6).path
+    np.testing.assert_array_equal(first, again)
+    assert first.shape != other.shape or not np.array_equal(first, other)
+
+
+def test_controller_noise_comes_from_the_generator_it_is_given(query):
+    """The same draws as the global generator seeded alike (so seeded results did not change)."""
+    planner = PolicyPlanner(max_steps=1)
+    p = planner.config.view_pixels
+    rng = np.random.default_rng(0)
+    images = rng.choice([0, 255], size=(3, 2, 4, p, p)).astype(np.uint8)
+    goal = rng.normal(size=(3, 2, 3)).astype(np.float32)
+    motion = np.zeros((3, 2, 3), np.float32)
+    torch.manual_seed(9)
+    by_global = planner.controller(images, goal, 1.0, motion)
+    cand_global = planner.controller.candidates(images, goal, 1.0, motion, 4)
+    g = torch.Generator().manual_seed(9)
+    np.testing.assert_array_equal(planner.controller(images, goal, 1.0, motion, generator=g), by_global)
+    for a, b in zip(planner.controller.candidates(images, goal, 1.0, motion, 4, generator=g), cand_global):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_irl_training_is_seeded_and_leaves_the_global_generator_alone():
+    rng = np.random.default_rng(0)
+    p, j, t = 2, 4, 5
+    problems = ProblemSet(
+        demo_feats=rng.normal(size=(p, t + 1, 2, NUM_FEATURES)).astype(np.float32),
+        sample_feats=rng.normal(size=(p, j, t + 1, 2, NUM_FEATURES)).astype(np.float32),
+        log_q=np.zeros((p, j)), demo_log_q=np.zeros(p), sample_positions=np.zeros((p, j, t + 1, 2, 2)),
+        demo_positions=np.zeros((p, t + 1, 2, 2)), goals=np.zeros((p, 2, 2)),
+        rollout_feats=np.zeros((p, 0, t + 1, 2, NUM_FEATURES), np.float32), rollout_log_q=np.zeros((p, 0)))
+    cfg = IRLConfig(iterations=3, hidden=8)
+    torch.manual_seed(77)
+    state = torch.random.get_rng_state()
+    first = train(problems, cfg, progress=False).net
+    assert torch.equal(torch.random.get_rng_state(), state)
+    torch.manual_seed(78)
+    again = train(problems, cfg, progress=False).net
+    feats = torch.as_tensor(problems.sample_feats)
+    with torch.no_grad():
+        np.testing.assert_array_equal(trajectory_reward(first, feats).numpy(), trajectory_reward(again, feats).numpy())
