@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from narrowpass.cost import ExpertCost
 from narrowpass.demos import (
     DatasetError,
     DemonstrationError,
     ExpertConfig,
-    ExpertCost,
     GenerationSpec,
     boltzmann_probabilities,
     generate,

@@ -52,5 +52,5 @@ def test_the_readme_stays_short_and_lists_every_command():
 def test_every_picture_in_docs_is_used():
     texts = "\n".join(p.read_text(encoding="utf-8") for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
     pictures = [p for p in (ROOT / "docs").iterdir() if p.suffix in {".png", ".gif", ".svg", ".jpg"}]
-    unused = [p.name for p in pictures if p.name not in texts]
+    unused = [p.name for p in pictures if f"]({p.name})" not in texts and f"](docs/{p.name})" not in texts]
     assert unused == []

@@ -166,9 +166,10 @@ def test_register_planner_is_idempotent_and_refuses_a_taken_name(monkeypatch):
 
 
 def test_the_policy_planner_registers_from_the_rl_layer(monkeypatch):
-    monkeypatch.setattr("narrowpass.planning.PLANNERS", {k: v for k, v in PLANNERS.items() if k != "policy"})
     from narrowpass import planning
-    from narrowpass.rl import register_planners
+    from narrowpass.rl import register_planners  # importing narrowpass.rl registers it once
+
+    monkeypatch.setattr("narrowpass.planning.PLANNERS", {k: v for k, v in PLANNERS.items() if k != "policy"})
 
     with pytest.raises(ConfigError, match="unknown planner 'policy'"):
         make_planner("policy")
@@ -193,3 +194,13 @@ def test_plan_and_evaluate_offer_the_policy_planner_without_importing_torch():
                "print(json.dumps([evaluate_has, chosen, 'policy' in text.getvalue().split('--planner')[1],\n"
                "                  [m for m in sys.modules if m == 'torch' or m == 'narrowpass.rl.policy_planner']]))")
     assert out == [True, "policy", True, []]
+
+
+def test_importing_the_policy_planner_registers_it():
+    code = ("import narrowpass.rl.policy_planner\nfrom narrowpass.planning import make_planner\n"
+            "print(type(make_planner('policy')).__name__)")
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "PolicyPlanner"

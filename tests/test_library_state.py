@@ -1,6 +1,7 @@
 """Library calls leave global state alone: the policy planner draws its noise from its own
 generator and runs on the caller's thread count; IRL training seeds its initial weights without
-touching the caller's random state. Results stay deterministic for a given seed."""
+touching the caller's random state; PPO training gives the caller its random states back. Results
+stay deterministic for a given seed."""
 
 from __future__ import annotations
 
@@ -102,3 +103,24 @@ def test_irl_training_is_seeded_and_leaves_the_global_generator_alone():
     feats = torch.as_tensor(problems.sample_feats)
     with torch.no_grad():
         np.testing.assert_array_equal(trajectory_reward(first, feats).numpy(), trajectory_reward(again, feats).numpy())
+
+
+def test_ppo_training_gives_the_caller_its_random_states_back(tmp_path):
+    import random
+
+    from narrowpass.rl.ppo import PPOConfig, train_ppo
+
+    cfg = PPOConfig(reward="hand", total_timesteps=64, num_worlds=1, n_steps=32, batch_size=32, n_epochs=1)
+    random.seed(5)
+    np.random.seed(5)
+    torch.manual_seed(5)
+    states = random.getstate(), np.random.get_state()[1].copy(), torch.random.get_rng_state()
+    train_ppo(cfg, tmp_path / "a", progress=False)
+    assert random.getstate() == states[0]
+    np.testing.assert_array_equal(np.random.get_state()[1], states[1])
+    assert torch.equal(torch.random.get_rng_state(), states[2])
+    # ... and the run itself depends on its seed only, not on the caller's states.
+    torch.manual_seed(6)
+    train_ppo(cfg, tmp_path / "b", progress=False)
+    a, b = (torch.load(tmp_path / r / "state.pt", weights_only=True)["policy"] for r in "ab")
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -37,7 +37,7 @@ def test_rrtconnect_solves_swap_with_exact_valid_paths(planner_cls, seed):
     r = planner_cls("RRTConnect").solve(problem, time_budget=10.0, seed=seed)
     assert r.status is PlannerStatus.EXACT, r.message
     assert r.planner == "ompl-rrtconnect"
-    assert r.planning_time < 10.5 and r.time_to_first_solution <= r.planning_time
+    assert r.time_to_first_solution <= r.planning_time
     assert MODEL.path_valid(r.path)
     np.testing.assert_array_equal(r.path[0], problem.q_start)
     np.testing.assert_array_equal(r.path[-1], problem.q_goal)

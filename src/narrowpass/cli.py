@@ -169,7 +169,8 @@ def _add_episode_args(p: argparse.ArgumentParser, default_out: str) -> None:
 
 
 def _cmd_demos(args: argparse.Namespace) -> int:
-    from narrowpass.demos import ExpertConfig, ExpertCost, GenerationSpec, generate
+    from narrowpass.cost import ExpertCost
+    from narrowpass.demos import ExpertConfig, GenerationSpec, generate
     from narrowpass.demos.dataset import sim_config_to_dict
     from narrowpass.sim import SimConfig
 
@@ -723,7 +724,7 @@ def _extras_needed(args: argparse.Namespace) -> list[tuple[str, str, tuple[str, 
     if "policy" in planners:
         needs.append(("the policy planner (policy)", "rl", ("torch", "stable_baselines3")))
     if any(name.startswith("ompl-") for name in planners):
-        needs.append(("OMPL's planners (ompl-*)", "ompl", ("ompl",)))
+        needs.append(("each OMPL planner (ompl-*)", "ompl", ("ompl",)))
     if getattr(args, "backend", None) == "ray":
         needs.append(("--backend ray", "ray", ("ray",)))
     if getattr(args, "minari", None):

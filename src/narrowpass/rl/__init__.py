@@ -11,7 +11,11 @@ from __future__ import annotations
 def register_planners() -> None:
     """Register the learned policy as planner ``"policy"`` with :func:`narrowpass.planning.make_planner`
     (:class:`~narrowpass.rl.policy_planner.PolicyPlanner`; torch and Stable-Baselines3 are imported
-    when it is first made, not here). Idempotent; the command line and :mod:`narrowpass.evaluate` call it."""
+    when it is first made, not here). Idempotent; run when any module of :mod:`narrowpass.rl` is imported,
+    and called by the command line and :mod:`narrowpass.evaluate`."""
     from narrowpass.planning import register_planner
 
     register_planner("policy", "narrowpass.rl.policy_planner:PolicyPlanner")
+
+
+register_planners()

@@ -39,6 +39,9 @@ from __future__ import annotations
 import io
 import json
 import math
+import random
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -313,11 +316,30 @@ def _save_airl_reward(path: Path, airl: AIRLCallback, config: PPOConfig, command
                     {"command": command, "algo": "airl", "config": asdict(config)})
 
 
+@contextmanager
+def _caller_random_state_kept() -> Iterator[None]:
+    """Run the block on the global generators (Python's, NumPy's, torch's CPU one) and give the
+    caller its own states back afterwards, whatever the block seeded or drew."""
+    py, np_state, torch_state = random.getstate(), np.random.get_state(), torch.random.get_rng_state()
+    try:
+        yield
+    finally:
+        random.setstate(py)
+        np.random.set_state(np_state)
+        torch.random.set_rng_state(torch_state)
+
+
 def train_ppo(config: PPOConfig, out: str | Path, progress: bool = True, command: str = "") -> Path:
     """Train (or resume) and return the path of ``<out>/policy.pt``.
 
-    A training entry point: like Stable-Baselines3's ``PPO(seed=...)``, it seeds the global random
-    generators (Python's, NumPy's and torch's) with ``config.seed``, and PPO draws from them."""
+    Stable-Baselines3's ``PPO(seed=...)`` seeds the global random generators (Python's, NumPy's and
+    torch's) with ``config.seed`` and draws from them; the run is seeded by ``config.seed`` alone,
+    and the caller's global random states are restored when it returns (or raises)."""
+    with _caller_random_state_kept():
+        return _train_ppo(config, out, progress, command)
+
+
+def _train_ppo(config: PPOConfig, out: Path | str, progress: bool, command: str) -> Path:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
