@@ -4,7 +4,9 @@ Prints, on one core:
   * footprint checks per second (obstacle + wall, batched over 100,000 positions),
   * exact swept-motion checks per second (batched over 10,000 one-step moves),
   * joint env steps per second with full observations for the pure core (``TwoRobotSim``, one
-    world), for the PettingZoo adapter, and for a batch of N worlds stepped together.
+    world), for the PettingZoo adapter, and for a batch of N worlds stepped together,
+  * observation rendering alone (``TwoRobotSim.observe`` into a preallocated buffer, both robots of
+    a batch of N worlds) in robot views per second at ``view_pixels`` = 100, 50 and 25.
 
 Usage: ``.venv/bin/python benchmarks/env_step.py [--seconds 2] [--batch 64] [--check]``
 ``--check`` exits non-zero if the core is below the 20,000 joint steps/s target.
@@ -112,6 +114,14 @@ def main() -> int:
     rows.append((f"joint env steps + full observations, batch of {args.batch} worlds",
                  rate(core_runner(simn, acts_n), args.seconds, args.batch), "steps/s"))
 
+    for p in (100, 50, 25):
+        simr = TwoRobotSim(grid, SimConfig(view_pixels=p), num_envs=args.batch)
+        simr.reset(np.stack([problems[i % 16][0] for i in range(args.batch)]),
+                   np.stack([problems[i % 16][1] for i in range(args.batch)]))
+        buf = (np.empty((args.batch, 2, 4, p, p), dtype=np.uint8), np.empty((args.batch, 2, 3), dtype=np.float32))
+        rows.append((f"observation rendering, view_pixels={p} ({p}x{p}), batch of {args.batch}",
+                     rate(lambda simr=simr, buf=buf: simr.observe(*buf), args.seconds, 2 * args.batch), "views/s"))
+
     env = NarrowPassParallelEnv()
     env.reset(seed=0)
     acts_pz = [{"robot_0": a[0, 0], "robot_1": a[0, 1]} for a in actions[:512]]
@@ -126,9 +136,9 @@ def main() -> int:
 
     print(f"narrowpass env_step benchmark - {platform.processor() or platform.machine()}, "
           f"Python {platform.python_version()}, one core")
-    print(f"{'measurement':<58} {'rate':>14}")
+    print(f"{'measurement':<64} {'rate':>14}")
     for name, value, unit in rows:
-        print(f"{name:<58} {value:>14,.0f} {unit}")
+        print(f"{name:<64} {value:>14,.0f} {unit}")
     obs_bytes = 2 * 4 * cfg.view_pixels ** 2
     print(f"(one joint observation = {obs_bytes:,} bytes; core writes {core * obs_bytes / 1e9:.2f} GB/s of observations)")
     if args.check and core < TARGET_JOINT_STEPS:

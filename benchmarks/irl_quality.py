@@ -15,7 +15,7 @@ training problems
 - the planner draws resampled towards short paths (``proposal_tilt``, "tilted"), a biased
   proposal with an exact density: the importance-weighted estimator against the unweighted one,
 
-and prints the validation table of DESIGN §7 on the held-out problems (Spearman(R, -c*), EPIC
+and prints the validation table of docs/irl.md on the held-out problems (Spearman(R, -c*), EPIC
 distance to the true reward, held-out demonstration log-likelihood, effective sample size, the
 permutation test) for the learned rewards, a random network and the true reward, twice: on the
 held-out problems' tracker samples and on their planner samples.

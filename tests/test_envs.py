@@ -229,3 +229,93 @@ def test_random_scenario_on_real_movingai_maps(name):
         while env.agents:
             obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
         assert env.sim.collision_model.state_valid(env.sim.positions[0].reshape(1, 4))[0]
+
+
+# --- view resolution (issue 17, item 1) -------------------------------------------------------
+def test_parallel_and_aec_api_tests_at_25_pixels():
+    env = NarrowPassParallelEnv(config=SimConfig(max_steps=120, view_pixels=25))
+    assert env.observation_space("robot_0")["image"].shape == (4, 25, 25)
+    parallel_api_test(env, num_cycles=200)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Dict observations draw "should be Box" advice
+        api_test(parallel_to_aec(NarrowPassParallelEnv(config=SimConfig(max_steps=80, view_pixels=25))), num_cycles=100)
+    parallel_api_test(NarrowPassParallelEnv(config=SimConfig(max_steps=60, view_pixels=25), proprioception=True),
+                      num_cycles=100)
+    parallel_seed_test(lambda: NarrowPassParallelEnv(config=SimConfig(max_steps=50, view_pixels=25)))
+
+
+@pytest.mark.parametrize("view_pixels", [50, 25])
+def test_gymnasium_check_env_at_coarse_views(view_pixels):
+    env = gym.make(ENV_ID, config=SimConfig(max_steps=50, view_pixels=view_pixels), render_mode="rgb_array")
+    assert env.observation_space["image"].shape == (8, view_pixels, view_pixels)
+    check_env(env.unwrapped, skip_render_check=False)
+
+
+def test_coarse_env_observations_are_the_area_average_of_the_fine_ones():
+    from narrowpass.sim import area_average_view
+
+    fine_env, coarse_env = (NarrowPassParallelEnv(scenario="follow", config=SimConfig(max_steps=60, view_pixels=p))
+                            for p in (100, 25))
+    fine, _ = fine_env.reset(seed=3)
+    coarse, _ = coarse_env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    partial = False
+    while fine_env.agents:
+        for a in fine:
+            assert coarse_env.observation_space(a).contains(coarse[a])
+            np.testing.assert_array_equal(coarse[a]["image"], area_average_view(fine[a]["image"], 25))
+            np.testing.assert_array_equal(coarse[a]["goal"], fine[a]["goal"])
+            partial |= bool(((coarse[a]["image"] > 0) & (coarse[a]["image"] < 255)).any())
+        actions = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in fine_env.agents}
+        fine, *_ = fine_env.step(actions)
+        coarse, *_ = coarse_env.step(actions)
+    assert partial and not coarse_env.agents
+
+
+def test_vec_env_and_demonstration_rerendering_accept_view_pixels():
+    from narrowpass.demos.dataset import DemoDataset, Episode
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+    from narrowpass.sim import area_average_view
+
+    fine_env = RobotSlotVecEnv(num_worlds=2, seed=4, config=SimConfig(view_pixels=100), proprioception=True)
+    coarse_env = RobotSlotVecEnv(num_worlds=2, seed=4, config=SimConfig(view_pixels=25), proprioception=True)
+    assert coarse_env.observation_space["image"].shape == (4, 25, 25)
+    fine, coarse = fine_env.reset(), coarse_env.reset()
+    for _ in range(5):
+        assert coarse["image"].shape == (4, 4, 25, 25)
+        assert coarse_env.observation_space.contains({k: v[0] for k, v in coarse.items()})
+        np.testing.assert_array_equal(coarse["image"], area_average_view(fine["image"], 25))
+        actions = np.full((4, 2), 0.7, np.float32)
+        fine, coarse = fine_env.step(actions)[0], coarse_env.step(actions)[0]
+
+    grid = fine_env.sim.grid
+    positions = np.cumsum(np.full((6, 2, 2), 0.05), axis=0) + np.array([[1.0, 3.4], [8.0, 3.5]])
+    episode = Episode(problem_index=0, seed=0, starts=positions[0], goals=np.array([[9.0, 3.5], [1.0, 3.5]]),
+                      positions=positions, actions=np.full((5, 2, 2), 0.5), cost=1.0, candidate_costs=np.ones(1),
+                      chosen=0, planning_time=0.0)
+    dataset = DemoDataset(grid, SimConfig(), {}, "swap", 0, [episode])
+    fine_img, fine_goal = dataset.robot_observations(0)
+    for p in (50, 25):
+        img, goal = dataset.robot_observations(0, view_pixels=p)
+        assert img.shape == (6, 2, 4, p, p)
+        np.testing.assert_array_equal(img, area_average_view(fine_img, p))
+        np.testing.assert_array_equal(goal, fine_goal)
+    episode.observations = fine_img  # stored at the recorded 100: another resolution is re-rendered
+    assert dataset.observations(0) is fine_img
+    np.testing.assert_array_equal(dataset.observations(0, view_pixels=25), area_average_view(fine_img, 25))
+    with pytest.raises(ConfigError, match="^view_pixels:"):
+        dataset.robot_observations(0, view_pixels=30)
+
+
+def test_robot_cnn_works_at_50_and_refuses_25_clearly():
+    import torch
+
+    from narrowpass.envs.pettingzoo import robot_observation_space
+    from narrowpass.rl.policy import PolicyController, make_policy
+
+    policy = make_policy(robot_observation_space(SimConfig(view_pixels=50), 20.0)).eval()
+    images = np.zeros((1, 2, 4, 50, 50), np.uint8)
+    with torch.no_grad():
+        assert PolicyController(policy)(images, np.zeros((1, 2, 3), np.float32), 1.0).shape == (1, 2, 2)
+    with pytest.raises(ConfigError, match="^view_pixels: RobotCNN .* at least 36 x 36 pixels, got 25 x 25"):
+        make_policy(robot_observation_space(SimConfig(view_pixels=25), 20.0))

@@ -356,7 +356,7 @@ def test_two_robots_limits():
 # --- the sample-based estimator against the exact solution ------------------------------------
 def test_importance_sampled_estimator_converges_to_the_exact_gradient():
     """``irl_loss`` (irl/loss.py) on a tabular problem: its gradient approaches the exact one as the
-    number of samples grows, while the seed's unweighted softmax stays biased (DESIGN §7)."""
+    number of samples grows, while the seed's unweighted softmax stays biased (docs/irl.md)."""
     torch = pytest.importorskip("torch")
     from narrowpass.irl.loss import irl_loss
 

@@ -1,4 +1,4 @@
-"""Layers import one way, down the data flow (DESIGN §11): planning and IRL import nothing from RL,
+"""Layers import one way, down the data flow (the README's code map): planning and IRL import nothing from RL,
 resolving a problem needs no environment, and ``import narrowpass`` loads neither the simulator
 nor Numba."""
 

@@ -159,12 +159,15 @@ def test_widened_policy_acts_exactly_like_its_source_until_it_learns():
     img = (rng.random((3, 2, 4, 100, 100)) < 0.2).astype(np.uint8) * 255
     goal = rng.normal(size=(3, 2, 3)).astype(np.float32)
     motion = rng.uniform(-1, 1, (3, 2, 3)).astype(np.float32)
-    np.testing.assert_array_equal(PolicyController(old)(img, goal, 1.0), PolicyController(new)(img, goal, 1.0, motion))
+    # Equal to float rounding, not bit for bit: the widened layer's extra (zero-weight) inputs change
+    # how the matrix product blocks its sums, and with it the last bits (1.4e-9 seen on 2 threads).
+    np.testing.assert_allclose(PolicyController(new)(img, goal, 1.0, motion), PolicyController(old)(img, goal, 1.0),
+                               rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="motion"):
         PolicyController(new)(img, goal, 1.0)
     with pytest.raises(PolicyCheckpointError, match="does not fit"):
         load_widened(old, new.state_dict())  # narrowing would drop inputs
-    small = make_policy(robot_observation_space(SimConfig(view_pixels=64), 20.0)).state_dict()
+    small = make_policy(robot_observation_space(SimConfig(view_pixels=50), 20.0)).state_dict()
     with pytest.raises(PolicyCheckpointError, match="does not fit"):
         load_widened(new, small)  # another view size is not a missing motion input
 

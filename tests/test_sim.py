@@ -17,9 +17,11 @@ from narrowpass.sim import (
     COLLISION_OBSTACLE,
     COLLISION_ROBOT,
     COLLISION_WALL,
+    VIEW_PIXELS,
     RewardConfig,
     SimConfig,
     TwoRobotSim,
+    area_average_view,
 )
 
 GRID = narrow_passage()
@@ -237,7 +239,7 @@ def brute_force_observation(grid: OccupancyGrid, cfg: SimConfig, pos: np.ndarray
     return img, np.array([d[0] / n, d[1] / n, n])
 
 
-@pytest.mark.parametrize("view", [(6.0, 100), (3.0, 37)])
+@pytest.mark.parametrize("view", [(6.0, 100), (3.0, 100)])
 def test_observations_match_brute_force_renderer(view):
     cfg = SimConfig(view_size=view[0], view_pixels=view[1])
     sim = TwoRobotSim(GRID, cfg)
@@ -333,3 +335,101 @@ def test_partial_reset_touches_only_selected_world():
     np.testing.assert_array_equal(sim.positions[0], before)
     np.testing.assert_array_equal(sim.positions[1], s1)
     assert sim.steps.tolist() == [1, 0]
+
+
+# --- view resolution (issue 17, item 1) -------------------------------------------------------
+def random_view_states(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` joint states and goals anywhere around the map (validity is irrelevant to rendering):
+    the other robot and the goals often close to the robot, a third on the 3 cm lattice where
+    footprint edges fall exactly on pixel centres."""
+    pos = rng.uniform([-1.0, -1.0], [11.0, 8.0], size=(n, 2, 2))
+    goals = rng.uniform([-1.0, -1.0], [11.0, 8.0], size=(n, 2, 2))
+    pos[::2, 1] = pos[::2, 0] + rng.uniform(-1.0, 1.0, (len(pos[::2]), 2))
+    goals[1::3, 0] = pos[1::3, 0] + rng.uniform(-0.6, 0.6, (len(pos[1::3]), 2))
+    goals[2::3, 1] = pos[2::3, 0] + rng.uniform(-0.6, 0.6, (len(pos[2::3]), 2))
+    lattice = rng.random(n) < 1 / 3
+    pos[lattice] = np.round(pos[lattice] / 0.03) * 0.03
+    goals[lattice] = np.round(goals[lattice] / 0.03) * 0.03
+    return pos, goals
+
+
+def render(pos: np.ndarray, goals: np.ndarray, view_pixels: int, view_size: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+    sim = TwoRobotSim(GRID, SimConfig(view_pixels=view_pixels, view_size=view_size), num_envs=len(pos))
+    sim.positions[:] = pos
+    sim.goals[:] = goals
+    return sim.observe()
+
+
+def test_area_average_view_definition():
+    fine = np.zeros((4, 100, 100), np.uint8)
+    fine[0, :2, :1] = 255  # 2 of the 4 fine pixels of coarse (0, 0) at 50, 2 of 16 at 25
+    fine[1, :4, :2] = 255  # 8 of 16
+    fine[2, :4, :4] = 255  # all 16
+    fine[3, 4, 4] = 255  # 1 of 16, in coarse (1, 1)
+    half, quarter = area_average_view(fine, 50), area_average_view(fine, 25)
+    assert half.shape == (4, 50, 50) and quarter.shape == (4, 25, 25) and quarter.dtype == np.uint8
+    assert half[0, 0, 0] == 128 and half[1, 0, 0] == 255 and half[1, 1, 0] == 255  # (255 * 2 + 2) // 4
+    assert quarter[0, 0, 0] == (255 * 2 + 8) // 16 == 32 and quarter[1, 0, 0] == 128
+    assert quarter[2, 0, 0] == 255 and quarter[3, 1, 1] == 16 and quarter[3, 0, 0] == 0
+    assert np.array_equal(area_average_view(fine, 100), fine)
+    k = np.arange(17)  # the count is recovered from the value
+    assert np.array_equal(np.round(((255 * k + 8) // 16) * 16 / 255), k)
+
+
+@pytest.mark.parametrize("view_pixels", [50, 25])
+def test_direct_coarse_view_equals_the_area_average_of_the_fine_one(view_pixels):
+    rng = np.random.default_rng(17)
+    for view_size in (6.0, 4.2):
+        pos, goals = random_view_states(rng, 1500)
+        fine, fine_goal = render(pos, goals, 100, view_size)
+        coarse, coarse_goal = render(pos, goals, view_pixels, view_size)
+        assert coarse.shape == (1500, 2, 4, view_pixels, view_pixels) and coarse.dtype == np.uint8
+        np.testing.assert_array_equal(coarse, area_average_view(fine, view_pixels))
+        np.testing.assert_array_equal(coarse_goal, fine_goal)
+    # the states exercise partial pixels in every channel
+    for ch in range(4):
+        part = coarse[:, :, ch]
+        assert ((part > 0) & (part < 255)).any(), ch
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1.5, 11.5), min_size=8, max_size=8), st.sampled_from([50, 25]))
+def test_direct_coarse_view_equals_the_area_average_anywhere(xs, view_pixels):
+    q = np.array(xs).reshape(1, 4, 2)
+    pos, goals = q[:, :2], q[:, 2:]
+    np.testing.assert_array_equal(render(pos, goals, view_pixels)[0], area_average_view(render(pos, goals, 100)[0], view_pixels))
+
+
+# sha256 of observe()'s images for these states, computed with the renderer of before issue 17 (binary 100 x 100 only)
+PINNED_POSITIONS = [[[4.3, 3.45], [5.1, 3.62]], [[0.25, 0.3], [1.0, 5.0]], [[7.77, 2.01], [6.9, 2.6]]]
+PINNED_GOALS = [[[8.5, 3.5], [4.6, 3.1]], [[9.0, 6.0], [0.6, 0.9]], [[1.5, 3.4], [8.1, 2.2]]]
+PINNED_SHA256 = "62ac08f1f9a29837fed8b3e759d704a26b531a359098fec952b89d9c54369116"
+
+
+def test_default_view_is_unchanged_against_a_pinned_checksum():
+    import hashlib
+
+    assert SimConfig().view_pixels == 100
+    images, _ = render(np.array(PINNED_POSITIONS), np.array(PINNED_GOALS), 100)
+    assert hashlib.sha256(images.tobytes()).hexdigest() == PINNED_SHA256
+    assert set(np.unique(images)) == {0, 255}
+
+
+@pytest.mark.parametrize("bad", [0, 1, 10, 20, 37, 64, 75, 200, 100.0, 25.0, True, "25", None])
+def test_view_pixels_other_than_100_50_25_are_refused(bad):
+    with pytest.raises(ConfigError, match="^view_pixels:"):
+        SimConfig(view_pixels=bad)
+    with pytest.raises(ConfigError, match="^view_pixels:"):
+        area_average_view(np.zeros((100, 100), np.uint8), bad)
+
+
+def test_view_pixels_choices_and_buffer_shape():
+    assert VIEW_PIXELS == (100, 50, 25)
+    for p in VIEW_PIXELS:
+        assert SimConfig(view_pixels=p).view_pixels == p
+        assert SimConfig(view_pixels=np.int64(p)).view_pixels == p
+    sim = make_sim([[1.0, 1.0], [1.0, 5.0]], FAR_GOALS, view_pixels=25)
+    with pytest.raises(ValueError, match="view_pixels=25"):
+        sim.observe(np.empty((1, 2, 4, 100, 100), np.uint8))
+    images, _ = sim.observe(np.empty((1, 2, 4, 25, 25), np.uint8))
+    assert images.shape == (1, 2, 4, 25, 25)

@@ -1,6 +1,6 @@
 """The expert's known cost ``c*``: the ground truth that IRL is evaluated against and that the
 experts of :mod:`narrowpass.demos.expert`, the IRL metrics and plots and the RL baseline on the
-true cost all share (DESIGN §7).
+true cost all share (docs/irl.md).
 
 :class:`ExpertCost` defines ``c*`` on an *executed* joint trajectory ``q_0 .. q_T`` (the steps
 the simulator actually takes, ``dt`` apart):

@@ -1,4 +1,4 @@
-"""One evaluation protocol for planners and policies (DESIGN §9).
+"""One evaluation protocol for planners and policies (docs/benchmarks.md).
 
 Every method answers the same seeded queries (``PlanningProblem`` instances) through the one
 ``Planner.solve`` interface - a trained policy through

@@ -1,7 +1,7 @@
 """The collision model: one implementation shared by the simulator, the planners and IRL features.
 
 A robot is an axis-aligned square of side ``size`` centred at ``(x, y)`` (no rotation). All checks
-are *exact* for this geometry (DESIGN §3) and *batch-first*: they take ``(N, 2)`` positions or
+are *exact* for this geometry (docs/world.md) and *batch-first*: they take ``(N, 2)`` positions or
 ``(N, 4)`` joint configurations ``(x1, y1, x2, y2)`` and return ``(N,)`` booleans.
 
 Contact convention: shapes that only *touch* (share a boundary but no area) do not collide. A

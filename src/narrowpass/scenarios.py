@@ -52,7 +52,7 @@ def narrow_passage_scenario(name: str, spec: NarrowPassageSpec | None = None, ro
                             gap: float = 0.3) -> Scenario:
     """``swap`` or ``follow`` on the narrow-passage map: starts and goals at least ``gap`` from the wall.
 
-    With the defaults, left centres have ``x < 2.2`` and right centres ``x > 7.8`` (DESIGN §2).
+    With the defaults, left centres have ``x < 2.2`` and right centres ``x > 7.8`` (docs/world.md).
     """
     spec = spec or NarrowPassageSpec()
     h = robot_size / 2

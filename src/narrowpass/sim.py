@@ -1,4 +1,4 @@
-"""Pure-NumPy/Numba two-robot simulator (DESIGN §4); no Gymnasium or PettingZoo imports.
+"""Pure-NumPy/Numba two-robot simulator (docs/world.md); no Gymnasium or PettingZoo imports.
 
 :class:`TwoRobotSim` steps ``num_envs`` independent copies of the two-robot world at once
 (batch-first arrays, ``(N, 2, ...)`` with axis 1 the robot). The PettingZoo and Gymnasium
@@ -20,18 +20,29 @@ Goals
     for the other robot), its actions are ignored, and it is terminated. With
     ``absorbing_goal=False`` robots stay controlled and both terminate when both are within
     tolerance at the same step.
-Reward (hand-written baseline, per robot; DESIGN §4)
+Reward (hand-written baseline, per robot; docs/world.md)
     ``progress * (d_before - d_after) - time_penalty - collision_penalty * [collided]
     + goal_bonus * [reached this step]``; a parked robot gets 0.
 Episode limit
     ``max_steps`` steps, then every robot still running is *truncated* (not terminated).
 Observation per robot (seed Fig. 3)
-    ``image``: ``uint8 (4, P, P)`` with values 0 or 255 over a ``view_size x view_size`` window
-    centred on the robot (``P = view_pixels``; pixel ``(r, c)`` samples the world at
-    ``(cx - V/2 + (c + 0.5) V/P, cy - V/2 + (r + 0.5) V/P)``, so row 0 is the *bottom*, like the
-    grid). Channels: 0 obstacles (outside the map is obstacle), 1 the other robot's footprint,
-    2 the robot's own goal drawn as a footprint-sized square (when in view), 3 the other robot's
-    goal likewise. 255 marks "present", so Stable-Baselines3 sees a standard image.
+    ``image``: ``uint8 (4, P, P)`` over a ``view_size x view_size`` window centred on the robot
+    (``V = view_size``, 6 m by default, whatever ``P``), row 0 at the *bottom*, like the grid.
+    Channels: 0 obstacles (outside the map is obstacle), 1 the other robot's footprint, 2 the
+    robot's own goal drawn as a footprint-sized square (when in view), 3 the other robot's goal
+    likewise. ``P = view_pixels`` is 100 (the default), 50 or 25; nothing else is accepted.
+
+    * ``P = 100``: binary, 0 or 255. Pixel ``(r, c)`` samples the world at
+      ``(cx - V/2 + (c + 0.5) V/100, cy - V/2 + (r + 0.5) V/100)``; 255 marks "present", so
+      Stable-Baselines3 sees a standard image.
+    * ``P = 50, 25``: area-averaged. Coarse pixel ``(r, c)`` covers the ``f x f`` block of fine
+      pixels ``(f r + a, f c + b)``, ``0 <= a, b < f``, of the 100 x 100 view (``f = 100 / P``,
+      ``m = f**2`` = 4 or 16). With ``k`` the number of those fine pixels that are present, its value
+      is the occupied fraction ``k / m`` times 255, rounded half up, in integers:
+      ``(255 k + m // 2) // m`` (``k / m`` = 1/2 gives 128). So the direct ``P x P`` rendering is
+      exactly :func:`area_average_view` of the 100 x 100 one (tested), and ``k`` is recovered as
+      ``round(value * m / 255)``. The renderer counts the fine samples straight into the coarse
+      pixel; it never writes the 100 x 100 image.
     ``goal``: ``float32 (3,)``: unit vector from the robot to its goal (zero at the goal) and the
     Euclidean distance to it in metres.
 Proprioception (optional, :attr:`TwoRobotSim.motion`)
@@ -60,6 +71,10 @@ COLLISION_NAMES = (None, "obstacle", "wall", "robot")
 """``COLLISION_NAMES[code]`` is the name reported in ``info["collision"]``."""
 
 NUM_CHANNELS = 4
+FINE_VIEW_PIXELS = 100
+"""Pixels per side of the finest (binary) view; coarser views are its area averages."""
+VIEW_PIXELS = (100, 50, 25)
+"""The accepted ``SimConfig.view_pixels`` (divisors of :data:`FINE_VIEW_PIXELS`)."""
 
 
 @dataclass(frozen=True)
@@ -76,9 +91,15 @@ class RewardConfig:
             check_number(f"reward.{f.name}", getattr(self, f.name))
 
 
+def check_view_pixels(value: object) -> None:
+    """Raise :class:`ConfigError` naming ``view_pixels`` unless ``value`` is an integer in :data:`VIEW_PIXELS`."""
+    check_number("view_pixels", value, positive=True, integer=True)
+    check_choice("view_pixels", value, VIEW_PIXELS)
+
+
 @dataclass(frozen=True)
 class SimConfig:
-    """Parameters of the two-robot world; defaults are DESIGN §2."""
+    """Parameters of the two-robot world; defaults are docs/world.md."""
 
     robot_size: float = 0.40
     dt: float = 0.1
@@ -97,8 +118,8 @@ class SimConfig:
         for name in ("robot_size", "dt", "vmax", "goal_tolerance", "view_size"):
             check_number(name, getattr(self, name), positive=True)
         check_number("margin", self.margin, nonnegative=True)
-        for name in ("max_steps", "view_pixels"):
-            check_number(name, getattr(self, name), positive=True, integer=True)
+        check_number("max_steps", self.max_steps, positive=True, integer=True)
+        check_view_pixels(self.view_pixels)
         check_choice("collision", self.collision, ("block", "terminate"))
         check_choice("action_bounds", self.action_bounds, ("clip", "error"))
         if not isinstance(self.absorbing_goal, bool):
@@ -212,15 +233,45 @@ def _fill_square(img: np.ndarray, ch: int, v0x: float, v0y: float, pix: float, c
             img[ch, r, c] = 255
 
 
+@numba.njit(cache=True, inline="always")
+def _fill_square_coarse(img: np.ndarray, ch: int, v0x: float, v0y: float, pix: float, cx: float, cy: float,
+                        half: float, f: int, fine: int, value: np.ndarray) -> None:
+    """Area-averaged :func:`_fill_square`: ``pix`` and the index range are those of the ``fine``-pixel
+    view, and each coarse pixel gets the count of its ``f x f`` fine pixels inside the square (the
+    overlap of two index ranges per axis, exactly what summing the fine pixels gives), as
+    ``value[k]``."""
+    p = img.shape[1]
+    c_lo = max(int(math.ceil((cx - half - v0x) / pix - 0.5)), 0)
+    c_hi = min(int(math.floor((cx + half - v0x) / pix - 0.5)), fine - 1)
+    r_lo = max(int(math.ceil((cy - half - v0y) / pix - 0.5)), 0)
+    r_hi = min(int(math.floor((cy + half - v0y) / pix - 0.5)), fine - 1)
+    if c_lo > c_hi or r_lo > r_hi:
+        return
+    for r in range(r_lo // f, min(r_hi // f, p - 1) + 1):
+        nr = min(r_hi, f * r + f - 1) - max(r_lo, f * r) + 1
+        for c in range(c_lo // f, min(c_hi // f, p - 1) + 1):
+            nc = min(c_hi, f * c + f - 1) - max(c_lo, f * c) + 1
+            img[ch, r, c] = value[nr * nc]
+
+
 @numba.njit(cache=True)
 def _render_kernel(padded: np.ndarray, pad: int, origin: np.ndarray, res: float, pos: np.ndarray, goals: np.ndarray,
-                   view_size: float, half: float, images: np.ndarray, goal_vec: np.ndarray) -> None:
+                   view_size: float, half: float, fine: int, images: np.ndarray, goal_vec: np.ndarray) -> None:
+    """Render every robot's view into ``images (N, 2, 4, P, P)``; ``fine`` (100) is the binary
+    view's size, and ``P < fine`` writes its ``f x f`` area averages (module docstring)."""
     n = pos.shape[0]
     p = images.shape[3]
-    pix = view_size / p
+    f = fine // p
+    m = f * f
+    pix = view_size / fine
     hp, wp = padded.shape
-    rows_idx = np.empty(p, dtype=np.int64)
-    cols_idx = np.empty(p, dtype=np.int64)
+    rows_idx = np.empty(fine, dtype=np.int64)
+    cols_idx = np.empty(fine, dtype=np.int64)
+    perm = np.empty(fine, dtype=np.int64)
+    acc = np.empty(p, dtype=np.int32)
+    value = np.empty(m + 1, dtype=np.uint8)  # value[k]: k of the m fine pixels present (a table: no division per pixel)
+    for j in range(m + 1):
+        value[j] = (255 * j + m // 2) // m
     for k in range(n):
         for i in range(2):
             img = images[k, i]
@@ -228,20 +279,39 @@ def _render_kernel(padded: np.ndarray, pad: int, origin: np.ndarray, res: float,
             cy = pos[k, i, 1]
             v0x = cx - 0.5 * view_size
             v0y = cy - 0.5 * view_size
-            for t in range(p):
+            for t in range(fine):
                 col = int(math.floor((v0x + (t + 0.5) * pix - origin[0]) / res)) + pad
                 row = int(math.floor((v0y + (t + 0.5) * pix - origin[1]) / res)) + pad
                 cols_idx[t] = min(max(col, 0), wp - 1)
                 rows_idx[t] = min(max(row, 0), hp - 1)
-            for r in range(p):
-                src = padded[rows_idx[r]]
-                for c in range(p):
-                    img[0, r, c] = src[cols_idx[c]]
             img[1:] = 0
             o = 1 - i
-            _fill_square(img, 1, v0x, v0y, pix, pos[k, o, 0], pos[k, o, 1], half)
-            _fill_square(img, 2, v0x, v0y, pix, goals[k, i, 0], goals[k, i, 1], half)
-            _fill_square(img, 3, v0x, v0y, pix, goals[k, o, 0], goals[k, o, 1], half)
+            if f == 1:
+                for r in range(p):
+                    src = padded[rows_idx[r]]
+                    for c in range(p):
+                        img[0, r, c] = src[cols_idx[c]]
+                _fill_square(img, 1, v0x, v0y, pix, pos[k, o, 0], pos[k, o, 1], half)
+                _fill_square(img, 2, v0x, v0y, pix, goals[k, i, 0], goals[k, i, 1], half)
+                _fill_square(img, 3, v0x, v0y, pix, goals[k, o, 0], goals[k, o, 1], half)
+            else:
+                # Fine column f c + b is read through perm[b p + c], so that each of the f x f
+                # fine samples of a coarse row is added into acc in one contiguous sweep.
+                for b in range(f):
+                    for c in range(p):
+                        perm[b * p + c] = cols_idx[f * c + b]
+                for r in range(p):
+                    acc[:] = 0
+                    for a in range(f):
+                        src = padded[rows_idx[f * r + a]]
+                        for b in range(f):
+                            for c in range(p):
+                                acc[c] += src[perm[b * p + c]]
+                    for c in range(p):  # padded is 0 or 255: acc is 255 k
+                        img[0, r, c] = value[acc[c] // 255]
+                _fill_square_coarse(img, 1, v0x, v0y, pix, pos[k, o, 0], pos[k, o, 1], half, f, fine, value)
+                _fill_square_coarse(img, 2, v0x, v0y, pix, goals[k, i, 0], goals[k, i, 1], half, f, fine, value)
+                _fill_square_coarse(img, 3, v0x, v0y, pix, goals[k, o, 0], goals[k, o, 1], half, f, fine, value)
             gx = goals[k, i, 0] - cx
             gy = goals[k, i, 1] - cy
             d = math.hypot(gx, gy)
@@ -252,6 +322,21 @@ def _render_kernel(padded: np.ndarray, pad: int, origin: np.ndarray, res: float,
                 goal_vec[k, i, 0] = 0.0
                 goal_vec[k, i, 1] = 0.0
             goal_vec[k, i, 2] = d
+
+
+def area_average_view(images: np.ndarray, view_pixels: int) -> np.ndarray:
+    """The ``view_pixels`` rendering computed from binary 100 x 100 views ``(..., P, P)`` uint8:
+    each ``f x f`` block's count ``k`` of present (non-zero) pixels becomes ``(255 k + m // 2) // m``
+    (``f = 100 / view_pixels``, ``m = f**2``). The definition the renderer's direct coarse views
+    are tested against (module docstring); the renderer itself never pools."""
+    check_view_pixels(view_pixels)
+    images = np.asarray(images)
+    if images.shape[-2:] != (FINE_VIEW_PIXELS, FINE_VIEW_PIXELS):
+        raise ValueError(f"images must end in ({FINE_VIEW_PIXELS}, {FINE_VIEW_PIXELS}), got {images.shape}")
+    f = FINE_VIEW_PIXELS // view_pixels
+    m = f * f
+    k = (images != 0).reshape(*images.shape[:-2], view_pixels, f, view_pixels, f).sum(axis=(-3, -1), dtype=np.int64)
+    return ((255 * k + m // 2) // m).astype(np.uint8)
 
 
 class TwoRobotSim:
@@ -363,9 +448,12 @@ class TwoRobotSim:
             images = np.empty((self.num_envs, 2, NUM_CHANNELS, p, p), dtype=np.uint8)
         if goal_vec is None:
             goal_vec = np.empty((self.num_envs, 2, 3), dtype=np.float32)
+        if images.shape != (self.num_envs, 2, NUM_CHANNELS, p, p) or images.dtype != np.uint8:
+            raise ValueError(f"images must be uint8 {(self.num_envs, 2, NUM_CHANNELS, p, p)} (view_pixels={p}), "
+                             f"got {images.dtype} {images.shape}")
         _render_kernel(
             self._padded, self._pad, self._origin, self.grid.resolution, self.positions, self.goals,
-            float(self.config.view_size), 0.5 * self.config.robot_size, images, goal_vec,
+            float(self.config.view_size), 0.5 * self.config.robot_size, FINE_VIEW_PIXELS, images, goal_vec,
         )
         return images, goal_vec
 

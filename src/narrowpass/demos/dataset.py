@@ -42,7 +42,7 @@ import hashlib
 import io
 import json
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -127,20 +127,26 @@ class DemoDataset:
     def __len__(self) -> int:
         return len(self.episodes)
 
-    def observations(self, e: int) -> np.ndarray:
-        """Observations ``uint8 (T + 1, 2, 4, P, P)`` of episode ``e`` (stored, or re-rendered)."""
-        ep = self.episodes[e]
-        if ep.observations is not None:
-            return ep.observations
-        return self.robot_observations(e)[0]
+    def observations(self, e: int, view_pixels: int | None = None) -> np.ndarray:
+        """Observations ``uint8 (T + 1, 2, 4, P, P)`` of episode ``e`` (stored, or re-rendered).
 
-    def robot_observations(self, e: int) -> tuple[np.ndarray, np.ndarray]:
+        ``view_pixels`` (100, 50 or 25; default the recorded ``sim_config``'s) re-renders them at
+        that resolution when it is not the stored one."""
+        ep = self.episodes[e]
+        if ep.observations is not None and view_pixels in (None, self.sim_config.view_pixels):
+            return ep.observations
+        return self.robot_observations(e, view_pixels)[0]
+
+    def robot_observations(self, e: int, view_pixels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Both parts of each robot's observation along episode ``e``, re-rendered from its
-        positions: ``(images uint8 (T + 1, 2, 4, P, P), goal float32 (T + 1, 2, 3))``."""
+        positions: ``(images uint8 (T + 1, 2, 4, P, P), goal float32 (T + 1, 2, 3))``, with
+        ``P = view_pixels`` (100, 50 or 25; default the recorded ``sim_config``'s; the view's
+        extent and everything else are the recorded configuration's)."""
         from narrowpass.sim import TwoRobotSim
 
         ep = self.episodes[e]
-        sim = TwoRobotSim(self.grid, self.sim_config, num_envs=len(ep.positions))
+        cfg = self.sim_config if view_pixels is None else replace(self.sim_config, view_pixels=view_pixels)
+        sim = TwoRobotSim(self.grid, cfg, num_envs=len(ep.positions))
         sim.positions[:] = ep.positions
         sim.goals[:] = ep.goals
         return sim.observe()

@@ -1,4 +1,4 @@
-"""Experts whose cost is known: the ground truth that IRL is evaluated against (DESIGN §7).
+"""Experts whose cost is known: the ground truth that IRL is evaluated against (docs/irl.md).
 
 The cost ``c*`` of an executed trajectory is :class:`~narrowpass.cost.ExpertCost` (its own module,
 below demonstrations, IRL and RL, which all use it).

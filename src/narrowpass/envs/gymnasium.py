@@ -29,8 +29,9 @@ class NarrowPassEnv(gymnasium.Env):
         and collision handling as in :mod:`narrowpass.sim`. A parked robot's part is ignored.
     Observation space
         ``Dict(image=Box(0, 255, (8, P, P), uint8), goal=Box((6,), float32))``: robot 0's four
-        channels (each robot's view is centred on itself) then robot 1's; ``goal`` is each robot's
-        unit goal vector and distance.
+        channels (each robot's view is centred on itself) then robot 1's, ``P = config.view_pixels``
+        (100: 0 or 255; 50 or 25: occupied fractions x 255, :mod:`narrowpass.sim`); ``goal`` is
+        each robot's unit goal vector and distance.
     Reward
         The sum of both robots' hand-written rewards (``info["rewards"]`` has them apart).
     Start state

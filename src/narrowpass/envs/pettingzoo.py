@@ -19,7 +19,8 @@ AGENTS = ("robot_0", "robot_1")
 
 
 def robot_observation_space(config: SimConfig, max_distance: float, proprioception: bool = False) -> spaces.Dict:
-    """One robot's observation space: ``image`` uint8 (4, P, P) in {0, 255}; ``goal`` float32 (3,);
+    """One robot's observation space: ``image`` uint8 (4, P, P), ``P = config.view_pixels`` (100: values
+    0 or 255; 50 or 25: each pixel's occupied fraction x 255, :mod:`narrowpass.sim`); ``goal`` float32 (3,);
     with ``proprioception``, ``motion`` float32 (3,) (:attr:`~narrowpass.sim.TwoRobotSim.motion`).
 
     ``max_distance`` bounds the goal distance (the map's diagonal).
@@ -50,8 +51,10 @@ class NarrowPassParallelEnv(ParallelEnv):
     Observation space (per agent)
         ``Dict(image=Box(0, 255, (4, P, P), uint8), goal=Box((3,), float32))`` - see
         :mod:`narrowpass.sim`: channels obstacles / other robot / own goal / other goal over a
-        6 m x 6 m view centred on the robot (row 0 at the bottom), values 0 or 255 (a standard
-        image for Stable-Baselines3); ``goal`` = unit vector to the goal and distance in metres;
+        6 m x 6 m view centred on the robot (row 0 at the bottom). ``P = config.view_pixels``:
+        100 (default), values 0 or 255 (a standard image for Stable-Baselines3); 50 or 25, the
+        same view area-averaged, each pixel's occupied fraction x 255 as uint8 (the exact
+        definition is in :mod:`narrowpass.sim`); ``goal`` = unit vector to the goal and distance in metres;
         with ``proprioception=True`` also ``motion=Box((3,), float32)``.
     Reward (per agent)
         ``progress * (distance reduced) - time_penalty - collision_penalty * [collided]

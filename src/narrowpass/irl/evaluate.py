@@ -1,4 +1,4 @@
-"""The validation table of DESIGN §7: learned rewards, a random network and the true reward,
+"""The validation table of docs/irl.md: learned rewards, a random network and the true reward,
 evaluated on the same held-out problems (their demonstrations and proposal samples)."""
 
 from __future__ import annotations

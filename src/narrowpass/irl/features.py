@@ -1,4 +1,4 @@
-"""Hand-made per-robot state features ``f_i(s_t)`` for the IRL reward (DESIGN §7), batched.
+"""Hand-made per-robot state features ``f_i(s_t)`` for the IRL reward (docs/irl.md), batched.
 
 For robot ``i`` (other robot ``o``) at step ``t`` of a joint trajectory ``q_0 .. q_T``:
 
@@ -74,7 +74,7 @@ def step_features(model: CollisionModel, previous: np.ndarray, positions: np.nda
 def pad_absorbing(positions: np.ndarray, horizon: int) -> np.ndarray:
     """Pad (or refuse to cut) a trajectory ``(T_e + 1, 2, 2)`` to ``horizon + 1`` states by repeating its last state.
 
-    A robot that reached its goal stays there: the absorbing goal of DESIGN §7, so that every
+    A robot that reached its goal stays there: the absorbing goal of docs/irl.md, so that every
     trajectory lives in the same space.
     """
     positions = np.asarray(positions, dtype=np.float64)

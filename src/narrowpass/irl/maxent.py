@@ -1,4 +1,4 @@
-"""Maximum-Entropy deep IRL in continuous state and action spaces (DESIGN §7; seed eq. 1-5).
+"""Maximum-Entropy deep IRL in continuous state and action spaces (docs/irl.md; seed eq. 1-5).
 
 Model. For one problem (starts, goals) the demonstrations' action sequences have density
 ``P(a) = exp(R_theta(zeta(a))) / Z(theta)`` with the reward summed over robots and steps

@@ -1,4 +1,4 @@
-"""Validation of a learned reward against the expert's known cost (DESIGN §7).
+"""Validation of a learned reward against the expert's known cost (docs/irl.md).
 
 Every metric takes per-trajectory or per-transition rewards, so the learned reward, a random
 network and the true reward ``-c*`` are compared on exactly the same data:

@@ -27,7 +27,7 @@ class AdditiveReward(nn.Module):
     ``sum_t w * progress_t = w (d_0 - d_T) / (vmax dt)`` is a potential-based shaping term (Ng et
     al. 1999), a per-problem constant on trajectories that all end at the goal, so any slope ``w``
     fits them equally well but shifts whole problems against each other. The true costs of
-    DESIGN §7 do not depend on progress, so the pinned representative is theirs.
+    docs/irl.md do not depend on progress, so the pinned representative is theirs.
     """
 
     def __init__(self, num_features: int, hidden: int, knots: int = 64, detrended: tuple[int, ...] = ()) -> None:
@@ -110,7 +110,7 @@ def reward_network(num_features: int, hidden: int, architecture: str = "mlp", pi
     """``g_theta``: features ``(..., F)`` -> per-robot step reward ``(...,)``.
 
     ``"mlp"``: one MLP over all features. ``"additive"``: a neural additive model (Agarwal et al.
-    2021), ``g(f) = sum_k h_k(f_k)`` with one small MLP per feature. The expert costs of DESIGN §7
+    2021), ``g(f) = sum_k h_k(f_k)`` with one small MLP per feature. The expert costs of docs/irl.md
     are sums of per-feature terms, so the additive model keeps their form while it cannot explain
     choices by interactions of features that merely correlate with them; each ``h_k`` can be
     plotted against the true term. ``pin_shaping`` (additive only) removes the linear trend of its

@@ -5,7 +5,7 @@ while a robot is still running; a robot at its goal is parked, absorbing, and ha
 ``P(a) ∝ exp(R(zeta(a)))`` with the states ``zeta(a)`` given by the simulator (deterministic,
 blocked moves included). A proposal therefore only needs the density of the actions it drew.
 
-:class:`PathTrackerMixture` (DESIGN §7, first proposal): ``K`` time-parameterized planner paths
+:class:`PathTrackerMixture` (docs/irl.md, first proposal): ``K`` time-parameterized planner paths
 for the same problem; component ``k`` steers each running robot towards the next waypoint
 ``w_k(n + 1)`` of path ``k`` with a tanh-squashed Gaussian:
 
@@ -24,7 +24,7 @@ per-step sums. Samples are goal-reaching by construction (the target stays at th
 cover the passing orders and waiting places of the K paths. Samples keep ``u`` (not ``a``), which
 avoids ``atanh`` of saturated actions when another component's density is evaluated.
 
-The third proposal of DESIGN §7, rollouts of the shared PPO policy with the same exact
+The third proposal of docs/irl.md, rollouts of the shared PPO policy with the same exact
 squashed-Gaussian density, lives with the policy in the RL layer (``PolicyProposal``, which uses
 :func:`squashed_gaussian_log_density` and :class:`TrajectorySamples` from here); its samples
 enter the estimator as their own stratum (:func:`narrowpass.irl.samples.with_samples`), so no

@@ -1,4 +1,4 @@
-"""Exact tabular MaxEnt / maximum-causal-entropy IRL: the discrete reference of DESIGN §7.
+"""Exact tabular MaxEnt / maximum-causal-entropy IRL: the discrete reference of docs/irl.md.
 
 The continuous, sample-based estimator (:mod:`narrowpass.irl.maxent`) must recover what this
 module computes *exactly* on a discretized problem: a lattice of robot positions with

@@ -1,4 +1,4 @@
-"""The reference map of DESIGN §2: a wall across the map crossed by corridor - chamber - corridor.
+"""The reference map of docs/world.md: a wall across the map crossed by corridor - chamber - corridor.
 
 Every dimension is a parameter of :class:`NarrowPassageSpec`. The wall is rasterized by cell
 centre: a cell is occupied when its centre lies in the wall and outside the passage. The spec is
@@ -19,7 +19,7 @@ from narrowpass.maps.grid import OccupancyGrid
 
 @dataclass(frozen=True)
 class NarrowPassageSpec:
-    """Dimensions (metres) of the narrow-passage map; defaults are DESIGN §2.
+    """Dimensions (metres) of the narrow-passage map; defaults are docs/world.md.
 
     The passage is centred at ``passage_y``: a corridor of ``corridor_width`` from ``wall_x0`` to
     ``chamber_x0``, a ``(chamber_x1 - chamber_x0) x chamber_height`` chamber, and the corridor

@@ -1,4 +1,4 @@
-"""Reinforcement learning over the two-robot simulator (DESIGN §8): an SB3 VecEnv with one slot
+"""Reinforcement learning over the two-robot simulator (docs/learning.md): an SB3 VecEnv with one slot
 per robot, a shared squashed-Gaussian CNN policy, reward wrappers, behaviour cloning and PPO.
 
 The pieces that put the policy to work for a layer below live here too and never the other way

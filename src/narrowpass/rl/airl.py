@@ -1,4 +1,4 @@
-"""AIRL (Fu, Luo & Levine 2018), the adversarial IRL baseline of DESIGN §7: a state-only reward
+"""AIRL (Fu, Luo & Levine 2018), the adversarial IRL baseline of docs/irl.md: a state-only reward
 plus a shaping potential, learned jointly with the PPO policy.
 
 Per robot step ``(s, a, s')`` (``f_i`` the per-robot features of :mod:`narrowpass.irl.features`,

@@ -45,17 +45,18 @@ class BCConfig:
             raise ConfigError("bc.validation", f"must be in [0, 1), got {self.validation!r}")
 
 
-def demonstration_steps(dataset: DemoDataset,
-                        episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+def demonstration_steps(dataset: DemoDataset, episodes: list[int] | None = None,
+                        view_pixels: int | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """``(observations {"image": (N, 4, P, P) uint8, "goal": (N, 3), "motion": (N, 3)}, actions (N, 2)
     in units of vmax, index (N, 3) = (episode, step, robot))`` of every robot step before its first
     arrival (``motion``: the previous step's displacement in units of ``vmax dt``, never blocked -
-    demonstrations are collision-free - as :attr:`~narrowpass.sim.TwoRobotSim.motion` has it)."""
+    demonstrations are collision-free - as :attr:`~narrowpass.sim.TwoRobotSim.motion` has it).
+    Images are re-rendered at ``view_pixels`` (100, 50 or 25; default the dataset's own)."""
     cfg = dataset.sim_config
     images, goals, motions, actions, index = [], [], [], [], []
     for e in episodes if episodes is not None else range(len(dataset)):
         ep = dataset.episodes[e]
-        img, g = dataset.robot_observations(e)
+        img, g = dataset.robot_observations(e, view_pixels)
         d = np.linalg.norm(ep.positions - ep.goals, axis=-1)  # (T + 1, 2)
         motion = np.zeros((len(ep.positions), 2, 3))
         motion[1:, :, :2] = np.diff(ep.positions, axis=0) / cfg.step_length

@@ -1,4 +1,4 @@
-"""The RL-IRL loop (seed Fig. 2; DESIGN §7-§8): alternate reward updates and policy updates,
+"""The RL-IRL loop (seed Fig. 2; docs/irl.md, docs/learning.md): alternate reward updates and policy updates,
 feeding the policy's rollouts back into the IRL sample sets.
 
 Start: a MaxEnt reward checkpoint (``narrowpass irl``; its settings and its training/held-out

@@ -27,7 +27,7 @@ from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-from narrowpass.errors import NarrowpassError
+from narrowpass.errors import ConfigError, NarrowpassError
 from narrowpass.fileio import atomic_write_bytes, load_torch_file
 from narrowpass.sim import SimConfig
 
@@ -47,10 +47,17 @@ class RobotCNN(BaseFeaturesExtractor):
     scaled to [0, 1] by SB3's preprocessing.
     """
 
+    MIN_VIEW_PIXELS = 36
+    """Smallest view its convolutions fit (``36 -> 8 -> 3 -> 1``): 100 and 50 work, 25 does not."""
+
     def __init__(self, observation_space: spaces.Dict, cnn_dim: int = 128) -> None:
         self.proprioception = "motion" in observation_space.spaces
         super().__init__(observation_space, cnn_dim + 3 + (3 if self.proprioception else 0))
-        c = observation_space["image"].shape[0]
+        c, p = observation_space["image"].shape[0], observation_space["image"].shape[-1]
+        if p < self.MIN_VIEW_PIXELS:
+            raise ConfigError("view_pixels", f"RobotCNN (8x8/4, 4x4/2, 3x3/2 convolutions) needs views of at least "
+                                             f"{self.MIN_VIEW_PIXELS} x {self.MIN_VIEW_PIXELS} pixels, got {p} x {p}; "
+                                             "use view_pixels=100 or 50 with this network")
         self.cnn = nn.Sequential(
             nn.Conv2d(c, 16, 8, stride=4), nn.ReLU(),
             nn.Conv2d(16, 32, 4, stride=2), nn.ReLU(),

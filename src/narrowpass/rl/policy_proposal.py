@@ -1,4 +1,4 @@
-"""The shared per-robot policy as a proposal of MaxEnt IRL (DESIGN §7, third proposal).
+"""The shared per-robot policy as a proposal of MaxEnt IRL (docs/irl.md, third proposal).
 
 Its rollouts have the exact squashed-Gaussian density of the IRL proposals
 (:func:`~narrowpass.irl.proposals.squashed_gaussian_log_density`), and they enter the estimator
@@ -21,7 +21,7 @@ from narrowpass.sim import SimConfig, TwoRobotSim
 
 class PolicyProposal:
     """The shared per-robot policy (:class:`~narrowpass.rl.policy.SquashedGaussianPolicy`) as a
-    proposal (DESIGN §7, third proposal): each running robot draws ``u ~ N(mu(o), sigma(o)^2)`` on
+    proposal (docs/irl.md, third proposal): each running robot draws ``u ~ N(mu(o), sigma(o)^2)`` on
     its own observation ``o`` and acts ``a = vmax tanh(u)``, so the joint density of a sequence is
     the product of both robots' :func:`squashed_gaussian_log_density` over their running steps.
     The Gaussian noise comes from ``rng``, so samples are reproducible by seed.

@@ -1,4 +1,4 @@
-"""PPO (Stable-Baselines3) for the shared per-robot CNN policy (DESIGN §8).
+"""PPO (Stable-Baselines3) for the shared per-robot CNN policy (docs/learning.md).
 
 One :class:`~narrowpass.rl.policy.SquashedGaussianPolicy` acts for every robot slot of a
 :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv`; the reward is the simulator's hand-written one

@@ -7,14 +7,15 @@ and never sets ``TimeLimit.truncated`` (``shared/PITFALLS.md``).
 
 Spaces (per slot)
     observation ``Dict(image=Box(0, 255, (4, P, P), uint8), goal=Box((3,), float32))`` - the
-    robot's own view and goal vector (:func:`narrowpass.envs.pettingzoo.robot_observation_space`),
+    robot's own view (``P = config.view_pixels``: 100, 50 or 25, :mod:`narrowpass.sim`) and goal
+    vector (:func:`narrowpass.envs.pettingzoo.robot_observation_space`),
     with ``proprioception=True`` also ``motion`` (:attr:`narrowpass.sim.TwoRobotSim.motion`);
     action ``Box(-1, 1, (2,), float32)``, a velocity in units of ``vmax`` (a tanh-squashed policy
     covers it exactly; values outside are clipped by the simulator).
 Episodes
     A world's episode ends for both of its slots at once: when both robots are at their goals
     (``absorbing_goal``: a robot that arrives first is parked, gets reward 0 and its actions have
-    no effect - the fixed-horizon absorbing model of DESIGN §7), on a collision in
+    no effect - the fixed-horizon absorbing model of docs/irl.md), on a collision in
     ``collision="terminate"`` mode, or after ``max_steps`` (then ``TimeLimit.truncated`` is set).
     The world is then reset to a new problem and ``info["terminal_observation"]`` holds the last
     observation.
