@@ -56,6 +56,7 @@ Proprioception (optional, :attr:`TwoRobotSim.motion`)
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Literal, NamedTuple
 
@@ -221,13 +222,21 @@ def _step_kernel(occ: np.ndarray, origin: np.ndarray, res: float, half_cells: fl
 
 
 @numba.njit(cache=True, inline="always")
-def _fill_square(img: np.ndarray, ch: int, v0x: float, v0y: float, pix: float, cx: float, cy: float, half: float) -> None:
-    """Set the pixels of channel ``ch`` whose centres lie in the closed square around ``(cx, cy)``."""
-    p = img.shape[1]
+def _square_pixel_range(v0x: float, v0y: float, pix: float, cx: float, cy: float, half: float,
+                        p: int) -> tuple[int, int, int, int]:
+    """``(c_lo, c_hi, r_lo, r_hi)``: the pixels of a ``p x p`` view with pixel size ``pix`` whose
+    centres lie in the closed square around ``(cx, cy)`` (empty when ``lo > hi``)."""
     c_lo = max(int(math.ceil((cx - half - v0x) / pix - 0.5)), 0)
     c_hi = min(int(math.floor((cx + half - v0x) / pix - 0.5)), p - 1)
     r_lo = max(int(math.ceil((cy - half - v0y) / pix - 0.5)), 0)
     r_hi = min(int(math.floor((cy + half - v0y) / pix - 0.5)), p - 1)
+    return c_lo, c_hi, r_lo, r_hi
+
+
+@numba.njit(cache=True, inline="always")
+def _fill_square(img: np.ndarray, ch: int, v0x: float, v0y: float, pix: float, cx: float, cy: float, half: float) -> None:
+    """Set the pixels of channel ``ch`` whose centres lie in the closed square around ``(cx, cy)``."""
+    c_lo, c_hi, r_lo, r_hi = _square_pixel_range(v0x, v0y, pix, cx, cy, half, img.shape[1])
     for r in range(r_lo, r_hi + 1):
         for c in range(c_lo, c_hi + 1):
             img[ch, r, c] = 255
@@ -241,10 +250,7 @@ def _fill_square_coarse(img: np.ndarray, ch: int, v0x: float, v0y: float, pix: f
     overlap of two index ranges per axis, exactly what summing the fine pixels gives), as
     ``value[k]``."""
     p = img.shape[1]
-    c_lo = max(int(math.ceil((cx - half - v0x) / pix - 0.5)), 0)
-    c_hi = min(int(math.floor((cx + half - v0x) / pix - 0.5)), fine - 1)
-    r_lo = max(int(math.ceil((cy - half - v0y) / pix - 0.5)), 0)
-    r_hi = min(int(math.floor((cy + half - v0y) / pix - 0.5)), fine - 1)
+    c_lo, c_hi, r_lo, r_hi = _square_pixel_range(v0x, v0y, pix, cx, cy, half, fine)
     if c_lo > c_hi or r_lo > r_hi:
         return
     for r in range(r_lo // f, min(r_hi // f, p - 1) + 1):
@@ -471,22 +477,26 @@ class TwoRobotSim:
         """``(N,)``: worlds in which no robot is still running."""
         return ~self.active.any(axis=1)
 
-    def state(self) -> dict[str, np.ndarray]:
-        """Copies of every array that the next :meth:`step` and :meth:`observe` depend on (the map
-        and the config aside): restored by :meth:`set_state`, e.g. to resume training exactly."""
+    def _state_arrays(self) -> dict[str, np.ndarray]:
+        """Every array that the next :meth:`step` and :meth:`observe` depend on (the map and the config aside)."""
         rewards, codes, reached, terminated = self._buffers
-        arrays = {"positions": self.positions, "goals": self.goals, "active": self.active, "steps": self.steps,
-                  "before": self._before, "rewards": rewards, "codes": codes, "reached": reached,
-                  "terminated": terminated}
-        return {k: v.copy() for k, v in arrays.items()}
+        return {"positions": self.positions, "goals": self.goals, "active": self.active, "steps": self.steps,
+                "before": self._before, "rewards": rewards, "codes": codes, "reached": reached, "terminated": terminated}
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Copies of :meth:`_state_arrays`: restored by :meth:`set_state`, e.g. to resume training exactly."""
+        return {k: v.copy() for k, v in self._state_arrays().items()}
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
         """Restore a :meth:`state` of a simulator with the same ``num_envs`` (copied in place)."""
-        rewards, codes, reached, terminated = self._buffers
-        for name, target in (("positions", self.positions), ("goals", self.goals), ("active", self.active),
-                             ("steps", self.steps), ("before", self._before), ("rewards", rewards), ("codes", codes),
-                             ("reached", reached), ("terminated", terminated)):
-            value = np.asarray(state[name])
-            if value.shape != target.shape:
-                raise ValueError(f"simulator state {name!r} has shape {value.shape}, this simulator {target.shape}")
-            np.copyto(target, value, casting="same_kind")
+        copy_state_into("simulator", self._state_arrays(), state)
+
+
+def copy_state_into(owner: str, targets: dict[str, np.ndarray], state: Mapping[str, object]) -> None:
+    """Copy each ``state[name]`` into ``targets[name]`` in place, refusing one whose shape differs
+    (``owner``, e.g. ``"simulator"``, names whose state it is in the message)."""
+    for name, target in targets.items():
+        value = np.asarray(state[name])
+        if value.shape != target.shape:
+            raise ValueError(f"{owner} state {name!r} has shape {value.shape}, this {owner} {target.shape}")
+        np.copyto(target, value, casting="same_kind")

@@ -50,7 +50,7 @@ from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.errors import ConfigError, InvalidStateError
 from narrowpass.problems import resolve_map, resolve_scenario
 from narrowpass.scenarios import Scenario, sample_problem
-from narrowpass.sim import SimConfig, TwoRobotSim
+from narrowpass.sim import SimConfig, TwoRobotSim, copy_state_into
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -213,12 +213,8 @@ class RobotSlotVecEnv(VecEnv):
         """Restore a :meth:`state` (same map, scenario and ``num_worlds``); returns the observation the
         last step (or reset) returned, so that training goes on as if never interrupted."""
         self.sim.set_state({k[len("sim."):]: v for k, v in state.items() if k.startswith("sim.")})
-        for name, target in (("episode", self._episode), ("ep_return", self._ep_return), ("ep_len", self._ep_len),
-                             ("demo_start", self._demo_start)):
-            value = np.asarray(state[name])
-            if value.shape != target.shape:
-                raise ValueError(f"environment state {name!r} has shape {value.shape}, this environment {target.shape}")
-            np.copyto(target, value, casting="same_kind")
+        copy_state_into("environment", {"episode": self._episode, "ep_return": self._ep_return,
+                                        "ep_len": self._ep_len, "demo_start": self._demo_start}, state)
         self._next_problem, self._seed = int(state["next_problem"]), int(state["seed"])
         return self._observe()
 
