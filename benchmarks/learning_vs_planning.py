@@ -15,6 +15,12 @@ Usage::
         [--instances 20] [--budget 5] [--scenarios swap,follow] [--escape-steps K] \\
         [--shield-samples M --stall-steps W [--shield joint,prioritized,independent]] [--out results/rl]
 
+``--first-seed S`` draws the queries from seeds ``S, S + 1, ...`` instead (a range never used
+while developing, for a claim); ``--no-mask`` adds each masked policy (the fast learner's) run
+without its valid-action mask; ``--expert-cache DIR`` keeps the expert's reference lengths per
+scenario and seed range (they take ~1 s a query). Policies named ``GROUP/SEED`` (several
+training seeds of one method) are also summarized per group: mean and standard deviation over
+the seeds of success, refused moves and median length ratio.
 ``--escape-steps K`` adds each policy with the randomized escape after a blocked move;
 ``--shield-samples M`` (with ``--escape-steps K --stall-steps W``) adds each policy behind the
 safety filter, with the escape started by a stall (see
@@ -49,7 +55,8 @@ def plot_learning_curves(curves: dict[str, Path], path: Path, window: int = 50) 
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, file in curves.items():
-        c = [e for e in json.loads(file.read_text()) if not e.get("demo_start")]  # episodes of fresh problems
+        # episodes of fresh problems (the fast learner's curve also has one row per update, without "success")
+        c = [e for e in json.loads(file.read_text()) if "success" in e and not e.get("demo_start")]
         if len(c) >= window:
             steps = np.array([e["steps"] for e in c])[window - 1:]
             succ = np.convolve([float(e["success"]) for e in c], np.ones(window) / window, mode="valid")
@@ -89,10 +96,32 @@ def plot_success_vs_time(report: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
+def seed_groups(summaries: list[dict]) -> list[dict]:
+    """Mean and standard deviation over training seeds of the policies named ``policy: GROUP/SEED[ + variant]``."""
+    groups: dict[str, list[dict]] = {}
+    for s in summaries:
+        name = s["method"]
+        if name.startswith("policy: ") and "/" in name:
+            label, _, rest = name.removeprefix("policy: ").partition("/")
+            variant = rest.partition(" + ")[2]
+            groups.setdefault(f"policy: {label}" + (f" + {variant}" if variant else ""), []).append(s)
+    out = []
+    for name, members in groups.items():
+        def stat(key: str, scale: float = 1.0, members: list[dict] = members) -> tuple[float, float]:
+            xs = np.array([scale * m[key] for m in members], dtype=float)
+            return float(xs.mean()), float(xs.std(ddof=1)) if len(xs) > 1 else 0.0
+        out.append({"method": name, "seeds": len(members), "success": stat("success_rate", 100.0),
+                    "collisions": stat("collisions"), "relative_length": stat("relative_length")})
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", action="append", default=[], help="NAME=CHECKPOINT (repeatable)")
     ap.add_argument("--instances", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=10_000, help="seed of the first query (default 10000)")
+    ap.add_argument("--no-mask", action="store_true", help="also run every masked policy without its mask")
+    ap.add_argument("--expert-cache", default=None, help="folder for the expert's reference lengths")
     ap.add_argument("--budget", type=float, default=5.0)
     ap.add_argument("--scenarios", default="swap,follow")
     ap.add_argument("--planners", default=",".join(PLANNERS))
@@ -127,10 +156,18 @@ def main() -> None:
     policies = dict(p.split("=", 1) for p in args.policy)
     report, md = {}, []
     for scenario in args.scenarios.split(","):
-        problems = held_out_problems(scenario, args.instances)
-        expert = expert_reference(problems)
+        problems = held_out_problems(scenario, args.instances, args.first_seed)
+        cache = (Path(args.expert_cache) / f"expert_{scenario}_{args.first_seed}_{args.instances}.json"
+                 if args.expert_cache else None)
+        if cache is not None and cache.exists():
+            expert = np.asarray(json.loads(cache.read_text()), dtype=float)
+        else:
+            expert = expert_reference(problems)
+            if cache is not None:
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_bytes(cache, json.dumps(expert.tolist()).encode())
         summaries, raw, rrtstar_rows = [], {}, None
-        for name in args.planners.split(","):
+        for name in [n for n in args.planners.split(",") if n]:
             rows = evaluate_method(name, problems, expert, args.budget)
             s = summarize(rows)
             if name == "rrtstar":
@@ -144,7 +181,13 @@ def main() -> None:
             if args.stall_steps:
                 hybrid.update(escape_steps=args.escape_steps, stall_steps=args.stall_steps)
             settings.append(hybrid)
-        for label, ck, params in [(label, ck, params) for params in settings for label, ck in policies.items()]:
+        from narrowpass.rl.masked_policy import is_masked_policy_checkpoint
+
+        runs = [(label, ck, params) for params in settings for label, ck in policies.items()
+                if not (params and is_masked_policy_checkpoint(ck))]  # a masked policy takes no filter or escape
+        if args.no_mask:
+            runs += [(label, ck, {"mask": False}) for label, ck in policies.items() if is_masked_policy_checkpoint(ck)]
+        for label, ck, params in runs:
             rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck, **params)
             for r in rows:  # the planner's name says which hybrid: "policy + shield 24 + ..."
                 r.method = f"policy: {label}{r.method.removeprefix('policy')}"
@@ -153,10 +196,22 @@ def main() -> None:
                 # the issue's time target: RRT*'s time to a cost comparable to the policy's own
                 summaries[-1]["rrtstar_time_to_match"] = time_to_reach(rrtstar_rows, expert,
                                                                        summaries[-1]["relative_length"])
-            raw[f"policy: {label}"] = [asdict(r) for r in rows]
-        report[scenario] = {"summaries": summaries, "expert_lengths": expert.tolist(), "raw": raw}
-        md.append(f"### {scenario}: {args.instances} held-out queries, planners' budget {args.budget:g} s\n")
+            raw[summaries[-1]["method"]] = [asdict(r) for r in rows]
+        groups = seed_groups(summaries)
+        report[scenario] = {"summaries": summaries, "groups": groups, "expert_lengths": expert.tolist(), "raw": raw,
+                            "seeds": [args.first_seed, args.first_seed + args.instances - 1]}
+        md.append(f"### {scenario}: {args.instances} held-out queries (seeds {args.first_seed}..."
+                  f"{args.first_seed + args.instances - 1}), planners' budget {args.budget:g} s\n")
         md.append(format_summary(summaries))
+        if groups:
+            md.append("\n| method | training seeds | success % (mean ± sd) | refused moves (mean ± sd) | "
+                      "length / expert, median (mean ± sd) |")
+            md.append("|---|---|---|---|---|")
+            for g in groups:
+                md.append(f"| {g['method']} | {g['seeds']} | {g['success'][0]:.1f} ± {g['success'][1]:.1f} | "
+                          f"{g['collisions'][0]:.0f} ± {g['collisions'][1]:.0f} | "
+                          f"{g['relative_length'][0]:.3f} ± {g['relative_length'][1]:.3f} |")
+            md.append("")
         rs = next((s for s in summaries if s["method"] == "rrtstar"), None)
         if rs is not None:
             md.append(f"\nRRT* median time to reach 1.2 x the expert's length: {rs['rrtstar_time_to_1.2x_expert']:.3f} s\n")

@@ -10,7 +10,7 @@ it, is counted as *pressed against the lip*.
 
 Usage::
 
-    .venv/bin/python benchmarks/policy_failures.py [--policy src/narrowpass/data/policy.pt] \\
+    .venv/bin/python benchmarks/policy_failures.py [--policy src/narrowpass/data/policy_sb3.pt] \\
         [--scenario swap] [--instances 100] [--first-seed 10000] [--seed 0] [--escape-steps K] [--stall-steps W] \\
         [--shield-samples M] [--shield joint|prioritized|independent] [--deterministic] [--out FILE.json]
 """

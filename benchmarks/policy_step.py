@@ -21,7 +21,12 @@ It also prints:
 - the policy's cost per world when ``--batch`` worlds share one forward pass: the throughput of
   queries answered together, rather than one query's latency.
 
+For a masked policy (the fast learner's, the shipped one since 2026-12-17) it prints instead the
+parts of its step: render both 25 x 25 views, both robots' own valid-action masks, the NumPy
+forward pass (and torch's, for comparison), drawing the actions, the simulator step, and their sum.
+
 Usage: ``.venv/bin/python benchmarks/policy_step.py [--policy CHECKPOINT] [--samples 24] [--batch 32] [--seconds 2]``
+(the squashed-Gaussian policy: ``--policy src/narrowpass/data/policy_sb3.pt``)
 """
 
 from __future__ import annotations
@@ -39,6 +44,21 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from env_step import rate  # noqa: E402
+
+
+def moving_steps(sim: object, problem: object) -> callable:
+    """A call that makes one moving step of ``sim`` (swept checks included), back and forth near the
+    problem's starts, resetting before the step limit."""
+    calls = [0]
+    jiggle = np.array([[[0.5, 0.5], [-0.5, 0.5]]])
+
+    def step() -> None:
+        calls[0] += 1
+        if calls[0] % 300 == 0:
+            sim.reset(problem.starts[None], problem.goals[None])
+        sim.step(jiggle if calls[0] % 2 else -jiggle)
+
+    return step
 
 
 def main() -> None:
@@ -64,6 +84,11 @@ def main() -> None:
     from narrowpass.sim import SimConfig, TwoRobotSim
 
     problem = held_out_problems("swap", 1)[0]
+    from narrowpass.rl.masked_policy import is_masked_policy_checkpoint
+
+    if is_masked_policy_checkpoint(args.policy or DEFAULT_POLICY):
+        masked_step(problem, args.policy or DEFAULT_POLICY, args.seconds, args.steps)
+        return
     cfg = SimConfig(robot_size=problem.robot_size)
     policy, _ = load_policy(args.policy or DEFAULT_POLICY)
     controller = PolicyController(policy, deterministic=False)
@@ -81,16 +106,7 @@ def main() -> None:
     blocked = np.repeat([[[-cfg.vmax, 0.0], [cfg.vmax, 0.0]]], args.samples, axis=0)
     wall = np.array([[problem.grid.extent[0] + 0.5 * cfg.robot_size + 1e-3, 1.0], [5.0, 3.5]])
 
-    calls = [0]
-    jiggle = np.array([[[0.5, 0.5], [-0.5, 0.5]]])
-
-    def step_sim() -> None:
-        # a moving step (swept checks included), back and forth near the starts; reset before the step limit
-        calls[0] += 1
-        if calls[0] % 300 == 0:
-            sim.reset(problem.starts[None], problem.goals[None])
-        sim.step(jiggle if calls[0] % 2 else -jiggle)
-
+    step_sim = moving_steps(sim, problem)
     parts = {
         "render both views (TwoRobotSim.observe)": lambda: sim.observe(images, goal),
         "policy action, both robots (PolicyController)": lambda: controller(images, goal, cfg.vmax, motion),
@@ -140,6 +156,63 @@ def main() -> None:
     bare = micros[names[0]] + micros[names[3]] + micros[names[5]]
     print(f"floor without the network (render + filter's one check + step), {args.steps} steps: "
           f"{bare * args.steps / 1e3:.1f} ms")
+
+
+def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) -> None:
+    """The parts of one step of a masked policy (module docstring), in µs, and their sum."""
+    import torch
+
+    from narrowpass.actions import valid_action_mask
+    from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
+    from narrowpass.sim import SimConfig, TwoRobotSim
+
+    policy, _ = load_masked_policy(checkpoint)
+    controller = MaskedPolicyController(policy)
+    cfg = SimConfig(robot_size=problem.robot_size, view_pixels=policy.config.view_pixels)
+    sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
+    sim.reset(problem.starts[None], problem.goals[None])
+    p = cfg.view_pixels
+    images, goal = np.empty((1, 2, 4, p, p), np.uint8), np.empty((1, 2, 3), np.float32)
+    sim.observe(images, goal)
+    actions, rng = controller.actions, np.random.default_rng(0)
+    mask = valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, cfg.step_length,
+                             policy.config.mask_rule)
+    logits = controller.logits(images.reshape(2, 4, p, p), goal.reshape(2, 3))
+    image_t, goal_t = torch.from_numpy(images.reshape(2, 4, p, p)), torch.from_numpy(goal.reshape(2, 3))
+
+    def torch_forward() -> None:
+        with torch.no_grad():
+            policy(image_t, goal_t)
+
+    def draw() -> None:  # the controller's sampling alone, on logits already computed
+        z = np.where(mask.reshape(2, -1), logits.astype(np.float64), -np.inf)
+        q = np.exp(z - z.max(axis=1, keepdims=True))
+        c = np.cumsum(q, axis=1)
+        np.minimum((c <= rng.random((2, 1)) * c[:, -1:]).sum(axis=1), q.shape[1] - 1)
+
+    step_sim = moving_steps(sim, problem)
+    def whole() -> None:  # what PolicyPlanner does per step
+        sim.observe(images, goal)
+        own = valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, cfg.step_length,
+                                policy.config.mask_rule)
+        sim.step(controller.velocities[controller(images, goal, own, rng)] * cfg.vmax)
+        if sim.done[0]:
+            sim.reset(problem.starts[None], problem.goals[None])
+
+    parts = {f"render both views ({p} x {p})": lambda: sim.observe(images, goal),
+             "both robots' own valid-action masks": lambda: valid_action_mask(
+                 sim.collision_model, sim.positions, sim.active, actions, cfg.step_length, policy.config.mask_rule),
+             "network, NumPy forward pass (batch of 2)": lambda: controller.logits(images.reshape(2, 4, p, p),
+                                                                                   goal.reshape(2, 3)),
+             "network, torch forward pass (for comparison)": torch_forward,
+             "draw both actions from the masked categorical": draw,
+             "simulator step (TwoRobotSim.step)": step_sim,
+             "one whole step (as PolicyPlanner runs it)": whole}
+    print(f"{'part of one step (masked policy)':52s} {'us / step':>10s}")
+    for name, fn in parts.items():
+        micros = 1e6 / rate(fn, seconds)
+        print(f"{name:52s} {micros:10.1f}")
+    print(f"{steps} whole steps: {micros * steps / 1e3:.1f} ms")
 
 
 if __name__ == "__main__":

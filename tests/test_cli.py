@@ -107,35 +107,38 @@ def test_irl_choice_estimator_additive_network_sample_cache_and_irl_eval(tmp_pat
 @pytest.mark.slow
 def test_plan_with_the_shipped_policy(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
-    from narrowpass.rl.policy import load_policy
-    from narrowpass.rl.policy_planner import DEFAULT_POLICY
+    from narrowpass.rl.masked_policy import load_masked_policy
+    from narrowpass.rl.policy_planner import DEFAULT_POLICY, SB3_POLICY
 
-    _, meta = load_policy(DEFAULT_POLICY)
-    assert meta["command"].startswith("narrowpass train") and "seed" in meta["config"]
+    _, meta = load_masked_policy(DEFAULT_POLICY)
+    assert meta["command"].startswith("narrowpass train") and meta["config"]["mask_rule"] == "any"
     code = main(["plan", "--planner", "policy", "--time", "60", "--seed", "0", "--gif", str(tmp_path / "p.gif"),
                  "--gif-every", "8"])
     out = capsys.readouterr().out
-    # The shipped policy solves the reference query of seed 0 (exit status 0; 3 would be unsolved),
-    # deterministically: its action noise is seeded by the query's seed. 42 of its moves would have
-    # hit a wall and are refused by the executor; the simulated run then blocks none.
+    # The shipped masked policy solves the reference query of seed 0 (exit status 0; 3 would be unsolved),
+    # deterministically (its actions are drawn from the query's seed), and its own masks leave the
+    # simulator nothing to refuse.
     assert code == 0, out
     assert "planner      policy" in out and "status       exact" in out, out
-    assert "cost         25.852 m" in out and "iterations 163" in out, out
-    assert "refused      42 moves\n" in out, out
-    assert "executed     161 env steps, 0 blocked moves, reached [True, True]" in out, out
-    assert Image.open(tmp_path / "p.gif").n_frames == 21  # 161 steps, every 8th frame
-    # behind the safety filter, with the stall escape: solved too, and no move is refused
-    code = main(["plan", "--planner", "policy", "--time", "60", "--seed", "0", "--shield-samples", "8",
-                 "--escape-steps", "3", "--stall-steps", "20"])
+    assert "cost         23.674 m" in out and "iterations 122" in out, out
+    assert "refused      0 moves\n" in out, out
+    assert "executed     122 env steps, 0 blocked moves, reached [True, True]" in out, out
+    assert Image.open(tmp_path / "p.gif").n_frames == 16  # 122 steps, every 8th frame
+    # the squashed-Gaussian policy behind the safety filter, with the stall escape: solved too, no move refused
+    code = main(["plan", "--planner", "policy", "--policy", str(SB3_POLICY), "--time", "60", "--seed", "0",
+                 "--shield-samples", "8", "--escape-steps", "3", "--stall-steps", "20"])
     out = capsys.readouterr().out
     assert code == 0 and "status       exact" in out and "cost         27.706 m" in out, out
     assert "refused      0 moves (shield interventions 21, stalls 13, escape steps 22)" in out, out
     assert "planner      policy + shield 8 + escape 3 on stall 20" in out
+    # the masked policy takes no filter
+    assert main(["plan", "--planner", "policy", "--time", "60", "--shield-samples", "8"]) == 1
+    assert "safety filter and the escape are for squashed-Gaussian policies" in capsys.readouterr().err
     assert main(["plan", "--planner", "rrtconnect", "--shield-samples", "8"]) == 1
     assert "options of --planner policy" in capsys.readouterr().err
     # evaluate names the hybrid
-    assert main(["evaluate", "--methods", "policy", "--instances", "1", "--shield-samples", "4", "--escape-steps", "3",
-                 "--stall-steps", "20", "--shield", "prioritized"]) == 0
+    assert main(["evaluate", "--methods", "policy", "--policy", str(SB3_POLICY), "--instances", "1", "--shield-samples", "4",
+                 "--escape-steps", "3", "--stall-steps", "20", "--shield", "prioritized"]) == 0
     assert "| policy + shield 4 prioritized + escape 3 on stall 20 | 1 |" in capsys.readouterr().out
 
 
@@ -195,7 +198,8 @@ def test_train_calibrates_the_goal_bonus_on_the_demonstrations(tmp_path, capsys)
 
     save_policy(start, make_policy(robot_observation_space(SimConfig(), 20.0)), {"command": "test"})
     # with a starting policy, --demos serves only the calibration (no behaviour cloning)
-    assert main(["train", "--reward", "true", "--demos", str(demos), "--init-policy", str(start), "--goal-bonus", "auto",
+    assert main(["train", "--learner", "sb3", "--reward", "true", "--demos", str(demos), "--init-policy", str(start),
+                 "--goal-bonus", "auto",
                  "--normalize-reward", "--critic-warmup", "32", "--timesteps", "64", "--worlds", "1",
                  "--out", str(out)]) == 0
     printed = capsys.readouterr().out

@@ -18,7 +18,7 @@ from narrowpass.irl.loss import trajectory_reward  # noqa: E402
 from narrowpass.irl.maxent import train  # noqa: E402
 from narrowpass.irl.samples import ProblemSet  # noqa: E402
 from narrowpass.rl.policy import PolicyController  # noqa: E402
-from narrowpass.rl.policy_planner import PolicyPlanner  # noqa: E402
+from narrowpass.rl.policy_planner import DEFAULT_POLICY, SB3_POLICY, PolicyPlanner  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_policy_planner_leaves_threads_and_the_global_generator_alone(query, cal
             return _original(self, *args, **kwargs)
 
         monkeypatch.setattr(PolicyController, method, recording)
-    planner = PolicyPlanner(max_steps=15, **params)
+    planner = PolicyPlanner(checkpoint=SB3_POLICY, max_steps=15, **params)
     torch.manual_seed(1234)
     state = torch.random.get_rng_state()
     result = planner.solve(query, 30.0, seed=5)
@@ -56,11 +56,17 @@ def test_policy_planner_leaves_threads_and_the_global_generator_alone(query, cal
     assert result.path is not None and result.iterations == 15
 
 
-def test_policy_planner_results_depend_on_the_query_seed_only(query):
-    planner = PolicyPlanner(max_steps=15)
+@pytest.mark.parametrize("checkpoint", [DEFAULT_POLICY, SB3_POLICY], ids=["masked", "squashed-gaussian"])
+def test_policy_planner_results_depend_on_the_query_seed_only(query, checkpoint):
+    planner = PolicyPlanner(checkpoint=checkpoint, max_steps=15)
     torch.manual_seed(0)
+    np.random.seed(0)
+    torch_state, numpy_state = torch.random.get_rng_state(), np.random.get_state()
     first = planner.solve(query, 30.0, seed=5).path
-    torch.manual_seed(1)  # the global generator plays no part
+    assert torch.equal(torch.random.get_rng_state(), torch_state)
+    assert np.array_equal(np.random.get_state()[1], numpy_state[1])
+    torch.manual_seed(1)  # the global generators play no part
+    np.random.seed(1)
     again = planner.solve(query, 30.0, seed=5).path
     other = planner.solve(query, 30.0, seed=6).path
     np.testing.assert_array_equal(first, again)
@@ -69,7 +75,7 @@ def test_policy_planner_results_depend_on_the_query_seed_only(query):
 
 def test_controller_noise_comes_from_the_generator_it_is_given(query):
     """The same draws as the global generator seeded alike (so seeded results did not change)."""
-    planner = PolicyPlanner(max_steps=1)
+    planner = PolicyPlanner(checkpoint=SB3_POLICY, max_steps=1)
     p = planner.config.view_pixels
     rng = np.random.default_rng(0)
     images = rng.choice([0, 255], size=(3, 2, 4, p, p)).astype(np.uint8)

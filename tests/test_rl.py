@@ -252,17 +252,6 @@ def test_squashed_policy_density_is_exact_and_checkpoints_round_trip(tmp_path):
         load_policy(tmp_path / "missing.pt")
 
 
-@pytest.fixture(scope="module")
-def tiny_demos(tmp_path_factory):
-    from narrowpass.demos import ExpertConfig, GenerationSpec, generate
-    from narrowpass.demos.dataset import sim_config_to_dict
-
-    out = tmp_path_factory.mktemp("rl") / "demos.h5"
-    spec = GenerationSpec(n=3, seed=0, chunk_size=3, expert=ExpertConfig(candidates=2, time_budget=1.0).to_dict(),
-                          sim_config=sim_config_to_dict(SimConfig()))
-    return generate(spec, out, progress=False), out
-
-
 def test_demonstration_motion_is_the_previous_step_of_the_demonstration(tiny_demos):
     from narrowpass.rl.bc import demonstration_steps
 

@@ -322,8 +322,23 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+SB3_ONLY_TRAIN_OPTIONS = (("demo_resets", "--demo-resets"), ("proprioception", "--proprioception"))
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     command = args.command_line  # recorded in the checkpoint
+    if args.learner == "fast":
+        return _train_fast(args, command)
+    scenario = args.scenario or "swap"
+    if scenario == "both":
+        raise ConfigError("scenario", "--scenario both (swap and follow mixed) is a fast-learner option: --learner fast")
+    for name, option in (("view_pixels", "--view-pixels"), ("encoder", "--encoder"), ("mask_rule", "--mask-rule")):
+        if getattr(args, name) is not None:
+            raise ConfigError(name, f"{option} is an option of the fast learner (--learner fast)")
+    if args.all_actions:
+        raise ConfigError("valid_actions_only", "--all-actions is an option of the fast learner (--learner fast)")
+    if args.shaping != 1.0:
+        raise ConfigError("geodesic_shaping", "--shaping is an option of the fast learner (--learner fast)")
     if args.algo == "bc":
         from narrowpass.rl.bc import BCConfig, train_bc
 
@@ -343,22 +358,63 @@ def _cmd_train(args: argparse.Namespace) -> int:
         bc_epochs = 0 if args.init_policy and args.demo_resets > 0 else args.bc_epochs
         config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", demos=demos_for_config,
                            bc_epochs=bc_epochs, demo_resets=args.demo_resets, proprioception=args.proprioception,
-                           total_timesteps=args.timesteps, scenario=args.scenario,
-                           num_worlds=args.worlds, seed=args.seed,
+                           total_timesteps=args.timesteps or 150_000, scenario=scenario,
+                           num_worlds=args.worlds or 8, seed=args.seed,
                            goal_bonus=0.0 if args.goal_bonus == "auto" else float(args.goal_bonus),
                            critic_warmup=args.critic_warmup, normalize_reward=args.normalize_reward,
                            init_policy=args.init_policy or "")
         if args.goal_bonus == "auto":
             from dataclasses import replace
 
-            from narrowpass.rl.ppo import calibrated_goal_bonus
-
-            demos = args.demos or (_reward_demos(args.reward_checkpoint) if args.reward == "learned" else "")
-            if not demos:
-                raise ConfigError("goal_bonus", "--goal-bonus auto calibrates on demonstrations: pass --demos")
-            config = replace(config, goal_bonus=round(calibrated_goal_bonus(config, demos), 3))
-            print(f"goal bonus   {config.goal_bonus:g} per arriving robot (calibrated on {demos})")
+            config = replace(config, goal_bonus=_auto_goal_bonus(args))
         out = train_ppo(config, args.out, command=command)
+    print(f"policy       {out}")
+    return 0
+
+
+def _auto_goal_bonus(args: argparse.Namespace) -> float:
+    """``--goal-bonus auto``: calibrated on ``--demos`` or the learned reward's own demonstrations."""
+    from narrowpass.rl.ppo import PPOConfig, calibrated_goal_bonus
+
+    demos = args.demos or (_reward_demos(args.reward_checkpoint) if args.reward == "learned" else "")
+    if not demos:
+        raise ConfigError("goal_bonus", "--goal-bonus auto calibrates on demonstrations: pass --demos")
+    config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "")
+    bonus = round(calibrated_goal_bonus(config, demos), 3)
+    print(f"goal bonus   {bonus:g} per arriving robot (calibrated on {demos})")
+    return bonus
+
+
+def _train_fast(args: argparse.Namespace, command: str) -> int:
+    """``narrowpass train --learner fast``: the masked policy, by PPO (:mod:`narrowpass.rl.fast_ppo`)
+    or behaviour cloning (:func:`narrowpass.rl.bc.train_masked_bc`)."""
+    for name, option in SB3_ONLY_TRAIN_OPTIONS:
+        if getattr(args, name):
+            raise ConfigError(name, f"{option} is an option of the Stable-Baselines3 learner (--learner sb3)")
+    if args.reward == "airl":
+        raise ConfigError("reward", "--reward airl trains with the Stable-Baselines3 learner (--learner sb3)")
+    from narrowpass.rl.masked_policy import MaskedPolicyConfig
+
+    policy_kw = {"view_pixels": args.view_pixels or 25, "encoder": args.encoder or "small",
+                 "mask_rule": args.mask_rule or "any"}
+    if args.algo == "bc":
+        from narrowpass.rl.bc import BCConfig, train_masked_bc
+
+        if not args.demos:
+            raise ConfigError("demos", "--algo bc needs --demos")
+        out = train_masked_bc(args.demos, BCConfig(epochs=args.bc_epochs, seed=args.seed), args.out,
+                              MaskedPolicyConfig(**policy_kw), command=command)
+    else:
+        from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
+
+        bonus = _auto_goal_bonus(args) if args.goal_bonus == "auto" else float(args.goal_bonus)
+        config = FastPPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", goal_bonus=bonus,
+                               normalize_reward=args.normalize_reward, scenario=args.scenario or "both",
+                               valid_actions_only=not args.all_actions, total_timesteps=args.timesteps or 3_000_000,
+                               geodesic_shaping=args.shaping, init_policy=args.init_policy or "",
+                               critic_warmup=args.critic_warmup,
+                               num_worlds=args.worlds or 32, seed=args.seed, **policy_kw)
+        out = train_fast_ppo(config, args.out, command=command)
     print(f"policy       {out}")
     return 0
 
@@ -435,6 +491,9 @@ def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
                    help=prefix + "safety filter: draw M actions per robot and execute only valid moves (the "
                                  "policy's own action first, then the samples by likelihood, then standing "
                                  "still), so no move is ever refused (default 0 = off)")
+    p.add_argument("--no-mask", action="store_true",
+                   help=prefix + "run a masked policy (the fast learner's) without its valid-action mask: its moves "
+                                 "may then be refused")
     p.add_argument("--shield", default="joint", choices=["joint", "prioritized", "independent"],
                    help=prefix + "who the filter checks: the best jointly valid pair (centralized), robot 0 first "
                                  "and robot 1 given robot 0's move (one message), or each robot alone against any "
@@ -449,8 +508,10 @@ def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner
     params = {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps, "shield_samples": args.shield_samples}
     if args.shield != "joint":
         params["shield"] = args.shield
-    if "policy" not in names and (args.policy or any(params.values())):
-        raise ConfigError(field, f"--policy, --escape-steps, --stall-steps, --shield-samples and --shield are "
+    if args.no_mask:
+        params["mask"] = False
+    if "policy" not in names and (args.policy or any(v for v in params.values() if v is not False) or args.no_mask):
+        raise ConfigError(field, f"--policy, --escape-steps, --stall-steps, --shield-samples, --shield and --no-mask are "
                                  f"options of {owner}")
     if "policy" in names:
         import torch
@@ -599,22 +660,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_irl, outputs={"out": None, "plot": FIGURE_SUFFIXES, "sample_cache": FOLDER})
 
     p = sub.add_parser("train", help="train the shared per-robot policy: behaviour cloning or PPO (needs the rl extra)",
-                       description="--algo bc fits the policy to demonstrations; --algo ppo trains it with PPO on the "
-                                   "hand-written, the true (expert cost), a learned IRL reward or AIRL's (learned "
-                                   "adversarially from --demos), optionally warm started by behaviour cloning (--demos, "
-                                   "--bc-epochs > 0). Checkpoints in --out; rerun the same command to resume. "
-                                   "Needs the rl extra: pip install 'narrowpass[rl]'.")
+                       description="--algo ppo trains it with PPO on the hand-written reward, the true (expert cost) "
+                                   "or a learned IRL reward; --algo bc fits it to --demos. The fast learner (the "
+                                   "default) trains the masked policy: valid actions only, each robot's own mask, "
+                                   "25 x 25 views and a small encoder, swap and follow mixed. --learner sb3 trains "
+                                   "the squashed-Gaussian policy with Stable-Baselines3 (also AIRL's reward, a "
+                                   "behaviour-cloning warm start, demo resets). Checkpoints in --out; rerun the same "
+                                   "command to resume. Needs the rl extra: pip install 'narrowpass[rl]'.")
     p.add_argument("--algo", default="ppo", choices=["ppo", "bc"])
+    p.add_argument("--learner", default="fast", choices=["fast", "sb3"],
+                   help="fast: the masked policy (narrowpass.rl.fast_ppo; default); sb3: the squashed-Gaussian "
+                        "policy with Stable-Baselines3 (narrowpass.rl.ppo)")
     p.add_argument("--reward", default="learned", choices=["hand", "true", "learned", "airl"],
-                   help="PPO reward (default learned); airl learns its reward adversarially from --demos")
+                   help="PPO reward (default learned); airl (sb3 learner) learns its reward adversarially from --demos")
     p.add_argument("--reward-checkpoint", default=None, help="IRL reward for --reward learned (from 'narrowpass irl')")
     p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start (--bc-epochs 0: "
                                                  "none), for AIRL's discriminator and for --goal-bonus auto (with "
                                                  "--init-policy: only for the last two)")
     p.add_argument("--init-policy", default=None, help="start PPO from this policy checkpoint (instead of --demos)")
     p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs (default 6)")
-    p.add_argument("--timesteps", type=int, default=150_000, help="PPO agent steps (default 150000)")
-    p.add_argument("--worlds", type=int, default=8, help="two-robot worlds stepped together (default 8)")
+    p.add_argument("--timesteps", type=_positive_int, default=None,
+                   help="PPO agent steps (default 3000000 with the fast learner, 150000 with sb3)")
+    p.add_argument("--worlds", type=_positive_int, default=None,
+                   help="two-robot worlds stepped together (default 32 with the fast learner, 8 with sb3)")
+    p.add_argument("--view-pixels", type=int, default=None, choices=[100, 50, 25],
+                   help="fast learner: pixels per side of each robot's view (default 25, area-averaged)")
+    p.add_argument("--encoder", default=None, choices=["small", "nature"],
+                   help="fast learner: the view encoder (default small; nature is the sb3 policy's CNN, for 50 or "
+                        "100 pixel views)")
+    p.add_argument("--mask-rule", default=None, choices=["any", "standing"],
+                   help="fast learner: each robot's valid moves keep clear of any move of the other robot (default "
+                        "any) or only of it standing where it is")
+    p.add_argument("--shaping", type=float, default=1.0, metavar="W",
+                   help="fast learner: weight of the potential-based geodesic progress term (default 1; 0 = off)")
+    p.add_argument("--all-actions", action="store_true",
+                   help="fast learner: sample every action, not only the valid ones (the simulator refuses the "
+                        "invalid ones; for comparison)")
     p.add_argument("--goal-bonus", type=_bonus, default=0.0,
                    help="reward on arrival added to a swapped-in reward (the true cost has no goal term; default 0); "
                         "'auto': 1.5 x the smallest bonus under which every demonstrated robot beats standing still "
@@ -630,7 +711,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--proprioception", action="store_true",
                    help="each robot also observes its last executed move and whether it was blocked (an --init-policy "
                         "without it is widened with zero weights)")
-    p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"])
+    p.add_argument("--scenario", default=None, choices=["both", "swap", "follow", "random"],
+                   help="training problems (default both = swap and follow mixed with the fast learner, swap with sb3)")
     p.add_argument("--seed", type=_non_negative_int, default=0)
     p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
     p.set_defaults(func=_cmd_train, outputs={"out": FOLDER})

@@ -12,7 +12,9 @@ Every method answers the same seeded queries (``PlanningProblem`` instances) thr
   expert's path for the same query (best of the expert's candidates, :func:`expert_reference`);
 - ``makespan``: seconds until both robots are at their goals, executing the path at the velocity
   limit (``time_parameterize`` at ``vmax dt`` per step);
-- ``seconds``: wall-clock planning time of the query (for a policy, the whole rollout).
+- ``seconds``: wall-clock planning time of the query (for a policy, the whole rollout);
+- ``seconds_per_step``: for a policy, one decision of both robots (views, masks, the network and
+  the simulator's step), the rollout's time over its steps.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ class QueryResult:
     seconds: float
     time_to_first_solution: float
     cost_history: list
+    seconds_per_step: float = math.nan  # a policy's decision for both robots, simulation step included
 
 
 def held_out_problems(scenario: str, n: int, first_seed: int = 10_000) -> list[PlanningProblem]:
@@ -95,7 +98,7 @@ def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], exp
         makespan = (len(time_parameterize(r.path, step)) - 1) * SimConfig().dt if r.solved else math.inf
         rows.append(QueryResult(planner.name, i, r.solved, int(r.stats.get("blocked_moves", 0)), length,
                                 length / expert_lengths[i], makespan, r.planning_time, r.time_to_first_solution,
-                                list(r.cost_history)))
+                                list(r.cost_history), float(r.stats.get("seconds_per_step", math.nan))))
     return rows
 
 
@@ -109,7 +112,8 @@ def summarize(rows: list[QueryResult]) -> dict:
             "collisions": int(sum(r.collisions for r in rows)), "relative_length": med([r.relative_length for r in ok]),
             "length": med([r.length for r in ok]), "makespan": med([r.makespan for r in ok]),
             "seconds": float(np.median([r.seconds for r in rows])),
-            "time_to_first": med([r.time_to_first_solution for r in ok])}
+            "time_to_first": med([r.time_to_first_solution for r in ok]),
+            "seconds_per_step": med([r.seconds_per_step for r in rows if math.isfinite(r.seconds_per_step)])}
 
 
 def time_to_reach(rows: list[QueryResult], expert_lengths: np.ndarray, factor: float) -> float:
@@ -129,8 +133,10 @@ def format_summary(summaries: list[dict]) -> str:
         return f"{value:.{digits}f}" if math.isfinite(value) else "–"
 
     lines = ["| method | queries | success | collisions (refused moves) | length / expert (median) | makespan s | "
-             "planning s (median) |", "|---|---|---|---|---|---|---|"]
+             "planning s (median) | µs per step (median) |", "|---|---|---|---|---|---|---|---|"]
     for s in summaries:
+        per_step = s.get("seconds_per_step", math.inf)
         lines.append(f"| {s['method']} | {s['queries']} | {100 * s['success_rate']:.0f} % | {s['collisions']} | "
-                     f"{median(s['relative_length'], 3)} | {median(s['makespan'], 1)} | {s['seconds']:.4f} |")
+                     f"{median(s['relative_length'], 3)} | {median(s['makespan'], 1)} | {s['seconds']:.4f} | "
+                     f"{median(1e6 * per_step, 0)} |")
     return "\n".join(lines)

@@ -7,6 +7,11 @@ pass) is a sample. The policy maximizes the exact log density of the demonstrate
 its tanh-squashed Gaussian, ``log pi(a / vmax | o)`` (demonstrations are recorded at 0.95 vmax,
 strictly inside the squashing range), with minibatch Adam; the best epoch on a held-out split
 of whole demonstrations is kept.
+
+The fast learner's masked policy (:mod:`narrowpass.rl.masked_policy`) is cloned the same way
+(:func:`masked_behaviour_cloning`): each demonstrated velocity becomes the nearest action of the
+policy's action set that the robot's own mask allows, and the loss is its cross-entropy under the
+masked categorical.
 """
 
 from __future__ import annotations
@@ -22,7 +27,11 @@ from tqdm import tqdm
 from narrowpass.errors import ConfigError
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from narrowpass.actions import ActionSet
     from narrowpass.demos.dataset import DemoDataset
+    from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig
     from narrowpass.rl.policy import SquashedGaussianPolicy
 
 
@@ -95,31 +104,46 @@ def behaviour_cloning(policy: SquashedGaussianPolicy, dataset: DemoDataset, conf
     The validation split and the minibatches come from ``np.random.default_rng(config.seed)``; the
     fit draws no torch random numbers, so the caller's random state is left as it was."""
     rng = np.random.default_rng(config.seed)
-    order = rng.permutation(len(dataset))
-    n_val = int(round(config.validation * len(dataset)))
-    val_obs, val_act = demonstration_pairs(dataset, sorted(order[:n_val].tolist())) if n_val else (None, None)
-    obs, act = demonstration_pairs(dataset, sorted(order[n_val:].tolist()))
+    train_ids, val_ids = _split(len(dataset), config, rng)
+    val_obs, val_act = demonstration_pairs(dataset, val_ids) if val_ids else (None, None)
+    obs, act = demonstration_pairs(dataset, train_ids)
+    return _fit(policy, len(act), lambda idx: -batch_log_prob(policy, obs, act, idx).mean(),
+                None if val_act is None else (len(val_act), lambda idx: batch_log_prob(policy, val_obs, val_act, idx).sum()),
+                config, rng, progress)
+
+
+def _split(n: int, config: BCConfig, rng: np.random.Generator) -> tuple[list[int], list[int]]:
+    """``(training, validation)`` demonstration indices: a seeded split of whole demonstrations."""
+    order = rng.permutation(n)
+    n_val = int(round(config.validation * n))
+    return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+
+
+def _fit(policy: torch.nn.Module, n: int, loss: Callable[[np.ndarray], torch.Tensor],
+         validation: tuple[int, Callable[[np.ndarray], torch.Tensor]] | None, config: BCConfig,
+         rng: np.random.Generator, progress: bool) -> list[dict]:
+    """Minibatch Adam on ``loss(rows)`` over ``n`` samples for ``config.epochs`` epochs, keeping the
+    epoch with the best summed validation log-likelihood ``validation = (m, log_lik(rows))``."""
     opt = torch.optim.Adam(policy.parameters(), lr=config.lr)
     best, best_state, history = -np.inf, None, []
     bar = tqdm(range(config.epochs), desc="behaviour cloning", unit="epoch", disable=not progress)
     for epoch in bar:
         policy.train()
-        perm = rng.permutation(len(act))
+        perm = rng.permutation(n)
         losses = []
         for start in range(0, len(perm), config.batch_size):
-            idx = perm[start:start + config.batch_size]
-            loss = -batch_log_prob(policy, obs, act, idx).mean()
+            value = loss(perm[start:start + config.batch_size])
             opt.zero_grad()
-            loss.backward()
+            value.backward()
             opt.step()
-            losses.append(float(loss.detach()))
+            losses.append(float(value.detach()))
         rec = {"epoch": epoch + 1, "train_nll": float(np.mean(losses))}
-        if val_act is not None:
+        if validation is not None:
+            m, log_lik = validation
             policy.eval()
             with torch.no_grad():
-                total = sum(float(batch_log_prob(policy, val_obs, val_act, np.arange(s, min(s + 1024, len(val_act)))).sum())
-                            for s in range(0, len(val_act), 1024))
-            rec["val_log_lik"] = total / len(val_act)
+                total = sum(float(log_lik(np.arange(s, min(s + 1024, m)))) for s in range(0, m, 1024))
+            rec["val_log_lik"] = total / m
             if rec["val_log_lik"] > best:
                 best = rec["val_log_lik"]
                 best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
@@ -128,6 +152,78 @@ def behaviour_cloning(policy: SquashedGaussianPolicy, dataset: DemoDataset, conf
     if best_state is not None:
         policy.load_state_dict(best_state)
     return history
+
+
+def masked_demonstration_steps(dataset: DemoDataset, episodes: list[int], actions: ActionSet, view_pixels: int,
+                               mask_rule: str = "any") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(images (N, 4, P, P) uint8, goal (N, 3), masks (N, K), targets (N,))`` of every robot step of
+    :func:`demonstration_steps`: each robot's own valid-action mask where it stood
+    (:func:`~narrowpass.actions.valid_action_mask`, the other robot parked once it has arrived) and
+    the valid action nearest to the demonstrated velocity."""
+    from narrowpass.actions import valid_action_mask
+    from narrowpass.geometry import CollisionModel
+
+    cfg = dataset.sim_config
+    obs, velocity, index = demonstration_steps(dataset, episodes, view_pixels)
+    model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
+    positions = np.empty((len(index), 2, 2))
+    active = np.empty((len(index), 2), dtype=bool)
+    for e in np.unique(index[:, 0]):
+        ep = dataset.episodes[e]
+        rows = np.flatnonzero(index[:, 0] == e)
+        d = np.linalg.norm(ep.positions - ep.goals, axis=-1) <= cfg.goal_tolerance  # (T + 1, 2)
+        first = np.where(d.any(axis=0), d.argmax(axis=0), len(d))  # first arrival per robot
+        positions[rows] = ep.positions[index[rows, 1]]
+        active[rows] = index[rows, 1][:, None] < first[None, :]
+    mask = valid_action_mask(model, positions, active, actions, cfg.step_length, mask_rule)[np.arange(len(index)),
+                                                                                            index[:, 2]]
+    distance = np.linalg.norm(actions.velocities[None] - velocity[:, None], axis=-1)  # both in units of vmax
+    targets = np.where(mask, distance, np.inf).argmin(axis=1)
+    return obs["image"], obs["goal"], mask, targets
+
+
+def masked_behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConfig = BCConfig(),
+                             progress: bool = True) -> list[dict]:
+    """Fit a :class:`~narrowpass.rl.masked_policy.MaskedPolicy` in place by the cross-entropy of the
+    demonstrated action under the masked categorical (the distribution it acts with)."""
+    from narrowpass.rl.masked_policy import masked_log_probs
+
+    rng = np.random.default_rng(config.seed)
+    train_ids, val_ids = _split(len(dataset), config, rng)
+    pc = policy.config
+
+    def tensors(ids: list[int]) -> tuple[torch.Tensor, ...]:
+        steps = masked_demonstration_steps(dataset, ids, pc.actions, pc.view_pixels, pc.mask_rule)
+        return tuple(torch.from_numpy(np.ascontiguousarray(x)) for x in steps)
+
+    def log_lik(data: tuple[torch.Tensor, ...], idx: np.ndarray) -> torch.Tensor:
+        img, goal, mask, target = (x[torch.from_numpy(idx)] for x in data)
+        logits, _ = policy(img, goal)
+        return masked_log_probs(logits, mask).gather(1, target[:, None]).sum()
+
+    train = tensors(train_ids)
+    val = tensors(val_ids) if val_ids else None
+    return _fit(policy, len(train[3]), lambda idx: -log_lik(train, idx) / len(idx),
+                None if val is None else (len(val[3]), lambda idx: log_lik(val, idx)), config, rng, progress)
+
+
+def train_masked_bc(demos: str | Path, config: BCConfig, out: str | Path, policy_config: MaskedPolicyConfig | None = None,
+                    progress: bool = True, command: str = "") -> Path:
+    """Behaviour cloning of a fresh masked policy (the fast learner's network) on ``demos``; writes
+    and returns ``<out>/policy.pt``."""
+    from narrowpass.demos import load_dataset
+    from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, save_masked_policy
+
+    ds = load_dataset(demos, load_observations=False)
+    policy_config = policy_config or MaskedPolicyConfig()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        policy = MaskedPolicy(policy_config)
+    history = masked_behaviour_cloning(policy, ds, config, progress=progress)
+    path = Path(out) / "policy.pt"
+    save_masked_policy(path, policy.eval(), {"command": command, "algo": "bc",
+                                             "config": {**asdict(config), "demos": str(demos)}, "history": history})
+    return path
 
 
 def train_bc(demos: str | Path, config: BCConfig, out: str | Path, progress: bool = True, command: str = "") -> Path:

@@ -1,6 +1,14 @@
 """The learned policy as a planner: each robot runs the shared policy on its own observation in
 the simulator (decentralized execution), and the executed joint trajectory is the plan.
 
+Two kinds of checkpoint. A *masked* policy (:mod:`narrowpass.rl.masked_policy`, the fast
+learner's, shipped as :data:`DEFAULT_POLICY`) acts on its own 25 x 25 view with its own
+valid-action mask (:func:`narrowpass.actions.valid_action_mask`, the rule it was trained with),
+its actions drawn from the query's generator; ``mask=False`` runs it without the mask, to show
+what the mask does. The escape and the safety filter below are for *squashed-Gaussian* policies
+(:mod:`narrowpass.rl.policy`, :data:`SB3_POLICY`), which can propose invalid moves.
+``result.stats["seconds_per_step"]`` is one decision of both robots, the simulator's step included.
+
 Planning time is the whole rollout's inference and simulation. The trajectory is valid by
 construction (the simulator blocks colliding moves) and is re-validated like every other
 planner's path; when both robots end within the goal tolerance, the last tiny move onto the
@@ -61,13 +69,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from narrowpass.actions import valid_action_mask
 from narrowpass.errors import ConfigError, check_choice, check_number
 from narrowpass.geometry import worst_case_separation
 from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.rl.masked_policy import MaskedPolicyController, is_masked_policy_checkpoint, load_masked_policy
 from narrowpass.rl.policy import PolicyController, load_policy
 from narrowpass.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
 
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
+"""The shipped policy: the fast learner's masked policy (``data/policy.json`` says how it was made)."""
+SB3_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy_sb3.pt"
+"""The squashed-Gaussian policy shipped until 2026-12-17 (Stable-Baselines3 learner; the hybrids' base)."""
 SHIELDS = ("joint", "prioritized", "independent")
 
 
@@ -82,7 +95,7 @@ class PolicyPlanner(Planner):
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = False,
                  config: SimConfig | None = None, simplify: bool = False, escape_steps: int = 0,
                  shield_samples: int = 0, stall_steps: int = 0, stall_distance: float = 0.3,
-                 shield: str = "joint") -> None:
+                 shield: str = "joint", mask: bool = True) -> None:
         super().__init__(simplify=simplify)
         for field_name, value in (("escape_steps", escape_steps), ("shield_samples", shield_samples),
                                   ("stall_steps", stall_steps)):
@@ -101,16 +114,33 @@ class PolicyPlanner(Planner):
         self.stall_steps = stall_steps
         self.stall_distance = float(stall_distance)
         self.shield = shield
+        if not isinstance(mask, bool):
+            raise ConfigError("mask", f"must be True or False, got {mask!r}")
         self.checkpoint = Path(checkpoint) if checkpoint is not None else DEFAULT_POLICY
-        policy, self.meta = load_policy(self.checkpoint)
-        self.controller = PolicyController(policy, deterministic=deterministic)
         self.max_steps = int(max_steps)
         self.config = config or SimConfig()
+        self.masked: MaskedPolicyController | None = None
+        if is_masked_policy_checkpoint(self.checkpoint):
+            if shield_samples or escape_steps:
+                raise ConfigError("shield_samples" if shield_samples else "escape_steps",
+                                  f"{self.checkpoint} is a masked policy: it never proposes a move its own view rules "
+                                  "out, so the safety filter and the escape are for squashed-Gaussian policies")
+            policy, self.meta = load_masked_policy(self.checkpoint)
+            self.masked = MaskedPolicyController(policy, deterministic=deterministic, use_mask=mask)
+            self.config = replace(self.config, view_pixels=policy.config.view_pixels)
+            self.controller = None
+            return
+        if not mask:
+            raise ConfigError("mask", f"{self.checkpoint} is a squashed-Gaussian policy, which has no valid-action mask")
+        policy, self.meta = load_policy(self.checkpoint)
+        self.controller = PolicyController(policy, deterministic=deterministic)
 
     @property
     def name(self) -> str:
         """``policy``, or the hybrid it is (results, evaluation tables and pictures show it)."""
         parts = ["policy"]
+        if self.masked is not None and not self.masked.use_mask:
+            parts.append("no mask")
         if self.shield_samples:
             parts.append(f"shield {self.shield_samples}" + (f" {self.shield}" if self.shield != "joint" else ""))
         if self.escape_steps:
@@ -123,6 +153,10 @@ class PolicyPlanner(Planner):
         super().prepare(checker)
         p = self.config.view_pixels
         images, vectors = np.zeros((1, 2, 4, p, p), np.uint8), np.zeros((1, 2, 3), np.float32)
+        if self.masked is not None:  # compile (or load) the mask kernel and warm the forward pass, outside the query
+            valid_action_mask(checker.model, np.zeros((1, 2, 2)), np.ones((1, 2), bool), self.masked.actions, 0.1)
+            self.masked(images, vectors, np.ones((1, 2, self.masked.actions.size), bool), np.random.default_rng(0))
+            return
         warm_up = torch.Generator()  # throwaway noise: the warm-up leaves the global random state alone
         self.controller(images, vectors, 1.0, vectors, generator=warm_up)
         if self.shield_samples:
@@ -133,7 +167,7 @@ class PolicyPlanner(Planner):
         cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin, absorbing_goal=True,
                       max_steps=self.max_steps)
         generator = None  # a deterministic, unshielded policy draws no noise
-        if not self.controller.deterministic or self.shield_samples:
+        if self.masked is None and (not self.controller.deterministic or self.shield_samples):
             # the same seed, the same sampled actions
             generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
         escape_left = np.zeros(2, dtype=np.int64)  # steps of the current escape left, per robot
@@ -151,8 +185,19 @@ class PolicyPlanner(Planner):
         trail = [sim.positions[0].reshape(4).copy()]
         collisions = 0
         by_kind = np.zeros((2, len(COLLISION_NAMES)), dtype=np.int64)  # refused moves per robot and kind
+        loop_start = time.perf_counter()
         while not sim.done[0] and time.perf_counter() < deadline:
             sim.observe(images, goal)
+            if self.masked is not None:  # each robot on its own view and its own mask; samples from the query's rng
+                own = valid_action_mask(sim.collision_model, sim.positions, sim.active, self.masked.actions, cfg.step_length,
+                                        self.masked.policy.config.mask_rule)
+                action = self.masked.velocities[self.masked(images, goal, own, rng)] * cfg.vmax
+                out = sim.step(action)
+                collisions += int((out.collisions[0] != 0).sum())
+                by_kind[[0, 1], out.collisions[0]] += 1
+                trail.append(sim.positions[0].reshape(4).copy())
+                result.iterations += 1
+                continue
             motion = sim.motion
             running = sim.active[0]
             if self.shield_samples:
@@ -187,6 +232,8 @@ class PolicyPlanner(Planner):
             by_kind[[0, 1], out.collisions[0]] += 1
             trail.append(sim.positions[0].reshape(4).copy())
             result.iterations += 1
+        # one decision: both robots observe, mask (or filter) and act, and the world steps
+        result.stats["seconds_per_step"] = (time.perf_counter() - loop_start) / max(result.iterations, 1)
         path = np.asarray(trail)
         at_goal = np.linalg.norm(sim.positions[0] - problem.goals, axis=-1) <= cfg.goal_tolerance
         result.stats["blocked_moves"] = float(collisions)

@@ -149,44 +149,72 @@ class RewardSwapVecEnv(VecEnvWrapper):
 
 class GeodesicDistance:
     """Shortest free-space distance (m) from positions to a goal for one robot, on the 8-neighbour
-    lattice of :class:`~narrowpass.planning.lattice.SearchLattice` (cached per goal).
+    lattice of :class:`~narrowpass.planning.lattice.SearchLattice` (one Dijkstra field per goal, cached).
 
     A position is looked up through its nearest free lattice node (plus the straight offset), or
     through :meth:`SearchLattice.attach` when that node is not free; ``inf`` when disconnected.
+    Vectorized: the fields are rows of one array, and the row of each query slot is remembered
+    while its goal stays the same (a training VecEnv asks with the same goals step after step),
+    so a call is a handful of array operations; only positions whose nearest node is blocked
+    (next to a wall) take the per-position :meth:`SearchLattice.attach` path.
     """
+
+    CAPACITY = 256
 
     def __init__(self, model: CollisionModel, step: float = 0.1) -> None:
         from narrowpass.planning.lattice import SearchLattice
 
         self.lattice = SearchLattice(model, step)
-        self._fields: dict[tuple[float, float], np.ndarray] = {}
+        self._row_of: dict[tuple[float, float], int] = {}
+        self._fields = np.empty((0, len(self.lattice.free)))
+        self._slot_goals = np.empty((0, 2))
+        self._slot_rows = np.empty(0, dtype=np.int64)
+
+    def _row(self, goal: np.ndarray) -> int:
+        key = (round(float(goal[0]), 9), round(float(goal[1]), 9))
+        row = self._row_of.get(key)
+        if row is None:
+            if len(self._row_of) >= self.CAPACITY:  # start afresh; the slots' rows go with it
+                self._row_of.clear()
+                self._slot_goals = np.empty((0, 2))
+            if len(self._fields) < self.CAPACITY:  # allocated once, on first use
+                self._fields = np.empty((self.CAPACITY, len(self.lattice.free)))
+            row = len(self._row_of)
+            self._fields[row] = self.lattice.distances_to(np.asarray(goal, dtype=np.float64))
+            self._row_of[key] = row
+        return row
 
     def field(self, goal: np.ndarray) -> np.ndarray:
-        key = (round(float(goal[0]), 9), round(float(goal[1]), 9))
-        if key not in self._fields:
-            if len(self._fields) > 256:
-                self._fields.clear()
-            self._fields[key] = self.lattice.distances_to(np.asarray(goal, dtype=np.float64))
-        return self._fields[key]
+        """The distance of every lattice node to ``goal``."""
+        return self._fields[self._row(goal)]
+
+    def _rows(self, goals: np.ndarray) -> np.ndarray:
+        if self._slot_goals.shape != goals.shape:
+            self._slot_goals = np.full(goals.shape, np.nan)
+            self._slot_rows = np.zeros(len(goals), dtype=np.int64)
+        for k in np.flatnonzero((self._slot_goals != goals).any(axis=1)):
+            self._slot_rows[k] = self._row(goals[k])
+            if self._slot_goals.shape != goals.shape:  # the cache was cleared by that lookup: every slot again
+                return self._rows(goals)
+            self._slot_goals[k] = goals[k]
+        return self._slot_rows
 
     def __call__(self, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """``(N,)`` distances of ``positions (N, 2)`` to their ``goals (N, 2)``."""
         lat = self.lattice
         ny, nx = lat.shape
-        out = np.empty(len(positions))
-        for k, (p, g) in enumerate(zip(positions, goals)):
-            dist = self.field(g)
-            i = min(max(int(round((p[1] - lat.y0) / lat.step)), 0), ny - 1)
-            j = min(max(int(round((p[0] - lat.x0) / lat.step)), 0), nx - 1)
-            node = i * nx + j
-            if lat.free[node] and np.isfinite(dist[node]):
-                out[k] = dist[node] + float(np.linalg.norm(lat.positions[node] - p))
-            else:
-                ids, d = lat.attach(p)
-                out[k] = float(np.min(dist[ids] + d)) if len(ids) else np.inf
-            if np.linalg.norm(p - g) <= 1.5 * lat.step:
-                out[k] = min(out[k], float(np.linalg.norm(p - g)))
-        return out
+        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+        goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
+        rows = self._rows(goals)
+        i = np.clip(np.rint((positions[:, 1] - lat.y0) / lat.step).astype(np.int64), 0, ny - 1)
+        j = np.clip(np.rint((positions[:, 0] - lat.x0) / lat.step).astype(np.int64), 0, nx - 1)
+        node = i * nx + j
+        out = self._fields[rows, node] + np.linalg.norm(lat.positions[node] - positions, axis=1)
+        for k in np.flatnonzero(~lat.free[node] | ~np.isfinite(out)):
+            ids, d = lat.attach(positions[k])
+            out[k] = float(np.min(self._fields[rows[k], ids] + d)) if len(ids) else np.inf
+        near = np.linalg.norm(positions - goals, axis=1)
+        return np.where(near <= 1.5 * lat.step, np.minimum(out, near), out)
 
 
 class GeodesicShaping(VecEnvWrapper):

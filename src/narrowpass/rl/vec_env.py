@@ -25,9 +25,16 @@ Reward (per slot)
 Info (per slot)
     ``robot``, ``positions`` and ``previous_positions`` ``(2, 2)`` of the world (before any
     reset), ``goals`` ``(2, 2)``, ``collision`` code, ``at_goal``, ``env_reward``, and at the end
-    ``episode`` (``r``, ``l``, ``success``, ``reached`` = robots at their goals).
+    ``episode`` (``r``, ``l``, ``success``, ``reached`` = robots at their goals, ``refused`` = the
+    slot's moves the simulator refused, ``scenario``).
+Valid actions
+    :meth:`action_masks` gives each slot's own valid-action mask over an
+    :class:`~narrowpass.actions.ActionSet` (decentralized: the map around the robot and the other
+    robot where it stands), :attr:`live` the slots whose robot is not parked.
 Resets
-    Problems are drawn from ``scenario`` with a generator seeded by ``seed(s)`` (world ``w`` uses
+    Problems are drawn from ``scenario`` (a name, a :class:`~narrowpass.scenarios.Scenario`, or a
+    sequence of them: each episode then draws its scenario uniformly, from the same generator,
+    and ``episode["scenario"]`` names it) with a generator seeded by ``seed(s)`` (world ``w`` uses
     ``default_rng([s, w, episode])``), or taken in order from a fixed ``problems`` list. With
     ``reset_states`` and ``reset_state_prob = p > 0``, an episode instead starts, with probability
     ``p`` (drawn from the same generator), from one of the given joint states with its goals: states
@@ -46,6 +53,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from narrowpass.actions import ActionSet, valid_action_mask
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.errors import ConfigError, InvalidStateError
 from narrowpass.problems import resolve_map, resolve_scenario
@@ -66,7 +74,8 @@ if TYPE_CHECKING:
 class RobotSlotVecEnv(VecEnv):
     """``2 * num_worlds`` robot slots over ``num_worlds`` two-robot worlds (see the module docstring)."""
 
-    def __init__(self, map: MapSource = "narrow_passage", scenario: str | Scenario = "swap", config: SimConfig | None = None,
+    def __init__(self, map: MapSource = "narrow_passage", scenario: str | Scenario | Sequence[str | Scenario] = "swap",
+                 config: SimConfig | None = None,
                  num_worlds: int = 4, seed: int = 0, problems: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
                  map_kwargs: dict[str, Any] | None = None,
                  reset_states: Sequence[tuple[np.ndarray, np.ndarray]] | None = None, reset_state_prob: float = 0.0,
@@ -83,7 +92,14 @@ class RobotSlotVecEnv(VecEnv):
         config = replace(config or SimConfig(), absorbing_goal=True)
         grid, spec = resolve_map(map, **(map_kwargs or {}))
         self.sim = TwoRobotSim(grid, config, num_envs=num_worlds)
-        self.scenario = resolve_scenario(scenario, self.sim.collision_model, spec) if problems is None else None
+        mixture = [scenario] if isinstance(scenario, (str, Scenario)) else list(scenario)
+        if problems is None and not mixture:
+            raise ConfigError("scenario", "needs at least one scenario")
+        self.scenarios = [resolve_scenario(s, self.sim.collision_model, spec) for s in mixture] if problems is None else []
+        self.scenario_names = [s.name for s in self.scenarios]
+        self.scenario = self.scenarios[0] if self.scenarios else None
+        self._scenario_of = np.zeros(num_worlds, dtype=np.int64)
+        self._refused = np.zeros(2 * num_worlds, dtype=np.int64)
         self.problems = [(np.asarray(s, float), np.asarray(g, float)) for s, g in problems] if problems else None
         self.num_worlds = num_worlds
         self.reset_states = [(np.asarray(q, float), np.asarray(g, float)) for q, g in
@@ -131,13 +147,16 @@ class RobotSlotVecEnv(VecEnv):
         rng = np.random.default_rng([self._seed, w, int(self._episode[w])])
         if self.reset_state_prob > 0 and rng.random() < self.reset_state_prob:
             return (*self.reset_states[int(rng.integers(len(self.reset_states)))], True)
-        return (*sample_problem(self.sim.collision_model, self.scenario, rng), False)
+        k = int(rng.integers(len(self.scenarios))) if len(self.scenarios) > 1 else 0  # one scenario: the old stream
+        self._scenario_of[w] = k
+        return (*sample_problem(self.sim.collision_model, self.scenarios[k], rng), False)
 
     def _reset_world(self, w: int) -> None:
         starts, goals, self._demo_start[w] = self._draw_problem(w)
         self.sim.reset(starts, goals, env_index=w)
         self._episode[w] += 1
         self._ep_return[2 * w: 2 * w + 2] = 0.0
+        self._refused[2 * w: 2 * w + 2] = 0
         self._ep_len[w] = 0
 
     def _observe(self) -> dict[str, np.ndarray]:
@@ -171,6 +190,7 @@ class RobotSlotVecEnv(VecEnv):
         out = sim.step(self._actions)
         rewards = out.rewards.reshape(-1).astype(np.float32)
         self._ep_return += rewards
+        self._refused += out.collisions.reshape(-1) != 0
         self._ep_len += 1
         done_world = sim.done
         positions = sim.positions.copy()
@@ -193,7 +213,8 @@ class RobotSlotVecEnv(VecEnv):
                     infos[k]["terminal_observation"] = {key: v[k] for key, v in last.items()}
                     infos[k]["TimeLimit.truncated"] = truncated
                     infos[k]["episode"] = {"r": float(self._ep_return[k]), "l": int(self._ep_len[w]), "success": success,
-                                           "reached": int(at_goal[w].sum()),
+                                           "reached": int(at_goal[w].sum()), "refused": int(self._refused[k]),
+                                           "scenario": self.scenario_names[self._scenario_of[w]] if self.scenarios else "",
                                            "demo_start": bool(self._demo_start[w])}
                 self._reset_world(int(w))
         return self._observe(), rewards, dones, infos
@@ -201,12 +222,26 @@ class RobotSlotVecEnv(VecEnv):
     def close(self) -> None:
         pass
 
+    def action_masks(self, actions: ActionSet, other: str = "any") -> np.ndarray:
+        """``bool (num_envs, K)``: each slot's own valid actions of ``actions`` (in units of ``vmax``) from
+        where it stands (:func:`narrowpass.actions.valid_action_mask` with rule ``other``; a parked robot:
+        standing still only)."""
+        sim = self.sim
+        mask = valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, sim.config.step_length, other)
+        return mask.reshape(self.num_envs, actions.size)
+
+    @property
+    def live(self) -> np.ndarray:
+        """``bool (num_envs,)``: slots whose robot still acts (not parked at its goal)."""
+        return self.sim.active.reshape(-1).copy()
+
     # --- exact resume ---------------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray | int]:
         """Everything the next steps depend on: the worlds (:meth:`TwoRobotSim.state`), the episode
         counters that seed the next problems, and the running episode statistics."""
         return {**{f"sim.{k}": v for k, v in self.sim.state().items()}, "episode": self._episode.copy(),
                 "ep_return": self._ep_return.copy(), "ep_len": self._ep_len.copy(), "demo_start": self._demo_start.copy(),
+                "refused": self._refused.copy(), "scenario_of": self._scenario_of.copy(),
                 "next_problem": int(self._next_problem), "seed": int(self._seed)}
 
     def set_state(self, state: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -214,7 +249,9 @@ class RobotSlotVecEnv(VecEnv):
         last step (or reset) returned, so that training goes on as if never interrupted."""
         self.sim.set_state({k[len("sim."):]: v for k, v in state.items() if k.startswith("sim.")})
         copy_state_into("environment", {"episode": self._episode, "ep_return": self._ep_return,
-                                        "ep_len": self._ep_len, "demo_start": self._demo_start}, state)
+                                        "ep_len": self._ep_len, "demo_start": self._demo_start,
+                                        **{k: v for k, v in (("refused", self._refused), ("scenario_of", self._scenario_of))
+                                           if k in state}}, state)
         self._next_problem, self._seed = int(state["next_problem"]), int(state["seed"])
         return self._observe()
 

@@ -1,0 +1,173 @@
+"""A fixed set of velocity vectors and each robot's own valid-action mask (docs/learning.md).
+
+Pure NumPy/Numba, no learning framework. The environment's action stays a continuous velocity
+in ``[-vmax, vmax]^2``; a discrete policy picks one of :attr:`ActionSet.velocities` (in units of
+``vmax``) and the simulator executes it like any other velocity.
+
+Action set
+    ``levels`` speeds per axis, evenly spaced in ``[-1, 1]`` (odd, so 0 is one of them), and
+    every pair of them: ``levels = 5`` gives the 25 velocities ``{-1, -1/2, 0, 1/2, 1}^2``
+    (0.05 m resolution per step at ``vmax * dt = 0.1 m``, against the 0.1 m of lateral play a
+    0.40 m robot has in a 0.60 m corridor). Standing still is always one of them.
+Valid-action mask (decentralized; the design's "valid actions only")
+    Robot ``i``'s action ``a`` is valid when its straight move ``p_i -> p_i + a vmax dt`` keeps
+    its footprint inside the map, enters no occupied cell (the simulator's exact swept test) and
+    cannot touch the other robot. That is everything robot ``i`` sees on its own: the obstacles
+    within ``vmax dt + size / 2`` of it and the other robot's footprint, both inside its 6 m view
+    (the other robot matters only within ``size + 2 vmax dt`` of it, far inside the view), and
+    whether the other robot is parked (its footprint on its own goal, both in the view); no
+    message and no knowledge of the other's move. Against the other robot, two rules:
+
+    * ``other="any"`` (the default): the move keeps clear of the other robot *whatever* it does
+      in the same step (any move up to ``vmax dt`` per axis; standing, once it is parked). Then no
+      joint move of two masked robots is ever refused: each is safe against the other's actual move.
+    * ``other="standing"``: the move does not touch the other robot where it stands now. Less
+      conservative, but when both robots step into the same gap at once the simulator refuses both
+      moves.
+
+    Standing still is always valid. A parked robot (at its goal, absorbing) has only standing still.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numba
+import numpy as np
+
+from narrowpass.errors import ConfigError, check_choice, check_number
+from narrowpass.geometry import EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
+
+
+@dataclass(frozen=True)
+class ActionSet:
+    """``levels`` evenly spaced speeds per axis in ``[-1, 1]`` and all their pairs (module docstring)."""
+
+    levels: int = 5
+
+    def __post_init__(self) -> None:
+        check_number("levels", self.levels, positive=True, integer=True)
+        if self.levels < 3 or self.levels % 2 == 0:
+            raise ConfigError("levels", f"must be an odd integer >= 3 (so that 0 is a speed), got {self.levels!r}")
+
+    @property
+    def size(self) -> int:
+        return self.levels * self.levels
+
+    @cached_property
+    def velocities(self) -> np.ndarray:
+        """``float64 (K, 2)`` in units of ``vmax`` (read-only); row ``a`` is ``(s[a // L], s[a % L])``."""
+        s = np.linspace(-1.0, 1.0, self.levels)
+        v = np.stack(np.meshgrid(s, s, indexing="ij"), axis=-1).reshape(-1, 2)
+        v.flags.writeable = False
+        return v
+
+    @property
+    def stop(self) -> int:
+        """Index of the zero velocity."""
+        return self.size // 2
+
+    def nearest(self, velocity: np.ndarray, vmax: float) -> np.ndarray:
+        """Index of the action closest to each velocity ``(..., 2)`` in m/s (per axis, ties to the slower)."""
+        u = np.clip(np.asarray(velocity, dtype=np.float64) / vmax, -1.0, 1.0)
+        k = np.rint((u + 1.0) * 0.5 * (self.levels - 1) - 1e-9 * np.sign(u)).astype(np.int64)
+        return k[..., 0] * self.levels + k[..., 1]
+
+
+@numba.njit(cache=True, inline="always")
+def _worst_case_gap(d0: float, d1: float, v0: float, v1: float, other_step: float) -> float:
+    """:func:`narrowpass.geometry.worst_case_separation` of one pair (same candidate times)."""
+    best = np.inf
+    for c in range(6):
+        if c == 0:
+            t = 0.0
+        elif c == 1:
+            t = 1.0
+        elif c == 2:
+            t = -d0 / v0 if v0 != 0.0 else 0.0
+        elif c == 3:
+            t = -d1 / v1 if v1 != 0.0 else 0.0
+        elif c == 4:
+            t = (d1 - d0) / (v0 - v1) if v0 != v1 else 0.0
+        else:
+            t = (-d1 - d0) / (v0 + v1) if v0 != -v1 else 0.0
+        t = min(max(t, 0.0), 1.0)
+        gap = max(abs(d0 + t * v0), abs(d1 + t * v1)) - t * other_step
+        best = min(best, max(gap, 0.0))
+    return best
+
+
+@numba.njit(cache=True)
+def _valid_action_kernel(occ: np.ndarray, ox: float, oy: float, res: float, half_cells: float, reach: float,
+                         pos: np.ndarray, active: np.ndarray, moves: np.ndarray, stop: int, other_step: float,
+                         out: np.ndarray) -> None:
+    n = pos.shape[0]
+    rows, cols = occ.shape
+    reach_cells = 0.0  # the largest move per axis, in cells
+    for a in range(moves.shape[0]):
+        reach_cells = max(reach_cells, abs(moves[a, 0]) / res, abs(moves[a, 1]) / res)
+    for k in range(n):
+        for i in range(2):
+            px = pos[k, i, 0]
+            py = pos[k, i, 1]
+            ux0 = (px - ox) / res
+            uy0 = (py - oy) / res
+            # every move stays inside the footprint grown by the largest move: when no occupied cell is
+            # there (a robot in the open, the usual case), no move needs the exact swept test
+            grown = half_cells + reach_cells
+            near = False
+            for ci in range(max(int(np.floor(uy0 - grown)), 0), min(int(np.ceil(uy0 + grown)), rows)):
+                for cj in range(max(int(np.floor(ux0 - grown)), 0), min(int(np.ceil(ux0 + grown)), cols)):
+                    if occ[ci, cj]:
+                        near = True
+                        break
+                if near:
+                    break
+            rx = px - pos[k, 1 - i, 0]
+            ry = py - pos[k, 1 - i, 1]
+            for a in range(moves.shape[0]):
+                if not active[k, i]:
+                    out[k, i, a] = a == stop
+                    continue
+                dx = moves[a, 0]
+                dy = moves[a, 1]
+                if dx == 0.0 and dy == 0.0:
+                    out[k, i, a] = True
+                    continue
+                ux = ux0 + dx / res
+                uy = uy0 + dy / res
+                if _outside(ux, uy, half_cells, rows, cols, EPS) or (near and _sweep_hits(occ, ux0, uy0, dx / res,
+                                                                                         dy / res, half_cells, EPS)):
+                    out[k, i, a] = False
+                    continue
+                if other_step > 0.0 and active[k, 1 - i]:  # safe whatever the other robot does this step
+                    out[k, i, a] = _worst_case_gap(rx, ry, dx, dy, other_step) >= reach + 2e-9
+                else:  # the other robot standing (or parked)
+                    out[k, i, a] = not _segment_enters_box(rx, ry, dx, dy, -reach, reach, -reach, reach)
+
+
+OTHER_ROBOT = ("any", "standing")
+"""What a robot's mask assumes about the other robot's move this step (module docstring)."""
+
+
+def valid_action_mask(model: CollisionModel, positions: np.ndarray, active: np.ndarray, actions: ActionSet,
+                      step_length: float, other: str = "any", out: np.ndarray | None = None) -> np.ndarray:
+    """``bool (N, 2, K)``: each robot's own valid actions (module docstring).
+
+    ``positions (N, 2, 2)`` of both robots of ``N`` worlds, ``active (N, 2)`` (False: parked),
+    ``step_length = vmax * dt`` (:attr:`narrowpass.sim.SimConfig.step_length`). The map test is
+    the simulator's own (:class:`~narrowpass.sim.TwoRobotSim`); against the other robot,
+    ``other="standing"`` is the simulator's test with the other robot standing where it is, and
+    ``other="any"`` keeps clear of every move the other could make (up to ``step_length`` per axis;
+    :func:`~narrowpass.geometry.worst_case_separation`), or of it standing once it is parked.
+    """
+    check_choice("other", other, OTHER_ROBOT)
+    pos = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 2, 2)
+    act = np.ascontiguousarray(active, dtype=np.bool_).reshape(len(pos), 2)
+    if out is None:
+        out = np.empty((len(pos), 2, actions.size), dtype=np.bool_)
+    moves = actions.velocities * float(step_length)
+    _valid_action_kernel(*model.kernel_args, pos, act, moves, actions.stop, float(step_length) if other == "any" else 0.0,
+                         out)
+    return out

@@ -1,0 +1,253 @@
+"""The fast learner's shared per-robot policy: a masked categorical over a fixed set of velocities.
+
+Network (:class:`MaskedPolicy`): the robot's uint8 view ``(4, P, P)`` (scaled by 1/255 inside),
+an encoder chosen by option, and the goal vector ``(ux, uy, tanh(d / 5 m))`` appended; a shared
+feature layer, then an actor head (one logit per action of :class:`~narrowpass.actions.ActionSet`)
+and a critic head (the value).
+
+* ``encoder="small"`` (for the 25 x 25 area-averaged view): ``conv 4x4/2 (8) -> conv 3x3/2 (16)
+  -> linear 128``, 0.16 M multiply-adds per observation.
+* ``encoder="nature"``: the layout of :class:`narrowpass.rl.policy.RobotCNN` (``8x8/4 (16) ->
+  4x4/2 (32) -> 3x3/2 (32) -> linear 128``) for 100 or 50 pixel views, 3.7 M multiply-adds at
+  100 pixels; kept to compare against.
+
+Distribution: with ``l`` the logits and ``M`` the robot's own valid-action mask
+(:func:`narrowpass.actions.valid_action_mask`), ``pi(a | o) = exp(l_a) / sum_{b in M} exp(l_b)``
+for ``a in M`` and 0 otherwise. :func:`masked_log_probs` computes ``log pi`` exactly (invalid
+actions get ``-inf``) and :func:`masked_entropy` ``-sum_{a in M} pi_a log pi_a``: the density
+of the action actually sampled, which is what PPO's ratio and entropy bonus need. Why a masked
+categorical and not a Gaussian restricted to the valid set: the valid set of a robot at a
+corridor's lip is a union of boxes whose normalizer has no closed form, while a categorical's
+is a sum over the mask, exact and cheap; 25 velocities cover the moves at 0.05 m resolution.
+
+Execution: :class:`MaskedPolicyController` runs the policy for both robots of a world with a
+NumPy forward pass (:class:`NumpyForward`, the same arithmetic as the torch model to 1e-5, tested),
+because torch's per-call overhead (~150 us) dwarfs this network at a batch of two.
+Checkpoints (:func:`save_masked_policy`, :func:`load_masked_policy`) hold tensors and a JSON
+header only, read with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from narrowpass.actions import OTHER_ROBOT, ActionSet
+from narrowpass.errors import ConfigError, check_choice
+from narrowpass.fileio import atomic_write_bytes, load_torch_file
+from narrowpass.rl.policy import PolicyCheckpointError
+from narrowpass.sim import VIEW_PIXELS, check_view_pixels
+
+ENCODERS = {"small": ((8, 4, 2), (16, 3, 2)), "nature": ((16, 8, 4), (32, 4, 2), (32, 3, 2))}
+"""Convolutions ``(channels, kernel, stride)`` of each encoder (no padding, ReLU after each)."""
+CHECKPOINT_FORMAT = "narrowpass-masked-policy"
+
+
+@dataclass(frozen=True)
+class MaskedPolicyConfig:
+    """Shape of a :class:`MaskedPolicy`; stored in its checkpoint."""
+
+    view_pixels: int = 25
+    encoder: str = "small"
+    action_levels: int = 5
+    features: int = 128
+    hidden: int = 64
+    mask_rule: str = "any"  # what each robot's mask assumes of the other's move (narrowpass.actions.OTHER_ROBOT)
+
+    def __post_init__(self) -> None:
+        check_view_pixels(self.view_pixels)
+        check_choice("mask_rule", self.mask_rule, OTHER_ROBOT)
+        check_choice("encoder", self.encoder, tuple(ENCODERS))
+        ActionSet(self.action_levels)  # validates the levels
+        for name in ("features", "hidden"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ConfigError(name, f"must be a positive integer, got {v!r}")
+        size = self.view_pixels
+        for _, k, s in ENCODERS[self.encoder]:
+            size = (size - k) // s + 1
+            if size < 1:
+                usable = [p for p in VIEW_PIXELS if _conv_output(p, self.encoder) >= 1]
+                raise ConfigError("view_pixels", f"the {self.encoder!r} encoder does not fit {self.view_pixels} x "
+                                                 f"{self.view_pixels} views; use view_pixels in {usable}")
+
+    @property
+    def actions(self) -> ActionSet:
+        return ActionSet(self.action_levels)
+
+
+def _conv_output(pixels: int, encoder: str) -> int:
+    for _, k, s in ENCODERS[encoder]:
+        pixels = (pixels - k) // s + 1
+    return pixels
+
+
+class MaskedPolicy(nn.Module):
+    """Encoder, shared feature layer, actor (logits) and critic (value) heads (module docstring)."""
+
+    def __init__(self, config: MaskedPolicyConfig = MaskedPolicyConfig()) -> None:
+        super().__init__()
+        self.config = config
+        layers: list[nn.Module] = []
+        c = 4
+        for out, k, s in ENCODERS[config.encoder]:
+            layers += [nn.Conv2d(c, out, k, stride=s), nn.ReLU()]
+            c = out
+        self.conv = nn.Sequential(*layers, nn.Flatten())
+        flat = c * _conv_output(config.view_pixels, config.encoder) ** 2
+        self.features = nn.Sequential(nn.Linear(flat, config.features), nn.ReLU())
+        self.actor = nn.Sequential(nn.Linear(config.features + 3, config.hidden), nn.ReLU(),
+                                   nn.Linear(config.hidden, config.actions.size))
+        self.critic = nn.Sequential(nn.Linear(config.features + 3, config.hidden), nn.ReLU(), nn.Linear(config.hidden, 1))
+        with torch.no_grad():  # small last layers: a near-uniform first policy (as CleanRL initializes)
+            self.actor[-1].weight.mul_(0.01)
+            self.actor[-1].bias.zero_()
+
+    def trunk(self, images: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Features ``(B, features + 3)`` of uint8 (or 0..255 float) images ``(B, 4, P, P)`` and goals ``(B, 3)``."""
+        x = self.features(self.conv(images.float() * (1.0 / 255.0)))
+        g = goal.float()
+        return torch.cat([x, g[:, :2], torch.tanh(g[:, 2:3] / 5.0)], dim=1)
+
+    def forward(self, images: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(logits (B, K), value (B,))``."""
+        h = self.trunk(images, goal)
+        return self.actor(h), self.critic(h).squeeze(-1)
+
+
+def masked_log_probs(logits: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """``log pi`` of the masked categorical, ``(B, K)``; ``-inf`` for actions outside ``mask`` (None: all valid)."""
+    if mask is not None:
+        logits = logits.masked_fill(~mask, float("-inf"))
+    return torch.log_softmax(logits, dim=-1)
+
+
+def masked_entropy(log_probs: torch.Tensor) -> torch.Tensor:
+    """``-sum_a pi_a log pi_a`` over the valid actions, ``(B,)`` (masked ones contribute 0, not NaN)."""
+    # -inf * 0 would be NaN, and torch.where would still pass NaN gradients from the untaken branch
+    finite = log_probs.masked_fill(torch.isinf(log_probs), 0.0)
+    return -(log_probs.exp() * finite).sum(-1)
+
+
+def save_masked_policy(path: str | Path, policy: MaskedPolicy, meta: dict) -> None:
+    """Write the weights, the network's config and ``meta`` (JSON-able) atomically."""
+    buf = io.BytesIO()
+    torch.save({"format": CHECKPOINT_FORMAT, "version": 1, "model": policy.state_dict(),
+                "config": json.dumps(asdict(policy.config)), "meta": json.dumps(meta)}, buf)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def is_masked_policy_checkpoint(path: str | Path) -> bool:
+    """Whether ``path`` holds a :class:`MaskedPolicy` (else, e.g., a squashed-Gaussian policy)."""
+    ck = load_torch_file(Path(path), "policy checkpoint", PolicyCheckpointError)
+    return isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT
+
+
+def load_masked_policy(path: str | Path) -> tuple[MaskedPolicy, dict]:
+    """``(policy in eval mode, meta)``; every failure names the file."""
+    path = Path(path)
+    ck = load_torch_file(path, "policy checkpoint", PolicyCheckpointError)
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT or ck.get("version") != 1:
+        raise PolicyCheckpointError(f"{path}: not a narrowpass masked-policy checkpoint (format/version)")
+    try:
+        config = MaskedPolicyConfig(**json.loads(ck["config"]))
+        meta = json.loads(ck["meta"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise PolicyCheckpointError(f"{path}: unreadable network config: {exc}") from exc
+    policy = MaskedPolicy(config)
+    try:
+        policy.load_state_dict(ck["model"])
+    except (RuntimeError, KeyError) as exc:
+        raise PolicyCheckpointError(f"{path}: the weights do not fit the policy network: {exc}") from exc
+    return policy.eval(), meta
+
+
+class NumpyForward:
+    """The actor's logits of a :class:`MaskedPolicy` in NumPy (float32), for batches of a few
+    observations where torch's per-call overhead dominates (module docstring).
+
+    Each convolution is one gather of its input windows through precomputed indices and one matrix
+    product; activations stay channels-last ``(B, H W, C)`` between layers, the 1/255 scaling is
+    folded into the first layer's weights and the flattening order into the feature layer's.
+    """
+
+    def __init__(self, policy: MaskedPolicy) -> None:
+        cfg = policy.config
+        convs = [m for m in policy.conv if isinstance(m, nn.Conv2d)]
+        self.layers: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (window indices, weight^T, bias)
+        c, size, channels_last = 4, cfg.view_pixels, False
+        for n, conv in enumerate(convs):
+            out, _, k, _ = conv.weight.shape
+            s = conv.stride[0]
+            ho = (size - k) // s + 1
+            r, q, ch, ki, kj = np.ix_(np.arange(ho), np.arange(ho), np.arange(c), np.arange(k), np.arange(k))
+            rows, cols = r * s + ki, q * s + kj
+            flat = (rows * size + cols) * c + ch if channels_last else (ch * size + rows) * size + cols
+            w = conv.weight.detach().numpy().astype(np.float32).reshape(out, c * k * k)
+            if n == 0:
+                w = w / np.float32(255.0)
+            self.layers.append((flat.reshape(ho * ho, c * k * k), np.ascontiguousarray(w.T),
+                                conv.bias.detach().numpy().astype(np.float32)))
+            c, size, channels_last = out, ho, True
+        lin = policy.features[0]
+        wf = lin.weight.detach().numpy().astype(np.float32)  # columns in torch's (C, H, W) order
+        hw = np.arange(size * size)
+        order = (np.arange(c)[None, :] * size * size + hw[:, None]).reshape(-1)  # our (H W, C) order
+        self.feature = (np.ascontiguousarray(wf[:, order].T), lin.bias.detach().numpy().astype(np.float32))
+        self.actor = [(m.weight.detach().numpy().astype(np.float32).T.copy(), m.bias.detach().numpy().astype(np.float32))
+                      for m in policy.actor if isinstance(m, nn.Linear)]
+
+    def __call__(self, images: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """``(B, K)`` logits of uint8 images ``(B, 4, P, P)`` and goals ``(B, 3)``."""
+        b = len(images)
+        x = images.reshape(b, -1)
+        for idx, wt, bias in self.layers:
+            # np.take: ~10 x faster than the equivalent fancy index x[:, idx] on arrays this small
+            x = np.maximum(np.take(x, idx, axis=1).astype(np.float32, copy=False) @ wt + bias, 0.0).reshape(b, -1)
+        wf, bf = self.feature
+        h = np.maximum(x @ wf + bf, 0.0)
+        g = goal.astype(np.float32)
+        h = np.concatenate([h, g[:, :2], np.tanh(g[:, 2:3] / np.float32(5.0))], axis=1)
+        (w1, b1), (w2, b2) = self.actor
+        return np.maximum(h @ w1 + b1, 0.0) @ w2 + b2
+
+
+class MaskedPolicyController:
+    """One shared masked policy acting for both robots of every world, each on its own view and mask.
+
+    ``deterministic=True`` takes each robot's most probable valid action, else samples it with
+    ``rng`` (a :class:`numpy.random.Generator`). ``use_mask=False`` drops the mask (the policy
+    alone, unfiltered: its moves may then be refused). Returns action indices ``(W, 2)``; the
+    velocities are ``actions.velocities[index] * vmax``.
+    """
+
+    def __init__(self, policy: MaskedPolicy, deterministic: bool = False, use_mask: bool = True) -> None:
+        self.policy = policy.eval()
+        self.actions = policy.config.actions
+        self.velocities = self.actions.velocities
+        self.deterministic = bool(deterministic)
+        self.use_mask = bool(use_mask)
+        self.logits = NumpyForward(policy)
+        """``(B, K)`` float32 logits of a batch of observations ``(images, goal)`` (NumPy forward pass)."""
+
+    def __call__(self, images: np.ndarray, goal: np.ndarray, mask: np.ndarray,
+                 rng: np.random.Generator | None = None) -> np.ndarray:
+        w = images.shape[0]
+        logits = self.logits(images.reshape(2 * w, *images.shape[2:]), goal.reshape(2 * w, 3)).astype(np.float64)
+        if self.use_mask:
+            logits = np.where(mask.reshape(2 * w, -1), logits, -np.inf)
+        if self.deterministic:
+            return logits.argmax(axis=1).reshape(w, 2)
+        if rng is None:
+            raise ValueError("a sampling controller needs rng (a numpy Generator)")
+        p = np.exp(logits - logits.max(axis=1, keepdims=True))
+        cdf = np.cumsum(p, axis=1)
+        u = rng.random((2 * w, 1)) * cdf[:, -1:]
+        return np.minimum((cdf <= u).sum(axis=1), p.shape[1] - 1).reshape(w, 2)

@@ -1,0 +1,426 @@
+"""Tests of the fast learner: the action set and each robot's own valid-action mask (against the
+simulator), the masked categorical's log-probabilities and entropy (against brute force), the
+NumPy forward pass (against torch), the vectorized geodesic distance (against the per-position
+reference), scenario mixtures, PPO's exact resume, masked behaviour cloning and the masked
+policy as a planner."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("stable_baselines3")
+
+from narrowpass.actions import ActionSet, valid_action_mask  # noqa: E402
+from narrowpass.errors import ConfigError  # noqa: E402
+from narrowpass.geometry import CollisionModel  # noqa: E402
+from narrowpass.maps import narrow_passage  # noqa: E402
+from narrowpass.maps.grid import OccupancyGrid  # noqa: E402
+from narrowpass.rl.masked_policy import (  # noqa: E402
+    MaskedPolicy,
+    MaskedPolicyConfig,
+    MaskedPolicyController,
+    load_masked_policy,
+    masked_entropy,
+    masked_log_probs,
+    save_masked_policy,
+)
+from narrowpass.rl.policy import PolicyCheckpointError  # noqa: E402
+from narrowpass.sim import COLLISION_NONE, SimConfig, TwoRobotSim  # noqa: E402
+
+GRID = narrow_passage()
+MODEL = CollisionModel(GRID, 0.4)
+ACTIONS = ActionSet(5)
+
+
+def test_action_set_holds_every_pair_of_speeds_and_standing_still():
+    v = ACTIONS.velocities
+    assert v.shape == (25, 2) and len({tuple(r) for r in v.tolist()}) == 25
+    assert set(np.unique(v)) == {-1.0, -0.5, 0.0, 0.5, 1.0}
+    assert np.array_equal(v[ACTIONS.stop], [0.0, 0.0])
+    np.testing.assert_array_equal(ACTIONS.nearest(v * 0.8, 0.8), np.arange(25))  # in m/s at vmax 0.8
+    assert ACTIONS.velocities[ACTIONS.nearest(np.array([0.95, -0.3]), 1.0)].tolist() == [1.0, -0.5]
+    for bad in (4, 1, 2.5, True):
+        with pytest.raises(ConfigError, match="levels"):
+            ActionSet(bad)
+
+
+def _near_walls(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Valid joint states, many of them close to the wall, the corridor and each other."""
+    out = []
+    while len(out) < n:
+        a = np.array([rng.uniform(0.2, 9.8), rng.uniform(0.2, 6.8)])
+        if rng.random() < 0.6:  # around the corridor and its entrances
+            a = np.array([rng.uniform(2.0, 8.0), rng.uniform(2.8, 4.2)])
+        b = a + rng.uniform(-0.7, 0.7, 2)
+        q = np.concatenate([a, b])
+        if MODEL.state_valid(q[None])[0]:
+            out.append(q.reshape(2, 2))
+    return np.stack(out)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_the_mask_is_the_simulators_verdict_with_the_other_robot_standing(seed):
+    """Brute force: every action of every robot stepped in the simulator, the other robot standing."""
+    rng = np.random.default_rng(seed)
+    pos = _near_walls(rng, 6)
+    active = rng.random((6, 2)) < 0.85
+    mask = valid_action_mask(MODEL, pos, active, ACTIONS, 0.1, other="standing")
+    k = ACTIONS.size
+    sim = TwoRobotSim(GRID, SimConfig(absorbing_goal=False), num_envs=6 * 2 * k)
+    starts = np.repeat(pos, 2 * k, axis=0)
+    sim.positions[:] = starts
+    sim.goals[:] = starts + 100.0  # far away: nobody arrives
+    sim.active[:] = True
+    vel = np.zeros((6, 2, k, 2, 2))
+    for i in range(2):
+        vel[:, i, :, i, :] = ACTIONS.velocities[None]  # robot i tries action a, the other stands
+    out = sim.step(vel.reshape(-1, 2, 2))
+    codes = out.collisions.reshape(6, 2, k, 2)
+    for i in range(2):
+        expected = codes[:, i, :, i] == COLLISION_NONE
+        expected[~active[:, i]] = False
+        expected[~active[:, i], ACTIONS.stop] = True  # parked: standing still only
+        np.testing.assert_array_equal(mask[:, i], expected)
+    assert mask[:, :, ACTIONS.stop].all()
+    # "any": a subset of "standing"; every move it allows is safe against every move of the other robot
+    # (brute force over 21 x 21 speeds per axis; standing once it is parked), so no pair of masked
+    # actions is ever refused (checked in the simulator)
+    safe = valid_action_mask(MODEL, pos, active, ACTIONS, 0.1)
+    assert not (safe & ~mask).any()
+    grid = np.linspace(-1, 1, 21)
+    others = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2)
+    model = sim.collision_model
+    pairs = []
+    for w in range(6):
+        for i in range(2):
+            for a in np.flatnonzero(safe[w, i]):
+                if a == ACTIONS.stop:
+                    continue
+                moves = others if active[w, 1 - i] else np.zeros((1, 2))
+                a0 = np.repeat(pos[w, i][None], len(moves), 0)
+                b0 = np.repeat(pos[w, 1 - i][None], len(moves), 0)
+                hit = model.h2h_sweep_collides(a0, a0 + 0.1 * ACTIONS.velocities[a], b0, b0 + 0.1 * moves)
+                assert not hit.any(), (w, i, a)
+        for a in np.flatnonzero(safe[w, 0]):
+            for b in np.flatnonzero(safe[w, 1]):
+                pairs.append((w, a, b))
+    both = TwoRobotSim(GRID, SimConfig(absorbing_goal=False), num_envs=len(pairs))
+    idx = np.array(pairs)
+    both.positions[:] = pos[idx[:, 0]]
+    both.goals[:] = both.positions + 100.0
+    both.active[:] = active[idx[:, 0]]
+    vel = np.stack([ACTIONS.velocities[idx[:, 1]], ACTIONS.velocities[idx[:, 2]]], axis=1)
+    assert (both.step(vel).collisions == COLLISION_NONE).all()
+
+
+def test_the_mask_needs_only_what_the_robot_sees():
+    """Decentralized: changing the map outside the robot's 6 m view, or moving the other robot out of
+    it, leaves the robot's mask as it was; the other robot next to it does change it."""
+    rng = np.random.default_rng(4)
+    pos = np.array([[[3.0, 3.5], [3.45, 3.5]]])
+    here = valid_action_mask(MODEL, pos, np.ones((1, 2), bool), ACTIONS, 0.1)[0, 0]
+    assert not here[ACTIONS.nearest(np.array([0.5, 0.0]), 1.0)]  # 0.05 m from the contact the other could close
+    occ = GRID.occupied.copy()
+    xs = GRID.origin[0] + (np.arange(occ.shape[1]) + 0.5) * GRID.resolution
+    ys = GRID.origin[1] + (np.arange(occ.shape[0]) + 0.5) * GRID.resolution
+    far = (np.abs(xs[None, :] - 3.0) > 3.1) | (np.abs(ys[:, None] - 3.5) > 3.1)
+    occ[far] = rng.random(int(far.sum())) < 0.5
+    other = CollisionModel(OccupancyGrid(occ, GRID.resolution, GRID.origin), 0.4)
+    np.testing.assert_array_equal(valid_action_mask(other, pos, np.ones((1, 2), bool), ACTIONS, 0.1)[0, 0], here)
+    away = np.array([[[3.0, 3.5], [8.5, 3.5]]])
+    alone = valid_action_mask(MODEL, away, np.ones((1, 2), bool), ACTIONS, 0.1)[0, 0]
+    assert not np.array_equal(alone, here)  # the neighbour blocked the moves towards it
+    assert alone[ACTIONS.nearest(np.array([1.0, 0.0]), 1.0)] and not here[ACTIONS.nearest(np.array([1.0, 0.0]), 1.0)]
+
+
+def _brute_force(logits: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p = np.zeros_like(logits)
+    for b in range(len(logits)):
+        z = sum(np.exp(logits[b, a]) for a in range(logits.shape[1]) if mask[b, a])
+        for a in range(logits.shape[1]):
+            p[b, a] = np.exp(logits[b, a]) / z if mask[b, a] else 0.0
+    entropy = np.array([-sum(q * np.log(q) for q in row if q > 0) for row in p])
+    return p, entropy
+
+
+def test_masked_log_probabilities_and_entropy_match_brute_force():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(7, 9)) * 2
+    mask = rng.random((7, 9)) < 0.5
+    mask[:, 4] = True
+    p, entropy = _brute_force(logits, mask)
+    lp = masked_log_probs(torch.tensor(logits), torch.tensor(mask))
+    np.testing.assert_allclose(lp.exp().numpy(), p, atol=1e-12)
+    assert torch.isinf(lp[torch.tensor(~mask)]).all()
+    np.testing.assert_allclose(masked_entropy(lp).numpy(), entropy, atol=1e-12)
+    # the gradient stays finite where actions are masked (-inf log-probabilities)
+    t = torch.tensor(logits, requires_grad=True)
+    (masked_entropy(masked_log_probs(t, torch.tensor(mask))).sum()
+     + masked_log_probs(t, torch.tensor(mask))[:, 4].sum()).backward()
+    assert torch.isfinite(t.grad).all() and (t.grad[torch.tensor(~mask)] == 0).all()
+
+
+def test_ppo_samples_from_the_distribution_whose_log_probability_it_uses():
+    """Draw as the rollout does (torch.multinomial of exp(masked log-probs)) and compare the
+    frequencies with the brute-force masked categorical: masked actions never come up."""
+    rng = np.random.default_rng(1)
+    logits = rng.normal(size=(1, 25))
+    mask = rng.random((1, 25)) < 0.4
+    mask[0, 12] = True
+    p, _ = _brute_force(logits, mask)
+    lp = masked_log_probs(torch.tensor(logits), torch.tensor(mask))
+    g = torch.Generator().manual_seed(0)
+    draws = torch.multinomial(lp.exp().expand(200_000, -1), 1, replacement=True, generator=g).squeeze(1).numpy()
+    freq = np.bincount(draws, minlength=25) / len(draws)
+    assert freq[~mask[0]].sum() == 0
+    np.testing.assert_allclose(freq, p[0], atol=4e-3)
+    # the controller's NumPy sampler draws from the same distribution
+    policy = MaskedPolicy(MaskedPolicyConfig())
+    ctrl = MaskedPolicyController(policy)
+    ctrl.logits = lambda images, goal: np.repeat(logits.astype(np.float32), len(images), axis=0)
+    idx = ctrl(np.zeros((20_000, 2, 4, 25, 25), np.uint8), np.zeros((20_000, 2, 3), np.float32),
+               np.broadcast_to(mask, (20_000 * 2, 25)).reshape(20_000, 2, 25), np.random.default_rng(2))
+    freq = np.bincount(idx.reshape(-1), minlength=25) / idx.size
+    assert freq[~mask[0]].sum() == 0
+    np.testing.assert_allclose(freq, p[0], atol=6e-3)
+
+
+@pytest.mark.parametrize("encoder, pixels", [("small", 25), ("nature", 100), ("nature", 50)])
+def test_numpy_forward_pass_gives_the_torch_models_logits(encoder, pixels):
+    torch.manual_seed(3)
+    policy = MaskedPolicy(MaskedPolicyConfig(view_pixels=pixels, encoder=encoder)).eval()
+    with torch.no_grad():  # non-trivial last layer (it starts near zero)
+        policy.actor[-1].weight.normal_()
+    sim = TwoRobotSim(GRID, SimConfig(view_pixels=pixels), num_envs=3)
+    rng = np.random.default_rng(0)
+    from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+
+    for w in range(3):
+        sim.reset(*sample_problem(MODEL, narrow_passage_scenario("swap"), rng), env_index=w)
+    images, goal = sim.observe()
+    ctrl = MaskedPolicyController(policy, deterministic=True)
+    got = ctrl.logits(images.reshape(6, 4, pixels, pixels), goal.reshape(6, 3))
+    with torch.no_grad():
+        want, _ = policy(torch.from_numpy(images.reshape(6, 4, pixels, pixels)), torch.from_numpy(goal.reshape(6, 3)))
+    np.testing.assert_allclose(got, want.numpy(), atol=1e-5, rtol=0)
+    mask = valid_action_mask(MODEL, sim.positions, sim.active, ACTIONS, 0.1)
+    best = ctrl(images, goal, mask)
+    np.testing.assert_array_equal(best, masked_log_probs(want, torch.from_numpy(mask.reshape(6, 25))).argmax(1)
+                                  .numpy().reshape(3, 2))
+
+
+def test_masked_policy_config_and_checkpoints_refuse_bad_input(tmp_path):
+    with pytest.raises(ConfigError, match="view_pixels"):
+        MaskedPolicyConfig(view_pixels=25, encoder="nature")
+    with pytest.raises(ConfigError, match="encoder"):
+        MaskedPolicyConfig(encoder="resnet")
+    policy = MaskedPolicy(MaskedPolicyConfig())
+    path = tmp_path / "p.pt"
+    save_masked_policy(path, policy, {"note": "x"})
+    loaded, meta = load_masked_policy(path)
+    assert meta == {"note": "x"} and loaded.config == policy.config
+    for k, v in policy.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k])
+    (tmp_path / "cut.pt").write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(PolicyCheckpointError, match="cut.pt"):
+        load_masked_policy(tmp_path / "cut.pt")
+    from narrowpass.envs.pettingzoo import robot_observation_space
+    from narrowpass.rl.policy import make_policy, save_policy
+
+    save_policy(tmp_path / "gauss.pt", make_policy(robot_observation_space(SimConfig(), 20.0)), {})
+    with pytest.raises(PolicyCheckpointError, match="not a narrowpass masked-policy"):
+        load_masked_policy(tmp_path / "gauss.pt")
+
+
+def _reference_geodesic(geo, positions, goals):
+    """The per-position lookup the vectorized GeodesicDistance replaced."""
+    lat = geo.lattice
+    ny, nx = lat.shape
+    out = np.empty(len(positions))
+    for k, (p, g) in enumerate(zip(positions, goals)):
+        dist = lat.distances_to(np.asarray(g, dtype=np.float64))
+        i = min(max(int(round((p[1] - lat.y0) / lat.step)), 0), ny - 1)
+        j = min(max(int(round((p[0] - lat.x0) / lat.step)), 0), nx - 1)
+        node = i * nx + j
+        if lat.free[node] and np.isfinite(dist[node]):
+            out[k] = dist[node] + float(np.linalg.norm(lat.positions[node] - p))
+        else:
+            ids, d = lat.attach(p)
+            out[k] = float(np.min(dist[ids] + d)) if len(ids) else np.inf
+        if np.linalg.norm(p - g) <= 1.5 * lat.step:
+            out[k] = min(out[k], float(np.linalg.norm(p - g)))
+    return out
+
+
+def test_vectorized_geodesic_distance_equals_the_per_position_lookup():
+    from narrowpass.rl.reward import GeodesicDistance
+
+    geo = GeodesicDistance(MODEL)
+    rng = np.random.default_rng(5)
+    pos = _near_walls(rng, 40).reshape(-1, 2)
+    goals = np.repeat(_near_walls(rng, 4).reshape(-1, 2), 10, axis=0)
+    goals[::7] = pos[::7] + 0.05  # some next to their goal
+    want = _reference_geodesic(geo, pos, goals)
+    np.testing.assert_allclose(geo(pos, goals), want)
+    np.testing.assert_allclose(geo(pos[::-1], goals[::-1]), want[::-1])  # the slots' rows refreshed
+    geo.CAPACITY = 3  # the cache overflows on the way: still right
+    np.testing.assert_allclose(geo(pos, goals), want)
+
+
+def test_a_scenario_mixture_draws_both_and_reports_which():
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+
+    env = RobotSlotVecEnv(scenario=("swap", "follow"), num_worlds=4, seed=1, config=SimConfig(max_steps=3))
+    env.reset()
+    seen = set()
+    for _ in range(12):
+        _, _, _, infos = env.step(np.zeros((8, 2), np.float32))
+        for info in infos:
+            if "episode" in info:
+                seen.add(info["episode"]["scenario"])
+                assert info["episode"]["refused"] == 0
+    assert seen == {"swap", "follow"}
+    assert env.action_masks(ACTIONS).shape == (8, 25) and env.live.shape == (8,)
+
+
+def _tiny(**kw):
+    from narrowpass.rl.fast_ppo import FastPPOConfig
+
+    return FastPPOConfig(**{"num_worlds": 2, "n_steps": 16, "minibatch_size": 32, "n_epochs": 2, "max_steps": 30,
+                            "checkpoint_every": 64, "total_timesteps": 64, **kw})
+
+
+def test_fast_ppo_resumes_exactly(tmp_path):
+    from dataclasses import replace
+
+    from narrowpass.rl.fast_ppo import train_fast_ppo
+
+    train_fast_ppo(_tiny(total_timesteps=128), tmp_path / "once", progress=False)
+    train_fast_ppo(_tiny(), tmp_path / "twice", progress=False)
+    train_fast_ppo(replace(_tiny(), total_timesteps=128), tmp_path / "twice", progress=False)
+    a, _ = load_masked_policy(tmp_path / "once" / "policy.pt")
+    b, meta = load_masked_policy(tmp_path / "twice" / "policy.pt")
+    assert meta["num_timesteps"] == 128
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+    def episodes(run):  # the update rows hold timings, which differ
+        return [c for c in json.loads((tmp_path / run / "curve.json").read_text()) if "success" in c]
+
+    assert episodes("twice") == episodes("once")
+    with pytest.raises(ConfigError, match="lr"):
+        train_fast_ppo(replace(_tiny(), lr=1e-3), tmp_path / "twice", progress=False)
+
+
+def test_fast_ppo_with_the_mask_has_no_refused_move_against_the_map(tmp_path):
+    """Valid actions only: the only moves the simulator can still refuse are the robots' simultaneous
+    ones (rare); without the mask, a fresh policy walks into walls."""
+    from narrowpass.rl.fast_ppo import train_fast_ppo
+
+    out = train_fast_ppo(_tiny(total_timesteps=320, max_steps=20, scenario="swap"), tmp_path / "m", progress=False)
+    episodes = [c for c in json.loads((out.parent / "curve.json").read_text()) if "success" in c]
+    assert episodes
+    assert sum(c["refused"] for c in episodes) <= len(episodes)
+    out = train_fast_ppo(_tiny(total_timesteps=320, max_steps=20, scenario="swap", valid_actions_only=False),
+                         tmp_path / "u", progress=False)
+    free = [c for c in json.loads((out.parent / "curve.json").read_text()) if "success" in c]
+    assert sum(c["refused"] for c in free) > 5 * max(1, sum(c["refused"] for c in episodes))
+
+
+def test_fast_ppo_config_refuses_bad_values():
+    from narrowpass.rl.fast_ppo import FastPPOConfig
+
+    for kw, field in [({"reward": "airl"}, "reward"), ({"reward": "learned"}, "reward_checkpoint"),
+                      ({"scenario": "zigzag"}, "scenario"), ({"gamma": 1.5}, "gamma"), ({"num_worlds": 0}, "num_worlds"),
+                      ({"goal_bonus": 5.0}, "goal_bonus"), ({"view_pixels": 30}, "view_pixels"),
+                      ({"encoder": "nature"}, "view_pixels"), ({"lr": -1.0}, "lr")]:
+        with pytest.raises(ConfigError, match=field):
+            FastPPOConfig(**kw)
+
+
+def test_masked_behaviour_cloning_fits_the_demonstrations(tiny_demos, tmp_path):
+    from narrowpass.rl.bc import BCConfig, masked_demonstration_steps, train_masked_bc
+
+    ds, path = tiny_demos
+    images, goal, mask, targets = masked_demonstration_steps(ds, list(range(len(ds))), ACTIONS, 25)
+    assert images.shape[1:] == (4, 25, 25) and mask[np.arange(len(targets)), targets].all()
+    ep = ds.episodes[0]
+    first = ACTIONS.velocities[targets[0]] * ds.sim_config.vmax
+    assert np.linalg.norm(first - ep.actions[0, 0]) <= 0.5 * 0.5 * np.sqrt(2) + 1e-9  # the nearest speed pair
+    out = train_masked_bc(path, BCConfig(epochs=8, validation=0.0, batch_size=64, lr=3e-3), tmp_path / "bc", progress=False)
+    policy, meta = load_masked_policy(out)
+    with torch.no_grad():
+        logits, _ = policy(torch.from_numpy(images), torch.from_numpy(goal))
+        lp = masked_log_probs(logits, torch.from_numpy(mask))
+    accuracy = float((lp.argmax(1).numpy() == targets).mean())
+    assert meta["algo"] == "bc" and accuracy > 0.5, accuracy
+
+
+def test_the_masked_policy_plans_as_the_policy_method(tmp_path):
+    from narrowpass.planning import PlanningProblem, make_planner
+    from narrowpass.rl import register_planners
+
+    register_planners()
+    path = tmp_path / "p.pt"
+    save_masked_policy(path, MaskedPolicy(MaskedPolicyConfig()), {})
+    problem = PlanningProblem(GRID, np.array([[1.0, 3.5], [9.0, 3.5]]), np.array([[9.0, 3.5], [1.0, 3.5]]))
+    with_mask = make_planner("policy", checkpoint=path, max_steps=60)
+    res = with_mask.solve(problem, 30.0, seed=3)
+    assert with_mask.name == "policy" and res.stats["steps"] == 60
+    refused_map = sum(res.stats[f"robot{i}_blocked_{k}"] for i in range(2) for k in ("obstacle", "wall"))
+    assert refused_map == 0
+    again = make_planner("policy", checkpoint=path, max_steps=60).solve(problem, 30.0, seed=3)
+    np.testing.assert_array_equal(res.path, again.path)
+    no_mask = make_planner("policy", checkpoint=path, max_steps=60, mask=False)
+    assert no_mask.name == "policy + no mask"
+    with pytest.raises(ConfigError, match="shield_samples"):
+        make_planner("policy", checkpoint=path, shield_samples=4)
+
+
+def test_the_train_command_runs_the_fast_learner_and_resumes(tiny_demos, tmp_path, capsys):
+    from narrowpass.cli import main
+
+    _, demos = tiny_demos
+    out = tmp_path / "ppo"
+    args = ["train", "--reward", "true", "--demos", str(demos), "--goal-bonus", "auto", "--normalize-reward",
+            "--timesteps", "128", "--worlds", "1", "--out", str(out)]  # one update: 64 steps of 2 robots
+    assert main(args) == 0
+    assert "calibrated on" in capsys.readouterr().out
+    policy, meta = load_masked_policy(out / "policy.pt")
+    assert meta["config"]["scenario"] == "both" and meta["config"]["goal_bonus"] > 0 and meta["num_timesteps"] == 128
+    assert main(args[:-5] + ["256", "--worlds", "1", "--out", str(out)]) == 0  # resumed and trained further
+    assert load_masked_policy(out / "policy.pt")[1]["num_timesteps"] == 256
+    assert main(["train", "--algo", "bc", "--demos", str(demos), "--bc-epochs", "1", "--out", str(tmp_path / "bc")]) == 0
+    assert load_masked_policy(tmp_path / "bc" / "policy.pt")[1]["algo"] == "bc"
+    capsys.readouterr()
+    for extra, option in ((["--demo-resets", "0.5"], "--demo-resets"), (["--proprioception"], "--proprioception"),
+                          (["--reward", "airl"], "--reward airl")):
+        assert main(["train", "--reward", "hand", *extra, "--out", str(tmp_path / "x")]) == 1
+        assert option in capsys.readouterr().err
+    assert main(["train", "--learner", "sb3", "--reward", "hand", "--scenario", "both", "--out", str(tmp_path / "y")]) == 1
+    assert "fast-learner option" in capsys.readouterr().err
+    assert main(["train", "--reward", "hand", "--view-pixels", "25", "--encoder", "nature", "--out", str(tmp_path / "z")]) == 1
+    assert "encoder does not fit 25 x 25 views" in capsys.readouterr().err
+
+
+def test_fast_ppo_starts_from_a_checkpoint_and_warms_up_the_critic_alone(tmp_path):
+    from narrowpass.rl.fast_ppo import train_fast_ppo
+
+    start = tmp_path / "start.pt"
+    torch.manual_seed(5)
+    first = MaskedPolicy(MaskedPolicyConfig())
+    save_masked_policy(start, first, {})
+    out = train_fast_ppo(_tiny(init_policy=str(start), critic_warmup=64), tmp_path / "warm", progress=False)
+    after, _ = load_masked_policy(out)
+    for key, value in first.state_dict().items():  # one update, inside the warm-up: only the value head moved
+        assert torch.equal(value, after.state_dict()[key]) != key.startswith("critic."), key
+    other = tmp_path / "other.pt"
+    save_masked_policy(other, MaskedPolicy(MaskedPolicyConfig(mask_rule="standing")), {})
+    with pytest.raises(ConfigError, match="init_policy"):
+        train_fast_ppo(_tiny(init_policy=str(other)), tmp_path / "bad", progress=False)
