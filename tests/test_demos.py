@@ -378,11 +378,25 @@ def test_ctrl_c_stops_local_workers_at_once_and_quietly():
     """A terminal's Ctrl-C signals the whole process group: the workers ignore it, the parent stops them."""
     proc = subprocess.Popen([sys.executable, "-c", _SLEEPERS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
+    def ignoring_sigint() -> int:
+        """Children of the parent that ignore SIGINT (the SigIgn mask in /proc): the 2 workers once their
+        initializer has run, and multiprocessing's resource tracker."""
+        count = 0
+        for pid in subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split():
+            try:
+                status = Path(f"/proc/{pid}/status").read_text()
+            except OSError:
+                continue
+            mask = next((int(line.split()[1], 16) for line in status.splitlines() if line.startswith("SigIgn:")), 0)
+            count += bool(mask & (1 << (signal.SIGINT - 1)))
+        return count
+
+    # A fixed wait was not enough on a cold clone, where the workers' start-up took longer: wait for
+    # the workers' initializer itself.
     deadline = time.time() + 60
-    while time.time() < deadline and len(subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
-                                                        text=True).stdout.split()) < 2:
+    while time.time() < deadline and ignoring_sigint() < 3:
         time.sleep(0.1)
-    time.sleep(3)  # the workers' initializer (import narrowpass, ignore SIGINT) has run
+    time.sleep(0.5)
     os.killpg(proc.pid, signal.SIGINT)
     t0 = time.time()
     out, err = proc.communicate(timeout=30)
