@@ -376,8 +376,11 @@ _SLEEPERS = textwrap.dedent("""
 
 def test_ctrl_c_stops_local_workers_at_once_and_quietly():
     """A terminal's Ctrl-C signals the whole process group: the workers ignore it, the parent stops them."""
+    # The child starts with SIGINT's default disposition whatever the test runner's is: a Python started
+    # with SIGINT ignored (inherited across exec) keeps ignoring it and would never stop.
     proc = subprocess.Popen([sys.executable, "-c", _SLEEPERS], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # noqa: PLW1509
     def ignoring_sigint() -> int:
         """Children of the parent that ignore SIGINT (the SigIgn mask in /proc): the 2 workers once their
         initializer has run, and multiprocessing's resource tracker."""
