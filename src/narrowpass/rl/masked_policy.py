@@ -69,13 +69,10 @@ class MaskedPolicyConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 raise ConfigError(name, f"must be a positive integer, got {v!r}")
-        size = self.view_pixels
-        for _, k, s in ENCODERS[self.encoder]:
-            size = (size - k) // s + 1
-            if size < 1:
-                usable = [p for p in VIEW_PIXELS if _conv_output(p, self.encoder) >= 1]
-                raise ConfigError("view_pixels", f"the {self.encoder!r} encoder does not fit {self.view_pixels} x "
-                                                 f"{self.view_pixels} views; use view_pixels in {usable}")
+        if _conv_output(self.view_pixels, self.encoder) < 1:
+            usable = [p for p in VIEW_PIXELS if _conv_output(p, self.encoder) >= 1]
+            raise ConfigError("view_pixels", f"the {self.encoder!r} encoder does not fit {self.view_pixels} x "
+                                             f"{self.view_pixels} views; use view_pixels in {usable}")
 
     @property
     def actions(self) -> ActionSet:
@@ -83,8 +80,11 @@ class MaskedPolicyConfig:
 
 
 def _conv_output(pixels: int, encoder: str) -> int:
+    """Pixels per side after the encoder's convolutions (< 1: the view is too small for it)."""
     for _, k, s in ENCODERS[encoder]:
         pixels = (pixels - k) // s + 1
+        if pixels < 1:
+            return 0
     return pixels
 
 
