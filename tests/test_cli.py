@@ -320,8 +320,9 @@ def test_starts_and_goals_are_accepted_without_a_scenario_on_any_map(tmp_path, c
     # no --starts/--goals on another map: a random draw too, instead of refusing the default swap
     assert main(["plan", "--map", str(free), "--resolution", "0.1", "--planner", "rrtconnect", "--time", "2"]) == 0
     assert "problem      room / random" in capsys.readouterr().out
+    # swap on another map is a crossing of a single-lane place (CrossingScenario): an empty room has none
     assert main(["plan", "--map", str(free), "--resolution", "0.1", "--scenario", "swap"]) == 1
-    _one_error_line(capsys.readouterr().err, "--scenario: 'swap' is defined for the narrow_passage map only")
+    _one_error_line(capsys.readouterr().err, "no 'swap' crossing found on map 'room'")
 
 
 def test_ctrl_c_in_demos_says_what_is_saved_and_how_to_resume(tmp_path, capsys, monkeypatch):

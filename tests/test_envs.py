@@ -213,8 +213,9 @@ def test_scenario_validation():
     with pytest.raises(ConfigError, match="scenario"):
         NarrowPassParallelEnv(scenario="circle")
     grid = NarrowPassParallelEnv().world.grid
-    with pytest.raises(ConfigError, match="narrow_passage map only"):
-        NarrowPassParallelEnv(map=grid, scenario="swap")
+    crossing = NarrowPassParallelEnv(map=grid, scenario="swap")  # a grid without its spec: a crossing of the map
+    crossing.reset(seed=0)
+    assert crossing.world.scenario.name == "swap"
     with pytest.raises(ConfigError, match="both 'starts' and 'goals'"):
         NarrowPassParallelEnv().reset(options={"starts": [[1, 1], [1, 5]]})
 

@@ -146,8 +146,9 @@ def test_resolve_scenario_names_what_is_wrong():
     grid, spec = resolve_map("narrow_passage")
     model = CollisionModel(grid, 0.4)
     assert resolve_scenario("swap", model, spec).name == "swap"
-    with pytest.raises(ConfigError, match="narrow_passage map only"):
-        resolve_scenario("swap", model, None)
+    from narrowpass.scenarios import CrossingScenario
+
+    assert resolve_scenario("swap", model, None) == CrossingScenario("swap")  # any other map: a crossing
     with pytest.raises(ConfigError, match="unknown scenario 'diagonal'"):
         resolve_scenario("diagonal", model, spec)
 

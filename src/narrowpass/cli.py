@@ -7,6 +7,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -22,7 +23,8 @@ if TYPE_CHECKING:
 FOLDER = "folder"
 """An output option that names a folder (``set_defaults(outputs={dest: FOLDER})``; a suffix tuple
 names a file with one of those endings, ``None`` any file): checked by :func:`main` before the work."""
-MAP_HELP = ("map: 'narrow_passage' (built-in reference map), a ROS map_server .yaml, a MovingAI .map of type "
+MAP_HELP = ("map: 'narrow_passage' (built-in reference map), 'generated:SEED' (narrowpass.maps.generate), a ROS "
+            "map_server .yaml, a MovingAI .map of type "
             "octile (needs --cell-size), an image (.png/.pgm; needs --resolution; grey >= 128 is free: give a ROS "
             "map's .yaml, not its .pgm, which warns) or a .npy grid (needs --resolution)")
 
@@ -114,7 +116,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.goals is not None:
         goals = np.asarray(args.goals, dtype=float).reshape(2, 2)
     problem = PlanningProblem(grid, starts, goals, robot_size=config.robot_size)
-    [planner] = _make_planners(args, [args.planner], "planner", "--planner policy")
+    [planner] = _make_planners(args, [args.planner], "planner", "--planner policy",
+                               scaled_limit=args.map.removeprefix("builtin:") != "narrow_passage")
     result = planner.solve(problem, time_budget=args.time, seed=args.seed)
     print(f"problem      {grid.name} / {args.scenario}, seed {args.seed}")
     print(f"             robot 0 {np.round(starts[0], 3).tolist()} -> {np.round(goals[0], 3).tolist()}, "
@@ -137,10 +140,14 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
         from narrowpass.rollout import execute_joint_path
 
-        env = NarrowPassParallelEnv(map=grid, scenario=drawn.scenario, config=config, render_mode="rgb_array")
+        # the replay runs to the end of the plan, however long: a plan has no step limit
+        replay = replace(config, max_steps=max(config.max_steps, len(steps) + 1))
+        env = NarrowPassParallelEnv(map=grid, scenario=drawn.scenario, config=replay, render_mode="rgb_array")
         record = execute_joint_path(env, steps, goals, record_frames=bool(args.gif))
         bad = record.collision_count
         print(f"executed     {record.steps} env steps, {bad} blocked moves, reached {record.reached.tolist()}")
+        if result.solved and not record.reached.all():
+            print("warning      the replay fell short of the plan's end: the pictures do not show a finished plan")
         if args.plot:
             title = f"{result.planner}: {result.status.value}, cost {result.cost:.2f} m, {result.planning_time:.2f} s"
             fig = plot_scene(grid, record.positions[-1], goals, config.robot_size,
@@ -339,6 +346,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError("valid_actions_only", "--all-actions is an option of the fast learner (--learner fast)")
     if args.shaping != 1.0:
         raise ConfigError("geodesic_shaping", "--shaping is an option of the fast learner (--learner fast)")
+    if args.progress != 1.0:
+        raise ConfigError("straight_progress", "--progress is an option of the fast learner (--learner fast)")
+    if args.maps != "reference" or args.guidance:
+        raise ConfigError("maps" if args.maps != "reference" else "guidance",
+                          f"{'--maps' if args.maps != 'reference' else '--guidance'} is an option of the fast learner "
+                          "(--learner fast)")
     if args.algo == "bc":
         from narrowpass.rl.bc import BCConfig, train_bc
 
@@ -412,7 +425,10 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
                                normalize_reward=args.normalize_reward, scenario=args.scenario or "both",
                                valid_actions_only=not args.all_actions, total_timesteps=args.timesteps or 3_000_000,
                                geodesic_shaping=args.shaping, init_policy=args.init_policy or "",
-                               critic_warmup=args.critic_warmup,
+                               critic_warmup=args.critic_warmup, maps=args.maps, guidance=args.guidance,
+                               straight_progress=args.progress,
+                               map_seed_first=args.map_seeds[0], map_seed_end=args.map_seeds[1],
+                               reference_fraction=args.reference_fraction, episodes_per_map=args.episodes_per_map,
                                num_worlds=args.worlds or 32, seed=args.seed, **policy_kw)
         out = train_fast_ppo(config, args.out, command=command)
     print(f"policy       {out}")
@@ -500,9 +516,10 @@ def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
                                  "move of the other (no message; default joint)")
 
 
-def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner: str) -> list:
+def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner: str, scaled_limit: bool = False) -> list:
     """The planners ``names``; the policy options (``_add_policy_planner_args``) go to the policy
-    planner and are refused, as ``field``'s error, when ``names`` has none (``owner`` says what takes them)."""
+    planner and are refused, as ``field``'s error, when ``names`` has none (``owner`` says what takes them).
+    ``scaled_limit``: the policy's step limit scales with the problem (maps other than the reference)."""
     from narrowpass.planning import make_planner
 
     params = {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps, "shield_samples": args.shield_samples}
@@ -519,11 +536,20 @@ def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner
         # One intra-op thread: a rollout's batch of two observations gains nothing from more, and on a
         # busy machine the extra threads made each rollout ~6 x slower (measured on 2 cores).
         torch.set_num_threads(1)
+    if scaled_limit:
+        params["scaled_limit"] = True
     return [make_planner(name, **({"checkpoint": args.policy, **params} if name == "policy" else {})) for name in names]
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, held_out_problems, summarize
+    from narrowpass.evaluate import (
+        evaluate_method,
+        expert_reference,
+        format_summary,
+        geodesic_reference,
+        held_out_problems,
+        summarize,
+    )
     from narrowpass.planning import PLANNERS
 
     if not (math.isfinite(args.time) and args.time > 0):
@@ -533,13 +559,16 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if unknown:
         raise ConfigError("methods", f"unknown method(s) {unknown}; choose among {sorted(PLANNERS)}")
     # every method is made (and every option checked) before the first query runs
-    planners = _make_planners(args, names, "methods", "the policy method; add policy to --methods")
-    problems = held_out_problems(args.scenario, args.instances, args.first_seed)
-    expert = expert_reference(problems)
-    summaries = [summarize(evaluate_method(planner, problems, expert, args.time)) for planner in planners]
-    print(f"{args.instances} {args.scenario} queries (seeds {args.first_seed}..{args.first_seed + args.instances - 1}), "
-          f"budget {args.time:g} s")
-    print(format_summary(summaries))
+    reference_map = args.map.removeprefix("builtin:") == "narrow_passage"
+    planners = _make_planners(args, names, "methods", "the policy method; add policy to --methods",
+                              scaled_limit=not reference_map)
+    problems = held_out_problems(args.scenario, args.instances, args.first_seed, args.map, _map_kwargs(args))
+    # the expert's length on the reference map; elsewhere (large maps, where the expert is slow) the robots' own shortest paths
+    reference = expert_reference(problems) if reference_map else geodesic_reference(problems)
+    summaries = [summarize(evaluate_method(planner, problems, reference, args.time)) for planner in planners]
+    print(f"{args.instances} {args.scenario} queries on {problems[0].grid.name} (seeds {args.first_seed}.."
+          f"{args.first_seed + args.instances - 1}), budget {args.time:g} s")
+    print(format_summary(summaries, "expert" if reference_map else "own shortest"))
     return 0
 
 
@@ -713,6 +742,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "without it is widened with zero weights)")
     p.add_argument("--scenario", default=None, choices=["both", "swap", "follow", "random"],
                    help="training problems (default both = swap and follow mixed with the fast learner, swap with sb3)")
+    p.add_argument("--maps", default="reference", choices=["reference", "mix"],
+                   help="fast learner: train on the reference map (default) or across maps: generated maps and the "
+                        "reference map, each world on its own map, redrawn every few episodes (narrowpass.rl.map_mix)")
+    p.add_argument("--map-seeds", type=_non_negative_int, nargs=2, default=(0, 400), metavar=("FIRST", "END"),
+                   help="--maps mix: generated maps from seeds FIRST..END-1 (default 0 400)")
+    p.add_argument("--reference-fraction", type=float, default=0.25,
+                   help="--maps mix: probability that a world's next map is the reference map (default 0.25)")
+    p.add_argument("--episodes-per-map", type=_positive_int, default=4,
+                   help="--maps mix: episodes a world plays on a map before it draws the next (default 4)")
+    p.add_argument("--progress", type=float, default=1.0, metavar="W",
+                   help="fast learner, --reward hand: weight of its straight-line progress term (default 1; 0 leaves "
+                        "progress to the geodesic shaping, for maps where the way to the goal leaves the straight line)")
+    p.add_argument("--guidance", action="store_true",
+                   help="fast learner: each robot also observes the direction of its own shortest path to its goal "
+                        "(narrowpass.geodesic; an --init-policy without it is widened with zero weights)")
     p.add_argument("--seed", type=_non_negative_int, default=0)
     p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
     p.set_defaults(func=_cmd_train, outputs={"out": FOLDER})
@@ -739,14 +783,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_rl_irl, outputs={"out": FOLDER})
 
     p = sub.add_parser("evaluate", help="planners and policies on the same seeded queries: success, length, time",
-                       description="Answer --instances seeded queries of the reference map with each method and print "
-                                   "success rate, collisions, path length relative to the expert, makespan and planning time.")
+                       description="Answer --instances seeded queries of the reference map (or of --map: a file or "
+                                   "generated:SEED) with each method and print success rate, collisions, path length "
+                                   "relative to the expert (on other maps: to the robots' own shortest paths), makespan "
+                                   "and planning time. On other maps the policy's step limit scales with the problem.")
     p.add_argument("--methods", default="rrtconnect,rrtstar,policy",
                    help="comma-separated planner names: those of 'narrowpass plan --planner' (policy needs the rl "
                         "extra, ompl-* the ompl extra)")
     p.add_argument("--policy", default=None, help="policy checkpoint (default: the shipped one)")
     _add_policy_planner_args(p, "policy: ")
-    p.add_argument("--scenario", default="swap", choices=["swap", "follow"])
+    _add_map_args(p)
+    p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"],
+                   help="swap or follow (on other maps than narrow_passage: robots crossing a single-lane place in "
+                        "opposite or the same direction, narrowpass.scenarios.CrossingScenario) or random (default swap)")
     p.add_argument("--instances", type=int, default=20)
     p.add_argument("--first-seed", type=_non_negative_int, default=10_000,
                    help="seed of the first query (default 10000, held out)")

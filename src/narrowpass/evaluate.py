@@ -10,6 +10,7 @@ Every method answers the same seeded queries (``PlanningProblem`` instances) thr
   construction and re-validation, so 0);
 - ``length``: sum of both robots' path lengths (m), and ``length / expert`` relative to the
   expert's path for the same query (best of the expert's candidates, :func:`expert_reference`);
+  on other maps relative to the sum of the robots' own shortest paths (:func:`geodesic_reference`);
 - ``makespan``: seconds until both robots are at their goals, executing the path at the velocity
   limit (``time_parameterize`` at ``vmax dt`` per step);
 - ``seconds``: wall-clock planning time of the query (for a policy, the whole rollout);
@@ -28,6 +29,7 @@ import numpy as np
 from narrowpass.errors import ConfigError
 from narrowpass.planning import Planner, PlanningProblem, make_planner, time_parameterize
 from narrowpass.planning.space import JointStateSpace
+from narrowpass.problems import MapSource
 from narrowpass.rl import register_planners
 from narrowpass.sim import SimConfig
 
@@ -49,19 +51,36 @@ class QueryResult:
     seconds_per_step: float = math.nan  # a policy's decision for both robots, simulation step included
 
 
-def held_out_problems(scenario: str, n: int, first_seed: int = 10_000) -> list[PlanningProblem]:
-    """``n`` seeded queries of the reference map (query ``i`` drawn with seed ``first_seed + i``;
-    the default seeds are disjoint from those of generated demonstrations)."""
+def held_out_problems(scenario: str, n: int, first_seed: int = 10_000, map_: MapSource = "narrow_passage",
+                      map_kwargs: dict | None = None) -> list[PlanningProblem]:
+    """``n`` seeded queries (query ``i`` drawn with seed ``first_seed + i``; the default seeds are
+    disjoint from those of generated demonstrations) on the reference map or on ``map_`` (any
+    :data:`~narrowpass.problems.MapSource`: a file, ``"generated:SEED"``; ``swap`` and ``follow``
+    there are :class:`~narrowpass.scenarios.CrossingScenario` s)."""
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise ConfigError("instances", f"must be a positive number of queries, got {n!r}")
     from narrowpass.geometry import CollisionModel
-    from narrowpass.maps import narrow_passage
-    from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+    from narrowpass.problems import resolve_map, resolve_scenario
+    from narrowpass.scenarios import sample_problem
 
-    grid = narrow_passage()
+    grid, spec = resolve_map(map_, **(map_kwargs or {}))
     model = CollisionModel(grid, 0.4)
-    sc = narrow_passage_scenario(scenario)
+    sc = resolve_scenario(scenario, model, spec)
     return [PlanningProblem(grid, *sample_problem(model, sc, np.random.default_rng(first_seed + i))) for i in range(n)]
+
+
+def geodesic_reference(problems: list[PlanningProblem]) -> np.ndarray:
+    """The sum of both robots' own shortest-path lengths (m) for each problem, each robot alone on
+    the guidance lattice (:func:`~narrowpass.geodesic.guidance_distance`): what no joint plan can
+    beat by more than the lattice's slack, and cheap on any map, where the expert is slow."""
+    from narrowpass.geodesic import guidance_distance
+    from narrowpass.geometry import CollisionModel
+
+    out = []
+    for p in problems:
+        geo = guidance_distance(CollisionModel(p.grid, p.robot_size, p.margin))
+        out.append(float(geo(p.starts, p.goals).sum()))
+    return np.asarray(out)
 
 
 def expert_reference(problems: list[PlanningProblem], seed: int = 0) -> np.ndarray:
@@ -126,13 +145,15 @@ def time_to_reach(rows: list[QueryResult], expert_lengths: np.ndarray, factor: f
     return float(np.median(out))
 
 
-def format_summary(summaries: list[dict]) -> str:
+def format_summary(summaries: list[dict], reference: str = "expert") -> str:
     """A Markdown table of :func:`summarize` results; "collisions" are a policy's refused moves (the
-    simulator refuses a move into a wall or the other robot), and a median over no solved query is ``–``."""
+    simulator refuses a move into a wall or the other robot), and a median over no solved query is ``–``.
+    ``reference`` names what lengths are relative to (``"expert"``, or ``"own shortest"`` for
+    :func:`geodesic_reference`)."""
     def median(value: float, digits: int) -> str:
         return f"{value:.{digits}f}" if math.isfinite(value) else "–"
 
-    lines = ["| method | queries | success | collisions (refused moves) | length / expert (median) | makespan s | "
+    lines = [f"| method | queries | success | collisions (refused moves) | length / {reference} (median) | makespan s | "
              "planning s (median) | µs per step (median) |", "|---|---|---|---|---|---|---|---|"]
     for s in summaries:
         per_step = s.get("seconds_per_step", math.inf)

@@ -18,10 +18,11 @@ from narrowpass.errors import ConfigError
 from narrowpass.geometry import CollisionModel
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.scenarios import Scenario, narrow_passage_scenario, random_scenario, sample_problem
+from narrowpass.scenarios import CrossingScenario, Scenario, narrow_passage_scenario, random_scenario, sample_problem
 
 MapSource = str | Path | OccupancyGrid | NarrowPassageSpec
-"""A map: ``"narrow_passage"`` (or ``"builtin:narrow_passage"``), a map file, a grid or a spec."""
+"""A map: ``"narrow_passage"`` (or ``"builtin:narrow_passage"``), ``"generated:SEED"``
+(:func:`narrowpass.maps.generate.generate_map`), a map file, a grid or a spec."""
 
 
 def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, NarrowPassageSpec | None]:
@@ -30,6 +31,16 @@ def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, Nar
         return map_, None
     if isinstance(map_, NarrowPassageSpec):
         return map_.build(), map_
+    if isinstance(map_, str) and map_.startswith("generated:"):
+        from narrowpass.maps.generate import generate_map
+
+        try:
+            seed = int(map_.removeprefix("generated:"))
+        except ValueError:
+            raise ConfigError("map", f"{map_!r}: a generated map is 'generated:SEED' with SEED an integer") from None
+        if load_kwargs:
+            raise ConfigError(sorted(load_kwargs)[0], "not used by generated maps; do not pass it")
+        return generate_map(seed).grid, None
     if isinstance(map_, str) and map_.removeprefix("builtin:") == "narrow_passage":
         unknown = sorted(set(load_kwargs) - {f.name for f in fields(NarrowPassageSpec)})
         if unknown:  # e.g. cell_size, which is for MovingAI files
@@ -41,16 +52,18 @@ def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, Nar
     return load_map(map_, **load_kwargs), None
 
 
-def resolve_scenario(scenario: str | Scenario, model: CollisionModel, spec: NarrowPassageSpec | None) -> Scenario:
-    """The :class:`~narrowpass.scenarios.Scenario` named ``scenario`` for the robots of ``model`` on
-    its map (``spec``: the built-in map's, which ``swap`` and ``follow`` need)."""
-    if isinstance(scenario, Scenario):
+def resolve_scenario(scenario: str | Scenario | CrossingScenario, model: CollisionModel,
+                     spec: NarrowPassageSpec | None) -> Scenario | CrossingScenario:
+    """The scenario named ``scenario`` for the robots of ``model`` on its map: on the built-in map
+    (``spec`` given) ``swap`` and ``follow`` are its boxes (docs/world.md), on any other map the
+    :class:`~narrowpass.scenarios.CrossingScenario` of that name; ``random`` is anywhere."""
+    if isinstance(scenario, (Scenario, CrossingScenario)):
         return scenario
     if scenario == "random":
         return random_scenario(model)
     if scenario in ("swap", "follow"):
-        if spec is None:
-            raise ConfigError("scenario", f"{scenario!r} is defined for the narrow_passage map only; use 'random' or a Scenario")
+        if spec is None:  # any other map: the same crossing, found on the map (CrossingScenario)
+            return CrossingScenario(scenario)
         return narrow_passage_scenario(scenario, spec, robot_size=model.robot_size)
     raise ConfigError("scenario", f"unknown scenario {scenario!r}; choose 'swap', 'follow', 'random' or pass a Scenario")
 

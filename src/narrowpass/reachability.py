@@ -74,23 +74,25 @@ class PositionLattice:
         return 0
 
 
-_CACHE: dict[tuple[str, float, float, bool], PositionLattice] = {}
+_CACHE: dict[tuple[str, float, float, bool, float | None], PositionLattice] = {}
 
 
-def position_lattice(model: CollisionModel, outer: bool) -> PositionLattice:
-    """The lattice of ``model``, cached per map content, robot size and margin (built once per map)."""
-    key = (model.grid.fingerprint(), model.robot_size, model.margin, outer)
+def position_lattice(model: CollisionModel, outer: bool, step: float | None = None) -> PositionLattice:
+    """The lattice of ``model``, cached per map content, robot size, margin and step (built once per map)."""
+    key = (model.grid.fingerprint(), model.robot_size, model.margin, outer, step)
     lat = _CACHE.get(key)
     if lat is None:
         if len(_CACHE) >= 32:
             _CACHE.pop(next(iter(_CACHE)))
-        lat = _CACHE[key] = PositionLattice(model, outer=outer)
+        lat = _CACHE[key] = PositionLattice(model, outer=outer, step=step)
     return lat
 
 
-def surely_reachable(model: CollisionModel, a: np.ndarray, b: np.ndarray) -> bool:
-    """``True`` proves that one robot alone can move from ``a`` to ``b``."""
-    lat = position_lattice(model, False)
+def surely_reachable(model: CollisionModel, a: np.ndarray, b: np.ndarray, step: float | None = None) -> bool:
+    """``True`` proves that one robot alone can move from ``a`` to ``b`` (``step``: the lattice's,
+    default :class:`PositionLattice`'s; the map's cell size is much cheaper on large maps and still
+    finds every corridor at least one cell wider than the robot)."""
+    lat = position_lattice(model, False, step)
     la = lat.component(a)
     return bool(la != 0 and la == lat.component(b))
 

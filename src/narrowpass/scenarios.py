@@ -1,4 +1,5 @@
-"""Start/goal problems: scenarios ``swap`` and ``follow`` on the narrow-passage map, ``random`` anywhere.
+"""Start/goal problems: scenarios ``swap`` and ``follow`` on the narrow-passage map, ``random`` anywhere,
+and ``swap``/``follow``-like crossings on any map (:class:`CrossingScenario`).
 
 A :class:`Scenario` gives, for each robot, a box of allowed *centre* positions for its start and
 for its goal. :func:`sample_problem` draws uniformly inside them with a seeded generator and
@@ -9,18 +10,22 @@ goal is not reachable from the start for a robot alone.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 
-from narrowpass.errors import ConfigError, InvalidStateError
+from narrowpass.errors import ConfigError, InvalidStateError, check_choice, check_number
 from narrowpass.geometry import CollisionModel
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.reachability import surely_reachable
 
 if TYPE_CHECKING:
     from collections.abc import Callable
+
+    from narrowpass.geodesic import GeodesicDistance
 
 SCENARIOS = ("swap", "follow", "random")
 
@@ -92,15 +97,25 @@ def _sample_free(model: CollisionModel, region: Box, rng: np.random.Generator, o
     return None
 
 
-def sample_problem(model: CollisionModel, scenario: Scenario, rng: np.random.Generator,
-                   goal_tolerance: float = 0.1, max_tries: int = 10_000) -> tuple[np.ndarray, np.ndarray]:
+def sample_problem(model: CollisionModel, scenario: Scenario | CrossingScenario, rng: np.random.Generator,
+                   goal_tolerance: float = 0.1, max_tries: int = 10_000,
+                   geodesic: GeodesicDistance | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Draw ``(starts, goals)``, each ``(2, 2)``, for ``scenario``; raises after ``max_tries`` rejections.
+
+    A :class:`CrossingScenario` is drawn by :func:`sample_crossing_problem` (``geodesic``: the map's
+    field, by default :func:`narrowpass.geodesic.guidance_distance`).
 
     Positions are drawn one robot at a time (start 0, start 1, goal 0, goal 1), each uniformly in
     its region among collision-free positions that do not overlap those already drawn for the
     same instant; a goal must also lie farther than ``goal_tolerance`` from its robot's start and
     (when the scenario asks) be reachable from it for a robot alone.
     """
+    if isinstance(scenario, CrossingScenario):
+        if geodesic is None:
+            from narrowpass.geodesic import guidance_distance
+
+            geodesic = guidance_distance(model)
+        return sample_crossing_problem(model, scenario, rng, geodesic, goal_tolerance)
     starts: list[np.ndarray] = []
     goals: list[np.ndarray] = []
     for points, regions in ((starts, scenario.start_regions), (goals, scenario.goal_regions)):
@@ -124,3 +139,134 @@ def sample_problem(model: CollisionModel, scenario: Scenario, rng: np.random.Gen
                 )
             points.append(p)
     return np.stack(starts), np.stack(goals)
+
+
+# --- scenarios on any map ---------------------------------------------------------------------
+
+def reach_step(grid_resolution: float) -> float:
+    """The lattice step of reachability checks on any map: the cell split into pieces of at most
+    6 cm, so that a corridor at least one piece wider than the robot holds a lattice node, at a
+    fraction of the default lattice's cost on large maps."""
+    return grid_resolution / math.ceil(grid_resolution / 0.06 - 1e-9)
+
+
+@dataclass(frozen=True)
+class CrossingScenario:
+    """``swap``-like or ``follow``-like problems on any map (design section 10).
+
+    Robot 0 goes from a start ``p`` anywhere to a goal ``q`` at least ``min_distance`` metres away
+    along its own shortest path, and that path runs at least ``min_crossing`` metres through
+    *single-lane* cells, whose free run along x or along y is shorter than two robots (a passage,
+    a door; ``min_crossing`` above a robot's length leaves out most gaps between clutter).
+    Robot 1 makes the same crossing: ``swap``: from within ``partner_radius`` of ``q`` to within it
+    of ``p`` (opposite directions); ``follow``: from near ``p`` to near ``q`` (the same direction).
+    The geodesic field is that of :class:`~narrowpass.geodesic.GeodesicDistance`; every start/goal
+    pair is also checked reachable for the real robot alone (:func:`reach_step`).
+    """
+
+    name: str
+    min_distance: float = 3.0
+    partner_radius: float = 1.5
+    min_crossing: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_choice("scenario", self.name, ("swap", "follow"))
+        check_number("min_distance", self.min_distance, positive=True)
+        check_number("min_crossing", self.min_crossing, nonnegative=True)
+        check_number("partner_radius", self.partner_radius, positive=True)
+
+
+def single_lane_cells(occupied: np.ndarray, resolution: float, robot_size: float) -> np.ndarray:
+    """``bool`` per cell: free, with a free run along x or along y shorter than ``2 robot_size``."""
+    free = ~np.asarray(occupied, dtype=bool)
+
+    def runs(a: np.ndarray) -> np.ndarray:  # length of the free run through each cell, along axis 1
+        out = np.zeros(a.shape, dtype=np.int64)
+        for r in range(a.shape[0]):
+            row = a[r]
+            edges = np.flatnonzero(np.diff(np.r_[0, row.astype(np.int8), 0]))
+            for s, e in zip(edges[::2], edges[1::2], strict=True):
+                out[r, s:e] = e - s
+        return out
+
+    shortest = np.minimum(runs(free), runs(free.T).T) * resolution
+    return free & (shortest < 2 * robot_size)
+
+
+@numba.njit(cache=True)
+def _crossing_kernel(order: np.ndarray, succ: np.ndarray, narrow: np.ndarray, step_lengths: np.ndarray) -> np.ndarray:
+    """The longest single-lane stretch (m) on each node's descent path to the field's source."""
+    run = np.zeros(len(succ))
+    longest = np.zeros(len(succ))
+    for n in order:  # nearest first: a node's successor is settled before it
+        m = succ[n]
+        if m == n:
+            run[n] = 0.0
+            longest[n] = 0.0
+            continue
+        run[n] = run[m] + step_lengths[n] if narrow[n] else 0.0
+        longest[n] = max(longest[m], run[n])
+    return longest
+
+
+def sample_crossing_problem(model: CollisionModel, scenario: CrossingScenario, rng: np.random.Generator,
+                            geodesic: GeodesicDistance, goal_tolerance: float = 0.1,
+                            max_tries: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """Draw ``(starts, goals)`` of ``scenario`` (see :class:`CrossingScenario`) with ``rng``.
+
+    ``geodesic`` is the map's :class:`~narrowpass.geodesic.GeodesicDistance` (its lattice and
+    fields are reused). Raises :class:`InvalidStateError` after ``max_tries`` draws of ``p``.
+    """
+    grid = model.grid
+    lat = geodesic.lattice
+    step = reach_step(grid.resolution)
+    cells = grid.world_to_cell(lat.positions)
+    narrow = single_lane_cells(grid.occupied, grid.resolution, model.robot_size)[
+        np.clip(cells[:, 0], 0, grid.height - 1), np.clip(cells[:, 1], 0, grid.width - 1)]
+    xmin, xmax, ymin, ymax = grid.extent
+    h = model.robot_size / 2
+    box = Box(xmin + h, xmax - h, ymin + h, ymax - h)
+    swap = scenario.name == "swap"
+    r = scenario.partner_radius
+
+    def near(centre: np.ndarray, others: list[np.ndarray], accept: Callable[[np.ndarray], bool]) -> np.ndarray | None:
+        region = Box(max(box.xmin, centre[0] - r), min(box.xmax, centre[0] + r),
+                     max(box.ymin, centre[1] - r), min(box.ymax, centre[1] + r))
+        return _sample_free(model, region, rng, others, 100, accept)
+
+    for _ in range(max_tries):
+        p = _sample_free(model, box, rng, [], 1000)
+        if p is None:
+            break
+        row = geodesic._rows(p[None])[0]
+        field = geodesic._fields[row]
+        succ = geodesic._successor_row(row)
+        finite = np.isfinite(field)
+        order = np.flatnonzero(finite)[np.argsort(field[finite], kind="stable")]
+        stretch = _crossing_kernel(order, succ, narrow, np.linalg.norm(lat.positions[succ] - lat.positions, axis=1))
+        candidates = np.flatnonzero(finite & (stretch >= scenario.min_crossing) & (field >= scenario.min_distance))
+        if not len(candidates):
+            continue
+        q = lat.positions[int(rng.choice(candidates))] + rng.uniform(-lat.step / 2, lat.step / 2, 2)
+        if model.footprint_collides(q)[0] or not surely_reachable(model, p, q, step):
+            continue
+        s1 = near(q if swap else p, [p], lambda s, p=p: surely_reachable(model, p, s, step))
+        if s1 is None:
+            continue
+        g1 = near(p if swap else q, [q], lambda g, s1=s1: np.linalg.norm(g - s1) > goal_tolerance
+                  and surely_reachable(model, s1, g, step))
+        if g1 is None:
+            continue
+        return np.stack([p, s1]), np.stack([q, g1])
+    raise InvalidStateError(f"no {scenario.name!r} crossing found on map {grid.name!r} after {max_tries} draws: "
+                            f"no {scenario.min_crossing} m single-lane stretch on a robot's shortest path of at least "
+                            f"{scenario.min_distance} m")
+
+
+def scaled_step_limit(distances: np.ndarray, step_length: float, slack: float = 4.0, base: int = 100) -> int:
+    """An episode's step limit that grows with the problem: ``base + ceil(slack * max(distances) /
+    step_length)`` (``distances``: each robot's geodesic distance to its goal, metres)."""
+    d = float(np.max(distances))
+    if not np.isfinite(d):
+        raise InvalidStateError("a robot's goal is unreachable on the lattice: no step limit can be scaled to it")
+    return int(base + math.ceil(slack * d / step_length))

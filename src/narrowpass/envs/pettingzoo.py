@@ -18,18 +18,21 @@ from narrowpass.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
 AGENTS = ("robot_0", "robot_1")
 
 
-def robot_observation_space(config: SimConfig, max_distance: float, proprioception: bool = False) -> spaces.Dict:
+def robot_observation_space(config: SimConfig, max_distance: float, proprioception: bool = False,
+                            guidance: bool = False) -> spaces.Dict:
     """One robot's observation space: ``image`` uint8 (4, P, P), ``P = config.view_pixels`` (100: values
     0 or 255; 50 or 25: each pixel's occupied fraction x 255, :mod:`narrowpass.sim`); ``goal`` float32 (3,);
-    with ``proprioception``, ``motion`` float32 (3,) (:attr:`~narrowpass.sim.TwoRobotSim.motion`).
+    with ``proprioception``, ``motion`` float32 (3,) (:attr:`~narrowpass.sim.TwoRobotSim.motion`);
+    with ``guidance``, ``goal`` is (5,): the robot's own guidance direction
+    (:meth:`narrowpass.geodesic.GeodesicDistance.guide`) appended.
 
     ``max_distance`` bounds the goal distance (the map's diagonal).
     """
     p = config.view_pixels
     space = {
         "image": spaces.Box(0, 255, (NUM_CHANNELS, p, p), dtype=np.uint8),
-        "goal": spaces.Box(np.array([-1.0, -1.0, 0.0], dtype=np.float32), np.array([1.0, 1.0, max_distance], dtype=np.float32),
-                           dtype=np.float32),
+        "goal": spaces.Box(np.array([-1.0, -1.0, 0.0] + [-1.0, -1.0] * guidance, dtype=np.float32),
+                           np.array([1.0, 1.0, max_distance] + [1.0, 1.0] * guidance, dtype=np.float32), dtype=np.float32),
     }
     if proprioception:
         space["motion"] = spaces.Box(np.array([-1.0, -1.0, 0.0], dtype=np.float32), np.ones(3, dtype=np.float32),

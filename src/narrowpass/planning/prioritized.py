@@ -142,6 +142,9 @@ class PrioritizedPlanner(Planner):
                 notes.append(f"robot {first} found no path alone")
                 continue
             other = graphs[first].positions[p_first]
+            if not np.isfinite(graphs[second].heuristic[graphs[second].start_id]):
+                notes.append(f"robot {second}'s goal is not reachable on the {self.resolution:g} m lattice")
+                continue
             horizon = 4 * len(p_first) + int(4 * graphs[second].heuristic[graphs[second].start_id] / self.resolution) + 50
             p_second, n = _space_time_astar(graphs[second], other, checker, self.wait_cost, horizon, deadline)
             expanded += n

@@ -61,6 +61,7 @@ from narrowpass.fileio import atomic_write_bytes, load_torch_file
 if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecEnv
 
+    from narrowpass.rl.map_mix import MapMix, MapMixVecEnv
     from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig
     from narrowpass.rl.vec_env import RobotSlotVecEnv
 
@@ -98,9 +99,16 @@ class FastPPOConfig:
     max_grad_norm: float = 0.5
     geodesic_shaping: float = 1.0
     collision_penalty: float = 0.05  # per refused move, in the hand reward
+    straight_progress: float = 1.0  # weight of the hand reward's straight-line progress (0: the geodesic shaping's only)
     init_policy: str = ""  # start from this masked-policy checkpoint (e.g. behaviour cloning's; "" = random init)
     critic_warmup: int = 0  # first agent steps in which only the value head learns (the shared trunk frozen)
     max_steps: int = 400
+    maps: str = "reference"  # "reference" (the narrow-passage map) or "mix" (generated maps and the reference, map_mix)
+    map_seed_first: int = 0  # generated maps drawn from seeds [map_seed_first, map_seed_end)
+    map_seed_end: int = 400
+    reference_fraction: float = 0.25
+    episodes_per_map: int = 4
+    guidance: bool = False  # each robot's own guidance direction as input (narrowpass.geodesic)
     seed: int = 0
     checkpoint_every: int = 200_000
 
@@ -113,17 +121,22 @@ class FastPPOConfig:
                      "checkpoint_every"):
             check_number(name, getattr(self, name), positive=True, integer=True)
         check_number("critic_warmup", self.critic_warmup, nonnegative=True, integer=True)
+        check_choice("maps", self.maps, ("reference", "mix"))
+        if self.maps == "mix":
+            _ = self.map_mix  # validates the mix's fields
+        check_number("reference_fraction", self.reference_fraction, nonnegative=True, at_most=1.0)
         check_number("seed", self.seed, nonnegative=True, integer=True)
         for name in ("lr", "clip_range", "max_grad_norm"):
             check_number(name, getattr(self, name), positive=True)
-        for name in ("ent_coef", "vf_coef", "geodesic_shaping", "collision_penalty", "goal_bonus"):
+        for name in ("ent_coef", "vf_coef", "geodesic_shaping", "collision_penalty", "goal_bonus",
+                     "straight_progress"):
             check_number(name, getattr(self, name), nonnegative=True)
         for name in ("gamma", "gae_lambda"):
             v = getattr(self, name)
             check_number(name, v, positive=True)
             if v > 1:
                 raise ConfigError(name, f"must be in (0, 1], got {v!r}")
-        for name in ("normalize_reward", "valid_actions_only"):
+        for name in ("normalize_reward", "valid_actions_only", "guidance"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(name, f"must be True or False, got {getattr(self, name)!r}")
         if (self.goal_bonus or self.normalize_reward) and self.reward == "hand":
@@ -136,20 +149,33 @@ class FastPPOConfig:
         from narrowpass.rl.masked_policy import MaskedPolicyConfig
 
         return MaskedPolicyConfig(view_pixels=self.view_pixels, encoder=self.encoder, action_levels=self.action_levels,
-                                  mask_rule=self.mask_rule)
+                                  mask_rule=self.mask_rule, guidance=self.guidance)
+
+    @property
+    def map_mix(self) -> MapMix:
+        from narrowpass.rl.map_mix import MapMix
+
+        return MapMix((self.map_seed_first, self.map_seed_end), self.reference_fraction, self.episodes_per_map)
 
 
-def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv]:
-    """``(env with the reward wrappers, the RobotSlotVecEnv under them)``."""
+def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv]:
+    """``(env with the reward wrappers, the RobotSlotVecEnv or MapMixVecEnv under them)``; across
+    maps (``maps="mix"``) each world carries its own reward wrappers, so both are the same env."""
     from narrowpass.rl.ppo import PPOConfig, swapped_reward
     from narrowpass.rl.reward import GeodesicShaping, RewardSwapVecEnv
     from narrowpass.rl.vec_env import RobotSlotVecEnv
     from narrowpass.sim import RewardConfig, SimConfig
 
-    sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty),
+    sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty, progress=config.straight_progress),
                            view_pixels=config.view_pixels, max_steps=config.max_steps)
+    if config.maps == "mix":
+        from narrowpass.rl.map_mix import MapMixVecEnv, world_reward_wrapper
+
+        wrap = world_reward_wrapper(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping)
+        mixed = MapMixVecEnv(config.map_mix, sim_config, config.num_worlds, config.seed, config.guidance, wrap)
+        return mixed, mixed
     base = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config, num_worlds=config.num_worlds,
-                           seed=config.seed)
+                           seed=config.seed, guidance=config.guidance)
     env: VecEnv = base
     if config.reward != "hand":
         fn = swapped_reward(PPOConfig(reward=config.reward, reward_checkpoint=config.reward_checkpoint),
@@ -216,6 +242,10 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
             from narrowpass.rl.masked_policy import load_masked_policy
 
             start, _ = load_masked_policy(config.init_policy)
+            if config.guidance and not start.config.guidance:  # it follows its own shortest path from here (with_guidance)
+                from narrowpass.rl.masked_policy import with_guidance
+
+                start = with_guidance(start)
             if start.config != policy.config:
                 raise ConfigError("init_policy", f"{config.init_policy} is a {start.config}, not the {policy.config} "
                                                  "this run trains")
@@ -235,7 +265,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
         n, t_len = base.num_envs, config.n_steps
         p = config.view_pixels
         buf_img = torch.zeros((t_len, n, 4, p, p), dtype=torch.uint8)
-        buf_goal = torch.zeros((t_len, n, 3))
+        buf_goal = torch.zeros((t_len, n, config.policy_config.goal_size))
         buf_mask = torch.ones((t_len, n, actions.size), dtype=torch.bool)
         buf_act = torch.zeros((t_len, n), dtype=torch.long)
         buf_logp = torch.zeros((t_len, n))
@@ -279,7 +309,8 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                     if ep is not None:
                         curve.append({"steps": steps + (t + 1) * n, "success": ep["success"], "reached": ep["reached"],
                                       "scenario": ep["scenario"], "length": ep["l"],
-                                      "refused": ep["refused"] + infos[k + 1]["episode"]["refused"]})
+                                      "refused": ep["refused"] + infos[k + 1]["episode"]["refused"],
+                                      **({"map": ep["map"]} if "map" in ep else {})})
             with torch.no_grad():
                 _, next_value = policy(*_obs_tensors(obs))
             advantages = torch.zeros((t_len, n))

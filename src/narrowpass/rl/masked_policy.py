@@ -1,7 +1,8 @@
 """The fast learner's shared per-robot policy: a masked categorical over a fixed set of velocities.
 
 Network (:class:`MaskedPolicy`): the robot's uint8 view ``(4, P, P)`` (scaled by 1/255 inside),
-an encoder chosen by option, and the goal vector ``(ux, uy, tanh(d / 5 m))`` appended; a shared
+an encoder chosen by option, and the goal vector ``(ux, uy, tanh(d / 5 m))`` appended (with
+``guidance=True`` also the robot's own guidance direction ``(gx, gy)``, :mod:`narrowpass.geodesic`); a shared
 feature layer, then an actor head (one logit per action of :class:`~narrowpass.actions.ActionSet`)
 and a critic head (the value).
 
@@ -59,8 +60,11 @@ class MaskedPolicyConfig:
     features: int = 128
     hidden: int = 64
     mask_rule: str = "any"  # what each robot's mask assumes of the other's move (narrowpass.actions.OTHER_ROBOT)
+    guidance: bool = False  # the goal input carries the robot's own guidance direction (narrowpass.geodesic)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.guidance, bool):
+            raise ConfigError("guidance", f"must be True or False, got {self.guidance!r}")
         check_view_pixels(self.view_pixels)
         check_choice("mask_rule", self.mask_rule, OTHER_ROBOT)
         check_choice("encoder", self.encoder, tuple(ENCODERS))
@@ -77,6 +81,11 @@ class MaskedPolicyConfig:
     @property
     def actions(self) -> ActionSet:
         return ActionSet(self.action_levels)
+
+    @property
+    def goal_size(self) -> int:
+        """Length of the goal input: ``(ux, uy, d)``, with guidance also ``(gx, gy)``."""
+        return 5 if self.guidance else 3
 
 
 def _conv_output(pixels: int, encoder: str) -> int:
@@ -102,23 +111,58 @@ class MaskedPolicy(nn.Module):
         self.conv = nn.Sequential(*layers, nn.Flatten())
         flat = c * _conv_output(config.view_pixels, config.encoder) ** 2
         self.features = nn.Sequential(nn.Linear(flat, config.features), nn.ReLU())
-        self.actor = nn.Sequential(nn.Linear(config.features + 3, config.hidden), nn.ReLU(),
+        self.actor = nn.Sequential(nn.Linear(config.features + config.goal_size, config.hidden), nn.ReLU(),
                                    nn.Linear(config.hidden, config.actions.size))
-        self.critic = nn.Sequential(nn.Linear(config.features + 3, config.hidden), nn.ReLU(), nn.Linear(config.hidden, 1))
+        self.critic = nn.Sequential(nn.Linear(config.features + config.goal_size, config.hidden), nn.ReLU(),
+                                    nn.Linear(config.hidden, 1))
         with torch.no_grad():  # small last layers: a near-uniform first policy (as CleanRL initializes)
             self.actor[-1].weight.mul_(0.01)
             self.actor[-1].bias.zero_()
 
     def trunk(self, images: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """Features ``(B, features + 3)`` of uint8 (or 0..255 float) images ``(B, 4, P, P)`` and goals ``(B, 3)``."""
+        """Features ``(B, features + G)`` of uint8 (or 0..255 float) images ``(B, 4, P, P)`` and goals
+        ``(B, G)``, ``G = config.goal_size``."""
         x = self.features(self.conv(images.float() * (1.0 / 255.0)))
         g = goal.float()
-        return torch.cat([x, g[:, :2], torch.tanh(g[:, 2:3] / 5.0)], dim=1)
+        return torch.cat([x, g[:, :2], torch.tanh(g[:, 2:3] / 5.0), g[:, 3:]], dim=1)
 
     def forward(self, images: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(logits (B, K), value (B,))``."""
         h = self.trunk(images, goal)
         return self.actor(h), self.critic(h).squeeze(-1)
+
+
+GUIDANCE_STARTS = ("follow", "ignore")
+
+
+def with_guidance(policy: MaskedPolicy, start: str = "follow") -> MaskedPolicy:
+    """A copy of ``policy`` that takes the guidance input ``(gx, gy)``, for training it further with it.
+
+    ``start="follow"``: the first layers of the actor and critic read the guidance where they read
+    the goal direction ``(ux, uy)``, which they then ignore: the copy acts on the direction of its
+    own shortest path as ``policy`` acted on the straight direction to its goal (the same function
+    where the two agree, as in open space). ``start="ignore"``: zero weights for the guidance, the
+    copy acts exactly as ``policy`` until training gives them weight. Measured on 24 queries of 6
+    generated development maps: ``follow`` solved 14 before any training, ``ignore`` 1 (as ``policy``),
+    and 7 after 200,000 agent steps across maps."""
+    from dataclasses import replace
+
+    check_choice("start", start, GUIDANCE_STARTS)
+    if policy.config.guidance:
+        raise ConfigError("init_policy", "the policy already takes the guidance input")
+    wide = MaskedPolicy(replace(policy.config, guidance=True))
+    state = dict(policy.state_dict())
+    f = policy.config.features
+    for head in ("actor", "critic"):
+        w = state[f"{head}.0.weight"]
+        extra = torch.zeros(w.shape[0], 2, dtype=w.dtype)
+        if start == "follow":
+            extra = w[:, f:f + 2].clone()
+            w = w.clone()
+            w[:, f:f + 2] = 0.0
+        state[f"{head}.0.weight"] = torch.cat([w, extra], dim=1)
+    wide.load_state_dict(state)
+    return wide.eval()
 
 
 def masked_log_probs(logits: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -205,7 +249,7 @@ class NumpyForward:
                       for m in policy.actor if isinstance(m, nn.Linear)]
 
     def __call__(self, images: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """``(B, K)`` logits of uint8 images ``(B, 4, P, P)`` and goals ``(B, 3)``."""
+        """``(B, K)`` logits of uint8 images ``(B, 4, P, P)`` and goals ``(B, G)``."""
         b = len(images)
         x = images.reshape(b, -1)
         for idx, wt, bias in self.layers:
@@ -214,7 +258,7 @@ class NumpyForward:
         wf, bf = self.feature
         h = np.maximum(x @ wf + bf, 0.0)
         g = goal.astype(np.float32)
-        h = np.concatenate([h, g[:, :2], np.tanh(g[:, 2:3] / np.float32(5.0))], axis=1)
+        h = np.concatenate([h, g[:, :2], np.tanh(g[:, 2:3] / np.float32(5.0)), g[:, 3:]], axis=1)
         (w1, b1), (w2, b2) = self.actor
         return np.maximum(h @ w1 + b1, 0.0) @ w2 + b2
 
@@ -240,7 +284,7 @@ class MaskedPolicyController:
     def __call__(self, images: np.ndarray, goal: np.ndarray, mask: np.ndarray,
                  rng: np.random.Generator | None = None) -> np.ndarray:
         w = images.shape[0]
-        logits = self.logits(images.reshape(2 * w, *images.shape[2:]), goal.reshape(2 * w, 3)).astype(np.float64)
+        logits = self.logits(images.reshape(2 * w, *images.shape[2:]), goal.reshape(2 * w, goal.shape[-1])).astype(np.float64)
         if self.use_mask:
             logits = np.where(mask.reshape(2 * w, -1), logits, -np.inf)
         if self.deterministic:

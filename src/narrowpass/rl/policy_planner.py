@@ -8,6 +8,9 @@ its actions drawn from the query's generator; ``mask=False`` runs it without the
 what the mask does. The escape and the safety filter below are for *squashed-Gaussian* policies
 (:mod:`narrowpass.rl.policy`, :data:`SB3_POLICY`), which can propose invalid moves.
 ``result.stats["seconds_per_step"]`` is one decision of both robots, the simulator's step included.
+A policy trained with guidance (``MaskedPolicyConfig.guidance``) gets each robot's own guidance
+direction every step (:meth:`narrowpass.geodesic.GeodesicDistance.guide`); the map's guidance
+lattice is built in :meth:`PolicyPlanner.prepare` (per map, cached), the two goal fields in the query.
 
 Planning time is the whole rollout's inference and simulation. The trajectory is valid by
 construction (the simulator blocks colliding moves) and is re-validated like every other
@@ -71,10 +74,12 @@ import torch
 
 from narrowpass.actions import valid_action_mask
 from narrowpass.errors import ConfigError, check_choice, check_number
+from narrowpass.geodesic import guidance_distance
 from narrowpass.geometry import worst_case_separation
 from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
 from narrowpass.rl.masked_policy import MaskedPolicyController, is_masked_policy_checkpoint, load_masked_policy
 from narrowpass.rl.policy import PolicyController, load_policy
+from narrowpass.scenarios import scaled_step_limit
 from narrowpass.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
 
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
@@ -85,7 +90,9 @@ SHIELDS = ("joint", "prioritized", "independent")
 
 
 class PolicyPlanner(Planner):
-    """Roll out a policy checkpoint (default: the one shipped with the package) for ``max_steps``.
+    """Roll out a policy checkpoint (default: the one shipped with the package) for ``max_steps``
+    (``scaled_limit=True``: for the problem's own limit, :func:`~narrowpass.scenarios.scaled_step_limit`
+    of the robots' geodesic distances, as in training across maps).
 
     By default actions are sampled from the policy (seeded by the query's seed): the sampled
     policy is the one PPO trained, and its noise breaks the symmetric stand-offs in which the
@@ -95,7 +102,7 @@ class PolicyPlanner(Planner):
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = False,
                  config: SimConfig | None = None, simplify: bool = False, escape_steps: int = 0,
                  shield_samples: int = 0, stall_steps: int = 0, stall_distance: float = 0.3,
-                 shield: str = "joint", mask: bool = True) -> None:
+                 shield: str = "joint", mask: bool = True, scaled_limit: bool = False) -> None:
         super().__init__(simplify=simplify)
         for field_name, value in (("escape_steps", escape_steps), ("shield_samples", shield_samples),
                                   ("stall_steps", stall_steps)):
@@ -118,6 +125,7 @@ class PolicyPlanner(Planner):
             raise ConfigError("mask", f"must be True or False, got {mask!r}")
         self.checkpoint = Path(checkpoint) if checkpoint is not None else DEFAULT_POLICY
         self.max_steps = int(max_steps)
+        self.scaled_limit = bool(scaled_limit)
         self.config = config or SimConfig()
         self.masked: MaskedPolicyController | None = None
         if is_masked_policy_checkpoint(self.checkpoint):
@@ -149,13 +157,21 @@ class PolicyPlanner(Planner):
             parts.append(f"escape {self.escape_steps}{trigger}")
         return " + ".join(parts)
 
+    @property
+    def guided(self) -> bool:
+        """Whether the policy takes each robot's guidance direction (:mod:`narrowpass.geodesic`)."""
+        return self.masked is not None and self.masked.policy.config.guidance
+
     def prepare(self, checker: ValidityChecker) -> None:
         super().prepare(checker)
         p = self.config.view_pixels
         images, vectors = np.zeros((1, 2, 4, p, p), np.uint8), np.zeros((1, 2, 3), np.float32)
+        if self.guided or self.scaled_limit:  # the map's guidance lattice: per-map preparation, like a roadmap
+            guidance_distance(checker.model)
         if self.masked is not None:  # compile (or load) the mask kernel and warm the forward pass, outside the query
             valid_action_mask(checker.model, np.zeros((1, 2, 2)), np.ones((1, 2), bool), self.masked.actions, 0.1)
-            self.masked(images, vectors, np.ones((1, 2, self.masked.actions.size), bool), np.random.default_rng(0))
+            goal = np.zeros((1, 2, self.masked.policy.config.goal_size), np.float32)
+            self.masked(images, goal, np.ones((1, 2, self.masked.actions.size), bool), np.random.default_rng(0))
             return
         warm_up = torch.Generator()  # throwaway noise: the warm-up leaves the global random state alone
         self.controller(images, vectors, 1.0, vectors, generator=warm_up)
@@ -164,8 +180,13 @@ class PolicyPlanner(Planner):
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
+        geodesic = guidance_distance(checker.model) if self.guided or self.scaled_limit else None
+        max_steps = self.max_steps
+        if self.scaled_limit:  # the goal fields are part of the query's time
+            max_steps = scaled_step_limit(geodesic(problem.starts, problem.goals), self.config.step_length)
+        result.stats["step_limit"] = float(max_steps)
         cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin, absorbing_goal=True,
-                      max_steps=self.max_steps)
+                      max_steps=max_steps)
         generator = None  # a deterministic, unshielded policy draws no noise
         if self.masked is None and (not self.controller.deterministic or self.shield_samples):
             # the same seed, the same sampled actions
@@ -182,6 +203,7 @@ class PolicyPlanner(Planner):
         sim.reset(problem.starts[None], problem.goals[None])
         images = np.empty((1, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
         goal = np.empty((1, 2, 3), np.float32)
+        guided_goal = np.empty((1, 2, 5), np.float32)
         trail = [sim.positions[0].reshape(4).copy()]
         collisions = 0
         by_kind = np.zeros((2, len(COLLISION_NAMES)), dtype=np.int64)  # refused moves per robot and kind
@@ -191,7 +213,12 @@ class PolicyPlanner(Planner):
             if self.masked is not None:  # each robot on its own view and its own mask; samples from the query's rng
                 own = valid_action_mask(sim.collision_model, sim.positions, sim.active, self.masked.actions, cfg.step_length,
                                         self.masked.policy.config.mask_rule)
-                action = self.masked.velocities[self.masked(images, goal, own, rng)] * cfg.vmax
+                inputs = goal
+                if self.guided:  # each robot's own way to its own goal, nothing of the other's plan
+                    guided_goal[..., :3] = goal
+                    guided_goal[0, :, 3:] = geodesic.guide(sim.positions[0], sim.goals[0])
+                    inputs = guided_goal
+                action = self.masked.velocities[self.masked(images, inputs, own, rng)] * cfg.vmax
                 out = sim.step(action)
                 collisions += int((out.collisions[0] != 0).sum())
                 by_kind[[0, 1], out.collisions[0]] += 1

@@ -28,6 +28,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from narrowpass.cost import ExpertCost
+from narrowpass.geodesic import GeodesicDistance
 from narrowpass.geometry import CollisionModel
 from narrowpass.sim import SimConfig
 
@@ -147,86 +148,20 @@ class RewardSwapVecEnv(VecEnvWrapper):
         return obs, r.astype(np.float32), dones, infos
 
 
-class GeodesicDistance:
-    """Shortest free-space distance (m) from positions to a goal for one robot, on the 8-neighbour
-    lattice of :class:`~narrowpass.planning.lattice.SearchLattice` (one Dijkstra field per goal, cached).
-
-    A position is looked up through its nearest free lattice node (plus the straight offset), or
-    through :meth:`SearchLattice.attach` when that node is not free; ``inf`` when disconnected.
-    Vectorized: the fields are rows of one array, and the row of each query slot is remembered
-    while its goal stays the same (a training VecEnv asks with the same goals step after step),
-    so a call is a handful of array operations; only positions whose nearest node is blocked
-    (next to a wall) take the per-position :meth:`SearchLattice.attach` path.
-    """
-
-    CAPACITY = 256
-
-    def __init__(self, model: CollisionModel, step: float = 0.1) -> None:
-        from narrowpass.planning.lattice import SearchLattice
-
-        self.lattice = SearchLattice(model, step)
-        self._row_of: dict[tuple[float, float], int] = {}
-        self._fields = np.empty((0, len(self.lattice.free)))
-        self._slot_goals = np.empty((0, 2))
-        self._slot_rows = np.empty(0, dtype=np.int64)
-
-    def _row(self, goal: np.ndarray) -> int:
-        key = (round(float(goal[0]), 9), round(float(goal[1]), 9))
-        row = self._row_of.get(key)
-        if row is None:
-            if len(self._row_of) >= self.CAPACITY:  # start afresh; the slots' rows go with it
-                self._row_of.clear()
-                self._slot_goals = np.empty((0, 2))
-            if len(self._fields) < self.CAPACITY:  # allocated once, on first use
-                self._fields = np.empty((self.CAPACITY, len(self.lattice.free)))
-            row = len(self._row_of)
-            self._fields[row] = self.lattice.distances_to(np.asarray(goal, dtype=np.float64))
-            self._row_of[key] = row
-        return row
-
-    def field(self, goal: np.ndarray) -> np.ndarray:
-        """The distance of every lattice node to ``goal``."""
-        return self._fields[self._row(goal)]
-
-    def _rows(self, goals: np.ndarray) -> np.ndarray:
-        if self._slot_goals.shape != goals.shape:
-            self._slot_goals = np.full(goals.shape, np.nan)
-            self._slot_rows = np.zeros(len(goals), dtype=np.int64)
-        for k in np.flatnonzero((self._slot_goals != goals).any(axis=1)):
-            self._slot_rows[k] = self._row(goals[k])
-            if self._slot_goals.shape != goals.shape:  # the cache was cleared by that lookup: every slot again
-                return self._rows(goals)
-            self._slot_goals[k] = goals[k]
-        return self._slot_rows
-
-    def __call__(self, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        """``(N,)`` distances of ``positions (N, 2)`` to their ``goals (N, 2)``."""
-        lat = self.lattice
-        ny, nx = lat.shape
-        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
-        goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
-        rows = self._rows(goals)
-        i = np.clip(np.rint((positions[:, 1] - lat.y0) / lat.step).astype(np.int64), 0, ny - 1)
-        j = np.clip(np.rint((positions[:, 0] - lat.x0) / lat.step).astype(np.int64), 0, nx - 1)
-        node = i * nx + j
-        out = self._fields[rows, node] + np.linalg.norm(lat.positions[node] - positions, axis=1)
-        for k in np.flatnonzero(~lat.free[node] | ~np.isfinite(out)):
-            ids, d = lat.attach(positions[k])
-            out[k] = float(np.min(self._fields[rows[k], ids] + d)) if len(ids) else np.inf
-        near = np.linalg.norm(positions - goals, axis=1)
-        return np.where(near <= 1.5 * lat.step, np.minimum(out, near), out)
-
-
 class GeodesicShaping(VecEnvWrapper):
     """Add ``weight * (D(s) - D(s'))`` per robot, ``D`` its geodesic distance to its goal: a
     potential-based shaping term (Ng et al. 1999, with potential ``-D``), which leaves the optimal
     policies of the wrapped reward unchanged while telling a robot in a room that the way to a goal
-    behind a wall goes through the corridor. Reported as ``info["shaping"]``."""
+    behind a wall goes through the corridor. Reported as ``info["shaping"]``. ``geodesic``: a field to
+    share (e.g. :func:`narrowpass.geodesic.guidance_distance`); by default the real robot's at ``step``."""
 
-    def __init__(self, venv: VecEnv, weight: float = 1.0, step: float = 0.1) -> None:
+    def __init__(self, venv: VecEnv, weight: float = 1.0, step: float = 0.1,
+                 geodesic: GeodesicDistance | None = None) -> None:
         super().__init__(venv)
-        sim = venv.get_attr("sim")[0]
-        self.distance = GeodesicDistance(CollisionModel(sim.grid, sim.config.robot_size, sim.config.margin), step)
+        if geodesic is None:  # the real robot's exact lattice
+            sim = venv.get_attr("sim")[0]
+            geodesic = GeodesicDistance(CollisionModel(sim.grid, sim.config.robot_size, sim.config.margin), step)
+        self.distance = geodesic
         self.weight = float(weight)
 
     def reset(self) -> VecEnvObs:

@@ -56,8 +56,9 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from narrowpass.actions import ActionSet, valid_action_mask
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.errors import ConfigError, InvalidStateError
+from narrowpass.geodesic import guidance_distance
 from narrowpass.problems import resolve_map, resolve_scenario
-from narrowpass.scenarios import Scenario, sample_problem
+from narrowpass.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
 from narrowpass.sim import SimConfig, TwoRobotSim, copy_state_into
 
 if TYPE_CHECKING:
@@ -71,7 +72,25 @@ if TYPE_CHECKING:
     from narrowpass.rollout import Episode as RolloutEpisode
 
 
-class RobotSlotVecEnv(VecEnv):
+class InProcessVecEnv(VecEnv):
+    """SB3's ``VecEnv`` for environments that step every slot in this process: attributes and
+    methods are this object's own, whatever the indices."""
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
+        return [getattr(self, method_name)(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+
+class RobotSlotVecEnv(InProcessVecEnv):
     """``2 * num_worlds`` robot slots over ``num_worlds`` two-robot worlds (see the module docstring)."""
 
     def __init__(self, map: MapSource = "narrow_passage", scenario: str | Scenario | Sequence[str | Scenario] = "swap",
@@ -79,7 +98,7 @@ class RobotSlotVecEnv(VecEnv):
                  num_worlds: int = 4, seed: int = 0, problems: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
                  map_kwargs: dict[str, Any] | None = None,
                  reset_states: Sequence[tuple[np.ndarray, np.ndarray]] | None = None, reset_state_prob: float = 0.0,
-                 proprioception: bool = False) -> None:
+                 proprioception: bool = False, guidance: bool = False, scaled_limit: bool = False) -> None:
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ConfigError("num_worlds", f"must be a positive integer, got {num_worlds!r}")
         if not (isinstance(reset_state_prob, (int, float)) and not isinstance(reset_state_prob, bool)
@@ -109,7 +128,12 @@ class RobotSlotVecEnv(VecEnv):
         self.reset_state_prob = float(reset_state_prob)
         self._demo_start = np.zeros(num_worlds, dtype=bool)
         self.proprioception = bool(proprioception)
-        obs_space = robot_observation_space(config, float(np.hypot(*grid.size_m)), self.proprioception)
+        self.guidance = bool(guidance)
+        self.scaled_limit = bool(scaled_limit)
+        needs_field = self.guidance or self.scaled_limit or any(isinstance(s, CrossingScenario) for s in self.scenarios)
+        self.geodesic = guidance_distance(self.sim.collision_model) if needs_field else None
+        self._limit = np.full(num_worlds, config.max_steps, dtype=np.int64)
+        obs_space = robot_observation_space(config, float(np.hypot(*grid.size_m)), self.proprioception, self.guidance)
         self.render_mode = None
         super().__init__(2 * num_worlds, obs_space, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32))
         self._seed = int(seed)
@@ -119,7 +143,8 @@ class RobotSlotVecEnv(VecEnv):
         self._ep_return = np.zeros(2 * num_worlds)
         self._ep_len = np.zeros(num_worlds, dtype=np.int64)
         self._images = np.empty((num_worlds, 2, *obs_space["image"].shape), dtype=np.uint8)
-        self._goal = np.empty((num_worlds, 2, 3), dtype=np.float32)
+        self._goal = np.empty((num_worlds, 2, 5 if self.guidance else 3), dtype=np.float32)
+        self._goal3 = np.empty((num_worlds, 2, 3), dtype=np.float32)
 
     def _check_reset_states(self) -> None:
         cm = self.sim.collision_model
@@ -149,20 +174,30 @@ class RobotSlotVecEnv(VecEnv):
             return (*self.reset_states[int(rng.integers(len(self.reset_states)))], True)
         k = int(rng.integers(len(self.scenarios))) if len(self.scenarios) > 1 else 0  # one scenario: the old stream
         self._scenario_of[w] = k
-        return (*sample_problem(self.sim.collision_model, self.scenarios[k], rng), False)
+        return (*sample_problem(self.sim.collision_model, self.scenarios[k], rng, geodesic=self.geodesic), False)
 
     def _reset_world(self, w: int) -> None:
         starts, goals, self._demo_start[w] = self._draw_problem(w)
         self.sim.reset(starts, goals, env_index=w)
+        if self.scaled_limit:
+            self._limit[w] = scaled_step_limit(self.geodesic(starts, goals), self.sim.config.step_length)
         self._episode[w] += 1
         self._ep_return[2 * w: 2 * w + 2] = 0.0
         self._refused[2 * w: 2 * w + 2] = 0
         self._ep_len[w] = 0
 
     def _observe(self) -> dict[str, np.ndarray]:
-        self.sim.observe(self._images, self._goal)
+        if self.guidance:
+            self.sim.observe(self._images, self._goal3)
+            self._goal[..., :3] = self._goal3
+            sim = self.sim
+            self._goal[..., 3:] = self.geodesic.guide(sim.positions.reshape(-1, 2),
+                                                      sim.goals.reshape(-1, 2)).reshape(self.num_worlds, 2, 2)
+        else:
+            self.sim.observe(self._images, self._goal)
         n = self.num_envs
-        obs = {"image": self._images.reshape(n, *self._images.shape[2:]).copy(), "goal": self._goal.reshape(n, 3).copy()}
+        obs = {"image": self._images.reshape(n, *self._images.shape[2:]).copy(),
+               "goal": self._goal.reshape(n, self._goal.shape[-1]).copy()}
         if self.proprioception:
             obs["motion"] = self.sim.motion.reshape(n, 3)  # computed afresh on each access
         return obs
@@ -188,6 +223,11 @@ class RobotSlotVecEnv(VecEnv):
         sim = self.sim
         prev = sim.positions.copy()
         out = sim.step(self._actions)
+        truncated_worlds = out.truncated.any(axis=1)
+        if self.scaled_limit:  # the world's own limit (the simulator's max_steps is only an upper bound then)
+            cut = sim.active.any(axis=1) & (self._ep_len + 1 >= self._limit)
+            sim.active[cut] = False
+            truncated_worlds |= cut
         rewards = out.rewards.reshape(-1).astype(np.float32)
         self._ep_return += rewards
         self._refused += out.collisions.reshape(-1) != 0
@@ -207,7 +247,7 @@ class RobotSlotVecEnv(VecEnv):
             last = self._observe()
             for w in np.flatnonzero(done_world):
                 success = bool(at_goal[w].all())
-                truncated = bool(out.truncated[w].any())
+                truncated = bool(truncated_worlds[w])
                 for i in range(2):
                     k = 2 * w + i
                     infos[k]["terminal_observation"] = {key: v[k] for key, v in last.items()}
@@ -241,7 +281,7 @@ class RobotSlotVecEnv(VecEnv):
         counters that seed the next problems, and the running episode statistics."""
         return {**{f"sim.{k}": v for k, v in self.sim.state().items()}, "episode": self._episode.copy(),
                 "ep_return": self._ep_return.copy(), "ep_len": self._ep_len.copy(), "demo_start": self._demo_start.copy(),
-                "refused": self._refused.copy(), "scenario_of": self._scenario_of.copy(),
+                "refused": self._refused.copy(), "scenario_of": self._scenario_of.copy(), "limit": self._limit.copy(),
                 "next_problem": int(self._next_problem), "seed": int(self._seed)}
 
     def set_state(self, state: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -250,23 +290,10 @@ class RobotSlotVecEnv(VecEnv):
         self.sim.set_state({k[len("sim."):]: v for k, v in state.items() if k.startswith("sim.")})
         copy_state_into("environment", {"episode": self._episode, "ep_return": self._ep_return,
                                         "ep_len": self._ep_len, "demo_start": self._demo_start,
-                                        **{k: v for k, v in (("refused", self._refused), ("scenario_of", self._scenario_of))
-                                           if k in state}}, state)
+                                        **{k: v for k, v in (("refused", self._refused), ("scenario_of", self._scenario_of),
+                                                             ("limit", self._limit)) if k in state}}, state)
         self._next_problem, self._seed = int(state["next_problem"]), int(state["seed"])
         return self._observe()
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
-                   **method_kwargs: Any) -> list[Any]:
-        return [getattr(self, method_name)(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
-        return [False for _ in self._get_indices(indices)]
 
 
 def demonstration_states(episodes: Iterable[DemoEpisode | RolloutEpisode],

@@ -1,0 +1,264 @@
+"""Training across maps: a ``VecEnv`` whose worlds each hold their own map, redrawn every few episodes.
+
+:class:`MapMixVecEnv` keeps ``num_worlds`` one-world :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv` s
+side by side (slot ``2 w + i`` is robot ``i`` of world ``w``, as in one ``RobotSlotVecEnv``), each
+wrapped with the run's reward (:class:`~narrowpass.rl.reward.RewardSwapVecEnv`,
+:class:`~narrowpass.rl.reward.GeodesicShaping`). After every ``episodes_per_map`` episodes a world
+draws its next map from :class:`MapMix` (a map on which no crossing can be drawn, :func:`usable`,
+is passed over): the reference map (with probability
+``reference_fraction``, its ``swap``/``follow`` boxes and its fixed step limit, the protocol of
+the fast-learner benchmarks) or a generated map, ``generate_map(seed)`` for a seed drawn from
+``seeds``, with :class:`~narrowpass.scenarios.CrossingScenario` ``swap`` and ``follow`` mixed and
+the step limit scaled to each problem (:func:`~narrowpass.scenarios.scaled_step_limit`).
+
+Per map, computed once and cached (maps, collision models and guidance fields are shared by all
+worlds that draw the same map): the generated map, its guidance
+:class:`~narrowpass.geodesic.GeodesicDistance` (the shaping potential and the guidance input),
+and the reward function. Draws are seeded: world ``w``'s ``k``-th map comes from
+``default_rng([seed, w, k])``, its problems from the world's own seeded stream, so a run is
+reproducible and resumes exactly (:meth:`state`, :meth:`set_state`).
+
+Spaces, rewards, info and episodes are those of ``RobotSlotVecEnv`` (``episode["map"]`` names the
+map); :meth:`action_masks` and :attr:`live` concatenate the worlds'.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from narrowpass.errors import ConfigError, check_number
+from narrowpass.rl.vec_env import InProcessVecEnv
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from narrowpass.actions import ActionSet
+    from narrowpass.maps.grid import OccupancyGrid
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+    from narrowpass.sim import SimConfig
+
+REFERENCE = -1
+"""The map id of the reference map (generated maps are their seeds)."""
+
+
+@dataclass(frozen=True)
+class MapMix:
+    """Which maps the worlds draw: generated seeds in ``[seeds[0], seeds[1])`` and the reference map."""
+
+    seeds: tuple[int, int] = (0, 400)
+    reference_fraction: float = 0.25
+    episodes_per_map: int = 4
+
+    def __post_init__(self) -> None:
+        if len(self.seeds) != 2 or not all(isinstance(s, int) and s >= 0 for s in self.seeds) or self.seeds[0] >= self.seeds[1]:
+            raise ConfigError("seeds", f"must be a range (first, end) of map seeds with first < end, got {self.seeds!r}")
+        check_number("reference_fraction", self.reference_fraction, nonnegative=True, at_most=1.0)
+        check_number("episodes_per_map", self.episodes_per_map, positive=True, integer=True)
+
+    def draw(self, rng: np.random.Generator) -> int:
+        """A map id: :data:`REFERENCE` or a generator seed."""
+        if rng.random() < self.reference_fraction:
+            return REFERENCE
+        return int(rng.integers(self.seeds[0], self.seeds[1]))
+
+
+_GRIDS: dict[int, OccupancyGrid] = {}
+
+
+def map_grid(map_id: int) -> OccupancyGrid:
+    """The grid of ``map_id`` (generated maps are cached: drawing one takes 10 ms to 1 s)."""
+    grid = _GRIDS.get(map_id)
+    if grid is None:
+        if map_id == REFERENCE:
+            from narrowpass.maps.builtin import narrow_passage
+
+            grid = narrow_passage()
+        else:
+            from narrowpass.maps.generate import generate_map
+
+            grid = generate_map(map_id).grid
+        if len(_GRIDS) >= 1024:
+            _GRIDS.pop(next(iter(_GRIDS)))
+        _GRIDS[map_id] = grid
+    return grid
+
+
+_USABLE: dict[int, bool] = {}
+
+
+def usable(map_id: int, config: SimConfig) -> bool:
+    """Whether both crossings can be drawn on ``map_id`` (tried once with fixed seeds, remembered): a
+    generated map whose passages are mostly chambers has no single-lane stretch long enough for a
+    :class:`~narrowpass.scenarios.CrossingScenario`, and a world must never stop training on it."""
+    if map_id == REFERENCE:
+        return True
+    ok = _USABLE.get(map_id)
+    if ok is None:
+        from narrowpass.errors import InvalidStateError
+        from narrowpass.geodesic import guidance_distance
+        from narrowpass.geometry import CollisionModel
+        from narrowpass.scenarios import CrossingScenario, sample_problem
+
+        model = CollisionModel(map_grid(map_id), config.robot_size, config.margin)
+        try:
+            for k, name in enumerate(("swap", "follow")):
+                sample_problem(model, CrossingScenario(name), np.random.default_rng(k), config.goal_tolerance,
+                               geodesic=guidance_distance(model))
+            ok = True
+        except InvalidStateError:
+            ok = False
+        _USABLE[map_id] = ok
+    return ok
+
+
+class MapMixVecEnv(InProcessVecEnv):
+    """``num_worlds`` worlds on maps drawn from ``mix`` (module docstring).
+
+    ``wrap(venv)`` puts the run's reward wrappers around each world's ``RobotSlotVecEnv``
+    (identity by default); it is called again whenever a world changes map.
+    """
+
+    def __init__(self, mix: MapMix, config: SimConfig, num_worlds: int = 32, seed: int = 0, guidance: bool = True,
+                 wrap: Callable[[RobotSlotVecEnv], VecEnv] | None = None) -> None:
+        from narrowpass.rl.vec_env import RobotSlotVecEnv
+
+        check_number("num_worlds", num_worlds, positive=True, integer=True)
+        self.mix, self.config, self.num_worlds, self.guidance = mix, config, num_worlds, bool(guidance)
+        self._wrap = wrap or (lambda v: v)
+        self._seed = int(seed)
+        self.map_of = np.zeros(num_worlds, dtype=np.int64)
+        self.maps_drawn = np.zeros(num_worlds, dtype=np.int64)  # per world: maps drawn so far
+        self.episodes_on_map = np.zeros(num_worlds, dtype=np.int64)
+        self.worlds: list[RobotSlotVecEnv] = []
+        self.wrapped: list[VecEnv] = []
+        for w in range(num_worlds):
+            self._new_map(w, reset=False)
+        probe = RobotSlotVecEnv(config=config, num_worlds=1, guidance=self.guidance)
+        self.render_mode = None
+        super().__init__(2 * num_worlds, probe.observation_space, probe.action_space)
+        self._actions = np.zeros((2 * num_worlds, 2))
+
+    # --- maps -----------------------------------------------------------------------------------
+    def _world_seed(self, w: int) -> int:
+        return int(np.random.SeedSequence([self._seed, w, int(self.maps_drawn[w])]).generate_state(1)[0])
+
+    def _build(self, w: int, map_id: int) -> None:
+        from narrowpass.rl.vec_env import RobotSlotVecEnv
+
+        grid = map_grid(map_id)
+        reference = map_id == REFERENCE
+        config = self.config if reference else replace(self.config, max_steps=10**9)  # the world's own limit
+        world = RobotSlotVecEnv(map="narrow_passage" if reference else grid, scenario=("swap", "follow"), config=config,
+                                num_worlds=1, seed=self._world_seed(w), guidance=self.guidance,
+                                scaled_limit=not reference)
+        world.map_name = grid.name
+        if w < len(self.worlds):
+            self.worlds[w], self.wrapped[w] = world, self._wrap(world)
+        else:
+            self.worlds.append(world)
+            self.wrapped.append(self._wrap(world))
+        self.map_of[w] = map_id
+
+    def _new_map(self, w: int, reset: bool = True) -> dict[str, np.ndarray] | None:
+        rng = np.random.default_rng([self._seed, w, int(self.maps_drawn[w]), 7])
+        map_id = self.mix.draw(rng)
+        while not usable(map_id, self.config):
+            map_id = self.mix.draw(rng)
+        self._build(w, map_id)
+        self.maps_drawn[w] += 1
+        self.episodes_on_map[w] = 0
+        return self.wrapped[w].reset() if reset else None
+
+    # --- VecEnv API -----------------------------------------------------------------------------
+    def reset(self) -> dict[str, np.ndarray]:
+        obs = [v.reset() for v in self.wrapped]
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return {k: np.concatenate([o[k] for o in obs]) for k in obs[0]}
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 2)
+
+    def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        obs, rewards, dones, infos = [], [], [], []
+        for w, venv in enumerate(self.wrapped):
+            venv.step_async(self._actions[2 * w: 2 * w + 2])
+            o, r, d, info = venv.step_wait()
+            if d[0]:
+                for i in info:
+                    i["episode"]["map"] = self.worlds[w].map_name
+                self.episodes_on_map[w] += 1
+                if self.episodes_on_map[w] >= self.mix.episodes_per_map:
+                    o = self._new_map(w)
+            obs.append(o)
+            rewards.append(r)
+            dones.append(d)
+            infos.extend(info)
+        return ({k: np.concatenate([o[k] for o in obs]) for k in obs[0]}, np.concatenate(rewards),
+                np.concatenate(dones), infos)
+
+    def action_masks(self, actions: ActionSet, other: str = "any") -> np.ndarray:
+        return np.concatenate([v.action_masks(actions, other) for v in self.worlds])
+
+    @property
+    def live(self) -> np.ndarray:
+        return np.concatenate([v.live for v in self.worlds])
+
+    def close(self) -> None:
+        pass
+
+    # --- exact resume ---------------------------------------------------------------------------
+    def state(self) -> dict[str, np.ndarray | int]:
+        out: dict[str, Any] = {"map_of": self.map_of.copy(), "maps_drawn": self.maps_drawn.copy(),
+                               "episodes_on_map": self.episodes_on_map.copy(), "seed": self._seed}
+        for w, v in enumerate(self.worlds):
+            out.update({f"world{w}.{k}": val for k, val in v.state().items()})
+        return out
+
+    def set_state(self, state: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Restore a :meth:`state` (same mix, config and ``num_worlds``): each world rebuilt on its map."""
+        self._seed = int(state["seed"])
+        maps_drawn = np.asarray(state["maps_drawn"], dtype=np.int64)
+        obs = []
+        for w in range(self.num_worlds):
+            self.maps_drawn[w] = maps_drawn[w] - 1  # the world's seed is that of its last draw
+            self._build(w, int(np.asarray(state["map_of"])[w]))
+            self.maps_drawn[w] = maps_drawn[w]
+            prefix = f"world{w}."
+            obs.append(self.worlds[w].set_state({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}))
+        self.episodes_on_map[:] = np.asarray(state["episodes_on_map"])
+        return {k: np.concatenate([o[k] for o in obs]) for k in obs[0]}
+
+
+def world_reward_wrapper(reward: str, reward_checkpoint: str, goal_bonus: float, shaping: float,
+                         ) -> Callable[[RobotSlotVecEnv], VecEnv]:
+    """``wrap(world)`` for :class:`MapMixVecEnv`: the swapped-in reward on the world's map (the IRL
+    network loaded once) and the geodesic shaping on the map's guidance field."""
+    from narrowpass.cost import ExpertCost
+    from narrowpass.rl.reward import GeodesicShaping, LearnedReward, RewardSwapVecEnv, TrueCostReward
+
+    net = safety = None
+    if reward == "learned":
+        from narrowpass.irl.checkpoint import load_reward
+
+        net, irl_cfg = load_reward(reward_checkpoint)
+        safety = irl_cfg.safety_radius
+
+    def wrap(world: RobotSlotVecEnv) -> VecEnv:
+        from narrowpass.geodesic import guidance_distance
+
+        env: VecEnv = world
+        model = world.sim.collision_model
+        if reward == "true":
+            env = RewardSwapVecEnv(env, TrueCostReward(ExpertCost(), model), goal_bonus=goal_bonus)
+        elif reward == "learned":
+            env = RewardSwapVecEnv(env, LearnedReward(net, model, world.sim.config, safety), goal_bonus=goal_bonus)
+        if shaping:
+            env = GeodesicShaping(env, shaping, geodesic=guidance_distance(model))
+        return env
+
+    return wrap
+
