@@ -19,11 +19,12 @@ Every method answers every query with ``--budget`` seconds: each ``--policy NAME
 problem) and the planners. The table gives success, the median of the summed path length over the
 robots' own shortest paths (:func:`narrowpass.evaluate.geodesic_reference`), and the median time
 per query. Rows are saved per group as they finish (``<out>/generalization.json``), so a run that
-is stopped resumes; ``--methods`` runs a subset (run them in separate processes and
-``--report`` merges). ``--scaling`` runs the scaling study instead (generated maps of fixed size
-from 10 x 7 to 30 x 21 m, ``--scaling-maps`` maps and ``--scaling-instances`` queries per size),
+is stopped resumes; ``--methods`` runs a subset (run them in separate processes with their own
+``--out``, and ``--report --inputs A.json B.json`` merges them). ``--scaling`` runs the scaling
+study instead (generated maps of fixed size from 10 x 7 to 30 x 21 m, ``--scaling-maps`` maps and
+``--scaling-instances`` queries per size),
 with a plot of time and success against map size. ``--sheet FILE`` draws a sample sheet of
-generated maps with one problem each.
+generated maps with one problem each; ``--curves NAME=curve.json ...`` plots training success.
 
 Usage::
 
@@ -196,6 +197,33 @@ def plot_scaling(results: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
+def plot_training(curves: list[str], path: Path, window: int = 200) -> None:
+    """Training success across maps (trailing mean of ``window`` episodes), on the reference map and
+    on generated maps apart, from the runs' ``curve.json`` (``NAME=FILE``)."""
+    import matplotlib.pyplot as plt
+
+    from narrowpass.envs.render import save_figure
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for spec in curves:
+        name, file = spec.split("=", 1)
+        episodes = [e for e in json.loads(Path(file).read_text()) if "success" in e]
+        for label, keep, style in (("generated maps", lambda e: e.get("map") != "narrow_passage", "-"),
+                                   ("reference map", lambda e: e.get("map") == "narrow_passage", ":")):
+            rows = [e for e in episodes if keep(e)]
+            if len(rows) < window:
+                continue
+            ok = np.convolve([float(e["success"]) for e in rows], np.ones(window) / window, mode="valid")
+            ax.plot([e["steps"] for e in rows[window - 1:]], 100 * ok, style, label=f"{name}, {label}")
+    ax.set_xlabel("agent steps")
+    ax.set_ylabel(f"training success [%], last {window} episodes")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("PPO across maps (training maps: seeds 0-399 and the reference)")
+    save_figure(fig, path)
+    print(f"wrote {path}")
+
+
 def sheet(path: Path, seeds: list[int]) -> None:
     import matplotlib.pyplot as plt
 
@@ -210,7 +238,7 @@ def sheet(path: Path, seeds: list[int]) -> None:
         problem = alternating_problems(gmap.grid, ("swap",), 1, 400_000)[0]
         w, h = gmap.grid.size_m
         plot_scene(gmap.grid, problem.starts, problem.goals, ax=ax,
-                   title=f"seed {seed}: {w:.1f} x {h:.1f} m, {len(gmap.walls)} walls, {len(gmap.passages)} passages")
+                   title=f"seed {seed}: {w:.1f} x {h:.1f} m, {len(gmap.walls)} wall(s), {len(gmap.passages)} passage(s)")
         ax.title.set_fontsize(8)
         ax.legend().remove()
     for ax in axes.ravel()[len(seeds):]:
@@ -231,18 +259,28 @@ def main() -> None:
     ap.add_argument("--scaling-maps", type=int, default=2)
     ap.add_argument("--scaling-instances", type=int, default=5)
     ap.add_argument("--report", action="store_true", help="only print the table of what is saved")
+    ap.add_argument("--inputs", nargs="*", default=[], help="with --report: merge these saved JSON files (runs of "
+                                                            "other --methods in separate processes)")
     ap.add_argument("--sheet", default=None, help="draw a sample sheet of generated maps here and stop")
+    ap.add_argument("--curves", nargs="*", default=[], metavar="NAME=CURVE_JSON",
+                    help="plot these training runs' success across maps into <out>/training_across_maps.png and stop")
     ap.add_argument("--out", default="results/gen")
     args = ap.parse_args()
     if args.sheet:
         sheet(Path(args.sheet), [HELD_OUT_MAPS + k for k in range(8)])
+        return
+    if args.curves:
+        plot_training(args.curves, Path(args.out) / "training_across_maps.png")
         return
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     name = "scaling" if args.scaling else "generalization"
     out_file = out / f"{name}.json"
     if args.report:
-        results = json.loads(out_file.read_text())
+        results = {}
+        for file in [*map(Path, args.inputs), out_file]:
+            if file.exists():
+                results.update(json.loads(file.read_text()))
     else:
         results = run(args, scaling_groups(args) if args.scaling else groups(args), out_file)
     text = table(results)

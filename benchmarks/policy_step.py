@@ -172,13 +172,26 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
     sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
     sim.reset(problem.starts[None], problem.goals[None])
     p = cfg.view_pixels
-    images, goal = np.empty((1, 2, 4, p, p), np.uint8), np.empty((1, 2, 3), np.float32)
-    sim.observe(images, goal)
+    g = policy.config.goal_size
+    images, goal3, goal = np.empty((1, 2, 4, p, p), np.uint8), np.empty((1, 2, 3), np.float32), np.zeros((1, 2, g), np.float32)
+    geodesic = None
+    if policy.config.guidance:  # each robot's own guidance direction (the map's lattice is built here, outside the step)
+        from narrowpass.geodesic import guidance_distance
+
+        geodesic = guidance_distance(sim.collision_model)
+
+    def observe() -> None:
+        sim.observe(images, goal3)
+        goal[..., :3] = goal3
+        if geodesic is not None:
+            goal[0, :, 3:] = geodesic.guide(sim.positions[0], sim.goals[0])
+
+    observe()
     actions, rng = controller.actions, np.random.default_rng(0)
     mask = valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, cfg.step_length,
                              policy.config.mask_rule)
-    logits = controller.logits(images.reshape(2, 4, p, p), goal.reshape(2, 3))
-    image_t, goal_t = torch.from_numpy(images.reshape(2, 4, p, p)), torch.from_numpy(goal.reshape(2, 3))
+    logits = controller.logits(images.reshape(2, 4, p, p), goal.reshape(2, g))
+    image_t, goal_t = torch.from_numpy(images.reshape(2, 4, p, p)), torch.from_numpy(goal.reshape(2, g))
 
     def torch_forward() -> None:
         with torch.no_grad():
@@ -192,18 +205,20 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
 
     step_sim = moving_steps(sim, problem)
     def whole() -> None:  # what PolicyPlanner does per step
-        sim.observe(images, goal)
+        observe()
         own = valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, cfg.step_length,
                                 policy.config.mask_rule)
         sim.step(controller.velocities[controller(images, goal, own, rng)] * cfg.vmax)
         if sim.done[0]:
             sim.reset(problem.starts[None], problem.goals[None])
 
-    parts = {f"render both views ({p} x {p})": lambda: sim.observe(images, goal),
+    parts = {f"render both views ({p} x {p})": lambda: sim.observe(images, goal3),
+             **({"both robots' guidance directions (GeodesicDistance.guide)":
+                 lambda: geodesic.guide(sim.positions[0], sim.goals[0])} if geodesic is not None else {}),
              "both robots' own valid-action masks": lambda: valid_action_mask(
                  sim.collision_model, sim.positions, sim.active, actions, cfg.step_length, policy.config.mask_rule),
              "network, NumPy forward pass (batch of 2)": lambda: controller.logits(images.reshape(2, 4, p, p),
-                                                                                   goal.reshape(2, 3)),
+                                                                                   goal.reshape(2, g)),
              "network, torch forward pass (for comparison)": torch_forward,
              "draw both actions from the masked categorical": draw,
              "simulator step (TwoRobotSim.step)": step_sim,

@@ -112,6 +112,7 @@ def test_plan_with_the_shipped_policy(tmp_path, capsys):
 
     _, meta = load_masked_policy(DEFAULT_POLICY)
     assert meta["command"].startswith("narrowpass train") and meta["config"]["mask_rule"] == "any"
+    assert meta["config"]["maps"] == "mix" and meta["config"]["guidance"]  # trained across maps
     code = main(["plan", "--planner", "policy", "--time", "60", "--seed", "0", "--gif", str(tmp_path / "p.gif"),
                  "--gif-every", "8"])
     out = capsys.readouterr().out
@@ -120,10 +121,10 @@ def test_plan_with_the_shipped_policy(tmp_path, capsys):
     # simulator nothing to refuse.
     assert code == 0, out
     assert "planner      policy" in out and "status       exact" in out, out
-    assert "cost         23.674 m" in out and "iterations 122" in out, out
+    assert "cost         29.889 m" in out and "iterations 155" in out, out
     assert "refused      0 moves\n" in out, out
-    assert "executed     122 env steps, 0 blocked moves, reached [True, True]" in out, out
-    assert Image.open(tmp_path / "p.gif").n_frames == 16  # 122 steps, every 8th frame
+    assert "executed     155 env steps, 0 blocked moves, reached [True, True]" in out, out
+    assert Image.open(tmp_path / "p.gif").n_frames == 20  # 155 steps, every 8th frame
     # the squashed-Gaussian policy behind the safety filter, with the stall escape: solved too, no move refused
     code = main(["plan", "--planner", "policy", "--policy", str(SB3_POLICY), "--time", "60", "--seed", "0",
                  "--shield-samples", "8", "--escape-steps", "3", "--stall-steps", "20"])
