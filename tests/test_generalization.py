@@ -307,3 +307,31 @@ def test_prioritized_planning_says_when_a_robot_misses_its_lattice():
     problem = held_out_problems("follow", 1, 400_017, generate_map(1_000_000).grid)[0]
     result = make_planner("prioritized").solve(problem, 5.0, seed=0)
     assert not result.solved and "robot 0's goal is not reachable on the 0.1 m lattice" in result.message
+
+
+def test_the_shipped_policy_runs_in_the_pettingzoo_env_with_guidance():
+    """Each agent's own observation from the env (its view, goal vector and guidance) and its own
+    mask are all the shipped policy needs: it solves the reference swap of seed 0 there too."""
+    from narrowpass.actions import valid_action_mask
+    from narrowpass.envs.pettingzoo import AGENTS, NarrowPassParallelEnv
+    from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
+    from narrowpass.rl.policy_planner import DEFAULT_POLICY
+    from narrowpass.sim import SimConfig
+
+    policy, _ = load_masked_policy(DEFAULT_POLICY)
+    assert policy.config.guidance
+    env = NarrowPassParallelEnv(config=SimConfig(view_pixels=25), guidance=True)
+    obs, _ = env.reset(seed=0)
+    assert obs["robot_0"]["goal"].shape == env.observation_space("robot_0")["goal"].shape == (5,)
+    geo = guidance_distance(env.sim.collision_model)
+    np.testing.assert_allclose(obs["robot_1"]["goal"][3:], geo.guide(env.sim.positions[0], env.sim.goals[0])[1], atol=1e-6)
+    controller, rng = MaskedPolicyController(policy), np.random.default_rng(0)
+    for _ in range(400):
+        images = np.stack([obs[a]["image"] if a in obs else np.zeros((4, 25, 25), np.uint8) for a in AGENTS])[None]
+        goals = np.stack([obs[a]["goal"] if a in obs else np.zeros(5, np.float32) for a in AGENTS])[None]
+        own = valid_action_mask(env.sim.collision_model, env.sim.positions, env.sim.active, controller.actions, 0.1)
+        act = controller.velocities[controller(images, goals, own, rng)][0]
+        obs, _, _, _, infos = env.step({a: act[i] for i, a in enumerate(AGENTS) if a in env.agents})
+        if not env.agents:
+            break
+    assert not env.agents and np.all(np.linalg.norm(env.sim.positions[0] - env.sim.goals[0], axis=1) <= 0.1)

@@ -58,7 +58,10 @@ class NarrowPassParallelEnv(ParallelEnv):
         100 (default), values 0 or 255 (a standard image for Stable-Baselines3); 50 or 25, the
         same view area-averaged, each pixel's occupied fraction x 255 as uint8 (the exact
         definition is in :mod:`narrowpass.sim`); ``goal`` = unit vector to the goal and distance in metres;
-        with ``proprioception=True`` also ``motion=Box((3,), float32)``.
+        with ``proprioception=True`` also ``motion=Box((3,), float32)``; with ``guidance=True``
+        ``goal`` is ``(5,)``: the robot's own guidance direction appended
+        (:meth:`narrowpass.geodesic.GeodesicDistance.guide`, what a guided policy such as the
+        shipped one takes).
     Reward (per agent)
         ``progress * (distance reduced) - time_penalty - collision_penalty * [collided]
         + goal_bonus * [reached]`` (:class:`~narrowpass.sim.RewardConfig`).
@@ -88,6 +91,9 @@ class NarrowPassParallelEnv(ParallelEnv):
     proprioception:
         add ``motion`` (float32 (3,): the last step's executed displacement in units of
         ``vmax * dt`` and whether its move was blocked) to each observation.
+    guidance:
+        append each robot's own guidance direction to its ``goal`` (the map's guidance lattice is
+        built here, once per map).
     """
 
     metadata = {"render_modes": ["rgb_array"], "name": "narrowpass_v0", "render_fps": 10, "is_parallelizable": True}
@@ -95,14 +101,19 @@ class NarrowPassParallelEnv(ParallelEnv):
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
                  render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None,
-                 proprioception: bool = False) -> None:
+                 proprioception: bool = False, guidance: bool = False) -> None:
         self.world = World(map, scenario, config, map_kwargs)
         self.proprioception = bool(proprioception)
+        self.guidance = bool(guidance)
+        if self.guidance:
+            from narrowpass.geodesic import guidance_distance
+
+            self._geodesic = guidance_distance(self.world.sim.collision_model)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
         cfg = self.world.config
-        obs_space = robot_observation_space(cfg, self.world.max_distance, self.proprioception)
+        obs_space = robot_observation_space(cfg, self.world.max_distance, self.proprioception, self.guidance)
         self.observation_spaces = {a: obs_space for a in AGENTS}
         act_space = spaces.Box(-cfg.vmax, cfg.vmax, (2,), dtype=np.float32)
         self.action_spaces = {a: act_space for a in AGENTS}
@@ -123,6 +134,9 @@ class NarrowPassParallelEnv(ParallelEnv):
     def _observations(self, agents: list[str]) -> dict[str, dict[str, np.ndarray]]:
         sim = self.world.sim
         images, goal = sim.observe()
+        if self.guidance:
+            goal = np.concatenate([goal, self._geodesic.guide(sim.positions[0], sim.goals[0])[None].astype(np.float32)],
+                                  axis=-1)
         obs = {a: {"image": images[0, i], "goal": goal[0, i]} for i, a in enumerate(AGENTS) if a in agents}
         if self.proprioception:
             motion = sim.motion  # computed afresh on each access
