@@ -473,3 +473,18 @@ def test_gif_frames_draw_goals_as_outlines_and_robots_filled(tmp_path):
             assert pixel(goals[i], dx=0.2 - 0.5 * grid.resolution / s) == ROBOT_COLORS[i]  # its outline is the robot's
             assert pixel(robots[i]) == ROBOT_COLORS[i]  # the robot is filled
             assert pixel(robots[i], dx=0.1) == ROBOT_COLORS[i]
+
+
+def test_plan_pictures_replay_the_whole_plan_however_long(tmp_path, capsys):
+    """A plan of more than the simulator's 400 steps is replayed to its end for --plot/--gif."""
+    import numpy as np
+
+    hall = tmp_path / "hall.npy"
+    np.save(hall, np.zeros((30, 480), dtype=bool))  # 48 m x 3 m, no obstacle
+    assert main(["plan", "--map", str(hall), "--resolution", "0.1", "--planner", "rrtconnect", "--time", "5",
+                 "--starts", "1", "1", "1", "2", "--goals", "47", "1", "47", "2", "--plot", str(tmp_path / "p.png")]) == 0
+    out = capsys.readouterr().out
+    steps = int(out.split("executable steps of 0.1 s: ")[1].split()[0])
+    assert steps > 400, out
+    assert f"executed     {steps} env steps, 0 blocked moves, reached [True, True]" in out, out
+    assert "warning" not in out
