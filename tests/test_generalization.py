@@ -121,8 +121,7 @@ _EXACT: dict = {}
 
 def test_successors_follow_the_shortest_path_tree():
     geo = GeodesicDistance(CollisionModel(narrow_passage(), 0.4), clearance_slack=0.12, exact=False)
-    row = geo._rows(np.array([[9.0, 3.5]]))[0]
-    field, succ, lat = geo._fields[row], geo._successor_row(row), geo.lattice
+    (field, succ), lat = geo.tree(np.array([9.0, 3.5])), geo.lattice
     moved = np.flatnonzero((succ != np.arange(len(succ))) & np.isfinite(field))
     assert len(moved) > 0.9 * np.isfinite(field).sum()
     step = np.linalg.norm(lat.positions[succ[moved]] - lat.positions[moved], axis=1)

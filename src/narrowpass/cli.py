@@ -756,7 +756,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "progress to the geodesic shaping, for maps where the way to the goal leaves the straight line)")
     p.add_argument("--guidance", action="store_true",
                    help="fast learner: each robot also observes the direction of its own shortest path to its goal "
-                        "(narrowpass.geodesic; an --init-policy without it is widened with zero weights)")
+                        "(narrowpass.geodesic; an --init-policy without it is widened to read the guidance where it "
+                        "read the straight goal direction, masked_policy.with_guidance)")
     p.add_argument("--seed", type=_non_negative_int, default=0)
     p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
     p.set_defaults(func=_cmd_train, outputs={"out": FOLDER})

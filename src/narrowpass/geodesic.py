@@ -113,6 +113,12 @@ class GeodesicDistance:
         near = np.linalg.norm(positions - goals, axis=1)
         return np.where(near <= 1.5 * self.lattice.step, np.minimum(out, near), out)
 
+    def tree(self, source: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(field, successors)`` of ``source``: every node's distance to it and its next node on
+        the way there (its shortest-path tree; a field is symmetric, so also the tree *from* it)."""
+        row = self._row(np.asarray(source, dtype=np.float64))
+        return self._fields[row], self._successor_row(row)
+
     def _successor_row(self, row: int) -> np.ndarray:
         """Each node's next node down field ``row`` (steepest descent along lattice edges; itself at a
         minimum). Computed afresh: only the composed :meth:`_carrot_row` is kept."""

@@ -193,6 +193,25 @@ def single_lane_cells(occupied: np.ndarray, resolution: float, robot_size: float
     return free & (shortest < 2 * robot_size)
 
 
+_SINGLE_LANE: dict[tuple, np.ndarray] = {}
+
+
+def _single_lane_nodes(model: CollisionModel, geodesic: GeodesicDistance) -> np.ndarray:
+    """:func:`single_lane_cells` at each node of ``geodesic``'s lattice, computed once per map and
+    robot (18 ms on a 30 x 21 m map, ``benchmarks/guidance.py``: too much for every episode's draw)."""
+    grid, lat = model.grid, geodesic.lattice
+    key = (grid.fingerprint(), model.robot_size, lat.step, lat.x0, lat.y0, lat.shape)
+    nodes = _SINGLE_LANE.get(key)
+    if nodes is None:
+        cells = grid.world_to_cell(lat.positions)
+        nodes = single_lane_cells(grid.occupied, grid.resolution, model.robot_size)[
+            np.clip(cells[:, 0], 0, grid.height - 1), np.clip(cells[:, 1], 0, grid.width - 1)]
+        if len(_SINGLE_LANE) >= 64:
+            _SINGLE_LANE.pop(next(iter(_SINGLE_LANE)))
+        _SINGLE_LANE[key] = nodes
+    return nodes
+
+
 @numba.njit(cache=True)
 def _crossing_kernel(order: np.ndarray, succ: np.ndarray, narrow: np.ndarray, step_lengths: np.ndarray) -> np.ndarray:
     """The longest single-lane stretch (m) on each node's descent path to the field's source."""
@@ -220,9 +239,7 @@ def sample_crossing_problem(model: CollisionModel, scenario: CrossingScenario, r
     grid = model.grid
     lat = geodesic.lattice
     step = reach_step(grid.resolution)
-    cells = grid.world_to_cell(lat.positions)
-    narrow = single_lane_cells(grid.occupied, grid.resolution, model.robot_size)[
-        np.clip(cells[:, 0], 0, grid.height - 1), np.clip(cells[:, 1], 0, grid.width - 1)]
+    narrow = _single_lane_nodes(model, geodesic)
     xmin, xmax, ymin, ymax = grid.extent
     h = model.robot_size / 2
     box = Box(xmin + h, xmax - h, ymin + h, ymax - h)
@@ -238,9 +255,7 @@ def sample_crossing_problem(model: CollisionModel, scenario: CrossingScenario, r
         p = _sample_free(model, box, rng, [], 1000)
         if p is None:
             break
-        row = geodesic._rows(p[None])[0]
-        field = geodesic._fields[row]
-        succ = geodesic._successor_row(row)
+        field, succ = geodesic.tree(p)
         finite = np.isfinite(field)
         order = np.flatnonzero(finite)[np.argsort(field[finite], kind="stable")]
         stretch = _crossing_kernel(order, succ, narrow, np.linalg.norm(lat.positions[succ] - lat.positions, axis=1))

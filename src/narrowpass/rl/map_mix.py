@@ -31,14 +31,13 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from narrowpass.errors import ConfigError, check_number
-from narrowpass.rl.vec_env import InProcessVecEnv
+from narrowpass.rl.vec_env import InProcessVecEnv, RobotSlotVecEnv
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
     from narrowpass.actions import ActionSet
     from narrowpass.maps.grid import OccupancyGrid
-    from narrowpass.rl.vec_env import RobotSlotVecEnv
     from narrowpass.sim import SimConfig
 
 REFERENCE = -1
@@ -124,8 +123,6 @@ class MapMixVecEnv(InProcessVecEnv):
 
     def __init__(self, mix: MapMix, config: SimConfig, num_worlds: int = 32, seed: int = 0, guidance: bool = True,
                  wrap: Callable[[RobotSlotVecEnv], VecEnv] | None = None) -> None:
-        from narrowpass.rl.vec_env import RobotSlotVecEnv
-
         check_number("num_worlds", num_worlds, positive=True, integer=True)
         self.mix, self.config, self.num_worlds, self.guidance = mix, config, num_worlds, bool(guidance)
         self._wrap = wrap or (lambda v: v)
@@ -137,23 +134,19 @@ class MapMixVecEnv(InProcessVecEnv):
         self.wrapped: list[VecEnv] = []
         for w in range(num_worlds):
             self._new_map(w, reset=False)
-        probe = RobotSlotVecEnv(config=config, num_worlds=1, guidance=self.guidance)
         self.render_mode = None
-        super().__init__(2 * num_worlds, probe.observation_space, probe.action_space)
+        super().__init__(2 * num_worlds, self.worlds[0].observation_space, self.worlds[0].action_space)
         self._actions = np.zeros((2 * num_worlds, 2))
 
     # --- maps -----------------------------------------------------------------------------------
-    def _world_seed(self, w: int) -> int:
-        return int(np.random.SeedSequence([self._seed, w, int(self.maps_drawn[w])]).generate_state(1)[0])
-
-    def _build(self, w: int, map_id: int) -> None:
-        from narrowpass.rl.vec_env import RobotSlotVecEnv
-
+    def _build(self, w: int, map_id: int, draw: int) -> None:
+        """World ``w`` on map ``map_id``, its ``draw``-th map (which seeds its problems)."""
         grid = map_grid(map_id)
         reference = map_id == REFERENCE
         config = self.config if reference else replace(self.config, max_steps=10**9)  # the world's own limit
         world = RobotSlotVecEnv(map="narrow_passage" if reference else grid, scenario=("swap", "follow"), config=config,
-                                num_worlds=1, seed=self._world_seed(w), guidance=self.guidance,
+                                num_worlds=1, seed=int(np.random.SeedSequence([self._seed, w, draw]).generate_state(1)[0]),
+                                guidance=self.guidance,
                                 scaled_limit=not reference)
         world.map_name = grid.name
         if w < len(self.worlds):
@@ -168,7 +161,7 @@ class MapMixVecEnv(InProcessVecEnv):
         map_id = self.mix.draw(rng)
         while not usable(map_id, self.config):
             map_id = self.mix.draw(rng)
-        self._build(w, map_id)
+        self._build(w, map_id, int(self.maps_drawn[w]))
         self.maps_drawn[w] += 1
         self.episodes_on_map[w] = 0
         return self.wrapped[w].reset() if reset else None
@@ -224,8 +217,7 @@ class MapMixVecEnv(InProcessVecEnv):
         maps_drawn = np.asarray(state["maps_drawn"], dtype=np.int64)
         obs = []
         for w in range(self.num_worlds):
-            self.maps_drawn[w] = maps_drawn[w] - 1  # the world's seed is that of its last draw
-            self._build(w, int(np.asarray(state["map_of"])[w]))
+            self._build(w, int(np.asarray(state["map_of"])[w]), int(maps_drawn[w]) - 1)  # the last draw's seed
             self.maps_drawn[w] = maps_drawn[w]
             prefix = f"world{w}."
             obs.append(self.worlds[w].set_state({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}))
