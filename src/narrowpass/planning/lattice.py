@@ -94,8 +94,9 @@ class SearchLattice:
         """Shortest lattice distance from every node to the point ``p`` (via its attachments); inf if none.
 
         ``exact=False`` runs one multi-source search from the attachments instead of one per
-        attachment (about 9 x faster); a node's distance then leaves out the straight offset from
-        ``p`` to its attachment (at most ``1.5 step``), which is added for the nearest attachment only.
+        attachment (9 against 78 ms on a 30 x 21 m map, ``benchmarks/guidance.py``); a node's
+        distance then leaves out the straight offset from ``p`` to its attachment (at most
+        ``1.5 step``), which is added for the nearest attachment only.
         """
         ids, d = self.attach(p)
         if len(ids) == 0:
