@@ -33,6 +33,7 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/env_step.py
 	$(VENV)/bin/python benchmarks/planners.py
+	$(VENV)/bin/python benchmarks/planners.py --large
 
 bench-learning: $(STAMP)
 	$(VENV)/bin/python benchmarks/irl_quality.py

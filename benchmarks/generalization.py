@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-PLANNERS = ["rrtconnect", "rrtstar", "astar", "prioritized"]
+PLANNERS = ["rrtconnect", "rrtstar", "astar", "mstar", "prioritized"]
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "maps"
 REAL_MAPS = {  # name: (file, loader options, scenarios)
     "maze-32-32-2": (SHARED / "movingai" / "maze-32-32-2.map", {"cell_size": 0.25}, ("swap", "follow")),

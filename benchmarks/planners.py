@@ -2,9 +2,11 @@
 
 Every planner - ours and OMPL's, all with our exact validity checker - solves the same instances
 with the same time budget. Printed per planner: success rate, median and 90th-percentile time to
-first solution, median cost (sum of both robots' path lengths) at 1 s and at the end of the
-budget, and the number of returned paths that fail an independent dense re-check (footprints and
-robot overlap every 1/20 cell along every segment).
+first solution, the median whole ``solve()`` (smoothing included), the map preparation of the
+planner's first query (the per-map caches are emptied before it), median cost (sum of both
+robots' path lengths) at 1 s and at the end of the budget, and the number of returned paths
+that fail an independent dense re-check (footprints and robot overlap every 1/20 cell along
+every segment).
 
 Costs of the feasibility planners (RRT, RRT-Connect, prioritized) are after our shortcut
 smoothing, which is applied identically to OMPL's RRT-Connect; the optimizing planners (RRT*,
@@ -17,10 +19,23 @@ Usage::
         [--out results/planners.json] [--resume]
     .venv/bin/python benchmarks/planners.py --astar-scaling [--instances 3]
     .venv/bin/python benchmarks/planners.py --refusals [--planners a,b,...]
+    .venv/bin/python benchmarks/planners.py --large [--instances 10] [--budget 5]
+        [--maps a,b,...] [--out results/planners_large.json] [--resume]
 
 Raw results are written to ``--out`` after every query (atomically), so an interrupted run
 continues with ``--resume``. ``--astar-scaling`` instead reports how joint A*'s time, expansions,
 stored states and peak memory grow with the lattice resolution (each run in a fresh process).
+``--large`` runs the planners of :data:`LARGE_PLANNERS` on :data:`LARGE_MAPS`: tiled copies of
+the reference map (20 x 14 and 30 x 21 m) and the real maps of ``../shared/maps`` (the MovingAI
+maze at 0.25 m and rooms at 0.5 m per cell, crossings found on the map; the TurtleBot3 world,
+random queries), and prints per map and planner the three timings every planner reports
+(``PlanResult``): the median time to the first solution, the median whole ``solve()`` (smoothing
+included) and the per-map preparation of the planner's first query on the map (the caches are
+emptied before each planner's first query there, so each pays its own), with success and the
+median cost at the end of the budget. Below each map it checks, query by query, RRT*'s cost
+against smoothed RRT-Connect's (same seed) and OMPL RRT*'s, and M*'s against joint A*'s where
+both finish.
+
 Before the benchmark (or alone, with ``--refusals``) every planner's refusal of an invalid start,
 an invalid goal and a closed corridor is timed and must take under 0.5 s (an assertion: the
 tests check only that no search starts, not the wall-clock time).
@@ -48,8 +63,20 @@ from narrowpass.fileio import atomic_write_bytes
 from narrowpass.geometry import CollisionModel
 from narrowpass.planning import PlanningProblem, make_planner
 
-DEFAULT_PLANNERS = ["rrtconnect", "rrt", "rrtstar", "prioritized", "astar",
+DEFAULT_PLANNERS = ["rrtconnect", "rrt", "rrtstar", "prioritized", "astar", "mstar",
                     "ompl-rrtconnect", "ompl-rrtstar", "ompl-bitstar"]
+
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "maps"
+# name -> (map source, loader options, scenario)
+LARGE_MAPS = {
+    "tiled-20x14": ("tiled:2x2", {}, "swap"),
+    "tiled-30x21": ("tiled:3x3", {}, "swap"),
+    "maze-32-32-2": (SHARED / "movingai" / "maze-32-32-2.map", {"cell_size": 0.25}, "swap"),
+    "room-32-32-4": (SHARED / "movingai" / "room-32-32-4.map", {"cell_size": 0.5}, "swap"),
+    "turtlebot3": (SHARED / "ros_turtlebot3" / "map.yaml", {}, "random"),
+}
+LARGE_PLANNERS = ["rrtconnect", "rrtstar", "mstar", "astar", "prioritized", "ompl-rrtconnect", "ompl-rrtstar"]
 
 
 def instances(n: int, scenario: str = "swap") -> list[PlanningProblem]:
@@ -75,7 +102,8 @@ def run_one(name: str, problem: PlanningProblem, budget: float, seed: int) -> di
         "planner": name, "instance": seed, "status": r.status.value, "solved": r.solved,
         "first": r.time_to_first_solution if r.solved else None,
         "cost_1s": r.cost_at(1.0) if r.solved else None, "cost_end": r.cost if r.solved else None,
-        "time": r.planning_time, "iterations": r.iterations, "invalid": bool(invalid), "message": r.message,
+        "time": r.planning_time, "prep": r.preparation_time, "iterations": r.iterations, "invalid": bool(invalid),
+        "message": r.message,
     }
 
 
@@ -85,9 +113,9 @@ def _finite(v):
 
 def summarize(rows: list[dict], planners: list[str], budget: float) -> str:
     lines = [
-        f"| planner | success | first solution median [s] | p90 [s] | median cost at 1 s [m] "
-        f"| median cost at {budget:g} s [m] | invalid paths |",
-        "|---|---|---|---|---|---|---|",
+        f"| planner | success | first solution median [s] | p90 [s] | whole solve() median [s] "
+        f"| map preparation [s] | median cost at 1 s [m] | median cost at {budget:g} s [m] | invalid paths |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name in planners:
         rs = [r for r in rows if r["planner"] == name]
@@ -102,8 +130,9 @@ def summarize(rows: list[dict], planners: list[str], budget: float) -> str:
 
         lines.append(
             f"| {name} | {sum(r['solved'] for r in rs)}/{len(rs)} | {fmt(np.median(first), 3)} | "
-            f"{fmt(np.percentile(first, 90), 3)} | {fmt(np.median(c1))} | {fmt(np.median(c5))} | "
-            f"{sum(r['invalid'] for r in rs)} |"
+            f"{fmt(np.percentile(first, 90), 3)} | {fmt(np.median([r['time'] for r in rs]), 3)} | "
+            f"{fmt(min(rs, key=lambda r: r['instance']).get('prep', math.nan), 3)} | {fmt(np.median(c1))} | "
+            f"{fmt(np.median(c5))} | {sum(r['invalid'] for r in rs)} |"
         )
     return "\n".join(lines)
 
@@ -172,6 +201,100 @@ def astar_scaling(n_instances: int, budget: float) -> None:
               f"{np.median(costs) if costs else float('inf'):.2f} |", flush=True)
 
 
+def _clear_map_caches() -> None:
+    """Empty the per-map caches (reachability, search and guidance lattices), so that the next
+    query pays its map's whole preparation."""
+    from narrowpass import geodesic, reachability
+    from narrowpass.planning import lattice
+
+    reachability._CACHE.clear()
+    lattice._LATTICES.clear()
+    geodesic._GUIDES.clear()
+
+
+def large_maps(args: argparse.Namespace) -> int:
+    """The planners on large and real maps, with the three timings (see the module docstring)."""
+    from tqdm import tqdm
+
+    planners = [p for p in args.planners.split(",") if p] if args.planners != ",".join(DEFAULT_PLANNERS) \
+        else LARGE_PLANNERS
+    maps = [m for m in args.maps.split(",") if m]
+    out = Path(args.out if args.out != "results/planners.json" else "results/planners_large.json")
+    rows = json.loads(out.read_text())["rows"] if args.resume and out.exists() else []
+    done = {(r["map"], r["planner"], r["instance"]) for r in rows}
+    n = args.instances if args.instances != 50 else 10
+    warm = instances(1)[0]
+    for name in planners:  # compile / load every kernel on the reference map first
+        make_planner(name).solve(warm, 0.2, 0)
+    meta = {"machine": platform.processor() or platform.machine(), "python": platform.python_version(),
+            "budget": args.budget, "instances": n, "date": time.strftime("%Y-%m-%d")}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for map_name in maps:
+        source, kwargs, scenario = LARGE_MAPS[map_name]
+        if isinstance(source, Path) and not source.exists():
+            print(f"skipped {map_name}: {source} is not here")
+            continue
+        probs = held_out_problems(scenario, n, map_=source, map_kwargs=kwargs)
+        for name in planners:
+            todo = [i for i in range(n) if (map_name, name, i) not in done]
+            if todo and todo[0] == 0:
+                _clear_map_caches()
+            for i in tqdm(todo, desc=f"{map_name} {name}", unit="query", leave=False):
+                row = run_one(name, probs[i], args.budget, i)
+                row["map"] = map_name
+                rows.append(row)
+                atomic_write_bytes(out, json.dumps({"meta": meta, "rows": rows}, indent=1).encode())
+    print(f"{n} queries per map (seeds 10,000 on), budget {args.budget:g} s, {meta['machine']}, Python "
+          f"{meta['python']}, one query at a time")
+    print(summarize_large(rows, maps, planners))
+    return 0
+
+
+def _compare(by: dict[str, dict[int, dict]], a: str, b: str, how: str) -> str:
+    """Query by query, planner ``a``'s final cost against ``b``'s where both solved: ``le`` counts
+    ``a <= b``, ``eq`` counts equal costs."""
+    if a not in by or b not in by:
+        return ""
+    both = [i for i in by[a] if i in by[b] and by[a][i]["solved"] and by[b][i]["solved"]]
+    if how == "le":
+        k = sum(by[a][i]["cost_end"] <= by[b][i]["cost_end"] + 1e-9 for i in both)
+        return f"{a} cost <= {b}'s in {k}/{len(both)} queries both solved"
+    k = sum(abs(by[a][i]["cost_end"] - by[b][i]["cost_end"]) <= 1e-6 for i in both)
+    return f"{a} cost = {b}'s in {k}/{len(both)} queries both solved"
+
+
+def summarize_large(rows: list[dict], maps: list[str], planners: list[str]) -> str:
+    def med(values):
+        values = [_finite(v) for v in values]
+        return float(np.median(values)) if values else math.nan
+
+    def fmt(x, d=3):
+        return "–" if not np.isfinite(x) else f"{x:.{d}f}"
+
+    lines = []
+    for map_name in maps:
+        rs = [r for r in rows if r["map"] == map_name]
+        if not rs:
+            continue
+        lines += [f"**{map_name}**", "",
+                  "| planner | success | first solution [s] | whole solve() [s] | map preparation [s] | cost [m] | invalid |",
+                  "|---|---|---|---|---|---|---|"]
+        by = {}
+        for name in planners:
+            pr = sorted((r for r in rs if r["planner"] == name), key=lambda r: r["instance"])
+            if not pr:
+                continue
+            by[name] = {r["instance"]: r for r in pr}
+            lines.append(f"| {name} | {sum(r['solved'] for r in pr)}/{len(pr)} | {fmt(med([r['first'] for r in pr]))} | "
+                         f"{fmt(med([r['time'] for r in pr]))} | {fmt(pr[0].get('prep', math.nan))} | "
+                         f"{fmt(med([r['cost_end'] for r in pr]), 2)} | {sum(r['invalid'] for r in pr)} |")
+
+        notes = [_compare(by, "rrtstar", "rrtconnect", "le"), _compare(by, "rrtstar", "ompl-rrtstar", "le"),
+                 _compare(by, "mstar", "astar", "eq")]
+        lines += ["", "; ".join(n for n in notes if n) + ".", ""]
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--instances", type=int, default=50)
@@ -180,9 +303,13 @@ def main() -> int:
     ap.add_argument("--out", default="results/planners.json")
     ap.add_argument("--resume", action="store_true", help="keep the results already in --out and run the rest")
     ap.add_argument("--astar-scaling", action="store_true", help="report joint A*'s growth with resolution instead")
+    ap.add_argument("--large", action="store_true", help="the planners on tiled and real maps, with three timings")
+    ap.add_argument("--maps", default=",".join(LARGE_MAPS), help="--large: which maps (default all)")
     ap.add_argument("--refusals", action="store_true",
                     help="only time the refusals of invalid and unreachable queries (also run before the benchmark)")
     args = ap.parse_args()
+    if args.large:
+        return large_maps(args)
     if args.astar_scaling:
         astar_scaling(args.instances if args.instances != 50 else 3, 60.0 if args.budget == 5.0 else args.budget)
         return 0
@@ -206,6 +333,8 @@ def main() -> int:
     meta = {"machine": platform.processor() or platform.machine(), "python": platform.python_version(),
             "budget": args.budget, "instances": args.instances, "date": time.strftime("%Y-%m-%d")}
     for name, i in tqdm(todo, desc="planning queries", unit="query"):
+        if i == 0:  # each planner's first query pays the map's preparation (the first query's "map preparation")
+            _clear_map_caches()
         rows.append(run_one(name, probs[i], args.budget, i))
         atomic_write_bytes(out, json.dumps({"meta": meta, "rows": rows}, indent=1).encode())
     print(f"{args.instances} seeded swap instances of the reference map, budget {args.budget:g} s, "

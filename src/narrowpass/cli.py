@@ -124,12 +124,15 @@ def _cmd_plan(args: argparse.Namespace) -> int:
           f"robot 1 {np.round(starts[1], 3).tolist()} -> {np.round(goals[1], 3).tolist()}")
     print(f"planner      {result.planner} (budget {args.time:g} s)")
     print(f"status       {result.status.value}{': ' + result.message if result.message else ''}")
+    print(f"timings      first solution {result.time_to_first_solution:.3f} s; "
+          f"whole solve() {result.planning_time:.3f} s"
+          f"{' (smoothing included)' if planner.simplify else ''}; "
+          f"map preparation {result.preparation_time:.3f} s (once per map); "
+          f"iterations {result.iterations}")
     if result.path is None:
         return 3
     steps = time_parameterize(result.path, config.step_length)
     print(f"cost         {result.cost:.3f} m (sum of both robots' path lengths)")
-    print(f"first found  {result.time_to_first_solution:.3f} s; planning time {result.planning_time:.3f} s; "
-          f"iterations {result.iterations}")
     print(f"waypoints    {len(result.path)}; executable steps of {config.dt:g} s: {len(steps) - 1} "
           f"(makespan {(len(steps) - 1) * config.dt:.1f} s)")
     if "blocked_moves" in result.stats:  # a policy rollout: the moves the simulator refused, and the hybrid's aids
@@ -182,7 +185,8 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     from narrowpass.sim import SimConfig
 
     expert = ExpertConfig(mode=args.mode, beta=args.beta, candidates=args.candidates, planner=args.planner,
-                          time_budget=args.time, cost=ExpertCost(w_clearance=args.w_clearance, w_proximity=args.w_proximity))
+                          time_budget=args.time, iterations=args.iterations,
+                          cost=ExpertCost(w_clearance=args.w_clearance, w_proximity=args.w_proximity))
     spec = GenerationSpec(map=args.map, map_kwargs=_map_kwargs(args), scenario=args.scenario, n=args.n, seed=args.seed,
                           chunk_size=args.chunk, expert=expert.to_dict(), sim_config=sim_config_to_dict(SimConfig()),
                           store_observations=args.store_observations)
@@ -510,6 +514,9 @@ def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
     p.add_argument("--no-mask", action="store_true",
                    help=prefix + "run a masked policy (the fast learner's) without its valid-action mask: its moves "
                                  "may then be refused")
+    p.add_argument("--policy-steps", type=_positive_int, default=None, metavar="N",
+                   help=prefix + "the policy's step limit (default: 400 steps on the reference map, 100 + 4 x the "
+                                 "longer shortest path in steps elsewhere); a search planner's plan has no limit")
     p.add_argument("--shield", default="joint", choices=["joint", "prioritized", "independent"],
                    help=prefix + "who the filter checks: the best jointly valid pair (centralized), robot 0 first "
                                  "and robot 1 given robot 0's move (one message), or each robot alone against any "
@@ -527,16 +534,18 @@ def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner
         params["shield"] = args.shield
     if args.no_mask:
         params["mask"] = False
+    if args.policy_steps is not None:
+        params["max_steps"] = args.policy_steps
     if "policy" not in names and (args.policy or any(v for v in params.values() if v is not False) or args.no_mask):
-        raise ConfigError(field, f"--policy, --escape-steps, --stall-steps, --shield-samples, --shield and --no-mask are "
-                                 f"options of {owner}")
+        raise ConfigError(field, f"--policy, --escape-steps, --stall-steps, --shield-samples, --shield, --policy-steps "
+                                 f"and --no-mask are options of {owner}")
     if "policy" in names:
         import torch
 
         # One intra-op thread: a rollout's batch of two observations gains nothing from more, and on a
         # busy machine the extra threads made each rollout ~6 x slower (measured on 2 cores).
         torch.set_num_threads(1)
-    if scaled_limit:
+    if scaled_limit and args.policy_steps is None:  # a limit given is the limit
         params["scaled_limit"] = True
     return [make_planner(name, **({"checkpoint": args.policy, **params} if name == "policy" else {})) for name in names]
 
@@ -637,6 +646,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=8, help="planner solutions per problem (default 8)")
     p.add_argument("--planner", default="rrtconnect", help="planner that proposes candidates (default rrtconnect)")
     p.add_argument("--time", type=float, default=2.0, help="planning budget per candidate in seconds (default 2)")
+    p.add_argument("--iterations", type=_positive_int, default=None,
+                   help="an iteration budget per candidate instead of --time (rrt, rrtconnect, rrtstar): the same "
+                        "dataset on any machine and under any load")
     p.add_argument("--w-clearance", type=float, default=20.0, help="weight of the clearance penalty in c* (default 20)")
     p.add_argument("--w-proximity", type=float, default=20.0, help="weight of the robot-proximity penalty in c* (default 20)")
     p.add_argument("--store-observations", action="store_true", help="store rendered observations (large) in the file")

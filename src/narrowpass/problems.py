@@ -22,7 +22,8 @@ from narrowpass.scenarios import CrossingScenario, Scenario, narrow_passage_scen
 
 MapSource = str | Path | OccupancyGrid | NarrowPassageSpec
 """A map: ``"narrow_passage"`` (or ``"builtin:narrow_passage"``), ``"generated:SEED"``
-(:func:`narrowpass.maps.generate.generate_map`), a map file, a grid or a spec."""
+(:func:`narrowpass.maps.generate.generate_map`), ``"tiled:CxR"`` (``C x R`` copies of the
+reference map, :func:`narrowpass.maps.builtin.tiled_narrow_passage`), a map file, a grid or a spec."""
 
 
 def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, NarrowPassageSpec | None]:
@@ -41,6 +42,15 @@ def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, Nar
         if load_kwargs:
             raise ConfigError(sorted(load_kwargs)[0], "not used by generated maps; do not pass it")
         return generate_map(seed).grid, None
+    if isinstance(map_, str) and map_.startswith("tiled:"):
+        from narrowpass.maps.builtin import tiled_narrow_passage
+
+        cols, sep, rows = map_.removeprefix("tiled:").partition("x")
+        if not (sep and cols.isdigit() and rows.isdigit()):
+            raise ConfigError("map", f"{map_!r}: a tiled map is 'tiled:CxR' with C and R whole numbers, e.g. 'tiled:3x3'")
+        if load_kwargs:
+            raise ConfigError(sorted(load_kwargs)[0], "not used by tiled maps; do not pass it")
+        return tiled_narrow_passage(int(cols), int(rows)), None
     if isinstance(map_, str) and map_.removeprefix("builtin:") == "narrow_passage":
         unknown = sorted(set(load_kwargs) - {f.name for f in fields(NarrowPassageSpec)})
         if unknown:  # e.g. cell_size, which is for MovingAI files

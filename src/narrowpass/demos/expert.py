@@ -16,6 +16,7 @@ and proposals have a positive, exact density.
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import asdict, dataclass, field
 from typing import Literal
@@ -23,9 +24,11 @@ from typing import Literal
 import numpy as np
 
 from narrowpass.cost import ExpertCost
-from narrowpass.errors import check_choice, check_number
+from narrowpass.errors import ConfigError, check_choice, check_number
 from narrowpass.geometry import CollisionModel
-from narrowpass.planning import PlanningProblem, ValidityChecker, make_planner, shortcut
+from narrowpass.planning import Planner, PlanningProblem, ValidityChecker, make_planner, shortcut
+
+ITERATION_BUDGET_CEILING_S = 3600.0
 
 
 @dataclass(frozen=True)
@@ -36,7 +39,10 @@ class ExpertConfig:
     beta: float = 2.0  # 1/m: inverse temperature of the Boltzmann choice
     candidates: int = 8  # solutions planned per problem
     planner: str = "rrtconnect"
-    time_budget: float = 2.0  # seconds per candidate
+    time_budget: float = 2.0  # seconds per candidate (without ``iterations``)
+    # An iteration budget per candidate instead of a time budget (planners with ``max_iterations``:
+    # rrt, rrtconnect, rrtstar): the dataset is then the same on any machine and under any load.
+    iterations: int | None = None
     smoothing_rounds: int = 40
     speed_fraction: float = 0.95  # demos move at most this fraction of vmax per axis
     cost: ExpertCost = field(default_factory=ExpertCost)
@@ -48,7 +54,23 @@ class ExpertConfig:
         check_number("speed_fraction", self.speed_fraction, positive=True, at_most=1.0)
         for name in ("candidates", "smoothing_rounds"):
             check_number(name, getattr(self, name), positive=True, integer=True)
-        make_planner(self.planner)  # raises ConfigError naming an unknown planner
+        if self.iterations is not None:
+            check_number("iterations", self.iterations, positive=True, integer=True)
+        planner = make_planner(self.planner)  # raises ConfigError naming an unknown planner
+        if self.iterations is not None and "max_iterations" not in inspect.signature(type(planner)).parameters:
+            raise ConfigError("iterations", f"planner {self.planner!r} has no iteration budget; use one of "
+                              "rrt, rrtconnect, rrtstar, or a time budget")
+
+    def make_planner(self) -> Planner:
+        """The candidates' planner, unsmoothed (the expert smooths for ``c*``), under the iteration budget if any."""
+        budget = {} if self.iterations is None else {"max_iterations": self.iterations}
+        return make_planner(self.planner, simplify=False, **budget)
+
+    @property
+    def solve_budget(self) -> float:
+        """Seconds given to each candidate's ``solve()``: the time budget, or under an iteration budget
+        a ceiling of an hour that the iterations end long before (so the clock never decides)."""
+        return self.time_budget if self.iterations is None else ITERATION_BUDGET_CEILING_S
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -91,14 +113,14 @@ def candidate_paths(problem: PlanningProblem, config: ExpertConfig, step_length:
     """
     model = CollisionModel(problem.grid, problem.robot_size, problem.margin)
     checker = ValidityChecker(model)
-    planner = make_planner(config.planner, simplify=False)
+    planner = config.make_planner()
 
     def c_star(path: np.ndarray) -> float:
         return config.cost.path_cost(model, path, step_length)
 
     paths, costs, total_time, reasons = [], [], 0.0, []
     for _ in range(config.candidates):
-        result = planner.solve(problem, config.time_budget, seed=int(rng.integers(2**31)))
+        result = planner.solve(problem, config.solve_budget, seed=int(rng.integers(2**31)))
         total_time += result.planning_time
         if not result.solved:
             reasons.append(f"{result.status.value}: {result.message}")

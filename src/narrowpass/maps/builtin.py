@@ -133,3 +133,14 @@ class NarrowPassageSpec:
 def narrow_passage(**params: float) -> OccupancyGrid:
     """The reference narrow-passage map; keyword arguments override :class:`NarrowPassageSpec` fields."""
     return NarrowPassageSpec(**params).build()
+
+
+def tiled_narrow_passage(columns: int, rows: int) -> OccupancyGrid:
+    """``columns x rows`` copies of the reference map side by side (``3 x 3``: 30 x 21 m, three
+    walls of three single-lane passages each): large maps whose every passage is the reference one."""
+    for name, value in (("columns", columns), ("rows", rows)):
+        if not (isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= 20):
+            raise ConfigError(name, f"a tiling takes 1 to 20 copies along each axis, got {value!r}")
+    base = narrow_passage()
+    return OccupancyGrid(np.tile(base.occupied, (rows, columns)), base.resolution, base.origin,
+                         name=f"narrow_passage_tiled_{columns}x{rows}")

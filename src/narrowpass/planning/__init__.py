@@ -16,6 +16,7 @@ from typing import Any
 
 from narrowpass.errors import ConfigError
 from narrowpass.planning.astar import JointAStar
+from narrowpass.planning.mstar import MStar
 from narrowpass.planning.prioritized import PrioritizedPlanner
 from narrowpass.planning.rrt import RRT, RRTConnect
 from narrowpass.planning.rrt_star import RRTStar
@@ -48,7 +49,7 @@ def register_planner(name: str, planner: type[Planner] | str, defaults: Mapping[
 
 
 for _name, _cls in (("rrt", RRT), ("rrtconnect", RRTConnect), ("rrtstar", RRTStar), ("astar", JointAStar),
-                    ("prioritized", PrioritizedPlanner)):
+                    ("mstar", MStar), ("prioritized", PrioritizedPlanner)):
     register_planner(_name, _cls)
 OMPL_ALGORITHMS = ("RRTConnect", "RRTstar", "InformedRRTstar", "BITstar", "PRMstar", "RRT")
 for _alg in OMPL_ALGORITHMS:  # OMPL's planners need the ompl extra
@@ -67,7 +68,7 @@ def make_planner(name: str, **params: Any) -> Planner:
 
 
 __all__ = [
-    "PLANNERS", "RRT", "JointAStar", "JointStateSpace", "PlanResult", "Planner", "PlannerStatus", "PlanningProblem",
+    "PLANNERS", "RRT", "JointAStar", "JointStateSpace", "MStar", "PlanResult", "Planner", "PlannerStatus", "PlanningProblem",
     "PrioritizedPlanner", "RRTConnect", "RRTStar", "ValidityChecker", "make_planner", "register_planner", "shortcut",
     "time_parameterize",
 ]

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from narrowpass.planning.lattice import SearchLattice
+from narrowpass.planning.lattice import SearchLattice, search_lattice
 from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
 
 
@@ -64,7 +64,77 @@ class RobotGraph:
         return np.concatenate([[node], ids]), np.concatenate([[0.0], lens])
 
 
-class JointAStar(Planner):
+class JointLattice:
+    """The joint graph of joint A* and M*: pairs of :class:`RobotGraph` nodes, keyed ``a * m + b``."""
+
+    def __init__(self, lattice: SearchLattice, problem: PlanningProblem) -> None:
+        self.graphs = (RobotGraph(lattice, problem.starts[0], problem.goals[0]),
+                       RobotGraph(lattice, problem.starts[1], problem.goals[1]))
+        ga, gb = self.graphs
+        self.m = lattice.num_nodes + 2
+        self.start = ga.start_id * self.m + gb.start_id
+        self.goal = ga.goal_id * self.m + gb.goal_id
+
+    def h(self, key: int) -> float:
+        """Sum of both robots' lattice distances to their goals, each alone (admissible, consistent)."""
+        a, b = divmod(key, self.m)
+        return float(self.graphs[0].heuristic[a] + self.graphs[1].heuristic[b])
+
+    def q(self, a: np.ndarray | int, b: np.ndarray | int) -> np.ndarray:
+        """Joint configurations of node pairs: ``(4,)`` or ``(N, 4)``."""
+        return np.concatenate([self.graphs[0].positions[a], self.graphs[1].positions[b]], axis=-1)
+
+    def all_moves(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every joint move from ``(a, b)`` but staying together: ``(succ_a, succ_b, cost)``, 80 at most."""
+        na, la = self.graphs[0].moves(a)
+        nb, lb = self.graphs[1].moves(b)
+        ia, ib = np.meshgrid(np.arange(len(na)), np.arange(len(nb)), indexing="ij")
+        ia, ib = ia.ravel()[1:], ib.ravel()[1:]  # drop (stay, stay)
+        return na[ia], nb[ib], la[ia] + lb[ib]
+
+    def path(self, parent: dict[int, int]) -> np.ndarray:
+        """Joint waypoints from the start to the goal through the ``parent`` pointers."""
+        keys, k = [], self.goal
+        while k >= 0:
+            keys.append(k)
+            k = parent[k]
+        keys = np.array(keys[::-1])
+        return self.q(keys // self.m, keys % self.m)
+
+
+class LatticePlanner(Planner):
+    """A planner on each robot's :class:`~narrowpass.planning.lattice.SearchLattice` of step
+    ``resolution``, built in :meth:`prepare` (per map, cached)."""
+
+    def __init__(self, resolution: float, simplify: bool) -> None:
+        super().__init__(simplify)
+        self.resolution = resolution
+
+    def prepare(self, checker: ValidityChecker) -> None:
+        super().prepare(checker)
+        search_lattice(checker.model, self.resolution)
+
+    def joint_lattice(self, problem: PlanningProblem, checker: ValidityChecker, result: PlanResult) -> JointLattice | None:
+        """The query's joint graph; ``None`` (with the reason in ``result.message``) when a start or
+        goal cannot be joined to the lattice."""
+        lattice = search_lattice(checker.model, self.resolution)
+        joint = JointLattice(lattice, problem)
+        result.stats["lattice_nodes"] = lattice.num_nodes
+        for i, graph in enumerate(joint.graphs):
+            if np.isfinite(graph.heuristic[graph.start_id]):
+                continue
+            if len(graph.start_att) == 0 or len(graph.goal_att) == 0:
+                end = "start" if len(graph.start_att) == 0 else "goal"
+                result.message = (f"robot {i}'s {end} cannot be joined to the {self.resolution:g} m lattice (no node "
+                                  f"within {1.5 * self.resolution:g} m that it reaches in a straight line)")
+            else:
+                result.message = (f"robot {i}'s goal is not reachable from its start on the {self.resolution:g} m lattice "
+                                  "(a passage the lattice does not resolve); a finer resolution may find it")
+            return None
+        return joint
+
+
+class JointAStar(LatticePlanner):
     """A* over pairs of lattice nodes (see the module docstring).
 
     Parameters: ``resolution`` (lattice step in metres), ``simplify`` (off by default: the
@@ -74,25 +144,17 @@ class JointAStar(Planner):
     name = "astar"
 
     def __init__(self, resolution: float = 0.25, simplify: bool = False) -> None:
-        super().__init__(simplify)
-        self.resolution = resolution
+        super().__init__(resolution, simplify)
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
-        lattice = SearchLattice(checker.model, self.resolution)
-        ga = RobotGraph(lattice, problem.starts[0], problem.goals[0])
-        gb = RobotGraph(lattice, problem.starts[1], problem.goals[1])
-        m = lattice.num_nodes + 2
-        start = ga.start_id * m + gb.start_id
-        goal = ga.goal_id * m + gb.goal_id
-        h0 = ga.heuristic[ga.start_id] + gb.heuristic[gb.start_id]
-        result.stats["lattice_nodes"] = lattice.num_nodes
-        if not np.isfinite(h0):
-            result.message = f"a start or goal cannot be joined to the {self.resolution} m lattice"
+        joint = self.joint_lattice(problem, checker, result)
+        if joint is None:
             return
-        g_score = {start: 0.0}
-        parent = {start: -1}
-        heap = [(h0, 0.0, start)]
+        m, goal = joint.m, joint.goal
+        g_score = {joint.start: 0.0}
+        parent = {joint.start: -1}
+        heap = [(joint.h(joint.start), 0.0, joint.start)]
         expanded = 0
         found = False
         while heap:
@@ -106,38 +168,31 @@ class JointAStar(Planner):
             if expanded % 256 == 0 and time.perf_counter() > deadline:
                 break
             a, b = divmod(key, m)
-            na, la = ga.moves(a)
-            nb, lb = gb.moves(b)
-            A, B = np.meshgrid(np.arange(len(na)), np.arange(len(nb)), indexing="ij")
-            A, B = A.ravel()[1:], B.ravel()[1:]  # drop (stay, stay)
-            succ_a, succ_b = na[A], nb[B]
-            q_next = np.concatenate([ga.positions[succ_a], gb.positions[succ_b]], axis=1)
-            q_cur = np.concatenate([ga.positions[a], gb.positions[b]])
-            g_next = g + la[A] + lb[B]
+            succ_a, succ_b, move_cost = joint.all_moves(a, b)
+            g_next = g + move_cost
             keys = succ_a * m + succ_b
             known = np.fromiter((g_score.get(int(k), np.inf) for k in keys), dtype=np.float64, count=len(keys))
             better = g_next < known - 1e-12
             if not better.any():
                 continue
             idx = np.flatnonzero(better)
-            ok = checker.motion_valid(np.broadcast_to(q_cur, (len(idx), 4)), q_next[idx])
+            ok = checker.motion_valid(np.broadcast_to(joint.q(a, b), (len(idx), 4)), joint.q(succ_a[idx], succ_b[idx]))
             for i in idx[ok]:
                 k = int(keys[i])
                 gk = float(g_next[i])
                 g_score[k] = gk
                 parent[k] = key
-                heapq.heappush(heap, (gk + ga.heuristic[succ_a[i]] + gb.heuristic[succ_b[i]], gk, k))
+                heapq.heappush(heap, (gk + joint.h(k), gk, k))
+        self._finish(result, joint, parent if found else None, expanded, len(g_score), bool(heap), t0)
+
+    def _finish(self, result: PlanResult, joint: JointLattice, parent: dict[int, int] | None, expanded: int,
+                generated: int, open_left: bool, t0: float) -> None:
+        """Record the search's counters and its path (``parent``: the goal was reached), or why there is none."""
         result.iterations = expanded
-        result.stats.update(expanded=expanded, generated=len(g_score))
-        if not found:
-            result.message = ("time budget spent" if heap else "the lattice holds no joint path") + \
+        result.stats.update(expanded=expanded, generated=generated)
+        if parent is None:
+            result.message = ("time budget spent" if open_left else "the lattice holds no joint path") + \
                 f" after {expanded} expansions at {self.resolution} m"
             return
-        keys = []
-        k = goal
-        while k >= 0:
-            keys.append(k)
-            k = parent[k]
-        keys = keys[::-1]
-        result.path = np.array([np.concatenate([ga.positions[k // m], gb.positions[k % m]]) for k in keys])
+        result.path = joint.path(parent)
         result.time_to_first_solution = time.perf_counter() - t0

@@ -105,3 +105,19 @@ class SearchLattice:
             return dijkstra(self.graph, indices=ids, min_only=True) + float(d.min())
         # Edges are symmetric (a valid sweep is valid both ways), so distances from p are distances to p.
         return np.min(dijkstra(self.graph, indices=ids).reshape(len(ids), -1) + d[:, None], axis=0)
+
+
+_LATTICES: dict[tuple[str, float, float, float], SearchLattice] = {}
+
+
+def search_lattice(model: CollisionModel, step: float) -> SearchLattice:
+    """The :class:`SearchLattice` of ``model``'s map and robot at ``step``, cached per map content,
+    robot and step: per-map preparation that the search planners share across queries."""
+    key = (model.grid.fingerprint(), model.robot_size, model.margin, float(step))
+    lattice = _LATTICES.pop(key, None)
+    if lattice is None:
+        if len(_LATTICES) >= 16:
+            _LATTICES.pop(next(iter(_LATTICES)))
+        lattice = SearchLattice(model, step)
+    _LATTICES[key] = lattice  # most recently used last
+    return lattice

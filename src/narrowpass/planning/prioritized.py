@@ -23,13 +23,18 @@ import time
 import numpy as np
 
 from narrowpass.errors import ConfigError
-from narrowpass.planning.astar import RobotGraph
-from narrowpass.planning.lattice import SearchLattice
-from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.planning.astar import LatticePlanner, RobotGraph
+from narrowpass.planning.lattice import search_lattice
+from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
+
+
+class _OutOfTime(Exception):
+    """The time budget ran out during a search (not: the search space holds no path)."""
 
 
 def _single_astar(graph: RobotGraph, deadline: float) -> list[int] | None:
-    """Shortest path of one robot alone from its start id to its goal id."""
+    """Shortest path of one robot alone from its start id to its goal id (``None``: there is none);
+    raises :class:`_OutOfTime` at the deadline."""
     g_score = {graph.start_id: 0.0}
     parent = {graph.start_id: -1}
     heap = [(graph.heuristic[graph.start_id], 0.0, graph.start_id)]
@@ -46,7 +51,7 @@ def _single_astar(graph: RobotGraph, deadline: float) -> list[int] | None:
             return path[::-1]
         n += 1
         if n % 512 == 0 and time.perf_counter() > deadline:
-            return None
+            raise _OutOfTime
         ids, lens = graph.moves(u)
         for v, length in zip(ids[1:].tolist(), lens[1:].tolist()):
             gv = g + length
@@ -59,7 +64,8 @@ def _single_astar(graph: RobotGraph, deadline: float) -> list[int] | None:
 
 def _space_time_astar(graph: RobotGraph, other: np.ndarray, checker: ValidityChecker, wait_cost: float,
                       horizon: int, deadline: float) -> tuple[list[int] | None, int]:
-    """Path (node per step) of a robot avoiding ``other`` ((T, 2) positions per step, then parked)."""
+    """Path (node per step) of a robot avoiding ``other`` ((T, 2) positions per step, then parked);
+    ``None`` when the horizon holds none; raises :class:`_OutOfTime` at the deadline."""
     model = checker.model
     t_last = len(other) - 1
     pos = graph.positions
@@ -93,7 +99,7 @@ def _space_time_astar(graph: RobotGraph, other: np.ndarray, checker: ValidityChe
             return path[::-1], expanded
         expanded += 1
         if expanded % 256 == 0 and time.perf_counter() > deadline:
-            return None, expanded
+            raise _OutOfTime
         if t >= horizon:
             continue
         ids, lens = graph.moves(u)
@@ -111,7 +117,7 @@ def _space_time_astar(graph: RobotGraph, other: np.ndarray, checker: ValidityChe
     return None, expanded
 
 
-class PrioritizedPlanner(Planner):
+class PrioritizedPlanner(LatticePlanner):
     """Prioritized planning with space-time A* (see the module docstring).
 
     Parameters: ``resolution`` (lattice step, m), ``order`` (``"01"``, ``"10"`` or ``"both"``),
@@ -121,23 +127,26 @@ class PrioritizedPlanner(Planner):
     name = "prioritized"
 
     def __init__(self, resolution: float = 0.1, order: str = "both", wait_cost: float = 0.01, simplify: bool = True) -> None:
-        super().__init__(simplify)
+        super().__init__(resolution, simplify)
         if order not in ("01", "10", "both"):
             raise ConfigError("order", f"must be '01', '10' or 'both', got {order!r}")
-        self.resolution = resolution
         self.order = order
         self.wait_cost = wait_cost
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
-        lattice = SearchLattice(checker.model, self.resolution)
+        lattice = search_lattice(checker.model, self.resolution)
         graphs = [RobotGraph(lattice, problem.starts[i], problem.goals[i], direct=False) for i in range(2)]
         orders = [(0, 1), (1, 0)] if self.order == "both" else [tuple(int(c) for c in self.order)]
         best_path, best_cost = None, np.inf
         notes = []
         expanded = 0
         for first, second in orders:
-            p_first = _single_astar(graphs[first], deadline)
+            try:
+                p_first = _single_astar(graphs[first], deadline)
+            except _OutOfTime:
+                notes.append(f"the time budget ran out while robot {first} planned alone")
+                break
             if p_first is None:
                 notes.append(f"robot {first} found no path alone")
                 continue
@@ -146,7 +155,11 @@ class PrioritizedPlanner(Planner):
                 notes.append(f"robot {second}'s goal is not reachable on the {self.resolution:g} m lattice")
                 continue
             horizon = 4 * len(p_first) + int(4 * graphs[second].heuristic[graphs[second].start_id] / self.resolution) + 50
-            p_second, n = _space_time_astar(graphs[second], other, checker, self.wait_cost, horizon, deadline)
+            try:
+                p_second, n = _space_time_astar(graphs[second], other, checker, self.wait_cost, horizon, deadline)
+            except _OutOfTime:
+                notes.append(f"the time budget ran out while robot {second} planned around robot {first}")
+                break
             expanded += n
             if p_second is None:
                 notes.append(f"robot {second} found no space-time path around robot {first}")

@@ -2,6 +2,14 @@
 
 Cost: sum of the two robots' path lengths, ``c(a, b) = |a1 - b1| + |a2 - b2|``.
 
+First phase (``first_phase="connect"``, the default): RRT-Connect finds a first path, exactly as
+:class:`~narrowpass.planning.rrt.RRTConnect` would with the same seed; it is shortcut-smoothed
+and becomes the tree (a chain from the start to the goal, in pieces of at most ``step``), so the
+tree starts with a solution of cost ``c_best``. On maps where a single tree from the start would
+take minutes to find the goal (a corridor far away in a large map), RRT* then finds its first
+path as fast as RRT-Connect and spends the rest of the budget improving it. With
+``first_phase="none"`` the tree grows from the start alone, as in Karaman & Frazzoli.
+
 Each iteration:
 
 1. take the next sample ``x_rand`` (the goal with probability ``goal_bias`` until it is in the
@@ -36,7 +44,8 @@ import numpy as np
 
 from narrowpass.errors import ConfigError
 from narrowpass.geometry import EPS, _joint_edge_valid
-from narrowpass.planning.rrt import _check_step, _steer_into
+from narrowpass.planning.rrt import _check_max_iterations, _check_step, _steer_into, connect_search, prepare_connect
+from narrowpass.planning.smoothing import shortcut
 from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
 
 
@@ -209,13 +218,44 @@ def _rrtstar_chunk(occ: np.ndarray, ox: float, oy: float, res: float, half: floa
     best_arr[0] = best
 
 
+def auto_step(size_m: tuple[float, float]) -> float:
+    """RRT*'s default extension for a map of ``size_m`` metres: its diagonal / 24, in [0.5, 2] m."""
+    return float(np.clip(math.hypot(*size_m) / 24, 0.5, 2.0))
+
+
+def _subdivided(path: np.ndarray, step: float) -> np.ndarray:
+    """``path`` with each segment split into equal pieces of at most ``step`` (joint metric)."""
+    out = [path[:1]]
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step - 1e-9))
+        pts = a + (np.arange(1, n + 1)[:, None] / n) * (b - a)
+        pts[-1] = b
+        out.append(pts)
+    return np.concatenate(out)
+
+
 class RRTStar(Planner):
     """Asymptotically optimal RRT* in the joint space (see the module docstring).
 
     Parameters
     ----------
     step:
-        Largest extension in the joint metric (m).
+        Largest extension in the joint metric (m). ``None`` (default): the map's diagonal / 24,
+        between 0.5 and 2 m (0.51 m on the 10 x 7 m reference map, 1.53 m on a 30 x 21 m one:
+        longer extensions let the tree reach across a large map within the budget; on 4
+        queries of a 30 x 21 m tiling the mean cost at 5 s was 38.5 m with 0.5 m steps, 34.2
+        with 1 m and 32.5 with 1.5 m, and on the reference map 19.9-20.0 m with all three).
+    first_phase_step:
+        RRT-Connect's extension in the first phase (``rrtconnect``'s default, so that the first
+        phase is its search).
+    first_phase:
+        ``"connect"`` (default): find the first solution with RRT-Connect
+        (:func:`~narrowpass.planning.rrt.connect_search`, the same samples as
+        :class:`~narrowpass.planning.rrt.RRTConnect` for the same seed), shortcut it, and seed the
+        tree with it, subdivided into pieces of at most ``step``; RRT* then improves it with
+        informed sampling. So RRT* finds a path whenever RRT-Connect does, as fast, and its cost
+        is never above smoothed RRT-Connect's of the same seed. ``"none"``: the classic RRT*
+        from the start alone (goal-biased).
     goal_bias:
         Probability of sampling the goal configuration while it is not in the tree.
     informed:
@@ -234,10 +274,15 @@ class RRTStar(Planner):
 
     name = "rrtstar"
 
-    def __init__(self, step: float = 0.5, goal_bias: float = 0.05, informed: bool = True, k_factor: float = 1.0,
-                 max_nodes: int = 1_000_000, max_iterations: int | None = None, simplify: bool = False) -> None:
+    def __init__(self, step: float | None = None, goal_bias: float = 0.05, informed: bool = True, k_factor: float = 1.0,
+                 max_nodes: int = 1_000_000, max_iterations: int | None = None, first_phase: str = "connect",
+                 first_phase_step: float = 0.5, simplify: bool = False) -> None:
         super().__init__(simplify)
-        self.step = _check_step(step)
+        self.step = None if step is None else _check_step(step)
+        self.first_phase_step = _check_step(first_phase_step)
+        if first_phase not in ("connect", "none"):
+            raise ConfigError("first_phase", f"must be 'connect' or 'none', got {first_phase!r}")
+        self.first_phase = first_phase
         if not 0 <= goal_bias <= 1:
             raise ConfigError("goal_bias", f"must be in [0, 1], got {goal_bias!r}")
         if not k_factor >= 1:
@@ -248,12 +293,11 @@ class RRTStar(Planner):
         self.informed = informed
         self.k_factor = k_factor
         self.max_nodes = max_nodes
-        if max_iterations is not None and not (isinstance(max_iterations, int) and max_iterations >= 1):
-            raise ConfigError("max_iterations", f"must be a positive integer or None, got {max_iterations!r}")
-        self.max_iterations = max_iterations
+        self.max_iterations = _check_max_iterations(max_iterations)
 
     def prepare(self, checker: ValidityChecker) -> None:
         super().prepare(checker)
+        prepare_connect(checker)
         z4, z1 = np.zeros(4), np.zeros(1)
         _rrtstar_chunk(*checker.model.kernel_args, np.zeros((0, 4)), z4, z4, 1.0, 1.0, np.zeros((2, 4)),
                        np.zeros(2, dtype=np.int64), np.zeros(2), np.zeros(2, dtype=np.int64), np.zeros(2, dtype=np.int64),
@@ -276,14 +320,42 @@ class RRTStar(Planner):
         start = problem.q_start.copy()  # writable: the kernel compiled in prepare() takes writable arrays
         goal = problem.q_goal.copy()
         cap = self.max_nodes
-        nodes = np.empty((min(cap, 4096), 4))
+        step = self.step if self.step is not None else auto_step(problem.grid.size_m)
+        result.stats["step"] = step
+        iterations = 0
+        chain = start[None]  # the tree's seed: the root, then the first phase's path
+        if self.first_phase == "connect":
+            found = connect_search(start, goal, space, checker, rng, deadline, self.first_phase_step, min(cap, 500_000),
+                                   self.max_iterations)
+            iterations = found.iterations
+            result.stats["first_phase_iterations"] = found.iterations
+            if found.path is None:
+                result.iterations = iterations
+                result.message = found.message
+                return
+            result.time_to_first_solution = time.perf_counter() - t0
+            result.cost_history.append((result.time_to_first_solution, space.path_cost(found.path)))
+            cut = None if self.max_iterations is not None else deadline
+            smoothed = shortcut(found.path, checker, rng, deadline=cut) if len(found.path) > 2 else found.path
+            result.cost_history.append((time.perf_counter() - t0, space.path_cost(smoothed)))
+            chain = _subdivided(smoothed, step)
+            if len(chain) + 2 >= cap:
+                result.iterations = iterations
+                result.path = smoothed
+                result.message = f"the first path ({len(chain)} nodes) fills the tree's capacity; not improved"
+                return
+        n0 = len(chain)
+        nodes = np.empty((min(cap, max(4096, 2 * n0)), 4))
         parent = np.full(len(nodes), -1, dtype=np.int64)
         cost = np.zeros(len(nodes))
         first_child = np.full(len(nodes), -1, dtype=np.int64)
         next_sib = np.full(len(nodes), -1, dtype=np.int64)
-        nodes[0] = start
-        state = np.array([1, -1, 0], dtype=np.int64)
-        best = np.array([math.inf])
+        nodes[:n0] = chain
+        parent[1:n0] = np.arange(n0 - 1)
+        first_child[: n0 - 1] = np.arange(1, n0)
+        cost[:n0] = np.concatenate([[0.0], np.cumsum(space.edge_cost(chain[:-1], chain[1:]))])
+        state = np.array([n0, n0 - 1 if n0 > 1 else -1, 0], dtype=np.int64)
+        best = np.array([cost[n0 - 1] if n0 > 1 else math.inf])
         k_coef = self.k_factor * math.e * (1 + 1 / space.dimension)
         rot = _rotation_to_world(start, goal)
         args = checker.model.kernel_args
@@ -314,7 +386,7 @@ class RRTStar(Planner):
             hist_it = np.empty(len(samples), dtype=np.int64)
             hist_cost = np.empty(len(samples))
             state[2] = 0
-            _rrtstar_chunk(*args, samples, start, goal, self.step, k_coef, nodes, parent, cost, first_child,
+            _rrtstar_chunk(*args, samples, start, goal, step, k_coef, nodes, parent, cost, first_child,
                            next_sib, state, best, hist_it, hist_cost)
             iterations += len(samples)
             end = time.perf_counter()
@@ -322,7 +394,8 @@ class RRTStar(Planner):
                 t = now + (end - now) * (it + 1) / max(len(samples), 1) - t0
                 if not math.isfinite(result.time_to_first_solution):
                     result.time_to_first_solution = t
-                result.cost_history.append((t, float(c)))
+                if not result.cost_history or c < result.cost_history[-1][1]:
+                    result.cost_history.append((float(t), float(c)))
             # A fixed schedule (not timing-based) keeps the sample stream, hence the result,
             # a function of the seed alone; 2048 iterations take some 50-100 ms here.
             chunk = min(2 * chunk, 2048)

@@ -70,7 +70,18 @@ class PlanningProblem:
 
 @dataclass
 class PlanResult:
-    """What a planner returns. ``path`` is ``(T, 4)`` joint waypoints (``None`` if none found)."""
+    """What a planner returns. ``path`` is ``(T, 4)`` joint waypoints (``None`` if none found).
+
+    Three timings, all in seconds, which add up to what a caller waits for:
+
+    * ``preparation_time``: the per-map preparation before the clock starts (the collision
+      model, compiled kernels, the reachability lattice and any planner roadmap or lattice;
+      cached per map, so a second query on the same map pays little of it);
+    * ``time_to_first_solution``: from the clock's start to the planner's first valid path,
+      before any smoothing (``inf`` if none);
+    * ``planning_time``: the whole query from the clock's start, smoothing and re-validation
+      included (so a caller of :meth:`Planner.solve` waits ``preparation_time + planning_time``).
+    """
 
     status: PlannerStatus
     planner: str
@@ -78,6 +89,7 @@ class PlanResult:
     cost: float = math.inf
     time_to_first_solution: float = math.inf
     planning_time: float = 0.0
+    preparation_time: float = 0.0
     iterations: int = 0
     seed: int | None = None
     cost_history: list[tuple[float, float]] = field(default_factory=list)  # (seconds, best cost so far)
@@ -169,6 +181,7 @@ class Planner(ABC):
     """Base class: validates the query, runs :meth:`_solve`, re-validates and scores the path."""
 
     name = "planner"
+    max_iterations: int | None = None  # an iteration budget: set, the smoothing runs its rounds whatever the clock
 
     def __init__(self, simplify: bool = True) -> None:
         self.simplify = simplify
@@ -178,12 +191,13 @@ class Planner(ABC):
         (for time-independent planners; an anytime planner's result depends on how far it got)."""
         if not (isinstance(time_budget, (int, float)) and time_budget > 0 and math.isfinite(time_budget)):
             raise ConfigError("time_budget", f"must be a positive number of seconds, got {time_budget!r}")
+        t_prepare = time.perf_counter()
         model = CollisionModel(problem.grid, problem.robot_size, problem.margin)
         checker = ValidityChecker(model)
         space = JointStateSpace(problem.grid, problem.robot_size)
-        self.prepare(checker)  # compile kernels outside the time budget
+        self.prepare(checker)  # per-map preparation and compiled kernels, outside the time budget
         t0 = time.perf_counter()
-        result = PlanResult(PlannerStatus.FAILED, self.name, seed=seed)
+        result = PlanResult(PlannerStatus.FAILED, self.name, seed=seed, preparation_time=t0 - t_prepare)
         for what, q, status in (("start", problem.q_start, PlannerStatus.INVALID_START),
                                 ("goal", problem.q_goal, PlannerStatus.INVALID_GOAL)):
             if not checker.state_valid(q)[0]:
@@ -207,7 +221,9 @@ class Planner(ABC):
             if self.simplify and len(path) > 2:
                 from narrowpass.planning.smoothing import shortcut
 
-                path = shortcut(path, checker, rng, deadline=max(deadline, time.perf_counter() + 0.05))
+                # under an iteration budget the smoothing is not cut by the clock either (same seed, same path)
+                cut = None if self.max_iterations is not None else max(deadline, time.perf_counter() + 0.05)
+                path = shortcut(path, checker, rng, deadline=cut)
             if not checker.path_valid(path):
                 result.status = PlannerStatus.FAILED
                 result.message = "the planner's path failed re-validation and was discarded"
