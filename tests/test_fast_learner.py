@@ -424,3 +424,31 @@ def test_fast_ppo_starts_from_a_checkpoint_and_warms_up_the_critic_alone(tmp_pat
     save_masked_policy(other, MaskedPolicy(MaskedPolicyConfig(mask_rule="standing")), {})
     with pytest.raises(ConfigError, match="init_policy"):
         train_fast_ppo(_tiny(init_policy=str(other)), tmp_path / "bad", progress=False)
+
+
+def test_fast_learner_resets_to_demonstration_states(tmp_path):
+    """``demo_resets=1``: every world's episode starts from a state along the demonstrations
+    (flagged as such), drawn from the seeded per-world stream; the option needs demonstrations and
+    the reference map."""
+    from narrowpass.demos import ExpertConfig, GenerationSpec, generate
+    from narrowpass.rl.fast_ppo import FastPPOConfig, make_training_env
+    from narrowpass.rl.vec_env import demonstration_states
+
+    expert = ExpertConfig(candidates=1, iterations=5_000, smoothing_rounds=5).to_dict()
+    ds = generate(GenerationSpec(n=2, chunk_size=2, seed=3, expert=expert), tmp_path / "d.h5", progress=False)
+    states = {tuple(np.round(q.ravel(), 9)) for q, _ in demonstration_states(ds.episodes, 0.1)}
+    starts = []
+    for _ in range(2):
+        _, base = make_training_env(FastPPOConfig(demo_resets=1.0, demos=str(tmp_path / "d.h5"), num_worlds=4))
+        base.reset()
+        assert base._demo_start.all()
+        starts.append(base.sim.positions.copy())
+        assert all(tuple(np.round(base.sim.positions[w].ravel(), 9)) in states for w in range(4))
+    np.testing.assert_array_equal(starts[0], starts[1])
+    _, fresh = make_training_env(FastPPOConfig(num_worlds=4))
+    fresh.reset()
+    assert not fresh._demo_start.any()
+    with pytest.raises(ConfigError, match="demo_resets"):
+        FastPPOConfig(demo_resets=0.5)
+    with pytest.raises(ConfigError, match="demo_resets"):
+        FastPPOConfig(demo_resets=0.5, demos="d.h5", maps="mix")

@@ -333,7 +333,7 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-SB3_ONLY_TRAIN_OPTIONS = (("demo_resets", "--demo-resets"), ("proprioception", "--proprioception"))
+SB3_ONLY_TRAIN_OPTIONS = (("proprioception", "--proprioception"),)
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -419,6 +419,8 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
 
         if not args.demos:
             raise ConfigError("demos", "--algo bc needs --demos")
+        if args.demo_resets:
+            raise ConfigError("demo_resets", "--demo-resets is a PPO option")
         out = train_masked_bc(args.demos, BCConfig(epochs=args.bc_epochs, seed=args.seed), args.out,
                               MaskedPolicyConfig(**policy_kw), command=command)
     else:
@@ -433,6 +435,7 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
                                straight_progress=args.progress,
                                map_seed_first=args.map_seeds[0], map_seed_end=args.map_seeds[1],
                                reference_fraction=args.reference_fraction, episodes_per_map=args.episodes_per_map,
+                               demo_resets=args.demo_resets, demos=(args.demos or "") if args.demo_resets else "",
                                num_worlds=args.worlds or 32, seed=args.seed, **policy_kw)
         out = train_fast_ppo(config, args.out, command=command)
     print(f"policy       {out}")
@@ -748,7 +751,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "another reward; default 0)")
     p.add_argument("--demo-resets", type=float, default=0.0, metavar="P",
                    help="probability that an episode starts from a state along one of --demos instead of a fresh "
-                        "problem (a curriculum through the passage; default 0)")
+                        "problem (a curriculum through the passage, on the reference map; both learners; default 0)")
     p.add_argument("--proprioception", action="store_true",
                    help="each robot also observes its last executed move and whether it was blocked (an --init-policy "
                         "without it is widened with zero weights)")

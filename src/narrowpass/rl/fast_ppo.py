@@ -39,8 +39,13 @@ policy, Adam's state, the worlds mid-episode, the reward scale and the random ge
 uninterrupted run, tested); a larger ``total_timesteps`` trains further. ``<out>/policy.pt``
 (also written with every checkpoint, so a run can be evaluated while it trains) is the policy
 alone (:func:`~narrowpass.rl.masked_policy.load_masked_policy`); ``<out>/curve.json``
-has one row per finished episode (steps, success, scenario, refused moves, length) and one per
-update (losses, throughput).
+has one row per finished episode (steps, success, scenario, refused moves, length, and
+``demo_start`` for an episode started from a demonstration state, which the progress bar's
+success leaves out) and one per update (losses, throughput).
+
+``demo_resets`` (with ``demos``, reference map only) starts that fraction of the episodes from a
+state along a demonstration (a reset curriculum, Salimans & Chen 2018), as the Stable-Baselines3
+learner does.
 """
 
 from __future__ import annotations
@@ -109,6 +114,10 @@ class FastPPOConfig:
     reference_fraction: float = 0.25
     episodes_per_map: int = 4
     guidance: bool = False  # each robot's own guidance direction as input (narrowpass.geodesic)
+    # Probability that a world's episode starts from a state along one of the ``demos`` instead of a
+    # fresh problem (a reset curriculum, Salimans & Chen 2018; reference map only; 0 = off)
+    demo_resets: float = 0.0
+    demos: str = ""
     seed: int = 0
     checkpoint_every: int = 200_000
 
@@ -125,6 +134,11 @@ class FastPPOConfig:
         if self.maps == "mix":
             _ = self.map_mix  # validates the mix's fields
         check_number("reference_fraction", self.reference_fraction, nonnegative=True, at_most=1.0)
+        check_number("demo_resets", self.demo_resets, nonnegative=True, at_most=1.0)
+        if self.demo_resets and not self.demos:
+            raise ConfigError("demo_resets", "resets to demonstration states need demonstrations (demos)")
+        if self.demo_resets and self.maps != "reference":
+            raise ConfigError("demo_resets", "resets to demonstration states are on the reference map (maps='reference')")
         check_number("seed", self.seed, nonnegative=True, integer=True)
         for name in ("lr", "clip_range", "max_grad_norm"):
             check_number(name, getattr(self, name), positive=True)
@@ -174,8 +188,14 @@ def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv | 
         wrap = world_reward_wrapper(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping)
         mixed = MapMixVecEnv(config.map_mix, sim_config, config.num_worlds, config.seed, config.guidance, wrap)
         return mixed, mixed
+    reset_states = None
+    if config.demo_resets:
+        from narrowpass.rl.vec_env import demonstration_reset_states
+
+        reset_states = demonstration_reset_states(config.demos, sim_config)
     base = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config, num_worlds=config.num_worlds,
-                           seed=config.seed, guidance=config.guidance)
+                           seed=config.seed, guidance=config.guidance, reset_states=reset_states,
+                           reset_state_prob=config.demo_resets)
     env: VecEnv = base
     if config.reward != "hand":
         fn = swapped_reward(PPOConfig(reward=config.reward, reward_checkpoint=config.reward_checkpoint),
@@ -310,7 +330,8 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                         curve.append({"steps": steps + (t + 1) * n, "success": ep["success"], "reached": ep["reached"],
                                       "scenario": ep["scenario"], "length": ep["l"],
                                       "refused": ep["refused"] + infos[k + 1]["episode"]["refused"],
-                                      **({"map": ep["map"]} if "map" in ep else {})})
+                                      **({"map": ep["map"]} if "map" in ep else {}),
+                                      **({"demo_start": True} if ep.get("demo_start") else {})})
             with torch.no_grad():
                 _, next_value = policy(*_obs_tensors(obs))
             advantages = torch.zeros((t_len, n))
@@ -361,7 +382,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                     stats.append((float(policy_loss.detach()), float(value_loss.detach()), float(entropy.detach()), float(kl)))
             steps += batch
             elapsed = time.perf_counter() - t0
-            recent = [c for c in curve if "success" in c][-100:]
+            recent = [c for c in curve if "success" in c and not c.get("demo_start")][-100:]  # fresh problems
             s = np.mean(stats, axis=0)
             curve.append({"update_steps": steps, "policy_loss": float(s[0]), "value_loss": float(s[1]),
                           "entropy": float(s[2]), "approx_kl": float(s[3]), "steps_per_s": batch / elapsed,

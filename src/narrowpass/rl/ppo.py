@@ -161,19 +161,9 @@ def make_env(config: PPOConfig) -> VecEnv:
     sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty))
     reset_states = None
     if config.demo_resets:
-        from narrowpass.demos import load_dataset
-        from narrowpass.problems import resolve_map
-        from narrowpass.rl.vec_env import demonstration_states
+        from narrowpass.rl.vec_env import demonstration_reset_states
 
-        ds = load_dataset(config.demos, load_observations=False)
-        grid, _ = resolve_map("narrow_passage")  # the map RobotSlotVecEnv trains on
-        if ds.grid.fingerprint() != grid.fingerprint():
-            raise ConfigError("demo_resets", f"{config.demos} was recorded on another map than the training world's")
-        for name in ("robot_size", "margin", "goal_tolerance"):
-            if getattr(ds.sim_config, name) != getattr(sim_config, name):
-                raise ConfigError("demo_resets", f"{config.demos} was recorded with {name}={getattr(ds.sim_config, name)}, "
-                                                 f"the training world has {getattr(sim_config, name)}")
-        reset_states = demonstration_states(ds.episodes, sim_config.goal_tolerance)
+        reset_states = demonstration_reset_states(config.demos, sim_config)
     venv = RobotSlotVecEnv(scenario=config.scenario, config=sim_config, num_worlds=config.num_worlds, seed=config.seed,
                            reset_states=reset_states, reset_state_prob=config.demo_resets,
                            proprioception=config.proprioception)

@@ -63,6 +63,7 @@ from narrowpass.sim import SimConfig, TwoRobotSim, copy_state_into
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
+    from pathlib import Path
 
     import gymnasium as gym
     from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
@@ -307,3 +308,20 @@ def demonstration_states(episodes: Iterable[DemoEpisode | RolloutEpisode],
         running = (np.linalg.norm(ep.positions - ep.goals[None], axis=-1) > goal_tolerance).any(axis=1)
         states.extend((ep.positions[t].copy(), ep.goals.copy()) for t in np.flatnonzero(running))
     return states
+
+
+def demonstration_reset_states(demos: str | Path, sim_config: SimConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The demonstration states of the dataset ``demos`` (:func:`demonstration_states`) for a
+    reset curriculum on the reference map; a dataset of another map, robot or goal tolerance than
+    ``sim_config``'s is a :class:`~narrowpass.errors.ConfigError` naming the file and the field."""
+    from narrowpass.demos import load_dataset
+
+    ds = load_dataset(demos, load_observations=False)
+    grid, _ = resolve_map("narrow_passage")  # the map the reset curriculum trains on
+    if ds.grid.fingerprint() != grid.fingerprint():
+        raise ConfigError("demo_resets", f"{demos} was recorded on another map than the training world's")
+    for name in ("robot_size", "margin", "goal_tolerance"):
+        if getattr(ds.sim_config, name) != getattr(sim_config, name):
+            raise ConfigError("demo_resets", f"{demos} was recorded with {name}={getattr(ds.sim_config, name)}, "
+                                             f"the training world has {getattr(sim_config, name)}")
+    return demonstration_states(ds.episodes, sim_config.goal_tolerance)
