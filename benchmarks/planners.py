@@ -216,13 +216,12 @@ def large_maps(args: argparse.Namespace) -> int:
     """The planners on large and real maps, with the three timings (see the module docstring)."""
     from tqdm import tqdm
 
-    planners = [p for p in args.planners.split(",") if p] if args.planners != ",".join(DEFAULT_PLANNERS) \
-        else LARGE_PLANNERS
+    planners = [p for p in args.planners.split(",") if p]
     maps = [m for m in args.maps.split(",") if m]
-    out = Path(args.out if args.out != "results/planners.json" else "results/planners_large.json")
+    out = Path(args.out)
     rows = json.loads(out.read_text())["rows"] if args.resume and out.exists() else []
     done = {(r["map"], r["planner"], r["instance"]) for r in rows}
-    n = args.instances if args.instances != 50 else 10
+    n = args.instances
     warm = instances(1)[0]
     for name in planners:  # compile / load every kernel on the reference map first
         make_planner(name).solve(warm, 0.2, 0)
@@ -297,10 +296,13 @@ def summarize_large(rows: list[dict], maps: list[str], planners: list[str]) -> s
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--instances", type=int, default=50)
-    ap.add_argument("--budget", type=float, default=5.0)
-    ap.add_argument("--planners", default=",".join(DEFAULT_PLANNERS))
-    ap.add_argument("--out", default="results/planners.json")
+    ap.add_argument("--instances", type=int, default=None,
+                    help="queries (default 50; --large: per map, 10; --astar-scaling: 3)")
+    ap.add_argument("--budget", type=float, default=None, help="seconds per query (default 5; --astar-scaling: 60)")
+    ap.add_argument("--planners", default=None, help="comma-separated (default: all of ours and OMPL's; --large: "
+                                                     "LARGE_PLANNERS)")
+    ap.add_argument("--out", default=None,
+                    help="raw results (default results/planners.json; --large: results/planners_large.json)")
     ap.add_argument("--resume", action="store_true", help="keep the results already in --out and run the rest")
     ap.add_argument("--astar-scaling", action="store_true", help="report joint A*'s growth with resolution instead")
     ap.add_argument("--large", action="store_true", help="the planners on tiled and real maps, with three timings")
@@ -308,10 +310,16 @@ def main() -> int:
     ap.add_argument("--refusals", action="store_true",
                     help="only time the refusals of invalid and unreachable queries (also run before the benchmark)")
     args = ap.parse_args()
+    # each mode's defaults (see the module docstring)
+    mode = "large" if args.large else "scaling" if args.astar_scaling else "reference"
+    args.instances = args.instances or {"large": 10, "scaling": 3, "reference": 50}[mode]
+    args.budget = args.budget or (60.0 if mode == "scaling" else 5.0)
+    args.planners = args.planners or ",".join(LARGE_PLANNERS if mode == "large" else DEFAULT_PLANNERS)
+    args.out = args.out or ("results/planners_large.json" if mode == "large" else "results/planners.json")
     if args.large:
         return large_maps(args)
     if args.astar_scaling:
-        astar_scaling(args.instances if args.instances != 50 else 3, 60.0 if args.budget == 5.0 else args.budget)
+        astar_scaling(args.instances, args.budget)
         return 0
     from tqdm import tqdm
 

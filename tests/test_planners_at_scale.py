@@ -169,10 +169,10 @@ def test_demos_on_an_iteration_budget_are_the_same_on_any_worker_count_and_load(
 
 
 def test_cost_of_subdivided_seed_chain_is_the_path_cost():
-    from narrowpass.planning.rrt_star import _subdivided
+    from narrowpass.planning.smoothing import subdivide
 
     path = np.array([[0.0, 0, 5, 5], [3.0, 4, 5, 5], [3.0, 4, 1, 2]])
-    chain = _subdivided(path, 0.5)
+    chain = subdivide(path, 0.5)
     assert np.all(np.linalg.norm(np.diff(chain, axis=0), axis=1) <= 0.5 + 1e-12)
     assert JointStateSpace.path_cost(chain) == pytest.approx(JointStateSpace.path_cost(path))
     np.testing.assert_array_equal(chain[[0, -1]], path[[0, -1]])

@@ -216,14 +216,11 @@ def _rrtconnect_chunk(occ: np.ndarray, ox: float, oy: float, res: float, half: f
 
 @dataclass
 class ConnectSearch:
-    """What :func:`connect_search` found: the joint path (``None`` if none), the two trees
-    (``nodes[t, :counts[t]]`` with ``parent[t]``; tree 0 is rooted at the start, 1 at the goal),
-    the iterations run and why it stopped without a path (``message``)."""
+    """What :func:`connect_search` found: the joint path (``None`` if none), the nodes of both
+    trees, the iterations run and why it stopped without a path (``message``)."""
 
     path: np.ndarray | None
-    nodes: np.ndarray
-    parent: np.ndarray
-    counts: np.ndarray
+    nodes: int
     iterations: int
     message: str = ""
 
@@ -244,7 +241,7 @@ def connect_search(q_start: np.ndarray, q_goal: np.ndarray, space: JointStateSpa
     nodes[0, 0], nodes[1, 0] = q_start, q_goal
     counts = np.ones(2, dtype=np.int64)
     if checker.motion_valid(q_start, q_goal)[0]:
-        return ConnectSearch(np.stack([q_start, q_goal]), nodes, parent, counts, 0)
+        return ConnectSearch(np.stack([q_start, q_goal]), 2, 0)
     state = np.zeros(5, dtype=np.int64)
     args = checker.model.kernel_args
     chunk = 128
@@ -276,7 +273,7 @@ def connect_search(q_start: np.ndarray, q_goal: np.ndarray, space: JointStateSpa
                 i = int(parent[t, i])
             halves.append(nodes[t, idx[::-1]])
         path = np.concatenate([halves[0], halves[1][::-1][1:]])
-    return ConnectSearch(path, nodes, parent, counts, int(state[4]), message)
+    return ConnectSearch(path, int(counts.sum()), int(state[4]), message)
 
 
 def prepare_connect(checker: ValidityChecker) -> None:
@@ -313,7 +310,7 @@ class RRTConnect(Planner):
         found = connect_search(problem.q_start, problem.q_goal, space, checker, rng, deadline, self.step,
                                self.max_nodes, self.max_iterations)
         result.iterations = found.iterations
-        result.stats["nodes"] = int(found.counts.sum())
+        result.stats["nodes"] = found.nodes
         result.message = found.message
         if found.path is not None:
             result.path = found.path

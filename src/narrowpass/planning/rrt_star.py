@@ -45,7 +45,7 @@ import numpy as np
 from narrowpass.errors import ConfigError
 from narrowpass.geometry import EPS, _joint_edge_valid
 from narrowpass.planning.rrt import _check_max_iterations, _check_step, _steer_into, connect_search, prepare_connect
-from narrowpass.planning.smoothing import shortcut
+from narrowpass.planning.smoothing import shortcut, subdivide
 from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
 
 
@@ -223,17 +223,6 @@ def auto_step(size_m: tuple[float, float]) -> float:
     return float(np.clip(math.hypot(*size_m) / 24, 0.5, 2.0))
 
 
-def _subdivided(path: np.ndarray, step: float) -> np.ndarray:
-    """``path`` with each segment split into equal pieces of at most ``step`` (joint metric)."""
-    out = [path[:1]]
-    for a, b in zip(path[:-1], path[1:]):
-        n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step - 1e-9))
-        pts = a + (np.arange(1, n + 1)[:, None] / n) * (b - a)
-        pts[-1] = b
-        out.append(pts)
-    return np.concatenate(out)
-
-
 class RRTStar(Planner):
     """Asymptotically optimal RRT* in the joint space (see the module docstring).
 
@@ -335,10 +324,11 @@ class RRTStar(Planner):
                 return
             result.time_to_first_solution = time.perf_counter() - t0
             result.cost_history.append((result.time_to_first_solution, space.path_cost(found.path)))
-            cut = None if self.max_iterations is not None else deadline
-            smoothed = shortcut(found.path, checker, rng, deadline=cut) if len(found.path) > 2 else found.path
+            smoothed = found.path
+            if len(found.path) > 2:
+                smoothed = shortcut(found.path, checker, rng, deadline=self.smoothing_deadline(deadline))
             result.cost_history.append((time.perf_counter() - t0, space.path_cost(smoothed)))
-            chain = _subdivided(smoothed, step)
+            chain = subdivide(smoothed, step)
             if len(chain) + 2 >= cap:
                 result.iterations = iterations
                 result.path = smoothed

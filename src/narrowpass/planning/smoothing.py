@@ -87,6 +87,23 @@ def shortcut(path: np.ndarray, checker: ValidityChecker, rng: np.random.Generato
     return path
 
 
+def subdivide(path: np.ndarray, max_piece: float, norm: str = "euclidean") -> np.ndarray:
+    """``path`` ``(T, 4)`` with each segment split into ``ceil(|delta| / max_piece)`` equal pieces,
+    ``|delta|`` the segment's joint-space length (``"euclidean"``) or its largest per-axis change
+    (``"max"``). The result starts and ends at the path's ends and hits every waypoint exactly."""
+    path = np.asarray(path, dtype=np.float64)
+    if len(path) < 2:
+        return path.copy()
+    out = [path[:1]]
+    for a, b in zip(path[:-1], path[1:]):
+        size = np.abs(b - a).max() if norm == "max" else float(np.linalg.norm(b - a))
+        n = max(1, math.ceil(size / max_piece - 1e-9))
+        pts = a + (np.arange(1, n + 1)[:, None] / n) * (b - a)
+        pts[-1] = b  # exactly, so waypoints (and the goal) are hit without rounding error
+        out.append(pts)
+    return np.concatenate(out)
+
+
 def time_parameterize(path: np.ndarray, step_length: float) -> np.ndarray:
     """Subdivide a joint path so that every step moves each robot at most ``step_length`` per axis.
 
@@ -97,14 +114,4 @@ def time_parameterize(path: np.ndarray, step_length: float) -> np.ndarray:
     """
     if not (step_length > 0 and math.isfinite(step_length)):
         raise ConfigError("step_length", f"must be a positive number of metres, got {step_length!r}")
-    path = np.asarray(path, dtype=np.float64)
-    if len(path) < 2:
-        return path.copy()
-    out = [path[:1]]
-    for a, b in zip(path[:-1], path[1:]):
-        n = max(1, math.ceil(np.abs(b - a).max() / step_length - 1e-9))
-        t = np.arange(1, n + 1)[:, None] / n
-        pts = a + t * (b - a)
-        pts[-1] = b  # exactly, so waypoints (and the goal) are hit without rounding error
-        out.append(pts)
-    return np.concatenate(out)
+    return subdivide(path, step_length, norm="max")

@@ -221,9 +221,7 @@ class Planner(ABC):
             if self.simplify and len(path) > 2:
                 from narrowpass.planning.smoothing import shortcut
 
-                # under an iteration budget the smoothing is not cut by the clock either (same seed, same path)
-                cut = None if self.max_iterations is not None else max(deadline, time.perf_counter() + 0.05)
-                path = shortcut(path, checker, rng, deadline=cut)
+                path = shortcut(path, checker, rng, deadline=self.smoothing_deadline(deadline))
             if not checker.path_valid(path):
                 result.status = PlannerStatus.FAILED
                 result.message = "the planner's path failed re-validation and was discarded"
@@ -239,6 +237,11 @@ class Planner(ABC):
                         result.cost_history.append((t, result.cost))
         result.planning_time = time.perf_counter() - t0
         return result
+
+    def smoothing_deadline(self, deadline: float) -> float | None:
+        """When shortcut smoothing stops: at least 50 ms past the search, or, under an iteration
+        budget, after all its rounds whatever the clock (the same seed, the same path)."""
+        return None if self.max_iterations is not None else max(deadline, time.perf_counter() + 0.05)
 
     def prepare(self, checker: ValidityChecker) -> None:
         """Compile (or load from Numba's cache) whatever the planner runs, before the clock starts."""
