@@ -96,8 +96,40 @@ def plot_success_vs_time(report: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
-def seed_groups(summaries: list[dict]) -> list[dict]:
-    """Mean and standard deviation over training seeds of the policies named ``policy: GROUP/SEED[ + variant]``."""
+def training_used(checkpoint: str) -> dict:
+    """Environment steps and training wall-clock seconds of the run that wrote ``checkpoint``, from
+    the files beside it: the fast learner's ``curve.json`` (its update rows), DAgger's ``dagger.json``,
+    behaviour cloning's recorded fit time (0 environment steps); ``nan`` where the run kept none."""
+    folder = Path(checkpoint).parent
+    if (folder / "dagger.json").exists():
+        rows = json.loads((folder / "dagger.json").read_text())
+        seconds = sum(r.get("rollout_s", 0.0) + r.get("expert_s", 0.0) + r.get("fit_s", 0.0) for r in rows)
+        return {"env_steps": float(rows[-1].get("env_steps_total", 0)), "train_seconds": seconds}
+    if (folder / "curve.json").exists():
+        updates = [r for r in json.loads((folder / "curve.json").read_text()) if "steps_per_s" in r]
+        if updates:
+            steps = np.array([0] + [r["update_steps"] for r in updates], dtype=float)
+            rates = np.array([r["steps_per_s"] for r in updates], dtype=float)
+            return {"env_steps": float(steps[-1]), "train_seconds": float((np.diff(steps) / rates).sum())}
+    from narrowpass.rl.masked_policy import is_masked_policy_checkpoint, load_masked_policy
+
+    meta = load_masked_policy(checkpoint)[1] if is_masked_policy_checkpoint(checkpoint) else {}
+    if meta.get("algo") == "bc":
+        return {"env_steps": 0.0, "train_seconds": float(meta.get("fit_s", math.nan))}
+    return {"env_steps": math.nan, "train_seconds": math.nan}
+
+
+def _count(x: float) -> str:
+    return f"{x:,.0f}" if math.isfinite(x) else "–"
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.1f}" if math.isfinite(seconds) else "–"
+
+
+def seed_groups(summaries: list[dict], training: dict[str, dict] | None = None) -> list[dict]:
+    """Mean and standard deviation over training seeds of the policies named ``policy: GROUP/SEED[ + variant]``
+    (``training``: per policy name, :func:`training_used`; means of its environment steps and seconds)."""
     groups: dict[str, list[dict]] = {}
     for s in summaries:
         name = s["method"]
@@ -108,10 +140,15 @@ def seed_groups(summaries: list[dict]) -> list[dict]:
     out = []
     for name, members in groups.items():
         def stat(key: str, scale: float = 1.0, members: list[dict] = members) -> tuple[float, float]:
-            xs = np.array([scale * m[key] for m in members], dtype=float)
+            xs = np.array([scale * m.get(key, math.nan) for m in members], dtype=float)
             return float(xs.mean()), float(xs.std(ddof=1)) if len(xs) > 1 else 0.0
+        used = [(training or {}).get(m["method"].partition(" + ")[0], {}) for m in members]
         out.append({"method": name, "seeds": len(members), "success": stat("success_rate", 100.0),
-                    "collisions": stat("collisions"), "relative_length": stat("relative_length")})
+                    "success_min": float(min(100.0 * m["success_rate"] for m in members)),
+                    "collisions": stat("collisions"), "relative_length": stat("relative_length"),
+                    "relative_cost": stat("relative_cost"),
+                    "env_steps": float(np.mean([u.get("env_steps", math.nan) for u in used])),
+                    "train_seconds": float(np.mean([u.get("train_seconds", math.nan) for u in used]))})
     return out
 
 
@@ -159,16 +196,17 @@ def main() -> None:
         problems = held_out_problems(scenario, args.instances, args.first_seed)
         cache = (Path(args.expert_cache) / f"expert_{scenario}_{args.first_seed}_{args.instances}.json"
                  if args.expert_cache else None)
-        if cache is not None and cache.exists():
-            expert = np.asarray(json.loads(cache.read_text()), dtype=float)
+        cached = json.loads(cache.read_text()) if cache is not None and cache.exists() else None
+        if isinstance(cached, dict):  # lengths and true costs (a plain list: lengths only, from before c*)
+            expert, expert_cost = (np.asarray(cached[k], dtype=float) for k in ("lengths", "costs"))
         else:
-            expert = expert_reference(problems)
+            expert, expert_cost = expert_reference(problems, with_costs=True)
             if cache is not None:
                 cache.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_bytes(cache, json.dumps(expert.tolist()).encode())
+                atomic_write_bytes(cache, json.dumps({"lengths": expert.tolist(), "costs": expert_cost.tolist()}).encode())
         summaries, raw, rrtstar_rows = [], {}, None
         for name in [n for n in args.planners.split(",") if n]:
-            rows = evaluate_method(name, problems, expert, args.budget)
+            rows = evaluate_method(name, problems, expert, args.budget, expert_costs=expert_cost)
             s = summarize(rows)
             if name == "rrtstar":
                 s["rrtstar_time_to_1.2x_expert"] = time_to_reach(rows, expert, 1.2)
@@ -188,7 +226,7 @@ def main() -> None:
         if args.no_mask:
             runs += [(label, ck, {"mask": False}) for label, ck in policies.items() if is_masked_policy_checkpoint(ck)]
         for label, ck, params in runs:
-            rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck, **params)
+            rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck, expert_costs=expert_cost, **params)
             for r in rows:  # the planner's name says which hybrid: "policy + shield 24 + ..."
                 r.method = f"policy: {label}{r.method.removeprefix('policy')}"
             summaries.append(summarize(rows))
@@ -197,20 +235,23 @@ def main() -> None:
                 summaries[-1]["rrtstar_time_to_match"] = time_to_reach(rrtstar_rows, expert,
                                                                        summaries[-1]["relative_length"])
             raw[summaries[-1]["method"]] = [asdict(r) for r in rows]
-        groups = seed_groups(summaries)
+        groups = seed_groups(summaries, {f"policy: {label}": training_used(ck) for label, ck in policies.items()})
         report[scenario] = {"summaries": summaries, "groups": groups, "expert_lengths": expert.tolist(), "raw": raw,
                             "seeds": [args.first_seed, args.first_seed + args.instances - 1]}
         md.append(f"### {scenario}: {args.instances} held-out queries (seeds {args.first_seed}..."
                   f"{args.first_seed + args.instances - 1}), planners' budget {args.budget:g} s\n")
         md.append(format_summary(summaries))
         if groups:
-            md.append("\n| method | training seeds | success % (mean ± sd) | refused moves (mean ± sd) | "
-                      "length / expert, median (mean ± sd) |")
-            md.append("|---|---|---|---|---|")
+            md.append("\n| method | training seeds | success % (mean ± sd) | min over seeds | refused moves (mean ± sd) | "
+                      "length / expert, median (mean ± sd) | c* / expert, median (mean ± sd) | "
+                      "environment steps (mean) | training wall-clock min (mean) |")
+            md.append("|---|---|---|---|---|---|---|---|---|")
             for g in groups:
                 md.append(f"| {g['method']} | {g['seeds']} | {g['success'][0]:.1f} ± {g['success'][1]:.1f} | "
-                          f"{g['collisions'][0]:.0f} ± {g['collisions'][1]:.0f} | "
-                          f"{g['relative_length'][0]:.3f} ± {g['relative_length'][1]:.3f} |")
+                          f"{g['success_min']:.1f} | {g['collisions'][0]:.0f} ± {g['collisions'][1]:.0f} | "
+                          f"{g['relative_length'][0]:.3f} ± {g['relative_length'][1]:.3f} | "
+                          f"{g['relative_cost'][0]:.3f} ± {g['relative_cost'][1]:.3f} | "
+                          f"{_count(g['env_steps'])} | {_minutes(g['train_seconds'])} |")
             md.append("")
         rs = next((s for s in summaries if s["method"] == "rrtstar"), None)
         if rs is not None:

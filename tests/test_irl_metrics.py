@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from narrowpass.irl.metrics import epic_distance, permutation_test, spearman
+from narrowpass.irl.metrics import dard_distance, epic_distance, permutation_test, spearman
 
 
 def _transitions(n=3000, seed=0):
@@ -34,6 +34,57 @@ def test_epic_is_zero_for_scaled_and_shaped_rewards_and_large_otherwise():
     assert negated == pytest.approx(1.0, abs=1e-6)
     unrelated = epic_distance(base_reward, lambda a, b: np.cos(3 * b[:, 1]), s, t, np.random.default_rng(1))
     assert 0.5 < unrelated < 0.9
+
+
+def test_dard_equals_the_exact_canonicalization_on_an_enumerated_chain():
+    """A 12-state chain with moves {-1, 0, +1} (clipped at the ends) and a random reward table:
+    with successors that enumerate the three moves in turn, DARD's expectations are exact, so it
+    equals the Pearson distance of the canonicalization computed by brute force."""
+    rng = np.random.default_rng(3)
+    n_states, moves = 12, np.array([-1, 0, 1])
+    table_a, table_b = rng.normal(size=(n_states, n_states)), rng.normal(size=(n_states, n_states))
+    ra = lambda s, t: table_a[s[:, 0], t[:, 0]]  # noqa: E731
+    rb = lambda s, t: table_b[s[:, 0], t[:, 0]]  # noqa: E731
+
+    def enumerate_moves(x, _rng):  # row r of the repeated block takes move r mod 3
+        return np.clip(x + moves[np.arange(len(x)) % 3][:, None], 0, n_states - 1)
+
+    s = rng.integers(0, n_states, size=(40, 1))
+    t = np.clip(s + rng.choice(moves, size=(40, 1)), 0, n_states - 1)
+
+    def exact(table):
+        succ = lambda x: np.clip(x + moves, 0, n_states - 1)  # noqa: E731
+        out = []
+        for a, b in zip(s[:, 0], t[:, 0]):
+            ahead = table[b, succ(b)].mean()
+            here = table[a, succ(a)].mean()
+            between = table[np.repeat(succ(a), 3), np.tile(succ(b), 3)].mean()
+            out.append(table[a, b] + ahead - here - between)
+        return np.array(out)
+
+    rho = np.corrcoef(exact(table_a), exact(table_b))[0, 1]
+    assert dard_distance(ra, rb, s, t, enumerate_moves, rng, n_successors=3) == pytest.approx(np.sqrt((1 - rho) / 2))
+
+
+def test_dard_is_zero_for_scaled_and_shaped_rewards_and_large_otherwise():
+    s, t = _transitions()
+
+    def phi(x):
+        return 3.0 * x[:, 0] - x[:, 2] ** 3
+
+    def successors(x, rng):  # a random small step, like a robot's move
+        return x + rng.uniform(-0.1, 0.1, size=x.shape)
+
+    def shaped(a, b):
+        return 2.5 * base_reward(a, b) + phi(b) - phi(a) + 7.0
+
+    d = lambda other, seed=1: dard_distance(base_reward, other, s, t, successors, np.random.default_rng(seed))  # noqa: E731
+    assert d(base_reward) == pytest.approx(0.0, abs=1e-6)
+    assert d(shaped) == pytest.approx(0.0, abs=1e-6)
+    assert d(lambda a, b: -base_reward(a, b)) == pytest.approx(1.0, abs=1e-6)
+    assert 0.3 < d(lambda a, b: np.cos(3 * b[:, 1])) < 0.9
+    with pytest.raises(ValueError, match="at least 2 transitions"):
+        dard_distance(base_reward, base_reward, s[:1], t[:1], successors, np.random.default_rng(0))
 
 
 def test_spearman_pooled_and_per_problem():
@@ -80,4 +131,37 @@ def test_cli_irl_eval(tmp_path, capsys):
     capsys.readouterr()
     assert main(["irl-eval", "--demos", str(demos), "--rewards", str(r)]) == 0
     text = capsys.readouterr().out
-    assert "| true reward -c* | 1.000 | " in text and "random network" in text and "r.pt (importance)" in text
+    assert "| true reward -c* | 1.000 | 1.000 | 0.000 | 0.000 |" in text and "random network" in text
+    assert "r.pt (importance)" in text and "DARD to true" in text and "1 held-out problems x" in text
+    fresh = tmp_path / "fresh.h5"
+    assert main(["demos", "--n", "2", "--chunk", "2", "--candidates", "2", "--time", "1", "--seed", "7",
+                 "--out", str(fresh)]) == 0
+    capsys.readouterr()
+    assert main(["irl-eval", "--demos", str(fresh), "--all-problems", "--rewards", str(r)]) == 0
+    assert "2 held-out problems (all) x" in capsys.readouterr().out
+    assert main(["irl-eval", "--demos", str(demos), "--all-problems", "--rewards", str(r)]) == 1
+    assert "a dataset the rewards were trained on" in capsys.readouterr().err
+
+
+def test_dards_transition_model_moves_only_where_the_robots_can_go():
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.irl.evaluate import random_successors
+    from narrowpass.problems import resolve_map
+    from narrowpass.sim import SimConfig
+
+    grid, _ = resolve_map("narrow_passage")
+    cfg = SimConfig()
+    model = CollisionModel(grid, cfg.robot_size, cfg.margin)
+    rng = np.random.default_rng(0)
+    # robot 0 in the corridor near its upper side (the moves up blocked), robot 1 in the open or parked
+    pos = np.array([[[2.6, 3.56], [8.0, 1.0]], [[2.6, 3.56], [9.0, 6.0]]])  # 0.02 m below the upper limit
+    goals = np.array([[[9.5, 6.2], [1.5, 5.0]], [[9.5, 6.2], [9.0, 6.0]]])
+    x = np.repeat(np.concatenate([pos, goals], axis=1), 500, axis=0)
+    y = random_successors(model, cfg)(x, rng)
+    assert np.array_equal(y[:, 2:], x[:, 2:])  # goals kept
+    assert model.state_valid(y[:, :2].reshape(-1, 4)).all()
+    step = np.abs(y[:, :2] - x[:, :2])
+    assert step.max() <= cfg.step_length + 1e-12
+    assert (step[500:, 1] == 0).all()  # the parked robot never moves
+    stayed = (step[:500].sum(axis=(1, 2)) == 0).mean()
+    assert 0.3 < stayed < 0.5  # 2 of 5 vertical speeds blocked: both robots stay; otherwise both move

@@ -224,6 +224,23 @@ def test_reward_swaps_match_the_irl_and_expert_definitions():
     np.testing.assert_allclose(true(prev[None], pos[None], infos[0]["goals"][None])[0], expected)
 
 
+def test_the_goal_bonus_and_time_penalty_are_paid_per_robot_on_the_way():
+    """One world, robot 0 two steps from its goal, robot 1 parked on its own: robot 0 pays the time
+    penalty and earns the bonus on arriving, then (parked) neither; robot 1 never either."""
+    cfg = SimConfig(max_steps=50)
+    goals = np.array([[9.0, 6.0], [1.5, 5.0]])
+    starts = goals + np.array([[-0.25, 0.0], [0.0, 0.0]])  # goal tolerance 0.1 m, steps of 0.1 m
+    env = RobotSlotVecEnv(num_worlds=1, config=cfg, problems=[(starts, goals)])
+    zero = lambda prev, pos, g: np.zeros(prev.shape[:2])  # noqa: E731
+    wrapped = RewardSwapVecEnv(env, zero, goal_bonus=5.0, time_penalty=0.25)
+    wrapped.reset()
+    _, r, _, _ = wrapped.step(np.array([[1.0, 0.0], [0.0, 0.0]], np.float32))  # still 0.15 m out
+    np.testing.assert_allclose(r, [-0.25, 0.0])
+    _, r, done, _ = wrapped.step(np.array([[1.0, 0.0], [0.0, 0.0]], np.float32))  # arrives
+    np.testing.assert_allclose(r, [5.0 - 0.25, 0.0])
+    assert done.all()  # both at their goals
+
+
 def test_squashed_policy_density_is_exact_and_checkpoints_round_trip(tmp_path):
     space = robot_observation_space(SimConfig(), 20.0)
     torch.manual_seed(0)

@@ -310,7 +310,14 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     ds = load_dataset(args.demos, load_observations=False)
     first = load_checkpoint(args.rewards[0])
     config = first["config"]
-    test_ids = first["meta"].get("test") or []
+    if args.all_problems:  # a dataset none of the rewards was trained on: every problem is held out
+        trained_on = {str(Path(load_checkpoint(p)["meta"].get("demos", "")).resolve()) for p in args.rewards}
+        if str(Path(args.demos).resolve()) in trained_on:
+            raise ConfigError("all_problems", f"{args.demos} is a dataset the rewards were trained on; --all-problems "
+                                              "is for a fresh dataset (without it: the held-out split)")
+        test_ids = list(range(len(ds)))
+    else:
+        test_ids = first["meta"].get("test") or []
     if not test_ids:
         raise ConfigError("rewards", f"{args.rewards[0]} was trained without held-out problems (--holdout 0)")
     # held-out samples as drawn: a reward fitted to tilted (resampled) draws is judged on the draws
@@ -327,7 +334,8 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     expert = ExpertConfig.from_dict(ds.expert)
     rows = validation_rows(problems, rewards, model, ds.sim_config, expert.cost, config.safety_radius, seed=args.seed,
                            beta=expert.beta, estimator=config.estimator, choice_sets=random_choice_sets(config))
-    print(f"{len(test_ids)} held-out problems x {config.samples_per_problem} proposal samples of {args.demos}; "
+    print(f"{len(test_ids)} held-out problems{' (all)' if args.all_problems else ''} x {config.samples_per_problem} "
+          f"proposal samples of {args.demos}; "
           f"log-likelihood under the first checkpoint's model ({estimator_label(config)})")
     print(format_rows(rows))
     return 0
@@ -340,6 +348,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     command = args.command_line  # recorded in the checkpoint
     if args.learner == "fast":
         return _train_fast(args, command)
+    if args.algo == "dagger":
+        raise ConfigError("algo", "--algo dagger trains the fast learner's masked policy (--learner fast)")
     scenario = args.scenario or "swap"
     if scenario == "both":
         raise ConfigError("scenario", "--scenario both (swap and follow mixed) is a fast-learner option: --learner fast")
@@ -350,6 +360,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError("valid_actions_only", "--all-actions is an option of the fast learner (--learner fast)")
     if args.shaping != 1.0:
         raise ConfigError("geodesic_shaping", "--shaping is an option of the fast learner (--learner fast)")
+    if args.time_penalty:
+        raise ConfigError("time_penalty", "--time-penalty is an option of the fast learner (--learner fast)")
     if args.progress != 1.0:
         raise ConfigError("straight_progress", "--progress is an option of the fast learner (--learner fast)")
     if args.maps != "reference" or args.guidance:
@@ -414,13 +426,24 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
 
     policy_kw = {"view_pixels": args.view_pixels or 25, "encoder": args.encoder or "small",
                  "mask_rule": args.mask_rule or "any"}
-    if args.algo == "bc":
+    if args.algo in ("bc", "dagger") and not args.demos:
+        raise ConfigError("demos", f"--algo {args.algo} needs --demos")
+    if args.algo in ("bc", "dagger") and args.demo_resets:
+        raise ConfigError("demo_resets", "--demo-resets is a PPO option")
+    if args.algo == "dagger":
+        from narrowpass.rl.dagger import DAggerConfig, train_dagger
+
+        if args.encoder not in (None, "small"):
+            raise ConfigError("encoder", "DAgger trains the small encoder")
+        rounds = args.dagger_iterations
+        config = DAggerConfig(demos=args.demos, iterations=rounds, rollout_steps=-(-(args.timesteps or 98_304) // rounds),
+                              num_worlds=args.worlds or 16, bc_epochs=args.bc_epochs, seed=args.seed,
+                              scenario=args.scenario or "both", view_pixels=policy_kw["view_pixels"],
+                              mask_rule=policy_kw["mask_rule"])
+        out = train_dagger(config, args.out, command=command)
+    elif args.algo == "bc":
         from narrowpass.rl.bc import BCConfig, train_masked_bc
 
-        if not args.demos:
-            raise ConfigError("demos", "--algo bc needs --demos")
-        if args.demo_resets:
-            raise ConfigError("demo_resets", "--demo-resets is a PPO option")
         out = train_masked_bc(args.demos, BCConfig(epochs=args.bc_epochs, seed=args.seed), args.out,
                               MaskedPolicyConfig(**policy_kw), command=command)
     else:
@@ -428,6 +451,7 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
 
         bonus = _auto_goal_bonus(args) if args.goal_bonus == "auto" else float(args.goal_bonus)
         config = FastPPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", goal_bonus=bonus,
+                               time_penalty=args.time_penalty,
                                normalize_reward=args.normalize_reward, scenario=args.scenario or "both",
                                valid_actions_only=not args.all_actions, total_timesteps=args.timesteps or 3_000_000,
                                geodesic_shaping=args.shaping, init_policy=args.init_policy or "",
@@ -576,8 +600,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                               scaled_limit=not reference_map)
     problems = held_out_problems(args.scenario, args.instances, args.first_seed, args.map, _map_kwargs(args))
     # the expert's length on the reference map; elsewhere (large maps, where the expert is slow) the robots' own shortest paths
-    reference = expert_reference(problems) if reference_map else geodesic_reference(problems)
-    summaries = [summarize(evaluate_method(planner, problems, reference, args.time)) for planner in planners]
+    # (and its true cost c*, which is defined against the expert's path)
+    reference, costs = expert_reference(problems, with_costs=True) if reference_map else (geodesic_reference(problems), None)
+    summaries = [summarize(evaluate_method(planner, problems, reference, args.time, expert_costs=costs))
+                 for planner in planners]
     print(f"{args.instances} {args.scenario} queries on {problems[0].grid.name} (seeds {args.first_seed}.."
           f"{args.first_seed + args.instances - 1}), budget {args.time:g} s")
     print(format_summary(summaries, "expert" if reference_map else "own shortest"))
@@ -711,7 +737,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the squashed-Gaussian policy with Stable-Baselines3 (also AIRL's reward, a "
                                    "behaviour-cloning warm start, demo resets). Checkpoints in --out; rerun the same "
                                    "command to resume. Needs the rl extra: pip install 'narrowpass[rl]'.")
-    p.add_argument("--algo", default="ppo", choices=["ppo", "bc"])
+    p.add_argument("--algo", default="ppo", choices=["ppo", "bc", "dagger"],
+                   help="ppo (default), bc (behaviour cloning on --demos) or dagger (fast learner: behaviour cloning, "
+                        "then --dagger-iterations rounds of the policy's own states labelled by the planner expert, "
+                        "--timesteps environment steps in all)")
+    p.add_argument("--dagger-iterations", type=_positive_int, default=6,
+                   help="--algo dagger: rollout-and-label rounds after behaviour cloning (default 6)")
     p.add_argument("--learner", default="fast", choices=["fast", "sb3"],
                    help="fast: the masked policy (narrowpass.rl.fast_ppo; default); sb3: the squashed-Gaussian "
                         "policy with Stable-Baselines3 (narrowpass.rl.ppo)")
@@ -724,7 +755,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-policy", default=None, help="start PPO from this policy checkpoint (instead of --demos)")
     p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs (default 6)")
     p.add_argument("--timesteps", type=_positive_int, default=None,
-                   help="PPO agent steps (default 3000000 with the fast learner, 150000 with sb3)")
+                   help="PPO agent steps (default 3000000 with the fast learner, 150000 with sb3); DAgger's rollout "
+                        "steps in all (default 98304)")
     p.add_argument("--worlds", type=_positive_int, default=None,
                    help="two-robot worlds stepped together (default 32 with the fast learner, 8 with sb3)")
     p.add_argument("--view-pixels", type=int, default=None, choices=[100, 50, 25],
@@ -744,6 +776,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reward on arrival added to a swapped-in reward (the true cost has no goal term; default 0); "
                         "'auto': 1.5 x the smallest bonus under which every demonstrated robot beats standing still "
                         "(on --demos, or the learned reward's own demonstrations)")
+    p.add_argument("--time-penalty", type=float, default=0.0, metavar="C",
+                   help="fast learner: subtract C from a swapped-in reward on every step of a robot not yet at its goal "
+                        "(default 0; not policy-invariant: it trades the reward for time)")
     p.add_argument("--normalize-reward", action="store_true",
                    help="divide a swapped-in reward by the running std of the discounted return (SB3 VecNormalize)")
     p.add_argument("--critic-warmup", type=int, default=0, metavar="STEPS",
@@ -821,11 +856,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("irl-eval", help="validation table of learned rewards against the expert's known cost "
                                         "(needs the irl extra)",
                        description="On the held-out problems of the first checkpoint: Spearman correlation of returns "
-                                   "with -c*, EPIC distance to the true reward, held-out demonstration log-likelihood, "
+                                   "with -c*, EPIC and DARD distances to the true reward, held-out demonstration log-likelihood, "
                                    "effective sample size, and a permutation test that demonstrations score higher "
                                    "than samples; for each checkpoint, a random network and the true reward. "
                                    "Needs the irl extra: pip install 'narrowpass[irl]'.")
-    p.add_argument("--demos", required=True, help="the dataset the rewards were trained on")
+    p.add_argument("--demos", required=True,
+                   help="the dataset the rewards were trained on (its held-out split is used), or with --all-problems "
+                        "a fresh one")
+    p.add_argument("--all-problems", action="store_true",
+                   help="evaluate on every problem of --demos, a dataset none of the rewards was trained on")
     p.add_argument("--rewards", nargs="+", required=True, help="reward checkpoints written by 'narrowpass irl'")
     p.add_argument("--sample-cache", default=None, metavar="DIR",
                    help="keep each problem's samples in DIR and reuse them (resumes an interrupted draw)")

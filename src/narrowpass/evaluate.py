@@ -11,6 +11,10 @@ Every method answers the same seeded queries (``PlanningProblem`` instances) thr
 - ``length``: sum of both robots' path lengths (m), and ``length / expert`` relative to the
   expert's path for the same query (best of the expert's candidates, :func:`expert_reference`);
   on other maps relative to the sum of the robots' own shortest paths (:func:`geodesic_reference`);
+- ``cost / expert``: the expert's true cost ``c*`` (:class:`~narrowpass.cost.ExpertCost`) of the
+  method's path relative to that of the expert's path, both time-parameterized at ``vmax dt``
+  per step (when :func:`evaluate_method` is given the expert's costs, ``expert_reference(...,
+  with_costs=True)``);
 - ``makespan``: seconds until both robots are at their goals, executing the path at the velocity
   limit (``time_parameterize`` at ``vmax dt`` per step);
 - ``seconds``: wall-clock planning time of the query (for a policy, the whole rollout);
@@ -49,6 +53,7 @@ class QueryResult:
     time_to_first_solution: float
     cost_history: list
     seconds_per_step: float = math.nan  # a policy's decision for both robots, simulation step included
+    relative_cost: float = math.nan  # c* of the path / c* of the expert's (when the expert's costs are given)
 
 
 def held_out_problems(scenario: str, n: int, first_seed: int = 10_000, map_: MapSource = "narrow_passage",
@@ -83,26 +88,45 @@ def geodesic_reference(problems: list[PlanningProblem]) -> np.ndarray:
     return np.asarray(out)
 
 
-def expert_reference(problems: list[PlanningProblem], seed: int = 0) -> np.ndarray:
-    """Path length (m) of the expert's best candidate for each problem (``inf`` if none)."""
+def expert_reference(problems: list[PlanningProblem], seed: int = 0,
+                     with_costs: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Path length (m) of the expert's best candidate for each problem (``inf`` if none); with
+    ``with_costs`` also its true cost ``c*`` at ``vmax dt`` per step (:func:`path_true_cost`)."""
     from narrowpass.demos.expert import ExpertConfig, candidate_paths
 
     expert = ExpertConfig()
     step = expert.speed_fraction * SimConfig().step_length
-    out = []
+    lengths, costs = [], []
     for i, p in enumerate(problems):
-        paths, costs, _, _ = candidate_paths(p, expert, step, np.random.default_rng([seed, i]))
-        if not np.isfinite(costs).any():
-            out.append(math.inf)
+        paths, cand_costs, _, _ = candidate_paths(p, expert, step, np.random.default_rng([seed, i]))
+        if not np.isfinite(cand_costs).any():
+            lengths.append(math.inf)
+            costs.append(math.inf)
             continue
-        out.append(JointStateSpace.path_cost(paths[int(np.argmin(costs))]))
-    return np.asarray(out)
+        best = paths[int(np.argmin(cand_costs))]
+        lengths.append(JointStateSpace.path_cost(best))
+        if with_costs:
+            costs.append(path_true_cost(p, best))
+    return (np.asarray(lengths), np.asarray(costs)) if with_costs else np.asarray(lengths)
+
+
+def path_true_cost(problem: PlanningProblem, path: np.ndarray) -> float:
+    """The expert's true cost ``c*`` of a joint path on ``problem``'s map, time-parameterized at
+    ``vmax dt`` per step (the simulator's full speed, so that planners, policies and the expert are
+    priced on the same steps)."""
+    from narrowpass.cost import ExpertCost
+    from narrowpass.geometry import CollisionModel
+
+    model = CollisionModel(problem.grid, problem.robot_size, problem.margin)
+    return ExpertCost().path_cost(model, path, SimConfig().step_length)
 
 
 def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], expert_lengths: np.ndarray,
-                    time_budget: float, seed: int = 0, progress: bool = True, **params: Any) -> list[QueryResult]:
+                    time_budget: float, seed: int = 0, progress: bool = True, expert_costs: np.ndarray | None = None,
+                    **params: Any) -> list[QueryResult]:
     """Run ``planner`` on every problem: a :class:`~narrowpass.planning.Planner`, or a
-    :data:`~narrowpass.planning.PLANNERS` key (``"policy"`` included) made with ``params``."""
+    :data:`~narrowpass.planning.PLANNERS` key (``"policy"`` included) made with ``params``; with
+    ``expert_costs`` each solved query also gets ``c*`` relative to the expert's."""
     from tqdm import tqdm
 
     if isinstance(planner, str):
@@ -115,9 +139,11 @@ def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], exp
         r = planner.solve(problem, time_budget, seed=seed + i)
         length = r.cost if r.solved else math.inf
         makespan = (len(time_parameterize(r.path, step)) - 1) * SimConfig().dt if r.solved else math.inf
+        relative_cost = (path_true_cost(problem, r.path) / expert_costs[i]
+                         if expert_costs is not None and r.solved else math.nan)
         rows.append(QueryResult(planner.name, i, r.solved, int(r.stats.get("blocked_moves", 0)), length,
                                 length / expert_lengths[i], makespan, r.planning_time, r.time_to_first_solution,
-                                list(r.cost_history), float(r.stats.get("seconds_per_step", math.nan))))
+                                list(r.cost_history), float(r.stats.get("seconds_per_step", math.nan)), relative_cost))
     return rows
 
 
@@ -132,7 +158,8 @@ def summarize(rows: list[QueryResult]) -> dict:
             "length": med([r.length for r in ok]), "makespan": med([r.makespan for r in ok]),
             "seconds": float(np.median([r.seconds for r in rows])),
             "time_to_first": med([r.time_to_first_solution for r in ok]),
-            "seconds_per_step": med([r.seconds_per_step for r in rows if math.isfinite(r.seconds_per_step)])}
+            "seconds_per_step": med([r.seconds_per_step for r in rows if math.isfinite(r.seconds_per_step)]),
+            "relative_cost": med([r.relative_cost for r in ok if math.isfinite(r.relative_cost)])}
 
 
 def time_to_reach(rows: list[QueryResult], expert_lengths: np.ndarray, factor: float) -> float:
@@ -147,17 +174,21 @@ def time_to_reach(rows: list[QueryResult], expert_lengths: np.ndarray, factor: f
 
 def format_summary(summaries: list[dict], reference: str = "expert") -> str:
     """A Markdown table of :func:`summarize` results; "collisions" are a policy's refused moves (the
-    simulator refuses a move into a wall or the other robot), and a median over no solved query is ``–``.
+    simulator refuses a move into a wall or the other robot), and a median over no solved query is ``–``;
+    the ``c*`` column appears when some summary has the expert-relative true cost.
     ``reference`` names what lengths are relative to (``"expert"``, or ``"own shortest"`` for
     :func:`geodesic_reference`)."""
     def median(value: float, digits: int) -> str:
         return f"{value:.{digits}f}" if math.isfinite(value) else "–"
 
-    lines = [f"| method | queries | success | collisions (refused moves) | length / {reference} (median) | makespan s | "
-             "planning s (median) | µs per step (median) |", "|---|---|---|---|---|---|---|---|"]
+    with_cost = any(math.isfinite(s.get("relative_cost", math.inf)) for s in summaries)
+    cost_head, cost_rule = (f" c* / {reference} (median) |", "---|") if with_cost else ("", "")
+    lines = [f"| method | queries | success | collisions (refused moves) | length / {reference} (median) |{cost_head} "
+             "makespan s | planning s (median) | µs per step (median) |", f"|---|---|---|---|---|{cost_rule}---|---|---|"]
     for s in summaries:
         per_step = s.get("seconds_per_step", math.inf)
+        cost = f" {median(s.get('relative_cost', math.inf), 3)} |" if with_cost else ""
         lines.append(f"| {s['method']} | {s['queries']} | {100 * s['success_rate']:.0f} % | {s['collisions']} | "
-                     f"{median(s['relative_length'], 3)} | {median(s['makespan'], 1)} | {s['seconds']:.4f} | "
+                     f"{median(s['relative_length'], 3)} |{cost} {median(s['makespan'], 1)} | {s['seconds']:.4f} | "
                      f"{median(1e6 * per_step, 0)} |")
     return "\n".join(lines)

@@ -11,7 +11,7 @@ from typing import Any
 
 from narrowpass.errors import ConfigError
 
-__all__ = ["atomic_write_bytes", "check_output_path", "load_torch_file"]
+__all__ = ["atomic_write_bytes", "check_output_path", "load_npz_arrays", "load_torch_file", "save_npz_arrays"]
 
 
 def check_output_path(field: str, path: str | os.PathLike[str], suffixes: tuple[str, ...] | None = None,
@@ -140,3 +140,28 @@ def load_torch_file(path: str | os.PathLike[str], what: str, error: type[Excepti
     except Exception as exc:  # a damaged archive member, an unreadable file
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
         raise error(f"{path}: not a readable {what} (corrupted?): {first}") from exc
+
+
+def save_npz_arrays(path: str | os.PathLike[str], compressed: bool = False, **arrays: Any) -> None:
+    """Write ``arrays`` as one ``.npz`` file, atomically (:func:`atomic_write_bytes`)."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_npz_arrays(path: str | os.PathLike[str], names: tuple[str, ...], what: str,
+                    error: type[Exception]) -> dict[str, Any]:
+    """The arrays ``names`` of an ``.npz`` file, read without unpickling (``allow_pickle=False``);
+    a missing, truncated or foreign file raises ``error`` with one line naming the file and ``what``
+    it should hold."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in names}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise error(f"{path}: not a readable {what} (truncated, or another kind of file): {exc}") from exc

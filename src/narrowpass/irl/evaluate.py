@@ -9,7 +9,7 @@ import numpy as np
 
 from narrowpass.cost import ExpertCost
 from narrowpass.geometry import CollisionModel
-from narrowpass.irl.metrics import epic_distance, permutation_test, spearman, true_returns
+from narrowpass.irl.metrics import dard_distance, epic_distance, permutation_test, spearman, true_returns
 from narrowpass.sim import SimConfig
 
 if TYPE_CHECKING:
@@ -75,6 +75,28 @@ def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shapin
     return TrueReward().eval()
 
 
+def random_successors(model: CollisionModel, config: SimConfig,
+                      levels: int = 5) -> Callable[[np.ndarray, np.random.Generator], np.ndarray]:
+    """DARD's transition model on packed states ``(M, 4, 2)`` (both positions, both goals): each robot
+    not yet at its goal takes a uniformly drawn velocity of the fast learner's action set
+    (``levels`` speeds per axis, in units of ``vmax``, one step of ``vmax dt``); a joint move that
+    would collide (:meth:`CollisionModel.state_valid`) leaves both robots where they are, and a
+    robot at its goal stays (the absorbing goal). Goals are kept."""
+    from narrowpass.actions import ActionSet
+
+    velocities = ActionSet(levels).velocities * config.step_length
+
+    def successors(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        pos, goals = x[:, :2], x[:, 2:]
+        step = velocities[rng.integers(0, len(velocities), size=pos.shape[:2])]  # (M, 2, 2)
+        parked = np.linalg.norm(pos - goals, axis=-1) <= config.goal_tolerance
+        moved = pos + np.where(parked[..., None], 0.0, step)
+        ok = model.state_valid(moved.reshape(-1, 4))
+        return np.concatenate([np.where(ok[:, None, None], moved, pos), goals], axis=1)
+
+    return successors
+
+
 def true_transition_reward(model: CollisionModel, cost: ExpertCost) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """``(s, s') -> -c*`` of the step (both robots' lengths and the penalties at ``s'``)."""
 
@@ -90,7 +112,7 @@ def true_transition_reward(model: CollisionModel, cost: ExpertCost) -> Callable[
 def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: CollisionModel, config: SimConfig,
                     cost: ExpertCost, safety_radius: float, seed: int = 0, estimator: str = "importance",
                     beta: float | None = None, choice_sets: np.ndarray | None = None) -> list[dict]:
-    """One row per reward: Spearman with ``-c*``, EPIC distance to the true reward, held-out
+    """One row per reward: Spearman with ``-c*``, EPIC and DARD distances to the true reward, held-out
     demonstration log-likelihood (``-loss`` of ``estimator``; ``choice_sets`` for the choice
     estimator), its ESS, and the permutation test. ``rewards`` maps a name to a reward network, or
     to ``None`` for the true reward, whose log-likelihood and ESS are those of ``R = -beta c*`` (the
@@ -111,12 +133,14 @@ def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: Col
     s = _pack(pos[rows_idx, pick], goals[rows_idx])
     s_next = _pack(pos[rows_idx, pick + 1], goals[rows_idx])
     true_tr = true_transition_reward(model, cost)
+    successors = random_successors(model, config)
     out = []
     inputs = None  # the loss's packed features, built once for all networks
     for name, net in rewards.items():
         if net is None:
             r_samp, r_demo = truth, truth_demo
             epic = epic_distance(true_tr, true_tr, s, s_next, np.random.default_rng(seed))
+            dard = dard_distance(true_tr, true_tr, s, s_next, successors, np.random.default_rng(seed))
             ll, ess = float("nan"), float("nan")
             if beta is not None:  # R = -beta c* under the same likelihood as the networks
                 loss, ess_t = returns_loss(torch.as_tensor(beta * truth_demo), torch.as_tensor(beta * truth),
@@ -131,19 +155,21 @@ def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: Col
                 r_demo = trajectory_reward(net, torch.as_tensor(problems.demo_feats)).numpy().astype(np.float64)
                 loss, ess_t = irl_loss(net, *inputs, estimator, choice_sets)
             ll, ess = -float(loss), float(ess_t.mean())
-            epic = epic_distance(net_transition_reward(net, model, config, safety_radius), true_tr, s, s_next,
-                                 np.random.default_rng(seed))
+            learned = net_transition_reward(net, model, config, safety_radius)
+            epic = epic_distance(learned, true_tr, s, s_next, np.random.default_rng(seed))
+            dard = dard_distance(learned, true_tr, s, s_next, successors, np.random.default_rng(seed))
         sp = spearman(r_samp, truth)
         stat, pval = permutation_test(r_demo, r_samp, np.random.default_rng(seed))
         out.append({"reward": name, "spearman_pooled": sp["pooled"], "spearman_per_problem": sp["per_problem"],
-                    "epic": epic, "heldout_loglik": ll, "ess": ess, "demo_margin": stat, "permutation_p": pval})
+                    "epic": epic, "dard": dard, "heldout_loglik": ll, "ess": ess, "demo_margin": stat, "permutation_p": pval})
     return out
 
 
 def format_rows(rows: list[dict]) -> str:
-    lines = ["| reward | Spearman(R, -c*) pooled | per problem | EPIC to true | held-out demo log-lik. | ESS | "
-             "R(demo) - mean R(samples) | permutation p |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| reward | Spearman(R, -c*) pooled | per problem | EPIC to true | DARD to true | held-out demo log-lik. | "
+             "ESS | R(demo) - mean R(samples) | permutation p |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['reward']} | {r['spearman_pooled']:.3f} | {r['spearman_per_problem']:.3f} | {r['epic']:.3f} | "
+                     f"{r['dard']:.3f} | "
                      f"{r['heldout_loglik']:.1f} | {r['ess']:.2f} | {r['demo_margin']:.2f} | {r['permutation_p']:.4f} |")
     return "\n".join(lines)

@@ -11,6 +11,14 @@ network and the true reward ``-c*`` are compared on exactly the same data:
   Coverage: the transitions of the held-out proposal samples (all feasible); the expectations
   use next states drawn from those transitions' successors, so canonicalization evaluates
   rewards on pairs ``(s, S')`` that need not be feasible, as in EPIC's definition;
+* :func:`dard_distance` - DARD (Wulfe et al. 2022), EPIC's dynamics-aware variant: the
+  expectations of the canonicalization run over *feasible* transitions only,
+  ``C(R)(s, s') = R(s, s') + E[R(s', S'')] - E[R(s, S')] - E[R(S', S'')]`` with ``S' ~ T(s, A)``
+  and ``S'' ~ T(s', A)`` independent, ``A`` a random action (undiscounted, as the IRL model's
+  returns), then the same Pearson distance. A reward is then asked only about transitions the
+  robots can make or nearly (``S' -> S''`` spans two steps), never about a jump across the map
+  or into a wall, where a learned network and ``-c*`` may differ arbitrarily without it
+  mattering to any policy. Potential-based shaping cancels exactly, as in EPIC;
 * :func:`permutation_test` - one-sided p-value that held-out demonstrations score higher than the
   samples of their own problems (labels permuted within each problem).
 """
@@ -73,6 +81,39 @@ def epic_distance(reward_a: Callable[[np.ndarray, np.ndarray], np.ndarray],
         rep_t = np.tile(s_prime, (n_canonical,) + (1,) * (s_prime.ndim - 1))
         const = reward(rep_s, rep_t).mean()
         return r + mean_over(next_states) - mean_over(states) - const
+
+    ca, cb = canonical(reward_a), canonical(reward_b)
+    rho = float(np.corrcoef(ca, cb)[0, 1])
+    return float(np.sqrt(max(0.0, (1.0 - rho) / 2.0)))
+
+
+def dard_distance(reward_a: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                  reward_b: Callable[[np.ndarray, np.ndarray], np.ndarray], states: np.ndarray, next_states: np.ndarray,
+                  successors: Callable[[np.ndarray, np.random.Generator], np.ndarray], rng: np.random.Generator,
+                  n_successors: int = 8) -> float:
+    """DARD distance between transition rewards ``reward_x(s (N, ...), s' (N, ...)) -> (N,)``.
+
+    ``states``/``next_states`` (N, ...) are the coverage transitions; ``successors(x (M, ...), rng)``
+    draws one feasible next state of each ``x`` under a random action (the transition model ``T``).
+    Each expectation uses ``n_successors`` draws of ``S'`` and of ``S''`` per transition (all
+    ``n_successors**2`` pairs for the last term). The successors are drawn once and shared by both
+    rewards, so both are canonicalized on the same transitions.
+    """
+    n, k = len(states), int(n_successors)
+    if n < 2 or k < 1:
+        raise ValueError(f"dard_distance needs at least 2 transitions and 1 successor, got {n} and {k}")
+    s1 = successors(np.repeat(states, k, axis=0), rng).reshape(n, k, *states.shape[1:])  # S' ~ T(s, .)
+    s2 = successors(np.repeat(next_states, k, axis=0), rng).reshape(n, k, *states.shape[1:])  # S'' ~ T(s', .)
+    flat = lambda x: x.reshape(-1, *states.shape[1:])  # noqa: E731
+    pair_a = flat(np.repeat(s1, k, axis=1))  # S'_i paired with every S''_j: (n k k, ...)
+    pair_b = flat(np.tile(s2, (1, k) + (1,) * (s2.ndim - 2)))
+
+    def canonical(reward: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+        r = reward(states, next_states)
+        ahead = reward(np.repeat(next_states, k, axis=0), flat(s2)).reshape(n, k).mean(axis=1)
+        here = reward(np.repeat(states, k, axis=0), flat(s1)).reshape(n, k).mean(axis=1)
+        between = reward(pair_a, pair_b).reshape(n, k * k).mean(axis=1)
+        return r + ahead - here - between
 
     ca, cb = canonical(reward_a), canonical(reward_b)
     rho = float(np.corrcoef(ca, cb)[0, 1])

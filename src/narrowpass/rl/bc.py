@@ -16,6 +16,7 @@ masked categorical.
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -186,14 +187,22 @@ def masked_behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config:
                              progress: bool = True) -> list[dict]:
     """Fit a :class:`~narrowpass.rl.masked_policy.MaskedPolicy` in place by the cross-entropy of the
     demonstrated action under the masked categorical (the distribution it acts with)."""
-    from narrowpass.rl.masked_policy import masked_log_probs
-
     rng = np.random.default_rng(config.seed)
     train_ids, val_ids = _split(len(dataset), config, rng)
     pc = policy.config
+    train = masked_demonstration_steps(dataset, train_ids, pc.actions, pc.view_pixels, pc.mask_rule)
+    val = masked_demonstration_steps(dataset, val_ids, pc.actions, pc.view_pixels, pc.mask_rule) if val_ids else None
+    return fit_masked_steps(policy, train, val, config, rng, progress)
 
-    def tensors(ids: list[int]) -> tuple[torch.Tensor, ...]:
-        steps = masked_demonstration_steps(dataset, ids, pc.actions, pc.view_pixels, pc.mask_rule)
+
+def fit_masked_steps(policy: MaskedPolicy, train: tuple[np.ndarray, ...], validation: tuple[np.ndarray, ...] | None,
+                     config: BCConfig, rng: np.random.Generator, progress: bool = True) -> list[dict]:
+    """Minimize the masked cross-entropy of labelled steps ``(images, goal, masks, targets)`` (as
+    :func:`masked_demonstration_steps` returns them) in place, keeping the epoch with the best
+    log-likelihood on ``validation`` (the same four arrays) when given; returns the epochs' records."""
+    from narrowpass.rl.masked_policy import masked_log_probs
+
+    def tensors(steps: tuple[np.ndarray, ...]) -> tuple[torch.Tensor, ...]:
         return tuple(torch.from_numpy(np.ascontiguousarray(x)) for x in steps)
 
     def log_lik(data: tuple[torch.Tensor, ...], idx: np.ndarray) -> torch.Tensor:
@@ -201,16 +210,18 @@ def masked_behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config:
         logits, _ = policy(img, goal)
         return masked_log_probs(logits, mask).gather(1, target[:, None]).sum()
 
-    train = tensors(train_ids)
-    val = tensors(val_ids) if val_ids else None
-    return _fit(policy, len(train[3]), lambda idx: -log_lik(train, idx) / len(idx),
+    tr = tensors(train)
+    val = tensors(validation) if validation is not None else None
+    return _fit(policy, len(tr[3]), lambda idx: -log_lik(tr, idx) / len(idx),
                 None if val is None else (len(val[3]), lambda idx: log_lik(val, idx)), config, rng, progress)
 
 
 def train_masked_bc(demos: str | Path, config: BCConfig, out: str | Path, policy_config: MaskedPolicyConfig | None = None,
-                    progress: bool = True, command: str = "") -> Path:
+                    progress: bool = True, command: str = "", threads: int | None = 1) -> Path:
     """Behaviour cloning of a fresh masked policy (the fast learner's network) on ``demos``; writes
-    and returns ``<out>/policy.pt``."""
+    and returns ``<out>/policy.pt``. ``threads``: torch intra-op threads while fitting (1, as the
+    fast learner: torch's default oversubscribes a busy machine's cores; ``None`` leaves the
+    setting alone); the caller's setting is given back."""
     from narrowpass.demos import load_dataset
     from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, save_masked_policy
 
@@ -219,9 +230,16 @@ def train_masked_bc(demos: str | Path, config: BCConfig, out: str | Path, policy
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         policy = MaskedPolicy(policy_config)
-    history = masked_behaviour_cloning(policy, ds, config, progress=progress)
+    saved_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    try:
+        history = masked_behaviour_cloning(policy, ds, config, progress=progress)
+    finally:
+        torch.set_num_threads(saved_threads)
     path = Path(out) / "policy.pt"
-    save_masked_policy(path, policy.eval(), {"command": command, "algo": "bc",
+    save_masked_policy(path, policy.eval(), {"command": command, "algo": "bc", "fit_s": time.perf_counter() - t0,
                                              "config": {**asdict(config), "demos": str(demos)}, "history": history})
     return path
 

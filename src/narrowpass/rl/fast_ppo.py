@@ -24,7 +24,8 @@ Per update (``num_worlds`` worlds, ``2 num_worlds`` slots, ``n_steps`` steps):
 
 Rewards: the simulator's hand reward (``"hand"``), the expert's true cost (``"true"``) or the
 learned IRL reward (``"learned"``) swapped in by :class:`~narrowpass.rl.reward.RewardSwapVecEnv`
-(with ``goal_bonus``, :func:`narrowpass.rl.ppo.calibrated_goal_bonus` sizes it), plus the
+(with ``goal_bonus``, :func:`narrowpass.rl.ppo.calibrated_goal_bonus` sizes it, and an optional
+``time_penalty``), plus the
 potential-based geodesic progress term (:class:`~narrowpass.rl.reward.GeodesicShaping`).
 ``init_policy`` starts from a masked checkpoint (behaviour cloning's: the swapped-in rewards
 charge every metre moved, and from a random start PPO collapses to standing still before any
@@ -83,6 +84,7 @@ class FastPPOConfig:
     reward: str = "hand"  # "hand", "true" or "learned"
     reward_checkpoint: str = ""  # the IRL reward for reward="learned"
     goal_bonus: float = 0.0  # added to a swapped-in reward on arrival
+    time_penalty: float = 0.0  # subtracted from a swapped-in reward per robot-step before arrival
     normalize_reward: bool = False
     scenario: str = "both"  # a key of SCENARIO_MIXES
     view_pixels: int = 25
@@ -142,7 +144,7 @@ class FastPPOConfig:
         check_number("seed", self.seed, nonnegative=True, integer=True)
         for name in ("lr", "clip_range", "max_grad_norm"):
             check_number(name, getattr(self, name), positive=True)
-        for name in ("ent_coef", "vf_coef", "geodesic_shaping", "collision_penalty", "goal_bonus",
+        for name in ("ent_coef", "vf_coef", "geodesic_shaping", "collision_penalty", "goal_bonus", "time_penalty",
                      "straight_progress"):
             check_number(name, getattr(self, name), nonnegative=True)
         for name in ("gamma", "gae_lambda"):
@@ -153,8 +155,8 @@ class FastPPOConfig:
         for name in ("normalize_reward", "valid_actions_only", "guidance"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(name, f"must be True or False, got {getattr(self, name)!r}")
-        if (self.goal_bonus or self.normalize_reward) and self.reward == "hand":
-            raise ConfigError("goal_bonus" if self.goal_bonus else "normalize_reward",
+        if (self.goal_bonus or self.normalize_reward or self.time_penalty) and self.reward == "hand":
+            raise ConfigError("goal_bonus" if self.goal_bonus else "time_penalty" if self.time_penalty else "normalize_reward",
                               "applies to a swapped-in reward ('true' or 'learned'); the hand reward has its own goal bonus")
         _ = self.policy_config  # validates view_pixels, encoder and action_levels together
 
@@ -185,7 +187,8 @@ def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv | 
     if config.maps == "mix":
         from narrowpass.rl.map_mix import MapMixVecEnv, world_reward_wrapper
 
-        wrap = world_reward_wrapper(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping)
+        wrap = world_reward_wrapper(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping,
+                                    config.time_penalty)
         mixed = MapMixVecEnv(config.map_mix, sim_config, config.num_worlds, config.seed, config.guidance, wrap)
         return mixed, mixed
     reset_states = None
@@ -200,7 +203,7 @@ def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv | 
     if config.reward != "hand":
         fn = swapped_reward(PPOConfig(reward=config.reward, reward_checkpoint=config.reward_checkpoint),
                             base.sim.grid, base.sim.config)
-        env = RewardSwapVecEnv(env, fn, goal_bonus=config.goal_bonus)
+        env = RewardSwapVecEnv(env, fn, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
     if config.geodesic_shaping:
         env = GeodesicShaping(env, config.geodesic_shaping)
     return env, base

@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from narrowpass.errors import ConfigError
-from narrowpass.fileio import atomic_write_bytes, load_torch_file
+from narrowpass.fileio import atomic_write_bytes, load_npz_arrays, load_torch_file, save_npz_arrays
 
 if TYPE_CHECKING:
     from narrowpass.rl.ppo import PPOConfig
@@ -64,17 +64,17 @@ class LoopConfig:
 
 
 def _save_samples(path: Path, positions: np.ndarray, log_q: np.ndarray) -> None:
-    buf = io.BytesIO()
-    np.savez(buf, positions=positions, log_q=log_q)
-    atomic_write_bytes(path, buf.getvalue())
+    save_npz_arrays(path, positions=positions, log_q=log_q)
 
 
 def _load_samples(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            return f["positions"], f["log_q"]
-    except Exception as exc:
-        raise ConfigError("out", f"{path}: unreadable policy samples (truncated?); delete the round folder: {exc}") from exc
+    f = load_npz_arrays(path, ("positions", "log_q"), "policy sample file; delete the round folder", _SamplesError)
+    return f["positions"], f["log_q"]
+
+
+class _SamplesError(ConfigError):
+    def __init__(self, message: str) -> None:
+        super().__init__("out", message)
 
 
 def _start_from(src: Path, dst: Path) -> None:

@@ -226,7 +226,7 @@ class MapMixVecEnv(InProcessVecEnv):
 
 
 def world_reward_wrapper(reward: str, reward_checkpoint: str, goal_bonus: float, shaping: float,
-                         ) -> Callable[[RobotSlotVecEnv], VecEnv]:
+                         time_penalty: float = 0.0) -> Callable[[RobotSlotVecEnv], VecEnv]:
     """``wrap(world)`` for :class:`MapMixVecEnv`: the swapped-in reward on the world's map (the IRL
     network loaded once) and the geodesic shaping on the map's guidance field."""
     from narrowpass.cost import ExpertCost
@@ -245,9 +245,11 @@ def world_reward_wrapper(reward: str, reward_checkpoint: str, goal_bonus: float,
         env: VecEnv = world
         model = world.sim.collision_model
         if reward == "true":
-            env = RewardSwapVecEnv(env, TrueCostReward(ExpertCost(), model), goal_bonus=goal_bonus)
+            env = RewardSwapVecEnv(env, TrueCostReward(ExpertCost(), model), goal_bonus=goal_bonus,
+                                   time_penalty=time_penalty)
         elif reward == "learned":
-            env = RewardSwapVecEnv(env, LearnedReward(net, model, world.sim.config, safety), goal_bonus=goal_bonus)
+            env = RewardSwapVecEnv(env, LearnedReward(net, model, world.sim.config, safety), goal_bonus=goal_bonus,
+                                   time_penalty=time_penalty)
         if shaping:
             env = GeodesicShaping(env, shaping, geodesic=guidance_distance(model))
         return env

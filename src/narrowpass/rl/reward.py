@@ -11,7 +11,10 @@ A reward function maps the worlds' step ``(previous_positions, positions, goals)
   arrived, where the IRL model's absorbing goal earns nothing);
 - :class:`TrueCostReward`: ``r_i = -(step length + state penalties)`` of :class:`ExpertCost`.
 
-Optional ``goal_bonus`` adds a reward on the step a robot arrives (off by default);
+Optional ``time_penalty`` subtracts a constant on every step of a robot that has not yet arrived
+(off by default; unlike the geodesic shaping it is not policy-invariant: it trades ``c*`` for
+time, like the hand reward's own time penalty). Optional ``goal_bonus`` adds a reward on the
+step a robot arrives (off by default);
 :func:`arrival_bonus` calibrates it on the demonstrations. Neither the expert's cost ``c*`` nor
 a reward learned from goal-reaching samples has an arrival term: the expert arrives because its
 planner only proposes arriving paths, a constraint, not a preference. Under such a reward a
@@ -126,10 +129,11 @@ class RewardSwapVecEnv(VecEnvWrapper):
     """Replace the slots' rewards by ``reward_fn`` of their world's step (module docstring)."""
 
     def __init__(self, venv: VecEnv, reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
-                 goal_bonus: float = 0.0) -> None:
+                 goal_bonus: float = 0.0, time_penalty: float = 0.0) -> None:
         super().__init__(venv)
         self.reward_fn = reward_fn
         self.goal_bonus = float(goal_bonus)
+        self.time_penalty = float(time_penalty)
         self.goal_tolerance = venv.get_attr("sim")[0].config.goal_tolerance
 
     def reset(self) -> VecEnvObs:
@@ -139,10 +143,12 @@ class RewardSwapVecEnv(VecEnvWrapper):
         obs, env_rewards, dones, infos = self.venv.step_wait()
         prev, pos, goals = world_steps(infos)
         r = self.reward_fn(prev, pos, goals).reshape(-1)
+        on_the_way = np.linalg.norm(prev - goals, axis=-1) > self.goal_tolerance  # (W, 2): not parked before the step
         if self.goal_bonus:
-            tol = self.goal_tolerance
-            arrived = (np.linalg.norm(pos - goals, axis=-1) <= tol) & (np.linalg.norm(prev - goals, axis=-1) > tol)
+            arrived = (np.linalg.norm(pos - goals, axis=-1) <= self.goal_tolerance) & on_the_way
             r = r + self.goal_bonus * arrived.reshape(-1)
+        if self.time_penalty:
+            r = r - self.time_penalty * on_the_way.reshape(-1)
         for k, info in enumerate(infos):
             info["env_reward"] = float(env_rewards[k])
         return obs, r.astype(np.float32), dones, infos

@@ -1,0 +1,266 @@
+"""DAgger for the masked policy, with the demonstrations' expert as the interactive expert
+(Ross, Gordon & Bagnell 2011, "A reduction of imitation learning and structured prediction to
+no-regret online learning", Alg. 3.1 with beta_1 = 1 and beta_n = 0 after).
+
+The planner behind the demonstrations can label any state, so the policy need not stay on the
+expert's states as behaviour cloning does. With ``D_0`` the demonstrations' robot steps
+(:func:`narrowpass.rl.bc.masked_demonstration_steps`):
+
+0. ``pi_0`` = behaviour cloning on ``D_0`` (a fresh network, seeded).
+1. For ``n = 1 .. iterations``:
+
+   a. roll ``pi_{n-1}`` out alone (each robot samples from its own masked distribution, as at
+      execution) for ``rollout_steps`` agent steps in ``num_worlds`` worlds of the reference map,
+      swap and follow problems mixed, drawn from training seeds;
+   b. at every ``label_every``-th world step, the expert plans from where both robots stand to
+      their goals (:func:`narrowpass.demos.expert.expert_path`, ``mode="best"`` of
+      ``candidates`` RRT-Connect solutions, each shortcut ``expert_rounds`` times for ``c*``);
+      each robot still on its way is labelled with the valid action (under its own mask) nearest
+      to its first step's velocity on that path, the same rule that turns a demonstration into
+      actions;
+   c. ``D_n = D_{n-1}`` plus these labelled states; ``pi_n`` = ``epochs`` epochs of the masked
+      cross-entropy on ``D_n``, continuing from ``pi_{n-1}``, keeping the epoch with the best
+      log-likelihood on the demonstrations' held-out split.
+
+The environment steps are counted (2 agent steps per world step, as the fast learner counts
+them), so DAgger is compared with PPO at the same budget. A state the expert cannot plan from
+(out of its time budget) gets no label and is counted.
+
+Files in ``out``: ``labels_<n>.npz`` (the states labelled in iteration ``n``: uint8 views, goal
+inputs, masks, targets), ``policy.pt`` (the last finished iteration's policy,
+:func:`~narrowpass.rl.masked_policy.save_masked_policy`) and ``dagger.json`` (one record per
+iteration). Every file is written atomically after its iteration; rerunning the same config
+resumes after the last finished iteration, and a larger ``iterations`` goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from narrowpass.errors import ConfigError, check_choice, check_number
+from narrowpass.fileio import atomic_write_bytes, load_npz_arrays, save_npz_arrays
+
+if TYPE_CHECKING:
+    from narrowpass.maps.grid import OccupancyGrid
+    from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig
+    from narrowpass.sim import SimConfig
+
+
+@dataclass(frozen=True)
+class DAggerConfig:
+    demos: str  # D_0 and the held-out split for choosing epochs
+    iterations: int = 6
+    rollout_steps: int = 16_384  # agent steps of policy rollouts per iteration
+    num_worlds: int = 16
+    label_every: int = 8  # world steps between two labelled states of a world
+    candidates: int = 1  # expert solutions per labelled state (the best for c* is the label)
+    expert_rounds: int = 10  # shortcut rounds improving each candidate for c* (the demonstrations' expert: 40)
+    expert_time: float = 1.0  # seconds per expert candidate
+    bc_epochs: int = 15  # behaviour cloning of pi_0
+    epochs: int = 3  # per iteration, on the aggregate
+    batch_size: int = 256
+    lr: float = 1e-3
+    view_pixels: int = 25
+    mask_rule: str = "any"
+    scenario: str = "both"  # a key of narrowpass.rl.fast_ppo.SCENARIO_MIXES
+    max_steps: int = 400
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        from narrowpass.rl.fast_ppo import SCENARIO_MIXES
+
+        if not self.demos:
+            raise ConfigError("demos", "DAgger starts from demonstrations (their behaviour cloning is pi_0)")
+        for name in ("iterations", "rollout_steps", "num_worlds", "label_every", "candidates", "expert_rounds",
+                     "bc_epochs", "epochs", "batch_size", "max_steps"):
+            check_number(name, getattr(self, name), positive=True, integer=True)
+        check_number("expert_time", self.expert_time, positive=True)
+        check_number("lr", self.lr, positive=True)
+        check_number("seed", self.seed, nonnegative=True, integer=True)
+        check_choice("scenario", self.scenario, tuple(SCENARIO_MIXES))
+        _ = self.policy_config
+
+    @property
+    def policy_config(self) -> MaskedPolicyConfig:
+        from narrowpass.rl.masked_policy import MaskedPolicyConfig
+
+        return MaskedPolicyConfig(view_pixels=self.view_pixels, mask_rule=self.mask_rule)
+
+
+def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: np.ndarray, goals: np.ndarray, active: np.ndarray,
+                         masks: np.ndarray, velocities: np.ndarray, candidates: int, expert_rounds: int,
+                         expert_time: float, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+    """``(targets (N, 2) int, failures)``: the expert's action for each robot of ``N`` joint states.
+
+    ``positions``/``goals`` ``(N, 2, 2)``, ``active (N, 2)`` (robots still on their way; the others
+    get ``-1``), ``masks (N, 2, K)`` each robot's own valid actions, ``velocities (K, 2)`` the action
+    set in units of ``vmax``. The label is the valid action nearest to the robot's first step on the
+    expert's path, time-parameterized at the demonstrations' speed. States the expert finds no path
+    from get ``-1`` for both robots and are counted in ``failures``.
+    """
+    from narrowpass.demos.expert import ExpertConfig, expert_path
+    from narrowpass.planning.smoothing import time_parameterize
+    from narrowpass.planning.space import PlanningProblem
+
+    expert = ExpertConfig(mode="best", candidates=candidates, smoothing_rounds=expert_rounds, time_budget=expert_time)
+    step = sim_config.step_length
+    targets = np.full((len(positions), 2), -1, dtype=np.int64)
+    failures = 0
+    for n in range(len(positions)):
+        if not active[n].any():
+            continue
+        problem = PlanningProblem(grid, positions[n], goals[n], sim_config.robot_size, sim_config.margin)
+        choice = expert_path(problem, expert, expert.speed_fraction * step, rng)
+        if isinstance(choice, str):
+            failures += 1
+            continue
+        steps = time_parameterize(choice.path, expert.speed_fraction * step)
+        first = (steps[1] - steps[0]).reshape(2, 2) / step if len(steps) > 1 else np.zeros((2, 2))
+        for i in np.flatnonzero(active[n]):
+            distance = np.linalg.norm(velocities - first[i], axis=1)
+            targets[n, i] = int(np.where(masks[n, i], distance, np.inf).argmin())
+    return targets, failures
+
+
+class DAggerStateError(ConfigError):
+    """A DAgger run's files in ``out`` are unreadable or belong to another config."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__("out", message)
+
+
+_LABELS = ("image", "goal", "mask", "target")
+
+
+def _load_labels(path: Path) -> tuple[np.ndarray, ...]:
+    data = load_npz_arrays(path, _LABELS, "DAgger label file", DAggerStateError)
+    return tuple(data[k] for k in _LABELS)
+
+
+def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: int,
+                       progress: bool) -> tuple[tuple[np.ndarray, ...], dict]:
+    """Step (a) and (b) of the module docstring for one iteration: the labelled states and a record."""
+    from tqdm import tqdm
+
+    from narrowpass.rl.fast_ppo import SCENARIO_MIXES
+    from narrowpass.rl.masked_policy import MaskedPolicyController
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+    from narrowpass.sim import SimConfig
+
+    pc = policy.config
+    sim_config = SimConfig(view_pixels=config.view_pixels, max_steps=config.max_steps)
+    env = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config, num_worlds=config.num_worlds,
+                          seed=config.seed * 1_000 + iteration)
+    controller = MaskedPolicyController(policy)
+    rng = np.random.default_rng([config.seed, iteration, 0])
+    expert_rng = np.random.default_rng([config.seed, iteration, 1])
+    obs = env.reset()
+    w = config.num_worlds
+    world_steps = -(-config.rollout_steps // (2 * w))
+    kept: list[tuple[np.ndarray, ...]] = []
+    failures = episodes = successes = 0
+    t0 = time.perf_counter()
+    expert_s = 0.0
+    for t in tqdm(range(world_steps), desc=f"DAgger {iteration} rollouts", unit="step", disable=not progress):
+        mask = env.action_masks(pc.actions, pc.mask_rule)
+        if t % config.label_every == 0:
+            sim = env.sim
+            t_e = time.perf_counter()
+            targets, failed = expert_action_labels(sim.grid, sim.config, sim.positions.copy(), sim.goals.copy(),
+                                                   sim.active.copy(), mask.reshape(w, 2, -1), pc.actions.velocities,
+                                                   config.candidates, config.expert_rounds, config.expert_time,
+                                                   expert_rng)
+            expert_s += time.perf_counter() - t_e
+            failures += failed
+            rows = np.flatnonzero(targets.reshape(-1) >= 0)
+            kept.append((obs["image"][rows], obs["goal"][rows], mask[rows], targets.reshape(-1)[rows]))
+        index = controller(obs["image"].reshape(w, 2, *obs["image"].shape[1:]), obs["goal"].reshape(w, 2, -1),
+                           mask.reshape(w, 2, -1), rng)
+        obs, _, dones, infos = env.step(pc.actions.velocities[index].reshape(-1, 2))
+        for k in np.flatnonzero(dones)[::2]:
+            episodes += 1
+            successes += bool(infos[k]["episode"]["success"])
+    labels = tuple(np.concatenate(parts) for parts in zip(*kept))
+    record = {"iteration": iteration, "env_steps": 2 * w * world_steps, "labels": int(len(labels[3])),
+              "expert_failures": int(failures), "rollout_episodes": episodes,
+              "rollout_success": successes / episodes if episodes else None,
+              "rollout_s": time.perf_counter() - t0 - expert_s, "expert_s": expert_s}
+    return labels, record
+
+
+def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, command: str = "",
+                 threads: int | None = 1) -> Path:
+    """Run (or resume) DAgger; returns ``<out>/policy.pt`` (see the module docstring)."""
+    from narrowpass.demos import load_dataset
+    from narrowpass.rl.bc import BCConfig, _split, fit_masked_steps, masked_demonstration_steps
+    from narrowpass.rl.masked_policy import MaskedPolicy, load_masked_policy
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    record_path = out / "dagger.json"
+    try:
+        records = json.loads(record_path.read_text()) if record_path.exists() else []
+    except (OSError, ValueError) as exc:
+        raise DAggerStateError(f"{record_path}: not a readable DAgger record ({exc})") from exc
+    if records and records[0].get("config") != _config_record(config):
+        raise DAggerStateError(f"{out} holds a DAgger run of another config ({record_path}); use a new --out")
+    saved_threads = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        ds = load_dataset(config.demos, load_observations=False)
+        pc = config.policy_config
+        bc = BCConfig(epochs=config.bc_epochs, batch_size=config.batch_size, lr=config.lr, seed=config.seed)
+        train_ids, val_ids = _split(len(ds), bc, np.random.default_rng(config.seed))
+        demo_train = masked_demonstration_steps(ds, train_ids, pc.actions, pc.view_pixels, pc.mask_rule)
+        demo_val = masked_demonstration_steps(ds, val_ids, pc.actions, pc.view_pixels, pc.mask_rule) if val_ids else None
+        if records:
+            policy, _ = load_masked_policy(out / "policy.pt")
+            if policy.config != pc:
+                raise DAggerStateError(f"{out / 'policy.pt'} is not this config's policy")
+        else:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(config.seed)
+                policy = MaskedPolicy(pc)
+            t0 = time.perf_counter()
+            history = fit_masked_steps(policy, demo_train, demo_val, bc, np.random.default_rng([config.seed, 0, 2]),
+                                       progress)
+            records = [{"iteration": 0, "config": _config_record(config), "env_steps": 0, "labels": 0,
+                        "demo_steps": int(len(demo_train[3])), "bc": history[-1], "fit_s": time.perf_counter() - t0}]
+            _finish_iteration(out, policy, records, config, command)
+        aggregate = [demo_train] + [_load_labels(out / f"labels_{n:02d}.npz") for n in range(1, len(records))]
+        for n in range(len(records), config.iterations + 1):
+            labels, record = _rollout_and_label(policy, config, n, progress)
+            save_npz_arrays(out / f"labels_{n:02d}.npz", compressed=True, **dict(zip(_LABELS, labels)))
+            aggregate.append(labels)
+            data = tuple(np.concatenate(parts) for parts in zip(*aggregate))
+            t0 = time.perf_counter()
+            history = fit_masked_steps(policy, data, demo_val, replace(bc, epochs=config.epochs),
+                                       np.random.default_rng([config.seed, n, 2]), progress)
+            record.update({"aggregate": int(len(data[3])), "bc": history[-1], "fit_s": time.perf_counter() - t0,
+                           "env_steps_total": records[-1].get("env_steps_total", 0) + record["env_steps"]})
+            records.append(record)
+            _finish_iteration(out, policy, records, config, command)
+    finally:
+        torch.set_num_threads(saved_threads)
+    return out / "policy.pt"
+
+
+def _config_record(config: DAggerConfig) -> dict:
+    """The settings that decide the run (``iterations`` may grow on resume)."""
+    return {k: v for k, v in asdict(config).items() if k != "iterations"}
+
+
+def _finish_iteration(out: Path, policy: MaskedPolicy, records: list[dict], config: DAggerConfig, command: str) -> None:
+    from narrowpass.rl.masked_policy import save_masked_policy
+
+    save_masked_policy(out / "policy.pt", policy.eval(), {"command": command, "algo": "dagger",
+                                                          "config": asdict(config), "history": records})
+    atomic_write_bytes(out / "dagger.json", json.dumps(records, indent=1).encode())

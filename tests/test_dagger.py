@@ -1,0 +1,74 @@
+"""DAgger with the planner expert (narrowpass.rl.dagger): the expert's labels, the aggregate, resume."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from narrowpass.actions import ActionSet
+from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.sim import SimConfig
+
+ACTIONS = ActionSet(5)
+
+
+def _index(vx: float, vy: float) -> int:
+    return int(np.flatnonzero(np.all(np.isclose(ACTIONS.velocities, (vx, vy)), axis=1))[0])
+
+
+def test_expert_labels_are_the_first_step_of_the_expert_path_on_an_open_map():
+    from narrowpass.rl.dagger import expert_action_labels
+
+    grid = OccupancyGrid(np.zeros((100, 100), dtype=bool), 0.1)
+    cfg = SimConfig()
+    positions = np.array([[[2.0, 2.0], [2.0, 7.0]]] * 3)
+    goals = np.array([[[6.0, 2.0], [2.0, 9.0]]] * 3)
+    active = np.array([[True, True], [True, False], [False, False]])
+    masks = np.ones((3, 2, ACTIONS.size), dtype=bool)
+    targets, failures = expert_action_labels(grid, cfg, positions, goals, active, masks, ACTIONS.velocities, 1, 10, 1.0,
+                                             np.random.default_rng(0))
+    # one straight joint segment, both robots synchronized: robot 0 at 0.95 vmax along x, robot 1
+    # (2 m against 4 m) at about half that along y
+    assert failures == 0
+    assert targets.tolist() == [[_index(1, 0), _index(0, 0.5)], [_index(1, 0), -1], [-1, -1]]
+    masks[0, 0, _index(1, 0)] = False  # the nearest valid action instead: (0.5, 0) at 0.45, (1, +-0.5) at 0.50
+    targets, _ = expert_action_labels(grid, cfg, positions[:1], goals[:1], active[:1], masks[:1], ACTIONS.velocities, 1,
+                                      10, 1.0, np.random.default_rng(0))
+    assert targets[0, 0] == _index(0.5, 0)
+
+
+def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(tiny_demos, tmp_path):
+    from narrowpass.errors import ConfigError
+    from narrowpass.rl.dagger import DAggerConfig, DAggerStateError, train_dagger
+    from narrowpass.rl.masked_policy import load_masked_policy
+
+    _, demos = tiny_demos
+    config = DAggerConfig(demos=str(demos), iterations=2, rollout_steps=64, num_worlds=2, label_every=4, bc_epochs=2,
+                          epochs=1, batch_size=64)
+    whole = train_dagger(config, tmp_path / "whole", progress=False)
+    from dataclasses import replace
+    train_dagger(replace(config, iterations=1), tmp_path / "parts", progress=False)
+    parts = train_dagger(config, tmp_path / "parts", progress=False)
+    a, meta = load_masked_policy(whole)
+    b, _ = load_masked_policy(parts)
+    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(x, y), name
+    records = meta["history"]
+    assert [r["iteration"] for r in records] == [0, 1, 2] and meta["algo"] == "dagger"
+    assert [r["env_steps"] for r in records] == [0, 64, 64] and records[-1]["env_steps_total"] == 128
+    with np.load(tmp_path / "whole" / "labels_01.npz") as f:
+        mask, target = f["mask"], f["target"]
+        assert len(target) == records[1]["labels"] > 0 and f["image"].shape[1:] == (4, 25, 25)
+    assert mask[np.arange(len(target)), target].all()  # every label is a valid action where it was given
+    assert records[2]["aggregate"] == records[0]["demo_steps"] + records[1]["labels"] + records[2]["labels"]
+
+    with pytest.raises(DAggerStateError, match="another config"):
+        train_dagger(replace(config, label_every=2), tmp_path / "whole", progress=False)
+    (tmp_path / "whole" / "labels_01.npz").write_bytes(b"truncated")
+    with pytest.raises(DAggerStateError, match="labels_01.npz: not a readable DAgger label file"):
+        train_dagger(replace(config, iterations=3), tmp_path / "whole", progress=False)
+    with pytest.raises(ConfigError, match="demos"):
+        DAggerConfig(demos="")
+    with pytest.raises(ConfigError, match="label_every"):
+        DAggerConfig(demos="d.h5", label_every=0)
