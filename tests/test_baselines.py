@@ -42,6 +42,11 @@ def test_true_cost_is_the_length_in_the_open_and_more_near_a_wall():
     assert rows[0].success and math.isclose(rows[0].relative_cost, rows[0].relative_length, rel_tol=1e-9)
     table = format_summary([summarize(rows)])
     assert "c* / expert (median)" in table
+    # where the expert found no path nothing is relative to it (no 0 that would pull a median down)
+    (row,) = evaluate_method("rrtconnect", [open_problem], np.array([math.inf]), 2.0, progress=False,
+                             expert_costs=np.array([math.inf]))
+    assert row.success and math.isnan(row.relative_length) and math.isnan(row.relative_cost)
+    assert summarize([row])["relative_length"] == math.inf and summarize([row])["relative_cost"] == math.inf
     assert "c* /" not in format_summary([summarize(evaluate_method("rrtconnect", [open_problem], np.array([8.0]), 2.0,
                                                                    progress=False))])
 

@@ -22,20 +22,41 @@ def test_expert_labels_are_the_first_step_of_the_expert_path_on_an_open_map():
 
     grid = OccupancyGrid(np.zeros((100, 100), dtype=bool), 0.1)
     cfg = SimConfig()
-    positions = np.array([[[2.0, 2.0], [2.0, 7.0]]] * 3)
-    goals = np.array([[[6.0, 2.0], [2.0, 9.0]]] * 3)
+    positions = np.array([[[2.0, 2.0], [2.0, 7.0]], [[2.0, 2.0], [2.0, 9.0]], [[6.0, 2.0], [2.0, 9.0]]])
+    goals = np.array([[[6.0, 2.0], [2.0, 9.0]]] * 3)  # a robot not active is parked on its goal
     active = np.array([[True, True], [True, False], [False, False]])
     masks = np.ones((3, 2, ACTIONS.size), dtype=bool)
-    targets, failures = expert_action_labels(grid, cfg, positions, goals, active, masks, ACTIONS.velocities, 1, 10, 1.0,
-                                             np.random.default_rng(0))
+    targets, failures = expert_action_labels(grid, cfg, positions, goals, active, masks, ACTIONS.velocities, 1, 10,
+                                             20_000, np.random.default_rng(0))
     # one straight joint segment, both robots synchronized: robot 0 at 0.95 vmax along x, robot 1
     # (2 m against 4 m) at about half that along y
     assert failures == 0
     assert targets.tolist() == [[_index(1, 0), _index(0, 0.5)], [_index(1, 0), -1], [-1, -1]]
     masks[0, 0, _index(1, 0)] = False  # the nearest valid action instead: (0.5, 0) at 0.45, (1, +-0.5) at 0.50
     targets, _ = expert_action_labels(grid, cfg, positions[:1], goals[:1], active[:1], masks[:1], ACTIONS.velocities, 1,
-                                      10, 1.0, np.random.default_rng(0))
+                                      10, 20_000, np.random.default_rng(0))
     assert targets[0, 0] == _index(0.5, 0)
+
+
+def test_no_label_from_a_plan_that_moves_a_parked_robot():
+    """A single-lane corridor with a pocket above its middle. Robot 1 parked in the corridor: the
+    joint plan must move it into the pocket and back, which a parked robot cannot do, so no label.
+    Robot 1 parked in the pocket: robot 0 passes, labelled with +x."""
+    from narrowpass.rl.dagger import expert_action_labels
+
+    occupied = np.ones((30, 100), dtype=bool)  # 10 x 3 m, rows are y
+    occupied[12:18, 5:95] = False  # the corridor, y in [1.2, 1.8]
+    occupied[18:27, 47:53] = False  # the pocket, x in [4.7, 5.3], y up to 2.7
+    grid = OccupancyGrid(occupied, 0.1)
+    cfg = SimConfig()
+    positions = np.array([[[2.0, 1.5], [5.0, 1.5]], [[2.0, 1.5], [5.0, 2.2]]])
+    goals = np.array([[[8.0, 1.5], [5.0, 1.5]], [[8.0, 1.5], [5.0, 2.2]]])
+    active = np.array([[True, False], [True, False]])
+    masks = np.ones((2, 2, ACTIONS.size), dtype=bool)
+    targets, failures = expert_action_labels(grid, cfg, positions, goals, active, masks, ACTIONS.velocities, 1, 10,
+                                             20_000, np.random.default_rng(0))
+    assert failures == 1
+    assert targets.tolist() == [[-1, -1], [_index(1, 0), -1]]
 
 
 def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(tiny_demos, tmp_path):
@@ -63,8 +84,9 @@ def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(t
     assert mask[np.arange(len(target)), target].all()  # every label is a valid action where it was given
     assert records[2]["aggregate"] == records[0]["demo_steps"] + records[1]["labels"] + records[2]["labels"]
 
-    with pytest.raises(DAggerStateError, match="another config"):
+    with pytest.raises(DAggerStateError, match="holds another run"):
         train_dagger(replace(config, label_every=2), tmp_path / "whole", progress=False)
+    (tmp_path / "whole" / "dagger.json").unlink()  # the readable copy; the records live in policy.pt
     (tmp_path / "whole" / "labels_01.npz").write_bytes(b"truncated")
     with pytest.raises(DAggerStateError, match="labels_01.npz: not a readable DAgger label file"):
         train_dagger(replace(config, iterations=3), tmp_path / "whole", progress=False)
@@ -72,3 +94,15 @@ def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(t
         DAggerConfig(demos="")
     with pytest.raises(ConfigError, match="label_every"):
         DAggerConfig(demos="d.h5", label_every=0)
+
+
+def test_the_train_command_refuses_ppo_options_for_imitation(tiny_demos, capsys):
+    from narrowpass.cli import main
+
+    _, demos = tiny_demos
+    for algo, extra, option in (("dagger", ["--goal-bonus", "5"], "--goal-bonus"), ("bc", ["--shaping", "3"], "--shaping"),
+                                ("dagger", ["--maps", "mix"], "--maps")):
+        assert main(["train", "--algo", algo, "--demos", str(demos), *extra, "--out", "unused"]) == 1
+        assert f"{option} is a PPO option, not one of --algo {algo}" in capsys.readouterr().err
+    assert main(["train", "--algo", "dagger", "--learner", "sb3", "--demos", str(demos), "--out", "unused"]) == 1
+    assert "--algo dagger trains the fast learner's masked policy" in capsys.readouterr().err

@@ -316,6 +316,14 @@ def test_fast_ppo_resumes_exactly(tmp_path):
     assert episodes("twice") == episodes("once")
     with pytest.raises(ConfigError, match="lr"):
         train_fast_ppo(replace(_tiny(), lr=1e-3), tmp_path / "twice", progress=False)
+    # a state saved before a config field existed resumes when the field keeps its default
+    state_path = tmp_path / "twice" / "state.pt"
+    st = torch.load(state_path, weights_only=True)
+    saved = json.loads(st["config"])
+    del saved["time_penalty"]
+    st["config"] = json.dumps(saved)
+    torch.save(st, state_path)
+    train_fast_ppo(replace(_tiny(), total_timesteps=128), tmp_path / "twice", progress=False)
 
 
 def test_fast_ppo_with_the_mask_has_no_refused_move_against_the_map(tmp_path):

@@ -143,25 +143,30 @@ def test_cli_irl_eval(tmp_path, capsys):
     assert "a dataset the rewards were trained on" in capsys.readouterr().err
 
 
-def test_dards_transition_model_moves_only_where_the_robots_can_go():
-    from narrowpass.geometry import CollisionModel
+def test_dards_transition_model_is_the_simulators_step():
+    """On states reached by random play (robots near walls, each other, parked), the successors
+    are where the simulator puts the robots for the same velocities."""
+    from narrowpass.actions import ActionSet
     from narrowpass.irl.evaluate import random_successors
-    from narrowpass.problems import resolve_map
-    from narrowpass.sim import SimConfig
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+    from narrowpass.sim import SimConfig, TwoRobotSim
 
-    grid, _ = resolve_map("narrow_passage")
-    cfg = SimConfig()
-    model = CollisionModel(grid, cfg.robot_size, cfg.margin)
+    n = 200
+    env = RobotSlotVecEnv(scenario=("swap", "follow"), config=SimConfig(), num_worlds=n, seed=3)
+    env.reset()
     rng = np.random.default_rng(0)
-    # robot 0 in the corridor near its upper side (the moves up blocked), robot 1 in the open or parked
-    pos = np.array([[[2.6, 3.56], [8.0, 1.0]], [[2.6, 3.56], [9.0, 6.0]]])  # 0.02 m below the upper limit
-    goals = np.array([[[9.5, 6.2], [1.5, 5.0]], [[9.5, 6.2], [9.0, 6.0]]])
-    x = np.repeat(np.concatenate([pos, goals], axis=1), 500, axis=0)
-    y = random_successors(model, cfg)(x, rng)
-    assert np.array_equal(y[:, 2:], x[:, 2:])  # goals kept
-    assert model.state_valid(y[:, :2].reshape(-1, 4)).all()
-    step = np.abs(y[:, :2] - x[:, :2])
-    assert step.max() <= cfg.step_length + 1e-12
-    assert (step[500:, 1] == 0).all()  # the parked robot never moves
-    stayed = (step[:500].sum(axis=(1, 2)) == 0).mean()
-    assert 0.3 < stayed < 0.5  # 2 of 5 vertical speeds blocked: both robots stay; otherwise both move
+    for _ in range(60):
+        env.step(rng.uniform(-1, 1, size=(2 * n, 2)).astype(np.float32))
+    sim = env.sim
+    pos, goals = sim.positions.copy(), sim.goals.copy()
+    y = random_successors(sim.collision_model, sim.config)(np.concatenate([pos, goals], axis=1), np.random.default_rng(5))
+    draws = np.random.default_rng(5).integers(0, 25, size=(n, 2))  # the same stream: one draw per robot
+    reference = TwoRobotSim(sim.grid, SimConfig(), num_envs=n)
+    for w in range(n):
+        reference.reset(pos[w], goals[w], env_index=w)
+    reference.step(ActionSet(5).velocities[draws] * sim.config.vmax)
+    np.testing.assert_allclose(y[:, :2], reference.positions, atol=1e-12)
+    assert np.array_equal(y[:, 2:], goals)
+    moved = np.linalg.norm(y[:, :2] - pos, axis=-1) > 0
+    blocked_one = (moved.sum(axis=1) == 1) & (np.linalg.norm(pos - goals, axis=-1) > sim.config.goal_tolerance).all(axis=1)
+    assert blocked_one.any()  # a robot blocked alone while the other moves: the simulator's rule, not "both stay"

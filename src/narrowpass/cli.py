@@ -428,8 +428,16 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
                  "mask_rule": args.mask_rule or "any"}
     if args.algo in ("bc", "dagger") and not args.demos:
         raise ConfigError("demos", f"--algo {args.algo} needs --demos")
-    if args.algo in ("bc", "dagger") and args.demo_resets:
-        raise ConfigError("demo_resets", "--demo-resets is a PPO option")
+    if args.algo in ("bc", "dagger"):  # imitation: the PPO options would be ignored, so they are refused
+        ppo_only = (("demo_resets", "--demo-resets", 0.0), ("goal_bonus", "--goal-bonus", 0.0),
+                    ("time_penalty", "--time-penalty", 0.0), ("normalize_reward", "--normalize-reward", False),
+                    ("critic_warmup", "--critic-warmup", 0), ("init_policy", "--init-policy", None),
+                    ("shaping", "--shaping", 1.0), ("progress", "--progress", 1.0),
+                    ("all_actions", "--all-actions", False), ("maps", "--maps", "reference"),
+                    ("guidance", "--guidance", False))
+        for name, option, default in ppo_only:
+            if getattr(args, name) != default:
+                raise ConfigError(name, f"{option} is a PPO option, not one of --algo {args.algo}")
     if args.algo == "dagger":
         from narrowpass.rl.dagger import DAggerConfig, train_dagger
 

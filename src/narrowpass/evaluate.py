@@ -139,10 +139,12 @@ def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], exp
         r = planner.solve(problem, time_budget, seed=seed + i)
         length = r.cost if r.solved else math.inf
         makespan = (len(time_parameterize(r.path, step)) - 1) * SimConfig().dt if r.solved else math.inf
+        # relative to the expert only where the expert found a path (else nan, left out of medians)
+        relative_length = length / expert_lengths[i] if math.isfinite(expert_lengths[i]) else math.nan
         relative_cost = (path_true_cost(problem, r.path) / expert_costs[i]
-                         if expert_costs is not None and r.solved else math.nan)
+                         if expert_costs is not None and r.solved and math.isfinite(expert_costs[i]) else math.nan)
         rows.append(QueryResult(planner.name, i, r.solved, int(r.stats.get("blocked_moves", 0)), length,
-                                length / expert_lengths[i], makespan, r.planning_time, r.time_to_first_solution,
+                                relative_length, makespan, r.planning_time, r.time_to_first_solution,
                                 list(r.cost_history), float(r.stats.get("seconds_per_step", math.nan)), relative_cost))
     return rows
 
@@ -154,7 +156,8 @@ def summarize(rows: list[QueryResult]) -> dict:
     ok = [r for r in rows if r.success]
     med = lambda xs: float(np.median(xs)) if xs else math.inf  # noqa: E731
     return {"method": rows[0].method, "queries": len(rows), "success_rate": len(ok) / len(rows),
-            "collisions": int(sum(r.collisions for r in rows)), "relative_length": med([r.relative_length for r in ok]),
+            "collisions": int(sum(r.collisions for r in rows)),
+            "relative_length": med([r.relative_length for r in ok if math.isfinite(r.relative_length)]),
             "length": med([r.length for r in ok]), "makespan": med([r.makespan for r in ok]),
             "seconds": float(np.median([r.seconds for r in rows])),
             "time_to_first": med([r.time_to_first_solution for r in ok]),

@@ -6,6 +6,7 @@ import os
 import pickle
 import secrets
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -163,5 +164,5 @@ def load_npz_arrays(path: str | os.PathLike[str], names: tuple[str, ...], what: 
     try:
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in names}
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise error(f"{path}: not a readable {what} (truncated, or another kind of file): {exc}") from exc

@@ -77,11 +77,12 @@ def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shapin
 
 def random_successors(model: CollisionModel, config: SimConfig,
                       levels: int = 5) -> Callable[[np.ndarray, np.random.Generator], np.ndarray]:
-    """DARD's transition model on packed states ``(M, 4, 2)`` (both positions, both goals): each robot
-    not yet at its goal takes a uniformly drawn velocity of the fast learner's action set
-    (``levels`` speeds per axis, in units of ``vmax``, one step of ``vmax dt``); a joint move that
-    would collide (:meth:`CollisionModel.state_valid`) leaves both robots where they are, and a
-    robot at its goal stays (the absorbing goal). Goals are kept."""
+    """DARD's transition model on packed states ``(M, 4, 2)`` (both positions, both goals), the
+    simulator's rule (:mod:`narrowpass.sim`): each robot not yet at its goal takes a uniformly drawn
+    velocity of the fast learner's action set (``levels`` speeds per axis, one step of ``vmax dt``);
+    a robot whose straight move would hit an obstacle or the wall stays (the other still moves);
+    then, if the two synchronized moves would bring the robots into contact, every robot that tried
+    to move stays. A robot at its goal stays (the absorbing goal). Goals are kept."""
     from narrowpass.actions import ActionSet
 
     velocities = ActionSet(levels).velocities * config.step_length
@@ -90,9 +91,14 @@ def random_successors(model: CollisionModel, config: SimConfig,
         pos, goals = x[:, :2], x[:, 2:]
         step = velocities[rng.integers(0, len(velocities), size=pos.shape[:2])]  # (M, 2, 2)
         parked = np.linalg.norm(pos - goals, axis=-1) <= config.goal_tolerance
-        moved = pos + np.where(parked[..., None], 0.0, step)
-        ok = model.state_valid(moved.reshape(-1, 4))
-        return np.concatenate([np.where(ok[:, None, None], moved, pos), goals], axis=1)
+        step = np.where(parked[..., None], 0.0, step)
+        moved = pos + step
+        blocked = model.sweep_collides(pos.reshape(-1, 2), moved.reshape(-1, 2)).reshape(-1, 2)
+        moved = np.where(blocked[..., None], pos, moved)
+        contact = model.h2h_sweep_collides(pos[:, 0], moved[:, 0], pos[:, 1], moved[:, 1])
+        tried = np.any(step != 0.0, axis=-1) & ~blocked
+        moved = np.where((contact[:, None] & tried)[..., None], pos, moved)
+        return np.concatenate([moved, goals], axis=1)
 
     return successors
 

@@ -28,9 +28,11 @@ them), so DAgger is compared with PPO at the same budget. A state the expert can
 
 Files in ``out``: ``labels_<n>.npz`` (the states labelled in iteration ``n``: uint8 views, goal
 inputs, masks, targets), ``policy.pt`` (the last finished iteration's policy,
-:func:`~narrowpass.rl.masked_policy.save_masked_policy`) and ``dagger.json`` (one record per
-iteration). Every file is written atomically after its iteration; rerunning the same config
-resumes after the last finished iteration, and a larger ``iterations`` goes on.
+:func:`~narrowpass.rl.masked_policy.save_masked_policy`, with the records of the iterations it
+has seen) and ``dagger.json`` (a readable copy of those records). Every file is written
+atomically; rerunning the same config resumes after the last iteration recorded in
+``policy.pt``, and a larger ``iterations`` goes on. The expert runs on an iteration budget
+(``expert_iterations``), so its labels, and a resumed run, do not depend on the machine's load.
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ class DAggerConfig:
     label_every: int = 8  # world steps between two labelled states of a world
     candidates: int = 1  # expert solutions per labelled state (the best for c* is the label)
     expert_rounds: int = 10  # shortcut rounds improving each candidate for c* (the demonstrations' expert: 40)
-    expert_time: float = 1.0  # seconds per expert candidate
+    expert_iterations: int = 20_000  # RRT-Connect iterations per candidate: labels independent of the machine's load
     bc_epochs: int = 15  # behaviour cloning of pi_0
     epochs: int = 3  # per iteration, on the aggregate
     batch_size: int = 256
@@ -79,9 +81,8 @@ class DAggerConfig:
         if not self.demos:
             raise ConfigError("demos", "DAgger starts from demonstrations (their behaviour cloning is pi_0)")
         for name in ("iterations", "rollout_steps", "num_worlds", "label_every", "candidates", "expert_rounds",
-                     "bc_epochs", "epochs", "batch_size", "max_steps"):
+                     "expert_iterations", "bc_epochs", "epochs", "batch_size", "max_steps"):
             check_number(name, getattr(self, name), positive=True, integer=True)
-        check_number("expert_time", self.expert_time, positive=True)
         check_number("lr", self.lr, positive=True)
         check_number("seed", self.seed, nonnegative=True, integer=True)
         check_choice("scenario", self.scenario, tuple(SCENARIO_MIXES))
@@ -94,22 +95,27 @@ class DAggerConfig:
         return MaskedPolicyConfig(view_pixels=self.view_pixels, mask_rule=self.mask_rule)
 
 
-def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: np.ndarray, goals: np.ndarray, active: np.ndarray,
-                         masks: np.ndarray, velocities: np.ndarray, candidates: int, expert_rounds: int,
-                         expert_time: float, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: np.ndarray, goals: np.ndarray,
+                         active: np.ndarray, masks: np.ndarray, velocities: np.ndarray, candidates: int,
+                         expert_rounds: int, expert_iterations: int,
+                         rng: np.random.Generator) -> tuple[np.ndarray, int]:
     """``(targets (N, 2) int, failures)``: the expert's action for each robot of ``N`` joint states.
 
     ``positions``/``goals`` ``(N, 2, 2)``, ``active (N, 2)`` (robots still on their way; the others
-    get ``-1``), ``masks (N, 2, K)`` each robot's own valid actions, ``velocities (K, 2)`` the action
-    set in units of ``vmax``. The label is the valid action nearest to the robot's first step on the
-    expert's path, time-parameterized at the demonstrations' speed. States the expert finds no path
-    from get ``-1`` for both robots and are counted in ``failures``.
+    are parked and get ``-1``), ``masks (N, 2, K)`` each robot's own valid actions, ``velocities
+    (K, 2)`` the action set in units of ``vmax``. The label is the valid action nearest to the
+    robot's first step on the expert's path, time-parameterized at the demonstrations' speed. The
+    joint planner does not know that a parked robot cannot move (absorbing goal), so a path on
+    which a parked robot leaves its goal tolerance (to make way) is not one the robots can follow;
+    such states, and states the expert finds no path from, get ``-1`` for both robots and are
+    counted in ``failures``.
     """
     from narrowpass.demos.expert import ExpertConfig, expert_path
     from narrowpass.planning.smoothing import time_parameterize
     from narrowpass.planning.space import PlanningProblem
 
-    expert = ExpertConfig(mode="best", candidates=candidates, smoothing_rounds=expert_rounds, time_budget=expert_time)
+    expert = ExpertConfig(mode="best", candidates=candidates, smoothing_rounds=expert_rounds,
+                          iterations=expert_iterations)
     step = sim_config.step_length
     targets = np.full((len(positions), 2), -1, dtype=np.int64)
     failures = 0
@@ -121,8 +127,12 @@ def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: 
         if isinstance(choice, str):
             failures += 1
             continue
-        steps = time_parameterize(choice.path, expert.speed_fraction * step)
-        first = (steps[1] - steps[0]).reshape(2, 2) / step if len(steps) > 1 else np.zeros((2, 2))
+        steps = time_parameterize(choice.path, expert.speed_fraction * step).reshape(-1, 2, 2)
+        parked = ~active[n]
+        if parked.any() and (np.linalg.norm(steps[:, parked] - goals[n][parked], axis=-1) > sim_config.goal_tolerance).any():
+            failures += 1
+            continue
+        first = (steps[1] - steps[0]) / step if len(steps) > 1 else np.zeros((2, 2))
         for i in np.flatnonzero(active[n]):
             distance = np.linalg.norm(velocities - first[i], axis=1)
             targets[n, i] = int(np.where(masks[n, i], distance, np.inf).argmin())
@@ -175,8 +185,8 @@ def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: in
             t_e = time.perf_counter()
             targets, failed = expert_action_labels(sim.grid, sim.config, sim.positions.copy(), sim.goals.copy(),
                                                    sim.active.copy(), mask.reshape(w, 2, -1), pc.actions.velocities,
-                                                   config.candidates, config.expert_rounds, config.expert_time,
-                                                   expert_rng)
+                                                   config.candidates, config.expert_rounds,
+                                                   config.expert_iterations, expert_rng)
             expert_s += time.perf_counter() - t_e
             failures += failed
             rows = np.flatnonzero(targets.reshape(-1) >= 0)
@@ -204,13 +214,17 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    record_path = out / "dagger.json"
-    try:
-        records = json.loads(record_path.read_text()) if record_path.exists() else []
-    except (OSError, ValueError) as exc:
-        raise DAggerStateError(f"{record_path}: not a readable DAgger record ({exc})") from exc
-    if records and records[0].get("config") != _config_record(config):
-        raise DAggerStateError(f"{out} holds a DAgger run of another config ({record_path}); use a new --out")
+    # The finished iterations are those recorded *inside* policy.pt (written atomically with the
+    # weights), so a stop between writing the policy and dagger.json loses nothing.
+    policy, records = None, []
+    if (out / "policy.pt").exists():
+        policy, meta = load_masked_policy(out / "policy.pt")
+        records = list(meta.get("history") or [])
+        if meta.get("algo") != "dagger" or not records or records[0].get("config") != _config_record(config):
+            raise DAggerStateError(f"{out} holds another run (its policy.pt is not this DAgger config's); "
+                                   "use a new --out")
+        if policy.config != config.policy_config:
+            raise DAggerStateError(f"{out / 'policy.pt'} is not this config's policy")
     saved_threads = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(threads)
@@ -221,11 +235,7 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
         train_ids, val_ids = _split(len(ds), bc, np.random.default_rng(config.seed))
         demo_train = masked_demonstration_steps(ds, train_ids, pc.actions, pc.view_pixels, pc.mask_rule)
         demo_val = masked_demonstration_steps(ds, val_ids, pc.actions, pc.view_pixels, pc.mask_rule) if val_ids else None
-        if records:
-            policy, _ = load_masked_policy(out / "policy.pt")
-            if policy.config != pc:
-                raise DAggerStateError(f"{out / 'policy.pt'} is not this config's policy")
-        else:
+        if policy is None:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(config.seed)
                 policy = MaskedPolicy(pc)
@@ -233,7 +243,7 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
             history = fit_masked_steps(policy, demo_train, demo_val, bc, np.random.default_rng([config.seed, 0, 2]),
                                        progress)
             records = [{"iteration": 0, "config": _config_record(config), "env_steps": 0, "labels": 0,
-                        "demo_steps": int(len(demo_train[3])), "bc": history[-1], "fit_s": time.perf_counter() - t0}]
+                        "demo_steps": int(len(demo_train[3])), "bc": _best_epoch(history), "fit_s": time.perf_counter() - t0}]
             _finish_iteration(out, policy, records, config, command)
         aggregate = [demo_train] + [_load_labels(out / f"labels_{n:02d}.npz") for n in range(1, len(records))]
         for n in range(len(records), config.iterations + 1):
@@ -244,13 +254,19 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
             t0 = time.perf_counter()
             history = fit_masked_steps(policy, data, demo_val, replace(bc, epochs=config.epochs),
                                        np.random.default_rng([config.seed, n, 2]), progress)
-            record.update({"aggregate": int(len(data[3])), "bc": history[-1], "fit_s": time.perf_counter() - t0,
+            record.update({"aggregate": int(len(data[3])), "bc": _best_epoch(history), "fit_s": time.perf_counter() - t0,
                            "env_steps_total": records[-1].get("env_steps_total", 0) + record["env_steps"]})
             records.append(record)
             _finish_iteration(out, policy, records, config, command)
     finally:
         torch.set_num_threads(saved_threads)
     return out / "policy.pt"
+
+
+def _best_epoch(history: list[dict]) -> dict:
+    """The epoch whose weights behaviour cloning kept (best held-out log-likelihood; else the last)."""
+    scored = [h for h in history if "val_log_lik" in h]
+    return max(scored, key=lambda h: h["val_log_lik"]) if scored else history[-1]
 
 
 def _config_record(config: DAggerConfig) -> dict:

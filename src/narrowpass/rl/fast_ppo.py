@@ -433,10 +433,14 @@ def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer:
         raise TrainingStateError("state", f"{path}: not a fast-PPO training state")
     saved = json.loads(st["config"])
     # only the length of the run may change between a run and its resume
-    differ = [f.name for f in fields(config) if f.name != "total_timesteps" and saved.get(f.name) != getattr(config, f.name)]
+    # (a field newer than the saved state counts as its default)
+    default = {f.name: f.default for f in fields(config)}
+    differ = [name for name in default
+              if name != "total_timesteps" and saved.get(name, default[name]) != getattr(config, name)]
     if differ:
-        raise TrainingStateError(differ[0], f"{path} was trained with {differ[0]}={saved.get(differ[0])!r}, not "
-                                            f"{getattr(config, differ[0])!r}: use another --out, or the same settings")
+        name = differ[0]
+        raise TrainingStateError(name, f"{path} was trained with {name}={saved.get(name, default[name])!r}, not "
+                                       f"{getattr(config, name)!r}: use another --out, or the same settings")
     policy.load_state_dict(st["policy"])
     optimizer.load_state_dict(st["optimizer"])
     generator.set_state(st["generator"])
