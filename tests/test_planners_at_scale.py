@@ -99,12 +99,18 @@ def test_mstar_couples_where_the_robots_meet_in_the_corridor():
 
 
 def test_three_timings_add_up_and_the_map_preparation_is_paid_once():
+    from narrowpass.planning import lattice
+
     grid = tiled_narrow_passage(1, 2)  # a map no other test prepared
     p = PlanningProblem(grid, np.array([[1.0, 1.0], [9.0, 13.0]]), np.array([[9.0, 1.0], [1.0, 13.0]]))
+    before = {id(v) for v in lattice._LATTICES.values()}
     first = make_planner("astar").solve(p, 30.0, seed=0)
+    built = {id(v) for v in lattice._LATTICES.values()} - before
     second = make_planner("astar").solve(p, 30.0, seed=0)
     assert first.solved and second.solved and first.cost == second.cost
-    assert first.preparation_time > 0.05 > second.preparation_time  # the lattice is built once per map
+    # the lattice is built once per map (by structure, not by timing: CI machines differ in speed)
+    assert len(built) == 1 and {id(v) for v in lattice._LATTICES.values()} - before == built
+    assert first.preparation_time > 0 and second.preparation_time >= 0
     for name in ("rrtconnect", "rrtstar"):
         r = make_planner(name).solve(p, 0.5, seed=0)
         assert 0 < r.time_to_first_solution <= r.planning_time and r.preparation_time >= 0
