@@ -7,6 +7,25 @@ planners by :func:`register_planners`) and as an IRL proposal (:mod:`narrowpass.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+
+@contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` torch intra-op threads (``None``: leave the setting alone) and
+    give the caller's setting back. The learners train on one: torch's default oversubscribes a
+    busy machine's cores (docs/benchmarks.md, training throughput)."""
+    import torch
+
+    saved = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(saved)
+
 
 def register_planners() -> None:
     """Register the learned policy as planner ``"policy"`` with :func:`narrowpass.planning.make_planner`

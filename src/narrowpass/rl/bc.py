@@ -26,6 +26,7 @@ import torch
 from tqdm import tqdm
 
 from narrowpass.errors import ConfigError
+from narrowpass.rl import torch_threads
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -230,14 +231,9 @@ def train_masked_bc(demos: str | Path, config: BCConfig, out: str | Path, policy
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         policy = MaskedPolicy(policy_config)
-    saved_threads = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    try:
+    with torch_threads(threads):
         history = masked_behaviour_cloning(policy, ds, config, progress=progress)
-    finally:
-        torch.set_num_threads(saved_threads)
     path = Path(out) / "policy.pt"
     save_masked_policy(path, policy.eval(), {"command": command, "algo": "bc", "fit_s": time.perf_counter() - t0,
                                              "config": {**asdict(config), "demos": str(demos)}, "history": history})

@@ -48,6 +48,7 @@ import torch
 
 from narrowpass.errors import ConfigError, check_choice, check_number
 from narrowpass.fileio import atomic_write_bytes, load_npz_arrays, save_npz_arrays
+from narrowpass.rl import torch_threads
 
 if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid
@@ -225,10 +226,7 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
                                    "use a new --out")
         if policy.config != config.policy_config:
             raise DAggerStateError(f"{out / 'policy.pt'} is not this config's policy")
-    saved_threads = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         ds = load_dataset(config.demos, load_observations=False)
         pc = config.policy_config
         bc = BCConfig(epochs=config.bc_epochs, batch_size=config.batch_size, lr=config.lr, seed=config.seed)
@@ -258,8 +256,6 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
                            "env_steps_total": records[-1].get("env_steps_total", 0) + record["env_steps"]})
             records.append(record)
             _finish_iteration(out, policy, records, config, command)
-    finally:
-        torch.set_num_threads(saved_threads)
     return out / "policy.pt"
 
 

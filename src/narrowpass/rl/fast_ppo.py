@@ -63,6 +63,7 @@ import torch
 
 from narrowpass.errors import ConfigError, check_choice, check_number
 from narrowpass.fileio import atomic_write_bytes, load_torch_file
+from narrowpass.rl import torch_threads
 
 if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecEnv
@@ -254,10 +255,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "state.pt"
-    saved_threads = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
             policy = MaskedPolicy(config.policy_config)
@@ -406,8 +404,6 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
         save_masked_policy(out / "policy.pt", policy.eval(), {"command": command, "algo": "fast-ppo",
                                                               "config": asdict(config), "num_timesteps": steps})
         return out / "policy.pt"
-    finally:
-        torch.set_num_threads(saved_threads)
 
 
 def _tensor_state(d: dict) -> dict:
