@@ -185,7 +185,14 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from narrowpass.evaluate import evaluate_method, expert_reference, format_summary, held_out_problems, summarize, time_to_reach
+    from narrowpass.evaluate import (
+        cached_expert_reference,
+        evaluate_method,
+        format_summary,
+        held_out_problems,
+        summarize,
+        time_to_reach,
+    )
     from narrowpass.fileio import atomic_write_bytes
 
     out = Path(args.out)
@@ -194,16 +201,7 @@ def main() -> None:
     report, md = {}, []
     for scenario in args.scenarios.split(","):
         problems = held_out_problems(scenario, args.instances, args.first_seed)
-        cache = (Path(args.expert_cache) / f"expert_{scenario}_{args.first_seed}_{args.instances}.json"
-                 if args.expert_cache else None)
-        cached = json.loads(cache.read_text()) if cache is not None and cache.exists() else None
-        if isinstance(cached, dict):  # lengths and true costs (a plain list: lengths only, from before c*)
-            expert, expert_cost = (np.asarray(cached[k], dtype=float) for k in ("lengths", "costs"))
-        else:
-            expert, expert_cost = expert_reference(problems, with_costs=True)
-            if cache is not None:
-                cache.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_bytes(cache, json.dumps({"lengths": expert.tolist(), "costs": expert_cost.tolist()}).encode())
+        expert, expert_cost = cached_expert_reference(problems, scenario, args.first_seed, args.expert_cache)
         summaries, raw, rrtstar_rows = [], {}, None
         for name in [n for n in args.planners.split(",") if n]:
             rows = evaluate_method(name, problems, expert, args.budget, expert_costs=expert_cost)

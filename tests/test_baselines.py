@@ -79,3 +79,27 @@ def test_each_runs_environment_steps_and_wall_clock_come_from_its_own_record(tmp
     (group,) = lvp.seed_groups(summaries, training)
     assert group["seeds"] == 2 and group["success_min"] == 90.0 and group["env_steps"] == 200.0
     assert np.allclose(group["relative_cost"], (1.3, np.std([1.2, 1.4], ddof=1)))
+
+
+def test_the_expert_reference_cache_answers_fewer_queries_from_the_same_first_seed(tmp_path, monkeypatch):
+    import narrowpass.evaluate as ev
+
+    (tmp_path / "expert_swap_7_5.json").write_text(json.dumps({"lengths": [1.0, 2.0, 3.0, 4.0, 5.0],
+                                                               "costs": [1.5, 2.5, 3.5, 4.5, 5.5]}))
+    problems = [object()] * 3  # the cache is read, nothing is planned
+
+    def no_planning(*args, **kwargs):
+        raise AssertionError("the expert ran although the cache answers")
+
+    monkeypatch.setattr(ev, "expert_reference", no_planning)
+    lengths, costs = ev.cached_expert_reference(problems, "swap", 7, tmp_path)
+    np.testing.assert_array_equal(lengths, [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(costs, [1.5, 2.5, 3.5])
+    # another first seed, or more queries than cached: the expert runs, and its answer is kept
+    monkeypatch.setattr(ev, "expert_reference", lambda p, with_costs: (np.arange(len(p), dtype=float),
+                                                                       np.arange(len(p), dtype=float) + 0.5))
+    lengths, _ = ev.cached_expert_reference([object()] * 6, "swap", 7, tmp_path)
+    np.testing.assert_array_equal(lengths, np.arange(6.0))
+    assert json.loads((tmp_path / "expert_swap_7_6.json").read_text())["costs"][-1] == 5.5
+    ev.cached_expert_reference([object()] * 2, "follow", 7, tmp_path)
+    assert (tmp_path / "expert_follow_7_2.json").exists()

@@ -974,34 +974,6 @@ def test_policy_proposal_density_is_exact_and_seeded():
     np.testing.assert_allclose(s.log_q, expected, rtol=1e-4, atol=2e-2)
 
 
-def test_rl_irl_loop_grows_the_sample_sets_and_resumes(tiny_demos, tmp_path):
-    from narrowpass.irl.checkpoint import load_checkpoint
-    from narrowpass.irl.config import IRLConfig
-    from narrowpass.irl.maxent import train
-    from narrowpass.irl.samples import build_problems
-    from narrowpass.rl.loop import LoopConfig, rl_irl_loop
-    from narrowpass.rl.ppo import PPOConfig
-
-    ds, path = tiny_demos
-    irl_cfg = IRLConfig(samples_per_problem=4, paths_per_problem=1, iterations=3, hidden=8)
-    train(build_problems(ds, irl_cfg, [0, 1], progress=False), irl_cfg, tmp_path / "r.pt", progress=False,
-          meta={"train": [0, 1], "test": [2]})
-    torch.manual_seed(0)
-    save_policy(tmp_path / "p.pt", make_policy(robot_observation_space(ds.sim_config, 20.0)), {"command": "test"})
-    cfg = LoopConfig(demos=str(path), init_reward=str(tmp_path / "r.pt"), init_policy=str(tmp_path / "p.pt"), rounds=2,
-                     policy_samples=2, irl_updates=2, ppo_timesteps=64)
-    ppo = PPOConfig(num_worlds=1, n_steps=32, batch_size=32, n_epochs=1)
-    out = rl_irl_loop(cfg, tmp_path / "loop", ppo, progress=False)
-    log = json.loads((tmp_path / "loop" / "loop.json").read_text())
-    assert [r["round"] for r in log["rounds"]] == [1, 2]
-    assert [r["policy_samples_per_problem"] for r in log["rounds"]] == [2, 4]  # earlier rounds' samples stay
-    assert load_checkpoint(tmp_path / "loop" / "round_2" / "reward.pt")["iteration"] == 3 + 2 * 2
-    assert load_policy(out)[1]["config"]["reward_checkpoint"].endswith("round_2/reward.pt")
-    mtime = out.stat().st_mtime_ns
-    assert rl_irl_loop(cfg, tmp_path / "loop", ppo, progress=False) == out  # finished: nothing is redone
-    assert out.stat().st_mtime_ns == mtime and len(json.loads((tmp_path / "loop" / "loop.json").read_text())["rounds"]) == 2
-
-
 @pytest.mark.slow
 def test_irl_problem_sets_are_the_same_on_two_workers_and_planner_samples_are_expert_draws(tiny_demos):
     from narrowpass.irl.config import IRLConfig
@@ -1105,40 +1077,6 @@ def test_the_features_represent_the_expert_cost_exactly(tiny_demos):
         assert shaped["heldout_loglik"] == pytest.approx(true["heldout_loglik"], abs=0.1)
     with pytest.raises(ValueError, match="safety radius"):
         true_reward_network(cost, cfg, beta, safety_radius=0.5)
-
-
-def test_rl_irl_loop_needs_a_tracker_reward_and_starts_from_its_best_state(tiny_demos, tmp_path):
-    import io
-
-    from narrowpass.errors import ConfigError
-    from narrowpass.irl.checkpoint import load_checkpoint, load_reward
-    from narrowpass.irl.config import IRLConfig
-    from narrowpass.irl.maxent import train
-    from narrowpass.irl.samples import build_problems
-    from narrowpass.rl.loop import LoopConfig, _start_from, rl_irl_loop
-
-    ds, path = tiny_demos
-    cfg = IRLConfig(samples_per_problem=3, paths_per_problem=1, iterations=6, hidden=8, lr=0.05)
-    ps = build_problems(ds, cfg, [0, 1, 2], progress=False)
-    train(ps.subset([0, 1]), cfg, tmp_path / "r.pt", progress=False, validation=ps.subset([2]),
-          meta={"train": [0, 1], "test": [2]})
-    _start_from(tmp_path / "r.pt", tmp_path / "start.pt")
-    best, _ = load_reward(tmp_path / "r.pt")  # the best validation state
-    start = torch.load(tmp_path / "start.pt", weights_only=True)
-    assert "best" not in start
-    for k, v in best.state_dict().items():
-        np.testing.assert_array_equal(start["model"][k].numpy(), v.numpy())
-    assert load_checkpoint(tmp_path / "start.pt")["iteration"] == 6
-    # A reward relative to the planner's base measure cannot take policy rollouts.
-    ck = torch.load(tmp_path / "r.pt", weights_only=True)
-    ck["config"] = json.dumps({**json.loads(ck["config"]), "proposal": "planner"})
-    buf = io.BytesIO()
-    torch.save(ck, buf)
-    (tmp_path / "planner.pt").write_bytes(buf.getvalue())
-    save_policy(tmp_path / "p.pt", make_policy(robot_observation_space(ds.sim_config, 20.0)), {"command": "test"})
-    with pytest.raises(ConfigError, match="proposal"):
-        rl_irl_loop(LoopConfig(demos=str(path), init_reward=str(tmp_path / "planner.pt"), init_policy=str(tmp_path / "p.pt")),
-                    tmp_path / "loop", progress=False)
 
 
 class _NotPlainData:

@@ -346,6 +346,8 @@ SB3_ONLY_TRAIN_OPTIONS = (("proprioception", "--proprioception"),)
 
 def _cmd_train(args: argparse.Namespace) -> int:
     command = args.command_line  # recorded in the checkpoint
+    if args.gail_reward != "log_d" and args.reward != "gail":
+        raise ConfigError("gail_reward", "--gail-reward is the reward form of --reward gail")
     if args.learner == "fast":
         return _train_fast(args, command)
     if args.algo == "dagger":
@@ -356,6 +358,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     for name, option in (("view_pixels", "--view-pixels"), ("encoder", "--encoder"), ("mask_rule", "--mask-rule")):
         if getattr(args, name) is not None:
             raise ConfigError(name, f"{option} is an option of the fast learner (--learner fast)")
+    if args.reward == "gail":
+        raise ConfigError("reward", "--reward gail trains with the fast learner (--learner fast)")
     if args.all_actions:
         raise ConfigError("valid_actions_only", "--all-actions is an option of the fast learner (--learner fast)")
     if args.shaping != 1.0:
@@ -422,6 +426,9 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
             raise ConfigError(name, f"{option} is an option of the Stable-Baselines3 learner (--learner sb3)")
     if args.reward == "airl":
         raise ConfigError("reward", "--reward airl trains with the Stable-Baselines3 learner (--learner sb3)")
+    if args.reward == "gail" and args.goal_bonus == "auto":
+        raise ConfigError("goal_bonus", "--goal-bonus auto calibrates on a fixed reward; GAIL's changes as its "
+                                        "discriminator learns: give a number (0: none)")
     from narrowpass.rl.masked_policy import MaskedPolicyConfig
 
     policy_kw = {"view_pixels": args.view_pixels or 25, "encoder": args.encoder or "small",
@@ -467,7 +474,9 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
                                straight_progress=args.progress,
                                map_seed_first=args.map_seeds[0], map_seed_end=args.map_seeds[1],
                                reference_fraction=args.reference_fraction, episodes_per_map=args.episodes_per_map,
-                               demo_resets=args.demo_resets, demos=(args.demos or "") if args.demo_resets else "",
+                               demo_resets=args.demo_resets,
+                               demos=(args.demos or "") if args.demo_resets or args.reward == "gail" else "",
+                               gail_reward=args.gail_reward,
                                num_worlds=args.worlds or 32, seed=args.seed, **policy_kw)
         out = train_fast_ppo(config, args.out, command=command)
     print(f"policy       {out}")
@@ -514,22 +523,33 @@ def _bonus(text: str) -> float | str:
 
 
 def _cmd_rl_irl(args: argparse.Namespace) -> int:
+    from narrowpass.rl.fast_ppo import FastPPOConfig
     from narrowpass.rl.loop import LoopConfig, rl_irl_loop
-    from narrowpass.rl.ppo import PPOConfig
 
     command = args.command_line  # recorded in the loop's log
-    config = LoopConfig(demos=args.demos, init_reward=args.reward_checkpoint, init_policy=args.init_policy,
+    auto = args.goal_bonus == "auto"
+    config = LoopConfig(demos=args.demos, init_reward=args.reward_checkpoint, init_policy=args.init_policy or "",
                         rounds=args.rounds, policy_samples=args.policy_samples, irl_updates=args.irl_updates,
-                        ppo_timesteps=args.ppo_timesteps, seed=args.seed)
-    # each round swaps in its own reward checkpoint; the starting one stands in until then
-    ppo = PPOConfig(reward="learned", reward_checkpoint=args.reward_checkpoint, scenario=args.scenario,
-                    num_worlds=args.worlds, goal_bonus=args.goal_bonus)
-    out = rl_irl_loop(config, args.out, ppo, command=command, workers=args.workers)
+                        trust_region=args.trust_region, ppo_timesteps=args.ppo_timesteps, calibrate_goal_bonus=auto,
+                        eval_queries=args.eval_queries, eval_first_seed=args.eval_first_seed, seed=args.seed)
+    # the fast learner's recipe (docs/learning.md); the loop sets the reward, start, steps, seed and bonus per round
+    ppo = FastPPOConfig(reward="learned", reward_checkpoint=args.reward_checkpoint, geodesic_shaping=args.shaping,
+                        goal_bonus=0.0 if auto else float(args.goal_bonus), normalize_reward=args.normalize_reward,
+                        guidance=args.guidance, demo_resets=args.demo_resets,
+                        demos=args.demos if args.demo_resets else "", num_worlds=args.worlds)
+    out = rl_irl_loop(config, args.out, ppo, command=command, workers=args.workers, sample_cache=args.sample_cache,
+                      expert_cache=args.expert_cache)
     log = json.loads((Path(args.out) / "loop.json").read_text())
     for rec in log["rounds"]:
-        print(f"round {rec['round']}: reward ESS {rec['ess_mean']:.2f}, held-out Spearman(R, -c*) "
-              f"{rec['heldout_spearman']['pooled']:.3f}, policy samples at goal {rec['policy_samples_reached']:.0%}, "
-              f"PPO training success {rec['ppo_success']:.0%} ({rec['ppo_episodes']} episodes)")
+        line = (f"round {rec['round']}: held-out Spearman(R, -c*) {rec['spearman_pooled']:.3f} pooled, "
+                f"DARD {rec['dard']:.3f}")
+        if "records_ess" in rec:
+            line += (f", choices ESS {rec['records_ess']:.2f} (importance stratum {rec['importance_ess']:.2f}, "
+                     f"std log pi {rec['log_pi_std']:.0f})")
+        if "policy" in rec:
+            line += ", policy " + ", ".join(f"{sc} {f['success']:.0%} (c*/expert {f['cost_over_expert']:.2f})"
+                                            for sc, f in rec["policy"].items())
+        print(line)
     print(f"policy       {out}")
     return 0
 
@@ -754,9 +774,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--learner", default="fast", choices=["fast", "sb3"],
                    help="fast: the masked policy (narrowpass.rl.fast_ppo; default); sb3: the squashed-Gaussian "
                         "policy with Stable-Baselines3 (narrowpass.rl.ppo)")
-    p.add_argument("--reward", default="learned", choices=["hand", "true", "learned", "airl"],
-                   help="PPO reward (default learned); airl (sb3 learner) learns its reward adversarially from --demos")
+    p.add_argument("--reward", default="learned", choices=["hand", "true", "learned", "airl", "gail"],
+                   help="PPO reward (default learned); airl (sb3 learner) and gail (fast learner, narrowpass.rl.gail) "
+                        "learn theirs adversarially from --demos")
     p.add_argument("--reward-checkpoint", default=None, help="IRL reward for --reward learned (from 'narrowpass irl')")
+    p.add_argument("--gail-reward", default="log_d", choices=["log_d", "logit"],
+                   help="--reward gail: the policy's reward from the discriminator, log D (default; a cost) or the "
+                        "logit log D - log(1 - D) (narrowpass.rl.gail)")
     p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start (--bc-epochs 0: "
                                                  "none), for AIRL's discriminator and for --goal-bonus auto (with "
                                                  "--init-policy: only for the last two)")
@@ -820,22 +844,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
     p.set_defaults(func=_cmd_train, outputs={"out": FOLDER})
 
-    p = sub.add_parser("rl-irl", help="the RL-IRL loop: alternate MaxEnt reward updates and PPO on the learned reward "
-                                      "(needs the rl extra)",
-                       description="Each round rolls the current policy out on the reward's training problems, adds the "
-                                   "rollouts (with their exact densities) to the IRL sample sets, updates the reward and "
-                                   "trains PPO on it from the previous policy. Writes <out>/round_<r>/ and <out>/loop.json; "
-                                   "rerun the same command to resume. Needs the rl extra: pip install 'narrowpass[rl]'.")
+    p = sub.add_parser("rl-irl", help="the RL-IRL loop: the expert chooses among the policy's rollouts, the reward is "
+                                      "refitted, PPO on the learned reward (needs the rl extra)",
+                       description="Each round trains the fast learner on the current reward from the previous policy, "
+                                   "rolls the policy out on the reward's problems, offers the reaching rollouts with "
+                                   "planner draws to the expert, who chooses one (exp(-beta c*)), and refits the reward "
+                                   "(choice estimator, near the previous one) on the demonstrations and every round's "
+                                   "choices. Writes <out>/round_<r>/ and <out>/loop.json with per-round figures; rerun "
+                                   "the same command to resume. Needs the rl extra: pip install 'narrowpass[rl]'.")
     p.add_argument("--demos", required=True, help="the dataset the reward was trained on")
-    p.add_argument("--reward-checkpoint", required=True, help="starting reward, from 'narrowpass irl' (with --holdout > 0)")
-    p.add_argument("--init-policy", required=True, help="starting policy checkpoint (e.g. src/narrowpass/data/policy.pt)")
-    p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--policy-samples", type=int, default=16, help="policy rollouts per problem and round (default 16)")
-    p.add_argument("--irl-updates", type=int, default=30, help="reward updates per round (default 30)")
-    p.add_argument("--ppo-timesteps", type=int, default=50_000, help="PPO agent steps per round (default 50000)")
-    p.add_argument("--worlds", type=int, default=8, help="two-robot worlds stepped together in PPO (default 8)")
-    p.add_argument("--goal-bonus", type=float, default=0.0, help="reward on arrival added to the learned reward")
-    p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"])
+    p.add_argument("--reward-checkpoint", required=True,
+                   help="starting reward, from 'narrowpass irl --estimator choice' (with --holdout > 0)")
+    p.add_argument("--init-policy", default=None, help="masked policy to start from (default: a random initialization)")
+    p.add_argument("--rounds", type=_positive_int, default=3)
+    p.add_argument("--policy-samples", type=_positive_int, default=4,
+                   help="rollouts per problem and round offered to the expert (default 4)")
+    p.add_argument("--irl-updates", type=_positive_int, default=300, help="reward updates per round (default 300)")
+    p.add_argument("--trust-region", type=float, default=1.0,
+                   help="weight of |theta - theta_prev|^2 in the reward updates (default 1; 0 = none)")
+    p.add_argument("--ppo-timesteps", type=_positive_int, default=500_000, help="agent steps per round (default 500000)")
+    p.add_argument("--shaping", type=float, default=10.0, help="geodesic progress shaping (default 10, the recipe)")
+    p.add_argument("--goal-bonus", type=_bonus, default="auto",
+                   help="reward on arrival: a number, or 'auto' (default): calibrated on --demos for each round's reward")
+    p.add_argument("--normalize-reward", action=argparse.BooleanOptionalAction, default=True,
+                   help="scale rewards by a running return std (default on)")
+    p.add_argument("--guidance", action=argparse.BooleanOptionalAction, default=True,
+                   help="each robot observes its own shortest-path direction (default on)")
+    p.add_argument("--demo-resets", type=float, default=0.5,
+                   help="fraction of episodes started from a state along a demonstration (default 0.5)")
+    p.add_argument("--worlds", type=_positive_int, default=32, help="two-robot worlds stepped together (default 32)")
+    p.add_argument("--eval-queries", type=_positive_int, default=100,
+                   help="held-out queries per scenario for each round's policy figures (default 100)")
+    p.add_argument("--eval-first-seed", type=_non_negative_int, default=300_000)
+    p.add_argument("--sample-cache", default=None, help="the IRL sample cache folder (as for narrowpass irl)")
+    p.add_argument("--expert-cache", default=None, help="folder keeping the expert's costs of the evaluation queries")
     p.add_argument("--seed", type=_non_negative_int, default=0)
     p.add_argument("--workers", type=_positive_int, default=1, help="processes drawing the IRL samples (default 1)")
     p.add_argument("--out", default="results/rl/loop", help="output folder (default results/rl/loop)")
@@ -911,7 +953,7 @@ def _extras_needed(args: argparse.Namespace) -> list[tuple[str, str, tuple[str, 
     if command in ("irl", "irl-eval"):
         needs.append((f"narrowpass {command}", "irl", ("torch",)))
     if command in ("train", "rl-irl"):
-        ppo = command == "rl-irl" or args.algo == "ppo"  # SB3's PPO logs to TensorBoard
+        ppo = command == "train" and args.algo == "ppo"  # SB3's PPO logs to TensorBoard
         needs.append((f"narrowpass {command}", "rl", ("torch", "stable_baselines3") + ("tensorboard",) * ppo))
     planners = {"plan": [getattr(args, "planner", "")], "demos": [getattr(args, "planner", "")],
                 "evaluate": getattr(args, "methods", "").split(",")}.get(command, [])

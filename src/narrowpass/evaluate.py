@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -108,6 +109,35 @@ def expert_reference(problems: list[PlanningProblem], seed: int = 0,
         if with_costs:
             costs.append(path_true_cost(p, best))
     return (np.asarray(lengths), np.asarray(costs)) if with_costs else np.asarray(lengths)
+
+
+def cached_expert_reference(problems: list[PlanningProblem], scenario: str, first_seed: int,
+                            cache: str | Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`expert_reference` ``(lengths, c*)`` of the held-out queries ``problems`` (those of
+    :func:`held_out_problems` for ``scenario`` from ``first_seed``), kept in ``cache`` as
+    ``expert_<scenario>_<first_seed>_<n>.json``. The expert of query ``i`` is seeded by ``i``, so a
+    file for more queries from the same first seed answers fewer (its first ``n``)."""
+    import json
+
+    from narrowpass.fileio import atomic_write_bytes
+
+    n = len(problems)
+    if cache is not None:
+        cache = Path(cache)
+        for path in sorted(cache.glob(f"expert_{scenario}_{first_seed}_*.json")):
+            try:
+                m = int(path.stem.rsplit("_", 1)[1])
+            except ValueError:
+                continue
+            data = json.loads(path.read_text()) if m >= n else None
+            if isinstance(data, dict):  # lengths and costs (a plain list: lengths only, from before c*)
+                return tuple(np.asarray(data[k][:n], dtype=float) for k in ("lengths", "costs"))
+    lengths, costs = expert_reference(problems, with_costs=True)
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(cache / f"expert_{scenario}_{first_seed}_{n}.json",
+                           json.dumps({"lengths": lengths.tolist(), "costs": costs.tolist()}).encode())
+    return lengths, costs
 
 
 def path_true_cost(problem: PlanningProblem, path: np.ndarray) -> float:

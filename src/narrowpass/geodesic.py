@@ -77,14 +77,17 @@ class GeodesicDistance:
         """The distance of every lattice node to ``goal``."""
         return self._fields[self._row(goal)]
 
-    def _rows(self, goals: np.ndarray) -> np.ndarray:
+    def _rows(self, goals: np.ndarray, retry: bool = True) -> np.ndarray:
         if self._slot_goals.shape != goals.shape:
             self._slot_goals = np.full(goals.shape, np.nan)
             self._slot_rows = np.zeros(len(goals), dtype=np.int64)
         for k in np.flatnonzero((self._slot_goals != goals).any(axis=1)):
             self._slot_rows[k] = self._row(goals[k])
             if self._slot_goals.shape != goals.shape:  # the cache was cleared by that lookup: every slot again
-                return self._rows(goals)
+                if not retry:
+                    raise ValueError(f"one call asks for more distinct goals than the {self.CAPACITY} fields this "
+                                     "GeodesicDistance keeps (pass a larger capacity, or ask in smaller batches)")
+                return self._rows(goals, retry=False)
             self._slot_goals[k] = goals[k]
         return self._slot_rows
 

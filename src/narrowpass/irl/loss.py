@@ -158,6 +158,39 @@ def returns_loss(r_demo: torch.Tensor, r_samp: torch.Tensor, log_q: torch.Tensor
     return (log_z - r_demo.mean(dim=1)).mean(), ess
 
 
+class ChoiceRecords:
+    """Choices among fully observed sets: record ``n`` offered the trajectories with features
+    ``feats[n]`` ``(K, T + 1, 2, F)`` and the expert took ``chosen[n]``. Their loss
+    (:meth:`loss`) is the conditional logit's exact negative log-likelihood
+    ``-mean_n [R(tau_{n, chosen}) - log sum_k exp R(tau_{n, k})]``: the set is observed, so no
+    density of how its members were drawn is needed (McFadden 1974), whatever drew them."""
+
+    def __init__(self, feats: np.ndarray, chosen: np.ndarray) -> None:
+        import torch
+
+        feats = np.asarray(feats, dtype=np.float32)
+        chosen = np.asarray(chosen, dtype=np.int64)
+        if feats.ndim != 5 or chosen.shape != feats.shape[:1]:
+            raise ValueError(f"choice records need features (N, K, T + 1, 2, F) and one choice per record, got "
+                             f"{feats.shape} and {chosen.shape}")
+        if len(chosen) and not ((chosen >= 0) & (chosen < feats.shape[1])).all():
+            raise ValueError(f"a chosen index is outside its set of {feats.shape[1]}")
+        self.trajectories = PackedTrajectories(feats)
+        self.chosen = torch.as_tensor(chosen)
+
+    def __len__(self) -> int:
+        return len(self.chosen)
+
+    def loss(self, net: torch.nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(negative mean log-likelihood, per-record ESS of the set's softmax weights)``."""
+        import torch
+
+        r = trajectory_reward(net, self.trajectories)  # (N, K)
+        log_p = r.gather(1, self.chosen[:, None])[:, 0] - torch.logsumexp(r, dim=1)
+        w = torch.softmax(r.detach(), dim=1)
+        return -log_p.mean(), 1.0 / (w**2).sum(dim=1)
+
+
 def random_choice_sets(config: IRLConfig) -> np.ndarray | None:
     """``(choice_sets, K - 1)`` sample indices: the other candidates of the random choice sets of
     ``estimator="choice"`` (each row distinct samples; the same rows for every problem, seeded);

@@ -88,7 +88,7 @@ from tqdm import tqdm
 from narrowpass.irl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import NUM_FEATURES
-from narrowpass.irl.loss import irl_loss, loss_inputs, random_choice_sets
+from narrowpass.irl.loss import ChoiceRecords, irl_loss, loss_inputs, random_choice_sets
 from narrowpass.irl.samples import ProblemSet
 
 
@@ -116,12 +116,20 @@ def resumable_checkpoint(out: str | Path, config: IRLConfig, meta: dict | None =
 
 
 def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None, resume: bool = True,
-          progress: bool = True, meta: dict | None = None, validation: ProblemSet | None = None) -> TrainResult:
+          progress: bool = True, meta: dict | None = None, validation: ProblemSet | None = None,
+          choices: ChoiceRecords | None = None, validation_choices: ChoiceRecords | None = None,
+          anchor: dict | None = None, trust_region: float = 0.0) -> TrainResult:
     """Fit ``g_theta`` on ``problems`` by minimizing the estimator's loss; checkpoint to ``out``.
 
     With ``validation`` problems, their loss is recorded at every update (``val_loss``) and the
     returned network is the one with the lowest validation loss (early stopping; it is kept in
-    the checkpoint as ``best``, which :func:`~narrowpass.irl.checkpoint.load_reward` reads). The
+    the checkpoint as ``best``, which :func:`~narrowpass.irl.checkpoint.load_reward` reads).
+
+    ``choices`` (:class:`~narrowpass.irl.loss.ChoiceRecords`, the RL-IRL loop's expert choices among
+    observed sets) join the loss, each record weighing as much as one problem's demonstration:
+    ``(P L_demos + N L_choices) / (P + N)``, and ``validation_choices`` the validation loss alike.
+    ``trust_region > 0`` adds ``trust_region * sum (theta - anchor)^2`` over the parameters
+    (``anchor``: a state dict, e.g. the previous round's reward), a proximal step. The
     initial weights are drawn with ``torch.manual_seed(config.seed)`` inside
     ``torch.random.fork_rng``, so the caller's random state is left as it was.
     """
@@ -147,16 +155,28 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
     demo, samp, log_q, demo_log_q = loss_inputs(problems)
     val = loss_inputs(validation) if validation is not None else None
     sets = random_choice_sets(config)
+    if trust_region and anchor is None:
+        raise ValueError("a trust region needs the anchor parameters")
+    anchored = {k: v.detach().clone() for k, v in anchor.items()} if trust_region else {}
+
+    def total_loss(inputs: tuple, records: ChoiceRecords | None) -> tuple[torch.Tensor, torch.Tensor]:
+        loss, ess = irl_loss(net, *inputs, config.estimator, sets)
+        if records is not None and len(records):
+            p, n = inputs[2].shape[0], len(records)
+            loss = (p * loss + n * records.loss(net)[0]) / (p + n)
+        return loss, ess
     bar = tqdm(range(start, config.iterations), desc="IRL", unit="update", disable=not progress, initial=start,
                total=config.iterations)
     for it in bar:
         t0 = time.perf_counter()
         optimizer.zero_grad()
-        loss, ess = irl_loss(net, demo, samp, log_q, demo_log_q, config.estimator, sets)
+        loss, ess = total_loss((demo, samp, log_q, demo_log_q), choices)
         rec = {"iteration": it + 1, "loss": float(loss.detach()), "ess_mean": float(ess.mean()), "ess_min": float(ess.min())}
+        if anchored:
+            loss = loss + trust_region * sum(((prm - anchored[k]) ** 2).sum() for k, prm in net.named_parameters())
         if val is not None:  # the same parameters as "loss": before this update's step
             with torch.no_grad():
-                rec["val_loss"] = float(irl_loss(net, *val, config.estimator, sets)[0])
+                rec["val_loss"] = float(total_loss(val, validation_choices)[0])
             if best is None or rec["val_loss"] < best["val_loss"]:
                 best = {"model": {k: v.detach().clone() for k, v in net.state_dict().items()}, "iteration": it,
                         "val_loss": rec["val_loss"]}
@@ -167,7 +187,7 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
         bar.set_postfix(loss=f"{rec['loss']:.3f}", ess=f"{rec['ess_mean']:.1f}")
         if val is not None and it + 1 == config.iterations:  # the final state too
             with torch.no_grad():
-                final = float(irl_loss(net, *val, config.estimator, sets)[0])
+                final = float(total_loss(val, validation_choices)[0])
             if final < best["val_loss"]:
                 best = {"model": {k: v.detach().clone() for k, v in net.state_dict().items()}, "iteration": it + 1,
                         "val_loss": final}

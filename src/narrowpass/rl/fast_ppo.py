@@ -68,6 +68,7 @@ from narrowpass.rl import torch_threads
 if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecEnv
 
+    from narrowpass.rl.gail import Discriminator
     from narrowpass.rl.map_mix import MapMix, MapMixVecEnv
     from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig
     from narrowpass.rl.vec_env import RobotSlotVecEnv
@@ -82,7 +83,7 @@ class TrainingStateError(ConfigError):
 
 @dataclass(frozen=True)
 class FastPPOConfig:
-    reward: str = "hand"  # "hand", "true" or "learned"
+    reward: str = "hand"  # "hand", "true", "learned" or "gail" (narrowpass.rl.gail, a discriminator on demos)
     reward_checkpoint: str = ""  # the IRL reward for reward="learned"
     goal_bonus: float = 0.0  # added to a swapped-in reward on arrival
     time_penalty: float = 0.0  # subtracted from a swapped-in reward per robot-step before arrival
@@ -121,11 +122,27 @@ class FastPPOConfig:
     # fresh problem (a reset curriculum, Salimans & Chen 2018; reference map only; 0 = off)
     demo_resets: float = 0.0
     demos: str = ""
+    # reward="gail": the discriminator's hidden width, Adam step and passes over each rollout
+    disc_hidden: int = 32
+    disc_lr: float = 3e-4
+    disc_epochs: int = 1
+    gail_reward: str = "log_d"  # the policy's reward from the discriminator: "log_d" or "logit" (rl.gail)
     seed: int = 0
     checkpoint_every: int = 200_000
 
     def __post_init__(self) -> None:
-        check_choice("reward", self.reward, ("hand", "true", "learned"))
+        check_choice("reward", self.reward, ("hand", "true", "learned", "gail"))
+        if self.reward == "gail":
+            if not self.demos:
+                raise ConfigError("demos", "reward='gail' needs the demonstrations its discriminator learns from")
+            if self.maps != "reference":
+                raise ConfigError("maps", "reward='gail' trains on the reference map (maps='reference')")
+        check_number("disc_hidden", self.disc_hidden, positive=True, integer=True)
+        check_number("disc_epochs", self.disc_epochs, positive=True, integer=True)
+        check_number("disc_lr", self.disc_lr, positive=True)
+        from narrowpass.rl.gail import GAIL_REWARDS
+
+        check_choice("gail_reward", self.gail_reward, GAIL_REWARDS)
         check_choice("scenario", self.scenario, tuple(SCENARIO_MIXES))
         if self.reward == "learned" and not self.reward_checkpoint:
             raise ConfigError("reward_checkpoint", "reward='learned' needs the IRL reward checkpoint")
@@ -175,9 +192,11 @@ class FastPPOConfig:
         return MapMix((self.map_seed_first, self.map_seed_end), self.reference_fraction, self.episodes_per_map)
 
 
-def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv]:
+def make_training_env(config: FastPPOConfig, discriminator: Discriminator | None = None,
+                      ) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv]:
     """``(env with the reward wrappers, the RobotSlotVecEnv or MapMixVecEnv under them)``; across
-    maps (``maps="mix"``) each world carries its own reward wrappers, so both are the same env."""
+    maps (``maps="mix"``) each world carries its own reward wrappers, so both are the same env.
+    ``reward="gail"`` prices the steps with ``discriminator`` (:meth:`~narrowpass.rl.gail.Discriminator.reward`)."""
     from narrowpass.rl.ppo import PPOConfig, swapped_reward
     from narrowpass.rl.reward import GeodesicShaping, RewardSwapVecEnv
     from narrowpass.rl.vec_env import RobotSlotVecEnv
@@ -201,7 +220,11 @@ def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv | 
                            seed=config.seed, guidance=config.guidance, reset_states=reset_states,
                            reset_state_prob=config.demo_resets)
     env: VecEnv = base
-    if config.reward != "hand":
+    if config.reward == "gail":
+        if discriminator is None:
+            raise ValueError("reward='gail' needs its discriminator")
+        env = RewardSwapVecEnv(env, discriminator.reward, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
+    elif config.reward != "hand":
         fn = swapped_reward(PPOConfig(reward=config.reward, reward_checkpoint=config.reward_checkpoint),
                             base.sim.grid, base.sim.config)
         env = RewardSwapVecEnv(env, fn, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
@@ -271,7 +294,19 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                 raise ConfigError("init_policy", f"{config.init_policy} is a {start.config}, not the {policy.config} "
                                                  "this run trains")
             policy.load_state_dict(start.state_dict())
-        env, base = make_training_env(config)
+        discriminator = None
+        if config.reward == "gail":
+            from narrowpass.geometry import CollisionModel
+            from narrowpass.maps import narrow_passage
+            from narrowpass.rl.gail import Discriminator
+            from narrowpass.sim import SimConfig
+
+            sim_config = SimConfig(view_pixels=config.view_pixels, max_steps=config.max_steps)
+            discriminator = Discriminator(config.demos, CollisionModel(narrow_passage(), sim_config.robot_size,
+                                                                       sim_config.margin),
+                                          sim_config, hidden=config.disc_hidden, lr=config.disc_lr,
+                                          epochs=config.disc_epochs, seed=config.seed, form=config.gail_reward)
+        env, base = make_training_env(config, discriminator)
         actions = config.policy_config.actions
         velocities = torch.tensor(actions.velocities, dtype=torch.float32)
         optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
@@ -280,7 +315,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
         curve: list[dict] = []
         steps = 0
         if state_path.exists():
-            steps, obs = _restore(state_path, config, policy, optimizer, generator, base, scale, curve)
+            steps, obs = _restore(state_path, config, policy, optimizer, generator, base, scale, curve, discriminator)
         else:
             obs = env.reset()
         n, t_len = base.num_envs, config.n_steps
@@ -345,6 +380,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                 advantages[t] = gae
             returns = advantages + buf_val
             t_rollout = time.perf_counter() - t0
+            disc_stats = discriminator.update() if discriminator is not None else {}  # on this rollout's steps
 
             policy.train()
             flat = [x.reshape(batch, *x.shape[2:]) for x in (buf_img, buf_goal, buf_mask, buf_act, buf_logp, advantages,
@@ -387,13 +423,13 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
             s = np.mean(stats, axis=0)
             curve.append({"update_steps": steps, "policy_loss": float(s[0]), "value_loss": float(s[1]),
                           "entropy": float(s[2]), "approx_kl": float(s[3]), "steps_per_s": batch / elapsed,
-                          "rollout_fraction": t_rollout / elapsed})
+                          "rollout_fraction": t_rollout / elapsed, **disc_stats})
             bar.update(min(batch, config.total_timesteps - bar.n))
             if recent:
                 bar.set_postfix(success=f"{np.mean([c['success'] for c in recent]):.2f}",
                                 refused=f"{np.mean([c['refused'] for c in recent]):.1f}", sps=f"{batch / elapsed:.0f}")
             if steps >= next_save or steps >= config.total_timesteps:
-                _save(state_path, config, policy, optimizer, generator, base, scale, curve, steps)
+                _save(state_path, config, policy, optimizer, generator, base, scale, curve, steps, discriminator)
                 # the policy so far, to evaluate while training goes on
                 atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
                 save_masked_policy(out / "policy.pt", policy.eval(), {"command": command, "algo": "fast-ppo",
@@ -411,11 +447,14 @@ def _tensor_state(d: dict) -> dict:
 
 
 def _save(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: torch.optim.Optimizer,
-          generator: torch.Generator, base: RobotSlotVecEnv, scale: ReturnScale | None, curve: list, steps: int) -> None:
+          generator: torch.Generator, base: RobotSlotVecEnv, scale: ReturnScale | None, curve: list, steps: int,
+          discriminator: Discriminator | None = None) -> None:
     state = {"format": "narrowpass-fast-ppo-state", "version": 1, "config": json.dumps(asdict(config)),
              "policy": policy.state_dict(), "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
              "env": _tensor_state(base.state()), "scale": json.dumps(scale.state() if scale else None),
              "curve": json.dumps(curve), "steps": int(steps)}
+    if discriminator is not None:
+        state["discriminator"] = discriminator.state()
     buf = io.BytesIO()
     torch.save(state, buf)
     atomic_write_bytes(path, buf.getvalue())
@@ -423,7 +462,7 @@ def _save(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: to
 
 def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: torch.optim.Optimizer,
              generator: torch.Generator, base: RobotSlotVecEnv, scale: ReturnScale | None,
-             curve: list) -> tuple[int, dict]:
+             curve: list, discriminator: Discriminator | None = None) -> tuple[int, dict]:
     st = load_torch_file(path, "fast-PPO training state", TrainingStateError)
     if not isinstance(st, dict) or st.get("format") != "narrowpass-fast-ppo-state" or st.get("version") != 1:
         raise TrainingStateError("state", f"{path}: not a fast-PPO training state")
@@ -442,6 +481,10 @@ def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer:
     generator.set_state(st["generator"])
     if scale is not None:
         scale.set_state(json.loads(st["scale"]))
+    if discriminator is not None:
+        if "discriminator" not in st:
+            raise TrainingStateError("state", f"{path}: holds no GAIL discriminator")
+        discriminator.set_state(st["discriminator"])
     curve.extend(json.loads(st["curve"]))
     obs = base.set_state({k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in st["env"].items()})
     return int(st["steps"]), obs

@@ -1,78 +1,104 @@
-"""The RL-IRL loop (seed Fig. 2; docs/irl.md, docs/learning.md): alternate reward updates and policy updates,
-feeding the policy's rollouts back into the IRL sample sets.
+"""The RL-IRL loop (seed Fig. 2; docs/learning.md "The RL-IRL loop"): PPO on the learned reward,
+the policy's rollouts back to IRL, the reward refitted, and again.
 
-Start: a MaxEnt reward checkpoint (``narrowpass irl``; its settings and its training/held-out
-split are reused) and a policy checkpoint. Round ``r = 1 .. rounds``:
+Start: a MaxEnt reward fitted on planner samples (``narrowpass irl --estimator choice``, with a
+training / validation / held-out split; its settings are reused) and optionally a masked policy
+(``""``: PPO starts from a random initialization). Round ``r = 1 .. rounds``:
 
-1. **Samples.** Roll the current policy out ``policy_samples`` times on every training problem
-   (:class:`~narrowpass.rl.policy_proposal.PolicyProposal`, seeded by ``[seed, r]``), each rollout
-   with its exact density under that policy, and add them to the problems' sample sets. Samples
-   of earlier rounds stay: every stratum keeps its own proposal's density, which keeps the
-   estimate of ``Z`` unbiased (:func:`narrowpass.irl.samples.with_samples`), and is the
-   "sample buffer" of Guided Cost Learning.
-2. **Reward.** ``irl_updates`` more updates of the MaxEnt loss from the previous round's reward
-   (:func:`narrowpass.irl.maxent.train` resumed with a larger ``iterations``; round 1 starts from
-   the initial checkpoint's best validation state when it has one). The initial reward must use
-   the tracker proposals (``proposal="trackers"``): policy rollouts carry densities over actions.
-3. **Policy.** ``ppo_timesteps`` PPO steps on the new reward (``reward="learned"``), starting
-   from the previous round's policy.
+1. **Policy.** ``ppo_timesteps`` agent steps of the fast learner (:mod:`narrowpass.rl.fast_ppo`,
+   the settings of ``ppo``) on reward ``R_{r-1}``, from the previous round's policy.
+2. **Rollouts.** ``policy_samples`` rollouts of the new policy on every problem of the split
+   (:class:`~narrowpass.rl.policy_proposal.MaskedPolicyRollouts`, seeded by ``[seed, r]``), each
+   with the exact probability ``pi(tau)`` of its actions.
+3. **The expert's choices.** For every training and validation problem, the expert is offered a
+   set of ``K = choice_candidates`` solutions: the rollouts that reached both goals, and fresh
+   draws of its planner for the rest (from the problem's planner samples); it takes one with
+   probability ``exp(-beta c*) / sum exp(-beta c*)``, the same Boltzmann choice among ``K``
+   candidates that made the demonstrations (:mod:`narrowpass.demos.expert`), with ``c*`` of the
+   executed trajectories (:func:`narrowpass.irl.metrics.true_returns`). Records of every round
+   are kept (aggregated).
+4. **Reward.** ``irl_updates`` more updates of the choice estimator's loss from ``R_{r-1}``:
+   the demonstrations with sampled alternatives (:mod:`narrowpass.irl.maxent`), plus the observed
+   choices' exact conditional-logit likelihood (:class:`~narrowpass.irl.loss.ChoiceRecords`), with
+   a proximal term ``trust_region * |theta - theta_{r-1}|^2`` and early stopping on the
+   validation problems' demonstrations and choices. This is ``R_r``.
 
-Every round writes ``<out>/round_<r>/`` (``samples.npz``, ``reward.pt``, ``ppo/``) and appends to
-``<out>/loop.json``: the effective sample size and loss of the reward updates, the Spearman
-correlation of the reward with ``-c*`` on the held-out problems' tracker samples, and the policy's
-training success rate. A finished round is never redone, so rerunning the same command resumes
-after the last finished one (and PPO and IRL resume inside an unfinished round); a larger
-``rounds`` runs more.
+Why not the policy's rollouts as an importance-sampling stratum (what this loop did before,
+and the design's third proposal): the weight of a rollout is ``exp(R(tau)) / pi(tau)`` over a
+whole trajectory of about 300 steps of two robots, and ``log pi(tau)`` spreads by tens of nats
+between rollouts of the same problem (measured each round: ``log_pi_std``), so one rollout takes
+all the weight (``importance_ess`` about 1). A density of the planner's draws, which a mixture with the
+balance heuristic would need, does not exist in closed form (RRT-Connect), and the choice
+estimator's base measure is the planner's. An observed choice needs no density of how the set
+was drawn: the policy's rollouts enter the likelihood as candidates the expert turned down or
+took, which is what tells the reward about the places the policy goes.
+
+Each round writes ``<out>/round_<r>/`` (``ppo/``, ``rollouts.npz``, ``choices.npz``,
+``reward.pt``) and appends to ``<out>/loop.json``: the reward's held-out Spearman with ``-c*``
+(on planner samples, and on planner samples together with the policy's rollouts), EPIC and
+DARD to the true reward, the held-out log-likelihood, the choice records' and the importance
+stratum's ESS, and the policy's success, refused moves, and path length and true cost relative
+to the expert's (:func:`policy_figures`) on ``eval_queries`` held-out queries of each scenario
+(seeds from ``eval_first_seed``). Round 0 is the starting reward (and policy, when given).
+``<out>/loop.png`` plots the rounds (:func:`plot_loop`). Every step resumes: a finished round is not
+redone, PPO and IRL resume inside one, and a larger ``rounds`` runs more.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from narrowpass.errors import ConfigError
+from narrowpass.errors import ConfigError, check_number
 from narrowpass.fileio import atomic_write_bytes, load_npz_arrays, load_torch_file, save_npz_arrays
 
 if TYPE_CHECKING:
-    from narrowpass.rl.ppo import PPOConfig
+    import torch
+
+    from narrowpass.cost import ExpertCost
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.irl.samples import ProblemSet
+    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.sim import SimConfig
+
+EVAL_SCENARIOS = ("swap", "follow")
 
 
 @dataclass(frozen=True)
 class LoopConfig:
     demos: str
-    init_reward: str  # MaxEnt reward checkpoint (narrowpass irl) with a held-out split
-    init_policy: str  # policy checkpoint the first round's PPO starts from
+    init_reward: str  # MaxEnt reward checkpoint (narrowpass irl, choice estimator) with a held-out split
+    init_policy: str = ""  # masked policy the first round's PPO starts from ("" = random initialization)
     rounds: int = 3
-    policy_samples: int = 16  # rollouts per training problem and round
-    irl_updates: int = 30
-    ppo_timesteps: int = 50_000
+    policy_samples: int = 4  # rollouts per problem and round, offered to the expert with planner draws
+    irl_updates: int = 300
+    trust_region: float = 1.0  # weight of |theta - theta_prev|^2 in the reward updates (0 = none)
+    ppo_timesteps: int = 500_000
+    calibrate_goal_bonus: bool = True  # each round's arrival bonus calibrated on the demos (--goal-bonus auto)
+    eval_queries: int = 100  # held-out queries per scenario for the policy's figures each round
+    eval_first_seed: int = 300_000
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("rounds", "policy_samples", "irl_updates", "ppo_timesteps"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
-                raise ConfigError(name, f"must be a positive integer, got {v!r}")
-        for name in ("demos", "init_reward", "init_policy"):
+        for name in ("rounds", "policy_samples", "irl_updates", "ppo_timesteps", "eval_queries"):
+            check_number(name, getattr(self, name), positive=True, integer=True)
+        for name in ("eval_first_seed", "seed"):
+            check_number(name, getattr(self, name), nonnegative=True, integer=True)
+        check_number("trust_region", self.trust_region, nonnegative=True)
+        if not isinstance(self.calibrate_goal_bonus, bool):
+            raise ConfigError("calibrate_goal_bonus", f"must be True or False, got {self.calibrate_goal_bonus!r}")
+        for name in ("demos", "init_reward"):
             if not getattr(self, name):
                 raise ConfigError(name, "is required")
 
 
-def _save_samples(path: Path, positions: np.ndarray, log_q: np.ndarray) -> None:
-    save_npz_arrays(path, positions=positions, log_q=log_q)
-
-
-def _load_samples(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    f = load_npz_arrays(path, ("positions", "log_q"), "policy sample file; delete the round folder", _SamplesError)
-    return f["positions"], f["log_q"]
-
-
-class _SamplesError(ConfigError):
+class _RoundFileError(ConfigError):
     def __init__(self, message: str) -> None:
         super().__init__("out", message)
 
@@ -92,96 +118,338 @@ def _start_from(src: Path, dst: Path) -> None:
     atomic_write_bytes(dst, buf.getvalue())
 
 
-def rl_irl_loop(config: LoopConfig, out: str | Path, ppo_config: PPOConfig | None = None, progress: bool = True,
-                command: str = "", workers: int = 1) -> Path:
-    """Run (or resume) the loop; returns the last round's policy checkpoint."""
+def expert_choices(set_positions: np.ndarray, goals: np.ndarray, model: CollisionModel, cost: ExpertCost,
+                   goal_tolerance: float, beta: float, rng: np.random.Generator) -> np.ndarray:
+    """The Boltzmann expert's pick in each offered set ``(N, K, T + 1, 2, 2)`` of problems with goals
+    ``(N, 2, 2)``: index ``k`` with probability ``exp(-beta c*_k) / sum_j exp(-beta c*_j)``."""
+    from narrowpass.demos.expert import boltzmann_probabilities
+    from narrowpass.irl.metrics import true_returns
+
+    c = -true_returns(set_positions, goals, model, cost, goal_tolerance)  # (N, K)
+    return np.array([rng.choice(c.shape[1], p=boltzmann_probabilities(row, beta)) for row in c], dtype=np.int64)
+
+
+def offered_sets(rollouts: np.ndarray, reached: np.ndarray, planner_samples: np.ndarray, size: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sets offered to the expert: for each problem, its rollouts that reached both goals
+    (``rollouts (P, n, T + 1, 2, 2)``, ``reached (P, n)``; at most ``size - 1``) and fresh planner
+    draws (``planner_samples (P, J, T + 1, 2, 2)``, without replacement) for the rest, in a random
+    order. Returns ``(sets (N, size, T + 1, 2, 2), problem (N,), from_policy (N, size))``; a
+    problem with no reaching rollout offers nothing."""
+    sets, problem, tags = [], [], []
+    for p in range(len(rollouts)):
+        own = rollouts[p][reached[p]][: size - 1]
+        if not len(own):
+            continue
+        draws = planner_samples[p][rng.choice(planner_samples.shape[1], size=size - len(own), replace=False)]
+        order = rng.permutation(size)
+        sets.append(np.concatenate([own, draws])[order])
+        tags.append((np.arange(size) < len(own))[order])
+        problem.append(p)
+    if not sets:
+        return (np.zeros((0, size, *rollouts.shape[2:])), np.zeros(0, dtype=np.int64), np.zeros((0, size), dtype=bool))
+    return np.stack(sets), np.asarray(problem, dtype=np.int64), np.stack(tags)
+
+
+def importance_stratum_ess(r: np.ndarray, log_q: np.ndarray) -> np.ndarray:
+    """Per problem, the ESS ``1 / sum w^2`` of the normalized weights ``w ∝ exp(R - log q)`` of its
+    rollouts (``(P, n)`` each): what the policy's stratum would give the importance estimator."""
+    logw = r - log_q
+    w = np.exp(logw - logw.max(axis=1, keepdims=True))
+    w /= w.sum(axis=1, keepdims=True)
+    return 1.0 / (w**2).sum(axis=1)
+
+
+def policy_figures(policy_path: Path, queries: int, first_seed: int, expert_cache: str | Path | None = None,
+                   progress: bool = True) -> dict:
+    """The policy alone on ``queries`` held-out queries of each scenario (seeds from ``first_seed``):
+    success, refused moves per query, and the solved queries' median path length and true cost
+    ``c*`` relative to the expert's (:func:`narrowpass.evaluate.cached_expert_reference`), as in
+    ``benchmarks/learning_vs_planning.py``."""
+    from narrowpass.evaluate import cached_expert_reference, evaluate_method, held_out_problems, summarize
+
+    out = {}
+    for scenario in EVAL_SCENARIOS:
+        problems = held_out_problems(scenario, queries, first_seed)
+        lengths, costs = cached_expert_reference(problems, scenario, first_seed, expert_cache)
+        rows = evaluate_method("policy", problems, lengths, 30.0, seed=first_seed, progress=progress,
+                               expert_costs=costs, checkpoint=str(policy_path))
+        s = summarize(rows)
+        out[scenario] = {"success": s["success_rate"], "refused_per_query": s["collisions"] / len(rows),
+                         "length_over_expert": s["relative_length"], "cost_over_expert": s["relative_cost"]}
+    return out
+
+
+def plot_loop(logs: dict[str, dict], path: str | Path) -> Path:
+    """``loop.png``: per round, the reward's held-out Spearman and DARD, the policy's held-out success
+    per scenario, and the ESS of the choice records against the importance stratum's; one line per
+    run of ``logs`` (name -> ``loop.json`` content)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    from narrowpass.envs.render import save_figure
+
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.4))
+    for i, (name, log) in enumerate(logs.items()):
+        c = f"C{i}"
+        rounds = log["rounds"]
+        r = [x["round"] for x in rounds]
+        axes[0].plot(r, [x["spearman_pooled"] for x in rounds], "o-", color=c, label=name)
+        axes[1].plot(r, [x["dard"] for x in rounds], "o-", color=c, label=name)
+        played = [x for x in rounds if "policy" in x]
+        for sc, style in zip(EVAL_SCENARIOS, ("o-", "s--")):
+            axes[2].plot([x["round"] for x in played], [100 * x["policy"][sc]["success"] for x in played], style,
+                         color=c, label=f"{name} {sc}")
+        chosen = [x for x in rounds if "importance_ess" in x]
+        axes[3].plot([x["round"] for x in chosen], [x["records_ess"] for x in chosen], "o-", color=c,
+                     label=f"{name} choices")
+        axes[3].plot([x["round"] for x in chosen], [x["importance_ess"] for x in chosen], "x:", color=c,
+                     label=f"{name} IS stratum")
+    for ax, title in zip(axes, ("held-out Spearman(R, -c*)", "DARD to the true reward", "policy alone, held-out success %",
+                                "ESS per problem")):
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("round")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    axes[2].legend(fontsize=6)
+    axes[3].legend(fontsize=6)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _save_round_file(path: Path, **arrays: np.ndarray) -> None:
+    save_npz_arrays(path, **arrays)
+
+
+def _load_round_file(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    return load_npz_arrays(path, keys, "loop round file; delete it to redo that step", _RoundFileError)
+
+
+_ROLLOUT_KEYS = ("train_positions", "train_log_q", "train_reached", "validation_positions", "validation_log_q",
+                 "validation_reached", "test_positions", "test_reached")
+_CHOICE_KEYS = ("train_sets", "train_chosen", "train_from_policy", "validation_sets", "validation_chosen",
+                "validation_from_policy")
+_SET_BY_LOOP = ("reward", "reward_checkpoint", "init_policy", "total_timesteps", "seed", "goal_bonus")
+
+
+def spearman_with_rollouts(net: torch.nn.Module, held_out: ProblemSet, rollouts: np.ndarray, reached: np.ndarray,
+                            model: CollisionModel, sim_config: SimConfig, cost: ExpertCost,
+                            safety_radius: float) -> dict[str, float]:
+    """Spearman of ``R`` with ``-c*`` on the held-out problems' planner samples together with the
+    policy's rollouts that reached both goals (pooled, and per problem), and on those rollouts alone."""
+    import torch
+    from scipy.stats import spearmanr
+
+    from narrowpass.irl.loss import PackedTrajectories, trajectory_reward
+    from narrowpass.irl.metrics import true_returns
+    from narrowpass.irl.samples import problem_features
+
+    feats = problem_features(model, sim_config, rollouts, held_out.goals, safety_radius)
+    with torch.no_grad():
+        r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)
+        r_plan = trajectory_reward(net, PackedTrajectories(held_out.sample_feats)).numpy().astype(np.float64)
+    t_roll = true_returns(rollouts, held_out.goals, model, cost, sim_config.goal_tolerance)
+    t_plan = true_returns(held_out.sample_positions, held_out.goals, model, cost, sim_config.goal_tolerance)
+    per, pooled_r, pooled_t = [], [], []
+    for p in range(len(rollouts)):
+        r = np.concatenate([r_plan[p], r_roll[p][reached[p]]])
+        t = np.concatenate([t_plan[p], t_roll[p][reached[p]]])
+        per.append(spearmanr(r, t).statistic)
+        pooled_r.append(r)
+        pooled_t.append(t)
+    only = spearmanr(r_roll[reached], t_roll[reached]).statistic if reached.sum() > 2 else math.nan
+    return {"spearman_with_rollouts_pooled": float(spearmanr(np.concatenate(pooled_r), np.concatenate(pooled_t)).statistic),
+            "spearman_with_rollouts_per_problem": float(np.nanmean(per)), "spearman_rollouts_only": float(only)}
+
+
+def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None = None, progress: bool = True,
+                command: str = "", workers: int = 1, sample_cache: str | Path | None = None,
+                expert_cache: str | Path | None = None) -> Path:
+    """Run (or resume) the loop; returns the last round's policy checkpoint. ``ppo``: the fast
+    learner's settings (reward shaping, normalization, guidance, resets, ...) except those the loop
+    sets each round (the reward, the starting policy, the steps, the seed and the calibrated goal
+    bonus); ``sample_cache``: the IRL sample cache (``narrowpass irl --sample-cache``);
+    ``expert_cache``: where the expert's reference costs of the evaluation queries are kept."""
     import torch
 
     from narrowpass.demos import load_dataset
     from narrowpass.demos.expert import ExpertConfig
     from narrowpass.geometry import CollisionModel
-    from narrowpass.irl.checkpoint import load_checkpoint
-    from narrowpass.irl.loss import trajectory_reward
+    from narrowpass.irl.checkpoint import load_checkpoint, load_reward
+    from narrowpass.irl.evaluate import validation_rows
+    from narrowpass.irl.loss import ChoiceRecords, PackedTrajectories, random_choice_sets, trajectory_reward
     from narrowpass.irl.maxent import train
-    from narrowpass.irl.metrics import spearman, true_returns
-    from narrowpass.irl.samples import build_problems, problem_features, with_samples
-    from narrowpass.rl.policy import load_policy, uses_proprioception
-    from narrowpass.rl.policy_proposal import PolicyProposal
-    from narrowpass.rl.ppo import PPOConfig, train_ppo
+    from narrowpass.irl.samples import build_problems, problem_features
+    from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
+    from narrowpass.rl.masked_policy import load_masked_policy
+    from narrowpass.rl.policy_proposal import MaskedPolicyRollouts
+    from narrowpass.rl.ppo import PPOConfig, calibrated_goal_bonus
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    ppo_base = ppo or FastPPOConfig(reward="learned", reward_checkpoint=config.init_reward)
+    settings = {"loop": {k: v for k, v in asdict(config).items() if k != "rounds"},
+                "ppo": {k: v for k, v in asdict(ppo_base).items() if k not in _SET_BY_LOOP}}
     log_path = out / "loop.json"
-    log = json.loads(log_path.read_text()) if log_path.exists() else {"config": asdict(config), "rounds": []}
-    if {**log["config"], "rounds": 0} != {**asdict(config), "rounds": 0}:
+    log = json.loads(log_path.read_text()) if log_path.exists() else {**settings, "rounds": []}
+    if {k: log.get(k) for k in settings} != json.loads(json.dumps(settings)):
         raise ConfigError("out", f"{log_path} was written with other settings; use another --out or the same settings "
                                  f"(only rounds may change, to run more)")
-    log["config"] = asdict(config)
-    if len(log["rounds"]) >= config.rounds:
+    if len(log["rounds"]) > config.rounds:  # round 0 is the start
         return out / f"round_{config.rounds}" / "ppo" / "policy.pt"
+
     ds = load_dataset(config.demos, load_observations=False)
     init = load_checkpoint(config.init_reward)
     irl_cfg = init["config"]
-    if irl_cfg.proposal != "trackers":
-        # Policy rollouts carry a density over actions; planner samples one relative to the planner.
-        raise ConfigError("init_reward", f"{config.init_reward} was trained with proposal={irl_cfg.proposal!r}; the loop "
-                                         f"adds policy rollouts, whose densities need proposal='trackers'")
-    train_ids, test_ids = init["meta"].get("train"), init["meta"].get("test")
-    if not train_ids or not test_ids:
+    if irl_cfg.estimator != "choice":
+        raise ConfigError("init_reward", f"{config.init_reward} was trained with estimator={irl_cfg.estimator!r}; the "
+                                         "loop's records are the expert's choices among K candidates, which extend the "
+                                         "choice estimator (narrowpass irl --estimator choice)")
+    split = {k: list(init["meta"].get(k) or []) for k in ("train", "validation", "test")}
+    if not split["train"] or not split["test"]:
         raise ConfigError("init_reward", f"{config.init_reward} records no training/held-out split (train it with "
                                          f"narrowpass irl --holdout > 0)")
-    problems = build_problems(ds, irl_cfg, train_ids, progress=progress, workers=workers)
-    held_out = build_problems(ds, irl_cfg, test_ids, progress=progress, workers=workers)
+    sets = {k: build_problems(ds, irl_cfg, ids, progress=progress, workers=workers, cache=sample_cache)
+            for k, ids in split.items() if ids}
     model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
-    cost = ExpertConfig.from_dict(ds.expert).cost
-    truth = true_returns(held_out.sample_positions, held_out.goals, model, cost, ds.sim_config.goal_tolerance)
-    starts = problems.demo_positions[:, 0]
-    ppo_base = ppo_config or PPOConfig()
-    # the policy keeps the observation it started with (a proprioceptive one keeps its motion input)
-    start_policy, _ = load_policy(config.init_policy)
-    ppo_base = replace(ppo_base, proprioception=ppo_base.proprioception or uses_proprioception(start_policy))
-    reward_path, policy_path = Path(config.init_reward), Path(config.init_policy)
-    iterations = int(init["iteration"])
+    expert = ExpertConfig.from_dict(ds.expert)
+    choice_sets = random_choice_sets(irl_cfg)
+
+    def reward_figures(net: torch.nn.Module, rollouts: dict[str, np.ndarray] | None) -> dict:
+        row = validation_rows(sets["test"], {"reward": net}, model, ds.sim_config, expert.cost, irl_cfg.safety_radius,
+                              seed=config.seed, estimator=irl_cfg.estimator, choice_sets=choice_sets)[0]
+        fig = {k: row[k] for k in ("spearman_pooled", "spearman_per_problem", "epic", "dard", "heldout_loglik")}
+        if rollouts is not None:
+            fig.update(spearman_with_rollouts(net, sets["test"], rollouts["test_positions"], rollouts["test_reached"],
+                                               model, ds.sim_config, expert.cost, irl_cfg.safety_radius))
+        return fig
+
+    def draw_rollouts(policy_path: Path, r: int) -> dict[str, np.ndarray]:
+        policy, _ = load_masked_policy(policy_path)
+        sampler = MaskedPolicyRollouts(policy, ds.sim_config)
+        rng = np.random.default_rng([config.seed, r])
+        n = config.policy_samples
+        res = {}
+        for k in ("train", "validation", "test"):
+            p = len(split[k])
+            if not p:
+                res.update({f"{k}_positions": np.zeros((0, n, irl_cfg.horizon + 1, 2, 2)), f"{k}_log_q": np.zeros((0, n)),
+                            f"{k}_reached": np.zeros((0, n), dtype=bool)})
+                continue
+            ps = sets[k]
+            pos, lq, reached = sampler.sample(ds.grid, ps.demo_positions[:, 0], ps.goals, n, irl_cfg.horizon, rng)
+            res.update({f"{k}_positions": pos.reshape(p, n, *pos.shape[1:]), f"{k}_log_q": lq.reshape(p, n),
+                        f"{k}_reached": reached.reshape(p, n)})
+        res.pop("test_log_q")
+        return res
+
+    def choice_records(choices: list[dict], k: str) -> ChoiceRecords | None:
+        parts = [(c[f"{k}_sets"], c[f"{k}_problem_goals"], c[f"{k}_chosen"]) for c in choices if len(c[f"{k}_chosen"])]
+        if not parts:
+            return None
+        pos = np.concatenate([p[0] for p in parts])
+        goals = np.concatenate([p[1] for p in parts])
+        n, size = pos.shape[:2]
+        feats = problem_features(model, ds.sim_config, pos.reshape(n * size, 1, *pos.shape[2:]),
+                                 np.repeat(goals, size, axis=0), irl_cfg.safety_radius)
+        return ChoiceRecords(feats.reshape(n, size, *feats.shape[2:]), np.concatenate([p[2] for p in parts]))
+
+    def load_choices(rdir: Path) -> dict:
+        c = _load_round_file(rdir / "choices.npz", (*_CHOICE_KEYS, "train_problem", "validation_problem"))
+        for k in ("train", "validation"):
+            c[f"{k}_problem_goals"] = sets[k].goals[c[f"{k}_problem"]] if k in sets else np.zeros((0, 2, 2))
+        return c
+
+    if not log["rounds"]:  # round 0: the starting reward (and policy)
+        net0, _ = load_reward(config.init_reward)
+        rec0 = {"round": 0, "reward": str(config.init_reward), **reward_figures(net0, None)}
+        if config.init_policy:
+            rec0["policy"] = policy_figures(Path(config.init_policy), config.eval_queries, config.eval_first_seed,
+                                            expert_cache, progress)
+        log["rounds"].append(rec0)
+        atomic_write_bytes(log_path, json.dumps(log, indent=2).encode())
+
+    reward_path, policy_path = Path(config.init_reward), config.init_policy
+    choices: list[dict] = []
     for r in range(1, config.rounds + 1):
         rdir = out / f"round_{r}"
         rdir.mkdir(exist_ok=True)
-        # 1. samples of the current policy, with their exact densities
-        samples_path = rdir / "samples.npz"
-        if not samples_path.exists():
-            policy, _ = load_policy(policy_path)
-            s = PolicyProposal(policy, ds.sim_config).sample(ds.grid, starts, problems.goals, config.policy_samples,
-                                                             irl_cfg.horizon, np.random.default_rng([config.seed, r]))
-            p = len(problems)
-            _save_samples(samples_path, s.positions.reshape(p, config.policy_samples, *s.positions.shape[1:]),
-                          s.log_q.reshape(p, config.policy_samples))
-        pos, log_q = _load_samples(samples_path)
-        problems = with_samples(problems, problem_features(model, ds.sim_config, pos, problems.goals,
-                                                           irl_cfg.safety_radius), log_q, pos)
-        iterations += config.irl_updates
-        if r <= len(log["rounds"]):  # finished earlier
-            reward_path, policy_path = rdir / "reward.pt", rdir / "ppo" / "policy.pt"
+        if r < len(log["rounds"]):  # finished earlier: its records still count
+            choices.append(load_choices(rdir))
+            reward_path, policy_path = rdir / "reward.pt", str(rdir / "ppo" / "policy.pt")
             continue
-        # 2. reward updates from the previous round's reward, on the grown sample sets
+        # 1. PPO on R_{r-1} from the previous policy
+        bonus = ppo_base.goal_bonus
+        if config.calibrate_goal_bonus:
+            bonus = round(calibrated_goal_bonus(PPOConfig(reward="learned", reward_checkpoint=str(reward_path)),
+                                                config.demos), 3)
+        ppo_cfg = replace(ppo_base, reward="learned", reward_checkpoint=str(reward_path), init_policy=str(policy_path),
+                          total_timesteps=config.ppo_timesteps, seed=config.seed * 1_000 + r, goal_bonus=bonus)
+        new_policy = train_fast_ppo(ppo_cfg, rdir / "ppo", progress=progress, command=command)
+        # 2. rollouts of the new policy, with log pi(tau)
+        roll_path = rdir / "rollouts.npz"
+        if not roll_path.exists():
+            _save_round_file(roll_path, **draw_rollouts(new_policy, r))
+        rollouts = _load_round_file(roll_path, _ROLLOUT_KEYS)
+        # 3. the expert's choices among the reached rollouts and planner draws
+        choice_path = rdir / "choices.npz"
+        if not choice_path.exists():
+            rng = np.random.default_rng([config.seed, r, 1])
+            arrays = {}
+            for k in ("train", "validation"):
+                size = irl_cfg.choice_candidates
+                if k not in sets:
+                    arrays.update({f"{k}_sets": np.zeros((0, size, irl_cfg.horizon + 1, 2, 2)),
+                                   f"{k}_chosen": np.zeros(0, dtype=np.int64), f"{k}_from_policy": np.zeros((0, size), bool),
+                                   f"{k}_problem": np.zeros(0, dtype=np.int64)})
+                    continue
+                offered, problem, from_policy = offered_sets(rollouts[f"{k}_positions"], rollouts[f"{k}_reached"],
+                                                             sets[k].sample_positions, size, rng)
+                chosen = expert_choices(offered, sets[k].goals[problem], model, expert.cost, ds.sim_config.goal_tolerance,
+                                        expert.beta, rng) if len(offered) else np.zeros(0, dtype=np.int64)
+                arrays.update({f"{k}_sets": offered, f"{k}_chosen": chosen, f"{k}_from_policy": from_policy,
+                               f"{k}_problem": problem})
+            _save_round_file(choice_path, **arrays)
+        choices.append(load_choices(rdir))
+        # 4. R_r: the choice estimator on the demonstrations and every round's choices, near R_{r-1}
         new_reward = rdir / "reward.pt"
+        start_iteration = int(load_checkpoint(reward_path)["iteration"])
         if not new_reward.exists():
             _start_from(reward_path, new_reward)
-        result = train(problems, replace(irl_cfg, iterations=iterations), new_reward, progress=progress,
-                       meta={**init["meta"], "loop_round": r, "command": command})
-        hist = [h for h in result.history if h["iteration"] > iterations - config.irl_updates]
-        # 3. PPO on the new reward from the previous round's policy
-        ppo_cfg = replace(ppo_base, reward="learned", reward_checkpoint=str(new_reward), init_policy=str(policy_path),
-                          demos="", demo_resets=0.0, total_timesteps=config.ppo_timesteps, seed=config.seed + r)
-        policy_path = train_ppo(ppo_cfg, rdir / "ppo", progress=progress, command=command)
-        reward_path = new_reward
+        prev_net, _ = load_reward(reward_path)
+        result = train(sets["train"], replace(irl_cfg, iterations=start_iteration + config.irl_updates), new_reward,
+                       progress=progress, meta={**init["meta"], "loop_round": r, "command": command},
+                       validation=sets.get("validation"), choices=choice_records(choices, "train"),
+                       validation_choices=choice_records(choices, "validation"),
+                       anchor=dict(prev_net.named_parameters()), trust_region=config.trust_region)
+        net = result.net
+        # 5. figures
+        train_records = choice_records(choices[-1:], "train")
         with torch.no_grad():
-            ret = trajectory_reward(result.net, torch.as_tensor(held_out.sample_feats)).numpy()
-        curve = json.loads((rdir / "ppo" / "curve.json").read_text())
-        reached = np.linalg.norm(pos[:, :, -1] - problems.goals[:, None], axis=-1) <= ds.sim_config.goal_tolerance
-        rec = {"round": r, "policy_samples_per_problem": int(problems.sample_feats.shape[1] - irl_cfg.samples_per_problem),
-               "policy_samples_reached": float(reached.all(axis=-1).mean()),
-               "ess_mean": float(np.mean([h["ess_mean"] for h in hist])), "loss": hist[-1]["loss"],
-               "heldout_spearman": spearman(ret, truth), "ppo_episodes": len(curve),
-               "ppo_success": float(np.mean([c["success"] for c in curve])) if curve else 0.0}
+            feats = problem_features(model, ds.sim_config, rollouts["train_positions"], sets["train"].goals,
+                                     irl_cfg.safety_radius)
+            r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)
+            records_ess = float(train_records.loss(net)[1].mean()) if train_records is not None else math.nan
+        lq = rollouts["train_log_q"]
+        this = choices[-1]
+        curve = [c for c in json.loads((rdir / "ppo" / "curve.json").read_text()) if "success" in c]
+        rec = {"round": r, "policy_path": str(new_policy), "reward": str(new_reward), "goal_bonus": bonus,
+               "ppo_training_success_last": curve[-1]["success"] if curve else None,
+               "rollouts_reached": float(rollouts["train_reached"].mean()),
+               "records": int(len(this["train_chosen"])),
+               "records_total": int(sum(len(c["train_chosen"]) for c in choices)),
+               "expert_took_a_rollout": float(this["train_from_policy"][np.arange(len(this["train_chosen"])),
+                                                                        this["train_chosen"]].mean())
+               if len(this["train_chosen"]) else math.nan,
+               "records_ess": records_ess, "log_pi_std": float(lq.std(axis=1).mean()),
+               "importance_ess": float(importance_stratum_ess(r_roll, lq).mean()),
+               "irl_best_iteration": int(load_checkpoint(new_reward).get("best", {}).get("iteration", -1)),
+               **reward_figures(net, rollouts),
+               "policy": policy_figures(new_policy, config.eval_queries, config.eval_first_seed, expert_cache, progress)}
         log["rounds"].append(rec)
         atomic_write_bytes(log_path, json.dumps(log, indent=2).encode())
-    return policy_path
+        plot_loop({out.name: log}, out / "loop.png")
+        reward_path, policy_path = new_reward, str(new_policy)
+    return Path(policy_path)

@@ -281,17 +281,32 @@ class MaskedPolicyController:
         self.logits = NumpyForward(policy)
         """``(B, K)`` float32 logits of a batch of observations ``(images, goal)`` (NumPy forward pass)."""
 
-    def __call__(self, images: np.ndarray, goal: np.ndarray, mask: np.ndarray,
-                 rng: np.random.Generator | None = None) -> np.ndarray:
+    def log_probs(self, images: np.ndarray, goal: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """``float64 (W, 2, K)``: each robot's ``log pi`` over the actions, ``-inf`` outside its mask
+        (with ``use_mask``); images ``(W, 2, 4, P, P)``, goals ``(W, 2, G)``, masks ``(W, 2, K)``."""
         w = images.shape[0]
         logits = self.logits(images.reshape(2 * w, *images.shape[2:]), goal.reshape(2 * w, goal.shape[-1])).astype(np.float64)
         if self.use_mask:
             logits = np.where(mask.reshape(2 * w, -1), logits, -np.inf)
+        logits = logits - logits.max(axis=1, keepdims=True)
+        return (logits - np.log(np.exp(logits).sum(axis=1, keepdims=True))).reshape(w, 2, -1)
+
+    def __call__(self, images: np.ndarray, goal: np.ndarray, mask: np.ndarray,
+                 rng: np.random.Generator | None = None) -> np.ndarray:
+        return self.act(images, goal, mask, rng)[0]
+
+    def act(self, images: np.ndarray, goal: np.ndarray, mask: np.ndarray,
+            rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Action indices ``(W, 2)`` and their ``log pi`` ``(W, 2)`` (the exact probability of the
+        action taken; 0 for the deterministic controller's argmax, which has no density)."""
+        lp = self.log_probs(images, goal, mask)
+        w = lp.shape[0]
+        flat = lp.reshape(2 * w, -1)
         if self.deterministic:
-            return logits.argmax(axis=1).reshape(w, 2)
+            return flat.argmax(axis=1).reshape(w, 2), np.zeros((w, 2))
         if rng is None:
             raise ValueError("a sampling controller needs rng (a numpy Generator)")
-        p = np.exp(logits - logits.max(axis=1, keepdims=True))
-        cdf = np.cumsum(p, axis=1)
+        cdf = np.cumsum(np.exp(flat), axis=1)
         u = rng.random((2 * w, 1)) * cdf[:, -1:]
-        return np.minimum((cdf <= u).sum(axis=1), p.shape[1] - 1).reshape(w, 2)
+        index = np.minimum((cdf <= u).sum(axis=1), flat.shape[1] - 1)
+        return index.reshape(w, 2), flat[np.arange(2 * w), index].reshape(w, 2)

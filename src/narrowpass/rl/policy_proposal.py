@@ -15,6 +15,7 @@ import torch
 
 from narrowpass.irl.proposals import TrajectorySamples, squashed_gaussian_log_density
 from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.rl.masked_policy import MaskedPolicy
 from narrowpass.rl.policy import SquashedGaussianPolicy, observation_tensors, uses_proprioception
 from narrowpass.sim import SimConfig, TwoRobotSim
 
@@ -70,3 +71,73 @@ class PolicyProposal:
                 sim.step(cfg.vmax * np.tanh(u_all[:, t]))
             positions[:, t + 1] = sim.positions
         return TrajectorySamples(positions, u_all, active, np.full(m, -1), log_q)
+
+
+class MaskedPolicyRollouts:
+    """Rollouts of the fast learner's masked policy (:class:`~narrowpass.rl.masked_policy.MaskedPolicy`)
+    on fixed problems, each with the exact probability of its action sequence.
+
+    Each running robot draws its action from ``pi(a | o, M)`` on its own observation ``o`` (with
+    the guidance input when the policy takes it) and its own valid-action mask ``M``, the
+    distribution the fast learner trains and the ``policy`` planner executes; a robot at its goal
+    is parked (absorbing). ``log_q`` is ``sum_t sum_i log pi(a_t^i | o_t^i, M_t^i)`` over the
+    running robots' steps: a probability (a density relative to counting measure on the action
+    lattice), not a density relative to Lebesgue measure on velocities as the squashed-Gaussian
+    policy's (:class:`PolicyProposal`) and the trackers' are. Draws come from ``rng``, so
+    rollouts are reproducible by seed.
+    """
+
+    def __init__(self, policy: MaskedPolicy, config: SimConfig) -> None:
+        from narrowpass.rl.masked_policy import MaskedPolicyController
+
+        self.controller = MaskedPolicyController(policy)
+        self.policy_config = policy.config
+        self.config = replace(config, view_pixels=policy.config.view_pixels)
+
+    def sample(self, grid: OccupancyGrid, starts: np.ndarray, goals: np.ndarray, n: int, horizon: int,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``n`` rollouts for each problem ``starts``/``goals`` ``(P, 2, 2)``, problem-major: positions
+        ``(P n, T + 1, 2, 2)`` (padded with the last state after both arrive), ``log_q (P n,)`` and
+        whether both robots reached their goals ``(P n,)``."""
+        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2, 2)
+        goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2, 2)
+        # the guidance keeps one distance field per goal (GeodesicDistance.CAPACITY): in chunks of problems
+        parts = [self._sample(grid, starts[i:i + self.CHUNK], goals[i:i + self.CHUNK], n, horizon, rng)
+                 for i in range(0, len(starts), self.CHUNK)]
+        return tuple(np.concatenate(x) for x in zip(*parts))
+
+    CHUNK = 64  # problems rolled out together
+
+    def _sample(self, grid: OccupancyGrid, starts: np.ndarray, goals: np.ndarray, n: int, horizon: int,
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        from narrowpass.actions import valid_action_mask
+        from narrowpass.geodesic import guidance_distance
+
+        cfg = replace(self.config, absorbing_goal=True, collision="block", max_steps=horizon + 1)
+        m = len(starts) * n
+        sim = TwoRobotSim(grid, cfg, num_envs=m)
+        sim.reset(np.repeat(starts, n, axis=0), np.repeat(goals, n, axis=0))
+        guided = self.policy_config.guidance
+        geodesic = guidance_distance(sim.collision_model) if guided else None
+        actions = self.policy_config.actions
+        positions = np.empty((m, horizon + 1, 2, 2))
+        positions[:, 0] = sim.positions
+        log_q = np.zeros(m)
+        images = np.empty((m, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
+        goal3 = np.empty((m, 2, 3), np.float32)
+        goal = np.empty((m, 2, 5 if guided else 3), np.float32)
+        for t in range(horizon):
+            active = sim.active.copy()
+            if active.any():
+                sim.observe(images, goal3)
+                goal[..., :3] = goal3
+                if guided:
+                    goal[..., 3:] = geodesic.guide(sim.positions.reshape(-1, 2), sim.goals.reshape(-1, 2)).reshape(m, 2, 2)
+                mask = valid_action_mask(sim.collision_model, sim.positions, active, actions, cfg.step_length,
+                                         self.policy_config.mask_rule)
+                index, lp = self.controller.act(images, goal, mask, rng)
+                log_q += np.where(active, lp, 0.0).sum(axis=1)
+                sim.step(actions.velocities[index] * cfg.vmax)
+            positions[:, t + 1] = sim.positions
+        reached = (np.linalg.norm(positions[:, -1] - np.repeat(goals, n, axis=0), axis=-1) <= cfg.goal_tolerance).all(-1)
+        return positions, log_q, reached

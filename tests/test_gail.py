@@ -1,0 +1,114 @@
+"""Tests of GAIL on the fast learner (narrowpass.rl.gail): the expert's step features, the
+discriminator's loss and reward, exact resume, and the refusals."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from narrowpass.errors import ConfigError  # noqa: E402
+from narrowpass.geometry import CollisionModel  # noqa: E402
+from narrowpass.irl.features import FEATURE_NAMES, robot_features  # noqa: E402
+from narrowpass.rl.gail import Discriminator, expert_step_features  # noqa: E402
+
+
+def test_expert_step_features_are_every_robot_step_before_both_arrive(tiny_demos):
+    ds, path = tiny_demos
+    rows = expert_step_features(path)
+    cfg = ds.sim_config
+    model = CollisionModel(ds.grid, cfg.robot_size, cfg.margin)
+    expected = []
+    for ep in ds.episodes:
+        f = robot_features(model, ep.positions[None], ep.goals[None], cfg.step_length, cfg.goal_tolerance)[0]
+        at_goal = f[:, :, FEATURE_NAMES.index("at_goal")] > 0.5
+        for t in range(1, len(f)):
+            if not at_goal[t - 1].all():
+                expected.extend(f[t])
+    np.testing.assert_array_equal(rows, np.asarray(expected, dtype=np.float32))
+
+
+def test_the_discriminator_tells_the_expert_from_random_steps_and_rewards_the_expert(tiny_demos):
+    ds, path = tiny_demos
+    cfg = ds.sim_config
+    model = CollisionModel(ds.grid, cfg.robot_size, cfg.margin)
+    disc = Discriminator(path, model, cfg, lr=3e-3, epochs=4, minibatch_size=64, seed=0)
+    rng = np.random.default_rng(0)
+    ep = ds.episodes[0]
+    # random-walk steps from the demonstration's states: the "policy"
+    prev = np.repeat(ep.positions[:-1], 4, axis=0)
+    goals = np.repeat(ep.goals[None], len(prev), axis=0)
+    for _ in range(30):
+        step = rng.uniform(-cfg.step_length, cfg.step_length, size=prev.shape)
+        disc.reward(prev, prev + step, goals)  # prices and keeps the steps
+        stats = disc.update()
+        assert not disc.pending
+    assert stats["disc_expert_acc"] > 0.8 and stats["disc_policy_acc"] > 0.8, stats
+    expert_r = disc.reward(ep.positions[:-1], ep.positions[1:], np.repeat(ep.goals[None], len(ep.positions) - 1, axis=0))
+    random_step = prev + rng.uniform(-cfg.step_length, cfg.step_length, size=prev.shape)
+    random_r = disc.reward(prev, random_step, goals)
+    assert expert_r.mean() > random_r.mean() + 1.0
+    assert (random_r <= 0).all() and (random_r >= -disc.clip).all()  # log D: a cost
+    disc.form = "logit"
+    logit = disc.reward(prev, random_step, goals)
+    np.testing.assert_allclose(np.maximum(-np.logaddexp(0.0, -logit), -disc.clip), random_r, atol=1e-6)
+    disc.pending = []
+    # the state round-trips
+    other = Discriminator(path, model, cfg, seed=5)
+    other.set_state(disc.state())
+    f = torch.as_tensor(expert_step_features(path)[:50])
+    with torch.no_grad():
+        assert torch.equal(other.net(f), disc.net(f))
+
+
+def _tiny(**kw):
+    from narrowpass.rl.fast_ppo import FastPPOConfig
+
+    return FastPPOConfig(**{"num_worlds": 2, "n_steps": 16, "minibatch_size": 32, "n_epochs": 2, "max_steps": 30,
+                            "checkpoint_every": 64, "total_timesteps": 64, **kw})
+
+
+def test_gail_on_the_fast_learner_resumes_exactly(tiny_demos, tmp_path):
+    from narrowpass.rl.fast_ppo import train_fast_ppo
+    from narrowpass.rl.masked_policy import load_masked_policy
+
+    _, path = tiny_demos
+    cfg = _tiny(reward="gail", demos=str(path))
+    train_fast_ppo(replace(cfg, total_timesteps=128), tmp_path / "once", progress=False)
+    train_fast_ppo(cfg, tmp_path / "twice", progress=False)
+    train_fast_ppo(replace(cfg, total_timesteps=128), tmp_path / "twice", progress=False)
+    a, _ = load_masked_policy(tmp_path / "once" / "policy.pt")
+    b, _ = load_masked_policy(tmp_path / "twice" / "policy.pt")
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+    rows = [r for r in json.loads((tmp_path / "once" / "curve.json").read_text()) if "update_steps" in r]
+    assert all("disc_loss" in r and 0.0 <= r["disc_policy_acc"] <= 1.0 for r in rows)
+    st_once = torch.load(tmp_path / "once" / "state.pt", weights_only=True)["discriminator"]["net"]
+    st_twice = torch.load(tmp_path / "twice" / "state.pt", weights_only=True)["discriminator"]["net"]
+    for k, v in st_once.items():
+        assert torch.equal(v, st_twice[k]), k
+
+
+def test_gail_refuses_what_it_cannot_do(tiny_demos, tmp_path, capsys):
+    from narrowpass.cli import main
+
+    _, path = tiny_demos
+    with pytest.raises(ConfigError, match="demos"):
+        _tiny(reward="gail")
+    with pytest.raises(ConfigError, match="maps"):
+        _tiny(reward="gail", demos=str(path), maps="mix")
+    with pytest.raises(ConfigError, match="disc_epochs"):
+        _tiny(reward="gail", demos=str(path), disc_epochs=0)
+    base = ["train", "--reward", "gail", "--demos", str(path), "--out", str(tmp_path / "g")]
+    assert main([*base, "--goal-bonus", "auto"]) == 1
+    assert "calibrates on a fixed reward" in capsys.readouterr().err
+    assert main([*base, "--learner", "sb3"]) == 1
+    assert "--learner fast" in capsys.readouterr().err
+    assert main(["train", "--reward", "true", "--gail-reward", "logit", "--out", str(tmp_path / "t")]) == 1
+    assert "--gail-reward" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="gail_reward"):
+        _tiny(reward="gail", demos=str(path), gail_reward="sqrt")

@@ -1,0 +1,274 @@
+"""Tests of the RL-IRL loop (narrowpass.rl.loop): the masked policy's rollouts and their exact
+probabilities, the sets offered to the expert and its Boltzmann choice, the conditional-logit
+loss of observed choices, reward updates with those choices and a trust region, and the loop
+itself (runs, resumes, refuses)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from narrowpass.actions import valid_action_mask  # noqa: E402
+from narrowpass.errors import ConfigError  # noqa: E402
+from narrowpass.irl.features import NUM_FEATURES  # noqa: E402
+from narrowpass.irl.loss import ChoiceRecords, trajectory_reward  # noqa: E402
+from narrowpass.irl.networks import reward_network  # noqa: E402
+from narrowpass.maps import narrow_passage  # noqa: E402
+from narrowpass.rl.loop import LoopConfig, expert_choices, importance_stratum_ess, offered_sets  # noqa: E402
+from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, MaskedPolicyController  # noqa: E402
+from narrowpass.rl.policy_proposal import MaskedPolicyRollouts  # noqa: E402
+from narrowpass.sim import SimConfig, TwoRobotSim  # noqa: E402
+
+# short problems in the reference map's left room (free positions of its held-out queries)
+STARTS = np.array([[[1.33, 5.85], [1.49, 2.92]], [[2.19, 4.43], [1.04, 3.9]]])
+GOALS = np.array([[[2.19, 4.43], [1.04, 3.9]], [[1.33, 5.85], [1.49, 2.92]]])
+
+
+def _policy(guidance: bool = False, seed: int = 0) -> MaskedPolicy:
+    torch.manual_seed(seed)
+    return MaskedPolicy(MaskedPolicyConfig(guidance=guidance)).eval()
+
+
+@pytest.mark.parametrize("guidance", [False, True])
+def test_masked_rollouts_carry_the_exact_probability_of_their_actions(guidance):
+    grid = narrow_passage()
+    cfg = SimConfig()
+    policy = _policy(guidance)
+    pos, log_q, reached = MaskedPolicyRollouts(policy, cfg).sample(grid, STARTS, GOALS, 3, 12, np.random.default_rng(4))
+    assert pos.shape == (6, 13, 2, 2) and log_q.shape == (6,) and reached.shape == (6,)
+    np.testing.assert_array_equal(pos[:, 0], np.repeat(STARTS, 3, axis=0))
+    again = MaskedPolicyRollouts(policy, cfg).sample(grid, STARTS, GOALS, 3, 12, np.random.default_rng(4))
+    np.testing.assert_array_equal(again[0], pos)  # the same seed, the same rollouts
+    # Replay: recover each robot's action from its move (under the mask no valid move is refused)
+    # and sum the policy's log-probabilities of those actions along the recorded states.
+    controller = MaskedPolicyController(policy)
+    actions = policy.config.actions
+    sim = TwoRobotSim(grid, cfg, num_envs=6)
+    sim.reset(pos[:, 0], np.repeat(GOALS, 3, axis=0))
+    from narrowpass.geodesic import guidance_distance
+
+    geo = guidance_distance(sim.collision_model)
+    expected = np.zeros(6)
+    for t in range(12):
+        active = sim.active.copy()
+        images, goal3 = sim.observe()
+        goal = np.concatenate([goal3, geo.guide(sim.positions.reshape(-1, 2), sim.goals.reshape(-1, 2)).reshape(6, 2, 2)],
+                              axis=-1) if guidance else goal3
+        mask = valid_action_mask(sim.collision_model, sim.positions, active, actions, cfg.step_length)
+        lp = controller.log_probs(images, goal, mask)
+        index = actions.nearest((pos[:, t + 1] - pos[:, t]) / cfg.dt, cfg.vmax)
+        assert np.isfinite(lp[active][np.arange(active.sum()), index[active]]).all()  # a valid action
+        expected += np.where(active, np.take_along_axis(lp, index[..., None], axis=-1)[..., 0], 0.0).sum(axis=1)
+        sim.step(actions.velocities[index] * cfg.vmax)
+        np.testing.assert_allclose(sim.positions, pos[:, t + 1], atol=1e-9)
+    np.testing.assert_allclose(log_q, expected, rtol=1e-4)  # float32 logits
+    at_goal = (np.linalg.norm(pos[:, -1] - np.repeat(GOALS, 3, axis=0), axis=-1) <= cfg.goal_tolerance).all(-1)
+    np.testing.assert_array_equal(reached, at_goal)
+
+
+def test_masked_rollouts_come_in_chunks_that_fit_the_guidance_cache(monkeypatch):
+    grid = narrow_passage()
+    policy = _policy(True)
+    starts, goals = np.repeat(STARTS, 3, axis=0), np.repeat(GOALS, 3, axis=0)
+    one = MaskedPolicyRollouts(policy, SimConfig())
+    whole = one.sample(grid, starts, goals, 2, 5, np.random.default_rng(1))
+    monkeypatch.setattr(MaskedPolicyRollouts, "CHUNK", 4)
+    chunked = MaskedPolicyRollouts(policy, SimConfig()).sample(grid, starts, goals, 2, 5, np.random.default_rng(1))
+    assert [a.shape for a in chunked] == [a.shape for a in whole]
+    np.testing.assert_array_equal(chunked[0][:, 0], whole[0][:, 0])
+
+
+def test_a_geodesic_cache_too_small_for_one_call_says_so():
+    from narrowpass.geodesic import GeodesicDistance
+    from narrowpass.geometry import CollisionModel
+
+    geo = GeodesicDistance(CollisionModel(narrow_passage(), 0.4), step=0.2, capacity=2)
+    goals = np.array([[1.33, 5.85], [1.49, 2.92], [2.19, 4.43]])
+    with pytest.raises(ValueError, match="more distinct goals than the 2"):
+        geo.guide(goals + 0.3, goals)
+
+
+def test_offered_sets_hold_the_reaching_rollouts_and_distinct_planner_draws():
+    rng = np.random.default_rng(0)
+    t = 4
+    rollouts = np.arange(3 * 3 * (t + 1) * 4, dtype=float).reshape(3, 3, t + 1, 2, 2)
+    reached = np.array([[True, False, True], [False, False, False], [True, True, True]])
+    planner = -1.0 - np.arange(3 * 6 * (t + 1) * 4, dtype=float).reshape(3, 6, t + 1, 2, 2)
+    sets, problem, from_policy = offered_sets(rollouts, reached, planner, 3, rng)
+    np.testing.assert_array_equal(problem, [0, 2])  # problem 1 has no reaching rollout
+    assert sets.shape == (2, 3, t + 1, 2, 2)
+    for n, p in enumerate(problem):
+        own = sets[n][from_policy[n]]
+        draws = sets[n][~from_policy[n]]
+        assert (own >= 0).all() and (draws < 0).all()
+        assert len(own) == min(reached[p].sum(), 2)  # at most size - 1 rollouts, the rest planner draws
+        assert {tuple(x.ravel()) for x in own} <= {tuple(x.ravel()) for x in rollouts[p][reached[p]]}
+        assert len({tuple(x.ravel()) for x in draws}) == len(draws)  # without replacement
+        assert {tuple(x.ravel()) for x in draws} <= {tuple(x.ravel()) for x in planner[p]}
+
+
+def test_the_expert_chooses_by_boltzmann_on_the_true_cost():
+    from narrowpass.cost import ExpertCost
+    from narrowpass.geometry import CollisionModel
+    from narrowpass.irl.metrics import true_returns
+
+    grid = narrow_passage()
+    model = CollisionModel(grid, 0.4)
+    cfg = SimConfig()
+    # three straight joint paths to the same goals at different speeds: the slower one waits
+    t = 40
+    sets = np.zeros((1, 3, t + 1, 2, 2))
+    for k, steps in enumerate((10, 20, 35)):
+        frac = np.minimum(np.arange(t + 1) / steps, 1.0)[:, None, None]
+        sets[0, k] = STARTS[0] + frac * (GOALS[0] - STARTS[0])
+    sets[0, 2, 5:12] = sets[0, 2, 5]  # and stands still for a while
+    cost = ExpertCost()
+    c = -true_returns(sets, GOALS[:1], model, cost, cfg.goal_tolerance)[0]
+    beta = 2.0
+    picks = expert_choices(np.repeat(sets, 4000, axis=0), np.repeat(GOALS[:1], 4000, axis=0), model, cost,
+                           cfg.goal_tolerance, beta, np.random.default_rng(3))
+    freq = np.bincount(picks, minlength=3) / len(picks)
+    p = np.exp(-beta * (c - c.min()))
+    p /= p.sum()
+    np.testing.assert_allclose(freq, p, atol=0.03)
+    best = expert_choices(sets, GOALS[:1], model, cost, cfg.goal_tolerance, 1e6, np.random.default_rng(0))
+    assert best[0] == int(np.argmin(c))
+
+
+def test_choice_records_loss_is_the_conditional_logit():
+    rng = np.random.default_rng(0)
+    feats = rng.normal(size=(5, 4, 7, 2, NUM_FEATURES)).astype(np.float32)
+    feats[..., -1] = 0.0  # not at the goal: every step counts
+    chosen = np.array([0, 3, 1, 1, 2])
+    torch.manual_seed(0)
+    net = reward_network(NUM_FEATURES, 8, "mlp")
+    records = ChoiceRecords(feats, chosen)
+    loss, ess = records.loss(net)
+    with torch.no_grad():
+        r = trajectory_reward(net, torch.as_tensor(feats)).numpy().astype(np.float64)
+    log_p = r[np.arange(5), chosen] - np.log(np.exp(r).sum(axis=1))
+    assert float(loss.detach()) == pytest.approx(-log_p.mean(), rel=1e-5)
+    w = np.exp(r - r.max(axis=1, keepdims=True))
+    w /= w.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(ess.numpy(), 1.0 / (w**2).sum(axis=1), rtol=1e-5)
+    with pytest.raises(ValueError, match="outside its set"):
+        ChoiceRecords(feats, np.array([0, 4, 1, 1, 2]))
+    with pytest.raises(ValueError, match="one choice per record"):
+        ChoiceRecords(feats, chosen[:3])
+
+
+def test_importance_stratum_ess_is_one_for_a_dominant_rollout_and_n_for_equal_weights():
+    r = np.zeros((2, 4))
+    log_q = np.array([[0.0, 0.0, 0.0, 0.0], [-40.0, 0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(importance_stratum_ess(r, log_q), [4.0, 1.0], atol=1e-9)
+
+
+def _choice_reward(tiny_demos, tmp_path):
+    from narrowpass.irl.config import IRLConfig
+    from narrowpass.irl.maxent import train
+    from narrowpass.irl.samples import build_problems
+
+    ds, path = tiny_demos
+    cfg = IRLConfig(samples_per_problem=4, iterations=3, hidden=8, architecture="additive", pin_shaping=True,
+                    estimator="choice", proposal="planner", choice_candidates=3, choice_sets=4)
+    ps = build_problems(ds, cfg, [0, 1, 2], progress=False)
+    meta = {"demos": str(path), "train": [0], "validation": [1], "test": [2]}
+    train(ps.subset([0]), cfg, tmp_path / "r.pt", progress=False, validation=ps.subset([1]), meta=meta)
+    return ds, path, cfg, ps
+
+
+def test_a_trust_region_keeps_the_reward_at_its_anchor(tiny_demos, tmp_path):
+    import shutil
+
+    from narrowpass.irl.checkpoint import load_reward
+    from narrowpass.irl.maxent import train
+
+    _, _, cfg, ps = _choice_reward(tiny_demos, tmp_path)
+    records = ChoiceRecords(ps.sample_feats[:1, :3], np.array([2]))
+    net, _ = load_reward(tmp_path / "r.pt")
+    anchor = {k: v.detach().clone() for k, v in net.named_parameters()}
+    more = cfg.__class__(**{**cfg.__dict__, "iterations": 13})
+    moved = {}
+    for weight in (1e6, 0.0):
+        shutil.copy(tmp_path / "r.pt", tmp_path / f"w{weight}.pt")
+        out = train(ps.subset([0]), more, tmp_path / f"w{weight}.pt", progress=False, choices=records, anchor=anchor,
+                    trust_region=weight, meta={"train": [0]})
+        moved[weight] = max(float((p.detach() - anchor[k]).abs().max()) for k, p in out.net.named_parameters())
+    # Adam's steps are about lr whatever the gradient's scale: held within one step of the anchor,
+    # against about one step per update without the term
+    assert moved[1e6] <= cfg.lr < 3 * cfg.lr < moved[0.0], moved
+    with pytest.raises(ValueError, match="anchor"):
+        train(ps.subset([0]), cfg, progress=False, trust_region=1.0)
+
+
+def test_the_combined_loss_weighs_each_record_as_one_problem(tiny_demos, tmp_path):
+    from narrowpass.irl.loss import irl_loss, loss_inputs, random_choice_sets
+    from narrowpass.irl.maxent import train
+    from narrowpass.irl.networks import reward_network as make
+
+    ds, _, cfg, ps = _choice_reward(tiny_demos, tmp_path)
+    feats = ps.sample_feats[:1, :3]
+    records = ChoiceRecords(np.repeat(feats, 2, axis=0), np.array([0, 2]))
+    one = cfg.__class__(**{**cfg.__dict__, "iterations": 1})
+    res = train(ps.subset([0]), one, progress=False, choices=records)
+    torch.manual_seed(cfg.seed)
+    net = make(NUM_FEATURES, cfg.hidden, cfg.architecture, cfg.pin_shaping)
+    with torch.no_grad():
+        demo = float(irl_loss(net, *loss_inputs(ps.subset([0])), "choice", random_choice_sets(cfg))[0])
+        rec = float(records.loss(net)[0])
+    assert res.history[0]["loss"] == pytest.approx((1 * demo + 2 * rec) / 3, rel=1e-5)
+
+
+def test_loop_config_refuses_bad_values():
+    with pytest.raises(ConfigError, match="rounds"):
+        LoopConfig(demos="d", init_reward="r", rounds=0)
+    with pytest.raises(ConfigError, match="trust_region"):
+        LoopConfig(demos="d", init_reward="r", trust_region=-1.0)
+    with pytest.raises(ConfigError, match="init_reward"):
+        LoopConfig(demos="d", init_reward="")
+
+
+@pytest.mark.slow
+def test_the_loop_runs_records_every_round_resumes_and_refuses(tiny_demos, tmp_path):
+    from narrowpass.irl.checkpoint import load_checkpoint
+    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.loop import rl_irl_loop
+
+    ds, path, cfg, _ = _choice_reward(tiny_demos, tmp_path)
+    cache = tmp_path / "expert"
+    cache.mkdir()
+    for sc in ("swap", "follow"):  # the expert's reference of the evaluation query, cached (no planning here)
+        (cache / f"expert_{sc}_300000_3.json").write_text(json.dumps({"lengths": [5.0, 5.0, 5.0], "costs": [6.0, 6.0, 6.0]}))
+    ppo = FastPPOConfig(reward="learned", reward_checkpoint=str(tmp_path / "r.pt"), num_worlds=2, n_steps=16,
+                        minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=64, guidance=True)
+    config = LoopConfig(demos=str(path), init_reward=str(tmp_path / "r.pt"), rounds=1, policy_samples=2,
+                        irl_updates=2, ppo_timesteps=64, calibrate_goal_bonus=False, eval_queries=1)
+    out = rl_irl_loop(config, tmp_path / "loop", ppo, progress=False, expert_cache=cache)
+    log = json.loads((tmp_path / "loop" / "loop.json").read_text())
+    assert [r["round"] for r in log["rounds"]] == [0, 1]
+    rec = log["rounds"][1]
+    for key in ("spearman_pooled", "dard", "epic", "records_ess", "importance_ess", "log_pi_std", "policy"):
+        assert key in rec
+    assert set(rec["policy"]) == {"swap", "follow"}
+    assert load_checkpoint(tmp_path / "loop" / "round_1" / "reward.pt")["iteration"] == 3 + 2
+    assert out == tmp_path / "loop" / "round_1" / "ppo" / "policy.pt" and out.exists()
+    mtime = out.stat().st_mtime_ns
+    assert rl_irl_loop(config, tmp_path / "loop", ppo, progress=False, expert_cache=cache) == out  # nothing redone
+    assert out.stat().st_mtime_ns == mtime
+    with pytest.raises(ConfigError, match="other settings"):
+        rl_irl_loop(LoopConfig(**{**config.__dict__, "trust_region": 2.0}), tmp_path / "loop", ppo, progress=False)
+    # a reward of another estimator is refused before any work
+    ck = torch.load(tmp_path / "r.pt", weights_only=True)
+    ck["config"] = json.dumps({**json.loads(ck["config"]), "estimator": "importance"})
+    import io
+
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    (tmp_path / "imp.pt").write_bytes(buf.getvalue())
+    with pytest.raises(ConfigError, match="estimator"):
+        rl_irl_loop(LoopConfig(demos=str(path), init_reward=str(tmp_path / "imp.pt")), tmp_path / "loop2", ppo,
+                    progress=False)
