@@ -52,7 +52,6 @@ def test_the_discriminator_tells_the_expert_from_random_steps_and_rewards_the_ex
     random_step = prev + rng.uniform(-cfg.step_length, cfg.step_length, size=prev.shape)
     random_r = disc.reward(prev, random_step, goals)
     assert expert_r.mean() > random_r.mean() + 1.0
-    assert (random_r <= 0).all() and (random_r >= -disc.clip).all()  # log D: a cost
     disc.form = "logit"
     logit = disc.reward(prev, random_step, goals)
     np.testing.assert_allclose(np.maximum(-np.logaddexp(0.0, -logit), -disc.clip), random_r, atol=1e-6)
@@ -96,7 +95,10 @@ def test_gail_on_the_fast_learner_resumes_exactly(tiny_demos, tmp_path):
 def test_gail_refuses_what_it_cannot_do(tiny_demos, tmp_path, capsys):
     from narrowpass.cli import main
 
-    _, path = tiny_demos
+    ds, path = tiny_demos
+    model = CollisionModel(ds.grid, 0.4)
+    with pytest.raises(ConfigError, match="robot_size"):  # demonstrations of another robot than the training world's
+        Discriminator(path, model, replace(ds.sim_config, robot_size=0.5))
     with pytest.raises(ConfigError, match="demos"):
         _tiny(reward="gail")
     with pytest.raises(ConfigError, match="maps"):

@@ -33,6 +33,33 @@ def _policy(guidance: bool = False, seed: int = 0) -> MaskedPolicy:
     return MaskedPolicy(MaskedPolicyConfig(guidance=guidance)).eval()
 
 
+def _replayed_log_q(policy, grid, cfg, pos, goals, guidance):
+    """Recover each robot's action from its move (under the mask no valid move is refused) and sum
+    the policy's log-probabilities of those actions along the recorded states."""
+    from narrowpass.geodesic import guidance_distance
+
+    controller = MaskedPolicyController(policy)
+    actions = policy.config.actions
+    m = len(pos)
+    sim = TwoRobotSim(grid, cfg, num_envs=m)
+    sim.reset(pos[:, 0], goals)
+    geo = guidance_distance(sim.collision_model)
+    expected = np.zeros(m)
+    for t in range(pos.shape[1] - 1):
+        active = sim.active.copy()
+        images, goal3 = sim.observe()
+        goal = np.concatenate([goal3, geo.guide(sim.positions.reshape(-1, 2), sim.goals.reshape(-1, 2)).reshape(m, 2, 2)],
+                              axis=-1) if guidance else goal3
+        mask = valid_action_mask(sim.collision_model, sim.positions, active, actions, cfg.step_length)
+        lp = controller.log_probs(images, goal, mask)
+        index = actions.nearest((pos[:, t + 1] - pos[:, t]) / cfg.dt, cfg.vmax)
+        assert np.isfinite(lp[active][np.arange(active.sum()), index[active]]).all()  # a valid action
+        expected += np.where(active, np.take_along_axis(lp, index[..., None], axis=-1)[..., 0], 0.0).sum(axis=1)
+        sim.step(actions.velocities[index] * cfg.vmax)
+        np.testing.assert_allclose(sim.positions, pos[:, t + 1], atol=1e-9)
+    return expected
+
+
 @pytest.mark.parametrize("guidance", [False, True])
 def test_masked_rollouts_carry_the_exact_probability_of_their_actions(guidance):
     grid = narrow_passage()
@@ -43,43 +70,22 @@ def test_masked_rollouts_carry_the_exact_probability_of_their_actions(guidance):
     np.testing.assert_array_equal(pos[:, 0], np.repeat(STARTS, 3, axis=0))
     again = MaskedPolicyRollouts(policy, cfg).sample(grid, STARTS, GOALS, 3, 12, np.random.default_rng(4))
     np.testing.assert_array_equal(again[0], pos)  # the same seed, the same rollouts
-    # Replay: recover each robot's action from its move (under the mask no valid move is refused)
-    # and sum the policy's log-probabilities of those actions along the recorded states.
-    controller = MaskedPolicyController(policy)
-    actions = policy.config.actions
-    sim = TwoRobotSim(grid, cfg, num_envs=6)
-    sim.reset(pos[:, 0], np.repeat(GOALS, 3, axis=0))
-    from narrowpass.geodesic import guidance_distance
-
-    geo = guidance_distance(sim.collision_model)
-    expected = np.zeros(6)
-    for t in range(12):
-        active = sim.active.copy()
-        images, goal3 = sim.observe()
-        goal = np.concatenate([goal3, geo.guide(sim.positions.reshape(-1, 2), sim.goals.reshape(-1, 2)).reshape(6, 2, 2)],
-                              axis=-1) if guidance else goal3
-        mask = valid_action_mask(sim.collision_model, sim.positions, active, actions, cfg.step_length)
-        lp = controller.log_probs(images, goal, mask)
-        index = actions.nearest((pos[:, t + 1] - pos[:, t]) / cfg.dt, cfg.vmax)
-        assert np.isfinite(lp[active][np.arange(active.sum()), index[active]]).all()  # a valid action
-        expected += np.where(active, np.take_along_axis(lp, index[..., None], axis=-1)[..., 0], 0.0).sum(axis=1)
-        sim.step(actions.velocities[index] * cfg.vmax)
-        np.testing.assert_allclose(sim.positions, pos[:, t + 1], atol=1e-9)
-    np.testing.assert_allclose(log_q, expected, rtol=1e-4)  # float32 logits
-    at_goal = (np.linalg.norm(pos[:, -1] - np.repeat(GOALS, 3, axis=0), axis=-1) <= cfg.goal_tolerance).all(-1)
+    goals = np.repeat(GOALS, 3, axis=0)
+    np.testing.assert_allclose(log_q, _replayed_log_q(policy, grid, cfg, pos, goals, guidance), rtol=1e-4)  # float32 logits
+    at_goal = (np.linalg.norm(pos[:, -1] - goals, axis=-1) <= cfg.goal_tolerance).all(-1)
     np.testing.assert_array_equal(reached, at_goal)
 
 
-def test_masked_rollouts_come_in_chunks_that_fit_the_guidance_cache(monkeypatch):
+def test_masked_rollouts_in_chunks_keep_each_rollout_with_its_own_probability(monkeypatch):
     grid = narrow_passage()
+    cfg = SimConfig()
     policy = _policy(True)
-    starts, goals = np.repeat(STARTS, 3, axis=0), np.repeat(GOALS, 3, axis=0)
-    one = MaskedPolicyRollouts(policy, SimConfig())
-    whole = one.sample(grid, starts, goals, 2, 5, np.random.default_rng(1))
-    monkeypatch.setattr(MaskedPolicyRollouts, "CHUNK", 4)
-    chunked = MaskedPolicyRollouts(policy, SimConfig()).sample(grid, starts, goals, 2, 5, np.random.default_rng(1))
-    assert [a.shape for a in chunked] == [a.shape for a in whole]
-    np.testing.assert_array_equal(chunked[0][:, 0], whole[0][:, 0])
+    monkeypatch.setattr(MaskedPolicyRollouts, "CHUNK", 1)  # one problem at a time
+    pos, log_q, reached = MaskedPolicyRollouts(policy, cfg).sample(grid, STARTS, GOALS, 2, 8, np.random.default_rng(1))
+    goals = np.repeat(GOALS, 2, axis=0)
+    np.testing.assert_array_equal(pos[:, 0], np.repeat(STARTS, 2, axis=0))
+    np.testing.assert_allclose(log_q, _replayed_log_q(policy, grid, cfg, pos, goals, True), rtol=1e-4)
+    np.testing.assert_array_equal(reached, (np.linalg.norm(pos[:, -1] - goals, axis=-1) <= cfg.goal_tolerance).all(-1))
 
 
 def test_a_geodesic_cache_too_small_for_one_call_says_so():
@@ -233,12 +239,21 @@ def test_loop_config_refuses_bad_values():
 
 
 @pytest.mark.slow
-def test_the_loop_runs_records_every_round_resumes_and_refuses(tiny_demos, tmp_path):
+def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos, tmp_path, monkeypatch):
     from narrowpass.irl.checkpoint import load_checkpoint
     from narrowpass.rl.fast_ppo import FastPPOConfig
     from narrowpass.rl.loop import rl_irl_loop
 
-    ds, path, cfg, _ = _choice_reward(tiny_demos, tmp_path)
+    ds, path, cfg, ps = _choice_reward(tiny_demos, tmp_path)
+    # A policy this small reaches no goal in a few steps; its rollouts are stood in for by the
+    # demonstrations themselves, so that every problem offers the expert a set and makes a record.
+    demo_of = {tuple(np.round(ps.demo_positions[p, 0].ravel(), 9)): ps.demo_positions[p] for p in range(len(ps))}
+
+    def demonstrations(self, grid, starts, goals, n, horizon, rng):
+        pos = np.stack([demo_of[tuple(np.round(s.ravel(), 9))] for s in starts])
+        return np.repeat(pos, n, axis=0), -np.arange(len(starts) * n, dtype=float), np.ones(len(starts) * n, bool)
+
+    monkeypatch.setattr(MaskedPolicyRollouts, "sample", demonstrations)
     cache = tmp_path / "expert"
     cache.mkdir()
     for sc in ("swap", "follow"):  # the expert's reference of the evaluation query, cached (no planning here)
@@ -247,20 +262,43 @@ def test_the_loop_runs_records_every_round_resumes_and_refuses(tiny_demos, tmp_p
                         minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=64, guidance=True)
     config = LoopConfig(demos=str(path), init_reward=str(tmp_path / "r.pt"), rounds=1, policy_samples=2,
                         irl_updates=2, ppo_timesteps=64, calibrate_goal_bonus=False, eval_queries=1)
-    out = rl_irl_loop(config, tmp_path / "loop", ppo, progress=False, expert_cache=cache)
-    log = json.loads((tmp_path / "loop" / "loop.json").read_text())
-    assert [r["round"] for r in log["rounds"]] == [0, 1]
-    rec = log["rounds"][1]
+    loop = tmp_path / "loop"
+
+    def log():  # strict JSON: no NaN or Infinity
+        return json.loads((loop / "loop.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in loop.json"))
+
+    out = rl_irl_loop(config, loop, ppo, progress=False, expert_cache=cache)
+    assert out == loop.resolve() / "round_1" / "ppo" / "policy.pt" and out.exists()
+    assert [r["round"] for r in log()["rounds"]] == [0, 1]
+    rec = log()["rounds"][1]
+    assert rec["records"] == 1 and rec["records_total"] == 1 and rec["rollouts_reached"] == 1.0
     for key in ("spearman_pooled", "dard", "epic", "records_ess", "importance_ess", "log_pi_std", "policy"):
         assert key in rec
     assert set(rec["policy"]) == {"swap", "follow"}
-    assert load_checkpoint(tmp_path / "loop" / "round_1" / "reward.pt")["iteration"] == 3 + 2
-    assert out == tmp_path / "loop" / "round_1" / "ppo" / "policy.pt" and out.exists()
+    offered = np.load(loop / "round_1" / "choices.npz")
+    assert offered["train_sets"].shape[:2] == (1, 3) and offered["train_from_policy"].sum() == 2  # 2 rollouts, 1 draw
+    assert offered["validation_sets"].shape[0] == 1
+    # two rounds: the first is not redone, its records count in the second's reward updates
     mtime = out.stat().st_mtime_ns
-    assert rl_irl_loop(config, tmp_path / "loop", ppo, progress=False, expert_cache=cache) == out  # nothing redone
+    two = LoopConfig(**{**config.__dict__, "rounds": 2})
+    rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache)
     assert out.stat().st_mtime_ns == mtime
+    second = log()["rounds"][2]
+    assert second["records"] == 1 and second["records_total"] == 2
+    assert load_checkpoint(loop / "round_2" / "reward.pt")["iteration"] == 3 + 2 + 2
+    # interrupted after PPO and the rollouts: the rerun makes the same choices and the same reward
+    full = log()
+    full["rounds"].pop()
+    (loop / "loop.json").write_text(json.dumps(full))
+    (loop / "round_2" / "choices.npz").unlink()
+    (loop / "round_2" / "reward.pt").unlink()
+    rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache)
+    again = log()["rounds"][2]
+    for key in ("records_total", "spearman_pooled", "dard", "records_ess", "importance_ess"):
+        assert again[key] == second[key], key
+    assert rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
     with pytest.raises(ConfigError, match="other settings"):
-        rl_irl_loop(LoopConfig(**{**config.__dict__, "trust_region": 2.0}), tmp_path / "loop", ppo, progress=False)
+        rl_irl_loop(LoopConfig(**{**config.__dict__, "trust_region": 2.0}), loop, ppo, progress=False)
     # a reward of another estimator is refused before any work
     ck = torch.load(tmp_path / "r.pt", weights_only=True)
     ck["config"] = json.dumps({**json.loads(ck["config"]), "estimator": "importance"})

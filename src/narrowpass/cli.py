@@ -544,11 +544,14 @@ def _cmd_rl_irl(args: argparse.Namespace) -> int:
         line = (f"round {rec['round']}: held-out Spearman(R, -c*) {rec['spearman_pooled']:.3f} pooled, "
                 f"DARD {rec['dard']:.3f}")
         if "records_ess" in rec:
-            line += (f", choices ESS {rec['records_ess']:.2f} (importance stratum {rec['importance_ess']:.2f}, "
+            ess = "-" if rec["records_ess"] is None else f"{rec['records_ess']:.2f}"
+            line += (f", {rec['records']} choices, ESS {ess} (importance stratum {rec['importance_ess']:.2f}, "
                      f"std log pi {rec['log_pi_std']:.0f})")
         if "policy" in rec:
-            line += ", policy " + ", ".join(f"{sc} {f['success']:.0%} (c*/expert {f['cost_over_expert']:.2f})"
-                                            for sc, f in rec["policy"].items())
+            line += ", policy " + ", ".join(
+                f"{sc} {f['success']:.0%} (c*/expert "
+                f"{'-' if f['cost_over_expert'] is None else format(f['cost_over_expert'], '.2f')})"
+                for sc, f in rec["policy"].items())
         print(line)
     print(f"policy       {out}")
     return 0

@@ -51,15 +51,20 @@ GAIL_REWARDS = ("log_d", "logit")
 """The forms of the policy's reward (module docstring)."""
 
 
-def expert_step_features(demos: str | Path, safety_radius: float = 0.6) -> np.ndarray:
+def expert_step_features(demos: str | Path, safety_radius: float = 0.6, sim_config: SimConfig | None = None) -> np.ndarray:
     """``float32 (M, F)``: the features of every robot step of the demonstrations ``demos`` (both
-    robots, steps ``1 .. T_e``, until both have arrived)."""
+    robots, steps ``1 .. T_e``, until both have arrived). With ``sim_config``, a dataset of another
+    map, robot or goal tolerance than the fast learner's world is refused (a ``ConfigError`` on ``demos``)."""
     from narrowpass.demos import load_dataset
     from narrowpass.geometry import CollisionModel
     from narrowpass.irl.features import robot_features
     from narrowpass.irl.loss import live_steps
 
     ds = load_dataset(demos, load_observations=False)
+    if sim_config is not None:
+        from narrowpass.rl.vec_env import check_reference_demonstrations
+
+        check_reference_demonstrations(ds, demos, sim_config, "demos")
     cfg = ds.sim_config
     model = CollisionModel(ds.grid, cfg.robot_size, cfg.margin)
     rows = []
@@ -87,7 +92,7 @@ class Discriminator:
             self.net = reward_network(NUM_FEATURES, hidden, "mlp")
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
         self.generator = torch.Generator().manual_seed(seed + 1)
-        self.expert = torch.as_tensor(expert_step_features(demos, safety_radius))
+        self.expert = torch.as_tensor(expert_step_features(demos, safety_radius, config))
         self.model, self.config, self.safety_radius = model, config, safety_radius
         self.epochs, self.minibatch_size, self.clip = int(epochs), int(minibatch_size), float(clip)
         check_choice("gail_reward", form, GAIL_REWARDS)

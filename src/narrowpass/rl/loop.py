@@ -9,7 +9,8 @@ training / validation / held-out split; its settings are reused) and optionally 
    the settings of ``ppo``) on reward ``R_{r-1}``, from the previous round's policy.
 2. **Rollouts.** ``policy_samples`` rollouts of the new policy on every problem of the split
    (:class:`~narrowpass.rl.policy_proposal.MaskedPolicyRollouts`, seeded by ``[seed, r]``), each
-   with the exact probability ``pi(tau)`` of its actions.
+   with the exact probability ``pi(tau)`` of its action sequence (blocked moves aside, the
+   trajectory's: under the mask no valid move is refused by the map).
 3. **The expert's choices.** For every training and validation problem, the expert is offered a
    set of ``K = choice_candidates`` solutions: the rollouts that reached both goals, and fresh
    draws of its planner for the rest (from the problem's planner samples); it takes one with
@@ -21,7 +22,8 @@ training / validation / held-out split; its settings are reused) and optionally 
    the demonstrations with sampled alternatives (:mod:`narrowpass.irl.maxent`), plus the observed
    choices' exact conditional-logit likelihood (:class:`~narrowpass.irl.loss.ChoiceRecords`), with
    a proximal term ``trust_region * |theta - theta_{r-1}|^2`` and early stopping on the
-   validation problems' demonstrations and choices. This is ``R_r``.
+   validation problems' demonstrations and choices. This is ``R_r``. It starts from ``R_{r-1}``'s
+   best validation state; Adam's moments carry over from ``R_{r-1}``'s last update.
 
 Why not the policy's rollouts as an importance-sampling stratum (what this loop did before,
 and the design's third proposal): the weight of a rollout is ``exp(R(tau)) / pi(tau)`` over a
@@ -204,10 +206,13 @@ def plot_loop(logs: dict[str, dict], path: str | Path) -> Path:
             axes[2].plot([x["round"] for x in played], [100 * x["policy"][sc]["success"] for x in played], style,
                          color=c, label=f"{name} {sc}")
         chosen = [x for x in rounds if "importance_ess" in x]
-        axes[3].plot([x["round"] for x in chosen], [x["records_ess"] for x in chosen], "o-", color=c,
-                     label=f"{name} choices")
+        k = chosen[0].get("choice_set_size", 8) if chosen else 8
+        n = log["loop"]["policy_samples"]
+        nan = float("nan")
+        axes[3].plot([x["round"] for x in chosen], [nan if x["records_ess"] is None else x["records_ess"] for x in chosen],
+                     "o-", color=c, label=f"{name} choices (of {k})")
         axes[3].plot([x["round"] for x in chosen], [x["importance_ess"] for x in chosen], "x:", color=c,
-                     label=f"{name} IS stratum")
+                     label=f"{name} IS stratum (of {n})")
     for ax, title in zip(axes, ("held-out Spearman(R, -c*)", "DARD to the true reward", "policy alone, held-out success %",
                                 "ESS per problem")):
         ax.set_title(title, fontsize=9)
@@ -217,6 +222,20 @@ def plot_loop(logs: dict[str, dict], path: str | Path) -> Path:
     axes[3].legend(fontsize=6)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def _log_bytes(log: dict) -> bytes:
+    """``loop.json`` as strict JSON: a figure that does not exist (no record, nothing solved) is ``null``."""
+    def plain(x: object) -> object:
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [plain(v) for v in x]
+        return x
+
+    return json.dumps(plain(log), indent=2, allow_nan=False).encode()
 
 
 def _save_round_file(path: Path, **arrays: np.ndarray) -> None:
@@ -287,7 +306,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
     from narrowpass.rl.policy_proposal import MaskedPolicyRollouts
     from narrowpass.rl.ppo import PPOConfig, calibrated_goal_bonus
 
-    out = Path(out)
+    out = Path(out).resolve()  # the rounds' PPO runs record paths under it; a resume may spell it otherwise
     out.mkdir(parents=True, exist_ok=True)
     ppo_base = ppo or FastPPOConfig(reward="learned", reward_checkpoint=config.init_reward)
     settings = {"loop": {k: v for k, v in asdict(config).items() if k != "rounds"},
@@ -369,7 +388,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
             rec0["policy"] = policy_figures(Path(config.init_policy), config.eval_queries, config.eval_first_seed,
                                             expert_cache, progress)
         log["rounds"].append(rec0)
-        atomic_write_bytes(log_path, json.dumps(log, indent=2).encode())
+        atomic_write_bytes(log_path, _log_bytes(log))
 
     reward_path, policy_path = Path(config.init_reward), config.init_policy
     choices: list[dict] = []
@@ -383,8 +402,8 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
         # 1. PPO on R_{r-1} from the previous policy
         bonus = ppo_base.goal_bonus
         if config.calibrate_goal_bonus:
-            bonus = round(calibrated_goal_bonus(PPOConfig(reward="learned", reward_checkpoint=str(reward_path)),
-                                                config.demos), 3)
+            bonus = round(calibrated_goal_bonus(PPOConfig(reward="learned", reward_checkpoint=str(reward_path),
+                                                          gamma=ppo_base.gamma), config.demos), 3)
         ppo_cfg = replace(ppo_base, reward="learned", reward_checkpoint=str(reward_path), init_policy=str(policy_path),
                           total_timesteps=config.ppo_timesteps, seed=config.seed * 1_000 + r, goal_bonus=bonus)
         new_policy = train_fast_ppo(ppo_cfg, rdir / "ppo", progress=progress, command=command)
@@ -438,7 +457,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
         rec = {"round": r, "policy_path": str(new_policy), "reward": str(new_reward), "goal_bonus": bonus,
                "ppo_training_success_last": curve[-1]["success"] if curve else None,
                "rollouts_reached": float(rollouts["train_reached"].mean()),
-               "records": int(len(this["train_chosen"])),
+               "records": int(len(this["train_chosen"])), "choice_set_size": int(irl_cfg.choice_candidates),
                "records_total": int(sum(len(c["train_chosen"]) for c in choices)),
                "expert_took_a_rollout": float(this["train_from_policy"][np.arange(len(this["train_chosen"])),
                                                                         this["train_chosen"]].mean())
@@ -449,7 +468,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
                **reward_figures(net, rollouts),
                "policy": policy_figures(new_policy, config.eval_queries, config.eval_first_seed, expert_cache, progress)}
         log["rounds"].append(rec)
-        atomic_write_bytes(log_path, json.dumps(log, indent=2).encode())
+        atomic_write_bytes(log_path, _log_bytes(log))
         plot_loop({out.name: log}, out / "loop.png")
         reward_path, policy_path = new_reward, str(new_policy)
     return Path(policy_path)

@@ -101,12 +101,18 @@ class MaskedPolicyRollouts:
         whether both robots reached their goals ``(P n,)``."""
         starts = np.asarray(starts, dtype=np.float64).reshape(-1, 2, 2)
         goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2, 2)
-        # the guidance keeps one distance field per goal (GeodesicDistance.CAPACITY): in chunks of problems
-        parts = [self._sample(grid, starts[i:i + self.CHUNK], goals[i:i + self.CHUNK], n, horizon, rng)
-                 for i in range(0, len(starts), self.CHUNK)]
+        chunk = self.CHUNK
+        if self.policy_config.guidance:  # one distance field per goal, two goals a problem, within the cache
+            from narrowpass.geodesic import guidance_distance
+            from narrowpass.geometry import CollisionModel
+
+            geodesic = guidance_distance(CollisionModel(grid, self.config.robot_size, self.config.margin))
+            chunk = min(chunk, max(1, geodesic.CAPACITY // 2))
+        parts = [self._sample(grid, starts[i:i + chunk], goals[i:i + chunk], n, horizon, rng)
+                 for i in range(0, len(starts), chunk)]
         return tuple(np.concatenate(x) for x in zip(*parts))
 
-    CHUNK = 64  # problems rolled out together
+    CHUNK = 64  # problems rolled out together (fewer where the guidance's cache holds fewer goals)
 
     def _sample(self, grid: OccupancyGrid, starts: np.ndarray, goals: np.ndarray, n: int, horizon: int,
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

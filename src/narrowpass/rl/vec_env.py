@@ -68,6 +68,7 @@ if TYPE_CHECKING:
     import gymnasium as gym
     from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
 
+    from narrowpass.demos.dataset import DemoDataset
     from narrowpass.demos.dataset import Episode as DemoEpisode
     from narrowpass.problems import MapSource
     from narrowpass.rollout import Episode as RolloutEpisode
@@ -317,11 +318,18 @@ def demonstration_reset_states(demos: str | Path, sim_config: SimConfig) -> list
     from narrowpass.demos import load_dataset
 
     ds = load_dataset(demos, load_observations=False)
-    grid, _ = resolve_map("narrow_passage")  # the map the reset curriculum trains on
+    check_reference_demonstrations(ds, demos, sim_config, "demo_resets")
+    return demonstration_states(ds.episodes, sim_config.goal_tolerance)
+
+
+def check_reference_demonstrations(ds: DemoDataset, demos: str | Path, sim_config: SimConfig, field: str) -> None:
+    """A :class:`~narrowpass.errors.ConfigError` on ``field`` unless the dataset ``ds`` (read from
+    ``demos``) was recorded on the reference map with ``sim_config``'s robot and goal tolerance,
+    the world the fast learner trains in."""
+    grid, _ = resolve_map("narrow_passage")  # the map the reference-map training uses
     if ds.grid.fingerprint() != grid.fingerprint():
-        raise ConfigError("demo_resets", f"{demos} was recorded on another map than the training world's")
+        raise ConfigError(field, f"{demos} was recorded on another map than the training world's")
     for name in ("robot_size", "margin", "goal_tolerance"):
         if getattr(ds.sim_config, name) != getattr(sim_config, name):
-            raise ConfigError("demo_resets", f"{demos} was recorded with {name}={getattr(ds.sim_config, name)}, "
-                                             f"the training world has {getattr(sim_config, name)}")
-    return demonstration_states(ds.episodes, sim_config.goal_tolerance)
+            raise ConfigError(field, f"{demos} was recorded with {name}={getattr(ds.sim_config, name)}, "
+                                     f"the training world has {getattr(sim_config, name)}")
