@@ -447,13 +447,13 @@ def test_fast_learner_resets_to_demonstration_states(tmp_path):
     states = {tuple(np.round(q.ravel(), 9)) for q, _ in demonstration_states(ds.episodes, 0.1)}
     starts = []
     for _ in range(2):
-        _, base = make_training_env(FastPPOConfig(demo_resets=1.0, demos=str(tmp_path / "d.h5"), num_worlds=4))
+        _, base, _ = make_training_env(FastPPOConfig(demo_resets=1.0, demos=str(tmp_path / "d.h5"), num_worlds=4))
         base.reset()
         assert base._demo_start.all()
         starts.append(base.sim.positions.copy())
         assert all(tuple(np.round(base.sim.positions[w].ravel(), 9)) in states for w in range(4))
     np.testing.assert_array_equal(starts[0], starts[1])
-    _, fresh = make_training_env(FastPPOConfig(num_worlds=4))
+    _, fresh, _ = make_training_env(FastPPOConfig(num_worlds=4))
     fresh.reset()
     assert not fresh._demo_start.any()
     with pytest.raises(ConfigError, match="demo_resets"):

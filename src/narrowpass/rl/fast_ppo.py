@@ -192,11 +192,12 @@ class FastPPOConfig:
         return MapMix((self.map_seed_first, self.map_seed_end), self.reference_fraction, self.episodes_per_map)
 
 
-def make_training_env(config: FastPPOConfig, discriminator: Discriminator | None = None,
-                      ) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv]:
-    """``(env with the reward wrappers, the RobotSlotVecEnv or MapMixVecEnv under them)``; across
-    maps (``maps="mix"``) each world carries its own reward wrappers, so both are the same env.
-    ``reward="gail"`` prices the steps with ``discriminator`` (:meth:`~narrowpass.rl.gail.Discriminator.reward`)."""
+def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv, Discriminator | None]:
+    """``(env with the reward wrappers, the RobotSlotVecEnv or MapMixVecEnv under them, GAIL's
+    discriminator)``; across maps (``maps="mix"``) each world carries its own reward wrappers, so
+    both envs are the same. ``reward="gail"`` prices the steps with a
+    :class:`~narrowpass.rl.gail.Discriminator` on the training world's map and simulator (``None``
+    for the other rewards)."""
     from narrowpass.rl.ppo import PPOConfig, swapped_reward
     from narrowpass.rl.reward import GeodesicShaping, RewardSwapVecEnv
     from narrowpass.rl.vec_env import RobotSlotVecEnv
@@ -210,7 +211,7 @@ def make_training_env(config: FastPPOConfig, discriminator: Discriminator | None
         wrap = world_reward_wrapper(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping,
                                     config.time_penalty)
         mixed = MapMixVecEnv(config.map_mix, sim_config, config.num_worlds, config.seed, config.guidance, wrap)
-        return mixed, mixed
+        return mixed, mixed, None
     reset_states = None
     if config.demo_resets:
         from narrowpass.rl.vec_env import demonstration_reset_states
@@ -220,9 +221,13 @@ def make_training_env(config: FastPPOConfig, discriminator: Discriminator | None
                            seed=config.seed, guidance=config.guidance, reset_states=reset_states,
                            reset_state_prob=config.demo_resets)
     env: VecEnv = base
+    discriminator = None
     if config.reward == "gail":
-        if discriminator is None:
-            raise ValueError("reward='gail' needs its discriminator")
+        from narrowpass.rl.gail import Discriminator
+
+        discriminator = Discriminator(config.demos, base.sim.collision_model, base.sim.config, hidden=config.disc_hidden,
+                                      lr=config.disc_lr, epochs=config.disc_epochs, seed=config.seed,
+                                      form=config.gail_reward)
         env = RewardSwapVecEnv(env, discriminator.reward, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
     elif config.reward != "hand":
         fn = swapped_reward(PPOConfig(reward=config.reward, reward_checkpoint=config.reward_checkpoint),
@@ -230,7 +235,7 @@ def make_training_env(config: FastPPOConfig, discriminator: Discriminator | None
         env = RewardSwapVecEnv(env, fn, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
     if config.geodesic_shaping:
         env = GeodesicShaping(env, config.geodesic_shaping)
-    return env, base
+    return env, base, discriminator
 
 
 class ReturnScale:
@@ -294,19 +299,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                 raise ConfigError("init_policy", f"{config.init_policy} is a {start.config}, not the {policy.config} "
                                                  "this run trains")
             policy.load_state_dict(start.state_dict())
-        discriminator = None
-        if config.reward == "gail":
-            from narrowpass.geometry import CollisionModel
-            from narrowpass.maps import narrow_passage
-            from narrowpass.rl.gail import Discriminator
-            from narrowpass.sim import SimConfig
-
-            sim_config = SimConfig(view_pixels=config.view_pixels, max_steps=config.max_steps)
-            discriminator = Discriminator(config.demos, CollisionModel(narrow_passage(), sim_config.robot_size,
-                                                                       sim_config.margin),
-                                          sim_config, hidden=config.disc_hidden, lr=config.disc_lr,
-                                          epochs=config.disc_epochs, seed=config.seed, form=config.gail_reward)
-        env, base = make_training_env(config, discriminator)
+        env, base, discriminator = make_training_env(config)
         actions = config.policy_config.actions
         velocities = torch.tensor(actions.velocities, dtype=torch.float32)
         optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)

@@ -238,10 +238,6 @@ def _log_bytes(log: dict) -> bytes:
     return json.dumps(plain(log), indent=2, allow_nan=False).encode()
 
 
-def _save_round_file(path: Path, **arrays: np.ndarray) -> None:
-    save_npz_arrays(path, **arrays)
-
-
 def _load_round_file(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     return load_npz_arrays(path, keys, "loop round file; delete it to redo that step", _RoundFileError)
 
@@ -365,20 +361,23 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
         return res
 
     def choice_records(choices: list[dict], k: str) -> ChoiceRecords | None:
-        parts = [(c[f"{k}_sets"], c[f"{k}_problem_goals"], c[f"{k}_chosen"]) for c in choices if len(c[f"{k}_chosen"])]
+        parts = [c for c in choices if len(c[f"{k}_chosen"])]
         if not parts:
             return None
-        pos = np.concatenate([p[0] for p in parts])
-        goals = np.concatenate([p[1] for p in parts])
-        n, size = pos.shape[:2]
-        feats = problem_features(model, ds.sim_config, pos.reshape(n * size, 1, *pos.shape[2:]),
-                                 np.repeat(goals, size, axis=0), irl_cfg.safety_radius)
-        return ChoiceRecords(feats.reshape(n, size, *feats.shape[2:]), np.concatenate([p[2] for p in parts]))
+        return ChoiceRecords(np.concatenate([c[f"{k}_feats"] for c in parts]),
+                             np.concatenate([c[f"{k}_chosen"] for c in parts]))
 
     def load_choices(rdir: Path) -> dict:
+        """A round's records, with the features of the offered trajectories (computed once per round)."""
         c = _load_round_file(rdir / "choices.npz", (*_CHOICE_KEYS, "train_problem", "validation_problem"))
         for k in ("train", "validation"):
-            c[f"{k}_problem_goals"] = sets[k].goals[c[f"{k}_problem"]] if k in sets else np.zeros((0, 2, 2))
+            pos = c[f"{k}_sets"]
+            n, size = pos.shape[:2]
+            if not n:
+                continue
+            f = problem_features(model, ds.sim_config, pos.reshape(n * size, 1, *pos.shape[2:]),
+                                 np.repeat(sets[k].goals[c[f"{k}_problem"]], size, axis=0), irl_cfg.safety_radius)
+            c[f"{k}_feats"] = f.reshape(n, size, *f.shape[2:])
         return c
 
     if not log["rounds"]:  # round 0: the starting reward (and policy)
@@ -410,7 +409,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
         # 2. rollouts of the new policy, with log pi(tau)
         roll_path = rdir / "rollouts.npz"
         if not roll_path.exists():
-            _save_round_file(roll_path, **draw_rollouts(new_policy, r))
+            save_npz_arrays(roll_path, **draw_rollouts(new_policy, r))
         rollouts = _load_round_file(roll_path, _ROLLOUT_KEYS)
         # 3. the expert's choices among the reached rollouts and planner draws
         choice_path = rdir / "choices.npz"
@@ -430,7 +429,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
                                         expert.beta, rng) if len(offered) else np.zeros(0, dtype=np.int64)
                 arrays.update({f"{k}_sets": offered, f"{k}_chosen": chosen, f"{k}_from_policy": from_policy,
                                f"{k}_problem": problem})
-            _save_round_file(choice_path, **arrays)
+            save_npz_arrays(choice_path, **arrays)
         choices.append(load_choices(rdir))
         # 4. R_r: the choice estimator on the demonstrations and every round's choices, near R_{r-1}
         new_reward = rdir / "reward.pt"
