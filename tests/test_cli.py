@@ -99,6 +99,14 @@ def test_irl_choice_estimator_additive_network_sample_cache_and_irl_eval(tmp_pat
     assert main(["irl-eval", "--demos", str(demos), "--rewards", str(out), "--sample-cache", str(cache)]) == 0
     text = capsys.readouterr().out
     assert "choice among 3, additive, pinned" in text and "true reward -c*" in text
+    (tmp_path / "other").mkdir()  # two checkpoints of one name (several runs' reward.pt): a row each
+    (tmp_path / "other" / "r.pt").write_bytes(out.read_bytes())
+    assert main(["irl-eval", "--demos", str(demos), "--rewards", str(out), str(tmp_path / "other" / "r.pt"),
+                 "--sample-cache", str(cache)]) == 0
+    text = capsys.readouterr().out
+    assert f"| {out} (" in text and f"| {tmp_path / 'other' / 'r.pt'} (" in text
+    assert main(["irl-eval", "--demos", str(demos), "--rewards", str(out), str(out), "--sample-cache", str(cache)]) == 1
+    assert "given twice" in capsys.readouterr().err
     trackers = ["irl", "--demos", str(demos), "--out", str(tmp_path / "t.pt"), "--estimator", "choice"]
     assert main(trackers) == 1  # --proposal trackers is the default: the choice estimator needs planner samples
     assert "proposal='planner'" in capsys.readouterr().err

@@ -408,7 +408,7 @@ def test_the_train_command_runs_the_fast_learner_and_resumes(tiny_demos, tmp_pat
     assert load_masked_policy(tmp_path / "bc" / "policy.pt")[1]["algo"] == "bc"
     capsys.readouterr()
     for extra, option in ((["--demo-resets", "0.5"], "--demo-resets"), (["--proprioception"], "--proprioception"),
-                          (["--reward", "airl"], "--reward airl")):
+                          (["--reward", "airl"], "reward='airl' needs the demonstrations")):
         assert main(["train", "--reward", "hand", *extra, "--out", str(tmp_path / "x")]) == 1
         assert option in capsys.readouterr().err
     assert main(["train", "--learner", "sb3", "--reward", "hand", "--scenario", "both", "--out", str(tmp_path / "y")]) == 1

@@ -1,5 +1,5 @@
 """Tests of GAIL on the fast learner (narrowpass.rl.gail): the expert's step features, the
-discriminator's loss and reward, exact resume, and the refusals."""
+discriminator's loss and reward, exact resume (GAIL's and AIRL's), and the refusals."""
 
 from __future__ import annotations
 
@@ -71,12 +71,16 @@ def _tiny(**kw):
                             "checkpoint_every": 64, "total_timesteps": 64, **kw})
 
 
-def test_gail_on_the_fast_learner_resumes_exactly(tiny_demos, tmp_path):
+@pytest.mark.parametrize("reward, extra", [("gail", {}),
+                                           ("airl", {"guidance": True, "normalize_reward": True, "geodesic_shaping": 10.0})])
+def test_a_discriminator_reward_on_the_fast_learner_resumes_exactly(tiny_demos, tmp_path, reward, extra):
+    """GAIL's and AIRL's (narrowpass.rl.airl.FastAIRL) runs: interrupted and resumed, the same
+    policy and discriminator as one run."""
     from narrowpass.rl.fast_ppo import train_fast_ppo
     from narrowpass.rl.masked_policy import load_masked_policy
 
     _, path = tiny_demos
-    cfg = _tiny(reward="gail", demos=str(path))
+    cfg = _tiny(reward=reward, demos=str(path), **extra)
     train_fast_ppo(replace(cfg, total_timesteps=128), tmp_path / "once", progress=False)
     train_fast_ppo(cfg, tmp_path / "twice", progress=False)
     train_fast_ppo(replace(cfg, total_timesteps=128), tmp_path / "twice", progress=False)
@@ -85,11 +89,19 @@ def test_gail_on_the_fast_learner_resumes_exactly(tiny_demos, tmp_path):
     for k, v in a.state_dict().items():
         assert torch.equal(v, b.state_dict()[k]), k
     rows = [r for r in json.loads((tmp_path / "once" / "curve.json").read_text()) if "update_steps" in r]
-    assert all("disc_loss" in r and 0.0 <= r["disc_policy_acc"] <= 1.0 for r in rows)
+    assert len(rows) == 2 and all("disc_loss" in r and 0.0 <= r["disc_policy_acc"] <= 1.0 for r in rows)
     st_once = torch.load(tmp_path / "once" / "state.pt", weights_only=True)["discriminator"]["net"]
     st_twice = torch.load(tmp_path / "twice" / "state.pt", weights_only=True)["discriminator"]["net"]
     for k, v in st_once.items():
         assert torch.equal(v, st_twice[k]), k
+    if reward == "airl":
+        from narrowpass.irl.checkpoint import load_checkpoint, load_reward
+
+        assert all(r["airl_reward"] <= 0.0 for r in rows)  # log D
+        g, _ = load_reward(tmp_path / "once" / "reward.pt")  # AIRL's g, a reward checkpoint
+        assert load_checkpoint(tmp_path / "once" / "reward.pt")["iteration"] == 2  # one update per rollout
+        for k, v in g.state_dict().items():
+            assert torch.equal(v, st_once[f"g.{k}"]), k
 
 
 def test_gail_refuses_what_it_cannot_do(tiny_demos, tmp_path, capsys):
@@ -110,7 +122,7 @@ def test_gail_refuses_what_it_cannot_do(tiny_demos, tmp_path, capsys):
     assert "calibrates on a fixed reward" in capsys.readouterr().err
     assert main([*base, "--learner", "sb3"]) == 1
     assert "--learner fast" in capsys.readouterr().err
-    assert main(["train", "--reward", "true", "--gail-reward", "logit", "--out", str(tmp_path / "t")]) == 1
-    assert "--gail-reward" in capsys.readouterr().err
-    with pytest.raises(ConfigError, match="gail_reward"):
-        _tiny(reward="gail", demos=str(path), gail_reward="sqrt")
+    assert main(["train", "--reward", "true", "--disc-reward", "logit", "--out", str(tmp_path / "t")]) == 1
+    assert "--disc-reward" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="disc_reward"):
+        _tiny(reward="gail", demos=str(path), disc_reward="sqrt")

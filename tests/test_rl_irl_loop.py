@@ -6,6 +6,7 @@ itself (runs, resumes, refuses)."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -297,8 +298,15 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
     for key in ("records_total", "spearman_pooled", "dard", "records_ess", "importance_ess"):
         assert again[key] == second[key], key
     assert rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
-    with pytest.raises(ConfigError, match="other settings"):
+    with pytest.raises(ConfigError, match=r"other settings \(loop.trust_region\)"):
         rl_irl_loop(LoopConfig(**{**config.__dict__, "trust_region": 2.0}), loop, ppo, progress=False)
+    # a log written before a setting existed: the setting counts as its default
+    older = log()
+    del older["loop"]["select_queries"], older["ppo"]["disc_lr"]
+    (loop / "loop.json").write_text(json.dumps(older))
+    assert rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
+    with pytest.raises(ConfigError, match=r"other settings \(loop.select_queries\)"):
+        rl_irl_loop(LoopConfig(**{**two.__dict__, "select_queries": 5}), loop, ppo, progress=False)
     # a reward of another estimator is refused before any work
     ck = torch.load(tmp_path / "r.pt", weights_only=True)
     ck["config"] = json.dumps({**json.loads(ck["config"]), "estimator": "importance"})
@@ -310,3 +318,54 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
     with pytest.raises(ConfigError, match="estimator"):
         rl_irl_loop(LoopConfig(demos=str(path), init_reward=str(tmp_path / "imp.pt")), tmp_path / "loop2", ppo,
                     progress=False)
+
+
+def test_the_policy_selection_keeps_the_previous_policy_where_the_new_one_is_worse(tiny_demos, tmp_path, monkeypatch):
+    from narrowpass.rl import loop as loop_module
+    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.loop import rl_irl_loop
+
+    ds, path, cfg, ps = _choice_reward(tiny_demos, tmp_path)
+    monkeypatch.setattr(MaskedPolicyRollouts, "sample", lambda self, grid, starts, goals, n, horizon, rng: (
+        np.repeat(ps.demo_positions[:len(starts)], n, axis=0), np.zeros(len(starts) * n), np.ones(len(starts) * n, bool)))
+    # round 1's policy: 80 / 50 % on the validation queries; round 2's: better on swap, worse in all
+    scores = {"round_1": {"swap": 0.8, "follow": 0.5}, "round_2": {"swap": 0.9, "follow": 0.3}}
+    asked = []
+
+    def success(policy_path, queries, first_seed, progress=True):
+        asked.append((Path(policy_path).parent.parent.name, queries, first_seed))
+        return scores[Path(policy_path).parent.parent.name]
+
+    monkeypatch.setattr(loop_module, "selection_success", success)
+    cache = tmp_path / "expert"
+    cache.mkdir()
+    for sc in ("swap", "follow"):
+        (cache / f"expert_{sc}_300000_1.json").write_text(json.dumps({"lengths": [5.0], "costs": [6.0]}))
+    ppo = FastPPOConfig(reward="learned", reward_checkpoint=str(tmp_path / "r.pt"), num_worlds=2, n_steps=16,
+                        minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=64)
+    config = LoopConfig(demos=str(path), init_reward=str(tmp_path / "r.pt"), rounds=2, policy_samples=1, irl_updates=1,
+                        ppo_timesteps=64, calibrate_goal_bonus=False, eval_queries=1, select_queries=7,
+                        select_first_seed=20_000)
+    loop = tmp_path / "loop"
+    out = rl_irl_loop(config, loop, ppo, progress=False, expert_cache=cache)
+    first = loop.resolve() / "round_1" / "ppo" / "policy.pt"
+    assert out == first  # round 2's new policy solved fewer: round 1's stays
+    rounds = json.loads((loop / "loop.json").read_text())["rounds"]
+    assert rounds[1]["selection"]["kept"] == "candidate" and rounds[1]["selection"]["incumbent_success"] is None
+    sel = rounds[2]["selection"]
+    assert sel["kept"] == "incumbent" and sel["incumbent_success"] == scores["round_1"]
+    assert sel["candidate_success"] == scores["round_2"] and rounds[2]["policy_path"] == str(first)
+    assert json.loads((loop / "round_2" / "selection.json").read_text()) == sel
+    # each policy is scored once, on the validation queries; round 1's score is read back in round 2
+    assert asked == [("round_1", 7, 20_000), ("round_2", 7, 20_000)]
+    # a third round starts PPO from the kept policy
+    three = LoopConfig(**{**config.__dict__, "rounds": 3})
+    scores["round_3"] = {"swap": 1.0, "follow": 0.3}  # fewer on follow, more in all: kept
+    from narrowpass.rl.masked_policy import load_masked_policy
+
+    assert rl_irl_loop(three, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_3" / "ppo" / "policy.pt"
+    assert json.loads((loop / "round_3" / "selection.json").read_text())["kept"] == "candidate"
+    _, meta = load_masked_policy(loop / "round_3" / "ppo" / "policy.pt")
+    assert meta["config"]["init_policy"] == str(first)
+    with pytest.raises(ConfigError, match="select_first_seed"):  # validation queries that are held-out ones
+        LoopConfig(demos="d", init_reward="r", select_queries=10, select_first_seed=300_050)

@@ -324,9 +324,14 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     problems = build_problems(ds, replace(config, proposal_tilt=0.0), test_ids, workers=args.workers,
                               cache=args.sample_cache)
     rewards: dict[str, object] = {}
+    names = [Path(p).name for p in args.rewards]
     for path in args.rewards:
         net, cfg = load_reward(path)
-        rewards[f"{Path(path).name} ({load_checkpoint(path)['meta'].get('algo', estimator_label(cfg))})"] = net
+        shown = Path(path).name if names.count(Path(path).name) == 1 else str(path)  # e.g. several runs' reward.pt
+        label = f"{shown} ({load_checkpoint(path)['meta'].get('algo', estimator_label(cfg))})"
+        if label in rewards:
+            raise ConfigError("rewards", f"{path} is given twice")
+        rewards[label] = net
     torch.manual_seed(args.seed)
     rewards["random network"] = reward_network(NUM_FEATURES, config.hidden, config.architecture).eval()
     rewards["true reward -c*"] = None
@@ -346,8 +351,8 @@ SB3_ONLY_TRAIN_OPTIONS = (("proprioception", "--proprioception"),)
 
 def _cmd_train(args: argparse.Namespace) -> int:
     command = args.command_line  # recorded in the checkpoint
-    if args.gail_reward != "log_d" and args.reward != "gail":
-        raise ConfigError("gail_reward", "--gail-reward is the reward form of --reward gail")
+    if args.disc_reward != "log_d" and args.reward not in ("gail", "airl"):
+        raise ConfigError("disc_reward", "--disc-reward is the reward form of --reward gail or airl")
     if args.learner == "fast":
         return _train_fast(args, command)
     if args.algo == "dagger":
@@ -360,6 +365,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise ConfigError(name, f"{option} is an option of the fast learner (--learner fast)")
     if args.reward == "gail":
         raise ConfigError("reward", "--reward gail trains with the fast learner (--learner fast)")
+    if args.disc_reward != "log_d":
+        raise ConfigError("disc_reward", "--disc-reward is an option of the fast learner (--learner fast)")
     if args.all_actions:
         raise ConfigError("valid_actions_only", "--all-actions is an option of the fast learner (--learner fast)")
     if args.shaping != 1.0:
@@ -424,11 +431,9 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
     for name, option in SB3_ONLY_TRAIN_OPTIONS:
         if getattr(args, name):
             raise ConfigError(name, f"{option} is an option of the Stable-Baselines3 learner (--learner sb3)")
-    if args.reward == "airl":
-        raise ConfigError("reward", "--reward airl trains with the Stable-Baselines3 learner (--learner sb3)")
-    if args.reward == "gail" and args.goal_bonus == "auto":
-        raise ConfigError("goal_bonus", "--goal-bonus auto calibrates on a fixed reward; GAIL's changes as its "
-                                        "discriminator learns: give a number (0: none)")
+    if args.reward in ("gail", "airl") and args.goal_bonus == "auto":
+        raise ConfigError("goal_bonus", f"--goal-bonus auto calibrates on a fixed reward; {args.reward.upper()}'s "
+                                        "changes as its discriminator learns: give a number (0: none)")
     from narrowpass.rl.masked_policy import MaskedPolicyConfig
 
     policy_kw = {"view_pixels": args.view_pixels or 25, "encoder": args.encoder or "small",
@@ -475,8 +480,8 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
                                map_seed_first=args.map_seeds[0], map_seed_end=args.map_seeds[1],
                                reference_fraction=args.reference_fraction, episodes_per_map=args.episodes_per_map,
                                demo_resets=args.demo_resets,
-                               demos=(args.demos or "") if args.demo_resets or args.reward == "gail" else "",
-                               gail_reward=args.gail_reward,
+                               demos=(args.demos or "") if args.demo_resets or args.reward in ("gail", "airl") else "",
+                               disc_reward=args.disc_reward,
                                num_worlds=args.worlds or 32, seed=args.seed, **policy_kw)
         out = train_fast_ppo(config, args.out, command=command)
     print(f"policy       {out}")
@@ -531,7 +536,8 @@ def _cmd_rl_irl(args: argparse.Namespace) -> int:
     config = LoopConfig(demos=args.demos, init_reward=args.reward_checkpoint, init_policy=args.init_policy or "",
                         rounds=args.rounds, policy_samples=args.policy_samples, irl_updates=args.irl_updates,
                         trust_region=args.trust_region, ppo_timesteps=args.ppo_timesteps, calibrate_goal_bonus=auto,
-                        eval_queries=args.eval_queries, eval_first_seed=args.eval_first_seed, seed=args.seed)
+                        eval_queries=args.eval_queries, eval_first_seed=args.eval_first_seed,
+                        select_queries=args.select_queries, select_first_seed=args.select_first_seed, seed=args.seed)
     # the fast learner's recipe (docs/learning.md); the loop sets the reward, start, steps, seed and bonus per round
     ppo = FastPPOConfig(reward="learned", reward_checkpoint=args.reward_checkpoint, geodesic_shaping=args.shaping,
                         goal_bonus=0.0 if auto else float(args.goal_bonus), normalize_reward=args.normalize_reward,
@@ -778,12 +784,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fast: the masked policy (narrowpass.rl.fast_ppo; default); sb3: the squashed-Gaussian "
                         "policy with Stable-Baselines3 (narrowpass.rl.ppo)")
     p.add_argument("--reward", default="learned", choices=["hand", "true", "learned", "airl", "gail"],
-                   help="PPO reward (default learned); airl (sb3 learner) and gail (fast learner, narrowpass.rl.gail) "
-                        "learn theirs adversarially from --demos")
+                   help="PPO reward (default learned); airl (narrowpass.rl.airl) and gail (fast learner only, "
+                        "narrowpass.rl.gail) learn theirs adversarially from --demos")
     p.add_argument("--reward-checkpoint", default=None, help="IRL reward for --reward learned (from 'narrowpass irl')")
-    p.add_argument("--gail-reward", default="log_d", choices=["log_d", "logit"],
-                   help="--reward gail: the policy's reward from the discriminator, log D (default; a cost) or the "
-                        "logit log D - log(1 - D) (narrowpass.rl.gail)")
+    p.add_argument("--disc-reward", "--gail-reward", dest="disc_reward", default="log_d", choices=["log_d", "logit"],
+                   help="--reward gail or airl (fast learner): the policy's reward from the discriminator, log D "
+                        "(default; a cost) or the logit log D - log(1 - D) (narrowpass.rl.gail, narrowpass.rl.airl)")
     p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start (--bc-epochs 0: "
                                                  "none), for AIRL's discriminator and for --goal-bonus auto (with "
                                                  "--init-policy: only for the last two)")
@@ -879,6 +885,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-queries", type=_positive_int, default=100,
                    help="held-out queries per scenario for each round's policy figures (default 100)")
     p.add_argument("--eval-first-seed", type=_non_negative_int, default=300_000)
+    p.add_argument("--select-queries", type=_non_negative_int, default=0,
+                   help="validation queries per scenario on which a round's new policy must solve no fewer than "
+                        "the previous one (both scenarios pooled) to replace it (default 0: always replace)")
+    p.add_argument("--select-first-seed", type=_non_negative_int, default=10_000,
+                   help="seed of the first validation query of --select-queries (default 10000)")
     p.add_argument("--sample-cache", default=None, help="the IRL sample cache folder (as for narrowpass irl)")
     p.add_argument("--expert-cache", default=None, help="folder keeping the expert's costs of the evaluation queries")
     p.add_argument("--seed", type=_non_negative_int, default=0)

@@ -1,5 +1,6 @@
 """AIRL (Fu, Luo & Levine 2018), the adversarial IRL baseline of docs/irl.md: a state-only reward
-plus a shaping potential, learned jointly with the PPO policy.
+plus a shaping potential, learned jointly with the PPO policy (the Stable-Baselines3 learner's
+:class:`AIRLCallback`, and the fast learner's :class:`FastAIRL`).
 
 Per robot step ``(s, a, s')`` (``f_i`` the per-robot features of :mod:`narrowpass.irl.features`,
 so ``g`` is the same network and input as the MaxEnt reward):
@@ -23,14 +24,35 @@ shaping and SB3's time-limit bootstrap already in the buffer, and the returns an
 are recomputed before PPO trains on them. ``log pi`` is in units of the normalized action
 ``a / vmax`` for demonstrations and rollouts alike.
 
-``g_theta`` is written as a reward checkpoint (:func:`narrowpass.irl.checkpoint.save_checkpoint`), so
-``narrowpass irl-eval``, the validation table and ``narrowpass train --reward learned`` read it
+**On the fast learner** (:class:`FastAIRL`, ``narrowpass train --reward airl``, the default
+learner): the same ``f`` and logistic regression, with the masked policy's exact ``log pi(a | o, M)``
+of the masked categorical. A demonstration step's observation (view and goal input, with the
+guidance direction when the policy has it) is rendered from its positions, and its action is the
+valid action nearest to the demonstrated velocity, as behaviour cloning labels it
+(:func:`~narrowpass.rl.bc.masked_demonstration_samples`); its ``log pi`` is the current policy's.
+:meth:`FastAIRL.reward` keeps each world step's features and prices it 0; after the rollout and
+before the advantages, :meth:`FastAIRL.relabel` takes ``epochs`` passes of minibatches over the
+rollout's live robot steps (their ``log pi`` as sampled, exact: PPO has not updated since) with as
+many random demonstration steps, and prices every live step by ``form``:
+
+* ``"log_d"`` (default): ``log D = -softplus(-(f - log pi))``, at most 0 and at least ``-clip``, a
+  cost as :mod:`narrowpass.rl.gail`'s default (the reason is the same: the demonstrations hold
+  robots waiting for the other, and a positive reward per step makes lasting pay);
+* ``"logit"``: ``f - log pi``, Fu et al.'s policy reward, clipped to ``[-clip, clip]``.
+
+Parked robots get 0. The fast learner's return scale and time-limit bootstrap are applied after
+the relabelling, so they see the AIRL reward. The discriminator (networks, Adam, generator) is part
+of the fast learner's checkpoint: a run resumes exactly.
+
+Both learners write ``g_theta`` as a reward checkpoint (``<out>/reward.pt``, :func:`save_airl_reward`),
+so ``narrowpass irl-eval``, the validation table and ``narrowpass train --reward learned`` read it
 like a MaxEnt reward.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -47,6 +69,8 @@ from narrowpass.rl.reward import world_steps
 
 if TYPE_CHECKING:
     from narrowpass.demos.dataset import DemoDataset
+    from narrowpass.rl.masked_policy import MaskedPolicyConfig
+    from narrowpass.sim import SimConfig
 
 _STEP_FEATURES = [FEATURE_NAMES.index("goal_progress"), FEATURE_NAMES.index("speed")]  # the step's, not the state's
 
@@ -173,3 +197,139 @@ class AIRLCallback(BaseCallback):
         for k, v in rec.items():
             if k != "steps":
                 self.logger.record(f"airl/{k}", v)
+
+
+def save_airl_reward(path: Path, g: nn.Module, optimizer: torch.optim.Optimizer, updates: int, hidden: int,
+                     history: list[dict], meta: dict) -> None:
+    """Write AIRL's ``g_theta`` as a reward checkpoint (:func:`narrowpass.irl.checkpoint.load_reward`
+    reads it, so ``irl-eval`` and ``--reward learned`` do)."""
+    from narrowpass.irl.checkpoint import save_checkpoint
+    from narrowpass.irl.config import IRLConfig
+
+    save_checkpoint(path, g, optimizer, updates, IRLConfig(hidden=hidden), history, meta)
+
+
+class FastAIRL:
+    """AIRL for the fast learner's masked policy (module docstring, "On the fast learner").
+
+    The ``reward_fn`` of :class:`~narrowpass.rl.reward.RewardSwapVecEnv`: :meth:`reward` keeps each
+    world step's features and prices it 0; after the rollout, :meth:`relabel` trains the
+    discriminator on those steps and the demonstrations' and returns each slot's AIRL reward.
+    """
+
+    def __init__(self, demos: str | Path, model: CollisionModel, config: SimConfig, policy_config: MaskedPolicyConfig,
+                 gamma: float = 0.99, hidden: int = 32, lr: float = 3e-4, epochs: int = 1, minibatch_size: int = 512,
+                 clip: float = 10.0, seed: int = 0, safety_radius: float = 0.6, form: str = "log_d") -> None:
+        from narrowpass.demos import load_dataset
+        from narrowpass.errors import ConfigError, check_choice
+        from narrowpass.rl.bc import masked_demonstration_samples
+        from narrowpass.rl.gail import DISCRIMINATOR_REWARDS
+        from narrowpass.rl.vec_env import check_reference_demonstrations
+
+        check_choice("disc_reward", form, DISCRIMINATOR_REWARDS)
+        ds = load_dataset(demos, load_observations=False)
+        check_reference_demonstrations(ds, demos, config, "demos")
+        if not len(ds):
+            raise ConfigError("demos", f"{demos} holds no demonstrations")
+        pc = policy_config
+        images, goal, mask, target, index = masked_demonstration_samples(ds, list(range(len(ds))), pc.actions,
+                                                                         pc.view_pixels, pc.mask_rule, pc.guidance)
+        prev = np.stack([ds.episodes[e].positions[t] for e, t, _ in index])
+        pos = np.stack([ds.episodes[e].positions[t + 1] for e, t, _ in index])
+        goals = np.stack([ds.episodes[e].goals for e, _, _ in index])
+        s, st = step_features(model, prev, pos, goals, config.step_length, config.goal_tolerance, safety_radius)
+        rows = np.arange(len(index))
+        self.expert = {"state": torch.as_tensor(s[rows, index[:, 2]], dtype=torch.float32),
+                       "step": torch.as_tensor(st[rows, index[:, 2]], dtype=torch.float32),
+                       "image": torch.from_numpy(np.ascontiguousarray(images)), "goal": torch.from_numpy(goal),
+                       "mask": torch.from_numpy(mask), "action": torch.from_numpy(target)}
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.disc = AIRLDiscriminator(hidden, gamma)
+        self.optimizer = torch.optim.Adam(self.disc.parameters(), lr=lr)
+        self.generator = torch.Generator().manual_seed(seed + 1)
+        self.model, self.config, self.safety_radius = model, config, safety_radius
+        self.epochs, self.minibatch_size, self.clip, self.form = int(epochs), int(minibatch_size), float(clip), form
+        self.pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self.hidden, self.updates = int(hidden), 0  # discriminator updates (rollouts) so far
+
+    def reward(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """``(N, 2)`` zeros for the steps ``previous -> positions`` of ``N`` worlds, whose features it keeps."""
+        s, st = step_features(self.model, previous, positions, goals, self.config.step_length,
+                              self.config.goal_tolerance, self.safety_radius)
+        self.pending.append((s.reshape(-1, NUM_FEATURES), st.reshape(-1, NUM_FEATURES)))
+        return np.zeros(previous.shape[:2])
+
+    def expert_log_probs(self, policy: torch.nn.Module, idx: torch.Tensor) -> torch.Tensor:
+        """``log pi(a_E | o_E)`` of the demonstration steps ``idx`` under ``policy``'s masked categorical."""
+        from narrowpass.rl.masked_policy import masked_log_probs
+
+        e = self.expert
+        with torch.no_grad():
+            logits, _ = policy(e["image"][idx], e["goal"][idx])
+            return masked_log_probs(logits, e["mask"][idx]).gather(1, e["action"][idx, None]).squeeze(1)
+
+    def logits(self, state: torch.Tensor, step: torch.Tensor, log_pi: torch.Tensor) -> torch.Tensor:
+        """``logit D = f(s, s') - log pi(a | o)``."""
+        return self.disc.f(state, step) - log_pi
+
+    def relabel(self, log_pi: np.ndarray, live: np.ndarray, policy: torch.nn.Module) -> tuple[np.ndarray, dict]:
+        """Train the discriminator on the rollout's live robot steps (``log_pi``, ``live``: ``(T, n)``
+        per slot, as sampled) and as many random demonstration steps (``epochs`` passes of minibatches),
+        then return the ``(T, n)`` rewards of the rollout's steps under it (0 for parked robots) and
+        the discriminator's loss and accuracies (before the update)."""
+        t_len, n = live.shape
+        if len(self.pending) != t_len or self.pending[0][0].shape[0] != n:
+            raise RuntimeError(f"AIRL kept {len(self.pending)} steps for a rollout of {t_len}")
+        state = torch.as_tensor(np.concatenate([p[0] for p in self.pending]), dtype=torch.float32)
+        step = torch.as_tensor(np.concatenate([p[1] for p in self.pending]), dtype=torch.float32)
+        self.pending = []
+        logp = torch.as_tensor(log_pi.reshape(-1), dtype=torch.float32)
+        running = torch.from_numpy(np.flatnonzero(live.reshape(-1)))
+        stats: dict = {}
+        self.updates += 1
+        if len(running):
+            ex = torch.randint(len(self.expert["action"]), (min(len(running), 4096),), generator=self.generator)
+            with torch.no_grad():
+                e_logit = self.logits(self.expert["state"][ex], self.expert["step"][ex], self.expert_log_probs(policy, ex))
+                p_logit = self.logits(state[running], step[running], logp[running])
+            stats = {"disc_expert_acc": float((e_logit > 0).float().mean()),
+                     "disc_policy_acc": float((p_logit < 0).float().mean())}
+            losses = []
+            for _ in range(self.epochs):
+                perm = running[torch.randperm(len(running), generator=self.generator)]
+                for start in range(0, len(perm), self.minibatch_size):
+                    p = perm[start:start + self.minibatch_size]
+                    ex = torch.randint(len(self.expert["action"]), (len(p),), generator=self.generator)
+                    e_logit = self.logits(self.expert["state"][ex], self.expert["step"][ex],
+                                          self.expert_log_probs(policy, ex))
+                    loss = F.softplus(-e_logit).mean() + F.softplus(self.logits(state[p], step[p], logp[p])).mean()
+                    self.optimizer.zero_grad()
+                    loss.backward()
+                    self.optimizer.step()
+                    losses.append(float(loss.detach()))
+            if losses:
+                stats["disc_loss"] = float(np.mean(losses))
+        with torch.no_grad():
+            logit = self.logits(state, step, logp).numpy().astype(np.float64)
+        r = np.maximum(-np.logaddexp(0.0, -logit), -self.clip) if self.form == "log_d" else np.clip(logit, -self.clip,
+                                                                                                      self.clip)
+        r = np.where(live.reshape(-1), r, 0.0).reshape(t_len, n)
+        if live.any():
+            stats["airl_reward"] = float(r[live].mean())
+        return r, stats
+
+    def save_reward(self, path: Path, meta: dict) -> None:
+        """``g_theta`` as a reward checkpoint (:func:`save_airl_reward`)."""
+        save_airl_reward(path, self.disc.g, self.optimizer, self.updates, self.hidden, [], meta)
+
+    def state(self) -> dict:
+        return {"net": self.disc.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "generator": self.generator.get_state(), "updates": self.updates}
+
+    def set_state(self, st: dict) -> None:
+        self.disc.load_state_dict(st["net"])
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.generator.set_state(st["generator"])
+        self.updates = int(st.get("updates", 0))
+        self.pending = []

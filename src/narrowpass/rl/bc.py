@@ -157,11 +157,19 @@ def _fit(policy: torch.nn.Module, n: int, loss: Callable[[np.ndarray], torch.Ten
 
 
 def masked_demonstration_steps(dataset: DemoDataset, episodes: list[int], actions: ActionSet, view_pixels: int,
-                               mask_rule: str = "any") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(images (N, 4, P, P) uint8, goal (N, 3), masks (N, K), targets (N,))`` of every robot step of
+                               mask_rule: str = "any", guidance: bool = False
+                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(images (N, 4, P, P) uint8, goal (N, 3 or 5), masks (N, K), targets (N,))`` of every robot step of
     :func:`demonstration_steps`: each robot's own valid-action mask where it stood
     (:func:`~narrowpass.actions.valid_action_mask`, the other robot parked once it has arrived) and
-    the valid action nearest to the demonstrated velocity."""
+    the valid action nearest to the demonstrated velocity. ``guidance``: the goal input carries the
+    robot's guidance direction too, as :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv` gives it."""
+    return masked_demonstration_samples(dataset, episodes, actions, view_pixels, mask_rule, guidance)[:4]
+
+
+def masked_demonstration_samples(dataset: DemoDataset, episodes: list[int], actions: ActionSet, view_pixels: int,
+                                 mask_rule: str = "any", guidance: bool = False) -> tuple[np.ndarray, ...]:
+    """:func:`masked_demonstration_steps` and, fifth, each row's ``(episode, step, robot)`` index ``(N, 3)``."""
     from narrowpass.actions import valid_action_mask
     from narrowpass.geometry import CollisionModel
 
@@ -170,6 +178,12 @@ def masked_demonstration_steps(dataset: DemoDataset, episodes: list[int], action
     model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
     positions = np.empty((len(index), 2, 2))
     active = np.empty((len(index), 2), dtype=bool)
+    goal = obs["goal"]
+    if guidance:
+        from narrowpass.geodesic import guidance_distance
+
+        guide = guidance_distance(model)
+        goal = np.concatenate([goal, np.zeros((len(goal), 2), dtype=np.float32)], axis=1)
     for e in np.unique(index[:, 0]):
         ep = dataset.episodes[e]
         rows = np.flatnonzero(index[:, 0] == e)
@@ -177,11 +191,13 @@ def masked_demonstration_steps(dataset: DemoDataset, episodes: list[int], action
         first = np.where(d.any(axis=0), d.argmax(axis=0), len(d))  # first arrival per robot
         positions[rows] = ep.positions[index[rows, 1]]
         active[rows] = index[rows, 1][:, None] < first[None, :]
+        if guidance:  # one episode at a time: the guidance field holds a bounded number of goals
+            goal[rows, 3:] = guide.guide(positions[rows, index[rows, 2]], ep.goals[index[rows, 2]])
     mask = valid_action_mask(model, positions, active, actions, cfg.step_length, mask_rule)[np.arange(len(index)),
                                                                                             index[:, 2]]
     distance = np.linalg.norm(actions.velocities[None] - velocity[:, None], axis=-1)  # both in units of vmax
     targets = np.where(mask, distance, np.inf).argmin(axis=1)
-    return obs["image"], obs["goal"], mask, targets
+    return obs["image"], goal, mask, targets, index
 
 
 def masked_behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConfig = BCConfig(),
@@ -191,8 +207,9 @@ def masked_behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config:
     rng = np.random.default_rng(config.seed)
     train_ids, val_ids = _split(len(dataset), config, rng)
     pc = policy.config
-    train = masked_demonstration_steps(dataset, train_ids, pc.actions, pc.view_pixels, pc.mask_rule)
-    val = masked_demonstration_steps(dataset, val_ids, pc.actions, pc.view_pixels, pc.mask_rule) if val_ids else None
+    train = masked_demonstration_steps(dataset, train_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance)
+    val = (masked_demonstration_steps(dataset, val_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance)
+           if val_ids else None)
     return fit_masked_steps(policy, train, val, config, rng, progress)
 
 

@@ -25,8 +25,11 @@ Per update (``num_worlds`` worlds, ``2 num_worlds`` slots, ``n_steps`` steps):
 Rewards: the simulator's hand reward (``"hand"``), the expert's true cost (``"true"``) or the
 learned IRL reward (``"learned"``) swapped in by :class:`~narrowpass.rl.reward.RewardSwapVecEnv`
 (with ``goal_bonus``, :func:`narrowpass.rl.ppo.calibrated_goal_bonus` sizes it, and an optional
-``time_penalty``), plus the
-potential-based geodesic progress term (:class:`~narrowpass.rl.reward.GeodesicShaping`).
+``time_penalty``), or a discriminator's learned from demonstrations, GAIL's (``"gail"``,
+:mod:`narrowpass.rl.gail`: priced as the steps are taken, updated after the rollout) or AIRL's
+(``"airl"``, :class:`narrowpass.rl.airl.FastAIRL`: priced after the rollout with its ``log pi``);
+plus the potential-based geodesic progress term (:class:`~narrowpass.rl.reward.GeodesicShaping`).
+Rewards are scaled (``normalize_reward``) and bootstrapped after each rollout, in step order.
 ``init_policy`` starts from a masked checkpoint (behaviour cloning's: the swapped-in rewards
 charge every metre moved, and from a random start PPO collapses to standing still before any
 robot has arrived, measured in docs/results-log.md); ``critic_warmup`` then fits the value head
@@ -39,8 +42,8 @@ policy, Adam's state, the worlds mid-episode, the reward scale and the random ge
 :func:`train_fast_ppo` again with the same config resumes exactly (same parameters as one
 uninterrupted run, tested); a larger ``total_timesteps`` trains further. ``<out>/policy.pt``
 (also written with every checkpoint, so a run can be evaluated while it trains) is the policy
-alone (:func:`~narrowpass.rl.masked_policy.load_masked_policy`); ``<out>/curve.json``
-has one row per finished episode (steps, success, scenario, refused moves, length, and
+alone (:func:`~narrowpass.rl.masked_policy.load_masked_policy`), ``<out>/reward.pt`` AIRL's ``g``
+(a reward checkpoint); ``<out>/curve.json`` has one row per finished episode (steps, success, scenario, refused moves, length, and
 ``demo_start`` for an episode started from a demonstration state, which the progress bar's
 success leaves out) and one per update (losses, throughput).
 
@@ -68,6 +71,7 @@ from narrowpass.rl import torch_threads
 if TYPE_CHECKING:
     from stable_baselines3.common.vec_env import VecEnv
 
+    from narrowpass.rl.airl import FastAIRL
     from narrowpass.rl.gail import Discriminator
     from narrowpass.rl.map_mix import MapMix, MapMixVecEnv
     from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig
@@ -83,7 +87,7 @@ class TrainingStateError(ConfigError):
 
 @dataclass(frozen=True)
 class FastPPOConfig:
-    reward: str = "hand"  # "hand", "true", "learned" or "gail" (narrowpass.rl.gail, a discriminator on demos)
+    reward: str = "hand"  # "hand", "true", "learned", "gail" or "airl" (rl.gail, rl.airl: a discriminator on demos)
     reward_checkpoint: str = ""  # the IRL reward for reward="learned"
     goal_bonus: float = 0.0  # added to a swapped-in reward on arrival
     time_penalty: float = 0.0  # subtracted from a swapped-in reward per robot-step before arrival
@@ -122,27 +126,27 @@ class FastPPOConfig:
     # fresh problem (a reset curriculum, Salimans & Chen 2018; reference map only; 0 = off)
     demo_resets: float = 0.0
     demos: str = ""
-    # reward="gail": the discriminator's hidden width, Adam step and passes over each rollout
+    # reward="gail" or "airl": the discriminator's hidden width, Adam step and passes over each rollout
     disc_hidden: int = 32
     disc_lr: float = 3e-4
     disc_epochs: int = 1
-    gail_reward: str = "log_d"  # the policy's reward from the discriminator: "log_d" or "logit" (rl.gail)
+    disc_reward: str = "log_d"  # the policy's reward from the discriminator: "log_d" or "logit" (rl.gail)
     seed: int = 0
     checkpoint_every: int = 200_000
 
     def __post_init__(self) -> None:
-        check_choice("reward", self.reward, ("hand", "true", "learned", "gail"))
-        if self.reward == "gail":
+        check_choice("reward", self.reward, ("hand", "true", "learned", "gail", "airl"))
+        if self.reward in ("gail", "airl"):
             if not self.demos:
-                raise ConfigError("demos", "reward='gail' needs the demonstrations its discriminator learns from")
+                raise ConfigError("demos", f"reward={self.reward!r} needs the demonstrations its discriminator learns from")
             if self.maps != "reference":
-                raise ConfigError("maps", "reward='gail' trains on the reference map (maps='reference')")
+                raise ConfigError("maps", f"reward={self.reward!r} trains on the reference map (maps='reference')")
         check_number("disc_hidden", self.disc_hidden, positive=True, integer=True)
         check_number("disc_epochs", self.disc_epochs, positive=True, integer=True)
         check_number("disc_lr", self.disc_lr, positive=True)
-        from narrowpass.rl.gail import GAIL_REWARDS
+        from narrowpass.rl.gail import DISCRIMINATOR_REWARDS
 
-        check_choice("gail_reward", self.gail_reward, GAIL_REWARDS)
+        check_choice("disc_reward", self.disc_reward, DISCRIMINATOR_REWARDS)
         check_choice("scenario", self.scenario, tuple(SCENARIO_MIXES))
         if self.reward == "learned" and not self.reward_checkpoint:
             raise ConfigError("reward_checkpoint", "reward='learned' needs the IRL reward checkpoint")
@@ -192,11 +196,13 @@ class FastPPOConfig:
         return MapMix((self.map_seed_first, self.map_seed_end), self.reference_fraction, self.episodes_per_map)
 
 
-def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv, Discriminator | None]:
-    """``(env with the reward wrappers, the RobotSlotVecEnv or MapMixVecEnv under them, GAIL's
+def make_training_env(config: FastPPOConfig
+                      ) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv, Discriminator | FastAIRL | None]:
+    """``(env with the reward wrappers, the RobotSlotVecEnv or MapMixVecEnv under them, the
     discriminator)``; across maps (``maps="mix"``) each world carries its own reward wrappers, so
     both envs are the same. ``reward="gail"`` prices the steps with a
-    :class:`~narrowpass.rl.gail.Discriminator` on the training world's map and simulator (``None``
+    :class:`~narrowpass.rl.gail.Discriminator`, ``reward="airl"`` with a
+    :class:`~narrowpass.rl.airl.FastAIRL`, on the training world's map and simulator (``None``
     for the other rewards)."""
     from narrowpass.rl.ppo import PPOConfig, swapped_reward
     from narrowpass.rl.reward import GeodesicShaping, RewardSwapVecEnv
@@ -227,7 +233,14 @@ def make_training_env(config: FastPPOConfig) -> tuple[VecEnv, RobotSlotVecEnv | 
 
         discriminator = Discriminator(config.demos, base.sim.collision_model, base.sim.config, hidden=config.disc_hidden,
                                       lr=config.disc_lr, epochs=config.disc_epochs, seed=config.seed,
-                                      form=config.gail_reward)
+                                      form=config.disc_reward)
+        env = RewardSwapVecEnv(env, discriminator.reward, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
+    elif config.reward == "airl":
+        from narrowpass.rl.airl import FastAIRL
+
+        discriminator = FastAIRL(config.demos, base.sim.collision_model, base.sim.config, config.policy_config,
+                                 gamma=config.gamma, hidden=config.disc_hidden, lr=config.disc_lr,
+                                 epochs=config.disc_epochs, seed=config.seed, form=config.disc_reward)
         env = RewardSwapVecEnv(env, discriminator.reward, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
     elif config.reward != "hand":
         fn = swapped_reward(PPOConfig(reward=config.reward, reward_checkpoint=config.reward_checkpoint),
@@ -320,6 +333,8 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
         buf_logp = torch.zeros((t_len, n))
         buf_val = torch.zeros((t_len, n))
         buf_rew = torch.zeros((t_len, n))
+        raw_rew = np.zeros((t_len, n))  # the env's rewards; scaled and bootstrapped after the rollout
+        bootstrap = np.zeros((t_len, n))
         buf_done = torch.zeros((t_len, n))
         buf_live = torch.zeros((t_len, n), dtype=torch.bool)
         batch = t_len * n
@@ -342,16 +357,14 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                 if mask is not None:
                     buf_mask[t] = mask
                 obs, rewards, dones, infos = env.step(velocities[a].numpy())
-                rewards = np.asarray(rewards, dtype=np.float64)
-                if scale is not None:
-                    rewards = scale(rewards, dones)
+                raw_rew[t] = rewards
+                bootstrap[t] = 0.0
                 truncated = [k for k, info in enumerate(infos) if info.get("TimeLimit.truncated")]
                 if truncated:  # bootstrap the cut-off episodes from their last observation
                     last = {key: np.stack([infos[k]["terminal_observation"][key] for k in truncated]) for key in obs}
                     with torch.no_grad():
                         _, v_last = policy(*_obs_tensors(last))
-                    rewards[truncated] += config.gamma * v_last.numpy()
-                buf_rew[t] = torch.from_numpy(rewards.astype(np.float32))
+                    bootstrap[t, truncated] = config.gamma * v_last.numpy()
                 buf_done[t] = torch.from_numpy(dones.astype(np.float32))
                 for k in range(0, n, 2):
                     ep = infos[k].get("episode")
@@ -361,6 +374,15 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                                       "refused": ep["refused"] + infos[k + 1]["episode"]["refused"],
                                       **({"map": ep["map"]} if "map" in ep else {}),
                                       **({"demo_start": True} if ep.get("demo_start") else {})})
+            disc_stats = {}
+            if config.reward == "airl":  # AIRL's reward needs this rollout's log pi and a discriminator update
+                airl_rewards, disc_stats = discriminator.relabel(buf_logp.numpy(), buf_live.numpy(), policy)
+                raw_rew += airl_rewards
+            elif discriminator is not None:  # GAIL's is priced as the steps were taken; it learns from them now
+                disc_stats = discriminator.update()
+            for t in range(t_len):  # in step order, as the running return scale needs
+                r = scale(raw_rew[t], buf_done[t].numpy().astype(bool)) if scale is not None else raw_rew[t]
+                buf_rew[t] = torch.from_numpy((r + bootstrap[t]).astype(np.float32))
             with torch.no_grad():
                 _, next_value = policy(*_obs_tensors(obs))
             advantages = torch.zeros((t_len, n))
@@ -373,7 +395,6 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                 advantages[t] = gae
             returns = advantages + buf_val
             t_rollout = time.perf_counter() - t0
-            disc_stats = discriminator.update() if discriminator is not None else {}  # on this rollout's steps
 
             policy.train()
             flat = [x.reshape(batch, *x.shape[2:]) for x in (buf_img, buf_goal, buf_mask, buf_act, buf_logp, advantages,
@@ -427,11 +448,17 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                 atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
                 save_masked_policy(out / "policy.pt", policy.eval(), {"command": command, "algo": "fast-ppo",
                                                                       "config": asdict(config), "num_timesteps": steps})
+                if config.reward == "airl":
+                    discriminator.save_reward(out / "reward.pt", {"command": command, "algo": "fast-airl",
+                                                                  "config": asdict(config), "num_timesteps": steps})
                 next_save = (steps // config.checkpoint_every + 1) * config.checkpoint_every
         bar.close()
         atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
         save_masked_policy(out / "policy.pt", policy.eval(), {"command": command, "algo": "fast-ppo",
                                                               "config": asdict(config), "num_timesteps": steps})
+        if config.reward == "airl":  # AIRL's g, a reward checkpoint (irl-eval reads it)
+            discriminator.save_reward(out / "reward.pt", {"command": command, "algo": "fast-airl",
+                                                          "config": asdict(config), "num_timesteps": steps})
         return out / "policy.pt"
 
 
@@ -441,7 +468,7 @@ def _tensor_state(d: dict) -> dict:
 
 def _save(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: torch.optim.Optimizer,
           generator: torch.Generator, base: RobotSlotVecEnv, scale: ReturnScale | None, curve: list, steps: int,
-          discriminator: Discriminator | None = None) -> None:
+          discriminator: Discriminator | FastAIRL | None = None) -> None:
     state = {"format": "narrowpass-fast-ppo-state", "version": 1, "config": json.dumps(asdict(config)),
              "policy": policy.state_dict(), "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
              "env": _tensor_state(base.state()), "scale": json.dumps(scale.state() if scale else None),
@@ -455,7 +482,7 @@ def _save(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: to
 
 def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: torch.optim.Optimizer,
              generator: torch.Generator, base: RobotSlotVecEnv, scale: ReturnScale | None,
-             curve: list, discriminator: Discriminator | None = None) -> tuple[int, dict]:
+             curve: list, discriminator: Discriminator | FastAIRL | None = None) -> tuple[int, dict]:
     st = load_torch_file(path, "fast-PPO training state", TrainingStateError)
     if not isinstance(st, dict) or st.get("format") != "narrowpass-fast-ppo-state" or st.get("version") != 1:
         raise TrainingStateError("state", f"{path}: not a fast-PPO training state")

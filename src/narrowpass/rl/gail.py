@@ -47,8 +47,8 @@ if TYPE_CHECKING:
     from narrowpass.sim import SimConfig
 
 
-GAIL_REWARDS = ("log_d", "logit")
-"""The forms of the policy's reward (module docstring)."""
+DISCRIMINATOR_REWARDS = ("log_d", "logit")
+"""The forms of the policy's reward from a discriminator, GAIL's or AIRL's (module docstring)."""
 
 
 def expert_step_features(demos: str | Path, safety_radius: float = 0.6, sim_config: SimConfig | None = None) -> np.ndarray:
@@ -95,7 +95,7 @@ class Discriminator:
         self.expert = torch.as_tensor(expert_step_features(demos, safety_radius, config))
         self.model, self.config, self.safety_radius = model, config, safety_radius
         self.epochs, self.minibatch_size, self.clip = int(epochs), int(minibatch_size), float(clip)
-        check_choice("gail_reward", form, GAIL_REWARDS)
+        check_choice("disc_reward", form, DISCRIMINATOR_REWARDS)
         self.form = form
         self.pending: list[np.ndarray] = []
 

@@ -7,6 +7,13 @@ training / validation / held-out split; its settings are reused) and optionally 
 
 1. **Policy.** ``ppo_timesteps`` agent steps of the fast learner (:mod:`narrowpass.rl.fast_ppo`,
    the settings of ``ppo``) on reward ``R_{r-1}``, from the previous round's policy.
+   With ``select_queries``, the new policy replaces the previous one only if its success, policy
+   alone, on ``select_queries`` validation queries of each scenario (seeds from
+   ``select_first_seed``, disjoint from the held-out ones), both scenarios pooled, is no lower;
+   else the previous policy stays for this round (its rollouts, figures and next round's start).
+   Pooled, because a rule per scenario would keep a policy that never solves swap over one that
+   solves all of it for one follow query fewer. The comparison is recorded in
+   ``<round>/selection.json`` and ``loop.json``.
 2. **Rollouts.** ``policy_samples`` rollouts of the new policy on every problem of the split
    (:class:`~narrowpass.rl.policy_proposal.MaskedPolicyRollouts`, seeded by ``[seed, r]``), each
    with the exact probability ``pi(tau)`` of its action sequence (blocked moves aside, the
@@ -51,7 +58,7 @@ from __future__ import annotations
 import io
 import json
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -85,14 +92,22 @@ class LoopConfig:
     calibrate_goal_bonus: bool = True  # each round's arrival bonus calibrated on the demos (--goal-bonus auto)
     eval_queries: int = 100  # held-out queries per scenario for the policy's figures each round
     eval_first_seed: int = 300_000
+    # > 0: a round's new policy replaces the previous one only if its success on this many
+    # validation queries per scenario (seeds from select_first_seed), both scenarios pooled, is no lower
+    select_queries: int = 0
+    select_first_seed: int = 10_000
     seed: int = 0
 
     def __post_init__(self) -> None:
         for name in ("rounds", "policy_samples", "irl_updates", "ppo_timesteps", "eval_queries"):
             check_number(name, getattr(self, name), positive=True, integer=True)
-        for name in ("eval_first_seed", "seed"):
+        for name in ("eval_first_seed", "select_queries", "select_first_seed", "seed"):
             check_number(name, getattr(self, name), nonnegative=True, integer=True)
         check_number("trust_region", self.trust_region, nonnegative=True)
+        if (self.select_queries and self.select_first_seed < self.eval_first_seed + self.eval_queries
+                and self.eval_first_seed < self.select_first_seed + self.select_queries):
+            raise ConfigError("select_first_seed", "the validation queries of the policy selection overlap the held-out "
+                                                   "queries (eval_first_seed, eval_queries)")
         if not isinstance(self.calibrate_goal_bonus, bool):
             raise ConfigError("calibrate_goal_bonus", f"must be True or False, got {self.calibrate_goal_bonus!r}")
         for name in ("demos", "init_reward"):
@@ -179,6 +194,20 @@ def policy_figures(policy_path: Path, queries: int, first_seed: int, expert_cach
         s = summarize(rows)
         out[scenario] = {"success": s["success_rate"], "refused_per_query": s["collisions"] / len(rows),
                          "length_over_expert": s["relative_length"], "cost_over_expert": s["relative_cost"]}
+    return out
+
+
+def selection_success(policy_path: Path, queries: int, first_seed: int, progress: bool = True) -> dict[str, float]:
+    """The policy alone's success on ``queries`` validation queries of each scenario (seeds from
+    ``first_seed``): what the loop's policy selection compares."""
+    from narrowpass.evaluate import evaluate_method, held_out_problems
+
+    out = {}
+    for scenario in EVAL_SCENARIOS:
+        problems = held_out_problems(scenario, queries, first_seed)
+        rows = evaluate_method("policy", problems, np.full(queries, math.nan), 30.0, seed=first_seed, progress=progress,
+                               checkpoint=str(policy_path))
+        out[scenario] = float(np.mean([r.success for r in rows]))
     return out
 
 
@@ -309,11 +338,19 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
                 "ppo": {k: v for k, v in asdict(ppo_base).items() if k not in _SET_BY_LOOP}}
     log_path = out / "loop.json"
     log = json.loads(log_path.read_text()) if log_path.exists() else {**settings, "rounds": []}
-    if {k: log.get(k) for k in settings} != json.loads(json.dumps(settings)):
-        raise ConfigError("out", f"{log_path} was written with other settings; use another --out or the same settings "
-                                 f"(only rounds may change, to run more)")
+    # a setting newer than the log counts as its default (as a fast-learner state does)
+    defaults = {"loop": {f.name: f.default for f in fields(LoopConfig)},
+                "ppo": {f.name: f.default for f in fields(type(ppo_base))}}
+    wanted = json.loads(json.dumps(settings))
+    saved = {sec: {**{k: json.loads(json.dumps(defaults[sec][k])) for k in wanted[sec] if k not in (log.get(sec) or {})},
+                   **(log.get(sec) or {})} for sec in settings}
+    differ = [f"{sec}.{k}" for sec in settings for k in sorted(set(wanted[sec]) | set(saved[sec]))
+              if saved[sec].get(k, "<absent>") != wanted[sec].get(k, "<absent>")]
+    if differ:
+        raise ConfigError("out", f"{log_path} was written with other settings ({', '.join(differ)}); use another --out "
+                                 f"or the same settings (only rounds may change, to run more)")
     if len(log["rounds"]) > config.rounds:  # round 0 is the start
-        return out / f"round_{config.rounds}" / "ppo" / "policy.pt"
+        return Path(log["rounds"][config.rounds]["policy_path"])
 
     ds = load_dataset(config.demos, load_observations=False)
     init = load_checkpoint(config.init_reward)
@@ -380,6 +417,25 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
             c[f"{k}_feats"] = f.reshape(n, size, *f.shape[2:])
         return c
 
+    def select_policy(rdir: Path, candidate: Path, incumbent: str, r: int) -> dict:
+        """Round ``r``'s policy selection, recorded in ``<round>/selection.json``: the candidate is kept
+        unless its validation success, both scenarios pooled, is lower than the incumbent's."""
+        path = rdir / "selection.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        cand = selection_success(candidate, config.select_queries, config.select_first_seed, progress)
+        if not incumbent:  # round 1 from a random initialization: nothing to compare with
+            inc, keep = None, True
+        else:
+            before = rdir.parent / f"round_{r - 1}" / "selection.json"
+            inc = (json.loads(before.read_text())["kept_success"] if before.exists() else
+                   selection_success(Path(incumbent), config.select_queries, config.select_first_seed, progress))
+            keep = sum(cand[sc] for sc in EVAL_SCENARIOS) >= sum(inc[sc] for sc in EVAL_SCENARIOS)
+        sel = {"candidate_success": cand, "incumbent_success": inc, "kept": "candidate" if keep else "incumbent",
+               "kept_policy": str(candidate if keep else incumbent), "kept_success": cand if keep else inc}
+        atomic_write_bytes(path, json.dumps(sel, indent=2).encode())
+        return sel
+
     if not log["rounds"]:  # round 0: the starting reward (and policy)
         net0, _ = load_reward(config.init_reward)
         rec0 = {"round": 0, "reward": str(config.init_reward), **reward_figures(net0, None)}
@@ -396,7 +452,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
         rdir.mkdir(exist_ok=True)
         if r < len(log["rounds"]):  # finished earlier: its records still count
             choices.append(load_choices(rdir))
-            reward_path, policy_path = rdir / "reward.pt", str(rdir / "ppo" / "policy.pt")
+            reward_path, policy_path = rdir / "reward.pt", log["rounds"][r]["policy_path"]  # the kept one
             continue
         # 1. PPO on R_{r-1} from the previous policy
         bonus = ppo_base.goal_bonus
@@ -406,6 +462,10 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
         ppo_cfg = replace(ppo_base, reward="learned", reward_checkpoint=str(reward_path), init_policy=str(policy_path),
                           total_timesteps=config.ppo_timesteps, seed=config.seed * 1_000 + r, goal_bonus=bonus)
         new_policy = train_fast_ppo(ppo_cfg, rdir / "ppo", progress=progress, command=command)
+        selection = None
+        if config.select_queries:  # 1b. keep the new policy only where it is no worse on validation queries
+            selection = select_policy(rdir, new_policy, policy_path, r)
+            new_policy = Path(selection["kept_policy"])
         # 2. rollouts of the new policy, with log pi(tau)
         roll_path = rdir / "rollouts.npz"
         if not roll_path.exists():
@@ -465,6 +525,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
                "importance_ess": float(importance_stratum_ess(r_roll, lq).mean()),
                "irl_best_iteration": int(load_checkpoint(new_reward).get("best", {}).get("iteration", -1)),
                **reward_figures(net, rollouts),
+               **({"selection": selection} if selection is not None else {}),
                "policy": policy_figures(new_policy, config.eval_queries, config.eval_first_seed, expert_cache, progress)}
         log["rounds"].append(rec)
         atomic_write_bytes(log_path, _log_bytes(log))

@@ -299,11 +299,10 @@ def _airl_callback(config: PPOConfig, env: VecEnv) -> AIRLCallback:
 
 
 def _save_airl_reward(path: Path, airl: AIRLCallback, config: PPOConfig, command: str) -> None:
-    from narrowpass.irl.checkpoint import save_checkpoint
-    from narrowpass.irl.config import IRLConfig
+    from narrowpass.rl.airl import save_airl_reward
 
-    save_checkpoint(path, airl.disc.g, airl.opt, len(airl.history), IRLConfig(hidden=config.airl_hidden), airl.history,
-                    {"command": command, "algo": "airl", "config": asdict(config)})
+    save_airl_reward(path, airl.disc.g, airl.opt, len(airl.history), config.airl_hidden, airl.history,
+                     {"command": command, "algo": "airl", "config": asdict(config)})
 
 
 @contextmanager
