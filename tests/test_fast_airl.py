@@ -49,7 +49,7 @@ def test_the_demonstrations_are_seen_as_the_training_env_shows_them(tiny_demos):
                               cfg.goal_tolerance)
         np.testing.assert_allclose(airl.expert["state"][row].numpy(), s[0, i], atol=1e-6)
         np.testing.assert_allclose(airl.expert["step"][row].numpy(), st[0, i], atol=1e-6)
-        assert airl.expert["mask"][row, airl.expert["action"][row]]
+        np.testing.assert_array_equal(airl.expert["mask"][row].numpy(), env.action_masks(pc.actions, pc.mask_rule)[i])
 
 
 def test_expert_log_pi_is_the_masked_categorical_of_the_demonstrated_action(tiny_demos):
@@ -125,6 +125,10 @@ def test_airl_refuses_what_it_cannot_do(tiny_demos, tmp_path, capsys):
         FastAIRL(path, model, replace(ds.sim_config, robot_size=0.5), MaskedPolicyConfig())
     with pytest.raises(ConfigError, match="disc_reward"):
         FastAIRL(path, model, ds.sim_config, MaskedPolicyConfig(), form="sqrt")
+    with pytest.raises(ConfigError, match="vmax"):  # the policy would see other velocities than the expert's
+        FastAIRL(path, model, replace(ds.sim_config, vmax=2.0), MaskedPolicyConfig())
+    with pytest.raises(ConfigError, match="valid_actions_only"):  # log pi of another distribution than the expert's
+        FastPPOConfig(reward="airl", demos=str(path), valid_actions_only=False)
     with pytest.raises(ConfigError, match="demos"):
         FastPPOConfig(reward="airl")
     with pytest.raises(ConfigError, match="maps"):

@@ -94,6 +94,15 @@ def test_a_discriminator_reward_on_the_fast_learner_resumes_exactly(tiny_demos, 
     st_twice = torch.load(tmp_path / "twice" / "state.pt", weights_only=True)["discriminator"]["net"]
     for k, v in st_once.items():
         assert torch.equal(v, st_twice[k]), k
+    # a state saved before disc_reward had its name (gail_reward) resumes with that setting
+    st = torch.load(tmp_path / "once" / "state.pt", weights_only=True)
+    old = json.loads(st["config"])
+    old["gail_reward"] = old.pop("disc_reward")
+    st["config"] = json.dumps(old)
+    torch.save(st, tmp_path / "once" / "state.pt")
+    train_fast_ppo(replace(cfg, total_timesteps=128), tmp_path / "once", progress=False)  # finished: nothing to do
+    with pytest.raises(ConfigError, match="disc_reward='log_d', not 'logit'"):
+        train_fast_ppo(replace(cfg, total_timesteps=192, disc_reward="logit"), tmp_path / "once", progress=False)
     if reward == "airl":
         from narrowpass.irl.checkpoint import load_checkpoint, load_reward
 

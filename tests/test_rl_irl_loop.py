@@ -303,6 +303,7 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
     # a log written before a setting existed: the setting counts as its default
     older = log()
     del older["loop"]["select_queries"], older["ppo"]["disc_lr"]
+    older["ppo"]["gail_reward"] = older["ppo"].pop("disc_reward")  # the field's old name
     (loop / "loop.json").write_text(json.dumps(older))
     assert rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
     with pytest.raises(ConfigError, match=r"other settings \(loop.select_queries\)"):
@@ -367,5 +368,11 @@ def test_the_policy_selection_keeps_the_previous_policy_where_the_new_one_is_wor
     assert json.loads((loop / "round_3" / "selection.json").read_text())["kept"] == "candidate"
     _, meta = load_masked_policy(loop / "round_3" / "ppo" / "policy.pt")
     assert meta["config"]["init_policy"] == str(first)
+    # a log whose paths were written from another directory: the kept policies are found under --out
+    moved = json.loads((loop / "loop.json").read_text())
+    for rec in moved["rounds"][1:]:
+        rec["policy_path"] = "elsewhere/" + Path(rec["policy_path"]).name
+    (loop / "loop.json").write_text(json.dumps(moved))
+    assert rl_irl_loop(config, loop, ppo, progress=False, expert_cache=cache) == first  # round 2 kept round 1's
     with pytest.raises(ConfigError, match="select_first_seed"):  # validation queries that are held-out ones
         LoopConfig(demos="d", init_reward="r", select_queries=10, select_first_seed=300_050)

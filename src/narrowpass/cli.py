@@ -320,18 +320,21 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
         test_ids = first["meta"].get("test") or []
     if not test_ids:
         raise ConfigError("rewards", f"{args.rewards[0]} was trained without held-out problems (--holdout 0)")
+    names = [Path(p).name for p in args.rewards]
+    labels: dict[str, str] = {}
+    for path in args.rewards:  # before the samples are drawn: a checkpoint given twice is refused at once
+        shown = Path(path).name if names.count(Path(path).name) == 1 else str(path)  # e.g. several runs' reward.pt
+        ck = load_checkpoint(path)
+        label = f"{shown} ({ck['meta'].get('algo', estimator_label(ck['config']))})"
+        if label in labels.values():
+            raise ConfigError("rewards", f"{path} is given twice")
+        labels[path] = label
     # held-out samples as drawn: a reward fitted to tilted (resampled) draws is judged on the draws
     problems = build_problems(ds, replace(config, proposal_tilt=0.0), test_ids, workers=args.workers,
                               cache=args.sample_cache)
     rewards: dict[str, object] = {}
-    names = [Path(p).name for p in args.rewards]
-    for path in args.rewards:
-        net, cfg = load_reward(path)
-        shown = Path(path).name if names.count(Path(path).name) == 1 else str(path)  # e.g. several runs' reward.pt
-        label = f"{shown} ({load_checkpoint(path)['meta'].get('algo', estimator_label(cfg))})"
-        if label in rewards:
-            raise ConfigError("rewards", f"{path} is given twice")
-        rewards[label] = net
+    for path, label in labels.items():
+        rewards[label] = load_reward(path)[0]
     torch.manual_seed(args.seed)
     rewards["random network"] = reward_network(NUM_FEATURES, config.hidden, config.architecture).eval()
     rewards["true reward -c*"] = None

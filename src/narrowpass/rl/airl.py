@@ -40,6 +40,11 @@ many random demonstration steps, and prices every live step by ``form``:
   robots waiting for the other, and a positive reward per step makes lasting pay);
 * ``"logit"``: ``f - log pi``, Fu et al.'s policy reward, clipped to ``[-clip, clip]``.
 
+A demonstration step's features are those of its recorded, continuous transition, while the
+policy moves by one of its 25 velocities (its speeds 0, 0.5, 0.71, 1, 1.12 or 1.41 x vmax dt),
+so the discriminator could tell the two by speed alone; GAIL's has the same inputs. Measured, it
+does not get far (55-60 % on expert steps at the end, results log 2026-12-18).
+
 Parked robots get 0. The fast learner's return scale and time-limit bootstrap are applied after
 the relabelling, so they see the AIRL reward. The discriminator (networks, Adam, generator) is part
 of the fast learner's checkpoint: a run resumes exactly.
@@ -228,12 +233,16 @@ class FastAIRL:
 
         check_choice("disc_reward", form, DISCRIMINATOR_REWARDS)
         ds = load_dataset(demos, load_observations=False)
-        check_reference_demonstrations(ds, demos, config, "demos")
+        # the views, velocities and masks of the demonstrations must be those the policy meets
+        check_reference_demonstrations(ds, demos, config, "demos",
+                                       ("robot_size", "margin", "goal_tolerance", "vmax", "dt", "view_size"))
+        pc = policy_config
         if not len(ds):
             raise ConfigError("demos", f"{demos} holds no demonstrations")
-        pc = policy_config
         images, goal, mask, target, index = masked_demonstration_samples(ds, list(range(len(ds))), pc.actions,
                                                                          pc.view_pixels, pc.mask_rule, pc.guidance)
+        if not len(index):
+            raise ConfigError("demos", f"{demos} holds no robot step before an arrival")
         prev = np.stack([ds.episodes[e].positions[t] for e, t, _ in index])
         pos = np.stack([ds.episodes[e].positions[t + 1] for e, t, _ in index])
         goals = np.stack([ds.episodes[e].goals for e, _, _ in index])

@@ -38,7 +38,8 @@ alone, the shared trunk frozen, for the first agent steps.
 
 Checkpoints: ``<out>/state.pt`` after the first update past every ``checkpoint_every`` agent
 steps and at the end (tensors, numbers and strings; read with ``weights_only=True``): the
-policy, Adam's state, the worlds mid-episode, the reward scale and the random generator. Calling
+policy, Adam's state, the worlds mid-episode, the reward scale, the random generator and GAIL's or
+AIRL's discriminator. Calling
 :func:`train_fast_ppo` again with the same config resumes exactly (same parameters as one
 uninterrupted run, tested); a larger ``total_timesteps`` trains further. ``<out>/policy.pt``
 (also written with every checkpoint, so a run can be evaluated while it trains) is the policy
@@ -79,6 +80,19 @@ if TYPE_CHECKING:
 
 SCENARIO_MIXES = {"swap": ("swap",), "follow": ("follow",), "both": ("swap", "follow"), "random": ("random",)}
 """``FastPPOConfig.scenario`` names and the scenarios each episode draws from."""
+
+
+RENAMED_FIELDS = {"gail_reward": "disc_reward"}
+"""Config fields under their old names (saved states and loop logs older than the rename)."""
+
+
+def current_field_names(saved: dict) -> dict:
+    """``saved`` (a config as a dict) with every field of :data:`RENAMED_FIELDS` under its current name."""
+    out = dict(saved)
+    for old, new in RENAMED_FIELDS.items():
+        if old in out:
+            out.setdefault(new, out.pop(old))
+    return out
 
 
 class TrainingStateError(ConfigError):
@@ -130,7 +144,7 @@ class FastPPOConfig:
     disc_hidden: int = 32
     disc_lr: float = 3e-4
     disc_epochs: int = 1
-    disc_reward: str = "log_d"  # the policy's reward from the discriminator: "log_d" or "logit" (rl.gail)
+    disc_reward: str = "log_d"  # the policy's reward from the discriminator: "log_d" or "logit" (rl.gail, rl.airl)
     seed: int = 0
     checkpoint_every: int = 200_000
 
@@ -141,6 +155,9 @@ class FastPPOConfig:
                 raise ConfigError("demos", f"reward={self.reward!r} needs the demonstrations its discriminator learns from")
             if self.maps != "reference":
                 raise ConfigError("maps", f"reward={self.reward!r} trains on the reference map (maps='reference')")
+        if self.reward == "airl" and not self.valid_actions_only:
+            raise ConfigError("valid_actions_only", "reward='airl' compares log pi of the masked categorical at the "
+                                                    "demonstrations with the policy's: it samples valid actions only")
         check_number("disc_hidden", self.disc_hidden, positive=True, integer=True)
         check_number("disc_epochs", self.disc_epochs, positive=True, integer=True)
         check_number("disc_lr", self.disc_lr, positive=True)
@@ -486,7 +503,7 @@ def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer:
     st = load_torch_file(path, "fast-PPO training state", TrainingStateError)
     if not isinstance(st, dict) or st.get("format") != "narrowpass-fast-ppo-state" or st.get("version") != 1:
         raise TrainingStateError("state", f"{path}: not a fast-PPO training state")
-    saved = json.loads(st["config"])
+    saved = current_field_names(json.loads(st["config"]))
     # only the length of the run may change between a run and its resume
     # (a field newer than the saved state counts as its default)
     default = {f.name: f.default for f in fields(config)}
@@ -503,7 +520,7 @@ def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer:
         scale.set_state(json.loads(st["scale"]))
     if discriminator is not None:
         if "discriminator" not in st:
-            raise TrainingStateError("state", f"{path}: holds no GAIL discriminator")
+            raise TrainingStateError("state", f"{path}: holds no {config.reward.upper()} discriminator")
         discriminator.set_state(st["discriminator"])
     curve.extend(json.loads(st["curve"]))
     obs = base.set_state({k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in st["env"].items()})

@@ -326,7 +326,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
     from narrowpass.irl.loss import ChoiceRecords, PackedTrajectories, random_choice_sets, trajectory_reward
     from narrowpass.irl.maxent import train
     from narrowpass.irl.samples import build_problems, problem_features
-    from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
+    from narrowpass.rl.fast_ppo import FastPPOConfig, current_field_names, train_fast_ppo
     from narrowpass.rl.masked_policy import load_masked_policy
     from narrowpass.rl.policy_proposal import MaskedPolicyRollouts
     from narrowpass.rl.ppo import PPOConfig, calibrated_goal_bonus
@@ -342,15 +342,25 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
     defaults = {"loop": {f.name: f.default for f in fields(LoopConfig)},
                 "ppo": {f.name: f.default for f in fields(type(ppo_base))}}
     wanted = json.loads(json.dumps(settings))
-    saved = {sec: {**{k: json.loads(json.dumps(defaults[sec][k])) for k in wanted[sec] if k not in (log.get(sec) or {})},
-                   **(log.get(sec) or {})} for sec in settings}
+    logged = {"loop": dict(log.get("loop") or {}), "ppo": current_field_names(log.get("ppo") or {})}
+    saved = {sec: {**{k: json.loads(json.dumps(defaults[sec][k])) for k in wanted[sec] if k not in logged[sec]},
+                   **logged[sec]} for sec in settings}
     differ = [f"{sec}.{k}" for sec in settings for k in sorted(set(wanted[sec]) | set(saved[sec]))
               if saved[sec].get(k, "<absent>") != wanted[sec].get(k, "<absent>")]
     if differ:
         raise ConfigError("out", f"{log_path} was written with other settings ({', '.join(differ)}); use another --out "
                                  f"or the same settings (only rounds may change, to run more)")
+    def kept_policy(r: int, previous: str) -> str:
+        """The policy finished round ``r`` left (its own, or with a selection that kept it, ``previous``),
+        found under ``out`` rather than by the path its record holds (written from another directory)."""
+        sel = log["rounds"][r].get("selection")
+        return previous if sel is not None and sel["kept"] == "incumbent" else str(out / f"round_{r}" / "ppo" / "policy.pt")
+
     if len(log["rounds"]) > config.rounds:  # round 0 is the start
-        return Path(log["rounds"][config.rounds]["policy_path"])
+        policy_path = config.init_policy
+        for r in range(1, config.rounds + 1):
+            policy_path = kept_policy(r, policy_path)
+        return Path(policy_path)
 
     ds = load_dataset(config.demos, load_observations=False)
     init = load_checkpoint(config.init_reward)
@@ -432,7 +442,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
                    selection_success(Path(incumbent), config.select_queries, config.select_first_seed, progress))
             keep = sum(cand[sc] for sc in EVAL_SCENARIOS) >= sum(inc[sc] for sc in EVAL_SCENARIOS)
         sel = {"candidate_success": cand, "incumbent_success": inc, "kept": "candidate" if keep else "incumbent",
-               "kept_policy": str(candidate if keep else incumbent), "kept_success": cand if keep else inc}
+               "kept_policy": str(Path(candidate if keep else incumbent).resolve()), "kept_success": cand if keep else inc}
         atomic_write_bytes(path, json.dumps(sel, indent=2).encode())
         return sel
 
@@ -452,7 +462,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
         rdir.mkdir(exist_ok=True)
         if r < len(log["rounds"]):  # finished earlier: its records still count
             choices.append(load_choices(rdir))
-            reward_path, policy_path = rdir / "reward.pt", log["rounds"][r]["policy_path"]  # the kept one
+            reward_path, policy_path = rdir / "reward.pt", kept_policy(r, str(policy_path))
             continue
         # 1. PPO on R_{r-1} from the previous policy
         bonus = ppo_base.goal_bonus
@@ -464,8 +474,8 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
         new_policy = train_fast_ppo(ppo_cfg, rdir / "ppo", progress=progress, command=command)
         selection = None
         if config.select_queries:  # 1b. keep the new policy only where it is no worse on validation queries
-            selection = select_policy(rdir, new_policy, policy_path, r)
-            new_policy = Path(selection["kept_policy"])
+            selection = select_policy(rdir, new_policy, str(policy_path), r)
+            new_policy = new_policy if selection["kept"] == "candidate" else Path(policy_path)
         # 2. rollouts of the new policy, with log pi(tau)
         roll_path = rdir / "rollouts.npz"
         if not roll_path.exists():

@@ -322,14 +322,15 @@ def demonstration_reset_states(demos: str | Path, sim_config: SimConfig) -> list
     return demonstration_states(ds.episodes, sim_config.goal_tolerance)
 
 
-def check_reference_demonstrations(ds: DemoDataset, demos: str | Path, sim_config: SimConfig, field: str) -> None:
+def check_reference_demonstrations(ds: DemoDataset, demos: str | Path, sim_config: SimConfig, field: str,
+                                   names: tuple[str, ...] = ("robot_size", "margin", "goal_tolerance")) -> None:
     """A :class:`~narrowpass.errors.ConfigError` on ``field`` unless the dataset ``ds`` (read from
-    ``demos``) was recorded on the reference map with ``sim_config``'s robot and goal tolerance,
-    the world the fast learner trains in."""
+    ``demos``) was recorded on the reference map with ``sim_config``'s robot and goal tolerance
+    (and the other simulator fields ``names``), the world the fast learner trains in."""
     grid, _ = resolve_map("narrow_passage")  # the map the reference-map training uses
     if ds.grid.fingerprint() != grid.fingerprint():
         raise ConfigError(field, f"{demos} was recorded on another map than the training world's")
-    for name in ("robot_size", "margin", "goal_tolerance"):
+    for name in names:
         if getattr(ds.sim_config, name) != getattr(sim_config, name):
             raise ConfigError(field, f"{demos} was recorded with {name}={getattr(ds.sim_config, name)}, "
                                      f"the training world has {getattr(sim_config, name)}")
