@@ -370,6 +370,42 @@ def test_masked_behaviour_cloning_fits_the_demonstrations(tiny_demos, tmp_path):
     assert meta["algo"] == "bc" and accuracy > 0.5, accuracy
 
 
+def test_behaviour_cloning_on_several_datasets_clones_all_their_demonstrations(tiny_demos, tmp_path, capsys):
+    """Swap and follow demonstrations cloned together (--more-demos); datasets of another simulator
+    are refused, naming the file."""
+    from dataclasses import replace
+
+    from narrowpass.cli import main
+    from narrowpass.demos import ExpertConfig, GenerationSpec, generate, load_dataset, load_datasets
+    from narrowpass.demos.dataset import sim_config_to_dict
+    from narrowpass.rl.bc import masked_demonstration_steps
+    from narrowpass.sim import SimConfig
+
+    ds, swap = tiny_demos
+    follow = tmp_path / "follow.h5"
+    generate(GenerationSpec(scenario="follow", n=2, seed=1, chunk_size=2, sim_config=sim_config_to_dict(SimConfig()),
+                            expert=ExpertConfig(candidates=2, time_budget=1.0).to_dict()), follow, progress=False)
+    both = load_datasets([swap, follow], load_observations=False)
+    other = load_dataset(follow, load_observations=False)
+    assert len(both) == len(ds) + len(other) and both.scenario == "swap+follow"
+    for e, ep in enumerate(ds.episodes + other.episodes):
+        np.testing.assert_array_equal(both.episodes[e].positions, ep.positions)
+    n = [len(masked_demonstration_steps(d, list(range(len(d))), ACTIONS, 25)[3]) for d in (ds, other, both)]
+    assert n[2] == n[0] + n[1]
+    out = tmp_path / "bc"
+    assert main(["train", "--algo", "bc", "--demos", str(swap), "--more-demos", str(follow), "--bc-epochs", "1",
+                 "--out", str(out)]) == 0
+    assert load_masked_policy(out / "policy.pt")[1]["config"]["demos"] == [str(swap), str(follow)]
+    faster = tmp_path / "vmax2.h5"
+    replace(other, sim_config=replace(other.sim_config, vmax=2.0)).save(faster)
+    with pytest.raises(ConfigError, match="vmax2.h5 has another simulator configuration"):
+        load_datasets([swap, faster])
+    capsys.readouterr()
+    assert main(["train", "--reward", "true", "--demos", str(swap), "--more-demos", str(follow), "--out",
+                 str(tmp_path / "p")]) == 1
+    assert "--more-demos" in capsys.readouterr().err
+
+
 def test_the_masked_policy_plans_as_the_policy_method(tmp_path):
     from narrowpass.planning import PlanningProblem, make_planner
     from narrowpass.rl import register_planners

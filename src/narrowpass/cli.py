@@ -356,6 +356,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     command = args.command_line  # recorded in the checkpoint
     if args.disc_reward != "log_d" and args.reward not in ("gail", "airl"):
         raise ConfigError("disc_reward", "--disc-reward is the reward form of --reward gail or airl")
+    if args.more_demos and (args.algo != "bc" or args.learner != "fast"):
+        raise ConfigError("more_demos", "--more-demos adds datasets to behaviour cloning: --algo bc (fast learner)")
     if args.learner == "fast":
         return _train_fast(args, command)
     if args.algo == "dagger":
@@ -467,7 +469,8 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
     elif args.algo == "bc":
         from narrowpass.rl.bc import BCConfig, train_masked_bc
 
-        out = train_masked_bc(args.demos, BCConfig(epochs=args.bc_epochs, seed=args.seed), args.out,
+        out = train_masked_bc([args.demos, *(args.more_demos or [])], BCConfig(epochs=args.bc_epochs, seed=args.seed),
+                              args.out,
                               MaskedPolicyConfig(**policy_kw), command=command)
     else:
         from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
@@ -796,6 +799,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start (--bc-epochs 0: "
                                                  "none), for AIRL's discriminator and for --goal-bonus auto (with "
                                                  "--init-policy: only for the last two)")
+    p.add_argument("--more-demos", nargs="+", default=None, metavar="DEMOS",
+                   help="--algo bc (fast learner): further datasets of the same map, simulator and expert, cloned "
+                        "together with --demos (e.g. follow demonstrations beside swap ones)")
     p.add_argument("--init-policy", default=None, help="start PPO from this policy checkpoint (instead of --demos)")
     p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs (default 6)")
     p.add_argument("--timesteps", type=_positive_int, default=None,

@@ -243,6 +243,33 @@ def load_dataset(path: str | Path, load_observations: bool = True) -> DemoDatase
         raise DatasetError(path, f"not a readable dataset (truncated or corrupted?): {first}") from exc
 
 
+def load_datasets(paths: list[str | Path], load_observations: bool = True) -> DemoDataset:
+    """Several datasets of one map, simulator configuration and expert as one, their episodes in the
+    order given (for example swap and follow demonstrations); one path is :func:`load_dataset`.
+    A dataset of another map, configuration or expert than the first is a
+    :class:`~narrowpass.errors.ConfigError` naming its file."""
+    from narrowpass.errors import ConfigError
+
+    if not paths:
+        raise ConfigError("demos", "no dataset given")
+    first = load_dataset(paths[0], load_observations)
+    if len(paths) == 1:
+        return first
+    episodes, skipped, scenarios = list(first.episodes), list(first.skipped), [first.scenario]
+    for path in paths[1:]:
+        ds = load_dataset(path, load_observations)
+        for what, mine, theirs in (("map", ds.grid.fingerprint(), first.grid.fingerprint()),
+                                   ("simulator configuration", ds.sim_config, first.sim_config),
+                                   ("expert", ds.expert, first.expert)):
+            if mine != theirs:
+                raise ConfigError("demos", f"{path} has another {what} than {paths[0]}; datasets are combined only "
+                                           "when they share map, simulator and expert")
+        episodes += ds.episodes
+        skipped += ds.skipped
+        scenarios.append(ds.scenario)
+    return replace(first, scenario="+".join(dict.fromkeys(scenarios)), episodes=episodes, skipped=skipped)
+
+
 def _read(path: Path, f: h5py.File, load_observations: bool) -> DemoDataset:
     """The dataset in the open file ``f`` (see :func:`load_dataset`)."""
     fmt, version = f.attrs.get("format"), f.attrs.get("version")

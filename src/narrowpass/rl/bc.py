@@ -234,16 +234,20 @@ def fit_masked_steps(policy: MaskedPolicy, train: tuple[np.ndarray, ...], valida
                 None if val is None else (len(val[3]), lambda idx: log_lik(val, idx)), config, rng, progress)
 
 
-def train_masked_bc(demos: str | Path, config: BCConfig, out: str | Path, policy_config: MaskedPolicyConfig | None = None,
-                    progress: bool = True, command: str = "", threads: int | None = 1) -> Path:
-    """Behaviour cloning of a fresh masked policy (the fast learner's network) on ``demos``; writes
-    and returns ``<out>/policy.pt``. ``threads``: torch intra-op threads while fitting (1, as the
+def train_masked_bc(demos: str | Path | list[str | Path], config: BCConfig, out: str | Path,
+                    policy_config: MaskedPolicyConfig | None = None, progress: bool = True, command: str = "",
+                    threads: int | None = 1) -> Path:
+    """Behaviour cloning of a fresh masked policy (the fast learner's network) on ``demos`` (one
+    dataset, or several of one map, simulator and expert: :func:`narrowpass.demos.load_datasets`;
+    the validation split is drawn over all their demonstrations); writes and returns ``<out>/policy.pt``.
+    ``threads``: torch intra-op threads while fitting (1, as the
     fast learner: torch's default oversubscribes a busy machine's cores; ``None`` leaves the
     setting alone); the caller's setting is given back."""
-    from narrowpass.demos import load_dataset
+    from narrowpass.demos import load_datasets
     from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, save_masked_policy
 
-    ds = load_dataset(demos, load_observations=False)
+    paths = [str(p) for p in demos] if isinstance(demos, list | tuple) else [str(demos)]
+    ds = load_datasets(paths, load_observations=False)
     policy_config = policy_config or MaskedPolicyConfig()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
@@ -253,7 +257,8 @@ def train_masked_bc(demos: str | Path, config: BCConfig, out: str | Path, policy
         history = masked_behaviour_cloning(policy, ds, config, progress=progress)
     path = Path(out) / "policy.pt"
     save_masked_policy(path, policy.eval(), {"command": command, "algo": "bc", "fit_s": time.perf_counter() - t0,
-                                             "config": {**asdict(config), "demos": str(demos)}, "history": history})
+                                             "config": {**asdict(config), "demos": paths[0] if len(paths) == 1 else paths},
+                                             "history": history})
     return path
 
 
