@@ -70,6 +70,7 @@ from narrowpass.geometry import CollisionModel
 from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES, step_features
 from narrowpass.irl.networks import reward_network
 from narrowpass.rl.bc import batch_log_prob, demonstration_steps
+from narrowpass.rl.gail import DISCRIMINATOR_REWARDS, discriminator_reward
 from narrowpass.rl.reward import world_steps
 
 if TYPE_CHECKING:
@@ -111,17 +112,25 @@ class RobotSteps:
     actions: np.ndarray  # (N, 2) in units of vmax
 
 
-def demonstration_robot_steps(dataset: DemoDataset, safety_radius: float) -> RobotSteps:
-    """Every robot step of ``dataset`` before that robot's first arrival (as behaviour cloning uses)."""
+def indexed_step_features(dataset: DemoDataset, index: np.ndarray, model: CollisionModel,
+                          safety_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(features of s, features of s -> s')``, ``(N, F)`` each, of the robot steps ``index``
+    ``(N, 3) = (episode, step, robot)`` of ``dataset``."""
     cfg = dataset.sim_config
-    model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
-    obs, actions, index = demonstration_steps(dataset)
     prev = np.stack([dataset.episodes[e].positions[t] for e, t, _ in index])
     pos = np.stack([dataset.episodes[e].positions[t + 1] for e, t, _ in index])
     goals = np.stack([dataset.episodes[e].goals for e, _, _ in index])
     s, st = step_features(model, prev, pos, goals, cfg.step_length, cfg.goal_tolerance, safety_radius)
     rows = np.arange(len(index))
-    return RobotSteps(s[rows, index[:, 2]], st[rows, index[:, 2]], obs, actions)
+    return s[rows, index[:, 2]], st[rows, index[:, 2]]
+
+
+def demonstration_robot_steps(dataset: DemoDataset, safety_radius: float) -> RobotSteps:
+    """Every robot step of ``dataset`` before that robot's first arrival (as behaviour cloning uses)."""
+    cfg = dataset.sim_config
+    obs, actions, index = demonstration_steps(dataset)
+    model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
+    return RobotSteps(*indexed_step_features(dataset, index, model, safety_radius), obs, actions)
 
 
 class AIRLCallback(BaseCallback):
@@ -228,7 +237,6 @@ class FastAIRL:
         from narrowpass.demos import load_dataset
         from narrowpass.errors import ConfigError, check_choice
         from narrowpass.rl.bc import masked_demonstration_samples
-        from narrowpass.rl.gail import DISCRIMINATOR_REWARDS
         from narrowpass.rl.vec_env import check_reference_demonstrations
 
         check_choice("disc_reward", form, DISCRIMINATOR_REWARDS)
@@ -243,13 +251,8 @@ class FastAIRL:
                                                                          pc.view_pixels, pc.mask_rule, pc.guidance)
         if not len(index):
             raise ConfigError("demos", f"{demos} holds no robot step before an arrival")
-        prev = np.stack([ds.episodes[e].positions[t] for e, t, _ in index])
-        pos = np.stack([ds.episodes[e].positions[t + 1] for e, t, _ in index])
-        goals = np.stack([ds.episodes[e].goals for e, _, _ in index])
-        s, st = step_features(model, prev, pos, goals, config.step_length, config.goal_tolerance, safety_radius)
-        rows = np.arange(len(index))
-        self.expert = {"state": torch.as_tensor(s[rows, index[:, 2]], dtype=torch.float32),
-                       "step": torch.as_tensor(st[rows, index[:, 2]], dtype=torch.float32),
+        s, st = indexed_step_features(ds, index, model, safety_radius)  # the dataset's step and tolerance are checked
+        self.expert = {"state": torch.as_tensor(s, dtype=torch.float32), "step": torch.as_tensor(st, dtype=torch.float32),
                        "image": torch.from_numpy(np.ascontiguousarray(images)), "goal": torch.from_numpy(goal),
                        "mask": torch.from_numpy(mask), "action": torch.from_numpy(target)}
         with torch.random.fork_rng(devices=[]):
@@ -321,9 +324,7 @@ class FastAIRL:
                 stats["disc_loss"] = float(np.mean(losses))
         with torch.no_grad():
             logit = self.logits(state, step, logp).numpy().astype(np.float64)
-        r = np.maximum(-np.logaddexp(0.0, -logit), -self.clip) if self.form == "log_d" else np.clip(logit, -self.clip,
-                                                                                                      self.clip)
-        r = np.where(live.reshape(-1), r, 0.0).reshape(t_len, n)
+        r = np.where(live.reshape(-1), discriminator_reward(logit, self.form, self.clip), 0.0).reshape(t_len, n)
         if live.any():
             stats["airl_reward"] = float(r[live].mean())
         return r, stats

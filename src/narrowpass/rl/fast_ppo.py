@@ -251,17 +251,15 @@ def make_training_env(config: FastPPOConfig
         discriminator = Discriminator(config.demos, base.sim.collision_model, base.sim.config, hidden=config.disc_hidden,
                                       lr=config.disc_lr, epochs=config.disc_epochs, seed=config.seed,
                                       form=config.disc_reward)
-        env = RewardSwapVecEnv(env, discriminator.reward, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
     elif config.reward == "airl":
         from narrowpass.rl.airl import FastAIRL
 
         discriminator = FastAIRL(config.demos, base.sim.collision_model, base.sim.config, config.policy_config,
                                  gamma=config.gamma, hidden=config.disc_hidden, lr=config.disc_lr,
                                  epochs=config.disc_epochs, seed=config.seed, form=config.disc_reward)
-        env = RewardSwapVecEnv(env, discriminator.reward, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
-    elif config.reward != "hand":
-        fn = swapped_reward(PPOConfig(reward=config.reward, reward_checkpoint=config.reward_checkpoint),
-                            base.sim.grid, base.sim.config)
+    if config.reward != "hand":
+        fn = discriminator.reward if discriminator is not None else swapped_reward(
+            PPOConfig(reward=config.reward, reward_checkpoint=config.reward_checkpoint), base.sim.grid, base.sim.config)
         env = RewardSwapVecEnv(env, fn, goal_bonus=config.goal_bonus, time_penalty=config.time_penalty)
     if config.geodesic_shaping:
         env = GeodesicShaping(env, config.geodesic_shaping)
@@ -358,6 +356,15 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
         bar = tqdm(total=config.total_timesteps, initial=min(steps, config.total_timesteps), unit="step",
                    desc="fast PPO", disable=not progress, smoothing=0.05)
         next_save = (steps // config.checkpoint_every + 1) * config.checkpoint_every
+
+        def write_outputs() -> None:
+            """curve.json, policy.pt and, with AIRL, its g as reward.pt (a reward checkpoint irl-eval reads)."""
+            atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
+            meta = {"command": command, "config": asdict(config), "num_timesteps": steps}
+            save_masked_policy(out / "policy.pt", policy.eval(), {**meta, "algo": "fast-ppo"})
+            if config.reward == "airl":
+                discriminator.save_reward(out / "reward.pt", {**meta, "algo": "fast-airl"})
+
         while steps < config.total_timesteps:
             t0 = time.perf_counter()
             policy.eval()
@@ -461,21 +468,10 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                                 refused=f"{np.mean([c['refused'] for c in recent]):.1f}", sps=f"{batch / elapsed:.0f}")
             if steps >= next_save or steps >= config.total_timesteps:
                 _save(state_path, config, policy, optimizer, generator, base, scale, curve, steps, discriminator)
-                # the policy so far, to evaluate while training goes on
-                atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
-                save_masked_policy(out / "policy.pt", policy.eval(), {"command": command, "algo": "fast-ppo",
-                                                                      "config": asdict(config), "num_timesteps": steps})
-                if config.reward == "airl":
-                    discriminator.save_reward(out / "reward.pt", {"command": command, "algo": "fast-airl",
-                                                                  "config": asdict(config), "num_timesteps": steps})
+                write_outputs()  # the policy so far, to evaluate while training goes on
                 next_save = (steps // config.checkpoint_every + 1) * config.checkpoint_every
         bar.close()
-        atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
-        save_masked_policy(out / "policy.pt", policy.eval(), {"command": command, "algo": "fast-ppo",
-                                                              "config": asdict(config), "num_timesteps": steps})
-        if config.reward == "airl":  # AIRL's g, a reward checkpoint (irl-eval reads it)
-            discriminator.save_reward(out / "reward.pt", {"command": command, "algo": "fast-airl",
-                                                          "config": asdict(config), "num_timesteps": steps})
+        write_outputs()
         return out / "policy.pt"
 
 

@@ -51,6 +51,14 @@ DISCRIMINATOR_REWARDS = ("log_d", "logit")
 """The forms of the policy's reward from a discriminator, GAIL's or AIRL's (module docstring)."""
 
 
+def discriminator_reward(logit: np.ndarray, form: str, clip: float) -> np.ndarray:
+    """The policy's reward from the discriminator's ``logit D``: ``log D = log sigmoid(logit)`` in
+    ``[-clip, 0]`` (``"log_d"``) or the logit itself in ``[-clip, clip]`` (``"logit"``)."""
+    if form == "log_d":
+        return np.maximum(-np.logaddexp(0.0, -logit), -clip)
+    return np.clip(logit, -clip, clip)
+
+
 def expert_step_features(demos: str | Path, safety_radius: float = 0.6, sim_config: SimConfig | None = None) -> np.ndarray:
     """``float32 (M, F)``: the features of every robot step of the demonstrations ``demos`` (both
     robots, steps ``1 .. T_e``, until both have arrived). With ``sim_config``, a dataset of another
@@ -108,9 +116,7 @@ class Discriminator:
         self.pending.append(f.reshape(-1, f.shape[-1]))
         with torch.no_grad():
             d = self.net(torch.as_tensor(f)).numpy().astype(np.float64)
-        if self.form == "log_d":
-            return np.maximum(-np.logaddexp(0.0, -d), -self.clip)  # log sigmoid(d)
-        return np.clip(d, -self.clip, self.clip)
+        return discriminator_reward(d, self.form, self.clip)
 
     def update(self) -> dict:
         """``epochs`` passes of the discriminator's loss over the policy's steps since the last update
