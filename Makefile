@@ -4,12 +4,14 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench bench-learning clean
+.PHONY: run test lint bench bench-learning clean lock
 
-$(STAMP): pyproject.toml
+# Every package, transitive ones included, at the exact version in constraints.txt (refreshed on
+# purpose with `make lock`); the build backend too, which is why the build is not isolated.
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(VENV)/bin/python -m pip install --quiet -e '.[test]'
+	$(VENV)/bin/python -m pip install --quiet -c constraints.txt pip setuptools
+	$(VENV)/bin/python -m pip install --quiet --no-build-isolation -c constraints.txt -e '.[test]'
 	touch $(STAMP)
 
 # The main job: the shipped policy (each robot on its own observation) and RRT* side by side on
@@ -41,3 +43,7 @@ bench-learning: $(STAMP)
 
 clean:
 	rm -rf $(VENV) results .pytest_cache .hypothesis
+
+# Refresh constraints.txt from the newest releases pyproject.toml admits; then `make clean test`.
+lock:
+	PYTHON=$(PYTHON) tools/lock.sh

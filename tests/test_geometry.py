@@ -519,16 +519,16 @@ def test_h2h_collision_exact_touching_dyadic(size_k, margin_k, a, off, swap, nud
 # ============================================================================================
 @st.composite
 def sweep_scenes(draw):
-    grid = draw(random_grids(max_side=12), label="grid")
-    size = draw(motion_sizes(grid), label="size")
-    p0 = draw(inner_positions(grid, size, max_n=6), label="p0")
-    kind = draw(st.sampled_from(["free", "stationary", "short"]), label="kind")
+    grid = draw(random_grids(max_side=12))
+    size = draw(motion_sizes(grid))
+    p0 = draw(inner_positions(grid, size, max_n=6))
+    kind = draw(st.sampled_from(["free", "stationary", "short"]))
     if kind == "free":
-        p1 = draw(inner_positions(grid, size, n=len(p0)), label="p1")
+        p1 = draw(inner_positions(grid, size, n=len(p0)))
     elif kind == "stationary":
         p1 = p0.copy()
     else:
-        d = draw(st.tuples(st.floats(-2, 2), st.floats(-2, 2)), label="step_cells")
+        d = draw(st.tuples(st.floats(-2, 2), st.floats(-2, 2)))
         p1 = p0 + np.array(d) * grid.resolution
     return grid, size, p0, p1
 

@@ -175,7 +175,7 @@ def test_demos_on_an_iteration_budget_are_the_same_on_any_worker_count_and_load(
 
 
 def test_cost_of_subdivided_seed_chain_is_the_path_cost():
-    from narrowpass.planning.smoothing import subdivide
+    from narrowpass.planning.simplify import subdivide
 
     path = np.array([[0.0, 0, 5, 5], [3.0, 4, 5, 5], [3.0, 4, 1, 2]])
     chain = subdivide(path, 0.5)

@@ -11,13 +11,13 @@ from narrowpass.errors import ConfigError
 from narrowpass.geometry import CollisionModel
 from narrowpass.maps import OccupancyGrid, narrow_passage
 from narrowpass.planning import (
+    PathSimplifier,
     PlannerStatus,
     PlanningProblem,
     RRTConnect,
     RRTStar,
     ValidityChecker,
     make_planner,
-    shortcut,
     time_parameterize,
 )
 from narrowpass.planning.astar import JointAStar, RobotGraph
@@ -197,7 +197,7 @@ def test_shortcut_keeps_validity_and_never_lengthens():
     problem = swap_problem(5)
     raw = RRTConnect(simplify=False).solve(problem, 5.0, 0)
     checker = ValidityChecker(MODEL)
-    short = shortcut(raw.path, checker, np.random.default_rng(0))
+    short = PathSimplifier(checker).shortcut(raw.path, np.random.default_rng(0))
     assert MODEL.path_valid(short) and densely_valid(MODEL, short, GRID.resolution / 20)
     from narrowpass.planning import JointStateSpace
 

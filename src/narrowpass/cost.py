@@ -24,7 +24,7 @@ import numpy as np
 
 from narrowpass.errors import check_number
 from narrowpass.geometry import CollisionModel
-from narrowpass.planning.smoothing import time_parameterize
+from narrowpass.planning.simplify import time_parameterize
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ import numpy as np
 from narrowpass.cost import ExpertCost
 from narrowpass.errors import ConfigError, check_choice, check_number
 from narrowpass.geometry import CollisionModel
-from narrowpass.planning import Planner, PlanningProblem, ValidityChecker, make_planner, shortcut
+from narrowpass.planning import PathSimplifier, Planner, PlanningProblem, ValidityChecker, make_planner
 
 ITERATION_BUDGET_CEILING_S = 3600.0
 
@@ -129,7 +129,7 @@ def candidate_paths(problem: PlanningProblem, config: ExpertConfig, step_length:
             paths.append(None)
             costs.append(math.inf)
             continue
-        path = shortcut(result.path, checker, rng, rounds=config.smoothing_rounds, cost=c_star)
+        path = PathSimplifier(checker).shortcut(result.path, rng, rounds=config.smoothing_rounds, cost=c_star)
         paths.append(path)
         costs.append(c_star(path))
     return paths, np.asarray(costs, dtype=np.float64), total_time, reasons

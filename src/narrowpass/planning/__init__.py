@@ -17,13 +17,13 @@ from typing import Any
 from narrowpass.errors import ConfigError
 from narrowpass.planning.astar import JointAStar
 from narrowpass.planning.mstar import MStar
+from narrowpass.planning.planner import Planner
 from narrowpass.planning.prioritized import PrioritizedPlanner
 from narrowpass.planning.rrt import RRT, RRTConnect
 from narrowpass.planning.rrt_star import RRTStar
-from narrowpass.planning.smoothing import shortcut, time_parameterize
+from narrowpass.planning.simplify import PathSimplifier, subdivide, time_parameterize
 from narrowpass.planning.space import (
     JointStateSpace,
-    Planner,
     PlannerStatus,
     PlanningProblem,
     PlanResult,
@@ -68,7 +68,7 @@ def make_planner(name: str, **params: Any) -> Planner:
 
 
 __all__ = [
-    "PLANNERS", "RRT", "JointAStar", "JointStateSpace", "MStar", "PlanResult", "Planner", "PlannerStatus", "PlanningProblem",
-    "PrioritizedPlanner", "RRTConnect", "RRTStar", "ValidityChecker", "make_planner", "register_planner", "shortcut",
-    "time_parameterize",
+    "PLANNERS", "RRT", "JointAStar", "JointStateSpace", "MStar", "PathSimplifier", "PlanResult", "Planner", "PlannerStatus",
+    "PlanningProblem", "PrioritizedPlanner", "RRTConnect", "RRTStar", "ValidityChecker", "make_planner", "register_planner",
+    "subdivide", "time_parameterize",
 ]

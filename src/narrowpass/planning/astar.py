@@ -21,7 +21,8 @@ import time
 import numpy as np
 
 from narrowpass.planning.lattice import SearchLattice, search_lattice
-from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.planning.planner import Planner
+from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 
 
 class RobotGraph:

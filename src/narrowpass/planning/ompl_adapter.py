@@ -53,7 +53,8 @@ from typing import Any
 import numpy as np
 
 from narrowpass.errors import ConfigError, require
-from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.planning.planner import Planner
+from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 
 OPTIMIZING = ("RRTstar", "InformedRRTstar", "BITstar", "PRMstar")
 SUPPORTED = ("RRTConnect", "RRT") + OPTIMIZING

@@ -26,7 +26,8 @@ import numpy as np
 
 from narrowpass.errors import ConfigError
 from narrowpass.geometry import EPS, _joint_edge_valid
-from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.planning.planner import Planner
+from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 
 
 def _check_step(step: float) -> float:

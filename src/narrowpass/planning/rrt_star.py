@@ -44,9 +44,10 @@ import numpy as np
 
 from narrowpass.errors import ConfigError
 from narrowpass.geometry import EPS, _joint_edge_valid
+from narrowpass.planning.planner import Planner
 from narrowpass.planning.rrt import _check_max_iterations, _check_step, _steer_into, connect_search, prepare_connect
-from narrowpass.planning.smoothing import shortcut, subdivide
-from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.planning.simplify import PathSimplifier, subdivide
+from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 
 
 def _rotation_to_world(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -326,7 +327,7 @@ class RRTStar(Planner):
             result.cost_history.append((result.time_to_first_solution, space.path_cost(found.path)))
             smoothed = found.path
             if len(found.path) > 2:
-                smoothed = shortcut(found.path, checker, rng, deadline=self.smoothing_deadline(deadline))
+                smoothed = PathSimplifier(checker).shortcut(found.path, rng, deadline=self.smoothing_deadline(deadline))
             result.cost_history.append((time.perf_counter() - t0, space.path_cost(smoothed)))
             chain = subdivide(smoothed, step)
             if len(chain) + 2 >= cap:

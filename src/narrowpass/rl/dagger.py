@@ -112,7 +112,7 @@ def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: 
     counted in ``failures``.
     """
     from narrowpass.demos.expert import ExpertConfig, expert_path
-    from narrowpass.planning.smoothing import time_parameterize
+    from narrowpass.planning.simplify import time_parameterize
     from narrowpass.planning.space import PlanningProblem
 
     expert = ExpertConfig(mode="best", candidates=candidates, smoothing_rounds=expert_rounds,

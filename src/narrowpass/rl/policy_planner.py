@@ -76,7 +76,8 @@ from narrowpass.actions import valid_action_mask
 from narrowpass.errors import ConfigError, check_choice, check_number
 from narrowpass.geodesic import guidance_distance
 from narrowpass.geometry import worst_case_separation
-from narrowpass.planning.space import JointStateSpace, Planner, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.planning.planner import Planner
+from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 from narrowpass.rl.masked_policy import MaskedPolicyController, is_masked_policy_checkpoint, load_masked_policy
 from narrowpass.rl.policy import PolicyController, load_policy
 from narrowpass.scenarios import scaled_step_limit
