@@ -1,22 +1,38 @@
-"""Check that every relative link in README.md and docs/*.md resolves in a clone.
+"""Check the README and docs/ as a reader of a fresh clone meets them.
 
-A link target must be a file that git tracks or would track (not ignored: nothing under
-``results/``), and a ``#fragment`` pointing into a Markdown file must name one of its headings
-(GitHub's anchors). External links (``http:``, ``https:``, ``mailto:``) are not checked.
+* Every relative link in README.md and docs/**/*.md resolves in a clone: a link target must be a
+  file that git tracks or would track (not ignored: nothing under ``results/``), and a
+  ``#fragment`` pointing into a Markdown file must name one of its headings (GitHub's anchors).
+  External links (``http:``, ``https:``, ``mailto:``) are not checked.
+* Every ``narrowpass`` command shown in the README and the manuals (docs/*.md) parses against the
+  command line's parser, as ``narrowpass COMMAND --help`` documents it. The results pages
+  (docs/results/) are records of commands as they were run, on the code of their day, and are not
+  checked. Placeholders of the README's command table (``M``, ``S``, ``P``, ``DIR``, ``N``, ...)
+  stand for a value of their option, ``a|b`` for its first alternative, ``[...]`` for optional
+  parts.
 
-Usage: ``python tools/check_links.py`` (exit status 1 and one line per broken link), or
-``broken_links(repo_root)`` from a test.
+Usage: ``python tools/check_links.py`` (exit status 1 and one line per broken link or command), or
+``broken_links(repo_root)`` and ``unparsable_commands(repo_root, parser)`` from a test.
 """
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import io
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 LINK = re.compile(r"!?\[(?:[^\]\\]|\\.)*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 FENCE = re.compile(r"^(```|~~~)")
+COMMAND = re.compile(r"^(?:\S*/)?narrowpass\s+[a-z]")
+# A placeholder of the README's command table, by the value it stands for.
+PLACEHOLDERS = {"M": "narrow_passage", "S": "swap", "P": "rrtconnect", "DIR": "results/out", "N": "1", "E": "1",
+                "D": "d.h5", "B.h5": "b.h5", "CHECKPOINT": "policy.pt", "FILE": "f", "A:B": "0:1"}
+INT_OPTIONS = {"--seed"}
 
 
 def clone_files(root: Path) -> set[str]:
@@ -56,12 +72,16 @@ def links(markdown: str) -> list[str]:
     return found
 
 
+def pages(root: Path) -> list[Path]:
+    """README.md and every Markdown page under docs/."""
+    return [root / "README.md", *sorted((root / "docs").rglob("*.md"))]
+
+
 def broken_links(root: Path) -> list[str]:
     root = Path(root).resolve()
     files = clone_files(root)
-    pages = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
     problems = []
-    for page in pages:
+    for page in pages(root):
         text = page.read_text(encoding="utf-8")
         for target in links(text):
             if re.match(r"^[a-z][a-z0-9+.-]*:", target):
@@ -82,8 +102,80 @@ def broken_links(root: Path) -> list[str]:
     return problems
 
 
+def commands(markdown: str) -> list[str]:
+    """The ``narrowpass`` commands of a Markdown text: lines of code blocks (continuation lines
+    joined, comments dropped), code spans of its prose (a span may run over a line break), and the
+    first cell of each row of a ``## Commands`` table (a subcommand and its options)."""
+    found: list[str] = []
+    in_fence, block, prose, section = False, "", [], ""
+    for line in markdown.splitlines() + [""]:
+        if FENCE.match(line):
+            in_fence = not in_fence
+            continue
+        if in_fence:
+            block += line.rstrip()
+            if block.endswith("\\"):
+                block = block[:-1] + " "
+                continue
+            found.append(re.sub(r"\s+#.*$", "", block).strip())
+            block = ""
+            continue
+        if line.startswith("#"):
+            section = line.lstrip("#").strip().lower()
+        if section == "commands" and line.startswith("| `"):
+            cell = line.split("` |", 1)[0][3:].replace("\\|", "|")
+            found.append("narrowpass " + cell)
+            continue
+        if line.strip():
+            prose.append(line.strip())
+            continue
+        found += re.findall(r"`([^`]+)`", " ".join(prose))
+        prose = []
+    # a bare "narrowpass CMD" names the command in prose; a command to run has arguments
+    return [c.strip() for c in found if COMMAND.match(c.strip()) and len(c.split()) > 2]
+
+
+def command_argv(command: str) -> list[str]:
+    """The arguments of a shown command for the parser: the program name dropped, optional parts
+    ``[...]`` kept, ``a|b`` taken as ``a``, placeholders given a value of their kind."""
+    words = shlex.split(command.replace("[", " ").replace("]", " "))[1:]
+    argv: list[str] = []
+    for word in words:
+        if "|" in word and not word.startswith("-"):
+            word = word.split("|", 1)[0]
+        if argv and argv[-1] in INT_OPTIONS and not word.lstrip("-").isdigit():
+            word = "0"
+        argv.append(PLACEHOLDERS.get(word, word))
+    return argv
+
+
+def unparsable_commands(root: Path, parser: argparse.ArgumentParser) -> list[str]:
+    """``page: command (the parser's error)`` for every shown command that ``parser`` refuses."""
+    root = Path(root).resolve()
+    manuals = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+    problems = []
+    for page in manuals:
+        for command in commands(page.read_text(encoding="utf-8")):
+            err = io.StringIO()
+            try:
+                with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+                    parser.parse_args(command_argv(command))
+            except SystemExit as stop:
+                if stop.code:
+                    message = err.getvalue().strip().splitlines()[-1] if err.getvalue().strip() else f"exit {stop.code}"
+                    problems.append(f"{page.relative_to(root)}: {command} ({message})")
+    return problems
+
+
 def main() -> int:
-    problems = broken_links(Path(__file__).resolve().parent.parent)
+    root = Path(__file__).resolve().parent.parent
+    problems = broken_links(root)
+    try:
+        from narrowpass.cli import build_parser
+    except ImportError as exc:  # run outside the project's environment: links only
+        print(f"commands not checked: {exc}", file=sys.stderr)
+    else:
+        problems += unparsable_commands(root, build_parser())
     for p in problems:
         print(p)
     return 1 if problems else 0
