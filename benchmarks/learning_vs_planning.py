@@ -12,19 +12,14 @@ length. Writes ``<out>/learning_vs_planning.{md,json}`` and ``<out>/success_vs_t
 Usage::
 
     .venv/bin/python benchmarks/learning_vs_planning.py --policy learned=src/narrowpass/data/policy.pt \\
-        [--instances 20] [--budget 5] [--scenarios swap,follow] [--escape-steps K] \\
-        [--shield-samples M --stall-steps W [--shield joint,prioritized,independent]] [--out results/rl]
+        [--instances 20] [--budget 5] [--scenarios swap,follow] [--no-mask] [--out results/rl]
 
 ``--first-seed S`` draws the queries from seeds ``S, S + 1, ...`` instead (a range never used
-while developing, for a claim); ``--no-mask`` adds each masked policy (the fast learner's) run
-without its valid-action mask; ``--expert-cache DIR`` keeps the expert's reference lengths per
-scenario and seed range (they take ~1 s a query). Policies named ``GROUP/SEED`` (several
+while developing, for a claim); ``--no-mask`` adds each policy run without its valid-action mask;
+``--expert-cache DIR`` keeps the expert's reference lengths per scenario and seed range (they
+take ~1 s a query). Policies named ``GROUP/SEED`` (several
 training seeds of one method) are also summarized per group: mean and standard deviation over
 the seeds of success, refused moves and median length ratio.
-``--escape-steps K`` adds each policy with the randomized escape after a blocked move;
-``--shield-samples M`` (with ``--escape-steps K --stall-steps W``) adds each policy behind the
-safety filter, with the escape started by a stall (see
-:mod:`narrowpass.rl.policy_planner`).
 """
 
 from __future__ import annotations
@@ -111,9 +106,9 @@ def training_used(checkpoint: str) -> dict:
             steps = np.array([0] + [r["update_steps"] for r in updates], dtype=float)
             rates = np.array([r["steps_per_s"] for r in updates], dtype=float)
             return {"env_steps": float(steps[-1]), "train_seconds": float((np.diff(steps) / rates).sum())}
-    from narrowpass.rl.masked_policy import is_masked_policy_checkpoint, load_masked_policy
+    from narrowpass.rl.masked_policy import load_masked_policy
 
-    meta = load_masked_policy(checkpoint)[1] if is_masked_policy_checkpoint(checkpoint) else {}
+    meta = load_masked_policy(checkpoint)[1]
     if meta.get("algo") == "bc":
         return {"env_steps": 0.0, "train_seconds": float(meta.get("fit_s", math.nan))}
     return {"env_steps": math.nan, "train_seconds": math.nan}
@@ -162,22 +157,8 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=5.0)
     ap.add_argument("--scenarios", default="swap,follow")
     ap.add_argument("--planners", default=",".join(PLANNERS))
-    ap.add_argument("--escape-steps", type=int, default=0,
-                    help="also evaluate every policy with the randomized escape of K steps after a blocked move")
-    ap.add_argument("--shield-samples", type=int, default=0,
-                    help="also evaluate every policy behind the safety filter with M samples (and the escape of "
-                         "--escape-steps on a stall of --stall-steps, when given)")
-    ap.add_argument("--stall-steps", type=int, default=0, help="stall window of the shielded variant")
-    ap.add_argument("--shield", default="joint",
-                    help="the filter's kinds for the shielded variants, comma-separated: joint, prioritized, "
-                         "independent (default joint)")
     ap.add_argument("--out", default="results/rl")
     args = ap.parse_args()
-    shields = args.shield.split(",")
-    if args.stall_steps and not args.escape_steps:
-        ap.error("--stall-steps starts the escape of --escape-steps: give both")
-    if not set(shields) <= {"joint", "prioritized", "independent"}:
-        ap.error(f"--shield: a comma-separated list of joint, prioritized, independent; got {args.shield!r}")
 
     import matplotlib
 
@@ -211,21 +192,12 @@ def main() -> None:
                 rrtstar_rows = rows
             summaries.append(s)
             raw[name] = [asdict(r) for r in rows]
-        settings = [{}] + ([{"escape_steps": args.escape_steps}] if args.escape_steps else [])
-        for shield in shields if args.shield_samples else []:
-            hybrid = {"shield_samples": args.shield_samples, "shield": shield}
-            if args.stall_steps:
-                hybrid.update(escape_steps=args.escape_steps, stall_steps=args.stall_steps)
-            settings.append(hybrid)
-        from narrowpass.rl.masked_policy import is_masked_policy_checkpoint
-
-        runs = [(label, ck, params) for params in settings for label, ck in policies.items()
-                if not (params and is_masked_policy_checkpoint(ck))]  # a masked policy takes no filter or escape
+        runs = [(label, ck, {}) for label, ck in policies.items()]
         if args.no_mask:
-            runs += [(label, ck, {"mask": False}) for label, ck in policies.items() if is_masked_policy_checkpoint(ck)]
+            runs += [(label, ck, {"mask": False}) for label, ck in policies.items()]
         for label, ck, params in runs:
             rows = evaluate_method("policy", problems, expert, 60.0, checkpoint=ck, expert_costs=expert_cost, **params)
-            for r in rows:  # the planner's name says which hybrid: "policy + shield 24 + ..."
+            for r in rows:  # the planner's name says which variant: "policy + no mask"
                 r.method = f"policy: {label}{r.method.removeprefix('policy')}"
             summaries.append(summarize(rows))
             if rrtstar_rows is not None and math.isfinite(summaries[-1]["relative_length"]):

@@ -10,9 +10,9 @@ it, is counted as *pressed against the lip*.
 
 Usage::
 
-    .venv/bin/python benchmarks/policy_failures.py [--policy src/narrowpass/data/policy_sb3.pt] \\
-        [--scenario swap] [--instances 100] [--first-seed 10000] [--seed 0] [--escape-steps K] [--stall-steps W] \\
-        [--shield-samples M] [--shield joint|prioritized|independent] [--deterministic] [--out FILE.json]
+    .venv/bin/python benchmarks/policy_failures.py [--policy src/narrowpass/data/policy_reference.pt] \\
+        [--scenario swap] [--instances 100] [--first-seed 10000] [--seed 0] [--no-mask] [--deterministic] \\
+        [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -62,12 +62,9 @@ def main() -> None:
     ap.add_argument("--instances", type=int, default=100)
     ap.add_argument("--first-seed", type=int, default=10_000, help="seed of the first query (default 10000, held out)")
     ap.add_argument("--seed", type=int, default=0, help="query i is solved with seed SEED + i (default 0, as evaluate)")
-    ap.add_argument("--escape-steps", type=int, default=0)
-    ap.add_argument("--stall-steps", type=int, default=0, help="also escape after a stall of W steps")
-    ap.add_argument("--shield-samples", type=int, default=0, help="safety filter with M samples per robot")
-    ap.add_argument("--shield", default="joint", choices=["joint", "prioritized", "independent"],
-                    help="the filter's kind")
-    ap.add_argument("--deterministic", action="store_true", help="act with tanh(mean) instead of sampling")
+    ap.add_argument("--no-mask", action="store_true", help="the policy without its valid-action mask")
+    ap.add_argument("--deterministic", action="store_true",
+                    help="each robot's most probable valid action instead of a sample")
     ap.add_argument("--out", default=None, help="also write the per-query findings as JSON")
     args = ap.parse_args()
 
@@ -86,8 +83,7 @@ def main() -> None:
     problems = held_out_problems(args.scenario, args.instances, args.first_seed)
     model = CollisionModel(problems[0].grid, problems[0].robot_size, problems[0].margin)
     band = corridor_band(model, spec)
-    params = {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps,
-              "shield_samples": args.shield_samples, "shield": args.shield, "deterministic": args.deterministic}
+    params = {"mask": not args.no_mask, "deterministic": args.deterministic}
     planner = PolicyPlanner(**params, **({"checkpoint": args.policy} if args.policy else {}))
     tol = SimConfig().goal_tolerance
     findings, places, kinds = [], Counter(), Counter()
@@ -107,9 +103,8 @@ def main() -> None:
             findings.append({"query": i, "robot": int(k), "end": end[k].round(3).tolist(), "region": place,
                              "refused": refused})
     solved = args.instances - len({f["query"] for f in findings})
-    mode = "tanh(mean)" if args.deterministic else "sampled"
-    print(f"{args.scenario}: {solved} / {args.instances} solved ({mode} actions, escape {args.escape_steps}, "
-          f"stall {args.stall_steps}, shield {args.shield_samples} {args.shield}); "
+    mode = "most probable" if args.deterministic else "sampled"
+    print(f"{args.scenario}: {solved} / {args.instances} solved ({planner.name}, {mode} actions); "
           f"the footprint fits the corridor for centre heights {band[0]:.3f}..{band[1]:.3f} m")
     if solved_seconds:
         print(f"refused moves in all: {refused_moves}; median planning time of the solved queries "

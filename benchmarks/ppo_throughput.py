@@ -1,22 +1,20 @@
-"""Agent steps per second of whole PPO training (rollout and update), old against new, in one process.
+"""Agent steps per second of whole PPO training (rollout and update), in one process.
 
-Configurations, all on the hand reward with the geodesic shaping, one torch thread:
+Configurations of the fast learner (:mod:`narrowpass.rl.fast_ppo`: uint8 buffer, masked
+categorical, 32 worlds, n_steps 64, minibatch 512, 4 epochs), both on the hand reward with the
+geodesic shaping, one torch thread:
 
-* ``sb3 squashed-Gaussian, 100 px``: the learner before the fast-learner issue
-  (:func:`narrowpass.rl.ppo.train_ppo`, Stable-Baselines3, the RobotCNN on 4 x 100 x 100 binary
-  views, float32 rollout buffer, 8 worlds, n_steps 128, batch 256, 4 epochs);
-* ``fast, nature encoder, 100 px``: the fast learner (:mod:`narrowpass.rl.fast_ppo`: uint8
-  buffer, masked categorical, 32 worlds, n_steps 64, minibatch 512, 4 epochs) with the same CNN
-  layout on the same views - what the learner alone gains;
+* ``fast, nature encoder, 100 px``: the Nature DQN CNN on 4 x 100 x 100 binary views (the layout
+  of the Stable-Baselines3 learner's policy; that learner, 10 x slower, was removed in issue 29:
+  its figures are in docs/results/ppo-throughput.md);
 * ``fast, small encoder, 25 px``: the fast learner as shipped (area-averaged 25 x 25 views).
 
-Each runs from scratch in a temporary folder, the shipped one ``--steps`` agent steps, the two at
-100 px ``--old-steps`` (they are slow); the figure is agent steps over the wall-clock of the whole
-``train_*`` call, start-up included.
+Each runs from scratch in a temporary folder, the shipped one ``--steps`` agent steps, the one at
+100 px ``--old-steps`` (it is slow); the figure is agent steps over the wall-clock of the whole
+``train_fast_ppo`` call, start-up included; the speed-up is over the 100 px configuration.
 
 Usage: ``.venv/bin/python benchmarks/ppo_throughput.py [--steps 131072] [--old-steps 8192] [--check]``
-``--check`` exits non-zero unless the shipped configuration reaches 2,500 agent steps/s and 10 x
-the old learner's.
+``--check`` exits non-zero unless the shipped configuration reaches 2,500 agent steps/s.
 """
 
 from __future__ import annotations
@@ -36,10 +34,9 @@ from pathlib import Path
 import torch
 
 from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
-from narrowpass.rl.ppo import PPOConfig, train_ppo
+from narrowpass.rl.masked_policy import MaskedPolicyConfig
 
 TARGET_STEPS_PER_S = 2_500
-TARGET_SPEEDUP = 10.0
 
 
 def timed(fn: callable) -> float:
@@ -62,10 +59,8 @@ def main() -> int:
         # warm the numba caches and imports, so no configuration pays for them
         train_fast_ppo(FastPPOConfig(total_timesteps=64, num_worlds=1, n_steps=32, minibatch_size=64, max_steps=20),
                        tmp / "warm", progress=False)
-        old = PPOConfig(reward="hand", total_timesteps=args.old_steps, checkpoint_every=10**9)
-        seconds = timed(lambda: train_ppo(old, tmp / "old", progress=False))
-        rows.append(("sb3 squashed-Gaussian, 100 px", args.old_steps, seconds))
-        for name, kw, total in (("fast, nature encoder, 100 px", {"view_pixels": 100, "encoder": "nature"}, args.old_steps),
+        for name, kw, total in (("fast, nature encoder, 100 px",
+                                 {"policy": MaskedPolicyConfig(view_pixels=100, encoder="nature")}, args.old_steps),
                                 ("fast, small encoder, 25 px", {}, args.steps)):
             config = FastPPOConfig(reward="hand", total_timesteps=total, checkpoint_every=10**9, **kw)
             seconds = timed(lambda config=config, name=name: train_fast_ppo(config, tmp / name.replace(" ", "_"),
@@ -77,9 +72,8 @@ def main() -> int:
     for name, steps, seconds in rows:
         print(f"{name:34s} {steps:11,d} {seconds:8.1f} {steps / seconds:8,.0f} {steps / seconds / base:7.1f}x")
     shipped = rows[-1][1] / rows[-1][2]
-    met = shipped >= TARGET_STEPS_PER_S and shipped / base >= TARGET_SPEEDUP
-    print(f"target: >= {TARGET_STEPS_PER_S:,} agent steps/s and >= {TARGET_SPEEDUP:g}x the old learner: "
-          f"{'met' if met else 'NOT met'}")
+    met = shipped >= TARGET_STEPS_PER_S
+    print(f"target: >= {TARGET_STEPS_PER_S:,} agent steps/s: {'met' if met else 'NOT met'}")
     return 0 if met or not args.check else 1
 
 

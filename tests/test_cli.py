@@ -40,9 +40,12 @@ def test_plan_prints_status_and_draws(tmp_path, capsys):
     assert (tmp_path / "p.png").stat().st_size > 1000 and Image.open(tmp_path / "p.gif").n_frames > 10
 
 
-def test_plan_reports_invalid_start(capsys):
-    assert main(["plan", "--planner", "rrt", "--starts", "3", "1", "1", "5", "--time", "1"]) == 3
-    assert "invalid start" in capsys.readouterr().out
+def test_plan_refuses_a_start_in_collision_before_planning(capsys):
+    assert main(["plan", "--planner", "rrt", "--starts", "3", "1", "1", "5", "--time", "1"]) == 1
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err == (
+        "narrowpass plan: error: --starts: robot 0's start (3, 1) is in collision with an obstacle "
+        "(map 'narrow_passage', 0.4 m robots)\n")
 
 
 def test_episode_writes_png_and_gif(tmp_path, capsys):
@@ -114,9 +117,9 @@ def test_irl_choice_estimator_additive_network_sample_cache_and_irl_eval(tmp_pat
 
 @pytest.mark.slow
 def test_plan_with_the_shipped_policy(tmp_path, capsys):
-    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("torch")
     from narrowpass.rl.masked_policy import load_masked_policy
-    from narrowpass.rl.policy_planner import DEFAULT_POLICY, SB3_POLICY
+    from narrowpass.rl.policy_planner import DEFAULT_POLICY
 
     _, meta = load_masked_policy(DEFAULT_POLICY)
     assert meta["command"].startswith("narrowpass train") and meta["config"]["mask_rule"] == "any"
@@ -133,22 +136,12 @@ def test_plan_with_the_shipped_policy(tmp_path, capsys):
     assert "refused      0 moves\n" in out, out
     assert "executed     155 env steps, 0 blocked moves, reached [True, True]" in out, out
     assert Image.open(tmp_path / "p.gif").n_frames == 20  # 155 steps, every 8th frame
-    # the squashed-Gaussian policy behind the safety filter, with the stall escape: solved too, no move refused
-    code = main(["plan", "--planner", "policy", "--policy", str(SB3_POLICY), "--time", "60", "--seed", "0",
-                 "--shield-samples", "8", "--escape-steps", "3", "--stall-steps", "20"])
-    out = capsys.readouterr().out
-    assert code == 0 and "status       exact" in out and "cost         27.706 m" in out, out
-    assert "refused      0 moves (shield interventions 21, stalls 13, escape steps 22)" in out, out
-    assert "planner      policy + shield 8 + escape 3 on stall 20" in out
-    # the masked policy takes no filter
-    assert main(["plan", "--planner", "policy", "--time", "60", "--shield-samples", "8"]) == 1
-    assert "safety filter and the escape are for squashed-Gaussian policies" in capsys.readouterr().err
-    assert main(["plan", "--planner", "rrtconnect", "--shield-samples", "8"]) == 1
+    assert main(["plan", "--planner", "rrtconnect", "--no-mask"]) == 1
     assert "options of --planner policy" in capsys.readouterr().err
-    # evaluate names the hybrid
-    assert main(["evaluate", "--methods", "policy", "--policy", str(SB3_POLICY), "--instances", "1", "--shield-samples", "4",
-                 "--escape-steps", "3", "--stall-steps", "20", "--shield", "prioritized"]) == 0
-    assert "| policy + shield 4 prioritized + escape 3 on stall 20 | 1 |" in capsys.readouterr().out
+    # the safety filter and the escape left with the squashed-Gaussian policy they were for
+    with pytest.raises(SystemExit):
+        main(["plan", "--planner", "policy", "--shield-samples", "8"])
+    assert "unrecognized arguments: --shield-samples" in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -168,11 +161,8 @@ def test_evaluate_checks_every_option_before_the_first_query(tmp_path, capsys, m
     monkeypatch.setattr(narrowpass.evaluate, "held_out_problems", no_queries)
     for argv, message in [
         (["--methods", "rrtconnect,policy", "--policy", str(tmp_path / "missing.pt")], "missing.pt: file does not exist"),
-        (["--methods", "rrtconnect,policy", "--stall-steps", "-1"], "--stall-steps: must be a non-negative integer"),
-        (["--methods", "rrtconnect,policy", "--stall-steps", "5"], "--stall-steps: a stall starts an escape: set "
-                                                                   "--escape-steps > 0 as well"),
         (["--methods", "rrtconnect,bogus"], "--methods: unknown method(s) ['bogus']"),
-        (["--methods", "rrtconnect", "--shield-samples", "4"], "add policy to --methods"),
+        (["--methods", "rrtconnect", "--no-mask"], "add policy to --methods"),
         (["--methods", "rrtconnect", "--time", "-1"], "--time: must be a positive number of seconds"),
         (["--methods", "rrtconnect", "--time", "nan"], "--time: must be a positive number of seconds"),
     ]:
@@ -201,22 +191,19 @@ def test_train_calibrates_the_goal_bonus_on_the_demonstrations(tmp_path, capsys)
     assert main(["demos", "--n", "2", "--chunk", "2", "--candidates", "2", "--time", "1", "--out", str(demos)]) == 0
     out = tmp_path / "ppo"
     start = tmp_path / "start.pt"
-    from narrowpass.envs.pettingzoo import robot_observation_space
-    from narrowpass.rl.policy import make_policy, save_policy
-    from narrowpass.sim import SimConfig
+    from narrowpass.rl.masked_policy import MaskedPolicy, save_masked_policy
 
-    save_policy(start, make_policy(robot_observation_space(SimConfig(), 20.0)), {"command": "test"})
-    # with a starting policy, --demos serves only the calibration (no behaviour cloning)
-    assert main(["train", "--learner", "sb3", "--reward", "true", "--demos", str(demos), "--init-policy", str(start),
-                 "--goal-bonus", "auto",
-                 "--normalize-reward", "--critic-warmup", "32", "--timesteps", "64", "--worlds", "1",
+    save_masked_policy(start, MaskedPolicy(), {"command": "test"})
+    # --demos serves only the calibration here (not GAIL's or AIRL's discriminator, nor demo resets)
+    assert main(["train", "--reward", "true", "--demos", str(demos), "--init-policy", str(start), "--goal-bonus", "auto",
+                 "--normalize-reward", "--critic-warmup", "32", "--timesteps", "128", "--worlds", "1",
                  "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "calibrated on" in printed
     state = torch.load(out / "state.pt", weights_only=True)
     config = json.loads(state["config"])
     assert config["goal_bonus"] > 0 and f"{config['goal_bonus']:g}" in printed
-    assert config["normalize_reward"] and config["critic_warmup"] == 32 and "reward_rms" in state
+    assert config["normalize_reward"] and config["critic_warmup"] == 32 and json.loads(state["scale"])["count"] > 100
     assert config["demos"] == "" and config["init_policy"] == str(start)
     with pytest.raises(SystemExit):  # argparse refuses a negative bonus
         main(["train", "--reward", "true", "--goal-bonus", "-1", "--out", str(out)])
@@ -235,15 +222,19 @@ def test_errors_name_options_as_typed_but_leave_values_and_paths_alone():
     from narrowpass.cli import _in_option_terms, build_parser
 
     parser = build_parser()
-    cases = [("evaluate", ConfigError("stall_steps", "a stall starts an escape: set escape_steps > 0 as well")),
+    cases = [("train", ConfigError("demo_resets", "resets to demonstration states need a time_penalty of 0")),
              ("evaluate", ConfigError("planner", "unknown planner 'first_seed'")),
              ("train", ConfigError("demos", "runs/demo_resets/d.h5 was recorded with demo_resets.")),
-             ("train", ConfigError("data", "see stall_steps (not an option of train)"))]
+             ("train", ConfigError("data", "see policy_steps (not an option of train)")),
+             ("train", ConfigError("policy.view_pixels", "must be 100, 50 or 25")),  # a nested config's field
+             ("train", ConfigError("discriminator.reward_form", "must be 'log_d' or 'logit', got 'x'"))]
     assert [_in_option_terms(exc, parser, command) for command, exc in cases] == [
-        "--stall-steps: a stall starts an escape: set --escape-steps > 0 as well",
+        "--demo-resets: resets to demonstration states need a --time-penalty of 0",
         "planner: unknown planner 'first_seed'",
         "--demos: runs/demo_resets/d.h5 was recorded with --demo-resets.",
-        "data: see stall_steps (not an option of train)"]
+        "data: see policy_steps (not an option of train)",
+        "--view-pixels: must be 100, 50 or 25",
+        "--disc-reward: must be 'log_d' or 'logit', got 'x'"]
 
 
 # --- every bad input: one line on stderr, before the work ------------------------------------------------------
@@ -265,8 +256,8 @@ SEED_OPTIONS = [["plan", "--seed"], ["episode", "--seed"], ["demos", "--seed"], 
 def test_every_seed_option_refuses_a_negative_seed_in_one_line(argv, capsys):
     with pytest.raises(SystemExit) as info:
         main([*argv, "-1"])
-    assert info.value.code == 2
-    _one_error_line(capsys.readouterr().err, f"argument {argv[-1]}: must be a non-negative integer, got '-1'",
+    assert info.value.code == 2  # "a non-negative integer" (train) or "an integer in [0, 2**63)" (errors.check_seed)
+    _one_error_line(capsys.readouterr().err, f"argument {argv[-1]}: must be ", "integer", "got '-1'",
                     f"see 'narrowpass {argv[0]} --help'")
 
 
@@ -311,9 +302,9 @@ def test_plan_names_time_as_typed_and_a_start_outside_the_map(capsys):
     _one_error_line(capsys.readouterr().err, "narrowpass plan: error: --time: must be a positive number of seconds")
     assert main(["demos", "--time", "0", "--out", "unused.h5"]) == 1
     _one_error_line(capsys.readouterr().err, "narrowpass demos: error: --time: must be a positive number")
-    assert main(["plan", "--planner", "rrtconnect", "--time", "1", "--starts", "-5", "-5", "1", "1"]) == 3
-    out = capsys.readouterr().out
-    assert "invalid start: robot 0's start (-5, -5) puts its footprint outside the map" in out and "collision" not in out
+    assert main(["plan", "--planner", "rrtconnect", "--time", "1", "--starts", "-5", "-5", "1", "1"]) == 1
+    line = _one_error_line(capsys.readouterr().err, "--starts: robot 0's start (-5, -5) puts its footprint outside the map")
+    assert "collision" not in line
 
 
 def test_starts_and_goals_are_accepted_without_a_scenario_on_any_map(tmp_path, capsys):
@@ -371,11 +362,11 @@ def test_ctrl_c_in_any_command_is_one_line_and_exit_130(capsys, monkeypatch):
 
 
 def test_a_missing_optional_dependency_names_its_extra(capsys, monkeypatch):
-    for module, argv, extra in [("stable_baselines3", ["plan", "--planner", "policy"], "rl"),
+    for module, argv, extra in [("torch", ["plan", "--planner", "policy"], "rl"),
                                 ("torch", ["evaluate", "--methods", "rrtconnect,policy"], "rl"),
                                 ("ompl", ["plan", "--planner", "ompl-rrtconnect"], "ompl"),
                                 ("torch", ["irl", "--demos", "d.h5"], "irl"),
-                                ("stable_baselines3", ["train", "--reward", "hand"], "rl"),
+                                ("torch", ["train", "--reward", "hand"], "rl"),
                                 ("ray", ["demos", "--backend", "ray"], "ray")]:
         with monkeypatch.context() as m:
             m.setitem(sys.modules, module, None)  # import fails as if not installed
@@ -386,11 +377,11 @@ def test_a_missing_optional_dependency_names_its_extra(capsys, monkeypatch):
     import narrowpass.cli as cli
 
     def deep_import(args):
-        raise ModuleNotFoundError("No module named 'tensorboard'", name="tensorboard")
+        raise ModuleNotFoundError("No module named 'stable_baselines3'", name="stable_baselines3")
 
     monkeypatch.setattr(cli, "_cmd_map", deep_import)
     assert main(["map", "narrow_passage"]) == 1
-    _one_error_line(capsys.readouterr().err, "this command needs tensorboard", "pip install 'narrowpass[rl]'")
+    _one_error_line(capsys.readouterr().err, "this command needs stable_baselines3", "pip install 'narrowpass[sb3]'")
 
 
 @pytest.mark.parametrize(("command", "words"), [

@@ -94,6 +94,16 @@ def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(t
         DAggerConfig(demos="")
     with pytest.raises(ConfigError, match="label_every"):
         DAggerConfig(demos="d.h5", label_every=0)
+    from narrowpass.rl.masked_policy import MaskedPolicyConfig, save_masked_policy
+
+    with pytest.raises(ConfigError, match="guidance"):
+        DAggerConfig(demos="d.h5", policy=MaskedPolicyConfig(guidance=True))
+    # a run recorded before the policy's config nested in DAgger's (flat view_pixels, mask_rule) goes on
+    policy, meta = load_masked_policy(parts)
+    old = {k: v for k, v in meta["history"][0]["config"].items() if k != "policy"}
+    meta["history"][0]["config"] = {**old, "view_pixels": 25, "mask_rule": "any"}
+    save_masked_policy(parts, policy, meta)
+    assert train_dagger(config, tmp_path / "parts", progress=False) == parts
 
 
 def test_the_train_command_refuses_ppo_options_for_imitation(tiny_demos, capsys):
@@ -104,5 +114,5 @@ def test_the_train_command_refuses_ppo_options_for_imitation(tiny_demos, capsys)
                                 ("dagger", ["--maps", "mix"], "--maps")):
         assert main(["train", "--algo", algo, "--demos", str(demos), *extra, "--out", "unused"]) == 1
         assert f"{option} is a PPO option, not one of --algo {algo}" in capsys.readouterr().err
-    assert main(["train", "--algo", "dagger", "--learner", "sb3", "--demos", str(demos), "--out", "unused"]) == 1
-    assert "--algo dagger trains the fast learner's masked policy" in capsys.readouterr().err
+    assert main(["train", "--algo", "dagger", "--guidance", "--demos", str(demos), "--out", "unused"]) == 1
+    assert "--guidance is a PPO option, not one of --algo dagger" in capsys.readouterr().err

@@ -190,8 +190,19 @@ def test_existing_output_and_changed_arguments_are_refused(reference, tmp_path):
     parts = out.with_name(out.name + ".parts")
     parts.mkdir()
     (parts / "manifest.json").write_text(small_spec(n=5).to_json())
+    (parts / "chunk_000000.h5").write_bytes(b"a chunk of that run")
     with pytest.raises(ConfigError, match="^n:"):
         generate(small_spec(), out, progress=False)
+
+
+def test_a_parts_folder_in_which_no_chunk_was_finished_is_taken_over(tmp_path):
+    out = tmp_path / "d.h5"
+    parts = out.with_name(out.name + ".parts")
+    parts.mkdir()
+    (parts / "manifest.json").write_text(small_spec(n=5).to_json())  # another spec, but nothing of it to lose
+    spec = replace(small_spec(n=2, chunk=1), expert={**FAST_EXPERT, "candidates": 1, "time_budget": 0.2})
+    ds = generate(spec, out, progress=False)
+    assert len(ds.episodes) + len(ds.skipped) == 2 and out.exists() and not parts.exists()
 
 
 def test_spec_validation():

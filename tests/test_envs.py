@@ -31,15 +31,6 @@ def test_aec_api_test_checks_observations_in_spaces():
         api_test(parallel_to_aec(NarrowPassParallelEnv(config=SimConfig(max_steps=80))), num_cycles=100)
 
 
-def test_parallel_api_test_with_proprioception():
-    env = NarrowPassParallelEnv(config=SimConfig(max_steps=60), proprioception=True)
-    parallel_api_test(env, num_cycles=100)
-    obs, _ = env.reset(seed=0)
-    assert set(obs["robot_0"]) == {"image", "goal", "motion"} and np.all(obs["robot_0"]["motion"] == 0)
-    obs, *_ = env.step({"robot_0": np.array([0.5, 0.0]), "robot_1": np.array([0.0, -1.0])})
-    np.testing.assert_allclose(obs["robot_0"]["motion"][:2], [0.5, 0.0], atol=1e-6)
-
-
 def test_parallel_seed_test():
     parallel_seed_test(lambda: NarrowPassParallelEnv(config=SimConfig(max_steps=50)))
 
@@ -240,8 +231,6 @@ def test_parallel_and_aec_api_tests_at_25_pixels():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # Dict observations draw "should be Box" advice
         api_test(parallel_to_aec(NarrowPassParallelEnv(config=SimConfig(max_steps=80, view_pixels=25))), num_cycles=100)
-    parallel_api_test(NarrowPassParallelEnv(config=SimConfig(max_steps=60, view_pixels=25), proprioception=True),
-                      num_cycles=100)
     parallel_seed_test(lambda: NarrowPassParallelEnv(config=SimConfig(max_steps=50, view_pixels=25)))
 
 
@@ -278,8 +267,8 @@ def test_vec_env_and_demonstration_rerendering_accept_view_pixels():
     from narrowpass.rl.vec_env import RobotSlotVecEnv
     from narrowpass.sim import area_average_view
 
-    fine_env = RobotSlotVecEnv(num_worlds=2, seed=4, config=SimConfig(view_pixels=100), proprioception=True)
-    coarse_env = RobotSlotVecEnv(num_worlds=2, seed=4, config=SimConfig(view_pixels=25), proprioception=True)
+    fine_env = RobotSlotVecEnv(num_worlds=2, seed=4, config=SimConfig(view_pixels=100))
+    coarse_env = RobotSlotVecEnv(num_worlds=2, seed=4, config=SimConfig(view_pixels=25))
     assert coarse_env.observation_space["image"].shape == (4, 25, 25)
     fine, coarse = fine_env.reset(), coarse_env.reset()
     for _ in range(5):
@@ -308,15 +297,54 @@ def test_vec_env_and_demonstration_rerendering_accept_view_pixels():
         dataset.robot_observations(0, view_pixels=30)
 
 
-def test_robot_cnn_works_at_50_and_refuses_25_clearly():
+# --- Stable-Baselines3 through the adapter (issue 29) --------------------------------------------
+def test_the_core_vec_env_imports_without_stable_baselines3():
+    import subprocess
+    import sys
+
+    pytest.importorskip("torch")
+    code = ("import sys; sys.modules['stable_baselines3'] = None\n"  # as if it were not installed
+            "from narrowpass.rl.fast_ppo import train_fast_ppo\n"
+            "from narrowpass.rl.vec_env import RobotSlotVecEnv\n"
+            "RobotSlotVecEnv(num_worlds=1).reset()\n"
+            "try:\n"
+            "    import narrowpass.rl.sb3\n"
+            "except ImportError as exc:\n"
+            "    print(exc)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == ("narrowpass.rl.sb3 (the Stable-Baselines3 adapter) needs stable_baselines3, which is not installed: "
+                   "pip install 'narrowpass[sb3]'")
+
+
+def test_stable_baselines3_trains_ppo_on_the_robot_slot_env_through_the_adapter():
+    """SB3's own PPO, a few hundred steps on two worlds (four robot slots): seeded through the
+    adapter (the same seed, the same weights), episodes cut by their time limit, the env's
+    attributes reachable as SB3 asks for them."""
+    pytest.importorskip("stable_baselines3")
     import torch
+    from stable_baselines3 import PPO
 
-    from narrowpass.envs.pettingzoo import robot_observation_space
-    from narrowpass.rl.policy import PolicyController, make_policy
+    from narrowpass.actions import ActionSet
+    from narrowpass.rl.reward import GeodesicShaping
+    from narrowpass.rl.sb3 import SB3VecEnv, sb3_vec_env
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
 
-    policy = make_policy(robot_observation_space(SimConfig(view_pixels=50), 20.0)).eval()
-    images = np.zeros((1, 2, 4, 50, 50), np.uint8)
-    with torch.no_grad():
-        assert PolicyController(policy)(images, np.zeros((1, 2, 3), np.float32), 1.0).shape == (1, 2, 2)
-    with pytest.raises(ConfigError, match="^view_pixels: RobotCNN .* at least 36 x 36 pixels, got 25 x 25"):
-        make_policy(robot_observation_space(SimConfig(view_pixels=25), 20.0))
+    def train(seed):
+        env = sb3_vec_env(GeodesicShaping(RobotSlotVecEnv(num_worlds=2, config=SimConfig(view_pixels=50, max_steps=20))))
+        model = PPO("MultiInputPolicy", env, n_steps=32, batch_size=64, n_epochs=1, seed=seed, device="cpu",
+                    policy_kwargs={"net_arch": [16]})
+        model.learn(256)
+        return env, model
+
+    env, model = train(3)
+    assert isinstance(env, SB3VecEnv) and model.num_timesteps == 256
+    assert len(model.ep_info_buffer) >= 4  # episodes of 20 steps, each robot's slot reporting
+    assert env.get_attr("sim")[0] is env.env.sim and env.get_attr("render_mode") == [None] * 4
+    assert env.env_method("action_masks", ActionSet(5))[0].shape == (4, 25)
+    _, again = train(3)
+    for (name, a), b in zip(model.policy.state_dict().items(), again.policy.state_dict().values()):
+        assert torch.equal(a, b), name
+    _, other = train(4)
+    assert not all(torch.equal(a, b) for a, b in zip(model.policy.state_dict().values(),
+                                                      other.policy.state_dict().values()))
+

@@ -1,4 +1,4 @@
-"""Tests of AIRL on the fast learner (narrowpass.rl.airl.FastAIRL): the demonstrations' observations
+"""Tests of AIRL on the fast learner (narrowpass.rl.airl.AIRLReward): the demonstrations' observations
 and log pi(a_E | o_E), the discriminator's logit and the rollout's rewards, the refusals (exact
 resume: tests/test_gail.py, with GAIL's)."""
 
@@ -14,8 +14,10 @@ torch = pytest.importorskip("torch")
 from narrowpass.errors import ConfigError  # noqa: E402
 from narrowpass.geometry import CollisionModel  # noqa: E402
 from narrowpass.irl.features import step_features  # noqa: E402
-from narrowpass.rl.airl import FastAIRL  # noqa: E402
+from narrowpass.rl.adversarial import DiscriminatorConfig  # noqa: E402
+from narrowpass.rl.airl import AIRLReward  # noqa: E402
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, masked_log_probs  # noqa: E402
+from narrowpass.rl.reward import Rollout  # noqa: E402
 
 
 def _airl(tiny_demos, guidance=True, **kw):
@@ -23,7 +25,7 @@ def _airl(tiny_demos, guidance=True, **kw):
     cfg = ds.sim_config
     model = CollisionModel(ds.grid, cfg.robot_size, cfg.margin)
     pc = MaskedPolicyConfig(guidance=guidance)
-    return FastAIRL(path, model, cfg, pc, **kw), pc, ds, model
+    return AIRLReward(path, model, cfg, pc, config=DiscriminatorConfig(**kw)), pc, ds, model
 
 
 def test_the_demonstrations_are_seen_as_the_training_env_shows_them(tiny_demos):
@@ -85,7 +87,7 @@ def test_relabel_learns_to_tell_the_expert_and_prices_steps_by_its_logit(tiny_de
             assert r.shape == (32, 2) and not r.any()  # priced after the rollout
         live = rng.random((t_len, 64)) < 0.9
         log_pi = np.full((t_len, 64), -np.log(pc.actions.size))
-        rewards, stats = airl.relabel(log_pi, live, policy)
+        rewards, stats = airl.relabel(Rollout(log_pi, live, policy))
         assert not airl.pending
     assert stats["disc_expert_acc"] > 0.8 and stats["disc_policy_acc"] > 0.8, stats
     assert rewards.shape == (t_len, 64) and not rewards[~live].any() and (rewards <= 0).all()
@@ -93,26 +95,27 @@ def test_relabel_learns_to_tell_the_expert_and_prices_steps_by_its_logit(tiny_de
     steps = [prev + rng.uniform(-cfg.step_length, cfg.step_length, size=prev.shape) for _ in range(t_len)]
     for st in steps:
         airl.reward(prev, st, goals)
-    before = {k: v.clone() for k, v in airl.disc.state_dict().items()}
-    airl.epochs = 0  # no update: the rewards are the current discriminator's
+    before = {k: v.clone() for k, v in airl.net.state_dict().items()}
+    for group in airl.optimizer.param_groups:  # no change: the rewards are the current discriminator's
+        group["lr"] = 0.0
     live = np.ones((t_len, 64), bool)
     log_pi = rng.uniform(-3, 0, size=(t_len, 64))
-    rewards, _ = airl.relabel(log_pi, live, policy)
-    for k, v in airl.disc.state_dict().items():
+    rewards, _ = airl.relabel(Rollout(log_pi, live, policy))
+    for k, v in airl.net.state_dict().items():
         assert torch.equal(v, before[k])
     s, f = step_features(model, prev, steps[2], goals, cfg.step_length, cfg.goal_tolerance)
     with torch.no_grad():
-        logit = airl.disc.f(torch.as_tensor(s.reshape(-1, s.shape[-1])), torch.as_tensor(f.reshape(-1, f.shape[-1])))
+        logit = airl.net.f(torch.as_tensor(s.reshape(-1, s.shape[-1])), torch.as_tensor(f.reshape(-1, f.shape[-1])))
     expected = -np.logaddexp(0.0, -(logit.numpy().astype(np.float64) - log_pi[2]))
-    np.testing.assert_allclose(rewards[2], np.maximum(expected, -airl.clip), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(rewards[2], np.maximum(expected, -airl.config.clip), rtol=1e-4, atol=1e-5)
     # the logit form, clipped
-    airl.form = "logit"
+    airl.config = replace(airl.config, reward_form="logit")
     for st in steps:
         airl.reward(prev, st, goals)
-    logits, _ = airl.relabel(log_pi, live, policy)
-    np.testing.assert_allclose(np.maximum(-np.logaddexp(0.0, -logits), -airl.clip), rewards, rtol=1e-4, atol=1e-5)
+    logits, _ = airl.relabel(Rollout(log_pi, live, policy))
+    np.testing.assert_allclose(np.maximum(-np.logaddexp(0.0, -logits), -airl.config.clip), rewards, rtol=1e-4, atol=1e-5)
     with pytest.raises(RuntimeError, match="kept"):  # a rollout whose steps it did not see
-        airl.relabel(log_pi, live, policy)
+        airl.relabel(Rollout(log_pi, live, policy))
 
 
 def test_airl_refuses_what_it_cannot_do(tiny_demos, tmp_path, capsys):
@@ -122,11 +125,11 @@ def test_airl_refuses_what_it_cannot_do(tiny_demos, tmp_path, capsys):
     ds, path = tiny_demos
     model = CollisionModel(ds.grid, 0.4)
     with pytest.raises(ConfigError, match="robot_size"):
-        FastAIRL(path, model, replace(ds.sim_config, robot_size=0.5), MaskedPolicyConfig())
-    with pytest.raises(ConfigError, match="disc_reward"):
-        FastAIRL(path, model, ds.sim_config, MaskedPolicyConfig(), form="sqrt")
+        AIRLReward(path, model, replace(ds.sim_config, robot_size=0.5), MaskedPolicyConfig())
+    with pytest.raises(ConfigError, match="reward_form"):
+        AIRLReward(path, model, ds.sim_config, MaskedPolicyConfig(), config=DiscriminatorConfig(reward_form="sqrt"))
     with pytest.raises(ConfigError, match="vmax"):  # the policy would see other velocities than the expert's
-        FastAIRL(path, model, replace(ds.sim_config, vmax=2.0), MaskedPolicyConfig())
+        AIRLReward(path, model, replace(ds.sim_config, vmax=2.0), MaskedPolicyConfig())
     with pytest.raises(ConfigError, match="valid_actions_only"):  # log pi of another distribution than the expert's
         FastPPOConfig(reward="airl", demos=str(path), valid_actions_only=False)
     with pytest.raises(ConfigError, match="demos"):
@@ -136,5 +139,3 @@ def test_airl_refuses_what_it_cannot_do(tiny_demos, tmp_path, capsys):
     base = ["train", "--reward", "airl", "--demos", str(path), "--out", str(tmp_path / "a")]
     assert main([*base, "--goal-bonus", "auto"]) == 1
     assert "AIRL's changes" in capsys.readouterr().err
-    assert main([*base, "--learner", "sb3", "--disc-reward", "logit"]) == 1
-    assert "--learner fast" in capsys.readouterr().err

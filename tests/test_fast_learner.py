@@ -1,8 +1,9 @@
 """Tests of the fast learner: the action set and each robot's own valid-action mask (against the
 simulator), the masked categorical's log-probabilities and entropy (against brute force), the
 NumPy forward pass (against torch), the vectorized geodesic distance (against the per-position
-reference), scenario mixtures, PPO's exact resume, masked behaviour cloning and the masked
-policy as a planner."""
+reference), scenario mixtures, GAE and the PPO loss (on numbers worked by hand), PPO's exact resume
+(after Ctrl-C too) and its refusal of damaged states, behaviour cloning and the masked policy as a
+planner."""
 
 from __future__ import annotations
 
@@ -14,7 +15,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 torch = pytest.importorskip("torch")
-pytest.importorskip("stable_baselines3")
 
 from narrowpass.actions import ActionSet, valid_action_mask  # noqa: E402
 from narrowpass.errors import ConfigError  # noqa: E402
@@ -25,12 +25,12 @@ from narrowpass.rl.masked_policy import (  # noqa: E402
     MaskedPolicy,
     MaskedPolicyConfig,
     MaskedPolicyController,
+    PolicyCheckpointError,
     load_masked_policy,
     masked_entropy,
     masked_log_probs,
     save_masked_policy,
 )
-from narrowpass.rl.policy import PolicyCheckpointError  # noqa: E402
 from narrowpass.sim import COLLISION_NONE, SimConfig, TwoRobotSim  # noqa: E402
 
 GRID = narrow_passage()
@@ -231,12 +231,12 @@ def test_masked_policy_config_and_checkpoints_refuse_bad_input(tmp_path):
     (tmp_path / "cut.pt").write_bytes(path.read_bytes()[:1000])
     with pytest.raises(PolicyCheckpointError, match="cut.pt"):
         load_masked_policy(tmp_path / "cut.pt")
-    from narrowpass.envs.pettingzoo import robot_observation_space
-    from narrowpass.rl.policy import make_policy, save_policy
-
-    save_policy(tmp_path / "gauss.pt", make_policy(robot_observation_space(SimConfig(), 20.0)), {})
-    with pytest.raises(PolicyCheckpointError, match="not a narrowpass masked-policy"):
+    torch.save({"format": "narrowpass-policy", "version": 1, "model": {}, "meta": "{}"}, tmp_path / "gauss.pt")
+    with pytest.raises(PolicyCheckpointError, match="gauss.pt: a squashed-Gaussian policy of the Stable-Baselines3"):
         load_masked_policy(tmp_path / "gauss.pt")
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(PolicyCheckpointError, match="not a narrowpass masked-policy"):
+        load_masked_policy(tmp_path / "other.pt")
 
 
 def _reference_geodesic(geo, positions, goals):
@@ -324,6 +324,190 @@ def test_fast_ppo_resumes_exactly(tmp_path):
     st["config"] = json.dumps(saved)
     torch.save(st, state_path)
     train_fast_ppo(replace(_tiny(), total_timesteps=128), tmp_path / "twice", progress=False)
+    # a state saved before the policy's, the map mix's and the discriminator's configs nested in the
+    # learner's (flat fields; gail_reward before disc_reward) resumes as the same settings
+    old = {k: v for k, v in saved.items() if k not in ("policy", "map_mix", "discriminator")}
+    old.update(view_pixels=25, encoder="small", action_levels=5, mask_rule="any", guidance=False, map_seed_first=0,
+               map_seed_end=400, reference_fraction=0.25, episodes_per_map=4, disc_hidden=32, disc_lr=3e-4,
+               disc_epochs=1, gail_reward="log_d")
+    st["config"] = json.dumps(old)
+    torch.save(st, state_path)
+    train_fast_ppo(replace(_tiny(), total_timesteps=128), tmp_path / "twice", progress=False)
+    st["config"] = json.dumps({**old, "view_pixels": 50})
+    torch.save(st, state_path)
+    with pytest.raises(ConfigError, match="trained with policy.view_pixels=50, not 25"):
+        train_fast_ppo(replace(_tiny(), total_timesteps=128), tmp_path / "twice", progress=False)
+
+
+def test_gae_on_numbers_worked_by_hand():
+    """Two rollouts of four steps (gamma 0.9, lambda 0.8): the first ends at step 1 (a terminal: the
+    next value is cut), the second is cut by its time limit at step 2 (its reward carries the
+    bootstrap gamma V(o_terminal) = 0.9 * 10, and the next episode's value is cut)."""
+    from narrowpass.rl.fast_ppo import gae
+
+    rewards = np.array([[1.0, 2.0, 3.0, 4.0], [1.0, 2.0, 3.0 + 0.9 * 10.0, 4.0]])
+    values = np.array([[0.5, 1.0, 1.5, 2.0]] * 2)
+    dones = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    last = np.array([3.0, 3.0])
+    # A_3 = 4 + 0.9 * 3 - 2 = 4.7 in both; the first: A_2 = (3 + 0.9 * 2 - 1.5) + 0.72 * 4.7, A_1 = 2 - 1,
+    # A_0 = (1 + 0.9 * 1 - 0.5) + 0.72 * 1; the second: A_2 = 12 - 1.5, A_1 = (2 + 0.9 * 1.5 - 1) + 0.72 * 10.5,
+    # A_0 = 1.4 + 0.72 * A_1
+    expected = np.array([[2.12, 1.0, 6.684, 4.7], [1.4 + 0.72 * 9.91, 9.91, 10.5, 4.7]])
+    np.testing.assert_allclose(gae(rewards, values, dones, last, 0.9, 0.8), expected, rtol=1e-12)
+    as_tensors = gae(*(torch.tensor(x, dtype=torch.float32) for x in (rewards, values, dones, last)), 0.9, 0.8)
+    assert isinstance(as_tensors, torch.Tensor)
+    np.testing.assert_allclose(as_tensors.numpy(), expected, rtol=1e-6)
+    # lambda = 1, no end: the discounted return minus the value
+    flat = gae(rewards[:1], values[:1], np.zeros((1, 4)), last[:1], 0.9, 1.0)
+    ret = [sum(0.9**k * r for k, r in enumerate([*rewards[0, t:], 3.0])) for t in range(4)]
+    np.testing.assert_allclose(flat[0], np.array(ret) - values[0], rtol=1e-12)
+
+
+def test_the_ppo_loss_on_numbers_worked_by_hand():
+    """Four samples: the ratio 2 with A = 1 is clipped to 1.2, the ratio 1 with A = -2 is not, the
+    ratio 0.5 with A = -1 is clipped to 0.8, and a parked robot's sample counts only in the value loss
+    (the live samples' weights are float32, as in training: 1/3 to 1e-7)."""
+    import math
+
+    from narrowpass.rl.fast_ppo import normalized_advantages, ppo_loss
+
+    pi = torch.tensor([[0.5, 0.5], [0.8, 0.2], [0.5, 0.5], [1.0, 0.0]], dtype=torch.float64)
+    log_probs = pi.log().requires_grad_(True)  # the parked robot's mask leaves one action: log 0 = -inf
+    actions = torch.tensor([0, 0, 1, 0])
+    old = torch.tensor([0.25, 0.8, 1.0, 1.0], dtype=torch.float64).log()
+    adv = torch.tensor([1.0, -2.0, -1.0, 5.0], dtype=torch.float64)
+    live = torch.tensor([True, True, True, False])
+    values = torch.tensor([1.0, 0.0, 0.5, 0.0], dtype=torch.float64)
+    returns = torch.tensor([0.0, 2.0, 0.5, 1.0], dtype=torch.float64)
+    terms = ppo_loss(log_probs, actions, old, adv, live, values, returns, 0.2, 0.5, 0.01)
+    h = 2 * math.log(2) - (0.8 * math.log(0.8) + 0.2 * math.log(0.2))  # the live samples' entropies
+    assert float(terms.policy.detach()) == pytest.approx(-(1.2 - 2.0 - 0.8) / 3, rel=1e-6)
+    assert float(terms.entropy.detach()) == pytest.approx(h / 3, rel=1e-6)
+    assert float(terms.value.detach()) == pytest.approx(0.5 * (1 + 4 + 0 + 1) / 4, rel=1e-6)
+    assert float(terms.approx_kl) == pytest.approx(((1 - math.log(2)) + 0 + (-0.5 + math.log(2))) / 3, rel=1e-6)
+    assert float(terms.total.detach()) == pytest.approx(1.6 / 3 + 0.5 * 0.75 - 0.01 * h / 3, rel=1e-6)
+    # only the unclipped sample moves the policy: d policy / d log pi(a_1) = -A_1 rho_1 / 3
+    (grad,) = torch.autograd.grad(terms.policy, log_probs)
+    np.testing.assert_allclose(grad.numpy(), [[0, 0], [2 / 3, 0], [0, 0], [0, 0]], atol=1e-7)
+    # without clipping (a wide range) the first sample's term is the ratio times A itself
+    wide = ppo_loss(log_probs, actions, old, adv, live, values, returns, 10.0, 0.5, 0.01)
+    assert float(wide.policy.detach()) == pytest.approx(-(2.0 - 2.0 - 0.5) / 3, rel=1e-6)
+    # advantages normalized over the live samples, as each minibatch is
+    norm = normalized_advantages(adv, live)
+    live_adv = np.array([1.0, -2.0, -1.0])
+    np.testing.assert_allclose(norm.numpy(), (adv.numpy() - live_adv.mean()) / (live_adv.std(ddof=1) + 1e-8), rtol=1e-12)
+    one = torch.tensor([True, False, False, False])
+    assert torch.equal(normalized_advantages(adv, one), adv)  # one live sample: left as it is
+
+
+def _raise_sigint_on_call(monkeypatch, cls, method, calls, times=1):
+    """``cls.method`` raises SIGINT (``times`` over) on its ``calls``-th call, as Ctrl-C would there."""
+    import signal
+
+    original = getattr(cls, method)
+    count = [0]
+
+    def wrapped(self, *args, **kwargs):
+        count[0] += 1
+        if count[0] == calls:
+            for _ in range(times):
+                signal.raise_signal(signal.SIGINT)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(cls, method, wrapped)
+
+
+@pytest.mark.parametrize("when, calls, steps", [("in the second update's rollout", 20, 128),
+                                                ("before the first update", 1, 0)])
+def test_ctrl_c_writes_a_checkpoint_that_resumes_exactly(tmp_path, monkeypatch, when, calls, steps):
+    """SIGINT while training: the update under way finishes, the state is written (also before any
+    checkpoint was due), Interrupted says where; the rerun goes on as if never stopped."""
+    import signal
+
+    from narrowpass.errors import Interrupted
+    from narrowpass.rl.fast_ppo import train_fast_ppo
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+
+    cfg = _tiny(total_timesteps=192, checkpoint_every=10**6)  # no checkpoint is due before the end
+    train_fast_ppo(cfg, tmp_path / "once", progress=False)
+    handler = signal.getsignal(signal.SIGINT)
+    with monkeypatch.context() as m:
+        # step_async is called once per step: call 20 is in the second update's rollout (16 steps of 4
+        # slots, 64 agent steps, each); reset once, before the first
+        _raise_sigint_on_call(m, RobotSlotVecEnv, "step_async" if calls > 1 else "reset", calls)
+        with pytest.raises(Interrupted, match=f"stopped at {steps} of 192 agent steps, checkpoint .*state.pt"):
+            train_fast_ppo(cfg, tmp_path / "twice", progress=False)
+    assert signal.getsignal(signal.SIGINT) is handler  # given back
+    st = torch.load(tmp_path / "twice" / "state.pt", weights_only=True)
+    assert st["steps"] == steps
+    assert load_masked_policy(tmp_path / "twice" / "policy.pt")[1]["num_timesteps"] == st["steps"]
+    train_fast_ppo(cfg, tmp_path / "twice", progress=False)
+    a, _ = load_masked_policy(tmp_path / "once" / "policy.pt")
+    b, _ = load_masked_policy(tmp_path / "twice" / "policy.pt")
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k
+
+
+def test_a_second_ctrl_c_stops_training_at_once(tmp_path, monkeypatch):
+    from narrowpass.errors import Interrupted
+    from narrowpass.rl.fast_ppo import train_fast_ppo
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+
+    _raise_sigint_on_call(monkeypatch, RobotSlotVecEnv, "step_async", 3, times=2)
+    with pytest.raises(KeyboardInterrupt) as info:
+        train_fast_ppo(_tiny(checkpoint_every=10**6), tmp_path / "run", progress=False)
+    assert not isinstance(info.value, Interrupted) and not (tmp_path / "run" / "state.pt").exists()
+
+
+def test_the_train_command_on_ctrl_c_says_where_the_checkpoint_is_and_resumes(tmp_path, monkeypatch, capsys):
+    from narrowpass.cli import main
+    from narrowpass.rl.vec_env import RobotSlotVecEnv
+
+    out = tmp_path / "run"
+    args = ["train", "--reward", "hand", "--timesteps", "384", "--worlds", "1", "--out", str(out)]
+    with monkeypatch.context() as m:
+        _raise_sigint_on_call(m, RobotSlotVecEnv, "step_async", 70)  # in the second update (64 steps of 2 slots)
+        assert main(args) == 130
+    last = capsys.readouterr().err.strip().split("\n")[-1]  # after the progress bar
+    assert last == (f"narrowpass train: interrupted: stopped at 256 of 384 agent steps, checkpoint {out / 'state.pt'}; "
+                    f"run the same command again to resume from the last checkpoint in --out: narrowpass {' '.join(args)}")
+    assert main(args) == 0
+    assert load_masked_policy(out / "policy.pt")[1]["num_timesteps"] == 384
+
+
+def test_a_damaged_training_state_is_refused_in_one_line_naming_it(tmp_path, capsys):
+    """A truncated, a garbage, a foreign and a damaged state.pt: one line naming the file, from the
+    library and from the command line (the error handler once raised itself on the first two)."""
+    from narrowpass.cli import main
+    from narrowpass.rl.fast_ppo import FastPPOConfig, TrainingStateError, train_fast_ppo
+
+    run = tmp_path / "run"
+    args = ["train", "--reward", "hand", "--timesteps", "128", "--worlds", "1", "--out", str(run)]
+    assert main(args) == 0  # one update
+    config = FastPPOConfig(total_timesteps=256, num_worlds=1)  # the same run, to train further
+    path = run / "state.pt"
+    data = path.read_bytes()
+    st = torch.load(path, weights_only=True)
+    foreign, damaged = tmp_path / "foreign.pt", tmp_path / "damaged.pt"
+    torch.save({"format": "narrowpass-fast-ppo-state", "version": 1}, foreign)  # no settings, no tensors
+    torch.save({**st, "policy": {"conv.0.weight": torch.zeros(1)}}, damaged)  # weights of another network
+    cases = {"truncated": (data[: len(data) // 2], "not a readable fast-PPO training state: not a torch archive"),
+             "garbage": (bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8)),
+                         "not a readable fast-PPO training state"),
+             "foreign": (foreign.read_bytes(), "unreadable settings"),
+             "damaged": (damaged.read_bytes(), "a damaged fast-PPO training state")}
+    for name, (content, message) in cases.items():
+        path.write_bytes(content)
+        with pytest.raises(TrainingStateError, match=message) as info:
+            train_fast_ppo(config, run, progress=False)
+        assert str(info.value).startswith(f"out: {path}") and "\n" not in str(info.value), name
+        capsys.readouterr()
+        assert main(args[:4] + ["256"] + args[5:]) == 1, name
+        err = capsys.readouterr().err
+        assert err.startswith(f"narrowpass train: error: --out: {path}") and message in err, (name, err)
+        assert err.count("\n") == 1 and "Traceback" not in err, (name, err)
+    path.write_bytes(data)  # the good state again: the run goes on
+    assert main(args[:4] + ["256"] + args[5:]) == 0
 
 
 def test_fast_ppo_with_the_mask_has_no_refused_move_against_the_map(tmp_path):
@@ -342,18 +526,25 @@ def test_fast_ppo_with_the_mask_has_no_refused_move_against_the_map(tmp_path):
 
 
 def test_fast_ppo_config_refuses_bad_values():
+    from narrowpass.rl.adversarial import DiscriminatorConfig
     from narrowpass.rl.fast_ppo import FastPPOConfig
 
-    for kw, field in [({"reward": "airl"}, "reward"), ({"reward": "learned"}, "reward_checkpoint"),
+    for kw, field in [({"reward": "airl"}, "demos"), ({"reward": "bc"}, "reward"), ({"reward": "learned"}, "reward_checkpoint"),
                       ({"scenario": "zigzag"}, "scenario"), ({"gamma": 1.5}, "gamma"), ({"num_worlds": 0}, "num_worlds"),
-                      ({"goal_bonus": 5.0}, "goal_bonus"), ({"view_pixels": 30}, "view_pixels"),
-                      ({"encoder": "nature"}, "view_pixels"), ({"lr": -1.0}, "lr")]:
+                      ({"goal_bonus": 5.0}, "goal_bonus"), ({"lr": -1.0}, "lr"), ({"policy": "small"}, "policy"),
+                      ({"map_mix": (0, 400)}, "map_mix"), ({"discriminator": {}}, "discriminator")]:
         with pytest.raises(ConfigError, match=field):
             FastPPOConfig(**kw)
+    for make, field in [(lambda: MaskedPolicyConfig(view_pixels=30), "view_pixels"),
+                        (lambda: MaskedPolicyConfig(encoder="nature"), "view_pixels"),
+                        (lambda: DiscriminatorConfig(epochs=0), "discriminator.epochs"),
+                        (lambda: DiscriminatorConfig(reward_form="sqrt"), "discriminator.reward_form")]:
+        with pytest.raises(ConfigError, match=field):
+            make()
 
 
-def test_masked_behaviour_cloning_fits_the_demonstrations(tiny_demos, tmp_path):
-    from narrowpass.rl.bc import BCConfig, masked_demonstration_steps, train_masked_bc
+def test_behaviour_cloning_fits_the_demonstrations(tiny_demos, tmp_path):
+    from narrowpass.rl.bc import BCConfig, masked_demonstration_steps, train_bc
 
     ds, path = tiny_demos
     images, goal, mask, targets = masked_demonstration_steps(ds, list(range(len(ds))), ACTIONS, 25)
@@ -361,7 +552,7 @@ def test_masked_behaviour_cloning_fits_the_demonstrations(tiny_demos, tmp_path):
     ep = ds.episodes[0]
     first = ACTIONS.velocities[targets[0]] * ds.sim_config.vmax
     assert np.linalg.norm(first - ep.actions[0, 0]) <= 0.5 * 0.5 * np.sqrt(2) + 1e-9  # the nearest speed pair
-    out = train_masked_bc(path, BCConfig(epochs=8, validation=0.0, batch_size=64, lr=3e-3), tmp_path / "bc", progress=False)
+    out = train_bc(path, BCConfig(epochs=8, validation=0.0, batch_size=64, lr=3e-3), tmp_path / "bc", progress=False)
     policy, meta = load_masked_policy(out)
     with torch.no_grad():
         logits, _ = policy(torch.from_numpy(images), torch.from_numpy(goal))
@@ -423,8 +614,6 @@ def test_the_masked_policy_plans_as_the_policy_method(tmp_path):
     np.testing.assert_array_equal(res.path, again.path)
     no_mask = make_planner("policy", checkpoint=path, max_steps=60, mask=False)
     assert no_mask.name == "policy + no mask"
-    with pytest.raises(ConfigError, match="shield_samples"):
-        make_planner("policy", checkpoint=path, shield_samples=4)
 
 
 def test_the_train_command_runs_the_fast_learner_and_resumes(tiny_demos, tmp_path, capsys):
@@ -443,12 +632,14 @@ def test_the_train_command_runs_the_fast_learner_and_resumes(tiny_demos, tmp_pat
     assert main(["train", "--algo", "bc", "--demos", str(demos), "--bc-epochs", "1", "--out", str(tmp_path / "bc")]) == 0
     assert load_masked_policy(tmp_path / "bc" / "policy.pt")[1]["algo"] == "bc"
     capsys.readouterr()
-    for extra, option in ((["--demo-resets", "0.5"], "--demo-resets"), (["--proprioception"], "--proprioception"),
+    for extra, option in ((["--demo-resets", "0.5"], "--demo-resets"),
                           (["--reward", "airl"], "reward='airl' needs the demonstrations")):
         assert main(["train", "--reward", "hand", *extra, "--out", str(tmp_path / "x")]) == 1
         assert option in capsys.readouterr().err
-    assert main(["train", "--learner", "sb3", "--reward", "hand", "--scenario", "both", "--out", str(tmp_path / "y")]) == 1
-    assert "fast-learner option" in capsys.readouterr().err
+    for gone in (["--learner", "sb3"], ["--proprioception"]):  # the Stable-Baselines3 learner's options left with it
+        with pytest.raises(SystemExit):
+            main(["train", "--reward", "hand", *gone, "--out", str(tmp_path / "y")])
+        assert "unrecognized arguments" in capsys.readouterr().err
     assert main(["train", "--reward", "hand", "--view-pixels", "25", "--encoder", "nature", "--out", str(tmp_path / "z")]) == 1
     assert "encoder does not fit 25 x 25 views" in capsys.readouterr().err
 

@@ -164,7 +164,6 @@ def test_scaled_step_limit():
 
 
 torch = pytest.importorskip("torch")
-pytest.importorskip("stable_baselines3")
 
 
 def test_guided_observations_and_the_scaled_limit_in_the_vec_env():
@@ -260,11 +259,12 @@ def test_fast_ppo_across_maps_trains_resumes_and_plans(tmp_path):
     from narrowpass.planning import PlanningProblem, make_planner
     from narrowpass.rl import register_planners
     from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
-    from narrowpass.rl.masked_policy import load_masked_policy
+    from narrowpass.rl.map_mix import MapMix
+    from narrowpass.rl.masked_policy import MaskedPolicyConfig, load_masked_policy
 
     cfg = FastPPOConfig(num_worlds=2, n_steps=16, minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=32,
-                        total_timesteps=32, maps="mix", guidance=True, map_seed_first=3, map_seed_end=5,
-                        reference_fraction=0.5, episodes_per_map=1)
+                        total_timesteps=32, maps="mix", policy=MaskedPolicyConfig(guidance=True),
+                        map_mix=MapMix(seeds=(3, 5), reference_fraction=0.5, episodes_per_map=1))
     train_fast_ppo(replace(cfg, total_timesteps=64), tmp_path / "once", progress=False)
     train_fast_ppo(cfg, tmp_path / "twice", progress=False)
     train_fast_ppo(replace(cfg, total_timesteps=64), tmp_path / "twice", progress=False)
@@ -293,8 +293,8 @@ def test_evaluate_on_a_generated_map_from_the_command_line(capsys):
     assert "2 follow queries on generated-6" in out and "length / own shortest" in out
     assert main(["evaluate", "--map", "generated:six", "--methods", "rrtconnect"]) == 1
     assert "generated:SEED" in capsys.readouterr().err
-    assert main(["train", "--learner", "sb3", "--maps", "mix", "--out", "unused"]) == 1
-    assert "--maps is an option of the fast learner" in capsys.readouterr().err
+    assert main(["train", "--maps", "mix", "--map-seeds", "5", "5", "--out", "unused"]) == 1
+    assert "--map-seeds: must be a range (first, end) of map seeds with first < end" in capsys.readouterr().err
 
 
 def test_prioritized_planning_says_when_a_robot_misses_its_lattice():

@@ -1,7 +1,7 @@
-"""Library calls leave global state alone: the policy planner draws its noise from its own
-generator and runs on the caller's thread count; IRL training seeds its initial weights without
-touching the caller's random state; PPO training gives the caller its random states back. Results
-stay deterministic for a given seed."""
+"""Library calls leave global state alone: the policy planner draws its noise from the query's
+generator and leaves the caller's thread count; IRL training seeds its initial weights without
+touching the caller's random state; PPO training gives the caller its random states and thread
+count back. Results stay deterministic for a given seed."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
-pytest.importorskip("stable_baselines3")
 
 from narrowpass.evaluate import held_out_problems  # noqa: E402
 from narrowpass.irl.config import IRLConfig  # noqa: E402
@@ -17,8 +16,7 @@ from narrowpass.irl.features import NUM_FEATURES  # noqa: E402
 from narrowpass.irl.loss import trajectory_reward  # noqa: E402
 from narrowpass.irl.maxent import train  # noqa: E402
 from narrowpass.irl.samples import ProblemSet  # noqa: E402
-from narrowpass.rl.policy import PolicyController  # noqa: E402
-from narrowpass.rl.policy_planner import DEFAULT_POLICY, SB3_POLICY, PolicyPlanner  # noqa: E402
+from narrowpass.rl.policy_planner import DEFAULT_POLICY, PolicyPlanner  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -35,59 +33,29 @@ def caller_threads():
     torch.set_num_threads(before)
 
 
-@pytest.mark.parametrize("params", [{}, {"shield_samples": 4, "escape_steps": 3, "stall_steps": 5}],
-                         ids=["sampled", "shielded"])
-def test_policy_planner_leaves_threads_and_the_global_generator_alone(query, caller_threads, params, monkeypatch):
-    seen_threads = set()
-    for method in ("__call__", "candidates"):
-        original = getattr(PolicyController, method)
-
-        def recording(self, *args, _original=original, **kwargs):
-            seen_threads.add(torch.get_num_threads())
-            return _original(self, *args, **kwargs)
-
-        monkeypatch.setattr(PolicyController, method, recording)
-    planner = PolicyPlanner(checkpoint=SB3_POLICY, max_steps=15, **params)
+def test_policy_planner_leaves_threads_and_the_global_generators_alone(query, caller_threads):
+    planner = PolicyPlanner(checkpoint=DEFAULT_POLICY, max_steps=15)
     torch.manual_seed(1234)
-    state = torch.random.get_rng_state()
+    np.random.seed(1234)
+    torch_state, numpy_state = torch.random.get_rng_state(), np.random.get_state()[1].copy()
     result = planner.solve(query, 30.0, seed=5)
-    assert torch.equal(torch.random.get_rng_state(), state)
-    assert seen_threads == {caller_threads} and torch.get_num_threads() == caller_threads
+    assert torch.equal(torch.random.get_rng_state(), torch_state)
+    np.testing.assert_array_equal(np.random.get_state()[1], numpy_state)
+    assert torch.get_num_threads() == caller_threads
     assert result.path is not None and result.iterations == 15
 
 
-@pytest.mark.parametrize("checkpoint", [DEFAULT_POLICY, SB3_POLICY], ids=["masked", "squashed-gaussian"])
-def test_policy_planner_results_depend_on_the_query_seed_only(query, checkpoint):
-    planner = PolicyPlanner(checkpoint=checkpoint, max_steps=15)
+def test_policy_planner_results_depend_on_the_query_seed_only(query):
+    planner = PolicyPlanner(checkpoint=DEFAULT_POLICY, max_steps=15)
     torch.manual_seed(0)
     np.random.seed(0)
-    torch_state, numpy_state = torch.random.get_rng_state(), np.random.get_state()
     first = planner.solve(query, 30.0, seed=5).path
-    assert torch.equal(torch.random.get_rng_state(), torch_state)
-    assert np.array_equal(np.random.get_state()[1], numpy_state[1])
     torch.manual_seed(1)  # the global generators play no part
     np.random.seed(1)
     again = planner.solve(query, 30.0, seed=5).path
     other = planner.solve(query, 30.0, seed=6).path
     np.testing.assert_array_equal(first, again)
     assert first.shape != other.shape or not np.array_equal(first, other)
-
-
-def test_controller_noise_comes_from_the_generator_it_is_given(query):
-    """The same draws as the global generator seeded alike (so seeded results did not change)."""
-    planner = PolicyPlanner(checkpoint=SB3_POLICY, max_steps=1)
-    p = planner.config.view_pixels
-    rng = np.random.default_rng(0)
-    images = rng.choice([0, 255], size=(3, 2, 4, p, p)).astype(np.uint8)
-    goal = rng.normal(size=(3, 2, 3)).astype(np.float32)
-    motion = np.zeros((3, 2, 3), np.float32)
-    torch.manual_seed(9)
-    by_global = planner.controller(images, goal, 1.0, motion)
-    cand_global = planner.controller.candidates(images, goal, 1.0, motion, 4)
-    g = torch.Generator().manual_seed(9)
-    np.testing.assert_array_equal(planner.controller(images, goal, 1.0, motion, generator=g), by_global)
-    for a, b in zip(planner.controller.candidates(images, goal, 1.0, motion, 4, generator=g), cand_global):
-        np.testing.assert_array_equal(a, b)
 
 
 def test_irl_training_is_seeded_and_leaves_the_global_generator_alone():
@@ -111,22 +79,26 @@ def test_irl_training_is_seeded_and_leaves_the_global_generator_alone():
         np.testing.assert_array_equal(trajectory_reward(first, feats).numpy(), trajectory_reward(again, feats).numpy())
 
 
-def test_ppo_training_gives_the_caller_its_random_states_back(tmp_path):
+def test_ppo_training_gives_the_caller_its_random_states_and_threads_back(tmp_path, caller_threads):
     import random
 
-    from narrowpass.rl.ppo import PPOConfig, train_ppo
+    from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
+    from narrowpass.rl.masked_policy import load_masked_policy
 
-    cfg = PPOConfig(reward="hand", total_timesteps=64, num_worlds=1, n_steps=32, batch_size=32, n_epochs=1)
+    cfg = FastPPOConfig(reward="hand", total_timesteps=64, num_worlds=1, n_steps=32, minibatch_size=32, n_epochs=1)
     random.seed(5)
     np.random.seed(5)
     torch.manual_seed(5)
     states = random.getstate(), np.random.get_state()[1].copy(), torch.random.get_rng_state()
-    train_ppo(cfg, tmp_path / "a", progress=False)
+    train_fast_ppo(cfg, tmp_path / "a", progress=False)  # on one thread (its default), then the caller's again
     assert random.getstate() == states[0]
     np.testing.assert_array_equal(np.random.get_state()[1], states[1])
     assert torch.equal(torch.random.get_rng_state(), states[2])
+    assert torch.get_num_threads() == caller_threads
     # ... and the run itself depends on its seed only, not on the caller's states.
     torch.manual_seed(6)
-    train_ppo(cfg, tmp_path / "b", progress=False)
-    a, b = (torch.load(tmp_path / r / "state.pt", weights_only=True)["policy"] for r in "ab")
+    np.random.seed(6)
+    random.seed(6)
+    train_fast_ppo(cfg, tmp_path / "b", progress=False)
+    a, b = (load_masked_policy(tmp_path / r / "policy.pt")[0].state_dict() for r in "ab")
     assert all(torch.equal(a[k], b[k]) for k in a)

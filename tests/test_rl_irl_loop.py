@@ -260,7 +260,8 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
     for sc in ("swap", "follow"):  # the expert's reference of the evaluation query, cached (no planning here)
         (cache / f"expert_{sc}_300000_3.json").write_text(json.dumps({"lengths": [5.0, 5.0, 5.0], "costs": [6.0, 6.0, 6.0]}))
     ppo = FastPPOConfig(reward="learned", reward_checkpoint=str(tmp_path / "r.pt"), num_worlds=2, n_steps=16,
-                        minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=64, guidance=True)
+                        minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=64,
+                        policy=MaskedPolicyConfig(guidance=True))
     config = LoopConfig(demos=str(path), init_reward=str(tmp_path / "r.pt"), rounds=1, policy_samples=2,
                         irl_updates=2, ppo_timesteps=64, calibrate_goal_bonus=False, eval_queries=1)
     loop = tmp_path / "loop"
@@ -300,10 +301,13 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
     assert rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
     with pytest.raises(ConfigError, match=r"other settings \(loop.trust_region\)"):
         rl_irl_loop(LoopConfig(**{**config.__dict__, "trust_region": 2.0}), loop, ppo, progress=False)
-    # a log written before a setting existed: the setting counts as its default
+    # a log written before a setting existed: the setting counts as its default; one written before
+    # the learner's configs nested (flat policy and discriminator fields; gail_reward, disc_reward's old name)
     older = log()
-    del older["loop"]["select_queries"], older["ppo"]["disc_lr"]
-    older["ppo"]["gail_reward"] = older["ppo"].pop("disc_reward")  # the field's old name
+    del older["loop"]["select_queries"]
+    disc = older["ppo"].pop("discriminator")
+    older["ppo"].update({k: v for k, v in older["ppo"].pop("policy").items() if k not in ("features", "hidden")},
+                        disc_hidden=disc["hidden"], disc_epochs=disc["epochs"], gail_reward=disc["reward_form"])
     (loop / "loop.json").write_text(json.dumps(older))
     assert rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
     with pytest.raises(ConfigError, match=r"other settings \(loop.select_queries\)"):
@@ -376,3 +380,14 @@ def test_the_policy_selection_keeps_the_previous_policy_where_the_new_one_is_wor
     assert rl_irl_loop(config, loop, ppo, progress=False, expert_cache=cache) == first  # round 2 kept round 1's
     with pytest.raises(ConfigError, match="select_first_seed"):  # validation queries that are held-out ones
         LoopConfig(demos="d", init_reward="r", select_queries=10, select_first_seed=300_050)
+
+
+def test_the_rl_irl_command_builds_its_learner_config(tmp_path, capsys):
+    """``narrowpass rl-irl --guidance``: the learner's config is built (the policy's nested in it)
+    before the loop refuses the missing files in one line."""
+    from narrowpass.cli import main
+
+    assert main(["rl-irl", "--demos", str(tmp_path / "d.h5"), "--reward-checkpoint", str(tmp_path / "r.pt"),
+                 "--guidance", "--out", str(tmp_path / "loop")]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "d.h5" in err and "Traceback" not in err, err

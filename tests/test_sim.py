@@ -56,29 +56,16 @@ def test_move_into_obstacle_is_blocked_and_reported():
     assert out.collisions[0, 0] == COLLISION_NONE
 
 
-def test_motion_reports_the_executed_move_and_blocking():
-    sim = make_sim([[2.29, 1.0], [1.0, 5.0]], FAR_GOALS)
-    assert np.all(sim.motion == 0)
-    sim.step(np.array([[1.0, 0.0], [0.5, -1.0]]))  # robot 0 blocked by the wall, robot 1 moves
-    np.testing.assert_allclose(sim.motion[0], [[0.0, 0.0, 1.0], [0.5, -1.0, 0.0]], atol=1e-6)
-    sim.step(np.array([[0.0, 0.3], [0.0, 0.0]]))
-    np.testing.assert_allclose(sim.motion[0], [[0.0, 0.3, 0.0], [0.0, 0.0, 0.0]], atol=1e-6)
-    sim.reset(np.array([[1.0, 1.0], [1.0, 5.0]]), np.array(FAR_GOALS))
-    assert np.all(sim.motion == 0)
-
-
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)), min_size=1, max_size=12))
-def test_motion_equals_the_displacement_over_vmax_dt(moves):
+def test_a_move_not_refused_is_the_commanded_velocity_for_one_step(moves):
     sim = make_sim([[2.0, 3.5], [4.4, 3.5]], FAR_GOALS)  # robot 1 in the chamber's mouth: blocks are common
     for m in moves:
         before = sim.positions.copy()
         out = sim.step(np.array(m).reshape(1, 2, 2))
-        np.testing.assert_allclose(sim.motion[..., :2], (sim.positions - before) / sim.config.step_length, atol=1e-6)
-        np.testing.assert_array_equal(sim.motion[..., 2], out.collisions != COLLISION_NONE)
-        # a move that was not refused is the commanded velocity (vmax = 1: clipped to [-1, 1])
-        free = out.collisions[0] == COLLISION_NONE
-        np.testing.assert_allclose(sim.motion[0, free, :2], np.clip(np.array(m).reshape(2, 2), -1, 1)[free], atol=1e-6)
+        moved = (sim.positions - before) / sim.config.step_length  # in units of vmax dt
+        free = out.collisions[0] == COLLISION_NONE  # vmax = 1: the command clipped to [-1, 1]
+        np.testing.assert_allclose(moved[0, free], np.clip(np.array(m).reshape(2, 2), -1, 1)[free], atol=1e-6)
 
 
 def test_move_off_the_map_is_a_wall_collision():

@@ -13,7 +13,16 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
-from narrowpass.errors import ConfigError, Interrupted, MissingDependencyError, NarrowpassError, require
+from narrowpass.errors import (
+    ConfigError,
+    Interrupted,
+    MissingDependencyError,
+    NarrowpassError,
+    WorkerError,
+    check_number,
+    check_seed,
+    require,
+)
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -49,7 +58,9 @@ def _map_kwargs(args: argparse.Namespace) -> dict:
 
 def _cmd_map(args: argparse.Namespace) -> int:
     from narrowpass.envs.render import plot_scene, save_figure
-    from narrowpass.problems import resolve_map
+    from narrowpass.errors import available_memory, format_bytes
+    from narrowpass.problems import check_map, resolve_map
+    from narrowpass.sim import SimConfig
 
     grid, _ = resolve_map(args.map, **_map_kwargs(args))
     w, h = grid.size_m
@@ -58,6 +69,13 @@ def _cmd_map(args: argparse.Namespace) -> int:
     print(f"size         {w:g} m x {h:g} m, origin {grid.origin}")
     print(f"occupied     {grid.occupied.mean():.1%}")
     print(f"fingerprint  {grid.fingerprint()}")
+    robot_size = SimConfig().robot_size
+    needs = check_map(grid, robot_size)  # robots that fit nowhere, lattices larger than the memory: refused
+    available = available_memory()
+    short = (f"; more than the {format_bytes(available)} available: swap, follow and the policy are refused here"
+             if available is not None and needs["guidance"] > available else "")
+    print(f"memory       reachability lattices {format_bytes(needs['reachability'])}, guidance fields "
+          f"{format_bytes(needs['guidance'])} at most ({robot_size:g} m robots){short}")
     if args.plot:
         save_figure(plot_scene(grid, title=grid.name), args.plot)
         print(f"wrote        {args.plot}")
@@ -104,17 +122,15 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from narrowpass.problems import draw_problem
     from narrowpass.sim import SimConfig
 
+    check_number("time", args.time, positive=True, unit="seconds")  # Planner.solve's rule, before the draw
     config = SimConfig(absorbing_goal=False)
     if args.scenario is None:  # --starts/--goals, or a map other than the built-in one: a random draw
         given = args.starts is not None or args.goals is not None
         args.scenario = "swap" if args.map.removeprefix("builtin:") == "narrow_passage" and not given else "random"
     drawn = draw_problem(args.map, args.scenario, args.seed, robot_size=config.robot_size, margin=config.margin,
-                         goal_tolerance=config.goal_tolerance, map_kwargs=_map_kwargs(args))
+                         goal_tolerance=config.goal_tolerance, map_kwargs=_map_kwargs(args), starts=args.starts,
+                         goals=args.goals)
     grid, starts, goals = drawn.grid, drawn.starts, drawn.goals
-    if args.starts is not None:
-        starts = np.asarray(args.starts, dtype=float).reshape(2, 2)
-    if args.goals is not None:
-        goals = np.asarray(args.goals, dtype=float).reshape(2, 2)
     problem = PlanningProblem(grid, starts, goals, robot_size=config.robot_size)
     [planner] = _make_planners(args, [args.planner], "planner", "--planner policy",
                                scaled_limit=args.map.removeprefix("builtin:") != "narrow_passage")
@@ -135,10 +151,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     print(f"cost         {result.cost:.3f} m (sum of both robots' path lengths)")
     print(f"waypoints    {len(result.path)}; executable steps of {config.dt:g} s: {len(steps) - 1} "
           f"(makespan {(len(steps) - 1) * config.dt:.1f} s)")
-    if "blocked_moves" in result.stats:  # a policy rollout: the moves the simulator refused, and the hybrid's aids
-        aids = [f"{k.replace('_', ' ')} {result.stats[k]:.0f}" for k in ("shield_interventions", "stalls", "escape_steps")
-                if k in result.stats]
-        print(f"refused      {result.stats['blocked_moves']:.0f} moves" + (f" ({', '.join(aids)})" if aids else ""))
+    if "blocked_moves" in result.stats:  # a policy rollout: the moves the simulator refused
+        print(f"refused      {result.stats['blocked_moves']:.0f} moves")
     if args.plot or args.gif:
         from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
         from narrowpass.rollout import execute_joint_path
@@ -166,10 +180,11 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 def _add_episode_args(p: argparse.ArgumentParser, default_out: str) -> None:
     _add_map_args(p)
     p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"],
-                   help="start/goal scenario (swap and follow need the narrow_passage map; default swap)")
+                   help="start/goal scenario: swap or follow (on maps other than narrow_passage: robots crossing a "
+                        "single-lane place in opposite or the same direction) or random (default swap)")
     p.add_argument("--policy", default="random", choices=["random", "greedy"],
                    help="random: uniform velocities; greedy: straight at the goal (default random)")
-    p.add_argument("--seed", type=_non_negative_int, default=0,
+    p.add_argument("--seed", type=_seed, default=0,
                    help="seed of the start/goal draw and the random policy (default 0)")
     p.add_argument("--steps", type=int, default=400, help="episode limit in steps of 0.1 s (default 400)")
     p.add_argument("--collision", default="block", choices=["block", "terminate"],
@@ -349,100 +364,21 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-SB3_ONLY_TRAIN_OPTIONS = (("proprioception", "--proprioception"),)
-
-
 def _cmd_train(args: argparse.Namespace) -> int:
+    """``narrowpass train``: the masked policy, by PPO (:mod:`narrowpass.rl.fast_ppo`), behaviour cloning
+    (:func:`narrowpass.rl.bc.train_bc`) or DAgger (:mod:`narrowpass.rl.dagger`)."""
+    from narrowpass.rl.masked_policy import MaskedPolicyConfig
+
     command = args.command_line  # recorded in the checkpoint
     if args.disc_reward != "log_d" and args.reward not in ("gail", "airl"):
         raise ConfigError("disc_reward", "--disc-reward is the reward form of --reward gail or airl")
-    if args.more_demos and (args.algo != "bc" or args.learner != "fast"):
-        raise ConfigError("more_demos", "--more-demos adds datasets to behaviour cloning: --algo bc (fast learner)")
-    if args.learner == "fast":
-        return _train_fast(args, command)
-    if args.algo == "dagger":
-        raise ConfigError("algo", "--algo dagger trains the fast learner's masked policy (--learner fast)")
-    scenario = args.scenario or "swap"
-    if scenario == "both":
-        raise ConfigError("scenario", "--scenario both (swap and follow mixed) is a fast-learner option: --learner fast")
-    for name, option in (("view_pixels", "--view-pixels"), ("encoder", "--encoder"), ("mask_rule", "--mask-rule")):
-        if getattr(args, name) is not None:
-            raise ConfigError(name, f"{option} is an option of the fast learner (--learner fast)")
-    if args.reward == "gail":
-        raise ConfigError("reward", "--reward gail trains with the fast learner (--learner fast)")
-    if args.disc_reward != "log_d":
-        raise ConfigError("disc_reward", "--disc-reward is an option of the fast learner (--learner fast)")
-    if args.all_actions:
-        raise ConfigError("valid_actions_only", "--all-actions is an option of the fast learner (--learner fast)")
-    if args.shaping != 1.0:
-        raise ConfigError("geodesic_shaping", "--shaping is an option of the fast learner (--learner fast)")
-    if args.time_penalty:
-        raise ConfigError("time_penalty", "--time-penalty is an option of the fast learner (--learner fast)")
-    if args.progress != 1.0:
-        raise ConfigError("straight_progress", "--progress is an option of the fast learner (--learner fast)")
-    if args.maps != "reference" or args.guidance:
-        raise ConfigError("maps" if args.maps != "reference" else "guidance",
-                          f"{'--maps' if args.maps != 'reference' else '--guidance'} is an option of the fast learner "
-                          "(--learner fast)")
-    if args.algo == "bc":
-        from narrowpass.rl.bc import BCConfig, train_bc
-
-        if not args.demos:
-            raise ConfigError("demos", "--algo bc needs --demos")
-        if args.proprioception or args.demo_resets:
-            raise ConfigError("algo", "--proprioception and --demo-resets are PPO options (behaviour cloning with the "
-                                      "motion input would learn to repeat the last move)")
-        out = train_bc(args.demos, BCConfig(epochs=args.bc_epochs, seed=args.seed), args.out, command=command)
-    else:
-        from narrowpass.rl.ppo import PPOConfig, train_ppo
-
-        # with a starting policy (no behaviour cloning) the demonstrations serve only AIRL, the demo resets
-        # or the calibration
-        keep_demos = not args.init_policy or args.reward == "airl" or args.demo_resets > 0
-        demos_for_config = (args.demos or "") if keep_demos else ""
-        bc_epochs = 0 if args.init_policy and args.demo_resets > 0 else args.bc_epochs
-        config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", demos=demos_for_config,
-                           bc_epochs=bc_epochs, demo_resets=args.demo_resets, proprioception=args.proprioception,
-                           total_timesteps=args.timesteps or 150_000, scenario=scenario,
-                           num_worlds=args.worlds or 8, seed=args.seed,
-                           goal_bonus=0.0 if args.goal_bonus == "auto" else float(args.goal_bonus),
-                           critic_warmup=args.critic_warmup, normalize_reward=args.normalize_reward,
-                           init_policy=args.init_policy or "")
-        if args.goal_bonus == "auto":
-            from dataclasses import replace
-
-            config = replace(config, goal_bonus=_auto_goal_bonus(args))
-        out = train_ppo(config, args.out, command=command)
-    print(f"policy       {out}")
-    return 0
-
-
-def _auto_goal_bonus(args: argparse.Namespace) -> float:
-    """``--goal-bonus auto``: calibrated on ``--demos`` or the learned reward's own demonstrations."""
-    from narrowpass.rl.ppo import PPOConfig, calibrated_goal_bonus
-
-    demos = args.demos or (_reward_demos(args.reward_checkpoint) if args.reward == "learned" else "")
-    if not demos:
-        raise ConfigError("goal_bonus", "--goal-bonus auto calibrates on demonstrations: pass --demos")
-    config = PPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "")
-    bonus = round(calibrated_goal_bonus(config, demos), 3)
-    print(f"goal bonus   {bonus:g} per arriving robot (calibrated on {demos})")
-    return bonus
-
-
-def _train_fast(args: argparse.Namespace, command: str) -> int:
-    """``narrowpass train --learner fast``: the masked policy, by PPO (:mod:`narrowpass.rl.fast_ppo`)
-    or behaviour cloning (:func:`narrowpass.rl.bc.train_masked_bc`)."""
-    for name, option in SB3_ONLY_TRAIN_OPTIONS:
-        if getattr(args, name):
-            raise ConfigError(name, f"{option} is an option of the Stable-Baselines3 learner (--learner sb3)")
+    if args.more_demos and args.algo != "bc":
+        raise ConfigError("more_demos", "--more-demos adds datasets to behaviour cloning: --algo bc")
     if args.reward in ("gail", "airl") and args.goal_bonus == "auto":
         raise ConfigError("goal_bonus", f"--goal-bonus auto calibrates on a fixed reward; {args.reward.upper()}'s "
                                         "changes as its discriminator learns: give a number (0: none)")
-    from narrowpass.rl.masked_policy import MaskedPolicyConfig
-
-    policy_kw = {"view_pixels": args.view_pixels or 25, "encoder": args.encoder or "small",
-                 "mask_rule": args.mask_rule or "any"}
+    policy = MaskedPolicyConfig(view_pixels=args.view_pixels or 25, encoder=args.encoder or "small",
+                                mask_rule=args.mask_rule or "any", guidance=args.guidance)
     if args.algo in ("bc", "dagger") and not args.demos:
         raise ConfigError("demos", f"--algo {args.algo} needs --demos")
     if args.algo in ("bc", "dagger"):  # imitation: the PPO options would be ignored, so they are refused
@@ -463,17 +399,19 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
         rounds = args.dagger_iterations
         config = DAggerConfig(demos=args.demos, iterations=rounds, rollout_steps=-(-(args.timesteps or 98_304) // rounds),
                               num_worlds=args.worlds or 16, bc_epochs=args.bc_epochs, seed=args.seed,
-                              scenario=args.scenario or "both", view_pixels=policy_kw["view_pixels"],
-                              mask_rule=policy_kw["mask_rule"])
+                              scenario=args.scenario or "both", policy=policy)
         out = train_dagger(config, args.out, command=command)
     elif args.algo == "bc":
-        from narrowpass.rl.bc import BCConfig, train_masked_bc
+        from narrowpass.rl.bc import BCConfig, train_bc
 
-        out = train_masked_bc([args.demos, *(args.more_demos or [])], BCConfig(epochs=args.bc_epochs, seed=args.seed),
-                              args.out,
-                              MaskedPolicyConfig(**policy_kw), command=command)
+        out = train_bc([args.demos, *(args.more_demos or [])], BCConfig(epochs=args.bc_epochs, seed=args.seed), args.out,
+                       policy, command=command)
     else:
+        from narrowpass.rl.adversarial import DiscriminatorConfig
+        from narrowpass.rl.airl import AIRLReward
         from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
+        from narrowpass.rl.gail import GAILReward
+        from narrowpass.rl.map_mix import MapMix
 
         bonus = _auto_goal_bonus(args) if args.goal_bonus == "auto" else float(args.goal_bonus)
         config = FastPPOConfig(reward=args.reward, reward_checkpoint=args.reward_checkpoint or "", goal_bonus=bonus,
@@ -481,17 +419,29 @@ def _train_fast(args: argparse.Namespace, command: str) -> int:
                                normalize_reward=args.normalize_reward, scenario=args.scenario or "both",
                                valid_actions_only=not args.all_actions, total_timesteps=args.timesteps or 3_000_000,
                                geodesic_shaping=args.shaping, init_policy=args.init_policy or "",
-                               critic_warmup=args.critic_warmup, maps=args.maps, guidance=args.guidance,
-                               straight_progress=args.progress,
-                               map_seed_first=args.map_seeds[0], map_seed_end=args.map_seeds[1],
-                               reference_fraction=args.reference_fraction, episodes_per_map=args.episodes_per_map,
+                               critic_warmup=args.critic_warmup, maps=args.maps, straight_progress=args.progress,
+                               map_mix=MapMix(tuple(args.map_seeds), args.reference_fraction, args.episodes_per_map),
                                demo_resets=args.demo_resets,
                                demos=(args.demos or "") if args.demo_resets or args.reward in ("gail", "airl") else "",
-                               disc_reward=args.disc_reward,
-                               num_worlds=args.worlds or 32, seed=args.seed, **policy_kw)
-        out = train_fast_ppo(config, args.out, command=command)
+                               discriminator=DiscriminatorConfig(reward_form=args.disc_reward),
+                               num_worlds=args.worlds or 32, seed=args.seed, policy=policy)
+        hooks = {"gail": GAILReward.for_training, "airl": AIRLReward.for_training}
+        out = train_fast_ppo(config, args.out, command=command, reward_hook=hooks.get(config.reward))
     print(f"policy       {out}")
     return 0
+
+
+def _auto_goal_bonus(args: argparse.Namespace) -> float:
+    """``--goal-bonus auto``: calibrated on ``--demos`` or the learned reward's own demonstrations."""
+    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.reward import calibrated_goal_bonus
+
+    demos = args.demos or (_reward_demos(args.reward_checkpoint) if args.reward == "learned" else "")
+    if not demos:
+        raise ConfigError("goal_bonus", "--goal-bonus auto calibrates on demonstrations: pass --demos")
+    bonus = round(calibrated_goal_bonus(args.reward, args.reward_checkpoint or "", demos, FastPPOConfig().gamma), 3)
+    print(f"goal bonus   {bonus:g} per arriving robot (calibrated on {demos})")
+    return bonus
 
 
 def _reward_demos(checkpoint: str | None) -> str:
@@ -518,7 +468,17 @@ def _int_at_least(low: int, words: str) -> Callable[[str], int]:
 
 
 _positive_int = _int_at_least(1, "positive")
-_non_negative_int = _int_at_least(0, "non-negative")  # seeds, and counts where 0 means none
+_non_negative_int = _int_at_least(0, "non-negative")  # counts where 0 means none
+
+
+def _seed(text: str) -> int:
+    """An argparse ``type``: a seed, as :func:`narrowpass.errors.check_seed` takes it."""
+    try:
+        value = int(text)
+        check_seed("seed", value)
+    except (ValueError, ConfigError):
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**63), got {text!r}") from None
+    return value
 
 
 def _bonus(text: str) -> float | str:
@@ -536,6 +496,7 @@ def _bonus(text: str) -> float | str:
 def _cmd_rl_irl(args: argparse.Namespace) -> int:
     from narrowpass.rl.fast_ppo import FastPPOConfig
     from narrowpass.rl.loop import LoopConfig, rl_irl_loop
+    from narrowpass.rl.masked_policy import MaskedPolicyConfig
 
     command = args.command_line  # recorded in the loop's log
     auto = args.goal_bonus == "auto"
@@ -547,7 +508,7 @@ def _cmd_rl_irl(args: argparse.Namespace) -> int:
     # the fast learner's recipe (docs/learning.md); the loop sets the reward, start, steps, seed and bonus per round
     ppo = FastPPOConfig(reward="learned", reward_checkpoint=args.reward_checkpoint, geodesic_shaping=args.shaping,
                         goal_bonus=0.0 if auto else float(args.goal_bonus), normalize_reward=args.normalize_reward,
-                        guidance=args.guidance, demo_resets=args.demo_resets,
+                        policy=MaskedPolicyConfig(guidance=args.guidance), demo_resets=args.demo_resets,
                         demos=args.demos if args.demo_resets else "", num_worlds=args.worlds)
     out = rl_irl_loop(config, args.out, ppo, command=command, workers=args.workers, sample_cache=args.sample_cache,
                       expert_cache=args.expert_cache)
@@ -571,26 +532,11 @@ def _cmd_rl_irl(args: argparse.Namespace) -> int:
 
 def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
     """The policy planner's options (:class:`~narrowpass.rl.policy_planner.PolicyPlanner`)."""
-    p.add_argument("--escape-steps", type=int, default=0, metavar="K",
-                   help=prefix + "after a blocked move (or a stall, with --stall-steps), the robot moves K steps "
-                                 "with one random velocity (randomized escape; default 0 = off)")
-    p.add_argument("--stall-steps", type=int, default=0, metavar="W",
-                   help=prefix + "also escape when a robot moved less than 0.3 m in the last W steps (needs "
-                                 "--escape-steps; default 0 = off)")
-    p.add_argument("--shield-samples", type=int, default=0, metavar="M",
-                   help=prefix + "safety filter: draw M actions per robot and execute only valid moves (the "
-                                 "policy's own action first, then the samples by likelihood, then standing "
-                                 "still), so no move is ever refused (default 0 = off)")
     p.add_argument("--no-mask", action="store_true",
-                   help=prefix + "run a masked policy (the fast learner's) without its valid-action mask: its moves "
-                                 "may then be refused")
+                   help=prefix + "run the policy without its valid-action mask: its moves may then be refused")
     p.add_argument("--policy-steps", type=_positive_int, default=None, metavar="N",
                    help=prefix + "the policy's step limit (default: 400 steps on the reference map, 100 + 4 x the "
                                  "longer shortest path in steps elsewhere); a search planner's plan has no limit")
-    p.add_argument("--shield", default="joint", choices=["joint", "prioritized", "independent"],
-                   help=prefix + "who the filter checks: the best jointly valid pair (centralized), robot 0 first "
-                                 "and robot 1 given robot 0's move (one message), or each robot alone against any "
-                                 "move of the other (no message; default joint)")
 
 
 def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner: str, scaled_limit: bool = False) -> list:
@@ -599,16 +545,13 @@ def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner
     ``scaled_limit``: the policy's step limit scales with the problem (maps other than the reference)."""
     from narrowpass.planning import make_planner
 
-    params = {"escape_steps": args.escape_steps, "stall_steps": args.stall_steps, "shield_samples": args.shield_samples}
-    if args.shield != "joint":
-        params["shield"] = args.shield
+    params = {}
     if args.no_mask:
         params["mask"] = False
     if args.policy_steps is not None:
         params["max_steps"] = args.policy_steps
     if "policy" not in names and (args.policy or any(v for v in params.values() if v is not False) or args.no_mask):
-        raise ConfigError(field, f"--policy, --escape-steps, --stall-steps, --shield-samples, --shield, --policy-steps "
-                                 f"and --no-mask are options of {owner}")
+        raise ConfigError(field, f"--policy, --policy-steps and --no-mask are options of {owner}")
     if "policy" in names:
         import torch
 
@@ -631,8 +574,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     )
     from narrowpass.planning import PLANNERS
 
-    if not (math.isfinite(args.time) and args.time > 0):
-        raise ConfigError("time", f"must be a positive number of seconds, got {args.time!r}")
+    check_number("time", args.time, positive=True, unit="seconds")  # Planner.solve's rule, before the first query
     names = args.methods.split(",")
     unknown = [name for name in names if name not in PLANNERS]
     if unknown:
@@ -679,7 +621,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(--plot) and animate their execution in the simulator (--gif).")
     _add_map_args(p)
     p.add_argument("--scenario", default=None, choices=["swap", "follow", "random"],
-                   help="start/goal scenario (swap and follow need the narrow_passage map); default swap on "
+                   help="start/goal scenario: swap or follow (on maps other than narrow_passage: robots crossing a "
+                        "single-lane place in opposite or the same direction) or random; default swap on "
                         "narrow_passage, random on other maps and with --starts/--goals, which replace the drawn "
                         "starts/goals")
     p.add_argument("--planner", default="rrtstar", choices=sorted(PLANNERS),
@@ -689,7 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", default=None, help="policy checkpoint for --planner policy (default: the shipped one)")
     _add_policy_planner_args(p, "--planner policy: ")
     p.add_argument("--time", type=float, default=5.0, help="time budget in seconds (default 5)")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the problem draw and the planner (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the problem draw and the planner (default 0)")
     p.add_argument("--starts", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the starts")
     p.add_argument("--goals", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="override the goals")
     p.add_argument("--plot", default=None, help="write a PNG of the paths on the map here")
@@ -706,7 +649,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"], help="start/goal scenario (default swap)")
     p.add_argument("--n", type=int, default=200, help="number of problems (default 200)")
     p.add_argument("--out", default="results/demos.h5", help="dataset file (default results/demos.h5)")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the whole dataset (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the whole dataset (default 0)")
     p.add_argument("--workers", type=_positive_int, default=1, help="parallel workers (default 1)")
     p.add_argument("--backend", default="local", choices=["local", "ray"],
                    help="local processes or Ray tasks (needs the ray extra; default local)")
@@ -736,7 +679,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "Checkpoints to --out and resumes from it; prints the Spearman correlation of the "
                                    "learned return with the expert's known cost on training and held-out problems. "
                                    "Measured against the known cost by "
-                                   "benchmarks/irl_quality.py (figures in docs/benchmarks.md). "
+                                   "benchmarks/irl_quality.py (figures in docs/results/irl-quality.md). "
                                    "Needs the irl extra: pip install 'narrowpass[irl]'.")
     p.add_argument("--demos", required=True, help="dataset written by 'narrowpass demos'")
     p.add_argument("--out", default="results/reward.pt", help="reward checkpoint (default results/reward.pt)")
@@ -768,82 +711,73 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of the other problems kept for early stopping on their loss (default 0: none)")
     p.add_argument("--sample-cache", default=None, metavar="DIR",
                    help="keep each problem's samples in DIR and reuse them (resumes an interrupted draw)")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the split, the samples and the network (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the split, the samples and the network (default 0)")
     p.add_argument("--plot", default=None, help="write a heat map of the learned reward next to the true cost")
     p.set_defaults(func=_cmd_irl, outputs={"out": None, "plot": FIGURE_SUFFIXES, "sample_cache": FOLDER})
 
     p = sub.add_parser("train", help="train the shared per-robot policy: behaviour cloning or PPO (needs the rl extra)",
-                       description="--algo ppo trains it with PPO on the hand-written reward, the true (expert cost) "
-                                   "or a learned IRL reward; --algo bc fits it to --demos. The fast learner (the "
-                                   "default) trains the masked policy: valid actions only, each robot's own mask, "
-                                   "25 x 25 views and a small encoder, swap and follow mixed. --learner sb3 trains "
-                                   "the squashed-Gaussian policy with Stable-Baselines3 (also AIRL's reward, a "
-                                   "behaviour-cloning warm start, demo resets). Checkpoints in --out; rerun the same "
-                                   "command to resume. Needs the rl extra: pip install 'narrowpass[rl]'.")
+                       description="Trains the masked policy (narrowpass.rl.fast_ppo: valid actions only, each "
+                                   "robot's own mask, 25 x 25 views and a small encoder, swap and follow mixed). "
+                                   "--algo ppo trains it with PPO on the hand-written reward, the true (expert cost), "
+                                   "a learned IRL reward or GAIL's or AIRL's discriminator; --algo bc fits it to "
+                                   "--demos; --algo dagger goes on from there with the planner expert. Checkpoints in "
+                                   "--out; Ctrl-C writes one; rerun the same command to resume. Needs the rl extra: "
+                                   "pip install 'narrowpass[rl]'.")
     p.add_argument("--algo", default="ppo", choices=["ppo", "bc", "dagger"],
-                   help="ppo (default), bc (behaviour cloning on --demos) or dagger (fast learner: behaviour cloning, "
+                   help="ppo (default), bc (behaviour cloning on --demos) or dagger (behaviour cloning, "
                         "then --dagger-iterations rounds of the policy's own states labelled by the planner expert, "
                         "--timesteps environment steps in all)")
     p.add_argument("--dagger-iterations", type=_positive_int, default=6,
                    help="--algo dagger: rollout-and-label rounds after behaviour cloning (default 6)")
-    p.add_argument("--learner", default="fast", choices=["fast", "sb3"],
-                   help="fast: the masked policy (narrowpass.rl.fast_ppo; default); sb3: the squashed-Gaussian "
-                        "policy with Stable-Baselines3 (narrowpass.rl.ppo)")
     p.add_argument("--reward", default="learned", choices=["hand", "true", "learned", "airl", "gail"],
-                   help="PPO reward (default learned); airl (narrowpass.rl.airl) and gail (fast learner only, "
-                        "narrowpass.rl.gail) learn theirs adversarially from --demos")
+                   help="PPO reward (default learned); airl (narrowpass.rl.airl) and gail (narrowpass.rl.gail) "
+                        "learn theirs adversarially from --demos")
     p.add_argument("--reward-checkpoint", default=None, help="IRL reward for --reward learned (from 'narrowpass irl')")
     p.add_argument("--disc-reward", "--gail-reward", dest="disc_reward", default="log_d", choices=["log_d", "logit"],
-                   help="--reward gail or airl (fast learner): the policy's reward from the discriminator, log D "
+                   help="--reward gail or airl: the policy's reward from the discriminator, log D "
                         "(default; a cost) or the logit log D - log(1 - D) (narrowpass.rl.gail, narrowpass.rl.airl)")
-    p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning / the warm start (--bc-epochs 0: "
-                                                 "none), for AIRL's discriminator and for --goal-bonus auto (with "
-                                                 "--init-policy: only for the last two)")
+    p.add_argument("--demos", default=None, help="demonstrations for behaviour cloning and DAgger, GAIL's and AIRL's "
+                                                 "discriminators, --demo-resets and --goal-bonus auto")
     p.add_argument("--more-demos", nargs="+", default=None, metavar="DEMOS",
-                   help="--algo bc (fast learner): further datasets of the same map, simulator and expert, cloned "
+                   help="--algo bc: further datasets of the same map, simulator and expert, cloned "
                         "together with --demos (e.g. follow demonstrations beside swap ones)")
-    p.add_argument("--init-policy", default=None, help="start PPO from this policy checkpoint (instead of --demos)")
-    p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs (default 6)")
+    p.add_argument("--init-policy", default=None, help="start PPO from this masked-policy checkpoint (e.g. --algo bc's)")
+    p.add_argument("--bc-epochs", type=int, default=6, help="behaviour-cloning epochs of --algo bc and dagger (default 6)")
     p.add_argument("--timesteps", type=_positive_int, default=None,
-                   help="PPO agent steps (default 3000000 with the fast learner, 150000 with sb3); DAgger's rollout "
-                        "steps in all (default 98304)")
+                   help="PPO agent steps (default 3000000); DAgger's rollout steps in all (default 98304)")
     p.add_argument("--worlds", type=_positive_int, default=None,
-                   help="two-robot worlds stepped together (default 32 with the fast learner, 8 with sb3)")
+                   help="two-robot worlds stepped together (default 32; DAgger 16)")
     p.add_argument("--view-pixels", type=int, default=None, choices=[100, 50, 25],
-                   help="fast learner: pixels per side of each robot's view (default 25, area-averaged)")
+                   help="pixels per side of each robot's view (default 25, area-averaged)")
     p.add_argument("--encoder", default=None, choices=["small", "nature"],
-                   help="fast learner: the view encoder (default small; nature is the sb3 policy's CNN, for 50 or "
-                        "100 pixel views)")
+                   help="the view encoder (default small; nature, the Nature DQN CNN, for 50 or 100 pixel views)")
     p.add_argument("--mask-rule", default=None, choices=["any", "standing"],
-                   help="fast learner: each robot's valid moves keep clear of any move of the other robot (default "
+                   help="each robot's valid moves keep clear of any move of the other robot (default "
                         "any) or only of it standing where it is")
     p.add_argument("--shaping", type=float, default=1.0, metavar="W",
-                   help="fast learner: weight of the potential-based geodesic progress term (default 1; 0 = off)")
+                   help="weight of the potential-based geodesic progress term (default 1; 0 = off)")
     p.add_argument("--all-actions", action="store_true",
-                   help="fast learner: sample every action, not only the valid ones (the simulator refuses the "
+                   help="sample every action, not only the valid ones (the simulator refuses the "
                         "invalid ones; for comparison)")
     p.add_argument("--goal-bonus", type=_bonus, default=0.0,
                    help="reward on arrival added to a swapped-in reward (the true cost has no goal term; default 0); "
                         "'auto': 1.5 x the smallest bonus under which every demonstrated robot beats standing still "
                         "(on --demos, or the learned reward's own demonstrations)")
     p.add_argument("--time-penalty", type=float, default=0.0, metavar="C",
-                   help="fast learner: subtract C from a swapped-in reward on every step of a robot not yet at its goal "
+                   help="subtract C from a swapped-in reward on every step of a robot not yet at its goal "
                         "(default 0; not policy-invariant: it trades the reward for time)")
     p.add_argument("--normalize-reward", action="store_true",
-                   help="divide a swapped-in reward by the running std of the discounted return (SB3 VecNormalize)")
+                   help="divide a swapped-in reward by the running std of the discounted return")
     p.add_argument("--critic-warmup", type=int, default=0, metavar="STEPS",
                    help="first agent steps in which only the value function learns (for --init-policy trained on "
                         "another reward; default 0)")
     p.add_argument("--demo-resets", type=float, default=0.0, metavar="P",
                    help="probability that an episode starts from a state along one of --demos instead of a fresh "
-                        "problem (a curriculum through the passage, on the reference map; both learners; default 0)")
-    p.add_argument("--proprioception", action="store_true",
-                   help="each robot also observes its last executed move and whether it was blocked (an --init-policy "
-                        "without it is widened with zero weights)")
+                        "problem (a curriculum through the passage, on the reference map; default 0)")
     p.add_argument("--scenario", default=None, choices=["both", "swap", "follow", "random"],
-                   help="training problems (default both = swap and follow mixed with the fast learner, swap with sb3)")
+                   help="training problems (default both = swap and follow mixed)")
     p.add_argument("--maps", default="reference", choices=["reference", "mix"],
-                   help="fast learner: train on the reference map (default) or across maps: generated maps and the "
+                   help="train on the reference map (default) or across maps: generated maps and the "
                         "reference map, each world on its own map, redrawn every few episodes (narrowpass.rl.map_mix)")
     p.add_argument("--map-seeds", type=_non_negative_int, nargs=2, default=(0, 400), metavar=("FIRST", "END"),
                    help="--maps mix: generated maps from seeds FIRST..END-1 (default 0 400)")
@@ -852,10 +786,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes-per-map", type=_positive_int, default=4,
                    help="--maps mix: episodes a world plays on a map before it draws the next (default 4)")
     p.add_argument("--progress", type=float, default=1.0, metavar="W",
-                   help="fast learner, --reward hand: weight of its straight-line progress term (default 1; 0 leaves "
+                   help="--reward hand: weight of its straight-line progress term (default 1; 0 leaves "
                         "progress to the geodesic shaping, for maps where the way to the goal leaves the straight line)")
     p.add_argument("--guidance", action="store_true",
-                   help="fast learner: each robot also observes the direction of its own shortest path to its goal "
+                   help="each robot also observes the direction of its own shortest path to its goal "
                         "(narrowpass.geodesic; an --init-policy without it is widened to read the guidance where it "
                         "read the straight goal direction, masked_policy.with_guidance)")
     p.add_argument("--seed", type=_non_negative_int, default=0)
@@ -893,15 +827,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--worlds", type=_positive_int, default=32, help="two-robot worlds stepped together (default 32)")
     p.add_argument("--eval-queries", type=_positive_int, default=100,
                    help="held-out queries per scenario for each round's policy figures (default 100)")
-    p.add_argument("--eval-first-seed", type=_non_negative_int, default=300_000)
+    p.add_argument("--eval-first-seed", type=_seed, default=300_000)
     p.add_argument("--select-queries", type=_non_negative_int, default=0,
                    help="validation queries per scenario on which a round's new policy must solve no fewer than "
                         "the previous one (both scenarios pooled) to replace it (default 0: always replace)")
-    p.add_argument("--select-first-seed", type=_non_negative_int, default=10_000,
+    p.add_argument("--select-first-seed", type=_seed, default=10_000,
                    help="seed of the first validation query of --select-queries (default 10000)")
     p.add_argument("--sample-cache", default=None, help="the IRL sample cache folder (as for narrowpass irl)")
     p.add_argument("--expert-cache", default=None, help="folder keeping the expert's costs of the evaluation queries")
-    p.add_argument("--seed", type=_non_negative_int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--workers", type=_positive_int, default=1, help="processes drawing the IRL samples (default 1)")
     p.add_argument("--out", default="results/rl/loop", help="output folder (default results/rl/loop)")
     p.set_defaults(func=_cmd_rl_irl, outputs={"out": FOLDER})
@@ -921,7 +855,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="swap or follow (on other maps than narrow_passage: robots crossing a single-lane place in "
                         "opposite or the same direction, narrowpass.scenarios.CrossingScenario) or random (default swap)")
     p.add_argument("--instances", type=int, default=20)
-    p.add_argument("--first-seed", type=_non_negative_int, default=10_000,
+    p.add_argument("--first-seed", type=_seed, default=10_000,
                    help="seed of the first query (default 10000, held out)")
     p.add_argument("--time", type=float, default=5.0, help="planners' time budget per query (default 5)")
     p.set_defaults(func=_cmd_evaluate)
@@ -942,7 +876,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample-cache", default=None, metavar="DIR",
                    help="keep each problem's samples in DIR and reuse them (resumes an interrupted draw)")
     p.add_argument("--workers", type=_positive_int, default=1, help="processes drawing the samples (default 1)")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the random network and the tests (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the random network and the tests (default 0)")
     p.set_defaults(func=_cmd_irl_eval, outputs={"sample_cache": FOLDER})
 
     p = sub.add_parser("episode", help="run one episode of a simple policy on any map and save PNG + GIF",
@@ -965,8 +899,7 @@ RESUMABLE = {"demos": "run the same command again to resume",
              "rl-irl": "run the same command again to resume from the last finished round in --out"}
 """What to tell a user who pressed Ctrl-C in these commands (followed by the command line)."""
 
-OPTIONAL_MODULES = {"torch": "rl", "stable_baselines3": "rl", "tensorboard": "rl", "ompl": "ompl", "ray": "ray",
-                    "minari": "minari"}
+OPTIONAL_MODULES = {"torch": "rl", "stable_baselines3": "sb3", "ompl": "ompl", "ray": "ray", "minari": "minari"}
 """The extra that installs each optional dependency (torch alone: ``irl`` for ``irl`` and ``irl-eval``)."""
 
 
@@ -976,12 +909,11 @@ def _extras_needed(args: argparse.Namespace) -> list[tuple[str, str, tuple[str, 
     if command in ("irl", "irl-eval"):
         needs.append((f"narrowpass {command}", "irl", ("torch",)))
     if command in ("train", "rl-irl"):
-        ppo = command == "train" and args.algo == "ppo"  # SB3's PPO logs to TensorBoard
-        needs.append((f"narrowpass {command}", "rl", ("torch", "stable_baselines3") + ("tensorboard",) * ppo))
+        needs.append((f"narrowpass {command}", "rl", ("torch",)))
     planners = {"plan": [getattr(args, "planner", "")], "demos": [getattr(args, "planner", "")],
                 "evaluate": getattr(args, "methods", "").split(",")}.get(command, [])
     if "policy" in planners:
-        needs.append(("the policy planner (policy)", "rl", ("torch", "stable_baselines3")))
+        needs.append(("the policy planner (policy)", "rl", ("torch",)))
     if any(name.startswith("ompl-") for name in planners):
         needs.append(("each OMPL planner (ompl-*)", "ompl", ("ompl",)))
     if getattr(args, "backend", None) == "ray":
@@ -1019,6 +951,10 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as exc:
             print(f"{name}: error: {_in_option_terms(exc, parser, args.command)}", file=sys.stderr)
             return 1
+        except WorkerError as exc:  # what the workers finished is kept: say how to go on
+            hint = f"; {RESUMABLE[args.command]}: {args.command_line}" if args.command in RESUMABLE else ""
+            print(f"{name}: error: {exc}{hint}", file=sys.stderr)
+            return 1
         except (NarrowpassError, FileNotFoundError) as exc:
             print(f"{name}: error: {exc}", file=sys.stderr)
             return 1
@@ -1049,14 +985,14 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 FIELD_OPTIONS = {"time_budget": "time", "max_steps": "steps", "chunk_size": "chunk", "samples_per_problem": "samples",
                  "paths_per_problem": "paths", "total_timesteps": "timesteps", "num_worlds": "worlds",
-                 "bc.epochs": "bc_epochs"}
+                 "bc.epochs": "bc_epochs", "reward_form": "disc_reward", "seeds": "map_seeds"}
 """Library fields whose option has another name (``time_budget=`` is ``--time``); a nested field
 (``cost.w_clearance``) is also tried by its last part."""
 
 
 def _in_option_terms(exc: ConfigError, parser: argparse.ArgumentParser, command: str) -> str:
     """``exc``'s message with the fields that are options of ``command`` written as the user typed them
-    (``stall_steps: ... set escape_steps > 0`` -> ``--stall-steps: ... set --escape-steps > 0``)."""
+    (``demo_resets: ... set time_penalty`` -> ``--demo-resets: ... set --time-penalty``)."""
     import re
 
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]

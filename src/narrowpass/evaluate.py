@@ -1,4 +1,4 @@
-"""One evaluation protocol for planners and policies (docs/benchmarks.md).
+"""One evaluation protocol for planners and policies (docs/results/learning-vs-planning.md).
 
 Every method answers the same seeded queries (``PlanningProblem`` instances) through the one
 ``Planner.solve`` interface - a trained policy through

@@ -23,7 +23,8 @@ def check_output_path(field: str, path: str | os.PathLike[str], suffixes: tuple[
     A file (``folder=False``) must not be an existing folder and, when ``suffixes`` (lower case,
     with the dot) are given, must end in one of them; a folder (``folder=True``) must not be an
     existing file. Either way the nearest existing folder above it (or the folder itself) must be a
-    writable folder; missing folders in between are created by the writers.
+    writable folder (an empty file is made there and removed again); missing folders in between are
+    created by the writers.
     """
     p = Path(path)
     if folder and p.exists() and not p.is_dir():
@@ -41,8 +42,24 @@ def check_output_path(field: str, path: str | os.PathLike[str], suffixes: tuple[
                 raise ConfigError(field, f"{p}: {above} is a file, not a folder")
             if not os.access(above, os.W_OK | os.X_OK):
                 raise ConfigError(field, f"{p}: folder {above} is not writable")
+            _probe_writable(field, p, above)
             break
     return p
+
+
+def _probe_writable(field: str, path: Path, folder: Path) -> None:
+    """Create and remove an empty file in ``folder``: permissions are not the whole answer (a read-only
+    file system, ``/proc``, or a superuser, whom :func:`os.access` always answers yes)."""
+    probe = folder / f".narrowpass-write-test.{secrets.token_hex(6)}.tmp"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError as exc:
+        raise ConfigError(field, f"{path}: folder {folder} is not writable ({exc.strerror or exc})") from None
+    os.close(fd)
+    try:
+        os.unlink(probe)
+    except OSError:  # pragma: no cover - created but not removable: leave it rather than fail the run
+        pass
 
 
 def _fsync_dir(folder: Path) -> None:

@@ -22,7 +22,22 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from narrowpass.errors import check_memory
 from narrowpass.geometry import CollisionModel
+from narrowpass.reachability import describe_lattice
+
+FIELD_BYTES = 16
+"""Bytes per lattice node and goal kept: its distance (float64) and the node down its path (int64)."""
+
+
+def geodesic_bytes(model: CollisionModel, step: float, capacity: int) -> int:
+    """Estimated peak memory (bytes) of a :class:`GeodesicDistance` of ``model`` (robot already
+    shrunk by any slack) at ``step`` keeping ``capacity`` goals: its search lattice
+    (:func:`~narrowpass.planning.lattice.lattice_bytes`) and its fields (:data:`FIELD_BYTES` per node and goal)."""
+    from narrowpass.planning.lattice import lattice_bytes, lattice_layout
+
+    _, _, nx, ny = lattice_layout(model, step)
+    return lattice_bytes(model, step) + FIELD_BYTES * capacity * nx * ny
 
 
 class GeodesicDistance:
@@ -41,14 +56,17 @@ class GeodesicDistance:
 
     def __init__(self, model: CollisionModel, step: float = 0.1, clearance_slack: float = 0.0,
                  exact: bool = True, capacity: int | None = None) -> None:
-        from narrowpass.planning.lattice import SearchLattice
+        from narrowpass.planning.lattice import SearchLattice, lattice_layout
 
         if clearance_slack:
             model = CollisionModel(model.grid, model.robot_size - clearance_slack, model.margin)
-        self.lattice = SearchLattice(model, step)
-        self.exact = bool(exact)  # SearchLattice.distances_to(exact=...)
         if capacity is not None:
             self.CAPACITY = int(capacity)
+        _, _, nx, ny = lattice_layout(model, step)
+        check_memory(describe_lattice(f"geodesic distance ({self.CAPACITY} goals' fields and their search lattice)",
+                                      model, nx, ny, step), geodesic_bytes(model, step, self.CAPACITY))
+        self.lattice = SearchLattice(model, step)
+        self.exact = bool(exact)  # SearchLattice.distances_to(exact=...)
         self._row_of: dict[tuple[float, float], int] = {}
         self._fields = np.empty((0, len(self.lattice.free)))
         self._carrots = np.empty((0, len(self.lattice.free)), dtype=np.int64)
@@ -217,6 +235,24 @@ GUIDE_SLACK = 1.2 * GUIDE_STEP
 _GUIDES: dict[tuple, GeodesicDistance] = {}
 
 
+def _guidance_model(model: CollisionModel) -> CollisionModel:
+    return CollisionModel(model.grid, model.robot_size - GUIDE_SLACK, model.margin)
+
+
+def _guidance_capacity(model: CollisionModel) -> int:
+    """Goals a guidance field keeps: many where the fields are small (the reference map, shared by
+    many worlds), fewer on large maps."""
+    from narrowpass.planning.lattice import lattice_layout
+
+    _, _, nx, ny = lattice_layout(_guidance_model(model), GUIDE_STEP)
+    return int(np.clip(2_000_000 // max(1, nx * ny), 32, 256))
+
+
+def guidance_bytes(model: CollisionModel) -> int:
+    """Estimated peak memory (bytes) of :func:`guidance_distance` of ``model`` (:func:`geodesic_bytes`)."""
+    return geodesic_bytes(_guidance_model(model), GUIDE_STEP, _guidance_capacity(model))
+
+
 def guidance_distance(model: CollisionModel) -> GeodesicDistance:
     """The guidance :class:`GeodesicDistance` of ``model``'s map and robot (step :data:`GUIDE_STEP`,
     slack :data:`GUIDE_SLACK`, one multi-source search per goal), cached per map content: the
@@ -226,8 +262,7 @@ def guidance_distance(model: CollisionModel) -> GeodesicDistance:
     if geo is None:
         if len(_GUIDES) >= 48:
             _GUIDES.pop(next(iter(_GUIDES)))
-        geo = GeodesicDistance(model, GUIDE_STEP, clearance_slack=GUIDE_SLACK, exact=False)
-        # fields for many goals where they are small (the reference map, shared by many worlds), fewer on large maps
-        geo.CAPACITY = int(np.clip(2_000_000 // max(1, geo.lattice.num_nodes), 32, 256))
+        geo = GeodesicDistance(model, GUIDE_STEP, clearance_slack=GUIDE_SLACK, exact=False,
+                               capacity=_guidance_capacity(model))
     _GUIDES[key] = geo  # most recently used last
     return geo

@@ -8,6 +8,10 @@
 * :class:`RayBackend`: Ray tasks (Ray core only; install the ``ray`` extra). With no
   ``address`` it starts a local Ray with ``num_cpus`` CPUs; with ``address="auto"`` or
   ``"ray://host:port"`` the same code runs on a cluster.
+
+A worker that dies before returning its result (killed, out of memory, its node lost) raises
+:class:`~narrowpass.errors.WorkerError` in the caller, after the other workers are stopped; the
+results already yielded are the caller's to keep.
 """
 
 from __future__ import annotations
@@ -15,9 +19,12 @@ from __future__ import annotations
 import multiprocessing as mp
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from narrowpass.errors import ConfigError, require
+from narrowpass.errors import ConfigError, WorkerError, require
+
+WORKER_DIED = "a worker process died before returning its result (killed, or out of memory)"
 
 
 def _ignore_sigint() -> None:
@@ -52,10 +59,12 @@ class LocalBackend:
                         if queue:
                             pending.add(pool.submit(fn, queue.pop(0)))
                         yield f.result()
-            except BaseException:  # Ctrl-C, or the caller stopped listening, or a job failed: stop the workers now
+            except BaseException as exc:  # Ctrl-C, or the caller stopped listening, or a job failed: stop the workers now
                 for process in list((getattr(pool, "_processes", None) or {}).values()):
                     process.terminate()
                 pool.shutdown(wait=True, cancel_futures=True)
+                if isinstance(exc, BrokenProcessPool):
+                    raise WorkerError(WORKER_DIED) from exc
                 raise
 
     def close(self) -> None:
@@ -82,10 +91,17 @@ class RayBackend:
         ray = self._ray
         remote = ray.remote(fn)
         pending = [remote.remote(a) for a in args]
+        died = (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError, ray.exceptions.ObjectLostError)
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                yield ray.get(ref)
+                try:
+                    result = ray.get(ref)
+                except died as exc:
+                    for other in pending:
+                        ray.cancel(other)
+                    raise WorkerError(f"{WORKER_DIED}: {type(exc).__name__}") from exc
+                yield result
 
     def close(self) -> None:
         if self._started:

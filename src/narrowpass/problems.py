@@ -13,12 +13,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from narrowpass.errors import ConfigError
+from narrowpass.errors import ConfigError, check_memory, check_seed
+from narrowpass.geodesic import guidance_bytes
 from narrowpass.geometry import CollisionModel
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.scenarios import CrossingScenario, Scenario, narrow_passage_scenario, random_scenario, sample_problem
+from narrowpass.reachability import lattice_bytes
+from narrowpass.scenarios import (
+    CrossingScenario,
+    Scenario,
+    check_robot_fits,
+    narrow_passage_scenario,
+    random_scenario,
+    reach_step,
+    sample_problem,
+)
 
 MapSource = str | Path | OccupancyGrid | NarrowPassageSpec
 """A map: ``"narrow_passage"`` (or ``"builtin:narrow_passage"``), ``"generated:SEED"``
@@ -37,8 +48,10 @@ def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, Nar
 
         try:
             seed = int(map_.removeprefix("generated:"))
-        except ValueError:
-            raise ConfigError("map", f"{map_!r}: a generated map is 'generated:SEED' with SEED an integer") from None
+            check_seed("seed", seed)
+        except (ValueError, ConfigError):
+            raise ConfigError("map", f"{map_!r}: a generated map is 'generated:SEED' with SEED an integer in "
+                                     f"[0, 2**63)") from None
         if load_kwargs:
             raise ConfigError(sorted(load_kwargs)[0], "not used by generated maps; do not pass it")
         return generate_map(seed).grid, None
@@ -66,16 +79,38 @@ def resolve_scenario(scenario: str | Scenario | CrossingScenario, model: Collisi
                      spec: NarrowPassageSpec | None) -> Scenario | CrossingScenario:
     """The scenario named ``scenario`` for the robots of ``model`` on its map: on the built-in map
     (``spec`` given) ``swap`` and ``follow`` are its boxes (docs/world.md), on any other map the
-    :class:`~narrowpass.scenarios.CrossingScenario` of that name; ``random`` is anywhere."""
+    :class:`~narrowpass.scenarios.CrossingScenario` of that name; ``random`` is anywhere. A map on
+    which the robots fit nowhere is refused first (:func:`~narrowpass.scenarios.check_robot_fits`)."""
+    check_robot_fits(model)
     if isinstance(scenario, (Scenario, CrossingScenario)):
-        return scenario
-    if scenario == "random":
-        return random_scenario(model)
-    if scenario in ("swap", "follow"):
-        if spec is None:  # any other map: the same crossing, found on the map (CrossingScenario)
-            return CrossingScenario(scenario)
-        return narrow_passage_scenario(scenario, spec, robot_size=model.robot_size)
-    raise ConfigError("scenario", f"unknown scenario {scenario!r}; choose 'swap', 'follow', 'random' or pass a Scenario")
+        resolved = scenario
+    elif scenario == "random":
+        resolved = random_scenario(model)
+    elif scenario in ("swap", "follow"):  # on any other map: the same crossing, found on the map (CrossingScenario)
+        resolved = (CrossingScenario(scenario) if spec is None
+                    else narrow_passage_scenario(scenario, spec, robot_size=model.robot_size))
+    else:
+        raise ConfigError("scenario", f"unknown scenario {scenario!r}; choose 'swap', 'follow', 'random' or pass a "
+                                      "Scenario")
+    _check_draw_memory(model, resolved)
+    return resolved
+
+
+def _check_draw_memory(model: CollisionModel, scenario: Scenario | CrossingScenario) -> None:
+    """Refuse, before the first draw, a scenario whose draws would build lattices or fields larger than
+    the memory available (:func:`~narrowpass.errors.check_memory`): the reachability lattice of a
+    scenario that checks reachability, the guidance fields and the reachability lattice of a crossing."""
+    grid = model.grid
+    if isinstance(scenario, CrossingScenario):
+        what = "the guidance fields and the reachability lattice"
+        needed = guidance_bytes(model) + lattice_bytes(model, step=reach_step(grid.resolution))
+    elif scenario.check_reachable:
+        what, needed = "the reachability lattice", lattice_bytes(model)
+    else:
+        return
+    w, h = grid.size_m
+    check_memory(f"{what} of map {grid.name!r} ({w:g} m x {h:g} m at {grid.resolution:g} m/cell) that "
+                 f"{scenario.name!r} problems are drawn with", needed)
 
 
 @dataclass(frozen=True)
@@ -89,13 +124,63 @@ class StartGoalProblem:
 
 
 def draw_problem(map_: MapSource, scenario: str | Scenario, seed: int | None, *, robot_size: float = 0.4,
-                 margin: float = 0.0, goal_tolerance: float = 0.1,
-                 map_kwargs: dict[str, Any] | None = None) -> StartGoalProblem:
+                 margin: float = 0.0, goal_tolerance: float = 0.1, map_kwargs: dict[str, Any] | None = None,
+                 starts: ArrayLike | None = None, goals: ArrayLike | None = None) -> StartGoalProblem:
     """Resolve ``map_`` and ``scenario`` and draw starts and goals with ``np.random.default_rng(seed)``:
     the problem that ``reset(seed=seed)`` of the environments over the same map, scenario and robot
-    (``SimConfig``'s ``robot_size``, ``margin`` and ``goal_tolerance``) starts from."""
+    (``SimConfig``'s ``robot_size``, ``margin`` and ``goal_tolerance``) starts from.
+
+    ``starts`` or ``goals`` (both robots' ``(x, y)``, four numbers) replace the drawn ones (nothing is
+    drawn when both are given); a :class:`~narrowpass.errors.ConfigError` naming them refuses
+    positions that are not valid for the robots on the map."""
+    if seed is not None:
+        check_seed("seed", seed)
     grid, spec = resolve_map(map_, **(map_kwargs or {}))
     model = CollisionModel(grid, robot_size, margin)
     resolved = resolve_scenario(scenario, model, spec)
-    starts, goals = sample_problem(model, resolved, np.random.default_rng(seed), goal_tolerance)
-    return StartGoalProblem(grid, resolved, starts, goals)
+    given = {name: _given_positions(name, value, model) for name, value in (("starts", starts), ("goals", goals))
+             if value is not None}
+    if len(given) < 2:
+        drawn_starts, drawn_goals = sample_problem(model, resolved, np.random.default_rng(seed), goal_tolerance)
+        given.setdefault("starts", drawn_starts)
+        given.setdefault("goals", drawn_goals)
+    return StartGoalProblem(grid, resolved, given["starts"], given["goals"])
+
+
+def _given_positions(name: str, value: ArrayLike, model: CollisionModel) -> np.ndarray:
+    """``value`` as both robots' positions ``(2, 2)`` if they are a valid joint state of ``model``,
+    else :class:`~narrowpass.errors.ConfigError` naming ``name`` (``"starts"`` or ``"goals"``)."""
+    try:
+        positions = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        positions = np.full(0, np.nan)
+    if positions.size != 4 or not np.isfinite(positions).all():
+        raise ConfigError(name, f"must be four finite numbers x0 y0 x1 y1, got {np.asarray(value).tolist()!r}")
+    positions = positions.reshape(2, 2)
+    why = model.why_invalid(positions, name[:-1])
+    if why is not None:
+        raise ConfigError(name, f"{why} (map {model.grid.name!r}, {model.robot_size:g} m robots)")
+    return positions
+
+
+def map_memory(grid: OccupancyGrid, robot_size: float = 0.4, margin: float = 0.0) -> dict[str, int]:
+    """Estimated peak memory (bytes) of the per-map structures that queries build on ``grid`` for
+    robots of ``robot_size``: ``"reachability"``, the two reachability lattices that every random draw
+    and every planner's proof builds (:func:`narrowpass.reachability.lattice_bytes`), and
+    ``"guidance"``, the guidance fields of crossing scenarios, the policy and the evaluation on maps
+    other than the reference (:func:`narrowpass.geodesic.guidance_bytes`)."""
+    model = CollisionModel(grid, robot_size, margin)
+    return {"reachability": lattice_bytes(model, outer=False) + lattice_bytes(model, outer=True),
+            "guidance": guidance_bytes(model)}
+
+
+def check_map(grid: OccupancyGrid, robot_size: float = 0.4, margin: float = 0.0) -> dict[str, int]:
+    """:func:`map_memory` of a map that queries can use; refused, in one line naming the map, when
+    the robots fit nowhere on it (:func:`~narrowpass.scenarios.check_robot_fits`) or when its
+    reachability lattices would not fit in the memory available (:func:`~narrowpass.errors.check_memory`)."""
+    check_robot_fits(CollisionModel(grid, robot_size, margin))
+    needs = map_memory(grid, robot_size, margin)
+    w, h = grid.size_m
+    check_memory(f"the reachability lattices of map {grid.name!r} ({w:g} m x {h:g} m at {grid.resolution:g} m/cell, "
+                 f"{robot_size:g} m robots), which every query builds", needs["reachability"])
+    return needs

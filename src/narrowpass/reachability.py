@@ -16,10 +16,72 @@ scenario sampling uses the first to draw only solvable problems.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy import ndimage
 
-from narrowpass.geometry import CollisionModel
+from narrowpass.errors import check_memory
+from narrowpass.geometry import EPS, CollisionModel
+
+CHUNK_NODES = 1 << 18
+"""Positions whose footprints are tested in one batch: bounds the test's temporaries."""
+FOOTPRINT_TEST_BYTES = 80
+"""Peak bytes per position of one batch of footprint tests (the positions and the test's
+temporaries; 72-74 measured with tracemalloc)."""
+NODE_BYTES = 6
+"""Peak bytes per lattice node while its components are labelled: the free mask (1) and the int32
+labels (4); 5.0-5.5 measured on a 5.8 million node lattice."""
+
+
+def describe_lattice(what: str, model: CollisionModel, nx: int, ny: int, step: float) -> str:
+    """``"the search lattice of map 'x' (10 m x 7 m; 94 x 64 nodes at 0.1 m)"``: how memory errors name a lattice."""
+    w, h = model.grid.size_m
+    return f"the {what} of map {model.grid.name!r} ({w:g} m x {h:g} m; {nx} x {ny} nodes at {step:g} m)"
+
+
+def free_placement_fraction(model: CollisionModel) -> float:
+    """The fraction of the robot's placements on cell corners (inside the map) whose footprint
+    covers no occupied cell; 0 when the robot fits nowhere on the map.
+
+    A square of side ``s`` at a cell corner covers ``k = ceil(s / resolution)`` cells per axis and
+    anywhere else at least as many, so a free placement exists if and only if one of these does
+    (up to the collision model's :data:`~narrowpass.geometry.EPS` of a cell). The fraction
+    estimates the share of any fine lattice's nodes where the robot fits."""
+    grid = model.grid
+    k = max(1, math.ceil(model.robot_size / grid.resolution - EPS))
+    rows, cols = grid.shape
+    if k > rows or k > cols:
+        return 0.0
+    table = np.zeros((rows + 1, cols + 1), dtype=np.int32 if rows * cols < 2**31 else np.int64)
+    np.cumsum(np.cumsum(grid.occupied, axis=0, dtype=table.dtype), axis=1, out=table[1:, 1:])
+    covered = table[k:, k:] - table[:-k, k:] - table[k:, :-k] + table[:-k, :-k]
+    return float(np.count_nonzero(covered == 0)) / covered.size
+
+
+def default_step(resolution: float, robot_size: float) -> float:
+    """The default lattice step: a quarter of the smaller of one cell and a quarter robot."""
+    return min(resolution, robot_size / 4) / 4
+
+
+def _layout(model: CollisionModel, step: float) -> tuple[float, float, int, int]:
+    """``(x0, y0, nx, ny)`` of the lattice of ``model`` at ``step``: nodes at cell-step centres."""
+    xmin, xmax, ymin, ymax = model.grid.extent
+    x0, y0 = xmin + step / 2, ymin + step / 2
+    return x0, y0, int(np.floor((xmax - x0) / step)) + 1, int(np.floor((ymax - y0) / step)) + 1
+
+
+def lattice_bytes(model: CollisionModel, outer: bool = False, step: float | None = None) -> int:
+    """Estimated peak memory (bytes) of :class:`PositionLattice` ``(model, outer, step)``: the free
+    mask and one batch of footprint tests (:data:`FOOTPRINT_TEST_BYTES` per position), or the
+    labelling (:data:`NODE_BYTES` per node), whichever is larger; for the outer lattice also the
+    shrunken robot's summed-area table."""
+    step = step or default_step(model.grid.resolution, model.robot_size)
+    _, _, nx, ny = _layout(model, step)
+    nodes = nx * ny
+    batch = min(nodes, max(nx, CHUNK_NODES))  # whole rows at a time
+    table = 8 * (model.grid.height + 1) * (model.grid.width + 1) if outer else 0
+    return int(max(nodes + FOOTPRINT_TEST_BYTES * batch, NODE_BYTES * nodes) + table)
 
 
 class PositionLattice:
@@ -34,22 +96,28 @@ class PositionLattice:
         (robot shrunk by one step, 8-neighbour).
     step:
         Lattice spacing in metres; default a quarter of the smaller of one cell and a quarter robot.
+
+    The memory it takes is estimated (:func:`lattice_bytes`) and checked against what is available
+    before anything is allocated (:class:`~narrowpass.errors.InsufficientMemoryError`); the
+    footprints are tested a batch of rows at a time, so a large lattice costs about 5 bytes a node.
     """
 
     def __init__(self, model: CollisionModel, outer: bool = False, step: float | None = None) -> None:
         grid = model.grid
         self.model = model
         self.outer = outer
-        self.step = step or min(grid.resolution, model.robot_size / 4) / 4
+        self.step = step or default_step(grid.resolution, model.robot_size)
+        self.x0, self.y0, nx, ny = _layout(model, self.step)
+        what = "reachability proof lattice" if outer else "reachability lattice"
+        check_memory(describe_lattice(what, model, nx, ny, self.step), lattice_bytes(model, outer, self.step))
         self.test_model = CollisionModel(grid, model.robot_size - self.step) if outer else model
-        xmin, xmax, ymin, ymax = grid.extent
-        self.x0, self.y0 = xmin + self.step / 2, ymin + self.step / 2
-        nx = int(np.floor((xmax - self.x0) / self.step)) + 1
-        ny = int(np.floor((ymax - self.y0) / self.step)) + 1
         xs = self.x0 + self.step * np.arange(nx)
         ys = self.y0 + self.step * np.arange(ny)
-        pts = np.stack(np.meshgrid(xs, ys, indexing="xy"), axis=-1).reshape(-1, 2)
-        free = ~self.test_model.footprint_collides(pts).reshape(ny, nx)
+        free = np.empty((ny, nx), dtype=bool)
+        rows = max(1, CHUNK_NODES // nx)
+        for i in range(0, ny, rows):
+            pts = np.stack(np.meshgrid(xs, ys[i:i + rows], indexing="xy"), axis=-1).reshape(-1, 2)
+            free[i:i + rows] = ~self.test_model.footprint_collides(pts).reshape(-1, nx)
         structure = np.ones((3, 3), dtype=bool) if outer else None
         self.labels, self.count = ndimage.label(free, structure=structure)
 

@@ -18,9 +18,9 @@ import numba
 import numpy as np
 
 from narrowpass.errors import ConfigError, InvalidStateError, check_choice, check_number
-from narrowpass.geometry import CollisionModel
+from narrowpass.geometry import EPS, CollisionModel
 from narrowpass.maps.builtin import NarrowPassageSpec
-from narrowpass.reachability import surely_reachable
+from narrowpass.reachability import free_placement_fraction, surely_reachable
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -74,8 +74,23 @@ def narrow_passage_scenario(name: str, spec: NarrowPassageSpec | None = None, ro
     raise ConfigError("scenario", f"unknown narrow-passage scenario {name!r}; choose 'swap' or 'follow'")
 
 
+def check_robot_fits(model: CollisionModel) -> None:
+    """Raise :class:`InvalidStateError` naming the map and the robot unless a robot of ``model``
+    fits somewhere on the map (:func:`~narrowpass.reachability.free_placement_fraction`)."""
+    if free_placement_fraction(model) > 0:
+        return
+    grid = model.grid
+    w, h = grid.size_m
+    why = ("the map is smaller than the robot" if model.robot_size > min(w, h) + EPS * grid.resolution
+           else "every place the size of the robot holds an occupied cell")
+    raise InvalidStateError(f"the {model.robot_size:g} m robots fit nowhere on map {grid.name!r} ({w:g} m x {h:g} m at "
+                            f"{grid.resolution:g} m/cell): {why}")
+
+
 def random_scenario(model: CollisionModel) -> Scenario:
-    """Starts and goals anywhere in the map (reachability is checked when sampling)."""
+    """Starts and goals anywhere in the map (reachability is checked when sampling); the robot must
+    fit on the map (:func:`check_robot_fits`)."""
+    check_robot_fits(model)
     xmin, xmax, ymin, ymax = model.grid.extent
     h = model.robot_size / 2
     box = Box(xmin + h, xmax - h, ymin + h, ymax - h)

@@ -45,12 +45,6 @@ Observation per robot (seed Fig. 3)
       pixel; it never writes the 100 x 100 image.
     ``goal``: ``float32 (3,)``: unit vector from the robot to its goal (zero at the goal) and the
     Euclidean distance to it in metres.
-Proprioception (optional, :attr:`TwoRobotSim.motion`)
-    ``float32 (3,)`` per robot: the displacement its last step executed, in units of
-    ``vmax * dt`` per axis, and 1.0 if the simulator reported a collision for it in that step
-    (its move was refused, or the other robot ran into it while it stood or was parked), else
-    0.0; zeros after a reset. A robot pressed against a wall sees the same image step after step, so without it a
-    memoryless policy cannot tell that its move is being refused.
 """
 
 from __future__ import annotations
@@ -376,7 +370,6 @@ class TwoRobotSim:
         self.goals = np.zeros((num_envs, 2, 2))
         self.active = np.zeros((num_envs, 2), dtype=bool)
         self.steps = np.zeros(num_envs, dtype=np.int64)
-        self._before = np.zeros((num_envs, 2, 2))  # positions before the last step (see motion)
         self._buffers = (
             np.zeros((num_envs, 2)), np.zeros((num_envs, 2), dtype=np.int8),
             np.zeros((num_envs, 2), dtype=bool), np.zeros((num_envs, 2), dtype=bool),
@@ -407,7 +400,6 @@ class TwoRobotSim:
         self.positions[idx] = starts
         self.goals[idx] = goals
         self.steps[idx] = 0
-        self._before[idx] = self.positions[idx]  # no motion yet
         self._buffers[1][idx] = COLLISION_NONE
         dist = np.linalg.norm(self.goals[idx] - self.positions[idx], axis=-1)
         # A robot that starts at its goal is parked from the outset (absorbing mode only).
@@ -432,7 +424,6 @@ class TwoRobotSim:
         a = np.clip(a, -cfg.vmax, cfg.vmax)
         rewards, codes, reached, terminated = self._buffers
         rw = cfg.reward
-        np.copyto(self._before, self.positions)
         _step_kernel(
             self.grid.occupied, self._origin, self.grid.resolution, self.collision_model._half_cells,
             cfg.robot_size + cfg.margin - H2H_EPS, self.positions, self.goals, self.active, a, cfg.dt, cfg.goal_tolerance,
@@ -464,15 +455,6 @@ class TwoRobotSim:
         return images, goal_vec
 
     @property
-    def motion(self) -> np.ndarray:
-        """``float32 (N, 2, 3)``: each robot's proprioception after the last step (module docstring);
-        computed on demand, so steps that nobody observes it for cost only one copy."""
-        m = np.empty((self.num_envs, 2, 3), dtype=np.float32)
-        m[..., :2] = (self.positions - self._before) / self.config.step_length
-        m[..., 2] = self._buffers[1] != COLLISION_NONE
-        return m
-
-    @property
     def done(self) -> np.ndarray:
         """``(N,)``: worlds in which no robot is still running."""
         return ~self.active.any(axis=1)
@@ -481,7 +463,7 @@ class TwoRobotSim:
         """Every array that the next :meth:`step` and :meth:`observe` depend on (the map and the config aside)."""
         rewards, codes, reached, terminated = self._buffers
         return {"positions": self.positions, "goals": self.goals, "active": self.active, "steps": self.steps,
-                "before": self._before, "rewards": rewards, "codes": codes, "reached": reached, "terminated": terminated}
+                "rewards": rewards, "codes": codes, "reached": reached, "terminated": terminated}
 
     def state(self) -> dict[str, np.ndarray]:
         """Copies of :meth:`_state_arrays`: restored by :meth:`set_state`, e.g. to resume training exactly."""

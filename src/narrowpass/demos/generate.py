@@ -24,7 +24,7 @@ import numpy as np
 from narrowpass.demos.convert import DemonstrationError, demo_sim_config, path_to_steps
 from narrowpass.demos.dataset import DatasetError, DemoDataset, Episode, load_dataset, sim_config_from_dict, sim_config_to_dict
 from narrowpass.demos.expert import ExpertChoice, ExpertConfig, expert_path
-from narrowpass.errors import ConfigError, Interrupted
+from narrowpass.errors import ConfigError, Interrupted, WorkerError
 from narrowpass.fileio import atomic_write_bytes
 from narrowpass.parallel import make_backend
 from narrowpass.planning import PlanningProblem, time_parameterize
@@ -141,12 +141,19 @@ def _check_manifest(parts: Path, spec: GenerationSpec) -> None:
                                    "rerun with the same arguments to resume, or remove the folder to start over")
 
 
+def _saved_chunks(parts: Path, spec: GenerationSpec) -> list[int]:
+    return [c for c in range(spec.num_chunks) if _chunk_path(parts, c).exists()]
+
+
 def _finished_chunks(spec: GenerationSpec, out: Path) -> tuple[Path, dict[int, DemoDataset]]:
     """The parts folder of ``out`` (made, with its manifest, if new) and the chunks an interrupted
-    run of the same spec finished there (an unreadable one is removed, to be redone)."""
+    run of the same spec finished there (an unreadable one is removed, to be redone). A folder in
+    which an earlier run finished no chunk holds nothing to lose: it is taken over by this spec."""
     parts = _parts_dir(out)
     done: dict[int, DemoDataset] = {}
-    if parts.exists():
+    if parts.is_dir() and not any(parts.glob("chunk_*.h5")):
+        atomic_write_bytes(parts / "manifest.json", spec.to_json().encode())
+    elif parts.exists():
         _check_manifest(parts, spec)
         for c in range(spec.num_chunks):
             p = _chunk_path(parts, c)
@@ -191,11 +198,20 @@ def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", work
                 ds.save(_chunk_path(parts, c))
             done[c] = ds
             bar.update(len(ds.episodes) + len(ds.skipped))
-    except KeyboardInterrupt as exc:  # the workers are gone; every chunk file on disk is complete (atomic writes)
-        chunks = [c for c in range(spec.num_chunks) if _chunk_path(parts, c).exists()]
+    except (KeyboardInterrupt, WorkerError) as exc:  # the workers are gone; every chunk file on disk is complete
+        chunks = _saved_chunks(parts, spec)
         problems = sum(min(spec.n, (c + 1) * spec.chunk_size) - c * spec.chunk_size for c in chunks)
-        raise Interrupted(f"{problems} of {spec.n} problems are saved ({len(chunks)} of {spec.num_chunks} chunks, "
-                          f"in {parts})") from exc
+        saved = f"{problems} of {spec.n} problems are saved ({len(chunks)} of {spec.num_chunks} chunks, in {parts})"
+        if not chunks:  # nothing to resume from: nothing is left behind
+            shutil.rmtree(parts, ignore_errors=True)
+            saved = "no chunk was finished, nothing is kept"
+        if isinstance(exc, WorkerError):
+            raise WorkerError(f"{exc}; {saved}") from exc
+        raise Interrupted(saved) from exc
+    except BaseException:
+        if not _saved_chunks(parts, spec):  # a failed run that finished nothing leaves nothing behind
+            shutil.rmtree(parts, ignore_errors=True)
+        raise
     finally:
         runner.close()
         bar.close()

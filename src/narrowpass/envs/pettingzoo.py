@@ -18,26 +18,20 @@ from narrowpass.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
 AGENTS = ("robot_0", "robot_1")
 
 
-def robot_observation_space(config: SimConfig, max_distance: float, proprioception: bool = False,
-                            guidance: bool = False) -> spaces.Dict:
+def robot_observation_space(config: SimConfig, max_distance: float, guidance: bool = False) -> spaces.Dict:
     """One robot's observation space: ``image`` uint8 (4, P, P), ``P = config.view_pixels`` (100: values
     0 or 255; 50 or 25: each pixel's occupied fraction x 255, :mod:`narrowpass.sim`); ``goal`` float32 (3,);
-    with ``proprioception``, ``motion`` float32 (3,) (:attr:`~narrowpass.sim.TwoRobotSim.motion`);
     with ``guidance``, ``goal`` is (5,): the robot's own guidance direction
     (:meth:`narrowpass.geodesic.GeodesicDistance.guide`) appended.
 
     ``max_distance`` bounds the goal distance (the map's diagonal).
     """
     p = config.view_pixels
-    space = {
+    return spaces.Dict({
         "image": spaces.Box(0, 255, (NUM_CHANNELS, p, p), dtype=np.uint8),
         "goal": spaces.Box(np.array([-1.0, -1.0, 0.0] + [-1.0, -1.0] * guidance, dtype=np.float32),
                            np.array([1.0, 1.0, max_distance] + [1.0, 1.0] * guidance, dtype=np.float32), dtype=np.float32),
-    }
-    if proprioception:
-        space["motion"] = spaces.Box(np.array([-1.0, -1.0, 0.0], dtype=np.float32), np.ones(3, dtype=np.float32),
-                                     dtype=np.float32)
-    return spaces.Dict(space)
+    })
 
 
 class NarrowPassParallelEnv(ParallelEnv):
@@ -58,7 +52,7 @@ class NarrowPassParallelEnv(ParallelEnv):
         100 (default), values 0 or 255 (a standard image for Stable-Baselines3); 50 or 25, the
         same view area-averaged, each pixel's occupied fraction x 255 as uint8 (the exact
         definition is in :mod:`narrowpass.sim`); ``goal`` = unit vector to the goal and distance in metres;
-        with ``proprioception=True`` also ``motion=Box((3,), float32)``; with ``guidance=True``
+        with ``guidance=True``
         ``goal`` is ``(5,)``: the robot's own guidance direction appended
         (:meth:`narrowpass.geodesic.GeodesicDistance.guide`, what a guided policy such as the
         shipped one takes).
@@ -88,9 +82,6 @@ class NarrowPassParallelEnv(ParallelEnv):
         :class:`~narrowpass.sim.SimConfig` (robot size, dt, limits, collision mode, view...).
     render_mode:
         ``None`` or ``"rgb_array"`` (``render()`` returns an ``(H, W, 3) uint8`` frame).
-    proprioception:
-        add ``motion`` (float32 (3,): the last step's executed displacement in units of
-        ``vmax * dt`` and whether its move was blocked) to each observation.
     guidance:
         append each robot's own guidance direction to its ``goal`` (the map's guidance lattice is
         built here, once per map).
@@ -101,9 +92,8 @@ class NarrowPassParallelEnv(ParallelEnv):
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
                  render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None,
-                 proprioception: bool = False, guidance: bool = False) -> None:
+                 guidance: bool = False) -> None:
         self.world = World(map, scenario, config, map_kwargs)
-        self.proprioception = bool(proprioception)
         self.guidance = bool(guidance)
         if self.guidance:
             from narrowpass.geodesic import guidance_distance
@@ -113,7 +103,7 @@ class NarrowPassParallelEnv(ParallelEnv):
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
         cfg = self.world.config
-        obs_space = robot_observation_space(cfg, self.world.max_distance, self.proprioception, self.guidance)
+        obs_space = robot_observation_space(cfg, self.world.max_distance, self.guidance)
         self.observation_spaces = {a: obs_space for a in AGENTS}
         act_space = spaces.Box(-cfg.vmax, cfg.vmax, (2,), dtype=np.float32)
         self.action_spaces = {a: act_space for a in AGENTS}
@@ -137,13 +127,7 @@ class NarrowPassParallelEnv(ParallelEnv):
         if self.guidance:
             goal = np.concatenate([goal, self._geodesic.guide(sim.positions[0], sim.goals[0])[None].astype(np.float32)],
                                   axis=-1)
-        obs = {a: {"image": images[0, i], "goal": goal[0, i]} for i, a in enumerate(AGENTS) if a in agents}
-        if self.proprioception:
-            motion = sim.motion  # computed afresh on each access
-            for i, a in enumerate(AGENTS):
-                if a in obs:
-                    obs[a]["motion"] = motion[0, i]
-        return obs
+        return {a: {"image": images[0, i], "goal": goal[0, i]} for i, a in enumerate(AGENTS) if a in agents}
 
     def reset(self, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:

@@ -8,42 +8,44 @@ from dataclasses import dataclass
 from typing import Literal
 
 from narrowpass.errors import ConfigError, check_choice, check_number
+from narrowpass.options import option
 
 
 @dataclass(frozen=True)
 class IRLConfig:
-    """Settings of MaxEnt deep IRL (recorded in every checkpoint)."""
+    """Settings of MaxEnt deep IRL (recorded in every checkpoint); each field is an option of
+    ``narrowpass irl`` (:mod:`narrowpass.options`)."""
 
-    horizon: int = 300  # steps of dt; demonstrations longer than this are rejected
-    samples_per_problem: int = 64
-    paths_per_problem: int = 8  # planner paths the proposal tracks
-    sigma: float = 0.3  # proposal noise (pre-squash)
-    hidden: int = 32
-    architecture: Literal["mlp", "additive"] = "mlp"  # of g_theta, see reward_network
-    # Additive reward only: remove the linear trend of its goal_progress term, the shaping direction
-    # that goal-reaching samples cannot identify (see networks.AdditiveReward).
-    pin_shaping: bool = False
-    lr: float = 3e-3
-    weight_decay: float = 1e-4
-    iterations: int = 300
-    estimator: Literal["importance", "unweighted", "choice"] = "importance"
-    # Where the samples come from: noisy path trackers with an exact density ("trackers"), or fresh
-    # draws of the expert's own candidate planner paths ("planner"; log q = 0 relative to that base
-    # measure, see the module docstring).
-    proposal: Literal["trackers", "planner"] = "trackers"
-    seed: int = 0
-    safety_radius: float = 0.6
-    checkpoint_every: int = 50
-    # estimator="choice": the expert's number of candidates K, and how many random choice sets of
-    # K - 1 planner samples estimate the expectation over the unseen other candidates.
-    choice_candidates: int = 8
-    choice_sets: int = 64
-    # Noisy executions of each demonstrated path (the proposal's tracker noise) that stand in for
-    # the recorded, noise-free demonstration in the loss; 0 = use the recorded demonstration.
-    demo_rollouts: int = 0
-    # proposal="planner": resample the planner draws towards short paths, p ∝ exp(-tilt * length in m)
-    # (a biased proposal with an exact density; see the module docstring). 0 = the draws as they are.
-    proposal_tilt: float = 0.0
+    horizon: int = option(300, "fixed horizon in steps of dt; demonstrations longer than this are rejected")
+    samples_per_problem: int = option(64, "proposal samples per problem", flag="--samples")
+    paths_per_problem: int = option(8, "planner paths per problem that the tracker proposal follows", flag="--paths")
+    sigma: float = option(0.3, "the tracker proposal's noise (before the squash)")
+    hidden: int = option(32, "hidden units of the reward network")
+    architecture: Literal["mlp", "additive"] = option(
+        "mlp", "reward network g: one MLP over all features, or one small MLP per feature, summed")
+    pin_shaping: bool = option(
+        False, "additive reward: remove the linear trend of its goal-progress term, the shaping direction that "
+               "goal-reaching samples cannot identify (see networks.AdditiveReward)")
+    lr: float = option(3e-3, "Adam learning rate")
+    weight_decay: float = option(1e-4, "Adam weight decay")
+    iterations: int = option(300, "gradient updates")
+    estimator: Literal["importance", "unweighted", "choice"] = option(
+        "importance", "importance-sampled partition function, the seed's unweighted softmax, or the expert's "
+                      "Boltzmann choice among K planner candidates (needs --proposal planner)")
+    proposal: Literal["trackers", "planner"] = option(
+        "trackers", "samples: noisy path trackers with exact densities, or fresh draws of the expert's planner "
+                    "(MaxEnt relative to the planner's distribution; see narrowpass.irl.maxent)")
+    seed: int = option(0, "seed of the samples and the network")
+    safety_radius: float = option(0.6, "metres within which the clearance features count")
+    checkpoint_every: int = option(50, "updates between checkpoints")
+    choice_candidates: int = option(
+        8, "--estimator choice: the expert's number of candidates K", metavar="K")
+    choice_sets: int = option(64, "--estimator choice: random choice sets of K - 1 planner samples that estimate "
+                                  "the expectation over the unseen other candidates")
+    demo_rollouts: int = option(0, "noisy tracker executions of each demonstrated path that stand in for it in the "
+                                   "loss (0: the recorded demonstration)")
+    proposal_tilt: float = option(0.0, "--proposal planner: resample the draws towards short paths, p ~ exp(-tilt * "
+                                       "length in m), a biased proposal with an exact density (0: as drawn)")
 
     def __post_init__(self) -> None:
         for name in ("horizon", "samples_per_problem", "paths_per_problem", "hidden", "iterations", "checkpoint_every",

@@ -13,8 +13,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from narrowpass.errors import ConfigError
+from narrowpass.errors import ConfigError, check_memory
 from narrowpass.maps.grid import OccupancyGrid
+
+RASTER_CELL_BYTES = 40
+"""Peak bytes per cell of rasterizing the map (cell-centre coordinates and masks; 35 measured with tracemalloc)."""
 
 
 @dataclass(frozen=True)
@@ -68,8 +71,11 @@ class NarrowPassageSpec:
         return (math.ceil(self.height / self.resolution - 1e-9), math.ceil(self.width / self.resolution - 1e-9))
 
     def build(self) -> OccupancyGrid:
-        """Rasterize the map and validate that robots fit where they must."""
+        """Rasterize the map and validate that robots fit where they must (a resolution whose grid would
+        not fit in memory is refused first, :class:`~narrowpass.errors.InsufficientMemoryError`)."""
         rows, cols = self.shape()
+        check_memory(f"the narrow_passage map at {self.resolution:g} m/cell ({rows} x {cols} cells)",
+                     RASTER_CELL_BYTES * rows * cols)
         xc = (np.arange(cols) + 0.5) * self.resolution
         yc = (np.arange(rows) + 0.5) * self.resolution
         X, Y = np.meshgrid(xc, yc)

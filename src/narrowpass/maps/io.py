@@ -400,6 +400,8 @@ def load_movingai_map(path: PathLike, cell_size: float, origin: Sequence[float] 
     except UnicodeDecodeError as exc:
         raise MapFormatError(path, f"not an ASCII text file (byte {exc.start})") from exc
     lines = [ln[:-1] if ln.endswith("\r") else ln for ln in text.split("\n")]
+    while lines and not lines[-1].strip():  # trailing blank lines: a short map then says so, not "row has 0 characters"
+        lines.pop()
 
     def header_line(i: int) -> str:
         if i >= len(lines):
@@ -420,7 +422,8 @@ def load_movingai_map(path: PathLike, cell_size: float, origin: Sequence[float] 
     rows = lines[4 : 4 + height]
     if len(rows) < height:
         raise MapFormatError(
-            path, f"line {4 + len(rows) + 1}: file ends after {len(rows)} map rows, header says height {height}"
+            path, f"line {4 + len(rows) + 1}: file ends after {len(rows)} map row{'s' * (len(rows) != 1)}, header says "
+                  f"height {height}"
         )
     allowed = MOVINGAI_PASSABLE | MOVINGAI_BLOCKED
     blocked = np.zeros((height, width), dtype=bool)

@@ -15,28 +15,60 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from narrowpass.errors import ConfigError
+from narrowpass.errors import ConfigError, check_memory
 from narrowpass.geometry import CollisionModel
+from narrowpass.reachability import describe_lattice, free_placement_fraction
 
 # 8-neighbour moves (di, dj); index k is the edge direction.
 MOVES = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], dtype=np.int64)
 
+NODE_BYTES = 96
+"""Peak bytes per lattice node while the nodes are placed and tested (positions, index grids and the
+footprint test's temporaries; 88-91 measured with tracemalloc on open and cluttered maps)."""
+RESIDENT_NODE_BYTES = 33
+"""Bytes per node that stay while the edges are built (positions, index grids, the free mask)."""
+EDGE_BYTES = 144
+"""Peak bytes per candidate edge (8 per free node) while the edges are swept, sorted and put in the
+sparse graph (128 measured on open maps)."""
+
+
+def lattice_layout(model: CollisionModel, step: float) -> tuple[float, float, int, int]:
+    """``(x0, y0, nx, ny)``: the first node and the node counts of :class:`SearchLattice` of ``model``
+    at ``step``, known without building it."""
+    if not (step > 0 and math.isfinite(step)):
+        raise ConfigError("resolution", f"lattice step must be a positive number of metres, got {step!r}")
+    xmin, xmax, ymin, ymax = model.grid.extent
+    x0 = xmin + step * math.ceil((xmin + model.robot_size / 2 - xmin) / step - 1e-9)
+    y0 = ymin + step * math.ceil((ymin + model.robot_size / 2 - ymin) / step - 1e-9)
+    nx = int(math.floor((xmax - model.robot_size / 2 - x0) / step + 1e-9)) + 1
+    ny = int(math.floor((ymax - model.robot_size / 2 - y0) / step + 1e-9)) + 1
+    if nx < 1 or ny < 1:
+        raise ConfigError("resolution", f"lattice step {step} m leaves no node inside the map")
+    return x0, y0, nx, ny
+
+
+def lattice_bytes(model: CollisionModel, step: float) -> int:
+    """Estimated peak memory (bytes) of building :class:`SearchLattice` of ``model`` at ``step``: the
+    node phase (:data:`NODE_BYTES` per node), or the nodes kept plus the edge phase (:data:`EDGE_BYTES`
+    per candidate edge), whichever is larger. The free nodes are estimated by the robot's free
+    placements on the map's cells (:func:`~narrowpass.reachability.free_placement_fraction`)."""
+    _, _, nx, ny = lattice_layout(model, step)
+    nodes = nx * ny
+    free_nodes = nodes * free_placement_fraction(model)
+    return int(max(NODE_BYTES * nodes, RESIDENT_NODE_BYTES * nodes + EDGE_BYTES * len(MOVES) * free_nodes))
+
 
 class SearchLattice:
-    """Free lattice nodes, their 8-neighbour valid edges, and attachments of off-lattice points."""
+    """Free lattice nodes, their 8-neighbour valid edges, and attachments of off-lattice points.
+
+    The memory it takes is estimated (:func:`lattice_bytes`) and checked against what is available
+    before anything is allocated (:class:`~narrowpass.errors.InsufficientMemoryError`)."""
 
     def __init__(self, model: CollisionModel, step: float) -> None:
-        if not (step > 0 and math.isfinite(step)):
-            raise ConfigError("resolution", f"lattice step must be a positive number of metres, got {step!r}")
+        self.x0, self.y0, nx, ny = lattice_layout(model, step)
+        check_memory(describe_lattice("search lattice", model, nx, ny, step), lattice_bytes(model, step))
         self.model = model
         self.step = float(step)
-        xmin, xmax, ymin, ymax = model.grid.extent
-        self.x0 = xmin + step * math.ceil((xmin + model.robot_size / 2 - xmin) / step - 1e-9)
-        self.y0 = ymin + step * math.ceil((ymin + model.robot_size / 2 - ymin) / step - 1e-9)
-        nx = int(math.floor((xmax - model.robot_size / 2 - self.x0) / step + 1e-9)) + 1
-        ny = int(math.floor((ymax - model.robot_size / 2 - self.y0) / step + 1e-9)) + 1
-        if nx < 1 or ny < 1:
-            raise ConfigError("resolution", f"lattice step {step} m leaves no node inside the map")
         self.shape = (ny, nx)
         ii, jj = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
         self.positions = np.stack([self.x0 + jj * step, self.y0 + ii * step], axis=-1).reshape(-1, 2)

@@ -1,5 +1,8 @@
-"""Reinforcement learning over the two-robot simulator (docs/learning.md): an SB3 VecEnv with one slot
-per robot, a shared squashed-Gaussian CNN policy, reward wrappers, behaviour cloning and PPO.
+"""Reinforcement learning over the two-robot simulator (docs/learning.md): a vectorized env with one
+slot per robot (:mod:`~narrowpass.rl.vec_env`; :mod:`~narrowpass.rl.sb3` hands it to
+Stable-Baselines3), the shared masked policy (:mod:`~narrowpass.rl.masked_policy`), the rewards
+(:mod:`~narrowpass.rl.reward`), one PPO (:mod:`~narrowpass.rl.fast_ppo`), behaviour cloning, DAgger,
+and GAIL and AIRL on one discriminator base (:mod:`~narrowpass.rl.adversarial`).
 
 The pieces that put the policy to work for a layer below live here too and never the other way
 round: the policy as a planner (:mod:`narrowpass.rl.policy_planner`, registered with the
@@ -15,7 +18,7 @@ from contextlib import contextmanager
 def torch_threads(threads: int | None) -> Iterator[None]:
     """Run the block with ``threads`` torch intra-op threads (``None``: leave the setting alone) and
     give the caller's setting back. The learners train on one: torch's default oversubscribes a
-    busy machine's cores (docs/benchmarks.md, training throughput)."""
+    busy machine's cores (docs/results/ppo-throughput.md)."""
     import torch
 
     saved = torch.get_num_threads()
@@ -29,8 +32,8 @@ def torch_threads(threads: int | None) -> Iterator[None]:
 
 def register_planners() -> None:
     """Register the learned policy as planner ``"policy"`` with :func:`narrowpass.planning.make_planner`
-    (:class:`~narrowpass.rl.policy_planner.PolicyPlanner`; torch and Stable-Baselines3 are imported
-    when it is first made, not here). Idempotent; run when any module of :mod:`narrowpass.rl` is imported,
+    (:class:`~narrowpass.rl.policy_planner.PolicyPlanner`; torch is imported when it is first made,
+    not here). Idempotent; run when any module of :mod:`narrowpass.rl` is imported,
     and called by the command line and :mod:`narrowpass.evaluate`."""
     from narrowpass.planning import register_planner
 

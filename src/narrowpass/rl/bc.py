@@ -1,17 +1,14 @@
-"""Behaviour cloning of the shared per-robot policy on demonstrations (a baseline, and the warm
-start of PPO).
+"""Behaviour cloning of the fast learner's masked policy (:mod:`narrowpass.rl.masked_policy`) on
+demonstrations: a baseline, the start of DAgger (:mod:`narrowpass.rl.dagger`) and of PPO on a
+swapped-in reward (``init_policy``).
 
 Every (observation, action) pair of every robot while it is still on its way (steps before it
 first reaches its goal; waiting steps included, they are how the expert lets the other robot
-pass) is a sample. The policy maximizes the exact log density of the demonstrated action under
-its tanh-squashed Gaussian, ``log pi(a / vmax | o)`` (demonstrations are recorded at 0.95 vmax,
-strictly inside the squashing range), with minibatch Adam; the best epoch on a held-out split
-of whole demonstrations is kept.
-
-The fast learner's masked policy (:mod:`narrowpass.rl.masked_policy`) is cloned the same way
-(:func:`masked_behaviour_cloning`): each demonstrated velocity becomes the nearest action of the
-policy's action set that the robot's own mask allows, and the loss is its cross-entropy under the
-masked categorical.
+pass) is a sample: its observation re-rendered at the policy's view size, its label the action of
+the policy's action set nearest to the demonstrated velocity among those the robot's own mask
+allows (:func:`masked_demonstration_steps`). The loss is the label's cross-entropy under the
+masked categorical, the distribution the policy acts with, minimized by minibatch Adam; the best
+epoch on a held-out split of whole demonstrations is kept.
 """
 
 from __future__ import annotations
@@ -25,16 +22,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from narrowpass.actions import valid_action_mask
+from narrowpass.demos import load_datasets
 from narrowpass.errors import ConfigError
+from narrowpass.geodesic import guidance_distance
+from narrowpass.geometry import CollisionModel
 from narrowpass.rl import torch_threads
+from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, masked_log_probs, save_masked_policy
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
     from narrowpass.actions import ActionSet
     from narrowpass.demos.dataset import DemoDataset
-    from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig
-    from narrowpass.rl.policy import SquashedGaussianPolicy
 
 
 @dataclass(frozen=True)
@@ -58,63 +58,27 @@ class BCConfig:
 
 def demonstration_steps(dataset: DemoDataset, episodes: list[int] | None = None,
                         view_pixels: int | None = None) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """``(observations {"image": (N, 4, P, P) uint8, "goal": (N, 3), "motion": (N, 3)}, actions (N, 2)
-    in units of vmax, index (N, 3) = (episode, step, robot))`` of every robot step before its first
-    arrival (``motion``: the previous step's displacement in units of ``vmax dt``, never blocked -
-    demonstrations are collision-free - as :attr:`~narrowpass.sim.TwoRobotSim.motion` has it).
-    Images are re-rendered at ``view_pixels`` (100, 50 or 25; default the dataset's own)."""
+    """``(observations {"image": (N, 4, P, P) uint8, "goal": (N, 3)}, actions (N, 2) in units of vmax,
+    index (N, 3) = (episode, step, robot))`` of every robot step before its first arrival. Images
+    are re-rendered at ``view_pixels`` (100, 50 or 25; default the dataset's own)."""
     cfg = dataset.sim_config
-    images, goals, motions, actions, index = [], [], [], [], []
+    images, goals, actions, index = [], [], [], []
     for e in episodes if episodes is not None else range(len(dataset)):
         ep = dataset.episodes[e]
         img, g = dataset.robot_observations(e, view_pixels)
         d = np.linalg.norm(ep.positions - ep.goals, axis=-1)  # (T + 1, 2)
-        motion = np.zeros((len(ep.positions), 2, 3))
-        motion[1:, :, :2] = np.diff(ep.positions, axis=0) / cfg.step_length
         for i in range(2):
             arrived = np.flatnonzero(d[:, i] <= cfg.goal_tolerance)
             n = min(len(ep.actions), int(arrived[0]) if arrived.size else len(ep.actions))
             images.append(img[:n, i])
             goals.append(g[:n, i])
-            motions.append(motion[:n, i])
             actions.append(ep.actions[:n, i] / cfg.vmax)
             index.append(np.stack([np.full(n, e), np.arange(n), np.full(n, i)], axis=1))
-    return ({"image": np.concatenate(images), "goal": np.concatenate(goals).astype(np.float32),
-             "motion": np.concatenate(motions).astype(np.float32)},
+    return ({"image": np.concatenate(images), "goal": np.concatenate(goals).astype(np.float32)},
             np.concatenate(actions).astype(np.float32), np.concatenate(index).astype(np.int64))
 
 
-def demonstration_pairs(dataset: DemoDataset, episodes: list[int] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """``(observations, actions)`` of :func:`demonstration_steps`."""
-    obs, actions, _ = demonstration_steps(dataset, episodes)
-    return obs, actions
-
-
-def batch_log_prob(policy: SquashedGaussianPolicy, obs: dict[str, np.ndarray], actions: np.ndarray,
-                   idx: np.ndarray) -> torch.Tensor:
-    """``log pi(actions[idx] | obs[idx])`` of the squashed policy for rows ``idx`` of numpy observations."""
-    from narrowpass.rl.policy import observation_tensors, uses_proprioception
-
-    o = observation_tensors(obs["image"][idx], obs["goal"][idx], obs["motion"][idx] if uses_proprioception(policy) else None)
-    return policy.log_prob(o, torch.as_tensor(actions[idx]))
-
-
-def behaviour_cloning(policy: SquashedGaussianPolicy, dataset: DemoDataset, config: BCConfig = BCConfig(),
-                      progress: bool = True) -> list[dict]:
-    """Fit ``policy`` (a :class:`~narrowpass.rl.policy.SquashedGaussianPolicy`) in place; returns per-epoch logs.
-
-    The validation split and the minibatches come from ``np.random.default_rng(config.seed)``; the
-    fit draws no torch random numbers, so the caller's random state is left as it was."""
-    rng = np.random.default_rng(config.seed)
-    train_ids, val_ids = _split(len(dataset), config, rng)
-    val_obs, val_act = demonstration_pairs(dataset, val_ids) if val_ids else (None, None)
-    obs, act = demonstration_pairs(dataset, train_ids)
-    return _fit(policy, len(act), lambda idx: -batch_log_prob(policy, obs, act, idx).mean(),
-                None if val_act is None else (len(val_act), lambda idx: batch_log_prob(policy, val_obs, val_act, idx).sum()),
-                config, rng, progress)
-
-
-def _split(n: int, config: BCConfig, rng: np.random.Generator) -> tuple[list[int], list[int]]:
+def split_demonstrations(n: int, config: BCConfig, rng: np.random.Generator) -> tuple[list[int], list[int]]:
     """``(training, validation)`` demonstration indices: a seeded split of whole demonstrations."""
     order = rng.permutation(n)
     n_val = int(round(config.validation * n))
@@ -170,9 +134,6 @@ def masked_demonstration_steps(dataset: DemoDataset, episodes: list[int], action
 def masked_demonstration_samples(dataset: DemoDataset, episodes: list[int], actions: ActionSet, view_pixels: int,
                                  mask_rule: str = "any", guidance: bool = False) -> tuple[np.ndarray, ...]:
     """:func:`masked_demonstration_steps` and, fifth, each row's ``(episode, step, robot)`` index ``(N, 3)``."""
-    from narrowpass.actions import valid_action_mask
-    from narrowpass.geometry import CollisionModel
-
     cfg = dataset.sim_config
     obs, velocity, index = demonstration_steps(dataset, episodes, view_pixels)
     model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
@@ -180,8 +141,6 @@ def masked_demonstration_samples(dataset: DemoDataset, episodes: list[int], acti
     active = np.empty((len(index), 2), dtype=bool)
     goal = obs["goal"]
     if guidance:
-        from narrowpass.geodesic import guidance_distance
-
         guide = guidance_distance(model)
         goal = np.concatenate([goal, np.zeros((len(goal), 2), dtype=np.float32)], axis=1)
     for e in np.unique(index[:, 0]):
@@ -200,12 +159,12 @@ def masked_demonstration_samples(dataset: DemoDataset, episodes: list[int], acti
     return obs["image"], goal, mask, targets, index
 
 
-def masked_behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConfig = BCConfig(),
+def behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConfig = BCConfig(),
                              progress: bool = True) -> list[dict]:
     """Fit a :class:`~narrowpass.rl.masked_policy.MaskedPolicy` in place by the cross-entropy of the
     demonstrated action under the masked categorical (the distribution it acts with)."""
     rng = np.random.default_rng(config.seed)
-    train_ids, val_ids = _split(len(dataset), config, rng)
+    train_ids, val_ids = split_demonstrations(len(dataset), config, rng)
     pc = policy.config
     train = masked_demonstration_steps(dataset, train_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance)
     val = (masked_demonstration_steps(dataset, val_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance)
@@ -218,8 +177,6 @@ def fit_masked_steps(policy: MaskedPolicy, train: tuple[np.ndarray, ...], valida
     """Minimize the masked cross-entropy of labelled steps ``(images, goal, masks, targets)`` (as
     :func:`masked_demonstration_steps` returns them) in place, keeping the epoch with the best
     log-likelihood on ``validation`` (the same four arrays) when given; returns the epochs' records."""
-    from narrowpass.rl.masked_policy import masked_log_probs
-
     def tensors(steps: tuple[np.ndarray, ...]) -> tuple[torch.Tensor, ...]:
         return tuple(torch.from_numpy(np.ascontiguousarray(x)) for x in steps)
 
@@ -234,7 +191,7 @@ def fit_masked_steps(policy: MaskedPolicy, train: tuple[np.ndarray, ...], valida
                 None if val is None else (len(val[3]), lambda idx: log_lik(val, idx)), config, rng, progress)
 
 
-def train_masked_bc(demos: str | Path | list[str | Path], config: BCConfig, out: str | Path,
+def train_bc(demos: str | Path | list[str | Path], config: BCConfig, out: str | Path,
                     policy_config: MaskedPolicyConfig | None = None, progress: bool = True, command: str = "",
                     threads: int | None = 1) -> Path:
     """Behaviour cloning of a fresh masked policy (the fast learner's network) on ``demos`` (one
@@ -243,9 +200,6 @@ def train_masked_bc(demos: str | Path | list[str | Path], config: BCConfig, out:
     ``threads``: torch intra-op threads while fitting (1, as the
     fast learner: torch's default oversubscribes a busy machine's cores; ``None`` leaves the
     setting alone); the caller's setting is given back."""
-    from narrowpass.demos import load_datasets
-    from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, save_masked_policy
-
     paths = [str(p) for p in demos] if isinstance(demos, list | tuple) else [str(demos)]
     ds = load_datasets(paths, load_observations=False)
     policy_config = policy_config or MaskedPolicyConfig()
@@ -254,26 +208,9 @@ def train_masked_bc(demos: str | Path | list[str | Path], config: BCConfig, out:
         policy = MaskedPolicy(policy_config)
     t0 = time.perf_counter()
     with torch_threads(threads):
-        history = masked_behaviour_cloning(policy, ds, config, progress=progress)
+        history = behaviour_cloning(policy, ds, config, progress=progress)
     path = Path(out) / "policy.pt"
     save_masked_policy(path, policy.eval(), {"command": command, "algo": "bc", "fit_s": time.perf_counter() - t0,
                                              "config": {**asdict(config), "demos": paths[0] if len(paths) == 1 else paths},
                                              "history": history})
-    return path
-
-
-def train_bc(demos: str | Path, config: BCConfig, out: str | Path, progress: bool = True, command: str = "") -> Path:
-    """Behaviour cloning of a fresh policy on the dataset ``demos``; writes and returns ``<out>/policy.pt``."""
-    from narrowpass.demos import load_dataset
-    from narrowpass.envs.pettingzoo import robot_observation_space
-    from narrowpass.rl.policy import make_policy, save_policy
-
-    ds = load_dataset(demos, load_observations=False)
-    with torch.random.fork_rng(devices=[]):  # seeded initial weights; the caller's random state stays
-        torch.manual_seed(config.seed)
-        policy = make_policy(robot_observation_space(ds.sim_config, 20.0))
-    history = behaviour_cloning(policy, ds, config, progress=progress)
-    path = Path(out) / "policy.pt"
-    save_policy(path, policy, {"command": command, "algo": "bc", "config": {**asdict(config), "demos": str(demos)},
-                               "history": history})
     return path

@@ -45,15 +45,29 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from narrowpass.demos import load_dataset
+from narrowpass.demos.expert import ExpertConfig, expert_path
 from narrowpass.errors import ConfigError, check_choice, check_number
 from narrowpass.fileio import atomic_write_bytes, load_npz_arrays, save_npz_arrays
+from narrowpass.planning.simplify import time_parameterize
+from narrowpass.planning.space import PlanningProblem
 from narrowpass.rl import torch_threads
+from narrowpass.rl.bc import BCConfig, fit_masked_steps, masked_demonstration_steps, split_demonstrations
+from narrowpass.rl.masked_policy import (
+    MaskedPolicy,
+    MaskedPolicyConfig,
+    MaskedPolicyController,
+    load_masked_policy,
+    nested_policy_fields,
+    save_masked_policy,
+)
+from narrowpass.rl.vec_env import SCENARIO_MIXES, RobotSlotVecEnv
+from narrowpass.sim import SimConfig
 
 if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid
-    from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig
-    from narrowpass.sim import SimConfig
 
 
 @dataclass(frozen=True)
@@ -70,15 +84,12 @@ class DAggerConfig:
     epochs: int = 3  # per iteration, on the aggregate
     batch_size: int = 256
     lr: float = 1e-3
-    view_pixels: int = 25
-    mask_rule: str = "any"
-    scenario: str = "both"  # a key of narrowpass.rl.fast_ppo.SCENARIO_MIXES
+    policy: MaskedPolicyConfig = MaskedPolicyConfig()  # the network (no guidance input: the expert labels without it)
+    scenario: str = "both"  # a key of narrowpass.rl.vec_env.SCENARIO_MIXES
     max_steps: int = 400
     seed: int = 0
 
     def __post_init__(self) -> None:
-        from narrowpass.rl.fast_ppo import SCENARIO_MIXES
-
         if not self.demos:
             raise ConfigError("demos", "DAgger starts from demonstrations (their behaviour cloning is pi_0)")
         for name in ("iterations", "rollout_steps", "num_worlds", "label_every", "candidates", "expert_rounds",
@@ -87,13 +98,10 @@ class DAggerConfig:
         check_number("lr", self.lr, positive=True)
         check_number("seed", self.seed, nonnegative=True, integer=True)
         check_choice("scenario", self.scenario, tuple(SCENARIO_MIXES))
-        _ = self.policy_config
-
-    @property
-    def policy_config(self) -> MaskedPolicyConfig:
-        from narrowpass.rl.masked_policy import MaskedPolicyConfig
-
-        return MaskedPolicyConfig(view_pixels=self.view_pixels, mask_rule=self.mask_rule)
+        if not isinstance(self.policy, MaskedPolicyConfig):
+            raise ConfigError("policy", f"must be a MaskedPolicyConfig, got {self.policy!r}")
+        if self.policy.guidance:
+            raise ConfigError("guidance", "DAgger's policy takes no guidance input (its rollouts and labels have none)")
 
 
 def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: np.ndarray, goals: np.ndarray,
@@ -111,10 +119,6 @@ def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: 
     such states, and states the expert finds no path from, get ``-1`` for both robots and are
     counted in ``failures``.
     """
-    from narrowpass.demos.expert import ExpertConfig, expert_path
-    from narrowpass.planning.simplify import time_parameterize
-    from narrowpass.planning.space import PlanningProblem
-
     expert = ExpertConfig(mode="best", candidates=candidates, smoothing_rounds=expert_rounds,
                           iterations=expert_iterations)
     step = sim_config.step_length
@@ -158,15 +162,8 @@ def _load_labels(path: Path) -> tuple[np.ndarray, ...]:
 def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: int,
                        progress: bool) -> tuple[tuple[np.ndarray, ...], dict]:
     """Step (a) and (b) of the module docstring for one iteration: the labelled states and a record."""
-    from tqdm import tqdm
-
-    from narrowpass.rl.fast_ppo import SCENARIO_MIXES
-    from narrowpass.rl.masked_policy import MaskedPolicyController
-    from narrowpass.rl.vec_env import RobotSlotVecEnv
-    from narrowpass.sim import SimConfig
-
     pc = policy.config
-    sim_config = SimConfig(view_pixels=config.view_pixels, max_steps=config.max_steps)
+    sim_config = SimConfig(view_pixels=pc.view_pixels, max_steps=config.max_steps)
     env = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config, num_worlds=config.num_worlds,
                           seed=config.seed * 1_000 + iteration)
     controller = MaskedPolicyController(policy)
@@ -209,10 +206,6 @@ def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: in
 def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, command: str = "",
                  threads: int | None = 1) -> Path:
     """Run (or resume) DAgger; returns ``<out>/policy.pt`` (see the module docstring)."""
-    from narrowpass.demos import load_dataset
-    from narrowpass.rl.bc import BCConfig, _split, fit_masked_steps, masked_demonstration_steps
-    from narrowpass.rl.masked_policy import MaskedPolicy, load_masked_policy
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # The finished iterations are those recorded *inside* policy.pt (written atomically with the
@@ -221,16 +214,17 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
     if (out / "policy.pt").exists():
         policy, meta = load_masked_policy(out / "policy.pt")
         records = list(meta.get("history") or [])
-        if meta.get("algo") != "dagger" or not records or records[0].get("config") != _config_record(config):
+        if (meta.get("algo") != "dagger" or not records or not isinstance(records[0].get("config"), dict)
+                or _config_record(records[0]["config"]) != _config_record(config)):
             raise DAggerStateError(f"{out} holds another run (its policy.pt is not this DAgger config's); "
                                    "use a new --out")
-        if policy.config != config.policy_config:
+        if policy.config != config.policy:
             raise DAggerStateError(f"{out / 'policy.pt'} is not this config's policy")
     with torch_threads(threads):
         ds = load_dataset(config.demos, load_observations=False)
-        pc = config.policy_config
+        pc = config.policy
         bc = BCConfig(epochs=config.bc_epochs, batch_size=config.batch_size, lr=config.lr, seed=config.seed)
-        train_ids, val_ids = _split(len(ds), bc, np.random.default_rng(config.seed))
+        train_ids, val_ids = split_demonstrations(len(ds), bc, np.random.default_rng(config.seed))
         demo_train = masked_demonstration_steps(ds, train_ids, pc.actions, pc.view_pixels, pc.mask_rule)
         demo_val = masked_demonstration_steps(ds, val_ids, pc.actions, pc.view_pixels, pc.mask_rule) if val_ids else None
         if policy is None:
@@ -265,14 +259,14 @@ def _best_epoch(history: list[dict]) -> dict:
     return max(scored, key=lambda h: h["val_log_lik"]) if scored else history[-1]
 
 
-def _config_record(config: DAggerConfig) -> dict:
-    """The settings that decide the run (``iterations`` may grow on resume)."""
-    return {k: v for k, v in asdict(config).items() if k != "iterations"}
+def _config_record(config: DAggerConfig | dict) -> dict:
+    """The settings that decide the run (``iterations`` may grow on resume), as JSON; a record
+    written before the policy's config nested (issue 29) is read as this version writes it."""
+    record = nested_policy_fields(config) if isinstance(config, dict) else json.loads(json.dumps(asdict(config)))
+    return {k: v for k, v in record.items() if k != "iterations"}
 
 
 def _finish_iteration(out: Path, policy: MaskedPolicy, records: list[dict], config: DAggerConfig, command: str) -> None:
-    from narrowpass.rl.masked_policy import save_masked_policy
-
     save_masked_policy(out / "policy.pt", policy.eval(), {"command": command, "algo": "dagger",
                                                           "config": asdict(config), "history": records})
     atomic_write_bytes(out / "dagger.json", json.dumps(records, indent=1).encode())

@@ -3,33 +3,15 @@
 The discriminator ``D_phi(f) = sigmoid(d_phi(f))`` sees one robot's step at a time, through the
 same per-robot features ``f_i(s_t)`` of the step ``s_{t-1} -> s_t`` as the learned IRL reward
 (:mod:`narrowpass.irl.features`: distance to its goal and its change, clearance, the other
-robot's distance, speed, at-goal), and is an MLP of the same kind (:func:`narrowpass.irl.networks.reward_network`).
-It is trained to tell the demonstrations' robot steps (label 1) from the policy's (label 0):
+robot's distance, speed, at-goal), and is an MLP of the same kind
+(:func:`narrowpass.irl.networks.reward_network`): its logit is ``d_phi(f)``. Its training and the
+policy's reward from it (``log D`` by default) are :mod:`narrowpass.rl.adversarial`'s.
 
-``L(phi) = -mean_expert log D(f) - mean_policy log(1 - D(f))``
-
-with Adam, ``epochs`` passes of minibatches over each rollout's robot steps and as many expert
-steps drawn at random. The policy's reward for a robot step is, by ``form``:
-
-* ``"log_d"`` (default): ``log D(f) = -softplus(-d_phi(f))``, at most 0 and at least ``-clip``:
-  a cost, like the expert's ``c*``, so that an episode pays for every step it lasts and arriving
-  (which ends it) is worth reaching;
-* ``"logit"``: ``d_phi(f) = log D - log(1 - D)`` (Fu et al. 2018's form), clipped to ``[-clip, clip]``.
-  Measured here, it fails (results log, 2026-12-18): the demonstrations hold robots waiting for
-  the other to pass, so standing still is expert-like, earns a positive reward, and within
-  300,000 steps all three seeds learned to stand until the 400-step limit (0 % of fresh problems
-  at 600,000 steps). ``-log(1 - D)``, GAIL's original form, is positive everywhere and has the
-  same bias towards lasting (Kostrikov et al. 2019).
-
-Every robot step before both robots have
-arrived counts, a parked robot's included, as in the demonstrations' features and in the
-learned reward (:class:`~narrowpass.rl.reward.LearnedReward`).
-
-The discriminator is the ``reward_fn`` of :class:`~narrowpass.rl.reward.RewardSwapVecEnv`:
-:meth:`Discriminator.reward` prices a step with the current ``phi`` and keeps its features;
-:meth:`Discriminator.update` runs after each rollout, on that rollout's features, before the
-PPO update. Its state (network, Adam, random generator) is part of the fast learner's
-checkpoint, so a run resumes exactly.
+Every robot step before both robots have arrived counts, a parked robot's included, as in the
+demonstrations' features and in the learned reward (:class:`~narrowpass.rl.reward.LearnedReward`).
+:meth:`GAILReward.reward` prices a step with the current ``phi`` as it is taken and keeps its
+features; :meth:`GAILReward.relabel` trains the discriminator on the rollout's steps after it,
+before the PPO update, and leaves the rollout's rewards as they were priced.
 """
 
 from __future__ import annotations
@@ -40,38 +22,28 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from narrowpass.demos import load_dataset
 from narrowpass.errors import ConfigError
+from narrowpass.geometry import CollisionModel
+from narrowpass.irl.config import IRLConfig
+from narrowpass.irl.features import NUM_FEATURES, robot_features, step_features
+from narrowpass.irl.loss import live_steps
+from narrowpass.irl.networks import reward_network
+from narrowpass.rl.adversarial import AdversarialReward, DiscriminatorConfig, seeded_network
+from narrowpass.rl.reward import Rollout
+from narrowpass.rl.vec_env import RobotSlotVecEnv, check_reference_demonstrations
 
 if TYPE_CHECKING:
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.rl.fast_ppo import FastPPOConfig
     from narrowpass.sim import SimConfig
-
-
-DISCRIMINATOR_REWARDS = ("log_d", "logit")
-"""The forms of the policy's reward from a discriminator, GAIL's or AIRL's (module docstring)."""
-
-
-def discriminator_reward(logit: np.ndarray, form: str, clip: float) -> np.ndarray:
-    """The policy's reward from the discriminator's ``logit D``: ``log D = log sigmoid(logit)`` in
-    ``[-clip, 0]`` (``"log_d"``) or the logit itself in ``[-clip, clip]`` (``"logit"``)."""
-    if form == "log_d":
-        return np.maximum(-np.logaddexp(0.0, -logit), -clip)
-    return np.clip(logit, -clip, clip)
 
 
 def expert_step_features(demos: str | Path, safety_radius: float = 0.6, sim_config: SimConfig | None = None) -> np.ndarray:
     """``float32 (M, F)``: the features of every robot step of the demonstrations ``demos`` (both
     robots, steps ``1 .. T_e``, until both have arrived). With ``sim_config``, a dataset of another
     map, robot or goal tolerance than the fast learner's world is refused (a ``ConfigError`` on ``demos``)."""
-    from narrowpass.demos import load_dataset
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.irl.features import robot_features
-    from narrowpass.irl.loss import live_steps
-
     ds = load_dataset(demos, load_observations=False)
     if sim_config is not None:
-        from narrowpass.rl.vec_env import check_reference_demonstrations
-
         check_reference_demonstrations(ds, demos, sim_config, "demos")
     cfg = ds.sim_config
     model = CollisionModel(ds.grid, cfg.robot_size, cfg.margin)
@@ -85,72 +57,63 @@ def expert_step_features(demos: str | Path, safety_radius: float = 0.6, sim_conf
     return np.concatenate(rows).astype(np.float32)
 
 
-class Discriminator:
-    """The GAIL discriminator and reward (module docstring)."""
+class GAILReward(AdversarialReward):
+    """GAIL's discriminator and reward (module docstring)."""
 
-    def __init__(self, demos: str | Path, model: CollisionModel, config: SimConfig, hidden: int = 32, lr: float = 3e-4,
-                 epochs: int = 1, minibatch_size: int = 512, clip: float = 10.0, seed: int = 0,
-                 safety_radius: float = 0.6, form: str = "log_d") -> None:
-        from narrowpass.errors import check_choice
-        from narrowpass.irl.features import NUM_FEATURES
-        from narrowpass.irl.networks import reward_network
+    name = "gail"
 
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            self.net = reward_network(NUM_FEATURES, hidden, "mlp")
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
-        self.generator = torch.Generator().manual_seed(seed + 1)
-        self.expert = torch.as_tensor(expert_step_features(demos, safety_radius, config))
-        self.model, self.config, self.safety_radius = model, config, safety_radius
-        self.epochs, self.minibatch_size, self.clip = int(epochs), int(minibatch_size), float(clip)
-        check_choice("disc_reward", form, DISCRIMINATOR_REWARDS)
-        self.form = form
+    def __init__(self, demos: str | Path, model: CollisionModel, sim_config: SimConfig,
+                 config: DiscriminatorConfig | None = None, seed: int = 0,
+                 safety_radius: float = IRLConfig().safety_radius) -> None:
+        config = config or DiscriminatorConfig()
+        net = seeded_network(seed, lambda: reward_network(NUM_FEATURES, config.hidden, "mlp"))
+        super().__init__(net, config, seed, model, sim_config, safety_radius)
+        self.expert = torch.as_tensor(expert_step_features(demos, safety_radius, sim_config))
         self.pending: list[np.ndarray] = []
+        self._batch = torch.zeros((0, NUM_FEATURES))
+
+    @classmethod
+    def for_training(cls, config: FastPPOConfig, env: RobotSlotVecEnv) -> GAILReward:
+        """The discriminator of a fast-learner run (``config.reward="gail"``) in the world of ``env``."""
+        cls.check_serves(config.reward)
+        return cls(config.demos, env.sim.collision_model, env.sim.config, config.discriminator, seed=config.seed)
+
+    @property
+    def expert_size(self) -> int:
+        return len(self.expert)
+
+    def expert_logits(self, idx: torch.Tensor, policy: torch.nn.Module | None) -> torch.Tensor:
+        return self.net(self.expert[idx])
+
+    def policy_logits(self, rows: torch.Tensor) -> torch.Tensor:
+        return self.net(self._batch[rows])
+
+    def loss(self, expert_logits: torch.Tensor, policy_logits: torch.Tensor) -> torch.Tensor:
+        # the base's logistic loss, in the form GAIL's recorded runs used (its rounding differs in the last bits)
+        bce = torch.nn.functional.binary_cross_entropy_with_logits
+        return bce(expert_logits, torch.ones(len(expert_logits))) + bce(policy_logits, torch.zeros(len(policy_logits)))
 
     def reward(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        """``(N, 2)`` rewards of the steps ``previous -> positions`` of ``N`` worlds (by ``form``); keeps ``f``."""
-        from narrowpass.irl.features import step_features
-
-        _, f = step_features(self.model, previous, positions, goals, self.config.step_length, self.config.goal_tolerance,
+        """``(N, 2)`` rewards of the steps ``previous -> positions`` of ``N`` worlds (by ``reward_form``); keeps ``f``."""
+        cfg = self.sim_config
+        _, f = step_features(self.model, previous, positions, goals, cfg.step_length, cfg.goal_tolerance,
                              self.safety_radius)
         self.pending.append(f.reshape(-1, f.shape[-1]))
         with torch.no_grad():
             d = self.net(torch.as_tensor(f)).numpy().astype(np.float64)
-        return discriminator_reward(d, self.form, self.clip)
+        return self.policy_reward(d)
 
     def update(self) -> dict:
-        """``epochs`` passes of the discriminator's loss over the policy's steps since the last update
-        and as many random expert steps; returns the loss and both accuracies (before the update)."""
+        """Train on the policy's steps since the last update (:meth:`AdversarialReward.train_on`)."""
         if not self.pending:
             return {}
-        policy = torch.as_tensor(np.concatenate(self.pending))
+        self._batch = torch.as_tensor(np.concatenate(self.pending))
         self.pending = []
-        n = len(policy)
-        bce = torch.nn.functional.binary_cross_entropy_with_logits
-        with torch.no_grad():
-            expert_eval = self.expert[torch.randint(len(self.expert), (min(n, 4096),), generator=self.generator)]
-            stats = {"disc_expert_acc": float((self.net(expert_eval) > 0).float().mean()),
-                     "disc_policy_acc": float((self.net(policy) < 0).float().mean())}
-        losses = []
-        for _ in range(self.epochs):
-            perm = torch.randperm(n, generator=self.generator)
-            for start in range(0, n, self.minibatch_size):
-                p = policy[perm[start:start + self.minibatch_size]]
-                e = self.expert[torch.randint(len(self.expert), (len(p),), generator=self.generator)]
-                loss = bce(self.net(e), torch.ones(len(e))) + bce(self.net(p), torch.zeros(len(p)))
-                self.optimizer.zero_grad()
-                loss.backward()
-                self.optimizer.step()
-                losses.append(float(loss.detach()))
-        stats["disc_loss"] = float(np.mean(losses))
-        return stats
+        return self.train_on(torch.arange(len(self._batch)), None)
 
-    def state(self) -> dict:
-        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "generator": self.generator.get_state()}
+    def relabel(self, rollout: Rollout) -> tuple[None, dict]:
+        """The rollout's steps were priced as they were taken: train on them (:meth:`update`)."""
+        return None, self.update()
 
-    def set_state(self, st: dict) -> None:
-        self.net.load_state_dict(st["net"])
-        self.optimizer.load_state_dict(st["optimizer"])
-        self.generator.set_state(st["generator"])
+    def clear(self) -> None:
         self.pending = []

@@ -326,10 +326,10 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
     from narrowpass.irl.loss import ChoiceRecords, PackedTrajectories, random_choice_sets, trajectory_reward
     from narrowpass.irl.maxent import train
     from narrowpass.irl.samples import build_problems, problem_features
-    from narrowpass.rl.fast_ppo import FastPPOConfig, current_field_names, train_fast_ppo
+    from narrowpass.rl.fast_ppo import FastPPOConfig, saved_config, train_fast_ppo
     from narrowpass.rl.masked_policy import load_masked_policy
     from narrowpass.rl.policy_proposal import MaskedPolicyRollouts
-    from narrowpass.rl.ppo import PPOConfig, calibrated_goal_bonus
+    from narrowpass.rl.reward import calibrated_goal_bonus
 
     out = Path(out).resolve()  # the rounds' PPO runs record paths under it; a resume may spell it otherwise
     out.mkdir(parents=True, exist_ok=True)
@@ -339,12 +339,12 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
     log_path = out / "loop.json"
     log = json.loads(log_path.read_text()) if log_path.exists() else {**settings, "rounds": []}
     # a setting newer than the log counts as its default (as a fast-learner state does)
-    defaults = {"loop": {f.name: f.default for f in fields(LoopConfig)},
-                "ppo": {f.name: f.default for f in fields(type(ppo_base))}}
+    defaults = {f.name: f.default for f in fields(LoopConfig)}
     wanted = json.loads(json.dumps(settings))
-    logged = {"loop": dict(log.get("loop") or {}), "ppo": current_field_names(log.get("ppo") or {})}
-    saved = {sec: {**{k: json.loads(json.dumps(defaults[sec][k])) for k in wanted[sec] if k not in logged[sec]},
-                   **logged[sec]} for sec in settings}
+    logged_loop = dict(log.get("loop") or {})
+    saved = {"loop": {**{k: json.loads(json.dumps(defaults[k])) for k in wanted["loop"] if k not in logged_loop},
+                      **logged_loop},
+             "ppo": {k: v for k, v in saved_config(log.get("ppo") or {}).items() if k not in _SET_BY_LOOP}}
     differ = [f"{sec}.{k}" for sec in settings for k in sorted(set(wanted[sec]) | set(saved[sec]))
               if saved[sec].get(k, "<absent>") != wanted[sec].get(k, "<absent>")]
     if differ:
@@ -467,8 +467,7 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
         # 1. PPO on R_{r-1} from the previous policy
         bonus = ppo_base.goal_bonus
         if config.calibrate_goal_bonus:
-            bonus = round(calibrated_goal_bonus(PPOConfig(reward="learned", reward_checkpoint=str(reward_path),
-                                                          gamma=ppo_base.gamma), config.demos), 3)
+            bonus = round(calibrated_goal_bonus("learned", reward_path, config.demos, ppo_base.gamma), 3)
         ppo_cfg = replace(ppo_base, reward="learned", reward_checkpoint=str(reward_path), init_policy=str(policy_path),
                           total_timesteps=config.ppo_timesteps, seed=config.seed * 1_000 + r, goal_bonus=bonus)
         new_policy = train_fast_ppo(ppo_cfg, rdir / "ppo", progress=progress, command=command)

@@ -24,18 +24,22 @@ map); :meth:`action_masks` and :attr:`live` concatenate the worlds'.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from narrowpass.errors import ConfigError, check_number
-from narrowpass.rl.vec_env import InProcessVecEnv, RobotSlotVecEnv
+from narrowpass.errors import ConfigError, InvalidStateError, check_number
+from narrowpass.geodesic import guidance_distance
+from narrowpass.geometry import CollisionModel
+from narrowpass.maps.builtin import narrow_passage
+from narrowpass.maps.generate import generate_map
+from narrowpass.rl.reward import GeodesicShaping, RewardSwapVecEnv, swapped_reward_factory
+from narrowpass.rl.vec_env import RobotSlotVecEnv, StepReturn, VecEnv
+from narrowpass.scenarios import CrossingScenario, sample_problem
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
-
     from narrowpass.actions import ActionSet
     from narrowpass.maps.grid import OccupancyGrid
     from narrowpass.sim import SimConfig
@@ -72,14 +76,7 @@ def map_grid(map_id: int) -> OccupancyGrid:
     """The grid of ``map_id`` (generated maps are cached: drawing one takes 10 ms to 1 s)."""
     grid = _GRIDS.get(map_id)
     if grid is None:
-        if map_id == REFERENCE:
-            from narrowpass.maps.builtin import narrow_passage
-
-            grid = narrow_passage()
-        else:
-            from narrowpass.maps.generate import generate_map
-
-            grid = generate_map(map_id).grid
+        grid = narrow_passage() if map_id == REFERENCE else generate_map(map_id).grid
         if len(_GRIDS) >= 1024:
             _GRIDS.pop(next(iter(_GRIDS)))
         _GRIDS[map_id] = grid
@@ -97,11 +94,6 @@ def usable(map_id: int, config: SimConfig) -> bool:
         return True
     ok = _USABLE.get(map_id)
     if ok is None:
-        from narrowpass.errors import InvalidStateError
-        from narrowpass.geodesic import guidance_distance
-        from narrowpass.geometry import CollisionModel
-        from narrowpass.scenarios import CrossingScenario, sample_problem
-
         model = CollisionModel(map_grid(map_id), config.robot_size, config.margin)
         try:
             for k, name in enumerate(("swap", "follow")):
@@ -114,7 +106,7 @@ def usable(map_id: int, config: SimConfig) -> bool:
     return ok
 
 
-class MapMixVecEnv(InProcessVecEnv):
+class MapMixVecEnv(VecEnv):
     """``num_worlds`` worlds on maps drawn from ``mix`` (module docstring).
 
     ``wrap(venv)`` puts the run's reward wrappers around each world's ``RobotSlotVecEnv``
@@ -134,8 +126,8 @@ class MapMixVecEnv(InProcessVecEnv):
         self.wrapped: list[VecEnv] = []
         for w in range(num_worlds):
             self._new_map(w, reset=False)
-        self.render_mode = None
-        super().__init__(2 * num_worlds, self.worlds[0].observation_space, self.worlds[0].action_space)
+        self.num_envs = 2 * num_worlds
+        self.observation_space, self.action_space = self.worlds[0].observation_space, self.worlds[0].action_space
         self._actions = np.zeros((2 * num_worlds, 2))
 
     # --- maps -----------------------------------------------------------------------------------
@@ -169,13 +161,12 @@ class MapMixVecEnv(InProcessVecEnv):
     # --- VecEnv API -----------------------------------------------------------------------------
     def reset(self) -> dict[str, np.ndarray]:
         obs = [v.reset() for v in self.wrapped]
-        self.reset_infos = [{} for _ in range(self.num_envs)]
         return {k: np.concatenate([o[k] for o in obs]) for k in obs[0]}
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 2)
 
-    def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]:
+    def step_wait(self) -> StepReturn:
         obs, rewards, dones, infos = [], [], [], []
         for w, venv in enumerate(self.wrapped):
             venv.step_async(self._actions[2 * w: 2 * w + 2])
@@ -199,9 +190,6 @@ class MapMixVecEnv(InProcessVecEnv):
     @property
     def live(self) -> np.ndarray:
         return np.concatenate([v.live for v in self.worlds])
-
-    def close(self) -> None:
-        pass
 
     # --- exact resume ---------------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray | int]:
@@ -227,32 +215,19 @@ class MapMixVecEnv(InProcessVecEnv):
 
 def world_reward_wrapper(reward: str, reward_checkpoint: str, goal_bonus: float, shaping: float,
                          time_penalty: float = 0.0) -> Callable[[RobotSlotVecEnv], VecEnv]:
-    """``wrap(world)`` for :class:`MapMixVecEnv`: the swapped-in reward on the world's map (the IRL
-    network loaded once) and the geodesic shaping on the map's guidance field."""
-    from narrowpass.cost import ExpertCost
-    from narrowpass.rl.reward import GeodesicShaping, LearnedReward, RewardSwapVecEnv, TrueCostReward
-
-    net = safety = None
-    if reward == "learned":
-        from narrowpass.irl.checkpoint import load_reward
-
-        net, irl_cfg = load_reward(reward_checkpoint)
-        safety = irl_cfg.safety_radius
+    """``wrap(world)`` for :class:`MapMixVecEnv`: the swapped-in reward on the world's map
+    (:func:`~narrowpass.rl.reward.swapped_reward_factory`: the IRL network loaded once; none for
+    ``reward="hand"``) and the geodesic shaping on the map's guidance field."""
+    make_reward = swapped_reward_factory(reward, reward_checkpoint) if reward != "hand" else None
 
     def wrap(world: RobotSlotVecEnv) -> VecEnv:
-        from narrowpass.geodesic import guidance_distance
-
         env: VecEnv = world
         model = world.sim.collision_model
-        if reward == "true":
-            env = RewardSwapVecEnv(env, TrueCostReward(ExpertCost(), model), goal_bonus=goal_bonus,
-                                   time_penalty=time_penalty)
-        elif reward == "learned":
-            env = RewardSwapVecEnv(env, LearnedReward(net, model, world.sim.config, safety), goal_bonus=goal_bonus,
+        if make_reward is not None:
+            env = RewardSwapVecEnv(env, make_reward(model, world.sim.config), goal_bonus=goal_bonus,
                                    time_penalty=time_penalty)
         if shaping:
             env = GeodesicShaping(env, shaping, geodesic=guidance_distance(model))
         return env
 
     return wrap
-

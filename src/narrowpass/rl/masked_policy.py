@@ -8,9 +8,9 @@ and a critic head (the value).
 
 * ``encoder="small"`` (for the 25 x 25 area-averaged view): ``conv 4x4/2 (8) -> conv 3x3/2 (16)
   -> linear 128``, 0.16 M multiply-adds per observation.
-* ``encoder="nature"``: the layout of :class:`narrowpass.rl.policy.RobotCNN` (``8x8/4 (16) ->
-  4x4/2 (32) -> 3x3/2 (32) -> linear 128``) for 100 or 50 pixel views, 3.7 M multiply-adds at
-  100 pixels; kept to compare against.
+* ``encoder="nature"``: the layout of the Nature DQN encoder (``8x8/4 (16) -> 4x4/2 (32) ->
+  3x3/2 (32) -> linear 128``, the CNN of the removed Stable-Baselines3 learner) for 100 or 50
+  pixel views, 3.7 M multiply-adds at 100 pixels; kept to compare against.
 
 Distribution: with ``l`` the logits and ``M`` the robot's own valid-action mask
 (:func:`narrowpass.actions.valid_action_mask`), ``pi(a | o) = exp(l_a) / sum_{b in M} exp(l_b)``
@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import io
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -40,14 +40,20 @@ import torch
 import torch.nn as nn
 
 from narrowpass.actions import OTHER_ROBOT, ActionSet
-from narrowpass.errors import ConfigError, check_choice
+from narrowpass.errors import ConfigError, NarrowpassError, check_choice
 from narrowpass.fileio import atomic_write_bytes, load_torch_file
-from narrowpass.rl.policy import PolicyCheckpointError
 from narrowpass.sim import VIEW_PIXELS, check_view_pixels
 
 ENCODERS = {"small": ((8, 4, 2), (16, 3, 2)), "nature": ((16, 8, 4), (32, 4, 2), (32, 3, 2))}
 """Convolutions ``(channels, kernel, stride)`` of each encoder (no padding, ReLU after each)."""
 CHECKPOINT_FORMAT = "narrowpass-masked-policy"
+REMOVED_FORMATS = {"narrowpass-policy": "a squashed-Gaussian policy of the Stable-Baselines3 learner, which narrowpass "
+                                        "no longer runs (removed in issue 29): train a masked policy with narrowpass train"}
+"""Checkpoint formats of earlier learners, and what to tell whoever loads one."""
+
+
+class PolicyCheckpointError(NarrowpassError, ValueError):
+    """A policy checkpoint is missing, truncated or does not fit; the message names the file."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +92,17 @@ class MaskedPolicyConfig:
     def goal_size(self) -> int:
         """Length of the goal input: ``(ux, uy, d)``, with guidance also ``(gx, gy)``."""
         return 5 if self.guidance else 3
+
+
+def nested_policy_fields(saved: dict) -> dict:
+    """``saved``, a learner's config as JSON, with the :class:`MaskedPolicyConfig` fields at its top
+    level (as learners wrote them before the policy's config nested in theirs, issue 29) moved into
+    its ``"policy"`` (a complete config: the fields it lacks at their defaults)."""
+    names = {f.name for f in fields(MaskedPolicyConfig)}
+    out = {k: v for k, v in saved.items() if k not in names}
+    out["policy"] = {**asdict(MaskedPolicyConfig()), **(saved.get("policy") or {}),
+                     **{k: v for k, v in saved.items() if k in names}}
+    return out
 
 
 def _conv_output(pixels: int, encoder: str) -> int:
@@ -188,16 +205,12 @@ def save_masked_policy(path: str | Path, policy: MaskedPolicy, meta: dict) -> No
     atomic_write_bytes(Path(path), buf.getvalue())
 
 
-def is_masked_policy_checkpoint(path: str | Path) -> bool:
-    """Whether ``path`` holds a :class:`MaskedPolicy` (else, e.g., a squashed-Gaussian policy)."""
-    ck = load_torch_file(Path(path), "policy checkpoint", PolicyCheckpointError)
-    return isinstance(ck, dict) and ck.get("format") == CHECKPOINT_FORMAT
-
-
 def load_masked_policy(path: str | Path) -> tuple[MaskedPolicy, dict]:
     """``(policy in eval mode, meta)``; every failure names the file."""
     path = Path(path)
     ck = load_torch_file(path, "policy checkpoint", PolicyCheckpointError)
+    if isinstance(ck, dict) and ck.get("format") in REMOVED_FORMATS:
+        raise PolicyCheckpointError(f"{path}: {REMOVED_FORMATS[ck['format']]}")
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT or ck.get("version") != 1:
         raise PolicyCheckpointError(f"{path}: not a narrowpass masked-policy checkpoint (format/version)")
     try:

@@ -1,6 +1,8 @@
-"""Reward wrappers for :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv`: swap in a learned reward
-(the IRL reward network) or the expert's true cost, keeping the simulator's own reward in
-``info["env_reward"]`` for logging.
+"""The learner's rewards: wrappers for :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv` that swap in
+a learned reward (the IRL reward network) or the expert's true cost, keeping the simulator's own
+reward in ``info["env_reward"]`` for logging, the potential-based geodesic shaping, the arrival
+bonus's calibration, and the hook through which a reward learned alongside the policy (GAIL's or
+AIRL's discriminator, :mod:`narrowpass.rl.adversarial`) plugs into PPO (:class:`RewardHook`).
 
 A reward function maps the worlds' step ``(previous_positions, positions, goals)``, each
 ``(W, 2, 2)``, to per-robot rewards ``(W, 2)``:
@@ -15,34 +17,48 @@ Optional ``time_penalty`` subtracts a constant on every step of a robot that has
 (off by default; unlike the geodesic shaping it is not policy-invariant: it trades ``c*`` for
 time, like the hand reward's own time penalty). Optional ``goal_bonus`` adds a reward on the
 step a robot arrives (off by default);
-:func:`arrival_bonus` calibrates it on the demonstrations. Neither the expert's cost ``c*`` nor
+:func:`arrival_bonus` calibrates it on the demonstrations (:func:`calibrated_goal_bonus`). Neither the expert's cost ``c*`` nor
 a reward learned from goal-reaching samples has an arrival term: the expert arrives because its
 planner only proposes arriving paths, a constraint, not a preference. Under such a reward a
 robot that stands still (cost 0) beats one that moves (cost = its length), so PPO needs the
 constraint back as a reward: a bonus on arrival, large enough that the demonstrations beat
 standing still (a Lagrange multiplier of the arrival constraint).
+
+A :class:`RewardHook` prices each world step as it is taken (:meth:`RewardHook.reward`, the
+``reward_fn`` of :class:`RewardSwapVecEnv`) and, once the rollout is complete and before PPO
+computes its advantages, may add rewards to the whole rollout (:meth:`RewardHook.relabel`), e.g.
+after training a discriminator on it. Its state is part of the learner's checkpoint.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from narrowpass.cost import ExpertCost
+from narrowpass.demos import load_dataset
+from narrowpass.errors import ConfigError
 from narrowpass.geodesic import GeodesicDistance
 from narrowpass.geometry import CollisionModel
+from narrowpass.irl.checkpoint import load_reward
+from narrowpass.irl.loss import step_rewards
+from narrowpass.rl.vec_env import StepReturn, VecEnv, VecEnvWrapper
 from narrowpass.sim import SimConfig
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Iterable
-
     import torch
-    from stable_baselines3.common.vec_env import VecEnv
-    from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
     from narrowpass.demos.dataset import Episode
+
+RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""``reward_fn(previous_positions, positions, goals) -> (W, 2)`` per-robot rewards of ``W`` world steps."""
+
+SWAPPED_REWARDS = ("true", "learned")
+"""The rewards that replace the simulator's hand-written one (:func:`swapped_reward`)."""
 
 
 class LearnedReward:
@@ -57,8 +73,6 @@ class LearnedReward:
         self.net, self.model, self.config, self.safety_radius = net, model, config, safety_radius
 
     def __call__(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        from narrowpass.irl.loss import step_rewards
-
         return step_rewards(self.net, self.model, self.config, self.safety_radius, previous, positions, goals)
 
 
@@ -75,13 +89,49 @@ class TrueCostReward:
         return -(length + self.cost.per_robot_state_costs(self.model, traj[:, 1]))
 
 
+def swapped_reward_factory(reward: str, reward_checkpoint: str | Path = "") -> Callable[[CollisionModel, SimConfig], RewardFn]:
+    """``make(model, sim_config)``: the per-robot reward function that replaces the simulator's in a
+    world with collision model ``model``, for ``reward="true"`` (:class:`TrueCostReward`) or
+    ``"learned"`` (:class:`LearnedReward` of the IRL network at ``reward_checkpoint``, loaded once
+    here, so that every world of a mix of maps shares it)."""
+    if reward == "true":
+        cost = ExpertCost()
+        return lambda model, sim_config: TrueCostReward(cost, model)
+    if reward != "learned":
+        raise ConfigError("reward", f"only {' and '.join(map(repr, SWAPPED_REWARDS))} swap in a reward, got {reward!r}")
+    if not reward_checkpoint:
+        raise ConfigError("reward_checkpoint", "reward='learned' needs the IRL reward checkpoint")
+    net, irl_config = load_reward(reward_checkpoint)
+    return lambda model, sim_config: LearnedReward(net, model, sim_config, irl_config.safety_radius)
+
+
+def swapped_reward(reward: str, reward_checkpoint: str | Path, model: CollisionModel, sim_config: SimConfig) -> RewardFn:
+    """The per-robot reward function that replaces the simulator's (:func:`swapped_reward_factory`)."""
+    return swapped_reward_factory(reward, reward_checkpoint)(model, sim_config)
+
+
+def calibrated_goal_bonus(reward: str, reward_checkpoint: str | Path, demos: str | Path, gamma: float,
+                          margin: float = 1.5) -> float:
+    """:func:`arrival_bonus` of the swapped-in reward (:func:`swapped_reward`) on the demonstrations
+    ``demos`` at the discount ``gamma``: the goal bonus under which every demonstrated robot's
+    return beats standing still, times ``margin``; a :class:`~narrowpass.errors.ConfigError` on
+    ``goal_bonus`` names the file when it cannot be calibrated."""
+    ds = load_dataset(demos, load_observations=False)
+    cfg = ds.sim_config
+    fn = swapped_reward(reward, reward_checkpoint, CollisionModel(ds.grid, cfg.robot_size, cfg.margin), cfg)
+    try:
+        return arrival_bonus(fn, ds.episodes, cfg.goal_tolerance, gamma, margin, horizon=cfg.max_steps)
+    except ValueError as exc:
+        raise ConfigError("goal_bonus", f"cannot calibrate on {demos}: {exc}") from exc
+
+
 def world_steps(infos: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(previous_positions, positions, goals)``, each ``(W, 2, 2)``, of the worlds behind the slot ``infos``."""
     worlds = range(len(infos) // 2)
     return tuple(np.stack([infos[2 * w][key] for w in worlds]) for key in ("previous_positions", "positions", "goals"))
 
 
-def arrival_bonus(reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray], episodes: Iterable[Episode],
+def arrival_bonus(reward_fn: RewardFn, episodes: Iterable[Episode],
                   goal_tolerance: float, gamma: float, margin: float = 1.5, horizon: int | None = None) -> float:
     """The goal bonus under which every demonstrated robot's discounted return beats standing still.
 
@@ -90,7 +140,7 @@ def arrival_bonus(reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.n
     tolerance on the step with 0-based index ``T_i``, the return with bonus ``B`` is
     ``G_i + gamma^T_i B``, ``G_i = sum_{t < T} gamma^t r_t`` under ``reward_fn`` (including the
     steps it spends parked while the other robot still moves, as :class:`RewardSwapVecEnv` pays
-    them). Standing still, both robots at their starts, earns ``r_still`` every step; SB3
+    them). Standing still, both robots at their starts, earns ``r_still`` every step; the learner
     bootstraps the time limit, so its return is ``r_still / (1 - gamma)`` (``r_still * horizon``
     for ``gamma = 1``, which needs ``horizon``). Returns
     ``margin * max_i max(0, G_still_i - G_i) / gamma^T_i``. The potential-based geodesic shaping
@@ -128,18 +178,14 @@ def arrival_bonus(reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.n
 class RewardSwapVecEnv(VecEnvWrapper):
     """Replace the slots' rewards by ``reward_fn`` of their world's step (module docstring)."""
 
-    def __init__(self, venv: VecEnv, reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
-                 goal_bonus: float = 0.0, time_penalty: float = 0.0) -> None:
+    def __init__(self, venv: VecEnv, reward_fn: RewardFn, goal_bonus: float = 0.0, time_penalty: float = 0.0) -> None:
         super().__init__(venv)
         self.reward_fn = reward_fn
         self.goal_bonus = float(goal_bonus)
         self.time_penalty = float(time_penalty)
-        self.goal_tolerance = venv.get_attr("sim")[0].config.goal_tolerance
+        self.goal_tolerance = venv.sim.config.goal_tolerance
 
-    def reset(self) -> VecEnvObs:
-        return self.venv.reset()
-
-    def step_wait(self) -> VecEnvStepReturn:
+    def step_wait(self) -> StepReturn:
         obs, env_rewards, dones, infos = self.venv.step_wait()
         prev, pos, goals = world_steps(infos)
         r = self.reward_fn(prev, pos, goals).reshape(-1)
@@ -165,15 +211,12 @@ class GeodesicShaping(VecEnvWrapper):
                  geodesic: GeodesicDistance | None = None) -> None:
         super().__init__(venv)
         if geodesic is None:  # the real robot's exact lattice
-            sim = venv.get_attr("sim")[0]
+            sim = venv.sim
             geodesic = GeodesicDistance(CollisionModel(sim.grid, sim.config.robot_size, sim.config.margin), step)
         self.distance = geodesic
         self.weight = float(weight)
 
-    def reset(self) -> VecEnvObs:
-        return self.venv.reset()
-
-    def step_wait(self) -> VecEnvStepReturn:
+    def step_wait(self) -> StepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         prev, pos, goals = (a.reshape(-1, 2) for a in world_steps(infos))
         shaping = self.weight * (self.distance(prev, goals) - self.distance(pos, goals))
@@ -181,3 +224,32 @@ class GeodesicShaping(VecEnvWrapper):
         for k, info in enumerate(infos):
             info["shaping"] = float(shaping[k])
         return obs, (rewards + shaping).astype(np.float32), dones, infos
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """What a :class:`RewardHook` sees of a finished rollout of ``T`` steps of ``n`` slots."""
+
+    log_pi: np.ndarray  # (T, n) log pi of each slot's action, as sampled
+    live: np.ndarray  # (T, n) bool: the slot's robot was still on its way (not parked)
+    policy: torch.nn.Module  # the policy that sampled it, not updated since
+
+
+class RewardHook(Protocol):
+    """A reward learned alongside the policy (module docstring): GAIL's and AIRL's discriminators."""
+
+    def reward(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """``(W, 2)`` rewards of the world steps ``previous -> positions`` as they are taken (a :data:`RewardFn`)."""
+
+    def relabel(self, rollout: Rollout) -> tuple[np.ndarray | None, dict]:
+        """After the rollout, before its advantages: ``(T, n)`` rewards to add to it (``None``: none)
+        and statistics for the learning curve."""
+
+    def state(self) -> dict:
+        """Everything an exact resume needs (tensors, numbers and strings)."""
+
+    def set_state(self, state: dict) -> None:
+        """Restore a :meth:`state`."""
+
+    def write_outputs(self, out: Path, meta: dict) -> None:
+        """Write what the run leaves besides the policy into the folder ``out`` (e.g. a reward checkpoint)."""

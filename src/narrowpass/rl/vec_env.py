@@ -1,17 +1,21 @@
-"""A Stable-Baselines3 ``VecEnv`` with one slot per robot over :class:`~narrowpass.sim.TwoRobotSim`.
+"""A vectorized environment with one slot per robot over :class:`~narrowpass.sim.TwoRobotSim`.
 
 ``num_worlds`` two-robot worlds are stepped together; slot ``2 w + i`` is robot ``i`` of world
 ``w``, so one shared policy acts for every robot on its own observation (parameter sharing,
-decentralized execution). SuperSuit's vectorization is not used: it cannot be seeded through SB3
-and never sets ``TimeLimit.truncated`` (``shared/PITFALLS.md``).
+decentralized execution). The interface is Stable-Baselines3's ``VecEnv`` one (:class:`VecEnv`:
+``reset() -> obs``, ``step(actions) -> (obs, rewards, dones, infos)``, an auto-reset that puts the
+last observation in ``info["terminal_observation"]`` and sets ``TimeLimit.truncated``), without
+importing it: :func:`narrowpass.rl.sb3.sb3_vec_env` hands any of these environments to
+Stable-Baselines3. SuperSuit's vectorization is not used: it cannot be seeded through SB3 and never
+sets ``TimeLimit.truncated`` (``shared/PITFALLS.md``).
 
 Spaces (per slot)
     observation ``Dict(image=Box(0, 255, (4, P, P), uint8), goal=Box((3,), float32))`` - the
     robot's own view (``P = config.view_pixels``: 100, 50 or 25, :mod:`narrowpass.sim`) and goal
-    vector (:func:`narrowpass.envs.pettingzoo.robot_observation_space`),
-    with ``proprioception=True`` also ``motion`` (:attr:`narrowpass.sim.TwoRobotSim.motion`);
-    action ``Box(-1, 1, (2,), float32)``, a velocity in units of ``vmax`` (a tanh-squashed policy
-    covers it exactly; values outside are clipped by the simulator).
+    vector (:func:`narrowpass.envs.pettingzoo.robot_observation_space`; with ``guidance=True`` the
+    goal is ``(5,)``, the robot's own guidance direction appended);
+    action ``Box(-1, 1, (2,), float32)``, a velocity in units of ``vmax`` (values outside are
+    clipped by the simulator).
 Episodes
     A world's episode ends for both of its slots at once: when both robots are at their goals
     (``absorbing_goal``: a robot that arrives first is parked, gets reward 0 and its actions have
@@ -51,7 +55,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from narrowpass.actions import ActionSet, valid_action_mask
 from narrowpass.envs.pettingzoo import robot_observation_space
@@ -65,34 +68,71 @@ if TYPE_CHECKING:
     from collections.abc import Iterable
     from pathlib import Path
 
-    import gymnasium as gym
-    from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices
-
     from narrowpass.demos.dataset import DemoDataset
     from narrowpass.demos.dataset import Episode as DemoEpisode
     from narrowpass.problems import MapSource
     from narrowpass.rollout import Episode as RolloutEpisode
 
+SCENARIO_MIXES = {"swap": ("swap",), "follow": ("follow",), "both": ("swap", "follow"), "random": ("random",)}
+"""Names of the training scenario mixes (``FastPPOConfig.scenario``) and the scenarios each episode draws from."""
 
-class InProcessVecEnv(VecEnv):
-    """SB3's ``VecEnv`` for environments that step every slot in this process: attributes and
-    methods are this object's own, whatever the indices."""
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
-                   **method_kwargs: Any) -> list[Any]:
-        return [getattr(self, method_name)(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
-        return [False for _ in self._get_indices(indices)]
+StepReturn = tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]
+"""``(observations, rewards (n,), dones (n,), infos)`` of one step of ``n`` slots."""
 
 
-class RobotSlotVecEnv(InProcessVecEnv):
+class VecEnv:
+    """``num_envs`` slots stepped together, every slot in this process (module docstring).
+
+    Subclasses set ``num_envs``, ``observation_space`` and ``action_space`` (one slot's) and
+    implement :meth:`reset`, :meth:`step_async` and :meth:`step_wait`."""
+
+    num_envs: int
+    observation_space: spaces.Space
+    action_space: spaces.Space
+
+    def reset(self) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def step_async(self, actions: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def step_wait(self) -> StepReturn:
+        raise NotImplementedError
+
+    def step(self, actions: np.ndarray) -> StepReturn:
+        self.step_async(actions)
+        return self.step_wait()
+
+    def close(self) -> None:
+        pass
+
+
+class VecEnvWrapper(VecEnv):
+    """A :class:`VecEnv` around ``venv`` that changes what :meth:`step_wait` returns; attributes it does
+    not have are ``venv``'s (as ``sim``, ``action_masks`` or ``live`` of a :class:`RobotSlotVecEnv`)."""
+
+    def __init__(self, venv: VecEnv) -> None:
+        self.venv = venv
+        self.num_envs = venv.num_envs
+        self.observation_space = venv.observation_space
+        self.action_space = venv.action_space
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "venv":  # not set yet (during unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.venv, name)
+
+    def reset(self) -> dict[str, np.ndarray]:
+        return self.venv.reset()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self.venv.step_async(actions)
+
+    def close(self) -> None:
+        self.venv.close()
+
+
+class RobotSlotVecEnv(VecEnv):
     """``2 * num_worlds`` robot slots over ``num_worlds`` two-robot worlds (see the module docstring)."""
 
     def __init__(self, map: MapSource = "narrow_passage", scenario: str | Scenario | Sequence[str | Scenario] = "swap",
@@ -100,7 +140,7 @@ class RobotSlotVecEnv(InProcessVecEnv):
                  num_worlds: int = 4, seed: int = 0, problems: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
                  map_kwargs: dict[str, Any] | None = None,
                  reset_states: Sequence[tuple[np.ndarray, np.ndarray]] | None = None, reset_state_prob: float = 0.0,
-                 proprioception: bool = False, guidance: bool = False, scaled_limit: bool = False) -> None:
+                 guidance: bool = False, scaled_limit: bool = False) -> None:
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ConfigError("num_worlds", f"must be a positive integer, got {num_worlds!r}")
         if not (isinstance(reset_state_prob, (int, float)) and not isinstance(reset_state_prob, bool)
@@ -129,15 +169,15 @@ class RobotSlotVecEnv(InProcessVecEnv):
             self._check_reset_states()
         self.reset_state_prob = float(reset_state_prob)
         self._demo_start = np.zeros(num_worlds, dtype=bool)
-        self.proprioception = bool(proprioception)
         self.guidance = bool(guidance)
         self.scaled_limit = bool(scaled_limit)
         needs_field = self.guidance or self.scaled_limit or any(isinstance(s, CrossingScenario) for s in self.scenarios)
         self.geodesic = guidance_distance(self.sim.collision_model) if needs_field else None
         self._limit = np.full(num_worlds, config.max_steps, dtype=np.int64)
-        obs_space = robot_observation_space(config, float(np.hypot(*grid.size_m)), self.proprioception, self.guidance)
-        self.render_mode = None
-        super().__init__(2 * num_worlds, obs_space, spaces.Box(-1.0, 1.0, (2,), dtype=np.float32))
+        obs_space = robot_observation_space(config, float(np.hypot(*grid.size_m)), self.guidance)
+        self.num_envs = 2 * num_worlds
+        self.observation_space = obs_space
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self._seed = int(seed)
         self._episode = np.zeros(num_worlds, dtype=np.int64)
         self._next_problem = 0
@@ -198,11 +238,8 @@ class RobotSlotVecEnv(InProcessVecEnv):
         else:
             self.sim.observe(self._images, self._goal)
         n = self.num_envs
-        obs = {"image": self._images.reshape(n, *self._images.shape[2:]).copy(),
-               "goal": self._goal.reshape(n, self._goal.shape[-1]).copy()}
-        if self.proprioception:
-            obs["motion"] = self.sim.motion.reshape(n, 3)  # computed afresh on each access
-        return obs
+        return {"image": self._images.reshape(n, *self._images.shape[2:]).copy(),
+                "goal": self._goal.reshape(n, self._goal.shape[-1]).copy()}
 
     # --- VecEnv API ---------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[None | int]:
@@ -214,14 +251,13 @@ class RobotSlotVecEnv(InProcessVecEnv):
     def reset(self) -> dict[str, np.ndarray]:
         for w in range(self.num_worlds):
             self._reset_world(w)
-        self.reset_infos = [{} for _ in range(self.num_envs)]
         return self._observe()
 
     def step_async(self, actions: np.ndarray) -> None:
         a = np.asarray(actions, dtype=np.float64).reshape(self.num_worlds, 2, 2)
         self._actions = a * self.sim.config.vmax
 
-    def step_wait(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]:
+    def step_wait(self) -> StepReturn:
         sim = self.sim
         prev = sim.positions.copy()
         out = sim.step(self._actions)
@@ -260,9 +296,6 @@ class RobotSlotVecEnv(InProcessVecEnv):
                                            "demo_start": bool(self._demo_start[w])}
                 self._reset_world(int(w))
         return self._observe(), rewards, dones, infos
-
-    def close(self) -> None:
-        pass
 
     def action_masks(self, actions: ActionSet, other: str = "any") -> np.ndarray:
         """``bool (num_envs, K)``: each slot's own valid actions of ``actions`` (in units of ``vmax``) from
