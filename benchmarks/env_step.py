@@ -27,10 +27,10 @@ import time
 import numpy as np
 
 from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
-from narrowpass.geometry import CollisionModel
 from narrowpass.maps import narrow_passage
-from narrowpass.scenarios import narrow_passage_scenario, sample_problem
-from narrowpass.sim import SimConfig, TwoRobotSim
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.scenarios import narrow_passage_scenario, sample_problem
+from narrowpass.world.sim import SimConfig, TwoRobotSim
 
 TARGET_JOINT_STEPS = 20_000
 

@@ -3,7 +3,7 @@
 
 Groups of queries (``--instances`` per map; on generated and MovingAI maps query ``i`` is a
 ``swap`` crossing for even ``i`` and a ``follow`` crossing for odd ``i``,
-:class:`narrowpass.scenarios.CrossingScenario`):
+:class:`narrowpass.world.scenarios.CrossingScenario`):
 
 * ``reference``: the reference map, its own ``swap``/``follow`` boxes, the fixed 400-step limit;
 * ``generated``: ``--maps`` generated maps from seeds ``1,000,000 + k`` (training draws seeds
@@ -17,7 +17,7 @@ Groups of queries (``--instances`` per map; on generated and MovingAI maps query
 Every method answers every query with ``--budget`` seconds: each ``--policy NAME=CHECKPOINT``
 (its own mask, nothing central; on maps other than the reference its step limit scales with the
 problem) and the planners. The table gives success, the median of the summed path length over the
-robots' own shortest paths (:func:`narrowpass.evaluate.geodesic_reference`), and the median time
+robots' own shortest paths (:func:`narrowpass.pipelines.evaluate.geodesic_reference`), and the median time
 per query. Rows are saved per group as they finish (``<out>/generalization.json``), so a run that
 is stopped resumes; ``--methods`` runs a subset (run them in separate processes with their own
 ``--out``, and ``--report --inputs A.json B.json`` merges them). ``--scaling`` runs the scaling
@@ -61,7 +61,7 @@ SCALING_SIZES = [(10.0, 7.0, 1), (15.0, 10.5, 1), (20.0, 14.0, 2), (25.0, 17.5, 
 
 def alternating_problems(map_: object, scenarios: tuple[str, ...], n: int, first_seed: int, map_kwargs: dict | None = None):
     """``n`` queries, query ``i`` of scenario ``scenarios[i % len]`` drawn with seed ``first_seed + i``."""
-    from narrowpass.evaluate import held_out_problems
+    from narrowpass.pipelines.evaluate import held_out_problems
 
     return [held_out_problems(scenarios[i % len(scenarios)], 1, first_seed + i, map_, map_kwargs)[0] for i in range(n)]
 
@@ -70,7 +70,7 @@ def groups(args: argparse.Namespace) -> dict[str, list]:
     """Query groups: name -> list of (map label, problems, scaled step limit)."""
     out: dict[str, list] = {"reference": [("narrow_passage", alternating_problems("narrow_passage", ("swap", "follow"),
                                                                                     args.instances, 400_000), False)]}
-    from narrowpass.maps.generate import generate_map
+    from narrowpass.world.generated_maps import generate_map
 
     grids = [generate_map(HELD_OUT_MAPS + k).grid for k in range(args.maps)]
     out["generated"] = [(g.name, alternating_problems(g, ("swap", "follow"), args.instances, 400_000), True)
@@ -82,7 +82,7 @@ def groups(args: argparse.Namespace) -> dict[str, list]:
 
 
 def scaling_groups(args: argparse.Namespace) -> dict[str, list]:
-    from narrowpass.maps.generate import MapGeneratorConfig, generate_map
+    from narrowpass.world.generated_maps import MapGeneratorConfig, generate_map
 
     out = {}
     for n, (w, h, walls) in enumerate(SCALING_SIZES):
@@ -113,7 +113,7 @@ def make_method(name: str, policies: dict[str, str], scaled: bool):
 def run(args: argparse.Namespace, query_groups: dict[str, list], out_file: Path) -> dict:
     import torch
 
-    from narrowpass.evaluate import evaluate_method, geodesic_reference
+    from narrowpass.pipelines.evaluate import evaluate_method, geodesic_reference
 
     torch.set_num_threads(1)
     policies = dict(p.split("=", 1) for p in args.policy)
@@ -228,7 +228,7 @@ def sheet(path: Path, seeds: list[int]) -> None:
     import matplotlib.pyplot as plt
 
     from narrowpass.envs.render import plot_scene, save_figure
-    from narrowpass.maps.generate import generate_map
+    from narrowpass.world.generated_maps import generate_map
 
     cols = 4
     rows = math.ceil(len(seeds) / cols)

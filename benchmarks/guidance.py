@@ -31,10 +31,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
     args = ap.parse_args()
-    from narrowpass.geodesic import GUIDE_SLACK, GUIDE_STEP, GeodesicDistance
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.maps.generate import MapGeneratorConfig, generate_map
-    from narrowpass.scenarios import single_lane_cells
+    from narrowpass.world.generated_maps import MapGeneratorConfig, generate_map
+    from narrowpass.world.geodesic import GUIDE_SLACK, GUIDE_STEP, GeodesicDistance
+    from narrowpass.world.geometry import CollisionModel
+    from narrowpass.world.scenarios import single_lane_cells
 
     cfg = MapGeneratorConfig(width=(30.0, 30.0), height=(21.0, 21.0), walls=(3, 3), passages_per_wall=(2, 3),
                              thickness=(1.0, 3.0))

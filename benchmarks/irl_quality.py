@@ -141,10 +141,9 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     """Train the chosen estimators and write the validation tables."""
     import torch
 
-    from narrowpass.demos.expert import ExpertConfig
+    from narrowpass.core.fileio import atomic_write_bytes
     from narrowpass.envs.render import save_figure
-    from narrowpass.fileio import atomic_write_bytes
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.experts.expert import ExpertConfig
     from narrowpass.irl.checkpoint import load_checkpoint
     from narrowpass.irl.config import IRLConfig
     from narrowpass.irl.evaluate import format_rows, true_reward_network, validation_rows
@@ -154,6 +153,7 @@ def _compare(args, ds, base, problems, chosen, t_build, t_update) -> None:
     from narrowpass.irl.networks import reward_network
     from narrowpass.irl.plots import plot_additive_terms, plot_reward
     from narrowpass.irl.samples import build_problems
+    from narrowpass.world.geometry import CollisionModel
 
     out = Path(args.out)
     n = len(ds)

@@ -166,7 +166,8 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from narrowpass.evaluate import (
+    from narrowpass.core.fileio import atomic_write_bytes
+    from narrowpass.pipelines.evaluate import (
         cached_expert_reference,
         evaluate_method,
         format_summary,
@@ -174,7 +175,6 @@ def main() -> None:
         summarize,
         time_to_reach,
     )
-    from narrowpass.fileio import atomic_write_bytes
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

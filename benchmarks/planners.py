@@ -58,10 +58,10 @@ from pathlib import Path
 
 import numpy as np
 
-from narrowpass.evaluate import held_out_problems
-from narrowpass.fileio import atomic_write_bytes
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.fileio import atomic_write_bytes
+from narrowpass.pipelines.evaluate import held_out_problems
 from narrowpass.planning import PlanningProblem, make_planner
+from narrowpass.world.geometry import CollisionModel
 
 DEFAULT_PLANNERS = ["rrtconnect", "rrt", "rrtstar", "prioritized", "astar", "mstar",
                     "ompl-rrtconnect", "ompl-rrtstar", "ompl-bitstar"]
@@ -204,8 +204,7 @@ def astar_scaling(n_instances: int, budget: float) -> None:
 def _clear_map_caches() -> None:
     """Empty the per-map caches (reachability, search and guidance lattices), so that the next
     query pays its map's whole preparation."""
-    from narrowpass import geodesic, reachability
-    from narrowpass.planning import lattice
+    from narrowpass.world import geodesic, lattice, reachability
 
     reachability._CACHE.clear()
     lattice._LATTICES.clear()

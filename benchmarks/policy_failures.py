@@ -1,7 +1,7 @@
 """Where and why a policy fails on the held-out queries (issue: PPO / learning vs planning).
 
 Runs ``narrowpass evaluate``'s protocol for one policy (the same seeded queries and, per query,
-the same seed as :func:`narrowpass.evaluate.evaluate_method`) and, for every query it does not
+the same seed as :func:`narrowpass.pipelines.evaluate.evaluate_method`) and, for every query it does not
 solve, says where each robot that missed its goal ended - start room, left corridor, chamber,
 right corridor, goal room - and which moves the simulator refused it (obstacle / wall / robot).
 A robot in the chamber whose footprint ends within 0.1 m of a corridor's mouth, with its centre
@@ -73,11 +73,11 @@ def main() -> None:
     torch.set_num_threads(1)
     from tqdm import tqdm
 
-    from narrowpass.evaluate import held_out_problems
-    from narrowpass.geometry import CollisionModel
     from narrowpass.maps.builtin import NarrowPassageSpec
-    from narrowpass.rl.policy_planner import PolicyPlanner
-    from narrowpass.sim import SimConfig
+    from narrowpass.pipelines.evaluate import held_out_problems
+    from narrowpass.pipelines.policy_planner import PolicyPlanner
+    from narrowpass.world.geometry import CollisionModel
+    from narrowpass.world.sim import SimConfig
 
     spec = NarrowPassageSpec()
     problems = held_out_problems(args.scenario, args.instances, args.first_seed)
@@ -115,7 +115,7 @@ def main() -> None:
     for kind, n in kinds.most_common():
         print(f"  {n:3d}  most of their refused moves: {kind}")
     if args.out:
-        from narrowpass.fileio import atomic_write_bytes
+        from narrowpass.core.fileio import atomic_write_bytes
 
         report = {"scenario": args.scenario, "instances": args.instances, "solved": solved, "band": band,
                   "params": params, "policy": args.policy, "failures": findings}

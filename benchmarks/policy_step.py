@@ -1,6 +1,6 @@
 """Where a policy query's time goes (issue: PPO / learning vs planning).
 
-One step of the policy planner (:mod:`narrowpass.rl.policy_planner`) with a masked policy (the
+One step of the policy planner (:mod:`narrowpass.pipelines.policy_planner`) with a masked policy (the
 fast learner's, the shipped one): render both 25 x 25 views, both robots' own valid-action masks,
 the NumPy forward pass (and torch's, for comparison), drawing the actions, the simulator step, and
 the whole step as the planner runs it, in microseconds per step (one torch thread, best of three
@@ -54,8 +54,8 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from narrowpass.evaluate import held_out_problems
-    from narrowpass.rl.policy_planner import DEFAULT_POLICY
+    from narrowpass.pipelines.evaluate import held_out_problems
+    from narrowpass.pipelines.policy_planner import DEFAULT_POLICY
 
     masked_step(held_out_problems("swap", 1)[0], args.policy or DEFAULT_POLICY, args.seconds, args.steps)
 
@@ -64,9 +64,9 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
     """The parts of one step of a masked policy (module docstring), in µs, and their sum."""
     import torch
 
-    from narrowpass.actions import valid_action_mask
     from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
-    from narrowpass.sim import SimConfig, TwoRobotSim
+    from narrowpass.world.actions import valid_action_mask
+    from narrowpass.world.sim import SimConfig, TwoRobotSim
 
     policy, _ = load_masked_policy(checkpoint)
     controller = MaskedPolicyController(policy)
@@ -78,7 +78,7 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
     images, goal3, goal = np.empty((1, 2, 4, p, p), np.uint8), np.empty((1, 2, 3), np.float32), np.zeros((1, 2, g), np.float32)
     geodesic = None
     if policy.config.guidance:  # each robot's own guidance direction (the map's lattice is built here, outside the step)
-        from narrowpass.geodesic import guidance_distance
+        from narrowpass.world.geodesic import guidance_distance
 
         geodesic = guidance_distance(sim.collision_model)
 

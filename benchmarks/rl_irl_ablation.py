@@ -1,6 +1,6 @@
 """Is it the policy's rollouts? A control for the RL-IRL loop's reward updates (issue 19).
 
-The loop (``narrowpass rl-irl``, :mod:`narrowpass.rl.loop`) offers the expert, on each training
+The loop (``narrowpass rl-irl``, :mod:`narrowpass.pipelines.rl_irl_loop`) offers the expert, on each training
 problem where the policy's rollouts reached both goals, a set of those rollouts and planner
 draws, and refits the reward on the expert's choices. Part of any gain could come from the extra
 expert choices alone. This script replays a finished loop's reward updates with the same problems,
@@ -34,14 +34,14 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from narrowpass.demos import load_dataset
-    from narrowpass.demos.expert import ExpertConfig
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.experts.expert import ExpertConfig
     from narrowpass.irl.checkpoint import load_checkpoint, load_reward
     from narrowpass.irl.evaluate import validation_rows
     from narrowpass.irl.loss import ChoiceRecords, random_choice_sets
     from narrowpass.irl.maxent import train
     from narrowpass.irl.samples import build_problems, problem_features
-    from narrowpass.rl.loop import _ROLLOUT_KEYS, _load_round_file, expert_choices, spearman_with_rollouts
+    from narrowpass.pipelines.rl_irl_loop import _ROLLOUT_KEYS, _load_round_file, expert_choices, spearman_with_rollouts
+    from narrowpass.world.geometry import CollisionModel
 
     loop = Path(args.loop)
     log = json.loads((loop / "loop.json").read_text())
@@ -86,7 +86,7 @@ def main() -> None:
         new = out / f"reward_{r}.pt"
         start = int(load_checkpoint(reward_path)["iteration"])
         if not new.exists():
-            from narrowpass.rl.loop import _start_from
+            from narrowpass.pipelines.rl_irl_loop import _start_from
 
             _start_from(reward_path, new)
         prev, _ = load_reward(reward_path)

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import narrowpass.errors
+import narrowpass.core.errors
 from narrowpass.cli import main
-from narrowpass.errors import (
+from narrowpass.core.errors import (
     ConfigError,
     InsufficientMemoryError,
     InvalidStateError,
@@ -27,17 +27,17 @@ from narrowpass.errors import (
     check_seed,
     format_bytes,
 )
-from narrowpass.geodesic import GeodesicDistance, geodesic_bytes, guidance_bytes, guidance_distance
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.parallel import LocalBackend
 from narrowpass.maps.builtin import narrow_passage
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.parallel import LocalBackend
-from narrowpass.planning.lattice import SearchLattice
-from narrowpass.planning.lattice import lattice_bytes as search_lattice_bytes
-from narrowpass.problems import check_map, draw_problem
-from narrowpass.reachability import PositionLattice, free_placement_fraction
-from narrowpass.reachability import lattice_bytes as position_lattice_bytes
-from narrowpass.scenarios import check_robot_fits
+from narrowpass.world.geodesic import GeodesicDistance, geodesic_bytes, guidance_bytes, guidance_distance
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.lattice import SearchLattice
+from narrowpass.world.lattice import lattice_bytes as search_lattice_bytes
+from narrowpass.world.problems import check_map, draw_problem
+from narrowpass.world.reachability import PositionLattice, free_placement_fraction
+from narrowpass.world.reachability import lattice_bytes as position_lattice_bytes
+from narrowpass.world.scenarios import check_robot_fits
 
 GIB = 1 << 30
 INPUTS = {  # the files a user hands in; each case runs in a folder holding only these
@@ -119,20 +119,20 @@ def user_folder(tmp_path, monkeypatch):
     work itself (planning, an episode, a chunk of demonstrations) refusing to start."""
     import importlib
 
-    import narrowpass.rollout
+    import narrowpass.envs.rollout
     from narrowpass.planning import Planner
 
     for name, text in INPUTS.items():
         (tmp_path / name).write_text(text)
     (tmp_path / "png.map").write_bytes(PNG_AS_MAP)
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(narrowpass.errors, "available_memory", lambda: GIB)
+    monkeypatch.setattr(narrowpass.core.errors, "available_memory", lambda: GIB)
 
     def work(*args, **kwargs):
         raise AssertionError("the work started before the bad input was refused")
 
     monkeypatch.setattr(Planner, "solve", work)
-    monkeypatch.setattr(narrowpass.rollout, "run_episode", work)
+    monkeypatch.setattr(narrowpass.envs.rollout, "run_episode", work)
     monkeypatch.setattr(importlib.import_module("narrowpass.demos.generate"), "generate_chunk", work)
     return tmp_path
 
@@ -262,7 +262,7 @@ def test_memory_estimates_bound_what_is_allocated_within_a_factor_of_two(grid):
 
 def test_a_lattice_too_large_for_the_memory_is_refused_before_it_is_allocated(monkeypatch):
     model = CollisionModel(OccupancyGrid(np.zeros((100, 100)), 1.0, name="hall"), 0.4)  # 100 m: 4000^2 nodes
-    monkeypatch.setattr(narrowpass.errors, "available_memory", lambda: 50 << 20)
+    monkeypatch.setattr(narrowpass.core.errors, "available_memory", lambda: 50 << 20)
     for build, words in ((lambda: PositionLattice(model), "the reachability lattice of map 'hall'"),
                          (lambda: SearchLattice(model, 0.02), "the search lattice of map 'hall'"),
                          (lambda: guidance_distance(model), "the geodesic distance (32 goals' fields")):
@@ -279,7 +279,7 @@ def test_check_memory_and_its_figures():
     with pytest.raises(InsufficientMemoryError, match=r"^a lattice: 47.7 GiB of memory needed, 1.5 GiB available$"):
         check_memory("a lattice", 47.7 * GIB, available=int(1.5 * GIB))
     assert [format_bytes(n) for n in (512, 2048, 11.6 * 2**40, 1.5e25)] == ["512 B", "2.0 KiB", "11.6 TiB", "1.5e+25 B"]
-    free = narrowpass.errors.available_memory()
+    free = narrowpass.core.errors.available_memory()
     assert free is None or free > 0
 
 

@@ -22,8 +22,8 @@ def _benchmark():
 
 
 def test_true_cost_is_the_length_in_the_open_and_more_near_a_wall():
-    from narrowpass.cost import ExpertCost
-    from narrowpass.evaluate import evaluate_method, format_summary, path_true_cost, summarize
+    from narrowpass.experts.cost import ExpertCost
+    from narrowpass.pipelines.evaluate import evaluate_method, format_summary, path_true_cost, summarize
 
     occupied = np.zeros((100, 100), dtype=bool)
     occupied[:, :3] = True  # a wall along x = 0 .. 0.3 m
@@ -82,7 +82,7 @@ def test_each_runs_environment_steps_and_wall_clock_come_from_its_own_record(tmp
 
 
 def test_the_expert_reference_cache_answers_fewer_queries_from_the_same_first_seed(tmp_path, monkeypatch):
-    import narrowpass.evaluate as ev
+    import narrowpass.pipelines.evaluate as ev
 
     (tmp_path / "expert_swap_7_5.json").write_text(json.dumps({"lengths": [1.0, 2.0, 3.0, 4.0, 5.0],
                                                                "costs": [1.5, 2.5, 3.5, 4.5, 5.5]}))

@@ -7,7 +7,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 from narrowpass.maps import NarrowPassageSpec, OccupancyGrid, load_movingai_map, narrow_passage
 
 

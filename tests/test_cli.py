@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from narrowpass.cli import main
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 
 
 def test_entry_point_help_lists_commands():
@@ -118,8 +118,8 @@ def test_irl_choice_estimator_additive_network_sample_cache_and_irl_eval(tmp_pat
 @pytest.mark.slow
 def test_plan_with_the_shipped_policy(tmp_path, capsys):
     pytest.importorskip("torch")
+    from narrowpass.pipelines.policy_planner import DEFAULT_POLICY
     from narrowpass.rl.masked_policy import load_masked_policy
-    from narrowpass.rl.policy_planner import DEFAULT_POLICY
 
     _, meta = load_masked_policy(DEFAULT_POLICY)
     assert meta["command"].startswith("narrowpass train") and meta["config"]["mask_rule"] == "any"
@@ -153,12 +153,12 @@ def test_evaluate_prints_the_table(capsys):
 
 
 def test_evaluate_checks_every_option_before_the_first_query(tmp_path, capsys, monkeypatch):
-    import narrowpass.evaluate
+    import narrowpass.pipelines.evaluate
 
     def no_queries(*args, **kwargs):
         raise AssertionError("queries ran before the options were checked")
 
-    monkeypatch.setattr(narrowpass.evaluate, "held_out_problems", no_queries)
+    monkeypatch.setattr(narrowpass.pipelines.evaluate, "held_out_problems", no_queries)
     for argv, message in [
         (["--methods", "rrtconnect,policy", "--policy", str(tmp_path / "missing.pt")], "missing.pt: file does not exist"),
         (["--methods", "rrtconnect,bogus"], "--methods: unknown method(s) ['bogus']"),
@@ -174,7 +174,7 @@ def test_evaluate_checks_every_option_before_the_first_query(tmp_path, capsys, m
 
 
 def test_summary_table_marks_medians_over_no_solved_query():
-    from narrowpass.evaluate import QueryResult, format_summary, summarize
+    from narrowpass.pipelines.evaluate import QueryResult, format_summary, summarize
 
     failed = QueryResult("policy", 0, False, 7, math.inf, math.inf, math.inf, 0.5, math.inf, [])
     table = format_summary([summarize([failed])])
@@ -351,12 +351,12 @@ def test_ctrl_c_in_demos_says_what_is_saved_and_how_to_resume(tmp_path, capsys, 
 
 
 def test_ctrl_c_in_any_command_is_one_line_and_exit_130(capsys, monkeypatch):
-    import narrowpass.evaluate
+    import narrowpass.pipelines.evaluate
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(narrowpass.evaluate, "held_out_problems", interrupted)
+    monkeypatch.setattr(narrowpass.pipelines.evaluate, "held_out_problems", interrupted)
     assert main(["evaluate", "--methods", "rrtconnect"]) == 130
     assert capsys.readouterr().err == "narrowpass evaluate: interrupted\n"
 
@@ -422,7 +422,7 @@ def test_bad_values_found_by_trying_every_command(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(argv)
         _one_error_line(capsys.readouterr().err, "must be a positive integer, got '0'")
-    from narrowpass.fileio import load_torch_file
+    from narrowpass.core.fileio import load_torch_file
 
     with pytest.raises(ConfigError, match="adir: is a folder, not a reward checkpoint file"):
         load_torch_file(folder, "reward checkpoint", lambda message: ConfigError("rewards", message))

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from narrowpass.actions import ActionSet
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.sim import SimConfig
+from narrowpass.world.actions import ActionSet
+from narrowpass.world.sim import SimConfig
 
 ACTIONS = ActionSet(5)
 
@@ -60,7 +60,7 @@ def test_no_label_from_a_plan_that_moves_a_parked_robot():
 
 
 def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(tiny_demos, tmp_path):
-    from narrowpass.errors import ConfigError
+    from narrowpass.core.errors import ConfigError
     from narrowpass.rl.dagger import DAggerConfig, DAggerStateError, train_dagger
     from narrowpass.rl.masked_policy import load_masked_policy
 

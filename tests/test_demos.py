@@ -15,22 +15,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from narrowpass.cost import ExpertCost
-from narrowpass.demos import (
-    DatasetError,
-    DemonstrationError,
-    ExpertConfig,
-    GenerationSpec,
-    boltzmann_probabilities,
-    generate,
-    load_dataset,
-    path_to_steps,
-    replay,
-)
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError
+from narrowpass.demos import DatasetError, GenerationSpec, generate, load_dataset
+from narrowpass.experts.convert import DemonstrationError, path_to_steps, replay
+from narrowpass.experts.cost import ExpertCost
+from narrowpass.experts.expert import ExpertConfig, boltzmann_probabilities
 from narrowpass.maps import narrow_passage
-from narrowpass.sim import SimConfig
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.sim import SimConfig
 
 FAST_EXPERT = ExpertConfig(candidates=2, time_budget=1.0, smoothing_rounds=5).to_dict()
 GRID = narrow_passage()
@@ -363,7 +355,7 @@ def test_version_1_files_without_checksums_load_with_a_warning(reference, tmp_pa
 
 
 def test_a_bad_map_or_backend_is_refused_before_the_parts_folder_is_written(tmp_path):
-    from narrowpass.errors import MapFormatError
+    from narrowpass.core.errors import MapFormatError
 
     out = tmp_path / "d.h5"
     with pytest.raises(MapFormatError, match="is a folder, not a map file"):
@@ -375,7 +367,7 @@ def test_a_bad_map_or_backend_is_refused_before_the_parts_folder_is_written(tmp_
 
 _SLEEPERS = textwrap.dedent("""
     import sys, time
-    from narrowpass.parallel import LocalBackend
+    from narrowpass.core.parallel import LocalBackend
     try:
         for _ in LocalBackend(2).imap_unordered(time.sleep, [60] * 4):
             pass
@@ -420,7 +412,7 @@ def test_ctrl_c_stops_local_workers_at_once_and_quietly():
 
 
 def test_an_error_in_a_worker_process_reaches_the_parent_as_itself(tmp_path):
-    from narrowpass.parallel import LocalBackend
+    from narrowpass.core.parallel import LocalBackend
 
     with pytest.raises(DatasetError, match="nope.h5: file does not exist") as info:
         list(LocalBackend(2).imap_unordered(load_dataset, [tmp_path / "nope.h5"]))

@@ -13,10 +13,10 @@ from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 from pettingzoo.utils import parallel_to_aec
 
 import narrowpass  # noqa: F401  (registers the Gymnasium id)
+from narrowpass.core.errors import ConfigError
 from narrowpass.envs.gymnasium import ENV_ID, NarrowPassEnv
 from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
-from narrowpass.errors import ConfigError
-from narrowpass.sim import SimConfig
+from narrowpass.world.sim import SimConfig
 
 SHARED_MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
 
@@ -242,7 +242,7 @@ def test_gymnasium_check_env_at_coarse_views(view_pixels):
 
 
 def test_coarse_env_observations_are_the_area_average_of_the_fine_ones():
-    from narrowpass.sim import area_average_view
+    from narrowpass.world.sim import area_average_view
 
     fine_env, coarse_env = (NarrowPassParallelEnv(scenario="follow", config=SimConfig(max_steps=60, view_pixels=p))
                             for p in (100, 25))
@@ -265,7 +265,7 @@ def test_coarse_env_observations_are_the_area_average_of_the_fine_ones():
 def test_vec_env_and_demonstration_rerendering_accept_view_pixels():
     from narrowpass.demos.dataset import DemoDataset, Episode
     from narrowpass.rl.vec_env import RobotSlotVecEnv
-    from narrowpass.sim import area_average_view
+    from narrowpass.world.sim import area_average_view
 
     fine_env = RobotSlotVecEnv(num_worlds=2, seed=4, config=SimConfig(view_pixels=100))
     coarse_env = RobotSlotVecEnv(num_worlds=2, seed=4, config=SimConfig(view_pixels=25))
@@ -324,10 +324,10 @@ def test_stable_baselines3_trains_ppo_on_the_robot_slot_env_through_the_adapter(
     import torch
     from stable_baselines3 import PPO
 
-    from narrowpass.actions import ActionSet
     from narrowpass.rl.reward import GeodesicShaping
     from narrowpass.rl.sb3 import SB3VecEnv, sb3_vec_env
     from narrowpass.rl.vec_env import RobotSlotVecEnv
+    from narrowpass.world.actions import ActionSet
 
     def train(seed):
         env = sb3_vec_env(GeodesicShaping(RobotSlotVecEnv(num_worlds=2, config=SimConfig(view_pixels=50, max_steps=20))))

@@ -1,5 +1,5 @@
-"""The one validation helper of configuration values (:func:`narrowpass.errors.check_number`,
-:func:`~narrowpass.errors.check_choice`) and the config classes that use it."""
+"""The one validation helper of configuration values (:func:`narrowpass.core.errors.check_number`,
+:func:`~narrowpass.core.errors.check_choice`) and the config classes that use it."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from narrowpass.cost import ExpertCost
-from narrowpass.demos.expert import ExpertConfig
-from narrowpass.errors import ConfigError, check_choice, check_number
+from narrowpass.core.errors import ConfigError, check_choice, check_number
+from narrowpass.experts.cost import ExpertCost
+from narrowpass.experts.expert import ExpertConfig
 from narrowpass.irl.config import IRLConfig
-from narrowpass.sim import RewardConfig, SimConfig
+from narrowpass.world.sim import RewardConfig, SimConfig
 
 
 @pytest.mark.parametrize("value,kwargs", [

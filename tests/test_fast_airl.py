@@ -11,13 +11,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from narrowpass.errors import ConfigError  # noqa: E402
-from narrowpass.geometry import CollisionModel  # noqa: E402
+from narrowpass.core.errors import ConfigError  # noqa: E402
 from narrowpass.irl.features import step_features  # noqa: E402
 from narrowpass.rl.adversarial import DiscriminatorConfig  # noqa: E402
 from narrowpass.rl.airl import AIRLReward  # noqa: E402
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, masked_log_probs  # noqa: E402
 from narrowpass.rl.reward import Rollout  # noqa: E402
+from narrowpass.world.geometry import CollisionModel  # noqa: E402
 
 
 def _airl(tiny_demos, guidance=True, **kw):

@@ -16,9 +16,7 @@ from hypothesis import strategies as st
 
 torch = pytest.importorskip("torch")
 
-from narrowpass.actions import ActionSet, valid_action_mask  # noqa: E402
-from narrowpass.errors import ConfigError  # noqa: E402
-from narrowpass.geometry import CollisionModel  # noqa: E402
+from narrowpass.core.errors import ConfigError  # noqa: E402
 from narrowpass.maps import narrow_passage  # noqa: E402
 from narrowpass.maps.grid import OccupancyGrid  # noqa: E402
 from narrowpass.rl.masked_policy import (  # noqa: E402
@@ -31,7 +29,9 @@ from narrowpass.rl.masked_policy import (  # noqa: E402
     masked_log_probs,
     save_masked_policy,
 )
-from narrowpass.sim import COLLISION_NONE, SimConfig, TwoRobotSim  # noqa: E402
+from narrowpass.world.actions import ActionSet, valid_action_mask  # noqa: E402
+from narrowpass.world.geometry import CollisionModel  # noqa: E402
+from narrowpass.world.sim import COLLISION_NONE, SimConfig, TwoRobotSim  # noqa: E402
 
 GRID = narrow_passage()
 MODEL = CollisionModel(GRID, 0.4)
@@ -200,7 +200,7 @@ def test_numpy_forward_pass_gives_the_torch_models_logits(encoder, pixels):
         policy.actor[-1].weight.normal_()
     sim = TwoRobotSim(GRID, SimConfig(view_pixels=pixels), num_envs=3)
     rng = np.random.default_rng(0)
-    from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+    from narrowpass.world.scenarios import narrow_passage_scenario, sample_problem
 
     for w in range(3):
         sim.reset(*sample_problem(MODEL, narrow_passage_scenario("swap"), rng), env_index=w)
@@ -424,7 +424,7 @@ def test_ctrl_c_writes_a_checkpoint_that_resumes_exactly(tmp_path, monkeypatch, 
     checkpoint was due), Interrupted says where; the rerun goes on as if never stopped."""
     import signal
 
-    from narrowpass.errors import Interrupted
+    from narrowpass.core.errors import Interrupted
     from narrowpass.rl.fast_ppo import train_fast_ppo
     from narrowpass.rl.vec_env import RobotSlotVecEnv
 
@@ -449,7 +449,7 @@ def test_ctrl_c_writes_a_checkpoint_that_resumes_exactly(tmp_path, monkeypatch, 
 
 
 def test_a_second_ctrl_c_stops_training_at_once(tmp_path, monkeypatch):
-    from narrowpass.errors import Interrupted
+    from narrowpass.core.errors import Interrupted
     from narrowpass.rl.fast_ppo import train_fast_ppo
     from narrowpass.rl.vec_env import RobotSlotVecEnv
 
@@ -567,10 +567,11 @@ def test_behaviour_cloning_on_several_datasets_clones_all_their_demonstrations(t
     from dataclasses import replace
 
     from narrowpass.cli import main
-    from narrowpass.demos import ExpertConfig, GenerationSpec, generate, load_dataset, load_datasets
+    from narrowpass.demos import GenerationSpec, generate, load_dataset, load_datasets
     from narrowpass.demos.dataset import sim_config_to_dict
+    from narrowpass.experts.expert import ExpertConfig
     from narrowpass.rl.bc import masked_demonstration_steps
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.sim import SimConfig
 
     ds, swap = tiny_demos
     follow = tmp_path / "follow.h5"
@@ -599,9 +600,7 @@ def test_behaviour_cloning_on_several_datasets_clones_all_their_demonstrations(t
 
 def test_the_masked_policy_plans_as_the_policy_method(tmp_path):
     from narrowpass.planning import PlanningProblem, make_planner
-    from narrowpass.rl import register_planners
 
-    register_planners()
     path = tmp_path / "p.pt"
     save_masked_policy(path, MaskedPolicy(MaskedPolicyConfig()), {})
     problem = PlanningProblem(GRID, np.array([[1.0, 3.5], [9.0, 3.5]]), np.array([[9.0, 3.5], [1.0, 3.5]]))
@@ -665,7 +664,8 @@ def test_fast_learner_resets_to_demonstration_states(tmp_path):
     """``demo_resets=1``: every world's episode starts from a state along the demonstrations
     (flagged as such), drawn from the seeded per-world stream; the option needs demonstrations and
     the reference map."""
-    from narrowpass.demos import ExpertConfig, GenerationSpec, generate
+    from narrowpass.demos import GenerationSpec, generate
+    from narrowpass.experts.expert import ExpertConfig
     from narrowpass.rl.fast_ppo import FastPPOConfig, make_training_env
     from narrowpass.rl.vec_env import demonstration_states
 

@@ -12,13 +12,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from narrowpass.errors import ConfigError  # noqa: E402
-from narrowpass.geometry import CollisionModel  # noqa: E402
+from narrowpass.core.errors import ConfigError  # noqa: E402
 from narrowpass.irl.features import FEATURE_NAMES, robot_features  # noqa: E402
 from narrowpass.rl.adversarial import DiscriminatorConfig  # noqa: E402
 from narrowpass.rl.airl import AIRLReward  # noqa: E402
 from narrowpass.rl.gail import GAILReward, expert_step_features  # noqa: E402
 from narrowpass.rl.reward import Rollout  # noqa: E402
+from narrowpass.world.geometry import CollisionModel  # noqa: E402
 
 HOOKS = {"gail": GAILReward.for_training, "airl": AIRLReward.for_training}
 

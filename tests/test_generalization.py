@@ -14,13 +14,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from narrowpass.errors import ConfigError, InvalidStateError
-from narrowpass.geodesic import GeodesicDistance, guidance_distance
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError, InvalidStateError
 from narrowpass.maps import narrow_passage
-from narrowpass.maps.generate import MapGeneratorConfig, check_generated_map, generate_map
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.scenarios import CrossingScenario, sample_problem, scaled_step_limit
+from narrowpass.world.generated_maps import MapGeneratorConfig, check_generated_map, generate_map
+from narrowpass.world.geodesic import GeodesicDistance, guidance_distance
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.scenarios import CrossingScenario, sample_problem, scaled_step_limit
 
 SEEDS = [0, 3, 6, 11]
 
@@ -144,7 +144,7 @@ def test_crossing_problems_on_a_generated_map(name):
     partner_start, partner_goal = (goals[0], starts[0]) if name == "swap" else (starts[0], goals[0])
     assert np.abs(starts[1] - partner_start).max() <= sc.partner_radius + 1e-9
     assert np.abs(goals[1] - partner_goal).max() <= sc.partner_radius + 1e-9
-    from narrowpass.reachability import surely_reachable
+    from narrowpass.world.reachability import surely_reachable
 
     assert all(surely_reachable(model, starts[i], goals[i]) for i in range(2))
 
@@ -168,7 +168,7 @@ torch = pytest.importorskip("torch")
 
 def test_guided_observations_and_the_scaled_limit_in_the_vec_env():
     from narrowpass.rl.vec_env import RobotSlotVecEnv
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.sim import SimConfig
 
     grid = generate_map(6).grid
     env = RobotSlotVecEnv(map=grid, scenario=("swap", "follow"), config=SimConfig(view_pixels=25, max_steps=10**9),
@@ -188,14 +188,14 @@ def test_guided_observations_and_the_scaled_limit_in_the_vec_env():
 
 def _mix_env(seed=0, **kw):
     from narrowpass.rl.map_mix import MapMix, MapMixVecEnv
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.sim import SimConfig
 
     mix = MapMix(seeds=(3, 7), reference_fraction=0.5, episodes_per_map=1)
     return MapMixVecEnv(mix, SimConfig(view_pixels=25, max_steps=40), num_worlds=3, seed=seed, **kw)
 
 
 def _rollout(env, steps, rng_seed=0):
-    from narrowpass.actions import ActionSet
+    from narrowpass.world.actions import ActionSet
 
     acts = ActionSet(5)
     rng = np.random.default_rng(rng_seed)
@@ -257,7 +257,6 @@ def test_fast_ppo_across_maps_trains_resumes_and_plans(tmp_path):
     from dataclasses import replace
 
     from narrowpass.planning import PlanningProblem, make_planner
-    from narrowpass.rl import register_planners
     from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
     from narrowpass.rl.map_mix import MapMix
     from narrowpass.rl.masked_policy import MaskedPolicyConfig, load_masked_policy
@@ -273,7 +272,6 @@ def test_fast_ppo_across_maps_trains_resumes_and_plans(tmp_path):
     assert a.config.guidance
     for k, v in a.state_dict().items():
         assert torch.equal(v, b.state_dict()[k]), k
-    register_planners()
     grid = generate_map(6).grid
     problem = PlanningProblem(grid, *sample_problem(CollisionModel(grid, 0.4), CrossingScenario("swap"),
                                                     np.random.default_rng(0)))
@@ -300,7 +298,7 @@ def test_evaluate_on_a_generated_map_from_the_command_line(capsys):
 def test_prioritized_planning_says_when_a_robot_misses_its_lattice():
     """On generated map 1,000,000 the follow query of seed 400,017 puts robot 0 where the 0.1 m
     lattice has no way through a 0.45 m corridor: the planner says so instead of failing."""
-    from narrowpass.evaluate import held_out_problems
+    from narrowpass.pipelines.evaluate import held_out_problems
     from narrowpass.planning import make_planner
 
     problem = held_out_problems("follow", 1, 400_017, generate_map(1_000_000).grid)[0]
@@ -311,11 +309,11 @@ def test_prioritized_planning_says_when_a_robot_misses_its_lattice():
 def test_the_shipped_policy_runs_in_the_pettingzoo_env_with_guidance():
     """Each agent's own observation from the env (its view, goal vector and guidance) and its own
     mask are all the shipped policy needs: it solves the reference swap of seed 0 there too."""
-    from narrowpass.actions import valid_action_mask
     from narrowpass.envs.pettingzoo import AGENTS, NarrowPassParallelEnv
+    from narrowpass.pipelines.policy_planner import DEFAULT_POLICY
     from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
-    from narrowpass.rl.policy_planner import DEFAULT_POLICY
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.actions import valid_action_mask
+    from narrowpass.world.sim import SimConfig
 
     policy, _ = load_masked_policy(DEFAULT_POLICY)
     assert policy.config.guidance

@@ -1,4 +1,4 @@
-"""Property tests of :mod:`narrowpass.geometry` against independent shapely oracles.
+"""Property tests of :mod:`narrowpass.world.geometry` against independent shapely oracles.
 
 Every check of :class:`CollisionModel` is compared with a geometric oracle built from shapely
 polygons in *world* coordinates (cell boxes, robot squares, convex hulls of swept squares), never
@@ -29,10 +29,10 @@ from hypothesis.extra.numpy import arrays
 from shapely.geometry import LineString, Point, box
 from shapely.ops import unary_union
 
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import CollisionModel, h2h_collision
+from narrowpass.core.errors import ConfigError
 from narrowpass.maps import narrow_passage
 from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.world.geometry import CollisionModel, h2h_collision
 
 # --- tolerances -----------------------------------------------------------------------------
 AMBIG_CELLS = 4e-9

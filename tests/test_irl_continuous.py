@@ -9,7 +9,6 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from narrowpass.geometry import CollisionModel  # noqa: E402
 from narrowpass.irl.checkpoint import CheckpointError, load_checkpoint, load_reward  # noqa: E402
 from narrowpass.irl.config import IRLConfig  # noqa: E402
 from narrowpass.irl.features import NUM_FEATURES, pad_absorbing, robot_features  # noqa: E402
@@ -19,8 +18,9 @@ from narrowpass.irl.networks import reward_network  # noqa: E402
 from narrowpass.irl.proposals import PathTrackerMixture  # noqa: E402
 from narrowpass.maps import narrow_passage  # noqa: E402
 from narrowpass.planning import PlanningProblem, make_planner, time_parameterize  # noqa: E402
-from narrowpass.scenarios import narrow_passage_scenario, sample_problem  # noqa: E402
-from narrowpass.sim import SimConfig  # noqa: E402
+from narrowpass.world.geometry import CollisionModel  # noqa: E402
+from narrowpass.world.scenarios import narrow_passage_scenario, sample_problem  # noqa: E402
+from narrowpass.world.sim import SimConfig  # noqa: E402
 
 GRID = narrow_passage()
 MODEL = CollisionModel(GRID, 0.4)
@@ -172,7 +172,7 @@ def test_absorbed_steps_earn_nothing_and_stuck_robots_keep_earning():
 
 
 def test_true_returns_are_the_expert_cost_of_the_executed_demonstration(tmp_path):
-    from narrowpass.cost import ExpertCost
+    from narrowpass.experts.cost import ExpertCost
     from narrowpass.irl.metrics import true_returns
 
     grid = narrow_passage()
@@ -296,7 +296,7 @@ def test_planner_base_measure_recovers_a_boltzmann_choice():
 
 
 def test_tilted_planner_samples_have_exact_densities_and_need_the_weights():
-    from narrowpass.errors import ConfigError
+    from narrowpass.core.errors import ConfigError
     from narrowpass.irl.config import estimator_label
     from narrowpass.irl.loss import returns_loss
     from narrowpass.irl.samples import tilt_planner_samples
@@ -418,7 +418,7 @@ def test_additive_reward_is_a_sum_of_one_feature_terms():
 
 
 def test_pinned_shaping_removes_only_the_unidentified_progress_slope():
-    from narrowpass.errors import ConfigError
+    from narrowpass.core.errors import ConfigError
     from narrowpass.irl.config import estimator_label
     from narrowpass.irl.features import FEATURE_NAMES, FEATURE_RANGES
 
@@ -464,9 +464,9 @@ def test_pinned_shaping_removes_only_the_unidentified_progress_slope():
 
 
 def test_additive_terms_plot():
-    from narrowpass.cost import ExpertCost
+    from narrowpass.experts.cost import ExpertCost
     from narrowpass.irl.plots import plot_additive_terms
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.sim import SimConfig
 
     fig = plot_additive_terms(reward_network(NUM_FEATURES, 4, "additive"), ExpertCost(), SimConfig(), beta=2.0)
     lines = [ax for ax in fig.axes if ax.lines]
@@ -474,7 +474,7 @@ def test_additive_terms_plot():
 
 
 def test_choice_estimator_settings_are_checked():
-    from narrowpass.errors import ConfigError
+    from narrowpass.core.errors import ConfigError
     from narrowpass.irl.config import IRLConfig
 
     with pytest.raises(ConfigError, match="proposal='planner'"):

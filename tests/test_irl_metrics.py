@@ -146,10 +146,10 @@ def test_cli_irl_eval(tmp_path, capsys):
 def test_dards_transition_model_is_the_simulators_step():
     """On states reached by random play (robots near walls, each other, parked), the successors
     are where the simulator puts the robots for the same velocities."""
-    from narrowpass.actions import ActionSet
     from narrowpass.irl.evaluate import random_successors
     from narrowpass.rl.vec_env import RobotSlotVecEnv
-    from narrowpass.sim import SimConfig, TwoRobotSim
+    from narrowpass.world.actions import ActionSet
+    from narrowpass.world.sim import SimConfig, TwoRobotSim
 
     n = 200
     env = RobotSlotVecEnv(scenario=("swap", "follow"), config=SimConfig(), num_worlds=n, seed=3)

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from narrowpass.geometry import CollisionModel
 from narrowpass.irl.tabular import (
     MOVES,
     TabularMDP,
@@ -29,6 +28,7 @@ from narrowpass.irl.tabular import (
     trajectory_log_prob,
 )
 from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.world.geometry import CollisionModel
 
 
 # --- tiny hand-made MDPs ---------------------------------------------------------------------

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 import narrowpass
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning import PLANNERS, RRT, RRTConnect, make_planner, register_planner
-from narrowpass.problems import draw_problem, resolve_map, resolve_scenario
+from narrowpass.world.problems import draw_problem, resolve_map, resolve_scenario
 
 PACKAGE = Path(narrowpass.__file__).resolve().parent
 RL = re.compile(r"\bnarrowpass\.rl\b")
@@ -76,15 +76,15 @@ def test_the_reference_check_finds_lazy_imports_and_registry_strings(tmp_path):
         "    import narrowpass.rl\n"
         "    from narrowpass import rl\n"
         "    from ..rl import policy\n"
-        "REGISTRY = {'policy': ('narrowpass.rl.policy_planner:PolicyPlanner', {})}\n")
+        "REGISTRY = {'policy': ('narrowpass.pipelines.policy_planner:PolicyPlanner', {})}\n")
     found = references_to(layer, RL)
     assert [f.split(":")[1] for f in found] == ["3", "3", "4", "5", "6", "6", "7"], found
 
 
 def test_problems_layer_is_below_the_environments():
-    """``narrowpass.problems`` imports neither the simulator, nor the environments, nor what sits above them."""
+    """``narrowpass.world.problems`` imports neither the simulator, nor the environments, nor what sits above them."""
     below_envs = re.compile(r"^(narrowpass\.(envs|sim|rollout|planning|demos|irl|rl)|pettingzoo|gymnasium)\b")
-    tree = ast.parse((PACKAGE / "problems.py").read_text())
+    tree = ast.parse((PACKAGE / "world/problems.py").read_text())
     imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     assert {m for m in imported if below_envs.match(m)} == set(), imported
@@ -100,7 +100,7 @@ def _run(code: str) -> object:
 def test_import_narrowpass_leaves_the_simulator_and_numba_out():
     loaded = _run("import json, sys, narrowpass; "
                   "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'torch', 'pettingzoo') "
-                  "or m in ('narrowpass.sim', 'narrowpass.geometry', 'narrowpass.envs.gymnasium'))))")
+                  "or m in ('narrowpass.world.sim', 'narrowpass.world.geometry', 'narrowpass.envs.gymnasium'))))")
     assert loaded == []
 
 
@@ -108,7 +108,7 @@ def test_gymnasium_make_works_after_a_bare_import_narrowpass():
     out = _run("import json, sys, gymnasium, narrowpass; "
                "from narrowpass.envs.registration import ENV_ID; "
                "env = gymnasium.make(ENV_ID); obs, _ = env.reset(seed=0); "
-               "print(json.dumps([type(env.unwrapped).__name__, list(obs['image'].shape), 'narrowpass.sim' in sys.modules]))")
+               "print(json.dumps([type(env.unwrapped).__name__, list(obs['image'].shape), 'narrowpass.world.sim' in sys.modules]))")
     assert out == ["NarrowPassEnv", [8, 100, 100], True]
 
 
@@ -119,7 +119,7 @@ def test_plan_command_builds_no_environment():
                "with contextlib.redirect_stdout(io.StringIO()):\n"
                "    rc = main(['plan', '--planner', 'rrtconnect', '--time', '2'])\n"
                "print(json.dumps([rc, sorted(m for m in sys.modules if m.split('.')[0] in ('pettingzoo', 'torch') "
-               "or m.startswith(('narrowpass.envs.pettingzoo', 'narrowpass.envs.gymnasium', 'narrowpass.rollout', "
+               "or m.startswith(('narrowpass.envs.pettingzoo', 'narrowpass.envs.gymnasium', 'narrowpass.envs.rollout', "
                "'narrowpass.rl.')))]))")
     assert out == [0, []]
 
@@ -127,7 +127,7 @@ def test_plan_command_builds_no_environment():
 @pytest.mark.parametrize("scenario,seed", [("swap", 0), ("follow", 3), ("random", 7)])
 def test_draw_problem_is_the_problem_the_environment_resets_to(scenario, seed):
     from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.sim import SimConfig
 
     config = SimConfig(absorbing_goal=False)
     env = NarrowPassParallelEnv(scenario=scenario, config=config)
@@ -141,12 +141,12 @@ def test_draw_problem_is_the_problem_the_environment_resets_to(scenario, seed):
 
 
 def test_resolve_scenario_names_what_is_wrong():
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.world.geometry import CollisionModel
 
     grid, spec = resolve_map("narrow_passage")
     model = CollisionModel(grid, 0.4)
     assert resolve_scenario("swap", model, spec).name == "swap"
-    from narrowpass.scenarios import CrossingScenario
+    from narrowpass.world.scenarios import CrossingScenario
 
     assert resolve_scenario("swap", model, None) == CrossingScenario("swap")  # any other map: a crossing
     with pytest.raises(ConfigError, match="unknown scenario 'diagonal'"):
@@ -176,14 +176,14 @@ def test_the_policy_planner_registers_from_the_rl_layer(monkeypatch):
         make_planner("policy")
     register_planners()
     register_planners()  # idempotent
-    assert planning.PLANNERS["policy"] == ("narrowpass.rl.policy_planner:PolicyPlanner", {})
+    assert planning.PLANNERS["policy"] == ("narrowpass.pipelines.policy_planner:PolicyPlanner", {})
 
 
 def test_plan_and_evaluate_offer_the_policy_planner_without_importing_torch():
     """``plan --help`` lists ``policy`` and ``evaluate_method("policy", ...)`` finds it, but the
     registration imports neither torch nor the planner's module."""
     out = _run("import json, sys, contextlib, io\n"
-               "import narrowpass.evaluate\n"
+               "import narrowpass.pipelines.evaluate\n"
                "from narrowpass.planning import PLANNERS\n"
                "evaluate_has = 'policy' in PLANNERS\n"
                "from narrowpass.cli import build_parser\n"
@@ -193,12 +193,12 @@ def test_plan_and_evaluate_offer_the_policy_planner_without_importing_torch():
                "with contextlib.redirect_stdout(text), contextlib.suppress(SystemExit):\n"
                "    parser.parse_args(['plan', '--help'])\n"
                "print(json.dumps([evaluate_has, chosen, 'policy' in text.getvalue().split('--planner')[1],\n"
-               "                  [m for m in sys.modules if m == 'torch' or m == 'narrowpass.rl.policy_planner']]))")
+               "                  [m for m in sys.modules if m == 'torch' or m == 'narrowpass.pipelines.policy_planner']]))")
     assert out == [True, "policy", True, []]
 
 
 def test_importing_the_policy_planner_registers_it():
-    code = ("import narrowpass.rl.policy_planner\nfrom narrowpass.planning import make_planner\n"
+    code = ("import narrowpass.pipelines.policy_planner\nfrom narrowpass.planning import make_planner\n"
             "print(type(make_planner('policy')).__name__)")
     import subprocess
     import sys

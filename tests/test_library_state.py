@@ -10,13 +10,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from narrowpass.evaluate import held_out_problems  # noqa: E402
 from narrowpass.irl.config import IRLConfig  # noqa: E402
 from narrowpass.irl.features import NUM_FEATURES  # noqa: E402
 from narrowpass.irl.loss import trajectory_reward  # noqa: E402
 from narrowpass.irl.maxent import train  # noqa: E402
 from narrowpass.irl.samples import ProblemSet  # noqa: E402
-from narrowpass.rl.policy_planner import DEFAULT_POLICY, PolicyPlanner  # noqa: E402
+from narrowpass.pipelines.evaluate import held_out_problems  # noqa: E402
+from narrowpass.pipelines.policy_planner import DEFAULT_POLICY, PolicyPlanner  # noqa: E402
 
 
 @pytest.fixture(scope="module")

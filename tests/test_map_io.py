@@ -1,4 +1,4 @@
-"""Tests of narrowpass.maps.io (ROS, MovingAI, image and .npy maps) and narrowpass.fileio."""
+"""Tests of narrowpass.maps.io (ROS, MovingAI, image and .npy maps) and narrowpass.core.fileio."""
 
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from PIL import Image
 
-from narrowpass.errors import ConfigError, MapFormatError
-from narrowpass.fileio import atomic_write_bytes
+from narrowpass.core.errors import ConfigError, MapFormatError
+from narrowpass.core.fileio import atomic_write_bytes
 from narrowpass.maps import (
     OccupancyGrid,
     load_image_map,
@@ -637,7 +637,7 @@ def test_load_map_builtin() -> None:
         load_map("narrow_passage", cell_size=0.1)
 
 
-@pytest.mark.filterwarnings("ignore::narrowpass.errors.MapWarning")  # the ROS .pgm read as an image, on purpose
+@pytest.mark.filterwarnings("ignore::narrowpass.core.errors.MapWarning")  # the ROS .pgm read as an image, on purpose
 def test_load_map_dispatch_by_extension(tmp_path: Path) -> None:
     yaml_path = write_ros(tmp_path)
     assert load_map(yaml_path) == load_ros_map(yaml_path)
@@ -761,7 +761,7 @@ def test_a_folder_or_an_empty_file_given_as_a_map(tmp_path):
 
 
 def test_a_ros_pgm_without_its_yaml_warns_that_unknown_cells_became_free(tmp_path):
-    from narrowpass.errors import MapWarning
+    from narrowpass.core.errors import MapWarning
 
     pixels = np.full((4, 6), 254, dtype=np.uint8)
     pixels[0, :3] = 205  # map_saver's unknown grey: free for a plain threshold of 128

@@ -8,11 +8,11 @@ import sys
 import numpy as np
 import pytest
 
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError
 from narrowpass.maps import narrow_passage
 from narrowpass.planning import PlannerStatus, PlanningProblem
-from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.scenarios import narrow_passage_scenario, sample_problem
 
 GRID = narrow_passage()
 MODEL = CollisionModel(GRID, 0.4)

@@ -1,4 +1,4 @@
-"""Options generated from config dataclasses (narrowpass.options): one declaration per option gives
+"""Options generated from config dataclasses (narrowpass.core.options): one declaration per option gives
 its flag, type, choices, default and help; the config built back from the command line equals the
 one built in Python; nested configs flatten and a shared flag sets every field it names."""
 
@@ -10,8 +10,8 @@ from typing import Literal
 
 import pytest
 
-from narrowpass.errors import ConfigError
-from narrowpass.options import add_options, build, flags_by_field, nested, option
+from narrowpass.core.errors import ConfigError
+from narrowpass.core.options import add_options, build, flags_by_field, nested, option
 
 
 @dataclass(frozen=True)

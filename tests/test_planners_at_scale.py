@@ -8,15 +8,16 @@ import sys
 import numpy as np
 import pytest
 
-from narrowpass.demos import ExpertConfig, GenerationSpec, generate, load_dataset
-from narrowpass.errors import ConfigError
-from narrowpass.evaluate import held_out_problems
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError
+from narrowpass.demos import GenerationSpec, generate, load_dataset
+from narrowpass.experts.expert import ExpertConfig
 from narrowpass.maps import narrow_passage
 from narrowpass.maps.builtin import tiled_narrow_passage
+from narrowpass.pipelines.evaluate import held_out_problems
 from narrowpass.planning import JointStateSpace, MStar, PlanningProblem, RRTConnect, RRTStar, make_planner
-from narrowpass.planning.lattice import search_lattice
-from narrowpass.problems import draw_problem, resolve_map
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.lattice import search_lattice
+from narrowpass.world.problems import draw_problem, resolve_map
 
 GRID = narrow_passage()
 
@@ -99,7 +100,7 @@ def test_mstar_couples_where_the_robots_meet_in_the_corridor():
 
 
 def test_three_timings_add_up_and_the_map_preparation_is_paid_once():
-    from narrowpass.planning import lattice
+    from narrowpass.world import lattice
 
     grid = tiled_narrow_passage(1, 2)  # a map no other test prepared
     p = PlanningProblem(grid, np.array([[1.0, 1.0], [9.0, 13.0]]), np.array([[9.0, 1.0], [1.0, 13.0]]))

@@ -7,8 +7,7 @@ import pytest
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError
 from narrowpass.maps import OccupancyGrid, narrow_passage
 from narrowpass.planning import (
     PathSimplifier,
@@ -21,8 +20,9 @@ from narrowpass.planning import (
     time_parameterize,
 )
 from narrowpass.planning.astar import JointAStar, RobotGraph
-from narrowpass.planning.lattice import SearchLattice
-from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.lattice import SearchLattice
+from narrowpass.world.scenarios import narrow_passage_scenario, sample_problem
 
 GRID = narrow_passage()
 MODEL = CollisionModel(GRID, 0.4)
@@ -218,9 +218,9 @@ def test_no_kernel_is_compiled_twice_so_none_compiles_inside_a_timed_query():
     """Numba compiles one version per argument type; read-only arrays (frozen problems,
     broadcast views) are a different type. Every planner must reuse the version its
     ``prepare()`` compiled before the clock started, or a cold cache eats the time budget."""
-    from narrowpass.geometry import _joint_motion_valid_kernel, _relative_sweep_collides_kernel, _sweep_collides_kernel
     from narrowpass.planning.rrt import _rrtconnect_chunk
     from narrowpass.planning.rrt_star import _rrtstar_chunk
+    from narrowpass.world.geometry import _joint_motion_valid_kernel, _relative_sweep_collides_kernel, _sweep_collides_kernel
 
     problem = swap_problem(1)
     for name in OUR_PLANNERS:

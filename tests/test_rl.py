@@ -10,17 +10,15 @@ from hypothesis import strategies as st
 
 torch = pytest.importorskip("torch")
 
-from narrowpass.cost import ExpertCost  # noqa: E402
-from narrowpass.geometry import CollisionModel  # noqa: E402
+from narrowpass.experts.cost import ExpertCost  # noqa: E402
 from narrowpass.irl.features import NUM_FEATURES, robot_features  # noqa: E402
 from narrowpass.irl.networks import reward_network  # noqa: E402
-from narrowpass.rl import register_planners  # noqa: E402
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, PolicyCheckpointError, save_masked_policy  # noqa: E402
 from narrowpass.rl.reward import LearnedReward, RewardSwapVecEnv, TrueCostReward  # noqa: E402
 from narrowpass.rl.vec_env import RobotSlotVecEnv  # noqa: E402
-from narrowpass.sim import SimConfig  # noqa: E402
+from narrowpass.world.geometry import CollisionModel  # noqa: E402
+from narrowpass.world.sim import SimConfig  # noqa: E402
 
-register_planners()  # make_planner("policy")
 
 
 def rollout(env, steps: int, seed: int = 3):
@@ -102,7 +100,7 @@ def test_demonstration_states_stop_where_both_robots_have_arrived():
 
 
 def test_vec_env_resets_to_given_states_seeded():
-    from narrowpass.errors import ConfigError
+    from narrowpass.core.errors import ConfigError
     cfg = SimConfig(max_steps=3)
     plain = RobotSlotVecEnv(num_worlds=4, config=cfg, seed=7)
     # two valid states in the passage: robot 0 in the chamber, robot 1 in the left corridor
@@ -237,7 +235,7 @@ def test_policy_planner_returns_valid_executed_paths(tmp_path):
     save_masked_policy(path, MaskedPolicy(MaskedPolicyConfig()), {"command": "untrained"})
     planner = make_planner("policy", checkpoint=path, max_steps=30)
     grid = narrow_passage()
-    from narrowpass.scenarios import narrow_passage_scenario, sample_problem
+    from narrowpass.world.scenarios import narrow_passage_scenario, sample_problem
 
     model = CollisionModel(grid, 0.4)
     problem = PlanningProblem(grid, *sample_problem(model, narrow_passage_scenario("swap"), np.random.default_rng(0)))
@@ -265,7 +263,7 @@ def test_policy_planner_returns_valid_executed_paths(tmp_path):
 @given(offset=st.tuples(*[st.floats(-1.0, 1.0)] * 2), move=st.tuples(*[st.floats(-0.2, 0.2)] * 2),
        other_step=st.floats(0.0, 0.2), seed=st.integers(0, 2**31 - 1))
 def test_worst_case_separation_is_the_minimum_over_the_motion_and_no_move_beats_it(offset, move, other_step, seed):
-    from narrowpass.geometry import worst_case_separation
+    from narrowpass.world.geometry import worst_case_separation
 
     d, v = np.array([offset]), np.array([move])
     w = worst_case_separation(d, v, other_step)[0]
@@ -278,7 +276,7 @@ def test_worst_case_separation_is_the_minimum_over_the_motion_and_no_move_beats_
                              other_step * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])])
     model_reach = max(w - 1e-9, 0.0)
     if model_reach > 0:
-        from narrowpass.geometry import _relative_sweep_collides_kernel
+        from narrowpass.world.geometry import _relative_sweep_collides_kernel
 
         a0 = np.broadcast_to(d, others.shape).copy()
         hits = _relative_sweep_collides_kernel(a0, a0 + v, np.zeros_like(others), others, model_reach)
@@ -320,7 +318,7 @@ def test_geodesic_distance_and_shaping_telescopes():
 def test_arrival_bonus_makes_every_demonstrated_robot_beat_standing_still(tiny_demos, tmp_path):
     from types import SimpleNamespace
 
-    from narrowpass.errors import ConfigError
+    from narrowpass.core.errors import ConfigError
     from narrowpass.rl.fast_ppo import FastPPOConfig
     from narrowpass.rl.reward import arrival_bonus, calibrated_goal_bonus
 
@@ -454,7 +452,7 @@ def test_the_features_represent_the_expert_cost_exactly(tiny_demos):
     hinge, the proximity potential) scores exactly like the true reward in the validation table:
     the MaxEnt model with these features is well specified. With potential shaping added (the
     goal-progress feature) the likelihoods, per-problem rankings and EPIC distance stay the same."""
-    from narrowpass.demos.expert import ExpertConfig
+    from narrowpass.experts.expert import ExpertConfig
     from narrowpass.irl.config import IRLConfig
     from narrowpass.irl.evaluate import true_reward_network, validation_rows
     from narrowpass.irl.loss import random_choice_sets
@@ -490,7 +488,7 @@ class _NotPlainData:
 def test_load_torch_file_refuses_bad_files_in_one_line(tmp_path):
     """Every kind of bad file raises the caller's error naming the file, in one line, without torch's
     advice to load it with ``weights_only=False``; a good file loads."""
-    from narrowpass.fileio import load_torch_file
+    from narrowpass.core.fileio import load_torch_file
 
     good = tmp_path / "good.pt"
     torch.save({"w": torch.arange(3.0), "meta": "{}"}, good)

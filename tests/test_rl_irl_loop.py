@@ -1,4 +1,4 @@
-"""Tests of the RL-IRL loop (narrowpass.rl.loop): the masked policy's rollouts and their exact
+"""Tests of the RL-IRL loop (narrowpass.pipelines.rl_irl_loop): the masked policy's rollouts and their exact
 probabilities, the sets offered to the expert and its Boltzmann choice, the conditional-logit
 loss of observed choices, reward updates with those choices and a trust region, and the loop
 itself (runs, resumes, refuses)."""
@@ -13,16 +13,16 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from narrowpass.actions import valid_action_mask  # noqa: E402
-from narrowpass.errors import ConfigError  # noqa: E402
+from narrowpass.core.errors import ConfigError  # noqa: E402
 from narrowpass.irl.features import NUM_FEATURES  # noqa: E402
 from narrowpass.irl.loss import ChoiceRecords, trajectory_reward  # noqa: E402
 from narrowpass.irl.networks import reward_network  # noqa: E402
 from narrowpass.maps import narrow_passage  # noqa: E402
-from narrowpass.rl.loop import LoopConfig, expert_choices, importance_stratum_ess, offered_sets  # noqa: E402
+from narrowpass.pipelines.policy_proposal import MaskedPolicyRollouts  # noqa: E402
+from narrowpass.pipelines.rl_irl_loop import LoopConfig, expert_choices, importance_stratum_ess, offered_sets  # noqa: E402
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, MaskedPolicyController  # noqa: E402
-from narrowpass.rl.policy_proposal import MaskedPolicyRollouts  # noqa: E402
-from narrowpass.sim import SimConfig, TwoRobotSim  # noqa: E402
+from narrowpass.world.actions import valid_action_mask  # noqa: E402
+from narrowpass.world.sim import SimConfig, TwoRobotSim  # noqa: E402
 
 # short problems in the reference map's left room (free positions of its held-out queries)
 STARTS = np.array([[[1.33, 5.85], [1.49, 2.92]], [[2.19, 4.43], [1.04, 3.9]]])
@@ -37,7 +37,7 @@ def _policy(guidance: bool = False, seed: int = 0) -> MaskedPolicy:
 def _replayed_log_q(policy, grid, cfg, pos, goals, guidance):
     """Recover each robot's action from its move (under the mask no valid move is refused) and sum
     the policy's log-probabilities of those actions along the recorded states."""
-    from narrowpass.geodesic import guidance_distance
+    from narrowpass.world.geodesic import guidance_distance
 
     controller = MaskedPolicyController(policy)
     actions = policy.config.actions
@@ -90,8 +90,8 @@ def test_masked_rollouts_in_chunks_keep_each_rollout_with_its_own_probability(mo
 
 
 def test_a_geodesic_cache_too_small_for_one_call_says_so():
-    from narrowpass.geodesic import GeodesicDistance
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.world.geodesic import GeodesicDistance
+    from narrowpass.world.geometry import CollisionModel
 
     geo = GeodesicDistance(CollisionModel(narrow_passage(), 0.4), step=0.2, capacity=2)
     goals = np.array([[1.33, 5.85], [1.49, 2.92], [2.19, 4.43]])
@@ -119,9 +119,9 @@ def test_offered_sets_hold_the_reaching_rollouts_and_distinct_planner_draws():
 
 
 def test_the_expert_chooses_by_boltzmann_on_the_true_cost():
-    from narrowpass.cost import ExpertCost
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.experts.cost import ExpertCost
     from narrowpass.irl.metrics import true_returns
+    from narrowpass.world.geometry import CollisionModel
 
     grid = narrow_passage()
     model = CollisionModel(grid, 0.4)
@@ -242,8 +242,8 @@ def test_loop_config_refuses_bad_values():
 @pytest.mark.slow
 def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos, tmp_path, monkeypatch):
     from narrowpass.irl.checkpoint import load_checkpoint
+    from narrowpass.pipelines.rl_irl_loop import rl_irl_loop
     from narrowpass.rl.fast_ppo import FastPPOConfig
-    from narrowpass.rl.loop import rl_irl_loop
 
     ds, path, cfg, ps = _choice_reward(tiny_demos, tmp_path)
     # A policy this small reaches no goal in a few steps; its rollouts are stood in for by the
@@ -326,9 +326,9 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
 
 
 def test_the_policy_selection_keeps_the_previous_policy_where_the_new_one_is_worse(tiny_demos, tmp_path, monkeypatch):
-    from narrowpass.rl import loop as loop_module
+    from narrowpass.pipelines import rl_irl_loop as loop_module
+    from narrowpass.pipelines.rl_irl_loop import rl_irl_loop
     from narrowpass.rl.fast_ppo import FastPPOConfig
-    from narrowpass.rl.loop import rl_irl_loop
 
     ds, path, cfg, ps = _choice_reward(tiny_demos, tmp_path)
     monkeypatch.setattr(MaskedPolicyRollouts, "sample", lambda self, grid, starts, goals, n, horizon, rng: (

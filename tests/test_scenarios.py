@@ -7,11 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from narrowpass.errors import ConfigError, InvalidStateError
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError, InvalidStateError
 from narrowpass.maps import OccupancyGrid, narrow_passage
-from narrowpass.reachability import surely_reachable as reachable
-from narrowpass.scenarios import narrow_passage_scenario, random_scenario, sample_problem
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.reachability import surely_reachable as reachable
+from narrowpass.world.scenarios import narrow_passage_scenario, random_scenario, sample_problem
 
 MODEL = CollisionModel(narrow_passage(), 0.4)
 
@@ -71,7 +71,7 @@ def test_unknown_scenario_name():
 
 
 def test_surely_unreachable_is_a_proof_and_detects_a_closed_wall():
-    from narrowpass.reachability import surely_reachable, surely_unreachable
+    from narrowpass.world.reachability import surely_reachable, surely_unreachable
 
     m = closed_corridor_model()
     a, b, c = np.array([0.5, 1.0]), np.array([1.5, 1.5]), np.array([3.5, 1.0])
@@ -84,7 +84,7 @@ def test_surely_unreachable_is_a_proof_and_detects_a_closed_wall():
 
 
 def test_outer_lattice_never_contradicts_inner_lattice():
-    from narrowpass.reachability import surely_reachable, surely_unreachable
+    from narrowpass.world.reachability import surely_reachable, surely_unreachable
 
     occ = np.random.default_rng(5).random((30, 30)) < 0.3
     m = CollisionModel(OccupancyGrid(occ, 0.1), 0.25)

@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from narrowpass.errors import ConfigError, InvalidActionError, InvalidStateError
+from narrowpass.core.errors import ConfigError, InvalidActionError, InvalidStateError
 from narrowpass.maps import OccupancyGrid, narrow_passage
-from narrowpass.scenarios import narrow_passage_scenario, sample_problem
-from narrowpass.sim import (
+from narrowpass.world.scenarios import narrow_passage_scenario, sample_problem
+from narrowpass.world.sim import (
     COLLISION_NONE,
     COLLISION_OBSTACLE,
     COLLISION_ROBOT,

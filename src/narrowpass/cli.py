@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
-from narrowpass.errors import (
+from narrowpass.core.errors import (
     ConfigError,
     Interrupted,
     MissingDependencyError,
@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 FOLDER = "folder"
 """An output option that names a folder (``set_defaults(outputs={dest: FOLDER})``; a suffix tuple
 names a file with one of those endings, ``None`` any file): checked by :func:`main` before the work."""
-MAP_HELP = ("map: 'narrow_passage' (built-in reference map), 'generated:SEED' (narrowpass.maps.generate), a ROS "
+MAP_HELP = ("map: 'narrow_passage' (built-in reference map), 'generated:SEED' (narrowpass.world.generated_maps), a ROS "
             "map_server .yaml, a MovingAI .map of type "
             "octile (needs --cell-size), an image (.png/.pgm; needs --resolution; grey >= 128 is free: give a ROS "
             "map's .yaml, not its .pgm, which warns) or a .npy grid (needs --resolution)")
@@ -57,10 +57,10 @@ def _map_kwargs(args: argparse.Namespace) -> dict:
 
 
 def _cmd_map(args: argparse.Namespace) -> int:
+    from narrowpass.core.errors import available_memory, format_bytes
     from narrowpass.envs.render import plot_scene, save_figure
-    from narrowpass.errors import available_memory, format_bytes
-    from narrowpass.problems import check_map, resolve_map
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.problems import check_map, resolve_map
+    from narrowpass.world.sim import SimConfig
 
     grid, _ = resolve_map(args.map, **_map_kwargs(args))
     w, h = grid.size_m
@@ -85,8 +85,8 @@ def _cmd_map(args: argparse.Namespace) -> int:
 def _episode(args: argparse.Namespace, out: Path) -> int:
     from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
     from narrowpass.envs.render import plot_scene, save_figure, save_gif
-    from narrowpass.rollout import GreedyPolicy, RandomPolicy, run_episode
-    from narrowpass.sim import SimConfig
+    from narrowpass.envs.rollout import GreedyPolicy, RandomPolicy, run_episode
+    from narrowpass.world.sim import SimConfig
 
     config = SimConfig(max_steps=args.steps, collision=args.collision)
     env = NarrowPassParallelEnv(map=args.map, scenario=args.scenario, config=config, render_mode="rgb_array",
@@ -119,8 +119,8 @@ def _cmd_episode(args: argparse.Namespace) -> int:
 def _cmd_plan(args: argparse.Namespace) -> int:
     from narrowpass.envs.render import plot_scene, save_figure, save_gif
     from narrowpass.planning import PlanningProblem, time_parameterize
-    from narrowpass.problems import draw_problem
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.problems import draw_problem
+    from narrowpass.world.sim import SimConfig
 
     check_number("time", args.time, positive=True, unit="seconds")  # Planner.solve's rule, before the draw
     config = SimConfig(absorbing_goal=False)
@@ -155,7 +155,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         print(f"refused      {result.stats['blocked_moves']:.0f} moves")
     if args.plot or args.gif:
         from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
-        from narrowpass.rollout import execute_joint_path
+        from narrowpass.envs.rollout import execute_joint_path
 
         # the replay runs to the end of the plan, however long: a plan has no step limit
         replay = replace(config, max_steps=max(config.max_steps, len(steps) + 1))
@@ -194,10 +194,11 @@ def _add_episode_args(p: argparse.ArgumentParser, default_out: str) -> None:
 
 
 def _cmd_demos(args: argparse.Namespace) -> int:
-    from narrowpass.cost import ExpertCost
-    from narrowpass.demos import ExpertConfig, GenerationSpec, generate
+    from narrowpass.demos import GenerationSpec, generate
     from narrowpass.demos.dataset import sim_config_to_dict
-    from narrowpass.sim import SimConfig
+    from narrowpass.experts.cost import ExpertCost
+    from narrowpass.experts.expert import ExpertConfig
+    from narrowpass.world.sim import SimConfig
 
     expert = ExpertConfig(mode=args.mode, beta=args.beta, candidates=args.candidates, planner=args.planner,
                           time_budget=args.time, iterations=args.iterations,
@@ -227,14 +228,14 @@ def _cmd_demos(args: argparse.Namespace) -> int:
 
 def _cmd_irl(args: argparse.Namespace) -> int:
     from narrowpass.demos import load_dataset
-    from narrowpass.demos.expert import ExpertConfig
     from narrowpass.envs.render import save_figure
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.experts.expert import ExpertConfig
     from narrowpass.irl.checkpoint import load_checkpoint
     from narrowpass.irl.config import IRLConfig
     from narrowpass.irl.maxent import resumable_checkpoint, train
     from narrowpass.irl.metrics import spearman, true_returns
     from narrowpass.irl.samples import build_problems
+    from narrowpass.world.geometry import CollisionModel
 
     ds = load_dataset(args.demos, load_observations=False)
     candidates = args.choice_candidates or int(ExpertConfig.from_dict(ds.expert).candidates)
@@ -312,8 +313,7 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     import torch
 
     from narrowpass.demos import load_dataset
-    from narrowpass.demos.expert import ExpertConfig
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.experts.expert import ExpertConfig
     from narrowpass.irl.checkpoint import load_checkpoint, load_reward
     from narrowpass.irl.config import estimator_label
     from narrowpass.irl.evaluate import format_rows, validation_rows
@@ -321,6 +321,7 @@ def _cmd_irl_eval(args: argparse.Namespace) -> int:
     from narrowpass.irl.loss import random_choice_sets
     from narrowpass.irl.networks import reward_network
     from narrowpass.irl.samples import build_problems
+    from narrowpass.world.geometry import CollisionModel
 
     ds = load_dataset(args.demos, load_observations=False)
     first = load_checkpoint(args.rewards[0])
@@ -472,7 +473,7 @@ _non_negative_int = _int_at_least(0, "non-negative")  # counts where 0 means non
 
 
 def _seed(text: str) -> int:
-    """An argparse ``type``: a seed, as :func:`narrowpass.errors.check_seed` takes it."""
+    """An argparse ``type``: a seed, as :func:`narrowpass.core.errors.check_seed` takes it."""
     try:
         value = int(text)
         check_seed("seed", value)
@@ -494,8 +495,8 @@ def _bonus(text: str) -> float | str:
 
 
 def _cmd_rl_irl(args: argparse.Namespace) -> int:
+    from narrowpass.pipelines.rl_irl_loop import LoopConfig, rl_irl_loop
     from narrowpass.rl.fast_ppo import FastPPOConfig
-    from narrowpass.rl.loop import LoopConfig, rl_irl_loop
     from narrowpass.rl.masked_policy import MaskedPolicyConfig
 
     command = args.command_line  # recorded in the loop's log
@@ -531,7 +532,7 @@ def _cmd_rl_irl(args: argparse.Namespace) -> int:
 
 
 def _add_policy_planner_args(p: argparse.ArgumentParser, prefix: str) -> None:
-    """The policy planner's options (:class:`~narrowpass.rl.policy_planner.PolicyPlanner`)."""
+    """The policy planner's options (:class:`~narrowpass.pipelines.policy_planner.PolicyPlanner`)."""
     p.add_argument("--no-mask", action="store_true",
                    help=prefix + "run the policy without its valid-action mask: its moves may then be refused")
     p.add_argument("--policy-steps", type=_positive_int, default=None, metavar="N",
@@ -564,7 +565,7 @@ def _make_planners(args: argparse.Namespace, names: list[str], field: str, owner
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from narrowpass.evaluate import (
+    from narrowpass.pipelines.evaluate import (
         evaluate_method,
         expert_reference,
         format_summary,
@@ -611,9 +612,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from narrowpass.envs.render import FIGURE_SUFFIXES, GIF_SUFFIXES
     from narrowpass.planning import PLANNERS
-    from narrowpass.rl import register_planners
 
-    register_planners()  # the trained policy is a planner too: --planner policy, --methods policy
 
     p = sub.add_parser("plan", help="plan both robots' paths with a planner, print status/cost/times, draw them",
                        description="Sample a start/goal problem (or give --starts/--goals), plan it with a dual-robot "
@@ -790,7 +789,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "progress to the geodesic shaping, for maps where the way to the goal leaves the straight line)")
     p.add_argument("--guidance", action="store_true",
                    help="each robot also observes the direction of its own shortest path to its goal "
-                        "(narrowpass.geodesic; an --init-policy without it is widened to read the guidance where it "
+                        "(narrowpass.world.geodesic; an --init-policy without it is widened to read the guidance where it "
                         "read the straight goal direction, masked_policy.with_guidance)")
     p.add_argument("--seed", type=_non_negative_int, default=0)
     p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
@@ -853,7 +852,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_map_args(p)
     p.add_argument("--scenario", default="swap", choices=["swap", "follow", "random"],
                    help="swap or follow (on other maps than narrow_passage: robots crossing a single-lane place in "
-                        "opposite or the same direction, narrowpass.scenarios.CrossingScenario) or random (default swap)")
+                        "opposite or the same direction, narrowpass.world.scenarios.CrossingScenario) or random (default swap)")
     p.add_argument("--instances", type=int, default=20)
     p.add_argument("--first-seed", type=_seed, default=10_000,
                    help="seed of the first query (default 10000, held out)")
@@ -974,8 +973,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _check_outputs(args: argparse.Namespace) -> None:
     """Refuse, before any work, an output option (``outputs`` of the command's defaults) that
-    cannot be written: see :func:`~narrowpass.fileio.check_output_path`."""
-    from narrowpass.fileio import check_output_path
+    cannot be written: see :func:`~narrowpass.core.fileio.check_output_path`."""
+    from narrowpass.core.fileio import check_output_path
 
     for dest, kind in getattr(args, "outputs", {}).items():
         value = getattr(args, dest)

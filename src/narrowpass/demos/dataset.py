@@ -5,8 +5,8 @@ Format ``narrowpass-demos``, version 2. Root attributes:
 =====================  ===================================================================
 ``format``, ``version``  ``"narrowpass-demos"``, ``2``
 ``map_name``            the map's name; ``map_fingerprint``: SHA-256 of cells, resolution, origin
-``sim_config``          JSON of the :class:`~narrowpass.sim.SimConfig` the demos were recorded with
-``expert``              JSON of the :class:`~narrowpass.demos.expert.ExpertConfig` (planner, mode,
+``sim_config``          JSON of the :class:`~narrowpass.world.sim.SimConfig` the demos were recorded with
+``expert``              JSON of the :class:`~narrowpass.experts.expert.ExpertConfig` (planner, mode,
                         beta, candidates, cost weights)
 ``scenario``, ``seed``  how the problems were drawn
 ``skipped``             JSON list of ``[problem_index, reason]`` for problems without a demo
@@ -49,10 +49,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from narrowpass.errors import NarrowpassError
-from narrowpass.fileio import atomic_write_bytes
+from narrowpass.core.errors import NarrowpassError
+from narrowpass.core.fileio import atomic_write_bytes
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.sim import RewardConfig, SimConfig
+from narrowpass.world.sim import RewardConfig, SimConfig
 
 if TYPE_CHECKING:
     import h5py
@@ -142,7 +142,7 @@ class DemoDataset:
         positions: ``(images uint8 (T + 1, 2, 4, P, P), goal float32 (T + 1, 2, 3))``, with
         ``P = view_pixels`` (100, 50 or 25; default the recorded ``sim_config``'s; the view's
         extent and everything else are the recorded configuration's)."""
-        from narrowpass.sim import TwoRobotSim
+        from narrowpass.world.sim import TwoRobotSim
 
         ep = self.episodes[e]
         cfg = self.sim_config if view_pixels is None else replace(self.sim_config, view_pixels=view_pixels)
@@ -247,8 +247,8 @@ def load_datasets(paths: list[str | Path], load_observations: bool = True) -> De
     """Several datasets of one map, simulator configuration and expert as one, their episodes in the
     order given (for example swap and follow demonstrations); one path is :func:`load_dataset`.
     A dataset of another map, configuration or expert than the first is a
-    :class:`~narrowpass.errors.ConfigError` naming its file."""
-    from narrowpass.errors import ConfigError
+    :class:`~narrowpass.core.errors.ConfigError` naming its file."""
+    from narrowpass.core.errors import ConfigError
 
     if not paths:
         raise ConfigError("demos", "no dataset given")

@@ -21,14 +21,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from narrowpass.demos.convert import DemonstrationError, demo_sim_config, path_to_steps
+from narrowpass.core.errors import ConfigError, Interrupted, WorkerError
+from narrowpass.core.fileio import atomic_write_bytes
+from narrowpass.core.parallel import make_backend
 from narrowpass.demos.dataset import DatasetError, DemoDataset, Episode, load_dataset, sim_config_from_dict, sim_config_to_dict
-from narrowpass.demos.expert import ExpertChoice, ExpertConfig, expert_path
-from narrowpass.errors import ConfigError, Interrupted, WorkerError
-from narrowpass.fileio import atomic_write_bytes
-from narrowpass.parallel import make_backend
+from narrowpass.experts.convert import DemonstrationError, demo_sim_config, path_to_steps
+from narrowpass.experts.expert import ExpertChoice, ExpertConfig, expert_path
 from narrowpass.planning import PlanningProblem, time_parameterize
-from narrowpass.sim import SimConfig
+from narrowpass.world.sim import SimConfig
 
 if TYPE_CHECKING:
     from narrowpass.envs.world import World
@@ -72,7 +72,7 @@ def _world(spec: GenerationSpec) -> World:
 
 def demonstrate(spec: GenerationSpec, i: int, world: World | None = None) -> Episode | tuple[int, str]:
     """Problem ``i`` of ``spec`` as an :class:`Episode`, or ``(i, reason)`` if it has none."""
-    from narrowpass.scenarios import sample_problem
+    from narrowpass.world.scenarios import sample_problem
 
     world = world or _world(spec)
     cfg = world.config

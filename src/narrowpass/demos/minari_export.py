@@ -21,8 +21,8 @@ import numpy as np
 from gymnasium import spaces
 
 from narrowpass.demos.dataset import DemoDataset
-from narrowpass.demos.expert import ExpertConfig
-from narrowpass.geometry import CollisionModel
+from narrowpass.experts.expert import ExpertConfig
+from narrowpass.world.geometry import CollisionModel
 
 
 def export_minari(ds: DemoDataset, dataset_id: str, images: bool = False, author: str = "narrowpass") -> str:
@@ -45,7 +45,7 @@ def export_minari(ds: DemoDataset, dataset_id: str, images: bool = False, author
     for e, ep in enumerate(ds.episodes):
         step_costs = cost.per_robot_step_costs(model, ep.positions.reshape(-1, 4))
         if images:
-            from narrowpass.sim import TwoRobotSim
+            from narrowpass.world.sim import TwoRobotSim
 
             sim = TwoRobotSim(ds.grid, cfg, num_envs=len(ep.positions))
             sim.positions[:] = ep.positions

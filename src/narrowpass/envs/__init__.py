@@ -1,1 +1,1 @@
-"""Gymnasium and PettingZoo adapters over :mod:`narrowpass.sim`, and rendering."""
+"""Gymnasium and PettingZoo adapters over :mod:`narrowpass.world.sim`, and rendering."""

@@ -15,8 +15,8 @@ from narrowpass.envs.registration import ENV_ID
 from narrowpass.envs.world import World, check_render_mode
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.scenarios import Scenario
-from narrowpass.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
+from narrowpass.world.scenarios import Scenario
+from narrowpass.world.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
 
 __all__ = ["ENV_ID", "NarrowPassEnv"]
 
@@ -26,11 +26,11 @@ class NarrowPassEnv(gymnasium.Env):
 
     Action space
         ``Box(-vmax, vmax, (4,), float32)``: ``(vx0, vy0, vx1, vy1)`` in m/s. Clipping, NaN errors
-        and collision handling as in :mod:`narrowpass.sim`. A parked robot's part is ignored.
+        and collision handling as in :mod:`narrowpass.world.sim`. A parked robot's part is ignored.
     Observation space
         ``Dict(image=Box(0, 255, (8, P, P), uint8), goal=Box((6,), float32))``: robot 0's four
         channels (each robot's view is centred on itself) then robot 1's, ``P = config.view_pixels``
-        (100: 0 or 255; 50 or 25: occupied fractions x 255, :mod:`narrowpass.sim`); ``goal`` is
+        (100: 0 or 255; 50 or 25: occupied fractions x 255, :mod:`narrowpass.world.sim`); ``goal`` is
         each robot's unit goal vector and distance.
     Reward
         The sum of both robots' hand-written rewards (``info["rewards"]`` has them apart).
@@ -83,7 +83,7 @@ class NarrowPassEnv(gymnasium.Env):
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (4,):
-            from narrowpass.errors import InvalidActionError
+            from narrowpass.core.errors import InvalidActionError
 
             raise InvalidActionError(f"action must have shape (4,) = (vx0, vy0, vx1, vy1), got {a.shape}")
         outcome = self.world.sim.step(a.reshape(1, 2, 2))

@@ -12,17 +12,17 @@ from pettingzoo.utils.env import ParallelEnv
 from narrowpass.envs.world import World, check_render_mode
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.scenarios import Scenario
-from narrowpass.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
+from narrowpass.world.scenarios import Scenario
+from narrowpass.world.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
 
 AGENTS = ("robot_0", "robot_1")
 
 
 def robot_observation_space(config: SimConfig, max_distance: float, guidance: bool = False) -> spaces.Dict:
     """One robot's observation space: ``image`` uint8 (4, P, P), ``P = config.view_pixels`` (100: values
-    0 or 255; 50 or 25: each pixel's occupied fraction x 255, :mod:`narrowpass.sim`); ``goal`` float32 (3,);
+    0 or 255; 50 or 25: each pixel's occupied fraction x 255, :mod:`narrowpass.world.sim`); ``goal`` float32 (3,);
     with ``guidance``, ``goal`` is (5,): the robot's own guidance direction
-    (:meth:`narrowpass.geodesic.GeodesicDistance.guide`) appended.
+    (:meth:`narrowpass.world.geodesic.GeodesicDistance.guide`) appended.
 
     ``max_distance`` bounds the goal distance (the map's diagonal).
     """
@@ -44,21 +44,21 @@ class NarrowPassParallelEnv(ParallelEnv):
     Action space (per agent)
         ``Box(-vmax, vmax, (2,), float32)``: velocity ``(vx, vy)`` in m/s, applied for ``dt``.
         Out-of-range values are clipped (``SimConfig.action_bounds="clip"``) or rejected
-        (``"error"``); NaN raises :class:`~narrowpass.errors.InvalidActionError`.
+        (``"error"``); NaN raises :class:`~narrowpass.core.errors.InvalidActionError`.
     Observation space (per agent)
         ``Dict(image=Box(0, 255, (4, P, P), uint8), goal=Box((3,), float32))`` - see
-        :mod:`narrowpass.sim`: channels obstacles / other robot / own goal / other goal over a
+        :mod:`narrowpass.world.sim`: channels obstacles / other robot / own goal / other goal over a
         6 m x 6 m view centred on the robot (row 0 at the bottom). ``P = config.view_pixels``:
         100 (default), values 0 or 255 (a standard image for Stable-Baselines3); 50 or 25, the
         same view area-averaged, each pixel's occupied fraction x 255 as uint8 (the exact
-        definition is in :mod:`narrowpass.sim`); ``goal`` = unit vector to the goal and distance in metres;
+        definition is in :mod:`narrowpass.world.sim`); ``goal`` = unit vector to the goal and distance in metres;
         with ``guidance=True``
         ``goal`` is ``(5,)``: the robot's own guidance direction appended
-        (:meth:`narrowpass.geodesic.GeodesicDistance.guide`, what a guided policy such as the
+        (:meth:`narrowpass.world.geodesic.GeodesicDistance.guide`, what a guided policy such as the
         shipped one takes).
     Reward (per agent)
         ``progress * (distance reduced) - time_penalty - collision_penalty * [collided]
-        + goal_bonus * [reached]`` (:class:`~narrowpass.sim.RewardConfig`).
+        + goal_bonus * [reached]`` (:class:`~narrowpass.world.sim.RewardConfig`).
     Start state
         Sampled by ``reset(seed=...)`` from the scenario: ``swap`` (robot 0 from left to right,
         robot 1 the reverse), ``follow`` (both left to right), or ``random``; collision-free, not
@@ -77,9 +77,9 @@ class NarrowPassParallelEnv(ParallelEnv):
         ``.npy``; pass ``map_kwargs`` such as ``cell_size``), an :class:`OccupancyGrid` or a
         :class:`NarrowPassageSpec`.
     scenario:
-        ``"swap"`` (default), ``"follow"``, ``"random"`` or a :class:`~narrowpass.scenarios.Scenario`.
+        ``"swap"`` (default), ``"follow"``, ``"random"`` or a :class:`~narrowpass.world.scenarios.Scenario`.
     config:
-        :class:`~narrowpass.sim.SimConfig` (robot size, dt, limits, collision mode, view...).
+        :class:`~narrowpass.world.sim.SimConfig` (robot size, dt, limits, collision mode, view...).
     render_mode:
         ``None`` or ``"rgb_array"`` (``render()`` returns an ``(H, W, 3) uint8`` frame).
     guidance:
@@ -96,7 +96,7 @@ class NarrowPassParallelEnv(ParallelEnv):
         self.world = World(map, scenario, config, map_kwargs)
         self.guidance = bool(guidance)
         if self.guidance:
-            from narrowpass.geodesic import guidance_distance
+            from narrowpass.world.geodesic import guidance_distance
 
             self._geodesic = guidance_distance(self.world.sim.collision_model)
         self.render_mode = check_render_mode(render_mode, self.metadata)
@@ -118,7 +118,7 @@ class NarrowPassParallelEnv(ParallelEnv):
 
     @property
     def sim(self) -> TwoRobotSim:
-        """The underlying :class:`~narrowpass.sim.TwoRobotSim` (one world)."""
+        """The underlying :class:`~narrowpass.world.sim.TwoRobotSim` (one world)."""
         return self.world.sim
 
     def _observations(self, agents: list[str]) -> dict[str, dict[str, np.ndarray]]:

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from narrowpass.fileio import atomic_write_bytes
+from narrowpass.core.fileio import atomic_write_bytes
 from narrowpass.maps.grid import OccupancyGrid
 
 if TYPE_CHECKING:

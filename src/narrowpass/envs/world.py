@@ -1,6 +1,6 @@
 """What the PettingZoo and Gymnasium adapters share: seeded problem sampling (maps and scenarios
-resolved by :mod:`narrowpass.problems`), trails and frames, all over one
-:class:`~narrowpass.sim.TwoRobotSim` (``num_envs=1``)."""
+resolved by :mod:`narrowpass.world.problems`), trails and frames, all over one
+:class:`~narrowpass.world.sim.TwoRobotSim` (``num_envs=1``)."""
 
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ from typing import Any
 
 import numpy as np
 
+from narrowpass.core.errors import ConfigError
 from narrowpass.envs.render import render_rgb
-from narrowpass.errors import ConfigError
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.problems import resolve_map, resolve_scenario
-from narrowpass.scenarios import Scenario, sample_problem
-from narrowpass.sim import COLLISION_NAMES, SimConfig, StepOutcome, TwoRobotSim
+from narrowpass.world.problems import resolve_map, resolve_scenario
+from narrowpass.world.scenarios import Scenario, sample_problem
+from narrowpass.world.sim import COLLISION_NAMES, SimConfig, StepOutcome, TwoRobotSim
 
 
 def check_render_mode(render_mode: str | None, metadata: dict[str, Any]) -> str | None:

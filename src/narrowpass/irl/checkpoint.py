@@ -14,8 +14,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from narrowpass.errors import NarrowpassError
-from narrowpass.fileio import atomic_write_bytes, load_torch_file
+from narrowpass.core.errors import NarrowpassError
+from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import NUM_FEATURES
 

@@ -7,14 +7,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from narrowpass.errors import ConfigError, check_choice, check_number
-from narrowpass.options import option
+from narrowpass.core.errors import ConfigError, check_choice, check_number
+from narrowpass.core.options import option
 
 
 @dataclass(frozen=True)
 class IRLConfig:
     """Settings of MaxEnt deep IRL (recorded in every checkpoint); each field is an option of
-    ``narrowpass irl`` (:mod:`narrowpass.options`)."""
+    ``narrowpass irl`` (:mod:`narrowpass.core.options`)."""
 
     horizon: int = option(300, "fixed horizon in steps of dt; demonstrations longer than this are rejected")
     samples_per_problem: int = option(64, "proposal samples per problem", flag="--samples")

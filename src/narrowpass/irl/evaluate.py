@@ -7,10 +7,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from narrowpass.cost import ExpertCost
-from narrowpass.geometry import CollisionModel
+from narrowpass.experts.cost import ExpertCost
 from narrowpass.irl.metrics import dard_distance, epic_distance, permutation_test, spearman, true_returns
-from narrowpass.sim import SimConfig
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.sim import SimConfig
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -78,12 +78,12 @@ def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shapin
 def random_successors(model: CollisionModel, config: SimConfig,
                       levels: int = 5) -> Callable[[np.ndarray, np.random.Generator], np.ndarray]:
     """DARD's transition model on packed states ``(M, 4, 2)`` (both positions, both goals), the
-    simulator's rule (:mod:`narrowpass.sim`): each robot not yet at its goal takes a uniformly drawn
+    simulator's rule (:mod:`narrowpass.world.sim`): each robot not yet at its goal takes a uniformly drawn
     velocity of the fast learner's action set (``levels`` speeds per axis, one step of ``vmax dt``);
     a robot whose straight move would hit an obstacle or the wall stays (the other still moves);
     then, if the two synchronized moves would bring the robots into contact, every robot that tried
     to move stays. A robot at its goal stays (the absorbing goal). Goals are kept."""
-    from narrowpass.actions import ActionSet
+    from narrowpass.world.actions import ActionSet
 
     velocities = ActionSet(levels).velocities * config.step_length
 

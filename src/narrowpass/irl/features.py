@@ -16,7 +16,7 @@ For robot ``i`` (other robot ``o``) at step ``t`` of a joint trajectory ``q_0 ..
 
 Clearance comes from the shared collision model's distance transform. All values are O(1), so
 the reward network needs no further normalization. The known expert cost of
-:mod:`narrowpass.demos.expert` is a function of features 2, 4 (through 3) and 5, so the MaxEnt model
+:mod:`narrowpass.experts.expert` is a function of features 2, 4 (through 3) and 5, so the MaxEnt model
 with these features is well specified.
 """
 
@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from narrowpass.geometry import CollisionModel
+from narrowpass.world.geometry import CollisionModel
 
 FEATURE_NAMES = ("goal_distance", "goal_progress", "clearance", "robot_distance", "proximity_potential", "speed",
                  "at_goal")

@@ -21,9 +21,9 @@ from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES, step_features
 if TYPE_CHECKING:
     import torch
 
-    from narrowpass.geometry import CollisionModel
     from narrowpass.irl.samples import ProblemSet
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.geometry import CollisionModel
+    from narrowpass.world.sim import SimConfig
 
 
 def live_steps(feats: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:

@@ -26,7 +26,7 @@ Base measure (``proposal="planner"``). The density above is relative to Lebesgue
 action sequences, under which the noise-free demonstrations are extreme points: the fit can
 raise their likelihood without bound by rewarding whatever tells smooth from noisy motion, and
 the importance weights of tracker samples are degenerate (the benchmark measures both). The
-Boltzmann expert of :mod:`narrowpass.demos.expert` instead chooses among draws of its planner,
+Boltzmann expert of :mod:`narrowpass.experts.expert` instead chooses among draws of its planner,
 ``P(demo = tau) ∝ p_plan(tau) exp(-beta c*(tau))``, which is MaxEnt *relative to the planner's
 distribution* ``p_plan``. With samples that are fresh draws of the same planner (same cost-aware
 smoothing, speed and execution, :func:`~narrowpass.irl.samples.planner_samples`) the density relative to that base
@@ -61,13 +61,13 @@ relative to the drawn pool is exactly ``q_j = J p_j``. The importance-weighted e
 still estimates the pool's ``Z``; the unweighted one learns about ``R + alpha L``.
 
 Samples may come from several proposals, each with its own exact density (the trackers here, the
-policy of :class:`~narrowpass.rl.policy_proposal.PolicyProposal` through
+policy of :class:`~narrowpass.pipelines.policy_proposal.PolicyProposal` through
 :func:`~narrowpass.irl.samples.with_samples`); the estimate is then stratified (see there).
 
 Training (:func:`train`, this module) is full-batch Adam over all problems; samples are drawn
 once per call (the proposals do not depend on ``theta``); checkpoints are written atomically every
 ``checkpoint_every`` iterations and ``train`` resumes from one (``torch.load(weights_only=True)``),
-also to train further with a larger ``iterations`` (the RL-IRL loop of :mod:`narrowpass.rl.loop`
+also to train further with a larger ``iterations`` (the RL-IRL loop of :mod:`narrowpass.pipelines.rl_irl_loop`
 does so with new samples).
 
 The pieces, in the order the data flows: :mod:`narrowpass.irl.config` (the settings),

@@ -30,8 +30,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.stats import spearmanr
 
-from narrowpass.cost import ExpertCost
-from narrowpass.geometry import CollisionModel
+from narrowpass.experts.cost import ExpertCost
+from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
     from collections.abc import Callable

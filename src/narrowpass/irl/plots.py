@@ -6,11 +6,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from narrowpass.cost import ExpertCost
-from narrowpass.geometry import CollisionModel
+from narrowpass.experts.cost import ExpertCost
 from narrowpass.irl.features import robot_features
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.sim import SimConfig
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.sim import SimConfig
 
 if TYPE_CHECKING:
     import torch

@@ -39,9 +39,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.sim import SimConfig, TwoRobotSim
+from narrowpass.world.sim import SimConfig, TwoRobotSim
 
 _CLIP = 0.995
 _LOG_2PI = math.log(2 * math.pi)

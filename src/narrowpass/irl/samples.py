@@ -2,7 +2,7 @@
 the proposal's samples for its problem, their exact log densities and their features.
 
 :func:`build_problems` draws them, one job per problem on the parallel backend of
-:mod:`narrowpass.parallel` (seeded per problem, so the result depends on neither the backend nor
+:mod:`narrowpass.core.parallel` (seeded per problem, so the result depends on neither the backend nor
 the number of workers), from noisy path trackers (:class:`~narrowpass.irl.proposals.PathTrackerMixture`)
 or as fresh draws of the expert's planner (:func:`planner_samples`), optionally tilted
 (:func:`tilt_planner_samples`), and caches each problem's samples on disk
@@ -23,17 +23,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm import tqdm
 
-from narrowpass.demos.convert import DemonstrationError, path_to_steps
+from narrowpass.core.errors import ConfigError, NarrowpassError
+from narrowpass.core.fileio import atomic_write_bytes
+from narrowpass.core.parallel import make_backend
 from narrowpass.demos.dataset import sim_config_to_dict
-from narrowpass.demos.expert import ExpertConfig, candidate_paths
-from narrowpass.errors import ConfigError, NarrowpassError
-from narrowpass.fileio import atomic_write_bytes
-from narrowpass.geometry import CollisionModel
+from narrowpass.experts.convert import DemonstrationError, path_to_steps
+from narrowpass.experts.expert import ExpertConfig, candidate_paths
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import NUM_FEATURES, pad_absorbing, robot_features
 from narrowpass.irl.proposals import PathTrackerMixture
-from narrowpass.parallel import make_backend
 from narrowpass.planning import PlanningProblem, time_parameterize
+from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -41,7 +41,7 @@ if TYPE_CHECKING:
     from narrowpass.demos.dataset import DemoDataset, Episode
     from narrowpass.irl.proposals import TrajectorySamples
     from narrowpass.maps.grid import OccupancyGrid
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.sim import SimConfig
 
 
 @dataclass
@@ -119,7 +119,7 @@ def build_problems(dataset: DemoDataset, config: IRLConfig, episodes: list[int] 
                    backend: str = "local", workers: int = 1, cache: str | Path | None = None) -> ProblemSet:
     """Proposal paths, samples and features for the demonstrations ``episodes`` of ``dataset``.
 
-    Problems are independent jobs on the parallel backend of :mod:`narrowpass.parallel` (local
+    Problems are independent jobs on the parallel backend of :mod:`narrowpass.core.parallel` (local
     processes or Ray); each is seeded by ``[config.seed, problem_index]``, so the result does not
     depend on the backend or the number of workers.
 

@@ -61,7 +61,7 @@ from functools import cached_property
 import numpy as np
 from scipy import optimize
 
-from narrowpass.geometry import CollisionModel, h2h_collision
+from narrowpass.world.geometry import CollisionModel, h2h_collision
 
 __all__ = [
     "MOVES",

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from narrowpass.errors import ConfigError, check_memory
+from narrowpass.core.errors import ConfigError, check_memory
 from narrowpass.maps.grid import OccupancyGrid
 
 RASTER_CELL_BYTES = 40
@@ -72,7 +72,7 @@ class NarrowPassageSpec:
 
     def build(self) -> OccupancyGrid:
         """Rasterize the map and validate that robots fit where they must (a resolution whose grid would
-        not fit in memory is refused first, :class:`~narrowpass.errors.InsufficientMemoryError`)."""
+        not fit in memory is refused first, :class:`~narrowpass.core.errors.InsufficientMemoryError`)."""
         rows, cols = self.shape()
         check_memory(f"the narrow_passage map at {self.resolution:g} m/cell ({rows} x {cols} cells)",
                      RASTER_CELL_BYTES * rows * cols)

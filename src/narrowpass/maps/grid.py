@@ -9,7 +9,7 @@ Convention (y up, row 0 at the bottom):
 * Rows therefore grow with y and columns with x. Image formats whose row 0 is the *top* (PGM,
   PNG, MovingAI) are flipped by their loaders; plot with ``imshow(..., origin="lower")``.
 * The map covers ``[x0, x0 + width*res] x [y0, y0 + height*res]``; everything outside it counts
-  as obstacle for robots (see :mod:`narrowpass.geometry`).
+  as obstacle for robots (see :mod:`narrowpass.world.geometry`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 
 
 @dataclass(frozen=True, eq=False)

@@ -2,9 +2,9 @@
 
 Every loader returns an :class:`~narrowpass.maps.grid.OccupancyGrid` in the project's convention
 (row 0 at the *bottom*, y up). Formats whose row 0 is the top of the map (PGM/PNG images, MovingAI
-text) are flipped here. Malformed files raise :class:`~narrowpass.errors.MapFormatError` naming
+text) are flipped here. Malformed files raise :class:`~narrowpass.core.errors.MapFormatError` naming
 the file and the offending key, line or value; bad arguments raise
-:class:`~narrowpass.errors.ConfigError`. Nothing here ever unpickles.
+:class:`~narrowpass.core.errors.ConfigError`. Nothing here ever unpickles.
 
 ROS map_server semantics (``mode``):
 
@@ -36,8 +36,8 @@ import numpy as np
 import yaml
 from PIL import Image, UnidentifiedImageError
 
-from narrowpass.errors import ConfigError, MapFormatError, MapWarning
-from narrowpass.fileio import atomic_write_bytes
+from narrowpass.core.errors import ConfigError, MapFormatError, MapWarning
+from narrowpass.core.fileio import atomic_write_bytes
 from narrowpass.maps.grid import OccupancyGrid
 
 __all__ = [
@@ -462,7 +462,7 @@ def load_image_map(
 
     A ``.pgm`` is most likely a ROS map whose ``.yaml`` was left out: if the threshold makes free
     some pixels that ROS's default thresholds call unknown (the grey 205 of ``map_saver``), a
-    :class:`~narrowpass.errors.MapWarning` says how many and to load the ``.yaml`` instead (which
+    :class:`~narrowpass.core.errors.MapWarning` says how many and to load the ``.yaml`` instead (which
     reads unknown as occupied).
 
     Raises

@@ -3,18 +3,21 @@
 ``make_planner(name, **params).solve(problem, time_budget, seed) -> PlanResult``; see
 :mod:`narrowpass.planning.space` for the problem, result and status types.
 
-:data:`PLANNERS` holds this layer's planners; a planner that lives in a layer above (the learned
-policy, with the policy it rolls out) registers itself with :func:`register_planner`, and the
-top layers that offer every planner (the command line, the evaluation protocol) make sure it has.
+:data:`PLANNERS` holds this layer's planners and every planner that an installed package declares
+under the ``narrowpass.planners`` entry point (``name = "module:Class"``; narrowpass itself declares
+the learned policy, :class:`narrowpass.pipelines.policy_planner.PolicyPlanner`, so ``"policy"`` is
+known without this layer naming a layer above it or importing torch). A planner can also be
+registered at run time with :func:`register_planner`.
 """
 
 from __future__ import annotations
 
 import importlib
+from importlib.metadata import entry_points
 from collections.abc import Mapping
 from typing import Any
 
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning.astar import JointAStar
 from narrowpass.planning.mstar import MStar
 from narrowpass.planning.planner import Planner
@@ -40,7 +43,7 @@ def register_planner(name: str, planner: type[Planner] | str, defaults: Mapping[
     ``planner`` is a :class:`Planner` subclass, or ``"module:Class"``, imported when the planner is
     first made (for a planner whose dependencies are optional, or that lives in a layer above this
     one). Registering the same entry again does nothing; another entry under a taken name is a
-    :class:`~narrowpass.errors.ConfigError`.
+    :class:`~narrowpass.core.errors.ConfigError`.
     """
     entry = (planner, dict(defaults or {}))
     if name in PLANNERS and PLANNERS[name] != entry:
@@ -54,6 +57,18 @@ for _name, _cls in (("rrt", RRT), ("rrtconnect", RRTConnect), ("rrtstar", RRTSta
 OMPL_ALGORITHMS = ("RRTConnect", "RRTstar", "InformedRRTstar", "BITstar", "PRMstar", "RRT")
 for _alg in OMPL_ALGORITHMS:  # OMPL's planners need the ompl extra
     register_planner(f"ompl-{_alg.lower()}", "narrowpass.planning.ompl_adapter:OMPLPlanner", {"algorithm": _alg})
+
+
+ENTRY_POINT_GROUP = "narrowpass.planners"
+
+
+def _register_entry_points() -> None:
+    """Register each ``narrowpass.planners`` entry point as a lazy ``"module:Class"`` planner."""
+    for point in entry_points(group=ENTRY_POINT_GROUP):
+        register_planner(point.name, point.value)
+
+
+_register_entry_points()
 
 
 def make_planner(name: str, **params: Any) -> Planner:

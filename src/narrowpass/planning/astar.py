@@ -1,6 +1,6 @@
 """A* on the discretized joint grid: the seed's slow but resolution-optimal reference.
 
-Each robot moves on a :class:`~narrowpass.planning.lattice.SearchLattice` of step ``resolution``
+Each robot moves on a :class:`~narrowpass.world.lattice.SearchLattice` of step ``resolution``
 (8-neighbour, plus its real start and goal attached to nearby nodes). A joint state is a pair of
 nodes; a joint move lets each robot stay or take one of its edges, both synchronized (80
 successors), and is valid when the straight joint motion is (exact check, batched per expansion).
@@ -20,9 +20,9 @@ import time
 
 import numpy as np
 
-from narrowpass.planning.lattice import SearchLattice, search_lattice
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.world.lattice import SearchLattice, search_lattice
 
 
 class RobotGraph:
@@ -104,7 +104,7 @@ class JointLattice:
 
 
 class LatticePlanner(Planner):
-    """A planner on each robot's :class:`~narrowpass.planning.lattice.SearchLattice` of step
+    """A planner on each robot's :class:`~narrowpass.world.lattice.SearchLattice` of step
     ``resolution``, built in :meth:`prepare` (per map, cached)."""
 
     def __init__(self, resolution: float, simplify: bool) -> None:

@@ -1,7 +1,7 @@
 """M* (Wagner & Choset 2015): optimal two-robot search that couples the robots only where they meet.
 
 The graph, moves, costs and heuristic are joint A*'s (:mod:`narrowpass.planning.astar`): each
-robot moves on the :class:`~narrowpass.planning.lattice.SearchLattice` (its start and goal
+robot moves on the :class:`~narrowpass.world.lattice.SearchLattice` (its start and goal
 attached), a joint move lets each robot stay or take one edge, synchronized, and is valid when
 the straight joint motion is (exact check); cost is the sum of the two robots' move lengths;
 ``h(a, b) = d_0(a) + d_1(b)``, each robot's exact lattice distance to its goal alone.

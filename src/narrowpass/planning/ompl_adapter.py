@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from narrowpass.errors import ConfigError, require
+from narrowpass.core.errors import ConfigError, require
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 

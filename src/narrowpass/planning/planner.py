@@ -14,11 +14,11 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning.simplify import PathSimplifier
 from narrowpass.planning.space import JointStateSpace, PlannerStatus, PlanningProblem, PlanResult, ValidityChecker
-from narrowpass.reachability import position_lattice, surely_unreachable
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.reachability import position_lattice, surely_unreachable
 
 
 class Planner(ABC):

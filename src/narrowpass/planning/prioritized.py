@@ -1,11 +1,11 @@
 """Prioritized planning: one robot plans alone, the other plans around it in space-time.
 
-1. The first robot runs A* on its :class:`~narrowpass.planning.lattice.SearchLattice`
+1. The first robot runs A* on its :class:`~narrowpass.world.lattice.SearchLattice`
    (8-neighbour, start and goal attached), ignoring the other robot. Its path is executed one
    move per time step; afterwards it stays at its goal.
 2. The second robot runs space-time A* over states ``(node, t)``: each step it stays or takes one
    lattice edge, and a step is valid when the relative motion of the two robots during that step
-   never brings them into contact (exact, see :mod:`narrowpass.geometry`). Waiting costs
+   never brings them into contact (exact, see :mod:`narrowpass.world.geometry`). Waiting costs
    ``wait_cost`` metres per step (a tie-breaker towards short makespans); moving costs its
    length. It may stop at its goal only if the first robot's remaining motion never touches it.
    The heuristic is its single-robot lattice distance to the goal (Dijkstra).
@@ -22,10 +22,10 @@ import time
 
 import numpy as np
 
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning.astar import LatticePlanner, RobotGraph
-from narrowpass.planning.lattice import search_lattice
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.world.lattice import search_lattice
 
 
 class _OutOfTime(Exception):

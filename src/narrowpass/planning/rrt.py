@@ -24,10 +24,10 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import EPS, _joint_edge_valid
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.world.geometry import EPS, _joint_edge_valid
 
 
 def _check_step(step: float) -> float:

@@ -42,12 +42,12 @@ import time
 import numba
 import numpy as np
 
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import EPS, _joint_edge_valid
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.rrt import _check_max_iterations, _check_step, _steer_into, connect_search, prepare_connect
 from narrowpass.planning.simplify import PathSimplifier, subdivide
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.world.geometry import EPS, _joint_edge_valid
 
 
 def _rotation_to_world(a: np.ndarray, b: np.ndarray) -> np.ndarray:

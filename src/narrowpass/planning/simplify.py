@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning.space import JointStateSpace, ValidityChecker
 
 

@@ -4,7 +4,7 @@ Following OMPL, the three concerns are separate objects, so planners are swappab
 
 * :class:`JointStateSpace` - ``q = (x1, y1, x2, y2)``: bounds, sampling, distance, path cost.
 * :class:`ValidityChecker` - state and straight-motion validity, batched, from the one
-  :class:`~narrowpass.geometry.CollisionModel` (exact; see :mod:`narrowpass.geometry`).
+  :class:`~narrowpass.world.geometry.CollisionModel` (exact; see :mod:`narrowpass.world.geometry`).
 * a planner - anything with ``solve(problem, time_budget, seed) -> PlanResult``
   (:class:`~narrowpass.planning.planner.Planner`), and its simplifier
   (:class:`~narrowpass.planning.simplify.PathSimplifier`).
@@ -21,9 +21,9 @@ from enum import Enum
 
 import numpy as np
 
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError
 from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.world.geometry import CollisionModel
 
 
 # Not StrEnum (UP042): that would change str() and format() of a member ("exact" instead of "PlannerStatus.EXACT").

@@ -4,9 +4,8 @@ Stable-Baselines3), the shared masked policy (:mod:`~narrowpass.rl.masked_policy
 (:mod:`~narrowpass.rl.reward`), one PPO (:mod:`~narrowpass.rl.fast_ppo`), behaviour cloning, DAgger,
 and GAIL and AIRL on one discriminator base (:mod:`~narrowpass.rl.adversarial`).
 
-The pieces that put the policy to work for a layer below live here too and never the other way
-round: the policy as a planner (:mod:`narrowpass.rl.policy_planner`, registered with the
-planners by :func:`register_planners`) and as an IRL proposal (:mod:`narrowpass.rl.policy_proposal`)."""
+The policy put to work for other layers (as a planner, as an IRL proposal) is in
+:mod:`narrowpass.pipelines`, above this layer."""
 
 from __future__ import annotations
 
@@ -28,16 +27,3 @@ def torch_threads(threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(saved)
-
-
-def register_planners() -> None:
-    """Register the learned policy as planner ``"policy"`` with :func:`narrowpass.planning.make_planner`
-    (:class:`~narrowpass.rl.policy_planner.PolicyPlanner`; torch is imported when it is first made,
-    not here). Idempotent; run when any module of :mod:`narrowpass.rl` is imported,
-    and called by the command line and :mod:`narrowpass.evaluate`."""
-    from narrowpass.planning import register_planner
-
-    register_planner("policy", "narrowpass.rl.policy_planner:PolicyPlanner")
-
-
-register_planners()

@@ -44,12 +44,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from narrowpass.errors import ConfigError, check_choice, check_number
+from narrowpass.core.errors import ConfigError, check_choice, check_number
 from narrowpass.rl.reward import Rollout
 
 if TYPE_CHECKING:
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.geometry import CollisionModel
+    from narrowpass.world.sim import SimConfig
 
 DISCRIMINATOR_REWARDS = ("log_d", "logit")
 """The forms of the policy's reward from a discriminator (module docstring)."""
@@ -183,6 +183,6 @@ class AdversarialReward:
 
     @classmethod
     def check_serves(cls, reward: str) -> None:
-        """A :class:`~narrowpass.errors.ConfigError` unless this discriminator is the one ``reward`` names."""
+        """A :class:`~narrowpass.core.errors.ConfigError` unless this discriminator is the one ``reward`` names."""
         if reward != cls.name:
             raise ConfigError("reward", f"the {cls.name.upper()} discriminator serves reward={cls.name!r}, not {reward!r}")

@@ -46,9 +46,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from narrowpass.core.errors import ConfigError
 from narrowpass.demos import load_dataset
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import CollisionModel
 from narrowpass.irl.checkpoint import save_checkpoint
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES, step_features
@@ -58,11 +57,12 @@ from narrowpass.rl.bc import masked_demonstration_samples
 from narrowpass.rl.masked_policy import MaskedPolicyConfig, masked_log_probs
 from narrowpass.rl.reward import Rollout
 from narrowpass.rl.vec_env import RobotSlotVecEnv, check_reference_demonstrations
+from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
     from narrowpass.demos.dataset import DemoDataset
     from narrowpass.rl.fast_ppo import FastPPOConfig
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.sim import SimConfig
 
 _STEP_FEATURES = [FEATURE_NAMES.index("goal_progress"), FEATURE_NAMES.index("speed")]  # the step's, not the state's
 

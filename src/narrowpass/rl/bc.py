@@ -22,19 +22,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from narrowpass.actions import valid_action_mask
+from narrowpass.core.errors import ConfigError
 from narrowpass.demos import load_datasets
-from narrowpass.errors import ConfigError
-from narrowpass.geodesic import guidance_distance
-from narrowpass.geometry import CollisionModel
 from narrowpass.rl import torch_threads
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, masked_log_probs, save_masked_policy
+from narrowpass.world.actions import valid_action_mask
+from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
-    from narrowpass.actions import ActionSet
     from narrowpass.demos.dataset import DemoDataset
+    from narrowpass.world.actions import ActionSet
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,7 @@ def masked_demonstration_steps(dataset: DemoDataset, episodes: list[int], action
                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(images (N, 4, P, P) uint8, goal (N, 3 or 5), masks (N, K), targets (N,))`` of every robot step of
     :func:`demonstration_steps`: each robot's own valid-action mask where it stood
-    (:func:`~narrowpass.actions.valid_action_mask`, the other robot parked once it has arrived) and
+    (:func:`~narrowpass.world.actions.valid_action_mask`, the other robot parked once it has arrived) and
     the valid action nearest to the demonstrated velocity. ``guidance``: the goal input carries the
     robot's guidance direction too, as :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv` gives it."""
     return masked_demonstration_samples(dataset, episodes, actions, view_pixels, mask_rule, guidance)[:4]

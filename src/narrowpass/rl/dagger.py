@@ -13,7 +13,7 @@ expert's states as behaviour cloning does. With ``D_0`` the demonstrations' robo
       execution) for ``rollout_steps`` agent steps in ``num_worlds`` worlds of the reference map,
       swap and follow problems mixed, drawn from training seeds;
    b. at every ``label_every``-th world step, the expert plans from where both robots stand to
-      their goals (:func:`narrowpass.demos.expert.expert_path`, ``mode="best"`` of
+      their goals (:func:`narrowpass.experts.expert.expert_path`, ``mode="best"`` of
       ``candidates`` RRT-Connect solutions, each shortcut ``expert_rounds`` times for ``c*``);
       each robot still on its way is labelled with the valid action (under its own mask) nearest
       to its first step's velocity on that path, the same rule that turns a demonstration into
@@ -47,10 +47,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from narrowpass.core.errors import ConfigError, check_choice, check_number
+from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, save_npz_arrays
 from narrowpass.demos import load_dataset
-from narrowpass.demos.expert import ExpertConfig, expert_path
-from narrowpass.errors import ConfigError, check_choice, check_number
-from narrowpass.fileio import atomic_write_bytes, load_npz_arrays, save_npz_arrays
+from narrowpass.experts.expert import ExpertConfig, expert_path
 from narrowpass.planning.simplify import time_parameterize
 from narrowpass.planning.space import PlanningProblem
 from narrowpass.rl import torch_threads
@@ -64,7 +64,7 @@ from narrowpass.rl.masked_policy import (
     save_masked_policy,
 )
 from narrowpass.rl.vec_env import SCENARIO_MIXES, RobotSlotVecEnv
-from narrowpass.sim import SimConfig
+from narrowpass.world.sim import SimConfig
 
 if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid

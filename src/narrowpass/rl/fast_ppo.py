@@ -40,7 +40,7 @@ collapses to standing still before any robot has arrived, measured in docs/resul
 
 Checkpoints: ``<out>/state.pt`` after the first update past every ``checkpoint_every`` agent
 steps, at the end, and when Ctrl-C (SIGINT) stops a run: the run finishes the update under way,
-writes the checkpoint and raises :class:`~narrowpass.errors.Interrupted` (a second Ctrl-C stops it
+writes the checkpoint and raises :class:`~narrowpass.core.errors.Interrupted` (a second Ctrl-C stops it
 at once). The state holds tensors, numbers and strings (read with ``weights_only=True``): the
 policy, Adam's state, the worlds mid-episode, the reward scale, the random generator and the
 reward hook's state. Calling :func:`train_fast_ppo` again with the same config resumes exactly
@@ -73,8 +73,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from narrowpass.errors import ConfigError, Interrupted, check_choice, check_number
-from narrowpass.fileio import atomic_write_bytes, load_torch_file
+from narrowpass.core.errors import ConfigError, Interrupted, check_choice, check_number
+from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
 from narrowpass.rl import torch_threads
 from narrowpass.rl.adversarial import DiscriminatorConfig
 from narrowpass.rl.map_mix import MapMix, MapMixVecEnv, world_reward_wrapper
@@ -90,7 +90,7 @@ from narrowpass.rl.masked_policy import (
 )
 from narrowpass.rl.reward import SWAPPED_REWARDS, GeodesicShaping, RewardHook, RewardSwapVecEnv, Rollout, swapped_reward
 from narrowpass.rl.vec_env import SCENARIO_MIXES, RobotSlotVecEnv, VecEnv, demonstration_reset_states
-from narrowpass.sim import RewardConfig, SimConfig
+from narrowpass.world.sim import RewardConfig, SimConfig
 
 ADVERSARIAL_REWARDS = ("gail", "airl")
 """Rewards learned by a discriminator alongside the policy: they need a ``reward_hook``."""
@@ -402,7 +402,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
     ``benchmarks/ppo_throughput.py``; ``None`` leaves the setting alone). The caller's torch
     thread count and random state are given back. ``reward_hook``: for ``reward="gail"`` or
     ``"airl"``, the factory of its discriminator (:data:`RewardHookFactory`). Ctrl-C writes a
-    checkpoint at the end of the update under way and raises :class:`~narrowpass.errors.Interrupted`
+    checkpoint at the end of the update under way and raises :class:`~narrowpass.core.errors.Interrupted`
     (module docstring).
     """
     out = Path(out)

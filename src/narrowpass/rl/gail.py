@@ -22,9 +22,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from narrowpass.core.errors import ConfigError
 from narrowpass.demos import load_dataset
-from narrowpass.errors import ConfigError
-from narrowpass.geometry import CollisionModel
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import NUM_FEATURES, robot_features, step_features
 from narrowpass.irl.loss import live_steps
@@ -32,10 +31,11 @@ from narrowpass.irl.networks import reward_network
 from narrowpass.rl.adversarial import AdversarialReward, DiscriminatorConfig, seeded_network
 from narrowpass.rl.reward import Rollout
 from narrowpass.rl.vec_env import RobotSlotVecEnv, check_reference_demonstrations
+from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
     from narrowpass.rl.fast_ppo import FastPPOConfig
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.sim import SimConfig
 
 
 def expert_step_features(demos: str | Path, safety_radius: float = 0.6, sim_config: SimConfig | None = None) -> np.ndarray:

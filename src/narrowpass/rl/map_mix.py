@@ -8,12 +8,12 @@ draws its next map from :class:`MapMix` (a map on which no crossing can be drawn
 is passed over): the reference map (with probability
 ``reference_fraction``, its ``swap``/``follow`` boxes and its fixed step limit, the protocol of
 the fast-learner benchmarks) or a generated map, ``generate_map(seed)`` for a seed drawn from
-``seeds``, with :class:`~narrowpass.scenarios.CrossingScenario` ``swap`` and ``follow`` mixed and
-the step limit scaled to each problem (:func:`~narrowpass.scenarios.scaled_step_limit`).
+``seeds``, with :class:`~narrowpass.world.scenarios.CrossingScenario` ``swap`` and ``follow`` mixed and
+the step limit scaled to each problem (:func:`~narrowpass.world.scenarios.scaled_step_limit`).
 
 Per map, computed once and cached (maps, collision models and guidance fields are shared by all
 worlds that draw the same map): the generated map, its guidance
-:class:`~narrowpass.geodesic.GeodesicDistance` (the shaping potential and the guidance input),
+:class:`~narrowpass.world.geodesic.GeodesicDistance` (the shaping potential and the guidance input),
 and the reward function. Draws are seeded: world ``w``'s ``k``-th map comes from
 ``default_rng([seed, w, k])``, its problems from the world's own seeded stream, so a run is
 reproducible and resumes exactly (:meth:`state`, :meth:`set_state`).
@@ -30,19 +30,19 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from narrowpass.errors import ConfigError, InvalidStateError, check_number
-from narrowpass.geodesic import guidance_distance
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError, InvalidStateError, check_number
 from narrowpass.maps.builtin import narrow_passage
-from narrowpass.maps.generate import generate_map
 from narrowpass.rl.reward import GeodesicShaping, RewardSwapVecEnv, swapped_reward_factory
 from narrowpass.rl.vec_env import RobotSlotVecEnv, StepReturn, VecEnv
-from narrowpass.scenarios import CrossingScenario, sample_problem
+from narrowpass.world.generated_maps import generate_map
+from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.scenarios import CrossingScenario, sample_problem
 
 if TYPE_CHECKING:
-    from narrowpass.actions import ActionSet
     from narrowpass.maps.grid import OccupancyGrid
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.actions import ActionSet
+    from narrowpass.world.sim import SimConfig
 
 REFERENCE = -1
 """The map id of the reference map (generated maps are their seeds)."""
@@ -89,7 +89,7 @@ _USABLE: dict[int, bool] = {}
 def usable(map_id: int, config: SimConfig) -> bool:
     """Whether both crossings can be drawn on ``map_id`` (tried once with fixed seeds, remembered): a
     generated map whose passages are mostly chambers has no single-lane stretch long enough for a
-    :class:`~narrowpass.scenarios.CrossingScenario`, and a world must never stop training on it."""
+    :class:`~narrowpass.world.scenarios.CrossingScenario`, and a world must never stop training on it."""
     if map_id == REFERENCE:
         return True
     ok = _USABLE.get(map_id)

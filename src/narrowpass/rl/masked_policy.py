@@ -2,8 +2,8 @@
 
 Network (:class:`MaskedPolicy`): the robot's uint8 view ``(4, P, P)`` (scaled by 1/255 inside),
 an encoder chosen by option, and the goal vector ``(ux, uy, tanh(d / 5 m))`` appended (with
-``guidance=True`` also the robot's own guidance direction ``(gx, gy)``, :mod:`narrowpass.geodesic`); a shared
-feature layer, then an actor head (one logit per action of :class:`~narrowpass.actions.ActionSet`)
+``guidance=True`` also the robot's own guidance direction ``(gx, gy)``, :mod:`narrowpass.world.geodesic`); a shared
+feature layer, then an actor head (one logit per action of :class:`~narrowpass.world.actions.ActionSet`)
 and a critic head (the value).
 
 * ``encoder="small"`` (for the 25 x 25 area-averaged view): ``conv 4x4/2 (8) -> conv 3x3/2 (16)
@@ -13,7 +13,7 @@ and a critic head (the value).
   pixel views, 3.7 M multiply-adds at 100 pixels; kept to compare against.
 
 Distribution: with ``l`` the logits and ``M`` the robot's own valid-action mask
-(:func:`narrowpass.actions.valid_action_mask`), ``pi(a | o) = exp(l_a) / sum_{b in M} exp(l_b)``
+(:func:`narrowpass.world.actions.valid_action_mask`), ``pi(a | o) = exp(l_a) / sum_{b in M} exp(l_b)``
 for ``a in M`` and 0 otherwise. :func:`masked_log_probs` computes ``log pi`` exactly (invalid
 actions get ``-inf``) and :func:`masked_entropy` ``-sum_{a in M} pi_a log pi_a``: the density
 of the action actually sampled, which is what PPO's ratio and entropy bonus need. Why a masked
@@ -39,10 +39,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from narrowpass.actions import OTHER_ROBOT, ActionSet
-from narrowpass.errors import ConfigError, NarrowpassError, check_choice
-from narrowpass.fileio import atomic_write_bytes, load_torch_file
-from narrowpass.sim import VIEW_PIXELS, check_view_pixels
+from narrowpass.core.errors import ConfigError, NarrowpassError, check_choice
+from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
+from narrowpass.world.actions import OTHER_ROBOT, ActionSet
+from narrowpass.world.sim import VIEW_PIXELS, check_view_pixels
 
 ENCODERS = {"small": ((8, 4, 2), (16, 3, 2)), "nature": ((16, 8, 4), (32, 4, 2), (32, 3, 2))}
 """Convolutions ``(channels, kernel, stride)`` of each encoder (no padding, ReLU after each)."""
@@ -65,8 +65,8 @@ class MaskedPolicyConfig:
     action_levels: int = 5
     features: int = 128
     hidden: int = 64
-    mask_rule: str = "any"  # what each robot's mask assumes of the other's move (narrowpass.actions.OTHER_ROBOT)
-    guidance: bool = False  # the goal input carries the robot's own guidance direction (narrowpass.geodesic)
+    mask_rule: str = "any"  # what each robot's mask assumes of the other's move (narrowpass.world.actions.OTHER_ROBOT)
+    guidance: bool = False  # the goal input carries the robot's own guidance direction (narrowpass.world.geodesic)
 
     def __post_init__(self) -> None:
         if not isinstance(self.guidance, bool):

@@ -39,15 +39,15 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from narrowpass.cost import ExpertCost
+from narrowpass.core.errors import ConfigError
 from narrowpass.demos import load_dataset
-from narrowpass.errors import ConfigError
-from narrowpass.geodesic import GeodesicDistance
-from narrowpass.geometry import CollisionModel
+from narrowpass.experts.cost import ExpertCost
 from narrowpass.irl.checkpoint import load_reward
 from narrowpass.irl.loss import step_rewards
 from narrowpass.rl.vec_env import StepReturn, VecEnv, VecEnvWrapper
-from narrowpass.sim import SimConfig
+from narrowpass.world.geodesic import GeodesicDistance
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.sim import SimConfig
 
 if TYPE_CHECKING:
     import torch
@@ -114,7 +114,7 @@ def calibrated_goal_bonus(reward: str, reward_checkpoint: str | Path, demos: str
                           margin: float = 1.5) -> float:
     """:func:`arrival_bonus` of the swapped-in reward (:func:`swapped_reward`) on the demonstrations
     ``demos`` at the discount ``gamma``: the goal bonus under which every demonstrated robot's
-    return beats standing still, times ``margin``; a :class:`~narrowpass.errors.ConfigError` on
+    return beats standing still, times ``margin``; a :class:`~narrowpass.core.errors.ConfigError` on
     ``goal_bonus`` names the file when it cannot be calibrated."""
     ds = load_dataset(demos, load_observations=False)
     cfg = ds.sim_config
@@ -205,7 +205,7 @@ class GeodesicShaping(VecEnvWrapper):
     potential-based shaping term (Ng et al. 1999, with potential ``-D``), which leaves the optimal
     policies of the wrapped reward unchanged while telling a robot in a room that the way to a goal
     behind a wall goes through the corridor. Reported as ``info["shaping"]``. ``geodesic``: a field to
-    share (e.g. :func:`narrowpass.geodesic.guidance_distance`); by default the real robot's at ``step``."""
+    share (e.g. :func:`narrowpass.world.geodesic.guidance_distance`); by default the real robot's at ``step``."""
 
     def __init__(self, venv: VecEnv, weight: float = 1.0, step: float = 0.1,
                  geodesic: GeodesicDistance | None = None) -> None:

@@ -9,7 +9,7 @@ Stable-Baselines3. :func:`sb3_vec_env` hands any :class:`narrowpass.rl.vec_env.V
     from stable_baselines3 import PPO
     from narrowpass.rl.sb3 import sb3_vec_env
     from narrowpass.rl.vec_env import RobotSlotVecEnv
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.sim import SimConfig
 
     env = sb3_vec_env(RobotSlotVecEnv(num_worlds=4, config=SimConfig(view_pixels=50)))
     PPO("MultiInputPolicy", env, seed=0).learn(100_000)
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from narrowpass.errors import require
+from narrowpass.core.errors import require
 from narrowpass.rl.vec_env import StepReturn, VecEnv
 
 require("narrowpass.rl.sb3 (the Stable-Baselines3 adapter)", "sb3", "stable_baselines3")

@@ -1,4 +1,4 @@
-"""A vectorized environment with one slot per robot over :class:`~narrowpass.sim.TwoRobotSim`.
+"""A vectorized environment with one slot per robot over :class:`~narrowpass.world.sim.TwoRobotSim`.
 
 ``num_worlds`` two-robot worlds are stepped together; slot ``2 w + i`` is robot ``i`` of world
 ``w``, so one shared policy acts for every robot on its own observation (parameter sharing,
@@ -11,7 +11,7 @@ sets ``TimeLimit.truncated`` (``shared/PITFALLS.md``).
 
 Spaces (per slot)
     observation ``Dict(image=Box(0, 255, (4, P, P), uint8), goal=Box((3,), float32))`` - the
-    robot's own view (``P = config.view_pixels``: 100, 50 or 25, :mod:`narrowpass.sim`) and goal
+    robot's own view (``P = config.view_pixels``: 100, 50 or 25, :mod:`narrowpass.world.sim`) and goal
     vector (:func:`narrowpass.envs.pettingzoo.robot_observation_space`; with ``guidance=True`` the
     goal is ``(5,)``, the robot's own guidance direction appended);
     action ``Box(-1, 1, (2,), float32)``, a velocity in units of ``vmax`` (values outside are
@@ -24,7 +24,7 @@ Episodes
     The world is then reset to a new problem and ``info["terminal_observation"]`` holds the last
     observation.
 Reward (per slot)
-    The simulator's hand-written reward (:class:`~narrowpass.sim.RewardConfig`); wrappers in
+    The simulator's hand-written reward (:class:`~narrowpass.world.sim.RewardConfig`); wrappers in
     :mod:`narrowpass.rl.reward` swap in a learned or the true reward.
 Info (per slot)
     ``robot``, ``positions`` and ``previous_positions`` ``(2, 2)`` of the world (before any
@@ -33,10 +33,10 @@ Info (per slot)
     slot's moves the simulator refused, ``scenario``).
 Valid actions
     :meth:`action_masks` gives each slot's own valid-action mask over an
-    :class:`~narrowpass.actions.ActionSet` (decentralized: the map around the robot and the other
+    :class:`~narrowpass.world.actions.ActionSet` (decentralized: the map around the robot and the other
     robot where it stands), :attr:`live` the slots whose robot is not parked.
 Resets
-    Problems are drawn from ``scenario`` (a name, a :class:`~narrowpass.scenarios.Scenario`, or a
+    Problems are drawn from ``scenario`` (a name, a :class:`~narrowpass.world.scenarios.Scenario`, or a
     sequence of them: each episode then draws its scenario uniformly, from the same generator,
     and ``episode["scenario"]`` names it) with a generator seeded by ``seed(s)`` (world ``w`` uses
     ``default_rng([s, w, episode])``), or taken in order from a fixed ``problems`` list. With
@@ -56,13 +56,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from gymnasium import spaces
 
-from narrowpass.actions import ActionSet, valid_action_mask
+from narrowpass.core.errors import ConfigError, InvalidStateError
 from narrowpass.envs.pettingzoo import robot_observation_space
-from narrowpass.errors import ConfigError, InvalidStateError
-from narrowpass.geodesic import guidance_distance
-from narrowpass.problems import resolve_map, resolve_scenario
-from narrowpass.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
-from narrowpass.sim import SimConfig, TwoRobotSim, copy_state_into
+from narrowpass.world.actions import ActionSet, valid_action_mask
+from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.problems import resolve_map, resolve_scenario
+from narrowpass.world.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
+from narrowpass.world.sim import SimConfig, TwoRobotSim, copy_state_into
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -70,8 +70,8 @@ if TYPE_CHECKING:
 
     from narrowpass.demos.dataset import DemoDataset
     from narrowpass.demos.dataset import Episode as DemoEpisode
-    from narrowpass.problems import MapSource
-    from narrowpass.rollout import Episode as RolloutEpisode
+    from narrowpass.envs.rollout import Episode as RolloutEpisode
+    from narrowpass.world.problems import MapSource
 
 SCENARIO_MIXES = {"swap": ("swap",), "follow": ("follow",), "both": ("swap", "follow"), "random": ("random",)}
 """Names of the training scenario mixes (``FastPPOConfig.scenario``) and the scenarios each episode draws from."""
@@ -299,7 +299,7 @@ class RobotSlotVecEnv(VecEnv):
 
     def action_masks(self, actions: ActionSet, other: str = "any") -> np.ndarray:
         """``bool (num_envs, K)``: each slot's own valid actions of ``actions`` (in units of ``vmax``) from
-        where it stands (:func:`narrowpass.actions.valid_action_mask` with rule ``other``; a parked robot:
+        where it stands (:func:`narrowpass.world.actions.valid_action_mask` with rule ``other``; a parked robot:
         standing still only)."""
         sim = self.sim
         mask = valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, sim.config.step_length, other)
@@ -334,7 +334,7 @@ class RobotSlotVecEnv(VecEnv):
 def demonstration_states(episodes: Iterable[DemoEpisode | RolloutEpisode],
                          goal_tolerance: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """Every joint state ``(positions (2, 2), goals (2, 2))`` along ``episodes`` (recorded
-    :class:`~narrowpass.rollout.Episode` s) before both robots are within ``goal_tolerance`` of
+    :class:`~narrowpass.envs.rollout.Episode` s) before both robots are within ``goal_tolerance`` of
     their goals: the reset states of a demonstration curriculum (a state in which both have arrived
     would end the episode at once)."""
     states = []
@@ -347,7 +347,7 @@ def demonstration_states(episodes: Iterable[DemoEpisode | RolloutEpisode],
 def demonstration_reset_states(demos: str | Path, sim_config: SimConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """The demonstration states of the dataset ``demos`` (:func:`demonstration_states`) for a
     reset curriculum on the reference map; a dataset of another map, robot or goal tolerance than
-    ``sim_config``'s is a :class:`~narrowpass.errors.ConfigError` naming the file and the field."""
+    ``sim_config``'s is a :class:`~narrowpass.core.errors.ConfigError` naming the file and the field."""
     from narrowpass.demos import load_dataset
 
     ds = load_dataset(demos, load_observations=False)
@@ -357,7 +357,7 @@ def demonstration_reset_states(demos: str | Path, sim_config: SimConfig) -> list
 
 def check_reference_demonstrations(ds: DemoDataset, demos: str | Path, sim_config: SimConfig, field: str,
                                    names: tuple[str, ...] = ("robot_size", "margin", "goal_tolerance")) -> None:
-    """A :class:`~narrowpass.errors.ConfigError` on ``field`` unless the dataset ``ds`` (read from
+    """A :class:`~narrowpass.core.errors.ConfigError` on ``field`` unless the dataset ``ds`` (read from
     ``demos``) was recorded on the reference map with ``sim_config``'s robot and goal tolerance
     (and the other simulator fields ``names``), the world the fast learner trains in."""
     grid, _ = resolve_map("narrow_passage")  # the map the reference-map training uses

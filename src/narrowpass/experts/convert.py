@@ -3,7 +3,7 @@
 Seed V-B: the path is time-parameterized into synchronized steps of at most ``vmax * dt`` per
 axis; each step's action is the displacement from the robot's *current simulated* position to the
 next waypoint divided by ``dt`` (clipped to the velocity limit), and it is fed to
-:meth:`narrowpass.sim.TwoRobotSim.step`. The positions stored are the ones the simulator
+:meth:`narrowpass.world.sim.TwoRobotSim.step`. The positions stored are the ones the simulator
 produced, so replaying the stored actions from the stored start reproduces them exactly (bit for
 bit). A step the simulator blocks (a collision) or a path that ends away from the goals rejects
 the demonstration with the reason.
@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from narrowpass.errors import NarrowpassError
+from narrowpass.core.errors import NarrowpassError
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
+from narrowpass.world.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
 
 
 class DemonstrationError(NarrowpassError, ValueError):

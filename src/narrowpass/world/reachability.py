@@ -21,8 +21,8 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from narrowpass.errors import check_memory
-from narrowpass.geometry import EPS, CollisionModel
+from narrowpass.core.errors import check_memory
+from narrowpass.world.geometry import EPS, CollisionModel
 
 CHUNK_NODES = 1 << 18
 """Positions whose footprints are tested in one batch: bounds the test's temporaries."""
@@ -46,7 +46,7 @@ def free_placement_fraction(model: CollisionModel) -> float:
 
     A square of side ``s`` at a cell corner covers ``k = ceil(s / resolution)`` cells per axis and
     anywhere else at least as many, so a free placement exists if and only if one of these does
-    (up to the collision model's :data:`~narrowpass.geometry.EPS` of a cell). The fraction
+    (up to the collision model's :data:`~narrowpass.world.geometry.EPS` of a cell). The fraction
     estimates the share of any fine lattice's nodes where the robot fits."""
     grid = model.grid
     k = max(1, math.ceil(model.robot_size / grid.resolution - EPS))
@@ -98,7 +98,7 @@ class PositionLattice:
         Lattice spacing in metres; default a quarter of the smaller of one cell and a quarter robot.
 
     The memory it takes is estimated (:func:`lattice_bytes`) and checked against what is available
-    before anything is allocated (:class:`~narrowpass.errors.InsufficientMemoryError`); the
+    before anything is allocated (:class:`~narrowpass.core.errors.InsufficientMemoryError`); the
     footprints are tested a batch of rows at a time, so a large lattice costs about 5 bytes a node.
     """
 

@@ -3,11 +3,11 @@ the simulator (decentralized execution), and the executed joint trajectory is th
 
 The policy is a masked policy (:mod:`narrowpass.rl.masked_policy`, the fast learner's, shipped as
 :data:`DEFAULT_POLICY`): each robot acts on its own view with its own valid-action mask
-(:func:`narrowpass.actions.valid_action_mask`, the rule it was trained with), its actions drawn
+(:func:`narrowpass.world.actions.valid_action_mask`, the rule it was trained with), its actions drawn
 from the query's generator; ``mask=False`` runs it without the mask, to show what the mask does.
 ``result.stats["seconds_per_step"]`` is one decision of both robots, the simulator's step included.
 A policy trained with guidance (``MaskedPolicyConfig.guidance``) gets each robot's own guidance
-direction every step (:meth:`narrowpass.geodesic.GeodesicDistance.guide`); the map's guidance
+direction every step (:meth:`narrowpass.world.geodesic.GeodesicDistance.guide`); the map's guidance
 lattice is built in :meth:`PolicyPlanner.prepare` (per map, cached), the two goal fields in the query.
 
 Planning time is the whole rollout's inference and simulation. The trajectory is valid by
@@ -15,9 +15,9 @@ construction (the simulator blocks colliding moves) and is re-validated like eve
 planner's path; when both robots end within the goal tolerance, the last tiny move onto the
 exact goals is appended if it is a valid motion, so a solved query has status ``exact``.
 
-The planner lives with the policy (the planning layer imports nothing from RL) and is made by
-:func:`narrowpass.planning.make_planner` under ``"policy"`` once :func:`narrowpass.rl.register_planners`
-has run (the command line and :mod:`narrowpass.evaluate` do). A rollout changes no global state:
+The planner lives above the policy (the planning layer imports nothing from RL) and is made by
+:func:`narrowpass.planning.make_planner` under ``"policy"``, declared in the package's
+``narrowpass.planners`` entry point (pyproject.toml), so no import registers it. A rollout changes no global state:
 its action noise comes from the query's generator, and it leaves torch's thread count to the
 caller (one intra-op thread suits a batch of two observations best; the benchmarks and the
 command line set it).
@@ -31,14 +31,14 @@ from pathlib import Path
 
 import numpy as np
 
-from narrowpass.actions import valid_action_mask
-from narrowpass.errors import ConfigError
-from narrowpass.geodesic import guidance_distance
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
-from narrowpass.scenarios import scaled_step_limit
-from narrowpass.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
+from narrowpass.world.actions import valid_action_mask
+from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.scenarios import scaled_step_limit
+from narrowpass.world.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
 
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
 """The shipped policy: the fast learner's masked policy (``data/policy.json`` says how it was made)."""
@@ -46,7 +46,7 @@ DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
 
 class PolicyPlanner(Planner):
     """Roll out a masked-policy checkpoint (default: the one shipped with the package) for ``max_steps``
-    (``scaled_limit=True``: for the problem's own limit, :func:`~narrowpass.scenarios.scaled_step_limit`
+    (``scaled_limit=True``: for the problem's own limit, :func:`~narrowpass.world.scenarios.scaled_step_limit`
     of the robots' geodesic distances, as in training across maps).
 
     By default actions are sampled from the policy (seeded by the query's seed): the sampled
@@ -75,7 +75,7 @@ class PolicyPlanner(Planner):
 
     @property
     def guided(self) -> bool:
-        """Whether the policy takes each robot's guidance direction (:mod:`narrowpass.geodesic`)."""
+        """Whether the policy takes each robot's guidance direction (:mod:`narrowpass.world.geodesic`)."""
         return self.masked.policy.config.guidance
 
     def prepare(self, checker: ValidityChecker) -> None:

@@ -2,8 +2,8 @@
 
 Every method answers the same seeded queries (``PlanningProblem`` instances) through the one
 ``Planner.solve`` interface - a trained policy through
-:class:`~narrowpass.rl.policy_planner.PolicyPlanner`, which importing this module registers as
-``"policy"`` - and is scored the same way:
+:class:`~narrowpass.pipelines.policy_planner.PolicyPlanner`, the ``"policy"`` planner of the
+``narrowpass.planners`` entry point - and is scored the same way:
 
 - ``success``: an exact, valid path to both goals;
 - ``collisions``: blocked moves during a policy rollout (planners' paths are collision-free by
@@ -11,7 +11,7 @@ Every method answers the same seeded queries (``PlanningProblem`` instances) thr
 - ``length``: sum of both robots' path lengths (m), and ``length / expert`` relative to the
   expert's path for the same query (best of the expert's candidates, :func:`expert_reference`);
   on other maps relative to the sum of the robots' own shortest paths (:func:`geodesic_reference`);
-- ``cost / expert``: the expert's true cost ``c*`` (:class:`~narrowpass.cost.ExpertCost`) of the
+- ``cost / expert``: the expert's true cost ``c*`` (:class:`~narrowpass.experts.cost.ExpertCost`) of the
   method's path relative to that of the expert's path, both time-parameterized at ``vmax dt``
   per step (when :func:`evaluate_method` is given the expert's costs, ``expert_reference(...,
   with_costs=True)``);
@@ -31,14 +31,11 @@ from typing import Any
 
 import numpy as np
 
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning import Planner, PlanningProblem, make_planner, time_parameterize
 from narrowpass.planning.space import JointStateSpace
-from narrowpass.problems import MapSource
-from narrowpass.rl import register_planners
-from narrowpass.sim import SimConfig
-
-register_planners()  # the trained policy is one of the methods
+from narrowpass.world.problems import MapSource
+from narrowpass.world.sim import SimConfig
 
 
 @dataclass
@@ -61,13 +58,13 @@ def held_out_problems(scenario: str, n: int, first_seed: int = 10_000, map_: Map
                       map_kwargs: dict | None = None) -> list[PlanningProblem]:
     """``n`` seeded queries (query ``i`` drawn with seed ``first_seed + i``; the default seeds are
     disjoint from those of generated demonstrations) on the reference map or on ``map_`` (any
-    :data:`~narrowpass.problems.MapSource`: a file, ``"generated:SEED"``; ``swap`` and ``follow``
-    there are :class:`~narrowpass.scenarios.CrossingScenario` s)."""
+    :data:`~narrowpass.world.problems.MapSource`: a file, ``"generated:SEED"``; ``swap`` and ``follow``
+    there are :class:`~narrowpass.world.scenarios.CrossingScenario` s)."""
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise ConfigError("instances", f"must be a positive number of queries, got {n!r}")
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.problems import resolve_map, resolve_scenario
-    from narrowpass.scenarios import sample_problem
+    from narrowpass.world.geometry import CollisionModel
+    from narrowpass.world.problems import resolve_map, resolve_scenario
+    from narrowpass.world.scenarios import sample_problem
 
     grid, spec = resolve_map(map_, **(map_kwargs or {}))
     model = CollisionModel(grid, 0.4)
@@ -77,10 +74,10 @@ def held_out_problems(scenario: str, n: int, first_seed: int = 10_000, map_: Map
 
 def geodesic_reference(problems: list[PlanningProblem]) -> np.ndarray:
     """The sum of both robots' own shortest-path lengths (m) for each problem, each robot alone on
-    the guidance lattice (:func:`~narrowpass.geodesic.guidance_distance`): what no joint plan can
+    the guidance lattice (:func:`~narrowpass.world.geodesic.guidance_distance`): what no joint plan can
     beat by more than the lattice's slack, and cheap on any map, where the expert is slow."""
-    from narrowpass.geodesic import guidance_distance
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.world.geodesic import guidance_distance
+    from narrowpass.world.geometry import CollisionModel
 
     out = []
     for p in problems:
@@ -93,7 +90,7 @@ def expert_reference(problems: list[PlanningProblem], seed: int = 0,
                      with_costs: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Path length (m) of the expert's best candidate for each problem (``inf`` if none); with
     ``with_costs`` also its true cost ``c*`` at ``vmax dt`` per step (:func:`path_true_cost`)."""
-    from narrowpass.demos.expert import ExpertConfig, candidate_paths
+    from narrowpass.experts.expert import ExpertConfig, candidate_paths
 
     expert = ExpertConfig()
     step = expert.speed_fraction * SimConfig().step_length
@@ -119,7 +116,7 @@ def cached_expert_reference(problems: list[PlanningProblem], scenario: str, firs
     file for more queries from the same first seed answers fewer (its first ``n``)."""
     import json
 
-    from narrowpass.fileio import atomic_write_bytes
+    from narrowpass.core.fileio import atomic_write_bytes
 
     n = len(problems)
     if cache is not None:
@@ -144,8 +141,8 @@ def path_true_cost(problem: PlanningProblem, path: np.ndarray) -> float:
     """The expert's true cost ``c*`` of a joint path on ``problem``'s map, time-parameterized at
     ``vmax dt`` per step (the simulator's full speed, so that planners, policies and the expert are
     priced on the same steps)."""
-    from narrowpass.cost import ExpertCost
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.experts.cost import ExpertCost
+    from narrowpass.world.geometry import CollisionModel
 
     model = CollisionModel(problem.grid, problem.robot_size, problem.margin)
     return ExpertCost().path_cost(model, path, SimConfig().step_length)

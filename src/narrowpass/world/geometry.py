@@ -33,7 +33,7 @@ import numba
 import numpy as np
 from scipy import ndimage
 
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 from narrowpass.maps.grid import OccupancyGrid
 
 EPS = 1e-9

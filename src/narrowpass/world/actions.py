@@ -36,8 +36,8 @@ from functools import cached_property
 import numba
 import numpy as np
 
-from narrowpass.errors import ConfigError, check_choice, check_number
-from narrowpass.geometry import EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
+from narrowpass.core.errors import ConfigError, check_choice, check_number
+from narrowpass.world.geometry import EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,7 @@ class ActionSet:
 
 @numba.njit(cache=True, inline="always")
 def _worst_case_gap(d0: float, d1: float, v0: float, v1: float, other_step: float) -> float:
-    """:func:`narrowpass.geometry.worst_case_separation` of one pair (same candidate times)."""
+    """:func:`narrowpass.world.geometry.worst_case_separation` of one pair (same candidate times)."""
     best = np.inf
     for c in range(6):
         if c == 0:
@@ -156,11 +156,11 @@ def valid_action_mask(model: CollisionModel, positions: np.ndarray, active: np.n
     """``bool (N, 2, K)``: each robot's own valid actions (module docstring).
 
     ``positions (N, 2, 2)`` of both robots of ``N`` worlds, ``active (N, 2)`` (False: parked),
-    ``step_length = vmax * dt`` (:attr:`narrowpass.sim.SimConfig.step_length`). The map test is
-    the simulator's own (:class:`~narrowpass.sim.TwoRobotSim`); against the other robot,
+    ``step_length = vmax * dt`` (:attr:`narrowpass.world.sim.SimConfig.step_length`). The map test is
+    the simulator's own (:class:`~narrowpass.world.sim.TwoRobotSim`); against the other robot,
     ``other="standing"`` is the simulator's test with the other robot standing where it is, and
     ``other="any"`` keeps clear of every move the other could make (up to ``step_length`` per axis;
-    :func:`~narrowpass.geometry.worst_case_separation`), or of it standing once it is parked.
+    :func:`~narrowpass.world.geometry.worst_case_separation`), or of it standing once it is parked.
     """
     check_choice("other", other, OTHER_ROBOT)
     pos = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 2, 2)

@@ -15,13 +15,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from narrowpass.errors import ConfigError, check_memory, check_seed
-from narrowpass.geodesic import guidance_bytes
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError, check_memory, check_seed
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.reachability import lattice_bytes
-from narrowpass.scenarios import (
+from narrowpass.world.geodesic import guidance_bytes
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.reachability import lattice_bytes
+from narrowpass.world.scenarios import (
     CrossingScenario,
     Scenario,
     check_robot_fits,
@@ -33,7 +33,7 @@ from narrowpass.scenarios import (
 
 MapSource = str | Path | OccupancyGrid | NarrowPassageSpec
 """A map: ``"narrow_passage"`` (or ``"builtin:narrow_passage"``), ``"generated:SEED"``
-(:func:`narrowpass.maps.generate.generate_map`), ``"tiled:CxR"`` (``C x R`` copies of the
+(:func:`narrowpass.world.generated_maps.generate_map`), ``"tiled:CxR"`` (``C x R`` copies of the
 reference map, :func:`narrowpass.maps.builtin.tiled_narrow_passage`), a map file, a grid or a spec."""
 
 
@@ -44,7 +44,7 @@ def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, Nar
     if isinstance(map_, NarrowPassageSpec):
         return map_.build(), map_
     if isinstance(map_, str) and map_.startswith("generated:"):
-        from narrowpass.maps.generate import generate_map
+        from narrowpass.world.generated_maps import generate_map
 
         try:
             seed = int(map_.removeprefix("generated:"))
@@ -79,8 +79,8 @@ def resolve_scenario(scenario: str | Scenario | CrossingScenario, model: Collisi
                      spec: NarrowPassageSpec | None) -> Scenario | CrossingScenario:
     """The scenario named ``scenario`` for the robots of ``model`` on its map: on the built-in map
     (``spec`` given) ``swap`` and ``follow`` are its boxes (docs/world.md), on any other map the
-    :class:`~narrowpass.scenarios.CrossingScenario` of that name; ``random`` is anywhere. A map on
-    which the robots fit nowhere is refused first (:func:`~narrowpass.scenarios.check_robot_fits`)."""
+    :class:`~narrowpass.world.scenarios.CrossingScenario` of that name; ``random`` is anywhere. A map on
+    which the robots fit nowhere is refused first (:func:`~narrowpass.world.scenarios.check_robot_fits`)."""
     check_robot_fits(model)
     if isinstance(scenario, (Scenario, CrossingScenario)):
         resolved = scenario
@@ -98,7 +98,7 @@ def resolve_scenario(scenario: str | Scenario | CrossingScenario, model: Collisi
 
 def _check_draw_memory(model: CollisionModel, scenario: Scenario | CrossingScenario) -> None:
     """Refuse, before the first draw, a scenario whose draws would build lattices or fields larger than
-    the memory available (:func:`~narrowpass.errors.check_memory`): the reachability lattice of a
+    the memory available (:func:`~narrowpass.core.errors.check_memory`): the reachability lattice of a
     scenario that checks reachability, the guidance fields and the reachability lattice of a crossing."""
     grid = model.grid
     if isinstance(scenario, CrossingScenario):
@@ -131,7 +131,7 @@ def draw_problem(map_: MapSource, scenario: str | Scenario, seed: int | None, *,
     (``SimConfig``'s ``robot_size``, ``margin`` and ``goal_tolerance``) starts from.
 
     ``starts`` or ``goals`` (both robots' ``(x, y)``, four numbers) replace the drawn ones (nothing is
-    drawn when both are given); a :class:`~narrowpass.errors.ConfigError` naming them refuses
+    drawn when both are given); a :class:`~narrowpass.core.errors.ConfigError` naming them refuses
     positions that are not valid for the robots on the map."""
     if seed is not None:
         check_seed("seed", seed)
@@ -149,7 +149,7 @@ def draw_problem(map_: MapSource, scenario: str | Scenario, seed: int | None, *,
 
 def _given_positions(name: str, value: ArrayLike, model: CollisionModel) -> np.ndarray:
     """``value`` as both robots' positions ``(2, 2)`` if they are a valid joint state of ``model``,
-    else :class:`~narrowpass.errors.ConfigError` naming ``name`` (``"starts"`` or ``"goals"``)."""
+    else :class:`~narrowpass.core.errors.ConfigError` naming ``name`` (``"starts"`` or ``"goals"``)."""
     try:
         positions = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -166,9 +166,9 @@ def _given_positions(name: str, value: ArrayLike, model: CollisionModel) -> np.n
 def map_memory(grid: OccupancyGrid, robot_size: float = 0.4, margin: float = 0.0) -> dict[str, int]:
     """Estimated peak memory (bytes) of the per-map structures that queries build on ``grid`` for
     robots of ``robot_size``: ``"reachability"``, the two reachability lattices that every random draw
-    and every planner's proof builds (:func:`narrowpass.reachability.lattice_bytes`), and
+    and every planner's proof builds (:func:`narrowpass.world.reachability.lattice_bytes`), and
     ``"guidance"``, the guidance fields of crossing scenarios, the policy and the evaluation on maps
-    other than the reference (:func:`narrowpass.geodesic.guidance_bytes`)."""
+    other than the reference (:func:`narrowpass.world.geodesic.guidance_bytes`)."""
     model = CollisionModel(grid, robot_size, margin)
     return {"reachability": lattice_bytes(model, outer=False) + lattice_bytes(model, outer=True),
             "guidance": guidance_bytes(model)}
@@ -176,8 +176,8 @@ def map_memory(grid: OccupancyGrid, robot_size: float = 0.4, margin: float = 0.0
 
 def check_map(grid: OccupancyGrid, robot_size: float = 0.4, margin: float = 0.0) -> dict[str, int]:
     """:func:`map_memory` of a map that queries can use; refused, in one line naming the map, when
-    the robots fit nowhere on it (:func:`~narrowpass.scenarios.check_robot_fits`) or when its
-    reachability lattices would not fit in the memory available (:func:`~narrowpass.errors.check_memory`)."""
+    the robots fit nowhere on it (:func:`~narrowpass.world.scenarios.check_robot_fits`) or when its
+    reachability lattices would not fit in the memory available (:func:`~narrowpass.core.errors.check_memory`)."""
     check_robot_fits(CollisionModel(grid, robot_size, margin))
     needs = map_memory(grid, robot_size, margin)
     w, h = grid.size_m

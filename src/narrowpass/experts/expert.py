@@ -1,6 +1,6 @@
 """Experts whose cost is known: the ground truth that IRL is evaluated against (docs/irl.md).
 
-The cost ``c*`` of an executed trajectory is :class:`~narrowpass.cost.ExpertCost` (its own module,
+The cost ``c*`` of an executed trajectory is :class:`~narrowpass.experts.cost.ExpertCost` (its own module,
 below demonstrations, IRL and RL, which all use it).
 
 :func:`expert_path` plans ``candidates`` solutions of one problem with a randomized planner,
@@ -23,10 +23,10 @@ from typing import Literal
 
 import numpy as np
 
-from narrowpass.cost import ExpertCost
-from narrowpass.errors import ConfigError, check_choice, check_number
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError, check_choice, check_number
+from narrowpass.experts.cost import ExpertCost
 from narrowpass.planning import PathSimplifier, Planner, PlanningProblem, ValidityChecker, make_planner
+from narrowpass.world.geometry import CollisionModel
 
 ITERATION_BUDGET_CEILING_S = 3600.0
 

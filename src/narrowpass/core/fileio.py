@@ -10,7 +10,7 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-from narrowpass.errors import ConfigError
+from narrowpass.core.errors import ConfigError
 
 __all__ = ["atomic_write_bytes", "check_output_path", "load_npz_arrays", "load_torch_file", "save_npz_arrays"]
 

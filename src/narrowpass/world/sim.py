@@ -8,8 +8,8 @@ Dynamics
     Holonomic, no rotation: ``p' = p + v * dt`` with velocity ``v = (vx, vy)`` in
     ``[-vmax, vmax]`` per axis. Out-of-range actions are clipped (``action_bounds="clip"``, the
     default) or rejected (``"error"``); NaN or infinite actions always raise
-    :class:`~narrowpass.errors.InvalidActionError`.
-Collisions (exact, :mod:`narrowpass.geometry`)
+    :class:`~narrowpass.core.errors.InvalidActionError`.
+Collisions (exact, :mod:`narrowpass.world.geometry`)
     A robot whose straight move would enter an obstacle or leave the map is blocked (stays where
     it was) and reports ``"obstacle"`` or ``"wall"``. Then, if the two robots' synchronized motions
     would bring them into contact, every robot that tried to move is blocked and both report
@@ -57,9 +57,9 @@ from typing import Literal, NamedTuple
 import numba
 import numpy as np
 
-from narrowpass.errors import ConfigError, InvalidActionError, InvalidStateError, check_choice, check_number
-from narrowpass.geometry import EPS, H2H_EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
+from narrowpass.core.errors import ConfigError, InvalidActionError, InvalidStateError, check_choice, check_number
 from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.world.geometry import EPS, H2H_EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
 
 COLLISION_NONE, COLLISION_OBSTACLE, COLLISION_WALL, COLLISION_ROBOT = 0, 1, 2, 3
 COLLISION_NAMES = (None, "obstacle", "wall", "robot")
@@ -351,7 +351,7 @@ class TwoRobotSim:
     num_envs:
         Number of independent worlds stepped at once (batch axis 0 of every array).
 
-    Call :meth:`reset` with starts and goals (e.g. from :func:`narrowpass.scenarios.sample_problem`),
+    Call :meth:`reset` with starts and goals (e.g. from :func:`narrowpass.world.scenarios.sample_problem`),
     then :meth:`step` and :meth:`observe`.
     """
 

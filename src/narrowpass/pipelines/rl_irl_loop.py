@@ -15,14 +15,14 @@ training / validation / held-out split; its settings are reused) and optionally 
    solves all of it for one follow query fewer. The comparison is recorded in
    ``<round>/selection.json`` and ``loop.json``.
 2. **Rollouts.** ``policy_samples`` rollouts of the new policy on every problem of the split
-   (:class:`~narrowpass.rl.policy_proposal.MaskedPolicyRollouts`, seeded by ``[seed, r]``), each
+   (:class:`~narrowpass.pipelines.policy_proposal.MaskedPolicyRollouts`, seeded by ``[seed, r]``), each
    with the exact probability ``pi(tau)`` of its action sequence (blocked moves aside, the
    trajectory's: under the mask no valid move is refused by the map).
 3. **The expert's choices.** For every training and validation problem, the expert is offered a
    set of ``K = choice_candidates`` solutions: the rollouts that reached both goals, and fresh
    draws of its planner for the rest (from the problem's planner samples); it takes one with
    probability ``exp(-beta c*) / sum exp(-beta c*)``, the same Boltzmann choice among ``K``
-   candidates that made the demonstrations (:mod:`narrowpass.demos.expert`), with ``c*`` of the
+   candidates that made the demonstrations (:mod:`narrowpass.experts.expert`), with ``c*`` of the
    executed trajectories (:func:`narrowpass.irl.metrics.true_returns`). Records of every round
    are kept (aggregated).
 4. **Reward.** ``irl_updates`` more updates of the choice estimator's loss from ``R_{r-1}``:
@@ -64,17 +64,17 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from narrowpass.errors import ConfigError, check_number
-from narrowpass.fileio import atomic_write_bytes, load_npz_arrays, load_torch_file, save_npz_arrays
+from narrowpass.core.errors import ConfigError, check_number
+from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, load_torch_file, save_npz_arrays
 
 if TYPE_CHECKING:
     import torch
 
-    from narrowpass.cost import ExpertCost
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.experts.cost import ExpertCost
     from narrowpass.irl.samples import ProblemSet
     from narrowpass.rl.fast_ppo import FastPPOConfig
-    from narrowpass.sim import SimConfig
+    from narrowpass.world.geometry import CollisionModel
+    from narrowpass.world.sim import SimConfig
 
 EVAL_SCENARIOS = ("swap", "follow")
 
@@ -139,7 +139,7 @@ def expert_choices(set_positions: np.ndarray, goals: np.ndarray, model: Collisio
                    goal_tolerance: float, beta: float, rng: np.random.Generator) -> np.ndarray:
     """The Boltzmann expert's pick in each offered set ``(N, K, T + 1, 2, 2)`` of problems with goals
     ``(N, 2, 2)``: index ``k`` with probability ``exp(-beta c*_k) / sum_j exp(-beta c*_j)``."""
-    from narrowpass.demos.expert import boltzmann_probabilities
+    from narrowpass.experts.expert import boltzmann_probabilities
     from narrowpass.irl.metrics import true_returns
 
     c = -true_returns(set_positions, goals, model, cost, goal_tolerance)  # (N, K)
@@ -181,9 +181,9 @@ def policy_figures(policy_path: Path, queries: int, first_seed: int, expert_cach
                    progress: bool = True) -> dict:
     """The policy alone on ``queries`` held-out queries of each scenario (seeds from ``first_seed``):
     success, refused moves per query, and the solved queries' median path length and true cost
-    ``c*`` relative to the expert's (:func:`narrowpass.evaluate.cached_expert_reference`), as in
+    ``c*`` relative to the expert's (:func:`narrowpass.pipelines.evaluate.cached_expert_reference`), as in
     ``benchmarks/learning_vs_planning.py``."""
-    from narrowpass.evaluate import cached_expert_reference, evaluate_method, held_out_problems, summarize
+    from narrowpass.pipelines.evaluate import cached_expert_reference, evaluate_method, held_out_problems, summarize
 
     out = {}
     for scenario in EVAL_SCENARIOS:
@@ -200,7 +200,7 @@ def policy_figures(policy_path: Path, queries: int, first_seed: int, expert_cach
 def selection_success(policy_path: Path, queries: int, first_seed: int, progress: bool = True) -> dict[str, float]:
     """The policy alone's success on ``queries`` validation queries of each scenario (seeds from
     ``first_seed``): what the loop's policy selection compares."""
-    from narrowpass.evaluate import evaluate_method, held_out_problems
+    from narrowpass.pipelines.evaluate import evaluate_method, held_out_problems
 
     out = {}
     for scenario in EVAL_SCENARIOS:
@@ -319,17 +319,17 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
     import torch
 
     from narrowpass.demos import load_dataset
-    from narrowpass.demos.expert import ExpertConfig
-    from narrowpass.geometry import CollisionModel
+    from narrowpass.experts.expert import ExpertConfig
     from narrowpass.irl.checkpoint import load_checkpoint, load_reward
     from narrowpass.irl.evaluate import validation_rows
     from narrowpass.irl.loss import ChoiceRecords, PackedTrajectories, random_choice_sets, trajectory_reward
     from narrowpass.irl.maxent import train
     from narrowpass.irl.samples import build_problems, problem_features
+    from narrowpass.pipelines.policy_proposal import MaskedPolicyRollouts
     from narrowpass.rl.fast_ppo import FastPPOConfig, saved_config, train_fast_ppo
     from narrowpass.rl.masked_policy import load_masked_policy
-    from narrowpass.rl.policy_proposal import MaskedPolicyRollouts
     from narrowpass.rl.reward import calibrated_goal_bonus
+    from narrowpass.world.geometry import CollisionModel
 
     out = Path(out).resolve()  # the rounds' PPO runs record paths under it; a resume may spell it otherwise
     out.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """The fast learner's masked policy as a sampler of the MaxEnt IRL estimators (docs/irl.md): rollouts
 on fixed problems with the exact probability of each action sequence. The RL-IRL loop
-(:mod:`narrowpass.rl.loop`) draws them each round and offers them to the expert with planner draws.
+(:mod:`narrowpass.pipelines.rl_irl_loop`) draws them each round and offers them to the expert with planner draws.
 """
 
 from __future__ import annotations
@@ -9,12 +9,12 @@ from dataclasses import replace
 
 import numpy as np
 
-from narrowpass.actions import valid_action_mask
-from narrowpass.geodesic import guidance_distance
-from narrowpass.geometry import CollisionModel
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyController
-from narrowpass.sim import SimConfig, TwoRobotSim
+from narrowpass.world.actions import valid_action_mask
+from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.sim import SimConfig, TwoRobotSim
 
 
 class MaskedPolicyRollouts:

@@ -15,9 +15,9 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from narrowpass.errors import ConfigError, check_memory
-from narrowpass.geometry import CollisionModel
-from narrowpass.reachability import describe_lattice, free_placement_fraction
+from narrowpass.core.errors import ConfigError, check_memory
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.reachability import describe_lattice, free_placement_fraction
 
 # 8-neighbour moves (di, dj); index k is the edge direction.
 MOVES = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], dtype=np.int64)
@@ -51,7 +51,7 @@ def lattice_bytes(model: CollisionModel, step: float) -> int:
     """Estimated peak memory (bytes) of building :class:`SearchLattice` of ``model`` at ``step``: the
     node phase (:data:`NODE_BYTES` per node), or the nodes kept plus the edge phase (:data:`EDGE_BYTES`
     per candidate edge), whichever is larger. The free nodes are estimated by the robot's free
-    placements on the map's cells (:func:`~narrowpass.reachability.free_placement_fraction`)."""
+    placements on the map's cells (:func:`~narrowpass.world.reachability.free_placement_fraction`)."""
     _, _, nx, ny = lattice_layout(model, step)
     nodes = nx * ny
     free_nodes = nodes * free_placement_fraction(model)
@@ -62,7 +62,7 @@ class SearchLattice:
     """Free lattice nodes, their 8-neighbour valid edges, and attachments of off-lattice points.
 
     The memory it takes is estimated (:func:`lattice_bytes`) and checked against what is available
-    before anything is allocated (:class:`~narrowpass.errors.InsufficientMemoryError`)."""
+    before anything is allocated (:class:`~narrowpass.core.errors.InsufficientMemoryError`)."""
 
     def __init__(self, model: CollisionModel, step: float) -> None:
         self.x0, self.y0, nx, ny = lattice_layout(model, step)

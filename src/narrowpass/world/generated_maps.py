@@ -15,7 +15,7 @@ occupied when its centre lies in a wall and outside every passage, or in a clutt
 
 Every map is checked after rasterization (:func:`check_generated_map`): each passage on its own
 (the wall's other passages closed) joins its two mouths for one robot (a sound lattice test,
-:class:`~narrowpass.reachability.PositionLattice` at the cell size: ``True`` is a proof), no
+:class:`~narrowpass.world.reachability.PositionLattice` at the cell size: ``True`` is a proof), no
 passage fits two robots side by side outside its chambers, and all mouths of all passages lie in
 one connected free space (clutter never cuts an area off). A draw that fails is redrawn from the
 same seeded stream, so :func:`generate_map` returns a checked map for every seed. The map's
@@ -29,7 +29,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from narrowpass.errors import ConfigError, check_number
+from narrowpass.core.errors import ConfigError, check_number
 from narrowpass.maps.grid import OccupancyGrid
 
 Rect = tuple[float, float, float, float]
@@ -231,8 +231,8 @@ def _occupancy(shape: tuple[int, int], res: float, height: float, walls: list, p
 
 def check_generated_map(gmap: GeneratedMap, robot_size: float = 0.40) -> list[str]:
     """What is wrong with ``gmap`` (empty list: nothing); see the module docstring."""
-    from narrowpass.geometry import CollisionModel
-    from narrowpass.reachability import PositionLattice
+    from narrowpass.world.geometry import CollisionModel
+    from narrowpass.world.reachability import PositionLattice
 
     grid = gmap.grid
     res = grid.resolution

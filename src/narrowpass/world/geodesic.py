@@ -2,7 +2,7 @@
 guidance direction along them (design section 10).
 
 :class:`GeodesicDistance` is the distance ``D(p, g)`` from a position to a goal through free space
-for one robot alone, on the 8-neighbour lattice of :class:`~narrowpass.planning.lattice.SearchLattice`
+for one robot alone, on the 8-neighbour lattice of :class:`~narrowpass.world.lattice.SearchLattice`
 (one Dijkstra field per goal, cached). It gives the potential of the geodesic shaping term
 (:class:`~narrowpass.rl.reward.GeodesicShaping`) and, by :meth:`GeodesicDistance.guide`, the
 *guidance direction*: the unit vector from the robot to the point ``lookahead`` metres down its own
@@ -22,9 +22,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from narrowpass.errors import check_memory
-from narrowpass.geometry import CollisionModel
-from narrowpass.reachability import describe_lattice
+from narrowpass.core.errors import check_memory
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.reachability import describe_lattice
 
 FIELD_BYTES = 16
 """Bytes per lattice node and goal kept: its distance (float64) and the node down its path (int64)."""
@@ -33,8 +33,8 @@ FIELD_BYTES = 16
 def geodesic_bytes(model: CollisionModel, step: float, capacity: int) -> int:
     """Estimated peak memory (bytes) of a :class:`GeodesicDistance` of ``model`` (robot already
     shrunk by any slack) at ``step`` keeping ``capacity`` goals: its search lattice
-    (:func:`~narrowpass.planning.lattice.lattice_bytes`) and its fields (:data:`FIELD_BYTES` per node and goal)."""
-    from narrowpass.planning.lattice import lattice_bytes, lattice_layout
+    (:func:`~narrowpass.world.lattice.lattice_bytes`) and its fields (:data:`FIELD_BYTES` per node and goal)."""
+    from narrowpass.world.lattice import lattice_bytes, lattice_layout
 
     _, _, nx, ny = lattice_layout(model, step)
     return lattice_bytes(model, step) + FIELD_BYTES * capacity * nx * ny
@@ -42,7 +42,7 @@ def geodesic_bytes(model: CollisionModel, step: float, capacity: int) -> int:
 
 class GeodesicDistance:
     """Shortest free-space distance (m) from positions to a goal for one robot, on the 8-neighbour
-    lattice of :class:`~narrowpass.planning.lattice.SearchLattice` (one Dijkstra field per goal, cached).
+    lattice of :class:`~narrowpass.world.lattice.SearchLattice` (one Dijkstra field per goal, cached).
 
     A position is looked up through its nearest free lattice node (plus the straight offset), or
     through :meth:`SearchLattice.attach` when that node is not free; ``inf`` when disconnected.
@@ -56,7 +56,7 @@ class GeodesicDistance:
 
     def __init__(self, model: CollisionModel, step: float = 0.1, clearance_slack: float = 0.0,
                  exact: bool = True, capacity: int | None = None) -> None:
-        from narrowpass.planning.lattice import SearchLattice, lattice_layout
+        from narrowpass.world.lattice import SearchLattice, lattice_layout
 
         if clearance_slack:
             model = CollisionModel(model.grid, model.robot_size - clearance_slack, model.margin)
@@ -242,7 +242,7 @@ def _guidance_model(model: CollisionModel) -> CollisionModel:
 def _guidance_capacity(model: CollisionModel) -> int:
     """Goals a guidance field keeps: many where the fields are small (the reference map, shared by
     many worlds), fewer on large maps."""
-    from narrowpass.planning.lattice import lattice_layout
+    from narrowpass.world.lattice import lattice_layout
 
     _, _, nx, ny = lattice_layout(_guidance_model(model), GUIDE_STEP)
     return int(np.clip(2_000_000 // max(1, nx * ny), 32, 256))

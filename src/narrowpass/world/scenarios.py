@@ -17,15 +17,15 @@ from typing import TYPE_CHECKING
 import numba
 import numpy as np
 
-from narrowpass.errors import ConfigError, InvalidStateError, check_choice, check_number
-from narrowpass.geometry import EPS, CollisionModel
+from narrowpass.core.errors import ConfigError, InvalidStateError, check_choice, check_number
 from narrowpass.maps.builtin import NarrowPassageSpec
-from narrowpass.reachability import free_placement_fraction, surely_reachable
+from narrowpass.world.geometry import EPS, CollisionModel
+from narrowpass.world.reachability import free_placement_fraction, surely_reachable
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
-    from narrowpass.geodesic import GeodesicDistance
+    from narrowpass.world.geodesic import GeodesicDistance
 
 SCENARIOS = ("swap", "follow", "random")
 
@@ -76,7 +76,7 @@ def narrow_passage_scenario(name: str, spec: NarrowPassageSpec | None = None, ro
 
 def check_robot_fits(model: CollisionModel) -> None:
     """Raise :class:`InvalidStateError` naming the map and the robot unless a robot of ``model``
-    fits somewhere on the map (:func:`~narrowpass.reachability.free_placement_fraction`)."""
+    fits somewhere on the map (:func:`~narrowpass.world.reachability.free_placement_fraction`)."""
     if free_placement_fraction(model) > 0:
         return
     grid = model.grid
@@ -118,7 +118,7 @@ def sample_problem(model: CollisionModel, scenario: Scenario | CrossingScenario,
     """Draw ``(starts, goals)``, each ``(2, 2)``, for ``scenario``; raises after ``max_tries`` rejections.
 
     A :class:`CrossingScenario` is drawn by :func:`sample_crossing_problem` (``geodesic``: the map's
-    field, by default :func:`narrowpass.geodesic.guidance_distance`).
+    field, by default :func:`narrowpass.world.geodesic.guidance_distance`).
 
     Positions are drawn one robot at a time (start 0, start 1, goal 0, goal 1), each uniformly in
     its region among collision-free positions that do not overlap those already drawn for the
@@ -127,7 +127,7 @@ def sample_problem(model: CollisionModel, scenario: Scenario | CrossingScenario,
     """
     if isinstance(scenario, CrossingScenario):
         if geodesic is None:
-            from narrowpass.geodesic import guidance_distance
+            from narrowpass.world.geodesic import guidance_distance
 
             geodesic = guidance_distance(model)
         return sample_crossing_problem(model, scenario, rng, geodesic, goal_tolerance)
@@ -175,7 +175,7 @@ class CrossingScenario:
     a door; ``min_crossing`` above a robot's length leaves out most gaps between clutter).
     Robot 1 makes the same crossing: ``swap``: from within ``partner_radius`` of ``q`` to within it
     of ``p`` (opposite directions); ``follow``: from near ``p`` to near ``q`` (the same direction).
-    The geodesic field is that of :class:`~narrowpass.geodesic.GeodesicDistance`; every start/goal
+    The geodesic field is that of :class:`~narrowpass.world.geodesic.GeodesicDistance`; every start/goal
     pair is also checked reachable for the real robot alone (:func:`reach_step`).
     """
 
@@ -248,7 +248,7 @@ def sample_crossing_problem(model: CollisionModel, scenario: CrossingScenario, r
                             max_tries: int = 200) -> tuple[np.ndarray, np.ndarray]:
     """Draw ``(starts, goals)`` of ``scenario`` (see :class:`CrossingScenario`) with ``rng``.
 
-    ``geodesic`` is the map's :class:`~narrowpass.geodesic.GeodesicDistance` (its lattice and
+    ``geodesic`` is the map's :class:`~narrowpass.world.geodesic.GeodesicDistance` (its lattice and
     fields are reused). Raises :class:`InvalidStateError` after ``max_tries`` draws of ``p``.
     """
     grid = model.grid

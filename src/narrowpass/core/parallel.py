@@ -10,7 +10,7 @@
   ``"ray://host:port"`` the same code runs on a cluster.
 
 A worker that dies before returning its result (killed, out of memory, its node lost) raises
-:class:`~narrowpass.errors.WorkerError` in the caller, after the other workers are stopped; the
+:class:`~narrowpass.core.errors.WorkerError` in the caller, after the other workers are stopped; the
 results already yielded are the caller's to keep.
 """
 
@@ -22,7 +22,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from narrowpass.errors import ConfigError, WorkerError, require
+from narrowpass.core.errors import ConfigError, WorkerError, require
 
 WORKER_DIED = "a worker process died before returning its result (killed, or out of memory)"
 

@@ -192,7 +192,7 @@ def _assemble(config: type, values: dict[str, Any], given: Mapping[str, Any], pr
 
 def flags_by_field(*configs: type) -> dict[str, str]:
     """``{field name or dotted path: flag}`` of the configs' options, for error messages in the
-    user's terms (a :class:`~narrowpass.errors.ConfigError` names the field)."""
+    user's terms (a :class:`~narrowpass.core.errors.ConfigError` names the field)."""
     out: dict[str, str] = {}
     for config in configs:
         for path, f, _ in _fields(config):

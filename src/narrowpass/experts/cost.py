@@ -1,5 +1,5 @@
 """The expert's known cost ``c*``: the ground truth that IRL is evaluated against and that the
-experts of :mod:`narrowpass.demos.expert`, the IRL metrics and plots and the RL baseline on the
+experts of :mod:`narrowpass.experts.expert`, the IRL metrics and plots and the RL baseline on the
 true cost all share (docs/irl.md).
 
 :class:`ExpertCost` defines ``c*`` on an *executed* joint trajectory ``q_0 .. q_T`` (the steps
@@ -22,9 +22,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from narrowpass.errors import check_number
-from narrowpass.geometry import CollisionModel
+from narrowpass.core.errors import check_number
 from narrowpass.planning.simplify import time_parameterize
+from narrowpass.world.geometry import CollisionModel
 
 
 @dataclass(frozen=True)
