@@ -49,10 +49,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from narrowpass.core.errors import NarrowpassError
+from narrowpass.core.errors import ConfigError, NarrowpassError
 from narrowpass.core.fileio import atomic_write_bytes
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.world.sim import RewardConfig, SimConfig
+from narrowpass.world.sim import RewardConfig, SimConfig, TwoRobotSim
 
 if TYPE_CHECKING:
     import h5py
@@ -142,8 +142,6 @@ class DemoDataset:
         positions: ``(images uint8 (T + 1, 2, 4, P, P), goal float32 (T + 1, 2, 3))``, with
         ``P = view_pixels`` (100, 50 or 25; default the recorded ``sim_config``'s; the view's
         extent and everything else are the recorded configuration's)."""
-        from narrowpass.world.sim import TwoRobotSim
-
         ep = self.episodes[e]
         cfg = self.sim_config if view_pixels is None else replace(self.sim_config, view_pixels=view_pixels)
         sim = TwoRobotSim(self.grid, cfg, num_envs=len(ep.positions))
@@ -248,8 +246,6 @@ def load_datasets(paths: list[str | Path], load_observations: bool = True) -> De
     order given (for example swap and follow demonstrations); one path is :func:`load_dataset`.
     A dataset of another map, configuration or expert than the first is a
     :class:`~narrowpass.core.errors.ConfigError` naming its file."""
-    from narrowpass.core.errors import ConfigError
-
     if not paths:
         raise ConfigError("demos", "no dataset given")
     first = load_dataset(paths[0], load_observations)

@@ -25,9 +25,11 @@ from narrowpass.core.errors import ConfigError, Interrupted, WorkerError
 from narrowpass.core.fileio import atomic_write_bytes
 from narrowpass.core.parallel import make_backend
 from narrowpass.demos.dataset import DatasetError, DemoDataset, Episode, load_dataset, sim_config_from_dict, sim_config_to_dict
+from narrowpass.envs.world import World
 from narrowpass.experts.convert import DemonstrationError, demo_sim_config, path_to_steps
 from narrowpass.experts.expert import ExpertChoice, ExpertConfig, expert_path
 from narrowpass.planning import PlanningProblem, time_parameterize
+from narrowpass.world.scenarios import sample_problem
 from narrowpass.world.sim import SimConfig
 
 if TYPE_CHECKING:
@@ -65,15 +67,11 @@ class GenerationSpec:
 
 
 def _world(spec: GenerationSpec) -> World:
-    from narrowpass.envs.world import World
-
     return World(spec.map, spec.scenario, sim_config_from_dict(spec.sim_config), spec.map_kwargs)
 
 
 def demonstrate(spec: GenerationSpec, i: int, world: World | None = None) -> Episode | tuple[int, str]:
     """Problem ``i`` of ``spec`` as an :class:`Episode`, or ``(i, reason)`` if it has none."""
-    from narrowpass.world.scenarios import sample_problem
-
     world = world or _world(spec)
     cfg = world.config
     expert = ExpertConfig.from_dict(spec.expert)

@@ -21,16 +21,16 @@ import numpy as np
 from gymnasium import spaces
 
 from narrowpass.demos.dataset import DemoDataset
+from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.experts.expert import ExpertConfig
 from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.sim import TwoRobotSim
 
 
 def export_minari(ds: DemoDataset, dataset_id: str, images: bool = False, author: str = "narrowpass") -> str:
     """Write ``ds`` as the Minari dataset ``dataset_id``; returns the id."""
     import minari
     from minari.data_collector import EpisodeBuffer
-
-    from narrowpass.envs.pettingzoo import robot_observation_space
 
     cfg = ds.sim_config
     model = CollisionModel(ds.grid, cfg.robot_size, cfg.margin)
@@ -45,8 +45,6 @@ def export_minari(ds: DemoDataset, dataset_id: str, images: bool = False, author
     for e, ep in enumerate(ds.episodes):
         step_costs = cost.per_robot_step_costs(model, ep.positions.reshape(-1, 4))
         if images:
-            from narrowpass.world.sim import TwoRobotSim
-
             sim = TwoRobotSim(ds.grid, cfg, num_envs=len(ep.positions))
             sim.positions[:] = ep.positions
             sim.goals[:] = ep.goals

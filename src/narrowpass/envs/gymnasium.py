@@ -11,6 +11,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from narrowpass.core.errors import InvalidActionError
 from narrowpass.envs.registration import ENV_ID
 from narrowpass.envs.world import World, check_render_mode
 from narrowpass.maps.builtin import NarrowPassageSpec
@@ -83,8 +84,6 @@ class NarrowPassEnv(gymnasium.Env):
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (4,):
-            from narrowpass.core.errors import InvalidActionError
-
             raise InvalidActionError(f"action must have shape (4,) = (vx0, vy0, vx1, vy1), got {a.shape}")
         outcome = self.world.sim.step(a.reshape(1, 2, 2))
         self.world.record()

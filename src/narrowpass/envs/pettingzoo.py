@@ -12,6 +12,7 @@ from pettingzoo.utils.env import ParallelEnv
 from narrowpass.envs.world import World, check_render_mode
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.scenarios import Scenario
 from narrowpass.world.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
 
@@ -96,8 +97,6 @@ class NarrowPassParallelEnv(ParallelEnv):
         self.world = World(map, scenario, config, map_kwargs)
         self.guidance = bool(guidance)
         if self.guidance:
-            from narrowpass.world.geodesic import guidance_distance
-
             self._geodesic = guidance_distance(self.world.sim.collision_model)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.possible_agents = list(AGENTS)

@@ -18,6 +18,7 @@ from narrowpass.core.errors import NarrowpassError
 from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import NUM_FEATURES
+from narrowpass.irl.networks import reward_network
 
 if TYPE_CHECKING:
     import torch
@@ -62,8 +63,6 @@ def load_checkpoint(path: str | Path) -> dict:
 def load_reward(path: str | Path) -> tuple[torch.nn.Module, IRLConfig]:
     """The reward network ``g_theta`` of a checkpoint, in eval mode, and its config: the state with
     the best validation loss when it was trained with validation problems, else the last one."""
-    from narrowpass.irl.networks import reward_network  # torch
-
     ck = load_checkpoint(path)
     net = reward_network(NUM_FEATURES, ck["config"].hidden, ck["config"].architecture, ck["config"].pin_shaping)
     try:

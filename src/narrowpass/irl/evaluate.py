@@ -8,7 +8,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from narrowpass.experts.cost import ExpertCost
+from narrowpass.irl.features import FEATURE_NAMES
+from narrowpass.irl.loss import irl_loss, loss_inputs, returns_loss, step_rewards, trajectory_reward
 from narrowpass.irl.metrics import dard_distance, epic_distance, permutation_test, spearman, true_returns
+from narrowpass.world.actions import ActionSet
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.sim import SimConfig
 
@@ -28,8 +31,6 @@ def _pack(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
 def net_transition_reward(net: torch.nn.Module, model: CollisionModel, config: SimConfig,
                           safety_radius: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """``(s, s') -> sum_i g(f_i(s'))`` for packed states (features of the step ``s -> s'``)."""
-    from narrowpass.irl.loss import step_rewards
-
     def reward(s: np.ndarray, s_next: np.ndarray) -> np.ndarray:
         return step_rewards(net, model, config, safety_radius, s[:, :2], s_next[:, :2], s[:, 2:]).sum(axis=1)
 
@@ -60,8 +61,6 @@ def true_reward_network(cost: ExpertCost, config: SimConfig, beta: float, shapin
         raise ValueError(f"the features' safety radius {safety_radius} differs from the expert's proximity radius "
                          f"{cost.proximity_radius}: the proximity feature cannot carry the expert's penalty")
 
-    from narrowpass.irl.features import FEATURE_NAMES
-
     i_progress, i_clear, i_prox, i_speed = (FEATURE_NAMES.index(n) for n in
                                             ("goal_progress", "clearance", "proximity_potential", "speed"))
 
@@ -83,8 +82,6 @@ def random_successors(model: CollisionModel, config: SimConfig,
     a robot whose straight move would hit an obstacle or the wall stays (the other still moves);
     then, if the two synchronized moves would bring the robots into contact, every robot that tried
     to move stays. A robot at its goal stays (the absorbing goal). Goals are kept."""
-    from narrowpass.world.actions import ActionSet
-
     velocities = ActionSet(levels).velocities * config.step_length
 
     def successors(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -124,8 +121,6 @@ def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: Col
     to ``None`` for the true reward, whose log-likelihood and ESS are those of ``R = -beta c*`` (the
     expert's inverse temperature; not reported without ``beta``)."""
     import torch
-
-    from narrowpass.irl.loss import irl_loss, loss_inputs, returns_loss, trajectory_reward
 
     truth = true_returns(problems.sample_positions, problems.goals, model, cost, config.goal_tolerance)
     truth_demo = true_returns(problems.demo_positions, problems.goals, model, cost, config.goal_tolerance)

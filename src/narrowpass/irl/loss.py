@@ -17,6 +17,7 @@ import numpy as np
 
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES, step_features
+from narrowpass.irl.networks import AdditiveReward
 
 if TYPE_CHECKING:
     import torch
@@ -89,8 +90,6 @@ class PackedTrajectories:
 
     def reward(self, net: torch.nn.Module) -> torch.Tensor:
         import torch
-
-        from narrowpass.irl.networks import AdditiveReward
 
         if isinstance(net, AdditiveReward):  # linear in its knot values: precompute the weights once
             key = (net.knots, tuple(net.lo.tolist()), tuple(net.hi.tolist()))

@@ -89,6 +89,7 @@ from narrowpass.irl.checkpoint import CheckpointError, load_checkpoint, save_che
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import NUM_FEATURES
 from narrowpass.irl.loss import ChoiceRecords, irl_loss, loss_inputs, random_choice_sets
+from narrowpass.irl.networks import reward_network
 from narrowpass.irl.samples import ProblemSet
 
 
@@ -134,8 +135,6 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
     ``torch.random.fork_rng``, so the caller's random state is left as it was.
     """
     import torch
-
-    from narrowpass.irl.networks import reward_network
 
     with torch.random.fork_rng(devices=[]):  # the initial weights are seeded; the caller's random state stays
         torch.manual_seed(config.seed)

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from narrowpass.experts.cost import ExpertCost
-from narrowpass.irl.features import robot_features
+from narrowpass.irl.features import FEATURE_NAMES, FEATURE_RANGES, robot_features
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.sim import SimConfig
@@ -81,8 +81,6 @@ def plot_additive_terms(net: AdditiveReward, cost: ExpertCost, config: SimConfig
     """
     import matplotlib.pyplot as plt
     import torch
-
-    from narrowpass.irl.features import FEATURE_NAMES, FEATURE_RANGES
 
     true_terms = {
         "speed": lambda x: -beta * config.step_length * x,

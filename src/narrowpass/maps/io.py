@@ -38,6 +38,7 @@ from PIL import Image, UnidentifiedImageError
 
 from narrowpass.core.errors import ConfigError, MapFormatError, MapWarning
 from narrowpass.core.fileio import atomic_write_bytes
+from narrowpass.maps.builtin import narrow_passage
 from narrowpass.maps.grid import OccupancyGrid
 
 __all__ = [
@@ -600,8 +601,6 @@ def load_map(
             if name not in _BUILTIN_NAMES:
                 raise ConfigError("spec", f"unknown built-in map {name!r} (available: {', '.join(_BUILTIN_NAMES)})")
         if name in _BUILTIN_NAMES:
-            from narrowpass.maps.builtin import narrow_passage
-
             _reject(spec, "built-in", cell_size=cell_size)
             if _origin_pair(origin) != (0.0, 0.0):
                 raise ConfigError("origin", f"built-in map {name!r} has its origin at (0, 0); do not pass it")

@@ -32,9 +32,15 @@ from typing import Any
 import numpy as np
 
 from narrowpass.core.errors import ConfigError
+from narrowpass.core.fileio import atomic_write_bytes
+from narrowpass.experts.cost import ExpertCost
+from narrowpass.experts.expert import ExpertConfig, candidate_paths
 from narrowpass.planning import Planner, PlanningProblem, make_planner, time_parameterize
 from narrowpass.planning.space import JointStateSpace
-from narrowpass.world.problems import MapSource
+from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.problems import MapSource, resolve_map, resolve_scenario
+from narrowpass.world.scenarios import sample_problem
 from narrowpass.world.sim import SimConfig
 
 
@@ -62,10 +68,6 @@ def held_out_problems(scenario: str, n: int, first_seed: int = 10_000, map_: Map
     there are :class:`~narrowpass.world.scenarios.CrossingScenario` s)."""
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise ConfigError("instances", f"must be a positive number of queries, got {n!r}")
-    from narrowpass.world.geometry import CollisionModel
-    from narrowpass.world.problems import resolve_map, resolve_scenario
-    from narrowpass.world.scenarios import sample_problem
-
     grid, spec = resolve_map(map_, **(map_kwargs or {}))
     model = CollisionModel(grid, 0.4)
     sc = resolve_scenario(scenario, model, spec)
@@ -76,9 +78,6 @@ def geodesic_reference(problems: list[PlanningProblem]) -> np.ndarray:
     """The sum of both robots' own shortest-path lengths (m) for each problem, each robot alone on
     the guidance lattice (:func:`~narrowpass.world.geodesic.guidance_distance`): what no joint plan can
     beat by more than the lattice's slack, and cheap on any map, where the expert is slow."""
-    from narrowpass.world.geodesic import guidance_distance
-    from narrowpass.world.geometry import CollisionModel
-
     out = []
     for p in problems:
         geo = guidance_distance(CollisionModel(p.grid, p.robot_size, p.margin))
@@ -90,8 +89,6 @@ def expert_reference(problems: list[PlanningProblem], seed: int = 0,
                      with_costs: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Path length (m) of the expert's best candidate for each problem (``inf`` if none); with
     ``with_costs`` also its true cost ``c*`` at ``vmax dt`` per step (:func:`path_true_cost`)."""
-    from narrowpass.experts.expert import ExpertConfig, candidate_paths
-
     expert = ExpertConfig()
     step = expert.speed_fraction * SimConfig().step_length
     lengths, costs = [], []
@@ -116,8 +113,6 @@ def cached_expert_reference(problems: list[PlanningProblem], scenario: str, firs
     file for more queries from the same first seed answers fewer (its first ``n``)."""
     import json
 
-    from narrowpass.core.fileio import atomic_write_bytes
-
     n = len(problems)
     if cache is not None:
         cache = Path(cache)
@@ -141,9 +136,6 @@ def path_true_cost(problem: PlanningProblem, path: np.ndarray) -> float:
     """The expert's true cost ``c*`` of a joint path on ``problem``'s map, time-parameterized at
     ``vmax dt`` per step (the simulator's full speed, so that planners, policies and the expert are
     priced on the same steps)."""
-    from narrowpass.experts.cost import ExpertCost
-    from narrowpass.world.geometry import CollisionModel
-
     model = CollisionModel(problem.grid, problem.robot_size, problem.margin)
     return ExpertCost().path_cost(model, path, SimConfig().step_length)
 

@@ -66,6 +66,21 @@ import numpy as np
 
 from narrowpass.core.errors import ConfigError, check_number
 from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, load_torch_file, save_npz_arrays
+from narrowpass.demos import load_dataset
+from narrowpass.envs.render import save_figure
+from narrowpass.experts.expert import ExpertConfig, boltzmann_probabilities
+from narrowpass.irl.checkpoint import CheckpointError, load_checkpoint, load_reward
+from narrowpass.irl.evaluate import validation_rows
+from narrowpass.irl.loss import ChoiceRecords, PackedTrajectories, random_choice_sets, trajectory_reward
+from narrowpass.irl.maxent import train
+from narrowpass.irl.metrics import true_returns
+from narrowpass.irl.samples import build_problems, problem_features
+from narrowpass.pipelines.evaluate import cached_expert_reference, evaluate_method, held_out_problems, summarize
+from narrowpass.pipelines.policy_proposal import MaskedPolicyRollouts
+from narrowpass.rl.fast_ppo import FastPPOConfig, saved_config, train_fast_ppo
+from narrowpass.rl.masked_policy import load_masked_policy
+from narrowpass.rl.reward import calibrated_goal_bonus
+from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
     import torch
@@ -125,8 +140,6 @@ def _start_from(src: Path, dst: Path) -> None:
     has one (the reward ``load_reward`` and ``irl-eval`` report), else from its last state."""
     import torch
 
-    from narrowpass.irl.checkpoint import CheckpointError
-
     ck = load_torch_file(src, "reward checkpoint", CheckpointError)
     if "best" in ck:
         ck["model"] = ck.pop("best")["model"]
@@ -139,9 +152,6 @@ def expert_choices(set_positions: np.ndarray, goals: np.ndarray, model: Collisio
                    goal_tolerance: float, beta: float, rng: np.random.Generator) -> np.ndarray:
     """The Boltzmann expert's pick in each offered set ``(N, K, T + 1, 2, 2)`` of problems with goals
     ``(N, 2, 2)``: index ``k`` with probability ``exp(-beta c*_k) / sum_j exp(-beta c*_j)``."""
-    from narrowpass.experts.expert import boltzmann_probabilities
-    from narrowpass.irl.metrics import true_returns
-
     c = -true_returns(set_positions, goals, model, cost, goal_tolerance)  # (N, K)
     return np.array([rng.choice(c.shape[1], p=boltzmann_probabilities(row, beta)) for row in c], dtype=np.int64)
 
@@ -183,8 +193,6 @@ def policy_figures(policy_path: Path, queries: int, first_seed: int, expert_cach
     success, refused moves per query, and the solved queries' median path length and true cost
     ``c*`` relative to the expert's (:func:`narrowpass.pipelines.evaluate.cached_expert_reference`), as in
     ``benchmarks/learning_vs_planning.py``."""
-    from narrowpass.pipelines.evaluate import cached_expert_reference, evaluate_method, held_out_problems, summarize
-
     out = {}
     for scenario in EVAL_SCENARIOS:
         problems = held_out_problems(scenario, queries, first_seed)
@@ -200,8 +208,6 @@ def policy_figures(policy_path: Path, queries: int, first_seed: int, expert_cach
 def selection_success(policy_path: Path, queries: int, first_seed: int, progress: bool = True) -> dict[str, float]:
     """The policy alone's success on ``queries`` validation queries of each scenario (seeds from
     ``first_seed``): what the loop's policy selection compares."""
-    from narrowpass.pipelines.evaluate import evaluate_method, held_out_problems
-
     out = {}
     for scenario in EVAL_SCENARIOS:
         problems = held_out_problems(scenario, queries, first_seed)
@@ -220,8 +226,6 @@ def plot_loop(logs: dict[str, dict], path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
-
-    from narrowpass.envs.render import save_figure
 
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.4))
     for i, (name, log) in enumerate(logs.items()):
@@ -286,10 +290,6 @@ def spearman_with_rollouts(net: torch.nn.Module, held_out: ProblemSet, rollouts:
     import torch
     from scipy.stats import spearmanr
 
-    from narrowpass.irl.loss import PackedTrajectories, trajectory_reward
-    from narrowpass.irl.metrics import true_returns
-    from narrowpass.irl.samples import problem_features
-
     feats = problem_features(model, sim_config, rollouts, held_out.goals, safety_radius)
     with torch.no_grad():
         r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)
@@ -317,19 +317,6 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
     bonus); ``sample_cache``: the IRL sample cache (``narrowpass irl --sample-cache``);
     ``expert_cache``: where the expert's reference costs of the evaluation queries are kept."""
     import torch
-
-    from narrowpass.demos import load_dataset
-    from narrowpass.experts.expert import ExpertConfig
-    from narrowpass.irl.checkpoint import load_checkpoint, load_reward
-    from narrowpass.irl.evaluate import validation_rows
-    from narrowpass.irl.loss import ChoiceRecords, PackedTrajectories, random_choice_sets, trajectory_reward
-    from narrowpass.irl.maxent import train
-    from narrowpass.irl.samples import build_problems, problem_features
-    from narrowpass.pipelines.policy_proposal import MaskedPolicyRollouts
-    from narrowpass.rl.fast_ppo import FastPPOConfig, saved_config, train_fast_ppo
-    from narrowpass.rl.masked_policy import load_masked_policy
-    from narrowpass.rl.reward import calibrated_goal_bonus
-    from narrowpass.world.geometry import CollisionModel
 
     out = Path(out).resolve()  # the rounds' PPO runs record paths under it; a resume may spell it otherwise
     out.mkdir(parents=True, exist_ok=True)

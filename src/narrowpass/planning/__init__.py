@@ -13,8 +13,8 @@ registered at run time with :func:`register_planner`.
 from __future__ import annotations
 
 import importlib
-from importlib.metadata import entry_points
 from collections.abc import Mapping
+from importlib.metadata import entry_points
 from typing import Any
 
 from narrowpass.core.errors import ConfigError

@@ -57,6 +57,7 @@ import numpy as np
 from gymnasium import spaces
 
 from narrowpass.core.errors import ConfigError, InvalidStateError
+from narrowpass.demos import load_dataset
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.world.actions import ActionSet, valid_action_mask
 from narrowpass.world.geodesic import guidance_distance
@@ -348,8 +349,6 @@ def demonstration_reset_states(demos: str | Path, sim_config: SimConfig) -> list
     """The demonstration states of the dataset ``demos`` (:func:`demonstration_states`) for a
     reset curriculum on the reference map; a dataset of another map, robot or goal tolerance than
     ``sim_config``'s is a :class:`~narrowpass.core.errors.ConfigError` naming the file and the field."""
-    from narrowpass.demos import load_dataset
-
     ds = load_dataset(demos, load_observations=False)
     check_reference_demonstrations(ds, demos, sim_config, "demo_resets")
     return demonstration_states(ds.episodes, sim_config.goal_tolerance)

@@ -31,6 +31,8 @@ import numpy as np
 
 from narrowpass.core.errors import ConfigError, check_number
 from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.reachability import PositionLattice
 
 Rect = tuple[float, float, float, float]
 """``(xmin, xmax, ymin, ymax)`` in metres."""
@@ -231,9 +233,6 @@ def _occupancy(shape: tuple[int, int], res: float, height: float, walls: list, p
 
 def check_generated_map(gmap: GeneratedMap, robot_size: float = 0.40) -> list[str]:
     """What is wrong with ``gmap`` (empty list: nothing); see the module docstring."""
-    from narrowpass.world.geometry import CollisionModel
-    from narrowpass.world.reachability import PositionLattice
-
     grid = gmap.grid
     res = grid.resolution
     height = grid.size_m[1]

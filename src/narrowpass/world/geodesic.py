@@ -24,6 +24,7 @@ import numpy as np
 
 from narrowpass.core.errors import check_memory
 from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.lattice import SearchLattice, lattice_bytes, lattice_layout
 from narrowpass.world.reachability import describe_lattice
 
 FIELD_BYTES = 16
@@ -34,8 +35,6 @@ def geodesic_bytes(model: CollisionModel, step: float, capacity: int) -> int:
     """Estimated peak memory (bytes) of a :class:`GeodesicDistance` of ``model`` (robot already
     shrunk by any slack) at ``step`` keeping ``capacity`` goals: its search lattice
     (:func:`~narrowpass.world.lattice.lattice_bytes`) and its fields (:data:`FIELD_BYTES` per node and goal)."""
-    from narrowpass.world.lattice import lattice_bytes, lattice_layout
-
     _, _, nx, ny = lattice_layout(model, step)
     return lattice_bytes(model, step) + FIELD_BYTES * capacity * nx * ny
 
@@ -56,8 +55,6 @@ class GeodesicDistance:
 
     def __init__(self, model: CollisionModel, step: float = 0.1, clearance_slack: float = 0.0,
                  exact: bool = True, capacity: int | None = None) -> None:
-        from narrowpass.world.lattice import SearchLattice, lattice_layout
-
         if clearance_slack:
             model = CollisionModel(model.grid, model.robot_size - clearance_slack, model.margin)
         if capacity is not None:
@@ -242,8 +239,6 @@ def _guidance_model(model: CollisionModel) -> CollisionModel:
 def _guidance_capacity(model: CollisionModel) -> int:
     """Goals a guidance field keeps: many where the fields are small (the reference map, shared by
     many worlds), fewer on large maps."""
-    from narrowpass.world.lattice import lattice_layout
-
     _, _, nx, ny = lattice_layout(_guidance_model(model), GUIDE_STEP)
     return int(np.clip(2_000_000 // max(1, nx * ny), 32, 256))
 

@@ -16,8 +16,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from narrowpass.core.errors import ConfigError, check_memory, check_seed
-from narrowpass.maps.builtin import NarrowPassageSpec
+from narrowpass.maps.builtin import NarrowPassageSpec, tiled_narrow_passage
 from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.maps.io import load_map
+from narrowpass.world.generated_maps import generate_map
 from narrowpass.world.geodesic import guidance_bytes
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.reachability import lattice_bytes
@@ -44,8 +46,6 @@ def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, Nar
     if isinstance(map_, NarrowPassageSpec):
         return map_.build(), map_
     if isinstance(map_, str) and map_.startswith("generated:"):
-        from narrowpass.world.generated_maps import generate_map
-
         try:
             seed = int(map_.removeprefix("generated:"))
             check_seed("seed", seed)
@@ -56,8 +56,6 @@ def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, Nar
             raise ConfigError(sorted(load_kwargs)[0], "not used by generated maps; do not pass it")
         return generate_map(seed).grid, None
     if isinstance(map_, str) and map_.startswith("tiled:"):
-        from narrowpass.maps.builtin import tiled_narrow_passage
-
         cols, sep, rows = map_.removeprefix("tiled:").partition("x")
         if not (sep and cols.isdigit() and rows.isdigit()):
             raise ConfigError("map", f"{map_!r}: a tiled map is 'tiled:CxR' with C and R whole numbers, e.g. 'tiled:3x3'")
@@ -70,8 +68,6 @@ def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, Nar
             raise ConfigError(unknown[0], "not used by the built-in map narrow_passage; do not pass it")
         spec = NarrowPassageSpec(**load_kwargs)
         return spec.build(), spec
-    from narrowpass.maps.io import load_map
-
     return load_map(map_, **load_kwargs), None
 
 

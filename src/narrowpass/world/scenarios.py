@@ -19,6 +19,7 @@ import numpy as np
 
 from narrowpass.core.errors import ConfigError, InvalidStateError, check_choice, check_number
 from narrowpass.maps.builtin import NarrowPassageSpec
+from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.geometry import EPS, CollisionModel
 from narrowpass.world.reachability import free_placement_fraction, surely_reachable
 
@@ -127,8 +128,6 @@ def sample_problem(model: CollisionModel, scenario: Scenario | CrossingScenario,
     """
     if isinstance(scenario, CrossingScenario):
         if geodesic is None:
-            from narrowpass.world.geodesic import guidance_distance
-
             geodesic = guidance_distance(model)
         return sample_crossing_problem(model, scenario, rng, geodesic, goal_tolerance)
     starts: list[np.ndarray] = []
