@@ -14,8 +14,9 @@ from pettingzoo.utils import parallel_to_aec
 
 import narrowpass  # noqa: F401  (registers the Gymnasium id)
 from narrowpass.core.errors import ConfigError
-from narrowpass.envs.gymnasium import ENV_ID, NarrowPassEnv
+from narrowpass.envs.gymnasium import NarrowPassEnv
 from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
+from narrowpass.envs.registration import ENV_ID
 from narrowpass.world.sim import SimConfig
 
 SHARED_MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"

@@ -10,6 +10,7 @@ what a map's lattices and fields will take with :func:`check_memory`, before the
 
 from __future__ import annotations
 
+import importlib
 import math
 import numbers
 import os
@@ -73,8 +74,6 @@ class MissingDependencyError(NarrowpassError, ImportError):
 def require(what: str, extra: str, *modules: str) -> None:
     """Import ``modules`` (optional dependencies of ``what``) or raise :class:`MissingDependencyError`
     naming the first one missing and the ``extra`` that installs it."""
-    import importlib
-
     for module in modules:
         try:
             importlib.import_module(module)

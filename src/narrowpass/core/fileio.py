@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import pickle
 import secrets
@@ -9,6 +10,8 @@ import zipfile
 import zlib
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from narrowpass.core.errors import ConfigError
 
@@ -162,10 +165,6 @@ def load_torch_file(path: str | os.PathLike[str], what: str, error: type[Excepti
 
 def save_npz_arrays(path: str | os.PathLike[str], compressed: bool = False, **arrays: Any) -> None:
     """Write ``arrays`` as one ``.npz`` file, atomically (:func:`atomic_write_bytes`)."""
-    import io
-
-    import numpy as np
-
     buf = io.BytesIO()
     (np.savez_compressed if compressed else np.savez)(buf, **{k: np.asarray(v) for k, v in arrays.items()})
     atomic_write_bytes(path, buf.getvalue())
@@ -176,8 +175,6 @@ def load_npz_arrays(path: str | os.PathLike[str], names: tuple[str, ...], what: 
     """The arrays ``names`` of an ``.npz`` file, read without unpickling (``allow_pickle=False``);
     a missing, truncated or foreign file raises ``error`` with one line naming the file and ``what``
     it should hold."""
-    import numpy as np
-
     try:
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in names}

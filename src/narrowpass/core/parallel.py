@@ -17,6 +17,7 @@ results already yielded are the caller's to keep.
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -30,8 +31,6 @@ WORKER_DIED = "a worker process died before returning its result (killed, or out
 def _ignore_sigint() -> None:
     """Worker initializer: Ctrl-C in a terminal signals the whole process group, and only the parent
     should react (it stops the workers), so that the user sees one message instead of a traceback each."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 

@@ -47,6 +47,7 @@ from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import h5py
 import numpy as np
 
 from narrowpass.core.errors import ConfigError, NarrowpassError
@@ -151,8 +152,6 @@ class DemoDataset:
 
     def save(self, path: str | Path, store_observations: bool = False) -> Path:
         """Write the dataset to ``path`` atomically (HDF5)."""
-        import h5py
-
         path = Path(path)
         buf = io.BytesIO()
         eps = self.episodes
@@ -219,8 +218,6 @@ def _need(path: Path, group: h5py.Group, key: str, shape_tail: tuple[int, ...] |
 
 def load_dataset(path: str | Path, load_observations: bool = True) -> DemoDataset:
     """Read and validate a dataset written by :meth:`DemoDataset.save`."""
-    import h5py
-
     path = Path(path)
     if not path.exists():
         raise DatasetError(path, "file does not exist")

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from tqdm import tqdm
 
 from narrowpass.core.errors import ConfigError, Interrupted, WorkerError
 from narrowpass.core.fileio import atomic_write_bytes
@@ -169,8 +170,6 @@ def _finished_chunks(spec: GenerationSpec, out: Path) -> tuple[Path, dict[int, D
 def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", workers: int = 1,
              address: str | None = None, overwrite: bool = False, progress: bool = True) -> DemoDataset:
     """Generate (or resume generating) the dataset of ``spec`` into ``out``; returns it."""
-    from tqdm import tqdm
-
     out = Path(out)
     if out.exists() and not overwrite:
         raise ConfigError("out", f"{out} exists; pass overwrite=True (--overwrite) to replace it")

@@ -12,14 +12,13 @@ import numpy as np
 from gymnasium import spaces
 
 from narrowpass.core.errors import InvalidActionError
-from narrowpass.envs.registration import ENV_ID
 from narrowpass.envs.world import World, check_render_mode
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.world.scenarios import Scenario
 from narrowpass.world.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
 
-__all__ = ["ENV_ID", "NarrowPassEnv"]
+__all__ = ["NarrowPassEnv"]
 
 
 class NarrowPassEnv(gymnasium.Env):

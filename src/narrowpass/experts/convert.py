@@ -15,6 +15,8 @@ both are within the goal tolerance.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from narrowpass.core.errors import NarrowpassError
@@ -28,8 +30,6 @@ class DemonstrationError(NarrowpassError, ValueError):
 
 def demo_sim_config(config: SimConfig) -> SimConfig:
     """The simulator settings demonstrations are recorded (and replayed) with."""
-    from dataclasses import replace
-
     return replace(config, absorbing_goal=False, collision="block", max_steps=10**9)
 
 

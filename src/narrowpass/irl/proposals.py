@@ -34,7 +34,7 @@ cross densities are needed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.special import logsumexp
@@ -130,8 +130,6 @@ class PathTrackerMixture:
 
         ``component`` draws from that component only (``log_q`` is still the mixture's density).
         """
-        from dataclasses import replace
-
         cfg = replace(self.config, absorbing_goal=True, collision="block", max_steps=horizon + 1)
         sim = TwoRobotSim(grid, cfg, num_envs=n)
         sim.reset(np.broadcast_to(starts, (n, 2, 2)), np.broadcast_to(goals, (n, 2, 2)))

@@ -24,12 +24,14 @@ Every method answers the same seeded queries (``PlanningProblem`` instances) thr
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from narrowpass.core.errors import ConfigError
 from narrowpass.core.fileio import atomic_write_bytes
@@ -111,8 +113,6 @@ def cached_expert_reference(problems: list[PlanningProblem], scenario: str, firs
     :func:`held_out_problems` for ``scenario`` from ``first_seed``), kept in ``cache`` as
     ``expert_<scenario>_<first_seed>_<n>.json``. The expert of query ``i`` is seeded by ``i``, so a
     file for more queries from the same first seed answers fewer (its first ``n``)."""
-    import json
-
     n = len(problems)
     if cache is not None:
         cache = Path(cache)
@@ -146,8 +146,6 @@ def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], exp
     """Run ``planner`` on every problem: a :class:`~narrowpass.planning.Planner`, or a
     :data:`~narrowpass.planning.PLANNERS` key (``"policy"`` included) made with ``params``; with
     ``expert_costs`` each solved query also gets ``c*`` relative to the expert's."""
-    from tqdm import tqdm
-
     if isinstance(planner, str):
         planner = make_planner(planner, **params)
     elif params:

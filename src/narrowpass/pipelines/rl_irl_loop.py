@@ -63,6 +63,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.stats import spearmanr
 
 from narrowpass.core.errors import ConfigError, check_number
 from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, load_torch_file, save_npz_arrays
@@ -288,8 +289,6 @@ def spearman_with_rollouts(net: torch.nn.Module, held_out: ProblemSet, rollouts:
     """Spearman of ``R`` with ``-c*`` on the held-out problems' planner samples together with the
     policy's rollouts that reached both goals (pooled, and per problem), and on those rollouts alone."""
     import torch
-    from scipy.stats import spearmanr
-
     feats = problem_features(model, sim_config, rollouts, held_out.goals, safety_radius)
     with torch.no_grad():
         r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)

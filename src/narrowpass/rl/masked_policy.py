@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import io
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -162,8 +162,6 @@ def with_guidance(policy: MaskedPolicy, start: str = "follow") -> MaskedPolicy:
     copy acts exactly as ``policy`` until training gives them weight. Measured on 24 queries of 6
     generated development maps: ``follow`` solved 14 before any training, ``ignore`` 1 (as ``policy``),
     and 7 after 200,000 agent steps across maps."""
-    from dataclasses import replace
-
     check_choice("start", start, GUIDANCE_STARTS)
     if policy.config.guidance:
         raise ConfigError("init_policy", "the policy already takes the guidance input")
