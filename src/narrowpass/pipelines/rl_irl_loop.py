@@ -88,8 +88,6 @@ if TYPE_CHECKING:
 
     from narrowpass.experts.cost import ExpertCost
     from narrowpass.irl.samples import ProblemSet
-    from narrowpass.rl.fast_ppo import FastPPOConfig
-    from narrowpass.world.geometry import CollisionModel
     from narrowpass.world.sim import SimConfig
 
 EVAL_SCENARIOS = ("swap", "follow")
@@ -307,6 +305,268 @@ def spearman_with_rollouts(net: torch.nn.Module, held_out: ProblemSet, rollouts:
             "spearman_with_rollouts_per_problem": float(np.nanmean(per)), "spearman_rollouts_only": float(only)}
 
 
+class RLIRLLoop:
+    """One run of the loop under ``out`` (see the module docstring): the settings checked against
+    ``<out>/loop.json``, the reward's dataset, split and sample sets loaded once, and one method
+    per step of a round. :func:`rl_irl_loop` runs it."""
+
+    def __init__(self, config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None = None, progress: bool = True,
+                 command: str = "", workers: int = 1, sample_cache: str | Path | None = None,
+                 expert_cache: str | Path | None = None) -> None:
+        self.config, self.progress, self.command = config, progress, command
+        self.workers, self.sample_cache, self.expert_cache = workers, sample_cache, expert_cache
+        self.out = Path(out).resolve()  # the rounds' PPO runs record paths under it; a resume may spell it otherwise
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.ppo_base = ppo or FastPPOConfig(reward="learned", reward_checkpoint=config.init_reward)
+        self.log_path = self.out / "loop.json"
+        self.log = self._checked_log()
+
+    def _checked_log(self) -> dict:
+        """``loop.json``'s contents (a new log if none), refused when written with other settings; a
+        setting newer than the log counts as its default (as a fast-learner state does)."""
+        settings = {"loop": {k: v for k, v in asdict(self.config).items() if k != "rounds"},
+                    "ppo": {k: v for k, v in asdict(self.ppo_base).items() if k not in _SET_BY_LOOP}}
+        log = json.loads(self.log_path.read_text()) if self.log_path.exists() else {**settings, "rounds": []}
+        defaults = {f.name: f.default for f in fields(LoopConfig)}
+        wanted = json.loads(json.dumps(settings))
+        logged_loop = dict(log.get("loop") or {})
+        saved = {"loop": {**{k: json.loads(json.dumps(defaults[k])) for k in wanted["loop"] if k not in logged_loop},
+                          **logged_loop},
+                 "ppo": {k: v for k, v in saved_config(log.get("ppo") or {}).items() if k not in _SET_BY_LOOP}}
+        differ = [f"{sec}.{k}" for sec in settings for k in sorted(set(wanted[sec]) | set(saved[sec]))
+                  if saved[sec].get(k, "<absent>") != wanted[sec].get(k, "<absent>")]
+        if differ:
+            raise ConfigError("out", f"{self.log_path} was written with other settings ({', '.join(differ)}); use "
+                                     f"another --out or the same settings (only rounds may change, to run more)")
+        return log
+
+    def _load(self) -> None:
+        """The dataset, the starting reward's settings and split, the sample sets, the collision model."""
+        config = self.config
+        self.ds = load_dataset(config.demos, load_observations=False)
+        self.init = load_checkpoint(config.init_reward)
+        self.irl_cfg = self.init["config"]
+        if self.irl_cfg.estimator != "choice":
+            raise ConfigError("init_reward", f"{config.init_reward} was trained with estimator="
+                                             f"{self.irl_cfg.estimator!r}; the loop's records are the expert's choices "
+                                             "among K candidates, which extend the choice estimator (narrowpass irl "
+                                             "--estimator choice)")
+        self.split = {k: list(self.init["meta"].get(k) or []) for k in ("train", "validation", "test")}
+        if not self.split["train"] or not self.split["test"]:
+            raise ConfigError("init_reward", f"{config.init_reward} records no training/held-out split (train it with "
+                                             f"narrowpass irl --holdout > 0)")
+        self.sets = {k: build_problems(self.ds, self.irl_cfg, ids, progress=self.progress, workers=self.workers,
+                                       cache=self.sample_cache) for k, ids in self.split.items() if ids}
+        self.model = CollisionModel(self.ds.grid, self.ds.sim_config.robot_size, self.ds.sim_config.margin)
+        self.expert = ExpertConfig.from_dict(self.ds.expert)
+        self.choice_sets = random_choice_sets(self.irl_cfg)
+
+    def kept_policy(self, r: int, previous: str) -> str:
+        """The policy finished round ``r`` left (its own, or with a selection that kept it, ``previous``),
+        found under ``out`` rather than by the path its record holds (written from another directory)."""
+        sel = self.log["rounds"][r].get("selection")
+        return previous if sel is not None and sel["kept"] == "incumbent" else str(self.out / f"round_{r}" / "ppo" /
+                                                                                    "policy.pt")
+
+    def reward_figures(self, net: torch.nn.Module, rollouts: dict[str, np.ndarray] | None) -> dict:
+        row = validation_rows(self.sets["test"], {"reward": net}, self.model, self.ds.sim_config, self.expert.cost,
+                              self.irl_cfg.safety_radius, seed=self.config.seed, estimator=self.irl_cfg.estimator,
+                              choice_sets=self.choice_sets)[0]
+        fig = {k: row[k] for k in ("spearman_pooled", "spearman_per_problem", "epic", "dard", "heldout_loglik")}
+        if rollouts is not None:
+            fig.update(spearman_with_rollouts(net, self.sets["test"], rollouts["test_positions"],
+                                              rollouts["test_reached"], self.model, self.ds.sim_config,
+                                              self.expert.cost, self.irl_cfg.safety_radius))
+        return fig
+
+    def draw_rollouts(self, policy_path: Path, r: int) -> dict[str, np.ndarray]:
+        """Step 2: ``policy_samples`` rollouts of the policy on every problem of the split, with log pi."""
+        policy, _ = load_masked_policy(policy_path)
+        sampler = MaskedPolicyRollouts(policy, self.ds.sim_config)
+        rng = np.random.default_rng([self.config.seed, r])
+        n, horizon = self.config.policy_samples, self.irl_cfg.horizon
+        res = {}
+        for k in ("train", "validation", "test"):
+            p = len(self.split[k])
+            if not p:
+                res.update({f"{k}_positions": np.zeros((0, n, horizon + 1, 2, 2)), f"{k}_log_q": np.zeros((0, n)),
+                            f"{k}_reached": np.zeros((0, n), dtype=bool)})
+                continue
+            ps = self.sets[k]
+            pos, lq, reached = sampler.sample(self.ds.grid, ps.demo_positions[:, 0], ps.goals, n, horizon, rng)
+            res.update({f"{k}_positions": pos.reshape(p, n, *pos.shape[1:]), f"{k}_log_q": lq.reshape(p, n),
+                        f"{k}_reached": reached.reshape(p, n)})
+        res.pop("test_log_q")
+        return res
+
+    def expert_choice_arrays(self, rollouts: dict[str, np.ndarray], r: int) -> dict[str, np.ndarray]:
+        """Step 3: the expert's choice in each offered set of reached rollouts and planner draws."""
+        rng = np.random.default_rng([self.config.seed, r, 1])
+        size, arrays = self.irl_cfg.choice_candidates, {}
+        for k in ("train", "validation"):
+            if k not in self.sets:
+                arrays.update({f"{k}_sets": np.zeros((0, size, self.irl_cfg.horizon + 1, 2, 2)),
+                               f"{k}_chosen": np.zeros(0, dtype=np.int64), f"{k}_from_policy": np.zeros((0, size), bool),
+                               f"{k}_problem": np.zeros(0, dtype=np.int64)})
+                continue
+            offered, problem, from_policy = offered_sets(rollouts[f"{k}_positions"], rollouts[f"{k}_reached"],
+                                                         self.sets[k].sample_positions, size, rng)
+            chosen = expert_choices(offered, self.sets[k].goals[problem], self.model, self.expert.cost,
+                                    self.ds.sim_config.goal_tolerance, self.expert.beta, rng) \
+                if len(offered) else np.zeros(0, dtype=np.int64)
+            arrays.update({f"{k}_sets": offered, f"{k}_chosen": chosen, f"{k}_from_policy": from_policy,
+                           f"{k}_problem": problem})
+        return arrays
+
+    @staticmethod
+    def choice_records(choices: list[dict], k: str) -> ChoiceRecords | None:
+        parts = [c for c in choices if len(c[f"{k}_chosen"])]
+        if not parts:
+            return None
+        return ChoiceRecords(np.concatenate([c[f"{k}_feats"] for c in parts]),
+                             np.concatenate([c[f"{k}_chosen"] for c in parts]))
+
+    def load_choices(self, rdir: Path) -> dict:
+        """A round's records, with the features of the offered trajectories (computed once per round)."""
+        c = _load_round_file(rdir / "choices.npz", (*_CHOICE_KEYS, "train_problem", "validation_problem"))
+        for k in ("train", "validation"):
+            pos = c[f"{k}_sets"]
+            n, size = pos.shape[:2]
+            if not n:
+                continue
+            f = problem_features(self.model, self.ds.sim_config, pos.reshape(n * size, 1, *pos.shape[2:]),
+                                 np.repeat(self.sets[k].goals[c[f"{k}_problem"]], size, axis=0),
+                                 self.irl_cfg.safety_radius)
+            c[f"{k}_feats"] = f.reshape(n, size, *f.shape[2:])
+        return c
+
+    def select_policy(self, rdir: Path, candidate: Path, incumbent: str, r: int) -> dict:
+        """Step 1b, round ``r``'s policy selection, recorded in ``<round>/selection.json``: the candidate
+        is kept unless its validation success, both scenarios pooled, is lower than the incumbent's."""
+        path = rdir / "selection.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        queries, first = self.config.select_queries, self.config.select_first_seed
+        cand = selection_success(candidate, queries, first, self.progress)
+        if not incumbent:  # round 1 from a random initialization: nothing to compare with
+            inc, keep = None, True
+        else:
+            before = rdir.parent / f"round_{r - 1}" / "selection.json"
+            inc = (json.loads(before.read_text())["kept_success"] if before.exists() else
+                   selection_success(Path(incumbent), queries, first, self.progress))
+            keep = sum(cand[sc] for sc in EVAL_SCENARIOS) >= sum(inc[sc] for sc in EVAL_SCENARIOS)
+        sel = {"candidate_success": cand, "incumbent_success": inc, "kept": "candidate" if keep else "incumbent",
+               "kept_policy": str(Path(candidate if keep else incumbent).resolve()), "kept_success": cand if keep else inc}
+        atomic_write_bytes(path, json.dumps(sel, indent=2).encode())
+        return sel
+
+    def refit_reward(self, rdir: Path, reward_path: Path, choices: list[dict], r: int) -> tuple[Path, torch.nn.Module]:
+        """Step 4, ``R_r``: the choice estimator on the demonstrations and every round's choices, near ``R_{r-1}``."""
+        new_reward = rdir / "reward.pt"
+        start_iteration = int(load_checkpoint(reward_path)["iteration"])
+        if not new_reward.exists():
+            _start_from(reward_path, new_reward)
+        prev_net, _ = load_reward(reward_path)
+        result = train(self.sets["train"], replace(self.irl_cfg, iterations=start_iteration + self.config.irl_updates),
+                       new_reward, progress=self.progress, meta={**self.init["meta"], "loop_round": r,
+                                                                 "command": self.command},
+                       validation=self.sets.get("validation"), choices=self.choice_records(choices, "train"),
+                       validation_choices=self.choice_records(choices, "validation"),
+                       anchor=dict(prev_net.named_parameters()), trust_region=self.config.trust_region)
+        return new_reward, result.net
+
+    def round_record(self, r: int, rdir: Path, new_policy: Path, new_reward: Path, net: torch.nn.Module,
+                     rollouts: dict[str, np.ndarray], choices: list[dict], bonus: float,
+                     selection: dict | None) -> dict:
+        """Step 5: round ``r``'s figures for ``loop.json``."""
+        import torch
+
+        train_records = self.choice_records(choices[-1:], "train")
+        with torch.no_grad():
+            feats = problem_features(self.model, self.ds.sim_config, rollouts["train_positions"],
+                                     self.sets["train"].goals, self.irl_cfg.safety_radius)
+            r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)
+            records_ess = float(train_records.loss(net)[1].mean()) if train_records is not None else math.nan
+        lq = rollouts["train_log_q"]
+        this = choices[-1]
+        curve = [c for c in json.loads((rdir / "ppo" / "curve.json").read_text()) if "success" in c]
+        return {"round": r, "policy_path": str(new_policy), "reward": str(new_reward), "goal_bonus": bonus,
+                "ppo_training_success_last": curve[-1]["success"] if curve else None,
+                "rollouts_reached": float(rollouts["train_reached"].mean()),
+                "records": int(len(this["train_chosen"])), "choice_set_size": int(self.irl_cfg.choice_candidates),
+                "records_total": int(sum(len(c["train_chosen"]) for c in choices)),
+                "expert_took_a_rollout": float(this["train_from_policy"][np.arange(len(this["train_chosen"])),
+                                                                         this["train_chosen"]].mean())
+                if len(this["train_chosen"]) else math.nan,
+                "records_ess": records_ess, "log_pi_std": float(lq.std(axis=1).mean()),
+                "importance_ess": float(importance_stratum_ess(r_roll, lq).mean()),
+                "irl_best_iteration": int(load_checkpoint(new_reward).get("best", {}).get("iteration", -1)),
+                **self.reward_figures(net, rollouts),
+                **({"selection": selection} if selection is not None else {}),
+                "policy": policy_figures(new_policy, self.config.eval_queries, self.config.eval_first_seed,
+                                         self.expert_cache, self.progress)}
+
+    def _write_log(self) -> None:
+        atomic_write_bytes(self.log_path, _log_bytes(self.log))
+
+    def run(self) -> Path:
+        """Run (or resume) every round; returns the last round's policy checkpoint."""
+        config = self.config
+        if len(self.log["rounds"]) > config.rounds:  # round 0 is the start
+            policy_path = config.init_policy
+            for r in range(1, config.rounds + 1):
+                policy_path = self.kept_policy(r, policy_path)
+            return Path(policy_path)
+        self._load()
+        if not self.log["rounds"]:  # round 0: the starting reward (and policy)
+            net0, _ = load_reward(config.init_reward)
+            rec0 = {"round": 0, "reward": str(config.init_reward), **self.reward_figures(net0, None)}
+            if config.init_policy:
+                rec0["policy"] = policy_figures(Path(config.init_policy), config.eval_queries, config.eval_first_seed,
+                                                self.expert_cache, self.progress)
+            self.log["rounds"].append(rec0)
+            self._write_log()
+        reward_path, policy_path = Path(config.init_reward), config.init_policy
+        choices: list[dict] = []
+        for r in range(1, config.rounds + 1):
+            rdir = self.out / f"round_{r}"
+            rdir.mkdir(exist_ok=True)
+            if r < len(self.log["rounds"]):  # finished earlier: its records still count
+                choices.append(self.load_choices(rdir))
+                reward_path, policy_path = rdir / "reward.pt", self.kept_policy(r, str(policy_path))
+                continue
+            # 1. PPO on R_{r-1} from the previous policy
+            bonus = self.ppo_base.goal_bonus
+            if config.calibrate_goal_bonus:
+                bonus = round(calibrated_goal_bonus("learned", reward_path, config.demos, self.ppo_base.gamma), 3)
+            ppo_cfg = replace(self.ppo_base, reward="learned", reward_checkpoint=str(reward_path),
+                              init_policy=str(policy_path), total_timesteps=config.ppo_timesteps,
+                              seed=config.seed * 1_000 + r, goal_bonus=bonus)
+            new_policy = train_fast_ppo(ppo_cfg, rdir / "ppo", progress=self.progress, command=self.command)
+            selection = None
+            if config.select_queries:  # 1b. keep the new policy only where it is no worse on validation queries
+                selection = self.select_policy(rdir, new_policy, str(policy_path), r)
+                new_policy = new_policy if selection["kept"] == "candidate" else Path(policy_path)
+            # 2. rollouts of the new policy, with log pi(tau)
+            roll_path = rdir / "rollouts.npz"
+            if not roll_path.exists():
+                save_npz_arrays(roll_path, **self.draw_rollouts(new_policy, r))
+            rollouts = _load_round_file(roll_path, _ROLLOUT_KEYS)
+            # 3. the expert's choices among the reached rollouts and planner draws
+            choice_path = rdir / "choices.npz"
+            if not choice_path.exists():
+                save_npz_arrays(choice_path, **self.expert_choice_arrays(rollouts, r))
+            choices.append(self.load_choices(rdir))
+            # 4. R_r, near R_{r-1}; 5. the round's figures
+            new_reward, net = self.refit_reward(rdir, reward_path, choices, r)
+            self.log["rounds"].append(self.round_record(r, rdir, new_policy, new_reward, net, rollouts, choices, bonus,
+                                                        selection))
+            self._write_log()
+            plot_loop({self.out.name: self.log}, self.out / "loop.png")
+            reward_path, policy_path = new_reward, str(new_policy)
+        return Path(policy_path)
+
+
 def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None = None, progress: bool = True,
                 command: str = "", workers: int = 1, sample_cache: str | Path | None = None,
                 expert_cache: str | Path | None = None) -> Path:
@@ -315,215 +575,4 @@ def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None =
     sets each round (the reward, the starting policy, the steps, the seed and the calibrated goal
     bonus); ``sample_cache``: the IRL sample cache (``narrowpass irl --sample-cache``);
     ``expert_cache``: where the expert's reference costs of the evaluation queries are kept."""
-    import torch
-
-    out = Path(out).resolve()  # the rounds' PPO runs record paths under it; a resume may spell it otherwise
-    out.mkdir(parents=True, exist_ok=True)
-    ppo_base = ppo or FastPPOConfig(reward="learned", reward_checkpoint=config.init_reward)
-    settings = {"loop": {k: v for k, v in asdict(config).items() if k != "rounds"},
-                "ppo": {k: v for k, v in asdict(ppo_base).items() if k not in _SET_BY_LOOP}}
-    log_path = out / "loop.json"
-    log = json.loads(log_path.read_text()) if log_path.exists() else {**settings, "rounds": []}
-    # a setting newer than the log counts as its default (as a fast-learner state does)
-    defaults = {f.name: f.default for f in fields(LoopConfig)}
-    wanted = json.loads(json.dumps(settings))
-    logged_loop = dict(log.get("loop") or {})
-    saved = {"loop": {**{k: json.loads(json.dumps(defaults[k])) for k in wanted["loop"] if k not in logged_loop},
-                      **logged_loop},
-             "ppo": {k: v for k, v in saved_config(log.get("ppo") or {}).items() if k not in _SET_BY_LOOP}}
-    differ = [f"{sec}.{k}" for sec in settings for k in sorted(set(wanted[sec]) | set(saved[sec]))
-              if saved[sec].get(k, "<absent>") != wanted[sec].get(k, "<absent>")]
-    if differ:
-        raise ConfigError("out", f"{log_path} was written with other settings ({', '.join(differ)}); use another --out "
-                                 f"or the same settings (only rounds may change, to run more)")
-    def kept_policy(r: int, previous: str) -> str:
-        """The policy finished round ``r`` left (its own, or with a selection that kept it, ``previous``),
-        found under ``out`` rather than by the path its record holds (written from another directory)."""
-        sel = log["rounds"][r].get("selection")
-        return previous if sel is not None and sel["kept"] == "incumbent" else str(out / f"round_{r}" / "ppo" / "policy.pt")
-
-    if len(log["rounds"]) > config.rounds:  # round 0 is the start
-        policy_path = config.init_policy
-        for r in range(1, config.rounds + 1):
-            policy_path = kept_policy(r, policy_path)
-        return Path(policy_path)
-
-    ds = load_dataset(config.demos, load_observations=False)
-    init = load_checkpoint(config.init_reward)
-    irl_cfg = init["config"]
-    if irl_cfg.estimator != "choice":
-        raise ConfigError("init_reward", f"{config.init_reward} was trained with estimator={irl_cfg.estimator!r}; the "
-                                         "loop's records are the expert's choices among K candidates, which extend the "
-                                         "choice estimator (narrowpass irl --estimator choice)")
-    split = {k: list(init["meta"].get(k) or []) for k in ("train", "validation", "test")}
-    if not split["train"] or not split["test"]:
-        raise ConfigError("init_reward", f"{config.init_reward} records no training/held-out split (train it with "
-                                         f"narrowpass irl --holdout > 0)")
-    sets = {k: build_problems(ds, irl_cfg, ids, progress=progress, workers=workers, cache=sample_cache)
-            for k, ids in split.items() if ids}
-    model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
-    expert = ExpertConfig.from_dict(ds.expert)
-    choice_sets = random_choice_sets(irl_cfg)
-
-    def reward_figures(net: torch.nn.Module, rollouts: dict[str, np.ndarray] | None) -> dict:
-        row = validation_rows(sets["test"], {"reward": net}, model, ds.sim_config, expert.cost, irl_cfg.safety_radius,
-                              seed=config.seed, estimator=irl_cfg.estimator, choice_sets=choice_sets)[0]
-        fig = {k: row[k] for k in ("spearman_pooled", "spearman_per_problem", "epic", "dard", "heldout_loglik")}
-        if rollouts is not None:
-            fig.update(spearman_with_rollouts(net, sets["test"], rollouts["test_positions"], rollouts["test_reached"],
-                                               model, ds.sim_config, expert.cost, irl_cfg.safety_radius))
-        return fig
-
-    def draw_rollouts(policy_path: Path, r: int) -> dict[str, np.ndarray]:
-        policy, _ = load_masked_policy(policy_path)
-        sampler = MaskedPolicyRollouts(policy, ds.sim_config)
-        rng = np.random.default_rng([config.seed, r])
-        n = config.policy_samples
-        res = {}
-        for k in ("train", "validation", "test"):
-            p = len(split[k])
-            if not p:
-                res.update({f"{k}_positions": np.zeros((0, n, irl_cfg.horizon + 1, 2, 2)), f"{k}_log_q": np.zeros((0, n)),
-                            f"{k}_reached": np.zeros((0, n), dtype=bool)})
-                continue
-            ps = sets[k]
-            pos, lq, reached = sampler.sample(ds.grid, ps.demo_positions[:, 0], ps.goals, n, irl_cfg.horizon, rng)
-            res.update({f"{k}_positions": pos.reshape(p, n, *pos.shape[1:]), f"{k}_log_q": lq.reshape(p, n),
-                        f"{k}_reached": reached.reshape(p, n)})
-        res.pop("test_log_q")
-        return res
-
-    def choice_records(choices: list[dict], k: str) -> ChoiceRecords | None:
-        parts = [c for c in choices if len(c[f"{k}_chosen"])]
-        if not parts:
-            return None
-        return ChoiceRecords(np.concatenate([c[f"{k}_feats"] for c in parts]),
-                             np.concatenate([c[f"{k}_chosen"] for c in parts]))
-
-    def load_choices(rdir: Path) -> dict:
-        """A round's records, with the features of the offered trajectories (computed once per round)."""
-        c = _load_round_file(rdir / "choices.npz", (*_CHOICE_KEYS, "train_problem", "validation_problem"))
-        for k in ("train", "validation"):
-            pos = c[f"{k}_sets"]
-            n, size = pos.shape[:2]
-            if not n:
-                continue
-            f = problem_features(model, ds.sim_config, pos.reshape(n * size, 1, *pos.shape[2:]),
-                                 np.repeat(sets[k].goals[c[f"{k}_problem"]], size, axis=0), irl_cfg.safety_radius)
-            c[f"{k}_feats"] = f.reshape(n, size, *f.shape[2:])
-        return c
-
-    def select_policy(rdir: Path, candidate: Path, incumbent: str, r: int) -> dict:
-        """Round ``r``'s policy selection, recorded in ``<round>/selection.json``: the candidate is kept
-        unless its validation success, both scenarios pooled, is lower than the incumbent's."""
-        path = rdir / "selection.json"
-        if path.exists():
-            return json.loads(path.read_text())
-        cand = selection_success(candidate, config.select_queries, config.select_first_seed, progress)
-        if not incumbent:  # round 1 from a random initialization: nothing to compare with
-            inc, keep = None, True
-        else:
-            before = rdir.parent / f"round_{r - 1}" / "selection.json"
-            inc = (json.loads(before.read_text())["kept_success"] if before.exists() else
-                   selection_success(Path(incumbent), config.select_queries, config.select_first_seed, progress))
-            keep = sum(cand[sc] for sc in EVAL_SCENARIOS) >= sum(inc[sc] for sc in EVAL_SCENARIOS)
-        sel = {"candidate_success": cand, "incumbent_success": inc, "kept": "candidate" if keep else "incumbent",
-               "kept_policy": str(Path(candidate if keep else incumbent).resolve()), "kept_success": cand if keep else inc}
-        atomic_write_bytes(path, json.dumps(sel, indent=2).encode())
-        return sel
-
-    if not log["rounds"]:  # round 0: the starting reward (and policy)
-        net0, _ = load_reward(config.init_reward)
-        rec0 = {"round": 0, "reward": str(config.init_reward), **reward_figures(net0, None)}
-        if config.init_policy:
-            rec0["policy"] = policy_figures(Path(config.init_policy), config.eval_queries, config.eval_first_seed,
-                                            expert_cache, progress)
-        log["rounds"].append(rec0)
-        atomic_write_bytes(log_path, _log_bytes(log))
-
-    reward_path, policy_path = Path(config.init_reward), config.init_policy
-    choices: list[dict] = []
-    for r in range(1, config.rounds + 1):
-        rdir = out / f"round_{r}"
-        rdir.mkdir(exist_ok=True)
-        if r < len(log["rounds"]):  # finished earlier: its records still count
-            choices.append(load_choices(rdir))
-            reward_path, policy_path = rdir / "reward.pt", kept_policy(r, str(policy_path))
-            continue
-        # 1. PPO on R_{r-1} from the previous policy
-        bonus = ppo_base.goal_bonus
-        if config.calibrate_goal_bonus:
-            bonus = round(calibrated_goal_bonus("learned", reward_path, config.demos, ppo_base.gamma), 3)
-        ppo_cfg = replace(ppo_base, reward="learned", reward_checkpoint=str(reward_path), init_policy=str(policy_path),
-                          total_timesteps=config.ppo_timesteps, seed=config.seed * 1_000 + r, goal_bonus=bonus)
-        new_policy = train_fast_ppo(ppo_cfg, rdir / "ppo", progress=progress, command=command)
-        selection = None
-        if config.select_queries:  # 1b. keep the new policy only where it is no worse on validation queries
-            selection = select_policy(rdir, new_policy, str(policy_path), r)
-            new_policy = new_policy if selection["kept"] == "candidate" else Path(policy_path)
-        # 2. rollouts of the new policy, with log pi(tau)
-        roll_path = rdir / "rollouts.npz"
-        if not roll_path.exists():
-            save_npz_arrays(roll_path, **draw_rollouts(new_policy, r))
-        rollouts = _load_round_file(roll_path, _ROLLOUT_KEYS)
-        # 3. the expert's choices among the reached rollouts and planner draws
-        choice_path = rdir / "choices.npz"
-        if not choice_path.exists():
-            rng = np.random.default_rng([config.seed, r, 1])
-            arrays = {}
-            for k in ("train", "validation"):
-                size = irl_cfg.choice_candidates
-                if k not in sets:
-                    arrays.update({f"{k}_sets": np.zeros((0, size, irl_cfg.horizon + 1, 2, 2)),
-                                   f"{k}_chosen": np.zeros(0, dtype=np.int64), f"{k}_from_policy": np.zeros((0, size), bool),
-                                   f"{k}_problem": np.zeros(0, dtype=np.int64)})
-                    continue
-                offered, problem, from_policy = offered_sets(rollouts[f"{k}_positions"], rollouts[f"{k}_reached"],
-                                                             sets[k].sample_positions, size, rng)
-                chosen = expert_choices(offered, sets[k].goals[problem], model, expert.cost, ds.sim_config.goal_tolerance,
-                                        expert.beta, rng) if len(offered) else np.zeros(0, dtype=np.int64)
-                arrays.update({f"{k}_sets": offered, f"{k}_chosen": chosen, f"{k}_from_policy": from_policy,
-                               f"{k}_problem": problem})
-            save_npz_arrays(choice_path, **arrays)
-        choices.append(load_choices(rdir))
-        # 4. R_r: the choice estimator on the demonstrations and every round's choices, near R_{r-1}
-        new_reward = rdir / "reward.pt"
-        start_iteration = int(load_checkpoint(reward_path)["iteration"])
-        if not new_reward.exists():
-            _start_from(reward_path, new_reward)
-        prev_net, _ = load_reward(reward_path)
-        result = train(sets["train"], replace(irl_cfg, iterations=start_iteration + config.irl_updates), new_reward,
-                       progress=progress, meta={**init["meta"], "loop_round": r, "command": command},
-                       validation=sets.get("validation"), choices=choice_records(choices, "train"),
-                       validation_choices=choice_records(choices, "validation"),
-                       anchor=dict(prev_net.named_parameters()), trust_region=config.trust_region)
-        net = result.net
-        # 5. figures
-        train_records = choice_records(choices[-1:], "train")
-        with torch.no_grad():
-            feats = problem_features(model, ds.sim_config, rollouts["train_positions"], sets["train"].goals,
-                                     irl_cfg.safety_radius)
-            r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)
-            records_ess = float(train_records.loss(net)[1].mean()) if train_records is not None else math.nan
-        lq = rollouts["train_log_q"]
-        this = choices[-1]
-        curve = [c for c in json.loads((rdir / "ppo" / "curve.json").read_text()) if "success" in c]
-        rec = {"round": r, "policy_path": str(new_policy), "reward": str(new_reward), "goal_bonus": bonus,
-               "ppo_training_success_last": curve[-1]["success"] if curve else None,
-               "rollouts_reached": float(rollouts["train_reached"].mean()),
-               "records": int(len(this["train_chosen"])), "choice_set_size": int(irl_cfg.choice_candidates),
-               "records_total": int(sum(len(c["train_chosen"]) for c in choices)),
-               "expert_took_a_rollout": float(this["train_from_policy"][np.arange(len(this["train_chosen"])),
-                                                                        this["train_chosen"]].mean())
-               if len(this["train_chosen"]) else math.nan,
-               "records_ess": records_ess, "log_pi_std": float(lq.std(axis=1).mean()),
-               "importance_ess": float(importance_stratum_ess(r_roll, lq).mean()),
-               "irl_best_iteration": int(load_checkpoint(new_reward).get("best", {}).get("iteration", -1)),
-               **reward_figures(net, rollouts),
-               **({"selection": selection} if selection is not None else {}),
-               "policy": policy_figures(new_policy, config.eval_queries, config.eval_first_seed, expert_cache, progress)}
-        log["rounds"].append(rec)
-        atomic_write_bytes(log_path, _log_bytes(log))
-        plot_loop({out.name: log}, out / "loop.png")
-        reward_path, policy_path = new_reward, str(new_policy)
-    return Path(policy_path)
+    return RLIRLLoop(config, out, ppo, progress, command, workers, sample_cache, expert_cache).run()
