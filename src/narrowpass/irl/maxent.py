@@ -85,6 +85,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.irl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import NUM_FEATURES
@@ -166,6 +167,7 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
         return loss, ess
     bar = tqdm(range(start, config.iterations), desc="IRL", unit="update", disable=not progress, initial=start,
                total=config.iterations)
+    scalars = ScalarLog(tensorboard_folder(out) if out is not None else None)  # irl/loss, irl/ess_mean, ...
     for it in bar:
         t0 = time.perf_counter()
         optimizer.zero_grad()
@@ -183,6 +185,7 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
         optimizer.step()
         rec["seconds"] = time.perf_counter() - t0
         history.append(rec)
+        scalars.add("irl", {k: v for k, v in rec.items() if k != "iteration"}, it + 1)
         bar.set_postfix(loss=f"{rec['loss']:.3f}", ess=f"{rec['ess_mean']:.1f}")
         if val is not None and it + 1 == config.iterations:  # the final state too
             with torch.no_grad():
@@ -192,6 +195,8 @@ def train(problems: ProblemSet, config: IRLConfig, out: str | Path | None = None
                         "val_loss": final}
         if out is not None and ((it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations):
             save_checkpoint(out, net, optimizer, it + 1, config, history, meta or {}, best)
+            scalars.flush()
+    scalars.close()
     if best is not None:
         net.load_state_dict(best["model"])
     return TrainResult(net.eval(), history)

@@ -23,6 +23,7 @@ import torch
 from tqdm import tqdm
 
 from narrowpass.core.errors import ConfigError
+from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.demos import load_datasets
 from narrowpass.rl import torch_threads
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, masked_log_probs, save_masked_policy
@@ -87,9 +88,10 @@ def split_demonstrations(n: int, config: BCConfig, rng: np.random.Generator) -> 
 
 def _fit(policy: torch.nn.Module, n: int, loss: Callable[[np.ndarray], torch.Tensor],
          validation: tuple[int, Callable[[np.ndarray], torch.Tensor]] | None, config: BCConfig,
-         rng: np.random.Generator, progress: bool) -> list[dict]:
+         rng: np.random.Generator, progress: bool, scalars: ScalarLog | None = None, first_epoch: int = 0) -> list[dict]:
     """Minibatch Adam on ``loss(rows)`` over ``n`` samples for ``config.epochs`` epochs, keeping the
-    epoch with the best summed validation log-likelihood ``validation = (m, log_lik(rows))``."""
+    epoch with the best summed validation log-likelihood ``validation = (m, log_lik(rows))``; each
+    epoch's record also goes to ``scalars`` (``bc/*`` at epoch ``first_epoch + epoch``)."""
     opt = torch.optim.Adam(policy.parameters(), lr=config.lr)
     best, best_state, history = -np.inf, None, []
     bar = tqdm(range(config.epochs), desc="behaviour cloning", unit="epoch", disable=not progress)
@@ -114,6 +116,8 @@ def _fit(policy: torch.nn.Module, n: int, loss: Callable[[np.ndarray], torch.Ten
                 best = rec["val_log_lik"]
                 best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
         history.append(rec)
+        if scalars is not None:
+            scalars.add("bc", {k: v for k, v in rec.items() if k != "epoch"}, first_epoch + epoch + 1)
         bar.set_postfix({k: f"{v:.3f}" for k, v in rec.items() if k != "epoch"})
     if best_state is not None:
         policy.load_state_dict(best_state)
@@ -160,7 +164,7 @@ def masked_demonstration_samples(dataset: DemoDataset, episodes: list[int], acti
 
 
 def behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConfig = BCConfig(),
-                             progress: bool = True) -> list[dict]:
+                      progress: bool = True, scalars: ScalarLog | None = None) -> list[dict]:
     """Fit a :class:`~narrowpass.rl.masked_policy.MaskedPolicy` in place by the cross-entropy of the
     demonstrated action under the masked categorical (the distribution it acts with)."""
     rng = np.random.default_rng(config.seed)
@@ -169,11 +173,12 @@ def behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConf
     train = masked_demonstration_steps(dataset, train_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance)
     val = (masked_demonstration_steps(dataset, val_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance)
            if val_ids else None)
-    return fit_masked_steps(policy, train, val, config, rng, progress)
+    return fit_masked_steps(policy, train, val, config, rng, progress, scalars)
 
 
 def fit_masked_steps(policy: MaskedPolicy, train: tuple[np.ndarray, ...], validation: tuple[np.ndarray, ...] | None,
-                     config: BCConfig, rng: np.random.Generator, progress: bool = True) -> list[dict]:
+                     config: BCConfig, rng: np.random.Generator, progress: bool = True,
+                     scalars: ScalarLog | None = None, first_epoch: int = 0) -> list[dict]:
     """Minimize the masked cross-entropy of labelled steps ``(images, goal, masks, targets)`` (as
     :func:`masked_demonstration_steps` returns them) in place, keeping the epoch with the best
     log-likelihood on ``validation`` (the same four arrays) when given; returns the epochs' records."""
@@ -188,7 +193,8 @@ def fit_masked_steps(policy: MaskedPolicy, train: tuple[np.ndarray, ...], valida
     tr = tensors(train)
     val = tensors(validation) if validation is not None else None
     return _fit(policy, len(tr[3]), lambda idx: -log_lik(tr, idx) / len(idx),
-                None if val is None else (len(val[3]), lambda idx: log_lik(val, idx)), config, rng, progress)
+                None if val is None else (len(val[3]), lambda idx: log_lik(val, idx)), config, rng, progress,
+                scalars, first_epoch)
 
 
 def train_bc(demos: str | Path | list[str | Path], config: BCConfig, out: str | Path,
@@ -207,8 +213,8 @@ def train_bc(demos: str | Path | list[str | Path], config: BCConfig, out: str | 
         torch.manual_seed(config.seed)
         policy = MaskedPolicy(policy_config)
     t0 = time.perf_counter()
-    with torch_threads(threads):
-        history = behaviour_cloning(policy, ds, config, progress=progress)
+    with torch_threads(threads), ScalarLog(tensorboard_folder(out)) as scalars:  # bc/train_nll, bc/val_log_lik
+        history = behaviour_cloning(policy, ds, config, progress=progress, scalars=scalars)
     path = Path(out) / "policy.pt"
     save_masked_policy(path, policy.eval(), {"command": command, "algo": "bc", "fit_s": time.perf_counter() - t0,
                                              "config": {**asdict(config), "demos": paths[0] if len(paths) == 1 else paths},

@@ -49,6 +49,7 @@ from tqdm import tqdm
 
 from narrowpass.core.errors import ConfigError, check_choice, check_number
 from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, save_npz_arrays
+from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.demos import load_dataset
 from narrowpass.experts.expert import ExpertConfig, expert_path
 from narrowpass.planning.simplify import time_parameterize
@@ -220,7 +221,7 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
                                    "use a new --out")
         if policy.config != config.policy:
             raise DAggerStateError(f"{out / 'policy.pt'} is not this config's policy")
-    with torch_threads(threads):
+    with torch_threads(threads), ScalarLog(tensorboard_folder(out)) as scalars:  # bc/* per epoch, dagger/* per iteration
         ds = load_dataset(config.demos, load_observations=False)
         pc = config.policy
         bc = BCConfig(epochs=config.bc_epochs, batch_size=config.batch_size, lr=config.lr, seed=config.seed)
@@ -233,7 +234,7 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
                 policy = MaskedPolicy(pc)
             t0 = time.perf_counter()
             history = fit_masked_steps(policy, demo_train, demo_val, bc, np.random.default_rng([config.seed, 0, 2]),
-                                       progress)
+                                       progress, scalars)
             records = [{"iteration": 0, "config": _config_record(config), "env_steps": 0, "labels": 0,
                         "demo_steps": int(len(demo_train[3])), "bc": _best_epoch(history), "fit_s": time.perf_counter() - t0}]
             _finish_iteration(out, policy, records, config, command)
@@ -245,10 +246,12 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
             data = tuple(np.concatenate(parts) for parts in zip(*aggregate))
             t0 = time.perf_counter()
             history = fit_masked_steps(policy, data, demo_val, replace(bc, epochs=config.epochs),
-                                       np.random.default_rng([config.seed, n, 2]), progress)
+                                       np.random.default_rng([config.seed, n, 2]), progress, scalars,
+                                       first_epoch=config.bc_epochs + (n - 1) * config.epochs)
             record.update({"aggregate": int(len(data[3])), "bc": _best_epoch(history), "fit_s": time.perf_counter() - t0,
                            "env_steps_total": records[-1].get("env_steps_total", 0) + record["env_steps"]})
             records.append(record)
+            scalars.add("dagger", {k: v for k, v in record.items() if k not in ("iteration", "bc")}, n)
             _finish_iteration(out, policy, records, config, command)
     return out / "policy.pt"
 

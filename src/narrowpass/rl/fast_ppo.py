@@ -50,7 +50,9 @@ trains) is the policy alone (:func:`~narrowpass.rl.masked_policy.load_masked_pol
 may leave files of its own (AIRL: ``<out>/reward.pt``, its ``g`` as a reward checkpoint);
 ``<out>/curve.json`` has one row per finished episode (steps, success, scenario, refused moves,
 length, and ``demo_start`` for an episode started from a demonstration state, which the progress
-bar's success leaves out) and one per update (losses, throughput).
+bar's success leaves out) and one per update (losses, throughput); ``<out>/tensorboard/`` holds
+them live, per update (:class:`~narrowpass.core.scalars.ScalarLog`: ``loss/*``, ``train/*`` over the
+last 100 fresh episodes, ``time/*``, ``reward/*`` of a reward hook; ``tensorboard --logdir <out>``).
 
 ``demo_resets`` (with ``demos``, reference map only) starts that fraction of the episodes from a
 state along a demonstration (a reset curriculum, Salimans & Chen 2018).
@@ -75,6 +77,7 @@ from tqdm import tqdm
 
 from narrowpass.core.errors import ConfigError, Interrupted, check_choice, check_number
 from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
+from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.rl import torch_threads
 from narrowpass.rl.adversarial import DiscriminatorConfig
 from narrowpass.rl.map_mix import MapMix, MapMixVecEnv, world_reward_wrapper
@@ -466,6 +469,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
 
         bar = tqdm(total=config.total_timesteps, initial=min(steps, config.total_timesteps), unit="step",
                    desc="fast PPO", disable=not progress, smoothing=0.05)
+        scalars = ScalarLog(tensorboard_folder(out))  # the curve's numbers, live: tensorboard --logdir <out>
         try:
             while steps < config.total_timesteps:
                 if interrupt.requested:  # at the start or between two updates: a state that resumes exactly
@@ -551,6 +555,13 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                 curve.append({"update_steps": steps, "policy_loss": float(s[0]), "value_loss": float(s[1]),
                               "entropy": float(s[2]), "approx_kl": float(s[3]), "steps_per_s": batch / elapsed,
                               "rollout_fraction": t_rollout / elapsed, **hook_stats})
+                scalars.add("loss", {k: curve[-1][f"{k}_loss"] for k in ("policy", "value")} |
+                            {k: curve[-1][k] for k in ("entropy", "approx_kl")}, steps)
+                scalars.add("time", {"steps_per_s": batch / elapsed, "rollout_fraction": t_rollout / elapsed}, steps)
+                scalars.add("reward", hook_stats, steps)
+                if recent:  # the last 100 episodes from fresh problems
+                    scalars.add("train", {k: float(np.mean([c[k] for c in recent]))
+                                          for k in ("success", "reached", "refused", "length")}, steps)
                 bar.update(min(batch, config.total_timesteps - bar.n))
                 if recent:
                     bar.set_postfix(success=f"{np.mean([c['success'] for c in recent]):.2f}",
@@ -560,6 +571,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                     next_save = (steps // config.checkpoint_every + 1) * config.checkpoint_every
         finally:
             bar.close()
+            scalars.close()
         write_outputs()
         return out / "policy.pt"
 
