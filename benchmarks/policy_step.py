@@ -2,7 +2,8 @@
 
 One step of the policy planner (:mod:`narrowpass.pipelines.policy_planner`) with a masked policy (the
 fast learner's, the shipped one): render both 25 x 25 views, both robots' own valid-action masks,
-the NumPy forward pass (and torch's, for comparison), drawing the actions, the simulator step, and
+the NumPy forward pass (and torch's, and ONNX Runtime's on the exported file, ``narrowpass.rl.export``,
+when the ``onnx`` extra is installed, for comparison), drawing the actions, the simulator step, and
 the whole step as the planner runs it, in microseconds per step (one torch thread, best of three
 timed blocks, as ``benchmarks/env_step.py``) on a state of the reference swap problem, and the
 time of ``--steps`` whole steps (default 150, about a solved swap query's).
@@ -99,6 +100,10 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
         with torch.no_grad():
             policy(image_t, goal_t)
 
+    runner = onnx_runner(checkpoint)
+    onnx_inputs = (images.reshape(2, 4, p, p), goal3.reshape(2, 3), mask.reshape(2, -1),
+                   goal[0, :, 3:] if policy.config.guidance else None)
+
     def draw() -> None:  # the controller's sampling alone, on logits already computed
         z = np.where(mask.reshape(2, -1), logits.astype(np.float64), -np.inf)
         q = np.exp(z - z.max(axis=1, keepdims=True))
@@ -122,6 +127,8 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
              "network, NumPy forward pass (batch of 2)": lambda: controller.logits(images.reshape(2, 4, p, p),
                                                                                    goal.reshape(2, g)),
              "network, torch forward pass (for comparison)": torch_forward,
+             **({"network, ONNX Runtime (OnnxPolicy.run, batch of 2)": lambda: runner.run(*onnx_inputs)}
+                if runner is not None else {}),
              "draw both actions from the masked categorical": draw,
              "simulator step (TwoRobotSim.step)": step_sim,
              "one whole step (as PolicyPlanner runs it)": whole}
@@ -130,6 +137,21 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
         micros = 1e6 / rate(fn, seconds)
         print(f"{name:52s} {micros:10.1f}")
     print(f"{steps} whole steps: {micros * steps / 1e3:.1f} ms")
+
+
+def onnx_runner(checkpoint: str) -> object | None:
+    """``checkpoint`` exported to ONNX (in a temporary folder) and loaded in ONNX Runtime
+    (:class:`narrowpass.rl.export.OnnxPolicy`), or None, said, without the ``onnx`` extra."""
+    import importlib.util
+    import tempfile
+
+    if importlib.util.find_spec("onnxruntime") is None or importlib.util.find_spec("onnx") is None:
+        print("(no ONNX Runtime line: pip install 'narrowpass[onnx]')")
+        return None
+    from narrowpass.rl.export import OnnxPolicy, export_onnx
+
+    with tempfile.TemporaryDirectory() as folder:
+        return OnnxPolicy(export_onnx(checkpoint, Path(folder) / "policy.onnx"))
 
 
 if __name__ == "__main__":

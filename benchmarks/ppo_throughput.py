@@ -33,8 +33,8 @@ from pathlib import Path
 
 import torch
 
-from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
-from narrowpass.rl.masked_policy import MaskedPolicyConfig
+from narrowpass.rl.config import FastPPOConfig, MaskedPolicyConfig
+from narrowpass.rl.fast_ppo import train_fast_ppo
 
 TARGET_STEPS_PER_S = 2_500
 

@@ -97,6 +97,7 @@ CASES = [
     (["plan", "--time", "nan"], "--time: must be a positive number of seconds, got nan"),
     (["evaluate", "--time", "inf", "--methods", "rrtconnect"], "--time: must be a positive number of seconds"),
     (["demos", "--beta", "nan", "--out", "out/d.h5"], "--beta: must be a non-negative number, got nan"),
+    (["demos", "--minari", "bad id", "--out", "out/d.h5"], "--minari: 'bad id' is not a Minari id"),
     (["demos", "--w-proximity", "nan", "--out", "out/d.h5"], "--w-proximity: must be a non-negative number"),
     (["episode", "--steps", "0", "--out", "out"], "--steps: must be a positive integer, got 0"),
     # output paths that cannot be written: refused before planning
@@ -110,7 +111,8 @@ CASES = [
 SEEDS = [["plan", "--seed"], ["episode", "--seed"], ["demos", "--seed"], ["irl", "--demos", "d.h5", "--seed"],
          ["irl-eval", "--demos", "d.h5", "--rewards", "r.pt", "--seed"],
          ["rl-irl", "--demos", "d", "--reward-checkpoint", "r", "--seed"], ["rl-irl", "--demos", "d",
-         "--reward-checkpoint", "r", "--eval-first-seed"], ["evaluate", "--first-seed"]]
+         "--reward-checkpoint", "r", "--eval-first-seed"], ["evaluate", "--first-seed"], ["train", "--seed"],
+         ["train", "--algo", "dagger", "--seed"]]
 
 
 @pytest.fixture

@@ -207,8 +207,9 @@ def test_train_calibrates_the_goal_bonus_on_the_demonstrations(tmp_path, capsys)
     assert config["demos"] == "" and config["init_policy"] == str(start)
     with pytest.raises(SystemExit):  # argparse refuses a negative bonus
         main(["train", "--reward", "true", "--goal-bonus", "-1", "--out", str(out)])
+    capsys.readouterr()
     assert main(["train", "--reward", "true", "--goal-bonus", "auto", "--out", str(tmp_path / "x")]) == 1
-    assert "pass --demos" in capsys.readouterr().err
+    assert "--goal-bonus: 'auto' calibrates on demonstrations: give demos" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("command", [["plan", "--planner", "rrtconnect"], ["episode", "--out", "unused"]])
@@ -218,23 +219,132 @@ def test_gif_every_must_be_positive(command, capsys):
     assert info.value.code == 2 and "--gif-every: must be a positive integer, got '0'" in capsys.readouterr().err
 
 
-def test_errors_name_options_as_typed_but_leave_values_and_paths_alone():
-    from narrowpass.cli import _in_option_terms, build_parser
+def test_errors_name_the_field_as_the_option_typed_by_exact_lookup():
+    """A ConfigError names a field; the command line writes it as the flag of that field (nested
+    fields by their path or name), and leaves a field that is no option, and the message, alone."""
+    from narrowpass.cli import COMMANDS, build_parser
+    from narrowpass.cli.common import in_option_terms, option_flags
 
     parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, __import__("argparse")._SubParsersAction)).choices
+    import importlib
+
+    def flags(command):
+        return option_flags(importlib.import_module(COMMANDS[command].module), sub[command])
+
     cases = [("train", ConfigError("demo_resets", "resets to demonstration states need a time_penalty of 0")),
              ("evaluate", ConfigError("planner", "unknown planner 'first_seed'")),
-             ("train", ConfigError("demos", "runs/demo_resets/d.h5 was recorded with demo_resets.")),
-             ("train", ConfigError("data", "see policy_steps (not an option of train)")),
              ("train", ConfigError("policy.view_pixels", "must be 100, 50 or 25")),  # a nested config's field
-             ("train", ConfigError("discriminator.reward_form", "must be 'log_d' or 'logit', got 'x'"))]
-    assert [_in_option_terms(exc, parser, command) for command, exc in cases] == [
-        "--demo-resets: resets to demonstration states need a --time-penalty of 0",
+             ("train", ConfigError("view_pixels", "must be 100, 50 or 25")),  # raised by the nested config itself
+             ("train", ConfigError("discriminator.reward_form", "must be 'log_d' or 'logit', got 'x'")),
+             ("train", ConfigError("seeds", "must be a range")),  # MapMix.seeds is --map-seeds
+             ("demos", ConfigError("cost.w_clearance", "must be a non-negative number")),
+             ("demos", ConfigError("chunk_size", "must be a positive integer")),
+             ("irl", ConfigError("samples_per_problem", "must be a positive integer")),
+             ("plan", ConfigError("time_budget", "must be a positive number of seconds")),
+             ("plan", ConfigError("cell_size", "must be a positive finite number")),  # a hand-declared option
+             ("train", ConfigError("data", "see policy_steps (not an option of train)"))]
+    assert [in_option_terms(exc, flags(command)) for command, exc in cases] == [
+        "--demo-resets: resets to demonstration states need a time_penalty of 0",
         "planner: unknown planner 'first_seed'",
-        "--demos: runs/demo_resets/d.h5 was recorded with --demo-resets.",
-        "data: see policy_steps (not an option of train)",
         "--view-pixels: must be 100, 50 or 25",
-        "--disc-reward: must be 'log_d' or 'logit', got 'x'"]
+        "--view-pixels: must be 100, 50 or 25",
+        "--disc-reward: must be 'log_d' or 'logit', got 'x'",
+        "--map-seeds: must be a range",
+        "--w-clearance: must be a non-negative number",
+        "--chunk: must be a positive integer",
+        "--samples: must be a positive integer",
+        "--time: must be a positive number of seconds",
+        "--cell-size: must be a positive finite number",
+        "data: see policy_steps (not an option of train)"]
+
+
+def test_train_refuses_an_option_of_another_learner_naming_whose_it_is(tmp_path, capsys):
+    """One rule derived from the configs: an option given that the chosen --algo's config lacks."""
+    for argv, words in [(["--algo", "bc", "--timesteps", "5"], "--timesteps is an option of --algo ppo and dagger, "
+                                                               "not of --algo bc"),
+                        (["--algo", "bc", "--normalize-reward"], "--normalize-reward is an option of --algo ppo, not "
+                                                                 "of --algo bc"),
+                        (["--algo", "dagger", "--more-demos", "x.h5"], "--more-demos is an option of --algo bc, not of "
+                                                                       "--algo dagger"),
+                        (["--dagger-iterations", "2"], "--dagger-iterations is an option of --algo dagger, not of "
+                                                       "--algo ppo"),
+                        (["--algo", "bc", "--shaping", "1.0"], "--shaping is an option of --algo ppo")]:  # even at its default
+        assert main(["train", "--demos", "d.h5", *argv, "--out", str(tmp_path / "x")]) == 1, argv
+        assert f"narrowpass train: error: --algo: {words}" in capsys.readouterr().err, argv
+    assert not (tmp_path / "x").exists()
+
+
+def test_the_learners_rules_live_in_their_configs():
+    """What the command line refuses, the Python API refuses too (narrowpass.rl.config)."""
+    from narrowpass.rl.config import BCConfig, DAggerConfig, DiscriminatorConfig, FastPPOConfig, MapMix, MaskedPolicyConfig
+
+    for make, words in [
+        (lambda: FastPPOConfig(reward="true", discriminator=DiscriminatorConfig(reward_form="logit")),
+         "discriminator.reward_form: configures the discriminator of reward='gail' or 'airl'"),
+        (lambda: FastPPOConfig(reward="gail", demos="d.h5", goal_bonus="auto"), "goal_bonus: 'auto' calibrates on a fixed"),
+        (lambda: FastPPOConfig(seed=2**64), "seed: must be below 2**63"),
+        (lambda: DAggerConfig(demos="d.h5", policy=MaskedPolicyConfig(encoder="nature", view_pixels=50)),
+         "encoder: DAgger trains the small encoder"),
+        (lambda: DAggerConfig(demos="d.h5", seed=-1), "seed: must be a non-negative integer"),
+        (lambda: BCConfig(more_demos=("f.h5",)), "more_demos: are cloned together with demos"),
+        (lambda: BCConfig(seed=2**63), "seed: must be below 2**63"),
+        (lambda: MapMix(seeds=(0, 2**64)), "seeds: must be below 2**63")]:
+        with pytest.raises(ConfigError, match=words.replace("*", r"\*").replace("(", r"\(").replace(")", r"\)")):
+            make()
+    assert FastPPOConfig(reward="true", demos="d.h5").reads_demos is False
+    assert FastPPOConfig(reward="true", demos="d.h5", goal_bonus="auto").reads_demos
+
+
+def test_ctrl_c_in_train_says_truthfully_what_was_kept(tmp_path, capsys, monkeypatch):
+    """Behaviour cloning keeps no checkpoint before its end; DAgger resumes after its last finished
+    iteration, PPO from its last checkpoint: the hint says which, and when there is none yet."""
+    pytest.importorskip("torch")
+    import narrowpass.cli.train as train
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "run"
+    for name in ("train_bc", "train_dagger", "train_fast_ppo"):
+        monkeypatch.setattr(train, name, interrupted)
+    for argv, hint in [(["--algo", "bc", "--demos", "d.h5"], "behaviour cloning keeps no checkpoint before it ends: "
+                                                               "run the same command again to start over"),
+                       (["--algo", "dagger", "--demos", "d.h5"], "no DAgger iteration had finished: run the same "
+                                                                 "command again to start over"),
+                       (["--reward", "hand"], "no checkpoint was written yet: run the same command again to start over")]:
+        argv = ["train", *argv, "--out", str(out)]
+        assert main(argv) == 130
+        assert capsys.readouterr().err == f"narrowpass train: interrupted; {hint}: narrowpass {' '.join(argv)}\n"
+    out.mkdir()
+    for kept, argv, hint in [("policy.pt", ["--algo", "dagger", "--demos", "d.h5"],
+                              "run the same command again to resume after the last finished DAgger iteration in --out"),
+                             ("state.pt", ["--reward", "hand"],
+                              "run the same command again to resume from the last checkpoint in --out")]:
+        (out / kept).write_bytes(b"")
+        assert main(["train", *argv, "--out", str(out)]) == 130
+        assert hint in capsys.readouterr().err
+
+
+def test_help_lists_every_command_without_importing_one():
+    import json
+
+    code = ("import contextlib, io, json, sys\nfrom narrowpass.cli import main\ntext = io.StringIO()\n"
+            "with contextlib.redirect_stdout(text), contextlib.suppress(SystemExit):\n    main(['--help'])\n"
+            "print(json.dumps([text.getvalue(), sorted(m for m in sys.modules if m.startswith('narrowpass.cli.') "
+            "and m != 'narrowpass.cli.common')]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    text, loaded = json.loads(out.strip().splitlines()[-1])
+    from narrowpass.cli import COMMANDS
+
+    assert loaded == [] and all(name in text and command.help[:40] in " ".join(text.split())
+                                for name, command in COMMANDS.items())
+
+
+def test_every_command_module_is_short():
+    folder = Path(__import__("narrowpass.cli", fromlist=["x"]).__file__).parent
+    lengths = {p.name: len(p.read_text().splitlines()) for p in folder.glob("*.py")}
+    assert len(lengths) >= 10 and max(lengths.values()) < 250, lengths
 
 
 # --- every bad input: one line on stderr, before the work ------------------------------------------------------
@@ -264,14 +374,15 @@ def test_every_seed_option_refuses_a_negative_seed_in_one_line(argv, capsys):
 @pytest.fixture
 def no_work(monkeypatch):
     """Every command's work raises: what is refused must be refused before it."""
-    import narrowpass.cli as cli
+    import importlib
+
+    from narrowpass.cli import COMMANDS
 
     def work(args):
         raise AssertionError("the work started before the output paths were checked")
 
-    for name in ("_cmd_plan", "_cmd_map", "_cmd_episode", "_cmd_demos", "_cmd_irl", "_cmd_irl_eval", "_cmd_train",
-                 "_cmd_rl_irl"):
-        monkeypatch.setattr(cli, name, work)
+    for command in COMMANDS.values():
+        monkeypatch.setattr(importlib.import_module(command.module), "run", work)
 
 
 def test_output_paths_are_checked_before_any_work(tmp_path, capsys, no_work):
@@ -374,12 +485,12 @@ def test_a_missing_optional_dependency_names_its_extra(capsys, monkeypatch):
         _one_error_line(capsys.readouterr().err, f"needs {module}, which is not installed: pip install "
                                                  f"'narrowpass[{extra}]'")
     # an import that no up-front check foresaw is reported the same way
-    import narrowpass.cli as cli
+    import narrowpass.cli.map
 
     def deep_import(args):
         raise ModuleNotFoundError("No module named 'stable_baselines3'", name="stable_baselines3")
 
-    monkeypatch.setattr(cli, "_cmd_map", deep_import)
+    monkeypatch.setattr(narrowpass.cli.map, "run", deep_import)
     assert main(["map", "narrow_passage"]) == 1
     _one_error_line(capsys.readouterr().err, "this command needs stable_baselines3", "pip install 'narrowpass[sb3]'")
 

@@ -61,7 +61,8 @@ def test_no_label_from_a_plan_that_moves_a_parked_robot():
 
 def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(tiny_demos, tmp_path):
     from narrowpass.core.errors import ConfigError
-    from narrowpass.rl.dagger import DAggerConfig, DAggerStateError, train_dagger
+    from narrowpass.rl.config import DAggerConfig
+    from narrowpass.rl.dagger import DAggerStateError, train_dagger
     from narrowpass.rl.masked_policy import load_masked_policy
 
     _, demos = tiny_demos
@@ -94,7 +95,8 @@ def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(t
         DAggerConfig(demos="")
     with pytest.raises(ConfigError, match="label_every"):
         DAggerConfig(demos="d.h5", label_every=0)
-    from narrowpass.rl.masked_policy import MaskedPolicyConfig, save_masked_policy
+    from narrowpass.rl.config import MaskedPolicyConfig
+    from narrowpass.rl.masked_policy import save_masked_policy
 
     with pytest.raises(ConfigError, match="guidance"):
         DAggerConfig(demos="d.h5", policy=MaskedPolicyConfig(guidance=True))
@@ -113,6 +115,10 @@ def test_the_train_command_refuses_ppo_options_for_imitation(tiny_demos, capsys)
     for algo, extra, option in (("dagger", ["--goal-bonus", "5"], "--goal-bonus"), ("bc", ["--shaping", "3"], "--shaping"),
                                 ("dagger", ["--maps", "mix"], "--maps")):
         assert main(["train", "--algo", algo, "--demos", str(demos), *extra, "--out", "unused"]) == 1
-        assert f"{option} is a PPO option, not one of --algo {algo}" in capsys.readouterr().err
+        assert f"--algo: {option} is an option of --algo ppo, not of --algo {algo}" in capsys.readouterr().err
+    # DAgger's policy is configured as PPO's, but its config refuses the guidance input it cannot label
     assert main(["train", "--algo", "dagger", "--guidance", "--demos", str(demos), "--out", "unused"]) == 1
-    assert "--guidance is a PPO option, not one of --algo dagger" in capsys.readouterr().err
+    assert "--guidance: DAgger's policy takes no guidance input" in capsys.readouterr().err
+    assert main(["train", "--algo", "dagger", "--encoder", "nature", "--view-pixels", "50", "--demos", str(demos),
+                 "--out", "unused"]) == 1
+    assert "--encoder: DAgger trains the small encoder" in capsys.readouterr().err

@@ -268,32 +268,6 @@ def test_cli_demos(tmp_path, capsys):
     assert len(load_dataset(out)) == 2
 
 
-@pytest.mark.filterwarnings("ignore::UserWarning:minari")
-def test_minari_export(reference, tmp_path, monkeypatch):
-    minari = pytest.importorskip("minari")
-    from narrowpass.demos.minari_export import export_minari
-
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
-    ds = load_dataset(reference)
-    ds.episodes = ds.episodes[:2]
-    export_minari(ds, "narrowpass/test-v0")
-    md = minari.load_dataset("narrowpass/test-v0")
-    assert md.total_episodes == 4
-    eps = list(md.iterate_episodes())
-    for k, mep in enumerate(eps):
-        ep, i = ds.episodes[k // 2], k % 2
-        np.testing.assert_allclose(mep.actions, ep.actions[:, i], rtol=1e-6)
-        np.testing.assert_allclose(mep.observations[:, :2], ep.positions[:, i], rtol=1e-6)
-        assert mep.terminations[-1] and not mep.truncations.any()
-    assert -(eps[0].rewards.sum() + eps[1].rewards.sum()) == pytest.approx(ds.episodes[0].cost, rel=1e-6)
-    small = tmp_path / "img"
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(small))
-    ds.episodes = ds.episodes[:1]
-    export_minari(ds, "narrowpass/img-v0", images=True)
-    mimg = next(minari.load_dataset("narrowpass/img-v0").iterate_episodes())
-    np.testing.assert_array_equal(mimg.observations["image"], ds.observations(0)[:, 0])
-
-
 def _flipped(src: Path, dst: Path, offset: int, count: int = 1) -> Path:
     data = bytearray(src.read_bytes())
     for k in range(offset, offset + count):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 from pathlib import Path
 
@@ -15,9 +16,11 @@ from pettingzoo.utils import parallel_to_aec
 import narrowpass  # noqa: F401  (registers the Gymnasium id)
 from narrowpass.core.errors import ConfigError
 from narrowpass.envs.gymnasium import NarrowPassEnv
-from narrowpass.envs.pettingzoo import NarrowPassParallelEnv
+from narrowpass.envs.pettingzoo import AGENTS, NarrowPassParallelEnv
 from narrowpass.envs.registration import ENV_ID
-from narrowpass.world.sim import SimConfig
+from narrowpass.envs.world import MASK_ACTIONS, embedded_map
+from narrowpass.world.actions import valid_action_mask
+from narrowpass.world.sim import COLLISION_NAMES, SimConfig, sim_config_to_dict
 
 SHARED_MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
 
@@ -46,6 +49,108 @@ def test_gymnasium_make_by_id():
     assert obs["image"].shape == (8, 100, 100) and obs["goal"].shape == (6,)
     assert env.render().shape[2] == 3
     env.close()
+
+
+# --- the Gymnasium env: guidance, info, JSON arguments, the shipped policy (issue 34) ----------
+def test_gymnasium_check_env_with_guidance():
+    env = gym.make(ENV_ID, config=SimConfig(max_steps=50, view_pixels=25), guidance=True)
+    assert env.observation_space["goal"].shape == (10,)
+    check_env(env.unwrapped)
+
+
+def test_gymnasium_observation_is_both_pettingzoo_observations_guidance_included():
+    """The joint observation is robot 0's PettingZoo observation then robot 1's, step by step."""
+    cfg = SimConfig(view_pixels=25, absorbing_goal=False, max_steps=40)
+    joint = NarrowPassEnv(scenario="follow", config=cfg, guidance=True)
+    apart = NarrowPassParallelEnv(scenario="follow", config=cfg, guidance=True)
+    options = {"starts": [[1.5, 2.0], [0.8, 4.9]], "goals": [[8.5, 1.6], [9.0, 5.3]]}
+    obs, _ = joint.reset(options=options)
+    per_agent, _ = apart.reset(options=options)
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        for key in ("image", "goal"):
+            np.testing.assert_array_equal(obs[key], np.concatenate([per_agent[a][key] for a in AGENTS]))
+        assert joint.observation_space.contains(obs)
+        action = rng.uniform(-1, 1, 4).astype(np.float32)
+        obs, *_ = joint.step(action)
+        per_agent, *_ = apart.step({a: action[2 * i: 2 * i + 2] for i, a in enumerate(AGENTS)})
+    assert not np.array_equal(obs["goal"][3:5], obs["goal"][:2])  # the guidance is not the straight direction
+
+
+def test_gymnasium_info_has_the_same_arrays_after_reset_and_every_step():
+    env = NarrowPassEnv(config=SimConfig(view_pixels=25, max_steps=30))
+    _, first = env.reset(seed=4)
+    shapes = {"positions": (2, 2), "goals": (2, 2), "at_goal": (2,), "rewards": (2,), "collisions": (2,),
+              "action_mask": (2, MASK_ACTIONS.size)}
+    rng = np.random.default_rng(0)
+    info, done, seen_collision = first, False, False
+    while not done:
+        assert info.keys() == first.keys() == {*shapes, "step"}
+        for key, shape in shapes.items():
+            assert np.asarray(info[key]).shape == shape, key
+        s = env.sim
+        np.testing.assert_array_equal(info["action_mask"], valid_action_mask(
+            s.collision_model, s.positions, s.active, MASK_ACTIONS, s.config.step_length, "any")[0])
+        np.testing.assert_array_equal(info["positions"], s.positions[0])
+        _, reward, term, trunc, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        assert reward == pytest.approx(info["rewards"].sum())
+        seen_collision |= bool(info["collisions"].any())
+        done = term or trunc
+    assert seen_collision and COLLISION_NAMES[int(info["collisions"].max())] in ("obstacle", "wall", "robot")
+    assert first["step"] == 0 and not first["rewards"].any() and info["step"] == 30
+
+
+def test_gymnasium_takes_a_json_config_and_an_embedded_map():
+    """What Minari records of an env: its spec serializes, and the env it makes is the same env."""
+    cfg = SimConfig(view_pixels=25, max_steps=20)
+    grid = NarrowPassEnv().world.grid
+    by_json = gym.make(ENV_ID, map=embedded_map(grid), scenario="random", config=sim_config_to_dict(cfg), guidance=True)
+    direct = NarrowPassEnv(map=grid, scenario="random", config=cfg, guidance=True)
+    assert gym.spec(ENV_ID).kwargs == {}
+    assert json.loads(by_json.spec.to_json())["kwargs"]["map"]["shape"] == list(grid.shape)
+    assert by_json.unwrapped.world.grid == grid and by_json.unwrapped.world.config == cfg
+    (a, _), (b, _) = by_json.reset(seed=3), direct.reset(seed=3)
+    assert_same(a, b)
+    with pytest.raises(ConfigError, match="reward.bonus: is not a field of RewardConfig"):
+        NarrowPassEnv(config={"reward": {"bonus": 1.0}})
+    with pytest.raises(ConfigError, match="^vmx: is not a field of SimConfig"):
+        NarrowPassEnv(config={"vmx": 1.0})
+    with pytest.raises(ConfigError, match="^map: the embedded cells do not fill its shape"):
+        NarrowPassEnv(map={**embedded_map(grid), "shape": [3, 3]})
+    with pytest.raises(ConfigError, match="^map: an embedded map has exactly the fields"):
+        NarrowPassEnv(map={"shape": [3, 3]})
+    with pytest.raises(ConfigError, match="^guidance: must be True or False"):
+        NarrowPassEnv(guidance="yes")
+
+
+def test_shipped_policy_solves_the_reference_swap_through_gymnasium_make():
+    """The shipped (guided) policy through ``gymnasium.make``: each robot's half of the observation, its
+    mask from ``info``, actions drawn as the policy planner draws them (seed 0). The planner's
+    reference figures are 155 steps and 29.889 m, which counts the tiny last move onto the exact goals
+    that the planner appends to a solved rollout (the env's robots park within the goal tolerance)."""
+    pytest.importorskip("torch")
+    from narrowpass.pipelines.policy_planner import DEFAULT_POLICY
+    from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
+    from narrowpass.world.problems import draw_problem
+
+    policy, _ = load_masked_policy(DEFAULT_POLICY)
+    controller, rng = MaskedPolicyController(policy), np.random.default_rng(0)
+    cfg = SimConfig(view_pixels=policy.config.view_pixels)
+    drawn = draw_problem("narrow_passage", "swap", 0, robot_size=cfg.robot_size, margin=cfg.margin,
+                         goal_tolerance=cfg.goal_tolerance)
+    env = gym.make(ENV_ID, map="narrow_passage", scenario="swap", config=cfg, guidance=True)
+    obs, info = env.reset(options={"starts": drawn.starts, "goals": drawn.goals})
+    trail, done, p = [info["positions"]], False, cfg.view_pixels
+    while not done:
+        index = controller(obs["image"].reshape(1, 2, 4, p, p), obs["goal"].reshape(1, 2, -1), info["action_mask"][None], rng)
+        obs, _, terminated, truncated, info = env.step((controller.velocities[index[0]] * cfg.vmax).reshape(4))
+        trail.append(info["positions"])
+        done = terminated or truncated
+    trail = np.asarray(trail)
+    assert terminated and not truncated and info["at_goal"].all()
+    assert len(trail) - 1 == 155
+    last_move = np.linalg.norm(drawn.goals - trail[-1], axis=1).sum()
+    assert round(np.linalg.norm(np.diff(trail, axis=0), axis=-1).sum() + last_move, 3) == 29.889
 
 
 def run_parallel_episode(seed: int, action_seed: int, scenario: str = "swap", **cfg):

@@ -13,9 +13,9 @@ torch = pytest.importorskip("torch")
 
 from narrowpass.core.errors import ConfigError  # noqa: E402
 from narrowpass.irl.features import step_features  # noqa: E402
-from narrowpass.rl.adversarial import DiscriminatorConfig  # noqa: E402
 from narrowpass.rl.airl import AIRLReward  # noqa: E402
-from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, masked_log_probs  # noqa: E402
+from narrowpass.rl.config import DiscriminatorConfig, MaskedPolicyConfig  # noqa: E402
+from narrowpass.rl.masked_policy import MaskedPolicy, masked_log_probs  # noqa: E402
 from narrowpass.rl.reward import Rollout  # noqa: E402
 from narrowpass.world.geometry import CollisionModel  # noqa: E402
 
@@ -120,7 +120,7 @@ def test_relabel_learns_to_tell_the_expert_and_prices_steps_by_its_logit(tiny_de
 
 def test_airl_refuses_what_it_cannot_do(tiny_demos, tmp_path, capsys):
     from narrowpass.cli import main
-    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.config import FastPPOConfig
 
     ds, path = tiny_demos
     model = CollisionModel(ds.grid, 0.4)

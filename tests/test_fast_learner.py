@@ -19,9 +19,9 @@ torch = pytest.importorskip("torch")
 from narrowpass.core.errors import ConfigError  # noqa: E402
 from narrowpass.maps import narrow_passage  # noqa: E402
 from narrowpass.maps.grid import OccupancyGrid  # noqa: E402
+from narrowpass.rl.config import MaskedPolicyConfig  # noqa: E402
 from narrowpass.rl.masked_policy import (  # noqa: E402
     MaskedPolicy,
-    MaskedPolicyConfig,
     MaskedPolicyController,
     PolicyCheckpointError,
     load_masked_policy,
@@ -291,7 +291,7 @@ def test_a_scenario_mixture_draws_both_and_reports_which():
 
 
 def _tiny(**kw):
-    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.config import FastPPOConfig
 
     return FastPPOConfig(**{"num_worlds": 2, "n_steps": 16, "minibatch_size": 32, "n_epochs": 2, "max_steps": 30,
                             "checkpoint_every": 64, "total_timesteps": 64, **kw})
@@ -479,7 +479,8 @@ def test_a_damaged_training_state_is_refused_in_one_line_naming_it(tmp_path, cap
     """A truncated, a garbage, a foreign and a damaged state.pt: one line naming the file, from the
     library and from the command line (the error handler once raised itself on the first two)."""
     from narrowpass.cli import main
-    from narrowpass.rl.fast_ppo import FastPPOConfig, TrainingStateError, train_fast_ppo
+    from narrowpass.rl.config import FastPPOConfig
+    from narrowpass.rl.fast_ppo import TrainingStateError, train_fast_ppo
 
     run = tmp_path / "run"
     args = ["train", "--reward", "hand", "--timesteps", "128", "--worlds", "1", "--out", str(run)]
@@ -526,8 +527,7 @@ def test_fast_ppo_with_the_mask_has_no_refused_move_against_the_map(tmp_path):
 
 
 def test_fast_ppo_config_refuses_bad_values():
-    from narrowpass.rl.adversarial import DiscriminatorConfig
-    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.config import DiscriminatorConfig, FastPPOConfig
 
     for kw, field in [({"reward": "airl"}, "demos"), ({"reward": "bc"}, "reward"), ({"reward": "learned"}, "reward_checkpoint"),
                       ({"scenario": "zigzag"}, "scenario"), ({"gamma": 1.5}, "gamma"), ({"num_worlds": 0}, "num_worlds"),
@@ -544,7 +544,8 @@ def test_fast_ppo_config_refuses_bad_values():
 
 
 def test_behaviour_cloning_fits_the_demonstrations(tiny_demos, tmp_path):
-    from narrowpass.rl.bc import BCConfig, masked_demonstration_steps, train_bc
+    from narrowpass.rl.bc import masked_demonstration_steps, train_bc
+    from narrowpass.rl.config import BCConfig
 
     ds, path = tiny_demos
     images, goal, mask, targets = masked_demonstration_steps(ds, list(range(len(ds))), ACTIONS, 25)
@@ -552,7 +553,8 @@ def test_behaviour_cloning_fits_the_demonstrations(tiny_demos, tmp_path):
     ep = ds.episodes[0]
     first = ACTIONS.velocities[targets[0]] * ds.sim_config.vmax
     assert np.linalg.norm(first - ep.actions[0, 0]) <= 0.5 * 0.5 * np.sqrt(2) + 1e-9  # the nearest speed pair
-    out = train_bc(path, BCConfig(epochs=8, validation=0.0, batch_size=64, lr=3e-3), tmp_path / "bc", progress=False)
+    out = train_bc(BCConfig(demos=str(path), epochs=8, validation=0.0, batch_size=64, lr=3e-3), tmp_path / "bc",
+                   progress=False)
     policy, meta = load_masked_policy(out)
     with torch.no_grad():
         logits, _ = policy(torch.from_numpy(images), torch.from_numpy(goal))
@@ -666,7 +668,8 @@ def test_fast_learner_resets_to_demonstration_states(tmp_path):
     the reference map."""
     from narrowpass.demos import GenerationSpec, generate
     from narrowpass.experts.expert import ExpertConfig
-    from narrowpass.rl.fast_ppo import FastPPOConfig, make_training_env
+    from narrowpass.rl.config import FastPPOConfig
+    from narrowpass.rl.fast_ppo import make_training_env
     from narrowpass.rl.vec_env import demonstration_states
 
     expert = ExpertConfig(candidates=1, iterations=5_000, smoothing_rounds=5).to_dict()

@@ -14,8 +14,8 @@ torch = pytest.importorskip("torch")
 
 from narrowpass.core.errors import ConfigError  # noqa: E402
 from narrowpass.irl.features import FEATURE_NAMES, robot_features  # noqa: E402
-from narrowpass.rl.adversarial import DiscriminatorConfig  # noqa: E402
 from narrowpass.rl.airl import AIRLReward  # noqa: E402
+from narrowpass.rl.config import DiscriminatorConfig  # noqa: E402
 from narrowpass.rl.gail import GAILReward, expert_step_features  # noqa: E402
 from narrowpass.rl.reward import Rollout  # noqa: E402
 from narrowpass.world.geometry import CollisionModel  # noqa: E402
@@ -72,7 +72,7 @@ def test_the_discriminator_tells_the_expert_from_random_steps_and_rewards_the_ex
 
 
 def _tiny(**kw):
-    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.config import FastPPOConfig
 
     return FastPPOConfig(**{"num_worlds": 2, "n_steps": 16, "minibatch_size": 32, "n_epochs": 2, "max_steps": 30,
                             "checkpoint_every": 64, "total_timesteps": 64, **kw})
@@ -83,8 +83,9 @@ def _tiny(**kw):
 def test_a_discriminator_reward_on_the_fast_learner_resumes_exactly(tiny_demos, tmp_path, reward, extra):
     """GAIL's and AIRL's (narrowpass.rl.airl.AIRLReward) runs: interrupted and resumed, the same
     policy and discriminator as one run."""
+    from narrowpass.rl.config import MaskedPolicyConfig
     from narrowpass.rl.fast_ppo import train_fast_ppo
-    from narrowpass.rl.masked_policy import MaskedPolicyConfig, load_masked_policy
+    from narrowpass.rl.masked_policy import load_masked_policy
 
     _, path = tiny_demos
     policy = MaskedPolicyConfig(guidance=extra.pop("guidance", False))

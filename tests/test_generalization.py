@@ -187,7 +187,8 @@ def test_guided_observations_and_the_scaled_limit_in_the_vec_env():
 
 
 def _mix_env(seed=0, **kw):
-    from narrowpass.rl.map_mix import MapMix, MapMixVecEnv
+    from narrowpass.rl.config import MapMix
+    from narrowpass.rl.map_mix import MapMixVecEnv
     from narrowpass.world.sim import SimConfig
 
     mix = MapMix(seeds=(3, 7), reference_fraction=0.5, episodes_per_map=1)
@@ -227,7 +228,8 @@ def test_map_mix_is_seeded_changes_maps_and_resumes_exactly():
 
 
 def test_with_guidance_keeps_the_policys_function():
-    from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, NumpyForward, with_guidance
+    from narrowpass.rl.config import MaskedPolicyConfig
+    from narrowpass.rl.masked_policy import MaskedPolicy, NumpyForward, with_guidance
 
     torch.manual_seed(0)
     base = MaskedPolicy(MaskedPolicyConfig())
@@ -257,9 +259,9 @@ def test_fast_ppo_across_maps_trains_resumes_and_plans(tmp_path):
     from dataclasses import replace
 
     from narrowpass.planning import PlanningProblem, make_planner
-    from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
-    from narrowpass.rl.map_mix import MapMix
-    from narrowpass.rl.masked_policy import MaskedPolicyConfig, load_masked_policy
+    from narrowpass.rl.config import FastPPOConfig, MapMix, MaskedPolicyConfig
+    from narrowpass.rl.fast_ppo import train_fast_ppo
+    from narrowpass.rl.masked_policy import load_masked_policy
 
     cfg = FastPPOConfig(num_worlds=2, n_steps=16, minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=32,
                         total_timesteps=32, maps="mix", policy=MaskedPolicyConfig(guidance=True),

@@ -28,9 +28,10 @@ PACKAGE = Path(narrowpass.__file__).resolve().parent
 LAYERS = ("core", "maps", "world", "envs", "planning", "experts", "demos", "irl", "rl", "pipelines", "cli")
 """The subpackages of narrowpass, lowest first: a module may import its own layer's and lower ones'."""
 
-LAZY_IMPORTS = {"torch", "ray", "ompl", "minari", "onnx", "onnxruntime", "stable_baselines3", "tensorboard",
+LAZY_IMPORTS = {"torch", "ray", "ompl", "minari", "onnx", "onnxruntime", "google", "stable_baselines3", "tensorboard",
                 "matplotlib", "PIL"}
-"""What a function may import: the optional extras (each behind its "install the extra" error), and
+"""What a function may import: the optional extras (each behind its "install the extra" error; ``google``
+is protobuf, which the onnx extra brings, for its decode error), and
 matplotlib and Pillow (core dependencies, but half a second to import, for commands that draw)."""
 
 

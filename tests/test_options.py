@@ -11,7 +11,17 @@ from typing import Literal
 import pytest
 
 from narrowpass.core.errors import ConfigError
-from narrowpass.core.options import add_options, build, flags_by_field, nested, option
+from narrowpass.core.options import (
+    add_options,
+    build,
+    flags_by_field,
+    given_options,
+    nested,
+    option,
+    parse_seed,
+    positive_int,
+    refuse_foreign_options,
+)
 
 
 @dataclass(frozen=True)
@@ -33,7 +43,7 @@ class Outer:
     seed: int = option(0, "seed of everything")
 
     def __post_init__(self) -> None:
-        if self.lr <= 0:
+        if not self.lr > 0:
             raise ConfigError("lr", f"must be positive, got {self.lr!r}")
 
 
@@ -56,7 +66,7 @@ def test_each_type_parses_from_its_declaration():
     assert build(Outer, parser_for().parse_args(["--no-pin"])).pin is False
 
 
-@pytest.mark.parametrize("words", [["--samples", "x"], ["--lr", "nan"], ["--lr", "inf"], ["--estimator", "other"],
+@pytest.mark.parametrize("words", [["--samples", "x"], ["--samples", "1.5"], ["--lr", "x"], ["--estimator", "other"],
                                    ["--hidden-field", "3"], ["--seeds", "1"]])
 def test_bad_values_are_refused_by_the_parser(words):
     with pytest.raises((argparse.ArgumentError, SystemExit)):
@@ -66,6 +76,8 @@ def test_bad_values_are_refused_by_the_parser(words):
 def test_validation_is_the_configs_own():
     with pytest.raises(ConfigError, match="lr: must be positive"):
         build(Outer, parser_for().parse_args(["--lr", "-1"]))
+    with pytest.raises(ConfigError, match="lr: must be positive, got nan"):  # a float's range is the config's rule
+        build(Outer, parser_for().parse_args(["--lr", "nan"]))
 
 
 def test_help_names_the_default_and_the_choices():
@@ -96,3 +108,62 @@ def test_flags_by_field_maps_field_names_and_paths():
     flags = flags_by_field(Outer)
     assert flags["samples_per_problem"] == "--samples" and flags["net.hidden"] == "--hidden"
     assert flags["seed"] == "--seed"
+
+
+@dataclass(frozen=True)
+class Learner:
+    steps: int = option(100, "agent steps", flag="--timesteps")
+    worlds: int = option(32, "worlds", parse=positive_int)
+    valid_only: bool = option(True, "sample every action", flag="--all-actions", invert=True)
+    seed: int = option(0, "seed", parse=parse_seed)
+
+
+@dataclass(frozen=True)
+class Cloner:
+    datasets: tuple[str, ...] = option((), "datasets", metavar="D")
+    worlds: int = option(16, "worlds", parse=positive_int)
+    planner: str = option("b", "planner", choices=lambda: {"b": 1, "a": 2})
+    seed: int = option(0, "seed", parse=parse_seed)
+
+
+def union_parser(**kw) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(exit_on_error=False)
+    add_options(p, Learner, Cloner, **kw)
+    return p
+
+
+def test_configs_share_a_parser_and_each_keeps_its_own_default():
+    p = union_parser(defaults={"steps": 500})
+    args = p.parse_args([])
+    assert given_options(args) == frozenset()
+    assert build(Learner, args) == Learner(steps=500) and build(Cloner, args) == Cloner()  # worlds 32 and 16
+    args = p.parse_args(["--worlds", "4", "--seed", "7", "--datasets", "x", "y", "--all-actions", "--planner", "a"])
+    assert given_options(args) == {"worlds", "seed", "datasets", "all_actions", "planner"}  # destinations
+    assert build(Learner, args) == Learner(steps=500, worlds=4, valid_only=False, seed=7)
+    assert build(Cloner, args) == Cloner(datasets=("x", "y"), worlds=4, planner="a", seed=7)
+    assert "--no-all-actions" not in p.format_help() and "{a,b}" in p.format_help()
+
+
+@pytest.mark.parametrize("words", [["--worlds", "0"], ["--seed", "-1"], ["--seed", str(2**63)], ["--planner", "c"],
+                                   ["--datasets"]])
+def test_parse_time_rules(words):
+    with pytest.raises((argparse.ArgumentError, SystemExit)):
+        union_parser().parse_args(words)
+
+
+def test_keep_adds_only_the_named_fields():
+    p = argparse.ArgumentParser()
+    add_options(p, Outer, Learner, keep={Learner: ("worlds",)})
+    flags = {o for a in p._actions for o in a.option_strings}
+    assert "--worlds" in flags and "--timesteps" not in flags and "--samples" in flags
+
+
+def test_an_option_of_an_unchosen_config_is_refused_by_name():
+    choices = {"ppo": (Learner,), "bc": (Cloner,)}
+    p = union_parser()
+    refuse_foreign_options(p.parse_args(["--worlds", "3", "--seed", "1"]), "--algo", "bc", choices)  # both have them
+    with pytest.raises(ConfigError, match=r"^algo: --timesteps is an option of --algo ppo, not of --algo bc$"):
+        refuse_foreign_options(p.parse_args(["--timesteps", "100"]), "--algo", "bc", choices)  # even at its default
+    refuse_foreign_options(p.parse_args(["--timesteps", "9"]), "--algo", "bc", choices, also={"bc": ("--timesteps",)})
+    with pytest.raises(ConfigError, match="--datasets is an option of --algo bc, not of --algo ppo"):
+        refuse_foreign_options(p.parse_args(["--datasets", "d"]), "--algo", "ppo", choices)

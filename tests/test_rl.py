@@ -20,7 +20,6 @@ from narrowpass.world.geometry import CollisionModel  # noqa: E402
 from narrowpass.world.sim import SimConfig  # noqa: E402
 
 
-
 def rollout(env, steps: int, seed: int = 3):
     rng = np.random.default_rng(seed)
     obs = env.reset()

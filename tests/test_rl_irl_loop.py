@@ -18,9 +18,11 @@ from narrowpass.irl.features import NUM_FEATURES  # noqa: E402
 from narrowpass.irl.loss import ChoiceRecords, trajectory_reward  # noqa: E402
 from narrowpass.irl.networks import reward_network  # noqa: E402
 from narrowpass.maps import narrow_passage  # noqa: E402
+from narrowpass.pipelines.config import LoopConfig  # noqa: E402
 from narrowpass.pipelines.policy_proposal import MaskedPolicyRollouts  # noqa: E402
-from narrowpass.pipelines.rl_irl_loop import LoopConfig, expert_choices, importance_stratum_ess, offered_sets  # noqa: E402
-from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, MaskedPolicyController  # noqa: E402
+from narrowpass.pipelines.rl_irl_loop import expert_choices, importance_stratum_ess, offered_sets  # noqa: E402
+from narrowpass.rl.config import MaskedPolicyConfig  # noqa: E402
+from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyController  # noqa: E402
 from narrowpass.world.actions import valid_action_mask  # noqa: E402
 from narrowpass.world.sim import SimConfig, TwoRobotSim  # noqa: E402
 
@@ -243,7 +245,7 @@ def test_loop_config_refuses_bad_values():
 def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos, tmp_path, monkeypatch):
     from narrowpass.irl.checkpoint import load_checkpoint
     from narrowpass.pipelines.rl_irl_loop import rl_irl_loop
-    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.config import FastPPOConfig
 
     ds, path, cfg, ps = _choice_reward(tiny_demos, tmp_path)
     # A policy this small reaches no goal in a few steps; its rollouts are stood in for by the
@@ -328,7 +330,7 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
 def test_the_policy_selection_keeps_the_previous_policy_where_the_new_one_is_worse(tiny_demos, tmp_path, monkeypatch):
     from narrowpass.pipelines import rl_irl_loop as loop_module
     from narrowpass.pipelines.rl_irl_loop import rl_irl_loop
-    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.config import FastPPOConfig
 
     ds, path, cfg, ps = _choice_reward(tiny_demos, tmp_path)
     monkeypatch.setattr(MaskedPolicyRollouts, "sample", lambda self, grid, starts, goals, n, horizon, rng: (

@@ -78,7 +78,7 @@ def test_behaviour_cloning_writes_each_epochs_losses(tiny_demos, tmp_path):
     from narrowpass.rl.masked_policy import load_masked_policy
 
     _, demos = tiny_demos
-    path = train_bc(demos, BCConfig(epochs=3, seed=0), tmp_path / "bc", progress=False)
+    path = train_bc(BCConfig(demos=str(demos), epochs=3, seed=0), tmp_path / "bc", progress=False)
     got = read_scalars(tmp_path / "bc" / "tensorboard")
     history = load_masked_policy(path)[1]["history"]
     assert [s for s, _ in got["bc/train_nll"]] == [1, 2, 3]

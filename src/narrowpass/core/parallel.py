@@ -21,9 +21,11 @@ import signal
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
-from narrowpass.core.errors import ConfigError, WorkerError, require
+from narrowpass.core.errors import ConfigError, WorkerError, check_number, require
+from narrowpass.core.options import option, positive_int
 
 WORKER_DIED = "a worker process died before returning its result (killed, or out of memory)"
 
@@ -106,6 +108,23 @@ class RayBackend:
         if self._started:
             self._ray.shutdown()
             self._started = False
+
+
+@dataclass(frozen=True)
+class ParallelConfig:
+    """Where a command's independent jobs run: ``workers`` local processes, or Ray tasks
+    (:func:`make_backend`)."""
+
+    workers: int = option(1, "parallel worker processes (with --backend ray: the local Ray's CPUs)", parse=positive_int)
+    backend: Literal["local", "ray"] = option("local", "local processes or Ray tasks (needs the ray extra)")
+    address: str | None = option(None, "Ray cluster address (none: start a local Ray)")
+
+    def __post_init__(self) -> None:
+        check_number("workers", self.workers, positive=True, integer=True)
+        if self.backend not in ("local", "ray"):
+            raise ConfigError("backend", f"must be 'local' or 'ray', got {self.backend!r}")
+        if self.address is not None and self.backend != "ray":
+            raise ConfigError("address", "is a Ray cluster's: it needs backend='ray'")
 
 
 def make_backend(name: str = "local", workers: int = 1, address: str | None = None) -> LocalBackend | RayBackend:

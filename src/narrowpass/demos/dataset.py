@@ -42,7 +42,7 @@ import hashlib
 import io
 import json
 import warnings
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -53,7 +53,7 @@ import numpy as np
 from narrowpass.core.errors import ConfigError, NarrowpassError
 from narrowpass.core.fileio import atomic_write_bytes
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.world.sim import RewardConfig, SimConfig, TwoRobotSim
+from narrowpass.world.sim import SimConfig, TwoRobotSim, sim_config_from_dict, sim_config_to_dict
 
 if TYPE_CHECKING:
     import h5py
@@ -84,16 +84,6 @@ def _attrs_digest(root: h5py.Group, map_group: h5py.Group) -> str:
     attrs = {k: plain(v) for k, v in root.attrs.items() if k != "attrs_sha256"}
     attrs.update({f"map/{k}": plain(v) for k, v in map_group.attrs.items()})
     return hashlib.sha256(json.dumps(attrs, sort_keys=True).encode()).hexdigest()
-
-
-def sim_config_to_dict(cfg: SimConfig) -> dict:
-    return asdict(cfg)
-
-
-def sim_config_from_dict(d: dict) -> SimConfig:
-    d = dict(d)
-    d["reward"] = RewardConfig(**d.get("reward", {}))
-    return SimConfig(**d)
 
 
 @dataclass

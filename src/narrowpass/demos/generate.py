@@ -22,8 +22,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm import tqdm
 
-from narrowpass.core.errors import ConfigError, Interrupted, WorkerError
+from narrowpass.core.errors import ConfigError, Interrupted, WorkerError, check_seed
 from narrowpass.core.fileio import atomic_write_bytes
+from narrowpass.core.options import option, parse_seed
 from narrowpass.core.parallel import make_backend
 from narrowpass.demos.dataset import DatasetError, DemoDataset, Episode, load_dataset, sim_config_from_dict, sim_config_to_dict
 from narrowpass.envs.world import World
@@ -43,19 +44,20 @@ class GenerationSpec:
 
     map: str = "narrow_passage"
     map_kwargs: dict = field(default_factory=dict)
-    scenario: str = "swap"
-    n: int = 200
-    seed: int = 0
-    chunk_size: int = 10
+    scenario: str = option("swap", "start/goal scenario", choices=("swap", "follow", "random"))
+    n: int = option(200, "number of problems")
+    seed: int = option(0, "seed of the whole dataset", parse=parse_seed)
+    chunk_size: int = option(10, "problems per job and per checkpoint", flag="--chunk")
     expert: dict = field(default_factory=lambda: ExpertConfig().to_dict())
     sim_config: dict = field(default_factory=lambda: sim_config_to_dict(SimConfig()))
-    store_observations: bool = False
+    store_observations: bool = option(False, "store rendered observations (large) in the file")
 
     def __post_init__(self) -> None:
         for name in ("n", "chunk_size"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 raise ConfigError(name, f"must be a positive integer, got {v!r}")
+        check_seed("seed", self.seed)
         ExpertConfig.from_dict(self.expert)  # validates
         sim_config_from_dict(self.sim_config)
 

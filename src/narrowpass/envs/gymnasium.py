@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from narrowpass.core.errors import InvalidActionError
-from narrowpass.envs.world import World, check_render_mode
+from narrowpass.envs.world import World, check_render_mode, robot_observation_space
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.world.scenarios import Scenario
@@ -28,49 +29,78 @@ class NarrowPassEnv(gymnasium.Env):
         ``Box(-vmax, vmax, (4,), float32)``: ``(vx0, vy0, vx1, vy1)`` in m/s. Clipping, NaN errors
         and collision handling as in :mod:`narrowpass.world.sim`. A parked robot's part is ignored.
     Observation space
-        ``Dict(image=Box(0, 255, (8, P, P), uint8), goal=Box((6,), float32))``: robot 0's four
-        channels (each robot's view is centred on itself) then robot 1's, ``P = config.view_pixels``
-        (100: 0 or 255; 50 or 25: occupied fractions x 255, :mod:`narrowpass.world.sim`); ``goal`` is
-        each robot's unit goal vector and distance.
+        ``Dict(image=Box(0, 255, (8, P, P), uint8), goal=Box((6,), float32))``: robot 0's
+        PettingZoo observation, then robot 1's. ``image`` is robot 0's four channels (obstacles,
+        other robot, own goal, other goal, over the 6 m view centred on that robot) then robot 1's;
+        ``P = config.view_pixels`` (100: 0 or 255; 50 or 25: occupied fractions x 255,
+        :mod:`narrowpass.world.sim`). ``goal`` is robot 0's ``(ux, uy, d)`` (unit vector to its goal,
+        distance in metres) then robot 1's. With ``guidance=True`` it is ``(10,)``: each robot's
+        ``(ux, uy, d, gx, gy)``, its own guidance direction appended
+        (:meth:`narrowpass.world.geodesic.GeodesicDistance.guide`), as the PettingZoo env's
+        ``guidance`` gives it and as the shipped policy takes it. ``image.reshape(2, 4, P, P)`` and
+        ``goal.reshape(2, -1)`` are the two robots' own observations.
     Reward
         The sum of both robots' hand-written rewards (``info["rewards"]`` has them apart).
     Start state
-        Sampled from the scenario by ``reset(seed=...)``; or ``options={"starts", "goals"}``.
+        Sampled from the scenario by ``reset(seed=...)``; or ``options={"starts", "goals"}``
+        (``(2, 2)`` each, metres).
     Termination and truncation
         Terminated when neither robot is running any more through termination (both parked at
         their goals, or a collision in ``terminate`` mode); truncated at ``max_steps``.
-    Info
-        ``collisions`` (per robot), ``at_goal``, ``positions``, ``rewards``, ``step``.
+    Info (the same keys after ``reset`` and every ``step``, all arrays, so that recorders such as
+    Minari's store them)
+        ``positions`` float64 (2, 2) and ``goals`` float64 (2, 2), metres, world frame;
+        ``at_goal`` bool (2,); ``rewards`` float64 (2,), each robot's reward of the step (0 after
+        reset); ``collisions`` int8 (2,), each robot's refused move of the step as a code
+        (``narrowpass.world.sim.COLLISION_NAMES[code]``: None, ``"obstacle"``, ``"wall"``,
+        ``"robot"``); ``step``; ``action_mask`` bool (2, 25), each robot's own valid moves
+        among the 25 velocities ``narrowpass.envs.world.MASK_ACTIONS.velocities * vmax`` (rule
+        ``"any"``, :func:`narrowpass.world.actions.valid_action_mask`: what the shipped policy
+        masks with).
 
-    Parameters are those of the PettingZoo env: ``map``, ``scenario``, ``config``, ``render_mode``
-    (``None`` or ``"rgb_array"``), ``map_kwargs``.
+    Parameters are those of the PettingZoo env: ``map`` (also an embedded map,
+    :func:`narrowpass.envs.world.embedded_map`), ``scenario``, ``config`` (a
+    :class:`~narrowpass.world.sim.SimConfig` or the dict of its fields), ``render_mode`` (``None``
+    or ``"rgb_array"``), ``map_kwargs``, ``guidance``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
-                 scenario: str | Scenario = "swap", config: SimConfig | None = None,
-                 render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None) -> None:
-        self.world = World(map, scenario, config, map_kwargs)
+    def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec | Mapping[str, Any] = "narrow_passage",
+                 scenario: str | Scenario = "swap", config: SimConfig | Mapping[str, Any] | None = None,
+                 render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None,
+                 guidance: bool = False) -> None:
+        self.world = World(map, scenario, config, map_kwargs, guidance)
+        self.guidance = self.world.guidance
         self.render_mode = check_render_mode(render_mode, self.metadata)
         cfg = self.world.config
-        p = cfg.view_pixels
-        lo = np.tile(np.array([-1.0, -1.0, 0.0], dtype=np.float32), 2)
-        hi = np.tile(np.array([1.0, 1.0, self.world.max_distance], dtype=np.float32), 2)
+        robot = robot_observation_space(cfg, self.world.max_distance, self.guidance)
         self.observation_space = spaces.Dict({
-            "image": spaces.Box(0, 255, (2 * NUM_CHANNELS, p, p), dtype=np.uint8),
-            "goal": spaces.Box(lo, hi, dtype=np.float32),
+            "image": spaces.Box(0, 255, (2 * NUM_CHANNELS, cfg.view_pixels, cfg.view_pixels), dtype=np.uint8),
+            "goal": spaces.Box(np.tile(robot["goal"].low, 2), np.tile(robot["goal"].high, 2), dtype=np.float32),
         })
         self.action_space = spaces.Box(-cfg.vmax, cfg.vmax, (4,), dtype=np.float32)
-        self._done = np.zeros(2, dtype=bool)
+        self._terminated = np.zeros(2, dtype=bool)
 
     @property
     def sim(self) -> TwoRobotSim:
         return self.world.sim
 
     def _obs(self) -> dict[str, np.ndarray]:
-        images, goal = self.world.sim.observe()
-        return {"image": images[0].reshape(2 * NUM_CHANNELS, *images.shape[-2:]), "goal": goal[0].reshape(6)}
+        images, goal = self.world.observe()
+        return {"image": images.reshape(2 * NUM_CHANNELS, *images.shape[-2:]), "goal": goal.reshape(-1)}
+
+    def _info(self, at_goal: np.ndarray, rewards: np.ndarray, collisions: np.ndarray) -> dict[str, Any]:
+        s = self.world.sim
+        return {
+            "positions": s.positions[0].copy(),
+            "goals": s.goals[0].copy(),
+            "at_goal": np.asarray(at_goal, dtype=bool).copy(),
+            "rewards": np.asarray(rewards, dtype=np.float64).copy(),
+            "collisions": np.asarray(collisions, dtype=np.int8).copy(),
+            "step": int(s.steps[0]),
+            "action_mask": self.world.action_mask(),
+        }
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -78,7 +108,8 @@ class NarrowPassEnv(gymnasium.Env):
         self.world.reset(self.np_random, options)
         self._terminated = ~self.world.sim.active[0].copy()
         s = self.world.sim
-        return self._obs(), {"positions": s.positions[0].copy(), "goals": s.goals[0].copy()}
+        at_goal = np.linalg.norm(s.positions[0] - s.goals[0], axis=1) <= self.world.config.goal_tolerance
+        return self._obs(), self._info(at_goal, np.zeros(2), np.zeros(2))
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         a = np.asarray(action, dtype=np.float64)
@@ -89,13 +120,7 @@ class NarrowPassEnv(gymnasium.Env):
         self._terminated |= outcome.terminated[0]
         truncated = bool(outcome.truncated[0].any())
         terminated = bool(self._terminated.all())
-        info = {
-            "collisions": [self.world.step_info(outcome, i)["collision"] for i in range(2)],
-            "at_goal": outcome.reached[0].copy(),
-            "positions": self.world.sim.positions[0].copy(),
-            "rewards": outcome.rewards[0].copy(),
-            "step": int(self.world.sim.steps[0]),
-        }
+        info = self._info(outcome.reached[0], outcome.rewards[0], outcome.collisions[0])
         return self._obs(), float(outcome.rewards[0].sum()), terminated, truncated and not terminated, info
 
     def render(self) -> np.ndarray | None:

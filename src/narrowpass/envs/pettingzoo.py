@@ -10,30 +10,13 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
 
-from narrowpass.envs.world import World, check_render_mode
+from narrowpass.envs.world import World, check_render_mode, robot_observation_space
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.scenarios import Scenario
-from narrowpass.world.sim import NUM_CHANNELS, SimConfig, TwoRobotSim
+from narrowpass.world.sim import SimConfig, TwoRobotSim
 
 AGENTS = ("robot_0", "robot_1")
-
-
-def robot_observation_space(config: SimConfig, max_distance: float, guidance: bool = False) -> spaces.Dict:
-    """One robot's observation space: ``image`` uint8 (4, P, P), ``P = config.view_pixels`` (100: values
-    0 or 255; 50 or 25: each pixel's occupied fraction x 255, :mod:`narrowpass.world.sim`); ``goal`` float32 (3,);
-    with ``guidance``, ``goal`` is (5,): the robot's own guidance direction
-    (:meth:`narrowpass.world.geodesic.GeodesicDistance.guide`) appended.
-
-    ``max_distance`` bounds the goal distance (the map's diagonal).
-    """
-    p = config.view_pixels
-    return spaces.Dict({
-        "image": spaces.Box(0, 255, (NUM_CHANNELS, p, p), dtype=np.uint8),
-        "goal": spaces.Box(np.array([-1.0, -1.0, 0.0] + [-1.0, -1.0] * guidance, dtype=np.float32),
-                           np.array([1.0, 1.0, max_distance] + [1.0, 1.0] * guidance, dtype=np.float32), dtype=np.float32),
-    })
 
 
 class NarrowPassParallelEnv(ParallelEnv):
@@ -95,10 +78,8 @@ class NarrowPassParallelEnv(ParallelEnv):
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
                  render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None,
                  guidance: bool = False) -> None:
-        self.world = World(map, scenario, config, map_kwargs)
-        self.guidance = bool(guidance)
-        if self.guidance:
-            self._geodesic = guidance_distance(self.world.sim.collision_model)
+        self.world = World(map, scenario, config, map_kwargs, guidance)
+        self.guidance = self.world.guidance
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
@@ -122,12 +103,8 @@ class NarrowPassParallelEnv(ParallelEnv):
         return self.world.sim
 
     def _observations(self, agents: list[str]) -> dict[str, dict[str, np.ndarray]]:
-        sim = self.world.sim
-        images, goal = sim.observe()
-        if self.guidance:
-            goal = np.concatenate([goal, self._geodesic.guide(sim.positions[0], sim.goals[0])[None].astype(np.float32)],
-                                  axis=-1)
-        return {a: {"image": images[0, i], "goal": goal[0, i]} for i, a in enumerate(AGENTS) if a in agents}
+        images, goal = self.world.observe()
+        return {a: {"image": images[i], "goal": goal[i]} for i, a in enumerate(AGENTS) if a in agents}
 
     def reset(self, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:

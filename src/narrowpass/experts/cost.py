@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from narrowpass.core.errors import check_number
+from narrowpass.core.options import option
 from narrowpass.planning.simplify import time_parameterize
 from narrowpass.world.geometry import CollisionModel
 
@@ -31,9 +32,9 @@ from narrowpass.world.geometry import CollisionModel
 class ExpertCost:
     """Weights of the known expert cost ``c*`` (see the module docstring)."""
 
-    w_clearance: float = 20.0
+    w_clearance: float = option(20.0, "weight of the clearance penalty in c*")
     clearance_margin: float = 0.15
-    w_proximity: float = 20.0
+    w_proximity: float = option(20.0, "weight of the robot-proximity penalty in c*")
     proximity_radius: float = 0.6
 
     def __post_init__(self) -> None:

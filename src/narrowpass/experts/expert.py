@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import inspect
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
 
 from narrowpass.core.errors import ConfigError, check_choice, check_number
+from narrowpass.core.options import nested, option, positive_int
 from narrowpass.experts.cost import ExpertCost
 from narrowpass.planning import PathSimplifier, Planner, PlanningProblem, ValidityChecker, make_planner
 from narrowpass.world.geometry import CollisionModel
@@ -35,17 +36,19 @@ ITERATION_BUDGET_CEILING_S = 3600.0
 class ExpertConfig:
     """How demonstrations are chosen (all recorded in the dataset)."""
 
-    mode: Literal["boltzmann", "best"] = "boltzmann"
-    beta: float = 2.0  # 1/m: inverse temperature of the Boltzmann choice
-    candidates: int = 8  # solutions planned per problem
-    planner: str = "rrtconnect"
-    time_budget: float = 2.0  # seconds per candidate (without ``iterations``)
-    # An iteration budget per candidate instead of a time budget (planners with ``max_iterations``:
-    # rrt, rrtconnect, rrtstar): the dataset is then the same on any machine and under any load.
-    iterations: int | None = None
+    mode: Literal["boltzmann", "best"] = option(
+        "boltzmann", "sample the demo with probability exp(-beta c*) among the candidates, or take the best")
+    beta: float = option(2.0, "inverse temperature per metre of cost")
+    candidates: int = option(8, "planner solutions per problem")
+    planner: str = option("rrtconnect", "planner that proposes candidates")
+    time_budget: float = option(2.0, "planning budget per candidate in seconds (without --iterations)", flag="--time")
+    # rrt, rrtconnect, rrtstar have ``max_iterations``
+    iterations: int | None = option(None, "an iteration budget per candidate instead of --time (rrt, rrtconnect, "
+                                          "rrtstar): the same dataset on any machine and under any load",
+                                    parse=positive_int)
     smoothing_rounds: int = 40
     speed_fraction: float = 0.95  # demos move at most this fraction of vmax per axis
-    cost: ExpertCost = field(default_factory=ExpertCost)
+    cost: ExpertCost = nested(ExpertCost, "the known cost c*")
 
     def __post_init__(self) -> None:
         check_choice("mode", self.mode, ("boltzmann", "best"))

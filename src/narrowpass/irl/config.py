@@ -1,14 +1,20 @@
-"""The settings of MaxEnt deep IRL (:class:`IRLConfig`, recorded in every reward checkpoint) and
-the short names of its estimators for tables (:func:`estimator_label`). The estimators, proposals
-and base measures they choose among are described in :mod:`narrowpass.irl.maxent`."""
+"""The settings of MaxEnt deep IRL (:class:`IRLConfig`, recorded in every reward checkpoint), the
+split of a dataset's problems into training, validation and held-out ones (:class:`DataSplit`,
+:func:`split_problems`), the validation table's (:class:`ValidationConfig`) and the short names of
+the estimators for tables (:func:`estimator_label`). The estimators, proposals and base measures
+they choose among are described in :mod:`narrowpass.irl.maxent`. Each field declared with
+:func:`~narrowpass.core.options.option` is an option of ``narrowpass irl`` or ``irl-eval``."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
-from narrowpass.core.errors import ConfigError, check_choice, check_number
-from narrowpass.core.options import option
+import numpy as np
+
+from narrowpass.core.errors import ConfigError, check_choice, check_number, check_seed
+from narrowpass.core.options import option, parse_seed, positive_int
 
 
 @dataclass(frozen=True)
@@ -35,11 +41,11 @@ class IRLConfig:
     proposal: Literal["trackers", "planner"] = option(
         "trackers", "samples: noisy path trackers with exact densities, or fresh draws of the expert's planner "
                     "(MaxEnt relative to the planner's distribution; see narrowpass.irl.maxent)")
-    seed: int = option(0, "seed of the samples and the network")
+    seed: int = option(0, "seed of the split, the samples and the network", parse=parse_seed)
     safety_radius: float = option(0.6, "metres within which the clearance features count")
     checkpoint_every: int = option(50, "updates between checkpoints")
     choice_candidates: int = option(
-        8, "--estimator choice: the expert's number of candidates K", metavar="K")
+        8, "--estimator choice: the expert's number of candidates K", metavar="K", parse=positive_int)
     choice_sets: int = option(64, "--estimator choice: random choice sets of K - 1 planner samples that estimate "
                                   "the expectation over the unseen other candidates")
     demo_rollouts: int = option(0, "noisy tracker executions of each demonstrated path that stand in for it in the "
@@ -52,6 +58,7 @@ class IRLConfig:
                      "choice_candidates", "choice_sets"):
             check_number(name, getattr(self, name), positive=True, integer=True)
         check_number("demo_rollouts", self.demo_rollouts, nonnegative=True, integer=True)
+        check_seed("seed", self.seed)
         for name in ("sigma", "lr", "safety_radius"):
             check_number(name, getattr(self, name), positive=True)
         for name in ("weight_decay", "proposal_tilt"):
@@ -77,6 +84,73 @@ class IRLConfig:
             if not 2 <= self.choice_candidates <= self.samples_per_problem + 1:
                 raise ConfigError("choice_candidates", f"must be in [2, samples_per_problem + 1 = "
                                                        f"{self.samples_per_problem + 1}], got {self.choice_candidates}")
+
+
+@dataclass(frozen=True)
+class DataSplit:
+    """How ``narrowpass irl`` splits a dataset's problems (:func:`split_problems`): ``holdout`` of
+    them held out for testing, ``validation`` of the others kept for early stopping."""
+
+    demos: str = option(help="dataset written by 'narrowpass demos'")
+    holdout: float = option(0.2, "fraction of problems held out for testing")
+    validation: float = option(0.0, "fraction of the other problems kept for early stopping on their loss (0: none)")
+    seed: int = option(0, "seed of the split, the samples and the network", parse=parse_seed)
+
+    def __post_init__(self) -> None:
+        for name in ("holdout", "validation"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and not isinstance(value, bool) and 0 <= value < 1):
+                raise ConfigError(name, f"must be in [0, 1), got {value!r}")
+        check_seed("seed", self.seed)
+
+
+@dataclass(frozen=True)
+class ProblemSplit:
+    """Sorted problem indices of a :class:`DataSplit` (recorded in the reward checkpoint's meta)."""
+
+    train: list[int]
+    validation: list[int]
+    test: list[int]
+
+
+def split_problems(n: int, split: DataSplit) -> ProblemSplit:
+    """The split of ``n`` problems: a seeded permutation (``split.seed``) whose first
+    ``round(holdout n)`` problems (at least one and leaving one, when ``holdout > 0`` and ``n > 1``)
+    are held out, the next ``round(validation m)`` of the other ``m`` kept for validation, the rest
+    trained on. A validation fraction that leaves no validation or no training problem is refused."""
+    n_test = min(n - 1, max(1, int(round(split.holdout * n)))) if split.holdout > 0 and n > 1 else 0
+    order = np.random.default_rng(split.seed).permutation(n)
+    n_val = int(round(split.validation * (n - n_test)))
+    if split.validation > 0 and not 1 <= n_val < n - n_test:
+        raise ConfigError("validation", f"{split.validation} of {n - n_test} training problems leaves no validation "
+                                        "or no training problem")
+    return ProblemSplit(train=sorted(order[n_test + n_val:].tolist()), validation=sorted(order[n_test:n_test + n_val].tolist()),
+                        test=sorted(order[:n_test].tolist()))
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """``narrowpass irl-eval``: learned rewards judged against the expert's known cost on held-out
+    problems (:mod:`narrowpass.irl.evaluate`)."""
+
+    demos: str = option(help="the dataset the rewards were trained on (its held-out split is used), or with "
+                             "--all-problems a fresh one")
+    rewards: tuple[str, ...] = option(help="reward checkpoints written by 'narrowpass irl'")
+    all_problems: bool = option(False, "evaluate on every problem of --demos, a dataset none of the rewards was "
+                                       "trained on")
+    seed: int = option(0, "seed of the random network and the tests", parse=parse_seed)
+
+    def __post_init__(self) -> None:
+        if not self.rewards:
+            raise ConfigError("rewards", "give at least one reward checkpoint")
+        seen: set[Path] = set()
+        for path in self.rewards:
+            if Path(path).resolve() in seen:
+                raise ConfigError("rewards", f"{path} is given twice")
+            seen.add(Path(path).resolve())
+        if not isinstance(self.all_problems, bool):
+            raise ConfigError("all_problems", f"must be True or False, got {self.all_problems!r}")
+        check_seed("seed", self.seed)
 
 
 def estimator_label(config: IRLConfig) -> str:

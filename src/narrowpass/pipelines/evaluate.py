@@ -33,17 +33,48 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from narrowpass.core.errors import ConfigError
+from narrowpass.core.errors import ConfigError, check_number, check_seed
 from narrowpass.core.fileio import atomic_write_bytes
+from narrowpass.core.options import option, parse_seed
 from narrowpass.experts.cost import ExpertCost
 from narrowpass.experts.expert import ExpertConfig, candidate_paths
-from narrowpass.planning import Planner, PlanningProblem, make_planner, time_parameterize
+from narrowpass.planning import PLANNERS, Planner, PlanningProblem, make_planner, time_parameterize
 from narrowpass.planning.space import JointStateSpace
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.problems import MapSource, resolve_map, resolve_scenario
 from narrowpass.world.scenarios import sample_problem
 from narrowpass.world.sim import SimConfig
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """One run of the protocol (``narrowpass evaluate``): the methods, and the seeded queries they answer."""
+
+    methods: str = option("rrtconnect,rrtstar,policy", "comma-separated planner names: those of 'narrowpass plan "
+                                                       "--planner' (policy needs the rl extra, ompl-* the ompl extra)")
+    scenario: str = option("swap", "swap or follow (on other maps than narrow_passage: robots crossing a single-lane "
+                                   "place in opposite or the same direction, narrowpass.world.scenarios."
+                                   "CrossingScenario) or random", choices=("swap", "follow", "random"))
+    instances: int = option(20, "seeded queries")
+    first_seed: int = option(10_000, "seed of the first query (held out: disjoint from the demonstrations' seeds)",
+                             parse=parse_seed)
+    time_budget: float = option(5.0, "planners' time budget per query in seconds", flag="--time")
+
+    def __post_init__(self) -> None:
+        unknown = [name for name in self.names if name not in PLANNERS]
+        if unknown:
+            raise ConfigError("methods", f"unknown method(s) {unknown}; choose among {sorted(PLANNERS)}")
+        if not (isinstance(self.instances, int | np.integer) and not isinstance(self.instances, bool)
+                and self.instances >= 1):
+            raise ConfigError("instances", f"must be a positive number of queries, got {self.instances!r}")
+        check_seed("first_seed", self.first_seed)
+        check_number("time_budget", self.time_budget, positive=True, unit="seconds")  # Planner.solve's rule
+
+    @property
+    def names(self) -> list[str]:
+        """The methods' planner names."""
+        return self.methods.split(",")
 
 
 @dataclass

@@ -58,14 +58,14 @@ from __future__ import annotations
 import io
 import json
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.stats import spearmanr
 
-from narrowpass.core.errors import ConfigError, check_number
+from narrowpass.core.errors import ConfigError
 from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, load_torch_file, save_npz_arrays
 from narrowpass.demos import load_dataset
 from narrowpass.envs.render import save_figure
@@ -76,9 +76,11 @@ from narrowpass.irl.loss import ChoiceRecords, PackedTrajectories, random_choice
 from narrowpass.irl.maxent import train
 from narrowpass.irl.metrics import true_returns
 from narrowpass.irl.samples import build_problems, problem_features
+from narrowpass.pipelines.config import LoopConfig
 from narrowpass.pipelines.evaluate import cached_expert_reference, evaluate_method, held_out_problems, summarize
 from narrowpass.pipelines.policy_proposal import MaskedPolicyRollouts
-from narrowpass.rl.fast_ppo import FastPPOConfig, saved_config, train_fast_ppo
+from narrowpass.rl.config import FastPPOConfig
+from narrowpass.rl.fast_ppo import saved_config, train_fast_ppo
 from narrowpass.rl.masked_policy import load_masked_policy
 from narrowpass.rl.reward import calibrated_goal_bonus
 from narrowpass.world.geometry import CollisionModel
@@ -91,42 +93,6 @@ if TYPE_CHECKING:
     from narrowpass.world.sim import SimConfig
 
 EVAL_SCENARIOS = ("swap", "follow")
-
-
-@dataclass(frozen=True)
-class LoopConfig:
-    demos: str
-    init_reward: str  # MaxEnt reward checkpoint (narrowpass irl, choice estimator) with a held-out split
-    init_policy: str = ""  # masked policy the first round's PPO starts from ("" = random initialization)
-    rounds: int = 3
-    policy_samples: int = 4  # rollouts per problem and round, offered to the expert with planner draws
-    irl_updates: int = 300
-    trust_region: float = 1.0  # weight of |theta - theta_prev|^2 in the reward updates (0 = none)
-    ppo_timesteps: int = 500_000
-    calibrate_goal_bonus: bool = True  # each round's arrival bonus calibrated on the demos (--goal-bonus auto)
-    eval_queries: int = 100  # held-out queries per scenario for the policy's figures each round
-    eval_first_seed: int = 300_000
-    # > 0: a round's new policy replaces the previous one only if its success on this many
-    # validation queries per scenario (seeds from select_first_seed), both scenarios pooled, is no lower
-    select_queries: int = 0
-    select_first_seed: int = 10_000
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("rounds", "policy_samples", "irl_updates", "ppo_timesteps", "eval_queries"):
-            check_number(name, getattr(self, name), positive=True, integer=True)
-        for name in ("eval_first_seed", "select_queries", "select_first_seed", "seed"):
-            check_number(name, getattr(self, name), nonnegative=True, integer=True)
-        check_number("trust_region", self.trust_region, nonnegative=True)
-        if (self.select_queries and self.select_first_seed < self.eval_first_seed + self.eval_queries
-                and self.eval_first_seed < self.select_first_seed + self.select_queries):
-            raise ConfigError("select_first_seed", "the validation queries of the policy selection overlap the held-out "
-                                                   "queries (eval_first_seed, eval_queries)")
-        if not isinstance(self.calibrate_goal_bonus, bool):
-            raise ConfigError("calibrate_goal_bonus", f"must be True or False, got {self.calibrate_goal_bonus!r}")
-        for name in ("demos", "init_reward"):
-            if not getattr(self, name):
-                raise ConfigError(name, "is required")
 
 
 class _RoundFileError(ConfigError):

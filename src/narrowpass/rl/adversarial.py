@@ -36,7 +36,6 @@ learner's checkpoint, so a run resumes exactly. Subclasses set :attr:`Adversaria
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -44,15 +43,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from narrowpass.core.errors import ConfigError, check_choice, check_number
+from narrowpass.core.errors import ConfigError
+from narrowpass.rl.config import DiscriminatorConfig
 from narrowpass.rl.reward import Rollout
 
 if TYPE_CHECKING:
     from narrowpass.world.geometry import CollisionModel
     from narrowpass.world.sim import SimConfig
-
-DISCRIMINATOR_REWARDS = ("log_d", "logit")
-"""The forms of the policy's reward from a discriminator (module docstring)."""
 
 EVALUATION_SAMPLES = 4096
 """Demonstration steps (at most) on which the accuracies are recorded before each update."""
@@ -64,25 +61,6 @@ def discriminator_reward(logit: np.ndarray, form: str, clip: float) -> np.ndarra
     if form == "log_d":
         return np.maximum(-np.logaddexp(0.0, -logit), -clip)
     return np.clip(logit, -clip, clip)
-
-
-@dataclass(frozen=True)
-class DiscriminatorConfig:
-    """A discriminator's network, its training after each rollout and the policy's reward from it."""
-
-    hidden: int = 32  # hidden width of the feature MLPs
-    lr: float = 3e-4  # Adam's step
-    epochs: int = 1  # passes over each rollout's policy steps
-    minibatch_size: int = 512
-    reward_form: str = "log_d"  # the policy's reward: "log_d" or "logit" (module docstring)
-    clip: float = 10.0  # bound on the reward's magnitude
-
-    def __post_init__(self) -> None:
-        for name in ("hidden", "epochs", "minibatch_size"):
-            check_number(f"discriminator.{name}", getattr(self, name), positive=True, integer=True)
-        for name in ("lr", "clip"):
-            check_number(f"discriminator.{name}", getattr(self, name), positive=True)
-        check_choice("discriminator.reward_form", self.reward_form, DISCRIMINATOR_REWARDS)
 
 
 def seeded_network(seed: int, build: Callable[[], torch.nn.Module]) -> torch.nn.Module:

@@ -52,16 +52,17 @@ from narrowpass.irl.checkpoint import save_checkpoint
 from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import FEATURE_NAMES, NUM_FEATURES, step_features
 from narrowpass.irl.networks import reward_network
-from narrowpass.rl.adversarial import AdversarialReward, DiscriminatorConfig, seeded_network
+from narrowpass.rl.adversarial import AdversarialReward, seeded_network
 from narrowpass.rl.bc import masked_demonstration_samples
-from narrowpass.rl.masked_policy import MaskedPolicyConfig, masked_log_probs
+from narrowpass.rl.config import DiscriminatorConfig, MaskedPolicyConfig
+from narrowpass.rl.masked_policy import masked_log_probs
 from narrowpass.rl.reward import Rollout
 from narrowpass.rl.vec_env import RobotSlotVecEnv, check_reference_demonstrations
 from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
     from narrowpass.demos.dataset import DemoDataset
-    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.config import FastPPOConfig
     from narrowpass.world.sim import SimConfig
 
 _STEP_FEATURES = [FEATURE_NAMES.index("goal_progress"), FEATURE_NAMES.index("speed")]  # the step's, not the state's

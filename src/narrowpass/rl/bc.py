@@ -14,7 +14,7 @@ epoch on a held-out split of whole demonstrations is kept.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,7 +26,8 @@ from narrowpass.core.errors import ConfigError
 from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.demos import load_datasets
 from narrowpass.rl import torch_threads
-from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyConfig, masked_log_probs, save_masked_policy
+from narrowpass.rl.config import BCConfig
+from narrowpass.rl.masked_policy import MaskedPolicy, masked_log_probs, save_masked_policy
 from narrowpass.world.actions import valid_action_mask
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.geometry import CollisionModel
@@ -36,25 +37,6 @@ if TYPE_CHECKING:
 
     from narrowpass.demos.dataset import DemoDataset
     from narrowpass.world.actions import ActionSet
-
-
-@dataclass(frozen=True)
-class BCConfig:
-    epochs: int = 15
-    batch_size: int = 256
-    lr: float = 1e-3
-    validation: float = 0.1  # fraction of demonstrations held out
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ConfigError(f"bc.{name}", f"must be a positive integer, got {v!r}")
-        if not (self.lr > 0):
-            raise ConfigError("bc.lr", f"must be positive, got {self.lr!r}")
-        if not (0 <= self.validation < 1):
-            raise ConfigError("bc.validation", f"must be in [0, 1), got {self.validation!r}")
 
 
 def demonstration_steps(dataset: DemoDataset, episodes: list[int] | None = None,
@@ -163,10 +145,11 @@ def masked_demonstration_samples(dataset: DemoDataset, episodes: list[int], acti
     return obs["image"], goal, mask, targets, index
 
 
-def behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConfig = BCConfig(),
+def behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConfig | None = None,
                       progress: bool = True, scalars: ScalarLog | None = None) -> list[dict]:
     """Fit a :class:`~narrowpass.rl.masked_policy.MaskedPolicy` in place by the cross-entropy of the
     demonstrated action under the masked categorical (the distribution it acts with)."""
+    config = config or BCConfig()
     rng = np.random.default_rng(config.seed)
     train_ids, val_ids = split_demonstrations(len(dataset), config, rng)
     pc = policy.config
@@ -197,26 +180,28 @@ def fit_masked_steps(policy: MaskedPolicy, train: tuple[np.ndarray, ...], valida
                 scalars, first_epoch)
 
 
-def train_bc(demos: str | Path | list[str | Path], config: BCConfig, out: str | Path,
-                    policy_config: MaskedPolicyConfig | None = None, progress: bool = True, command: str = "",
-                    threads: int | None = 1) -> Path:
-    """Behaviour cloning of a fresh masked policy (the fast learner's network) on ``demos`` (one
-    dataset, or several of one map, simulator and expert: :func:`narrowpass.demos.load_datasets`;
-    the validation split is drawn over all their demonstrations); writes and returns ``<out>/policy.pt``.
-    ``threads``: torch intra-op threads while fitting (1, as the
+def train_bc(config: BCConfig, out: str | Path, progress: bool = True, command: str = "",
+             threads: int | None = 1) -> Path:
+    """Behaviour cloning of a fresh masked policy (the fast learner's network, ``config.policy``) on
+    ``config.demos`` and ``config.more_demos`` (datasets of one map, simulator and expert:
+    :func:`narrowpass.demos.load_datasets`; the validation split is drawn over all their
+    demonstrations); writes and returns ``<out>/policy.pt``. Nothing is saved before the fit ends:
+    an interrupted run starts over. ``threads``: torch intra-op threads while fitting (1, as the
     fast learner: torch's default oversubscribes a busy machine's cores; ``None`` leaves the
     setting alone); the caller's setting is given back."""
-    paths = [str(p) for p in demos] if isinstance(demos, list | tuple) else [str(demos)]
+    if not config.demos:
+        raise ConfigError("demos", "behaviour cloning learns from demonstrations: give demos")
+    paths = config.datasets
     ds = load_datasets(paths, load_observations=False)
-    policy_config = policy_config or MaskedPolicyConfig()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
-        policy = MaskedPolicy(policy_config)
+        policy = MaskedPolicy(config.policy)
     t0 = time.perf_counter()
     with torch_threads(threads), ScalarLog(tensorboard_folder(out)) as scalars:  # bc/train_nll, bc/val_log_lik
         history = behaviour_cloning(policy, ds, config, progress=progress, scalars=scalars)
     path = Path(out) / "policy.pt"
+    record = {k: v for k, v in asdict(config).items() if k not in ("demos", "more_demos")}
     save_masked_policy(path, policy.eval(), {"command": command, "algo": "bc", "fit_s": time.perf_counter() - t0,
-                                             "config": {**asdict(config), "demos": paths[0] if len(paths) == 1 else paths},
+                                             "config": {**record, "demos": paths[0] if len(paths) == 1 else paths},
                                              "history": history})
     return path

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from narrowpass.core.errors import ConfigError, check_choice, check_number
+from narrowpass.core.errors import ConfigError
 from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, save_npz_arrays
 from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.demos import load_dataset
@@ -55,54 +55,20 @@ from narrowpass.experts.expert import ExpertConfig, expert_path
 from narrowpass.planning.simplify import time_parameterize
 from narrowpass.planning.space import PlanningProblem
 from narrowpass.rl import torch_threads
-from narrowpass.rl.bc import BCConfig, fit_masked_steps, masked_demonstration_steps, split_demonstrations
+from narrowpass.rl.bc import fit_masked_steps, masked_demonstration_steps, split_demonstrations
+from narrowpass.rl.config import SCENARIO_MIXES, BCConfig, DAggerConfig
 from narrowpass.rl.masked_policy import (
     MaskedPolicy,
-    MaskedPolicyConfig,
     MaskedPolicyController,
     load_masked_policy,
     nested_policy_fields,
     save_masked_policy,
 )
-from narrowpass.rl.vec_env import SCENARIO_MIXES, RobotSlotVecEnv
+from narrowpass.rl.vec_env import RobotSlotVecEnv
 from narrowpass.world.sim import SimConfig
 
 if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid
-
-
-@dataclass(frozen=True)
-class DAggerConfig:
-    demos: str  # D_0 and the held-out split for choosing epochs
-    iterations: int = 6
-    rollout_steps: int = 16_384  # agent steps of policy rollouts per iteration
-    num_worlds: int = 16
-    label_every: int = 8  # world steps between two labelled states of a world
-    candidates: int = 1  # expert solutions per labelled state (the best for c* is the label)
-    expert_rounds: int = 10  # shortcut rounds improving each candidate for c* (the demonstrations' expert: 40)
-    expert_iterations: int = 20_000  # RRT-Connect iterations per candidate: labels independent of the machine's load
-    bc_epochs: int = 15  # behaviour cloning of pi_0
-    epochs: int = 3  # per iteration, on the aggregate
-    batch_size: int = 256
-    lr: float = 1e-3
-    policy: MaskedPolicyConfig = MaskedPolicyConfig()  # the network (no guidance input: the expert labels without it)
-    scenario: str = "both"  # a key of narrowpass.rl.vec_env.SCENARIO_MIXES
-    max_steps: int = 400
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if not self.demos:
-            raise ConfigError("demos", "DAgger starts from demonstrations (their behaviour cloning is pi_0)")
-        for name in ("iterations", "rollout_steps", "num_worlds", "label_every", "candidates", "expert_rounds",
-                     "expert_iterations", "bc_epochs", "epochs", "batch_size", "max_steps"):
-            check_number(name, getattr(self, name), positive=True, integer=True)
-        check_number("lr", self.lr, positive=True)
-        check_number("seed", self.seed, nonnegative=True, integer=True)
-        check_choice("scenario", self.scenario, tuple(SCENARIO_MIXES))
-        if not isinstance(self.policy, MaskedPolicyConfig):
-            raise ConfigError("policy", f"must be a MaskedPolicyConfig, got {self.policy!r}")
-        if self.policy.guidance:
-            raise ConfigError("guidance", "DAgger's policy takes no guidance input (its rollouts and labels have none)")
 
 
 def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: np.ndarray, goals: np.ndarray,

@@ -66,7 +66,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, replace
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import NamedTuple, TypeVar
@@ -75,15 +75,22 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from narrowpass.core.errors import ConfigError, Interrupted, check_choice, check_number
+from narrowpass.core.errors import ConfigError, Interrupted
 from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
 from narrowpass.core.scalars import ScalarLog, tensorboard_folder
+from narrowpass.irl.checkpoint import load_checkpoint
 from narrowpass.rl import torch_threads
-from narrowpass.rl.adversarial import DiscriminatorConfig
-from narrowpass.rl.map_mix import MapMix, MapMixVecEnv, world_reward_wrapper
+from narrowpass.rl.config import (
+    ADVERSARIAL_REWARDS,
+    SCENARIO_MIXES,
+    DiscriminatorConfig,
+    FastPPOConfig,
+    MapMix,
+    MaskedPolicyConfig,
+)
+from narrowpass.rl.map_mix import MapMixVecEnv, world_reward_wrapper
 from narrowpass.rl.masked_policy import (
     MaskedPolicy,
-    MaskedPolicyConfig,
     load_masked_policy,
     masked_entropy,
     masked_log_probs,
@@ -91,15 +98,9 @@ from narrowpass.rl.masked_policy import (
     save_masked_policy,
     with_guidance,
 )
-from narrowpass.rl.reward import SWAPPED_REWARDS, GeodesicShaping, RewardHook, RewardSwapVecEnv, Rollout, swapped_reward
-from narrowpass.rl.vec_env import SCENARIO_MIXES, RobotSlotVecEnv, VecEnv, demonstration_reset_states
+from narrowpass.rl.reward import GeodesicShaping, RewardHook, RewardSwapVecEnv, Rollout, calibrated_goal_bonus, swapped_reward
+from narrowpass.rl.vec_env import RobotSlotVecEnv, VecEnv, demonstration_reset_states
 from narrowpass.world.sim import RewardConfig, SimConfig
-
-ADVERSARIAL_REWARDS = ("gail", "airl")
-"""Rewards learned by a discriminator alongside the policy: they need a ``reward_hook``."""
-
-REWARDS = ("hand", *SWAPPED_REWARDS, *ADVERSARIAL_REWARDS)
-"""``FastPPOConfig.reward``'s choices: the simulator's hand reward, a swapped-in one, a discriminator's."""
 
 NESTED_FIELDS = {"policy": MaskedPolicyConfig, "map_mix": MapMix, "discriminator": DiscriminatorConfig}
 """The configs inside :class:`FastPPOConfig`, by field."""
@@ -118,92 +119,6 @@ class TrainingStateError(ConfigError):
 
     def __init__(self, message: str, field: str = "out") -> None:
         super().__init__(field, message)
-
-
-@dataclass(frozen=True)
-class FastPPOConfig:
-    """The learner's settings; the network's (``policy``), the maps' (``map_mix``) and the
-    discriminator's (``discriminator``) are configs of their own, nested here."""
-
-    reward: str = "hand"  # "hand", "true", "learned", "gail" or "airl" (a discriminator on demos, with a reward_hook)
-    reward_checkpoint: str = ""  # the IRL reward for reward="learned"
-    goal_bonus: float = 0.0  # added to a swapped-in reward on arrival
-    time_penalty: float = 0.0  # subtracted from a swapped-in reward per robot-step before arrival
-    normalize_reward: bool = False
-    scenario: str = "both"  # a key of SCENARIO_MIXES
-    policy: MaskedPolicyConfig = MaskedPolicyConfig()  # the network (view, encoder, actions, mask rule, guidance)
-    valid_actions_only: bool = True  # sample from the masked distribution (False: every action, moves refused)
-    total_timesteps: int = 1_000_000
-    num_worlds: int = 32
-    n_steps: int = 64
-    n_epochs: int = 4
-    minibatch_size: int = 512
-    lr: float = 3e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.01
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    geodesic_shaping: float = 1.0
-    collision_penalty: float = 0.05  # per refused move, in the hand reward
-    straight_progress: float = 1.0  # weight of the hand reward's straight-line progress (0: the geodesic shaping's only)
-    init_policy: str = ""  # start from this masked-policy checkpoint (e.g. behaviour cloning's; "" = random init)
-    critic_warmup: int = 0  # first agent steps in which only the value head learns (the shared trunk frozen)
-    max_steps: int = 400
-    maps: str = "reference"  # "reference" (the narrow-passage map) or "mix" (generated maps and the reference, map_mix)
-    map_mix: MapMix = MapMix()  # which maps the worlds draw with maps="mix"
-    # Probability that a world's episode starts from a state along one of the ``demos`` instead of a
-    # fresh problem (a reset curriculum, Salimans & Chen 2018; reference map only; 0 = off)
-    demo_resets: float = 0.0
-    demos: str = ""
-    discriminator: DiscriminatorConfig = DiscriminatorConfig()  # reward="gail" or "airl"
-    seed: int = 0
-    checkpoint_every: int = 200_000
-
-    def __post_init__(self) -> None:
-        check_choice("reward", self.reward, REWARDS)
-        for name, kind in NESTED_FIELDS.items():
-            if not isinstance(getattr(self, name), kind):
-                raise ConfigError(name, f"must be a {kind.__name__}, got {getattr(self, name)!r}")
-        if self.reward in ADVERSARIAL_REWARDS:
-            if not self.demos:
-                raise ConfigError("demos", f"reward={self.reward!r} needs the demonstrations its discriminator learns from")
-            if self.maps != "reference":
-                raise ConfigError("maps", f"reward={self.reward!r} trains on the reference map (maps='reference')")
-        if self.reward == "airl" and not self.valid_actions_only:
-            raise ConfigError("valid_actions_only", "reward='airl' compares log pi of the masked categorical at the "
-                                                    "demonstrations with the policy's: it samples valid actions only")
-        check_choice("scenario", self.scenario, tuple(SCENARIO_MIXES))
-        if self.reward == "learned" and not self.reward_checkpoint:
-            raise ConfigError("reward_checkpoint", "reward='learned' needs the IRL reward checkpoint")
-        for name in ("total_timesteps", "num_worlds", "n_steps", "n_epochs", "minibatch_size", "max_steps",
-                     "checkpoint_every"):
-            check_number(name, getattr(self, name), positive=True, integer=True)
-        check_number("critic_warmup", self.critic_warmup, nonnegative=True, integer=True)
-        check_choice("maps", self.maps, ("reference", "mix"))
-        check_number("demo_resets", self.demo_resets, nonnegative=True, at_most=1.0)
-        if self.demo_resets and not self.demos:
-            raise ConfigError("demo_resets", "resets to demonstration states need demonstrations (demos)")
-        if self.demo_resets and self.maps != "reference":
-            raise ConfigError("demo_resets", "resets to demonstration states are on the reference map (maps='reference')")
-        check_number("seed", self.seed, nonnegative=True, integer=True)
-        for name in ("lr", "clip_range", "max_grad_norm"):
-            check_number(name, getattr(self, name), positive=True)
-        for name in ("ent_coef", "vf_coef", "geodesic_shaping", "collision_penalty", "goal_bonus", "time_penalty",
-                     "straight_progress"):
-            check_number(name, getattr(self, name), nonnegative=True)
-        for name in ("gamma", "gae_lambda"):
-            v = getattr(self, name)
-            check_number(name, v, positive=True)
-            if v > 1:
-                raise ConfigError(name, f"must be in (0, 1], got {v!r}")
-        for name in ("normalize_reward", "valid_actions_only"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(name, f"must be True or False, got {getattr(self, name)!r}")
-        if (self.goal_bonus or self.normalize_reward or self.time_penalty) and self.reward == "hand":
-            raise ConfigError("goal_bonus" if self.goal_bonus else "time_penalty" if self.time_penalty else "normalize_reward",
-                              "applies to a swapped-in reward ('true' or 'learned'); the hand reward has its own goal bonus")
 
 
 def saved_config(saved: dict) -> dict:
@@ -226,6 +141,27 @@ def saved_config(saved: dict) -> dict:
     return out
 
 
+def prepared_config(config: FastPPOConfig) -> tuple[FastPPOConfig, str]:
+    """``(config, demos)``: ``config`` as a run records it, with ``goal_bonus="auto"`` calibrated
+    (:func:`~narrowpass.rl.reward.calibrated_goal_bonus`, rounded to 3 decimals) on ``demos``, or
+    with ``reward="learned"`` on the demonstrations its reward checkpoint was trained on, and
+    ``demos`` kept only where the run reads them (``demo_resets``, a discriminator): demonstrations
+    that served the calibration alone, or nothing, are not part of the run. ``demos`` is what the
+    bonus was calibrated on ("" when it was given as a number). :func:`train_fast_ppo` calls it on a
+    config with ``goal_bonus="auto"``."""
+    if config.goal_bonus != "auto":
+        return (config if config.reads_demos else replace(config, demos="")), ""
+    demos = config.demos
+    if not demos and config.reward == "learned":
+        demos = str(load_checkpoint(config.reward_checkpoint)["meta"].get("demos", ""))
+    if not demos:
+        raise ConfigError("goal_bonus", "'auto' calibrates on demonstrations: give demos (with reward='learned', "
+                                        "a reward checkpoint that records its own)")
+    bonus = round(calibrated_goal_bonus(config.reward, config.reward_checkpoint, demos, config.gamma), 3)
+    calibrated = replace(config, goal_bonus=bonus)
+    return replace(calibrated, demos=config.demos if calibrated.reads_demos else ""), demos
+
+
 def _flat(d: dict, prefix: str = "") -> dict:
     """``{"policy": {"guidance": x}}`` as ``{"policy.guidance": x}``."""
     out = {}
@@ -245,6 +181,8 @@ def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | No
     hook)``; across maps (``maps="mix"``) each world carries its own reward wrappers, so both envs
     are the same. ``reward_hook`` makes the hook that prices the steps of ``reward="gail"`` or
     ``"airl"`` on the training world's map and simulator (``None`` for the other rewards)."""
+    if config.goal_bonus == "auto":
+        raise ConfigError("goal_bonus", "'auto' is calibrated before training: pass prepared_config(config)[0]")
     if (config.reward in ADVERSARIAL_REWARDS) != (reward_hook is not None):
         raise ConfigError("reward", f"reward={config.reward!r} " + (
             "is learned by a discriminator alongside the policy: pass its reward_hook (narrowpass.rl.gail.GAILReward"
@@ -408,6 +346,8 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
     checkpoint at the end of the update under way and raises :class:`~narrowpass.core.errors.Interrupted`
     (module docstring).
     """
+    if config.goal_bonus == "auto":
+        config = prepared_config(config)[0]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "state.pt"

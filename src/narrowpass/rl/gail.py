@@ -28,13 +28,14 @@ from narrowpass.irl.config import IRLConfig
 from narrowpass.irl.features import NUM_FEATURES, robot_features, step_features
 from narrowpass.irl.loss import live_steps
 from narrowpass.irl.networks import reward_network
-from narrowpass.rl.adversarial import AdversarialReward, DiscriminatorConfig, seeded_network
+from narrowpass.rl.adversarial import AdversarialReward, seeded_network
+from narrowpass.rl.config import DiscriminatorConfig
 from narrowpass.rl.reward import Rollout
 from narrowpass.rl.vec_env import RobotSlotVecEnv, check_reference_demonstrations
 from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
-    from narrowpass.rl.fast_ppo import FastPPOConfig
+    from narrowpass.rl.config import FastPPOConfig
     from narrowpass.world.sim import SimConfig
 
 

@@ -25,13 +25,14 @@ map); :meth:`action_masks` and :attr:`live` concatenate the worlds'.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from narrowpass.core.errors import ConfigError, InvalidStateError, check_number
+from narrowpass.core.errors import InvalidStateError, check_number
 from narrowpass.maps.builtin import narrow_passage
+from narrowpass.rl.config import REFERENCE, MapMix
 from narrowpass.rl.reward import GeodesicShaping, RewardSwapVecEnv, swapped_reward_factory
 from narrowpass.rl.vec_env import RobotSlotVecEnv, StepReturn, VecEnv
 from narrowpass.world.generated_maps import generate_map
@@ -43,31 +44,6 @@ if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid
     from narrowpass.world.actions import ActionSet
     from narrowpass.world.sim import SimConfig
-
-REFERENCE = -1
-"""The map id of the reference map (generated maps are their seeds)."""
-
-
-@dataclass(frozen=True)
-class MapMix:
-    """Which maps the worlds draw: generated seeds in ``[seeds[0], seeds[1])`` and the reference map."""
-
-    seeds: tuple[int, int] = (0, 400)
-    reference_fraction: float = 0.25
-    episodes_per_map: int = 4
-
-    def __post_init__(self) -> None:
-        if len(self.seeds) != 2 or not all(isinstance(s, int) and s >= 0 for s in self.seeds) or self.seeds[0] >= self.seeds[1]:
-            raise ConfigError("seeds", f"must be a range (first, end) of map seeds with first < end, got {self.seeds!r}")
-        check_number("reference_fraction", self.reference_fraction, nonnegative=True, at_most=1.0)
-        check_number("episodes_per_map", self.episodes_per_map, positive=True, integer=True)
-
-    def draw(self, rng: np.random.Generator) -> int:
-        """A map id: :data:`REFERENCE` or a generator seed."""
-        if rng.random() < self.reference_fraction:
-            return REFERENCE
-        return int(rng.integers(self.seeds[0], self.seeds[1]))
-
 
 _GRIDS: dict[int, OccupancyGrid] = {}
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import io
 import json
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -41,11 +41,10 @@ import torch.nn as nn
 
 from narrowpass.core.errors import ConfigError, NarrowpassError, check_choice
 from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
-from narrowpass.world.actions import OTHER_ROBOT, ActionSet
-from narrowpass.world.sim import VIEW_PIXELS, check_view_pixels
+from narrowpass.rl.config import ENCODERS, MaskedPolicyConfig, conv_output
 
-ENCODERS = {"small": ((8, 4, 2), (16, 3, 2)), "nature": ((16, 8, 4), (32, 4, 2), (32, 3, 2))}
-"""Convolutions ``(channels, kernel, stride)`` of each encoder (no padding, ReLU after each)."""
+GOAL_DISTANCE_SCALE = 5.0
+"""Metres: the network reads the goal distance ``d`` as ``tanh(d / GOAL_DISTANCE_SCALE)``."""
 CHECKPOINT_FORMAT = "narrowpass-masked-policy"
 REMOVED_FORMATS = {"narrowpass-policy": "a squashed-Gaussian policy of the Stable-Baselines3 learner, which narrowpass "
                                         "no longer runs (removed in issue 29): train a masked policy with narrowpass train"}
@@ -54,44 +53,6 @@ REMOVED_FORMATS = {"narrowpass-policy": "a squashed-Gaussian policy of the Stabl
 
 class PolicyCheckpointError(NarrowpassError, ValueError):
     """A policy checkpoint is missing, truncated or does not fit; the message names the file."""
-
-
-@dataclass(frozen=True)
-class MaskedPolicyConfig:
-    """Shape of a :class:`MaskedPolicy`; stored in its checkpoint."""
-
-    view_pixels: int = 25
-    encoder: str = "small"
-    action_levels: int = 5
-    features: int = 128
-    hidden: int = 64
-    mask_rule: str = "any"  # what each robot's mask assumes of the other's move (narrowpass.world.actions.OTHER_ROBOT)
-    guidance: bool = False  # the goal input carries the robot's own guidance direction (narrowpass.world.geodesic)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.guidance, bool):
-            raise ConfigError("guidance", f"must be True or False, got {self.guidance!r}")
-        check_view_pixels(self.view_pixels)
-        check_choice("mask_rule", self.mask_rule, OTHER_ROBOT)
-        check_choice("encoder", self.encoder, tuple(ENCODERS))
-        ActionSet(self.action_levels)  # validates the levels
-        for name in ("features", "hidden"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
-                raise ConfigError(name, f"must be a positive integer, got {v!r}")
-        if _conv_output(self.view_pixels, self.encoder) < 1:
-            usable = [p for p in VIEW_PIXELS if _conv_output(p, self.encoder) >= 1]
-            raise ConfigError("view_pixels", f"the {self.encoder!r} encoder does not fit {self.view_pixels} x "
-                                             f"{self.view_pixels} views; use view_pixels in {usable}")
-
-    @property
-    def actions(self) -> ActionSet:
-        return ActionSet(self.action_levels)
-
-    @property
-    def goal_size(self) -> int:
-        """Length of the goal input: ``(ux, uy, d)``, with guidance also ``(gx, gy)``."""
-        return 5 if self.guidance else 3
 
 
 def nested_policy_fields(saved: dict) -> dict:
@@ -105,20 +66,12 @@ def nested_policy_fields(saved: dict) -> dict:
     return out
 
 
-def _conv_output(pixels: int, encoder: str) -> int:
-    """Pixels per side after the encoder's convolutions (< 1: the view is too small for it)."""
-    for _, k, s in ENCODERS[encoder]:
-        pixels = (pixels - k) // s + 1
-        if pixels < 1:
-            return 0
-    return pixels
-
-
 class MaskedPolicy(nn.Module):
     """Encoder, shared feature layer, actor (logits) and critic (value) heads (module docstring)."""
 
-    def __init__(self, config: MaskedPolicyConfig = MaskedPolicyConfig()) -> None:
+    def __init__(self, config: MaskedPolicyConfig | None = None) -> None:
         super().__init__()
+        config = config or MaskedPolicyConfig()
         self.config = config
         layers: list[nn.Module] = []
         c = 4
@@ -126,7 +79,7 @@ class MaskedPolicy(nn.Module):
             layers += [nn.Conv2d(c, out, k, stride=s), nn.ReLU()]
             c = out
         self.conv = nn.Sequential(*layers, nn.Flatten())
-        flat = c * _conv_output(config.view_pixels, config.encoder) ** 2
+        flat = c * conv_output(config.view_pixels, config.encoder) ** 2
         self.features = nn.Sequential(nn.Linear(flat, config.features), nn.ReLU())
         self.actor = nn.Sequential(nn.Linear(config.features + config.goal_size, config.hidden), nn.ReLU(),
                                    nn.Linear(config.hidden, config.actions.size))
@@ -141,7 +94,7 @@ class MaskedPolicy(nn.Module):
         ``(B, G)``, ``G = config.goal_size``."""
         x = self.features(self.conv(images.float() * (1.0 / 255.0)))
         g = goal.float()
-        return torch.cat([x, g[:, :2], torch.tanh(g[:, 2:3] / 5.0), g[:, 3:]], dim=1)
+        return torch.cat([x, g[:, :2], torch.tanh(g[:, 2:3] / GOAL_DISTANCE_SCALE), g[:, 3:]], dim=1)
 
     def forward(self, images: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(logits (B, K), value (B,))``."""
@@ -269,7 +222,7 @@ class NumpyForward:
         wf, bf = self.feature
         h = np.maximum(x @ wf + bf, 0.0)
         g = goal.astype(np.float32)
-        h = np.concatenate([h, g[:, :2], np.tanh(g[:, 2:3] / np.float32(5.0)), g[:, 3:]], axis=1)
+        h = np.concatenate([h, g[:, :2], np.tanh(g[:, 2:3] / np.float32(GOAL_DISTANCE_SCALE)), g[:, 3:]], axis=1)
         (w1, b1), (w2, b2) = self.actor
         return np.maximum(h @ w1 + b1, 0.0) @ w2 + b2
 

@@ -44,6 +44,7 @@ from narrowpass.demos import load_dataset
 from narrowpass.experts.cost import ExpertCost
 from narrowpass.irl.checkpoint import load_reward
 from narrowpass.irl.loss import step_rewards
+from narrowpass.rl.config import SWAPPED_REWARDS
 from narrowpass.rl.vec_env import StepReturn, VecEnv, VecEnvWrapper
 from narrowpass.world.geodesic import GeodesicDistance
 from narrowpass.world.geometry import CollisionModel
@@ -56,9 +57,6 @@ if TYPE_CHECKING:
 
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 """``reward_fn(previous_positions, positions, goals) -> (W, 2)`` per-robot rewards of ``W`` world steps."""
-
-SWAPPED_REWARDS = ("true", "learned")
-"""The rewards that replace the simulator's hand-written one (:func:`swapped_reward`)."""
 
 
 class LearnedReward:

@@ -74,9 +74,6 @@ if TYPE_CHECKING:
     from narrowpass.envs.rollout import Episode as RolloutEpisode
     from narrowpass.world.problems import MapSource
 
-SCENARIO_MIXES = {"swap": ("swap",), "follow": ("follow",), "both": ("swap", "follow"), "random": ("random",)}
-"""Names of the training scenario mixes (``FastPPOConfig.scenario``) and the scenarios each episode draws from."""
-
 StepReturn = tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, list[dict[str, Any]]]
 """``(observations, rewards (n,), dones (n,), infos)`` of one step of ``n`` slots."""
 

@@ -51,13 +51,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import Literal, NamedTuple
 
 import numba
 import numpy as np
 
 from narrowpass.core.errors import ConfigError, InvalidActionError, InvalidStateError, check_choice, check_number
+from narrowpass.core.options import option
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.world.geometry import EPS, H2H_EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
 
@@ -100,8 +101,8 @@ class SimConfig:
     dt: float = 0.1
     vmax: float = 1.0
     goal_tolerance: float = 0.10
-    max_steps: int = 400
-    collision: Literal["block", "terminate"] = "block"
+    max_steps: int = option(400, "episode limit in steps of dt", flag="--steps")
+    collision: Literal["block", "terminate"] = option("block", "a colliding move is blocked, or ends the episode")
     absorbing_goal: bool = True
     margin: float = 0.0
     action_bounds: Literal["clip", "error"] = "clip"
@@ -126,6 +127,25 @@ class SimConfig:
     def step_length(self) -> float:
         """Largest displacement per axis in one step (``vmax * dt``)."""
         return self.vmax * self.dt
+
+
+def sim_config_to_dict(cfg: SimConfig) -> dict:
+    """``cfg`` as plain JSON-able values (the reward weights nested under ``"reward"``)."""
+    return asdict(cfg)
+
+
+def sim_config_from_dict(d: Mapping[str, object]) -> SimConfig:
+    """The :class:`SimConfig` of :func:`sim_config_to_dict`'s dict (fields it lacks at their defaults);
+    an unknown field is a :class:`ConfigError` naming it."""
+    d = dict(d)
+    reward = d.pop("reward", {})
+    for cls, values, prefix in ((SimConfig, d, ""), (RewardConfig, reward, "reward.")):
+        if not isinstance(values, Mapping):
+            raise ConfigError(prefix.rstrip(".") or "config", f"must be a mapping of fields, got {type(values).__name__}")
+        unknown = sorted(set(values) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ConfigError(prefix + str(unknown[0]), f"is not a field of {cls.__name__}")
+    return SimConfig(**d, reward=RewardConfig(**reward))
 
 
 class StepOutcome(NamedTuple):

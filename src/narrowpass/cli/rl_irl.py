@@ -1,0 +1,67 @@
+"""``narrowpass rl-irl``: the RL-IRL loop (:mod:`narrowpass.pipelines.rl_irl_loop`), its settings a
+:class:`~narrowpass.pipelines.rl_irl_loop.LoopConfig` and the learner's (the fast learner's recipe
+of docs/learning.md) a :class:`~narrowpass.rl.config.FastPPOConfig`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+from narrowpass.cli.common import FOLDER
+from narrowpass.core.options import add_options, build
+from narrowpass.core.parallel import ParallelConfig
+from narrowpass.pipelines.config import LoopConfig
+from narrowpass.pipelines.rl_irl_loop import rl_irl_loop
+from narrowpass.rl.config import FastPPOConfig
+
+DESCRIPTION = ("Each round trains the fast learner on the current reward from the previous policy, rolls the policy out "
+               "on the reward's problems, offers the reaching rollouts with planner draws to the expert, who chooses one "
+               "(exp(-beta c*)), and refits the reward (choice estimator, near the previous one) on the demonstrations "
+               "and every round's choices. Writes <out>/round_<r>/ and <out>/loop.json with per-round figures; rerun the "
+               "same command to resume. --goal-bonus auto calibrates each round's bonus on --demos. Needs the rl extra: "
+               "pip install 'narrowpass[rl]'.")
+CONFIGS = (LoopConfig, FastPPOConfig, ParallelConfig)
+KEEP = {FastPPOConfig: ("geodesic_shaping", "goal_bonus", "normalize_reward", "policy.guidance", "demo_resets",
+                        "num_worlds"),
+        ParallelConfig: ("workers",)}
+"""The learner's options here; the loop sets its reward, start, steps and seed each round."""
+DEFAULTS = {"geodesic_shaping": 10.0, "goal_bonus": "auto", "normalize_reward": True, "policy.guidance": True,
+            "demo_resets": 0.5}
+"""The fast learner's recipe (docs/learning.md), where it differs from the library's defaults."""
+OUTPUTS = {"out": FOLDER}
+RESUME = "run the same command again to resume from the last finished round in --out"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_options(p, *CONFIGS, keep=KEEP, defaults=DEFAULTS)
+    p.add_argument("--sample-cache", default=None, help="the IRL sample cache folder (as for narrowpass irl)")
+    p.add_argument("--expert-cache", default=None, help="folder keeping the expert's costs of the evaluation queries")
+    p.add_argument("--out", default="results/rl/loop", help="output folder (default results/rl/loop)")
+
+
+def run(args: argparse.Namespace) -> int:
+    ppo = build(FastPPOConfig, args, reward="learned")
+    auto = ppo.goal_bonus == "auto"  # the loop calibrates each round's bonus itself
+    ppo = replace(ppo, goal_bonus=0.0) if auto else ppo
+    ppo = ppo if ppo.reads_demos else replace(ppo, demos="")
+    config = build(LoopConfig, args, calibrate_goal_bonus=auto)
+    out = rl_irl_loop(config, args.out, ppo, command=args.command_line, workers=build(ParallelConfig, args).workers,
+                      sample_cache=args.sample_cache, expert_cache=args.expert_cache)
+    log = json.loads((Path(args.out) / "loop.json").read_text())
+    for rec in log["rounds"]:
+        line = (f"round {rec['round']}: held-out Spearman(R, -c*) {rec['spearman_pooled']:.3f} pooled, "
+                f"DARD {rec['dard']:.3f}")
+        if "records_ess" in rec:
+            ess = "-" if rec["records_ess"] is None else f"{rec['records_ess']:.2f}"
+            line += (f", {rec['records']} choices, ESS {ess} (importance stratum {rec['importance_ess']:.2f}, "
+                     f"std log pi {rec['log_pi_std']:.0f})")
+        if "policy" in rec:
+            line += ", policy " + ", ".join(
+                f"{sc} {f['success']:.0%} (c*/expert "
+                f"{'-' if f['cost_over_expert'] is None else format(f['cost_over_expert'], '.2f')})"
+                for sc, f in rec["policy"].items())
+        print(line)
+    print(f"policy       {out}")
+    return 0

@@ -1,0 +1,79 @@
+"""``narrowpass train``: the shared masked policy, by PPO (:mod:`narrowpass.rl.fast_ppo`), behaviour
+cloning (:func:`narrowpass.rl.bc.train_bc`) or DAgger (:mod:`narrowpass.rl.dagger`).
+
+The options are those of the three learners' configs (:mod:`narrowpass.rl.config`); an option
+given that the chosen learner's config does not have is refused
+(:func:`~narrowpass.core.options.refuse_foreign_options`), and every other rule is the config's own."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from narrowpass.cli.common import FOLDER
+from narrowpass.core.options import add_options, build, given_options, refuse_foreign_options
+from narrowpass.rl.airl import AIRLReward
+from narrowpass.rl.bc import train_bc
+from narrowpass.rl.config import BCConfig, DAggerConfig, FastPPOConfig
+from narrowpass.rl.dagger import train_dagger
+from narrowpass.rl.fast_ppo import prepared_config, train_fast_ppo
+from narrowpass.rl.gail import GAILReward
+
+DAGGER_TIMESTEPS = 98_304
+"""``--algo dagger``'s default ``--timesteps``: its rollouts' agent steps in all, spread over its iterations."""
+
+DESCRIPTION = ("Trains the masked policy (narrowpass.rl.fast_ppo: valid actions only, each robot's own mask, 25 x 25 "
+               "views and a small encoder, swap and follow mixed). --algo ppo trains it with PPO on the hand-written "
+               "reward, the true (expert cost), a learned IRL reward or GAIL's or AIRL's discriminator; --algo bc fits "
+               "it to --demos; --algo dagger goes on from there with the planner expert (its --timesteps are its "
+               f"rollouts' agent steps in all, default {DAGGER_TIMESTEPS}; its --worlds default 16). Each option belongs "
+               "to the learners whose config has it (narrowpass.rl.config). Checkpoints in --out: PPO's on Ctrl-C too, "
+               "DAgger's after every iteration, behaviour cloning's only at its end; rerun the same command to resume. "
+               "Needs the rl extra: pip install 'narrowpass[rl]'.")
+ALGOS = {"ppo": (FastPPOConfig,), "bc": (BCConfig,), "dagger": (DAggerConfig,)}
+"""Each ``--algo``'s config: the options it takes."""
+CONFIGS = (FastPPOConfig, BCConfig, DAggerConfig)
+DEFAULTS = {"reward": "learned", "total_timesteps": 3_000_000, "epochs": 6, "bc_epochs": 6}
+"""The command's defaults where they differ from the library's (BC's ``epochs`` and DAgger's ``bc_epochs``: ``--bc-epochs``)."""
+OUTPUTS = {"out": FOLDER}
+REWARD_HOOKS = {"gail": GAILReward.for_training, "airl": AIRLReward.for_training}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--algo", default="ppo", choices=list(ALGOS),
+                   help="ppo (default), bc (behaviour cloning on --demos) or dagger (behaviour cloning, then "
+                        "--dagger-iterations rounds of the policy's own states labelled by the planner expert)")
+    add_options(p, *CONFIGS, defaults=DEFAULTS)
+    p.add_argument("--out", default="results/policy", help="output folder (default results/policy)")
+
+
+def resume_hint(args: argparse.Namespace) -> str:
+    """What Ctrl-C left, and how to go on: the checkpoint, if one was written."""
+    out = Path(args.out)
+    if args.algo == "bc":
+        return "behaviour cloning keeps no checkpoint before it ends: run the same command again to start over"
+    if args.algo == "dagger":
+        if (out / "policy.pt").exists():
+            return "run the same command again to resume after the last finished DAgger iteration in --out"
+        return "no DAgger iteration had finished: run the same command again to start over"
+    if (out / "state.pt").exists():
+        return "run the same command again to resume from the last checkpoint in --out"
+    return "no checkpoint was written yet: run the same command again to start over"
+
+
+def run(args: argparse.Namespace) -> int:
+    refuse_foreign_options(args, "--algo", args.algo, ALGOS, also={"dagger": ("--timesteps",)})
+    command = args.command_line  # recorded in the checkpoint
+    if args.algo == "bc":
+        out = train_bc(build(BCConfig, args), args.out, command=command)
+    elif args.algo == "dagger":
+        steps = args.timesteps if "timesteps" in given_options(args) else DAGGER_TIMESTEPS
+        config = build(DAggerConfig, args, rollout_steps=-(-steps // args.dagger_iterations))
+        out = train_dagger(config, args.out, command=command)
+    else:
+        config, calibrated_on = prepared_config(build(FastPPOConfig, args))
+        if calibrated_on:
+            print(f"goal bonus   {config.goal_bonus:g} per arriving robot (calibrated on {calibrated_on})")
+        out = train_fast_ppo(config, args.out, command=command, reward_hook=REWARD_HOOKS.get(config.reward))
+    print(f"policy       {out}")
+    return 0
