@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import shutil
 import subprocess
@@ -76,6 +77,10 @@ def test_irl_trains_checkpoints_and_plots(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "held-out     Spearman" in text and "effective sample size" in text
     assert out.stat().st_size > 0 and (tmp_path / "h.png").stat().st_size > 1000
+    if importlib.util.find_spec("tensorboard"):  # live curves beside the checkpoint
+        from narrowpass.core.scalars import read_scalars
+
+        assert [s for s, _ in read_scalars(tmp_path / "r.pt.tensorboard")["irl/loss"]] == [1, 2, 3]
     assert main([*args[:-2]]) == 0  # resumes from the finished checkpoint
 
 
@@ -200,6 +205,10 @@ def test_train_calibrates_the_goal_bonus_on_the_demonstrations(tmp_path, capsys)
                  "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "calibrated on" in printed
+    if importlib.util.find_spec("tensorboard"):  # live curves in the run folder
+        from narrowpass.core.scalars import read_scalars
+
+        assert {"loss/policy", "loss/value", "time/steps_per_s"} <= set(read_scalars(out / "tensorboard"))
     state = torch.load(out / "state.pt", weights_only=True)
     config = json.loads(state["config"])
     assert config["goal_bonus"] > 0 and f"{config['goal_bonus']:g}" in printed

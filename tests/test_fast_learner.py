@@ -7,6 +7,7 @@ planner."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 
 import numpy as np
@@ -590,6 +591,10 @@ def test_behaviour_cloning_on_several_datasets_clones_all_their_demonstrations(t
     assert main(["train", "--algo", "bc", "--demos", str(swap), "--more-demos", str(follow), "--bc-epochs", "1",
                  "--out", str(out)]) == 0
     assert load_masked_policy(out / "policy.pt")[1]["config"]["demos"] == [str(swap), str(follow)]
+    if importlib.util.find_spec("tensorboard"):  # the epoch's losses, live
+        from narrowpass.core.scalars import read_scalars
+
+        assert [s for s, _ in read_scalars(out / "tensorboard")["bc/train_nll"]] == [1]
     faster = tmp_path / "vmax2.h5"
     replace(other, sim_config=replace(other.sim_config, vmax=2.0)).save(faster)
     with pytest.raises(ConfigError, match="vmax2.h5 has another simulator configuration"):
