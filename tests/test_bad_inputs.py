@@ -153,7 +153,9 @@ def test_a_bad_input_is_one_line_before_any_work_and_leaves_nothing(argv, words,
     if argv[-1].startswith("/proc") and not Path("/proc/self").exists():
         pytest.skip("needs Linux's /proc, where no file can be made")
     assert main(argv) == 1
-    _one_error_line(capsys.readouterr().err, argv[0], words)
+    captured = capsys.readouterr()
+    _one_error_line(captured.err, argv[0], words)
+    assert captured.out == ""  # refused before the command reports anything
     assert sorted(p.name for p in user_folder.iterdir()) == sorted([*INPUTS, "png.map"])  # nothing left behind
 
 

@@ -83,3 +83,24 @@ def test_behaviour_cloning_writes_each_epochs_losses(tiny_demos, tmp_path):
     history = load_masked_policy(path)[1]["history"]
     assert [s for s, _ in got["bc/train_nll"]] == [1, 2, 3]
     np.testing.assert_allclose([v for _, v in got["bc/train_nll"]], [h["train_nll"] for h in history], rtol=1e-6)
+
+
+def test_ppo_logs_each_robots_return_under_the_training_reward_and_resumes_it_exactly(tmp_path):
+    from dataclasses import replace
+
+    from narrowpass.rl.fast_ppo import FastPPOConfig, train_fast_ppo
+
+    config = FastPPOConfig(reward="true", num_worlds=2, n_steps=16, minibatch_size=32, n_epochs=1, max_steps=12,
+                           checkpoint_every=64, total_timesteps=192)
+    train_fast_ppo(config, tmp_path / "whole", progress=False)
+    train_fast_ppo(replace(config, total_timesteps=64), tmp_path / "split", progress=False)
+    train_fast_ppo(config, tmp_path / "split", progress=False)  # resumed at 64 steps, mid-episode
+
+    def returns(run):
+        return [c["robot_return"] for c in json.loads((tmp_path / run / "curve.json").read_text()) if "update_steps" in c]
+
+    whole = returns("whole")
+    assert len(whole) == 3 and all(r is not None and r < 0 for r in whole)  # the true cost: every metre costs
+    assert returns("split") == whole
+    got = read_scalars(tmp_path / "whole" / "tensorboard")["train/robot_return"]
+    np.testing.assert_allclose([v for _, v in got], whole, rtol=1e-6)

@@ -23,14 +23,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     grid, _ = resolve_map(args.map, **map_kwargs(args))
+    robot_size = SimConfig().robot_size
+    needs = check_map(grid, robot_size)  # robots that fit nowhere, lattices larger than the memory: refused first
     w, h = grid.size_m
     print(f"map          {grid.name}")
     print(f"cells        {grid.height} rows x {grid.width} cols at {grid.resolution:g} m/cell")
     print(f"size         {w:g} m x {h:g} m, origin {grid.origin}")
     print(f"occupied     {grid.occupied.mean():.1%}")
     print(f"fingerprint  {grid.fingerprint()}")
-    robot_size = SimConfig().robot_size
-    needs = check_map(grid, robot_size)  # robots that fit nowhere, lattices larger than the memory: refused
     available = available_memory()
     short = (f"; more than the {format_bytes(available)} available: swap, follow and the policy are refused here"
              if available is not None and needs["guidance"] > available else "")

@@ -52,7 +52,10 @@ may leave files of its own (AIRL: ``<out>/reward.pt``, its ``g`` as a reward che
 length, and ``demo_start`` for an episode started from a demonstration state, which the progress
 bar's success leaves out) and one per update (losses, throughput); ``<out>/tensorboard/`` holds
 them live, per update (:class:`~narrowpass.core.scalars.ScalarLog`: ``loss/*``, ``train/*`` over the
-last 100 fresh episodes, ``time/*``, ``reward/*`` of a reward hook; ``tensorboard --logdir <out>``).
+last 100 fresh episodes, ``train/robot_return`` (each robot's episode return under the training
+reward, discriminator's included, before the return scale; episodes that ended in the update's
+rollout; ``robot_return`` of the update row), ``time/*``, ``reward/*`` of a reward hook;
+``tensorboard --logdir <out>``).
 
 ``demo_resets`` (with ``demos``, reference map only) starts that fraction of the episodes from a
 state along a demonstration (a reset curriculum, Salimans & Chen 2018).
@@ -371,8 +374,10 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
         scale = ReturnScale(base.num_envs, config.gamma) if config.normalize_reward else None
         curve: list[dict] = []
         steps = 0
+        robot_return = np.zeros(base.num_envs)  # each slot's return so far under the training reward (logged)
         if state_path.exists():
-            steps, obs = _restore(state_path, config, policy, optimizer, generator, base, scale, curve, hook)
+            steps, obs = _restore(state_path, config, policy, optimizer, generator, base, scale, curve, hook,
+                                  robot_return)
         else:
             obs = env.reset()
         n, t_len = base.num_envs, config.n_steps
@@ -396,7 +401,7 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
             """state.pt, then curve.json, policy.pt and what the reward hook leaves (e.g. AIRL's reward.pt)."""
             nonlocal saved_at
             if saved_at != steps:
-                _save(state_path, config, policy, optimizer, generator, base, scale, curve, steps, hook)
+                _save(state_path, config, policy, optimizer, generator, base, scale, curve, steps, hook, robot_return)
                 saved_at = steps
             write_outputs()
 
@@ -454,9 +459,14 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                     extra, hook_stats = hook.relabel(Rollout(buf_logp.numpy(), buf_live.numpy(), policy))
                     if extra is not None:
                         raw_rew += extra
+                returns_done: list[float] = []
                 for t in range(t_len):  # in step order, as the running return scale needs
-                    r = scale(raw_rew[t], buf_done[t].numpy().astype(bool)) if scale is not None else raw_rew[t]
+                    ended = buf_done[t].numpy().astype(bool)
+                    r = scale(raw_rew[t], ended) if scale is not None else raw_rew[t]
                     buf_rew[t] = torch.from_numpy((r + bootstrap[t]).astype(np.float32))
+                    robot_return += raw_rew[t]
+                    returns_done += robot_return[ended].tolist()
+                    robot_return[ended] = 0.0
                 with torch.no_grad():
                     _, next_value = policy(*_obs_tensors(obs))
                 advantages = gae(buf_rew.T, buf_val.T, buf_done.T, next_value, config.gamma, config.gae_lambda).T
@@ -494,10 +504,12 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                 s = np.mean(stats, axis=0)
                 curve.append({"update_steps": steps, "policy_loss": float(s[0]), "value_loss": float(s[1]),
                               "entropy": float(s[2]), "approx_kl": float(s[3]), "steps_per_s": batch / elapsed,
-                              "rollout_fraction": t_rollout / elapsed, **hook_stats})
+                              "rollout_fraction": t_rollout / elapsed,
+                              "robot_return": float(np.mean(returns_done)) if returns_done else None, **hook_stats})
                 scalars.add("loss", {k: curve[-1][f"{k}_loss"] for k in ("policy", "value")} |
                             {k: curve[-1][k] for k in ("entropy", "approx_kl")}, steps)
                 scalars.add("time", {"steps_per_s": batch / elapsed, "rollout_fraction": t_rollout / elapsed}, steps)
+                scalars.add("train", {"robot_return": curve[-1]["robot_return"]}, steps)
                 scalars.add("reward", hook_stats, steps)
                 if recent:  # the last 100 episodes from fresh problems
                     scalars.add("train", {k: float(np.mean([c[k] for c in recent]))
@@ -522,11 +534,12 @@ def _tensor_state(d: dict) -> dict:
 
 def _save(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: torch.optim.Optimizer,
           generator: torch.Generator, base: RobotSlotVecEnv | MapMixVecEnv, scale: ReturnScale | None, curve: list,
-          steps: int, hook: RewardHook | None = None) -> None:
+          steps: int, hook: RewardHook | None = None, robot_return: np.ndarray | None = None) -> None:
     state = {"format": "narrowpass-fast-ppo-state", "version": 1, "config": json.dumps(asdict(config)),
              "policy": policy.state_dict(), "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
              "env": _tensor_state(base.state()), "scale": json.dumps(scale.state() if scale else None),
-             "curve": json.dumps(curve), "steps": int(steps)}
+             "curve": json.dumps(curve), "steps": int(steps),
+             "robot_return": json.dumps(robot_return.tolist() if robot_return is not None else None)}
     if hook is not None:
         state["discriminator"] = hook.state()
     buf = io.BytesIO()
@@ -536,7 +549,7 @@ def _save(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: to
 
 def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: torch.optim.Optimizer,
              generator: torch.Generator, base: RobotSlotVecEnv | MapMixVecEnv, scale: ReturnScale | None,
-             curve: list, hook: RewardHook | None = None) -> tuple[int, dict]:
+             curve: list, hook: RewardHook | None = None, robot_return: np.ndarray | None = None) -> tuple[int, dict]:
     st = load_torch_file(path, "fast-PPO training state", TrainingStateError)
     if not isinstance(st, dict) or st.get("format") != "narrowpass-fast-ppo-state" or st.get("version") != 1:
         raise TrainingStateError(f"{path}: not a fast-PPO training state")
@@ -562,6 +575,9 @@ def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer:
         if hook is not None:
             hook.set_state(st["discriminator"])
         curve.extend(json.loads(st["curve"]))
+        running = json.loads(st.get("robot_return", "null"))  # a state written before it was kept: from 0
+        if robot_return is not None and running is not None:
+            robot_return[:] = running
         obs = base.set_state({k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in st["env"].items()})
         return int(st["steps"]), obs
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
