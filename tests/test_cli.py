@@ -274,8 +274,8 @@ def test_train_refuses_an_option_of_another_learner_naming_whose_it_is(tmp_path,
                                                                "not of --algo bc"),
                         (["--algo", "bc", "--normalize-reward"], "--normalize-reward is an option of --algo ppo, not "
                                                                  "of --algo bc"),
-                        (["--algo", "dagger", "--more-demos", "x.h5"], "--more-demos is an option of --algo bc, not of "
-                                                                       "--algo dagger"),
+                        (["--algo", "dagger", "--critic-warmup", "5"], "--critic-warmup is an option of --algo ppo, "
+                                                                       "not of --algo dagger"),
                         (["--dagger-iterations", "2"], "--dagger-iterations is an option of --algo dagger, not of "
                                                        "--algo ppo"),
                         (["--algo", "bc", "--shaping", "1.0"], "--shaping is an option of --algo ppo")]:  # even at its default
@@ -293,9 +293,10 @@ def test_the_learners_rules_live_in_their_configs():
          "discriminator.reward_form: configures the discriminator of reward='gail' or 'airl'"),
         (lambda: FastPPOConfig(reward="gail", demos="d.h5", goal_bonus="auto"), "goal_bonus: 'auto' calibrates on a fixed"),
         (lambda: FastPPOConfig(seed=2**64), "seed: must be below 2**63"),
-        (lambda: DAggerConfig(demos="d.h5", policy=MaskedPolicyConfig(encoder="nature", view_pixels=50)),
+        (lambda: DAggerConfig(bc=BCConfig(demos="d.h5", policy=MaskedPolicyConfig(encoder="nature", view_pixels=50))),
          "encoder: DAgger trains the small encoder"),
-        (lambda: DAggerConfig(demos="d.h5", seed=-1), "seed: must be a non-negative integer"),
+        (lambda: DAggerConfig(bc=BCConfig(demos="d.h5", seed=-1)), "seed: must be a non-negative integer"),
+        (lambda: DAggerConfig(bc=BCConfig(demos="d.h5")).with_total_timesteps(0), "total_timesteps: must be a positive"),
         (lambda: BCConfig(more_demos=("f.h5",)), "more_demos: are cloned together with demos"),
         (lambda: BCConfig(seed=2**63), "seed: must be below 2**63"),
         (lambda: MapMix(seeds=(0, 2**64)), "seeds: must be below 2**63")]:

@@ -61,13 +61,13 @@ def test_no_label_from_a_plan_that_moves_a_parked_robot():
 
 def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(tiny_demos, tmp_path):
     from narrowpass.core.errors import ConfigError
-    from narrowpass.rl.config import DAggerConfig
+    from narrowpass.rl.config import BCConfig, DAggerConfig
     from narrowpass.rl.dagger import DAggerStateError, train_dagger
     from narrowpass.rl.masked_policy import load_masked_policy
 
     _, demos = tiny_demos
-    config = DAggerConfig(demos=str(demos), iterations=2, rollout_steps=64, num_worlds=2, label_every=4, bc_epochs=2,
-                          epochs=1, batch_size=64)
+    config = DAggerConfig(bc=BCConfig(demos=str(demos), epochs=2, batch_size=64), iterations=2, rollout_steps=64,
+                          num_worlds=2, label_every=4, epochs=1)
     whole = train_dagger(config, tmp_path / "whole", progress=False)
     from dataclasses import replace
     train_dagger(replace(config, iterations=1), tmp_path / "parts", progress=False)
@@ -92,20 +92,31 @@ def test_dagger_labels_the_policys_states_counts_its_steps_and_resumes_exactly(t
     with pytest.raises(DAggerStateError, match="labels_01.npz: not a readable DAgger label file"):
         train_dagger(replace(config, iterations=3), tmp_path / "whole", progress=False)
     with pytest.raises(ConfigError, match="demos"):
-        DAggerConfig(demos="")
+        DAggerConfig()
     with pytest.raises(ConfigError, match="label_every"):
-        DAggerConfig(demos="d.h5", label_every=0)
+        DAggerConfig(bc=BCConfig(demos="d.h5"), label_every=0)
     from narrowpass.rl.config import MaskedPolicyConfig
     from narrowpass.rl.masked_policy import save_masked_policy
 
     with pytest.raises(ConfigError, match="guidance"):
-        DAggerConfig(demos="d.h5", policy=MaskedPolicyConfig(guidance=True))
-    # a run recorded before the policy's config nested in DAgger's (flat view_pixels, mask_rule) goes on
+        DAggerConfig(bc=BCConfig(demos="d.h5", policy=MaskedPolicyConfig(guidance=True)))
+    # runs recorded before behaviour cloning's config nested in DAgger's (demos, bc_epochs, batch_size, lr, seed and
+    # the policy's config at its top level), and before that the policy's config too (flat view_pixels, mask_rule),
+    # go on; one whose flat fields differ does not
     policy, meta = load_masked_policy(parts)
-    old = {k: v for k, v in meta["history"][0]["config"].items() if k != "policy"}
-    meta["history"][0]["config"] = {**old, "view_pixels": 25, "mask_rule": "any"}
-    save_masked_policy(parts, policy, meta)
-    assert train_dagger(config, tmp_path / "parts", progress=False) == parts
+    record = meta["history"][0]["config"]
+    bc = record["bc"]
+    flat = {**{k: v for k, v in record.items() if k != "bc"}, "demos": bc["demos"], "bc_epochs": bc["epochs"],
+            "batch_size": bc["batch_size"], "lr": bc["lr"], "seed": bc["seed"]}
+    for old in ({**flat, "policy": bc["policy"]}, {**flat, "view_pixels": 25, "mask_rule": "any"}):
+        meta["history"][0]["config"] = old
+        save_masked_policy(parts, policy, meta)
+        assert train_dagger(config, tmp_path / "parts", progress=False) == parts
+    for other in ({"lr": 0.5}, {"bc_epochs": 3}, {"view_pixels": 50}):
+        meta["history"][0]["config"] = {**flat, "view_pixels": 25, "mask_rule": "any", **other}
+        save_masked_policy(parts, policy, meta)
+        with pytest.raises(DAggerStateError, match="holds another run"):
+            train_dagger(config, tmp_path / "parts", progress=False)
 
 
 def test_the_train_command_refuses_ppo_options_for_imitation(tiny_demos, capsys):
@@ -122,3 +133,20 @@ def test_the_train_command_refuses_ppo_options_for_imitation(tiny_demos, capsys)
     assert main(["train", "--algo", "dagger", "--encoder", "nature", "--view-pixels", "50", "--demos", str(demos),
                  "--out", "unused"]) == 1
     assert "--encoder: DAgger trains the small encoder" in capsys.readouterr().err
+
+
+def test_the_train_command_builds_daggers_config_with_its_rollouts_spread_over_the_iterations(tmp_path, monkeypatch):
+    """``--timesteps`` is DAgger's rollout steps in all (DAggerConfig.with_total_timesteps), its
+    default DAGGER_TIMESTEPS; behaviour cloning's options go to its nested config."""
+    from narrowpass.cli import main
+    from narrowpass.cli import train as train_command
+    from narrowpass.rl.config import DAGGER_TIMESTEPS, BCConfig, DAggerConfig
+
+    assert DAggerConfig(bc=BCConfig(demos="d.h5"), iterations=3).with_total_timesteps(100).rollout_steps == 34
+    built = []
+    monkeypatch.setattr(train_command, "train_dagger", lambda config, out, command: built.append(config) or out)
+    base = ["train", "--algo", "dagger", "--demos", "d.h5", "--dagger-iterations", "3", "--out", str(tmp_path / "x")]
+    assert main([*base, "--timesteps", "100", "--more-demos", "f.h5", "--seed", "4"]) == 0
+    assert main(base) == 0
+    assert [c.rollout_steps for c in built] == [34, -(-DAGGER_TIMESTEPS // 3)]
+    assert built[0].bc == BCConfig(demos="d.h5", more_demos=("f.h5",), epochs=6, seed=4)  # --bc-epochs: the command's 6

@@ -21,7 +21,7 @@ from narrowpass.maps import narrow_passage  # noqa: E402
 from narrowpass.pipelines.config import LoopConfig  # noqa: E402
 from narrowpass.pipelines.policy_proposal import MaskedPolicyRollouts  # noqa: E402
 from narrowpass.pipelines.rl_irl_loop import expert_choices, importance_stratum_ess, offered_sets  # noqa: E402
-from narrowpass.rl.config import MaskedPolicyConfig  # noqa: E402
+from narrowpass.rl.config import FastPPOConfig, MaskedPolicyConfig  # noqa: E402
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyController  # noqa: E402
 from narrowpass.world.actions import valid_action_mask  # noqa: E402
 from narrowpass.world.sim import SimConfig, TwoRobotSim  # noqa: E402
@@ -232,20 +232,41 @@ def test_the_combined_loss_weighs_each_record_as_one_problem(tiny_demos, tmp_pat
     assert res.history[0]["loss"] == pytest.approx((1 * demo + 2 * rec) / 3, rel=1e-5)
 
 
+def _learner(demos: str = "d", reward: str = "r", **fields) -> FastPPOConfig:
+    return FastPPOConfig(reward="learned", reward_checkpoint=reward, demos=demos, **fields)
+
+
 def test_loop_config_refuses_bad_values():
     with pytest.raises(ConfigError, match="rounds"):
-        LoopConfig(demos="d", init_reward="r", rounds=0)
+        LoopConfig(ppo=_learner(), rounds=0)
     with pytest.raises(ConfigError, match="trust_region"):
-        LoopConfig(demos="d", init_reward="r", trust_region=-1.0)
-    with pytest.raises(ConfigError, match="init_reward"):
-        LoopConfig(demos="d", init_reward="")
+        LoopConfig(ppo=_learner(), trust_region=-1.0)
+    with pytest.raises(ConfigError, match="reward_checkpoint"):
+        LoopConfig(ppo=_learner(reward=""))
+    with pytest.raises(ConfigError, match="demos: the loop needs the dataset"):
+        LoopConfig(ppo=_learner(demos=""))
+    with pytest.raises(ConfigError, match="reward: the loop trains PPO on the reward it learns"):
+        LoopConfig(ppo=FastPPOConfig(reward="true", demos="d"))
+
+
+def test_each_rounds_learner_is_the_loops_with_the_rounds_reward_start_steps_and_seed():
+    """What the command line did before (goal bonus 'auto', demonstrations only where PPO reads
+    them) is the library's: LoopConfig and round_learner."""
+    from narrowpass.pipelines.rl_irl_loop import round_learner
+
+    config = LoopConfig(ppo=_learner(goal_bonus="auto", normalize_reward=True), ppo_timesteps=64, seed=2)
+    assert config.calibrates_goal_bonus and not LoopConfig(ppo=_learner()).calibrates_goal_bonus
+    learner = round_learner(config, 3, "r2.pt", "p2.pt", 1.5)
+    assert learner == _learner(reward="r2.pt", demos="", goal_bonus=1.5, normalize_reward=True, init_policy="p2.pt",
+                               total_timesteps=64, seed=2_003)
+    with_resets = LoopConfig(ppo=_learner(demo_resets=0.5))
+    assert round_learner(with_resets, 1, "r.pt", "", 0.0).demos == "d"
 
 
 @pytest.mark.slow
 def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos, tmp_path, monkeypatch):
     from narrowpass.irl.checkpoint import load_checkpoint
     from narrowpass.pipelines.rl_irl_loop import rl_irl_loop
-    from narrowpass.rl.config import FastPPOConfig
 
     ds, path, cfg, ps = _choice_reward(tiny_demos, tmp_path)
     # A policy this small reaches no goal in a few steps; its rollouts are stood in for by the
@@ -261,17 +282,15 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
     cache.mkdir()
     for sc in ("swap", "follow"):  # the expert's reference of the evaluation query, cached (no planning here)
         (cache / f"expert_{sc}_300000_3.json").write_text(json.dumps({"lengths": [5.0, 5.0, 5.0], "costs": [6.0, 6.0, 6.0]}))
-    ppo = FastPPOConfig(reward="learned", reward_checkpoint=str(tmp_path / "r.pt"), num_worlds=2, n_steps=16,
-                        minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=64,
-                        policy=MaskedPolicyConfig(guidance=True))
-    config = LoopConfig(demos=str(path), init_reward=str(tmp_path / "r.pt"), rounds=1, policy_samples=2,
-                        irl_updates=2, ppo_timesteps=64, calibrate_goal_bonus=False, eval_queries=1)
+    ppo = _learner(str(path), str(tmp_path / "r.pt"), num_worlds=2, n_steps=16, minibatch_size=32, n_epochs=1,
+                   max_steps=30, checkpoint_every=64, policy=MaskedPolicyConfig(guidance=True))
+    config = LoopConfig(ppo=ppo, rounds=1, policy_samples=2, irl_updates=2, ppo_timesteps=64, eval_queries=1)
     loop = tmp_path / "loop"
 
     def log():  # strict JSON: no NaN or Infinity
         return json.loads((loop / "loop.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in loop.json"))
 
-    out = rl_irl_loop(config, loop, ppo, progress=False, expert_cache=cache)
+    out = rl_irl_loop(config, loop, progress=False, expert_cache=cache)
     assert out == loop.resolve() / "round_1" / "ppo" / "policy.pt" and out.exists()
     assert [r["round"] for r in log()["rounds"]] == [0, 1]
     rec = log()["rounds"][1]
@@ -285,7 +304,7 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
     # two rounds: the first is not redone, its records count in the second's reward updates
     mtime = out.stat().st_mtime_ns
     two = LoopConfig(**{**config.__dict__, "rounds": 2})
-    rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache)
+    rl_irl_loop(two, loop, progress=False, expert_cache=cache)
     assert out.stat().st_mtime_ns == mtime
     second = log()["rounds"][2]
     assert second["records"] == 1 and second["records_total"] == 2
@@ -296,24 +315,32 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
     (loop / "loop.json").write_text(json.dumps(full))
     (loop / "round_2" / "choices.npz").unlink()
     (loop / "round_2" / "reward.pt").unlink()
-    rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache)
+    rl_irl_loop(two, loop, progress=False, expert_cache=cache)
     again = log()["rounds"][2]
     for key in ("records_total", "spearman_pooled", "dard", "records_ess", "importance_ess"):
         assert again[key] == second[key], key
-    assert rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
+    assert rl_irl_loop(two, loop, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
     with pytest.raises(ConfigError, match=r"other settings \(loop.trust_region\)"):
-        rl_irl_loop(LoopConfig(**{**config.__dict__, "trust_region": 2.0}), loop, ppo, progress=False)
+        rl_irl_loop(LoopConfig(**{**config.__dict__, "trust_region": 2.0}), loop, progress=False)
+    from dataclasses import replace
+
+    for changed, setting in (({"goal_bonus": "auto"}, "loop.calibrate_goal_bonus"),
+                             ({"init_policy": "p.pt"}, "loop.init_policy"), ({"n_steps": 8}, "ppo.n_steps")):
+        with pytest.raises(ConfigError, match=rf"other settings \({setting}\)"):
+            rl_irl_loop(replace(config, ppo=replace(ppo, **changed)), loop, progress=False)
     # a log written before a setting existed: the setting counts as its default; one written before
-    # the learner's configs nested (flat policy and discriminator fields; gail_reward, disc_reward's old name)
+    # the learner's configs nested (flat policy and discriminator fields; gail_reward, disc_reward's old name),
+    # and before the learner's config nested in the loop's (the learner's demos, none where PPO read none)
     older = log()
     del older["loop"]["select_queries"]
+    older["ppo"]["demos"] = ""
     disc = older["ppo"].pop("discriminator")
     older["ppo"].update({k: v for k, v in older["ppo"].pop("policy").items() if k not in ("features", "hidden")},
                         disc_hidden=disc["hidden"], disc_epochs=disc["epochs"], gail_reward=disc["reward_form"])
     (loop / "loop.json").write_text(json.dumps(older))
-    assert rl_irl_loop(two, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
+    assert rl_irl_loop(two, loop, progress=False, expert_cache=cache) == loop.resolve() / "round_2" / "ppo" / "policy.pt"
     with pytest.raises(ConfigError, match=r"other settings \(loop.select_queries\)"):
-        rl_irl_loop(LoopConfig(**{**two.__dict__, "select_queries": 5}), loop, ppo, progress=False)
+        rl_irl_loop(LoopConfig(**{**two.__dict__, "select_queries": 5}), loop, progress=False)
     # a reward of another estimator is refused before any work
     ck = torch.load(tmp_path / "r.pt", weights_only=True)
     ck["config"] = json.dumps({**json.loads(ck["config"]), "estimator": "importance"})
@@ -323,14 +350,13 @@ def test_the_loop_records_choices_aggregates_them_resumes_and_refuses(tiny_demos
     torch.save(ck, buf)
     (tmp_path / "imp.pt").write_bytes(buf.getvalue())
     with pytest.raises(ConfigError, match="estimator"):
-        rl_irl_loop(LoopConfig(demos=str(path), init_reward=str(tmp_path / "imp.pt")), tmp_path / "loop2", ppo,
+        rl_irl_loop(LoopConfig(ppo=replace(ppo, reward_checkpoint=str(tmp_path / "imp.pt"))), tmp_path / "loop2",
                     progress=False)
 
 
 def test_the_policy_selection_keeps_the_previous_policy_where_the_new_one_is_worse(tiny_demos, tmp_path, monkeypatch):
     from narrowpass.pipelines import rl_irl_loop as loop_module
     from narrowpass.pipelines.rl_irl_loop import rl_irl_loop
-    from narrowpass.rl.config import FastPPOConfig
 
     ds, path, cfg, ps = _choice_reward(tiny_demos, tmp_path)
     monkeypatch.setattr(MaskedPolicyRollouts, "sample", lambda self, grid, starts, goals, n, horizon, rng: (
@@ -348,13 +374,12 @@ def test_the_policy_selection_keeps_the_previous_policy_where_the_new_one_is_wor
     cache.mkdir()
     for sc in ("swap", "follow"):
         (cache / f"expert_{sc}_300000_1.json").write_text(json.dumps({"lengths": [5.0], "costs": [6.0]}))
-    ppo = FastPPOConfig(reward="learned", reward_checkpoint=str(tmp_path / "r.pt"), num_worlds=2, n_steps=16,
-                        minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=64)
-    config = LoopConfig(demos=str(path), init_reward=str(tmp_path / "r.pt"), rounds=2, policy_samples=1, irl_updates=1,
-                        ppo_timesteps=64, calibrate_goal_bonus=False, eval_queries=1, select_queries=7,
-                        select_first_seed=20_000)
+    ppo = _learner(str(path), str(tmp_path / "r.pt"), num_worlds=2, n_steps=16, minibatch_size=32, n_epochs=1,
+                   max_steps=30, checkpoint_every=64)
+    config = LoopConfig(ppo=ppo, rounds=2, policy_samples=1, irl_updates=1, ppo_timesteps=64, eval_queries=1,
+                        select_queries=7, select_first_seed=20_000)
     loop = tmp_path / "loop"
-    out = rl_irl_loop(config, loop, ppo, progress=False, expert_cache=cache)
+    out = rl_irl_loop(config, loop, progress=False, expert_cache=cache)
     first = loop.resolve() / "round_1" / "ppo" / "policy.pt"
     assert out == first  # round 2's new policy solved fewer: round 1's stays
     rounds = json.loads((loop / "loop.json").read_text())["rounds"]
@@ -370,7 +395,7 @@ def test_the_policy_selection_keeps_the_previous_policy_where_the_new_one_is_wor
     scores["round_3"] = {"swap": 1.0, "follow": 0.3}  # fewer on follow, more in all: kept
     from narrowpass.rl.masked_policy import load_masked_policy
 
-    assert rl_irl_loop(three, loop, ppo, progress=False, expert_cache=cache) == loop.resolve() / "round_3" / "ppo" / "policy.pt"
+    assert rl_irl_loop(three, loop, progress=False, expert_cache=cache) == loop.resolve() / "round_3" / "ppo" / "policy.pt"
     assert json.loads((loop / "round_3" / "selection.json").read_text())["kept"] == "candidate"
     _, meta = load_masked_policy(loop / "round_3" / "ppo" / "policy.pt")
     assert meta["config"]["init_policy"] == str(first)
@@ -379,9 +404,9 @@ def test_the_policy_selection_keeps_the_previous_policy_where_the_new_one_is_wor
     for rec in moved["rounds"][1:]:
         rec["policy_path"] = "elsewhere/" + Path(rec["policy_path"]).name
     (loop / "loop.json").write_text(json.dumps(moved))
-    assert rl_irl_loop(config, loop, ppo, progress=False, expert_cache=cache) == first  # round 2 kept round 1's
+    assert rl_irl_loop(config, loop, progress=False, expert_cache=cache) == first  # round 2 kept round 1's
     with pytest.raises(ConfigError, match="select_first_seed"):  # validation queries that are held-out ones
-        LoopConfig(demos="d", init_reward="r", select_queries=10, select_first_seed=300_050)
+        LoopConfig(ppo=_learner(), select_queries=10, select_first_seed=300_050)
 
 
 def test_the_rl_irl_command_builds_its_learner_config(tmp_path, capsys):

@@ -32,15 +32,12 @@ from narrowpass.core.errors import (
 from narrowpass.core.fileio import check_output_path
 from narrowpass.core.options import build, flags_by_field, given_options, option, positive_int, specs
 from narrowpass.planning import make_planner
+from narrowpass.world.problems import MAP_HELP
 
 FOLDER = "folder"
 """An output that names a folder (in ``OUTPUTS``; a suffix tuple names a file with one of those
 endings, ``None`` any file): checked by :func:`run_command` before the work."""
 
-MAP_HELP = ("map: 'narrow_passage' (built-in reference map), 'generated:SEED' (narrowpass.world.generated_maps), a ROS "
-            "map_server .yaml, a MovingAI .map of type octile (needs --cell-size), an image (.png/.pgm; needs "
-            "--resolution; grey >= 128 is free: give a ROS map's .yaml, not its .pgm, which warns) or a .npy grid "
-            "(needs --resolution)")
 SCENARIO_HELP = ("start/goal scenario: swap or follow (on maps other than narrow_passage: robots crossing a single-lane "
                  "place in opposite or the same direction) or random")
 
@@ -73,6 +70,11 @@ def add_map_options(parser: argparse.ArgumentParser, positional: bool = False) -
         parser.add_argument("map", help=MAP_HELP)
     else:
         parser.add_argument("--map", default="narrow_passage", help=MAP_HELP + " (default: narrow_passage)")
+    add_map_scales(parser)
+
+
+def add_map_scales(parser: argparse.ArgumentParser) -> None:
+    """The two scales a map file may need (where a config declares the map itself: ``narrowpass demos``)."""
     parser.add_argument("--cell-size", type=float, default=None, help="metres per cell for MovingAI .map files")
     parser.add_argument("--resolution", type=float, default=None, help="metres per pixel for image and .npy maps")
 

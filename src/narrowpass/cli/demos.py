@@ -7,7 +7,7 @@ import argparse
 import time
 from pathlib import Path
 
-from narrowpass.cli.common import add_map_options, map_kwargs, planner_extras
+from narrowpass.cli.common import add_map_scales, map_kwargs, planner_extras
 from narrowpass.core.errors import ConfigError
 from narrowpass.core.options import add_options, build
 from narrowpass.core.parallel import ParallelConfig
@@ -25,7 +25,7 @@ RESUME = "run the same command again to resume"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_map_options(p)
+    add_map_scales(p)
     add_options(p, *CONFIGS)
     p.add_argument("--out", default="results/demos.h5", help="dataset file (default results/demos.h5)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
@@ -45,7 +45,7 @@ def extras(args: argparse.Namespace) -> list:
 def run(args: argparse.Namespace) -> int:
     expert = build(ExpertConfig, args)
     parallel = build(ParallelConfig, args)
-    spec = build(GenerationSpec, args, map=args.map, map_kwargs=map_kwargs(args), expert=expert.to_dict(),
+    spec = build(GenerationSpec, args, map_kwargs=map_kwargs(args), expert=expert.to_dict(),
                  sim_config=sim_config_to_dict(SimConfig()))
     if args.minari:  # a malformed or taken id is refused before the planning work
         try:

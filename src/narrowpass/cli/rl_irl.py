@@ -1,12 +1,12 @@
 """``narrowpass rl-irl``: the RL-IRL loop (:mod:`narrowpass.pipelines.rl_irl_loop`), its settings a
-:class:`~narrowpass.pipelines.rl_irl_loop.LoopConfig` and the learner's (the fast learner's recipe
-of docs/learning.md) a :class:`~narrowpass.rl.config.FastPPOConfig`."""
+:class:`~narrowpass.pipelines.config.LoopConfig` with the learner's (the fast learner's recipe of
+docs/learning.md), a :class:`~narrowpass.rl.config.FastPPOConfig`, nested in it."""
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
+from dataclasses import fields
 from pathlib import Path
 
 from narrowpass.cli.common import FOLDER
@@ -14,22 +14,24 @@ from narrowpass.core.options import add_options, build
 from narrowpass.core.parallel import ParallelConfig
 from narrowpass.pipelines.config import LoopConfig
 from narrowpass.pipelines.rl_irl_loop import rl_irl_loop
-from narrowpass.rl.config import FastPPOConfig
 
 DESCRIPTION = ("Each round trains the fast learner on the current reward from the previous policy, rolls the policy out "
                "on the reward's problems, offers the reaching rollouts with planner draws to the expert, who chooses one "
                "(exp(-beta c*)), and refits the reward (choice estimator, near the previous one) on the demonstrations "
                "and every round's choices. Writes <out>/round_<r>/ and <out>/loop.json with per-round figures; rerun the "
-               "same command to resume. --goal-bonus auto calibrates each round's bonus on --demos. Needs the rl extra: "
-               "pip install 'narrowpass[rl]'.")
-CONFIGS = (LoopConfig, FastPPOConfig, ParallelConfig)
-KEEP = {FastPPOConfig: ("geodesic_shaping", "goal_bonus", "normalize_reward", "policy.guidance", "demo_resets",
-                        "num_worlds"),
+               "same command to resume. --reward-checkpoint is the starting reward (narrowpass irl --estimator choice with "
+               "--holdout > 0), --init-policy the starting policy; --goal-bonus auto calibrates each round's bonus on "
+               "--demos. Needs the rl extra: pip install 'narrowpass[rl]'.")
+CONFIGS = (LoopConfig, ParallelConfig)
+LEARNER = ("reward_checkpoint", "init_policy", "demos", "geodesic_shaping", "goal_bonus", "normalize_reward",
+           "policy.guidance", "demo_resets", "num_worlds")
+"""The learner's options here: the loop's start and the recipe's; the loop sets the rest of each round's
+(:func:`~narrowpass.pipelines.rl_irl_loop.round_learner`)."""
+KEEP = {LoopConfig: (*(f.name for f in fields(LoopConfig) if f.name != "ppo"), *(f"ppo.{path}" for path in LEARNER)),
         ParallelConfig: ("workers",)}
-"""The learner's options here; the loop sets its reward, start, steps and seed each round."""
-DEFAULTS = {"geodesic_shaping": 10.0, "goal_bonus": "auto", "normalize_reward": True, "policy.guidance": True,
-            "demo_resets": 0.5}
-"""The fast learner's recipe (docs/learning.md), where it differs from the library's defaults."""
+DEFAULTS = {"ppo.reward": "learned", "ppo.geodesic_shaping": 10.0, "ppo.goal_bonus": "auto",
+            "ppo.normalize_reward": True, "ppo.policy.guidance": True, "ppo.demo_resets": 0.5}
+"""The fast learner's recipe (docs/learning.md) on the learned reward, where it differs from the library's defaults."""
 OUTPUTS = {"out": FOLDER}
 RESUME = "run the same command again to resume from the last finished round in --out"
 
@@ -42,13 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    ppo = build(FastPPOConfig, args, reward="learned")
-    auto = ppo.goal_bonus == "auto"  # the loop calibrates each round's bonus itself
-    ppo = replace(ppo, goal_bonus=0.0) if auto else ppo
-    ppo = ppo if ppo.reads_demos else replace(ppo, demos="")
-    config = build(LoopConfig, args, calibrate_goal_bonus=auto)
-    out = rl_irl_loop(config, args.out, ppo, command=args.command_line, workers=build(ParallelConfig, args).workers,
-                      sample_cache=args.sample_cache, expert_cache=args.expert_cache)
+    out = rl_irl_loop(build(LoopConfig, args), args.out, command=args.command_line,
+                      workers=build(ParallelConfig, args).workers, sample_cache=args.sample_cache,
+                      expert_cache=args.expert_cache)
     log = json.loads((Path(args.out) / "loop.json").read_text())
     for rec in log["rounds"]:
         line = (f"round {rec['round']}: held-out Spearman(R, -c*) {rec['spearman_pooled']:.3f} pooled, "

@@ -14,13 +14,10 @@ from narrowpass.cli.common import FOLDER
 from narrowpass.core.options import add_options, build, given_options, refuse_foreign_options
 from narrowpass.rl.airl import AIRLReward
 from narrowpass.rl.bc import train_bc
-from narrowpass.rl.config import BCConfig, DAggerConfig, FastPPOConfig
+from narrowpass.rl.config import DAGGER_TIMESTEPS, BCConfig, DAggerConfig, FastPPOConfig
 from narrowpass.rl.dagger import train_dagger
 from narrowpass.rl.fast_ppo import prepared_config, train_fast_ppo
 from narrowpass.rl.gail import GAILReward
-
-DAGGER_TIMESTEPS = 98_304
-"""``--algo dagger``'s default ``--timesteps``: its rollouts' agent steps in all, spread over its iterations."""
 
 DESCRIPTION = ("Trains the masked policy (narrowpass.rl.fast_ppo: valid actions only, each robot's own mask, 25 x 25 "
                "views and a small encoder, swap and follow mixed). --algo ppo trains it with PPO on the hand-written "
@@ -33,8 +30,8 @@ DESCRIPTION = ("Trains the masked policy (narrowpass.rl.fast_ppo: valid actions 
 ALGOS = {"ppo": (FastPPOConfig,), "bc": (BCConfig,), "dagger": (DAggerConfig,)}
 """Each ``--algo``'s config: the options it takes."""
 CONFIGS = (FastPPOConfig, BCConfig, DAggerConfig)
-DEFAULTS = {"reward": "learned", "total_timesteps": 3_000_000, "epochs": 6, "bc_epochs": 6}
-"""The command's defaults where they differ from the library's (BC's ``epochs`` and DAgger's ``bc_epochs``: ``--bc-epochs``)."""
+DEFAULTS = {"reward": "learned", "total_timesteps": 3_000_000, "epochs": 6}
+"""The command's defaults where they differ from the library's (``epochs``: ``--bc-epochs``, BC's and DAgger's ``bc.epochs``)."""
 OUTPUTS = {"out": FOLDER}
 REWARD_HOOKS = {"gail": GAILReward.for_training, "airl": AIRLReward.for_training}
 
@@ -67,8 +64,8 @@ def run(args: argparse.Namespace) -> int:
     if args.algo == "bc":
         out = train_bc(build(BCConfig, args), args.out, command=command)
     elif args.algo == "dagger":
-        steps = args.timesteps if "timesteps" in given_options(args) else DAGGER_TIMESTEPS
-        config = build(DAggerConfig, args, rollout_steps=-(-steps // args.dagger_iterations))
+        steps = args.timesteps if "timesteps" in given_options(args) else DAGGER_TIMESTEPS  # --timesteps is PPO's
+        config = build(DAggerConfig, args).with_total_timesteps(steps)
         out = train_dagger(config, args.out, command=command)
     else:
         config, calibrated_on = prepared_config(build(FastPPOConfig, args))

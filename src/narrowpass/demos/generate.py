@@ -31,6 +31,7 @@ from narrowpass.envs.world import World
 from narrowpass.experts.convert import DemonstrationError, demo_sim_config, path_to_steps
 from narrowpass.experts.expert import ExpertChoice, ExpertConfig, expert_path
 from narrowpass.planning import PlanningProblem, time_parameterize
+from narrowpass.world.problems import MAP_HELP
 from narrowpass.world.scenarios import sample_problem
 from narrowpass.world.sim import SimConfig
 
@@ -42,8 +43,8 @@ if TYPE_CHECKING:
 class GenerationSpec:
     """Everything that determines a dataset (recorded in the manifest and the file)."""
 
-    map: str = "narrow_passage"
-    map_kwargs: dict = field(default_factory=dict)
+    map: str = option("narrow_passage", MAP_HELP)
+    map_kwargs: dict = field(default_factory=dict)  # the map file's scale (resolve_map's cell_size or resolution)
     scenario: str = option("swap", "start/goal scenario", choices=("swap", "follow", "random"))
     n: int = option(200, "number of problems")
     seed: int = option(0, "seed of the whole dataset", parse=parse_seed)

@@ -3,10 +3,12 @@ the policy's rollouts back to IRL, the reward refitted, and again.
 
 Start: a MaxEnt reward fitted on planner samples (``narrowpass irl --estimator choice``, with a
 training / validation / held-out split; its settings are reused) and optionally a masked policy
-(``""``: PPO starts from a random initialization). Round ``r = 1 .. rounds``:
+(``""``: PPO starts from a random initialization), the learner's ``reward_checkpoint`` and
+``init_policy`` (:class:`~narrowpass.pipelines.config.LoopConfig`). Round ``r = 1 .. rounds``:
 
 1. **Policy.** ``ppo_timesteps`` agent steps of the fast learner (:mod:`narrowpass.rl.fast_ppo`,
-   the settings of ``ppo``) on reward ``R_{r-1}``, from the previous round's policy.
+   the settings of ``ppo``, :func:`round_learner`) on reward ``R_{r-1}``, from the previous round's
+   policy.
    With ``select_queries``, the new policy replaces the previous one only if its success, policy
    alone, on ``select_queries`` validation queries of each scenario (seeds from
    ``select_first_seed``, disjoint from the held-out ones), both scenarios pooled, is no lower;
@@ -244,7 +246,34 @@ _ROLLOUT_KEYS = ("train_positions", "train_log_q", "train_reached", "validation_
                  "validation_reached", "test_positions", "test_reached")
 _CHOICE_KEYS = ("train_sets", "train_chosen", "train_from_policy", "validation_sets", "validation_chosen",
                 "validation_from_policy")
-_SET_BY_LOOP = ("reward", "reward_checkpoint", "init_policy", "total_timesteps", "seed", "goal_bonus")
+_SET_BY_LOOP = ("reward", "reward_checkpoint", "init_policy", "total_timesteps", "seed", "goal_bonus", "demos")
+"""The learner's fields that :func:`round_learner` sets each round (the loop's start is logged under ``"loop"``)."""
+_LOGGED_DEFAULTS = {"init_policy": "", "calibrate_goal_bonus": True}
+"""The defaults of the settings ``loop.json`` records under ``"loop"`` beside the loop's own fields."""
+
+
+def round_learner(config: LoopConfig, r: int, reward_checkpoint: str, init_policy: str,
+                  goal_bonus: float) -> FastPPOConfig:
+    """Round ``r``'s PPO: ``config.ppo`` on the reward ``reward_checkpoint`` from the policy
+    ``init_policy`` (``""``: a random initialization), for ``config.ppo_timesteps`` agent steps,
+    seeded ``config.seed * 1000 + r``, with the arrival bonus ``goal_bonus`` (the calibrated one
+    where ``config.calibrates_goal_bonus``); with the demonstrations only where PPO reads them
+    (demo resets), so that its record names no dataset it did not use."""
+    ppo = replace(config.ppo, reward_checkpoint=reward_checkpoint, init_policy=init_policy,
+                  total_timesteps=config.ppo_timesteps, seed=config.seed * 1_000 + r, goal_bonus=goal_bonus)
+    return ppo if ppo.reads_demos else replace(ppo, demos="")
+
+
+def _logged_settings(config: LoopConfig) -> dict:
+    """The settings ``loop.json`` records: under ``"loop"`` the loop's own but ``rounds`` (which may
+    grow) and, as they were logged before the learner's config nested in the loop's, the start that
+    the learner holds (``demos``, ``init_reward``, ``init_policy``) and ``calibrate_goal_bonus``;
+    under ``"ppo"`` the learner's but those each round sets (:data:`_SET_BY_LOOP`)."""
+    ppo = config.ppo
+    own = {f.name: getattr(config, f.name) for f in fields(config) if f.name not in ("ppo", "rounds")}
+    return {"loop": {"demos": ppo.demos, "init_reward": ppo.reward_checkpoint, "init_policy": ppo.init_policy, **own,
+                     "calibrate_goal_bonus": config.calibrates_goal_bonus},
+            "ppo": {k: v for k, v in asdict(ppo).items() if k not in _SET_BY_LOOP}}
 
 
 def spearman_with_rollouts(net: torch.nn.Module, held_out: ProblemSet, rollouts: np.ndarray, reached: np.ndarray,
@@ -276,28 +305,25 @@ class RLIRLLoop:
     ``<out>/loop.json``, the reward's dataset, split and sample sets loaded once, and one method
     per step of a round. :func:`rl_irl_loop` runs it."""
 
-    def __init__(self, config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None = None, progress: bool = True,
-                 command: str = "", workers: int = 1, sample_cache: str | Path | None = None,
-                 expert_cache: str | Path | None = None) -> None:
+    def __init__(self, config: LoopConfig, out: str | Path, progress: bool = True, command: str = "", workers: int = 1,
+                 sample_cache: str | Path | None = None, expert_cache: str | Path | None = None) -> None:
         self.config, self.progress, self.command = config, progress, command
         self.workers, self.sample_cache, self.expert_cache = workers, sample_cache, expert_cache
         self.out = Path(out).resolve()  # the rounds' PPO runs record paths under it; a resume may spell it otherwise
         self.out.mkdir(parents=True, exist_ok=True)
-        self.ppo_base = ppo or FastPPOConfig(reward="learned", reward_checkpoint=config.init_reward)
         self.log_path = self.out / "loop.json"
         self.log = self._checked_log()
 
     def _checked_log(self) -> dict:
         """``loop.json``'s contents (a new log if none), refused when written with other settings; a
         setting newer than the log counts as its default (as a fast-learner state does)."""
-        settings = {"loop": {k: v for k, v in asdict(self.config).items() if k != "rounds"},
-                    "ppo": {k: v for k, v in asdict(self.ppo_base).items() if k not in _SET_BY_LOOP}}
+        settings = _logged_settings(self.config)
         log = json.loads(self.log_path.read_text()) if self.log_path.exists() else {**settings, "rounds": []}
-        defaults = {f.name: f.default for f in fields(LoopConfig)}
+        defaults = {**{f.name: f.default for f in fields(LoopConfig) if f.name != "ppo"}, **_LOGGED_DEFAULTS}
         wanted = json.loads(json.dumps(settings))
         logged_loop = dict(log.get("loop") or {})
-        saved = {"loop": {**{k: json.loads(json.dumps(defaults[k])) for k in wanted["loop"] if k not in logged_loop},
-                          **logged_loop},
+        saved = {"loop": {**{k: json.loads(json.dumps(defaults[k])) for k in wanted["loop"]
+                             if k not in logged_loop and k in defaults}, **logged_loop},
                  "ppo": {k: v for k, v in saved_config(log.get("ppo") or {}).items() if k not in _SET_BY_LOOP}}
         differ = [f"{sec}.{k}" for sec in settings for k in sorted(set(wanted[sec]) | set(saved[sec]))
                   if saved[sec].get(k, "<absent>") != wanted[sec].get(k, "<absent>")]
@@ -309,17 +335,18 @@ class RLIRLLoop:
     def _load(self) -> None:
         """The dataset, the starting reward's settings and split, the sample sets, the collision model."""
         config = self.config
-        self.ds = load_dataset(config.demos, load_observations=False)
-        self.init = load_checkpoint(config.init_reward)
+        start = config.ppo.reward_checkpoint
+        self.ds = load_dataset(config.ppo.demos, load_observations=False)
+        self.init = load_checkpoint(start)
         self.irl_cfg = self.init["config"]
         if self.irl_cfg.estimator != "choice":
-            raise ConfigError("init_reward", f"{config.init_reward} was trained with estimator="
+            raise ConfigError("reward_checkpoint", f"{start} was trained with estimator="
                                              f"{self.irl_cfg.estimator!r}; the loop's records are the expert's choices "
                                              "among K candidates, which extend the choice estimator (narrowpass irl "
                                              "--estimator choice)")
         self.split = {k: list(self.init["meta"].get(k) or []) for k in ("train", "validation", "test")}
         if not self.split["train"] or not self.split["test"]:
-            raise ConfigError("init_reward", f"{config.init_reward} records no training/held-out split (train it with "
+            raise ConfigError("reward_checkpoint", f"{start} records no training/held-out split (train it with "
                                              f"narrowpass irl --holdout > 0)")
         self.sets = {k: build_problems(self.ds, self.irl_cfg, ids, progress=self.progress, workers=self.workers,
                                        cache=self.sample_cache) for k, ids in self.split.items() if ids}
@@ -479,20 +506,20 @@ class RLIRLLoop:
         """Run (or resume) every round; returns the last round's policy checkpoint."""
         config = self.config
         if len(self.log["rounds"]) > config.rounds:  # round 0 is the start
-            policy_path = config.init_policy
+            policy_path = config.ppo.init_policy
             for r in range(1, config.rounds + 1):
                 policy_path = self.kept_policy(r, policy_path)
             return Path(policy_path)
         self._load()
         if not self.log["rounds"]:  # round 0: the starting reward (and policy)
-            net0, _ = load_reward(config.init_reward)
-            rec0 = {"round": 0, "reward": str(config.init_reward), **self.reward_figures(net0, None)}
-            if config.init_policy:
-                rec0["policy"] = policy_figures(Path(config.init_policy), config.eval_queries, config.eval_first_seed,
+            net0, _ = load_reward(config.ppo.reward_checkpoint)
+            rec0 = {"round": 0, "reward": str(config.ppo.reward_checkpoint), **self.reward_figures(net0, None)}
+            if config.ppo.init_policy:
+                rec0["policy"] = policy_figures(Path(config.ppo.init_policy), config.eval_queries, config.eval_first_seed,
                                                 self.expert_cache, self.progress)
             self.log["rounds"].append(rec0)
             self._write_log()
-        reward_path, policy_path = Path(config.init_reward), config.init_policy
+        reward_path, policy_path = Path(config.ppo.reward_checkpoint), config.ppo.init_policy
         choices: list[dict] = []
         for r in range(1, config.rounds + 1):
             rdir = self.out / f"round_{r}"
@@ -502,12 +529,10 @@ class RLIRLLoop:
                 reward_path, policy_path = rdir / "reward.pt", self.kept_policy(r, str(policy_path))
                 continue
             # 1. PPO on R_{r-1} from the previous policy
-            bonus = self.ppo_base.goal_bonus
-            if config.calibrate_goal_bonus:
-                bonus = round(calibrated_goal_bonus("learned", reward_path, config.demos, self.ppo_base.gamma), 3)
-            ppo_cfg = replace(self.ppo_base, reward="learned", reward_checkpoint=str(reward_path),
-                              init_policy=str(policy_path), total_timesteps=config.ppo_timesteps,
-                              seed=config.seed * 1_000 + r, goal_bonus=bonus)
+            bonus = config.ppo.goal_bonus
+            if config.calibrates_goal_bonus:
+                bonus = round(calibrated_goal_bonus("learned", reward_path, config.ppo.demos, config.ppo.gamma), 3)
+            ppo_cfg = round_learner(config, r, str(reward_path), str(policy_path), bonus)
             new_policy = train_fast_ppo(ppo_cfg, rdir / "ppo", progress=self.progress, command=self.command)
             selection = None
             if config.select_queries:  # 1b. keep the new policy only where it is no worse on validation queries
@@ -533,12 +558,11 @@ class RLIRLLoop:
         return Path(policy_path)
 
 
-def rl_irl_loop(config: LoopConfig, out: str | Path, ppo: FastPPOConfig | None = None, progress: bool = True,
-                command: str = "", workers: int = 1, sample_cache: str | Path | None = None,
-                expert_cache: str | Path | None = None) -> Path:
-    """Run (or resume) the loop; returns the last round's policy checkpoint. ``ppo``: the fast
-    learner's settings (reward shaping, normalization, guidance, resets, ...) except those the loop
-    sets each round (the reward, the starting policy, the steps, the seed and the calibrated goal
-    bonus); ``sample_cache``: the IRL sample cache (``narrowpass irl --sample-cache``);
-    ``expert_cache``: where the expert's reference costs of the evaluation queries are kept."""
-    return RLIRLLoop(config, out, ppo, progress, command, workers, sample_cache, expert_cache).run()
+def rl_irl_loop(config: LoopConfig, out: str | Path, progress: bool = True, command: str = "", workers: int = 1,
+                sample_cache: str | Path | None = None, expert_cache: str | Path | None = None) -> Path:
+    """Run (or resume) the loop; returns the last round's policy checkpoint. ``config.ppo``: the fast
+    learner's settings (reward shaping, normalization, guidance, resets, ...) and the loop's start
+    (:class:`~narrowpass.pipelines.config.LoopConfig`); ``sample_cache``: the IRL sample cache
+    (``narrowpass irl --sample-cache``); ``expert_cache``: where the expert's reference costs of
+    the evaluation queries are kept."""
+    return RLIRLLoop(config, out, progress, command, workers, sample_cache, expert_cache).run()

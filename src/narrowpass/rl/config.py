@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -211,7 +211,8 @@ class FastPPOConfig:
         0.0, "probability that an episode starts from a state along one of --demos instead of a fresh problem (a "
              "reset curriculum, Salimans & Chen 2018; on the reference map)", metavar="P")
     demos: str = option("", "demonstrations: those behaviour cloning and DAgger learn from, GAIL's and AIRL's "
-                            "discriminators', --demo-resets' and --goal-bonus auto's")
+                            "discriminators', --demo-resets', --goal-bonus auto's, and the RL-IRL loop's (its starting "
+                            "reward's)")
     discriminator: DiscriminatorConfig = nested(DiscriminatorConfig, "reward='gail' or 'airl'")
     seed: int = option(0, "seed of the worlds, the network and the actions", parse=parse_seed)
     checkpoint_every: int = 200_000
@@ -280,8 +281,8 @@ class BCConfig:
 
     demos: str = option("", "demonstrations: those behaviour cloning and DAgger learn from, GAIL's and AIRL's "
                             "discriminators', --demo-resets' and --goal-bonus auto's")
-    more_demos: tuple[str, ...] = option((), "--algo bc: further datasets of the same map, simulator and expert, "
-                                             "cloned together with --demos (e.g. follow demonstrations beside swap "
+    more_demos: tuple[str, ...] = option((), "--algo bc and dagger: further datasets of the same map, simulator and "
+                                             "expert, cloned together with --demos (e.g. follow demonstrations beside swap "
                                              "ones)", metavar="DEMOS")
     epochs: int = option(15, "behaviour-cloning epochs", flag="--bc-epochs")
     batch_size: int = 256
@@ -311,43 +312,48 @@ class BCConfig:
         return [self.demos, *self.more_demos] if self.demos else []
 
 
+DAGGER_TIMESTEPS = 98_304
+"""``narrowpass train --algo dagger``'s rollout agent steps in all when ``--timesteps`` is not given
+(:meth:`DAggerConfig.with_total_timesteps`; the default iterations of the default ``rollout_steps``)."""
+
+
 @dataclass(frozen=True)
 class DAggerConfig:
-    """DAgger (:mod:`narrowpass.rl.dagger`): behaviour cloning, then rounds of the policy's own
-    states labelled by the planner expert."""
+    """DAgger (:mod:`narrowpass.rl.dagger`): behaviour cloning (``bc``), then rounds of the policy's
+    own states labelled by the planner expert."""
 
-    demos: str = option("", "demonstrations: those behaviour cloning and DAgger learn from, GAIL's and AIRL's "
-                            "discriminators', --demo-resets' and --goal-bonus auto's")  # D_0, and the held-out split
+    bc: BCConfig = nested(BCConfig, "pi_0: behaviour cloning of the demonstrations (D_0; their held-out split scores "
+                                    "every iteration's fit), whose batch size and step each iteration's fit keeps; its "
+                                    "network (no guidance input: the expert labels without it) and seed are the run's "
+                                    "(the seed also draws the rollouts and the labels)")
     iterations: int = option(6, "--algo dagger: rollout-and-label rounds after behaviour cloning",
                              flag="--dagger-iterations", parse=positive_int)
-    rollout_steps: int = 16_384  # agent steps of policy rollouts per iteration
+    rollout_steps: int = 16_384  # agent steps of policy rollouts per iteration (with_total_timesteps: from a total)
     num_worlds: int = option(16, "two-robot worlds stepped together", flag="--worlds", parse=positive_int)
     label_every: int = 8  # world steps between two labelled states of a world
     candidates: int = 1  # expert solutions per labelled state (the best for c* is the label)
     expert_rounds: int = 10  # shortcut rounds improving each candidate for c* (the demonstrations' expert: 40)
     expert_iterations: int = 20_000  # RRT-Connect iterations per candidate: labels independent of the machine's load
-    bc_epochs: int = option(15, "behaviour-cloning epochs", flag="--bc-epochs")  # of pi_0
-    epochs: int = 3  # per iteration, on the aggregate
-    batch_size: int = 256
-    lr: float = 1e-3
-    policy: MaskedPolicyConfig = nested(MaskedPolicyConfig, "the network (no guidance input: the expert labels "
-                                                            "without it)")
+    epochs: int = 3  # per iteration, on the aggregate (pi_0's: bc.epochs)
     scenario: str = option("both", "training problems (both = swap and follow mixed)", choices=tuple(SCENARIO_MIXES))
     max_steps: int = 400
-    seed: int = option(0, "seed of the worlds, the network and the actions", parse=parse_seed)
 
     def __post_init__(self) -> None:
-        if not self.demos:
+        if not isinstance(self.bc, BCConfig):
+            raise ConfigError("bc", f"must be a BCConfig, got {self.bc!r}")
+        if not self.bc.demos:
             raise ConfigError("demos", "DAgger starts from demonstrations (their behaviour cloning is pi_0)")
         for name in ("iterations", "rollout_steps", "num_worlds", "label_every", "candidates", "expert_rounds",
-                     "expert_iterations", "bc_epochs", "epochs", "batch_size", "max_steps"):
+                     "expert_iterations", "epochs", "max_steps"):
             check_number(name, getattr(self, name), positive=True, integer=True)
-        check_number("lr", self.lr, positive=True)
-        check_seed("seed", self.seed)
         check_choice("scenario", self.scenario, tuple(SCENARIO_MIXES))
-        if not isinstance(self.policy, MaskedPolicyConfig):
-            raise ConfigError("policy", f"must be a MaskedPolicyConfig, got {self.policy!r}")
-        if self.policy.guidance:
+        if self.bc.policy.guidance:
             raise ConfigError("guidance", "DAgger's policy takes no guidance input (its rollouts and labels have none)")
-        if self.policy.encoder != "small":
+        if self.bc.policy.encoder != "small":
             raise ConfigError("encoder", "DAgger trains the small encoder")
+
+    def with_total_timesteps(self, total_timesteps: int) -> DAggerConfig:
+        """This config with ``total_timesteps`` agent steps of rollouts in all, spread over its
+        ``iterations``: ``rollout_steps`` rounded up (``narrowpass train --algo dagger --timesteps``)."""
+        check_number("total_timesteps", total_timesteps, positive=True, integer=True)
+        return replace(self, rollout_steps=-(-total_timesteps // self.iterations))

@@ -3,8 +3,8 @@
 no-regret online learning", Alg. 3.1 with beta_1 = 1 and beta_n = 0 after).
 
 The planner behind the demonstrations can label any state, so the policy need not stay on the
-expert's states as behaviour cloning does. With ``D_0`` the demonstrations' robot steps
-(:func:`narrowpass.rl.bc.masked_demonstration_steps`):
+expert's states as behaviour cloning does. With ``D_0`` the robot steps of the demonstrations
+(``bc.demos`` and ``bc.more_demos``; :func:`narrowpass.rl.bc.masked_demonstration_steps`):
 
 0. ``pi_0`` = behaviour cloning on ``D_0`` (a fresh network, seeded).
 1. For ``n = 1 .. iterations``:
@@ -50,7 +50,7 @@ from tqdm import tqdm
 from narrowpass.core.errors import ConfigError
 from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, save_npz_arrays
 from narrowpass.core.scalars import ScalarLog, tensorboard_folder
-from narrowpass.demos import load_dataset
+from narrowpass.demos import load_datasets
 from narrowpass.experts.expert import ExpertConfig, expert_path
 from narrowpass.planning.simplify import time_parameterize
 from narrowpass.planning.space import PlanningProblem
@@ -129,13 +129,13 @@ def _load_labels(path: Path) -> tuple[np.ndarray, ...]:
 def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: int,
                        progress: bool) -> tuple[tuple[np.ndarray, ...], dict]:
     """Step (a) and (b) of the module docstring for one iteration: the labelled states and a record."""
-    pc = policy.config
+    pc, seed = policy.config, config.bc.seed
     sim_config = SimConfig(view_pixels=pc.view_pixels, max_steps=config.max_steps)
     env = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config, num_worlds=config.num_worlds,
-                          seed=config.seed * 1_000 + iteration)
+                          seed=seed * 1_000 + iteration)
     controller = MaskedPolicyController(policy)
-    rng = np.random.default_rng([config.seed, iteration, 0])
-    expert_rng = np.random.default_rng([config.seed, iteration, 1])
+    rng = np.random.default_rng([seed, iteration, 0])
+    expert_rng = np.random.default_rng([seed, iteration, 1])
     obs = env.reset()
     w = config.num_worlds
     world_steps = -(-config.rollout_steps // (2 * w))
@@ -185,21 +185,21 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
                 or _config_record(records[0]["config"]) != _config_record(config)):
             raise DAggerStateError(f"{out} holds another run (its policy.pt is not this DAgger config's); "
                                    "use a new --out")
-        if policy.config != config.policy:
+        if policy.config != config.bc.policy:
             raise DAggerStateError(f"{out / 'policy.pt'} is not this config's policy")
     with torch_threads(threads), ScalarLog(tensorboard_folder(out)) as scalars:  # bc/* per epoch, dagger/* per iteration
-        ds = load_dataset(config.demos, load_observations=False)
-        pc = config.policy
-        bc = BCConfig(epochs=config.bc_epochs, batch_size=config.batch_size, lr=config.lr, seed=config.seed)
-        train_ids, val_ids = split_demonstrations(len(ds), bc, np.random.default_rng(config.seed))
+        bc = config.bc
+        ds = load_datasets(bc.datasets, load_observations=False)
+        pc = bc.policy
+        train_ids, val_ids = split_demonstrations(len(ds), bc, np.random.default_rng(bc.seed))
         demo_train = masked_demonstration_steps(ds, train_ids, pc.actions, pc.view_pixels, pc.mask_rule)
         demo_val = masked_demonstration_steps(ds, val_ids, pc.actions, pc.view_pixels, pc.mask_rule) if val_ids else None
         if policy is None:
             with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(config.seed)
+                torch.manual_seed(bc.seed)
                 policy = MaskedPolicy(pc)
             t0 = time.perf_counter()
-            history = fit_masked_steps(policy, demo_train, demo_val, bc, np.random.default_rng([config.seed, 0, 2]),
+            history = fit_masked_steps(policy, demo_train, demo_val, bc, np.random.default_rng([bc.seed, 0, 2]),
                                        progress, scalars)
             records = [{"iteration": 0, "config": _config_record(config), "env_steps": 0, "labels": 0,
                         "demo_steps": int(len(demo_train[3])), "bc": _best_epoch(history), "fit_s": time.perf_counter() - t0}]
@@ -212,8 +212,8 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
             data = tuple(np.concatenate(parts) for parts in zip(*aggregate))
             t0 = time.perf_counter()
             history = fit_masked_steps(policy, data, demo_val, replace(bc, epochs=config.epochs),
-                                       np.random.default_rng([config.seed, n, 2]), progress, scalars,
-                                       first_epoch=config.bc_epochs + (n - 1) * config.epochs)
+                                       np.random.default_rng([bc.seed, n, 2]), progress, scalars,
+                                       first_epoch=bc.epochs + (n - 1) * config.epochs)
             record.update({"aggregate": int(len(data[3])), "bc": _best_epoch(history), "fit_s": time.perf_counter() - t0,
                            "env_steps_total": records[-1].get("env_steps_total", 0) + record["env_steps"]})
             records.append(record)
@@ -228,10 +228,30 @@ def _best_epoch(history: list[dict]) -> dict:
     return max(scored, key=lambda h: h["val_log_lik"]) if scored else history[-1]
 
 
+_FLAT_BC_FIELDS = {"demos": "demos", "bc_epochs": "epochs", "batch_size": "batch_size", "lr": "lr", "policy": "policy",
+                   "seed": "seed"}
+"""``{field of a flat DAgger config record: its field in the nested BCConfig}``."""
+
+
+def _nested_bc_fields(saved: dict) -> dict:
+    """``saved``, a DAgger config record (JSON), as this version writes it: one written before the
+    behaviour cloning's config nested in DAgger's (issue 29: ``demos``, ``bc_epochs``,
+    ``batch_size``, ``lr``, ``seed`` and the policy at its top level; the policy's own fields flat
+    before that, :func:`~narrowpass.rl.masked_policy.nested_policy_fields`) gets them moved into its
+    ``"bc"``, a complete config (the fields it lacks at their defaults)."""
+    if isinstance(saved.get("bc"), dict):
+        return saved
+    flat = nested_policy_fields(saved)
+    out = {k: v for k, v in flat.items() if k not in _FLAT_BC_FIELDS}
+    out["bc"] = {**json.loads(json.dumps(asdict(BCConfig()))),
+                 **{new: flat[old] for old, new in _FLAT_BC_FIELDS.items() if old in flat}}
+    return out
+
+
 def _config_record(config: DAggerConfig | dict) -> dict:
-    """The settings that decide the run (``iterations`` may grow on resume), as JSON; a record
-    written before the policy's config nested (issue 29) is read as this version writes it."""
-    record = nested_policy_fields(config) if isinstance(config, dict) else json.loads(json.dumps(asdict(config)))
+    """The settings that decide the run (``iterations`` may grow on resume), as JSON; a record of
+    an earlier layout is read as this version writes it (:func:`_nested_bc_fields`)."""
+    record = _nested_bc_fields(config) if isinstance(config, dict) else json.loads(json.dumps(asdict(config)))
     return {k: v for k, v in record.items() if k != "iterations"}
 
 

@@ -37,6 +37,11 @@ MapSource = str | Path | OccupancyGrid | NarrowPassageSpec
 """A map: ``"narrow_passage"`` (or ``"builtin:narrow_passage"``), ``"generated:SEED"``
 (:func:`narrowpass.world.generated_maps.generate_map`), ``"tiled:CxR"`` (``C x R`` copies of the
 reference map, :func:`narrowpass.maps.builtin.tiled_narrow_passage`), a map file, a grid or a spec."""
+MAP_HELP = ("map: 'narrow_passage' (built-in reference map), 'generated:SEED' (narrowpass.world.generated_maps), a ROS "
+            "map_server .yaml, a MovingAI .map of type octile (needs --cell-size), an image (.png/.pgm; needs "
+            "--resolution; grey >= 128 is free: give a ROS map's .yaml, not its .pgm, which warns) or a .npy grid "
+            "(needs --resolution)")
+"""A map source by name, as the command line's ``--map`` takes it."""
 
 
 def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, NarrowPassageSpec | None]:
