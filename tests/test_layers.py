@@ -305,3 +305,37 @@ def test_make_planner_policy_imports_the_planner_on_first_use():
                "before = 'narrowpass.pipelines.policy_planner' in sys.modules\n"
                "print(json.dumps([before, type(make_planner('policy')).__name__]))")
     assert out == [False, "PolicyPlanner"]
+
+
+def test_the_core_commands_run_without_torch_and_the_learning_layers_name_their_extra(tmp_path):
+    """With torch missing: the commands of the core (plan with a planner, evaluate planners, demos,
+    map, episode) run and load nothing of irl/ or rl/; importing any module of those layers is one
+    line naming its extra (the package's ``require``), before any of them reaches ``import torch``."""
+    code = ("import sys, json, contextlib, io, pkgutil, importlib\n"
+            "sys.modules['torch'] = None  # as if torch were not installed\n"
+            "from narrowpass.cli import main\n"
+            "rcs = []\n"
+            "for argv in (['plan', '--planner', 'rrtconnect', '--time', '1'],\n"
+            "             ['evaluate', '--methods', 'rrtconnect', '--instances', '1'],\n"
+            "             ['demos', '--n', '1', '--candidates', '2', '--time', '1', '--out', 'd.h5'],\n"
+            "             ['map', 'narrow_passage'], ['episode', '--out', 'ep', '--steps', '5']):\n"
+            "    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):\n"
+            "        rcs.append(main(argv))\n"
+            "loaded = sorted(m for m in sys.modules if m.startswith(('narrowpass.rl', 'narrowpass.irl')))\n"
+            "errors = {}\n"
+            "for package, extra in (('rl', 'rl'), ('irl', 'irl')):\n"
+            "    path = importlib.util.find_spec('narrowpass.' + package).submodule_search_locations\n"
+            "    for info in pkgutil.iter_modules(path, f'narrowpass.{package}.'):\n"
+            "        try:\n"
+            "            importlib.import_module(info.name)\n"
+            "            errors[info.name] = 'imported'\n"
+            "        except ImportError as exc:\n"
+            "            errors[info.name] = str(exc)\n"
+            "print(json.dumps([rcs, loaded, errors]))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    rcs, loaded, errors = json.loads(out.stdout.strip().splitlines()[-1])
+    assert rcs == [0, 0, 0, 0, 0] and loaded == []
+    assert errors and all(
+        message == f"narrowpass.{name.split('.')[1]} needs torch, which is not installed: pip install "
+                   f"'narrowpass[{name.split('.')[1]}]'" for name, message in errors.items()), errors

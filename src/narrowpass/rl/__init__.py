@@ -12,6 +12,11 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from narrowpass.core.errors import require
+
+# Every module of this layer runs on torch: without it, importing any of them is one line naming the extra.
+require("narrowpass.rl", "rl", "torch")
+
 
 @contextmanager
 def torch_threads(threads: int | None) -> Iterator[None]:
