@@ -17,3 +17,26 @@ def tiny_demos(tmp_path_factory):
     spec = GenerationSpec(n=3, seed=0, chunk_size=3, expert=ExpertConfig(candidates=2, time_budget=1.0).to_dict(),
                           sim_config=sim_config_to_dict(SimConfig()))
     return generate(spec, out, progress=False), out
+
+
+@pytest.fixture(scope="session")
+def random_problem_set():
+    """A factory of synthetic IRL problem sets: ``make(rng, problems, samples, steps, random_log_q)``
+    draws the demonstrations' and samples' features (then, with ``random_log_q``, the proposal's
+    log-densities) from ``rng`` in that order; positions and goals are zeros, no rollouts."""
+    import numpy as np
+
+    from narrowpass.irl.features import NUM_FEATURES
+    from narrowpass.irl.samples import ProblemSet
+
+    def make(rng, p, j, t, random_log_q=False):
+        demo = rng.normal(size=(p, t + 1, 2, NUM_FEATURES)).astype(np.float32)
+        samples = rng.normal(size=(p, j, t + 1, 2, NUM_FEATURES)).astype(np.float32)
+        log_q, demo_log_q = (rng.normal(size=(p, j)), rng.normal(size=p)) if random_log_q else (np.zeros((p, j)),
+                                                                                               np.zeros(p))
+        return ProblemSet(demo_feats=demo, sample_feats=samples, log_q=log_q, demo_log_q=demo_log_q,
+                          sample_positions=np.zeros((p, j, t + 1, 2, 2)), demo_positions=np.zeros((p, t + 1, 2, 2)),
+                          goals=np.zeros((p, 2, 2)), rollout_feats=np.zeros((p, 0, t + 1, 2, NUM_FEATURES), np.float32),
+                          rollout_log_q=np.zeros((p, 0)))
+
+    return make

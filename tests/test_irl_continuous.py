@@ -193,17 +193,9 @@ def test_true_returns_are_the_expert_cost_of_the_executed_demonstration(tmp_path
     assert true_returns(short[None], goals[None], model, cost, 0.1)[0] == pytest.approx(full)
 
 
-def test_checkpoint_round_trip_resume_and_corruption(tmp_path):
-    from narrowpass.irl.samples import ProblemSet
+def test_checkpoint_round_trip_resume_and_corruption(tmp_path, random_problem_set):
 
-    rng = np.random.default_rng(0)
-    p, j, t = 2, 4, 6
-    problems = ProblemSet(
-        demo_feats=rng.normal(size=(p, t + 1, 2, NUM_FEATURES)).astype(np.float32),
-        sample_feats=rng.normal(size=(p, j, t + 1, 2, NUM_FEATURES)).astype(np.float32),
-        log_q=rng.normal(size=(p, j)), demo_log_q=rng.normal(size=p), sample_positions=np.zeros((p, j, t + 1, 2, 2)),
-        demo_positions=np.zeros((p, t + 1, 2, 2)), goals=np.zeros((p, 2, 2)),
-        rollout_feats=np.zeros((p, 0, t + 1, 2, NUM_FEATURES), np.float32), rollout_log_q=np.zeros((p, 0)))
+    problems = random_problem_set(np.random.default_rng(0), 2, 4, 6, random_log_q=True)
     cfg = IRLConfig(iterations=10, checkpoint_every=5, hidden=8)
     out = tmp_path / "reward.pt"
     full = train(problems, cfg, out, progress=False)
@@ -485,21 +477,11 @@ def test_choice_estimator_settings_are_checked():
         IRLConfig(architecture="transformer")
 
 
-def test_training_with_validation_keeps_the_best_state(tmp_path):
-    from narrowpass.irl.samples import ProblemSet
-
+def test_training_with_validation_keeps_the_best_state(tmp_path, random_problem_set):
     rng = np.random.default_rng(1)
 
-    def problems(p):
-        j, t = 6, 5
-        return ProblemSet(
-            demo_feats=rng.normal(size=(p, t + 1, 2, NUM_FEATURES)).astype(np.float32),
-            sample_feats=rng.normal(size=(p, j, t + 1, 2, NUM_FEATURES)).astype(np.float32),
-            log_q=np.zeros((p, j)), demo_log_q=np.zeros(p), sample_positions=np.zeros((p, j, t + 1, 2, 2)),
-            demo_positions=np.zeros((p, t + 1, 2, 2)), goals=np.zeros((p, 2, 2)),
-            rollout_feats=np.zeros((p, 0, t + 1, 2, NUM_FEATURES), np.float32), rollout_log_q=np.zeros((p, 0)))
-
-    train_set, val_set = problems(4), problems(4)  # pure noise: fitting the training set overfits
+    # pure noise: fitting the training set overfits
+    train_set, val_set = random_problem_set(rng, 4, 6, 5), random_problem_set(rng, 4, 6, 5)
     cfg = IRLConfig(iterations=60, checkpoint_every=20, hidden=16, lr=3e-2)
     out = tmp_path / "r.pt"
     result = train(train_set, cfg, out, progress=False, validation=val_set)

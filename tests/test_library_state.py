@@ -11,10 +11,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from narrowpass.irl.config import IRLConfig  # noqa: E402
-from narrowpass.irl.features import NUM_FEATURES  # noqa: E402
 from narrowpass.irl.loss import trajectory_reward  # noqa: E402
 from narrowpass.irl.maxent import train  # noqa: E402
-from narrowpass.irl.samples import ProblemSet  # noqa: E402
 from narrowpass.pipelines.evaluate import held_out_problems  # noqa: E402
 from narrowpass.pipelines.policy_planner import DEFAULT_POLICY, PolicyPlanner  # noqa: E402
 
@@ -58,15 +56,8 @@ def test_policy_planner_results_depend_on_the_query_seed_only(query):
     assert first.shape != other.shape or not np.array_equal(first, other)
 
 
-def test_irl_training_is_seeded_and_leaves_the_global_generator_alone():
-    rng = np.random.default_rng(0)
-    p, j, t = 2, 4, 5
-    problems = ProblemSet(
-        demo_feats=rng.normal(size=(p, t + 1, 2, NUM_FEATURES)).astype(np.float32),
-        sample_feats=rng.normal(size=(p, j, t + 1, 2, NUM_FEATURES)).astype(np.float32),
-        log_q=np.zeros((p, j)), demo_log_q=np.zeros(p), sample_positions=np.zeros((p, j, t + 1, 2, 2)),
-        demo_positions=np.zeros((p, t + 1, 2, 2)), goals=np.zeros((p, 2, 2)),
-        rollout_feats=np.zeros((p, 0, t + 1, 2, NUM_FEATURES), np.float32), rollout_log_q=np.zeros((p, 0)))
+def test_irl_training_is_seeded_and_leaves_the_global_generator_alone(random_problem_set):
+    problems = random_problem_set(np.random.default_rng(0), 2, 4, 5)
     cfg = IRLConfig(iterations=3, hidden=8)
     torch.manual_seed(77)
     state = torch.random.get_rng_state()

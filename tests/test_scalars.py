@@ -51,20 +51,11 @@ def test_ppo_writes_losses_success_and_throughput_per_update(tmp_path):
     assert {"time/steps_per_s", "train/success", "train/refused", "train/reached", "train/length"} <= set(got)
 
 
-def test_irl_writes_its_loss_and_effective_sample_size_per_update(tmp_path):
+def test_irl_writes_its_loss_and_effective_sample_size_per_update(tmp_path, random_problem_set):
     from narrowpass.irl.config import IRLConfig
-    from narrowpass.irl.features import NUM_FEATURES
     from narrowpass.irl.maxent import train
-    from narrowpass.irl.samples import ProblemSet
 
-    rng = np.random.default_rng(0)
-    p, j, t = 2, 4, 6
-    problems = ProblemSet(
-        demo_feats=rng.normal(size=(p, t + 1, 2, NUM_FEATURES)).astype(np.float32),
-        sample_feats=rng.normal(size=(p, j, t + 1, 2, NUM_FEATURES)).astype(np.float32),
-        log_q=rng.normal(size=(p, j)), demo_log_q=rng.normal(size=p), sample_positions=np.zeros((p, j, t + 1, 2, 2)),
-        demo_positions=np.zeros((p, t + 1, 2, 2)), goals=np.zeros((p, 2, 2)),
-        rollout_feats=np.zeros((p, 0, t + 1, 2, NUM_FEATURES), np.float32), rollout_log_q=np.zeros((p, 0)))
+    problems = random_problem_set(np.random.default_rng(0), 2, 4, 6, random_log_q=True)
     result = train(problems, IRLConfig(iterations=6, checkpoint_every=3, hidden=8), tmp_path / "reward.pt",
                    progress=False)
     got = read_scalars(tmp_path / "reward.pt.tensorboard")

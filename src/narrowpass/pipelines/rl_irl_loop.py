@@ -65,6 +65,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
 from scipy.stats import spearmanr
 
 from narrowpass.core.errors import ConfigError
@@ -88,8 +89,6 @@ from narrowpass.rl.reward import calibrated_goal_bonus
 from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
-    import torch
-
     from narrowpass.experts.cost import ExpertCost
     from narrowpass.irl.samples import ProblemSet
     from narrowpass.world.sim import SimConfig
@@ -105,8 +104,6 @@ class _RoundFileError(ConfigError):
 def _start_from(src: Path, dst: Path) -> None:
     """Copy reward checkpoint ``src`` to ``dst`` to train further, from its best validation state when it
     has one (the reward ``load_reward`` and ``irl-eval`` report), else from its last state."""
-    import torch
-
     ck = load_torch_file(src, "reward checkpoint", CheckpointError)
     if "best" in ck:
         ck["model"] = ck.pop("best")["model"]
@@ -281,7 +278,6 @@ def spearman_with_rollouts(net: torch.nn.Module, held_out: ProblemSet, rollouts:
                             safety_radius: float) -> dict[str, float]:
     """Spearman of ``R`` with ``-c*`` on the held-out problems' planner samples together with the
     policy's rollouts that reached both goals (pooled, and per problem), and on those rollouts alone."""
-    import torch
     feats = problem_features(model, sim_config, rollouts, held_out.goals, safety_radius)
     with torch.no_grad():
         r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)
@@ -472,8 +468,6 @@ class RLIRLLoop:
                      rollouts: dict[str, np.ndarray], choices: list[dict], bonus: float,
                      selection: dict | None) -> dict:
         """Step 5: round ``r``'s figures for ``loop.json``."""
-        import torch
-
         train_records = self.choice_records(choices[-1:], "train")
         with torch.no_grad():
             feats = problem_features(self.model, self.ds.sim_config, rollouts["train_positions"],
