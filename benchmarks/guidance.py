@@ -4,9 +4,15 @@ lattice's construction (once per map), one goal field (one search per attachment
 multi-source search that the guidance uses), ``guide`` for two robots (every policy step), and the
 single-lane cells of the crossing scenarios (once per map). Medians of repeated calls, in ms.
 
+``--slots``: the lookups of one training step across maps instead (issue 30): 64 robot slots in 32
+worlds, world ``w`` on its own map (the reference map and ``generate_map(1 ... 31)``), each robot with
+its own goal; the geodesic distance and the guidance of every slot per step, by each world's own
+``GeodesicDistance`` calls (two per world) and by one
+:class:`~narrowpass.world.geodesic.SlotGeodesics` (two calls in all). Median us per step.
+
 Usage::
 
-    .venv/bin/python benchmarks/guidance.py [--repeats 20]
+    .venv/bin/python benchmarks/guidance.py [--repeats 20] [--slots [--worlds 32]]
 """
 
 from __future__ import annotations
@@ -27,10 +33,55 @@ def median_ms(fn, repeats: int) -> float:
     return 1e3 * float(np.median(times))
 
 
+def slot_lookups(worlds: int, repeats: int, steps: int = 50) -> None:
+    """Print the median us per step of both robots' distance and guidance in ``worlds`` worlds on
+    ``worlds`` maps: per world, and in one :class:`SlotGeodesics` (checked equal first)."""
+    from narrowpass.maps.builtin import narrow_passage
+    from narrowpass.world.generated_maps import generate_map
+    from narrowpass.world.geodesic import SlotGeodesics, guidance_distance
+    from narrowpass.world.geometry import CollisionModel
+    from narrowpass.world.sim import SimConfig
+
+    config = SimConfig()
+    grids = [narrow_passage()] + [generate_map(seed).grid for seed in range(1, worlds)]
+    geos = [guidance_distance(CollisionModel(g, config.robot_size, config.margin)) for g in grids]
+    rng = np.random.default_rng(0)
+
+    def free_points(geo, shape: tuple[int, ...]) -> np.ndarray:
+        lat = geo.lattice
+        return lat.positions[rng.choice(np.flatnonzero(lat.free), shape)] + rng.uniform(-0.05, 0.05, (*shape, 2))
+
+    goals = np.stack([free_points(g, (2,)) for g in geos])  # (W, 2 robots, 2)
+    positions = np.stack([free_points(g, (steps, 2)) for g in geos], axis=1)  # (steps, W, 2, 2)
+    slots = SlotGeodesics(2 * worlds)
+    slots.set_slots(np.arange(2 * worlds), [g for g in geos for _ in range(2)], goals.reshape(-1, 2))
+
+    def per_world(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = [g(p[w], goals[w]) for w, g in enumerate(geos)]
+        return np.concatenate(d), np.concatenate([g.guide(p[w], goals[w]) for w, g in enumerate(geos)])
+
+    def batched(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        flat = p.reshape(-1, 2)
+        return slots.distance(flat), slots.guide(flat)
+
+    for p in positions:  # the same numbers, inf included
+        assert all(np.array_equal(a, b) for a, b in zip(per_world(p), batched(p), strict=True))
+    print(f"{2 * worlds} slots on {worlds} maps ({sum(g.lattice.num_nodes for g in geos)} lattice nodes), "
+          f"distance + guide of every slot, median of {repeats} x {steps} steps:")
+    for name, fn in (("per world (GeodesicDistance call + guide)", per_world), ("SlotGeodesics", batched)):
+        us = 1e3 * median_ms(lambda fn=fn: [fn(p) for p in positions], repeats) / steps
+        print(f"  {name:54s} {us:9.1f} us per step")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--slots", action="store_true", help="the lookups of a training step across maps instead")
+    ap.add_argument("--worlds", type=int, default=32, help="--slots: worlds, each on its own map, two robots each")
     args = ap.parse_args()
+    if args.slots:
+        slot_lookups(args.worlds, args.repeats)
+        return
     from narrowpass.world.generated_maps import MapGeneratorConfig, generate_map
     from narrowpass.world.geodesic import GUIDE_SLACK, GUIDE_STEP, GeodesicDistance
     from narrowpass.world.geometry import CollisionModel

@@ -1,20 +1,38 @@
-"""Agent steps per second of whole PPO training (rollout and update), in one process.
+"""Agent steps per second of whole PPO training (rollout and update): the shipped recipe, on 1 and 2
+workers, against the code of an earlier commit in the same run, with the profile and the physical floor.
 
-Configurations of the fast learner (:mod:`narrowpass.rl.fast_ppo`: uint8 buffer, masked
-categorical, 32 worlds, n_steps 64, minibatch 512, 4 epochs), both on the hand reward with the
-geodesic shaping, one torch thread:
+The shipped recipe is the command recorded in the shipped policy's checkpoint
+(``src/narrowpass/data/policy.pt``, ``meta["command"]``): ``narrowpass train --reward hand --progress 0
+--init-policy src/narrowpass/data/policy.pt --maps mix --guidance ...`` (generated maps and the
+reference map, guidance input, hand reward with the geodesic shaping, 32 worlds, n_steps 64, 4 epochs of
+minibatches of 512), from the shipped policy with ``--critic-warmup 0`` (the warm-up fits the value
+head alone, a cheaper backward). Every process starts with cold map caches (a map is generated the
+first time a process draws it, 10 ms to 1 s), the learner's and the workers' alike.
 
-* ``fast, nature encoder, 100 px``: the Nature DQN CNN on 4 x 100 x 100 binary views (the layout
-  of the Stable-Baselines3 learner's policy; that learner, 10 x slower, was removed in issue 29:
-  its figures are in docs/results/ppo-throughput.md);
-* ``fast, small encoder, 25 px``: the fast learner as shipped (area-averaged 25 x 25 views).
+Cases, each in a fresh process (``--case``), one torch thread per process:
 
-Each runs from scratch in a temporary folder, the shipped one ``--steps`` agent steps, the one at
-100 px ``--old-steps`` (it is slow); the figure is agent steps over the wall-clock of the whole
-``train_fast_ppo`` call, start-up included; the speed-up is over the 100 px configuration.
+* ``baseline``: the recipe on the source tree of ``--baseline-commit`` (extracted with ``git archive``
+  into a temporary folder and put first on ``PYTHONPATH``), one process;
+* ``1 worker``: the recipe on this tree, one process;
+* ``2 workers``: the recipe on this tree with ``--workers 2`` (local processes);
+* ``reference map``: this tree's recipe on the reference map alone without guidance (the fast learner's
+  benchmark until issue 30, for continuity).
 
-Usage: ``.venv/bin/python benchmarks/ppo_throughput.py [--steps 131072] [--old-steps 8192] [--check]``
-``--check`` exits non-zero unless the shipped configuration reaches 2,500 agent steps/s.
+Two figures per case: agent steps over the wall-clock of the ``narrowpass train`` call, start-up
+included (workers started, worlds built), and the steady state, agent steps over the time of the
+updates after the first quarter of the run (``curve.json``'s update rows, ``steps_per_s``). The
+profile (``cProfile``, a separate run of each one-process case: profiling slows Python down, so its
+fractions, not its time, are reported) splits a run into the environment's step (and its parts), the
+valid-action masks, the policy's forward pass during the rollout, backward passes, Adam, gradient
+clipping and the rest (the update's forward passes and losses, buffers, advantages, bookkeeping).
+The physical floor: the multiply-adds of one agent step (one forward for the rollout, ``n_epochs``
+forward and backward passes in the update, a backward counted as two forwards less the first layer's
+input gradient, which is never computed) at the one-thread GEMM rate measured here (a 512 x 512
+product): a ceiling no implementation on one core can pass.
+
+Usage: ``.venv/bin/python benchmarks/ppo_throughput.py [--steps 65536] [--baseline-commit c37107c]
+[--no-profile] [--check]``. ``--check`` exits 1 unless the one-process recipe reaches 3.7 x the
+baseline's rate and 2 workers reach 1.8 x one.
 """
 
 from __future__ import annotations
@@ -25,56 +43,227 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import argparse
+import cProfile
+import json
 import platform
+import pstats
+import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
 
-import torch
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "src" / "narrowpass" / "data" / "policy.pt"
+TARGET_SPEEDUP = 3.7
+TARGET_WORKERS = 1.8
 
-from narrowpass.rl.config import FastPPOConfig, MaskedPolicyConfig
-from narrowpass.rl.fast_ppo import train_fast_ppo
+PROFILE_PARTS = (  # (label, file suffix, function names): cumulative time of those functions
+    ("env step", "rl/vec_env.py", ("step",)),
+    ("  geodesic distances (shaping)", "world/geodesic.py", ("__call__", "distance")),
+    ("  guidance directions", "world/geodesic.py", ("guide",)),
+    ("  simulator", "world/sim.py", ("step",)),
+    ("  render", "world/sim.py", ("observe",)),
+    ("  resets and map changes", "rl/vec_env.py", ("_reset_world",)),
+    ("  resets and map changes", "rl/map_mix.py", ("_new_map", "_reset_worlds", "_reset_world")),
+    ("masks", "rl/vec_env.py", ("action_masks",)),
+    ("masks", "rl/map_mix.py", ("action_masks",)),
+    ("rollout forward", "rl/masked_policy.py", ("forward",)),
+    ("backward", "torch/autograd/graph.py", ("_engine_run_backward",)),
+    ("Adam", "torch/optim/optimizer.py", ("wrapper",)),
+    ("gradient clipping", "torch/nn/utils/clip_grad.py", ("clip_grad_norm_", "_clip_grads_with_norm_")),
+)
 
-TARGET_STEPS_PER_S = 2_500
+
+def shipped_command(steps: int, out: Path, workers: int, reference: bool) -> list[str]:
+    """The shipped policy's training command at ``steps`` agent steps, in steady state (module docstring)."""
+    import torch
+
+    meta = json.loads(torch.load(SHIPPED, weights_only=True)["meta"])
+    words = meta["command"].split()[1:]  # drop "narrowpass"
+    drop = {"--timesteps", "--out", "--critic-warmup", "--init-policy"}
+    argv = []
+    i = 0
+    while i < len(words):
+        if words[i] in drop:
+            i += 2
+            continue
+        argv.append(words[i])
+        i += 1
+    argv += ["--timesteps", str(steps), "--out", str(out), "--critic-warmup", "0", "--init-policy", str(SHIPPED)]
+    if reference:
+        argv = [a for a in argv if a != "--guidance"]
+        k = argv.index("--maps")
+        argv[k + 1] = "reference"
+        # the shipped policy takes the guidance input: start the reference-map run from scratch
+        k = argv.index("--init-policy")
+        del argv[k:k + 2]
+    if workers > 1:
+        argv += ["--workers", str(workers)]
+    return argv
 
 
-def timed(fn: callable) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
+def profile_parts(stats: pstats.Stats, total: float) -> list[tuple[str, float]]:
+    cum: dict[str, float] = {}
+    for (filename, _, name), (_, _, _, ct, _) in stats.stats.items():  # type: ignore[attr-defined]
+        for label, suffix, names in PROFILE_PARTS:
+            if filename.replace("\\", "/").endswith(suffix) and name in names:
+                cum[label] = cum.get(label, 0.0) + ct
+    top = [label for label, _, _ in PROFILE_PARTS if not label.startswith(" ")]
+    rest = total - sum(cum.get(label, 0.0) for label in dict.fromkeys(top))
+    rows = [(label, cum.get(label, 0.0) / total) for label in dict.fromkeys(lbl for lbl, _, _ in PROFILE_PARTS)]
+    env = cum.get("env step", 0.0)
+    inner = sum(cum.get(lbl, 0.0) for lbl in dict.fromkeys(lbl for lbl, _, _ in PROFILE_PARTS) if lbl.startswith("  "))
+    k = [r[0] for r in rows].index("masks")
+    rows.insert(k, ("  the rest of the step (Python, infos)", max(0.0, env - inner) / total))
+    rows.append(("update forward, losses, buffers and the rest", rest / total))
+    return rows
+
+
+def run_case(spec: dict) -> dict:
+    """In this process: warm the caches, then time (or profile) one ``narrowpass train`` call."""
+    import torch
+
+    from narrowpass.cli import main
+
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        main(shipped_command(4096, Path(tmp) / "warm", 1, spec["reference"]))  # imports, compiled kernels' caches
+        argv = shipped_command(spec["steps"], Path(tmp) / "run", spec["workers"], spec["reference"])
+        profiler = cProfile.Profile() if spec["profile"] else None
+        t0 = time.perf_counter()
+        if profiler:
+            profiler.enable()
+        code = main(argv)
+        if profiler:
+            profiler.disable()
+        seconds = time.perf_counter() - t0
+        if code != 0:
+            raise SystemExit(f"narrowpass train exited {code}: {' '.join(argv)}")
+        curve = json.loads((Path(tmp) / "run" / "curve.json").read_text())
+    updates = [r for r in curve if "update_steps" in r]
+    steps = updates[-1]["update_steps"]
+    later = updates[len(updates) // 4:]  # steady state: the updates after the first quarter
+    batch = steps / len(updates)
+    steady = batch * len(later) / sum(batch / r["steps_per_s"] for r in later)
+    out = {"steps": steps, "seconds": seconds, "steady": steady, "command": "narrowpass " + " ".join(argv)}
+    if profiler:
+        out["profile"] = profile_parts(pstats.Stats(profiler), seconds)
+    return out
+
+
+def physical_floor() -> dict:
+    """One-thread GEMM rate and the small encoder's multiply-adds per agent step (module docstring)."""
+    import torch
+
+    from narrowpass.rl.config import FastPPOConfig, MaskedPolicyConfig
+    from narrowpass.rl.masked_policy import MaskedPolicy
+
+    torch.set_num_threads(1)
+    a, b = torch.randn(512, 512), torch.randn(512, 512)
+    for _ in range(3):
+        a @ b
+    reps, t0 = 50, time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    gflops = 2 * 512**3 * reps / (time.perf_counter() - t0) / 1e9
+    policy = MaskedPolicy(MaskedPolicyConfig(guidance=True))
+    conv_macs = []
+    size, c = policy.config.view_pixels, 4
+    for m in policy.conv:
+        if isinstance(m, torch.nn.Conv2d):
+            size = (size - m.kernel_size[0]) // m.stride[0] + 1
+            conv_macs.append(size * size * m.out_channels * c * m.kernel_size[0] * m.kernel_size[1])
+            c = m.out_channels
+    macs = sum(conv_macs) + sum(m.weight.numel() for m in policy.modules() if isinstance(m, torch.nn.Linear))
+    epochs = FastPPOConfig().n_epochs
+    # rollout forward, then per epoch a forward and a backward: two forwards' worth (input and weight
+    # gradients), except the first layer's input gradient, which is never computed (the images are data)
+    flop = 2 * (macs * (1 + 3 * epochs) - epochs * conv_macs[0])
+    return {"gflops": gflops, "params": sum(p.numel() for p in policy.parameters()), "macs": macs,
+            "mflop_per_step": flop / 1e6, "ceiling": gflops * 1e9 / flop}
+
+
+def spawn(spec: dict, pythonpath: str | None) -> dict:
+    env = dict(os.environ)
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath + os.pathsep + env.get("PYTHONPATH", "")
+    done = subprocess.run([sys.executable, __file__, "--case", json.dumps(spec)], env=env, cwd=ROOT,
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"case {spec} failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def baseline_tree(commit: str, into: Path) -> Path:
+    """``src/`` of ``commit``, extracted without touching the checkout (``git archive``)."""
+    archive = into / "src.tar"
+    with archive.open("wb") as f:
+        subprocess.run(["git", "archive", commit, "src"], cwd=ROOT, stdout=f, check=True)
+    with tarfile.open(archive) as tar:
+        tar.extractall(into, filter="data")
+    return into / "src"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=131_072, help="agent steps of each fast-learner run")
-    ap.add_argument("--old-steps", type=int, default=8_192, help="agent steps of each run at 100 px")
+    ap.add_argument("--steps", type=int, default=65_536, help="agent steps of each timed run")
+    ap.add_argument("--baseline-commit", default="c37107c", help="the code to compare against ('' for none)")
+    ap.add_argument("--workers", type=int, nargs="*", default=[1, 2], help="worker counts of this tree's runs")
+    ap.add_argument("--no-profile", action="store_true", help="skip the profiled runs")
     ap.add_argument("--check", action="store_true", help="exit 1 unless the targets are met")
+    ap.add_argument("--case", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, one thread")
-    rows = []
+    if args.case:
+        print(json.dumps(run_case(json.loads(args.case))))
+        return 0
+    import torch
+
+    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+          "one torch thread per process; " + time.strftime("%Y-%m-%d %H:%M"))
+    rows, profiles = [], {}
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        # warm the numba caches and imports, so no configuration pays for them
-        train_fast_ppo(FastPPOConfig(total_timesteps=64, num_worlds=1, n_steps=32, minibatch_size=64, max_steps=20),
-                       tmp / "warm", progress=False)
-        for name, kw, total in (("fast, nature encoder, 100 px",
-                                 {"policy": MaskedPolicyConfig(view_pixels=100, encoder="nature")}, args.old_steps),
-                                ("fast, small encoder, 25 px", {}, args.steps)):
-            config = FastPPOConfig(reward="hand", total_timesteps=total, checkpoint_every=10**9, **kw)
-            seconds = timed(lambda config=config, name=name: train_fast_ppo(config, tmp / name.replace(" ", "_"),
-                                                                             progress=False, threads=1))
-            steps = -(-total // (config.num_worlds * 2 * config.n_steps)) * config.num_worlds * 2 * config.n_steps
-            rows.append((name, steps, seconds))
-    base = rows[0][1] / rows[0][2]
-    print(f"{'configuration':34s} {'agent steps':>11s} {'seconds':>8s} {'steps/s':>8s} {'speed-up':>8s}")
-    for name, steps, seconds in rows:
-        print(f"{name:34s} {steps:11,d} {seconds:8.1f} {steps / seconds:8,.0f} {steps / seconds / base:7.1f}x")
-    shipped = rows[-1][1] / rows[-1][2]
-    met = shipped >= TARGET_STEPS_PER_S
-    print(f"target: >= {TARGET_STEPS_PER_S:,} agent steps/s: {'met' if met else 'NOT met'}")
-    return 0 if met or not args.check else 1
+        base_src = str(baseline_tree(args.baseline_commit, Path(tmp))) if args.baseline_commit else None
+        cases = ([(f"shipped recipe, commit {args.baseline_commit}, 1 process", base_src, 1, False)] if base_src else [])
+        cases += [(f"shipped recipe, this tree, {w} worker{'s' * (w > 1)}", None, w, False) for w in args.workers]
+        cases += [("reference map, no guidance, this tree, 1 worker", None, 1, True)]
+        for name, path, workers, reference in cases:
+            spec = {"steps": args.steps, "workers": workers, "reference": reference, "profile": False}
+            r = spawn(spec, path)
+            rows.append((name, r))
+            print(f"  {name}: {r['steady']:,.0f} agent steps/s steady, {r['steps'] / r['seconds']:,.0f} over the whole "
+                  f"call ({r['steps']:,} in {r['seconds']:.1f} s)", flush=True)
+            if workers == 1 and not reference and not args.no_profile:
+                profiles[name] = spawn({**spec, "profile": True}, path)["profile"]
+    floor = physical_floor()
+    base = rows[0][1]["steady"]
+    print(f"\n{'case':56s} {'steady':>8s} {'x first':>8s} {'whole':>8s}")
+    for name, r in rows:
+        print(f"{name:56s} {r['steady']:8,.0f} {r['steady'] / base:7.2f}x {r['steps'] / r['seconds']:8,.0f}")
+    print(f"{'physical floor (one core, ' + format(floor['gflops'], '.0f') + ' GFLOP/s GEMM)':56s} "
+          f"{floor['ceiling']:8,.0f} {floor['ceiling'] / base:7.2f}x")
+    print(f"  small encoder: {floor['params']:,} parameters, {floor['macs']:,} multiply-adds per forward, "
+          f"{floor['mflop_per_step']:.2f} MFLOP per agent step")
+    if profiles:
+        names = list(profiles)
+        print(f"\nprofile (fraction of the run; cProfile)\n{'part':48s} " + " ".join(f"{n[:22]:>22s}" for n in names))
+        labels = [label for label, _ in profiles[names[0]]]
+        for label in labels:
+            vals = [dict(profiles[n]).get(label, 0.0) for n in names]
+            print(f"{label:48s} " + " ".join(f"{v:22.1%}" for v in vals))
+    rate = {w: next(r["steady"] for n, r in rows if n.endswith(f"{w} worker{'s' * (w > 1)}"))
+            for w in args.workers}
+    ok = True
+    if base_src and 1 in rate:
+        met = rate[1] / base >= TARGET_SPEEDUP
+        ok &= met
+        print(f"\ntarget: one process >= {TARGET_SPEEDUP} x the baseline: {rate[1] / base:.2f} x, {'met' if met else 'NOT met'}")
+    if 1 in rate and 2 in rate:
+        met = rate[2] / rate[1] >= TARGET_WORKERS
+        ok &= met
+        print(f"target: 2 workers >= {TARGET_WORKERS} x 1 worker: {rate[2] / rate[1]:.2f} x, {'met' if met else 'NOT met'}")
+    return 0 if ok or not args.check else 1
 
 
 if __name__ == "__main__":

@@ -96,8 +96,8 @@ def test_the_expert_reference_cache_answers_fewer_queries_from_the_same_first_se
     np.testing.assert_array_equal(lengths, [1.0, 2.0, 3.0])
     np.testing.assert_array_equal(costs, [1.5, 2.5, 3.5])
     # another first seed, or more queries than cached: the expert runs, and its answer is kept
-    monkeypatch.setattr(ev, "expert_reference", lambda p, with_costs: (np.arange(len(p), dtype=float),
-                                                                       np.arange(len(p), dtype=float) + 0.5))
+    monkeypatch.setattr(ev, "expert_reference", lambda p, with_costs, parallel: (np.arange(len(p), dtype=float),
+                                                                                 np.arange(len(p), dtype=float) + 0.5))
     lengths, _ = ev.cached_expert_reference([object()] * 6, "swap", 7, tmp_path)
     np.testing.assert_array_equal(lengths, np.arange(6.0))
     assert json.loads((tmp_path / "expert_swap_7_6.json").read_text())["costs"][-1] == 5.5

@@ -144,7 +144,7 @@ def test_the_train_command_builds_daggers_config_with_its_rollouts_spread_over_t
 
     assert DAggerConfig(bc=BCConfig(demos="d.h5"), iterations=3).with_total_timesteps(100).rollout_steps == 34
     built = []
-    monkeypatch.setattr(train_command, "train_dagger", lambda config, out, command: built.append(config) or out)
+    monkeypatch.setattr(train_command, "train_dagger", lambda config, out, command, parallel: built.append(config) or out)
     base = ["train", "--algo", "dagger", "--demos", "d.h5", "--dagger-iterations", "3", "--out", str(tmp_path / "x")]
     assert main([*base, "--timesteps", "100", "--more-demos", "f.h5", "--seed", "4"]) == 0
     assert main(base) == 0

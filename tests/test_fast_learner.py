@@ -1,6 +1,7 @@
 """Tests of the fast learner: the action set and each robot's own valid-action mask (against the
 simulator), the masked categorical's log-probabilities and entropy (against brute force), the
-NumPy forward pass (against torch), the vectorized geodesic distance (against the per-position
+NumPy forward pass (against torch), the update's channels-last forward pass and its gradients
+(against the plain one), the vectorized geodesic distance (against the per-position
 reference), scenario mixtures, GAE and the PPO loss (on numbers worked by hand), PPO's exact resume
 (after Ctrl-C too) and its refusal of damaged states, behaviour cloning and the masked policy as a
 planner."""
@@ -695,3 +696,61 @@ def test_fast_learner_resets_to_demonstration_states(tmp_path):
         FastPPOConfig(demo_resets=0.5)
     with pytest.raises(ConfigError, match="demo_resets"):
         FastPPOConfig(demo_resets=0.5, demos="d.h5", maps="mix")
+
+
+@pytest.mark.parametrize("encoder, pixels, guidance", [("small", 25, True), ("small", 25, False), ("nature", 50, False)])
+def test_the_update_forward_pass_gives_the_forward_pass_and_its_gradients(encoder, pixels, guidance):
+    """``MaskedPolicy.update_forward`` (channels-last, fused heads, the fast input gradient) computes
+    ``forward``'s logits and values (to 1e-5) and the same gradients of every parameter (to float
+    rounding) on random views, goals and a random loss; with ``detach_critic`` a value loss leaves
+    the actor and the trunk without a gradient, as the plain warm-up does."""
+    from narrowpass.rl.masked_policy import ChannelsLastImages
+
+    torch.manual_seed(4)
+    plain = MaskedPolicy(MaskedPolicyConfig(view_pixels=pixels, encoder=encoder, guidance=guidance))
+    with torch.no_grad():  # non-trivial last layer (it starts near zero)
+        plain.actor[-1].weight.normal_()
+    fast = MaskedPolicy(plain.config)
+    fast.load_state_dict(plain.state_dict())
+    n = 16
+    images = torch.randint(0, 256, (n, 4, pixels, pixels), dtype=torch.uint8)
+    goal = torch.randn(n, plain.config.goal_size) * 3
+    batch = ChannelsLastImages(images).take(torch.arange(n))
+    assert torch.equal(batch, images) and batch.is_contiguous(memory_format=torch.channels_last)
+    w_logits, w_value = torch.randn(n, plain.config.actions.size), torch.randn(n)
+    want = plain(images, goal)
+    got = fast.update_forward(batch, goal)
+    for a, b in zip(want, got):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=0)
+    ((want[0] * w_logits).sum() + (want[1] * w_value).sum()).backward()
+    ((got[0] * w_logits).sum() + (got[1] * w_value).sum()).backward()
+    for (name, a), b in zip(plain.named_parameters(), fast.parameters()):
+        torch.testing.assert_close(b.grad, a.grad, atol=1e-5 * float(a.grad.abs().max()), rtol=1e-4, msg=name)
+    fast.zero_grad()
+    _, value = fast.update_forward(images, goal, detach_critic=True)  # NCHW views work too
+    (value * w_value).sum().backward()
+    assert all((p.grad is None) == (not name.startswith("critic")) for name, p in fast.named_parameters())
+
+
+@settings(max_examples=25, deadline=None)
+@given(batch=st.integers(1, 3), channels=st.integers(1, 5), out=st.integers(1, 6), kernel=st.integers(1, 4),
+       stride=st.integers(1, 3), extra=st.integers(0, 6), seed=st.integers(0, 2**31 - 1))
+def test_the_fast_input_gradient_of_a_convolution_is_torchs(batch, channels, out, kernel, stride, extra, seed):
+    """``conv2d_channels_last``: the output and the gradients of input, weight and bias equal plain
+    ``F.conv2d``'s (float64, to 1e-12) for any kernel, stride and size without padding, windows that
+    overlap (stride < kernel), tile (=) or skip pixels (>)."""
+    from narrowpass.rl.masked_policy import conv2d_channels_last
+
+    g = torch.Generator().manual_seed(seed)
+    size = kernel + extra
+    x = torch.randn(batch, channels, size, size, generator=g, dtype=torch.float64)
+    w = torch.randn(out, channels, kernel, kernel, generator=g, dtype=torch.float64)
+    b = torch.randn(out, generator=g, dtype=torch.float64)
+    results = []
+    for conv, layout in ((torch.nn.functional.conv2d, torch.contiguous_format), (conv2d_channels_last, torch.channels_last)):
+        xs, ws, bs = (t.clone().requires_grad_() for t in (x, w, b))
+        y = conv(xs.contiguous(memory_format=layout), ws, bs, stride)
+        (y * torch.linspace(-1, 1, y.numel(), dtype=torch.float64).view_as(y)).sum().backward()
+        results.append((y, xs.grad, ws.grad, bs.grad))
+    for a, b in zip(*results):
+        torch.testing.assert_close(b, a, atol=1e-12, rtol=1e-12)

@@ -106,11 +106,19 @@ def make_planners(args: argparse.Namespace, names: Sequence[str], field: str, ow
     """The planners ``names``, the :class:`PolicyPlannerOptions` going to the policy planner; given
     without it, they are refused as ``field``'s error (``owner`` says what takes them).
     ``scaled_limit``: the policy's step limit scales with the problem (maps other than the reference)."""
+    return [make_planner(name, **params) for name, params in planner_specs(args, names, field, owner, scaled_limit)]
+
+
+def planner_specs(args: argparse.Namespace, names: Sequence[str], field: str, owner: str,
+                  scaled_limit: bool = False) -> list[tuple[str, dict[str, Any]]]:
+    """:func:`make_planners`' planners as ``(name, params)`` for :func:`~narrowpass.planning.make_planner`,
+    plain data that worker processes make their planners from (the options are checked here, the
+    policy's checkpoint is not loaded)."""
     options = build(PolicyPlannerOptions, args)
     if "policy" not in names:
         if given_options(args) & {spec.dest for spec in specs(PolicyPlannerOptions)}:
             raise ConfigError(field, f"--policy, --policy-steps and --no-mask are options of {owner}")
-        return [make_planner(name) for name in names]
+        return [(name, {}) for name in names]
     import torch
 
     # One intra-op thread: a rollout's batch of two observations gains nothing from more, and on a
@@ -123,7 +131,7 @@ def make_planners(args: argparse.Namespace, names: Sequence[str], field: str, ow
         params["max_steps"] = options.max_steps
     elif scaled_limit:  # a limit given is the limit
         params["scaled_limit"] = True
-    return [make_planner(name, **(params if name == "policy" else {})) for name in names]
+    return [(name, params if name == "policy" else {}) for name in names]
 
 
 def planner_extras(names: Iterable[str]) -> list[Extra]:

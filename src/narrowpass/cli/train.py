@@ -8,10 +8,12 @@ given that the chosen learner's config does not have is refused
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 
 from narrowpass.cli.common import FOLDER
-from narrowpass.core.options import add_options, build, given_options, refuse_foreign_options
+from narrowpass.core.options import add_options, build, given_options, option, positive_int, refuse_foreign_options
+from narrowpass.core.parallel import ParallelConfig
 from narrowpass.rl.airl import AIRLReward
 from narrowpass.rl.bc import train_bc
 from narrowpass.rl.config import DAGGER_TIMESTEPS, BCConfig, DAggerConfig, FastPPOConfig
@@ -26,10 +28,23 @@ DESCRIPTION = ("Trains the masked policy (narrowpass.rl.fast_ppo: valid actions 
                f"rollouts' agent steps in all, default {DAGGER_TIMESTEPS}; its --worlds default 16). Each option belongs "
                "to the learners whose config has it (narrowpass.rl.config). Checkpoints in --out: PPO's on Ctrl-C too, "
                "DAgger's after every iteration, behaviour cloning's only at its end; rerun the same command to resume. "
+               "PPO trains on --workers N rollout workers, each with its share of the worlds and a replica of the "
+               "policy, their gradients averaged (local processes, or Ray actors with --backend ray, on a cluster with "
+               "--address; docs/scale.md); the worker count is part of the result, the backend is not. "
                "Needs the rl extra: pip install 'narrowpass[rl]'.")
-ALGOS = {"ppo": (FastPPOConfig,), "bc": (BCConfig,), "dagger": (DAggerConfig,)}
+
+
+@dataclass(frozen=True)
+class LearnerThreads:
+    """The learner's torch threads (``train_fast_ppo(threads=)``)."""
+
+    threads: int = option(1, "torch intra-op threads of each learner process (each worker's with --workers N)",
+                          parse=positive_int)
+
+
+ALGOS = {"ppo": (FastPPOConfig, ParallelConfig, LearnerThreads), "bc": (BCConfig,), "dagger": (DAggerConfig, ParallelConfig)}
 """Each ``--algo``'s config: the options it takes."""
-CONFIGS = (FastPPOConfig, BCConfig, DAggerConfig)
+CONFIGS = (FastPPOConfig, BCConfig, DAggerConfig, ParallelConfig, LearnerThreads)
 DEFAULTS = {"reward": "learned", "total_timesteps": 3_000_000, "epochs": 6}
 """The command's defaults where they differ from the library's (``epochs``: ``--bc-epochs``, BC's and DAgger's ``bc.epochs``)."""
 OUTPUTS = {"out": FOLDER}
@@ -66,11 +81,12 @@ def run(args: argparse.Namespace) -> int:
     elif args.algo == "dagger":
         steps = args.timesteps if "timesteps" in given_options(args) else DAGGER_TIMESTEPS  # --timesteps is PPO's
         config = build(DAggerConfig, args).with_total_timesteps(steps)
-        out = train_dagger(config, args.out, command=command)
+        out = train_dagger(config, args.out, command=command, parallel=build(ParallelConfig, args))  # expert labels
     else:
         config, calibrated_on = prepared_config(build(FastPPOConfig, args))
         if calibrated_on:
             print(f"goal bonus   {config.goal_bonus:g} per arriving robot (calibrated on {calibrated_on})")
-        out = train_fast_ppo(config, args.out, command=command, reward_hook=REWARD_HOOKS.get(config.reward))
+        out = train_fast_ppo(config, args.out, command=command, reward_hook=REWARD_HOOKS.get(config.reward),
+                             threads=build(LearnerThreads, args).threads, parallel=build(ParallelConfig, args))
     print(f"policy       {out}")
     return 0

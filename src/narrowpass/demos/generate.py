@@ -4,7 +4,9 @@ Problem ``i`` of a run is drawn, planned and converted by a job that depends onl
 :class:`GenerationSpec` and ``i`` (its generator is seeded with ``(seed, i)``), so the dataset is
 the same whatever the number of workers, the backend, or how often the run was interrupted.
 
-Jobs cover chunks of ``chunk_size`` problems. Each finished chunk is written atomically to
+Jobs cover chunks of ``chunk_size`` problems (short, so that the workers finish close together;
+what a run pays for its workers is their start, about a second of imports and compiled kernels
+each). Each finished chunk is written atomically to
 ``<out>.parts/chunk_NNNNNN.h5`` next to a ``manifest.json`` holding the spec; a restarted run with
 the same spec loads the finished chunks and runs only the others (a different spec is refused,
 naming the field that differs). When every chunk is done they are merged, in problem order, into
@@ -48,7 +50,8 @@ class GenerationSpec:
     scenario: str = option("swap", "start/goal scenario", choices=("swap", "follow", "random"))
     n: int = option(200, "number of problems")
     seed: int = option(0, "seed of the whole dataset", parse=parse_seed)
-    chunk_size: int = option(10, "problems per job and per checkpoint", flag="--chunk")
+    # 5 problems (about 3 s of planning): two workers end within a short job of each other (issue 30)
+    chunk_size: int = option(5, "problems per job and per checkpoint", flag="--chunk")
     expert: dict = field(default_factory=lambda: ExpertConfig().to_dict())
     sim_config: dict = field(default_factory=lambda: sim_config_to_dict(SimConfig()))
     store_observations: bool = option(False, "store rendered observations (large) in the file")

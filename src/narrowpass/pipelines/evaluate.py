@@ -20,22 +20,34 @@ Every method answers the same seeded queries (``PlanningProblem`` instances) thr
 - ``seconds``: wall-clock planning time of the query (for a policy, the whole rollout);
 - ``seconds_per_step``: for a policy, one decision of both robots (views, masks, the network and
   the simulator's step), the rollout's time over its steps.
+
+Every query is an independent job (:func:`answer_query`: one method's answer, or the expert's
+reference, for query ``i``, seeded by ``i`` alone), run by the one parallel layer
+(:class:`~narrowpass.core.parallel.ParallelConfig`: ``workers`` local processes or Ray tasks) and
+put back in query order, so the rows are the same whatever the workers and the backend (apart
+from the wall-clock fields: ``seconds``, ``time_to_first_solution``, the times of
+``cost_history``, ``seconds_per_step``). A worker makes each planner from its name and parameters
+(the policy loads its checkpoint there) once per call; :func:`evaluate_methods` runs the expert
+and every method of a run through one set of workers, started once.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from tqdm import tqdm
 
-from narrowpass.core.errors import ConfigError, check_number, check_seed
+from narrowpass.core.errors import ConfigError, check_choice, check_number, check_seed
 from narrowpass.core.fileio import atomic_write_bytes
 from narrowpass.core.options import option, parse_seed
+from narrowpass.core.parallel import ParallelConfig, make_backend
 from narrowpass.experts.cost import ExpertCost
 from narrowpass.experts.expert import ExpertConfig, candidate_paths
 from narrowpass.planning import PLANNERS, Planner, PlanningProblem, make_planner, time_parameterize
@@ -118,28 +130,32 @@ def geodesic_reference(problems: list[PlanningProblem]) -> np.ndarray:
     return np.asarray(out)
 
 
-def expert_reference(problems: list[PlanningProblem], seed: int = 0,
-                     with_costs: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+def expert_reference(problems: list[PlanningProblem], seed: int = 0, with_costs: bool = False,
+                     parallel: ParallelConfig | None = None,
+                     progress: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Path length (m) of the expert's best candidate for each problem (``inf`` if none); with
-    ``with_costs`` also its true cost ``c*`` at ``vmax dt`` per step (:func:`path_true_cost`)."""
+    ``with_costs`` also its true cost ``c*`` at ``vmax dt`` per step (:func:`path_true_cost`).
+    The expert of query ``i`` is seeded by ``[seed, i]``; the queries run on ``parallel``'s workers."""
+    answers = _answer_queries([ExpertQuery(i, p, seed, with_costs) for i, p in enumerate(problems)],
+                              parallel or ParallelConfig(), progress, "expert")
+    lengths, costs = (np.asarray([answers[EXPERT, i][k] for i in range(len(problems))]) for k in (0, 1))
+    return (lengths, costs) if with_costs else lengths
+
+
+def _expert_answer(problem: PlanningProblem, seed: int, index: int, with_costs: bool) -> tuple[float, float]:
+    """``(length, c*)`` of the expert's best candidate for one query (``c*`` nan unless ``with_costs``)."""
     expert = ExpertConfig()
     step = expert.speed_fraction * SimConfig().step_length
-    lengths, costs = [], []
-    for i, p in enumerate(problems):
-        paths, cand_costs, _, _ = candidate_paths(p, expert, step, np.random.default_rng([seed, i]))
-        if not np.isfinite(cand_costs).any():
-            lengths.append(math.inf)
-            costs.append(math.inf)
-            continue
-        best = paths[int(np.argmin(cand_costs))]
-        lengths.append(JointStateSpace.path_cost(best))
-        if with_costs:
-            costs.append(path_true_cost(p, best))
-    return (np.asarray(lengths), np.asarray(costs)) if with_costs else np.asarray(lengths)
+    paths, cand_costs, _, _ = candidate_paths(problem, expert, step, np.random.default_rng([seed, index]))
+    if not np.isfinite(cand_costs).any():
+        return math.inf, math.inf
+    best = paths[int(np.argmin(cand_costs))]
+    return JointStateSpace.path_cost(best), (path_true_cost(problem, best) if with_costs else math.nan)
 
 
 def cached_expert_reference(problems: list[PlanningProblem], scenario: str, first_seed: int,
-                            cache: str | Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+                            cache: str | Path | None = None,
+                            parallel: ParallelConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`expert_reference` ``(lengths, c*)`` of the held-out queries ``problems`` (those of
     :func:`held_out_problems` for ``scenario`` from ``first_seed``), kept in ``cache`` as
     ``expert_<scenario>_<first_seed>_<n>.json``. The expert of query ``i`` is seeded by ``i``, so a
@@ -155,7 +171,7 @@ def cached_expert_reference(problems: list[PlanningProblem], scenario: str, firs
             data = json.loads(path.read_text()) if m >= n else None
             if isinstance(data, dict):  # lengths and costs (a plain list: lengths only, from before c*)
                 return tuple(np.asarray(data[k][:n], dtype=float) for k in ("lengths", "costs"))
-    lengths, costs = expert_reference(problems, with_costs=True)
+    lengths, costs = expert_reference(problems, with_costs=True, parallel=parallel)
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(cache / f"expert_{scenario}_{first_seed}_{n}.json",
@@ -171,30 +187,164 @@ def path_true_cost(problem: PlanningProblem, path: np.ndarray) -> float:
     return ExpertCost().path_cost(model, path, SimConfig().step_length)
 
 
+EXPERT = -1
+"""The slot of the expert's answers among a run's methods (:func:`answer_query`)."""
+
+
+@dataclass(frozen=True)
+class ExpertQuery:
+    """Job: the expert's reference (length, ``c*`` when ``with_costs``) for query ``index``, seeded by
+    ``[seed, index]``."""
+
+    index: int
+    problem: PlanningProblem
+    seed: int
+    with_costs: bool
+
+
+@dataclass(frozen=True)
+class MethodQuery:
+    """Job: the answer of method ``slot`` (its :class:`QueryResult`, and the ``c*`` of its path when
+    ``priced``) to query ``index``, planned with seed ``seed`` in ``time_budget`` seconds.
+
+    ``planner`` is a made planner when the job runs in the caller's process, else ``(name, params)``
+    for :func:`~narrowpass.planning.make_planner`: a worker makes it once per ``call`` (a policy loads
+    its checkpoint there) and keeps it for that call's other queries."""
+
+    slot: int
+    index: int
+    problem: PlanningProblem
+    planner: Planner | tuple[str, dict]
+    call: str
+    time_budget: float
+    seed: int
+    priced: bool
+
+
+_WORKER_PLANNERS: dict[tuple[str, int], Planner] = {}
+"""The planners a worker process made for the call it serves (keyed by call and slot)."""
+
+
+def _worker_planner(job: MethodQuery) -> Planner:
+    if isinstance(job.planner, Planner):
+        return job.planner
+    key = (job.call, job.slot)
+    if key not in _WORKER_PLANNERS:
+        if any(call != job.call for call, _ in _WORKER_PLANNERS):  # a Ray worker outlives a call: drop the last one's
+            _WORKER_PLANNERS.clear()
+        name, params = job.planner
+        if name == "policy":
+            import torch
+
+            # this process is a worker of ours: one intra-op thread per worker, as in the caller
+            # (a rollout's batch of two gains nothing from more, and workers share the cores)
+            torch.set_num_threads(1)
+        _WORKER_PLANNERS[key] = make_planner(name, **params)
+    return _WORKER_PLANNERS[key]
+
+
+def answer_query(job: ExpertQuery | MethodQuery) -> tuple[tuple[int, int], tuple]:
+    """Job body: ``((slot, index), answer)``; the expert's answer is ``(length, c*)`` (slot
+    :data:`EXPERT`), a method's ``(row, c* of its path)`` with the row's ratios to the reference
+    left nan (:func:`_relative_to`)."""
+    if isinstance(job, ExpertQuery):
+        return (EXPERT, job.index), _expert_answer(job.problem, job.seed, job.index, job.with_costs)
+    planner = _worker_planner(job)
+    r = planner.solve(job.problem, job.time_budget, seed=job.seed)
+    length = r.cost if r.solved else math.inf
+    makespan = (len(time_parameterize(r.path, SimConfig().step_length)) - 1) * SimConfig().dt if r.solved else math.inf
+    cost = path_true_cost(job.problem, r.path) if job.priced and r.solved else math.nan
+    row = QueryResult(planner.name, job.index, r.solved, int(r.stats.get("blocked_moves", 0)), length, math.nan,
+                      makespan, r.planning_time, r.time_to_first_solution, list(r.cost_history),
+                      float(r.stats.get("seconds_per_step", math.nan)))
+    return (job.slot, job.index), (row, cost)
+
+
+def _relative_to(row: QueryResult, cost: float, expert_lengths: np.ndarray,
+                 expert_costs: np.ndarray | None) -> QueryResult:
+    """``row`` with its length (and ``c*``) relative to the reference's for its query: nan where the
+    reference found no path (left out of medians) or, for ``c*``, where the query was not solved."""
+    i = row.instance
+    relative_length = row.length / expert_lengths[i] if math.isfinite(expert_lengths[i]) else math.nan
+    relative_cost = (cost / expert_costs[i] if expert_costs is not None and row.success and math.isfinite(expert_costs[i])
+                     else math.nan)
+    return replace(row, relative_length=relative_length, relative_cost=relative_cost)
+
+
+def _answer_queries(jobs: list[ExpertQuery | MethodQuery], parallel: ParallelConfig, progress: bool,
+                    desc: str) -> dict[tuple[int, int], tuple]:
+    """Every job's answer by ``(slot, index)``, from ``parallel``'s workers; the bar counts finished queries."""
+    backend = make_backend(parallel.backend, parallel.workers, parallel.address)
+    answers: dict[tuple[int, int], tuple] = {}
+    try:
+        with tqdm(total=len(jobs), desc=desc, unit="query", disable=not progress) as bar:
+            for key, answer in backend.imap_unordered(answer_query, jobs):
+                answers[key] = answer
+                bar.update()
+    finally:
+        backend.close()
+    return answers
+
+
+def _in_caller(parallel: ParallelConfig) -> bool:
+    """Whether ``parallel`` runs its jobs in this process (one local worker)."""
+    return parallel.backend == "local" and parallel.workers == 1
+
+
+def _method_queries(slot: int, planner: Planner | tuple[str, dict], problems: list[PlanningProblem], call: str,
+                    time_budget: float, seed: int, priced: bool) -> list[MethodQuery]:
+    return [MethodQuery(slot, i, p, planner, call, time_budget, seed + i, priced) for i, p in enumerate(problems)]
+
+
 def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], expert_lengths: np.ndarray,
                     time_budget: float, seed: int = 0, progress: bool = True, expert_costs: np.ndarray | None = None,
-                    **params: Any) -> list[QueryResult]:
-    """Run ``planner`` on every problem: a :class:`~narrowpass.planning.Planner`, or a
-    :data:`~narrowpass.planning.PLANNERS` key (``"policy"`` included) made with ``params``; with
-    ``expert_costs`` each solved query also gets ``c*`` relative to the expert's."""
+                    parallel: ParallelConfig | None = None, **params: Any) -> list[QueryResult]:
+    """Run ``planner`` on every problem (query ``i`` with seed ``seed + i``): a
+    :class:`~narrowpass.planning.Planner`, or a :data:`~narrowpass.planning.PLANNERS` key
+    (``"policy"`` included) made with ``params``; with ``expert_costs`` each solved query also gets
+    ``c*`` relative to the expert's. On ``parallel``'s workers (other than one local worker) the
+    planner must be given by name: each worker makes its own."""
+    parallel = parallel or ParallelConfig()
+    spec: Planner | tuple[str, dict]
     if isinstance(planner, str):
-        planner = make_planner(planner, **params)
+        name, planner = planner, make_planner(planner, **params)  # its options are checked here, before any query
+        spec = planner if _in_caller(parallel) else (name, params)
     elif params:
         raise ConfigError("params", "parameters are for a planner given by name; this one is already made")
-    step = SimConfig().step_length
-    rows = []
-    for i, problem in enumerate(tqdm(problems, desc=planner.name, unit="query", disable=not progress)):
-        r = planner.solve(problem, time_budget, seed=seed + i)
-        length = r.cost if r.solved else math.inf
-        makespan = (len(time_parameterize(r.path, step)) - 1) * SimConfig().dt if r.solved else math.inf
-        # relative to the expert only where the expert found a path (else nan, left out of medians)
-        relative_length = length / expert_lengths[i] if math.isfinite(expert_lengths[i]) else math.nan
-        relative_cost = (path_true_cost(problem, r.path) / expert_costs[i]
-                         if expert_costs is not None and r.solved and math.isfinite(expert_costs[i]) else math.nan)
-        rows.append(QueryResult(planner.name, i, r.solved, int(r.stats.get("blocked_moves", 0)), length,
-                                relative_length, makespan, r.planning_time, r.time_to_first_solution,
-                                list(r.cost_history), float(r.stats.get("seconds_per_step", math.nan)), relative_cost))
-    return rows
+    elif not _in_caller(parallel):
+        raise ConfigError("planner", "workers make their own planner: give it by name (and parameters), not made")
+    else:
+        spec = planner
+    jobs = _method_queries(0, spec, problems, uuid.uuid4().hex, time_budget, seed, expert_costs is not None)
+    answers = _answer_queries(jobs, parallel, progress, planner.name)
+    return [_relative_to(*answers[0, i], expert_lengths, expert_costs) for i in range(len(problems))]
+
+
+def evaluate_methods(methods: Sequence[tuple[str, dict]], problems: list[PlanningProblem], time_budget: float,
+                     reference: Literal["expert", "geodesic"] = "expert", seed: int = 0,
+                     parallel: ParallelConfig | None = None,
+                     progress: bool = True) -> tuple[np.ndarray, np.ndarray | None, list[list[QueryResult]]]:
+    """Every method ``(name, params)`` (what :func:`~narrowpass.planning.make_planner` takes) on every
+    problem, as :func:`evaluate_method` does, with the reference of ``narrowpass evaluate``: the
+    expert's (``"expert"``: :func:`expert_reference` with ``c*``) or the robots' own shortest paths
+    (``"geodesic"``: :func:`geodesic_reference`, no ``c*``). The expert's queries and every method's
+    run as one stream of jobs on ``parallel``'s workers (started once). Returns ``(reference
+    lengths, reference c* or None, rows of each method)``."""
+    check_choice("reference", reference, ("expert", "geodesic"))
+    parallel = parallel or ParallelConfig()
+    made = [make_planner(name, **params) for name, params in methods]  # every option checked before any query
+    call, priced = uuid.uuid4().hex, reference == "expert"
+    jobs: list[ExpertQuery | MethodQuery] = [ExpertQuery(i, p, seed, True) for i, p in enumerate(problems)] if priced else []
+    for slot, (planner, spec) in enumerate(zip(made, methods, strict=True)):
+        jobs += _method_queries(slot, planner if _in_caller(parallel) else spec, problems, call, time_budget, seed, priced)
+    answers = _answer_queries(jobs, parallel, progress, "queries")
+    n = len(problems)
+    if priced:
+        lengths, costs = (np.asarray([answers[EXPERT, i][k] for i in range(n)]) for k in (0, 1))
+    else:
+        lengths, costs = geodesic_reference(problems), None
+    rows = [[_relative_to(*answers[slot, i], lengths, costs) for i in range(n)] for slot in range(len(methods))]
+    return lengths, costs, rows
 
 
 def summarize(rows: list[QueryResult]) -> dict:

@@ -26,6 +26,12 @@ The environment steps are counted (2 agent steps per world step, as the fast lea
 them), so DAgger is compared with PPO at the same budget. A state the expert cannot plan from
 (out of its time budget) gets no label and is counted.
 
+The labels do not steer the rollout (the policy acts), so the states of an iteration are labelled
+together after its rollout, each by its own generator (spawned from the iteration's expert
+generator, in state order), as independent jobs on the one parallel layer
+(:class:`~narrowpass.core.parallel.ParallelConfig`: local processes or Ray tasks): the labels are
+the same whatever the number of workers and the backend.
+
 Files in ``out``: ``labels_<n>.npz`` (the states labelled in iteration ``n``: uint8 views, goal
 inputs, masks, targets), ``policy.pt`` (the last finished iteration's policy,
 :func:`~narrowpass.rl.masked_policy.save_masked_policy`, with the records of the iterations it
@@ -39,7 +45,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -49,6 +55,7 @@ from tqdm import tqdm
 
 from narrowpass.core.errors import ConfigError
 from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, save_npz_arrays
+from narrowpass.core.parallel import ParallelConfig, make_backend
 from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.demos import load_datasets
 from narrowpass.experts.expert import ExpertConfig, expert_path
@@ -70,11 +77,15 @@ from narrowpass.world.sim import SimConfig
 if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid
 
+LABEL_JOBS_PER_WORKER = 16
+"""Jobs of consecutive states per worker in one labelling (an iteration's ~1,000 states: jobs of
+about a second): the transfer of a job is small beside its plans, and the workers finish together."""
+
 
 def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: np.ndarray, goals: np.ndarray,
                          active: np.ndarray, masks: np.ndarray, velocities: np.ndarray, candidates: int,
-                         expert_rounds: int, expert_iterations: int,
-                         rng: np.random.Generator) -> tuple[np.ndarray, int]:
+                         expert_rounds: int, expert_iterations: int, rng: np.random.Generator,
+                         parallel: ParallelConfig | None = None, progress: bool = False) -> tuple[np.ndarray, int]:
     """``(targets (N, 2) int, failures)``: the expert's action for each robot of ``N`` joint states.
 
     ``positions``/``goals`` ``(N, 2, 2)``, ``active (N, 2)`` (robots still on their way; the others
@@ -85,30 +96,76 @@ def expert_action_labels(grid: OccupancyGrid, sim_config: SimConfig, positions: 
     which a parked robot leaves its goal tolerance (to make way) is not one the robots can follow;
     such states, and states the expert finds no path from, get ``-1`` for both robots and are
     counted in ``failures``.
+
+    State ``n``'s expert draws from ``rng.spawn(N)[n]``, so the labels do not depend on how the
+    states are shared among ``parallel``'s workers (default: one, in this process).
     """
-    expert = ExpertConfig(mode="best", candidates=candidates, smoothing_rounds=expert_rounds,
-                          iterations=expert_iterations)
-    step = sim_config.step_length
-    targets = np.full((len(positions), 2), -1, dtype=np.int64)
+    parallel = parallel or ParallelConfig()
+    n = len(positions)
+    generators = rng.spawn(n)
+    in_caller = parallel.backend == "local" and parallel.workers == 1
+    size = max(n, 1) if in_caller else max(1, -(-n // (LABEL_JOBS_PER_WORKER * parallel.workers)))
+    jobs = [LabelJob(first, grid, sim_config, positions[first:first + size], goals[first:first + size],
+                     active[first:first + size], masks[first:first + size], velocities, candidates, expert_rounds,
+                     expert_iterations, generators[first:first + size]) for first in range(0, n, size)]
+    targets = np.full((n, 2), -1, dtype=np.int64)
     failures = 0
-    for n in range(len(positions)):
-        if not active[n].any():
+    backend = make_backend(parallel.backend, parallel.workers, parallel.address)
+    try:
+        with tqdm(total=n, desc="expert labels", unit="state", disable=not progress) as bar:
+            for first, chunk, failed in backend.imap_unordered(label_states, jobs):
+                targets[first:first + len(chunk)] = chunk
+                failures += failed
+                bar.update(len(chunk))
+    finally:
+        backend.close()
+    return targets, failures
+
+
+@dataclass(frozen=True)
+class LabelJob:
+    """Job: :func:`expert_action_labels` of the states ``first ..`` given here, each with its generator."""
+
+    first: int
+    grid: OccupancyGrid
+    sim_config: SimConfig
+    positions: np.ndarray
+    goals: np.ndarray
+    active: np.ndarray
+    masks: np.ndarray
+    velocities: np.ndarray
+    candidates: int
+    expert_rounds: int
+    expert_iterations: int
+    generators: list[np.random.Generator]
+
+
+def label_states(job: LabelJob) -> tuple[int, np.ndarray, int]:
+    """Job body: ``(first, targets (n, 2), failures)`` of the job's states (see :func:`expert_action_labels`)."""
+    expert = ExpertConfig(mode="best", candidates=job.candidates, smoothing_rounds=job.expert_rounds,
+                          iterations=job.expert_iterations)
+    cfg, step = job.sim_config, job.sim_config.step_length
+    targets = np.full((len(job.positions), 2), -1, dtype=np.int64)
+    failures = 0
+    for n, rng in enumerate(job.generators):
+        active, goals = job.active[n], job.goals[n]
+        if not active.any():
             continue
-        problem = PlanningProblem(grid, positions[n], goals[n], sim_config.robot_size, sim_config.margin)
+        problem = PlanningProblem(job.grid, job.positions[n], goals, cfg.robot_size, cfg.margin)
         choice = expert_path(problem, expert, expert.speed_fraction * step, rng)
         if isinstance(choice, str):
             failures += 1
             continue
         steps = time_parameterize(choice.path, expert.speed_fraction * step).reshape(-1, 2, 2)
-        parked = ~active[n]
-        if parked.any() and (np.linalg.norm(steps[:, parked] - goals[n][parked], axis=-1) > sim_config.goal_tolerance).any():
+        parked = ~active
+        if parked.any() and (np.linalg.norm(steps[:, parked] - goals[parked], axis=-1) > cfg.goal_tolerance).any():
             failures += 1
             continue
         first = (steps[1] - steps[0]) / step if len(steps) > 1 else np.zeros((2, 2))
-        for i in np.flatnonzero(active[n]):
-            distance = np.linalg.norm(velocities - first[i], axis=1)
-            targets[n, i] = int(np.where(masks[n, i], distance, np.inf).argmin())
-    return targets, failures
+        for i in np.flatnonzero(active):
+            distance = np.linalg.norm(job.velocities - first[i], axis=1)
+            targets[n, i] = int(np.where(job.masks[n, i], distance, np.inf).argmin())
+    return job.first, targets, failures
 
 
 class DAggerStateError(ConfigError):
@@ -126,8 +183,8 @@ def _load_labels(path: Path) -> tuple[np.ndarray, ...]:
     return tuple(data[k] for k in _LABELS)
 
 
-def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: int,
-                       progress: bool) -> tuple[tuple[np.ndarray, ...], dict]:
+def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: int, progress: bool,
+                       parallel: ParallelConfig) -> tuple[tuple[np.ndarray, ...], dict]:
     """Step (a) and (b) of the module docstring for one iteration: the labelled states and a record."""
     pc, seed = policy.config, config.bc.seed
     sim_config = SimConfig(view_pixels=pc.view_pixels, max_steps=config.max_steps)
@@ -139,40 +196,43 @@ def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: in
     obs = env.reset()
     w = config.num_worlds
     world_steps = -(-config.rollout_steps // (2 * w))
-    kept: list[tuple[np.ndarray, ...]] = []
-    failures = episodes = successes = 0
+    visited: list[tuple[np.ndarray, ...]] = []  # (image, goal, mask, positions, goals, active) of each labelled step
+    episodes = successes = 0
     t0 = time.perf_counter()
-    expert_s = 0.0
     for t in tqdm(range(world_steps), desc=f"DAgger {iteration} rollouts", unit="step", disable=not progress):
         mask = env.action_masks(pc.actions, pc.mask_rule)
         if t % config.label_every == 0:
             sim = env.sim
-            t_e = time.perf_counter()
-            targets, failed = expert_action_labels(sim.grid, sim.config, sim.positions.copy(), sim.goals.copy(),
-                                                   sim.active.copy(), mask.reshape(w, 2, -1), pc.actions.velocities,
-                                                   config.candidates, config.expert_rounds,
-                                                   config.expert_iterations, expert_rng)
-            expert_s += time.perf_counter() - t_e
-            failures += failed
-            rows = np.flatnonzero(targets.reshape(-1) >= 0)
-            kept.append((obs["image"][rows], obs["goal"][rows], mask[rows], targets.reshape(-1)[rows]))
+            visited.append(tuple(np.array(a) for a in (obs["image"], obs["goal"], mask, sim.positions, sim.goals,
+                                                         sim.active)))
         index = controller(obs["image"].reshape(w, 2, *obs["image"].shape[1:]), obs["goal"].reshape(w, 2, -1),
                            mask.reshape(w, 2, -1), rng)
         obs, _, dones, infos = env.step(pc.actions.velocities[index].reshape(-1, 2))
         for k in np.flatnonzero(dones)[::2]:
             episodes += 1
             successes += bool(infos[k]["episode"]["success"])
-    labels = tuple(np.concatenate(parts) for parts in zip(*kept))
+    rollout_s = time.perf_counter() - t0
+    image, goal, mask, positions, goals, active = (np.concatenate(parts) for parts in zip(*visited))
+    t_e = time.perf_counter()
+    targets, failures = expert_action_labels(env.sim.grid, env.sim.config, positions, goals, active,
+                                             mask.reshape(len(positions), 2, -1), pc.actions.velocities,
+                                             config.candidates, config.expert_rounds, config.expert_iterations,
+                                             expert_rng, parallel, progress)
+    rows = np.flatnonzero(targets.reshape(-1) >= 0)
+    labels = (image[rows], goal[rows], mask[rows], targets.reshape(-1)[rows])
     record = {"iteration": iteration, "env_steps": 2 * w * world_steps, "labels": int(len(labels[3])),
               "expert_failures": int(failures), "rollout_episodes": episodes,
               "rollout_success": successes / episodes if episodes else None,
-              "rollout_s": time.perf_counter() - t0 - expert_s, "expert_s": expert_s}
+              "rollout_s": rollout_s, "expert_s": time.perf_counter() - t_e, "expert_workers": parallel.workers}
     return labels, record
 
 
 def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, command: str = "",
-                 threads: int | None = 1) -> Path:
-    """Run (or resume) DAgger; returns ``<out>/policy.pt`` (see the module docstring)."""
+                 threads: int | None = 1, parallel: ParallelConfig | None = None) -> Path:
+    """Run (or resume) DAgger; returns ``<out>/policy.pt`` (see the module docstring). The expert's
+    labels are planned on ``parallel``'s workers (default: one, in this process); they, and so the
+    run, do not depend on them."""
+    parallel = parallel or ParallelConfig()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # The finished iterations are those recorded *inside* policy.pt (written atomically with the
@@ -206,7 +266,7 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
             _finish_iteration(out, policy, records, config, command)
         aggregate = [demo_train] + [_load_labels(out / f"labels_{n:02d}.npz") for n in range(1, len(records))]
         for n in range(len(records), config.iterations + 1):
-            labels, record = _rollout_and_label(policy, config, n, progress)
+            labels, record = _rollout_and_label(policy, config, n, progress, parallel)
             save_npz_arrays(out / f"labels_{n:02d}.npz", compressed=True, **dict(zip(_LABELS, labels)))
             aggregate.append(labels)
             data = tuple(np.concatenate(parts) for parts in zip(*aggregate))

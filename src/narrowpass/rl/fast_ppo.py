@@ -43,8 +43,10 @@ steps, at the end, and when Ctrl-C (SIGINT) stops a run: the run finishes the up
 writes the checkpoint and raises :class:`~narrowpass.core.errors.Interrupted` (a second Ctrl-C stops it
 at once). The state holds tensors, numbers and strings (read with ``weights_only=True``): the
 policy, Adam's state, the worlds mid-episode, the reward scale, the random generator and the
-reward hook's state. Calling :func:`train_fast_ppo` again with the same config resumes exactly
-(same parameters as one uninterrupted run, tested); a larger ``total_timesteps`` trains further.
+reward hook's state (with several workers each one's worlds, scale and generator, in ``shares``),
+and the worker count. Calling :func:`train_fast_ppo` again with the same config and worker count
+resumes exactly (same parameters as one uninterrupted run, tested); a larger ``total_timesteps``
+trains further.
 ``<out>/policy.pt`` (also written with every checkpoint, so a run can be evaluated while it
 trains) is the policy alone (:func:`~narrowpass.rl.masked_policy.load_masked_policy`); the hook
 may leave files of its own (AIRL: ``<out>/reward.pt``, its ``g`` as a reward checkpoint);
@@ -59,13 +61,36 @@ rollout; ``robot_return`` of the update row), ``time/*``, ``reward/*`` of a rewa
 
 ``demo_resets`` (with ``demos``, reference map only) starts that fraction of the episodes from a
 state along a demonstration (a reset curriculum, Salimans & Chen 2018).
+
+Workers (``parallel=ParallelConfig(workers=N)``; docs/scale.md): synchronous data-parallel PPO
+(DD-PPO, Wijmans et al. 2020), since the update, not the env, is most of the time. Each
+:class:`PPOWorker` ``r`` of ``N`` holds worlds ``[r W / N, (r + 1) W / N)`` of the run's ``W`` (they
+draw what those worlds draw in one process), a replica of the policy and of Adam, its own
+:class:`torch.Generator` (seeded from ``(seed, r)``, :func:`worker_seed`) and its own
+:class:`ReturnScale`. It collects its rollout (``n_steps x 2 W / N`` slots) and its advantages; in
+the update every minibatch is ``minibatch_size / N`` samples of each worker (its own permutation),
+the gradients are averaged across the workers (:class:`~narrowpass.rl.data_parallel.GradientAverage`,
+one all-reduce per minibatch), then clipped and applied by Adam identically on every replica, so the
+replicas stay equal. ``N = 1`` is the one learner in this process, as before workers existed. A
+changed ``N`` changes the result (the minibatches' advantage normalization, the return scales and
+the random streams are per worker), so a run resumes only with its own ``N``; the backend (local
+processes or Ray actors, :mod:`narrowpass.core.parallel`) and the cluster's address do not. The
+driver (this process) makes one call per update per worker and writes the curve, TensorBoard,
+the progress bar and the checkpoints. It keeps the state after each update in memory (the policy,
+Adam and every worker's own state); a worker that dies (killed, out of memory, its node lost)
+costs the update under way: the driver stops the others, starts fresh workers from that state and
+re-runs the update, which gives the parameters of an uninterrupted run (tested); after
+:data:`MAX_RESTARTS` restarts for one update it writes the checkpoint and raises
+:class:`~narrowpass.core.errors.WorkerError`. Discriminator rewards (GAIL, AIRL) train with one worker.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -78,8 +103,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from narrowpass.core.errors import ConfigError, Interrupted
+from narrowpass.core.errors import ConfigError, Interrupted, WorkerError, check_number
 from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
+from narrowpass.core.parallel import ActorGroup, LocalBackend, ParallelConfig, free_port, make_backend, node_address
 from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.irl.checkpoint import load_checkpoint
 from narrowpass.rl import torch_threads
@@ -91,8 +117,10 @@ from narrowpass.rl.config import (
     MapMix,
     MaskedPolicyConfig,
 )
-from narrowpass.rl.map_mix import MapMixVecEnv, world_reward_wrapper
+from narrowpass.rl.data_parallel import GradientAverage
+from narrowpass.rl.map_mix import MapMixVecEnv, WorldRewards
 from narrowpass.rl.masked_policy import (
+    ChannelsLastImages,
     MaskedPolicy,
     load_masked_policy,
     masked_entropy,
@@ -178,12 +206,15 @@ RewardHookFactory = Callable[[FastPPOConfig, RobotSlotVecEnv], RewardHook]
 :meth:`narrowpass.rl.gail.GAILReward.for_training`)."""
 
 
-def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | None = None
-                      ) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv, RewardHook | None]:
+def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | None = None, first_world: int = 0,
+                      num_worlds: int | None = None) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv, RewardHook | None]:
     """``(env with the reward wrappers, the RobotSlotVecEnv or MapMixVecEnv under them, the reward
-    hook)``; across maps (``maps="mix"``) each world carries its own reward wrappers, so both envs
+    hook)``; across maps (``maps="mix"``) the env prices the run's reward itself (``WorldRewards``), so both envs
     are the same. ``reward_hook`` makes the hook that prices the steps of ``reward="gail"`` or
-    ``"airl"`` on the training world's map and simulator (``None`` for the other rewards)."""
+    ``"airl"`` on the training world's map and simulator (``None`` for the other rewards).
+    ``first_world``, ``num_worlds``: a worker's share of the run's worlds, ``num_worlds`` of them from
+    ``first_world`` on (default: all ``config.num_worlds``), which draw what those worlds of the whole
+    run's env draw."""
     if config.goal_bonus == "auto":
         raise ConfigError("goal_bonus", "'auto' is calibrated before training: pass prepared_config(config)[0]")
     if (config.reward in ADVERSARIAL_REWARDS) != (reward_hook is not None):
@@ -193,15 +224,17 @@ def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | No
             f"takes no reward_hook (only {' and '.join(map(repr, ADVERSARIAL_REWARDS))} do)"))
     sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty, progress=config.straight_progress),
                            view_pixels=config.policy.view_pixels, max_steps=config.max_steps)
+    num_worlds = config.num_worlds if num_worlds is None else num_worlds
     if config.maps == "mix":
-        wrap = world_reward_wrapper(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping,
-                                    config.time_penalty)
-        mixed = MapMixVecEnv(config.map_mix, sim_config, config.num_worlds, config.seed, config.policy.guidance, wrap)
+        rewards = WorldRewards(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping,
+                               config.time_penalty)
+        mixed = MapMixVecEnv(config.map_mix, sim_config, num_worlds, config.seed, config.policy.guidance, rewards,
+                             first_world=first_world)
         return mixed, mixed, None
     reset_states = demonstration_reset_states(config.demos, sim_config) if config.demo_resets else None
-    base = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config, num_worlds=config.num_worlds,
+    base = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config, num_worlds=num_worlds,
                            seed=config.seed, guidance=config.policy.guidance, reset_states=reset_states,
-                           reset_state_prob=config.demo_resets)
+                           reset_state_prob=config.demo_resets, first_world=first_world)
     env: VecEnv = base
     hook = reward_hook(config, base) if reward_hook is not None else None
     if config.reward != "hand":
@@ -338,23 +371,53 @@ def _obs_tensors(obs: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor
     return torch.from_numpy(obs["image"]), torch.from_numpy(obs["goal"])
 
 
-def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True, command: str = "",
-                   threads: int | None = 1, reward_hook: RewardHookFactory | None = None) -> Path:
-    """Train (or resume) a masked policy with the fast learner; returns ``<out>/policy.pt``.
+MAX_RESTARTS = 3
+"""How many times the workers are started afresh for one update before the run gives up (WorkerError)."""
+KILL_WORKER_ONCE = "NARROWPASS_TEST_KILL_WORKER"
+"""Fault injection, for the tests of fault tolerance only: ``RANK:STEPS:MARKER`` makes worker ``RANK``
+of a run with ``workers > 1`` kill its own process with SIGKILL in the update that starts at ``STEPS``
+agent steps, after its rollout, if it can create the file ``MARKER`` (so once: its replacement finds it)."""
+SHARE_KEYS = ("generator", "env", "scale", "robot_return", "discriminator")
+"""A worker's own part of a training state (the policy and Adam are every worker's)."""
 
-    ``threads``: torch intra-op threads during training (1: the one-core figure of
-    ``benchmarks/ppo_throughput.py``; ``None`` leaves the setting alone). The caller's torch
-    thread count and random state are given back. ``reward_hook``: for ``reward="gail"`` or
-    ``"airl"``, the factory of its discriminator (:data:`RewardHookFactory`). Ctrl-C writes a
-    checkpoint at the end of the update under way and raises :class:`~narrowpass.core.errors.Interrupted`
-    (module docstring).
-    """
-    if config.goal_bonus == "auto":
-        config = prepared_config(config)[0]
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    state_path = out / "state.pt"
-    with torch_threads(threads), DeferredInterrupt() as interrupt:
+
+def check_workers(config: FastPPOConfig, workers: int, reward_hook: RewardHookFactory | None = None) -> None:
+    """Raise :class:`ConfigError` on ``workers`` unless ``workers`` workers can share the run of ``config``:
+    they divide its worlds and its minibatch evenly, and no discriminator learns alongside (its update sees
+    the whole rollout, in the learner's process)."""
+    check_number("workers", workers, positive=True, integer=True)
+    if workers == 1:
+        return
+    if config.reward in ADVERSARIAL_REWARDS or reward_hook is not None:
+        raise ConfigError("workers", f"reward={config.reward!r} learns its discriminator on the whole rollout in one "
+                                     "process: train it with one worker")
+    for name, value in (("num_worlds", config.num_worlds), ("minibatch_size", config.minibatch_size)):
+        if value % workers:
+            raise ConfigError("workers", f"{workers} workers share {name}={value} evenly only if they divide it")
+
+
+def worker_seed(seed: int, rank: int) -> int:
+    """The seed of worker ``rank``'s random stream (actions, minibatch order) in a run of several workers."""
+    return int(np.random.SeedSequence([seed, rank]).generate_state(1)[0])
+
+
+class PPOWorker:
+    """One worker of a run: worlds ``[rank W / N, (rank + 1) W / N)`` of its ``W`` worlds, a replica of
+    the policy and of Adam, its own random stream, return scale and reward hook (module docstring,
+    "Workers"). With ``workers=1`` it is the whole run, in the learner's process, seeded as always.
+
+    ``threads``: torch intra-op threads of this worker's process (``None``: leave them). ``state``: a
+    :meth:`state` to go on from (read from ``state_file``, named in errors). :meth:`update` collects a
+    rollout and makes one PPO update on it; with ``workers > 1`` the gradients are averaged across the
+    workers (:meth:`connect` first)."""
+
+    def __init__(self, config: FastPPOConfig, rank: int = 0, workers: int = 1,
+                 reward_hook: RewardHookFactory | None = None, threads: int | None = None, state: dict | None = None,
+                 state_file: str = "") -> None:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        check_workers(config, workers, reward_hook)
+        self.config, self.rank, self.workers = config, rank, workers
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(config.seed)
             policy = MaskedPolicy(config.policy)
@@ -366,22 +429,38 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                 raise ConfigError("init_policy", f"{config.init_policy} is a {start.config}, not the {policy.config} "
                                                  "this run trains")
             policy.load_state_dict(start.state_dict())
-        env, base, hook = make_training_env(config, reward_hook)
+        self.policy = policy
+        share = config.num_worlds // workers
+        self.env, self.base, self.hook = make_training_env(config, reward_hook, first_world=rank * share, num_worlds=share)
+        self.velocities = torch.tensor(config.policy.actions.velocities, dtype=torch.float32)
+        self.optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5, fused=True)  # one kernel per step
+        self.generator = torch.Generator().manual_seed(config.seed if workers == 1 else worker_seed(config.seed, rank))
+        self.scale = ReturnScale(self.base.num_envs, config.gamma) if config.normalize_reward else None
+        self.robot_return = np.zeros(self.base.num_envs)  # each slot's return so far under the training reward (logged)
+        self.gradients: GradientAverage | None = None
+        self.obs = self.env.reset() if state is None else self.set_state(state, state_file)
+
+    def rendezvous(self) -> tuple[str, int]:
+        """``(host, port)`` where rank 0 waits for the others: its node's address and a free port there."""
+        host = node_address()
+        return host, free_port(host)
+
+    def connect(self, host: str, port: int) -> None:
+        """Join the gradient averaging of the run's workers at rank 0's ``host:port``."""
+        self.gradients = GradientAverage(host, port, self.rank, self.workers, node_address())
+
+    def update(self, steps: int, keep_state: bool = False) -> dict:
+        """A rollout of ``n_steps`` steps of this worker's slots and one PPO update on it; ``steps``: the
+        run's agent steps before it. Returns ``episodes`` (``(step, slot, curve row)`` of the episodes that
+        ended, the slot in the run's numbering), ``returns_done`` (their robots' returns), ``stats`` (per
+        minibatch: policy and value loss, entropy, approximate KL), ``hook_stats``, ``rollout_s`` and, with
+        ``keep_state``, ``state`` (:meth:`state`; the policy and Adam from rank 0 only: the replicas are equal)."""
+        config, policy, generator, base, env = self.config, self.policy, self.generator, self.base, self.env
         actions = config.policy.actions
-        velocities = torch.tensor(actions.velocities, dtype=torch.float32)
-        optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr, eps=1e-5)
-        generator = torch.Generator().manual_seed(config.seed)
-        scale = ReturnScale(base.num_envs, config.gamma) if config.normalize_reward else None
-        curve: list[dict] = []
-        steps = 0
-        robot_return = np.zeros(base.num_envs)  # each slot's return so far under the training reward (logged)
-        if state_path.exists():
-            steps, obs = _restore(state_path, config, policy, optimizer, generator, base, scale, curve, hook,
-                                  robot_return)
-        else:
-            obs = env.reset()
         n, t_len = base.num_envs, config.n_steps
+        n_run, first_slot = 2 * config.num_worlds, 2 * base.first_world
         p = config.policy.view_pixels
+        t0 = time.perf_counter()
         buf_img = torch.zeros((t_len, n, 4, p, p), dtype=torch.uint8)
         buf_goal = torch.zeros((t_len, n, config.policy.goal_size))
         buf_mask = torch.ones((t_len, n, actions.size), dtype=torch.bool)
@@ -394,137 +473,287 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
         buf_done = torch.zeros((t_len, n))
         buf_live = torch.zeros((t_len, n), dtype=torch.bool)
         batch = t_len * n
+        episodes: list[tuple[int, int, dict]] = []
+        obs = self.obs
+        policy.eval()
+        for t in range(t_len):
+            img, goal = _obs_tensors(obs)
+            mask = (torch.from_numpy(base.action_masks(actions, config.policy.mask_rule))
+                    if config.valid_actions_only else None)
+            live = torch.from_numpy(base.live)
+            with torch.no_grad():
+                logits, value = policy(img, goal)
+                logp_all = masked_log_probs(logits, mask)
+                a = torch.multinomial(logp_all.exp(), 1, generator=generator).squeeze(1)
+            buf_img[t], buf_goal[t], buf_act[t], buf_val[t], buf_live[t] = img, goal, a, value, live
+            buf_logp[t] = logp_all.gather(1, a[:, None]).squeeze(1)
+            if mask is not None:
+                buf_mask[t] = mask
+            obs, rewards, dones, infos = env.step(self.velocities[a].numpy())
+            raw_rew[t] = rewards
+            bootstrap[t] = 0.0
+            truncated = [k for k, info in enumerate(infos) if info.get("TimeLimit.truncated")]
+            if truncated:  # bootstrap the cut-off episodes from their last observation
+                last = {key: np.stack([infos[k]["terminal_observation"][key] for k in truncated]) for key in obs}
+                with torch.no_grad():
+                    _, v_last = policy(*_obs_tensors(last))
+                bootstrap[t, truncated] = config.gamma * v_last.numpy()
+            buf_done[t] = torch.from_numpy(dones.astype(np.float32))
+            for k in range(0, n, 2):
+                ep = infos[k].get("episode")
+                if ep is not None:
+                    episodes.append((t, first_slot + k, {
+                        "steps": steps + (t + 1) * n_run, "success": ep["success"], "reached": ep["reached"],
+                        "scenario": ep["scenario"], "length": ep["l"],
+                        "refused": ep["refused"] + infos[k + 1]["episode"]["refused"],
+                        **({"map": ep["map"]} if "map" in ep else {}),
+                        **({"demo_start": True} if ep.get("demo_start") else {})}))
+        self.obs = obs
+        hook_stats: dict = {}
+        if self.hook is not None:  # e.g. a discriminator's update on this rollout, and its rewards
+            extra, hook_stats = self.hook.relabel(Rollout(buf_logp.numpy(), buf_live.numpy(), policy))
+            if extra is not None:
+                raw_rew += extra
+        returns_done: list[float] = []
+        for t in range(t_len):  # in step order, as the running return scale needs
+            ended = buf_done[t].numpy().astype(bool)
+            r = self.scale(raw_rew[t], ended) if self.scale is not None else raw_rew[t]
+            buf_rew[t] = torch.from_numpy((r + bootstrap[t]).astype(np.float32))
+            self.robot_return += raw_rew[t]
+            returns_done += self.robot_return[ended].tolist()
+            self.robot_return[ended] = 0.0
+        with torch.no_grad():
+            _, next_value = policy(*_obs_tensors(obs))
+        advantages = gae(buf_rew.T, buf_val.T, buf_done.T, next_value, config.gamma, config.gae_lambda).T
+        returns = advantages + buf_val
+        t_rollout = time.perf_counter() - t0
+        self._die_if_told(steps)
+
+        policy.train()
+        b_img = ChannelsLastImages(buf_img.reshape(batch, 4, p, p))  # the layout update_forward reads fastest
+        flat = [x.reshape(batch, *x.shape[2:]) for x in (buf_goal, buf_mask, buf_act, buf_logp, advantages, returns,
+                                                            buf_live)]
+        minibatch = config.minibatch_size // self.workers  # this worker's share of each minibatch
+        warmup = steps < config.critic_warmup
+        stats = []
+        for _ in range(config.n_epochs):
+            perm = torch.randperm(batch, generator=generator)
+            for start in range(0, batch, minibatch):
+                idx = perm[start:start + minibatch]
+                goal, mask, act, logp, adv, ret, live = (x.index_select(0, idx) for x in flat)  # whole rows at once
+                # a started policy meets an untrained critic: during warm-up the value head learns alone
+                logits, value = policy.update_forward(b_img.take(idx), goal, detach_critic=warmup)
+                logp_all = masked_log_probs(logits, mask if config.valid_actions_only else None)
+                terms = ppo_loss(logp_all, act, logp, normalized_advantages(adv, live), live, value, ret,
+                                 config.clip_range, config.vf_coef, config.ent_coef)
+                loss = config.vf_coef * terms.value if warmup else terms.total
+                self.optimizer.zero_grad()
+                loss.backward()
+                if self.gradients is not None:
+                    self.gradients.average(policy.parameters())
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), config.max_grad_norm)
+                self.optimizer.step()
+                stats.append((float(terms.policy.detach()), float(terms.value.detach()),
+                              float(terms.entropy.detach()), float(terms.approx_kl)))
+        return {"episodes": episodes, "returns_done": returns_done, "stats": stats, "hook_stats": hook_stats,
+                "rollout_s": t_rollout, "state": self.state(model=self.rank == 0) if keep_state else None}
+
+    def _die_if_told(self, steps: int) -> None:
+        """:data:`KILL_WORKER_ONCE` (tests of fault tolerance; never the learner's own process)."""
+        told = os.environ.get(KILL_WORKER_ONCE, "")
+        if self.workers == 1 or not told:
+            return
+        rank, at, marker = told.split(":", 2)
+        if int(rank) == self.rank and int(at) == steps:
+            try:
+                os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            except FileExistsError:
+                return
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    def state(self, model: bool = True) -> dict:
+        """Everything this worker's next update depends on (tensors, numbers and strings): its random
+        generator, worlds, return scale, robots' running returns and reward hook; with ``model`` the
+        policy and Adam too. The tensors are this worker's own: copy them to keep them past its next update."""
+        st: dict = {"generator": self.generator.get_state(), "env": _tensor_state(self.base.state()),
+                    "scale": json.dumps(self.scale.state() if self.scale else None),
+                    "robot_return": json.dumps(self.robot_return.tolist())}
+        if self.hook is not None:
+            st["discriminator"] = self.hook.state()
+        if model:
+            st.update(policy=self.policy.state_dict(), optimizer=self.optimizer.state_dict())
+        return st
+
+    def set_state(self, st: dict, state_file: str = "") -> dict[str, np.ndarray]:
+        """Restore a :meth:`state` (with the policy and Adam); returns the observation it was taken at.
+        A state that does not fit raises :class:`TrainingStateError` naming ``state_file``."""
+        try:
+            self.policy.load_state_dict(st["policy"])
+            self.optimizer.load_state_dict(st["optimizer"])
+            self.generator.set_state(st["generator"])
+            if self.scale is not None:
+                self.scale.set_state(json.loads(st["scale"]))
+            if self.hook is not None:
+                self.hook.set_state(st["discriminator"])
+            running = json.loads(st.get("robot_return", "null"))  # a state written before it was kept: from 0
+            if running is not None:
+                self.robot_return[:] = running
+            self.obs = self.base.set_state({k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in st["env"].items()})
+            return self.obs
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise TrainingStateError(f"{state_file}: a damaged fast-PPO training state ({type(exc).__name__}: "
+                                     f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
+
+    def write_outputs(self, out: str, meta: dict) -> None:
+        """What the reward hook leaves in ``out`` besides the policy (e.g. AIRL's reward.pt)."""
+        if self.hook is not None:
+            self.hook.write_outputs(Path(out), meta)
+
+    def close(self) -> None:
+        if self.gradients is not None:
+            self.gradients.close()
+            self.gradients = None
+
+
+def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True, command: str = "",
+                   threads: int | None = 1, reward_hook: RewardHookFactory | None = None,
+                   parallel: ParallelConfig | None = None) -> Path:
+    """Train (or resume) a masked policy with the fast learner; returns ``<out>/policy.pt``.
+
+    ``threads``: torch intra-op threads during training, per worker (1: the one-core figure of
+    ``benchmarks/ppo_throughput.py``; ``None`` leaves the setting alone). The caller's torch
+    thread count and random state are given back. ``reward_hook``: for ``reward="gail"`` or
+    ``"airl"``, the factory of its discriminator (:data:`RewardHookFactory`). ``parallel``: the
+    workers (module docstring, "Workers": ``workers=1``, the default, trains in this process; more
+    run as local processes or Ray actors, ``backend`` and ``address`` do not change the result).
+    Ctrl-C writes a checkpoint at the end of the update under way and raises
+    :class:`~narrowpass.core.errors.Interrupted` (module docstring).
+    """
+    parallel = parallel or ParallelConfig()
+    workers = parallel.workers
+    if config.goal_bonus == "auto":
+        config = prepared_config(config)[0]
+    check_workers(config, workers, reward_hook)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "state.pt"
+    with torch_threads(threads), DeferredInterrupt() as interrupt:
+        restored = _read_state(state_path, config, workers, reward_hook is not None) if state_path.exists() else None
+        steps, curve, kept = restored if restored is not None else (0, [], None)
+        backend = LocalBackend(1) if workers == 1 else make_backend(parallel.backend, workers, parallel.address)
+
+        def start(states: list[dict] | None) -> ActorGroup:
+            """The workers, from ``states`` (one per worker) or afresh, their gradient averaging joined."""
+            group = backend.actors(PPOWorker, [(config, r, workers, reward_hook, None if workers == 1 else threads,
+                                                None if states is None else states[r], str(state_path))
+                                               for r in range(workers)])
+            if workers > 1:
+                host, port = group.call_all("rendezvous")[0]  # rank 0's
+                group.call_all("connect", [(host, port)] * workers)
+            return group
+
+        group: ActorGroup | None = None
+        batch = config.n_steps * 2 * config.num_worlds
         next_save = (steps // config.checkpoint_every + 1) * config.checkpoint_every
         saved_at = steps if state_path.exists() else -1
+
+        def states() -> list[dict]:
+            """Every worker's state now (with one worker, asked; with more, the one kept after the last update)."""
+            return group.call_all("state") if workers == 1 else kept
 
         def checkpoint() -> None:
             """state.pt, then curve.json, policy.pt and what the reward hook leaves (e.g. AIRL's reward.pt)."""
             nonlocal saved_at
             if saved_at != steps:
-                _save(state_path, config, policy, optimizer, generator, base, scale, curve, steps, hook, robot_return)
+                _save(state_path, config, states(), curve, steps)
                 saved_at = steps
             write_outputs()
 
         def write_outputs() -> None:
             atomic_write_bytes(out / "curve.json", json.dumps(curve).encode())
-            meta = {"command": command, "config": asdict(config), "num_timesteps": steps}
+            meta = {"command": command, "config": asdict(config), "num_timesteps": steps, "workers": workers}
+            with torch.random.fork_rng(devices=[]):
+                policy = MaskedPolicy(config.policy)
+            policy.load_state_dict(states()[0]["policy"])
             save_masked_policy(out / "policy.pt", policy.eval(), {**meta, "algo": "fast-ppo"})
-            if hook is not None:
-                hook.write_outputs(out, meta)
+            if reward_hook is not None:
+                group.call_all("write_outputs", [(str(out), meta)] * workers)
 
-        bar = tqdm(total=config.total_timesteps, initial=min(steps, config.total_timesteps), unit="step",
-                   desc="fast PPO", disable=not progress, smoothing=0.05)
-        scalars = ScalarLog(tensorboard_folder(out))  # the curve's numbers, live: tensorboard --logdir <out>
+        def update() -> tuple[list[dict], int]:
+            """Every worker's :meth:`PPOWorker.update`, and how many times the workers were restarted for it:
+            a lost worker costs the update under way, re-run from the state before it."""
+            nonlocal group
+            for restarts in range(MAX_RESTARTS + 1):
+                try:
+                    if group is None:
+                        group = start(_with_model(kept))
+                    return group.call_all("update", [(steps, workers > 1)] * workers), restarts
+                except WorkerError as exc:
+                    if workers == 1:
+                        raise
+                    group = None  # stopped by the error
+                    if restarts == MAX_RESTARTS:
+                        checkpoint()
+                        raise WorkerError(f"{exc}; the workers were restarted {MAX_RESTARTS} times for the update from "
+                                          f"{steps:,} agent steps, each time in vain: checkpoint {state_path}") from exc
+                    tqdm.write(f"fast PPO: {exc}; restarting the {workers} workers from the state at {steps:,} agent "
+                               "steps", file=sys.stderr)
+            raise AssertionError("unreachable")
+
         try:
-            while steps < config.total_timesteps:
-                if interrupt.requested:  # at the start or between two updates: a state that resumes exactly
-                    checkpoint()
-                    raise Interrupted(f"stopped at {steps:,} of {config.total_timesteps:,} agent steps, "
-                                      f"checkpoint {state_path}")
-                t0 = time.perf_counter()
-                policy.eval()
-                for t in range(t_len):
-                    img, goal = _obs_tensors(obs)
-                    mask = (torch.from_numpy(base.action_masks(actions, config.policy.mask_rule))
-                            if config.valid_actions_only else None)
-                    live = torch.from_numpy(base.live)
-                    with torch.no_grad():
-                        logits, value = policy(img, goal)
-                        logp_all = masked_log_probs(logits, mask)
-                        a = torch.multinomial(logp_all.exp(), 1, generator=generator).squeeze(1)
-                    buf_img[t], buf_goal[t], buf_act[t], buf_val[t], buf_live[t] = img, goal, a, value, live
-                    buf_logp[t] = logp_all.gather(1, a[:, None]).squeeze(1)
-                    if mask is not None:
-                        buf_mask[t] = mask
-                    obs, rewards, dones, infos = env.step(velocities[a].numpy())
-                    raw_rew[t] = rewards
-                    bootstrap[t] = 0.0
-                    truncated = [k for k, info in enumerate(infos) if info.get("TimeLimit.truncated")]
-                    if truncated:  # bootstrap the cut-off episodes from their last observation
-                        last = {key: np.stack([infos[k]["terminal_observation"][key] for k in truncated]) for key in obs}
-                        with torch.no_grad():
-                            _, v_last = policy(*_obs_tensors(last))
-                        bootstrap[t, truncated] = config.gamma * v_last.numpy()
-                    buf_done[t] = torch.from_numpy(dones.astype(np.float32))
-                    for k in range(0, n, 2):
-                        ep = infos[k].get("episode")
-                        if ep is not None:
-                            curve.append({"steps": steps + (t + 1) * n, "success": ep["success"], "reached": ep["reached"],
-                                          "scenario": ep["scenario"], "length": ep["l"],
-                                          "refused": ep["refused"] + infos[k + 1]["episode"]["refused"],
-                                          **({"map": ep["map"]} if "map" in ep else {}),
-                                          **({"demo_start": True} if ep.get("demo_start") else {})})
-                hook_stats: dict = {}
-                if hook is not None:  # e.g. a discriminator's update on this rollout, and its rewards
-                    extra, hook_stats = hook.relabel(Rollout(buf_logp.numpy(), buf_live.numpy(), policy))
-                    if extra is not None:
-                        raw_rew += extra
-                returns_done: list[float] = []
-                for t in range(t_len):  # in step order, as the running return scale needs
-                    ended = buf_done[t].numpy().astype(bool)
-                    r = scale(raw_rew[t], ended) if scale is not None else raw_rew[t]
-                    buf_rew[t] = torch.from_numpy((r + bootstrap[t]).astype(np.float32))
-                    robot_return += raw_rew[t]
-                    returns_done += robot_return[ended].tolist()
-                    robot_return[ended] = 0.0
-                with torch.no_grad():
-                    _, next_value = policy(*_obs_tensors(obs))
-                advantages = gae(buf_rew.T, buf_val.T, buf_done.T, next_value, config.gamma, config.gae_lambda).T
-                returns = advantages + buf_val
-                t_rollout = time.perf_counter() - t0
-
-                policy.train()
-                flat = [x.reshape(batch, *x.shape[2:]) for x in (buf_img, buf_goal, buf_mask, buf_act, buf_logp, advantages,
-                                                                    returns, buf_live)]
-                b_img, b_goal, b_mask, b_act, b_logp, b_adv, b_ret, b_live = flat
-                stats = []
-                for _ in range(config.n_epochs):
-                    perm = torch.randperm(batch, generator=generator)
-                    for start in range(0, batch, config.minibatch_size):
-                        idx = perm[start:start + config.minibatch_size]
-                        warmup = steps < config.critic_warmup
-                        h = policy.trunk(b_img[idx], b_goal[idx])
-                        logits = policy.actor(h)
-                        value = policy.critic(h.detach() if warmup else h).squeeze(-1)
-                        logp_all = masked_log_probs(logits, b_mask[idx] if config.valid_actions_only else None)
-                        live = b_live[idx]
-                        terms = ppo_loss(logp_all, b_act[idx], b_logp[idx], normalized_advantages(b_adv[idx], live), live,
-                                         value, b_ret[idx], config.clip_range, config.vf_coef, config.ent_coef)
-                        # a started policy meets an untrained critic: fit the value head alone first
-                        loss = config.vf_coef * terms.value if warmup else terms.total
-                        optimizer.zero_grad()
-                        loss.backward()
-                        torch.nn.utils.clip_grad_norm_(policy.parameters(), config.max_grad_norm)
-                        optimizer.step()
-                        stats.append((float(terms.policy.detach()), float(terms.value.detach()),
-                                      float(terms.entropy.detach()), float(terms.approx_kl)))
-                steps += batch
-                elapsed = time.perf_counter() - t0
-                recent = [c for c in curve if "success" in c and not c.get("demo_start")][-100:]  # fresh problems
-                s = np.mean(stats, axis=0)
-                curve.append({"update_steps": steps, "policy_loss": float(s[0]), "value_loss": float(s[1]),
-                              "entropy": float(s[2]), "approx_kl": float(s[3]), "steps_per_s": batch / elapsed,
-                              "rollout_fraction": t_rollout / elapsed,
-                              "robot_return": float(np.mean(returns_done)) if returns_done else None, **hook_stats})
-                scalars.add("loss", {k: curve[-1][f"{k}_loss"] for k in ("policy", "value")} |
-                            {k: curve[-1][k] for k in ("entropy", "approx_kl")}, steps)
-                scalars.add("time", {"steps_per_s": batch / elapsed, "rollout_fraction": t_rollout / elapsed}, steps)
-                scalars.add("train", {"robot_return": curve[-1]["robot_return"]}, steps)
-                scalars.add("reward", hook_stats, steps)
-                if recent:  # the last 100 episodes from fresh problems
-                    scalars.add("train", {k: float(np.mean([c[k] for c in recent]))
-                                          for k in ("success", "reached", "refused", "length")}, steps)
-                bar.update(min(batch, config.total_timesteps - bar.n))
-                if recent:
-                    bar.set_postfix(success=f"{np.mean([c['success'] for c in recent]):.2f}",
-                                    refused=f"{np.mean([c['refused'] for c in recent]):.1f}", sps=f"{batch / elapsed:.0f}")
-                if steps >= next_save or steps >= config.total_timesteps:
-                    checkpoint()  # the policy so far, to evaluate while training goes on
-                    next_save = (steps // config.checkpoint_every + 1) * config.checkpoint_every
+            group = start(kept)
+            if workers > 1 and kept is None:  # the state a restart after a lost worker goes on from
+                kept = group.call_all("state")
+            bar = tqdm(total=config.total_timesteps, initial=min(steps, config.total_timesteps), unit="step",
+                       desc="fast PPO", disable=not progress, smoothing=0.05)
+            scalars = ScalarLog(tensorboard_folder(out))  # the curve's numbers, live: tensorboard --logdir <out>
+            try:
+                while steps < config.total_timesteps:
+                    if interrupt.requested:  # at the start or between two updates: a state that resumes exactly
+                        checkpoint()
+                        raise Interrupted(f"stopped at {steps:,} of {config.total_timesteps:,} agent steps, "
+                                          f"checkpoint {state_path}")
+                    t0 = time.perf_counter()
+                    results, restarts = update()
+                    if workers > 1:
+                        kept = [r["state"] for r in results]
+                    curve.extend(row for _, _, row in sorted((e for r in results for e in r["episodes"]),
+                                                             key=lambda e: e[:2]))  # in step order, then slot order
+                    returns_done = [x for r in results for x in r["returns_done"]]
+                    t_rollout = float(np.mean([r["rollout_s"] for r in results]))
+                    steps += batch
+                    elapsed = time.perf_counter() - t0
+                    recent = [c for c in curve if "success" in c and not c.get("demo_start")][-100:]  # fresh problems
+                    s = np.mean([x for r in results for x in r["stats"]], axis=0)
+                    hook_stats = results[0]["hook_stats"]
+                    curve.append({"update_steps": steps, "policy_loss": float(s[0]), "value_loss": float(s[1]),
+                                  "entropy": float(s[2]), "approx_kl": float(s[3]), "steps_per_s": batch / elapsed,
+                                  "rollout_fraction": t_rollout / elapsed,
+                                  "robot_return": float(np.mean(returns_done)) if returns_done else None, "workers": workers,
+                                  **({"worker_restarts": restarts} if restarts else {}), **hook_stats})
+                    scalars.add("loss", {k: curve[-1][f"{k}_loss"] for k in ("policy", "value")} |
+                                {k: curve[-1][k] for k in ("entropy", "approx_kl")}, steps)
+                    scalars.add("time", {"steps_per_s": batch / elapsed, "rollout_fraction": t_rollout / elapsed}, steps)
+                    scalars.add("train", {"robot_return": curve[-1]["robot_return"]}, steps)
+                    scalars.add("reward", hook_stats, steps)
+                    if recent:  # the last 100 episodes from fresh problems
+                        scalars.add("train", {k: float(np.mean([c[k] for c in recent]))
+                                              for k in ("success", "reached", "refused", "length")}, steps)
+                    bar.update(min(batch, config.total_timesteps - bar.n))
+                    if recent:
+                        bar.set_postfix(success=f"{np.mean([c['success'] for c in recent]):.2f}",
+                                        refused=f"{np.mean([c['refused'] for c in recent]):.1f}", sps=f"{batch / elapsed:.0f}")
+                    if steps >= next_save or steps >= config.total_timesteps:
+                        checkpoint()  # the policy so far, to evaluate while training goes on
+                        next_save = (steps // config.checkpoint_every + 1) * config.checkpoint_every
+                write_outputs()
+            finally:
+                bar.close()
+                scalars.close()
         finally:
-            bar.close()
-            scalars.close()
-        write_outputs()
+            if group is not None:
+                group.close()
+            backend.close()
         return out / "policy.pt"
 
 
@@ -532,24 +761,32 @@ def _tensor_state(d: dict) -> dict:
     return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v for k, v in d.items()}
 
 
-def _save(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: torch.optim.Optimizer,
-          generator: torch.Generator, base: RobotSlotVecEnv | MapMixVecEnv, scale: ReturnScale | None, curve: list,
-          steps: int, hook: RewardHook | None = None, robot_return: np.ndarray | None = None) -> None:
+def _with_model(states: list[dict]) -> list[dict]:
+    """Every worker's state with the policy and Adam of rank 0's (kept after an update: the replicas are equal)."""
+    model = {k: states[0][k] for k in ("policy", "optimizer")}
+    return [{**st, **model} for st in states]
+
+
+def _save(path: Path, config: FastPPOConfig, states: list[dict], curve: list, steps: int) -> None:
+    """The training state: the settings, the policy and Adam, the curve so far, and every worker's own part
+    (:data:`SHARE_KEYS`): at the top level for one worker (the format before workers), in ``shares`` for more."""
     state = {"format": "narrowpass-fast-ppo-state", "version": 1, "config": json.dumps(asdict(config)),
-             "policy": policy.state_dict(), "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
-             "env": _tensor_state(base.state()), "scale": json.dumps(scale.state() if scale else None),
-             "curve": json.dumps(curve), "steps": int(steps),
-             "robot_return": json.dumps(robot_return.tolist() if robot_return is not None else None)}
-    if hook is not None:
-        state["discriminator"] = hook.state()
+             "policy": states[0]["policy"], "optimizer": states[0]["optimizer"], "curve": json.dumps(curve),
+             "steps": int(steps), "workers": len(states)}
+    shares = [{k: st[k] for k in SHARE_KEYS if k in st} for st in states]
+    if len(shares) == 1:
+        state.update(shares[0])
+    else:
+        state["shares"] = shares
     buf = io.BytesIO()
     torch.save(state, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer: torch.optim.Optimizer,
-             generator: torch.Generator, base: RobotSlotVecEnv | MapMixVecEnv, scale: ReturnScale | None,
-             curve: list, hook: RewardHook | None = None, robot_return: np.ndarray | None = None) -> tuple[int, dict]:
+def _read_state(path: Path, config: FastPPOConfig, workers: int, with_hook: bool) -> tuple[int, list, list[dict]]:
+    """``(steps, curve, one state per worker)`` of the training state at ``path``, refused with a
+    :class:`TrainingStateError` naming the file if it is unreadable or not this run's (another config
+    but for ``total_timesteps``, another worker count, no discriminator where the run has one)."""
     st = load_torch_file(path, "fast-PPO training state", TrainingStateError)
     if not isinstance(st, dict) or st.get("format") != "narrowpass-fast-ppo-state" or st.get("version") != 1:
         raise TrainingStateError(f"{path}: not a fast-PPO training state")
@@ -564,22 +801,19 @@ def _restore(path: Path, config: FastPPOConfig, policy: MaskedPolicy, optimizer:
         name = differ[0]
         raise TrainingStateError(f"{path} was trained with {name}={saved.get(name)!r}, not {wanted[name]!r}: use "
                                  f"another --out, or the same settings", field=name)
-    if hook is not None and "discriminator" not in st:
+    trained_with = st.get("workers", 1)  # a state written before workers: one
+    if trained_with != workers:
+        raise TrainingStateError(f"{path} was trained with {trained_with} worker(s), not {workers}: the worker count "
+                                 f"changes the result; use --workers {trained_with}, or another --out", field="workers")
+    shares = st.get("shares", [st])
+    if with_hook and not all("discriminator" in share for share in shares):
         raise TrainingStateError(f"{path}: holds no {config.reward.upper()} discriminator")
     try:
-        policy.load_state_dict(st["policy"])
-        optimizer.load_state_dict(st["optimizer"])
-        generator.set_state(st["generator"])
-        if scale is not None:
-            scale.set_state(json.loads(st["scale"]))
-        if hook is not None:
-            hook.set_state(st["discriminator"])
-        curve.extend(json.loads(st["curve"]))
-        running = json.loads(st.get("robot_return", "null"))  # a state written before it was kept: from 0
-        if robot_return is not None and running is not None:
-            robot_return[:] = running
-        obs = base.set_state({k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in st["env"].items()})
-        return int(st["steps"]), obs
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        states = [{"policy": st["policy"], "optimizer": st["optimizer"], **{k: s[k] for k in SHARE_KEYS if k in s}}
+                  for s in shares]
+        if len(states) != workers:
+            raise ValueError(f"{len(states)} workers' states for {workers} workers")
+        return int(st["steps"]), json.loads(st["curve"]), states
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise TrainingStateError(f"{path}: a damaged fast-PPO training state ({type(exc).__name__}: "
                                  f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc

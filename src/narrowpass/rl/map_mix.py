@@ -1,47 +1,67 @@
 """Training across maps: a ``VecEnv`` whose worlds each hold their own map, redrawn every few episodes.
 
-:class:`MapMixVecEnv` keeps ``num_worlds`` one-world :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv` s
-side by side (slot ``2 w + i`` is robot ``i`` of world ``w``, as in one ``RobotSlotVecEnv``), each
-wrapped with the run's reward (:class:`~narrowpass.rl.reward.RewardSwapVecEnv`,
-:class:`~narrowpass.rl.reward.GeodesicShaping`). After every ``episodes_per_map`` episodes a world
-draws its next map from :class:`MapMix` (a map on which no crossing can be drawn, :func:`usable`,
-is passed over): the reference map (with probability
-``reference_fraction``, its ``swap``/``follow`` boxes and its fixed step limit, the protocol of
-the fast-learner benchmarks) or a generated map, ``generate_map(seed)`` for a seed drawn from
-``seeds``, with :class:`~narrowpass.world.scenarios.CrossingScenario` ``swap`` and ``follow`` mixed and
-the step limit scaled to each problem (:func:`~narrowpass.world.scenarios.scaled_step_limit`).
+:class:`MapMixVecEnv` steps ``num_worlds`` two-robot worlds (slot ``2 w + i`` is robot ``i`` of world
+``w``, as in a :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv`), each on its own map, in one simulator
+(:class:`~narrowpass.world.sim.TwoRobotSim` with per-world maps, :meth:`~narrowpass.world.sim.TwoRobotSim.set_map`).
+After every ``episodes_per_map`` episodes a world draws its next map from :class:`MapMix` (a map on
+which no crossing can be drawn, :func:`usable`, is passed over): the reference map (with probability
+``reference_fraction``, its ``swap``/``follow`` boxes and its fixed step limit, the protocol of the
+fast-learner benchmarks) or a generated map, ``generate_map(seed)`` for a seed drawn from ``seeds``,
+with :class:`~narrowpass.world.scenarios.CrossingScenario` ``swap`` and ``follow`` mixed and the step
+limit scaled to each problem (:func:`~narrowpass.world.scenarios.scaled_step_limit`).
 
-Per map, computed once and cached (maps, collision models and guidance fields are shared by all
-worlds that draw the same map): the generated map, its guidance
-:class:`~narrowpass.world.geodesic.GeodesicDistance` (the shaping potential and the guidance input),
-and the reward function. Draws are seeded: world ``w``'s ``k``-th map comes from
-``default_rng([seed, w, k])``, its problems from the world's own seeded stream, so a run is
-reproducible and resumes exactly (:meth:`state`, :meth:`set_state`).
+One step of all worlds is a handful of compiled calls whatever their maps: the simulator's step, the
+geodesic distances of the shaping term and the guidance directions
+(:class:`~narrowpass.world.geodesic.SlotGeodesics`, one guidance field per map), the render, and on
+demand the valid-action masks; Python runs per world only when its episode ends (a new problem, and
+every ``episodes_per_map`` episodes a new map).
 
-Spaces, rewards, info and episodes are those of ``RobotSlotVecEnv`` (``episode["map"]`` names the
-map); :meth:`action_masks` and :attr:`live` concatenate the worlds'.
+Reward (per slot), the run's (:class:`WorldRewards`): the simulator's hand reward, or the expert's true
+cost or the learned IRL reward of the world's step (:func:`~narrowpass.rl.reward.swapped_reward_factory`,
+priced per world on its own map, with ``goal_bonus`` on arrival and ``time_penalty`` while on the way, as
+:class:`~narrowpass.rl.reward.RewardSwapVecEnv` does), plus the potential-based geodesic shaping
+``shaping * (D(s) - D(s'))`` on the world's guidance field (:class:`~narrowpass.rl.reward.GeodesicShaping`'s
+term, ``0`` where ``D`` is not finite; ``info["shaping"]``). ``info["env_reward"]`` is the simulator's
+reward and ``episode["r"]`` its sum over the episode, as in ``RobotSlotVecEnv``.
+
+Per map, computed once and cached (shared by all worlds that draw the same map): the generated map,
+its collision model and its guidance :class:`~narrowpass.world.geodesic.GeodesicDistance` (the shaping
+potential, the guidance input and the crossing sampler's field), and the reward function. Draws are
+seeded: world ``w``'s ``k``-th map comes from ``default_rng([seed, first_world + w, k, 7])``, and its
+problems on that map from ``default_rng([s, 0, e])`` for its ``e``-th episode there, with ``s`` drawn
+from ``SeedSequence([seed, first_world + w, k])`` (an env of worlds ``first_world ...`` draws what
+those worlds of a larger env draw, so rollout workers can each hold a share); a run is reproducible
+and resumes exactly (:meth:`state`, :meth:`set_state`). These are the streams of the per-world
+``RobotSlotVecEnv`` s this env replaced in issue 30, and it steps bit-identically to them (tested).
+
+Spaces, info and episodes are those of ``RobotSlotVecEnv`` (``episode["map"]`` names the map).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from gymnasium import spaces
 
 from narrowpass.core.errors import InvalidStateError, check_number
+from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.maps.builtin import narrow_passage
 from narrowpass.rl.config import REFERENCE, MapMix
-from narrowpass.rl.reward import GeodesicShaping, RewardSwapVecEnv, swapped_reward_factory
-from narrowpass.rl.vec_env import RobotSlotVecEnv, StepReturn, VecEnv
+from narrowpass.rl.reward import swapped_reward_factory
+from narrowpass.rl.vec_env import StepReturn, VecEnv
 from narrowpass.world.generated_maps import generate_map
-from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geodesic import GeodesicDistance, SlotGeodesics, guidance_distance
 from narrowpass.world.geometry import CollisionModel
-from narrowpass.world.scenarios import CrossingScenario, sample_problem
+from narrowpass.world.problems import resolve_map, resolve_scenario
+from narrowpass.world.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
+from narrowpass.world.sim import TwoRobotSim
 
 if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid
+    from narrowpass.rl.reward import RewardFn
     from narrowpass.world.actions import ActionSet
     from narrowpass.world.sim import SimConfig
 
@@ -82,128 +102,256 @@ def usable(map_id: int, config: SimConfig) -> bool:
     return ok
 
 
-class MapMixVecEnv(VecEnv):
-    """``num_worlds`` worlds on maps drawn from ``mix`` (module docstring).
+@dataclass(frozen=True)
+class WorldRewards:
+    """The run's reward on every world (module docstring): ``reward`` ``"hand"`` (the simulator's),
+    ``"true"`` or ``"learned"`` (with ``reward_checkpoint``), its ``goal_bonus`` and ``time_penalty``,
+    and the weight of the geodesic ``shaping`` term (0: none)."""
 
-    ``wrap(venv)`` puts the run's reward wrappers around each world's ``RobotSlotVecEnv``
-    (identity by default); it is called again whenever a world changes map.
-    """
+    reward: str = "hand"
+    reward_checkpoint: str = ""
+    goal_bonus: float = 0.0
+    shaping: float = 0.0
+    time_penalty: float = 0.0
+
+
+@dataclass
+class _MapWorld:
+    """What every world on one map shares: its collision model, guidance field, scenarios and reward."""
+
+    name: str
+    grid: OccupancyGrid
+    model: CollisionModel
+    geodesic: GeodesicDistance
+    scenarios: list[Scenario | CrossingScenario]
+    reference: bool
+    reward_fn: RewardFn | None
+
+
+class MapMixVecEnv(VecEnv):
+    """``num_worlds`` worlds on maps drawn from ``mix``, stepped together (module docstring)."""
 
     def __init__(self, mix: MapMix, config: SimConfig, num_worlds: int = 32, seed: int = 0, guidance: bool = True,
-                 wrap: Callable[[RobotSlotVecEnv], VecEnv] | None = None) -> None:
+                 rewards: WorldRewards | None = None, first_world: int = 0) -> None:
         check_number("num_worlds", num_worlds, positive=True, integer=True)
-        self.mix, self.config, self.num_worlds, self.guidance = mix, config, num_worlds, bool(guidance)
-        self._wrap = wrap or (lambda v: v)
+        check_number("first_world", first_world, nonnegative=True, integer=True)
+        self.mix, self.num_worlds, self.guidance = mix, num_worlds, bool(guidance)
+        self.config = replace(config, absorbing_goal=True)
+        self.rewards = rewards or WorldRewards()
+        self._make_reward: Callable[[CollisionModel, SimConfig], RewardFn] | None = (
+            swapped_reward_factory(self.rewards.reward, self.rewards.reward_checkpoint)
+            if self.rewards.reward != "hand" else None)
+        self.first_world = int(first_world)
         self._seed = int(seed)
+        self._maps: dict[int, _MapWorld] = {}
+        n = 2 * num_worlds
         self.map_of = np.zeros(num_worlds, dtype=np.int64)
         self.maps_drawn = np.zeros(num_worlds, dtype=np.int64)  # per world: maps drawn so far
         self.episodes_on_map = np.zeros(num_worlds, dtype=np.int64)
-        self.worlds: list[RobotSlotVecEnv] = []
-        self.wrapped: list[VecEnv] = []
+        self._problem_seed = np.zeros(num_worlds, dtype=np.int64)  # seeds the problems of the world's current map
+        self._episode = np.zeros(num_worlds, dtype=np.int64)  # episodes started on the current map
+        self._scenario_of = np.zeros(num_worlds, dtype=np.int64)
+        self._limit = np.zeros(num_worlds, dtype=np.int64)
+        self._ep_return = np.zeros(n)
+        self._ep_len = np.zeros(num_worlds, dtype=np.int64)
+        self._refused = np.zeros(n, dtype=np.int64)
+        self._potential = np.zeros(n)  # D(s) of each slot's position, the shaping term's last potential
+        # the simulator's own limit is only an upper bound: each world's is applied here
+        self.sim = TwoRobotSim(map_grid(REFERENCE), replace(self.config, max_steps=10**9), num_envs=num_worlds)
+        self.geodesics = SlotGeodesics(n)
         for w in range(num_worlds):
-            self._new_map(w, reset=False)
-        self.num_envs = 2 * num_worlds
-        self.observation_space, self.action_space = self.worlds[0].observation_space, self.worlds[0].action_space
-        self._actions = np.zeros((2 * num_worlds, 2))
+            self._draw_map(w, reset=False)
+        self.num_envs = n
+        # the goal distance is bounded by the largest map the mix can draw, which is not known in advance
+        self.observation_space = robot_observation_space(self.config, float("inf"), self.guidance)
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        p = self.config.view_pixels
+        self._images = np.empty((num_worlds, 2, 4, p, p), dtype=np.uint8)
+        self._goal = np.empty((num_worlds, 2, 5 if self.guidance else 3), dtype=np.float32)
+        self._goal3 = np.empty((num_worlds, 2, 3), dtype=np.float32)
+        self._actions = np.zeros((num_worlds, 2, 2))
 
     # --- maps -----------------------------------------------------------------------------------
-    def _build(self, w: int, map_id: int, draw: int) -> None:
-        """World ``w`` on map ``map_id``, its ``draw``-th map (which seeds its problems)."""
-        grid = map_grid(map_id)
-        reference = map_id == REFERENCE
-        config = self.config if reference else replace(self.config, max_steps=10**9)  # the world's own limit
-        world = RobotSlotVecEnv(map="narrow_passage" if reference else grid, scenario=("swap", "follow"), config=config,
-                                num_worlds=1, seed=int(np.random.SeedSequence([self._seed, w, draw]).generate_state(1)[0]),
-                                guidance=self.guidance,
-                                scaled_limit=not reference)
-        world.map_name = grid.name
-        if w < len(self.worlds):
-            self.worlds[w], self.wrapped[w] = world, self._wrap(world)
-        else:
-            self.worlds.append(world)
-            self.wrapped.append(self._wrap(world))
-        self.map_of[w] = map_id
+    def _map(self, map_id: int) -> _MapWorld:
+        world = self._maps.get(map_id)
+        if world is None:
+            reference = map_id == REFERENCE
+            grid, spec = resolve_map("narrow_passage") if reference else (map_grid(map_id), None)
+            cfg = self.config
+            model = CollisionModel(grid, cfg.robot_size, cfg.margin)
+            world = _MapWorld(name=grid.name, grid=grid, model=model, geodesic=guidance_distance(model),
+                              scenarios=[resolve_scenario(s, model, spec) for s in ("swap", "follow")],
+                              reference=reference,
+                              reward_fn=self._make_reward(model, cfg) if self._make_reward is not None else None)
+            if len(self._maps) >= 4 * self.num_worlds:  # forget the maps no world is on
+                in_use = set(self.map_of.tolist())
+                for old in [k for k in self._maps if k not in in_use][: len(self._maps) // 2]:
+                    del self._maps[old]
+            self._maps[map_id] = world
+        return world
 
-    def _new_map(self, w: int, reset: bool = True) -> dict[str, np.ndarray] | None:
-        rng = np.random.default_rng([self._seed, w, int(self.maps_drawn[w]), 7])
+    def _draw_map(self, w: int, reset: bool = True) -> None:
+        """World ``w``'s next map (its ``maps_drawn[w]``-th), and (``reset``) a first problem on it."""
+        k = int(self.maps_drawn[w])
+        rng = np.random.default_rng([self._seed, self.first_world + w, k, 7])
         map_id = self.mix.draw(rng)
         while not usable(map_id, self.config):
             map_id = self.mix.draw(rng)
-        self._build(w, map_id, int(self.maps_drawn[w]))
+        self._put_on_map(w, map_id, k)
         self.maps_drawn[w] += 1
         self.episodes_on_map[w] = 0
-        return self.wrapped[w].reset() if reset else None
+        if reset:
+            self._reset_world(w)
+
+    def _put_on_map(self, w: int, map_id: int, draw: int) -> None:
+        world = self._map(map_id)
+        self.map_of[w] = map_id
+        self._problem_seed[w] = int(np.random.SeedSequence([self._seed, self.first_world + w, draw]).generate_state(1)[0])
+        self._episode[w] = 0
+        self.sim.set_map(w, world.grid)
+
+    def _reset_world(self, w: int) -> None:
+        world = self._maps[int(self.map_of[w])]
+        rng = np.random.default_rng([int(self._problem_seed[w]), 0, int(self._episode[w])])
+        k = int(rng.integers(len(world.scenarios)))
+        self._scenario_of[w] = k
+        starts, goals = sample_problem(world.model, world.scenarios[k], rng, geodesic=world.geodesic)
+        self.sim.reset(starts, goals, env_index=w)
+        self._limit[w] = (self.config.max_steps if world.reference else
+                          scaled_step_limit(world.geodesic(starts, goals), self.config.step_length))
+        self._episode[w] += 1
+        self._ep_return[2 * w: 2 * w + 2] = 0.0
+        self._refused[2 * w: 2 * w + 2] = 0
+        self._ep_len[w] = 0
+        for i in range(2):
+            self.geodesics.set_slot(2 * w + i, world.geodesic, goals[i])
+        self._potential[2 * w: 2 * w + 2] = self.geodesics.distance(starts, slots=np.array([2 * w, 2 * w + 1]))
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        sim = self.sim
+        if self.guidance:
+            sim.observe(self._images, self._goal3)
+            self._goal[..., :3] = self._goal3
+            self._goal[..., 3:] = self.geodesics.guide(sim.positions.reshape(-1, 2)).reshape(self.num_worlds, 2, 2)
+        else:
+            sim.observe(self._images, self._goal)
+        n = self.num_envs
+        return {"image": self._images.reshape(n, *self._images.shape[2:]).copy(),
+                "goal": self._goal.reshape(n, self._goal.shape[-1]).copy()}
 
     # --- VecEnv API -----------------------------------------------------------------------------
     def reset(self) -> dict[str, np.ndarray]:
-        obs = [v.reset() for v in self.wrapped]
-        return {k: np.concatenate([o[k] for o in obs]) for k in obs[0]}
+        for w in range(self.num_worlds):
+            self._reset_world(w)
+        return self._observe()
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 2)
+        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_worlds, 2, 2) * self.config.vmax
 
     def step_wait(self) -> StepReturn:
-        obs, rewards, dones, infos = [], [], [], []
-        for w, venv in enumerate(self.wrapped):
-            venv.step_async(self._actions[2 * w: 2 * w + 2])
-            o, r, d, info = venv.step_wait()
-            if d[0]:
-                for i in info:
-                    i["episode"]["map"] = self.worlds[w].map_name
+        sim, n = self.sim, self.num_envs
+        prev = sim.positions.copy()
+        goals = sim.goals.copy()
+        out = sim.step(self._actions)
+        self._ep_len += 1
+        cut = sim.active.any(axis=1) & (self._ep_len >= self._limit)  # the world's own step limit
+        sim.active[cut] = False
+        env_rewards = out.rewards.reshape(-1).astype(np.float32)
+        self._ep_return += env_rewards
+        self._refused += out.collisions.reshape(-1) != 0
+        positions = sim.positions.copy()
+        at_goal = np.linalg.norm(positions - goals, axis=-1) <= self.config.goal_tolerance
+        rewards = self._swapped_rewards(prev, positions, goals) if self._make_reward is not None else env_rewards
+        shaping = np.zeros(n)
+        if self.rewards.shaping:
+            potential = self.geodesics.distance(positions.reshape(-1, 2))
+            shaping = self.rewards.shaping * (self._potential - potential)
+            shaping = np.where(np.isfinite(shaping), shaping, 0.0)
+            self._potential = potential
+            rewards = (rewards + shaping).astype(np.float32)
+        done_world = sim.done
+        infos: list[dict[str, Any]] = [
+            {"robot": k & 1, "positions": positions[k >> 1], "previous_positions": prev[k >> 1], "goals": goals[k >> 1],
+             "collision": int(out.collisions[k >> 1, k & 1]), "at_goal": bool(at_goal[k >> 1, k & 1]),
+             "env_reward": float(env_rewards[k]), "shaping": float(shaping[k])} for k in range(n)]
+        if done_world.any():
+            last = self._observe()
+            for w in np.flatnonzero(done_world).tolist():
+                world = self._maps[int(self.map_of[w])]
+                episode = {"l": int(self._ep_len[w]), "success": bool(at_goal[w].all()), "reached": int(at_goal[w].sum()),
+                           "scenario": world.scenarios[self._scenario_of[w]].name, "demo_start": False, "map": world.name}
+                for k in (2 * w, 2 * w + 1):
+                    infos[k]["terminal_observation"] = {key: v[k] for key, v in last.items()}
+                    infos[k]["TimeLimit.truncated"] = bool(cut[w] or out.truncated[w].any())
+                    infos[k]["episode"] = {"r": float(self._ep_return[k]), "refused": int(self._refused[k]), **episode}
                 self.episodes_on_map[w] += 1
                 if self.episodes_on_map[w] >= self.mix.episodes_per_map:
-                    o = self._new_map(w)
-            obs.append(o)
-            rewards.append(r)
-            dones.append(d)
-            infos.extend(info)
-        return ({k: np.concatenate([o[k] for o in obs]) for k in obs[0]}, np.concatenate(rewards),
-                np.concatenate(dones), infos)
+                    self._draw_map(w)
+                else:
+                    self._reset_world(w)
+        return self._observe(), rewards, np.repeat(done_world, 2), infos
+
+    def _swapped_rewards(self, prev: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """The swapped-in reward of every slot: each world's function on its own map (module docstring)."""
+        r = np.concatenate([self._maps[int(m)].reward_fn(prev[w:w + 1], positions[w:w + 1], goals[w:w + 1]).reshape(-1)
+                            for w, m in enumerate(self.map_of)])
+        tol = self.config.goal_tolerance
+        on_the_way = np.linalg.norm(prev - goals, axis=-1) > tol  # (W, 2): not parked before the step
+        if self.rewards.goal_bonus:
+            arrived = (np.linalg.norm(positions - goals, axis=-1) <= tol) & on_the_way
+            r = r + self.rewards.goal_bonus * arrived.reshape(-1)
+        if self.rewards.time_penalty:
+            r = r - self.rewards.time_penalty * on_the_way.reshape(-1)
+        return r.astype(np.float32)
 
     def action_masks(self, actions: ActionSet, other: str = "any") -> np.ndarray:
-        return np.concatenate([v.action_masks(actions, other) for v in self.worlds])
+        """``bool (num_envs, K)``: each slot's own valid actions on its world's map (as
+        :meth:`RobotSlotVecEnv.action_masks`), in one call for all worlds."""
+        return self.sim.valid_action_mask(actions, other).reshape(self.num_envs, actions.size)
 
     @property
     def live(self) -> np.ndarray:
-        return np.concatenate([v.live for v in self.worlds])
+        """``bool (num_envs,)``: slots whose robot still acts (not parked at its goal)."""
+        return self.sim.active.reshape(-1).copy()
+
+    def map_name(self, w: int) -> str:
+        """The name of world ``w``'s map."""
+        return self._maps[int(self.map_of[w])].name
 
     # --- exact resume ---------------------------------------------------------------------------
     def state(self) -> dict[str, np.ndarray | int]:
-        out: dict[str, Any] = {"map_of": self.map_of.copy(), "maps_drawn": self.maps_drawn.copy(),
-                               "episodes_on_map": self.episodes_on_map.copy(), "seed": self._seed}
-        for w, v in enumerate(self.worlds):
-            out.update({f"world{w}.{k}": val for k, val in v.state().items()})
-        return out
+        """Everything the next steps depend on: the worlds, their maps and draws, episode counters and statistics."""
+        return {**{f"sim.{k}": v for k, v in self.sim.state().items()},
+                "map_of": self.map_of.copy(), "maps_drawn": self.maps_drawn.copy(),
+                "episodes_on_map": self.episodes_on_map.copy(), "episode": self._episode.copy(),
+                "scenario_of": self._scenario_of.copy(), "limit": self._limit.copy(), "ep_return": self._ep_return.copy(),
+                "ep_len": self._ep_len.copy(), "refused": self._refused.copy(), "seed": self._seed,
+                "first_world": self.first_world, "format": 2}
 
     def set_state(self, state: dict[str, Any]) -> dict[str, np.ndarray]:
-        """Restore a :meth:`state` (same mix, config and ``num_worlds``): each world rebuilt on its map."""
+        """Restore a :meth:`state` (same mix, config and ``num_worlds``): each world back on its map,
+        mid-episode; returns the observation the last step (or reset) returned."""
+        if int(state.get("first_world", 0)) != self.first_world:
+            raise ValueError(f"environment state of worlds from {int(state['first_world'])}, this environment's "
+                             f"start at {self.first_world}")
+        if int(state.get("format", 1)) != 2:
+            raise ValueError("an environment state of the per-world across-maps env of before issue 30: its runs "
+                             "resume on the code that wrote them")
         self._seed = int(state["seed"])
         maps_drawn = np.asarray(state["maps_drawn"], dtype=np.int64)
-        obs = []
         for w in range(self.num_worlds):
-            self._build(w, int(np.asarray(state["map_of"])[w]), int(maps_drawn[w]) - 1)  # the last draw's seed
-            self.maps_drawn[w] = maps_drawn[w]
-            prefix = f"world{w}."
-            obs.append(self.worlds[w].set_state({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}))
-        self.episodes_on_map[:] = np.asarray(state["episodes_on_map"])
-        return {k: np.concatenate([o[k] for o in obs]) for k in obs[0]}
-
-
-def world_reward_wrapper(reward: str, reward_checkpoint: str, goal_bonus: float, shaping: float,
-                         time_penalty: float = 0.0) -> Callable[[RobotSlotVecEnv], VecEnv]:
-    """``wrap(world)`` for :class:`MapMixVecEnv`: the swapped-in reward on the world's map
-    (:func:`~narrowpass.rl.reward.swapped_reward_factory`: the IRL network loaded once; none for
-    ``reward="hand"``) and the geodesic shaping on the map's guidance field."""
-    make_reward = swapped_reward_factory(reward, reward_checkpoint) if reward != "hand" else None
-
-    def wrap(world: RobotSlotVecEnv) -> VecEnv:
-        env: VecEnv = world
-        model = world.sim.collision_model
-        if make_reward is not None:
-            env = RewardSwapVecEnv(env, make_reward(model, world.sim.config), goal_bonus=goal_bonus,
-                                   time_penalty=time_penalty)
-        if shaping:
-            env = GeodesicShaping(env, shaping, geodesic=guidance_distance(model))
-        return env
-
-    return wrap
+            self._put_on_map(w, int(np.asarray(state["map_of"])[w]), int(maps_drawn[w]) - 1)  # the last draw's seed
+        for name, target in (("maps_drawn", self.maps_drawn), ("episodes_on_map", self.episodes_on_map),
+                             ("episode", self._episode), ("scenario_of", self._scenario_of), ("limit", self._limit),
+                             ("ep_return", self._ep_return), ("ep_len", self._ep_len), ("refused", self._refused)):
+            value = np.asarray(state[name])
+            if value.shape != target.shape:
+                raise ValueError(f"environment state {name!r} has shape {value.shape}, this environment {target.shape}")
+            target[:] = value
+        self.sim.set_state({k[len("sim."):]: v for k, v in state.items() if k.startswith("sim.")})
+        goals = self.sim.goals
+        for w in range(self.num_worlds):
+            for i in range(2):
+                self.geodesics.set_slot(2 * w + i, self._maps[int(self.map_of[w])].geodesic, goals[w, i])
+        self._potential = self.geodesics.distance(self.sim.positions.reshape(-1, 2))
+        return self._observe()

@@ -23,7 +23,10 @@ is a sum over the mask, exact and cheap; 25 velocities cover the moves at 0.05 m
 
 Execution: :class:`MaskedPolicyController` runs the policy for both robots of a world with a
 NumPy forward pass (:class:`NumpyForward`, the same arithmetic as the torch model to 1e-5, tested),
-because torch's per-call overhead (~150 us) dwarfs this network at a batch of two.
+because torch's per-call overhead (~150 us) dwarfs this network at a batch of two. The PPO
+update runs :meth:`MaskedPolicy.update_forward`, the same function computed channels-last with a
+faster backward on one CPU thread, on minibatches of :class:`ChannelsLastImages` (with fused Adam,
+1.3 to 1.9 x the plain training step on the shared development machine, ``benchmarks/policy_update.py``).
 Checkpoints (:func:`save_masked_policy`, :func:`load_masked_policy`) hold tensors and a JSON
 header only, read with ``weights_only=True``.
 """
@@ -35,9 +38,12 @@ import json
 from dataclasses import asdict, fields, replace
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 from narrowpass.core.errors import ConfigError, NarrowpassError, check_choice
 from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
@@ -92,14 +98,126 @@ class MaskedPolicy(nn.Module):
     def trunk(self, images: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """Features ``(B, features + G)`` of uint8 (or 0..255 float) images ``(B, 4, P, P)`` and goals
         ``(B, G)``, ``G = config.goal_size``."""
-        x = self.features(self.conv(images.float() * (1.0 / 255.0)))
-        g = goal.float()
-        return torch.cat([x, g[:, :2], torch.tanh(g[:, 2:3] / GOAL_DISTANCE_SCALE), g[:, 3:]], dim=1)
+        return _with_goal(self.features(self.conv(images.float() * (1.0 / 255.0))), goal)
 
     def forward(self, images: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(logits (B, K), value (B,))``."""
         h = self.trunk(images, goal)
         return self.actor(h), self.critic(h).squeeze(-1)
+
+    def update_forward(self, images: torch.Tensor, goal: torch.Tensor,
+                       detach_critic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward`'s ``(logits, value)`` (the same function of the same parameters, to float
+        rounding: tested) computed as the PPO update's forward and backward run fastest on one CPU
+        thread (``benchmarks/policy_update.py``). ``detach_critic``: the critic reads the trunk's
+        features detached (the learner's critic warm-up).
+
+        * Activations channels-last (``images`` best already so, :class:`ChannelsLastImages`): oneDNN's
+          weight gradients in NCHW reorder the input to a blocked layout first (4 ms of a 14 ms step).
+        * The first convolution reads the 0..255 values with its weights scaled by 1/255 (its input
+          needs no gradient); the later ones are :func:`conv2d_channels_last`.
+        * The feature layer reads the last activations in their (H, W, C) order, its weight's columns
+          permuted from torch's (C, H, W) flattening.
+
+        Measured and left out (no gain beyond the noise here): the actor's and critic's first layers
+        as one product, a hand-written backward of the whole network as one autograd function (the
+        time is in oneDNN's kernels, not in autograd), NCHW for the first convolution's forward
+        (0.3 ms faster, but its weight gradient then needs the images in both layouts).
+        """
+        convs = [m for m in self.conv if isinstance(m, nn.Conv2d)]
+        x = images.float().contiguous(memory_format=torch.channels_last)
+        for n, conv in enumerate(convs):
+            if n == 0:
+                x = F.conv2d(x, conv.weight * (1.0 / 255.0), conv.bias, conv.stride)
+            else:
+                x = conv2d_channels_last(x, conv.weight, conv.bias, conv.stride[0])
+            x = torch.relu_(x)
+        b, c, height, width = x.shape
+        lin = self.features[0]
+        weight = lin.weight.view(-1, c, height, width).permute(0, 2, 3, 1).reshape(lin.weight.shape[0], -1)
+        h = _with_goal(torch.relu_(torch.addmm(lin.bias, x.permute(0, 2, 3, 1).reshape(b, -1), weight.t())), goal)
+        return self.actor(h), self.critic(h.detach() if detach_critic else h).squeeze(-1)
+
+
+def _with_goal(x: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """The image features ``x (B, F)`` with the goal vector appended: ``(ux, uy, tanh(d / 5 m)[, gx, gy])``."""
+    g = goal.float()
+    return torch.cat([x, g[:, :2], torch.tanh(g[:, 2:3] / GOAL_DISTANCE_SCALE), g[:, 3:]], dim=1)
+
+
+@numba.njit(cache=True)
+def _col2im_channels_last(cols: np.ndarray, out: np.ndarray, stride: int) -> None:
+    """``out[b, i s + ki, j s + kj, c] += cols[b, i, j, ki, kj, c]`` (``s = stride``): a convolution's
+    input gradient from the gradients of its input windows ``cols (B, Ho, Wo, k, k, C)``, into
+    ``out (B, H, W, C)`` (zeroed by the caller)."""
+    nb, ho, wo, k, _, nc = cols.shape
+    for b in range(nb):
+        for i in range(ho):
+            for j in range(wo):
+                for ki in range(k):
+                    for kj in range(k):
+                        for c in range(nc):
+                            out[b, i * stride + ki, j * stride + kj, c] += cols[b, i, j, ki, kj, c]
+
+
+class _ConvFastInputGrad(torch.autograd.Function):
+    """``conv2d(x, weight, bias, stride)`` without padding, for a channels-last ``x (B, C, H, W)``,
+    whose input gradient is one matrix product and a col2im: with ``G (B Ho Wo, O)`` the output's
+    gradient in (b, i, j) rows and ``W (O, k k C)`` the weight in (ki, kj, c) columns, the windows'
+    gradients are ``G W`` and :func:`_col2im_channels_last` adds them up. oneDNN's strided
+    backward-data takes twice as long on the small encoder's second convolution (1.05 ms against
+    0.59 ms at a batch of 512, one thread, here). Forward, weight and bias gradients are oneDNN's."""
+
+    @staticmethod
+    def forward(ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor, weight: torch.Tensor,
+                bias: torch.Tensor, stride: int) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        ctx.stride = stride
+        return F.conv2d(x, weight, bias, stride)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: torch.autograd.function.FunctionCtx,
+                 grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor, None]:
+        x, weight = ctx.saved_tensors
+        s = ctx.stride
+        out, c, k, _ = weight.shape
+        grad_x = None
+        if ctx.needs_input_grad[0]:
+            b, _, height, width = x.shape
+            ho, wo = grad.shape[2:]
+            rows = grad.permute(0, 2, 3, 1).reshape(b * ho * wo, out)
+            cols = (rows @ weight.permute(0, 2, 3, 1).reshape(out, k * k * c)).view(b, ho, wo, k, k, c)
+            dx = torch.zeros((b, height, width, c), dtype=cols.dtype)
+            _col2im_channels_last(cols.numpy(), dx.numpy(), s)
+            grad_x = dx.permute(0, 3, 1, 2)
+        _, grad_w, grad_b = torch.ops.aten.convolution_backward(
+            grad, x, weight, [out], [s, s], [0, 0], [1, 1], False, [0, 0], 1, [False, True, True])
+        return grad_x, grad_w, grad_b, None
+
+
+def conv2d_channels_last(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, stride: int) -> torch.Tensor:
+    """``F.conv2d(x, weight, bias, stride)`` (no padding) of a channels-last ``x``, with its input
+    gradient computed by :class:`_ConvFastInputGrad` (the same gradient to float rounding: tested)."""
+    return _ConvFastInputGrad.apply(x, weight, bias, stride)
+
+
+class ChannelsLastImages:
+    """A rollout's uint8 views ``(N, 4, P, P)`` stored once channels-last, as rows of ``4 P^2``
+    bytes, and minibatches of them as channels-last ``(B, 4, P, P)`` tensors, the layout
+    :meth:`MaskedPolicy.update_forward` reads without a copy. :meth:`take` gathers whole rows
+    (``index_select``: 26 us for 512 of 4096 views here, where ``images[idx]``, which indexes
+    element by element, takes 450 us; converting a minibatch to channels-last afterwards costs 0.5 ms)."""
+
+    def __init__(self, images: torch.Tensor) -> None:
+        n, c, height, width = images.shape
+        self.channels, self.height, self.width = c, height, width
+        self.rows = images.permute(0, 2, 3, 1).reshape(n, height * width * c)
+
+    def take(self, index: torch.Tensor) -> torch.Tensor:
+        """The views at ``index (B,)``, ``(B, 4, P, P)`` channels-last."""
+        rows = self.rows.index_select(0, index)
+        return rows.view(-1, self.height, self.width, self.channels).permute(0, 3, 1, 2)
 
 
 GUIDANCE_STARTS = ("follow", "ignore")

@@ -37,14 +37,15 @@ Valid actions
     robot where it stands), :attr:`live` the slots whose robot is not parked.
 Resets
     Problems are drawn from ``scenario`` (a name, a :class:`~narrowpass.world.scenarios.Scenario`, or a
-    sequence of them: each episode then draws its scenario uniformly, from the same generator,
-    and ``episode["scenario"]`` names it) with a generator seeded by ``seed(s)`` (world ``w`` uses
-    ``default_rng([s, w, episode])``), or taken in order from a fixed ``problems`` list. With
-    ``reset_states`` and ``reset_state_prob = p > 0``, an episode instead starts, with probability
-    ``p`` (drawn from the same generator), from one of the given joint states with its goals: states
-    along expert demonstrations (:func:`demonstration_states`), so the hard middle of the task is
-    practised from the start of training (resetting to demonstration states: Nair et al. 2018,
-    Salimans & Chen 2018). Such episodes are flagged ``episode["demo_start"]``.
+    sequence of them: each episode then draws its scenario uniformly, from the same generator, and
+    ``episode["scenario"]`` names it) with a generator seeded by ``seed(s)`` (world ``w`` uses
+    ``default_rng([s, first_world + w, episode])``: an env of worlds ``first_world ...`` draws what
+    those worlds of a larger env draw, so rollout workers can each hold a share), or taken in order from
+    a fixed ``problems`` list. With ``reset_states`` and ``reset_state_prob = p > 0``, an episode
+    instead starts, with probability ``p`` (drawn from the same generator), from one of the given joint
+    states with its goals: states along expert demonstrations (:func:`demonstration_states`), so the
+    hard middle of the task is practised from the start of training (resetting to demonstration states:
+    Nair et al. 2018, Salimans & Chen 2018). Such episodes are flagged ``episode["demo_start"]``.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from gymnasium import spaces
 
-from narrowpass.core.errors import ConfigError, InvalidStateError
+from narrowpass.core.errors import ConfigError, InvalidStateError, check_number
 from narrowpass.demos import load_dataset
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.world.actions import ActionSet, valid_action_mask
@@ -138,7 +139,7 @@ class RobotSlotVecEnv(VecEnv):
                  num_worlds: int = 4, seed: int = 0, problems: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
                  map_kwargs: dict[str, Any] | None = None,
                  reset_states: Sequence[tuple[np.ndarray, np.ndarray]] | None = None, reset_state_prob: float = 0.0,
-                 guidance: bool = False, scaled_limit: bool = False) -> None:
+                 guidance: bool = False, scaled_limit: bool = False, first_world: int = 0) -> None:
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ConfigError("num_worlds", f"must be a positive integer, got {num_worlds!r}")
         if not (isinstance(reset_state_prob, (int, float)) and not isinstance(reset_state_prob, bool)
@@ -177,6 +178,8 @@ class RobotSlotVecEnv(VecEnv):
         self.observation_space = obs_space
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self._seed = int(seed)
+        check_number("first_world", first_world, nonnegative=True, integer=True)
+        self.first_world = int(first_world)
         self._episode = np.zeros(num_worlds, dtype=np.int64)
         self._next_problem = 0
         self._actions = np.zeros((num_worlds, 2, 2))
@@ -209,7 +212,7 @@ class RobotSlotVecEnv(VecEnv):
             p = self.problems[self._next_problem % len(self.problems)]
             self._next_problem += 1
             return (*p, False)
-        rng = np.random.default_rng([self._seed, w, int(self._episode[w])])
+        rng = np.random.default_rng([self._seed, self.first_world + w, int(self._episode[w])])
         if self.reset_state_prob > 0 and rng.random() < self.reset_state_prob:
             return (*self.reset_states[int(rng.integers(len(self.reset_states)))], True)
         k = int(rng.integers(len(self.scenarios))) if len(self.scenarios) > 1 else 0  # one scenario: the old stream
@@ -315,11 +318,14 @@ class RobotSlotVecEnv(VecEnv):
         return {**{f"sim.{k}": v for k, v in self.sim.state().items()}, "episode": self._episode.copy(),
                 "ep_return": self._ep_return.copy(), "ep_len": self._ep_len.copy(), "demo_start": self._demo_start.copy(),
                 "refused": self._refused.copy(), "scenario_of": self._scenario_of.copy(), "limit": self._limit.copy(),
-                "next_problem": int(self._next_problem), "seed": int(self._seed)}
+                "next_problem": int(self._next_problem), "seed": int(self._seed), "first_world": self.first_world}
 
     def set_state(self, state: dict[str, Any]) -> dict[str, np.ndarray]:
         """Restore a :meth:`state` (same map, scenario and ``num_worlds``); returns the observation the
         last step (or reset) returned, so that training goes on as if never interrupted."""
+        if int(state.get("first_world", 0)) != self.first_world:
+            raise ValueError(f"environment state of worlds from {int(state['first_world'])}, this environment's "
+                             f"start at {self.first_world}")
         self.sim.set_state({k[len("sim."):]: v for k, v in state.items() if k.startswith("sim.")})
         copy_state_into("environment", {"episode": self._episode, "ep_return": self._ep_return,
                                         "ep_len": self._ep_len, "demo_start": self._demo_start,

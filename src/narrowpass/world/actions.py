@@ -37,6 +37,7 @@ import numba
 import numpy as np
 
 from narrowpass.core.errors import ConfigError, check_choice, check_number
+from narrowpass.world.atlas import MapAtlas, model_kernel_args, slot_map
 from narrowpass.world.geometry import EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
 
 
@@ -99,15 +100,20 @@ def _worst_case_gap(d0: float, d1: float, v0: float, v1: float, other_step: floa
 
 
 @numba.njit(cache=True)
-def _valid_action_kernel(occ: np.ndarray, ox: float, oy: float, res: float, half_cells: float, reach: float,
-                         pos: np.ndarray, active: np.ndarray, moves: np.ndarray, stop: int, other_step: float,
-                         out: np.ndarray) -> None:
+def _valid_action_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.ndarray, resolutions: np.ndarray,
+                         half_cells: np.ndarray, reach: float, map_of: np.ndarray, pos: np.ndarray, active: np.ndarray,
+                         moves: np.ndarray, stop: int, other_step: float, out: np.ndarray) -> None:
+    """The masks of every world ``k`` on its map ``map_of[k]`` of the stacked maps
+    (:attr:`narrowpass.world.atlas.MapAtlas.kernel_args`) into ``out (N, 2, K)``."""
     n = pos.shape[0]
-    rows, cols = occ.shape
-    reach_cells = 0.0  # the largest move per axis, in cells
+    largest_move = 0.0  # per axis, in metres
     for a in range(moves.shape[0]):
-        reach_cells = max(reach_cells, abs(moves[a, 0]) / res, abs(moves[a, 1]) / res)
+        largest_move = max(largest_move, abs(moves[a, 0]), abs(moves[a, 1]))
     for k in range(n):
+        m = map_of[k]
+        occ, ox, oy, res, half = slot_map(occupied, shapes, origins, resolutions, half_cells, m)
+        rows, cols = occ.shape
+        reach_cells = largest_move / res
         for i in range(2):
             px = pos[k, i, 0]
             py = pos[k, i, 1]
@@ -115,7 +121,7 @@ def _valid_action_kernel(occ: np.ndarray, ox: float, oy: float, res: float, half
             uy0 = (py - oy) / res
             # every move stays inside the footprint grown by the largest move: when no occupied cell is
             # there (a robot in the open, the usual case), no move needs the exact swept test
-            grown = half_cells + reach_cells
+            grown = half + reach_cells
             near = False
             for ci in range(max(int(np.floor(uy0 - grown)), 0), min(int(np.ceil(uy0 + grown)), rows)):
                 for cj in range(max(int(np.floor(ux0 - grown)), 0), min(int(np.ceil(ux0 + grown)), cols)):
@@ -137,8 +143,8 @@ def _valid_action_kernel(occ: np.ndarray, ox: float, oy: float, res: float, half
                     continue
                 ux = ux0 + dx / res
                 uy = uy0 + dy / res
-                if _outside(ux, uy, half_cells, rows, cols, EPS) or (near and _sweep_hits(occ, ux0, uy0, dx / res,
-                                                                                         dy / res, half_cells, EPS)):
+                if _outside(ux, uy, half, rows, cols, EPS) or (near and _sweep_hits(occ, ux0, uy0, dx / res, dy / res,
+                                                                                   half, EPS)):
                     out[k, i, a] = False
                     continue
                 if other_step > 0.0 and active[k, 1 - i]:  # safe whatever the other robot does this step
@@ -151,23 +157,48 @@ OTHER_ROBOT = ("any", "standing")
 """What a robot's mask assumes about the other robot's move this step (module docstring)."""
 
 
-def valid_action_mask(model: CollisionModel, positions: np.ndarray, active: np.ndarray, actions: ActionSet,
-                      step_length: float, other: str = "any", out: np.ndarray | None = None) -> np.ndarray:
-    """``bool (N, 2, K)``: each robot's own valid actions (module docstring).
+def valid_action_mask(model: CollisionModel | MapAtlas, positions: np.ndarray, active: np.ndarray, actions: ActionSet,
+                      step_length: float, other: str = "any", out: np.ndarray | None = None,
+                      map_of: np.ndarray | None = None) -> np.ndarray:
+    """``bool (N, 2, K)``: each robot's own valid actions (module docstring), in one compiled call.
 
     ``positions (N, 2, 2)`` of both robots of ``N`` worlds, ``active (N, 2)`` (False: parked),
-    ``step_length = vmax * dt`` (:attr:`narrowpass.world.sim.SimConfig.step_length`). The map test is
+    ``step_length = vmax * dt`` (:attr:`narrowpass.world.sim.SimConfig.step_length`). The worlds are all
+    on ``model``'s map, or, with ``model`` a :class:`~narrowpass.world.atlas.MapAtlas`, world ``k`` on its
+    slot ``map_of[k]`` (``int (N,)``; :meth:`narrowpass.world.sim.TwoRobotSim.valid_action_mask` passes
+    the simulator's own); one kernel serves both, so a world's mask does not depend on which. The map test is
     the simulator's own (:class:`~narrowpass.world.sim.TwoRobotSim`); against the other robot,
     ``other="standing"`` is the simulator's test with the other robot standing where it is, and
     ``other="any"`` keeps clear of every move the other could make (up to ``step_length`` per axis;
     :func:`~narrowpass.world.geometry.worst_case_separation`), or of it standing once it is parked.
     """
+    positions = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 2, 2)
+    n = len(positions)
+    if isinstance(model, MapAtlas):
+        if map_of is None:
+            raise ValueError("valid_action_mask on a MapAtlas needs map_of, each world's slot (N,)")
+        slots = np.require(map_of, dtype=np.int64, requirements=["C", "W"]).reshape(-1)
+        if slots.shape != (n,) or (n and not (0 <= slots.min() and slots.max() < model.num_slots)):
+            raise ValueError(f"map_of must hold one slot of the atlas's {model.num_slots} per world ({n}), "
+                             f"got {np.asarray(map_of).tolist()!r}")
+        return _stacked_valid_action_mask(model.kernel_args, slots, positions, active, actions, step_length, other, out)
+    if map_of is not None:
+        raise ValueError("map_of selects slots of a MapAtlas; a CollisionModel has one map")
+    return _stacked_valid_action_mask(model_kernel_args(model), np.zeros(n, dtype=np.int64), positions, active, actions,
+                                     step_length, other, out)
+
+
+def _stacked_valid_action_mask(maps: tuple, map_of: np.ndarray, positions: np.ndarray, active: np.ndarray,
+                              actions: ActionSet, step_length: float, other: str = "any",
+                              out: np.ndarray | None = None) -> np.ndarray:
+    """:func:`valid_action_mask` of worlds on stacked maps: ``maps`` is
+    :attr:`narrowpass.world.atlas.MapAtlas.kernel_args` and ``map_of`` (``int64 (N,)``, C-contiguous and
+    writable) each world's slot, taken as they are (the simulator passes its own)."""
     check_choice("other", other, OTHER_ROBOT)
     pos = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 2, 2)
     act = np.ascontiguousarray(active, dtype=np.bool_).reshape(len(pos), 2)
     if out is None:
         out = np.empty((len(pos), 2, actions.size), dtype=np.bool_)
     moves = actions.velocities * float(step_length)
-    _valid_action_kernel(*model.kernel_args, pos, act, moves, actions.stop, float(step_length) if other == "any" else 0.0,
-                         out)
+    _valid_action_kernel(*maps, map_of, pos, act, moves, actions.stop, float(step_length) if other == "any" else 0.0, out)
     return out

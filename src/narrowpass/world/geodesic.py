@@ -9,7 +9,8 @@ for one robot alone, on the 8-neighbour lattice of :class:`~narrowpass.world.lat
 shortest path (steepest descent of the field, one lattice edge per hop), what a 6 m view and a
 straight-line goal vector cannot tell in a maze or behind a wall (PRIMAL2 and G2RL give their
 agents the same kind of single-agent route). It knows nothing of the other robot: the passing
-manoeuvre is left to the policy.
+manoeuvre is left to the policy. :class:`SlotGeodesics` does both lookups for all robot slots of a
+vectorized env at once, each slot on its own map, in one compiled call per step.
 
 ``clearance_slack`` shrinks the robot for the lattice by that many metres: with a lattice step
 ``h`` a corridor only slightly wider than the robot may fall between lattice nodes, while a robot
@@ -22,8 +23,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from narrowpass.core.errors import check_memory
-from narrowpass.world.geometry import CollisionModel
+from narrowpass.core.errors import ConfigError, InvalidStateError, check_memory, check_number
+from narrowpass.world.geometry import EPS, CollisionModel, _kernel_ready, _outside, _sweep_hits
 from narrowpass.world.lattice import SearchLattice, lattice_bytes, lattice_layout
 from narrowpass.world.reachability import describe_lattice
 
@@ -137,21 +138,20 @@ class GeodesicDistance:
         row = self._row(np.asarray(source, dtype=np.float64))
         return self._fields[row], self._successor_row(row)
 
+    def route(self, goal: np.ndarray, lookahead: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """``(field, carrots)`` of ``goal``: every node's distance to it and the node ``lookahead``
+        metres (:func:`lookahead_hops` edges) down each node's way there, :meth:`guide`'s aim.
+        Views of the cache, overwritten once it starts afresh: copy what must last."""
+        row = self._row(np.asarray(goal, dtype=np.float64))
+        return self._fields[row], self._carrot_row(row, lookahead_hops(lookahead, self.lattice.step))
+
     def _successor_row(self, row: int) -> np.ndarray:
-        """Each node's next node down field ``row`` (steepest descent along lattice edges; itself at a
-        minimum). Computed afresh: only the composed :meth:`_carrot_row` is kept."""
-        lat, field = self.lattice, self._fields[row]
-        succ = np.arange(len(field))
-        if len(lat.edge_src):
-            vals = field[lat.edge_dst] + lat.edge_len
-            starts = lat.offsets[:-1]
-            has = np.flatnonzero(lat.offsets[1:] > starts)
-            best = np.minimum.reduceat(vals, starts[has])
-            hit = np.flatnonzero(vals <= np.repeat(best, lat.offsets[1:][has] - starts[has]))
-            first = hit[np.r_[True, lat.edge_src[hit][1:] != lat.edge_src[hit][:-1]]]
-            src = lat.edge_src[first]
-            down = field[lat.edge_dst[first]] < field[src] - 1e-12  # on a shortest path: field[dst] + len == field[src]
-            succ[src[down]] = lat.edge_dst[first[down]]
+        """Each node's next node down field ``row`` (steepest descent along lattice edges: the first of
+        its edges, in the lattice's edge order, with the least ``field[dst] + length``, taken only where it
+        goes down; itself at a minimum). Computed afresh: only the composed :meth:`_carrot_row` is kept."""
+        lat = self.lattice
+        succ = np.arange(len(lat.free))
+        _successor_kernel(self._fields[row], lat.offsets, lat.edge_dst, lat.edge_len, succ)
         return succ
 
     def _carrot_row(self, row: int, hops: int) -> np.ndarray:
@@ -184,7 +184,7 @@ class GeodesicDistance:
         positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
         goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
         rows = self._rows(goals)
-        hops = max(1, int(round(lookahead / self.lattice.step)))
+        hops = lookahead_hops(lookahead, self.lattice.step)
         for r in set(rows.tolist()):
             self._carrot_row(int(r), hops)
         lat = self.lattice
@@ -194,35 +194,299 @@ class GeodesicDistance:
         return out
 
 
+def lookahead_hops(lookahead: float, step: float) -> int:
+    """Lattice edges down the path to the point ``lookahead`` metres ahead (at least one)."""
+    return max(1, int(round(lookahead / step)))
+
+
+@numba.njit(cache=True)
+def _guide_vector(px: float, py: float, gx: float, gy: float, field: np.ndarray, carrots: np.ndarray,
+                  free: np.ndarray, nodes: np.ndarray, x0: float, y0: float, step: float, ny: int,
+                  nx: int) -> tuple[float, float]:
+    """The unit guidance vector at ``(px, py)`` to goal ``(gx, gy)`` (:meth:`GeodesicDistance.guide`)
+    on the lattice ``(free, nodes, x0, y0, step, ny, nx)``, from the goal's ``field`` and ``carrots``."""
+    sx, sy = gx - px, gy - py
+    i = min(max(int(np.rint((py - y0) / step)), 0), ny - 1)
+    j = min(max(int(np.rint((px - x0) / step)), 0), nx - 1)
+    node = i * nx + j
+    if not (free[node] and np.isfinite(field[node])):
+        best, node = np.inf, -1
+        for a in range(max(i - 1, 0), min(i + 2, ny)):
+            for b in range(max(j - 1, 0), min(j + 2, nx)):
+                n = a * nx + b
+                if free[n]:
+                    d = field[n] + np.hypot(nodes[n, 0] - px, nodes[n, 1] - py)
+                    if d < best:
+                        best, node = d, n
+    vx, vy = sx, sy
+    if node >= 0 and np.isfinite(field[node]) and np.hypot(sx, sy) > step:
+        c = carrots[node]
+        cx, cy = nodes[c, 0] - px, nodes[c, 1] - py
+        if np.hypot(cx, cy) >= 1e-9:
+            vx, vy = cx, cy
+    norm = np.hypot(vx, vy)
+    if norm > 1e-12:
+        return vx / norm, vy / norm
+    return 0.0, 0.0
+
+
+@numba.njit(cache=True)
+def _successor_kernel(field: np.ndarray, offsets: np.ndarray, edge_dst: np.ndarray, edge_len: np.ndarray,
+                      succ: np.ndarray) -> None:
+    """:meth:`GeodesicDistance._successor_row` into ``succ`` (each node itself on entry)."""
+    for n in range(len(offsets) - 1):
+        best, arg = np.inf, -1
+        for e in range(offsets[n], offsets[n + 1]):
+            v = field[edge_dst[e]] + edge_len[e]
+            if arg < 0 or v < best:
+                best, arg = v, e
+        if arg >= 0 and field[edge_dst[arg]] < field[n] - 1e-12:  # on a shortest path: field[dst] + len == field[n]
+            succ[n] = edge_dst[arg]
+
+
 @numba.njit(cache=True)
 def _guide_kernel(positions: np.ndarray, goals: np.ndarray, rows: np.ndarray, fields: np.ndarray, carrots: np.ndarray,
                   free: np.ndarray, nodes: np.ndarray, x0: float, y0: float, step: float, ny: int, nx: int,
                   out: np.ndarray) -> None:
     for k in range(len(positions)):
-        px, py = positions[k, 0], positions[k, 1]
-        sx, sy = goals[k, 0] - px, goals[k, 1] - py
-        i = min(max(int(np.rint((py - y0) / step)), 0), ny - 1)
-        j = min(max(int(np.rint((px - x0) / step)), 0), nx - 1)
-        node = i * nx + j
-        field = fields[rows[k]]
-        if not (free[node] and np.isfinite(field[node])):
-            best, node = np.inf, -1
-            for a in range(max(i - 1, 0), min(i + 2, ny)):
-                for b in range(max(j - 1, 0), min(j + 2, nx)):
-                    n = a * nx + b
-                    if free[n]:
-                        d = field[n] + np.hypot(nodes[n, 0] - px, nodes[n, 1] - py)
-                        if d < best:
-                            best, node = d, n
-        vx, vy = sx, sy
-        if node >= 0 and np.isfinite(field[node]) and np.hypot(sx, sy) > step:
-            c = carrots[rows[k], node]
-            cx, cy = nodes[c, 0] - px, nodes[c, 1] - py
-            if np.hypot(cx, cy) >= 1e-9:
-                vx, vy = cx, cy
-        norm = np.hypot(vx, vy)
-        out[k, 0] = vx / norm if norm > 1e-12 else 0.0
-        out[k, 1] = vy / norm if norm > 1e-12 else 0.0
+        out[k, 0], out[k, 1] = _guide_vector(positions[k, 0], positions[k, 1], goals[k, 0], goals[k, 1],
+                                             fields[rows[k]], carrots[rows[k]], free, nodes, x0, y0, step, ny, nx)
+
+
+@numba.njit(cache=True, inline="always")
+def _length(dx: float, dy: float) -> float:
+    """``sqrt(dx^2 + dy^2)``, rounded as ``np.linalg.norm(..., axis=1)`` rounds it (not ``hypot``)."""
+    return np.sqrt(dx * dx + dy * dy)
+
+
+@numba.njit(cache=True)
+def _sweep_collides(occ: np.ndarray, ox: float, oy: float, res: float, half: float,
+                    ax: float, ay: float, bx: float, by: float) -> bool:
+    """:meth:`CollisionModel.sweep_collides` of the one motion ``a -> b`` (metres; the model's
+    :attr:`~CollisionModel.kernel_args`): the obstacle sweep and both end footprints' wall test."""
+    rows, cols = occ.shape
+    ux0, uy0 = (ax - ox) / res, (ay - oy) / res
+    ux1, uy1 = (bx - ox) / res, (by - oy) / res
+    return (_sweep_hits(occ, ux0, uy0, ux1 - ux0, uy1 - uy0, half, EPS) or _outside(ux0, uy0, half, rows, cols, EPS)
+            or _outside(ux1, uy1, half, rows, cols, EPS))
+
+
+@numba.njit(cache=True)
+def _distance_to_goal(px: float, py: float, gx: float, gy: float, field: np.ndarray, free: np.ndarray,
+                      nodes: np.ndarray, x0: float, y0: float, step: float, ny: int, nx: int,
+                      occ: np.ndarray, ox: float, oy: float, res: float, half: float) -> float:
+    """:meth:`GeodesicDistance.__call__` of one position ``p`` and goal ``g``, from the goal's ``field``
+    on the lattice ``(free, nodes, x0, y0, step, ny, nx)`` of the robot ``(occ, ox, oy, res, half)``:
+    ``field[n] + |n - p|`` through the nearest node ``n``; where ``n`` is blocked or cut off, the
+    least such sum over :meth:`SearchLattice.attach`'s nodes (the free nodes of the 3 x 3 around
+    ``p``'s rounded, unclipped index within ``1.5 step + 1e-9`` that a straight sweep from ``p``
+    reaches; ``inf`` if none); then ``min(., |g - p|)`` where ``|g - p| <= 1.5 step``."""
+    ci = int(np.rint((py - y0) / step))
+    cj = int(np.rint((px - x0) / step))
+    node = min(max(ci, 0), ny - 1) * nx + min(max(cj, 0), nx - 1)
+    out = field[node] + _length(nodes[node, 0] - px, nodes[node, 1] - py)
+    if not (free[node] and np.isfinite(out)):
+        out = np.inf
+        reach = 1.5 * step + 1e-9
+        for i in range(max(ci - 1, 0), min(ci + 2, ny)):
+            for j in range(max(cj - 1, 0), min(cj + 2, nx)):
+                n = i * nx + j
+                if free[n]:
+                    d = _length(nodes[n, 0] - px, nodes[n, 1] - py)
+                    if d <= reach and not _sweep_collides(occ, ox, oy, res, half, px, py, nodes[n, 0], nodes[n, 1]):
+                        out = min(out, field[n] + d)
+    near = _length(px - gx, py - gy)
+    if near <= 1.5 * step:
+        out = min(out, near)
+    return out
+
+
+@numba.njit(cache=True)
+def _slot_distance_kernel(positions: np.ndarray, slots: np.ndarray, goals: np.ndarray, slot_map: np.ndarray,
+                          fields: np.ndarray, free: np.ndarray, nodes: np.ndarray, occupied: np.ndarray,
+                          lattice: np.ndarray, grid: np.ndarray, shape: np.ndarray, out: np.ndarray) -> None:
+    for q in range(len(positions)):
+        k = slots[q]
+        m = slot_map[k]
+        ny, nx, rows, cols = shape[m, 0], shape[m, 1], shape[m, 2], shape[m, 3]
+        out[q] = _distance_to_goal(positions[q, 0], positions[q, 1], goals[k, 0], goals[k, 1], fields[k], free[m],
+                                   nodes[m], lattice[m, 0], lattice[m, 1], lattice[m, 2], ny, nx,
+                                   occupied[m, :rows, :cols], grid[m, 0], grid[m, 1], grid[m, 2], grid[m, 3])
+
+
+@numba.njit(cache=True)
+def _slot_guide_kernel(positions: np.ndarray, slots: np.ndarray, goals: np.ndarray, slot_map: np.ndarray,
+                       fields: np.ndarray, carrots: np.ndarray, free: np.ndarray, nodes: np.ndarray,
+                       lattice: np.ndarray, shape: np.ndarray, out: np.ndarray) -> None:
+    for q in range(len(positions)):
+        k = slots[q]
+        m = slot_map[k]
+        out[q, 0], out[q, 1] = _guide_vector(positions[q, 0], positions[q, 1], goals[k, 0], goals[k, 1], fields[k],
+                                             carrots[k], free[m], nodes[m], lattice[m, 0], lattice[m, 1],
+                                             lattice[m, 2], shape[m, 0], shape[m, 1])
+
+
+SLOT_NODE_BYTES = 33
+"""Bytes per slot and lattice node of :class:`SlotGeodesics`: the slot's field (float64) and lookahead
+node (int64), and its map row's free mask (bool) and node position (2 float64)."""
+
+
+def _widened(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` in the corner of a zero array of ``shape`` (no dimension smaller than ``a``'s); ``a`` itself if it fits."""
+    if a.shape == shape:
+        return a
+    out = np.zeros(shape, dtype=a.dtype)
+    out[tuple(slice(0, n) for n in a.shape)] = a
+    return out
+
+
+class SlotGeodesics:
+    """The geodesic distance and guidance of ``num_slots`` robots at once, each on its own map and
+    with its own goal: one compiled call for all slots of a vectorized env per step.
+
+    Slot ``k`` is given its map's :class:`GeodesicDistance` and its goal by :meth:`set_slot` (at an
+    episode reset); :meth:`distance` is then ``geodesic_k(positions[k], goal_k)`` and :meth:`guide`
+    ``geodesic_k.guide(positions[k], goal_k, lookahead)``, equal to them bit for bit. ``set_slot``
+    copies the goal's field and lookahead nodes (:meth:`GeodesicDistance.route`) into the slot's
+    own row, so that the geodesic's cache may start afresh later without touching a slot. What a
+    map's lookups read of its lattice and robot (free mask, node positions, occupancy) is kept once
+    per map in a table row shared by the slots on that map; a row no slot uses is taken by the next
+    new map. Rows are as wide as the largest lattice and grid seen (zero-padded): memory is
+    ``num_slots`` times :data:`SLOT_NODE_BYTES` per node and 1 byte per cell of the largest map
+    (150 MB for 64 slots on a 255 x 255 lattice), besides the geodesics' own caches.
+    """
+
+    def __init__(self, num_slots: int, lookahead: float = 1.0) -> None:
+        check_number("num_slots", num_slots, positive=True, integer=True)
+        check_number("lookahead", lookahead, positive=True, unit="metres")
+        self.num_slots = int(num_slots)
+        self.lookahead = float(lookahead)
+        n = self.num_slots
+        # Per slot: its map's table row (-1: not set yet), goal, field and lookahead node of each node.
+        self._slot_map = np.full(n, -1, dtype=np.int64)
+        self._every_slot = np.arange(n)
+        self._goals = np.zeros((n, 2))
+        self._fields = np.zeros((n, 0))
+        self._carrots = np.zeros((n, 0), dtype=np.int64)
+        # Per map (at most one row per slot): lattice (free mask, node positions, x0 y0 step, ny nx) and
+        # the lattice robot's occupancy grid (origin, resolution, half side in cells, rows cols).
+        self._map_geodesic: list[GeodesicDistance | None] = [None] * n
+        self._map_of: dict[int, int] = {}  # id(geodesic) -> row; the row keeps the geodesic alive
+        self._map_users = np.zeros(n, dtype=np.int64)
+        self._map_free = np.zeros((n, 0), dtype=bool)
+        self._map_nodes = np.zeros((n, 0, 2))
+        self._map_occupied = np.zeros((n, 0, 0), dtype=bool)
+        self._map_lattice = np.zeros((n, 3))
+        self._map_grid = np.zeros((n, 4))
+        self._map_shape = np.zeros((n, 4), dtype=np.int64)
+
+    @property
+    def goals(self) -> np.ndarray:
+        """``(num_slots, 2)`` goals of the slots (read-only)."""
+        view = self._goals.view()
+        view.flags.writeable = False
+        return view
+
+    def set_slot(self, k: int, geodesic: GeodesicDistance, goal: np.ndarray) -> None:
+        """Slot ``k`` looks up ``goal`` on ``geodesic`` from now on (computing the goal's field if
+        the geodesic does not hold it yet)."""
+        check_number("slot", k, nonnegative=True, integer=True, at_most=self.num_slots - 1)
+        goal = np.asarray(goal, dtype=np.float64)
+        if goal.shape != (2,) or not np.isfinite(goal).all():
+            raise InvalidStateError(f"slot {k}'s goal must be a finite (x, y), got {goal.tolist()!r}")
+        if self._slot_map[k] >= 0:
+            self._map_users[self._slot_map[k]] -= 1
+            self._slot_map[k] = -1  # unset until done
+        m = self._map_row(geodesic)
+        field, carrots = geodesic.route(goal, self.lookahead)
+        self._fields[k, :len(field)] = field
+        self._carrots[k, :len(carrots)] = carrots
+        self._goals[k] = goal
+        self._slot_map[k] = m
+        self._map_users[m] += 1
+
+    def set_slots(self, slots: np.ndarray, geodesics: list[GeodesicDistance], goals: np.ndarray) -> None:
+        """:meth:`set_slot` for each of ``slots`` with its geodesic and its row of ``goals (len(slots), 2)``."""
+        goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2)
+        if not len(slots) == len(geodesics) == len(goals):
+            raise ValueError(f"slots, geodesics and goals must be as long, got {len(slots)}, {len(geodesics)}, "
+                             f"{len(goals)}")
+        for k, geodesic, goal in zip(slots, geodesics, goals, strict=True):
+            self.set_slot(int(k), geodesic, goal)
+
+    def _map_row(self, geodesic: GeodesicDistance) -> int:
+        """The table row of ``geodesic``'s map, filled into a row no slot uses if it has none."""
+        m = self._map_of.get(id(geodesic))
+        if m is not None:
+            return m
+        m = int(np.flatnonzero(self._map_users == 0)[0])  # there is one: at most num_slots - 1 others are in use
+        previous = self._map_geodesic[m]
+        if previous is not None:
+            del self._map_of[id(previous)]
+        lat = geodesic.lattice
+        occ, ox, oy, res, half, _ = lat.model.kernel_args
+        (ny, nx), (rows, cols) = lat.shape, occ.shape
+        n = self.num_slots
+        width, cells = self._fields.shape[1], self._map_occupied.shape[1:]
+        if ny * nx > width or rows > cells[0] or cols > cells[1]:  # grow by half again at least: few regrowths
+            width = max(width, ny * nx, width + width // 2) if ny * nx > width else width
+            cells = tuple(max(c, need, c + c // 2) if need > c else c for c, need in zip(cells, (rows, cols), strict=True))
+            check_memory(f"batched geodesic lookups ({n} slots, lattices of up to {width} nodes, grids of up to "
+                         f"{cells[0]} x {cells[1]} cells)", n * (SLOT_NODE_BYTES * width + cells[0] * cells[1]))
+            self._fields = _widened(self._fields, (n, width))
+            self._carrots = _widened(self._carrots, (n, width))
+            self._map_free = _widened(self._map_free, (n, width))
+            self._map_nodes = _widened(self._map_nodes, (n, width, 2))
+            self._map_occupied = _widened(self._map_occupied, (n, *cells))
+        self._map_free[m, :ny * nx] = lat.free
+        self._map_nodes[m, :ny * nx] = lat.positions
+        self._map_occupied[m, :rows, :cols] = occ
+        self._map_lattice[m] = (lat.x0, lat.y0, lat.step)
+        self._map_grid[m] = (ox, oy, res, half)
+        self._map_shape[m] = (ny, nx, rows, cols)
+        self._map_geodesic[m] = geodesic
+        self._map_of[id(geodesic)] = m
+        return m
+
+    def _checked(self, positions: np.ndarray, slots: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """``(positions, slots)`` ready for the kernels: every slot by default, each of them set."""
+        positions = _kernel_ready(positions)
+        if slots is None:
+            slots = self._every_slot
+        else:
+            slots = np.asarray(slots, dtype=np.int64).reshape(-1)
+            if ((slots < 0) | (slots >= self.num_slots)).any():
+                raise ConfigError("slots", f"must be in [0, {self.num_slots}), got {slots.tolist()}")
+        if positions.shape != (len(slots), 2):
+            raise ValueError(f"positions must have shape ({len(slots)}, 2), one per slot, got {positions.shape}")
+        unset = self._slot_map[slots] < 0
+        if unset.any():
+            raise InvalidStateError(f"slots {slots[unset].tolist()} have no goal yet (SlotGeodesics.set_slot)")
+        if not np.isfinite(positions).all():
+            raise InvalidStateError(f"positions of slots {slots[~np.isfinite(positions).all(axis=1)].tolist()} "
+                                    "are not finite")
+        return positions, slots
+
+    def distance(self, positions: np.ndarray, slots: np.ndarray | None = None) -> np.ndarray:
+        """``(S,)``: each slot's geodesic distance from its row of ``positions (S, 2)`` to its goal
+        (:meth:`GeodesicDistance.__call__`; ``inf`` where disconnected), for ``slots (S,)`` (by
+        default all, ``S = num_slots``)."""
+        positions, slots = self._checked(positions, slots)
+        out = np.empty(len(slots))
+        _slot_distance_kernel(positions, slots, self._goals, self._slot_map, self._fields, self._map_free,
+                              self._map_nodes, self._map_occupied, self._map_lattice, self._map_grid, self._map_shape,
+                              out)
+        return out
+
+    def guide(self, positions: np.ndarray, slots: np.ndarray | None = None) -> np.ndarray:
+        """``(S, 2)``: each slot's unit guidance vector at its row of ``positions (S, 2)`` towards the
+        point :attr:`lookahead` metres down its way to its goal (:meth:`GeodesicDistance.guide`), for
+        ``slots (S,)`` (by default all)."""
+        positions, slots = self._checked(positions, slots)
+        out = np.empty((len(slots), 2))
+        _slot_guide_kernel(positions, slots, self._goals, self._slot_map, self._fields, self._carrots,
+                           self._map_free, self._map_nodes, self._map_lattice, self._map_shape, out)
+        return out
 
 
 GUIDE_STEP = 0.1

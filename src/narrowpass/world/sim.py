@@ -60,7 +60,9 @@ import numpy as np
 from narrowpass.core.errors import ConfigError, InvalidActionError, InvalidStateError, check_choice, check_number
 from narrowpass.core.options import option
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.world.geometry import EPS, H2H_EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
+from narrowpass.world.actions import ActionSet, _stacked_valid_action_mask
+from narrowpass.world.atlas import MapAtlas, slot_map
+from narrowpass.world.geometry import EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
 
 COLLISION_NONE, COLLISION_OBSTACLE, COLLISION_WALL, COLLISION_ROBOT = 0, 1, 2, 3
 COLLISION_NAMES = (None, "obstacle", "wall", "robot")
@@ -159,15 +161,20 @@ class StepOutcome(NamedTuple):
 
 
 @numba.njit(cache=True)
-def _step_kernel(occ: np.ndarray, origin: np.ndarray, res: float, half_cells: float, reach: float, pos: np.ndarray,
-                 goals: np.ndarray, active: np.ndarray, vel: np.ndarray, dt: float, goal_tol: float,
-                 absorbing: bool, terminate_on_collision: bool, w_progress: float, w_time: float, w_collision: float,
-                 w_goal: float, rewards: np.ndarray, codes: np.ndarray, reached: np.ndarray, terminated: np.ndarray) -> None:
+def _step_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.ndarray, resolutions: np.ndarray,
+                 half_cells: np.ndarray, reach: float, map_of: np.ndarray, pos: np.ndarray, goals: np.ndarray,
+                 active: np.ndarray, vel: np.ndarray, dt: float, goal_tol: float, absorbing: bool,
+                 terminate_on_collision: bool, w_progress: float, w_time: float, w_collision: float, w_goal: float,
+                 rewards: np.ndarray, codes: np.ndarray, reached: np.ndarray, terminated: np.ndarray) -> None:
+    """One step of every world ``k`` on its map ``map_of[k]`` of the stacked maps
+    (:attr:`narrowpass.world.atlas.MapAtlas.kernel_args`); updates ``pos`` and fills the outcome arrays."""
     n = pos.shape[0]
-    rows, cols = occ.shape
     new = np.empty((2, 2))
     moved = np.zeros(2, dtype=np.bool_)
     for k in range(n):
+        m = map_of[k]
+        occ, ox, oy, res, half = slot_map(occupied, shapes, origins, resolutions, half_cells, m)
+        rows, cols = occ.shape
         for i in range(2):
             codes[k, i] = 0
             new[i, 0] = pos[k, i, 0]
@@ -179,14 +186,14 @@ def _step_kernel(occ: np.ndarray, origin: np.ndarray, res: float, half_cells: fl
             ny = pos[k, i, 1] + vel[k, i, 1] * dt
             if nx == pos[k, i, 0] and ny == pos[k, i, 1]:
                 continue
-            ux = (nx - origin[0]) / res
-            uy = (ny - origin[1]) / res
-            if _outside(ux, uy, half_cells, rows, cols, EPS):
+            ux = (nx - ox) / res
+            uy = (ny - oy) / res
+            if _outside(ux, uy, half, rows, cols, EPS):
                 codes[k, i] = 2
                 continue
-            ux0 = (pos[k, i, 0] - origin[0]) / res
-            uy0 = (pos[k, i, 1] - origin[1]) / res
-            if _sweep_hits(occ, ux0, uy0, ux - ux0, uy - uy0, half_cells, EPS):
+            ux0 = (pos[k, i, 0] - ox) / res
+            uy0 = (pos[k, i, 1] - oy) / res
+            if _sweep_hits(occ, ux0, uy0, ux - ux0, uy - uy0, half, EPS):
                 codes[k, i] = 1
                 continue
             new[i, 0] = nx
@@ -275,16 +282,17 @@ def _fill_square_coarse(img: np.ndarray, ch: int, v0x: float, v0y: float, pix: f
 
 
 @numba.njit(cache=True)
-def _render_kernel(padded: np.ndarray, pad: int, origin: np.ndarray, res: float, pos: np.ndarray, goals: np.ndarray,
-                   view_size: float, half: float, fine: int, images: np.ndarray, goal_vec: np.ndarray) -> None:
-    """Render every robot's view into ``images (N, 2, 4, P, P)``; ``fine`` (100) is the binary
-    view's size, and ``P < fine`` writes its ``f x f`` area averages (module docstring)."""
+def _render_kernel(padded_stack: np.ndarray, padded_shapes: np.ndarray, pads: np.ndarray, origins: np.ndarray,
+                   resolutions: np.ndarray, map_of: np.ndarray, pos: np.ndarray, goals: np.ndarray, view_size: float,
+                   half: float, fine: int, images: np.ndarray, goal_vec: np.ndarray) -> None:
+    """Render every robot's view into ``images (N, 2, 4, P, P)``, world ``k`` on slot ``map_of[k]`` of the
+    stacked padded maps (:attr:`narrowpass.world.atlas.MapAtlas.render_args`); ``fine`` (100) is the
+    binary view's size, and ``P < fine`` writes its ``f x f`` area averages (module docstring)."""
     n = pos.shape[0]
     p = images.shape[3]
     f = fine // p
     m = f * f
     pix = view_size / fine
-    hp, wp = padded.shape
     rows_idx = np.empty(fine, dtype=np.int64)
     cols_idx = np.empty(fine, dtype=np.int64)
     perm = np.empty(fine, dtype=np.int64)
@@ -293,6 +301,14 @@ def _render_kernel(padded: np.ndarray, pad: int, origin: np.ndarray, res: float,
     for j in range(m + 1):
         value[j] = (255 * j + m // 2) // m
     for k in range(n):
+        m = map_of[k]
+        padded = padded_stack[m]  # the slot's padded map is padded[:hp, :wp]; every index is clamped into it
+        hp = padded_shapes[m, 0]
+        wp = padded_shapes[m, 1]
+        pad = pads[m]
+        ox = origins[m, 0]
+        oy = origins[m, 1]
+        res = resolutions[m]
         for i in range(2):
             img = images[k, i]
             cx = pos[k, i, 0]
@@ -300,8 +316,8 @@ def _render_kernel(padded: np.ndarray, pad: int, origin: np.ndarray, res: float,
             v0x = cx - 0.5 * view_size
             v0y = cy - 0.5 * view_size
             for t in range(fine):
-                col = int(math.floor((v0x + (t + 0.5) * pix - origin[0]) / res)) + pad
-                row = int(math.floor((v0y + (t + 0.5) * pix - origin[1]) / res)) + pad
+                col = int(math.floor((v0x + (t + 0.5) * pix - ox) / res)) + pad
+                row = int(math.floor((v0y + (t + 0.5) * pix - oy) / res)) + pad
                 cols_idx[t] = min(max(col, 0), wp - 1)
                 rows_idx[t] = min(max(row, 0), hp - 1)
             img[1:] = 0
@@ -365,27 +381,35 @@ class TwoRobotSim:
     Parameters
     ----------
     grid:
-        The map.
+        The map of every world to begin with (:meth:`set_map` moves a world to another map).
     config:
         World parameters.
     num_envs:
         Number of independent worlds stepped at once (batch axis 0 of every array).
 
     Call :meth:`reset` with starts and goals (e.g. from :func:`narrowpass.world.scenarios.sample_problem`),
-    then :meth:`step` and :meth:`observe`.
+    then :meth:`step`, :meth:`observe` and :meth:`valid_action_mask`.
+
+    Worlds on different maps
+        The maps are stacked in :attr:`atlas` (:class:`~narrowpass.world.atlas.MapAtlas`), world ``k``
+        on slot :attr:`map_of` ``[k]``. :meth:`step`, :meth:`observe` and :meth:`valid_action_mask` are
+        each one compiled call over all worlds, whatever their maps, and give world ``k`` exactly what a
+        one-map simulator on its map gives. :meth:`grid_of` and :meth:`collision_model_of` are world
+        ``k``'s map and collision model (one model per distinct map, shared by the worlds on it);
+        :attr:`grid` and :attr:`collision_model` are defined while every world is on one map.
     """
 
     def __init__(self, grid: OccupancyGrid, config: SimConfig | None = None, num_envs: int = 1) -> None:
         self.config = config or SimConfig()
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ConfigError("num_envs", f"must be a positive integer, got {num_envs!r}")
-        self.grid = grid
-        self.num_envs = num_envs
-        self.collision_model = CollisionModel(grid, self.config.robot_size, self.config.margin)
         cfg = self.config
-        self._pad = int(math.ceil(0.5 * cfg.view_size / grid.resolution)) + 2
-        self._padded = np.pad(grid.occupied.astype(np.uint8) * 255, self._pad, constant_values=255)
-        self._origin = np.asarray(grid.origin, dtype=np.float64)
+        self.num_envs = num_envs
+        self.atlas = MapAtlas(cfg.robot_size, cfg.margin, cfg.view_size)
+        self._map_of = np.full(num_envs, self.atlas.acquire(grid, num_envs), dtype=np.int64)
+        self._needs_reset = np.zeros(num_envs, dtype=bool)  # moved to another map and not placed on it since
+        self._any_needs_reset = False  # _needs_reset.any(), kept so that a step does not recount it
+        self._one_slot: int | None = int(self._map_of[0])  # the slot of every world, None when there are several
         self.positions = np.zeros((num_envs, 2, 2))
         self.goals = np.zeros((num_envs, 2, 2))
         self.active = np.zeros((num_envs, 2), dtype=bool)
@@ -395,10 +419,72 @@ class TwoRobotSim:
             np.zeros((num_envs, 2), dtype=bool), np.zeros((num_envs, 2), dtype=bool),
         )
 
+    # --- maps ---------------------------------------------------------------------------------
+    @property
+    def map_of(self) -> np.ndarray:
+        """``int64 (N,)``, read-only: each world's slot in :attr:`atlas`."""
+        view = self._map_of.view()
+        view.flags.writeable = False
+        return view
+
+    def _world(self, env_index: int) -> int:
+        if isinstance(env_index, bool) or not isinstance(env_index, (int, np.integer)) \
+                or not 0 <= env_index < self.num_envs:
+            raise IndexError(f"env_index must be a world of this simulator, 0 to {self.num_envs - 1}, got {env_index!r}")
+        return int(env_index)
+
+    def grid_of(self, env_index: int) -> OccupancyGrid:
+        """The map world ``env_index`` is on."""
+        return self.atlas.grids[self._map_of[self._world(env_index)]]
+
+    def collision_model_of(self, env_index: int) -> CollisionModel:
+        """The collision model of world ``env_index``'s map (the same object for every world on that map)."""
+        return self.atlas.models[self._map_of[self._world(env_index)]]
+
+    def _shared_slot(self, what: str) -> int:
+        if self._one_slot is None:
+            raise InvalidStateError(f"TwoRobotSim.{what} is defined only while every world is on one map; the "
+                                    f"{self.num_envs} worlds are on {len(np.unique(self._map_of))} maps: use "
+                                    f"{what}_of(env_index)")
+        return self._one_slot
+
+    @property
+    def grid(self) -> OccupancyGrid:
+        """The map of every world (:class:`InvalidStateError` when the worlds are on several maps)."""
+        return self.atlas.grids[self._shared_slot("grid")]
+
+    @property
+    def collision_model(self) -> CollisionModel:
+        """The collision model of every world's map (:class:`InvalidStateError` when there are several)."""
+        return self.atlas.models[self._shared_slot("collision_model")]
+
+    def set_map(self, env_index: int, grid: OccupancyGrid) -> None:
+        """Put world ``env_index`` on ``grid`` (the other worlds are untouched).
+
+        Its robots are taken off the world: it is inactive (:attr:`done`), and :meth:`step`,
+        :meth:`observe` and :meth:`valid_action_mask` raise :class:`InvalidStateError` until
+        :meth:`reset` (checked against the new map) or :meth:`set_state` has placed them. The map
+        takes its slot in :attr:`atlas`: the one it already has, else one no world uses any more.
+        """
+        k = self._world(env_index)
+        self.atlas.release(int(self._map_of[k]))
+        self._map_of[k] = self.atlas.acquire(grid)
+        self.active[k] = False
+        self._needs_reset[k] = True
+        self._any_needs_reset = True
+        self._one_slot = int(self._map_of[0]) if (self._map_of == self._map_of[0]).all() else None
+
+    def _check_placed(self, what: str) -> None:
+        if self._any_needs_reset:
+            worlds = np.flatnonzero(self._needs_reset).tolist()
+            raise InvalidStateError(f"cannot {what}: world(s) {worlds} moved to another map (set_map) and were "
+                                    "not reset since")
+
     # --- episode control --------------------------------------------------------------------
-    def check_problem(self, starts: np.ndarray, goals: np.ndarray) -> None:
-        """Raise :class:`InvalidStateError` unless the starts and goals (each ``(2, 2)``) are valid."""
-        cm = self.collision_model
+    def check_problem(self, starts: np.ndarray, goals: np.ndarray, env_index: int | None = None) -> None:
+        """Raise :class:`InvalidStateError` unless the starts and goals (each ``(2, 2)``) are valid on world
+        ``env_index``'s map (``None``: the map every world is on)."""
+        cm = self.collision_model if env_index is None else self.collision_model_of(env_index)
         for what, q in (("start", starts), ("goal", goals)):
             q = np.asarray(q, dtype=np.float64)
             if q.shape != (2, 2) or not np.all(np.isfinite(q)):
@@ -410,17 +496,29 @@ class TwoRobotSim:
     def reset(self, starts: np.ndarray, goals: np.ndarray, env_index: int | slice | None = None) -> None:
         """Place the robots; ``starts``/``goals`` are ``(N, 2, 2)`` (or ``(2, 2)`` for one env).
 
-        ``env_index`` resets only the selected worlds (for auto-reset in vectorized training).
+        ``env_index`` resets only the selected worlds (for auto-reset in vectorized training); one
+        problem given for several worlds is placed in each. Each problem is checked against its
+        world's own map.
         """
         idx = slice(None) if env_index is None else env_index
+        worlds = np.arange(self.num_envs)[idx].reshape(-1)
         starts = np.asarray(starts, dtype=np.float64).reshape((-1, 2, 2))
         goals = np.asarray(goals, dtype=np.float64).reshape((-1, 2, 2))
-        for s, g in zip(starts, goals, strict=True):
-            self.check_problem(s, g)
+        if len(starts) != len(goals) or len(starts) not in (1, len(worlds)):
+            raise InvalidStateError(f"reset got {len(starts)} starts and {len(goals)} goals for {len(worlds)} worlds")
+        if len(starts) == len(worlds):
+            checks = zip(worlds, starts, goals, strict=True)
+        else:  # one problem for several worlds: checked once on each of their maps
+            one_per_map = {int(self._map_of[w]): int(w) for w in worlds}
+            checks = ((w, starts[0], goals[0]) for w in one_per_map.values())
+        for w, s, g in checks:
+            self.check_problem(s, g, env_index=int(w))
         self.positions[idx] = starts
         self.goals[idx] = goals
         self.steps[idx] = 0
         self._buffers[1][idx] = COLLISION_NONE
+        self._needs_reset[idx] = False
+        self._any_needs_reset = bool(self._needs_reset.any())
         dist = np.linalg.norm(self.goals[idx] - self.positions[idx], axis=-1)
         # A robot that starts at its goal is parked from the outset (absorbing mode only).
         self.active[idx] = True if not self.config.absorbing_goal else dist > self.config.goal_tolerance
@@ -441,14 +539,14 @@ class TwoRobotSim:
             raise InvalidActionError(
                 f"action of robot {bad[1]} in env {bad[0]} exceeds vmax={cfg.vmax}: {a[bad[0], bad[1]].tolist()}"
             )
+        self._check_placed("step")
         a = np.clip(a, -cfg.vmax, cfg.vmax)
         rewards, codes, reached, terminated = self._buffers
         rw = cfg.reward
         _step_kernel(
-            self.grid.occupied, self._origin, self.grid.resolution, self.collision_model._half_cells,
-            cfg.robot_size + cfg.margin - H2H_EPS, self.positions, self.goals, self.active, a, cfg.dt, cfg.goal_tolerance,
-            cfg.absorbing_goal, cfg.collision == "terminate", rw.progress, rw.time_penalty, rw.collision_penalty,
-            rw.goal_bonus, rewards, codes, reached, terminated,
+            *self.atlas.kernel_args, self._map_of, self.positions, self.goals, self.active, a, cfg.dt,
+            cfg.goal_tolerance, cfg.absorbing_goal, cfg.collision == "terminate", rw.progress, rw.time_penalty,
+            rw.collision_penalty, rw.goal_bonus, rewards, codes, reached, terminated,
         )
         self.steps += 1
         truncated = self.active & ~terminated & (self.steps >= cfg.max_steps)[:, None]
@@ -468,11 +566,19 @@ class TwoRobotSim:
         if images.shape != (self.num_envs, 2, NUM_CHANNELS, p, p) or images.dtype != np.uint8:
             raise ValueError(f"images must be uint8 {(self.num_envs, 2, NUM_CHANNELS, p, p)} (view_pixels={p}), "
                              f"got {images.dtype} {images.shape}")
+        self._check_placed("observe")
         _render_kernel(
-            self._padded, self._pad, self._origin, self.grid.resolution, self.positions, self.goals,
-            float(self.config.view_size), 0.5 * self.config.robot_size, FINE_VIEW_PIXELS, images, goal_vec,
+            *self.atlas.render_args, self._map_of, self.positions, self.goals, float(self.config.view_size),
+            0.5 * self.config.robot_size, FINE_VIEW_PIXELS, images, goal_vec,
         )
         return images, goal_vec
+
+    def valid_action_mask(self, actions: ActionSet, other: str = "any", out: np.ndarray | None = None) -> np.ndarray:
+        """``bool (N, 2, K)``: each robot's own valid actions on its world's map, in one compiled call
+        (:func:`narrowpass.world.actions.valid_action_mask`, rule ``other``; a parked robot: standing)."""
+        self._check_placed("compute action masks")
+        return _stacked_valid_action_mask(self.atlas.kernel_args, self._map_of, self.positions, self.active, actions,
+                                         self.config.step_length, other, out)
 
     @property
     def done(self) -> np.ndarray:
@@ -480,7 +586,7 @@ class TwoRobotSim:
         return ~self.active.any(axis=1)
 
     def _state_arrays(self) -> dict[str, np.ndarray]:
-        """Every array that the next :meth:`step` and :meth:`observe` depend on (the map and the config aside)."""
+        """Every array that the next :meth:`step` and :meth:`observe` depend on (the maps and the config aside)."""
         rewards, codes, reached, terminated = self._buffers
         return {"positions": self.positions, "goals": self.goals, "active": self.active, "steps": self.steps,
                 "rewards": rewards, "codes": codes, "reached": reached, "terminated": terminated}
@@ -490,8 +596,12 @@ class TwoRobotSim:
         return {k: v.copy() for k, v in self._state_arrays().items()}
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
-        """Restore a :meth:`state` of a simulator with the same ``num_envs`` (copied in place)."""
+        """Restore a :meth:`state` of a simulator with the same ``num_envs`` (copied in place). The maps are
+        not part of the state: put each world on the map it had (:meth:`set_map`) first; this places
+        every world's robots, as :meth:`reset` does."""
         copy_state_into("simulator", self._state_arrays(), state)
+        self._needs_reset[:] = False
+        self._any_needs_reset = False
 
 
 def copy_state_into(owner: str, targets: dict[str, np.ndarray], state: Mapping[str, object]) -> None:
