@@ -20,7 +20,8 @@ Cases, each in a fresh process (``--case``), one torch thread per process:
 
 Two figures per case: agent steps over the wall-clock of the ``narrowpass train`` call, start-up
 included (workers started, worlds built), and the steady state, agent steps over the time of the
-updates after the first quarter of the run (``curve.json``'s update rows, ``steps_per_s``). The
+updates of the second half of the run (by then episodes end and worlds change maps at their
+steady rate) (``curve.json``'s update rows, ``steps_per_s``). The
 profile (``cProfile``, a separate run of each one-process case: profiling slows Python down, so its
 fractions, not its time, are reported) splits a run into the environment's step (and its parts), the
 valid-action masks, the policy's forward pass during the rollout, backward passes, Adam, gradient
@@ -30,7 +31,7 @@ forward and backward passes in the update, a backward counted as two forwards le
 input gradient, which is never computed) at the one-thread GEMM rate measured here (a 512 x 512
 product): a ceiling no implementation on one core can pass.
 
-Usage: ``.venv/bin/python benchmarks/ppo_throughput.py [--steps 65536] [--baseline-commit c37107c]
+Usage: ``.venv/bin/python benchmarks/ppo_throughput.py [--steps 131072] [--rounds 2] [--baseline-commit c37107c]
 [--no-profile] [--check]``. ``--check`` exits 1 unless the one-process recipe reaches 3.7 x the
 baseline's rate and 2 workers reach 1.8 x one.
 """
@@ -53,6 +54,8 @@ import tarfile
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "src" / "narrowpass" / "data" / "policy.pt"
@@ -144,7 +147,7 @@ def run_case(spec: dict) -> dict:
         curve = json.loads((Path(tmp) / "run" / "curve.json").read_text())
     updates = [r for r in curve if "update_steps" in r]
     steps = updates[-1]["update_steps"]
-    later = updates[len(updates) // 4:]  # steady state: the updates after the first quarter
+    later = updates[len(updates) // 2:]  # steady state: the second half (episodes end and maps change at their rate)
     batch = steps / len(updates)
     steady = batch * len(later) / sum(batch / r["steps_per_s"] for r in later)
     out = {"steps": steps, "seconds": seconds, "steady": steady, "command": "narrowpass " + " ".join(argv)}
@@ -208,7 +211,8 @@ def baseline_tree(commit: str, into: Path) -> Path:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=65_536, help="agent steps of each timed run")
+    ap.add_argument("--steps", type=int, default=131_072, help="agent steps of each timed run")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of the cases, alternated (medians reported)")
     ap.add_argument("--baseline-commit", default="c37107c", help="the code to compare against ('' for none)")
     ap.add_argument("--workers", type=int, nargs="*", default=[1, 2], help="worker counts of this tree's runs")
     ap.add_argument("--no-profile", action="store_true", help="skip the profiled runs")
@@ -222,25 +226,34 @@ def main() -> int:
 
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
           "one torch thread per process; " + time.strftime("%Y-%m-%d %H:%M"))
-    rows, profiles = [], {}
+    results: dict[str, list[dict]] = {}
+    profiles = {}
     with tempfile.TemporaryDirectory() as tmp:
         base_src = str(baseline_tree(args.baseline_commit, Path(tmp))) if args.baseline_commit else None
         cases = ([(f"shipped recipe, commit {args.baseline_commit}, 1 process", base_src, 1, False)] if base_src else [])
         cases += [(f"shipped recipe, this tree, {w} worker{'s' * (w > 1)}", None, w, False) for w in args.workers]
         cases += [("reference map, no guidance, this tree, 1 worker", None, 1, True)]
-        for name, path, workers, reference in cases:
-            spec = {"steps": args.steps, "workers": workers, "reference": reference, "profile": False}
-            r = spawn(spec, path)
-            rows.append((name, r))
-            print(f"  {name}: {r['steady']:,.0f} agent steps/s steady, {r['steps'] / r['seconds']:,.0f} over the whole "
-                  f"call ({r['steps']:,} in {r['seconds']:.1f} s)", flush=True)
-            if workers == 1 and not reference and not args.no_profile:
-                profiles[name] = spawn({**spec, "profile": True}, path)["profile"]
+        for round_ in range(args.rounds):  # the cases alternate: the machine's speed drifts over minutes
+            for name, path, workers, reference in cases:
+                spec = {"steps": args.steps, "workers": workers, "reference": reference, "profile": False}
+                r = spawn(spec, path)
+                results.setdefault(name, []).append(r)
+                print(f"  round {round_ + 1}, {name}: {r['steady']:,.0f} agent steps/s steady, "
+                      f"{r['steps'] / r['seconds']:,.0f} over the whole call ({r['steps']:,} in {r['seconds']:.1f} s)",
+                      flush=True)
+        if not args.no_profile:
+            for name, path, workers, reference in cases:
+                if workers == 1 and not reference:
+                    spec = {"steps": args.steps, "workers": 1, "reference": False, "profile": True}
+                    profiles[name] = spawn(spec, path)["profile"]
+    median = {name: float(np.median([r["steady"] for r in rs])) for name, rs in results.items()}
+    whole = {name: float(np.median([r["steps"] / r["seconds"] for r in rs])) for name, rs in results.items()}
+    rows = list(median)
     floor = physical_floor()
-    base = rows[0][1]["steady"]
-    print(f"\n{'case':56s} {'steady':>8s} {'x first':>8s} {'whole':>8s}")
-    for name, r in rows:
-        print(f"{name:56s} {r['steady']:8,.0f} {r['steady'] / base:7.2f}x {r['steps'] / r['seconds']:8,.0f}")
+    base = median[rows[0]]
+    print(f"\nmedians of {args.rounds} rounds\n{'case':56s} {'steady':>8s} {'x first':>8s} {'whole':>8s}")
+    for name in rows:
+        print(f"{name:56s} {median[name]:8,.0f} {median[name] / base:7.2f}x {whole[name]:8,.0f}")
     print(f"{'physical floor (one core, ' + format(floor['gflops'], '.0f') + ' GFLOP/s GEMM)':56s} "
           f"{floor['ceiling']:8,.0f} {floor['ceiling'] / base:7.2f}x")
     print(f"  small encoder: {floor['params']:,} parameters, {floor['macs']:,} multiply-adds per forward, "
@@ -252,7 +265,7 @@ def main() -> int:
         for label in labels:
             vals = [dict(profiles[n]).get(label, 0.0) for n in names]
             print(f"{label:48s} " + " ".join(f"{v:22.1%}" for v in vals))
-    rate = {w: next(r["steady"] for n, r in rows if n.endswith(f"{w} worker{'s' * (w > 1)}"))
+    rate = {w: next(median[n] for n in rows if n.endswith(f"this tree, {w} worker{'s' * (w > 1)}"))
             for w in args.workers}
     ok = True
     if base_src and 1 in rate:

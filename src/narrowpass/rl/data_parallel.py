@@ -21,6 +21,7 @@ hanging; the driver stops the group sooner, when it sees the peer die).
 from __future__ import annotations
 
 from collections.abc import Iterable
+import time
 from datetime import timedelta
 
 import torch
@@ -43,11 +44,14 @@ class GradientAverage:
         options._devices = [dist.ProcessGroupGloo.create_device(hostname=address)]
         options._timeout = COLLECTIVE_TIMEOUT
         self._group = dist.ProcessGroupGloo(self._store, rank, size, options)
+        self.waited = 0.0  # seconds spent in all-reduces so far (waiting for the other ranks included)
 
     def average(self, parameters: Iterable[torch.nn.Parameter]) -> None:
         grads = [p.grad for p in parameters if p.grad is not None]  # the same parameters on every rank
         flat = torch.cat([g.reshape(-1) for g in grads])
+        t0 = time.perf_counter()
         self._group.allreduce([flat]).wait()
+        self.waited += time.perf_counter() - t0
         flat /= self.size
         offset = 0
         for g in grads:

@@ -528,6 +528,7 @@ class PPOWorker:
         returns = advantages + buf_val
         t_rollout = time.perf_counter() - t0
         self._die_if_told(steps)
+        waited = self.gradients.waited if self.gradients is not None else 0.0
 
         policy.train()
         b_img = ChannelsLastImages(buf_img.reshape(batch, 4, p, p))  # the layout update_forward reads fastest
@@ -556,7 +557,9 @@ class PPOWorker:
                 stats.append((float(terms.policy.detach()), float(terms.value.detach()),
                               float(terms.entropy.detach()), float(terms.approx_kl)))
         return {"episodes": episodes, "returns_done": returns_done, "stats": stats, "hook_stats": hook_stats,
-                "rollout_s": t_rollout, "state": self.state(model=self.rank == 0) if keep_state else None}
+                "rollout_s": t_rollout, "update_s": time.perf_counter() - t0 - t_rollout,
+                "allreduce_s": (self.gradients.waited - waited) if self.gradients is not None else 0.0,
+                "state": self.state(model=self.rank == 0) if keep_state else None}
 
     def _die_if_told(self, steps: int) -> None:
         """:data:`KILL_WORKER_ONCE` (tests of fault tolerance; never the learner's own process)."""
@@ -729,11 +732,15 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                     curve.append({"update_steps": steps, "policy_loss": float(s[0]), "value_loss": float(s[1]),
                                   "entropy": float(s[2]), "approx_kl": float(s[3]), "steps_per_s": batch / elapsed,
                                   "rollout_fraction": t_rollout / elapsed,
+                                  "update_fraction": float(np.mean([r["update_s"] for r in results])) / elapsed,
+                                  "allreduce_fraction": float(np.mean([r["allreduce_s"] for r in results])) / elapsed,
+                                  "rollout_spread_s": float(np.ptp([r["rollout_s"] for r in results])),
                                   "robot_return": float(np.mean(returns_done)) if returns_done else None, "workers": workers,
                                   **({"worker_restarts": restarts} if restarts else {}), **hook_stats})
                     scalars.add("loss", {k: curve[-1][f"{k}_loss"] for k in ("policy", "value")} |
                                 {k: curve[-1][k] for k in ("entropy", "approx_kl")}, steps)
-                    scalars.add("time", {"steps_per_s": batch / elapsed, "rollout_fraction": t_rollout / elapsed}, steps)
+                    scalars.add("time", {k: curve[-1][k] for k in ("steps_per_s", "rollout_fraction", "update_fraction",
+                                                                   "allreduce_fraction")}, steps)
                     scalars.add("train", {"robot_return": curve[-1]["robot_return"]}, steps)
                     scalars.add("reward", hook_stats, steps)
                     if recent:  # the last 100 episodes from fresh problems

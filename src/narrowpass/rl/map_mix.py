@@ -270,10 +270,13 @@ class MapMixVecEnv(VecEnv):
             self._potential = potential
             rewards = (rewards + shaping).astype(np.float32)
         done_world = sim.done
+        # plain Python numbers and one view per world, converted once: 64 info dicts a step
+        worlds = [(positions[w], prev[w], goals[w]) for w in range(self.num_worlds)]
+        collision, arrived = out.collisions.reshape(-1).tolist(), at_goal.reshape(-1).tolist()
         infos: list[dict[str, Any]] = [
-            {"robot": k & 1, "positions": positions[k >> 1], "previous_positions": prev[k >> 1], "goals": goals[k >> 1],
-             "collision": int(out.collisions[k >> 1, k & 1]), "at_goal": bool(at_goal[k >> 1, k & 1]),
-             "env_reward": float(env_rewards[k]), "shaping": float(shaping[k])} for k in range(n)]
+            {"robot": k & 1, "positions": worlds[k >> 1][0], "previous_positions": worlds[k >> 1][1],
+             "goals": worlds[k >> 1][2], "collision": c, "at_goal": a, "env_reward": r, "shaping": z}
+            for k, (c, a, r, z) in enumerate(zip(collision, arrived, env_rewards.tolist(), shaping.tolist(), strict=True))]
         if done_world.any():
             last = self._observe()
             for w in np.flatnonzero(done_world).tolist():
