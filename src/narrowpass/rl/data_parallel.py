@@ -20,8 +20,8 @@ hanging; the driver stops the group sooner, when it sees the peer die).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 import time
+from collections.abc import Iterable
 from datetime import timedelta
 
 import torch
