@@ -33,7 +33,8 @@ product): a ceiling no implementation on one core can pass.
 
 Usage: ``.venv/bin/python benchmarks/ppo_throughput.py [--steps 131072] [--rounds 2] [--baseline-commit c37107c]
 [--no-profile] [--check]``. ``--check`` exits 1 unless the one-process recipe reaches 3.7 x the
-baseline's rate and 2 workers reach 1.8 x one.
+baseline's rate and 2 workers reach 1.8 x one (medians of the ratios within each round: the machine's
+speed drifts by up to 1.6 x between rounds, the ratios within a round by a few per cent).
 """
 
 from __future__ import annotations
@@ -265,17 +266,22 @@ def main() -> int:
         for label in labels:
             vals = [dict(profiles[n]).get(label, 0.0) for n in names]
             print(f"{label:48s} " + " ".join(f"{v:22.1%}" for v in vals))
-    rate = {w: next(median[n] for n in rows if n.endswith(f"this tree, {w} worker{'s' * (w > 1)}"))
+    # targets on ratios within a round (the cases of one round ran minutes apart, the rounds further)
+    runs = {w: results[next(n for n in rows if n.endswith(f"this tree, {w} worker{'s' * (w > 1)}"))]
             for w in args.workers}
     ok = True
-    if base_src and 1 in rate:
-        met = rate[1] / base >= TARGET_SPEEDUP
+    if base_src and 1 in runs:
+        ratios = [a["steady"] / b["steady"] for a, b in zip(runs[1], results[rows[0]], strict=True)]
+        met = float(np.median(ratios)) >= TARGET_SPEEDUP
         ok &= met
-        print(f"\ntarget: one process >= {TARGET_SPEEDUP} x the baseline: {rate[1] / base:.2f} x, {'met' if met else 'NOT met'}")
-    if 1 in rate and 2 in rate:
-        met = rate[2] / rate[1] >= TARGET_WORKERS
+        print(f"\ntarget: one process >= {TARGET_SPEEDUP} x the baseline: per round "
+              f"{', '.join(f'{x:.2f}' for x in ratios)} x, {'met' if met else 'NOT met'}")
+    if 1 in runs and 2 in runs:
+        ratios = [a["steady"] / b["steady"] for a, b in zip(runs[2], runs[1], strict=True)]
+        met = float(np.median(ratios)) >= TARGET_WORKERS
         ok &= met
-        print(f"target: 2 workers >= {TARGET_WORKERS} x 1 worker: {rate[2] / rate[1]:.2f} x, {'met' if met else 'NOT met'}")
+        print(f"target: 2 workers >= {TARGET_WORKERS} x 1 worker: per round {', '.join(f'{x:.2f}' for x in ratios)} x, "
+              f"{'met' if met else 'NOT met'}")
     return 0 if ok or not args.check else 1
 
 
