@@ -66,6 +66,9 @@ if TYPE_CHECKING:
     from narrowpass.world.sim import SimConfig
 
 _GRIDS: dict[int, OccupancyGrid] = {}
+MAPS_KEPT = 48
+"""Maps an env keeps prepared (collision model, guidance field, scenarios, reward) at least, those its
+worlds are on included: as many as :func:`~narrowpass.world.geodesic.guidance_distance` caches."""
 
 
 def map_grid(map_id: int) -> OccupancyGrid:
@@ -183,10 +186,11 @@ class MapMixVecEnv(VecEnv):
                               scenarios=[resolve_scenario(s, model, spec) for s in ("swap", "follow")],
                               reference=reference,
                               reward_fn=self._make_reward(model, cfg) if self._make_reward is not None else None)
-            if len(self._maps) >= 4 * self.num_worlds:  # forget the maps no world is on
-                in_use = set(self.map_of.tolist())
-                for old in [k for k in self._maps if k not in in_use][: len(self._maps) // 2]:
-                    del self._maps[old]
+            # keep the maps in use and a few more (each holds its guidance field, tens of MB on large maps)
+            in_use = set(self.map_of.tolist())
+            idle = [k for k in self._maps if k not in in_use]  # oldest first
+            for old in idle[: max(0, len(self._maps) + 1 - max(MAPS_KEPT, self.num_worlds + 8))]:
+                del self._maps[old]
             self._maps[map_id] = world
         return world
 
