@@ -50,14 +50,14 @@ from narrowpass.core.errors import InvalidStateError, check_number
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.maps.builtin import narrow_passage
 from narrowpass.rl.config import REFERENCE, MapMix
-from narrowpass.rl.reward import swapped_reward_factory
-from narrowpass.rl.vec_env import StepReturn, VecEnv
+from narrowpass.rl.reward import arrival_and_time_terms, geodesic_shaping, swapped_reward_factory
+from narrowpass.rl.vec_env import StepReturn, VecEnv, slot_observations
 from narrowpass.world.generated_maps import generate_map
 from narrowpass.world.geodesic import GeodesicDistance, SlotGeodesics, guidance_distance
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.problems import resolve_map, resolve_scenario
 from narrowpass.world.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
-from narrowpass.world.sim import TwoRobotSim
+from narrowpass.world.sim import TwoRobotSim, copy_state_into
 
 if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid
@@ -232,16 +232,8 @@ class MapMixVecEnv(VecEnv):
         self._potential[2 * w: 2 * w + 2] = self.geodesics.distance(starts, slots=np.array([2 * w, 2 * w + 1]))
 
     def _observe(self) -> dict[str, np.ndarray]:
-        sim = self.sim
-        if self.guidance:
-            sim.observe(self._images, self._goal3)
-            self._goal[..., :3] = self._goal3
-            self._goal[..., 3:] = self.geodesics.guide(sim.positions.reshape(-1, 2)).reshape(self.num_worlds, 2, 2)
-        else:
-            sim.observe(self._images, self._goal)
-        n = self.num_envs
-        return {"image": self._images.reshape(n, *self._images.shape[2:]).copy(),
-                "goal": self._goal.reshape(n, self._goal.shape[-1]).copy()}
+        guidance = self.geodesics.guide(self.sim.positions.reshape(-1, 2)) if self.guidance else None
+        return slot_observations(self.sim, self._images, self._goal, self._goal3, guidance)
 
     # --- VecEnv API -----------------------------------------------------------------------------
     def reset(self) -> dict[str, np.ndarray]:
@@ -269,8 +261,7 @@ class MapMixVecEnv(VecEnv):
         shaping = np.zeros(n)
         if self.rewards.shaping:
             potential = self.geodesics.distance(positions.reshape(-1, 2))
-            shaping = self.rewards.shaping * (self._potential - potential)
-            shaping = np.where(np.isfinite(shaping), shaping, 0.0)
+            shaping = geodesic_shaping(self.rewards.shaping, self._potential, potential)
             self._potential = potential
             rewards = (rewards + shaping).astype(np.float32)
         done_world = sim.done
@@ -302,14 +293,8 @@ class MapMixVecEnv(VecEnv):
         """The swapped-in reward of every slot: each world's function on its own map (module docstring)."""
         r = np.concatenate([self._maps[int(m)].reward_fn(prev[w:w + 1], positions[w:w + 1], goals[w:w + 1]).reshape(-1)
                             for w, m in enumerate(self.map_of)])
-        tol = self.config.goal_tolerance
-        on_the_way = np.linalg.norm(prev - goals, axis=-1) > tol  # (W, 2): not parked before the step
-        if self.rewards.goal_bonus:
-            arrived = (np.linalg.norm(positions - goals, axis=-1) <= tol) & on_the_way
-            r = r + self.rewards.goal_bonus * arrived.reshape(-1)
-        if self.rewards.time_penalty:
-            r = r - self.rewards.time_penalty * on_the_way.reshape(-1)
-        return r.astype(np.float32)
+        return arrival_and_time_terms(r, prev, positions, goals, self.config.goal_tolerance, self.rewards.goal_bonus,
+                                      self.rewards.time_penalty)
 
     def action_masks(self, actions: ActionSet, other: str = "any") -> np.ndarray:
         """``bool (num_envs, K)``: each slot's own valid actions on its world's map (as
@@ -348,13 +333,10 @@ class MapMixVecEnv(VecEnv):
         maps_drawn = np.asarray(state["maps_drawn"], dtype=np.int64)
         for w in range(self.num_worlds):
             self._put_on_map(w, int(np.asarray(state["map_of"])[w]), int(maps_drawn[w]) - 1)  # the last draw's seed
-        for name, target in (("maps_drawn", self.maps_drawn), ("episodes_on_map", self.episodes_on_map),
-                             ("episode", self._episode), ("scenario_of", self._scenario_of), ("limit", self._limit),
-                             ("ep_return", self._ep_return), ("ep_len", self._ep_len), ("refused", self._refused)):
-            value = np.asarray(state[name])
-            if value.shape != target.shape:
-                raise ValueError(f"environment state {name!r} has shape {value.shape}, this environment {target.shape}")
-            target[:] = value
+        copy_state_into("environment", {"maps_drawn": self.maps_drawn, "episodes_on_map": self.episodes_on_map,
+                                        "episode": self._episode, "scenario_of": self._scenario_of, "limit": self._limit,
+                                        "ep_return": self._ep_return, "ep_len": self._ep_len, "refused": self._refused},
+                        state)
         self.sim.set_state({k[len("sim."):]: v for k, v in state.items() if k.startswith("sim.")})
         goals = self.sim.goals
         for w in range(self.num_worlds):

@@ -173,6 +173,28 @@ def arrival_bonus(reward_fn: RewardFn, episodes: Iterable[Episode],
     return float(margin * max(needed))
 
 
+def arrival_and_time_terms(rewards: np.ndarray, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
+                           goal_tolerance: float, goal_bonus: float, time_penalty: float) -> np.ndarray:
+    """``float32 (2 W,)``: the swapped-in ``rewards (2 W,)`` of the world steps ``previous -> positions``
+    (``(W, 2, 2)`` each, with ``goals``) plus ``goal_bonus`` for a robot that arrives and minus
+    ``time_penalty`` for each robot still on its way (not parked before the step): the terms
+    :class:`RewardSwapVecEnv` adds (module docstring)."""
+    on_the_way = np.linalg.norm(previous - goals, axis=-1) > goal_tolerance  # (W, 2): not parked before the step
+    if goal_bonus:
+        arrived = (np.linalg.norm(positions - goals, axis=-1) <= goal_tolerance) & on_the_way
+        rewards = rewards + goal_bonus * arrived.reshape(-1)
+    if time_penalty:
+        rewards = rewards - time_penalty * on_the_way.reshape(-1)
+    return rewards.astype(np.float32)
+
+
+def geodesic_shaping(weight: float, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """``weight * (D(s) - D(s'))`` of geodesic distances ``before`` and ``after`` a step, 0 where either is
+    not finite (a goal unreachable on the lattice): :class:`GeodesicShaping`'s term."""
+    shaping = weight * (before - after)
+    return np.where(np.isfinite(shaping), shaping, 0.0)
+
+
 class RewardSwapVecEnv(VecEnvWrapper):
     """Replace the slots' rewards by ``reward_fn`` of their world's step (module docstring)."""
 
@@ -186,16 +208,11 @@ class RewardSwapVecEnv(VecEnvWrapper):
     def step_wait(self) -> StepReturn:
         obs, env_rewards, dones, infos = self.venv.step_wait()
         prev, pos, goals = world_steps(infos)
-        r = self.reward_fn(prev, pos, goals).reshape(-1)
-        on_the_way = np.linalg.norm(prev - goals, axis=-1) > self.goal_tolerance  # (W, 2): not parked before the step
-        if self.goal_bonus:
-            arrived = (np.linalg.norm(pos - goals, axis=-1) <= self.goal_tolerance) & on_the_way
-            r = r + self.goal_bonus * arrived.reshape(-1)
-        if self.time_penalty:
-            r = r - self.time_penalty * on_the_way.reshape(-1)
+        r = arrival_and_time_terms(self.reward_fn(prev, pos, goals).reshape(-1), prev, pos, goals, self.goal_tolerance,
+                                   self.goal_bonus, self.time_penalty)
         for k, info in enumerate(infos):
             info["env_reward"] = float(env_rewards[k])
-        return obs, r.astype(np.float32), dones, infos
+        return obs, r, dones, infos
 
 
 class GeodesicShaping(VecEnvWrapper):
@@ -217,8 +234,7 @@ class GeodesicShaping(VecEnvWrapper):
     def step_wait(self) -> StepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         prev, pos, goals = (a.reshape(-1, 2) for a in world_steps(infos))
-        shaping = self.weight * (self.distance(prev, goals) - self.distance(pos, goals))
-        shaping = np.where(np.isfinite(shaping), shaping, 0.0)
+        shaping = geodesic_shaping(self.weight, self.distance(prev, goals), self.distance(pos, goals))
         for k, info in enumerate(infos):
             info["shaping"] = float(shaping[k])
         return obs, (rewards + shaping).astype(np.float32), dones, infos

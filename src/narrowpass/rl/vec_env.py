@@ -60,7 +60,7 @@ from gymnasium import spaces
 from narrowpass.core.errors import ConfigError, InvalidStateError, check_number
 from narrowpass.demos import load_dataset
 from narrowpass.envs.pettingzoo import robot_observation_space
-from narrowpass.world.actions import ActionSet, valid_action_mask
+from narrowpass.world.actions import ActionSet
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.problems import resolve_map, resolve_scenario
 from narrowpass.world.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
@@ -230,17 +230,10 @@ class RobotSlotVecEnv(VecEnv):
         self._ep_len[w] = 0
 
     def _observe(self) -> dict[str, np.ndarray]:
-        if self.guidance:
-            self.sim.observe(self._images, self._goal3)
-            self._goal[..., :3] = self._goal3
-            sim = self.sim
-            self._goal[..., 3:] = self.geodesic.guide(sim.positions.reshape(-1, 2),
-                                                      sim.goals.reshape(-1, 2)).reshape(self.num_worlds, 2, 2)
-        else:
-            self.sim.observe(self._images, self._goal)
-        n = self.num_envs
-        return {"image": self._images.reshape(n, *self._images.shape[2:]).copy(),
-                "goal": self._goal.reshape(n, self._goal.shape[-1]).copy()}
+        sim = self.sim
+        guidance = (self.geodesic.guide(sim.positions.reshape(-1, 2), sim.goals.reshape(-1, 2)) if self.guidance
+                    else None)
+        return slot_observations(sim, self._images, self._goal, self._goal3, guidance)
 
     # --- VecEnv API ---------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[None | int]:
@@ -302,9 +295,7 @@ class RobotSlotVecEnv(VecEnv):
         """``bool (num_envs, K)``: each slot's own valid actions of ``actions`` (in units of ``vmax``) from
         where it stands (:func:`narrowpass.world.actions.valid_action_mask` with rule ``other``; a parked robot:
         standing still only)."""
-        sim = self.sim
-        mask = valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, sim.config.step_length, other)
-        return mask.reshape(self.num_envs, actions.size)
+        return self.sim.valid_action_mask(actions, other).reshape(self.num_envs, actions.size)
 
     @property
     def live(self) -> np.ndarray:
@@ -333,6 +324,21 @@ class RobotSlotVecEnv(VecEnv):
                                                              ("limit", self._limit)) if k in state}}, state)
         self._next_problem, self._seed = int(state["next_problem"]), int(state["seed"])
         return self._observe()
+
+
+def slot_observations(sim: TwoRobotSim, images: np.ndarray, goal: np.ndarray, goal3: np.ndarray,
+                      guidance: np.ndarray | None) -> dict[str, np.ndarray]:
+    """Every slot's observation (module docstring, "Spaces"): ``sim``'s views and goal vectors rendered
+    into the buffers ``images (W, 2, 4, P, P)`` and ``goal (W, 2, G)`` (through ``goal3 (W, 2, 3)`` when
+    the ``guidance (2 W, 2)`` directions are appended), returned as copies, one row per slot."""
+    if guidance is None:
+        sim.observe(images, goal)
+    else:
+        sim.observe(images, goal3)
+        goal[..., :3] = goal3
+        goal[..., 3:] = guidance.reshape(goal.shape[0], 2, 2)
+    n = 2 * sim.num_envs
+    return {"image": images.reshape(n, *images.shape[2:]).copy(), "goal": goal.reshape(n, goal.shape[-1]).copy()}
 
 
 def demonstration_states(episodes: Iterable[DemoEpisode | RolloutEpisode],

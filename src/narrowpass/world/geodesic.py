@@ -24,6 +24,7 @@ import numba
 import numpy as np
 
 from narrowpass.core.errors import ConfigError, InvalidStateError, check_memory, check_number
+from narrowpass.world.atlas import _grown
 from narrowpass.world.geometry import EPS, CollisionModel, _kernel_ready, _outside, _sweep_hits
 from narrowpass.world.lattice import SearchLattice, lattice_bytes, lattice_layout
 from narrowpass.world.reachability import describe_lattice
@@ -331,15 +332,6 @@ SLOT_NODE_BYTES = 33
 node (int64), and its map row's free mask (bool) and node position (2 float64)."""
 
 
-def _widened(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """``a`` in the corner of a zero array of ``shape`` (no dimension smaller than ``a``'s); ``a`` itself if it fits."""
-    if a.shape == shape:
-        return a
-    out = np.zeros(shape, dtype=a.dtype)
-    out[tuple(slice(0, n) for n in a.shape)] = a
-    return out
-
-
 class SlotGeodesics:
     """The geodesic distance and guidance of ``num_slots`` robots at once, each on its own map and
     with its own goal: one compiled call for all slots of a vectorized env per step.
@@ -433,11 +425,11 @@ class SlotGeodesics:
             cells = tuple(max(c, need, c + c // 2) if need > c else c for c, need in zip(cells, (rows, cols), strict=True))
             check_memory(f"batched geodesic lookups ({n} slots, lattices of up to {width} nodes, grids of up to "
                          f"{cells[0]} x {cells[1]} cells)", n * (SLOT_NODE_BYTES * width + cells[0] * cells[1]))
-            self._fields = _widened(self._fields, (n, width))
-            self._carrots = _widened(self._carrots, (n, width))
-            self._map_free = _widened(self._map_free, (n, width))
-            self._map_nodes = _widened(self._map_nodes, (n, width, 2))
-            self._map_occupied = _widened(self._map_occupied, (n, *cells))
+            self._fields = _grown(self._fields, (n, width), 0)
+            self._carrots = _grown(self._carrots, (n, width), 0)
+            self._map_free = _grown(self._map_free, (n, width), 0)
+            self._map_nodes = _grown(self._map_nodes, (n, width, 2), 0)
+            self._map_occupied = _grown(self._map_occupied, (n, *cells), 0)
         self._map_free[m, :ny * nx] = lat.free
         self._map_nodes[m, :ny * nx] = lat.positions
         self._map_occupied[m, :rows, :cols] = occ

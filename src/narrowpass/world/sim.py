@@ -301,14 +301,14 @@ def _render_kernel(padded_stack: np.ndarray, padded_shapes: np.ndarray, pads: np
     for j in range(m + 1):
         value[j] = (255 * j + m // 2) // m
     for k in range(n):
-        m = map_of[k]
-        padded = padded_stack[m]  # the slot's padded map is padded[:hp, :wp]; every index is clamped into it
-        hp = padded_shapes[m, 0]
-        wp = padded_shapes[m, 1]
-        pad = pads[m]
-        ox = origins[m, 0]
-        oy = origins[m, 1]
-        res = resolutions[m]
+        slot = map_of[k]
+        padded = padded_stack[slot]  # the slot's padded map is padded[:hp, :wp]; every index is clamped into it
+        hp = padded_shapes[slot, 0]
+        wp = padded_shapes[slot, 1]
+        pad = pads[slot]
+        ox = origins[slot, 0]
+        oy = origins[slot, 1]
+        res = resolutions[slot]
         for i in range(2):
             img = images[k, i]
             cx = pos[k, i, 0]
@@ -408,7 +408,6 @@ class TwoRobotSim:
         self.atlas = MapAtlas(cfg.robot_size, cfg.margin, cfg.view_size)
         self._map_of = np.full(num_envs, self.atlas.acquire(grid, num_envs), dtype=np.int64)
         self._needs_reset = np.zeros(num_envs, dtype=bool)  # moved to another map and not placed on it since
-        self._any_needs_reset = False  # _needs_reset.any(), kept so that a step does not recount it
         self._one_slot: int | None = int(self._map_of[0])  # the slot of every world, None when there are several
         self.positions = np.zeros((num_envs, 2, 2))
         self.goals = np.zeros((num_envs, 2, 2))
@@ -471,11 +470,10 @@ class TwoRobotSim:
         self._map_of[k] = self.atlas.acquire(grid)
         self.active[k] = False
         self._needs_reset[k] = True
-        self._any_needs_reset = True
         self._one_slot = int(self._map_of[0]) if (self._map_of == self._map_of[0]).all() else None
 
     def _check_placed(self, what: str) -> None:
-        if self._any_needs_reset:
+        if self._needs_reset.any():
             worlds = np.flatnonzero(self._needs_reset).tolist()
             raise InvalidStateError(f"cannot {what}: world(s) {worlds} moved to another map (set_map) and were "
                                     "not reset since")
@@ -518,7 +516,6 @@ class TwoRobotSim:
         self.steps[idx] = 0
         self._buffers[1][idx] = COLLISION_NONE
         self._needs_reset[idx] = False
-        self._any_needs_reset = bool(self._needs_reset.any())
         dist = np.linalg.norm(self.goals[idx] - self.positions[idx], axis=-1)
         # A robot that starts at its goal is parked from the outset (absorbing mode only).
         self.active[idx] = True if not self.config.absorbing_goal else dist > self.config.goal_tolerance
@@ -601,7 +598,6 @@ class TwoRobotSim:
         every world's robots, as :meth:`reset` does."""
         copy_state_into("simulator", self._state_arrays(), state)
         self._needs_reset[:] = False
-        self._any_needs_reset = False
 
 
 def copy_state_into(owner: str, targets: dict[str, np.ndarray], state: Mapping[str, object]) -> None:
