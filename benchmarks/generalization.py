@@ -24,7 +24,8 @@ is stopped resumes; ``--methods`` runs a subset (run them in separate processes 
 study instead (generated maps of fixed size from 10 x 7 to 30 x 21 m, ``--scaling-maps`` maps and
 ``--scaling-instances`` queries per size),
 with a plot of time and success against map size. ``--sheet FILE`` draws a sample sheet of
-generated maps with one problem each; ``--curves NAME=curve.json ...`` plots training success.
+generated maps with one problem each (with ``--families``, one row per map family,
+:mod:`narrowpass.world.map_families`); ``--curves NAME=curve.json ...`` plots training success.
 
 Usage::
 
@@ -32,6 +33,7 @@ Usage::
         [--instances 25] [--maps 20] [--budget 2] [--methods policy:mix,rrtconnect,...] [--out results/gen]
     .venv/bin/python benchmarks/generalization.py --scaling --policy mix=... [--budget 5]
     .venv/bin/python benchmarks/generalization.py --sheet docs/generated_maps.png
+    .venv/bin/python benchmarks/generalization.py --sheet docs/map_families.png --families
 """
 
 from __future__ import annotations
@@ -224,28 +226,54 @@ def plot_training(curves: list[str], path: Path, window: int = 200) -> None:
     print(f"wrote {path}")
 
 
-def sheet(path: Path, seeds: list[int]) -> None:
+def sheet(path: Path, maps: list[tuple[object, str]], query_seed: int = 400_000, cols: int = 4) -> None:
+    """A sample sheet: each ``(grid, title)`` of ``maps`` with one ``swap`` crossing drawn (query seed
+    ``query_seed + k`` for the ``k``-th map), ``cols`` maps a row."""
     import matplotlib.pyplot as plt
 
     from narrowpass.envs.render import plot_scene, save_figure
-    from narrowpass.world.generated_maps import generate_map
 
-    cols = 4
-    rows = math.ceil(len(seeds) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows))
-    for ax, seed in zip(axes.ravel(), seeds, strict=False):
-        gmap = generate_map(seed)
-        problem = alternating_problems(gmap.grid, ("swap",), 1, 400_000)[0]
-        w, h = gmap.grid.size_m
-        plot_scene(gmap.grid, problem.starts, problem.goals, ax=ax,
-                   title=f"seed {seed}: {w:.1f} x {h:.1f} m, {len(gmap.walls)} wall(s), {len(gmap.passages)} passage(s)")
+    rows = math.ceil(len(maps) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows), squeeze=False)
+    for k, (ax, (grid, title)) in enumerate(zip(axes.ravel(), maps, strict=False)):
+        problem = alternating_problems(grid, ("swap",), 1, query_seed + k)[0]
+        plot_scene(grid, problem.starts, problem.goals, ax=ax, title=title)
         ax.title.set_fontsize(8)
         ax.legend().remove()
-    for ax in axes.ravel()[len(seeds):]:
+    for ax in axes.ravel()[len(maps):]:
         ax.axis("off")
     fig.tight_layout()
     save_figure(fig, path, dpi=90)
     print(f"wrote {path}")
+
+
+def walls_sheet_maps(seeds: list[int]) -> list[tuple[object, str]]:
+    """The walls generator's maps of ``seeds``, titled with their size, walls and passages."""
+    from narrowpass.world.generated_maps import generate_map
+
+    out = []
+    for seed in seeds:
+        gmap = generate_map(seed)
+        w, h = gmap.grid.size_m
+        out.append((gmap.grid, f"seed {seed}: {w:.1f} x {h:.1f} m, {len(gmap.walls)} wall(s), "
+                               f"{len(gmap.passages)} passage(s)"))
+    return out
+
+
+def family_sheet_maps(seeds: list[int]) -> list[tuple[object, str]]:
+    """One row per map family (:data:`narrowpass.world.map_families.MAP_FAMILIES`), the maps of ``seeds``
+    (development seeds), titled with their size and, beyond walls, their layout, dead ends and loops."""
+    from narrowpass.world.map_families import MAP_FAMILIES, generate_family_map
+
+    out = []
+    for family in MAP_FAMILIES:
+        for seed in seeds:
+            fmap = generate_family_map(family, seed)
+            w, h = fmap.grid.size_m
+            what = (f"{fmap.kind}, {fmap.dead_ends} dead end(s), {fmap.loops} loop(s)" if hasattr(fmap, "kind")
+                    else f"{len(fmap.walls)} wall(s), {len(fmap.passages)} passage(s)")
+            out.append((fmap.grid, f"{family} {seed}: {w:.1f} x {h:.1f} m, {what}"))
+    return out
 
 
 def main() -> None:
@@ -262,12 +290,17 @@ def main() -> None:
     ap.add_argument("--inputs", nargs="*", default=[], help="with --report: merge these saved JSON files (runs of "
                                                             "other --methods in separate processes)")
     ap.add_argument("--sheet", default=None, help="draw a sample sheet of generated maps here and stop")
+    ap.add_argument("--families", action="store_true", help="with --sheet: one row per map family, development "
+                                                            "map seeds 9-12 and query seeds 1000-1019")
     ap.add_argument("--curves", nargs="*", default=[], metavar="NAME=CURVE_JSON",
                     help="plot these training runs' success across maps into <out>/training_across_maps.png and stop")
     ap.add_argument("--out", default="results/gen")
     args = ap.parse_args()
     if args.sheet:
-        sheet(Path(args.sheet), [HELD_OUT_MAPS + k for k in range(8)])
+        if args.families:
+            sheet(Path(args.sheet), family_sheet_maps([9, 10, 11, 12]), query_seed=1000)
+        else:
+            sheet(Path(args.sheet), walls_sheet_maps([HELD_OUT_MAPS + k for k in range(8)]))
         return
     if args.curves:
         plot_training(args.curves, Path(args.out) / "training_across_maps.png")

@@ -8,7 +8,11 @@ the whole step as the planner runs it, in microseconds per step (one torch threa
 timed blocks, as ``benchmarks/env_step.py``) on a state of the reference swap problem, and the
 time of ``--steps`` whole steps (default 150, about a solved swap query's).
 
-Usage: ``.venv/bin/python benchmarks/policy_step.py [--policy CHECKPOINT] [--steps 150] [--seconds 2]``
+The whole step is timed with each runtime of the network (``numpy``, and ``onnx`` with the extra,
+:func:`narrowpass.rl.export.policy_forward`); ``--check`` exits non-zero unless the fastest whole step
+is at most 100 us (issue 31's target for one decision of both robots).
+
+Usage: ``.venv/bin/python benchmarks/policy_step.py [--policy CHECKPOINT] [--steps 150] [--seconds 2] [--check]``
 (the squashed-Gaussian policy's parts, its safety filter and compute floors, measured with the
 Stable-Baselines3 learner removed in issue 29, are in docs/results/)
 """
@@ -50,6 +54,7 @@ def main() -> None:
     ap.add_argument("--policy", default=None, help="masked-policy checkpoint (default: the shipped one)")
     ap.add_argument("--steps", type=int, default=150, help="rollout length for the sum (default 150)")
     ap.add_argument("--seconds", type=float, default=2.0, help="time per measurement (default 2)")
+    ap.add_argument("--check", action="store_true", help="fail unless the fastest whole step is <= 100 us")
     args = ap.parse_args()
 
     import torch
@@ -58,13 +63,21 @@ def main() -> None:
     from narrowpass.pipelines.evaluate import held_out_problems
     from narrowpass.pipelines.policy_planner import DEFAULT_POLICY
 
-    masked_step(held_out_problems("swap", 1)[0], args.policy or DEFAULT_POLICY, args.seconds, args.steps)
+    best = masked_step(held_out_problems("swap", 1)[0], args.policy or DEFAULT_POLICY, args.seconds, args.steps)
+    if args.check and not best <= TARGET_MICROS:
+        sys.exit(f"policy_step: the fastest whole step took {best:.1f} us, above the {TARGET_MICROS:g} us target")
 
 
-def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) -> None:
-    """The parts of one step of a masked policy (module docstring), in µs, and their sum."""
+TARGET_MICROS = 100.0
+"""Issue 31's target for one decision of both robots (render, guidance, mask, network, sampling, step)."""
+
+
+def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) -> float:
+    """The parts of one step of a masked policy (module docstring), in µs, and the whole step with
+    each runtime; returns the fastest whole step in µs."""
     import torch
 
+    from narrowpass.rl.export import policy_forward
     from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
     from narrowpass.world.actions import valid_action_mask
     from narrowpass.world.sim import SimConfig, TwoRobotSim
@@ -105,19 +118,25 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
                    goal[0, :, 3:] if policy.config.guidance else None)
 
     def draw() -> None:  # the controller's sampling alone, on logits already computed
-        z = np.where(mask.reshape(2, -1), logits.astype(np.float64), -np.inf)
-        q = np.exp(z - z.max(axis=1, keepdims=True))
-        c = np.cumsum(q, axis=1)
-        np.minimum((c <= rng.random((2, 1)) * c[:, -1:]).sum(axis=1), q.shape[1] - 1)
+        controller.choose(logits, mask.reshape(2, -1), rng)
 
     step_sim = moving_steps(sim, problem)
-    def whole() -> None:  # what PolicyPlanner does per step
-        observe()
-        own = valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, cfg.step_length,
-                                policy.config.mask_rule)
-        sim.step(controller.velocities[controller(images, goal, own, rng)] * cfg.vmax)
-        if sim.done[0]:
-            sim.reset(problem.starts[None], problem.goals[None])
+    own = np.empty_like(mask)
+
+    def whole_with(acting: MaskedPolicyController) -> callable:
+        def whole() -> None:  # what PolicyPlanner does per step
+            observe()
+            valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, cfg.step_length,
+                              policy.config.mask_rule, out=own)
+            sim.step(acting.velocities[acting(images, goal, own, rng)] * cfg.vmax)
+            if sim.done[0]:
+                sim.reset(problem.starts[None], problem.goals[None])
+        return whole
+
+    wholes = {"numpy": whole_with(controller)}
+    if runner is not None:
+        onnx_controller = MaskedPolicyController(policy, forward=policy_forward(policy, "onnx"))
+        wholes["onnx"] = whole_with(onnx_controller)
 
     parts = {f"render both views ({p} x {p})": lambda: sim.observe(images, goal3),
              **({"both robots' guidance directions (GeodesicDistance.guide)":
@@ -131,12 +150,20 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
                 if runner is not None else {}),
              "draw both actions from the masked categorical": draw,
              "simulator step (TwoRobotSim.step)": step_sim,
-             "one whole step (as PolicyPlanner runs it)": whole}
+             **({"network, ONNX Runtime (OnnxForward, runtime='onnx')": lambda: onnx_controller.logits(
+                 images.reshape(2, 4, p, p), goal.reshape(2, g))} if runner is not None else {})}
     print(f"{'part of one step (masked policy)':52s} {'us / step':>10s}")
     for name, fn in parts.items():
         micros = 1e6 / rate(fn, seconds)
         print(f"{name:52s} {micros:10.1f}")
-    print(f"{steps} whole steps: {micros * steps / 1e3:.1f} ms")
+    whole_micros = {}
+    for _ in range(2):  # the runtimes alternated, twice: the machine is noisy
+        for runtime, fn in wholes.items():
+            whole_micros[runtime] = min(whole_micros.get(runtime, np.inf), 1e6 / rate(fn, seconds))
+    for runtime, micros in whole_micros.items():
+        print(f"{'one whole step, runtime=' + repr(runtime) + ' (as PolicyPlanner runs it)':52s} {micros:10.1f}"
+              f"   ({steps} steps: {micros * steps / 1e3:.1f} ms)")
+    return min(whole_micros.values())
 
 
 def onnx_runner(checkpoint: str) -> object | None:

@@ -26,14 +26,14 @@ def test_expert_labels_are_the_first_step_of_the_expert_path_on_an_open_map():
     goals = np.array([[[6.0, 2.0], [2.0, 9.0]]] * 3)  # a robot not active is parked on its goal
     active = np.array([[True, True], [True, False], [False, False]])
     masks = np.ones((3, 2, ACTIONS.size), dtype=bool)
-    targets, failures = expert_action_labels(grid, cfg, positions, goals, active, masks, ACTIONS.velocities, 1, 10,
+    targets, failures, _ = expert_action_labels(grid, cfg, positions, goals, active, masks, ACTIONS.velocities, 1, 10,
                                              20_000, np.random.default_rng(0))
     # one straight joint segment, both robots synchronized: robot 0 at 0.95 vmax along x, robot 1
     # (2 m against 4 m) at about half that along y
     assert failures == 0
     assert targets.tolist() == [[_index(1, 0), _index(0, 0.5)], [_index(1, 0), -1], [-1, -1]]
     masks[0, 0, _index(1, 0)] = False  # the nearest valid action instead: (0.5, 0) at 0.45, (1, +-0.5) at 0.50
-    targets, _ = expert_action_labels(grid, cfg, positions[:1], goals[:1], active[:1], masks[:1], ACTIONS.velocities, 1,
+    targets, _, _ = expert_action_labels(grid, cfg, positions[:1], goals[:1], active[:1], masks[:1], ACTIONS.velocities, 1,
                                       10, 20_000, np.random.default_rng(0))
     assert targets[0, 0] == _index(0.5, 0)
 
@@ -53,7 +53,7 @@ def test_no_label_from_a_plan_that_moves_a_parked_robot():
     goals = np.array([[[8.0, 1.5], [5.0, 1.5]], [[8.0, 1.5], [5.0, 2.2]]])
     active = np.array([[True, False], [True, False]])
     masks = np.ones((2, 2, ACTIONS.size), dtype=bool)
-    targets, failures = expert_action_labels(grid, cfg, positions, goals, active, masks, ACTIONS.velocities, 1, 10,
+    targets, failures, _ = expert_action_labels(grid, cfg, positions, goals, active, masks, ACTIONS.velocities, 1, 10,
                                              20_000, np.random.default_rng(0))
     assert failures == 1
     assert targets.tolist() == [[-1, -1], [_index(1, 0), -1]]
@@ -124,12 +124,15 @@ def test_the_train_command_refuses_ppo_options_for_imitation(tiny_demos, capsys)
 
     _, demos = tiny_demos
     for algo, extra, option in (("dagger", ["--goal-bonus", "5"], "--goal-bonus"), ("bc", ["--shaping", "3"], "--shaping"),
-                                ("dagger", ["--maps", "mix"], "--maps")):
+                                ("dagger", ["--critic-warmup", "5"], "--critic-warmup")):
         assert main(["train", "--algo", algo, "--demos", str(demos), *extra, "--out", "unused"]) == 1
         assert f"--algo: {option} is an option of --algo ppo, not of --algo {algo}" in capsys.readouterr().err
     # DAgger's policy is configured as PPO's, but its config refuses the guidance input it cannot label
     assert main(["train", "--algo", "dagger", "--guidance", "--demos", str(demos), "--out", "unused"]) == 1
     assert "--guidance: DAgger's policy takes no guidance input" in capsys.readouterr().err
+    # across maps it starts from a guided checkpoint, not from the reference map's demonstrations
+    assert main(["train", "--algo", "dagger", "--maps", "mix", "--demos", str(demos), "--out", "unused"]) == 1
+    assert "--maps: --maps mix needs --init-policy" in capsys.readouterr().err
     assert main(["train", "--algo", "dagger", "--encoder", "nature", "--view-pixels", "50", "--demos", str(demos),
                  "--out", "unused"]) == 1
     assert "--encoder: DAgger trains the small encoder" in capsys.readouterr().err

@@ -101,15 +101,20 @@ def test_dagger_expert_labels_do_not_depend_on_the_workers():
     grid = problems[0].grid
     from narrowpass.world.sim import SimConfig
 
-    def labels(parallel: ParallelConfig | None) -> tuple[np.ndarray, int]:
+    def labels(parallel: ParallelConfig | None, teacher: str = "expert") -> tuple[np.ndarray, int, dict]:
         return expert_action_labels(grid, SimConfig(), positions, goals, active, masks, actions.velocities, 1, 5,
-                                    20_000, np.random.default_rng([3, 1]), parallel)
+                                    20_000, np.random.default_rng([3, 1]), parallel, teacher=teacher)
 
-    targets, failures = labels(None)
+    targets, failures, solved_by = labels(None)
     assert (targets[1] == -1).all() and (targets[[0, 2, 3, 5]] >= 0).all()
-    two_targets, two_failures = labels(TWO)
+    assert solved_by == {"expert": 5 - failures}
+    two_targets, two_failures, _ = labels(TWO)
     np.testing.assert_array_equal(targets, two_targets)
     assert failures == two_failures
+    # the joint teacher (M* first) labels the same states whatever the workers
+    joint, joint_failures, joint_by = labels(None, "joint")
+    assert (joint[1] == -1).all() and (joint[[0, 2, 3, 5]] >= 0).all() and sum(joint_by.values()) == 5 - joint_failures
+    np.testing.assert_array_equal(joint, labels(TWO, "joint")[0])
 
 
 def test_the_train_command_gives_daggers_expert_labelling_its_workers(tmp_path, monkeypatch):

@@ -16,8 +16,7 @@ import importlib
 import shlex
 import sys
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping
 from types import ModuleType
 from typing import Any, NamedTuple, NoReturn
 
@@ -30,8 +29,7 @@ from narrowpass.core.errors import (
     require,
 )
 from narrowpass.core.fileio import check_output_path
-from narrowpass.core.options import build, flags_by_field, given_options, option, positive_int, specs
-from narrowpass.planning import make_planner
+from narrowpass.core.options import flags_by_field
 from narrowpass.world.problems import MAP_HELP
 
 FOLDER = "folder"
@@ -86,63 +84,6 @@ def map_kwargs(args: argparse.Namespace) -> dict:
 
 def is_reference_map(name: str) -> bool:
     return name.removeprefix("builtin:") == "narrow_passage"
-
-
-@dataclass(frozen=True)
-class PolicyPlannerOptions:
-    """The policy planner's options (:class:`~narrowpass.pipelines.policy_planner.PolicyPlanner`), in
-    the commands that may run it; refused where none of the command's planners is ``policy``."""
-
-    checkpoint: str | None = option(None, "policy planner: its checkpoint (none: the shipped one)", flag="--policy")
-    mask: bool = option(True, "policy planner: run the policy without its valid-action mask: its moves may then be "
-                              "refused", flag="--no-mask", invert=True)
-    max_steps: int | None = option(None, "policy planner: its step limit (none: 400 steps on the reference map, 100 + "
-                                         "4 x the longer shortest path in steps elsewhere); a search planner's plan "
-                                         "has no limit", flag="--policy-steps", metavar="N", parse=positive_int)
-
-
-def make_planners(args: argparse.Namespace, names: Sequence[str], field: str, owner: str,
-                  scaled_limit: bool = False) -> list:
-    """The planners ``names``, the :class:`PolicyPlannerOptions` going to the policy planner; given
-    without it, they are refused as ``field``'s error (``owner`` says what takes them).
-    ``scaled_limit``: the policy's step limit scales with the problem (maps other than the reference)."""
-    return [make_planner(name, **params) for name, params in planner_specs(args, names, field, owner, scaled_limit)]
-
-
-def planner_specs(args: argparse.Namespace, names: Sequence[str], field: str, owner: str,
-                  scaled_limit: bool = False) -> list[tuple[str, dict[str, Any]]]:
-    """:func:`make_planners`' planners as ``(name, params)`` for :func:`~narrowpass.planning.make_planner`,
-    plain data that worker processes make their planners from (the options are checked here, the
-    policy's checkpoint is not loaded)."""
-    options = build(PolicyPlannerOptions, args)
-    if "policy" not in names:
-        if given_options(args) & {spec.dest for spec in specs(PolicyPlannerOptions)}:
-            raise ConfigError(field, f"--policy, --policy-steps and --no-mask are options of {owner}")
-        return [(name, {}) for name in names]
-    import torch
-
-    # One intra-op thread: a rollout's batch of two observations gains nothing from more, and on a
-    # busy machine the extra threads made each rollout ~6 x slower (measured on 2 cores).
-    torch.set_num_threads(1)
-    params: dict[str, Any] = {"checkpoint": options.checkpoint}
-    if not options.mask:
-        params["mask"] = False
-    if options.max_steps is not None:
-        params["max_steps"] = options.max_steps
-    elif scaled_limit:  # a limit given is the limit
-        params["scaled_limit"] = True
-    return [(name, params if name == "policy" else {}) for name in names]
-
-
-def planner_extras(names: Iterable[str]) -> list[Extra]:
-    """The extras that planners ``names`` need (the policy: torch; OMPL's: ompl)."""
-    names = list(names)
-    needs = []
-    if "policy" in names:
-        needs.append(("the policy planner (policy)", "rl", ("torch",)))
-    if any(name.startswith("ompl-") for name in names):
-        needs.append(("each OMPL planner (ompl-*)", "ompl", ("ompl",)))
-    return needs
 
 
 def check_outputs(args: argparse.Namespace, outputs: Mapping[str, Any]) -> None:

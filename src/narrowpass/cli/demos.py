@@ -7,7 +7,8 @@ import argparse
 import time
 from pathlib import Path
 
-from narrowpass.cli.common import add_map_scales, map_kwargs, planner_extras
+from narrowpass.cli.common import add_map_scales, map_kwargs
+from narrowpass.cli.planner_options import planner_extras
 from narrowpass.core.errors import ConfigError
 from narrowpass.core.options import add_options, build
 from narrowpass.core.parallel import ParallelConfig

@@ -10,15 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from narrowpass.cli.common import (
-    SCENARIO_HELP,
-    PolicyPlannerOptions,
-    add_map_options,
-    is_reference_map,
-    make_planners,
-    map_kwargs,
-    planner_extras,
-)
+from narrowpass.cli.common import SCENARIO_HELP, add_map_options, is_reference_map, map_kwargs
+from narrowpass.cli.planner_options import PolicyPlannerOptions, make_planners, planner_extras
 from narrowpass.core.errors import check_number, check_seed
 from narrowpass.core.options import add_options, build, option, parse_seed, positive_int
 from narrowpass.envs.render import FIGURE_SUFFIXES, GIF_SUFFIXES

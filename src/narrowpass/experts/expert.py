@@ -149,3 +149,47 @@ def expert_path(problem: PlanningProblem, config: ExpertConfig, step_length: flo
     else:
         k = int(rng.choice(len(costs_a), p=boltzmann_probabilities(costs_a, config.beta)))
     return ExpertChoice(paths[k], float(costs_a[k]), costs_a, k, total_time)
+
+
+TEACHER_CHAIN = ("mstar", "prioritized", "rrtconnect")
+"""The joint planners a teacher tries, in their order of optimality: M* (optimal on its lattice),
+prioritized planning (each robot optimal given the other's plan), RRT-Connect (probabilistically
+complete, with no lattice a corridor can fall between)."""
+
+
+@dataclass
+class TeacherPlan:
+    """A teacher's joint plan: its waypoints ``(K, 4)`` and the planner of the chain that found it."""
+
+    path: np.ndarray
+    planner: str
+    planning_time: float
+
+
+TEACHER_BUDGETS = {"mstar": {"max_expansions": 4_000}, "rrtconnect": {"max_iterations": 20_000}}
+"""Iteration budgets of the chain's planners (M*'s expansions at 0.25 m: 0.1-1 s here; RRT-Connect's
+iterations, as the demonstrations' expert): their plans do not depend on the machine's speed."""
+
+
+def teacher_plan(problem: PlanningProblem, time_budget: float, seed: int,
+                 chain: tuple[str, ...] = TEACHER_CHAIN) -> TeacherPlan | str:
+    """The first joint plan of ``chain`` (:data:`TEACHER_CHAIN`) for ``problem``, each planner given
+    :data:`TEACHER_BUDGETS` and ``time_budget`` seconds (seeded with ``seed``); the reasons of all
+    failures when none solves.
+
+    M* plans on its default 0.25 m lattice: finer lattices resolve more corridors but the joint search
+    grows as ``resolution^-4`` (0.1 m took 1-5 s on reference-map queries 0.25 m solves in 0.03-0.3 s);
+    a crossing the lattice misses falls to RRT-Connect, which has no lattice. A planner stopped by
+    ``time_budget`` rather than its iteration budget makes the label depend on the machine's speed:
+    keep ``time_budget`` above what the budgets take (prioritized planning has only the time budget).
+    """
+    reasons, total = [], 0.0
+    for name in chain:
+        result = make_planner(name, **TEACHER_BUDGETS.get(name, {})).solve(problem, time_budget, seed=seed)
+        total += result.preparation_time + result.planning_time
+        if result.solved:
+            return TeacherPlan(result.path, name, total)
+        reasons.append(f"{name}: {result.status.value} {result.message}".strip())
+        if result.status.value in ("invalid start", "invalid goal"):
+            break  # no planner of the chain can do better
+    return "; ".join(reasons)

@@ -36,7 +36,7 @@ from __future__ import annotations
 import json
 import math
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -50,7 +50,7 @@ from narrowpass.core.options import option, parse_seed
 from narrowpass.core.parallel import ParallelConfig, make_backend
 from narrowpass.experts.cost import ExpertCost
 from narrowpass.experts.expert import ExpertConfig, candidate_paths
-from narrowpass.planning import PLANNERS, Planner, PlanningProblem, make_planner, time_parameterize
+from narrowpass.planning import PLANNERS, Planner, PlanningProblem, make_planner, runs_policy, time_parameterize
 from narrowpass.planning.space import JointStateSpace
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.geometry import CollisionModel
@@ -233,7 +233,7 @@ def _worker_planner(job: MethodQuery) -> Planner:
         if any(call != job.call for call, _ in _WORKER_PLANNERS):  # a Ray worker outlives a call: drop the last one's
             _WORKER_PLANNERS.clear()
         name, params = job.planner
-        if name == "policy":
+        if runs_policy(name):
             import torch
 
             # this process is a worker of ours: one intra-op thread per worker, as in the caller
@@ -246,7 +246,7 @@ def _worker_planner(job: MethodQuery) -> Planner:
 def answer_query(job: ExpertQuery | MethodQuery) -> tuple[tuple[int, int], tuple]:
     """Job body: ``((slot, index), answer)``; the expert's answer is ``(length, c*)`` (slot
     :data:`EXPERT`), a method's ``(row, c* of its path)`` with the row's ratios to the reference
-    left nan (:func:`_relative_to`)."""
+    left nan (:func:`relative_to`)."""
     if isinstance(job, ExpertQuery):
         return (EXPERT, job.index), _expert_answer(job.problem, job.seed, job.index, job.with_costs)
     planner = _worker_planner(job)
@@ -260,7 +260,7 @@ def answer_query(job: ExpertQuery | MethodQuery) -> tuple[tuple[int, int], tuple
     return (job.slot, job.index), (row, cost)
 
 
-def _relative_to(row: QueryResult, cost: float, expert_lengths: np.ndarray,
+def relative_to(row: QueryResult, cost: float, expert_lengths: np.ndarray,
                  expert_costs: np.ndarray | None) -> QueryResult:
     """``row`` with its length (and ``c*``) relative to the reference's for its query: nan where the
     reference found no path (left out of medians) or, for ``c*``, where the query was not solved."""
@@ -271,22 +271,27 @@ def _relative_to(row: QueryResult, cost: float, expert_lengths: np.ndarray,
     return replace(row, relative_length=relative_length, relative_cost=relative_cost)
 
 
-def _answer_queries(jobs: list[ExpertQuery | MethodQuery], parallel: ParallelConfig, progress: bool,
-                    desc: str) -> dict[tuple[int, int], tuple]:
-    """Every job's answer by ``(slot, index)``, from ``parallel``'s workers; the bar counts finished queries."""
+def stream_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], parallel: ParallelConfig, progress: bool, desc: str,
+                unit: str = "query") -> Iterator[Any]:
+    """``fn(job)`` for every job as it finishes, from ``parallel``'s workers (started for this call and
+    stopped when the stream ends or its consumer stops listening); the bar counts finished jobs."""
     backend = make_backend(parallel.backend, parallel.workers, parallel.address)
-    answers: dict[tuple[int, int], tuple] = {}
     try:
-        with tqdm(total=len(jobs), desc=desc, unit="query", disable=not progress) as bar:
-            for key, answer in backend.imap_unordered(answer_query, jobs):
-                answers[key] = answer
+        with tqdm(total=len(jobs), desc=desc, unit=unit, disable=not progress) as bar:
+            for answer in backend.imap_unordered(fn, jobs):
+                yield answer
                 bar.update()
     finally:
         backend.close()
-    return answers
 
 
-def _in_caller(parallel: ParallelConfig) -> bool:
+def _answer_queries(jobs: list[ExpertQuery | MethodQuery], parallel: ParallelConfig, progress: bool,
+                    desc: str) -> dict[tuple[int, int], tuple]:
+    """Every job's answer by ``(slot, index)``, from ``parallel``'s workers; the bar counts finished queries."""
+    return dict(stream_jobs(answer_query, jobs, parallel, progress, desc))
+
+
+def in_caller(parallel: ParallelConfig) -> bool:
     """Whether ``parallel`` runs its jobs in this process (one local worker)."""
     return parallel.backend == "local" and parallel.workers == 1
 
@@ -308,16 +313,16 @@ def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], exp
     spec: Planner | tuple[str, dict]
     if isinstance(planner, str):
         name, planner = planner, make_planner(planner, **params)  # its options are checked here, before any query
-        spec = planner if _in_caller(parallel) else (name, params)
+        spec = planner if in_caller(parallel) else (name, params)
     elif params:
         raise ConfigError("params", "parameters are for a planner given by name; this one is already made")
-    elif not _in_caller(parallel):
+    elif not in_caller(parallel):
         raise ConfigError("planner", "workers make their own planner: give it by name (and parameters), not made")
     else:
         spec = planner
     jobs = _method_queries(0, spec, problems, uuid.uuid4().hex, time_budget, seed, expert_costs is not None)
     answers = _answer_queries(jobs, parallel, progress, planner.name)
-    return [_relative_to(*answers[0, i], expert_lengths, expert_costs) for i in range(len(problems))]
+    return [relative_to(*answers[0, i], expert_lengths, expert_costs) for i in range(len(problems))]
 
 
 def evaluate_methods(methods: Sequence[tuple[str, dict]], problems: list[PlanningProblem], time_budget: float,
@@ -336,14 +341,14 @@ def evaluate_methods(methods: Sequence[tuple[str, dict]], problems: list[Plannin
     call, priced = uuid.uuid4().hex, reference == "expert"
     jobs: list[ExpertQuery | MethodQuery] = [ExpertQuery(i, p, seed, True) for i, p in enumerate(problems)] if priced else []
     for slot, (planner, spec) in enumerate(zip(made, methods, strict=True)):
-        jobs += _method_queries(slot, planner if _in_caller(parallel) else spec, problems, call, time_budget, seed, priced)
+        jobs += _method_queries(slot, planner if in_caller(parallel) else spec, problems, call, time_budget, seed, priced)
     answers = _answer_queries(jobs, parallel, progress, "queries")
     n = len(problems)
     if priced:
         lengths, costs = (np.asarray([answers[EXPERT, i][k] for i in range(n)]) for k in (0, 1))
     else:
         lengths, costs = geodesic_reference(problems), None
-    rows = [[_relative_to(*answers[slot, i], lengths, costs) for i in range(n)] for slot in range(len(methods))]
+    rows = [[relative_to(*answers[slot, i], lengths, costs) for i in range(n)] for slot in range(len(methods))]
     return lengths, costs, rows
 
 

@@ -34,6 +34,7 @@ import numpy as np
 from narrowpass.core.errors import ConfigError
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
+from narrowpass.rl.export import policy_forward
 from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
 from narrowpass.world.actions import valid_action_mask
 from narrowpass.world.geodesic import guidance_distance
@@ -53,11 +54,15 @@ class PolicyPlanner(Planner):
     policy is the one PPO trained, and its noise breaks the symmetric stand-offs in which the
     deterministic policy (each robot's most probable valid action) can leave two robots facing
     each other.
+
+    ``runtime`` runs the network (:data:`~narrowpass.rl.config.POLICY_RUNTIMES`): ``"numpy"``
+    (the default) or ``"onnx"`` (ONNX Runtime, the ``onnx`` extra; the same actions for the same
+    seed wherever the two runtimes' logits, within 1e-5 of each other, do not straddle a draw).
     """
 
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = False,
                  config: SimConfig | None = None, simplify: bool = False, mask: bool = True,
-                 scaled_limit: bool = False) -> None:
+                 scaled_limit: bool = False, runtime: str = "numpy") -> None:
         super().__init__(simplify=simplify)
         if not isinstance(mask, bool):
             raise ConfigError("mask", f"must be True or False, got {mask!r}")
@@ -65,7 +70,8 @@ class PolicyPlanner(Planner):
         self.max_steps = int(max_steps)
         self.scaled_limit = bool(scaled_limit)
         policy, self.meta = load_masked_policy(self.checkpoint)
-        self.masked = MaskedPolicyController(policy, deterministic=deterministic, use_mask=mask)
+        self.masked = MaskedPolicyController(policy, deterministic=deterministic, use_mask=mask,
+                                             forward=policy_forward(policy, runtime))
         self.config = replace(config or SimConfig(), view_pixels=policy.config.view_pixels)
 
     @property
@@ -89,6 +95,14 @@ class PolicyPlanner(Planner):
         self.masked(np.zeros((1, 2, 4, p, p), np.uint8), goal, np.ones((1, 2, self.masked.actions.size), bool),
                     np.random.default_rng(0))
 
+    def _override(self, sim: TwoRobotSim, action: np.ndarray) -> np.ndarray:
+        """The velocities ``(1, 2, 2)`` both robots take this step, given the policy's ``action``: the
+        rollout loop's one hook, called every step after the policy decided and before the simulator
+        steps. Here the policy's action, unchanged; a subclass may act instead (and may set
+        ``sim.active``), keeping the loop in one place: the policy with a local fallback
+        (:mod:`narrowpass.pipelines.policy_fallback`) drives a joint plan through it."""
+        return action
+
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
         geodesic = guidance_distance(checker.model) if self.guided or self.scaled_limit else None
@@ -103,6 +117,7 @@ class PolicyPlanner(Planner):
         images = np.empty((1, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
         goal = np.empty((1, 2, 3), np.float32)
         guided_goal = np.empty((1, 2, 5), np.float32)
+        own = np.empty((1, 2, self.masked.actions.size), dtype=bool)  # both robots' masks, refilled every step
         trail = [sim.positions[0].reshape(4).copy()]
         collisions = 0
         by_kind = np.zeros((2, len(COLLISION_NAMES)), dtype=np.int64)  # refused moves per robot and kind
@@ -110,14 +125,15 @@ class PolicyPlanner(Planner):
         while not sim.done[0] and time.perf_counter() < deadline:
             sim.observe(images, goal)
             # each robot on its own view and its own mask; samples from the query's rng
-            own = valid_action_mask(sim.collision_model, sim.positions, sim.active, self.masked.actions, cfg.step_length,
-                                    self.masked.policy.config.mask_rule)
+            valid_action_mask(sim.collision_model, sim.positions, sim.active, self.masked.actions, cfg.step_length,
+                              self.masked.policy.config.mask_rule, out=own)
             inputs = goal
             if self.guided:  # each robot's own way to its own goal, nothing of the other's plan
                 guided_goal[..., :3] = goal
                 guided_goal[0, :, 3:] = geodesic.guide(sim.positions[0], sim.goals[0])
                 inputs = guided_goal
             action = self.masked.velocities[self.masked(images, inputs, own, rng)] * cfg.vmax
+            action = self._override(sim, action)  # the loop's one hook: the policy's action here
             out = sim.step(action)
             collisions += int((out.collisions[0] != 0).sum())
             by_kind[[0, 1], out.collisions[0]] += 1

@@ -71,6 +71,12 @@ def _register_entry_points() -> None:
 _register_entry_points()
 
 
+def runs_policy(name: str) -> bool:
+    """Whether the planner ``name`` runs the learned policy: ``policy`` or a method built on it
+    (``policy+fallback``); those need the rl extra and take the policy planner's options."""
+    return name == "policy" or name.startswith("policy+")
+
+
 def make_planner(name: str, **params: Any) -> Planner:
     """A planner by registry name (``narrowpass plan --help`` lists them), with its parameters."""
     if name not in PLANNERS:
@@ -85,5 +91,5 @@ def make_planner(name: str, **params: Any) -> Planner:
 __all__ = [
     "PLANNERS", "RRT", "JointAStar", "JointStateSpace", "MStar", "PathSimplifier", "PlanResult", "Planner", "PlannerStatus",
     "PlanningProblem", "PrioritizedPlanner", "RRTConnect", "RRTStar", "ValidityChecker", "make_planner", "register_planner",
-    "subdivide", "time_parameterize",
+    "runs_policy", "subdivide", "time_parameterize",
 ]

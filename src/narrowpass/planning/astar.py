@@ -192,7 +192,7 @@ class JointAStar(LatticePlanner):
         result.iterations = expanded
         result.stats.update(expanded=expanded, generated=generated)
         if parent is None:
-            result.message = ("time budget spent" if open_left else "the lattice holds no joint path") + \
+            result.message = ("budget spent" if open_left else "the lattice holds no joint path") + \
                 f" after {expanded} expansions at {self.resolution} m"
             return
         result.path = joint.path(parent)

@@ -35,6 +35,7 @@ import time
 
 import numpy as np
 
+from narrowpass.core.errors import check_number
 from narrowpass.planning.astar import JointAStar, RobotGraph
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 
@@ -64,10 +65,17 @@ class MStar(JointAStar):
     """M* over pairs of lattice nodes (see the module docstring).
 
     Parameters: ``resolution`` (lattice step in metres), ``simplify`` (off by default, as for
-    joint A*: the lattice-optimal path is the point).
+    joint A*: the lattice-optimal path is the point), ``max_expansions`` (an expansion budget
+    besides the time budget: a search it stops gives the same result on any machine and under any load).
     """
 
     name = "mstar"
+
+    def __init__(self, resolution: float = 0.25, simplify: bool = False, max_expansions: int | None = None) -> None:
+        super().__init__(resolution, simplify)
+        if max_expansions is not None:
+            check_number("max_expansions", max_expansions, positive=True, integer=True)
+        self.max_expansions = max_expansions
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
@@ -108,7 +116,7 @@ class MStar(JointAStar):
                 break
             done[key] = (g, is_coupled)
             expanded += 1
-            if expanded % 256 == 0 and time.perf_counter() > deadline:
+            if (expanded % 256 == 0 and time.perf_counter() > deadline) or expanded == self.max_expansions:
                 break
             a, b = divmod(key, m)
             if is_coupled:

@@ -20,10 +20,14 @@ import numpy as np
 from narrowpass.core.errors import ConfigError, check_choice, check_number, check_seed
 from narrowpass.core.options import nested, non_negative_int, option, parse_seed, positive_int
 from narrowpass.world.actions import OTHER_ROBOT, ActionSet
+from narrowpass.world.map_families import MAP_FAMILIES, map_family
 from narrowpass.world.sim import VIEW_PIXELS, check_view_pixels
 
 ENCODERS = {"small": ((8, 4, 2), (16, 3, 2)), "nature": ((16, 8, 4), (32, 4, 2), (32, 3, 2))}
 """Convolutions ``(channels, kernel, stride)`` of each encoder (no padding, ReLU after each)."""
+POLICY_RUNTIMES = ("numpy", "onnx")
+"""What runs a masked policy's network when it acts (:func:`narrowpass.rl.masked_policy.policy_forward`):
+NumPy (the default) or ONNX Runtime (the ``onnx`` extra)."""
 
 SWAPPED_REWARDS = ("true", "learned")
 """Rewards swapped in for the simulator's (:class:`~narrowpass.rl.reward.RewardSwapVecEnv`)."""
@@ -40,6 +44,29 @@ SCENARIO_MIXES = {"swap": ("swap",), "follow": ("follow",), "both": ("swap", "fo
 
 REFERENCE = -1
 """The map id of the reference map in a :class:`MapMix` (generated maps are their seeds)."""
+
+FAMILY_SEED_BITS = 40
+"""A map of another family than ``walls`` has the id ``-2 - (k << 40 | seed)`` (``k``: the family's
+place in :data:`~narrowpass.world.map_families.MAP_FAMILIES`), so that a ``walls`` map keeps its
+seed as its id (the ids of runs before families existed) and no id collides."""
+
+
+def family_map_id(family: str, seed: int) -> int:
+    """The :class:`MapMix` id of ``family``'s map ``seed`` (:data:`FAMILY_SEED_BITS`)."""
+    k = list(MAP_FAMILIES).index(map_family(family).name)
+    if k == 0:
+        return int(seed)
+    if not 0 <= seed < 2 ** FAMILY_SEED_BITS:
+        raise ConfigError("seeds", f"a {family} map seed in a mix must be below 2**{FAMILY_SEED_BITS}, got {seed}")
+    return -2 - ((k << FAMILY_SEED_BITS) | int(seed))
+
+
+def family_and_seed(map_id: int) -> tuple[str, int]:
+    """``(family, seed)`` of a generated map's :class:`MapMix` id (the inverse of :func:`family_map_id`)."""
+    if map_id >= 0:
+        return next(iter(MAP_FAMILIES)), int(map_id)
+    value = -2 - int(map_id)
+    return list(MAP_FAMILIES)[value >> FAMILY_SEED_BITS], value & (2 ** FAMILY_SEED_BITS - 1)
 
 
 def conv_output(pixels: int, encoder: str) -> int:
@@ -107,6 +134,9 @@ class MapMix:
     reference_fraction: float = option(0.25, "--maps mix: probability that a world's next map is the reference map")
     episodes_per_map: int = option(4, "--maps mix: episodes a world plays on a map before it draws the next",
                                    parse=positive_int)
+    families: tuple[str, ...] = option(("walls",), "--maps mix: the generator families of the generated maps, each "
+                                                   "as likely (narrowpass.world.map_families)", flag="--map-families",
+                                       metavar="FAMILY")
 
     def __post_init__(self) -> None:
         if len(self.seeds) != 2 or not all(isinstance(s, int) and s >= 0 for s in self.seeds) or self.seeds[0] >= self.seeds[1]:
@@ -115,12 +145,21 @@ class MapMix:
             check_seed("seeds", seed)
         check_number("reference_fraction", self.reference_fraction, nonnegative=True, at_most=1.0)
         check_number("episodes_per_map", self.episodes_per_map, positive=True, integer=True)
+        if not self.families or len(set(self.families)) != len(self.families):
+            raise ConfigError("families", f"must name one or more distinct map families, got {self.families!r}")
+        for family in self.families:
+            map_family(family, "families")
+        if self.families != ("walls",) and self.seeds[1] > 2 ** FAMILY_SEED_BITS:
+            raise ConfigError("seeds", f"with other families than walls, map seeds end at most at 2**{FAMILY_SEED_BITS}")
 
     def draw(self, rng: np.random.Generator) -> int:
         """A map id: :data:`REFERENCE` or a generator seed."""
         if rng.random() < self.reference_fraction:
             return REFERENCE
-        return int(rng.integers(self.seeds[0], self.seeds[1]))
+        if self.families == ("walls",):  # one family: the draws of runs before families existed
+            return int(rng.integers(self.seeds[0], self.seeds[1]))
+        family = self.families[int(rng.integers(len(self.families)))]
+        return family_map_id(family, int(rng.integers(self.seeds[0], self.seeds[1])))
 
 
 @dataclass(frozen=True)
@@ -337,18 +376,43 @@ class DAggerConfig:
     epochs: int = 3  # per iteration, on the aggregate (pi_0's: bc.epochs)
     scenario: str = option("both", "training problems (both = swap and follow mixed)", choices=tuple(SCENARIO_MIXES))
     max_steps: int = 400
+    init_policy: str = option("", "--algo dagger: pi_0 is this masked-policy checkpoint (its network and guidance "
+                                  "input) instead of behaviour cloning of --demos", flag="--init-policy")
+    maps: str = option("reference", "--algo dagger: the rollouts' maps, the reference map or 'mix' (generated maps and "
+                                    "the reference map, as PPO's --maps mix draws them; needs a guided --init-policy)",
+                       flag="--maps", choices=("reference", "mix"))
+    map_mix: MapMix = nested(MapMix, "which maps the worlds draw with maps='mix'")
+    teacher: str = option("expert", "--algo dagger: who labels the visited states: 'expert' (the demonstrations' "
+                                    "RRT-Connect expert, an iteration budget) or 'joint' (the first of M*, prioritized "
+                                    "and RRT-Connect that solves, narrowpass.experts.expert.teacher_plan)",
+                          flag="--teacher", choices=("expert", "joint"))
+    teacher_time: float = option(5.0, "--teacher joint: seconds each planner of the chain gets at most per labelled "
+                                      "state, beside its iteration budget (narrowpass.experts.expert.TEACHER_BUDGETS)")
+    failure_repeat: int = option(1, "--algo dagger: copies in the aggregate of each labelled state of an episode the "
+                                    "policy failed (timed out), as MAPF-GPT-DDG oversamples its failures",
+                                 parse=positive_int)
 
     def __post_init__(self) -> None:
         if not isinstance(self.bc, BCConfig):
             raise ConfigError("bc", f"must be a BCConfig, got {self.bc!r}")
-        if not self.bc.demos:
-            raise ConfigError("demos", "DAgger starts from demonstrations (their behaviour cloning is pi_0)")
+        if not self.bc.demos and not self.init_policy:
+            raise ConfigError("demos", "DAgger starts from demonstrations (their behaviour cloning is pi_0) or from "
+                                       "--init-policy")
         for name in ("iterations", "rollout_steps", "num_worlds", "label_every", "candidates", "expert_rounds",
-                     "expert_iterations", "epochs", "max_steps"):
+                     "expert_iterations", "epochs", "max_steps", "failure_repeat"):
             check_number(name, getattr(self, name), positive=True, integer=True)
+        check_number("teacher_time", self.teacher_time, positive=True)
         check_choice("scenario", self.scenario, tuple(SCENARIO_MIXES))
-        if self.bc.policy.guidance:
-            raise ConfigError("guidance", "DAgger's policy takes no guidance input (its rollouts and labels have none)")
+        check_choice("maps", self.maps, ("reference", "mix"))
+        check_choice("teacher", self.teacher, ("expert", "joint"))
+        if not isinstance(self.map_mix, MapMix):
+            raise ConfigError("map_mix", f"must be a MapMix, got {self.map_mix!r}")
+        if self.maps == "mix" and not self.init_policy:
+            raise ConfigError("maps", "--maps mix needs --init-policy (a policy with the guidance input: behaviour "
+                                      "cloning of the reference map's demonstrations has none)")
+        if self.bc.policy.guidance and self.maps != "mix":
+            raise ConfigError("guidance", "DAgger's policy takes no guidance input on the reference map (its rollouts "
+                                          "there have none): use --maps mix")
         if self.bc.policy.encoder != "small":
             raise ConfigError("encoder", "DAgger trains the small encoder")
 

@@ -41,14 +41,15 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from narrowpass.core.errors import ConfigError, NarrowpassError, check_number, check_seed, require
+from narrowpass.core.errors import ConfigError, NarrowpassError, check_choice, check_number, check_seed, require
 from narrowpass.core.fileio import atomic_write_bytes, check_output_path
 from narrowpass.planning.space import PlanningProblem
-from narrowpass.rl.config import MaskedPolicyConfig
+from narrowpass.rl.config import POLICY_RUNTIMES, MaskedPolicyConfig
 from narrowpass.rl.masked_policy import (
     GOAL_DISTANCE_SCALE,
     MaskedPolicy,
     MaskedPolicyController,
+    NumpyForward,
     PolicyCheckpointError,
     load_masked_policy,
     masked_log_probs,
@@ -209,10 +210,31 @@ def export_onnx(checkpoint: str | Path, out: str | Path, check_observations: int
     check_number("check_observations", check_observations, positive=True, integer=True)
     check_seed("seed", seed)
     _require_onnx("exporting a policy to ONNX")
-    import onnx
-
     checkpoint = Path(checkpoint)
     policy, _ = load_masked_policy(checkpoint)
+    data = _graph_bytes(policy, checkpoint.name, hashlib.sha256(checkpoint.read_bytes()).hexdigest())
+    problems = [PlanningProblem(d.grid, d.starts, d.goals)
+                for d in (draw_problem("narrow_passage", scenario, seed) for scenario in ("swap", "follow"))]
+    inputs = record_inputs(policy, problems, check_observations, seed)
+    got = OnnxPolicy.from_bytes(data, f"the export of {checkpoint}").run(*inputs[:2], inputs.mask, inputs.guidance)
+    with torch.no_grad():
+        want = policy(torch.from_numpy(inputs.view), torch.from_numpy(inputs.network_goal()))[0].numpy()
+    gap = float(np.abs(got.logits - want).max())
+    best = np.where(inputs.mask, got.logits, -np.inf).argmax(axis=1)
+    if not gap <= PARITY_TOLERANCE or not np.array_equal(got.action, best):
+        raise OnnxExportError(f"{checkpoint}: the ONNX graph differs from the torch model on {len(want)} recorded "
+                              f"observations (largest logit difference {gap:.2e}, tolerance {PARITY_TOLERANCE:g}; "
+                              f"{int((got.action != best).sum())} actions differ); nothing written to {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out, data)
+    return out
+
+
+def _graph_bytes(policy: MaskedPolicy, checkpoint_name: str, digest: str) -> bytes:
+    """The serialized ONNX model of ``policy`` (the module docstring's graph and metadata; the
+    checkpoint's file name and SHA-256 as given), checked by ONNX's checker, not yet run."""
+    import onnx
+
     config = policy.config
     names = input_names(config)
     graph = (_GuidedActorGraph if config.guidance else _ActorGraph)(policy).eval()
@@ -235,31 +257,77 @@ def export_onnx(checkpoint: str | Path, out: str | Path, check_observations: int
     # the oldest file format that holds this opset (the exporter writes its newest): older runtimes read it
     model.ir_version = onnx.helper.find_min_ir_version_for(list(model.opset_import), True)
     model.doc_string = "narrowpass masked policy (actor, mask applied); contract: docs/policy-contract.md"
-    digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
     metadata = {"narrowpass.format": ONNX_FORMAT, "narrowpass.version": str(ONNX_VERSION),
                 "narrowpass.policy_config": json.dumps(asdict(config)),
                 "narrowpass.contract": json.dumps(policy_contract(config)),
-                "narrowpass.checkpoint": checkpoint.name, "narrowpass.checkpoint_sha256": digest}
+                "narrowpass.checkpoint": checkpoint_name, "narrowpass.checkpoint_sha256": digest}
     del model.metadata_props[:]
     for key, value in metadata.items():
         model.metadata_props.add(key=key, value=value)
     onnx.checker.check_model(model)
-    data = model.SerializeToString()
-    problems = [PlanningProblem(d.grid, d.starts, d.goals)
-                for d in (draw_problem("narrow_passage", scenario, seed) for scenario in ("swap", "follow"))]
-    inputs = record_inputs(policy, problems, check_observations, seed)
-    got = OnnxPolicy.from_bytes(data, f"the export of {checkpoint}").run(*inputs[:2], inputs.mask, inputs.guidance)
-    with torch.no_grad():
-        want = policy(torch.from_numpy(inputs.view), torch.from_numpy(inputs.network_goal()))[0].numpy()
-    gap = float(np.abs(got.logits - want).max())
-    best = np.where(inputs.mask, got.logits, -np.inf).argmax(axis=1)
-    if not gap <= PARITY_TOLERANCE or not np.array_equal(got.action, best):
-        raise OnnxExportError(f"{checkpoint}: the ONNX graph differs from the torch model on {len(want)} recorded "
-                              f"observations (largest logit difference {gap:.2e}, tolerance {PARITY_TOLERANCE:g}; "
-                              f"{int((got.action != best).sum())} actions differ); nothing written to {out}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out, data)
-    return out
+    return model.SerializeToString()
+
+
+class OnnxForward:
+    """The actor's logits of a :class:`MaskedPolicy` by ONNX Runtime (one thread), a drop-in for
+    :class:`~narrowpass.rl.masked_policy.NumpyForward` (``runtime="onnx"`` of
+    :class:`~narrowpass.rl.masked_policy.MaskedPolicyController`): the network is exported in memory
+    (the graph of :func:`export_onnx`, a few seconds once per controller) and only its ``logits``
+    output is asked for, the caller masking and sampling as with NumPy's logits. Before use it runs
+    on :data:`CHECK_OBSERVATIONS` seeded random observations: :class:`OnnxExportError` unless every
+    logit is within :data:`PARITY_TOLERANCE` of :class:`NumpyForward`'s, relative to the largest
+    logit where that exceeds 1 (random views give logits of hundreds; on recorded ones the
+    tolerance is absolute, tests/test_policy_runtime.py). ONNX Runtime is called
+    directly (no input checks: the controller passes the simulator's arrays), 25-40 us for two
+    observations where :meth:`OnnxPolicy.run` adds its checks (docs/results/policy-step.md)."""
+
+    CHECK_OBSERVATIONS = 16
+
+    def __init__(self, policy: MaskedPolicy) -> None:
+        _require_onnx("the policy's ONNX runtime (runtime='onnx')")
+        digest = hashlib.sha256(b"".join(t.detach().numpy().tobytes() for t in policy.state_dict().values())).hexdigest()
+        self._runner = OnnxPolicy.from_bytes(_graph_bytes(policy, "(in memory)", digest), "the policy's ONNX graph")
+        self._session = self._runner._session
+        self._guided = policy.config.guidance
+        self._masks: dict[int, np.ndarray] = {}
+        rng = np.random.default_rng(0)
+        n, p = self.CHECK_OBSERVATIONS, policy.config.view_pixels
+        view = np.where(rng.random((n, NUM_CHANNELS, p, p)) < 0.2, 255, 0).astype(np.uint8)
+        goal = rng.uniform(-1.0, 1.0, (n, policy.config.goal_size)).astype(np.float32)
+        want = NumpyForward(policy)(view, goal)
+        gap = float(np.abs(self(view, goal) - want).max())
+        scale = max(1.0, float(np.abs(want).max()))  # random views give logits far larger than real ones
+        if not gap <= PARITY_TOLERANCE * scale:
+            raise OnnxExportError(f"the policy's ONNX graph differs from its NumPy forward pass by {gap:.2e} "
+                                  f"(tolerance {PARITY_TOLERANCE:g} x {scale:.3g}) on {n} observations")
+
+    def __call__(self, images: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """``(B, K)`` float32 logits of uint8 images ``(B, 4, P, P)`` and goals ``(B, G)``."""
+        b = len(images)
+        mask = self._masks.get(b)
+        if mask is None:  # the logits do not depend on the mask: one all-valid mask per batch size
+            mask = self._masks[b] = np.ones((b, self._runner.actions.size), dtype=np.bool_)
+        goal = np.ascontiguousarray(goal, dtype=np.float32)
+        feeds = {"view": np.ascontiguousarray(images, dtype=np.uint8), "goal": np.ascontiguousarray(goal[:, :3]),
+                 "mask": mask}
+        if self._guided:
+            feeds["guidance"] = np.ascontiguousarray(goal[:, 3:5])
+        return self._session.run(_LOGITS, feeds)[0]
+
+
+_LOGITS = ["logits"]
+
+
+def policy_forward(policy: MaskedPolicy, runtime: str = "numpy") -> NumpyForward | OnnxForward:
+    """The forward pass of ``policy``'s actor by ``runtime`` (:data:`~narrowpass.rl.config.POLICY_RUNTIMES`),
+    the ``forward`` of :class:`~narrowpass.rl.masked_policy.MaskedPolicyController`: a callable
+    ``(images (B, 4, P, P) uint8, goal (B, G)) -> logits (B, K) float32``, :class:`NumpyForward` or
+    :class:`OnnxForward` (:class:`~narrowpass.core.errors.MissingDependencyError`, one line naming
+    the extra, without it). A hand-written compiled forward pass (Numba, the convolutions as loops
+    over their non-zero inputs) was measured and not kept: 57-82 us for both robots against NumPy's
+    66-97 us in the same runs on the loaded development machine."""
+    check_choice("runtime", runtime, POLICY_RUNTIMES)
+    return OnnxForward(policy) if runtime == "onnx" else NumpyForward(policy)
 
 
 class OnnxPolicy:
@@ -406,5 +474,5 @@ def _first_line(exc: BaseException) -> str:
     return (text.splitlines() or [type(exc).__name__])[0][:200] if text else type(exc).__name__
 
 
-__all__ = ["ONNX_FORMAT", "OnnxExportError", "OnnxPolicy", "PolicyInputs", "PolicyOutputs", "export_onnx",
-           "input_names", "policy_contract", "record_inputs"]
+__all__ = ["ONNX_FORMAT", "OnnxExportError", "OnnxForward", "OnnxPolicy", "PolicyInputs", "PolicyOutputs", "export_onnx",
+           "input_names", "policy_contract", "policy_forward", "record_inputs"]

@@ -6,7 +6,9 @@
 After every ``episodes_per_map`` episodes a world draws its next map from :class:`MapMix` (a map on
 which no crossing can be drawn, :func:`usable`, is passed over): the reference map (with probability
 ``reference_fraction``, its ``swap``/``follow`` boxes and its fixed step limit, the protocol of the
-fast-learner benchmarks) or a generated map, ``generate_map(seed)`` for a seed drawn from ``seeds``,
+fast-learner benchmarks) or a generated map, ``generate_family_map(family, seed)`` for a seed drawn from
+``seeds`` and a family from ``families`` (:mod:`narrowpass.world.map_families`; ``walls`` alone: the draws of
+runs before families existed),
 with :class:`~narrowpass.world.scenarios.CrossingScenario` ``swap`` and ``follow`` mixed and the step
 limit scaled to each problem (:func:`~narrowpass.world.scenarios.scaled_step_limit`).
 
@@ -49,12 +51,12 @@ from gymnasium import spaces
 from narrowpass.core.errors import InvalidStateError, check_number
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.maps.builtin import narrow_passage
-from narrowpass.rl.config import REFERENCE, MapMix
+from narrowpass.rl.config import REFERENCE, MapMix, family_and_seed
 from narrowpass.rl.reward import arrival_and_time_terms, geodesic_shaping, swapped_reward_factory
 from narrowpass.rl.vec_env import StepReturn, VecEnv, slot_observations
-from narrowpass.world.generated_maps import generate_map
 from narrowpass.world.geodesic import GeodesicDistance, SlotGeodesics, guidance_distance
 from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.map_families import generate_family_map
 from narrowpass.world.problems import resolve_map, resolve_scenario
 from narrowpass.world.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
 from narrowpass.world.sim import TwoRobotSim, copy_state_into
@@ -75,7 +77,7 @@ def map_grid(map_id: int) -> OccupancyGrid:
     """The grid of ``map_id`` (generated maps are cached: drawing one takes 10 ms to 1 s)."""
     grid = _GRIDS.get(map_id)
     if grid is None:
-        grid = narrow_passage() if map_id == REFERENCE else generate_map(map_id).grid
+        grid = narrow_passage() if map_id == REFERENCE else generate_family_map(*family_and_seed(map_id)).grid
         if len(_GRIDS) >= 1024:
             _GRIDS.pop(next(iter(_GRIDS)))
         _GRIDS[map_id] = grid

@@ -23,7 +23,9 @@ is a sum over the mask, exact and cheap; 25 velocities cover the moves at 0.05 m
 
 Execution: :class:`MaskedPolicyController` runs the policy for both robots of a world with a
 NumPy forward pass (:class:`NumpyForward`, the same arithmetic as the torch model to 1e-5, tested),
-because torch's per-call overhead (~150 us) dwarfs this network at a batch of two. The PPO
+because torch's per-call overhead (~150 us) dwarfs this network at a batch of two (or by ONNX
+Runtime, :func:`narrowpass.rl.export.policy_forward`), and draws the actions in one compiled call
+(:func:`masked_choice`). The PPO
 update runs :meth:`MaskedPolicy.update_forward`, the same function computed channels-last with a
 faster backward on one CPU thread, on minibatches of :class:`ChannelsLastImages` (with fused Adam,
 1.3 to 1.9 x the plain training step on the shared development machine, ``benchmarks/policy_update.py``).
@@ -35,6 +37,7 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Callable
 from dataclasses import asdict, fields, replace
 from pathlib import Path
 
@@ -345,23 +348,72 @@ class NumpyForward:
         return np.maximum(h @ w1 + b1, 0.0) @ w2 + b2
 
 
+@numba.njit(cache=True)
+def masked_choice(logits: np.ndarray, mask: np.ndarray, use_mask: bool, deterministic: bool, u: np.ndarray,
+                  index: np.ndarray, log_prob: np.ndarray) -> None:
+    """Each row's action of the masked categorical (module docstring) into ``index (B,)`` and its
+    ``log pi`` into ``log_prob (B,)``, from ``logits (B, K)`` (float32 or float64, computed in
+    float64) and ``mask (B, K)`` (ignored without ``use_mask``). Sampled (``deterministic=False``)
+    by inverting the cumulative distribution at ``u[b] in [0, 1)`` (one uniform draw per row, the
+    caller's generator's), the first action whose cumulative probability exceeds ``u[b]``; else
+    the most probable valid action (the first of equals), ``log pi`` 0. The arithmetic is
+    :meth:`MaskedPolicyController.log_probs`' and the sampling NumPy's cumulative sum, step for step
+    (equal actions on the same draws, tested), in one compiled call."""
+    nb, k = logits.shape
+    z = np.empty(k)
+    for b in range(nb):
+        hi = -np.inf
+        for a in range(k):
+            z[a] = logits[b, a] if (not use_mask or mask[b, a]) else -np.inf
+            hi = max(hi, z[a])
+        total = 0.0
+        for a in range(k):
+            z[a] -= hi
+            total += np.exp(z[a])
+        log_total = np.log(total)
+        if deterministic:
+            best = 0
+            for a in range(k):
+                if z[a] > z[best]:
+                    best = a
+            index[b] = best
+            log_prob[b] = 0.0
+            continue
+        cdf = 0.0
+        cdf_all = 0.0
+        for a in range(k):
+            cdf_all += np.exp(z[a] - log_total)
+        threshold = u[b] * cdf_all
+        count = 0
+        for a in range(k):
+            cdf += np.exp(z[a] - log_total)
+            if cdf <= threshold:
+                count += 1
+        chosen = min(count, k - 1)
+        index[b] = chosen
+        log_prob[b] = z[chosen] - log_total
+
+
 class MaskedPolicyController:
     """One shared masked policy acting for both robots of every world, each on its own view and mask.
 
     ``deterministic=True`` takes each robot's most probable valid action, else samples it with
-    ``rng`` (a :class:`numpy.random.Generator`). ``use_mask=False`` drops the mask (the policy
-    alone, unfiltered: its moves may then be refused). Returns action indices ``(W, 2)``; the
+    ``rng`` (a :class:`numpy.random.Generator`, one uniform draw per robot). ``use_mask=False`` drops
+    the mask (the policy alone, unfiltered: its moves may then be refused). ``forward`` runs the
+    network (default: :class:`NumpyForward`; :func:`narrowpass.rl.export.policy_forward` gives each
+    runtime's, whose logits agree within 1e-5, tested). Returns action indices ``(W, 2)``; the
     velocities are ``actions.velocities[index] * vmax``.
     """
 
-    def __init__(self, policy: MaskedPolicy, deterministic: bool = False, use_mask: bool = True) -> None:
+    def __init__(self, policy: MaskedPolicy, deterministic: bool = False, use_mask: bool = True,
+                 forward: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> None:
         self.policy = policy.eval()
         self.actions = policy.config.actions
         self.velocities = self.actions.velocities
         self.deterministic = bool(deterministic)
         self.use_mask = bool(use_mask)
-        self.logits = NumpyForward(policy)
-        """``(B, K)`` float32 logits of a batch of observations ``(images, goal)`` (NumPy forward pass)."""
+        self.logits = forward if forward is not None else NumpyForward(policy)
+        """``(B, K)`` float32 logits of a batch of observations ``(images, goal)`` (the forward pass)."""
 
     def log_probs(self, images: np.ndarray, goal: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """``float64 (W, 2, K)``: each robot's ``log pi`` over the actions, ``-inf`` outside its mask
@@ -381,14 +433,21 @@ class MaskedPolicyController:
             rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Action indices ``(W, 2)`` and their ``log pi`` ``(W, 2)`` (the exact probability of the
         action taken; 0 for the deterministic controller's argmax, which has no density)."""
-        lp = self.log_probs(images, goal, mask)
-        w = lp.shape[0]
-        flat = lp.reshape(2 * w, -1)
+        w = images.shape[0]
+        logits = self.logits(images.reshape(2 * w, *images.shape[2:]), goal.reshape(2 * w, goal.shape[-1]))
+        return self.choose(logits, mask.reshape(2 * w, -1), rng)
+
+    def choose(self, logits: np.ndarray, mask: np.ndarray,
+               rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`act` on logits already computed, ``(2 W, K)`` with masks ``(2 W, K)``: action indices
+        ``(W, 2)`` and their ``log pi`` (:func:`masked_choice`; ``2 W`` draws of ``rng``)."""
+        n = len(logits)
         if self.deterministic:
-            return flat.argmax(axis=1).reshape(w, 2), np.zeros((w, 2))
-        if rng is None:
+            u = np.zeros(n)
+        elif rng is None:
             raise ValueError("a sampling controller needs rng (a numpy Generator)")
-        cdf = np.cumsum(np.exp(flat), axis=1)
-        u = rng.random((2 * w, 1)) * cdf[:, -1:]
-        index = np.minimum((cdf <= u).sum(axis=1), flat.shape[1] - 1)
-        return index.reshape(w, 2), flat[np.arange(2 * w), index].reshape(w, 2)
+        else:
+            u = rng.random(n)
+        index, log_prob = np.empty(n, dtype=np.int64), np.empty(n)
+        masked_choice(logits, mask, self.use_mask, self.deterministic, u, index, log_prob)
+        return index.reshape(-1, 2), log_prob.reshape(-1, 2)

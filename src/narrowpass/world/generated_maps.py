@@ -38,6 +38,21 @@ Rect = tuple[float, float, float, float]
 """``(xmin, xmax, ymin, ymax)`` in metres."""
 
 
+def check_ranges(config: object, integer: tuple[str, ...] = ()) -> None:
+    """Raise :class:`ConfigError` naming the field unless every tuple field of the dataclass ``config``
+    is a ``(low, high)`` pair of non-negative numbers with ``low <= high`` (whole numbers for the
+    fields named in ``integer``): the one rule for the generators' ranges."""
+    for f in fields(config):  # type: ignore[arg-type]
+        v = getattr(config, f.name)
+        if isinstance(v, tuple):
+            if len(v) != 2:
+                raise ConfigError(f.name, f"must be a (low, high) pair, got {v!r}")
+            for x in v:
+                check_number(f.name, x, nonnegative=True, integer=f.name in integer)
+            if v[0] > v[1]:
+                raise ConfigError(f.name, f"low {v[0]} exceeds high {v[1]}")
+
+
 @dataclass(frozen=True)
 class MapGeneratorConfig:
     """Ranges ``(low, high)`` the generator draws from uniformly (integers inclusive)."""
@@ -62,16 +77,7 @@ class MapGeneratorConfig:
     max_attempts: int = 50
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, tuple):
-                integer = f.name in ("walls", "passages_per_wall", "chambers", "clutter")
-                if len(v) != 2:
-                    raise ConfigError(f.name, f"must be a (low, high) pair, got {v!r}")
-                for x in v:
-                    check_number(f.name, x, nonnegative=True, integer=integer)
-                if v[0] > v[1]:
-                    raise ConfigError(f.name, f"low {v[0]} exceeds high {v[1]}")
+        check_ranges(self, ("walls", "passages_per_wall", "chambers", "clutter"))
         for name in ("resolution", "open_width", "robot_size"):
             check_number(name, getattr(self, name), positive=True)
         check_number("max_bends", self.max_bends, nonnegative=True, integer=True)

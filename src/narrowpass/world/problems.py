@@ -19,9 +19,9 @@ from narrowpass.core.errors import ConfigError, check_memory, check_seed
 from narrowpass.maps.builtin import NarrowPassageSpec, tiled_narrow_passage
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.maps.io import load_map
-from narrowpass.world.generated_maps import generate_map
 from narrowpass.world.geodesic import guidance_bytes
 from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.map_families import MAP_FAMILIES, map_from_source
 from narrowpass.world.reachability import lattice_bytes
 from narrowpass.world.scenarios import (
     CrossingScenario,
@@ -35,12 +35,16 @@ from narrowpass.world.scenarios import (
 
 MapSource = str | Path | OccupancyGrid | NarrowPassageSpec
 """A map: ``"narrow_passage"`` (or ``"builtin:narrow_passage"``), ``"generated:SEED"``
-(:func:`narrowpass.world.generated_maps.generate_map`), ``"tiled:CxR"`` (``C x R`` copies of the
-reference map, :func:`narrowpass.maps.builtin.tiled_narrow_passage`), a map file, a grid or a spec."""
-MAP_HELP = ("map: 'narrow_passage' (built-in reference map), 'generated:SEED' (narrowpass.world.generated_maps), a ROS "
-            "map_server .yaml, a MovingAI .map of type octile (needs --cell-size), an image (.png/.pgm; needs "
-            "--resolution; grey >= 128 is free: give a ROS map's .yaml, not its .pgm, which warns) or a .npy grid "
-            "(needs --resolution)")
+(:func:`narrowpass.world.generated_maps.generate_map`), ``"generated:FAMILY:SEED[:key=value,key=lo-hi]"``
+(a map family, :func:`narrowpass.world.map_families.map_from_source`), ``"tiled:CxR"`` (``C x R``
+copies of the reference map, :func:`narrowpass.maps.builtin.tiled_narrow_passage`), a map file, a grid
+or a spec."""
+MAP_HELP = ("map: 'narrow_passage' (built-in reference map), 'generated:SEED' (walls with passages, "
+            "narrowpass.world.generated_maps), 'generated:FAMILY:SEED' with FAMILY one of " + ", ".join(MAP_FAMILIES)
+            + " and optional settings 'generated:FAMILY:SEED:key=value,key=lo-hi' (the family's config fields; "
+            "docs/world.md#map-families), a ROS map_server .yaml, a MovingAI .map of type octile (needs --cell-size), "
+            "an image (.png/.pgm; needs --resolution; grey >= 128 is free: give a ROS map's .yaml, not its .pgm, "
+            "which warns) or a .npy grid (needs --resolution)")
 """A map source by name, as the command line's ``--map`` takes it."""
 
 
@@ -51,15 +55,9 @@ def resolve_map(map_: MapSource, **load_kwargs: Any) -> tuple[OccupancyGrid, Nar
     if isinstance(map_, NarrowPassageSpec):
         return map_.build(), map_
     if isinstance(map_, str) and map_.startswith("generated:"):
-        try:
-            seed = int(map_.removeprefix("generated:"))
-            check_seed("seed", seed)
-        except (ValueError, ConfigError):
-            raise ConfigError("map", f"{map_!r}: a generated map is 'generated:SEED' with SEED an integer in "
-                                     f"[0, 2**63)") from None
         if load_kwargs:
             raise ConfigError(sorted(load_kwargs)[0], "not used by generated maps; do not pass it")
-        return generate_map(seed).grid, None
+        return map_from_source(map_).grid, None
     if isinstance(map_, str) and map_.startswith("tiled:"):
         cols, sep, rows = map_.removeprefix("tiled:").partition("x")
         if not (sep and cols.isdigit() and rows.isdigit()):

@@ -1,0 +1,133 @@
+"""The policy's runtimes (issue 31, fast decisions): the compiled masked sampling against the NumPy
+arithmetic it replaced, ONNX Runtime's logits and actions against the NumPy forward pass, and the
+runtime as an option of the policy planner and the command line."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import sys
+
+import numpy as np
+import pytest
+
+from narrowpass.cli.planner_options import PolicyPlannerOptions
+from narrowpass.core.errors import ConfigError
+from narrowpass.core.options import specs
+from narrowpass.planning.space import PlanningProblem
+from narrowpass.rl.config import POLICY_RUNTIMES
+from narrowpass.rl.export import policy_forward, record_inputs
+from narrowpass.rl.masked_policy import MaskedPolicyController, NumpyForward, load_masked_policy, masked_choice
+from narrowpass.world.problems import draw_problem
+
+HAS_ONNX = importlib.util.find_spec("onnxruntime") is not None and importlib.util.find_spec("onnx") is not None
+needs_onnx = pytest.mark.skipif(not HAS_ONNX, reason="needs the onnx extra (pip install 'narrowpass[onnx]')")
+
+
+def reference_choice(logits: np.ndarray, mask: np.ndarray, use_mask: bool, deterministic: bool,
+                     u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The controller's sampling as NumPy array operations (its code before issue 31)."""
+    z = logits.astype(np.float64)
+    if use_mask:
+        z = np.where(mask, z, -np.inf)
+    z = z - z.max(axis=1, keepdims=True)
+    lp = z - np.log(np.exp(z).sum(axis=1, keepdims=True))
+    if deterministic:
+        return lp.argmax(axis=1), np.zeros(len(lp))
+    cdf = np.cumsum(np.exp(lp), axis=1)
+    index = np.minimum((cdf <= u[:, None] * cdf[:, -1:]).sum(axis=1), lp.shape[1] - 1)
+    return index, lp[np.arange(len(lp)), index]
+
+
+@pytest.mark.parametrize("use_mask", [True, False])
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_masked_choice_draws_what_the_numpy_arithmetic_draws(use_mask: bool, deterministic: bool) -> None:
+    rng = np.random.default_rng(7)
+    n, k = 20_000, 25
+    logits = (rng.standard_normal((n, k)) * rng.uniform(0.1, 8.0, (n, 1))).astype(np.float32)
+    mask = rng.random((n, k)) < 0.6
+    mask[:, k // 2] = True  # standing still is always valid
+    u = rng.random(n)
+    index, log_prob = np.empty(n, dtype=np.int64), np.empty(n)
+    masked_choice(logits, mask, use_mask, deterministic, u, index, log_prob)
+    want_index, want_lp = reference_choice(logits, mask, use_mask, deterministic, u)
+    np.testing.assert_array_equal(index, want_index)
+    np.testing.assert_allclose(log_prob, want_lp, rtol=0, atol=1e-12)
+    if use_mask:
+        assert mask[np.arange(n), index].all()
+
+
+def test_the_controller_draws_one_uniform_per_robot_from_the_callers_generator() -> None:
+    policy, _ = load_masked_policy(_checkpoint())
+    controller = MaskedPolicyController(policy)
+    inputs = _recorded(policy, 8)
+    images, goal = inputs.view.reshape(4, 2, *inputs.view.shape[1:]), inputs.network_goal().reshape(4, 2, -1)
+    mask = inputs.mask.reshape(4, 2, -1)
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    index, _ = controller.act(images, goal, mask, a)
+    want, _ = reference_choice(NumpyForward(policy)(inputs.view, inputs.network_goal()), inputs.mask, True, False,
+                               b.random(8))
+    np.testing.assert_array_equal(index.reshape(-1), want)
+    assert a.random() == b.random()  # the same number of draws taken
+
+
+def test_unknown_runtime_is_refused_naming_the_field() -> None:
+    policy, _ = load_masked_policy(_checkpoint())
+    with pytest.raises(ConfigError, match="runtime"):
+        policy_forward(policy, "tensorrt")
+
+
+def test_the_command_lines_runtimes_are_the_policys() -> None:
+    [field] = [f for f in dataclasses.fields(PolicyPlannerOptions) if f.name == "runtime"]
+    assert tuple(field.metadata["choices"]) == POLICY_RUNTIMES
+    assert "policy_runtime" in {s.dest for s in specs(PolicyPlannerOptions)}
+
+
+@needs_onnx
+def test_onnx_runtime_gives_the_numpy_logits_and_the_same_actions() -> None:
+    policy, _ = load_masked_policy(_checkpoint())
+    inputs = _recorded(policy, 128)
+    view, goal = inputs.view, inputs.network_goal()
+    onnx_forward = policy_forward(policy, "onnx")
+    gap = np.abs(onnx_forward(view, goal) - NumpyForward(policy)(view, goal)).max()
+    assert gap <= 1e-5
+    w = len(view) // 2
+    shaped = (view.reshape(w, 2, *view.shape[1:]), goal.reshape(w, 2, -1), inputs.mask.reshape(w, 2, -1))
+    got = MaskedPolicyController(policy, forward=onnx_forward).act(*shaped, np.random.default_rng(11))[0]
+    want = MaskedPolicyController(policy).act(*shaped, np.random.default_rng(11))[0]
+    np.testing.assert_array_equal(got, want)
+
+
+@needs_onnx
+def test_the_policy_planner_on_onnx_runtime_plans_what_numpy_plans() -> None:
+    from narrowpass.pipelines.evaluate import held_out_problems
+    from narrowpass.pipelines.policy_planner import PolicyPlanner
+
+    problem = held_out_problems("swap", 1)[0]
+    paths = []
+    for runtime in POLICY_RUNTIMES:
+        result = PolicyPlanner(runtime=runtime).solve(problem, time_budget=30.0, seed=5)
+        paths.append(result.path)
+    np.testing.assert_array_equal(paths[0], paths[1])
+
+
+def _checkpoint():
+    from narrowpass.pipelines.policy_planner import DEFAULT_POLICY
+
+    return DEFAULT_POLICY
+
+
+def _recorded(policy, count: int):
+    problems = [PlanningProblem(d.grid, d.starts, d.goals)
+                for d in (draw_problem("narrow_passage", scenario, 21) for scenario in ("swap", "follow"))]
+    return record_inputs(policy, problems, count, 21)
+
+
+def test_onnx_runtime_without_the_extra_says_which_extra_in_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    from narrowpass.core.errors import MissingDependencyError
+
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if not installed
+    policy, _ = load_masked_policy(_checkpoint())
+    with pytest.raises(MissingDependencyError) as info:
+        policy_forward(policy, "onnx")
+    assert "onnx" in str(info.value) and "\n" not in str(info.value)
