@@ -153,3 +153,19 @@ def test_dagger_config_needs_a_guided_checkpoint_across_maps():
         DAggerConfig()
     with pytest.raises(ConfigError, match="teacher_time"):
         DAggerConfig(init_policy=SHIPPED, teacher_time=0.0)
+
+
+def test_a_config_record_written_before_the_new_fields_reads_as_the_run_it_was():
+    import json
+
+    from narrowpass.rl.config import DAggerConfig
+    from narrowpass.rl.dagger import _config_record
+
+    config = DAggerConfig(bc=dataclasses.replace(DAggerConfig(init_policy=SHIPPED).bc, demos="d.h5"))
+    record = json.loads(json.dumps(dataclasses.asdict(config)))
+    for name in ("init_policy", "maps", "map_mix", "teacher", "teacher_time", "failure_repeat"):
+        del record[name]
+    del record["bc"]["policy"]["frames"]
+    assert _config_record(record) == _config_record(config)
+    record["bc"]["policy"]["frames"] = 2
+    assert _config_record(record) != _config_record(config)

@@ -9,6 +9,8 @@ from the query's generator; ``mask=False`` runs it without the mask, to show wha
 A policy trained with guidance (``MaskedPolicyConfig.guidance``) gets each robot's own guidance
 direction every step (:meth:`narrowpass.world.geodesic.GeodesicDistance.guide`); the map's guidance
 lattice is built in :meth:`PolicyPlanner.prepare` (per map, cached), the two goal fields in the query.
+A policy with memory (``MaskedPolicyConfig.frames = k``) gets each robot's own last ``k`` views
+(:class:`~narrowpass.rl.frame_stack.FrameStack`, started afresh with the query).
 
 Planning time is the whole rollout's inference and simulation. The trajectory is valid by
 construction (the simulator blocks colliding moves) and is re-validated like every other
@@ -35,6 +37,7 @@ from narrowpass.core.errors import ConfigError
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 from narrowpass.rl.export import policy_forward
+from narrowpass.rl.frame_stack import FrameStack
 from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
 from narrowpass.world.actions import valid_action_mask
 from narrowpass.world.geodesic import guidance_distance
@@ -92,8 +95,8 @@ class PolicyPlanner(Planner):
         p = self.config.view_pixels
         valid_action_mask(checker.model, np.zeros((1, 2, 2)), np.ones((1, 2), bool), self.masked.actions, 0.1)
         goal = np.zeros((1, 2, self.masked.policy.config.goal_size), np.float32)
-        self.masked(np.zeros((1, 2, 4, p, p), np.uint8), goal, np.ones((1, 2, self.masked.actions.size), bool),
-                    np.random.default_rng(0))
+        self.masked(np.zeros((1, 2, self.masked.policy.config.channels, p, p), np.uint8), goal,
+                    np.ones((1, 2, self.masked.actions.size), bool), np.random.default_rng(0))
 
     def _override(self, sim: TwoRobotSim, action: np.ndarray) -> np.ndarray:
         """The velocities ``(1, 2, 2)`` both robots take this step, given the policy's ``action``: the
@@ -118,12 +121,18 @@ class PolicyPlanner(Planner):
         goal = np.empty((1, 2, 3), np.float32)
         guided_goal = np.empty((1, 2, 5), np.float32)
         own = np.empty((1, 2, self.masked.actions.size), dtype=bool)  # both robots' masks, refilled every step
+        frames = self.masked.policy.config.frames
+        stack = FrameStack(2, frames, images.shape[2:]) if frames > 1 else None
+        fresh: np.ndarray | None = np.ones(2, dtype=bool)  # the first step starts both robots' stacks
         trail = [sim.positions[0].reshape(4).copy()]
         collisions = 0
         by_kind = np.zeros((2, len(COLLISION_NAMES)), dtype=np.int64)  # refused moves per robot and kind
         loop_start = time.perf_counter()
         while not sim.done[0] and time.perf_counter() < deadline:
             sim.observe(images, goal)
+            views = images
+            if stack is not None:  # each robot's own last views, newest first (rl/frame_stack.py)
+                views, fresh = stack.push(images[0], reset=fresh)[None], None
             # each robot on its own view and its own mask; samples from the query's rng
             valid_action_mask(sim.collision_model, sim.positions, sim.active, self.masked.actions, cfg.step_length,
                               self.masked.policy.config.mask_rule, out=own)
@@ -132,7 +141,7 @@ class PolicyPlanner(Planner):
                 guided_goal[..., :3] = goal
                 guided_goal[0, :, 3:] = geodesic.guide(sim.positions[0], sim.goals[0])
                 inputs = guided_goal
-            action = self.masked.velocities[self.masked(images, inputs, own, rng)] * cfg.vmax
+            action = self.masked.velocities[self.masked(views, inputs, own, rng)] * cfg.vmax
             action = self._override(sim, action)  # the loop's one hook: the policy's action here
             out = sim.step(action)
             collisions += int((out.collisions[0] != 0).sum())

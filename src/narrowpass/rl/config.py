@@ -21,10 +21,12 @@ from narrowpass.core.errors import ConfigError, check_choice, check_number, chec
 from narrowpass.core.options import nested, non_negative_int, option, parse_seed, positive_int
 from narrowpass.world.actions import OTHER_ROBOT, ActionSet
 from narrowpass.world.map_families import MAP_FAMILIES, map_family
-from narrowpass.world.sim import VIEW_PIXELS, check_view_pixels
+from narrowpass.world.sim import NUM_CHANNELS, VIEW_PIXELS, check_view_pixels
 
 ENCODERS = {"small": ((8, 4, 2), (16, 3, 2)), "nature": ((16, 8, 4), (32, 4, 2), (32, 3, 2))}
 """Convolutions ``(channels, kernel, stride)`` of each encoder (no padding, ReLU after each)."""
+MAX_FRAMES = 16
+"""The most views :attr:`MaskedPolicyConfig.frames` stacks (1.6 s of memory at 10 decisions a second)."""
 POLICY_RUNTIMES = ("numpy", "onnx")
 """What runs a masked policy's network when it acts (:func:`narrowpass.rl.masked_policy.policy_forward`):
 NumPy (the default) or ONNX Runtime (the ``onnx`` extra)."""
@@ -98,9 +100,16 @@ class MaskedPolicyConfig:
     guidance: bool = option(False, "each robot also observes the direction of its own shortest path to its goal "
                                    "(narrowpass.world.geodesic; an --init-policy without it is widened to read the "
                                    "guidance where it read the straight goal direction, masked_policy.with_guidance)")
+    frames: int = option(1, "memory: each robot's input is its own last K views stacked, newest first (4 K "
+                            "channels; at an episode's start the older ones are copies of its first view, "
+                            "narrowpass.rl.frame_stack; an --init-policy of one view is widened with zero weights "
+                            "for the older ones, masked_policy.expand_frames)", metavar="K", parse=positive_int)
 
     def __post_init__(self) -> None:
         _check_bool("guidance", self.guidance)
+        check_number("frames", self.frames, positive=True, integer=True)
+        if self.frames > MAX_FRAMES:
+            raise ConfigError("frames", f"at most {MAX_FRAMES} views are stacked, got {self.frames}")
         check_view_pixels(self.view_pixels)
         check_choice("mask_rule", self.mask_rule, OTHER_ROBOT)
         check_choice("encoder", self.encoder, tuple(ENCODERS))
@@ -122,6 +131,12 @@ class MaskedPolicyConfig:
     def goal_size(self) -> int:
         """Length of the goal input: ``(ux, uy, d)``, with guidance also ``(gx, gy)``."""
         return 5 if self.guidance else 3
+
+    @property
+    def channels(self) -> int:
+        """Channels of the image input: the 4 of one view (:data:`~narrowpass.world.sim.NUM_CHANNELS`)
+        times ``frames``, the newest view's first."""
+        return NUM_CHANNELS * self.frames
 
 
 @dataclass(frozen=True)
@@ -273,6 +288,9 @@ class FastPPOConfig:
             changed = "discriminator.reward_form" if self.discriminator.reward_form != "log_d" else "discriminator"
             raise ConfigError(changed, "configures the discriminator of reward='gail' or 'airl', not of "
                                        f"reward={self.reward!r}")
+        if self.reward == "airl" and self.policy.frames > 1:
+            raise ConfigError("frames", "reward='airl' prices log pi at the demonstrations' single views: it trains a "
+                                        "policy of one view (frames=1)")
         if self.reward == "airl" and not self.valid_actions_only:
             raise ConfigError("valid_actions_only", "reward='airl' compares log pi of the masked categorical at the "
                                                     "demonstrations with the policy's: it samples valid actions only")
@@ -344,6 +362,10 @@ class BCConfig:
             raise ConfigError("policy", f"must be a MaskedPolicyConfig, got {self.policy!r}")
         if self.more_demos and not self.demos:
             raise ConfigError("more_demos", "are cloned together with demos: give demos first")
+        if self.demos and self.policy.frames > 1:
+            raise ConfigError("frames", "behaviour cloning learns from the demonstrations' single views: a policy with "
+                                        "memory (frames > 1) starts from one of one view (--init-policy, widened by "
+                                        "masked_policy.expand_frames)")
 
     @property
     def datasets(self) -> list[str]:

@@ -46,7 +46,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, is_dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -65,10 +65,12 @@ from narrowpass.planning.space import PlanningProblem
 from narrowpass.rl import torch_threads
 from narrowpass.rl.bc import fit_masked_steps, masked_demonstration_steps, split_demonstrations
 from narrowpass.rl.config import SCENARIO_MIXES, BCConfig, DAggerConfig
+from narrowpass.rl.frame_stack import stack_frames
 from narrowpass.rl.map_mix import MapMixVecEnv
 from narrowpass.rl.masked_policy import (
     MaskedPolicy,
     MaskedPolicyController,
+    expand_frames,
     load_masked_policy,
     nested_policy_fields,
     save_masked_policy,
@@ -222,6 +224,7 @@ def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: in
     else:
         env = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config,
                               num_worlds=config.num_worlds, seed=env_seed)
+    env = stack_frames(env, pc.frames)  # the policy's own last views (one: the env itself)
     controller = MaskedPolicyController(policy)
     rng = np.random.default_rng([seed, iteration, 0])
     expert_rng = np.random.default_rng([seed, iteration, 1])
@@ -283,6 +286,8 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
     parallel = parallel or ParallelConfig()
     if config.init_policy:  # pi_0's network is the checkpoint's: the run's policy config is its config
         initial, _ = load_masked_policy(config.init_policy)
+        if config.bc.policy.frames > 1 and initial.config.frames == 1:  # widened, its outputs unchanged
+            initial = expand_frames(initial, config.bc.policy.frames)
         config = replace(config, bc=replace(config.bc, policy=initial.config))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -387,11 +392,27 @@ def _nested_bc_fields(saved: dict) -> dict:
     before that, :func:`~narrowpass.rl.masked_policy.nested_policy_fields`) gets them moved into its
     ``"bc"``, a complete config (the fields it lacks at their defaults)."""
     if isinstance(saved.get("bc"), dict):
-        return saved
-    flat = nested_policy_fields(saved)
-    out = {k: v for k, v in flat.items() if k not in _FLAT_BC_FIELDS}
-    out["bc"] = {**json.loads(json.dumps(asdict(BCConfig()))),
-                 **{new: flat[old] for old, new in _FLAT_BC_FIELDS.items() if old in flat}}
+        out = dict(saved)
+    else:
+        flat = nested_policy_fields(saved)
+        out = {k: v for k, v in flat.items() if k not in _FLAT_BC_FIELDS}
+        out["bc"] = {**json.loads(json.dumps(asdict(BCConfig()))),
+                     **{new: flat[old] for old, new in _FLAT_BC_FIELDS.items() if old in flat}}
+    return _with_defaults(out, DAggerConfig)
+
+
+def _with_defaults(record: dict, config: type) -> dict:
+    """``record`` (a config of class ``config`` as JSON) with the fields it lacks, nested configs'
+    included, at their defaults: a record written before a field existed (``frames``, ``teacher``,
+    ``families``, ...) reads as the run it was."""
+    out = dict(record)
+    for f in fields(config):
+        nested_config = f.default_factory if is_dataclass(f.default_factory) else None  # core.options.nested
+        if f.name not in out:
+            default = f.default if nested_config is None else asdict(nested_config())
+            out[f.name] = json.loads(json.dumps(default))
+        elif nested_config is not None and isinstance(out[f.name], dict):
+            out[f.name] = _with_defaults(out[f.name], nested_config)
     return out
 
 

@@ -5,7 +5,9 @@ as one ONNX graph with a dynamic batch axis; :class:`OnnxPolicy` runs such a fil
 docs/policy-contract.md is the manual: what each input holds, in which units and frame.
 
 The graph (``B`` observations, ``P`` view pixels, ``K`` actions)
-    inputs ``view`` uint8 ``(B, 4, P, P)``, ``goal`` float32 ``(B, 3)``, ``guidance`` float32 ``(B, 2)``
+    inputs ``view`` uint8 ``(B, C, P, P)`` (``C = 4``; ``4 k`` for a policy with memory,
+    ``MaskedPolicyConfig.frames = k``: the robot's own last ``k`` views, newest first,
+    :mod:`narrowpass.rl.frame_stack`), ``goal`` float32 ``(B, 3)``, ``guidance`` float32 ``(B, 2)``
     (only for a policy trained with guidance, ``MaskedPolicyConfig.guidance``) and ``mask`` bool
     ``(B, K)``; outputs ``logits`` float32 ``(B, K)`` (the network's, before the mask: what
     :meth:`MaskedPolicy.forward` gives), ``log_probs`` float32 ``(B, K)`` (``log pi`` of the masked
@@ -45,6 +47,7 @@ from narrowpass.core.errors import ConfigError, NarrowpassError, check_choice, c
 from narrowpass.core.fileio import atomic_write_bytes, check_output_path
 from narrowpass.planning.space import PlanningProblem
 from narrowpass.rl.config import POLICY_RUNTIMES, MaskedPolicyConfig
+from narrowpass.rl.frame_stack import FrameStack
 from narrowpass.rl.masked_policy import (
     GOAL_DISTANCE_SCALE,
     MaskedPolicy,
@@ -91,6 +94,7 @@ def policy_contract(config: MaskedPolicyConfig, sim: SimConfig | None = None) ->
         "outputs": list(OUTPUTS),
         "view_channels": list(VIEW_CHANNELS),
         "view_pixels": config.view_pixels,
+        "frames": config.frames,
         "view_size_m": sim.view_size,
         "metres_per_pixel": sim.view_size / config.view_pixels,
         "fine_samples_per_pixel": (FINE_VIEW_PIXELS // config.view_pixels) ** 2,
@@ -112,7 +116,7 @@ def policy_contract(config: MaskedPolicyConfig, sim: SimConfig | None = None) ->
 class PolicyInputs(NamedTuple):
     """Observations of ``B`` robots in the graph's terms (:func:`input_names`)."""
 
-    view: np.ndarray  # uint8 (B, 4, P, P)
+    view: np.ndarray  # uint8 (B, C, P, P), C = config.channels
     goal: np.ndarray  # float32 (B, 3)
     guidance: np.ndarray | None  # float32 (B, 2), None for a policy without guidance
     mask: np.ndarray  # bool (B, K)
@@ -134,8 +138,9 @@ def record_inputs(policy: MaskedPolicy, problems: Sequence[PlanningProblem], cou
                   max_steps: int = 400) -> PolicyInputs:
     """``count`` robot observations recorded while ``policy`` solves ``problems`` in turn in the simulator,
     as the policy planner runs it (:mod:`narrowpass.pipelines.policy_planner`: each robot on its own
-    view, goal, guidance and mask, actions sampled with ``np.random.default_rng(seed)``), both robots
-    every step, a robot parked at its goal included. Raises :class:`ConfigError` naming ``problems``
+    view, goal, guidance and mask, actions sampled with ``np.random.default_rng(seed)``; with memory
+    the views stacked as there, :class:`~narrowpass.rl.frame_stack.FrameStack`), both robots every step,
+    a robot parked at its goal included. Raises :class:`ConfigError` naming ``problems``
     when their episodes end before ``count`` observations."""
     check_number("count", count, positive=True, integer=True)
     check_seed("seed", seed)
@@ -150,8 +155,12 @@ def record_inputs(policy: MaskedPolicy, problems: Sequence[PlanningProblem], cou
         sim = TwoRobotSim(problem.grid, sim_config, num_envs=1)
         sim.reset(problem.starts[None], problem.goals[None])
         geodesic = guidance_distance(sim.collision_model) if cfg.guidance else None
+        stack = FrameStack(2, cfg.frames, (NUM_CHANNELS, cfg.view_pixels, cfg.view_pixels)) if cfg.frames > 1 else None
+        fresh: np.ndarray | None = np.ones(2, dtype=bool)  # the query's first step starts both stacks
         while not sim.done[0] and recorded < count:
             images, goal = sim.observe()
+            if stack is not None:
+                images, fresh = stack.push(images[0], reset=fresh)[None], None
             mask = valid_action_mask(sim.collision_model, sim.positions, sim.active, cfg.actions,
                                      sim_config.step_length, cfg.mask_rule)
             guidance = (None if geodesic is None
@@ -239,7 +248,7 @@ def _graph_bytes(policy: MaskedPolicy, checkpoint_name: str, digest: str) -> byt
     names = input_names(config)
     graph = (_GuidedActorGraph if config.guidance else _ActorGraph)(policy).eval()
     p, k = config.view_pixels, config.actions.size
-    example = {"view": torch.zeros(2, NUM_CHANNELS, p, p, dtype=torch.uint8), "goal": torch.zeros(2, 3),
+    example = {"view": torch.zeros(2, config.channels, p, p, dtype=torch.uint8), "goal": torch.zeros(2, 3),
                "guidance": torch.zeros(2, 2), "mask": torch.ones(2, k, dtype=torch.bool)}
     batch = torch.export.Dim("batch")
     torch_onnx_log = logging.getLogger("torch.onnx")
@@ -292,7 +301,7 @@ class OnnxForward:
         self._masks: dict[int, np.ndarray] = {}
         rng = np.random.default_rng(0)
         n, p = self.CHECK_OBSERVATIONS, policy.config.view_pixels
-        view = np.where(rng.random((n, NUM_CHANNELS, p, p)) < 0.2, 255, 0).astype(np.uint8)
+        view = np.where(rng.random((n, policy.config.channels, p, p)) < 0.2, 255, 0).astype(np.uint8)
         goal = rng.uniform(-1.0, 1.0, (n, policy.config.goal_size)).astype(np.float32)
         want = NumpyForward(policy)(view, goal)
         gap = float(np.abs(self(view, goal) - want).max())
@@ -302,7 +311,7 @@ class OnnxForward:
                                   f"(tolerance {PARITY_TOLERANCE:g} x {scale:.3g}) on {n} observations")
 
     def __call__(self, images: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """``(B, K)`` float32 logits of uint8 images ``(B, 4, P, P)`` and goals ``(B, G)``."""
+        """``(B, K)`` float32 logits of uint8 images ``(B, C, P, P)`` and goals ``(B, G)``."""
         b = len(images)
         mask = self._masks.get(b)
         if mask is None:  # the logits do not depend on the mask: one all-valid mask per batch size
@@ -321,7 +330,7 @@ _LOGITS = ["logits"]
 def policy_forward(policy: MaskedPolicy, runtime: str = "numpy") -> NumpyForward | OnnxForward:
     """The forward pass of ``policy``'s actor by ``runtime`` (:data:`~narrowpass.rl.config.POLICY_RUNTIMES`),
     the ``forward`` of :class:`~narrowpass.rl.masked_policy.MaskedPolicyController`: a callable
-    ``(images (B, 4, P, P) uint8, goal (B, G)) -> logits (B, K) float32``, :class:`NumpyForward` or
+    ``(images (B, C, P, P) uint8, goal (B, G)) -> logits (B, K) float32``, :class:`NumpyForward` or
     :class:`OnnxForward` (:class:`~narrowpass.core.errors.MissingDependencyError`, one line naming
     the extra, without it). A hand-written compiled forward pass (Numba, the convolutions as loops
     over their non-zero inputs) was measured and not kept: 57-82 us for both robots against NumPy's
@@ -403,7 +412,7 @@ class OnnxPolicy:
         from onnx import TensorProto
 
         p, k = self.config.view_pixels, self.config.actions.size
-        want_in = {"view": (TensorProto.UINT8, (NUM_CHANNELS, p, p)), "goal": (TensorProto.FLOAT, (3,)),
+        want_in = {"view": (TensorProto.UINT8, (self.config.channels, p, p)), "goal": (TensorProto.FLOAT, (3,)),
                    "guidance": (TensorProto.FLOAT, (2,)), "mask": (TensorProto.BOOL, (k,))}
         want_out = {"logits": (TensorProto.FLOAT, (k,)), "log_probs": (TensorProto.FLOAT, (k,)),
                     "action": (TensorProto.INT64, ())}
@@ -419,10 +428,10 @@ class OnnxPolicy:
 
     def run(self, view: np.ndarray, goal: np.ndarray, mask: np.ndarray,
             guidance: np.ndarray | None = None) -> PolicyOutputs:
-        """The graph's outputs for ``B`` observations: ``view`` uint8 ``(B, 4, P, P)``, ``goal``
+        """The graph's outputs for ``B`` observations: ``view`` uint8 ``(B, C, P, P)`` (``C = 4 frames``), ``goal``
         ``(B, 3)``, ``mask`` bool ``(B, K)`` and, for a guided policy, ``guidance`` ``(B, 2)``."""
         p, k = self.config.view_pixels, self.actions.size
-        view = _checked("view", view, np.uint8, (NUM_CHANNELS, p, p))
+        view = _checked("view", view, np.uint8, (self.config.channels, p, p))
         b = len(view)
         feeds = {"view": view, "goal": _checked("goal", goal, np.float32, (3,), b),
                  "mask": _checked("mask", mask, np.bool_, (k,), b)}

@@ -10,7 +10,8 @@ Per update (``num_worlds`` worlds, ``2 num_worlds`` slots, ``n_steps`` steps):
 1. Rollout. For each slot the mask ``M_t`` (:meth:`RobotSlotVecEnv.action_masks`) and the
    masked categorical ``pi_theta(. | o_t, M_t)``; an action ``a_t ~ pi`` is drawn from a seeded
    :class:`torch.Generator` and executed as its velocity. Images stay uint8 in the buffer
-   (``4 P^2`` bytes a step: 2.5 kB at ``P = 25``), masks as bool.
+   (``4 P^2`` bytes a step: 2.5 kB at ``P = 25``; ``4 k P^2`` for a policy of ``frames = k``,
+   each slot's own last ``k`` views, :mod:`narrowpass.rl.frame_stack`), masks as bool.
 2. Advantages by GAE (Schulman et al. 2016, :func:`gae`): ``delta_t = r_t + gamma V(o_{t+1}) (1 - d_t) - V(o_t)``,
    ``A_t = delta_t + gamma lambda (1 - d_t) A_{t+1}``; a time-limit truncation bootstraps:
    its reward gets ``gamma V(o_terminal)`` (the episode did not end, only its budget did).
@@ -118,10 +119,12 @@ from narrowpass.rl.config import (
     MaskedPolicyConfig,
 )
 from narrowpass.rl.data_parallel import GradientAverage
+from narrowpass.rl.frame_stack import FrameStackVecEnv, stack_frames
 from narrowpass.rl.map_mix import MapMixVecEnv, WorldRewards
 from narrowpass.rl.masked_policy import (
     ChannelsLastImages,
     MaskedPolicy,
+    expand_frames,
     load_masked_policy,
     masked_entropy,
     masked_log_probs,
@@ -207,11 +210,13 @@ RewardHookFactory = Callable[[FastPPOConfig, RobotSlotVecEnv], RewardHook]
 
 
 def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | None = None, first_world: int = 0,
-                      num_worlds: int | None = None) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv, RewardHook | None]:
-    """``(env with the reward wrappers, the RobotSlotVecEnv or MapMixVecEnv under them, the reward
-    hook)``; across maps (``maps="mix"``) the env prices the run's reward itself (``WorldRewards``), so both envs
-    are the same. ``reward_hook`` makes the hook that prices the steps of ``reward="gail"`` or
-    ``"airl"`` on the training world's map and simulator (``None`` for the other rewards).
+                      num_worlds: int | None = None
+                      ) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv | FrameStackVecEnv, RewardHook | None]:
+    """``(env with the reward wrappers, the RobotSlotVecEnv or MapMixVecEnv under them (in a
+    FrameStackVecEnv for a policy with ``frames > 1``), the reward hook)``; across maps
+    (``maps="mix"``) the env prices the run's reward itself (``WorldRewards``), so both envs are the same.
+    ``reward_hook`` makes the hook that prices the steps of ``reward="gail"`` or ``"airl"`` on the
+    training world's map and simulator (``None`` for the other rewards).
     ``first_world``, ``num_worlds``: a worker's share of the run's worlds, ``num_worlds`` of them from
     ``first_world`` on (default: all ``config.num_worlds``), which draw what those worlds of the whole
     run's env draw."""
@@ -228,13 +233,14 @@ def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | No
     if config.maps == "mix":
         rewards = WorldRewards(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping,
                                config.time_penalty)
-        mixed = MapMixVecEnv(config.map_mix, sim_config, num_worlds, config.seed, config.policy.guidance, rewards,
-                             first_world=first_world)
+        mixed = stack_frames(MapMixVecEnv(config.map_mix, sim_config, num_worlds, config.seed, config.policy.guidance,
+                                          rewards, first_world=first_world), config.policy.frames)
         return mixed, mixed, None
     reset_states = demonstration_reset_states(config.demos, sim_config) if config.demo_resets else None
     base = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config, num_worlds=num_worlds,
                            seed=config.seed, guidance=config.policy.guidance, reset_states=reset_states,
                            reset_state_prob=config.demo_resets, first_world=first_world)
+    base = stack_frames(base, config.policy.frames)  # each slot's own last views (rl/frame_stack.py)
     env: VecEnv = base
     hook = reward_hook(config, base) if reward_hook is not None else None
     if config.reward != "hand":
@@ -425,6 +431,8 @@ class PPOWorker:
             start, _ = load_masked_policy(config.init_policy)
             if config.policy.guidance and not start.config.guidance:  # it follows its own shortest path from here
                 start = with_guidance(start)
+            if config.policy.frames > 1 and start.config.frames == 1:  # older views with zero weights: acts as it did
+                start = expand_frames(start, config.policy.frames)
             if start.config != policy.config:
                 raise ConfigError("init_policy", f"{config.init_policy} is a {start.config}, not the {policy.config} "
                                                  "this run trains")
@@ -461,7 +469,8 @@ class PPOWorker:
         n_run, first_slot = 2 * config.num_worlds, 2 * base.first_world
         p = config.policy.view_pixels
         t0 = time.perf_counter()
-        buf_img = torch.zeros((t_len, n, 4, p, p), dtype=torch.uint8)
+        c = config.policy.channels  # 4 per stacked view
+        buf_img = torch.zeros((t_len, n, c, p, p), dtype=torch.uint8)
         buf_goal = torch.zeros((t_len, n, config.policy.goal_size))
         buf_mask = torch.ones((t_len, n, actions.size), dtype=torch.bool)
         buf_act = torch.zeros((t_len, n), dtype=torch.long)
@@ -531,7 +540,7 @@ class PPOWorker:
         waited = self.gradients.waited if self.gradients is not None else 0.0
 
         policy.train()
-        b_img = ChannelsLastImages(buf_img.reshape(batch, 4, p, p))  # the layout update_forward reads fastest
+        b_img = ChannelsLastImages(buf_img.reshape(batch, c, p, p))  # the layout update_forward reads fastest
         flat = [x.reshape(batch, *x.shape[2:]) for x in (buf_goal, buf_mask, buf_act, buf_logp, advantages, returns,
                                                             buf_live)]
         minibatch = config.minibatch_size // self.workers  # this worker's share of each minibatch

@@ -1,6 +1,7 @@
 """The fast learner's shared per-robot policy: a masked categorical over a fixed set of velocities.
 
-Network (:class:`MaskedPolicy`): the robot's uint8 view ``(4, P, P)`` (scaled by 1/255 inside),
+Network (:class:`MaskedPolicy`): the robot's uint8 view ``(4, P, P)`` (scaled by 1/255 inside; with
+``frames = k`` its own last ``k`` views stacked, ``(4 k, P, P)`` newest first, :mod:`narrowpass.rl.frame_stack`),
 an encoder chosen by option, and the goal vector ``(ux, uy, tanh(d / 5 m))`` appended (with
 ``guidance=True`` also the robot's own guidance direction ``(gx, gy)``, :mod:`narrowpass.world.geodesic`); a shared
 feature layer, then an actor head (one logit per action of :class:`~narrowpass.world.actions.ActionSet`)
@@ -48,7 +49,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.autograd.function import once_differentiable
 
-from narrowpass.core.errors import ConfigError, NarrowpassError, check_choice
+from narrowpass.core.errors import ConfigError, NarrowpassError, check_choice, check_number
 from narrowpass.core.fileio import atomic_write_bytes, load_torch_file
 from narrowpass.rl.config import ENCODERS, MaskedPolicyConfig, conv_output
 
@@ -83,7 +84,7 @@ class MaskedPolicy(nn.Module):
         config = config or MaskedPolicyConfig()
         self.config = config
         layers: list[nn.Module] = []
-        c = 4
+        c = config.channels  # 4 per view, config.frames views (rl/frame_stack.py)
         for out, k, s in ENCODERS[config.encoder]:
             layers += [nn.Conv2d(c, out, k, stride=s), nn.ReLU()]
             c = out
@@ -99,8 +100,8 @@ class MaskedPolicy(nn.Module):
             self.actor[-1].bias.zero_()
 
     def trunk(self, images: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        """Features ``(B, features + G)`` of uint8 (or 0..255 float) images ``(B, 4, P, P)`` and goals
-        ``(B, G)``, ``G = config.goal_size``."""
+        """Features ``(B, features + G)`` of uint8 (or 0..255 float) images ``(B, C, P, P)`` and goals
+        ``(B, G)``, ``C = config.channels``, ``G = config.goal_size``."""
         return _with_goal(self.features(self.conv(images.float() * (1.0 / 255.0))), goal)
 
     def forward(self, images: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -206,8 +207,8 @@ def conv2d_channels_last(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tens
 
 
 class ChannelsLastImages:
-    """A rollout's uint8 views ``(N, 4, P, P)`` stored once channels-last, as rows of ``4 P^2``
-    bytes, and minibatches of them as channels-last ``(B, 4, P, P)`` tensors, the layout
+    """A rollout's uint8 views ``(N, C, P, P)`` (``C = 4 frames``) stored once channels-last, as rows of
+    ``C P^2`` bytes, and minibatches of them as channels-last ``(B, C, P, P)`` tensors, the layout
     :meth:`MaskedPolicy.update_forward` reads without a copy. :meth:`take` gathers whole rows
     (``index_select``: 26 us for 512 of 4096 views here, where ``images[idx]``, which indexes
     element by element, takes 450 us; converting a minibatch to channels-last afterwards costs 0.5 ms)."""
@@ -218,7 +219,7 @@ class ChannelsLastImages:
         self.rows = images.permute(0, 2, 3, 1).reshape(n, height * width * c)
 
     def take(self, index: torch.Tensor) -> torch.Tensor:
-        """The views at ``index (B,)``, ``(B, 4, P, P)`` channels-last."""
+        """The views at ``index (B,)``, ``(B, C, P, P)`` channels-last."""
         rows = self.rows.index_select(0, index)
         return rows.view(-1, self.height, self.width, self.channels).permute(0, 3, 1, 2)
 
@@ -250,6 +251,25 @@ def with_guidance(policy: MaskedPolicy, start: str = "follow") -> MaskedPolicy:
             w = w.clone()
             w[:, f:f + 2] = 0.0
         state[f"{head}.0.weight"] = torch.cat([w, extra], dim=1)
+    wide.load_state_dict(state)
+    return wide.eval()
+
+
+def expand_frames(policy: MaskedPolicy, frames: int) -> MaskedPolicy:
+    """A copy of ``policy`` (of one view, ``frames=1``) that reads its own last ``frames`` views
+    stacked (:mod:`narrowpass.rl.frame_stack`), for training memory from a policy that has none
+    (DAgger, PPO's ``init_policy``): the first convolution reads the newest view with ``policy``'s
+    weights and the older ones with zero weights, so the copy acts exactly as ``policy`` until
+    training gives them weight (tested: equal logits on the same newest views)."""
+    check_number("frames", frames, positive=True, integer=True)
+    if policy.config.frames != 1:
+        raise ConfigError("init_policy", f"the policy already reads {policy.config.frames} views; only a policy of "
+                                         "one view is expanded")
+    wide = MaskedPolicy(replace(policy.config, frames=frames))
+    state = dict(policy.state_dict())
+    w = state["conv.0.weight"]  # (out, 4, k, k)
+    state["conv.0.weight"] = torch.cat([w, torch.zeros(w.shape[0], w.shape[1] * (frames - 1), *w.shape[2:],
+                                                       dtype=w.dtype)], dim=1)
     wide.load_state_dict(state)
     return wide.eval()
 
@@ -311,7 +331,7 @@ class NumpyForward:
         cfg = policy.config
         convs = [m for m in policy.conv if isinstance(m, nn.Conv2d)]
         self.layers: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (window indices, weight^T, bias)
-        c, size, channels_last = 4, cfg.view_pixels, False
+        c, size, channels_last = cfg.channels, cfg.view_pixels, False
         for n, conv in enumerate(convs):
             out, _, k, _ = conv.weight.shape
             s = conv.stride[0]
@@ -334,7 +354,7 @@ class NumpyForward:
                       for m in policy.actor if isinstance(m, nn.Linear)]
 
     def __call__(self, images: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """``(B, K)`` logits of uint8 images ``(B, 4, P, P)`` and goals ``(B, G)``."""
+        """``(B, K)`` logits of uint8 images ``(B, C, P, P)`` (``C = config.channels``) and goals ``(B, G)``."""
         b = len(images)
         x = images.reshape(b, -1)
         for idx, wt, bias in self.layers:
@@ -417,7 +437,7 @@ class MaskedPolicyController:
 
     def log_probs(self, images: np.ndarray, goal: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """``float64 (W, 2, K)``: each robot's ``log pi`` over the actions, ``-inf`` outside its mask
-        (with ``use_mask``); images ``(W, 2, 4, P, P)``, goals ``(W, 2, G)``, masks ``(W, 2, K)``."""
+        (with ``use_mask``); images ``(W, 2, C, P, P)``, goals ``(W, 2, G)``, masks ``(W, 2, K)``."""
         w = images.shape[0]
         logits = self.logits(images.reshape(2 * w, *images.shape[2:]), goal.reshape(2 * w, goal.shape[-1])).astype(np.float64)
         if self.use_mask:
