@@ -83,6 +83,9 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
     from narrowpass.world.sim import SimConfig, TwoRobotSim
 
     policy, _ = load_masked_policy(checkpoint)
+    if policy.config.frames != 1:  # its parts are timed on one view a robot; the planner times whole steps itself
+        sys.exit(f"policy_step: {checkpoint} stacks {policy.config.frames} views; this benchmark times one-view "
+                 "policies (a policy with memory: the policy planner's result.stats['seconds_per_step'])")
     controller = MaskedPolicyController(policy)
     cfg = SimConfig(robot_size=problem.robot_size, view_pixels=policy.config.view_pixels)
     sim = TwoRobotSim(problem.grid, cfg, num_envs=1)

@@ -79,6 +79,18 @@ def test_masked_rollouts_carry_the_exact_probability_of_their_actions(guidance):
     np.testing.assert_array_equal(reached, at_goal)
 
 
+def test_masked_rollouts_of_a_policy_with_memory_stack_each_robots_own_views():
+    """A one-view policy widened to three views (older views' weights zero) rolls out exactly as
+    the one-view policy: the stack feeds the policy its own newest view first."""
+    from narrowpass.rl.masked_policy import expand_frames
+
+    grid, cfg, policy = narrow_passage(), SimConfig(), _policy(True)
+    one = MaskedPolicyRollouts(policy, cfg).sample(grid, STARTS, GOALS, 2, 10, np.random.default_rng(2))
+    three = MaskedPolicyRollouts(expand_frames(policy, 3), cfg).sample(grid, STARTS, GOALS, 2, 10, np.random.default_rng(2))
+    np.testing.assert_array_equal(one[0], three[0])
+    np.testing.assert_allclose(one[1], three[1], rtol=1e-6)
+
+
 def test_masked_rollouts_in_chunks_keep_each_rollout_with_its_own_probability(monkeypatch):
     grid = narrow_passage()
     cfg = SimConfig()

@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 
 from narrowpass.maps.grid import OccupancyGrid
+from narrowpass.rl.frame_stack import FrameStack
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyController
 from narrowpass.world.actions import valid_action_mask
 from narrowpass.world.geodesic import guidance_distance
@@ -27,7 +28,8 @@ class MaskedPolicyRollouts:
     is parked (absorbing). ``log_q`` is ``sum_t sum_i log pi(a_t^i | o_t^i, M_t^i)`` over the
     running robots' steps: a probability (a density relative to counting measure on the action
     lattice), not a density relative to Lebesgue measure on velocities as the trackers' are. Draws come from ``rng``, so
-    rollouts are reproducible by seed.
+    rollouts are reproducible by seed. A policy with memory (``frames > 1``) gets each robot's own last views
+    (:class:`~narrowpass.rl.frame_stack.FrameStack`, started afresh with each rollout), as in the policy planner.
     """
 
     def __init__(self, policy: MaskedPolicy, config: SimConfig) -> None:
@@ -67,16 +69,23 @@ class MaskedPolicyRollouts:
         images = np.empty((m, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
         goal3 = np.empty((m, 2, 3), np.float32)
         goal = np.empty((m, 2, 5 if guided else 3), np.float32)
+        frames = self.policy_config.frames
+        stack = FrameStack(2 * m, frames, images.shape[2:]) if frames > 1 else None
+        fresh: np.ndarray | None = np.ones(2 * m, dtype=bool)  # the first step starts every robot's stack
         for t in range(horizon):
             active = sim.active.copy()
             if active.any():
                 sim.observe(images, goal3)
+                views = images
+                if stack is not None:  # each robot's own last views, newest first (rl/frame_stack.py)
+                    views = stack.push(images.reshape(2 * m, *images.shape[2:]), reset=fresh).reshape(m, 2, -1, *images.shape[3:])
+                    fresh = None
                 goal[..., :3] = goal3
                 if guided:
                     goal[..., 3:] = geodesic.guide(sim.positions.reshape(-1, 2), sim.goals.reshape(-1, 2)).reshape(m, 2, 2)
                 mask = valid_action_mask(sim.collision_model, sim.positions, active, actions, cfg.step_length,
                                          self.policy_config.mask_rule)
-                index, lp = self.controller.act(images, goal, mask, rng)
+                index, lp = self.controller.act(views, goal, mask, rng)
                 log_q += np.where(active, lp, 0.0).sum(axis=1)
                 sim.step(actions.velocities[index] * cfg.vmax)
             positions[:, t + 1] = sim.positions
