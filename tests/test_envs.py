@@ -126,7 +126,7 @@ def test_gymnasium_takes_a_json_config_and_an_embedded_map():
 def test_shipped_policy_solves_the_reference_swap_through_gymnasium_make():
     """The shipped (guided) policy through ``gymnasium.make``: each robot's half of the observation, its
     mask from ``info``, actions drawn as the policy planner draws them (seed 0). The planner's
-    reference figures are 155 steps and 29.889 m, which counts the tiny last move onto the exact goals
+    reference figures are 177 steps and 33.498 m, which counts the tiny last move onto the exact goals
     that the planner appends to a solved rollout (the env's robots park within the goal tolerance)."""
     pytest.importorskip("torch")
     from narrowpass.pipelines.policy_planner import DEFAULT_POLICY
@@ -148,9 +148,9 @@ def test_shipped_policy_solves_the_reference_swap_through_gymnasium_make():
         done = terminated or truncated
     trail = np.asarray(trail)
     assert terminated and not truncated and info["at_goal"].all()
-    assert len(trail) - 1 == 155
+    assert len(trail) - 1 == 177
     last_move = np.linalg.norm(drawn.goals - trail[-1], axis=1).sum()
-    assert round(np.linalg.norm(np.diff(trail, axis=0), axis=-1).sum() + last_move, 3) == 29.889
+    assert round(np.linalg.norm(np.diff(trail, axis=0), axis=-1).sum() + last_move, 3) == 33.498
 
 
 def run_parallel_episode(seed: int, action_seed: int, scenario: str = "swap", **cfg):

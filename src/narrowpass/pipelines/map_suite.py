@@ -65,7 +65,7 @@ from narrowpass.pipelines.evaluate import (
     stream_jobs,
     summarize,
 )
-from narrowpass.planning import PlanningProblem, make_planner
+from narrowpass.planning import PlanningProblem, make_planner, runs_policy
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.map_families import family_map_source, map_family
 from narrowpass.world.problems import resolve_map
@@ -294,7 +294,7 @@ def evaluate_maps(config: MapSuiteConfig, params: Mapping[str, dict] | None = No
     map order, the methods in their order within each map."""
     parallel = parallel or ParallelConfig()
     evaluation, n = config.evaluation, config.queries
-    methods = [(name, dict((params or {}).get(name, {"scaled_limit": True} if name == "policy" else {})))
+    methods = [(name, dict((params or {}).get(name, {"scaled_limit": True} if runs_policy(name) else {})))
                for name in evaluation.names]
     made = [make_planner(name, **p) for name, p in methods]  # every option checked before any query
     maps = config.suite_maps()
