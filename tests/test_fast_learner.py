@@ -402,6 +402,18 @@ def test_the_ppo_loss_on_numbers_worked_by_hand():
     assert torch.equal(normalized_advantages(adv, one), adv)  # one live sample: left as it is
 
 
+@pytest.fixture
+def sigint_as_in_a_terminal():
+    """Ctrl-C's Python default (KeyboardInterrupt) during the test, whatever the runner inherited: a
+    runner started in the background of a non-interactive shell has SIGINT ignored, and a second
+    Ctrl-C would then be ignored too."""
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def _raise_sigint_on_call(monkeypatch, cls, method, calls, times=1):
     """``cls.method`` raises SIGINT (``times`` over) on its ``calls``-th call, as Ctrl-C would there."""
     import signal
@@ -450,7 +462,7 @@ def test_ctrl_c_writes_a_checkpoint_that_resumes_exactly(tmp_path, monkeypatch, 
         assert torch.equal(v, b.state_dict()[k]), k
 
 
-def test_a_second_ctrl_c_stops_training_at_once(tmp_path, monkeypatch):
+def test_a_second_ctrl_c_stops_training_at_once(tmp_path, monkeypatch, sigint_as_in_a_terminal):
     from narrowpass.core.errors import Interrupted
     from narrowpass.rl.fast_ppo import train_fast_ppo
     from narrowpass.rl.vec_env import RobotSlotVecEnv
