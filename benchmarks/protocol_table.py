@@ -19,34 +19,33 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
+from narrowpass.pipelines.evaluate import QueryResult, summarize
 
 
-def load_rows(folder: Path) -> dict[str, dict[str, tuple[str, list[dict]]]]:
+def load_rows(folder: Path) -> dict[str, dict[str, tuple[str, list[QueryResult]]]]:
     """``{method: {map: (kind, rows)}}`` of one run folder."""
-    out: dict[str, dict[str, tuple[str, list[dict]]]] = defaultdict(dict)
+    out: dict[str, dict[str, tuple[str, list[QueryResult]]]] = defaultdict(dict)
     for path in sorted(folder.glob("*.json")):
         block = json.loads(path.read_text())
-        out[block["method"]][block["settings"]["map"]] = (block["kind"], block["rows"])
+        out[block["method"]][block["settings"]["map"]] = (block["kind"], [QueryResult(**r) for r in block["rows"]])
     return out
 
 
-def cell(blocks: dict[str, tuple[str, list[dict]]], real: bool) -> str:
+def cell(blocks: dict[str, tuple[str, list[QueryResult]]], real: bool) -> str:
+    """One column's cell (module docstring) from :func:`~narrowpass.pipelines.evaluate.summarize` of its rows."""
     crossing = {m: rows for m, (kind, rows) in blocks.items() if kind == "crossing"}
     rows = [r for rs in (crossing.values() if real else [r for _, r in blocks.values()]) for r in rs]
     if not rows:
         return "–"
-    solved = [r for r in rows if r["success"]]
-    rate = 100 * len(solved) / len(rows)
-    length = np.median([r["relative_length"] for r in solved]) if solved else math.nan
-    seconds = np.median([r["seconds"] for r in rows])
-    text = f"{rate:.1f} % ({len(solved)}/{len(rows)}) · {length:.2f} · {seconds:.2f} s"
+    s = summarize(rows)
+    solved = round(s["success_rate"] * s["queries"])
+    text = (f"{100 * s['success_rate']:.1f} % ({solved}/{s['queries']}) · {s['relative_length']:.2f} · "
+            f"{s['seconds']:.2f} s")
     if real:
-        worst = min(100 * np.mean([r["success"] for r in rs]) for rs in crossing.values())
+        worst = min(100 * summarize(rs)["success_rate"] for rs in crossing.values())
         text += f"; worst of {len(crossing)} maps {worst:.0f} %"
     return text
 

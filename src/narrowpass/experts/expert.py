@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import inspect
 import math
+import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -175,7 +177,7 @@ def teacher_plan(problem: PlanningProblem, time_budget: float, seed: int,
                  chain: tuple[str, ...] = TEACHER_CHAIN) -> TeacherPlan | str:
     """The first joint plan of ``chain`` (:data:`TEACHER_CHAIN`) for ``problem``, each planner given
     :data:`TEACHER_BUDGETS` and ``time_budget`` seconds (seeded with ``seed``); the reasons of all
-    failures when none solves.
+    failures when none solves (:func:`first_plan`).
 
     M* plans on its default 0.25 m lattice: finer lattices resolve more corridors but the joint search
     grows as ``resolution^-4`` (0.1 m took 1-5 s on reference-map queries 0.25 m solves in 0.03-0.3 s);
@@ -183,13 +185,27 @@ def teacher_plan(problem: PlanningProblem, time_budget: float, seed: int,
     ``time_budget`` rather than its iteration budget makes the label depend on the machine's speed:
     keep ``time_budget`` above what the budgets take (prioritized planning has only the time budget).
     """
+    return first_plan(problem, [(name, make_planner(name, **TEACHER_BUDGETS.get(name, {}))) for name in chain],
+                      time_budget, seed)
+
+
+def first_plan(problem: PlanningProblem, chain: Sequence[tuple[str, Planner]], time_budget: float, seed: int,
+               deadline: float | None = None) -> TeacherPlan | str:
+    """The plan of the first planner of ``chain`` (``(name, planner)`` pairs, in order) that solves
+    ``problem``, each given ``time_budget`` seconds and none past ``deadline`` (a
+    :func:`time.perf_counter` time; ``None``: no deadline); else the reasons of all failures. A
+    start or goal in collision ends the chain: no planner can do better."""
     reasons, total = [], 0.0
-    for name in chain:
-        result = make_planner(name, **TEACHER_BUDGETS.get(name, {})).solve(problem, time_budget, seed=seed)
+    for name, planner in chain:
+        budget = time_budget if deadline is None else min(time_budget, deadline - time.perf_counter())
+        if budget <= 0:
+            reasons.append("out of time")
+            break
+        result = planner.solve(problem, budget, seed=seed)
         total += result.preparation_time + result.planning_time
         if result.solved:
             return TeacherPlan(result.path, name, total)
         reasons.append(f"{name}: {result.status.value} {result.message}".strip())
         if result.status.value in ("invalid start", "invalid goal"):
-            break  # no planner of the chain can do better
+            break
     return "; ".join(reasons)

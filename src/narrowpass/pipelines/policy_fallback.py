@@ -63,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from narrowpass.core.errors import ConfigError, check_number
+from narrowpass.experts.expert import TEACHER_CHAIN, first_plan
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.pipelines.policy_planner import PolicyPlanner
 from narrowpass.planning import make_planner
@@ -73,9 +74,10 @@ from narrowpass.world.geodesic import GeodesicDistance, guidance_distance
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.sim import TwoRobotSim
 
-FALLBACK_PLANNERS = ("mstar", "prioritized", "rrtconnect")
-"""The default chain, in order of optimality: M* (optimal on its lattice), prioritized A* (fast,
-incomplete), RRT-Connect (probabilistically complete, off-lattice)."""
+FALLBACK_PLANNERS = TEACHER_CHAIN
+"""The default chain, DAgger's teacher's (:data:`~narrowpass.experts.expert.TEACHER_CHAIN`), in order of
+optimality: M* (optimal on its lattice), prioritized A* (fast, incomplete), RRT-Connect (probabilistically
+complete, off-lattice)."""
 
 
 @dataclass(frozen=True)
@@ -278,17 +280,8 @@ def plan_crossing(grid: OccupancyGrid, geodesic: GeodesicDistance, positions: np
     if local is None:
         return None, "no valid pair of local goals in the window"
     problem = PlanningProblem(window.grid, positions, local, robot_size, margin)
-    notes = []
-    for name, planner in zip(config.planners, planners, strict=True):
-        budget = min(config.planner_time, deadline - time.perf_counter())
-        if budget <= 0:
-            notes.append("out of time")
-            break
-        result = planner.solve(problem, budget, seed)
-        if result.solved:
-            return result.path, name
-        notes.append(f"{name}: {result.message or result.status.value}")
-    return None, "; ".join(notes)
+    plan = first_plan(problem, list(zip(config.planners, planners, strict=True)), config.planner_time, seed, deadline)
+    return (None, plan) if isinstance(plan, str) else (plan.path, plan.planner)
 
 
 # --- the method ---------------------------------------------------------------------------------
