@@ -8,11 +8,16 @@ of one row; ``--rename METHOD=LABEL`` names a row (e.g. which checkpoint ``polic
 for real maps the cell is the success over all their crossings, the worst map's success, and how
 many maps held a crossing (maps that hold none are evaluated on random queries, counted apart).
 
+``--coverage METHOD --by PLANNER ...`` prints, instead, the target "100 % wherever the fallback's planner
+can solve" (issue 31) per column: the queries that at least one of the ``--by`` planners solved in
+its own run (with the run's time budget), how many of those ``METHOD`` solved, and how many it
+solved where none of them did.
+
 Usage::
 
     .venv/bin/python benchmarks/protocol_table.py --run walls=results/report/planners/walls \\
         --run corridors=results/report/planners/corridors ... --run real=results/report/real_planners \\
-        [--rename policy=shipped] [--markdown]
+        [--rename policy=shipped] [--coverage policy+fallback --by mstar prioritized rrtconnect]
 """
 
 from __future__ import annotations
@@ -50,12 +55,39 @@ def cell(blocks: dict[str, tuple[str, list[QueryResult]]], real: bool) -> str:
     return text
 
 
+def coverage(table: dict[str, dict[str, dict]], columns: list[str], method: str, by: list[str]) -> None:
+    """The ``--coverage`` table (module docstring)."""
+    missing = [m for m in [method, *by] if m not in table]
+    if missing:
+        raise SystemExit(f"no rows of {', '.join(missing)} in the runs given (methods there: {', '.join(table)})")
+    print(f"| column | solvable by {' or '.join(by)} | {method} on those | {method} elsewhere |")
+    print("|---|---|---|---|")
+    for c in columns:
+        real = c.startswith("real")  # as in the results table: real maps' crossings only
+
+        def solved(m: str, c: str = c, real: bool = real) -> set[tuple[str, int]]:
+            return {(name, r.instance) for name, (kind, rows) in table[m][c].items() for r in rows
+                    if r.success and (kind == "crossing" or not real)}
+        queries = {(name, r.instance) for name, (kind, rows) in table[method][c].items() for r in rows
+                   if kind == "crossing" or not real}
+        solvable = set().union(*(solved(m) for m in by)) & queries
+        mine = solved(method)
+        hit = len(mine & solvable)
+        share = f"{100 * hit / len(solvable):.1f} %" if solvable else "–"
+        print(f"| {c} | {len(solvable)}/{len(queries)} | {hit}/{len(solvable)} ({share}) | {len(mine - solvable)} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", action="append", required=True, metavar="COLUMN=DIR",
                     help="a column and the --out folder of its run (repeat; several runs may share a column)")
     ap.add_argument("--rename", action="append", default=[], metavar="METHOD=LABEL", help="a row's label")
+    ap.add_argument("--coverage", metavar="METHOD", help="the coverage table of METHOD (module docstring)")
+    ap.add_argument("--by", nargs="+", default=[], metavar="PLANNER", help="with --coverage: the planners whose "
+                    "solved queries count as solvable")
     args = ap.parse_args()
+    if bool(args.coverage) != bool(args.by):
+        ap.error("--coverage and --by go together")
     columns: list[str] = []
     table: dict[str, dict[str, dict]] = defaultdict(lambda: defaultdict(dict))
     for spec in args.run:
@@ -64,6 +96,9 @@ def main() -> None:
             columns.append(column)
         for method, blocks in load_rows(Path(folder)).items():
             table[method][column].update(blocks)
+    if args.coverage:
+        coverage(table, columns, args.coverage, args.by)
+        return
     names = dict(spec.partition("=")[::2] for spec in args.rename)
     print("| method | " + " | ".join(columns) + " |")
     print("|---|" + "---|" * len(columns))

@@ -23,11 +23,14 @@ from narrowpass.pipelines.policy_fallback import (  # noqa: E402
     sees_each_other,
     shared_window,
     shortest_path,
+    solo_distance,
+    solo_path,
+    solo_stall_update,
     stall_update,
 )
-from narrowpass.pipelines.policy_planner import PolicyPlanner  # noqa: E402
+from narrowpass.pipelines.policy_planner import PolicyPlanner, goal_snap  # noqa: E402
 from narrowpass.planning import make_planner  # noqa: E402
-from narrowpass.planning.space import PlanningProblem  # noqa: E402
+from narrowpass.planning.space import PlanningProblem, ValidityChecker  # noqa: E402
 from narrowpass.world.geodesic import guidance_distance  # noqa: E402
 from narrowpass.world.geometry import CollisionModel  # noqa: E402
 
@@ -341,3 +344,87 @@ def test_without_sight_the_detector_watches_robots_out_of_view_too():
         assert flags[-1] is expected and not any(flags[:-1])
     with pytest.raises(ConfigError, match="sight"):
         FallbackConfig(sight=1)
+
+
+# --- the solo watch, the goal snap and the step limit ---------------------------------------------
+
+def test_solo_stall_update_matches_its_definition_on_random_traces():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        t, patience, progress = 60, int(rng.integers(1, 6)), 0.05
+        distance = np.cumsum(rng.choice([0.0, -0.1, 0.1], size=(t, 2), p=[0.6, 0.2, 0.2]), axis=0) + 5.0
+        alone = rng.random((t, 2)) < 0.8
+        best, idle = np.full((1, 2), np.inf), np.zeros((1, 2), np.int64)
+        ref_best, ref_idle = [np.inf, np.inf], [0, 0]
+        for k in range(t):
+            best, idle, stuck = solo_stall_update(best, idle, distance[k][None], alone[k][None], progress, patience)
+            for i in range(2):
+                if alone[k, i] and not distance[k, i] < ref_best[i] - progress:
+                    ref_idle[i] += 1
+                else:
+                    ref_best[i], ref_idle[i] = distance[k, i], 0
+            assert stuck[0].tolist() == [n >= patience for n in ref_idle]
+    _, _, never = solo_stall_update(np.zeros((1, 2)), np.full((1, 2), 99), np.ones((1, 2)), np.ones((1, 2), bool), 0.05, 0)
+    assert not never.any()  # patience 0: no solo watch
+
+
+def gap_map() -> OccupancyGrid:
+    """12 x 4 m, a wall across x < 8 m at y = 1.9-2.1 m with a 0.35 m gap at x = 1.0-1.35 m: the guidance
+    robot (0.4 m shrunk by the guidance slack, 0.28 m) passes the gap, the real one goes round the wall's end."""
+    res = 0.05
+    occ = np.zeros((80, 240), bool)
+    y = (np.arange(80) + 0.5) * res
+    x = (np.arange(240) + 0.5) * res
+    occ[np.ix_((y > 1.9) & (y < 2.1), x < 8.0)] = True
+    occ[np.ix_((y > 1.9) & (y < 2.1), (x > 1.0) & (x < 1.35))] = False
+    return OccupancyGrid(occ, res, name="gap")
+
+
+def test_a_robot_alone_that_guidance_sends_to_a_gap_it_cannot_pass_drives_round_on_the_real_field():
+    grid = gap_map()
+    model = CollisionModel(grid, 0.4)
+    start, goal = np.array([1.175, 1.0]), np.array([1.175, 3.0])
+    guide, real = guidance_distance(model), solo_distance(model)
+    assert guide(start, goal)[0] < 2.5 < 12.0 < real(start, goal)[0]  # the premise: only the shrunk robot fits the gap
+    path = solo_path(real, start, goal)
+    assert path is not None and np.allclose(path[0], start) and np.allclose(path[-1], goal)
+    assert not model.footprint_collides(path).any() and path[:, 0].max() > 8.0  # round the wall's end
+    assert solo_path(real, start, np.array([11.5, 3.9])) is None  # no node the real robot fits there
+    # robot 1 parked on its goal far out of sight; the stopped policy never moves robot 0: the solo watch does
+    problem = PlanningProblem(grid, np.array([start, [11.5, 0.5]]), np.array([goal, [11.5, 0.5]]))
+    planner = stopped(PolicyFallbackPlanner(max_steps=2000, solo_patience=5, max_fallbacks=20))
+    result = planner.solve(problem, 30.0, seed=2)
+    assert result.solved, result.message
+    independent_check(result.path, problem)
+    s = result.stats
+    assert s["fallbacks"] == 0 and s["fallback_solo"] == 1 and s["fallback_solo_steps"] > 0
+    assert s["policy_steps"] + s["fallback_solo_steps"] == s["steps"]
+    alone = stopped(PolicyFallbackPlanner(max_steps=300, solo_patience=0)).solve(problem, 30.0, seed=2)
+    assert not alone.solved and alone.stats["fallback_solo"] == 0
+
+
+def test_goal_snap_goes_one_coordinate_at_a_time_round_a_wall_corner():
+    occ = np.zeros((40, 40), bool)
+    occ[10, 10] = True  # the cell [1.0, 1.1] x [1.0, 1.1]
+    checker = ValidityChecker(CollisionModel(OccupancyGrid(occ, 0.1), 0.4))
+    q, q_goal = np.array([0.85, 0.79, 3.0, 3.0]), np.array([0.79, 1.25, 3.0, 3.0])
+    assert checker.model.state_valid(np.stack([q, q_goal])).all()
+    assert not checker.motion_valid(q[None], q_goal[None])[0]  # the straight sweep clips the corner
+    ways = goal_snap(checker, q, q_goal)
+    assert ways is not None and np.array_equal(ways[-1], q_goal)
+    legs = np.concatenate([q[None], ways])
+    assert checker.motion_valid(legs[:-1], legs[1:]).all()
+    assert (np.count_nonzero(np.diff(legs, axis=0), axis=1) <= 1).all()  # one coordinate per leg
+    assert np.array_equal(goal_snap(checker, q, q + [0.01, 0, 0, 0]), (q + [0.01, 0, 0, 0])[None])  # straight when valid
+    occ2 = occ.copy()
+    occ2[:, 9:12] = True  # a wall between: no way
+    assert goal_snap(ValidityChecker(CollisionModel(OccupancyGrid(occ2, 0.1), 0.4)), q, q + [0.5, 0, 0, 0]) is None
+
+
+def test_the_step_limit_counts_the_policy_s_steps_not_a_joint_plan_s():
+    grid = corridor_map()
+    problem = PlanningProblem(grid, np.array([[1.5, 0.75], [4.5, 0.75]]), np.array([[4.5, 0.75], [1.5, 0.75]]))
+    result = stopped(PolicyFallbackPlanner(max_steps=15, patience=10)).solve(problem, 10.0, seed=5)
+    assert result.solved, result.message
+    s = result.stats
+    assert s["step_limit"] == 15 and s["steps"] > 15 and s["policy_steps"] <= 15

@@ -38,7 +38,19 @@ A step of :class:`PolicyFallbackPlanner`:
    (it parks again when it comes back). A move the simulator blocks ends the plan early
    (``fallback_aborted``). Then the policy takes over again; the detector starts a new watch.
    If no planner of the chain solves, the policy goes on (``fallback_failed``) and may stall again;
-   at most ``max_fallbacks`` attempts per query.
+   at most ``max_fallbacks`` attempts per query. The query's step limit counts the policy's steps:
+   a driven plan's steps are a planner's, bounded by the plan's length and the query's time budget
+   as the planners' own rows are (a crossing where one robot backs out of a dead end takes more than
+   the limit's slack of 4 x the longer robot's own shortest way, measured on puzzle maps).
+5. **A robot stuck alone** (the *solo watch*, :func:`solo_stall_update`): a robot out of the other's
+   sight, not parked at its goal, that makes no progress for ``solo_patience`` steps in a row
+   pursues its own shortest way (:func:`solo_path`) on the field of the *real* robot
+   (:func:`solo_distance`), by its own valid moves, until it arrives or sees the other robot, then
+   hands back to the policy. No planner and no message: it uses only what the robot has (its view,
+   its mask, the map its guidance already comes from). Why: the
+   guidance field shrinks the robot so that no corridor falls between its lattice nodes, and its
+   way may then lead through a gap the real robot cannot pass, where the policy, following its
+   guidance, stops for good (``fallback_solo``, ``fallback_solo_steps``).
 
 Why local goals and not the true goals: a plan to the true goals on the whole map would make the
 method a centralized planner after the first stall (design section 9 names that one apart, the
@@ -48,10 +60,12 @@ map (small maps), the local goals are the true goals and the plan ends the query
 The query's time is the whole rollout, the fallbacks' planning included; the policy also
 decides (and draws from the generator) on the steps the plan drives, so the policy's random
 stream, and so its every step before the first stall, is the policy alone's. The path passes the
-same re-validation as every planner's. ``result.stats``: ``fallbacks`` (attempts), ``fallback_failed``,
-``fallback_aborted``, ``fallback_seconds`` (planning time of all attempts), ``fallback_steps`` and
-``policy_steps`` (simulator steps driven by each), ``fallback_first_step`` (the policy's steps before
-the first plan drove; the whole path when none did) and ``fallback_by_<planner>`` (which planner solved).
+same re-validation as every planner's. ``result.stats``: ``fallbacks`` (attempts),
+``fallback_failed``, ``fallback_aborted`` (plans the simulator did not follow, solo drives left
+with no valid move), ``fallback_seconds`` (planning time of all attempts), ``fallback_solo`` (solo
+drives), ``fallback_steps``, ``fallback_solo_steps`` and ``policy_steps`` (simulator steps driven
+by each), ``fallback_first_step`` (the policy's steps before the first joint plan drove; the whole
+path when none did) and ``fallback_by_<planner>`` (which planner solved).
 """
 
 from __future__ import annotations
@@ -70,9 +84,13 @@ from narrowpass.planning import make_planner
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.simplify import time_parameterize
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
-from narrowpass.world.geodesic import GeodesicDistance, guidance_distance
+from narrowpass.world.actions import valid_action_mask
+from narrowpass.world.geodesic import GUIDE_STEP, GeodesicDistance, guidance_distance
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.sim import TwoRobotSim
+
+SOLO_STEPS_PER_WAYPOINT = 3
+"""A solo drive's steps per waypoint of its path at most (the lattice's hops are one step or less)."""
 
 FALLBACK_PLANNERS = TEACHER_CHAIN
 """The default chain, DAgger's teacher's (:data:`~narrowpass.experts.expert.TEACHER_CHAIN`), in order of
@@ -91,7 +109,11 @@ class FallbackConfig:
     planner of the chain gets (capped by what is left of the query's budget); ``max_fallbacks``:
     attempts per query; ``sight``: a stall needs the robots to see each other (``False``: a watch
     over both robots wherever they are, so that two robots each stuck alone out of sight also plan
-    jointly on the window they span).
+    jointly on the window they span, which needs a message between them); ``solo_patience``: the
+    steps in a row without progress that make a robot, alone (out of the other's sight and not
+    parked at its goal), *stuck*: it then pursues its own shortest way on the real robot's field
+    until it arrives or sees the other robot (:func:`solo_path`), no planner and no message (0: no
+    solo watch).
     """
 
     patience: int = 20
@@ -101,6 +123,7 @@ class FallbackConfig:
     planner_time: float = 1.0
     max_fallbacks: int = 8
     sight: bool = True
+    solo_patience: int = 40
 
     def __post_init__(self) -> None:
         check_number("patience", self.patience, positive=True, integer=True)
@@ -108,6 +131,7 @@ class FallbackConfig:
         check_number("margin", self.margin, nonnegative=True, unit="metres")
         check_number("planner_time", self.planner_time, positive=True)
         check_number("max_fallbacks", self.max_fallbacks, nonnegative=True, integer=True)
+        check_number("solo_patience", self.solo_patience, nonnegative=True, integer=True)
         if not isinstance(self.sight, bool):
             raise ConfigError("sight", f"must be True or False, got {self.sight!r}")
         if isinstance(self.planners, str) or not self.planners or not all(isinstance(p, str) for p in self.planners):
@@ -147,28 +171,61 @@ def stall_update(best: np.ndarray, idle: np.ndarray, distance: np.ndarray, see: 
     return new_best, new_idle, new_idle >= patience
 
 
+def solo_stall_update(best: np.ndarray, idle: np.ndarray, distance: np.ndarray, alone: np.ndarray,
+                      progress: float, patience: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step of the solo watch for ``N`` worlds, each robot on its own; pure.
+
+    ``best (N, 2)`` and ``idle (N, 2)`` per robot, ``distance (N, 2)`` as in :func:`stall_update`;
+    ``alone (N, 2)``: the robot is watched now (out of the other's sight and not parked at its goal).
+    A watched robot's idle count grows on every step it does not progress (``distance < best -
+    progress``); progress or not being watched starts its watch afresh. Returns ``(best, idle,
+    stuck)``, ``stuck (N, 2)`` being ``idle >= patience`` (never with ``patience`` 0)."""
+    best = np.asarray(best, dtype=np.float64)
+    distance = np.asarray(distance, dtype=np.float64)
+    alone = np.asarray(alone, dtype=bool)
+    improved = distance < best - progress
+    new_best = np.where(improved | ~alone, distance, best)
+    new_idle = np.where(alone & ~improved, np.asarray(idle) + 1, 0)
+    return new_best, new_idle, (new_idle >= patience) if patience > 0 else np.zeros_like(alone)
+
+
 class StallDetector:
-    """:func:`stall_update` with its state, for ``num_envs`` worlds (one for a policy rollout)."""
+    """:func:`stall_update` and :func:`solo_stall_update` with their state, for ``num_envs`` worlds
+    (one for a policy rollout)."""
 
     def __init__(self, patience: int, progress: float, view_size: float, robot_size: float, num_envs: int = 1,
-                 sight: bool = True) -> None:
+                 sight: bool = True, solo_patience: int = 0) -> None:
         check_number("patience", patience, positive=True, integer=True)
         check_number("progress", progress, nonnegative=True, unit="metres")
-        self.patience, self.progress = int(patience), float(progress)
+        check_number("solo_patience", solo_patience, nonnegative=True, integer=True)
+        self.patience, self.progress, self.solo_patience = int(patience), float(progress), int(solo_patience)
         self.view_size, self.robot_size = float(view_size), float(robot_size)
         self.sight = bool(sight)  # False: the robots count as in sight wherever they are
         self.best = np.full((num_envs, 2), np.inf)
         self.idle = np.zeros(num_envs, dtype=np.int64)
+        self.solo_best = np.full((num_envs, 2), np.inf)
+        self.solo_idle = np.zeros((num_envs, 2), dtype=np.int64)
+        self.stuck = np.zeros((num_envs, 2), dtype=bool)  # the solo watch's verdict after the last update
 
     def reset(self, worlds: np.ndarray | slice = slice(None)) -> None:
-        """Start a new watch in ``worlds`` (all by default)."""
+        """Start new watches (joint and solo) in ``worlds`` (all by default)."""
         self.best[worlds] = np.inf
         self.idle[worlds] = 0
+        self.solo_best[worlds] = np.inf
+        self.solo_idle[worlds] = 0
+        self.stuck[worlds] = False
 
-    def update(self, positions: np.ndarray, distance: np.ndarray) -> np.ndarray:
-        """``bool (N,)``: the worlds stalled after this step (``positions (N, 2, 2)``, ``distance (N, 2)``)."""
-        see = sees_each_other(positions, self.view_size, self.robot_size) if self.sight else np.ones(len(positions), bool)
+    def update(self, positions: np.ndarray, distance: np.ndarray, moving: np.ndarray | None = None) -> np.ndarray:
+        """``bool (N,)``: the worlds stalled after this step (``positions (N, 2, 2)``, ``distance (N, 2)``);
+        with ``moving (N, 2)`` (the robots not parked at their goals) also the solo watch, whose
+        verdict is :attr:`stuck` ``(N, 2)``."""
+        in_view = sees_each_other(positions, self.view_size, self.robot_size)
+        see = in_view if self.sight else np.ones(len(positions), bool)
         self.best, self.idle, stalled = stall_update(self.best, self.idle, distance, see, self.progress, self.patience)
+        if moving is not None:
+            alone = np.asarray(moving, dtype=bool) & ~in_view[:, None]
+            self.solo_best, self.solo_idle, self.stuck = solo_stall_update(
+                self.solo_best, self.solo_idle, distance, alone, self.progress, self.solo_patience)
         return stalled
 
 
@@ -234,6 +291,37 @@ def shortest_path(geodesic: GeodesicDistance, start: np.ndarray, goal: np.ndarra
     return np.concatenate([start[None], lat.positions[nodes], goal[None]])
 
 
+def solo_path(geodesic: GeodesicDistance, position: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
+    """``(T, 2)``: a stuck robot's own shortest way (:func:`shortest_path`) from ``position`` to its
+    ``goal`` on ``geodesic`` (:func:`solo_distance`'s field of the real robot); ``None`` when the goal
+    is unreachable on it. What the robot pursues when the solo watch finds it stuck."""
+    position = np.asarray(position, dtype=np.float64)
+    if not np.isfinite(geodesic(position, goal)[0]):
+        return None
+    return shortest_path(geodesic, position, goal)
+
+
+def solo_distance(model: CollisionModel) -> GeodesicDistance:
+    """The single-robot field a stuck robot's solo drive follows: the guidance lattice's step for the
+    real robot (no ``clearance_slack``). The guidance field shrinks the robot by
+    :data:`~narrowpass.world.geodesic.GUIDE_SLACK` so that no corridor falls between its nodes; its
+    way may then lead through a gap the real robot does not pass, where a robot alone stops for
+    good (measured on development maps: every solo stall looked at). This field has no such way; it
+    may miss a corridor barely wider than the robot, and the drive then does not start. Cached per
+    map, like the guidance field."""
+    key = (model.grid.fingerprint(), model.robot_size, model.margin)
+    field = _SOLO_FIELDS.pop(key, None)
+    if field is None:
+        if len(_SOLO_FIELDS) >= 8:
+            _SOLO_FIELDS.pop(next(iter(_SOLO_FIELDS)))
+        field = GeodesicDistance(model, GUIDE_STEP, exact=False, capacity=4)
+    _SOLO_FIELDS[key] = field
+    return field
+
+
+_SOLO_FIELDS: dict[tuple, GeodesicDistance] = {}
+
+
 def local_goals(window: Window, model: CollisionModel, paths: list[np.ndarray], goals: np.ndarray) -> np.ndarray | None:
     """``(2, 2)``: each robot's local goal in ``window`` (module docstring), from its own shortest
     ``paths`` (each ``(T_i, 2)``, from its position to its goal ``goals[i]``); ``model`` is the
@@ -289,14 +377,15 @@ def plan_crossing(grid: OccupancyGrid, geodesic: GeodesicDistance, positions: np
 class PolicyFallbackPlanner(PolicyPlanner):
     """The policy with a local fallback (module docstring): :class:`PolicyPlanner`'s options (``policy``,
     passed on as they are), and the :class:`FallbackConfig` fields as keywords (``patience``, ``progress``, ``window_margin``
-    for its ``margin``, ``planners``, ``planner_time``, ``max_fallbacks``, ``sight``)."""
+    for its ``margin``, ``planners``, ``planner_time``, ``max_fallbacks``, ``sight``, ``solo_patience``)."""
 
     def __init__(self, *, patience: int = FallbackConfig.patience, progress: float = FallbackConfig.progress,
                  window_margin: float = FallbackConfig.margin, planners: tuple[str, ...] = FALLBACK_PLANNERS,
                  planner_time: float = FallbackConfig.planner_time, max_fallbacks: int = FallbackConfig.max_fallbacks,
-                 sight: bool = FallbackConfig.sight, **policy: Any) -> None:
+                 sight: bool = FallbackConfig.sight, solo_patience: int = FallbackConfig.solo_patience,
+                 **policy: Any) -> None:
         self.fallback = FallbackConfig(patience, progress, window_margin, tuple(planners), planner_time, max_fallbacks,
-                                       sight)
+                                       sight, solo_patience)
         super().__init__(**policy)
         self.chain = [make_planner(name) for name in self.fallback.planners]
         self._query: _Query | None = None
@@ -310,7 +399,8 @@ class PolicyFallbackPlanner(PolicyPlanner):
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
         query = _Query(problem, guidance_distance(checker.model), deadline, result,
                        StallDetector(self.fallback.patience, self.fallback.progress, self.config.view_size,
-                                     problem.robot_size, sight=self.fallback.sight))
+                                     problem.robot_size, sight=self.fallback.sight,
+                                     solo_patience=self.fallback.solo_patience))
         self._query = query
         try:
             super()._solve(problem, space, checker, rng, deadline, t0, result)
@@ -318,14 +408,16 @@ class PolicyFallbackPlanner(PolicyPlanner):
             self._query = None
         result.stats.update(fallbacks=float(query.attempts), fallback_failed=float(query.failed),
                             fallback_aborted=float(query.aborted), fallback_seconds=query.seconds,
-                            fallback_steps=float(query.steps),
+                            fallback_steps=float(query.steps), fallback_solo=float(query.solo_plans),
+                            fallback_solo_steps=float(query.solo_steps),
                             fallback_first_step=float(result.iterations if query.first_step is None else query.first_step),
-                            policy_steps=float(result.iterations - query.steps))
+                            policy_steps=float(result.iterations - query.steps - query.solo_steps))
         for name, count in query.solved_by.items():
             result.stats[f"fallback_by_{name}"] = float(count)
 
     def _override(self, sim: TwoRobotSim, action: np.ndarray) -> np.ndarray:
-        """The plan's next step while one runs; else the stall detector's watch, and a plan on a stall."""
+        """The plan's next step while one runs; else the stall detector's watch, and a plan on a stall
+        (a solo drive for a robot stuck alone)."""
         q = self._query
         if q is None:  # not inside a query of this planner's (a caller of the hook alone)
             return action
@@ -336,7 +428,11 @@ class PolicyFallbackPlanner(PolicyPlanner):
                 q.end_plan()
             q.expect = None
         if q.plan is None:
-            stalled = q.detector.update(sim.positions, q.geodesic(positions, sim.goals[0])[None])[0]
+            # on its way: neither parked nor, kept controlled (MaskedPolicyConfig.parked_at_goal), waiting at its goal
+            on_way = sim.active & (np.linalg.norm(sim.positions - sim.goals, axis=-1) > self.config.goal_tolerance)
+            stalled = q.detector.update(sim.positions, q.geodesic(positions, sim.goals[0])[None], on_way)[0]
+            if not stalled and q.detector.stuck[0].any() and q.solo_plans < self.fallback.max_fallbacks:
+                return self._start_solo(q, sim, action, int(np.argmax(q.detector.stuck[0])))
             if not stalled or q.attempts >= self.fallback.max_fallbacks:
                 return action
             q.attempts += 1
@@ -360,14 +456,64 @@ class PolicyFallbackPlanner(PolicyPlanner):
             q.plan, q.next = steps, 1
             if q.first_step is None:
                 q.first_step = q.result.iterations
+        if q.solo is not None:
+            return self._drive_solo(q, sim, action)
         target = q.plan[q.next].reshape(2, 2)
         q.next += 1
         q.steps += 1
         q.expect = target
         sim.active[0] |= np.abs(target - positions).max(axis=1) > 0  # a robot parked on its goal that the plan moves
+        # the step limit is the policy's: a joint plan's steps are a planner's, bounded by the plan and the budget
+        sim.steps[0] -= 1
         if q.next >= len(q.plan):
             q.end_plan()
         return np.clip((target - positions) / self.config.dt, -self.config.vmax, self.config.vmax)[None]
+
+    def _start_solo(self, q: _Query, sim: TwoRobotSim, action: np.ndarray, robot: int) -> np.ndarray:
+        """Robot ``robot`` is stuck alone: it pursues its own shortest way to its goal (:func:`solo_path`)."""
+        q.solo_plans += 1
+        path = solo_path(solo_distance(sim.collision_model), sim.positions[0, robot], sim.goals[0, robot])
+        if path is None:
+            q.detector.reset()
+            return action
+        q.plan, q.next, q.solo = path, 1, robot
+        q.solo_left = SOLO_STEPS_PER_WAYPOINT * len(path)
+        return self._drive_solo(q, sim, action)
+
+    def _drive_solo(self, q: _Query, sim: TwoRobotSim, action: np.ndarray) -> np.ndarray:
+        """The policy's ``action`` with the solo robot's replaced by its pursuit of the path: of its own
+        valid moves (its mask, as the policy's; standing still excluded), the one ending nearest the
+        path's next waypoint not yet within a step. The moves are the policy's quantized velocities
+        and the path's waypoints the lattice's, so the nearest move may not get nearer (a robot
+        0.025 m off the lattice at a wall's end first steps along it): the drive ends at the path's
+        end, where no move is valid, when the robots come into each other's sight (the joint watch
+        takes over), or after :data:`SOLO_STEPS_PER_WAYPOINT` steps a waypoint. A drive that ended
+        short leaves the robot on the real robot's way: the guidance from there may differ from the
+        way that led it to the gap."""
+        assert q.plan is not None and q.solo is not None
+        i, step = q.solo, self.config.step_length
+        position = sim.positions[0, i]
+        while q.next < len(q.plan) and np.abs(q.plan[q.next] - position).max() <= step:
+            q.next += 1
+        in_sight = sees_each_other(sim.positions[:1], self.config.view_size, q.problem.robot_size)[0]
+        if q.next >= len(q.plan) or q.solo_left <= 0 or in_sight:
+            q.end_plan()
+            return action
+        mask = valid_action_mask(sim.collision_model, sim.positions, sim.active, self.masked.actions, step,
+                                 self.masked.policy.config.mask_rule)[0, i]
+        moves = self.masked.velocities * self.config.vmax
+        gap = np.linalg.norm(position + moves * self.config.dt - q.plan[q.next], axis=1)
+        gap[~mask | (np.abs(moves).max(axis=1) == 0)] = np.inf  # standing still is no drive
+        best = int(np.argmin(gap))
+        if not np.isfinite(gap[best]):
+            q.aborted += 1  # no valid move: the policy takes over
+            q.end_plan()
+            return action
+        q.solo_left -= 1
+        q.solo_steps += 1
+        out = np.array(action, dtype=np.float64, copy=True)
+        out[0, i] = moves[best]
+        return out
 
 
 @dataclass
@@ -386,6 +532,10 @@ class _Query:
     failed: int = 0
     aborted: int = 0
     steps: int = 0
+    solo: int | None = None  # the robot a solo drive moves (the plan is then (T, 2), its path's waypoints)
+    solo_left: int = 0  # steps the solo drive may still take
+    solo_plans: int = 0
+    solo_steps: int = 0
     seconds: float = 0.0
     first_step: int | None = None  # the loop's steps before the first plan drove
     solved_by: dict[str, int] = field(default_factory=dict)
@@ -394,4 +544,5 @@ class _Query:
         """The plan is over (driven to its end, or left): a new watch begins."""
         self.plan = None
         self.next = 0
+        self.solo = None
         self.detector.reset()

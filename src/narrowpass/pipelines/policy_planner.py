@@ -27,6 +27,7 @@ command line set it).
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -113,7 +114,8 @@ class PolicyPlanner(Planner):
         if self.scaled_limit:  # the goal fields are part of the query's time
             max_steps = scaled_step_limit(geodesic(problem.starts, problem.goals), self.config.step_length)
         result.stats["step_limit"] = float(max_steps)
-        cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin, absorbing_goal=True,
+        cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin,
+                      absorbing_goal=self.masked.policy.config.parked_at_goal,
                       max_steps=max_steps)
         sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
         sim.reset(problem.starts[None], problem.goals[None])
@@ -157,11 +159,32 @@ class PolicyPlanner(Planner):
             for code, kind in enumerate(COLLISION_NAMES[1:], start=1):
                 result.stats[f"robot{i}_blocked_{kind}"] = float(by_kind[i, code])
         result.stats["steps"] = float(len(path) - 1)
-        if at_goal.all() and checker.motion_valid(path[-1:], problem.q_goal[None])[0]:
-            path = np.concatenate([path, problem.q_goal[None]])
+        snap = goal_snap(checker, path[-1], problem.q_goal) if at_goal.all() else None
+        if snap is not None:
+            path = np.concatenate([path, snap])
             result.time_to_first_solution = time.perf_counter() - t0
         else:
             result.message = (f"robots {np.flatnonzero(~at_goal).tolist()} did not reach their goals in "
                               f"{len(path) - 1} steps")
         keep = np.concatenate([[True], np.abs(np.diff(path, axis=0)).max(axis=1) > 0])
         result.path = path[keep]
+
+
+_AXIS_ORDERS = np.array(list(itertools.permutations(range(4))))
+
+
+def goal_snap(checker: ValidityChecker, q: np.ndarray, q_goal: np.ndarray) -> np.ndarray | None:
+    """``(K, 4)`` waypoints from ``q`` (both robots within the goal tolerance) ending exactly at ``q_goal``,
+    each motion valid: the straight joint motion when it is, else one coordinate at a time (the
+    first valid of the 24 orders; a goal pressed against a wall corner can need that: the straight
+    sweep clips the corner where an axis-aligned one does not); ``None`` when none is valid."""
+    q, q_goal = np.asarray(q, dtype=np.float64), np.asarray(q_goal, dtype=np.float64)
+    if checker.motion_valid(q[None], q_goal[None])[0]:
+        return q_goal[None].copy()
+    ways = np.repeat(q[None, None], len(_AXIS_ORDERS), axis=0).repeat(4, axis=1)  # (24, 4 waypoints, 4)
+    for k in range(4):  # waypoint k has coordinates order[:k+1] at the goal
+        for j in range(k, 4):
+            ways[np.arange(len(_AXIS_ORDERS)), j, _AXIS_ORDERS[:, k]] = q_goal[_AXIS_ORDERS[:, k]]
+    starts = np.concatenate([np.repeat(q[None, None], len(ways), axis=0), ways[:, :-1]], axis=1)
+    ok = checker.motion_valid(starts.reshape(-1, 4), ways.reshape(-1, 4)).reshape(len(ways), 4).all(axis=1)
+    return ways[int(np.argmax(ok))] if ok.any() else None

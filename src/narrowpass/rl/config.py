@@ -100,6 +100,11 @@ class MaskedPolicyConfig:
     guidance: bool = option(False, "each robot also observes the direction of its own shortest path to its goal "
                                    "(narrowpass.world.geodesic; an --init-policy without it is widened to read the "
                                    "guidance where it read the straight goal direction, masked_policy.with_guidance)")
+    parked_at_goal: bool = option(True, "a robot that reaches its goal is parked there for the rest of the episode "
+                                        "(the simulator's absorbing goal); --no-parked-at-goal keeps it controlled, so "
+                                        "that it can make way for the other robot, and the episode ends when both are at "
+                                        "their goals at once (narrowpass.world.sim); the policy planner runs the policy "
+                                        "as it was trained")
     frames: int = option(1, "memory: each robot's input is its own last K views stacked, newest first (4 K "
                             "channels; at an episode's start the older ones are copies of its first view, "
                             "narrowpass.rl.frame_stack; an --init-policy of one view is widened with zero weights "
@@ -107,6 +112,7 @@ class MaskedPolicyConfig:
 
     def __post_init__(self) -> None:
         _check_bool("guidance", self.guidance)
+        _check_bool("parked_at_goal", self.parked_at_goal)
         check_number("frames", self.frames, positive=True, integer=True)
         if self.frames > MAX_FRAMES:
             raise ConfigError("frames", f"at most {MAX_FRAMES} views are stacked, got {self.frames}")

@@ -217,7 +217,7 @@ def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: in
     """Step (a) and (b) of the module docstring for one iteration: the labelled states, whether each
     comes from an episode the policy failed, and a record."""
     pc, seed = policy.config, config.bc.seed
-    sim_config = SimConfig(view_pixels=pc.view_pixels, max_steps=config.max_steps)
+    sim_config = SimConfig(view_pixels=pc.view_pixels, max_steps=config.max_steps, absorbing_goal=pc.parked_at_goal)
     env_seed = seed * 1_000 + iteration
     if config.maps == "mix":
         env = MapMixVecEnv(config.map_mix, sim_config, num_worlds=config.num_worlds, seed=env_seed, guidance=pc.guidance)

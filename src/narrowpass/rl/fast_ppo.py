@@ -227,8 +227,13 @@ def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | No
             "is learned by a discriminator alongside the policy: pass its reward_hook (narrowpass.rl.gail.GAILReward"
             ".for_training or narrowpass.rl.airl.AIRLReward.for_training)" if reward_hook is None else
             f"takes no reward_hook (only {' and '.join(map(repr, ADVERSARIAL_REWARDS))} do)"))
+    if not config.policy.parked_at_goal and config.reward != "hand":
+        raise ConfigError("parked_at_goal", f"a robot kept controlled at its goal is for the hand reward, whose goal bonus "
+                                            f"is paid once, when both robots are at their goals; reward={config.reward!r} "
+                                            "pays a robot on each arrival (narrowpass.rl.reward.arrival_and_time_terms)")
     sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty, progress=config.straight_progress),
-                           view_pixels=config.policy.view_pixels, max_steps=config.max_steps)
+                           view_pixels=config.policy.view_pixels, max_steps=config.max_steps,
+                           absorbing_goal=config.policy.parked_at_goal)
     num_worlds = config.num_worlds if num_worlds is None else num_worlds
     if config.maps == "mix":
         rewards = WorldRewards(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping,
@@ -433,7 +438,8 @@ class PPOWorker:
                 start = with_guidance(start)
             if config.policy.frames > 1 and start.config.frames == 1:  # older views with zero weights: acts as it did
                 start = expand_frames(start, config.policy.frames)
-            if start.config != policy.config:
+            # parking is how the episode treats an arrived robot, not the network: a policy trained parked may go on unparked
+            if replace(start.config, parked_at_goal=policy.config.parked_at_goal) != policy.config:
                 raise ConfigError("init_policy", f"{config.init_policy} is a {start.config}, not the {policy.config} "
                                                  "this run trains")
             policy.load_state_dict(start.state_dict())

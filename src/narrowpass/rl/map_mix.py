@@ -141,7 +141,7 @@ class MapMixVecEnv(VecEnv):
         check_number("num_worlds", num_worlds, positive=True, integer=True)
         check_number("first_world", first_world, nonnegative=True, integer=True)
         self.mix, self.num_worlds, self.guidance = mix, num_worlds, bool(guidance)
-        self.config = replace(config, absorbing_goal=True)
+        self.config = config  # its absorbing_goal: a robot parked at its goal, or kept controlled (SimConfig)
         self.rewards = rewards or WorldRewards()
         self._make_reward: Callable[[CollisionModel, SimConfig], RewardFn] | None = (
             swapped_reward_factory(self.rewards.reward, self.rewards.reward_checkpoint)

@@ -18,8 +18,9 @@ Spaces (per slot)
     clipped by the simulator).
 Episodes
     A world's episode ends for both of its slots at once: when both robots are at their goals
-    (``absorbing_goal``: a robot that arrives first is parked, gets reward 0 and its actions have
-    no effect - the fixed-horizon absorbing model of docs/irl.md), on a collision in
+    (with ``absorbing_goal``, the default, a robot that arrives first is parked, gets reward 0 and its
+    actions have no effect - the fixed-horizon absorbing model of docs/irl.md; without it the robot
+    stays controlled and may leave its goal to make way), on a collision in
     ``collision="terminate"`` mode, or after ``max_steps`` (then ``TimeLimit.truncated`` is set).
     The world is then reset to a new problem and ``info["terminal_observation"]`` holds the last
     observation.
@@ -51,7 +52,6 @@ Resets
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -149,7 +149,7 @@ class RobotSlotVecEnv(VecEnv):
             raise ConfigError("reset_states", "reset_state_prob > 0 needs a non-empty list of (positions, goals) states")
         if reset_state_prob > 0 and problems is not None:
             raise ConfigError("reset_state_prob", "a fixed problems list and resets to given states exclude each other")
-        config = replace(config or SimConfig(), absorbing_goal=True)
+        config = config or SimConfig()  # absorbing_goal (the default) parks a robot at its goal
         grid, spec = resolve_map(map, **(map_kwargs or {}))
         self.sim = TwoRobotSim(grid, config, num_envs=num_worlds)
         mixture = [scenario] if isinstance(scenario, (str, Scenario)) else list(scenario)
