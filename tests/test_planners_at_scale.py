@@ -104,7 +104,8 @@ def test_three_timings_add_up_and_the_map_preparation_is_paid_once():
 
     grid = tiled_narrow_passage(1, 2)  # a map no other test prepared
     p = PlanningProblem(grid, np.array([[1.0, 1.0], [9.0, 13.0]]), np.array([[9.0, 1.0], [1.0, 13.0]]))
-    before = {id(v) for v in lattice._LATTICES.values()}
+    held = list(lattice._LATTICES.values())  # held, so that no id below is reused by a new lattice
+    before = {id(v) for v in held}
     first = make_planner("astar").solve(p, 30.0, seed=0)
     built = {id(v) for v in lattice._LATTICES.values()} - before
     second = make_planner("astar").solve(p, 30.0, seed=0)

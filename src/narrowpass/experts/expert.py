@@ -168,6 +168,10 @@ class TeacherPlan:
     planning_time: float
 
 
+CHAIN_OPTIONS = {"mstar": {"snap": True}, "prioritized": {"snap": True}}
+"""The lattice planners of a chain plan on lattices no corridor falls between (``snap``,
+:mod:`narrowpass.world.lattice`): the local fallback's chain and the teacher's."""
+
 TEACHER_BUDGETS = {"mstar": {"max_expansions": 4_000}, "rrtconnect": {"max_iterations": 20_000}}
 """Iteration budgets of the chain's planners (M*'s expansions at 0.25 m: 0.1-1 s here; RRT-Connect's
 iterations, as the demonstrations' expert): their plans do not depend on the machine's speed."""
@@ -185,8 +189,8 @@ def teacher_plan(problem: PlanningProblem, time_budget: float, seed: int,
     ``time_budget`` rather than its iteration budget makes the label depend on the machine's speed:
     keep ``time_budget`` above what the budgets take (prioritized planning has only the time budget).
     """
-    return first_plan(problem, [(name, make_planner(name, **TEACHER_BUDGETS.get(name, {}))) for name in chain],
-                      time_budget, seed)
+    planners = [(name, make_planner(name, **CHAIN_OPTIONS.get(name, {}), **TEACHER_BUDGETS.get(name, {}))) for name in chain]
+    return first_plan(problem, planners, time_budget, seed)
 
 
 def first_plan(problem: PlanningProblem, chain: Sequence[tuple[str, Planner]], time_budget: float, seed: int,

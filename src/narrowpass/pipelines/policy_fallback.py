@@ -77,7 +77,7 @@ from typing import Any
 import numpy as np
 
 from narrowpass.core.errors import ConfigError, check_number
-from narrowpass.experts.expert import TEACHER_CHAIN, first_plan
+from narrowpass.experts.expert import CHAIN_OPTIONS, TEACHER_CHAIN, first_plan
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.pipelines.policy_planner import PolicyPlanner
 from narrowpass.planning import make_planner
@@ -302,19 +302,20 @@ def solo_path(geodesic: GeodesicDistance, position: np.ndarray, goal: np.ndarray
 
 
 def solo_distance(model: CollisionModel) -> GeodesicDistance:
-    """The single-robot field a stuck robot's solo drive follows: the guidance lattice's step for the
-    real robot (no ``clearance_slack``). The guidance field shrinks the robot by
+    """The single-robot field a stuck robot's solo drive follows (and the local goals' ways): the
+    guidance lattice's step for the real robot (no ``clearance_slack``), on a snapped lattice
+    (:mod:`narrowpass.world.lattice`). The guidance field shrinks the robot by
     :data:`~narrowpass.world.geodesic.GUIDE_SLACK` so that no corridor falls between its nodes; its
     way may then lead through a gap the real robot does not pass, where a robot alone stops for
-    good (measured on development maps: every solo stall looked at). This field has no such way; it
-    may miss a corridor barely wider than the robot, and the drive then does not start. Cached per
-    map, like the guidance field."""
+    good (measured on development maps: every solo stall looked at). This field has no such way, and
+    its snapped nodes keep corridors barely wider than the robot; where it still misses one, the
+    drive does not start. Cached per map, like the guidance field."""
     key = (model.grid.fingerprint(), model.robot_size, model.margin)
     field = _SOLO_FIELDS.pop(key, None)
     if field is None:
         if len(_SOLO_FIELDS) >= 8:
             _SOLO_FIELDS.pop(next(iter(_SOLO_FIELDS)))
-        field = GeodesicDistance(model, GUIDE_STEP, exact=False, capacity=4)
+        field = GeodesicDistance(model, GUIDE_STEP, exact=False, capacity=4, snap=True)
     _SOLO_FIELDS[key] = field
     return field
 
@@ -355,15 +356,19 @@ def local_goals(window: Window, model: CollisionModel, paths: list[np.ndarray], 
 
 def plan_crossing(grid: OccupancyGrid, geodesic: GeodesicDistance, positions: np.ndarray, goals: np.ndarray,
                   robot_size: float, margin: float, view_size: float, config: FallbackConfig,
-                  planners: list[Planner], deadline: float, seed: int) -> tuple[np.ndarray | None, str]:
+                  planners: list[Planner], deadline: float, seed: int,
+                  real: GeodesicDistance | None = None) -> tuple[np.ndarray | None, str]:
     """The local joint plan of two stalled robots (module docstring, step 3): ``(path (T, 4), the
     planner that solved)``, or ``(None, why)``. ``planners`` are the chain's, made from
     ``config.planners``; each runs for ``config.planner_time`` seconds at most, and none after
-    ``deadline`` (a :func:`time.perf_counter` time)."""
+    ``deadline`` (a :func:`time.perf_counter` time). The local goals lie on each robot's shortest
+    way on ``real`` (:func:`solo_distance`'s field, where it reaches the goal), else on
+    ``geodesic`` (the guidance field, whose way may pass a gap the real robot does not)."""
     positions = np.asarray(positions, dtype=np.float64).reshape(2, 2)
     window = shared_window(grid, positions, view_size, config.margin)
     model = CollisionModel(window.grid, robot_size, margin)
-    paths = [shortest_path(geodesic, positions[i], goals[i]) for i in range(2)]
+    reach = real(positions, goals) if real is not None else np.full(2, np.inf)
+    paths = [shortest_path(real if np.isfinite(reach[i]) else geodesic, positions[i], goals[i]) for i in range(2)]
     local = local_goals(window, model, paths, goals)
     if local is None:
         return None, "no valid pair of local goals in the window"
@@ -387,8 +392,14 @@ class PolicyFallbackPlanner(PolicyPlanner):
         self.fallback = FallbackConfig(patience, progress, window_margin, tuple(planners), planner_time, max_fallbacks,
                                        sight, solo_patience)
         super().__init__(**policy)
-        self.chain = [make_planner(name) for name in self.fallback.planners]
+        self.chain = [make_planner(name, **CHAIN_OPTIONS.get(name, {})) for name in self.fallback.planners]
         self._query: _Query | None = None
+
+    def prepare(self, checker: ValidityChecker) -> None:
+        """The policy's preparation, and the real robot's field of the map (:func:`solo_distance`):
+        per-map preparation, like the guidance field, outside the query's time."""
+        super().prepare(checker)
+        solo_distance(checker.model)
 
     @property
     def name(self) -> str:
@@ -441,7 +452,7 @@ class PolicyFallbackPlanner(PolicyPlanner):
                        .generate_state(1)[0])
             path, note = plan_crossing(q.problem.grid, q.geodesic, positions, sim.goals[0], q.problem.robot_size,
                                        q.problem.margin, self.config.view_size, self.fallback, self.chain,
-                                       q.deadline, seed)
+                                       q.deadline, seed, solo_distance(sim.collision_model))
             q.seconds += time.perf_counter() - started
             if path is None:
                 q.failed += 1

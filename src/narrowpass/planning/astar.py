@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from narrowpass.core.errors import ConfigError
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 from narrowpass.world.lattice import SearchLattice, search_lattice
@@ -105,20 +106,29 @@ class JointLattice:
 
 class LatticePlanner(Planner):
     """A planner on each robot's :class:`~narrowpass.world.lattice.SearchLattice` of step
-    ``resolution``, built in :meth:`prepare` (per map, cached)."""
+    ``resolution``, built in :meth:`prepare` (per map, cached); ``snap``: its blocked nodes moved
+    within their cells to where the robot fits, so that no corridor falls between them
+    (:mod:`narrowpass.world.lattice`)."""
 
-    def __init__(self, resolution: float, simplify: bool) -> None:
+    def __init__(self, resolution: float, simplify: bool, snap: bool = False) -> None:
         super().__init__(simplify)
+        if not isinstance(snap, bool):
+            raise ConfigError("snap", f"must be True or False, got {snap!r}")
         self.resolution = resolution
+        self.snap = snap
+
+    def lattice(self, checker: ValidityChecker) -> SearchLattice:
+        """This planner's lattice of ``checker``'s map (cached per map)."""
+        return search_lattice(checker.model, self.resolution, self.snap)
 
     def prepare(self, checker: ValidityChecker) -> None:
         super().prepare(checker)
-        search_lattice(checker.model, self.resolution)
+        self.lattice(checker)
 
     def joint_lattice(self, problem: PlanningProblem, checker: ValidityChecker, result: PlanResult) -> JointLattice | None:
         """The query's joint graph; ``None`` (with the reason in ``result.message``) when a start or
         goal cannot be joined to the lattice."""
-        lattice = search_lattice(checker.model, self.resolution)
+        lattice = self.lattice(checker)
         joint = JointLattice(lattice, problem)
         result.stats["lattice_nodes"] = lattice.num_nodes
         for i, graph in enumerate(joint.graphs):
@@ -130,7 +140,8 @@ class LatticePlanner(Planner):
                                   f"within {1.5 * self.resolution:g} m that it reaches in a straight line)")
             else:
                 result.message = (f"robot {i}'s goal is not reachable from its start on the {self.resolution:g} m lattice "
-                                  "(a passage the lattice does not resolve); a finer resolution may find it")
+                                  "(a passage the lattice does not resolve); a finer resolution may find it"
+                                  + ("" if self.snap else ", or snap=True"))
             return None
         return joint
 
@@ -139,13 +150,13 @@ class JointAStar(LatticePlanner):
     """A* over pairs of lattice nodes (see the module docstring).
 
     Parameters: ``resolution`` (lattice step in metres), ``simplify`` (off by default: the
-    lattice-optimal path is the point of this baseline).
+    lattice-optimal path is the point of this baseline), ``snap`` (:class:`LatticePlanner`).
     """
 
     name = "astar"
 
-    def __init__(self, resolution: float = 0.25, simplify: bool = False) -> None:
-        super().__init__(resolution, simplify)
+    def __init__(self, resolution: float = 0.25, simplify: bool = False, snap: bool = False) -> None:
+        super().__init__(resolution, simplify, snap)
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:

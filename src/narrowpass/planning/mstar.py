@@ -66,13 +66,15 @@ class MStar(JointAStar):
 
     Parameters: ``resolution`` (lattice step in metres), ``simplify`` (off by default, as for
     joint A*: the lattice-optimal path is the point), ``max_expansions`` (an expansion budget
-    besides the time budget: a search it stops gives the same result on any machine and under any load).
+    besides the time budget: a search it stops gives the same result on any machine and under any load),
+    ``snap`` (a lattice no corridor falls between, :class:`~narrowpass.planning.astar.LatticePlanner`).
     """
 
     name = "mstar"
 
-    def __init__(self, resolution: float = 0.25, simplify: bool = False, max_expansions: int | None = None) -> None:
-        super().__init__(resolution, simplify)
+    def __init__(self, resolution: float = 0.25, simplify: bool = False, max_expansions: int | None = None,
+                 snap: bool = False) -> None:
+        super().__init__(resolution, simplify, snap)
         if max_expansions is not None:
             check_number("max_expansions", max_expansions, positive=True, integer=True)
         self.max_expansions = max_expansions

@@ -25,7 +25,6 @@ import numpy as np
 from narrowpass.core.errors import ConfigError
 from narrowpass.planning.astar import LatticePlanner, RobotGraph
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
-from narrowpass.world.lattice import search_lattice
 
 
 class _OutOfTime(Exception):
@@ -121,13 +120,15 @@ class PrioritizedPlanner(LatticePlanner):
     """Prioritized planning with space-time A* (see the module docstring).
 
     Parameters: ``resolution`` (lattice step, m), ``order`` (``"01"``, ``"10"`` or ``"both"``),
-    ``wait_cost`` (metres charged per waiting step), ``simplify`` (shortcut-smooth the joint path).
+    ``wait_cost`` (metres charged per waiting step), ``simplify`` (shortcut-smooth the joint path),
+    ``snap`` (a lattice no corridor falls between, :class:`~narrowpass.planning.astar.LatticePlanner`).
     """
 
     name = "prioritized"
 
-    def __init__(self, resolution: float = 0.1, order: str = "both", wait_cost: float = 0.01, simplify: bool = True) -> None:
-        super().__init__(resolution, simplify)
+    def __init__(self, resolution: float = 0.1, order: str = "both", wait_cost: float = 0.01, simplify: bool = True,
+                 snap: bool = False) -> None:
+        super().__init__(resolution, simplify, snap)
         if order not in ("01", "10", "both"):
             raise ConfigError("order", f"must be '01', '10' or 'both', got {order!r}")
         self.order = order
@@ -135,7 +136,7 @@ class PrioritizedPlanner(LatticePlanner):
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
-        lattice = search_lattice(checker.model, self.resolution)
+        lattice = self.lattice(checker)
         graphs = [RobotGraph(lattice, problem.starts[i], problem.goals[i], direct=False) for i in range(2)]
         orders = [(0, 1), (1, 0)] if self.order == "both" else [tuple(int(c) for c in self.order)]
         best_path, best_cost = None, np.inf

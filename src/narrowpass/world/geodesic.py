@@ -56,7 +56,7 @@ class GeodesicDistance:
     CAPACITY = 256
 
     def __init__(self, model: CollisionModel, step: float = 0.1, clearance_slack: float = 0.0,
-                 exact: bool = True, capacity: int | None = None) -> None:
+                 exact: bool = True, capacity: int | None = None, snap: bool = False) -> None:
         if clearance_slack:
             model = CollisionModel(model.grid, model.robot_size - clearance_slack, model.margin)
         if capacity is not None:
@@ -64,7 +64,7 @@ class GeodesicDistance:
         _, _, nx, ny = lattice_layout(model, step)
         check_memory(describe_lattice(f"geodesic distance ({self.CAPACITY} goals' fields and their search lattice)",
                                       model, nx, ny, step), geodesic_bytes(model, step, self.CAPACITY))
-        self.lattice = SearchLattice(model, step)
+        self.lattice = SearchLattice(model, step, snap)  # snap: no corridor between its nodes (world/lattice.py)
         self.exact = bool(exact)  # SearchLattice.distances_to(exact=...)
         self._row_of: dict[tuple[float, float], int] = {}
         self._fields = np.empty((0, len(self.lattice.free)))

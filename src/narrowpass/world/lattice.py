@@ -5,6 +5,17 @@ origin so that lattices of round steps line up with round map coordinates). Edge
 to its 8 neighbours where the straight single-robot motion is valid (exact sweep). The robots'
 real starts and goals are joined to the valid lattice nodes within ``1.5 h``
 (:meth:`SearchLattice.attach`). The lattice knows nothing of the other robot: planners add that.
+
+``snap=True``: a node where the robot does not fit moves, within its own cell (the ``h x h`` square
+centred on it), to the nearest of :data:`SNAP_SUBSTEPS` ``^2`` trial points where it does, so that
+a corridor whose free band of centres is narrower than ``h`` (a 0.45 m corridor leaves a 0.4 m robot
+a 0.05 m band) cannot fall between the nodes: every cell the band crosses holds a node in it, up to
+the trial points' spacing ``h / SNAP_SUBSTEPS``. Edges are then swept between the moved positions as
+between any. Without it (the default) the nodes are the regular grid's, as every earlier result.
+What it does not mend: where a corridor meets a room or a chamber at a blocked node, that node may
+snap along the corridor's axis while the corridor's nodes snapped across it, and the sweep between
+them then clips the mouth (the reference map's corridor at 0.45 m, off the 0.25 m rows, stays
+unresolved at its chamber end).
 """
 
 from __future__ import annotations
@@ -12,6 +23,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.ndimage import maximum_filter
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -27,6 +39,12 @@ NODE_BYTES = 96
 footprint test's temporaries; 88-91 measured with tracemalloc on open and cluttered maps)."""
 RESIDENT_NODE_BYTES = 33
 """Bytes per node that stay while the edges are built (positions, index grids, the free mask)."""
+SNAP_SUBSTEPS = 9
+"""Trial points per axis in a node's cell for ``snap=True`` (spacing ``step / 9``: 0.028 m at M*'s 0.25 m)."""
+
+SNAP_RINGS = 2
+"""Rings of unmoved nodes around the moved ones that take their offset, for ``snap=True``."""
+
 EDGE_BYTES = 144
 """Peak bytes per candidate edge (8 per free node) while the edges are swept, sorted and put in the
 sparse graph (128 measured on open maps)."""
@@ -64,15 +82,18 @@ class SearchLattice:
     The memory it takes is estimated (:func:`lattice_bytes`) and checked against what is available
     before anything is allocated (:class:`~narrowpass.core.errors.InsufficientMemoryError`)."""
 
-    def __init__(self, model: CollisionModel, step: float) -> None:
+    def __init__(self, model: CollisionModel, step: float, snap: bool = False) -> None:
         self.x0, self.y0, nx, ny = lattice_layout(model, step)
         check_memory(describe_lattice("search lattice", model, nx, ny, step), lattice_bytes(model, step))
         self.model = model
         self.step = float(step)
+        self.snap = bool(snap)
         self.shape = (ny, nx)
         ii, jj = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
         self.positions = np.stack([self.x0 + jj * step, self.y0 + ii * step], axis=-1).reshape(-1, 2)
         self.free = ~model.footprint_collides(self.positions)
+        if self.snap:
+            self._snap_blocked_nodes()
         n = ny * nx
         # Valid 8-neighbour edges, checked exactly in one batch.
         src, dst = [], []
@@ -93,6 +114,54 @@ class SearchLattice:
         self.edge_src, self.edge_dst, self.edge_len = self.edge_src[order], self.edge_dst[order], self.edge_len[order]
         self.offsets = np.searchsorted(self.edge_src, np.arange(n + 1))
         self.graph = csr_matrix((self.edge_len, (self.edge_src, self.edge_dst)), shape=(n, n))
+
+    def _snap_blocked_nodes(self, chunk: int = 4096) -> None:
+        """``snap=True`` (module docstring): each blocked node to the nearest free trial point of its
+        cell; then, :data:`SNAP_RINGS` times, each unmoved node beside a moved one to that one's offset
+        where the robot fits there, so that the way into a corridor lines up with the nodes in it (a
+        room's node at the corridor's mouth, at the regular row, would sweep into its wall)."""
+        k = SNAP_SUBSTEPS
+        u = (np.arange(k) - (k - 1) / 2) * (self.step / k)
+        offsets = np.stack(np.meshgrid(u, u, indexing="ij"), axis=-1).reshape(-1, 2)
+        offsets = offsets[np.argsort(np.linalg.norm(offsets, axis=1), kind="stable")]
+        nominal = self.positions.copy()
+        blocked = np.flatnonzero(~self.free & self._cell_touches_free_space())
+        for start in range(0, len(blocked), chunk):
+            ids = blocked[start:start + chunk]
+            trial = nominal[ids, None, :] + offsets[None]  # (c, k^2, 2), nearest first
+            fits = ~self.model.footprint_collides(trial.reshape(-1, 2)).reshape(len(ids), len(offsets))
+            moved = fits.any(axis=1)
+            first = np.argmax(fits, axis=1)
+            self.positions[ids[moved]] = trial[moved, first[moved]]
+            self.free[ids[moved]] = True
+        ny, nx = self.shape
+        shifted = (self.positions != nominal).any(axis=1).reshape(ny, nx)
+        for _ in range(SNAP_RINGS):
+            offset = (self.positions - nominal).reshape(ny, nx, 2)
+            ids = np.pad(np.arange(ny * nx).reshape(ny, nx), 1, constant_values=-1)
+            moved = np.pad(shifted, 1)
+            take = np.full((ny, nx), -1, dtype=np.int64)  # the flat id of a moved neighbour, per node
+            for di, dj in MOVES[::-1]:  # the last written wins: MOVES[0]'s neighbour first
+                nb = ids[1 + di:1 + di + ny, 1 + dj:1 + dj + nx]
+                take = np.where(moved[1 + di:1 + di + ny, 1 + dj:1 + dj + nx], nb, take)
+            cand = np.flatnonzero((take.ravel() >= 0) & ~shifted.ravel() & self.free)
+            if len(cand) == 0:
+                break
+            trial = nominal[cand] + offset.reshape(-1, 2)[take.ravel()[cand]]
+            fits = ~self.model.footprint_collides(trial)
+            self.positions[cand[fits]] = trial[fits]
+            shifted.ravel()[cand[fits]] = True
+
+    def _cell_touches_free_space(self) -> np.ndarray:
+        """``bool (nodes,)``: whether a node's cell (``step`` square centred on it) overlaps a free map
+        cell; a node whose cell lies wholly in obstacles has no trial point where the robot's centre,
+        let alone its footprint, is free (on large maps most blocked nodes: the test skips them)."""
+        grid = self.model.grid
+        reach = int(math.ceil(0.5 * self.step / grid.resolution)) + 1
+        near_free = maximum_filter(~grid.occupied, size=2 * reach + 1, mode="constant", cval=False)
+        rows = np.clip(((self.positions[:, 1] - grid.origin[1]) / grid.resolution).astype(np.int64), 0, grid.height - 1)
+        cols = np.clip(((self.positions[:, 0] - grid.origin[0]) / grid.resolution).astype(np.int64), 0, grid.width - 1)
+        return near_free[rows, cols]
 
     @property
     def num_nodes(self) -> int:
@@ -139,17 +208,18 @@ class SearchLattice:
         return np.min(dijkstra(self.graph, indices=ids).reshape(len(ids), -1) + d[:, None], axis=0)
 
 
-_LATTICES: dict[tuple[str, float, float, float], SearchLattice] = {}
+_LATTICES: dict[tuple[str, float, float, float, bool], SearchLattice] = {}
 
 
-def search_lattice(model: CollisionModel, step: float) -> SearchLattice:
-    """The :class:`SearchLattice` of ``model``'s map and robot at ``step``, cached per map content,
-    robot and step: per-map preparation that the search planners share across queries."""
-    key = (model.grid.fingerprint(), model.robot_size, model.margin, float(step))
+def search_lattice(model: CollisionModel, step: float, snap: bool = False) -> SearchLattice:
+    """The :class:`SearchLattice` of ``model``'s map and robot at ``step`` (``snap``: module docstring),
+    cached per map content, robot, step and snap: per-map preparation that the search planners share
+    across queries."""
+    key = (model.grid.fingerprint(), model.robot_size, model.margin, float(step), bool(snap))
     lattice = _LATTICES.pop(key, None)
     if lattice is None:
         if len(_LATTICES) >= 16:
             _LATTICES.pop(next(iter(_LATTICES)))
-        lattice = SearchLattice(model, step)
+        lattice = SearchLattice(model, step, snap)
     _LATTICES[key] = lattice  # most recently used last
     return lattice
