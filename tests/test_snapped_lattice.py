@@ -57,9 +57,7 @@ def test_a_snapped_lattice_keeps_a_corridor_barely_wider_than_the_robot(width, c
     model = CollisionModel(grid, 0.4)
     lattice = SearchLattice(model, step, snap=True)
     nominal = SearchLattice(model, step)
-    moved = np.abs(lattice.positions - nominal.positions).max(axis=1) > 0
     assert (np.abs(lattice.positions - nominal.positions) <= step / 2 + 1e-12).all()  # each node stays in its cell
-    assert not moved[nominal.free].any()  # nodes that fit stay where they are
     free_ids = np.flatnonzero(lattice.free)
     for k in np.random.default_rng(0).choice(free_ids, size=min(15, len(free_ids)), replace=False):
         assert brute_force_fits(grid, lattice.positions[k], 0.4)
@@ -105,3 +103,20 @@ def test_the_solo_drive_s_field_of_the_real_robot_keeps_a_corridor_between_its_r
     assert not np.isfinite(GeodesicDistance(model, 0.1, exact=False)(a, b)[0])
     d = solo_distance(model)(a, b)[0]
     assert 3.0 < d < 3.6  # 3.4 m along the corridor, less the attachments left out (exact=False)
+
+
+@pytest.mark.parametrize("family, seed, step", [("corridors", 2, 0.25), ("puzzle", 4, 0.1), ("rooms", 1, 0.25)])
+def test_snapping_never_cuts_a_way_the_regular_lattice_has(family, seed, step):
+    """Every component of the regular lattice lies in one component of the snapped one (a ring's move
+    that would cut an edge is not made; found on these maps by review, where it once cut 597 of 912)."""
+    from scipy.sparse.csgraph import connected_components
+
+    from narrowpass.world.map_families import generate_family_map
+
+    model = CollisionModel(generate_family_map(family, seed).grid, 0.4)
+    regular, snapped = SearchLattice(model, step), SearchLattice(model, step, snap=True)
+    _, reg = connected_components(regular.graph, directed=False)
+    _, snp = connected_components(snapped.graph, directed=False)
+    for label in np.unique(reg[regular.free]):
+        members = np.flatnonzero((reg == label) & regular.free)
+        assert len(np.unique(snp[members])) == 1

@@ -504,11 +504,18 @@ class PolicyFallbackPlanner(PolicyPlanner):
         assert q.plan is not None and q.solo is not None
         i, step = q.solo, self.config.step_length
         position = sim.positions[0, i]
-        while q.next < len(q.plan) and np.abs(q.plan[q.next] - position).max() <= step:
+        last = len(q.plan) - 1
+
+        def passed(k: int) -> bool:  # a waypoint within a step; the goal itself within the goal tolerance
+            if k == last:
+                return bool(np.linalg.norm(q.plan[k] - position) <= self.config.goal_tolerance)
+            return bool(np.abs(q.plan[k] - position).max() <= step)
+
+        while q.next <= last and passed(q.next):
             q.next += 1
         in_sight = sees_each_other(sim.positions[:1], self.config.view_size, q.problem.robot_size)[0]
-        if q.next >= len(q.plan) or q.solo_left <= 0 or in_sight:
-            q.end_plan()
+        if q.next > last or q.solo_left <= 0 or in_sight or not sim.active[0, i]:
+            q.end_plan()  # arrived (parked, with the absorbing goal), out of steps, or the other robot in sight
             return action
         mask = valid_action_mask(sim.collision_model, sim.positions, sim.active, self.masked.actions, step,
                                  self.masked.policy.config.mask_rule)[0, i]

@@ -140,7 +140,8 @@ def record_inputs(policy: MaskedPolicy, problems: Sequence[PlanningProblem], cou
     as the policy planner runs it (:mod:`narrowpass.pipelines.policy_planner`: each robot on its own
     view, goal, guidance and mask, actions sampled with ``np.random.default_rng(seed)``; with memory
     the views stacked as there, :class:`~narrowpass.rl.frame_stack.FrameStack`), both robots every step,
-    a robot parked at its goal included. Raises :class:`ConfigError` naming ``problems``
+    a robot parked at its goal included (or kept controlled there, as the policy was trained:
+    ``parked_at_goal``). Raises :class:`ConfigError` naming ``problems``
     when their episodes end before ``count`` observations."""
     check_number("count", count, positive=True, integer=True)
     check_seed("seed", seed)
@@ -151,7 +152,7 @@ def record_inputs(policy: MaskedPolicy, problems: Sequence[PlanningProblem], cou
     recorded = 0
     for problem in problems:
         sim_config = SimConfig(robot_size=problem.robot_size, margin=problem.margin, view_pixels=cfg.view_pixels,
-                               max_steps=max_steps)
+                               max_steps=max_steps, absorbing_goal=cfg.parked_at_goal)
         sim = TwoRobotSim(problem.grid, sim_config, num_envs=1)
         sim.reset(problem.starts[None], problem.goals[None])
         geodesic = guidance_distance(sim.collision_model) if cfg.guidance else None

@@ -118,8 +118,9 @@ class SearchLattice:
     def _snap_blocked_nodes(self, chunk: int = 4096) -> None:
         """``snap=True`` (module docstring): each blocked node to the nearest free trial point of its
         cell; then, :data:`SNAP_RINGS` times, each unmoved node beside a moved one to that one's offset
-        where the robot fits there, so that the way into a corridor lines up with the nodes in it (a
-        room's node at the corridor's mouth, at the regular row, would sweep into its wall)."""
+        where the robot fits there and the node keeps every edge it had (:meth:`_keeps_edges`), so
+        that the way into a corridor lines up with the nodes in it (a room's node at the corridor's
+        mouth, at the regular row, would sweep into its wall) and no way the lattice had is cut."""
         k = SNAP_SUBSTEPS
         u = (np.arange(k) - (k - 1) / 2) * (self.step / k)
         offsets = np.stack(np.meshgrid(u, u, indexing="ij"), axis=-1).reshape(-1, 2)
@@ -148,9 +149,34 @@ class SearchLattice:
             if len(cand) == 0:
                 break
             trial = nominal[cand] + offset.reshape(-1, 2)[take.ravel()[cand]]
+            before = self.positions.copy()
             fits = ~self.model.footprint_collides(trial)
-            self.positions[cand[fits]] = trial[fits]
-            shifted.ravel()[cand[fits]] = True
+            fits[fits] = self._keeps_edges(cand[fits], trial[fits], before)
+            movers = cand[fits]
+            self.positions[movers] = trial[fits]
+            # two neighbours that moved together may have lost the edge between them: both go back
+            lost = ~self._keeps_edges(movers, self.positions[movers], before)
+            self.positions[movers[lost]] = before[movers[lost]]
+            shifted.ravel()[movers[~lost]] = True
+
+    def _keeps_edges(self, ids: np.ndarray, at: np.ndarray, before: np.ndarray) -> np.ndarray:
+        """``bool (len(ids),)``: whether nodes ``ids`` placed ``at (len(ids), 2)`` keep every edge they
+        had at ``before`` (all nodes' positions) to their free 8-neighbours, at the neighbours' current
+        positions. A ring's move that would cut a way the regular lattice has is not made."""
+        ny, nx = self.shape
+        ok = np.ones(len(ids), dtype=bool)
+        ci, cj = np.divmod(ids, nx)
+        for di, dj in MOVES:
+            ti, tj = ci + di, cj + dj
+            inside = (ti >= 0) & (ti < ny) & (tj >= 0) & (tj < nx)
+            nb = np.where(inside, ti * nx + tj, 0)
+            test = np.flatnonzero(ok & inside & self.free[nb])
+            if len(test) == 0:
+                continue
+            had = ~self.model.sweep_collides(before[ids[test]], before[nb[test]])
+            keeps = ~self.model.sweep_collides(at[test], self.positions[nb[test]])
+            ok[test[had & ~keeps]] = False
+        return ok
 
     def _cell_touches_free_space(self) -> np.ndarray:
         """``bool (nodes,)``: whether a node's cell (``step`` square centred on it) overlaps a free map
