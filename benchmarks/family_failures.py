@@ -9,7 +9,7 @@ The reference map's counterpart is ``benchmarks/policy_failures.py``. Here: the 
   other's 6 m view, :func:`narrowpass.pipelines.policy_fallback.sees_each_other`);
 * ``one parked``: one robot is at its goal (parked there by the absorbing goal);
 * ``guidance through a gap``: for a robot not at its goal, the guidance field's distance to its goal
-  is more than 1 m shorter than the real robot's (:func:`~narrowpass.pipelines.policy_fallback.solo_distance`):
+  is more than 1 m shorter than the real robot's (:func:`~narrowpass.world.geodesic.real_robot_distance`):
   its guidance leads through a gap it cannot pass.
 
 With ``--method policy+fallback`` each failure also prints the fallback's counters (attempts,
@@ -33,9 +33,9 @@ from collections import Counter
 import numpy as np
 
 from narrowpass.pipelines.map_suite import SuiteMap, draw_map_queries, parse_seed_range
-from narrowpass.pipelines.policy_fallback import sees_each_other, solo_distance
+from narrowpass.pipelines.policy_fallback import sees_each_other
 from narrowpass.planning import make_planner
-from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geodesic import guidance_distance, real_robot_distance
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.map_families import MAP_FAMILIES, family_map_source
 
@@ -45,7 +45,7 @@ def ending(path: np.ndarray, problem, view_size: float, tolerance: float) -> str
     last = path[-1].reshape(2, 2)
     model = CollisionModel(problem.grid, problem.robot_size, problem.margin)
     at_goal = np.linalg.norm(last - problem.goals, axis=1) <= tolerance
-    gap = (solo_distance(model)(last, problem.goals) > guidance_distance(model)(last, problem.goals) + 1.0) & ~at_goal
+    gap = (real_robot_distance(model)(last, problem.goals) > guidance_distance(model)(last, problem.goals) + 1.0) & ~at_goal
     kind = "in sight" if sees_each_other(last[None], view_size, problem.robot_size)[0] else "apart"
     return kind + (", guidance through a gap" if gap.any() else "") + (", one parked" if at_goal.any() else "")
 

@@ -23,7 +23,6 @@ from narrowpass.pipelines.policy_fallback import (  # noqa: E402
     sees_each_other,
     shared_window,
     shortest_path,
-    solo_distance,
     solo_path,
     solo_stall_update,
     stall_update,
@@ -31,7 +30,7 @@ from narrowpass.pipelines.policy_fallback import (  # noqa: E402
 from narrowpass.pipelines.policy_planner import PolicyPlanner, goal_snap  # noqa: E402
 from narrowpass.planning import make_planner  # noqa: E402
 from narrowpass.planning.space import PlanningProblem, ValidityChecker  # noqa: E402
-from narrowpass.world.geodesic import guidance_distance  # noqa: E402
+from narrowpass.world.geodesic import guidance_distance, real_robot_distance  # noqa: E402
 from narrowpass.world.geometry import CollisionModel  # noqa: E402
 
 SHARED_MAPS = Path(__file__).resolve().parents[2] / "shared" / "maps"
@@ -384,7 +383,7 @@ def test_a_robot_alone_that_guidance_sends_to_a_gap_it_cannot_pass_drives_round_
     grid = gap_map()
     model = CollisionModel(grid, 0.4)
     start, goal = np.array([1.175, 1.0]), np.array([1.175, 3.0])
-    guide, real = guidance_distance(model), solo_distance(model)
+    guide, real = guidance_distance(model), real_robot_distance(model)
     assert guide(start, goal)[0] < 2.5 < 12.0 < real(start, goal)[0]  # the premise: only the shrunk robot fits the gap
     path = solo_path(real, start, goal)
     assert path is not None and np.allclose(path[0], start) and np.allclose(path[-1], goal)

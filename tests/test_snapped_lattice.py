@@ -92,16 +92,15 @@ def test_the_lattice_planners_solve_on_a_snapped_lattice_what_the_regular_one_mi
 
 
 def test_the_solo_drive_s_field_of_the_real_robot_keeps_a_corridor_between_its_rows():
-    """The 0.1 m field a robot stuck alone follows (``policy_fallback.solo_distance``) on a snapped
+    """The 0.1 m field a robot stuck alone follows (``geodesic.real_robot_distance``) on a snapped
     lattice: a 0.42 m corridor whose 0.02 m band of centres lies between the rows at 1.0 and 1.1 m."""
-    from narrowpass.pipelines.policy_fallback import solo_distance
-    from narrowpass.world.geodesic import GeodesicDistance
+    from narrowpass.world.geodesic import GeodesicDistance, real_robot_distance
 
     grid = corridor(0.42, 1.05)
     model = CollisionModel(grid, 0.4)
     a, b = np.array([0.3, 1.05]), np.array([3.7, 1.05])
     assert not np.isfinite(GeodesicDistance(model, 0.1, exact=False)(a, b)[0])
-    d = solo_distance(model)(a, b)[0]
+    d = real_robot_distance(model)(a, b)[0]
     assert 3.0 < d < 3.6  # 3.4 m along the corridor, less the attachments left out (exact=False)
 
 

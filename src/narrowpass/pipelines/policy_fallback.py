@@ -45,9 +45,9 @@ A step of :class:`PolicyFallbackPlanner`:
 5. **A robot stuck alone** (the *solo watch*, :func:`solo_stall_update`): a robot out of the other's
    sight, not parked at its goal, that makes no progress for ``solo_patience`` steps in a row
    pursues its own shortest way (:func:`solo_path`) on the field of the *real* robot
-   (:func:`solo_distance`), by its own valid moves, until it arrives or sees the other robot, then
-   hands back to the policy. No planner and no message: it uses only what the robot has (its view,
-   its mask, the map its guidance already comes from). Why: the
+   (:func:`~narrowpass.world.geodesic.real_robot_distance`), by its own valid moves, until it
+   arrives or sees the other robot, then hands back to the policy. No planner and no message: it
+   uses only what the robot has (its view, its mask, the map its guidance already comes from). Why: the
    guidance field shrinks the robot so that no corridor falls between its lattice nodes, and its
    way may then lead through a gap the real robot cannot pass, where the policy, following its
    guidance, stops for good (``fallback_solo``, ``fallback_solo_steps``).
@@ -85,7 +85,7 @@ from narrowpass.planning.planner import Planner
 from narrowpass.planning.simplify import time_parameterize
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 from narrowpass.world.actions import valid_action_mask
-from narrowpass.world.geodesic import GUIDE_STEP, GeodesicDistance, guidance_distance
+from narrowpass.world.geodesic import GeodesicDistance, guidance_distance, real_robot_distance
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.sim import TwoRobotSim
 
@@ -293,34 +293,13 @@ def shortest_path(geodesic: GeodesicDistance, start: np.ndarray, goal: np.ndarra
 
 def solo_path(geodesic: GeodesicDistance, position: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
     """``(T, 2)``: a stuck robot's own shortest way (:func:`shortest_path`) from ``position`` to its
-    ``goal`` on ``geodesic`` (:func:`solo_distance`'s field of the real robot); ``None`` when the goal
-    is unreachable on it. What the robot pursues when the solo watch finds it stuck."""
+    ``goal`` on ``geodesic`` (the real robot's field,
+    :func:`~narrowpass.world.geodesic.real_robot_distance`); ``None`` when the goal is unreachable on
+    it. What the robot pursues when the solo watch finds it stuck."""
     position = np.asarray(position, dtype=np.float64)
     if not np.isfinite(geodesic(position, goal)[0]):
         return None
     return shortest_path(geodesic, position, goal)
-
-
-def solo_distance(model: CollisionModel) -> GeodesicDistance:
-    """The single-robot field a stuck robot's solo drive follows (and the local goals' ways): the
-    guidance lattice's step for the real robot (no ``clearance_slack``), on a snapped lattice
-    (:mod:`narrowpass.world.lattice`). The guidance field shrinks the robot by
-    :data:`~narrowpass.world.geodesic.GUIDE_SLACK` so that no corridor falls between its nodes; its
-    way may then lead through a gap the real robot does not pass, where a robot alone stops for
-    good (measured on development maps: every solo stall looked at). This field has no such way, and
-    its snapped nodes keep corridors barely wider than the robot; where it still misses one, the
-    drive does not start. Cached per map, like the guidance field."""
-    key = (model.grid.fingerprint(), model.robot_size, model.margin)
-    field = _SOLO_FIELDS.pop(key, None)
-    if field is None:
-        if len(_SOLO_FIELDS) >= 8:
-            _SOLO_FIELDS.pop(next(iter(_SOLO_FIELDS)))
-        field = GeodesicDistance(model, GUIDE_STEP, exact=False, capacity=4, snap=True)
-    _SOLO_FIELDS[key] = field
-    return field
-
-
-_SOLO_FIELDS: dict[tuple, GeodesicDistance] = {}
 
 
 def local_goals(window: Window, model: CollisionModel, paths: list[np.ndarray], goals: np.ndarray) -> np.ndarray | None:
@@ -362,7 +341,7 @@ def plan_crossing(grid: OccupancyGrid, geodesic: GeodesicDistance, positions: np
     planner that solved)``, or ``(None, why)``. ``planners`` are the chain's, made from
     ``config.planners``; each runs for ``config.planner_time`` seconds at most, and none after
     ``deadline`` (a :func:`time.perf_counter` time). The local goals lie on each robot's shortest
-    way on ``real`` (:func:`solo_distance`'s field, where it reaches the goal), else on
+    way on ``real`` (:func:`~narrowpass.world.geodesic.real_robot_distance`'s field, where it reaches the goal), else on
     ``geodesic`` (the guidance field, whose way may pass a gap the real robot does not)."""
     positions = np.asarray(positions, dtype=np.float64).reshape(2, 2)
     window = shared_window(grid, positions, view_size, config.margin)
@@ -396,10 +375,11 @@ class PolicyFallbackPlanner(PolicyPlanner):
         self._query: _Query | None = None
 
     def prepare(self, checker: ValidityChecker) -> None:
-        """The policy's preparation, and the real robot's field of the map (:func:`solo_distance`):
-        per-map preparation, like the guidance field, outside the query's time."""
+        """The policy's preparation, and the real robot's field of the map
+        (:func:`~narrowpass.world.geodesic.real_robot_distance`): per-map preparation, like the
+        guidance field, outside the query's time."""
         super().prepare(checker)
-        solo_distance(checker.model)
+        real_robot_distance(checker.model)
 
     @property
     def name(self) -> str:
@@ -452,7 +432,7 @@ class PolicyFallbackPlanner(PolicyPlanner):
                        .generate_state(1)[0])
             path, note = plan_crossing(q.problem.grid, q.geodesic, positions, sim.goals[0], q.problem.robot_size,
                                        q.problem.margin, self.config.view_size, self.fallback, self.chain,
-                                       q.deadline, seed, solo_distance(sim.collision_model))
+                                       q.deadline, seed, real_robot_distance(sim.collision_model))
             q.seconds += time.perf_counter() - started
             if path is None:
                 q.failed += 1
@@ -483,7 +463,7 @@ class PolicyFallbackPlanner(PolicyPlanner):
     def _start_solo(self, q: _Query, sim: TwoRobotSim, action: np.ndarray, robot: int) -> np.ndarray:
         """Robot ``robot`` is stuck alone: it pursues its own shortest way to its goal (:func:`solo_path`)."""
         q.solo_plans += 1
-        path = solo_path(solo_distance(sim.collision_model), sim.positions[0, robot], sim.goals[0, robot])
+        path = solo_path(real_robot_distance(sim.collision_model), sim.positions[0, robot], sim.goals[0, robot])
         if path is None:
             q.detector.reset()
             return action

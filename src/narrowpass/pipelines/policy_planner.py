@@ -125,7 +125,6 @@ class PolicyPlanner(Planner):
         own = np.empty((1, 2, self.masked.actions.size), dtype=bool)  # both robots' masks, refilled every step
         frames = self.masked.policy.config.frames
         stack = FrameStack(2, frames, images.shape[2:]) if frames > 1 else None
-        fresh: np.ndarray | None = np.ones(2, dtype=bool)  # the first step starts both robots' stacks
         trail = [sim.positions[0].reshape(4).copy()]
         collisions = 0
         by_kind = np.zeros((2, len(COLLISION_NAMES)), dtype=np.int64)  # refused moves per robot and kind
@@ -134,7 +133,7 @@ class PolicyPlanner(Planner):
             sim.observe(images, goal)
             views = images
             if stack is not None:  # each robot's own last views, newest first (rl/frame_stack.py)
-                views, fresh = stack.push(images[0], reset=fresh)[None], None
+                views = stack.push(images[0])[None]
             # each robot on its own view and its own mask; samples from the query's rng
             valid_action_mask(sim.collision_model, sim.positions, sim.active, self.masked.actions, cfg.step_length,
                               self.masked.policy.config.mask_rule, out=own)

@@ -71,15 +71,13 @@ class MaskedPolicyRollouts:
         goal = np.empty((m, 2, 5 if guided else 3), np.float32)
         frames = self.policy_config.frames
         stack = FrameStack(2 * m, frames, images.shape[2:]) if frames > 1 else None
-        fresh: np.ndarray | None = np.ones(2 * m, dtype=bool)  # the first step starts every robot's stack
         for t in range(horizon):
             active = sim.active.copy()
             if active.any():
                 sim.observe(images, goal3)
                 views = images
                 if stack is not None:  # each robot's own last views, newest first (rl/frame_stack.py)
-                    views = stack.push(images.reshape(2 * m, *images.shape[2:]), reset=fresh).reshape(m, 2, -1, *images.shape[3:])
-                    fresh = None
+                    views = stack.push(images.reshape(2 * m, *images.shape[2:])).reshape(m, 2, -1, *images.shape[3:])
                 goal[..., :3] = goal3
                 if guided:
                     goal[..., 3:] = geodesic.guide(sim.positions.reshape(-1, 2), sim.goals.reshape(-1, 2)).reshape(m, 2, 2)

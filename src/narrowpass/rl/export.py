@@ -157,11 +157,10 @@ def record_inputs(policy: MaskedPolicy, problems: Sequence[PlanningProblem], cou
         sim.reset(problem.starts[None], problem.goals[None])
         geodesic = guidance_distance(sim.collision_model) if cfg.guidance else None
         stack = FrameStack(2, cfg.frames, (NUM_CHANNELS, cfg.view_pixels, cfg.view_pixels)) if cfg.frames > 1 else None
-        fresh: np.ndarray | None = np.ones(2, dtype=bool)  # the query's first step starts both stacks
         while not sim.done[0] and recorded < count:
             images, goal = sim.observe()
             if stack is not None:
-                images, fresh = stack.push(images[0], reset=fresh)[None], None
+                images = stack.push(images[0])[None]
             mask = valid_action_mask(sim.collision_model, sim.positions, sim.active, cfg.actions,
                                      sim_config.step_length, cfg.mask_rule)
             guidance = (None if geodesic is None

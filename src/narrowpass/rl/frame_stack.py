@@ -38,9 +38,10 @@ class FrameStack:
     One ring of ``frames`` entries per slot, ``buffer (slots, frames, C, P, P)`` uint8, all slots
     sharing the write position ``head`` (the newest entry): a slot whose episode starts has all its
     entries set to its first view, so where its ring begins does not matter and one position serves
-    every slot. :meth:`push` writes a step's views and returns the stacked inputs, :meth:`peek` the
-    stacked inputs with other newest views without storing them (an episode's last observation,
-    after which the slot starts afresh)."""
+    every slot. :meth:`push` writes a step's views and returns the stacked inputs (the first push
+    of a new stack starts every slot on its view, as :meth:`reset`), :meth:`peek` the stacked inputs
+    with other newest views without storing them (an episode's last observation, after which the
+    slot starts afresh)."""
 
     def __init__(self, slots: int, frames: int, view_shape: tuple[int, ...]) -> None:
         check_number("slots", slots, positive=True, integer=True)
@@ -48,6 +49,7 @@ class FrameStack:
         self.frames = int(frames)
         self.buffer = np.zeros((slots, frames, *view_shape), dtype=np.uint8)
         self.head = 0
+        self.started = False  # False until a reset, a push or a state: the first push then starts every slot
 
     @property
     def slots(self) -> int:
@@ -61,19 +63,19 @@ class FrameStack:
         """``(n, frames, C, P, P)`` as the policy's input ``(n, frames C, P, P)``."""
         return stacked.reshape(len(stacked), -1, *stacked.shape[3:])
 
-    def reset(self, views: np.ndarray, slots: np.ndarray | None = None) -> np.ndarray:
-        """Start ``slots`` (bool or indices; default all) afresh on their first ``views`` ``(n, C, P, P)``
-        (every slot's, or only those slots'): every entry a copy of it. Returns every slot's stacked input."""
-        if slots is None:
-            self.buffer[:] = views[:, None]
-        else:
-            self.buffer[slots] = views[:, None]
+    def reset(self, views: np.ndarray) -> np.ndarray:
+        """Start every slot afresh on its first view, ``views (slots, C, P, P)``: every entry a copy of
+        it. Returns every slot's stacked input."""
+        self.buffer[:] = views[:, None]
+        self.started = True
         return self.stacked()
 
     def push(self, views: np.ndarray, reset: np.ndarray | None = None) -> np.ndarray:
         """Each slot's view of this step ``(slots, C, P, P)`` becomes its newest; slots where ``reset``
         (bool ``(slots,)``) is true start a new episode with it (:meth:`reset`). Returns the stacked
         inputs ``(slots, frames C, P, P)``, a new array."""
+        if not self.started:
+            return self.reset(views)
         self.head = (self.head + 1) % self.frames
         self.buffer[:, self.head] = views
         if reset is not None and reset.any():
@@ -99,6 +101,7 @@ class FrameStack:
             raise ValueError(f"a frame stack of shape {buffer.shape}, this one's is {self.buffer.shape}")
         self.buffer[:] = buffer
         self.head = int(state["head"]) % self.frames
+        self.started = True
 
 
 def stacked_space(space: spaces.Dict, frames: int) -> spaces.Dict:

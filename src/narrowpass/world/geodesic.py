@@ -26,7 +26,7 @@ import numpy as np
 from narrowpass.core.errors import ConfigError, InvalidStateError, check_memory, check_number
 from narrowpass.world.atlas import _grown
 from narrowpass.world.geometry import EPS, CollisionModel, _kernel_ready, _outside, _sweep_hits
-from narrowpass.world.lattice import SearchLattice, lattice_bytes, lattice_layout
+from narrowpass.world.lattice import SearchLattice, lattice_bytes, lattice_layout, recently_used
 from narrowpass.world.reachability import describe_lattice
 
 FIELD_BYTES = 16
@@ -509,11 +509,21 @@ def guidance_distance(model: CollisionModel) -> GeodesicDistance:
     slack :data:`GUIDE_SLACK`, one multi-source search per goal), cached per map content: the
     environments, the scenario sampler and the policy planner share one per map."""
     key = (model.grid.fingerprint(), model.robot_size, model.margin)
-    geo = _GUIDES.pop(key, None)
-    if geo is None:
-        if len(_GUIDES) >= 48:
-            _GUIDES.pop(next(iter(_GUIDES)))
-        geo = GeodesicDistance(model, GUIDE_STEP, clearance_slack=GUIDE_SLACK, exact=False,
-                               capacity=_guidance_capacity(model))
-    _GUIDES[key] = geo  # most recently used last
-    return geo
+    return recently_used(_GUIDES, key, 48, lambda: GeodesicDistance(
+        model, GUIDE_STEP, clearance_slack=GUIDE_SLACK, exact=False, capacity=_guidance_capacity(model)))
+
+
+_REAL_ROBOT_FIELDS: dict[tuple, GeodesicDistance] = {}
+
+
+def real_robot_distance(model: CollisionModel) -> GeodesicDistance:
+    """The single-robot :class:`GeodesicDistance` of ``model``'s *real* robot: the guidance lattice's
+    step with no ``clearance_slack``, on a snapped lattice (:mod:`narrowpass.world.lattice`), cached
+    per map content like :func:`guidance_distance`. The guidance field shrinks the robot by
+    :data:`GUIDE_SLACK` so that no corridor falls between its nodes; its way may then lead through a
+    gap the real robot does not pass. This field has no such way, and its snapped nodes keep
+    corridors barely wider than the robot; where it still misses one, its distance is infinite.
+    The local fallback's solo drive follows it (:mod:`narrowpass.pipelines.policy_fallback`)."""
+    key = (model.grid.fingerprint(), model.robot_size, model.margin)
+    return recently_used(_REAL_ROBOT_FIELDS, key, 8, lambda: GeodesicDistance(
+        model, GUIDE_STEP, exact=False, capacity=4, snap=True))

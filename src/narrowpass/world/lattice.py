@@ -21,6 +21,8 @@ unresolved at its chamber end).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from scipy.ndimage import maximum_filter
@@ -237,15 +239,22 @@ class SearchLattice:
 _LATTICES: dict[tuple[str, float, float, float, bool], SearchLattice] = {}
 
 
+def recently_used(cache: dict, key: Any, limit: int, make: Callable[[], Any]) -> Any:
+    """``cache[key]``, made by ``make()`` when missing, ``cache`` keeping the ``limit`` most recently
+    used entries (dicts keep insertion order: the most recently used is last): the per-map caches of
+    lattices and geodesic fields."""
+    value = cache.pop(key, None)
+    if value is None:
+        if len(cache) >= limit:
+            cache.pop(next(iter(cache)))
+        value = make()
+    cache[key] = value
+    return value
+
+
 def search_lattice(model: CollisionModel, step: float, snap: bool = False) -> SearchLattice:
     """The :class:`SearchLattice` of ``model``'s map and robot at ``step`` (``snap``: module docstring),
     cached per map content, robot, step and snap: per-map preparation that the search planners share
     across queries."""
     key = (model.grid.fingerprint(), model.robot_size, model.margin, float(step), bool(snap))
-    lattice = _LATTICES.pop(key, None)
-    if lattice is None:
-        if len(_LATTICES) >= 16:
-            _LATTICES.pop(next(iter(_LATTICES)))
-        lattice = SearchLattice(model, step, snap)
-    _LATTICES[key] = lattice  # most recently used last
-    return lattice
+    return recently_used(_LATTICES, key, 16, lambda: SearchLattice(model, step, snap))
