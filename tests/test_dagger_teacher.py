@@ -127,7 +127,7 @@ def test_dagger_across_families_from_a_checkpoint_resumes_exactly(tmp_path):
 
     config = DAggerConfig(init_policy=SHIPPED, maps="mix", teacher="joint", iterations=2, rollout_steps=128,
                           num_worlds=2, label_every=8, epochs=1, failure_repeat=2,
-                          map_mix=MapMix(seeds=(0, 50), families=("corridors", "puzzle"), reference_fraction=0.0))
+                          map_mix=MapMix(seeds=(0, 50), families=("warehouse", "puzzle"), reference_fraction=0.0))
     straight = train_dagger(config, tmp_path / "straight", progress=False)
     train_dagger(dataclasses.replace(config, iterations=1), tmp_path / "parts", progress=False)
     resumed = train_dagger(config, tmp_path / "parts", progress=False)

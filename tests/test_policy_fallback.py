@@ -427,3 +427,36 @@ def test_the_step_limit_counts_the_policy_s_steps_not_a_joint_plan_s():
     assert result.solved, result.message
     s = result.stats
     assert s["step_limit"] == 15 and s["steps"] > 15 and s["policy_steps"] <= 15
+
+
+def test_the_convention_is_one_rule_for_both_robots():
+    from narrowpass.pipelines.policy_fallback import convention_order
+
+    rng = np.random.default_rng(0)
+    for positions in rng.uniform(0, 10, (200, 2, 2)):
+        first = int(convention_order(positions)[0])
+        assert convention_order(positions[::-1]) == ("01" if first == 1 else "10")  # swapped robots, the same robot first
+        d = np.abs(positions[1] - positions[0])
+        axis = 0 if d[0] >= d[1] else 1
+        assert positions[first, axis] >= positions[1 - first, axis]  # ahead along the axis they are further apart on
+    assert convention_order(np.array([[1.0, 5.0], [3.0, 0.0]])) == "01"  # further apart in y: the northern robot
+
+
+def test_with_the_convention_the_robot_behind_yields_whatever_its_number():
+    grid = corridor_map()
+    yielder = {}
+    for convention in (False, True):
+        for west in (0, 1):
+            starts = np.array([[1.5, 0.75], [4.5, 0.75]])[[west, 1 - west]]
+            problem = PlanningProblem(grid, starts, starts[::-1].copy())
+            result = stopped(PolicyFallbackPlanner(max_steps=300, patience=10, convention=convention)).solve(
+                problem, 10.0, seed=5)
+            assert result.solved, result.message
+            independent_check(result.path, problem)
+            in_niche = (result.path.reshape(-1, 2, 2)[:, :, 1] > 1.0).any(axis=0)
+            assert in_niche.sum() == 1
+            yielder[convention, west] = "west" if in_niche[west] else "east"
+    assert yielder[True, 0] == yielder[True, 1] == "west"  # the rule: the robot behind along x yields
+    assert yielder[False, 0] != yielder[False, 1]  # without it, who yields follows the robots' numbers
+    with pytest.raises(ConfigError, match="convention"):
+        FallbackConfig(convention=1)

@@ -18,6 +18,8 @@ COMMANDS = {
                    "irl"),
     "train": Command("narrowpass.cli.train", "train the shared per-robot policy: behaviour cloning or PPO (needs the rl "
                                              "extra)", "rl"),
+    "labels": Command("narrowpass.cli.labels", "label the policy's own stalls with the local fallback's way out, for "
+                                               "train --imitation (needs the rl extra)", "rl"),
     "rl-irl": Command("narrowpass.cli.rl_irl", "the RL-IRL loop: the expert chooses among the policy's rollouts, the "
                                                "reward is refitted, PPO on the learned reward (needs the rl extra)", "rl"),
     "evaluate": Command("narrowpass.cli.evaluate", "planners and policies on the same seeded queries: success, length, "

@@ -113,7 +113,12 @@ class FallbackConfig:
     steps in a row without progress that make a robot, alone (out of the other's sight and not
     parked at its goal), *stuck*: it then pursues its own shortest way on the real robot's field
     until it arrives or sees the other robot (:func:`solo_path`), no planner and no message (0: no
-    solo watch).
+    solo watch); ``convention``: a stall's joint plan follows, where it can, a rule both robots read
+    from their own views (:func:`convention_order`): the robot ahead along the axis they are further
+    apart on keeps its way and the other yields, by prioritized planning in that order first, then the
+    chain with that robot as its robot 0 (M*'s and the other planners' ties go to robot 0). Without it
+    who yields follows the robots' numbers, which neither robot sees: the local fallback's labels
+    (:mod:`narrowpass.pipelines.fallback_labels`) then show the same meeting solved both ways.
     """
 
     patience: int = 20
@@ -124,6 +129,7 @@ class FallbackConfig:
     max_fallbacks: int = 8
     sight: bool = True
     solo_patience: int = 40
+    convention: bool = False
 
     def __post_init__(self) -> None:
         check_number("patience", self.patience, positive=True, integer=True)
@@ -132,8 +138,9 @@ class FallbackConfig:
         check_number("planner_time", self.planner_time, positive=True)
         check_number("max_fallbacks", self.max_fallbacks, nonnegative=True, integer=True)
         check_number("solo_patience", self.solo_patience, nonnegative=True, integer=True)
-        if not isinstance(self.sight, bool):
-            raise ConfigError("sight", f"must be True or False, got {self.sight!r}")
+        for name in ("sight", "convention"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(name, f"must be True or False, got {getattr(self, name)!r}")
         if isinstance(self.planners, str) or not self.planners or not all(isinstance(p, str) for p in self.planners):
             raise ConfigError("planners", f"must be a non-empty sequence of planner names, got {self.planners!r}")
         if any(p.startswith("policy") for p in self.planners):
@@ -333,6 +340,16 @@ def local_goals(window: Window, model: CollisionModel, paths: list[np.ndarray], 
     return None
 
 
+def convention_order(positions: np.ndarray) -> str:
+    """The priority order (``"01"`` or ``"10"``, :class:`~narrowpass.planning.prioritized.PrioritizedPlanner`'s)
+    of the yielding rule of :attr:`FallbackConfig.convention`: of the axis on which the robots ``positions
+    (2, 2)`` are further apart (x on a tie), the robot with the larger coordinate goes first. Each robot
+    reads it from where it sees the other (the rule is the same for both: swapping them swaps the order)."""
+    d = np.asarray(positions, dtype=np.float64)[1] - np.asarray(positions, dtype=np.float64)[0]
+    axis = 0 if abs(d[0]) >= abs(d[1]) else 1
+    return "10" if d[axis] > 0 else "01"
+
+
 def plan_crossing(grid: OccupancyGrid, geodesic: GeodesicDistance, positions: np.ndarray, goals: np.ndarray,
                   robot_size: float, margin: float, view_size: float, config: FallbackConfig,
                   planners: list[Planner], deadline: float, seed: int,
@@ -351,9 +368,16 @@ def plan_crossing(grid: OccupancyGrid, geodesic: GeodesicDistance, positions: np
     local = local_goals(window, model, paths, goals)
     if local is None:
         return None, "no valid pair of local goals in the window"
-    problem = PlanningProblem(window.grid, positions, local, robot_size, margin)
-    plan = first_plan(problem, list(zip(config.planners, planners, strict=True)), config.planner_time, seed, deadline)
-    return (None, plan) if isinstance(plan, str) else (plan.path, plan.planner)
+    chain = list(zip(config.planners, planners, strict=True))
+    order = [0, 1]
+    if config.convention:  # the robot with priority first: prioritized as the rule says, and the chain's ties broken so
+        order = [int(c) for c in convention_order(positions)]
+        chain.insert(0, ("convention", make_planner("prioritized", order="01", **CHAIN_OPTIONS["prioritized"])))
+    problem = PlanningProblem(window.grid, positions[order], local[order], robot_size, margin)
+    plan = first_plan(problem, chain, config.planner_time, seed, deadline)
+    if isinstance(plan, str):
+        return None, plan
+    return plan.path.reshape(-1, 2, 2)[:, order].reshape(-1, 4), plan.planner
 
 
 # --- the method ---------------------------------------------------------------------------------
@@ -361,15 +385,15 @@ def plan_crossing(grid: OccupancyGrid, geodesic: GeodesicDistance, positions: np
 class PolicyFallbackPlanner(PolicyPlanner):
     """The policy with a local fallback (module docstring): :class:`PolicyPlanner`'s options (``policy``,
     passed on as they are), and the :class:`FallbackConfig` fields as keywords (``patience``, ``progress``, ``window_margin``
-    for its ``margin``, ``planners``, ``planner_time``, ``max_fallbacks``, ``sight``, ``solo_patience``)."""
+    for its ``margin``, ``planners``, ``planner_time``, ``max_fallbacks``, ``sight``, ``solo_patience``, ``convention``)."""
 
     def __init__(self, *, patience: int = FallbackConfig.patience, progress: float = FallbackConfig.progress,
                  window_margin: float = FallbackConfig.margin, planners: tuple[str, ...] = FALLBACK_PLANNERS,
                  planner_time: float = FallbackConfig.planner_time, max_fallbacks: int = FallbackConfig.max_fallbacks,
                  sight: bool = FallbackConfig.sight, solo_patience: int = FallbackConfig.solo_patience,
-                 **policy: Any) -> None:
+                 convention: bool = FallbackConfig.convention, **policy: Any) -> None:
         self.fallback = FallbackConfig(patience, progress, window_margin, tuple(planners), planner_time, max_fallbacks,
-                                       sight, solo_patience)
+                                       sight, solo_patience, convention)
         super().__init__(**policy)
         self.chain = [make_planner(name, **CHAIN_OPTIONS.get(name, {})) for name in self.fallback.planners]
         self._query: _Query | None = None
@@ -412,6 +436,7 @@ class PolicyFallbackPlanner(PolicyPlanner):
         q = self._query
         if q is None:  # not inside a query of this planner's (a caller of the hook alone)
             return action
+        q.driven[:] = False
         positions = sim.positions[0]
         if q.expect is not None:
             if not np.allclose(positions, q.expect, rtol=0, atol=1e-9):
@@ -458,6 +483,7 @@ class PolicyFallbackPlanner(PolicyPlanner):
         sim.steps[0] -= 1
         if q.next >= len(q.plan):
             q.end_plan()
+        q.driven[:] = True
         return np.clip((target - positions) / self.config.dt, -self.config.vmax, self.config.vmax)[None]
 
     def _start_solo(self, q: _Query, sim: TwoRobotSim, action: np.ndarray, robot: int) -> np.ndarray:
@@ -511,7 +537,12 @@ class PolicyFallbackPlanner(PolicyPlanner):
         q.solo_steps += 1
         out = np.array(action, dtype=np.float64, copy=True)
         out[0, i] = moves[best]
+        q.driven[i] = True
         return out
+
+    def _driven_robots(self) -> np.ndarray:
+        """``bool (2,)``: the robots the last step's joint plan or solo drive moved."""
+        return np.zeros(2, dtype=bool) if self._query is None else self._query.driven.copy()
 
 
 @dataclass
@@ -537,6 +568,7 @@ class _Query:
     seconds: float = 0.0
     first_step: int | None = None  # the loop's steps before the first plan drove
     solved_by: dict[str, int] = field(default_factory=dict)
+    driven: np.ndarray = field(default_factory=lambda: np.zeros(2, dtype=bool))  # robots the last step's plan moved
 
     def end_plan(self) -> None:
         """The plan is over (driven to its end, or left): a new watch begins."""

@@ -40,7 +40,7 @@ from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResu
 from narrowpass.rl.export import policy_forward
 from narrowpass.rl.frame_stack import FrameStack
 from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
-from narrowpass.world.actions import valid_action_mask
+from narrowpass.world.actions import nearest_valid_action, valid_action_mask
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.scenarios import scaled_step_limit
 from narrowpass.world.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
@@ -77,6 +77,9 @@ class PolicyPlanner(Planner):
         self.masked = MaskedPolicyController(policy, deterministic=deterministic, use_mask=mask,
                                              forward=policy_forward(policy, runtime))
         self.config = replace(config or SimConfig(), view_pixels=policy.config.view_pixels)
+        self.driven: DrivenSteps | None = None
+        """Set to a :class:`DrivenSteps` to collect the robot steps that :meth:`_override` took instead of the
+        policy, each with that robot's own inputs (the local fallback's labels, :mod:`narrowpass.pipelines.fallback_labels`)."""
 
     @property
     def name(self) -> str:
@@ -106,6 +109,10 @@ class PolicyPlanner(Planner):
         ``sim.active``), keeping the loop in one place: the policy with a local fallback
         (:mod:`narrowpass.pipelines.policy_fallback`) drives a joint plan through it."""
         return action
+
+    def _driven_robots(self) -> np.ndarray:
+        """``bool (2,)``: the robots whose velocity the last :meth:`_override` chose instead of the policy (none here)."""
+        return np.zeros(2, dtype=bool)
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
@@ -143,7 +150,11 @@ class PolicyPlanner(Planner):
                 guided_goal[0, :, 3:] = geodesic.guide(sim.positions[0], sim.goals[0])
                 inputs = guided_goal
             action = self.masked.velocities[self.masked(views, inputs, own, rng)] * cfg.vmax
+            acting = sim.active[0].copy()  # the override may unpark a robot: its mask above is a parked one's
             action = self._override(sim, action)  # the loop's one hook: the policy's action here
+            if self.driven is not None:
+                self.driven.add(views[0], inputs[0], own[0], action[0] / cfg.vmax, self._driven_robots() & acting,
+                                self.masked.velocities)
             out = sim.step(action)
             collisions += int((out.collisions[0] != 0).sum())
             by_kind[[0, 1], out.collisions[0]] += 1
@@ -167,6 +178,45 @@ class PolicyPlanner(Planner):
                               f"{len(path) - 1} steps")
         keep = np.concatenate([[True], np.abs(np.diff(path, axis=0)).max(axis=1) > 0])
         result.path = path[keep]
+
+
+class DrivenSteps:
+    """Robot steps another driver took instead of the policy (:attr:`PolicyPlanner.driven`): each robot's own
+    inputs as the policy saw them (``image`` uint8 ``(C, P, P)``, ``goal (G,)``, its own valid-action
+    ``mask (K,)``) and, as ``target``, the action nearest to the velocity it was driven at (of all actions,
+    :func:`~narrowpass.world.actions.nearest_valid_action`), the rows of a labelled state as behaviour
+    cloning and DAgger read them (:func:`~narrowpass.rl.bc.fit_masked_steps`). A step whose nearest action
+    the robot's own mask refuses is not kept, only counted (``outside_mask``): a joint plan moves the robots
+    at close range where the mask, safe whatever the other robot does, refuses the move, and its nearest
+    valid action (often standing still) would teach the opposite of the move."""
+
+    def __init__(self) -> None:
+        self.rows: dict[str, list[np.ndarray]] = {"image": [], "goal": [], "mask": [], "target": []}
+        self.outside_mask = 0
+
+    def __len__(self) -> int:
+        return len(self.rows["target"])
+
+    def add(self, images: np.ndarray, goals: np.ndarray, masks: np.ndarray, velocity: np.ndarray, robots: np.ndarray,
+            velocities: np.ndarray) -> None:
+        """Rows for the ``robots (2,)`` (bool) of one step: both robots' inputs ``images (2, C, P, P)``, ``goals
+        (2, G)``, ``masks (2, K)``, their ``velocity (2, 2)`` in units of ``vmax`` and the action set's ``velocities``."""
+        for i in np.flatnonzero(robots):
+            target = int(nearest_valid_action(velocities, velocity[i], np.ones(len(velocities), dtype=bool)))
+            if not masks[i, target]:
+                self.outside_mask += 1
+                continue
+            self.rows["image"].append(images[i].copy())
+            self.rows["goal"].append(goals[i].copy())
+            self.rows["mask"].append(masks[i].copy())
+            self.rows["target"].append(np.int64(target))
+
+    def arrays(self, channels: int, pixels: int, goal_size: int, actions: int) -> dict[str, np.ndarray]:
+        """The rows as arrays (empty ones of the given shapes when there are none)."""
+        shapes = {"image": (channels, pixels, pixels), "goal": (goal_size,), "mask": (actions,), "target": ()}
+        types = {"image": np.uint8, "goal": np.float32, "mask": bool, "target": np.int64}
+        return {k: (np.stack(v).astype(types[k]) if v else np.zeros((0, *shapes[k]), types[k]))
+                for k, v in self.rows.items()}
 
 
 _AXIS_ORDERS = np.array(list(itertools.permutations(range(4))))

@@ -14,6 +14,7 @@ epoch on a held-out split of whole demonstrations is kept.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -22,13 +23,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from narrowpass.core.errors import ConfigError
+from narrowpass.core.errors import ConfigError, NarrowpassError
+from narrowpass.core.fileio import load_npz_arrays
 from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.demos import load_datasets
 from narrowpass.rl import torch_threads
 from narrowpass.rl.config import BCConfig
 from narrowpass.rl.masked_policy import MaskedPolicy, masked_log_probs, save_masked_policy
-from narrowpass.world.actions import valid_action_mask
+from narrowpass.world.actions import nearest_valid_action, valid_action_mask
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.geometry import CollisionModel
 
@@ -140,9 +142,49 @@ def masked_demonstration_samples(dataset: DemoDataset, episodes: list[int], acti
             goal[rows, 3:] = guide.guide(positions[rows, index[rows, 2]], ep.goals[index[rows, 2]])
     mask = valid_action_mask(model, positions, active, actions, cfg.step_length, mask_rule)[np.arange(len(index)),
                                                                                             index[:, 2]]
-    distance = np.linalg.norm(actions.velocities[None] - velocity[:, None], axis=-1)  # both in units of vmax
-    targets = np.where(mask, distance, np.inf).argmin(axis=1)
+    targets = nearest_valid_action(actions.velocities, velocity, mask)  # both in units of vmax
     return obs["image"], goal, mask, targets, index
+
+
+STEP_FIELDS = ("image", "goal", "mask", "target")
+"""A labelled robot step's arrays: its uint8 view(s) ``(C, P, P)``, goal input ``(G,)``, valid-action mask ``(K,)``
+and the action it was labelled with (the rows :func:`fit_masked_steps` reads)."""
+
+
+class LabelFileError(NarrowpassError, ValueError):
+    """A file of labelled robot steps is missing, truncated or holds something else; the message names it."""
+
+
+def load_labelled_steps(paths: Sequence[str | Path] | str | Path) -> dict[str, np.ndarray]:
+    """The labelled robot steps of ``.npz`` files (arrays :data:`STEP_FIELDS`, one row per step; others are not
+    read), concatenated: each path a file or a folder of them (in name order; the local
+    fallback's labels, :mod:`narrowpass.pipelines.fallback_labels`). A missing, truncated or foreign
+    file, or files of different inputs (views, goal input, action set), is a :class:`LabelFileError` naming it."""
+    files: list[Path] = []
+    for p in [paths] if isinstance(paths, (str, Path)) else paths:
+        p = Path(p)
+        files += sorted(p.glob("*.npz")) if p.is_dir() else [p]
+    if not files:
+        raise LabelFileError(f"{paths}: no label file (.npz) there")
+    parts = [load_npz_arrays(f, STEP_FIELDS, "label file of robot steps", LabelFileError) for f in files]
+    for f, part in zip(files, parts):
+        n = len(part["target"])
+        if any(len(part[k]) != n for k in STEP_FIELDS) or part["image"].ndim != 4 or part["mask"].ndim != 2:
+            raise LabelFileError(f"{f}: its arrays do not hold one row per labelled robot step")
+        kinds = {"image": part["image"].dtype == np.uint8, "mask": part["mask"].dtype == bool,
+                 "target": np.issubdtype(part["target"].dtype, np.integer),
+                 "goal": np.issubdtype(part["goal"].dtype, np.floating)}
+        if not all(kinds.values()):
+            raise LabelFileError(f"{f}: {', '.join(k for k, ok in kinds.items() if not ok)} of another type than a "
+                                 "labelled step's (uint8 views, float goal inputs, bool masks, integer targets)")
+        shapes = tuple(part[k].shape[1:] for k in ("image", "goal", "mask"))
+        first = tuple(parts[0][k].shape[1:] for k in ("image", "goal", "mask"))
+        if shapes != first:
+            raise LabelFileError(f"{f}: rows of views, goal inputs and masks {shapes}, {files[0]} has {first}")
+        if n and ((part["target"] < 0).any() or (part["target"] >= part["mask"].shape[1]).any()
+                  or not part["mask"][np.arange(n), part["target"]].all()):
+            raise LabelFileError(f"{f}: a target that is not one of its row's valid actions")
+    return {k: np.concatenate([p[k] for p in parts]) for k in STEP_FIELDS}
 
 
 def behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConfig | None = None,

@@ -262,6 +262,12 @@ class FastPPOConfig:
                                   "initialization)")
     critic_warmup: int = option(0, "first agent steps in which only the value function learns, the shared trunk frozen "
                                    "(for an --init-policy trained on another reward)", metavar="STEPS")
+    imitation: str = option("", "labelled robot steps, a folder or .npz file of them (the local fallback's, narrowpass "
+                                "labels): every PPO minibatch adds --imitation-coef times their masked cross-entropy "
+                                "on --imitation-batch of them (DAPG's term)", metavar="PATH")
+    imitation_coef: float = option(0.5, "weight of the --imitation term", metavar="C")
+    imitation_batch: int = option(256, "labelled steps in each minibatch's --imitation term", metavar="N",
+                                  parse=positive_int)
     max_steps: int = 400
     maps: str = option("reference", "train on the reference map, or across maps (mix): generated maps and the "
                                     "reference map, each world on its own map, redrawn every few episodes "
@@ -307,6 +313,11 @@ class FastPPOConfig:
                      "checkpoint_every"):
             check_number(name, getattr(self, name), positive=True, integer=True)
         check_number("critic_warmup", self.critic_warmup, nonnegative=True, integer=True)
+        check_number("imitation_coef", self.imitation_coef, nonnegative=True)
+        check_number("imitation_batch", self.imitation_batch, positive=True, integer=True)
+        if self.imitation and self.reward in ADVERSARIAL_REWARDS:
+            raise ConfigError("imitation", f"reward={self.reward!r} learns its discriminator beside the policy; an "
+                                           "imitation term on top trains with the hand, true or learned reward")
         check_choice("maps", self.maps, ("reference", "mix"))
         check_number("demo_resets", self.demo_resets, nonnegative=True, at_most=1.0)
         if self.demo_resets and not self.demos:

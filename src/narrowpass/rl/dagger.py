@@ -76,6 +76,7 @@ from narrowpass.rl.masked_policy import (
     save_masked_policy,
 )
 from narrowpass.rl.vec_env import RobotSlotVecEnv
+from narrowpass.world.actions import nearest_valid_action
 from narrowpass.world.sim import SimConfig
 
 LABEL_JOBS_PER_WORKER = 16
@@ -186,9 +187,7 @@ def label_states(job: LabelJob) -> tuple[np.ndarray, np.ndarray, int, dict[str, 
             failures += 1
             continue
         first = (steps[1] - steps[0]) / step if len(steps) > 1 else np.zeros((2, 2))
-        for i in np.flatnonzero(active):
-            distance = np.linalg.norm(job.velocities - first[i], axis=1)
-            targets[n, i] = int(np.where(job.masks[n, i], distance, np.inf).argmin())
+        targets[n, active] = nearest_valid_action(job.velocities, first[active], job.masks[n, active])
         solved_by[name] = solved_by.get(name, 0) + 1
     return job.rows, targets, failures, solved_by
 

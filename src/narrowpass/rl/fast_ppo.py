@@ -60,6 +60,13 @@ reward, discriminator's included, before the return scale; episodes that ended i
 rollout; ``robot_return`` of the update row), ``time/*``, ``reward/*`` of a reward hook;
 ``tensorboard --logdir <out>``).
 
+``imitation`` (labelled robot steps, :func:`~narrowpass.rl.bc.load_labelled_steps`: the local fallback's way out
+of the policy's own stalls, :mod:`narrowpass.pipelines.fallback_labels`) adds to every minibatch's loss after the
+critic warm-up ``imitation_coef L_im``, ``L_im = -mean_j log pi_theta(a_j | o_j, M_j)`` over ``imitation_batch``
+(split among the workers) of them drawn uniformly from the run's generator (:class:`ImitationSteps`; DAPG's
+behaviour-cloning term, Rajeswaran et al. 2018, with a constant weight): PPO keeps its own objective while it
+learns the moves its reward rarely shows it.
+
 ``demo_resets`` (with ``demos``, reference map only) starts that fraction of the episodes from a
 state along a demonstration (a reset curriculum, Salimans & Chen 2018).
 
@@ -87,6 +94,7 @@ re-runs the update, which gives the parameters of an uninterrupted run (tested);
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -110,6 +118,7 @@ from narrowpass.core.parallel import ActorGroup, LocalBackend, ParallelConfig, f
 from narrowpass.core.scalars import ScalarLog, tensorboard_folder
 from narrowpass.irl.checkpoint import load_checkpoint
 from narrowpass.rl import torch_threads
+from narrowpass.rl.bc import LabelFileError, load_labelled_steps
 from narrowpass.rl.config import (
     ADVERSARIAL_REWARDS,
     SCENARIO_MIXES,
@@ -388,8 +397,9 @@ KILL_WORKER_ONCE = "NARROWPASS_TEST_KILL_WORKER"
 """Fault injection, for the tests of fault tolerance only: ``RANK:STEPS:MARKER`` makes worker ``RANK``
 of a run with ``workers > 1`` kill its own process with SIGKILL in the update that starts at ``STEPS``
 agent steps, after its rollout, if it can create the file ``MARKER`` (so once: its replacement finds it)."""
-SHARE_KEYS = ("generator", "env", "scale", "robot_return", "discriminator")
-"""A worker's own part of a training state (the policy and Adam are every worker's)."""
+SHARE_KEYS = ("generator", "env", "scale", "robot_return", "discriminator", "imitation")
+"""A worker's own part of a training state (the policy and Adam are every worker's; ``imitation``: the digest
+of the labelled steps it trains on)."""
 
 
 def check_workers(config: FastPPOConfig, workers: int, reward_hook: RewardHookFactory | None = None) -> None:
@@ -410,6 +420,52 @@ def check_workers(config: FastPPOConfig, workers: int, reward_hook: RewardHookFa
 def worker_seed(seed: int, rank: int) -> int:
     """The seed of worker ``rank``'s random stream (actions, minibatch order) in a run of several workers."""
     return int(np.random.SeedSequence([seed, rank]).generate_state(1)[0])
+
+
+class ImitationSteps:
+    """The labelled robot steps of ``FastPPOConfig.imitation`` (:func:`~narrowpass.rl.bc.load_labelled_steps`)
+    and their term in the PPO loss: ``L_im = -mean_j log pi_theta(a_j | o_j, M_j)`` over a minibatch of them drawn
+    uniformly, added as ``imitation_coef L_im`` to every minibatch's loss after the critic warm-up (the
+    behaviour-cloning term of DAPG, Rajeswaran et al. 2018, there with a weight that decays; here a constant)."""
+
+    def __init__(self, steps: dict[str, np.ndarray]) -> None:
+        digest = hashlib.sha256()
+        for key in ("image", "goal", "mask", "target"):
+            digest.update(np.ascontiguousarray(steps[key]).tobytes())
+        self.digest = f"{len(steps['target'])} steps, sha256 {digest.hexdigest()[:16]}"
+        """Which steps these are: a resumed run refuses other ones under the same path."""
+        self.image = ChannelsLastImages(torch.from_numpy(np.ascontiguousarray(steps["image"])))
+        self.goal = torch.from_numpy(np.ascontiguousarray(steps["goal"], dtype=np.float32))
+        self.mask = torch.from_numpy(np.ascontiguousarray(steps["mask"]))
+        self.target = torch.from_numpy(np.ascontiguousarray(steps["target"], dtype=np.int64))
+
+    def __len__(self) -> int:
+        return len(self.target)
+
+    def loss(self, policy: MaskedPolicy, n: int, generator: torch.Generator) -> torch.Tensor:
+        """``L_im`` on ``n`` steps drawn with replacement from ``generator``."""
+        idx = torch.randint(len(self), (max(1, n),), generator=generator)
+        logits, _ = policy.update_forward(self.image.take(idx), self.goal.index_select(0, idx))
+        return -masked_log_probs(logits, self.mask.index_select(0, idx)).gather(
+            1, self.target.index_select(0, idx)[:, None]).mean()
+
+
+def imitation_steps(config: FastPPOConfig) -> ImitationSteps:
+    """The run's :class:`ImitationSteps`; unreadable files, and steps of other inputs than the policy's (views,
+    goal input, action set), are a :class:`~narrowpass.core.errors.ConfigError` on ``imitation`` naming the path."""
+    try:
+        steps = load_labelled_steps(config.imitation)
+    except LabelFileError as exc:
+        raise ConfigError("imitation", str(exc)) from exc
+    pc = config.policy
+    want = {"image": (pc.channels, pc.view_pixels, pc.view_pixels), "goal": (pc.goal_size,), "mask": (pc.actions.size,)}
+    for key, shape in want.items():
+        if steps[key].shape[1:] != shape:
+            raise ConfigError("imitation", f"{config.imitation}: its {key} rows are {steps[key].shape[1:]}, this "
+                                           f"run's policy reads {shape}")
+    if not len(steps["target"]):
+        raise ConfigError("imitation", f"{config.imitation} holds no labelled step")
+    return ImitationSteps(steps)
 
 
 class PPOWorker:
@@ -444,6 +500,7 @@ class PPOWorker:
                                                  "this run trains")
             policy.load_state_dict(start.state_dict())
         self.policy = policy
+        self.imitation = imitation_steps(config) if config.imitation else None
         share = config.num_worlds // workers
         self.env, self.base, self.hook = make_training_env(config, reward_hook, first_world=rank * share, num_worlds=share)
         self.velocities = torch.tensor(config.policy.actions.velocities, dtype=torch.float32)
@@ -563,6 +620,10 @@ class PPOWorker:
                 terms = ppo_loss(logp_all, act, logp, normalized_advantages(adv, live), live, value, ret,
                                  config.clip_range, config.vf_coef, config.ent_coef)
                 loss = config.vf_coef * terms.value if warmup else terms.total
+                imitation = torch.full((), float("nan"))  # none during the warm-up (logged only once it runs)
+                if self.imitation is not None and not warmup:
+                    imitation = self.imitation.loss(policy, config.imitation_batch // self.workers, generator)
+                    loss = loss + config.imitation_coef * imitation
                 self.optimizer.zero_grad()
                 loss.backward()
                 if self.gradients is not None:
@@ -570,7 +631,7 @@ class PPOWorker:
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), config.max_grad_norm)
                 self.optimizer.step()
                 stats.append((float(terms.policy.detach()), float(terms.value.detach()),
-                              float(terms.entropy.detach()), float(terms.approx_kl)))
+                              float(terms.entropy.detach()), float(terms.approx_kl), float(imitation.detach())))
         return {"episodes": episodes, "returns_done": returns_done, "stats": stats, "hook_stats": hook_stats,
                 "rollout_s": t_rollout, "update_s": time.perf_counter() - t0 - t_rollout,
                 "allreduce_s": (self.gradients.waited - waited) if self.gradients is not None else 0.0,
@@ -598,6 +659,8 @@ class PPOWorker:
                     "robot_return": json.dumps(self.robot_return.tolist())}
         if self.hook is not None:
             st["discriminator"] = self.hook.state()
+        if self.imitation is not None:
+            st["imitation"] = self.imitation.digest
         if model:
             st.update(policy=self.policy.state_dict(), optimizer=self.optimizer.state_dict())
         return st
@@ -605,6 +668,9 @@ class PPOWorker:
     def set_state(self, st: dict, state_file: str = "") -> dict[str, np.ndarray]:
         """Restore a :meth:`state` (with the policy and Adam); returns the observation it was taken at.
         A state that does not fit raises :class:`TrainingStateError` naming ``state_file``."""
+        if self.imitation is not None and st.get("imitation", self.imitation.digest) != self.imitation.digest:
+            raise TrainingStateError(f"{state_file}: trained on the imitation steps {st['imitation']} of "
+                                     f"{self.config.imitation}, which now holds {self.imitation.digest}", field="imitation")
         try:
             self.policy.load_state_dict(st["policy"])
             self.optimizer.load_state_dict(st["optimizer"])
@@ -652,6 +718,8 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
     if config.goal_bonus == "auto":
         config = prepared_config(config)[0]
     check_workers(config, workers, reward_hook)
+    if config.imitation:  # a bad label file is refused here, before any worker starts
+        imitation_steps(config)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "state.pt"
@@ -742,17 +810,22 @@ def train_fast_ppo(config: FastPPOConfig, out: str | Path, progress: bool = True
                     steps += batch
                     elapsed = time.perf_counter() - t0
                     recent = [c for c in curve if "success" in c and not c.get("demo_start")][-100:]  # fresh problems
-                    s = np.mean([x for r in results for x in r["stats"]], axis=0)
+                    s = np.array([x for r in results for x in r["stats"]])
+                    s = np.concatenate([s[:, :4].mean(axis=0), [np.nanmean(s[:, 4]) if np.isfinite(s[:, 4]).any()
+                                                                else np.nan]])
                     hook_stats = results[0]["hook_stats"]
                     curve.append({"update_steps": steps, "policy_loss": float(s[0]), "value_loss": float(s[1]),
-                                  "entropy": float(s[2]), "approx_kl": float(s[3]), "steps_per_s": batch / elapsed,
+                                  "entropy": float(s[2]), "approx_kl": float(s[3]),
+                                  **({"imitation_loss": float(s[4])} if np.isfinite(s[4]) else {}),
+                                  "steps_per_s": batch / elapsed,
                                   "rollout_fraction": t_rollout / elapsed,
                                   "update_fraction": float(np.mean([r["update_s"] for r in results])) / elapsed,
                                   "allreduce_fraction": float(np.mean([r["allreduce_s"] for r in results])) / elapsed,
                                   "rollout_spread_s": float(np.ptp([r["rollout_s"] for r in results])),
                                   "robot_return": float(np.mean(returns_done)) if returns_done else None, "workers": workers,
                                   **({"worker_restarts": restarts} if restarts else {}), **hook_stats})
-                    scalars.add("loss", {k: curve[-1][f"{k}_loss"] for k in ("policy", "value")} |
+                    scalars.add("loss", {k: curve[-1][f"{k}_loss"] for k in ("policy", "value", "imitation")
+                                     if f"{k}_loss" in curve[-1]} |
                                 {k: curve[-1][k] for k in ("entropy", "approx_kl")}, steps)
                     scalars.add("time", {k: curve[-1][k] for k in ("steps_per_s", "rollout_fraction", "update_fraction",
                                                                    "allreduce_fraction")}, steps)

@@ -76,6 +76,14 @@ class ActionSet:
         return k[..., 0] * self.levels + k[..., 1]
 
 
+def nearest_valid_action(velocities: np.ndarray, velocity: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Index of the action of ``mask (..., K)`` nearest (Euclidean) to each ``velocity (..., 2)``, with
+    ``velocities (K, 2)`` the action set (:attr:`ActionSet.velocities`) in the same units: how a planner's
+    step becomes a robot's label (a demonstration's, a teacher's, the local fallback's)."""
+    distance = np.linalg.norm(np.asarray(velocities) - np.asarray(velocity, dtype=np.float64)[..., None, :], axis=-1)
+    return np.where(mask, distance, np.inf).argmin(axis=-1)
+
+
 @numba.njit(cache=True, inline="always")
 def _worst_case_gap(d0: float, d1: float, v0: float, v1: float, other_step: float) -> float:
     """:func:`narrowpass.world.geometry.worst_case_separation` of one pair (same candidate times)."""
