@@ -372,7 +372,11 @@ def plan_crossing(grid: OccupancyGrid, geodesic: GeodesicDistance, positions: np
     order = [0, 1]
     if config.convention:  # the robot with priority first: prioritized as the rule says, and the chain's ties broken so
         order = [int(c) for c in convention_order(positions)]
-        chain.insert(0, ("convention", make_planner("prioritized", order="01", **CHAIN_OPTIONS["prioritized"])))
+        options = CHAIN_OPTIONS["prioritized"]
+        # the chain's own prioritized planning tries only the other order: the rule's has just been tried
+        chain = [("convention", make_planner("prioritized", order="01", **options))] + [
+            (name, make_planner("prioritized", order="10", **options) if name == "prioritized" else planner)
+            for name, planner in chain]
     problem = PlanningProblem(window.grid, positions[order], local[order], robot_size, margin)
     plan = first_plan(problem, chain, config.planner_time, seed, deadline)
     if isinstance(plan, str):

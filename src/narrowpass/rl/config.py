@@ -254,7 +254,8 @@ class FastPPOConfig:
     max_grad_norm: float = 0.5
     geodesic_shaping: float = option(1.0, "weight of the potential-based geodesic progress term (0 = off)",
                                      flag="--shaping", metavar="W")
-    collision_penalty: float = 0.05  # per refused move, in the hand reward
+    collision_penalty: float = option(0.05, "--reward hand: subtract P for each move the simulator refuses (a move "
+                                            "into a wall or the other robot)", flag="--refused-penalty", metavar="P")
     straight_progress: float = option(
         1.0, "--reward hand: weight of its straight-line progress term (0 leaves progress to the geodesic shaping, "
              "for maps where the way to the goal leaves the straight line)", flag="--progress", metavar="W")
