@@ -70,7 +70,7 @@ def test_the_fallback_s_driven_steps_are_labelled_with_each_robot_s_own_inputs()
     mask[:, ACTIONS.stop] = True
     mask[1, 0] = True
     kept.add(np.zeros((2, 4, 25, 25), np.uint8), np.zeros((2, 5), np.float32), mask, ACTIONS.velocities[[0, 0]],
-             np.array([True, True]), ACTIONS.velocities)
+             np.array([True, True]), ACTIONS)
     assert kept.outside_mask == 1 and kept.rows["target"] == [0]
     assert DrivenSteps().arrays(4, 25, 5, 25)["image"].shape == (0, 4, 25, 25)
 

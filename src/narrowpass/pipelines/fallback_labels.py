@@ -156,17 +156,18 @@ def generate_fallback_labels(config: FallbackLabelsConfig, out: str | Path, prog
         save_npz_arrays(_file(out, label), compressed=True, **rows)
         summary["maps"][label] = counts
         atomic_write_bytes(summary_path, json.dumps(summary, indent=1).encode())
-    totals = {k: sum(c.get(k, 0) for c in summary["maps"].values())
-              for k in sorted({k for c in summary["maps"].values() for k in c})}
-    summary["totals"] = totals
+    summary["totals"] = _summed(summary["maps"].values())
     atomic_write_bytes(summary_path, json.dumps(summary, indent=1).encode())
     return summary
 
 
 def label_counts(summary: dict, families: Iterable[str]) -> dict[str, dict[str, int]]:
     """Per family, the summed counts of a :func:`generate_fallback_labels` summary."""
-    out = {}
-    for family in families:
-        maps = [c for label, c in summary["maps"].items() if label.split(":")[0] == family]
-        out[family] = {k: sum(c.get(k, 0) for c in maps) for k in sorted({k for c in maps for k in c})}
-    return out
+    return {family: _summed(c for label, c in summary["maps"].items() if label.split(":")[0] == family)
+            for family in families}
+
+
+def _summed(counts: Iterable[dict[str, int]]) -> dict[str, int]:
+    """Maps' counts summed key by key (a key a map lacks counts 0 there)."""
+    counts = list(counts)
+    return {k: sum(c.get(k, 0) for c in counts) for k in sorted({k for c in counts for k in c})}

@@ -40,7 +40,7 @@ from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResu
 from narrowpass.rl.export import policy_forward
 from narrowpass.rl.frame_stack import FrameStack
 from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
-from narrowpass.world.actions import nearest_valid_action, valid_action_mask
+from narrowpass.world.actions import ActionSet, valid_action_mask
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.scenarios import scaled_step_limit
 from narrowpass.world.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
@@ -154,7 +154,7 @@ class PolicyPlanner(Planner):
             action = self._override(sim, action)  # the loop's one hook: the policy's action here
             if self.driven is not None:
                 self.driven.add(views[0], inputs[0], own[0], action[0] / cfg.vmax, self._driven_robots() & acting,
-                                self.masked.velocities)
+                                self.masked.actions)
             out = sim.step(action)
             collisions += int((out.collisions[0] != 0).sum())
             by_kind[[0, 1], out.collisions[0]] += 1
@@ -184,7 +184,7 @@ class DrivenSteps:
     """Robot steps another driver took instead of the policy (:attr:`PolicyPlanner.driven`): each robot's own
     inputs as the policy saw them (``image`` uint8 ``(C, P, P)``, ``goal (G,)``, its own valid-action
     ``mask (K,)``) and, as ``target``, the action nearest to the velocity it was driven at (of all actions,
-    :func:`~narrowpass.world.actions.nearest_valid_action`), the rows of a labelled state as behaviour
+    :meth:`~narrowpass.world.actions.ActionSet.nearest`), the rows of a labelled state as behaviour
     cloning and DAgger read them (:func:`~narrowpass.rl.bc.fit_masked_steps`). A step whose nearest action
     the robot's own mask refuses is not kept, only counted (``outside_mask``): a joint plan moves the robots
     at close range where the mask, safe whatever the other robot does, refuses the move, and its nearest
@@ -198,11 +198,12 @@ class DrivenSteps:
         return len(self.rows["target"])
 
     def add(self, images: np.ndarray, goals: np.ndarray, masks: np.ndarray, velocity: np.ndarray, robots: np.ndarray,
-            velocities: np.ndarray) -> None:
+            actions: ActionSet) -> None:
         """Rows for the ``robots (2,)`` (bool) of one step: both robots' inputs ``images (2, C, P, P)``, ``goals
-        (2, G)``, ``masks (2, K)``, their ``velocity (2, 2)`` in units of ``vmax`` and the action set's ``velocities``."""
+        (2, G)``, ``masks (2, K)`` of ``actions``, and their ``velocity (2, 2)`` in units of ``vmax``."""
+        targets = actions.nearest(velocity, 1.0)
         for i in np.flatnonzero(robots):
-            target = int(nearest_valid_action(velocities, velocity[i], np.ones(len(velocities), dtype=bool)))
+            target = int(targets[i])
             if not masks[i, target]:
                 self.outside_mask += 1
                 continue
