@@ -127,7 +127,7 @@ def test_plan_with_the_shipped_policy(tmp_path, capsys):
     from narrowpass.rl.masked_policy import load_masked_policy
 
     _, meta = load_masked_policy(DEFAULT_POLICY)
-    assert meta["command"].startswith("narrowpass train") and meta["config"]["policy"]["mask_rule"] == "any"
+    assert meta["command"].startswith("narrowpass train") and meta["config"]["policy"]["mask_rule"] == "convention"
     assert meta["config"]["maps"] == "mix" and meta["config"]["policy"]["guidance"]  # trained across maps
     assert len(meta["config"]["map_mix"]["families"]) == 5  # across every map family (issue 31)
     code = main(["plan", "--planner", "policy", "--time", "60", "--seed", "0", "--gif", str(tmp_path / "p.gif"),
@@ -138,11 +138,11 @@ def test_plan_with_the_shipped_policy(tmp_path, capsys):
     # simulator nothing to refuse.
     assert code == 0, out
     assert "planner      policy" in out and "status       exact" in out, out
-    assert "cost         33.498 m" in out and "iterations 177" in out, out
+    assert "cost         24.451 m" in out and "iterations 111" in out, out
     assert "refused      0 moves\n" in out, out
-    # 177 decisions; the plan keeps 169 steps (8 in which neither robot moved are no waypoints)
-    assert "executed     169 env steps, 0 blocked moves, reached [True, True]" in out, out
-    assert Image.open(tmp_path / "p.gif").n_frames == 22  # 169 steps, every 8th frame
+    # 111 decisions, a robot moving in each of them
+    assert "executed     111 env steps, 0 blocked moves, reached [True, True]" in out, out
+    assert Image.open(tmp_path / "p.gif").n_frames == 14  # 111 steps, every 8th frame
     assert main(["plan", "--planner", "rrtconnect", "--no-mask"]) == 1
     assert "options of --planner policy" in capsys.readouterr().err
     # the safety filter and the escape left with the squashed-Gaussian policy they were for

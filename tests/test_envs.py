@@ -98,6 +98,18 @@ def test_gymnasium_info_has_the_same_arrays_after_reset_and_every_step():
         done = term or trunc
     assert seen_collision and COLLISION_NAMES[int(info["collisions"].max())] in ("obstacle", "wall", "robot")
     assert first["step"] == 0 and not first["rewards"].any() and info["step"] == 30
+    # another mask rule is the env's option: robot 1 (to the right on the reference swap) has the way
+    ruled = NarrowPassEnv(config=SimConfig(view_pixels=25), mask_rule="convention")
+    starts = np.array([[4.6, 3.5], [5.1, 3.5]])
+    _, info = ruled.reset(options={"starts": starts, "goals": starts[::-1]})
+    s = ruled.sim
+    for rule, robot in (("convention", slice(None)), ("standing", 1), ("any", 0)):
+        np.testing.assert_array_equal(info["action_mask"][robot], valid_action_mask(
+            s.collision_model, s.positions, s.active, MASK_ACTIONS, s.config.step_length, rule)[0, robot])
+    assert not np.array_equal(info["action_mask"][1], valid_action_mask(
+        s.collision_model, s.positions, s.active, MASK_ACTIONS, s.config.step_length, "any")[0, 1])
+    with pytest.raises(ConfigError, match="mask_rule"):
+        NarrowPassEnv(mask_rule="polite")
 
 
 def test_gymnasium_takes_a_json_config_and_an_embedded_map():
@@ -125,8 +137,8 @@ def test_gymnasium_takes_a_json_config_and_an_embedded_map():
 
 def test_shipped_policy_solves_the_reference_swap_through_gymnasium_make():
     """The shipped (guided) policy through ``gymnasium.make``: each robot's half of the observation, its
-    mask from ``info``, actions drawn as the policy planner draws them (seed 0). The planner's
-    reference figures are 177 steps and 33.498 m, which counts the tiny last move onto the exact goals
+    mask from ``info`` under the policy's own mask rule, actions drawn as the policy planner draws them
+    (seed 0). The planner's reference figures are 111 steps and 24.451 m, which counts the tiny last move onto the exact goals
     that the planner appends to a solved rollout (the env's robots park within the goal tolerance)."""
     pytest.importorskip("torch")
     from narrowpass.pipelines.policy_planner import DEFAULT_POLICY
@@ -138,7 +150,8 @@ def test_shipped_policy_solves_the_reference_swap_through_gymnasium_make():
     cfg = SimConfig(view_pixels=policy.config.view_pixels)
     drawn = draw_problem("narrow_passage", "swap", 0, robot_size=cfg.robot_size, margin=cfg.margin,
                          goal_tolerance=cfg.goal_tolerance)
-    env = gym.make(ENV_ID, map="narrow_passage", scenario="swap", config=cfg, guidance=True)
+    env = gym.make(ENV_ID, map="narrow_passage", scenario="swap", config=cfg, guidance=True,
+                   mask_rule=policy.config.mask_rule)
     obs, info = env.reset(options={"starts": drawn.starts, "goals": drawn.goals})
     trail, done, p = [info["positions"]], False, cfg.view_pixels
     while not done:
@@ -148,9 +161,9 @@ def test_shipped_policy_solves_the_reference_swap_through_gymnasium_make():
         done = terminated or truncated
     trail = np.asarray(trail)
     assert terminated and not truncated and info["at_goal"].all()
-    assert len(trail) - 1 == 177
+    assert len(trail) - 1 == 111
     last_move = np.linalg.norm(drawn.goals - trail[-1], axis=1).sum()
-    assert round(np.linalg.norm(np.diff(trail, axis=0), axis=-1).sum() + last_move, 3) == 33.498
+    assert round(np.linalg.norm(np.diff(trail, axis=0), axis=-1).sum() + last_move, 3) == 24.451
 
 
 def run_parallel_episode(seed: int, action_seed: int, scenario: str = "swap", **cfg):

@@ -31,7 +31,7 @@ from narrowpass.rl.masked_policy import (  # noqa: E402
     masked_log_probs,
     save_masked_policy,
 )
-from narrowpass.world.actions import ActionSet, valid_action_mask  # noqa: E402
+from narrowpass.world.actions import ActionSet, convention_order, valid_action_mask  # noqa: E402
 from narrowpass.world.geometry import CollisionModel  # noqa: E402
 from narrowpass.world.sim import COLLISION_NONE, SimConfig, TwoRobotSim  # noqa: E402
 
@@ -99,7 +99,6 @@ def test_the_mask_is_the_simulators_verdict_with_the_other_robot_standing(seed):
     grid = np.linspace(-1, 1, 21)
     others = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2)
     model = sim.collision_model
-    pairs = []
     for w in range(6):
         for i in range(2):
             for a in np.flatnonzero(safe[w, i]):
@@ -110,9 +109,20 @@ def test_the_mask_is_the_simulators_verdict_with_the_other_robot_standing(seed):
                 b0 = np.repeat(pos[w, 1 - i][None], len(moves), 0)
                 hit = model.h2h_sweep_collides(a0, a0 + 0.1 * ACTIONS.velocities[a], b0, b0 + 0.1 * moves)
                 assert not hit.any(), (w, i, a)
-        for a in np.flatnonzero(safe[w, 0]):
-            for b in np.flatnonzero(safe[w, 1]):
-                pairs.append((w, a, b))
+    _no_pair_refused(pos, active, safe)
+    # "convention": the robot with the way (the rule both read) as under "standing", the other as under
+    # "any"; so no pair of its masked actions is refused either
+    way = valid_action_mask(MODEL, pos, active, ACTIONS, 0.1, other="convention")
+    for w in range(6):
+        first = int(convention_order(pos[w])[0])
+        np.testing.assert_array_equal(way[w, first], mask[w, first])
+        np.testing.assert_array_equal(way[w, 1 - first], safe[w, 1 - first])
+    _no_pair_refused(pos, active, way)
+
+
+def _no_pair_refused(pos: np.ndarray, active: np.ndarray, mask: np.ndarray) -> None:
+    """Every pair of the two robots' masked actions, stepped at once in the simulator: none refused."""
+    pairs = [(w, a, b) for w in range(len(pos)) for a in np.flatnonzero(mask[w, 0]) for b in np.flatnonzero(mask[w, 1])]
     both = TwoRobotSim(GRID, SimConfig(absorbing_goal=False), num_envs=len(pairs))
     idx = np.array(pairs)
     both.positions[:] = pos[idx[:, 0]]
@@ -675,9 +685,15 @@ def test_fast_ppo_starts_from_a_checkpoint_and_warms_up_the_critic_alone(tmp_pat
     for key, value in first.state_dict().items():  # one update, inside the warm-up: only the value head moved
         assert torch.equal(value, after.state_dict()[key]) != key.startswith("critic."), key
     other = tmp_path / "other.pt"
-    save_masked_policy(other, MaskedPolicy(MaskedPolicyConfig(mask_rule="standing")), {})
+    save_masked_policy(other, MaskedPolicy(MaskedPolicyConfig(hidden=32)), {})
     with pytest.raises(ConfigError, match="init_policy"):
         train_fast_ppo(_tiny(init_policy=str(other)), tmp_path / "bad", progress=False)
+    # the mask rule is the run's, not the network's: a policy trained under another one starts it as it is
+    ruled = tmp_path / "ruled.pt"
+    save_masked_policy(ruled, MaskedPolicy(MaskedPolicyConfig(mask_rule="standing")), {})
+    out = train_fast_ppo(_tiny(init_policy=str(ruled), policy=MaskedPolicyConfig(mask_rule="convention")),
+                         tmp_path / "ruled", progress=False)
+    assert load_masked_policy(out)[0].config.mask_rule == "convention"
 
 
 def test_fast_learner_resets_to_demonstration_states(tmp_path):

@@ -238,8 +238,9 @@ def test_the_pages_figures_are_the_codes():
         contract = policy_contract(load_masked_policy(DATA / name)[0].config)
         for key, value in figures.items():
             assert float(value.split()[0]) == pytest.approx(contract[key], rel=1e-12), key
-        assert contract["mask_rule"] == "any"
-    assert "mask rule of both shipped policies is `any`" in " ".join(PAGE.read_text(encoding="utf-8").split())
+        assert contract["mask_rule"] == {"policy.pt": "convention", "policy_reference.pt": "any"}[name]
+    page = " ".join(PAGE.read_text(encoding="utf-8").split())
+    assert "mask rule of `policy.pt` is `convention`, of `policy_reference.pt` `any`" in page
     assert set(figures) >= {"dt_s", "vmax_m_per_s", "robot_size_m", "view_size_m", "view_pixels", "metres_per_pixel",
                             "goal_distance_scale_m", "stop_action"}
     lookahead = inspect.signature(GeodesicDistance.guide).parameters["lookahead"].default

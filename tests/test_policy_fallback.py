@@ -430,7 +430,7 @@ def test_the_step_limit_counts_the_policy_s_steps_not_a_joint_plan_s():
 
 
 def test_the_convention_is_one_rule_for_both_robots():
-    from narrowpass.pipelines.policy_fallback import convention_order
+    from narrowpass.world.actions import convention_order
 
     rng = np.random.default_rng(0)
     for positions in rng.uniform(0, 10, (200, 2, 2)):

@@ -13,7 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from narrowpass.core.errors import InvalidActionError
-from narrowpass.envs.world import World, check_render_mode, robot_observation_space
+from narrowpass.envs.world import MASK_RULE, World, check_render_mode, robot_observation_space
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.world.scenarios import Scenario
@@ -54,14 +54,16 @@ class NarrowPassEnv(gymnasium.Env):
         reset); ``collisions`` int8 (2,), each robot's refused move of the step as a code
         (``narrowpass.world.sim.COLLISION_NAMES[code]``: None, ``"obstacle"``, ``"wall"``,
         ``"robot"``); ``step``; ``action_mask`` bool (2, 25), each robot's own valid moves
-        among the 25 velocities ``narrowpass.envs.world.MASK_ACTIONS.velocities * vmax`` (rule
-        ``"any"``, :func:`narrowpass.world.actions.valid_action_mask`: what the shipped policy
-        masks with).
+        among the 25 velocities ``narrowpass.envs.world.MASK_ACTIONS.velocities * vmax`` under the
+        rule ``mask_rule`` (:func:`narrowpass.world.actions.valid_action_mask`; default ``"any"``;
+        the shipped policy masks with its own ``MaskedPolicyConfig.mask_rule``, which
+        ``narrowpass.contract`` also reads from its ONNX file).
 
     Parameters are those of the PettingZoo env: ``map`` (also an embedded map,
     :func:`narrowpass.envs.world.embedded_map`), ``scenario``, ``config`` (a
     :class:`~narrowpass.world.sim.SimConfig` or the dict of its fields), ``render_mode`` (``None``
-    or ``"rgb_array"``), ``map_kwargs``, ``guidance``.
+    or ``"rgb_array"``), ``map_kwargs``, ``guidance``; and ``mask_rule``, the rule of
+    ``info["action_mask"]`` (:data:`narrowpass.world.actions.OTHER_ROBOT`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -69,8 +71,8 @@ class NarrowPassEnv(gymnasium.Env):
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec | Mapping[str, Any] = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | Mapping[str, Any] | None = None,
                  render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None,
-                 guidance: bool = False) -> None:
-        self.world = World(map, scenario, config, map_kwargs, guidance)
+                 guidance: bool = False, mask_rule: str = MASK_RULE) -> None:
+        self.world = World(map, scenario, config, map_kwargs, guidance, mask_rule)
         self.guidance = self.world.guidance
         self.render_mode = check_render_mode(render_mode, self.metadata)
         cfg = self.world.config

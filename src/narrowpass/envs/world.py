@@ -21,11 +21,11 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from narrowpass.core.errors import ConfigError
+from narrowpass.core.errors import ConfigError, check_choice
 from narrowpass.envs.render import render_rgb
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.world.actions import ActionSet, valid_action_mask
+from narrowpass.world.actions import OTHER_ROBOT, ActionSet, valid_action_mask
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.problems import resolve_map, resolve_scenario
 from narrowpass.world.scenarios import Scenario, sample_problem
@@ -34,7 +34,8 @@ from narrowpass.world.sim import COLLISION_NAMES, NUM_CHANNELS, SimConfig, StepO
 MASK_ACTIONS = ActionSet()
 """The velocities ``info["action_mask"]`` is over (``velocities * vmax``, m/s): the 25 of the shipped policy."""
 MASK_RULE = "any"
-"""What each robot's mask assumes of the other robot's move (:data:`narrowpass.world.actions.OTHER_ROBOT`)."""
+"""What each robot's mask assumes of the other robot's move by default (:data:`narrowpass.world.actions.OTHER_ROBOT`;
+an env's ``mask_rule`` chooses another: a policy's own is ``MaskedPolicyConfig.mask_rule``)."""
 EMBEDDED_MAP_FIELDS = ("occupied", "shape", "resolution", "origin", "name")
 
 
@@ -89,13 +90,16 @@ class World:
     """One two-robot world with seeded resets, each robot's observation and mask, trails and RGB frames.
 
     ``guidance=True`` appends each robot's own guidance direction to its ``goal`` observation (the
-    map's guidance lattice is built here, once per map and robot size)."""
+    map's guidance lattice is built here, once per map and robot size). ``mask_rule`` is the rule of
+    :meth:`action_mask` (:data:`narrowpass.world.actions.OTHER_ROBOT`)."""
 
     def __init__(self, map_: str | Path | OccupancyGrid | NarrowPassageSpec | Mapping[str, Any] = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | Mapping[str, Any] | None = None,
-                 map_kwargs: dict[str, Any] | None = None, guidance: bool = False) -> None:
+                 map_kwargs: dict[str, Any] | None = None, guidance: bool = False, mask_rule: str = MASK_RULE) -> None:
         if not isinstance(guidance, bool):
             raise ConfigError("guidance", f"must be True or False, got {guidance!r}")
+        check_choice("mask_rule", mask_rule, OTHER_ROBOT)
+        self.mask_rule = mask_rule
         if isinstance(config, Mapping):
             config = sim_config_from_dict(config)
         elif config is not None and not isinstance(config, SimConfig):
@@ -147,11 +151,11 @@ class World:
         return images[0], goal[0]
 
     def action_mask(self) -> np.ndarray:
-        """``bool (2, 25)``: each robot's own valid actions among :data:`MASK_ACTIONS` (rule :data:`MASK_RULE`,
+        """``bool (2, 25)``: each robot's own valid actions among :data:`MASK_ACTIONS` (rule :attr:`mask_rule`,
         :func:`narrowpass.world.actions.valid_action_mask`); a robot that has stopped has only standing still."""
         s = self.sim
         return valid_action_mask(s.collision_model, s.positions, s.active, MASK_ACTIONS, self.config.step_length,
-                                 MASK_RULE)[0]
+                                 self.mask_rule)[0]
 
     def record(self) -> None:
         for i in range(2):

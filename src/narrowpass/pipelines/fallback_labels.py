@@ -71,7 +71,7 @@ class FallbackLabelsConfig:
     first_seed: int = option(200_000, "seed of the first query (development query seeds: below 300,000)")
     time_budget: float = option(2.0, "seconds per query, the fallback's plans included", flag="--time")
     convention: bool = option(False, "the fallback's joint plans first follow the yielding rule both robots see "
-                                     "(policy_fallback.convention_order): labels of one rule")
+                                     "(narrowpass.world.actions.convention_order): labels of one rule")
     parallel: ParallelConfig = option(default_factory=ParallelConfig, cli=False)
 
     def __post_init__(self) -> None:

@@ -84,7 +84,7 @@ from narrowpass.planning import make_planner
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.simplify import time_parameterize
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
-from narrowpass.world.actions import valid_action_mask
+from narrowpass.world.actions import convention_order, valid_action_mask
 from narrowpass.world.geodesic import GeodesicDistance, guidance_distance, real_robot_distance
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.sim import TwoRobotSim
@@ -114,7 +114,7 @@ class FallbackConfig:
     parked at its goal), *stuck*: it then pursues its own shortest way on the real robot's field
     until it arrives or sees the other robot (:func:`solo_path`), no planner and no message (0: no
     solo watch); ``convention``: a stall's joint plan follows, where it can, a rule both robots read
-    from their own views (:func:`convention_order`): the robot ahead along the axis they are further
+    from their own views (:func:`~narrowpass.world.actions.convention_order`): the robot ahead along the axis they are further
     apart on keeps its way and the other yields, by prioritized planning in that order first, then the
     chain with that robot as its robot 0 (M*'s and the other planners' ties go to robot 0). Without it
     who yields follows the robots' numbers, which neither robot sees: the local fallback's labels
@@ -338,16 +338,6 @@ def local_goals(window: Window, model: CollisionModel, paths: list[np.ndarray], 
             picks[i] -= 1
         picks[i] = len(candidates[i]) - 1
     return None
-
-
-def convention_order(positions: np.ndarray) -> str:
-    """The priority order (``"01"`` or ``"10"``, :class:`~narrowpass.planning.prioritized.PrioritizedPlanner`'s)
-    of the yielding rule of :attr:`FallbackConfig.convention`: of the axis on which the robots ``positions
-    (2, 2)`` are further apart (x on a tie), the robot with the larger coordinate goes first. Each robot
-    reads it from where it sees the other (the rule is the same for both: swapping them swaps the order)."""
-    d = np.asarray(positions, dtype=np.float64)[1] - np.asarray(positions, dtype=np.float64)[0]
-    axis = 0 if abs(d[0]) >= abs(d[1]) else 1
-    return "10" if d[axis] > 0 else "01"
 
 
 def plan_crossing(grid: OccupancyGrid, geodesic: GeodesicDistance, positions: np.ndarray, goals: np.ndarray,

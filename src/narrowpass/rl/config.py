@@ -95,8 +95,10 @@ class MaskedPolicyConfig:
     action_levels: int = 5
     features: int = 128
     hidden: int = 64
-    mask_rule: str = option("any", "each robot's valid moves keep clear of any move of the other robot, or only of "
-                                   "it standing where it is (narrowpass.world.actions)", choices=OTHER_ROBOT)
+    mask_rule: str = option("any", "each robot's valid moves keep clear of any move of the other robot (any), only "
+                                   "of it standing where it is (standing), or: the robot that has the way by the rule "
+                                   "both read (convention_order) of it standing, the other of any move (convention; no "
+                                   "move is refused, as under any) (narrowpass.world.actions)", choices=OTHER_ROBOT)
     guidance: bool = option(False, "each robot also observes the direction of its own shortest path to its goal "
                                    "(narrowpass.world.geodesic; an --init-policy without it is widened to read the "
                                    "guidance where it read the straight goal direction, masked_policy.with_guidance)")
@@ -260,7 +262,8 @@ class FastPPOConfig:
         1.0, "--reward hand: weight of its straight-line progress term (0 leaves progress to the geodesic shaping, "
              "for maps where the way to the goal leaves the straight line)", flag="--progress", metavar="W")
     init_policy: str = option("", "start PPO from this masked-policy checkpoint (e.g. --algo bc's; none: a random "
-                                  "initialization)")
+                                  "initialization); its network must be this run's, its mask rule and parking may "
+                                  "differ (the run's own apply)")
     critic_warmup: int = option(0, "first agent steps in which only the value function learns, the shared trunk frozen "
                                    "(for an --init-policy trained on another reward)", metavar="STEPS")
     imitation: str = option("", "labelled robot steps, a folder or .npz file of them (the local fallback's, narrowpass "

@@ -494,8 +494,10 @@ class PPOWorker:
                 start = with_guidance(start)
             if config.policy.frames > 1 and start.config.frames == 1:  # older views with zero weights: acts as it did
                 start = expand_frames(start, config.policy.frames)
-            # parking is how the episode treats an arrived robot, not the network: a policy trained parked may go on unparked
-            if replace(start.config, parked_at_goal=policy.config.parked_at_goal) != policy.config:
+            # parking and the mask rule are what the episode allows, not the network: a policy trained parked, or
+            # under one mask rule, may go on unparked, or under another
+            if replace(start.config, parked_at_goal=policy.config.parked_at_goal,
+                       mask_rule=policy.config.mask_rule) != policy.config:
                 raise ConfigError("init_policy", f"{config.init_policy} is a {start.config}, not the {policy.config} "
                                                  "this run trains")
             policy.load_state_dict(start.state_dict())

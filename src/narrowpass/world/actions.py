@@ -24,6 +24,12 @@ Valid-action mask (decentralized; the design's "valid actions only")
     * ``other="standing"``: the move does not touch the other robot where it stands now. Less
       conservative, but when both robots step into the same gap at once the simulator refuses both
       moves.
+    * ``other="convention"``: who has the way is a rule both robots read from where they see each
+      other (:func:`convention_order`: along the axis on which they are further apart, the robot with
+      the larger coordinate). The robot with the way keeps clear of the other standing, the robot that
+      yields of anything the other does ("any"). No joint move is refused, as under "any", since the
+      yielding robot's move is safe against the actual move of the other; but the robot with the way
+      may come as close as "standing" lets it, and the other can then only stand or back away.
 
     Standing still is always valid. A parked robot (at its goal, absorbing) has only standing still.
 """
@@ -107,12 +113,34 @@ def _worst_case_gap(d0: float, d1: float, v0: float, v1: float, other_step: floa
     return best
 
 
+@numba.njit(cache=True, inline="always")
+def _first_robot(x0: float, y0: float, x1: float, y1: float) -> int:
+    """The robot that has the way by :func:`convention_order`'s rule (0 or 1)."""
+    dx = x1 - x0
+    dy = y1 - y0
+    d = dx if abs(dx) >= abs(dy) else dy
+    return 1 if d > 0.0 else 0
+
+
+def convention_order(positions: np.ndarray) -> str:
+    """The priority order (``"01"`` or ``"10"``, :class:`~narrowpass.planning.prioritized.PrioritizedPlanner`'s)
+    of the yielding rule both robots read: of the axis on which the robots ``positions (2, 2)`` are further
+    apart (x on a tie), the robot with the larger coordinate goes first. Each robot reads it from where it
+    sees the other (the rule is the same for both: swapping them swaps the order). The mask rule
+    ``other="convention"`` and the local fallback's ``FallbackConfig.convention`` both follow it."""
+    p = np.asarray(positions, dtype=np.float64).reshape(2, 2)
+    return "10" if _first_robot(p[0, 0], p[0, 1], p[1, 0], p[1, 1]) == 1 else "01"
+
+
 @numba.njit(cache=True)
 def _valid_action_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.ndarray, resolutions: np.ndarray,
                          half_cells: np.ndarray, reach: float, map_of: np.ndarray, pos: np.ndarray, active: np.ndarray,
-                         moves: np.ndarray, stop: int, other_step: float, out: np.ndarray) -> None:
+                         moves: np.ndarray, stop: int, other_step: float, convention: bool,
+                         out: np.ndarray) -> None:
     """The masks of every world ``k`` on its map ``map_of[k]`` of the stacked maps
-    (:attr:`narrowpass.world.atlas.MapAtlas.kernel_args`) into ``out (N, 2, K)``."""
+    (:attr:`narrowpass.world.atlas.MapAtlas.kernel_args`) into ``out (N, 2, K)``. ``other_step > 0``: a
+    robot keeps clear of any move of the other (``other="any"``), with ``convention`` only the robot
+    that yields (``other="convention"``); ``other_step == 0``: of the other standing."""
     n = pos.shape[0]
     largest_move = 0.0  # per axis, in metres
     for a in range(moves.shape[0]):
@@ -122,7 +150,9 @@ def _valid_action_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.n
         occ, ox, oy, res, half = slot_map(occupied, shapes, origins, resolutions, half_cells, m)
         rows, cols = occ.shape
         reach_cells = largest_move / res
+        first = _first_robot(pos[k, 0, 0], pos[k, 0, 1], pos[k, 1, 0], pos[k, 1, 1])
         for i in range(2):
+            worst_case = other_step > 0.0 and active[k, 1 - i] and not (convention and i == first)
             px = pos[k, i, 0]
             py = pos[k, i, 1]
             ux0 = (px - ox) / res
@@ -155,13 +185,13 @@ def _valid_action_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.n
                                                                                    half, EPS)):
                     out[k, i, a] = False
                     continue
-                if other_step > 0.0 and active[k, 1 - i]:  # safe whatever the other robot does this step
+                if worst_case:  # safe whatever the other robot does this step
                     out[k, i, a] = _worst_case_gap(rx, ry, dx, dy, other_step) >= reach + 2e-9
                 else:  # the other robot standing (or parked)
                     out[k, i, a] = not _segment_enters_box(rx, ry, dx, dy, -reach, reach, -reach, reach)
 
 
-OTHER_ROBOT = ("any", "standing")
+OTHER_ROBOT = ("any", "standing", "convention")
 """What a robot's mask assumes about the other robot's move this step (module docstring)."""
 
 
@@ -178,7 +208,9 @@ def valid_action_mask(model: CollisionModel | MapAtlas, positions: np.ndarray, a
     the simulator's own (:class:`~narrowpass.world.sim.TwoRobotSim`); against the other robot,
     ``other="standing"`` is the simulator's test with the other robot standing where it is, and
     ``other="any"`` keeps clear of every move the other could make (up to ``step_length`` per axis;
-    :func:`~narrowpass.world.geometry.worst_case_separation`), or of it standing once it is parked.
+    :func:`~narrowpass.world.geometry.worst_case_separation`), or of it standing once it is parked;
+    ``other="convention"`` is "standing" for the robot that has the way (:func:`convention_order`) and
+    "any" for the other.
     """
     positions = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 2, 2)
     n = len(positions)
@@ -208,5 +240,6 @@ def _stacked_valid_action_mask(maps: tuple, map_of: np.ndarray, positions: np.nd
     if out is None:
         out = np.empty((len(pos), 2, actions.size), dtype=np.bool_)
     moves = actions.velocities * float(step_length)
-    _valid_action_kernel(*maps, map_of, pos, act, moves, actions.stop, float(step_length) if other == "any" else 0.0, out)
+    other_step = 0.0 if other == "standing" else float(step_length)
+    _valid_action_kernel(*maps, map_of, pos, act, moves, actions.stop, other_step, other == "convention", out)
     return out
