@@ -120,6 +120,23 @@ def test_the_mask_is_the_simulators_verdict_with_the_other_robot_standing(seed):
     _no_pair_refused(pos, active, way)
 
 
+def test_the_convention_mask_gives_the_way_to_one_robot():
+    """Head-on in the corridor and on the diagonal where the rule flips: the robot with the way (the larger
+    x, also on a tie) has its "standing" mask, the other its "any" mask, and the two rules differ there."""
+    for pos in (np.array([[[4.6, 3.5], [5.1, 3.5]]]), np.array([[[1.5, 5.5], [2.0, 5.0]]])):
+        active = np.ones((1, 2), bool)
+        way = valid_action_mask(MODEL, pos, active, ACTIONS, 0.1, other="convention")[0]
+        standing = valid_action_mask(MODEL, pos, active, ACTIONS, 0.1, other="standing")[0]
+        safe = valid_action_mask(MODEL, pos, active, ACTIONS, 0.1, other="any")[0]
+        assert convention_order(pos[0]) == "10"
+        np.testing.assert_array_equal(way[1], standing[1])
+        np.testing.assert_array_equal(way[0], safe[0])
+        assert not np.array_equal(standing[1], safe[1])
+        swapped = valid_action_mask(MODEL, pos[:, ::-1], active, ACTIONS, 0.1, other="convention")[0]
+        np.testing.assert_array_equal(swapped, way[::-1])  # the same robot has the way whatever its number
+        _no_pair_refused(pos, active, way[None])
+
+
 def _no_pair_refused(pos: np.ndarray, active: np.ndarray, mask: np.ndarray) -> None:
     """Every pair of the two robots' masked actions, stepped at once in the simulator: none refused."""
     pairs = [(w, a, b) for w in range(len(pos)) for a in np.flatnonzero(mask[w, 0]) for b in np.flatnonzero(mask[w, 1])]

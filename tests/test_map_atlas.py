@@ -12,7 +12,7 @@ import pytest
 from narrowpass.core.errors import ConfigError, InvalidStateError
 from narrowpass.maps.builtin import narrow_passage
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.world.actions import ActionSet, valid_action_mask
+from narrowpass.world.actions import OTHER_ROBOT, ActionSet, valid_action_mask
 from narrowpass.world.atlas import MapAtlas, render_pad
 from narrowpass.world.generated_maps import generate_map
 from narrowpass.world.geodesic import guidance_distance
@@ -104,7 +104,7 @@ def test_worlds_on_different_maps_are_one_single_map_sim_each(maps, problems, co
         actions = actions_for(rng, stacked)
         outcome = stacked.step(actions)
         images, goal_vec = stacked.observe()
-        masks = {other: stacked.valid_action_mask(ACTIONS, other) for other in ("any", "standing")}
+        masks = {other: stacked.valid_action_mask(ACTIONS, other) for other in OTHER_ROBOT}
         for w, single in enumerate(singles):
             assert stacked.grid_of(w) is maps[map_of[w]] or stacked.grid_of(w) == maps[map_of[w]]
             own = single.step(actions[w])

@@ -16,7 +16,7 @@ from narrowpass.rl.config import REFERENCE, MapMix
 from narrowpass.rl.map_mix import MapMixVecEnv, WorldRewards, map_grid, usable
 from narrowpass.rl.reward import GeodesicShaping, RewardSwapVecEnv, swapped_reward_factory
 from narrowpass.rl.vec_env import RobotSlotVecEnv
-from narrowpass.world.actions import ActionSet
+from narrowpass.world.actions import OTHER_ROBOT, ActionSet
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.sim import SimConfig
 
@@ -114,7 +114,7 @@ def test_the_batched_env_steps_as_one_env_per_world(rewards):
     assert all(np.array_equal(first[0][k], first[1][k]) for k in ("image", "goal"))
     obs, episodes = first[0], []
     for t in range(700):
-        for other in ("any", "standing") if t % 50 == 0 else ("any",):
+        for other in OTHER_ROBOT if t % 50 == 0 else ("any",):
             mask = batched.action_masks(acts, other)
             assert np.array_equal(mask, loop.action_masks(acts, other))
         # mostly the valid move nearest the guidance direction (robots arrive, park, meet), else any move

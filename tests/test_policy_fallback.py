@@ -440,6 +440,8 @@ def test_the_convention_is_one_rule_for_both_robots():
         axis = 0 if d[0] >= d[1] else 1
         assert positions[first, axis] >= positions[1 - first, axis]  # ahead along the axis they are further apart on
     assert convention_order(np.array([[1.0, 5.0], [3.0, 0.0]])) == "01"  # further apart in y: the northern robot
+    tie = np.array([[0.0, 0.0], [0.5, -0.5]])  # as far apart in x as in y: x decides, the eastern robot
+    assert convention_order(tie) == "10" and convention_order(tie[::-1]) == "01"
 
 
 def test_with_the_convention_the_robot_behind_yields_whatever_its_number():

@@ -56,8 +56,8 @@ class NarrowPassEnv(gymnasium.Env):
         ``"robot"``); ``step``; ``action_mask`` bool (2, 25), each robot's own valid moves
         among the 25 velocities ``narrowpass.envs.world.MASK_ACTIONS.velocities * vmax`` under the
         rule ``mask_rule`` (:func:`narrowpass.world.actions.valid_action_mask`; default ``"any"``;
-        the shipped policy masks with its own ``MaskedPolicyConfig.mask_rule``, which
-        ``narrowpass.contract`` also reads from its ONNX file).
+        the shipped policy masks with its own ``MaskedPolicyConfig.mask_rule``, which its ONNX
+        file's ``narrowpass.contract`` metadata also records).
 
     Parameters are those of the PettingZoo env: ``map`` (also an embedded map,
     :func:`narrowpass.envs.world.embedded_map`), ``scenario``, ``config`` (a

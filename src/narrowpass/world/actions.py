@@ -16,7 +16,7 @@ Valid-action mask (decentralized; the design's "valid actions only")
     within ``vmax dt + size / 2`` of it and the other robot's footprint, both inside its 6 m view
     (the other robot matters only within ``size + 2 vmax dt`` of it, far inside the view), and
     whether the other robot is parked (its footprint on its own goal, both in the view); no
-    message and no knowledge of the other's move. Against the other robot, two rules:
+    message and no knowledge of the other's move. Against the other robot, three rules:
 
     * ``other="any"`` (the default): the move keeps clear of the other robot *whatever* it does
       in the same step (any move up to ``vmax dt`` per axis; standing, once it is parked). Then no
@@ -29,7 +29,11 @@ Valid-action mask (decentralized; the design's "valid actions only")
       the larger coordinate). The robot with the way keeps clear of the other standing, the robot that
       yields of anything the other does ("any"). No joint move is refused, as under "any", since the
       yielding robot's move is safe against the actual move of the other; but the robot with the way
-      may come as close as "standing" lets it, and the other can then only stand or back away.
+      may come as close as "standing" lets it, and the other can then only stand or back away. The
+      guarantee needs both robots to read the rule from the same positions, as in the simulator: the
+      rule flips where the robots are as far apart in x as in y (x on a tie), so a robot that sees the
+      other a little off where the other sees itself may, near that diagonal, take the way the other
+      also takes.
 
     Standing still is always valid. A parked robot (at its goal, absorbing) has only standing still.
 """
