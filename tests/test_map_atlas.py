@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from narrowpass.core.errors import ConfigError, InvalidStateError
 from narrowpass.maps.builtin import narrow_passage
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.world.actions import OTHER_ROBOT, ActionSet, valid_action_mask
-from narrowpass.world.atlas import MapAtlas, render_pad
+from narrowpass.world.atlas import MapAtlas, point_clearance, render_pad
 from narrowpass.world.generated_maps import generate_map
 from narrowpass.world.geodesic import guidance_distance
 from narrowpass.world.geometry import CollisionModel
@@ -246,3 +248,64 @@ def test_the_mask_of_an_atlas_needs_each_worlds_slot(maps) -> None:
                                   valid_action_mask(model, positions, active, ACTIONS, 0.1))
     with pytest.raises(ConfigError, match="no render stack"):
         _ = atlas.render_args
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_the_clearance_of_an_atlas_is_each_maps_own(maps, seed: int) -> None:
+    """Points in, around and outside every map, each on its own slot in one call: exactly its map's
+    ``CollisionModel.clearance``, also after a slot no world used any more has taken another map."""
+    rng = np.random.default_rng(seed)
+    atlas = MapAtlas(0.4)
+    slots = [atlas.acquire(g) for g in maps[:4]]
+    atlas.release(slots[2])
+    slots[2] = atlas.acquire(maps[4])  # the freed slot, another map at another resolution
+    slots.append(atlas.acquire(maps[5]))
+    grids = [atlas.grids[m] for m in slots]
+    map_of = rng.choice(slots, 300)
+    xy = np.empty((300, 2))
+    for m, g in zip(slots, grids, strict=True):
+        here = map_of == m
+        w, h = g.shape[1] * g.resolution, g.shape[0] * g.resolution
+        xy[here] = np.asarray(g.origin) + rng.uniform([-0.6, -0.6], [w + 0.6, h + 0.6], (int(here.sum()), 2))
+    got = atlas.clearance(xy, map_of)
+    for m in slots:
+        np.testing.assert_array_equal(got[map_of == m], atlas.models[m].clearance(xy[map_of == m]))
+    np.testing.assert_array_equal(point_clearance(atlas, xy, map_of), got)
+    with pytest.raises(ValueError, match="needs map_of"):
+        point_clearance(atlas, xy)
+    with pytest.raises(ValueError, match="a CollisionModel has one map"):
+        point_clearance(atlas.models[slots[0]], xy, map_of)
+
+
+def test_features_and_rewards_of_worlds_on_many_maps_are_one_call(maps, problems) -> None:
+    """The IRL features, the learned reward and the true cost of worlds on different maps, in one call over
+    the atlas, are each world's own on its map (what the across-maps learner prices its steps with)."""
+    import torch
+
+    from narrowpass.experts.cost import ExpertCost
+    from narrowpass.irl.features import robot_features
+    from narrowpass.irl.networks import reward_network
+    from narrowpass.rl.reward import LearnedReward, TrueCostReward
+
+    cfg = SimConfig()
+    atlas = MapAtlas(cfg.robot_size, cfg.margin)
+    slots = np.array([atlas.acquire(g) for g in maps])
+    prev = np.stack([problems[m][0][0] for m in range(len(maps))])
+    rng = np.random.default_rng(3)
+    pos = prev + rng.uniform(-0.1, 0.1, prev.shape)
+    goals = np.stack([problems[m][0][1] for m in range(len(maps))])
+    trajectories = np.stack([prev, pos], axis=1)
+    feats = robot_features(atlas, trajectories, goals, cfg.step_length, cfg.goal_tolerance, map_of=slots)
+    torch.manual_seed(0)
+    net = reward_network(feats.shape[-1], 16, "additive")
+    learned = LearnedReward(net, atlas, cfg, 0.6)(prev, pos, goals, slots)
+    true = TrueCostReward(ExpertCost(), atlas)(prev, pos, goals, slots)
+    for w, m in enumerate(slots):
+        model = atlas.models[m]
+        np.testing.assert_array_equal(feats[w], robot_features(model, trajectories[w:w + 1], goals[w:w + 1],
+                                                               cfg.step_length, cfg.goal_tolerance)[0])
+        np.testing.assert_allclose(learned[w], LearnedReward(net, model, cfg, 0.6)(prev[w:w + 1], pos[w:w + 1],
+                                                                                   goals[w:w + 1])[0], rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(true[w], TrueCostReward(ExpertCost(), model)(prev[w:w + 1], pos[w:w + 1],
+                                                                                   goals[w:w + 1])[0])

@@ -25,6 +25,7 @@ import numpy as np
 from narrowpass.core.errors import check_number
 from narrowpass.core.options import option
 from narrowpass.planning.simplify import time_parameterize
+from narrowpass.world.atlas import MapAtlas, point_clearance
 from narrowpass.world.geometry import CollisionModel
 
 
@@ -41,11 +42,14 @@ class ExpertCost:
         for name, value in asdict(self).items():
             check_number(f"cost.{name}", value, nonnegative=True)
 
-    def per_robot_state_costs(self, model: CollisionModel, states: np.ndarray) -> np.ndarray:
-        """``(T, 2)``: each robot's penalty at each state of ``states (T, 4)`` (no length term)."""
+    def per_robot_state_costs(self, model: CollisionModel | MapAtlas, states: np.ndarray,
+                              map_of: np.ndarray | None = None) -> np.ndarray:
+        """``(T, 2)``: each robot's penalty at each state of ``states (T, 4)`` (no length term), on ``model``'s
+        map, or with ``model`` a :class:`~narrowpass.world.atlas.MapAtlas` state ``t`` on slot ``map_of[t]``."""
         states = np.asarray(states, dtype=np.float64).reshape(-1, 4)
         both = np.concatenate([states[:, :2], states[:, 2:]])
-        clear = model.clearance(both) - model.robot_size / 2
+        point_map = None if map_of is None else np.tile(np.asarray(map_of, dtype=np.int64).reshape(-1), 2)
+        clear = point_clearance(model, both, point_map) - model.robot_size / 2
         pen_c = self.w_clearance * np.maximum(0.0, self.clearance_margin - clear) ** 2
         d = np.linalg.norm(states[:, :2] - states[:, 2:], axis=1)
         pen_p = self.w_proximity * np.maximum(0.0, self.proximity_radius - d) ** 2

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from narrowpass.world.atlas import MapAtlas, point_clearance
 from narrowpass.world.geometry import CollisionModel
 
 FEATURE_NAMES = ("goal_distance", "goal_progress", "clearance", "robot_distance", "proximity_potential", "speed",
@@ -34,11 +35,13 @@ NUM_FEATURES = len(FEATURE_NAMES)
 FEATURE_RANGES = ((0.0, 4.0), (-1.5, 1.5), (0.0, 1.0), (0.0, 1.0), (0.0, 1.0), (0.0, 1.5), (0.0, 1.0))
 
 
-def robot_features(model: CollisionModel, positions: np.ndarray, goals: np.ndarray, step_length: float,
-                   goal_tolerance: float, safety_radius: float = 0.6) -> np.ndarray:
+def robot_features(model: CollisionModel | MapAtlas, positions: np.ndarray, goals: np.ndarray, step_length: float,
+                   goal_tolerance: float, safety_radius: float = 0.6, map_of: np.ndarray | None = None) -> np.ndarray:
     """Features ``float32 (N, T + 1, 2, F)`` of trajectories ``positions (N, T + 1, 2, 2)``.
 
-    ``goals`` is ``(N, 2, 2)``; ``step_length`` is ``vmax * dt``.
+    ``goals`` is ``(N, 2, 2)``; ``step_length`` is ``vmax * dt``. The trajectories are on ``model``'s map,
+    or, with ``model`` a :class:`~narrowpass.world.atlas.MapAtlas`, trajectory ``n`` on slot ``map_of[n]``
+    (``(N,)``): one call for worlds on many maps, each with exactly its own map's features.
     """
     pos = np.asarray(positions, dtype=np.float64)
     if pos.ndim == 3:
@@ -50,7 +53,8 @@ def robot_features(model: CollisionModel, positions: np.ndarray, goals: np.ndarr
     progress[:, 1:] = (d_goal[:, :-1] - d_goal[:, 1:]) / step_length
     speed = np.zeros_like(d_goal)
     speed[:, 1:] = np.linalg.norm(np.diff(pos, axis=1), axis=-1) / step_length
-    clear = model.clearance(pos.reshape(-1, 2)).reshape(n, t1, 2) - model.robot_size / 2
+    point_map = None if map_of is None else np.repeat(np.asarray(map_of, dtype=np.int64).reshape(n), t1 * 2)
+    clear = point_clearance(model, pos.reshape(-1, 2), point_map).reshape(n, t1, 2) - model.robot_size / 2
     d_rr = np.linalg.norm(pos[:, :, 0] - pos[:, :, 1], axis=-1)[..., None].repeat(2, axis=-1)
     feats = np.stack([
         d_goal / 5.0,
@@ -64,10 +68,13 @@ def robot_features(model: CollisionModel, positions: np.ndarray, goals: np.ndarr
     return feats.astype(np.float32)
 
 
-def step_features(model: CollisionModel, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
-                  step_length: float, goal_tolerance: float, safety_radius: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
-    """``(features of the state s, features of the step s -> s')``, each ``(N, 2, F)``, for worlds ``(N, 2, 2)``."""
-    f = robot_features(model, np.stack([previous, positions], axis=1), goals, step_length, goal_tolerance, safety_radius)
+def step_features(model: CollisionModel | MapAtlas, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
+                  step_length: float, goal_tolerance: float, safety_radius: float = 0.6,
+                  map_of: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(features of the state s, features of the step s -> s')``, each ``(N, 2, F)``, for worlds ``(N, 2, 2)``
+    (on ``model``'s map, or each on its slot ``map_of[n]`` of an atlas, :func:`robot_features`)."""
+    f = robot_features(model, np.stack([previous, positions], axis=1), goals, step_length, goal_tolerance, safety_radius,
+                       map_of)
     return f[:, 0], f[:, 1]
 
 

@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     import torch
 
     from narrowpass.irl.samples import ProblemSet
+    from narrowpass.world.atlas import MapAtlas
     from narrowpass.world.geometry import CollisionModel
     from narrowpass.world.sim import SimConfig
 
@@ -102,12 +103,15 @@ class PackedTrajectories:
         return out.reshape(self.shape)
 
 
-def step_rewards(net: torch.nn.Module, model: CollisionModel, config: SimConfig, safety_radius: float, previous: np.ndarray,
-                 positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-    """``g_theta(f_i)`` of each robot for the steps ``previous -> positions`` (each ``(N, 2, 2)``, goals too): ``(N, 2)``."""
+def step_rewards(net: torch.nn.Module, model: CollisionModel | MapAtlas, config: SimConfig, safety_radius: float,
+                 previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
+                 map_of: np.ndarray | None = None) -> np.ndarray:
+    """``g_theta(f_i)`` of each robot for the steps ``previous -> positions`` (each ``(N, 2, 2)``, goals too): ``(N, 2)``
+    (worlds on ``model``'s map, or each on its slot ``map_of[n]`` of an atlas)."""
     import torch
 
-    _, f = step_features(model, previous, positions, goals, config.step_length, config.goal_tolerance, safety_radius)
+    _, f = step_features(model, previous, positions, goals, config.step_length, config.goal_tolerance, safety_radius,
+                         map_of)
     with torch.no_grad():
         return net(torch.as_tensor(f)).numpy().astype(np.float64)
 

@@ -20,7 +20,8 @@ every ``episodes_per_map`` episodes a new map).
 
 Reward (per slot), the run's (:class:`WorldRewards`): the simulator's hand reward, or the expert's true
 cost or the learned IRL reward of the world's step (:func:`~narrowpass.rl.reward.swapped_reward_factory`,
-priced per world on its own map, with ``goal_bonus`` on arrival and ``time_penalty`` while on the way, as
+priced per world on its own map in one call over the simulator's stacked maps, with ``goal_bonus`` on
+arrival and ``time_penalty`` while on the way, as
 :class:`~narrowpass.rl.reward.RewardSwapVecEnv` does), plus the potential-based geodesic shaping
 ``shaping * (D(s) - D(s'))`` on the world's guidance field (:class:`~narrowpass.rl.reward.GeodesicShaping`'s
 term, ``0`` where ``D`` is not finite; ``info["shaping"]``). ``info["env_reward"]`` is the simulator's
@@ -28,7 +29,7 @@ reward and ``episode["r"]`` its sum over the episode, as in ``RobotSlotVecEnv``.
 
 Per map, computed once and cached (shared by all worlds that draw the same map): the generated map,
 its collision model and its guidance :class:`~narrowpass.world.geodesic.GeodesicDistance` (the shaping
-potential, the guidance input and the crossing sampler's field), and the reward function. Draws are
+potential, the guidance input and the crossing sampler's field). Draws are
 seeded: world ``w``'s ``k``-th map comes from ``default_rng([seed, first_world + w, k, 7])``, and its
 problems on that map from ``default_rng([s, 0, e])`` for its ``e``-th episode there, with ``s`` drawn
 from ``SeedSequence([seed, first_world + w, k])`` (an env of worlds ``first_world ...`` draws what
@@ -41,7 +42,6 @@ Spaces, info and episodes are those of ``RobotSlotVecEnv`` (``episode["map"]`` n
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -122,7 +122,7 @@ class WorldRewards:
 
 @dataclass
 class _MapWorld:
-    """What every world on one map shares: its collision model, guidance field, scenarios and reward."""
+    """What every world on one map shares: its collision model, guidance field and scenarios."""
 
     name: str
     grid: OccupancyGrid
@@ -130,7 +130,6 @@ class _MapWorld:
     geodesic: GeodesicDistance
     scenarios: list[Scenario | CrossingScenario]
     reference: bool
-    reward_fn: RewardFn | None
 
 
 class MapMixVecEnv(VecEnv):
@@ -143,9 +142,8 @@ class MapMixVecEnv(VecEnv):
         self.mix, self.num_worlds, self.guidance = mix, num_worlds, bool(guidance)
         self.config = config  # its absorbing_goal: a robot parked at its goal, or kept controlled (SimConfig)
         self.rewards = rewards or WorldRewards()
-        self._make_reward: Callable[[CollisionModel, SimConfig], RewardFn] | None = (
-            swapped_reward_factory(self.rewards.reward, self.rewards.reward_checkpoint)
-            if self.rewards.reward != "hand" else None)
+        make_reward = (swapped_reward_factory(self.rewards.reward, self.rewards.reward_checkpoint)
+                       if self.rewards.reward != "hand" else None)
         self.first_world = int(first_world)
         self._seed = int(seed)
         self._maps: dict[int, _MapWorld] = {}
@@ -163,6 +161,8 @@ class MapMixVecEnv(VecEnv):
         self._potential = np.zeros(n)  # D(s) of each slot's position, the shaping term's last potential
         # the simulator's own limit is only an upper bound: each world's is applied here
         self.sim = TwoRobotSim(map_grid(REFERENCE), replace(self.config, max_steps=10**9), num_envs=num_worlds)
+        # one reward function over the simulator's stacked maps: every world priced on its own map in one call
+        self._atlas_reward: RewardFn | None = make_reward(self.sim.atlas, self.config) if make_reward else None
         self.geodesics = SlotGeodesics(n)
         for w in range(num_worlds):
             self._draw_map(w, reset=False)
@@ -186,8 +186,7 @@ class MapMixVecEnv(VecEnv):
             model = CollisionModel(grid, cfg.robot_size, cfg.margin)
             world = _MapWorld(name=grid.name, grid=grid, model=model, geodesic=guidance_distance(model),
                               scenarios=[resolve_scenario(s, model, spec) for s in ("swap", "follow")],
-                              reference=reference,
-                              reward_fn=self._make_reward(model, cfg) if self._make_reward is not None else None)
+                              reference=reference)
             # keep the maps in use and a few more (each holds its guidance field, tens of MB on large maps)
             in_use = set(self.map_of.tolist())
             idle = [k for k in self._maps if k not in in_use]  # oldest first
@@ -259,7 +258,7 @@ class MapMixVecEnv(VecEnv):
         self._refused += out.collisions.reshape(-1) != 0
         positions = sim.positions.copy()
         at_goal = np.linalg.norm(positions - goals, axis=-1) <= self.config.goal_tolerance
-        rewards = self._swapped_rewards(prev, positions, goals) if self._make_reward is not None else env_rewards
+        rewards = self._swapped_rewards(prev, positions, goals) if self._atlas_reward is not None else env_rewards
         shaping = np.zeros(n)
         if self.rewards.shaping:
             potential = self.geodesics.distance(positions.reshape(-1, 2))
@@ -292,9 +291,9 @@ class MapMixVecEnv(VecEnv):
         return self._observe(), rewards, np.repeat(done_world, 2), infos
 
     def _swapped_rewards(self, prev: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        """The swapped-in reward of every slot: each world's function on its own map (module docstring)."""
-        r = np.concatenate([self._maps[int(m)].reward_fn(prev[w:w + 1], positions[w:w + 1], goals[w:w + 1]).reshape(-1)
-                            for w, m in enumerate(self.map_of)])
+        """The swapped-in reward of every slot, each world's on its own map, in one call over the simulator's
+        stacked maps (module docstring)."""
+        r = self._atlas_reward(prev, positions, goals, self.sim.map_of).reshape(-1)
         return arrival_and_time_terms(r, prev, positions, goals, self.config.goal_tolerance, self.rewards.goal_bonus,
                                       self.rewards.time_penalty)
 

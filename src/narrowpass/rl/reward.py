@@ -46,6 +46,7 @@ from narrowpass.irl.checkpoint import load_reward
 from narrowpass.irl.loss import step_rewards
 from narrowpass.rl.config import SWAPPED_REWARDS
 from narrowpass.rl.vec_env import StepReturn, VecEnv, VecEnvWrapper
+from narrowpass.world.atlas import MapAtlas
 from narrowpass.world.geodesic import GeodesicDistance
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.sim import SimConfig
@@ -55,8 +56,9 @@ if TYPE_CHECKING:
 
     from narrowpass.demos.dataset import Episode
 
-RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-"""``reward_fn(previous_positions, positions, goals) -> (W, 2)`` per-robot rewards of ``W`` world steps."""
+RewardFn = Callable[..., np.ndarray]
+"""``reward_fn(previous_positions, positions, goals) -> (W, 2)`` per-robot rewards of ``W`` world steps; a
+function made on a :class:`~narrowpass.world.atlas.MapAtlas` also takes ``map_of``, each world's slot ``(W,)``."""
 
 
 class LearnedReward:
@@ -67,29 +69,33 @@ class LearnedReward:
     have arrived, so an episode's return is exactly the IRL return ``R_theta`` of its trajectory.
     """
 
-    def __init__(self, net: torch.nn.Module, model: CollisionModel, config: SimConfig, safety_radius: float) -> None:
+    def __init__(self, net: torch.nn.Module, model: CollisionModel | MapAtlas, config: SimConfig,
+                 safety_radius: float) -> None:
         self.net, self.model, self.config, self.safety_radius = net, model, config, safety_radius
 
-    def __call__(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        return step_rewards(self.net, self.model, self.config, self.safety_radius, previous, positions, goals)
+    def __call__(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
+                 map_of: np.ndarray | None = None) -> np.ndarray:
+        return step_rewards(self.net, self.model, self.config, self.safety_radius, previous, positions, goals, map_of)
 
 
 class TrueCostReward:
     """``-c*`` per robot and step (the expert's known cost), for the 'PPO on the true cost' baseline."""
 
-    def __init__(self, cost: ExpertCost, model: CollisionModel) -> None:
+    def __init__(self, cost: ExpertCost, model: CollisionModel | MapAtlas) -> None:
         self.cost, self.model = cost, model
 
-    def __call__(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    def __call__(self, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
+                 map_of: np.ndarray | None = None) -> np.ndarray:
         w = len(positions)
-        traj = np.stack([previous.reshape(w, 4), positions.reshape(w, 4)], axis=1)
         length = np.linalg.norm(positions - previous, axis=-1)
-        return -(length + self.cost.per_robot_state_costs(self.model, traj[:, 1]))
+        return -(length + self.cost.per_robot_state_costs(self.model, positions.reshape(w, 4), map_of))
 
 
-def swapped_reward_factory(reward: str, reward_checkpoint: str | Path = "") -> Callable[[CollisionModel, SimConfig], RewardFn]:
+def swapped_reward_factory(reward: str,
+                           reward_checkpoint: str | Path = "") -> Callable[[CollisionModel | MapAtlas, SimConfig], RewardFn]:
     """``make(model, sim_config)``: the per-robot reward function that replaces the simulator's in a
-    world with collision model ``model``, for ``reward="true"`` (:class:`TrueCostReward`) or
+    world with collision model ``model`` (or in worlds on the slots of a :class:`~narrowpass.world.atlas.MapAtlas`,
+    the function then taking each world's ``map_of``), for ``reward="true"`` (:class:`TrueCostReward`) or
     ``"learned"`` (:class:`LearnedReward` of the IRL network at ``reward_checkpoint``, loaded once
     here, so that every world of a mix of maps shares it)."""
     if reward == "true":

@@ -17,6 +17,11 @@ step, render and valid-action kernels index with each world's slot (``map_of[k]`
     ceil(view_size / 2 / res) + 2`` rings of 255 (outside the map is obstacle), in
     ``[m, :hp_m, :wp_m]`` with ``(hp_m, wp_m) = padded_shapes[m]``; the rest is 255.
 
+``nearest``  ``int64 (M, 2, Hmax + 2, Wmax + 2)`` (filled for a slot the first time :meth:`clearance` needs it)
+    Each slot's :class:`~narrowpass.world.geometry.CollisionModel`'s nearest-occupied-cell indices (its
+    map padded by one occupied ring), so that :meth:`clearance` of worlds on many maps is one compiled
+    call that gives each point exactly its own map's ``CollisionModel.clearance``.
+
 The arrays are replaced (grown) when a map needs more room: read them from the atlas at each call.
 
 Slots
@@ -85,6 +90,8 @@ class MapAtlas:
         self.padded = np.full((0, 1, 1), 255, dtype=np.uint8)
         self.padded_shapes = np.zeros((0, 2), dtype=np.int64)
         self.pads = np.zeros(0, dtype=np.int64)
+        self.nearest = np.zeros((0, 2, 1, 1), dtype=np.int64)
+        self._has_nearest = np.zeros(0, dtype=bool)
 
     @property
     def num_slots(self) -> int:
@@ -156,6 +163,8 @@ class MapAtlas:
             self.half_cells = _grown(self.half_cells, (capacity,), 0.0)
             self.padded_shapes = _grown(self.padded_shapes, (capacity, 2), 0)
             self.pads = _grown(self.pads, (capacity,), 0)
+            self._has_nearest = _grown(self._has_nearest, (capacity,), False)
+            self.nearest = _grown(self.nearest, (capacity, *self.nearest.shape[1:]), 0)
             self.occupied = _grown(self.occupied, (capacity, *self.occupied.shape[1:]), 1)
             self.padded = _grown(self.padded, (capacity, *self.padded.shape[1:]), 255)
         return m
@@ -180,7 +189,72 @@ class MapAtlas:
             self.padded[m, pad:pad + rows, pad:pad + cols] = np.where(grid.occupied, 255, 0)
             self.pads[m] = pad
             self.padded_shapes[m] = hp, wp
+        self._has_nearest[m] = False
         self.grids[m], self.models[m], self._fingerprints[m] = grid, model, grid.fingerprint()
+
+    # --- clearance ----------------------------------------------------------------------------
+    def clearance(self, xy: np.ndarray, map_of: np.ndarray) -> np.ndarray:
+        """``float64 (N,)``: each point's :meth:`~narrowpass.world.geometry.CollisionModel.clearance` on its
+        slot ``map_of[n]``'s map (``xy (N, 2)`` in metres, ``map_of`` ``(N,)``), in one compiled call; equal
+        to the slot's own model's (tested)."""
+        xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+        slots = np.ascontiguousarray(map_of, dtype=np.int64).reshape(-1)
+        if slots.shape != (len(xy),) or (len(slots) and not (0 <= slots.min() and slots.max() < self.num_slots)):
+            raise ValueError(f"map_of must hold one slot of the atlas's {self.num_slots} per point ({len(xy)}), "
+                             f"got {np.asarray(map_of).tolist()!r}")
+        for m in np.unique(slots):
+            if not self._has_nearest[m]:
+                self._write_nearest(int(m))
+        out = np.empty(len(xy))
+        _clearance_kernel(self.nearest, self.shapes, self.origins, self.resolutions, slots, xy, out)
+        return out
+
+    def _write_nearest(self, m: int) -> None:
+        idx = self.models[m]._nearest_occupied  # (2, rows + 2, cols + 2)
+        self.nearest = _grown(self.nearest, (len(self.nearest), 2, max(self.nearest.shape[2], idx.shape[1]),
+                                             max(self.nearest.shape[3], idx.shape[2])), 0)
+        self.nearest[m, :, :idx.shape[1], :idx.shape[2]] = idx
+        self._has_nearest[m] = True
+
+
+@numba.njit(cache=True)
+def _clearance_kernel(nearest: np.ndarray, shapes: np.ndarray, origins: np.ndarray, resolutions: np.ndarray,
+                      map_of: np.ndarray, xy: np.ndarray, out: np.ndarray) -> None:
+    """:meth:`MapAtlas.clearance`, point by point: the arithmetic of ``CollisionModel.clearance``."""
+    for n in range(xy.shape[0]):
+        m = map_of[n]
+        rows, cols = shapes[m, 0], shapes[m, 1]
+        hp, wp = rows + 2, cols + 2
+        res = resolutions[m]
+        ux = (xy[n, 0] - origins[m, 0]) / res + 1.0
+        uy = (xy[n, 1] - origins[m, 1]) / res + 1.0
+        ci = min(max(int(np.floor(uy)), 0), hp - 1)
+        cj = min(max(int(np.floor(ux)), 0), wp - 1)
+        best = np.inf
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                ni = min(max(ci + di, 0), hp - 1)
+                nj = min(max(cj + dj, 0), wp - 1)
+                oi = nearest[m, 0, ni, nj]
+                oj = nearest[m, 1, ni, nj]
+                gx = max(max(oj - ux, ux - (oj + 1)), 0.0)
+                gy = max(max(oi - uy, uy - (oi + 1)), 0.0)
+                best = min(best, np.hypot(gx, gy))
+        edge = min(min(ux - 1, cols + 1 - ux), min(uy - 1, rows + 1 - uy))
+        out[n] = min(best, max(edge, 0.0)) * res
+
+
+def point_clearance(model: CollisionModel | MapAtlas, xy: np.ndarray, map_of: np.ndarray | None = None) -> np.ndarray:
+    """``(N,)``: the clearance of points ``xy (N, 2)`` on ``model``'s map, or with ``model`` a :class:`MapAtlas`
+    each on its slot ``map_of[n]``: the one call the IRL features and the expert's cost make for worlds on
+    one map or on many."""
+    if isinstance(model, MapAtlas):
+        if map_of is None:
+            raise ValueError("clearance on a MapAtlas needs map_of, each point's slot (N,)")
+        return model.clearance(xy, map_of)
+    if map_of is not None:
+        raise ValueError("map_of selects slots of a MapAtlas; a CollisionModel has one map")
+    return model.clearance(xy)
 
 
 def _grown(a: np.ndarray, shape: tuple[int, ...], fill: float) -> np.ndarray:
