@@ -139,6 +139,11 @@ def test_cli_irl_eval(tmp_path, capsys):
     capsys.readouterr()
     assert main(["irl-eval", "--demos", str(fresh), "--all-problems", "--rewards", str(r)]) == 0
     assert "2 held-out problems (all) x" in capsys.readouterr().out
+    # a map whose crossings outlast the reward's horizon: a readable refusal, and --horizon to fit them
+    assert main(["irl-eval", "--demos", str(fresh), "--all-problems", "--rewards", str(r), "--horizon", "50"]) == 1
+    assert "--horizon: episode 0: its demonstration has" in capsys.readouterr().err
+    assert main(["irl-eval", "--demos", str(fresh), "--all-problems", "--rewards", str(r), "--horizon", "400"]) == 0
+    assert "2 held-out problems (all) x" in capsys.readouterr().out
     assert main(["irl-eval", "--demos", str(demos), "--all-problems", "--rewards", str(r)]) == 1
     assert "a dataset the rewards were trained on" in capsys.readouterr().err
 

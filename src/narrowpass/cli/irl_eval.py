@@ -62,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
         ck = load_checkpoint(path)
         labels[path] = f"{shown} ({ck['meta'].get('algo', estimator_label(ck['config']))})"
     # held-out samples as drawn: a reward fitted to tilted (resampled) draws is judged on the draws
-    problems = build_problems(ds, replace(config, proposal_tilt=0.0), test_ids, workers=workers, cache=args.sample_cache)
+    config = replace(config, proposal_tilt=0.0, horizon=table.horizon or config.horizon)
+    problems = build_problems(ds, config, test_ids, workers=workers, cache=args.sample_cache)
     rewards: dict[str, object] = {label: load_reward(path)[0] for path, label in labels.items()}
     torch.manual_seed(table.seed)
     rewards["random network"] = reward_network(NUM_FEATURES, config.hidden, config.architecture).eval()
@@ -73,6 +74,6 @@ def run(args: argparse.Namespace) -> int:
                            beta=expert.beta, estimator=config.estimator, choice_sets=random_choice_sets(config))
     print(f"{len(test_ids)} held-out problems{' (all)' if table.all_problems else ''} x {config.samples_per_problem} "
           f"proposal samples of {table.demos}; "
-          f"log-likelihood under the first checkpoint's model ({estimator_label(config)})")
+          f"log-likelihood under the first checkpoint's model ({estimator_label(first['config'])})")
     print(format_rows(rows))
     return 0

@@ -139,8 +139,11 @@ class ValidationConfig:
     all_problems: bool = option(False, "evaluate on every problem of --demos, a dataset none of the rewards was "
                                        "trained on")
     seed: int = option(0, "seed of the random network and the tests", parse=parse_seed)
+    horizon: int = option(0, "steps every trajectory is padded to (0: the first reward's own horizon); crossings of "
+                             "a larger map than the rewards were trained on may need more", metavar="STEPS")
 
     def __post_init__(self) -> None:
+        check_number("horizon", self.horizon, nonnegative=True, integer=True)
         if not self.rewards:
             raise ConfigError("rewards", "give at least one reward checkpoint")
         seen: set[Path] = set()

@@ -188,6 +188,9 @@ def _problem_samples(job: tuple[OccupancyGrid, SimConfig, dict, Episode, IRLConf
     grid, cfg, expert_dict, ep, config, e = job
     rng = np.random.default_rng([config.seed, ep.problem_index])
     problem = PlanningProblem(grid, ep.starts, ep.goals, robot_size=cfg.robot_size, margin=cfg.margin)
+    if len(ep.positions) > config.horizon + 1:
+        raise ConfigError("horizon", f"episode {e}: its demonstration has {len(ep.positions) - 1} steps, more than the "
+                                     f"horizon of {config.horizon}; a longer horizon fits it")
     demo = pad_absorbing(ep.positions, config.horizon)
     no_rollouts = (np.zeros((0, config.horizon + 1, 2, 2)), np.zeros(0))
     if config.proposal == "planner":
@@ -252,7 +255,7 @@ def planner_samples(problem: PlanningProblem, grid: OccupancyGrid, cfg: SimConfi
         if len(out) == config.samples_per_problem:
             return np.stack(out)
     raise ConfigError("dataset", f"episode {episode}: {len(out)} of {config.samples_per_problem} planner samples fit "
-                                 f"the horizon of {config.horizon} steps")
+                                 f"the horizon of {config.horizon} steps (a longer horizon fits more)")
 
 
 def problem_features(model: CollisionModel, sim_config: SimConfig, positions: np.ndarray, goals: np.ndarray,
