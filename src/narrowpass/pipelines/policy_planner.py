@@ -150,9 +150,10 @@ class PolicyPlanner(Planner):
                 guided_goal[0, :, 3:] = geodesic.guide(sim.positions[0], sim.goals[0])
                 inputs = guided_goal
             action = self.masked.velocities[self.masked(views, inputs, own, rng)] * cfg.vmax
-            acting = sim.active[0].copy()  # the override may unpark a robot: its mask above is a parked one's
+            # the override may unpark a robot: its mask above is a parked one's
+            acting = sim.active[0].copy() if self.driven is not None else None
             action = self._override(sim, action)  # the loop's one hook: the policy's action here
-            if self.driven is not None:
+            if acting is not None:
                 self.driven.add(views[0], inputs[0], own[0], action[0] / cfg.vmax, self._driven_robots() & acting,
                                 self.masked.actions)
             out = sim.step(action)

@@ -43,7 +43,7 @@ import numpy as np
 
 from narrowpass.core.errors import ConfigError, check_number
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.world.geometry import H2H_EPS, CollisionModel
+from narrowpass.world.geometry import H2H_EPS, CollisionModel, clearance_kernel
 
 
 @numba.njit(cache=True, inline="always")
@@ -206,7 +206,7 @@ class MapAtlas:
             if not self._has_nearest[m]:
                 self._write_nearest(int(m))
         out = np.empty(len(xy))
-        _clearance_kernel(self.nearest, self.shapes, self.origins, self.resolutions, slots, xy, out)
+        clearance_kernel(self.nearest, self.shapes, self.origins, self.resolutions, slots, xy, out)
         return out
 
     def _write_nearest(self, m: int) -> None:
@@ -215,33 +215,6 @@ class MapAtlas:
                                              max(self.nearest.shape[3], idx.shape[2])), 0)
         self.nearest[m, :, :idx.shape[1], :idx.shape[2]] = idx
         self._has_nearest[m] = True
-
-
-@numba.njit(cache=True)
-def _clearance_kernel(nearest: np.ndarray, shapes: np.ndarray, origins: np.ndarray, resolutions: np.ndarray,
-                      map_of: np.ndarray, xy: np.ndarray, out: np.ndarray) -> None:
-    """:meth:`MapAtlas.clearance`, point by point: the arithmetic of ``CollisionModel.clearance``."""
-    for n in range(xy.shape[0]):
-        m = map_of[n]
-        rows, cols = shapes[m, 0], shapes[m, 1]
-        hp, wp = rows + 2, cols + 2
-        res = resolutions[m]
-        ux = (xy[n, 0] - origins[m, 0]) / res + 1.0
-        uy = (xy[n, 1] - origins[m, 1]) / res + 1.0
-        ci = min(max(int(np.floor(uy)), 0), hp - 1)
-        cj = min(max(int(np.floor(ux)), 0), wp - 1)
-        best = np.inf
-        for di in range(-1, 2):
-            for dj in range(-1, 2):
-                ni = min(max(ci + di, 0), hp - 1)
-                nj = min(max(cj + dj, 0), wp - 1)
-                oi = nearest[m, 0, ni, nj]
-                oj = nearest[m, 1, ni, nj]
-                gx = max(max(oj - ux, ux - (oj + 1)), 0.0)
-                gy = max(max(oi - uy, uy - (oi + 1)), 0.0)
-                best = min(best, np.hypot(gx, gy))
-        edge = min(min(ux - 1, cols + 1 - ux), min(uy - 1, rows + 1 - uy))
-        out[n] = min(best, max(edge, 0.0)) * res
 
 
 def point_clearance(model: CollisionModel | MapAtlas, xy: np.ndarray, map_of: np.ndarray | None = None) -> np.ndarray:

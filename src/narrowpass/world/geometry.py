@@ -388,26 +388,41 @@ class CollisionModel:
         Euclidean distance transform: for the cell containing the point and its 8 neighbours, the
         transform gives the occupied cell nearest to that cell's centre, and the exact point-to-cell
         distance is taken over those 9 candidates. The result is never below the true distance
-        and exceeds it by at most a small fraction of a cell (measured in the tests).
+        and exceeds it by at most a small fraction of a cell (measured in the tests). One compiled
+        call (:func:`clearance_kernel`, which :meth:`narrowpass.world.atlas.MapAtlas.clearance` shares).
         """
         xy = _as_points(xy)
-        idx = self._nearest_occupied
-        hp, wp = idx.shape[1:]
-        u = (xy - self._origin) / self._res + 1.0  # padded cell units
-        ci = np.clip(np.floor(u[:, 1]).astype(np.int64), 0, hp - 1)
-        cj = np.clip(np.floor(u[:, 0]).astype(np.int64), 0, wp - 1)
-        best = np.full(xy.shape[0], np.inf)
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                ni = np.clip(ci + di, 0, hp - 1)
-                nj = np.clip(cj + dj, 0, wp - 1)
-                oi = idx[0, ni, nj]
-                oj = idx[1, ni, nj]
-                gx = np.maximum(np.maximum(oj - u[:, 0], u[:, 0] - (oj + 1)), 0.0)
-                gy = np.maximum(np.maximum(oi - u[:, 1], u[:, 1] - (oi + 1)), 0.0)
-                best = np.minimum(best, np.hypot(gx, gy))
-        # The padding ring stands for the outside at distance one cell; the true outside is the map edge.
-        rows, cols = self.grid.shape
-        edge = np.minimum.reduce([u[:, 0] - 1, cols + 1 - u[:, 0], u[:, 1] - 1, rows + 1 - u[:, 1]])
-        best = np.minimum(best, np.maximum(edge, 0.0))
-        return best * self._res
+        out = np.empty(len(xy))
+        clearance_kernel(self._nearest_occupied[None], np.array([self.grid.shape], dtype=np.int64), self._origin[None],
+                         np.array([self._res]), np.zeros(len(xy), dtype=np.int64), xy, out)
+        return out
+
+
+@numba.njit(cache=True)
+def clearance_kernel(nearest: np.ndarray, shapes: np.ndarray, origins: np.ndarray, resolutions: np.ndarray,
+                     map_of: np.ndarray, xy: np.ndarray, out: np.ndarray) -> None:
+    """:meth:`CollisionModel.clearance` of points ``xy (N, 2)`` into ``out (N,)``, point ``n`` on map
+    ``map_of[n]`` of stacked maps: ``nearest (M, 2, >= rows + 2, >= cols + 2)`` each map's
+    ``_nearest_occupied``, ``shapes (M, 2)`` its ``(rows, cols)``, ``origins (M, 2)``, ``resolutions (M,)``."""
+    for n in range(xy.shape[0]):
+        m = map_of[n]
+        rows, cols = shapes[m, 0], shapes[m, 1]
+        hp, wp = rows + 2, cols + 2
+        res = resolutions[m]
+        ux = (xy[n, 0] - origins[m, 0]) / res + 1.0  # padded cell units
+        uy = (xy[n, 1] - origins[m, 1]) / res + 1.0
+        ci = min(max(int(np.floor(uy)), 0), hp - 1)
+        cj = min(max(int(np.floor(ux)), 0), wp - 1)
+        best = np.inf
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                ni = min(max(ci + di, 0), hp - 1)
+                nj = min(max(cj + dj, 0), wp - 1)
+                oi = nearest[m, 0, ni, nj]
+                oj = nearest[m, 1, ni, nj]
+                gx = max(max(oj - ux, ux - (oj + 1)), 0.0)
+                gy = max(max(oi - uy, uy - (oi + 1)), 0.0)
+                best = min(best, np.hypot(gx, gy))
+        # the padding ring stands for the outside at distance one cell; the true outside is the map edge
+        edge = min(min(ux - 1, cols + 1 - ux), min(uy - 1, rows + 1 - uy))
+        out[n] = min(best, max(edge, 0.0)) * res
