@@ -8,10 +8,13 @@ families and the reference map, taken in turn):
 
 * **one call** over the simulator's stacked maps (:class:`~narrowpass.world.atlas.MapAtlas`, its
   ``clearance`` one compiled call; what ``MapMixVecEnv`` does since issue 32),
-* **per world**: one call per world on its own collision model, as ``MapMixVecEnv`` did before,
+* **per world**: one call per world on its own collision model (how ``MapMixVecEnv`` priced its worlds
+  before issue 32),
 
 for the learned reward (an additive reward network with 32 hidden units, the IRL default, random
-weights: its time does not depend on them) and the true cost, and the features alone.
+weights: its time does not depend on them) and the true cost, and the features alone; then the whole
+``MapMixVecEnv`` step of ``--worlds`` worlds across the five families (25 px views, geodesic shaping 1,
+the valid-action masks, random actions) with the hand reward and with the true cost.
 
 Usage: ``.venv/bin/python benchmarks/learned_reward.py [--worlds 32] [--seconds 1] [--check]``
 ``--check`` exits non-zero unless the learned reward in one call takes at most 0.1 ms per world-step
@@ -117,6 +120,22 @@ def main() -> int:
         a, b = best_of_three(batched, args.seconds) * 1e3 / w, best_of_three(looped, args.seconds) * 1e3 / w
         one_call[name] = a
         print(f"{name:<20}{a:>12.4f}{b:>12.4f}{b / a:>9.1f}x")
+    from narrowpass.rl.config import MapMix
+    from narrowpass.rl.map_mix import MapMixVecEnv, WorldRewards
+    from narrowpass.world.actions import ActionSet
+
+    acts = ActionSet()
+    for reward in ("hand", "true"):
+        env = MapMixVecEnv(MapMix(families=tuple(MAP_FAMILIES)), SimConfig(view_pixels=25), w, seed=0,
+                           rewards=WorldRewards(reward=reward, shaping=1.0))
+        env.reset()
+        draw = np.random.default_rng(0)
+
+        def env_step() -> None:
+            env.action_masks(acts)
+            env.step(acts.velocities[draw.integers(acts.size, size=2 * w)])
+
+        print(f"MapMixVecEnv step of {w} worlds, {reward} reward: {best_of_three(env_step, args.seconds) * 1e3:.2f} ms")
     if args.check and one_call["learned reward"] > TARGET_MS:
         print(f"FAIL: the learned reward takes {one_call['learned reward']:.4f} ms per world-step, target {TARGET_MS}")
         return 1
