@@ -131,7 +131,7 @@ def main() -> int:
         env.reset()
         draw = np.random.default_rng(0)
 
-        def env_step() -> None:
+        def env_step(env: MapMixVecEnv = env, draw: np.random.Generator = draw) -> None:
             env.action_masks(acts)
             env.step(acts.velocities[draw.integers(acts.size, size=2 * w)])
 
