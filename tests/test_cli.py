@@ -536,7 +536,7 @@ def test_bad_values_found_by_trying_every_command(tmp_path, capsys):
              (["demos", "--chunk", "0", "--out", str(tmp_path / "x.h5")], "--chunk: must be a positive integer"),
              (["demos", "--w-clearance", "-1", "--out", str(tmp_path / "x.h5")], "--w-clearance: must be a non-negative"),
              (["demos", "--map", str(folder), "--out", str(tmp_path / "x.h5")], "is a folder, not a map file"),
-             (["irl", "--demos", str(folder)], "is a folder, not a dataset file")]
+             (["irl", "--demos", str(folder)], "holds no dataset (.h5 file)")]
     for argv, words in cases:
         assert main(argv) == 1, argv
         _one_error_line(capsys.readouterr().err, words)

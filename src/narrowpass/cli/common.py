@@ -4,7 +4,8 @@ policy planner's options, and :func:`run_command` (``narrowpass.cli.main``).
 
 A subcommand is a module of this package with ``DESCRIPTION``, ``CONFIGS`` (the configs whose
 options it generates, :mod:`narrowpass.core.options`), ``OUTPUTS`` (``{dest: FOLDER, a suffix
-tuple, or None for any file}``, checked writable before the work), ``add_arguments(parser)`` and
+tuple, or None for any file}``, or a function of the parsed arguments that returns it; checked
+writable before the work), ``add_arguments(parser)`` and
 ``run(args) -> int``; optionally ``extras(args)`` (the optional dependencies this command line
 needs) and ``RESUME`` or ``resume_hint(args)`` (what to tell a user who pressed Ctrl-C).
 """
@@ -166,7 +167,7 @@ def run_command(commands: Mapping[str, Command], argv: list[str] | None = None) 
         try:
             for what, extra, needed in getattr(module, "extras", lambda _: [])(args):
                 require(what, extra, *needed)
-            check_outputs(args, module.OUTPUTS)
+            check_outputs(args, module.OUTPUTS(args) if callable(module.OUTPUTS) else module.OUTPUTS)
             return int(module.run(args))
         except ConfigError as exc:
             print(f"{name}: error: {in_option_terms(exc, option_flags(module, subparsers[chosen]))}", file=sys.stderr)

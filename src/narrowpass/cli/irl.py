@@ -1,5 +1,5 @@
 """``narrowpass irl``: a reward learned from demonstrations by MaxEnt deep IRL
-(:func:`narrowpass.irl.maxent.train`) on a split of the dataset's problems
+(:func:`narrowpass.irl.maxent.train`) on a split of the datasets' problems, pooled over their maps
 (:func:`narrowpass.irl.config.split_problems`), checkpointed and resumed in ``--out``."""
 
 from __future__ import annotations
@@ -12,9 +12,11 @@ import numpy as np
 import torch
 
 from narrowpass.cli.common import FOLDER
+from narrowpass.core.errors import ConfigError
 from narrowpass.core.options import add_options, build
 from narrowpass.core.parallel import ParallelConfig
-from narrowpass.demos import load_dataset
+from narrowpass.demos import load_collection
+from narrowpass.demos.dataset import check_one_expert, dataset_identity
 from narrowpass.envs.render import FIGURE_SUFFIXES, save_figure
 from narrowpass.experts.expert import ExpertConfig
 from narrowpass.irl.checkpoint import load_checkpoint
@@ -23,7 +25,7 @@ from narrowpass.irl.loss import trajectory_reward
 from narrowpass.irl.maxent import resumable_checkpoint, train
 from narrowpass.irl.metrics import spearman, true_returns
 from narrowpass.irl.plots import plot_additive_terms, plot_reward
-from narrowpass.irl.samples import build_problems
+from narrowpass.irl.samples import build_problem_sets, concat_problems, dataset_parts
 from narrowpass.world.geometry import CollisionModel
 
 DESCRIPTION = ("Fit the per-robot reward network g(f) by maximum-entropy IRL, with the partition function estimated per "
@@ -50,23 +52,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     data = build(DataSplit, args)
     workers = build(ParallelConfig, args).workers
-    ds = load_dataset(data.demos, load_observations=False)
-    expert = ExpertConfig.from_dict(ds.expert)
+    collection = load_collection(data.demos)
+    files, datasets = [f for f, _ in collection], [ds for _, ds in collection]
+    check_one_expert(collection)
+    file_of = {id(ds): f for f, ds in collection}
+    expert = ExpertConfig.from_dict(datasets[0].expert)
     config = build(IRLConfig, args, choice_candidates=args.choice_candidates or int(expert.candidates))
-    split = split_problems(len(ds), data)
-    meta = {"demos": str(data.demos), "train": split.train, "validation": split.validation, "test": split.test}
+    split = split_problems(sum(len(ds) for ds in datasets), data)
+    meta = {"demos": [str(f.resolve()) for f in files], "datasets": [dataset_identity(ds) for ds in datasets],
+            "train": split.train, "validation": split.validation, "test": split.test}
     resumable_checkpoint(args.out, config, meta)  # an --out that cannot be resumed is refused before the samples
     t0 = time.perf_counter()
-
-    def samples(ids: list[int]) -> object:
-        return build_problems(ds, config, ids, workers=workers, cache=args.sample_cache) if ids else None
-
-    problems, held_out, validation = samples(split.train), samples(split.test), samples(split.validation)
+    names = ("training", "held-out", "validation")
+    parts = {name: dataset_parts(datasets, ids) for name, ids in zip(names, (split.train, split.test, split.validation))}
+    dropped: list[tuple[int, int, str]] | None = [] if data.drop_unfit else None
+    flat = [p for name in names for p in parts[name]]
+    built = build_problem_sets(flat, config, workers=workers, cache=args.sample_cache, dropped=dropped)
+    if dropped:
+        meta["dropped"] = [[str(file_of[id(flat[k][0])]), e, why] for k, e, why in dropped]
+        print(f"dropped      {len(dropped)} problems that do not fit the horizon of {config.horizon} steps, e.g. "
+              f"{meta['dropped'][0][0]} episode {dropped[0][1]}: {dropped[0][2]}")
+    sets: dict[str, list] = {}
+    for name in names:
+        sets[name], built = built[:len(parts[name])], built[len(parts[name]):]
+    problems, held_out, validation = (concat_problems(sets[name]) if sum(map(len, sets[name])) else None for name in names)
+    if problems is None:
+        raise ConfigError("horizon", f"no training problem fits the horizon of {config.horizon} steps")
     t_build = time.perf_counter() - t0
     result = train(problems, config, args.out, validation=validation, meta=meta)
     last = result.history[-1]
     secs = np.median([h["seconds"] for h in result.history])
-    print(f"reward       {args.out} ({config.estimator} estimator, {len(split.train)} training problems x "
+    maps = f" on {len(datasets)} maps" if len(datasets) > 1 else ""
+    print(f"reward       {args.out} ({config.estimator} estimator, {len(split.train)} training problems{maps} x "
           f"{config.samples_per_problem} samples, {config.iterations} updates)")
     print(f"time         samples and features {t_build:.1f} s; {secs:.3f} s per update")
     print(f"final        loss {last['loss']:.3f}, effective sample size mean {last['ess_mean']:.2f}, min {last['ess_min']:.2f}")
@@ -74,15 +91,21 @@ def run(args: argparse.Namespace) -> int:
         best = load_checkpoint(args.out)["best"]
         print(f"early stop   best validation loss {best['val_loss']:.3f} after {best['iteration']} updates "
               f"({len(split.validation)} validation problems); that state is the reward")
-    model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
-    for name, ps in (("training", problems), ("held-out", held_out)):
-        if ps is not None:
-            with torch.no_grad():
-                r = trajectory_reward(result.net, torch.as_tensor(ps.sample_feats)).numpy()
-            sp = spearman(r, true_returns(ps.sample_positions, ps.goals, model, expert.cost, ds.sim_config.goal_tolerance))
+    for name in names[:2]:
+        if sum(map(len, sets[name])):
+            returns, truth = [], []
+            for (ds, _), ps in zip(parts[name], sets[name]):
+                if not len(ps):
+                    continue
+                model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
+                with torch.no_grad():
+                    returns.append(trajectory_reward(result.net, torch.as_tensor(ps.sample_feats)).numpy())
+                truth.append(true_returns(ps.sample_positions, ps.goals, model, expert.cost, ds.sim_config.goal_tolerance))
+            sp = spearman(np.concatenate(returns), np.concatenate(truth))
             print(f"{name:<12} Spearman(R, -c*) pooled {sp['pooled']:.3f}, per problem {sp['per_problem']:.3f}")
     if args.plot:
-        ep = ds.episodes[split.train[0]]
+        ds = next(ds for (ds, _), ps in zip(parts["training"], sets["training"]) if len(ps))
+        ep = ds.episodes[0]  # any problem of the map: the plot shows the reward field around one goal
         fig = plot_reward(result.net, ds.grid, ds.sim_config, ep.goals[0], ep.starts[1], expert.cost,
                           title=f"learned reward g(f) of robot 0 ({config.estimator})", safety_radius=config.safety_radius)
         save_figure(fig, args.plot)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import os
 import pickle
+import re
 import secrets
 import zipfile
 import zlib
@@ -80,6 +81,12 @@ def _fsync_dir(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def safe_file_stem(text: str) -> str:
+    """``text`` with every character but letters, digits, ``.``, ``_`` and ``-`` made ``_``: a file name
+    for a label such as a map's (``walls:12`` -> ``walls_12``)."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", text)
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes | bytearray | memoryview) -> None:

@@ -56,6 +56,8 @@ from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.world.sim import SimConfig, TwoRobotSim, sim_config_from_dict, sim_config_to_dict
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     import h5py
 
 FORMAT = "narrowpass-demos"
@@ -238,19 +240,74 @@ def load_datasets(paths: list[str | Path], load_observations: bool = True) -> De
     first = load_dataset(paths[0], load_observations)
     if len(paths) == 1:
         return first
-    episodes, skipped, scenarios = list(first.episodes), list(first.skipped), [first.scenario]
-    for path in paths[1:]:
-        ds = load_dataset(path, load_observations)
-        for what, mine, theirs in (("map", ds.grid.fingerprint(), first.grid.fingerprint()),
-                                   ("simulator configuration", ds.sim_config, first.sim_config),
-                                   ("expert", ds.expert, first.expert)):
-            if mine != theirs:
-                raise ConfigError("demos", f"{path} has another {what} than {paths[0]}; datasets are combined only "
-                                           "when they share map, simulator and expert")
-        episodes += ds.episodes
-        skipped += ds.skipped
-        scenarios.append(ds.scenario)
+    collection = [(Path(paths[0]), first)] + [(Path(p), load_dataset(p, load_observations)) for p in paths[1:]]
+    check_one_expert(collection, same_map=True, why="datasets are combined only when they share map, simulator and expert")
+    episodes = [e for _, ds in collection for e in ds.episodes]
+    skipped = [s for _, ds in collection for s in ds.skipped]
+    scenarios = [ds.scenario for _, ds in collection]
     return replace(first, scenario="+".join(dict.fromkeys(scenarios)), episodes=episodes, skipped=skipped)
+
+
+def collection_files(paths: Sequence[str | Path]) -> list[Path]:
+    """The dataset files of ``paths``, in order: a file is itself, a folder (a *collection*, e.g. one
+    dataset per map from ``narrowpass demos --map-seeds``) every ``.h5`` file under it, sorted by path.
+    A missing path, a folder without datasets, a folder with a dataset still being generated (a
+    ``.h5.parts`` folder without its ``.h5``), or a file given twice is a
+    :class:`~narrowpass.core.errors.ConfigError` naming ``demos``."""
+    if not paths:
+        raise ConfigError("demos", "no dataset given")
+    files: list[Path] = []
+    for path in map(Path, paths):
+        if path.is_dir():
+            unfinished = sorted(d for d in path.rglob("*.h5.parts") if d.is_dir() and not d.with_suffix("").exists())
+            if unfinished:
+                raise ConfigError("demos", f"{path} is an unfinished collection: {unfinished[0]} holds the finished "
+                                           "chunks of a dataset not yet merged; rerun the same `narrowpass demos` "
+                                           "command to finish it")
+            found = sorted(p for p in path.rglob("*.h5") if p.is_file() and p.parent.suffix != ".parts")
+            if not found:
+                raise ConfigError("demos", f"{path} holds no dataset (.h5 file)")
+            files += found
+        elif path.exists():
+            files.append(path)
+        else:
+            raise ConfigError("demos", f"{path}: no such dataset file or folder")
+    seen: set[Path] = set()
+    for f in files:
+        if f.resolve() in seen:
+            raise ConfigError("demos", f"{f} is given twice")
+        seen.add(f.resolve())
+    return files
+
+
+def check_one_expert(collection: Sequence[tuple[Path, DemoDataset]], same_map: bool = False,
+                     why: str = "one reward is fitted to demonstrations of one expert in one simulator") -> None:
+    """Refuse (:class:`~narrowpass.core.errors.ConfigError` naming ``demos`` and the file) datasets
+    ``(file, dataset)`` whose simulator configuration or expert (with ``same_map``, map) differ from the
+    first's; ``why`` is said with it."""
+    first_path, first = collection[0]
+    for path, ds in collection[1:]:
+        for what, mine, theirs in ((("map", ds.grid.fingerprint(), first.grid.fingerprint()),) if same_map else ()) + (
+                ("simulator configuration", ds.sim_config, first.sim_config), ("expert", ds.expert, first.expert)):
+            if mine != theirs:
+                raise ConfigError("demos", f"{path} has another {what} than {first_path}; {why}")
+
+
+def dataset_identity(ds: DemoDataset) -> list:
+    """``[map fingerprint, scenario, seed, problems]``: what a reward checkpoint records of each dataset it
+    was fitted on (a resumed fit must see the same; ``irl-eval --all-problems`` refuses its problems)."""
+    return [ds.grid.fingerprint(), ds.scenario, int(ds.seed), len(ds.episodes) + len(ds.skipped)]
+
+
+def stores_observations(path: str | Path) -> bool:
+    """Whether the dataset file ``path`` holds rendered observations (``save(store_observations=True)``)."""
+    with h5py.File(path, "r") as f:
+        return "episodes" in f and "observations" in f["episodes"]
+
+
+def load_collection(paths: Sequence[str | Path], load_observations: bool = False) -> list[tuple[Path, DemoDataset]]:
+    """``(file, dataset)`` of every dataset of ``paths`` (:func:`collection_files`), each on its own map."""
+    return [(f, load_dataset(f, load_observations)) for f in collection_files(paths)]
 
 
 def _read(path: Path, f: h5py.File, load_observations: bool) -> DemoDataset:

@@ -17,18 +17,26 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
-from narrowpass.core.errors import ConfigError, Interrupted, WorkerError, check_seed
-from narrowpass.core.fileio import atomic_write_bytes
+from narrowpass.core.errors import ConfigError, Interrupted, InvalidStateError, WorkerError, check_seed
+from narrowpass.core.fileio import atomic_write_bytes, safe_file_stem
 from narrowpass.core.options import option, parse_seed
 from narrowpass.core.parallel import make_backend
-from narrowpass.demos.dataset import DatasetError, DemoDataset, Episode, load_dataset, sim_config_from_dict, sim_config_to_dict
+from narrowpass.demos.dataset import (
+    DatasetError,
+    DemoDataset,
+    Episode,
+    load_dataset,
+    sim_config_from_dict,
+    sim_config_to_dict,
+    stores_observations,
+)
 from narrowpass.envs.world import World
 from narrowpass.experts.convert import DemonstrationError, demo_sim_config, path_to_steps
 from narrowpass.experts.expert import ExpertChoice, ExpertConfig, expert_path
@@ -83,7 +91,10 @@ def demonstrate(spec: GenerationSpec, i: int, world: World | None = None) -> Epi
     cfg = world.config
     expert = ExpertConfig.from_dict(spec.expert)
     rng = np.random.default_rng([spec.seed, i])
-    starts, goals = sample_problem(world.sim.collision_model, world.scenario, rng, cfg.goal_tolerance)
+    try:
+        starts, goals = sample_problem(world.sim.collision_model, world.scenario, rng, cfg.goal_tolerance)
+    except InvalidStateError as exc:  # e.g. no single-lane stretch for a crossing on this map
+        return i, f"no {spec.scenario} problem could be drawn: {exc}"
     problem = PlanningProblem(world.grid, starts, goals, robot_size=cfg.robot_size, margin=cfg.margin)
     step = expert.speed_fraction * cfg.step_length
     choice = expert_path(problem, expert, step, rng)
@@ -176,52 +187,167 @@ def _finished_chunks(spec: GenerationSpec, out: Path) -> tuple[Path, dict[int, D
 def generate(spec: GenerationSpec, out: str | Path, backend: str = "local", workers: int = 1,
              address: str | None = None, overwrite: bool = False, progress: bool = True) -> DemoDataset:
     """Generate (or resume generating) the dataset of ``spec`` into ``out``; returns it."""
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise ConfigError("out", f"{out} exists; pass overwrite=True (--overwrite) to replace it")
-    world = _world(spec)  # a bad map or scenario, and a bad backend, are refused before anything is written
-    runner = make_backend(backend, workers, address)
+    return generate_many([(spec, Path(out))], backend, workers, address, overwrite, progress)[0]
+
+
+def generate_many(items: list[tuple[GenerationSpec, Path]], backend: str = "local", workers: int = 1,
+                  address: str | None = None, overwrite: bool = False, progress: bool = True) -> list[DemoDataset]:
+    """Generate (or resume generating) several datasets at once, ``items`` of ``(spec, out)`` (e.g. one per
+    map, :func:`generate_collection`): the chunks of all of them are jobs of one pool, and each dataset is
+    merged into its ``out`` as soon as its last chunk is in. Returns the datasets in the order given."""
+    for _, out in items:
+        if out.exists() and not overwrite:
+            raise ConfigError("out", f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+    worlds = [_world(spec) for spec, _ in items]  # a bad map or scenario is refused before anything is written
+    runner = make_backend(backend, workers, address)  # a bad backend too
+    parts: list[Path] = []
+    done: list[dict[int, DemoDataset]] = []
     try:
-        parts, done = _finished_chunks(spec, out)
+        for spec, out in items:
+            folder, finished = _finished_chunks(spec, out)
+            parts.append(folder)
+            done.append(finished)
     except BaseException:
         runner.close()
         raise
-    todo = [c for c in range(spec.num_chunks) if c not in done]
-    bar = tqdm(total=spec.n, desc="demonstrations", unit="problem", disable=not progress,
-               initial=sum(len(d.episodes) + len(d.skipped) for d in done.values()))
-    if done and progress:
-        bar.write(f"resuming: {len(done)} of {spec.num_chunks} chunks already done in {parts}")
+    total = sum(spec.n for spec, _ in items)
+    bar = tqdm(total=total, desc="demonstrations", unit="problem", disable=not progress,
+               initial=sum(len(d.episodes) + len(d.skipped) for chunks in done for d in chunks.values()))
+    resumed = sum(len(chunks) for chunks in done)
+    if resumed and progress:
+        where = parts[0] if len(items) == 1 else f"{len(parts)} parts folders"
+        bar.write(f"resuming: {resumed} of {sum(s.num_chunks for s, _ in items)} chunks already done in {where}")
     local = backend == "local"  # local jobs write their own chunk files; Ray jobs may run elsewhere
-    jobs = [(spec.to_json(), c, str(_chunk_path(parts, c)) if local else None) for c in todo]
+    jobs = [((k, spec.to_json()), c, str(_chunk_path(parts[k], c)) if local else None)
+            for k, (spec, _) in enumerate(items) for c in range(spec.num_chunks) if c not in done[k]]
+    results: list[DemoDataset | None] = [None] * len(items)
+
+    def merge(k: int) -> None:
+        spec, out = items[k]
+        merged = _empty_dataset(spec, worlds[k])
+        for c in range(spec.num_chunks):
+            merged.episodes.extend(done[k][c].episodes)
+            merged.skipped.extend(done[k][c].skipped)
+        merged.save(out, store_observations=spec.store_observations)
+        shutil.rmtree(parts[k])
+        results[k] = merged
+
     try:
-        for c, ds in runner.imap_unordered(generate_chunk, jobs):
+        for k in range(len(items)):
+            if len(done[k]) == items[k][0].num_chunks:  # every chunk was in before this run
+                merge(k)
+        for (k, _), c, ds in runner.imap_unordered(_generate_item_chunk, jobs):
             if ds is None:
-                ds = load_dataset(_chunk_path(parts, c))
+                ds = load_dataset(_chunk_path(parts[k], c))
             else:
-                ds.save(_chunk_path(parts, c))
-            done[c] = ds
+                ds.save(_chunk_path(parts[k], c))
+            done[k][c] = ds
             bar.update(len(ds.episodes) + len(ds.skipped))
+            if len(done[k]) == items[k][0].num_chunks:
+                merge(k)
     except (KeyboardInterrupt, WorkerError) as exc:  # the workers are gone; every chunk file on disk is complete
-        chunks = _saved_chunks(parts, spec)
-        problems = sum(min(spec.n, (c + 1) * spec.chunk_size) - c * spec.chunk_size for c in chunks)
-        saved = f"{problems} of {spec.n} problems are saved ({len(chunks)} of {spec.num_chunks} chunks, in {parts})"
-        if not chunks:  # nothing to resume from: nothing is left behind
-            shutil.rmtree(parts, ignore_errors=True)
-            saved = "no chunk was finished, nothing is kept"
+        saved = _saved_summary([(spec, folder) for (spec, _), folder, res in zip(items, parts, results) if res is None])
         if isinstance(exc, WorkerError):
             raise WorkerError(f"{exc}; {saved}") from exc
         raise Interrupted(saved) from exc
     except BaseException:
-        if not _saved_chunks(parts, spec):  # a failed run that finished nothing leaves nothing behind
-            shutil.rmtree(parts, ignore_errors=True)
+        for (spec, _), folder, res in zip(items, parts, results):
+            if res is None and not _saved_chunks(folder, spec):  # a failed run that finished nothing leaves nothing
+                shutil.rmtree(folder, ignore_errors=True)
         raise
     finally:
         runner.close()
         bar.close()
-    merged = _empty_dataset(spec, world)
-    for c in range(spec.num_chunks):
-        merged.episodes.extend(done[c].episodes)
-        merged.skipped.extend(done[c].skipped)
-    merged.save(out, store_observations=spec.store_observations)
-    shutil.rmtree(parts)
-    return merged
+    return [r for r in results if r is not None]
+
+
+def collection_file(folder: Path, label: str) -> Path:
+    """The dataset of the map labelled ``label`` in a collection ``folder`` (``walls:12`` -> ``walls_12.h5``)."""
+    return folder / (safe_file_stem(label) + ".h5")
+
+
+def _same_dataset(ds: DemoDataset, spec: GenerationSpec, world: World) -> str | None:
+    """``None`` when the finished dataset ``ds`` is what ``spec`` generates, else the first field that differs."""
+    ours = _empty_dataset(spec, world)
+    for name, mine, theirs in (("map", ds.grid.fingerprint(), ours.grid.fingerprint()), ("scenario", ds.scenario, ours.scenario),
+                               ("seed", ds.seed, ours.seed), ("expert", ds.expert, ours.expert),
+                               ("sim_config", sim_config_to_dict(ds.sim_config), sim_config_to_dict(ours.sim_config)),
+                               ("n", len(ds.episodes) + len(ds.skipped), spec.n)):
+        if mine != theirs:
+            return name
+    return None
+
+
+def generate_collection(spec: GenerationSpec, maps: list[tuple[str, str, dict, int]], folder: str | Path,
+                        backend: str = "local", workers: int = 1, address: str | None = None, overwrite: bool = False,
+                        progress: bool = True) -> list[tuple[Path, DemoDataset, bool]]:
+    """A *collection*: ``spec.n`` demonstrations on each of ``maps`` (``(label, map source, map kwargs,
+    seed)``: map ``k``'s problems drawn with that seed in place of ``spec.seed``), one dataset per map in
+    ``folder`` (:func:`collection_file`), all maps' chunks on one pool (:func:`generate_many`).
+
+    Resumable as one dataset is: a restarted run keeps every finished dataset that is what it would
+    generate (another is refused, naming its file and the field, unless ``overwrite``) and every finished
+    chunk of the others. A map on which ``spec.scenario`` cannot be drawn records its problems as
+    skipped. Returns ``(file, dataset, made by this call)`` per map, in the order of ``maps``."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError("out", f"{folder} is a file; many maps write a folder of datasets, one per map")
+    if not maps:
+        raise ConfigError("map", "no map to demonstrate on")
+    paths: dict[Path, str] = {}
+    for label, *_ in maps:
+        path = collection_file(folder, label)
+        if path in paths:
+            raise ConfigError("map", f"maps {paths[path]!r} and {label!r} would both write {path}; "
+                                     "rename one of the map files")
+        paths[path] = label
+    folder.mkdir(parents=True, exist_ok=True)
+    out: dict[int, tuple[Path, DemoDataset, bool]] = {}
+    todo: list[tuple[int, GenerationSpec, Path]] = []
+    for k, (label, source, kwargs, seed) in enumerate(maps):
+        item = replace(spec, map=source, map_kwargs=dict(kwargs), seed=int(seed))
+        path = collection_file(folder, label)
+        if path.exists() and not overwrite:
+            ds = load_dataset(path, load_observations=False)
+            differs = _same_dataset(ds, item, _world(item))
+            if differs is None and item.store_observations and ds.episodes and not stores_observations(path):
+                differs = "store_observations"
+            if differs is not None:
+                raise ConfigError(differs, f"{path} was generated with another {differs}; rerun with the same "
+                                           "arguments, remove the file, or pass --overwrite")
+            out[k] = (path, ds, False)
+            shutil.rmtree(_parts_dir(path), ignore_errors=True)  # left by a run stopped between merge and clean-up
+        else:
+            todo.append((k, item, path))
+    if progress and out:
+        print(f"resuming: {len(out)} of {len(maps)} maps' datasets already done in {folder}")
+    made = generate_many([(item, path) for _, item, path in todo], backend, workers, address, overwrite,
+                         progress) if todo else []
+    for (k, _, path), ds in zip(todo, made):
+        out[k] = (path, ds, True)
+    return [out[k] for k in range(len(maps))]
+
+
+def _generate_item_chunk(job: tuple[tuple[int, str], int, str | None]) -> tuple[tuple[int, str], int, DemoDataset | None]:
+    """Job body of :func:`generate_many`: :func:`generate_chunk` of item ``k``, its ``(k, spec)`` passed back."""
+    item, c, write_to = job
+    return (item, *generate_chunk((item[1], c, write_to)))
+
+
+def _saved_summary(unfinished: list[tuple[GenerationSpec, Path]]) -> str:
+    """What an interrupted run keeps of the datasets it had not finished (their parts folders with no
+    finished chunk are removed: nothing to resume from)."""
+    problems = n = chunks = num_chunks = 0
+    kept: list[Path] = []
+    for spec, folder in unfinished:
+        saved = _saved_chunks(folder, spec)
+        n, num_chunks, chunks = n + spec.n, num_chunks + spec.num_chunks, chunks + len(saved)
+        problems += sum(min(spec.n, (c + 1) * spec.chunk_size) - c * spec.chunk_size for c in saved)
+        if saved:
+            kept.append(folder)
+        else:
+            shutil.rmtree(folder, ignore_errors=True)
+    if not kept:
+        return "no chunk was finished, nothing is kept"
+    where = kept[0] if len(kept) == 1 else f"{len(kept)} parts folders beside the datasets"
+    return f"{problems} of {n} problems are saved ({chunks} of {num_chunks} chunks, in {where})"

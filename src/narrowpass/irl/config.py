@@ -91,12 +91,18 @@ class DataSplit:
     """How ``narrowpass irl`` splits a dataset's problems (:func:`split_problems`): ``holdout`` of
     them held out for testing, ``validation`` of the others kept for early stopping."""
 
-    demos: str = option(help="dataset written by 'narrowpass demos'")
+    demos: tuple[str, ...] = option(help="datasets written by 'narrowpass demos': files, or folders of them (a "
+                                         "collection, e.g. one dataset per map), their problems pooled in that order")
     holdout: float = option(0.2, "fraction of problems held out for testing")
     validation: float = option(0.0, "fraction of the other problems kept for early stopping on their loss (0: none)")
     seed: int = option(0, "seed of the split, the samples and the network", parse=parse_seed)
+    drop_unfit: bool = option(False, "leave out the problems that do not fit --horizon (their demonstration or the "
+                                     "planner's draws for them take more steps), counted in the output and the "
+                                     "checkpoint, instead of refusing them (e.g. the longest crossings of large maps)")
 
     def __post_init__(self) -> None:
+        if not isinstance(self.drop_unfit, bool):
+            raise ConfigError("drop_unfit", f"must be True or False, got {self.drop_unfit!r}")
         for name in ("holdout", "validation"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and not isinstance(value, bool) and 0 <= value < 1):
@@ -133,16 +139,21 @@ class ValidationConfig:
     """``narrowpass irl-eval``: learned rewards judged against the expert's known cost on held-out
     problems (:mod:`narrowpass.irl.evaluate`)."""
 
-    demos: str = option(help="the dataset the rewards were trained on (its held-out split is used), or with "
-                             "--all-problems a fresh one")
+    demos: tuple[str, ...] = option(help="the datasets the rewards were trained on (their held-out split is used), "
+                                         "or with --all-problems fresh ones: files, or folders of them (a collection, "
+                                         "e.g. one dataset per map; rows per map family)")
     rewards: tuple[str, ...] = option(help="reward checkpoints written by 'narrowpass irl'")
     all_problems: bool = option(False, "evaluate on every problem of --demos, a dataset none of the rewards was "
                                        "trained on")
     seed: int = option(0, "seed of the random network and the tests", parse=parse_seed)
     horizon: int = option(0, "steps every trajectory is padded to (0: the first reward's own horizon); crossings of "
                              "a larger map than the rewards were trained on may need more", metavar="STEPS")
+    drop_unfit: bool = option(False, "leave out the problems that do not fit the horizon, counted in the output, "
+                                     "instead of refusing them")
 
     def __post_init__(self) -> None:
+        if not isinstance(self.drop_unfit, bool):
+            raise ConfigError("drop_unfit", f"must be True or False, got {self.drop_unfit!r}")
         check_number("horizon", self.horizon, nonnegative=True, integer=True)
         if not self.rewards:
             raise ConfigError("rewards", "give at least one reward checkpoint")

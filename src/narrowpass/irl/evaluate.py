@@ -6,14 +6,16 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.stats import combine_pvalues
 
+from narrowpass.core.errors import ConfigError
 from narrowpass.experts.cost import ExpertCost
 from narrowpass.irl.features import FEATURE_NAMES
 from narrowpass.irl.loss import irl_loss, loss_inputs, returns_loss, step_rewards, trajectory_reward
 from narrowpass.irl.metrics import dard_distance, epic_distance, permutation_test, spearman, true_returns
 from narrowpass.world.actions import ActionSet
 from narrowpass.world.geometry import CollisionModel
-from narrowpass.world.sim import SimConfig
+from narrowpass.world.sim import SimConfig, arrival_and_time_terms
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -112,6 +114,43 @@ def true_transition_reward(model: CollisionModel, cost: ExpertCost) -> Callable[
     return reward
 
 
+class HandReward:
+    """The simulator's hand-written reward (:class:`~narrowpass.world.sim.RewardConfig`) with the absorbing
+    goal (``SimConfig.absorbing_goal``: the reward the hand-reward PPO policies are trained on), scored
+    beside the learned ones: per robot and step, while the robot is not parked at its goal,
+    ``progress (d(s) - d(s')) - time_penalty + goal_bonus [arrived at s']``, ``d`` the straight-line
+    distance to its goal; the arrival and time terms are :func:`narrowpass.world.sim.arrival_and_time_terms`.
+    The trajectories scored are collision-free, so no collision penalty. Ranking trajectories of one
+    problem it prefers those that arrive sooner; the progress term is nearly a potential difference,
+    which EPIC and DARD cancel."""
+
+    def __init__(self, config: SimConfig) -> None:
+        if not config.absorbing_goal:
+            raise ConfigError("absorbing_goal", "the hand reward is scored as PPO is trained on it, with the robot "
+                                                "parked at its goal: pass a SimConfig with absorbing_goal=True")
+        self.config = config
+
+    def transition(self, s: np.ndarray, s_next: np.ndarray) -> np.ndarray:
+        """The reward of transitions between packed states ``(N, 4, 2)`` (both positions, both goals)."""
+        w, tol = self.config.reward, self.config.goal_tolerance
+        before, after, goals = s[:, :2], s_next[:, :2], s[:, 2:]
+        d = np.linalg.norm(before - goals, axis=-1)
+        progress = np.where(d > tol, w.progress * (d - np.linalg.norm(after - goals, axis=-1)), 0.0)
+        per_robot = arrival_and_time_terms(progress.reshape(-1), before, after, goals, tol, w.goal_bonus, w.time_penalty,
+                                           dtype=np.float64)
+        return per_robot.reshape(-1, 2).sum(axis=-1)
+
+    def returns(self, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Returns of trajectories ``positions (P, ..., T + 1, 2, 2)`` of problems with ``goals (P, 2, 2)``."""
+        positions = np.asarray(positions, dtype=np.float64)
+        goals = np.broadcast_to(np.asarray(goals, dtype=np.float64).reshape(
+            len(positions), *([1] * (positions.ndim - 3)), 2, 2), positions.shape)
+        steps = positions.shape[-3] - 1
+        s = np.concatenate([positions[..., :-1, :, :], goals[..., 1:, :, :]], axis=-2).reshape(-1, 4, 2)
+        s_next = np.concatenate([positions[..., 1:, :, :], goals[..., 1:, :, :]], axis=-2).reshape(-1, 4, 2)
+        return self.transition(s, s_next).reshape(*positions.shape[:-3], steps).sum(axis=-1)
+
+
 def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: CollisionModel, config: SimConfig,
                     cost: ExpertCost, safety_radius: float, seed: int = 0, estimator: str = "importance",
                     beta: float | None = None, choice_sets: np.ndarray | None = None) -> list[dict]:
@@ -119,7 +158,8 @@ def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: Col
     demonstration log-likelihood (``-loss`` of ``estimator``; ``choice_sets`` for the choice
     estimator), its ESS, and the permutation test. ``rewards`` maps a name to a reward network, or
     to ``None`` for the true reward, whose log-likelihood and ESS are those of ``R = -beta c*`` (the
-    expert's inverse temperature; not reported without ``beta``)."""
+    expert's inverse temperature; not reported without ``beta``), or to a :class:`HandReward` (no
+    log-likelihood: its scale is not a temperature)."""
     import torch
 
     truth = true_returns(problems.sample_positions, problems.goals, model, cost, config.goal_tolerance)
@@ -138,7 +178,13 @@ def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: Col
     out = []
     inputs = None  # the loss's packed features, built once for all networks
     for name, net in rewards.items():
-        if net is None:
+        if isinstance(net, HandReward):
+            r_samp = net.returns(problems.sample_positions, problems.goals)
+            r_demo = net.returns(problems.demo_positions, problems.goals)
+            epic = epic_distance(net.transition, true_tr, s, s_next, np.random.default_rng(seed))
+            dard = dard_distance(net.transition, true_tr, s, s_next, successors, np.random.default_rng(seed))
+            ll, ess = float("nan"), float("nan")
+        elif net is None:
             r_samp, r_demo = truth, truth_demo
             epic = epic_distance(true_tr, true_tr, s, s_next, np.random.default_rng(seed))
             dard = dard_distance(true_tr, true_tr, s, s_next, successors, np.random.default_rng(seed))
@@ -163,6 +209,35 @@ def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: Col
         stat, pval = permutation_test(r_demo, r_samp, np.random.default_rng(seed))
         out.append({"reward": name, "spearman_pooled": sp["pooled"], "spearman_per_problem": sp["per_problem"],
                     "epic": epic, "dard": dard, "heldout_loglik": ll, "ess": ess, "demo_margin": stat, "permutation_p": pval})
+    return out
+
+
+ROW_METRICS = ("spearman_pooled", "spearman_per_problem", "epic", "dard", "heldout_loglik", "ess", "demo_margin",
+               "permutation_p")
+
+
+def pooled_rows(blocks: list[tuple[int, list[dict]]]) -> list[dict]:
+    """The rows of several maps (``(problems, rows)`` per map, the same rewards in the same order) as one
+    table: every metric the mean over the maps weighted by their problems (the pooled Spearman too: the
+    mean of each map's own; a map whose figure is not finite is left out of that mean), but the
+    permutation tests' p-values combined by Fisher's method (one test of all maps); ``maps`` and
+    ``problems`` counted."""
+    weights = np.array([n for n, _ in blocks], dtype=np.float64)
+    out = []
+    for k, first in enumerate(blocks[0][1]):
+        if any(rows[k]["reward"] != first["reward"] for _, rows in blocks):
+            raise ValueError(f"row {k}: the maps' tables score other rewards ({first['reward']!r} first)")
+        row = {"reward": first["reward"], "maps": len(blocks), "problems": int(weights.sum())}
+        for m in ROW_METRICS:
+            values = np.array([rows[k][m] for _, rows in blocks], dtype=np.float64)
+            ok = np.isfinite(values)
+            if not ok.any():
+                row[m] = float("nan")
+            elif m == "permutation_p":
+                row[m] = float(combine_pvalues(values[ok], method="fisher").pvalue) if ok.sum() > 1 else float(values[ok][0])
+            else:
+                row[m] = float(np.average(values[ok], weights=weights[ok]))
+        out.append(row)
     return out
 
 

@@ -101,8 +101,8 @@ class TrainResult:
 
 
 def resumable_checkpoint(out: str | Path, config: IRLConfig, meta: dict | None = None) -> dict | None:
-    """The checkpoint at ``out`` that :func:`train` with ``config`` (and ``meta``'s ``train`` and
-    ``validation`` problems) resumes from, ``None`` if there is none; :class:`CheckpointError` if it
+    """The checkpoint at ``out`` that :func:`train` with ``config`` (and ``meta``'s ``datasets``, ``train``
+    and ``validation`` problems) resumes from, ``None`` if there is none; :class:`CheckpointError` if it
     is unreadable or was trained with other settings or problems (cheap: call it before the work)."""
     out = Path(out)
     if not out.exists():
@@ -111,9 +111,10 @@ def resumable_checkpoint(out: str | Path, config: IRLConfig, meta: dict | None =
     if {**asdict(ck["config"]), "iterations": 0} != {**asdict(config), "iterations": 0}:
         raise CheckpointError(f"{out}: it was trained with other settings; remove it or pass the same settings "
                               f"(only iterations may change, to train further)")
-    for key in ("train", "validation"):
+    for key, what in (("datasets", "datasets (maps, scenarios, seeds)"), ("train", "train problems"),
+                      ("validation", "validation problems")):
         if meta and key in meta and key in ck["meta"] and list(meta[key]) != list(ck["meta"][key]):
-            raise CheckpointError(f"{out}: it was trained on other {key} problems; remove it or use the same split")
+            raise CheckpointError(f"{out}: it was trained on other {what}; remove it or use the same data and split")
     return ck
 
 

@@ -75,6 +75,16 @@ class ProblemSet:
         return ProblemSet(*(getattr(self, f.name)[index] for f in fields(self)))
 
 
+class HorizonError(ConfigError):
+    """Problem ``episode`` does not fit the horizon: its demonstration, or the planner's draws for it, take
+    more steps (``field`` ``horizon``, ``reason`` what does not fit; :func:`build_problem_sets` may leave
+    such problems out instead)."""
+
+    def __init__(self, episode: int, reason: str) -> None:
+        self.episode, self.reason = int(episode), reason
+        super().__init__("horizon", f"episode {episode}: {reason}")
+
+
 class SampleCacheError(NarrowpassError, ValueError):
     """A cached problem's samples are unreadable or do not belong to the dataset; the message names the file."""
 
@@ -128,27 +138,86 @@ def build_problems(dataset: DemoDataset, config: IRLConfig, episodes: list[int] 
     later runs with the same sampling settings (any subset of the problems) start at once; see
     :func:`sample_cache_folder`.
     """
-    cfg = dataset.sim_config
-    model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
-    episodes = list(range(len(dataset))) if episodes is None else list(episodes)
-    folder = sample_cache_folder(cache, dataset, config) if cache is not None else None
-    done: dict[int, tuple] = {}
-    if folder is not None:
-        for e in episodes:
-            path = folder / f"episode_{e:06d}.npz"
+    return build_problem_sets([(dataset, episodes)], config, progress, backend, workers, cache)[0]
+
+
+def build_problem_sets(parts: Sequence[tuple[DemoDataset, list[int] | None]], config: IRLConfig, progress: bool = True,
+                       backend: str = "local", workers: int = 1, cache: str | Path | None = None,
+                       dropped: list[tuple[int, int, str]] | None = None) -> list[ProblemSet]:
+    """:func:`build_problems` of several datasets (``(dataset, episodes)``, e.g. one per map of a
+    collection), every problem of all of them a job of one pool; one :class:`ProblemSet` per dataset,
+    each with its own map's features (:func:`concat_problems` joins them for training).
+
+    With ``dropped`` (a list), a problem that does not fit the horizon (:class:`HorizonError`) is left
+    out and recorded there as ``(part, episode, reason)``, instead of stopping the build; a part left
+    with no problem is an empty :class:`ProblemSet`. The sample cache records such a problem too, so
+    that no later run draws it again."""
+    plans = []
+    done: dict[tuple[int, int], tuple] = {}
+    for dataset, episodes in parts:
+        episodes = list(range(len(dataset))) if episodes is None else list(episodes)
+        folder = sample_cache_folder(cache, dataset, config) if cache is not None else None
+        plans.append((dataset, episodes, folder))
+    drop = dropped is not None
+    unfit: dict[tuple[int, int], str] = {}
+    for k, (dataset, episodes, folder) in enumerate(plans):
+        for e in episodes if folder is not None else ():
+            path, marker = folder / f"episode_{e:06d}.npz", _unfit_marker(folder, e)
             if path.exists():
-                done[e] = _load_problem_samples(path, pad_absorbing(dataset.episodes[e].positions, config.horizon))
-    jobs = [(dataset.grid, cfg, dataset.expert, dataset.episodes[e], config, e) for e in episodes if e not in done]
+                done[k, e] = _load_problem_samples(path, pad_absorbing(dataset.episodes[e].positions, config.horizon))
+            elif marker.exists():  # found not to fit by an earlier run: not drawn again
+                unfit[k, e] = marker.read_text(encoding="utf-8")
+                if not drop:
+                    raise HorizonError(e, unfit[k, e])
+    jobs = [((k, e), (ds.grid, ds.sim_config, ds.expert, ds.episodes[e], config, e), drop)
+            for k, (ds, episodes, _) in enumerate(plans) for e in episodes if (k, e) not in done and (k, e) not in unfit]
     if jobs:
         pool = make_backend(backend, workers)
         try:
-            for e, res in tqdm(pool.imap_unordered(_problem_samples, jobs), total=len(episodes), initial=len(done),
-                               desc="IRL samples", unit="problem", disable=not progress):
-                done[e] = res
+            for key, (e, res) in tqdm(pool.imap_unordered(_keyed_problem_samples, jobs),
+                                      total=sum(len(p[1]) for p in plans), initial=len(done) + len(unfit), desc="IRL samples",
+                                      unit="problem", disable=not progress):
+                folder = plans[key[0]][2]
+                if isinstance(res, str):
+                    unfit[key] = res
+                    if folder is not None:
+                        folder.mkdir(parents=True, exist_ok=True)
+                        atomic_write_bytes(_unfit_marker(folder, e), res.encode())
+                    continue
+                done[key] = res
                 if folder is not None:
                     _save_problem_samples(folder / f"episode_{e:06d}.npz", res)
         finally:
             pool.close()
+    if dropped is not None:
+        dropped += [(k, e, why) for (k, e), why in sorted(unfit.items())]
+    return [_problem_set(dataset, kept, {e: done[k, e] for e in kept}, config)
+            for k, (dataset, episodes, _) in enumerate(plans) for kept in [[e for e in episodes if (k, e) not in unfit]]]
+
+
+def _unfit_marker(folder: Path, e: int) -> Path:
+    """The sample cache's record that problem ``e`` does not fit the horizon (its text: the reason)."""
+    return folder / f"episode_{e:06d}.unfit.txt"
+
+
+def _keyed_problem_samples(job: tuple[tuple[int, int], tuple, bool]) -> tuple[tuple[int, int], tuple[int, tuple | str]]:
+    """Job body of :func:`build_problem_sets`: :func:`_problem_samples`, its key passed back; with ``drop``,
+    a problem that does not fit the horizon answers the reason instead."""
+    key, args, drop = job
+    try:
+        return key, _problem_samples(args)
+    except HorizonError as exc:
+        if not drop:
+            raise
+        return key, (args[-1], exc.reason)
+
+
+def _problem_set(dataset: DemoDataset, episodes: list[int], done: dict[int, tuple], config: IRLConfig) -> ProblemSet:
+    """The :class:`ProblemSet` of ``episodes`` of ``dataset`` from their drawn samples ``done``."""
+    if not episodes:
+        return empty_problems(config)
+    cfg = dataset.sim_config
+    model = CollisionModel(dataset.grid, cfg.robot_size, cfg.margin)
     if config.proposal_tilt:  # after the cache: the pool of draws does not depend on the tilt
         for e in episodes:
             rng = np.random.default_rng([config.seed, dataset.episodes[e].problem_index, 11])
@@ -163,6 +232,32 @@ def build_problems(dataset: DemoDataset, config: IRLConfig, episodes: list[int] 
         return problem_features(model, cfg, pos, goals_a, config.safety_radius)
 
     return ProblemSet(demo_f, batch(samp_pos_a), log_q, demo_lq, samp_pos_a, demo_pos_a, goals_a, batch(roll_pos), roll_lq)
+
+
+def dataset_parts(datasets: Sequence[DemoDataset], ids: Sequence[int]) -> list[tuple[DemoDataset, list[int]]]:
+    """Problems ``ids`` of the datasets' pooled numbering (dataset 0's episodes first, then dataset 1's, ...)
+    as ``(dataset, its own episode indices)``, for the datasets that hold any of them, in order."""
+    out, first = [], 0
+    ids = sorted(int(i) for i in ids)
+    for ds in datasets:
+        mine = [i - first for i in ids if first <= i < first + len(ds)]
+        if mine:
+            out.append((ds, mine))
+        first += len(ds)
+    return out
+
+
+def empty_problems(config: IRLConfig) -> ProblemSet:
+    """A :class:`ProblemSet` of no problem, of ``config``'s horizon and sample count."""
+    t1, j, f = config.horizon + 1, config.samples_per_problem, NUM_FEATURES
+    return ProblemSet(np.zeros((0, t1, 2, f), np.float32), np.zeros((0, j, t1, 2, f), np.float32), np.zeros((0, j)),
+                      np.zeros(0), np.zeros((0, j, t1, 2, 2)), np.zeros((0, t1, 2, 2)), np.zeros((0, 2, 2)),
+                      np.zeros((0, config.demo_rollouts, t1, 2, f), np.float32), np.zeros((0, config.demo_rollouts)))
+
+
+def concat_problems(sets: Sequence[ProblemSet]) -> ProblemSet:
+    """The problems of ``sets`` (of one horizon and sample count, e.g. of several maps) as one set, in order."""
+    return ProblemSet(*(np.concatenate([getattr(ps, f.name) for ps in sets]) for f in fields(ProblemSet)))
 
 
 def tilt_planner_samples(positions: np.ndarray, demo: np.ndarray, tilt: float,
@@ -189,8 +284,8 @@ def _problem_samples(job: tuple[OccupancyGrid, SimConfig, dict, Episode, IRLConf
     rng = np.random.default_rng([config.seed, ep.problem_index])
     problem = PlanningProblem(grid, ep.starts, ep.goals, robot_size=cfg.robot_size, margin=cfg.margin)
     if len(ep.positions) > config.horizon + 1:
-        raise ConfigError("horizon", f"episode {e}: its demonstration has {len(ep.positions) - 1} steps, more than the "
-                                     f"horizon of {config.horizon}; a longer horizon fits it")
+        raise HorizonError(e, f"its demonstration has {len(ep.positions) - 1} steps, more than the horizon of "
+                              f"{config.horizon}; a longer horizon fits it")
     demo = pad_absorbing(ep.positions, config.horizon)
     no_rollouts = (np.zeros((0, config.horizon + 1, 2, 2)), np.zeros(0))
     if config.proposal == "planner":
@@ -254,8 +349,8 @@ def planner_samples(problem: PlanningProblem, grid: OccupancyGrid, cfg: SimConfi
                 out.append(pad_absorbing(positions, config.horizon))
         if len(out) == config.samples_per_problem:
             return np.stack(out)
-    raise ConfigError("dataset", f"episode {episode}: {len(out)} of {config.samples_per_problem} planner samples fit "
-                                 f"the horizon of {config.horizon} steps (a longer horizon fits more)")
+    raise HorizonError(episode, f"{len(out)} of {config.samples_per_problem} planner samples fit the horizon of "
+                                f"{config.horizon} steps (a longer horizon fits more)")
 
 
 def problem_features(model: CollisionModel, sim_config: SimConfig, positions: np.ndarray, goals: np.ndarray,

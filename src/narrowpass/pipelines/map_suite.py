@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 import uuid
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
@@ -50,7 +49,7 @@ from typing import Any, Literal
 import numpy as np
 
 from narrowpass.core.errors import ConfigError, Interrupted, InvalidStateError, WorkerError, check_number, check_seed
-from narrowpass.core.fileio import atomic_write_bytes
+from narrowpass.core.fileio import atomic_write_bytes, safe_file_stem
 from narrowpass.core.options import option, positive_int
 from narrowpass.core.parallel import ParallelConfig
 from narrowpass.pipelines.evaluate import (
@@ -255,7 +254,7 @@ def draw_map_queries(job: tuple[int, SuiteMap, int]) -> tuple[int, MapQueries]:
 
 
 def _file_name(label: str, method: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]", "_", f"{label}.{method}") + ".json"
+    return safe_file_stem(f"{label}.{method}") + ".json"
 
 
 def _settings(suite_map: SuiteMap, queries: int, time_budget: float, method: str, params: dict) -> dict:

@@ -239,7 +239,7 @@ def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | No
     if not config.policy.parked_at_goal and config.reward != "hand":
         raise ConfigError("parked_at_goal", f"a robot kept controlled at its goal is for the hand reward, whose goal bonus "
                                             f"is paid once, when both robots are at their goals; reward={config.reward!r} "
-                                            "pays a robot on each arrival (narrowpass.rl.reward.arrival_and_time_terms)")
+                                            "pays a robot on each arrival (narrowpass.world.sim.arrival_and_time_terms)")
     sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty, progress=config.straight_progress),
                            view_pixels=config.policy.view_pixels, max_steps=config.max_steps,
                            absorbing_goal=config.policy.parked_at_goal)

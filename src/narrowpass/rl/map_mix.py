@@ -52,14 +52,14 @@ from narrowpass.core.errors import InvalidStateError, check_number
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.maps.builtin import narrow_passage
 from narrowpass.rl.config import REFERENCE, MapMix, family_and_seed
-from narrowpass.rl.reward import arrival_and_time_terms, geodesic_shaping, swapped_reward_factory
+from narrowpass.rl.reward import geodesic_shaping, swapped_reward_factory
 from narrowpass.rl.vec_env import StepReturn, VecEnv, slot_observations
 from narrowpass.world.geodesic import GeodesicDistance, SlotGeodesics, guidance_distance
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.map_families import generate_family_map
 from narrowpass.world.problems import resolve_map, resolve_scenario
 from narrowpass.world.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
-from narrowpass.world.sim import TwoRobotSim, copy_state_into
+from narrowpass.world.sim import TwoRobotSim, arrival_and_time_terms, copy_state_into
 
 if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid

@@ -49,7 +49,7 @@ from narrowpass.rl.vec_env import StepReturn, VecEnv, VecEnvWrapper
 from narrowpass.world.atlas import MapAtlas
 from narrowpass.world.geodesic import GeodesicDistance
 from narrowpass.world.geometry import CollisionModel
-from narrowpass.world.sim import SimConfig
+from narrowpass.world.sim import SimConfig, arrival_and_time_terms
 
 if TYPE_CHECKING:
     import torch
@@ -177,21 +177,6 @@ def arrival_bonus(reward_fn: RewardFn, episodes: Iterable[Episode],
     if not needed:
         raise ValueError("arrival_bonus needs at least one demonstration")
     return float(margin * max(needed))
-
-
-def arrival_and_time_terms(rewards: np.ndarray, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
-                           goal_tolerance: float, goal_bonus: float, time_penalty: float) -> np.ndarray:
-    """``float32 (2 W,)``: the swapped-in ``rewards (2 W,)`` of the world steps ``previous -> positions``
-    (``(W, 2, 2)`` each, with ``goals``) plus ``goal_bonus`` for a robot that arrives and minus
-    ``time_penalty`` for each robot still on its way (not parked before the step): the terms
-    :class:`RewardSwapVecEnv` adds (module docstring)."""
-    on_the_way = np.linalg.norm(previous - goals, axis=-1) > goal_tolerance  # (W, 2): not parked before the step
-    if goal_bonus:
-        arrived = (np.linalg.norm(positions - goals, axis=-1) <= goal_tolerance) & on_the_way
-        rewards = rewards + goal_bonus * arrived.reshape(-1)
-    if time_penalty:
-        rewards = rewards - time_penalty * on_the_way.reshape(-1)
-    return rewards.astype(np.float32)
 
 
 def geodesic_shaping(weight: float, before: np.ndarray, after: np.ndarray) -> np.ndarray:

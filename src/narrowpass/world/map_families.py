@@ -671,6 +671,17 @@ def generate_family_map(family: str, seed: int, config: Any = None) -> Generated
     return spec.generate(seed, config)
 
 
+def map_group(name: str) -> str:
+    """The family of a generated map from its grid's name (``generated-FAMILY-SEED``; ``generated-SEED`` is
+    today's ``walls``); any other map's own name (rows of results grouped per family)."""
+    parts = name.split("-")
+    if parts[0] == "generated" and parts[-1].isdigit():
+        family = "-".join(parts[1:-1]) or "walls"
+        if family in MAP_FAMILIES:
+            return family
+    return name
+
+
 def family_map_source(family: str, seed: int, overrides: Mapping[str, Any] | None = None) -> str:
     """The map source naming ``generate_family_map(family, seed, config)``, with ``config`` the family's
     defaults replaced by ``overrides`` (field -> value; a range as a ``(low, high)`` pair):

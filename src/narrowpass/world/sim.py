@@ -160,6 +160,23 @@ class StepOutcome(NamedTuple):
     truncated: np.ndarray  # bool (N, 2): ended this step by the step limit
 
 
+def arrival_and_time_terms(rewards: np.ndarray, previous: np.ndarray, positions: np.ndarray, goals: np.ndarray,
+                           goal_tolerance: float, goal_bonus: float, time_penalty: float,
+                           dtype: type = np.float32) -> np.ndarray:
+    """``(2 W,)`` of ``dtype`` (the vec envs' float32): the swapped-in ``rewards (2 W,)`` of the world steps
+    ``previous -> positions`` (``(W, 2, 2)`` each, with ``goals``) plus ``goal_bonus`` for a robot that
+    arrives and minus ``time_penalty`` for each robot still on its way (not parked before the step): the
+    terms ``narrowpass.rl.reward.RewardSwapVecEnv`` adds and those of ``irl.evaluate.HandReward``;
+    the simulator's own step (:func:`_step_kernel`) pays the same."""
+    on_the_way = np.linalg.norm(previous - goals, axis=-1) > goal_tolerance  # (W, 2): not parked before the step
+    if goal_bonus:
+        arrived = (np.linalg.norm(positions - goals, axis=-1) <= goal_tolerance) & on_the_way
+        rewards = rewards + goal_bonus * arrived.reshape(-1)
+    if time_penalty:
+        rewards = rewards - time_penalty * on_the_way.reshape(-1)
+    return rewards.astype(dtype)
+
+
 @numba.njit(cache=True)
 def _step_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.ndarray, resolutions: np.ndarray,
                  half_cells: np.ndarray, reach: float, map_of: np.ndarray, pos: np.ndarray, goals: np.ndarray,

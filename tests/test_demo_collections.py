@@ -1,0 +1,219 @@
+"""Demonstrations on many maps (a collection: one dataset per map), IRL fitted across them and judged per
+map family, and the hand reward scored beside the learned ones (issue 32)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from narrowpass.cli import main
+from narrowpass.core.errors import ConfigError
+
+FAST_EXPERT = ["--candidates", "2", "--time", "1"]
+
+
+@pytest.fixture(scope="module")
+def collections(tmp_path_factory):
+    """A training collection (2 puzzle maps, 2 problems each) and a fresh one on other maps of two
+    families (1 puzzle map, 1 walls map, 1 problem each)."""
+    root = tmp_path_factory.mktemp("collections")
+    train, fresh = root / "train", root / "fresh"
+    assert main(["demos", "--map", "generated:puzzle", "--map-seeds", "0:2", "--n", "2", "--seed", "5", *FAST_EXPERT,
+                 "--out", str(train)]) == 0
+    for family in ("puzzle", "walls"):
+        assert main(["demos", "--map", f"generated:{family}", "--map-seeds", "1000100:1000101", "--n", "1", "--seed",
+                     "9", *FAST_EXPERT, "--out", str(fresh / family)]) == 0
+    return train, fresh
+
+
+@pytest.mark.slow
+def test_a_collection_is_one_dataset_per_map_seeded_per_map_and_resumes(collections, capsys):
+    from dataclasses import replace
+
+    from narrowpass.demos import load_collection
+    from narrowpass.demos.generate import GenerationSpec, generate_collection
+    from narrowpass.experts.expert import ExpertConfig
+
+    train, _ = collections
+    files = sorted(p.name for p in train.iterdir())
+    assert files == ["puzzle_0.h5", "puzzle_1.h5"]  # no parts folder is left
+    loaded = load_collection([train])
+    assert [ds.grid.name for _, ds in loaded] == ["generated-puzzle-0", "generated-puzzle-1"]
+    assert [ds.seed for _, ds in loaded] == [5, 7]  # map k's problems: seed + k n, as evaluate's queries
+    assert all(len(ds) + len(ds.skipped) == 2 for _, ds in loaded)
+    # the same run again keeps every finished dataset; another seed is refused, naming the file and field
+    spec = GenerationSpec(n=2, seed=5, expert=ExpertConfig(candidates=2, time_budget=1.0).to_dict())
+    maps = [(f"puzzle:{k}", f"generated:puzzle:{k}", {}, 5 + 2 * k) for k in range(2)]
+    again = generate_collection(spec, maps, train, progress=False)
+    assert [made for _, _, made in again] == [False, False]
+    assert [len(ds) for _, ds, _ in again] == [len(ds) for _, ds in loaded]
+    with pytest.raises(ConfigError, match=r"puzzle_0.h5 was generated with another seed") as err:
+        generate_collection(spec, [(label, source, kw, seed + 1) for label, source, kw, seed in maps], train,
+                            progress=False)
+    assert err.value.field == "seed"
+    with pytest.raises(ConfigError, match=r"puzzle_0.h5 was generated with another store_observations"):
+        generate_collection(replace(spec, store_observations=True), maps, train, progress=False)
+    # a run stopped between a dataset's merge and its clean-up: the leftover parts folder goes on the rerun
+    (train / "puzzle_1.h5.parts").mkdir()
+    generate_collection(spec, maps, train, progress=False)
+    assert not (train / "puzzle_1.h5.parts").exists()
+    capsys.readouterr()
+    # what many maps refuse, in the user's words
+    assert main(["demos", "--map", "generated:puzzle", "--map-seeds", "0:2", "--out", str(train / "x.h5")]) == 1
+    assert "many maps write a folder of datasets" in capsys.readouterr().err
+    assert main(["demos", "--map", "generated:puzzle:3", "--map-seeds", "0:2", "--out", str(train / "y.h5")]) == 1
+    assert "--map-seeds: is for many maps" in capsys.readouterr().err
+    assert main(["demos", "--map", "generated:puzzle", "--map-seeds", "0:2", "--minari", "narrowpass/p-v0",
+                 "--out", str(train)]) == 1
+    assert "--minari: exports one dataset" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_collection_files_refuse_what_is_not_a_dataset(collections, tmp_path):
+    from narrowpass.demos.dataset import collection_files
+
+    train, _ = collections
+    assert [p.name for p in collection_files([train / "puzzle_1.h5", train / "puzzle_0.h5"])] == ["puzzle_1.h5",
+                                                                                                   "puzzle_0.h5"]
+    with pytest.raises(ConfigError, match="holds no dataset"):
+        collection_files([tmp_path])
+    with pytest.raises(ConfigError, match="no such dataset file or folder"):
+        collection_files([tmp_path / "missing"])
+    with pytest.raises(ConfigError, match="is given twice"):
+        collection_files([train, train / "puzzle_0.h5"])
+
+
+def test_an_unfinished_collection_and_two_maps_on_one_file_are_refused(tmp_path):
+    from narrowpass.demos.dataset import collection_files
+    from narrowpass.demos.generate import GenerationSpec, generate_collection
+
+    (tmp_path / "walls_3.h5.parts").mkdir()  # a dataset whose chunks are not merged yet
+    with pytest.raises(ConfigError, match=r"unfinished collection: .*walls_3.h5.parts") as err:
+        collection_files([tmp_path])
+    assert err.value.field == "demos"
+    maps = [("rooms/a", "generated:rooms:1", {}, 0), ("rooms_a", "generated:rooms:2", {}, 2)]
+    with pytest.raises(ConfigError, match=r"maps 'rooms/a' and 'rooms_a' would both write .*rooms_a.h5") as err:
+        generate_collection(GenerationSpec(n=1), maps, tmp_path / "out", progress=False)
+    assert err.value.field == "map" and not (tmp_path / "out").exists()
+
+
+def test_map_group_names_the_family_of_a_generated_map_and_leaves_other_maps_alone():
+    from narrowpass.world.map_families import generate_family_map, map_group
+
+    assert map_group("generated-12") == "walls"  # the original generator's maps
+    assert map_group("generated-warehouse-1000100") == "warehouse"
+    assert map_group(generate_family_map("corridors", 3).grid.name) == "corridors"
+    assert map_group("narrow_passage") == "narrow_passage"
+    assert map_group("generated-nosuchfamily-3") == "generated-nosuchfamily-3"
+
+
+@pytest.mark.slow
+def test_irl_across_maps_pools_their_problems_and_irl_eval_tables_each_family(collections, tmp_path, capsys,
+                                                                              monkeypatch):
+    pytest.importorskip("torch")
+    from dataclasses import replace
+
+    from narrowpass.demos import load_collection
+    from narrowpass.irl.checkpoint import load_checkpoint
+    from narrowpass.irl.config import IRLConfig
+    from narrowpass.irl.samples import HorizonError, build_problem_sets, build_problems, concat_problems, dataset_parts
+
+    train, fresh = collections
+    reward, cache = tmp_path / "r.pt", tmp_path / "cache"
+    common = ["--samples", "4", "--proposal", "planner", "--estimator", "choice", "--architecture", "additive",
+              "--hidden", "4", "--horizon", "400", "--sample-cache", str(cache)]
+    assert main(["irl", "--demos", str(train), "--out", str(reward), "--iterations", "2", "--holdout", "0.25",
+                 *common]) == 0
+    assert "3 training problems on 2 maps x 4 samples" in capsys.readouterr().out
+    meta = load_checkpoint(reward)["meta"]
+    assert len(meta["demos"]) == 2 and len(meta["train"]) == 3 and len(meta["test"]) == 1
+    # the pooled numbering: dataset 0's problems, then dataset 1's; one pool builds the same sets as one per map
+    datasets = [ds for _, ds in load_collection([train])]
+    parts = dataset_parts(datasets, [3, 0, 2])
+    assert [(ds.grid.name, ids) for ds, ids in parts] == [("generated-puzzle-0", [0]), ("generated-puzzle-1", [0, 1])]
+    config = IRLConfig(samples_per_problem=4, proposal="planner", estimator="choice", choice_candidates=2, horizon=400)
+    pooled = concat_problems(build_problem_sets(parts, config, progress=False, cache=cache))
+    alone = concat_problems([build_problems(ds, config, ids, progress=False, cache=cache) for ds, ids in parts])
+    assert len(pooled) == 3 and np.array_equal(pooled.sample_feats, alone.sample_feats)
+    # the held-out split of its own datasets, then fresh maps of two families: a table per family and one of all
+    assert main(["irl-eval", "--demos", str(train), "--rewards", str(reward), "--sample-cache", str(cache)]) == 0
+    assert "1 held-out problems x 4 proposal samples" in capsys.readouterr().out
+    assert main(["irl-eval", "--demos", str(fresh), "--all-problems", "--rewards", str(reward), "--horizon", "600",
+                 "--sample-cache", str(cache)]) == 0
+    text = capsys.readouterr().out
+    assert "2 held-out problems (all)" in text and "(2 maps)" in text
+    for title in ("puzzle: 1 maps, 1 problems", "walls: 1 maps, 1 problems", "all maps: 2 maps, 2 problems"):
+        assert title in text
+    assert text.count("| hand reward |") == 3 and text.count("| true reward -c* | 1.000 | 1.000 | 0.000 | 0.000 |") == 3
+    # problems that do not fit the horizon: refused, or with --drop-unfit left out (here all of them)
+    short = ["irl-eval", "--demos", str(fresh), "--all-problems", "--rewards", str(reward), "--horizon", "20"]
+    assert main(short) == 1
+    assert "--horizon: episode 0: its demonstration has" in capsys.readouterr().err
+    assert main([*short, "--drop-unfit"]) == 1
+    assert "--horizon: no held-out problem fits the horizon of 20 steps" in capsys.readouterr().err
+    # a training dataset is not fresh; another dataset's numbering is not the reward's held-out split
+    assert main(["irl-eval", "--demos", str(train), "--all-problems", "--rewards", str(reward)]) == 1
+    assert "a dataset the rewards were trained on" in capsys.readouterr().err
+    assert main(["irl-eval", "--demos", str(fresh), "--rewards", str(reward)]) == 1
+    assert "numbers the problems of the datasets it was trained on" in capsys.readouterr().err
+    # a checkpoint resumes only on the datasets it was fitted on
+    assert main(["irl", "--demos", str(fresh), "--out", str(reward), "--iterations", "2", "--holdout", "0.25",
+                 *common]) == 1
+    assert "it was trained on other datasets (maps, scenarios, seeds)" in capsys.readouterr().err
+    # the datasets a checkpoint names are found from any directory (given relative to another one)
+    monkeypatch.chdir(train.parent)
+    relative = tmp_path / "relative.pt"
+    assert main(["irl", "--demos", train.name, "--out", str(relative), "--iterations", "2", "--holdout", "0.25",
+                 *common]) == 0
+    monkeypatch.chdir(tmp_path)
+    assert main(["irl-eval", "--demos", str(train), "--rewards", str(relative), "--sample-cache", str(cache)]) == 0
+    assert main(["irl-eval", "--demos", str(train), "--all-problems", "--rewards", str(relative)]) == 1
+    capsys.readouterr()
+    # a problem whose demonstration outlasts the horizon is left out and recorded with its reason
+    dropped = []
+    short = build_problem_sets(parts, replace(config, horizon=20), progress=False, dropped=dropped, cache=cache)
+    assert [len(ps) for ps in short] == [0, 0]
+    assert [(k, e) for k, e, _ in dropped] == [(0, 0), (1, 0), (1, 1)]
+    assert all(why.startswith("its demonstration has ") for _, _, why in dropped)
+    again = []  # the sample cache remembers them: the same reasons, and without dropping the same refusal
+    build_problem_sets(parts, replace(config, horizon=20), progress=False, dropped=again, cache=cache)
+    assert again == dropped
+    with pytest.raises(HorizonError, match="episode 0: its demonstration has"):
+        build_problem_sets(parts, replace(config, horizon=20), progress=False, cache=cache)
+
+
+def test_the_hand_reward_scores_what_the_simulator_pays(tiny_demos):
+    """Replayed in the simulator with its absorbing goal, a demonstration earns, step by step and
+    summed, exactly what :class:`HandReward` gives its positions."""
+    from dataclasses import replace
+
+    from narrowpass.irl.evaluate import HandReward, pooled_rows
+    from narrowpass.world.sim import TwoRobotSim
+
+    ds, _ = tiny_demos
+    config = replace(ds.sim_config, absorbing_goal=True, max_steps=10**6)  # a dataset's own, with PPO's parked goal
+    hand = HandReward(config)
+    with pytest.raises(ConfigError, match="absorbing_goal"):
+        HandReward(replace(config, absorbing_goal=False))
+    for ep in ds.episodes:
+        sim = TwoRobotSim(ds.grid, config)
+        sim.reset(ep.starts, ep.goals)
+        positions, paid = [sim.positions[0].copy()], []
+        for a in ep.actions:
+            out = sim.step(a)
+            assert (out.collisions == 0).all()  # collision-free: the hand reward's collision term never enters
+            positions.append(sim.positions[0].copy())
+            paid.append(out.rewards[0].sum())
+        positions = np.asarray(positions)
+        assert hand.returns(positions[None], ep.goals[None])[0] == pytest.approx(sum(paid), abs=1e-9)
+        s = np.concatenate([positions[:-1], np.broadcast_to(ep.goals, positions[:-1].shape)], axis=1)
+        s_next = np.concatenate([positions[1:], np.broadcast_to(ep.goals, positions[1:].shape)], axis=1)
+        assert np.allclose(hand.transition(s, s_next), paid, atol=1e-12)
+    rows = pooled_rows([(1, [{"reward": "a", "epic": 0.2, "spearman_pooled": 1.0, "spearman_per_problem": 1.0,
+                              "dard": 0.1, "heldout_loglik": float("nan"), "ess": 1.0, "demo_margin": 0.0,
+                              "permutation_p": 1.0}]),
+                        (3, [{"reward": "a", "epic": 0.6, "spearman_pooled": 0.0, "spearman_per_problem": 0.5,
+                              "dard": 0.1, "heldout_loglik": float("nan"), "ess": 1.0, "demo_margin": 0.0,
+                              "permutation_p": 1.0}])])
+    assert rows[0]["epic"] == pytest.approx(0.5) and rows[0]["problems"] == 4 and rows[0]["maps"] == 2
+    assert rows[0]["spearman_per_problem"] == pytest.approx(0.625) and np.isnan(rows[0]["heldout_loglik"])
