@@ -135,6 +135,15 @@ def test_irl_across_maps_pools_their_problems_and_irl_eval_tables_each_family(co
     pooled = concat_problems(build_problem_sets(parts, config, progress=False, cache=cache))
     alone = concat_problems([build_problems(ds, config, ids, progress=False, cache=cache) for ds, ids in parts])
     assert len(pooled) == 3 and np.array_equal(pooled.sample_feats, alone.sample_feats)
+    # PPO's goal bonus calibrates on every dataset the reward was fitted on, each on its own map
+    from narrowpass.rl.config import FastPPOConfig
+    from narrowpass.rl.fast_ppo import prepared_config
+    from narrowpass.rl.reward import calibrated_goal_bonus
+
+    each = [calibrated_goal_bonus("learned", reward, f, 0.99) for f in meta["demos"]]
+    ppo, shown = prepared_config(FastPPOConfig(reward="learned", reward_checkpoint=str(reward), goal_bonus="auto",
+                                               gamma=0.99))
+    assert ppo.goal_bonus == round(max(each), 3) and shown.startswith("2 datasets: ") and ppo.demos == ""
     # the held-out split of its own datasets, then fresh maps of two families: a table per family and one of all
     assert main(["irl-eval", "--demos", str(train), "--rewards", str(reward), "--sample-cache", str(cache)]) == 0
     assert "1 held-out problems x 4 proposal samples" in capsys.readouterr().out
@@ -217,3 +226,23 @@ def test_the_hand_reward_scores_what_the_simulator_pays(tiny_demos):
                               "permutation_p": 1.0}])])
     assert rows[0]["epic"] == pytest.approx(0.5) and rows[0]["problems"] == 4 and rows[0]["maps"] == 2
     assert rows[0]["spearman_per_problem"] == pytest.approx(0.625) and np.isnan(rows[0]["heldout_loglik"])
+
+
+def test_the_reward_fitted_across_maps_is_shipped_with_its_record():
+    """``data/reward_maps.pt``, the reward of docs/results/irl-quality.md's across-maps entry, loads as a
+    reward and is the file its record names."""
+    pytest.importorskip("torch")
+    import hashlib
+    import json
+    from pathlib import Path
+
+    import narrowpass
+    from narrowpass.irl.checkpoint import load_checkpoint, load_reward
+
+    data = Path(narrowpass.__file__).parent / "data"
+    record = json.loads((data / "reward_maps.json").read_text())
+    assert hashlib.sha256((data / record["checkpoint"]).read_bytes()).hexdigest() == record["sha256"]
+    net, config = load_reward(data / "reward_maps.pt")
+    assert config.architecture == "additive" and config.pin_shaping and config.horizon == 1000
+    meta = load_checkpoint(data / "reward_maps.pt")["meta"]
+    assert len(meta["datasets"]) == 121 and len(meta["dropped"]) == 32

@@ -349,6 +349,11 @@ def test_arrival_bonus_makes_every_demonstrated_robot_beat_standing_still(tiny_d
         arrival_bonus(length_cost, [ep], 0.05, 0.0)
     with pytest.raises(ValueError, match="horizon"):
         arrival_bonus(length_cost, [ep], 0.05, 1.0)
+    # gamma 0.7: robot 1 arrives on step index 19, where 0.7^19 = 1.1e-3 still calibrates; 0.6^19 = 6.1e-5 does not
+    assert arrival_bonus(length_cost, [ep], 0.05, 0.7, margin=1.0) == pytest.approx(
+        sum(0.7**t * 0.1 for t in range(20)) / 0.7**19)
+    with pytest.raises(ValueError, match=r"robot 1 arrives after 20 steps, where the discount 0.6\^19 = 6.1e-05"):
+        arrival_bonus(length_cost, [ep], 0.05, 0.6)
 
     # real demonstrations, the true cost: with the bonus (margin 1) the hardest robot's return,
     # summed step by step over its demonstration, just equals standing still's

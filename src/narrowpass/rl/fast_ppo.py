@@ -194,15 +194,16 @@ def prepared_config(config: FastPPOConfig) -> tuple[FastPPOConfig, str]:
     config with ``goal_bonus="auto"``."""
     if config.goal_bonus != "auto":
         return (config if config.reads_demos else replace(config, demos="")), ""
-    demos = config.demos
-    if not demos and config.reward == "learned":
-        demos = str(load_checkpoint(config.reward_checkpoint)["meta"].get("demos", ""))
+    demos: str | list[str] = config.demos
+    if not demos and config.reward == "learned":  # one dataset's path, or since issue 32 a list (across maps)
+        demos = load_checkpoint(config.reward_checkpoint)["meta"].get("demos", "")
     if not demos:
         raise ConfigError("goal_bonus", "'auto' calibrates on demonstrations: give demos (with reward='learned', "
                                         "a reward checkpoint that records its own)")
     bonus = round(calibrated_goal_bonus(config.reward, config.reward_checkpoint, demos, config.gamma), 3)
     calibrated = replace(config, goal_bonus=bonus)
-    return replace(calibrated, demos=config.demos if calibrated.reads_demos else ""), demos
+    shown = demos if isinstance(demos, str) else f"{len(demos)} datasets: {demos[0]}, ..." if len(demos) > 1 else demos[0]
+    return replace(calibrated, demos=config.demos if calibrated.reads_demos else ""), shown
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

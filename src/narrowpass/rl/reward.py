@@ -32,7 +32,7 @@ after training a discriminator on it. Its state is part of the learner's checkpo
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from narrowpass.core.errors import ConfigError
-from narrowpass.demos import load_dataset
+from narrowpass.demos import load_collection
 from narrowpass.experts.cost import ExpertCost
 from narrowpass.irl.checkpoint import load_reward
 from narrowpass.irl.loss import step_rewards
@@ -114,25 +114,36 @@ def swapped_reward(reward: str, reward_checkpoint: str | Path, model: CollisionM
     return swapped_reward_factory(reward, reward_checkpoint)(model, sim_config)
 
 
-def calibrated_goal_bonus(reward: str, reward_checkpoint: str | Path, demos: str | Path, gamma: float,
-                          margin: float = 1.5) -> float:
+def calibrated_goal_bonus(reward: str, reward_checkpoint: str | Path, demos: str | Path | Sequence[str | Path],
+                          gamma: float, margin: float = 1.5) -> float:
     """:func:`arrival_bonus` of the swapped-in reward (:func:`swapped_reward`) on the demonstrations
-    ``demos`` at the discount ``gamma``: the goal bonus under which every demonstrated robot's
-    return beats standing still, times ``margin``; a :class:`~narrowpass.core.errors.ConfigError` on
-    ``goal_bonus`` names the file when it cannot be calibrated."""
-    ds = load_dataset(demos, load_observations=False)
-    cfg = ds.sim_config
-    fn = swapped_reward(reward, reward_checkpoint, CollisionModel(ds.grid, cfg.robot_size, cfg.margin), cfg)
-    try:
-        return arrival_bonus(fn, ds.episodes, cfg.goal_tolerance, gamma, margin, horizon=cfg.max_steps)
-    except ValueError as exc:
-        raise ConfigError("goal_bonus", f"cannot calibrate on {demos}: {exc}") from exc
+    ``demos`` (a dataset, or several and folders of them, e.g. the collections a reward was fitted on
+    across maps: each priced on its own map, the largest bonus kept; of several, those with no
+    demonstration, all its problems skipped, are passed over) at the discount ``gamma``: the
+    goal bonus under which every demonstrated robot's return beats standing still, times ``margin``;
+    a :class:`~narrowpass.core.errors.ConfigError` on ``goal_bonus`` names the file when it cannot be
+    calibrated."""
+    bonus, collection = 0.0, load_collection([demos] if isinstance(demos, str | Path) else list(demos))
+    for path, ds in collection if len(collection) == 1 else [(p, ds) for p, ds in collection if ds.episodes]:
+        cfg = ds.sim_config
+        fn = swapped_reward(reward, reward_checkpoint, CollisionModel(ds.grid, cfg.robot_size, cfg.margin), cfg)
+        try:
+            bonus = max(bonus, arrival_bonus(fn, ds.episodes, cfg.goal_tolerance, gamma, margin, horizon=cfg.max_steps))
+        except ValueError as exc:
+            raise ConfigError("goal_bonus", f"cannot calibrate on {path}: {exc}") from exc
+    return bonus
 
 
 def world_steps(infos: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(previous_positions, positions, goals)``, each ``(W, 2, 2)``, of the worlds behind the slot ``infos``."""
     worlds = range(len(infos) // 2)
     return tuple(np.stack([infos[2 * w][key] for w in worlds]) for key in ("previous_positions", "positions", "goals"))
+
+
+MIN_ARRIVAL_DISCOUNT = 1e-3
+"""The smallest ``gamma^T`` at which :func:`arrival_bonus` still calibrates a bonus (T the step of a
+robot's arrival; 687 steps at gamma 0.99): beyond it the bonus it needs grows as ``gamma^-T``, and a
+run with it would be all bonus (e.g. 7e8 on the longest crossings of large generated maps)."""
 
 
 def arrival_bonus(reward_fn: RewardFn, episodes: Iterable[Episode],
@@ -150,7 +161,8 @@ def arrival_bonus(reward_fn: RewardFn, episodes: Iterable[Episode],
     ``margin * max_i max(0, G_still_i - G_i) / gamma^T_i``. The potential-based geodesic shaping
     that PPO adds is left out: it pays a robot that moves to its goal and nothing one that stands,
     so the bonus errs on the large side. Raises ``ValueError`` for a demonstration whose robot
-    never arrives, or bad settings.
+    never arrives, or arrives so late (:data:`MIN_ARRIVAL_DISCOUNT`) that no sensible bonus would do, or
+    bad settings.
     """
     if not (0 < gamma <= 1) or not margin >= 1:
         raise ValueError(f"arrival_bonus needs 0 < gamma <= 1 and margin >= 1, got gamma={gamma!r}, margin={margin!r}")
@@ -173,7 +185,13 @@ def arrival_bonus(reward_fn: RewardFn, episodes: Iterable[Episode],
                 raise ValueError(f"demonstration {n}: robot {i} never reaches its goal")
             t = int(np.argmax(inside[:, i]))
             g = float((discount * r[:, i]).sum())
-            needed.append(max(0.0, still_steps * float(r_still[i]) - g) / discount[t])
+            shortfall = max(0.0, still_steps * float(r_still[i]) - g)
+            if shortfall and discount[t] < MIN_ARRIVAL_DISCOUNT:
+                raise ValueError(f"demonstration {n}: robot {i} arrives after {t + 1} steps, where the discount "
+                                 f"{gamma:g}^{t} = {discount[t]:.1e} leaves almost nothing of a bonus, so the bonus "
+                                 f"it needs is {shortfall / discount[t]:.3g}; give --goal-bonus as a number (or "
+                                 "--shaping large enough that moving pays)")
+            needed.append(shortfall / discount[t])
     if not needed:
         raise ValueError("arrival_bonus needs at least one demonstration")
     return float(margin * max(needed))
