@@ -13,30 +13,65 @@ can solve" (issue 31) per column: the queries that at least one of the ``--by`` 
 its own run (with the run's time budget), how many of those ``METHOD`` solved, and how many it
 solved where none of them did.
 
+``--cost`` prints, instead, the expert's true cost ``c*`` of the methods' paths (issue 32): per column,
+the mean ``c*`` of each method over the queries that every method of the table solved (their count
+in brackets), so that methods are compared on the same queries. A run's ``--run COLUMN=DIR=LABEL``
+names its rows ``LABEL`` (e.g. the checkpoint that ``policy`` ran; ``LABEL METHOD`` when the folder
+holds several methods), so that runs of one method with different checkpoints are rows of their own.
+
 Usage::
 
     .venv/bin/python benchmarks/protocol_table.py --run walls=results/report/planners/walls \\
         --run corridors=results/report/planners/corridors ... --run real=results/report/real_planners \\
         [--rename policy=shipped] [--coverage policy+fallback --by mstar prioritized rrtconnect]
+    .venv/bin/python benchmarks/protocol_table.py --run walls=results/p32/eval/learned_s0/walls=learned \
+        --run walls=results/p32/eval/hand_s0/walls=hand ... --cost
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from collections import defaultdict
 from pathlib import Path
+
+import numpy as np
 
 from narrowpass.pipelines.evaluate import QueryResult, summarize
 
 
-def load_rows(folder: Path) -> dict[str, dict[str, tuple[str, list[QueryResult]]]]:
-    """``{method: {map: (kind, rows)}}`` of one run folder."""
+def load_rows(folder: Path, label: str = "") -> dict[str, dict[str, tuple[str, list[QueryResult]]]]:
+    """``{method: {map: (kind, rows)}}`` of one run folder; with ``label``, the methods named by it."""
     out: dict[str, dict[str, tuple[str, list[QueryResult]]]] = defaultdict(dict)
     for path in sorted(folder.glob("*.json")):
         block = json.loads(path.read_text())
         out[block["method"]][block["settings"]["map"]] = (block["kind"], [QueryResult(**r) for r in block["rows"]])
+    if label:
+        return {label if len(out) == 1 else f"{label} {m}": blocks for m, blocks in out.items()}
     return out
+
+
+def cost_table(table: dict[str, dict[str, dict]], columns: list[str]) -> None:
+    """The ``--cost`` table (module docstring)."""
+    def priced(m: str, c: str) -> dict[tuple[str, int], float]:
+        real = c.startswith("real")  # as in the results table: real maps' crossings only
+        return {(name, r.instance): r.true_cost for name, (kind, rows) in table[m].get(c, {}).items() for r in rows
+                if r.success and math.isfinite(r.true_cost) and (kind == "crossing" or not real)}
+
+    unpriced = sum(r.success and not math.isfinite(r.true_cost) for by_column in table.values()
+                   for blocks in by_column.values() for _, rows in blocks.values() for r in rows)
+    common = {c: set.intersection(*(set(priced(m, c)) for m in table)) for c in columns}
+    print("| method | " + " | ".join(f"{c}: mean c* (queries)" for c in columns) + " |")
+    print("|---|" + "---|" * len(columns))
+    for m in table:
+        cells = []
+        for c in columns:
+            costs = priced(m, c)
+            cells.append(f"{np.mean([costs[q] for q in common[c]]):.2f} ({len(common[c])})" if common[c] else "–")
+        print(f"| {m} | " + " | ".join(cells) + " |")
+    if unpriced:
+        print(f"\n{unpriced} solved queries have no c* (rows from before it was recorded): left out")
 
 
 def cell(blocks: dict[str, tuple[str, list[QueryResult]]], real: bool) -> str:
@@ -79,25 +114,32 @@ def coverage(table: dict[str, dict[str, dict]], columns: list[str], method: str,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", action="append", required=True, metavar="COLUMN=DIR",
-                    help="a column and the --out folder of its run (repeat; several runs may share a column)")
+    ap.add_argument("--run", action="append", required=True, metavar="COLUMN=DIR[=LABEL]",
+                    help="a column and the --out folder of its run (repeat; several runs may share a column), and "
+                         "optionally the name of its rows")
     ap.add_argument("--rename", action="append", default=[], metavar="METHOD=LABEL", help="a row's label")
     ap.add_argument("--coverage", metavar="METHOD", help="the coverage table of METHOD (module docstring)")
     ap.add_argument("--by", nargs="+", default=[], metavar="PLANNER", help="with --coverage: the planners whose "
                     "solved queries count as solvable")
+    ap.add_argument("--cost", action="store_true", help="the true cost table: mean c* on the queries every row "
+                    "solved (module docstring)")
     args = ap.parse_args()
     if bool(args.coverage) != bool(args.by):
         ap.error("--coverage and --by go together")
     columns: list[str] = []
     table: dict[str, dict[str, dict]] = defaultdict(lambda: defaultdict(dict))
     for spec in args.run:
-        column, _, folder = spec.partition("=")
+        column, _, rest = spec.partition("=")
+        folder, _, label = rest.partition("=")
         if column not in columns:
             columns.append(column)
-        for method, blocks in load_rows(Path(folder)).items():
+        for method, blocks in load_rows(Path(folder), label).items():
             table[method][column].update(blocks)
     if args.coverage:
         coverage(table, columns, args.coverage, args.by)
+        return
+    if args.cost:
+        cost_table(table, columns)
         return
     names = dict(spec.partition("=")[::2] for spec in args.rename)
     print("| method | " + " | ".join(columns) + " |")

@@ -229,3 +229,28 @@ def test_the_policy_and_two_workers_give_the_rows_of_one(tmp_path):
     assert without_clock(one) == without_clock(two)
     assert [b.method for b in one] == ["rrtconnect", "policy"] * 2
     assert all(math.isfinite(r.seconds_per_step) for b in one if b.method == "policy" for r in b.rows)
+
+
+def test_every_solved_query_records_its_true_cost_and_the_cost_table_pairs_runs(tmp_path, capsys, monkeypatch):
+    """On generated maps each solved query's row holds ``c*`` of its path (length plus penalties, so at
+    least the length); ``benchmarks/protocol_table.py --cost`` compares runs on the queries all of them solved."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    blocks = evaluate_maps(generated(range(1_000_100, 1_000_102)), out=tmp_path / "run", progress=False)
+    rows = [r for b in blocks for r in b.rows]
+    assert any(r.success for r in rows)
+    assert all(math.isfinite(r.true_cost) == r.success for r in rows)
+    assert all(r.true_cost >= r.length * (1 - 1e-9) for r in rows if r.success)
+    common = [r.true_cost for r in rows if r.success]
+    spec = importlib.util.spec_from_file_location(
+        "protocol_table", Path(__file__).resolve().parents[1] / "benchmarks" / "protocol_table.py")
+    table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(table)
+    monkeypatch.setattr(sys, "argv", ["protocol_table.py", "--run", f"walls={tmp_path / 'run'}=first",
+                                      "--run", f"walls={tmp_path / 'run'}=second", "--cost"])
+    table.main()
+    out = capsys.readouterr().out
+    cell = f"{np.mean(common):.2f} ({len(common)})"
+    assert f"| first | {cell} |" in out and f"| second | {cell} |" in out

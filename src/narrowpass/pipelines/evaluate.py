@@ -15,6 +15,8 @@ Every method answers the same seeded queries (``PlanningProblem`` instances) thr
   method's path relative to that of the expert's path, both time-parameterized at ``vmax dt``
   per step (when :func:`evaluate_method` is given the expert's costs, ``expert_reference(...,
   with_costs=True)``);
+- ``true_cost``: ``c*`` of the method's own path (solved queries, any map): methods compare on the
+  queries they all solved (``benchmarks/protocol_table.py --cost``);
 - ``makespan``: seconds until both robots are at their goals, executing the path at the velocity
   limit (``time_parameterize`` at ``vmax dt`` per step);
 - ``seconds``: wall-clock planning time of the query (for a policy, the whole rollout);
@@ -103,6 +105,7 @@ class QueryResult:
     cost_history: list
     seconds_per_step: float = math.nan  # a policy's decision for both robots, simulation step included
     relative_cost: float = math.nan  # c* of the path / c* of the expert's (when the expert's costs are given)
+    true_cost: float = math.nan  # c* of the path (solved queries), on any map
 
 
 def held_out_problems(scenario: str, n: int, first_seed: int = 10_000, map_: MapSource = "narrow_passage",
@@ -205,7 +208,7 @@ class ExpertQuery:
 @dataclass(frozen=True)
 class MethodQuery:
     """Job: the answer of method ``slot`` (its :class:`QueryResult`, and the ``c*`` of its path when
-    ``priced``) to query ``index``, planned with seed ``seed`` in ``time_budget`` seconds.
+    solved) to query ``index``, planned with seed ``seed`` in ``time_budget`` seconds.
 
     ``planner`` is a made planner when the job runs in the caller's process, else ``(name, params)``
     for :func:`~narrowpass.planning.make_planner`: a worker makes it once per ``call`` (a policy loads
@@ -218,7 +221,6 @@ class MethodQuery:
     call: str
     time_budget: float
     seed: int
-    priced: bool
 
 
 _WORKER_PLANNERS: dict[tuple[str, int], Planner] = {}
@@ -253,7 +255,7 @@ def answer_query(job: ExpertQuery | MethodQuery) -> tuple[tuple[int, int], tuple
     r = planner.solve(job.problem, job.time_budget, seed=job.seed)
     length = r.cost if r.solved else math.inf
     makespan = (len(time_parameterize(r.path, SimConfig().step_length)) - 1) * SimConfig().dt if r.solved else math.inf
-    cost = path_true_cost(job.problem, r.path) if job.priced and r.solved else math.nan
+    cost = path_true_cost(job.problem, r.path) if r.solved else math.nan
     row = QueryResult(planner.name, job.index, r.solved, int(r.stats.get("blocked_moves", 0)), length, math.nan,
                       makespan, r.planning_time, r.time_to_first_solution, list(r.cost_history),
                       float(r.stats.get("seconds_per_step", math.nan)))
@@ -263,12 +265,14 @@ def answer_query(job: ExpertQuery | MethodQuery) -> tuple[tuple[int, int], tuple
 def relative_to(row: QueryResult, cost: float, expert_lengths: np.ndarray,
                  expert_costs: np.ndarray | None) -> QueryResult:
     """``row`` with its length (and ``c*``) relative to the reference's for its query: nan where the
-    reference found no path (left out of medians) or, for ``c*``, where the query was not solved."""
+    reference found no path (left out of medians) or, for ``c*``, where the query was not solved; and
+    ``cost``, its path's own ``c*``, as ``true_cost`` (nan where it was not solved)."""
     i = row.instance
     relative_length = row.length / expert_lengths[i] if math.isfinite(expert_lengths[i]) else math.nan
     relative_cost = (cost / expert_costs[i] if expert_costs is not None and row.success and math.isfinite(expert_costs[i])
                      else math.nan)
-    return replace(row, relative_length=relative_length, relative_cost=relative_cost)
+    return replace(row, relative_length=relative_length, relative_cost=relative_cost,
+                   true_cost=cost if row.success else math.nan)
 
 
 def stream_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], parallel: ParallelConfig, progress: bool, desc: str,
@@ -297,8 +301,8 @@ def in_caller(parallel: ParallelConfig) -> bool:
 
 
 def _method_queries(slot: int, planner: Planner | tuple[str, dict], problems: list[PlanningProblem], call: str,
-                    time_budget: float, seed: int, priced: bool) -> list[MethodQuery]:
-    return [MethodQuery(slot, i, p, planner, call, time_budget, seed + i, priced) for i, p in enumerate(problems)]
+                    time_budget: float, seed: int) -> list[MethodQuery]:
+    return [MethodQuery(slot, i, p, planner, call, time_budget, seed + i) for i, p in enumerate(problems)]
 
 
 def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], expert_lengths: np.ndarray,
@@ -320,7 +324,7 @@ def evaluate_method(planner: str | Planner, problems: list[PlanningProblem], exp
         raise ConfigError("planner", "workers make their own planner: give it by name (and parameters), not made")
     else:
         spec = planner
-    jobs = _method_queries(0, spec, problems, uuid.uuid4().hex, time_budget, seed, expert_costs is not None)
+    jobs = _method_queries(0, spec, problems, uuid.uuid4().hex, time_budget, seed)
     answers = _answer_queries(jobs, parallel, progress, planner.name)
     return [relative_to(*answers[0, i], expert_lengths, expert_costs) for i in range(len(problems))]
 
@@ -341,7 +345,7 @@ def evaluate_methods(methods: Sequence[tuple[str, dict]], problems: list[Plannin
     call, priced = uuid.uuid4().hex, reference == "expert"
     jobs: list[ExpertQuery | MethodQuery] = [ExpertQuery(i, p, seed, True) for i, p in enumerate(problems)] if priced else []
     for slot, (planner, spec) in enumerate(zip(made, methods, strict=True)):
-        jobs += _method_queries(slot, planner if in_caller(parallel) else spec, problems, call, time_budget, seed, priced)
+        jobs += _method_queries(slot, planner if in_caller(parallel) else spec, problems, call, time_budget, seed)
     answers = _answer_queries(jobs, parallel, progress, "queries")
     n = len(problems)
     if priced:
@@ -365,7 +369,8 @@ def summarize(rows: list[QueryResult]) -> dict:
             "seconds": float(np.median([r.seconds for r in rows])),
             "time_to_first": med([r.time_to_first_solution for r in ok]),
             "seconds_per_step": med([r.seconds_per_step for r in rows if math.isfinite(r.seconds_per_step)]),
-            "relative_cost": med([r.relative_cost for r in ok if math.isfinite(r.relative_cost)])}
+            "relative_cost": med([r.relative_cost for r in ok if math.isfinite(r.relative_cost)]),
+            "true_cost": med([r.true_cost for r in ok if math.isfinite(r.true_cost)])}
 
 
 def time_to_reach(rows: list[QueryResult], expert_lengths: np.ndarray, factor: float) -> float:

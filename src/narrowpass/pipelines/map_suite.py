@@ -313,13 +313,13 @@ def evaluate_maps(config: MapSuiteConfig, params: Mapping[str, dict] | None = No
         drawn = dict(stream_jobs(draw_map_queries, [(k, maps[k], n) for k in todo], parallel, progress, "maps", "map"))
         call = uuid.uuid4().hex
         jobs = [MethodQuery(slot, k * n + i, drawn[k].problems[i], made[slot] if in_caller(parallel) else methods[slot],
-                            call, evaluation.time_budget, maps[k].first_seed + i, False)
+                            call, evaluation.time_budget, maps[k].first_seed + i)
                 for k in todo for slot in range(len(methods)) if (k, slot) not in blocks for i in range(n)]
         answers: dict[tuple[int, int], dict[int, QueryResult]] = {}
-        for (slot, index), (row, _) in stream_jobs(answer_query, jobs, parallel, progress, "queries"):
+        for (slot, index), (row, cost) in stream_jobs(answer_query, jobs, parallel, progress, "queries"):
             k, i = divmod(index, n)
             got = answers.setdefault((k, slot), {})
-            got[i] = _plain(relative_to(replace(row, instance=i), math.nan, drawn[k].reference, None))
+            got[i] = _plain(relative_to(replace(row, instance=i), cost, drawn[k].reference, None))
             if len(got) == n:
                 block = MapRows(maps[k].label, drawn[k].kind, methods[slot][0], [got[j] for j in range(n)])
                 blocks[k, slot] = block
