@@ -202,7 +202,9 @@ def prepared_config(config: FastPPOConfig) -> tuple[FastPPOConfig, str]:
                                         "a reward checkpoint that records its own)")
     bonus = round(calibrated_goal_bonus(config.reward, config.reward_checkpoint, demos, config.gamma), 3)
     calibrated = replace(config, goal_bonus=bonus)
-    shown = demos if isinstance(demos, str) else f"{len(demos)} datasets: {demos[0]}, ..." if len(demos) > 1 else demos[0]
+    shown = demos if isinstance(demos, str) or len(demos) != 1 else demos[0]
+    if not isinstance(shown, str):
+        shown = f"{len(demos)} datasets: {demos[0]}, ..."
     return replace(calibrated, demos=config.demos if calibrated.reads_demos else ""), shown
 
 

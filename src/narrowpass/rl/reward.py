@@ -123,8 +123,9 @@ def calibrated_goal_bonus(reward: str, reward_checkpoint: str | Path, demos: str
     goal bonus under which every demonstrated robot's return beats standing still, times ``margin``;
     a :class:`~narrowpass.core.errors.ConfigError` on ``goal_bonus`` names the file when it cannot be
     calibrated."""
-    bonus, collection = 0.0, load_collection([demos] if isinstance(demos, str | Path) else list(demos))
-    for path, ds in collection if len(collection) == 1 else [(p, ds) for p, ds in collection if ds.episodes]:
+    collection = load_collection([demos] if isinstance(demos, str | Path) else list(demos))
+    bonus = 0.0  # a dataset whose problems were all skipped has nothing to say; if every one is, the first refuses
+    for path, ds in [(p, ds) for p, ds in collection if ds.episodes] or collection[:1]:
         cfg = ds.sim_config
         fn = swapped_reward(reward, reward_checkpoint, CollisionModel(ds.grid, cfg.robot_size, cfg.margin), cfg)
         try:
