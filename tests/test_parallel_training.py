@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import platform
 import shutil
 import signal
 import subprocess
@@ -64,31 +65,57 @@ class GradientWorker:
     def rendezvous(self) -> tuple[str, int]:
         return node_address(), free_port()
 
-    def connect(self, host: str, port: int) -> None:
-        self.gradients = GradientAverage(host, port, self.rank, self.size, node_address())
+    def connect(self, host: str, port: int, transport: str = "auto") -> str:
+        self.gradients = GradientAverage(host, port, self.rank, self.size, node_address(), transport)
+        return self.gradients.transport
 
-    def gradient(self, average: bool) -> list:
+    def gradient(self, average: bool, calls: int = 1) -> list:
         torch.manual_seed(0)
         net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Tanh(), torch.nn.Linear(4, 2))
         x = torch.randn(5, 3, generator=torch.Generator().manual_seed(self.rank + 1))  # each worker's own data
-        net(x).pow(2).sum().backward()
-        if average:
-            self.gradients.average(net.parameters())
-        return [p.grad.clone() for p in net.parameters()]
+        out = []
+        for call in range(calls):  # call k's loss scaled by k + 1: each call its own numbers
+            net.zero_grad()
+            net(x).pow(2).sum().mul(call + 1).backward()
+            if average:
+                self.gradients.average(net.parameters())
+            out.append([p.grad.clone() for p in net.parameters()])
+        return out
+
+    def close(self) -> None:
+        self.gradients.close()
 
 
-def test_the_averaged_gradient_is_exactly_the_mean_of_the_workers_gradients():
-    group = LocalBackend(2).actors(GradientWorker, [(0, 2), (1, 2)])
+def _shared_buffers() -> set[str]:
+    folder = Path("/dev/shm") if os.access("/dev/shm", os.W_OK) else Path(tempfile.gettempdir())
+    return {p.name for p in folder.glob("narrowpass-gradients-*")}
+
+
+@pytest.mark.parametrize(("size", "transport"), [(3, "auto"), (2, "gloo")])
+def test_the_averaged_gradient_is_exactly_the_mean_of_the_workers_gradients(size, transport):
+    """Local processes on one machine sum in shared memory (x86-64), in rank order, over calls that reuse
+    the two alternating buffers; gloo gives the same answer; no shared buffer outlives the setup."""
+    before = _shared_buffers()
+    group = LocalBackend(size).actors(GradientWorker, [(r, size) for r in range(size)])
     try:
         host, port = group.call_all("rendezvous")[0]
-        group.call_all("connect", [(host, port)] * 2)
-        own = group.call_all("gradient", [(False,)] * 2)
-        averaged = group.call_all("gradient", [(True,)] * 2)
+        used = group.call_all("connect", [(host, port, transport)] * size)
+        own = group.call_all("gradient", [(False, 3)] * size)
+        averaged = group.call_all("gradient", [(True, 3)] * size)
+        assert _shared_buffers() == before  # unlinked as soon as every rank mapped it
+        group.call_all("close")
     finally:
         group.close()
-    assert not torch.equal(own[0][0], own[1][0])
-    for g0, g1, a0, a1 in zip(*own, *averaged, strict=True):
-        assert torch.equal(a0, a1) and torch.equal(a0, (g0 + g1) / 2)
+    shared = transport == "auto" and platform.machine().lower() in ("x86_64", "amd64")
+    assert used == ["shared memory" if shared else "gloo"] * size
+    assert not torch.equal(own[0][0][0], own[1][0][0])
+    for call in range(3):
+        for k in range(len(own[0][call])):
+            total = own[0][call][k]
+            for r in range(1, size):
+                total = total + own[r][call][k]
+            for r in range(size):
+                assert torch.equal(averaged[r][call][k], total / size), (call, k, r)
 
 
 def test_the_replicas_of_two_workers_stay_equal_and_each_holds_its_share_of_the_worlds():

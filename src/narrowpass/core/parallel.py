@@ -39,6 +39,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal, Protocol
 
 from narrowpass.core.errors import ConfigError, WorkerError, check_number, require
@@ -69,6 +70,20 @@ def node_address() -> str:
 
         return str(ray.util.get_node_ip_address())
     return "127.0.0.1"
+
+
+def node_id() -> str:
+    """Which node this worker runs on, equal for exactly the workers that share one machine's memory:
+    its Ray node's id inside a Ray worker (two Ray nodes started on one machine count as two, as on a
+    cluster), else this machine's host name and boot id (local processes)."""
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        return "ray:" + str(ray.get_runtime_context().get_node_id())
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:  # not Linux: the host name alone
+        boot = ""
+    return f"host:{socket.gethostname()}:{boot}"
 
 
 def free_port(host: str = "127.0.0.1") -> int:
