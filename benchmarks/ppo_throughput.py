@@ -12,7 +12,7 @@ first time a process draws it, 10 ms to 1 s), the learner's and the workers' ali
 Cases, each in a fresh process (``--case``), one torch thread per process:
 
 * ``baseline``: the recipe on the source tree of ``--baseline-commit`` (extracted with ``git archive``
-  into a temporary folder and put first on ``PYTHONPATH``), one process;
+  into a temporary folder and put first on ``PYTHONPATH``), with each worker count of ``--workers``;
 * ``1 worker``: the recipe on this tree, one process;
 * ``2 workers``: the recipe on this tree with ``--workers 2`` (local processes);
 * ``reference map``: this tree's recipe on the reference map alone without guidance (the fast learner's
@@ -31,10 +31,16 @@ forward and backward passes in the update, a backward counted as two forwards le
 input gradient, which is never computed) at the one-thread GEMM rate measured here (a 512 x 512
 product): a ceiling no implementation on one core can pass.
 
-Usage: ``.venv/bin/python benchmarks/ppo_throughput.py [--steps 131072] [--rounds 2] [--baseline-commit c37107c]
-[--no-profile] [--check]``. ``--check`` exits 1 unless the one-process recipe reaches 3.7 x the
-baseline's rate and 2 workers reach 1.8 x one (medians of the ratios within each round: the machine's
-speed drifts by up to 1.6 x between rounds, the ratios within a round by a few per cent).
+The baseline's recipe is today's command: a commit older than the options it uses (e.g. the
+``convention`` mask rule and the map families, December 25) cannot run it. The default, ``dad4b63``,
+is the tree before the workers summed their gradients in shared memory (gloo over loopback).
+Issue 30's first comparison, against ``c37107c`` on the recipe of that day (1.77-2.00 x in one
+process), is in docs/results/ppo-throughput.md.
+
+Usage: ``.venv/bin/python benchmarks/ppo_throughput.py [--steps 131072] [--rounds 2] [--baseline-commit dad4b63]
+[--workers 1 2] [--no-profile] [--check]``. ``--check`` exits 1 unless this tree's one-process recipe
+reaches 3,000 agent steps/s steady and 2 workers reach 1.8 x one (medians of the ratios within each
+round: the machine's speed drifts by up to 1.6 x between rounds, the ratios within a round less).
 """
 
 from __future__ import annotations
@@ -60,7 +66,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "src" / "narrowpass" / "data" / "policy.pt"
-TARGET_SPEEDUP = 3.7
+TARGET_RATE = 3000.0
 TARGET_WORKERS = 1.8
 
 PROFILE_PARTS = (  # (label, file suffix, function names): cumulative time of those functions
@@ -151,7 +157,9 @@ def run_case(spec: dict) -> dict:
     later = updates[len(updates) // 2:]  # steady state: the second half (episodes end and maps change at their rate)
     batch = steps / len(updates)
     steady = batch * len(later) / sum(batch / r["steps_per_s"] for r in later)
-    out = {"steps": steps, "seconds": seconds, "steady": steady, "command": "narrowpass " + " ".join(argv)}
+    out = {"steps": steps, "seconds": seconds, "steady": steady, "command": "narrowpass " + " ".join(argv),
+           "allreduce_fraction": float(np.mean([r.get("allreduce_fraction", 0.0) for r in later])),
+           "rollout_spread_s": float(np.mean([r.get("rollout_spread_s", 0.0) for r in later]))}
     if profiler:
         out["profile"] = profile_parts(pstats.Stats(profiler), seconds)
     return out
@@ -214,7 +222,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=131_072, help="agent steps of each timed run")
     ap.add_argument("--rounds", type=int, default=2, help="rounds of the cases, alternated (medians reported)")
-    ap.add_argument("--baseline-commit", default="c37107c", help="the code to compare against ('' for none)")
+    ap.add_argument("--baseline-commit", default="dad4b63", help="the code to compare against ('' for none)")
     ap.add_argument("--workers", type=int, nargs="*", default=[1, 2], help="worker counts of this tree's runs")
     ap.add_argument("--no-profile", action="store_true", help="skip the profiled runs")
     ap.add_argument("--check", action="store_true", help="exit 1 unless the targets are met")
@@ -231,7 +239,8 @@ def main() -> int:
     profiles = {}
     with tempfile.TemporaryDirectory() as tmp:
         base_src = str(baseline_tree(args.baseline_commit, Path(tmp))) if args.baseline_commit else None
-        cases = ([(f"shipped recipe, commit {args.baseline_commit}, 1 process", base_src, 1, False)] if base_src else [])
+        cases = [(f"shipped recipe, commit {args.baseline_commit}, {w} worker{'s' * (w > 1)}", base_src, w, False)
+                 for w in (args.workers if base_src else [])]
         cases += [(f"shipped recipe, this tree, {w} worker{'s' * (w > 1)}", None, w, False) for w in args.workers]
         cases += [("reference map, no guidance, this tree, 1 worker", None, 1, True)]
         for round_ in range(args.rounds):  # the cases alternate: the machine's speed drifts over minutes
@@ -240,8 +249,9 @@ def main() -> int:
                 r = spawn(spec, path)
                 results.setdefault(name, []).append(r)
                 print(f"  round {round_ + 1}, {name}: {r['steady']:,.0f} agent steps/s steady, "
-                      f"{r['steps'] / r['seconds']:,.0f} over the whole call ({r['steps']:,} in {r['seconds']:.1f} s)",
-                      flush=True)
+                      f"{r['steps'] / r['seconds']:,.0f} over the whole call ({r['steps']:,} in {r['seconds']:.1f} s)"
+                      + (f"; sums {r['allreduce_fraction']:.1%} of each update, rollout spread {r['rollout_spread_s']:.3f} s"
+                         if workers > 1 else ""), flush=True)
         if not args.no_profile:
             for name, path, workers, reference in cases:
                 if workers == 1 and not reference:
@@ -267,21 +277,27 @@ def main() -> int:
             vals = [dict(profiles[n]).get(label, 0.0) for n in names]
             print(f"{label:48s} " + " ".join(f"{v:22.1%}" for v in vals))
     # targets on ratios within a round (the cases of one round ran minutes apart, the rounds further)
-    runs = {w: results[next(n for n in rows if n.endswith(f"this tree, {w} worker{'s' * (w > 1)}"))]
-            for w in args.workers}
+    def runs_of(tree: str) -> dict[int, list[dict]]:
+        return {w: results[n] for w in args.workers
+                for n in rows if n == f"shipped recipe, {tree}, {w} worker{'s' * (w > 1)}"}
+
+    runs = runs_of("this tree")
     ok = True
-    if base_src and 1 in runs:
-        ratios = [a["steady"] / b["steady"] for a, b in zip(runs[1], results[rows[0]], strict=True)]
-        met = float(np.median(ratios)) >= TARGET_SPEEDUP
+    if 1 in runs:
+        rates = [r["steady"] for r in runs[1]]
+        met = float(np.median(rates)) >= TARGET_RATE
         ok &= met
-        print(f"\ntarget: one process >= {TARGET_SPEEDUP} x the baseline: per round "
-              f"{', '.join(f'{x:.2f}' for x in ratios)} x, {'met' if met else 'NOT met'}")
-    if 1 in runs and 2 in runs:
-        ratios = [a["steady"] / b["steady"] for a, b in zip(runs[2], runs[1], strict=True)]
-        met = float(np.median(ratios)) >= TARGET_WORKERS
-        ok &= met
-        print(f"target: 2 workers >= {TARGET_WORKERS} x 1 worker: per round {', '.join(f'{x:.2f}' for x in ratios)} x, "
-              f"{'met' if met else 'NOT met'}")
+        print(f"\ntarget: one process >= {TARGET_RATE:,.0f} agent steps/s steady: per round "
+              f"{', '.join(f'{x:,.0f}' for x in rates)}, {'met' if met else 'NOT met'}")
+    for tree, label in ((f"commit {args.baseline_commit}", "baseline"), ("this tree", "this tree")):
+        by = runs_of(tree) if tree != "this tree" else runs
+        if 1 in by and 2 in by:
+            ratios = [a["steady"] / b["steady"] for a, b in zip(by[2], by[1], strict=True)]
+            met = float(np.median(ratios)) >= TARGET_WORKERS
+            if label == "this tree":
+                ok &= met
+            print(f"{label}: 2 workers / 1 worker per round {', '.join(f'{x:.2f}' for x in ratios)} x"
+                  + (f" (target >= {TARGET_WORKERS} x: {'met' if met else 'NOT met'})" if label == "this tree" else ""))
     return 0 if ok or not args.check else 1
 
 
