@@ -17,8 +17,8 @@ replicas stay bit-identical, update after update. Two transports compute that su
   consecutive calls, so a slot is written again only after every worker has posted the next call,
   that is, has finished reading it. x86-64's memory order (stores become visible in program order)
   is what makes a counter imply its slot; other machines take the second transport. Measured on the
-  project's 2-core machine: 0.05 ms per sum of 72,000 floats, against 2.2 ms for gloo over loopback
-  (``benchmarks/ppo_throughput.py``'s reasons, docs/scale.md).
+  project's 2-core machine, 2 workers: 0.075 ms per sum of the policy's 71,858 floats, against 2.04 ms
+  for gloo over loopback (``benchmarks/gradient_sum.py``; docs/scale.md).
 * **gloo** (``torch.distributed``, on CPU) otherwise: one all-reduce over TCP, for workers spread
   over nodes of a cluster.
 
