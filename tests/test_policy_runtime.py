@@ -17,7 +17,13 @@ from narrowpass.core.options import specs
 from narrowpass.planning.space import PlanningProblem
 from narrowpass.rl.config import POLICY_RUNTIMES
 from narrowpass.rl.export import policy_forward, record_inputs
-from narrowpass.rl.masked_policy import MaskedPolicyController, NumpyForward, load_masked_policy, masked_choice
+from narrowpass.rl.masked_policy import (
+    SMALL_BATCH,
+    MaskedPolicyController,
+    NumpyForward,
+    load_masked_policy,
+    masked_choice,
+)
 from narrowpass.world.problems import draw_problem
 
 HAS_ONNX = importlib.util.find_spec("onnxruntime") is not None and importlib.util.find_spec("onnx") is not None
@@ -131,3 +137,24 @@ def test_onnx_runtime_without_the_extra_says_which_extra_in_one_line(monkeypatch
     with pytest.raises(MissingDependencyError) as info:
         policy_forward(policy, "onnx")
     assert "onnx" in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("batch", [1, 2, SMALL_BATCH, SMALL_BATCH + 1, 3 * SMALL_BATCH])
+def test_the_compiled_numpy_forward_gives_torchs_logits_on_both_sides_of_its_small_batch_loop(batch: int) -> None:
+    """``NumpyForward``'s dense layers multiply in their own loop up to ``SMALL_BATCH`` rows and by BLAS above
+    it: both give the torch network's logits to 1e-5 of their scale, on views with empty and full pixels."""
+    import torch
+
+    from narrowpass.pipelines.policy_planner import DEFAULT_POLICY
+
+    policy, _ = load_masked_policy(DEFAULT_POLICY)
+    rng = np.random.default_rng(batch)
+    p = policy.config.view_pixels
+    views = rng.integers(0, 256, (batch, policy.config.channels, p, p), dtype=np.uint8)
+    views[0] = 0  # an empty view: every first-layer input zero
+    goal = rng.standard_normal((batch, policy.config.goal_size)).astype(np.float32) * 3
+    with torch.no_grad():
+        want = policy(torch.from_numpy(views), torch.from_numpy(goal))[0].numpy()
+    got = NumpyForward(policy)(views, goal)
+    assert got.dtype == np.float32 and got.shape == want.shape
+    assert np.abs(got - want).max() <= 1e-5 * max(1.0, np.abs(want).max())

@@ -318,13 +318,83 @@ def load_masked_policy(path: str | Path) -> tuple[MaskedPolicy, dict]:
     return policy.eval(), meta
 
 
+@numba.njit(cache=True)
+def _conv_relu_kernel(x: np.ndarray, index: np.ndarray, weight_t: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """One convolution of :class:`NumpyForward` and its ReLU: ``relu(X W^T + b)`` with ``X[(b, p), j] =
+    x[b, index[p, j]]`` (the input windows, gathered and cast to float32 in one pass), ``(B, P O)``
+    channels-last, from ``x (B, N)`` (uint8 views or the last layer's float32 activations)."""
+    nb, (positions, k), out_channels = x.shape[0], index.shape, weight_t.shape[1]
+    windows = np.empty((nb * positions, k), dtype=np.float32)
+    for b in range(nb):
+        for q in range(positions):
+            for j in range(k):
+                windows[b * positions + q, j] = x[b, index[q, j]]
+    y = windows @ weight_t
+    out = np.empty((nb, positions * out_channels), dtype=np.float32)
+    for b in range(nb):
+        for q in range(positions):
+            for c in range(out_channels):
+                v = y[b * positions + q, c] + bias[c]
+                out[b, q * out_channels + c] = v if v > 0.0 else np.float32(0.0)
+    return out
+
+
+SMALL_BATCH = 16
+"""Up to this many rows, :func:`_dense` multiplies in its own loops (at a batch of two 10 x faster than a
+BLAS call from compiled code); above it, by BLAS."""
+
+
+@numba.njit(cache=True, fastmath=True)
+def _dense(x: np.ndarray, weight_t: np.ndarray, bias: np.ndarray, relu: bool) -> np.ndarray:
+    """``x W^T + b`` (and its ReLU), float32: for a few rows a loop over the inputs that skips the zero
+    ones (ReLU activations), each adding its row of ``W^T`` (contiguous, vectorized); else BLAS."""
+    nb, k, o = x.shape[0], weight_t.shape[0], weight_t.shape[1]
+    if nb <= SMALL_BATCH:
+        out = np.zeros((nb, o), dtype=np.float32)
+        for b in range(nb):
+            for i in range(k):
+                v = x[b, i]
+                if v != 0.0:
+                    for c in range(o):
+                        out[b, c] += v * weight_t[i, c]
+    else:
+        out = x @ weight_t
+    for b in range(nb):
+        for c in range(o):
+            v = out[b, c] + bias[c]
+            out[b, c] = v if (v > 0.0 or not relu) else np.float32(0.0)
+    return out
+
+
+@numba.njit(cache=True)
+def _head_kernel(x: np.ndarray, goal: np.ndarray, feature_t: np.ndarray, feature_bias: np.ndarray,
+                 hidden_t: np.ndarray, hidden_bias: np.ndarray, out_t: np.ndarray, out_bias: np.ndarray,
+                 distance_scale: np.float32) -> np.ndarray:
+    """:class:`NumpyForward`'s layers after the convolutions: the feature layer and its ReLU, the goal
+    vector appended as ``(ux, uy, tanh(d / scale)[, gx, gy])``, the actor's hidden layer and ReLU and
+    its logits, ``(B, K)``."""
+    nb, g = x.shape[0], goal.shape[1]
+    f = _dense(x, feature_t, feature_bias, True)
+    width = f.shape[1]
+    h = np.empty((nb, width + g), dtype=np.float32)
+    for b in range(nb):
+        for c in range(width):
+            h[b, c] = f[b, c]
+        for c in range(g):
+            v = np.float32(goal[b, c])
+            h[b, width + c] = np.tanh(v / distance_scale) if c == 2 else v
+    return _dense(_dense(h, hidden_t, hidden_bias, True), out_t, out_bias, False)
+
+
 class NumpyForward:
     """The actor's logits of a :class:`MaskedPolicy` in NumPy (float32), for batches of a few
     observations where torch's per-call overhead dominates (module docstring).
 
     Each convolution is one gather of its input windows through precomputed indices and one matrix
     product; activations stay channels-last ``(B, H W, C)`` between layers, the 1/255 scaling is
-    folded into the first layer's weights and the flattening order into the feature layer's.
+    folded into the first layer's weights and the flattening order into the feature layer's. Each
+    convolution and the layers after them are one compiled call each (:func:`_conv_relu_kernel`,
+    :func:`_head_kernel`): at a batch of two, NumPy's calls one by one cost more than their arithmetic.
     """
 
     def __init__(self, policy: MaskedPolicy) -> None:
@@ -342,7 +412,7 @@ class NumpyForward:
             w = conv.weight.detach().numpy().astype(np.float32).reshape(out, c * k * k)
             if n == 0:
                 w = w / np.float32(255.0)
-            self.layers.append((flat.reshape(ho * ho, c * k * k), np.ascontiguousarray(w.T),
+            self.layers.append((np.ascontiguousarray(flat.reshape(ho * ho, c * k * k), dtype=np.int64), np.ascontiguousarray(w.T),
                                 conv.bias.detach().numpy().astype(np.float32)))
             c, size, channels_last = out, ho, True
         lin = policy.features[0]
@@ -355,17 +425,12 @@ class NumpyForward:
 
     def __call__(self, images: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """``(B, K)`` logits of uint8 images ``(B, C, P, P)`` (``C = config.channels``) and goals ``(B, G)``."""
-        b = len(images)
-        x = images.reshape(b, -1)
+        x = np.ascontiguousarray(images).reshape(len(images), -1)
         for idx, wt, bias in self.layers:
-            # np.take: ~10 x faster than the equivalent fancy index x[:, idx] on arrays this small
-            x = np.maximum(np.take(x, idx, axis=1).astype(np.float32, copy=False) @ wt + bias, 0.0).reshape(b, -1)
-        wf, bf = self.feature
-        h = np.maximum(x @ wf + bf, 0.0)
-        g = goal.astype(np.float32)
-        h = np.concatenate([h, g[:, :2], np.tanh(g[:, 2:3] / np.float32(GOAL_DISTANCE_SCALE)), g[:, 3:]], axis=1)
-        (w1, b1), (w2, b2) = self.actor
-        return np.maximum(h @ w1 + b1, 0.0) @ w2 + b2
+            x = _conv_relu_kernel(x, idx, wt, bias)
+        (wf, bf), ((w1, b1), (w2, b2)) = self.feature, self.actor
+        return _head_kernel(x, np.ascontiguousarray(goal, dtype=np.float32), wf, bf, w1, b1, w2, b2,
+                            np.float32(GOAL_DISTANCE_SCALE))
 
 
 @numba.njit(cache=True)
