@@ -256,3 +256,35 @@ def test_the_same_command_on_a_two_node_ray_cluster_gives_the_same_parameters(re
             os.kill(pid, signal.SIGKILL)
         shutil.rmtree(temp_dir, ignore_errors=True)
     assert stray == [], "processes of the test's Ray nodes outlived them"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or not os.access("/dev/shm", os.W_OK),
+                    reason="reads the descriptor's path in /proc and needs /dev/shm")
+def test_a_full_dev_shm_falls_back_to_the_temporary_folder_and_then_says_so(monkeypatch, tmp_path):
+    """The shared buffer's space is reserved up front: a full ``/dev/shm`` (a small Docker container's) moves
+    it to the temporary folder, and no room anywhere is one readable error, not a SIGBUS in a worker."""
+    import errno
+
+    from narrowpass.rl import data_parallel
+
+    real = os.posix_fallocate
+    monkeypatch.setattr(tempfile, "gettempdir", lambda: str(tmp_path))
+
+    def full_shm(fd: int, offset: int, length: int) -> None:
+        if os.readlink(f"/proc/self/fd/{fd}").startswith("/dev/shm/"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(fd, offset, length)
+
+    monkeypatch.setattr(os, "posix_fallocate", full_shm)
+    fd, path = data_parallel._reserved_file(4096)
+    os.close(fd)
+    assert Path(path).parent == tmp_path and Path(path).stat().st_size == 4096
+    os.unlink(path)
+
+    def full(fd: int, offset: int, length: int) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    with pytest.raises(RuntimeError, match=r"no room for the workers' shared buffer of 0\.0 MB in .*No space left"):
+        data_parallel._reserved_file(4096)
+    assert not list(tmp_path.glob("narrowpass-gradients-*")) and not _shared_buffers()

@@ -106,6 +106,30 @@ class GradientAverage:
         self._group = self._store = self._shared = None
 
 
+def _reserved_file(nbytes: int) -> tuple[int, str]:
+    """A new file of ``nbytes`` zero bytes (every counter starts at 0) with its space reserved, in
+    ``/dev/shm`` or else the temporary folder: ``(descriptor, path)``. Reserving it up front turns a
+    full ``/dev/shm`` (64 MB in a default Docker container) into this error, or the next folder, instead
+    of a SIGBUS when a worker first writes its slot."""
+    tried = []
+    for folder in ("/dev/shm", tempfile.gettempdir()):
+        if not os.access(folder, os.W_OK):
+            continue
+        fd, path = tempfile.mkstemp(prefix="narrowpass-gradients-", dir=folder)
+        try:
+            if hasattr(os, "posix_fallocate"):
+                os.posix_fallocate(fd, 0, nbytes)
+            else:  # macOS: sparse, as the kernel allows
+                os.ftruncate(fd, nbytes)
+            return fd, path
+        except OSError as exc:
+            os.close(fd)
+            os.unlink(path)
+            tried.append(f"{folder} ({exc.strerror})")
+    raise RuntimeError(f"gradient average: no room for the workers' shared buffer of {nbytes / 1e6:.1f} MB in "
+                       f"{' or '.join(tried) or '/dev/shm or the temporary folder (not writable)'}")
+
+
 class SharedSum:
     """The shared-memory transport of :class:`GradientAverage` (module docstring) for vectors of ``numel``
     elements of ``dtype``, set up through ``store`` (a ``torch.distributed`` store every rank reaches)."""
@@ -117,10 +141,8 @@ class SharedSum:
         nbytes = header + 2 * size * numel * itemsize
         what = f"{numel}:{dtype}"
         if rank == 0:
-            folder = "/dev/shm" if os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()
-            fd, path = tempfile.mkstemp(prefix="narrowpass-gradients-", dir=folder)
+            fd, path = _reserved_file(nbytes)
             try:
-                os.ftruncate(fd, nbytes)  # zero-filled: every counter starts at 0
                 self._map = mmap.mmap(fd, nbytes)
             finally:
                 os.close(fd)
