@@ -157,8 +157,10 @@ class PolicyPlanner(Planner):
                 self.driven.add(views[0], inputs[0], own[0], action[0] / cfg.vmax, self._driven_robots() & acting,
                                 self.masked.actions)
             out = sim.step(action)
-            collisions += int((out.collisions[0] != 0).sum())
-            by_kind[[0, 1], out.collisions[0]] += 1
+            kind0, kind1 = out.collisions[0].tolist()  # plain numbers: a fancy index costs 5 us a step
+            by_kind[0, kind0] += 1
+            by_kind[1, kind1] += 1
+            collisions += (kind0 != 0) + (kind1 != 0)
             trail.append(sim.positions[0].reshape(4).copy())
             result.iterations += 1
         # one decision: both robots observe, mask and act, and the world steps
