@@ -250,8 +250,8 @@ def main() -> int:
                 results.setdefault(name, []).append(r)
                 print(f"  round {round_ + 1}, {name}: {r['steady']:,.0f} agent steps/s steady, "
                       f"{r['steps'] / r['seconds']:,.0f} over the whole call ({r['steps']:,} in {r['seconds']:.1f} s)"
-                      + (f"; sums {r['allreduce_fraction']:.1%} of each update, rollout spread {r['rollout_spread_s']:.3f} s"
-                         if workers > 1 else ""), flush=True)
+                      + (f"; sums {r['allreduce_fraction']:.1%} of each iteration (rollout and update), "
+                         f"rollout spread {r['rollout_spread_s']:.3f} s" if workers > 1 else ""), flush=True)
         if not args.no_profile:
             for name, path, workers, reference in cases:
                 if workers == 1 and not reference:

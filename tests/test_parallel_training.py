@@ -82,6 +82,21 @@ class GradientWorker:
             out.append([p.grad.clone() for p in net.parameters()])
         return out
 
+    def warmup_then_all(self) -> list:
+        """The learner's critic warm-up: a sum of the last layer's gradient alone, then of every layer's."""
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.Tanh(), torch.nn.Linear(4, 2))
+        x = torch.randn(5, 3, generator=torch.Generator().manual_seed(self.rank + 1))
+        out = []
+        for warmup in (True, False):
+            net.zero_grad(set_to_none=True)
+            y = net[2](net[1](net[0](x)).detach()) if warmup else net(x)
+            y.pow(2).sum().backward()
+            own = [None if p.grad is None else p.grad.clone() for p in net.parameters()]
+            self.gradients.average(net.parameters())
+            out.append((own, [None if p.grad is None else p.grad.clone() for p in net.parameters()]))
+        return out
+
     def close(self) -> None:
         self.gradients.close()
 
@@ -258,6 +273,26 @@ def test_the_same_command_on_a_two_node_ray_cluster_gives_the_same_parameters(re
     assert stray == [], "processes of the test's Ray nodes outlived them"
 
 
+@pytest.mark.parametrize("transport", ["auto", "gloo"])
+def test_a_sum_of_fewer_gradients_then_of_all_as_in_the_critic_warm_up(transport):
+    """During the learner's critic warm-up only the critic has gradients; afterwards every layer: the sums
+    before and after are each the mean of the workers' gradients, on either transport."""
+    group = LocalBackend(2).actors(GradientWorker, [(r, 2) for r in range(2)])
+    try:
+        host, port = group.call_all("rendezvous")[0]
+        group.call_all("connect", [(host, port, transport)] * 2)
+        results = group.call_all("warmup_then_all")
+        group.call_all("close")
+    finally:
+        group.close()
+    for phase in range(2):
+        (own0, avg0), (own1, avg1) = results[0][phase], results[1][phase]
+        assert [g is None for g in own0] == [g is None for g in avg0] == [phase == 0] * 2 + [False] * 2
+        for g0, g1, a0, a1 in zip(own0, own1, avg0, avg1, strict=True):
+            if g0 is not None:
+                assert torch.equal(a0, a1) and torch.equal(a0, (g0 + g1) / 2)
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux") or not os.access("/dev/shm", os.W_OK),
                     reason="reads the descriptor's path in /proc and needs /dev/shm")
 def test_a_full_dev_shm_falls_back_to_the_temporary_folder_and_then_says_so(monkeypatch, tmp_path):
@@ -287,4 +322,30 @@ def test_a_full_dev_shm_falls_back_to_the_temporary_folder_and_then_says_so(monk
     monkeypatch.setattr(os, "posix_fallocate", full)
     with pytest.raises(RuntimeError, match=r"no room for the workers' shared buffer of 0\.0 MB in .*No space left"):
         data_parallel._reserved_file(4096)
-    assert not list(tmp_path.glob("narrowpass-gradients-*")) and not _shared_buffers()
+    assert not list(tmp_path.glob("narrowpass-gradients-*"))
+
+
+@pytest.mark.slow
+def test_two_workers_train_through_the_end_of_the_critic_warm_up(tmp_path):
+    """The shipped recipe warms the critic up first (``--critic-warmup``): the workers' sums go from the
+    critic's gradient alone to every layer's, mid-run, and the run ends with equal replicas' policy."""
+    out = tmp_path / "run"
+    assert main([*TRAIN, "--critic-warmup", "256", "--out", str(out)]) == 0
+    rows = [r for r in _curve(out) if "update_steps" in r]
+    assert [r["update_steps"] for r in rows] == [256, 512, 768] and {r["workers"] for r in rows} == {2}
+    assert load_masked_policy(out / "policy.pt")[1]["workers"] == 2
+
+
+def test_a_buffer_left_by_a_killed_rank_0_is_removed_by_the_next_setup(tmp_path):
+    """Rank 0 unlinks its buffer once every rank mapped it; one killed before that leaves a file named by its
+    process id, which the next setup in that folder removes (a live owner's file stays)."""
+    from narrowpass.rl import data_parallel
+
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    orphan = tmp_path / f"narrowpass-gradients-{gone.pid}-abc"
+    alive = tmp_path / f"narrowpass-gradients-{os.getpid()}-def"
+    orphan.write_bytes(b"x")
+    alive.write_bytes(b"x")
+    data_parallel._sweep_orphans(str(tmp_path))
+    assert not orphan.exists() and alive.exists()

@@ -28,8 +28,9 @@ binds its gloo device to its own node's address, so that it works across machine
 ``GLOO_SOCKET_IFNAME``. Timeouts bound every wait: :data:`RENDEZVOUS_TIMEOUT` for the ranks to meet,
 :data:`COLLECTIVE_TIMEOUT` for one sum (a rank that waits for a dead peer raises instead of
 hanging; the driver stops the group sooner, when it sees the peer die). The shared buffer is a file
-in ``/dev/shm`` (else the temporary folder), unlinked as soon as every rank has mapped it, so that
-nothing is left behind however the workers end.
+in ``/dev/shm`` (else the temporary folder), its space reserved, named by rank 0's process id and
+unlinked as soon as every rank has mapped it; one left by a rank 0 killed before that (while it
+waited for the others) is removed by the next setup in that folder.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ import tempfile
 import time
 from collections.abc import Iterable
 from datetime import timedelta
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -72,9 +74,13 @@ class GradientAverage:
         self.rank, self.size = rank, size
         self._store = dist.TCPStore(host, port, size, is_master=rank == 0, timeout=RENDEZVOUS_TIMEOUT)
         self._store.set(f"node/{rank}", node_id())
-        nodes = {self._store.get(f"node/{r}") for r in range(size)}  # each waits until rank r has said
-        shared = transport == "auto" and len(nodes) == 1 and platform.machine().lower() in TSO_MACHINES
-        self.transport = "shared memory" if shared else "gloo"
+        if rank == 0:  # rank 0 decides, every rank follows: one transport for all
+            nodes = {self._store.get(f"node/{r}") for r in range(size)}  # each waits until rank r has said
+            shared = transport == "auto" and len(nodes) == 1 and platform.machine().lower() in TSO_MACHINES
+            self._store.set("transport", "shared memory" if shared else "gloo")
+        self.transport = self._store.get("transport").decode()
+        # the shared buffer is set up at the first sum, after each rank's first rollout: wait as long as for a sum
+        self._store.set_timeout(COLLECTIVE_TIMEOUT)
         self._group = self._shared = None
         if self.transport == "gloo":
             options = dist.ProcessGroupGloo._Options()
@@ -84,14 +90,18 @@ class GradientAverage:
         self.waited = 0.0  # seconds spent in sums so far (waiting for the other ranks included)
 
     def average(self, parameters: Iterable[torch.nn.Parameter]) -> None:
-        grads = [p.grad for p in parameters if p.grad is not None]  # the same parameters on every rank
+        """Average the ``.grad`` of ``parameters`` (the same list on every rank) over the ranks; a parameter
+        without a gradient (e.g. the trunk during the learner's critic warm-up) is left out, on every rank alike."""
+        parameters = list(parameters)
+        grads = [p.grad for p in parameters if p.grad is not None]
         flat = torch.cat([g.reshape(-1) for g in grads])
         t0 = time.perf_counter()
         if self._group is not None:
             self._group.allreduce([flat]).wait()
         else:
-            if self._shared is None:
-                self._shared = SharedSum(self._store, self.rank, self.size, flat.numel(), flat.dtype)
+            if self._shared is None:  # room for every parameter's gradient: later sums may hold more than this one
+                self._shared = SharedSum(self._store, self.rank, self.size, sum(p.numel() for p in parameters),
+                                         flat.dtype)
             self._shared.sum_(flat)
         self.waited += time.perf_counter() - t0
         flat /= self.size
@@ -106,6 +116,24 @@ class GradientAverage:
         self._group = self._store = self._shared = None
 
 
+_PREFIX = "narrowpass-gradients-"
+
+
+def _sweep_orphans(folder: str) -> None:
+    """Remove the shared buffers in ``folder`` whose rank 0 (the process id in the name) is gone: one killed
+    while it waited for the others to map its buffer, before it could unlink it."""
+    for path in Path(folder).glob(f"{_PREFIX}*-*"):
+        owner = path.name[len(_PREFIX):].split("-", 1)[0]
+        if not owner.isdigit():
+            continue
+        try:
+            os.kill(int(owner), 0)
+        except ProcessLookupError:
+            path.unlink(missing_ok=True)
+        except PermissionError:  # another user's live process
+            pass
+
+
 def _reserved_file(nbytes: int) -> tuple[int, str]:
     """A new file of ``nbytes`` zero bytes (every counter starts at 0) with its space reserved, in
     ``/dev/shm`` or else the temporary folder: ``(descriptor, path)``. Reserving it up front turns a
@@ -115,7 +143,8 @@ def _reserved_file(nbytes: int) -> tuple[int, str]:
     for folder in ("/dev/shm", tempfile.gettempdir()):
         if not os.access(folder, os.W_OK):
             continue
-        fd, path = tempfile.mkstemp(prefix="narrowpass-gradients-", dir=folder)
+        _sweep_orphans(folder)
+        fd, path = tempfile.mkstemp(prefix=f"{_PREFIX}{os.getpid()}-", dir=folder)
         try:
             if hasattr(os, "posix_fallocate"):
                 os.posix_fallocate(fd, 0, nbytes)
@@ -131,8 +160,9 @@ def _reserved_file(nbytes: int) -> tuple[int, str]:
 
 
 class SharedSum:
-    """The shared-memory transport of :class:`GradientAverage` (module docstring) for vectors of ``numel``
-    elements of ``dtype``, set up through ``store`` (a ``torch.distributed`` store every rank reaches)."""
+    """The shared-memory transport of :class:`GradientAverage` (module docstring) for vectors of up to
+    ``numel`` elements of ``dtype`` (each call's length the same on every rank), set up through ``store``
+    (a ``torch.distributed`` store every rank reaches)."""
 
     def __init__(self, store: dist.Store, rank: int, size: int, numel: int, dtype: torch.dtype) -> None:
         self.rank, self.size, self.numel, self.dtype = rank, size, numel, dtype
@@ -146,13 +176,14 @@ class SharedSum:
                 self._map = mmap.mmap(fd, nbytes)
             finally:
                 os.close(fd)
-            store.set("shared/path", f"{what}:{path}")
+            store.set("shared/what", what)
+            store.set("shared/path", path)
             try:
                 store.wait([f"shared/mapped/{r}" for r in range(1, size)])
             finally:
                 os.unlink(path)
         else:
-            told_what, path = store.get("shared/path").decode().rsplit(":", 1)
+            told_what, path = store.get("shared/what").decode(), store.get("shared/path").decode()
             if told_what != what:
                 raise RuntimeError(f"gradient average: rank {rank} sums {what}, rank 0 {told_what} (one network on every rank)")
             fd = os.open(path, os.O_RDWR)
@@ -168,11 +199,11 @@ class SharedSum:
 
     def sum_(self, flat: torch.Tensor) -> None:
         """``flat`` (this rank's vector) replaced, in place, by the sum over the ranks."""
-        if flat.numel() != self.numel or flat.dtype != self.dtype:
-            raise RuntimeError(f"gradient average: {flat.numel()} elements of {flat.dtype}, not {self.numel} of "
-                               f"{self.dtype} as at the first call")
+        if flat.numel() > self.numel or flat.dtype != self.dtype:
+            raise RuntimeError(f"gradient average: {flat.numel()} elements of {flat.dtype}, more than the "
+                               f"{self.numel} of {self.dtype} the shared buffer holds")
         self._calls += 1
-        slots = self._slots[self._calls % 2]
+        slots = self._slots[self._calls % 2, :, :flat.numel()]
         out = flat.numpy()
         slots[self.rank] = out
         self._counters[self.rank] = self._calls  # after the slot: x86-64 shows the two in this order

@@ -335,7 +335,7 @@ def _conv_relu_kernel(x: np.ndarray, index: np.ndarray, weight_t: np.ndarray, bi
         for q in range(positions):
             for c in range(out_channels):
                 v = y[b * positions + q, c] + bias[c]
-                out[b, q * out_channels + c] = v if v > 0.0 else np.float32(0.0)
+                out[b, q * out_channels + c] = np.float32(0.0) if v <= 0.0 else v  # NaN stays NaN, as np.maximum
     return out
 
 
@@ -344,10 +344,11 @@ SMALL_BATCH = 16
 BLAS call from compiled code); above it, by BLAS."""
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True)
 def _dense(x: np.ndarray, weight_t: np.ndarray, bias: np.ndarray, relu: bool) -> np.ndarray:
     """``x W^T + b`` (and its ReLU), float32: for a few rows a loop over the inputs that skips the zero
-    ones (ReLU activations), each adding its row of ``W^T`` (contiguous, vectorized); else BLAS."""
+    ones (ReLU activations), each adding its row of ``W^T`` (contiguous, vectorized); else BLAS. A NaN
+    input gives NaN outputs, as NumPy's product does (no ``fastmath``)."""
     nb, k, o = x.shape[0], weight_t.shape[0], weight_t.shape[1]
     if nb <= SMALL_BATCH:
         out = np.zeros((nb, o), dtype=np.float32)
@@ -362,7 +363,7 @@ def _dense(x: np.ndarray, weight_t: np.ndarray, bias: np.ndarray, relu: bool) ->
     for b in range(nb):
         for c in range(o):
             v = out[b, c] + bias[c]
-            out[b, c] = v if (v > 0.0 or not relu) else np.float32(0.0)
+            out[b, c] = np.float32(0.0) if (relu and v <= 0.0) else v  # NaN stays NaN, as np.maximum
     return out
 
 
