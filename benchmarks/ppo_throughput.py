@@ -131,6 +131,11 @@ def profile_parts(stats: pstats.Stats, total: float) -> list[tuple[str, float]]:
     return rows
 
 
+def case_name(tree: str, workers: int) -> str:
+    """The name of the shipped recipe's case on ``tree`` (``"this tree"`` or ``"commit X"``) with ``workers``."""
+    return f"shipped recipe, {tree}, {workers} worker{'s' * (workers > 1)}"
+
+
 def run_case(spec: dict) -> dict:
     """In this process: warm the caches, then time (or profile) one ``narrowpass train`` call."""
     import torch
@@ -239,9 +244,9 @@ def main() -> int:
     profiles = {}
     with tempfile.TemporaryDirectory() as tmp:
         base_src = str(baseline_tree(args.baseline_commit, Path(tmp))) if args.baseline_commit else None
-        cases = [(f"shipped recipe, commit {args.baseline_commit}, {w} worker{'s' * (w > 1)}", base_src, w, False)
-                 for w in (args.workers if base_src else [])]
-        cases += [(f"shipped recipe, this tree, {w} worker{'s' * (w > 1)}", None, w, False) for w in args.workers]
+        baseline = f"commit {args.baseline_commit}"
+        cases = [(case_name(baseline, w), base_src, w, False) for w in (args.workers if base_src else [])]
+        cases += [(case_name("this tree", w), None, w, False) for w in args.workers]
         cases += [("reference map, no guidance, this tree, 1 worker", None, 1, True)]
         for round_ in range(args.rounds):  # the cases alternate: the machine's speed drifts over minutes
             for name, path, workers, reference in cases:
@@ -278,8 +283,7 @@ def main() -> int:
             print(f"{label:48s} " + " ".join(f"{v:22.1%}" for v in vals))
     # targets on ratios within a round (the cases of one round ran minutes apart, the rounds further)
     def runs_of(tree: str) -> dict[int, list[dict]]:
-        return {w: results[n] for w in args.workers
-                for n in rows if n == f"shipped recipe, {tree}, {w} worker{'s' * (w > 1)}"}
+        return {w: results[case_name(tree, w)] for w in args.workers if case_name(tree, w) in results}
 
     runs = runs_of("this tree")
     ok = True
@@ -289,15 +293,15 @@ def main() -> int:
         ok &= met
         print(f"\ntarget: one process >= {TARGET_RATE:,.0f} agent steps/s steady: per round "
               f"{', '.join(f'{x:,.0f}' for x in rates)}, {'met' if met else 'NOT met'}")
-    for tree, label in ((f"commit {args.baseline_commit}", "baseline"), ("this tree", "this tree")):
-        by = runs_of(tree) if tree != "this tree" else runs
+    for label, by in (("baseline", runs_of(baseline)), ("this tree", runs)):
         if 1 in by and 2 in by:
             ratios = [a["steady"] / b["steady"] for a, b in zip(by[2], by[1], strict=True)]
-            met = float(np.median(ratios)) >= TARGET_WORKERS
-            if label == "this tree":
+            line = f"{label}: 2 workers / 1 worker per round {', '.join(f'{x:.2f}' for x in ratios)} x"
+            if by is runs:  # the target is this tree's
+                met = float(np.median(ratios)) >= TARGET_WORKERS
                 ok &= met
-            print(f"{label}: 2 workers / 1 worker per round {', '.join(f'{x:.2f}' for x in ratios)} x"
-                  + (f" (target >= {TARGET_WORKERS} x: {'met' if met else 'NOT met'})" if label == "this tree" else ""))
+                line += f" (target >= {TARGET_WORKERS} x: {'met' if met else 'NOT met'})"
+            print(line)
     return 0 if ok or not args.check else 1
 
 

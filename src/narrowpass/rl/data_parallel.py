@@ -166,9 +166,9 @@ class SharedSum:
 
     def __init__(self, store: dist.Store, rank: int, size: int, numel: int, dtype: torch.dtype) -> None:
         self.rank, self.size, self.numel, self.dtype = rank, size, numel, dtype
-        itemsize = torch.empty((), dtype=dtype).element_size()
+        np_dtype = torch.empty((), dtype=dtype).numpy().dtype
         header = size * _LINE
-        nbytes = header + 2 * size * numel * itemsize
+        nbytes = header + 2 * size * numel * np_dtype.itemsize
         what = f"{numel}:{dtype}"
         if rank == 0:
             fd, path = _reserved_file(nbytes)
@@ -192,7 +192,6 @@ class SharedSum:
             finally:
                 os.close(fd)
             store.set(f"shared/mapped/{rank}", "1")
-        np_dtype = torch.empty((), dtype=dtype).numpy().dtype
         self._counters = np.ndarray((size,), dtype=np.int64, buffer=self._map, strides=(_LINE,))
         self._slots = np.ndarray((2, size, numel), dtype=np_dtype, buffer=self._map, offset=header)
         self._calls = 0

@@ -318,27 +318,6 @@ def load_masked_policy(path: str | Path) -> tuple[MaskedPolicy, dict]:
     return policy.eval(), meta
 
 
-@numba.njit(cache=True)
-def _conv_relu_kernel(x: np.ndarray, index: np.ndarray, weight_t: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    """One convolution of :class:`NumpyForward` and its ReLU: ``relu(X W^T + b)`` with ``X[(b, p), j] =
-    x[b, index[p, j]]`` (the input windows, gathered and cast to float32 in one pass), ``(B, P O)``
-    channels-last, from ``x (B, N)`` (uint8 views or the last layer's float32 activations)."""
-    nb, (positions, k), out_channels = x.shape[0], index.shape, weight_t.shape[1]
-    windows = np.empty((nb * positions, k), dtype=np.float32)
-    for b in range(nb):
-        for q in range(positions):
-            for j in range(k):
-                windows[b * positions + q, j] = x[b, index[q, j]]
-    y = windows @ weight_t
-    out = np.empty((nb, positions * out_channels), dtype=np.float32)
-    for b in range(nb):
-        for q in range(positions):
-            for c in range(out_channels):
-                v = y[b * positions + q, c] + bias[c]
-                out[b, q * out_channels + c] = np.float32(0.0) if v <= 0.0 else v  # NaN stays NaN, as np.maximum
-    return out
-
-
 SMALL_BATCH = 16
 """Up to this many rows, :func:`_dense` multiplies in its own loops (at a batch of two 10 x faster than a
 BLAS call from compiled code); above it, by BLAS."""
@@ -365,6 +344,20 @@ def _dense(x: np.ndarray, weight_t: np.ndarray, bias: np.ndarray, relu: bool) ->
             v = out[b, c] + bias[c]
             out[b, c] = np.float32(0.0) if (relu and v <= 0.0) else v  # NaN stays NaN, as np.maximum
     return out
+
+
+@numba.njit(cache=True)
+def _conv_relu_kernel(x: np.ndarray, index: np.ndarray, weight_t: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """One convolution of :class:`NumpyForward` and its ReLU: ``relu(X W^T + b)`` with ``X[(b, p), j] =
+    x[b, index[p, j]]`` (the input windows, gathered and cast to float32 in one pass), ``(B, P O)``
+    channels-last, from ``x (B, N)`` (uint8 views or the last layer's float32 activations)."""
+    nb, (positions, k) = x.shape[0], index.shape
+    windows = np.empty((nb * positions, k), dtype=np.float32)
+    for b in range(nb):
+        for q in range(positions):
+            for j in range(k):
+                windows[b * positions + q, j] = x[b, index[q, j]]
+    return _dense(windows, weight_t, bias, True).reshape(nb, positions * weight_t.shape[1])
 
 
 @numba.njit(cache=True)
