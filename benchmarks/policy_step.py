@@ -8,9 +8,11 @@ the whole step as the planner runs it, in microseconds per step (one torch threa
 timed blocks, as ``benchmarks/env_step.py``) on a state of the reference swap problem, and the
 time of ``--steps`` whole steps (default 150, about a solved swap query's).
 
-The whole step is timed with each runtime of the network (``numpy``, and ``onnx`` with the extra,
-:func:`narrowpass.rl.export.policy_forward`); ``--check`` exits non-zero unless the fastest whole step
-is at most 100 us (issue 31's target for one decision of both robots).
+The whole step is the planner's own (its :class:`~narrowpass.pipelines.policy_planner.PolicyDecision`, then
+the simulator's step), timed with each runtime of the network (``numpy``, and ``onnx`` with the extra,
+:func:`narrowpass.rl.export.policy_forward`), the NumPy one also with the decision's calls made one by one
+(``PolicyPlanner.FUSED = False``: what the default runs in one compiled call); ``--check`` exits non-zero
+unless the fastest whole step is at most 100 us (issue 31's target for one decision of both robots).
 
 Usage: ``.venv/bin/python benchmarks/policy_step.py [--policy CHECKPOINT] [--steps 150] [--seconds 2] [--check]``
 (the squashed-Gaussian policy's parts, its safety filter and compute floors, measured with the
@@ -77,6 +79,7 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
     each runtime; returns the fastest whole step in µs."""
     import torch
 
+    from narrowpass.pipelines.policy_planner import PolicyDecision
     from narrowpass.rl.export import policy_forward
     from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
     from narrowpass.world.actions import valid_action_mask
@@ -124,22 +127,21 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
         controller.choose(logits, mask.reshape(2, -1), rng)
 
     step_sim = moving_steps(sim, problem)
-    own = np.empty_like(mask)
+    speeds = controller.velocities * cfg.vmax
 
-    def whole_with(acting: MaskedPolicyController) -> callable:
+    def whole_with(acting: MaskedPolicyController, fused: bool) -> callable:
+        decide = PolicyDecision(acting, sim, geodesic, fused=fused)  # the policy planner's own decision
+
         def whole() -> None:  # what PolicyPlanner does per step
-            observe()
-            valid_action_mask(sim.collision_model, sim.positions, sim.active, actions, cfg.step_length,
-                              policy.config.mask_rule, out=own)
-            sim.step(acting.velocities[acting(images, goal, own, rng)] * cfg.vmax)
+            sim.step(speeds[decide(rng)])
             if sim.done[0]:
                 sim.reset(problem.starts[None], problem.goals[None])
         return whole
 
-    wholes = {"numpy": whole_with(controller)}
+    wholes = {"numpy": whole_with(controller, True), "numpy, its calls one by one": whole_with(controller, False)}
     if runner is not None:
         onnx_controller = MaskedPolicyController(policy, forward=policy_forward(policy, "onnx"))
-        wholes["onnx"] = whole_with(onnx_controller)
+        wholes["onnx"] = whole_with(onnx_controller, False)
 
     parts = {f"render both views ({p} x {p})": lambda: sim.observe(images, goal3),
              **({"both robots' guidance directions (GeodesicDistance.guide)":
@@ -164,7 +166,7 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
         for runtime, fn in wholes.items():
             whole_micros[runtime] = min(whole_micros.get(runtime, np.inf), 1e6 / rate(fn, seconds))
     for runtime, micros in whole_micros.items():
-        print(f"{'one whole step, runtime=' + repr(runtime) + ' (as PolicyPlanner runs it)':52s} {micros:10.1f}"
+        print(f"{'one whole step, runtime=' + repr(runtime):52s} {micros:10.1f}"
               f"   ({steps} steps: {micros * steps / 1e3:.1f} ms)")
     return min(whole_micros.values())
 

@@ -183,10 +183,11 @@ def random_grids(draw, max_side: int = 15):
     w = draw(st.integers(1, max_side))
     occ = draw(occupancies(h, w))
     res = draw(st.one_of(st.sampled_from([0.06, 0.05, 0.1, 1 / 3, 1.0]), st.floats(0.01, 2.0)))
-    # no subnormal origins: GEOS, the reference, gets intersections wrong with them (a box from
-    # y = 1.1e-308 meets an overlapping square in area 0), while our model is right
-    x0 = draw(st.floats(-10, 10, allow_subnormal=False))
-    y0 = draw(st.floats(-10, 10, allow_subnormal=False))
+    # no origins within 1e-100 of zero but zero itself: GEOS, the reference, gets intersections wrong
+    # near the subnormal range (boxes from y = 1.1e-308 or from the smallest normal float, 2.2e-308,
+    # meet an overlapping square in area 0), while our model is right
+    x0, y0 = (draw(st.floats(-10, 10, allow_subnormal=False).map(lambda v: v if abs(v) > 1e-100 else 0.0))
+              for _ in range(2))
     return OccupancyGrid(occ, res, (x0, y0))
 
 

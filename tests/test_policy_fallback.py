@@ -27,7 +27,7 @@ from narrowpass.pipelines.policy_fallback import (  # noqa: E402
     solo_stall_update,
     stall_update,
 )
-from narrowpass.pipelines.policy_planner import PolicyPlanner, goal_snap  # noqa: E402
+from narrowpass.pipelines.policy_planner import DrivenSteps, PolicyPlanner, goal_snap  # noqa: E402
 from narrowpass.planning import make_planner  # noqa: E402
 from narrowpass.planning.space import PlanningProblem, ValidityChecker  # noqa: E402
 from narrowpass.world.geodesic import guidance_distance, real_robot_distance  # noqa: E402
@@ -462,3 +462,21 @@ def test_with_the_convention_the_robot_behind_yields_whatever_its_number():
     assert yielder[False, 0] != yielder[False, 1]  # without it, who yields follows the robots' numbers
     with pytest.raises(ConfigError, match="convention"):
         FallbackConfig(convention=1)
+
+
+def test_the_compiled_decision_gives_the_fallback_and_its_labels_what_the_calls_one_by_one_give() -> None:
+    """Through the loop's hook (the local fallback drives the robots and its steps are recorded as
+    labels), the compiled decision and the calls one by one give the same path and the same labels."""
+    grid = corridor_map(length=8.0, niche_x=4.0)
+    problem = PlanningProblem(grid, np.array([[0.5, 0.75], [7.5, 0.75]]), np.array([[7.5, 0.75], [0.5, 0.75]]))
+    runs = []
+    for fused in (True, False):
+        planner = PolicyFallbackPlanner(max_steps=400, patience=10)
+        planner.FUSED, planner.driven = fused, DrivenSteps()
+        runs.append((planner.solve(problem, 60.0, seed=11), planner.driven))
+    (fused, fused_labels), (composed, composed_labels) = runs
+    assert fused.stats["fallbacks"] >= 1 and len(fused_labels) > 0
+    np.testing.assert_array_equal(fused.path, composed.path)
+    shapes = (4, 25, 5, 25)  # channels, view pixels, goal size, actions
+    for key, value in fused_labels.arrays(*shapes).items():
+        np.testing.assert_array_equal(value, composed_labels.arrays(*shapes)[key])

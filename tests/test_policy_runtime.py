@@ -14,6 +14,7 @@ import pytest
 from narrowpass.cli.planner_options import PolicyPlannerOptions
 from narrowpass.core.errors import ConfigError
 from narrowpass.core.options import specs
+from narrowpass.pipelines.policy_planner import DrivenSteps
 from narrowpass.planning.space import PlanningProblem
 from narrowpass.rl.config import POLICY_RUNTIMES
 from narrowpass.rl.export import policy_forward, record_inputs
@@ -158,3 +159,70 @@ def test_the_compiled_numpy_forward_gives_torchs_logits_on_both_sides_of_its_sma
     got = NumpyForward(policy)(views, goal)
     assert got.dtype == np.float32 and got.shape == want.shape
     assert np.abs(got - want).max() <= 1e-5 * max(1.0, np.abs(want).max())
+
+
+def _fused_and_composed(planner_class, checkpoint, problem, seed: int, **kwargs):
+    """The same query with the decision in one compiled call and with its calls one by one."""
+    results = []
+    for fused in (True, False):
+        planner = planner_class(checkpoint, **kwargs)
+        planner.FUSED = fused
+        planner.driven = DrivenSteps()
+        results.append((planner.solve(problem, time_budget=60.0, seed=seed), planner.driven))
+    return results
+
+
+@pytest.mark.parametrize("deterministic", [False, True])
+@pytest.mark.parametrize("checkpoint", ["policy.pt", "policy_reference.pt"])  # guided, and not
+def test_the_compiled_decision_plans_what_its_calls_one_by_one_plan(checkpoint: str, deterministic: bool) -> None:
+    """The policy planner's decision in one compiled call (``_decision_kernel``) renders, guides, masks,
+    runs the network and draws as the separate calls do: the same path, refused moves and steps, on the
+    reference map and on a generated corridor map, with and without guidance, sampled and deterministic."""
+    from narrowpass.pipelines.evaluate import held_out_problems
+    from narrowpass.pipelines.policy_planner import DEFAULT_POLICY, PolicyPlanner
+
+    problems = [*held_out_problems("follow", 2, 31), *held_out_problems("swap", 1, 7, "generated:corridors:11")]
+    for k, problem in enumerate(problems):
+        (fused, _), (composed, _) = _fused_and_composed(PolicyPlanner, DEFAULT_POLICY.with_name(checkpoint), problem,
+                                                        seed=k, deterministic=deterministic, max_steps=300)
+        np.testing.assert_array_equal(fused.path, composed.path)
+        keys = [key for key in fused.stats if "blocked" in key or key == "steps"]
+        assert {key: fused.stats[key] for key in keys} == {key: composed.stats[key] for key in keys}
+
+
+
+def test_the_compiled_decision_keeps_each_goals_own_field_when_the_second_lookup_starts_the_cache_afresh() -> None:
+    """A full field cache: the first goal's field is in it, the second goal's lookup starts it afresh and
+    writes its field where the first one's was. Each robot still gets its own goal's field and carrots."""
+    from narrowpass.pipelines.evaluate import held_out_problems
+    from narrowpass.pipelines.policy_planner import PolicyDecision, PolicyPlanner
+    from narrowpass.world.geodesic import GUIDE_SLACK, GUIDE_STEP, GeodesicDistance
+    from narrowpass.world.sim import TwoRobotSim
+
+    problem = held_out_problems("follow", 1, 31)[0]
+    planner = PolicyPlanner()
+    sim = TwoRobotSim(problem.grid, dataclasses.replace(planner.config, robot_size=problem.robot_size))
+    sim.reset(problem.starts[None], problem.goals[None])
+    def small_cache() -> GeodesicDistance:
+        return GeodesicDistance(sim.collision_model, GUIDE_STEP, clearance_slack=GUIDE_SLACK, exact=False, capacity=2)
+    geodesic, fresh = small_cache(), small_cache()
+    geodesic.route(problem.goals[0])
+    geodesic.route(problem.goals[0] + np.array([0.5, 0.0]))  # full: the next new goal starts it afresh
+    decide = PolicyDecision(planner.masked, sim, geodesic)
+    assert decide.fused
+    for i in range(2):
+        field, carrots = fresh.route(problem.goals[i])
+        np.testing.assert_array_equal(decide.fields[i], field)
+        np.testing.assert_array_equal(decide.carrots[i], carrots)
+
+
+def test_the_planners_preparation_does_not_depend_on_its_configs_robot() -> None:
+    """``prepare`` compiles the decision on a small map of its own; a configured robot larger than it
+    is the query's business (each query takes the problem's robot)."""
+    from narrowpass.pipelines.policy_planner import PolicyPlanner
+    from narrowpass.planning.space import ValidityChecker
+    from narrowpass.world.geometry import CollisionModel
+    from narrowpass.world.sim import SimConfig
+
+    problem = draw_problem("narrow_passage", "swap", 0)
+    PolicyPlanner(config=SimConfig(robot_size=1.6)).prepare(ValidityChecker(CollisionModel(problem.grid, 0.4)))

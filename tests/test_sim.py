@@ -161,6 +161,33 @@ def test_nan_and_bad_shape_actions_raise():
     np.testing.assert_allclose(sim.positions[0], [[1.0, 1.0], [1.0, 5.0]])  # nothing moved
 
 
+@pytest.mark.parametrize("bounds", ["clip", "error"])
+def test_a_non_finite_action_in_any_world_is_named_and_moves_no_world(bounds: str) -> None:
+    sim = TwoRobotSim(GRID, SimConfig(action_bounds=bounds), num_envs=3)
+    sim.reset(np.array([[1.0, 1.0], [1.0, 5.0]]), np.asarray(FAR_GOALS, float))
+    before = sim.state()
+    actions = np.full((3, 2, 2), 0.5)
+    actions[1, 0, 1] = np.inf
+    actions[2, 1, 0] = np.nan
+    actions[0, 0, 0] = 2.0  # out of range, in a world before them: the non-finite action is still the error
+    with pytest.raises(InvalidActionError, match=r"robot 0 in env 1 is not finite: \[0.5, inf\]"):
+        sim.step(actions)
+    for key, value in sim.state().items():
+        np.testing.assert_array_equal(value, before[key], err_msg=key)
+
+
+def test_a_non_finite_action_is_the_error_before_a_world_waiting_for_its_reset() -> None:
+    sim = TwoRobotSim(GRID, SimConfig(), num_envs=2)
+    sim.reset(np.array([[1.0, 1.0], [1.0, 5.0]]), np.asarray(FAR_GOALS, float))
+    sim.set_map(1, GRID)
+    actions = np.zeros((2, 2, 2))
+    actions[0, 1, 0] = np.nan
+    with pytest.raises(InvalidActionError, match="robot 1 in env 0 is not finite"):
+        sim.step(actions)
+    with pytest.raises(InvalidStateError, match="not reset"):
+        sim.step(np.zeros((2, 2, 2)))
+
+
 def test_out_of_range_actions_clip_or_raise():
     sim = make_sim([[1.0, 1.0], [1.0, 5.0]], FAR_GOALS)
     sim.step(np.array([[5.0, -7.0], [0.0, 0.0]]))

@@ -337,15 +337,18 @@ def evaluate_methods(methods: Sequence[tuple[str, dict]], problems: list[Plannin
     problem, as :func:`evaluate_method` does, with the reference of ``narrowpass evaluate``: the
     expert's (``"expert"``: :func:`expert_reference` with ``c*``) or the robots' own shortest paths
     (``"geodesic"``: :func:`geodesic_reference`, no ``c*``). The expert's queries and every method's
-    run as one stream of jobs on ``parallel``'s workers (started once). Returns ``(reference
+    run as one stream of jobs on ``parallel``'s workers (started once), the methods' query by query
+    (query ``i`` of every method, then query ``i + 1``), so that a change of the machine's speed during
+    the run slows every method alike and their times compare. Returns ``(reference
     lengths, reference c* or None, rows of each method)``."""
     check_choice("reference", reference, ("expert", "geodesic"))
     parallel = parallel or ParallelConfig()
     made = [make_planner(name, **params) for name, params in methods]  # every option checked before any query
     call, priced = uuid.uuid4().hex, reference == "expert"
     jobs: list[ExpertQuery | MethodQuery] = [ExpertQuery(i, p, seed, True) for i, p in enumerate(problems)] if priced else []
-    for slot, (planner, spec) in enumerate(zip(made, methods, strict=True)):
-        jobs += _method_queries(slot, planner if in_caller(parallel) else spec, problems, call, time_budget, seed)
+    per_method = [_method_queries(slot, planner if in_caller(parallel) else spec, problems, call, time_budget, seed)
+                  for slot, (planner, spec) in enumerate(zip(made, methods, strict=True))]
+    jobs += [job for query in zip(*per_method) for job in query]  # query by query: the machine's drift on all alike
     answers = _answer_queries(jobs, parallel, progress, "queries")
     n = len(problems)
     if priced:

@@ -32,18 +32,26 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from narrowpass.core.errors import ConfigError
+from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.planning.planner import Planner
 from narrowpass.planning.space import JointStateSpace, PlanningProblem, PlanResult, ValidityChecker
 from narrowpass.rl.export import policy_forward
 from narrowpass.rl.frame_stack import FrameStack
-from narrowpass.rl.masked_policy import MaskedPolicyController, load_masked_policy
-from narrowpass.world.actions import ActionSet, valid_action_mask
-from narrowpass.world.geodesic import guidance_distance
+from narrowpass.rl.masked_policy import (
+    MaskedPolicyController,
+    NumpyForward,
+    load_masked_policy,
+    logits_kernel,
+    masked_choice,
+)
+from narrowpass.world.actions import ActionSet, _valid_action_kernel, valid_action_mask
+from narrowpass.world.geodesic import GeodesicDistance, _guide_kernel, guidance_distance
 from narrowpass.world.scenarios import scaled_step_limit
-from narrowpass.world.sim import COLLISION_NAMES, SimConfig, TwoRobotSim
+from narrowpass.world.sim import COLLISION_NAMES, NUM_CHANNELS, SimConfig, TwoRobotSim, _render_kernel
 
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "data" / "policy.pt"
 """The shipped policy: the fast learner's masked policy (``data/policy.json`` says how it was made)."""
@@ -64,6 +72,10 @@ class PolicyPlanner(Planner):
     seed wherever the two runtimes' logits, within 1e-5 of each other, do not straddle a draw).
     """
 
+    FUSED = True
+    """Decide in one compiled call per step (:class:`PolicyDecision`) where the network runs in NumPy and the
+    policy has no memory; ``False`` makes the same calls one by one (the same actions, tested)."""
+
     def __init__(self, checkpoint: str | Path | None = None, max_steps: int = 400, deterministic: bool = False,
                  config: SimConfig | None = None, simplify: bool = False, mask: bool = True,
                  scaled_limit: bool = False, runtime: str = "numpy") -> None:
@@ -77,6 +89,8 @@ class PolicyPlanner(Planner):
         self.masked = MaskedPolicyController(policy, deterministic=deterministic, use_mask=mask,
                                              forward=policy_forward(policy, runtime))
         self.config = replace(config or SimConfig(), view_pixels=policy.config.view_pixels)
+        self._decision_ready = False
+        self._sim: TwoRobotSim | None = None  # the last query's simulator: the next one on its map and config reuses it
         self.driven: DrivenSteps | None = None
         """Set to a :class:`DrivenSteps` to collect the robot steps that :meth:`_override` took instead of the
         policy, each with that robot's own inputs (the local fallback's labels, :mod:`narrowpass.pipelines.fallback_labels`)."""
@@ -101,6 +115,13 @@ class PolicyPlanner(Planner):
         goal = np.zeros((1, 2, self.masked.policy.config.goal_size), np.float32)
         self.masked(np.zeros((1, 2, self.masked.policy.config.channels, p, p), np.uint8), goal,
                     np.ones((1, 2, self.masked.actions.size), bool), np.random.default_rng(0))
+        if not self._decision_ready:  # the compiled decision, on a small open map: its types are any map's
+            grid = OccupancyGrid(np.zeros((12, 12), dtype=bool), 0.25)
+            sim = TwoRobotSim(grid, replace(self.config, robot_size=0.4, margin=0.0))  # the queries set their own
+            sim.reset(np.array([[0.75, 0.75], [2.25, 2.25]]), np.array([[2.25, 0.75], [0.75, 2.25]]))
+            geodesic = guidance_distance(sim.collision_model) if self.guided else None
+            PolicyDecision(self.masked, sim, geodesic, fused=self.FUSED)(np.random.default_rng(0))
+            self._decision_ready = True
 
     def _override(self, sim: TwoRobotSim, action: np.ndarray) -> np.ndarray:
         """The velocities ``(1, 2, 2)`` both robots take this step, given the policy's ``action``: the
@@ -124,42 +145,30 @@ class PolicyPlanner(Planner):
         cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin,
                       absorbing_goal=self.masked.policy.config.parked_at_goal,
                       max_steps=max_steps)
-        sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
+        sim = self._sim
+        if sim is None or sim.config != cfg or sim.grid is not problem.grid:  # else the last query's, placed afresh
+            sim = self._sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
         sim.reset(problem.starts[None], problem.goals[None])
-        images = np.empty((1, 2, 4, cfg.view_pixels, cfg.view_pixels), np.uint8)
-        goal = np.empty((1, 2, 3), np.float32)
-        guided_goal = np.empty((1, 2, 5), np.float32)
-        own = np.empty((1, 2, self.masked.actions.size), dtype=bool)  # both robots' masks, refilled every step
-        frames = self.masked.policy.config.frames
-        stack = FrameStack(2, frames, images.shape[2:]) if frames > 1 else None
+        decide = PolicyDecision(self.masked, sim, geodesic if self.guided else None, fused=self.FUSED)
         trail = [sim.positions[0].reshape(4).copy()]
         collisions = 0
-        by_kind = np.zeros((2, len(COLLISION_NAMES)), dtype=np.int64)  # refused moves per robot and kind
+        by_kind = [[0] * len(COLLISION_NAMES) for _ in range(2)]  # refused moves per robot and kind
+        speeds = self.masked.velocities * cfg.vmax
+        running = sim.active[0]  # a view: the simulator parks and stops its robots in place
         loop_start = time.perf_counter()
-        while not sim.done[0] and time.perf_counter() < deadline:
-            sim.observe(images, goal)
-            views = images
-            if stack is not None:  # each robot's own last views, newest first (rl/frame_stack.py)
-                views = stack.push(images[0])[None]
-            # each robot on its own view and its own mask; samples from the query's rng
-            valid_action_mask(sim.collision_model, sim.positions, sim.active, self.masked.actions, cfg.step_length,
-                              self.masked.policy.config.mask_rule, out=own)
-            inputs = goal
-            if self.guided:  # each robot's own way to its own goal, nothing of the other's plan
-                guided_goal[..., :3] = goal
-                guided_goal[0, :, 3:] = geodesic.guide(sim.positions[0], sim.goals[0])
-                inputs = guided_goal
-            action = self.masked.velocities[self.masked(views, inputs, own, rng)] * cfg.vmax
+        while (running[0] or running[1]) and time.perf_counter() < deadline:
+            # each robot on its own view, guidance and mask; samples from the query's rng
+            action = speeds[decide(rng)]
             # the override may unpark a robot: its mask above is a parked one's
             acting = sim.active[0].copy() if self.driven is not None else None
             action = self._override(sim, action)  # the loop's one hook: the policy's action here
             if acting is not None:
-                self.driven.add(views[0], inputs[0], own[0], action[0] / cfg.vmax, self._driven_robots() & acting,
-                                self.masked.actions)
+                self.driven.add(decide.views[0], decide.inputs[0], decide.masks[0], action[0] / cfg.vmax,
+                                self._driven_robots() & acting, self.masked.actions)
             out = sim.step(action)
             kind0, kind1 = out.collisions[0].tolist()  # plain numbers: a fancy index costs 5 us a step
-            by_kind[0, kind0] += 1
-            by_kind[1, kind1] += 1
+            by_kind[0][kind0] += 1
+            by_kind[1][kind1] += 1
             collisions += (kind0 != 0) + (kind1 != 0)
             trail.append(sim.positions[0].reshape(4).copy())
             result.iterations += 1
@@ -170,7 +179,7 @@ class PolicyPlanner(Planner):
         result.stats["blocked_moves"] = float(collisions)
         for i in range(2):
             for code, kind in enumerate(COLLISION_NAMES[1:], start=1):
-                result.stats[f"robot{i}_blocked_{kind}"] = float(by_kind[i, code])
+                result.stats[f"robot{i}_blocked_{kind}"] = float(by_kind[i][code])
         result.stats["steps"] = float(len(path) - 1)
         snap = goal_snap(checker, path[-1], problem.q_goal) if at_goal.all() else None
         if snap is not None:
@@ -181,6 +190,93 @@ class PolicyPlanner(Planner):
                               f"{len(path) - 1} steps")
         keep = np.concatenate([[True], np.abs(np.diff(path, axis=0)).max(axis=1) > 0])
         result.path = path[keep]
+
+
+class PolicyDecision:
+    """Both robots' actions of one step of a query, each on its own inputs: its view (and, with memory,
+    its last views), its goal vector and guidance direction, its valid-action mask, the network and the
+    draw (:meth:`MaskedPolicyController.act`). ``fused`` (where the controller is a
+    :class:`MaskedPolicyController`, its network a :class:`NumpyForward`, and the policy has no memory): all of
+    it in one compiled call, :func:`_decision_kernel`, on the simulator's own arrays; else the same calls one
+    by one. Called with the query's generator, it returns the action
+    indices ``(1, 2)``; :attr:`views`, :attr:`inputs` and :attr:`masks` are what the robots saw."""
+
+    def __init__(self, masked: MaskedPolicyController, sim: TwoRobotSim, geodesic: GeodesicDistance | None,
+                 fused: bool = True) -> None:
+        cfg, policy = sim.config, masked.policy.config
+        self.masked, self.sim, self.geodesic = masked, sim, geodesic
+        self.images = np.empty((1, 2, NUM_CHANNELS, cfg.view_pixels, cfg.view_pixels), np.uint8)
+        self.goal = np.empty((1, 2, 3), np.float32)
+        self.inputs = np.empty((1, 2, policy.goal_size), np.float32) if geodesic is not None else self.goal
+        self.masks = np.empty((1, 2, masked.actions.size), dtype=bool)
+        self.views = self.images
+        self.stack = FrameStack(2, policy.frames, self.images.shape[2:]) if policy.frames > 1 else None
+        # a controller or network of another class (a subclass, a test's stand-in) acts through its own calls
+        self.fused = (fused and self.stack is None and type(masked) is MaskedPolicyController
+                      and type(masked.logits) is NumpyForward)
+        if self.fused:
+            if geodesic is not None:  # the two goals' fields, each copied at once: the next lookup may start the
+                routes = [tuple(a.copy() for a in geodesic.route(g)) for g in sim.goals[0]]  # cache afresh
+                self.fields = np.stack([f for f, _ in routes])
+                self.carrots = np.stack([c for _, c in routes])
+                lattice = geodesic.lattice_args
+            else:
+                self.fields, self.carrots = np.zeros((2, 1)), np.zeros((2, 1), dtype=np.int64)
+                lattice = (np.zeros(1, dtype=bool), np.zeros((1, 2)), 0.0, 0.0, 1.0, 1, 1)
+            self.args = (sim.render_kernel_args(self.images, self.goal),
+                         sim.mask_kernel_args(masked.actions, policy.mask_rule, self.masks), lattice,
+                         self.fields, self.carrots, masked.logits.kernel_args, geodesic is not None,
+                         sim.positions, sim.goals, self.images, self.goal, self.inputs[0], self.masks,
+                         np.empty((2, 2)), masked.use_mask, masked.deterministic)
+            self.draws = np.zeros(2)
+            self.index, self.log_prob = np.empty(2, dtype=np.int64), np.empty(2)
+
+    def __call__(self, rng: np.random.Generator) -> np.ndarray:
+        masked, sim = self.masked, self.sim
+        if self.fused:  # the draws as MaskedPolicyController.choose takes them
+            draws = self.draws if masked.deterministic else rng.random(2)
+            _decision_kernel(*self.args, draws, self.index, self.log_prob)
+            return self.index.reshape(1, 2)
+        sim.observe(self.images, self.goal)
+        if self.stack is not None:  # each robot's own last views, newest first (rl/frame_stack.py)
+            self.views = self.stack.push(self.images[0])[None]
+        sim.valid_action_mask(masked.actions, masked.policy.config.mask_rule, out=self.masks)
+        if self.geodesic is not None:  # each robot's own way to its own goal, nothing of the other's plan
+            self.inputs[..., :3] = self.goal
+            self.inputs[0, :, 3:] = self.geodesic.guide(sim.positions[0], sim.goals[0])
+        return masked(self.views, self.inputs, self.masks, rng)
+
+
+@numba.njit(cache=True)
+def _decision_kernel(render: tuple, mask: tuple, lattice: tuple, fields: np.ndarray, carrots: np.ndarray,
+                     network: tuple, guided: bool, positions: np.ndarray, goals: np.ndarray, images: np.ndarray,
+                     goal: np.ndarray, inputs: np.ndarray, masks: np.ndarray, guide: np.ndarray, use_mask: bool,
+                     deterministic: bool, draws: np.ndarray, index: np.ndarray, log_prob: np.ndarray) -> None:
+    """One decision of both robots of a one-world simulator, in one compiled call of the kernels that
+    :class:`PolicyDecision` otherwise calls one by one: render the views and goal vectors (``render``:
+    :meth:`TwoRobotSim.render_kernel_args`, into ``images`` and ``goal``), the masks (``mask``:
+    :meth:`TwoRobotSim.mask_kernel_args`, into ``masks``), with ``guided`` each robot's guidance direction
+    to its goal (:meth:`GeodesicDistance.guide` on the goals' ``fields`` and ``carrots``, rows 0 and 1,
+    and the ``lattice``, through ``guide (2, 2)``) appended to its goal vector in ``inputs (2, G)``, the
+    network's logits (``network``: :attr:`NumpyForward.kernel_args`) and each robot's action drawn at
+    ``draws (2,)`` (:func:`masked_choice`) into ``index (2,)`` and ``log_prob (2,)``.
+
+    Numba's cache checks this module's source only: after editing one of the kernels it calls, in another
+    module, clear ``__pycache__`` (the tests comparing it with the calls one by one fail on a stale one)."""
+    _render_kernel(*render)
+    _valid_action_kernel(*mask)
+    g = goal.shape[2]
+    for i in range(2):
+        for c in range(g):
+            inputs[i, c] = goal[0, i, c]
+    if guided:
+        _guide_kernel(positions[0], goals[0], np.arange(2), fields, carrots, *lattice, guide)
+        for i in range(2):
+            inputs[i, g] = guide[i, 0]
+            inputs[i, g + 1] = guide[i, 1]
+    views = images.reshape(2, images.shape[2] * images.shape[3] * images.shape[4])
+    logits = logits_kernel(views, inputs, *network)
+    masked_choice(logits, masks.reshape(2, masks.shape[2]), use_mask, deterministic, draws, index, log_prob)
 
 
 class DrivenSteps:

@@ -380,15 +380,33 @@ def _head_kernel(x: np.ndarray, goal: np.ndarray, feature_t: np.ndarray, feature
     return _dense(_dense(h, hidden_t, hidden_bias, True), out_t, out_bias, False)
 
 
+@numba.njit(cache=True)
+def logits_kernel(x: np.ndarray, goal: np.ndarray, convolutions: tuple, feature_t: np.ndarray, feature_bias: np.ndarray,
+                  hidden_t: np.ndarray, hidden_bias: np.ndarray, out_t: np.ndarray, out_bias: np.ndarray,
+                  distance_scale: np.float32) -> np.ndarray:
+    """:class:`NumpyForward`'s whole forward pass in one compiled call: ``(B, K)`` logits of the flat uint8
+    views ``x (B, C P P)`` and goals ``goal (B, G)`` (float32); ``convolutions`` is a tuple of each
+    layer's ``(window indices, weight^T, bias)`` (:func:`_conv_relu_kernel`), then :func:`_head_kernel`'s
+    arrays (:attr:`NumpyForward.kernel_args` holds them all, in this order). Compiled code that composes
+    a whole decision (the policy planner's) calls it directly."""
+    index, weight_t, bias = convolutions[0]
+    h = _conv_relu_kernel(x, index, weight_t, bias)
+    for n in range(1, len(convolutions)):
+        index, weight_t, bias = convolutions[n]
+        h = _conv_relu_kernel(h, index, weight_t, bias)
+    return _head_kernel(h, goal, feature_t, feature_bias, hidden_t, hidden_bias, out_t, out_bias, distance_scale)
+
+
 class NumpyForward:
     """The actor's logits of a :class:`MaskedPolicy` in NumPy (float32), for batches of a few
     observations where torch's per-call overhead dominates (module docstring).
 
     Each convolution is one gather of its input windows through precomputed indices and one matrix
     product; activations stay channels-last ``(B, H W, C)`` between layers, the 1/255 scaling is
-    folded into the first layer's weights and the flattening order into the feature layer's. Each
-    convolution and the layers after them are one compiled call each (:func:`_conv_relu_kernel`,
-    :func:`_head_kernel`): at a batch of two, NumPy's calls one by one cost more than their arithmetic.
+    folded into the first layer's weights and the flattening order into the feature layer's. The whole
+    pass is one compiled call (:func:`logits_kernel`: each convolution by :func:`_conv_relu_kernel`, the
+    layers after them by :func:`_head_kernel`): at a batch of two, NumPy's calls one by one cost more than
+    their arithmetic.
     """
 
     def __init__(self, policy: MaskedPolicy) -> None:
@@ -416,15 +434,16 @@ class NumpyForward:
         self.feature = (np.ascontiguousarray(wf[:, order].T), lin.bias.detach().numpy().astype(np.float32))
         self.actor = [(m.weight.detach().numpy().astype(np.float32).T.copy(), m.bias.detach().numpy().astype(np.float32))
                       for m in policy.actor if isinstance(m, nn.Linear)]
+        (wf, bf), ((w1, b1), (w2, b2)) = self.feature, self.actor
+        self.kernel_args = (tuple(self.layers), wf, bf, w1, b1, w2, b2, np.float32(GOAL_DISTANCE_SCALE))
+        """What :func:`logits_kernel` takes after the views and goals: the convolutions' ``(window indices,
+        weight^T, bias)`` as one tuple, the feature layer's weight^T and bias, the actor's two layers', and the
+        goal distance's scale."""
 
     def __call__(self, images: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """``(B, K)`` logits of uint8 images ``(B, C, P, P)`` (``C = config.channels``) and goals ``(B, G)``."""
         x = np.ascontiguousarray(images).reshape(len(images), -1)
-        for idx, wt, bias in self.layers:
-            x = _conv_relu_kernel(x, idx, wt, bias)
-        (wf, bf), ((w1, b1), (w2, b2)) = self.feature, self.actor
-        return _head_kernel(x, np.ascontiguousarray(goal, dtype=np.float32), wf, bf, w1, b1, w2, b2,
-                            np.float32(GOAL_DISTANCE_SCALE))
+        return logits_kernel(x, np.ascontiguousarray(goal, dtype=np.float32), *self.kernel_args)
 
 
 @numba.njit(cache=True)

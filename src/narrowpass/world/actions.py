@@ -238,6 +238,18 @@ def _stacked_valid_action_mask(maps: tuple, map_of: np.ndarray, positions: np.nd
     """:func:`valid_action_mask` of worlds on stacked maps: ``maps`` is
     :attr:`narrowpass.world.atlas.MapAtlas.kernel_args` and ``map_of`` (``int64 (N,)``, C-contiguous and
     writable) each world's slot, taken as they are (the simulator passes its own)."""
+    args = valid_action_kernel_args(maps, map_of, positions, active, actions, step_length, other, out)
+    _valid_action_kernel(*args)
+    return args[-1]
+
+
+def valid_action_kernel_args(maps: tuple, map_of: np.ndarray, positions: np.ndarray, active: np.ndarray,
+                             actions: ActionSet, step_length: float, other: str = "any",
+                             out: np.ndarray | None = None) -> tuple:
+    """The arguments of :func:`_valid_action_kernel` for :func:`_stacked_valid_action_mask`'s masks, the
+    last one ``out`` (allocated when ``None``). ``positions`` and ``active`` are taken as views where they
+    are contiguous arrays of the kernel's types (a simulator's own): compiled code that calls the kernel
+    with these arguments step after step (the policy planner's decision) sees the robots where they are."""
     check_choice("other", other, OTHER_ROBOT)
     pos = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 2, 2)
     act = np.ascontiguousarray(active, dtype=np.bool_).reshape(len(pos), 2)
@@ -245,5 +257,4 @@ def _stacked_valid_action_mask(maps: tuple, map_of: np.ndarray, positions: np.nd
         out = np.empty((len(pos), 2, actions.size), dtype=np.bool_)
     moves = actions.velocities * float(step_length)
     other_step = 0.0 if other == "standing" else float(step_length)
-    _valid_action_kernel(*maps, map_of, pos, act, moves, actions.stop, other_step, other == "convention", out)
-    return out
+    return (*maps, map_of, pos, act, moves, actions.stop, other_step, other == "convention", out)

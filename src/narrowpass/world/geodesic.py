@@ -188,11 +188,16 @@ class GeodesicDistance:
         hops = lookahead_hops(lookahead, self.lattice.step)
         for r in set(rows.tolist()):
             self._carrot_row(int(r), hops)
-        lat = self.lattice
         out = np.empty_like(positions)
-        _guide_kernel(positions, goals, rows, self._fields, self._carrots, lat.free, lat.positions,
-                      lat.x0, lat.y0, lat.step, lat.shape[0], lat.shape[1], out)
+        _guide_kernel(positions, goals, rows, self._fields, self._carrots, *self.lattice_args, out)
         return out
+
+    @property
+    def lattice_args(self) -> tuple:
+        """``(free, nodes, x0, y0, step, ny, nx)``: the lattice as :func:`_guide_kernel` takes it after the
+        fields and carrots (those of :meth:`route`, for compiled code that guides as :meth:`guide` does)."""
+        lat = self.lattice
+        return lat.free, lat.positions, lat.x0, lat.y0, lat.step, lat.shape[0], lat.shape[1]
 
 
 def lookahead_hops(lookahead: float, step: float) -> int:

@@ -60,7 +60,7 @@ import numpy as np
 from narrowpass.core.errors import ConfigError, InvalidActionError, InvalidStateError, check_choice, check_number
 from narrowpass.core.options import option
 from narrowpass.maps.grid import OccupancyGrid
-from narrowpass.world.actions import ActionSet, _stacked_valid_action_mask
+from narrowpass.world.actions import ActionSet, _stacked_valid_action_mask, valid_action_kernel_args
 from narrowpass.world.atlas import MapAtlas, slot_map
 from narrowpass.world.geometry import EPS, CollisionModel, _outside, _segment_enters_box, _sweep_hits
 
@@ -180,12 +180,20 @@ def arrival_and_time_terms(rewards: np.ndarray, previous: np.ndarray, positions:
 @numba.njit(cache=True)
 def _step_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.ndarray, resolutions: np.ndarray,
                  half_cells: np.ndarray, reach: float, map_of: np.ndarray, pos: np.ndarray, goals: np.ndarray,
-                 active: np.ndarray, vel: np.ndarray, dt: float, goal_tol: float, absorbing: bool,
+                 active: np.ndarray, vel: np.ndarray, vmax: float, dt: float, goal_tol: float, absorbing: bool,
                  terminate_on_collision: bool, w_progress: float, w_time: float, w_collision: float, w_goal: float,
-                 rewards: np.ndarray, codes: np.ndarray, reached: np.ndarray, terminated: np.ndarray) -> None:
+                 steps: np.ndarray, max_steps: int, rewards: np.ndarray, codes: np.ndarray, reached: np.ndarray,
+                 terminated: np.ndarray, truncated: np.ndarray) -> int:
     """One step of every world ``k`` on its map ``map_of[k]`` of the stacked maps
-    (:attr:`narrowpass.world.atlas.MapAtlas.kernel_args`); updates ``pos`` and fills the outcome arrays."""
+    (:attr:`narrowpass.world.atlas.MapAtlas.kernel_args`) at the velocities ``vel`` clipped to ``[-vmax, vmax]``
+    per axis; updates ``pos``, ``steps`` and ``active`` (a robot ended by its goal, a collision or the step limit
+    ``max_steps`` no longer is) and fills the outcome arrays. Returns ``-1``, or, changing nothing, ``2 k + i``
+    of the first robot whose velocity is not finite."""
     n = pos.shape[0]
+    for k in range(n):
+        for i in range(2):
+            if not (np.isfinite(vel[k, i, 0]) and np.isfinite(vel[k, i, 1])):
+                return 2 * k + i
     new = np.empty((2, 2))
     moved = np.zeros(2, dtype=np.bool_)
     for k in range(n):
@@ -199,8 +207,8 @@ def _step_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.ndarray, 
             moved[i] = False
             if not active[k, i]:
                 continue
-            nx = pos[k, i, 0] + vel[k, i, 0] * dt
-            ny = pos[k, i, 1] + vel[k, i, 1] * dt
+            nx = pos[k, i, 0] + min(max(vel[k, i, 0], -vmax), vmax) * dt  # np.clip's, element by element
+            ny = pos[k, i, 1] + min(max(vel[k, i, 1], -vmax), vmax) * dt
             if nx == pos[k, i, 0] and ny == pos[k, i, 1]:
                 continue
             ux = (nx - ox) / res
@@ -257,6 +265,12 @@ def _step_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.ndarray, 
                 terminated[k, i] = reached[k, i]
             else:
                 terminated[k, i] = reached[k, 0] and reached[k, 1]
+        steps[k] += 1
+        for i in range(2):
+            truncated[k, i] = active[k, i] and not terminated[k, i] and steps[k] >= max_steps
+            if terminated[k, i] or truncated[k, i]:
+                active[k, i] = False
+    return -1
 
 
 @numba.njit(cache=True, inline="always")
@@ -425,14 +439,15 @@ class TwoRobotSim:
         self.atlas = MapAtlas(cfg.robot_size, cfg.margin, cfg.view_size)
         self._map_of = np.full(num_envs, self.atlas.acquire(grid, num_envs), dtype=np.int64)
         self._needs_reset = np.zeros(num_envs, dtype=bool)  # moved to another map and not placed on it since
+        self._moved = False  # whether set_map ever moved a world (until then every world is placed)
         self._one_slot: int | None = int(self._map_of[0])  # the slot of every world, None when there are several
         self.positions = np.zeros((num_envs, 2, 2))
         self.goals = np.zeros((num_envs, 2, 2))
         self.active = np.zeros((num_envs, 2), dtype=bool)
         self.steps = np.zeros(num_envs, dtype=np.int64)
-        self._buffers = (
+        self._buffers = (  # the last step's rewards, collision codes, reached, terminated and truncated
             np.zeros((num_envs, 2)), np.zeros((num_envs, 2), dtype=np.int8),
-            np.zeros((num_envs, 2), dtype=bool), np.zeros((num_envs, 2), dtype=bool),
+            np.zeros((num_envs, 2), dtype=bool), np.zeros((num_envs, 2), dtype=bool), np.zeros((num_envs, 2), dtype=bool),
         )
 
     # --- maps ---------------------------------------------------------------------------------
@@ -487,9 +502,12 @@ class TwoRobotSim:
         self._map_of[k] = self.atlas.acquire(grid)
         self.active[k] = False
         self._needs_reset[k] = True
+        self._moved = True
         self._one_slot = int(self._map_of[0]) if (self._map_of == self._map_of[0]).all() else None
 
     def _check_placed(self, what: str) -> None:
+        if not self._moved:  # no world ever moved to another map: every world is placed
+            return
         if self._needs_reset.any():
             worlds = np.flatnonzero(self._needs_reset).tolist()
             raise InvalidStateError(f"cannot {what}: world(s) {worlds} moved to another map (set_map) and were "
@@ -504,9 +522,9 @@ class TwoRobotSim:
             q = np.asarray(q, dtype=np.float64)
             if q.shape != (2, 2) or not np.all(np.isfinite(q)):
                 raise InvalidStateError(f"{what}s must be a finite (2, 2) array of robot positions, got {q.tolist()!r}")
-            reason = cm.why_invalid(q, what)
-            if reason:
-                raise InvalidStateError(reason)
+            if cm.state_valid(q.reshape(1, 4))[0]:  # one compiled test; the words only for an invalid one
+                continue
+            raise InvalidStateError(cm.why_invalid(q, what) or f"the {what}s {q.tolist()} are not a valid joint state")
 
     def reset(self, starts: np.ndarray, goals: np.ndarray, env_index: int | slice | None = None) -> None:
         """Place the robots; ``starts``/``goals`` are ``(N, 2, 2)`` (or ``(2, 2)`` for one env).
@@ -545,27 +563,30 @@ class TwoRobotSim:
             a = a[None]
         if a.shape != (self.num_envs, 2, 2):
             raise InvalidActionError(f"actions must have shape ({self.num_envs}, 2, 2) = (env, robot, (vx, vy)), got {a.shape}")
-        if not np.isfinite(a).all():
-            bad = np.argwhere(~np.isfinite(a))[0]
-            raise InvalidActionError(f"action of robot {bad[1]} in env {bad[0]} is not finite: {a[bad[0], bad[1]].tolist()}")
-        if cfg.action_bounds == "error" and np.abs(a).max() > cfg.vmax:
-            bad = np.argwhere(np.abs(a) > cfg.vmax)[0]
+        if cfg.action_bounds == "error" and not np.abs(a).max() <= cfg.vmax and np.isfinite(a).all():
+            bad = np.argwhere(np.abs(a) > cfg.vmax)[0]  # (a non-finite action is the kernel's error below)
             raise InvalidActionError(
-                f"action of robot {bad[1]} in env {bad[0]} exceeds vmax={cfg.vmax}: {a[bad[0], bad[1]].tolist()}"
-            )
+                f"action of robot {bad[1]} in env {bad[0]} exceeds vmax={cfg.vmax}: {a[bad[0], bad[1]].tolist()}")
+        if self._moved and not np.isfinite(a).all():  # the kernel's own error below, before _check_placed's
+            self._raise_non_finite(a, int(np.argwhere(~np.isfinite(a))[0, :2] @ (2, 1)))
         self._check_placed("step")
-        a = np.clip(a, -cfg.vmax, cfg.vmax)
-        rewards, codes, reached, terminated = self._buffers
+        rewards, codes, reached, terminated, truncated = self._buffers
         rw = cfg.reward
-        _step_kernel(
-            *self.atlas.kernel_args, self._map_of, self.positions, self.goals, self.active, a, cfg.dt,
+        bad = _step_kernel(
+            *self.atlas.kernel_args, self._map_of, self.positions, self.goals, self.active, a, cfg.vmax, cfg.dt,
             cfg.goal_tolerance, cfg.absorbing_goal, cfg.collision == "terminate", rw.progress, rw.time_penalty,
-            rw.collision_penalty, rw.goal_bonus, rewards, codes, reached, terminated,
+            rw.collision_penalty, rw.goal_bonus, self.steps, cfg.max_steps, rewards, codes, reached, terminated,
+            truncated,
         )
-        self.steps += 1
-        truncated = self.active & ~terminated & (self.steps >= cfg.max_steps)[:, None]
-        self.active &= ~(terminated | truncated)
-        return StepOutcome(rewards.copy(), codes.copy(), reached.copy(), terminated.copy(), truncated)
+        if bad >= 0:  # nothing moved
+            self._raise_non_finite(a, bad)
+        return StepOutcome(rewards.copy(), codes.copy(), reached.copy(), terminated.copy(), truncated.copy())
+
+    @staticmethod
+    def _raise_non_finite(actions: np.ndarray, bad: int) -> None:
+        """The error for robot ``bad % 2`` of world ``bad // 2``, whose velocity is not finite."""
+        raise InvalidActionError(f"action of robot {bad % 2} in env {bad // 2} is not finite: "
+                                 f"{actions[bad // 2, bad % 2].tolist()}")
 
     def observe(self, images: np.ndarray | None = None, goal_vec: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Observations ``(images uint8 (N, 2, 4, P, P), goal float32 (N, 2, 3))`` of every robot.
@@ -581,11 +602,23 @@ class TwoRobotSim:
             raise ValueError(f"images must be uint8 {(self.num_envs, 2, NUM_CHANNELS, p, p)} (view_pixels={p}), "
                              f"got {images.dtype} {images.shape}")
         self._check_placed("observe")
-        _render_kernel(
-            *self.atlas.render_args, self._map_of, self.positions, self.goals, float(self.config.view_size),
-            0.5 * self.config.robot_size, FINE_VIEW_PIXELS, images, goal_vec,
-        )
+        _render_kernel(*self.render_kernel_args(images, goal_vec))
         return images, goal_vec
+
+    def render_kernel_args(self, images: np.ndarray, goal_vec: np.ndarray) -> tuple:
+        """The arguments of :func:`_render_kernel` with which :meth:`observe` renders into ``images`` and
+        ``goal_vec`` (taken as they are, unchecked): the simulator's own arrays, so compiled code that
+        renders with them step after step (the policy planner's decision) sees the robots where they are."""
+        return (*self.atlas.render_args, self._map_of, self.positions, self.goals, float(self.config.view_size),
+                0.5 * self.config.robot_size, FINE_VIEW_PIXELS, images, goal_vec)
+
+    def mask_kernel_args(self, actions: ActionSet, other: str = "any", out: np.ndarray | None = None) -> tuple:
+        """The arguments of :func:`narrowpass.world.actions._valid_action_kernel` with which
+        :meth:`valid_action_mask` computes the masks into ``out`` (its last), the simulator's own arrays
+        (as :meth:`render_kernel_args`)."""
+        self._check_placed("compute action masks")
+        return valid_action_kernel_args(self.atlas.kernel_args, self._map_of, self.positions, self.active, actions,
+                                        self.config.step_length, other, out)
 
     def valid_action_mask(self, actions: ActionSet, other: str = "any", out: np.ndarray | None = None) -> np.ndarray:
         """``bool (N, 2, K)``: each robot's own valid actions on its world's map, in one compiled call
@@ -601,7 +634,7 @@ class TwoRobotSim:
 
     def _state_arrays(self) -> dict[str, np.ndarray]:
         """Every array that the next :meth:`step` and :meth:`observe` depend on (the maps and the config aside)."""
-        rewards, codes, reached, terminated = self._buffers
+        rewards, codes, reached, terminated, _ = self._buffers
         return {"positions": self.positions, "goals": self.goals, "active": self.active, "steps": self.steps,
                 "rewards": rewards, "codes": codes, "reached": reached, "terminated": terminated}
 
