@@ -98,9 +98,9 @@ def masked_step(problem: object, checkpoint: str, seconds: float, steps: int) ->
     images, goal3, goal = np.empty((1, 2, 4, p, p), np.uint8), np.empty((1, 2, 3), np.float32), np.zeros((1, 2, g), np.float32)
     geodesic = None
     if policy.config.guidance:  # each robot's own guidance direction (the map's lattice is built here, outside the step)
-        from narrowpass.world.geodesic import guidance_distance
+        from narrowpass.world.geodesic import guidance_geodesic
 
-        geodesic = guidance_distance(sim.collision_model)
+        geodesic = guidance_geodesic(sim.collision_model, policy.config.guidance_field)
 
     def observe() -> None:
         sim.observe(images, goal3)

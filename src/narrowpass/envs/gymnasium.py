@@ -62,7 +62,7 @@ class NarrowPassEnv(gymnasium.Env):
     Parameters are those of the PettingZoo env: ``map`` (also an embedded map,
     :func:`narrowpass.envs.world.embedded_map`), ``scenario``, ``config`` (a
     :class:`~narrowpass.world.sim.SimConfig` or the dict of its fields), ``render_mode`` (``None``
-    or ``"rgb_array"``), ``map_kwargs``, ``guidance``; and ``mask_rule``, the rule of
+    or ``"rgb_array"``), ``map_kwargs``, ``guidance``, ``guidance_field``; and ``mask_rule``, the rule of
     ``info["action_mask"]`` (:data:`narrowpass.world.actions.OTHER_ROBOT`).
     """
 
@@ -71,8 +71,8 @@ class NarrowPassEnv(gymnasium.Env):
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec | Mapping[str, Any] = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | Mapping[str, Any] | None = None,
                  render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None,
-                 guidance: bool = False, mask_rule: str = MASK_RULE) -> None:
-        self.world = World(map, scenario, config, map_kwargs, guidance, mask_rule)
+                 guidance: bool = False, mask_rule: str = MASK_RULE, guidance_field: str = "shrunk") -> None:
+        self.world = World(map, scenario, config, map_kwargs, guidance, mask_rule, guidance_field)
         self.guidance = self.world.guidance
         self.render_mode = check_render_mode(render_mode, self.metadata)
         cfg = self.world.config

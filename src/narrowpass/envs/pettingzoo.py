@@ -70,6 +70,9 @@ class NarrowPassParallelEnv(ParallelEnv):
     guidance:
         append each robot's own guidance direction to its ``goal`` (the map's guidance lattice is
         built here, once per map).
+    guidance_field:
+        the field that direction follows, ``"shrunk"`` or ``"real"``
+        (:func:`~narrowpass.world.geodesic.guidance_geodesic`; a policy's ``MaskedPolicyConfig.guidance_field``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "name": "narrowpass_v0", "render_fps": 10, "is_parallelizable": True}
@@ -77,8 +80,8 @@ class NarrowPassParallelEnv(ParallelEnv):
     def __init__(self, map: str | Path | OccupancyGrid | NarrowPassageSpec = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | None = None,
                  render_mode: str | None = None, map_kwargs: dict[str, Any] | None = None,
-                 guidance: bool = False) -> None:
-        self.world = World(map, scenario, config, map_kwargs, guidance)
+                 guidance: bool = False, guidance_field: str = "shrunk") -> None:
+        self.world = World(map, scenario, config, map_kwargs, guidance, guidance_field=guidance_field)
         self.guidance = self.world.guidance
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.possible_agents = list(AGENTS)

@@ -26,7 +26,7 @@ from narrowpass.envs.render import render_rgb
 from narrowpass.maps.builtin import NarrowPassageSpec
 from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.world.actions import OTHER_ROBOT, ActionSet, valid_action_mask
-from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geodesic import guidance_geodesic
 from narrowpass.world.problems import resolve_map, resolve_scenario
 from narrowpass.world.scenarios import Scenario, sample_problem
 from narrowpass.world.sim import COLLISION_NAMES, NUM_CHANNELS, SimConfig, StepOutcome, TwoRobotSim, sim_config_from_dict
@@ -90,12 +90,14 @@ class World:
     """One two-robot world with seeded resets, each robot's observation and mask, trails and RGB frames.
 
     ``guidance=True`` appends each robot's own guidance direction to its ``goal`` observation (the
-    map's guidance lattice is built here, once per map and robot size). ``mask_rule`` is the rule of
+    map's guidance lattice is built here, once per map and robot size), along ``guidance_field``
+    (:func:`~narrowpass.world.geodesic.guidance_geodesic`). ``mask_rule`` is the rule of
     :meth:`action_mask` (:data:`narrowpass.world.actions.OTHER_ROBOT`)."""
 
     def __init__(self, map_: str | Path | OccupancyGrid | NarrowPassageSpec | Mapping[str, Any] = "narrow_passage",
                  scenario: str | Scenario = "swap", config: SimConfig | Mapping[str, Any] | None = None,
-                 map_kwargs: dict[str, Any] | None = None, guidance: bool = False, mask_rule: str = MASK_RULE) -> None:
+                 map_kwargs: dict[str, Any] | None = None, guidance: bool = False, mask_rule: str = MASK_RULE,
+                 guidance_field: str = "shrunk") -> None:
         if not isinstance(guidance, bool):
             raise ConfigError("guidance", f"must be True or False, got {guidance!r}")
         check_choice("mask_rule", mask_rule, OTHER_ROBOT)
@@ -112,7 +114,7 @@ class World:
         self.sim = TwoRobotSim(grid, config or SimConfig(), num_envs=1)
         self.scenario = resolve_scenario(scenario, self.sim.collision_model, spec)
         self.guidance = guidance
-        self.geodesic = guidance_distance(self.sim.collision_model) if guidance else None
+        self.geodesic = guidance_geodesic(self.sim.collision_model, guidance_field) if guidance else None
         self.trails: list[list[np.ndarray]] = [[], []]
 
     @property

@@ -49,7 +49,7 @@ from narrowpass.rl.masked_policy import (
     masked_choice,
 )
 from narrowpass.world.actions import ActionSet, _valid_action_kernel, valid_action_mask
-from narrowpass.world.geodesic import GeodesicDistance, _guide_kernel, guidance_distance
+from narrowpass.world.geodesic import GeodesicDistance, _guide_kernel, guidance_distance, guidance_geodesic
 from narrowpass.world.scenarios import scaled_step_limit
 from narrowpass.world.sim import COLLISION_NAMES, NUM_CHANNELS, SimConfig, TwoRobotSim, _render_kernel
 
@@ -109,6 +109,8 @@ class PolicyPlanner(Planner):
         super().prepare(checker)
         if self.guided or self.scaled_limit:  # the map's guidance lattice: per-map preparation, like a roadmap
             guidance_distance(checker.model)
+        if self.guided:  # and the field the policy's guidance follows, when it is another one
+            guidance_geodesic(checker.model, self.masked.policy.config.guidance_field)
         # compile (or load) the mask kernel and warm the forward pass, outside the query
         p = self.config.view_pixels
         valid_action_mask(checker.model, np.zeros((1, 2, 2)), np.ones((1, 2), bool), self.masked.actions, 0.1)
@@ -119,7 +121,8 @@ class PolicyPlanner(Planner):
             grid = OccupancyGrid(np.zeros((12, 12), dtype=bool), 0.25)
             sim = TwoRobotSim(grid, replace(self.config, robot_size=0.4, margin=0.0))  # the queries set their own
             sim.reset(np.array([[0.75, 0.75], [2.25, 2.25]]), np.array([[2.25, 0.75], [0.75, 2.25]]))
-            geodesic = guidance_distance(sim.collision_model) if self.guided else None
+            geodesic = guidance_geodesic(sim.collision_model, self.masked.policy.config.guidance_field) \
+                if self.guided else None
             PolicyDecision(self.masked, sim, geodesic, fused=self.FUSED)(np.random.default_rng(0))
             self._decision_ready = True
 
@@ -149,7 +152,8 @@ class PolicyPlanner(Planner):
         if sim is None or sim.config != cfg or sim.grid is not problem.grid:  # else the last query's, placed afresh
             sim = self._sim = TwoRobotSim(problem.grid, cfg, num_envs=1)
         sim.reset(problem.starts[None], problem.goals[None])
-        decide = PolicyDecision(self.masked, sim, geodesic if self.guided else None, fused=self.FUSED)
+        guide = guidance_geodesic(checker.model, self.masked.policy.config.guidance_field) if self.guided else None
+        decide = PolicyDecision(self.masked, sim, guide, fused=self.FUSED)
         trail = [sim.positions[0].reshape(4).copy()]
         collisions = 0
         by_kind = [[0] * len(COLLISION_NAMES) for _ in range(2)]  # refused moves per robot and kind

@@ -13,7 +13,7 @@ from narrowpass.maps.grid import OccupancyGrid
 from narrowpass.rl.frame_stack import FrameStack
 from narrowpass.rl.masked_policy import MaskedPolicy, MaskedPolicyController
 from narrowpass.world.actions import valid_action_mask
-from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geodesic import guidance_geodesic
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.sim import SimConfig, TwoRobotSim
 
@@ -46,7 +46,8 @@ class MaskedPolicyRollouts:
         goals = np.asarray(goals, dtype=np.float64).reshape(-1, 2, 2)
         chunk = self.CHUNK
         if self.policy_config.guidance:  # one distance field per goal, two goals a problem, within the cache
-            geodesic = guidance_distance(CollisionModel(grid, self.config.robot_size, self.config.margin))
+            geodesic = guidance_geodesic(CollisionModel(grid, self.config.robot_size, self.config.margin),
+                                      self.policy_config.guidance_field)
             chunk = min(chunk, max(1, geodesic.CAPACITY // 2))
         parts = [self._sample(grid, starts[i:i + chunk], goals[i:i + chunk], n, horizon, rng)
                  for i in range(0, len(starts), chunk)]
@@ -61,7 +62,7 @@ class MaskedPolicyRollouts:
         sim = TwoRobotSim(grid, cfg, num_envs=m)
         sim.reset(np.repeat(starts, n, axis=0), np.repeat(goals, n, axis=0))
         guided = self.policy_config.guidance
-        geodesic = guidance_distance(sim.collision_model) if guided else None
+        geodesic = guidance_geodesic(sim.collision_model, self.policy_config.guidance_field) if guided else None
         actions = self.policy_config.actions
         positions = np.empty((m, horizon + 1, 2, 2))
         positions[:, 0] = sim.positions

@@ -131,7 +131,8 @@ class AIRLReward(AdversarialReward):
         if not len(ds):
             raise ConfigError("demos", f"{demos} holds no demonstrations")
         images, goal, mask, target, index = masked_demonstration_samples(ds, list(range(len(ds))), pc.actions,
-                                                                         pc.view_pixels, pc.mask_rule, pc.guidance)
+                                                                         pc.view_pixels, pc.mask_rule, pc.guidance,
+                                                                         pc.guidance_field)
         if not len(index):
             raise ConfigError("demos", f"{demos} holds no robot step before an arrival")
         s, st = indexed_step_features(ds, index, model, safety_radius)  # the dataset's step and tolerance are checked

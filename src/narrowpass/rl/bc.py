@@ -31,7 +31,7 @@ from narrowpass.rl import torch_threads
 from narrowpass.rl.config import BCConfig
 from narrowpass.rl.masked_policy import MaskedPolicy, masked_log_probs, save_masked_policy
 from narrowpass.world.actions import nearest_valid_action, valid_action_mask
-from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geodesic import guidance_geodesic
 from narrowpass.world.geometry import CollisionModel
 
 if TYPE_CHECKING:
@@ -109,18 +109,20 @@ def _fit(policy: torch.nn.Module, n: int, loss: Callable[[np.ndarray], torch.Ten
 
 
 def masked_demonstration_steps(dataset: DemoDataset, episodes: list[int], actions: ActionSet, view_pixels: int,
-                               mask_rule: str = "any", guidance: bool = False
+                               mask_rule: str = "any", guidance: bool = False, guidance_field: str = "shrunk"
                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(images (N, 4, P, P) uint8, goal (N, 3 or 5), masks (N, K), targets (N,))`` of every robot step of
     :func:`demonstration_steps`: each robot's own valid-action mask where it stood
     (:func:`~narrowpass.world.actions.valid_action_mask`, the other robot parked once it has arrived) and
     the valid action nearest to the demonstrated velocity. ``guidance``: the goal input carries the
-    robot's guidance direction too, as :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv` gives it."""
-    return masked_demonstration_samples(dataset, episodes, actions, view_pixels, mask_rule, guidance)[:4]
+    robot's guidance direction too, as :class:`~narrowpass.rl.vec_env.RobotSlotVecEnv` gives it, along
+    ``guidance_field`` (:func:`~narrowpass.world.geodesic.guidance_geodesic`)."""
+    return masked_demonstration_samples(dataset, episodes, actions, view_pixels, mask_rule, guidance, guidance_field)[:4]
 
 
 def masked_demonstration_samples(dataset: DemoDataset, episodes: list[int], actions: ActionSet, view_pixels: int,
-                                 mask_rule: str = "any", guidance: bool = False) -> tuple[np.ndarray, ...]:
+                                 mask_rule: str = "any", guidance: bool = False,
+                                 guidance_field: str = "shrunk") -> tuple[np.ndarray, ...]:
     """:func:`masked_demonstration_steps` and, fifth, each row's ``(episode, step, robot)`` index ``(N, 3)``."""
     cfg = dataset.sim_config
     obs, velocity, index = demonstration_steps(dataset, episodes, view_pixels)
@@ -129,7 +131,7 @@ def masked_demonstration_samples(dataset: DemoDataset, episodes: list[int], acti
     active = np.empty((len(index), 2), dtype=bool)
     goal = obs["goal"]
     if guidance:
-        guide = guidance_distance(model)
+        guide = guidance_geodesic(model, guidance_field)
         goal = np.concatenate([goal, np.zeros((len(goal), 2), dtype=np.float32)], axis=1)
     for e in np.unique(index[:, 0]):
         ep = dataset.episodes[e]
@@ -195,8 +197,10 @@ def behaviour_cloning(policy: MaskedPolicy, dataset: DemoDataset, config: BCConf
     rng = np.random.default_rng(config.seed)
     train_ids, val_ids = split_demonstrations(len(dataset), config, rng)
     pc = policy.config
-    train = masked_demonstration_steps(dataset, train_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance)
-    val = (masked_demonstration_steps(dataset, val_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance)
+    train = masked_demonstration_steps(dataset, train_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance,
+                                       pc.guidance_field)
+    val = (masked_demonstration_steps(dataset, val_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance,
+                                      pc.guidance_field)
            if val_ids else None)
     return fit_masked_steps(policy, train, val, config, rng, progress, scalars)
 

@@ -20,6 +20,7 @@ import numpy as np
 from narrowpass.core.errors import ConfigError, check_choice, check_number, check_seed
 from narrowpass.core.options import nested, non_negative_int, option, parse_seed, positive_int
 from narrowpass.world.actions import OTHER_ROBOT, ActionSet
+from narrowpass.world.geodesic import GUIDANCE_FIELDS
 from narrowpass.world.map_families import MAP_FAMILIES, map_family
 from narrowpass.world.sim import NUM_CHANNELS, VIEW_PIXELS, check_view_pixels
 
@@ -102,6 +103,10 @@ class MaskedPolicyConfig:
     guidance: bool = option(False, "each robot also observes the direction of its own shortest path to its goal "
                                    "(narrowpass.world.geodesic; an --init-policy without it is widened to read the "
                                    "guidance where it read the straight goal direction, masked_policy.with_guidance)")
+    guidance_field: str = option("shrunk", "the field the guidance direction follows: the guidance lattice of a robot "
+                                           "shrunk by 0.12 m, whose way may lead through a gap the real robot does not "
+                                           "pass (shrunk), or the real robot's own snapped lattice (real) "
+                                           "(narrowpass.world.geodesic.guidance_geodesic)", choices=GUIDANCE_FIELDS)
     parked_at_goal: bool = option(True, "a robot that reaches its goal is parked there for the rest of the episode "
                                         "(the simulator's absorbing goal); --no-parked-at-goal keeps it controlled, so "
                                         "that it can make way for the other robot, and the episode ends when both are at "
@@ -120,6 +125,7 @@ class MaskedPolicyConfig:
             raise ConfigError("frames", f"at most {MAX_FRAMES} views are stacked, got {self.frames}")
         check_view_pixels(self.view_pixels)
         check_choice("mask_rule", self.mask_rule, OTHER_ROBOT)
+        check_choice("guidance_field", self.guidance_field, GUIDANCE_FIELDS)
         check_choice("encoder", self.encoder, tuple(ENCODERS))
         ActionSet(self.action_levels)  # validates the levels
         for name in ("features", "hidden"):

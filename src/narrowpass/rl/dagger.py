@@ -219,7 +219,8 @@ def _rollout_and_label(policy: MaskedPolicy, config: DAggerConfig, iteration: in
     sim_config = SimConfig(view_pixels=pc.view_pixels, max_steps=config.max_steps, absorbing_goal=pc.parked_at_goal)
     env_seed = seed * 1_000 + iteration
     if config.maps == "mix":
-        env = MapMixVecEnv(config.map_mix, sim_config, num_worlds=config.num_worlds, seed=env_seed, guidance=pc.guidance)
+        env = MapMixVecEnv(config.map_mix, sim_config, num_worlds=config.num_worlds, seed=env_seed, guidance=pc.guidance,
+                           guidance_field=pc.guidance_field)
     else:
         env = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config,
                               num_worlds=config.num_worlds, seed=env_seed)

@@ -58,7 +58,7 @@ from narrowpass.rl.masked_policy import (
     masked_log_probs,
 )
 from narrowpass.world.actions import valid_action_mask
-from narrowpass.world.geodesic import GUIDE_SLACK, GUIDE_STEP, guidance_distance
+from narrowpass.world.geodesic import GUIDE_SLACK, GUIDE_STEP, guidance_geodesic
 from narrowpass.world.problems import draw_problem
 from narrowpass.world.sim import FINE_VIEW_PIXELS, NUM_CHANNELS, SimConfig, TwoRobotSim
 
@@ -101,7 +101,8 @@ def policy_contract(config: MaskedPolicyConfig, sim: SimConfig | None = None) ->
         "goal_distance_scale_m": GOAL_DISTANCE_SCALE,
         "guidance": config.guidance,
         "guidance_lattice_step_m": GUIDE_STEP,
-        "guidance_robot_shrink_m": GUIDE_SLACK,
+        "guidance_field": config.guidance_field,
+        "guidance_robot_shrink_m": GUIDE_SLACK if config.guidance_field == "shrunk" else 0.0,
         "mask_rule": config.mask_rule,
         "dt_s": sim.dt,
         "vmax_m_per_s": sim.vmax,
@@ -155,7 +156,7 @@ def record_inputs(policy: MaskedPolicy, problems: Sequence[PlanningProblem], cou
                                max_steps=max_steps, absorbing_goal=cfg.parked_at_goal)
         sim = TwoRobotSim(problem.grid, sim_config, num_envs=1)
         sim.reset(problem.starts[None], problem.goals[None])
-        geodesic = guidance_distance(sim.collision_model) if cfg.guidance else None
+        geodesic = guidance_geodesic(sim.collision_model, cfg.guidance_field) if cfg.guidance else None
         stack = FrameStack(2, cfg.frames, (NUM_CHANNELS, cfg.view_pixels, cfg.view_pixels)) if cfg.frames > 1 else None
         while not sim.done[0] and recorded < count:
             images, goal = sim.observe()

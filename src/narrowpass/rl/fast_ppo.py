@@ -251,11 +251,13 @@ def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | No
         rewards = WorldRewards(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping,
                                config.time_penalty)
         mixed = stack_frames(MapMixVecEnv(config.map_mix, sim_config, num_worlds, config.seed, config.policy.guidance,
-                                          rewards, first_world=first_world), config.policy.frames)
+                                          rewards, first_world=first_world,
+                                          guidance_field=config.policy.guidance_field), config.policy.frames)
         return mixed, mixed, None
     reset_states = demonstration_reset_states(config.demos, sim_config) if config.demo_resets else None
     base = RobotSlotVecEnv(scenario=SCENARIO_MIXES[config.scenario], config=sim_config, num_worlds=num_worlds,
-                           seed=config.seed, guidance=config.policy.guidance, reset_states=reset_states,
+                           seed=config.seed, guidance=config.policy.guidance,
+                           guidance_field=config.policy.guidance_field, reset_states=reset_states,
                            reset_state_prob=config.demo_resets, first_world=first_world)
     base = stack_frames(base, config.policy.frames)  # each slot's own last views (rl/frame_stack.py)
     env: VecEnv = base
@@ -497,10 +499,10 @@ class PPOWorker:
                 start = with_guidance(start)
             if config.policy.frames > 1 and start.config.frames == 1:  # older views with zero weights: acts as it did
                 start = expand_frames(start, config.policy.frames)
-            # parking and the mask rule are what the episode allows, not the network: a policy trained parked, or
-            # under one mask rule, may go on unparked, or under another
-            if replace(start.config, parked_at_goal=policy.config.parked_at_goal,
-                       mask_rule=policy.config.mask_rule) != policy.config:
+            # parking, the mask rule and the guidance's field are what the episode gives, not the network: a policy
+            # trained parked, under one mask rule or on one field, may go on unparked, under another or on another
+            if replace(start.config, parked_at_goal=policy.config.parked_at_goal, mask_rule=policy.config.mask_rule,
+                       guidance_field=policy.config.guidance_field) != policy.config:
                 raise ConfigError("init_policy", f"{config.init_policy} is a {start.config}, not the {policy.config} "
                                                  "this run trains")
             policy.load_state_dict(start.state_dict())

@@ -48,13 +48,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from gymnasium import spaces
 
-from narrowpass.core.errors import InvalidStateError, check_number
+from narrowpass.core.errors import InvalidStateError, check_choice, check_number
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.maps.builtin import narrow_passage
 from narrowpass.rl.config import REFERENCE, MapMix, family_and_seed
 from narrowpass.rl.reward import geodesic_shaping, swapped_reward_factory
 from narrowpass.rl.vec_env import StepReturn, VecEnv, slot_observations
-from narrowpass.world.geodesic import GeodesicDistance, SlotGeodesics, guidance_distance
+from narrowpass.world.geodesic import GUIDANCE_FIELDS, GeodesicDistance, SlotGeodesics, guidance_distance, guidance_geodesic
 from narrowpass.world.geometry import CollisionModel
 from narrowpass.world.map_families import generate_family_map
 from narrowpass.world.problems import resolve_map, resolve_scenario
@@ -130,16 +130,19 @@ class _MapWorld:
     geodesic: GeodesicDistance
     scenarios: list[Scenario | CrossingScenario]
     reference: bool
+    guide: GeodesicDistance  # the field the robots' guidance follows (guidance_geodesic): often ``geodesic`` itself
 
 
 class MapMixVecEnv(VecEnv):
     """``num_worlds`` worlds on maps drawn from ``mix``, stepped together (module docstring)."""
 
     def __init__(self, mix: MapMix, config: SimConfig, num_worlds: int = 32, seed: int = 0, guidance: bool = True,
-                 rewards: WorldRewards | None = None, first_world: int = 0) -> None:
+                 rewards: WorldRewards | None = None, first_world: int = 0, guidance_field: str = "shrunk") -> None:
         check_number("num_worlds", num_worlds, positive=True, integer=True)
         check_number("first_world", first_world, nonnegative=True, integer=True)
         self.mix, self.num_worlds, self.guidance = mix, num_worlds, bool(guidance)
+        check_choice("guidance_field", guidance_field, GUIDANCE_FIELDS)
+        self.guidance_field = guidance_field
         self.config = config  # its absorbing_goal: a robot parked at its goal, or kept controlled (SimConfig)
         self.rewards = rewards or WorldRewards()
         make_reward = (swapped_reward_factory(self.rewards.reward, self.rewards.reward_checkpoint)
@@ -163,7 +166,9 @@ class MapMixVecEnv(VecEnv):
         self.sim = TwoRobotSim(map_grid(REFERENCE), replace(self.config, max_steps=10**9), num_envs=num_worlds)
         # one reward function over the simulator's stacked maps: every world priced on its own map in one call
         self._atlas_reward: RewardFn | None = make_reward(self.sim.atlas, self.config) if make_reward else None
-        self.geodesics = SlotGeodesics(n)
+        self.geodesics = SlotGeodesics(n)  # the shaping's and the limits' distances (the guidance field's)
+        # the guidance directions: the same lookups, or another field's (MaskedPolicyConfig.guidance_field)
+        self.guides = self.geodesics if guidance_field == "shrunk" else SlotGeodesics(n)
         for w in range(num_worlds):
             self._draw_map(w, reset=False)
         self.num_envs = n
@@ -184,9 +189,10 @@ class MapMixVecEnv(VecEnv):
             grid, spec = resolve_map("narrow_passage") if reference else (map_grid(map_id), None)
             cfg = self.config
             model = CollisionModel(grid, cfg.robot_size, cfg.margin)
-            world = _MapWorld(name=grid.name, grid=grid, model=model, geodesic=guidance_distance(model),
+            geodesic = guidance_distance(model)
+            world = _MapWorld(name=grid.name, grid=grid, model=model, geodesic=geodesic,
                               scenarios=[resolve_scenario(s, model, spec) for s in ("swap", "follow")],
-                              reference=reference)
+                              reference=reference, guide=guidance_geodesic(model, self.guidance_field))
             # keep the maps in use and a few more (each holds its guidance field, tens of MB on large maps)
             in_use = set(self.map_of.tolist())
             idle = [k for k in self._maps if k not in in_use]  # oldest first
@@ -230,10 +236,12 @@ class MapMixVecEnv(VecEnv):
         self._ep_len[w] = 0
         for i in range(2):
             self.geodesics.set_slot(2 * w + i, world.geodesic, goals[i])
+            if self.guides is not self.geodesics:
+                self.guides.set_slot(2 * w + i, world.guide, goals[i])
         self._potential[2 * w: 2 * w + 2] = self.geodesics.distance(starts, slots=np.array([2 * w, 2 * w + 1]))
 
     def _observe(self) -> dict[str, np.ndarray]:
-        guidance = self.geodesics.guide(self.sim.positions.reshape(-1, 2)) if self.guidance else None
+        guidance = self.guides.guide(self.sim.positions.reshape(-1, 2)) if self.guidance else None
         return slot_observations(self.sim, self._images, self._goal, self._goal3, guidance)
 
     # --- VecEnv API -----------------------------------------------------------------------------
@@ -342,6 +350,9 @@ class MapMixVecEnv(VecEnv):
         goals = self.sim.goals
         for w in range(self.num_worlds):
             for i in range(2):
-                self.geodesics.set_slot(2 * w + i, self._maps[int(self.map_of[w])].geodesic, goals[w, i])
+                world = self._maps[int(self.map_of[w])]
+                self.geodesics.set_slot(2 * w + i, world.geodesic, goals[w, i])
+                if self.guides is not self.geodesics:
+                    self.guides.set_slot(2 * w + i, world.guide, goals[w, i])
         self._potential = self.geodesics.distance(self.sim.positions.reshape(-1, 2))
         return self._observe()

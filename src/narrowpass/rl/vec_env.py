@@ -61,7 +61,7 @@ from narrowpass.core.errors import ConfigError, InvalidStateError, check_number
 from narrowpass.demos import load_dataset
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.world.actions import ActionSet
-from narrowpass.world.geodesic import guidance_distance
+from narrowpass.world.geodesic import guidance_distance, guidance_geodesic
 from narrowpass.world.problems import resolve_map, resolve_scenario
 from narrowpass.world.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
 from narrowpass.world.sim import SimConfig, TwoRobotSim, copy_state_into
@@ -139,7 +139,8 @@ class RobotSlotVecEnv(VecEnv):
                  num_worlds: int = 4, seed: int = 0, problems: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
                  map_kwargs: dict[str, Any] | None = None,
                  reset_states: Sequence[tuple[np.ndarray, np.ndarray]] | None = None, reset_state_prob: float = 0.0,
-                 guidance: bool = False, scaled_limit: bool = False, first_world: int = 0) -> None:
+                 guidance: bool = False, scaled_limit: bool = False, first_world: int = 0,
+                 guidance_field: str = "shrunk") -> None:
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ConfigError("num_worlds", f"must be a positive integer, got {num_worlds!r}")
         if not (isinstance(reset_state_prob, (int, float)) and not isinstance(reset_state_prob, bool)
@@ -172,6 +173,8 @@ class RobotSlotVecEnv(VecEnv):
         self.scaled_limit = bool(scaled_limit)
         needs_field = self.guidance or self.scaled_limit or any(isinstance(s, CrossingScenario) for s in self.scenarios)
         self.geodesic = guidance_distance(self.sim.collision_model) if needs_field else None
+        # the field each robot's guidance follows (MaskedPolicyConfig.guidance_field); the other uses stay on the guidance's
+        self.guide_field = guidance_geodesic(self.sim.collision_model, guidance_field) if self.guidance else None
         self._limit = np.full(num_worlds, config.max_steps, dtype=np.int64)
         obs_space = robot_observation_space(config, float(np.hypot(*grid.size_m)), self.guidance)
         self.num_envs = 2 * num_worlds
@@ -231,7 +234,7 @@ class RobotSlotVecEnv(VecEnv):
 
     def _observe(self) -> dict[str, np.ndarray]:
         sim = self.sim
-        guidance = (self.geodesic.guide(sim.positions.reshape(-1, 2), sim.goals.reshape(-1, 2)) if self.guidance
+        guidance = (self.guide_field.guide(sim.positions.reshape(-1, 2), sim.goals.reshape(-1, 2)) if self.guidance
                     else None)
         return slot_observations(sim, self._images, self._goal, self._goal3, guidance)
 

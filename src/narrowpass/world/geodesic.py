@@ -23,7 +23,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from narrowpass.core.errors import ConfigError, InvalidStateError, check_memory, check_number
+from narrowpass.core.errors import ConfigError, InvalidStateError, check_choice, check_memory, check_number
 from narrowpass.world.atlas import _grown
 from narrowpass.world.geometry import EPS, CollisionModel, _kernel_ready, _outside, _sweep_hits
 from narrowpass.world.lattice import SearchLattice, lattice_bytes, lattice_layout, recently_used
@@ -516,6 +516,28 @@ def guidance_distance(model: CollisionModel) -> GeodesicDistance:
     key = (model.grid.fingerprint(), model.robot_size, model.margin)
     return recently_used(_GUIDES, key, 48, lambda: GeodesicDistance(
         model, GUIDE_STEP, clearance_slack=GUIDE_SLACK, exact=False, capacity=_guidance_capacity(model)))
+
+
+GUIDANCE_FIELDS = ("shrunk", "real")
+"""The field a policy's guidance direction follows (:func:`guidance_geodesic`): the guidance lattice of the robot
+shrunk by :data:`GUIDE_SLACK` (:func:`guidance_distance`), or the real robot's snapped lattice."""
+
+_REAL_ROBOT_GUIDES: dict[tuple, GeodesicDistance] = {}
+
+
+def guidance_geodesic(model: CollisionModel, field: str = "shrunk") -> GeodesicDistance:
+    """The :class:`GeodesicDistance` whose :meth:`~GeodesicDistance.guide` is a policy's guidance input
+    (``MaskedPolicyConfig.guidance_field``, one of :data:`GUIDANCE_FIELDS`): ``"shrunk"``,
+    :func:`guidance_distance`, whose way may lead through a gap the real robot does not pass; ``"real"``,
+    the real robot's field of :func:`real_robot_distance`, keeping as many goals as the guidance field does
+    (a training env asks for many), cached per map content. Every place that builds a policy's inputs
+    asks this function, so that a policy reads at run time the field it was trained on."""
+    check_choice("guidance_field", field, GUIDANCE_FIELDS)
+    if field == "shrunk":
+        return guidance_distance(model)
+    key = (model.grid.fingerprint(), model.robot_size, model.margin)
+    return recently_used(_REAL_ROBOT_GUIDES, key, 48, lambda: GeodesicDistance(
+        model, GUIDE_STEP, exact=False, capacity=_guidance_capacity(model), snap=True))
 
 
 _REAL_ROBOT_FIELDS: dict[tuple, GeodesicDistance] = {}
