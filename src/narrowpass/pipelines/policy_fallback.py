@@ -14,7 +14,9 @@ A step of :class:`PolicyFallbackPlanner`:
    its one hook, :meth:`~narrowpass.pipelines.policy_planner.PolicyPlanner._override`).
 2. **The stall detector** (:class:`StallDetector`, a pure batch-first update :func:`stall_update`)
    watches each robot's geodesic distance to its goal (:func:`~narrowpass.world.geodesic.guidance_distance`,
-   the field the policy's guidance already comes from). A robot *progresses* when its distance
+   the field the policy's guidance comes from by default; a policy on the real robot's field,
+   ``guidance_field="real"``, is watched on it too: its way round a gap the shrunk robot passes counts as no
+   progress). A robot *progresses* when its distance
    falls ``progress`` metres below the best it had since the watch began; the robots *stall* when
    they see each other (the other's footprint overlaps the ``view_size`` box of the policy's view)
    and neither progressed for ``patience`` steps in a row. A robot parked at its goal never

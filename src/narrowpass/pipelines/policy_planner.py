@@ -107,9 +107,9 @@ class PolicyPlanner(Planner):
 
     def prepare(self, checker: ValidityChecker) -> None:
         super().prepare(checker)
-        if self.guided or self.scaled_limit:  # the map's guidance lattice: per-map preparation, like a roadmap
+        if self.scaled_limit:  # the map's guidance lattice: per-map preparation, like a roadmap
             guidance_distance(checker.model)
-        if self.guided:  # and the field the policy's guidance follows, when it is another one
+        if self.guided:  # the field the policy's guidance follows (the same one for a policy on the shrunk field)
             guidance_geodesic(checker.model, self.masked.policy.config.guidance_field)
         # compile (or load) the mask kernel and warm the forward pass, outside the query
         p = self.config.view_pixels
@@ -140,10 +140,10 @@ class PolicyPlanner(Planner):
 
     def _solve(self, problem: PlanningProblem, space: JointStateSpace, checker: ValidityChecker,
                rng: np.random.Generator, deadline: float, t0: float, result: PlanResult) -> None:
-        geodesic = guidance_distance(checker.model) if self.guided or self.scaled_limit else None
         max_steps = self.max_steps
         if self.scaled_limit:  # the goal fields are part of the query's time
-            max_steps = scaled_step_limit(geodesic(problem.starts, problem.goals), self.config.step_length)
+            max_steps = scaled_step_limit(guidance_distance(checker.model)(problem.starts, problem.goals),
+                                          self.config.step_length)
         result.stats["step_limit"] = float(max_steps)
         cfg = replace(self.config, robot_size=problem.robot_size, margin=problem.margin,
                       absorbing_goal=self.masked.policy.config.parked_at_goal,

@@ -309,8 +309,10 @@ def train_dagger(config: DAggerConfig, out: str | Path, progress: bool = True, c
         if bc.demos:
             ds = load_datasets(bc.datasets, load_observations=False)
             train_ids, val_ids = split_demonstrations(len(ds), bc, np.random.default_rng(bc.seed))
-            demo_train = masked_demonstration_steps(ds, train_ids, pc.actions, pc.view_pixels, pc.mask_rule)
-            demo_val = masked_demonstration_steps(ds, val_ids, pc.actions, pc.view_pixels, pc.mask_rule) if val_ids else None
+            demo_train = masked_demonstration_steps(ds, train_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance,
+                                                    pc.guidance_field)
+            demo_val = masked_demonstration_steps(ds, val_ids, pc.actions, pc.view_pixels, pc.mask_rule, pc.guidance,
+                                                  pc.guidance_field) if val_ids else None
         else:  # from --init-policy alone: the labels of one world in VALIDATION_EVERY score the fits
             demo_train = demo_val = None
         if policy is None and config.init_policy:

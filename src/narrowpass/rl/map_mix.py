@@ -168,7 +168,7 @@ class MapMixVecEnv(VecEnv):
         self._atlas_reward: RewardFn | None = make_reward(self.sim.atlas, self.config) if make_reward else None
         self.geodesics = SlotGeodesics(n)  # the shaping's and the limits' distances (the guidance field's)
         # the guidance directions: the same lookups, or another field's (MaskedPolicyConfig.guidance_field)
-        self.guides = self.geodesics if guidance_field == "shrunk" else SlotGeodesics(n)
+        self.guides = SlotGeodesics(n) if self.guidance and guidance_field != "shrunk" else self.geodesics
         for w in range(num_worlds):
             self._draw_map(w, reset=False)
         self.num_envs = n
@@ -192,7 +192,8 @@ class MapMixVecEnv(VecEnv):
             geodesic = guidance_distance(model)
             world = _MapWorld(name=grid.name, grid=grid, model=model, geodesic=geodesic,
                               scenarios=[resolve_scenario(s, model, spec) for s in ("swap", "follow")],
-                              reference=reference, guide=guidance_geodesic(model, self.guidance_field))
+                              reference=reference,
+                              guide=guidance_geodesic(model, self.guidance_field) if self.guidance else geodesic)
             # keep the maps in use and a few more (each holds its guidance field, tens of MB on large maps)
             in_use = set(self.map_of.tolist())
             idle = [k for k in self._maps if k not in in_use]  # oldest first
