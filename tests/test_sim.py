@@ -447,3 +447,18 @@ def test_view_pixels_choices_and_buffer_shape():
         sim.observe(np.empty((1, 2, 4, 100, 100), np.uint8))
     images, _ = sim.observe(np.empty((1, 2, 4, 25, 25), np.uint8))
     assert images.shape == (1, 2, 4, 25, 25)
+
+
+def test_the_team_time_penalty_charges_each_robot_parked_or_not_for_the_other_still_on_its_way() -> None:
+    starts = np.array([[1.0, 1.0], [1.0, 5.0]])
+    goals = np.array([[1.14, 1.0], [9.0, 1.0]])  # robot 0 arrives on the first step, robot 1 is far from its goal
+    plain, team = (TwoRobotSim(GRID, SimConfig(reward=RewardConfig(team_time_penalty=w))) for w in (0.0, 0.25))
+    for sim in (plain, team):
+        sim.reset(starts, goals)
+    move = np.array([[0.5, 0.0], [0.5, 0.0]])
+    first = [sim.step(move).rewards[0] for sim in (plain, team)]
+    np.testing.assert_allclose(first[1], first[0] - 0.25)  # both on their way before this step: both pay
+    assert not plain.active[0, 0] and plain.active[0, 1]
+    second = [sim.step(move).rewards[0] for sim in (plain, team)]
+    assert second[0][0] == 0.0 and second[1][0] == -0.25  # parked: only the team term, for robot 1 on its way
+    np.testing.assert_allclose(second[1][1], second[0][1])  # robot 0 no longer on its way: robot 1 pays nothing more

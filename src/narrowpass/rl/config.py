@@ -264,6 +264,10 @@ class FastPPOConfig:
                                      flag="--shaping", metavar="W")
     collision_penalty: float = option(0.05, "--reward hand: subtract P for each move the simulator refuses (a move "
                                             "into a wall or the other robot)", flag="--refused-penalty", metavar="P")
+    team_time_penalty: float = option(0.0, "--reward hand: each robot, parked or not, also pays T for every step "
+                                           "the other robot is still on its way (0 = off): a robot that parks in the "
+                                           "other's way pays for the other's time (narrowpass.world.sim)",
+                                      metavar="T")
     straight_progress: float = option(
         1.0, "--reward hand: weight of its straight-line progress term (0 leaves progress to the geodesic shaping, "
              "for maps where the way to the goal leaves the straight line)", flag="--progress", metavar="W")
@@ -337,7 +341,8 @@ class FastPPOConfig:
         check_seed("seed", self.seed)
         for name in ("lr", "clip_range", "max_grad_norm"):
             check_number(name, getattr(self, name), positive=True)
-        for name in ("ent_coef", "vf_coef", "geodesic_shaping", "collision_penalty", "time_penalty", "straight_progress"):
+        for name in ("ent_coef", "vf_coef", "geodesic_shaping", "collision_penalty", "time_penalty", "straight_progress",
+                     "team_time_penalty"):
             check_number(name, getattr(self, name), nonnegative=True)
         if self.goal_bonus != "auto":
             check_number("goal_bonus", self.goal_bonus, nonnegative=True)

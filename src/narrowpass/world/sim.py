@@ -22,7 +22,9 @@ Goals
     tolerance at the same step.
 Reward (hand-written baseline, per robot; docs/world.md)
     ``progress * (d_before - d_after) - time_penalty - collision_penalty * [collided]
-    + goal_bonus * [reached this step]``; a parked robot gets 0.
+    + goal_bonus * [reached this step] - team_time_penalty * [the other robot still on its way]``; a parked
+    robot gets only the last term (0 by default): with it, a robot that parks in the other's way pays for
+    the other's time, so the shared policy's returns credit making way.
 Episode limit
     ``max_steps`` steps, then every robot still running is *truncated* (not terminated).
 Observation per robot (seed Fig. 3)
@@ -83,6 +85,7 @@ class RewardConfig:
     time_penalty: float = 0.01
     collision_penalty: float = 0.5
     goal_bonus: float = 10.0
+    team_time_penalty: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -182,7 +185,7 @@ def _step_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.ndarray, 
                  half_cells: np.ndarray, reach: float, map_of: np.ndarray, pos: np.ndarray, goals: np.ndarray,
                  active: np.ndarray, vel: np.ndarray, vmax: float, dt: float, goal_tol: float, absorbing: bool,
                  terminate_on_collision: bool, w_progress: float, w_time: float, w_collision: float, w_goal: float,
-                 steps: np.ndarray, max_steps: int, rewards: np.ndarray, codes: np.ndarray, reached: np.ndarray,
+                 w_team: float, steps: np.ndarray, max_steps: int, rewards: np.ndarray, codes: np.ndarray, reached: np.ndarray,
                  terminated: np.ndarray, truncated: np.ndarray) -> int:
     """One step of every world ``k`` on its map ``map_of[k]`` of the stacked maps
     (:attr:`narrowpass.world.atlas.MapAtlas.kernel_args`) at the velocities ``vel`` clipped to ``[-vmax, vmax]``
@@ -247,10 +250,11 @@ def _step_kernel(occupied: np.ndarray, shapes: np.ndarray, origins: np.ndarray, 
             pos[k, i, 1] = new[i, 1]
             reached[k, i] = d_after <= goal_tol
             terminated[k, i] = False
+            team = w_team if active[k, 1 - i] else 0.0  # the other robot on its way this step
             if not active[k, i]:
-                rewards[k, i] = 0.0
+                rewards[k, i] = -team if team else 0.0
                 continue
-            r = w_progress * (d_before - d_after) - w_time
+            r = w_progress * (d_before - d_after) - w_time - team
             if codes[k, i] != 0:
                 r -= w_collision
             if reached[k, i] and (absorbing or reached[k, 1 - i]):
@@ -575,8 +579,8 @@ class TwoRobotSim:
         bad = _step_kernel(
             *self.atlas.kernel_args, self._map_of, self.positions, self.goals, self.active, a, cfg.vmax, cfg.dt,
             cfg.goal_tolerance, cfg.absorbing_goal, cfg.collision == "terminate", rw.progress, rw.time_penalty,
-            rw.collision_penalty, rw.goal_bonus, self.steps, cfg.max_steps, rewards, codes, reached, terminated,
-            truncated,
+            rw.collision_penalty, rw.goal_bonus, rw.team_time_penalty, self.steps, cfg.max_steps, rewards, codes,
+            reached, terminated, truncated,
         )
         if bad >= 0:  # nothing moved
             self._raise_non_finite(a, bad)
