@@ -13,6 +13,7 @@ from narrowpass.maps.grid import OccupancyGrid  # noqa: E402
 from narrowpass.pipelines.policy_planner import PolicyPlanner  # noqa: E402
 from narrowpass.planning.space import PlanningProblem  # noqa: E402
 from narrowpass.rl.config import FastPPOConfig, MapMix, MaskedPolicyConfig  # noqa: E402
+from narrowpass.rl.fast_ppo import make_training_env  # noqa: E402
 from narrowpass.rl.map_mix import MapMixVecEnv  # noqa: E402
 from narrowpass.rl.masked_policy import MaskedPolicy, load_masked_policy, save_masked_policy  # noqa: E402
 from narrowpass.world.sim import SimConfig  # noqa: E402
@@ -85,3 +86,12 @@ def test_the_policy_planner_runs_the_policy_as_it_was_trained(tmp_path, parked):
     result = planner.solve(problem, 10.0, seed=0)
     moved = np.abs(result.path[:, 0] - 2.0).max()
     assert (moved == 0.0) == parked  # robot 0 starts on its goal: parked it stays, controlled it drives off
+
+
+def test_the_team_time_penalty_reaches_the_training_worlds_and_only_with_the_hand_reward():
+    _, base, _ = make_training_env(FastPPOConfig(num_worlds=2, team_time_penalty=0.02), None)
+    assert base.sim.config.reward.team_time_penalty == 0.02
+    with pytest.raises(ConfigError, match="team_time_penalty"):
+        make_training_env(FastPPOConfig(num_worlds=2, team_time_penalty=0.02, reward="true"), None)
+    with pytest.raises(ConfigError, match="team_time_penalty"):
+        FastPPOConfig(team_time_penalty=-1.0)
