@@ -338,6 +338,8 @@ class FastPPOConfig:
             raise ConfigError("demo_resets", "resets to demonstration states need demonstrations (demos)")
         if self.demo_resets and self.maps != "reference":
             raise ConfigError("demo_resets", "resets to demonstration states are on the reference map (maps='reference')")
+        if self.team_time_penalty and self.reward != "hand":
+            raise ConfigError("team_time_penalty", f"is a term of the hand reward; reward={self.reward!r} is swapped in")
         check_seed("seed", self.seed)
         for name in ("lr", "clip_range", "max_grad_norm"):
             check_number(name, getattr(self, name), positive=True)

@@ -243,8 +243,6 @@ def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | No
         raise ConfigError("parked_at_goal", f"a robot kept controlled at its goal is for the hand reward, whose goal bonus "
                                             f"is paid once, when both robots are at their goals; reward={config.reward!r} "
                                             "pays a robot on each arrival (narrowpass.world.sim.arrival_and_time_terms)")
-    if config.team_time_penalty and config.reward != "hand":
-        raise ConfigError("team_time_penalty", f"is a term of the hand reward; reward={config.reward!r} is swapped in")
     sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty, progress=config.straight_progress,
                                                team_time_penalty=config.team_time_penalty),
                            view_pixels=config.policy.view_pixels, max_steps=config.max_steps,

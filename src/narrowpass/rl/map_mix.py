@@ -235,11 +235,15 @@ class MapMixVecEnv(VecEnv):
         self._ep_return[2 * w: 2 * w + 2] = 0.0
         self._refused[2 * w: 2 * w + 2] = 0
         self._ep_len[w] = 0
+        self._set_slots(w, world, goals)
+        self._potential[2 * w: 2 * w + 2] = self.geodesics.distance(starts, slots=np.array([2 * w, 2 * w + 1]))
+
+    def _set_slots(self, w: int, world: _MapWorld, goals: np.ndarray) -> None:
+        """World ``w``'s two slots on ``world``'s fields, towards its robots' ``goals (2, 2)``."""
         for i in range(2):
             self.geodesics.set_slot(2 * w + i, world.geodesic, goals[i])
             if self.guides is not self.geodesics:
                 self.guides.set_slot(2 * w + i, world.guide, goals[i])
-        self._potential[2 * w: 2 * w + 2] = self.geodesics.distance(starts, slots=np.array([2 * w, 2 * w + 1]))
 
     def _observe(self) -> dict[str, np.ndarray]:
         guidance = self.guides.guide(self.sim.positions.reshape(-1, 2)) if self.guidance else None
@@ -350,10 +354,6 @@ class MapMixVecEnv(VecEnv):
         self.sim.set_state({k[len("sim."):]: v for k, v in state.items() if k.startswith("sim.")})
         goals = self.sim.goals
         for w in range(self.num_worlds):
-            for i in range(2):
-                world = self._maps[int(self.map_of[w])]
-                self.geodesics.set_slot(2 * w + i, world.geodesic, goals[w, i])
-                if self.guides is not self.geodesics:
-                    self.guides.set_slot(2 * w + i, world.guide, goals[w, i])
+            self._set_slots(w, self._maps[int(self.map_of[w])], goals[w])
         self._potential = self.geodesics.distance(self.sim.positions.reshape(-1, 2))
         return self._observe()

@@ -572,7 +572,8 @@ class TwoRobotSim:
             raise InvalidActionError(
                 f"action of robot {bad[1]} in env {bad[0]} exceeds vmax={cfg.vmax}: {a[bad[0], bad[1]].tolist()}")
         if self._moved and not np.isfinite(a).all():  # the kernel's own error below, before _check_placed's
-            self._raise_non_finite(a, int(np.argwhere(~np.isfinite(a))[0, :2] @ (2, 1)))
+            world, robot = np.argwhere(~np.isfinite(a))[0, :2]
+            self._raise_non_finite(a, 2 * int(world) + int(robot))
         self._check_placed("step")
         rewards, codes, reached, terminated, truncated = self._buffers
         rw = cfg.reward
