@@ -6,15 +6,20 @@ The shipped recipe is the command recorded in the shipped policy's checkpoint
 --init-policy src/narrowpass/data/policy.pt --maps mix --guidance ...`` (generated maps and the
 reference map, guidance input, hand reward with the geodesic shaping, 32 worlds, n_steps 64, 4 epochs of
 minibatches of 512), from the shipped policy with ``--critic-warmup 0`` (the warm-up fits the value
-head alone, a cheaper backward). Every process starts with cold map caches (a map is generated the
-first time a process draws it, 10 ms to 1 s), the learner's and the workers' alike.
+head alone, a cheaper backward). Every process starts with cold caches in memory. The generated maps
+on disk (:mod:`narrowpass.world.map_cache`, since issue 30's last change) are ``--maps-on-disk``:
+``cold``, none (``NARROWPASS_CACHE_DIR=off``: a map is drawn the first time a process draws it, 10 ms
+to 1 s, as before the cache existed), or ``warm``, every map of the recipe's mix drawn into a folder of
+the benchmark first (``narrowpass train ... --prepare-maps --workers 2``, not timed), as a user's runs
+find them after their first; ``both`` (default) runs this tree's cases both ways. The baseline's code
+has no such cache: it draws every map.
 
 Cases, each in a fresh process (``--case``), one torch thread per process:
 
 * ``baseline``: the recipe on the source tree of ``--baseline-commit`` (extracted with ``git archive``
   into a temporary folder and put first on ``PYTHONPATH``), with each worker count of ``--workers``;
-* ``1 worker``: the recipe on this tree, one process;
-* ``2 workers``: the recipe on this tree with ``--workers 2`` (local processes);
+* ``1 worker``: the recipe on this tree, one process (maps on disk cold or warm);
+* ``2 workers``: the recipe on this tree with ``--workers 2`` (local processes; cold or warm);
 * ``reference map``: this tree's recipe on the reference map alone without guidance (the fast learner's
   benchmark until issue 30, for continuity).
 
@@ -38,8 +43,9 @@ Issue 30's first comparison, against ``c37107c`` on the recipe of that day (1.77
 process), is in docs/results/ppo-throughput.md.
 
 Usage: ``.venv/bin/python benchmarks/ppo_throughput.py [--steps 131072] [--rounds 2] [--baseline-commit dad4b63]
-[--workers 1 2] [--no-profile] [--check]``. ``--check`` exits 1 unless this tree's one-process recipe
-reaches 3,000 agent steps/s steady and 2 workers reach 1.8 x one (medians of the ratios within each
+[--workers 1 2] [--maps-on-disk both|cold|warm] [--no-profile] [--check]``. ``--check`` exits 1 unless this
+tree's one-process recipe reaches 3,000 agent steps/s steady and 2 workers reach 1.8 x one, both with the
+warmest maps of the run (medians of the ratios within each
 round: the machine's speed drifts by up to 1.6 x between rounds, the ratios within a round less).
 """
 
@@ -75,8 +81,9 @@ PROFILE_PARTS = (  # (label, file suffix, function names): cumulative time of th
     ("  guidance directions", "world/geodesic.py", ("guide",)),
     ("  simulator", "world/sim.py", ("step",)),
     ("  render", "world/sim.py", ("observe",)),
-    ("  resets and map changes", "rl/vec_env.py", ("_reset_world",)),
-    ("  resets and map changes", "rl/map_mix.py", ("_new_map", "_reset_worlds", "_reset_world")),
+    ("  resets (new problems)", "rl/vec_env.py", ("_reset_world",)),
+    ("  resets (new problems)", "rl/map_mix.py", ("_reset_world",)),
+    ("  map changes (maps, usable, fields)", "rl/map_mix.py", ("_put_on_map", "usable")),
     ("masks", "rl/vec_env.py", ("action_masks",)),
     ("masks", "rl/map_mix.py", ("action_masks",)),
     ("rollout forward", "rl/masked_policy.py", ("forward",)),
@@ -131,9 +138,22 @@ def profile_parts(stats: pstats.Stats, total: float) -> list[tuple[str, float]]:
     return rows
 
 
-def case_name(tree: str, workers: int) -> str:
-    """The name of the shipped recipe's case on ``tree`` (``"this tree"`` or ``"commit X"``) with ``workers``."""
-    return f"shipped recipe, {tree}, {workers} worker{'s' * (workers > 1)}"
+def case_name(tree: str, workers: int, maps: str = "") -> str:
+    """The name of the shipped recipe's case on ``tree`` (``"this tree"`` or ``"commit X"``) with ``workers``
+    (``maps``: this tree's maps on disk, ``"cold"`` or ``"warm"``)."""
+    return f"shipped recipe, {tree}, {workers} worker{'s' * (workers > 1)}" + (f", maps {maps}" if maps else "")
+
+
+def prepare_maps_on_disk(folder: Path) -> None:
+    """Every map of the recipe's mix drawn into ``folder`` (``narrowpass train ... --prepare-maps``, 2 workers)."""
+    env = dict(os.environ, NARROWPASS_CACHE_DIR=str(folder))
+    argv = shipped_command(4096, folder / "run", 2, False) + ["--prepare-maps"]
+    t0 = time.perf_counter()
+    done = subprocess.run([sys.executable, "-c", "import sys; from narrowpass.cli import main; sys.exit(main(sys.argv[1:]))",
+                           *argv], env=env, cwd=ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"preparing the maps failed:\n{done.stderr[-3000:]}")
+    print(f"  maps of the recipe's mix drawn into {folder} in {time.perf_counter() - t0:.0f} s (not timed)", flush=True)
 
 
 def run_case(spec: dict) -> dict:
@@ -202,8 +222,8 @@ def physical_floor() -> dict:
             "mflop_per_step": flop / 1e6, "ceiling": gflops * 1e9 / flop}
 
 
-def spawn(spec: dict, pythonpath: str | None) -> dict:
-    env = dict(os.environ)
+def spawn(spec: dict, pythonpath: str | None, maps_folder: Path | None = None) -> dict:
+    env = dict(os.environ, NARROWPASS_CACHE_DIR=str(maps_folder) if maps_folder else "off")
     if pythonpath:
         env["PYTHONPATH"] = pythonpath + os.pathsep + env.get("PYTHONPATH", "")
     done = subprocess.run([sys.executable, __file__, "--case", json.dumps(spec)], env=env, cwd=ROOT,
@@ -229,6 +249,8 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=2, help="rounds of the cases, alternated (medians reported)")
     ap.add_argument("--baseline-commit", default="dad4b63", help="the code to compare against ('' for none)")
     ap.add_argument("--workers", type=int, nargs="*", default=[1, 2], help="worker counts of this tree's runs")
+    ap.add_argument("--maps-on-disk", choices=("both", "cold", "warm"), default="both",
+                    help="this tree's cases without the map cache, with it prepared, or both (module docstring)")
     ap.add_argument("--no-profile", action="store_true", help="skip the profiled runs")
     ap.add_argument("--check", action="store_true", help="exit 1 unless the targets are met")
     ap.add_argument("--case", help=argparse.SUPPRESS)
@@ -245,23 +267,28 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         base_src = str(baseline_tree(args.baseline_commit, Path(tmp))) if args.baseline_commit else None
         baseline = f"commit {args.baseline_commit}"
-        cases = [(case_name(baseline, w), base_src, w, False) for w in (args.workers if base_src else [])]
-        cases += [(case_name("this tree", w), None, w, False) for w in args.workers]
-        cases += [("reference map, no guidance, this tree, 1 worker", None, 1, True)]
+        modes = ("cold", "warm") if args.maps_on_disk == "both" else (args.maps_on_disk,)
+        folder = Path(tmp) / "maps"
+        if "warm" in modes:
+            prepare_maps_on_disk(folder)
+        cases = [(case_name(baseline, w), base_src, w, False, None) for w in (args.workers if base_src else [])]
+        cases += [(case_name("this tree", w, m), None, w, False, folder if m == "warm" else None)
+                  for m in modes for w in args.workers]
+        cases += [("reference map, no guidance, this tree, 1 worker", None, 1, True, None)]
         for round_ in range(args.rounds):  # the cases alternate: the machine's speed drifts over minutes
-            for name, path, workers, reference in cases:
+            for name, path, workers, reference, maps in cases:
                 spec = {"steps": args.steps, "workers": workers, "reference": reference, "profile": False}
-                r = spawn(spec, path)
+                r = spawn(spec, path, maps)
                 results.setdefault(name, []).append(r)
                 print(f"  round {round_ + 1}, {name}: {r['steady']:,.0f} agent steps/s steady, "
                       f"{r['steps'] / r['seconds']:,.0f} over the whole call ({r['steps']:,} in {r['seconds']:.1f} s)"
                       + (f"; sums {r['allreduce_fraction']:.1%} of each iteration (rollout and update), "
                          f"rollout spread {r['rollout_spread_s']:.3f} s" if workers > 1 else ""), flush=True)
         if not args.no_profile:
-            for name, path, workers, reference in cases:
+            for name, path, workers, reference, maps in cases:
                 if workers == 1 and not reference:
                     spec = {"steps": args.steps, "workers": 1, "reference": False, "profile": True}
-                    profiles[name] = spawn(spec, path)["profile"]
+                    profiles[name] = spawn(spec, path, maps)["profile"]
     median = {name: float(np.median([r["steady"] for r in rs])) for name, rs in results.items()}
     whole = {name: float(np.median([r["steps"] / r["seconds"] for r in rs])) for name, rs in results.items()}
     rows = list(median)
@@ -276,16 +303,18 @@ def main() -> int:
           f"{floor['mflop_per_step']:.2f} MFLOP per agent step")
     if profiles:
         names = list(profiles)
-        print(f"\nprofile (fraction of the run; cProfile)\n{'part':48s} " + " ".join(f"{n[:22]:>22s}" for n in names))
+        short = {n: n.removeprefix("shipped recipe, ").replace(", 1 worker", "").replace(", maps ", ", ") for n in names}
+        print(f"\nprofile (fraction of the run; cProfile)\n{'part':48s} " + " ".join(f"{short[n][:22]:>22s}" for n in names))
         labels = [label for label, _ in profiles[names[0]]]
         for label in labels:
             vals = [dict(profiles[n]).get(label, 0.0) for n in names]
             print(f"{label:48s} " + " ".join(f"{v:22.1%}" for v in vals))
     # targets on ratios within a round (the cases of one round ran minutes apart, the rounds further)
-    def runs_of(tree: str) -> dict[int, list[dict]]:
-        return {w: results[case_name(tree, w)] for w in args.workers if case_name(tree, w) in results}
+    def runs_of(tree: str, maps: str = "") -> dict[int, list[dict]]:
+        return {w: results[case_name(tree, w, maps)] for w in args.workers if case_name(tree, w, maps) in results}
 
-    runs = runs_of("this tree")
+    by_mode = {m: runs_of("this tree", m) for m in modes}
+    runs = by_mode[modes[-1]]  # the targets: the warmest maps this run has
     ok = True
     if 1 in runs:
         rates = [r["steady"] for r in runs[1]]
@@ -293,11 +322,11 @@ def main() -> int:
         ok &= met
         print(f"\ntarget: one process >= {TARGET_RATE:,.0f} agent steps/s steady: per round "
               f"{', '.join(f'{x:,.0f}' for x in rates)}, {'met' if met else 'NOT met'}")
-    for label, by in (("baseline", runs_of(baseline)), ("this tree", runs)):
+    for label, by in (("baseline", runs_of(baseline)), *((f"this tree, maps {m}", by_mode[m]) for m in modes)):
         if 1 in by and 2 in by:
             ratios = [a["steady"] / b["steady"] for a, b in zip(by[2], by[1], strict=True)]
             line = f"{label}: 2 workers / 1 worker per round {', '.join(f'{x:.2f}' for x in ratios)} x"
-            if by is runs:  # the target is this tree's
+            if label == f"this tree, maps {modes[-1]}":  # the target is this tree's, with its warmest maps
                 met = float(np.median(ratios)) >= TARGET_WORKERS
                 ok &= met
                 line += f" (target >= {TARGET_WORKERS} x: {'met' if met else 'NOT met'})"

@@ -15,7 +15,9 @@ solved where none of them did.
 
 ``--cost`` prints, instead, the expert's true cost ``c*`` of the methods' paths (issue 32): per column,
 the mean ``c*`` of each method over the queries that every method of the table solved (their count
-in brackets), so that methods are compared on the same queries. A run's ``--run COLUMN=DIR=LABEL``
+in brackets), so that methods are compared on the same queries, and the mean of its penalty part,
+``c*`` less the path's length: the clearance and proximity terms, the preference of the expert's cost
+that the hand reward does not encode (:mod:`narrowpass.experts.cost`). A run's ``--run COLUMN=DIR=LABEL``
 names its rows ``LABEL`` (e.g. the checkpoint that ``policy`` ran; ``LABEL METHOD`` when the folder
 holds several methods), so that runs of one method with different checkpoints are rows of their own.
 
@@ -54,21 +56,22 @@ def load_rows(folder: Path, label: str = "") -> dict[str, dict[str, tuple[str, l
 
 def cost_table(table: dict[str, dict[str, dict]], columns: list[str]) -> None:
     """The ``--cost`` table (module docstring)."""
-    def priced(m: str, c: str) -> dict[tuple[str, int], float]:
+    def priced(m: str, c: str) -> dict[tuple[str, int], tuple[float, float]]:
         real = c.startswith("real")  # as in the results table: real maps' crossings only
-        return {(name, r.instance): r.true_cost for name, (kind, rows) in table[m].get(c, {}).items() for r in rows
-                if r.success and math.isfinite(r.true_cost) and (kind == "crossing" or not real)}
+        return {(name, r.instance): (r.true_cost, r.true_cost - r.length) for name, (kind, rows) in table[m].get(c, {}).items()
+                for r in rows if r.success and math.isfinite(r.true_cost) and (kind == "crossing" or not real)}
 
     unpriced = sum(r.success and not math.isfinite(r.true_cost) for by_column in table.values()
                    for blocks in by_column.values() for _, rows in blocks.values() for r in rows)
     common = {c: set.intersection(*(set(priced(m, c)) for m in table)) for c in columns}
-    print("| method | " + " | ".join(f"{c}: mean c* (queries)" for c in columns) + " |")
+    print("| method | " + " | ".join(f"{c}: mean c* · its penalty part (queries)" for c in columns) + " |")
     print("|---|" + "---|" * len(columns))
     for m in table:
         cells = []
         for c in columns:
             costs = priced(m, c)
-            cells.append(f"{np.mean([costs[q] for q in common[c]]):.2f} ({len(common[c])})" if common[c] else "–")
+            total, penalty = (np.mean([costs[q][k] for q in common[c]]) for k in (0, 1)) if common[c] else (0, 0)
+            cells.append(f"{total:.2f} · {penalty:.2f} ({len(common[c])})" if common[c] else "–")
         print(f"| {m} | " + " | ".join(cells) + " |")
     if unpriced:
         print(f"\n{unpriced} solved queries have no c* (rows from before it was recorded): left out")

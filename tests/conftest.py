@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
+import tempfile
+
 import pytest
+
+# generated maps cached on disk (narrowpass.world.map_cache) go to a folder of this test run, never to
+# the user's cache: no test depends on what an earlier run left there (workers the tests start inherit it)
+_MAP_CACHE = tempfile.mkdtemp(prefix="narrowpass-test-maps-")
+os.environ["NARROWPASS_CACHE_DIR"] = _MAP_CACHE
+atexit.register(shutil.rmtree, _MAP_CACHE, True)
 
 
 @pytest.fixture(scope="session")

@@ -12,14 +12,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from narrowpass.cli.common import FOLDER
+from narrowpass.core.errors import ConfigError
 from narrowpass.core.options import add_options, build, given_options, option, positive_int, refuse_foreign_options
 from narrowpass.core.parallel import ParallelConfig
 from narrowpass.rl.airl import AIRLReward
 from narrowpass.rl.bc import train_bc
 from narrowpass.rl.config import DAGGER_TIMESTEPS, BCConfig, DAggerConfig, FastPPOConfig
 from narrowpass.rl.dagger import train_dagger
-from narrowpass.rl.fast_ppo import prepared_config, train_fast_ppo
+from narrowpass.rl.fast_ppo import prepared_config, train_fast_ppo, training_sim_config
 from narrowpass.rl.gail import GAILReward
+from narrowpass.rl.map_mix import prepare_maps
+from narrowpass.world.map_cache import cache_folder
 
 DESCRIPTION = ("Trains the masked policy (narrowpass.rl.fast_ppo: valid actions only, each robot's own mask, 25 x 25 "
                "views and a small encoder, swap and follow mixed). --algo ppo trains it with PPO on the hand-written "
@@ -42,9 +45,18 @@ class LearnerThreads:
                           parse=positive_int)
 
 
-ALGOS = {"ppo": (FastPPOConfig, ParallelConfig, LearnerThreads), "bc": (BCConfig,), "dagger": (DAggerConfig, ParallelConfig)}
+@dataclass(frozen=True)
+class MapPreparation:
+    """Maps drawn before training (``narrowpass.rl.map_mix.prepare_maps``)."""
+
+    prepare_maps: bool = option(False, "--maps mix: first draw every map of the mix into the map cache on the run's "
+                                       "workers (narrowpass.world.map_cache), so that no worker draws one while training")
+
+
+ALGOS = {"ppo": (FastPPOConfig, ParallelConfig, LearnerThreads, MapPreparation), "bc": (BCConfig,),
+         "dagger": (DAggerConfig, ParallelConfig)}
 """Each ``--algo``'s config: the options it takes."""
-CONFIGS = (FastPPOConfig, BCConfig, DAggerConfig, ParallelConfig, LearnerThreads)
+CONFIGS = (FastPPOConfig, BCConfig, DAggerConfig, ParallelConfig, LearnerThreads, MapPreparation)
 DEFAULTS = {"reward": "learned", "total_timesteps": 3_000_000, "epochs": 6}
 """The command's defaults where they differ from the library's (``epochs``: ``--bc-epochs``, BC's and DAgger's ``bc.epochs``)."""
 OUTPUTS = {"out": FOLDER}
@@ -84,6 +96,13 @@ def run(args: argparse.Namespace) -> int:
         out = train_dagger(config, args.out, command=command, parallel=build(ParallelConfig, args))  # expert labels
     else:
         config, calibrated_on = prepared_config(build(FastPPOConfig, args))
+        if build(MapPreparation, args).prepare_maps:
+            if config.maps != "mix":
+                raise ConfigError("prepare_maps", f"draws the maps of --maps mix; this run trains on --maps {config.maps}")
+            if cache_folder() is None:
+                raise ConfigError("prepare_maps", "keeps the maps in the map cache, which NARROWPASS_CACHE_DIR turns off")
+            maps, usable = prepare_maps(config.map_mix, training_sim_config(config), build(ParallelConfig, args))
+            print(f"maps         {maps} drawn into {cache_folder()}, {usable} usable")
         if calibrated_on:
             print(f"goal bonus   {config.goal_bonus:g} per arriving robot (calibrated on {calibrated_on})")
         out = train_fast_ppo(config, args.out, command=command, reward_hook=REWARD_HOOKS.get(config.reward),

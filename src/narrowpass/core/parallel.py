@@ -42,6 +42,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+from tqdm import tqdm
+
 from narrowpass.core.errors import ConfigError, WorkerError, check_number, require
 from narrowpass.core.options import option, positive_int
 
@@ -451,3 +453,17 @@ def make_backend(name: str = "local", workers: int = 1, address: str | None = No
     if name == "ray":
         return RayBackend(address=address, num_cpus=workers if address is None else None)
     raise ConfigError("backend", f"must be 'local' or 'ray', got {name!r}")
+
+
+def stream_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], parallel: ParallelConfig, progress: bool, desc: str,
+                unit: str = "query") -> Iterator[Any]:
+    """``fn(job)`` for every job as it finishes, from ``parallel``'s workers (started for this call and
+    stopped when the stream ends or its consumer stops listening); the bar counts finished jobs."""
+    backend = make_backend(parallel.backend, parallel.workers, parallel.address)
+    try:
+        with tqdm(total=len(jobs), desc=desc, unit=unit, disable=not progress) as bar:
+            for answer in backend.imap_unordered(fn, jobs):
+                yield answer
+                bar.update()
+    finally:
+        backend.close()

@@ -38,18 +38,17 @@ from __future__ import annotations
 import json
 import math
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from tqdm import tqdm
 
 from narrowpass.core.errors import ConfigError, check_choice, check_number, check_seed
 from narrowpass.core.fileio import atomic_write_bytes
 from narrowpass.core.options import option, parse_seed
-from narrowpass.core.parallel import ParallelConfig, make_backend
+from narrowpass.core.parallel import ParallelConfig, stream_jobs
 from narrowpass.experts.cost import ExpertCost
 from narrowpass.experts.expert import ExpertConfig, candidate_paths
 from narrowpass.planning import PLANNERS, Planner, PlanningProblem, make_planner, runs_policy, time_parameterize
@@ -273,20 +272,6 @@ def relative_to(row: QueryResult, cost: float, expert_lengths: np.ndarray,
                      else math.nan)
     return replace(row, relative_length=relative_length, relative_cost=relative_cost,
                    true_cost=cost if row.success else math.nan)
-
-
-def stream_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], parallel: ParallelConfig, progress: bool, desc: str,
-                unit: str = "query") -> Iterator[Any]:
-    """``fn(job)`` for every job as it finishes, from ``parallel``'s workers (started for this call and
-    stopped when the stream ends or its consumer stops listening); the bar counts finished jobs."""
-    backend = make_backend(parallel.backend, parallel.workers, parallel.address)
-    try:
-        with tqdm(total=len(jobs), desc=desc, unit=unit, disable=not progress) as bar:
-            for answer in backend.imap_unordered(fn, jobs):
-                yield answer
-                bar.update()
-    finally:
-        backend.close()
 
 
 def _answer_queries(jobs: list[ExpertQuery | MethodQuery], parallel: ParallelConfig, progress: bool,

@@ -46,8 +46,8 @@ import numpy as np
 from narrowpass.core.errors import ConfigError, check_number
 from narrowpass.core.fileio import atomic_write_bytes, save_npz_arrays
 from narrowpass.core.options import option, positive_int
-from narrowpass.core.parallel import ParallelConfig
-from narrowpass.pipelines.evaluate import EvaluationConfig, stream_jobs
+from narrowpass.core.parallel import ParallelConfig, stream_jobs
+from narrowpass.pipelines.evaluate import EvaluationConfig
 from narrowpass.pipelines.map_suite import MapSuiteConfig, SuiteMap, draw_map_queries, parse_seed_range
 from narrowpass.pipelines.policy_fallback import PolicyFallbackPlanner
 from narrowpass.pipelines.policy_planner import DrivenSteps

@@ -51,7 +51,7 @@ import numpy as np
 from narrowpass.core.errors import ConfigError, Interrupted, InvalidStateError, WorkerError, check_number, check_seed
 from narrowpass.core.fileio import atomic_write_bytes, safe_file_stem
 from narrowpass.core.options import option, positive_int
-from narrowpass.core.parallel import ParallelConfig
+from narrowpass.core.parallel import ParallelConfig, stream_jobs
 from narrowpass.pipelines.evaluate import (
     EvaluationConfig,
     MethodQuery,
@@ -61,7 +61,6 @@ from narrowpass.pipelines.evaluate import (
     held_out_problems,
     in_caller,
     relative_to,
-    stream_jobs,
     summarize,
 )
 from narrowpass.planning import PlanningProblem, make_planner, runs_policy

@@ -268,6 +268,10 @@ class FastPPOConfig:
                                            "the other robot is still on its way (0 = off): a robot that parks in the "
                                            "other's way pays for the other's time (narrowpass.world.sim)",
                                       metavar="T")
+    blocking_arrival_penalty: float = option(0.0, "--maps mix: charge P to a robot whose arrival at its goal, the other "
+                                                  "robot still on its way, cuts every way of the other's to its goal "
+                                                  "(narrowpass.rl.map_mix.MapMixVecEnv.blocking_arrivals)",
+                                             metavar="P")
     straight_progress: float = option(
         1.0, "--reward hand: weight of its straight-line progress term (0 leaves progress to the geodesic shaping, "
              "for maps where the way to the goal leaves the straight line)", flag="--progress", metavar="W")
@@ -338,13 +342,19 @@ class FastPPOConfig:
             raise ConfigError("demo_resets", "resets to demonstration states need demonstrations (demos)")
         if self.demo_resets and self.maps != "reference":
             raise ConfigError("demo_resets", "resets to demonstration states are on the reference map (maps='reference')")
+        if self.blocking_arrival_penalty and self.maps != "mix":
+            raise ConfigError("blocking_arrival_penalty", f"is charged by the across-maps env: it needs maps='mix', got "
+                                                          f"{self.maps!r}")
+        if self.blocking_arrival_penalty and not self.policy.parked_at_goal:
+            raise ConfigError("blocking_arrival_penalty", "charges a robot that parks at its goal; this run keeps robots "
+                                                          "controlled there (parked_at_goal=False)")
         if self.team_time_penalty and self.reward != "hand":
             raise ConfigError("team_time_penalty", f"is a term of the hand reward; reward={self.reward!r} is swapped in")
         check_seed("seed", self.seed)
         for name in ("lr", "clip_range", "max_grad_norm"):
             check_number(name, getattr(self, name), positive=True)
         for name in ("ent_coef", "vf_coef", "geodesic_shaping", "collision_penalty", "time_penalty", "straight_progress",
-                     "team_time_penalty"):
+                     "team_time_penalty", "blocking_arrival_penalty"):
             check_number(name, getattr(self, name), nonnegative=True)
         if self.goal_bonus != "auto":
             check_number("goal_bonus", self.goal_bonus, nonnegative=True)

@@ -52,7 +52,8 @@ trains further.
 trains) is the policy alone (:func:`~narrowpass.rl.masked_policy.load_masked_policy`); the hook
 may leave files of its own (AIRL: ``<out>/reward.pt``, its ``g`` as a reward checkpoint);
 ``<out>/curve.json`` has one row per finished episode (steps, success, scenario, refused moves,
-length, and ``demo_start`` for an episode started from a demonstration state, which the progress
+length, with ``blocking_arrival_penalty`` the arrivals that cut the other's way, ``blocking_arrivals``,
+and ``demo_start`` for an episode started from a demonstration state, which the progress
 bar's success leaves out) and one per update (losses, throughput); ``<out>/tensorboard/`` holds
 them live, per update (:class:`~narrowpass.core.scalars.ScalarLog`: ``loss/*``, ``train/*`` over the
 last 100 fresh episodes, ``train/robot_return`` (each robot's episode return under the training
@@ -221,6 +222,14 @@ RewardHookFactory = Callable[[FastPPOConfig, RobotSlotVecEnv], RewardHook]
 :meth:`narrowpass.rl.gail.GAILReward.for_training`)."""
 
 
+def training_sim_config(config: FastPPOConfig) -> SimConfig:
+    """The simulator's config of a run: its hand reward's terms, the policy's view and the goal rule."""
+    return SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty, progress=config.straight_progress,
+                                         team_time_penalty=config.team_time_penalty),
+                     view_pixels=config.policy.view_pixels, max_steps=config.max_steps,
+                     absorbing_goal=config.policy.parked_at_goal)
+
+
 def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | None = None, first_world: int = 0,
                       num_worlds: int | None = None
                       ) -> tuple[VecEnv, RobotSlotVecEnv | MapMixVecEnv | FrameStackVecEnv, RewardHook | None]:
@@ -243,14 +252,11 @@ def make_training_env(config: FastPPOConfig, reward_hook: RewardHookFactory | No
         raise ConfigError("parked_at_goal", f"a robot kept controlled at its goal is for the hand reward, whose goal bonus "
                                             f"is paid once, when both robots are at their goals; reward={config.reward!r} "
                                             "pays a robot on each arrival (narrowpass.world.sim.arrival_and_time_terms)")
-    sim_config = SimConfig(reward=RewardConfig(collision_penalty=config.collision_penalty, progress=config.straight_progress,
-                                               team_time_penalty=config.team_time_penalty),
-                           view_pixels=config.policy.view_pixels, max_steps=config.max_steps,
-                           absorbing_goal=config.policy.parked_at_goal)
+    sim_config = training_sim_config(config)
     num_worlds = config.num_worlds if num_worlds is None else num_worlds
     if config.maps == "mix":
         rewards = WorldRewards(config.reward, config.reward_checkpoint, config.goal_bonus, config.geodesic_shaping,
-                               config.time_penalty)
+                               config.time_penalty, config.blocking_arrival_penalty)
         mixed = stack_frames(MapMixVecEnv(config.map_mix, sim_config, num_worlds, config.seed, config.policy.guidance,
                                           rewards, first_world=first_world,
                                           guidance_field=config.policy.guidance_field), config.policy.frames)
@@ -587,6 +593,8 @@ class PPOWorker:
                         "scenario": ep["scenario"], "length": ep["l"],
                         "refused": ep["refused"] + infos[k + 1]["episode"]["refused"],
                         **({"map": ep["map"]} if "map" in ep else {}),
+                        **({"blocking_arrivals": int(ep["blocking_arrival"]) + int(infos[k + 1]["episode"]["blocking_arrival"])}
+                           if config.blocking_arrival_penalty else {}),
                         **({"demo_start": True} if ep.get("demo_start") else {})}))
         self.obs = obs
         hook_stats: dict = {}

@@ -49,23 +49,23 @@ import numpy as np
 from gymnasium import spaces
 
 from narrowpass.core.errors import InvalidStateError, check_choice, check_number
+from narrowpass.core.parallel import ParallelConfig, stream_jobs
 from narrowpass.envs.pettingzoo import robot_observation_space
 from narrowpass.maps.builtin import narrow_passage
-from narrowpass.rl.config import REFERENCE, MapMix, family_and_seed
+from narrowpass.rl.config import REFERENCE, MapMix, family_and_seed, family_map_id
 from narrowpass.rl.reward import geodesic_shaping, swapped_reward_factory
 from narrowpass.rl.vec_env import StepReturn, VecEnv, slot_observations
 from narrowpass.world.geodesic import GUIDANCE_FIELDS, GeodesicDistance, SlotGeodesics, guidance_distance, guidance_geodesic
 from narrowpass.world.geometry import CollisionModel
-from narrowpass.world.map_families import generate_family_map
+from narrowpass.world.map_cache import cached_family_grid, cached_map_fact
 from narrowpass.world.problems import resolve_map, resolve_scenario
 from narrowpass.world.scenarios import CrossingScenario, Scenario, sample_problem, scaled_step_limit
-from narrowpass.world.sim import TwoRobotSim, arrival_and_time_terms, copy_state_into
+from narrowpass.world.sim import SimConfig, TwoRobotSim, arrival_and_time_terms, copy_state_into
 
 if TYPE_CHECKING:
     from narrowpass.maps.grid import OccupancyGrid
     from narrowpass.rl.reward import RewardFn
     from narrowpass.world.actions import ActionSet
-    from narrowpass.world.sim import SimConfig
 
 _GRIDS: dict[int, OccupancyGrid] = {}
 MAPS_KEPT = 48
@@ -74,17 +74,18 @@ worlds are on included: as many as :func:`~narrowpass.world.geodesic.guidance_di
 
 
 def map_grid(map_id: int) -> OccupancyGrid:
-    """The grid of ``map_id`` (generated maps are cached: drawing one takes 10 ms to 1 s)."""
+    """The grid of ``map_id`` (generated maps are kept in the process and on disk,
+    :mod:`~narrowpass.world.map_cache`: drawing one takes 10 ms to 1 s)."""
     grid = _GRIDS.get(map_id)
     if grid is None:
-        grid = narrow_passage() if map_id == REFERENCE else generate_family_map(*family_and_seed(map_id)).grid
+        grid = narrow_passage() if map_id == REFERENCE else cached_family_grid(*family_and_seed(map_id))
         if len(_GRIDS) >= 1024:
             _GRIDS.pop(next(iter(_GRIDS)))
         _GRIDS[map_id] = grid
     return grid
 
 
-_USABLE: dict[int, bool] = {}
+_USABLE: dict[tuple, bool] = {}
 
 
 def usable(map_id: int, config: SimConfig) -> bool:
@@ -93,31 +94,56 @@ def usable(map_id: int, config: SimConfig) -> bool:
     :class:`~narrowpass.world.scenarios.CrossingScenario`, and a world must never stop training on it."""
     if map_id == REFERENCE:
         return True
-    ok = _USABLE.get(map_id)
+    key = (map_id, config.robot_size, config.margin, config.goal_tolerance)
+    ok = _USABLE.get(key)
     if ok is None:
-        model = CollisionModel(map_grid(map_id), config.robot_size, config.margin)
-        try:
-            for k, name in enumerate(("swap", "follow")):
-                sample_problem(model, CrossingScenario(name), np.random.default_rng(k), config.goal_tolerance,
-                               geodesic=guidance_distance(model))
-            ok = True
-        except InvalidStateError:
-            ok = False
-        _USABLE[map_id] = ok
+        def both_crossings() -> bool:
+            model = CollisionModel(map_grid(map_id), config.robot_size, config.margin)
+            try:
+                for k, name in enumerate(("swap", "follow")):
+                    sample_problem(model, CrossingScenario(name), np.random.default_rng(k), config.goal_tolerance,
+                                   geodesic=guidance_distance(model))
+            except InvalidStateError:
+                return False
+            return True
+
+        fact = f"usable-r{float(config.robot_size)!r}-m{float(config.margin)!r}-g{float(config.goal_tolerance)!r}"
+        ok = _USABLE[key] = cached_map_fact(*family_and_seed(map_id), fact, both_crossings)
     return ok
+
+
+def _prepare_map(job: tuple[int, SimConfig]) -> tuple[int, bool]:
+    """Job of :func:`prepare_maps`: one map drawn into the cache with its :func:`usable` fact."""
+    map_id, config = job
+    return map_id, usable(map_id, config)
+
+
+def prepare_maps(mix: MapMix, config: SimConfig, parallel: ParallelConfig | None = None,
+                 progress: bool = True) -> tuple[int, int]:
+    """Every generated map ``mix`` can draw, drawn into the disk cache (:mod:`~narrowpass.world.map_cache`)
+    with its :func:`usable` fact for ``config``'s robot, on ``parallel``'s workers; returns ``(maps, usable
+    maps)``. A run started afterwards (its workers on the same machines) draws no map itself: a world's map
+    change then reads the grid and builds its guidance field, about a third of the time of drawing it."""
+    # the families interleaved, so that the bar's rate is the mix's; none when every draw is the reference map
+    ids = [family_map_id(f, s) for s in range(*mix.seeds) for f in mix.families] if mix.reference_fraction < 1 else []
+    ok = dict(stream_jobs(_prepare_map, [(i, config) for i in ids], parallel or ParallelConfig(), progress,
+                          "maps", unit="map"))
+    return len(ids), sum(ok.values())
 
 
 @dataclass(frozen=True)
 class WorldRewards:
     """The run's reward on every world (module docstring): ``reward`` ``"hand"`` (the simulator's),
     ``"true"`` or ``"learned"`` (with ``reward_checkpoint``), its ``goal_bonus`` and ``time_penalty``,
-    and the weight of the geodesic ``shaping`` term (0: none)."""
+    the weight of the geodesic ``shaping`` term (0: none), and ``blocking_arrival``, the charge to a robot
+    whose arrival cuts the other's way (:meth:`MapMixVecEnv.blocking_arrivals`; 0: none)."""
 
     reward: str = "hand"
     reward_checkpoint: str = ""
     goal_bonus: float = 0.0
     shaping: float = 0.0
     time_penalty: float = 0.0
+    blocking_arrival: float = 0.0
 
 
 @dataclass
@@ -161,6 +187,7 @@ class MapMixVecEnv(VecEnv):
         self._ep_return = np.zeros(n)
         self._ep_len = np.zeros(num_worlds, dtype=np.int64)
         self._refused = np.zeros(n, dtype=np.int64)
+        self._blocked = np.zeros(n, dtype=bool)  # the slot's arrival this episode cut the other's way
         self._potential = np.zeros(n)  # D(s) of each slot's position, the shaping term's last potential
         # the simulator's own limit is only an upper bound: each world's is applied here
         self.sim = TwoRobotSim(map_grid(REFERENCE), replace(self.config, max_steps=10**9), num_envs=num_worlds)
@@ -234,6 +261,7 @@ class MapMixVecEnv(VecEnv):
         self._episode[w] += 1
         self._ep_return[2 * w: 2 * w + 2] = 0.0
         self._refused[2 * w: 2 * w + 2] = 0
+        self._blocked[2 * w: 2 * w + 2] = False
         self._ep_len[w] = 0
         self._set_slots(w, world, goals)
         self._potential[2 * w: 2 * w + 2] = self.geodesics.distance(starts, slots=np.array([2 * w, 2 * w + 1]))
@@ -262,6 +290,7 @@ class MapMixVecEnv(VecEnv):
         sim, n = self.sim, self.num_envs
         prev = sim.positions.copy()
         goals = sim.goals.copy()
+        was_active = sim.active.copy()
         out = sim.step(self._actions)
         self._ep_len += 1
         cut = sim.active.any(axis=1) & (self._ep_len >= self._limit)  # the world's own step limit
@@ -272,6 +301,10 @@ class MapMixVecEnv(VecEnv):
         positions = sim.positions.copy()
         at_goal = np.linalg.norm(positions - goals, axis=-1) <= self.config.goal_tolerance
         rewards = self._swapped_rewards(prev, positions, goals) if self._atlas_reward is not None else env_rewards
+        blocking = self.blocking_arrivals(was_active) if self.rewards.blocking_arrival else np.zeros(n, dtype=bool)
+        if blocking.any():
+            rewards = (rewards - self.rewards.blocking_arrival * blocking).astype(np.float32)
+            self._blocked += blocking
         shaping = np.zeros(n)
         if self.rewards.shaping:
             potential = self.geodesics.distance(positions.reshape(-1, 2))
@@ -284,8 +317,9 @@ class MapMixVecEnv(VecEnv):
         collision, arrived = out.collisions.reshape(-1).tolist(), at_goal.reshape(-1).tolist()
         infos: list[dict[str, Any]] = [
             {"robot": k & 1, "positions": worlds[k >> 1][0], "previous_positions": worlds[k >> 1][1],
-             "goals": worlds[k >> 1][2], "collision": c, "at_goal": a, "env_reward": r, "shaping": z}
-            for k, (c, a, r, z) in enumerate(zip(collision, arrived, env_rewards.tolist(), shaping.tolist(), strict=True))]
+             "goals": worlds[k >> 1][2], "collision": c, "at_goal": a, "env_reward": r, "shaping": z, "blocking_arrival": b}
+            for k, (c, a, r, z, b) in enumerate(zip(collision, arrived, env_rewards.tolist(), shaping.tolist(),
+                                                    blocking.tolist(), strict=True))]
         if done_world.any():
             last = self._observe()
             for w in np.flatnonzero(done_world).tolist():
@@ -295,13 +329,29 @@ class MapMixVecEnv(VecEnv):
                 for k in (2 * w, 2 * w + 1):
                     infos[k]["terminal_observation"] = {key: v[k] for key, v in last.items()}
                     infos[k]["TimeLimit.truncated"] = bool(cut[w] or out.truncated[w].any())
-                    infos[k]["episode"] = {"r": float(self._ep_return[k]), "refused": int(self._refused[k]), **episode}
+                    infos[k]["episode"] = {"r": float(self._ep_return[k]), "refused": int(self._refused[k]),
+                                           "blocking_arrival": bool(self._blocked[k]), **episode}
                 self.episodes_on_map[w] += 1
                 if self.episodes_on_map[w] >= self.mix.episodes_per_map:
                     self._draw_map(w)
                 else:
                     self._reset_world(w)
         return self._observe(), rewards, np.repeat(done_world, 2), infos
+
+    def blocking_arrivals(self, was_active: np.ndarray) -> np.ndarray:
+        """``bool (num_envs,)``: slots whose robot parked at its goal in the last step while the other robot
+        is still on its way, and whose parked footprint cuts every way of the other's to its goal on the
+        world's guidance field (:meth:`~narrowpass.world.geodesic.GeodesicDistance.cut_by`, the robots'
+        contact distance less half a lattice step). ``was_active``: the simulator's ``active`` before the step.
+        Such an arrival leaves the other robot nothing to do: the reward's ``blocking_arrival`` charges it."""
+        sim = self.sim
+        out = np.zeros((self.num_worlds, 2), dtype=bool)
+        for w, i in zip(*np.nonzero(was_active & ~sim.active & sim.active[:, ::-1])):
+            j = 1 - i
+            geodesic = self._maps[int(self.map_of[w])].geodesic
+            reach = self.config.robot_size + self.config.margin - 0.5 * geodesic.lattice.step
+            out[w, i] = geodesic.cut_by(sim.positions[w, j], sim.goals[w, j], sim.positions[w, i], reach)
+        return out.reshape(-1)
 
     def _swapped_rewards(self, prev: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """The swapped-in reward of every slot, each world's on its own map, in one call over the simulator's
@@ -331,7 +381,8 @@ class MapMixVecEnv(VecEnv):
                 "map_of": self.map_of.copy(), "maps_drawn": self.maps_drawn.copy(),
                 "episodes_on_map": self.episodes_on_map.copy(), "episode": self._episode.copy(),
                 "scenario_of": self._scenario_of.copy(), "limit": self._limit.copy(), "ep_return": self._ep_return.copy(),
-                "ep_len": self._ep_len.copy(), "refused": self._refused.copy(), "seed": self._seed,
+                "ep_len": self._ep_len.copy(), "refused": self._refused.copy(), "blocked": self._blocked.copy(),
+                "seed": self._seed,
                 "first_world": self.first_world, "format": 2}
 
     def set_state(self, state: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -351,6 +402,7 @@ class MapMixVecEnv(VecEnv):
                                         "episode": self._episode, "scenario_of": self._scenario_of, "limit": self._limit,
                                         "ep_return": self._ep_return, "ep_len": self._ep_len, "refused": self._refused},
                         state)
+        self._blocked[:] = np.asarray(state["blocked"], dtype=bool) if "blocked" in state else False  # older states: none
         self.sim.set_state({k[len("sim."):]: v for k, v in state.items() if k.startswith("sim.")})
         goals = self.sim.goals
         for w in range(self.num_worlds):

@@ -133,6 +133,20 @@ class GeodesicDistance:
         near = np.linalg.norm(positions - goals, axis=1)
         return np.where(near <= 1.5 * self.lattice.step, np.minimum(out, near), out)
 
+    def cut_by(self, position: np.ndarray, goal: np.ndarray, obstacle: np.ndarray, reach: float) -> bool:
+        """Whether an obstacle at ``obstacle`` (a parked robot: no centre within ``reach`` of it on both axes,
+        the robots' contact distance) cuts every lattice way from ``position`` to ``goal`` that the field
+        has. ``False`` when the field itself has none, or either end has no lattice node. Approximate as
+        the field is: an edge between two allowed nodes may clip the obstacle's corner by under a step."""
+        position, goal, obstacle = (np.asarray(v, dtype=np.float64).reshape(2) for v in (position, goal, obstacle))
+        lat = self.lattice
+        targets, _ = lat.attach(goal)
+        node, dist = self._nodes(position[None], np.array([self._row(goal)]))
+        if len(targets) == 0 or not np.isfinite(dist[0]):
+            return False
+        return not _reaches_around_kernel(lat.offsets, lat.edge_dst, lat.positions, int(node[0]), targets,
+                                          float(obstacle[0]), float(obstacle[1]), float(reach))
+
     def tree(self, source: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(field, successors)`` of ``source``: every node's distance to it and its next node on
         the way there (its shortest-path tree; a field is symmetric, so also the tree *from* it)."""
@@ -234,6 +248,32 @@ def _guide_vector(px: float, py: float, gx: float, gy: float, field: np.ndarray,
     if norm > 1e-12:
         return vx / norm, vy / norm
     return 0.0, 0.0
+
+
+@numba.njit(cache=True)
+def _reaches_around_kernel(offsets: np.ndarray, edge_dst: np.ndarray, positions: np.ndarray, start: int,
+                           targets: np.ndarray, cx: float, cy: float, half: float) -> bool:
+    """Whether a walk along lattice edges from node ``start`` reaches one of ``targets`` without entering
+    a node within ``half`` of ``(cx, cy)`` on both axes (depth first; ``start`` itself always allowed)."""
+    n = len(offsets) - 1
+    seen = np.zeros(n, dtype=np.bool_)
+    stack = np.empty(n, dtype=np.int64)
+    stack[0], seen[start], top = start, True, 1
+    while top:
+        top -= 1
+        v = stack[top]
+        for t in targets:
+            if v == t:
+                return True
+        for e in range(offsets[v], offsets[v + 1]):
+            u = edge_dst[e]
+            if not seen[u]:
+                seen[u] = True
+                if abs(positions[u, 0] - cx) < half and abs(positions[u, 1] - cy) < half:
+                    continue
+                stack[top] = u
+                top += 1
+    return False
 
 
 @numba.njit(cache=True)
