@@ -17,7 +17,10 @@ solved where none of them did.
 the mean ``c*`` of each method over the queries that every method of the table solved (their count
 in brackets), so that methods are compared on the same queries, and the mean of its penalty part,
 ``c*`` less the path's length: the clearance and proximity terms, the preference of the expert's cost
-that the hand reward does not encode (:mod:`narrowpass.experts.cost`). A run's ``--run COLUMN=DIR=LABEL``
+that the hand reward does not encode (:mod:`narrowpass.experts.cost`). When one of the rows is the expert
+itself (``narrowpass evaluate --methods expert``, a row named ``expert`` or ``LABEL expert``), a second
+table gives each other row's mean ratio of its ``c*`` to the expert's, query by query, on the same queries.
+A run's ``--run COLUMN=DIR=LABEL``
 names its rows ``LABEL`` (e.g. the checkpoint that ``policy`` ran; ``LABEL METHOD`` when the folder
 holds several methods), so that runs of one method with different checkpoints are rows of their own.
 
@@ -73,6 +76,20 @@ def cost_table(table: dict[str, dict[str, dict]], columns: list[str]) -> None:
             total, penalty = (np.mean([costs[q][k] for q in common[c]]) for k in (0, 1)) if common[c] else (0, 0)
             cells.append(f"{total:.2f} · {penalty:.2f} ({len(common[c])})" if common[c] else "–")
         print(f"| {m} | " + " | ".join(cells) + " |")
+    experts = [m for m in table if m == "expert" or m.endswith(" expert")]
+    if experts:  # each method's c* over the expert's, query by query, on the same common queries
+        ref = experts[0]
+        print("\n| method | " + " | ".join(f"{c}: mean c* / {ref}'s (queries)" for c in columns) + " |")
+        print("|---|" + "---|" * len(columns))
+        for m in table:
+            if m == ref:
+                continue
+            cells = []
+            for c in columns:
+                costs, base = priced(m, c), priced(ref, c)
+                cells.append(f"{np.mean([costs[q][0] / base[q][0] for q in common[c]]):.3f} ({len(common[c])})"
+                             if common[c] else "–")
+            print(f"| {m} | " + " | ".join(cells) + " |")
     if unpriced:
         print(f"\n{unpriced} solved queries have no c* (rows from before it was recorded): left out")
 

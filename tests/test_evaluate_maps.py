@@ -252,5 +252,42 @@ def test_every_solved_query_records_its_true_cost_and_the_cost_table_pairs_runs(
                                       "--run", f"walls={tmp_path / 'run'}=second", "--cost"])
     table.main()
     out = capsys.readouterr().out
-    cell = f"{np.mean(common):.2f} ({len(common)})"
+    penalty = [r.true_cost - r.length for r in rows if r.success]
+    cell = f"{np.mean(common):.2f} · {np.mean(penalty):.2f} ({len(common)})"
     assert f"| first | {cell} |" in out and f"| second | {cell} |" in out
+
+
+def test_the_expert_is_a_method_on_many_maps_and_the_reference_of_the_cost_table(tmp_path, capsys, monkeypatch):
+    """``--methods expert,...``: the expert's rows hold its length, ``c*``, time and makespan, resume like a
+    method's, and ``protocol_table.py --cost`` relates the other rows' ``c*`` to them query by query."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    config = generated(range(1_000_100, 1_000_102), evaluation=EvaluationConfig(methods="expert,rrtconnect",
+                                                                                  first_seed=1_000, time_budget=1.0))
+    blocks = evaluate_maps(config, out=tmp_path / "run", progress=False)
+    expert = [r for b in blocks if b.method == "expert" for r in b.rows]
+    assert len(expert) == 4 and any(r.success for r in expert)
+    for r in expert:
+        assert r.method == "expert" and r.seconds > 0 and math.isfinite(r.true_cost) == r.success
+        if r.success:
+            assert r.true_cost >= r.length * (1 - 1e-9) and r.makespan > 0 and r.relative_length >= 1 - 1e-6
+    monkeypatch.setattr(map_suite, "answer_query", lambda job: pytest.fail("answered again"))
+    assert without_clock(evaluate_maps(config, out=tmp_path / "run", progress=False)) == without_clock(blocks)
+    spec = importlib.util.spec_from_file_location(
+        "protocol_table", Path(__file__).resolve().parents[1] / "benchmarks" / "protocol_table.py")
+    table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(table)
+    monkeypatch.setattr(sys, "argv", ["protocol_table.py", "--run", f"walls={tmp_path / 'run'}", "--cost"])
+    table.main()
+    out = capsys.readouterr().out
+    planner = {(b.map, r.instance): r for b in blocks if b.method == "rrtconnect" for r in b.rows}
+    both = [(planner[b.map, r.instance].true_cost, r.true_cost) for b in blocks if b.method == "expert"
+            for r in b.rows if r.success and planner[b.map, r.instance].success]
+    assert both and f"| rrtconnect | {np.mean([a / e for a, e in both]):.3f} ({len(both)}) |" in out
+
+
+def test_one_map_refuses_the_expert_as_a_method(capsys):
+    assert main(["evaluate", "--methods", "expert,rrtconnect", "--instances", "1"]) == 1
+    assert "'expert' is a method on many maps" in capsys.readouterr().err

@@ -70,6 +70,9 @@ def run(args: argparse.Namespace) -> int:
         if dest in _given(args):
             raise ConfigError(dest, "is for many maps: --map generated[:FAMILY] --map-seeds A:B or --map real[:DIR]")
     config = build(protocol.EvaluationConfig, args)
+    if protocol.EXPERT_METHOD in config.names:
+        raise ConfigError("methods", f"{protocol.EXPERT_METHOD!r} is a method on many maps (--map generated:FAMILY "
+                                     "--map-seeds A:B); on one map the expert is the reference of every method")
     parallel = build(ParallelConfig, args)
     reference_map = is_reference_map(args.map)
     methods = planner_specs(args, config.names, "methods", "the policy method; add policy to --methods",

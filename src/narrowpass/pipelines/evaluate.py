@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -59,6 +60,12 @@ from narrowpass.world.problems import MapSource, resolve_map, resolve_scenario
 from narrowpass.world.scenarios import sample_problem
 from narrowpass.world.sim import SimConfig
 
+EXPERT_METHOD = "expert"
+"""The expert itself as a method of a many-maps evaluation (``--methods expert,...``): the demonstrations'
+planner with :class:`~narrowpass.experts.expert.ExpertConfig`'s own budget (not ``--time``), whose rows hold
+each query's expert length and ``c*``. One map's evaluation has no such method: there the expert is the
+reference of every other method's length and ``c*`` (on the reference map)."""
+
 
 @dataclass(frozen=True)
 class EvaluationConfig:
@@ -75,9 +82,10 @@ class EvaluationConfig:
     time_budget: float = option(5.0, "planners' time budget per query in seconds", flag="--time")
 
     def __post_init__(self) -> None:
-        unknown = [name for name in self.names if name not in PLANNERS]
+        unknown = [name for name in self.names if name not in PLANNERS and name != EXPERT_METHOD]
         if unknown:
-            raise ConfigError("methods", f"unknown method(s) {unknown}; choose among {sorted(PLANNERS)}")
+            raise ConfigError("methods", f"unknown method(s) {unknown}; choose among {sorted(PLANNERS)} (and, on many "
+                                         f"maps, {EXPERT_METHOD!r})")
         if not (isinstance(self.instances, int | np.integer) and not isinstance(self.instances, bool)
                 and self.instances >= 1):
             raise ConfigError("instances", f"must be a positive number of queries, got {self.instances!r}")
@@ -144,15 +152,21 @@ def expert_reference(problems: list[PlanningProblem], seed: int = 0, with_costs:
     return (lengths, costs) if with_costs else lengths
 
 
-def _expert_answer(problem: PlanningProblem, seed: int, index: int, with_costs: bool) -> tuple[float, float]:
-    """``(length, c*)`` of the expert's best candidate for one query (``c*`` nan unless ``with_costs``)."""
+def _expert_answer(problem: PlanningProblem, seed: int, index: int,
+                   with_costs: bool) -> tuple[float, float, float, float]:
+    """``(length, c*, seconds, makespan)`` of the expert's best candidate for one query (``c*`` nan unless
+    ``with_costs``; length, ``c*`` and makespan ``inf`` when no candidate found a path)."""
     expert = ExpertConfig()
     step = expert.speed_fraction * SimConfig().step_length
+    t0 = time.perf_counter()
     paths, cand_costs, _, _ = candidate_paths(problem, expert, step, np.random.default_rng([seed, index]))
+    seconds = time.perf_counter() - t0
     if not np.isfinite(cand_costs).any():
-        return math.inf, math.inf
+        return math.inf, math.inf, seconds, math.inf
     best = paths[int(np.argmin(cand_costs))]
-    return JointStateSpace.path_cost(best), (path_true_cost(problem, best) if with_costs else math.nan)
+    makespan = (len(time_parameterize(best, SimConfig().step_length)) - 1) * SimConfig().dt
+    return (JointStateSpace.path_cost(best), (path_true_cost(problem, best) if with_costs else math.nan), seconds,
+            makespan)
 
 
 def cached_expert_reference(problems: list[PlanningProblem], scenario: str, first_seed: int,
@@ -245,7 +259,7 @@ def _worker_planner(job: MethodQuery) -> Planner:
 
 
 def answer_query(job: ExpertQuery | MethodQuery) -> tuple[tuple[int, int], tuple]:
-    """Job body: ``((slot, index), answer)``; the expert's answer is ``(length, c*)`` (slot
+    """Job body: ``((slot, index), answer)``; the expert's answer is ``(length, c*, seconds, makespan)`` (slot
     :data:`EXPERT`), a method's ``(row, c* of its path)`` with the row's ratios to the reference
     left nan (:func:`relative_to`)."""
     if isinstance(job, ExpertQuery):

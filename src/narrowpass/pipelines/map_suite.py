@@ -20,7 +20,10 @@
   enough) answers ``K`` ``random`` queries from the same seeds instead, and its rows say so
   (``queries: random``).
 * **Methods.** Every method answers every query in ``time_budget`` seconds, planned with the
-  query's own seed; the policy's step limit scales with the problem. Lengths are relative to the
+  query's own seed; the policy's step limit scales with the problem. The method ``expert``
+  (:data:`~narrowpass.pipelines.evaluate.EXPERT_METHOD`) is the demonstrations' expert with its own
+  budget (:class:`~narrowpass.experts.expert.ExpertConfig`), its best candidate's length and ``c*``
+  in its rows: the reference ``benchmarks/protocol_table.py --cost`` relates the others' ``c*`` to. Lengths are relative to the
   sum of the robots' own shortest paths
   (:func:`~narrowpass.pipelines.evaluate.geodesic_reference`): the expert is too slow on large maps.
 * **Table.** Per map and method: success, the median length ratio over the solved queries and the
@@ -52,8 +55,12 @@ from narrowpass.core.errors import ConfigError, Interrupted, InvalidStateError, 
 from narrowpass.core.fileio import atomic_write_bytes, safe_file_stem
 from narrowpass.core.options import option, positive_int
 from narrowpass.core.parallel import ParallelConfig, stream_jobs
+from narrowpass.experts.expert import ExpertConfig
 from narrowpass.pipelines.evaluate import (
+    EXPERT,
+    EXPERT_METHOD,
     EvaluationConfig,
+    ExpertQuery,
     MethodQuery,
     QueryResult,
     answer_query,
@@ -294,7 +301,11 @@ def evaluate_maps(config: MapSuiteConfig, params: Mapping[str, dict] | None = No
     evaluation, n = config.evaluation, config.queries
     methods = [(name, dict((params or {}).get(name, {"scaled_limit": True} if runs_policy(name) else {})))
                for name in evaluation.names]
-    made = [make_planner(name, **p) for name, p in methods]  # every option checked before any query
+    expert_slot = next((slot for slot, (name, _) in enumerate(methods) if name == EXPERT_METHOD), None)
+    if expert_slot is not None:  # its settings, for resuming: the expert's own budget, not the run's
+        methods[expert_slot] = (EXPERT_METHOD, {"expert": asdict(ExpertConfig())})
+    made = [None if slot == expert_slot else make_planner(name, **p)  # every option checked before any query
+            for slot, (name, p) in enumerate(methods)]
     maps = config.suite_maps()
     folder = Path(out) if out is not None else None
     if folder is not None:
@@ -311,12 +322,20 @@ def evaluate_maps(config: MapSuiteConfig, params: Mapping[str, dict] | None = No
     try:
         drawn = dict(stream_jobs(draw_map_queries, [(k, maps[k], n) for k in todo], parallel, progress, "maps", "map"))
         call = uuid.uuid4().hex
-        jobs = [MethodQuery(slot, k * n + i, drawn[k].problems[i], made[slot] if in_caller(parallel) else methods[slot],
+        jobs = [ExpertQuery(k * n + i, drawn[k].problems[i], maps[k].first_seed + i, True) if slot == expert_slot else
+                MethodQuery(slot, k * n + i, drawn[k].problems[i], made[slot] if in_caller(parallel) else methods[slot],
                             call, evaluation.time_budget, maps[k].first_seed + i)
                 for k in todo for slot in range(len(methods)) if (k, slot) not in blocks for i in range(n)]
         answers: dict[tuple[int, int], dict[int, QueryResult]] = {}
-        for (slot, index), (row, cost) in stream_jobs(answer_query, jobs, parallel, progress, "queries"):
+        for (slot, index), answer in stream_jobs(answer_query, jobs, parallel, progress, "queries"):
             k, i = divmod(index, n)
+            if slot == EXPERT:
+                slot, (length, cost, seconds, makespan) = expert_slot, answer
+                solved = math.isfinite(length)
+                row = QueryResult(EXPERT_METHOD, i, solved, 0, length, math.nan, makespan, seconds,
+                                  seconds if solved else math.inf, [[seconds, length]] if solved else [])
+            else:
+                row, cost = answer
             got = answers.setdefault((k, slot), {})
             got[i] = _plain(relative_to(replace(row, instance=i), cost, drawn[k].reference, None))
             if len(got) == n:

@@ -329,8 +329,9 @@ class MapMixVecEnv(VecEnv):
                 for k in (2 * w, 2 * w + 1):
                     infos[k]["terminal_observation"] = {key: v[k] for key, v in last.items()}
                     infos[k]["TimeLimit.truncated"] = bool(cut[w] or out.truncated[w].any())
-                    infos[k]["episode"] = {"r": float(self._ep_return[k]), "refused": int(self._refused[k]),
-                                           "blocking_arrival": bool(self._blocked[k]), **episode}
+                    infos[k]["episode"] = {"r": float(self._ep_return[k]), "refused": int(self._refused[k]), **episode}
+                    if self.rewards.blocking_arrival:
+                        infos[k]["episode"]["blocking_arrival"] = bool(self._blocked[k])
                 self.episodes_on_map[w] += 1
                 if self.episodes_on_map[w] >= self.mix.episodes_per_map:
                     self._draw_map(w)
