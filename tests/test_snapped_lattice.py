@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.sparse.csgraph import dijkstra
 
@@ -51,7 +51,8 @@ def ends_connected(lattice: SearchLattice, a: np.ndarray, b: np.ndarray) -> bool
 
 
 @settings(max_examples=25, deadline=None)
-@given(width=st.floats(0.43, 0.5), centre=st.floats(0.5, 1.5), step=st.sampled_from([0.1, 0.25]))
+@given(width=st.floats(0.44, 0.5), centre=st.floats(0.5, 1.5), step=st.sampled_from([0.1, 0.25]))
+@example(width=0.44, centre=0.9, step=0.25)
 def test_a_snapped_lattice_keeps_a_corridor_barely_wider_than_the_robot(width, centre, step):
     grid = corridor(width, centre)
     model = CollisionModel(grid, 0.4)
@@ -62,8 +63,9 @@ def test_a_snapped_lattice_keeps_a_corridor_barely_wider_than_the_robot(width, c
     for k in np.random.default_rng(0).choice(free_ids, size=min(15, len(free_ids)), replace=False):
         assert brute_force_fits(grid, lattice.positions[k], 0.4)
     assert not model.sweep_collides(lattice.positions[lattice.edge_src], lattice.positions[lattice.edge_dst]).any()
-    # the band of centres, width - 0.4 (0.03-0.1 m), is wider than the trial points' spacing (0.028 m at 0.25 m):
-    # the snapped lattice crosses the map along it
+    # the band of centres, width - 0.4 (at least 0.03 m once the 0.01 m cells round a 0.44 m corridor down; a
+    # 0.43 m one, centred at 0.9, keeps 0.42 m of free cells), is wider than the trial points' spacing (0.028 m
+    # at 0.25 m): the snapped lattice crosses the map along it
     y = centre
     assert ends_connected(lattice, np.array([0.3, y]), np.array([3.7, y]))
 
