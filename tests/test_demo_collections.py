@@ -246,3 +246,124 @@ def test_the_reward_fitted_across_maps_is_shipped_with_its_record():
     assert config.architecture == "additive" and config.pin_shaping and config.horizon == 1000
     meta = load_checkpoint(data / "reward_maps.pt")["meta"]
     assert len(meta["datasets"]) == 121 and len(meta["dropped"]) == 32
+
+
+@pytest.mark.slow
+def test_the_rl_irl_loop_runs_across_maps_judged_on_maps_the_reward_never_saw(collections, tmp_path, monkeypatch):
+    """Issue 32, item 6: the loop's rounds on the maps the reward was fitted on, each problem's rollouts,
+    features and true cost on its own map, the reward's figures on held-out maps (per family) and the
+    policy's on generated maps against the expert; refusals of datasets that are not the reward's."""
+    pytest.importorskip("torch")
+    import json
+    from dataclasses import replace
+
+    from narrowpass.demos import load_collection
+    from narrowpass.irl.features import pad_absorbing
+    from narrowpass.pipelines import rl_irl_loop as loop_module
+    from narrowpass.pipelines.config import LoopConfig
+    from narrowpass.pipelines.evaluate import QueryResult
+    from narrowpass.pipelines.map_suite import MapRows
+    from narrowpass.pipelines.policy_proposal import MaskedPolicyRollouts
+    from narrowpass.rl.config import FastPPOConfig, MapMix, MaskedPolicyConfig
+
+    train, fresh = collections
+    reward, cache = tmp_path / "r.pt", tmp_path / "cache"
+    assert main(["irl", "--demos", str(train), "--out", str(reward), "--iterations", "2", "--holdout", "0.25",
+                 "--validation", "0.25", "--samples", "4", "--proposal", "planner", "--estimator", "choice",
+                 "--architecture", "additive", "--hidden", "4", "--horizon", "400", "--sample-cache", str(cache)]) == 0
+    # each problem's rollouts stood in for by its demonstration (a policy this small reaches no goal), looked up
+    # by its start on the map the sampler is called for: a call with another map's problem fails
+    demo_of = {}
+    for _, ds in load_collection([train, fresh]):
+        for ep in ds.episodes:
+            demo_of[ds.grid.name, tuple(np.round(ep.starts.ravel(), 9))] = pad_absorbing(ep.positions, 400)
+    calls = []
+
+    def demonstrations(self, grid, starts, goals, n, horizon, rng):
+        calls.append(grid.name)
+        pos = np.stack([demo_of[grid.name, tuple(np.round(s.ravel(), 9))] for s in starts])
+        return np.repeat(pos, n, axis=0), -np.arange(len(starts) * n, dtype=float), np.ones(len(starts) * n, bool)
+
+    monkeypatch.setattr(MaskedPolicyRollouts, "sample", demonstrations)
+    evaluated = []
+
+    def fake_evaluate_maps(suite, params=None, parallel=None, out=None, progress=True):
+        """Two queries a map: the expert solves both (c* 10), the policy the first (c* 12)."""
+        method = suite.evaluation.names[0]
+        evaluated.append((suite.maps, method, out, (params or {}).get("policy", {}).get("checkpoint")))
+        rows = [QueryResult(method, i, method == "expert" or i == 0, 0, 5.0, 1.1, 5.0, 0.1, 0.1, [],
+                            true_cost=10.0 if method == "expert" else 12.0) for i in range(2)]
+        return [MapRows(f"{suite.family}:{seed}", "crossing", method, rows) for seed in suite.map_seeds]
+
+    monkeypatch.setattr(loop_module, "evaluate_maps", fake_evaluate_maps)
+    ppo = FastPPOConfig(reward="learned", reward_checkpoint=str(reward), goal_bonus=1.0, maps="mix",
+                        map_mix=MapMix(seeds=(0, 2), families=("puzzle",), reference_fraction=0.0), num_worlds=2,
+                        n_steps=16, minibatch_size=32, n_epochs=1, max_steps=30, checkpoint_every=64,
+                        policy=MaskedPolicyConfig(guidance=True))
+    config = LoopConfig(ppo=ppo, rounds=1, policy_samples=2, irl_updates=2, ppo_timesteps=64,
+                        reward_demos=(str(train),), heldout_demos=(str(fresh),), eval_families=("puzzle", "walls"),
+                        eval_map_seeds=range(1000100, 1000101))
+    loop = tmp_path / "loop"
+    out = loop_module.rl_irl_loop(config, loop, progress=False, sample_cache=cache)
+    assert out == loop.resolve() / "round_1" / "ppo" / "policy.pt"
+    log = json.loads((loop / "loop.json").read_text())
+    assert log["loop"]["eval_map_seeds"] == "1000100:1000101" and log["loop"]["reward_demos"] == [str(train)]
+    rec = log["rounds"][1]
+    # the reward's figures on the two held-out maps, each family's own and both pooled
+    assert rec["maps"] == 2 and set(rec["by_family"]) == {"puzzle", "walls"}
+    assert log["rounds"][0]["problems"] == {"train": 2, "validation": 1, "test": 2}
+    assert log["rounds"][0]["dropped_problems"] == 0
+    assert all(v["maps"] == 1 and -1 <= v["spearman_pooled"] <= 1 for v in rec["by_family"].values())
+    assert "spearman_with_rollouts_pooled" in rec and rec["records"] >= 1 and rec["rollouts_reached"] == 1.0
+    # rollouts on each map of each split: the two training maps (train and validation) and the two held-out maps
+    # (a walls map is named as the first generator named its maps)
+    assert set(calls) == {"generated-puzzle-0", "generated-puzzle-1", "generated-puzzle-1000100", "generated-1000100"}
+    # the policy against the expert per family: the expert answered into one folder for every round
+    assert set(rec["policy"]) == {"puzzle", "walls"}
+    fig = rec["policy"]["walls"]
+    assert fig["success"] == 0.5 and fig["expert_success"] == 1.0 and fig["both_solved"] == 1
+    assert fig["true_cost"] == 12.0 and fig["expert_true_cost"] == 10.0 and fig["cost_over_expert"] == pytest.approx(1.2)
+    experts = [o for _, m, o, _ in evaluated if m == "expert"]
+    assert set(experts) == {loop.resolve() / "evaluation_expert" / f for f in ("puzzle", "walls")}
+    assert {ck for _, m, _, ck in evaluated if m == "policy"} == {str(out)}
+    assert (loop / "loop.png").exists()
+    # datasets that are not the reward's are refused, naming the field
+    with pytest.raises(ConfigError, match="was fitted on 2 datasets that these 2 are not") as err:
+        loop_module.rl_irl_loop(replace(config, reward_demos=(str(fresh),), heldout_demos=()), tmp_path / "l2",
+                                progress=False, sample_cache=cache)
+    assert err.value.field == "reward_demos"
+    with pytest.raises(ConfigError, match="on a map the reward was fitted on") as err:
+        loop_module.rl_irl_loop(replace(config, heldout_demos=(str(train / "puzzle_0.h5"),)), tmp_path / "l3",
+                                progress=False, sample_cache=cache)
+    assert err.value.field == "heldout_demos"
+    one_map = replace(config, reward_demos=(), heldout_demos=(), eval_families=(), eval_map_seeds=None,
+                      ppo=replace(ppo, demos=str(train / "puzzle_0.h5")))
+    with pytest.raises(ConfigError, match=r"fitted on 2 datasets \(across maps\).*--reward-demos") as err:
+        loop_module.rl_irl_loop(one_map, tmp_path / "l4", progress=False, sample_cache=cache)
+    assert err.value.field == "reward_demos"
+
+
+def test_the_loop_across_maps_refuses_settings_that_do_not_go_with_it():
+    from dataclasses import replace
+
+    from narrowpass.pipelines.config import LoopConfig
+    from narrowpass.rl.config import FastPPOConfig
+
+    ppo = FastPPOConfig(reward="learned", reward_checkpoint="r.pt", goal_bonus=1.0)
+    for fields, field, words in (
+            ({}, "demos", "--reward-demos across maps"),
+            ({"reward_demos": ("d",), "select_queries": 5}, "select_queries", "judge each round's policy on --eval-families"),
+            ({"heldout_demos": ("h",), "ppo": replace(ppo, demos="d")}, "heldout_demos", "across maps"),
+            ({"reward_demos": ("d",), "eval_families": ("walls",)}, "eval_map_seeds", "needs the seeds"),
+            ({"reward_demos": ("d",), "eval_families": ("walls", "walls"), "eval_map_seeds": range(0, 2)},
+             "eval_families", "twice"),
+            ({"reward_demos": ("d",), "eval_families": ("lawns",), "eval_map_seeds": range(0, 2)}, "eval_families",
+             "lawns"),
+            ({"reward_demos": ("d",), "eval_map_seeds": range(0, 2)}, "eval_map_seeds", "is for --eval-families"),
+            ({"reward_demos": ("d",), "eval_families": ("walls",), "eval_map_seeds": range(3, 3)}, "eval_map_seeds",
+             "holds no map"),
+            ({"reward_demos": ("d",), "eval_queries_per_map": 0}, "eval_queries_per_map", "positive")):
+        with pytest.raises(ConfigError, match=words) as err:
+            LoopConfig(**{"ppo": ppo, **fields})
+        assert err.value.field == field, fields
+    assert LoopConfig(ppo=ppo, reward_demos=("d",), eval_families=("walls",), eval_map_seeds=range(0, 2)).across_maps

@@ -441,6 +441,30 @@ def test_irl_sample_cache_reuses_problems_resumes_and_refuses_foreign_files(tiny
     assert sample_cache_folder(tmp_path, ds, replace(cfg, seed=1)) != folder
     assert sample_cache_folder(tmp_path, ds, replace(cfg, lr=1e-2, iterations=7)) == folder
     assert sample_cache_folder(tmp_path, replace(ds, seed=ds.seed + 1), cfg) != folder  # other problems
+    # a simulator setting added after the key was defined is out of it at its default (a cache drawn before it
+    # existed is found: the hash of the settings without it), in it at any other value
+    import hashlib
+    import json
+
+    from narrowpass.demos.dataset import sim_config_to_dict
+    from narrowpass.irl.samples import _SAMPLE_SETTINGS
+
+    sim = sim_config_to_dict(ds.sim_config)
+    assert sim["reward"].pop("team_time_penalty") == 0.0
+    key = {"map": ds.grid.fingerprint(), "sim": sim, "expert": ds.expert,
+           "problems": {"scenario": ds.scenario, "seed": int(ds.seed)},
+           "samples": {k: getattr(cfg, k) for k in _SAMPLE_SETTINGS}}
+    before = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    assert folder.name == f"{cfg.proposal}-{before}"
+    team = replace(ds.sim_config, reward=replace(ds.sim_config.reward, team_time_penalty=0.02))
+    assert sample_cache_folder(tmp_path, replace(ds, sim_config=team), cfg) != folder
+    # a cache drawn while the field was in the key at its default is found where no newer one is
+    key["sim"] = sim_config_to_dict(ds.sim_config)
+    with_field = tmp_path / f"{cfg.proposal}-{hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]}"
+    elsewhere = tmp_path / "elsewhere"
+    assert sample_cache_folder(elsewhere, ds, cfg) == elsewhere / folder.name
+    (elsewhere / with_field.name).mkdir(parents=True)
+    assert sample_cache_folder(elsewhere, ds, cfg) == elsewhere / with_field.name
     # a file of another problem, or a truncated one, is refused with its name
     (folder / "episode_000002.npz").write_bytes((folder / "episode_000000.npz").read_bytes())
     with pytest.raises(SampleCacheError, match="episode_000002.npz.*another demonstration"):

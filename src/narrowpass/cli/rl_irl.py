@@ -24,7 +24,8 @@ DESCRIPTION = ("Each round trains the fast learner on the current reward from th
                "--demos. Needs the rl extra: pip install 'narrowpass[rl]'.")
 CONFIGS = (LoopConfig, ParallelConfig)
 LEARNER = ("reward_checkpoint", "init_policy", "demos", "geodesic_shaping", "goal_bonus", "normalize_reward",
-           "policy.guidance", "demo_resets", "num_worlds")
+           "policy.guidance", "policy.mask_rule", "demo_resets", "num_worlds", "critic_warmup", "maps", "map_mix.seeds",
+           "map_mix.families", "map_mix.reference_fraction")
 """The learner's options here: the loop's start and the recipe's; the loop sets the rest of each round's
 (:func:`~narrowpass.pipelines.rl_irl_loop.round_learner`)."""
 KEEP = {LoopConfig: (*(f.name for f in fields(LoopConfig) if f.name != "ppo"), *(f"ppo.{path}" for path in LEARNER)),
@@ -49,8 +50,9 @@ def run(args: argparse.Namespace) -> int:
                       expert_cache=args.expert_cache)
     log = json.loads((Path(args.out) / "loop.json").read_text())
     for rec in log["rounds"]:
-        line = (f"round {rec['round']}: held-out Spearman(R, -c*) {rec['spearman_pooled']:.3f} pooled, "
-                f"DARD {rec['dard']:.3f}")
+        maps = f" on {rec['maps']} held-out maps" if "maps" in rec else ""
+        line = (f"round {rec['round']}: held-out Spearman(R, -c*){maps} {rec['spearman_pooled']:.3f} pooled, "
+                f"EPIC {rec['epic']:.3f}, DARD {rec['dard']:.3f}")
         if "records_ess" in rec:
             ess = "-" if rec["records_ess"] is None else f"{rec['records_ess']:.2f}"
             line += (f", {rec['records']} choices, ESS {ess} (importance stratum {rec['importance_ess']:.2f}, "

@@ -91,6 +91,11 @@ class SampleCacheError(NarrowpassError, ValueError):
 
 # The settings that determine a problem's sample positions (the features are recomputed on load).
 _SAMPLE_SETTINGS = ("horizon", "samples_per_problem", "paths_per_problem", "sigma", "proposal", "seed", "demo_rollouts")
+_SIM_FIELDS_AFTER_THE_KEY = (("reward", "team_time_penalty", 0.0),)
+"""Simulator settings added after :func:`sample_cache_folder`'s key was defined, as ``(section, field, default)``:
+left out of the key at their default, so that a cache drawn before they existed is still found (a field that
+changes nothing must not send a user's hours of samples to be drawn again); at any other value they are in it.
+A cache drawn while such a field was in the key at its default is found too."""
 _SAMPLE_ARRAYS = ("demo", "samples", "log_q", "demo_log_q", "rollouts", "rollout_log_q")
 
 
@@ -99,11 +104,23 @@ def sample_cache_folder(cache: str | Path, dataset: DemoDataset, config: IRLConf
     named by a hash of the map, the simulator, the expert, how the problems were drawn (scenario
     and seed: datasets that share them share their problems, e.g. 100 and 400 demonstrations of
     the same seed) and the sampling settings, so that other settings never read these samples."""
-    key = {"map": dataset.grid.fingerprint(), "sim": sim_config_to_dict(dataset.sim_config), "expert": dataset.expert,
-           "problems": {"scenario": dataset.scenario, "seed": int(dataset.seed)},
-           "samples": {k: getattr(config, k) for k in _SAMPLE_SETTINGS}}
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    return Path(cache) / f"{config.proposal}-{digest}"
+    full = sim_config_to_dict(dataset.sim_config)
+    sim = json.loads(json.dumps(full))
+    for section, name, default in _SIM_FIELDS_AFTER_THE_KEY:
+        if sim[section].get(name) == default:
+            del sim[section][name]
+
+    def folder(sim: dict) -> Path:
+        key = {"map": dataset.grid.fingerprint(), "sim": sim, "expert": dataset.expert,
+               "problems": {"scenario": dataset.scenario, "seed": int(dataset.seed)},
+               "samples": {k: getattr(config, k) for k in _SAMPLE_SETTINGS}}
+        digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        return Path(cache) / f"{config.proposal}-{digest}"
+
+    found = folder(sim)
+    if sim != full and not found.exists() and folder(full).exists():  # drawn while such a field was in the key
+        return folder(full)
+    return found
 
 
 def _save_problem_samples(path: Path, result: tuple) -> None:

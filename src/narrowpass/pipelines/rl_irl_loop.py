@@ -34,6 +34,18 @@ training / validation / held-out split; its settings are reused) and optionally 
    validation problems' demonstrations and choices. This is ``R_r``. It starts from ``R_{r-1}``'s
    best validation state; Adam's moments carry over from ``R_{r-1}``'s last update.
 
+**Across maps** (``LoopConfig.reward_demos``, issue 32): the reward's problems are those of every dataset it
+was fitted on (``narrowpass irl --demos`` of a collection, given again in the same order and checked against
+the checkpoint's record), each on its own map; the problems the fit dropped for outlasting the horizon are
+dropped again. Every computation on positions (rollouts, features, the expert's costs) runs map by map
+(:class:`ProblemMaps`), in one pass over the maps in order, so the draws are reproducible by seed. The
+held-out figures come from ``heldout_demos`` (every problem of datasets on maps the reward never saw: the
+validation table of each map, pooled over the maps weighted by their problems and per map family,
+``by_family``), and the policy's from the many-maps evaluation on ``eval_families`` (:func:`maps_policy_figures`,
+the expert answering the same queries once for every round). PPO's maps are its own (``ppo.maps``, e.g. a mix
+of generated maps), so its rollouts are on maps the reward was not fitted on. On one map (no
+``reward_demos``) everything is as before.
+
 Why not the policy's rollouts as an importance-sampling stratum (what this loop did before,
 and the design's third proposal): the weight of a rollout is ``exp(R(tau)) / pi(tau)`` over a
 whole trajectory of about 300 steps of two robots, and ``log pi(tau)`` spreads by tens of nats
@@ -60,7 +72,7 @@ from __future__ import annotations
 import io
 import json
 import math
-from dataclasses import asdict, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -70,26 +82,40 @@ from scipy.stats import spearmanr
 
 from narrowpass.core.errors import ConfigError
 from narrowpass.core.fileio import atomic_write_bytes, load_npz_arrays, load_torch_file, save_npz_arrays
-from narrowpass.demos import load_dataset
+from narrowpass.core.parallel import ParallelConfig
+from narrowpass.demos import load_collection, load_dataset
+from narrowpass.demos.dataset import check_one_expert, dataset_identity
 from narrowpass.envs.render import save_figure
 from narrowpass.experts.expert import ExpertConfig, boltzmann_probabilities
 from narrowpass.irl.checkpoint import CheckpointError, load_checkpoint, load_reward
-from narrowpass.irl.evaluate import validation_rows
+from narrowpass.irl.evaluate import pooled_rows, validation_rows
 from narrowpass.irl.loss import ChoiceRecords, PackedTrajectories, random_choice_sets, trajectory_reward
 from narrowpass.irl.maxent import train
 from narrowpass.irl.metrics import true_returns
-from narrowpass.irl.samples import build_problems, problem_features
+from narrowpass.irl.samples import build_problem_sets, concat_problems, dataset_parts, empty_problems, problem_features
 from narrowpass.pipelines.config import LoopConfig
-from narrowpass.pipelines.evaluate import cached_expert_reference, evaluate_method, held_out_problems, summarize
+from narrowpass.pipelines.evaluate import (
+    EXPERT_METHOD,
+    cached_expert_reference,
+    evaluate_method,
+    held_out_problems,
+    summarize,
+)
+from narrowpass.pipelines.map_suite import evaluate_maps
 from narrowpass.pipelines.policy_proposal import MaskedPolicyRollouts
 from narrowpass.rl.config import FastPPOConfig
 from narrowpass.rl.fast_ppo import saved_config, train_fast_ppo
 from narrowpass.rl.masked_policy import load_masked_policy
 from narrowpass.rl.reward import calibrated_goal_bonus
 from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.map_families import map_group
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from narrowpass.demos.dataset import DemoDataset
     from narrowpass.experts.cost import ExpertCost
+    from narrowpass.irl.config import IRLConfig
     from narrowpass.irl.samples import ProblemSet
     from narrowpass.world.sim import SimConfig
 
@@ -116,8 +142,56 @@ def expert_choices(set_positions: np.ndarray, goals: np.ndarray, model: Collisio
                    goal_tolerance: float, beta: float, rng: np.random.Generator) -> np.ndarray:
     """The Boltzmann expert's pick in each offered set ``(N, K, T + 1, 2, 2)`` of problems with goals
     ``(N, 2, 2)``: index ``k`` with probability ``exp(-beta c*_k) / sum_j exp(-beta c*_j)``."""
-    c = -true_returns(set_positions, goals, model, cost, goal_tolerance)  # (N, K)
-    return np.array([rng.choice(c.shape[1], p=boltzmann_probabilities(row, beta)) for row in c], dtype=np.int64)
+    return boltzmann_picks(-true_returns(set_positions, goals, model, cost, goal_tolerance), beta, rng)
+
+
+def boltzmann_picks(costs: np.ndarray, beta: float, rng: np.random.Generator) -> np.ndarray:
+    """Index ``k`` of each row of ``costs (N, K)`` with probability ``exp(-beta c_k) / sum_j exp(-beta c_j)``,
+    the rows in order (one draw of ``rng`` each)."""
+    return np.array([rng.choice(costs.shape[1], p=boltzmann_probabilities(row, beta)) for row in costs], dtype=np.int64)
+
+
+def _one_expert(collection: list[tuple[Path, DemoDataset]], field: str) -> None:
+    """:func:`~narrowpass.demos.dataset.check_one_expert`, its refusal naming the loop's ``field``."""
+    try:
+        check_one_expert(collection)
+    except ConfigError as exc:
+        raise ConfigError(field, str(exc).partition(": ")[2]) from None
+
+
+class ProblemMaps:
+    """Which map each problem of a :class:`~narrowpass.irl.samples.ProblemSet` is on: ``models`` (one
+    collision model per map) and ``map_of (P,)``, each problem's index into them. Everything the loop
+    computes on positions (features, the true cost, rollouts) runs one map at a time through :meth:`apply`;
+    on one map (:meth:`one`) that is one call on all rows, as before the loop ran across maps."""
+
+    def __init__(self, models: list[CollisionModel], map_of: np.ndarray) -> None:
+        self.models, self.map_of = list(models), np.asarray(map_of, dtype=np.int64)
+
+    @classmethod
+    def one(cls, model: CollisionModel, problems: int) -> ProblemMaps:
+        return cls([model], np.zeros(problems, dtype=np.int64))
+
+    def apply(self, fn: Callable[..., np.ndarray | tuple[np.ndarray, ...]], problem: np.ndarray,
+              *arrays: np.ndarray) -> np.ndarray | tuple[np.ndarray, ...]:
+        """``fn(model, *rows)`` on each map's rows of ``arrays`` (row ``i`` belongs to problem ``problem[i]``),
+        the maps in order, each result's rows put back where their rows were; ``fn`` returns one array or a
+        tuple of arrays with one leading row per input row."""
+        on = self.map_of[np.asarray(problem, dtype=np.int64)]
+        out: list[np.ndarray] | None = None
+        single = False
+        for m in np.unique(on):
+            rows = np.flatnonzero(on == m)
+            got = fn(self.models[m], *(a[rows] for a in arrays))
+            single = not isinstance(got, tuple)
+            got = (got,) if single else got
+            if out is None:
+                out = [np.empty((len(on), *g.shape[1:]), dtype=g.dtype) for g in got]
+            for o, g in zip(out, got):
+                o[rows] = g
+        if out is None:
+            raise ValueError("ProblemMaps.apply needs at least one row")
+        return out[0] if single else tuple(out)
 
 
 def offered_sets(rollouts: np.ndarray, reached: np.ndarray, planner_samples: np.ndarray, size: int,
@@ -183,7 +257,7 @@ def selection_success(policy_path: Path, queries: int, first_seed: int, progress
 
 def plot_loop(logs: dict[str, dict], path: str | Path) -> Path:
     """``loop.png``: per round, the reward's held-out Spearman and DARD, the policy's held-out success
-    per scenario, and the ESS of the choice records against the importance stratum's; one line per
+    per scenario (per map family across maps), and the ESS of the choice records against the importance stratum's; one line per
     run of ``logs`` (name -> ``loop.json`` content)."""
     import matplotlib
 
@@ -199,9 +273,10 @@ def plot_loop(logs: dict[str, dict], path: str | Path) -> Path:
         axes[0].plot(r, [x["spearman_pooled"] for x in rounds], "o-", color=c, label=name)
         axes[1].plot(r, [x["dard"] for x in rounds], "o-", color=c, label=name)
         played = [x for x in rounds if "policy" in x]
-        for sc, style in zip(EVAL_SCENARIOS, ("o-", "s--")):
-            axes[2].plot([x["round"] for x in played], [100 * x["policy"][sc]["success"] for x in played], style,
-                         color=c, label=f"{name} {sc}")
+        groups = list(played[0]["policy"]) if played else []  # the scenarios, or the families across maps
+        for j, group in enumerate(groups):
+            axes[2].plot([x["round"] for x in played], [100 * x["policy"][group]["success"] for x in played],
+                         ("o-", "s--", "^:", "d-.", "v-")[j % 5], color=c, label=f"{name} {group}")
         chosen = [x for x in rounds if "importance_ess" in x]
         k = chosen[0].get("choice_set_size", 8) if chosen else 8
         n = log["loop"]["policy_samples"]
@@ -268,22 +343,33 @@ def _logged_settings(config: LoopConfig) -> dict:
     under ``"ppo"`` the learner's but those each round sets (:data:`_SET_BY_LOOP`)."""
     ppo = config.ppo
     own = {f.name: getattr(config, f.name) for f in fields(config) if f.name not in ("ppo", "rounds")}
+    own = {k: f"{v.start}:{v.stop}" if isinstance(v, range) else v for k, v in own.items()}
     return {"loop": {"demos": ppo.demos, "init_reward": ppo.reward_checkpoint, "init_policy": ppo.init_policy, **own,
                      "calibrate_goal_bonus": config.calibrates_goal_bonus},
             "ppo": {k: v for k, v in asdict(ppo).items() if k not in _SET_BY_LOOP}}
 
 
 def spearman_with_rollouts(net: torch.nn.Module, held_out: ProblemSet, rollouts: np.ndarray, reached: np.ndarray,
-                            model: CollisionModel, sim_config: SimConfig, cost: ExpertCost,
+                            model: CollisionModel | ProblemMaps, sim_config: SimConfig, cost: ExpertCost,
                             safety_radius: float) -> dict[str, float]:
     """Spearman of ``R`` with ``-c*`` on the held-out problems' planner samples together with the
-    policy's rollouts that reached both goals (pooled, and per problem), and on those rollouts alone."""
-    feats = problem_features(model, sim_config, rollouts, held_out.goals, safety_radius)
+    policy's rollouts that reached both goals (pooled, and per problem), and on those rollouts alone;
+    ``model`` the map's, or each problem's (:class:`ProblemMaps`). Across maps the pooled figures rank every
+    map's trajectories together (where :meth:`RLIRLLoop.reward_figures`' own ``spearman_pooled`` is the mean of
+    each map's)."""
+    maps = model if isinstance(model, ProblemMaps) else ProblemMaps.one(model, len(held_out))
+    problem = np.arange(len(held_out))
+    feats = maps.apply(lambda m, pos, goals: problem_features(m, sim_config, pos, goals, safety_radius), problem,
+                       rollouts, held_out.goals)
     with torch.no_grad():
         r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)
         r_plan = trajectory_reward(net, PackedTrajectories(held_out.sample_feats)).numpy().astype(np.float64)
-    t_roll = true_returns(rollouts, held_out.goals, model, cost, sim_config.goal_tolerance)
-    t_plan = true_returns(held_out.sample_positions, held_out.goals, model, cost, sim_config.goal_tolerance)
+
+    def truth(m: CollisionModel, pos: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        return true_returns(pos, goals, m, cost, sim_config.goal_tolerance)
+
+    t_roll = maps.apply(truth, problem, rollouts, held_out.goals)
+    t_plan = maps.apply(truth, problem, held_out.sample_positions, held_out.goals)
     per, pooled_r, pooled_t = [], [], []
     for p in range(len(rollouts)):
         r = np.concatenate([r_plan[p], r_roll[p][reached[p]]])
@@ -294,6 +380,58 @@ def spearman_with_rollouts(net: torch.nn.Module, held_out: ProblemSet, rollouts:
     only = spearmanr(r_roll[reached], t_roll[reached]).statistic if reached.sum() > 2 else math.nan
     return {"spearman_with_rollouts_pooled": float(spearmanr(np.concatenate(pooled_r), np.concatenate(pooled_t)).statistic),
             "spearman_with_rollouts_per_problem": float(np.nanmean(per)), "spearman_rollouts_only": float(only)}
+
+
+def maps_policy_figures(policy_path: Path, config: LoopConfig, out: Path, expert_out: Path,
+                        parallel: ParallelConfig | None = None, progress: bool = True) -> dict:
+    """The policy alone and the expert on the generated maps of ``config.eval_families`` (the many-maps
+    evaluation, :func:`~narrowpass.pipelines.map_suite.evaluate_maps`; the policy's rows under ``out``,
+    the expert's under ``expert_out``, answered once for every round and resumed), per family: success,
+    refused moves per query, the median path length over the robots' own shortest paths, and, on the
+    queries both solved, the mean true cost ``c*`` of each and the mean of the policy's over the expert's,
+    query by query (``benchmarks/protocol_table.py --cost``; on the reference map, :func:`policy_figures`
+    gives the median ratio)."""
+    figures = {}
+    for family in config.eval_families:
+        suite = config.eval_suite(family)
+        expert = evaluate_maps(replace(suite, evaluation=replace(suite.evaluation, methods=EXPERT_METHOD)),
+                               parallel=parallel, out=expert_out / family, progress=progress)
+        mine = evaluate_maps(suite, {"policy": {"checkpoint": str(policy_path), "scaled_limit": True}}, parallel=parallel,
+                             out=out / family, progress=progress)
+        if [(b.map, len(b.rows)) for b in mine] != [(b.map, len(b.rows)) for b in expert]:
+            raise ValueError(f"{family}: the policy's and the expert's rows are not of the same queries")
+        rows = [r for b in mine for r in b.rows]
+        both = [(r.true_cost, e.true_cost) for r, e in zip(rows, (r for b in expert for r in b.rows))
+                if r.success and e.success and math.isfinite(r.true_cost) and math.isfinite(e.true_cost)]
+        s = summarize(rows)
+        figures[family] = {"success": s["success_rate"], "refused_per_query": s["collisions"] / len(rows),
+                           "length_over_shortest": s["relative_length"],
+                           "expert_success": summarize([r for b in expert for r in b.rows])["success_rate"],
+                           "both_solved": len(both),
+                           "true_cost": float(np.mean([c for c, _ in both])) if both else math.nan,
+                           "expert_true_cost": float(np.mean([c for _, c in both])) if both else math.nan,
+                           "cost_over_expert": float(np.mean([c / e for c, e in both])) if both else math.nan}
+    return figures
+
+
+@dataclass
+class _Split:
+    """One split's problems across its maps: the pooled set and each problem's map."""
+
+    problems: ProblemSet
+    maps: ProblemMaps
+    datasets: list[DemoDataset]
+
+
+def _split_of(parts: list[tuple[DemoDataset, list[int] | None]], sets: list[ProblemSet], config: IRLConfig) -> _Split:
+    """The :class:`_Split` of the datasets' problem sets (one per part; parts left with no problem skipped)."""
+    kept = [(ds, ps) for (ds, _), ps in zip(parts, sets) if len(ps)]
+    if not kept:
+        return _Split(empty_problems(config), ProblemMaps([], np.zeros(0, dtype=np.int64)), [])
+    models = [CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin) for ds, _ in kept]
+    map_of = np.concatenate([np.full(len(ps), m, dtype=np.int64) for m, (_, ps) in enumerate(kept)])
+    return _Split(concat_problems([ps for _, ps in kept]) if len(kept) > 1 else kept[0][1], ProblemMaps(models, map_of),
+                  [ds for ds, _ in kept])
 
 
 class RLIRLLoop:
@@ -314,7 +452,8 @@ class RLIRLLoop:
         """``loop.json``'s contents (a new log if none), refused when written with other settings; a
         setting newer than the log counts as its default (as a fast-learner state does)."""
         settings = _logged_settings(self.config)
-        log = json.loads(self.log_path.read_text()) if self.log_path.exists() else {**settings, "rounds": []}
+        fresh = {**json.loads(json.dumps(settings)), "rounds": []}  # as it reads back
+        log = json.loads(self.log_path.read_text()) if self.log_path.exists() else fresh
         defaults = {**{f.name: f.default for f in fields(LoopConfig) if f.name != "ppo"}, **_LOGGED_DEFAULTS}
         wanted = json.loads(json.dumps(settings))
         logged_loop = dict(log.get("loop") or {})
@@ -329,10 +468,12 @@ class RLIRLLoop:
         return log
 
     def _load(self) -> None:
-        """The dataset, the starting reward's settings and split, the sample sets, the collision model."""
+        """The datasets, the starting reward's settings and split, the sample sets, the maps' collision models."""
         config = self.config
         start = config.ppo.reward_checkpoint
-        self.ds = load_dataset(config.ppo.demos, load_observations=False)
+        # the datasets first: a missing one is refused before the checkpoint is read
+        collection = load_collection(config.reward_demos) if config.across_maps else None
+        single = None if config.across_maps else load_dataset(config.ppo.demos, load_observations=False)
         self.init = load_checkpoint(start)
         self.irl_cfg = self.init["config"]
         if self.irl_cfg.estimator != "choice":
@@ -341,14 +482,66 @@ class RLIRLLoop:
                                              "among K candidates, which extend the choice estimator (narrowpass irl "
                                              "--estimator choice)")
         self.split = {k: list(self.init["meta"].get(k) or []) for k in ("train", "validation", "test")}
-        if not self.split["train"] or not self.split["test"]:
+        if not self.split["train"] or (not self.split["test"] and not config.heldout_demos):
             raise ConfigError("reward_checkpoint", f"{start} records no training/held-out split (train it with "
                                              f"narrowpass irl --holdout > 0)")
-        self.sets = {k: build_problems(self.ds, self.irl_cfg, ids, progress=self.progress, workers=self.workers,
-                                       cache=self.sample_cache) for k, ids in self.split.items() if ids}
-        self.model = CollisionModel(self.ds.grid, self.ds.sim_config.robot_size, self.ds.sim_config.margin)
+        if collection is not None:
+            datasets = self._reward_datasets(collection)
+            parts = {k: dataset_parts(datasets, ids) for k, ids in self.split.items() if ids}
+            if config.heldout_demos:
+                parts["test"] = [(ds, None) for ds in self._heldout_datasets(datasets)]
+            # the problems the fit left out for outlasting the horizon are left out again (the sample cache knows them)
+            dropped: list | None = []
+        else:
+            recorded = self.init["meta"].get("datasets") or []
+            if len(recorded) > 1:
+                raise ConfigError("reward_demos", f"{start} was fitted on {len(recorded)} datasets (across maps), whose "
+                                                  "pooled problems its split numbers: give them with --reward-demos")
+            datasets = [single]
+            parts = {k: [(datasets[0], ids)] for k, ids in self.split.items() if ids}
+            dropped = None
+        self.ds = datasets[0]  # the simulator and the expert of every dataset (checked)
+        # what goal_bonus="auto" calibrates on: --demos, else every dataset the reward was fitted on
+        self.calibration_demos: str | list[str] = config.ppo.demos or [str(f) for f, _ in collection or []]
+        names = list(parts)
+        flat = [p for k in names for p in parts[k]]
+        built = build_problem_sets(flat, self.irl_cfg, progress=self.progress, workers=self.workers,
+                                   cache=self.sample_cache, dropped=dropped)
+        self.dropped = len(dropped or [])  # left out for outlasting the horizon, every split's together
+        self.splits: dict[str, _Split] = {}
+        for k in names:
+            self.splits[k] = _split_of(parts[k], built[:len(parts[k])], self.irl_cfg)
+            built = built[len(parts[k]):]
+        self.sets = {k: sp.problems for k, sp in self.splits.items() if len(sp.problems)}
+        if "train" not in self.sets or "test" not in self.sets:
+            raise ConfigError("horizon", f"no {'training' if 'train' not in self.sets else 'held-out'} problem fits the "
+                                         f"horizon of {self.irl_cfg.horizon} steps")
         self.expert = ExpertConfig.from_dict(self.ds.expert)
         self.choice_sets = random_choice_sets(self.irl_cfg)
+
+    def _reward_datasets(self, collection: list[tuple[Path, DemoDataset]]) -> list[DemoDataset]:
+        """``reward_demos`` (``collection``): the datasets the reward was fitted on, in its order, checked
+        against its record."""
+        _one_expert(collection, "reward_demos")
+        recorded = self.init["meta"].get("datasets")
+        mine = [json.loads(json.dumps(dataset_identity(ds))) for _, ds in collection]
+        if recorded is not None and mine != [list(r) for r in recorded]:
+            raise ConfigError("reward_demos", f"{self.config.ppo.reward_checkpoint} was fitted on {len(recorded)} "
+                                              f"datasets that these {len(mine)} are not (map, scenario, seed, size, in "
+                                              "order): give the datasets narrowpass irl --demos named, in that order")
+        return [ds for _, ds in collection]
+
+    def _heldout_datasets(self, fitted: list[DemoDataset]) -> list[DemoDataset]:
+        """``heldout_demos``, refused where one is on a map the reward was fitted on (its record's, or one of
+        ``fitted``, the reward's datasets), or of another expert or simulator."""
+        collection = load_collection(self.config.heldout_demos)
+        _one_expert([(Path(self.config.reward_demos[0]), fitted[0]), *collection], "heldout_demos")
+        seen_maps = {r[0] for r in self.init["meta"].get("datasets") or []} | {ds.grid.fingerprint() for ds in fitted}
+        for path, ds in collection:
+            if ds.grid.fingerprint() in seen_maps:
+                raise ConfigError("heldout_demos", f"{path} is on a map the reward was fitted on; held-out figures need "
+                                                   "maps it never saw")
+        return [ds for _, ds in collection]
 
     def kept_policy(self, r: int, previous: str) -> str:
         """The policy finished round ``r`` left (its own, or with a selection that kept it, ``previous``),
@@ -358,33 +551,56 @@ class RLIRLLoop:
                                                                                     "policy.pt")
 
     def reward_figures(self, net: torch.nn.Module, rollouts: dict[str, np.ndarray] | None) -> dict:
-        row = validation_rows(self.sets["test"], {"reward": net}, self.model, self.ds.sim_config, self.expert.cost,
-                              self.irl_cfg.safety_radius, seed=self.config.seed, estimator=self.irl_cfg.estimator,
-                              choice_sets=self.choice_sets)[0]
-        fig = {k: row[k] for k in ("spearman_pooled", "spearman_per_problem", "epic", "dard", "heldout_loglik")}
+        """The reward's held-out figures: the validation table's (:func:`~narrowpass.irl.evaluate.validation_rows`)
+        on each held-out map, pooled over the maps (:func:`~narrowpass.irl.evaluate.pooled_rows`) and, on
+        several maps, per map family too (``by_family``); with ``rollouts``, Spearman with the policy's
+        rollouts of the held-out problems."""
+        held_out = self.splits["test"]
+        keys = ("spearman_pooled", "spearman_per_problem", "epic", "dard", "heldout_loglik")
+        groups: dict[str, list[tuple[int, list[dict]]]] = {}
+        for m, model in enumerate(held_out.maps.models):
+            mine = np.flatnonzero(held_out.maps.map_of == m)
+            rows = validation_rows(held_out.problems.subset(mine.tolist()), {"reward": net}, model, self.ds.sim_config,
+                                   self.expert.cost, self.irl_cfg.safety_radius, seed=self.config.seed,
+                                   estimator=self.irl_cfg.estimator, choice_sets=self.choice_sets)
+            groups.setdefault(map_group(held_out.datasets[m].grid.name), []).append((len(mine), rows))
+        every = [b for g in groups.values() for b in g]
+        row = pooled_rows(every)[0] if len(every) > 1 else every[0][1][0]
+        fig = {k: row[k] for k in keys}
+        if len(every) > 1:  # several datasets (swap and follow ones may share a map): the maps counted apart
+            maps_of = {name: {ds.grid.fingerprint() for ds in held_out.datasets if map_group(ds.grid.name) == name}
+                       for name in groups}
+            fig["maps"] = len(set().union(*maps_of.values()))
+            fig["by_family"] = {name: {"maps": len(maps_of[name]), **{k: pooled_rows(g)[0][k] for k in keys}}
+                                for name, g in groups.items()}
         if rollouts is not None:
-            fig.update(spearman_with_rollouts(net, self.sets["test"], rollouts["test_positions"],
-                                              rollouts["test_reached"], self.model, self.ds.sim_config,
+            fig.update(spearman_with_rollouts(net, held_out.problems, rollouts["test_positions"],
+                                              rollouts["test_reached"], held_out.maps, self.ds.sim_config,
                                               self.expert.cost, self.irl_cfg.safety_radius))
         return fig
 
     def draw_rollouts(self, policy_path: Path, r: int) -> dict[str, np.ndarray]:
-        """Step 2: ``policy_samples`` rollouts of the policy on every problem of the split, with log pi."""
+        """Step 2: ``policy_samples`` rollouts of the policy on every problem of the split (each on its own
+        map, the maps in order), with log pi."""
         policy, _ = load_masked_policy(policy_path)
         sampler = MaskedPolicyRollouts(policy, self.ds.sim_config)
         rng = np.random.default_rng([self.config.seed, r])
         n, horizon = self.config.policy_samples, self.irl_cfg.horizon
         res = {}
         for k in ("train", "validation", "test"):
-            p = len(self.split[k])
-            if not p:
+            if k not in self.sets:
                 res.update({f"{k}_positions": np.zeros((0, n, horizon + 1, 2, 2)), f"{k}_log_q": np.zeros((0, n)),
                             f"{k}_reached": np.zeros((0, n), dtype=bool)})
                 continue
             ps = self.sets[k]
-            pos, lq, reached = sampler.sample(self.ds.grid, ps.demo_positions[:, 0], ps.goals, n, horizon, rng)
-            res.update({f"{k}_positions": pos.reshape(p, n, *pos.shape[1:]), f"{k}_log_q": lq.reshape(p, n),
-                        f"{k}_reached": reached.reshape(p, n)})
+
+            def sample(model: CollisionModel, starts: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, ...]:
+                pos, lq, reached = sampler.sample(model.grid, starts, goals, n, horizon, rng)
+                p = len(starts)
+                return pos.reshape(p, n, *pos.shape[1:]), lq.reshape(p, n), reached.reshape(p, n)
+
+            pos, lq, reached = self.splits[k].maps.apply(sample, np.arange(len(ps)), ps.demo_positions[:, 0], ps.goals)
+            res.update({f"{k}_positions": pos, f"{k}_log_q": lq, f"{k}_reached": reached})
         res.pop("test_log_q")
         return res
 
@@ -392,6 +608,7 @@ class RLIRLLoop:
         """Step 3: the expert's choice in each offered set of reached rollouts and planner draws."""
         rng = np.random.default_rng([self.config.seed, r, 1])
         size, arrays = self.irl_cfg.choice_candidates, {}
+        tolerance = self.ds.sim_config.goal_tolerance
         for k in ("train", "validation"):
             if k not in self.sets:
                 arrays.update({f"{k}_sets": np.zeros((0, size, self.irl_cfg.horizon + 1, 2, 2)),
@@ -400,9 +617,12 @@ class RLIRLLoop:
                 continue
             offered, problem, from_policy = offered_sets(rollouts[f"{k}_positions"], rollouts[f"{k}_reached"],
                                                          self.sets[k].sample_positions, size, rng)
-            chosen = expert_choices(offered, self.sets[k].goals[problem], self.model, self.expert.cost,
-                                    self.ds.sim_config.goal_tolerance, self.expert.beta, rng) \
-                if len(offered) else np.zeros(0, dtype=np.int64)
+            chosen = np.zeros(0, dtype=np.int64)
+            if len(offered):
+                costs = self.splits[k].maps.apply(
+                    lambda model, pos, goals: -true_returns(pos, goals, model, self.expert.cost, tolerance), problem,
+                    offered, self.sets[k].goals[problem])
+                chosen = boltzmann_picks(costs, self.expert.beta, rng)
             arrays.update({f"{k}_sets": offered, f"{k}_chosen": chosen, f"{k}_from_policy": from_policy,
                            f"{k}_problem": problem})
         return arrays
@@ -423,10 +643,11 @@ class RLIRLLoop:
             n, size = pos.shape[:2]
             if not n:
                 continue
-            f = problem_features(self.model, self.ds.sim_config, pos.reshape(n * size, 1, *pos.shape[2:]),
-                                 np.repeat(self.sets[k].goals[c[f"{k}_problem"]], size, axis=0),
-                                 self.irl_cfg.safety_radius)
-            c[f"{k}_feats"] = f.reshape(n, size, *f.shape[2:])
+            problem = c[f"{k}_problem"]
+            f = self.splits[k].maps.apply(
+                lambda model, p, goals: problem_features(model, self.ds.sim_config, p, goals, self.irl_cfg.safety_radius),
+                problem, pos, self.sets[k].goals[problem])
+            c[f"{k}_feats"] = f
         return c
 
     def select_policy(self, rdir: Path, candidate: Path, incumbent: str, r: int) -> dict:
@@ -470,8 +691,10 @@ class RLIRLLoop:
         """Step 5: round ``r``'s figures for ``loop.json``."""
         train_records = self.choice_records(choices[-1:], "train")
         with torch.no_grad():
-            feats = problem_features(self.model, self.ds.sim_config, rollouts["train_positions"],
-                                     self.sets["train"].goals, self.irl_cfg.safety_radius)
+            train = self.sets["train"]
+            feats = self.splits["train"].maps.apply(
+                lambda model, pos, goals: problem_features(model, self.ds.sim_config, pos, goals, self.irl_cfg.safety_radius),
+                np.arange(len(train)), rollouts["train_positions"], train.goals)
             r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)
             records_ess = float(train_records.loss(net)[1].mean()) if train_records is not None else math.nan
         lq = rollouts["train_log_q"]
@@ -490,8 +713,17 @@ class RLIRLLoop:
                 "irl_best_iteration": int(load_checkpoint(new_reward).get("best", {}).get("iteration", -1)),
                 **self.reward_figures(net, rollouts),
                 **({"selection": selection} if selection is not None else {}),
-                "policy": policy_figures(new_policy, self.config.eval_queries, self.config.eval_first_seed,
-                                         self.expert_cache, self.progress)}
+                "policy": self.policy_figures(new_policy, rdir)}
+
+    def policy_figures(self, policy: Path, rdir: Path) -> dict:
+        """A round's policy figures: on the generated maps of ``eval_families`` (:func:`maps_policy_figures`,
+        the rows under ``<round>/evaluation``, the expert's under ``<out>/evaluation_expert``), else on the
+        reference map's held-out queries (:func:`policy_figures`)."""
+        if self.config.eval_families:
+            return maps_policy_figures(policy, self.config, rdir / "evaluation", self.out / "evaluation_expert",
+                                       ParallelConfig(workers=self.workers), self.progress)
+        return policy_figures(policy, self.config.eval_queries, self.config.eval_first_seed, self.expert_cache,
+                              self.progress)
 
     def _write_log(self) -> None:
         atomic_write_bytes(self.log_path, _log_bytes(self.log))
@@ -508,9 +740,11 @@ class RLIRLLoop:
         if not self.log["rounds"]:  # round 0: the starting reward (and policy)
             net0, _ = load_reward(config.ppo.reward_checkpoint)
             rec0 = {"round": 0, "reward": str(config.ppo.reward_checkpoint), **self.reward_figures(net0, None)}
+            if config.across_maps:
+                rec0["problems"] = {k: len(v) for k, v in self.sets.items()}
+                rec0["dropped_problems"] = self.dropped
             if config.ppo.init_policy:
-                rec0["policy"] = policy_figures(Path(config.ppo.init_policy), config.eval_queries, config.eval_first_seed,
-                                                self.expert_cache, self.progress)
+                rec0["policy"] = self.policy_figures(Path(config.ppo.init_policy), self.out / "round_0")
             self.log["rounds"].append(rec0)
             self._write_log()
         reward_path, policy_path = Path(config.ppo.reward_checkpoint), config.ppo.init_policy
@@ -525,7 +759,7 @@ class RLIRLLoop:
             # 1. PPO on R_{r-1} from the previous policy
             bonus = config.ppo.goal_bonus
             if config.calibrates_goal_bonus:
-                bonus = round(calibrated_goal_bonus("learned", reward_path, config.ppo.demos, config.ppo.gamma), 3)
+                bonus = round(calibrated_goal_bonus("learned", reward_path, self.calibration_demos, config.ppo.gamma), 3)
             ppo_cfg = round_learner(config, r, str(reward_path), str(policy_path), bonus)
             new_policy = train_fast_ppo(ppo_cfg, rdir / "ppo", progress=self.progress, command=self.command)
             selection = None
