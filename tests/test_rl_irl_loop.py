@@ -182,6 +182,16 @@ def test_choice_records_loss_is_the_conditional_logit():
         ChoiceRecords(feats, chosen[:3])
 
 
+def test_a_rounds_training_success_is_the_share_of_its_last_fresh_episodes():
+    from narrowpass.pipelines.rl_irl_loop import training_success
+
+    update = {"update_steps": 10, "policy_loss": 0.1}
+    episodes = [{"steps": i, "success": i % 4 == 0} for i in range(200)]  # the last 100: 25 solved
+    curve = [update, *episodes, {"steps": 201, "success": False, "demo_start": True}, update]
+    assert training_success(curve) == 0.25 and training_success(curve, last=4) == 0.25
+    assert training_success([update]) is None
+
+
 def test_importance_stratum_ess_is_one_for_a_dominant_rollout_and_n_for_equal_weights():
     r = np.zeros((2, 4))
     log_q = np.array([[0.0, 0.0, 0.0, 0.0], [-40.0, 0.0, 0.0, 0.0]])

@@ -296,6 +296,14 @@ def plot_loop(logs: dict[str, dict], path: str | Path) -> Path:
     return save_figure(fig, path)
 
 
+def training_success(curve: list[dict], last: int = 100) -> float | None:
+    """The share of the ``last`` episodes on fresh problems that both robots finished, of a fast-learner
+    run's ``curve.json`` rows (its episodes' and its updates'), as the learner's progress bar shows it;
+    ``None`` before any episode ended."""
+    episodes = [c for c in curve if "success" in c and not c.get("demo_start")][-last:]
+    return float(np.mean([bool(c["success"]) for c in episodes])) if episodes else None
+
+
 def _log_bytes(log: dict) -> bytes:
     """``loop.json`` as strict JSON: a figure that does not exist (no record, nothing solved) is ``null``."""
     def plain(x: object) -> object:
@@ -699,9 +707,9 @@ class RLIRLLoop:
             records_ess = float(train_records.loss(net)[1].mean()) if train_records is not None else math.nan
         lq = rollouts["train_log_q"]
         this = choices[-1]
-        curve = [c for c in json.loads((rdir / "ppo" / "curve.json").read_text()) if "success" in c]
+        curve = json.loads((rdir / "ppo" / "curve.json").read_text())
         return {"round": r, "policy_path": str(new_policy), "reward": str(new_reward), "goal_bonus": bonus,
-                "ppo_training_success_last": curve[-1]["success"] if curve else None,
+                "ppo_training_success_last": training_success(curve),
                 "rollouts_reached": float(rollouts["train_reached"].mean()),
                 "records": int(len(this["train_chosen"])), "choice_set_size": int(self.irl_cfg.choice_candidates),
                 "records_total": int(sum(len(c["train_chosen"]) for c in choices)),
