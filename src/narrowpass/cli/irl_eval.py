@@ -19,13 +19,11 @@ from narrowpass.demos.dataset import check_one_expert, dataset_identity
 from narrowpass.experts.expert import ExpertConfig
 from narrowpass.irl.checkpoint import load_checkpoint, load_reward
 from narrowpass.irl.config import ValidationConfig, estimator_label
-from narrowpass.irl.evaluate import HandReward, format_rows, pooled_rows, validation_rows
+from narrowpass.irl.evaluate import HandReward, format_rows, pooled_rows, validation_rows_by_group
 from narrowpass.irl.features import NUM_FEATURES
 from narrowpass.irl.loss import random_choice_sets
 from narrowpass.irl.networks import reward_network
 from narrowpass.irl.samples import build_problem_sets, dataset_parts
-from narrowpass.world.geometry import CollisionModel
-from narrowpass.world.map_families import map_group
 
 DESCRIPTION = ("On the held-out problems of the first checkpoint: Spearman correlation of returns with -c*, EPIC and "
                "DARD distances to the true reward, held-out demonstration log-likelihood, effective sample size, and a "
@@ -100,15 +98,9 @@ def run(args: argparse.Namespace) -> int:
     rewards["hand reward"] = HandReward(replace(datasets[0].sim_config, absorbing_goal=True))
     rewards["true reward -c*"] = None
     expert = ExpertConfig.from_dict(datasets[0].expert)
-    groups: dict[str, list[tuple[int, list[dict]]]] = {}
-    for (ds, _), problems in zip(parts, sets):
-        if not len(problems):
-            continue
-        model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
-        rows = validation_rows(problems, rewards, model, ds.sim_config, expert.cost, config.safety_radius,
-                               seed=table.seed, beta=expert.beta, estimator=config.estimator,
-                               choice_sets=random_choice_sets(config))
-        groups.setdefault(map_group(ds.grid.name), []).append((len(problems), rows))
+    groups = validation_rows_by_group([(ds, problems) for (ds, _), problems in zip(parts, sets)], rewards, expert.cost,
+                                      config.safety_radius, seed=table.seed, beta=expert.beta,
+                                      estimator=config.estimator, choice_sets=random_choice_sets(config))
     if not groups:
         raise ConfigError("horizon", f"no held-out problem fits the horizon of {config.horizon} steps")
     where = ", ".join(table.demos)

@@ -281,8 +281,9 @@ def collection_files(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def check_one_expert(collection: Sequence[tuple[Path, DemoDataset]], same_map: bool = False,
-                     why: str = "one reward is fitted to demonstrations of one expert in one simulator") -> None:
-    """Refuse (:class:`~narrowpass.core.errors.ConfigError` naming ``demos`` and the file) datasets
+                     why: str = "one reward is fitted to demonstrations of one expert in one simulator",
+                     field: str = "demos") -> None:
+    """Refuse (:class:`~narrowpass.core.errors.ConfigError` naming ``field`` and the file) datasets
     ``(file, dataset)`` whose simulator configuration or expert (with ``same_map``, map) differ from the
     first's; ``why`` is said with it."""
     first_path, first = collection[0]
@@ -290,7 +291,7 @@ def check_one_expert(collection: Sequence[tuple[Path, DemoDataset]], same_map: b
         for what, mine, theirs in ((("map", ds.grid.fingerprint(), first.grid.fingerprint()),) if same_map else ()) + (
                 ("simulator configuration", ds.sim_config, first.sim_config), ("expert", ds.expert, first.expert)):
             if mine != theirs:
-                raise ConfigError("demos", f"{path} has another {what} than {first_path}; {why}")
+                raise ConfigError(field, f"{path} has another {what} than {first_path}; {why}")
 
 
 def dataset_identity(ds: DemoDataset) -> list:

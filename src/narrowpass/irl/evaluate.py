@@ -15,13 +15,15 @@ from narrowpass.irl.loss import irl_loss, loss_inputs, returns_loss, step_reward
 from narrowpass.irl.metrics import dard_distance, epic_distance, permutation_test, spearman, true_returns
 from narrowpass.world.actions import ActionSet
 from narrowpass.world.geometry import CollisionModel
+from narrowpass.world.map_families import map_group
 from narrowpass.world.sim import SimConfig, arrival_and_time_terms
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Iterable
 
     import torch
 
+    from narrowpass.demos.dataset import DemoDataset
     from narrowpass.irl.samples import ProblemSet
 
 
@@ -210,6 +212,23 @@ def validation_rows(problems: ProblemSet, rewards: dict[str, object], model: Col
         out.append({"reward": name, "spearman_pooled": sp["pooled"], "spearman_per_problem": sp["per_problem"],
                     "epic": epic, "dard": dard, "heldout_loglik": ll, "ess": ess, "demo_margin": stat, "permutation_p": pval})
     return out
+
+
+def validation_rows_by_group(parts: Iterable[tuple[DemoDataset, ProblemSet]], rewards: dict[str, object],
+                             cost: ExpertCost, safety_radius: float,
+                             **kwargs: object) -> dict[str, list[tuple[int, list[dict]]]]:
+    """:func:`validation_rows` of each dataset's problems ``(dataset, problems)`` on its own map (datasets without
+    problems left out), grouped by map family (:func:`~narrowpass.world.map_families.map_group` of the map's
+    name; any other map on its own) as ``(problems, rows)`` blocks for :func:`pooled_rows`; ``kwargs`` go to
+    :func:`validation_rows` (``seed``, ``estimator``, ``beta``, ``choice_sets``)."""
+    groups: dict[str, list[tuple[int, list[dict]]]] = {}
+    for ds, problems in parts:
+        if not len(problems):
+            continue
+        model = CollisionModel(ds.grid, ds.sim_config.robot_size, ds.sim_config.margin)
+        rows = validation_rows(problems, rewards, model, ds.sim_config, cost, safety_radius, **kwargs)
+        groups.setdefault(map_group(ds.grid.name), []).append((len(problems), rows))
+    return groups
 
 
 ROW_METRICS = ("spearman_pooled", "spearman_per_problem", "epic", "dard", "heldout_loglik", "ess", "demo_margin",

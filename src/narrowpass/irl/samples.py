@@ -105,10 +105,9 @@ def sample_cache_folder(cache: str | Path, dataset: DemoDataset, config: IRLConf
     and seed: datasets that share them share their problems, e.g. 100 and 400 demonstrations of
     the same seed) and the sampling settings, so that other settings never read these samples."""
     full = sim_config_to_dict(dataset.sim_config)
-    sim = json.loads(json.dumps(full))
-    for section, name, default in _SIM_FIELDS_AFTER_THE_KEY:
-        if sim[section].get(name) == default:
-            del sim[section][name]
+    later = [(section, name) for section, name, default in _SIM_FIELDS_AFTER_THE_KEY if full[section].get(name) == default]
+    sim = {section: {k: v for k, v in values.items() if (section, k) not in later} if isinstance(values, dict) else values
+           for section, values in full.items()}
 
     def folder(sim: dict) -> Path:
         key = {"map": dataset.grid.fingerprint(), "sim": sim, "expert": dataset.expert,
@@ -118,7 +117,7 @@ def sample_cache_folder(cache: str | Path, dataset: DemoDataset, config: IRLConf
         return Path(cache) / f"{config.proposal}-{digest}"
 
     found = folder(sim)
-    if sim != full and not found.exists() and folder(full).exists():  # drawn while such a field was in the key
+    if later and not found.exists() and folder(full).exists():  # drawn while such a field was in the key
         return folder(full)
     return found
 

@@ -88,7 +88,7 @@ from narrowpass.demos.dataset import check_one_expert, dataset_identity
 from narrowpass.envs.render import save_figure
 from narrowpass.experts.expert import ExpertConfig, boltzmann_probabilities
 from narrowpass.irl.checkpoint import CheckpointError, load_checkpoint, load_reward
-from narrowpass.irl.evaluate import pooled_rows, validation_rows
+from narrowpass.irl.evaluate import pooled_rows, validation_rows_by_group
 from narrowpass.irl.loss import ChoiceRecords, PackedTrajectories, random_choice_sets, trajectory_reward
 from narrowpass.irl.maxent import train
 from narrowpass.irl.metrics import true_returns
@@ -149,14 +149,6 @@ def boltzmann_picks(costs: np.ndarray, beta: float, rng: np.random.Generator) ->
     """Index ``k`` of each row of ``costs (N, K)`` with probability ``exp(-beta c_k) / sum_j exp(-beta c_j)``,
     the rows in order (one draw of ``rng`` each)."""
     return np.array([rng.choice(costs.shape[1], p=boltzmann_probabilities(row, beta)) for row in costs], dtype=np.int64)
-
-
-def _one_expert(collection: list[tuple[Path, DemoDataset]], field: str) -> None:
-    """:func:`~narrowpass.demos.dataset.check_one_expert`, its refusal naming the loop's ``field``."""
-    try:
-        check_one_expert(collection)
-    except ConfigError as exc:
-        raise ConfigError(field, str(exc).partition(": ")[2]) from None
 
 
 class ProblemMaps:
@@ -408,13 +400,13 @@ def maps_policy_figures(policy_path: Path, config: LoopConfig, out: Path, expert
                              out=out / family, progress=progress)
         if [(b.map, len(b.rows)) for b in mine] != [(b.map, len(b.rows)) for b in expert]:
             raise ValueError(f"{family}: the policy's and the expert's rows are not of the same queries")
-        rows = [r for b in mine for r in b.rows]
-        both = [(r.true_cost, e.true_cost) for r, e in zip(rows, (r for b in expert for r in b.rows))
+        rows, expert_rows = ([r for b in blocks for r in b.rows] for blocks in (mine, expert))
+        both = [(r.true_cost, e.true_cost) for r, e in zip(rows, expert_rows)
                 if r.success and e.success and math.isfinite(r.true_cost) and math.isfinite(e.true_cost)]
         s = summarize(rows)
         figures[family] = {"success": s["success_rate"], "refused_per_query": s["collisions"] / len(rows),
                            "length_over_shortest": s["relative_length"],
-                           "expert_success": summarize([r for b in expert for r in b.rows])["success_rate"],
+                           "expert_success": summarize(expert_rows)["success_rate"],
                            "both_solved": len(both),
                            "true_cost": float(np.mean([c for c, _ in both])) if both else math.nan,
                            "expert_true_cost": float(np.mean([c for _, c in both])) if both else math.nan,
@@ -530,7 +522,7 @@ class RLIRLLoop:
     def _reward_datasets(self, collection: list[tuple[Path, DemoDataset]]) -> list[DemoDataset]:
         """``reward_demos`` (``collection``): the datasets the reward was fitted on, in its order, checked
         against its record."""
-        _one_expert(collection, "reward_demos")
+        check_one_expert(collection, field="reward_demos")
         recorded = self.init["meta"].get("datasets")
         mine = [json.loads(json.dumps(dataset_identity(ds))) for _, ds in collection]
         if recorded is not None and mine != [list(r) for r in recorded]:
@@ -543,7 +535,7 @@ class RLIRLLoop:
         """``heldout_demos``, refused where one is on a map the reward was fitted on (its record's, or one of
         ``fitted``, the reward's datasets), or of another expert or simulator."""
         collection = load_collection(self.config.heldout_demos)
-        _one_expert([(Path(self.config.reward_demos[0]), fitted[0]), *collection], "heldout_demos")
+        check_one_expert([(Path(self.config.reward_demos[0]), fitted[0]), *collection], field="heldout_demos")
         seen_maps = {r[0] for r in self.init["meta"].get("datasets") or []} | {ds.grid.fingerprint() for ds in fitted}
         for path, ds in collection:
             if ds.grid.fingerprint() in seen_maps:
@@ -565,13 +557,11 @@ class RLIRLLoop:
         rollouts of the held-out problems."""
         held_out = self.splits["test"]
         keys = ("spearman_pooled", "spearman_per_problem", "epic", "dard", "heldout_loglik")
-        groups: dict[str, list[tuple[int, list[dict]]]] = {}
-        for m, model in enumerate(held_out.maps.models):
-            mine = np.flatnonzero(held_out.maps.map_of == m)
-            rows = validation_rows(held_out.problems.subset(mine.tolist()), {"reward": net}, model, self.ds.sim_config,
-                                   self.expert.cost, self.irl_cfg.safety_radius, seed=self.config.seed,
-                                   estimator=self.irl_cfg.estimator, choice_sets=self.choice_sets)
-            groups.setdefault(map_group(held_out.datasets[m].grid.name), []).append((len(mine), rows))
+        parts = [(ds, held_out.problems.subset(np.flatnonzero(held_out.maps.map_of == m).tolist()))
+                 for m, ds in enumerate(held_out.datasets)]
+        groups = validation_rows_by_group(parts, {"reward": net}, self.expert.cost, self.irl_cfg.safety_radius,
+                                          seed=self.config.seed, estimator=self.irl_cfg.estimator,
+                                          choice_sets=self.choice_sets)
         every = [b for g in groups.values() for b in g]
         row = pooled_rows(every)[0] if len(every) > 1 else every[0][1][0]
         fig = {k: row[k] for k in keys}
@@ -635,6 +625,13 @@ class RLIRLLoop:
                            f"{k}_problem": problem})
         return arrays
 
+    def features(self, k: str, problem: np.ndarray, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """:func:`~narrowpass.irl.samples.problem_features` of trajectories ``positions (N, M, T + 1, 2, 2)`` with
+        ``goals (N, 2, 2)``, row ``i`` on the map of split ``k``'s problem ``problem[i]``."""
+        return self.splits[k].maps.apply(
+            lambda model, pos, g: problem_features(model, self.ds.sim_config, pos, g, self.irl_cfg.safety_radius),
+            problem, positions, goals)
+
     @staticmethod
     def choice_records(choices: list[dict], k: str) -> ChoiceRecords | None:
         parts = [c for c in choices if len(c[f"{k}_chosen"])]
@@ -652,10 +649,7 @@ class RLIRLLoop:
             if not n:
                 continue
             problem = c[f"{k}_problem"]
-            f = self.splits[k].maps.apply(
-                lambda model, p, goals: problem_features(model, self.ds.sim_config, p, goals, self.irl_cfg.safety_radius),
-                problem, pos, self.sets[k].goals[problem])
-            c[f"{k}_feats"] = f
+            c[f"{k}_feats"] = self.features(k, problem, pos, self.sets[k].goals[problem])
         return c
 
     def select_policy(self, rdir: Path, candidate: Path, incumbent: str, r: int) -> dict:
@@ -700,9 +694,7 @@ class RLIRLLoop:
         train_records = self.choice_records(choices[-1:], "train")
         with torch.no_grad():
             train = self.sets["train"]
-            feats = self.splits["train"].maps.apply(
-                lambda model, pos, goals: problem_features(model, self.ds.sim_config, pos, goals, self.irl_cfg.safety_radius),
-                np.arange(len(train)), rollouts["train_positions"], train.goals)
+            feats = self.features("train", np.arange(len(train)), rollouts["train_positions"], train.goals)
             r_roll = trajectory_reward(net, PackedTrajectories(feats)).numpy().astype(np.float64)
             records_ess = float(train_records.loss(net)[1].mean()) if train_records is not None else math.nan
         lq = rollouts["train_log_q"]
